@@ -1,0 +1,1 @@
+"""Perception: the TCN tactile classifier, its data loaders and its Drake LeafSystem."""

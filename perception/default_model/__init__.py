@@ -1,0 +1,1 @@
+"""The default TCN model shipped with the package (weights, TcnConfig, model card)."""

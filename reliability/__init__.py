@@ -1,0 +1,1 @@
+"""Reliability: the memory module (discrete Bayes filter, Algorithm 1) and its exact analysis."""

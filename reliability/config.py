@@ -1,0 +1,17 @@
+"""Scenario section of the memory module (Bayes filter, Algorithm 1)."""
+
+import dataclasses as dc
+
+
+@dc.dataclass
+class MemoryConfig:
+    enabled: bool = True
+    gamma_target: float = 0.999
+    # Iteration cap K: an episode that has not stopped after K insertions is a "no stop".
+    max_iterations: int = 10
+    # Additive smoothing α of the confusion counts (0 reproduces the study).
+    alpha: float = 0.0
+    # Perception counts file (from `ffc-twin perception export`); "" = the study's Table counts.
+    counts_file: str = ""
+    # Lateral positioning error σ (mm) of an action; 0 gives the study's pure shift (Eq. 1).
+    actuation_sigma_mm: float = 0.0

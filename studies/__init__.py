@@ -1,0 +1,1 @@
+"""Study runners: Monte Carlo reliability studies, reports and benchmarks."""

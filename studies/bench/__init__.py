@@ -1,0 +1,1 @@
+"""Benchmarks (`ffc-twin bench NAME`): each module prints figures, never asserts timings."""

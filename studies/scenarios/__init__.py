@@ -1,0 +1,1 @@
+"""Scenario YAML files shipped with the package (`default.yaml`, `test_scenarios.yaml`)."""

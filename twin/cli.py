@@ -1,0 +1,115 @@
+"""The `ffc-twin` command line.
+
+Subcommands are registered from a table: each row names a module that defines
+`add_arguments(parser)` and `run(args) -> int`. The modules keep heavy imports (pydrake, torch)
+inside `run`, so `ffc-twin --help` stays fast. A row whose module does not exist yet is still
+listed; running it exits 2 with "not implemented yet" instead of pretending.
+"""
+
+import argparse
+import importlib
+import sys
+
+from twin.cli_common import CliError
+
+# (command words, module, one-line help)
+COMMANDS = [
+    (("simulate",), "twin.cmd_simulate",
+     "run one closed-loop insertion episode (Algorithm 1) and print its iteration table"),
+    (("study",), "studies.cmd_study",
+     "Monte Carlo reliability study, with and without memory (the main job)"),
+    (("perception", "train"), "perception.cmd_train",
+     "train the TCN tactile classifier on recordings and/or twin data"),
+    (("perception", "evaluate"), "perception.cmd_evaluate",
+     "evaluate a TCN model on a labelled folder: accuracy and confusion matrix"),
+    (("perception", "export"), "perception.cmd_export",
+     "export the perception probability matrix p(z|s) for the memory module"),
+    (("reliability", "analyze"), "reliability.cmd_analyze",
+     "exact reliability analysis of Algorithm 1 under a perception matrix"),
+    (("reliability", "replay"), "reliability.cmd_replay",
+     "recompute the memory filter along a recorded experiment log"),
+    (("calibrate",), "twin.cmd_calibrate",
+     "fit the sensor/contact model to real recordings; `calibrate edges` finds P_L, P_R"),
+    (("dataset",), "twin.cmd_dataset",
+     "generate synthetic tactile datasets from the twin in the published format"),
+    (("view",), "twin.cmd_view", "serve the station live in meshcat"),
+    (("hil",), "twin.cmd_hil", "hardware-in-the-loop: run against real I/O or the emulator"),
+    (("bench",), "studies.cmd_bench",
+     "benchmarks: perception, reliability, station, study (prints figures)"),
+]
+
+GROUP_HELP = {
+    "perception": "the TCN classifier: train, evaluate, export p(z|s)",
+    "reliability": "the memory module: exact analysis and log replay",
+}
+
+
+def _load(module_name):
+    try:
+        return importlib.import_module(module_name)
+    except ModuleNotFoundError as e:
+        if e.name == module_name:
+            return None
+        raise
+
+
+def _not_implemented(words):
+    def run(args):
+        print(f"ffc-twin {' '.join(words)}: not implemented yet", file=sys.stderr)
+        return 2
+
+    return run
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(
+        prog="ffc-twin",
+        description="Digital twin of tactile FFC insertion with a Bayesian memory module.")
+    from twin import __version__
+
+    parser.add_argument("--version", action="version", version=f"ffc-twin {__version__}")
+    top = parser.add_subparsers(dest="command", metavar="COMMAND")
+    top.required = True
+    groups = {}
+    for words, module_name, help_text in COMMANDS:
+        if len(words) == 1:
+            sub = top.add_parser(words[0], help=help_text, description=help_text)
+        else:
+            if words[0] not in groups:
+                g = top.add_parser(words[0], help=GROUP_HELP[words[0]],
+                                   description=GROUP_HELP[words[0]])
+                groups[words[0]] = g.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
+                groups[words[0]].required = True
+            sub = groups[words[0]].add_parser(words[1], help=help_text, description=help_text)
+        module = _load(module_name)
+        if module is None:
+            sub.set_defaults(func=_not_implemented(words))
+            sub.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+        else:
+            module.add_arguments(sub)
+            sub.set_defaults(func=module.run)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except CliError as e:
+        print(f"ffc-twin: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("ffc-twin: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:
+        from twin.scenario import ScenarioError
+
+        if isinstance(e, (ScenarioError, FileNotFoundError)):
+            print(f"ffc-twin: error: {e}", file=sys.stderr)
+            return 2
+        raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())

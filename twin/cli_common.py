@@ -1,0 +1,71 @@
+"""Shared pieces of the `ffc-twin` subcommands: scenario options, --json, --quiet, progress.
+
+Conventions every subcommand follows:
+- `--scenario FILE` / `--scenario-name NAME` (the packaged default scenario when omitted);
+- `--json`: one JSON object as the *last* line of stdout (human-readable text may precede it);
+- long work shows a tqdm progress bar on stderr only when stderr is a TTY and not `--quiet`;
+- a user error exits 2 with a message on stderr naming the file/field/value (`CliError`).
+"""
+
+import json
+import math
+import sys
+
+
+class CliError(Exception):
+    """A user-facing error: printed as `ffc-twin: error: ...`, exit status 2."""
+
+
+def add_scenario_arguments(parser):
+    parser.add_argument("--scenario", metavar="FILE", default=None,
+                        help="scenario YAML file (default: the packaged default.yaml)")
+    parser.add_argument("--scenario-name", metavar="NAME", default=None,
+                        help="top-level scenario name in FILE (default: Default)")
+
+
+def add_json_argument(parser):
+    parser.add_argument("--json", action="store_true",
+                        help="print the figures as one JSON object on the last stdout line")
+
+
+def add_quiet_argument(parser):
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def load_scenario_from_args(args):
+    from twin.scenario import LoadScenario
+
+    return LoadScenario(filename=getattr(args, "scenario", None),
+                        scenario_name=getattr(args, "scenario_name", None))
+
+
+def _jsonable(obj):
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        return _jsonable(obj.item())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def emit_json(obj, stream=None):
+    """Print `obj` as one JSON line (NaN/inf become null so the line is strict JSON)."""
+    stream = stream or sys.stdout
+    stream.write(json.dumps(_jsonable(obj), allow_nan=False) + "\n")
+    stream.flush()
+
+
+def progress(iterable=None, *, total=None, desc=None, quiet=False):
+    """A tqdm bar on stderr when it is a terminal and not quiet; otherwise a plain iterator."""
+    from tqdm import tqdm
+
+    disable = quiet or not sys.stderr.isatty()
+    return tqdm(iterable, total=total, desc=desc, disable=disable, file=sys.stderr,
+                dynamic_ncols=True, leave=False)

@@ -1,0 +1,81 @@
+"""The port contract between the controller and a station, sim or hardware.
+
+Both station flavours (`twin.station.MakeStation(scenario, hardware=False|True)`) export exactly
+the public ports below; the simulated one adds only ports whose name starts with `truth.`.
+The controller subdiagram (sequencer + perception + memory) connects to nothing else, so the
+same controller runs against the twin, the hardware emulator or the real rig.
+
+Units are in the comments because they are part of the contract.
+"""
+
+import dataclasses as dc
+
+import numpy as np
+
+# --- controller -> station -------------------------------------------------------------------
+# [request_seq, lateral_move_mm]: when request_seq exceeds the last accepted one, the arm runs
+# one insertion cycle of the study (Fig. 6C): translate laterally by lateral_move_mm (= u·δ,
+# + = world +x = "right"), descend (the insertion stroke; the sensor is zeroed at its start),
+# ascend. A request_seq of 0 means "no request yet".
+ARM_CYCLE_COMMAND = "arm.cycle_command"  # vector, 2
+
+# --- station -> controller -------------------------------------------------------------------
+ARM_POSE_COMMANDED = "arm.pose_commanded"  # vector 6: tool pose in world, x y z (m), r p y (rad)
+ARM_POSE_MEASURED = "arm.pose_measured"  # vector 6: same layout, measured
+ARM_STATE_MEASURED = "arm.state_measured"  # vector 12: joint q (rad) then v (rad/s)
+# [completed_seq, phase, busy, error_code]: completed_seq is the request_seq of the last cycle
+# that finished (the stroke's series is then on tactile.stroke); phase is a Phase value.
+ARM_STATUS = "arm.status"  # vector 4
+TACTILE_COUNTS = "tactile.counts"  # vector 3: x y z sensor counts, zeroed at stroke start
+TACTILE_STROKE = "tactile.stroke"  # abstract StrokeSeries: the last completed stroke's series
+STROKE_ACTIVE = "stroke.active"  # vector 1: 1 while the insertion stroke records, else 0
+
+PUBLIC_PORTS = {
+    "inputs": (ARM_CYCLE_COMMAND,),
+    "outputs": (ARM_POSE_COMMANDED, ARM_POSE_MEASURED, ARM_STATE_MEASURED, ARM_STATUS,
+                TACTILE_COUNTS, TACTILE_STROKE, STROKE_ACTIVE),
+}
+
+# --- sim-only ground truth -------------------------------------------------------------------
+TRUTH_PREFIX = "truth."
+TRUTH_OFFSET_MM = "truth.offset_mm"  # vector 1: FFC centre - slot centre along world x (mm)
+TRUTH_STATUS = "truth.status"  # vector 1: region status s(e) in -n..n
+TRUTH_INSERTED = "truth.inserted"  # vector 1: last stroke 1 inserted, 0 blocked, -1 none yet
+TRUTH_PAD_DEFORMATION = "truth.pad_deformation"  # vector 6: bushing x y z (m), r p y (rad)
+TRUTH_PAD_WRENCH = "truth.pad_wrench"  # vector 6: torque (N·m) then force (N), pad frame
+
+
+class Phase:
+    IDLE = 0
+    TRANSLATE = 1
+    DESCEND = 2
+    ASCEND = 3
+    FAULT = 9
+
+
+class ErrorCode:
+    OK = 0
+    COMMAND_REJECTED = 1  # the arm refused a command (limits, safety)
+    MOTION_TIMEOUT = 2  # the arm did not reach a target in time
+    SENSOR_LINK = 3  # tactile stream dropped, stalled or garbled
+    FORCE_LIMIT = 4  # tactile force above the safety limit: stroke aborted, lifted
+    ARM_LINK = 5  # arm controller connection lost
+    SIM_DIVERGED = 6  # NaN state or penetration beyond bound
+
+
+@dc.dataclass
+class StrokeSeries:
+    """One insertion stroke's tactile series, as the real sensor delivers it."""
+
+    seq: int = 0  # request_seq of the cycle this stroke belongs to; 0 = none yet
+    counts: np.ndarray = dc.field(default_factory=lambda: np.zeros((0, 3)))  # (T, 3) x y z
+    t_start: float = 0.0  # s, stroke start (sim or wall clock)
+    t_end: float = 0.0
+
+
+def public_port_names(system) -> dict:
+    """{'inputs': set, 'outputs': set} of a system's port names, `truth.*` left out."""
+    ins = {system.get_input_port(i).get_name() for i in range(system.num_input_ports())}
+    outs = {system.get_output_port(i).get_name() for i in range(system.num_output_ports())}
+    return {"inputs": {n for n in ins if not n.startswith(TRUTH_PREFIX)},
+            "outputs": {n for n in outs if not n.startswith(TRUTH_PREFIX)}}

@@ -1,0 +1,253 @@
+"""The typed Scenario that drives everything, loaded the way Drake's hardware_sim does.
+
+`LoadScenario(filename=..., scenario_name=..., data=...)` reads YAML with
+`pydrake.common.yaml.yaml_load_typed`: unknown keys and wrong types fail with Drake's message,
+which names the field. Every default is valid (`Defaults: {}` in `test_scenarios.yaml`).
+A scenario file is a map of named scenarios; `scenario_name` picks one.
+
+No `from __future__ import annotations` here: yaml_load_typed needs real type objects.
+"""
+
+import dataclasses as dc
+import math
+from importlib import resources
+from pathlib import Path
+from typing import List
+
+import typing
+
+from pydrake.common.yaml import yaml_dump_typed, yaml_load, yaml_load_typed
+from pydrake.multibody.plant import MultibodyPlantConfig
+from pydrake.systems.analysis import SimulatorConfig
+from pydrake.visualization import VisualizationConfig
+
+from perception.config import PerceptionConfig
+from reliability.config import MemoryConfig
+from studies.config import StudyConfig
+from twin.hardware_config import HardwareConfig
+from twin.sensor_config import SensorConfig
+from twin.station_config import (
+    ArmConfig,
+    FfcConfig,
+    GripperConfig,
+    MotionConfig,
+    PadConfig,
+    SocketConfig,
+)
+
+DEFAULT_SCENARIO_NAME = "Default"
+
+
+def _default_plant_config() -> MultibodyPlantConfig:
+    # SAP with near-rigid threshold 0: the default 1.0 lets a light pad+FFC sink into the socket
+    # wall (shared/docs/drake-notes.md).
+    return MultibodyPlantConfig(
+        time_step=1e-3,
+        discrete_contact_approximation="sap",
+        contact_model="hydroelastic_with_fallback",
+        sap_near_rigid_threshold=0.0,
+    )
+
+
+def _default_visualization() -> VisualizationConfig:
+    # Meshcat only on request (`--meshcat`); no LCM publishing (no multicast here).
+    return VisualizationConfig(lcm_bus="", publish_period=1 / 32, enable_meshcat_creation=False)
+
+
+@dc.dataclass
+class RegionConfig:
+    # Region width δ (mm) = connector clearance; n regions each side of M.
+    width_mm: float = 0.5
+    n: int = 3
+    # Insertable region M = [P_L, P_R] (mm); `ffc-twin calibrate edges` measures it in the twin.
+    edges_mm: List[float] = dc.field(default_factory=lambda: [-0.25, 0.25])
+
+
+@dc.dataclass
+class Scenario:
+    random_seed: int = 0
+    plant_config: MultibodyPlantConfig = dc.field(default_factory=_default_plant_config)
+    simulator_config: SimulatorConfig = dc.field(default_factory=SimulatorConfig)
+    visualization: VisualizationConfig = dc.field(default_factory=_default_visualization)
+    regions: RegionConfig = dc.field(default_factory=RegionConfig)
+    arm: ArmConfig = dc.field(default_factory=ArmConfig)
+    gripper: GripperConfig = dc.field(default_factory=GripperConfig)
+    pad: PadConfig = dc.field(default_factory=PadConfig)
+    ffc: FfcConfig = dc.field(default_factory=FfcConfig)
+    socket: SocketConfig = dc.field(default_factory=SocketConfig)
+    motion: MotionConfig = dc.field(default_factory=MotionConfig)
+    sensor: SensorConfig = dc.field(default_factory=SensorConfig)
+    perception: PerceptionConfig = dc.field(default_factory=PerceptionConfig)
+    memory: MemoryConfig = dc.field(default_factory=MemoryConfig)
+    study: StudyConfig = dc.field(default_factory=StudyConfig)
+    hardware: HardwareConfig = dc.field(default_factory=HardwareConfig)
+
+
+class ScenarioError(ValueError):
+    """A scenario that parses but describes something impossible; names the field and value."""
+
+
+def default_scenario_file() -> Path:
+    return Path(str(resources.files("studies.scenarios") / "default.yaml"))
+
+
+def _fields_of(schema):
+    """(name, type) pairs of our dataclasses and of Drake's bound config structs."""
+    if dc.is_dataclass(schema):
+        hints = typing.get_type_hints(schema)
+        return [(f.name, hints[f.name]) for f in dc.fields(schema)]
+    fields = getattr(schema, "__fields__", None)
+    if fields is not None:
+        return [(f.name, f.type) for f in fields]
+    return None
+
+
+def _check_node(node, schema, path: str, where: str):
+    """Name the dotted field path of an unknown key or a wrong type before Drake parses it.
+
+    Drake's own message names the key but not its section; this walker adds the section and
+    the file. Types it does not know (e.g. Rgba) are left to Drake.
+    """
+    fields = _fields_of(schema)
+    if fields is not None:
+        if node is None:
+            return
+        if not isinstance(node, dict):
+            raise ScenarioError(f"{where}: `{path or '<root>'}` must be a mapping, got {node!r}")
+        known = dict(fields)
+        for key, value in node.items():
+            sub = f"{path}.{key}" if path else str(key)
+            if key not in known:
+                raise ScenarioError(
+                    f"{where}: unknown scenario key `{sub}` (known in `{path or '<root>'}`: "
+                    f"{', '.join(sorted(known))})")
+            _check_node(value, known[key], sub, where)
+        return
+    origin = typing.get_origin(schema)
+    if origin in (list, List):
+        if not isinstance(node, list):
+            raise ScenarioError(f"{where}: `{path}` must be a list, got {node!r}")
+        (item,) = typing.get_args(schema) or (None,)
+        for i, value in enumerate(node):
+            if item is not None:
+                _check_node(value, item, f"{path}[{i}]", where)
+        return
+    if schema is bool:
+        ok = isinstance(node, bool)
+    elif schema is int:
+        ok = isinstance(node, int) and not isinstance(node, bool)
+    elif schema is float:
+        ok = isinstance(node, (int, float)) and not isinstance(node, bool)
+    elif schema is str:
+        ok = isinstance(node, str)
+    else:
+        return
+    if not ok:
+        raise ScenarioError(
+            f"{where}: scenario field `{path}` must be {schema.__name__}, got {node!r}")
+
+
+def _precheck(*, filename=None, data=None, child_name=None):
+    where = str(filename) if filename is not None else "<scenario text>"
+    tree = yaml_load(filename=str(filename)) if filename is not None else yaml_load(data=data)
+    if child_name is not None:
+        if not isinstance(tree, dict) or child_name not in tree:
+            names = ", ".join(sorted(tree)) if isinstance(tree, dict) else "none"
+            raise ScenarioError(f"{where}: no scenario named `{child_name}` (has: {names})")
+        tree = tree[child_name]
+    _check_node(tree, Scenario, "", where)
+
+
+def LoadScenario(*, filename=None, scenario_name=None, data=None, validate=True) -> Scenario:
+    """Load a Scenario from a YAML file and/or text, on top of the dataclass defaults.
+
+    With neither `filename` nor `data`, the packaged `default.yaml` is used. `scenario_name`
+    selects a top-level key (default "Default"); `data` is applied on top of the file.
+    """
+    if filename is None and data is None:
+        filename = default_scenario_file()
+    result = Scenario()
+    if filename is not None:
+        name = scenario_name or DEFAULT_SCENARIO_NAME
+        path = Path(filename)
+        if not path.is_file():
+            raise FileNotFoundError(f"scenario file not found: {path}")
+        _precheck(filename=path, child_name=name)
+        result = yaml_load_typed(
+            schema=Scenario, filename=str(path), child_name=name, defaults=result
+        )
+    if data is not None:
+        if filename is None and scenario_name is not None:
+            _precheck(data=data, child_name=scenario_name)
+            result = yaml_load_typed(
+                schema=Scenario, data=data, child_name=scenario_name, defaults=result
+            )
+        else:
+            _precheck(data=data)
+            result = yaml_load_typed(schema=Scenario, data=data, defaults=result)
+    if validate:
+        ValidateScenario(result)
+    return result
+
+
+def DumpScenario(scenario: Scenario, name: str = DEFAULT_SCENARIO_NAME) -> str:
+    """YAML text of a scenario under one top-level name (round-trips through LoadScenario)."""
+    return f"{name}:\n" + _indent(yaml_dump_typed(scenario))
+
+
+def _indent(text: str) -> str:
+    return "".join("  " + line if line.strip() else line for line in text.splitlines(True))
+
+
+def _check(cond: bool, field: str, value, why: str):
+    if not cond:
+        raise ScenarioError(f"scenario field `{field}` = {value!r}: {why}")
+
+
+def _finite_positive(field: str, value: float):
+    _check(isinstance(value, (int, float)) and math.isfinite(value) and value > 0, field, value,
+           "must be a finite number > 0")
+
+
+def ValidateScenario(s: Scenario) -> None:
+    """Reject impossible values before any work, naming the field and value."""
+    r = s.regions
+    _finite_positive("regions.width_mm", r.width_mm)
+    _check(isinstance(r.n, int) and 1 <= r.n <= 10, "regions.n", r.n, "must be an integer 1..10")
+    _check(len(r.edges_mm) == 2 and r.edges_mm[0] <= r.edges_mm[1], "regions.edges_mm",
+           r.edges_mm, "must be [P_L, P_R] with P_L <= P_R")
+    _finite_positive("plant_config.time_step", s.plant_config.time_step)
+    _finite_positive("socket.clearance", s.socket.clearance)
+    _finite_positive("ffc.width", s.ffc.width)
+    _finite_positive("ffc.thickness", s.ffc.thickness)
+    _check(s.ffc.model in ("chain", "strip"), "ffc.model", s.ffc.model,
+           "must be 'chain' or 'strip'")
+    _check(s.ffc.model == "strip" or s.ffc.links >= 2, "ffc.links", s.ffc.links,
+           "a chain needs at least 2 links")
+    _check(s.socket.compliance in ("rigid", "compliant"), "socket.compliance",
+           s.socket.compliance, "must be 'rigid' or 'compliant'")
+    slot = s.ffc.width + s.socket.clearance
+    _check(s.socket.housing_width > slot, "socket.housing_width", s.socket.housing_width,
+           f"must exceed the slot width {slot:.6g} m (FFC width + clearance)")
+    _check(abs(s.ffc.pins * s.ffc.pitch - s.ffc.width) <= 2 * s.ffc.pitch, "ffc.width",
+           s.ffc.width, f"inconsistent with {s.ffc.pins} pins at {s.ffc.pitch} m pitch")
+    m = s.memory
+    _check(0.0 < m.gamma_target < 1.0, "memory.gamma_target", m.gamma_target,
+           "must lie in (0, 1)")
+    _check(m.max_iterations >= 1, "memory.max_iterations", m.max_iterations, "must be >= 1")
+    _check(m.alpha >= 0 and math.isfinite(m.alpha), "memory.alpha", m.alpha, "must be >= 0")
+    _check(m.actuation_sigma_mm >= 0, "memory.actuation_sigma_mm", m.actuation_sigma_mm,
+           "must be >= 0")
+    _check(s.study.trials >= 1, "study.trials", s.study.trials, "must be >= 1")
+    _check(s.study.workers >= 1, "study.workers", s.study.workers, "must be >= 1")
+    _check(s.study.offset_margin_mm >= 0, "study.offset_margin_mm", s.study.offset_margin_mm,
+           "must be >= 0")
+    _check(s.perception.length >= 8, "perception.length", s.perception.length, "must be >= 8")
+    _finite_positive("sensor.sample_rate", s.sensor.sample_rate)
+    _check(len(s.sensor.gain) == 3, "sensor.gain", s.sensor.gain, "needs 3 values (x, y, z)")
+    _check(len(s.sensor.noise_std) == 3, "sensor.noise_std", s.sensor.noise_std,
+           "needs 3 values (x, y, z)")
+    h = s.hardware
+    _check(h.allow_remote or h.arm_host in ("127.0.0.1", "localhost", "::1"), "hardware.arm_host",
+           h.arm_host, "only loopback addresses unless hardware.allow_remote is true")
+    _finite_positive("hardware.read_timeout", h.read_timeout)
