@@ -1,0 +1,43 @@
+"""`ffc-twin bench NAME`: run a benchmark module `studies.bench.NAME` and print its figures.
+
+Each benchmark module defines `main(argv) -> dict`: it prints human-readable lines while it
+measures and returns its figures; `--json` prints that dict as the last stdout line. Benchmarks
+never assert timings (tests assert behaviour).
+"""
+
+import importlib
+import pkgutil
+
+from twin.cli_common import CliError, emit_json
+
+BENCHES = ("perception", "reliability", "station", "study")
+
+
+def add_arguments(parser):
+    parser.add_argument("name", choices=BENCHES + ("all",), help="which benchmark to run")
+    parser.add_argument("--json", action="store_true",
+                        help="print the figures as one JSON object on the last stdout line")
+    parser.add_argument("bench_args", nargs="*", metavar="ARG",
+                        help="arguments passed to the benchmark (after `--`)")
+
+
+def _run_one(name, argv):
+    import studies.bench as pkg
+
+    available = {m.name for m in pkgutil.iter_modules(pkg.__path__)}
+    if name not in available:
+        raise CliError(f"benchmark `{name}` is not implemented yet")
+    module = importlib.import_module(f"studies.bench.{name}")
+    return module.main(list(argv))
+
+
+def run(args) -> int:
+    names = BENCHES if args.name == "all" else (args.name,)
+    figures = {}
+    for name in names:
+        result = _run_one(name, args.bench_args)
+        figures.update(result if args.name != "all" else {f"{name}.{k}": v
+                                                            for k, v in result.items()})
+    if args.json:
+        emit_json(figures)
+    return 0

@@ -1,0 +1,55 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from twin.cli import COMMANDS, build_parser, main
+
+TOP = sorted({w[0] for w, _, _ in COMMANDS})
+
+
+def _run(*argv):
+    return subprocess.run([sys.executable, "-m", "twin.cli", *argv], capture_output=True,
+                          text=True, timeout=120)
+
+
+def test_help_lists_every_subcommand():
+    r = _run("--help")
+    assert r.returncode == 0
+    for name in TOP:
+        assert name in r.stdout
+
+
+@pytest.mark.parametrize("words", [w for w, _, _ in COMMANDS])
+def test_each_subcommand_has_help(words):
+    r = _run(*words, "--help")
+    assert r.returncode == 0, r.stderr
+    assert "usage:" in r.stdout
+
+
+def test_unimplemented_subcommand_exits_2(monkeypatch, capsys):
+    import twin.cli as cli
+
+    monkeypatch.setattr(cli, "COMMANDS", [(("ghost",), "twin.no_such_module", "x")])
+    assert main(["ghost"]) == 2
+    assert "not implemented yet" in capsys.readouterr().err
+
+
+def test_scenario_options_on_scenario_commands():
+    parser = build_parser()
+    for words in (["simulate"], ["study"]):
+        sub = parser._subparsers._group_actions[0].choices[words[0]]
+        if any(a.dest == "rest" for a in sub._actions):
+            continue  # not built yet: exits 2 "not implemented yet"
+        opts = {o for a in sub._actions for o in a.option_strings}
+        assert "--scenario" in opts and "--scenario-name" in opts
+
+
+def test_emit_json_is_last_line_and_strict(capsys):
+    from twin.cli_common import emit_json
+
+    print("a readable report line")
+    emit_json({"x": float("nan"), "y": [1, 2]})
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert json.loads(last) == {"x": None, "y": [1, 2]}

@@ -1,0 +1,85 @@
+import pytest
+
+from twin.scenario import DumpScenario, LoadScenario, Scenario, ScenarioError, default_scenario_file
+
+
+def test_default_scenario_file_loads_and_matches_study(repo_root):
+    s = LoadScenario()
+    assert default_scenario_file().is_file()
+    assert s.ffc.pins == 15 and s.ffc.pitch == pytest.approx(1e-3)
+    assert s.regions.width_mm == pytest.approx(0.5) and s.regions.n == 3
+    assert s.socket.clearance == pytest.approx(0.5e-3)
+    assert s.memory.gamma_target == pytest.approx(0.999)
+    assert s.study.offset_margin_mm == pytest.approx(1.5)
+    assert s.plant_config.discrete_contact_approximation == "sap"
+
+
+@pytest.mark.parametrize("name", ["Defaults", "OneOfEverything"])
+def test_test_scenarios_load(repo_root, name):
+    s = LoadScenario(filename=repo_root / "studies/scenarios/test_scenarios.yaml", scenario_name=name)
+    assert isinstance(s, Scenario)
+
+
+def test_defaults_equal_dataclass_defaults(repo_root):
+    s = LoadScenario(filename=repo_root / "studies/scenarios/test_scenarios.yaml",
+                     scenario_name="Defaults")
+    assert DumpScenario(s) == DumpScenario(Scenario())
+
+
+def test_one_of_everything_sets_every_section(repo_root):
+    from pydrake.common.yaml import yaml_load
+
+    tree = yaml_load(filename=str(repo_root / "studies/scenarios/test_scenarios.yaml"))
+    import dataclasses
+
+    sections = {f.name for f in dataclasses.fields(Scenario)}
+    assert sections <= set(tree["OneOfEverything"]), sections - set(tree["OneOfEverything"])
+
+
+def test_misspelt_key_names_field():
+    with pytest.raises(ScenarioError, match=r"regions\.widht_mm"):
+        LoadScenario(data="regions: {widht_mm: 0.5}")
+
+
+def test_misspelt_key_in_drake_section_names_field():
+    with pytest.raises(ScenarioError, match=r"plant_config\.time_stepp"):
+        LoadScenario(data="plant_config: {time_stepp: 0.001}")
+
+
+def test_wrong_type_names_field():
+    with pytest.raises(ScenarioError, match=r"memory\.gamma_target"):
+        LoadScenario(data="memory: {gamma_target: high}")
+
+
+def test_file_error_names_file(tmp_path):
+    f = tmp_path / "bad.yaml"
+    f.write_text("Default:\n  sensr: {}\n")
+    with pytest.raises(ScenarioError, match=r"bad\.yaml.*sensr"):
+        LoadScenario(filename=f)
+
+
+def test_unknown_scenario_name(tmp_path):
+    f = tmp_path / "s.yaml"
+    f.write_text("A: {}\n")
+    with pytest.raises(ScenarioError, match="no scenario named `B`"):
+        LoadScenario(filename=f, scenario_name="B")
+
+
+@pytest.mark.parametrize("text, field", [
+    ("memory: {gamma_target: 1.0}", "memory.gamma_target"),
+    ("socket: {clearance: 0.0}", "socket.clearance"),
+    ("regions: {edges_mm: [0.3, -0.3]}", "regions.edges_mm"),
+    ("study: {trials: 0}", "study.trials"),
+    ("hardware: {arm_host: 10.0.0.5}", "hardware.arm_host"),
+])
+def test_impossible_values_name_field(text, field):
+    with pytest.raises(ScenarioError, match=field.replace(".", r"\.")):
+        LoadScenario(data=text)
+
+
+def test_dump_round_trips(tmp_path):
+    s = LoadScenario(data="random_seed: 5\nregions: {edges_mm: [-0.4, 0.35]}")
+    f = tmp_path / "d.yaml"
+    f.write_text(DumpScenario(s))
+    t = LoadScenario(filename=f)
+    assert t.random_seed == 5 and t.regions.edges_mm == [-0.4, 0.35]
