@@ -1,17 +1,115 @@
-"""Scenario section for hardware-in-the-loop (real I/O or the emulator)."""
+"""Scenario section for hardware-in-the-loop (real I/O or the emulator).
+
+Units: SI (m, s, N, rad) unless the name says otherwise. Poses are the tool (FFC tip) pose in the
+scenario's world frame (slot centre at the origin on the PCB top, z up), as the arm controller
+reports it once its TCP is set to the FFC tip. No `from __future__ import annotations` here.
+"""
 
 import dataclasses as dc
+from typing import List
+
+# Faults the emulator injects on request (`hil emulator --fault NAME` or the `inject` command).
+FAULTS = (
+    "sensor_drop",  # serial link closed mid-stroke
+    "sensor_stall",  # stream stops mid-stroke, link stays open
+    "garbage",  # non-numeric line mid-stroke
+    "partial",  # a line with fewer than 3 numbers mid-stroke
+    "nan",  # a NaN sample mid-stroke
+    "saturated",  # a saturated sample mid-stroke
+    "force_spike",  # counts above the force limit (below saturation) mid-stroke
+    "arm_reject",  # the arm rejects the stroke's descent command
+    "arm_timeout",  # the arm never reaches the descent target
+)
+EMULATOR_BACKENDS = ("replay", "twin")
 
 
 @dc.dataclass
 class HardwareConfig:
-    # Serial device of the tactile sensor (a pseudo-terminal when the emulator serves it).
+    # Serial device of the tactile sensor. The emulator links a pseudo-terminal here.
     sensor_device: str = ""
     sensor_baud: int = 115200
-    # Arm controller TCP endpoint. Loopback only unless allow_remote is set.
+    # Arm controller TCP endpoint (JSON lines, twin/hardware.py). Loopback only unless
+    # allow_remote is set, for the client and for the emulator's listening address alike.
     arm_host: str = "127.0.0.1"
     arm_port: int = 30010
     allow_remote: bool = False
-    # Every blocking read is bounded (s).
+    # Every blocking read is bounded (s); a motion that takes longer than motion_timeout fails.
     read_timeout: float = 2.0
     motion_timeout: float = 10.0
+    # No tactile sample for this long (s) = stalled stream. The real sensor streams at 45 Hz.
+    stall_timeout: float = 0.5
+    # Unparseable / NaN lines tolerated per stroke before the link counts as garbled.
+    max_bad_lines: int = 0
+    # Poll period of the I/O drivers (s) and the wall-clock pacing of the hardware diagram.
+    update_period: float = 0.005
+    target_realtime_rate: float = 1.0
+    # Safety: tool position box in world (m), joint limits (rad), largest action (regions),
+    # tactile force limit from calibrated counts (counts per N, per axis x y z).
+    workspace_min: List[float] = dc.field(default_factory=lambda: [-0.004, -0.003, -0.003])
+    workspace_max: List[float] = dc.field(default_factory=lambda: [0.004, 0.003, 0.02])
+    joint_lower: List[float] = dc.field(default_factory=lambda: [-3.0] * 6)
+    joint_upper: List[float] = dc.field(default_factory=lambda: [3.0] * 6)
+    max_action_regions: int = 3
+    counts_per_newton: List[float] = dc.field(default_factory=lambda: [100.0, 100.0, 100.0])
+    max_force: float = 15.0
+    # Pose of the tool above the slot where an episode starts (m, rad; world).
+    home_pose: List[float] = dc.field(
+        default_factory=lambda: [0.0, 0.0, 0.002, 3.141592653589793, 0.0, 0.0])
+    # Emulator (`ffc-twin hil emulator`): backend "replay" (published-format folder) or "twin".
+    emulator_backend: str = "replay"
+    emulator_data_dir: str = ""
+    # Hidden true lateral offset (mm) of the FFC at the start.
+    emulator_offset_mm: float = 0.0
+    # Sample rate (Hz) of the emulated stream; 0 = sensor.sample_rate. Motion speed factor.
+    emulator_sample_rate: float = 0.0
+    emulator_speed: float = 1.0
+    # Fault injection: one of FAULTS ("" = none), at the fault_stroke-th stroke (1-based).
+    fault: str = ""
+    fault_stroke: int = 1
+    # Log of a `hil run` (JSON lines, one per iteration, written as they happen).
+    log_file: str = ""
+
+
+def hardware_problems(h: HardwareConfig):
+    """(field, value, why) for each impossible value; `ValidateScenario` raises on the first."""
+    import math
+
+    def finite(v):
+        return isinstance(v, (int, float)) and math.isfinite(v)
+
+    for name in ("read_timeout", "motion_timeout", "stall_timeout", "update_period", "max_force",
+                 "emulator_speed"):
+        v = getattr(h, name)
+        if not (finite(v) and v > 0):
+            yield f"hardware.{name}", v, "must be a finite number > 0"
+    if not (finite(h.target_realtime_rate) and h.target_realtime_rate >= 0):
+        yield "hardware.target_realtime_rate", h.target_realtime_rate, "must be >= 0"
+    if not (finite(h.emulator_sample_rate) and h.emulator_sample_rate >= 0):
+        yield "hardware.emulator_sample_rate", h.emulator_sample_rate, "must be >= 0 (0 = sensor rate)"
+    for name, size in (("workspace_min", 3), ("workspace_max", 3), ("joint_lower", 6),
+                       ("joint_upper", 6), ("counts_per_newton", 3), ("home_pose", 6)):
+        v = getattr(h, name)
+        if len(v) != size or not all(finite(x) for x in v):
+            yield f"hardware.{name}", v, f"needs {size} finite values"
+    if len(h.workspace_min) == 3 and len(h.workspace_max) == 3 and any(
+            lo >= hi for lo, hi in zip(h.workspace_min, h.workspace_max, strict=True)):
+        yield "hardware.workspace_max", h.workspace_max, "must exceed workspace_min on every axis"
+    if len(h.joint_lower) == 6 and len(h.joint_upper) == 6 and any(
+            lo >= hi for lo, hi in zip(h.joint_lower, h.joint_upper, strict=True)):
+        yield "hardware.joint_upper", h.joint_upper, "must exceed joint_lower on every joint"
+    if any(c <= 0 for c in h.counts_per_newton if finite(c)):
+        yield "hardware.counts_per_newton", h.counts_per_newton, "must be > 0"
+    if h.max_action_regions < 1:
+        yield "hardware.max_action_regions", h.max_action_regions, "must be >= 1"
+    if h.max_bad_lines < 0:
+        yield "hardware.max_bad_lines", h.max_bad_lines, "must be >= 0"
+    if not 0 <= h.arm_port <= 65535:
+        yield "hardware.arm_port", h.arm_port, "must be a TCP port 0..65535 (0 = any, emulator)"
+    if h.sensor_baud <= 0:
+        yield "hardware.sensor_baud", h.sensor_baud, "must be > 0"
+    if h.emulator_backend not in EMULATOR_BACKENDS:
+        yield "hardware.emulator_backend", h.emulator_backend, f"must be one of {EMULATOR_BACKENDS}"
+    if h.fault and h.fault not in FAULTS:
+        yield "hardware.fault", h.fault, f"must be '' or one of {', '.join(FAULTS)}"
+    if h.fault_stroke < 1:
+        yield "hardware.fault_stroke", h.fault_stroke, "must be >= 1 (1 = first stroke)"

@@ -24,7 +24,7 @@ from pydrake.visualization import VisualizationConfig
 from perception.config import PerceptionConfig
 from reliability.config import MemoryConfig
 from studies.config import StudyConfig
-from twin.hardware_config import HardwareConfig
+from twin.hardware_config import HardwareConfig, hardware_problems
 from twin.sensor_config import SensorConfig
 from twin.station_config import (
     ArmConfig,
@@ -251,3 +251,5 @@ def ValidateScenario(s: Scenario) -> None:
     _check(h.allow_remote or h.arm_host in ("127.0.0.1", "localhost", "::1"), "hardware.arm_host",
            h.arm_host, "only loopback addresses unless hardware.allow_remote is true")
     _finite_positive("hardware.read_timeout", h.read_timeout)
+    for field, value, why in hardware_problems(h):
+        _check(False, field, value, why)

@@ -1,0 +1,46 @@
+"""The distribution ships what a non-editable `pip install .` needs, and CI runs the README."""
+
+import re
+import subprocess
+import sys
+import zipfile
+
+import pytest
+
+
+def test_ci_runs_exactly_the_readme_test_command(repo_root):
+    readme = (repo_root / "README.md").read_text()
+    blocks = re.findall(r"```bash\n(.*?)\n```", readme, flags=re.S)
+    assert len(blocks) >= 2, "README must start with two command blocks"
+    test_cmd = blocks[1].strip()
+    assert "pytest" in test_cmd and "pip install torch==2.13.0" in test_cmd
+    assert test_cmd in (repo_root / ".ci/run").read_text().splitlines()
+    assert "ffc-twin" in blocks[0] and "pip install torch==2.13.0" in blocks[0]
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory, repo_root):
+    out = tmp_path_factory.mktemp("wheel")
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
+                        "-q", "-w", str(out), str(repo_root)], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    (whl,) = out.glob("ffc_twin-*.whl")
+    return zipfile.ZipFile(whl)
+
+
+def test_wheel_has_models_scenarios_and_default_model(wheel):
+    names = set(wheel.namelist())
+    assert "urdf/package.xml" in names
+    assert any(n.startswith("urdf/") and n.endswith((".urdf", ".sdf")) for n in names), names
+    assert "studies/scenarios/default.yaml" in names
+    assert "studies/scenarios/test_scenarios.yaml" in names
+    assert any(n.startswith("perception/default_model/") and n.endswith(".safetensors")
+               for n in names)
+    assert any(n.endswith("entry_points.txt") for n in names)
+
+
+def test_package_xml_names_the_model_package(repo_root):
+    from twin.models import PACKAGE_NAME, model_package_dir
+
+    assert f"<name>{PACKAGE_NAME}</name>" in (model_package_dir() / "package.xml").read_text()
