@@ -10,3 +10,5 @@ class PerceptionConfig:
     # Fixed series length T fed to the TCN (the study's minimum length).
     length: int = 66
     normalize: bool = False
+    # s between PerceptionSystem's checks for a new stroke (the TCN runs only on a new one).
+    poll_period: float = 0.01

@@ -6,7 +6,6 @@ reports it once its TCP is set to the FFC tip. No `from __future__ import annota
 """
 
 import dataclasses as dc
-from typing import List
 
 # Faults the emulator injects on request (`hil emulator --fault NAME` or the `inject` command).
 FAULTS = (
@@ -45,15 +44,15 @@ class HardwareConfig:
     target_realtime_rate: float = 1.0
     # Safety: tool position box in world (m), joint limits (rad), largest action (regions),
     # tactile force limit from calibrated counts (counts per N, per axis x y z).
-    workspace_min: List[float] = dc.field(default_factory=lambda: [-0.004, -0.003, -0.003])
-    workspace_max: List[float] = dc.field(default_factory=lambda: [0.004, 0.003, 0.02])
-    joint_lower: List[float] = dc.field(default_factory=lambda: [-3.0] * 6)
-    joint_upper: List[float] = dc.field(default_factory=lambda: [3.0] * 6)
+    workspace_min: list[float] = dc.field(default_factory=lambda: [-0.004, -0.003, -0.003])
+    workspace_max: list[float] = dc.field(default_factory=lambda: [0.004, 0.003, 0.02])
+    joint_lower: list[float] = dc.field(default_factory=lambda: [-3.0] * 6)
+    joint_upper: list[float] = dc.field(default_factory=lambda: [3.0] * 6)
     max_action_regions: int = 3
-    counts_per_newton: List[float] = dc.field(default_factory=lambda: [100.0, 100.0, 100.0])
+    counts_per_newton: list[float] = dc.field(default_factory=lambda: [100.0, 100.0, 100.0])
     max_force: float = 15.0
     # Pose of the tool above the slot where an episode starts (m, rad; world).
-    home_pose: List[float] = dc.field(
+    home_pose: list[float] = dc.field(
         default_factory=lambda: [0.0, 0.0, 0.002, 3.141592653589793, 0.0, 0.0])
     # Emulator (`ffc-twin hil emulator`): backend "replay" (published-format folder) or "twin".
     emulator_backend: str = "replay"

@@ -25,7 +25,7 @@ from perception.config import PerceptionConfig
 from reliability.config import MemoryConfig
 from studies.config import StudyConfig
 from twin.hardware_config import HardwareConfig, hardware_problems
-from twin.sensor_config import SensorConfig
+from twin.sensor_config import SensorConfig, ValidateSensorConfig
 from twin.station_config import (
     ArmConfig,
     FfcConfig,
@@ -33,6 +33,7 @@ from twin.station_config import (
     MotionConfig,
     PadConfig,
     SocketConfig,
+    station_problems,
 )
 
 DEFAULT_SCENARIO_NAME = "Default"
@@ -242,14 +243,26 @@ def ValidateScenario(s: Scenario) -> None:
     _check(s.study.workers >= 1, "study.workers", s.study.workers, "must be >= 1")
     _check(s.study.offset_margin_mm >= 0, "study.offset_margin_mm", s.study.offset_margin_mm,
            "must be >= 0")
+    _check(len(s.study.offset_range_mm) in (0, 2) and (
+        len(s.study.offset_range_mm) == 0 or s.study.offset_range_mm[0] <= s.study.offset_range_mm[1]),
+        "study.offset_range_mm", s.study.offset_range_mm, "must be [] or [lo, hi] with lo <= hi")
+    _check(s.study.bank_neighbors >= 1, "study.bank_neighbors", s.study.bank_neighbors,
+           "must be >= 1")
     _check(s.perception.length >= 8, "perception.length", s.perception.length, "must be >= 8")
+    _finite_positive("perception.poll_period", s.perception.poll_period)
     _finite_positive("sensor.sample_rate", s.sensor.sample_rate)
     _check(len(s.sensor.gain) == 3, "sensor.gain", s.sensor.gain, "needs 3 values (x, y, z)")
     _check(len(s.sensor.noise_std) == 3, "sensor.noise_std", s.sensor.noise_std,
            "needs 3 values (x, y, z)")
+    try:
+        ValidateSensorConfig(s.sensor)
+    except ValueError as e:
+        raise ScenarioError(str(e)) from None
     h = s.hardware
     _check(h.allow_remote or h.arm_host in ("127.0.0.1", "localhost", "::1"), "hardware.arm_host",
            h.arm_host, "only loopback addresses unless hardware.allow_remote is true")
     _finite_positive("hardware.read_timeout", h.read_timeout)
     for field, value, why in hardware_problems(h):
+        _check(False, field, value, why)
+    for field, value, why in station_problems(s):
         _check(False, field, value, why)

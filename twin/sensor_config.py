@@ -7,7 +7,6 @@ Units: SI (m, s, rad); gains, offsets, noise, lsb and saturation in sensor count
 
 import dataclasses as dc
 import math
-from typing import List
 
 
 @dc.dataclass
@@ -22,20 +21,61 @@ class SensorRandomization:
     enabled: bool = True
     # Sensor gain per series (all three channels by one common factor, then each channel by its
     # own factor) and the noise standard deviation.
-    gain_scale_range: List[float] = dc.field(default_factory=lambda: [0.85, 1.15])
-    channel_gain_scale_range: List[float] = dc.field(default_factory=lambda: [0.95, 1.05])
-    noise_scale_range: List[float] = dc.field(default_factory=lambda: [0.7, 1.5])
+    gain_scale_range: list[float] = dc.field(default_factory=lambda: [0.9, 1.1])
+    channel_gain_scale_range: list[float] = dc.field(default_factory=lambda: [0.97, 1.03])
+    noise_scale_range: list[float] = dc.field(default_factory=lambda: [0.8, 1.25])
     # Contact/elastomer: FFC-socket friction, pad stiffness, FFC bending stiffness.
-    friction_scale_range: List[float] = dc.field(default_factory=lambda: [0.7, 1.3])
-    pad_stiffness_scale_range: List[float] = dc.field(default_factory=lambda: [0.8, 1.2])
-    ffc_stiffness_scale_range: List[float] = dc.field(default_factory=lambda: [0.7, 1.3])
+    friction_scale_range: list[float] = dc.field(default_factory=lambda: [0.8, 1.2])
+    pad_stiffness_scale_range: list[float] = dc.field(default_factory=lambda: [0.9, 1.1])
+    ffc_stiffness_scale_range: list[float] = dc.field(default_factory=lambda: [0.8, 1.2])
     # Small misalignment of the FFC in the gripper: yaw about the insertion axis and pitch
     # about the width axis (deg).
-    yaw_deg_range: List[float] = dc.field(default_factory=lambda: [-1.0, 1.0])
-    pitch_deg_range: List[float] = dc.field(default_factory=lambda: [-1.0, 1.0])
+    yaw_deg_range: list[float] = dc.field(default_factory=lambda: [-0.3, 0.3])
+    pitch_deg_range: list[float] = dc.field(default_factory=lambda: [-0.5, 0.5])
     # Insertion speed and depth (the stroke length in samples follows them).
-    speed_scale_range: List[float] = dc.field(default_factory=lambda: [0.95, 1.05])
-    depth_scale_range: List[float] = dc.field(default_factory=lambda: [0.95, 1.05])
+    speed_scale_range: list[float] = dc.field(default_factory=lambda: [0.99, 1.01])
+    depth_scale_range: list[float] = dc.field(default_factory=lambda: [0.98, 1.02])
+
+
+@dc.dataclass
+class ContactSurrogateConfig:
+    """Quasi-static stroke model used by calibration and fast dataset generation (twin/dataset.py).
+
+    It turns a lateral offset into the pad deformation of one stroke without the multibody
+    simulation; its shape parameters are fitted to the recordings by `ffc-twin calibrate`.
+    Heights are relative to the socket housing top (m, + = up); distances beyond the region
+    edge in m. See `twin/dataset.py` for the equations.
+    """
+
+    # Extra height of the obstacle met far from the slot (a raised housing lip), reached with a
+    # logistic step of width `step_width` centred `step_distance` beyond the region edge.
+    step_height: float = 0.5e-3
+    step_distance: float = 1.0e-3
+    step_width: float = 0.03e-3
+    # Depth below the housing top where an aligned FFC meets the contact springs, its force
+    # rise per metre of further travel relative to a blocked stroke's, the travel to the peak
+    # and the fraction of the peak force kept afterwards (the tip slides in).
+    insert_contact_depth: float = 0.25e-3
+    insert_stiffness_ratio: float = 0.5
+    insert_peak_travel: float = 0.25e-3
+    insert_hold_fraction: float = 0.6
+    # Roll misalignment of the FFC in its plane (rad): the right corner sits lower by w/2·tilt.
+    tilt: float = 0.0
+    # Axial compliance of the free FFC in series with the pad: k_ffc = axial_ratio·κ/L².
+    axial_ratio: float = 1.0
+    # Lateral tip force of a blocked stroke as a signed fraction of the axial force, + = away
+    # from the slot centre (friction-limited skid along the housing top).
+    lateral_fraction: float = 0.1
+    # ... growing by this much per region width (δ) further beyond the edge.
+    lateral_fraction_slope: float = 0.0
+    # Lateral force of an aligned insertion (fraction of F): a bias plus a part proportional to
+    # the position within the insertable region (−1 at P_L, +1 at P_R): side-wall rubbing.
+    insert_lateral_bias: float = 0.0
+    insert_lateral_slope: float = 0.0
+    # Normal distance of the FFC mid-plane from the bushing origin (m): pitch lever of F.
+    normal_lever: float = 1.0e-3
+    # Std of the contact height from stroke to stroke (m): grip and PCB height scatter.
+    height_jitter: float = 0.1e-3
 
 
 @dc.dataclass
@@ -48,18 +88,20 @@ class SensorConfig:
     y0: float = 0.0
     # Hall chip position in the pad plane relative to the bushing frame origin (m, pad x, y):
     # pad rotations then move the film locally (shear from yaw, compression from tilt).
-    chip_position: List[float] = dc.field(default_factory=lambda: [0.0, 0.0])
+    chip_position: list[float] = dc.field(default_factory=lambda: [0.0, 0.0])
     # The elastomer cannot close the gap completely: d >= min_gap_fraction·d0.
     min_gap_fraction: float = 0.1
     # Counts per unit normalised field (B / B0), per channel x, y, z. A negative gain is a chip
     # mounted with that axis reversed.
-    gain: List[float] = dc.field(default_factory=lambda: [5000.0, 5000.0, 5000.0])
-    offset: List[float] = dc.field(default_factory=lambda: [0.0, 0.0, 0.0])
-    noise_std: List[float] = dc.field(default_factory=lambda: [1.0, 1.0, 1.0])
+    gain: list[float] = dc.field(default_factory=lambda: [5000.0, 5000.0, 5000.0])
+    offset: list[float] = dc.field(default_factory=lambda: [0.0, 0.0, 0.0])
+    noise_std: list[float] = dc.field(default_factory=lambda: [1.0, 1.0, 1.0])
     # Quantisation step (counts) and saturation (±counts) of the raw reading.
     lsb: float = 1.0
     saturation: float = 32767.0
     sample_rate: float = 45.0
+    # Elastomer creep after the zero (counts/s per channel), added to the reading.
+    drift: list[float] = dc.field(default_factory=lambda: [0.0, 0.0, 0.0])
     # Reading latency (s), rounded to whole samples.
     latency: float = 0.0
     # The zero taken at each stroke start averages this many readings (non-integer baseline,
@@ -68,6 +110,7 @@ class SensorConfig:
     # Recorder capacity per stroke (samples); a longer stroke keeps its first max_samples.
     max_samples: int = 2000
     randomization: SensorRandomization = dc.field(default_factory=SensorRandomization)
+    surrogate: ContactSurrogateConfig = dc.field(default_factory=ContactSurrogateConfig)
 
 
 def _ok_number(v) -> bool:
@@ -91,7 +134,7 @@ def ValidateSensorConfig(c: SensorConfig, prefix: str = "sensor") -> None:
         bad("latency", c.latency, "must be a finite number >= 0")
     if not (_ok_number(c.min_gap_fraction) and 0 < c.min_gap_fraction < 1):
         bad("min_gap_fraction", c.min_gap_fraction, "must lie in (0, 1)")
-    for name in ("gain", "offset", "noise_std"):
+    for name in ("gain", "offset", "noise_std", "drift"):
         v = getattr(c, name)
         if len(v) != 3 or not all(_ok_number(x) for x in v):
             bad(name, v, "needs 3 finite values (x, y, z)")
@@ -105,6 +148,19 @@ def ValidateSensorConfig(c: SensorConfig, prefix: str = "sensor") -> None:
         bad("zero_samples", c.zero_samples, "must be an integer >= 1")
     if not (isinstance(c.max_samples, int) and c.max_samples >= 1):
         bad("max_samples", c.max_samples, "must be an integer >= 1")
+    g = c.surrogate
+    for f in dc.fields(g):
+        v = getattr(g, f.name)
+        if not _ok_number(v):
+            bad(f"surrogate.{f.name}", v, "must be a finite number")
+    for name in ("step_width", "insert_peak_travel", "axial_ratio"):
+        if getattr(g, name) <= 0:
+            bad(f"surrogate.{name}", getattr(g, name), "must be > 0")
+    for name in ("step_height", "insert_stiffness_ratio", "height_jitter"):
+        if getattr(g, name) < 0:
+            bad(f"surrogate.{name}", getattr(g, name), "must be >= 0")
+    if not 0 <= g.insert_hold_fraction <= 1:
+        bad("surrogate.insert_hold_fraction", g.insert_hold_fraction, "must lie in [0, 1]")
     r = c.randomization
     for f in dc.fields(r):
         if not f.name.endswith("_range"):

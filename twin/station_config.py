@@ -5,9 +5,13 @@ World frame: socket slot centre at the origin on the PCB top face, z up, the FFC
 along -z; the FFC's width (and the lateral alignment error) runs along world x, its thickness
 along world y. A positive lateral offset means the FFC sits at +x of the slot centre ("right",
 positive status R1..Rn, as in the published labels L3..R3 = -3..3).
+
+`station_problems(scenario)` lists the impossible combinations (field, value, why);
+`twin.scenario.ValidateScenario` raises on the first one.
 """
 
 import dataclasses as dc
+import math
 from typing import List
 
 
@@ -17,26 +21,44 @@ class ArmConfig:
     model_url: str = "package://ffc_twin_models/arm/arm6.urdf"
     # Arm base position in world (m); the socket sits in front of the arm.
     base_xyz: List[float] = dc.field(default_factory=lambda: [-0.30, 0.0, -0.10])
-    # Joint-level PD tracking gains (per joint, N·m/rad and N·m·s/rad).
-    kp: List[float] = dc.field(default_factory=lambda: [800.0, 800.0, 600.0, 200.0, 200.0, 100.0])
-    kd: List[float] = dc.field(default_factory=lambda: [40.0, 40.0, 30.0, 10.0, 10.0, 5.0])
+    # Joint-level PD tracking gains (per joint, N·m/rad and N·m·s/rad), run implicitly by SAP
+    # (PD-controlled actuators), so stiff gains stay stable at the plant step. The arm's own
+    # controller compensates gravity (the arm and gripper model instances have gravity off):
+    # an industrial position-controlled arm has no static sag at the tool.
+    kp: List[float] = dc.field(
+        default_factory=lambda: [2.0e4, 2.0e4, 1.0e4, 2.0e3, 2.0e3, 1.0e3])
+    kd: List[float] = dc.field(default_factory=lambda: [400.0, 400.0, 200.0, 40.0, 40.0, 20.0])
+    # Inverse kinematics tolerances for the Cartesian waypoints (m, rad).
+    ik_position_tolerance: float = 1.0e-7
+    ik_orientation_tolerance: float = 1.0e-6
+    # Lateral workspace the primitive accepts around the slot centre (mm).
+    max_lateral_mm: float = 6.0
 
 
 @dc.dataclass
 class GripperConfig:
-    # Distance between the tool flange and the point where the fingers pinch the FFC (m).
+    # Distance between the tool flange and the FFC clamp line (bottom edge of the pad) (m).
     grasp_offset: float = 0.06
+    # Palm + finger mass (kg); carried by the arm's gravity-compensating controller.
+    mass: float = 0.35
 
 
 @dc.dataclass
 class PadConfig:
     # LinearBushingRollPitchYaw of the soft elastomer pad, per axis in the pad frame
-    # (x axial/insertion, y lateral, z normal to the pad): N/m, N·s/m, N·m/rad, N·m·s/rad.
+    # (x axial, + = up against the insertion; y lateral = world +x; z normal, + = into the finger):
+    # N/m, N·s/m, N·m/rad, N·m·s/rad.
     force_stiffness: List[float] = dc.field(default_factory=lambda: [2000.0, 2000.0, 5000.0])
     force_damping: List[float] = dc.field(default_factory=lambda: [5.0, 5.0, 10.0])
     torque_stiffness: List[float] = dc.field(default_factory=lambda: [0.5, 0.5, 0.5])
     torque_damping: List[float] = dc.field(default_factory=lambda: [0.002, 0.002, 0.002])
-    mass: float = 0.002
+    # Moving mass of the pad: elastomer skin + magnetic film + the FFC clamp plate (kg), and its
+    # rotational inertia about each axis (kg·m²). SAP applies bushings explicitly: stability needs
+    # stiffness·dt²/mass ≲ 1 per axis (checked by `station_problems`).
+    mass: float = 0.02
+    inertia: float = 2.0e-6
+    # Pad size (m): along world x (width), world z (height), world y (thickness).
+    size: List[float] = dc.field(default_factory=lambda: [18.0e-3, 10.0e-3, 1.0e-3])
 
 
 @dc.dataclass
@@ -45,13 +67,21 @@ class FfcConfig:
     pitch: float = 1.0e-3
     width: float = 16.0e-3
     thickness: float = 0.3e-3
-    # Free length between the gripper and the tip (m).
+    # Free length between the clamp line and the tip (m), of which the last `tip_length` is the
+    # stiffened contact end (a rigid link).
     free_length: float = 8.0e-3
-    # "chain": links joined by revolute joints with RevoluteSpring bending; "strip": one rigid body.
+    tip_length: float = 3.0e-3
+    # "chain": `links` bodies (the stiffened tip included) joined by revolute joints about world x
+    # (bending in the thickness direction) with RevoluteSpring stiffness (N·m/rad) and damping
+    # (N·m·s/rad); "strip": one rigid body.
     model: str = "chain"
     links: int = 4
     bending_stiffness: float = 0.05
     bending_damping: float = 1.0e-4
+    # Rotor-like inertia added on each chain joint (kg·m²): RevoluteSpring is explicit in SAP and
+    # the real links weigh ~10 mg; keeps stiffness·dt²/inertia ≲ 1 (shared/docs/drake-notes.md).
+    joint_inertia: float = 1.0e-7
+    density: float = 1400.0
     hydroelastic_modulus: float = 2.0e8
     friction: float = 0.3
 
@@ -64,10 +94,13 @@ class SocketConfig:
     chamfer: float = 0.15e-3
     chamfer_depth: float = 0.3e-3
     slot_depth: float = 3.0e-3
-    # Housing outer size (m) around the slot.
+    # Slot opening across the FFC thickness (world y, m).
+    slot_gap: float = 0.7e-3
+    # Housing outer size (m) around the slot: x, y, z.
     housing_width: float = 22.0e-3
     housing_depth: float = 4.0e-3
     housing_height: float = 3.0e-3
+    pcb_thickness: float = 1.6e-3
     friction: float = 0.3
     # "rigid" or "compliant" hydroelastic socket.
     compliance: str = "rigid"
@@ -77,9 +110,126 @@ class SocketConfig:
 @dc.dataclass
 class MotionConfig:
     # The study's cycle (Fig. 6C): translate by u·δ, insert (descend), ascend.
+    # Tip height above the housing top before/after a stroke, and the descent below it (m).
     approach_height: float = 2.0e-3
     insert_depth: float = 1.5e-3
-    insert_speed: float = 4.0e-3
+    # Speeds (m/s). The stroke (descent + dwell) of 3.5 mm at 2.5 mm/s lasts ~1.45 s, ~65 samples
+    # at 45 Hz, like the published series (62-75 samples).
+    insert_speed: float = 2.5e-3
     ascend_speed: float = 10.0e-3
     translate_speed: float = 10.0e-3
+    # Dwell after the translation and at the bottom of the stroke (s).
     settle_time: float = 0.05
+    # Record the ascent in the stroke too (stroke.active stays 1 until the tip is back up).
+    stroke_includes_ascent: bool = False
+    # Inserted = the tip's lowest point ends the stroke at least this far below the housing top
+    # (m) with the tip inside the slot; blocked otherwise.
+    inserted_depth: float = 0.75e-3
+    # Divergence guard: an FFC corner deeper than this inside a housing wall (m) stops the run.
+    max_penetration: float = 0.3e-3
+    # How often the primitive polls `arm.cycle_command` (s).
+    poll_period: float = 0.005
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def station_problems(s):
+    """(field, value, why) for each impossible station value of a Scenario, in order."""
+    a, g, p, f, k, m = s.arm, s.gripper, s.pad, s.ffc, s.socket, s.motion
+    dt = s.plant_config.time_step
+    for name, vals, n in (("arm.base_xyz", a.base_xyz, 3), ("arm.kp", a.kp, 6),
+                          ("arm.kd", a.kd, 6), ("pad.force_stiffness", p.force_stiffness, 3),
+                          ("pad.force_damping", p.force_damping, 3),
+                          ("pad.torque_stiffness", p.torque_stiffness, 3),
+                          ("pad.torque_damping", p.torque_damping, 3), ("pad.size", p.size, 3)):
+        if len(vals) != n or not all(_finite(v) for v in vals):
+            yield name, vals, f"needs {n} finite numbers"
+            return
+    for name, vals in (("arm.kp", a.kp), ("pad.force_stiffness", p.force_stiffness),
+                       ("pad.torque_stiffness", p.torque_stiffness), ("pad.size", p.size)):
+        if min(vals) <= 0:
+            yield name, vals, "all values must be > 0"
+    for name, vals in (("arm.kd", a.kd), ("pad.force_damping", p.force_damping),
+                       ("pad.torque_damping", p.torque_damping)):
+        if min(vals) < 0:
+            yield name, vals, "all values must be >= 0"
+    positive = {
+        "arm.ik_position_tolerance": a.ik_position_tolerance,
+        "arm.ik_orientation_tolerance": a.ik_orientation_tolerance,
+        "arm.max_lateral_mm": a.max_lateral_mm,
+        "gripper.grasp_offset": g.grasp_offset, "gripper.mass": g.mass,
+        "pad.mass": p.mass, "pad.inertia": p.inertia,
+        "ffc.pitch": f.pitch, "ffc.free_length": f.free_length, "ffc.tip_length": f.tip_length,
+        "ffc.density": f.density, "ffc.hydroelastic_modulus": f.hydroelastic_modulus,
+        "ffc.joint_inertia": f.joint_inertia,
+        "socket.chamfer_depth": k.chamfer_depth, "socket.slot_depth": k.slot_depth,
+        "socket.slot_gap": k.slot_gap, "socket.housing_depth": k.housing_depth,
+        "socket.housing_height": k.housing_height, "socket.pcb_thickness": k.pcb_thickness,
+        "socket.hydroelastic_modulus": k.hydroelastic_modulus,
+        "motion.approach_height": m.approach_height, "motion.insert_depth": m.insert_depth,
+        "motion.insert_speed": m.insert_speed, "motion.ascend_speed": m.ascend_speed,
+        "motion.translate_speed": m.translate_speed, "motion.inserted_depth": m.inserted_depth,
+        "motion.max_penetration": m.max_penetration, "motion.poll_period": m.poll_period,
+    }
+    for name, v in positive.items():
+        if not (_finite(v) and v > 0):
+            yield name, v, "must be a finite number > 0"
+            return
+    nonneg = {"socket.chamfer": k.chamfer, "ffc.bending_stiffness": f.bending_stiffness,
+              "ffc.bending_damping": f.bending_damping, "ffc.friction": f.friction,
+              "socket.friction": k.friction, "motion.settle_time": m.settle_time}
+    for name, v in nonneg.items():
+        if not (_finite(v) and v >= 0):
+            yield name, v, "must be a finite number >= 0"
+            return
+    if f.model == "chain" and f.bending_stiffness <= 0:
+        yield "ffc.bending_stiffness", f.bending_stiffness, "a chain needs a stiffness > 0"
+    if f.tip_length >= f.free_length and f.model == "chain":
+        yield "ffc.tip_length", f.tip_length, (
+            f"must be shorter than ffc.free_length = {f.free_length:.6g} m for a chain")
+    if k.slot_gap <= f.thickness:
+        yield "socket.slot_gap", k.slot_gap, (
+            f"must exceed the FFC thickness {f.thickness:.6g} m")
+    if k.chamfer_depth >= k.housing_height:
+        yield "socket.chamfer_depth", k.chamfer_depth, (
+            f"must be below the housing height {k.housing_height:.6g} m")
+    if k.slot_depth > k.housing_height:
+        yield "socket.slot_depth", k.slot_depth, (
+            f"cannot exceed the housing height {k.housing_height:.6g} m")
+    slot = f.width + k.clearance
+    if k.housing_width < slot + 2 * k.chamfer + 1e-3:
+        yield "socket.housing_width", k.housing_width, (
+            f"needs at least 0.5 mm of wall beside the slot and chamfers "
+            f"({slot + 2 * k.chamfer + 1e-3:.6g} m)")
+    if m.insert_depth >= k.slot_depth:
+        yield "motion.insert_depth", m.insert_depth, (
+            f"must be less than socket.slot_depth = {k.slot_depth:.6g} m")
+    if m.inserted_depth >= m.insert_depth:
+        yield "motion.inserted_depth", m.inserted_depth, (
+            f"must be less than motion.insert_depth = {m.insert_depth:.6g} m")
+    if m.inserted_depth <= k.chamfer_depth:
+        yield "motion.inserted_depth", m.inserted_depth, (
+            f"must exceed socket.chamfer_depth = {k.chamfer_depth:.6g} m (a tip resting on "
+            "the chamfer is not inserted)")
+    if m.approach_height + m.insert_depth >= f.free_length + g.grasp_offset:
+        yield "motion.approach_height", m.approach_height, "stroke longer than the gripper"
+    if _finite(dt) and dt > 0:
+        # Explicit bushing / RevoluteSpring stability (SAP): k·dt²/m ≲ 1.
+        for i, kk in enumerate(p.force_stiffness):
+            if kk * dt * dt / p.mass > 1.0:
+                yield "pad.mass", p.mass, (
+                    f"too light for pad.force_stiffness[{i}] = {kk} N/m at time_step {dt} s "
+                    f"(needs mass >= {kk * dt * dt:.3g} kg; the bushing is explicit in SAP)")
+                return
+        for i, kk in enumerate(p.torque_stiffness):
+            if kk * dt * dt / p.inertia > 1.0:
+                yield "pad.inertia", p.inertia, (
+                    f"too small for pad.torque_stiffness[{i}] = {kk} N·m/rad at time_step "
+                    f"{dt} s (needs >= {kk * dt * dt:.3g} kg·m²)")
+                return
+        if f.model == "chain" and f.bending_stiffness * dt * dt / f.joint_inertia > 1.0:
+            yield "ffc.joint_inertia", f.joint_inertia, (
+                f"too small for ffc.bending_stiffness = {f.bending_stiffness} at time_step "
+                f"{dt} s (needs >= {f.bending_stiffness * dt * dt:.3g} kg·m²)")

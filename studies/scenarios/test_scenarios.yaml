@@ -42,6 +42,7 @@ OneOfEverything:
   perception:
     length: 66
     normalize: false
+    poll_period: 0.01
   memory:
     enabled: true
     gamma_target: 0.999
@@ -50,6 +51,10 @@ OneOfEverything:
   study:
     trials: 4
     workers: 1
+    offset_margin_mm: 1.5
+    offset_range_mm: [-1.75, 1.75]
+    out_dir: results/study
+    bank_neighbors: 5
   hardware:
     arm_host: 127.0.0.1
     arm_port: 30010

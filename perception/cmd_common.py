@@ -1,0 +1,51 @@
+"""Pieces shared by the perception subcommands: model and data options, split selection."""
+
+from twin.cli_common import CliError
+
+SPLITS = ("all", "validation", "train")
+
+
+def add_model_data_arguments(parser):
+    parser.add_argument("--data", metavar="DIR", action="append", required=True,
+                        help="labelled folder (index.txt + series files); repeat for more")
+    parser.add_argument("--model", metavar="DIR", default=None,
+                        help="model folder (default: the scenario's perception.model_dir, "
+                             "else the shipped default model)")
+    parser.add_argument("--split", choices=SPLITS, default="all",
+                        help="keep only the series the model held out for validation (or "
+                             "trained on), matched by content via the model's split.json")
+
+
+def load_model_and_data(args, scenario):
+    """(classifier, dataset, model_dir) for --model/--data/--split; user errors -> CliError."""
+    import json
+
+    from perception import data as D
+    from perception.model import ModelError, load_model, resolve_model_dir
+
+    model_arg = args.model if args.model is not None else scenario.perception.model_dir
+    model_dir = resolve_model_dir(model_arg)
+    try:
+        clf = load_model(model_dir)
+    except ModelError as e:
+        raise CliError(str(e)) from None
+    try:
+        ds = D.load_folders(args.data, clf.config.length, n=clf.n)
+    except D.DataError as e:
+        raise CliError(str(e)) from None
+    if args.split != "all":
+        split_file = model_dir / "split.json"
+        try:
+            split = json.loads(split_file.read_text())
+            wanted = {item["sha1"] for item in split[args.split]}
+        except FileNotFoundError:
+            raise CliError(f"{split_file}: not found (--split needs a model trained by "
+                           "`ffc-twin perception train`)") from None
+        except (KeyError, TypeError, json.JSONDecodeError) as e:
+            raise CliError(f"{split_file}: malformed ({e})") from None
+        keep = [i for i, h in enumerate(ds.hashes) if h in wanted]
+        if not keep:
+            raise CliError(f"none of the series in {', '.join(args.data)} is in the model's "
+                           f"{args.split} split")
+        ds = ds.subset(keep)
+    return clf, ds, model_dir

@@ -1,0 +1,54 @@
+"""`ffc-twin perception evaluate`: accuracy and confusion of a model on labelled folders.
+
+The last stdout line (with --json) is `{"n", "accuracy", "confusion" (rows = true status -n..n,
+columns = predicted), "repaired_nan", ...}`.
+"""
+
+from twin.cli_common import add_json_argument, add_scenario_arguments
+
+
+def add_arguments(parser):
+    from perception.cmd_common import add_model_data_arguments
+
+    add_model_data_arguments(parser)
+    parser.add_argument("--heatmap", metavar="PNG", default=None,
+                        help="also write a confusion heat map to this PNG file")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    add_scenario_arguments(parser)
+    add_json_argument(parser)
+
+
+def run(args) -> int:
+    import time
+
+    import torch
+
+    from perception.cmd_common import load_model_and_data
+    from perception.evaluate import evaluate, format_report, write_heatmap
+    from twin.cli_common import CliError, emit_json, load_scenario_from_args
+
+    if args.threads < 1:
+        raise CliError(f"--threads must be >= 1, got {args.threads}")
+    torch.set_num_threads(args.threads)
+    scenario = load_scenario_from_args(args)
+    clf, ds, model_dir = load_model_and_data(args, scenario)
+    t0 = time.perf_counter()
+    result = evaluate(clf, ds)
+    seconds = time.perf_counter() - t0
+    print(format_report(result, title=f"model {model_dir} on {', '.join(args.data)} "
+                                      f"(split: {args.split})"))
+    print(f"inference: {seconds * 1e3:.1f} ms for {result['n']} series")
+    if args.heatmap:
+        write_heatmap(result["confusion"], args.heatmap,
+                      title=f"{result['n']} series, accuracy {100 * result['accuracy']:.2f} %")
+        print(f"wrote {args.heatmap}")
+    if args.json:
+        emit_json({"n": result["n"], "accuracy": result["accuracy"],
+                   "confusion": result["confusion"], "repaired_nan": result["repaired_nan"],
+                   "statuses": result["statuses"],
+                   "per_class_accuracy": result["per_class_accuracy"],
+                   "macro_f1": result["macro_f1"], "padded": result["padded"],
+                   "duplicates_dropped": result["duplicates_dropped"],
+                   "misclassified": result["misclassified"], "model": str(model_dir),
+                   "split": args.split})
+    return 0

@@ -1,0 +1,52 @@
+"""`ffc-twin perception export`: the perception probability matrix p(z|s) for the memory module,
+from a model's predictions on a labelled folder (the study built its Table 2 this way)."""
+
+from twin.cli_common import add_json_argument, add_scenario_arguments
+
+
+def add_arguments(parser):
+    from perception.cmd_common import add_model_data_arguments
+
+    add_model_data_arguments(parser)
+    parser.add_argument("--out", metavar="FILE", required=True, help="p(z|s) JSON file to write")
+    parser.add_argument("--smoothing", type=float, default=0.0,
+                        help="pseudo-counts added to every cell before normalising (default 0)")
+    add_scenario_arguments(parser)
+    add_json_argument(parser)
+
+
+def run(args) -> int:
+    import torch
+
+    from perception.cmd_common import load_model_and_data
+    from perception.evaluate import evaluate, format_report
+    from perception.export import MatrixError, perception_matrix, write_matrix
+    from twin.cli_common import CliError, emit_json, load_scenario_from_args
+
+    torch.set_num_threads(1)
+    scenario = load_scenario_from_args(args)
+    clf, ds, model_dir = load_model_and_data(args, scenario)
+    result = evaluate(clf, ds)
+    print(format_report(result, title=f"model {model_dir} on {', '.join(args.data)} "
+                                      f"(split: {args.split})"))
+    model_name = _model_name(model_dir)
+    try:
+        doc = perception_matrix(result["confusion"], model=model_name,
+                                smoothing=args.smoothing, accuracy=result["accuracy"],
+                                data=[str(d) for d in args.data], split=args.split)
+    except MatrixError as e:
+        raise CliError(str(e)) from None
+    path = write_matrix(doc, args.out)
+    print(f"wrote p(z|s) from {doc['n_series']} series to {path}")
+    if args.json:
+        emit_json({"out": str(path), "n_series": doc["n_series"],
+                   "accuracy": result["accuracy"], "probabilities": doc["probabilities"]})
+    return 0
+
+
+def _model_name(model_dir) -> str:
+    from perception.model import default_model_dir
+
+    if model_dir.resolve() == default_model_dir().resolve():
+        return "default (perception/default_model)"
+    return str(model_dir)

@@ -1,0 +1,141 @@
+"""`ffc-twin perception train`: train the TCN on labelled recordings (and twin data).
+
+Real folders (`--data`, several allowed) are deduplicated by content and split by class into
+train/validation (`--val-fraction`, seeded); `--synthetic` folders only join the training side.
+The output folder gets the weights (safetensors), config.json, training_curve.csv,
+validation_confusion.json, split.json (the files on each side, with content hashes) and
+MODEL_CARD.md.
+"""
+
+from twin.cli_common import (
+    CliError,
+    add_json_argument,
+    add_quiet_argument,
+    add_scenario_arguments,
+)
+
+
+def add_arguments(parser):
+    parser.add_argument("--data", metavar="DIR", action="append", required=True,
+                        help="labelled folder of real series (index.txt); repeat for more")
+    parser.add_argument("--synthetic", metavar="DIR", action="append", default=[],
+                        help="labelled folder of twin series, used for training only; repeatable")
+    parser.add_argument("--out", metavar="DIR", required=True, help="model folder to write")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="random seed (default: the scenario's random_seed)")
+    parser.add_argument("--epochs", type=int, default=None, help="maximum epochs (default 400)")
+    parser.add_argument("--patience", type=int, default=None,
+                        help="early-stopping patience in epochs (default 100)")
+    parser.add_argument("--val-fraction", type=float, default=None,
+                        help="fraction of each class held out for validation (default 0.2)")
+    parser.add_argument("--batch-size", type=int, default=None)
+    parser.add_argument("--lr", type=float, default=None, help="AdamW learning rate")
+    parser.add_argument("--no-augment", action="store_true",
+                        help="no gain/offset jitter, time shift or noise")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    parser.add_argument("--force", action="store_true",
+                        help="overwrite a model already in --out")
+    add_scenario_arguments(parser)
+    add_quiet_argument(parser)
+    add_json_argument(parser)
+
+
+def run(args) -> int:
+    import dataclasses as dc
+    import shlex
+    import sys
+    from pathlib import Path
+
+    import numpy as np
+    import torch
+
+    from perception import data as D
+    from perception.model import WEIGHTS_NAME
+    from perception.tcn import TcnConfig
+    from perception.train import TrainConfig, save_training, train
+    from twin.cli_common import emit_json, load_scenario_from_args, progress
+
+    scenario = load_scenario_from_args(args)
+    pc = scenario.perception
+    seed = scenario.random_seed if args.seed is None else args.seed
+    out = Path(args.out)
+    if (out / WEIGHTS_NAME).exists() and not args.force:
+        raise CliError(f"{out / WEIGHTS_NAME} exists (use --force to overwrite)")
+    if args.threads < 1:
+        raise CliError(f"--threads must be >= 1, got {args.threads}")
+    torch.set_num_threads(args.threads)
+
+    cfg = TrainConfig(seed=seed)
+    for name in ("epochs", "patience", "val_fraction", "batch_size", "lr"):
+        value = getattr(args, name)
+        if value is not None:
+            cfg = dc.replace(cfg, **{name: value})
+    if args.no_augment:
+        cfg = dc.replace(cfg, gain_jitter=0.0, offset_jitter=0.0, noise_std=0.0, max_shift=0)
+    try:
+        cfg.validate()
+    except ValueError as e:
+        raise CliError(str(e)) from None
+
+    try:
+        real = D.load_folders(args.data, pc.length, n=scenario.regions.n)
+        train_idx, valid_idx = D.stratified_split(real.labels, cfg.val_fraction, seed)
+        train_set, valid_set = real.subset(train_idx), real.subset(valid_idx)
+        synthetic_n = 0
+        if args.synthetic:
+            syn = D.load_folders(args.synthetic, pc.length, n=scenario.regions.n)
+            held = set(valid_set.hashes)
+            keep = [i for i, h in enumerate(syn.hashes) if h not in held]
+            syn = syn.subset(keep)
+            synthetic_n = len(syn)
+            train_set = _concat(train_set, syn)
+    except D.DataError as e:
+        raise CliError(str(e)) from None
+    if len(valid_set) == 0:
+        raise CliError("validation split is empty (more data or a larger --val-fraction)")
+
+    tcn_config = TcnConfig(length=pc.length, normalize=pc.normalize,
+                           n_classes=2 * scenario.regions.n + 1)
+    print(f"training on {len(train_set)} series ({synthetic_n} synthetic), validating on "
+          f"{len(valid_set)} real series; {len(real.duplicates)} duplicate(s) dropped; "
+          f"seed {seed}")
+    bar = None
+
+    def epoch_iter(epochs):
+        nonlocal bar
+        bar = progress(epochs, desc="epochs", quiet=args.quiet)
+        return bar
+
+    def on_epoch(rec):
+        if bar is not None and hasattr(bar, "set_postfix"):
+            bar.set_postfix(loss=f"{rec.train_loss:.3f}", val_acc=f"{rec.val_accuracy:.3f}",
+                            val_f1=f"{rec.val_macro_f1:.3f}")
+
+    result = train(train_set, valid_set, tcn_config, cfg, on_epoch=on_epoch,
+                   epoch_iter=epoch_iter)
+    prog = Path(sys.argv[0]).name
+    command = ("ffc-twin " if prog == "ffc-twin" else f"{prog} ") + shlex.join(sys.argv[1:])
+    summary = save_training(out, result, train_set=train_set, valid_set=valid_set,
+                            train_config=cfg, data=args.data, synthetic=args.synthetic,
+                            command=command, threads=args.threads,
+                            duplicates=len(real.duplicates))
+    acc = summary["val_accuracy"]
+    print(f"best epoch {result.best_epoch} of {len(result.history)}: validation accuracy "
+          f"{100 * acc:.2f} % ({int(np.trace(result.val_confusion))}/{len(valid_set)}), "
+          f"macro-F1 {summary['val_macro_f1']:.4f}, {result.seconds:.1f} s; wrote {out}")
+    if args.json:
+        emit_json(summary)
+    return 0
+
+
+def _concat(a, b):
+    import numpy as np
+
+    from perception.data import Dataset
+
+    return Dataset(series=np.concatenate([a.series, b.series]),
+                   labels=np.concatenate([a.labels, b.labels]), files=a.files + b.files,
+                   lengths=np.concatenate([a.lengths, b.lengths]),
+                   padded=np.concatenate([a.padded, b.padded]),
+                   repaired_nan=a.repaired_nan + b.repaired_nan,
+                   duplicates=a.duplicates + b.duplicates, hashes=a.hashes + b.hashes, n=a.n)

@@ -1,0 +1,435 @@
+"""Loading and writing tactile series in the published format.
+
+Format (see ``shared/data/published/README.md``): a folder holds one series per file plus an
+``index.txt`` whose lines read ``<file name> <label>``; a series file holds one sample per line,
+three whitespace-separated numbers ``x y z`` (sensor counts after zeroing).
+
+Policy (what the loaders accept, repair or reject):
+
+- Line endings CRLF, LF or CR, a last line without newline, a UTF-8 BOM, and blank lines are
+  accepted everywhere; in ``index.txt`` lines starting with ``#`` are comments.
+- A sample with a ``NaN`` (or ``inf``) value is *bad*. Bad values are repaired by linear
+  interpolation per channel from that channel's neighbouring good values (the nearest good value
+  at either end) and counted; one warning per file names the file and the lines repaired. A series
+  with more than ``max_bad_fraction`` (10 %) bad samples raises :class:`DataError` naming the
+  file and the first bad line.
+- A line without exactly 3 columns, a token that is not a number, a series shorter than
+  ``min_length`` samples, a missing or unreadable file, a missing ``index.txt``, a duplicate file
+  name in the index and a label that is not an integer in ``-n..n`` raise :class:`DataError`
+  naming the file and the line.
+- Every series gets a fixed length ``T`` (default 66, the study's minimum length): a longer one
+  is truncated to its first ``T`` samples; a shorter one is padded by repeating its last sample
+  and flagged in ``Dataset.padded``.
+- Identical series (same values after parsing, whatever the line endings) are kept once when
+  several folders are loaded together (:func:`load_folders`): the published ``offset_sweep`` holds
+  33 copies of ``train_valid_set`` files, which must never land on both sides of a split. A
+  duplicate with a different label raises :class:`DataError` naming both files.
+- Optional per-channel normalisation ``(x - mean) / std`` is off by default (the study used raw
+  counts); the statistics come from the training set and are saved with the model.
+"""
+
+import dataclasses as dc
+import hashlib
+import math
+import os
+import warnings
+from pathlib import Path
+from typing import List, Optional, Sequence
+
+import numpy as np
+
+INDEX_NAME = "index.txt"
+DEFAULT_LENGTH = 66
+DEFAULT_N = 3
+MAX_BAD_FRACTION = 0.10
+
+
+class DataError(ValueError):
+    """A tactile file that cannot be used; the message names the file (and line)."""
+
+
+class RepairWarning(UserWarning):
+    """Bad (NaN) samples were repaired by interpolation."""
+
+
+@dc.dataclass
+class SeriesFile:
+    """One parsed series file: values after repair, and what the repair did."""
+
+    path: str
+    values: np.ndarray  # (L, 3) float64, finite
+    repaired_lines: List[int]  # 1-based line numbers of the repaired samples
+
+    @property
+    def repaired(self) -> int:
+        return len(self.repaired_lines)
+
+
+@dc.dataclass
+class Dataset:
+    """A labelled (or unlabelled) set of fixed-length series."""
+
+    series: np.ndarray  # (N, T, 3) float32, raw counts unless normalised
+    labels: Optional[np.ndarray]  # (N,) int64 in -n..n; None for an unlabelled folder
+    files: List[str]  # path of each series file
+    lengths: np.ndarray  # (N,) int, samples in the file before truncation/padding
+    padded: np.ndarray  # (N,) bool, shorter than T and padded with the last sample
+    repaired_nan: int = 0  # samples repaired by interpolation over all kept series
+    duplicates: List[List[str]] = dc.field(default_factory=list)  # [dropped, kept] pairs
+    hashes: List[str] = dc.field(default_factory=list)  # content hash of each series
+    n: int = DEFAULT_N
+
+    def __len__(self) -> int:
+        return int(self.series.shape[0])
+
+    @property
+    def length(self) -> int:
+        return int(self.series.shape[1])
+
+    def subset(self, index) -> "Dataset":
+        index = np.asarray(index, dtype=np.int64)
+        return Dataset(
+            series=self.series[index],
+            labels=None if self.labels is None else self.labels[index],
+            files=[self.files[i] for i in index],
+            lengths=self.lengths[index],
+            padded=self.padded[index],
+            repaired_nan=self.repaired_nan,
+            duplicates=list(self.duplicates),
+            hashes=[self.hashes[i] for i in index] if self.hashes else [],
+            n=self.n,
+        )
+
+    def class_counts(self) -> np.ndarray:
+        if self.labels is None:
+            raise DataError("dataset has no labels")
+        return np.bincount(self.labels + self.n, minlength=2 * self.n + 1)
+
+
+def _read_lines(path: Path) -> List[str]:
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise DataError(f"{path}: file not found") from None
+    except OSError as e:
+        raise DataError(f"{path}: cannot read: {e.strerror or e}") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        line = raw[: e.start].count(b"\n") + 1
+        raise DataError(f"{path}:{line}: not UTF-8 text") from None
+    # splitlines handles \r\n, \r and a missing final newline.
+    return text.splitlines()
+
+
+def _parse_value(token: str, path: Path, lineno: int) -> float:
+    try:
+        return float(token)
+    except ValueError:
+        raise DataError(f"{path}:{lineno}: not a number: {token!r}") from None
+
+
+def repair_bad_samples(values: np.ndarray) -> np.ndarray:
+    """Replace non-finite values by linear interpolation per channel (nearest at the ends).
+
+    `values` is (L, C); a channel with no finite value cannot be repaired (ValueError).
+    """
+    out = np.array(values, dtype=np.float64, copy=True)
+    t = np.arange(out.shape[0])
+    for c in range(out.shape[1]):
+        good = np.isfinite(out[:, c])
+        if good.all():
+            continue
+        if not good.any():
+            raise ValueError(f"channel {c} has no finite value to interpolate from")
+        out[~good, c] = np.interp(t[~good], t[good], out[good, c])
+    return out
+
+
+def read_series_file(path, *, max_bad_fraction: float = MAX_BAD_FRACTION,
+                     min_length: int = 1) -> SeriesFile:
+    """Parse one `x y z` series file, repairing isolated NaN samples (see the module policy)."""
+    path = Path(path)
+    rows = []
+    linenos = []
+    for lineno, line in enumerate(_read_lines(path), start=1):
+        tokens = line.split()
+        if not tokens:
+            continue
+        if len(tokens) != 3:
+            raise DataError(f"{path}:{lineno}: expected 3 columns `x y z`, got {len(tokens)}: "
+                            f"{line.strip()!r}")
+        rows.append([_parse_value(tok, path, lineno) for tok in tokens])
+        linenos.append(lineno)
+    if len(rows) < max(1, min_length):
+        raise DataError(f"{path}: {len(rows)} samples, need at least {max(1, min_length)}")
+    values = np.asarray(rows, dtype=np.float64)
+    bad = ~np.isfinite(values).all(axis=1)
+    bad_lines = [linenos[i] for i in np.flatnonzero(bad)]
+    if bad_lines:
+        if len(bad_lines) > max_bad_fraction * len(rows):
+            raise DataError(
+                f"{path}:{bad_lines[0]}: {len(bad_lines)} of {len(rows)} samples are NaN/inf "
+                f"(more than {max_bad_fraction:.0%}); lines {_line_list(bad_lines)}")
+        try:
+            values = repair_bad_samples(values)
+        except ValueError as e:
+            raise DataError(f"{path}:{bad_lines[0]}: cannot repair NaN samples: {e}") from None
+    return SeriesFile(path=str(path), values=values, repaired_lines=bad_lines)
+
+
+def _line_list(lines: Sequence[int], limit: int = 10) -> str:
+    shown = ", ".join(str(x) for x in lines[:limit])
+    return shown + (", ..." if len(lines) > limit else "")
+
+
+def load_series_file(path, *, max_bad_fraction: float = MAX_BAD_FRACTION) -> np.ndarray:
+    """The (L, 3) float64 samples of one series file, NaN samples repaired (with a warning)."""
+    sf = read_series_file(path, max_bad_fraction=max_bad_fraction)
+    if sf.repaired:
+        warnings.warn(f"{sf.path}: repaired {sf.repaired} NaN sample(s) by interpolation "
+                      f"(lines {_line_list(sf.repaired_lines)})", RepairWarning, stacklevel=2)
+    return sf.values
+
+
+def fix_length(values: np.ndarray, length: int):
+    """(T, C) copy of `values` truncated or padded (last sample repeated); returns (array, padded)."""
+    values = np.asarray(values)
+    if values.ndim != 2 or values.shape[0] < 1:
+        raise ValueError(f"series must be (L, C) with L >= 1, got shape {values.shape}")
+    if values.shape[0] >= length:
+        return np.array(values[:length], copy=True), False
+    pad = np.repeat(values[-1:], length - values.shape[0], axis=0)
+    return np.concatenate([values, pad], axis=0), True
+
+
+def series_hash(values: np.ndarray) -> str:
+    """Content hash of a parsed series (independent of line endings and number formatting)."""
+    a = np.ascontiguousarray(np.asarray(values, dtype=np.float64))
+    return hashlib.sha1(a.tobytes() + str(a.shape).encode()).hexdigest()
+
+
+def read_index(folder, *, n: int = DEFAULT_N):
+    """[(file name, label, line number)] from `folder/index.txt`, validated."""
+    folder = Path(folder)
+    index = folder / INDEX_NAME
+    if not folder.is_dir():
+        raise DataError(f"{folder}: not a folder")
+    if not index.is_file():
+        raise DataError(f"{index}: file not found (a labelled folder needs an index.txt)")
+    entries = []
+    seen = {}
+    for lineno, line in enumerate(_read_lines(index), start=1):
+        tokens = line.split()
+        if not tokens or tokens[0].startswith("#"):
+            continue
+        if len(tokens) != 2:
+            raise DataError(f"{index}:{lineno}: expected `<file> <label>`, got {line.strip()!r}")
+        name, label_text = tokens
+        try:
+            label = int(label_text)
+        except ValueError:
+            raise DataError(f"{index}:{lineno}: label {label_text!r} is not an integer") from None
+        if not -n <= label <= n:
+            raise DataError(f"{index}:{lineno}: label {label} outside -{n}..{n}")
+        if os.path.isabs(name) or ".." in Path(name).parts:
+            raise DataError(f"{index}:{lineno}: file name {name!r} must be inside the folder")
+        if name in seen:
+            raise DataError(f"{index}:{lineno}: {name} already listed on line {seen[name]}")
+        seen[name] = lineno
+        if not (folder / name).is_file():
+            raise DataError(f"{index}:{lineno}: series file {name} not found in {folder}")
+        entries.append((name, label, lineno))
+    if not entries:
+        raise DataError(f"{index}: lists no series")
+    return entries
+
+
+@dc.dataclass
+class _Loaded:
+    sf: SeriesFile
+    label: Optional[int]
+    digest: str
+
+
+def _load_entries(folder: Path, labelled: bool, n: int, max_bad_fraction: float,
+                  min_length: int) -> List[_Loaded]:
+    out = []
+    if labelled:
+        for name, label, lineno in read_index(folder, n=n):
+            try:
+                sf = read_series_file(folder / name, max_bad_fraction=max_bad_fraction,
+                                      min_length=min_length)
+            except DataError as e:
+                raise DataError(f"{e} (listed in {folder / INDEX_NAME}:{lineno})") from None
+            out.append(_Loaded(sf, label, series_hash(sf.values)))
+    else:
+        names = sorted(p.name for p in folder.glob("*.txt") if p.name != INDEX_NAME)
+        if not names:
+            raise DataError(f"{folder}: no series files (*.txt)")
+        for name in names:
+            sf = read_series_file(folder / name, max_bad_fraction=max_bad_fraction,
+                                  min_length=min_length)
+            out.append(_Loaded(sf, None, series_hash(sf.values)))
+    return out
+
+
+def load_folders(paths, length: int = DEFAULT_LENGTH, *, n: int = DEFAULT_N,
+                 labelled: Optional[bool] = True, normalize=None,
+                 max_bad_fraction: float = MAX_BAD_FRACTION, min_length: Optional[int] = None,
+                 deduplicate: bool = True, warn: bool = True) -> Dataset:
+    """Load several folders as one Dataset, identical series kept once (first occurrence).
+
+    `labelled`: True needs `index.txt`; False reads every `*.txt` without labels; None picks per
+    folder (index.txt present or not; all folders must agree). `normalize`: None (raw counts) or
+    `(mean, std)` per channel. `min_length`: shortest series accepted (default `length // 2`).
+    """
+    if isinstance(paths, (str, os.PathLike)):
+        paths = [paths]
+    paths = [Path(p) for p in paths]
+    if not paths:
+        raise DataError("no data folder given")
+    if length < 1:
+        raise ValueError(f"length must be >= 1, got {length}")
+    if min_length is None:
+        min_length = max(1, length // 2)
+    kinds = []
+    for p in paths:
+        if not p.is_dir():
+            raise DataError(f"{p}: data folder not found")
+        kinds.append((p / INDEX_NAME).is_file() if labelled is None else bool(labelled))
+    if len(set(kinds)) > 1:
+        raise DataError(f"mixing labelled and unlabelled folders: {[str(p) for p in paths]}")
+    is_labelled = kinds[0]
+    kept: List[_Loaded] = []
+    by_hash = {}
+    duplicates = []
+    for p in paths:
+        for item in _load_entries(p, is_labelled, n, max_bad_fraction, min_length):
+            first = by_hash.get(item.digest)
+            if first is not None and deduplicate:
+                if first.label != item.label:
+                    raise DataError(f"{item.sf.path}: identical to {first.sf.path} but labelled "
+                                    f"{item.label} there {first.label}")
+                duplicates.append([item.sf.path, first.sf.path])
+                continue
+            by_hash.setdefault(item.digest, item)
+            kept.append(item)
+    series = np.empty((len(kept), length, 3), dtype=np.float32)
+    padded = np.zeros(len(kept), dtype=bool)
+    lengths = np.zeros(len(kept), dtype=np.int64)
+    repaired = 0
+    for i, item in enumerate(kept):
+        series[i], padded[i] = fix_length(item.sf.values, length)
+        lengths[i] = item.sf.values.shape[0]
+        if item.sf.repaired:
+            repaired += item.sf.repaired
+            if warn:
+                warnings.warn(f"{item.sf.path}: repaired {item.sf.repaired} NaN sample(s) by "
+                              f"interpolation (lines {_line_list(item.sf.repaired_lines)})",
+                              RepairWarning, stacklevel=2)
+    if normalize is not None:
+        mean, std = normalize
+        series = normalize_series(series, mean, std)
+    labels = np.array([it.label for it in kept], dtype=np.int64) if is_labelled else None
+    return Dataset(series=series, labels=labels, files=[it.sf.path for it in kept],
+                   lengths=lengths, padded=padded, repaired_nan=repaired,
+                   duplicates=duplicates, hashes=[it.digest for it in kept], n=n)
+
+
+def load_folder(path, length: int = DEFAULT_LENGTH, **kwargs) -> Dataset:
+    """Load one published-format folder (see the module policy); kwargs as `load_folders`."""
+    return load_folders([path], length, **kwargs)
+
+
+def channel_stats(series: np.ndarray):
+    """Per-channel (mean, std) over all samples of (N, T, 3) series; std floored at 1e-6."""
+    flat = np.asarray(series, dtype=np.float64).reshape(-1, series.shape[-1])
+    return flat.mean(axis=0), np.maximum(flat.std(axis=0), 1e-6)
+
+
+def normalize_series(series: np.ndarray, mean, std) -> np.ndarray:
+    mean = np.asarray(mean, dtype=np.float32)
+    std = np.asarray(std, dtype=np.float32)
+    return ((np.asarray(series, dtype=np.float32) - mean) / std).astype(np.float32)
+
+
+def _format_value(v: float) -> str:
+    text = f"{v:.6g}"
+    return "0" if text == "-0" else text
+
+
+def _as_label(v):
+    if isinstance(v, (int, np.integer)) and not isinstance(v, bool):
+        return int(v)
+    if isinstance(v, (float, np.floating)) and float(v).is_integer():
+        return int(v)
+    return v  # rejected below with the series' name
+
+
+def write_folder(path, series_list, labels, names=None, *, n: int = DEFAULT_N,
+                 overwrite: bool = False) -> Path:
+    """Write series in the published format: `index.txt` plus one `x y z` file per series.
+
+    `series_list`: sequence of (L, 3) arrays (finite; L may differ); `labels`: ints in -n..n;
+    `names`: file names (default `00000.txt`, ...). LF line endings, 6 significant digits.
+    An existing index.txt is replaced only with `overwrite=True`.
+    """
+    folder = Path(path)
+    series_list = list(series_list)
+    labels = [_as_label(v) for v in labels]
+    if len(labels) != len(series_list):
+        raise ValueError(f"{len(series_list)} series but {len(labels)} labels")
+    if names is None:
+        names = [f"{i:05d}.txt" for i in range(len(series_list))]
+    names = [str(s) for s in names]
+    if len(names) != len(series_list):
+        raise ValueError(f"{len(series_list)} series but {len(names)} names")
+    if len(set(names)) != len(names):
+        raise ValueError("file names must be unique")
+    arrays = []
+    for i, (name, s, label) in enumerate(zip(names, series_list, labels, strict=True)):
+        if not name or name == INDEX_NAME or "/" in name or "\\" in name or name.startswith(".") \
+                or any(ch.isspace() for ch in name):
+            raise ValueError(f"series {i}: bad file name {name!r}")
+        if not isinstance(label, int) or not -n <= label <= n:
+            raise ValueError(f"series {i} ({name}): label {label!r} is not an integer in "
+                             f"-{n}..{n}")
+        a = np.asarray(s, dtype=np.float64)
+        if a.ndim != 2 or a.shape[1] != 3 or a.shape[0] < 1:
+            raise ValueError(f"series {i} ({name}): shape {a.shape}, expected (L, 3)")
+        if not np.isfinite(a).all():
+            raise ValueError(f"series {i} ({name}): contains NaN/inf")
+        arrays.append(a)
+    folder.mkdir(parents=True, exist_ok=True)
+    index = folder / INDEX_NAME
+    if index.exists() and not overwrite:
+        raise FileExistsError(f"{index} exists (pass overwrite=True to replace the folder's index)")
+    for name, a in zip(names, arrays, strict=True):
+        lines = [" ".join(_format_value(v) for v in row) for row in a]
+        (folder / name).write_text("\n".join(lines) + "\n", encoding="utf-8")
+    index.write_text("".join(f"{name} {label}\n" for name, label in zip(names, labels,
+                                                                         strict=True)),
+                     encoding="utf-8")
+    return folder
+
+
+def stratified_split(labels: np.ndarray, fraction: float, seed: int):
+    """(train_idx, valid_idx): about `fraction` of each class held out, at least one per class
+    with two or more members; seeded via numpy SeedSequence."""
+    if not 0.0 < fraction < 1.0:
+        raise ValueError(f"validation fraction must lie in (0, 1), got {fraction}")
+    rng = np.random.default_rng(np.random.SeedSequence(seed))
+    labels = np.asarray(labels)
+    train, valid = [], []
+    for c in np.unique(labels):
+        idx = np.flatnonzero(labels == c)
+        idx = idx[rng.permutation(len(idx))]
+        k = int(math.floor(fraction * len(idx) + 0.5))
+        if len(idx) >= 2:
+            k = min(max(k, 1), len(idx) - 1)
+        else:
+            k = 0
+        valid.extend(idx[:k].tolist())
+        train.extend(idx[k:].tolist())
+    return np.array(sorted(train), dtype=np.int64), np.array(sorted(valid), dtype=np.int64)

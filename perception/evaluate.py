@@ -1,0 +1,129 @@
+"""Evaluation of a classifier on a labelled set: accuracy, confusion, per-class figures.
+
+Confusion matrices put the true status on rows and the predicted status on columns, both
+ordered -n..n (L3 L2 L1 M R1 R2 R3 for n = 3, the study's Table 1 order).
+"""
+
+import numpy as np
+
+
+def status_names(n: int):
+    return [f"L{-s}" if s < 0 else ("M" if s == 0 else f"R{s}") for s in range(-n, n + 1)]
+
+
+def confusion_matrix(true_idx, pred_idx, n_classes: int) -> np.ndarray:
+    """(n_classes, n_classes) int counts; inputs are class indices 0..n_classes-1."""
+    true_idx = np.asarray(true_idx, dtype=np.int64)
+    pred_idx = np.asarray(pred_idx, dtype=np.int64)
+    if true_idx.shape != pred_idx.shape:
+        raise ValueError(f"true {true_idx.shape} and predicted {pred_idx.shape} differ in shape")
+    for name, a in (("true", true_idx), ("predicted", pred_idx)):
+        if a.size and (a.min() < 0 or a.max() >= n_classes):
+            raise ValueError(f"{name} class index outside 0..{n_classes - 1}")
+    conf = np.zeros((n_classes, n_classes), dtype=np.int64)
+    np.add.at(conf, (true_idx, pred_idx), 1)
+    return conf
+
+
+def per_class_accuracy(conf: np.ndarray) -> np.ndarray:
+    """Recall of each true class (nan where a class has no series)."""
+    conf = np.asarray(conf, dtype=np.float64)
+    rows = conf.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(rows > 0, np.diag(conf) / rows, np.nan)
+
+
+def macro_f1(conf: np.ndarray) -> float:
+    """Mean F1 over the classes present in the truth (absent classes are left out)."""
+    conf = np.asarray(conf, dtype=np.float64)
+    tp = np.diag(conf)
+    rows = conf.sum(axis=1)
+    cols = conf.sum(axis=0)
+    present = rows > 0
+    if not present.any():
+        return float("nan")
+    denom = rows + cols
+    f1 = np.where(denom > 0, 2 * tp / np.where(denom > 0, denom, 1), 0.0)
+    return float(f1[present].mean())
+
+
+def evaluate(classifier, dataset) -> dict:
+    """Figures of `classifier` (a perception.model.Classifier) on a labelled Dataset."""
+    if dataset.labels is None:
+        raise ValueError("evaluation needs a labelled folder (index.txt)")
+    n = classifier.n
+    if dataset.n != n:
+        raise ValueError(f"data labels are -{dataset.n}..{dataset.n} but the model has "
+                         f"statuses -{n}..{n}")
+    z, probs = classifier.predict(dataset.series)
+    conf = confusion_matrix(dataset.labels + n, z + n, 2 * n + 1)
+    wrong = np.flatnonzero(z != dataset.labels)
+    acc = float(np.trace(conf) / max(1, conf.sum()))
+    return {
+        "n": int(len(dataset)),
+        "accuracy": acc,
+        "confusion": conf.tolist(),
+        "repaired_nan": int(dataset.repaired_nan),
+        "statuses": list(range(-n, n + 1)),
+        "per_class_accuracy": [None if np.isnan(v) else float(v)
+                               for v in per_class_accuracy(conf)],
+        "macro_f1": macro_f1(conf),
+        "padded": int(np.sum(dataset.padded)),
+        "duplicates_dropped": len(dataset.duplicates),
+        "misclassified": [{"file": dataset.files[i], "true": int(dataset.labels[i]),
+                           "predicted": int(z[i]), "p": float(probs[i].max())} for i in wrong],
+    }
+
+
+def format_report(result: dict, title: str = "") -> str:
+    n = (len(result["statuses"]) - 1) // 2
+    names = status_names(n)
+    lines = []
+    if title:
+        lines.append(title)
+    lines.append(f"series: {result['n']}  accuracy: {100 * result['accuracy']:.2f} %  "
+                 f"macro-F1: {result['macro_f1']:.4f}  NaN samples repaired: "
+                 f"{result['repaired_nan']}  padded: {result['padded']}")
+    lines.append("confusion (rows = true, columns = predicted):")
+    lines.append("      " + "".join(f"{s:>6}" for s in names) + "   recall")
+    for name, row, acc in zip(names, result["confusion"], result["per_class_accuracy"],
+                              strict=True):
+        acc_text = "    -" if acc is None else f"{100 * acc:7.2f} %"
+        lines.append(f"{name:>6}" + "".join(f"{v:>6}" for v in row) + "  " + acc_text)
+    for m in result["misclassified"][:20]:
+        lines.append(f"  wrong: {m['file']} true {m['true']:+d} predicted {m['predicted']:+d} "
+                     f"(p={m['p']:.2f})")
+    if len(result["misclassified"]) > 20:
+        lines.append(f"  ... {len(result['misclassified']) - 20} more")
+    return "\n".join(lines)
+
+
+def write_heatmap(conf, path, title: str = "") -> None:
+    """Confusion heat map PNG, row-normalised colours, counts printed in the cells."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    conf = np.asarray(conf)
+    n = (conf.shape[0] - 1) // 2
+    names = status_names(n)
+    rows = conf.sum(axis=1, keepdims=True)
+    frac = np.divide(conf, np.where(rows > 0, rows, 1))
+    fig, ax = plt.subplots(figsize=(5.2, 4.4), dpi=120)
+    im = ax.imshow(frac, cmap="Blues", vmin=0, vmax=1)
+    for i in range(conf.shape[0]):
+        for j in range(conf.shape[1]):
+            if conf[i, j]:
+                ax.text(j, i, str(conf[i, j]), ha="center", va="center",
+                        color="white" if frac[i, j] > 0.5 else "black", fontsize=8)
+    ax.set_xticks(range(len(names)), names)
+    ax.set_yticks(range(len(names)), names)
+    ax.set_xlabel("perceived status z")
+    ax.set_ylabel("true status s")
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04, label="row fraction")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -1,0 +1,103 @@
+"""`PerceptionSystem`: the TCN classifier as a Drake LeafSystem, run once per completed stroke.
+
+Input `tactile.stroke` (abstract `twin.ports.StrokeSeries`, counts (T, 3)); outputs
+`perception.status` = [stroke_seq, z] (z in -n..n; seq 0 = no stroke classified yet) and
+`perception.probabilities` = p(class) for statuses -n..n (zeros before the first stroke).
+
+A periodic discrete update (every `poll_period` s, default 10 ms) compares the stroke's seq with
+the last classified one and runs the TCN only when it increased; otherwise it reports "did
+nothing", so the network never runs per physics step and costs one cheap check per poll. The
+result lives in the discrete state [seq, z, p_-n..p_n].
+"""
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
+
+from perception.data import MAX_BAD_FRACTION
+from twin.ports import TACTILE_STROKE, StrokeSeries
+
+PERCEPTION_STATUS = "perception.status"  # vector 2: [stroke_seq, z]
+PERCEPTION_PROBABILITIES = "perception.probabilities"  # vector 2n+1: p(z = -n..n)
+DEFAULT_POLL_PERIOD = 0.01  # s
+
+
+def classify_stroke(classifier, stroke: StrokeSeries, *,
+                    max_bad_fraction: float = MAX_BAD_FRACTION):
+    """(z, probs) of one stroke with the loader's policy: NaN samples repaired, too many (or an
+    empty or malformed series) raise ValueError naming the stroke seq."""
+    counts = np.asarray(stroke.counts, dtype=np.float64)
+    if counts.ndim != 2 or counts.shape[1] != 3 or counts.shape[0] < 1:
+        raise ValueError(f"stroke {stroke.seq}: counts shape {counts.shape}, expected (T, 3) "
+                         "with T >= 1")
+    bad = int((~np.isfinite(counts).all(axis=1)).sum())
+    if bad > max_bad_fraction * counts.shape[0]:
+        raise ValueError(f"stroke {stroke.seq}: {bad} of {counts.shape[0]} samples are NaN/inf "
+                         f"(more than {max_bad_fraction:.0%})")
+    z, probs = classifier.predict([counts])
+    return int(z[0]), probs[0].astype(np.float64)
+
+
+class PerceptionSystem(LeafSystem):
+    """Classifies each new stroke on `tactile.stroke`; see the module docstring."""
+
+    def __init__(self, classifier=None, *, model_dir=None, poll_period: float = None):
+        super().__init__()
+        if classifier is None:
+            from perception.model import load_model
+
+            classifier = load_model(model_dir)
+        poll_period = DEFAULT_POLL_PERIOD if poll_period is None else float(poll_period)
+        if not poll_period > 0:
+            raise ValueError(f"poll_period must be > 0 s, got {poll_period}")
+        self._classifier = classifier  # immutable after construction (weights only)
+        self._n = classifier.n
+        k = 2 * self._n + 1
+        self._stroke = self.DeclareAbstractInputPort(TACTILE_STROKE,
+                                                     AbstractValue.Make(StrokeSeries()))
+        # [seq, z, p_-n .. p_n]
+        self._state = self.DeclareDiscreteState(np.zeros(2 + k))
+        self._status = self.DeclareVectorOutputPort(
+            PERCEPTION_STATUS, BasicVector(2), self._CalcStatus,
+            prerequisites_of_calc={self.xd_ticket()})
+        self._probs = self.DeclareVectorOutputPort(
+            PERCEPTION_PROBABILITIES, BasicVector(k), self._CalcProbabilities,
+            prerequisites_of_calc={self.xd_ticket()})
+        self.DeclarePeriodicDiscreteUpdateEvent(poll_period, 0.0, self._DoClassify)
+
+    @classmethod
+    def from_scenario(cls, scenario, classifier=None):
+        cfg = scenario.perception
+        return cls(classifier, model_dir=cfg.model_dir or None,
+                   poll_period=getattr(cfg, "poll_period", DEFAULT_POLL_PERIOD))
+
+    @property
+    def classifier(self):
+        return self._classifier
+
+    def get_stroke_input_port(self):
+        return self._stroke
+
+    def get_status_output_port(self):
+        return self._status
+
+    def get_probabilities_output_port(self):
+        return self._probs
+
+    def _DoClassify(self, context, discrete_state):
+        if not self._stroke.HasValue(context):
+            return EventStatus.DidNothing()
+        stroke = self._stroke.Eval(context)
+        last_seq = context.get_discrete_state(self._state).get_value()[0]
+        if stroke.seq <= last_seq:
+            return EventStatus.DidNothing()
+        z, probs = classify_stroke(self._classifier, stroke)
+        discrete_state.get_mutable_vector(self._state).SetFromVector(
+            np.concatenate([[float(stroke.seq), float(z)], probs]))
+        return EventStatus.Succeeded()
+
+    def _CalcStatus(self, context, output):
+        output.SetFromVector(context.get_discrete_state(self._state).get_value()[:2])
+
+    def _CalcProbabilities(self, context, output):
+        output.SetFromVector(context.get_discrete_state(self._state).get_value()[2:])

@@ -1,0 +1,292 @@
+"""The study's Temporal Convolutional Network (Bai et al. 2018 TCN blocks, Fig. 4C of the study).
+
+Input: (N, T, 3) float32 tactile counts, time along dim 1, channels x y z along dim 2 (the
+layout of the series files). Output: (N, n_classes) logits read from the last time step; class
+k is status k - n (class 0 = L3 = -3 ... class 6 = R3 = +3).
+
+Each residual block holds two dilated *causal* 1-D convolutions (weight norm, ReLU, dropout);
+a 1x1 convolution adapts the residual where the channel count changes. Causality: the output at
+time t depends on inputs at times <= t only (left zero padding, chomped on the right).
+"""
+
+import dataclasses as dc
+import json
+from pathlib import Path
+from typing import List
+
+import torch
+from torch import nn
+from torch.nn.utils.parametrizations import weight_norm
+
+CONFIG_NAME = "config.json"
+
+
+@dc.dataclass
+class TcnConfig:
+    in_channels: int = 3
+    channels: List[int] = dc.field(default_factory=lambda: [16, 32, 64])
+    dilations: List[int] = dc.field(default_factory=lambda: [1, 2, 4])
+    kernel_size: int = 4
+    dropout: float = 0.2
+    n_classes: int = 7
+    # Fixed series length T the model was trained on (series are truncated/padded to it).
+    length: int = 66
+    # Per-channel input normalisation (x - mean) / std; off = raw counts as in the study.
+    normalize: bool = False
+    channel_mean: List[float] = dc.field(default_factory=lambda: [0.0, 0.0, 0.0])
+    channel_std: List[float] = dc.field(default_factory=lambda: [1.0, 1.0, 1.0])
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self):
+        def bad(field, why):
+            raise ValueError(f"TcnConfig.{field} = {getattr(self, field)!r}: {why}")
+
+        if not self.channels or any(int(c) < 1 for c in self.channels):
+            bad("channels", "needs one or more positive channel counts")
+        if len(self.dilations) != len(self.channels) or any(int(d) < 1 for d in self.dilations):
+            bad("dilations", "needs one positive dilation per block (as many as channels)")
+        if self.kernel_size < 1:
+            bad("kernel_size", "must be >= 1")
+        if not 0.0 <= self.dropout < 1.0:
+            bad("dropout", "must lie in [0, 1)")
+        if self.n_classes < 2 or self.n_classes % 2 != 1:
+            bad("n_classes", "must be an odd number >= 3 (statuses -n..n)")
+        if self.in_channels < 1:
+            bad("in_channels", "must be >= 1")
+        if self.length < 1:
+            bad("length", "must be >= 1")
+        for field in ("channel_mean", "channel_std"):
+            if len(getattr(self, field)) != self.in_channels:
+                bad(field, f"needs {self.in_channels} values")
+        if any(not s > 0 for s in self.channel_std):
+            bad("channel_std", "values must be > 0")
+
+    @property
+    def n(self) -> int:
+        return self.n_classes // 2
+
+    @property
+    def receptive_field(self) -> int:
+        """Input samples that the last-step output depends on."""
+        return 1 + 2 * (self.kernel_size - 1) * sum(self.dilations)
+
+    def to_dict(self) -> dict:
+        return dc.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict, where: str = "TcnConfig") -> "TcnConfig":
+        known = {f.name for f in dc.fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"{where}: unknown TcnConfig key(s) {sorted(unknown)}")
+        try:
+            return cls(**data)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{where}: {e}") from None
+
+    def save(self, path):
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path) -> "TcnConfig":
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise FileNotFoundError(f"{path}: model config not found") from None
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}:{e.lineno}: invalid JSON: {e.msg}") from None
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: expected a JSON object")
+        return cls.from_dict(data, where=str(path))
+
+
+class Chomp1d(nn.Module):
+    """Drop the `chomp` right-most samples that left+right padding added (keeps causality)."""
+
+    def __init__(self, chomp: int):
+        super().__init__()
+        self.chomp = chomp
+
+    def forward(self, x):
+        return x[:, :, : -self.chomp]
+
+
+def _causal_conv(c_in, c_out, kernel_size, dilation):
+    padding = (kernel_size - 1) * dilation
+    conv = nn.Conv1d(c_in, c_out, kernel_size, padding=padding, dilation=dilation)
+    # The reference TCN's init, applied before weight norm so that g = ||v|| starts consistent.
+    nn.init.normal_(conv.weight, 0.0, 0.01)
+    conv = weight_norm(conv)
+    layers = [conv]
+    if padding > 0:
+        layers.append(Chomp1d(padding))
+    return layers
+
+
+class TemporalBlock(nn.Module):
+    def __init__(self, c_in, c_out, kernel_size, dilation, dropout):
+        super().__init__()
+        self.net = nn.Sequential(
+            *_causal_conv(c_in, c_out, kernel_size, dilation), nn.ReLU(), nn.Dropout(dropout),
+            *_causal_conv(c_out, c_out, kernel_size, dilation), nn.ReLU(), nn.Dropout(dropout),
+        )
+        self.downsample = None
+        if c_in != c_out:
+            self.downsample = nn.Conv1d(c_in, c_out, 1)
+            nn.init.normal_(self.downsample.weight, 0.0, 0.01)
+        self.relu = nn.ReLU()
+
+    def forward(self, x):
+        res = x if self.downsample is None else self.downsample(x)
+        return self.relu(self.net(x) + res)
+
+
+class Tcn(nn.Module):
+    """(N, T, in_channels) -> (N, n_classes) logits from the last time step."""
+
+    def __init__(self, config: TcnConfig = None):
+        super().__init__()
+        self.config = config or TcnConfig()
+        cfg = self.config
+        blocks = []
+        c_in = cfg.in_channels
+        for c_out, d in zip(cfg.channels, cfg.dilations, strict=True):
+            blocks.append(TemporalBlock(c_in, int(c_out), cfg.kernel_size, int(d), cfg.dropout))
+            c_in = int(c_out)
+        self.blocks = nn.Sequential(*blocks)
+        self.head = nn.Linear(c_in, cfg.n_classes)
+        nn.init.normal_(self.head.weight, 0.0, 0.01)
+        self.register_buffer("input_mean", torch.tensor(cfg.channel_mean, dtype=torch.float32))
+        self.register_buffer("input_std", torch.tensor(cfg.channel_std, dtype=torch.float32))
+
+    def features(self, x):
+        """(N, T, C) -> (N, channels[-1], T) per-time-step features (causal)."""
+        if x.dim() != 3 or x.shape[2] != self.config.in_channels:
+            raise ValueError(f"Tcn input must be (N, T, {self.config.in_channels}), "
+                             f"got {tuple(x.shape)}")
+        if self.config.normalize:
+            x = (x - self.input_mean) / self.input_std
+        return self.blocks(x.transpose(1, 2))
+
+    def forward(self, x):
+        return self.head(self.features(x)[:, :, -1])
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def inference_copy(model: Tcn) -> Tcn:
+    """A separate eval-mode Tcn with the weight norm folded into plain weights (same outputs,
+    no per-call norm recomputation). `copy.deepcopy` of a parametrized module shares state, so
+    the copy is rebuilt from the state dict."""
+    from torch.nn.utils import parametrize
+
+    out = Tcn(TcnConfig.from_dict(model.config.to_dict()))
+    out.load_state_dict(model.state_dict())
+    for module in [m for m in out.modules() if parametrize.is_parametrized(m)]:
+        parametrize.remove_parametrizations(module, "weight", leave_parametrized=True)
+    out.eval()
+    for p in out.parameters():
+        p.requires_grad_(False)
+    return out
+
+
+class _Gather:
+    """Positions (time indices) a layer must produce, and where each conv tap reads them from."""
+
+    @staticmethod
+    def taps(out_pos, kernel_size, dilation):
+        # conv weight tap j multiplies x[t - (k - 1 - j) * d]
+        return [[q - (kernel_size - 1 - j) * dilation for j in range(kernel_size)]
+                for q in out_pos]
+
+    @staticmethod
+    def index(needed, available):
+        """Indices of `needed` positions in `available`; negative positions (causal zero
+        padding) map to len(available), a zero row the caller appends."""
+        where = {p: i for i, p in enumerate(available)}
+        return [[where[p] if p >= 0 else len(available) for p in row] for row in needed]
+
+
+class LastStepTcn(nn.Module):
+    """Exact last-step logits of a Tcn that compute only the time steps the head can see.
+
+    The head reads one time step, and each causal conv needs only `kernel_size` earlier
+    positions of its input, so each layer is evaluated at the few positions the layers above
+    need (1, 4, 7, 16, 19, 40 of the 66 for the study's net) as gather + matmul. Same outputs as
+    `Tcn.forward` to float rounding; about 15x fewer multiply-adds. Built for one series length T
+    (`config.length`); other lengths go through the full model.
+    """
+
+    def __init__(self, model: Tcn, length: int = None):
+        super().__init__()
+        plain = inference_copy(model)
+        cfg = plain.config
+        self.config = cfg
+        self.length = int(length or cfg.length)
+        k = cfg.kernel_size
+        # Walk down from the head: positions each block must output.
+        specs = []
+        out_pos = [self.length - 1]
+        for block, d in reversed(list(zip(plain.blocks, cfg.dilations, strict=True))):
+            d = int(d)
+            mid_pos = sorted({p for row in _Gather.taps(out_pos, k, d) for p in row if p >= 0})
+            in_pos = sorted({p for row in _Gather.taps(mid_pos, k, d) for p in row if p >= 0}
+                            | set(out_pos))
+            specs.append((block, d, in_pos, mid_pos, out_pos))
+            out_pos = in_pos
+        specs.reverse()
+        self.input_positions = specs[0][2]
+        self._layers = []
+        for i, (block, d, in_pos, mid_pos, out_pos) in enumerate(specs):
+            conv1, conv2 = block.net[0], block.net[4 if k > 1 else 3]
+            idx1 = _Gather.index(_Gather.taps(mid_pos, k, d), in_pos)
+            idx2 = _Gather.index(_Gather.taps(out_pos, k, d), mid_pos)
+            res = [in_pos.index(p) for p in out_pos]
+            self.register_buffer(f"idx1_{i}", torch.tensor(idx1, dtype=torch.long))
+            self.register_buffer(f"idx2_{i}", torch.tensor(idx2, dtype=torch.long))
+            self.register_buffer(f"res_{i}", torch.tensor(res, dtype=torch.long))
+            # (Cout, Cin, k) -> (k * Cin, Cout) matching the gathered (tap, channel) layout.
+            for name, conv in (("w1", conv1), ("w2", conv2)):
+                w = conv.weight.detach().permute(2, 1, 0).reshape(-1, conv.weight.shape[0])
+                self.register_buffer(f"{name}_{i}", w.contiguous())
+                self.register_buffer(f"{name[0]}b{name[1]}_{i}", conv.bias.detach().clone())
+            if block.downsample is not None:
+                ds = block.downsample
+                self.register_buffer(f"wd_{i}", ds.weight.detach()[:, :, 0].t().contiguous())
+                self.register_buffer(f"bd_{i}", ds.bias.detach().clone())
+            self._layers.append((i, block.downsample is not None))
+        self.register_buffer("head_w", plain.head.weight.detach().t().contiguous())
+        self.register_buffer("head_b", plain.head.bias.detach().clone())
+        self.register_buffer("input_mean", plain.input_mean.clone())
+        self.register_buffer("input_std", plain.input_std.clone())
+
+    @staticmethod
+    def _gather(x, idx):
+        # x (N, P, C) -> (N, Q, k * C) with a zero row for padding positions.
+        n, _, c = x.shape
+        x = torch.cat([x, x.new_zeros(n, 1, c)], dim=1)
+        q, k = idx.shape
+        return x[:, idx.reshape(-1), :].reshape(n, q, k * c)
+
+    def forward(self, x):
+        if x.dim() != 3 or x.shape[1] != self.length or x.shape[2] != self.config.in_channels:
+            raise ValueError(f"LastStepTcn input must be (N, {self.length}, "
+                             f"{self.config.in_channels}), got {tuple(x.shape)}")
+        if self.config.normalize:
+            x = (x - self.input_mean) / self.input_std
+        h = x[:, self.input_positions, :]
+        for i, has_ds in self._layers:
+            b = getattr(self, f"idx1_{i}")
+            mid = torch.relu(self._gather(h, b) @ getattr(self, f"w1_{i}") + getattr(self, f"wb1_{i}"))
+            out = torch.relu(self._gather(mid, getattr(self, f"idx2_{i}")) @ getattr(self, f"w2_{i}")
+                             + getattr(self, f"wb2_{i}"))
+            res = h[:, getattr(self, f"res_{i}"), :]
+            if has_ds:
+                res = res @ getattr(self, f"wd_{i}") + getattr(self, f"bd_{i}")
+            h = torch.relu(out + res)
+        return h[:, -1, :] @ self.head_w + self.head_b

@@ -1,0 +1,332 @@
+"""Training the TCN: stratified split, augmentation, AdamW, early stopping on validation macro-F1.
+
+Deterministic on CPU for a given seed (and thread count): torch and numpy RNGs are seeded from
+`numpy.random.SeedSequence(seed)`, deterministic algorithms are on, batches are drawn in a fixed
+order. Real series are split into train/validation by class; synthetic (twin) series only ever
+join the training side, so the validation figures are on real recordings the model never saw.
+"""
+
+import dataclasses as dc
+import time
+from typing import Callable, List, Optional
+
+import numpy as np
+import torch
+from torch import nn
+
+from perception.data import Dataset, channel_stats
+from perception.evaluate import confusion_matrix, macro_f1
+from perception.tcn import Tcn, TcnConfig
+
+
+@dc.dataclass
+class TrainConfig:
+    seed: int = 0
+    epochs: int = 400
+    batch_size: int = 32
+    lr: float = 3e-3
+    weight_decay: float = 1e-2
+    # Stop after this many epochs without a better validation macro-F1 (ties: lower loss).
+    patience: int = 100
+    val_fraction: float = 0.2
+    # Augmentation of training series (counts are raw sensor units):
+    gain_jitter: float = 0.10  # per-series per-channel gain factor 1 +- U(gain_jitter)
+    offset_jitter: float = 3.0  # per-series per-channel additive offset +- U(counts)
+    noise_std: float = 1.0  # white noise (counts)
+    max_shift: int = 3  # start shifted by +- this many samples (edge-padded)
+    label_smoothing: float = 0.05
+
+    def validate(self):
+        def bad(field, why):
+            raise ValueError(f"training option {field} = {getattr(self, field)!r}: {why}")
+
+        if self.epochs < 1:
+            bad("epochs", "must be >= 1")
+        if self.batch_size < 1:
+            bad("batch_size", "must be >= 1")
+        if not self.lr > 0:
+            bad("lr", "must be > 0")
+        if self.weight_decay < 0:
+            bad("weight_decay", "must be >= 0")
+        if self.patience < 1:
+            bad("patience", "must be >= 1")
+        if not 0.0 < self.val_fraction < 1.0:
+            bad("val_fraction", "must lie in (0, 1)")
+        for f in ("gain_jitter", "offset_jitter", "noise_std", "label_smoothing"):
+            if getattr(self, f) < 0:
+                bad(f, "must be >= 0")
+        if self.max_shift < 0:
+            bad("max_shift", "must be >= 0")
+
+
+@dc.dataclass
+class EpochRecord:
+    epoch: int
+    train_loss: float
+    train_accuracy: float
+    val_loss: float
+    val_accuracy: float
+    val_macro_f1: float
+    seconds: float
+
+
+@dc.dataclass
+class TrainResult:
+    model: Tcn
+    history: List[EpochRecord]
+    best_epoch: int
+    val_confusion: np.ndarray
+    seconds: float
+
+
+def seed_everything(seed: int):
+    ss = np.random.SeedSequence(seed)
+    torch_seed, np_seed = ss.spawn(2)
+    torch.manual_seed(int(torch_seed.generate_state(1, dtype=np.uint64)[0] % (2**63)))
+    torch.use_deterministic_algorithms(True)
+    return np.random.default_rng(np_seed)
+
+
+def augment(batch: np.ndarray, cfg: TrainConfig, rng: np.random.Generator) -> np.ndarray:
+    """Gain/offset jitter, a time shift and noise on (B, T, C) raw-count series."""
+    b, t, c = batch.shape
+    out = batch.astype(np.float32, copy=True)
+    if cfg.max_shift > 0:
+        shifts = rng.integers(-cfg.max_shift, cfg.max_shift + 1, size=b)
+        for i, s in enumerate(shifts):
+            if s > 0:  # recording started later: drop the first s samples, hold the last
+                out[i] = np.concatenate([batch[i, s:], np.repeat(batch[i, -1:], s, 0)])
+            elif s < 0:  # started earlier: hold the first sample (the zeroed start) longer
+                out[i] = np.concatenate([np.repeat(batch[i, :1], -s, 0), batch[i, :t + s]])
+    if cfg.gain_jitter > 0:
+        out *= (1.0 + rng.uniform(-cfg.gain_jitter, cfg.gain_jitter, size=(b, 1, c))).astype(
+            np.float32)
+    if cfg.offset_jitter > 0:
+        out += rng.uniform(-cfg.offset_jitter, cfg.offset_jitter, size=(b, 1, c)).astype(
+            np.float32)
+    if cfg.noise_std > 0:
+        out += rng.normal(0.0, cfg.noise_std, size=out.shape).astype(np.float32)
+    return out
+
+
+def _evaluate(model: Tcn, x: torch.Tensor, y: torch.Tensor, n_classes: int):
+    model.eval()
+    with torch.no_grad():
+        logits = model(x)
+        loss = nn.functional.cross_entropy(logits, y).item()
+        pred = logits.argmax(1).numpy()
+    conf = confusion_matrix(y.numpy(), pred, n_classes)
+    return loss, float((pred == y.numpy()).mean()), macro_f1(conf), conf
+
+
+def train(train_set: Dataset, valid_set: Dataset, tcn_config: Optional[TcnConfig] = None,
+          cfg: Optional[TrainConfig] = None,
+          on_epoch: Optional[Callable[[EpochRecord], None]] = None,
+          epoch_iter: Callable = None) -> TrainResult:
+    """Train a Tcn on `train_set`, select the epoch with the best validation macro-F1.
+
+    `tcn_config.length` must equal the series length. With `tcn_config.normalize` the channel
+    statistics are taken from `train_set` and stored in the config. `epoch_iter(range)` may wrap
+    the epoch loop (a progress bar).
+    """
+    cfg = cfg or TrainConfig()
+    cfg.validate()
+    tcn_config = tcn_config or TcnConfig(length=train_set.length)
+    if train_set.labels is None or valid_set.labels is None:
+        raise ValueError("training needs labelled train and validation sets")
+    if train_set.length != tcn_config.length or valid_set.length != tcn_config.length:
+        raise ValueError(f"series length {train_set.length}/{valid_set.length} differs from "
+                         f"TcnConfig.length {tcn_config.length}")
+    if len(valid_set) == 0 or len(train_set) == 0:
+        raise ValueError("empty train or validation set")
+    n = tcn_config.n
+    if tcn_config.normalize:
+        mean, std = channel_stats(train_set.series)
+        tcn_config = dc.replace(tcn_config, channel_mean=[float(v) for v in mean],
+                                channel_std=[float(v) for v in std])
+    rng = seed_everything(cfg.seed)
+    model = Tcn(tcn_config)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs,
+                                                       eta_min=cfg.lr * 0.02)
+    loss_fn = nn.CrossEntropyLoss(label_smoothing=cfg.label_smoothing)
+    x_train = train_set.series
+    y_train = train_set.labels + n
+    x_val = torch.from_numpy(valid_set.series)
+    y_val = torch.from_numpy(valid_set.labels + n)
+    history: List[EpochRecord] = []
+    best = None  # (f1, -loss, epoch, state, conf)
+    since_best = 0
+    t0 = time.perf_counter()
+    epochs = range(1, cfg.epochs + 1)
+    for epoch in (epoch_iter(epochs) if epoch_iter else epochs):
+        te = time.perf_counter()
+        model.train()
+        order = rng.permutation(len(x_train))
+        total, correct, loss_sum = 0, 0, 0.0
+        for start in range(0, len(order), cfg.batch_size):
+            idx = order[start:start + cfg.batch_size]
+            xb = torch.from_numpy(augment(x_train[idx], cfg, rng))
+            yb = torch.from_numpy(y_train[idx])
+            opt.zero_grad()
+            logits = model(xb)
+            loss = loss_fn(logits, yb)
+            loss.backward()
+            opt.step()
+            loss_sum += loss.item() * len(idx)
+            correct += int((logits.argmax(1) == yb).sum())
+            total += len(idx)
+        sched.step()
+        val_loss, val_acc, val_f1, conf = _evaluate(model, x_val, y_val, tcn_config.n_classes)
+        rec = EpochRecord(epoch, loss_sum / total, correct / total, val_loss, val_acc, val_f1,
+                          time.perf_counter() - te)
+        history.append(rec)
+        if on_epoch:
+            on_epoch(rec)
+        key = (val_f1, -val_loss)
+        if best is None or key > best[0]:
+            state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            best = (key, epoch, state, conf)
+            since_best = 0
+        else:
+            since_best += 1
+            if since_best >= cfg.patience:
+                break
+    _, best_epoch, state, conf = best
+    model.load_state_dict(state)
+    model.eval()
+    return TrainResult(model=model, history=history, best_epoch=best_epoch, val_confusion=conf,
+                       seconds=time.perf_counter() - t0)
+
+
+def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Dataset,
+                  train_config: TrainConfig, data, synthetic=(), command: str = "",
+                  threads: int = 1, duplicates: int = 0) -> dict:
+    """Write a trained model folder (weights, config, curve, confusion, split, card)."""
+    import csv
+    import json
+    import platform
+    from pathlib import Path
+
+    from perception.evaluate import per_class_accuracy, status_names
+    from perception.model import save_tcn
+    from perception.tcn import count_parameters
+
+    out = Path(out)
+    save_tcn(result.model, out)
+    with open(out / "training_curve.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow([fld.name for fld in dc.fields(EpochRecord)])
+        for rec in result.history:
+            w.writerow([rec.epoch] + [f"{getattr(rec, fld.name):.6g}"
+                                      for fld in dc.fields(EpochRecord)[1:]])
+    n = result.model.config.n
+    conf = result.val_confusion
+    per_class = per_class_accuracy(conf)
+    best = result.history[result.best_epoch - 1]
+    (out / "validation_confusion.json").write_text(json.dumps({
+        "statuses": list(range(-n, n + 1)),
+        "confusion": conf.tolist(),
+        "per_class_accuracy": [float(v) for v in per_class],
+        "accuracy": float(np.trace(conf) / conf.sum()),
+        "macro_f1": float(best.val_macro_f1),
+        "n": int(conf.sum()),
+        "best_epoch": result.best_epoch,
+    }, indent=1) + "\n")
+
+    def side(ds):
+        return [{"file": _portable(f), "label": int(lbl), "sha1": h}
+                for f, lbl, h in zip(ds.files, ds.labels, ds.hashes, strict=True)]
+
+    (out / "split.json").write_text(json.dumps({
+        "note": "series on each side, by content hash (sha1 of the parsed float64 values)",
+        "train": side(train_set), "validation": side(valid_set)}, indent=0) + "\n")
+    summary = {
+        "command": command,
+        "seed": train_config.seed,
+        "data": [str(d) for d in data],
+        "synthetic": [str(d) for d in synthetic],
+        "n_train": len(train_set),
+        "n_validation": len(valid_set),
+        "duplicates_dropped": duplicates,
+        "best_epoch": result.best_epoch,
+        "epochs_run": len(result.history),
+        "val_accuracy": float(np.trace(conf) / conf.sum()),
+        "val_macro_f1": float(best.val_macro_f1),
+        "val_per_class_accuracy": [float(v) for v in per_class],
+        "val_confusion": conf.tolist(),
+        "train_seconds": round(result.seconds, 1),
+        "threads": threads,
+        "parameters": count_parameters(result.model),
+        "train_config": dc.asdict(train_config),
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+    }
+    (out / "training.json").write_text(json.dumps(summary, indent=1) + "\n")
+    names = status_names(n)
+    counts_train = train_set.class_counts()
+    counts_val = valid_set.class_counts()
+    rows = "\n".join(
+        f"| {s:+d} ({names[i]}) | {counts_train[i]} | {counts_val[i]} | "
+        f"{int(conf[i, i])}/{int(conf[i].sum())} = {100 * per_class[i]:.2f} % |"
+        for i, s in enumerate(range(-n, n + 1)))
+    conf_rows = "\n".join(f"| {names[i]} | " + " | ".join(str(v) for v in conf[i]) + " |"
+                          for i in range(2 * n + 1))
+    card = f"""# TCN tactile classifier — model card
+
+Trained by this project's own command (`perception/cmd_train.py`):
+
+```
+{command}
+```
+
+- Seed: {train_config.seed}; torch {torch.__version__} CPU, {threads} thread(s); trained in
+  {result.seconds:.0f} s; best epoch {result.best_epoch} of {len(result.history)} run
+  (early stopping on validation macro-F1, patience {train_config.patience}).
+- Model: TCN, channels {result.model.config.channels}, kernel {result.model.config.kernel_size},
+  dilations {result.model.config.dilations}, dropout {result.model.config.dropout},
+  {count_parameters(result.model)} parameters; input (N, {result.model.config.length}, 3) raw
+  counts{' normalised per channel' if result.model.config.normalize else ' (no normalisation)'};
+  series truncated to the first {result.model.config.length} samples, shorter ones padded with
+  their last sample.
+- Data: {', '.join(f'`{d}`' for d in data)}{' + synthetic ' + ', '.join(f'`{d}`' for d in synthetic) if synthetic else ''};
+  identical series kept once ({duplicates} duplicate(s) dropped); stratified split, a fraction
+  {train_config.val_fraction} of each class held out for validation. Training never saw the
+  validation series (list with content hashes: `split.json`). Synthetic series, if any, were used
+  for training only.
+- Augmentation (training only): gain jitter ±{train_config.gain_jitter}, offset jitter
+  ±{train_config.offset_jitter} counts, noise σ {train_config.noise_std} counts, time shift
+  ±{train_config.max_shift} samples; label smoothing {train_config.label_smoothing}; AdamW lr
+  {train_config.lr}, weight decay {train_config.weight_decay}, batch {train_config.batch_size},
+  cosine schedule.
+
+## Validation (real series never trained on)
+
+Accuracy **{100 * np.trace(conf) / conf.sum():.2f} %** ({int(np.trace(conf))}/{int(conf.sum())}),
+macro-F1 {best.val_macro_f1:.4f}.
+
+| status | train series | validation series | validation accuracy |
+|---|---|---|---|
+{rows}
+
+Validation confusion (rows = true, columns = predicted):
+
+| | {' | '.join(names)} |
+|---|{'---|' * len(names)}
+{conf_rows}
+
+Files: `model.safetensors` (weights), `config.json` (TcnConfig), `training_curve.csv`,
+`validation_confusion.json`, `split.json`, `training.json`.
+"""
+    (out / "MODEL_CARD.md").write_text(card)
+    return summary
+
+
+def _portable(path) -> str:
+    """A file path relative to the working directory when below it (no home paths in cards)."""
+    import os
+
+    try:
+        return os.path.relpath(path)
+    except ValueError:
+        return str(path)

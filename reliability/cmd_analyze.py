@@ -1,0 +1,204 @@
+"""`ffc-twin reliability analyze`: exact reliability of Algorithm 1 under a perception matrix.
+
+Enumerates perception sequences (reliability.analysis) and prints, per initial status, P(correct
+stop), P(false stop), P(no stop within K) and E[insertions | stop], then their mean over the
+initial distribution (uniform over S unless --initial). `--frontier [PREFIX]` sweeps γ and α
+for the study's policy and the Bayes-optimal stop and writes PREFIX.csv and PREFIX.png.
+"""
+
+import math
+
+from twin.cli_common import (CliError, add_json_argument, add_quiet_argument,
+                             add_scenario_arguments, emit_json, progress)
+
+POLICY_CHOICES = ("with_memory", "without_memory", "bayes_stop")
+
+
+def add_policy_arguments(parser):
+    """Options shared with `reliability replay`; unset ones take the scenario's memory section."""
+    parser.add_argument("--gamma", type=float, default=None, metavar="G",
+                        help="target reliability γ in (0, 1) (default: scenario memory.gamma_target)")
+    parser.add_argument("--max-iter", type=int, default=None, metavar="K",
+                        help="iteration cap K (default: scenario memory.max_iterations)")
+    parser.add_argument("--alpha", type=float, default=None, metavar="A",
+                        help="additive smoothing of the counts (default: scenario memory.alpha)")
+    parser.add_argument("--counts", metavar="FILE", default=None,
+                        help="counts file from `perception export` (JSON) or a 7x7 CSV of counts "
+                             "(default: scenario memory.counts_file, else the study's counts)")
+    parser.add_argument("--policy", choices=POLICY_CHOICES, default="with_memory",
+                        help="with_memory (the study), without_memory (its baseline) or "
+                             "bayes_stop (Bayes-optimal stop rule); default with_memory")
+    parser.add_argument("--sigma", type=float, default=None, metavar="MM",
+                        help="lateral actuation error σ in mm (default: scenario "
+                             "memory.actuation_sigma_mm); 0 = exact shifts (Eq. 1)")
+    add_scenario_arguments(parser)
+
+
+def add_arguments(parser):
+    add_policy_arguments(parser)
+    parser.add_argument("--truth-alpha", type=float, default=None, metavar="A",
+                        help="smoothing of the counts for the *true* perception model "
+                             "(default: the filter's alpha, a self-consistent model)")
+    parser.add_argument("--initial", type=float, nargs="+", default=None, metavar="W",
+                        help="initial distribution over -n..n (2n+1 weights; default uniform)")
+    parser.add_argument("--prune", type=float, default=1e-15,
+                        help="drop branches below this probability (default 1e-15)")
+    parser.add_argument("--frontier", nargs="?", const="results/reliability/frontier",
+                        default=None, metavar="PREFIX",
+                        help="also sweep γ and α for with_memory and bayes_stop (plus the "
+                             "no-memory baseline) and write PREFIX.csv and PREFIX.png "
+                             "(default PREFIX results/reliability/frontier)")
+    parser.add_argument("--frontier-gammas", type=float, nargs="+", default=None, metavar="G",
+                        help="γ values of the sweep (default 0.9 … 1-1e-9)")
+    parser.add_argument("--frontier-alphas", type=float, nargs="+", default=None, metavar="A",
+                        help="α values of the sweep (default 0 0.5 1)")
+    add_json_argument(parser)
+    add_quiet_argument(parser)
+
+
+class Settings:
+    """The memory settings of a command: its options over the scenario's memory section."""
+
+    def __init__(self, args):
+        from reliability import filter as bf
+        from reliability import memory as mem
+        from twin.cli_common import load_scenario_from_args
+
+        scenario = load_scenario_from_args(args)
+        m, r = scenario.memory, scenario.regions
+        self.n, self.width_mm, self.edges_mm = r.n, r.width_mm, list(r.edges_mm)
+        self.gamma = m.gamma_target if args.gamma is None else args.gamma
+        self.max_iter = m.max_iterations if args.max_iter is None else args.max_iter
+        self.alpha = m.alpha if args.alpha is None else args.alpha
+        self.counts_file = m.counts_file if args.counts is None else args.counts
+        self.sigma = m.actuation_sigma_mm if args.sigma is None else args.sigma
+        self.policy_name = args.policy
+        if not (math.isfinite(self.gamma) and 0.0 < self.gamma < 1.0):
+            raise CliError(f"--gamma {self.gamma!r}: the target reliability must lie in (0, 1)")
+        if self.max_iter < 1:
+            raise CliError(f"--max-iter {self.max_iter}: the iteration cap must be >= 1")
+        if not (math.isfinite(self.alpha) and self.alpha >= 0):
+            raise CliError(f"--alpha {self.alpha!r}: the smoothing must be a number >= 0")
+        if not (math.isfinite(self.sigma) and self.sigma >= 0):
+            raise CliError(f"--sigma {self.sigma!r}: the actuation error must be >= 0 mm")
+        try:
+            if self.counts_file:
+                kind, self.counts = mem.load_counts_file(self.counts_file, self.n)
+                if kind != "counts":
+                    self.counts = None
+                self.matrix = mem.matrix_from_file(self.counts_file, self.alpha, self.n)
+            else:
+                if self.n != 3:
+                    raise bf.FilterError(f"regions.n = {self.n} but the study's counts are 7x7: "
+                                         "give --counts")
+                self.counts = bf.STUDY_COUNTS
+                self.matrix = bf.matrix_from_counts(self.counts, self.alpha)
+        except bf.FilterError as e:
+            raise CliError(str(e)) from None
+        self.kernel = self.truth_kernel = None
+        if self.sigma > 0:
+            self.kernel = bf.transition_kernel(self.n, self.width_mm, self.sigma, self.edges_mm)
+            self.truth_kernel = bf.transition_kernel(self.n, self.width_mm, self.sigma,
+                                                     self.edges_mm, clip=True)
+
+    def policy(self, name=None, **overrides):
+        from reliability.memory import make_policy
+
+        kw = {"gamma_target": self.gamma, "max_iterations": self.max_iter, "n": self.n,
+              "kernel": self.kernel}
+        kw.update(overrides)
+        return make_policy(name or self.policy_name, self.matrix, **kw)
+
+    def describe(self) -> dict:
+        return {"gamma": self.gamma, "max_iter": self.max_iter, "alpha": self.alpha,
+                "counts": self.counts_file or "study", "sigma_mm": self.sigma,
+                "policy": self.policy_name, "n": self.n}
+
+
+def _fmt(x, w=11):
+    return f"{x:>{w}.4e}" if isinstance(x, float) and not math.isnan(x) else f"{'nan':>{w}}"
+
+
+def run(args) -> int:
+    import numpy as np
+
+    from reliability import analysis
+    from reliability import filter as bf
+
+    st = Settings(args)
+    truth = st.matrix
+    if args.truth_alpha is not None:
+        if st.counts is None:
+            raise CliError("--truth-alpha needs counts; the counts file gives only probabilities")
+        try:
+            truth = bf.matrix_from_counts(st.counts, args.truth_alpha)
+        except bf.FilterError as e:
+            raise CliError(f"--truth-alpha: {e}") from None
+    if not (0 <= args.prune < 1):
+        raise CliError(f"--prune {args.prune!r} must lie in [0, 1)")
+    initial = None
+    if args.initial is not None:
+        w = np.asarray(args.initial, dtype=float)
+        if w.size != 2 * st.n + 1 or np.any(w < 0) or not w.sum() > 0:
+            raise CliError(f"--initial {args.initial}: needs {2 * st.n + 1} weights >= 0, "
+                           "not all zero")
+        initial = w / w.sum()
+    policy = st.policy()
+    try:
+        res = analysis.analyze(policy, truth_matrix=truth, truth_kernel=st.truth_kernel,
+                               initial=initial, prune=args.prune)
+    except bf.FilterError as e:
+        raise CliError(str(e)) from None
+    print(f"exact analysis: policy {policy.name}, γ = {st.gamma:g}, K = {st.max_iter}, "
+          f"α = {st.alpha:g}, counts = {st.counts_file or 'study'}, σ = {st.sigma:g} mm")
+    print(f"{'s0':>4} {'P(correct)':>11} {'P(false)':>11} {'P(no stop)':>11} "
+          f"{'E[ins|stop]':>11} {'pruned':>11}")
+    for r in res["per_status"]:
+        print(f"{r['s0']:>4} {_fmt(r['p_correct'])} {_fmt(r['p_false_stop'])} "
+              f"{_fmt(r['p_no_stop'])} {r['e_insertions']:>11.4f} {_fmt(r['pruned_mass'])}")
+    m = res["mean"]
+    print(f"{'mean':>4} {_fmt(m['p_correct'])} {_fmt(m['p_false_stop'])} {_fmt(m['p_no_stop'])} "
+          f"{m['e_insertions']:>11.4f} {_fmt(m['pruned_mass'])}")
+    out = {"per_status": res["per_status"], "mean": m, "settings": st.describe(),
+           "nodes": res["nodes"]}
+    if args.frontier is not None:
+        out["frontier"] = _frontier(args, st)
+    if args.json:
+        emit_json(out)
+    return 0
+
+
+def _frontier(args, st) -> dict:
+    from pathlib import Path
+
+    from reliability import analysis
+
+    if st.counts is None:
+        raise CliError("--frontier needs counts (α sweeps smooth them); the file gives only "
+                       "probabilities")
+    gammas = tuple(args.frontier_gammas or analysis.DEFAULT_GAMMAS)
+    alphas = tuple(args.frontier_alphas or analysis.DEFAULT_ALPHAS)
+    for g in gammas:
+        if not (0 < g < 1):
+            raise CliError(f"--frontier-gammas: γ = {g!r} must lie in (0, 1)")
+    for a in alphas:
+        if not (math.isfinite(a) and a >= 0):
+            raise CliError(f"--frontier-alphas: α = {a!r} must be >= 0")
+    truth_alpha = 0.0 if args.truth_alpha is None else args.truth_alpha
+    rows = analysis.frontier(
+        st.counts, gammas=gammas, alphas=alphas, max_iterations=st.max_iter,
+        truth_alpha=truth_alpha, policies=("with_memory", "bayes_stop", "without_memory"),
+        n=st.n, kernel=st.kernel, truth_kernel=st.truth_kernel,
+        progress=lambda it: progress(it, total=len(it), desc="frontier", quiet=args.quiet))
+    prefix = Path(args.frontier)
+    prefix.parent.mkdir(parents=True, exist_ok=True)
+    csv_path, png_path = prefix.with_suffix(".csv"), prefix.with_suffix(".png")
+    analysis.write_frontier_csv(rows, csv_path)
+    analysis.plot_frontier(rows, png_path, title=(
+        f"Algorithm 1, exact (K = {st.max_iter}, truth α = {truth_alpha:g})"))
+    print(f"frontier: {len(rows)} points -> {csv_path}, {png_path}")
+    for r in rows:
+        print(f"  {r['policy']:<14} α={r['alpha']:<4g} γ={r['gamma']:<12.10g} "
+              f"P(false)={r['p_false_stop']:.3e} P(no stop)={r['p_no_stop']:.3e} "
+              f"E[ins]={r['e_insertions']:.4f}")
+    return {"csv": str(csv_path), "png": str(png_path), "rows": rows}

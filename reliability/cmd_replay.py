@@ -1,0 +1,186 @@
+"""`ffc-twin reliability replay --log FILE --out FILE`: the memory filter along a recorded log.
+
+Input CSV, one row per iteration: `test,iteration,action,perception[,actual]` (a header line; the
+rows of a test together, iteration 0, 1, 2, ...; action = the move in δ made before that stroke,
+perception = z, actual = the true status where known). For each test the filter restarts from the
+uniform prior, shifts by the recorded action and updates with the recorded perception. The output
+CSV has the input columns plus `estimate,reliability,stop,zero_mass`; the summary counts where the
+recorded run and this implementation disagree (the recorded next action vs -ŝ, the recorded end of
+a test vs the stop rule) and, with `actual`, the accuracy of perception and estimate.
+"""
+
+import csv
+import math
+
+from reliability.cmd_analyze import Settings, add_policy_arguments
+from twin.cli_common import CliError, add_json_argument, emit_json
+
+IN_COLUMNS = ("test", "iteration", "action", "perception")
+OUT_EXTRA = ("estimate", "reliability", "stop", "zero_mass")
+
+
+def add_arguments(parser):
+    parser.add_argument("--log", required=True, metavar="FILE", help="recorded log (CSV)")
+    parser.add_argument("--out", required=True, metavar="FILE", help="output CSV")
+    add_policy_arguments(parser)
+    add_json_argument(parser)
+
+
+def _int(value, path, lineno, column):
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        raise CliError(f"{path}: line {lineno}: {column} = {value!r} is not a number") from None
+    if not (math.isfinite(f) and f == round(f)):
+        raise CliError(f"{path}: line {lineno}: {column} = {value!r} is not an integer")
+    return int(round(f))
+
+
+def read_log(path, n: int):
+    """Tests as {name: [row dicts]} in file order; errors name the file, line and column."""
+    try:
+        f = open(path, newline="", encoding="utf-8-sig")
+    except FileNotFoundError:
+        raise FileNotFoundError(f"log file not found: {path}") from None
+    with f:
+        reader = csv.reader(f)
+        header = next(reader, None)
+        if header is None:
+            raise CliError(f"{path}: empty file (expected a header {','.join(IN_COLUMNS)})")
+        header = [h.strip() for h in header]
+        missing = [c for c in IN_COLUMNS if c not in header]
+        if missing:
+            raise CliError(f"{path}: line 1: header {header} lacks {missing} "
+                           f"(expected {','.join(IN_COLUMNS)}[,actual])")
+        has_actual = "actual" in header
+        col = {c: header.index(c) for c in header}
+        tests, order, done = {}, [], set()
+        last = None
+        for lineno, row in enumerate(reader, start=2):
+            if not row or all(not c.strip() for c in row):
+                continue
+            if len(row) != len(header):
+                raise CliError(f"{path}: line {lineno}: {len(row)} fields, header has "
+                               f"{len(header)}")
+            test = row[col["test"]].strip()
+            it = _int(row[col["iteration"]], path, lineno, "iteration")
+            u = _int(row[col["action"]], path, lineno, "action")
+            z = _int(row[col["perception"]], path, lineno, "perception")
+            if abs(z) > n:
+                raise CliError(f"{path}: line {lineno}: perception = {z} is outside the "
+                               f"statuses -{n}..{n}")
+            if abs(u) > 2 * n:
+                raise CliError(f"{path}: line {lineno}: action = {u} is beyond ±2n = ±{2 * n}")
+            actual = None
+            if has_actual and row[col["actual"]].strip() not in ("", "nan", "NaN"):
+                actual = _int(row[col["actual"]], path, lineno, "actual")
+            if test != last:
+                if test in done:
+                    raise CliError(f"{path}: line {lineno}: rows of test {test!r} are not "
+                                   "together")
+                if last is not None:
+                    done.add(last)
+                tests[test] = []
+                order.append(test)
+                last = test
+            expected = len(tests[test])
+            if it != expected:
+                raise CliError(f"{path}: line {lineno}: test {test!r} iteration = {it}, "
+                               f"expected {expected} (iterations start at 0, one per row)")
+            tests[test].append({"line": lineno, "cells": [c.strip() for c in row], "test": test,
+                                "iteration": it, "action": u, "perception": z,
+                                "actual": actual})
+    if not tests:
+        raise CliError(f"{path}: no rows after the header")
+    return header, tests, order
+
+
+def replay(tests, order, policy):
+    """Run the policy along each test; adds estimate/reliability/stop/zero_mass to the rows."""
+    for name in order:
+        belief = policy.initial_belief()
+        for row in tests[name]:
+            belief, s_hat, gamma, zero = policy.step(belief, row["action"], row["perception"])
+            row["estimate"] = int(s_hat)
+            row["reliability"] = float(gamma)
+            row["stop"] = bool(policy.should_stop(s_hat, gamma, belief=belief,
+                                                  iteration=row["iteration"]))
+            row["zero_mass"] = bool(zero)
+            row["next_action"] = int(policy.next_action(s_hat, belief=belief))
+    return tests
+
+
+def summarize(tests, order) -> dict:
+    rows = [r for name in order for r in tests[name]]
+    action_mismatch, stop_early, not_stopped = [], [], []
+    stops = correct = false = 0
+    for name in order:
+        t = tests[name]
+        for a, b in zip(t, t[1:]):
+            if b["action"] != a["next_action"]:
+                action_mismatch.append({"test": name, "iteration": b["iteration"],
+                                        "recorded": b["action"], "implementation":
+                                        a["next_action"]})
+        first_stop = next((r["iteration"] for r in t if r["stop"]), None)
+        if first_stop is not None and first_stop < len(t) - 1:
+            stop_early.append({"test": name, "stop_iteration": first_stop,
+                               "recorded_iterations": len(t)})
+        if first_stop is None:
+            not_stopped.append(name)
+        else:
+            stops += 1
+            act = t[first_stop]["actual"]
+            if act is not None:
+                correct += act == 0
+                false += act != 0
+    known = [r for r in rows if r["actual"] is not None]
+    out = {"tests": len(order), "rows": len(rows),
+           "zero_mass_events": sum(r["zero_mass"] for r in rows),
+           "stopped_tests": stops, "tests_without_stop": len(not_stopped),
+           "action_mismatches": len(action_mismatch), "stops_before_log_end": len(stop_early),
+           "mismatch_details": action_mismatch[:20], "early_stop_details": stop_early[:20]}
+    if known:
+        out["rows_with_actual"] = len(known)
+        out["perception_accuracy"] = sum(r["perception"] == r["actual"] for r in known) / len(known)
+        out["estimate_accuracy"] = sum(r["estimate"] == r["actual"] for r in known) / len(known)
+        out["correct_stops"] = int(correct)
+        out["false_stops"] = int(false)
+    return out
+
+
+def write_out(path, header, tests, order):
+    from pathlib import Path
+
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(list(header) + list(OUT_EXTRA))
+        for name in order:
+            for r in tests[name]:
+                g = r["reliability"]
+                w.writerow(r["cells"] + [r["estimate"], "nan" if math.isnan(g) else f"{g:.9g}",
+                                         int(r["stop"]), int(r["zero_mass"])])
+
+
+def run(args) -> int:
+    st = Settings(args)
+    header, tests, order = read_log(args.log, st.n)
+    policy = st.policy()
+    replay(tests, order, policy)
+    write_out(args.out, header, tests, order)
+    s = summarize(tests, order)
+    print(f"replayed {s['tests']} tests, {s['rows']} rows with {policy.name} "
+          f"(γ = {st.gamma:g}, α = {st.alpha:g}) -> {args.out}")
+    print(f"  stopped tests {s['stopped_tests']}, without stop {s['tests_without_stop']}, "
+          f"zero-mass events {s['zero_mass_events']}")
+    print(f"  recorded action != -ŝ of the implementation: {s['action_mismatches']}; "
+          f"stop rule met before the log ends: {s['stops_before_log_end']}")
+    if "rows_with_actual" in s:
+        print(f"  accuracy vs actual ({s['rows_with_actual']} rows): perception "
+              f"{s['perception_accuracy']:.4f}, estimate {s['estimate_accuracy']:.4f}; stops "
+              f"correct {s['correct_stops']}, false {s['false_stops']}")
+    if args.json:
+        s["settings"] = st.describe()
+        s["out"] = str(args.out)
+        emit_json(s)
+    return 0

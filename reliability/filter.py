@@ -1,0 +1,311 @@
+"""The memory module's discrete Bayes filter (the study's Eq. 1 and Eq. 2), pure numpy.
+
+Statuses S = {-n..n} are stored at indices 0..2n (index = status + n); a belief is an array whose
+last axis has 2n+1 entries, either one belief (1-D) or a batch (B, 2n+1). Actions u are in units
+of the region width δ: the FFC moves by u·δ along +x, so status s becomes s + u (CONTRIBUTING.md).
+
+The perception matrix M has M[s, z] = p(z | s), rows = true status, columns = perceived status,
+both in the order -n..n (the study's L3..R3).
+
+Rules decided here (the study leaves them open):
+- ties in argmax: the *lowest* status index wins (numpy's argmax, i.e. the most negative status),
+  which is what a plain `argmax`/`list.index(max(...))` script does;
+- zero mass (every p(z|s)·P̃(s) = 0, which the study's script turns into a division by zero): the
+  event is flagged and the belief restarts from the normalised likelihood column p(z|·), i.e. the
+  posterior of a uniform prior given this one perception; if that column is all zero too, the belief
+  becomes uniform. No NaN ever leaves `update`.
+"""
+
+import math
+
+import numpy as np
+from scipy.special import ndtr
+
+# The study's confusion counts (its Table 1 test set, 385 series): rows = true status L3..R3,
+# columns = perceived status L3..R3.
+STUDY_COUNTS = np.array(
+    [
+        [55, 0, 0, 0, 0, 0, 0],
+        [1, 53, 1, 0, 0, 0, 0],
+        [0, 1, 54, 0, 0, 0, 0],
+        [0, 0, 1, 53, 1, 0, 0],
+        [0, 0, 0, 1, 53, 1, 0],
+        [0, 0, 0, 0, 1, 52, 0],
+        [0, 0, 0, 0, 0, 1, 54],
+    ],
+    dtype=np.int64,
+)
+
+
+class FilterError(ValueError):
+    """A bad matrix, belief, perception or action; the message names the value."""
+
+
+def n_of(size: int) -> int:
+    """n from the number of statuses 2n+1."""
+    if size < 3 or size % 2 != 1:
+        raise FilterError(f"a belief needs 2n+1 >= 3 entries (odd), got {size}")
+    return (size - 1) // 2
+
+
+def matrix_from_counts(counts, alpha: float = 0.0) -> np.ndarray:
+    """p(z|s) from confusion counts (rows = true status), with additive smoothing α.
+
+    P[s, z] = (C[s, z] + α) / (Σ_z' C[s, z'] + α·S). α = 0 reproduces the study's matrix exactly.
+    """
+    try:
+        c = np.asarray(counts, dtype=float)
+    except (TypeError, ValueError) as e:
+        raise FilterError(f"confusion counts are not a numeric matrix: {e}") from None
+    if c.ndim != 2 or c.shape[0] != c.shape[1]:
+        raise FilterError(f"confusion counts must be a square matrix, got shape {c.shape}")
+    n_of(c.shape[0])
+    if not np.all(np.isfinite(c)):
+        bad = np.argwhere(~np.isfinite(c))[0]
+        raise FilterError(f"confusion count [{bad[0]}][{bad[1]}] = {c[tuple(bad)]} is not finite")
+    if np.any(c < 0):
+        bad = np.argwhere(c < 0)[0]
+        raise FilterError(f"confusion count [{bad[0]}][{bad[1]}] = {c[tuple(bad)]:g} is negative")
+    if not (isinstance(alpha, (int, float, np.floating)) and math.isfinite(alpha) and alpha >= 0):
+        raise FilterError(f"smoothing alpha = {alpha!r} must be a finite number >= 0")
+    sums = c.sum(axis=1)
+    if alpha == 0 and np.any(sums <= 0):
+        row = int(np.argmax(sums <= 0))
+        raise FilterError(
+            f"confusion counts row {row} (true status {row - n_of(c.shape[0])}) is all zero: "
+            "p(z|s) undefined (give alpha > 0 to smooth it)")
+    return (c + alpha) / (sums[:, None] + alpha * c.shape[1])
+
+
+def validate_matrix(M) -> np.ndarray:
+    """Check a probability matrix p(z|s): square, 2n+1, entries in [0, 1], rows summing to 1."""
+    m = np.asarray(M, dtype=float)
+    if m.ndim != 2 or m.shape[0] != m.shape[1]:
+        raise FilterError(f"perception matrix must be square, got shape {m.shape}")
+    n_of(m.shape[0])
+    if not np.all(np.isfinite(m)) or np.any(m < 0) or np.any(m > 1 + 1e-12):
+        raise FilterError("perception matrix entries must be probabilities in [0, 1]")
+    sums = m.sum(axis=1)
+    bad = np.flatnonzero(np.abs(sums - 1) > 1e-6)
+    if bad.size:
+        raise FilterError(f"perception matrix row {bad[0]} sums to {sums[bad[0]]:.6g}, not 1")
+    return m
+
+
+def uniform_belief(n: int, batch=None) -> np.ndarray:
+    """The uniform prior over -n..n; shape (2n+1,) or (batch, 2n+1)."""
+    if not (isinstance(n, (int, np.integer)) and n >= 1):
+        raise FilterError(f"n = {n!r} must be an integer >= 1")
+    size = 2 * int(n) + 1
+    shape = (size,) if batch is None else (int(batch), size)
+    return np.full(shape, 1.0 / size)
+
+
+def _check_actions(u, n: int) -> np.ndarray:
+    ua = np.asarray(u)
+    if ua.dtype.kind == "f":
+        if not np.all(np.isfinite(ua)) or np.any(ua != np.round(ua)):
+            bad = ua[~(np.isfinite(ua) & (ua == np.round(np.nan_to_num(ua))))].ravel()[0]
+            raise FilterError(f"action u = {bad!r} must be an integer number of regions δ")
+        ua = ua.astype(np.int64)
+    elif ua.dtype.kind not in "iu":
+        raise FilterError(f"action u = {u!r} must be an integer number of regions δ")
+    if np.any(np.abs(ua) > 2 * n):
+        bad = ua[np.abs(ua) > 2 * n].ravel()[0]
+        raise FilterError(f"action u = {int(bad)} is beyond ±2n = ±{2 * n} regions")
+    return ua.astype(np.int64)
+
+
+def _check_perceptions(z, n: int) -> np.ndarray:
+    za = np.asarray(z)
+    if za.dtype.kind == "f":
+        ok = np.isfinite(za) & (za == np.round(np.nan_to_num(za)))
+        if not np.all(ok):
+            raise FilterError(f"perception z = {za[~ok].ravel()[0]!r} is not an integer status")
+        za = za.astype(np.int64)
+    elif za.dtype.kind not in "iu":
+        raise FilterError(f"perception z = {z!r} is not an integer status")
+    if np.any(np.abs(za) > n):
+        bad = za[np.abs(za) > n].ravel()[0]
+        raise FilterError(f"perception z = {int(bad)} is outside the statuses -{n}..{n}")
+    return za.astype(np.int64)
+
+
+def shift(P, u, n: int = None) -> np.ndarray:
+    """Eq. 1: P̃(s) = P(s - u) where s - u ∈ S, else 0; the mass pushed past ±n is dropped.
+
+    `u` is one int or one per belief of the batch. The result is *not* renormalised (as in the
+    study; `update` normalises).
+    """
+    P = np.asarray(P, dtype=float)
+    size = P.shape[-1]
+    n = n_of(size) if n is None else int(n)
+    if size != 2 * n + 1:
+        raise FilterError(f"belief has {size} entries, expected 2n+1 = {2 * n + 1}")
+    ua = _check_actions(u, n)
+    if ua.ndim == 0:
+        u0 = int(ua)
+        out = np.zeros_like(P)
+        if u0 >= 0:
+            out[..., u0:] = P[..., : size - u0]
+        else:
+            out[..., : size + u0] = P[..., -u0:]
+        return out
+    if P.ndim != 2 or ua.shape != (P.shape[0],):
+        raise FilterError(f"{ua.shape} actions for beliefs of shape {P.shape}")
+    # Gather from a zero-padded copy: entry s of row b reads P[b, s - u_b] or a pad zero.
+    B, width = P.shape[0], size + 4 * n
+    padded = np.zeros((B, width))
+    padded[:, 2 * n: 2 * n + size] = P
+    start = np.arange(B) * width + 2 * n - ua
+    return padded.ravel()[start[:, None] + np.arange(size)[None, :]]
+
+
+def predict(P, u, kernel=None) -> np.ndarray:
+    """The action's update of the belief: Eq. 1 without a kernel, else P̃(s') = Σ_s P(s)T(s'|s,u).
+
+    `kernel` is the (4n+1, S, S) array of `transition_kernel` (index u + 2n).
+    """
+    if kernel is None:
+        return shift(P, u)
+    P = np.asarray(P, dtype=float)
+    n = n_of(P.shape[-1])
+    if kernel.shape != (4 * n + 1, 2 * n + 1, 2 * n + 1):
+        raise FilterError(f"transition kernel shape {kernel.shape} does not fit n = {n}")
+    ua = _check_actions(u, n)
+    if ua.ndim == 0:
+        return P @ kernel[int(ua) + 2 * n]
+    return np.einsum("bs,bst->bt", P, kernel[ua + 2 * n])
+
+
+def update(P_tilde, z, M):
+    """Eq. 2: P'(s) ∝ p(z|s)·P̃(s). Returns (P', zero_mass) (bool or bool array).
+
+    Zero mass (the perception is impossible under P̃) restarts from the normalised column
+    p(z|·), or the uniform belief where that column is zero too (module docstring).
+    """
+    P = np.asarray(P_tilde, dtype=float)
+    M = np.asarray(M, dtype=float)
+    size = P.shape[-1]
+    if M.shape != (size, size):
+        raise FilterError(f"perception matrix shape {M.shape} does not fit beliefs of {size}")
+    n = n_of(size)
+    za = _check_perceptions(z, n)
+    if za.ndim == 0:
+        unnorm = P * M[:, int(za) + n]
+    else:
+        if P.ndim != 2 or za.shape != (P.shape[0],):
+            raise FilterError(f"{za.shape} perceptions for beliefs of shape {P.shape}")
+        unnorm = np.take(M.T, za + n, axis=0)  # (B, S) likelihood rows, then in place
+        np.multiply(P, unnorm, out=unnorm)
+    total = unnorm.sum(axis=-1, keepdims=True)
+    zero = ~(total > 0)  # also catches NaN
+    if P.ndim == 1:
+        if not zero[0]:
+            return unnorm / total, False
+        return _restart(M[:, int(za) + n]), True
+    zero = zero[:, 0]
+    if not zero.any():
+        unnorm /= total
+        return unnorm, zero
+    total[zero] = 1.0
+    unnorm /= total
+    unnorm[zero] = _restart(M.T[za[zero] + n])
+    return unnorm, zero
+
+
+def _restart(like):
+    """The zero-mass recovery: the normalised likelihood p(z|·), uniform where it is all zero."""
+    like = np.asarray(like, dtype=float)
+    tot = like.sum(axis=-1, keepdims=True)
+    return np.where(tot > 0, like / np.where(tot > 0, tot, 1.0), 1.0 / like.shape[-1])
+
+
+def estimate(P):
+    """(ŝ, γ): ŝ = argmax P as a status -n..n (ties: lowest status wins), γ = max P."""
+    P = np.asarray(P, dtype=float)
+    n = n_of(P.shape[-1])
+    idx = np.argmax(P, axis=-1)
+    if P.ndim == 1:
+        return int(idx) - n, float(P[idx])
+    if P.ndim == 2:
+        return idx - n, P[np.arange(P.shape[0]), idx]
+    gamma = np.take_along_axis(P, idx[..., None], axis=-1)[..., 0]
+    return idx - n, gamma
+
+
+def _g(x):
+    """∫Φ: G(x) = xΦ(x) + φ(x), so ∫_a^b Φ(c - e) de = G(c - a) - G(c - b)."""
+    return x * ndtr(x) + np.exp(-0.5 * x * x) / math.sqrt(2 * math.pi)
+
+
+def _interval_integral(c_minus_lo, c_minus_hi, sigma):
+    """∫ over e in [lo, hi] of Φ((c - e)/σ) de, from c - lo and c - hi."""
+    return sigma * (_g(c_minus_lo / sigma) - _g(c_minus_hi / sigma))
+
+
+def transition_kernel(n: int, width_mm: float, sigma_mm: float, edges_mm=None,
+                      clip: bool = False) -> np.ndarray:
+    """T[u + 2n, s, s'] = P(status s' after action u | status s), for u in -2n..2n.
+
+    The offset is uniform within region s (M = [P_L, P_R], the others δ wide: twin.regions),
+    the action moves it by u·δ + ε with ε ~ N(0, σ²) (the arm's lateral positioning error, mm).
+    The probability of landing beyond ±n is dropped (rows sum to < 1, like Eq. 1) unless
+    `clip`, which adds it to ±n (the physical truth: offsets past n·δ are labelled ±n).
+    σ = 0 with M as wide as δ gives exactly Eq. 1.
+    """
+    if not (isinstance(n, (int, np.integer)) and n >= 1):
+        raise FilterError(f"n = {n!r} must be an integer >= 1")
+    if not (math.isfinite(width_mm) and width_mm > 0):
+        raise FilterError(f"region width = {width_mm!r} mm must be > 0")
+    if not (math.isfinite(sigma_mm) and sigma_mm >= 0):
+        raise FilterError(f"actuation sigma = {sigma_mm!r} mm must be >= 0")
+    if edges_mm is None:
+        edges_mm = (-width_mm / 2, width_mm / 2)
+    p_l, p_r = float(edges_mm[0]), float(edges_mm[1])
+    if not p_l <= p_r:
+        raise FilterError(f"region edges {list(edges_mm)} must satisfy P_L <= P_R")
+    size = 2 * n + 1
+    statuses = np.arange(-n, n + 1)
+    lo = np.where(statuses > 0, p_r + (statuses - 1) * width_mm,
+                  np.where(statuses < 0, p_l + statuses * width_mm, p_l))
+    hi = np.where(statuses > 0, p_r + statuses * width_mm,
+                  np.where(statuses < 0, p_l + (statuses + 1) * width_mm, p_r))
+    if clip:
+        lo_t, hi_t = lo.copy(), hi.copy()
+        lo_t[0], hi_t[-1] = -np.inf, np.inf
+    else:
+        lo_t, hi_t = lo, hi
+    T = np.zeros((4 * n + 1, size, size))
+    for k, u in enumerate(range(-2 * n, 2 * n + 1)):
+        a = lo + u * width_mm  # source interval after the nominal move, (S,)
+        b = hi + u * width_mm
+        length = b - a
+        if sigma_mm == 0:
+            # Overlap fraction of the moved source interval with each target interval.
+            ov = np.clip(np.minimum(b[:, None], hi_t[None, :])
+                         - np.maximum(a[:, None], lo_t[None, :]), 0, None)
+            if np.any(length == 0):
+                # A point-like M (P_L = P_R): the mass goes where the point lands.
+                pt = a[length == 0]
+                inside = (pt[:, None] >= lo_t[None, :]) & (pt[:, None] <= hi_t[None, :])
+                first = np.argmax(inside, axis=1)
+                row = np.zeros((pt.size, size))
+                row[np.arange(pt.size), first] = inside.any(axis=1)
+                ov[length == 0] = row
+                length = np.where(length == 0, 1.0, length)
+            T[k] = ov / length[:, None]
+        else:
+            # P(lo_t <= e + ε < hi_t) averaged over e uniform in [a, b].
+            def cdf_avg(c):
+                c = np.broadcast_to(c[None, :], (size, size))
+                with np.errstate(invalid="ignore"):
+                    val = np.where(
+                        length[:, None] > 0,
+                        _interval_integral(c - a[:, None], c - b[:, None], sigma_mm)
+                        / np.where(length > 0, length, 1.0)[:, None],
+                        ndtr((c - a[:, None]) / sigma_mm))
+                return np.where(np.isposinf(c), 1.0, np.where(np.isneginf(c), 0.0, val))
+
+            T[k] = np.clip(cdf_avg(hi_t) - cdf_avg(lo_t), 0.0, 1.0)
+    return T

@@ -1,0 +1,353 @@
+"""Policies of Algorithm 1 behind one small protocol: the study's memory module, its no-memory
+baseline, and a Bayes-optimal stopping rule.
+
+A policy is driven the same way by the matrix tier (`reliability.algorithm1`), the exact analysis
+(`reliability.analysis`), the `MemorySystem` LeafSystem and the study runner:
+
+    b = policy.initial_belief()
+    u = 0
+    for i in range(policy.max_iterations):
+        ...insert, perceive z...
+        b, s_hat, gamma, zero_mass = policy.step(b, u, z)   # shift by u, then update with z
+        if policy.should_stop(s_hat, gamma, belief=b, iteration=i): break
+        u = policy.next_action(s_hat, belief=b)
+
+`step`, `next_action` and `should_stop` accept one belief or a batch (B, 2n+1) with arrays of u, z,
+ŝ, γ. `iteration` is 0-based (the iteration whose stroke was just perceived).
+"""
+
+import json
+import math
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from reliability import filter as bf
+
+
+@runtime_checkable
+class Policy(Protocol):
+    name: str
+    n: int
+    max_iterations: int
+
+    def initial_belief(self, batch=None) -> np.ndarray: ...
+
+    def step(self, belief, u, z): ...
+
+    def next_action(self, s_hat, belief=None): ...
+
+    def should_stop(self, s_hat, gamma, belief=None, iteration=None): ...
+
+
+def _check_gamma(gamma_target):
+    if not (isinstance(gamma_target, (int, float, np.floating)) and 0.0 < gamma_target < 1.0):
+        raise bf.FilterError(f"gamma_target = {gamma_target!r} must lie in (0, 1)")
+
+
+def _check_k(max_iterations):
+    if not (isinstance(max_iterations, (int, np.integer)) and max_iterations >= 1):
+        raise bf.FilterError(f"max_iterations = {max_iterations!r} must be an integer >= 1")
+
+
+class MemoryModule:
+    """The study's memory module: Bayes filter, u = -ŝ, stop when ŝ = 0 and γ >= γ_target.
+
+    `kernel` (from `filter.transition_kernel`) replaces the pure shift of Eq. 1 when the actions
+    carry a lateral positioning error. `next_action` is -ŝ, which lies in -n..n because ŝ does.
+    """
+
+    name = "with_memory"
+
+    def __init__(self, matrix, gamma_target: float = 0.999, max_iterations: int = 10,
+                 n: int = 3, kernel=None, name=None):
+        self.matrix = bf.validate_matrix(matrix)
+        if self.matrix.shape[0] != 2 * n + 1:
+            raise bf.FilterError(
+                f"perception matrix is {self.matrix.shape[0]}x{self.matrix.shape[0]} but n = {n} "
+                f"needs {2 * n + 1}x{2 * n + 1}")
+        _check_gamma(gamma_target)
+        _check_k(max_iterations)
+        self.n = int(n)
+        self.gamma_target = float(gamma_target)
+        self.max_iterations = int(max_iterations)
+        if kernel is not None and kernel.shape != (4 * n + 1, 2 * n + 1, 2 * n + 1):
+            raise bf.FilterError(f"transition kernel shape {kernel.shape} does not fit n = {n}")
+        self.kernel = kernel
+        if name is not None:
+            self.name = name
+
+    # -- construction ------------------------------------------------------------------------
+    @classmethod
+    def from_scenario(cls, scenario, **kwargs):
+        """Settings from `scenario.memory` and `scenario.regions` (the study's counts by default)."""
+        m, r = scenario.memory, scenario.regions
+        matrix = matrix_from_config(m, r.n)
+        kernel = None
+        if m.actuation_sigma_mm > 0:
+            kernel = bf.transition_kernel(r.n, r.width_mm, m.actuation_sigma_mm, r.edges_mm)
+        return cls(matrix, gamma_target=m.gamma_target, max_iterations=m.max_iterations, n=r.n,
+                   kernel=kernel, **kwargs)
+
+    # -- the protocol ------------------------------------------------------------------------
+    def initial_belief(self, batch=None) -> np.ndarray:
+        return bf.uniform_belief(self.n, batch)
+
+    def step(self, belief, u, z):
+        """Shift by the executed action u, update with the perception z: (P, ŝ, γ, zero_mass)."""
+        predicted = bf.predict(belief, u, self.kernel)
+        post, zero = bf.update(predicted, z, self.matrix)
+        s_hat, gamma = bf.estimate(post)
+        return post, s_hat, gamma, zero
+
+    def next_action(self, s_hat, belief=None):
+        s = np.asarray(s_hat)
+        if s.ndim == 0:
+            return -int(s)
+        return -s.astype(np.int64)
+
+    def should_stop(self, s_hat, gamma, belief=None, iteration=None):
+        s, g = np.asarray(s_hat), np.asarray(gamma)
+        stop = (s == 0) & (g >= self.gamma_target)
+        return bool(stop) if stop.ndim == 0 else stop
+
+    def describe(self) -> dict:
+        return {"policy": self.name, "gamma_target": self.gamma_target,
+                "max_iterations": self.max_iterations, "n": self.n,
+                "actuation_kernel": self.kernel is not None}
+
+
+class NoMemoryPolicy(MemoryModule):
+    """The study's baseline: ŝ = z, γ = nan, u = -z, stop at the first z = 0.
+
+    Its "belief" is the one-hot vector at z (so a belief output still means something).
+    """
+
+    name = "without_memory"
+
+    def step(self, belief, u, z):
+        za = bf._check_perceptions(z, self.n)
+        bf._check_actions(u, self.n)
+        size = 2 * self.n + 1
+        if za.ndim == 0:
+            out = np.zeros(size)
+            out[int(za) + self.n] = 1.0
+            return out, int(za), math.nan, False
+        out = np.zeros((za.shape[0], size))
+        out[np.arange(za.shape[0]), za + self.n] = 1.0
+        return out, za.copy(), np.full(za.shape[0], np.nan), np.zeros(za.shape[0], dtype=bool)
+
+    def should_stop(self, s_hat, gamma, belief=None, iteration=None):
+        s = np.asarray(s_hat)
+        return bool(s == 0) if s.ndim == 0 else (s == 0)
+
+
+class BayesStopPolicy(MemoryModule):
+    """Bayes-optimal stopping for the memory module's greedy actuator (a finite-horizon POMDP).
+
+    The filter and the action u = -ŝ are the study's. The stop rule is not a fixed threshold:
+    after each stroke it compares, under the filter's own model (p(z|s), Eq. 1 or the kernel),
+    the expected cost of stopping now, λ·(1 - P(M)), with that of inserting again, 1 + E_z[V],
+    where V is the optimal cost-to-go with the strokes left before the cap K. At the cap the
+    choice is stop (λ·(1 - P(M))) or give up (μ, a "no stop"). Costs: one insertion = 1, a false
+    stop = λ (default 1/(1 - γ_target), so a lone last stroke stops exactly at γ_target), a no
+    stop = μ (default 1). Solved exactly by dynamic programming over the perception tree; branches
+    whose probability is below `prune` (1e-12) are left out of the expectation (their share of any
+    cost is < prune·(K + λ + μ)).
+    """
+
+    name = "bayes_stop"
+
+    def __init__(self, matrix, gamma_target: float = 0.999, max_iterations: int = 10,
+                 n: int = 3, kernel=None, name=None, false_stop_cost=None,
+                 no_stop_cost: float = 1.0, prune: float = 1e-12):
+        super().__init__(matrix, gamma_target, max_iterations, n, kernel, name)
+        lam = 1.0 / (1.0 - self.gamma_target) if false_stop_cost is None else false_stop_cost
+        if not (math.isfinite(lam) and lam > 0):
+            raise bf.FilterError(f"false_stop_cost = {lam!r} must be a finite number > 0")
+        if not (math.isfinite(no_stop_cost) and no_stop_cost >= 0):
+            raise bf.FilterError(f"no_stop_cost = {no_stop_cost!r} must be a finite number >= 0")
+        self.false_stop_cost = float(lam)
+        self.no_stop_cost = float(no_stop_cost)
+        self.prune = float(prune)
+        self._memo = {}
+
+    def describe(self) -> dict:
+        d = super().describe()
+        d.update(false_stop_cost=self.false_stop_cost, no_stop_cost=self.no_stop_cost)
+        return d
+
+    @staticmethod
+    def _key(belief, remaining):
+        return (remaining, np.round(np.asarray(belief, dtype=float), 12).tobytes())
+
+    def _continue_cost(self, belief, remaining):
+        """1 + E_z[V_{remaining-1}(b')] for one belief, strokes `remaining` >= 1 left.
+
+        The tree is expanded level by level (level j: beliefs after j more strokes); equal
+        beliefs of a level are merged, so its size is the number of distinct beliefs. Continue
+        costs of inner nodes reached with probability >= 1e-3 are memoised for later decisions
+        (their own pruning is then still <= 1e-9 relative).
+        """
+        b = np.asarray(belief, dtype=float)[None, :]
+        w = np.ones(1)
+        levels = []
+        for depth in range(remaining):
+            s_hat, _ = bf.estimate(b)
+            pred = bf.predict(b, -s_hat, self.kernel)
+            mass = pred.sum(axis=1, keepdims=True)
+            pred = np.where(mass > 0, pred / np.where(mass > 0, mass, 1.0), 0.0)
+            pz = pred @ self.matrix  # (N, S): predictive p(z | history)
+            parent, zi = np.nonzero((pz * w[:, None]) > self.prune)
+            p = pz[parent, zi]
+            child = pred[parent] * self.matrix.T[zi] / p[:, None]
+            _, first, inv = np.unique(np.round(child, 12), axis=0, return_index=True,
+                                      return_inverse=True)
+            inv = inv.ravel()
+            child_u = child[first]
+            w_u = np.bincount(inv, weights=w[parent] * p, minlength=first.size)
+            levels.append((parent, p, inv, child_u, w_u))
+            b, w = child_u, w_u
+            if b.shape[0] == 0:
+                break
+        # Back up: at the cap the choice is stop or give up, above it min(stop, continue).
+        value = None
+        for depth in range(len(levels) - 1, -1, -1):
+            parent, p, inv, child_u, w_u = levels[depth]
+            stop = self.false_stop_cost * (1.0 - child_u[:, self.n])
+            left = remaining - depth - 1  # strokes left after this child's stroke
+            if left == 0:
+                v = np.minimum(stop, self.no_stop_cost)
+            elif value is None:  # the tree ended early (every branch pruned): stop is the bound
+                v = stop
+            else:
+                v = np.minimum(stop, value)
+                for j in np.flatnonzero(w_u >= 1e-3):
+                    self._memo.setdefault(self._key(child_u[j], left), float(value[j]))
+            n_parent = 1 if depth == 0 else levels[depth - 1][3].shape[0]
+            tot = np.bincount(parent, weights=p, minlength=n_parent)
+            acc = np.bincount(parent, weights=p * v[inv], minlength=n_parent)
+            # Renormalise over the kept branches (pruned ones carry < prune of the mass).
+            value = 1.0 + np.where(tot > 0, acc / np.where(tot > 0, tot, 1.0), 0.0)
+        return float(value[0]) if value is not None else 1.0 + self.no_stop_cost
+
+    def stop_decision(self, belief, iteration) -> bool:
+        remaining = self.max_iterations - int(iteration) - 1
+        b = np.asarray(belief, dtype=float)
+        stop_cost = self.false_stop_cost * (1.0 - b[self.n])
+        if remaining <= 0:
+            return bool(stop_cost < self.no_stop_cost)
+        key = self._key(b, remaining)
+        cont = self._memo.get(key)
+        if cont is None:
+            cont = self._continue_cost(b, remaining)
+            self._memo[key] = cont
+        return bool(stop_cost <= cont)
+
+    def should_stop(self, s_hat, gamma, belief=None, iteration=None):
+        if belief is None or iteration is None:
+            raise bf.FilterError("bayes_stop needs the belief and the iteration to decide a stop")
+        b = np.asarray(belief, dtype=float)
+        if b.ndim == 1:
+            return self.stop_decision(b, iteration)
+        it = np.broadcast_to(np.asarray(iteration), (b.shape[0],))
+        return np.array([self.stop_decision(b[i], it[i]) for i in range(b.shape[0])], dtype=bool)
+
+
+POLICIES = {
+    "with_memory": MemoryModule,
+    "without_memory": NoMemoryPolicy,
+    "bayes_stop": BayesStopPolicy,
+}
+
+
+def make_policy(name: str, matrix, **kwargs):
+    """A policy by name (POLICIES); kwargs go to its constructor."""
+    if name not in POLICIES:
+        raise bf.FilterError(f"unknown policy {name!r} (known: {', '.join(POLICIES)})")
+    return POLICIES[name](matrix, **kwargs)
+
+
+def policy_from_scenario(name: str, scenario, **kwargs):
+    """A policy by name with the settings of `scenario.memory` / `scenario.regions`."""
+    if name not in POLICIES:
+        raise bf.FilterError(f"unknown policy {name!r} (known: {', '.join(POLICIES)})")
+    return POLICIES[name].from_scenario(scenario, **kwargs)
+
+
+# --- perception counts files ------------------------------------------------------------------
+def load_counts_file(path, n: int = 3):
+    """(matrix_source, kind) from a `perception export` JSON or a plain (2n+1)² CSV of counts.
+
+    Returns ("counts", array) or ("probabilities", array); errors name the file and the line.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"counts file not found: {p}")
+    text = p.read_text(encoding="utf-8-sig")
+    size = 2 * n + 1
+    if p.suffix.lower() == ".json" or text.lstrip().startswith("{"):
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise bf.FilterError(f"{p}: line {e.lineno}: not valid JSON ({e.msg})") from None
+        if not isinstance(data, dict):
+            raise bf.FilterError(f"{p}: expected a JSON object with 'counts' or 'probabilities'")
+        statuses = data.get("statuses")
+        if statuses is not None and list(statuses) != list(range(-n, n + 1)):
+            raise bf.FilterError(f"{p}: 'statuses' = {statuses} must be {list(range(-n, n + 1))}")
+        for key in ("counts", "probabilities"):
+            if data.get(key) is not None:
+                arr = _matrix_of(data[key], f"{p}: '{key}'", size)
+                return key, arr
+        raise bf.FilterError(f"{p}: has neither 'counts' nor 'probabilities'")
+    rows = []
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        cells = [c.strip() for c in line.replace(";", ",").split(",")]
+        try:
+            rows.append([float(c) for c in cells])
+        except ValueError:
+            if not rows and lineno == 1:
+                continue  # a header line
+            raise bf.FilterError(f"{p}: line {lineno}: not a row of numbers: {line!r}") from None
+        if len(rows[-1]) != size:
+            raise bf.FilterError(
+                f"{p}: line {lineno}: {len(rows[-1])} values, expected {size} (2n+1, n = {n})")
+    return "counts", _matrix_of(rows, str(p), size)
+
+
+def _matrix_of(value, where, size):
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise bf.FilterError(f"{where}: not a numeric matrix") from None
+    if arr.ndim != 2 or arr.shape[0] != arr.shape[1]:
+        raise bf.FilterError(f"{where}: must be a square matrix, got shape {arr.shape}")
+    if arr.shape[0] != size:
+        raise bf.FilterError(f"{where}: is {arr.shape[0]}x{arr.shape[0]}, expected {size}x{size}")
+    return arr
+
+
+def matrix_from_file(path, alpha: float = 0.0, n: int = 3) -> np.ndarray:
+    kind, arr = load_counts_file(path, n)
+    try:
+        if kind == "counts":
+            return bf.matrix_from_counts(arr, alpha)
+        if alpha > 0:
+            raise bf.FilterError("alpha > 0 needs counts, the file gives only probabilities")
+        return bf.validate_matrix(arr)
+    except bf.FilterError as e:
+        raise bf.FilterError(f"{path}: {e}") from None
+
+
+def matrix_from_config(memory_config, n: int) -> np.ndarray:
+    """p(z|s) for a MemoryConfig: its counts_file, else the study's counts, smoothed by alpha."""
+    if memory_config.counts_file:
+        return matrix_from_file(memory_config.counts_file, memory_config.alpha, n)
+    if n != 3:
+        raise bf.FilterError(
+            f"regions.n = {n} but the study's counts are 7x7: set memory.counts_file")
+    return bf.matrix_from_counts(bf.STUDY_COUNTS, memory_config.alpha)

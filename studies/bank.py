@@ -1,0 +1,188 @@
+"""The bank surrogate tier (`ffc-twin study --sensor bank:DIR`): no physics, real TCN.
+
+Each stroke's tactile series is drawn from a *bank* — a folder in the published format (read
+with `perception.data.load_folder`) of real or twin-generated series — and perceived by the
+TCN, batched across all live episodes (`studies.batched.run_batched`).
+
+Which series a stroke gets:
+- if the folder has a `meta.csv` with columns `file,offset_mm` (the twin's dataset generator
+  writes it), one of the `k` series of the stroke's true region whose recorded offsets are
+  nearest to the stroke's continuous offset, uniformly (`study.bank_neighbors`, default 5;
+  k = 1 is strictly the nearest);
+- otherwise one series of the true region, uniformly.
+
+What this assumes (say it in every report): strokes are **independent given the offset** (with
+meta.csv) or **given the region** (without) — the stroke-to-stroke noise of one physical episode
+(same cable, same socket wear, drift) is not modelled beyond the bank's own spread. Without
+meta.csv the surrogate therefore makes exactly the memory module's independence assumption; with
+it, the series near a region boundary are the ones a boundary offset gets, stroke after stroke,
+which is how correlated perception errors enter.
+
+Perception: the TCN is deterministic, so with `cache=True` (the default) the whole bank is
+classified once, in fixed batches, before the first stroke — the same z in every worker whatever
+the draw order; `cache=False` runs the TCN on every stroke's series, batched across the live
+episodes (the same z up to float rounding of other batch shapes; slower; the benchmark reports
+both).
+"""
+
+import csv
+import hashlib
+from pathlib import Path
+
+import numpy as np
+
+META_NAME = "meta.csv"
+
+
+class BankError(ValueError):
+    """A bank folder that cannot serve the study (names file, line and value)."""
+
+
+def _read_meta(folder: Path):
+    path = folder / META_NAME
+    if not path.is_file():
+        return None
+    with open(path, newline="", encoding="utf-8-sig") as f:
+        reader = csv.DictReader(f)
+        cols = [c.strip() for c in (reader.fieldnames or [])]
+        if "file" not in cols or "offset_mm" not in cols:
+            raise BankError(f"{path}: needs columns file,offset_mm, has {cols}")
+        out = {}
+        for lineno, row in enumerate(reader, start=2):
+            row = {k.strip(): (v or "").strip() for k, v in row.items() if k is not None}
+            name = row["file"]
+            try:
+                off = float(row["offset_mm"])
+            except ValueError:
+                raise BankError(f"{path}:{lineno}: offset_mm {row['offset_mm']!r} is not a "
+                                f"number") from None
+            if not np.isfinite(off):
+                raise BankError(f"{path}:{lineno}: offset_mm {row['offset_mm']!r} not finite")
+            if name in out:
+                raise BankError(f"{path}:{lineno}: file {name!r} listed twice")
+            out[name] = off
+    return out
+
+
+def bank_fingerprint(folder) -> str:
+    """SHA-256 over index.txt and meta.csv (identity of a bank for `--resume`)."""
+    folder = Path(folder)
+    h = hashlib.sha256()
+    for name in ("index.txt", META_NAME):
+        p = folder / name
+        h.update(name.encode())
+        if p.is_file():
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def check_bank_folder(folder, n: int):
+    """Cheap checks before any work: the folder and its index exist."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise BankError(f"bank folder not found: {folder}")
+    if not (folder / "index.txt").is_file():
+        raise BankError(f"bank folder {folder} has no index.txt (published format needed)")
+
+
+class Bank:
+    """Series of a bank folder grouped by region, with optional per-series offsets."""
+
+    def __init__(self, folder, *, length: int, n: int, neighbors: int = 5):
+        from perception.data import load_folder
+
+        folder = Path(folder)
+        check_bank_folder(folder, n)
+        if neighbors < 1:
+            raise BankError(f"bank neighbors must be >= 1, got {neighbors}")
+        data = load_folder(folder, length=length, n=n)
+        if data.labels is None:
+            raise BankError(f"bank folder {folder} is unlabelled; a bank needs labels")
+        self.folder = folder
+        self.n = n
+        self.neighbors = int(neighbors)
+        self.series = np.ascontiguousarray(data.series, dtype=np.float32)
+        self.labels = np.asarray(data.labels, dtype=np.int64)
+        self.files = [Path(f).name for f in data.files]
+        meta = _read_meta(folder)
+        self.has_offsets = meta is not None
+        if meta is not None:
+            missing = [f for f in self.files if f not in meta]
+            if missing:
+                raise BankError(f"{folder / META_NAME}: no offset_mm for {len(missing)} "
+                                f"series, e.g. {missing[0]!r}")
+            self.offsets = np.array([meta[f] for f in self.files], float)
+        else:
+            self.offsets = None
+        # Per status: bank indices (sorted by offset when offsets are known).
+        self.by_status = {}
+        for s in range(-n, n + 1):
+            idx = np.flatnonzero(self.labels == s)
+            if idx.size == 0:
+                raise BankError(f"bank {folder} has no series of status {s} (label {s}); "
+                                f"every region -{n}..{n} is needed")
+            if self.offsets is not None:
+                idx = idx[np.argsort(self.offsets[idx], kind="stable")]
+            self.by_status[s] = idx
+        self._z = np.full(len(self.labels), -99, dtype=np.int64)  # cached perceptions
+
+    def __len__(self):
+        return len(self.labels)
+
+    def draw(self, status, offset_mm, rng) -> np.ndarray:
+        """Bank indices for strokes of the given true statuses and offsets (vectorised)."""
+        status = np.asarray(status, dtype=np.int64)
+        offset_mm = np.asarray(offset_mm, dtype=float)
+        out = np.empty(status.size, dtype=np.int64)
+        r = rng.random(status.size)
+        for s in np.unique(status):
+            sel = np.flatnonzero(status == s)
+            pool = self.by_status[int(s)]
+            if self.offsets is None:
+                out[sel] = pool[np.minimum((r[sel] * pool.size).astype(np.int64),
+                                           pool.size - 1)]
+                continue
+            k = min(self.neighbors, pool.size)
+            offs = self.offsets[pool]
+            pos = np.searchsorted(offs, offset_mm[sel])
+            # The k nearest lie within [pos - k, pos + k): pick them by distance.
+            win = pos[:, None] + np.arange(-k, k)[None, :]
+            valid = (win >= 0) & (win < pool.size)
+            winc = np.clip(win, 0, pool.size - 1)
+            dist = np.where(valid, np.abs(offs[winc] - offset_mm[sel][:, None]), np.inf)
+            # Stable tie-break by window position keeps the draw deterministic.
+            nearest = np.argsort(dist, axis=1, kind="stable")[:, :k]
+            pick = np.minimum((r[sel] * k).astype(np.int64), k - 1)
+            out[sel] = pool[winc[np.arange(sel.size), nearest[np.arange(sel.size), pick]]]
+        return out
+
+
+class BankPerceiver:
+    """`perceive(status, offset, rng)` for run_batched: bank draw + batched TCN."""
+
+    def __init__(self, bank: Bank, classifier, *, cache: bool = True, batch: int = 4096):
+        self.bank = bank
+        self.classifier = classifier
+        self.cache = cache
+        self.batch = batch
+        self.series_classified = 0  # series the TCN actually ran on (for the benchmark)
+
+    def _predict(self, series):
+        zs = []
+        for a in range(0, len(series), self.batch):
+            z, _ = self.classifier.predict(series[a:a + self.batch])
+            zs.append(np.asarray(z, dtype=np.int64))
+        self.series_classified += len(series)
+        return np.concatenate(zs) if zs else np.zeros(0, np.int64)
+
+    def classify_all(self):
+        """Classify every bank series once, in fixed batches (same z in every worker)."""
+        if np.any(self.bank._z == -99):
+            self.bank._z[:] = self._predict(self.bank.series)
+        return self.bank._z
+
+    def __call__(self, status, offset_mm, rng):
+        idx = self.bank.draw(status, offset_mm, rng)
+        if not self.cache:
+            return self._predict(self.bank.series[idx])
+        return self.classify_all()[idx]

@@ -1,0 +1,97 @@
+"""Perception benchmark: TCN inference latency (batch 1) and throughput (batch 1024), one thread.
+
+`python -m studies.bench.perception [--model DIR] [--repeats N] [--json]` or
+`ffc-twin bench perception -- [--model DIR] ...`. Prints figures; asserts nothing (timings are
+machine-dependent). Uses the shipped default model unless --model is given; with no trained
+model available it measures a freshly initialised TCN of the default configuration (same cost).
+"""
+
+import argparse
+import sys
+import time
+
+
+def _parser():
+    p = argparse.ArgumentParser(prog="bench perception", description=__doc__.splitlines()[0])
+    p.add_argument("--model", metavar="DIR", default=None, help="model folder (default: shipped)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--repeats", type=int, default=2000, help="batch-1 calls timed")
+    p.add_argument("--batches", type=int, default=20, help="batch-1024 calls timed")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="figures as JSON on the last line")
+    return p
+
+
+def _time_calls(fn, calls: int, rounds: int = 5):
+    """Best mean seconds per call over `rounds` rounds (the least disturbed by other load)."""
+    best = float("inf")
+    per_round = max(1, calls // rounds)
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for _ in range(per_round):
+            fn()
+        best = min(best, (time.perf_counter() - t0) / per_round)
+    return best
+
+
+def main(argv=None) -> dict:
+    args = _parser().parse_args(argv)
+    import numpy as np
+    import torch
+
+    from perception.model import Classifier, ModelError, load_model
+    from perception.tcn import Tcn, TcnConfig, count_parameters
+
+    torch.set_num_threads(args.threads)
+    try:
+        clf = load_model(args.model)
+        source = str(clf.model_dir)
+    except ModelError as e:
+        if args.model:
+            raise
+        print(f"no trained model ({e}); timing an untrained default TCN")
+        torch.manual_seed(args.seed)
+        clf = Classifier(Tcn(TcnConfig()))
+        source = "untrained TcnConfig()"
+    cfg = clf.config
+    rng = np.random.default_rng(np.random.SeedSequence(args.seed))
+    one = (rng.normal(0, 50, size=(1, cfg.length, 3))).astype(np.float32)
+    big = (rng.normal(0, 50, size=(1024, cfg.length, 3))).astype(np.float32)
+    for _ in range(50):
+        clf.predict(one)
+    clf.predict(big)
+    lat = _time_calls(lambda: clf.predict(one), args.repeats)
+    thr = _time_calls(lambda: clf.predict(big), args.batches)
+    # Same figure through the plain full-sequence network, for reference.
+    x1 = torch.from_numpy(one)
+    with torch.no_grad():
+        lat_full = _time_calls(lambda: clf.model(x1), max(1, args.repeats // 4))
+        xb = torch.from_numpy(big)
+        thr_full = _time_calls(lambda: clf.model(xb), max(1, args.batches // 2))
+    figures = {
+        "model": source,
+        "threads": torch.get_num_threads(),
+        "parameters": count_parameters(clf.model),
+        "length": cfg.length,
+        "batch1_latency_ms": lat * 1e3,
+        "batch1024_series_per_s": 1024 / thr,
+        "full_net_batch1_latency_ms": lat_full * 1e3,
+        "full_net_batch1024_series_per_s": 1024 / thr_full,
+    }
+    print(f"perception bench ({source}, {figures['threads']} thread(s), "
+          f"{figures['parameters']} parameters, T={cfg.length})")
+    print(f"  predict, batch 1:     {figures['batch1_latency_ms']:.3f} ms per call "
+          "(target <= 1 ms)")
+    print(f"  predict, batch 1024:  {figures['batch1024_series_per_s']:,.0f} series/s "
+          "(target >= 20,000)")
+    print(f"  full-sequence net:    {figures['full_net_batch1_latency_ms']:.3f} ms batch 1, "
+          f"{figures['full_net_batch1024_series_per_s']:,.0f} series/s batch 1024")
+    return figures
+
+
+if __name__ == "__main__":
+    from twin.cli_common import emit_json
+
+    result = main(sys.argv[1:])
+    if "--json" in sys.argv[1:]:
+        emit_json(result)

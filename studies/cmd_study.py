@@ -1,0 +1,343 @@
+"""`ffc-twin study`: Monte Carlo reliability study of Algorithm 1, with and without memory.
+
+Tiers (one per run):
+- physics (default): the full Drake closed loop per trial (`twin.episode.run_episode`);
+- `--perception matrix`: perceptions drawn from p(z|s) (no sensor, no TCN);
+- `--sensor bank:DIR`: tactile series drawn from a bank folder, perceived by the TCN.
+
+Every bad input is reported before any work: trials <= 0, an offset range outside the regions
+the perception can name, an output folder holding another study (or any study without
+`--resume`), a missing model / counts file / bank, the physics tier without `twin/episode.py`.
+
+Running on a Ray cluster: install the `cluster` extra on every node (`pip install
+'ffc-twin[cluster]'`, same ffc-twin version and the same model/bank paths on each node), start
+the cluster (`ray start --head` on one machine, `ray start --address HEAD:6379` on the others),
+then on the head: `ffc-twin study --backend ray --ray-address auto --workers W ...`. The study
+store and report stay on the machine that runs the command; workers only return rows.
+"""
+
+import sys
+import time
+from pathlib import Path
+
+from twin.cli_common import (
+    CliError,
+    add_json_argument,
+    add_quiet_argument,
+    add_scenario_arguments,
+    emit_json,
+    progress,
+)
+
+STUDY_SCENARIO_NAME = "Study"
+DEFAULT_UNIT = {"physics": 1, "matrix": 2000, "bank": 1000}
+
+
+def add_arguments(parser):
+    add_scenario_arguments(parser)
+    parser.add_argument("--trials", type=int, default=None,
+                        help="trials per variant (default: scenario study.trials = 100)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="worker processes (default: scenario study.workers)")
+    parser.add_argument("--out", default=None,
+                        help="output folder (default: scenario study.out_dir)")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the study in --out, redoing only unfinished trials")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="study seed (default: scenario random_seed)")
+    parser.add_argument("--perception", choices=("tcn", "matrix"), default="tcn",
+                        help="tcn: the TCN perceives tactile series (physics or bank); "
+                             "matrix: draw z from p(z|s) directly")
+    parser.add_argument("--sensor", default="physics", metavar="physics|bank:DIR",
+                        help="where strokes' series come from: the Drake twin (physics) or a "
+                             "bank folder in the published format (bank:DIR)")
+    parser.add_argument("--model", default=None, metavar="DIR",
+                        help="TCN model folder (default: scenario perception.model_dir, "
+                             "else the shipped model)")
+    parser.add_argument("--counts", default=None, metavar="FILE|study",
+                        help="p(z|s) counts file for the memory module (default: scenario "
+                             "memory.counts_file; for TCN tiers with none set, the model's "
+                             "perception_matrix.json; `study` = the study's Table counts)")
+    parser.add_argument("--offset-range", nargs=2, type=float, default=None,
+                        metavar=("LO", "HI"),
+                        help="initial offsets uniform in [LO, HI] mm (default: "
+                             "[P_L - margin, P_R + margin])")
+    parser.add_argument("--variants", default="with_memory,without_memory",
+                        help="comma-separated policies (reliability.memory.POLICIES)")
+    parser.add_argument("--backend", choices=("process", "ray"), default="process")
+    parser.add_argument("--ray-address", default=None,
+                        help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray)")
+    parser.add_argument("--unit-size", type=int, default=None,
+                        help="trials per unit of work / commit (default: 1 physics, 2000 "
+                             "matrix, 1000 bank)")
+    parser.add_argument("--bank-neighbors", type=int, default=None,
+                        help="bank tier with meta.csv: draw among the K nearest series "
+                             "(default: scenario study.bank_neighbors)")
+    parser.add_argument("--no-bank-cache", action="store_true",
+                        help="bank tier: run the TCN on every stroke instead of once per series")
+    parser.add_argument("--replay", default=None, metavar="auto|TRIAL[:VARIANT]",
+                        help="embed a meshcat replay of one trial in report.html (physics; "
+                             "needs twin.meshcat_replay)")
+    add_quiet_argument(parser)
+    add_json_argument(parser)
+
+
+def _fingerprint_files(paths):
+    import hashlib
+
+    h = hashlib.sha256()
+    for p in sorted(paths):
+        h.update(Path(p).name.encode())
+        h.update(Path(p).read_bytes())
+    return h.hexdigest()
+
+
+def prepare(args):
+    """Everything checked and resolved before any work: (spec, scenario, out_dir, identity)."""
+    from twin.cli_common import load_scenario_from_args
+    from twin.regions import offset_range
+    from twin.scenario import DumpScenario, LoadScenario, ScenarioError
+
+    scenario = load_scenario_from_args(args)
+    r = scenario.regions
+    st = scenario.study
+
+    # Tier.
+    if args.perception == "matrix":
+        if args.sensor != "physics":
+            raise CliError("--perception matrix draws z from p(z|s) and uses no sensor: drop "
+                           f"--sensor {args.sensor}")
+        tier = "matrix"
+    elif args.sensor == "physics":
+        tier = "physics"
+    elif args.sensor.startswith("bank:") and len(args.sensor) > 5:
+        tier = "bank"
+    else:
+        raise CliError(f"--sensor {args.sensor!r}: expected `physics` or `bank:DIR`")
+
+    trials = st.trials if args.trials is None else args.trials
+    if trials <= 0:
+        raise CliError(f"--trials {trials}: must be >= 1")
+    workers = st.workers if args.workers is None else args.workers
+    if workers <= 0:
+        raise CliError(f"--workers {workers}: must be >= 1")
+    unit_size = DEFAULT_UNIT[tier] if args.unit_size is None else args.unit_size
+    if unit_size <= 0:
+        raise CliError(f"--unit-size {unit_size}: must be >= 1")
+    neighbors = st.bank_neighbors if args.bank_neighbors is None else args.bank_neighbors
+    if neighbors <= 0:
+        raise CliError(f"--bank-neighbors {neighbors}: must be >= 1")
+    variants = tuple(v.strip() for v in args.variants.split(",") if v.strip())
+    if not variants or len(set(variants)) != len(variants):
+        raise CliError(f"--variants {args.variants!r}: give distinct policy names")
+    seed = scenario.random_seed if args.seed is None else args.seed
+
+    # Offset range inside the workspace the regions cover.
+    if args.offset_range is not None:
+        lo, hi = args.offset_range
+        where = f"--offset-range {lo:g} {hi:g}"
+    elif st.offset_range_mm:
+        lo, hi = st.offset_range_mm
+        where = f"scenario study.offset_range_mm = {list(st.offset_range_mm)}"
+    else:
+        lo, hi = offset_range(r.edges_mm, st.offset_margin_mm)
+        where = f"scenario study.offset_margin_mm = {st.offset_margin_mm:g}"
+    ws_lo, ws_hi = r.edges_mm[0] - r.n * r.width_mm, r.edges_mm[1] + r.n * r.width_mm
+    if not (lo <= hi):
+        raise CliError(f"{where}: the offset range [{lo:g}, {hi:g}] mm needs lo <= hi")
+    tol = 1e-9
+    if lo < ws_lo - tol or hi > ws_hi + tol:
+        raise CliError(
+            f"{where}: the offset range [{lo:g}, {hi:g}] mm lies outside the workspace "
+            f"[{ws_lo:g}, {ws_hi:g}] mm (P_L - n·δ .. P_R + n·δ, regions.edges_mm = "
+            f"{list(r.edges_mm)}, n = {r.n}, width_mm = {r.width_mm:g})")
+
+    # Model (TCN tiers) and the memory's p(z|s).
+    from studies.tiers import TierError, make_policy, physics_available, resolve_model_dir
+
+    model_dir, model_id = "", ""
+    if tier in ("physics", "bank"):
+        chosen = args.model if args.model is not None else scenario.perception.model_dir
+        try:
+            mdir = resolve_model_dir(chosen)
+        except TierError as e:
+            raise CliError(str(e)) from None
+        model_dir = str(mdir.resolve()) if chosen else ""
+        scenario.perception.model_dir = model_dir
+        weights = [p for p in mdir.iterdir() if p.is_file() and p.suffix in
+                   (".safetensors", ".pt", ".json")]
+        model_id = _fingerprint_files(weights)
+    notes = []
+    if args.counts is not None:
+        if args.counts == "study":
+            scenario.memory.counts_file = ""
+        else:
+            if not Path(args.counts).is_file():
+                raise CliError(f"--counts {args.counts}: file not found")
+            scenario.memory.counts_file = str(Path(args.counts).resolve())
+    elif tier != "matrix" and not scenario.memory.counts_file:
+        exported = mdir / "perception_matrix.json"
+        if exported.is_file():
+            scenario.memory.counts_file = str(exported.resolve())
+            notes.append(f"memory p(z|s): the model's export {exported}")
+    if scenario.memory.counts_file and not Path(scenario.memory.counts_file).is_file():
+        raise CliError(f"memory.counts_file {scenario.memory.counts_file}: file not found")
+    try:
+        for v in variants:
+            make_policy(scenario, v)
+    except (TierError, ValueError) as e:
+        raise CliError(f"memory policy: {e}") from None
+
+    bank_dir, bank_id = "", ""
+    if tier == "bank":
+        from studies.bank import Bank, BankError, bank_fingerprint
+
+        bank_dir = str(Path(args.sensor[5:]).resolve())
+        try:
+            bank = Bank(bank_dir, length=scenario.perception.length, n=r.n, neighbors=neighbors)
+        except (BankError, ValueError, OSError) as e:
+            raise CliError(f"--sensor {args.sensor}: {e}") from None
+        bank_id = bank_fingerprint(bank_dir)
+        notes.append(f"bank: {len(bank)} series, "
+                     + ("offsets from meta.csv" if bank.has_offsets else "per region (no "
+                        "meta.csv)"))
+    if tier == "physics" and not physics_available():
+        raise CliError("the physics tier needs twin/episode.py (run_episode), which this build "
+                       "does not have yet; use --perception matrix or --sensor bank:DIR")
+    if args.backend == "ray":
+        import importlib.util
+
+        if importlib.util.find_spec("ray") is None:
+            raise CliError("--backend ray needs the `ray` package: pip install "
+                           "'ffc-twin[cluster]'")
+
+    # Canonical scenario text (after overrides) and its hash: the study's identity.
+    try:
+        yaml_text = DumpScenario(scenario, STUDY_SCENARIO_NAME)
+        LoadScenario(data=yaml_text, scenario_name=STUDY_SCENARIO_NAME)
+    except ScenarioError as e:
+        raise CliError(f"scenario: {e}") from None
+    from studies.runner import StudySpec
+    from studies.store import scenario_hash
+
+    spec = StudySpec(scenario_yaml=yaml_text, scenario_name=STUDY_SCENARIO_NAME, tier=tier,
+                     trials=trials, seed=seed, unit_size=unit_size, offset_range_mm=(lo, hi),
+                     variants=variants, model_dir=model_dir, bank_dir=bank_dir,
+                     bank_neighbors=neighbors, bank_cache=not args.no_bank_cache)
+    identity = spec.identity(scenario_hash(yaml_text), model_id, bank_id)
+    out_dir = Path(args.out if args.out is not None else st.out_dir)
+    return spec, scenario, out_dir, identity, workers, notes
+
+
+def _pick_replay(store, spec, which):
+    if which == "auto":
+        for v in spec.variants:
+            row = store.conn.execute("SELECT trial FROM trials WHERE variant = ? AND outcome = "
+                                     "'false_stop' ORDER BY trial LIMIT 1", (v,)).fetchone()
+            if row:
+                return row[0], v
+        return 0, spec.variants[0]
+    trial, _, variant = which.partition(":")
+    try:
+        t = int(trial)
+    except ValueError:
+        raise CliError(f"--replay {which!r}: expected auto or TRIAL[:VARIANT]") from None
+    return t, (variant or spec.variants[0])
+
+
+def run(args) -> int:
+    from studies import report
+    from studies.runner import execute
+    from studies.store import StoreError, StudyStore
+
+    t0 = time.perf_counter()
+    spec, scenario, out_dir, identity, workers, notes = prepare(args)
+    if args.replay is not None and args.replay != "auto":
+        _pick_replay(None, spec, args.replay)  # syntax check before work
+    try:
+        store = StudyStore.open_for(out_dir, identity, spec.scenario_yaml, resume=args.resume)
+    except StoreError as e:
+        raise CliError(str(e)) from None
+    try:
+        done_before = len(store.done_units())
+        print(f"study: {spec.tier} tier, {spec.trials} trials x {len(spec.variants)} variants "
+              f"({', '.join(spec.variants)}), seed {spec.seed}, offsets "
+              f"[{spec.offset_range_mm[0]:.3f}, {spec.offset_range_mm[1]:.3f}] mm, {workers} "
+              f"worker(s), backend {args.backend}, out {out_dir}")
+        for note in notes:
+            print(f"  {note}")
+        if done_before:
+            print(f"  resuming: {done_before} unit(s) already committed")
+        from studies import seeds as seeds_mod
+
+        total = seeds_mod.n_units(spec.trials, spec.unit_size) * len(spec.variants) - done_before
+        bar = progress(total=total, desc="study", quiet=args.quiet)
+
+        def on_unit(done, n, k):
+            bar.update(1)
+
+        try:
+            run_fig = execute(spec, store, workers=workers, backend=args.backend,
+                              ray_address=args.ray_address, on_unit=on_unit)
+        finally:
+            bar.close()
+        replay_html = None
+        if args.replay is not None:
+            replay_html = _record_replay(store, spec, scenario, out_dir, args.replay)
+        wall = time.perf_counter() - t0
+        info = {"tier": spec.tier, "seed": spec.seed, "trials": spec.trials,
+                "variants": ",".join(spec.variants), "unit_size": spec.unit_size,
+                "workers": workers, "backend": args.backend,
+                "scenario_sha256": identity["scenario_sha256"],
+                "model": spec.model_dir or "(shipped default)" if spec.tier != "matrix" else "–",
+                "memory_counts_file": scenario.memory.counts_file or "(the study's counts)",
+                "bank": spec.bank_dir or "–", "bank_neighbors": spec.bank_neighbors,
+                "units_run_now": run_fig["tasks_run"], "units_resumed": done_before,
+                "busy_s": round(run_fig["busy_s"], 3)}
+        full = report.build(store, out_dir, scenario, tier=spec.tier, variants=spec.variants,
+                            offset_range_mm=spec.offset_range_mm, wall_s=wall, info=info,
+                            replay_html=replay_html)
+    finally:
+        store.close()
+    _print_summary(full, out_dir)
+    if args.json:
+        from studies.summary import json_summary
+
+        emit_json(json_summary({v: full["per_variant"][v] for v in spec.variants},
+                               time.perf_counter() - t0))
+    return 0
+
+
+def _record_replay(store, spec, scenario, out_dir, which):
+    import importlib.util
+
+    if spec.tier != "physics":
+        print("  replay: only the physics tier has a scene to replay; skipped", file=sys.stderr)
+        return None
+    if importlib.util.find_spec("twin.meshcat_replay") is None:
+        print("  replay: twin.meshcat_replay is not in this build; skipped", file=sys.stderr)
+        return None
+    from twin.meshcat_replay import record_episode_html
+
+    trial, variant = _pick_replay(store, spec, which)
+    row = store.conn.execute("SELECT initial_offset_mm, seed FROM trials WHERE trial = ? AND "
+                             "variant = ?", (trial, variant)).fetchone()
+    if row is None:
+        raise CliError(f"--replay: no trial {trial} of variant {variant} in this study")
+    path = out_dir / f"replay_trial{trial}_{variant}.html"
+    return Path(record_episode_html(scenario, float(row[0]), int(row[1]), variant, path))
+
+
+def _print_summary(full, out_dir):
+    from studies.report import _fmt
+
+    for v in full["variants"]:
+        s = full["per_variant"][v]
+        h = full["headline"][v]
+        print(f"{v:>15}: {s['trials']} trials, completed {s['completed']}, success rate "
+              f"(completed) {_fmt(s['success_rate_completed'])} CI95 [{_fmt(s['ci95'][0])}, "
+              f"{_fmt(s['ci95'][1])}], false stops {s['false_stops']}, no stop {s['no_stop']}, "
+              f"mean insertions {_fmt(s['mean_insertions'], 3)} (max {s['max_insertions']}); "
+              f"exact analysis: false stop {_fmt(h['analysis_false_stop'])}, "
+              f"E[ins] {_fmt(h['analysis_e_insertions_all'], 3)}")
+    print(f"report: {out_dir / 'report.html'}")

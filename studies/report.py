@@ -1,0 +1,321 @@
+"""Everything a finished study writes into `--out`, computed from the store alone.
+
+- `report.html`: self-contained (figures base64-embedded, no external file, opens from disk).
+  Headline: measured false-stop rate and mean insertions against the exact analysis of the
+  p(z|s) the memory module uses (the matrix the TCN was exported with), and the false-stop rate
+  against the initial offset within the regions — what correlated perception errors cost.
+- `fig7_A.png` … `fig7_F.png` (the study's Fig. 7, variants side by side), `fig7.png` (all six),
+  `false_stop_vs_offset.png`, `false_stop_within_region.png`.
+- `summary.json` (everything below), `summary.csv` (one row per variant), `per_iteration.csv`.
+- raw results: `trials.csv` (one row per trial and variant) and `iterations.csv` (one row per
+  stroke; gzip-compressed as `iterations.csv.gz` beyond 200,000 rows), beside `study.sqlite`.
+"""
+
+import base64
+import csv
+import gzip
+import html
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from studies import figures, summary
+from studies.store import StudyStore
+
+PLAIN_CSV_MAX_ROWS = 200_000
+
+ASSUMPTIONS = {
+    "physics": "Full Drake closed loop per trial (station, sensor model, TCN, memory): strokes "
+               "of one episode share the physical state, so their perception errors may be "
+               "correlated through the continuous offset.",
+    "matrix": "Perceptions drawn independently from p(z|s) given the region status (the memory "
+              "module's own model); the status follows the actions exactly. This tier must "
+              "reproduce the exact analysis; any difference is Monte Carlo noise.",
+    "bank": "Each stroke's series drawn from a bank of recorded/generated series of the true "
+            "region: strokes are assumed independent given the offset (with meta.csv, the "
+            "nearest series to the continuous offset) or given the region (without); the "
+            "within-episode noise of one physical cable/socket is not modelled beyond the "
+            "bank's own spread. The TCN perceives every drawn series.",
+}
+
+
+def _b64_png(path: Path) -> str:
+    return base64.b64encode(Path(path).read_bytes()).decode("ascii")
+
+
+def _fmt(x, digits=4):
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "–"
+    if isinstance(x, float):
+        if x != 0 and abs(x) < 1e-3:
+            return f"{x:.2e}"
+        return f"{x:.{digits}f}"
+    return html.escape(str(x))
+
+
+def _table(headers, rows):
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in headers)
+    body = "".join("<tr>" + "".join(f"<td>{c}</td>" for c in r) + "</tr>" for r in rows)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def empirical_confusion(its: dict, n: int, fallback) -> np.ndarray:
+    """p(z|s) measured over every stroke of a study (rows without strokes: `fallback`'s)."""
+    size = 2 * n + 1
+    c = np.zeros((size, size))
+    np.add.at(c, (its["true_status"] + n, its["perception"] + n), 1.0)
+    rows = c.sum(axis=1)
+    out = np.array(fallback, dtype=float, copy=True)
+    ok = rows > 0
+    out[ok] = c[ok] / rows[ok, None]
+    return out, c.astype(np.int64)
+
+
+def analyses(scenario, variants, weights, its_by_variant, tier):
+    """Exact analysis per variant: of the memory's p(z|s), and (surrogate/physics tiers) of the
+    per-stroke confusion the study measured, treated as independent strokes."""
+    from reliability.analysis import analyze
+    from studies.tiers import make_policy
+
+    out = {}
+    n = scenario.regions.n
+    for v in variants:
+        policy = make_policy(scenario, v)
+        entry = {"model": analyze(policy, initial=weights)}
+        if tier != "matrix" and its_by_variant[v]["trial"].size:
+            emp, counts = empirical_confusion(its_by_variant[v], n, policy.matrix)
+            entry["independent_measured"] = analyze(policy, truth_matrix=emp, initial=weights)
+            entry["measured_confusion"] = counts.tolist()
+        out[v] = entry
+    return out
+
+
+def _write_csv(path, header, rows):
+    opener = gzip.open if str(path).endswith(".gz") else open
+    with opener(path, "wt", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(rows)
+
+
+def write_raw(store: StudyStore, out_dir: Path):
+    trials_path = out_dir / "trials.csv"
+    cur = store.conn.execute(
+        "SELECT variant, trial, initial_offset_mm, seed, outcome, insertions, fault FROM trials "
+        "ORDER BY variant, trial")
+    _write_csv(trials_path, ["variant", "trial", "initial_offset_mm", "seed", "outcome",
+                             "insertions", "fault"], cur)
+    n_it = store.count("iterations")
+    it_path = out_dir / ("iterations.csv" if n_it <= PLAIN_CSV_MAX_ROWS else "iterations.csv.gz")
+    for stale in ("iterations.csv", "iterations.csv.gz"):
+        if (out_dir / stale).exists() and out_dir / stale != it_path:
+            (out_dir / stale).unlink()
+    cur = store.conn.execute(
+        "SELECT variant, trial, iteration, action, true_status, true_offset_mm, perception, "
+        "estimate, reliability, inserted, zero_mass, stop FROM iterations "
+        "ORDER BY variant, trial, iteration")
+    _write_csv(it_path, ["variant", "trial", "iteration", "action", "true_status",
+                         "true_offset_mm", "perception", "estimate", "reliability", "inserted",
+                         "zero_mass", "stop"], cur)
+    return trials_path, it_path
+
+
+def build(store: StudyStore, out_dir, scenario, *, tier: str, variants, offset_range_mm,
+          wall_s: float, info: dict, replay_html: Path = None) -> dict:
+    """Write every output of a finished study; returns the full summary dict."""
+    out_dir = Path(out_dir)
+    r = scenario.regions
+    K = scenario.memory.max_iterations
+    lo, hi = offset_range_mm
+    trials = {v: store.trial_table(v) for v in variants}
+    its = {v: store.iteration_table(v) for v in variants}
+    per_variant = {v: summary.variant_summary(trials[v]) for v in variants}
+    per_iter = {v: summary.per_iteration(trials[v], its[v], K) for v in variants}
+    for v in variants:
+        per_variant[v]["mae_per_iteration"] = per_iter[v]["mae"]
+    weights = summary.status_weights(lo, hi, r.edges_mm, r.width_mm, r.n)
+    exact = analyses(scenario, variants, weights, its, tier)
+
+    # Figures.
+    figs = {}
+    gamma = scenario.memory.gamma_target
+    for letter in figures.PANELS:
+        figs[f"fig7_{letter}"] = figures.fig7_panel(letter, per_iter,
+                                                    out_dir / f"fig7_{letter}.png", gamma)
+    figs["fig7"] = figures.fig7_grid(per_iter, out_dir / "fig7.png", gamma)
+    from twin.regions import region_interval
+
+    # Bins of >= 0.05 mm holding ~400 trials each (a region per bin for 100-trial studies).
+    n_trials = max(int(trials[variants[0]]["trial"].size), 1)
+    bin_mm = max(0.05, (hi - lo) / max(7, n_trials // 400)) if hi > lo else 1.0
+    by_offset = {v: summary.false_stop_by_offset(trials[v], lo, hi, bin_mm) for v in variants}
+    steps = {}
+    for v in variants:
+        steps[v] = []
+        for k, s in enumerate(range(-r.n, r.n + 1)):
+            a, b = region_interval(s, r.edges_mm, r.width_mm)
+            a, b = max(a, lo), min(b, hi)
+            if b > a:
+                steps[v].append((a, b, exact[v]["model"]["per_status"][k]["p_false_stop"]))
+    edges = sorted({x for s in range(-r.n, r.n + 1) for x in region_interval(s, r.edges_mm,
+                                                                            r.width_mm)})
+    figs["false_stop_vs_offset"] = figures.false_stop_vs_offset(
+        by_offset, steps, [e for e in edges if lo <= e <= hi], out_dir / "false_stop_vs_offset.png",
+        f"{tier} tier: false-stop rate vs initial offset (bins {bin_mm:.3g} mm, CP 95 % band) "
+        f"vs exact analysis per region")
+    within = {v: summary.false_stop_within_region(trials[v], r.edges_mm, r.width_mm, r.n)
+              for v in variants}
+    w_out = weights.copy()
+    w_out[r.n] = 0
+    an_mean = {}
+    for v in variants:
+        ps = np.array([p["p_false_stop"] for p in exact[v]["model"]["per_status"]])
+        an_mean[v] = {"outside_M": float(ps @ w_out / w_out.sum()) if w_out.sum() else None,
+                      "M": float(ps[r.n])}
+    figs["false_stop_within_region"] = figures.false_stop_within_region(
+        within, out_dir / "false_stop_within_region.png", an_mean)
+
+    # Headline comparison.
+    headline = {}
+    for v in variants:
+        s = per_variant[v]
+        m = exact[v]["model"]["mean"]
+        ci = s["false_stop_ci95"]
+        row = {"measured_false_stop_rate": s["false_stop_rate"], "measured_ci95": ci,
+               "analysis_false_stop": m["p_false_stop"],
+               "analysis_inside_ci": bool(ci[0] <= m["p_false_stop"] <= ci[1]),
+               "measured_no_stop_rate": s["no_stop"] / s["trials"] if s["trials"] else None,
+               "analysis_no_stop": m["p_no_stop"],
+               "measured_mean_insertions": s["mean_insertions"],
+               "analysis_e_insertions_all": m["e_insertions_all"],
+               "measured_mean_insertions_stopped": s["mean_insertions_stopped"],
+               "analysis_e_insertions_given_stop": m["e_insertions"]}
+        if "independent_measured" in exact[v]:
+            im = exact[v]["independent_measured"]["mean"]
+            row["independent_measured_false_stop"] = im["p_false_stop"]
+            row["independent_measured_e_insertions_all"] = im["e_insertions_all"]
+        headline[v] = row
+
+    full = {"tier": tier, "variants": list(variants), "per_variant": per_variant,
+            "headline": headline, "per_iteration": per_iter,
+            "analysis": {v: {k: (x if k == "measured_confusion" else
+                                 {"mean": x["mean"], "per_status": x["per_status"]})
+                             for k, x in e.items()} for v, e in exact.items()},
+            "initial_status_weights": weights.tolist(), "offset_range_mm": list(offset_range_mm),
+            "wall_s": wall_s, "info": info}
+    (out_dir / "summary.json").write_text(json.dumps(summary_jsonable(full), indent=1,
+                                                     allow_nan=False))
+    cols = ["trials", "completed", "success_rate_completed", "ci95", "false_stops", "no_stop",
+            "faults", "mean_insertions", "max_insertions", "mean_insertions_stopped"]
+    _write_csv(out_dir / "summary.csv", ["variant"] + cols,
+               [[v] + [per_variant[v][c] for c in cols] for v in variants])
+    pi_keys = [k for k in next(iter(per_iter.values())) if k != "iteration"]
+    _write_csv(out_dir / "per_iteration.csv", ["variant", "iteration"] + pi_keys,
+               [[v, i] + [per_iter[v][k][i] for k in pi_keys] for v in variants
+                for i in per_iter[v]["iteration"]])
+    trials_csv, its_csv = write_raw(store, out_dir)
+    (out_dir / "report.html").write_text(_html(full, figs, scenario, info, trials_csv, its_csv,
+                                               replay_html), encoding="utf-8")
+    return full
+
+
+def summary_jsonable(obj):
+    from twin.cli_common import _jsonable
+
+    return _jsonable(obj)
+
+
+def _html(full, figs, scenario, info, trials_csv, its_csv, replay_html):
+    tier = full["tier"]
+    pv, hl = full["per_variant"], full["headline"]
+    variants = full["variants"]
+    label = figures.LABELS
+    head_rows = []
+    for v in variants:
+        h = hl[v]
+        ci = h["measured_ci95"]
+        head_rows.append([
+            label.get(v, v), _fmt(h["measured_false_stop_rate"]),
+            f"[{_fmt(ci[0])}, {_fmt(ci[1])}]", _fmt(h["analysis_false_stop"]),
+            "yes" if h["analysis_inside_ci"] else "<b>no</b>",
+            _fmt(h.get("independent_measured_false_stop")),
+            _fmt(h["measured_mean_insertions"], 3), _fmt(h["analysis_e_insertions_all"], 3),
+            _fmt(h["measured_mean_insertions_stopped"], 3),
+            _fmt(h["analysis_e_insertions_given_stop"], 3)])
+    headline = _table(
+        ["variant", "false-stop rate (measured)", "CP 95 %", "exact analysis", "analysis in CI?",
+         "analysis, measured p(z|s) as independent", "mean insertions", "exact E[ins]",
+         "mean ins. | stop", "exact E[ins | stop]"], head_rows)
+    sum_rows = []
+    for v in variants:
+        s = pv[v]
+        sum_rows.append([label.get(v, v), s["trials"], s["completed"],
+                         _fmt(s["success_rate_completed"]),
+                         f"[{_fmt(s['ci95'][0])}, {_fmt(s['ci95'][1])}]", s["false_stops"],
+                         s["no_stop"], s["faults"], _fmt(s["mean_insertions"], 3),
+                         s["max_insertions"],
+                         " ".join(_fmt(x, 2) for x in s["mae_per_iteration"])])
+    summary_table = _table(["variant", "trials", "completed", "success rate (completed)",
+                            "CP 95 %", "false stops", "no stop", "faults", "mean insertions",
+                            "max insertions", "MAE per iteration 0..K-1"], sum_rows)
+    per_status = []
+    for v in variants:
+        for p in full["analysis"][v]["model"]["per_status"]:
+            per_status.append([label.get(v, v), p["s0"], _fmt(p["p_correct"]),
+                               _fmt(p["p_false_stop"]), _fmt(p["p_no_stop"]),
+                               _fmt(p["e_insertions"], 3)])
+    per_status_table = _table(["variant", "s0", "P(correct)", "P(false stop)", "P(no stop)",
+                               "E[ins | stop]"], per_status)
+
+    def img(key, alt):
+        return (f'<figure><img alt="{html.escape(alt)}" src="data:image/png;base64,'
+                f'{_b64_png(figs[key])}"/><figcaption>{html.escape(alt)}</figcaption></figure>')
+
+    fig7 = "".join(img(f"fig7_{k}", f"Fig. 7{k}: {t}") for k, t in figures.PANELS.items())
+    info_rows = [[html.escape(str(k)), html.escape(str(v))] for k, v in info.items()]
+    replay = ""
+    if replay_html is not None and Path(replay_html).is_file():
+        doc = Path(replay_html).read_text(encoding="utf-8", errors="replace")
+        replay = ("<h2>Meshcat replay</h2><p>" + html.escape(Path(replay_html).name) +
+                  "</p><iframe style='width:100%;height:600px;border:1px solid #ccc' srcdoc=\"" +
+                  html.escape(doc, quote=True) + "\"></iframe>")
+    css = ("body{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 1em}"
+           "table{border-collapse:collapse;margin:1em 0;font-size:13px}"
+           "td,th{border:1px solid #ccc;padding:3px 7px;text-align:right}"
+           "th{background:#f3f3f3}img{max-width:100%}figure{margin:1em 0}"
+           ".note{background:#fffbe6;border:1px solid #e6d98c;padding:.6em 1em}")
+    return f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>ffc-twin study — {html.escape(tier)} tier</title>
+<style>{css}</style></head><body>
+<h1>Monte Carlo reliability study — {html.escape(tier)} tier</h1>
+<p>{pv[variants[0]]['trials']} trials per variant, initial offsets uniform over
+[{full['offset_range_mm'][0]:.3f}, {full['offset_range_mm'][1]:.3f}] mm, same offsets and seeds for
+every variant; wall time {full['wall_s']:.1f} s.</p>
+<p class="note"><b>Assumption of this tier.</b> {html.escape(ASSUMPTIONS.get(tier, ''))}</p>
+<h2>Headline: what correlated perception errors cost</h2>
+<p>The memory module assumes every stroke's perception is independent given the region. The exact
+analysis computes the false-stop rate and expected insertions under that assumption for the
+p(z|s) the memory uses; the measured figures come from this study. Where the analysis lies
+outside the measured Clopper–Pearson interval, the tier's perception errors are not independent
+given the region (or the tier's perception differs from the exported p(z|s): the column
+"measured p(z|s) as independent" re-runs the analysis with the confusion measured over this
+study's strokes, which isolates the correlation).</p>
+{headline}
+{img('false_stop_vs_offset', 'False-stop rate against the initial offset, with the exact analysis per region')}
+{img('false_stop_within_region', 'False-stop rate against the position of the initial offset within its region')}
+<h2>Summary</h2>
+{summary_table}
+<h2>Fig. 7 A–F (both variants side by side)</h2>
+{fig7}
+<h2>Exact analysis per initial status (memory's p(z|s))</h2>
+{per_status_table}
+{replay}
+<h2>Run</h2>
+{_table(['key', 'value'], info_rows)}
+<p>Raw results: <code>{html.escape(trials_csv.name)}</code>, <code>{html.escape(its_csv.name)}</code>,
+<code>study.sqlite</code>, <code>summary.json</code>, <code>summary.csv</code>,
+<code>per_iteration.csv</code> beside this file.</p>
+</body></html>
+"""

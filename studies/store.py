@@ -1,0 +1,237 @@
+"""Append-only SQLite store of a study: one row per iteration, one per trial and variant.
+
+Layout (`study.sqlite` in the output folder, WAL journal):
+- `meta(key, value)`: the study's identity — scenario YAML and its SHA-256, tier, seed, trials,
+  unit size, variants, offset range, model/bank fingerprints. Written once when the store is
+  created; `--resume` refuses a folder whose identity differs and names what differs.
+- `trials(trial, variant, unit, initial_offset_mm, seed, outcome, insertions, fault)`.
+- `iterations(trial, variant, iteration, action, true_status, true_offset_mm, perception,
+  estimate, reliability, inserted, zero_mass, stop)`.
+- `units(unit, variant, n_trials, wall_s)`: the completion marker of one unit of work.
+
+A unit's trial rows, iteration rows and its marker are written in ONE transaction, committed as
+soon as the unit finishes. A `kill -9` therefore leaves whole units or nothing (SQLite's
+atomic commit), and `--resume` reruns exactly the units without a marker. Rows are only ever
+inserted; primary keys make a duplicated row an error instead of a silent double count.
+"""
+
+import hashlib
+import json
+import math
+import sqlite3
+from pathlib import Path
+
+from reliability.records import EpisodeRecord, IterationRecord
+
+STORE_NAME = "study.sqlite"
+SCHEMA_VERSION = "1"
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS units (
+    unit INTEGER NOT NULL, variant TEXT NOT NULL, n_trials INTEGER NOT NULL, wall_s REAL,
+    PRIMARY KEY (unit, variant));
+CREATE TABLE IF NOT EXISTS trials (
+    trial INTEGER NOT NULL, variant TEXT NOT NULL, unit INTEGER NOT NULL,
+    initial_offset_mm REAL NOT NULL, seed INTEGER NOT NULL, outcome TEXT NOT NULL,
+    insertions INTEGER NOT NULL, fault TEXT NOT NULL DEFAULT '',
+    PRIMARY KEY (trial, variant)) WITHOUT ROWID;
+CREATE TABLE IF NOT EXISTS iterations (
+    trial INTEGER NOT NULL, variant TEXT NOT NULL, iteration INTEGER NOT NULL,
+    action INTEGER NOT NULL, true_status INTEGER NOT NULL, true_offset_mm REAL,
+    perception INTEGER NOT NULL, estimate INTEGER NOT NULL, reliability REAL,
+    inserted INTEGER NOT NULL, zero_mass INTEGER NOT NULL, stop INTEGER NOT NULL,
+    PRIMARY KEY (trial, variant, iteration)) WITHOUT ROWID;
+"""
+
+# Keys of `meta` that define the study; a resume must match all of them.
+IDENTITY_KEYS = ("schema", "scenario_sha256", "tier", "seed", "trials", "unit_size", "variants",
+                 "offset_range_mm", "model", "bank")
+
+
+class StoreError(ValueError):
+    """The output folder cannot hold / continue this study (message says why)."""
+
+
+def scenario_hash(yaml_text: str) -> str:
+    return hashlib.sha256(yaml_text.encode("utf-8")).hexdigest()
+
+
+def _nan_to_none(x):
+    x = float(x)
+    return None if math.isnan(x) else x
+
+
+class StudyStore:
+    """The single writer of a study's SQLite file (the parent process)."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.conn = sqlite3.connect(str(self.path), isolation_level=None)  # explicit BEGIN
+        self.conn.execute("PRAGMA journal_mode=WAL")
+        # NORMAL in WAL mode: a committed unit survives a process kill (not an OS crash);
+        # the unit is rerun after a power loss, which resume handles the same way.
+        self.conn.execute("PRAGMA synchronous=NORMAL")
+        self.conn.executescript(_SCHEMA)
+
+    # -- identity ---------------------------------------------------------------------------
+    @classmethod
+    def open_for(cls, out_dir: Path, identity: dict, scenario_yaml: str, resume: bool):
+        """Create a new store in `out_dir`, or reopen it for `--resume` after checking identity.
+
+        Raises StoreError before any work when the folder holds another study (or any study
+        without `--resume`).
+        """
+        out_dir = Path(out_dir)
+        path = out_dir / STORE_NAME
+        identity = {k: str(v) for k, v in identity.items()}
+        missing = [k for k in IDENTITY_KEYS if k not in identity]
+        if missing:
+            raise ValueError(f"study identity lacks {missing}")
+        if path.exists():
+            if not resume:
+                raise StoreError(
+                    f"{out_dir} already holds a study ({path.name}); pass --resume to continue "
+                    f"it, or choose another --out")
+            store = cls(path)
+            stored = store.meta()
+            if not stored:
+                store.close()
+                raise StoreError(f"{path}: not a study store (no meta); choose another --out")
+            diffs = []
+            for k in IDENTITY_KEYS:
+                if stored.get(k) != identity[k]:
+                    a, b = stored.get(k), identity[k]
+                    if k == "scenario_sha256":
+                        diffs.append(f"scenario differs (stored sha256 {str(a)[:12]}…, "
+                                     f"this run {b[:12]}…)")
+                    else:
+                        diffs.append(f"{k}: stored {a!r}, this run {b!r}")
+            if diffs:
+                store.close()
+                raise StoreError(f"refusing to resume into {out_dir}: it holds another study — "
+                                 + "; ".join(diffs))
+            return store
+        if resume and out_dir.exists() and any(out_dir.iterdir()):
+            raise StoreError(f"--resume: {out_dir} has no {STORE_NAME} but is not empty; "
+                             f"nothing to resume")
+        out_dir.mkdir(parents=True, exist_ok=True)
+        store = cls(path)
+        with store.transaction():
+            rows = dict(identity)
+            rows["scenario_yaml"] = scenario_yaml
+            store.conn.executemany("INSERT INTO meta(key, value) VALUES (?, ?)",
+                                   sorted(rows.items()))
+        return store
+
+    def meta(self) -> dict:
+        return dict(self.conn.execute("SELECT key, value FROM meta"))
+
+    # -- writing ----------------------------------------------------------------------------
+    def transaction(self):
+        return _Transaction(self.conn)
+
+    def done_units(self) -> set:
+        """{(unit, variant)} whose completion marker is committed."""
+        return {(u, v) for u, v in self.conn.execute("SELECT unit, variant FROM units")}
+
+    def write_unit(self, unit: int, variant: str, trials, episodes, wall_s: float):
+        """Write one finished unit (its episodes, in trial order) and its marker, atomically."""
+        trial_rows, iter_rows = [], []
+        for trial, ep in zip(trials, episodes, strict=True):
+            trial_rows.append((int(trial), ep.variant, int(unit), float(ep.initial_offset_mm),
+                               int(ep.seed), ep.outcome, int(ep.insertions), ep.fault or ""))
+            for it in ep.iterations:
+                iter_rows.append((int(trial), ep.variant, int(it.iteration), int(it.action),
+                                  int(it.true_status), _nan_to_none(it.true_offset_mm),
+                                  int(it.perception), int(it.estimate),
+                                  _nan_to_none(it.reliability), int(it.inserted),
+                                  int(bool(it.zero_mass)), int(bool(it.stop))))
+        self.write_rows(unit, variant, trial_rows, iter_rows, wall_s)
+
+    def write_rows(self, unit: int, variant: str, trial_rows, iter_rows, wall_s: float):
+        with self.transaction():
+            self.conn.executemany("INSERT INTO trials VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                                  trial_rows)
+            self.conn.executemany(
+                "INSERT INTO iterations VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", iter_rows)
+            self.conn.execute("INSERT INTO units VALUES (?, ?, ?, ?)",
+                              (int(unit), variant, len(trial_rows), float(wall_s)))
+
+    # -- reading ----------------------------------------------------------------------------
+    def count(self, table: str) -> int:
+        if table not in ("trials", "iterations", "units"):
+            raise ValueError(table)
+        return self.conn.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0]
+
+    def trial_table(self, variant: str):
+        """numpy columns of one variant's trials, in trial order."""
+        import numpy as np
+
+        rows = self.conn.execute(
+            "SELECT trial, initial_offset_mm, seed, outcome, insertions FROM trials "
+            "WHERE variant = ? ORDER BY trial", (variant,)).fetchall()
+        if not rows:
+            return {"trial": np.zeros(0, int), "initial_offset_mm": np.zeros(0),
+                    "seed": np.zeros(0, int), "outcome": np.zeros(0, "<U12"),
+                    "insertions": np.zeros(0, int)}
+        t, off, seed, outcome, ins = zip(*rows, strict=True)
+        return {"trial": np.array(t), "initial_offset_mm": np.array(off, float),
+                "seed": np.array(seed), "outcome": np.array(outcome),
+                "insertions": np.array(ins)}
+
+    def iteration_table(self, variant: str):
+        """numpy columns of one variant's iterations, ordered by (trial, iteration)."""
+        import numpy as np
+
+        cols = ("trial", "iteration", "action", "true_status", "true_offset_mm", "perception",
+                "estimate", "reliability", "inserted", "zero_mass", "stop")
+        rows = self.conn.execute(
+            f"SELECT {', '.join(cols)} FROM iterations WHERE variant = ? "
+            "ORDER BY trial, iteration", (variant,)).fetchall()
+        out = {}
+        for i, c in enumerate(cols):
+            vals = [r[i] for r in rows]
+            if c in ("true_offset_mm", "reliability"):
+                out[c] = np.array([np.nan if v is None else v for v in vals], float)
+            else:
+                out[c] = np.array(vals, dtype=np.int64)
+        return out
+
+    def episode(self, trial: int, variant: str) -> EpisodeRecord:
+        row = self.conn.execute(
+            "SELECT initial_offset_mm, seed, outcome, insertions, fault FROM trials "
+            "WHERE trial = ? AND variant = ?", (trial, variant)).fetchone()
+        if row is None:
+            raise KeyError(f"no trial {trial} / {variant} in {self.path}")
+        its = [IterationRecord(iteration=r[0], action=r[1], true_status=r[2],
+                               true_offset_mm=float("nan") if r[3] is None else r[3],
+                               perception=r[4], estimate=r[5],
+                               reliability=float("nan") if r[6] is None else r[6],
+                               inserted=r[7], zero_mass=bool(r[8]), stop=bool(r[9]))
+               for r in self.conn.execute(
+                   "SELECT iteration, action, true_status, true_offset_mm, perception, "
+                   "estimate, reliability, inserted, zero_mass, stop FROM iterations "
+                   "WHERE trial = ? AND variant = ? ORDER BY iteration", (trial, variant))]
+        return EpisodeRecord(variant=variant, initial_offset_mm=row[0], seed=row[1],
+                             outcome=row[2], insertions=row[3], iterations=its, fault=row[4])
+
+    def close(self):
+        self.conn.close()
+
+
+class _Transaction:
+    def __init__(self, conn):
+        self.conn = conn
+
+    def __enter__(self):
+        self.conn.execute("BEGIN IMMEDIATE")
+        return self.conn
+
+    def __exit__(self, exc_type, exc, tb):
+        self.conn.execute("COMMIT" if exc_type is None else "ROLLBACK")
+        return False
+
+
+def identity_json(value) -> str:
+    return json.dumps(value, sort_keys=True)

@@ -1,0 +1,175 @@
+"""Figures of a finished study, from the store's columns (pure numpy + scipy; no plotting).
+
+Definitions (per variant, N trials):
+- completed = correct stops + false stops (a "no stop" ran K insertions without stopping;
+  a "fault" is neither);
+- success_rate_completed = correct / completed, with the exact Clopper–Pearson 95 % interval
+  (`scipy.stats.beta`); null when nothing completed;
+- mean_insertions / max_insertions over all N trials (strokes made, a no-stop counts K);
+  `mean_insertions_stopped` is the mean over completed trials (the exact analysis' E[insertions
+  | stop]);
+- per-iteration MAE (Fig. 7E): the mean |true status| over all N trials at iteration i, a trial
+  that has stopped keeping the status it stopped at (the FFC stays where it was).
+"""
+
+import math
+
+import numpy as np
+
+OUTCOME_NAMES = ("correct_stop", "false_stop", "no_stop", "fault")
+
+
+def clopper_pearson(k: int, n: int, level: float = 0.95):
+    """Exact binomial interval [lo, hi] for k successes in n trials; [0, 1] for n = 0."""
+    from scipy.stats import beta
+
+    if n <= 0:
+        return [0.0, 1.0]
+    a = (1 - level) / 2
+    lo = 0.0 if k == 0 else float(beta.ppf(a, k, n - k + 1))
+    hi = 1.0 if k == n else float(beta.ppf(1 - a, k + 1, n - k))
+    return [lo, hi]
+
+
+def variant_summary(trials: dict) -> dict:
+    outcome = trials["outcome"]
+    n = int(outcome.size)
+    counts = {o: int(np.count_nonzero(outcome == o)) for o in OUTCOME_NAMES}
+    completed = counts["correct_stop"] + counts["false_stop"]
+    ins = trials["insertions"]
+    stopped = (outcome == "correct_stop") | (outcome == "false_stop")
+    return {
+        "trials": n,
+        "completed": completed,
+        "success_rate_completed": (counts["correct_stop"] / completed) if completed else None,
+        "ci95": clopper_pearson(counts["correct_stop"], completed),
+        "false_stops": counts["false_stop"],
+        "no_stop": counts["no_stop"],
+        "mean_insertions": float(ins.mean()) if n else None,
+        "max_insertions": int(ins.max()) if n else 0,
+        # Beyond the issue's JSON schema (kept out of the --json line, shown in the report):
+        "correct_stops": counts["correct_stop"],
+        "faults": counts["fault"],
+        "mean_insertions_stopped": float(ins[stopped].mean()) if stopped.any() else None,
+        "false_stop_rate": counts["false_stop"] / n if n else None,
+        "false_stop_ci95": clopper_pearson(counts["false_stop"], n),
+    }
+
+
+JSON_KEYS = ("trials", "completed", "success_rate_completed", "ci95", "false_stops", "no_stop",
+             "mean_insertions", "max_insertions")
+
+
+def json_summary(per_variant: dict, wall_s: float) -> dict:
+    """The `--json` line of the issue: exactly its keys per variant, plus wall_s."""
+    out = {v: {k: s[k] for k in JSON_KEYS} for v, s in per_variant.items()}
+    out["wall_s"] = float(wall_s)
+    return out
+
+
+def _mean(x):
+    return float(np.mean(x)) if np.size(x) else math.nan
+
+
+def per_iteration(trials: dict, its: dict, max_iterations: int) -> dict:
+    """The Fig. 7 A–F series of one variant, iterations 0..K-1 (lists, nan where undefined)."""
+    K = int(max_iterations)
+    n = int(trials["trial"].size)
+    out = {k: [] for k in ("iteration", "strokes", "revisions", "mean_abs_revision",
+                           "perception_accuracy", "memory_accuracy", "reliability_correct",
+                           "reliability_incorrect", "reliability_all", "stopped",
+                           "stopped_success_rate", "mae", "cumulative_success_rate")}
+    # MAE with carry-forward: status per trial at iteration i.
+    pos = {int(t): j for j, t in enumerate(trials["trial"].tolist())}
+    row_of = np.array([pos[int(t)] for t in its["trial"].tolist()], dtype=np.int64) if n else \
+        np.zeros(0, np.int64)
+    current = np.full(n, np.nan)
+    correct_so_far = 0
+    for i in range(K):
+        sel = its["iteration"] == i
+        z, est, s = its["perception"][sel], its["estimate"][sel], its["true_status"][sel]
+        rel, stop = its["reliability"][sel], its["stop"][sel].astype(bool)
+        rev = est != z
+        out["iteration"].append(i)
+        out["strokes"].append(int(sel.sum()))
+        out["revisions"].append(int(rev.sum()))
+        out["mean_abs_revision"].append(_mean(np.abs(est[rev] - z[rev])))
+        out["perception_accuracy"].append(_mean(z == s))
+        out["memory_accuracy"].append(_mean(est == s))
+        ok = est == s
+        out["reliability_correct"].append(_mean(rel[ok][np.isfinite(rel[ok])]))
+        out["reliability_incorrect"].append(_mean(rel[~ok][np.isfinite(rel[~ok])]))
+        out["reliability_all"].append(_mean(rel[np.isfinite(rel)]))
+        out["stopped"].append(int(stop.sum()))
+        good = int(np.count_nonzero(stop & (s == 0)))
+        out["stopped_success_rate"].append(good / int(stop.sum()) if stop.any() else math.nan)
+        correct_so_far += good
+        out["cumulative_success_rate"].append(correct_so_far / n if n else math.nan)
+        current[row_of[sel]] = np.abs(s)
+        out["mae"].append(_mean(current[np.isfinite(current)]) if n else math.nan)
+    return out
+
+
+def false_stop_by_offset(trials: dict, lo: float, hi: float, bin_mm: float = 0.05):
+    """False-stop rate per initial-offset bin: centres, rate, CI lo/hi, counts."""
+    edges = np.arange(lo, hi + bin_mm * 0.5, bin_mm)
+    if edges[-1] < hi:
+        edges = np.append(edges, hi)
+    off = trials["initial_offset_mm"]
+    fs = trials["outcome"] == "false_stop"
+    which = np.clip(np.searchsorted(edges, off, side="right") - 1, 0, len(edges) - 2)
+    n = np.bincount(which, minlength=len(edges) - 1)
+    k = np.bincount(which, weights=fs, minlength=len(edges) - 1).astype(int)
+    ci = np.array([clopper_pearson(int(a), int(b)) for a, b in zip(k, n, strict=True)])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rate = np.where(n > 0, k / np.maximum(n, 1), np.nan)
+    return {"centres": 0.5 * (edges[:-1] + edges[1:]), "edges": edges, "n": n, "k": k,
+            "rate": rate, "lo": ci[:, 0], "hi": ci[:, 1]}
+
+
+def false_stop_within_region(trials: dict, edges_mm, width_mm: float, n_regions: int,
+                             bins: int = 10):
+    """False-stop rate vs the position within the initial region (0 = its left edge, 1 = right).
+
+    Pooled over the regions other than M (whose width differs); shows whether offsets near a
+    region boundary fail more often than the region's average (correlated misperception).
+    """
+    from twin.regions import region_interval, status_of_offset
+
+    off = trials["initial_offset_mm"]
+    s0 = np.atleast_1d(status_of_offset(off, edges_mm, width_mm, n_regions, clip=True))
+    lo = np.array([region_interval(int(s), edges_mm, width_mm)[0] for s in s0])
+    hi = np.array([region_interval(int(s), edges_mm, width_mm)[1] for s in s0])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        frac = np.clip((off - lo) / np.where(hi > lo, hi - lo, 1.0), 0, 1)
+    fs = trials["outcome"] == "false_stop"
+    out = {}
+    for name, mask in (("outside_M", s0 != 0), ("M", s0 == 0)):
+        which = np.minimum((frac[mask] * bins).astype(int), bins - 1)
+        n = np.bincount(which, minlength=bins)
+        k = np.bincount(which, weights=fs[mask], minlength=bins).astype(int)
+        ci = np.array([clopper_pearson(int(a), int(b)) for a, b in zip(k, n, strict=True)])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rate = np.where(n > 0, k / np.maximum(n, 1), np.nan)
+        out[name] = {"centres": (np.arange(bins) + 0.5) / bins, "n": n, "k": k, "rate": rate,
+                     "lo": ci[:, 0], "hi": ci[:, 1]}
+    return out
+
+
+def status_weights(lo: float, hi: float, edges_mm, width_mm: float, n_regions: int):
+    """P(s0 = s) for e0 ~ U[lo, hi] with clipped labels, s = -n..n (for the exact analysis)."""
+    from twin.regions import region_interval
+
+    w = np.zeros(2 * n_regions + 1)
+    span = hi - lo
+    for k, s in enumerate(range(-n_regions, n_regions + 1)):
+        a, b = region_interval(s, edges_mm, width_mm)
+        if s == -n_regions:
+            a = -math.inf
+        if s == n_regions:
+            b = math.inf
+        if span <= 0:
+            w[k] = 1.0 if a <= lo <= b else 0.0
+        else:
+            w[k] = max(0.0, min(b, hi) - max(a, lo)) / span
+    return w / w.sum()

@@ -1,0 +1,141 @@
+"""Full Algorithm 1 episodes on the hardware ports against the emulator (replay and twin)."""
+
+import dataclasses as dc
+import json
+
+import numpy as np
+import pytest
+
+from twin.hil_emulator import EmulatorProcess, read_published_folder
+from twin.scenario import LoadScenario
+
+FAST = ["--rate", "300", "--speed", "5", "--port", "0", "--serial-link", ""]
+
+
+class NearestSeriesClassifier:
+    """1-nearest-neighbour on the first `length` samples of a labelled bank: the controller's
+    perception for loop tests (perception accuracy is tested with the TCN elsewhere)."""
+
+    def __init__(self, bank: dict, n: int = 3, length: int = 40):
+        self.n, self.length = n, length
+        self.x = np.stack([self._fix(s) for k in sorted(bank) for s in bank[k]])
+        self.y = np.array([k for k in sorted(bank) for _ in bank[k]])
+
+    def _fix(self, s):
+        s = np.asarray(s, dtype=float)
+        pad = max(0, self.length - len(s))
+        return np.vstack([s, np.repeat(s[-1:], pad, axis=0)])[: self.length]
+
+    def predict(self, batch):
+        z = []
+        for s in batch:
+            # the host's stroke may start a few rest samples before the replayed series
+            s = np.asarray(s, dtype=float)
+            d = min(((self.x - self._fix(s[k:])[None]) ** 2).sum(axis=(1, 2))
+                    for k in range(min(8, max(1, len(s) - 1))))
+            d = np.min([((self.x - self._fix(s[k:])[None]) ** 2).sum(axis=(1, 2))
+                        for k in range(min(8, max(1, len(s) - 1)))], axis=0)
+            z.append(int(self.y[int(np.argmin(d))]))
+        z = np.array(z)
+        probs = np.zeros((len(z), 2 * self.n + 1), dtype=np.float32)
+        probs[np.arange(len(z)), z + self.n] = 1.0
+        return z, probs
+
+
+def hil_scenario(info, tmp_path, **hw):
+    s = LoadScenario()
+    h = dc.replace(s.hardware, sensor_device=info["serial"], arm_port=int(info["arm_port"]),
+                   motion_timeout=1.5, stall_timeout=0.5, log_file=str(tmp_path / "hil.jsonl"),
+                   **hw)
+    return dc.replace(s, hardware=h)
+
+
+def read_log(path):
+    return [json.loads(line) for line in open(path).read().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def replay_classifier(published_data):
+    return NearestSeriesClassifier(read_published_folder(published_data / "offset_sweep"))
+
+
+@pytest.mark.parametrize("variant", ["with_memory", "without_memory"])
+def test_replay_hil_episode_ends_in_correct_stop(tmp_path, published_data, replay_classifier,
+                                                 variant):
+    from twin.episode import format_iteration_table, run_hardware_episode
+
+    with EmulatorProcess(["--data", published_data / "offset_sweep", "--offset", "1.1",
+                          "--seed", "3", *FAST], tmp_path) as emu:
+        s = hil_scenario(emu.info, tmp_path)
+        record = run_hardware_episode(s, variant, classifier=replay_classifier)
+        starts = emu.events("stroke_start")
+    table = format_iteration_table(record)
+    assert record.outcome == "correct_stop", table
+    assert record.insertions == len(starts) >= 2
+    assert record.iterations[0].true_status == 2 and record.iterations[-1].true_status == 0
+    assert record.iterations[0].action == 0 and record.iterations[1].action == -2
+    assert "correct stop" in table
+    log = read_log(tmp_path / "hil.jsonl")
+    assert [e["event"] for e in log] == ["start"] + ["iteration"] * record.insertions + ["end"]
+    assert log[-1]["outcome"] == "correct_stop"
+
+
+def test_hil_fault_keeps_the_log_and_a_restart_works(tmp_path, published_data,
+                                                     replay_classifier):
+    from twin.episode import run_hardware_episode
+
+    with EmulatorProcess(["--data", published_data / "offset_sweep", "--offset", "1.1",
+                          "--fault", "nan", "--fault-stroke", "2", *FAST], tmp_path / "a") as emu:
+        s = hil_scenario(emu.info, tmp_path)
+        record = run_hardware_episode(s, "with_memory", classifier=replay_classifier)
+        assert len(emu.events("stroke_start")) == 2  # no insertion after the fault
+    assert record.outcome == "fault"
+    assert "NaN" in record.fault and "tool lifted" in record.fault
+    assert record.insertions == 1
+    log = read_log(tmp_path / "hil.jsonl")
+    assert [e["event"] for e in log] == ["start", "iteration", "end"]
+    assert "NaN" in log[-1]["fault"]
+    # the emulator process killed → restart against a fresh one works
+    with EmulatorProcess(["--data", published_data / "offset_sweep", "--offset", "-0.6",
+                          *FAST], tmp_path / "b") as emu:
+        s = hil_scenario(emu.info, tmp_path)
+        again = run_hardware_episode(s, "with_memory", classifier=replay_classifier)
+    assert again.outcome == "correct_stop"
+
+
+def test_hil_without_emulator_is_a_clear_fault(tmp_path):
+    from twin.episode import run_hardware_episode
+
+    s = LoadScenario()
+    s = dc.replace(s, hardware=dc.replace(s.hardware, sensor_device=str(tmp_path / "nope"),
+                                          arm_port=1, read_timeout=0.5))
+    record = run_hardware_episode(s, "with_memory",
+                                  classifier=NearestSeriesClassifier({0: [np.zeros((5, 3))]}))
+    assert record.outcome == "fault"
+    assert "cannot" in record.fault and record.insertions == 0
+
+
+@pytest.fixture(scope="module")
+def twin_classifier():
+    """1-NN on twin strokes at the region centres (the emulator's twin backend is the same
+    physics), so the loop test does not depend on a trained model."""
+    from twin.station import run_cycle
+
+    s = LoadScenario()
+    bank = {}
+    for k, off in zip(range(-3, 4), (-1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 1.5), strict=True):
+        bank[k] = [run_cycle(s, off, seed=1)["series"].counts]
+    return NearestSeriesClassifier(bank, length=30)
+
+
+@pytest.mark.slow
+def test_twin_hil_episode_ends_in_correct_stop(tmp_path, twin_classifier):
+    from twin.episode import format_iteration_table, run_hardware_episode
+
+    with EmulatorProcess(["--backend", "twin", "--offset", "1.0", "--seed", "2", *FAST],
+                         tmp_path, ready_timeout=60) as emu:
+        s = hil_scenario(emu.info, tmp_path, motion_timeout=20.0)
+        record = run_hardware_episode(s, "with_memory", classifier=twin_classifier)
+    assert record.outcome == "correct_stop", format_iteration_table(record)
+    assert record.iterations[0].true_status == 2
+    assert record.iterations[-1].true_status == 0

@@ -1,0 +1,235 @@
+"""The hardware station against the emulator (replay backend): cycles, faults, safety, loopback."""
+
+import dataclasses as dc
+import time
+
+import numpy as np
+import pytest
+
+from twin import ports
+from twin.hardware_config import FAULTS
+from twin.scenario import LoadScenario
+
+OFFSET_SWEEP = "offset_sweep"
+FAST = ["--rate", "300", "--speed", "5", "--port", "0", "--serial-link", ""]
+
+
+def hil_scenario(info, **hw):
+    s = LoadScenario()
+    h = dc.replace(s.hardware, sensor_device=info["serial"], arm_port=int(info["arm_port"]),
+                   motion_timeout=1.0, stall_timeout=0.3, **hw)
+    return dc.replace(s, hardware=h)
+
+
+def run_cycles(scenario, moves, wall_limit=20.0):
+    """Drive the hardware station with a scripted list of lateral moves (mm); return results."""
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder, LeafSystem
+
+    from twin.hardware import MakeHardwareStation, close_hardware, hardware_drivers, hardware_fault
+
+    class Commander(LeafSystem):
+        def __init__(self):
+            super().__init__()
+            self.status = self.DeclareVectorInputPort("status", 4)
+            self.DeclareDiscreteState(2)
+            self.DeclareVectorOutputPort(
+                "cmd", 2, lambda c, o: o.SetFromVector(c.get_discrete_state(0).value()),
+                prerequisites_of_calc={self.all_state_ticket()})
+            self.DeclarePeriodicDiscreteUpdateEvent(0.01, 0.0, self._DoUpdate)
+
+        def _DoUpdate(self, context, discrete):
+            seq, _ = context.get_discrete_state(0).value()
+            if self.status.Eval(context)[0] >= seq and int(seq) < len(moves):
+                discrete.get_mutable_vector(0).SetFromVector([seq + 1, moves[int(seq)]])
+
+    b = DiagramBuilder()
+    station = b.AddSystem(MakeHardwareStation(scenario))
+    cmd = b.AddSystem(Commander())
+    b.Connect(station.GetOutputPort(ports.ARM_STATUS), cmd.get_input_port(0))
+    b.Connect(cmd.get_output_port(0), station.GetInputPort(ports.ARM_CYCLE_COMMAND))
+    sim = Simulator(b.Build())
+    sim.set_target_realtime_rate(1.0)
+    root = sim.get_mutable_context()
+    strokes = {}
+    t0 = time.monotonic()
+    try:
+        sim.Initialize()
+        while time.monotonic() - t0 < wall_limit:
+            sim.AdvanceTo(root.get_time() + 0.05)
+            sc = station.GetMyContextFromRoot(root)
+            status = station.GetOutputPort(ports.ARM_STATUS).Eval(sc)
+            stroke = station.GetOutputPort(ports.TACTILE_STROKE).Eval(sc)
+            if stroke.seq:
+                strokes[stroke.seq] = stroke.counts.copy()
+            if status[3] != 0 or (status[0] == len(moves) and status[2] == 0):
+                break
+        _, arm = hardware_drivers(station)
+        truth = arm.truth(arm.GetMyContextFromRoot(root))
+        return {"status": status, "strokes": strokes, "fault": hardware_fault(station, root),
+                "truth": truth, "wall": time.monotonic() - t0}
+    finally:
+        close_hardware(station)
+
+
+@pytest.fixture
+def emulator(tmp_path, published_data):
+    from twin.hil_emulator import EmulatorProcess
+
+    procs = []
+
+    def start(*extra, offset=0.9):
+        p = EmulatorProcess(["--data", published_data / OFFSET_SWEEP, "--offset", offset,
+                             *FAST, *extra], tmp_path / f"emu{len(procs)}", max_seconds=60)
+        procs.append(p)
+        return p
+
+    yield start
+    for p in procs:
+        p.stop()
+
+
+def test_cycles_stream_zeroed_strokes_and_offset_follows_moves(emulator):
+    emu = emulator(offset=0.9)
+    out = run_cycles(hil_scenario(emu.info), [0.0, -1.0, -0.5])
+    assert out["fault"] == (0, ""), out["fault"]
+    assert out["status"][0] == 3
+    assert sorted(out["strokes"]) == [1, 2, 3]
+    for counts in out["strokes"].values():
+        assert counts.shape[0] >= 62 and counts.shape[1] == 3
+        # zeroed at the stroke start: the emulator's raw bias (~120, -80, 40) is removed
+        assert np.all(np.abs(counts[0]) < 15)
+    # hidden offset follows the commanded moves: 0.9 → -0.1 → -0.6 mm
+    offsets = {k: v[0] for k, v in out["truth"].items()}
+    assert offsets == pytest.approx({1: 0.9, 2: -0.1, 3: -0.6})
+    assert [v[1] for v in out["truth"].values()] == [2, 0, -1]
+    starts = emu.events("stroke_start")
+    assert [e["status"] for e in starts] == [2, 0, -1]
+
+
+FAULT_WORDS = {
+    "sensor_drop": ("link dropped", ports.ErrorCode.SENSOR_LINK),
+    "sensor_stall": ("stalled", ports.ErrorCode.SENSOR_LINK),
+    "garbage": ("non-numeric", ports.ErrorCode.SENSOR_LINK),
+    "partial": ("expected 3 numbers", ports.ErrorCode.SENSOR_LINK),
+    "nan": ("NaN", ports.ErrorCode.SENSOR_LINK),
+    "saturated": ("saturated", ports.ErrorCode.FORCE_LIMIT),
+    "force_spike": ("max_force", ports.ErrorCode.FORCE_LIMIT),
+    "arm_reject": ("rejected", ports.ErrorCode.COMMAND_REJECTED),
+    "arm_timeout": ("in time", ports.ErrorCode.MOTION_TIMEOUT),
+}
+
+
+def test_every_fault_has_a_case():
+    assert set(FAULT_WORDS) == set(FAULTS)
+
+
+@pytest.mark.parametrize("fault", sorted(FAULT_WORDS))
+def test_fault_stops_lifts_and_names_itself(emulator, fault):
+    emu = emulator("--fault", fault, "--fault-stroke", "2", offset=0.9)
+    out = run_cycles(hil_scenario(emu.info), [0.0, -1.0, -0.5])
+    word, code = FAULT_WORDS[fault]
+    got_code, message = out["fault"]
+    assert got_code == code, message
+    assert word in message
+    assert out["status"][1] == ports.Phase.FAULT
+    assert out["wall"] < 10  # bounded wait
+    # no further insertion: the faulty stroke is the last one started
+    starts = emu.events("stroke_start")
+    assert len(starts) == (1 if fault == "arm_reject" else 2)
+    # a lift command after the fault, back to the approach height
+    moves = [e for e in emu.events("cmd") if e["cmd"] == "move_to"]
+    assert moves[-1]["pose"][2] == pytest.approx(LoadScenario().hardware.home_pose[2])
+    assert "tool lifted" in message
+    assert 1 in out["strokes"] and 2 not in out["strokes"]
+
+
+def test_emulator_killed_mid_stroke_is_a_bounded_link_fault(emulator):
+    import threading
+
+    emu = emulator(offset=0.9)
+
+    def killer():
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and len(emu.events("stroke_start")) < 2:
+            time.sleep(0.01)
+        emu.kill()
+
+    th = threading.Thread(target=killer)
+    th.start()
+    out = run_cycles(hil_scenario(emu.info), [0.0, -1.0, -0.5])
+    th.join()
+    code, message = out["fault"]
+    assert code in (ports.ErrorCode.SENSOR_LINK, ports.ErrorCode.ARM_LINK), message
+    assert out["wall"] < 10
+    assert sorted(out["strokes"]) == [1]
+
+
+def test_restart_after_a_fault_works(emulator):
+    emu = emulator("--fault", "arm_timeout", "--fault-stroke", "1")
+    assert run_cycles(hil_scenario(emu.info), [0.0])["fault"][0] == ports.ErrorCode.MOTION_TIMEOUT
+    emu.stop()
+    emu2 = emulator(offset=0.0)
+    out = run_cycles(hil_scenario(emu2.info), [0.0, 0.5])
+    assert out["fault"] == (0, "")
+    assert sorted(out["strokes"]) == [1, 2]
+
+
+def test_safety_refuses_large_actions_and_workspace_exits(emulator):
+    emu = emulator(offset=0.0)
+    out = run_cycles(hil_scenario(emu.info), [2.0])  # 4 regions > n = 3
+    assert out["fault"][0] == ports.ErrorCode.COMMAND_REJECTED
+    assert "beyond ±3 regions" in out["fault"][1]
+    assert emu.events("stroke_start") == []
+    emu2 = emulator(offset=0.0)
+    tight = hil_scenario(emu2.info, workspace_min=[-0.001, -0.003, -0.003],
+                         workspace_max=[0.001, 0.003, 0.02])
+    out = run_cycles(tight, [1.0, 1.0])  # second move would reach x = 2 mm
+    assert out["fault"][0] == ports.ErrorCode.COMMAND_REJECTED
+    assert "outside the workspace" in out["fault"][1]
+    assert len(emu2.events("stroke_start")) == 1
+
+
+def test_emulator_refuses_non_loopback_addresses(tmp_path, published_data):
+    from twin.hil_emulator import EmulatorError, check_bind_address
+
+    check_bind_address("127.0.0.1", False)
+    check_bind_address("localhost", False)
+    with pytest.raises(EmulatorError, match="not a loopback address"):
+        check_bind_address("0.0.0.0", False)
+    with pytest.raises(EmulatorError, match="allow_remote"):
+        check_bind_address("192.0.2.1", False)
+    check_bind_address("0.0.0.0", True)  # explicitly configured
+    from twin.cli import main
+
+    rc = main(["hil", "emulator", "--data", str(published_data / OFFSET_SWEEP), "--host",
+               "0.0.0.0", "--port", "0", "--serial-link", "", "--max-seconds", "1"])
+    assert rc == 2
+
+
+def test_parse_sample_line():
+    from twin.hardware import parse_sample_line
+
+    v, why = parse_sample_line(b"5.76 -1.34 -2.78\r")
+    assert why == "" and v.tolist() == [5.76, -1.34, -2.78]
+    assert parse_sample_line(b"1 2")[0] is None
+    assert "non-numeric" in parse_sample_line(b"a b c")[1]
+    assert "NaN" in parse_sample_line(b"NaN NaN NaN")[1]
+    assert parse_sample_line(b"\xff\xfe 1 2")[0] is None
+
+
+def test_protocol_versions_agree():
+    from twin import hardware, hil_emulator
+
+    assert hardware.PROTOCOL_VERSION == hil_emulator.PROTOCOL_VERSION
+
+
+def test_hardware_config_validation_names_fields():
+    from twin.scenario import ScenarioError
+
+    with pytest.raises(ScenarioError, match="hardware.fault"):
+        LoadScenario(data="hardware: {fault: melt}")
+    with pytest.raises(ScenarioError, match="hardware.workspace_max"):
+        LoadScenario(data="hardware: {workspace_min: [0, 0, 0], workspace_max: [0, 1, 1]}")
+    with pytest.raises(ScenarioError, match="hardware.arm_host"):
+        LoadScenario(data="hardware: {arm_host: 10.0.0.5}")

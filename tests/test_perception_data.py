@@ -1,0 +1,226 @@
+import warnings
+
+import numpy as np
+import pytest
+
+from perception import data as D
+
+
+def _series_text(rows, newline="\n", final_newline=True):
+    text = newline.join(" ".join(str(v) for v in r) for r in rows)
+    return text + (newline if final_newline else "")
+
+
+def _rows(length=70, base=0.0):
+    t = np.arange(length, dtype=float)
+    return [[round(base + 2.0 * i, 2), round(-1.5 * i, 2), round(0.5 * i, 2)] for i in t]
+
+
+def _folder(tmp_path, files, index_lines, newline="\n", final_newline=True, name="set"):
+    folder = tmp_path / name
+    folder.mkdir()
+    for fname, content in files.items():
+        (folder / fname).write_bytes(content.encode() if isinstance(content, str) else content)
+    idx = newline.join(index_lines) + (newline if final_newline else "")
+    (folder / "index.txt").write_bytes(idx.encode())
+    return folder
+
+
+def test_crlf_and_no_final_newline(tmp_path):
+    files = {"a.txt": _series_text(_rows(70), "\r\n"),
+             "b.txt": _series_text(_rows(68, 1.0), "\r\n", final_newline=False)}
+    folder = _folder(tmp_path, files, ["a.txt 2", "b.txt -3"], "\r\n", final_newline=False)
+    ds = D.load_folder(folder)
+    assert ds.series.shape == (2, 66, 3)
+    assert ds.series.dtype == np.float32
+    assert ds.labels.tolist() == [2, -3]
+    assert ds.padded.tolist() == [False, False]
+    assert ds.lengths.tolist() == [70, 68]
+    np.testing.assert_allclose(ds.series[1, :, 0], np.array(_rows(68, 1.0))[:66, 0], rtol=1e-6)
+
+
+def test_blank_lines_are_skipped(tmp_path):
+    text = _series_text(_rows(67)).replace("\n", "\n\n", 5)
+    folder = _folder(tmp_path, {"a.txt": "\n" + text + "\n  \n"}, ["", "a.txt 0", "  ", ""])
+    ds = D.load_folder(folder)
+    assert len(ds) == 1 and ds.lengths[0] == 67
+
+
+def test_short_series_padded_with_last_sample_and_flagged(tmp_path):
+    rows = _rows(60)
+    folder = _folder(tmp_path, {"a.txt": _series_text(rows)}, ["a.txt 1"])
+    ds = D.load_folder(folder)
+    assert ds.padded.tolist() == [True]
+    np.testing.assert_allclose(ds.series[0, 59:], np.repeat([rows[-1]], 7, axis=0), rtol=1e-6)
+
+
+def test_too_short_series_is_an_error(tmp_path):
+    folder = _folder(tmp_path, {"a.txt": _series_text(_rows(10))}, ["a.txt 1"])
+    with pytest.raises(D.DataError, match=r"a\.txt: 10 samples, need at least 33"):
+        D.load_folder(folder)
+
+
+def test_isolated_nan_repaired_by_interpolation_and_counted(tmp_path):
+    rows = _rows(70)
+    rows[10] = ["NaN", rows[10][1], "nan"]
+    rows[40] = [rows[40][0], "NaN", rows[40][2]]
+    folder = _folder(tmp_path, {"a.txt": _series_text(rows, "\r\n")}, ["a.txt 0"])
+    with pytest.warns(D.RepairWarning, match=r"a\.txt: repaired 2 NaN sample\(s\).*lines 11, 41"):
+        ds = D.load_folder(folder)
+    assert ds.repaired_nan == 2
+    assert np.isfinite(ds.series).all()
+    # linear ramps: interpolation restores the exact values
+    assert ds.series[0, 10, 0] == pytest.approx(20.0)
+    assert ds.series[0, 10, 2] == pytest.approx(5.0)
+    assert ds.series[0, 40, 1] == pytest.approx(-60.0)
+    # the good value on a partly bad line is kept
+    assert ds.series[0, 10, 1] == pytest.approx(-15.0)
+
+
+def test_nan_at_the_ends_takes_the_nearest_value():
+    a = np.array([[np.nan, 1.0], [2.0, 2.0], [3.0, np.nan]])
+    np.testing.assert_allclose(D.repair_bad_samples(a), [[2.0, 1.0], [2.0, 2.0], [3.0, 2.0]])
+
+
+def test_too_many_nan_is_an_error_naming_file_and_line(tmp_path):
+    rows = _rows(70)
+    for i in range(5, 13):  # 8 of 70 > 10 %
+        rows[i] = ["NaN", "NaN", "NaN"]
+    folder = _folder(tmp_path, {"bad.txt": _series_text(rows)}, ["bad.txt 1"])
+    with pytest.raises(D.DataError, match=r"bad\.txt:6: 8 of 70 samples are NaN"):
+        D.load_folder(folder)
+
+
+def test_wrong_column_count_names_file_and_line(tmp_path):
+    rows = _rows(70)
+    text = _series_text(rows).splitlines()
+    text[6] = "1.0 2.0"
+    folder = _folder(tmp_path, {"c.txt": "\n".join(text)}, ["c.txt 1"])
+    with pytest.raises(D.DataError, match=r"c\.txt:7: expected 3 columns `x y z`, got 2"):
+        D.load_folder(folder)
+
+
+def test_non_numeric_token_names_file_and_line(tmp_path):
+    text = _series_text(_rows(70)).splitlines()
+    text[3] = "1.0 abc 2.0"
+    folder = _folder(tmp_path, {"d.txt": "\r\n".join(text)}, ["d.txt 1"])
+    with pytest.raises(D.DataError, match=r"d\.txt:4: not a number: 'abc'"):
+        D.load_folder(folder)
+
+
+@pytest.mark.parametrize("label, why", [("4", r"label 4 outside -3\.\.3"),
+                                        ("-7", r"label -7 outside"),
+                                        ("1.5", r"label '1\.5' is not an integer"),
+                                        ("R1", r"label 'R1' is not an integer")])
+def test_bad_label_names_index_line(tmp_path, label, why):
+    files = {"a.txt": _series_text(_rows(70)), "b.txt": _series_text(_rows(70, 2.0))}
+    folder = _folder(tmp_path, files, ["a.txt 1", f"b.txt {label}"])
+    with pytest.raises(D.DataError, match=r"index\.txt:2: " + why):
+        D.load_folder(folder)
+
+
+def test_missing_series_file_and_index(tmp_path):
+    folder = _folder(tmp_path, {"a.txt": _series_text(_rows(70))}, ["a.txt 1", "gone.txt 0"])
+    with pytest.raises(D.DataError, match=r"index\.txt:2: series file gone\.txt not found"):
+        D.load_folder(folder)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(D.DataError, match=r"index\.txt: file not found"):
+        D.load_folder(empty)
+    with pytest.raises(D.DataError, match="data folder not found"):
+        D.load_folder(tmp_path / "nowhere")
+
+
+def test_index_line_shape_and_duplicate_names(tmp_path):
+    folder = _folder(tmp_path, {"a.txt": _series_text(_rows(70))}, ["a.txt 1 extra"])
+    with pytest.raises(D.DataError, match=r"index\.txt:1: expected `<file> <label>`"):
+        D.load_folder(folder)
+    folder2 = _folder(tmp_path, {"a.txt": _series_text(_rows(70))}, ["a.txt 1", "a.txt 1"],
+                      name="dup")
+    with pytest.raises(D.DataError, match=r"index\.txt:2: a\.txt already listed on line 1"):
+        D.load_folder(folder2)
+
+
+def test_duplicates_across_folders_kept_once(tmp_path):
+    same = _series_text(_rows(70))
+    f1 = _folder(tmp_path, {"a.txt": same, "b.txt": _series_text(_rows(70, 5))},
+                 ["a.txt 1", "b.txt 2"], name="one")
+    # same values with CRLF line endings still count as identical
+    f2 = _folder(tmp_path, {"x.txt": same.replace("\n", "\r\n"),
+                            "y.txt": _series_text(_rows(70, 9))}, ["x.txt 1", "y.txt 0"],
+                 name="two")
+    ds = D.load_folders([f1, f2])
+    assert len(ds) == 3
+    assert [p.split("/")[-1] for p in ds.files] == ["a.txt", "b.txt", "y.txt"]
+    assert len(ds.duplicates) == 1 and ds.duplicates[0][0].endswith("x.txt")
+    f3 = _folder(tmp_path, {"z.txt": same}, ["z.txt -1"], name="three")
+    with pytest.raises(D.DataError, match=r"z\.txt: identical to .*a\.txt but labelled -1"):
+        D.load_folders([f1, f3])
+
+
+def test_write_folder_round_trip(tmp_path):
+    rng = np.random.default_rng(1)
+    series = [rng.normal(0, 30, size=(n, 3)) for n in (66, 70, 72)]
+    out = D.write_folder(tmp_path / "w", series, [-3, 0, 3], names=["p.txt", "q.txt", "r.txt"])
+    ds = D.load_folder(out, length=66)
+    assert ds.labels.tolist() == [-3, 0, 3]
+    np.testing.assert_allclose(ds.series[1], series[1][:66], rtol=1e-5, atol=1e-4)
+    with pytest.raises(FileExistsError):
+        D.write_folder(tmp_path / "w", series, [0, 0, 0])
+    D.write_folder(tmp_path / "w", series[:1], [1], overwrite=True)
+    assert D.load_folder(tmp_path / "w").labels.tolist() == [1]
+    with pytest.raises(ValueError, match="label 5"):
+        D.write_folder(tmp_path / "x", series[:1], [5])
+    with pytest.raises(ValueError, match="NaN"):
+        D.write_folder(tmp_path / "y", [np.full((66, 3), np.nan)], [0])
+    with pytest.raises(ValueError, match="shape"):
+        D.write_folder(tmp_path / "z", [np.zeros((66, 2))], [0])
+
+
+def test_unlabelled_folder(tmp_path):
+    folder = tmp_path / "u"
+    folder.mkdir()
+    (folder / "1.txt").write_text(_series_text(_rows(66)))
+    (folder / "2.txt").write_text(_series_text(_rows(70, 3)))
+    ds = D.load_folder(folder, labelled=False)
+    assert ds.labels is None and len(ds) == 2
+    with pytest.raises(D.DataError, match="index.txt"):
+        D.load_folder(folder)
+
+
+def test_normalisation_optional():
+    x = np.random.default_rng(0).normal(5, 3, size=(10, 66, 3)).astype(np.float32)
+    mean, std = D.channel_stats(x)
+    y = D.normalize_series(x, mean, std)
+    np.testing.assert_allclose(y.reshape(-1, 3).mean(0), 0, atol=1e-4)
+    np.testing.assert_allclose(y.reshape(-1, 3).std(0), 1, atol=1e-4)
+
+
+def test_stratified_split_is_seeded_and_keeps_every_class():
+    labels = np.repeat(np.arange(-3, 4), [20, 14, 20, 12, 25, 25, 29])
+    tr, va = D.stratified_split(labels, 0.2, seed=3)
+    assert set(tr).isdisjoint(va) and len(tr) + len(va) == len(labels)
+    assert set(labels[va]) == set(range(-3, 4))
+    for c in range(-3, 4):
+        assert abs((labels[va] == c).sum() - 0.2 * (labels == c).sum()) <= 1
+    tr2, va2 = D.stratified_split(labels, 0.2, seed=3)
+    assert np.array_equal(va, va2)
+    _, va3 = D.stratified_split(labels, 0.2, seed=4)
+    assert not np.array_equal(va, va3)
+
+
+def test_published_sets(published_data):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the labelled sets have no NaN
+        ds = D.load_folders([published_data / "train_valid_set", published_data / "offset_sweep"])
+    assert len(ds) == 145 + 360 - 33
+    assert len(ds.duplicates) == 33
+    assert ds.series.shape[1:] == (66, 3)
+    assert np.isfinite(ds.series).all()
+    assert set(ds.labels.tolist()) == set(range(-3, 4))
+
+
+def test_published_unlabelled_nan_sample(published_data):
+    with pytest.warns(D.RepairWarning, match="240307-86.txt"):
+        values = D.load_series_file(published_data / "unlabeled" / "240307-86.txt")
+    assert np.isfinite(values).all() and values.shape == (66, 3)

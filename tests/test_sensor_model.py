@@ -1,0 +1,163 @@
+"""The magnetic tactile sensor: field model, digitisation, zeroing, seeding, LeafSystem."""
+
+import dataclasses as dc
+import math
+
+import numpy as np
+import pytest
+
+from twin import sensor as S
+from twin.sensor_config import SensorConfig, ValidateSensorConfig
+
+
+def quiet(**kw) -> SensorConfig:
+    """A noise-free sensor with a fine lsb, so shapes can be compared exactly."""
+    c = SensorConfig(noise_std=[0.0, 0.0, 0.0], lsb=1e-6, **kw)
+    ValidateSensorConfig(c)
+    return c
+
+
+def deformation(ux=0.0, uy=0.0, uz=0.0, roll=0.0, pitch=0.0, yaw=0.0):
+    return np.array([ux, uy, uz, roll, pitch, yaw])
+
+
+def test_zero_deformation_reads_zero_after_zeroing():
+    cfg = SensorConfig(x0=0.3e-3, y0=-0.2e-3, offset=[120.0, -40.0, 900.0])
+    out = S.stroke_counts(np.zeros((50, 6)), cfg, seed=3)
+    # Only noise remains: the mean error is the zero's (σ/√8 ≈ 0.35) plus the samples' (σ/√50),
+    # ≈ 0.4 counts; 1.5 is ~4σ. The spread is noise_std (1 count) plus the lsb rounding.
+    assert np.all(np.abs(out.mean(axis=0)) < 1.5)
+    assert np.all(out.std(axis=0) < 2.0)
+    noiseless = S.stroke_counts(np.zeros((10, 6)), quiet(x0=0.3e-3, offset=[5.0, 6.0, 7.0]), 0)
+    np.testing.assert_allclose(noiseless, 0.0, atol=1e-6)
+
+
+def test_pure_normal_load_changes_magnitude_only():
+    cfg = quiet(x0=0.4e-3, y0=0.25e-3)
+    b_rest = S.normalized_field(deformation(), cfg)
+    for uz in (0.05e-3, 0.2e-3, 0.5e-3):
+        b = S.normalized_field(deformation(uz=uz), cfg)
+        k = 2 * math.pi / cfg.wavelength
+        # Same direction, magnitude up by exactly e^(k·uz) (the gap shrinks by uz).
+        np.testing.assert_allclose(b / np.linalg.norm(b), b_rest / np.linalg.norm(b_rest),
+                                   atol=1e-12)
+        assert np.linalg.norm(b) / np.linalg.norm(b_rest) == pytest.approx(math.exp(k * uz))
+    # Relief (negative compression) weakens the field, also along the same direction.
+    assert np.linalg.norm(S.normalized_field(deformation(uz=-0.2e-3), cfg)) < np.linalg.norm(b_rest)
+
+
+def test_normal_load_does_not_move_shear_channels_at_centred_chip():
+    cfg = quiet()
+    counts = S.stroke_counts(np.array([deformation(), deformation(uz=0.3e-3)]), cfg, seed=0)
+    assert counts[1, 0] == pytest.approx(0.0, abs=1e-6)
+    assert counts[1, 1] == pytest.approx(0.0, abs=1e-6)
+    assert counts[1, 2] > 100.0
+
+
+def test_lateral_shear_sign_flips_y_channel():
+    cfg = quiet()
+    defs = np.array([deformation(), deformation(uy=0.1e-3), deformation(uy=-0.1e-3)])
+    c = S.stroke_counts(defs, cfg, seed=0)
+    assert c[1, 1] > 10.0
+    assert c[2, 1] == pytest.approx(-c[1, 1], rel=1e-9)
+    # Lateral shear does not leak into the axial channel.
+    assert c[1, 0] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_axial_push_reads_positive_x_and_follows_the_sinusoid():
+    cfg = quiet()
+    lam = cfg.wavelength
+    u = np.linspace(0.0, lam / 4, 6)
+    c = S.stroke_counts(np.array([deformation(ux=v) for v in u]), cfg, seed=0)
+    k = 2 * math.pi / lam
+    expected = cfg.gain[0] * math.exp(-k * cfg.gap) * np.sin(k * u)
+    np.testing.assert_allclose(c[:, 0], expected, rtol=1e-6, atol=1e-5)
+    assert np.all(np.diff(c[:, 0]) > 0)
+
+
+def test_yaw_at_offset_chip_is_local_shear():
+    cfg = quiet(chip_position=[0.0, 2e-3])
+    b_yaw = S.normalized_field(deformation(yaw=0.05), cfg)
+    b_shear = S.normalized_field(deformation(ux=-0.05 * 2e-3), cfg)
+    np.testing.assert_allclose(b_yaw, b_shear, atol=1e-15)
+
+
+def test_gap_cannot_close():
+    cfg = quiet()
+    b_full = S.normalized_field(deformation(uz=5 * cfg.gap), cfg)
+    b_min = S.normalized_field(deformation(uz=cfg.gap * (1 - cfg.min_gap_fraction)), cfg)
+    np.testing.assert_allclose(b_full, b_min)
+    assert np.all(np.isfinite(b_full))
+
+
+def test_quantisation_and_saturation():
+    cfg = SensorConfig(lsb=4.0, saturation=100.0)
+    np.testing.assert_array_equal(S.quantize([1.9, 2.1, -6.1], cfg), [0.0, 4.0, -8.0])
+    np.testing.assert_array_equal(S.quantize([99.0, 1e6, -1e6], cfg), [100.0, 100.0, -100.0])
+    # In a stroke the ADC clips the raw reading, so a huge push holds at saturation − zero.
+    cfg = dc.replace(SensorConfig(), noise_std=[0.0, 0.0, 0.0], saturation=300.0)
+    defs = np.array([deformation(), deformation(ux=0.5e-3), deformation(ux=0.9e-3)])
+    c = S.stroke_counts(defs, cfg, seed=0)
+    assert c[1, 0] == c[2, 0] == 300.0
+    # Zeroing after quantisation: counts stay multiples of the lsb relative to the zero.
+    cfg = SensorConfig(lsb=2.0, noise_std=[3.0, 3.0, 3.0])
+    c = S.stroke_counts(np.zeros((20, 6)), cfg, seed=5)
+    zero = S.zero_baseline(S.analog_counts(np.zeros(6), cfg), 5, 0, cfg)
+    steps = (c + zero) / 2.0
+    np.testing.assert_allclose(steps, np.round(steps), atol=1e-9)
+
+
+def test_zero_is_an_average_of_several_readings():
+    cfg = SensorConfig(zero_samples=8, noise_std=[2.0, 2.0, 2.0])
+    zero = S.zero_baseline(np.array([10.0, 20.0, 30.0]), seed=1, k=0, config=cfg)
+    # Integer readings averaged over 8: multiples of 1/8, generally not integers.
+    np.testing.assert_allclose(zero * 8, np.round(zero * 8), atol=1e-9)
+    assert np.all(np.abs(zero - [10, 20, 30]) < 4.0)
+
+
+def test_same_seed_same_series_other_seed_other_series():
+    cfg = SensorConfig()
+    rng = np.random.default_rng(0)
+    defs = np.cumsum(rng.normal(0, 1e-5, (60, 6)), axis=0)
+    a = S.stroke_counts(defs, cfg, seed=11)
+    b = S.stroke_counts(defs, cfg, seed=11)
+    c = S.stroke_counts(defs, cfg, seed=12)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+def test_latency_delays_whole_samples():
+    fs = 50.0
+    cfg = quiet(sample_rate=fs, latency=0.04)  # 2 samples
+    defs = np.array([deformation(ux=1e-4 * i) for i in range(8)])
+    no_lag = S.stroke_counts(defs, quiet(sample_rate=fs), seed=0)
+    lag = S.stroke_counts(defs, cfg, seed=0)
+    np.testing.assert_allclose(lag[2:], no_lag[:-2], atol=1e-6)
+    np.testing.assert_allclose(lag[:2], 0.0, atol=1e-6)
+
+
+def test_bad_inputs_named():
+    with pytest.raises(ValueError, match="6 entries"):
+        S.normalized_field(np.zeros(5), SensorConfig())
+    with pytest.raises(ValueError, match=r"sensor\.wavelength"):
+        ValidateSensorConfig(SensorConfig(wavelength=-1.0))
+    with pytest.raises(ValueError, match=r"sensor\.noise_std"):
+        ValidateSensorConfig(SensorConfig(noise_std=[1.0, -1.0, 1.0]))
+    with pytest.raises(ValueError, match=r"sensor\.randomization\.yaw_deg_range"):
+        c = SensorConfig()
+        c.randomization.yaw_deg_range = [2.0, -2.0]
+        ValidateSensorConfig(c)
+
+
+def test_scenario_rejects_bad_sensor_field():
+    from twin.scenario import LoadScenario, ScenarioError
+
+    with pytest.raises(ScenarioError, match=r"sensor\.zero_samples"):
+        LoadScenario(data="sensor: {zero_samples: 0}")
+
+
+def test_drift_grows_linearly_from_the_zero():
+    cfg = quiet(drift=[-4.5, 0.0, 9.0], sample_rate=45.0)
+    c = S.stroke_counts(np.zeros((46, 6)), cfg, seed=0)
+    np.testing.assert_allclose(c[:, 0], -4.5 * np.arange(46) / 45.0, atol=1e-5)
+    assert c[45, 2] == pytest.approx(9.0, abs=1e-5)

@@ -1,0 +1,114 @@
+"""`ffc-twin study`: outputs, the --json line, bad input refused before any work."""
+
+import json
+import sqlite3
+
+import pytest
+
+from studies.tiers import physics_available
+from twin.cli import main
+
+JSON_KEYS = {"trials", "completed", "success_rate_completed", "ci95", "false_stops", "no_stop",
+             "mean_insertions", "max_insertions"}
+
+
+def _run(capsys, *argv):
+    rc = main(["study", "--quiet", *map(str, argv)])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_matrix_study_outputs_and_json(tmp_path, capsys):
+    out = tmp_path / "s"
+    rc, stdout, err = _run(capsys, "--perception", "matrix", "--trials", 300, "--workers", 1,
+                           "--out", out, "--json")
+    assert rc == 0, err
+    last = json.loads(stdout.strip().splitlines()[-1])
+    assert set(last) == {"with_memory", "without_memory", "wall_s"}
+    for v in ("with_memory", "without_memory"):
+        s = last[v]
+        assert set(s) == JSON_KEYS
+        assert s["trials"] == 300
+        assert s["completed"] + s["no_stop"] <= 300
+        lo, hi = s["ci95"]
+        assert 0 <= lo <= s["success_rate_completed"] <= hi <= 1
+        assert 1 <= s["mean_insertions"] <= s["max_insertions"] <= 10
+    for name in ["report.html", "summary.json", "summary.csv", "trials.csv", "iterations.csv",
+                 "per_iteration.csv", "fig7.png", "false_stop_vs_offset.png",
+                 "false_stop_within_region.png"] + [f"fig7_{k}.png" for k in "ABCDEF"]:
+        assert (out / name).is_file(), name
+    html = (out / "report.html").read_text()
+    assert "data:image/png;base64," in html and 'src="http' not in html
+    assert html.count("<img") >= 8 and "exact analysis" in html
+    db = sqlite3.connect(out / "study.sqlite")
+    assert db.execute("SELECT COUNT(*) FROM trials").fetchone()[0] == 600
+    n_it = db.execute("SELECT COUNT(*) FROM iterations").fetchone()[0]
+    assert n_it == db.execute("SELECT SUM(insertions) FROM trials").fetchone()[0]
+    trials_csv = (out / "trials.csv").read_text().splitlines()
+    assert len(trials_csv) == 601 and trials_csv[0].startswith("variant,trial,initial_offset_mm")
+    # Without --resume the folder is refused; with it, nothing is left to do and the summary
+    # is the same.
+    rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 300, "--out", out)
+    assert rc == 2 and "--resume" in err
+    first = json.loads((out / "summary.json").read_text())
+    rc, stdout, err = _run(capsys, "--perception", "matrix", "--trials", 300, "--out", out,
+                           "--resume", "--json")
+    assert rc == 0, err
+    again = json.loads((out / "summary.json").read_text())
+    assert again["per_variant"] == first["per_variant"]
+    assert again["info"]["units_run_now"] == 0
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--trials", "0"], "--trials 0: must be >= 1"),
+    (["--trials", "-3"], "--trials -3: must be >= 1"),
+    (["--workers", "0"], "--workers 0: must be >= 1"),
+    (["--offset-range", "-5", "1"], "outside the workspace"),
+    (["--offset-range", "1", "-1"], "lo <= hi"),
+    (["--sensor", "bank:/nonexistent/bank", "--model", "/nonexistent/model"],
+     "model folder not found: /nonexistent/model"),
+    (["--sensor", "sideways"], "expected `physics` or `bank:DIR`"),
+    (["--sensor", "bank:/x", "--perception", "matrix"], "uses no sensor"),
+    (["--counts", "/nonexistent/counts.json", "--perception", "matrix"], "file not found"),
+    (["--variants", "with_memory,telepathy", "--perception", "matrix"], "unknown variant"),
+])
+def test_bad_input_is_refused_before_work(tmp_path, capsys, argv, message):
+    out = tmp_path / "never"
+    rc, _, err = _run(capsys, *argv, "--out", out)
+    assert rc == 2
+    assert message in err
+    assert not out.exists()
+
+
+def test_offset_margin_outside_workspace_names_the_field(tmp_path, capsys):
+    sc = tmp_path / "wide.yaml"
+    sc.write_text("Default:\n  study:\n    offset_margin_mm: 2.0\n")
+    rc, _, err = _run(capsys, "--scenario", sc, "--perception", "matrix", "--out", tmp_path / "o")
+    assert rc == 2 and "study.offset_margin_mm = 2" in err and "workspace" in err
+
+
+def test_refuses_to_resume_into_another_scenario(tmp_path, capsys):
+    out = tmp_path / "s"
+    rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 50, "--out", out)
+    assert rc == 0, err
+    other = tmp_path / "other.yaml"
+    other.write_text("Default:\n  memory:\n    gamma_target: 0.99\n")
+    before = sqlite3.connect(out / "study.sqlite").execute(
+        "SELECT COUNT(*) FROM trials").fetchone()[0]
+    rc, _, err = _run(capsys, "--scenario", other, "--perception", "matrix", "--trials", 50,
+                      "--out", out, "--resume")
+    assert rc == 2
+    assert "refusing to resume" in err and "scenario differs" in err
+    rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 60, "--out", out, "--resume")
+    assert rc == 2 and "trials: stored '50', this run '60'" in err
+    after = sqlite3.connect(out / "study.sqlite").execute(
+        "SELECT COUNT(*) FROM trials").fetchone()[0]
+    assert before == after
+
+
+@pytest.mark.skipif(physics_available(), reason="twin/episode.py exists: physics tier runs")
+def test_physics_tier_missing_fails_clearly(tmp_path, capsys):
+    out = tmp_path / "p"
+    rc, _, err = _run(capsys, "--out", out)
+    assert rc == 2 and "physics tier needs twin/episode.py" in err
+    assert not out.exists()

@@ -1,0 +1,105 @@
+"""Study plan, store and batched Algorithm 1 (no tiers, no CLI)."""
+
+import numpy as np
+import pytest
+
+from reliability.memory import MemoryModule, NoMemoryPolicy
+from reliability.filter import STUDY_COUNTS, matrix_from_counts
+from studies import seeds
+from studies.batched import run_batched, to_episodes
+from studies.store import IDENTITY_KEYS, StoreError, StudyStore
+
+
+def test_unit_size_one_is_seedsequence_spawn():
+    units = seeds.plan_units(11, 5, 1, (-1.75, 1.75))
+    children = np.random.SeedSequence(11).spawn(5)
+    for u, child in zip(units, children, strict=True):
+        rng = np.random.default_rng(child.spawn(2)[0])
+        assert u.offsets_mm[0] == pytest.approx(-1.75 + 3.5 * rng.random())
+        assert u.seeds[0] == rng.integers(0, 2**31 - 1, size=1, dtype=np.int64)[0]
+
+
+def test_plan_is_deterministic_and_unit_independent():
+    a = seeds.plan_units(3, 2500, 1000, (-1.0, 2.0))
+    b = seeds.plan_units(3, 2500, 1000, (-1.0, 2.0), only=[2])
+    assert [len(u.offsets_mm) for u in a] == [1000, 1000, 500]
+    np.testing.assert_array_equal(a[2].offsets_mm, b[0].offsets_mm)
+    np.testing.assert_array_equal(a[2].trials, np.arange(2000, 2500))
+    allo = np.concatenate([u.offsets_mm for u in a])
+    assert allo.min() >= -1.0 and allo.max() <= 2.0
+    assert abs(allo.mean() - 0.5) < 0.05  # uniform over the range
+    c = seeds.plan_units(4, 2500, 1000, (-1.0, 2.0))
+    assert not np.array_equal(a[0].offsets_mm, c[0].offsets_mm)
+    r1, r2 = a[1].episode_rng().random(3), b[0].episode_rng().random(3)
+    assert not np.array_equal(r1, r2)  # units 1 and 2 differ
+    np.testing.assert_array_equal(a[2].episode_rng().random(3), b[0].episode_rng().random(3))
+
+
+def test_plan_rejects_bad_input():
+    with pytest.raises(ValueError, match="trials must be >= 1"):
+        seeds.plan_units(0, 0, 1, (0, 1))
+    with pytest.raises(ValueError, match="lo <= hi"):
+        seeds.plan_units(0, 3, 1, (1, 0))
+
+
+def _identity(**kw):
+    d = {k: "x" for k in IDENTITY_KEYS}
+    d.update(kw)
+    return d
+
+
+def test_store_refuses_other_study_and_duplicates(tmp_path):
+    out = tmp_path / "s"
+    st = StudyStore.open_for(out, _identity(scenario_sha256="aaa"), "yaml", resume=False)
+    st.write_rows(0, "with_memory", [(0, "with_memory", 0, 0.1, 5, "correct_stop", 1, "")],
+                  [(0, "with_memory", 0, 0, 0, 0.1, 0, 0, 0.99, 1, 0, 1)], 0.01)
+    with pytest.raises(Exception, match="UNIQUE|PRIMARY"):
+        st.write_rows(0, "with_memory", [(0, "with_memory", 0, 0.1, 5, "correct_stop", 1, "")],
+                      [], 0.01)
+    assert st.count("trials") == 1 and st.done_units() == {(0, "with_memory")}
+    st.close()
+    with pytest.raises(StoreError, match="--resume"):
+        StudyStore.open_for(out, _identity(scenario_sha256="aaa"), "yaml", resume=False)
+    with pytest.raises(StoreError, match="scenario differs"):
+        StudyStore.open_for(out, _identity(scenario_sha256="bbb"), "yaml", resume=True)
+    with pytest.raises(StoreError, match="trials: stored 'x', this run '7'"):
+        StudyStore.open_for(out, _identity(scenario_sha256="aaa", trials="7"), "y", resume=True)
+    st = StudyStore.open_for(out, _identity(scenario_sha256="aaa"), "yaml", resume=True)
+    ep = st.episode(0, "with_memory")
+    assert ep.outcome == "correct_stop" and ep.iterations[0].stop
+    assert st.meta()["scenario_yaml"] == "yaml"
+    st.close()
+
+
+def test_batched_matches_study_rules():
+    M = matrix_from_counts(STUDY_COUNTS)
+    mem = MemoryModule(M, gamma_target=0.999, max_iterations=10, n=3)
+    nom = NoMemoryPolicy(M, max_iterations=10, n=3)
+    # A perception that is always right: memory needs 2 strokes from R2, no-memory stops at once
+    # in M; from R2 both move by -2 and stop in M.
+    def oracle(s, e, rng):
+        return s
+
+    edges, w = [-0.25, 0.25], 0.5
+    offs = np.array([0.0, 0.8, -1.6])  # M, R2, L3
+    kw = dict(edges_mm=edges, width_mm=w, n=3, max_iterations=10)
+    rng = np.random.default_rng(0)
+    a = to_episodes(run_batched(mem, "with_memory", [0, 1, 2], offs, [1, 2, 3], oracle, rng,
+                                **kw))
+    b = to_episodes(run_batched(nom, "without_memory", [0, 1, 2], offs, [1, 2, 3], oracle, rng,
+                                **kw))
+    assert [e.outcome for e in a] == ["correct_stop"] * 3
+    assert [e.outcome for e in b] == ["correct_stop"] * 3
+    assert [e.insertions for e in b] == [1, 2, 2]
+    assert b[1].iterations[1].action == -2 and b[1].iterations[1].true_status == 0
+    assert b[1].iterations[1].true_offset_mm == pytest.approx(-0.2)
+    assert all(e.insertions >= 2 for e in a)  # one stroke never reaches γ = 0.999
+    assert a[0].iterations[-1].reliability >= 0.999 and a[0].iterations[-1].stop
+
+    # A perception stuck one region right of the truth: without memory it stops where it
+    # perceives M, i.e. in L1 — a false stop.
+    def biased(s, e, rng):
+        return np.minimum(s + 1, 3)
+
+    c = to_episodes(run_batched(nom, "without_memory", [0], [-0.5], [0], biased, rng, **kw))
+    assert c[0].outcome == "false_stop" and c[0].iterations[0].true_status == -1

@@ -1,0 +1,94 @@
+"""A real `ffc-twin study` killed with SIGKILL mid-run continues with --resume: no lost and no
+duplicated rows, and the final results equal an uninterrupted run's."""
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+
+import pytest
+
+ARGS = ["--perception", "matrix", "--trials", "60000", "--unit-size", "300", "--workers", "2",
+        "--seed", "3", "--quiet"]
+TOTAL_UNITS = 200 * 2
+
+
+def _study(out, *extra):
+    return [sys.executable, "-m", "twin.cli", "study", *ARGS, "--out", str(out), *extra]
+
+
+def _units(db):
+    try:
+        con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=1)
+        try:
+            return con.execute("SELECT COUNT(*) FROM units").fetchone()[0]
+        finally:
+            con.close()
+    except sqlite3.Error:
+        return 0
+
+
+def _tables(db):
+    con = sqlite3.connect(db)
+    try:
+        trials = con.execute("SELECT * FROM trials ORDER BY variant, trial").fetchall()
+        its = con.execute("SELECT * FROM iterations ORDER BY variant, trial, iteration").fetchall()
+        units = con.execute("SELECT unit, variant, n_trials FROM units ORDER BY unit, variant"
+                            ).fetchall()
+    finally:
+        con.close()
+    return trials, its, units
+
+
+def _strip(summary):
+    summary = dict(summary)
+    summary.pop("wall_s")
+    summary.pop("info")
+    return summary
+
+
+@pytest.mark.slow
+def test_kill9_then_resume_equals_uninterrupted(tmp_path):
+    killed = tmp_path / "killed"
+    db = killed / "study.sqlite"
+    proc = subprocess.Popen(_study(killed), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while _units(db) < 10:
+            assert proc.poll() is None, "the study ended before it could be killed"
+            assert time.monotonic() < deadline, "the study committed nothing in 120 s"
+            time.sleep(0.02)
+    finally:
+        # The study and the pool workers it forked share the new session's process group.
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    done = _units(db)
+    assert 10 <= done < TOTAL_UNITS, done
+    trials, _, units = _tables(db)
+    assert len(trials) == sum(n for _, _, n in units)  # whole units only
+
+    r = subprocess.run(_study(killed, "--resume", "--json"), capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert f"resuming: {done} unit(s) already committed" in r.stdout
+    resumed_info = json.loads((killed / "summary.json").read_text())["info"]
+    assert resumed_info["units_run_now"] == TOTAL_UNITS - done
+
+    clean = tmp_path / "clean"
+    r2 = subprocess.run(_study(clean, "--json"), capture_output=True, text=True, timeout=300)
+    assert r2.returncode == 0, r2.stderr
+    a, b = _tables(db), _tables(clean / "study.sqlite")
+    assert len(a[0]) == 2 * 60000
+    assert a == b  # no lost, no duplicated, identical rows
+    sa = json.loads((killed / "summary.json").read_text())
+    sb = json.loads((clean / "summary.json").read_text())
+    assert _strip(sa) == _strip(sb)
+    ja = json.loads(r.stdout.strip().splitlines()[-1])
+    jb = json.loads(r2.stdout.strip().splitlines()[-1])
+    ja.pop("wall_s"), jb.pop("wall_s")
+    assert ja == jb

@@ -1,0 +1,118 @@
+"""The runner: matrix tier vs the exact analysis, 1 vs W workers, resume after a partial run."""
+
+import numpy as np
+import pytest
+
+from reliability.analysis import analyze
+from studies import seeds, summary
+from studies.runner import StudySpec, execute
+from studies.store import StudyStore, scenario_hash
+from studies.tiers import make_policy, make_tier
+from twin.regions import offset_range
+from twin.scenario import DumpScenario, LoadScenario
+
+
+def _spec(trials=3000, unit_size=500, tier="matrix", **kw):
+    sc = LoadScenario()
+    y = DumpScenario(sc, "Study")
+    rng = offset_range(sc.regions.edges_mm, sc.study.offset_margin_mm)
+    return StudySpec(scenario_yaml=y, scenario_name="Study", tier=tier, trials=trials, seed=5,
+                     unit_size=unit_size, offset_range_mm=rng, **kw), sc
+
+
+def _run(tmp_path, name, spec, workers):
+    st = StudyStore.open_for(tmp_path / name, spec.identity(scenario_hash(spec.scenario_yaml)),
+                             spec.scenario_yaml, resume=False)
+    execute(spec, st, workers=workers)
+    return st
+
+
+def _dump(st, variant):
+    rows = st.conn.execute("SELECT * FROM trials WHERE variant = ? ORDER BY trial",
+                           (variant,)).fetchall()
+    its = st.conn.execute("SELECT * FROM iterations WHERE variant = ? ORDER BY trial, iteration",
+                          (variant,)).fetchall()
+    return rows, its
+
+
+def test_same_results_for_1_and_2_workers(tmp_path):
+    spec, _ = _spec(trials=1200, unit_size=100)
+    a = _run(tmp_path, "w1", spec, 1)
+    b = _run(tmp_path, "w2", spec, 2)
+    for v in spec.variants:
+        ra, rb = _dump(a, v), _dump(b, v)
+        assert len(ra[0]) == 1200 and ra == rb
+    # Both variants ran on the same offsets and seeds.
+    t1, t2 = a.trial_table("with_memory"), a.trial_table("without_memory")
+    np.testing.assert_array_equal(t1["initial_offset_mm"], t2["initial_offset_mm"])
+    np.testing.assert_array_equal(t1["seed"], t2["seed"])
+
+
+def test_resume_redoes_only_missing_units(tmp_path):
+    spec, _ = _spec(trials=900, unit_size=100)
+    full = _run(tmp_path, "full", spec, 1)
+    part = StudyStore.open_for(tmp_path / "part", spec.identity(scenario_hash(spec.scenario_yaml)),
+                               spec.scenario_yaml, resume=False)
+    from studies.runner import run_task
+
+    for u in (0, 3, 8):  # a "killed" run that got three units done
+        _, v, tr, it, w = run_task(spec.as_dict(), u, "with_memory")
+        part.write_rows(u, v, tr, it, w)
+    info = execute(spec, part, workers=1)
+    assert info["tasks_run"] == 9 * 2 - 3
+    for v in spec.variants:
+        assert _dump(part, v) == _dump(full, v)
+
+
+def test_matrix_tier_agrees_with_exact_analysis():
+    """Large matrix-tier sample vs `reliability.analysis` (model: independent p(z|s))."""
+    spec, sc = _spec(trials=60000, unit_size=20000)
+    tier = make_tier(spec.as_dict())
+    r = sc.regions
+    lo, hi = spec.offset_range_mm
+    w = summary.status_weights(lo, hi, r.edges_mm, r.width_mm, r.n)
+    np.testing.assert_allclose(w, np.full(7, 1 / 7))  # 7 regions of 0.5 mm over 3.5 mm
+    units = seeds.plan_units(spec.seed, spec.trials, spec.unit_size, spec.offset_range_mm)
+    for v in spec.variants:
+        cols = [tier.run_unit(u, v) for u in units]
+        outcome = np.concatenate([c.trials["outcome"] for c in cols])
+        ins = np.concatenate([c.trials["insertions"] for c in cols])
+        exact = analyze(make_policy(sc, v), initial=w)["mean"]
+        n = outcome.size
+        for name, key in (("false_stop", "p_false_stop"), ("no_stop", "p_no_stop"),
+                          ("correct_stop", "p_correct")):
+            k = int(np.count_nonzero(outcome == name))
+            lo_ci, hi_ci = summary.clopper_pearson(k, n, level=0.999)
+            assert lo_ci <= exact[key] <= hi_ci, (v, name, k / n, exact[key])
+        se = ins.std() / np.sqrt(n)
+        assert abs(ins.mean() - exact["e_insertions_all"]) < 4 * se + 1e-9, v
+
+
+def test_clopper_pearson_known_values():
+    lo, hi = summary.clopper_pearson(0, 100)
+    assert lo == 0 and hi == pytest.approx(0.036217, abs=1e-5)
+    lo, hi = summary.clopper_pearson(100, 100)
+    assert hi == 1 and lo == pytest.approx(0.963783, abs=1e-5)
+    lo, hi = summary.clopper_pearson(98, 100)
+    assert lo == pytest.approx(0.929611, abs=1e-5) and hi == pytest.approx(0.997567, abs=1e-5)
+    assert summary.clopper_pearson(0, 0) == [0.0, 1.0]
+
+
+def test_per_iteration_series():
+    trials = {"trial": np.array([0, 1]), "initial_offset_mm": np.array([0.6, 0.0]),
+              "outcome": np.array(["correct_stop", "false_stop"], dtype=object),
+              "insertions": np.array([2, 1])}
+    its = {"trial": np.array([0, 0, 1]), "iteration": np.array([0, 1, 0]),
+           "action": np.array([0, -1, 0]), "true_status": np.array([2, 1, 1]),
+           "true_offset_mm": np.array([0.6, 0.1, 0.0]), "perception": np.array([1, 0, 0]),
+           "estimate": np.array([2, 0, 0]), "reliability": np.array([0.9, 0.9995, 0.5]),
+           "inserted": np.array([0, 0, 0]), "zero_mass": np.zeros(3, bool),
+           "stop": np.array([False, True, True])}
+    p = summary.per_iteration(trials, its, 3)
+    assert p["revisions"] == [1, 0, 0]
+    assert p["perception_accuracy"][0] == 0.0
+    assert p["memory_accuracy"][0] == pytest.approx(0.5)
+    assert p["stopped"] == [1, 1, 0]
+    assert p["stopped_success_rate"][0] == 0.0  # trial 1 stopped in R1
+    assert p["mae"] == [pytest.approx(1.5), pytest.approx(1.0), pytest.approx(1.0)]
+    assert p["cumulative_success_rate"] == [0.0, 0.0, 0.0]

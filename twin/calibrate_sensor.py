@@ -1,0 +1,580 @@
+"""`ffc-twin calibrate --data DIR [--also DIR] --out DIR`: fit the sensor and contact model to
+real recordings.
+
+What is fitted (scipy `least_squares`, trust-region reflective, bounded, each parameter mapped
+to [0, 1] between its bounds, log-mapped where it spans decades):
+- sensor: gains x y z, wavelength λ, the chip's place in the pattern (x0, y0) and on the pad
+  (chip_position), drift; the noise std is measured directly from the pre-contact samples;
+- contact (the quasi-static surrogate of `twin/dataset.py`): obstacle step, aligned-insertion
+  force profile, in-plane tilt, FFC axial compliance, lateral force fraction, normal lever,
+  contact-height scatter; and the motion: approach height (the insertion depth follows from the
+  median series length at the scenario's speed and sample rate).
+
+Objective: per region (label) and axis, the residual between the real mean trace and the twin's
+mean trace (noise-free, averaged over offsets spread across the region and 3 Gauss-Hermite
+contact heights), each axis scaled by the RMS of its real mean traces, plus a weak pull of every
+parameter to its starting value (1 % of its range) so degenerate directions stay put.
+
+Report (written to --out): per region and axis, the normalised cross-correlation (Pearson, zero
+lag) of the mean traces, the peak-amplitude ratio twin/real of the mean traces, and the energy
+distance between the real and twin series sets (each series flattened, axes scaled by the real
+per-axis std; 0 = same distribution); plots `traces.png` (real vs twin mean ± std per region and
+axis) and `trajectories.png` (the study's Fig. 3B: 3-D x, y, z mean trajectories, real beside
+twin); `report.json`, `report.md`; the fitted scenario `scenario.yaml` (name `Default`).
+
+A fit that does not converge (scipy status <= 0) or whose cost did not fall below the start
+writes no scenario: it prints its final residuals per region and axis and exits 1.
+"""
+
+import dataclasses as dc
+import math
+from pathlib import Path
+
+from twin.cli_common import (
+    CliError,
+    add_json_argument,
+    add_quiet_argument,
+    add_scenario_arguments,
+    emit_json,
+)
+
+LOAD_LENGTH = 120  # longer than any recording; the loader pads, we mask by true length
+
+
+def add_arguments(parser):
+    parser.add_argument("--data", required=True, metavar="DIR",
+                        help="labelled real recordings (published format), e.g. offset_sweep")
+    parser.add_argument("--also", action="append", default=[], metavar="DIR",
+                        help="further labelled folders fitted together (duplicates dropped)")
+    parser.add_argument("--out", required=True, metavar="DIR", help="report + scenario folder")
+    parser.add_argument("--offsets-per-region", type=int, default=9,
+                        help="twin offsets per region in the objective (default 9)")
+    parser.add_argument("--max-nfev", type=int, default=4000,
+                        help="cap on objective evaluations (default 4000)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the report's twin series")
+    parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    add_scenario_arguments(parser)
+    add_json_argument(parser)
+    add_quiet_argument(parser)
+
+
+# --- real data --------------------------------------------------------------------------------
+@dc.dataclass
+class RealSet:
+    series: "object"  # (N, LOAD_LENGTH, 3) float64, padded
+    labels: "object"  # (N,)
+    lengths: "object"  # (N,)
+    files: list
+    repaired_nan: int = 0
+    duplicates: int = 0
+
+
+def load_real(folders, n: int) -> RealSet:
+    """Labelled real series via `perception.data.load_folders` (its NaN/format policy)."""
+    import warnings
+
+    import numpy as np
+
+    from perception.data import DataError, load_folders
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ds = load_folders([str(f) for f in folders], LOAD_LENGTH, n=n, labelled=True,
+                              min_length=8)
+    except DataError as e:
+        raise CliError(str(e)) from None
+    return RealSet(np.asarray(ds.series, float), np.asarray(ds.labels), np.asarray(ds.lengths),
+                   list(ds.files), ds.repaired_nan, len(ds.duplicates))
+
+
+def masked_stats(series, lengths, T):
+    """Mean and std (T, 3) over series, sample i over the series at least i+1 long."""
+    import numpy as np
+
+    s = np.asarray(series, float)[:, :T]
+    mask = (np.arange(T)[None, :] < np.asarray(lengths)[:, None]).astype(float)[..., None]
+    cnt = np.maximum(mask.sum(axis=0), 1.0)
+    mean = (s * mask).sum(axis=0) / cnt
+    var = (((s - mean) ** 2) * mask).sum(axis=0) / cnt
+    return mean, np.sqrt(var)
+
+
+def real_profile(real: RealSet, labels, T):
+    return {lab: masked_stats(real.series[real.labels == lab], real.lengths[real.labels == lab], T)
+            for lab in labels}
+
+
+def noise_estimate(real: RealSet, pre: int = 25):
+    """Per-channel noise std (counts) from the first `pre` samples, each series detrended."""
+    import numpy as np
+
+    x = real.series[:, :pre]
+    t = np.arange(pre) - (pre - 1) / 2
+    slope = (x * t[None, :, None]).sum(axis=1) / (t**2).sum()
+    resid = x - x.mean(axis=1, keepdims=True) - slope[:, None, :] * t[None, :, None]
+    var = resid.var(axis=(0, 1)) * pre / (pre - 2)
+    return np.sqrt(np.maximum(var - 1.0 / 12.0, 0.0))  # minus the 1-count quantisation
+
+
+# --- metrics ----------------------------------------------------------------------------------
+def ncc(a, b) -> float:
+    """Zero-lag normalised cross-correlation (Pearson) of two traces; nan if one is flat."""
+    import numpy as np
+
+    a = np.asarray(a, float) - np.mean(a)
+    b = np.asarray(b, float) - np.mean(b)
+    den = math.sqrt(float((a * a).sum() * (b * b).sum()))
+    return float((a * b).sum() / den) if den > 0 else math.nan
+
+
+def amplitude_ratio(twin, real) -> float:
+    """Peak |mean trace| of the twin over the real's."""
+    import numpy as np
+
+    r = float(np.max(np.abs(real)))
+    return float(np.max(np.abs(twin))) / r if r > 0 else math.nan
+
+
+def energy_distance(X, Y) -> float:
+    """Energy distance 2E|X−Y| − E|X−X'| − E|Y−Y'| between two sample sets (rows)."""
+    import numpy as np
+    from scipy.spatial.distance import cdist
+
+    X = np.asarray(X, float)
+    Y = np.asarray(Y, float)
+    if len(X) < 2 or len(Y) < 2:
+        return math.nan
+    return float(2 * cdist(X, Y).mean() - cdist(X, X).mean() - cdist(Y, Y).mean())
+
+
+AXES = ("x", "y", "z")
+
+
+def compare(real: RealSet, twin_series, twin_labels, labels, T):
+    """Per region and axis: NCC, amplitude ratio; per region: energy distance. Plain dicts."""
+    import numpy as np
+
+    twin_series = np.asarray(twin_series, float)
+    twin_labels = np.asarray(twin_labels)
+    twin_len = np.full(len(twin_series), twin_series.shape[1])
+    scale = np.array([real.series[:, :T, a][np.arange(T)[None, :] < real.lengths[:, None]].std()
+                      for a in range(3)])
+    scale = np.maximum(scale, 1e-9)
+    out = {}
+    for lab in labels:
+        rs = real.series[real.labels == lab]
+        rl = real.lengths[real.labels == lab]
+        ts = twin_series[twin_labels == lab]
+        rm, _ = masked_stats(rs, rl, T)
+        tm, _ = masked_stats(ts, twin_len[twin_labels == lab], T)
+        row = {}
+        for a, name in enumerate(AXES):
+            row[f"ncc_{name}"] = ncc(tm[:, a], rm[:, a])
+            row[f"amp_{name}"] = amplitude_ratio(tm[:, a], rm[:, a])
+        # Energy distance on the common length, padded samples as loaded (last value held).
+        X = (rs[:, :T] / scale).reshape(len(rs), -1)
+        Y = (ts[:, :T] / scale).reshape(len(ts), -1)
+        row["energy"] = energy_distance(X, Y)
+        # Reference: the same statistic between two halves of the real set (sampling floor).
+        half = len(X) // 2
+        row["energy_real_halves"] = energy_distance(X[:half], X[half:2 * half])
+        row["n_real"] = int(len(rs))
+        row["n_twin"] = int(len(ts))
+        out[int(lab)] = row
+    return out
+
+
+def targets_met(metrics) -> dict:
+    nccs = [m[f"ncc_{a}"] for m in metrics.values() for a in ("x", "y")]
+    amps = [m[f"amp_{a}"] for m in metrics.values() for a in ("x", "y")]
+    return {"ncc_xy_min": min(nccs), "ncc_xy_ok": bool(min(nccs) >= 0.9),
+            "amp_xy_min": min(amps), "amp_xy_max": max(amps),
+            "amp_xy_ok": bool(0.8 <= min(amps) and max(amps) <= 1.25)}
+
+
+# --- the fitted parameters -------------------------------------------------------------------
+# (name, lower, upper, log-mapped)
+PARAMS = [
+    ("gain_x", 50.0, 5e5, True),
+    ("gain_y", 50.0, 5e5, True),
+    ("gain_z", 50.0, 5e5, True),
+    ("wavelength", 1.5e-3, 20e-3, True),
+    ("x0", -1.0e-3, 1.0e-3, False),
+    ("y0", -1.0e-3, 1.0e-3, False),
+    ("chip_px", -10e-3, 10e-3, False),
+    ("chip_py", -10e-3, 10e-3, False),
+    ("drift_x", -40.0, 40.0, False),
+    ("drift_y", -40.0, 40.0, False),
+    ("drift_z", -40.0, 40.0, False),
+    ("step_height", 0.0, 2.0e-3, False),
+    ("step_distance", 0.3e-3, 1.6e-3, False),
+    ("step_width", 0.02e-3, 0.4e-3, True),
+    ("insert_contact_depth", 0.0, 2.0e-3, False),
+    ("insert_stiffness_ratio", 0.02, 3.0, True),
+    ("insert_peak_travel", 0.03e-3, 1.5e-3, True),
+    ("insert_hold_fraction", 0.0, 1.0, False),
+    ("tilt", -0.05, 0.05, False),
+    ("axial_ratio", 0.01, 100.0, True),
+    ("lateral_fraction", -0.3, 0.3, False),
+    ("lateral_fraction_slope", -0.3, 0.3, False),
+    ("insert_lateral_bias", -0.3, 0.3, False),
+    ("insert_lateral_slope", -0.3, 0.3, False),
+    ("normal_lever", -5e-3, 5e-3, False),
+    ("height_jitter", 0.0, 0.4e-3, False),
+    ("approach_height", 0.3e-3, 6.0e-3, False),
+]
+
+
+def get_params(scenario) -> dict:
+    s, g, m = scenario.sensor, scenario.sensor.surrogate, scenario.motion
+    v = dict(gain_x=s.gain[0], gain_y=s.gain[1], gain_z=s.gain[2], wavelength=s.wavelength,
+             x0=s.x0, y0=s.y0, chip_px=s.chip_position[0], chip_py=s.chip_position[1],
+             drift_x=s.drift[0], drift_y=s.drift[1], drift_z=s.drift[2],
+             approach_height=m.approach_height)
+    for name, *_ in PARAMS:
+        if hasattr(g, name):
+            v[name] = getattr(g, name)
+    return v
+
+
+def set_params(scenario, v: dict, *, stroke_samples_target=None, noise_std=None):
+    """A copy of `scenario` with the values `v` (names of PARAMS) applied."""
+    s = scenario.sensor
+    g = dc.replace(s.surrogate, **{k: float(v[k]) for k in v if hasattr(s.surrogate, k)})
+    sensor = dc.replace(
+        s, gain=[float(v["gain_x"]), float(v["gain_y"]), float(v["gain_z"])],
+        wavelength=float(v["wavelength"]), x0=float(v["x0"]), y0=float(v["y0"]),
+        chip_position=[float(v["chip_px"]), float(v["chip_py"])],
+        drift=[float(v["drift_x"]), float(v["drift_y"]), float(v["drift_z"])], surrogate=g,
+        noise_std=list(noise_std) if noise_std is not None else s.noise_std)
+    m = scenario.motion
+    approach = float(v["approach_height"])
+    depth = m.insert_depth
+    if stroke_samples_target is not None:
+        # The stroke spans (T − 1) sample periods at the commanded speed.
+        depth = (stroke_samples_target - 1) * m.insert_speed / s.sample_rate - approach
+    motion = dc.replace(m, approach_height=approach, insert_depth=float(depth))
+    return dc.replace(scenario, sensor=sensor, motion=motion)
+
+
+def _to_unit(v: dict):
+    import numpy as np
+
+    u = []
+    for name, lo, hi, log in PARAMS:
+        x = min(max(float(v[name]), lo), hi)
+        u.append((math.log(x / lo) / math.log(hi / lo)) if log else (x - lo) / (hi - lo))
+    return np.clip(np.array(u), 0.0, 1.0)
+
+
+def _from_unit(u) -> dict:
+    out = {}
+    for (name, lo, hi, log), x in zip(PARAMS, u, strict=True):
+        out[name] = lo * (hi / lo) ** x if log else lo + x * (hi - lo)
+    return out
+
+
+_GH = ((-1.224744871391589, 0.2954089751509193), (0.0, 1.1816359006036772),
+       (1.224744871391589, 0.2954089751509193))  # 3-point Gauss-Hermite (probabilists'), Σw=√π·…
+
+
+def twin_mean_traces(scenario, labels, T, per_region: int):
+    """Noise-free twin mean trace (T, 3) per label, averaged over offsets and contact heights."""
+    import numpy as np
+
+    from twin import dataset as D
+    from twin.regions import region_interval
+    from twin.sensor import analog_counts
+
+    r = scenario.regions
+    p0 = D.nominal_params(scenario)
+    jit = scenario.sensor.surrogate.height_jitter
+    wsum = sum(w for _, w in _GH)
+    drift = np.asarray(scenario.sensor.drift)[None, :] * np.arange(T)[:, None] \
+        / scenario.sensor.sample_rate
+    out = {}
+    for lab in labels:
+        lo, hi = region_interval(int(lab), r.edges_mm, r.width_mm)
+        offsets = lo + (np.arange(per_region) + 0.5) / per_region * (hi - lo)
+        acc = np.zeros((T, 3))
+        for e in offsets:
+            for z, w in _GH:
+                p = dc.replace(p0, height_offset=math.sqrt(2.0) * jit * z)
+                q = D.surrogate_deformation(e, scenario, p)
+                a = analog_counts(q, scenario.sensor)
+                c = a - a[0]
+                if len(c) < T:
+                    c = np.vstack([c, np.repeat(c[-1:], T - len(c), axis=0)])
+                acc += (w / wsum) * c[:T]
+        out[int(lab)] = acc / per_region + drift
+    return out
+
+
+def fit(scenario, real: RealSet, *, per_region=9, max_nfev=4000, log=print):
+    """Least-squares fit; returns (fitted scenario or None, info dict)."""
+    import numpy as np
+    from scipy.optimize import least_squares
+
+    labels = sorted(int(x) for x in np.unique(real.labels))
+    T = int(np.min(real.lengths))
+    T_target = int(np.median(real.lengths))
+    prof = real_profile(real, labels, T)
+    real_means = np.stack([prof[lab][0] for lab in labels])  # (R, T, 3)
+    scale = np.sqrt((real_means**2).mean(axis=(0, 1)))
+    scale = np.maximum(scale, 1e-6)
+    noise = noise_estimate(real)
+    base = set_params(scenario, get_params(scenario), stroke_samples_target=T_target,
+                      noise_std=noise)
+    v0 = _initial_guess(base, real_means, labels, T, T_target)
+    u0 = _to_unit(v0)
+    prior_w = 0.01 * math.sqrt(real_means.size)
+
+    def model(u):
+        sc = set_params(base, _from_unit(u), stroke_samples_target=T_target)
+        if sc.motion.insert_depth <= 0:
+            return None
+        tw = twin_mean_traces(sc, labels, T, per_region)
+        return np.stack([tw[lab] for lab in labels])
+
+    def residuals(u):
+        tm = model(u)
+        if tm is None:
+            data = np.full(real_means.size, 10.0)
+        else:
+            data = ((tm - real_means) / scale).ravel()
+        return np.concatenate([data, prior_w * (u - u0)])
+
+    r0 = residuals(u0)
+    log(f"calibrate: {len(real.labels)} real series, {len(labels)} regions, T = {T} samples "
+        f"(median length {T_target}); {len(PARAMS)} parameters; start cost {0.5 * r0 @ r0:.4g}")
+    res = least_squares(residuals, u0, bounds=(0.0, 1.0), method="trf", x_scale=1.0,
+                        diff_step=1e-2, max_nfev=max_nfev, xtol=1e-8, ftol=1e-8)
+    vals = _from_unit(res.x)
+    tm = model(res.x)
+    per = {}
+    for i, lab in enumerate(labels):
+        per[lab] = {a: float(np.sqrt(np.mean(((tm[i, :, k] - real_means[i, :, k]) / scale[k])**2)))
+                    for k, a in enumerate(AXES)}
+    info = dict(status=int(res.status), message=str(res.message), nfev=int(res.nfev),
+                start_cost=float(0.5 * r0 @ r0), final_cost=float(res.cost),
+                residual_rms=per, values=vals, T=T, T_target=T_target,
+                noise_std=[float(x) for x in noise], labels=labels, scale=scale.tolist())
+    converged = res.status > 0 and res.cost < 0.5 * r0 @ r0
+    info["converged"] = bool(converged)
+    if not converged:
+        return None, info
+    fitted = set_params(base, vals, stroke_samples_target=T_target, noise_std=noise)
+    return fitted, info
+
+
+def _initial_guess(base, real_means, labels, T, T_target):
+    """Start: onset from the data's blocked regions, gains by linear scaling of the twin."""
+    import numpy as np
+
+    v = get_params(base)
+    fs = base.sensor.sample_rate
+    speed = base.motion.insert_speed
+    blocked = [i for i, lab in enumerate(labels) if lab != 0]
+    onsets = []
+    for i in blocked:
+        x = real_means[i, :, 0]
+        above = np.flatnonzero(x > 0.1 * x.max())
+        if len(above):
+            onsets.append(above[0])
+    if onsets:
+        v["approach_height"] = float(np.median(onsets)) * speed / fs
+    # Drift: the mean slope of the pre-contact part.
+    pre = int(max(5, min(onsets) - 3)) if onsets else T // 2
+    t = np.arange(pre) / fs
+    for k, a in enumerate(AXES):
+        y = real_means[:, :pre, k].mean(axis=0)
+        v[f"drift_{a}"] = float(np.polyfit(t, y, 1)[0])
+    sc = set_params(base, v, stroke_samples_target=T_target)
+    tw = twin_mean_traces(sc, labels, T, 5)
+    tm = np.stack([tw[lab] for lab in labels])
+    for k, a in enumerate(AXES):
+        num = float((tm[blocked, :, k] * real_means[blocked, :, k]).sum())
+        den = float((tm[blocked, :, k] ** 2).sum())
+        if den > 0 and num > 0:
+            v[f"gain_{a}"] = v[f"gain_{a}"] * num / den
+    return v
+
+
+# --- report ----------------------------------------------------------------------------------
+def twin_report_set(scenario, labels, per_region_counts: dict, seed: int):
+    """Noisy, randomised twin series (as `ffc-twin dataset generate` makes), per label."""
+    import numpy as np
+
+    from twin import dataset as D
+
+    series, labs = [], []
+    for lab in labels:
+        k = per_region_counts[lab]
+        ss = np.random.SeedSequence([seed, lab + 100])
+        for child in ss.spawn(k):
+            _, _, _, counts = D.generate_one((0, lab, _dump(scenario), child, "surrogate"))
+            series.append(counts)
+            labs.append(lab)
+    L = max(len(s) for s in series)
+    out = np.stack([np.vstack([s, np.repeat(s[-1:], L - len(s), axis=0)]) for s in series])
+    return out, np.asarray(labs)
+
+
+_DUMPS = {}
+
+
+def _dump(scenario):
+    from twin.scenario import DumpScenario
+
+    key = id(scenario)
+    if key not in _DUMPS:
+        _DUMPS[key] = DumpScenario(scenario, "Twin")
+    return _DUMPS[key]
+
+
+def plot_traces(path, real: RealSet, twin_series, twin_labels, labels, T):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    names = {-3: "L3", -2: "L2", -1: "L1", 0: "M", 1: "R1", 2: "R2", 3: "R3"}
+    fig, axes = plt.subplots(3, len(labels), figsize=(2.6 * len(labels), 7), sharex=True,
+                             squeeze=False)
+    t = np.arange(T)
+    tl = np.full(len(twin_series), twin_series.shape[1])
+    for j, lab in enumerate(labels):
+        rm, rs = masked_stats(real.series[real.labels == lab], real.lengths[real.labels == lab], T)
+        tm, ts = masked_stats(twin_series[twin_labels == lab], tl[twin_labels == lab], T)
+        for k, a in enumerate(AXES):
+            ax = axes[k, j]
+            ax.plot(t, rm[:, k], color="k", lw=1.5, label="real")
+            ax.fill_between(t, rm[:, k] - rs[:, k], rm[:, k] + rs[:, k], color="k", alpha=0.15)
+            ax.plot(t, tm[:, k], color="tab:red", lw=1.5, label="twin")
+            ax.fill_between(t, tm[:, k] - ts[:, k], tm[:, k] + ts[:, k], color="tab:red",
+                            alpha=0.15)
+            if k == 0:
+                ax.set_title(names.get(lab, str(lab)))
+            if j == 0:
+                ax.set_ylabel(f"{a} (counts)")
+            if k == 2:
+                ax.set_xlabel("sample")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle("real vs twin: mean ± std per region and axis")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def plot_trajectories(path, real: RealSet, twin_series, twin_labels, labels, T):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig = plt.figure(figsize=(11, 5))
+    cmap = plt.get_cmap("coolwarm")
+    tl = np.full(len(twin_series), twin_series.shape[1])
+    for col, (title, getter) in enumerate((
+            ("real", lambda lab: masked_stats(real.series[real.labels == lab],
+                                              real.lengths[real.labels == lab], T)[0]),
+            ("twin", lambda lab: masked_stats(twin_series[twin_labels == lab],
+                                              tl[twin_labels == lab], T)[0]))):
+        ax = fig.add_subplot(1, 2, col + 1, projection="3d")
+        for lab in labels:
+            m = getter(lab)
+            c = cmap((lab - min(labels)) / max(1, max(labels) - min(labels)))
+            ax.plot(m[:, 0], m[:, 1], m[:, 2], color=c, label=str(lab))
+            ax.scatter(m[-1:, 0], m[-1:, 1], m[-1:, 2], color=c, s=12)
+        ax.set_xlabel("x")
+        ax.set_ylabel("y")
+        ax.set_zlabel("z")
+        ax.set_title(f"{title}: mean (x, y, z) per region")
+        if col == 0:
+            ax.legend(fontsize=7, title="label")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def _markdown(metrics, info, targets, data_desc):
+    lines = [f"# Sensor/contact calibration ({data_desc})", "",
+             f"fit: status {info['status']} ({info['message']}), {info['nfev']} evaluations, "
+             f"cost {info['start_cost']:.4g} → {info['final_cost']:.4g}", "",
+             "| region | NCC x | NCC y | NCC z | amp x | amp y | amp z | energy | energy (real halves) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for lab, m in metrics.items():
+        lines.append(f"| {lab} | {m['ncc_x']:.3f} | {m['ncc_y']:.3f} | {m['ncc_z']:.3f} | "
+                     f"{m['amp_x']:.2f} | {m['amp_y']:.2f} | {m['amp_z']:.2f} | "
+                     f"{m['energy']:.2f} | {m['energy_real_halves']:.2f} |")
+    lines += ["", f"targets: min NCC(x, y) = {targets['ncc_xy_min']:.3f} (≥ 0.9: "
+              f"{targets['ncc_xy_ok']}); amplitude ratios (x, y) in "
+              f"[{targets['amp_xy_min']:.2f}, {targets['amp_xy_max']:.2f}] (0.8–1.25: "
+              f"{targets['amp_xy_ok']})", ""]
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    import json
+
+    import numpy as np
+
+    from twin.cli_common import load_scenario_from_args
+    from twin.scenario import DumpScenario, ValidateScenario
+
+    scenario = load_scenario_from_args(args)
+    if args.offsets_per_region < 1:
+        raise CliError(f"--offsets-per-region must be >= 1, got {args.offsets_per_region}")
+    folders = [Path(args.data)] + [Path(p) for p in args.also]
+    for f in folders:
+        if not f.is_dir():
+            raise CliError(f"{f}: data folder not found")
+    real = load_real(folders, scenario.regions.n)
+    say = (lambda *a, **k: None) if args.json else print
+    fitted, info = fit(scenario, real, per_region=args.offsets_per_region,
+                       max_nfev=args.max_nfev, log=say)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if fitted is None:
+        rows = "; ".join(f"{lab}: " + ", ".join(f"{a} {v:.3f}" for a, v in r.items())
+                         for lab, r in info["residual_rms"].items())
+        print(f"ffc-twin calibrate: the fit did not converge (status {info['status']}: "
+              f"{info['message']}; cost {info['start_cost']:.4g} → {info['final_cost']:.4g}); "
+              f"final RMS residuals per region and axis (in units of the axis' RMS): {rows}. "
+              f"No scenario written.", file=__import__("sys").stderr)
+        (out / "fit_failed.json").write_text(json.dumps(
+            {k: v for k, v in info.items() if k != "values"} | {"values": info["values"]},
+            indent=1, default=float))
+        if args.json:
+            emit_json({"converged": False, **{k: info[k] for k in
+                                              ("status", "message", "final_cost")}})
+        return 1
+    ValidateScenario(fitted)
+    labels = info["labels"]
+    T = info["T"]
+    counts = {lab: int((real.labels == lab).sum()) for lab in labels}
+    twin_series, twin_labels = twin_report_set(fitted, labels, counts, args.seed)
+    metrics = compare(real, twin_series, twin_labels, labels, T)
+    targets = targets_met(metrics)
+    (out / "scenario.yaml").write_text(
+        "# Fitted by `ffc-twin calibrate` on " + ", ".join(str(f) for f in folders) + "\n"
+        + DumpScenario(fitted, "Default"))
+    if not args.no_plots:
+        plot_traces(out / "traces.png", real, twin_series, twin_labels, labels, T)
+        plot_trajectories(out / "trajectories.png", real, twin_series, twin_labels, labels, T)
+    report = {"data": [str(f) for f in folders], "series": int(len(real.labels)),
+              "duplicates_dropped": real.duplicates, "nan_repaired": real.repaired_nan,
+              "fit": {k: v for k, v in info.items()}, "metrics": metrics, "targets": targets}
+    (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
+    (out / "report.md").write_text(_markdown(metrics, info, targets,
+                                             ", ".join(f.name for f in folders)))
+    say(_markdown(metrics, info, targets, ", ".join(f.name for f in folders)))
+    say(f"wrote {out / 'scenario.yaml'}, report.md, report.json"
+        + ("" if args.no_plots else ", traces.png, trajectories.png"))
+    if args.json:
+        emit_json({"converged": True, "out": str(out), "targets": targets,
+                   "metrics": metrics, "final_cost": info["final_cost"]})
+    return 0

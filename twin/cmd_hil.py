@@ -1,0 +1,142 @@
+"""`ffc-twin hil emulator` (serve the emulated rig) and `ffc-twin hil run` (one Algorithm 1
+episode against real I/O or the emulator, same iteration table as `simulate`)."""
+
+import json
+import sys
+from pathlib import Path
+
+from twin.cli_common import (
+    CliError,
+    add_json_argument,
+    add_scenario_arguments,
+    emit_json,
+    load_scenario_from_args,
+)
+
+
+def add_arguments(parser):
+    sub = parser.add_subparsers(dest="hil_command", metavar="SUBCOMMAND")
+    sub.required = True
+    emu = sub.add_parser("emulator", help="serve an emulated arm (TCP) + tactile sensor (pty)",
+                         description="Serve the arm protocol on loopback TCP and the tactile "
+                                     "stream on a pseudo-terminal, backed by replay of "
+                                     "recordings or by the twin.")
+    add_scenario_arguments(emu)
+    emu.add_argument("--backend", choices=("replay", "twin"), default=None,
+                     help="default: hardware.emulator_backend")
+    emu.add_argument("--data", metavar="DIR", default=None,
+                     help="published-format folder for replay (default: "
+                          "hardware.emulator_data_dir)")
+    emu.add_argument("--offset", type=float, metavar="MM", default=None,
+                     help="hidden true initial offset (mm; default hardware.emulator_offset_mm)")
+    emu.add_argument("--seed", type=int, default=None, help="default: scenario random_seed")
+    emu.add_argument("--host", default=None, help="listening address (default hardware.arm_host)")
+    emu.add_argument("--port", type=int, default=None,
+                     help="TCP port (default hardware.arm_port; 0 = any free port)")
+    emu.add_argument("--allow-remote", action="store_true",
+                     help="allow a non-loopback listening address")
+    emu.add_argument("--serial-link", metavar="PATH", default=None,
+                     help="symlink to the pseudo-terminal (default hardware.sensor_device)")
+    emu.add_argument("--rate", type=float, default=None, metavar="HZ",
+                     help="sample rate of the stream (default hardware.emulator_sample_rate)")
+    emu.add_argument("--speed", type=float, default=None,
+                     help="motion speed factor (default hardware.emulator_speed)")
+    emu.add_argument("--fault", default=None, help="inject a fault (hardware_config.FAULTS)")
+    emu.add_argument("--fault-stroke", type=int, default=None, help="1-based stroke of the fault")
+    emu.add_argument("--journal", metavar="FILE", default="", help="JSON-lines event journal")
+    emu.add_argument("--ready-file", metavar="FILE", default="",
+                     help="write {pid, host, arm_port, serial, ...} here once serving")
+    emu.add_argument("--max-seconds", type=float, default=0.0,
+                     help="exit after this many seconds (0 = run until SIGTERM)")
+    run = sub.add_parser("run", help="run one Algorithm 1 episode against the hardware ports",
+                         description="Run one closed-loop episode on the hardware station "
+                                     "(real rig or emulator) and print the iteration table.")
+    add_scenario_arguments(run)
+    run.add_argument("--no-memory", action="store_true", help="the study's no-memory baseline")
+    run.add_argument("--emulator-info", metavar="FILE", default=None,
+                     help="ready file of `hil emulator`: takes the serial device and arm port")
+    run.add_argument("--sensor-device", default=None, help="override hardware.sensor_device")
+    run.add_argument("--arm-port", type=int, default=None, help="override hardware.arm_port")
+    run.add_argument("--log", metavar="FILE", default=None,
+                     help="episode log, JSON lines written as iterations happen "
+                          "(default hardware.log_file)")
+    add_json_argument(run)
+
+
+def run(args) -> int:
+    if args.hil_command == "emulator":
+        return _run_emulator(args)
+    return _run_episode(args)
+
+
+def _run_emulator(args) -> int:
+    from twin import hil_emulator as emu
+
+    scenario = load_scenario_from_args(args)
+    h = scenario.hardware
+    backend_name = args.backend or h.emulator_backend
+    data = args.data if args.data is not None else h.emulator_data_dir
+    offset = args.offset if args.offset is not None else h.emulator_offset_mm
+    seed = args.seed if args.seed is not None else scenario.random_seed
+    try:
+        backend = emu.make_backend(scenario, backend_name, data_dir=data, offset_mm=offset,
+                                   seed=seed)
+        emulator = emu.Emulator(
+            scenario, backend,
+            host=args.host or h.arm_host,
+            port=h.arm_port if args.port is None else args.port,
+            serial_link=h.sensor_device if args.serial_link is None else args.serial_link,
+            rate=h.emulator_sample_rate if args.rate is None else args.rate,
+            speed=h.emulator_speed if args.speed is None else args.speed,
+            fault=h.fault if args.fault is None else args.fault,
+            fault_stroke=h.fault_stroke if args.fault_stroke is None else args.fault_stroke,
+            journal=args.journal, seed=seed,
+            allow_remote=args.allow_remote or h.allow_remote)
+    except (emu.EmulatorError, OSError) as e:
+        raise CliError(f"hil emulator: {e}") from e
+    emu.install_signal_handlers(emulator)
+
+    def ready(info):
+        if args.ready_file:
+            emu.write_ready_file(args.ready_file, info)
+        print(json.dumps(info), flush=True)
+
+    try:
+        emulator.serve(max_seconds=args.max_seconds, ready=ready)
+    finally:
+        emulator.close()
+    return 0
+
+
+def _run_episode(args) -> int:
+    import dataclasses as dc
+
+    from twin.episode import format_iteration_table, run_hardware_episode
+
+    scenario = load_scenario_from_args(args)
+    h = scenario.hardware
+    if args.emulator_info:
+        path = Path(args.emulator_info)
+        try:
+            info = json.loads(path.read_text())
+            h = dc.replace(h, sensor_device=info["serial"], arm_port=int(info["arm_port"]),
+                           arm_host=info["host"])
+        except (OSError, ValueError, KeyError) as e:
+            raise CliError(f"--emulator-info {path}: not a ready file of `hil emulator`: {e}") \
+                from e
+    if args.sensor_device is not None:
+        h = dc.replace(h, sensor_device=args.sensor_device)
+    if args.arm_port is not None:
+        h = dc.replace(h, arm_port=args.arm_port)
+    if args.log is not None:
+        h = dc.replace(h, log_file=args.log)
+    scenario = dc.replace(scenario, hardware=h)
+    variant = "without_memory" if args.no_memory else "with_memory"
+    record = run_hardware_episode(scenario, variant)
+    print(format_iteration_table(record))
+    if args.json:
+        emit_json(dc.asdict(record))
+    if record.outcome == "fault":
+        print(f"ffc-twin hil run: fault: {record.fault}", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,67 @@
+"""`ffc-twin simulate`: one closed-loop episode (Algorithm 1) in the twin, its iteration table and
+outcome (the study's per-test tables S2-S5)."""
+
+import sys
+
+from twin.cli_common import (
+    CliError,
+    add_json_argument,
+    add_scenario_arguments,
+    emit_json,
+    load_scenario_from_args,
+)
+
+
+def add_arguments(parser):
+    add_scenario_arguments(parser)
+    parser.add_argument("--offset", type=float, required=True, metavar="MM",
+                        help="initial lateral offset of the FFC from the slot centre (mm, + = "
+                             "right = world +x)")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="sensor-noise seed (default: the scenario's random_seed)")
+    parser.add_argument("--no-memory", action="store_true",
+                        help="the study's baseline: act on the raw perception (u = -z), stop at "
+                             "the first z = 0")
+    parser.add_argument("--meshcat", action="store_true",
+                        help="show the episode in meshcat on 127.0.0.1 (recorded; replayable)")
+    parser.add_argument("--meshcat-html", metavar="FILE", default=None,
+                        help="with --meshcat: save the recording as a self-contained HTML file")
+    add_json_argument(parser)
+
+
+def run(args) -> int:
+    import dataclasses as dc
+    import math
+
+    scenario = load_scenario_from_args(args)
+    if not math.isfinite(args.offset):
+        raise CliError(f"--offset {args.offset}: must be a finite number of mm")
+    limit = scenario.arm.max_lateral_mm
+    if abs(args.offset) > limit:
+        raise CliError(f"--offset {args.offset} mm is outside the lateral workspace "
+                       f"±{limit} mm (arm.max_lateral_mm)")
+    seed = scenario.random_seed if args.seed is None else args.seed
+    variant = "without_memory" if args.no_memory else "with_memory"
+    meshcat = None
+    if args.meshcat:
+        from pydrake.geometry import Meshcat, MeshcatParams
+
+        meshcat = Meshcat(MeshcatParams(host="localhost"))
+        print(f"meshcat: {meshcat.web_url()}", file=sys.stderr)
+    from perception.model import ModelError
+    from twin.episode import format_iteration_table, run_episode
+
+    try:
+        record = run_episode(scenario, args.offset, seed, variant, meshcat=meshcat)
+    except ModelError as e:
+        raise CliError(f"perception model: {e}") from e
+    print(format_iteration_table(record))
+    if meshcat is not None and args.meshcat_html:
+        with open(args.meshcat_html, "w") as f:
+            f.write(meshcat.StaticHtml())
+        print(f"meshcat recording saved to {args.meshcat_html}", file=sys.stderr)
+    if args.json:
+        emit_json(dc.asdict(record))
+    if meshcat is not None and sys.stdin.isatty():
+        input("meshcat: press Enter to exit ")
+    return 1 if record.outcome == "fault" else 0

@@ -1,0 +1,245 @@
+"""The controller subdiagram: Algorithm 1 sequencer + PerceptionSystem + MemorySystem.
+
+`MakeController(scenario, variant)` is built once and connects only to the public ports of
+twin/ports.py (input `arm.status`, `tactile.stroke`; output `arm.cycle_command`), so the same
+controller runs against the simulated station, the hardware emulator or the real rig.
+
+Algorithm 1 on the port contract, one cycle per iteration i (0-based):
+  request cycle seq = i + 1 with lateral move u_i·δ (u_0 = 0) → wait for `arm.status`
+  completed_seq = seq (the stroke's series is then on `tactile.stroke`) → PerceptionSystem gives
+  z_i for that stroke → MemorySystem shifts its belief by u_i and updates with z_i → the sequencer
+  records the iteration and either stops (`memory.stop`), gives up after K =
+  scenario.memory.max_iterations strokes ("no stop"), or requests the next cycle with
+  u_{i+1} = `memory.next_action`. An arm fault (`arm.status` error_code ≠ 0) ends the episode at
+  once, without a further insertion. Its end is on `controller.done` (a monitor turns it into
+  `EventStatus.ReachedTermination`); the iteration log is in the sequencer's state.
+"""
+
+import dataclasses as dc
+import math
+
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import DiagramBuilder, EventStatus, LeafSystem
+
+from twin import ports
+from twin.ports import ErrorCode
+
+# Controller-internal port names (between the sequencer and the memory).
+PERCEPTION_STATUS = "perception.status"  # [stroke_seq, z]
+MEMORY_ACTION_EXECUTED = "memory.action_executed"
+MEMORY_ESTIMATE = "memory.estimate"
+MEMORY_RELIABILITY = "memory.reliability"
+MEMORY_NEXT_ACTION = "memory.next_action"
+MEMORY_STOP = "memory.stop"
+MEMORY_ITERATION = "memory.iteration"
+MEMORY_ZERO_MASS = "memory.zero_mass"
+CONTROLLER_DONE = "controller.done"  # vector 2: [done 0/1, ErrorCode of a fault]
+CONTROLLER_LOG = "controller.log"  # abstract ControllerLog
+
+# Sequencer steps.
+REQUEST, WAIT_CYCLE, WAIT_MEMORY, DONE = range(4)
+ERROR_NAMES = {v: k for k, v in vars(ErrorCode).items() if not k.startswith("_")}
+
+
+@dc.dataclass(frozen=True)
+class IterationRow:
+    """What the controller itself knows of one iteration (no ground truth)."""
+
+    iteration: int
+    seq: int
+    action: int
+    perception: int
+    estimate: int
+    reliability: float
+    zero_mass: bool
+    stop: bool
+    t_done: float  # s, when the memory had updated
+
+
+@dc.dataclass(frozen=True)
+class ControllerLog:
+    step: int = REQUEST
+    seq: int = 0  # last requested cycle
+    action: int = 0  # u of that cycle (units of δ)
+    rows: tuple = ()
+    done: bool = False
+    stopped: bool = False
+    fault_code: int = ErrorCode.OK
+    fault: str = ""
+    t_wait: float = 0.0
+
+
+def next_step(log: ControllerLog, *, t: float, arm_status, perception_seq: int, z: int,
+              memory_iteration: int, memory_stop: bool, next_action: int, estimate: int,
+              reliability: float, zero_mass: bool, max_iterations: int, n: int,
+              memory_timeout: float) -> ControllerLog:
+    """One decision of the sequencer (pure; the LeafSystem is a thin wrapper)."""
+    if log.done:
+        return log
+    completed, _phase, _busy, error = (int(round(v)) for v in arm_status)
+    if error != ErrorCode.OK:
+        name = ERROR_NAMES.get(error, str(error))
+        return dc.replace(log, done=True, fault_code=error,
+                          fault=f"arm.status error {error} ({name}) during cycle {log.seq}")
+    if log.step == REQUEST:
+        if completed < log.seq:
+            return log  # the previous cycle has not finished (cannot happen after WAIT_CYCLE)
+        return dc.replace(log, step=WAIT_CYCLE, seq=log.seq + 1, t_wait=t)
+    if log.step == WAIT_CYCLE:
+        if completed >= log.seq:
+            return dc.replace(log, step=WAIT_MEMORY, t_wait=t)
+        return log
+    if log.step == WAIT_MEMORY:
+        i = len(log.rows)
+        if perception_seq == log.seq and memory_iteration >= i + 1:
+            stop = bool(memory_stop)
+            row = IterationRow(iteration=i, seq=log.seq, action=log.action, perception=int(z),
+                               estimate=int(estimate), reliability=float(reliability),
+                               zero_mass=bool(zero_mass), stop=stop, t_done=t)
+            rows = log.rows + (row,)
+            if stop:
+                return dc.replace(log, rows=rows, done=True, stopped=True)
+            if len(rows) >= max_iterations:
+                return dc.replace(log, rows=rows, done=True, stopped=False)
+            u = int(next_action)
+            if abs(u) > n:
+                return dc.replace(log, rows=rows, done=True, fault_code=ErrorCode.COMMAND_REJECTED,
+                                  fault=f"memory.next_action {u} beyond ±{n} regions")
+            return dc.replace(log, rows=rows, step=REQUEST, action=u, t_wait=t)
+        if t - log.t_wait > memory_timeout:
+            return dc.replace(log, done=True, fault_code=ErrorCode.SENSOR_LINK,
+                              fault=f"no perception/memory update for stroke {log.seq} within "
+                                    f"{memory_timeout} s (perception seq {perception_seq}, "
+                                    f"memory iteration {memory_iteration})")
+    return log
+
+
+class SequencerSystem(LeafSystem):
+    """Algorithm 1's loop on the port contract; decisions in `next_step`."""
+
+    def __init__(self, scenario, period: float = 0.01, memory_timeout: float = 1.0):
+        super().__init__()
+        self._width = scenario.regions.width_mm
+        self._n = scenario.regions.n
+        self._K = scenario.memory.max_iterations
+        self._memory_timeout = memory_timeout
+        self._log = self.DeclareAbstractState(AbstractValue.Make(ControllerLog()))
+        self._status = self.DeclareVectorInputPort(ports.ARM_STATUS, 4)
+        self._perception = self.DeclareVectorInputPort(PERCEPTION_STATUS, 2)
+        self._iteration = self.DeclareVectorInputPort(MEMORY_ITERATION, 1)
+        self._stop = self.DeclareVectorInputPort(MEMORY_STOP, 1)
+        self._next = self.DeclareVectorInputPort(MEMORY_NEXT_ACTION, 1)
+        self._estimate = self.DeclareVectorInputPort(MEMORY_ESTIMATE, 1)
+        self._reliability = self.DeclareVectorInputPort(MEMORY_RELIABILITY, 1)
+        self._zero_mass = self.DeclareVectorInputPort(MEMORY_ZERO_MASS, 1)
+        state = {self.all_state_ticket()}
+        self.DeclareVectorOutputPort(ports.ARM_CYCLE_COMMAND, 2, self._CalcCommand,
+                                     prerequisites_of_calc=state)
+        self.DeclareVectorOutputPort(MEMORY_ACTION_EXECUTED, 1, self._CalcAction,
+                                     prerequisites_of_calc=state)
+        self.DeclareVectorOutputPort(CONTROLLER_DONE, 2, self._CalcDone,
+                                     prerequisites_of_calc=state)
+        self.DeclareAbstractOutputPort(CONTROLLER_LOG, lambda: AbstractValue.Make(ControllerLog()),
+                                       self._CalcLog, prerequisites_of_calc=state)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._DoStep)
+
+    def get_log(self, context) -> ControllerLog:
+        return context.get_abstract_state(self._log).get_value()
+
+    def _DoStep(self, context, state):
+        log = self.get_log(context)
+        if log.done:
+            return EventStatus.DidNothing()
+        seq, z = self._perception.Eval(context)
+        zero = self._zero_mass.Eval(context)[0] if self._zero_mass.HasValue(context) else 0.0
+        rel = float(self._reliability.Eval(context)[0])
+        new = next_step(
+            log, t=context.get_time(), arm_status=self._status.Eval(context),
+            perception_seq=int(round(seq)), z=int(round(z)),
+            memory_iteration=int(round(self._iteration.Eval(context)[0])),
+            memory_stop=bool(self._stop.Eval(context)[0] > 0.5),
+            next_action=int(round(self._next.Eval(context)[0])),
+            estimate=int(round(self._estimate.Eval(context)[0])),
+            reliability=rel if math.isfinite(rel) else math.nan,
+            zero_mass=bool(zero > 0.5), max_iterations=self._K, n=self._n,
+            memory_timeout=self._memory_timeout)
+        if new is not log:
+            state.get_mutable_abstract_state(self._log).set_value(new)
+        return EventStatus.Succeeded()
+
+    def _CalcCommand(self, context, output):
+        log = self.get_log(context)
+        output.SetFromVector([float(log.seq), log.action * self._width])
+
+    def _CalcAction(self, context, output):
+        log = self.get_log(context)
+        output.SetFromVector([float(log.action)])
+
+    def _CalcDone(self, context, output):
+        log = self.get_log(context)
+        output.SetFromVector([1.0 if log.done else 0.0, float(log.fault_code)])
+
+    def _CalcLog(self, context, output):
+        output.set_value(self.get_log(context))
+
+
+def make_policy(scenario, variant: str):
+    """The memory policy of a variant (`with_memory`, `without_memory`, ...) from the scenario."""
+    from reliability.memory import policy_from_scenario
+
+    return policy_from_scenario(variant, scenario)
+
+
+def MakeController(scenario, variant: str = "with_memory", *, classifier=None, policy=None,
+                   name: str = "controller"):
+    """The controller Diagram. Inputs `arm.status`, `tactile.stroke`; outputs
+    `arm.cycle_command`, `controller.done`, `controller.log` and the perception/memory signals.
+
+    `classifier`: a perception.model.Classifier (default: the scenario's model); `policy`: a
+    reliability.memory policy (default: `variant` with the scenario's memory settings).
+    """
+    from perception.system import PerceptionSystem
+    from reliability.system import MemorySystem
+
+    if policy is None:
+        policy = make_policy(scenario, variant)
+    builder = DiagramBuilder()
+    # classifier None: the scenario's model folder (perception.model_dir, "" = shipped model)
+    perception = builder.AddNamedSystem(
+        "perception", PerceptionSystem.from_scenario(scenario, classifier))
+    memory = builder.AddNamedSystem("memory", MemorySystem(policy))
+    sequencer = builder.AddNamedSystem("sequencer", SequencerSystem(scenario))
+    status = perception.GetOutputPort(PERCEPTION_STATUS)
+    builder.Connect(status, memory.GetInputPort(PERCEPTION_STATUS))
+    builder.Connect(status, sequencer.GetInputPort(PERCEPTION_STATUS))
+    builder.Connect(sequencer.GetOutputPort(MEMORY_ACTION_EXECUTED),
+                    memory.GetInputPort(MEMORY_ACTION_EXECUTED))
+    for port in (MEMORY_ITERATION, MEMORY_STOP, MEMORY_NEXT_ACTION, MEMORY_ESTIMATE,
+                 MEMORY_RELIABILITY, MEMORY_ZERO_MASS):
+        builder.Connect(memory.GetOutputPort(port), sequencer.GetInputPort(port))
+    builder.ExportInput(sequencer.GetInputPort(ports.ARM_STATUS), ports.ARM_STATUS)
+    builder.ExportInput(perception.GetInputPort(ports.TACTILE_STROKE), ports.TACTILE_STROKE)
+    builder.ExportOutput(sequencer.GetOutputPort(ports.ARM_CYCLE_COMMAND),
+                         ports.ARM_CYCLE_COMMAND)
+    builder.ExportOutput(sequencer.GetOutputPort(CONTROLLER_DONE), CONTROLLER_DONE)
+    builder.ExportOutput(sequencer.GetOutputPort(CONTROLLER_LOG), CONTROLLER_LOG)
+    builder.ExportOutput(status, PERCEPTION_STATUS)
+    for port in (MEMORY_ESTIMATE, MEMORY_RELIABILITY, MEMORY_ITERATION, MEMORY_STOP):
+        builder.ExportOutput(memory.GetOutputPort(port), port)
+    diagram = builder.Build()
+    diagram.set_name(name)
+    return diagram
+
+
+def ConnectController(builder, station, controller):
+    """Wire a controller to a station (sim or hardware) through the public ports only."""
+    builder.Connect(station.GetOutputPort(ports.ARM_STATUS),
+                    controller.GetInputPort(ports.ARM_STATUS))
+    builder.Connect(station.GetOutputPort(ports.TACTILE_STROKE),
+                    controller.GetInputPort(ports.TACTILE_STROKE))
+    builder.Connect(controller.GetOutputPort(ports.ARM_CYCLE_COMMAND),
+                    station.GetInputPort(ports.ARM_CYCLE_COMMAND))
+
+
+def sequencer_of(controller) -> SequencerSystem:
+    return controller.GetSubsystemByName("sequencer")

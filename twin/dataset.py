@@ -1,0 +1,292 @@
+"""Synthetic tactile series from the twin, in the published format.
+
+Two engines turn a lateral offset into one stroke's pad deformation; the sensor model
+(`twin.sensor.stroke_counts`, the same pure functions as the `MagneticTactileSensor` LeafSystem)
+turns that into counts:
+
+- `surrogate` (default): the quasi-static contact model below, cheap enough for calibration
+  (thousands of strokes per second) and for large datasets;
+- `physics`: one Drake insertion per series through `twin.station.run_cycle` (the station
+  engineer's module), when it exists.
+
+Contact surrogate (quasi-static, pad frame of `twin/sensor.py`: x axial +up, y lateral = world
++x, z normal = compression)
+-------------------------------------------------------------------------------------------
+The tool descends at v = `motion.insert_speed` from `motion.approach_height` above the housing
+top to `motion.insert_depth` below it; sample i (f_s = `sensor.sample_rate`) has travelled
+D_i = v·i/f_s. With the offset e (m), edges P_L, P_R of the insertable region, side σ = +1 right of
+P_R, −1 left of P_L, 0 inside, and the distance beyond the edge d ≥ 0, the tip first touches at
+travel h_c = h_a − z_s + j (j ~ N(0, height_jitter²) per stroke) where the touched surface height is
+
+    blocked:  z_s = −c_d·max(0, 1 − d/c_w) + h_r·logistic((d − d_r)/w_r) + σ·(w/2)·tilt
+    inserted: z_s = −insert_contact_depth
+
+(c_w, c_d: the socket's entry chamfer width and depth; h_r, d_r, w_r: `step_*`, the raised lip of
+the housing). With the travel past contact s = max(0, D − h_c) the axial tip force is
+
+    blocked:  F = k_eff·s,      k_eff = 1 / (1/k_x + 1/k_ffc),  k_ffc = axial_ratio·κ/L²
+    inserted: F = ρ·k_eff·s_p·g(s/s_p),  g(u) = u (u ≤ 1), h + (1 − h)·e^(−(u − 1)) (u > 1)
+
+(k_x: pad axial stiffness, κ: `ffc.bending_stiffness`, L: `ffc.free_length`, ρ, s_p, h: the
+`insert_*` fields). The lateral tip force is, blocked, F_y = σ·(lateral_fraction + lateral_fraction_slope·d/δ)·F
+and, inserted, F_y = (insert_lateral_bias + insert_lateral_slope·ξ)·F with ξ ∈ [−1, 1] the
+position across the insertable region; both bounded by the friction cone |F_y| ≤ μ·F
+(μ = `ffc.friction`). Both act at the tip, at r = (−L, r_y, n) from the bushing
+origin (r_y = σ·(w/2 − d/2) the contact patch's centroid across the width, n = normal_lever),
+so the bushing carries the force (F, F_y, 0) and the moment r × F, and deforms by
+
+    u = (F/k_x, F_y/k_y, 0),   θ = (−n·F_y, n·F, −L·F_y − r_y·F) / k_θ        (per axis)
+
+with k_x, k_y and k_θ from `pad.force_stiffness` / `pad.torque_stiffness`. Domain
+randomisation (`sensor.randomization`) scales friction, pad and FFC stiffness, sensor gain and
+noise, insertion speed and depth, and adds a small yaw/pitch misalignment (yaw adds to the tilt,
+pitch rotates part of the axial force into the pad normal).
+
+Seeding: series j of a run with seed S uses `SeedSequence(S).spawn` child j for its offset,
+randomisation and noise, so the result is identical for any number of workers.
+"""
+
+import dataclasses as dc
+import math
+from pathlib import Path
+
+import numpy as np
+
+from twin.regions import region_interval
+from twin.sensor import stroke_counts
+
+ENGINES = ("surrogate", "physics")
+
+
+@dc.dataclass
+class StrokeParams:
+    """The physical values one surrogate stroke uses (SI), after domain randomisation."""
+
+    k_pad: np.ndarray  # (3,) N/m, pad x y z
+    k_rot: np.ndarray  # (3,) N·m/rad
+    k_ffc: float  # N/m, axial compliance of the free FFC (series with the pad)
+    friction: float
+    speed: float  # m/s
+    approach: float  # m above the housing top at the stroke start
+    depth: float  # m below the housing top at the stroke end
+    tilt: float  # rad, in-plane roll misalignment (+ lowers the right corner)
+    pitch: float  # rad, misalignment about the width axis
+    height_offset: float  # m, this stroke's contact-height scatter
+
+
+def nominal_params(scenario) -> StrokeParams:
+    sc = scenario.sensor.surrogate
+    L = scenario.ffc.free_length
+    return StrokeParams(
+        k_pad=np.asarray(scenario.pad.force_stiffness, float),
+        k_rot=np.asarray(scenario.pad.torque_stiffness, float),
+        k_ffc=sc.axial_ratio * scenario.ffc.bending_stiffness / L**2,
+        friction=scenario.ffc.friction,
+        speed=scenario.motion.insert_speed,
+        approach=scenario.motion.approach_height,
+        depth=scenario.motion.insert_depth,
+        tilt=sc.tilt,
+        pitch=0.0,
+        height_offset=0.0,
+    )
+
+
+def stroke_samples(p: StrokeParams, sample_rate: float) -> int:
+    """Samples in one stroke: from the approach height to the insertion depth, both ends."""
+    return int(round(sample_rate * (p.approach + p.depth) / p.speed)) + 1
+
+
+def surrogate_deformation(offset_mm: float, scenario, p: StrokeParams, n_samples=None):
+    """(T, 6) pad deformation of one stroke at lateral offset `offset_mm` (module docstring)."""
+    sc = scenario.sensor.surrogate
+    fs = scenario.sensor.sample_rate
+    T = stroke_samples(p, fs) if n_samples is None else int(n_samples)
+    edges = scenario.regions.edges_mm
+    e = float(offset_mm)
+    if e > edges[1]:
+        side, d = 1.0, (e - edges[1]) * 1e-3
+    elif e < edges[0]:
+        side, d = -1.0, (edges[0] - e) * 1e-3
+    else:
+        side, d = 0.0, 0.0
+    w = scenario.ffc.width
+    L = scenario.ffc.free_length
+    k_eff = 1.0 / (1.0 / p.k_pad[0] + 1.0 / p.k_ffc)
+    travel = p.speed * np.arange(T) / fs
+    tilt = p.tilt
+    if side != 0.0:
+        cw, cd = scenario.socket.chamfer, scenario.socket.chamfer_depth
+        z_s = (-cd * max(0.0, 1.0 - d / cw)
+               + sc.step_height / (1.0 + math.exp(-(d - sc.step_distance) / sc.step_width))
+               + side * 0.5 * w * tilt)
+    else:
+        z_s = -sc.insert_contact_depth
+    h_c = p.approach - z_s + p.height_offset
+    s = np.maximum(0.0, travel - h_c)
+    if side != 0.0:
+        F = k_eff * s
+        delta = scenario.regions.width_mm * 1e-3
+        F_y = side * (sc.lateral_fraction + sc.lateral_fraction_slope * d / delta) * F
+        r_y = side * (0.5 * w - 0.5 * d)
+    else:
+        sp = sc.insert_peak_travel
+        u = s / sp
+        hold = sc.insert_hold_fraction
+        g = np.where(u <= 1.0, u, hold + (1.0 - hold) * np.exp(-(u - 1.0)))
+        F = sc.insert_stiffness_ratio * k_eff * sp * g
+        half = 0.5 * (edges[1] - edges[0])
+        xi = (e - 0.5 * (edges[0] + edges[1])) / half if half > 0 else 0.0
+        F_y = (sc.insert_lateral_bias + sc.insert_lateral_slope * xi) * F
+        r_y = 0.0
+    F_y = np.clip(F_y, -p.friction * F, p.friction * F)
+    # A pitch misalignment tips part of the axial load into the pad normal.
+    F_n = F * math.sin(p.pitch)
+    F_x = F * math.cos(p.pitch)
+    n = sc.normal_lever
+    q = np.zeros((T, 6))
+    q[:, 0] = F_x / p.k_pad[0]
+    q[:, 1] = F_y / p.k_pad[1]
+    q[:, 2] = F_n / p.k_pad[2]
+    # Moment of the tip force applied at r = (−L, r_y, n): r × (F_x, F_y, F_n).
+    q[:, 3] = (r_y * F_n - n * F_y) / p.k_rot[0]
+    q[:, 4] = (n * F_x + L * F_n) / p.k_rot[1]
+    q[:, 5] = (-L * F_y - r_y * F_x) / p.k_rot[2]
+    return q
+
+
+def _uniform(rng, lo_hi):
+    lo, hi = lo_hi
+    return float(lo) if lo == hi else float(rng.uniform(lo, hi))
+
+
+def randomized(scenario, rng):
+    """(StrokeParams, SensorConfig) of one series, drawn from `sensor.randomization`."""
+    p = nominal_params(scenario)
+    cfg = scenario.sensor
+    r = cfg.randomization
+    sc = cfg.surrogate
+    p.height_offset = float(rng.normal(0.0, sc.height_jitter)) if sc.height_jitter > 0 else 0.0
+    if not r.enabled:
+        return p, cfg
+    p.friction *= _uniform(rng, r.friction_scale_range)
+    p.k_pad = p.k_pad * _uniform(rng, r.pad_stiffness_scale_range)
+    p.k_rot = p.k_rot * _uniform(rng, r.pad_stiffness_scale_range)
+    p.k_ffc *= _uniform(rng, r.ffc_stiffness_scale_range)
+    p.speed *= _uniform(rng, r.speed_scale_range)
+    p.depth *= _uniform(rng, r.depth_scale_range)
+    p.tilt += math.radians(_uniform(rng, r.yaw_deg_range))
+    p.pitch = math.radians(_uniform(rng, r.pitch_deg_range))
+    common = _uniform(rng, r.gain_scale_range)
+    gain = [g * common * _uniform(rng, r.channel_gain_scale_range) for g in cfg.gain]
+    noise = _uniform(rng, r.noise_scale_range)
+    cfg = dc.replace(cfg, gain=gain, noise_std=[s * noise for s in cfg.noise_std])
+    return p, cfg
+
+
+def draw_offset(label: int, scenario, rng) -> float:
+    """A continuous offset (mm) uniform within region `label`'s interval."""
+    lo, hi = region_interval(label, scenario.regions.edges_mm, scenario.regions.width_mm)
+    return float(rng.uniform(lo, hi))
+
+
+def _physics_series(scenario, offset_mm, seed):
+    try:
+        from twin import station
+    except ModuleNotFoundError as e:
+        if e.name == "twin.station":
+            raise RuntimeError("engine 'physics' needs twin/station.py (run_cycle), which is "
+                               "not in this checkout yet; use --engine surrogate") from None
+        raise
+    result = station.run_cycle(scenario, offset_mm, seed=seed)
+    counts = getattr(result, "counts", result)
+    return np.asarray(counts, float)
+
+
+_SCENARIOS = {}
+
+
+def _scenario_from_text(text):
+    # Drake's config structs do not pickle: tasks carry the scenario as YAML, parsed once per
+    # worker process.
+    if text not in _SCENARIOS:
+        from twin.scenario import LoadScenario
+
+        _SCENARIOS.clear()
+        _SCENARIOS[text] = LoadScenario(data=text, scenario_name="Twin")
+    return _SCENARIOS[text]
+
+
+def generate_one(task):
+    """One series: (index, label, offset_mm, counts (T, 3)). `task` is picklable."""
+    index, label, scenario_text, child_seed, engine = task
+    scenario = _scenario_from_text(scenario_text)
+    off_seed, rand_seed, noise_seed = child_seed.spawn(3)
+    offset = draw_offset(label, scenario, np.random.default_rng(off_seed))
+    rng = np.random.default_rng(rand_seed)
+    sensor_seed = int(noise_seed.generate_state(1)[0])
+    if engine == "physics":
+        p, cfg = randomized(scenario, rng)
+        sc = dc.replace(scenario, sensor=cfg)
+        counts = _physics_series(sc, offset, sensor_seed)
+    else:
+        p, cfg = randomized(scenario, rng)
+        q = surrogate_deformation(offset, scenario, p)
+        counts = stroke_counts(q, cfg, seed=sensor_seed)
+    return index, label, offset, counts
+
+
+def plan(scenario, per_region: int, seed: int, engine: str = "surrogate"):
+    """The picklable tasks of a dataset: per_region series for each label −n..n, in order."""
+    if per_region < 1:
+        raise ValueError(f"--per-region must be >= 1, got {per_region}")
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+    n = scenario.regions.n
+    labels = [lab for lab in range(-n, n + 1) for _ in range(per_region)]
+    from twin.scenario import DumpScenario
+
+    text = DumpScenario(scenario, "Twin")
+    children = np.random.SeedSequence(seed).spawn(len(labels))
+    return [(i, lab, text, children[i], engine) for i, lab in enumerate(labels)]
+
+
+def generate(scenario, per_region: int, seed: int, *, workers: int = 1,
+             engine: str = "surrogate", progress=None):
+    """All series of a dataset: list of (index, label, offset_mm, counts), index order.
+
+    `progress(iterable, total)` wraps the result stream (a tqdm bar in the CLI). The values do not
+    depend on `workers`: each series has its own spawned seed.
+    """
+    tasks = plan(scenario, per_region, seed, engine)
+    wrap = progress or (lambda it, total: it)
+    results = [None] * len(tasks)
+    if workers <= 1:
+        for res in wrap(map(generate_one, tasks), len(tasks)):
+            results[res[0]] = res
+        return results
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+    with ctx.Pool(workers) as pool:
+        chunks = max(1, len(tasks) // (workers * 8))
+        for res in wrap(pool.imap_unordered(generate_one, tasks, chunksize=chunks), len(tasks)):
+            results[res[0]] = res
+    return results
+
+
+def write_dataset(folder, results, scenario, seed: int, engine: str, overwrite=False) -> Path:
+    """Write `results` with `perception.data.write_folder`, plus `offsets.txt` (ground truth)."""
+    from perception.data import write_folder
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    names = [f"twin-{i:05d}.txt" for i, *_ in results]
+    write_folder(folder, [r[3] for r in results], [r[1] for r in results], names,
+                 n=scenario.regions.n, overwrite=overwrite)
+    # Not part of the published format (whose loaders read only index.txt and the series):
+    # the continuous offset behind each series, for analysis.
+    with open(folder / "offsets.csv", "w") as f:
+        f.write(f"# ffc-twin dataset: seed {seed}, engine {engine}\nfile,label,offset_mm\n")
+        for name, (_, label, offset, _) in zip(names, results, strict=True):
+            f.write(f"{name},{label},{offset:.6f}\n")
+    return folder

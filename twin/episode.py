@@ -1,0 +1,336 @@
+"""One closed-loop episode of Algorithm 1 in one Drake diagram (sim), or on the hardware ports.
+
+`BuildEpisodeDiagram(scenario, offset_mm, seed, variant, meshcat=None)`: station (with its
+MagneticTactileSensor) + the controller subdiagram of twin/controller.py + a truth recorder
+(sim-only `truth.*` ports, sampled at each stroke). `run_episode(...)` simulates it until the
+controller is done (a monitor returns `EventStatus.ReachedTermination`) and returns a
+`reliability.records.EpisodeRecord`. `run_hardware_episode(scenario, variant)` binds the same
+controller to `twin.hardware.MakeHardwareStation`, paced to wall clock, writing the episode log
+(JSON lines) as iterations happen.
+
+Outcomes: a stop with the FFC truly in M is `correct_stop`, elsewhere `false_stop`; K =
+`memory.max_iterations` strokes without a stop is `no_stop`; an arm/sensor/simulation fault is
+`fault` (with the message naming it).
+"""
+
+import dataclasses as dc
+import json
+import math
+import time
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import EventStatus, LeafSystem
+
+from reliability.records import EpisodeRecord, IterationRecord, classify_outcome
+from twin import ports
+from twin.controller import (
+    CONTROLLER_DONE,
+    ConnectController,
+    MakeController,
+    sequencer_of,
+)
+from twin.ports import ErrorCode
+
+VARIANTS = ("with_memory", "without_memory")
+# true_status of an iteration on hardware that reports no ground truth (real rig).
+UNKNOWN_STATUS = -99
+
+
+@dc.dataclass(frozen=True)
+class TruthLog:
+    was_active: bool = False
+    pending: tuple = (math.nan, 0)  # (offset_mm, status) at the current stroke's start
+    completed: int = 0
+    strokes: tuple = ()  # (seq, offset_mm, status, inserted)
+
+
+class TruthRecorder(LeafSystem):
+    """Samples the sim-only truth at each stroke: offset and status at its start, inserted at
+    the cycle's completion."""
+
+    def __init__(self, period: float = 0.005):
+        super().__init__()
+        self._state = self.DeclareAbstractState(AbstractValue.Make(TruthLog()))
+        self._status = self.DeclareVectorInputPort(ports.ARM_STATUS, 4)
+        self._active = self.DeclareVectorInputPort(ports.STROKE_ACTIVE, 1)
+        self._offset = self.DeclareVectorInputPort(ports.TRUTH_OFFSET_MM, 1)
+        self._truth_status = self.DeclareVectorInputPort(ports.TRUTH_STATUS, 1)
+        self._inserted = self.DeclareVectorInputPort(ports.TRUTH_INSERTED, 1)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._DoSample)
+
+    def strokes(self, context) -> dict:
+        """{seq: (offset_mm, status, inserted)}."""
+        log = context.get_abstract_state(self._state).get_value()
+        return {seq: (off, st, ins) for seq, off, st, ins in log.strokes}
+
+    def _DoSample(self, context, state):
+        log = context.get_abstract_state(self._state).get_value()
+        active = self._active.Eval(context)[0] > 0.5
+        completed = int(round(self._status.Eval(context)[0]))
+        new = log
+        if active and not log.was_active:
+            new = dc.replace(new, pending=(float(self._offset.Eval(context)[0]),
+                                           int(round(self._truth_status.Eval(context)[0]))))
+        if active != log.was_active:
+            new = dc.replace(new, was_active=active)
+        if completed > log.completed:
+            inserted = int(round(self._inserted.Eval(context)[0]))
+            new = dc.replace(new, completed=completed,
+                             strokes=new.strokes + ((completed, *new.pending, inserted),))
+        if new is log:
+            return EventStatus.DidNothing()
+        state.get_mutable_abstract_state(self._state).set_value(new)
+        return EventStatus.Succeeded()
+
+
+@dc.dataclass
+class EpisodeDiagram:
+    diagram: object
+    station: object
+    controller: object
+    truth: object  # TruthRecorder or None (hardware)
+
+
+def _check_variant(variant):
+    if variant not in VARIANTS:
+        from reliability.memory import POLICIES
+
+        if variant not in POLICIES:
+            raise ValueError(f"variant {variant!r}: must be one of {', '.join(POLICIES)}")
+
+
+def BuildEpisodeDiagram(scenario, offset_mm: float, seed: int, variant: str, meshcat=None,
+                        classifier=None) -> EpisodeDiagram:
+    """Station at `offset_mm` (sensor noise seeded by `seed`) + controller + truth recorder."""
+    from pydrake.systems.framework import DiagramBuilder
+
+    from twin.station import MakeStation
+
+    _check_variant(variant)
+    builder = DiagramBuilder()
+    station = builder.AddNamedSystem("station", MakeStation(
+        scenario, offset_mm=offset_mm, seed=seed, meshcat=meshcat))
+    controller = builder.AddNamedSystem(
+        "controller", MakeController(scenario, variant, classifier=classifier))
+    ConnectController(builder, station, controller)
+    truth = builder.AddNamedSystem("truth", TruthRecorder())
+    for port in (ports.ARM_STATUS, ports.STROKE_ACTIVE, ports.TRUTH_OFFSET_MM,
+                 ports.TRUTH_STATUS, ports.TRUTH_INSERTED):
+        builder.Connect(station.GetOutputPort(port), truth.GetInputPort(port))
+    diagram = builder.Build()
+    diagram.set_name("episode")
+    return EpisodeDiagram(diagram, station, controller, truth)
+
+
+def episode_time_limit(scenario) -> float:
+    """Sim seconds that K cycles with the largest actions cannot exceed (with margin)."""
+    from twin.station import cycle_duration
+
+    n, width = scenario.regions.n, scenario.regions.width_mm
+    per_cycle = cycle_duration(scenario, n * width) + 0.5
+    return scenario.memory.max_iterations * per_cycle + 2.0
+
+
+def _done_monitor(controller):
+    port = controller.GetOutputPort(CONTROLLER_DONE)
+
+    def monitor(root_context):
+        done = port.Eval(controller.GetMyContextFromRoot(root_context))
+        if done[0] > 0.5:
+            return EventStatus.ReachedTermination(controller, "controller done")
+        return EventStatus.DidNothing()
+
+    return monitor
+
+
+def _records(log, truth: dict, scenario):
+    rows = []
+    for r in log.rows:
+        off, st, ins = truth.get(r.seq, (math.nan, UNKNOWN_STATUS, -1))
+        rows.append(IterationRecord(
+            iteration=r.iteration, action=r.action, true_status=int(st), true_offset_mm=off,
+            perception=r.perception, estimate=r.estimate, reliability=r.reliability,
+            inserted=int(ins), zero_mass=r.zero_mass, stop=r.stop))
+    return rows
+
+
+def _outcome(log, rows, extra_fault: str = ""):
+    if log.fault_code != ErrorCode.OK or extra_fault:
+        return "fault", (extra_fault or log.fault)
+    if log.stopped:
+        final = rows[-1].true_status if rows else 0
+        if final == UNKNOWN_STATUS:  # no ground truth: classified by the controller's belief
+            return classify_outcome(True, rows[-1].estimate), ""
+        return classify_outcome(True, final), ""
+    return classify_outcome(False, 0), ""
+
+
+def run_episode(scenario, offset_mm: float, seed: int, variant: str, *, meshcat=None,
+                classifier=None) -> EpisodeRecord:
+    """One simulated episode of Algorithm 1 from `offset_mm`; an EpisodeRecord."""
+    from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
+
+    ep = BuildEpisodeDiagram(scenario, offset_mm, seed, variant, meshcat=meshcat,
+                             classifier=classifier)
+    simulator = Simulator(ep.diagram)
+    ApplySimulatorConfig(scenario.simulator_config, simulator)
+    simulator.set_monitor(_done_monitor(ep.controller))
+    root = simulator.get_mutable_context()
+    t_max = episode_time_limit(scenario)
+    fault = ""
+    if meshcat is not None:
+        meshcat.StartRecording()
+    try:
+        simulator.Initialize()
+        simulator.AdvanceTo(t_max)
+    except RuntimeError as e:
+        fault = f"simulation failed at t = {root.get_time():.3f} s (SIM_DIVERGED): {e}"
+    if meshcat is not None:
+        meshcat.StopRecording()
+        meshcat.PublishRecording()
+    seq = sequencer_of(ep.controller)
+    log = seq.get_log(seq.GetMyContextFromRoot(root))
+    truth = ep.truth.strokes(ep.truth.GetMyContextFromRoot(root))
+    rows = _records(log, truth, scenario)
+    if not fault and not log.done:
+        fault = f"episode not finished by t = {t_max:.2f} s (sim time limit)"
+    outcome, why = _outcome(log, rows, fault)
+    return EpisodeRecord(variant=variant, initial_offset_mm=float(offset_mm), seed=int(seed),
+                         outcome=outcome, insertions=len(rows), iterations=rows, fault=why)
+
+
+class _LogWriter:
+    """Appends one JSON line per iteration as soon as the controller records it."""
+
+    def __init__(self, path):
+        self.path = path
+        self.written = 0
+        self._f = open(path, "a") if path else None  # noqa: SIM115
+
+    def write(self, obj):
+        if self._f is not None:
+            self._f.write(json.dumps(obj, default=_json_default) + "\n")
+            self._f.flush()
+
+    def close(self):
+        if self._f is not None:
+            self._f.close()
+            self._f = None
+
+
+def _json_default(v):
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, (np.floating,)):
+        return float(v)
+    raise TypeError(type(v))
+
+
+def _nan_to_none(d: dict) -> dict:
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+            for k, v in d.items()}
+
+
+def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeRecord:
+    """One episode on the hardware station (real rig or emulator), paced to wall clock."""
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+
+    from twin.hardware import (
+        HardwareError,
+        MakeHardwareStation,
+        close_hardware,
+        hardware_drivers,
+        hardware_fault,
+    )
+
+    _check_variant(variant)
+    h = scenario.hardware
+    builder = DiagramBuilder()
+    station = builder.AddNamedSystem("station", MakeHardwareStation(scenario))
+    controller = builder.AddNamedSystem(
+        "controller", MakeController(scenario, variant, classifier=classifier))
+    ConnectController(builder, station, controller)
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    simulator.set_target_realtime_rate(h.target_realtime_rate)
+    seq = sequencer_of(controller)
+    _, arm = hardware_drivers(station)
+    writer = _LogWriter(h.log_file)
+    writer.write({"event": "start", "variant": variant, "arm": f"{h.arm_host}:{h.arm_port}",
+                  "sensor": h.sensor_device, "wall": time.time()})
+    done_port = controller.GetOutputPort(CONTROLLER_DONE)
+
+    def truth_now(root):
+        return {k: (off, st, 1 if st == 0 else 0)
+                for k, (off, st) in arm.truth(arm.GetMyContextFromRoot(root)).items()}
+
+    def monitor(root):
+        log = seq.get_log(seq.GetMyContextFromRoot(root))
+        if len(log.rows) > writer.written:
+            truth = truth_now(root)
+            for rec in _records(dc.replace(log, rows=log.rows[writer.written:]), truth,
+                                scenario):
+                writer.write({"event": "iteration", **_nan_to_none(dc.asdict(rec))})
+            writer.written = len(log.rows)
+        if done_port.Eval(controller.GetMyContextFromRoot(root))[0] > 0.5:
+            return EventStatus.ReachedTermination(controller, "controller done")
+        return EventStatus.DidNothing()
+
+    simulator.set_monitor(monitor)
+    root = simulator.get_mutable_context()
+    per_cycle = 3 * h.motion_timeout + 3 * h.read_timeout
+    t_max = scenario.memory.max_iterations * per_cycle + 10.0
+    fault = ""
+    try:
+        try:
+            simulator.Initialize()
+            simulator.AdvanceTo(t_max)
+        except HardwareError as e:
+            fault = str(e)
+        except RuntimeError as e:
+            fault = f"hardware episode failed: {e}"
+        log = seq.get_log(seq.GetMyContextFromRoot(root))
+        code, message = hardware_fault(station, root)
+        if not fault and code != ErrorCode.OK:
+            fault = message
+        if not fault and not log.done:
+            fault = f"episode not finished within {t_max:.0f} s"
+        rows = _records(log, truth_now(root), scenario)
+        monitor(root)  # rows recorded on the last step
+        outcome, why = _outcome(log, rows, fault)
+    finally:
+        close_hardware(station)
+    record = EpisodeRecord(variant=variant, initial_offset_mm=math.nan, seed=scenario.random_seed,
+                           outcome=outcome, insertions=len(rows), iterations=rows, fault=why)
+    writer.write({"event": "end", "outcome": record.outcome, "insertions": record.insertions,
+                  "fault": record.fault, "wall": time.time()})
+    writer.close()
+    return record
+
+
+OUTCOME_TEXT = {"correct_stop": "correct stop", "false_stop": "FALSE STOP",
+                "no_stop": "no stop within K", "fault": "FAULT"}
+
+
+def format_iteration_table(record: EpisodeRecord) -> str:
+    """The study's per-test table (Tables S2-S5): one line per iteration, then the outcome."""
+    head = ("iter", "action", "true s", "true e (mm)", "perception", "estimate", "reliability",
+            "inserted")
+    lines = ["{:>4} {:>6} {:>6} {:>11} {:>10} {:>8} {:>11} {:>8}".format(*head)]
+    for r in record.iterations:
+        st = "?" if r.true_status == UNKNOWN_STATUS else f"{r.true_status:+d}"
+        off = "?" if not math.isfinite(r.true_offset_mm) else f"{r.true_offset_mm:+.3f}"
+        rel = "-" if not math.isfinite(r.reliability) else f"{r.reliability:.6f}"
+        ins = {1: "yes", 0: "no"}.get(r.inserted, "?")
+        lines.append(f"{r.iteration:>4} {r.action:>+6d} {st:>6} {off:>11} {r.perception:>+10d} "
+                     f"{r.estimate:>+8d} {rel:>11} {ins:>8}" + ("  stop" if r.stop else ""))
+    start = ("" if not math.isfinite(record.initial_offset_mm)
+             else f" from {record.initial_offset_mm:+.3f} mm")
+    lines.append(f"outcome: {OUTCOME_TEXT[record.outcome]} after {record.insertions} "
+                 f"insertion(s){start} ({record.variant})"
+                 + (f": {record.fault}" if record.fault else "")
+                 + (" [unverified: no ground truth]" if record.iterations and
+                    record.iterations[-1].true_status == UNKNOWN_STATUS else ""))
+    return "\n".join(lines)

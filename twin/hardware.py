@@ -1,0 +1,609 @@
+"""The hardware station: the public ports of twin/ports.py bound to real I/O.
+
+`MakeHardwareStation(scenario)` returns a Diagram with exactly `ports.PUBLIC_PORTS` (no `truth.*`),
+so the controller subdiagram of twin/controller.py connects to it as to the simulated station.
+Two drivers, both polled by periodic unrestricted updates (every `hardware.update_period` s) and
+opened in an initialization event, so building the diagram touches no I/O:
+
+- `SerialTactileSensor`: the tactile sensor on a serial line (pyserial), one sample per line,
+  `x y z` counts as in the published recordings (CRLF or LF). It keeps the latest raw sample, zeroes
+  the counts at the start of a stroke, records the stroke's series and publishes it when the stroke
+  ends. Stalled stream (no sample for `stall_timeout` s), dropped link, unparseable/NaN lines and
+  saturated samples are reported on `tactile.health`.
+- `ArmCycleDriver`: a TCP client of the arm controller speaking the JSON-lines protocol below. It
+  turns each `arm.cycle_command` request into the study's cycle (Fig. 6C): translate by the lateral
+  move, descend (the stroke; tactile recording on), ascend. Every command passes the safety checks
+  (workspace box, joint limits, largest action) first; a fault (rejected command, motion timeout,
+  sensor fault, force limit, lost link) stops the cycle, lifts the tool where the arm still answers
+  and latches `arm.status` = FAULT with an ErrorCode. The message naming the fault is in the
+  driver's state (`ArmCycleDriver.fault_message(context)`).
+
+Arm protocol, version 1 (PROTOCOL_VERSION)
+------------------------------------------
+TCP, UTF-8, one JSON object per line (`\\n`-terminated). The client sends requests
+`{"v": 1, "id": <int>, "cmd": <name>, ...}`; the server answers each with exactly one line carrying
+the same id: `{"v": 1, "id": <int>, "ok": true, ...}` or
+`{"v": 1, "id": <int>, "ok": false, "error": {"code": <CODE>, "message": <text>}}`.
+Codes: BAD_REQUEST, UNSUPPORTED_VERSION, UNKNOWN_COMMAND, REJECTED (limits, safety, busy).
+
+| cmd | request fields | reply fields |
+|---|---|---|
+| hello | client (str) | protocol (int), server (str), truth (bool: `truth` available) |
+| move_to | pose [x y z (m), r p y (rad)], speed (m/s) | motion_id (int); motion starts |
+| move_joints | q [6] (rad), speed (rad/s) | motion_id (int) |
+| status | - | status: {motion_id, moving, reached, pose_commanded [6], pose_measured [6], q [6], v [6], error (str)} |
+| stop | - | halts at the measured pose (reached becomes true) |
+| truth | - (emulators only) | offset_mm, status, strokes |
+| inject | fault (str), stroke (int) (emulators only) | - |
+
+A motion is complete when `status.reached` is true for the current motion_id. Poses are the tool
+(FFC tip) pose in the scenario world frame.
+"""
+
+import dataclasses as dc
+import json
+import math
+import socket
+import time
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import DiagramBuilder, EventStatus, LeafSystem
+
+from twin import ports
+from twin.ports import ErrorCode, Phase, StrokeSeries
+
+PROTOCOL_VERSION = 1
+ERROR_CODES = ("BAD_REQUEST", "UNSUPPORTED_VERSION", "UNKNOWN_COMMAND", "REJECTED")
+
+# Internal ports between the two drivers (not exported).
+STROKE_CONTROL = "hw.stroke_control"  # vector 3: [stroke_seq, active, aborted]
+TACTILE_HEALTH = "hw.tactile_health"  # vector 3: [error_code, force_N, samples_this_stroke]
+
+
+class HardwareError(RuntimeError):
+    """A hardware fault, with the ports.ErrorCode it maps to."""
+
+    def __init__(self, code: int, message: str):
+        super().__init__(message)
+        self.code = code
+
+
+# --- pure pieces -----------------------------------------------------------------------------
+
+def parse_sample_line(line: bytes):
+    """(counts (3,), "") for a good `x y z` line, else (None, why)."""
+    try:
+        text = line.decode("ascii").strip()
+    except UnicodeDecodeError:
+        return None, f"non-ASCII line {line[:40]!r}"
+    fields = text.split()
+    if len(fields) != 3:
+        return None, f"expected 3 numbers, got {len(fields)} in line {text[:40]!r}"
+    try:
+        values = np.array([float(f) for f in fields])
+    except ValueError:
+        return None, f"non-numeric line {text[:40]!r}"
+    if not np.all(np.isfinite(values)):
+        return None, f"NaN/inf sample {text[:40]!r}"
+    return values, ""
+
+
+def force_from_counts(counts, counts_per_newton) -> float:
+    """Magnitude (N) of the tactile force from zeroed counts and the per-axis calibration."""
+    f = np.asarray(counts, dtype=float) / np.asarray(counts_per_newton, dtype=float)
+    return float(np.linalg.norm(f))
+
+
+def check_pose_command(pose, hw) -> str:
+    """'' if the tool target lies in the workspace box, else why not."""
+    p = np.asarray(pose[:3], dtype=float)
+    lo, hi = np.asarray(hw.workspace_min), np.asarray(hw.workspace_max)
+    if not np.all(np.isfinite(pose)):
+        return f"non-finite pose {list(pose)}"
+    bad = [i for i in range(3) if not lo[i] <= p[i] <= hi[i]]
+    if bad:
+        axis = "xyz"[bad[0]]
+        return (f"target {axis} = {p[bad[0]]:.6g} m outside the workspace "
+                f"[{lo[bad[0]]:.6g}, {hi[bad[0]]:.6g}] (hardware.workspace_min/max)")
+    return ""
+
+
+def check_joints(q, hw) -> str:
+    """'' if every joint lies within hardware.joint_lower/upper, else which one does not."""
+    for i, (qi, lo, hi) in enumerate(zip(q, hw.joint_lower, hw.joint_upper, strict=True)):
+        if not lo <= qi <= hi:
+            return f"joint {i} = {qi:.4g} rad outside [{lo}, {hi}] (hardware.joint_lower/upper)"
+    return ""
+
+
+def check_action(lateral_move_mm: float, scenario) -> str:
+    """'' if the move is within ±hardware.max_action_regions regions of width δ."""
+    limit = scenario.hardware.max_action_regions * scenario.regions.width_mm
+    if not math.isfinite(lateral_move_mm) or abs(lateral_move_mm) > limit + 1e-9:
+        return (f"lateral move {lateral_move_mm} mm beyond ±{scenario.hardware.max_action_regions}"
+                f" regions (±{limit} mm, hardware.max_action_regions)")
+    return ""
+
+
+# --- the arm client --------------------------------------------------------------------------
+
+class ArmClient:
+    """Blocking JSON-lines client of the arm protocol; every read bounded by `timeout` s."""
+
+    def __init__(self, host: str, port: int, timeout: float):
+        self.timeout = timeout
+        self._next_id = 1
+        self._buf = b""
+        try:
+            self._sock = socket.create_connection((host, port), timeout=timeout)
+        except OSError as e:
+            raise HardwareError(ErrorCode.ARM_LINK,
+                                f"arm link: cannot connect to {host}:{port}: {e}") from e
+        self._sock.settimeout(timeout)
+        self.where = f"{host}:{port}"
+
+    def close(self):
+        try:
+            self._sock.close()
+        except OSError:
+            pass
+
+    def request(self, cmd: str, **fields) -> dict:
+        """Send one request and wait (bounded) for its reply; raise HardwareError on failure."""
+        rid = self._next_id
+        self._next_id += 1
+        msg = {"v": PROTOCOL_VERSION, "id": rid, "cmd": cmd, **fields}
+        try:
+            self._sock.sendall((json.dumps(msg) + "\n").encode())
+            deadline = time.monotonic() + self.timeout
+            while True:
+                while b"\n" not in self._buf:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        raise TimeoutError
+                    self._sock.settimeout(left)
+                    chunk = self._sock.recv(65536)
+                    if not chunk:
+                        raise ConnectionError("connection closed by the arm controller")
+                    self._buf += chunk
+                line, self._buf = self._buf.split(b"\n", 1)
+                reply = json.loads(line)
+                if reply.get("id") == rid:
+                    break
+        except TimeoutError as e:
+            raise HardwareError(ErrorCode.ARM_LINK,
+                                f"arm link: no reply to `{cmd}` within {self.timeout} s "
+                                f"(hardware.read_timeout) from {self.where}") from e
+        except (OSError, ConnectionError, ValueError) as e:
+            raise HardwareError(ErrorCode.ARM_LINK,
+                                f"arm link lost during `{cmd}` ({self.where}): {e}") from e
+        if not reply.get("ok", False):
+            err = reply.get("error") or {}
+            raise HardwareError(ErrorCode.COMMAND_REJECTED,
+                                f"arm rejected `{cmd}`: {err.get('code', '?')}: "
+                                f"{err.get('message', '')}")
+        return reply
+
+
+# --- the tactile sensor ----------------------------------------------------------------------
+
+@dc.dataclass(frozen=True)
+class TactileState:
+    raw: tuple = (0.0, 0.0, 0.0)  # latest raw sample (counts)
+    zero: tuple = (0.0, 0.0, 0.0)  # raw sample at the current stroke's start
+    have_sample: bool = False
+    last_sample_wall: float = 0.0  # time.monotonic() of the latest sample
+    recording: bool = False
+    seq: int = 0  # stroke_seq being recorded
+    samples: tuple = ()  # zeroed samples of the current stroke
+    t_start: float = 0.0
+    bad_lines: int = 0
+    error_code: int = ErrorCode.OK
+    error: str = ""
+    force: float = 0.0
+    stroke: StrokeSeries = dc.field(default_factory=StrokeSeries)
+    pending: bytes = b""  # bytes after the last newline
+
+
+class SerialTactileSensor(LeafSystem):
+    """Tactile sensor on a serial line (or the emulator's pseudo-terminal)."""
+
+    def __init__(self, scenario):
+        super().__init__()
+        self._hw = scenario.hardware
+        self._saturation = scenario.sensor.saturation
+        self._serial = None  # the open port: an I/O handle, not state
+        self._state_index = self.DeclareAbstractState(AbstractValue.Make(TactileState()))
+        self._control = self.DeclareVectorInputPort(STROKE_CONTROL, 3)
+        self.DeclareVectorOutputPort(ports.TACTILE_COUNTS, 3, self._CalcCounts,
+            prerequisites_of_calc={self.all_state_ticket()})
+        self.DeclareAbstractOutputPort(
+            ports.TACTILE_STROKE, lambda: AbstractValue.Make(StrokeSeries()), self._CalcStroke,
+            prerequisites_of_calc={self.all_state_ticket()})
+        self.DeclareVectorOutputPort(ports.STROKE_ACTIVE, 1, self._CalcActive,
+            prerequisites_of_calc={self.all_state_ticket()})
+        self.DeclareVectorOutputPort(TACTILE_HEALTH, 3, self._CalcHealth,
+            prerequisites_of_calc={self.all_state_ticket()})
+        self.DeclareInitializationUnrestrictedUpdateEvent(self._DoOpen)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self._hw.update_period, 0.0, self._DoPoll)
+
+    def _get(self, context) -> TactileState:
+        return context.get_abstract_state(self._state_index).get_value()
+
+    def _set(self, state, value: TactileState):
+        state.get_mutable_abstract_state(self._state_index).set_value(value)
+
+    def close(self):
+        if self._serial is not None:
+            try:
+                self._serial.close()
+            except Exception:  # noqa: BLE001 - closing a dead port must not mask the fault
+                pass
+            self._serial = None
+
+    def _DoOpen(self, context, state):
+        import serial
+
+        self.close()
+        dev = self._hw.sensor_device
+        if not dev:
+            raise HardwareError(ErrorCode.SENSOR_LINK,
+                                "tactile sensor: hardware.sensor_device is empty")
+        try:
+            self._serial = serial.Serial(dev, baudrate=self._hw.sensor_baud, timeout=0)
+            self._serial.reset_input_buffer()
+        except (serial.SerialException, OSError) as e:
+            raise HardwareError(ErrorCode.SENSOR_LINK,
+                                f"tactile sensor: cannot open {dev}: {e}") from e
+        self._set(state, TactileState(last_sample_wall=time.monotonic()))
+        return EventStatus.Succeeded()
+
+    def _fail(self, s: TactileState, code: int, why: str) -> TactileState:
+        if s.error_code != ErrorCode.OK:
+            return s
+        return dc.replace(s, error_code=code, error=f"tactile sensor: {why}")
+
+    def _DoPoll(self, context, state):
+        import serial
+
+        s = self._get(context)
+        seq, active, aborted = (int(round(v)) for v in self._control.Eval(context))
+        now = time.monotonic()
+        t = context.get_time()
+        # Stroke edges come from the arm driver; zero at the start, publish at the end.
+        if active and not s.recording:
+            s = dc.replace(s, recording=True, seq=seq, samples=(), zero=s.raw, t_start=t,
+                           bad_lines=0, force=0.0)
+        elif not active and s.recording and aborted:
+            s = dc.replace(s, recording=False, samples=())  # an aborted stroke is not published
+        elif not active and s.recording:
+            counts = np.array(s.samples, dtype=float).reshape(-1, 3)
+            s = dc.replace(s, recording=False,
+                           stroke=StrokeSeries(seq=s.seq, counts=counts, t_start=s.t_start,
+                                               t_end=t))
+        data = b""
+        if self._serial is not None and s.error_code == ErrorCode.OK:
+            try:
+                data = self._serial.read(65536)
+            except (serial.SerialException, OSError) as e:
+                self.close()
+                s = self._fail(s, ErrorCode.SENSOR_LINK,
+                               f"link dropped on {self._hw.sensor_device} ({e})")
+        if data:
+            s = self._consume(s, s.pending + data, now)
+        if (s.error_code == ErrorCode.OK
+                and now - s.last_sample_wall > self._hw.stall_timeout):
+            s = self._fail(s, ErrorCode.SENSOR_LINK,
+                           f"stream stalled: no sample for {now - s.last_sample_wall:.2f} s "
+                           f"(hardware.stall_timeout = {self._hw.stall_timeout} s)")
+        self._set(state, s)
+        return EventStatus.Succeeded()
+
+    def _consume(self, s: TactileState, data: bytes, now: float) -> TactileState:
+        *lines, rest = data.split(b"\n")
+        samples = list(s.samples)
+        raw, have, last, bad, force = s.raw, s.have_sample, s.last_sample_wall, s.bad_lines, s.force
+        for line in lines:
+            if not line.strip():
+                continue
+            values, why = parse_sample_line(line)
+            if values is None:
+                bad += 1
+                if bad > self._hw.max_bad_lines:
+                    s = self._fail(s, ErrorCode.SENSOR_LINK, f"garbled stream: {why}")
+                    break
+                continue
+            last = now
+            if np.any(np.abs(values) >= self._saturation):
+                s = self._fail(s, ErrorCode.FORCE_LIMIT,
+                               f"saturated sample {values.tolist()} (±{self._saturation} counts)")
+                break
+            raw, have = tuple(values.tolist()), True
+            if s.recording:
+                zeroed = values - np.asarray(s.zero)
+                samples.append(tuple(zeroed.tolist()))
+                force = max(force, force_from_counts(zeroed, self._hw.counts_per_newton))
+        return dc.replace(s, raw=raw, have_sample=have, last_sample_wall=last, bad_lines=bad,
+                          samples=tuple(samples), force=force, pending=rest[-4096:])
+
+    def _CalcCounts(self, context, output):
+        s = self._get(context)
+        output.SetFromVector(np.asarray(s.raw) - np.asarray(s.zero))
+
+    def _CalcStroke(self, context, output):
+        output.set_value(self._get(context).stroke)
+
+    def _CalcActive(self, context, output):
+        output.SetFromVector([1.0 if self._get(context).recording else 0.0])
+
+    def _CalcHealth(self, context, output):
+        s = self._get(context)
+        output.SetFromVector([float(s.error_code), s.force, float(len(s.samples))])
+
+    def fault_message(self, context) -> str:
+        return self._get(context).error
+
+
+# --- the arm cycle driver --------------------------------------------------------------------
+
+# Cycle steps of the driver (finer than ports.Phase, which arm.status reports).
+HOMING, IDLE, TRANSLATE, DESCEND_START, DESCEND, ASCEND, FAULT = range(7)
+_STEP_PHASE = {HOMING: Phase.IDLE, IDLE: Phase.IDLE, TRANSLATE: Phase.TRANSLATE,
+               DESCEND_START: Phase.DESCEND, DESCEND: Phase.DESCEND, ASCEND: Phase.ASCEND,
+               FAULT: Phase.FAULT}
+
+
+@dc.dataclass(frozen=True)
+class ArmState:
+    step: int = HOMING
+    request_seq: int = 0  # the cycle being run (0 = none)
+    completed_seq: int = 0
+    motion_id: int = -1
+    deadline: float = 0.0  # time.monotonic() by which the current motion must be done
+    target: tuple = (0.0,) * 6
+    pose_commanded: tuple = (0.0,) * 6
+    pose_measured: tuple = (0.0,) * 6
+    q: tuple = (0.0,) * 6
+    v: tuple = (0.0,) * 6
+    error_code: int = ErrorCode.OK
+    error: str = ""
+    last_poll: float = 0.0
+    reached: bool = False  # the current motion_id is complete
+    truth: tuple = ()  # (seq, offset_mm, status) per completed stroke, where the server tells
+
+
+class ArmCycleDriver(LeafSystem):
+    """Runs each requested insertion cycle on the arm controller over TCP (protocol v1)."""
+
+    IDLE_POLL = 0.1  # s between heartbeat status polls while idle
+
+    def __init__(self, scenario):
+        super().__init__()
+        self._s = scenario
+        self._hw = scenario.hardware
+        self._client = None  # ArmClient: an I/O handle, not state
+        self._truth = False
+        self._state_index = self.DeclareAbstractState(AbstractValue.Make(ArmState()))
+        self._command = self.DeclareVectorInputPort(ports.ARM_CYCLE_COMMAND, 2)
+        self._health = self.DeclareVectorInputPort(TACTILE_HEALTH, 3)
+        self.DeclareVectorOutputPort(ports.ARM_POSE_COMMANDED, 6,
+                                     lambda c, o: o.SetFromVector(self._get(c).pose_commanded),
+            prerequisites_of_calc={self.all_state_ticket()})
+        self.DeclareVectorOutputPort(ports.ARM_POSE_MEASURED, 6,
+                                     lambda c, o: o.SetFromVector(self._get(c).pose_measured),
+            prerequisites_of_calc={self.all_state_ticket()})
+        self.DeclareVectorOutputPort(ports.ARM_STATE_MEASURED, 12, self._CalcState,
+            prerequisites_of_calc={self.all_state_ticket()})
+        self.DeclareVectorOutputPort(ports.ARM_STATUS, 4, self._CalcStatus,
+            prerequisites_of_calc={self.all_state_ticket()})
+        self.DeclareVectorOutputPort(STROKE_CONTROL, 3, self._CalcStrokeControl,
+            prerequisites_of_calc={self.all_state_ticket()})
+        self.DeclareInitializationUnrestrictedUpdateEvent(self._DoConnect)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self._hw.update_period, 0.0, self._DoStep)
+
+    def _get(self, context) -> ArmState:
+        return context.get_abstract_state(self._state_index).get_value()
+
+    def _set(self, state, value: ArmState):
+        state.get_mutable_abstract_state(self._state_index).set_value(value)
+
+    def fault_message(self, context) -> str:
+        return self._get(context).error
+
+    def truth(self, context) -> dict:
+        """{seq: (offset_mm, status)} reported by an emulator; empty on real hardware."""
+        return {seq: (off, st) for seq, off, st in self._get(context).truth}
+
+    def close(self):
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+
+    # ports
+    def _CalcState(self, context, output):
+        s = self._get(context)
+        output.SetFromVector(np.concatenate([s.q, s.v]))
+
+    def _CalcStatus(self, context, output):
+        s = self._get(context)
+        busy = 0.0 if s.step in (IDLE, FAULT) else 1.0
+        output.SetFromVector([float(s.completed_seq), float(_STEP_PHASE[s.step]), busy,
+                              float(s.error_code)])
+
+    def _CalcStrokeControl(self, context, output):
+        s = self._get(context)
+        active = s.step in (DESCEND_START, DESCEND)
+        output.SetFromVector([float(s.request_seq), 1.0 if active else 0.0,
+                              1.0 if s.step == FAULT else 0.0])
+
+    # I/O
+    def _DoConnect(self, context, state):
+        self.close()
+        self._client = ArmClient(self._hw.arm_host, self._hw.arm_port, self._hw.read_timeout)
+        hello = self._client.request("hello", client="ffc-twin")
+        if hello.get("protocol") != PROTOCOL_VERSION:
+            raise HardwareError(ErrorCode.ARM_LINK,
+                                f"arm speaks protocol {hello.get('protocol')!r}, "
+                                f"this client {PROTOCOL_VERSION}")
+        self._truth = bool(hello.get("truth", False))
+        s = self._poll(ArmState())
+        home = tuple(float(v) for v in self._hw.home_pose)
+        s = self._move(s, home, self._s.motion.translate_speed, HOMING)
+        self._set(state, s)
+        return EventStatus.Succeeded()
+
+    def _poll(self, s: ArmState) -> ArmState:
+        st = self._client.request("status")["status"]
+        s = dc.replace(s, pose_commanded=tuple(st["pose_commanded"]),
+                       pose_measured=tuple(st["pose_measured"]), q=tuple(st["q"]),
+                       v=tuple(st["v"]), last_poll=time.monotonic())
+        why = check_joints(s.q, self._hw)
+        if why:
+            raise HardwareError(ErrorCode.COMMAND_REJECTED, f"arm: measured {why}")
+        if st.get("error"):
+            raise HardwareError(ErrorCode.MOTION_TIMEOUT, f"arm controller error: {st['error']}")
+        # A motion is done when the controller reports `reached` for the motion we started.
+        reached = bool(st.get("reached")) and int(st.get("motion_id", -2)) == s.motion_id
+        return dc.replace(s, reached=reached)
+
+    def _move(self, s: ArmState, pose, speed: float, step: int) -> ArmState:
+        why = check_pose_command(pose, self._hw)
+        if why:
+            raise HardwareError(ErrorCode.COMMAND_REJECTED, f"safety: {why}")
+        reply = self._client.request("move_to", pose=[float(v) for v in pose], speed=speed)
+        dist = float(np.linalg.norm(np.asarray(pose[:3]) - np.asarray(s.pose_measured[:3])))
+        # Bounded wait: the nominal duration plus the configured motion timeout.
+        deadline = time.monotonic() + dist / max(speed, 1e-9) + self._hw.motion_timeout
+        return dc.replace(s, step=step, motion_id=int(reply["motion_id"]), deadline=deadline,
+                          target=tuple(float(v) for v in pose), reached=False)
+
+    def _lift(self, s: ArmState) -> str:
+        """Stop and retreat to the approach height; '' if the arm answered, else why not."""
+        if self._client is None:
+            return "arm link down, no retreat"
+        try:
+            self._client.request("stop")
+            pose = list(s.pose_measured)
+            pose[2] = float(self._hw.home_pose[2])
+            why = check_pose_command(pose, self._hw)
+            if why:
+                return f"retreat refused by safety: {why}"
+            self._client.request("move_to", pose=pose, speed=self._s.motion.ascend_speed)
+        except HardwareError as e:
+            return f"retreat failed: {e}"
+        return ""
+
+    def _DoStep(self, context, state):
+        s = self._get(context)
+        if s.step == FAULT:
+            return EventStatus.Succeeded()
+        try:
+            s = self._step(context, s)
+        except HardwareError as e:
+            retreat = self._lift(s) if e.code != ErrorCode.ARM_LINK else "arm link down, no retreat"
+            msg = str(e) + ("; tool lifted" if not retreat else f"; {retreat}")
+            s = dc.replace(s, step=FAULT, error_code=e.code, error=msg)
+            if e.code == ErrorCode.ARM_LINK:
+                self.close()
+        self._set(state, s)
+        return EventStatus.Succeeded()
+
+    def _step(self, context, s: ArmState) -> ArmState:
+        code, force, _ = self._health.Eval(context)
+        if int(code) != ErrorCode.OK:
+            raise HardwareError(int(code), self._tactile_message(context))
+        if s.step in (DESCEND_START, DESCEND) and force > self._hw.max_force:
+            raise HardwareError(ErrorCode.FORCE_LIMIT,
+                                f"safety: tactile force {force:.3g} N above hardware.max_force "
+                                f"= {self._hw.max_force} N; stroke aborted")
+        now = time.monotonic()
+        moving = s.step in (HOMING, TRANSLATE, DESCEND, ASCEND)
+        if moving or now - s.last_poll >= self.IDLE_POLL:
+            s = self._poll(s)
+        done = moving and s.reached
+        if moving and not done and now > s.deadline:
+            raise HardwareError(ErrorCode.MOTION_TIMEOUT,
+                                f"arm did not reach {[round(v, 6) for v in s.target[:3]]} in time "
+                                f"(hardware.motion_timeout = {self._hw.motion_timeout} s)")
+        m = self._s.motion
+        if s.step == HOMING and done:
+            return dc.replace(s, step=IDLE)
+        if s.step == IDLE:
+            seq, move_mm = self._command.Eval(context)
+            seq = int(round(seq))
+            if seq > max(s.completed_seq, s.request_seq):
+                why = check_action(float(move_mm), self._s)
+                if why:
+                    raise HardwareError(ErrorCode.COMMAND_REJECTED, f"safety: {why}")
+                target = list(self._hw.home_pose)
+                target[0] = s.pose_commanded[0] + move_mm * 1e-3
+                target[1] = s.pose_commanded[1]
+                s = dc.replace(s, request_seq=seq)
+                return self._move(s, target, m.translate_speed, TRANSLATE)
+            return s
+        if s.step == TRANSLATE and done:
+            # Recording starts one update before the descent command, so the zero is taken
+            # at rest and the stroke's first sample is not missed.
+            return dc.replace(s, step=DESCEND_START)
+        if s.step == DESCEND_START:
+            target = list(s.target)
+            target[2] = float(self._hw.home_pose[2]) - m.approach_height - m.insert_depth
+            return self._move(s, target, m.insert_speed, DESCEND)
+        if s.step == DESCEND and done:
+            target = list(s.target)
+            target[2] = float(self._hw.home_pose[2])
+            return self._move(s, target, m.ascend_speed, ASCEND)
+        if s.step == ASCEND and done:
+            truth = s.truth
+            if self._truth:
+                t = self._client.request("truth")
+                truth = truth + ((s.request_seq, float(t["offset_mm"]), int(t["status"])),)
+            return dc.replace(s, step=IDLE, completed_seq=s.request_seq, truth=truth)
+        return s
+
+    @staticmethod
+    def _tactile_message(context) -> str:
+        return "tactile sensor fault (details from the tactile driver)"
+
+
+def MakeHardwareStation(scenario, *, name: str = "hardware_station"):
+    """The hardware station Diagram: public ports only, drivers opened at initialization."""
+    builder = DiagramBuilder()
+    sensor = builder.AddNamedSystem("tactile_driver", SerialTactileSensor(scenario))
+    arm = builder.AddNamedSystem("arm_driver", ArmCycleDriver(scenario))
+    builder.Connect(arm.GetOutputPort(STROKE_CONTROL), sensor.GetInputPort(STROKE_CONTROL))
+    builder.Connect(sensor.GetOutputPort(TACTILE_HEALTH), arm.GetInputPort(TACTILE_HEALTH))
+    builder.ExportInput(arm.GetInputPort(ports.ARM_CYCLE_COMMAND), ports.ARM_CYCLE_COMMAND)
+    for port in (ports.ARM_POSE_COMMANDED, ports.ARM_POSE_MEASURED, ports.ARM_STATE_MEASURED,
+                 ports.ARM_STATUS):
+        builder.ExportOutput(arm.GetOutputPort(port), port)
+    for port in (ports.TACTILE_COUNTS, ports.TACTILE_STROKE, ports.STROKE_ACTIVE):
+        builder.ExportOutput(sensor.GetOutputPort(port), port)
+    diagram = builder.Build()
+    diagram.set_name(name)
+    return diagram
+
+
+def hardware_drivers(station):
+    """(tactile_driver, arm_driver) of a hardware station, for fault messages and closing."""
+    return station.GetSubsystemByName("tactile_driver"), station.GetSubsystemByName("arm_driver")
+
+
+def hardware_fault(station, root_context):
+    """(ErrorCode, message) of a hardware station's latched fault; (OK, '') if none."""
+    tactile, arm = hardware_drivers(station)
+    a = arm._get(arm.GetMyContextFromRoot(root_context))
+    t = tactile._get(tactile.GetMyContextFromRoot(root_context))
+    if a.error_code == ErrorCode.OK and t.error_code == ErrorCode.OK:
+        return ErrorCode.OK, ""
+    if t.error_code != ErrorCode.OK:
+        retreat = a.error.split("; ", 1)[1] if "; " in a.error else ""
+        return t.error_code, t.error + (f"; {retreat}" if retreat else "")
+    return a.error_code, a.error
+
+
+def close_hardware(station):
+    """Close both drivers' I/O handles (safe to call twice)."""
+    for driver in hardware_drivers(station):
+        driver.close()

@@ -1,0 +1,604 @@
+"""Hardware emulator: the arm controller (TCP, protocol v1 of twin/hardware.py) and the tactile
+sensor (a pseudo-terminal streaming `x y z` lines), served from one process on loopback.
+
+Backends give the tactile series of each stroke from a hidden true lateral offset that follows
+the commanded lateral moves:
+- `replay`: a recorded series of the true region, drawn (seeded) from a folder in the published
+  format (`index.txt` of `<file> <label>`, one `x y z` sample per line);
+- `twin`: the simulated station itself (physics + sensor model), one cycle per stroke.
+
+The arm is a kinematic point: a motion runs at the commanded speed (times `speed`), a descent
+below the approach height is a stroke, during which the stroke's series streams at `rate` Hz on
+top of a constant raw bias (so the host's zeroing at the stroke start matters); otherwise rest
+samples stream (bias + noise). Faults (`hardware_config.FAULTS`) hit the `fault_stroke`-th
+stroke. A journal (JSON lines) records commands, strokes and faults for the tests.
+"""
+
+import dataclasses as dc
+import ipaddress
+import json
+import os
+import select
+import signal
+import socket
+import time
+import tty
+from pathlib import Path
+
+import numpy as np
+
+from twin.hardware_config import FAULTS
+from twin.regions import status_of_offset
+
+PROTOCOL_VERSION = 1  # must equal twin.hardware.PROTOCOL_VERSION (a test checks)
+LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
+RAW_BIAS = np.array([120.0, -80.0, 40.0])  # counts the real sensor shows before zeroing
+
+
+class EmulatorError(RuntimeError):
+    pass
+
+
+def check_bind_address(host: str, allow_remote: bool) -> None:
+    """Refuse non-loopback listening addresses unless explicitly allowed."""
+    if allow_remote:
+        return
+    try:
+        infos = socket.getaddrinfo(host, None)
+        loop = all(ipaddress.ip_address(i[4][0]).is_loopback for i in infos)
+    except (OSError, ValueError):
+        loop = False
+    if not loop:
+        raise EmulatorError(
+            f"refusing to listen on {host!r}: not a loopback address (use 127.0.0.1, or set "
+            f"hardware.allow_remote / --allow-remote to serve other addresses)")
+
+
+def read_published_folder(folder) -> dict:
+    """{label: [series (T, 3)]} of a published-format folder; names file/line on bad input."""
+    folder = Path(folder)
+    index = folder / "index.txt"
+    if not index.is_file():
+        raise EmulatorError(f"replay folder {folder}: no index.txt")
+    bank: dict = {}
+    for lineno, line in enumerate(index.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        parts = line.split()
+        if len(parts) != 2:
+            raise EmulatorError(f"{index}:{lineno}: expected `<file> <label>`, got {line!r}")
+        name, label = parts
+        try:
+            label = int(label)
+        except ValueError as e:
+            raise EmulatorError(f"{index}:{lineno}: label {label!r} is not an integer") from e
+        path = folder / name
+        rows = []
+        for k, row in enumerate(path.read_text().splitlines(), 1):
+            if not row.strip():
+                continue
+            vals = row.split()
+            if len(vals) != 3:
+                raise EmulatorError(f"{path}:{k}: expected 3 numbers, got {row!r}")
+            rows.append([float(v) for v in vals])
+        series = np.array(rows, dtype=float).reshape(-1, 3)
+        if np.all(np.isfinite(series)):  # recordings with sensor glitches are not replayed
+            bank.setdefault(label, []).append(series)
+    if not bank:
+        raise EmulatorError(f"replay folder {folder}: no usable series")
+    return bank
+
+
+class ReplayBackend:
+    """Each stroke streams a recorded series of the true region of the hidden offset."""
+
+    has_truth = True
+
+    def __init__(self, scenario, folder, offset_mm: float, rng):
+        self._r = scenario.regions
+        self._bank = read_published_folder(folder)
+        missing = [s for s in range(-self._r.n, self._r.n + 1) if s not in self._bank]
+        if missing:
+            raise EmulatorError(f"replay folder {folder}: no series for status {missing}")
+        self._rng = rng
+        self.offset_mm = float(offset_mm)
+
+    def status(self) -> int:
+        return int(status_of_offset(self.offset_mm, self._r.edges_mm, self._r.width_mm,
+                                    self._r.n))
+
+    def stroke(self, lateral_move_mm: float) -> np.ndarray:
+        self.offset_mm += lateral_move_mm
+        choices = self._bank[self.status()]
+        return choices[int(self._rng.integers(len(choices)))]
+
+    def close(self):
+        pass
+
+
+class TwinBackend:
+    """Sim-as-hardware: each stroke runs one cycle of the simulated station (physics + sensor
+    model) in a worker thread (AdvanceTo releases the GIL, so the stream keeps flowing)."""
+
+    has_truth = True
+
+    def __init__(self, scenario, offset_mm: float, seed: int):
+        from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
+
+        from twin import ports
+        from twin.station import MakeStation
+
+        self._ports = ports
+        self._scenario = scenario
+        self._station = MakeStation(scenario, offset_mm=offset_mm, seed=seed)
+        self._sim = Simulator(self._station)
+        ApplySimulatorConfig(scenario.simulator_config, self._sim)
+        self._ctx = self._sim.get_mutable_context()
+        self._cmd = self._station.GetInputPort(ports.ARM_CYCLE_COMMAND)
+        self._cmd.FixValue(self._ctx, [0.0, 0.0])
+        self._sim.Initialize()
+        self._seq = 0
+        self._offset0 = float(offset_mm)
+
+    @property
+    def offset_mm(self) -> float:
+        return float(self._station.GetOutputPort(self._ports.TRUTH_OFFSET_MM).Eval(self._ctx)[0])
+
+    def status(self) -> int:
+        return int(round(self._station.GetOutputPort(self._ports.TRUTH_STATUS).Eval(self._ctx)[0]))
+
+    def stroke(self, lateral_move_mm: float) -> np.ndarray:
+        from twin.station import cycle_duration
+
+        self._seq += 1
+        self._cmd.FixValue(self._ctx, [float(self._seq), float(lateral_move_mm)])
+        status_port = self._station.GetOutputPort(self._ports.ARM_STATUS)
+        t_end = self._ctx.get_time() + cycle_duration(self._scenario, lateral_move_mm) + 1.0
+        while self._ctx.get_time() < t_end:
+            self._sim.AdvanceTo(min(t_end, self._ctx.get_time() + 0.05))
+            status = status_port.Eval(self._ctx)
+            if int(status[3]) != 0:
+                raise EmulatorError(f"twin backend: station error code {int(status[3])}")
+            if int(status[0]) >= self._seq:
+                break
+        else:
+            raise EmulatorError(f"twin backend: cycle {self._seq} did not complete")
+        series = self._station.GetOutputPort(self._ports.TACTILE_STROKE).Eval(self._ctx)
+        return np.asarray(series.counts, dtype=float)
+
+    def close(self):
+        pass
+
+
+@dc.dataclass
+class Motion:
+    motion_id: int
+    start: np.ndarray  # pose (6)
+    target: np.ndarray
+    t0: float
+    duration: float
+    stuck: bool = False  # injected arm_timeout: never reaches
+
+
+class Emulator:
+    def __init__(self, scenario, backend, *, host="127.0.0.1", port=0, serial_link="",
+                 rate=0.0, speed=1.0, fault="", fault_stroke=1, journal="", seed=0,
+                 allow_remote=False):
+        if fault and fault not in FAULTS:
+            raise EmulatorError(f"unknown fault {fault!r}; known: {', '.join(FAULTS)}")
+        check_bind_address(host, allow_remote)
+        self.s = scenario
+        self.backend = backend
+        self.rate = rate or scenario.sensor.sample_rate
+        self.speed = speed
+        self.fault, self.fault_stroke = fault, fault_stroke
+        self.rng = np.random.default_rng(seed)
+        self.home = np.array(scenario.hardware.home_pose, dtype=float)
+        self.pose = self.home.copy()
+        self.q = np.zeros(6)
+        self.motion = None
+        self.next_motion_id = 1
+        self.strokes = 0
+        self.x_at_last_stroke = self.pose[0]
+        self.series = None  # the stroke's series being streamed
+        self.series_i = 0
+        self.stalled = False
+        self.sensor_dead = False
+        self._pool = None  # worker thread of the twin backend
+        self.motion_error = ""
+        self._pending = None  # the twin's stroke being simulated
+        self.stop_flag = False
+        self._journal = open(journal, "a") if journal else None  # noqa: SIM115
+        # Sensor: a pseudo-terminal in raw mode; we keep the slave open so writes never EIO.
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        os.set_blocking(self.master, False)
+        self.serial_path = os.ttyname(self.slave)
+        self.serial_link = serial_link
+        if serial_link:
+            link = Path(serial_link)
+            if link.is_symlink() or link.exists():
+                if not link.is_symlink():
+                    raise EmulatorError(f"--serial-link {link} exists and is not a symlink")
+                link.unlink()
+            link.symlink_to(self.serial_path)
+        # Arm: a TCP server on loopback.
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        self.server = socket.socket(family, socket.SOCK_STREAM)
+        self.server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.server.bind((host, port))
+        self.server.listen(4)
+        self.host, self.port = host, self.server.getsockname()[1]
+        self.clients: dict = {}  # socket -> receive buffer
+        self.log("start", backend=type(backend).__name__, fault=fault, fault_stroke=fault_stroke,
+                 offset_mm=getattr(backend, "offset_mm", None))
+
+    # --- bookkeeping
+    def log(self, event, **fields):
+        if self._journal is not None:
+            self._journal.write(json.dumps({"t": time.monotonic(), "event": event, **fields},
+                                           default=float) + "\n")
+            self._journal.flush()
+
+    def info(self) -> dict:
+        return {"pid": os.getpid(), "host": self.host, "arm_port": self.port,
+                "serial": self.serial_path, "serial_link": self.serial_link,
+                "protocol": PROTOCOL_VERSION, "backend": type(self.backend).__name__}
+
+    def close(self):
+        for c in list(self.clients):
+            c.close()
+        self.server.close()
+        for fd in (self.master, self.slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        if self.serial_link and Path(self.serial_link).is_symlink():
+            Path(self.serial_link).unlink()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+        self.backend.close()
+        if self._journal is not None:
+            self._journal.close()
+            self._journal = None
+
+    def _fault_now(self, name) -> bool:
+        return self.fault == name and self.strokes == self.fault_stroke
+
+    # --- arm motion
+    def measured_pose(self, now) -> np.ndarray:
+        m = self.motion
+        if m is None:
+            return self.pose
+        frac = 1.0 if m.duration <= 0 else min(1.0, (now - m.t0) / m.duration)
+        if m.stuck:
+            frac = min(frac, 0.5)
+        return m.start + frac * (m.target - m.start)
+
+    def reached(self, now) -> bool:
+        m = self.motion
+        if m is None:
+            return True
+        return (not m.stuck and now - m.t0 >= m.duration and self._pending is None
+                and (self.series is None or self.series_i >= len(self.series)))
+
+    def _start_motion(self, target, speed, now) -> int:
+        start = self.measured_pose(now)
+        dist = float(np.linalg.norm(target[:3] - start[:3]))
+        duration = dist / max(speed * self.speed, 1e-9)
+        mid = self.next_motion_id
+        self.next_motion_id += 1
+        self.pose = start
+        descend = target[2] < self.home[2] - 0.5 * self.s.motion.approach_height
+        stuck = False
+        if descend:
+            self.strokes += 1
+            move_mm = (start[0] - self.x_at_last_stroke) * 1e3
+            self.x_at_last_stroke = start[0]
+            if self._fault_now("arm_reject"):
+                self.strokes -= 1
+                self.log("fault", fault="arm_reject", stroke=self.strokes + 1)
+                raise _Reject("injected fault arm_reject: descent refused by the controller")
+            stuck = self._fault_now("arm_timeout")
+            if isinstance(self.backend, TwinBackend):
+                # The physics runs in a worker; rest samples stream until its series is ready.
+                from concurrent.futures import ThreadPoolExecutor
+
+                if self._pool is None:
+                    self._pool = ThreadPoolExecutor(max_workers=1)
+                self.series, self.series_i = None, 0
+                self._pending = self._pool.submit(self.backend.stroke, move_mm)
+                self.log("stroke_start", stroke=self.strokes, move_mm=move_mm, pending=True)
+            else:
+                self.series = np.asarray(self.backend.stroke(move_mm), dtype=float)
+                self.series_i = 0
+                duration = max(duration, len(self.series) / self.rate)
+                self.log("stroke_start", stroke=self.strokes, offset_mm=self.backend.offset_mm,
+                         status=self.backend.status(), samples=len(self.series),
+                         move_mm=move_mm)
+            if stuck:
+                self.log("fault", fault="arm_timeout", stroke=self.strokes)
+        self.motion = Motion(mid, start, np.asarray(target, dtype=float), now, duration, stuck)
+        return mid
+
+    # --- protocol
+    def handle(self, req: dict, now) -> dict:
+        rid = req.get("id")
+        base = {"v": PROTOCOL_VERSION, "id": rid}
+
+        def err(code, message):
+            return {**base, "ok": False, "error": {"code": code, "message": message}}
+
+        if req.get("v") != PROTOCOL_VERSION:
+            return err("UNSUPPORTED_VERSION", f"protocol {req.get('v')!r}, server speaks 1")
+        cmd = req.get("cmd")
+        if cmd != "status":  # status is polled at 200 Hz: not journalled
+            self.log("cmd", cmd=cmd, **{k: v for k, v in req.items() if k not in ("v", "id", "cmd")})
+        if cmd == "hello":
+            return {**base, "ok": True, "protocol": PROTOCOL_VERSION,
+                    "server": "ffc-twin-emulator", "truth": self.backend.has_truth}
+        if cmd == "status":
+            reached = self.reached(now)
+            pose = self.measured_pose(now)
+            if reached and self.motion is not None:
+                self.pose = self.motion.target.copy()
+                pose = self.pose
+            q = self.q + np.concatenate([(pose[:3] - self.home[:3]) * 10.0, np.zeros(3)])
+            return {**base, "ok": True, "status": {
+                "motion_id": self.motion.motion_id if self.motion else 0,
+                "moving": not reached, "reached": reached,
+                "pose_commanded": (self.motion.target if self.motion else self.pose).tolist(),
+                "pose_measured": pose.tolist(), "q": q.tolist(), "v": [0.0] * 6,
+                "error": self.motion_error}}
+        if cmd == "move_to":
+            pose, speed = req.get("pose"), req.get("speed")
+            if (not isinstance(pose, list) or len(pose) != 6
+                    or not isinstance(speed, (int, float)) or speed <= 0):
+                return err("BAD_REQUEST", "move_to needs pose [6] and speed > 0")
+            if self.motion is not None and not self.reached(now):
+                return err("REJECTED", "busy: a motion is running (send stop first)")
+            try:
+                mid = self._start_motion(np.asarray(pose, dtype=float), float(speed), now)
+            except _Reject as e:
+                return err("REJECTED", str(e))
+            return {**base, "ok": True, "motion_id": mid}
+        if cmd == "move_joints":
+            q, speed = req.get("q"), req.get("speed")
+            if not isinstance(q, list) or len(q) != 6 or not isinstance(speed, (int, float)):
+                return err("BAD_REQUEST", "move_joints needs q [6] and speed")
+            self.q = np.asarray(q, dtype=float)
+            mid = self.next_motion_id
+            self.next_motion_id += 1
+            self.motion = Motion(mid, self.pose.copy(), self.pose.copy(), now, 0.0)
+            return {**base, "ok": True, "motion_id": mid}
+        if cmd == "stop":
+            self.pose = self.measured_pose(now).copy()
+            if self.motion is not None:
+                self.motion = Motion(self.motion.motion_id, self.pose, self.pose.copy(), now, 0.0)
+            self.series = None
+            return {**base, "ok": True}
+        if cmd == "truth":
+            if self._pending is not None:
+                return err("REJECTED", "busy: the twin is simulating a stroke")
+            return {**base, "ok": True, "offset_mm": self.backend.offset_mm,
+                    "status": self.backend.status(), "strokes": self.strokes}
+        if cmd == "inject":
+            fault = req.get("fault", "")
+            if fault and fault not in FAULTS:
+                return err("BAD_REQUEST", f"unknown fault {fault!r}")
+            self.fault, self.fault_stroke = fault, int(req.get("stroke", self.strokes + 1))
+            return {**base, "ok": True}
+        return err("UNKNOWN_COMMAND", f"unknown command {cmd!r}")
+
+    # --- sensor stream
+    def _collect_pending(self):
+        if self._pending is None or not self._pending.done():
+            return
+        fut, self._pending = self._pending, None
+        try:
+            self.series = np.asarray(fut.result(), dtype=float)
+        except Exception as e:  # noqa: BLE001 - reported as the controller's error
+            self.motion_error = f"twin backend failed: {e}"
+            self.series = np.zeros((0, 3))
+        self.series_i = 0
+        self.log("stroke_series", stroke=self.strokes, offset_mm=self.backend.offset_mm,
+                 status=self.backend.status(), samples=len(self.series))
+
+    def sample_line(self, now) -> bytes | None:
+        self._collect_pending()
+        noise = self.rng.normal(0.0, 1.0, 3) * np.asarray(self.s.sensor.noise_std)
+        if self.series is None or self.series_i >= len(self.series):
+            last = self.series[-1] if self.series is not None and len(self.series) else np.zeros(3)
+            held = last if self.motion is not None and not self.reached(now) and \
+                self.motion.target[2] < self.home[2] - 0.5 * self.s.motion.approach_height \
+                else np.zeros(3)
+            value = RAW_BIAS + held + noise
+            return ("{:.2f} {:.2f} {:.2f}\r\n".format(*value)).encode()
+        i = self.series_i
+        self.series_i += 1
+        value = RAW_BIAS + self.series[i]
+        if self.strokes == self.fault_stroke and i == len(self.series) // 2 and self.fault:
+            f = self.fault
+            if f in ("sensor_drop", "sensor_stall", "garbage", "partial", "nan", "saturated",
+                     "force_spike"):
+                self.log("fault", fault=f, stroke=self.strokes, sample=i)
+            if f == "sensor_drop":
+                self.sensor_dead = True
+                for fd in (self.master, self.slave):
+                    try:
+                        os.close(fd)
+                    except OSError:
+                        pass
+                return None
+            if f == "sensor_stall":
+                self.stalled = True
+                return None
+            if f == "garbage":
+                return b"#$ ?? garbage\r\n"
+            if f == "partial":
+                return ("{:.2f} {:.2f}\r\n".format(*value[:2])).encode()
+            if f == "nan":
+                return b"NaN NaN NaN\r\n"
+            if f == "saturated":
+                sat = self.s.sensor.saturation
+                return f"{sat:.0f} {sat:.0f} {sat:.0f}\r\n".encode()
+            if f == "force_spike":
+                limit = self.s.hardware.max_force * max(self.s.hardware.counts_per_newton)
+                value = RAW_BIAS + np.array([3.0 * limit, 0.0, 0.0])
+        return ("{:.2f} {:.2f} {:.2f}\r\n".format(*value)).encode()
+
+    def write_sample(self, now):
+        if self.sensor_dead or self.stalled:
+            return
+        line = self.sample_line(now)
+        if line is None:
+            return
+        try:
+            os.write(self.master, line)
+        except BlockingIOError:
+            pass  # nobody reads: a serial line without flow control drops the sample
+        except OSError:
+            self.sensor_dead = True
+
+    # --- main loop
+    def serve(self, max_seconds: float = 0.0, ready=None):
+        if ready is not None:
+            ready(self.info())
+        t_end = time.monotonic() + max_seconds if max_seconds > 0 else float("inf")
+        period = 1.0 / self.rate
+        next_sample = time.monotonic()
+        while not self.stop_flag:
+            now = time.monotonic()
+            if now >= t_end:
+                self.log("exit", why="max_seconds")
+                break
+            while now >= next_sample:
+                self.write_sample(now)
+                next_sample += period
+                if now - next_sample > 1.0:  # fell far behind (suspended): resynchronise
+                    next_sample = now + period
+            socks = [self.server, *self.clients]
+            timeout = max(0.0, min(next_sample, t_end) - time.monotonic())
+            try:
+                readable, _, _ = select.select(socks, [], [], timeout)
+            except InterruptedError:
+                continue
+            for sock in readable:
+                if sock is self.server:
+                    conn, _ = self.server.accept()
+                    conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                    self.clients[conn] = b""
+                    continue
+                try:
+                    chunk = sock.recv(65536)
+                except OSError:
+                    chunk = b""
+                if not chunk:
+                    del self.clients[sock]
+                    sock.close()
+                    continue
+                buf = self.clients[sock] + chunk
+                *lines, buf = buf.split(b"\n")
+                self.clients[sock] = buf
+                for line in lines:
+                    if not line.strip():
+                        continue
+                    try:
+                        req = json.loads(line)
+                        if not isinstance(req, dict):
+                            raise ValueError("not an object")
+                        reply = self.handle(req, time.monotonic())
+                    except ValueError as e:
+                        reply = {"v": PROTOCOL_VERSION, "id": None, "ok": False,
+                                 "error": {"code": "BAD_REQUEST", "message": str(e)}}
+                    try:
+                        sock.sendall((json.dumps(reply) + "\n").encode())
+                    except OSError:
+                        break
+
+
+class _Reject(Exception):
+    pass
+
+
+def make_backend(scenario, backend: str, *, data_dir: str, offset_mm: float, seed: int):
+    if backend == "replay":
+        if not data_dir:
+            raise EmulatorError("replay backend needs a data folder (--data or "
+                                "hardware.emulator_data_dir)")
+        return ReplayBackend(scenario, data_dir, offset_mm, np.random.default_rng(seed))
+    if backend == "twin":
+        return TwinBackend(scenario, offset_mm, seed)
+    raise EmulatorError(f"unknown emulator backend {backend!r} (replay, twin)")
+
+
+def write_ready_file(path, info: dict):
+    tmp = Path(str(path) + ".tmp")
+    tmp.write_text(json.dumps(info) + "\n")
+    os.replace(tmp, path)
+
+
+def install_signal_handlers(emulator: Emulator):
+    def stop(signum, frame):
+        emulator.stop_flag = True
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+
+
+class EmulatorProcess:
+    """A `ffc-twin hil emulator` child process (context manager): started, waited for (bounded)
+    until its ready file appears, and terminated (then killed) on exit. For tests and scripts."""
+
+    def __init__(self, args, workdir, ready_timeout: float = 30.0, max_seconds: float = 120.0):
+        import subprocess
+        import sys
+
+        self.workdir = Path(workdir)
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        self.ready_file = self.workdir / "emulator_ready.json"
+        self.journal = self.workdir / "emulator_journal.jsonl"
+        if self.ready_file.exists():
+            self.ready_file.unlink()
+        cmd = [sys.executable, "-m", "twin.cli", "hil", "emulator", "--ready-file",
+               str(self.ready_file), "--journal", str(self.journal), "--max-seconds",
+               str(max_seconds), *[str(a) for a in args]]
+        self._stderr = open(self.workdir / "emulator_stderr.txt", "w")  # noqa: SIM115
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=self._stderr)
+        deadline = time.monotonic() + ready_timeout
+        while not self.ready_file.exists():
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                self.stop()
+                err = (self.workdir / "emulator_stderr.txt").read_text()
+                raise EmulatorError(f"emulator did not come up (rc {self.proc.returncode}): "
+                                    f"{err[-2000:]}")
+            time.sleep(0.05)
+        self.info = json.loads(self.ready_file.read_text())
+
+    def events(self, name=None) -> list:
+        if not self.journal.exists():
+            return []
+        rows = [json.loads(line) for line in self.journal.read_text().splitlines() if line]
+        return [r for r in rows if name is None or r["event"] == name]
+
+    def kill(self):
+        """SIGKILL, as a crash would."""
+        self.proc.kill()
+        self.proc.wait(10)
+
+    def stop(self):
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(5)
+            except Exception:  # noqa: BLE001 - escalate to SIGKILL whatever went wrong
+                self.proc.kill()
+                self.proc.wait(5)
+        self._stderr.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.stop()

@@ -1,0 +1,240 @@
+"""The InsertionPrimitive: one study cycle (Fig. 6C) per `arm.cycle_command` request.
+
+A cycle, from the poll at which a new request_seq is accepted (times relative to it, s):
+  translate  [0, t1)      at the approach height by lateral_move_mm along world x
+  settle     [t1, t2)     `motion.settle_time`
+  descend    [t2, t3)     to `motion.insert_depth` below the housing top at `insert_speed`
+  dwell      [t3, t4)     `settle_time` at the bottom
+  ascend     [t4, t5)     back to the approach height at `ascend_speed`
+  settle     [t5, t6)     then the cycle completes: arm.status completed_seq = request_seq.
+The stroke (`stroke.active` = 1; the sensor zeroes at its rising edge) covers descend + dwell
+(+ ascend with `motion.stroke_includes_ascent`).
+
+Cartesian waypoints of the tool frame T (axes parallel to world) become joint references by
+Drake `InverseKinematics`, solved once per cycle when it is accepted (not per step): the
+translation's end, and `DESCENT_KNOTS` points along the descent (reused for the ascent). Between
+knots the joint reference is linear in time (its velocity the segment's slope), which keeps the
+tool within `knot_path_error` of the straight line (well under 1 µm, checked by a test). The
+plant tracks the references with its SAP PD actuators.
+
+State (all in Drake state): discrete [accepted_seq, completed_seq, x_mm (lateral target of the
+current/last cycle), error_code, t_accept]; abstract: the plan {times, q (K,6), pose (K,6)}.
+"""
+
+import math
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem
+
+from twin import ports
+from twin.ports import ErrorCode, Phase
+
+DESCENT_KNOTS = 4  # descent segments (IK solves per cycle: DESCENT_KNOTS + 1)
+_ACCEPTED, _COMPLETED, _X_MM, _ERROR, _T_ACCEPT = range(5)
+
+
+def cycle_times(scenario, lateral_move_mm: float) -> list:
+    """[0, t1, ..., t6] (s) of a cycle moving `lateral_move_mm` (see the module docstring)."""
+    m = scenario.motion
+    stroke = m.approach_height + m.insert_depth
+    t1 = 1e-3 * abs(float(lateral_move_mm)) / m.translate_speed
+    t2 = t1 + m.settle_time
+    t3 = t2 + stroke / m.insert_speed
+    t4 = t3 + m.settle_time
+    t5 = t4 + stroke / m.ascend_speed
+    t6 = t5 + m.settle_time
+    return [0.0, t1, t2, t3, t4, t5, t6]
+
+
+def interpolate_plan(plan, s: float):
+    """(q, v, pose) of a plan at time s since acceptance: linear in time between knots."""
+    times, q, pose = plan["times"], plan["q"], plan["pose"]
+    if s <= times[0] or len(times) == 1:
+        return q[0], np.zeros(q.shape[1]), pose[0]
+    if s >= times[-1]:
+        return q[-1], np.zeros(q.shape[1]), pose[-1]
+    k = int(np.searchsorted(times, s, side="right")) - 1
+    dt = times[k + 1] - times[k]
+    if dt <= 0:
+        return q[k + 1], np.zeros(q.shape[1]), pose[k + 1]
+    a = (s - times[k]) / dt
+    v = (q[k + 1] - q[k]) / dt
+    return q[k] + a * (q[k + 1] - q[k]), v, pose[k] + a * (pose[k + 1] - pose[k])
+
+
+def plan_cycle(scenario, kin, q_start, x_start_mm: float, lateral_move_mm: float):
+    """Knots {times, q, pose} of one cycle; raises twin.station.StationError if IK fails."""
+    from twin.station import tool_height
+
+    m = scenario.motion
+    t = cycle_times(scenario, lateral_move_mm)
+    x1 = 1e-3 * (x_start_mm + lateral_move_mm)
+    z_app = tool_height(scenario)
+    stroke = m.approach_height + m.insert_depth
+    p_app = np.array([x1, 0.0, z_app])
+    q_app = kin.solve(p_app, q_start, what=f"approach pose at x = {x1 * 1e3:.4f} mm")
+    q_desc, p_desc = [q_app], [p_app]
+    for i in range(1, DESCENT_KNOTS + 1):
+        p = np.array([x1, 0.0, z_app - stroke * i / DESCENT_KNOTS])
+        q_desc.append(kin.solve(p, q_desc[-1], what=f"stroke waypoint at z = {p[2] * 1e3:.3f} mm"))
+        p_desc.append(p)
+    p0 = np.array([1e-3 * x_start_mm, 0.0, z_app])
+    times = [t[0], t[1], t[2]]
+    qs = [np.asarray(q_start), q_app, q_app]
+    poses = [p0, p_app, p_app]
+    frac = np.arange(1, DESCENT_KNOTS + 1) / DESCENT_KNOTS
+    for i, f in enumerate(frac):
+        times.append(t[2] + f * (t[3] - t[2]))
+        qs.append(q_desc[i + 1])
+        poses.append(p_desc[i + 1])
+    times.append(t[4])
+    qs.append(q_desc[-1])
+    poses.append(p_desc[-1])
+    for i, f in enumerate(frac):
+        times.append(t[4] + f * (t[5] - t[4]))
+        qs.append(q_desc[DESCENT_KNOTS - 1 - i])
+        poses.append(p_desc[DESCENT_KNOTS - 1 - i])
+    times.append(t[6])
+    qs.append(q_app)
+    poses.append(p_app)
+    pose6 = np.hstack([np.array(poses), np.zeros((len(poses), 3))])
+    return {"times": np.array(times), "q": np.array(qs), "pose": pose6}
+
+
+def hold_plan(q, x_mm: float, z: float):
+    pose = np.array([[1e-3 * x_mm, 0.0, z, 0.0, 0.0, 0.0]])
+    return {"times": np.zeros(1), "q": np.asarray(q, dtype=float)[None, :], "pose": pose}
+
+
+def knot_path_error(scenario, kin, plan, samples: int = 200) -> float:
+    """Largest distance (m) of the tool from its commanded straight path along a plan."""
+    times = plan["times"]
+    worst = 0.0
+    for s in np.linspace(times[0], times[-1], samples):
+        q, _, pose = interpolate_plan(plan, s)
+        worst = max(worst, float(np.linalg.norm(kin.fk(q).translation() - pose[:3])))
+    return worst
+
+
+class InsertionPrimitive(LeafSystem):
+    """Executes one insertion cycle per new `arm.cycle_command` [request_seq, lateral_move_mm].
+
+    Outputs: `arm.desired_state` (12: q, v references for the plant's PD actuators),
+    `arm.status` [completed_seq, phase, busy, error_code], `stroke.active` (1),
+    `stroke.state` [active, request_seq] (the sensor's input), `arm.pose_commanded` (6).
+    A request beyond `arm.max_lateral_mm` or an IK failure is rejected: completed at once with
+    error_code COMMAND_REJECTED and no motion.
+    """
+
+    def __init__(self, scenario, kin, q0, x0_mm: float):
+        super().__init__()
+        from twin.station import tool_height
+
+        self._scenario = scenario
+        self._kin = kin
+        self._t = cycle_times(scenario, 0.0)
+        self._state = self.DeclareDiscreteState(np.array([0.0, 0.0, float(x0_mm), 0.0, 0.0]))
+        self._plan = self.DeclareAbstractState(
+            AbstractValue.Make(hold_plan(q0, x0_mm, tool_height(scenario))))
+        self.command_input = self.DeclareVectorInputPort(ports.ARM_CYCLE_COMMAND, 2)
+        self.desired_state_output = self.DeclareVectorOutputPort(
+            "arm.desired_state", 12, self._CalcDesiredState)
+        self.status_output = self.DeclareVectorOutputPort(ports.ARM_STATUS, 4, self._CalcStatus)
+        self.stroke_active_output = self.DeclareVectorOutputPort(
+            ports.STROKE_ACTIVE, 1, self._CalcStrokeActive)
+        self.stroke_state_output = self.DeclareVectorOutputPort(
+            "stroke.state", 2, self._CalcStrokeState)
+        self.pose_commanded_output = self.DeclareVectorOutputPort(
+            ports.ARM_POSE_COMMANDED, 6, self._CalcPose)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(
+            scenario.motion.poll_period, 0.0, self._DoPoll)
+
+    # -- helpers ---------------------------------------------------------------------------
+    def _since(self, context):
+        x = context.get_discrete_state(self._state).get_value()
+        return context.get_time() - x[_T_ACCEPT], x
+
+    def _phase(self, context):
+        s, x = self._since(context)
+        if x[_ACCEPTED] <= x[_COMPLETED]:
+            return Phase.IDLE, s, x
+        plan = context.get_abstract_state(self._plan).get_value()
+        t = plan["times"]
+        # Knot layout of plan_cycle: 0, t1, t2, descent..., t4, ascent..., t6.
+        t2, t4 = t[2], t[3 + DESCENT_KNOTS]
+        if s < t2:
+            return Phase.TRANSLATE, s, x
+        if s < t4:
+            return Phase.DESCEND, s, x
+        return Phase.ASCEND, s, x
+
+    def _active(self, context) -> float:
+        phase, s, x = self._phase(context)
+        if phase == Phase.DESCEND:
+            return 1.0
+        if phase == Phase.ASCEND and self._scenario.motion.stroke_includes_ascent:
+            plan = context.get_abstract_state(self._plan).get_value()
+            return 1.0 if s < plan["times"][-2] else 0.0
+        return 0.0
+
+    # -- outputs ---------------------------------------------------------------------------
+    def _CalcDesiredState(self, context, output):
+        s, _ = self._since(context)
+        q, v, _ = interpolate_plan(context.get_abstract_state(self._plan).get_value(), s)
+        output.SetFromVector(np.concatenate([q, v]))
+
+    def _CalcPose(self, context, output):
+        s, _ = self._since(context)
+        _, _, pose = interpolate_plan(context.get_abstract_state(self._plan).get_value(), s)
+        output.SetFromVector(pose)
+
+    def _CalcStatus(self, context, output):
+        phase, _, x = self._phase(context)
+        busy = 1.0 if x[_ACCEPTED] > x[_COMPLETED] else 0.0
+        output.SetFromVector([x[_COMPLETED], float(phase), busy, x[_ERROR]])
+
+    def _CalcStrokeActive(self, context, output):
+        output.SetFromVector([self._active(context)])
+
+    def _CalcStrokeState(self, context, output):
+        x = context.get_discrete_state(self._state).get_value()
+        output.SetFromVector([self._active(context), x[_ACCEPTED]])
+
+    # -- the poll --------------------------------------------------------------------------
+    def _DoPoll(self, context, state):
+        from twin.station import StationError, tool_height
+
+        x = state.get_mutable_discrete_state(self._state).get_mutable_value()
+        now = context.get_time()
+        if x[_ACCEPTED] > x[_COMPLETED]:
+            plan = context.get_abstract_state(self._plan).get_value()
+            if now - x[_T_ACCEPT] >= plan["times"][-1] - 1e-9:
+                x[_COMPLETED] = x[_ACCEPTED]
+            return
+        seq, move = self.command_input.Eval(context)
+        if not (math.isfinite(seq) and seq > x[_ACCEPTED]):
+            return
+        target = x[_X_MM] + move
+        error = ErrorCode.OK
+        if not math.isfinite(move) or abs(target) > self._scenario.arm.max_lateral_mm:
+            error = ErrorCode.COMMAND_REJECTED
+        else:
+            old = context.get_abstract_state(self._plan).get_value()
+            try:
+                plan = plan_cycle(self._scenario, self._kin, old["q"][-1], x[_X_MM], move)
+            except StationError:
+                error = ErrorCode.COMMAND_REJECTED
+        if error != ErrorCode.OK:
+            x[_ACCEPTED] = x[_COMPLETED] = seq
+            x[_ERROR] = error
+            old = context.get_abstract_state(self._plan).get_value()
+            state.get_mutable_abstract_state(self._plan).set_value(
+                hold_plan(old["q"][-1], x[_X_MM], tool_height(self._scenario)))
+            x[_T_ACCEPT] = now
+            return
+        x[_ACCEPTED] = seq
+        x[_ERROR] = ErrorCode.OK
+        x[_X_MM] = target
+        x[_T_ACCEPT] = now
+        state.get_mutable_abstract_state(self._plan).set_value(plan)

@@ -1,0 +1,745 @@
+"""The simulated insertion station: arm, gripper, tactile pad, FFC and socket in one Drake Diagram.
+
+`MakeStation(scenario, hardware=False, meshcat=None, offset_mm=0.0)` returns a Diagram exporting
+the public ports of `twin.ports` (PUBLIC_PORTS) plus sim-only `truth.*` ports:
+
+- MultibodyPlant + SceneGraph from `scenario.plant_config` (discrete SAP, hydroelastic).
+- The 6-DoF arm of `urdf/arm/arm6.urdf`, base welded at `arm.base_xyz`, joint-level PD run by
+  SAP (PD-controlled actuators, implicit) on references from the `InsertionPrimitive`
+  (twin/primitive.py). The arm and gripper instances have gravity off: the arm's controller
+  compensates gravity, as an industrial position-controlled arm does.
+- The gripper: one body (palm + two closed fingers, FFC clamped between them) welded to the
+  flange `tool0` with its axes parallel to world when the tool points down. Its tool frame T
+  sits on the FFC clamp line (mid-plane of the FFC, bottom edge of the pad).
+- The pad: its own floating body, tied to the +y finger by a `LinearBushingRollPitchYaw` (the
+  elastomer). Bushing frames A (finger) and C (pad) share the PAD frame P, whose axes at rest are
+  x_P = world +z (axial, + = the tip pushed back up), y_P = world +x (lateral, + = right),
+  z_P = world +y (pad normal into the finger, + = compression). `pad.deformation` is the pose of
+  C in A: [p_AoCo_A (m); roll, pitch, yaw of R_AC (rad)] — the sign conventions of twin/sensor.py.
+- The FFC hangs from the pad's clamp line: a chain of `ffc.links` thin boxes (the last one the
+  stiffened tip) on revolute joints about world x with `RevoluteSpring` bending, or one rigid
+  strip. Compliant hydroelastic, friction `ffc.friction`.
+- The socket on a PCB welded to world (twin/geometry in `SocketGeometry`): slot width = FFC width
+  + clearance along x, `slot_gap` along y, entry chamfers (`chamfer` lead-in, `chamfer_depth`),
+  housing top at z = housing_height; rigid (or compliant) hydroelastic boxes.
+
+`run_cycle(scenario, offset_mm, lateral_move_mm=0, seed=0)` runs one study cycle in a fresh
+station and returns the stroke's series and ground truth (for tests, benchmarks, calibration and
+dataset generation).
+"""
+
+import dataclasses as dc
+import math
+import time
+
+import numpy as np
+
+from twin import ports
+from twin.ports import ErrorCode
+
+ARM_INSTANCE = "arm6"
+GRIPPER_INSTANCE = "gripper"
+FFC_INSTANCE = "ffc"
+DESIRED_STATE_PORT = "arm.desired_state"
+STROKE_STATE_PORT = "stroke.state"
+PAD_DEFORMATION_PORT = "pad.deformation"
+
+# Pad frame P in a world-aligned body frame (columns x_P, y_P, z_P): x_P = +z, y_P = +x, z_P = +y.
+R_BODY_PAD = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+# Joint-space guess for the tool pointing down in front of the base (elbow up).
+Q_GUESS = np.array([0.0, 0.9, 1.6, 0.0, 0.65, 0.0])
+
+
+class StationError(RuntimeError):
+    """The station cannot be built or run as asked (unreachable pose, divergence)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Geometry (pure functions of the scenario)
+# --------------------------------------------------------------------------------------------
+@dc.dataclass(frozen=True)
+class SocketGeometry:
+    slot_width: float  # m, along x: FFC width + clearance
+    slot_gap: float  # m, along y
+    top: float  # m, housing top (z)
+    chamfer: float  # m, horizontal lead-in per side
+    chamfer_depth: float  # m
+
+    def capture_half_width(self, ffc_width: float) -> float:
+        """Largest |offset| (m) whose FFC corner still lands on the chamfer: c/2 + chamfer."""
+        return 0.5 * (self.slot_width - ffc_width) + self.chamfer
+
+    def penetration(self, x: float, z: float) -> float:
+        """Depth (m) of a point inside a housing wall beside the slot, 0 outside.
+
+        A wall's cross-section is convex (|x| >= s/2, z <= top, below the chamfer line), so the
+        depth is the smallest of the distances to its bounding lines.
+        """
+        ax = abs(x)
+        half = 0.5 * self.slot_width
+        d = [ax - half, self.top - z]
+        if self.chamfer > 0:
+            # Chamfer line through (half, top - cd) and (half + ch, top); inside = below it.
+            L = math.hypot(self.chamfer, self.chamfer_depth)
+            d.append(((ax - half) * self.chamfer_depth - (z - self.top + self.chamfer_depth)
+                      * self.chamfer) / L)
+        depth = min(d)
+        return depth if depth > 0 else 0.0
+
+
+def socket_geometry(scenario) -> SocketGeometry:
+    k, f = scenario.socket, scenario.ffc
+    return SocketGeometry(slot_width=f.width + k.clearance, slot_gap=k.slot_gap,
+                          top=k.housing_height, chamfer=k.chamfer, chamfer_depth=k.chamfer_depth)
+
+
+def geometric_capture_range_mm(scenario) -> float:
+    """P_R - P_L the geometry allows (mm): clearance plus the chamfer lead-in on both sides."""
+    g = socket_geometry(scenario)
+    return 2e3 * g.capture_half_width(scenario.ffc.width)
+
+
+def ffc_link_lengths(ffc) -> list:
+    """Lengths (m) of the FFC bodies from the clamp line down; the last is the stiffened tip."""
+    if ffc.model == "strip":
+        return [ffc.free_length]
+    n_flex = ffc.links - 1
+    flex = (ffc.free_length - ffc.tip_length) / n_flex
+    return [flex] * n_flex + [ffc.tip_length]
+
+
+def tool_height(scenario, phase_depth: float = 0.0) -> float:
+    """Tool (clamp line) height (m) that puts the tip `phase_depth` below the approach point."""
+    return (socket_geometry(scenario).top + scenario.motion.approach_height
+            + scenario.ffc.free_length - phase_depth)
+
+
+def _socket_boxes(scenario):
+    """(name, size xyz, X_W pose as (R, p)) of the housing pieces; the chamfers as tilted boxes."""
+    from pydrake.math import RigidTransform, RotationMatrix
+
+    k = scenario.socket
+    g = socket_geometry(scenario)
+    H, s, W, D = g.top, g.slot_width, k.housing_width, k.housing_depth
+    ch, cd, gap = g.chamfer, g.chamfer_depth, g.slot_gap
+    boxes = []
+    for side in (-1.0, 1.0):
+        tag = "right" if side > 0 else "left"
+        # Lower wall: from the slot edge out, up to the chamfer's foot.
+        lw = 0.5 * (W - s)
+        zl = H - cd if ch > 0 else H
+        boxes.append((f"wall_{tag}_low", [lw, D, zl],
+                      RigidTransform([side * (0.5 * s + 0.5 * lw), 0.0, 0.5 * zl])))
+        if ch > 0:
+            uw = 0.5 * (W - s) - ch
+            boxes.append((f"wall_{tag}_top", [uw, D, cd],
+                          RigidTransform([side * (0.5 * s + ch + 0.5 * uw), 0.0, H - 0.5 * cd])))
+            # Chamfer wedge: a box whose face lies on the chamfer plane from the foot
+            # B = (s/2, H-cd) to the top edge T = (s/2+ch, H), extending into the wall.
+            L = math.hypot(ch, cd)
+            t = 0.5 * min(ch, cd)
+            n = np.array([-side * cd, 0.0, ch]) / L  # outward normal (towards the slot, up)
+            mid = np.array([side * (0.5 * s + 0.5 * ch), 0.0, H - 0.5 * cd]) - 0.5 * t * n
+            # Box x axis along the chamfer line, z along the outward normal.
+            xa = np.array([side * ch, 0.0, cd]) / L
+            R = RotationMatrix(np.column_stack([xa, np.cross(n, xa), n]))
+            boxes.append((f"chamfer_{tag}", [L, D, t], RigidTransform(R, mid)))
+    # Front/back walls across the FFC thickness (world y).
+    bw = 0.5 * (D - gap)
+    for side in (-1.0, 1.0):
+        tag = "back" if side > 0 else "front"
+        boxes.append((f"wall_{tag}", [s + 2 * ch, bw, H],
+                      RigidTransform([0.0, side * (0.5 * gap + 0.5 * bw), 0.5 * H])))
+    return boxes
+
+
+# --------------------------------------------------------------------------------------------
+# Kinematics of the arm + gripper (IK for the primitive and the initial pose)
+# --------------------------------------------------------------------------------------------
+def _add_arm_and_gripper(plant, parser, scenario):
+    """Arm welded at its base, gripper body welded to tool0; returns (arm, gripper, body, T)."""
+    from pydrake.math import RigidTransform, RollPitchYaw
+    from pydrake.multibody.tree import SpatialInertia, UnitInertia
+
+    from twin.models import add_model_package
+
+    add_model_package(parser)
+    (arm,) = parser.AddModelsFromUrl(scenario.arm.model_url)
+    plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("base_link", arm),
+                     RigidTransform(list(scenario.arm.base_xyz)))
+    gripper = plant.AddModelInstance(GRIPPER_INSTANCE)
+    g = scenario.gripper
+    # Palm centre 15 mm below the flange; fingers reach down to the clamp line.
+    M = SpatialInertia.MakeFromCentralInertia(
+        g.mass, [0.0, 0.0, -0.015], UnitInertia.SolidBox(0.04, 0.03, 0.03) * g.mass)
+    body = plant.AddRigidBody("gripper", gripper, M)
+    # Gripper frame: world-aligned when tool0 points down (tool0 = RotY(pi) in world).
+    plant.WeldFrames(plant.GetFrameByName("tool0", arm), body.body_frame(),
+                     RigidTransform(RollPitchYaw(0.0, math.pi, 0.0), [0.0, 0.0, 0.0]))
+    from pydrake.multibody.tree import FixedOffsetFrame
+
+    T = plant.AddFrame(FixedOffsetFrame("tool", body.body_frame(),
+                                        RigidTransform([0.0, 0.0, -g.grasp_offset])))
+    return arm, gripper, body, T
+
+
+class ArmKinematics:
+    """A plant of the arm + gripper alone, for IK of the tool frame T and forward kinematics."""
+
+    def __init__(self, scenario):
+        from pydrake.multibody.parsing import Parser
+        from pydrake.multibody.plant import MultibodyPlant
+
+        self.scenario = scenario
+        plant = MultibodyPlant(0.0)
+        self.arm, _, self.gripper_body, _ = _add_arm_and_gripper(plant, Parser(plant), scenario)
+        plant.Finalize()
+        self.plant = plant
+        self.tool = plant.GetFrameByName("tool")
+        self.context = plant.CreateDefaultContext()
+        self.lower = plant.GetPositionLowerLimits()
+        self.upper = plant.GetPositionUpperLimits()
+
+    def fk(self, q):
+        """X_WT (RigidTransform) of the tool frame at joint positions q."""
+        self.plant.SetPositions(self.context, q)
+        return self.tool.CalcPoseInWorld(self.context)
+
+    def fk_gripper(self, q):
+        self.plant.SetPositions(self.context, q)
+        return self.gripper_body.EvalPoseInWorld(self.context)
+
+    def solve(self, p_WT, q_guess, what: str = "waypoint"):
+        """Joint positions putting T at p_WT (m) with T's axes along world's; raises StationError."""
+        from pydrake.math import RotationMatrix
+        from pydrake.multibody.inverse_kinematics import InverseKinematics
+        from pydrake.solvers import Solve
+
+        a = self.scenario.arm
+        ik = InverseKinematics(self.plant, with_joint_limits=True)
+        p = np.asarray(p_WT, dtype=float)
+        tol = a.ik_position_tolerance
+        ik.AddPositionConstraint(self.tool, [0.0, 0.0, 0.0], self.plant.world_frame(),
+                                 p - tol, p + tol)
+        ik.AddOrientationConstraint(self.plant.world_frame(), RotationMatrix(), self.tool,
+                                    RotationMatrix(), a.ik_orientation_tolerance)
+        q = ik.q()
+        guess = np.clip(np.asarray(q_guess, dtype=float), self.lower, self.upper)
+        ik.prog().AddQuadraticErrorCost(np.eye(len(guess)), guess, q)
+        ik.prog().SetInitialGuess(q, guess)
+        result = Solve(ik.prog())
+        q_sol = result.GetSolution(q)
+        err = float(np.linalg.norm(self.fk(q_sol).translation() - p)) if result.is_success() \
+            else math.inf
+        if not result.is_success() or err > 10 * tol:
+            raise StationError(
+                f"inverse kinematics failed for the {what}: tool at {np.round(p * 1e3, 4)} mm "
+                f"(world) is not reachable by the arm with base at {a.base_xyz} m "
+                f"({result.get_solution_result()}, position error {err:.3g} m)")
+        return q_sol
+
+
+# --------------------------------------------------------------------------------------------
+# Pad bushing: deformation and wrench as pure functions (the monitor wraps them)
+# --------------------------------------------------------------------------------------------
+def bushing_deformation(X_WA, X_WC):
+    """[p_AoCo_A (m); rpy(R_AC) (rad)] of the bushing frames A (finger) and C (pad)."""
+    from pydrake.math import RollPitchYaw
+
+    X_AC = X_WA.inverse().multiply(X_WC)
+    return np.concatenate([X_AC.translation(), RollPitchYaw(X_AC.rotation()).vector()])
+
+
+def bushing_deformation_rate(X_WA, X_WC, V_WA, V_WC):
+    """d/dt of `bushing_deformation` (small-angle: rpy rate ≈ relative angular velocity in A)."""
+    R_AW = X_WA.rotation().inverse().matrix()
+    w_A = V_WA.rotational()
+    p_AC_W = X_WC.translation() - X_WA.translation()
+    v_rel_W = V_WC.translational() - V_WA.translational() - np.cross(w_A, p_AC_W)
+    w_rel = R_AW @ (V_WC.rotational() - w_A)
+    return np.concatenate([R_AW @ v_rel_W, w_rel])
+
+
+def bushing_wrench_on_pad(deformation, rate, pad):
+    """[torque (N·m); force (N)] the elastomer applies to the pad C, in the pad frame A.
+
+    Linear bushing: -(K·x + D·ẋ) per axis; exact for the translations, small-angle for the
+    torques (Drake maps rpy torques through N(rpy)), within 1 % below 0.1 rad.
+    """
+    d = np.asarray(deformation, dtype=float)
+    r = np.asarray(rate, dtype=float)
+    torque = -(np.asarray(pad.torque_stiffness) * d[3:] + np.asarray(pad.torque_damping) * r[3:])
+    force = -(np.asarray(pad.force_stiffness) * d[:3] + np.asarray(pad.force_damping) * r[:3])
+    return np.concatenate([torque, force])
+
+
+# --------------------------------------------------------------------------------------------
+# The station monitor: pad deformation, tool pose, ground truth and the divergence guard
+# --------------------------------------------------------------------------------------------
+def _make_monitor_class():
+    from pydrake.common.value import AbstractValue
+    from pydrake.math import RigidTransform, RollPitchYaw
+    from pydrake.multibody.math import SpatialVelocity
+    from pydrake.systems.framework import EventStatus, LeafSystem
+
+    from twin.regions import status_of_offset
+
+    class StationMonitor(LeafSystem):
+        """Reads the plant's body poses and velocities; all ground truth comes from here.
+
+        Discrete state: [inserted (-1 none, 0 blocked, 1 inserted), stroke active at the last
+        poll, lowest tip z during the stroke (m), tip x there (m)]. A periodic update at
+        `motion.poll_period` latches the stroke outcome at the falling edge of `stroke.active`
+        and fails the simulation (EventStatus.Failed) on NaN or on penetration beyond
+        `motion.max_penetration` into the housing.
+        """
+
+        def __init__(self, scenario, indices):
+            super().__init__()
+            self._scenario = scenario
+            self._idx = indices  # dict of body indices and fixed offsets
+            self._geom = socket_geometry(scenario)
+            self._state = self.DeclareDiscreteState(np.array([-1.0, 0.0, math.inf, 0.0]))
+            self.poses_input = self.DeclareAbstractInputPort(
+                "body_poses", AbstractValue.Make([RigidTransform()]))
+            self.velocities_input = self.DeclareAbstractInputPort(
+                "body_spatial_velocities", AbstractValue.Make([SpatialVelocity()]))
+            self.active_input = self.DeclareVectorInputPort("stroke.active", 1)
+            self.deformation_output = self.DeclareVectorOutputPort(
+                PAD_DEFORMATION_PORT, 6, self._CalcDeformation)
+            self.truth_deformation_output = self.DeclareVectorOutputPort(
+                ports.TRUTH_PAD_DEFORMATION, 6, self._CalcDeformation)
+            self.wrench_output = self.DeclareVectorOutputPort(
+                ports.TRUTH_PAD_WRENCH, 6, self._CalcWrench)
+            self.offset_output = self.DeclareVectorOutputPort(
+                ports.TRUTH_OFFSET_MM, 1, self._CalcOffset)
+            self.status_output = self.DeclareVectorOutputPort(
+                ports.TRUTH_STATUS, 1, self._CalcStatus)
+            self.inserted_output = self.DeclareVectorOutputPort(
+                ports.TRUTH_INSERTED, 1, self._CalcInserted,
+                prerequisites_of_calc={self.discrete_state_ticket(self._state)})
+            self.pose_output = self.DeclareVectorOutputPort(
+                ports.ARM_POSE_MEASURED, 6, self._CalcPose)
+            self.tip_output = self.DeclareVectorOutputPort("truth.tip_xz", 2, self._CalcTip)
+            self.DeclarePeriodicUnrestrictedUpdateEvent(
+                scenario.motion.poll_period, 0.0, self._DoCheck)
+
+        def _frames(self, context):
+            poses = self.poses_input.Eval(context)
+            i = self._idx
+            X_WA = poses[i["gripper"]].multiply(i["X_GA"])
+            X_WC = poses[i["pad"]].multiply(i["X_PC"])
+            return poses, X_WA, X_WC
+
+        def _CalcDeformation(self, context, output):
+            _, X_WA, X_WC = self._frames(context)
+            output.SetFromVector(bushing_deformation(X_WA, X_WC))
+
+        def _CalcWrench(self, context, output):
+            poses, X_WA, X_WC = self._frames(context)
+            vels = self.velocities_input.Eval(context)
+            i = self._idx
+            V_WA = vels[i["gripper"]].Shift(
+                poses[i["gripper"]].rotation().multiply(i["X_GA"].translation()))
+            V_WC = vels[i["pad"]].Shift(
+                poses[i["pad"]].rotation().multiply(i["X_PC"].translation()))
+            d = bushing_deformation(X_WA, X_WC)
+            rate = bushing_deformation_rate(X_WA, X_WC, V_WA, V_WC)
+            output.SetFromVector(bushing_wrench_on_pad(d, rate, self._scenario.pad))
+
+        def _tip_corners(self, poses):
+            X_WTip = poses[self._idx["tip"]]
+            return np.array([X_WTip.multiply(c) for c in self._idx["tip_corners"]])
+
+        def _CalcTip(self, context, output):
+            corners = self._tip_corners(self.poses_input.Eval(context))
+            output.SetFromVector([corners[:, 0].mean(), corners[:, 2].max()])
+
+        def _CalcOffset(self, context, output):
+            X_WTip = self.poses_input.Eval(context)[self._idx["tip"]]
+            output.SetFromVector([1e3 * X_WTip.translation()[0]])
+
+        def _CalcStatus(self, context, output):
+            X_WTip = self.poses_input.Eval(context)[self._idx["tip"]]
+            r = self._scenario.regions
+            e = 1e3 * X_WTip.translation()[0]
+            output.SetFromVector([status_of_offset(e, r.edges_mm, r.width_mm, r.n)
+                                  if math.isfinite(e) else 0.0])
+
+        def _CalcInserted(self, context, output):
+            output.SetFromVector([context.get_discrete_state(self._state).get_value()[0]])
+
+        def _CalcPose(self, context, output):
+            X_WT = self.poses_input.Eval(context)[self._idx["gripper"]].multiply(
+                self._idx["X_GT"])
+            output.SetFromVector(np.concatenate(
+                [X_WT.translation(), RollPitchYaw(X_WT.rotation()).vector()]))
+
+        def _DoCheck(self, context, state):
+            poses = self.poses_input.Eval(context)
+            corners = self._tip_corners(poses)
+            if not np.all(np.isfinite(corners)) or not np.all(
+                    np.isfinite(poses[self._idx["pad"]].translation())):
+                # (Failed(self, ...) crashes pydrake 1.51; the message names the monitor.)
+                return EventStatus.Failed(
+                    None, f"station monitor: simulation diverged at t = {context.get_time():.4f} s: NaN in the "
+                    "pad/FFC state (lower plant_config.time_step or stiffen the contact)")
+            bound = self._scenario.motion.max_penetration
+            for c in corners:
+                depth = self._geom.penetration(c[0], c[2])
+                if abs(c[0]) < 0.5 * self._scenario.socket.housing_width and depth > bound:
+                    return EventStatus.Failed(
+                        None, f"station monitor: simulation diverged at t = "
+                        f"{context.get_time():.4f} s: the FFC tip corner at x = {c[0] * 1e3:.3f} "
+                        f"mm, z = {c[2] * 1e3:.3f} mm is {depth * 1e3:.3f} mm inside the housing "
+                        f"(bound motion.max_penetration = {bound} m)")
+            x = state.get_mutable_discrete_state(self._state).get_mutable_value()
+            active = self.active_input.Eval(context)[0] > 0.5
+            # The shallowest tip corner: the whole tip edge must go in (a tilted, blocked tip
+            # may dip one corner into the slot).
+            high = corners[:, 2].max()
+            if active:
+                if x[1] < 0.5:
+                    x[2], x[3] = math.inf, 0.0
+                if high < x[2]:
+                    x[2] = high
+                    x[3] = corners[:, 0].mean()
+            elif x[1] > 0.5:
+                depth = self._geom.top - x[2]
+                slack = 0.5 * self._geom.slot_width + self._scenario.motion.max_penetration
+                inside = abs(x[3]) + 0.5 * self._scenario.ffc.width <= slack
+                x[0] = 1.0 if (depth >= self._scenario.motion.inserted_depth and inside) \
+                    else 0.0
+            x[1] = 1.0 if active else 0.0
+            return EventStatus.Succeeded()
+
+    return StationMonitor
+
+
+# --------------------------------------------------------------------------------------------
+# Building the plant
+# --------------------------------------------------------------------------------------------
+def _friction(mu):
+    from pydrake.multibody.plant import CoulombFriction
+
+    return CoulombFriction(mu, mu)
+
+
+def _contact_props(mu, compliant: bool, modulus: float, hint: float):
+    from pydrake.geometry import (
+        AddCompliantHydroelasticProperties,
+        AddContactMaterial,
+        AddRigidHydroelasticProperties,
+        ProximityProperties,
+    )
+
+    props = ProximityProperties()
+    AddContactMaterial(friction=_friction(mu), properties=props)
+    if compliant:
+        AddCompliantHydroelasticProperties(hint, modulus, props)
+    else:
+        AddRigidHydroelasticProperties(hint, props)
+    return props
+
+
+def _add_socket(plant, scenario):
+    from pydrake.geometry import Box
+    from pydrake.math import RigidTransform
+
+    k = scenario.socket
+    world = plant.world_body()
+    compliant = k.compliance == "compliant"
+    props = _contact_props(k.friction, compliant, k.hydroelastic_modulus, 0.5e-3)
+    grey = np.array([0.25, 0.25, 0.3, 1.0])
+    for name, size, X in _socket_boxes(scenario):
+        shape = Box(*size)
+        plant.RegisterCollisionGeometry(world, X, shape, f"socket_{name}", props)
+        plant.RegisterVisualGeometry(world, X, shape, f"socket_{name}", grey)
+    pcb = Box(0.06, 0.04, k.pcb_thickness)
+    plant.RegisterVisualGeometry(world, RigidTransform([0.0, 0.0, -0.5 * k.pcb_thickness]), pcb,
+                                 "pcb", np.array([0.1, 0.45, 0.15, 1.0]))
+
+
+def _add_pad_and_ffc(plant, scenario, gripper_body):
+    """The pad on its bushing and the FFC below it; returns (pad body, tip body, extras)."""
+    from pydrake.geometry import Box
+    from pydrake.math import RigidTransform, RotationMatrix
+    from pydrake.multibody.tree import (
+        FixedOffsetFrame,
+        LinearBushingRollPitchYaw,
+        RevoluteJoint,
+        RevoluteSpring,
+        RotationalInertia,
+        SpatialInertia,
+        UnitInertia,
+        WeldJoint,
+    )
+
+    p, f, g = scenario.pad, scenario.ffc, scenario.gripper
+    inst = plant.AddModelInstance(FFC_INSTANCE)
+    # Pad centre in the gripper frame (world-aligned at rest): beside the FFC's +y face, its
+    # bottom edge on the clamp line.
+    sx, sz, sy = p.size
+    p_G_pad = np.array([0.0, 0.5 * f.thickness + 0.5 * sy, -g.grasp_offset + 0.5 * sz])
+    M_pad = SpatialInertia.MakeFromCentralInertia(
+        p.mass, [0.0, 0.0, 0.0], RotationalInertia(p.inertia, p.inertia, p.inertia))
+    pad = plant.AddRigidBody("pad", inst, M_pad)
+    plant.RegisterVisualGeometry(pad, RigidTransform(), Box(sx, sy, sz), "pad_visual",
+                                 np.array([0.9, 0.5, 0.1, 0.8]))
+    R_P = RotationMatrix(R_BODY_PAD)
+    frame_A = plant.AddFrame(FixedOffsetFrame("pad_mount", gripper_body.body_frame(),
+                                              RigidTransform(R_P, p_G_pad)))
+    frame_C = plant.AddFrame(FixedOffsetFrame("pad_skin", pad.body_frame(),
+                                              RigidTransform(R_P, [0.0, 0.0, 0.0])))
+    bushing = plant.AddForceElement(LinearBushingRollPitchYaw(
+        frame_A, frame_C, list(p.torque_stiffness), list(p.torque_damping),
+        list(p.force_stiffness), list(p.force_damping)))
+    # The FFC bodies: frames at their top edge (mid-plane), world-aligned at rest.
+    lengths = ffc_link_lengths(f)
+    props = _contact_props(f.friction, True, f.hydroelastic_modulus, f.thickness)
+    white = np.array([0.85, 0.75, 0.3, 1.0])
+    parent, X_parent_joint = pad, RigidTransform([0.0, -p_G_pad[1], -0.5 * sz])
+    links = []
+    for i, L in enumerate(lengths):
+        mass = f.density * f.width * f.thickness * L
+        M = SpatialInertia.MakeFromCentralInertia(
+            mass, [0.0, 0.0, -0.5 * L], UnitInertia.SolidBox(f.width, f.thickness, L) * mass)
+        body = plant.AddRigidBody(f"ffc_link{i}", inst, M)
+        box = Box(f.width, f.thickness, L)
+        X_box = RigidTransform([0.0, 0.0, -0.5 * L])
+        plant.RegisterCollisionGeometry(body, X_box, box, f"ffc_link{i}", props)
+        plant.RegisterVisualGeometry(body, X_box, box, f"ffc_link{i}", white)
+        jf = plant.AddFrame(FixedOffsetFrame(f"ffc_joint{i}_parent", parent.body_frame(),
+                                             X_parent_joint))
+        if f.model == "strip":
+            plant.AddJoint(WeldJoint(f"ffc_clamp{i}", jf, body.body_frame(), RigidTransform()))
+        else:
+            joint = plant.AddJoint(RevoluteJoint(f"ffc_bend{i}", jf, body.body_frame(),
+                                                 [1.0, 0.0, 0.0], f.bending_damping))
+            plant.AddForceElement(RevoluteSpring(joint, 0.0, f.bending_stiffness))
+            act = plant.AddJointActuator(f"ffc_bend{i}_inertia", joint)
+            act.set_default_rotor_inertia(f.joint_inertia)
+            act.set_default_gear_ratio(1.0)
+        links.append(body)
+        parent, X_parent_joint = body, RigidTransform([0.0, 0.0, -L])
+    return pad, links, bushing, frame_A, frame_C, inst
+
+
+def _exclude_ffc_self_collisions(plant, scene_graph, bodies):
+    from pydrake.geometry import CollisionFilterDeclaration, GeometrySet
+
+    ids = []
+    for b in bodies:
+        ids.extend(plant.GetCollisionGeometriesForBody(b))
+    manager = scene_graph.collision_filter_manager()
+    manager.Apply(CollisionFilterDeclaration().ExcludeWithin(GeometrySet(ids)))
+
+
+def MakeStation(scenario, hardware: bool = False, meshcat=None, offset_mm: float = 0.0,
+                seed: int = 0, with_sensor: bool = True):
+    """The station Diagram, FFC starting `offset_mm` right of the slot centre at approach height.
+
+    `seed` seeds the sensor's noise. Ports: twin.ports.PUBLIC_PORTS, the `truth.*` ports,
+    `pad.deformation` (the sensor's input) and `stroke.state`.
+    """
+    if hardware:
+        from twin.hardware import MakeHardwareStation
+
+        return MakeHardwareStation(scenario)
+    from pydrake.math import RigidTransform
+    from pydrake.multibody.parsing import Parser
+    from pydrake.multibody.plant import AddMultibodyPlant
+    from pydrake.multibody.tree import PdControllerGains
+    from pydrake.systems.framework import DiagramBuilder
+
+    from twin.primitive import InsertionPrimitive
+    from twin.scenario import ScenarioError, ValidateScenario
+
+    ValidateScenario(scenario)
+    offset_mm = float(offset_mm)
+    if not math.isfinite(offset_mm) or abs(offset_mm) > scenario.arm.max_lateral_mm:
+        raise ScenarioError(
+            f"offset_mm = {offset_mm!r}: outside the lateral workspace "
+            f"±arm.max_lateral_mm = ±{scenario.arm.max_lateral_mm} mm")
+    kin = ArmKinematics(scenario)
+    p_start = np.array([1e-3 * offset_mm, 0.0, tool_height(scenario)])
+    try:
+        q0 = kin.solve(p_start, Q_GUESS, what="start pose (offset_mm)")
+    except StationError as e:
+        raise ScenarioError(f"offset_mm = {offset_mm!r} with arm.base_xyz = "
+                            f"{scenario.arm.base_xyz}: {e}") from None
+
+    builder = DiagramBuilder()
+    plant, scene_graph = AddMultibodyPlant(scenario.plant_config, builder)
+    plant.set_name("plant")
+    arm, gripper, gripper_body, tool = _add_arm_and_gripper(plant, Parser(plant), scenario)
+    pad, links, bushing, frame_A, frame_C, ffc_inst = _add_pad_and_ffc(
+        plant, scenario, gripper_body)
+    _add_socket(plant, scenario)
+    plant.set_gravity_enabled(arm, False)
+    plant.set_gravity_enabled(gripper, False)
+    a = scenario.arm
+    # (GetJointActuatorIndices(instance) is empty before Finalize: go by the URDF's names.)
+    for i in range(6):
+        index = plant.GetJointActuatorByName(f"joint{i + 1}_motor", arm).index()
+        plant.get_mutable_joint_actuator(index).set_controller_gains(
+            PdControllerGains(p=a.kp[i], d=a.kd[i]))
+    plant.Finalize()
+    _exclude_ffc_self_collisions(plant, scene_graph, [pad] + links)
+
+    # Initial state: arm at q0, pad at its rest pose on the finger, sagged by its own weight.
+    plant.SetDefaultPositions(arm, q0)
+    X_WG = kin.fk_gripper(q0)
+    hanging = scenario.pad.mass + sum(b.default_mass() for b in links)
+    sag = hanging * 9.81 / scenario.pad.force_stiffness[0]
+    X_GP = frame_A.GetFixedPoseInBodyFrame()
+    X_WPad = X_WG.multiply(RigidTransform(X_GP.translation() + [0.0, 0.0, -sag]))
+    plant.SetDefaultFloatingBaseBodyPose(pad, X_WPad)
+
+    primitive = builder.AddSystem(InsertionPrimitive(scenario, kin, q0, offset_mm))
+    primitive.set_name("primitive")
+    builder.Connect(primitive.desired_state_output, plant.get_desired_state_input_port(arm))
+
+    f = scenario.ffc
+    tip = links[-1]
+    L_tip = ffc_link_lengths(f)[-1]
+    corners = [np.array([sx * 0.5 * f.width, sy * 0.5 * f.thickness, -L_tip])
+               for sx in (-1.0, 1.0) for sy in (-1.0, 1.0)]
+    indices = dict(gripper=int(gripper_body.index()), pad=int(pad.index()), tip=int(tip.index()),
+                   X_GA=frame_A.GetFixedPoseInBodyFrame(),
+                   X_PC=frame_C.GetFixedPoseInBodyFrame(),
+                   X_GT=tool.GetFixedPoseInBodyFrame(), tip_corners=corners)
+    monitor = builder.AddSystem(_make_monitor_class()(scenario, indices))
+    monitor.set_name("monitor")
+    builder.Connect(plant.get_body_poses_output_port(), monitor.poses_input)
+    builder.Connect(plant.get_body_spatial_velocities_output_port(), monitor.velocities_input)
+    builder.Connect(primitive.stroke_active_output, monitor.active_input)
+
+    builder.ExportInput(primitive.command_input, ports.ARM_CYCLE_COMMAND)
+    builder.ExportOutput(primitive.pose_commanded_output, ports.ARM_POSE_COMMANDED)
+    builder.ExportOutput(monitor.pose_output, ports.ARM_POSE_MEASURED)
+    builder.ExportOutput(plant.get_state_output_port(arm), ports.ARM_STATE_MEASURED)
+    builder.ExportOutput(primitive.status_output, ports.ARM_STATUS)
+    builder.ExportOutput(primitive.stroke_active_output, ports.STROKE_ACTIVE)
+    builder.ExportOutput(primitive.stroke_state_output, STROKE_STATE_PORT)
+    builder.ExportOutput(monitor.deformation_output, PAD_DEFORMATION_PORT)
+    for port in (monitor.truth_deformation_output, monitor.wrench_output, monitor.offset_output,
+                 monitor.status_output, monitor.inserted_output, monitor.tip_output):
+        builder.ExportOutput(port, port.get_name())
+    if with_sensor:
+        from twin.sensor import MagneticTactileSensor
+
+        sensor = builder.AddSystem(MagneticTactileSensor(scenario.sensor, seed))
+        sensor.set_name("sensor")
+        builder.Connect(monitor.deformation_output, sensor.deformation_input)
+        builder.Connect(primitive.stroke_state_output, sensor.stroke_state_input)
+        builder.ExportOutput(sensor.counts_output, ports.TACTILE_COUNTS)
+        builder.ExportOutput(sensor.stroke_output, ports.TACTILE_STROKE)
+    if meshcat is not None:
+        from pydrake.visualization import ApplyVisualizationConfig
+
+        ApplyVisualizationConfig(scenario.visualization, builder, meshcat=meshcat)
+    diagram = builder.Build()
+    diagram.set_name("station")
+    return diagram
+
+
+# --------------------------------------------------------------------------------------------
+# One cycle, for tests, benchmarks, calibration and datasets
+# --------------------------------------------------------------------------------------------
+def cycle_duration(scenario, lateral_move_mm: float) -> float:
+    """Seconds from accepting a cycle command to its completion (see twin.primitive)."""
+    from twin.primitive import cycle_times
+
+    return cycle_times(scenario, lateral_move_mm)[-1]
+
+
+def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0, seed: int = 0,
+              meshcat=None, log_period: float = 0.0) -> dict:
+    """Build a station at `offset_mm`, run one cycle moving by `lateral_move_mm`, return results.
+
+    Returns a dict:
+    - `series`: the stroke's `StrokeSeries` (tactile counts (T, 3)), None without a sensor;
+    - `inserted`: True if the stroke inserted, False if blocked;
+    - `truth`: offset_mm (at the stroke start), status, offset_end_mm, tip_depth_mm (lowest tip
+      below the housing top), max_force_n (max |pad force|), lateral_force_n (the pad's lateral
+      force y at the deepest point of the stroke);
+    - `t`, `deformation` (T, 6), `wrench` (T, 6): the pad during the stroke, sampled at
+      `log_period` (default: the sensor's sample period);
+    - `sim_time`, `wall_time` (s).
+    """
+    from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
+
+    t_wall = time.perf_counter()
+    try:
+        import twin.sensor  # noqa: F401
+
+        with_sensor = True
+    except ModuleNotFoundError:
+        with_sensor = False
+    station = MakeStation(scenario, offset_mm=offset_mm, seed=seed, meshcat=meshcat,
+                          with_sensor=with_sensor)
+    builder = DiagramBuilder()
+    builder.AddSystem(station)
+    cmd = builder.AddSystem(ConstantVectorSource([1.0, float(lateral_move_mm)]))
+    builder.Connect(cmd.get_output_port(), station.GetInputPort(ports.ARM_CYCLE_COMMAND))
+    period = log_period or 1.0 / scenario.sensor.sample_rate
+    logs = {name: LogVectorOutput(station.GetOutputPort(name), builder, period)
+            for name in (ports.TRUTH_PAD_DEFORMATION, ports.TRUTH_PAD_WRENCH, ports.STROKE_ACTIVE,
+                         ports.TRUTH_OFFSET_MM, "truth.tip_xz")}
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    ApplySimulatorConfig(scenario.simulator_config, simulator)
+    context = simulator.get_mutable_context()
+    simulator.Initialize()
+    station_context = station.GetMyContextFromRoot(context)
+    t_end = cycle_duration(scenario, lateral_move_mm) + 2 * scenario.motion.poll_period
+    try:
+        simulator.AdvanceTo(t_end)
+    except RuntimeError as e:
+        raise StationError(f"run_cycle(offset_mm={offset_mm}, lateral_move_mm="
+                           f"{lateral_move_mm}): {e}") from None
+    status = station.GetOutputPort(ports.ARM_STATUS).Eval(station_context)
+    if int(status[0]) != 1:
+        raise StationError(f"the cycle did not complete by t = {t_end:.3f} s "
+                           f"(arm.status = {list(status)})")
+    if int(status[3]) != ErrorCode.OK:
+        raise StationError(f"the arm rejected the cycle: error code {int(status[3])} "
+                           f"(offset_mm={offset_mm}, lateral_move_mm={lateral_move_mm})")
+    data = {k: v.FindLog(context) for k, v in logs.items()}
+    active = data[ports.STROKE_ACTIVE].data()[0] > 0.5
+    t = data[ports.STROKE_ACTIVE].sample_times()
+    deformation = data[ports.TRUTH_PAD_DEFORMATION].data().T[active]
+    wrench = data[ports.TRUTH_PAD_WRENCH].data().T[active]
+    offsets = data[ports.TRUTH_OFFSET_MM].data()[0][active]
+    tip = data["truth.tip_xz"].data().T[active]
+    inserted = station.GetOutputPort(ports.TRUTH_INSERTED).Eval(station_context)[0]
+    r = scenario.regions
+    from twin.regions import status_of_offset
+
+    e0 = float(offsets[0]) if len(offsets) else math.nan
+    deepest = int(np.argmin(tip[:, 1])) if len(tip) else 0
+    series = None
+    if with_sensor:
+        series = station.GetOutputPort(ports.TACTILE_STROKE).Eval(station_context)
+    return {
+        "series": series,
+        "inserted": bool(inserted > 0.5),
+        "truth": {
+            "offset_mm": e0,
+            "status": status_of_offset(e0, r.edges_mm, r.width_mm, r.n) if len(offsets) else 0,
+            "offset_end_mm": float(offsets[-1]) if len(offsets) else math.nan,
+            "tip_depth_mm": float(1e3 * (socket_geometry(scenario).top - tip[:, 1].min()))
+            if len(tip) else math.nan,
+            "max_force_n": float(np.max(np.linalg.norm(wrench[:, 3:], axis=1)))
+            if len(wrench) else math.nan,
+            "lateral_force_n": float(wrench[deepest, 4]) if len(wrench) else math.nan,
+        },
+        "t": t[active],
+        "deformation": deformation,
+        "wrench": wrench,
+        "sim_time": float(context.get_time()),
+        "wall_time": time.perf_counter() - t_wall,
+    }
