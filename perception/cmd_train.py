@@ -16,6 +16,8 @@ from twin.cli_common import (
 
 
 def add_arguments(parser):
+    import argparse
+
     parser.add_argument("--data", metavar="DIR", action="append", required=True,
                         help="labelled folder of real series (index.txt); repeat for more")
     parser.add_argument("--synthetic", metavar="DIR", action="append", default=[],
@@ -30,6 +32,9 @@ def add_arguments(parser):
                         help="fraction of each class held out for validation (default 0.2)")
     parser.add_argument("--batch-size", type=int, default=None)
     parser.add_argument("--lr", type=float, default=None, help="AdamW learning rate")
+    parser.add_argument("--normalize", action=argparse.BooleanOptionalAction, default=None,
+                        help="per-channel input normalisation (default: the scenario's "
+                             "perception.normalize, off)")
     parser.add_argument("--no-augment", action="store_true",
                         help="no gain/offset jitter, time shift or noise")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
@@ -42,8 +47,6 @@ def add_arguments(parser):
 
 def run(args) -> int:
     import dataclasses as dc
-    import shlex
-    import sys
     from pathlib import Path
 
     import numpy as np
@@ -94,7 +97,8 @@ def run(args) -> int:
     if len(valid_set) == 0:
         raise CliError("validation split is empty (more data or a larger --val-fraction)")
 
-    tcn_config = TcnConfig(length=pc.length, normalize=pc.normalize,
+    normalize = pc.normalize if args.normalize is None else args.normalize
+    tcn_config = TcnConfig(length=pc.length, normalize=normalize,
                            n_classes=2 * scenario.regions.n + 1)
     print(f"training on {len(train_set)} series ({synthetic_n} synthetic), validating on "
           f"{len(valid_set)} real series; {len(real.duplicates)} duplicate(s) dropped; "
@@ -113,8 +117,7 @@ def run(args) -> int:
 
     result = train(train_set, valid_set, tcn_config, cfg, on_epoch=on_epoch,
                    epoch_iter=epoch_iter)
-    prog = Path(sys.argv[0]).name
-    command = ("ffc-twin " if prog == "ffc-twin" else f"{prog} ") + shlex.join(sys.argv[1:])
+    command = _command_line(args, seed)
     summary = save_training(out, result, train_set=train_set, valid_set=valid_set,
                             train_config=cfg, data=args.data, synthetic=args.synthetic,
                             command=command, threads=args.threads,
@@ -138,4 +141,31 @@ def _concat(a, b):
                    lengths=np.concatenate([a.lengths, b.lengths]),
                    padded=np.concatenate([a.padded, b.padded]),
                    repaired_nan=a.repaired_nan + b.repaired_nan,
-                   duplicates=a.duplicates + b.duplicates, hashes=a.hashes + b.hashes, n=a.n)
+                   duplicates=a.duplicates + b.duplicates, hashes=a.hashes + b.hashes, n=a.n,
+                   repaired=np.concatenate([a.repaired, b.repaired]))
+
+
+def _command_line(args, seed) -> str:
+    """The `ffc-twin perception train` command that reproduces this run (options spelled out)."""
+    import shlex
+
+    words = ["ffc-twin", "perception", "train"]
+    for d in args.data:
+        words += ["--data", str(d)]
+    for d in args.synthetic:
+        words += ["--synthetic", str(d)]
+    words += ["--out", str(args.out), "--seed", str(seed)]
+    for name in ("epochs", "patience", "val_fraction", "batch_size", "lr"):
+        value = getattr(args, name)
+        if value is not None:
+            words += ["--" + name.replace("_", "-"), str(value)]
+    if args.normalize is not None:
+        words.append("--normalize" if args.normalize else "--no-normalize")
+    if args.no_augment:
+        words.append("--no-augment")
+    words += ["--threads", str(args.threads)]
+    if args.scenario:
+        words += ["--scenario", str(args.scenario)]
+    if args.scenario_name:
+        words += ["--scenario-name", str(args.scenario_name)]
+    return shlex.join(words)

@@ -33,8 +33,8 @@ import hashlib
 import math
 import os
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
-from typing import List, Optional, Sequence
 
 import numpy as np
 
@@ -58,7 +58,7 @@ class SeriesFile:
 
     path: str
     values: np.ndarray  # (L, 3) float64, finite
-    repaired_lines: List[int]  # 1-based line numbers of the repaired samples
+    repaired_lines: list[int]  # 1-based line numbers of the repaired samples
 
     @property
     def repaired(self) -> int:
@@ -70,14 +70,19 @@ class Dataset:
     """A labelled (or unlabelled) set of fixed-length series."""
 
     series: np.ndarray  # (N, T, 3) float32, raw counts unless normalised
-    labels: Optional[np.ndarray]  # (N,) int64 in -n..n; None for an unlabelled folder
-    files: List[str]  # path of each series file
+    labels: np.ndarray | None  # (N,) int64 in -n..n; None for an unlabelled folder
+    files: list[str]  # path of each series file
     lengths: np.ndarray  # (N,) int, samples in the file before truncation/padding
     padded: np.ndarray  # (N,) bool, shorter than T and padded with the last sample
     repaired_nan: int = 0  # samples repaired by interpolation over all kept series
-    duplicates: List[List[str]] = dc.field(default_factory=list)  # [dropped, kept] pairs
-    hashes: List[str] = dc.field(default_factory=list)  # content hash of each series
+    duplicates: list[list[str]] = dc.field(default_factory=list)  # [dropped, kept] pairs
+    hashes: list[str] = dc.field(default_factory=list)  # content hash of each series
     n: int = DEFAULT_N
+    repaired: np.ndarray = None  # (N,) int, repaired samples per series (zeros if not given)
+
+    def __post_init__(self):
+        if self.repaired is None:
+            self.repaired = np.zeros(len(self.series), dtype=np.int64)
 
     def __len__(self) -> int:
         return int(self.series.shape[0])
@@ -94,10 +99,11 @@ class Dataset:
             files=[self.files[i] for i in index],
             lengths=self.lengths[index],
             padded=self.padded[index],
-            repaired_nan=self.repaired_nan,
+            repaired_nan=int(self.repaired[index].sum()),
             duplicates=list(self.duplicates),
             hashes=[self.hashes[i] for i in index] if self.hashes else [],
             n=self.n,
+            repaired=self.repaired[index],
         )
 
     def class_counts(self) -> np.ndarray:
@@ -106,7 +112,7 @@ class Dataset:
         return np.bincount(self.labels + self.n, minlength=2 * self.n + 1)
 
 
-def _read_lines(path: Path) -> List[str]:
+def _read_lines(path: Path) -> list[str]:
     try:
         raw = path.read_bytes()
     except FileNotFoundError:
@@ -248,12 +254,12 @@ def read_index(folder, *, n: int = DEFAULT_N):
 @dc.dataclass
 class _Loaded:
     sf: SeriesFile
-    label: Optional[int]
+    label: int | None
     digest: str
 
 
 def _load_entries(folder: Path, labelled: bool, n: int, max_bad_fraction: float,
-                  min_length: int) -> List[_Loaded]:
+                  min_length: int) -> list[_Loaded]:
     out = []
     if labelled:
         for name, label, lineno in read_index(folder, n=n):
@@ -275,8 +281,8 @@ def _load_entries(folder: Path, labelled: bool, n: int, max_bad_fraction: float,
 
 
 def load_folders(paths, length: int = DEFAULT_LENGTH, *, n: int = DEFAULT_N,
-                 labelled: Optional[bool] = True, normalize=None,
-                 max_bad_fraction: float = MAX_BAD_FRACTION, min_length: Optional[int] = None,
+                 labelled: bool | None = True, normalize=None,
+                 max_bad_fraction: float = MAX_BAD_FRACTION, min_length: int | None = None,
                  deduplicate: bool = True, warn: bool = True) -> Dataset:
     """Load several folders as one Dataset, identical series kept once (first occurrence).
 
@@ -301,7 +307,7 @@ def load_folders(paths, length: int = DEFAULT_LENGTH, *, n: int = DEFAULT_N,
     if len(set(kinds)) > 1:
         raise DataError(f"mixing labelled and unlabelled folders: {[str(p) for p in paths]}")
     is_labelled = kinds[0]
-    kept: List[_Loaded] = []
+    kept: list[_Loaded] = []
     by_hash = {}
     duplicates = []
     for p in paths:
@@ -318,12 +324,12 @@ def load_folders(paths, length: int = DEFAULT_LENGTH, *, n: int = DEFAULT_N,
     series = np.empty((len(kept), length, 3), dtype=np.float32)
     padded = np.zeros(len(kept), dtype=bool)
     lengths = np.zeros(len(kept), dtype=np.int64)
-    repaired = 0
+    repaired = np.zeros(len(kept), dtype=np.int64)
     for i, item in enumerate(kept):
         series[i], padded[i] = fix_length(item.sf.values, length)
         lengths[i] = item.sf.values.shape[0]
         if item.sf.repaired:
-            repaired += item.sf.repaired
+            repaired[i] = item.sf.repaired
             if warn:
                 warnings.warn(f"{item.sf.path}: repaired {item.sf.repaired} NaN sample(s) by "
                               f"interpolation (lines {_line_list(item.sf.repaired_lines)})",
@@ -333,8 +339,9 @@ def load_folders(paths, length: int = DEFAULT_LENGTH, *, n: int = DEFAULT_N,
         series = normalize_series(series, mean, std)
     labels = np.array([it.label for it in kept], dtype=np.int64) if is_labelled else None
     return Dataset(series=series, labels=labels, files=[it.sf.path for it in kept],
-                   lengths=lengths, padded=padded, repaired_nan=repaired,
-                   duplicates=duplicates, hashes=[it.digest for it in kept], n=n)
+                   lengths=lengths, padded=padded, repaired_nan=int(repaired.sum()),
+                   duplicates=duplicates, hashes=[it.digest for it in kept], n=n,
+                   repaired=repaired)
 
 
 def load_folder(path, length: int = DEFAULT_LENGTH, **kwargs) -> Dataset:

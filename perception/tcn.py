@@ -12,7 +12,6 @@ time t depends on inputs at times <= t only (left zero padding, chomped on the r
 import dataclasses as dc
 import json
 from pathlib import Path
-from typing import List
 
 import torch
 from torch import nn
@@ -24,8 +23,8 @@ CONFIG_NAME = "config.json"
 @dc.dataclass
 class TcnConfig:
     in_channels: int = 3
-    channels: List[int] = dc.field(default_factory=lambda: [16, 32, 64])
-    dilations: List[int] = dc.field(default_factory=lambda: [1, 2, 4])
+    channels: list[int] = dc.field(default_factory=lambda: [16, 32, 64])
+    dilations: list[int] = dc.field(default_factory=lambda: [1, 2, 4])
     kernel_size: int = 4
     dropout: float = 0.2
     n_classes: int = 7
@@ -33,8 +32,8 @@ class TcnConfig:
     length: int = 66
     # Per-channel input normalisation (x - mean) / std; off = raw counts as in the study.
     normalize: bool = False
-    channel_mean: List[float] = dc.field(default_factory=lambda: [0.0, 0.0, 0.0])
-    channel_std: List[float] = dc.field(default_factory=lambda: [1.0, 1.0, 1.0])
+    channel_mean: list[float] = dc.field(default_factory=lambda: [0.0, 0.0, 0.0])
+    channel_std: list[float] = dc.field(default_factory=lambda: [1.0, 1.0, 1.0])
 
     def __post_init__(self):
         self.validate()

@@ -8,7 +8,7 @@ join the training side, so the validation figures are on real recordings the mod
 
 import dataclasses as dc
 import time
-from typing import Callable, List, Optional
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -35,6 +35,9 @@ class TrainConfig:
     noise_std: float = 1.0  # white noise (counts)
     max_shift: int = 3  # start shifted by +- this many samples (edge-padded)
     label_smoothing: float = 0.05
+    # Validation and the saved model use an exponential moving average of the weights
+    # (per optimiser step; 0 = the raw weights). Smooths the epoch-to-epoch jitter.
+    ema_decay: float = 0.99
 
     def validate(self):
         def bad(field, why):
@@ -57,6 +60,8 @@ class TrainConfig:
                 bad(f, "must be >= 0")
         if self.max_shift < 0:
             bad("max_shift", "must be >= 0")
+        if not 0.0 <= self.ema_decay < 1.0:
+            bad("ema_decay", "must lie in [0, 1)")
 
 
 @dc.dataclass
@@ -73,7 +78,7 @@ class EpochRecord:
 @dc.dataclass
 class TrainResult:
     model: Tcn
-    history: List[EpochRecord]
+    history: list[EpochRecord]
     best_epoch: int
     val_confusion: np.ndarray
     seconds: float
@@ -119,9 +124,9 @@ def _evaluate(model: Tcn, x: torch.Tensor, y: torch.Tensor, n_classes: int):
     return loss, float((pred == y.numpy()).mean()), macro_f1(conf), conf
 
 
-def train(train_set: Dataset, valid_set: Dataset, tcn_config: Optional[TcnConfig] = None,
-          cfg: Optional[TrainConfig] = None,
-          on_epoch: Optional[Callable[[EpochRecord], None]] = None,
+def train(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig | None = None,
+          cfg: TrainConfig | None = None,
+          on_epoch: Callable[[EpochRecord], None] | None = None,
           epoch_iter: Callable = None) -> TrainResult:
     """Train a Tcn on `train_set`, select the epoch with the best validation macro-F1.
 
@@ -150,11 +155,16 @@ def train(train_set: Dataset, valid_set: Dataset, tcn_config: Optional[TcnConfig
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs,
                                                        eta_min=cfg.lr * 0.02)
     loss_fn = nn.CrossEntropyLoss(label_smoothing=cfg.label_smoothing)
+    ema = None
+    if cfg.ema_decay > 0:
+        ema = torch.optim.swa_utils.AveragedModel(
+            model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(cfg.ema_decay),
+            use_buffers=True)
     x_train = train_set.series
     y_train = train_set.labels + n
     x_val = torch.from_numpy(valid_set.series)
     y_val = torch.from_numpy(valid_set.labels + n)
-    history: List[EpochRecord] = []
+    history: list[EpochRecord] = []
     best = None  # (f1, -loss, epoch, state, conf)
     since_best = 0
     t0 = time.perf_counter()
@@ -173,11 +183,14 @@ def train(train_set: Dataset, valid_set: Dataset, tcn_config: Optional[TcnConfig
             loss = loss_fn(logits, yb)
             loss.backward()
             opt.step()
+            if ema is not None:
+                ema.update_parameters(model)
             loss_sum += loss.item() * len(idx)
             correct += int((logits.argmax(1) == yb).sum())
             total += len(idx)
         sched.step()
-        val_loss, val_acc, val_f1, conf = _evaluate(model, x_val, y_val, tcn_config.n_classes)
+        scored = model if ema is None else ema.module
+        val_loss, val_acc, val_f1, conf = _evaluate(scored, x_val, y_val, tcn_config.n_classes)
         rec = EpochRecord(epoch, loss_sum / total, correct / total, val_loss, val_acc, val_f1,
                           time.perf_counter() - te)
         history.append(rec)
@@ -185,7 +198,7 @@ def train(train_set: Dataset, valid_set: Dataset, tcn_config: Optional[TcnConfig
             on_epoch(rec)
         key = (val_f1, -val_loss)
         if best is None or key > best[0]:
-            state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            state = {k: v.detach().clone() for k, v in scored.state_dict().items()}
             best = (key, epoch, state, conf)
             since_best = 0
         else:

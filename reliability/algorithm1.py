@@ -33,6 +33,7 @@ def _check_s0(s0, n):
     a = np.asarray(s0)
     if a.dtype.kind not in "iu" or np.any(np.abs(a) > n):
         bad = a.ravel()[0] if a.dtype.kind not in "iu" else a[np.abs(a) > n].ravel()[0]
+        bad = bad.item() if isinstance(bad, np.generic) else bad
         raise bf.FilterError(f"initial status {bad!r} must be an integer in -{n}..{n}")
     return a.astype(np.int64)
 

@@ -132,33 +132,40 @@ DEFAULT_ALPHAS = (0.0, 0.5, 1.0)
 
 def frontier(counts, gammas=DEFAULT_GAMMAS, alphas=DEFAULT_ALPHAS, max_iterations: int = 8,
              truth_alpha: float = 0.0, policies=("with_memory", "bayes_stop"), n: int = 3,
-             kernel=None, truth_kernel=None, progress=None) -> list:
+             kernel=None, truth_kernel=None, boundary: str = "drop", progress=None) -> list:
     """Exact P(false stop), P(no stop), E[insertions] over a γ × α grid for each policy.
 
     The truth is fixed (counts smoothed with `truth_alpha`); α changes only the filter's matrix.
-    The no-memory baseline has no γ: it is one row per α (with its γ column nan).
+    The no-memory baseline has no γ: it is one row per α (with its γ column nan). `boundary`
+    is one rule or a sequence of them (swept too); `kernel` may be a {boundary: kernel} dict.
     """
     from reliability.memory import make_policy
 
     truth = bf.matrix_from_counts(counts, truth_alpha)
+    boundaries = (boundary,) if isinstance(boundary, str) else tuple(boundary)
     rows = []
     jobs = []
-    for alpha in alphas:
-        for name in policies:
-            if name == "without_memory":
-                jobs.append((name, alpha, math.nan))
-            else:
-                jobs.extend((name, alpha, g) for g in gammas)
+    for b in boundaries:
+        for alpha in alphas:
+            for name in policies:
+                if name == "without_memory":
+                    if b == boundaries[0]:  # the baseline has no filter: one row per α
+                        jobs.append((name, b, alpha, math.nan))
+                else:
+                    jobs.extend((name, b, alpha, g) for g in gammas)
     it = jobs if progress is None else progress(jobs)
-    for name, alpha, gamma in it:
+    for name, b, alpha, gamma in it:
         matrix = bf.matrix_from_counts(counts, alpha)
-        kw = {"max_iterations": max_iterations, "n": n, "kernel": kernel}
+        kern = None
+        if kernel is not None:  # the filter's kernel follows its boundary rule
+            kern = kernel[b] if isinstance(kernel, dict) else kernel
+        kw = {"max_iterations": max_iterations, "n": n, "kernel": kern, "boundary": b}
         if not math.isnan(gamma):
             kw["gamma_target"] = gamma
         policy = make_policy(name, matrix, **kw)
         res = analyze(policy, truth_matrix=truth, truth_kernel=truth_kernel)
         m = res["mean"]
-        rows.append({"policy": name, "alpha": alpha, "gamma": gamma,
+        rows.append({"policy": name, "boundary": b, "alpha": alpha, "gamma": gamma,
                      "p_false_stop": m["p_false_stop"], "p_no_stop": m["p_no_stop"],
                      "p_correct": m["p_correct"], "e_insertions": m["e_insertions_all"],
                      "e_insertions_given_stop": m["e_insertions"],
@@ -166,7 +173,7 @@ def frontier(counts, gammas=DEFAULT_GAMMAS, alphas=DEFAULT_ALPHAS, max_iteration
     return rows
 
 
-FRONTIER_COLUMNS = ("policy", "alpha", "gamma", "p_false_stop", "p_no_stop", "p_correct",
+FRONTIER_COLUMNS = ("policy", "boundary", "alpha", "gamma", "p_false_stop", "p_no_stop", "p_correct",
                     "e_insertions", "e_insertions_given_stop", "pruned_mass")
 
 
@@ -189,13 +196,14 @@ def plot_frontier(rows, path, title="Algorithm 1: exact P(false stop) vs E[inser
 
     fig, ax = plt.subplots(figsize=(7, 5))
     floor = 1e-18  # a zero probability drawn on the log axis
-    keys = sorted({(r["policy"], r["alpha"]) for r in rows})
+    keys = sorted({(r["policy"], r["boundary"], r["alpha"]) for r in rows})
     markers = {"with_memory": "o-", "bayes_stop": "s--", "without_memory": "x"}
-    for name, alpha in keys:
-        sel = [r for r in rows if r["policy"] == name and r["alpha"] == alpha]
+    for name, b, alpha in keys:
+        sel = [r for r in rows if (r["policy"], r["boundary"], r["alpha"]) == (name, b, alpha)]
         xs = [r["e_insertions"] for r in sel]
         ys = [max(r["p_false_stop"], floor) for r in sel]
-        ax.semilogy(xs, ys, markers.get(name, "^-"), label=f"{name}, α={alpha:g}", ms=4)
+        label = f"{name}, α={alpha:g}" + ("" if name == "without_memory" else f", {b}")
+        ax.semilogy(xs, ys, markers.get(name, "^-"), label=label, ms=4)
     ax.set_xlabel("E[insertions] per episode (a no stop counts K)")
     ax.set_ylabel("P(false stop)")
     ax.set_title(title)

@@ -8,8 +8,14 @@ for the study's policy and the Bayes-optimal stop and writes PREFIX.csv and PREF
 
 import math
 
-from twin.cli_common import (CliError, add_json_argument, add_quiet_argument,
-                             add_scenario_arguments, emit_json, progress)
+from twin.cli_common import (
+    CliError,
+    add_json_argument,
+    add_quiet_argument,
+    add_scenario_arguments,
+    emit_json,
+    progress,
+)
 
 POLICY_CHOICES = ("with_memory", "without_memory", "bayes_stop")
 
@@ -31,6 +37,9 @@ def add_policy_arguments(parser):
     parser.add_argument("--sigma", type=float, default=None, metavar="MM",
                         help="lateral actuation error σ in mm (default: scenario "
                              "memory.actuation_sigma_mm); 0 = exact shifts (Eq. 1)")
+    parser.add_argument("--boundary", choices=("drop", "clip"), default=None,
+                        help="Eq. 1 at the ends of S: drop the mass pushed past ±n (the study) "
+                             "or clip it to ±n (default: scenario memory.boundary)")
     add_scenario_arguments(parser)
 
 
@@ -52,6 +61,8 @@ def add_arguments(parser):
                         help="γ values of the sweep (default 0.9 … 1-1e-9)")
     parser.add_argument("--frontier-alphas", type=float, nargs="+", default=None, metavar="A",
                         help="α values of the sweep (default 0 0.5 1)")
+    parser.add_argument("--frontier-boundaries", choices=("drop", "clip"), nargs="+",
+                        default=None, help="boundary rules of the sweep (default: --boundary)")
     add_json_argument(parser)
     add_quiet_argument(parser)
 
@@ -73,6 +84,9 @@ class Settings:
         self.counts_file = m.counts_file if args.counts is None else args.counts
         self.sigma = m.actuation_sigma_mm if args.sigma is None else args.sigma
         self.policy_name = args.policy
+        self.boundary = m.boundary if args.boundary is None else args.boundary
+        if self.boundary not in bf.BOUNDARIES:
+            raise CliError(f"memory.boundary = {self.boundary!r} must be one of {bf.BOUNDARIES}")
         if not (math.isfinite(self.gamma) and 0.0 < self.gamma < 1.0):
             raise CliError(f"--gamma {self.gamma!r}: the target reliability must lie in (0, 1)")
         if self.max_iter < 1:
@@ -97,7 +111,8 @@ class Settings:
             raise CliError(str(e)) from None
         self.kernel = self.truth_kernel = None
         if self.sigma > 0:
-            self.kernel = bf.transition_kernel(self.n, self.width_mm, self.sigma, self.edges_mm)
+            self.kernel = bf.transition_kernel(self.n, self.width_mm, self.sigma, self.edges_mm,
+                                               clip=self.boundary == "clip")
             self.truth_kernel = bf.transition_kernel(self.n, self.width_mm, self.sigma,
                                                      self.edges_mm, clip=True)
 
@@ -105,14 +120,14 @@ class Settings:
         from reliability.memory import make_policy
 
         kw = {"gamma_target": self.gamma, "max_iterations": self.max_iter, "n": self.n,
-              "kernel": self.kernel}
+              "kernel": self.kernel, "boundary": self.boundary}
         kw.update(overrides)
         return make_policy(name or self.policy_name, self.matrix, **kw)
 
     def describe(self) -> dict:
         return {"gamma": self.gamma, "max_iter": self.max_iter, "alpha": self.alpha,
                 "counts": self.counts_file or "study", "sigma_mm": self.sigma,
-                "policy": self.policy_name, "n": self.n}
+                "policy": self.policy_name, "n": self.n, "boundary": self.boundary}
 
 
 def _fmt(x, w=11):
@@ -150,7 +165,8 @@ def run(args) -> int:
     except bf.FilterError as e:
         raise CliError(str(e)) from None
     print(f"exact analysis: policy {policy.name}, γ = {st.gamma:g}, K = {st.max_iter}, "
-          f"α = {st.alpha:g}, counts = {st.counts_file or 'study'}, σ = {st.sigma:g} mm")
+          f"α = {st.alpha:g}, counts = {st.counts_file or 'study'}, σ = {st.sigma:g} mm, "
+          f"boundary {st.boundary}")
     print(f"{'s0':>4} {'P(correct)':>11} {'P(false)':>11} {'P(no stop)':>11} "
           f"{'E[ins|stop]':>11} {'pruned':>11}")
     for r in res["per_status"]:
@@ -185,10 +201,17 @@ def _frontier(args, st) -> dict:
         if not (math.isfinite(a) and a >= 0):
             raise CliError(f"--frontier-alphas: α = {a!r} must be >= 0")
     truth_alpha = 0.0 if args.truth_alpha is None else args.truth_alpha
+    from reliability import filter as bf
+
+    boundaries = tuple(args.frontier_boundaries or (st.boundary,))
+    kernel = None
+    if st.sigma > 0:
+        kernel = {b: bf.transition_kernel(st.n, st.width_mm, st.sigma, st.edges_mm,
+                                          clip=b == "clip") for b in boundaries}
     rows = analysis.frontier(
         st.counts, gammas=gammas, alphas=alphas, max_iterations=st.max_iter,
         truth_alpha=truth_alpha, policies=("with_memory", "bayes_stop", "without_memory"),
-        n=st.n, kernel=st.kernel, truth_kernel=st.truth_kernel,
+        n=st.n, kernel=kernel, truth_kernel=st.truth_kernel, boundary=boundaries,
         progress=lambda it: progress(it, total=len(it), desc="frontier", quiet=args.quiet))
     prefix = Path(args.frontier)
     prefix.parent.mkdir(parents=True, exist_ok=True)
@@ -198,7 +221,7 @@ def _frontier(args, st) -> dict:
         f"Algorithm 1, exact (K = {st.max_iter}, truth α = {truth_alpha:g})"))
     print(f"frontier: {len(rows)} points -> {csv_path}, {png_path}")
     for r in rows:
-        print(f"  {r['policy']:<14} α={r['alpha']:<4g} γ={r['gamma']:<12.10g} "
+        print(f"  {r['policy']:<14} {r['boundary']:<4} α={r['alpha']:<4g} γ={r['gamma']:<12.10g} "
               f"P(false)={r['p_false_stop']:.3e} P(no stop)={r['p_no_stop']:.3e} "
               f"E[ins]={r['e_insertions']:.4f}")
     return {"csv": str(csv_path), "png": str(png_path), "rows": rows}

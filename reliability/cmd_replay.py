@@ -116,7 +116,7 @@ def summarize(tests, order) -> dict:
     stops = correct = false = 0
     for name in order:
         t = tests[name]
-        for a, b in zip(t, t[1:]):
+        for a, b in zip(t, t[1:], strict=False):
             if b["action"] != a["next_action"]:
                 action_mismatch.append({"test": name, "iteration": b["iteration"],
                                         "recorded": b["action"], "implementation":

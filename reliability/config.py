@@ -15,3 +15,6 @@ class MemoryConfig:
     counts_file: str = ""
     # Lateral positioning error σ (mm) of an action; 0 gives the study's pure shift (Eq. 1).
     actuation_sigma_mm: float = 0.0
+    # Eq. 1 at the ends of S: "drop" the belief mass pushed past ±n (the study) or "clip" it to
+    # ±n (consistent with the world, where an offset past n·δ is still labelled ±n).
+    boundary: str = "drop"

@@ -106,7 +106,7 @@ def _check_actions(u, n: int) -> np.ndarray:
     if ua.dtype.kind == "f":
         if not np.all(np.isfinite(ua)) or np.any(ua != np.round(ua)):
             bad = ua[~(np.isfinite(ua) & (ua == np.round(np.nan_to_num(ua))))].ravel()[0]
-            raise FilterError(f"action u = {bad!r} must be an integer number of regions δ")
+            raise FilterError(f"action u = {bad.item()!r} must be an integer number of regions δ")
         ua = ua.astype(np.int64)
     elif ua.dtype.kind not in "iu":
         raise FilterError(f"action u = {u!r} must be an integer number of regions δ")
@@ -121,7 +121,8 @@ def _check_perceptions(z, n: int) -> np.ndarray:
     if za.dtype.kind == "f":
         ok = np.isfinite(za) & (za == np.round(np.nan_to_num(za)))
         if not np.all(ok):
-            raise FilterError(f"perception z = {za[~ok].ravel()[0]!r} is not an integer status")
+            raise FilterError(f"perception z = {za[~ok].ravel()[0].item()!r} is not an integer "
+                              "status")
         za = za.astype(np.int64)
     elif za.dtype.kind not in "iu":
         raise FilterError(f"perception z = {z!r} is not an integer status")
@@ -161,13 +162,36 @@ def shift(P, u, n: int = None) -> np.ndarray:
     return padded.ravel()[start[:, None] + np.arange(size)[None, :]]
 
 
-def predict(P, u, kernel=None) -> np.ndarray:
+def shift_clipped(P, u, n: int = None) -> np.ndarray:
+    """Eq. 1 with the mass pushed past ±n kept at ±n instead of dropped.
+
+    This is the physical truth of the matrix tier (an offset beyond n·δ is still labelled ±n,
+    twin.regions), so a filter using it is consistent with that world; the study drops the mass.
+    """
+    P = np.asarray(P, dtype=float)
+    out = shift(P, u, n)
+    ua = np.asarray(u)
+    lost = np.einsum("...s->...", P) - np.einsum("...s->...", out)
+    out[..., -1] += np.where(ua > 0, lost, 0.0)
+    out[..., 0] += np.where(ua < 0, lost, 0.0)
+    return out
+
+
+BOUNDARIES = ("drop", "clip")
+
+
+def predict(P, u, kernel=None, boundary: str = "drop") -> np.ndarray:
     """The action's update of the belief: Eq. 1 without a kernel, else P̃(s') = Σ_s P(s)T(s'|s,u).
 
-    `kernel` is the (4n+1, S, S) array of `transition_kernel` (index u + 2n).
+    `kernel` is the (4n+1, S, S) array of `transition_kernel` (index u + 2n); without one,
+    `boundary` "drop" is the study's Eq. 1 and "clip" is `shift_clipped`.
     """
     if kernel is None:
-        return shift(P, u)
+        if boundary == "drop":
+            return shift(P, u)
+        if boundary == "clip":
+            return shift_clipped(P, u)
+        raise FilterError(f"boundary = {boundary!r} must be one of {BOUNDARIES}")
     P = np.asarray(P, dtype=float)
     n = n_of(P.shape[-1])
     if kernel.shape != (4 * n + 1, 2 * n + 1, 2 * n + 1):
@@ -198,7 +222,8 @@ def update(P_tilde, z, M):
             raise FilterError(f"{za.shape} perceptions for beliefs of shape {P.shape}")
         unnorm = np.take(M.T, za + n, axis=0)  # (B, S) likelihood rows, then in place
         np.multiply(P, unnorm, out=unnorm)
-    total = unnorm.sum(axis=-1, keepdims=True)
+    # einsum and in-place division: a 1e6-row reduction without the temporaries of sum().
+    total = np.einsum("...s->...", unnorm)[..., None]
     zero = ~(total > 0)  # also catches NaN
     if P.ndim == 1:
         if not zero[0]:
@@ -297,15 +322,19 @@ def transition_kernel(n: int, width_mm: float, sigma_mm: float, edges_mm=None,
             T[k] = ov / length[:, None]
         else:
             # P(lo_t <= e + ε < hi_t) averaged over e uniform in [a, b].
-            def cdf_avg(c):
-                c = np.broadcast_to(c[None, :], (size, size))
-                with np.errstate(invalid="ignore"):
-                    val = np.where(
-                        length[:, None] > 0,
-                        _interval_integral(c - a[:, None], c - b[:, None], sigma_mm)
-                        / np.where(length > 0, length, 1.0)[:, None],
-                        ndtr((c - a[:, None]) / sigma_mm))
-                return np.where(np.isposinf(c), 1.0, np.where(np.isneginf(c), 0.0, val))
-
-            T[k] = np.clip(cdf_avg(hi_t) - cdf_avg(lo_t), 0.0, 1.0)
+            T[k] = np.clip(_cdf_avg(hi_t, a, b, sigma_mm) - _cdf_avg(lo_t, a, b, sigma_mm),
+                           0.0, 1.0)
     return T
+
+
+def _cdf_avg(c, a, b, sigma):
+    """(S, S): mean over e uniform in [a_i, b_i] of Φ((c_j - e)/σ); a point where a_i = b_i."""
+    size = a.size
+    length = b - a
+    c = np.broadcast_to(c[None, :], (size, size))
+    with np.errstate(invalid="ignore"):
+        val = np.where(length[:, None] > 0,
+                       _interval_integral(c - a[:, None], c - b[:, None], sigma)
+                       / np.where(length > 0, length, 1.0)[:, None],
+                       ndtr((c - a[:, None]) / sigma))
+    return np.where(np.isposinf(c), 1.0, np.where(np.isneginf(c), 0.0, val))

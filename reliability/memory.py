@@ -61,7 +61,7 @@ class MemoryModule:
     name = "with_memory"
 
     def __init__(self, matrix, gamma_target: float = 0.999, max_iterations: int = 10,
-                 n: int = 3, kernel=None, name=None):
+                 n: int = 3, kernel=None, name=None, boundary: str = "drop"):
         self.matrix = bf.validate_matrix(matrix)
         if self.matrix.shape[0] != 2 * n + 1:
             raise bf.FilterError(
@@ -75,6 +75,9 @@ class MemoryModule:
         if kernel is not None and kernel.shape != (4 * n + 1, 2 * n + 1, 2 * n + 1):
             raise bf.FilterError(f"transition kernel shape {kernel.shape} does not fit n = {n}")
         self.kernel = kernel
+        if boundary not in bf.BOUNDARIES:
+            raise bf.FilterError(f"boundary = {boundary!r} must be one of {bf.BOUNDARIES}")
+        self.boundary = boundary
         if name is not None:
             self.name = name
 
@@ -83,12 +86,16 @@ class MemoryModule:
     def from_scenario(cls, scenario, **kwargs):
         """Settings from `scenario.memory` and `scenario.regions` (the study's counts by default)."""
         m, r = scenario.memory, scenario.regions
+        if m.boundary not in bf.BOUNDARIES:
+            raise bf.FilterError(f"scenario field `memory.boundary` = {m.boundary!r}: must be "
+                                 f"one of {bf.BOUNDARIES}")
         matrix = matrix_from_config(m, r.n)
         kernel = None
         if m.actuation_sigma_mm > 0:
-            kernel = bf.transition_kernel(r.n, r.width_mm, m.actuation_sigma_mm, r.edges_mm)
+            kernel = bf.transition_kernel(r.n, r.width_mm, m.actuation_sigma_mm, r.edges_mm,
+                                          clip=m.boundary == "clip")
         return cls(matrix, gamma_target=m.gamma_target, max_iterations=m.max_iterations, n=r.n,
-                   kernel=kernel, **kwargs)
+                   kernel=kernel, boundary=m.boundary, **kwargs)
 
     # -- the protocol ------------------------------------------------------------------------
     def initial_belief(self, batch=None) -> np.ndarray:
@@ -96,7 +103,7 @@ class MemoryModule:
 
     def step(self, belief, u, z):
         """Shift by the executed action u, update with the perception z: (P, ŝ, γ, zero_mass)."""
-        predicted = bf.predict(belief, u, self.kernel)
+        predicted = bf.predict(belief, u, self.kernel, self.boundary)
         post, zero = bf.update(predicted, z, self.matrix)
         s_hat, gamma = bf.estimate(post)
         return post, s_hat, gamma, zero
@@ -115,7 +122,7 @@ class MemoryModule:
     def describe(self) -> dict:
         return {"policy": self.name, "gamma_target": self.gamma_target,
                 "max_iterations": self.max_iterations, "n": self.n,
-                "actuation_kernel": self.kernel is not None}
+                "actuation_kernel": self.kernel is not None, "boundary": self.boundary}
 
 
 class NoMemoryPolicy(MemoryModule):
@@ -160,9 +167,9 @@ class BayesStopPolicy(MemoryModule):
     name = "bayes_stop"
 
     def __init__(self, matrix, gamma_target: float = 0.999, max_iterations: int = 10,
-                 n: int = 3, kernel=None, name=None, false_stop_cost=None,
-                 no_stop_cost: float = 1.0, prune: float = 1e-12):
-        super().__init__(matrix, gamma_target, max_iterations, n, kernel, name)
+                 n: int = 3, kernel=None, name=None, boundary: str = "drop",
+                 false_stop_cost=None, no_stop_cost: float = 1.0, prune: float = 1e-12):
+        super().__init__(matrix, gamma_target, max_iterations, n, kernel, name, boundary)
         lam = 1.0 / (1.0 - self.gamma_target) if false_stop_cost is None else false_stop_cost
         if not (math.isfinite(lam) and lam > 0):
             raise bf.FilterError(f"false_stop_cost = {lam!r} must be a finite number > 0")
@@ -193,9 +200,9 @@ class BayesStopPolicy(MemoryModule):
         b = np.asarray(belief, dtype=float)[None, :]
         w = np.ones(1)
         levels = []
-        for depth in range(remaining):
+        for _depth in range(remaining):
             s_hat, _ = bf.estimate(b)
-            pred = bf.predict(b, -s_hat, self.kernel)
+            pred = bf.predict(b, -s_hat, self.kernel, self.boundary)
             mass = pred.sum(axis=1, keepdims=True)
             pred = np.where(mass > 0, pred / np.where(mass > 0, mass, 1.0), 0.0)
             pz = pred @ self.matrix  # (N, S): predictive p(z | history)
@@ -251,8 +258,14 @@ class BayesStopPolicy(MemoryModule):
         b = np.asarray(belief, dtype=float)
         if b.ndim == 1:
             return self.stop_decision(b, iteration)
+        if b.shape[0] == 0:
+            return np.zeros(0, dtype=bool)
         it = np.broadcast_to(np.asarray(iteration), (b.shape[0],))
-        return np.array([self.stop_decision(b[i], it[i]) for i in range(b.shape[0])], dtype=bool)
+        # A batch repeats few distinct beliefs: decide each (belief, iteration) once.
+        key = np.concatenate([it[:, None].astype(float), np.round(b, 12)], axis=1)
+        _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+        decided = np.array([self.stop_decision(b[i], it[i]) for i in first], dtype=bool)
+        return decided[inv.ravel()]
 
 
 POLICIES = {
@@ -297,11 +310,12 @@ def load_counts_file(path, n: int = 3):
         statuses = data.get("statuses")
         if statuses is not None and list(statuses) != list(range(-n, n + 1)):
             raise bf.FilterError(f"{p}: 'statuses' = {statuses} must be {list(range(-n, n + 1))}")
-        for key in ("counts", "probabilities"):
+        # "confusion" is `perception evaluate`'s name for the same counts (rows = true status).
+        for key, kind in (("counts", "counts"), ("confusion", "counts"),
+                          ("probabilities", "probabilities")):
             if data.get(key) is not None:
-                arr = _matrix_of(data[key], f"{p}: '{key}'", size)
-                return key, arr
-        raise bf.FilterError(f"{p}: has neither 'counts' nor 'probabilities'")
+                return kind, _matrix_of(data[key], f"{p}: '{key}'", size)
+        raise bf.FilterError(f"{p}: has neither 'counts' (or 'confusion') nor 'probabilities'")
     rows = []
     for lineno, line in enumerate(text.splitlines(), start=1):
         if not line.strip() or line.lstrip().startswith("#"):

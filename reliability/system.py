@@ -85,16 +85,16 @@ class MemorySystem(LeafSystem):
         output.SetFromVector(x[: self._size])
 
     def _DoStrokeUpdate(self, context, discrete_state):
-        seq, z = self.perception_port.Eval(context)
+        seq, z = (float(v) for v in self.perception_port.Eval(context))
         x = context.get_discrete_state(self._state).get_value()
         if not seq > x[self._i_seq]:
             return EventStatus.DidNothing()
         if not (math.isfinite(z) and z == round(z) and abs(z) <= self._n):
-            raise ValueError(f"{PERCEPTION_STATUS}: perception z = {z!r} (stroke {seq:g}) is "
+            raise ValueError(f"{PERCEPTION_STATUS}: perception z = {z:g} (stroke {seq:g}) is "
                              f"outside the statuses -{self._n}..{self._n}")
-        u = self.action_port.Eval(context)[0]
+        u = float(self.action_port.Eval(context)[0])
         if not (math.isfinite(u) and u == round(u) and abs(u) <= 2 * self._n):
-            raise ValueError(f"{ACTION_EXECUTED}: action u = {u!r} (stroke {seq:g}) must be an "
+            raise ValueError(f"{ACTION_EXECUTED}: action u = {u:g} (stroke {seq:g}) must be an "
                              f"integer within ±2n = ±{2 * self._n}")
         iteration = int(x[self._i_iter])
         belief, s_hat, gamma, zero = self._policy.step(x[: self._size], int(u), int(z))

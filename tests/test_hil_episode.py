@@ -31,8 +31,6 @@ class NearestSeriesClassifier:
         for s in batch:
             # the host's stroke may start a few rest samples before the replayed series
             s = np.asarray(s, dtype=float)
-            d = min(((self.x - self._fix(s[k:])[None]) ** 2).sum(axis=(1, 2))
-                    for k in range(min(8, max(1, len(s) - 1))))
             d = np.min([((self.x - self._fix(s[k:])[None]) ** 2).sum(axis=(1, 2))
                         for k in range(min(8, max(1, len(s) - 1)))], axis=0)
             z.append(int(self.y[int(np.argmin(d))]))
@@ -44,9 +42,9 @@ class NearestSeriesClassifier:
 
 def hil_scenario(info, tmp_path, **hw):
     s = LoadScenario()
-    h = dc.replace(s.hardware, sensor_device=info["serial"], arm_port=int(info["arm_port"]),
-                   motion_timeout=1.5, stall_timeout=0.5, log_file=str(tmp_path / "hil.jsonl"),
-                   **hw)
+    fields = dict(sensor_device=info["serial"], arm_port=int(info["arm_port"]),
+                  motion_timeout=1.5, stall_timeout=0.5, log_file=str(tmp_path / "hil.jsonl"))
+    h = dc.replace(s.hardware, **{**fields, **hw})
     return dc.replace(s, hardware=h)
 
 
@@ -125,7 +123,7 @@ def twin_classifier():
     bank = {}
     for k, off in zip(range(-3, 4), (-1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 1.5), strict=True):
         bank[k] = [run_cycle(s, off, seed=1)["series"].counts]
-    return NearestSeriesClassifier(bank, length=30)
+    return NearestSeriesClassifier(bank, length=65)
 
 
 @pytest.mark.slow
@@ -134,7 +132,8 @@ def test_twin_hil_episode_ends_in_correct_stop(tmp_path, twin_classifier):
 
     with EmulatorProcess(["--backend", "twin", "--offset", "1.0", "--seed", "2", *FAST],
                          tmp_path, ready_timeout=60) as emu:
-        s = hil_scenario(emu.info, tmp_path, motion_timeout=20.0)
+        # the twin sensor is not calibrated to the real force scale yet: no force limit here
+        s = hil_scenario(emu.info, tmp_path, motion_timeout=20.0, max_force=1e4)
         record = run_hardware_episode(s, "with_memory", classifier=twin_classifier)
     assert record.outcome == "correct_stop", format_iteration_table(record)
     assert record.iterations[0].true_status == 2

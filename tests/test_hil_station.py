@@ -233,3 +233,12 @@ def test_hardware_config_validation_names_fields():
         LoadScenario(data="hardware: {workspace_min: [0, 0, 0], workspace_max: [0, 1, 1]}")
     with pytest.raises(ScenarioError, match="hardware.arm_host"):
         LoadScenario(data="hardware: {arm_host: 10.0.0.5}")
+
+
+def test_joint_limits_are_checked_on_the_measured_joints(emulator):
+    emu = emulator(offset=0.0)
+    strict = hil_scenario(emu.info, joint_lower=[0.5] * 6, joint_upper=[3.0] * 6)
+    out = run_cycles(strict, [0.0])
+    assert out["fault"][0] == ports.ErrorCode.COMMAND_REJECTED
+    assert "joint 0" in out["fault"][1] and "joint_lower/upper" in out["fault"][1]
+    assert emu.events("stroke_start") == []

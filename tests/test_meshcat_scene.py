@@ -1,6 +1,6 @@
 """A small scripted scene for the meshcat tests, and tests of the visual systems on it.
 
-The scene is a plant with a socket (two walls on a PCB) and an FFC box sliding down into it,
+The scene is a plant with a socket (two walls on a PCB) and an FFC box in its slot,
 plus `ScriptedEpisode`: a LeafSystem exporting the station/memory/perception port names with a
 scripted three-stroke episode (tactile counts during each stroke, a belief that sharpens on M).
 It exercises the visual systems without the physics twin.
@@ -131,10 +131,10 @@ def build_scene(meshcat, scenario, controls=False):
                                  "ffc_link0", np.array([0.85, 0.75, 0.3, 1.0]))
     joint = plant.AddJoint(PrismaticJoint("slide", world.body_frame(), ffc.body_frame(),
                                           [0.0, 0.0, 1.0]))
-    plant.set_gravity_enabled(plant.world_body().model_instance(), False)
+    plant.set_gravity_enabled(ffc.model_instance(), False)
     plant.Finalize()
-    plant.SetDefaultPositions([0.02])
-    del joint
+    # Its tip 1 mm into the slot (the body frame is the box centre).
+    joint.set_default_translation(k.housing_height + 0.5 * f.free_length - 1.0e-3)
     mv.AddStationVisualization(builder, meshcat, scenario, plant, scene_graph)
     script = builder.AddSystem(ScriptedEpisode(scenario.regions.n))
     script.set_name("script")

@@ -67,7 +67,8 @@ def test_isolated_nan_repaired_by_interpolation_and_counted(tmp_path):
     folder = _folder(tmp_path, {"a.txt": _series_text(rows, "\r\n")}, ["a.txt 0"])
     with pytest.warns(D.RepairWarning, match=r"a\.txt: repaired 2 NaN sample\(s\).*lines 11, 41"):
         ds = D.load_folder(folder)
-    assert ds.repaired_nan == 2
+    assert ds.repaired_nan == 2 and ds.subset([0]).repaired_nan == 2
+    assert ds.subset([]).repaired_nan == 0
     assert np.isfinite(ds.series).all()
     # linear ramps: interpolation restores the exact values
     assert ds.series[0, 10, 0] == pytest.approx(20.0)

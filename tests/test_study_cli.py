@@ -46,6 +46,19 @@ def test_matrix_study_outputs_and_json(tmp_path, capsys):
     assert n_it == db.execute("SELECT SUM(insertions) FROM trials").fetchone()[0]
     trials_csv = (out / "trials.csv").read_text().splitlines()
     assert len(trials_csv) == 601 and trials_csv[0].startswith("variant,trial,initial_offset_mm")
+    # The headline compares with the exact analysis of the memory's p(z|s).
+    from reliability.analysis import analyze
+    from studies.tiers import make_policy
+    from twin.scenario import LoadScenario
+
+    full = json.loads((out / "summary.json").read_text())
+    for v in ("with_memory", "without_memory"):
+        exact = analyze(make_policy(LoadScenario(), v))["mean"]  # uniform s0 = the default range
+        h = full["headline"][v]
+        assert h["analysis_false_stop"] == pytest.approx(exact["p_false_stop"])
+        assert h["analysis_e_insertions_all"] == pytest.approx(exact["e_insertions_all"])
+        assert h["measured_false_stop_rate"] == last[v]["false_stops"] / 300
+    assert len(full["per_iteration"]["with_memory"]["mae"]) == 10
     # Without --resume the folder is refused; with it, nothing is left to do and the summary
     # is the same.
     rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 300, "--out", out)
@@ -106,9 +119,16 @@ def test_refuses_to_resume_into_another_scenario(tmp_path, capsys):
     assert before == after
 
 
-@pytest.mark.skipif(physics_available(), reason="twin/episode.py exists: physics tier runs")
-def test_physics_tier_missing_fails_clearly(tmp_path, capsys):
+def test_physics_tier_missing_fails_clearly(tmp_path, capsys, monkeypatch):
+    """Without twin/episode.py the default (physics) study fails; it never falls back."""
+    import studies.tiers
+
+    if physics_available():
+        monkeypatch.setattr(studies.tiers, "physics_available", lambda: False)
+    model = tmp_path / "m"  # a model folder, so the missing physics is what is reported
+    model.mkdir()
+    (model / "model.safetensors").write_bytes(b"x")
     out = tmp_path / "p"
-    rc, _, err = _run(capsys, "--out", out)
+    rc, _, err = _run(capsys, "--model", model, "--out", out)
     assert rc == 2 and "physics tier needs twin/episode.py" in err
     assert not out.exists()

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from reliability.memory import MemoryModule, NoMemoryPolicy
 from reliability.filter import STUDY_COUNTS, matrix_from_counts
+from reliability.memory import MemoryModule, NoMemoryPolicy
 from studies import seeds
 from studies.batched import run_batched, to_episodes
 from studies.store import IDENTITY_KEYS, StoreError, StudyStore

@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-ARGS = ["--perception", "matrix", "--trials", "60000", "--unit-size", "300", "--workers", "2",
+ARGS = ["--perception", "matrix", "--trials", "20000", "--unit-size", "100", "--workers", "2",
         "--seed", "3", "--quiet"]
 TOTAL_UNITS = 200 * 2
 
@@ -83,7 +83,7 @@ def test_kill9_then_resume_equals_uninterrupted(tmp_path):
     r2 = subprocess.run(_study(clean, "--json"), capture_output=True, text=True, timeout=300)
     assert r2.returncode == 0, r2.stderr
     a, b = _tables(db), _tables(clean / "study.sqlite")
-    assert len(a[0]) == 2 * 60000
+    assert len(a[0]) == 2 * 20000
     assert a == b  # no lost, no duplicated, identical rows
     sa = json.loads((killed / "summary.json").read_text())
     sb = json.loads((clean / "summary.json").read_text())

@@ -7,13 +7,17 @@ to [0, 1] between its bounds, log-mapped where it spans decades):
   (chip_position), drift; the noise std is measured directly from the pre-contact samples;
 - contact (the quasi-static surrogate of `twin/dataset.py`): obstacle step, aligned-insertion
   force profile, in-plane tilt, FFC axial compliance, lateral force fraction, normal lever,
-  contact-height scatter; and the motion: approach height (the insertion depth follows from the
-  median series length at the scenario's speed and sample rate).
+  contact-height scatter; and the stroke: approach height (the insertion depth follows from the
+  median series length at the stroke speed and sample rate). The stroke is also copied into
+  `motion` of the written scenario so the physics station runs it.
 
 Objective: per region (label) and axis, the residual between the real mean trace and the twin's
 mean trace (noise-free, averaged over offsets spread across the region and 3 Gauss-Hermite
-contact heights), each axis scaled by the RMS of its real mean traces, plus a weak pull of every
-parameter to its starting value (1 % of its range) so degenerate directions stay put.
+contact heights), each axis scaled by the RMS of its real mean traces; the same for the
+per-sample std across the region's series (weight 1/2, twin std with the sensor noise added in
+quadrature), which rules out explaining a mean by a mixture of unlike strokes; the log ratio of the
+peak amplitudes of the mean traces (weight ~ T/4 samples on x and y, half on z); and a weak pull
+of every parameter to its starting value (1 % of its range) so degenerate directions stay put.
 
 Report (written to --out): per region and axis, the normalised cross-correlation (Pearson, zero
 lag) of the mean traces, the peak-amplitude ratio twin/real of the mean traces, and the energy
@@ -47,10 +51,14 @@ def add_arguments(parser):
     parser.add_argument("--also", action="append", default=[], metavar="DIR",
                         help="further labelled folders fitted together (duplicates dropped)")
     parser.add_argument("--out", required=True, metavar="DIR", help="report + scenario folder")
-    parser.add_argument("--offsets-per-region", type=int, default=9,
-                        help="twin offsets per region in the objective (default 9)")
+    parser.add_argument("--offsets-per-region", type=int, default=15,
+                        help="twin offsets per region in the objective (default 15)")
     parser.add_argument("--max-nfev", type=int, default=4000,
                         help="cap on objective evaluations (default 4000)")
+    parser.add_argument("--tol", type=float, default=1e-8,
+                        help="relative cost/step tolerance of the optimiser (default 1e-8)")
+    parser.add_argument("--starts", type=int, default=3,
+                        help="multi-start: lip positions tried, 0.9..1.4 mm (default 3)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the report's twin series")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     add_scenario_arguments(parser)
@@ -209,7 +217,8 @@ PARAMS = [
     ("drift_z", -40.0, 40.0, False),
     ("step_height", 0.0, 2.0e-3, False),
     ("step_distance", 0.3e-3, 1.6e-3, False),
-    ("step_width", 0.02e-3, 0.4e-3, True),
+    ("step_width", 0.03e-3, 0.4e-3, True),
+    ("step_stiffness_ratio", 0.05, 3.0, True),
     ("insert_contact_depth", 0.0, 2.0e-3, False),
     ("insert_stiffness_ratio", 0.02, 3.0, True),
     ("insert_peak_travel", 0.03e-3, 1.5e-3, True),
@@ -218,6 +227,7 @@ PARAMS = [
     ("axial_ratio", 0.01, 100.0, True),
     ("lateral_fraction", -0.3, 0.3, False),
     ("lateral_fraction_slope", -0.3, 0.3, False),
+    ("step_lateral_fraction", -0.3, 0.3, False),
     ("insert_lateral_bias", -0.3, 0.3, False),
     ("insert_lateral_slope", -0.3, 0.3, False),
     ("normal_lever", -5e-3, 5e-3, False),
@@ -227,11 +237,10 @@ PARAMS = [
 
 
 def get_params(scenario) -> dict:
-    s, g, m = scenario.sensor, scenario.sensor.surrogate, scenario.motion
+    s, g = scenario.sensor, scenario.sensor.surrogate
     v = dict(gain_x=s.gain[0], gain_y=s.gain[1], gain_z=s.gain[2], wavelength=s.wavelength,
              x0=s.x0, y0=s.y0, chip_px=s.chip_position[0], chip_py=s.chip_position[1],
-             drift_x=s.drift[0], drift_y=s.drift[1], drift_z=s.drift[2],
-             approach_height=m.approach_height)
+             drift_x=s.drift[0], drift_y=s.drift[1], drift_z=s.drift[2])
     for name, *_ in PARAMS:
         if hasattr(g, name):
             v[name] = getattr(g, name)
@@ -242,19 +251,19 @@ def set_params(scenario, v: dict, *, stroke_samples_target=None, noise_std=None)
     """A copy of `scenario` with the values `v` (names of PARAMS) applied."""
     s = scenario.sensor
     g = dc.replace(s.surrogate, **{k: float(v[k]) for k in v if hasattr(s.surrogate, k)})
+    if stroke_samples_target is not None:
+        # The stroke spans (T − 1) sample periods at the stroke speed.
+        depth = (stroke_samples_target - 1) * g.insert_speed / s.sample_rate - g.approach_height
+        g = dc.replace(g, insert_depth=float(depth))
     sensor = dc.replace(
         s, gain=[float(v["gain_x"]), float(v["gain_y"]), float(v["gain_z"])],
         wavelength=float(v["wavelength"]), x0=float(v["x0"]), y0=float(v["y0"]),
         chip_position=[float(v["chip_px"]), float(v["chip_py"])],
         drift=[float(v["drift_x"]), float(v["drift_y"]), float(v["drift_z"])], surrogate=g,
         noise_std=list(noise_std) if noise_std is not None else s.noise_std)
-    m = scenario.motion
-    approach = float(v["approach_height"])
-    depth = m.insert_depth
-    if stroke_samples_target is not None:
-        # The stroke spans (T − 1) sample periods at the commanded speed.
-        depth = (stroke_samples_target - 1) * m.insert_speed / s.sample_rate - approach
-    motion = dc.replace(m, approach_height=approach, insert_depth=float(depth))
+    # The physics station runs the same stroke as the surrogate.
+    motion = dc.replace(scenario.motion, approach_height=g.approach_height,
+                        insert_depth=g.insert_depth, insert_speed=g.insert_speed)
     return dc.replace(scenario, sensor=sensor, motion=motion)
 
 
@@ -279,8 +288,12 @@ _GH = ((-1.224744871391589, 0.2954089751509193), (0.0, 1.1816359006036772),
        (1.224744871391589, 0.2954089751509193))  # 3-point Gauss-Hermite (probabilists'), Σw=√π·…
 
 
-def twin_mean_traces(scenario, labels, T, per_region: int):
-    """Noise-free twin mean trace (T, 3) per label, averaged over offsets and contact heights."""
+def twin_mean_traces(scenario, labels, T, per_region: int, with_std: bool = False):
+    """Noise-free twin mean trace (T, 3) per label, averaged over offsets and contact heights.
+
+    With `with_std`, {label: (mean, std)}: the std over offsets and heights, with the sensor
+    noise added in quadrature (what the real per-sample std holds).
+    """
     import numpy as np
 
     from twin import dataset as D
@@ -298,6 +311,7 @@ def twin_mean_traces(scenario, labels, T, per_region: int):
         lo, hi = region_interval(int(lab), r.edges_mm, r.width_mm)
         offsets = lo + (np.arange(per_region) + 0.5) / per_region * (hi - lo)
         acc = np.zeros((T, 3))
+        acc2 = np.zeros((T, 3))
         for e in offsets:
             for z, w in _GH:
                 p = dc.replace(p0, height_offset=math.sqrt(2.0) * jit * z)
@@ -307,11 +321,19 @@ def twin_mean_traces(scenario, labels, T, per_region: int):
                 if len(c) < T:
                     c = np.vstack([c, np.repeat(c[-1:], T - len(c), axis=0)])
                 acc += (w / wsum) * c[:T]
-        out[int(lab)] = acc / per_region + drift
+                acc2 += (w / wsum) * c[:T] ** 2
+        mean = acc / per_region
+        if with_std:
+            var = np.maximum(acc2 / per_region - mean**2, 0.0)
+            std = np.sqrt(var + np.asarray(scenario.sensor.noise_std)[None, :] ** 2)
+            out[int(lab)] = (mean + drift, std)
+        else:
+            out[int(lab)] = mean + drift
     return out
 
 
-def fit(scenario, real: RealSet, *, per_region=9, max_nfev=4000, log=print):
+def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=1e-8,
+        log=print):
     """Least-squares fit; returns (fitted scenario or None, info dict)."""
     import numpy as np
     from scipy.optimize import least_squares
@@ -321,6 +343,7 @@ def fit(scenario, real: RealSet, *, per_region=9, max_nfev=4000, log=print):
     T_target = int(np.median(real.lengths))
     prof = real_profile(real, labels, T)
     real_means = np.stack([prof[lab][0] for lab in labels])  # (R, T, 3)
+    real_stds = np.stack([prof[lab][1] for lab in labels])
     scale = np.sqrt((real_means**2).mean(axis=(0, 1)))
     scale = np.maximum(scale, 1e-6)
     noise = noise_estimate(real)
@@ -329,29 +352,54 @@ def fit(scenario, real: RealSet, *, per_region=9, max_nfev=4000, log=print):
     v0 = _initial_guess(base, real_means, labels, T, T_target)
     u0 = _to_unit(v0)
     prior_w = 0.01 * math.sqrt(real_means.size)
+    # Peak amplitude of each mean trace (log ratio), weighted like ~T/4 trace samples on x, y
+    # and half that on z (whose small signals are mostly cross-talk).
+    real_peaks = np.maximum(np.abs(real_means).max(axis=1), 1e-6)  # (R, 3)
+    # The per-sample std across a region's series, weight 1/2: it rules out explaining a mean
+    # by a mixture of very different strokes.
+    std_w = 0.5
+    amp_w = math.sqrt(T / 4.0) * np.array([1.0, 1.0, 0.5])[None, :].repeat(len(labels), 0).ravel()
 
     def model(u):
         sc = set_params(base, _from_unit(u), stroke_samples_target=T_target)
-        if sc.motion.insert_depth <= 0:
+        if sc.sensor.surrogate.insert_depth <= 0:
             return None
-        tw = twin_mean_traces(sc, labels, T, per_region)
-        return np.stack([tw[lab] for lab in labels])
+        tw = twin_mean_traces(sc, labels, T, per_region, with_std=True)
+        return (np.stack([tw[lab][0] for lab in labels]),
+                np.stack([tw[lab][1] for lab in labels]))
 
     def residuals(u):
-        tm = model(u)
+        both = model(u)
+        tm = None if both is None else both[0]
         if tm is None:
-            data = np.full(real_means.size, 10.0)
+            data = np.full(2 * real_means.size, 10.0)
         else:
-            data = ((tm - real_means) / scale).ravel()
-        return np.concatenate([data, prior_w * (u - u0)])
+            data = np.concatenate([((tm - real_means) / scale).ravel(),
+                                   std_w * ((both[1] - real_stds) / scale).ravel()])
+        amp = np.full(real_peaks.size, 10.0) if tm is None else \
+            np.log(np.maximum(np.abs(tm).max(axis=1), 1e-6) / real_peaks).ravel()
+        return np.concatenate([data, amp_w * amp, prior_w * (u - u0)])
 
     r0 = residuals(u0)
     log(f"calibrate: {len(real.labels)} real series, {len(labels)} regions, T = {T} samples "
         f"(median length {T_target}); {len(PARAMS)} parameters; start cost {0.5 * r0 @ r0:.4g}")
-    res = least_squares(residuals, u0, bounds=(0.0, 1.0), method="trf", x_scale=1.0,
-                        diff_step=1e-2, max_nfev=max_nfev, xtol=1e-8, ftol=1e-8)
+    # Multi-start over where the housing lip begins (the objective has a local minimum per
+    # choice of which region's strokes meet it); the best end point wins.
+    res = None
+    names = [p[0] for p in PARAMS]
+    for k in range(max(1, starts)):
+        u_start = u0.copy()
+        if starts > 1:
+            lo, hi = PARAMS[names.index("step_distance")][1:3]
+            d = 0.9e-3 + 0.5e-3 * k / (starts - 1)
+            u_start[names.index("step_distance")] = (min(max(d, lo), hi) - lo) / (hi - lo)
+        r = least_squares(residuals, u_start, bounds=(0.0, 1.0), method="trf", x_scale=1.0,
+                          diff_step=1e-2, max_nfev=max_nfev, xtol=tol, ftol=tol)
+        log(f"  start {k + 1}/{max(1, starts)}: cost {r.cost:.4g} ({r.message})")
+        if res is None or r.cost < res.cost:
+            res = r
     vals = _from_unit(res.x)
-    tm = model(res.x)
+    tm = model(res.x)[0]
     per = {}
     for i, lab in enumerate(labels):
         per[lab] = {a: float(np.sqrt(np.mean(((tm[i, :, k] - real_means[i, :, k]) / scale[k])**2)))
@@ -374,7 +422,7 @@ def _initial_guess(base, real_means, labels, T, T_target):
 
     v = get_params(base)
     fs = base.sensor.sample_rate
-    speed = base.motion.insert_speed
+    speed = base.sensor.surrogate.insert_speed
     blocked = [i for i, lab in enumerate(labels) if lab != 0]
     onsets = []
     for i in blocked:
@@ -520,12 +568,14 @@ def _markdown(metrics, info, targets, data_desc):
 def run(args) -> int:
     import json
 
-    import numpy as np
-
     from twin.cli_common import load_scenario_from_args
     from twin.scenario import DumpScenario, ValidateScenario
 
     scenario = load_scenario_from_args(args)
+    if not (args.tol > 0 and math.isfinite(args.tol)):
+        raise CliError(f"--tol must be > 0, got {args.tol}")
+    if args.max_nfev < 1:
+        raise CliError(f"--max-nfev must be >= 1, got {args.max_nfev}")
     if args.offsets_per_region < 1:
         raise CliError(f"--offsets-per-region must be >= 1, got {args.offsets_per_region}")
     folders = [Path(args.data)] + [Path(p) for p in args.also]
@@ -535,7 +585,7 @@ def run(args) -> int:
     real = load_real(folders, scenario.regions.n)
     say = (lambda *a, **k: None) if args.json else print
     fitted, info = fit(scenario, real, per_region=args.offsets_per_region,
-                       max_nfev=args.max_nfev, log=say)
+                       max_nfev=args.max_nfev, starts=args.starts, tol=args.tol, log=say)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if fitted is None:

@@ -132,7 +132,12 @@ def _run_episode(args) -> int:
         h = dc.replace(h, log_file=args.log)
     scenario = dc.replace(scenario, hardware=h)
     variant = "without_memory" if args.no_memory else "with_memory"
-    record = run_hardware_episode(scenario, variant)
+    from perception.model import ModelError
+
+    try:
+        record = run_hardware_episode(scenario, variant)
+    except ModelError as e:
+        raise CliError(f"perception model: {e}") from e
     print(format_iteration_table(record))
     if args.json:
         emit_json(dc.asdict(record))

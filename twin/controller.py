@@ -224,7 +224,8 @@ def MakeController(scenario, variant: str = "with_memory", *, classifier=None, p
     builder.ExportOutput(sequencer.GetOutputPort(CONTROLLER_DONE), CONTROLLER_DONE)
     builder.ExportOutput(sequencer.GetOutputPort(CONTROLLER_LOG), CONTROLLER_LOG)
     builder.ExportOutput(status, PERCEPTION_STATUS)
-    for port in (MEMORY_ESTIMATE, MEMORY_RELIABILITY, MEMORY_ITERATION, MEMORY_STOP):
+    for port in (MEMORY_ESTIMATE, MEMORY_RELIABILITY, MEMORY_ITERATION, MEMORY_STOP,
+                 "memory.belief"):  # belief: for twin.meshcat_viz's bars
         builder.ExportOutput(memory.GetOutputPort(port), port)
     diagram = builder.Build()
     diagram.set_name(name)

@@ -12,8 +12,9 @@ turns that into counts:
 Contact surrogate (quasi-static, pad frame of `twin/sensor.py`: x axial +up, y lateral = world
 +x, z normal = compression)
 -------------------------------------------------------------------------------------------
-The tool descends at v = `motion.insert_speed` from `motion.approach_height` above the housing
-top to `motion.insert_depth` below it; sample i (f_s = `sensor.sample_rate`) has travelled
+The tool descends at v = `insert_speed` from `approach_height` above the housing top to
+`insert_depth` below it (the recorded rig's stroke, fields of `sensor.surrogate`, which
+calibration also copies into `motion`); sample i (f_s = `sensor.sample_rate`) has travelled
 D_i = v·i/f_s. With the offset e (m), edges P_L, P_R of the insertable region, side σ = +1 right of
 P_R, −1 left of P_L, 0 inside, and the distance beyond the edge d ≥ 0, the tip first touches at
 travel h_c = h_a − z_s + j (j ~ N(0, height_jitter²) per stroke) where the touched surface height is
@@ -24,11 +25,13 @@ travel h_c = h_a − z_s + j (j ~ N(0, height_jitter²) per stroke) where the to
 (c_w, c_d: the socket's entry chamfer width and depth; h_r, d_r, w_r: `step_*`, the raised lip of
 the housing). With the travel past contact s = max(0, D − h_c) the axial tip force is
 
-    blocked:  F = k_eff·s,      k_eff = 1 / (1/k_x + 1/k_ffc),  k_ffc = axial_ratio·κ/L²
+    blocked:  F = k_eff·(1 + (step_stiffness_ratio − 1)·λ_s)·s,   λ_s = logistic((d − d_r)/w_r),
+              k_eff = 1 / (1/k_x + 1/k_ffc),  k_ffc = axial_ratio·κ/L²
     inserted: F = ρ·k_eff·s_p·g(s/s_p),  g(u) = u (u ≤ 1), h + (1 − h)·e^(−(u − 1)) (u > 1)
 
 (k_x: pad axial stiffness, κ: `ffc.bending_stiffness`, L: `ffc.free_length`, ρ, s_p, h: the
-`insert_*` fields). The lateral tip force is, blocked, F_y = σ·(lateral_fraction + lateral_fraction_slope·d/δ)·F
+`insert_*` fields). The lateral tip force is, blocked, F_y = σ·(lateral_fraction + lateral_fraction_slope·d/δ
++ step_lateral_fraction·logistic(…))·F
 and, inserted, F_y = (insert_lateral_bias + insert_lateral_slope·ξ)·F with ξ ∈ [−1, 1] the
 position across the insertable region; both bounded by the friction cone |F_y| ≤ μ·F
 (μ = `ffc.friction`). Both act at the tip, at r = (−L, r_y, n) from the bushing
@@ -82,9 +85,9 @@ def nominal_params(scenario) -> StrokeParams:
         k_rot=np.asarray(scenario.pad.torque_stiffness, float),
         k_ffc=sc.axial_ratio * scenario.ffc.bending_stiffness / L**2,
         friction=scenario.ffc.friction,
-        speed=scenario.motion.insert_speed,
-        approach=scenario.motion.approach_height,
-        depth=scenario.motion.insert_depth,
+        speed=sc.insert_speed,
+        approach=sc.approach_height,
+        depth=sc.insert_depth,
         tilt=sc.tilt,
         pitch=0.0,
         height_offset=0.0,
@@ -114,19 +117,20 @@ def surrogate_deformation(offset_mm: float, scenario, p: StrokeParams, n_samples
     k_eff = 1.0 / (1.0 / p.k_pad[0] + 1.0 / p.k_ffc)
     travel = p.speed * np.arange(T) / fs
     tilt = p.tilt
+    on_step = 0.0
     if side != 0.0:
         cw, cd = scenario.socket.chamfer, scenario.socket.chamfer_depth
-        z_s = (-cd * max(0.0, 1.0 - d / cw)
-               + sc.step_height / (1.0 + math.exp(-(d - sc.step_distance) / sc.step_width))
-               + side * 0.5 * w * tilt)
+        on_step = 1.0 / (1.0 + math.exp(-(d - sc.step_distance) / sc.step_width))
+        z_s = -cd * max(0.0, 1.0 - d / cw) + sc.step_height * on_step + side * 0.5 * w * tilt
     else:
         z_s = -sc.insert_contact_depth
     h_c = p.approach - z_s + p.height_offset
     s = np.maximum(0.0, travel - h_c)
     if side != 0.0:
-        F = k_eff * s
+        F = k_eff * (1.0 + (sc.step_stiffness_ratio - 1.0) * on_step) * s
         delta = scenario.regions.width_mm * 1e-3
-        F_y = side * (sc.lateral_fraction + sc.lateral_fraction_slope * d / delta) * F
+        F_y = side * (sc.lateral_fraction + sc.lateral_fraction_slope * d / delta
+                      + sc.step_lateral_fraction * on_step) * F
         r_y = side * (0.5 * w - 0.5 * d)
     else:
         sp = sc.insert_peak_travel

@@ -100,14 +100,31 @@ def _check_variant(variant):
             raise ValueError(f"variant {variant!r}: must be one of {', '.join(POLICIES)}")
 
 
+_CLASSIFIERS: dict = {}  # model folder -> Classifier, loaded once per process (read-only)
+
+
+def scenario_classifier(scenario):
+    """The scenario's perception model (perception.model_dir, "" = shipped), cached per process
+    so a study worker loads the weights once, not once per episode."""
+    from perception.model import load_model, resolve_model_dir
+
+    key = str(resolve_model_dir(scenario.perception.model_dir or None))
+    if key not in _CLASSIFIERS:
+        _CLASSIFIERS[key] = load_model(key)
+    return _CLASSIFIERS[key]
+
+
 def BuildEpisodeDiagram(scenario, offset_mm: float, seed: int, variant: str, meshcat=None,
                         classifier=None) -> EpisodeDiagram:
-    """Station at `offset_mm` (sensor noise seeded by `seed`) + controller + truth recorder."""
+    """Station at `offset_mm` (sensor noise seeded by `seed`) + controller + truth recorder.
+    `classifier` defaults to the scenario's model (cached per process)."""
     from pydrake.systems.framework import DiagramBuilder
 
     from twin.station import MakeStation
 
     _check_variant(variant)
+    if classifier is None:
+        classifier = scenario_classifier(scenario)
     builder = DiagramBuilder()
     station = builder.AddNamedSystem("station", MakeStation(
         scenario, offset_mm=offset_mm, seed=seed, meshcat=meshcat))
@@ -118,6 +135,10 @@ def BuildEpisodeDiagram(scenario, offset_mm: float, seed: int, variant: str, mes
     for port in (ports.ARM_STATUS, ports.STROKE_ACTIVE, ports.TRUTH_OFFSET_MM,
                  ports.TRUTH_STATUS, ports.TRUTH_INSERTED):
         builder.Connect(station.GetOutputPort(port), truth.GetInputPort(port))
+    if meshcat is not None:  # belief bars, ghosts, overlay text, tactile traces
+        from twin.meshcat_viz import AddEpisodeVisualization
+
+        AddEpisodeVisualization(builder, scenario, meshcat, sources=[controller, station])
     diagram = builder.Build()
     diagram.set_name("episode")
     return EpisodeDiagram(diagram, station, controller, truth)
@@ -179,16 +200,19 @@ def run_episode(scenario, offset_mm: float, seed: int, variant: str, *, meshcat=
     root = simulator.get_mutable_context()
     t_max = episode_time_limit(scenario)
     fault = ""
+    recorder = None
     if meshcat is not None:
-        meshcat.StartRecording()
+        from twin.meshcat_replay import Recorder
+
+        recorder = Recorder(meshcat, ep.diagram)
+        recorder.start()
     try:
         simulator.Initialize()
         simulator.AdvanceTo(t_max)
     except RuntimeError as e:
         fault = f"simulation failed at t = {root.get_time():.3f} s (SIM_DIVERGED): {e}"
-    if meshcat is not None:
-        meshcat.StopRecording()
-        meshcat.PublishRecording()
+    if recorder is not None:
+        recorder.publish()
     seq = sequencer_of(ep.controller)
     log = seq.get_log(seq.GetMyContextFromRoot(root))
     truth = ep.truth.strokes(ep.truth.GetMyContextFromRoot(root))
@@ -247,6 +271,8 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
 
     _check_variant(variant)
     h = scenario.hardware
+    if classifier is None:
+        classifier = scenario_classifier(scenario)
     builder = DiagramBuilder()
     station = builder.AddNamedSystem("station", MakeHardwareStation(scenario))
     controller = builder.AddNamedSystem(

@@ -447,9 +447,13 @@ class ArmCycleDriver(LeafSystem):
                                 f"arm speaks protocol {hello.get('protocol')!r}, "
                                 f"this client {PROTOCOL_VERSION}")
         self._truth = bool(hello.get("truth", False))
-        s = self._poll(ArmState())
-        home = tuple(float(v) for v in self._hw.home_pose)
-        s = self._move(s, home, self._s.motion.translate_speed, HOMING)
+        s = ArmState()
+        try:
+            s = self._poll(s)
+            home = tuple(float(v) for v in self._hw.home_pose)
+            s = self._move(s, home, self._s.motion.translate_speed, HOMING)
+        except HardwareError as e:  # connected, but unsafe or failing: latch it, no cycle runs
+            s = dc.replace(s, step=FAULT, error_code=e.code, error=f"{e} (at connection)")
         self._set(state, s)
         return EventStatus.Succeeded()
 

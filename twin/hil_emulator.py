@@ -207,6 +207,10 @@ class Emulator:
         self._pool = None  # worker thread of the twin backend
         self.motion_error = ""
         self._pending = None  # the twin's stroke being simulated
+        self._pending_kind = ""
+        self._prepared = None  # a twin stroke simulated ahead, for a descent at _prepared_x
+        self._prepared_x = 0.0
+        self._x_twin = float(self.home[0])  # where the twin's FFC currently is (commanded x)
         self.stop_flag = False
         self._journal = open(journal, "a") if journal else None  # noqa: SIM115
         # Sensor: a pseudo-terminal in raw mode; we keep the slave open so writes never EIO.
@@ -277,6 +281,7 @@ class Emulator:
         return m.start + frac * (m.target - m.start)
 
     def reached(self, now) -> bool:
+        self._collect_pending()
         m = self.motion
         if m is None:
             return True
@@ -302,14 +307,16 @@ class Emulator:
                 raise _Reject("injected fault arm_reject: descent refused by the controller")
             stuck = self._fault_now("arm_timeout")
             if isinstance(self.backend, TwinBackend):
-                # The physics runs in a worker; rest samples stream until its series is ready.
-                from concurrent.futures import ThreadPoolExecutor
-
-                if self._pool is None:
-                    self._pool = ThreadPoolExecutor(max_workers=1)
-                self.series, self.series_i = None, 0
-                self._pending = self._pool.submit(self.backend.stroke, move_mm)
-                self.log("stroke_start", stroke=self.strokes, move_mm=move_mm, pending=True)
+                if self._prepared is not None and self._prepared_x == start[0]:
+                    # simulated during the translation (see _prepare_twin_stroke)
+                    self.series, self.series_i, self._prepared = self._prepared, 0, None
+                    duration = max(duration, len(self.series) / self.rate)
+                else:  # no translation before: simulate now, rest samples stream meanwhile
+                    self._submit_twin(start[0], "stroke")
+                    self.series, self.series_i = None, 0
+                self.log("stroke_start", stroke=self.strokes, move_mm=move_mm,
+                         offset_mm=None if self._pending else self.backend.offset_mm,
+                         status=None if self._pending else self.backend.status())
             else:
                 self.series = np.asarray(self.backend.stroke(move_mm), dtype=float)
                 self.series_i = 0
@@ -319,8 +326,32 @@ class Emulator:
                          move_mm=move_mm)
             if stuck:
                 self.log("fault", fault="arm_timeout", stroke=self.strokes)
+        elif isinstance(self.backend, TwinBackend) and abs(target[2] - start[2]) < 1e-9:
+            self._prepare_twin_stroke(float(target[0]))
         self.motion = Motion(mid, start, np.asarray(target, dtype=float), now, duration, stuck)
         return mid
+
+    def _submit_twin(self, x, kind):
+        from concurrent.futures import ThreadPoolExecutor
+
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1)
+        move_mm = (x - self._x_twin) * 1e3
+        self._x_twin = x
+        self._pending_kind = kind
+        self._pending = self._pool.submit(self.backend.stroke, move_mm)
+
+    def _prepare_twin_stroke(self, x):
+        """The twin simulates the next stroke (one whole cycle) while the arm translates to x;
+        the translation reports `reached` only once that series is ready, so the stroke's
+        series streams from the start of the descent, as on the rig. A translation not
+        followed by a descent costs the twin one extra insertion at that position."""
+        if self._pending is not None:
+            return
+        if self._prepared is not None and self._prepared_x == x:
+            return
+        self._prepared, self._prepared_x = None, x
+        self._submit_twin(x, "prepare")
 
     # --- protocol
     def handle(self, req: dict, now) -> dict:
@@ -397,13 +428,16 @@ class Emulator:
             return
         fut, self._pending = self._pending, None
         try:
-            self.series = np.asarray(fut.result(), dtype=float)
+            series = np.asarray(fut.result(), dtype=float)
         except Exception as e:  # noqa: BLE001 - reported as the controller's error
             self.motion_error = f"twin backend failed: {e}"
-            self.series = np.zeros((0, 3))
-        self.series_i = 0
-        self.log("stroke_series", stroke=self.strokes, offset_mm=self.backend.offset_mm,
-                 status=self.backend.status(), samples=len(self.series))
+            series = np.zeros((0, 3))
+        if self._pending_kind == "prepare":
+            self._prepared = series
+        else:
+            self.series, self.series_i = series, 0
+        self.log("twin_series", kind=self._pending_kind, offset_mm=self.backend.offset_mm,
+                 status=self.backend.status(), samples=len(series))
 
     def sample_line(self, now) -> bytes | None:
         self._collect_pending()

@@ -27,6 +27,7 @@ class Recorder:
         self._visualizers = find_meshcat_visualizers(diagram) if diagram is not None else []
         self._fps = fps
         self._started = False
+        self._published = False
 
     def start(self) -> None:
         """Call before `Simulator.Initialize()` so the first frame is in the animation."""
@@ -39,41 +40,58 @@ class Recorder:
             self._meshcat.StartRecording(self._fps or 32.0, True)
         self._started = True
 
-    def write(self, out_html) -> Path:
-        """Stop, publish the animation to the page and write the self-contained HTML."""
+    def publish(self) -> None:
+        """Stop recording and send the animation to the page (live browsers can replay it)."""
         if not self._started:
-            raise RuntimeError("Recorder.write() before start(): nothing was recorded")
-        out = Path(out_html)
-        if out.suffix.lower() not in (".html", ".htm"):
-            raise ValueError(f"replay file {out} must end in .html")
-        if out.parent and not out.parent.exists():
-            raise FileNotFoundError(f"replay folder {out.parent} does not exist (for {out})")
+            raise RuntimeError("Recorder.publish() before start(): nothing was recorded")
         self._meshcat.StopRecording()
-        animation = self._meshcat.get_mutable_recording()
-        animation.set_autoplay(True)
+        self._meshcat.get_mutable_recording().set_autoplay(True)
         self._meshcat.PublishRecording()
-        out.write_text(self._meshcat.StaticHtml(), encoding="utf-8")
-        return out
+        self._published = True
+
+    def write(self, out_html) -> Path:
+        """Publish (if not yet) and write the self-contained HTML; its path."""
+        out = check_html_path(out_html)
+        if not self._published:
+            self.publish()
+        return write_static_html(self._meshcat, out)
+
+
+def check_html_path(out_html) -> Path:
+    """The replay path, refused before any work if it cannot be an HTML file we can write."""
+    out = Path(out_html)
+    if out.suffix.lower() not in (".html", ".htm"):
+        raise ValueError(f"replay file {out}: the name must end in .html")
+    parent = out.parent if str(out.parent) else Path(".")
+    if not parent.is_dir():
+        raise FileNotFoundError(f"replay file {out}: folder {parent} does not exist")
+    if out.is_dir():
+        raise IsADirectoryError(f"replay file {out} is a folder")
+    return out
+
+
+def write_static_html(meshcat, out_html) -> Path:
+    """Meshcat's current scene + published animation as one HTML file (no server needed)."""
+    out = check_html_path(out_html)
+    out.write_text(meshcat.StaticHtml(), encoding="utf-8")
+    return out
 
 
 def record_episode_html(scenario, offset_mm: float, seed: int, variant: str, out_html,
-                        meshcat=None, ghosts: bool = True, stream=None) -> Path:
+                        meshcat=None, classifier=None, stream=None) -> Path:
     """Run one physics episode and write its self-contained replay to `out_html`; its path.
 
-    `variant` is the controller variant of `twin.episode` ("with_memory" / "without_memory" /
-    ...). A Meshcat on loopback is started when none is given (and closed with this function).
+    `variant` is a controller variant of `twin.episode` ("with_memory", "without_memory", ...).
+    Without `meshcat`, one is started on loopback (first free port from 7000) for the run.
+    `classifier` replaces the scenario's perception model (see `twin.episode.run_episode`).
+    A faulted episode still writes its replay (up to the fault), so it can be inspected.
     """
-    from twin import episode
+    from twin.episode import run_episode
 
-    stream = stream or sys.stderr
-    out = Path(out_html)
-    if out.suffix.lower() not in (".html", ".htm"):
-        raise ValueError(f"replay file {out} must end in .html")
+    out = check_html_path(out_html)
     if meshcat is None:
         from twin.meshcat_viz import StartMeshcat
 
-        meshcat = StartMeshcat(stream=stream)
-    run = episode.run_episode(scenario, offset_mm, seed, variant, meshcat=meshcat,
-                              record_html=out, ghosts=ghosts)
-    del run
-    return out
+        meshcat = StartMeshcat(stream=stream or sys.stderr)
+    run_episode(scenario, offset_mm, seed, variant, meshcat=meshcat, classifier=classifier)
+    return write_static_html(meshcat, out)

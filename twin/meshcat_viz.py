@@ -1,13 +1,13 @@
 """Meshcat views of an insertion episode: the study's Fig. 5 drawn in the scene, live.
 
-What sits in the scene (all under `/ffc_twin`, beside the station's `/drake/...` geometry):
+What sits in the scene (all under `/ffc_twin`, beside the station's `/drake/illustration` geometry):
 
-- `belief/bar_<k>`: one bar per region L_n..R_n behind and above the socket, height = the memory's
-  current P(s); `belief/marker` sits under the estimated status ŝ and `belief/target` is the
-  γ_target line (a stop needs the M bar above it).
+- `belief/bar_<k>`: one bar per region L_n..R_n above the socket (in front of the gripper),
+  height = the memory's current P(s); `belief/marker` sits under the estimated status ŝ and
+  `belief/target` is the γ_target line (a stop needs the M bar above it).
 - `ghosts/s<k>/a<j>`: optional translucent FFCs at the region centres (the candidate offsets).
   Meshcat animations can switch `visible` but not opacity, so each ghost has a few copies of
-  rising opacity and the belief picks which one shows; ŝ's ghost is the near-opaque one.
+  rising opacity and the belief picks which one shows; ŝ's ghost is the most opaque one.
 - `overlay/text<i>`: iteration, ŝ, γ and the last perception as stroke-font line segments (Drake's
   Meshcat has no text object); a new object per distinct text, the older one hidden, so the
   recorded replay switches text with `visible` keyframes.
@@ -54,7 +54,7 @@ MEMORY_ITERATION = "memory.iteration"  # vector 1: strokes processed so far
 MEMORY_STOP = "memory.stop"  # vector 1: 1 once the policy stopped
 
 # Opacity steps of a ghost FFC (belief thresholds below); the last one is ŝ's.
-GHOST_ALPHAS = (0.08, 0.16, 0.30, 0.55)
+GHOST_ALPHAS = (0.05, 0.10, 0.18, 0.30)
 GHOST_THRESHOLDS = (0.02, 0.10, 0.35)
 
 BAR_COLOUR = Rgba(0.35, 0.55, 0.85, 0.9)
@@ -209,7 +209,7 @@ class SceneLayout:
     bar_depth: float
     bar_height: float  # the height of a bar at P(s) = 1
     bar_base_z: float
-    panel_y: float  # the panel plane behind the socket (the camera looks from -y)
+    panel_y: float  # the panel plane, between the camera (at -y) and the gripper
     label_height: float
     text_origin: tuple
     text_height: float
@@ -227,7 +227,7 @@ class SceneLayout:
 
 
 def make_layout(scenario) -> SceneLayout:
-    """Bars above the hanging FFC (clear of its ghosts), the tactile plot to their right."""
+    """Bars above the hanging FFC and its pad, the overlay above them, the plot to their right."""
     n = scenario.regions.n
     k = scenario.socket
     f = scenario.ffc
@@ -235,9 +235,12 @@ def make_layout(scenario) -> SceneLayout:
     half = max(0.7 * k.housing_width, (n + 0.5) * 3.5e-3)
     pitch = 2.0 * half / (2 * n + 1)
     ghost_top = top + scenario.motion.approach_height + f.free_length
-    bar_base = ghost_top + 4.0e-3
+    # Above the pad that holds the FFC (pad.size = [x, z, y]) and in front of the gripper (the
+    # camera looks from -y), so neither hides the bars.
+    pad_size = getattr(scenario.pad, "size", None) or [0.0, 10.0e-3, 0.0]
+    bar_base = ghost_top + float(pad_size[1]) + 3.0e-3
     bar_h = 14.0e-3
-    panel_y = 0.5 * k.housing_depth + 10.0e-3
+    panel_y = -0.5 * k.housing_depth - 6.0e-3
     text_h = 1.4e-3
     text_origin = (-half, panel_y, bar_base + bar_h + 3.5e-3)
     plot_w, plot_h = 26.0e-3, 14.0e-3
@@ -388,6 +391,7 @@ class BeliefVisualizer(LeafSystem):
         self._gamma_target = (scenario.memory.gamma_target if gamma_target is None
                               else float(gamma_target))
         period = period or scenario.visualization.publish_period
+        self._period = period
         m = 2 * self._n + 1
         self.belief_input = self.DeclareVectorInputPort(MEMORY_BELIEF, m)
         self.estimate_input = self.DeclareVectorInputPort(MEMORY_ESTIMATE, 1)
@@ -434,8 +438,9 @@ class BeliefVisualizer(LeafSystem):
                 for j, alpha in enumerate(GHOST_ALPHAS):
                     path = f"{GHOSTS}/s{i - n}/a{j}"
                     mc.SetObject(path, Box(gx, gy, gz), Rgba(*GHOST_COLOUR, alpha))
+                    # Just in front of the real FFC (camera side), not coplanar with it.
                     mc.SetTransform(path, RigidTransform(
-                        [self._centres_m[i], 0.0, L.ghost_z]))
+                        [self._centres_m[i], -(gy + 0.3e-3), L.ghost_z]))
 
     def set_gamma_target(self, meshcat_time: float, gamma_target: float) -> None:
         """Move the γ_target line (operator slider); recorded at `meshcat_time`."""
@@ -443,6 +448,18 @@ class BeliefVisualizer(LeafSystem):
         self._meshcat.SetTransform(f"{BELIEF}/target", RigidTransform(
             [0.0, L.panel_y - L.bar_depth, L.bar_base_z + float(gamma_target) * L.bar_height]),
             meshcat_time)
+
+    def _draw_bars(self, belief, est, t):
+        mc, L, n = self._meshcat, self._layout, self._n
+        # The group's scale stretches the unit-high box; its translation keeps the bottom on the
+        # baseline.
+        for i, h in enumerate(bar_heights(belief, L)):
+            path = f"{BELIEF}/bar_{i}"
+            mc.SetTransform(path, RigidTransform([L.bar_x(i - n), L.panel_y,
+                                                  L.bar_base_z + 0.5 * h]), t)
+            mc.SetProperty(path, "scale", [1.0, 1.0, float(h)], t)
+        mc.SetTransform(f"{BELIEF}/marker", RigidTransform(
+            [L.bar_x(max(-n, min(n, int(est)))), L.panel_y, L.bar_base_z - 0.25e-3]), t)
 
     # -- events --------------------------------------------------------------------------------
     def _DoInitialize(self, context, state):
@@ -475,15 +492,11 @@ class BeliefVisualizer(LeafSystem):
         key = (tuple(np.round(belief, 6)), est, rel, z, iteration, stopped)
         if key == old.key:
             return
-        # Bars: the group's scale stretches the unit-high box; its translation keeps the bottom
-        # on the baseline.
-        for i, h in enumerate(bar_heights(belief, L)):
-            path = f"{BELIEF}/bar_{i}"
-            mc.SetTransform(path, RigidTransform([L.bar_x(i - n), L.panel_y,
-                                                  L.bar_base_z + 0.5 * h]), t)
-            mc.SetProperty(path, "scale", [1.0, 1.0, float(h)], t)
-        mc.SetTransform(f"{BELIEF}/marker", RigidTransform(
-            [L.bar_x(max(-n, min(n, est))), L.panel_y, L.bar_base_z - 0.25e-3]), t)
+        # A replay interpolates scale and position between keyframes: hold the old bars until
+        # one frame (= our period, the recording's frame rate) before the change.
+        if old.key and t - self._period > 0:
+            self._draw_bars(np.asarray(old.key[0]), old.key[1], t - self._period)
+        self._draw_bars(belief, est, t)
         levels = tuple(ghost_levels(belief, est, n)) if self._ghosts else ()
         for i, lev in enumerate(levels):
             if old.levels and old.levels[i] == lev:

@@ -17,21 +17,29 @@ knots the joint reference is linear in time (its velocity the segment's slope), 
 tool within `knot_path_error` of the straight line (well under 1 µm, checked by a test). The
 plant tracks the references with its SAP PD actuators.
 
-State (all in Drake state): discrete [accepted_seq, completed_seq, x_mm (lateral target of the
-current/last cycle), error_code, t_accept]; abstract: the plan {times, q (K,6), pose (K,6)}.
+State (all in Drake state, one discrete vector, updated by a periodic discrete update every
+`motion.poll_period`): [accepted_seq, completed_seq, x_mm (lateral target of the current/last
+cycle), error_code, t_accept, then the plan: PLAN_KNOTS knots of (time, q (6), pose (6))], and
+the joint reference [q, v] (12) the plant tracks, held for one poll period and sampled at the
+period's middle (the descent moves 2.5 mm/s × 2 ms = 5 µm per period; a per-step Python output
+would cost more than the plant step).
+Discrete rather than abstract state: an unrestricted/abstract update copies the whole state at
+every poll, which cost more than the plant step.
 """
 
 import math
 
 import numpy as np
-from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
 from twin import ports
 from twin.ports import ErrorCode, Phase
 
 DESCENT_KNOTS = 4  # descent segments (IK solves per cycle: DESCENT_KNOTS + 1)
+PLAN_KNOTS = 2 * DESCENT_KNOTS + 5  # 0, t1, t2, descent..., t4, ascent..., t6
 _ACCEPTED, _COMPLETED, _X_MM, _ERROR, _T_ACCEPT = range(5)
+_HEADER = 5
+_KNOT = 13
 
 
 def cycle_times(scenario, lateral_move_mm: float) -> list:
@@ -103,8 +111,19 @@ def plan_cycle(scenario, kin, q_start, x_start_mm: float, lateral_move_mm: float
 
 
 def hold_plan(q, x_mm: float, z: float):
-    pose = np.array([[1e-3 * x_mm, 0.0, z, 0.0, 0.0, 0.0]])
-    return {"times": np.zeros(1), "q": np.asarray(q, dtype=float)[None, :], "pose": pose}
+    """A plan that holds q (all knots equal, all times 0)."""
+    pose = np.tile([1e-3 * x_mm, 0.0, z, 0.0, 0.0, 0.0], (PLAN_KNOTS, 1))
+    return {"times": np.zeros(PLAN_KNOTS), "q": np.tile(np.asarray(q, dtype=float),
+                                                        (PLAN_KNOTS, 1)), "pose": pose}
+
+
+def pack_plan(plan) -> np.ndarray:
+    return np.column_stack([plan["times"], plan["q"], plan["pose"]]).ravel()
+
+
+def unpack_plan(flat) -> dict:
+    a = np.asarray(flat).reshape(PLAN_KNOTS, _KNOT)
+    return {"times": a[:, 0], "q": a[:, 1:7], "pose": a[:, 7:13]}
 
 
 def knot_path_error(scenario, kin, plan, samples: int = 200) -> float:
@@ -134,12 +153,17 @@ class InsertionPrimitive(LeafSystem):
         self._scenario = scenario
         self._kin = kin
         self._t = cycle_times(scenario, 0.0)
-        self._state = self.DeclareDiscreteState(np.array([0.0, 0.0, float(x0_mm), 0.0, 0.0]))
-        self._plan = self.DeclareAbstractState(
-            AbstractValue.Make(hold_plan(q0, x0_mm, tool_height(scenario))))
+        x0 = np.concatenate([[0.0, 0.0, float(x0_mm), 0.0, 0.0],
+                             pack_plan(hold_plan(q0, x0_mm, tool_height(scenario)))])
+        self._state = self.DeclareDiscreteState(x0)
+        # The joint reference [q, v] held for one poll period (sampled at the period's middle):
+        # a Python output per plant step would cost more than the plant step itself.
+        self._ref = self.DeclareDiscreteState(np.concatenate([q0, np.zeros(len(q0))]))
+        self._period = scenario.motion.poll_period
         self.command_input = self.DeclareVectorInputPort(ports.ARM_CYCLE_COMMAND, 2)
         self.desired_state_output = self.DeclareVectorOutputPort(
-            "arm.desired_state", 12, self._CalcDesiredState)
+            "arm.desired_state", 12, self._CalcDesiredState,
+            prerequisites_of_calc={self.discrete_state_ticket(self._ref)})
         self.status_output = self.DeclareVectorOutputPort(ports.ARM_STATUS, 4, self._CalcStatus)
         self.stroke_active_output = self.DeclareVectorOutputPort(
             ports.STROKE_ACTIVE, 1, self._CalcStrokeActive)
@@ -147,7 +171,7 @@ class InsertionPrimitive(LeafSystem):
             "stroke.state", 2, self._CalcStrokeState)
         self.pose_commanded_output = self.DeclareVectorOutputPort(
             ports.ARM_POSE_COMMANDED, 6, self._CalcPose)
-        self.DeclarePeriodicUnrestrictedUpdateEvent(
+        self.DeclarePeriodicDiscreteUpdateEvent(
             scenario.motion.poll_period, 0.0, self._DoPoll)
 
     # -- helpers ---------------------------------------------------------------------------
@@ -155,12 +179,15 @@ class InsertionPrimitive(LeafSystem):
         x = context.get_discrete_state(self._state).get_value()
         return context.get_time() - x[_T_ACCEPT], x
 
+    @staticmethod
+    def _plan_of(x):
+        return unpack_plan(x[_HEADER:])
+
     def _phase(self, context):
         s, x = self._since(context)
         if x[_ACCEPTED] <= x[_COMPLETED]:
             return Phase.IDLE, s, x
-        plan = context.get_abstract_state(self._plan).get_value()
-        t = plan["times"]
+        t = self._plan_of(x)["times"]
         # Knot layout of plan_cycle: 0, t1, t2, descent..., t4, ascent..., t6.
         t2, t4 = t[2], t[3 + DESCENT_KNOTS]
         if s < t2:
@@ -174,19 +201,16 @@ class InsertionPrimitive(LeafSystem):
         if phase == Phase.DESCEND:
             return 1.0
         if phase == Phase.ASCEND and self._scenario.motion.stroke_includes_ascent:
-            plan = context.get_abstract_state(self._plan).get_value()
-            return 1.0 if s < plan["times"][-2] else 0.0
+            return 1.0 if s < self._plan_of(x)["times"][-2] else 0.0
         return 0.0
 
     # -- outputs ---------------------------------------------------------------------------
     def _CalcDesiredState(self, context, output):
-        s, _ = self._since(context)
-        q, v, _ = interpolate_plan(context.get_abstract_state(self._plan).get_value(), s)
-        output.SetFromVector(np.concatenate([q, v]))
+        output.SetFromVector(context.get_discrete_state(self._ref).get_value())
 
     def _CalcPose(self, context, output):
-        s, _ = self._since(context)
-        _, _, pose = interpolate_plan(context.get_abstract_state(self._plan).get_value(), s)
+        s, x = self._since(context)
+        _, _, pose = interpolate_plan(self._plan_of(x), s)
         output.SetFromVector(pose)
 
     def _CalcStatus(self, context, output):
@@ -202,14 +226,25 @@ class InsertionPrimitive(LeafSystem):
         output.SetFromVector([self._active(context), x[_ACCEPTED]])
 
     # -- the poll --------------------------------------------------------------------------
-    def _DoPoll(self, context, state):
+    def _DoPoll(self, context, discrete_state):
+        x = discrete_state.get_mutable_value(self._state)
+        x[:] = context.get_discrete_state(self._state).get_value()
+        self._Accept(context, x)
+        # The reference for the coming period, sampled at its middle.
+        s = context.get_time() - x[_T_ACCEPT] + 0.5 * self._period
+        q, v, _ = interpolate_plan(self._plan_of(x), s)
+        ref = discrete_state.get_mutable_value(self._ref)
+        ref[:len(q)] = q
+        ref[len(q):] = v
+
+    def _Accept(self, context, x):
+        """Completes a finished cycle or accepts a new request (IK here, once per cycle)."""
         from twin.station import StationError, tool_height
 
-        x = state.get_mutable_discrete_state(self._state).get_mutable_value()
         now = context.get_time()
+        old = self._plan_of(x)
         if x[_ACCEPTED] > x[_COMPLETED]:
-            plan = context.get_abstract_state(self._plan).get_value()
-            if now - x[_T_ACCEPT] >= plan["times"][-1] - 1e-9:
+            if now - x[_T_ACCEPT] >= old["times"][-1] - 1e-9:
                 x[_COMPLETED] = x[_ACCEPTED]
             return
         seq, move = self.command_input.Eval(context)
@@ -220,21 +255,17 @@ class InsertionPrimitive(LeafSystem):
         if not math.isfinite(move) or abs(target) > self._scenario.arm.max_lateral_mm:
             error = ErrorCode.COMMAND_REJECTED
         else:
-            old = context.get_abstract_state(self._plan).get_value()
             try:
                 plan = plan_cycle(self._scenario, self._kin, old["q"][-1], x[_X_MM], move)
             except StationError:
                 error = ErrorCode.COMMAND_REJECTED
+        x[_T_ACCEPT] = now
         if error != ErrorCode.OK:
             x[_ACCEPTED] = x[_COMPLETED] = seq
             x[_ERROR] = error
-            old = context.get_abstract_state(self._plan).get_value()
-            state.get_mutable_abstract_state(self._plan).set_value(
-                hold_plan(old["q"][-1], x[_X_MM], tool_height(self._scenario)))
-            x[_T_ACCEPT] = now
+            x[_HEADER:] = pack_plan(hold_plan(old["q"][-1], x[_X_MM], tool_height(self._scenario)))
             return
         x[_ACCEPTED] = seq
         x[_ERROR] = ErrorCode.OK
         x[_X_MM] = target
-        x[_T_ACCEPT] = now
-        state.get_mutable_abstract_state(self._plan).set_value(plan)
+        x[_HEADER:] = pack_plan(plan)

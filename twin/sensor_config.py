@@ -47,6 +47,12 @@ class ContactSurrogateConfig:
     edge in m. See `twin/dataset.py` for the equations.
     """
 
+    # The recorded rig's stroke: speed (m/s), start height above the housing top and end depth
+    # below it (m). `ffc-twin calibrate` fits them and writes the same values into `motion` of
+    # its scenario, so the physics station runs the same stroke.
+    insert_speed: float = 2.5e-3
+    approach_height: float = 2.8e-3
+    insert_depth: float = 0.9e-3
     # Extra height of the obstacle met far from the slot (a raised housing lip), reached with a
     # logistic step of width `step_width` centred `step_distance` beyond the region edge.
     step_height: float = 0.5e-3
@@ -68,6 +74,10 @@ class ContactSurrogateConfig:
     lateral_fraction: float = 0.1
     # ... growing by this much per region width (δ) further beyond the edge.
     lateral_fraction_slope: float = 0.0
+    # ... plus this much where the tip stands on the raised lip (weighted by the same logistic).
+    step_lateral_fraction: float = 0.0
+    # The lip is softer or stiffer than the housing top: its contact stiffness relative to k_eff.
+    step_stiffness_ratio: float = 1.0
     # Lateral force of an aligned insertion (fraction of F): a bias plus a part proportional to
     # the position within the insertable region (−1 at P_L, +1 at P_R): side-wall rubbing.
     insert_lateral_bias: float = 0.0
@@ -153,7 +163,9 @@ def ValidateSensorConfig(c: SensorConfig, prefix: str = "sensor") -> None:
         v = getattr(g, f.name)
         if not _ok_number(v):
             bad(f"surrogate.{f.name}", v, "must be a finite number")
-    for name in ("step_width", "insert_peak_travel", "axial_ratio"):
+    for name in ("step_width", "insert_peak_travel", "axial_ratio", "insert_speed",
+                 "step_stiffness_ratio",
+                 "approach_height", "insert_depth"):
         if getattr(g, name) <= 0:
             bad(f"surrogate.{name}", getattr(g, name), "must be > 0")
     for name in ("step_height", "insert_stiffness_ratio", "height_jitter"):

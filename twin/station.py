@@ -69,13 +69,14 @@ class SocketGeometry:
         """Largest |offset| (m) whose FFC corner still lands on the chamfer: c/2 + chamfer."""
         return 0.5 * (self.slot_width - ffc_width) + self.chamfer
 
-    def penetration(self, x: float, z: float) -> float:
-        """Depth (m) of a point inside a housing wall beside the slot, 0 outside.
+    def penetration(self, x, z):
+        """Depth (m) of points inside a housing wall beside the slot, 0 outside (arrays ok).
 
         A wall's cross-section is convex (|x| >= s/2, z <= top, below the chamfer line), so the
         depth is the smallest of the distances to its bounding lines.
         """
-        ax = abs(x)
+        ax = np.abs(np.asarray(x, dtype=float))
+        z = np.asarray(z, dtype=float)
         half = 0.5 * self.slot_width
         d = [ax - half, self.top - z]
         if self.chamfer > 0:
@@ -83,8 +84,8 @@ class SocketGeometry:
             L = math.hypot(self.chamfer, self.chamfer_depth)
             d.append(((ax - half) * self.chamfer_depth - (z - self.top + self.chamfer_depth)
                       * self.chamfer) / L)
-        depth = min(d)
-        return depth if depth > 0 else 0.0
+        depth = np.maximum(np.min(np.stack(d), axis=0), 0.0)
+        return float(depth) if depth.ndim == 0 else depth
 
 
 def socket_geometry(scenario) -> SocketGeometry:
@@ -261,16 +262,27 @@ def bushing_deformation_rate(X_WA, X_WC, V_WA, V_WC):
 
 
 def bushing_wrench_on_pad(deformation, rate, pad):
-    """[torque (N·m); force (N)] the elastomer applies to the pad C, in the pad frame A.
+    """[torque (N·m); force (N)] the elastomer applies to the pad C, expressed in the pad frame A.
 
-    Linear bushing: -(K·x + D·ẋ) per axis; exact for the translations, small-angle for the
-    torques (Drake maps rpy torques through N(rpy)), within 1 % below 0.1 rad.
+    Drake's LinearBushingRollPitchYaw: the force is -(K·x + D·ẋ) with x = p_AoCo expressed in
+    the frame B halfway between A and C (ẋ its derivative in B), applied at Co; the torque is
+    -(K₀·q + D₀·q̇) for the roll-pitch-yaw angles q, mapped through N(q) — taken here in its
+    small-angle form (within ~2 % below 0.05 rad).
     """
+    from pydrake.common.eigen_geometry import AngleAxis
+    from pydrake.math import RollPitchYaw, RotationMatrix
+
     d = np.asarray(deformation, dtype=float)
     r = np.asarray(rate, dtype=float)
+    R_AC = RotationMatrix(RollPitchYaw(d[3:])).matrix()
+    aa = AngleAxis(R_AC)
+    R_AB = RotationMatrix(AngleAxis(0.5 * aa.angle(), aa.axis())).matrix()
+    w_AB = 0.5 * r[3:]
+    x_B = R_AB.T @ d[:3]
+    xdot_B = R_AB.T @ (r[:3] - np.cross(w_AB, d[:3]))
+    f_B = -(np.asarray(pad.force_stiffness) * x_B + np.asarray(pad.force_damping) * xdot_B)
     torque = -(np.asarray(pad.torque_stiffness) * d[3:] + np.asarray(pad.torque_damping) * r[3:])
-    force = -(np.asarray(pad.force_stiffness) * d[:3] + np.asarray(pad.force_damping) * r[:3])
-    return np.concatenate([torque, force])
+    return np.concatenate([torque, R_AB @ f_B])
 
 
 # --------------------------------------------------------------------------------------------
@@ -288,8 +300,9 @@ def _make_monitor_class():
         """Reads the plant's body poses and velocities; all ground truth comes from here.
 
         Discrete state: [inserted (-1 none, 0 blocked, 1 inserted), stroke active at the last
-        poll, lowest tip z during the stroke (m), tip x there (m)]. A periodic update at
-        `motion.poll_period` latches the stroke outcome at the falling edge of `stroke.active`
+        poll, shallowest tip corner's lowest z during the stroke (m), tip x there (m)].
+        A periodic discrete update at
+        `motion.monitor_period` latches the stroke outcome at the falling edge of `stroke.active`
         and fails the simulation (EventStatus.Failed) on NaN or on penetration beyond
         `motion.max_penetration` into the housing.
         """
@@ -321,8 +334,8 @@ def _make_monitor_class():
             self.pose_output = self.DeclareVectorOutputPort(
                 ports.ARM_POSE_MEASURED, 6, self._CalcPose)
             self.tip_output = self.DeclareVectorOutputPort("truth.tip_xz", 2, self._CalcTip)
-            self.DeclarePeriodicUnrestrictedUpdateEvent(
-                scenario.motion.poll_period, 0.0, self._DoCheck)
+            self.DeclarePeriodicDiscreteUpdateEvent(
+                scenario.motion.monitor_period, 0.0, self._DoCheck)
 
         def _frames(self, context):
             poses = self.poses_input.Eval(context)
@@ -375,7 +388,7 @@ def _make_monitor_class():
             output.SetFromVector(np.concatenate(
                 [X_WT.translation(), RollPitchYaw(X_WT.rotation()).vector()]))
 
-        def _DoCheck(self, context, state):
+        def _DoCheck(self, context, discrete_state):
             poses = self.poses_input.Eval(context)
             corners = self._tip_corners(poses)
             if not np.all(np.isfinite(corners)) or not np.all(
@@ -385,15 +398,18 @@ def _make_monitor_class():
                     None, f"station monitor: simulation diverged at t = {context.get_time():.4f} s: NaN in the "
                     "pad/FFC state (lower plant_config.time_step or stiffen the contact)")
             bound = self._scenario.motion.max_penetration
-            for c in corners:
-                depth = self._geom.penetration(c[0], c[2])
-                if abs(c[0]) < 0.5 * self._scenario.socket.housing_width and depth > bound:
-                    return EventStatus.Failed(
-                        None, f"station monitor: simulation diverged at t = "
-                        f"{context.get_time():.4f} s: the FFC tip corner at x = {c[0] * 1e3:.3f} "
-                        f"mm, z = {c[2] * 1e3:.3f} mm is {depth * 1e3:.3f} mm inside the housing "
-                        f"(bound motion.max_penetration = {bound} m)")
-            x = state.get_mutable_discrete_state(self._state).get_mutable_value()
+            edge = poses[self._idx["tip"]].multiply(self._idx["tip_edge"])  # (3, N) points
+            depth = self._geom.penetration(edge[0], edge[2])
+            depth[np.abs(edge[0]) > 0.5 * self._scenario.socket.housing_width] = 0.0
+            k = int(np.argmax(depth))
+            if depth[k] > bound:
+                return EventStatus.Failed(
+                    None, f"station monitor: simulation diverged at t = "
+                    f"{context.get_time():.4f} s: the FFC tip edge at x = {edge[0, k] * 1e3:.3f} "
+                    f"mm, z = {edge[2, k] * 1e3:.3f} mm is {depth[k] * 1e3:.4f} mm inside the "
+                    f"housing (bound motion.max_penetration = {bound} m)")
+            x = discrete_state.get_mutable_value(self._state)
+            x[:] = context.get_discrete_state(self._state).get_value()
             active = self.active_input.Eval(context)[0] > 0.5
             # The shallowest tip corner: the whole tip edge must go in (a tilted, blocked tip
             # may dip one corner into the slot).
@@ -539,8 +555,9 @@ def MakeStation(scenario, hardware: bool = False, meshcat=None, offset_mm: float
                 seed: int = 0, with_sensor: bool = True):
     """The station Diagram, FFC starting `offset_mm` right of the slot centre at approach height.
 
-    `seed` seeds the sensor's noise. Ports: twin.ports.PUBLIC_PORTS, the `truth.*` ports,
-    `pad.deformation` (the sensor's input) and `stroke.state`.
+    `seed` seeds the sensor's noise. Ports: exactly twin.ports.PUBLIC_PORTS plus `truth.*`
+    (truth.tip_xz: mean x and the shallowest corner's z of the FFC tip, m). Without a sensor
+    (`with_sensor=False`) the `tactile.*` outputs are absent.
     """
     if hardware:
         from twin.hardware import MakeHardwareStation
@@ -605,7 +622,13 @@ def MakeStation(scenario, hardware: bool = False, meshcat=None, offset_mm: float
     L_tip = ffc_link_lengths(f)[-1]
     corners = [np.array([sx * 0.5 * f.width, sy * 0.5 * f.thickness, -L_tip])
                for sx in (-1.0, 1.0) for sy in (-1.0, 1.0)]
+    # Points along the tip's bottom edges (both faces) for the penetration guard.
+    xs = np.linspace(-0.5 * f.width, 0.5 * f.width, 33)
+    tip_edge = np.vstack([np.concatenate([xs, xs]),
+                          np.concatenate([np.full(33, -0.5), np.full(33, 0.5)]) * f.thickness,
+                          np.full(66, -L_tip)])
     indices = dict(gripper=int(gripper_body.index()), pad=int(pad.index()), tip=int(tip.index()),
+                   tip_edge=tip_edge,
                    X_GA=frame_A.GetFixedPoseInBodyFrame(),
                    X_PC=frame_C.GetFixedPoseInBodyFrame(),
                    X_GT=tool.GetFixedPoseInBodyFrame(), tip_corners=corners)
@@ -621,8 +644,6 @@ def MakeStation(scenario, hardware: bool = False, meshcat=None, offset_mm: float
     builder.ExportOutput(plant.get_state_output_port(arm), ports.ARM_STATE_MEASURED)
     builder.ExportOutput(primitive.status_output, ports.ARM_STATUS)
     builder.ExportOutput(primitive.stroke_active_output, ports.STROKE_ACTIVE)
-    builder.ExportOutput(primitive.stroke_state_output, STROKE_STATE_PORT)
-    builder.ExportOutput(monitor.deformation_output, PAD_DEFORMATION_PORT)
     for port in (monitor.truth_deformation_output, monitor.wrench_output, monitor.offset_output,
                  monitor.status_output, monitor.inserted_output, monitor.tip_output):
         builder.ExportOutput(port, port.get_name())
@@ -636,9 +657,11 @@ def MakeStation(scenario, hardware: bool = False, meshcat=None, offset_mm: float
         builder.ExportOutput(sensor.counts_output, ports.TACTILE_COUNTS)
         builder.ExportOutput(sensor.stroke_output, ports.TACTILE_STROKE)
     if meshcat is not None:
-        from pydrake.visualization import ApplyVisualizationConfig
+        # MeshcatVisualizer + ContactVisualizer without LCM (ApplyVisualizationConfig refuses
+        # the scenario's lcm_bus "" without an LcmBuses object).
+        from twin.meshcat_viz import AddStationVisualization
 
-        ApplyVisualizationConfig(scenario.visualization, builder, meshcat=meshcat)
+        AddStationVisualization(builder, meshcat, scenario, plant, scene_graph)
     diagram = builder.Build()
     diagram.set_name("station")
     return diagram
@@ -661,9 +684,9 @@ def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0, seed: in
     Returns a dict:
     - `series`: the stroke's `StrokeSeries` (tactile counts (T, 3)), None without a sensor;
     - `inserted`: True if the stroke inserted, False if blocked;
-    - `truth`: offset_mm (at the stroke start), status, offset_end_mm, tip_depth_mm (lowest tip
-      below the housing top), max_force_n (max |pad force|), lateral_force_n (the pad's lateral
-      force y at the deepest point of the stroke);
+    - `truth`: offset_mm (at the stroke start), status, offset_end_mm, tip_depth_mm (how far the
+      shallowest tip corner got below the housing top), max_force_n (max |pad force|), lateral_force_n (the lateral
+      force y on the pad, N, where |pad force| peaks: its sign is the side of the offset);
     - `t`, `deformation` (T, 6), `wrench` (T, 6): the pad during the stroke, sampled at
       `log_period` (default: the sensor's sample period);
     - `sim_time`, `wall_time` (s).
@@ -695,7 +718,8 @@ def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0, seed: in
     context = simulator.get_mutable_context()
     simulator.Initialize()
     station_context = station.GetMyContextFromRoot(context)
-    t_end = cycle_duration(scenario, lateral_move_mm) + 2 * scenario.motion.poll_period
+    t_end = cycle_duration(scenario, lateral_move_mm) + 2 * max(scenario.motion.poll_period,
+                                                                 scenario.motion.monitor_period)
     try:
         simulator.AdvanceTo(t_end)
     except RuntimeError as e:
@@ -720,7 +744,7 @@ def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0, seed: in
     from twin.regions import status_of_offset
 
     e0 = float(offsets[0]) if len(offsets) else math.nan
-    deepest = int(np.argmin(tip[:, 1])) if len(tip) else 0
+    peak = int(np.argmax(np.linalg.norm(wrench[:, 3:], axis=1))) if len(wrench) else 0
     series = None
     if with_sensor:
         series = station.GetOutputPort(ports.TACTILE_STROKE).Eval(station_context)
@@ -735,7 +759,7 @@ def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0, seed: in
             if len(tip) else math.nan,
             "max_force_n": float(np.max(np.linalg.norm(wrench[:, 3:], axis=1)))
             if len(wrench) else math.nan,
-            "lateral_force_n": float(wrench[deepest, 4]) if len(wrench) else math.nan,
+            "lateral_force_n": float(wrench[peak, 4]) if len(wrench) else math.nan,
         },
         "t": t[active],
         "deformation": deformation,

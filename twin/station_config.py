@@ -82,7 +82,11 @@ class FfcConfig:
     # the real links weigh ~10 mg; keeps stiffness·dt²/inertia ≲ 1 (shared/docs/drake-notes.md).
     joint_inertia: float = 1.0e-7
     density: float = 1400.0
-    hydroelastic_modulus: float = 2.0e8
+    # Compliant-hydroelastic modulus of the FFC boxes (Pa). A thin compliant box is soft (its
+    # pressure field spans half the thickness): 2e8 let a tip 0.05 mm outside the chamfer edge
+    # sink in and slide into the slot; 1e9 gives P_R - P_L within 0.03 mm of the geometric
+    # capture range; the real polyimide 2.5e9 made SAP return NaN (shared/docs/drake-notes.md).
+    hydroelastic_modulus: float = 1.0e9
     friction: float = 0.3
 
 
@@ -127,8 +131,10 @@ class MotionConfig:
     inserted_depth: float = 0.75e-3
     # Divergence guard: an FFC corner deeper than this inside a housing wall (m) stops the run.
     max_penetration: float = 0.3e-3
-    # How often the primitive polls `arm.cycle_command` (s).
-    poll_period: float = 0.005
+    # How often the primitive polls `arm.cycle_command` and refreshes the joint reference (s).
+    poll_period: float = 0.002
+    # How often the station monitor checks divergence and tracks the stroke outcome (s).
+    monitor_period: float = 0.01
 
 
 def _finite(v) -> bool:
@@ -172,6 +178,7 @@ def station_problems(s):
         "motion.insert_speed": m.insert_speed, "motion.ascend_speed": m.ascend_speed,
         "motion.translate_speed": m.translate_speed, "motion.inserted_depth": m.inserted_depth,
         "motion.max_penetration": m.max_penetration, "motion.poll_period": m.poll_period,
+        "motion.monitor_period": m.monitor_period,
     }
     for name, v in positive.items():
         if not (_finite(v) and v > 0):
@@ -206,6 +213,8 @@ def station_problems(s):
     if m.insert_depth >= k.slot_depth:
         yield "motion.insert_depth", m.insert_depth, (
             f"must be less than socket.slot_depth = {k.slot_depth:.6g} m")
+    if _finite(dt) and dt > 0 and m.poll_period < dt:
+        yield "motion.poll_period", m.poll_period, f"must be >= plant_config.time_step = {dt} s"
     if m.inserted_depth >= m.insert_depth:
         yield "motion.inserted_depth", m.inserted_depth, (
             f"must be less than motion.insert_depth = {m.insert_depth:.6g} m")

@@ -1,0 +1,115 @@
+"""`ffc-twin bench reliability`: timings of the memory module (prints figures, asserts nothing).
+
+Figures (best of --repeats runs, one process; numpy's element-wise kernels use one core):
+- the batched filter on --beliefs beliefs (default 10^6): shift (Eq. 1), update (Eq. 2),
+  estimate, and the whole step;
+- the exact analysis at γ = 0.999, K = 8 (study counts) for with_memory and bayes_stop;
+- the matrix tier: episodes per second of `run_matrix_episodes` (with_memory, K = 10);
+- the MemorySystem LeafSystem: seconds per processed stroke and per idle periodic check.
+"""
+
+import argparse
+import os
+import time
+
+
+def _best(fn, repeats):
+    times = []
+    out = None
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t)
+    return min(times), out
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(prog="ffc-twin bench reliability")
+    parser.add_argument("--beliefs", type=int, default=1_000_000)
+    parser.add_argument("--episodes", type=int, default=200_000)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+
+    import numpy as np
+
+    from reliability import filter as bf
+    from reliability.algorithm1 import run_matrix_episodes
+    from reliability.analysis import analyze
+    from reliability.memory import make_policy
+
+    rng = np.random.default_rng(np.random.SeedSequence(args.seed))
+    M = bf.matrix_from_counts(bf.STUDY_COUNTS)
+    B = args.beliefs
+    P = rng.dirichlet(np.ones(7), size=B)
+    u = rng.integers(-3, 4, size=B)
+    z = rng.integers(-3, 4, size=B)
+    fig = {"beliefs": B, "load_average_1min": os.getloadavg()[0]}
+    t_shift, Pt = _best(lambda: bf.shift(P, u), args.repeats)
+    t_update, (Pn, _) = _best(lambda: bf.update(Pt, z, M), args.repeats)
+    t_est, _ = _best(lambda: bf.estimate(Pn), args.repeats)
+    t_step, _ = _best(lambda: bf.estimate(bf.update(bf.shift(P, u), z, M)[0]), args.repeats)
+    fig.update(shift_s=t_shift, update_s=t_update, estimate_s=t_est, step_s=t_step)
+    print(f"filter on {B} beliefs: shift {t_shift:.3f} s, update {t_update:.3f} s, "
+          f"estimate {t_est:.3f} s, step {t_step:.3f} s "
+          f"(load average {fig['load_average_1min']:.2f})")
+
+    for name in ("with_memory", "bayes_stop"):
+        def exact(name=name):
+            return analyze(make_policy(name, M, gamma_target=0.999, max_iterations=8))
+
+        t, res = _best(exact, max(1, args.repeats // 2))
+        fig[f"exact_{name}_s"] = t
+        fig[f"exact_{name}_p_false_stop"] = res["mean"]["p_false_stop"]
+        fig[f"exact_{name}_e_insertions"] = res["mean"]["e_insertions"]
+        print(f"exact analysis {name} (γ = 0.999, K = 8): {t:.4f} s, P(false stop) "
+              f"{res['mean']['p_false_stop']:.4e}, E[ins|stop] {res['mean']['e_insertions']:.4f}")
+
+    policy = make_policy("with_memory", M, gamma_target=0.999, max_iterations=10)
+    s0 = rng.integers(-3, 4, size=args.episodes)
+    t, _ = _best(lambda: run_matrix_episodes(policy, s0, np.random.default_rng(args.seed)),
+                 max(1, args.repeats // 2))
+    fig["matrix_episodes_per_s"] = args.episodes / t
+    print(f"matrix tier: {args.episodes} episodes in {t:.3f} s = "
+          f"{args.episodes / t:,.0f} episodes/s")
+
+    fig.update(_bench_system(M, args.repeats))
+    print(f"MemorySystem: {fig['system_stroke_s'] * 1e6:.1f} µs per stroke, "
+          f"{fig['system_idle_check_s'] * 1e6:.1f} µs per idle check")
+    return fig
+
+
+def _bench_system(M, repeats):
+    from pydrake.systems.analysis import Simulator
+
+    from reliability.memory import MemoryModule
+    from reliability.system import MemorySystem
+
+    period = 0.001
+    system = MemorySystem(MemoryModule(M), period_s=period)
+    sim = Simulator(system)
+    ctx = sim.get_mutable_context()
+    system.perception_port.FixValue(ctx, [0.0, 0.0])
+    system.action_port.FixValue(ctx, [0.0])
+    sim.Initialize()
+    idle_steps = 2000
+    t0 = time.perf_counter()
+    sim.AdvanceTo(idle_steps * period)
+    idle = (time.perf_counter() - t0) / idle_steps
+    strokes = 200
+    t0 = time.perf_counter()
+    for k in range(1, strokes + 1):
+        system.perception_port.FixValue(ctx, [float(k), 0.0])
+        sim.AdvanceTo(ctx.get_time() + period)
+    stroke = (time.perf_counter() - t0) / strokes
+    return {"system_stroke_s": stroke, "system_idle_check_s": idle}
+
+
+if __name__ == "__main__":
+    import sys
+
+    from twin.cli_common import emit_json
+
+    figures = main([a for a in sys.argv[1:] if a != "--json"])
+    if "--json" in sys.argv[1:]:
+        emit_json(figures)

@@ -1,0 +1,180 @@
+"""`ffc-twin bench study`: throughput of the study tiers and parallel efficiency.
+
+Figures (printed, and returned as a dict; nothing is asserted):
+- `matrix_eps`: matrix-tier episodes/s on one core (both variants, the tier alone), and
+  `matrix_study_eps` through the whole runner (store writes included);
+- `bank_eps_cached` / `bank_eps_uncached`: bank-tier episodes/s on one core *including* TCN
+  inference — cached = the bank classified once (the default), uncached = the TCN run on every
+  stroke's series, batched across live episodes;
+- `parallel_speedup_2w`: wall(1 worker) / wall(2 workers) of the same study through the runner
+  (bank tier uncached when a bank is available — compute-bound; else the matrix tier);
+- `physics_wall_s`, `physics_s_per_episode`, `physics_100x2_estimate_s`: a small physics study
+  (2 workers) when `twin.episode` exists (`--physics-trials`, 0 to skip).
+
+`python -m studies.bench.study [--trials N] [--bank DIR] [--model DIR] [--physics-trials N]`.
+"""
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+DEFAULT_BANK = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "published" / \
+    "offset_sweep"
+
+
+def _parser():
+    p = argparse.ArgumentParser(prog="ffc-twin bench study", description=__doc__.splitlines()[0])
+    p.add_argument("--trials", type=int, default=100_000, help="matrix-tier episodes per variant")
+    p.add_argument("--bank-trials", type=int, default=20_000,
+                   help="bank-tier episodes per variant")
+    p.add_argument("--bank", default=str(DEFAULT_BANK), help="bank folder (published format)")
+    p.add_argument("--model", default="", help="TCN model folder (default: the shipped model; "
+                   "untrained weights of the same architecture if none is shipped — timing only)")
+    p.add_argument("--parallel-trials", type=int, default=20_000,
+                   help="trials per variant of the 1-vs-2-worker comparison")
+    p.add_argument("--physics-trials", type=int, default=2,
+                   help="trials per variant of the physics timing (0 = skip)")
+    p.add_argument("--json", action="store_true", help="(python -m) print the figures as JSON")
+    return p
+
+
+def _spec(tier, trials, unit_size, **kw):
+    from studies.runner import StudySpec
+    from twin.regions import offset_range
+    from twin.scenario import DumpScenario, LoadScenario
+
+    sc = LoadScenario()
+    for k, v in kw.pop("scenario_overrides", {}).items():
+        section, field = k.split(".")
+        setattr(getattr(sc, section), field, v)
+    y = DumpScenario(sc, "Study")
+    return StudySpec(scenario_yaml=y, scenario_name="Study", tier=tier, trials=trials, seed=0,
+                     unit_size=unit_size,
+                     offset_range_mm=offset_range(sc.regions.edges_mm,
+                                                  sc.study.offset_margin_mm), **kw)
+
+
+def _through_runner(spec, workers):
+    from studies.runner import execute
+    from studies.store import StudyStore, scenario_hash
+
+    with tempfile.TemporaryDirectory() as d:
+        st = StudyStore.open_for(Path(d) / "s", spec.identity(scenario_hash(spec.scenario_yaml)),
+                                 spec.scenario_yaml, resume=False)
+        t0 = time.perf_counter()
+        execute(spec, st, workers=workers)
+        wall = time.perf_counter() - t0
+        st.close()
+    return wall
+
+
+def _tier_eps(spec):
+    from studies import seeds
+    from studies.tiers import make_tier
+
+    t0 = time.perf_counter()
+    tier = make_tier(spec.as_dict())
+    build = time.perf_counter() - t0
+    units = seeds.plan_units(spec.seed, spec.trials, spec.unit_size, spec.offset_range_mm)
+    t0 = time.perf_counter()
+    strokes = 0
+    for v in spec.variants:
+        for u in units:
+            strokes += tier.run_unit(u, v).iterations["trial"].size
+    wall = time.perf_counter() - t0
+    return tier, build, wall, strokes
+
+
+def _model_dir(requested, tmp):
+    from perception.model import default_model_dir
+
+    if requested:
+        return requested, "given"
+    if (default_model_dir() / "model.safetensors").is_file():
+        return "", "shipped default"
+    import torch
+
+    from perception.model import save_tcn
+    from perception.tcn import Tcn, TcnConfig
+
+    torch.manual_seed(0)
+    return str(save_tcn(Tcn(TcnConfig()), Path(tmp) / "untrained")), \
+        "untrained weights of the shipped architecture (timing only)"
+
+
+def main(argv=None) -> dict:
+    args = _parser().parse_args(argv)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import torch
+
+    torch.set_num_threads(1)
+    fig = {}
+
+    spec = _spec("matrix", args.trials, 20_000)
+    _, build, wall, strokes = _tier_eps(spec)
+    eps = 2 * args.trials / wall
+    fig["matrix_eps"] = eps
+    print(f"matrix tier: {2 * args.trials} episodes ({strokes} strokes) in {wall:.2f} s on one "
+          f"core = {eps:,.0f} episodes/s (tier alone; built in {build:.2f} s)")
+    wall = _through_runner(spec, 1)
+    fig["matrix_study_eps"] = 2 * args.trials / wall
+    print(f"matrix tier through the runner (store writes included, 1 worker): "
+          f"{fig['matrix_study_eps']:,.0f} episodes/s")
+
+    bank_ok = Path(args.bank, "index.txt").is_file()
+    with tempfile.TemporaryDirectory() as tmp:
+        par_spec = _spec("matrix", args.parallel_trials, 1000)
+        par_what = "matrix tier"
+        if bank_ok:
+            model_dir, how = _model_dir(args.model, tmp)
+            print(f"bank: {args.bank}; model: {model_dir or 'shipped default'} ({how})")
+            fig["bank_model"] = how
+            for cache in (True, False):
+                bspec = _spec("bank", args.bank_trials, 5000, bank_dir=str(args.bank),
+                              model_dir=model_dir, bank_cache=cache)
+                tier, build, wall, strokes = _tier_eps(bspec)
+                key = "bank_eps_cached" if cache else "bank_eps_uncached"
+                fig[key] = 2 * args.bank_trials / wall
+                print(f"bank tier ({'bank classified once' if cache else 'TCN on every stroke'}"
+                      f"): {2 * args.bank_trials} episodes, {strokes} strokes, "
+                      f"{tier.perceive.series_classified} series through the TCN in {wall:.2f} s"
+                      f" = {fig[key]:,.0f} episodes/s on one core (bank of {len(tier.bank)} "
+                      f"loaded in {build:.2f} s)")
+            par_spec = _spec("bank", args.parallel_trials, 1000, bank_dir=str(args.bank),
+                             model_dir=model_dir, bank_cache=False)
+            par_what = "bank tier, TCN on every stroke"
+        else:
+            print(f"bank tier skipped: no bank at {args.bank}")
+        w1 = _through_runner(par_spec, 1)
+        w2 = _through_runner(par_spec, 2)
+        fig["parallel_speedup_2w"] = w1 / w2
+        print(f"parallel ({par_what}, {par_spec.trials} trials x 2): 1 worker {w1:.2f} s, "
+              f"2 workers {w2:.2f} s, speedup {w1 / w2:.2f}x (CPUs here: {os.cpu_count()})")
+
+        from studies.tiers import physics_available
+
+        if args.physics_trials > 0 and physics_available():
+            model_dir, how = _model_dir(args.model, tmp)
+            pspec = _spec("physics", args.physics_trials, 1, model_dir=model_dir)
+            wall = _through_runner(pspec, 2)
+            n_ep = 2 * args.physics_trials
+            fig["physics_wall_s"] = wall
+            fig["physics_s_per_episode"] = wall / n_ep
+            fig["physics_100x2_estimate_s"] = wall / n_ep * 200
+            print(f"physics tier ({how}): {n_ep} episodes with 2 workers in {wall:.1f} s = "
+                  f"{wall / n_ep:.1f} s/episode; 100 trials x 2 ≈ {wall / n_ep * 200:.0f} s "
+                  f"(episode lengths depend on the model's perception)")
+        elif args.physics_trials > 0:
+            print("physics tier skipped: twin/episode.py is absent")
+    return fig
+
+
+if __name__ == "__main__":
+    from twin.cli_common import emit_json
+
+    result = main(sys.argv[1:])
+    if "--json" in sys.argv:
+        emit_json(result)

@@ -1,0 +1,138 @@
+"""`ffc-twin calibrate fit`: metrics, the fit on twin-made 'recordings', non-convergence, bad data."""
+
+import dataclasses as dc
+import json
+
+import numpy as np
+import pytest
+
+from perception.data import write_folder
+from twin import calibrate_sensor as C
+from twin import dataset as D
+from twin.cli import main
+from twin.scenario import LoadScenario
+
+
+def test_ncc_and_amplitude_ratio():
+    t = np.linspace(0, 1, 50)
+    a = t**2
+    assert C.ncc(a, 3 * a + 5) == pytest.approx(1.0)
+    assert C.ncc(a, -a) == pytest.approx(-1.0)
+    assert np.isnan(C.ncc(a, np.ones(50)))
+    assert C.amplitude_ratio(2 * a, a) == pytest.approx(2.0)
+    assert C.amplitude_ratio(-0.5 * a, a) == pytest.approx(0.5)
+
+
+def test_energy_distance_zero_for_same_distribution_positive_for_shift():
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(200, 5))
+    Y = rng.normal(size=(200, 5))
+    Z = rng.normal(size=(200, 5)) + 1.0
+    same = C.energy_distance(X, Y)
+    shifted = C.energy_distance(X, Z)
+    assert abs(same) < 0.1
+    assert shifted > 10 * abs(same)
+    assert C.energy_distance(X, X) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_masked_stats_ignore_padding():
+    s = np.zeros((2, 4, 3))
+    s[0, :, 0] = [1, 2, 3, 3]  # length 3, padded with its last value
+    s[1, :, 0] = [1, 2, 5, 7]
+    mean, std = C.masked_stats(s, np.array([3, 4]), 4)
+    np.testing.assert_allclose(mean[:, 0], [1, 2, 4, 7])
+    assert std[3, 0] == 0.0
+
+
+def test_parameter_mapping_round_trip():
+    v = C.get_params(LoadScenario())
+    back = C._from_unit(C._to_unit(v))
+    for name, lo, hi, _ in C.PARAMS:
+        expected = min(max(v[name], lo), hi)
+        assert back[name] == pytest.approx(expected, rel=1e-9, abs=1e-15), name
+
+
+def _fake_recordings(folder, scenario, per_region, seed):
+    """Twin series written like the published set: the fit's ground truth is known."""
+    results = D.generate(scenario, per_region, seed)
+    write_folder(folder, [r[3] for r in results], [r[1] for r in results],
+                 [f"rec-{i:04d}.txt" for i in range(len(results))])
+
+
+@pytest.fixture(scope="module")
+def truth_scenario():
+    s = LoadScenario()
+    # A 'rig' that differs from the defaults the fit starts from.
+    sensor = dc.replace(s.sensor, gain=[g * 1.3 for g in s.sensor.gain],
+                        surrogate=dc.replace(s.sensor.surrogate,
+                                             approach_height=s.sensor.surrogate.approach_height
+                                             * 0.92))
+    return dc.replace(s, sensor=sensor)
+
+
+@pytest.mark.slow
+def test_fit_recovers_twin_made_recordings(tmp_path, truth_scenario):
+    data = tmp_path / "rec"
+    _fake_recordings(data, truth_scenario, 12, seed=1)
+    out = tmp_path / "cal"
+    rc = main(["calibrate", "fit", "--data", str(data), "--out", str(out), "--max-nfev", "60",
+               "--offsets-per-region", "3", "--starts", "1", "--tol", "1e-3", "--no-plots",
+               "--json"])
+    assert rc == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["fit"]["converged"]
+    assert report["fit"]["final_cost"] < report["fit"]["start_cost"]
+    for lab, m in report["metrics"].items():
+        assert m["ncc_x"] > 0.95, (lab, m)
+        if lab != "0":
+            assert 0.75 < m["amp_x"] < 1.33, (lab, m)
+    fitted = LoadScenario(filename=out / "scenario.yaml")
+    # The stroke lands on the recordings' median length, and the physics gets the same stroke.
+    sur = fitted.sensor.surrogate
+    assert fitted.motion.approach_height == sur.approach_height
+    assert fitted.motion.insert_depth == sur.insert_depth
+    assert fitted.sensor.noise_std[0] == pytest.approx(1.0, rel=0.35)
+
+
+def test_fit_that_does_not_converge_writes_no_scenario(tmp_path, truth_scenario, capsys):
+    data = tmp_path / "rec"
+    _fake_recordings(data, truth_scenario, 3, seed=2)
+    out = tmp_path / "cal"
+    rc = main(["calibrate", "fit", "--data", str(data), "--out", str(out), "--max-nfev", "1",
+               "--offsets-per-region", "2", "--starts", "1", "--no-plots"])
+    assert rc == 1
+    err = capsys.readouterr().err
+    assert "did not converge" in err and "residuals" in err
+    assert not (out / "scenario.yaml").exists()
+    assert (out / "fit_failed.json").exists()
+
+
+def test_bad_recordings_are_named(tmp_path, capsys):
+    folder = tmp_path / "bad"
+    folder.mkdir()
+    (folder / "a.txt").write_text("0 0 0\n1 2\n")
+    (folder / "index.txt").write_text("a.txt 1\n")
+    rc = main(["calibrate", "fit", "--data", str(folder), "--out", str(tmp_path / "o")])
+    assert rc == 2
+    assert "a.txt:2" in capsys.readouterr().err
+    assert main(["calibrate", "fit", "--data", str(tmp_path / "missing"), "--out",
+                 str(tmp_path / "o")]) == 2
+
+
+def test_nan_samples_follow_the_loader_policy(tmp_path):
+    results = D.generate(LoadScenario(), 2, 3)
+    folder = tmp_path / "nan"
+    folder.mkdir()
+    lines = []
+    for i, r in enumerate(results):
+        a = r[3].copy()
+        if i == 0:
+            a[10] = np.nan  # one glitch: repaired by interpolation, as the loader documents
+        name = f"s{i:03d}.txt"
+        (folder / name).write_text("\r\n".join(" ".join(f"{v:g}" for v in row) for row in a))
+        lines.append(f"{name} {r[1]}")
+    (folder / "index.txt").write_text("\r\n".join(lines))
+    real = C.load_real([folder], 3)
+    assert real.repaired_nan == 1
+    assert np.all(np.isfinite(real.series))
+    assert len(real.labels) == 14

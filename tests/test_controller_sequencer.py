@@ -1,0 +1,153 @@
+"""The Algorithm 1 sequencer: pure decisions, and the LeafSystem in a loop with the real
+PerceptionSystem and MemorySystem against a scripted station."""
+
+import math
+
+import numpy as np
+import pytest
+
+from twin.controller import (
+    DONE,
+    REQUEST,
+    WAIT_CYCLE,
+    WAIT_MEMORY,
+    ControllerLog,
+    next_step,
+)
+from twin.ports import ErrorCode, StrokeSeries
+from twin.scenario import LoadScenario
+
+
+def step(log, t=0.0, status=(0, 0, 0, 0), pseq=0, z=0, it=0, stop=False, u=0, est=0, rel=0.5,
+         K=10):
+    return next_step(log, t=t, arm_status=status, perception_seq=pseq, z=z, memory_iteration=it,
+                     memory_stop=stop, next_action=u, estimate=est, reliability=rel,
+                     zero_mass=False, max_iterations=K, n=3, memory_timeout=1.0)
+
+
+def test_one_iteration_then_next_request():
+    log = step(ControllerLog())
+    assert (log.step, log.seq, log.action) == (WAIT_CYCLE, 1, 0)
+    assert step(log, status=(0, 2, 1, 0)) is log  # cycle running
+    log = step(log, status=(1, 0, 0, 0))
+    assert log.step == WAIT_MEMORY
+    assert step(log, status=(1, 0, 0, 0), pseq=1, it=0) is log  # memory not updated yet
+    log = step(log, status=(1, 0, 0, 0), pseq=1, z=2, it=1, u=-2, est=2, rel=0.98)
+    assert log.step == REQUEST and log.action == -2 and len(log.rows) == 1
+    row = log.rows[0]
+    assert (row.iteration, row.action, row.perception, row.estimate, row.stop) == (0, 0, 2, 2,
+                                                                                  False)
+    log = step(log, status=(1, 0, 0, 0))
+    assert (log.step, log.seq, log.action) == (WAIT_CYCLE, 2, -2)
+
+
+def test_stop_and_iteration_cap_and_faults():
+    base = ControllerLog(step=WAIT_MEMORY, seq=1)
+    done = step(base, status=(1, 0, 0, 0), pseq=1, it=1, stop=True)
+    assert done.done and done.stopped and done.rows[-1].stop
+    capped = step(base, status=(1, 0, 0, 0), pseq=1, it=1, K=1)
+    assert capped.done and not capped.stopped and capped.fault_code == ErrorCode.OK
+    fault = step(base, status=(0, 9, 0, ErrorCode.MOTION_TIMEOUT))
+    assert fault.done and fault.fault_code == ErrorCode.MOTION_TIMEOUT
+    assert "MOTION_TIMEOUT" in fault.fault
+    late = step(base, t=5.0, status=(1, 0, 0, 0), pseq=0)
+    assert late.done and "no perception/memory update" in late.fault
+    wild = step(base, status=(1, 0, 0, 0), pseq=1, it=1, u=5)
+    assert wild.done and "beyond ±3" in wild.fault
+    assert step(done, status=(0, 9, 0, 3)) is done  # finished logs never change
+    assert DONE == 3
+
+
+class CountsClassifier:
+    """Reads the perception straight from the stroke (counts[0, 0] = z): a scripted sensor."""
+
+    n = 3
+
+    def predict(self, batch):
+        z = np.array([int(round(np.asarray(s)[0, 0])) for s in batch])
+        p = np.zeros((len(z), 7), dtype=np.float32)
+        p[np.arange(len(z)), z + 3] = 1.0
+        return z, p
+
+
+def scripted_station(script):
+    """A station stand-in on the public ports: each request completes after 0.2 s with a stroke
+    whose counts carry the scripted perception of that stroke."""
+    from pydrake.common.value import AbstractValue
+    from pydrake.systems.framework import LeafSystem
+
+    from twin import ports
+
+    class Scripted(LeafSystem):
+        def __init__(self):
+            super().__init__()
+            self.cmd = self.DeclareVectorInputPort(ports.ARM_CYCLE_COMMAND, 2)
+            self.st = self.DeclareDiscreteState(3)  # accepted, completed, t_accept
+            self.DeclareVectorOutputPort(
+                ports.ARM_STATUS, 4,
+                lambda c, o: o.SetFromVector([c.get_discrete_state(0).value()[1], 0, 0, 0]),
+                prerequisites_of_calc={self.all_state_ticket()})
+            self.DeclareAbstractOutputPort(
+                ports.TACTILE_STROKE, lambda: AbstractValue.Make(StrokeSeries()), self._Stroke,
+                prerequisites_of_calc={self.all_state_ticket()})
+            self.DeclarePeriodicDiscreteUpdateEvent(0.01, 0.0, self._Step)
+
+        def _Step(self, context, discrete):
+            acc, done, t0 = context.get_discrete_state(0).value()
+            seq, _ = self.cmd.Eval(context)
+            t = context.get_time()
+            if seq > acc:
+                discrete.get_mutable_vector(0).SetFromVector([seq, done, t])
+            elif acc > done and t - t0 >= 0.2:
+                discrete.get_mutable_vector(0).SetFromVector([acc, acc, t0])
+
+        def _Stroke(self, context, output):
+            done = int(context.get_discrete_state(0).value()[1])
+            counts = np.zeros((10, 3))
+            if done:
+                counts[0, 0] = script[done - 1]
+            output.set_value(StrokeSeries(seq=done, counts=counts))
+
+    return Scripted()
+
+
+@pytest.mark.parametrize("variant", ["with_memory", "without_memory"])
+def test_controller_loop_matches_the_policy(variant):
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+
+    from reliability.memory import policy_from_scenario
+    from twin.controller import CONTROLLER_DONE, ConnectController, MakeController, sequencer_of
+
+    s = LoadScenario()
+    script = [2, 1, 0, 0, 0, 0, 0, 0, 0, 0]
+    b = DiagramBuilder()
+    station = b.AddSystem(scripted_station(script))
+    controller = b.AddSystem(MakeController(s, variant, classifier=CountsClassifier()))
+    ConnectController(b, station, controller)
+    sim = Simulator(b.Build())
+    root = sim.get_mutable_context()
+    sim.AdvanceTo(10.0)
+    done = controller.GetOutputPort(CONTROLLER_DONE).Eval(controller.GetMyContextFromRoot(root))
+    assert done[0] == 1.0
+    seq = sequencer_of(controller)
+    log = seq.get_log(seq.GetMyContextFromRoot(root))
+    # the same perceptions through the policy directly
+    policy = policy_from_scenario(variant, s)
+    b_, u, expected = policy.initial_belief(), 0, []
+    for i, z in enumerate(script):
+        b_, s_hat, gamma, _ = policy.step(b_, u, z)
+        stop = policy.should_stop(s_hat, gamma, belief=b_, iteration=i)
+        expected.append((i, u, z, int(s_hat), gamma, stop))
+        if stop:
+            break
+        u = int(policy.next_action(s_hat, belief=b_))
+    got = [(r.iteration, r.action, r.perception, r.estimate, r.reliability, r.stop)
+           for r in log.rows]
+    assert len(got) == len(expected)
+    for g, e in zip(got, expected, strict=True):
+        assert g[:4] == e[:4] and g[5] == e[5]
+        assert (math.isnan(g[4]) and math.isnan(e[4])) or g[4] == pytest.approx(e[4])
+    assert log.stopped
+    if variant == "without_memory":
+        assert len(got) == 3  # stops at the first z = 0

@@ -1,0 +1,117 @@
+"""`ffc-twin dataset generate`: published format, loader round trip, seeding, the surrogate."""
+
+import dataclasses as dc
+
+import numpy as np
+import pytest
+
+from perception.data import load_folder
+from twin import dataset as D
+from twin.cli import main
+from twin.regions import status_of_offset
+from twin.scenario import LoadScenario
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return LoadScenario()
+
+
+def test_generated_dataset_loads_with_the_project_loader(tmp_path, scenario):
+    out = tmp_path / "ds"
+    assert main(["dataset", "generate", "--per-region", "4", "--out", str(out), "--seed", "5",
+                 "--quiet"]) == 0
+    ds = load_folder(out, 66)
+    assert len(ds) == 28
+    np.testing.assert_array_equal(ds.class_counts(), [4] * 7)
+    # Every series starts near zero (zeroed at the stroke start) and has the stroke's length.
+    first = ds.series[:, 0]
+    assert np.all(np.abs(first) < 10)
+    p = D.nominal_params(scenario)
+    assert abs(int(np.median(ds.lengths)) - D.stroke_samples(p, scenario.sensor.sample_rate)) <= 2
+    # The true offsets lie in the labelled region.
+    rows = [line.split(",") for line in (out / "offsets.csv").read_text().splitlines()[2:]]
+    r = scenario.regions
+    for name, label, offset in rows:
+        assert status_of_offset(float(offset), r.edges_mm, r.width_mm, r.n) == int(label), name
+
+
+def test_same_seed_same_files_any_worker_count(tmp_path):
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    assert main(["dataset", "generate", "--per-region", "3", "--out", str(a), "--seed", "9",
+                 "--quiet"]) == 0
+    assert main(["dataset", "generate", "--per-region", "3", "--out", str(b), "--seed", "9",
+                 "--workers", "2", "--quiet"]) == 0
+    assert main(["dataset", "generate", "--per-region", "3", "--out", str(c), "--seed", "10",
+                 "--quiet"]) == 0
+    names = sorted(p.name for p in a.iterdir())
+    assert names == sorted(p.name for p in b.iterdir())
+    for name in names:
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    assert (a / "twin-00000.txt").read_bytes() != (c / "twin-00000.txt").read_bytes()
+
+
+def test_refuses_to_overwrite_and_bad_arguments(tmp_path, capsys):
+    out = tmp_path / "ds"
+    assert main(["dataset", "generate", "--per-region", "1", "--out", str(out), "--quiet"]) == 0
+    assert main(["dataset", "generate", "--per-region", "1", "--out", str(out), "--quiet"]) == 2
+    assert "--force" in capsys.readouterr().err
+    assert main(["dataset", "generate", "--per-region", "1", "--out", str(out), "--force",
+                 "--quiet"]) == 0
+    assert main(["dataset", "generate", "--per-region", "0", "--out", str(out)]) == 2
+    assert "--per-region" in capsys.readouterr().err
+    assert main(["dataset", "generate", "--per-region", "1", "--out", str(out), "--workers",
+                 "0"]) == 2
+
+
+def _nominal(scenario):
+    sc = dc.replace(scenario.sensor.surrogate, tilt=0.0)
+    return dc.replace(scenario, sensor=dc.replace(scenario.sensor, surrogate=sc))
+
+
+def test_surrogate_mirror_symmetry(scenario):
+    s = _nominal(scenario)
+    p = D.nominal_params(s)
+    e = 0.5 * (s.regions.edges_mm[1] + 0.9)
+    right = D.surrogate_deformation(e, s, p)
+    left = D.surrogate_deformation(-e, s, p)
+    # Mirroring the offset mirrors the lateral shear, yaw and roll; axial push and pitch agree.
+    np.testing.assert_allclose(right[:, [0, 2, 4]], left[:, [0, 2, 4]], atol=1e-15)
+    np.testing.assert_allclose(right[:, [1, 3, 5]], -left[:, [1, 3, 5]], atol=1e-15)
+    assert right[-1, 0] > 0  # the blocked tip is pushed back up into the gripper
+
+
+def test_surrogate_blocked_pushes_harder_than_inserted(scenario):
+    s = _nominal(scenario)
+    p = D.nominal_params(s)
+    inserted = D.surrogate_deformation(0.0, s, p)
+    blocked = D.surrogate_deformation(s.regions.edges_mm[1] + 0.3, s, p)
+    assert np.all(inserted[:5] == 0.0) and np.all(blocked[:5] == 0.0)  # free descent first
+    assert blocked[-1, 0] > 2 * inserted[:, 0].max()
+    # Contact starts later for the aligned FFC (it enters the slot) than for a blocked one.
+    assert np.argmax(inserted[:, 0] > 0) > np.argmax(blocked[:, 0] > 0)
+
+
+def test_friction_cone_bounds_the_lateral_force(scenario):
+    sc = dc.replace(scenario.sensor.surrogate, lateral_fraction=0.3, lateral_fraction_slope=0.3)
+    s = dc.replace(scenario, sensor=dc.replace(scenario.sensor, surrogate=sc))
+    p = D.nominal_params(s)
+    p.friction = 0.1
+    q = D.surrogate_deformation(s.regions.edges_mm[1] + 1.2, s, p)
+    F = q[:, 0] * p.k_pad[0]
+    F_y = q[:, 1] * p.k_pad[1]
+    assert np.all(np.abs(F_y) <= 0.1 * F + 1e-12)
+    assert np.abs(F_y).max() > 0
+
+
+def test_randomisation_off_gives_nominal(scenario):
+    r = dc.replace(scenario.sensor.randomization, enabled=False)
+    sc = dc.replace(scenario.sensor.surrogate, height_jitter=0.0)
+    s = dc.replace(scenario, sensor=dc.replace(scenario.sensor, randomization=r, surrogate=sc))
+    p, cfg = D.randomized(s, np.random.default_rng(0))
+    nominal = D.nominal_params(s)
+    for f in dc.fields(p):
+        np.testing.assert_array_equal(getattr(p, f.name), getattr(nominal, f.name), f.name)
+    assert cfg.gain == s.sensor.gain
+    p2, cfg2 = D.randomized(scenario, np.random.default_rng(0))
+    assert cfg2.gain != scenario.sensor.gain

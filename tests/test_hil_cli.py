@@ -1,0 +1,76 @@
+"""`ffc-twin simulate` and `ffc-twin hil run|emulator` from the command line."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from twin.cli import main
+
+
+def _has_default_model():
+    from perception.model import ModelError, resolve_model_dir
+
+    try:
+        from perception.model import load_model
+
+        load_model(resolve_model_dir(None))
+    except (ModelError, FileNotFoundError):
+        return False
+    return True
+
+
+def test_simulate_refuses_offsets_outside_the_workspace(capsys):
+    assert main(["simulate", "--offset", "99"]) == 2
+    assert "outside the lateral workspace" in capsys.readouterr().err
+
+
+def test_simulate_requires_an_offset():
+    with pytest.raises(SystemExit):
+        main(["simulate"])
+
+
+def test_hil_run_names_a_missing_emulator_info_file(tmp_path, capsys):
+    assert main(["hil", "run", "--emulator-info", str(tmp_path / "none.json")]) == 2
+    assert "none.json" in capsys.readouterr().err
+
+
+def test_hil_emulator_names_a_bad_replay_folder(tmp_path, capsys):
+    assert main(["hil", "emulator", "--data", str(tmp_path), "--port", "0", "--serial-link",
+                 "", "--max-seconds", "1"]) == 2
+    assert "no index.txt" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_hil_run_cli_against_the_replay_emulator(tmp_path, published_data):
+    if not _has_default_model():
+        pytest.skip("the shipped perception model is not trained yet (perception/default_model)")
+    from twin.hil_emulator import EmulatorProcess
+
+    with EmulatorProcess(["--data", published_data / "offset_sweep", "--offset", "0.6",
+                          "--rate", "300", "--speed", "5", "--port", "0", "--serial-link", ""],
+                         tmp_path) as emu:
+        out = subprocess.run(
+            [sys.executable, "-m", "twin.cli", "hil", "run", "--emulator-info",
+             str(emu.ready_file), "--log", str(tmp_path / "log.jsonl"), "--json"],
+            capture_output=True, text=True, timeout=120)
+    assert out.returncode in (0, 1), out.stderr
+    record = json.loads(out.stdout.strip().splitlines()[-1])
+    assert "outcome:" in out.stdout and "true e (mm)" in out.stdout
+    log = [json.loads(x) for x in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert log[0]["event"] == "start" and log[-1]["event"] == "end"
+    assert log[-1]["outcome"] == record["outcome"]
+    assert sum(e["event"] == "iteration" for e in log) == record["insertions"]
+
+
+@pytest.mark.slow
+def test_simulate_cli_prints_the_table_and_json(capsys):
+    if not _has_default_model():
+        pytest.skip("the shipped perception model is not trained yet (perception/default_model)")
+    rc = main(["simulate", "--offset", "0.1", "--seed", "1", "--json"])
+    out = capsys.readouterr().out
+    record = json.loads(out.strip().splitlines()[-1])
+    assert rc in (0, 1)
+    assert record["insertions"] == len(record["iterations"]) >= 1
+    assert "outcome:" in out

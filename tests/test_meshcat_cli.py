@@ -1,0 +1,186 @@
+"""`ffc-twin view` and the meshcat start-up: loopback, busy ports, bounded runs, bad input."""
+
+import os
+import re
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("pydrake")
+
+from twin.meshcat_viz import StartMeshcat  # noqa: E402
+
+FFC_TWIN = [sys.executable, "-m", "twin.cli"]
+
+
+def _busy_port():
+    """A listening socket on a free loopback port (kept open by the caller)."""
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    s.listen()
+    return s, s.getsockname()[1]
+
+
+def _free_ports_after(port, k=3):
+    """True if the k ports after `port` are free (else the test's expectation is moot)."""
+    for p in range(port + 1, port + 1 + k):
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", p))
+            except OSError:
+                return False
+    return True
+
+
+def test_busy_port_moves_to_the_next_free_one(capsys):
+    sock, port = _busy_port()
+    try:
+        if port > 65000 or not _free_ports_after(port):
+            pytest.skip(f"ports after {port} are not free on this machine")
+        meshcat = StartMeshcat(port=port, stream=sys.stdout)
+        assert meshcat.port() == port + 1
+        assert meshcat.web_url() == f"http://127.0.0.1:{port + 1}"
+        assert f"port {port} is busy; using {port + 1}" in capsys.readouterr().out
+    finally:
+        sock.close()
+
+
+def test_start_meshcat_rejects_privileged_port():
+    with pytest.raises(ValueError, match="1024"):
+        StartMeshcat(port=80)
+
+
+def test_view_serves_on_loopback_until_duration(tmp_path):
+    sock, port = _busy_port()
+    try:
+        if port > 65000 or not _free_ports_after(port):
+            pytest.skip(f"ports after {port} are not free on this machine")
+        env = dict(os.environ, DISPLAY="")  # no display: the server needs none
+        proc = subprocess.Popen(
+            FFC_TWIN + ["view", "--station-only", "--duration", "6", "--port", str(port),
+                        "--record", str(tmp_path / "idle.html"), "--json"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        lines = []
+        url = None
+        deadline = time.monotonic() + 90
+        while url is None and time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            m = re.search(r"serving the twin at (http://\S+)", line)
+            if m:
+                url = m.group(1)
+        assert url == f"http://127.0.0.1:{port + 1}", "".join(lines)
+        with urllib.request.urlopen(url, timeout=10) as page:
+            body = page.read().decode("utf-8", "replace")
+        assert page.status == 200 and "meshcat" in body.lower()
+        out, err = proc.communicate(timeout=120)
+    finally:
+        sock.close()
+        if proc.poll() is None:
+            proc.kill()
+    text = "".join(lines) + out
+    assert proc.returncode == 0, err[-3000:]
+    assert f"port {port} is busy; using {port + 1}" in text
+    assert "stopped (--duration 6 s reached)" in text
+    import json
+
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["port"] == port + 1
+    assert summary["episodes"][0]["sim_time"] > 0.5
+    html = (tmp_path / "idle.html").read_text(encoding="utf-8")
+    assert "set_animation" in html and len(html) > 1_000_000
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--record", "replay.txt"], "must end in .html"),
+    (["--record", "no_such_dir/replay.html"], "does not exist"),
+    (["--duration", "-1"], "--duration -1.0"),
+    (["--port", "80"], "--port 80"),
+    (["--offset", "99"], "--offset 99.0"),
+    (["--variant", "telepathy"], "--variant"),
+])
+def test_view_bad_input_exits_2(extra, message, tmp_path):
+    r = subprocess.run(FFC_TWIN + ["view", "--duration", "1"] + extra, capture_output=True,
+                       text=True, timeout=120, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert message in r.stderr
+
+
+def test_replay_path_checks(tmp_path):
+    from twin.meshcat_replay import check_html_path
+
+    assert check_html_path(tmp_path / "a.html") == Path(tmp_path / "a.html")
+    with pytest.raises(ValueError, match=r"\.html"):
+        check_html_path(tmp_path / "a.png")
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        check_html_path(tmp_path / "missing" / "a.html")
+
+
+def _browser_message(fields: dict) -> bytes:
+    """A msgpack map of short strings, as the meshcat page sends on a button click."""
+    out = bytes([0x80 | len(fields)])
+    for k, v in fields.items():
+        for x in (k, v):
+            b = x.encode()
+            assert len(b) < 32
+            out += bytes([0xA0 | len(b)]) + b
+    return out
+
+
+@pytest.mark.slow
+def test_view_step_mode_waits_for_the_button():
+    """--step: each stroke waits for 'Run next iteration'; Stop ends the session."""
+    import argparse
+    import io
+    import threading
+
+    from test_meshcat_browser import ConstantClassifier
+
+    from twin import cmd_view
+    from twin import meshcat_viz as mv
+    from twin.scenario import LoadScenario
+
+    scenario = LoadScenario()
+    meshcat = StartMeshcat()
+    controls = mv.OperatorControls(meshcat, scenario.memory.gamma_target)
+    parser = argparse.ArgumentParser()
+    cmd_view.add_arguments(parser)
+    args = parser.parse_args(["--step", "--realtime", "0", "--offset", "0.9",
+                              "--duration", "120"])
+    out = io.StringIO()
+    clicks = []
+
+    def operator():
+        # Click "next" whenever the view says it waits, then Stop after the second episode.
+        while True:
+            time.sleep(0.1)
+            text = out.getvalue()
+            if text.count("episode ") >= 2 or len(clicks) > 20:
+                meshcat._InjectWebsocketMessage(
+                    _browser_message({"type": "button", "name": mv.STOP_BUTTON}))
+                return
+            if text.count("click 'Run next iteration'") > len(clicks):
+                clicks.append(time.monotonic())
+                meshcat._InjectWebsocketMessage(
+                    _browser_message({"type": "button", "name": mv.NEXT_BUTTON}))
+
+    thread = threading.Thread(target=operator, daemon=True)
+    thread.start()
+    episodes, session, _ = cmd_view.serve(scenario, args, meshcat, controls,
+                                          classifier=ConstantClassifier(), out=out)
+    thread.join(timeout=10)
+    text = out.getvalue()
+    assert session.reason == "Stop clicked", text
+    assert len(episodes) >= 2 and episodes[0]["finished"], text
+    assert episodes[1]["seed"] == episodes[0]["seed"] + 1
+    # the first episode stopped after 2 strokes: it waited once between them
+    assert episodes[0]["iterations"] == 2
+    assert "iteration 0 done; click 'Run next iteration'" in text
+    assert controls.next_clicks() == len(clicks)

@@ -1,0 +1,127 @@
+import numpy as np
+import pytest
+import torch
+
+pydrake = pytest.importorskip("pydrake")
+
+from pydrake.common.value import AbstractValue  # noqa: E402
+from pydrake.systems.analysis import Simulator  # noqa: E402
+from pydrake.systems.framework import DiagramBuilder, LeafSystem  # noqa: E402
+
+from perception.model import Classifier  # noqa: E402
+from perception.system import (  # noqa: E402
+    PERCEPTION_PROBABILITIES,
+    PERCEPTION_STATUS,
+    PerceptionSystem,
+    classify_stroke,
+)
+from perception.tcn import Tcn, TcnConfig  # noqa: E402
+from twin.ports import TACTILE_STROKE, StrokeSeries  # noqa: E402
+
+
+class CountingClassifier:
+    """Wraps a Classifier and counts the strokes it was asked about."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.calls = 0
+
+    @property
+    def n(self):
+        return self.inner.n
+
+    def predict(self, batch):
+        self.calls += 1
+        return self.inner.predict(batch)
+
+
+def _strokes():
+    rng = np.random.default_rng(0)
+    return [StrokeSeries(seq=i + 1, counts=rng.normal(0, 80, size=(60 + 4 * i, 3)),
+                         t_start=0.1 * i, t_end=0.1 * i + 0.05) for i in range(3)]
+
+
+class StrokeSource(LeafSystem):
+    """Publishes stroke k (seq k+1) from time 0.1 k + 0.05 on; seq 0 before."""
+
+    def __init__(self, strokes):
+        super().__init__()
+        self._strokes = strokes
+        self.DeclareAbstractOutputPort(TACTILE_STROKE, lambda: AbstractValue.Make(StrokeSeries()),
+                                       self._CalcStroke)
+
+    def _CalcStroke(self, context, output):
+        t = context.get_time()
+        k = int(np.floor((t - 0.05) / 0.1))
+        output.set_value(self._strokes[min(k, 2)] if k >= 0 else StrokeSeries())
+
+
+@pytest.fixture(scope="module")
+def classifier():
+    torch.manual_seed(0)
+    model = Tcn(TcnConfig())
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(torch.randn_like(p) * 0.3)
+    return Classifier(model.eval())
+
+
+def test_classifies_once_per_stroke_and_matches_the_pure_function(classifier):
+    strokes = _strokes()
+    counting = CountingClassifier(classifier)
+    builder = DiagramBuilder()
+    src = builder.AddSystem(StrokeSource(strokes))
+    perc = builder.AddSystem(PerceptionSystem(counting, poll_period=0.001))
+    builder.Connect(src.get_output_port(), perc.get_input_port())
+    diagram = builder.Build()
+    sim = Simulator(diagram)
+    ctx = perc.GetMyContextFromRoot(sim.get_mutable_context())
+    assert perc.GetOutputPort(PERCEPTION_STATUS).Eval(ctx).tolist() == [0.0, 0.0]
+    assert not perc.GetOutputPort(PERCEPTION_PROBABILITIES).Eval(ctx).any()
+    seen = []
+    for t in (0.03, 0.09, 0.12, 0.2, 0.27, 0.4):
+        sim.AdvanceTo(t)
+        seen.append(perc.GetOutputPort(PERCEPTION_STATUS).Eval(ctx).copy())
+    # ~400 polls, three strokes: the network ran three times
+    assert counting.calls == 3
+    assert [s[0] for s in seen] == [0, 1, 1, 2, 3, 3]
+    for stroke in strokes:
+        z, probs = classify_stroke(classifier, stroke)
+        if stroke.seq == 3:
+            np.testing.assert_allclose(
+                perc.GetOutputPort(PERCEPTION_PROBABILITIES).Eval(ctx), probs, rtol=1e-6)
+            assert seen[-1][1] == z
+        assert -3 <= z <= 3 and probs.shape == (7,)
+    assert seen[1][1] == classify_stroke(classifier, strokes[0])[0]
+
+
+def test_result_lives_in_the_context(classifier):
+    perc = PerceptionSystem(classifier)
+    ctx = perc.CreateDefaultContext()
+    stroke = _strokes()[0]
+    perc.get_input_port().FixValue(ctx, AbstractValue.Make(stroke))
+    values = ctx.get_discrete_state_vector().get_value()
+    assert values[0] == 0
+    update = perc.EvalUniquePeriodicDiscreteUpdate(ctx)
+    assert update.get_vector().get_value()[0] == 1
+    # a second context of the same system is untouched
+    other = perc.CreateDefaultContext()
+    assert other.get_discrete_state_vector().get_value()[0] == 0
+
+
+def test_too_many_nan_in_a_stroke_is_an_error(classifier):
+    counts = np.random.default_rng(1).normal(size=(66, 3))
+    counts[:10] = np.nan
+    with pytest.raises(ValueError, match="stroke 7: 10 of 66 samples are NaN"):
+        classify_stroke(classifier, StrokeSeries(seq=7, counts=counts))
+    counts[:10] = 0.0
+    counts[20, 1] = np.nan
+    z, probs = classify_stroke(classifier, StrokeSeries(seq=7, counts=counts))
+    assert np.isfinite(probs).all()
+    with pytest.raises(ValueError, match=r"stroke 2: counts shape \(0, 3\)"):
+        classify_stroke(classifier, StrokeSeries(seq=2))
+
+
+def test_bad_poll_period(classifier):
+    with pytest.raises(ValueError, match="poll_period"):
+        PerceptionSystem(classifier, poll_period=0.0)

@@ -1,0 +1,217 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from perception import data as D
+from perception.evaluate import confusion_matrix, evaluate, macro_f1, per_class_accuracy
+from perception.export import MatrixError, load_matrix, perception_matrix, write_matrix
+from perception.model import Classifier, ModelError, load_model, load_tcn, save_tcn
+from perception.tcn import TcnConfig
+from perception.train import TrainConfig, train
+
+SMALL = dict(channels=[16, 16], dilations=[1, 2], kernel_size=3, dropout=0.0, length=24)
+
+
+def _toy(n_per_class=12, length=24, seed=0):
+    """Separable toy series: class k ramps channel x with slope k and channel y with -k."""
+    rng = np.random.default_rng(seed)
+    series, labels = [], []
+    t = np.arange(length)
+    for k in range(-3, 4):
+        for _ in range(n_per_class):
+            s = np.stack([k * t * 1.0, -k * t * 0.5, np.full(length, 0.3 * k)], axis=1)
+            series.append(s + rng.normal(0, 0.5, size=s.shape))
+            labels.append(k)
+    return np.array(series, dtype=np.float32), np.array(labels)
+
+
+def _dataset(series, labels):
+    return D.Dataset(series=series, labels=labels, files=[f"{i}.txt" for i in range(len(labels))],
+                     lengths=np.full(len(labels), series.shape[1]),
+                     padded=np.zeros(len(labels), bool),
+                     hashes=[D.series_hash(s) for s in series])
+
+
+def _fast_cfg(**kw):
+    base = dict(epochs=50, patience=50, lr=1e-2, batch_size=16, gain_jitter=0.0,
+                offset_jitter=0.0, noise_std=0.0, max_shift=0, seed=1)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def toy_result():
+    torch.set_num_threads(1)
+    x, y = _toy()
+    ds = _dataset(x, y)
+    tr, va = D.stratified_split(y, 0.25, seed=0)
+    return ds, tr, va, train(ds.subset(tr), ds.subset(va), TcnConfig(**SMALL), _fast_cfg())
+
+
+def test_tiny_training_learns_a_separable_problem(toy_result):
+    ds, tr, va, result = toy_result
+    clf = Classifier(result.model)
+    z, probs = clf.predict(ds.series[va])
+    assert (z == ds.labels[va]).mean() >= 0.9
+    assert probs.shape == (len(va), 7)
+    np.testing.assert_allclose(probs.sum(1), 1, rtol=1e-5)
+    assert result.history[-1].train_loss < result.history[0].train_loss
+    assert 1 <= result.best_epoch <= len(result.history)
+
+
+def test_training_is_deterministic_with_the_seed():
+    torch.set_num_threads(1)
+    x, y = _toy(n_per_class=6)
+    ds = _dataset(x, y)
+    tr, va = D.stratified_split(y, 0.3, seed=0)
+    cfg = _fast_cfg(epochs=5, patience=5, noise_std=0.5, max_shift=2, gain_jitter=0.05)
+    a = train(ds.subset(tr), ds.subset(va), TcnConfig(**SMALL), cfg)
+    b = train(ds.subset(tr), ds.subset(va), TcnConfig(**SMALL), cfg)
+    c = train(ds.subset(tr), ds.subset(va), TcnConfig(**SMALL), _fast_cfg(
+        epochs=5, patience=5, noise_std=0.5, max_shift=2, gain_jitter=0.05, seed=2))
+    for k, v in a.model.state_dict().items():
+        assert torch.equal(v, b.model.state_dict()[k]), k
+    assert any(not torch.equal(v, c.model.state_dict()[k]) for k, v in
+               a.model.state_dict().items())
+
+
+def test_save_load_round_trip_identical_outputs(toy_result, tmp_path):
+    ds, _, _, result = toy_result
+    save_tcn(result.model, tmp_path / "m")
+    assert (tmp_path / "m" / "model.safetensors").is_file()
+    loaded = load_tcn(tmp_path / "m")
+    x = torch.from_numpy(ds.series[:10])
+    with torch.no_grad():
+        assert torch.equal(loaded(x), result.model(x))
+    z1, p1 = Classifier(result.model).predict(ds.series)
+    z2, p2 = load_model(tmp_path / "m").predict(ds.series)
+    assert np.array_equal(z1, z2) and np.array_equal(p1, p2)
+
+
+def test_classifier_accepts_single_series_and_ragged_lists(toy_result):
+    ds, _, _, result = toy_result
+    clf = Classifier(result.model)
+    z_all, p_all = clf.predict(ds.series[:3])
+    z0, p0 = clf.predict(ds.series[0])
+    assert z0.shape == (1,) and z0[0] == z_all[0]
+    longer = np.concatenate([ds.series[1], np.zeros((5, 3), np.float32)])
+    with_nan = ds.series[2].copy()
+    with_nan[5] = np.nan
+    z, p = clf.predict([ds.series[0], longer, with_nan])
+    assert np.array_equal(z, z_all)
+    np.testing.assert_allclose(p[:2], p_all[:2], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match=r"\(N, T, 3\), got \(2, 24, 4\)"):
+        clf.predict(np.zeros((2, 24, 4)))
+    with pytest.raises(ValueError, match=r"series 1: shape \(5,\)"):
+        clf.predict([ds.series[0], np.zeros(5)])
+
+
+def test_load_model_errors(tmp_path):
+    with pytest.raises(ModelError, match="model folder not found"):
+        load_model(tmp_path / "nothing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ModelError, match="weights not found"):
+        load_model(tmp_path / "empty")
+
+
+def test_confusion_and_scores():
+    conf = confusion_matrix([0, 0, 1, 2, 2, 2], [0, 1, 1, 2, 2, 0], 3)
+    assert conf.tolist() == [[1, 1, 0], [0, 1, 0], [1, 0, 2]]
+    np.testing.assert_allclose(per_class_accuracy(conf), [0.5, 1.0, 2 / 3])
+    f1 = [2 * 1 / (2 + 2), 2 * 1 / (1 + 2), 2 * 2 / (3 + 2)]
+    assert macro_f1(conf) == pytest.approx(np.mean(f1))
+    with pytest.raises(ValueError, match="outside"):
+        confusion_matrix([3], [0], 3)
+
+
+def test_perception_matrix_rows_normalised(tmp_path):
+    conf = np.diag([5, 4, 3, 2, 3, 4, 5])
+    conf[1, 2] = 1
+    doc = perception_matrix(conf, model="m")
+    p = np.array(doc["probabilities"])
+    np.testing.assert_allclose(p.sum(1), 1)
+    assert p[1, 2] == pytest.approx(0.2) and doc["n_series"] == int(conf.sum())
+    assert doc["statuses"] == list(range(-3, 4))
+    write_matrix(doc, tmp_path / "pm.json")
+    assert load_matrix(tmp_path / "pm.json")["counts"] == conf.tolist()
+    conf[3] = 0
+    with pytest.raises(MatrixError, match=r"true status \[0\]"):
+        perception_matrix(conf)
+    assert np.allclose(np.array(perception_matrix(conf, smoothing=1)["probabilities"])[3], 1 / 7)
+    bad = dict(doc, probabilities=[[1.0] * 7] * 7)
+    write_matrix(bad, tmp_path / "bad.json")
+    with pytest.raises(MatrixError, match="row for status -3 sums to 7"):
+        load_matrix(tmp_path / "bad.json")
+
+
+def _run_cli(argv, capsys):
+    from twin.cli import main
+
+    rc = main(argv)
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def test_cli_train_evaluate_export(tmp_path, capsys):
+    x, y = _toy(n_per_class=8, length=70, seed=3)
+    folder = D.write_folder(tmp_path / "toy", list(x), y.tolist())
+    model = tmp_path / "model"
+    rc, out, err = _run_cli(["perception", "train", "--data", str(folder), "--out", str(model),
+                             "--seed", "3", "--epochs", "3", "--threads", "1", "--quiet",
+                             "--json"], capsys)
+    assert rc == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["n_validation"] + summary["n_train"] == 56 and summary["seed"] == 3
+    for name in ("model.safetensors", "config.json", "training_curve.csv",
+                 "validation_confusion.json", "split.json", "MODEL_CARD.md"):
+        assert (model / name).is_file(), name
+    assert "--seed 3" in (model / "MODEL_CARD.md").read_text()
+    rc, out, err = _run_cli(["perception", "train", "--data", str(folder), "--out", str(model)],
+                            capsys)
+    assert rc == 2 and "--force" in err
+
+    png = tmp_path / "conf.png"
+    rc, out, err = _run_cli(["perception", "evaluate", "--data", str(folder), "--model",
+                             str(model), "--json", "--heatmap", str(png), "--split",
+                             "validation"], capsys)
+    assert rc == 0, err
+    res = json.loads(out.strip().splitlines()[-1])
+    assert list(res)[:4] == ["n", "accuracy", "confusion", "repaired_nan"]
+    assert res["n"] == summary["n_validation"]
+    assert np.array(res["confusion"]).sum() == res["n"]
+    assert png.stat().st_size > 1000
+    pm = tmp_path / "pm.json"
+    rc, out, err = _run_cli(["perception", "export", "--data", str(folder), "--model",
+                             str(model), "--out", str(pm)], capsys)
+    assert rc == 0, err
+    doc = load_matrix(pm)
+    assert doc["n_series"] == 56 and np.array(doc["counts"]).shape == (7, 7)
+
+    rc, out, err = _run_cli(["perception", "evaluate", "--data", str(tmp_path / "nope"),
+                             "--model", str(model)], capsys)
+    assert rc == 2 and "data folder not found" in err
+
+
+def test_default_model_on_train_valid_set(published_data):
+    clf = load_model()
+    ds = D.load_folder(published_data / "train_valid_set", clf.config.length)
+    res = evaluate(clf, ds)
+    assert res["n"] == 145
+    assert np.array(res["confusion"]).shape == (7, 7)
+    assert res["statuses"] == list(range(-3, 4))
+    assert all(row > 0 for row in np.array(res["confusion"]).sum(1))
+    assert res["accuracy"] > 0.8  # most of this set was trained on
+
+
+def test_default_model_shipped_files():
+    from perception.model import default_model_dir
+
+    d = default_model_dir()
+    for name in ("model.safetensors", "config.json", "MODEL_CARD.md", "perception_matrix.json",
+                 "validation_confusion.json", "training_curve.csv", "split.json"):
+        assert (d / name).is_file(), name
+    doc = load_matrix(d / "perception_matrix.json")
+    assert doc["split"] == "validation"
+    assert (d / "model.safetensors").stat().st_size < 1_000_000

@@ -1,0 +1,110 @@
+"""Exact analysis: consistency, a Monte Carlo cross-check of the same model, the frontier."""
+
+import csv
+import math
+
+import numpy as np
+import pytest
+
+from reliability import filter as bf
+from reliability.algorithm1 import run_matrix_episodes, summarize
+from reliability.analysis import analyze, frontier, plot_frontier, write_frontier_csv
+from reliability.memory import make_policy
+
+M = bf.matrix_from_counts(bf.STUDY_COUNTS)
+
+
+def _mc(policy, truth=None, truth_kernel=None, episodes=200_000, seed=11):
+    s0 = np.random.default_rng(seed).integers(-policy.n, policy.n + 1, episodes)
+    res = run_matrix_episodes(policy, s0, np.random.default_rng(seed + 1), truth_matrix=truth,
+                              truth_kernel=truth_kernel)
+    return summarize(res)
+
+
+def _agree(exact, mc, key_exact, key_mc, z=4.5):
+    p, q = exact[key_exact], mc[key_mc]
+    se = math.sqrt(max(p * (1 - p), 1e-12) / mc["episodes"])
+    assert abs(p - q) <= z * se + 1e-12, (key_exact, p, q, se)
+
+
+def test_probabilities_add_up():
+    for name in ("with_memory", "without_memory", "bayes_stop"):
+        res = analyze(make_policy(name, M, max_iterations=8))
+        for r in res["per_status"]:
+            total = r["p_correct"] + r["p_false_stop"] + r["p_no_stop"] + r["pruned_mass"]
+            assert total == pytest.approx(1, abs=1e-12)
+        assert res["mean"]["p_correct"] > 0.99
+
+
+def test_hand_computed_false_stop_path():
+    # s0 = R1, z = 0 twice (p = (1/55)^2): γ = 53²/(53²+1) = 0.99964 >= 0.999 -> a false stop at
+    # the second stroke. With K = 2 that is the only way to stop falsely from R1.
+    res = analyze(make_policy("with_memory", M, max_iterations=2))
+    r1 = res["per_status"][4]
+    assert r1["s0"] == 1
+    assert r1["p_false_stop"] == pytest.approx((1 / 55) ** 2, rel=1e-12)
+
+
+@pytest.mark.parametrize("name", ["with_memory", "without_memory"])
+def test_monte_carlo_agrees_with_exact(name):
+    policy = make_policy(name, M, gamma_target=0.999, max_iterations=8)
+    exact = analyze(policy)["mean"]
+    mc = _mc(policy)
+    _agree(exact, mc, "p_false_stop", "p_false_stop")
+    _agree(exact, mc, "p_correct", "p_correct_stop")
+    _agree(exact, mc, "p_no_stop", "p_no_stop")
+    assert mc["e_insertions"] == pytest.approx(exact["e_insertions_all"], abs=0.01)
+
+
+def test_monte_carlo_agrees_with_actuation_error_and_model_mismatch():
+    # Filter: smoothed matrix and the kernel; truth: raw counts, clipped kernel, σ = 0.15 mm.
+    kern = bf.transition_kernel(3, 0.5, 0.15)
+    truth_k = bf.transition_kernel(3, 0.5, 0.15, clip=True)
+    policy = make_policy("with_memory", bf.matrix_from_counts(bf.STUDY_COUNTS, 0.5),
+                         gamma_target=0.99, max_iterations=5, kernel=kern)
+    exact = analyze(policy, truth_matrix=M, truth_kernel=truth_k)["mean"]
+    mc = _mc(policy, truth=M, truth_kernel=truth_k, episodes=100_000)
+    assert exact["p_false_stop"] > 1e-3  # the actuation error makes false stops common
+    _agree(exact, mc, "p_false_stop", "p_false_stop")
+    _agree(exact, mc, "p_no_stop", "p_no_stop")
+
+
+def test_bayes_stop_is_optimal_for_its_cost_when_the_filter_matches_the_world():
+    # The DP minimises E[insertions] + λ P(false stop) + μ P(no stop) when its model is the
+    # truth: a clipping boundary (the world clips) and the truth's own matrix.
+    for alpha, gamma in ((0.5, 0.999), (1.0, 0.99), (1.0, 0.999)):
+        Ma = bf.matrix_from_counts(bf.STUDY_COUNTS, alpha)
+        cost = {}
+        for name in ("with_memory", "bayes_stop"):
+            m = analyze(make_policy(name, Ma, gamma_target=gamma, max_iterations=6,
+                                    boundary="clip"))["mean"]
+            cost[name] = m["e_insertions_all"] + m["p_false_stop"] / (1 - gamma) + m["p_no_stop"]
+        assert cost["bayes_stop"] <= cost["with_memory"] + 1e-9, (alpha, gamma, cost)
+
+
+def test_initial_distribution_and_errors():
+    p = make_policy("with_memory", M, max_iterations=4)
+    w = np.zeros(7)
+    w[3] = 1
+    res = analyze(p, initial=w)
+    assert res["mean"]["p_false_stop"] == res["per_status"][3]["p_false_stop"]
+    with pytest.raises(bf.FilterError, match="initial distribution"):
+        analyze(p, initial=[0.5, 0.5])
+    with pytest.raises(bf.FilterError, match="truth matrix"):
+        analyze(p, truth_matrix=np.eye(5))
+
+
+def test_frontier_writes_csv_and_png(tmp_path):
+    rows = frontier(bf.STUDY_COUNTS, gammas=(0.99, 0.9999), alphas=(0.0,), max_iterations=5,
+                    policies=("with_memory", "bayes_stop", "without_memory"),
+                    boundary=("drop", "clip"))
+    assert len(rows) == 2 * 2 * 2 + 1
+    hi = [r for r in rows if r["policy"] == "with_memory" and r["boundary"] == "drop"]
+    assert hi[1]["p_false_stop"] < hi[0]["p_false_stop"]  # higher γ, fewer false stops
+    assert hi[1]["e_insertions"] > hi[0]["e_insertions"]
+    write_frontier_csv(rows, tmp_path / "f.csv")
+    plot_frontier(rows, tmp_path / "f.png")
+    with open(tmp_path / "f.csv") as f:
+        got = list(csv.DictReader(f))
+    assert len(got) == len(rows) and float(got[0]["gamma"]) == 0.99
+    assert (tmp_path / "f.png").stat().st_size > 1000

@@ -1,0 +1,114 @@
+"""`ffc-twin reliability analyze|replay`: JSON output, files, and clear errors (exit 2)."""
+
+import csv
+import json
+
+import pytest
+
+from twin.cli import main
+
+
+def _last_json(capsys):
+    out = capsys.readouterr().out.strip().splitlines()
+    return json.loads(out[-1])
+
+
+def test_analyze_json(capsys):
+    assert main(["reliability", "analyze", "--max-iter", "8", "--json"]) == 0
+    d = _last_json(capsys)
+    assert [r["s0"] for r in d["per_status"]] == list(range(-3, 4))
+    assert set(d["per_status"][0]) >= {"s0", "p_correct", "p_false_stop", "p_no_stop",
+                                       "e_insertions"}
+    assert 0 < d["mean"]["p_false_stop"] < 1e-3
+    assert d["settings"]["gamma"] == 0.999
+
+
+def test_analyze_frontier(tmp_path, capsys):
+    prefix = tmp_path / "fr"
+    assert main(["reliability", "analyze", "--max-iter", "4", "--frontier", str(prefix),
+                 "--frontier-gammas", "0.99", "0.999", "--frontier-alphas", "0", "--json",
+                 "--quiet"]) == 0
+    d = _last_json(capsys)
+    assert (tmp_path / "fr.csv").is_file() and (tmp_path / "fr.png").is_file()
+    assert {r["policy"] for r in d["frontier"]["rows"]} == {"with_memory", "bayes_stop",
+                                                            "without_memory"}
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--gamma", "1.5"], "--gamma 1.5"),
+    (["--gamma", "0"], "--gamma 0"),
+    (["--max-iter", "0"], "--max-iter 0"),
+    (["--alpha", "-1"], "--alpha -1"),
+])
+def test_analyze_bad_options(argv, message, capsys):
+    assert main(["reliability", "analyze", *argv]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_analyze_bad_counts_file(tmp_path, capsys):
+    f = tmp_path / "c.csv"
+    f.write_text("1,0,0\n0,1,0\n0,0,1\n")
+    assert main(["reliability", "analyze", "--counts", str(f)]) == 2
+    assert "c.csv: line 1: 3 values, expected 7" in capsys.readouterr().err
+    assert main(["reliability", "analyze", "--counts", str(tmp_path / "none.csv")]) == 2
+    assert "not found" in capsys.readouterr().err
+
+
+LOG = """test,iteration,action,perception,actual
+a,0,0,2,2
+a,1,-2,0,0
+b,0,0,1,2
+b,1,-1,1,1
+b,2,-1,0,0
+b,3,0,0,0
+c,0,0,-3,-3
+c,1,2,0,-1
+"""
+
+
+def test_replay(tmp_path, capsys):
+    log, out = tmp_path / "log.csv", tmp_path / "out.csv"
+    log.write_text(LOG)
+    assert main(["reliability", "replay", "--log", str(log), "--out", str(out), "--json"]) == 0
+    d = _last_json(capsys)
+    with open(out) as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0]) == ["test", "iteration", "action", "perception", "actual", "estimate",
+                             "reliability", "stop", "zero_mass"]
+    assert rows[0]["estimate"] == "2" and float(rows[0]["reliability"]) == pytest.approx(0.964262,
+                                                                                        abs=1e-6)
+    assert rows[1]["stop"] == "1" and float(rows[1]["reliability"]) == pytest.approx(0.99965,
+                                                                                     abs=1e-5)
+    # Test c: the recorded action 2 after ŝ = -3 disagrees with the implementation's 3.
+    assert d["action_mismatches"] == 1 and d["mismatch_details"][0]["test"] == "c"
+    # Test b: the stop rule is met at iteration 2 but the log goes on to iteration 3.
+    assert d["stops_before_log_end"] == 1
+    assert d["tests"] == 3 and d["rows"] == 8 and d["rows_with_actual"] == 8
+
+
+@pytest.mark.parametrize("body, message", [
+    ("test,iteration,action\n", "lacks ['perception']"),
+    ("test,iteration,action,perception\na,0,0,4\n", "line 2: perception = 4"),
+    ("test,iteration,action,perception\na,0,7,0\n", "line 2: action = 7"),
+    ("test,iteration,action,perception\na,1,0,0\n", "iteration = 1, expected 0"),
+    ("test,iteration,action,perception\na,0,0,x\n", "perception = 'x' is not a number"),
+    ("test,iteration,action,perception\na,0,0,0\nb,0,0,0\na,1,0,0\n", "not together"),
+])
+def test_replay_bad_logs(tmp_path, capsys, body, message):
+    log = tmp_path / "bad.csv"
+    log.write_text(body)
+    assert main(["reliability", "replay", "--log", str(log), "--out",
+                 str(tmp_path / "o.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "bad.csv" in err and message in err
+
+
+def test_bench_reliability_returns_figures(capsys):
+    from studies.bench.reliability import main as bench
+
+    fig = bench(["--beliefs", "2000", "--episodes", "2000", "--repeats", "1"])
+    for key in ("shift_s", "update_s", "step_s", "exact_with_memory_s", "exact_bayes_stop_s",
+                "matrix_episodes_per_s", "system_stroke_s"):
+        assert fig[key] > 0, key
+    assert fig["exact_with_memory_p_false_stop"] == pytest.approx(2.929e-4, rel=1e-3)
+    assert "episodes/s" in capsys.readouterr().out

@@ -1,0 +1,137 @@
+"""The Bayes filter's pure functions: Eq. 1, Eq. 2, estimate, zero mass, kernel, bad input."""
+
+import numpy as np
+import pytest
+
+from reliability import filter as bf
+
+M = bf.matrix_from_counts(bf.STUDY_COUNTS)
+
+
+def test_study_worked_check():
+    # The study's logs, uniform prior: z = +2 -> γ = 0.964262, ŝ = +2; u = -2, z = 0 -> 0.99965.
+    P = bf.uniform_belief(3)
+    P, zero = bf.update(bf.shift(P, 0), 2, M)
+    s, g = bf.estimate(P)
+    assert (s, round(g, 6), zero) == (2, 0.964262, False)
+    P, zero = bf.update(bf.shift(P, -2), 0, M)
+    s, g = bf.estimate(P)
+    assert (s, round(g, 5), zero) == (0, 0.99965, False)
+
+
+def test_matrix_from_counts_rows_and_smoothing():
+    assert np.allclose(M.sum(axis=1), 1)
+    assert M[5, 5] == pytest.approx(52 / 53)
+    assert M[0, 0] == 1.0
+    Ms = bf.matrix_from_counts(bf.STUDY_COUNTS, alpha=1.0)
+    assert Ms[0, 6] == pytest.approx(1 / 62) and np.all(Ms > 0)
+    assert np.allclose(Ms.sum(axis=1), 1)
+
+
+def test_shift_is_eq1_and_drops_mass():
+    P = np.arange(1, 8, dtype=float)
+    out = bf.shift(P, 2)
+    assert np.array_equal(out, [0, 0, 1, 2, 3, 4, 5])  # P̃(s) = P(s - u); 6, 7 pushed past +3
+    assert np.array_equal(bf.shift(P, -3), [4, 5, 6, 7, 0, 0, 0])
+    assert np.array_equal(bf.shift(P, 6), [0, 0, 0, 0, 0, 0, 1])
+
+
+def test_batch_equals_single():
+    rng = np.random.default_rng(3)
+    P = rng.dirichlet(np.ones(7), size=300)
+    P[:20] = np.eye(7)[rng.integers(0, 7, 20)]  # one-hot beliefs provoke zero mass
+    u = rng.integers(-6, 7, 300)
+    z = rng.integers(-3, 4, 300)
+    Pb, zb = bf.update(bf.shift(P, u), z, M)
+    sb, gb = bf.estimate(Pb)
+    assert zb.any()
+    for i in range(300):
+        p1, z1 = bf.update(bf.shift(P[i], int(u[i])), int(z[i]), M)
+        s1, g1 = bf.estimate(p1)
+        assert np.array_equal(p1, Pb[i]) and z1 == zb[i] and s1 == sb[i] and g1 == gb[i]
+
+
+def test_zero_mass_flagged_and_recovered_without_nan():
+    P = np.zeros(7)
+    P[6] = 1.0  # certain of R3
+    out, zero = bf.update(P, -3, M)  # p(L3 | R3) = 0: impossible
+    assert zero is True
+    assert np.all(np.isfinite(out)) and out.sum() == pytest.approx(1)
+    col = M[:, 0] / M[:, 0].sum()  # restart = the uniform prior's posterior given z
+    assert np.allclose(out, col)
+    # Everything shifted out of S: zero mass too.
+    out, zero = bf.update(bf.shift(P, 1), 3, M)
+    assert zero and np.allclose(out, M[:, 6] / M[:, 6].sum())
+    # A perception column of zeros -> uniform.
+    Mz = M.copy()
+    Mz[:, 0] = 0
+    Mz[:, 1] += M[:, 0]
+    out, zero = bf.update(P, -3, Mz)
+    assert zero and np.allclose(out, 1 / 7)
+
+
+def test_tie_rule_lowest_status():
+    s, g = bf.estimate(np.array([0, 0.4, 0, 0.2, 0, 0.4, 0]))
+    assert (s, g) == (-2, 0.4)
+    s, g = bf.estimate(np.array([[0, 0, 0, 0.5, 0.5, 0, 0]]))
+    assert s[0] == 0 and g[0] == 0.5
+
+
+def test_kernel_sigma_zero_is_eq1():
+    T = bf.transition_kernel(3, 0.5, 0.0)
+    rng = np.random.default_rng(0)
+    P = rng.dirichlet(np.ones(7), size=50)
+    for u in range(-6, 7):
+        assert np.allclose(bf.predict(P, u, T), bf.shift(P, u))
+        assert np.allclose(bf.predict(P[0], u, T), bf.shift(P[0], u))
+    Tc = bf.transition_kernel(3, 0.5, 0.0, clip=True)
+    assert np.allclose(Tc.sum(axis=2), 1)
+    assert Tc[6 + 2, 6, 6] == 1.0  # R3 moved right stays R3 (clipped)
+
+
+def test_kernel_with_sigma_spreads_symmetrically():
+    T = bf.transition_kernel(3, 0.5, 0.2)
+    assert np.all(T.sum(axis=2) <= 1 + 1e-12)
+    K0 = T[6]  # u = 0
+    assert K0[3, 3] < 1 and K0[3, 2] == pytest.approx(K0[3, 4]) and K0[3, 2] > 0.05
+    # Monte Carlo of the same model: offset uniform in M, move 0 ± N(0, 0.2).
+    rng = np.random.default_rng(1)
+    e = rng.uniform(-0.25, 0.25, 200_000) + rng.normal(0, 0.2, 200_000)
+    assert np.mean(np.abs(e) <= 0.25) == pytest.approx(K0[3, 3], abs=0.005)
+    Tc = bf.transition_kernel(3, 0.5, 0.2, clip=True)
+    assert np.allclose(Tc.sum(axis=2), 1)
+    # A wider M (edges) changes the region of status 0.
+    Tw = bf.transition_kernel(3, 0.5, 0.0, edges_mm=[-0.5, 0.5])
+    assert Tw[6 + 1, 3, 4] == pytest.approx(0.5)  # half of M moved by δ is still in M
+
+
+@pytest.mark.parametrize("counts, match", [
+    (np.ones((7, 6)), "square"),
+    (np.ones((6, 6)), "2n\\+1"),
+    (np.where(np.eye(7) > 0, 5, 0) - np.eye(7, k=1), "negative"),
+    (np.vstack([np.zeros((1, 7)), np.ones((6, 7))]), "row 0 .*all zero"),
+])
+def test_bad_counts(counts, match):
+    with pytest.raises(bf.FilterError, match=match):
+        bf.matrix_from_counts(counts)
+
+
+def test_zero_row_is_fine_when_smoothed():
+    c = np.vstack([np.zeros((1, 7)), np.ones((6, 7))])
+    assert np.allclose(bf.matrix_from_counts(c, alpha=0.5)[0], 1 / 7)
+
+
+def test_bad_perception_and_action():
+    P = bf.uniform_belief(3)
+    with pytest.raises(bf.FilterError, match="z = 4"):
+        bf.update(P, 4, M)
+    with pytest.raises(bf.FilterError, match="z = -5"):
+        bf.update(np.tile(P, (2, 1)), np.array([0, -5]), M)
+    with pytest.raises(bf.FilterError, match="u = 7"):
+        bf.shift(P, 7)
+    with pytest.raises(bf.FilterError, match="u = -9"):
+        bf.shift(np.tile(P, (2, 1)), np.array([0, -9]))
+    with pytest.raises(bf.FilterError, match="integer"):
+        bf.shift(P, 1.5)
+    with pytest.raises(bf.FilterError, match="alpha"):
+        bf.matrix_from_counts(bf.STUDY_COUNTS, alpha=-1)

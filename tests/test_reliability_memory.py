@@ -1,0 +1,187 @@
+"""Policies (study, baseline, Bayes stop), scenario settings, counts files, the matrix tier."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from reliability import filter as bf
+from reliability.algorithm1 import run_matrix_episode, run_matrix_episodes, summarize
+from reliability.memory import (
+    POLICIES,
+    BayesStopPolicy,
+    MemoryModule,
+    NoMemoryPolicy,
+    Policy,
+    load_counts_file,
+    make_policy,
+    matrix_from_file,
+    policy_from_scenario,
+)
+
+M = bf.matrix_from_counts(bf.STUDY_COUNTS)
+
+
+@pytest.mark.parametrize("name", sorted(POLICIES))
+def test_every_policy_follows_the_protocol(name):
+    p = make_policy(name, M)
+    assert isinstance(p, Policy) and p.name == name
+    b = p.initial_belief()
+    b, s, g, zero = p.step(b, 0, 2)
+    assert s == 2 and b.shape == (7,) and zero is False
+    assert p.next_action(s, belief=b) == -2
+    assert p.should_stop(s, g, belief=b, iteration=0) is False
+    bb, ss, gg, zz = p.step(p.initial_belief(3), np.zeros(3, int), np.array([2, 0, -1]))
+    assert list(ss) == [2, 0, -1] and bb.shape == (3, 7) and zz.shape == (3,)
+
+
+def test_memory_module_worked_check_and_stop():
+    p = MemoryModule(M)
+    b, s, g, _ = p.step(p.initial_belief(), 0, 2)
+    assert (s, round(g, 6)) == (2, 0.964262) and not p.should_stop(s, g)
+    u = p.next_action(s)
+    b, s, g, _ = p.step(b, u, 0)
+    assert (u, s, round(g, 5)) == (-2, 0, 0.99965) and p.should_stop(s, g)
+    assert not MemoryModule(M, gamma_target=0.9999).should_stop(s, g)
+
+
+def test_no_memory_baseline():
+    p = NoMemoryPolicy(M)
+    b, s, g, zero = p.step(p.initial_belief(), 0, 1)
+    assert s == 1 and math.isnan(g) and b[4] == 1 and not zero
+    assert p.next_action(s) == -1 and not p.should_stop(s, g)
+    assert p.should_stop(0, math.nan)
+
+
+def test_bayes_stop_matches_the_threshold_rule_on_a_last_stroke():
+    # With λ = 1/(1-γ) and μ = 1, at the cap it stops exactly when P(M) > γ.
+    p = BayesStopPolicy(M, gamma_target=0.999, max_iterations=2)
+    b = np.zeros(7)
+    b[3] = 0.9995
+    b[4] = 0.0005
+    assert p.should_stop(0, 0.9995, belief=b, iteration=1)
+    b[3], b[4] = 0.998, 0.002
+    assert not p.should_stop(0, 0.998, belief=b, iteration=1)
+    with pytest.raises(bf.FilterError, match="belief"):
+        p.should_stop(0, 0.9)
+
+
+def test_bayes_stop_continues_when_cheap_and_stops_early_when_hopeless():
+    # At b(M) = 0.998 with strokes left, one more stroke (cost 1) beats a false-stop risk of 2.
+    p = BayesStopPolicy(M, gamma_target=0.999, max_iterations=5)
+    b = np.zeros(7)
+    b[3], b[4] = 0.998, 0.002
+    assert not p.should_stop(0, 0.998, belief=b, iteration=0)
+    # A cheap false stop (λ = 2) makes stopping at b(M) = 0.6 worth it even with strokes left.
+    q = BayesStopPolicy(M, gamma_target=0.999, max_iterations=5, false_stop_cost=2.0)
+    b[3], b[4] = 0.6, 0.4
+    assert q.should_stop(0, 0.6, belief=b, iteration=0)
+
+
+def test_policy_errors():
+    with pytest.raises(bf.FilterError, match="gamma_target = 1.5"):
+        MemoryModule(M, gamma_target=1.5)
+    with pytest.raises(bf.FilterError, match="gamma_target = 0"):
+        MemoryModule(M, gamma_target=0)
+    with pytest.raises(bf.FilterError, match="n = 2"):
+        MemoryModule(M, n=2)
+    with pytest.raises(bf.FilterError, match="unknown policy 'x'"):
+        make_policy("x", M)
+    with pytest.raises(bf.FilterError, match="boundary"):
+        MemoryModule(M, boundary="wrap")
+
+
+def test_from_scenario_reads_the_memory_section(tmp_path):
+    from twin.scenario import LoadScenario
+
+    counts = tmp_path / "export.json"
+    c = np.eye(7, dtype=int) * 40 + 1
+    counts.write_text(json.dumps({"statuses": list(range(-3, 4)), "counts": c.tolist(),
+                                  "probabilities": None, "n_series": 315, "model": "t"}))
+    s = LoadScenario(data=f"""
+memory:
+  gamma_target: 0.99
+  max_iterations: 4
+  alpha: 0.5
+  counts_file: {counts}
+  actuation_sigma_mm: 0.1
+  boundary: clip
+""")
+    p = MemoryModule.from_scenario(s)
+    assert (p.gamma_target, p.max_iterations, p.n, p.boundary) == (0.99, 4, 3, "clip")
+    assert np.allclose(p.matrix, (c + 0.5) / (c.sum(axis=1, keepdims=True) + 3.5))
+    assert p.kernel is not None and np.allclose(p.kernel.sum(axis=2), 1)  # clipped kernel
+    q = policy_from_scenario("bayes_stop", s)
+    assert isinstance(q, BayesStopPolicy) and q.max_iterations == 4
+    d = MemoryModule.from_scenario(LoadScenario(data="{}"))
+    assert np.array_equal(d.matrix, M) and d.kernel is None and d.boundary == "drop"
+
+
+def test_counts_files(tmp_path):
+    csv = tmp_path / "c.csv"
+    csv.write_text("L3,L2,L1,M,R1,R2,R3\n" + "\n".join(",".join(map(str, r))
+                                                       for r in bf.STUDY_COUNTS) + "\n")
+    assert np.array_equal(matrix_from_file(csv), M)
+    js = tmp_path / "p.json"
+    js.write_text(json.dumps({"probabilities": M.tolist()}))
+    assert load_counts_file(js)[0] == "probabilities"
+    assert np.allclose(matrix_from_file(js), M)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("1,2,3\n")
+    with pytest.raises(bf.FilterError, match="bad.csv: line 1: 3 values"):
+        matrix_from_file(bad)
+    neg = tmp_path / "neg.csv"
+    rows = bf.STUDY_COUNTS.copy()
+    rows[2, 2] = -4
+    neg.write_text("\n".join(",".join(map(str, r)) for r in rows))
+    with pytest.raises(bf.FilterError, match="neg.csv.*-4.*negative"):
+        matrix_from_file(neg)
+    zr = tmp_path / "zero.json"
+    rows = bf.STUDY_COUNTS.copy()
+    rows[4] = 0
+    zr.write_text(json.dumps({"counts": rows.tolist()}))
+    with pytest.raises(bf.FilterError, match="row 4 .*true status 1.*all zero"):
+        matrix_from_file(zr)
+    with pytest.raises(bf.FilterError, match="statuses"):
+        js.write_text(json.dumps({"statuses": [0, 1], "counts": M.tolist()}))
+        matrix_from_file(js)
+
+
+def test_single_episode_records_follow_the_filter():
+    p = MemoryModule(M, max_iterations=10)
+    rng = np.random.default_rng(5)
+    for s0 in range(-3, 4):
+        ep = run_matrix_episode(p, s0, rng, seed=5)
+        b = p.initial_belief()
+        for it in ep.iterations:
+            b, s, g, _ = p.step(b, it.action, it.perception)
+            assert (it.estimate, it.reliability) == (s, g)
+        assert ep.iterations[0].action == 0 and ep.insertions == len(ep.iterations)
+        assert ep.outcome in ("correct_stop", "false_stop", "no_stop")
+        if ep.outcome == "correct_stop":
+            assert ep.iterations[-1].stop and ep.iterations[-1].true_status == 0
+
+
+def test_batch_is_seeded_and_consistent_with_records():
+    p = MemoryModule(M, max_iterations=6)
+    s0 = np.random.default_rng(0).integers(-3, 4, 2000)
+    a = run_matrix_episodes(p, s0, np.random.default_rng(9), record_iterations=True)
+    b = run_matrix_episodes(p, s0, np.random.default_rng(9))
+    assert np.array_equal(a["outcome"], b["outcome"])
+    # Replaying the recorded actions/perceptions through the filter gives the recorded estimates.
+    for i in range(50):
+        bel = p.initial_belief()
+        for k in range(a["insertions"][i]):
+            bel, s, g, _ = p.step(bel, a["action"][i, k], a["perception"][i, k])
+            assert s == a["estimate"][i, k] and g == a["reliability"][i, k]
+        last = a["insertions"][i] - 1
+        assert (a["stop_iteration"][i] == last) == (a["outcome"][i] != 2)
+    s = summarize(a)
+    assert s["episodes"] == 2000
+    assert s["p_correct_stop"] + s["p_false_stop"] + s["p_no_stop"] == pytest.approx(1)
+
+
+def test_batch_rejects_bad_initial_status():
+    with pytest.raises(bf.FilterError, match="initial status 4"):
+        run_matrix_episodes(MemoryModule(M), np.array([0, 4]), np.random.default_rng(0))

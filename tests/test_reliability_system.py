@@ -1,0 +1,91 @@
+"""MemorySystem (LeafSystem) against the pure functions, driven by the same sequences."""
+
+import math
+
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+
+from reliability import filter as bf
+from reliability.algorithm1 import run_matrix_episodes
+from reliability.memory import make_policy
+from reliability.system import MemorySystem
+
+M = bf.matrix_from_counts(bf.STUDY_COUNTS)
+PERIOD = 0.005
+
+
+def _drive(policy, strokes, idle_checks=3):
+    """Feed (u, z) strokes one by one; after each, let a few idle periodic checks pass."""
+    system = MemorySystem(policy, period_s=PERIOD)
+    sim = Simulator(system)
+    ctx = sim.get_mutable_context()
+    system.perception_port.FixValue(ctx, [0.0, 0.0])
+    system.action_port.FixValue(ctx, [0.0])
+    sim.Initialize()
+    outs = []
+    for seq, (u, z) in enumerate(strokes, start=1):
+        system.perception_port.FixValue(ctx, [float(seq), float(z)])
+        system.action_port.FixValue(ctx, [float(u)])
+        sim.AdvanceTo(ctx.get_time() + idle_checks * PERIOD)
+        outs.append({
+            "belief": system.belief_port.Eval(ctx).copy(),
+            "estimate": system.estimate_port.Eval(ctx)[0],
+            "reliability": system.reliability_port.Eval(ctx)[0],
+            "next_action": system.next_action_port.Eval(ctx)[0],
+            "stop": system.stop_port.Eval(ctx)[0],
+            "iteration": system.iteration_port.Eval(ctx)[0],
+            "zero_mass": system.zero_mass_port.Eval(ctx)[0],
+        })
+    return outs
+
+
+@pytest.mark.parametrize("name", ["with_memory", "without_memory", "bayes_stop"])
+def test_system_equals_pure_functions(name):
+    policy = make_policy(name, M, max_iterations=10)
+    rec = run_matrix_episodes(policy, np.arange(-3, 4).repeat(3), np.random.default_rng(2),
+                              record_iterations=True)
+    # Also a sequence with an impossible perception (zero mass).
+    sequences = [list(zip(rec["action"][i, :rec["insertions"][i]],
+                          rec["perception"][i, :rec["insertions"][i]], strict=True))
+                 for i in range(rec["outcome"].size)] + [[(0, 3), (-3, 3), (0, -3), (3, 0)]]
+    for strokes in sequences:
+        outs = _drive(make_policy(name, M, max_iterations=10), strokes)
+        b = policy.initial_belief()
+        zeros = 0
+        for i, ((u, z), o) in enumerate(zip(strokes, outs, strict=True)):
+            b, s, g, zero = policy.step(b, int(u), int(z))
+            zeros += zero
+            assert np.array_equal(o["belief"], b)
+            assert o["estimate"] == s
+            assert (math.isnan(o["reliability"]) and math.isnan(g)) or o["reliability"] == g
+            assert o["stop"] == float(policy.should_stop(s, g, belief=b, iteration=i))
+            assert o["next_action"] == policy.next_action(s, belief=b)
+            assert o["iteration"] == i + 1  # each stroke processed once despite idle checks
+            assert o["zero_mass"] == zeros
+
+
+def test_study_worked_check_through_the_system():
+    outs = _drive(make_policy("with_memory", M), [(0, 2), (-2, 0)])
+    assert (outs[0]["estimate"], round(outs[0]["reliability"], 6)) == (2, 0.964262)
+    assert outs[0]["next_action"] == -2 and outs[0]["stop"] == 0
+    assert (outs[1]["estimate"], round(outs[1]["reliability"], 5)) == (0, 0.99965)
+    assert outs[1]["stop"] == 1
+
+
+def test_system_rejects_bad_inputs():
+    with pytest.raises(ValueError, match="perception z = 5"):
+        _drive(make_policy("with_memory", M), [(0, 5)])
+    with pytest.raises(ValueError, match="action u = 9"):
+        _drive(make_policy("with_memory", M), [(9, 0)])
+
+
+def test_ports_and_initial_outputs():
+    system = MemorySystem(make_policy("with_memory", M))
+    names = {system.get_output_port(i).get_name() for i in range(system.num_output_ports())}
+    assert names == {"memory.estimate", "memory.reliability", "memory.belief",
+                     "memory.next_action", "memory.stop", "memory.iteration", "memory.zero_mass"}
+    ctx = system.CreateDefaultContext()
+    assert system.next_action_port.Eval(ctx)[0] == 0  # u_0 = 0
+    assert np.allclose(system.belief_port.Eval(ctx), 1 / 7)
+    assert system.iteration_port.Eval(ctx)[0] == 0

@@ -1,0 +1,98 @@
+"""P_L / P_R by bisection: the algorithm on a known step, the YAML writer, and the twin itself."""
+
+import json
+
+import pytest
+
+from twin.scenario import LoadScenario
+
+
+def test_bisection_finds_a_known_edge_within_tolerance():
+    from twin.edges import bisect_edge
+
+    calls = []
+
+    def inserts(e):
+        calls.append(e)
+        return -0.37 <= e <= 0.4123
+
+    inside, outside, n = bisect_edge(inserts, 0.0, 2.0, 0.001)
+    assert inside <= 0.4123 < outside and outside - inside <= 0.001
+    assert n == len(calls) == 11
+    inside, outside, _ = bisect_edge(inserts, 0.0, -2.0, 0.001)
+    assert outside < -0.37 <= inside
+
+
+def test_find_edges_reports_non_monotonic_outcomes():
+    from twin.edges import find_edges
+
+    s = LoadScenario()
+
+    def monotonic(e):
+        return -0.4 <= e <= 0.45
+
+    r = find_edges(s, tol_mm=0.005, verify_step_mm=0.05, inserts=monotonic)
+    assert r.edges_mm[0] == pytest.approx(-0.4, abs=0.005)
+    assert r.edges_mm[1] == pytest.approx(0.45, abs=0.005)
+    assert r.non_monotonic == [] and r.geometric_range_mm == pytest.approx(0.8)
+
+    def island(e):  # blocked on (0.2, 0.25]: the bisection stops below it
+        return monotonic(e) and not 0.2 < e <= 0.25
+
+    r = find_edges(s, tol_mm=0.005, verify_step_mm=0.05, inserts=island)
+    assert r.edges_mm[1] == pytest.approx(0.2, abs=0.005)
+    assert r.non_monotonic == [0.3, 0.35, 0.4]  # scanned to 0.25 mm past the found edge
+
+
+def test_find_edges_rejects_a_station_that_never_inserts():
+    from twin.edges import find_edges
+
+    with pytest.raises(RuntimeError, match="offset 0 mm"):
+        find_edges(LoadScenario(), inserts=lambda e: False)
+
+
+def test_bad_tolerance_is_rejected():
+    from twin.edges import bisect_edge
+
+    with pytest.raises(ValueError, match="tol_mm"):
+        bisect_edge(lambda e: True, 0.0, 1.0, 0.0)
+
+
+def test_write_edges_round_trips_through_load_scenario(tmp_path):
+    from twin.edges import write_edges
+
+    f = tmp_path / "s.yaml"
+    f.write_text("Default:\n  random_seed: 5\n  socket:\n    clearance: 0.0005\nOther: {}\n")
+    write_edges(f, None, [-0.41, 0.42])
+    s = LoadScenario(filename=f)
+    assert s.regions.edges_mm == [-0.41, 0.42] and s.random_seed == 5
+    assert LoadScenario(filename=f, scenario_name="Other").regions.edges_mm != [-0.41, 0.42]
+    write_edges(f, "Other", [-0.3, 0.3])
+    assert LoadScenario(filename=f, scenario_name="Other").regions.edges_mm == [-0.3, 0.3]
+
+
+def test_region_labels_at_the_boundaries():
+    """|s| = k for errors in ((k-1)δ, kδ] beyond the nearer edge; the edges belong to M."""
+    from twin.regions import status_of_offset
+
+    edges, d = [-0.4, 0.42], 0.5
+    eps = 1e-9
+    cases = [(0.42, 0), (0.42 + eps, 1), (0.92, 1), (0.92 + 1e-6, 2), (1.42, 2), (1.42 + 1e-6, 3),
+             (-0.4, 0), (-0.4 - eps, -1), (-0.9, -1), (-0.9 - 1e-6, -2), (-1.9 - 1e-6, -3),
+             (5.0, 3), (-5.0, -3), (0.0, 0)]
+    for e, s in cases:
+        assert status_of_offset(e, edges, d, 3) == s, e
+
+
+@pytest.mark.slow
+def test_bisection_in_the_twin_matches_the_geometric_capture_range(capsys):
+    """P_R - P_L by bisection agrees with clearance + chamfer lead-ins within 0.05 mm."""
+    from twin.cli import main
+
+    assert main(["calibrate", "edges", "--tol-mm", "0.02", "--json", "--quiet"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["geometric_range_mm"] == pytest.approx(0.8)
+    assert abs(out["width_mm"] - out["geometric_range_mm"]) <= 0.05
+    p_l, p_r = out["edges_mm"]
+    assert p_l < 0 < p_r and abs(p_l + p_r) <= 0.04  # the geometry is symmetric
+    assert out["non_monotonic"] == []

@@ -1,0 +1,153 @@
+"""Station physics: insertion outcomes, forces, lateral accuracy, the cycle protocol, divergence."""
+
+import numpy as np
+import pytest
+
+from twin import ports
+from twin.ports import ErrorCode, Phase
+from twin.scenario import LoadScenario
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return LoadScenario()
+
+
+@pytest.fixture(scope="module")
+def aligned(scenario):
+    from twin.station import run_cycle
+
+    return run_cycle(scenario, 0.0, seed=3)
+
+
+@pytest.fixture(scope="module")
+def misaligned(scenario):
+    from twin.station import run_cycle
+
+    return {side: run_cycle(scenario, side * 1.0) for side in (-1.0, 1.0)}
+
+
+def test_defaults_scenario_simulates_a_tenth_of_a_second(repo_root):
+    from pydrake.systems.analysis import Simulator
+
+    from twin.station import MakeStation
+
+    s = LoadScenario(filename=repo_root / "studies/scenarios/test_scenarios.yaml",
+                     scenario_name="Defaults")
+    station = MakeStation(s)
+    ctx = station.CreateDefaultContext()
+    station.GetInputPort(ports.ARM_CYCLE_COMMAND).FixValue(ctx, [0.0, 0.0])
+    Simulator(station, ctx).AdvanceTo(0.1)
+    assert ctx.get_time() == pytest.approx(0.1)
+    meas = station.GetOutputPort(ports.ARM_POSE_MEASURED).Eval(ctx)
+    cmd = station.GetOutputPort(ports.ARM_POSE_COMMANDED).Eval(ctx)
+    # Held by the PD actuators against the hanging pad: within 5 µm (0.005 mm).
+    assert np.all(np.isfinite(meas)) and np.allclose(meas[:3], cmd[:3], atol=5e-6)
+    assert station.GetOutputPort(ports.ARM_STATUS).Eval(ctx)[1] == Phase.IDLE
+
+
+def test_aligned_insertion_inserts(scenario, aligned):
+    assert aligned["inserted"] is True
+    assert aligned["truth"]["status"] == 0
+    assert aligned["truth"]["tip_depth_mm"] > 1e3 * scenario.motion.inserted_depth
+    assert abs(aligned["truth"]["offset_mm"]) < 0.01
+    # The sensor's series of the stroke: ~65 samples at 45 Hz, like the published ones.
+    series = aligned["series"]
+    assert series is not None and series.seq == 1
+    assert 55 <= series.counts.shape[0] <= 80 and series.counts.shape[1] == 3
+
+
+@pytest.mark.parametrize("side", [-1.0, 1.0])
+def test_one_mm_misaligned_is_blocked_and_the_lateral_force_has_the_side_sign(
+        scenario, misaligned, side):
+    r = misaligned[side]
+    assert r["inserted"] is False
+    assert r["truth"]["status"] == int(side) * 2
+    assert r["truth"]["tip_depth_mm"] < 1e3 * scenario.socket.chamfer_depth
+    # Blocked: the pad is pushed back up (axial deformation > 0) with a force of newtons.
+    assert r["deformation"][:, 0].max() > 5e-4
+    assert r["truth"]["max_force_n"] > 1.0
+    # The elastomer's lateral force on the pad points to the side of the offset.
+    assert np.sign(r["truth"]["lateral_force_n"]) == side
+    assert abs(r["truth"]["lateral_force_n"]) > 0.05
+
+
+def test_blocked_and_inserted_strokes_differ_in_the_tactile_series(aligned, misaligned):
+    a = np.abs(aligned["series"].counts).max(axis=0)
+    b = np.abs(misaligned[1.0]["series"].counts).max(axis=0)
+    assert b.max() > 3 * a.max()
+
+
+def test_lateral_move_lands_at_the_commanded_offset(scenario):
+    """Regions are 0.5 mm wide and studied at 0.05 mm: the tip must land within 0.005 mm."""
+    from twin.station import run_cycle
+
+    r = run_cycle(scenario, -0.3, lateral_move_mm=0.65)
+    assert r["truth"]["offset_mm"] == pytest.approx(0.35, abs=5e-3)
+    assert r["inserted"] is True
+
+
+def test_cycle_protocol_and_rejection(scenario):
+    from pydrake.systems.analysis import Simulator
+
+    from twin.primitive import cycle_times
+    from twin.station import MakeStation
+
+    station = MakeStation(scenario, offset_mm=0.0, with_sensor=False)
+    ctx = station.CreateDefaultContext()
+    cmd = station.GetInputPort(ports.ARM_CYCLE_COMMAND)
+    status = station.GetOutputPort(ports.ARM_STATUS)
+    active = station.GetOutputPort(ports.STROKE_ACTIVE)
+    cmd.FixValue(ctx, [1.0, 0.0])
+    sim = Simulator(station, ctx)
+    t = cycle_times(scenario, 0.0)
+    sim.AdvanceTo(0.5 * (t[2] + t[3]))
+    s = status.Eval(ctx)
+    assert list(s) == [0.0, Phase.DESCEND, 1.0, ErrorCode.OK]
+    assert active.Eval(ctx)[0] == 1.0
+    sim.AdvanceTo(0.5 * (t[4] + t[5]))
+    assert status.Eval(ctx)[1] == Phase.ASCEND and active.Eval(ctx)[0] == 0.0
+    sim.AdvanceTo(t[6] + 0.02)
+    assert list(status.Eval(ctx)) == [1.0, Phase.IDLE, 0.0, ErrorCode.OK]
+    assert station.GetOutputPort(ports.TRUTH_INSERTED).Eval(ctx)[0] == 1.0
+    # A move beyond the lateral workspace is rejected without motion.
+    cmd.FixValue(ctx, [2.0, 50.0])
+    sim.AdvanceTo(ctx.get_time() + 0.05)
+    assert list(status.Eval(ctx)) == [2.0, Phase.IDLE, 0.0, ErrorCode.COMMAND_REJECTED]
+    assert station.GetOutputPort(ports.TRUTH_OFFSET_MM).Eval(ctx)[0] == pytest.approx(0.0,
+                                                                                      abs=0.01)
+
+
+def test_penetration_beyond_the_bound_stops_with_a_clear_error():
+    from twin.station import StationError, run_cycle
+
+    s = LoadScenario(data="motion: {max_penetration: 1.0e-6}")
+    with pytest.raises(StationError, match="inside the housing"):
+        run_cycle(s, 1.0)
+
+
+def test_strip_model_inserts_and_blocks():
+    from twin.station import run_cycle
+
+    s = LoadScenario(data="ffc: {model: strip}")
+    assert run_cycle(s, 0.0)["inserted"] is True
+    assert run_cycle(s, -1.0)["inserted"] is False
+
+
+def test_truth_status_matches_the_region_labels(scenario):
+    from twin.regions import status_of_offset
+    from twin.station import MakeStation
+
+    r = scenario.regions
+    p_l, p_r = r.edges_mm
+    for e, expected in ((p_r - 0.01, 0), (p_l + 0.01, 0), (p_r + 0.01, 1), (p_l - 0.01, -1), (p_r + r.width_mm + 0.01, 2),
+                        (p_l - 3 * r.width_mm - 0.2, -3)):
+        station = MakeStation(scenario, offset_mm=e, with_sensor=False)
+        ctx = station.CreateDefaultContext()
+        station.GetInputPort(ports.ARM_CYCLE_COMMAND).FixValue(ctx, [0.0, 0.0])
+        e_true = station.GetOutputPort(ports.TRUTH_OFFSET_MM).Eval(ctx)[0]
+        got = station.GetOutputPort(ports.TRUTH_STATUS).Eval(ctx)[0]
+        assert got == status_of_offset(e_true, r.edges_mm, r.width_mm, r.n)
+        assert got == expected

@@ -1,0 +1,57 @@
+"""The physics tier end to end, and the Ray backend against the process pool."""
+
+import importlib.util
+import sqlite3
+
+import pytest
+
+from studies.tiers import physics_available
+from twin.cli import main
+
+
+@pytest.fixture(scope="module")
+def random_model(tmp_path_factory):
+    import torch
+
+    from perception.model import save_tcn
+    from perception.tcn import Tcn, TcnConfig
+
+    torch.manual_seed(0)
+    return save_tcn(Tcn(TcnConfig()), tmp_path_factory.mktemp("model"))
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not physics_available(), reason="twin/episode.py (run_episode) is absent")
+def test_physics_tier_runs_run_episode(tmp_path, random_model, capsys):
+    from reliability.records import OUTCOMES
+
+    out = tmp_path / "p"
+    rc = main(["study", "--quiet", "--trials", "1", "--workers", "1", "--model",
+               str(random_model), "--out", str(out), "--json"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    con = sqlite3.connect(out / "study.sqlite")
+    rows = con.execute("SELECT variant, outcome, insertions FROM trials ORDER BY variant"
+                       ).fetchall()
+    assert [r[0] for r in rows] == ["with_memory", "without_memory"]
+    assert all(r[1] in OUTCOMES and 1 <= r[2] <= 10 for r in rows)
+    n_it = con.execute("SELECT COUNT(*) FROM iterations").fetchone()[0]
+    assert n_it == sum(r[2] for r in rows)
+    assert (out / "report.html").is_file()
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None,
+                    reason="ray is not installed (the optional `cluster` extra)")
+def test_ray_backend_equals_process_pool(tmp_path, capsys):
+    def rows(out):
+        con = sqlite3.connect(out / "study.sqlite")
+        return (con.execute("SELECT * FROM trials ORDER BY variant, trial").fetchall(),
+                con.execute("SELECT * FROM iterations ORDER BY variant, trial, iteration"
+                            ).fetchall())
+
+    base = ["study", "--quiet", "--perception", "matrix", "--trials", "2000", "--unit-size",
+            "250", "--workers", "2"]
+    assert main(base + ["--out", str(tmp_path / "pool")]) == 0
+    assert main(base + ["--backend", "ray", "--out", str(tmp_path / "ray")]) == 0
+    capsys.readouterr()
+    assert rows(tmp_path / "pool") == rows(tmp_path / "ray")

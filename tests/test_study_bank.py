@@ -1,0 +1,150 @@
+"""The bank surrogate tier: nearest-offset draws, batched TCN, same results for 1 and 2 workers."""
+
+import numpy as np
+import pytest
+
+from perception.data import write_folder
+from studies.bank import Bank, BankError, BankPerceiver
+from studies.batched import run_batched, to_episodes
+from twin.regions import region_interval
+
+EDGES, WIDTH, N = [-0.25, 0.25], 0.5, 3
+
+
+def _make_bank(folder, per_region=12, meta=True, skip_status=None, seed=0):
+    rng = np.random.default_rng(seed)
+    series, labels, names, offsets = [], [], [], []
+    for s in range(-N, N + 1):
+        if s == skip_status:
+            continue
+        lo, hi = region_interval(s, EDGES, WIDTH)
+        for j, off in enumerate(np.linspace(lo, hi, per_region, endpoint=False) + 0.01):
+            # The series encodes its label in its mean (a fake classifier reads it back) and
+            # its offset in channel z.
+            x = np.full((66, 3), 10.0 * s) + rng.normal(0, 0.1, (66, 3))
+            x[:, 2] = off
+            series.append(x)
+            labels.append(s)
+            names.append(f"s{s + N}_{j:03d}.txt")
+            offsets.append(off)
+    write_folder(folder, series, labels, names=names)
+    if meta:
+        (folder / "meta.csv").write_text(
+            "file,offset_mm\n" + "".join(f"{n},{o:.6f}\n" for n, o in zip(names, offsets,
+                                                                          strict=True)))
+    return folder
+
+
+class LabelReader:
+    """A classifier that reads the label back from the series (perfect perception)."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def predict(self, batch):
+        self.calls += 1
+        z = np.rint(np.asarray(batch)[:, :, 0].mean(axis=1) / 10.0).astype(np.int64)
+        return z, np.zeros((len(z), 7))
+
+
+def test_draws_nearest_series_of_the_true_region(tmp_path):
+    bank = Bank(_make_bank(tmp_path / "b"), length=66, n=N, neighbors=1)
+    assert bank.has_offsets and len(bank) == 7 * 12
+    q = np.array([0.77, -1.2, 0.0, 1.74])
+    s = np.array([2, -2, 0, 3])
+    idx = bank.draw(s, q, np.random.default_rng(0))
+    np.testing.assert_array_equal(bank.labels[idx], s)
+    for i, k in enumerate(idx):
+        same = np.flatnonzero(bank.labels == s[i])
+        best = same[np.argmin(np.abs(bank.offsets[same] - q[i]))]
+        assert k == best
+    bank3 = Bank(tmp_path / "b", length=66, n=N, neighbors=3)
+    picks = {int(bank3.draw(np.array([2]), np.array([0.77]), np.random.default_rng(i))[0])
+             for i in range(60)}
+    same = np.flatnonzero(bank3.labels == 2)
+    nearest3 = set(same[np.argsort(np.abs(bank3.offsets[same] - 0.77))[:3]].tolist())
+    assert picks == nearest3
+
+
+def test_without_meta_draws_uniformly_in_the_region(tmp_path):
+    bank = Bank(_make_bank(tmp_path / "b", meta=False), length=66, n=N)
+    assert not bank.has_offsets
+    idx = bank.draw(np.full(5000, -1), np.zeros(5000), np.random.default_rng(1))
+    assert set(bank.labels[idx]) == {-1}
+    counts = np.bincount(idx, minlength=len(bank))[bank.labels == -1]
+    assert counts.min() > 300  # all 12 series of L1 are used, ~417 each
+
+
+def test_bank_errors_name_the_problem(tmp_path):
+    with pytest.raises(BankError, match="no series of status 2"):
+        Bank(_make_bank(tmp_path / "a", skip_status=2), length=66, n=N)
+    folder = _make_bank(tmp_path / "b")
+    lines = (folder / "meta.csv").read_text().splitlines()
+    (folder / "meta.csv").write_text("\n".join(lines[:-1]) + "\n")
+    with pytest.raises(BankError, match="no offset_mm for 1 series"):
+        Bank(folder, length=66, n=N)
+    (folder / "meta.csv").write_text("file,offset_mm\nx.txt,abc\n")
+    with pytest.raises(BankError, match=r"meta.csv:2: offset_mm 'abc' is not a number"):
+        Bank(folder, length=66, n=N)
+    with pytest.raises(BankError, match="not found"):
+        Bank(tmp_path / "missing", length=66, n=N)
+
+
+def test_perfect_perception_through_the_bank(tmp_path):
+    from reliability.filter import STUDY_COUNTS, matrix_from_counts
+    from reliability.memory import MemoryModule, NoMemoryPolicy
+
+    bank = Bank(_make_bank(tmp_path / "b"), length=66, n=N, neighbors=2)
+    clf = LabelReader()
+    perceive = BankPerceiver(bank, clf)
+    M = matrix_from_counts(STUDY_COUNTS)
+    offs = np.random.default_rng(2).uniform(-1.75, 1.75, 400)
+    kw = dict(edges_mm=EDGES, width_mm=WIDTH, n=N, max_iterations=10)
+    for policy in (MemoryModule(M), NoMemoryPolicy(M)):
+        eps = to_episodes(run_batched(policy, policy.name, np.arange(400), offs, np.zeros(400),
+                                      perceive, np.random.default_rng(3), **kw))
+        assert all(e.outcome == "correct_stop" for e in eps)
+        assert all(it.perception == it.true_status for e in eps for it in e.iterations)
+    assert clf.calls == 1  # the bank was classified once, in one batch
+    nocache = BankPerceiver(bank, LabelReader(), cache=False)
+    z = nocache(np.array([1, -3]), np.array([0.3, -1.7]), np.random.default_rng(0))
+    np.testing.assert_array_equal(z, [1, -3])
+
+
+@pytest.fixture(scope="module")
+def random_model(tmp_path_factory):
+    import torch
+
+    from perception.model import save_tcn
+    from perception.tcn import Tcn, TcnConfig
+
+    torch.manual_seed(0)
+    return save_tcn(Tcn(TcnConfig()), tmp_path_factory.mktemp("model"))
+
+
+def test_bank_tier_cli_same_for_1_and_2_workers(tmp_path, random_model, capsys):
+    import sqlite3
+
+    from twin.cli import main
+
+    bank = _make_bank(tmp_path / "bank")
+    rows = []
+    for w in (1, 2):
+        out = tmp_path / f"w{w}"
+        rc = main(["study", "--quiet", "--sensor", f"bank:{bank}", "--model", str(random_model),
+                   "--trials", "400", "--unit-size", "100", "--workers", str(w), "--out",
+                   str(out)])
+        captured = capsys.readouterr()
+        assert rc == 0, captured.err
+        assert "bank: 84 series, offsets from meta.csv" in captured.out
+        con = sqlite3.connect(out / "study.sqlite")
+        rows.append((con.execute("SELECT * FROM trials ORDER BY variant, trial").fetchall(),
+                     con.execute("SELECT * FROM iterations ORDER BY variant, trial, iteration"
+                                 ).fetchall()))
+        assert "strokes are assumed independent given the offset" in (
+            out / "report.html").read_text()
+    assert rows[0] == rows[1] and len(rows[0][0]) == 800
+    # The study's offsets went to the bank: iteration-0 offsets are the initial offsets.
+    first = {(r[0], r[1]): r[5] for r in rows[0][1] if r[2] == 0}
+    for r in rows[0][0]:
+        assert first[(r[0], r[1])] == pytest.approx(r[3])

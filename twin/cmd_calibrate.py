@@ -1,0 +1,102 @@
+"""`ffc-twin calibrate edges|fit`: twin calibration.
+
+- `edges`: find the insertable region M = [P_L, P_R] by bisection in the twin (twin/edges.py),
+  print it and, with `--write FILE`, set `regions.edges_mm` of `--scenario-name` in FILE.
+- `fit`: fit the sensor/contact model to real recordings (twin/calibrate_sensor.py, the sensor
+  engineer's module); "not implemented yet" (exit 2) while that module is absent.
+"""
+
+import importlib
+import sys
+
+from twin.cli_common import (
+    CliError,
+    add_json_argument,
+    add_quiet_argument,
+    add_scenario_arguments,
+    emit_json,
+    load_scenario_from_args,
+)
+
+
+def _fit_module():
+    try:
+        return importlib.import_module("twin.calibrate_sensor")
+    except ModuleNotFoundError as e:
+        if e.name == "twin.calibrate_sensor":
+            return None
+        raise
+
+
+def add_arguments(parser):
+    modes = parser.add_subparsers(dest="calibrate_mode", metavar="MODE")
+    modes.required = True
+    edges = modes.add_parser(
+        "edges", help="find P_L, P_R by bisection in the twin",
+        description="Find the insertable region M = [P_L, P_R] (mm) by bisection on twin "
+                    "insertion strokes, as the study did on the rig.")
+    add_scenario_arguments(edges)
+    edges.add_argument("--tol-mm", type=float, default=0.01,
+                       help="bisection stops when the bracket is this narrow (mm, default 0.01)")
+    edges.add_argument("--search-mm", type=float, default=1.5,
+                       help="blocked bracket: this far beyond the geometric edge (mm)")
+    edges.add_argument("--verify-step-mm", type=float, default=0.0,
+                       help="re-probe offsets from 0 to each edge at this step (mm; 0 = off)")
+    edges.add_argument("--write", metavar="FILE", default=None,
+                       help="set regions.edges_mm of --scenario-name in this scenario YAML")
+    add_json_argument(edges)
+    add_quiet_argument(edges)
+    fit = modes.add_parser("fit", help="fit the sensor/contact model to real recordings",
+                           description="Fit the sensor/contact model to real recordings.")
+    module = _fit_module()
+    if module is not None:
+        module.add_arguments(fit)
+    else:
+        fit.add_argument("rest", nargs="*", help="(not implemented yet)")
+
+
+def _run_edges(args) -> int:
+    import math
+
+    from twin.edges import find_edges, write_edges
+
+    if not (math.isfinite(args.tol_mm) and args.tol_mm > 0):
+        raise CliError(f"--tol-mm must be > 0, got {args.tol_mm}")
+    if not (math.isfinite(args.search_mm) and args.search_mm > 0):
+        raise CliError(f"--search-mm must be > 0, got {args.search_mm}")
+    scenario = load_scenario_from_args(args)
+
+    def progress(offset, inserted):
+        if not args.quiet:
+            print(f"  probe {offset:+.4f} mm: {'inserted' if inserted else 'blocked'}",
+                  file=sys.stderr, flush=True)
+
+    try:
+        result = find_edges(scenario, tol_mm=args.tol_mm, search_mm=args.search_mm,
+                            verify_step_mm=args.verify_step_mm, progress=progress)
+    except RuntimeError as e:
+        raise CliError(str(e)) from None
+    p_l, p_r = result.edges_mm
+    print(f"P_L = {p_l:+.4f} mm, P_R = {p_r:+.4f} mm, width {result.width_mm:.4f} mm "
+          f"(geometric capture range {result.geometric_range_mm:.4f} mm; {result.probes} strokes)")
+    if result.non_monotonic:
+        print(f"warning: blocked inside M at {result.non_monotonic} mm (non-monotonic outcome)")
+    if args.write:
+        write_edges(args.write, args.scenario_name, result.edges_mm)
+        print(f"wrote regions.edges_mm = [{p_l:.4f}, {p_r:.4f}] to {args.write}")
+    if args.json:
+        emit_json({"edges_mm": result.edges_mm, "width_mm": result.width_mm,
+                   "geometric_range_mm": result.geometric_range_mm,
+                   "brackets_mm": result.brackets_mm, "probes": result.probes,
+                   "non_monotonic": result.non_monotonic})
+    return 0
+
+
+def run(args) -> int:
+    if args.calibrate_mode == "edges":
+        return _run_edges(args)
+    module = _fit_module()
+    if module is None:
+        print("ffc-twin calibrate fit: not implemented yet", file=sys.stderr)
+        return 2
+    return module.run(args)

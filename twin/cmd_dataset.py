@@ -1,0 +1,86 @@
+"""`ffc-twin dataset generate --per-region N --out DIR --seed S [--workers W]`.
+
+Runs the twin over continuous offsets drawn uniformly within each region (labels −n..n of the
+scenario) with the scenario's domain randomisation (`sensor.randomization`) and writes the series
+in the published format (`index.txt` + one `x y z` file per series, via
+`perception.data.write_folder`) plus `offsets.csv` (the true offset of each series). Series j is
+seeded from child j of `SeedSequence(S)`, so any `--workers` gives the same files.
+"""
+
+from twin.cli_common import (
+    CliError,
+    add_json_argument,
+    add_quiet_argument,
+    add_scenario_arguments,
+    emit_json,
+    progress,
+)
+
+
+def add_arguments(parser):
+    sub = parser.add_subparsers(dest="dataset_command", metavar="ACTION")
+    sub.required = True
+    g = sub.add_parser("generate", help="generate a labelled synthetic dataset",
+                       description=__doc__.split("\n\n")[1])
+    g.add_argument("--per-region", type=int, required=True, metavar="N",
+                   help="series per region (label)")
+    g.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    g.add_argument("--seed", type=int, default=None,
+                   help="random seed (default: the scenario's random_seed)")
+    g.add_argument("--workers", type=int, default=1, help="processes (default 1)")
+    g.add_argument("--engine", choices=("surrogate", "physics"), default="surrogate",
+                   help="surrogate: the calibrated quasi-static contact model (fast, default); "
+                        "physics: one Drake insertion per series (twin.station.run_cycle)")
+    g.add_argument("--force", action="store_true", help="overwrite an existing dataset in DIR")
+    add_scenario_arguments(g)
+    add_json_argument(g)
+    add_quiet_argument(g)
+
+
+def run(args) -> int:
+    import time
+    from pathlib import Path
+
+    import numpy as np
+
+    from twin import dataset as D
+    from twin.cli_common import load_scenario_from_args
+
+    if args.per_region < 1:
+        raise CliError(f"--per-region must be >= 1, got {args.per_region}")
+    if args.workers < 1:
+        raise CliError(f"--workers must be >= 1, got {args.workers}")
+    scenario = load_scenario_from_args(args)
+    seed = scenario.random_seed if args.seed is None else args.seed
+    if seed < 0:
+        raise CliError(f"--seed must be >= 0, got {seed}")
+    out = Path(args.out)
+    if (out / "index.txt").exists() and not args.force:
+        raise CliError(f"{out / 'index.txt'} exists; pass --force to overwrite")
+    quiet = args.quiet or args.json
+    t0 = time.perf_counter()
+
+    def bar(it, total):
+        return progress(it, total=total, desc="dataset", quiet=quiet)
+
+    try:
+        results = D.generate(scenario, args.per_region, seed, workers=args.workers,
+                             engine=args.engine, progress=bar)
+    except RuntimeError as e:
+        raise CliError(str(e)) from None
+    D.write_dataset(out, results, scenario, seed, args.engine, overwrite=args.force)
+    wall = time.perf_counter() - t0
+    lengths = np.array([len(r[3]) for r in results])
+    n = scenario.regions.n
+    counts = {lab: sum(1 for r in results if r[1] == lab) for lab in range(-n, n + 1)}
+    summary = {"out": str(out), "series": len(results), "per_region": counts, "seed": seed,
+               "engine": args.engine, "workers": args.workers,
+               "length_min": int(lengths.min()), "length_max": int(lengths.max()),
+               "wall_s": round(wall, 3)}
+    if not args.json:
+        print(f"wrote {len(results)} series ({args.per_region} per region, labels {-n}..{n}) "
+              f"to {out} in {wall:.1f} s; lengths {lengths.min()}–{lengths.max()} samples; "
+              f"engine {args.engine}, seed {seed}, {args.workers} worker(s)")
+    else:
+        emit_json(summary)
+    return 0

@@ -1,0 +1,248 @@
+"""`ffc-twin view`: serve the twin live in meshcat at a printed http://127.0.0.1:PORT.
+
+By default it runs closed-loop episodes (Algorithm 1) in real time with the belief bars, ghost
+FFCs, overlay text and tactile traces of `twin.meshcat_viz`, and the operator controls in the
+meshcat panel: "Run next iteration" (with `--step`, each stroke waits for it; after an episode,
+it starts the next one), "Stop", and the γ_target slider (applied from the next episode; the red
+line in the bars moves at once). `--station-only` serves the idle station instead (no perception
+model needed). It runs until Ctrl-C, the Stop button, or `--duration S` seconds of wall clock.
+No display is needed: the server only serves the page. `--record FILE.html` writes the last
+episode as a self-contained replay.
+"""
+
+import math
+import sys
+import time
+
+from twin.cli_common import (
+    CliError,
+    add_json_argument,
+    add_scenario_arguments,
+    emit_json,
+    load_scenario_from_args,
+)
+
+POLL_S = 0.05  # wall seconds between looks at the controls while paused
+
+
+def add_arguments(parser):
+    add_scenario_arguments(parser)
+    parser.add_argument("--offset", type=float, default=0.0, metavar="MM",
+                        help="initial lateral offset of the FFC (mm, + = right = world +x)")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="sensor-noise seed of the first episode (default: random_seed); "
+                             "each further episode uses the next one")
+    parser.add_argument("--variant", default="with_memory",
+                        help="controller variant: with_memory (default), without_memory, ...")
+    parser.add_argument("--host", default="127.0.0.1",
+                        help="address to serve on (default 127.0.0.1, loopback only)")
+    parser.add_argument("--port", type=int, default=None,
+                        help="meshcat port (default: first free from 7000); a busy one moves "
+                             "to the next free port, and says so")
+    parser.add_argument("--duration", type=float, default=None, metavar="S",
+                        help="stop after S seconds of wall clock (default: until Ctrl-C/Stop)")
+    parser.add_argument("--realtime", type=float, default=1.0, metavar="RATE",
+                        help="target real-time rate (default 1; 0 = as fast as possible)")
+    parser.add_argument("--step", action="store_true",
+                        help="wait for 'Run next iteration' before each stroke")
+    parser.add_argument("--station-only", action="store_true",
+                        help="serve the idle station, no controller (no perception model needed)")
+    parser.add_argument("--no-ghosts", action="store_true", help="no ghost FFCs")
+    parser.add_argument("--record", metavar="FILE.html", default=None,
+                        help="write the last episode as a self-contained HTML replay")
+    add_json_argument(parser)
+
+
+def _check_args(args, scenario):
+    if not math.isfinite(args.offset) or abs(args.offset) > scenario.arm.max_lateral_mm:
+        raise CliError(f"--offset {args.offset}: must be a finite number of mm within "
+                       f"±{scenario.arm.max_lateral_mm} (arm.max_lateral_mm)")
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise CliError(f"--duration {args.duration}: must be a number of seconds > 0")
+    if not (math.isfinite(args.realtime) and args.realtime >= 0):
+        raise CliError(f"--realtime {args.realtime}: must be >= 0")
+    if args.port is not None and not (args.port == 0 or 1024 <= args.port <= 65535):
+        raise CliError(f"--port {args.port}: must be 0 or 1024..65535")
+    if args.record is not None:
+        from twin.meshcat_replay import check_html_path
+
+        try:
+            check_html_path(args.record)
+        except (ValueError, OSError) as e:
+            raise CliError(f"--record: {e}") from None
+    if not args.station_only:
+        from twin.episode import _check_variant
+
+        try:
+            _check_variant(args.variant)
+        except ValueError as e:
+            raise CliError(f"--variant: {e}") from None
+
+
+class _Session:
+    """Wall-clock budget, Stop button and Ctrl-C, checked between simulation chunks."""
+
+    def __init__(self, duration, controls):
+        self.t0 = time.monotonic()
+        self.duration = duration
+        self.controls = controls
+        self.reason = ""
+
+    def over(self) -> bool:
+        if self.reason:
+            return True
+        if self.duration is not None and time.monotonic() - self.t0 >= self.duration:
+            self.reason = f"--duration {self.duration:g} s reached"
+        elif self.controls.stop_requested():
+            self.reason = "Stop clicked"
+        return bool(self.reason)
+
+    def wait_for_click(self, clicks_seen: int) -> bool:
+        """Block until 'Run next iteration' was clicked more than `clicks_seen` times."""
+        while not self.over():
+            if self.controls.next_clicks() > clicks_seen:
+                return True
+            time.sleep(POLL_S)
+        return False
+
+
+def _build(scenario, args, meshcat, seed, classifier=None):
+    """(diagram, done_fn, iteration_fn) of one episode, or of the idle station."""
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import ConstantVectorSource
+
+    from twin import ports
+    from twin.meshcat_viz import AddEpisodeVisualization
+
+    if args.station_only:
+        from twin.station import MakeStation
+
+        builder = DiagramBuilder()
+        station = builder.AddNamedSystem("station", MakeStation(
+            scenario, offset_mm=args.offset, seed=seed, meshcat=meshcat))
+        idle = builder.AddSystem(ConstantVectorSource([0.0, 0.0]))
+        builder.Connect(idle.get_output_port(), station.GetInputPort(ports.ARM_CYCLE_COMMAND))
+        AddEpisodeVisualization(builder, scenario, meshcat, sources=[station])
+        diagram = builder.Build()
+        return diagram, (lambda root: False), (lambda root: 0)
+    from twin.controller import CONTROLLER_DONE
+    from twin.episode import BuildEpisodeDiagram
+
+    ep = BuildEpisodeDiagram(scenario, args.offset, seed, args.variant, meshcat=meshcat,
+                             classifier=classifier)
+    done_port = ep.controller.GetOutputPort(CONTROLLER_DONE)
+    it_port = ep.controller.GetOutputPort("memory.iteration")
+
+    def done(root):
+        return done_port.Eval(ep.controller.GetMyContextFromRoot(root))[0] > 0.5
+
+    def iteration(root):
+        return int(it_port.Eval(ep.controller.GetMyContextFromRoot(root))[0])
+
+    return ep.diagram, done, iteration
+
+
+def serve(scenario, args, meshcat, controls, classifier=None, out=None):
+    """Run episodes (or the idle station) live in `meshcat` until the session ends.
+
+    Returns (episodes, session, recorder): one dict per episode, the _Session (its `reason`
+    says why it ended) and the last Recorder (None without `args.record`). `classifier`
+    replaces the scenario's perception model (tests).
+    """
+    import dataclasses as dc
+
+    from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
+
+    from twin.meshcat_replay import Recorder
+    from twin.meshcat_viz import GHOSTS
+
+    out = out or sys.stdout
+    seed = scenario.random_seed if args.seed is None else args.seed
+    session = _Session(args.duration, controls)
+    episodes = []
+    clicks = controls.next_clicks()
+    recorder = None
+    try:
+        while not session.over():
+            gamma = controls.gamma_target()
+            s = dc.replace(scenario, memory=dc.replace(scenario.memory, gamma_target=gamma))
+            try:
+                diagram, done, iteration = _build(s, args, meshcat, seed, classifier)
+            except Exception as e:  # the perception model, an impossible offset, ...
+                from perception.model import ModelError
+
+                if isinstance(e, ModelError):
+                    raise CliError(f"perception model: {e} (or use --station-only)") from None
+                raise
+            simulator = Simulator(diagram)
+            ApplySimulatorConfig(s.simulator_config, simulator)
+            simulator.set_target_realtime_rate(args.realtime)
+            recorder = Recorder(meshcat, diagram) if args.record else None
+            if recorder is not None:
+                recorder.start()
+            simulator.Initialize()
+            if args.no_ghosts:
+                meshcat.SetProperty(GHOSTS, "visible", False, 0.0)
+            root = simulator.get_mutable_context()
+            seen = 0
+            chunk = s.visualization.publish_period
+            belief = diagram.GetSubsystemByName("meshcat_belief")
+            shown_gamma = gamma
+            while not session.over() and not done(root):
+                if controls.gamma_target() != shown_gamma:  # the red line follows the slider
+                    shown_gamma = controls.gamma_target()
+                    belief.set_gamma_target(root.get_time(), shown_gamma)
+                if args.step and iteration(root) > seen:
+                    seen = iteration(root)
+                    print(f"  iteration {seen - 1} done; click 'Run next iteration'",
+                          file=out, flush=True)
+                    if not session.wait_for_click(clicks):
+                        break
+                    clicks = controls.next_clicks()
+                simulator.AdvanceTo(root.get_time() + chunk)
+            finished = done(root)
+            episodes.append({"seed": seed, "gamma_target": gamma, "finished": bool(finished),
+                             "sim_time": root.get_time(), "iterations": iteration(root)})
+            print(f"  episode {len(episodes)}: {'finished' if finished else 'interrupted'} "
+                  f"after {iteration(root)} iteration(s), {root.get_time():.2f} s sim",
+                  file=out, flush=True)
+            if recorder is not None:
+                recorder.publish()
+            if not finished or args.station_only:
+                break
+            print("  click 'Run next iteration' for another episode (γ_target from the "
+                  "slider), Stop to end", file=out, flush=True)
+            if not session.wait_for_click(clicks):
+                break
+            clicks = controls.next_clicks()
+            seed += 1
+    except KeyboardInterrupt:
+        session.reason = "Ctrl-C"
+    if not session.reason:
+        session.over()
+    return episodes, session, recorder
+
+
+def run(args) -> int:
+    from twin.meshcat_replay import write_static_html
+    from twin.meshcat_viz import OperatorControls, StartMeshcat
+
+    scenario = load_scenario_from_args(args)
+    _check_args(args, scenario)
+    try:
+        meshcat = StartMeshcat(host=args.host, port=args.port, stream=sys.stdout)
+    except (RuntimeError, ValueError) as e:
+        raise CliError(f"meshcat: {e}") from None
+    url = meshcat.web_url()
+    print(f"meshcat: serving the twin at {url} (Ctrl-C to stop)", flush=True)
+    controls = OperatorControls(meshcat, scenario.memory.gamma_target)
+    episodes, session, recorder = serve(scenario, args, meshcat, controls)
+    if args.record and recorder is not None:
+        path = write_static_html(meshcat, args.record)
+        print(f"meshcat: replay written to {path}", flush=True)
+    print(f"meshcat: stopped ({session.reason or 'done'})", flush=True)
+    controls.remove()
+    if args.json:
+        emit_json({"url": url, "port": meshcat.port(), "stopped": session.reason or "done",
+                   "episodes": episodes, "record": args.record})
+    return 0

@@ -1,0 +1,121 @@
+"""Find the insertable region M = [P_L, P_R] by bisection in the twin, as the study did on the rig.
+
+The study: "the FFC is adjusted to the reference position, either at the left edge (P_L) or the
+right edge (P_R), where is the most edge position that can be successfully inserted". Here each
+probe is one insertion stroke of the twin (`twin.station.run_cycle`) at a lateral offset; the
+bisection keeps an inserted offset `inside` and a blocked offset `outside` and halves the gap
+until it is at most `tol_mm`; the edge reported is the last inserted offset.
+
+The outcome need not be monotonic in the offset (chamfer/corner riding, shared/docs/drake-notes):
+`verify_step_mm` > 0 re-probes offsets from the centre to 0.25 mm past each edge at that step and
+reports in `non_monotonic` those whose outcome disagrees with M (blocked inside, inserted outside).
+"""
+
+import dataclasses as dc
+import math
+from typing import Callable, List
+
+VERIFY_BEYOND_MM = 0.25
+
+
+@dc.dataclass
+class EdgeResult:
+    edges_mm: List[float]  # [P_L, P_R]
+    brackets_mm: List[List[float]]  # per side [inserted, blocked] at the end
+    probes: int
+    geometric_range_mm: float  # clearance + 2 chamfer lead-ins
+    non_monotonic: List[float] = dc.field(default_factory=list)  # outcomes disagreeing with M
+
+    @property
+    def width_mm(self) -> float:
+        return self.edges_mm[1] - self.edges_mm[0]
+
+
+def bisect_edge(inserts: Callable[[float], bool], inside_mm: float, outside_mm: float,
+                tol_mm: float, max_probes: int = 40):
+    """Bisection between an inserted and a blocked offset; returns (inside, outside, probes)."""
+    if not (math.isfinite(tol_mm) and tol_mm > 0):
+        raise ValueError(f"tol_mm must be > 0, got {tol_mm!r}")
+    probes = 0
+    while abs(outside_mm - inside_mm) > tol_mm:
+        if probes >= max_probes:
+            raise RuntimeError(f"bisection did not reach {tol_mm} mm in {max_probes} probes")
+        mid = 0.5 * (inside_mm + outside_mm)
+        probes += 1
+        if inserts(mid):
+            inside_mm = mid
+        else:
+            outside_mm = mid
+    return inside_mm, outside_mm, probes
+
+
+def find_edges(scenario, tol_mm: float = 0.01, search_mm: float = 1.5, verify_step_mm: float = 0.0,
+               inserts: Callable[[float], bool] = None, progress=None) -> EdgeResult:
+    """P_L and P_R (mm) of `scenario`'s station by bisection on run_cycle outcomes.
+
+    `inserts(offset_mm) -> bool` defaults to one twin stroke at that offset; `search_mm` is how
+    far beyond the geometric edge the blocked bracket starts (it must be blocked there).
+    """
+    from twin.station import geometric_capture_range_mm, run_cycle
+
+    if inserts is None:
+        def inserts(offset_mm):
+            result = run_cycle(scenario, offset_mm)
+            if progress is not None:
+                progress(offset_mm, result["inserted"])
+            return result["inserted"]
+
+    geometric = geometric_capture_range_mm(scenario)
+    if not inserts(0.0):
+        raise RuntimeError("the aligned stroke (offset 0 mm) does not insert: no region M to "
+                           "bisect (check socket.clearance, socket.chamfer, motion.insert_depth)")
+    probes = 1
+    edges, brackets = [], []
+    for side in (-1.0, 1.0):
+        far = side * (0.5 * geometric + search_mm)
+        probes += 1
+        if inserts(far):
+            raise RuntimeError(f"an offset of {far:+.3f} mm still inserts: widen search_mm")
+        inside, outside, n = bisect_edge(inserts, 0.0, far, tol_mm)
+        probes += n
+        edges.append(inside)
+        brackets.append([inside, outside])
+    bad = []
+    if verify_step_mm > 0:
+        # Scan each side from the centre to `VERIFY_BEYOND_MM` past the edge: an outcome that
+        # disagrees with M (blocked inside, inserted outside) is non-monotonic.
+        for inside, outside in brackets:
+            k = 1
+            while k * verify_step_mm <= abs(inside) + VERIFY_BEYOND_MM + 1e-9:
+                e = math.copysign(k * verify_step_mm, inside)
+                k += 1
+                if abs(inside) < abs(e) < abs(outside):
+                    continue  # inside the final bracket: either outcome is consistent
+                probes += 1
+                if inserts(e) != (abs(e) <= abs(inside)):
+                    bad.append(round(e, 6))
+    return EdgeResult(edges_mm=edges, brackets_mm=brackets, probes=probes,
+                      geometric_range_mm=geometric, non_monotonic=bad)
+
+
+def write_edges(path, scenario_name: str, edges_mm) -> None:
+    """Set `regions.edges_mm` of one scenario in a YAML file, keeping everything else."""
+    from pathlib import Path
+
+    from pydrake.common.yaml import yaml_dump, yaml_load
+
+    from twin.scenario import DEFAULT_SCENARIO_NAME
+
+    name = scenario_name or DEFAULT_SCENARIO_NAME
+    p = Path(path)
+    tree = {}
+    if p.exists():
+        tree = yaml_load(filename=str(p)) or {}
+        if not isinstance(tree, dict):
+            raise ValueError(f"{p}: not a map of named scenarios")
+    node = tree.setdefault(name, {}) or {}
+    tree[name] = node
+    regions = node.setdefault("regions", {}) or {}
+    node["regions"] = regions
+    regions["edges_mm"] = [round(float(e), 4) for e in edges_mm]
+    p.write_text(yaml_dump(tree))
