@@ -14,6 +14,9 @@ from twin.cli_common import (
     add_scenario_arguments,
 )
 
+TRAIN_OPTIONS = ("epochs", "patience", "val_fraction", "batch_size", "lr", "gain_jitter",
+                 "offset_jitter", "noise_std", "max_shift", "ema_decay")
+
 
 def add_arguments(parser):
     import argparse
@@ -25,7 +28,7 @@ def add_arguments(parser):
     parser.add_argument("--out", metavar="DIR", required=True, help="model folder to write")
     parser.add_argument("--seed", type=int, default=None,
                         help="random seed (default: the scenario's random_seed)")
-    parser.add_argument("--epochs", type=int, default=None, help="maximum epochs (default 400)")
+    parser.add_argument("--epochs", type=int, default=None, help="maximum epochs (default 300)")
     parser.add_argument("--patience", type=int, default=None,
                         help="early-stopping patience in epochs (default 100)")
     parser.add_argument("--val-fraction", type=float, default=None,
@@ -35,8 +38,18 @@ def add_arguments(parser):
     parser.add_argument("--normalize", action=argparse.BooleanOptionalAction, default=None,
                         help="per-channel input normalisation (default: the scenario's "
                              "perception.normalize, off)")
-    parser.add_argument("--no-augment", action="store_true",
-                        help="no gain/offset jitter, time shift or noise")
+    parser.add_argument("--dropout", type=float, default=None,
+                        help="TCN dropout (default: TcnConfig's, 0.1)")
+    parser.add_argument("--gain-jitter", type=float, default=None,
+                        help="augmentation: per-channel gain factor 1 +- U(this) (default 0)")
+    parser.add_argument("--offset-jitter", type=float, default=None,
+                        help="augmentation: per-channel offset +- U(this) counts (default 0)")
+    parser.add_argument("--noise-std", type=float, default=None,
+                        help="augmentation: white noise sigma in counts (default 0)")
+    parser.add_argument("--max-shift", type=int, default=None,
+                        help="augmentation: time shift +- samples (default 0)")
+    parser.add_argument("--ema-decay", type=float, default=None,
+                        help="weight moving average per step, 0 = off (default 0)")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     parser.add_argument("--force", action="store_true",
                         help="overwrite a model already in --out")
@@ -69,12 +82,10 @@ def run(args) -> int:
     torch.set_num_threads(args.threads)
 
     cfg = TrainConfig(seed=seed)
-    for name in ("epochs", "patience", "val_fraction", "batch_size", "lr"):
+    for name in TRAIN_OPTIONS:
         value = getattr(args, name)
         if value is not None:
             cfg = dc.replace(cfg, **{name: value})
-    if args.no_augment:
-        cfg = dc.replace(cfg, gain_jitter=0.0, offset_jitter=0.0, noise_std=0.0, max_shift=0)
     try:
         cfg.validate()
     except ValueError as e:
@@ -98,8 +109,13 @@ def run(args) -> int:
         raise CliError("validation split is empty (more data or a larger --val-fraction)")
 
     normalize = pc.normalize if args.normalize is None else args.normalize
-    tcn_config = TcnConfig(length=pc.length, normalize=normalize,
-                           n_classes=2 * scenario.regions.n + 1)
+    try:
+        tcn_config = TcnConfig(length=pc.length, normalize=normalize,
+                               n_classes=2 * scenario.regions.n + 1)
+        if args.dropout is not None:
+            tcn_config = TcnConfig.from_dict(dict(tcn_config.to_dict(), dropout=args.dropout))
+    except ValueError as e:
+        raise CliError(str(e)) from None
     print(f"training on {len(train_set)} series ({synthetic_n} synthetic), validating on "
           f"{len(valid_set)} real series; {len(real.duplicates)} duplicate(s) dropped; "
           f"seed {seed}")
@@ -155,14 +171,12 @@ def _command_line(args, seed) -> str:
     for d in args.synthetic:
         words += ["--synthetic", str(d)]
     words += ["--out", str(args.out), "--seed", str(seed)]
-    for name in ("epochs", "patience", "val_fraction", "batch_size", "lr"):
+    for name in TRAIN_OPTIONS + ("dropout",):
         value = getattr(args, name)
         if value is not None:
             words += ["--" + name.replace("_", "-"), str(value)]
     if args.normalize is not None:
         words.append("--normalize" if args.normalize else "--no-normalize")
-    if args.no_augment:
-        words.append("--no-augment")
     words += ["--threads", str(args.threads)]
     if args.scenario:
         words += ["--scenario", str(args.scenario)]

@@ -26,7 +26,7 @@ class TcnConfig:
     channels: list[int] = dc.field(default_factory=lambda: [16, 32, 64])
     dilations: list[int] = dc.field(default_factory=lambda: [1, 2, 4])
     kernel_size: int = 4
-    dropout: float = 0.2
+    dropout: float = 0.1
     n_classes: int = 7
     # Fixed series length T the model was trained on (series are truncated/padded to it).
     length: int = 66

@@ -22,22 +22,24 @@ from perception.tcn import Tcn, TcnConfig
 @dc.dataclass
 class TrainConfig:
     seed: int = 0
-    epochs: int = 400
+    epochs: int = 300
     batch_size: int = 32
     lr: float = 3e-3
     weight_decay: float = 1e-2
     # Stop after this many epochs without a better validation macro-F1 (ties: lower loss).
     patience: int = 100
     val_fraction: float = 0.2
-    # Augmentation of training series (counts are raw sensor units):
-    gain_jitter: float = 0.10  # per-series per-channel gain factor 1 +- U(gain_jitter)
-    offset_jitter: float = 3.0  # per-series per-channel additive offset +- U(counts)
-    noise_std: float = 1.0  # white noise (counts)
-    max_shift: int = 3  # start shifted by +- this many samples (edge-padded)
-    label_smoothing: float = 0.05
-    # Validation and the saved model use an exponential moving average of the weights
-    # (per optimiser step; 0 = the raw weights). Smooths the epoch-to-epoch jitter.
-    ema_decay: float = 0.99
+    # Augmentation of training series (counts are raw sensor units). Off by default: on the
+    # published data it did not beat plain training (gain jitter hurt: the force magnitude
+    # separates R2 from R3). Kept for twin data and experiments.
+    gain_jitter: float = 0.0  # per-series per-channel gain factor 1 +- U(gain_jitter)
+    offset_jitter: float = 0.0  # per-series per-channel additive offset +- U(counts)
+    noise_std: float = 0.0  # white noise (counts)
+    max_shift: int = 0  # start shifted by +- this many samples (edge-padded)
+    label_smoothing: float = 0.0
+    # >0: validation and the saved model use an exponential moving average of the weights
+    # (per optimiser step); 0 = the raw weights.
+    ema_decay: float = 0.0
 
     def validate(self):
         def bad(field, why):

@@ -189,26 +189,39 @@ def write_frontier_csv(rows, path):
 
 
 def plot_frontier(rows, path, title="Algorithm 1: exact P(false stop) vs E[insertions]"):
+    """One panel per boundary rule; colour = α, line = policy, × = the no-memory baseline."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 5))
     floor = 1e-18  # a zero probability drawn on the log axis
-    keys = sorted({(r["policy"], r["boundary"], r["alpha"]) for r in rows})
-    markers = {"with_memory": "o-", "bayes_stop": "s--", "without_memory": "x"}
-    for name, b, alpha in keys:
-        sel = [r for r in rows if (r["policy"], r["boundary"], r["alpha"]) == (name, b, alpha)]
-        xs = [r["e_insertions"] for r in sel]
-        ys = [max(r["p_false_stop"], floor) for r in sel]
-        label = f"{name}, α={alpha:g}" + ("" if name == "without_memory" else f", {b}")
-        ax.semilogy(xs, ys, markers.get(name, "^-"), label=label, ms=4)
-    ax.set_xlabel("E[insertions] per episode (a no stop counts K)")
-    ax.set_ylabel("P(false stop)")
-    ax.set_title(title)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    boundaries = sorted({r["boundary"] for r in rows if r["policy"] != "without_memory"}) or [""]
+    alphas = sorted({r["alpha"] for r in rows})
+    colours = {a: plt.cm.viridis(i / max(1, len(alphas) - 1) * 0.85) for i, a in
+               enumerate(alphas)}
+    styles = {"with_memory": ("o", "-"), "bayes_stop": ("s", "--")}
+    base = [r for r in rows if r["policy"] == "without_memory"]
+    fig, axes = plt.subplots(1, len(boundaries), figsize=(6.5 * len(boundaries), 5),
+                             sharey=True, squeeze=False)
+    for ax, b in zip(axes[0], boundaries, strict=True):
+        for name in sorted({r["policy"] for r in rows} - {"without_memory"}):
+            for a in alphas:
+                sel = [r for r in rows if (r["policy"], r["boundary"], r["alpha"]) == (name, b, a)]
+                if not sel:
+                    continue
+                m, ls = styles.get(name, ("^", ":"))
+                ax.semilogy([r["e_insertions"] for r in sel],
+                            [max(r["p_false_stop"], floor) for r in sel], marker=m, ls=ls,
+                            color=colours[a], ms=4, label=f"{name}, α={a:g}")
+        if base:
+            ax.semilogy([base[0]["e_insertions"]], [max(base[0]["p_false_stop"], floor)], "kx",
+                        ms=8, label="without_memory")
+        ax.set_xlabel("E[insertions] per episode (a no stop counts K)")
+        ax.set_title(f"{title}\nboundary: {b}" if b else title, fontsize=10)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[0][0].set_ylabel("P(false stop)")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -5,8 +5,8 @@ with `perception.data.load_folder`) of real or twin-generated series — and per
 TCN, batched across all live episodes (`studies.batched.run_batched`).
 
 Which series a stroke gets:
-- if the folder has a `meta.csv` with columns `file,offset_mm` (the twin's dataset generator
-  writes it), one of the `k` series of the stroke's true region whose recorded offsets are
+- if the folder has a `meta.csv` (or the dataset generator's `offsets.csv`) with columns
+  `file,offset_mm`, one of the `k` series of the stroke's true region whose recorded offsets are
   nearest to the stroke's continuous offset, uniformly (`study.bank_neighbors`, default 5;
   k = 1 is strictly the nearest);
 - otherwise one series of the true region, uniformly.
@@ -32,6 +32,9 @@ from pathlib import Path
 import numpy as np
 
 META_NAME = "meta.csv"
+# The twin's dataset generator (`ffc-twin dataset`) writes `offsets.csv` (file,label,offset_mm,
+# after a `#` comment line); either name is read, meta.csv first.
+META_NAMES = (META_NAME, "offsets.csv")
 
 
 class BankError(ValueError):
@@ -39,28 +42,36 @@ class BankError(ValueError):
 
 
 def _read_meta(folder: Path):
-    path = folder / META_NAME
-    if not path.is_file():
+    """{file name: offset_mm} from meta.csv / offsets.csv, or None when neither exists."""
+    path = next((folder / n for n in META_NAMES if (folder / n).is_file()), None)
+    if path is None:
         return None
     with open(path, newline="", encoding="utf-8-sig") as f:
-        reader = csv.DictReader(f)
-        cols = [c.strip() for c in (reader.fieldnames or [])]
-        if "file" not in cols or "offset_mm" not in cols:
-            raise BankError(f"{path}: needs columns file,offset_mm, has {cols}")
-        out = {}
-        for lineno, row in enumerate(reader, start=2):
-            row = {k.strip(): (v or "").strip() for k, v in row.items() if k is not None}
-            name = row["file"]
-            try:
-                off = float(row["offset_mm"])
-            except ValueError:
-                raise BankError(f"{path}:{lineno}: offset_mm {row['offset_mm']!r} is not a "
-                                f"number") from None
-            if not np.isfinite(off):
-                raise BankError(f"{path}:{lineno}: offset_mm {row['offset_mm']!r} not finite")
-            if name in out:
-                raise BankError(f"{path}:{lineno}: file {name!r} listed twice")
-            out[name] = off
+        lines = list(f)
+    # Comment (`#`) and blank lines are skipped; errors still name the file's own line numbers.
+    keep = [(i, ln) for i, ln in enumerate(lines, start=1)
+            if ln.strip() and not ln.lstrip().startswith("#")]
+    if not keep:
+        raise BankError(f"{path}: empty (needs a header file,offset_mm and one row per series)")
+    header = [c.strip() for c in next(csv.reader([keep[0][1]]))]
+    if "file" not in header or "offset_mm" not in header:
+        raise BankError(f"{path}:{keep[0][0]}: needs columns file,offset_mm, has {header}")
+    i_file, i_off = header.index("file"), header.index("offset_mm")
+    out = {}
+    for lineno, line in keep[1:]:
+        cells = [c.strip() for c in next(csv.reader([line]))]
+        if len(cells) != len(header):
+            raise BankError(f"{path}:{lineno}: {len(cells)} columns, header has {len(header)}")
+        name, text = cells[i_file], cells[i_off]
+        try:
+            off = float(text)
+        except ValueError:
+            raise BankError(f"{path}:{lineno}: offset_mm {text!r} is not a number") from None
+        if not np.isfinite(off):
+            raise BankError(f"{path}:{lineno}: offset_mm {text!r} is not finite")
+        if name in out:
+            raise BankError(f"{path}:{lineno}: file {name!r} listed twice")
+        out[name] = off
     return out
 
 
@@ -68,7 +79,7 @@ def bank_fingerprint(folder) -> str:
     """SHA-256 over index.txt and meta.csv (identity of a bank for `--resume`)."""
     folder = Path(folder)
     h = hashlib.sha256()
-    for name in ("index.txt", META_NAME):
+    for name in ("index.txt",) + META_NAMES:
         p = folder / name
         h.update(name.encode())
         if p.is_file():
@@ -105,11 +116,12 @@ class Bank:
         self.labels = np.asarray(data.labels, dtype=np.int64)
         self.files = [Path(f).name for f in data.files]
         meta = _read_meta(folder)
+        self.meta_path = next((folder / n for n in META_NAMES if (folder / n).is_file()), None)
         self.has_offsets = meta is not None
         if meta is not None:
             missing = [f for f in self.files if f not in meta]
             if missing:
-                raise BankError(f"{folder / META_NAME}: no offset_mm for {len(missing)} "
+                raise BankError(f"{self.meta_path}: no offset_mm for {len(missing)} "
                                 f"series, e.g. {missing[0]!r}")
             self.offsets = np.array([meta[f] for f in self.files], float)
         else:

@@ -33,12 +33,13 @@ def test_one_iteration_then_next_request():
     assert log.step == WAIT_MEMORY
     assert step(log, status=(1, 0, 0, 0), pseq=1, it=0) is log  # memory not updated yet
     log = step(log, status=(1, 0, 0, 0), pseq=1, z=2, it=1, u=-2, est=2, rel=0.98)
-    assert log.step == REQUEST and log.action == -2 and len(log.rows) == 1
+    # recorded, and the next cycle requested at once with u = memory.next_action
+    assert (log.step, log.seq, log.action) == (WAIT_CYCLE, 2, -2) and len(log.rows) == 1
     row = log.rows[0]
     assert (row.iteration, row.action, row.perception, row.estimate, row.stop) == (0, 0, 2, 2,
                                                                                   False)
-    log = step(log, status=(1, 0, 0, 0))
-    assert (log.step, log.seq, log.action) == (WAIT_CYCLE, 2, -2)
+    assert step(log, status=(1, 0, 0, 0)) is log  # waits for cycle 2
+    assert REQUEST == 0
 
 
 def test_stop_and_iteration_cap_and_faults():

@@ -139,7 +139,6 @@ def test_view_step_mode_waits_for_the_button():
     """--step: each stroke waits for 'Run next iteration'; Stop ends the session."""
     import argparse
     import io
-    import threading
 
     from test_meshcat_browser import ConstantClassifier
 
@@ -158,24 +157,19 @@ def test_view_step_mode_waits_for_the_button():
     clicks = []
 
     def operator():
-        # Click "next" whenever the view says it waits, then Stop after the second episode.
-        while True:
-            time.sleep(0.1)
-            text = out.getvalue()
-            if text.count("episode ") >= 2 or len(clicks) > 20:
-                meshcat._InjectWebsocketMessage(
-                    _browser_message({"type": "button", "name": mv.STOP_BUTTON}))
-                return
-            if text.count("click 'Run next iteration'") > len(clicks):
-                clicks.append(time.monotonic())
-                meshcat._InjectWebsocketMessage(
-                    _browser_message({"type": "button", "name": mv.NEXT_BUTTON}))
+        # While the view waits: click "next" once per prompt, Stop after the second episode.
+        text = out.getvalue()
+        if text.count("  episode ") >= 2 or len(clicks) > 20:
+            meshcat._InjectWebsocketMessage(
+                _browser_message({"type": "button", "name": mv.STOP_BUTTON}))
+        elif text.count("click 'Run next iteration'") > len(clicks):
+            clicks.append(time.monotonic())
+            meshcat._InjectWebsocketMessage(
+                _browser_message({"type": "button", "name": mv.NEXT_BUTTON}))
 
-    thread = threading.Thread(target=operator, daemon=True)
-    thread.start()
     episodes, session, _ = cmd_view.serve(scenario, args, meshcat, controls,
-                                          classifier=ConstantClassifier(), out=out)
-    thread.join(timeout=10)
+                                          classifier=ConstantClassifier(), out=out,
+                                          on_wait=operator)
     text = out.getvalue()
     assert session.reason == "Stop clicked", text
     assert len(episodes) >= 2 and episodes[0]["finished"], text

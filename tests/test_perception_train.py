@@ -215,3 +215,20 @@ def test_default_model_shipped_files():
     doc = load_matrix(d / "perception_matrix.json")
     assert doc["split"] == "validation"
     assert (d / "model.safetensors").stat().st_size < 1_000_000
+
+
+def test_default_model_validation_split_reproduces_its_card(published_data, capsys):
+    from perception.model import default_model_dir
+
+    d = default_model_dir()
+    saved = json.loads((d / "validation_confusion.json").read_text())
+    rc, out, err = _run_cli(["perception", "evaluate", "--data",
+                             str(published_data / "train_valid_set"), "--data",
+                             str(published_data / "offset_sweep"), "--split", "validation",
+                             "--json"], capsys)
+    assert rc == 0, err
+    res = json.loads(out.strip().splitlines()[-1])
+    assert res["n"] == saved["n"]
+    assert res["confusion"] == saved["confusion"]
+    matrix = load_matrix(d / "perception_matrix.json")
+    assert matrix["counts"] == saved["confusion"]

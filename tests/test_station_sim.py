@@ -151,3 +151,46 @@ def test_truth_status_matches_the_region_labels(scenario):
         got = station.GetOutputPort(ports.TRUTH_STATUS).Eval(ctx)[0]
         assert got == status_of_offset(e_true, r.edges_mm, r.width_mm, r.n)
         assert got == expected
+
+
+def test_consecutive_cycles_blocked_then_corrected(scenario):
+    """Algorithm 1's use: a blocked stroke at +1 mm, then a -1 mm move inserts."""
+    from pydrake.systems.analysis import Simulator
+
+    from twin.station import MakeStation, cycle_duration
+
+    station = MakeStation(scenario, offset_mm=1.0, seed=2)
+    ctx = station.CreateDefaultContext()
+    cmd = station.GetInputPort(ports.ARM_CYCLE_COMMAND)
+    sim = Simulator(station, ctx)
+    outcomes, offsets, seqs = [], [], []
+    for seq, move in ((1, 0.0), (2, -1.0)):
+        cmd.FixValue(ctx, [float(seq), move])
+        sim.AdvanceTo(ctx.get_time() + cycle_duration(scenario, move) + 0.03)
+        status = station.GetOutputPort(ports.ARM_STATUS).Eval(ctx)
+        assert int(status[0]) == seq and status[2] == 0.0
+        outcomes.append(station.GetOutputPort(ports.TRUTH_INSERTED).Eval(ctx)[0])
+        offsets.append(station.GetOutputPort(ports.TRUTH_OFFSET_MM).Eval(ctx)[0])
+        seqs.append(station.GetOutputPort(ports.TACTILE_STROKE).Eval(ctx).seq)
+    assert outcomes == [0.0, 1.0]
+    assert seqs == [1, 2]
+    assert offsets[1] == pytest.approx(0.0, abs=0.01)
+
+
+def test_nan_state_fails_the_monitor_with_a_clear_message(scenario):
+    from pydrake.math import RigidTransform
+    from pydrake.multibody.math import SpatialVelocity
+
+    from twin.station import MakeStation
+
+    station = MakeStation(scenario, with_sensor=False)
+    monitor = station.GetSubsystemByName("monitor")
+    n = station.GetSubsystemByName("plant").num_bodies()
+    ctx = monitor.CreateDefaultContext()
+    monitor.velocities_input.FixValue(ctx, [SpatialVelocity.Zero()] * n)
+    monitor.active_input.FixValue(ctx, [0.0])
+    monitor.poses_input.FixValue(ctx, [RigidTransform()] * n)
+    monitor.EvalUniquePeriodicDiscreteUpdate(ctx)  # a finite state passes
+    monitor.poses_input.FixValue(ctx, [RigidTransform([float("nan"), 0.0, 0.0])] * n)
+    with pytest.raises(RuntimeError, match="diverged.*NaN"):
+        monitor.EvalUniquePeriodicDiscreteUpdate(ctx)

@@ -86,6 +86,16 @@ def test_bank_errors_name_the_problem(tmp_path):
     (folder / "meta.csv").write_text("file,offset_mm\nx.txt,abc\n")
     with pytest.raises(BankError, match=r"meta.csv:2: offset_mm 'abc' is not a number"):
         Bank(folder, length=66, n=N)
+    # The dataset generator's offsets.csv (comment line, extra label column) is read too.
+    (folder / "meta.csv").unlink()
+    (folder / "offsets.csv").write_text("# ffc-twin dataset\nfile,label,offset_mm\n"
+                                        + "".join(row.split(",")[0] + ",0," + row.split(",")[1]
+                                                  + "\n" for row in lines[1:]))
+    bank = Bank(folder, length=66, n=N)
+    assert bank.has_offsets and bank.meta_path.name == "offsets.csv"
+    (folder / "offsets.csv").write_text("# c\nfile,label,offset_mm\na.txt,1\n")
+    with pytest.raises(BankError, match=r"offsets.csv:3: 2 columns, header has 3"):
+        Bank(folder, length=66, n=N)
     with pytest.raises(BankError, match="not found"):
         Bank(tmp_path / "missing", length=66, n=N)
 

@@ -132,3 +132,28 @@ def test_physics_tier_missing_fails_clearly(tmp_path, capsys, monkeypatch):
     rc, _, err = _run(capsys, "--model", model, "--out", out)
     assert rc == 2 and "physics tier needs twin/episode.py" in err
     assert not out.exists()
+
+
+def test_report_embeds_a_replay_html(tmp_path, capsys):
+    """The meshcat replay hook: a replay file given to the report is embedded (srcdoc)."""
+    from studies import report
+    from studies.store import StudyStore
+    from twin.regions import offset_range
+    from twin.scenario import LoadScenario
+
+    out = tmp_path / "s"
+    rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 40, "--out", out)
+    assert rc == 0, err
+    replay = tmp_path / "replay.html"
+    replay.write_text("<html><body><p>meshcat \"scene\" & <b>trial 0</b></p></body></html>")
+    sc = LoadScenario()
+    store = StudyStore(out / "study.sqlite")
+    try:
+        report.build(store, out, sc, tier="matrix", variants=("with_memory", "without_memory"),
+                     offset_range_mm=offset_range(sc.regions.edges_mm, 1.5), wall_s=1.0,
+                     info={}, replay_html=replay)
+    finally:
+        store.close()
+    html = (out / "report.html").read_text()
+    assert "<h2>Meshcat replay</h2>" in html and "srcdoc=" in html
+    assert "meshcat &quot;scene&quot; &amp; &lt;b&gt;trial 0" in html

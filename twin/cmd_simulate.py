@@ -24,8 +24,9 @@ def add_arguments(parser):
                              "the first z = 0")
     parser.add_argument("--meshcat", action="store_true",
                         help="show the episode in meshcat on 127.0.0.1 (recorded; replayable)")
-    parser.add_argument("--meshcat-html", metavar="FILE", default=None,
-                        help="with --meshcat: save the recording as a self-contained HTML file")
+    parser.add_argument("--record", "--meshcat-html", dest="meshcat_html", metavar="FILE.html",
+                        default=None,
+                        help="save the episode as a self-contained HTML replay (implies --meshcat)")
     add_json_argument(parser)
 
 
@@ -43,10 +44,16 @@ def run(args) -> int:
     seed = scenario.random_seed if args.seed is None else args.seed
     variant = "without_memory" if args.no_memory else "with_memory"
     meshcat = None
-    if args.meshcat:
-        from pydrake.geometry import Meshcat, MeshcatParams
+    if args.meshcat or args.meshcat_html:
+        from twin.meshcat_replay import check_html_path
+        from twin.meshcat_viz import StartMeshcat
 
-        meshcat = Meshcat(MeshcatParams(host="localhost"))
+        if args.meshcat_html:
+            try:
+                check_html_path(args.meshcat_html)
+            except (ValueError, OSError) as e:
+                raise CliError(f"--record: {e}") from None
+        meshcat = StartMeshcat(host="127.0.0.1")  # loopback; a busy port moves on, and says so
         print(f"meshcat: {meshcat.web_url()}", file=sys.stderr)
     from perception.model import ModelError
     from twin.episode import format_iteration_table, run_episode
@@ -57,8 +64,9 @@ def run(args) -> int:
         raise CliError(f"perception model: {e}") from e
     print(format_iteration_table(record))
     if meshcat is not None and args.meshcat_html:
-        with open(args.meshcat_html, "w") as f:
-            f.write(meshcat.StaticHtml())
+        from twin.meshcat_replay import write_static_html
+
+        write_static_html(meshcat, args.meshcat_html)
         print(f"meshcat recording saved to {args.meshcat_html}", file=sys.stderr)
     if args.json:
         emit_json(dc.asdict(record))

@@ -82,7 +82,8 @@ def _check_args(args, scenario):
 class _Session:
     """Wall-clock budget, Stop button and Ctrl-C, checked between simulation chunks."""
 
-    def __init__(self, duration, controls):
+    def __init__(self, duration, controls, on_wait=None):
+        self.on_wait = on_wait  # called while paused (tests click the buttons from it)
         self.t0 = time.monotonic()
         self.duration = duration
         self.controls = controls
@@ -99,11 +100,14 @@ class _Session:
 
     def wait_for_click(self, clicks_seen: int) -> bool:
         """Block until 'Run next iteration' was clicked more than `clicks_seen` times."""
-        while not self.over():
+        while True:
+            if self.on_wait is not None:
+                self.on_wait()
+            if self.over():
+                return False
             if self.controls.next_clicks() > clicks_seen:
                 return True
             time.sleep(POLL_S)
-        return False
 
 
 def _build(scenario, args, meshcat, seed, classifier=None):
@@ -142,12 +146,13 @@ def _build(scenario, args, meshcat, seed, classifier=None):
     return ep.diagram, done, iteration
 
 
-def serve(scenario, args, meshcat, controls, classifier=None, out=None):
+def serve(scenario, args, meshcat, controls, classifier=None, out=None, on_wait=None):
     """Run episodes (or the idle station) live in `meshcat` until the session ends.
 
     Returns (episodes, session, recorder): one dict per episode, the _Session (its `reason`
     says why it ended) and the last Recorder (None without `args.record`). `classifier`
-    replaces the scenario's perception model (tests).
+    replaces the scenario's perception model and `on_wait()` runs while paused for a click
+    (both for tests; Meshcat must be driven from this thread).
     """
     import dataclasses as dc
 
@@ -158,7 +163,7 @@ def serve(scenario, args, meshcat, controls, classifier=None, out=None):
 
     out = out or sys.stdout
     seed = scenario.random_seed if args.seed is None else args.seed
-    session = _Session(args.duration, controls)
+    session = _Session(args.duration, controls, on_wait)
     episodes = []
     clicks = controls.next_clicks()
     recorder = None

@@ -105,7 +105,8 @@ def next_step(log: ControllerLog, *, t: float, arm_status, perception_seq: int, 
             if abs(u) > n:
                 return dc.replace(log, rows=rows, done=True, fault_code=ErrorCode.COMMAND_REJECTED,
                                   fault=f"memory.next_action {u} beyond ±{n} regions")
-            return dc.replace(log, rows=rows, step=REQUEST, action=u, t_wait=t)
+            # the next cycle is requested in the same decision (no idle period of physics)
+            return dc.replace(log, rows=rows, step=WAIT_CYCLE, seq=log.seq + 1, action=u, t_wait=t)
         if t - log.t_wait > memory_timeout:
             return dc.replace(log, done=True, fault_code=ErrorCode.SENSOR_LINK,
                               fault=f"no perception/memory update for stroke {log.seq} within "

@@ -193,6 +193,24 @@ def draw_offset(label: int, scenario, rng) -> float:
     return float(rng.uniform(lo, hi))
 
 
+def physics_scenario(scenario, p: StrokeParams, sensor_cfg):
+    """The scenario of one randomised physics stroke: friction, pad and FFC stiffness, stroke
+    speed and depth and the sensor from the draw. (The station takes no grip misalignment, so
+    the yaw/pitch draws only act in the surrogate.)"""
+    nominal = nominal_params(scenario)
+    pad_scale = float(p.k_pad[0] / nominal.k_pad[0])
+    rot_scale = float(p.k_rot[0] / nominal.k_rot[0])
+    ffc = dc.replace(scenario.ffc, friction=p.friction,
+                     bending_stiffness=scenario.ffc.bending_stiffness * p.k_ffc / nominal.k_ffc)
+    pad = dc.replace(scenario.pad,
+                     force_stiffness=[k * pad_scale for k in scenario.pad.force_stiffness],
+                     torque_stiffness=[k * rot_scale for k in scenario.pad.torque_stiffness])
+    motion = dc.replace(scenario.motion,
+                        insert_speed=scenario.motion.insert_speed * p.speed / nominal.speed,
+                        insert_depth=scenario.motion.insert_depth * p.depth / nominal.depth)
+    return dc.replace(scenario, ffc=ffc, pad=pad, motion=motion, sensor=sensor_cfg)
+
+
 def _physics_series(scenario, offset_mm, seed):
     try:
         from twin import station
@@ -202,8 +220,11 @@ def _physics_series(scenario, offset_mm, seed):
                                "not in this checkout yet; use --engine surrogate") from None
         raise
     result = station.run_cycle(scenario, offset_mm, seed=seed)
-    counts = getattr(result, "counts", result)
-    return np.asarray(counts, float)
+    series = result["series"]
+    if series is None or len(series.counts) == 0:
+        raise RuntimeError(f"the physics stroke at offset {offset_mm:+.3f} mm recorded no "
+                           f"tactile series")
+    return np.asarray(series.counts, float)
 
 
 _SCENARIOS = {}
@@ -230,8 +251,7 @@ def generate_one(task):
     sensor_seed = int(noise_seed.generate_state(1)[0])
     if engine == "physics":
         p, cfg = randomized(scenario, rng)
-        sc = dc.replace(scenario, sensor=cfg)
-        counts = _physics_series(sc, offset, sensor_seed)
+        counts = _physics_series(physics_scenario(scenario, p, cfg), offset, sensor_seed)
     else:
         p, cfg = randomized(scenario, rng)
         q = surrogate_deformation(offset, scenario, p)

@@ -13,18 +13,18 @@ reports in `non_monotonic` those whose outcome disagrees with M (blocked inside,
 
 import dataclasses as dc
 import math
-from typing import Callable, List
+from collections.abc import Callable
 
 VERIFY_BEYOND_MM = 0.25
 
 
 @dc.dataclass
 class EdgeResult:
-    edges_mm: List[float]  # [P_L, P_R]
-    brackets_mm: List[List[float]]  # per side [inserted, blocked] at the end
+    edges_mm: list[float]  # [P_L, P_R]
+    brackets_mm: list[list[float]]  # per side [inserted, blocked] at the end
     probes: int
     geometric_range_mm: float  # clearance + 2 chamfer lead-ins
-    non_monotonic: List[float] = dc.field(default_factory=list)  # outcomes disagreeing with M
+    non_monotonic: list[float] = dc.field(default_factory=list)  # outcomes disagreeing with M
 
     @property
     def width_mm(self) -> float:

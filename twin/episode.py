@@ -19,7 +19,6 @@ import math
 import time
 
 import numpy as np
-from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import EventStatus, LeafSystem
 
 from reliability.records import EpisodeRecord, IterationRecord, classify_outcome
@@ -37,50 +36,54 @@ VARIANTS = ("with_memory", "without_memory")
 UNKNOWN_STATUS = -99
 
 
-@dc.dataclass(frozen=True)
-class TruthLog:
-    was_active: bool = False
-    pending: tuple = (math.nan, 0)  # (offset_mm, status) at the current stroke's start
-    completed: int = 0
-    strokes: tuple = ()  # (seq, offset_mm, status, inserted)
-
-
 class TruthRecorder(LeafSystem):
     """Samples the sim-only truth at each stroke: offset and status at its start, inserted at
-    the cycle's completion."""
+    the cycle's completion. Discrete state (cheap to copy every 5 ms):
+    [was_active, pending_offset_mm, pending_status, completed, count, (seq, offset_mm, status,
+    inserted) × max_strokes]."""
 
-    def __init__(self, period: float = 0.005):
+    _HEAD = 5
+
+    def __init__(self, max_strokes: int, period: float = 0.005):
         super().__init__()
-        self._state = self.DeclareAbstractState(AbstractValue.Make(TruthLog()))
+        self._max = int(max_strokes)
+        x0 = np.zeros(self._HEAD + 4 * self._max)
+        x0[1] = math.nan
+        self._state = self.DeclareDiscreteState(x0)
         self._status = self.DeclareVectorInputPort(ports.ARM_STATUS, 4)
         self._active = self.DeclareVectorInputPort(ports.STROKE_ACTIVE, 1)
         self._offset = self.DeclareVectorInputPort(ports.TRUTH_OFFSET_MM, 1)
         self._truth_status = self.DeclareVectorInputPort(ports.TRUTH_STATUS, 1)
         self._inserted = self.DeclareVectorInputPort(ports.TRUTH_INSERTED, 1)
-        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._DoSample)
+        self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._DoSample)
 
     def strokes(self, context) -> dict:
         """{seq: (offset_mm, status, inserted)}."""
-        log = context.get_abstract_state(self._state).get_value()
-        return {seq: (off, st, ins) for seq, off, st, ins in log.strokes}
+        x = context.get_discrete_state(self._state).get_value()
+        rows = x[self._HEAD:].reshape(-1, 4)[: int(x[4])]
+        return {int(r[0]): (float(r[1]), int(r[2]), int(r[3])) for r in rows}
 
-    def _DoSample(self, context, state):
-        log = context.get_abstract_state(self._state).get_value()
+    def _DoSample(self, context, discrete):
+        x = context.get_discrete_state(self._state).get_value()
         active = self._active.Eval(context)[0] > 0.5
         completed = int(round(self._status.Eval(context)[0]))
-        new = log
-        if active and not log.was_active:
-            new = dc.replace(new, pending=(float(self._offset.Eval(context)[0]),
-                                           int(round(self._truth_status.Eval(context)[0]))))
-        if active != log.was_active:
-            new = dc.replace(new, was_active=active)
-        if completed > log.completed:
-            inserted = int(round(self._inserted.Eval(context)[0]))
-            new = dc.replace(new, completed=completed,
-                             strokes=new.strokes + ((completed, *new.pending, inserted),))
-        if new is log:
+        was_active = x[0] > 0.5
+        if active == was_active and completed <= x[3]:
             return EventStatus.DidNothing()
-        state.get_mutable_abstract_state(self._state).set_value(new)
+        new = x.copy()
+        new[0] = 1.0 if active else 0.0
+        if active and not was_active:
+            new[1] = self._offset.Eval(context)[0]
+            new[2] = round(self._truth_status.Eval(context)[0])
+        if completed > x[3]:
+            new[3] = completed
+            k = int(x[4])
+            if k < self._max:
+                row = self._HEAD + 4 * k
+                new[row:row + 4] = [completed, new[1], new[2],
+                                    round(self._inserted.Eval(context)[0])]
+                new[4] = k + 1
+        discrete.get_mutable_vector(self._state).SetFromVector(new)
         return EventStatus.Succeeded()
 
 
@@ -131,7 +134,7 @@ def BuildEpisodeDiagram(scenario, offset_mm: float, seed: int, variant: str, mes
     controller = builder.AddNamedSystem(
         "controller", MakeController(scenario, variant, classifier=classifier))
     ConnectController(builder, station, controller)
-    truth = builder.AddNamedSystem("truth", TruthRecorder())
+    truth = builder.AddNamedSystem("truth", TruthRecorder(scenario.memory.max_iterations))
     for port in (ports.ARM_STATUS, ports.STROKE_ACTIVE, ports.TRUTH_OFFSET_MM,
                  ports.TRUTH_STATUS, ports.TRUTH_INSERTED):
         builder.Connect(station.GetOutputPort(port), truth.GetInputPort(port))
@@ -328,7 +331,9 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
         outcome, why = _outcome(log, rows, fault)
     finally:
         close_hardware(station)
-    record = EpisodeRecord(variant=variant, initial_offset_mm=math.nan, seed=scenario.random_seed,
+    # the initial offset is known only where the hardware reports ground truth (emulator)
+    initial = rows[0].true_offset_mm if rows else math.nan
+    record = EpisodeRecord(variant=variant, initial_offset_mm=initial, seed=scenario.random_seed,
                            outcome=outcome, insertions=len(rows), iterations=rows, fault=why)
     writer.write({"event": "end", "outcome": record.outcome, "insertions": record.insertions,
                   "fault": record.fault, "wall": time.time()})

@@ -61,6 +61,9 @@ STROKE_CONTROL = "hw.stroke_control"  # vector 3: [stroke_seq, active, aborted]
 TACTILE_HEALTH = "hw.tactile_health"  # vector 3: [error_code, force_N, samples_this_stroke]
 
 
+_SENSOR_FAULT = "tactile sensor fault"
+
+
 class HardwareError(RuntimeError):
     """A hardware fault, with the ports.ErrorCode it maps to."""
 
@@ -568,7 +571,7 @@ class ArmCycleDriver(LeafSystem):
 
     @staticmethod
     def _tactile_message(context) -> str:
-        return "tactile sensor fault (details from the tactile driver)"
+        return _SENSOR_FAULT + " (details from the tactile driver)"
 
 
 def MakeHardwareStation(scenario, *, name: str = "hardware_station"):
@@ -601,7 +604,10 @@ def hardware_fault(station, root_context):
     t = tactile._get(tactile.GetMyContextFromRoot(root_context))
     if a.error_code == ErrorCode.OK and t.error_code == ErrorCode.OK:
         return ErrorCode.OK, ""
-    if t.error_code != ErrorCode.OK:
+    # The first fault wins: the arm latches the sensor's fault under a generic message, and a
+    # sensor error after an arm fault (e.g. the emulator gone) is a consequence, not the cause.
+    from_sensor = a.error_code == ErrorCode.OK or a.error.startswith(_SENSOR_FAULT)
+    if t.error_code != ErrorCode.OK and from_sensor:
         retreat = a.error.split("; ", 1)[1] if "; " in a.error else ""
         return t.error_code, t.error + (f"; {retreat}" if retreat else "")
     return a.error_code, a.error

@@ -60,8 +60,10 @@ class RegionConfig:
     # Region width δ (mm) = connector clearance; n regions each side of M.
     width_mm: float = 0.5
     n: int = 3
-    # Insertable region M = [P_L, P_R] (mm); `ffc-twin calibrate edges` measures it in the twin.
-    edges_mm: List[float] = dc.field(default_factory=lambda: [-0.25, 0.25])
+    # Insertable region M = [P_L, P_R] (mm); `ffc-twin calibrate edges` measures it in the twin
+    # (default station, bisection to 0.005 mm: clearance 0.5 + chamfers 2 × 0.15 = 0.8 mm
+    # geometric, 0.839 mm measured).
+    edges_mm: List[float] = dc.field(default_factory=lambda: [-0.4193, 0.4193])
 
 
 @dc.dataclass

@@ -19,9 +19,11 @@ Normalising by the surface amplitude B0, with the chip at film coordinates (ξ, 
 Shear moves the film over the fixed chip: with the chip at rest at (x0, y0) within one period and
 the skin displaced by (u_x, u_y), the chip sits at ξ = x0 − u_x, η = y0 − u_y. Normal load
 compresses the elastomer: d = d0 − u_z (`gap` = d0), clamped at d ≥ min_gap_fraction·d0 (the skin
-cannot close the gap). Hence the self-decoupling the study's sensor relies on:
-tan(k(x0−u_x)) = b_x / b_z-like ratios depend on shear only, and a pure normal load scales all
-three components by the same e^(k·u_z): it changes |B|, never the field direction.
+cannot close the gap). Hence the self-decoupling the study's sensor relies on: the ratios
+b_x : b_y : b_z depend on the shear only, and a pure normal load scales all three components by
+the same factor e^(k·u_z): it changes |B|, never the field direction. For small shear the shear
+channels are linear, b_x ≈ −e^(−k·d0)·k·u_x (x0 = 0), with the sinusoid's saturation beyond
+u ≈ λ/8.
 
 Input, axes and signs
 ---------------------

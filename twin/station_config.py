@@ -12,7 +12,6 @@ positive status R1..Rn, as in the published labels L3..R3 = -3..3).
 
 import dataclasses as dc
 import math
-from typing import List
 
 
 @dc.dataclass
@@ -20,14 +19,14 @@ class ArmConfig:
     # Drake package URL of the 6-DoF arm model (package `ffc_twin_models`).
     model_url: str = "package://ffc_twin_models/arm/arm6.urdf"
     # Arm base position in world (m); the socket sits in front of the arm.
-    base_xyz: List[float] = dc.field(default_factory=lambda: [-0.30, 0.0, -0.10])
+    base_xyz: list[float] = dc.field(default_factory=lambda: [-0.30, 0.0, -0.10])
     # Joint-level PD tracking gains (per joint, N·m/rad and N·m·s/rad), run implicitly by SAP
     # (PD-controlled actuators), so stiff gains stay stable at the plant step. The arm's own
     # controller compensates gravity (the arm and gripper model instances have gravity off):
     # an industrial position-controlled arm has no static sag at the tool.
-    kp: List[float] = dc.field(
+    kp: list[float] = dc.field(
         default_factory=lambda: [2.0e4, 2.0e4, 1.0e4, 2.0e3, 2.0e3, 1.0e3])
-    kd: List[float] = dc.field(default_factory=lambda: [400.0, 400.0, 200.0, 40.0, 40.0, 20.0])
+    kd: list[float] = dc.field(default_factory=lambda: [400.0, 400.0, 200.0, 40.0, 40.0, 20.0])
     # Inverse kinematics tolerances for the Cartesian waypoints (m, rad).
     ik_position_tolerance: float = 1.0e-7
     ik_orientation_tolerance: float = 1.0e-6
@@ -48,17 +47,17 @@ class PadConfig:
     # LinearBushingRollPitchYaw of the soft elastomer pad, per axis in the pad frame
     # (x axial, + = up against the insertion; y lateral = world +x; z normal, + = into the finger):
     # N/m, N·s/m, N·m/rad, N·m·s/rad.
-    force_stiffness: List[float] = dc.field(default_factory=lambda: [2000.0, 2000.0, 5000.0])
-    force_damping: List[float] = dc.field(default_factory=lambda: [5.0, 5.0, 10.0])
-    torque_stiffness: List[float] = dc.field(default_factory=lambda: [0.5, 0.5, 0.5])
-    torque_damping: List[float] = dc.field(default_factory=lambda: [0.002, 0.002, 0.002])
+    force_stiffness: list[float] = dc.field(default_factory=lambda: [2000.0, 2000.0, 5000.0])
+    force_damping: list[float] = dc.field(default_factory=lambda: [5.0, 5.0, 10.0])
+    torque_stiffness: list[float] = dc.field(default_factory=lambda: [0.5, 0.5, 0.5])
+    torque_damping: list[float] = dc.field(default_factory=lambda: [0.002, 0.002, 0.002])
     # Moving mass of the pad: elastomer skin + magnetic film + the FFC clamp plate (kg), and its
     # rotational inertia about each axis (kg·m²). SAP applies bushings explicitly: stability needs
     # stiffness·dt²/mass ≲ 1 per axis (checked by `station_problems`).
     mass: float = 0.02
     inertia: float = 2.0e-6
     # Pad size (m): along world x (width), world z (height), world y (thickness).
-    size: List[float] = dc.field(default_factory=lambda: [18.0e-3, 10.0e-3, 1.0e-3])
+    size: list[float] = dc.field(default_factory=lambda: [18.0e-3, 10.0e-3, 1.0e-3])
 
 
 @dc.dataclass

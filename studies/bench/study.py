@@ -35,6 +35,9 @@ def _parser():
                    "untrained weights of the same architecture if none is shipped — timing only)")
     p.add_argument("--parallel-trials", type=int, default=20_000,
                    help="trials per variant of the 1-vs-2-worker comparison")
+    p.add_argument("--parallel-tier", choices=("auto", "bank", "matrix", "physics"),
+                   default="auto", help="tier of the 1-vs-2-worker comparison (auto: bank "
+                   "uncached when a bank exists, else matrix; physics uses --physics-trials)")
     p.add_argument("--physics-trials", type=int, default=2,
                    help="trials per variant of the physics timing (0 = skip)")
     p.add_argument("--json", action="store_true", help="(python -m) print the figures as JSON")
@@ -148,11 +151,21 @@ def main(argv=None) -> dict:
             par_what = "bank tier, TCN on every stroke"
         else:
             print(f"bank tier skipped: no bank at {args.bank}")
+        if args.parallel_tier == "matrix" or (args.parallel_tier == "auto" and not bank_ok):
+            par_spec, par_what = _spec("matrix", args.parallel_trials, 1000), "matrix tier"
+        elif args.parallel_tier == "physics":
+            model_dir, how = _model_dir(args.model, tmp)
+            par_spec = _spec("physics", max(2, args.physics_trials), 1, model_dir=model_dir)
+            par_what = f"physics tier, {how}"
+        elif args.parallel_tier == "bank" and not bank_ok:
+            raise SystemExit(f"--parallel-tier bank: no bank at {args.bank}")
         w1 = _through_runner(par_spec, 1)
         w2 = _through_runner(par_spec, 2)
         fig["parallel_speedup_2w"] = w1 / w2
+        fig["parallel_tier"] = par_what
         print(f"parallel ({par_what}, {par_spec.trials} trials x 2): 1 worker {w1:.2f} s, "
-              f"2 workers {w2:.2f} s, speedup {w1 / w2:.2f}x (CPUs here: {os.cpu_count()})")
+              f"2 workers {w2:.2f} s, speedup {w1 / w2:.2f}x (CPUs here: {os.cpu_count()}, "
+              f"load average {os.getloadavg()[0]:.1f})")
 
         from studies.tiers import physics_available
 

@@ -7,6 +7,8 @@ Default:
   regions:
     width_mm: 0.5
     n: 3
+    # Measured in the twin by `ffc-twin calibrate edges` (bisection, 0.005 mm).
+    edges_mm: [-0.4193, 0.4193]
   ffc:
     pins: 15
     pitch: 0.001

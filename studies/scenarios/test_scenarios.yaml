@@ -20,22 +20,64 @@ OneOfEverything:
     n: 3
     edges_mm: [-0.3, 0.3]
   arm:
+    model_url: package://ffc_twin_models/arm/arm6.urdf
     base_xyz: [-0.3, 0.0, -0.1]
+    kp: [20000.0, 20000.0, 10000.0, 2000.0, 2000.0, 1000.0]
+    kd: [400.0, 400.0, 200.0, 40.0, 40.0, 20.0]
+    ik_position_tolerance: 1.0e-7
+    ik_orientation_tolerance: 1.0e-6
+    max_lateral_mm: 6.0
   gripper:
     grasp_offset: 0.06
+    mass: 0.35
   pad:
     force_stiffness: [2000.0, 2000.0, 5000.0]
-    mass: 0.002
+    force_damping: [5.0, 5.0, 10.0]
+    torque_stiffness: [0.5, 0.5, 0.5]
+    torque_damping: [0.002, 0.002, 0.002]
+    mass: 0.02
+    inertia: 2.0e-6
+    size: [0.018, 0.01, 0.001]
   ffc:
+    pins: 15
+    pitch: 0.001
+    width: 0.016
+    thickness: 0.0003
+    free_length: 0.008
+    tip_length: 0.003
     model: strip
     links: 4
+    bending_stiffness: 0.05
+    bending_damping: 0.0001
+    joint_inertia: 1.0e-7
+    density: 1400.0
+    hydroelastic_modulus: 1.0e+9
     friction: 0.3
   socket:
     clearance: 0.0005
     chamfer: 0.00015
+    chamfer_depth: 0.0003
+    slot_depth: 0.003
+    slot_gap: 0.0007
+    housing_width: 0.022
+    housing_depth: 0.004
+    housing_height: 0.003
+    pcb_thickness: 0.0016
+    friction: 0.3
     compliance: rigid
+    hydroelastic_modulus: 5.0e+8
   motion:
+    approach_height: 0.002
+    insert_depth: 0.0015
     insert_speed: 0.004
+    ascend_speed: 0.01
+    translate_speed: 0.01
+    settle_time: 0.05
+    stroke_includes_ascent: false
+    inserted_depth: 0.00075
+    max_penetration: 0.0003
+    poll_period: 0.002
+    monitor_period: 0.01
   sensor:
     sample_rate: 45.0
     gain: [200.0, 200.0, 200.0]
