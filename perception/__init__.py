@@ -1,1 +1,10 @@
-"""Perception: the TCN tactile classifier, its data loaders and its Drake LeafSystem."""
+"""Perception: the TCN tactile classifier, its data loaders and its Drake LeafSystem.
+
+- `perception.data`: published-format folders (`load_folder`, `load_folders`, `write_folder`,
+  `load_series_file`) with the repair/reject policy in its docstring.
+- `perception.tcn`: `TcnConfig`, `Tcn` ((N, T, 3) -> (N, 7) logits), `LastStepTcn` (exact,
+  faster inference of the last-step logits).
+- `perception.model`: `load_model(model_dir=None) -> Classifier` with `predict(batch)`.
+- `perception.train`, `perception.evaluate`, `perception.export` (p(z|s) file).
+- `perception.system`: `PerceptionSystem`, the once-per-stroke LeafSystem.
+"""

@@ -330,6 +330,10 @@ Validation confusion (rows = true, columns = predicted):
 |---|{'---|' * len(names)}
 {conf_rows}
 
+Caveat: the epoch was picked by this validation split's macro-F1 (early stopping), so the
+figure above is somewhat optimistic for unseen recordings; each validation series is about
+1 % of the split.
+
 Files: `model.safetensors` (weights), `config.json` (TcnConfig), `training_curve.csv`,
 `validation_confusion.json`, `split.json`, `training.json`.
 """

@@ -99,7 +99,8 @@ def check_bank_folder(folder, n: int):
 class Bank:
     """Series of a bank folder grouped by region, with optional per-series offsets."""
 
-    def __init__(self, folder, *, length: int, n: int, neighbors: int = 5):
+    def __init__(self, folder, *, length: int, n: int, neighbors: int = 5, edges_mm=None,
+                 width_mm=None, max_label_mismatch: float = 0.01):
         from perception.data import load_folder
 
         folder = Path(folder)
@@ -124,6 +125,8 @@ class Bank:
                 raise BankError(f"{self.meta_path}: no offset_mm for {len(missing)} "
                                 f"series, e.g. {missing[0]!r}")
             self.offsets = np.array([meta[f] for f in self.files], float)
+            if edges_mm is not None and width_mm is not None:
+                self._check_labels(edges_mm, width_mm, max_label_mismatch)
         else:
             self.offsets = None
         # Per status: bank indices (sorted by offset when offsets are known).
@@ -137,6 +140,21 @@ class Bank:
                 idx = idx[np.argsort(self.offsets[idx], kind="stable")]
             self.by_status[s] = idx
         self._z = np.full(len(self.labels), -99, dtype=np.int64)  # cached perceptions
+
+    def _check_labels(self, edges_mm, width_mm, max_fraction):
+        """The bank's labels must be the scenario's regions of its offsets (same P_L, P_R, δ)."""
+        from twin.regions import status_of_offset
+
+        expect = np.atleast_1d(status_of_offset(self.offsets, edges_mm, width_mm, self.n))
+        bad = np.flatnonzero(expect != self.labels)
+        if bad.size > max_fraction * len(self.labels):
+            k = bad[0]
+            raise BankError(
+                f"{self.meta_path}: {bad.size} of {len(self.labels)} series are labelled "
+                f"differently from the scenario's regions (edges_mm {list(edges_mm)}, width_mm "
+                f"{width_mm:g}), e.g. {self.files[k]} at {self.offsets[k]:+.3f} mm has label "
+                f"{self.labels[k]} but status {expect[k]}: run the study with the regions the "
+                f"bank was generated with")
 
     def __len__(self):
         return len(self.labels)

@@ -194,7 +194,8 @@ def prepare(args):
 
         bank_dir = str(Path(args.sensor[5:]).resolve())
         try:
-            bank = Bank(bank_dir, length=scenario.perception.length, n=r.n, neighbors=neighbors)
+            bank = Bank(bank_dir, length=scenario.perception.length, n=r.n, neighbors=neighbors,
+                        edges_mm=r.edges_mm, width_mm=r.width_mm)
         except (BankError, ValueError, OSError) as e:
             raise CliError(f"--sensor {args.sensor}: {e}") from None
         bank_id = bank_fingerprint(bank_dir)

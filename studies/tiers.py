@@ -181,7 +181,8 @@ class BankTier(_BatchedTier):
         torch.set_num_threads(int(spec.get("torch_threads", 1)))
         s = self.scenario
         self.bank = Bank(spec["bank_dir"], length=s.perception.length, n=s.regions.n,
-                         neighbors=int(spec["bank_neighbors"]))
+                         neighbors=int(spec["bank_neighbors"]), edges_mm=s.regions.edges_mm,
+                         width_mm=s.regions.width_mm)
         self.classifier = load_model(spec["model_dir"] or None)
         self.perceive = BankPerceiver(self.bank, self.classifier,
                                       cache=bool(spec.get("bank_cache", True)))

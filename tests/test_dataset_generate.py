@@ -115,3 +115,15 @@ def test_randomisation_off_gives_nominal(scenario):
     assert cfg.gain == s.sensor.gain
     p2, cfg2 = D.randomized(scenario, np.random.default_rng(0))
     assert cfg2.gain != scenario.sensor.gain
+
+
+def test_physics_scenario_carries_the_draw(scenario):
+    p, cfg = D.randomized(scenario, np.random.default_rng(4))
+    s = D.physics_scenario(scenario, p, cfg)
+    n = D.nominal_params(scenario)
+    assert s.ffc.friction == pytest.approx(p.friction)
+    assert s.pad.force_stiffness[0] == pytest.approx(p.k_pad[0])
+    assert s.ffc.bending_stiffness / scenario.ffc.bending_stiffness == pytest.approx(
+        p.k_ffc / n.k_ffc)
+    assert s.sensor.gain == cfg.gain
+    assert s.motion.insert_speed / scenario.motion.insert_speed == pytest.approx(p.speed / n.speed)

@@ -8,7 +8,13 @@ import pytest
 
 from twin.scenario import LoadScenario
 
-CENTRES = dict(zip(range(-3, 4), (-1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 1.5), strict=True))
+
+def region_centres(scenario) -> dict:
+    """{status: offset (mm)} at the middle of each region of the scenario."""
+    from twin.regions import region_interval
+
+    r = scenario.regions
+    return {k: 0.5 * sum(region_interval(k, r.edges_mm, r.width_mm)) for k in range(-r.n, r.n + 1)}
 
 
 class NearestStrokeClassifier:
@@ -53,7 +59,7 @@ def classifier():
 
     s = LoadScenario()
     return NearestStrokeClassifier({k: run_cycle(s, off, seed=1)["series"].counts
-                                    for k, off in CENTRES.items()})
+                                    for k, off in region_centres(s).items()})
 
 
 @pytest.mark.slow
@@ -62,10 +68,11 @@ def test_episode_from_r2_ends_in_a_correct_stop(classifier, variant):
     from twin.episode import format_iteration_table, run_episode
 
     s = LoadScenario()
-    rec = run_episode(s, 1.0, 3, variant, classifier=classifier)
+    start = region_centres(s)[2]
+    rec = run_episode(s, start, 3, variant, classifier=classifier)
     table = format_iteration_table(rec)
     assert rec.outcome == "correct_stop", table
-    assert rec.variant == variant and rec.initial_offset_mm == 1.0 and rec.seed == 3
+    assert rec.variant == variant and rec.initial_offset_mm == start and rec.seed == 3
     it = rec.iterations
     assert rec.insertions == len(it) >= (2 if variant == "with_memory" else 1)
     assert it[0].action == 0 and it[0].true_status == 2 and it[0].inserted == 0
@@ -88,7 +95,7 @@ def test_false_stop_and_no_stop_are_classified():
 
     s = LoadScenario()
     # a perception that always says M: without memory, the first stroke stops, in R2
-    rec = run_episode(s, 1.0, 0, "without_memory", classifier=Always(0))
+    rec = run_episode(s, region_centres(s)[2], 0, "without_memory", classifier=Always(0))
     assert rec.outcome == "false_stop" and rec.insertions == 1
     # always R1 with memory, K = 2: never stops
     s.memory.max_iterations = 2

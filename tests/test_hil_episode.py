@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from twin.hil_emulator import EmulatorProcess, read_published_folder
+from twin.regions import status_of_offset
 from twin.scenario import LoadScenario
 
 FAST = ["--rate", "300", "--speed", "5", "--port", "0", "--serial-link", ""]
@@ -70,8 +71,10 @@ def test_replay_hil_episode_ends_in_correct_stop(tmp_path, published_data, repla
     table = format_iteration_table(record)
     assert record.outcome == "correct_stop", table
     assert record.insertions == len(starts) >= 2
-    assert record.iterations[0].true_status == 2 and record.iterations[-1].true_status == 0
-    assert record.iterations[0].action == 0 and record.iterations[1].action == -2
+    r = LoadScenario().regions
+    s0 = status_of_offset(1.1, r.edges_mm, r.width_mm, r.n)
+    assert record.iterations[0].true_status == s0 > 0 and record.iterations[-1].true_status == 0
+    assert record.iterations[0].action == 0 and record.iterations[1].action < 0
     assert "correct stop" in table
     log = read_log(tmp_path / "hil.jsonl")
     assert [e["event"] for e in log] == ["start"] + ["iteration"] * record.insertions + ["end"]
@@ -117,20 +120,24 @@ def test_hil_without_emulator_is_a_clear_fault(tmp_path):
 def twin_classifier():
     """1-NN on twin strokes at the region centres (the emulator's twin backend is the same
     physics), so the loop test does not depend on a trained model."""
+    from twin.regions import region_interval
     from twin.station import run_cycle
 
     s = LoadScenario()
-    bank = {}
-    for k, off in zip(range(-3, 4), (-1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 1.5), strict=True):
-        bank[k] = [run_cycle(s, off, seed=1)["series"].counts]
+    r = s.regions
+    bank = {k: [run_cycle(s, 0.5 * sum(region_interval(k, r.edges_mm, r.width_mm)),
+                          seed=1)["series"].counts] for k in range(-r.n, r.n + 1)}
     return NearestSeriesClassifier(bank, length=65)
 
 
 @pytest.mark.slow
 def test_twin_hil_episode_ends_in_correct_stop(tmp_path, twin_classifier):
     from twin.episode import format_iteration_table, run_hardware_episode
+    from twin.regions import region_interval
 
-    with EmulatorProcess(["--backend", "twin", "--offset", "1.0", "--seed", "2", *FAST],
+    r = LoadScenario().regions
+    start = 0.5 * sum(region_interval(2, r.edges_mm, r.width_mm))  # middle of R2
+    with EmulatorProcess(["--backend", "twin", "--offset", start, "--seed", "2", *FAST],
                          tmp_path, ready_timeout=60) as emu:
         # the twin sensor is not calibrated to the real force scale yet: no force limit here
         s = hil_scenario(emu.info, tmp_path, motion_timeout=20.0, max_force=1e4)

@@ -8,6 +8,7 @@ import pytest
 
 from twin import ports
 from twin.hardware_config import FAULTS
+from twin.regions import status_of_offset
 from twin.scenario import LoadScenario
 
 OFFSET_SWEEP = "offset_sweep"
@@ -102,9 +103,12 @@ def test_cycles_stream_zeroed_strokes_and_offset_follows_moves(emulator):
     # hidden offset follows the commanded moves: 0.9 → -0.1 → -0.6 mm
     offsets = {k: v[0] for k, v in out["truth"].items()}
     assert offsets == pytest.approx({1: 0.9, 2: -0.1, 3: -0.6})
-    assert [v[1] for v in out["truth"].values()] == [2, 0, -1]
+    r = LoadScenario().regions
+    expected = [status_of_offset(e, r.edges_mm, r.width_mm, r.n) for e in (0.9, -0.1, -0.6)]
+    assert [v[1] for v in out["truth"].values()] == expected
+    assert expected[0] > 0 and expected[1] == 0
     starts = emu.events("stroke_start")
-    assert [e["status"] for e in starts] == [2, 0, -1]
+    assert [e["status"] for e in starts] == expected
 
 
 FAULT_WORDS = {
@@ -242,3 +246,19 @@ def test_joint_limits_are_checked_on_the_measured_joints(emulator):
     assert out["fault"][0] == ports.ErrorCode.COMMAND_REJECTED
     assert "joint 0" in out["fault"][1] and "joint_lower/upper" in out["fault"][1]
     assert emu.events("stroke_start") == []
+
+
+def test_faults_can_be_injected_over_the_protocol(emulator):
+    from twin.hardware import ArmClient, HardwareError
+
+    emu = emulator(offset=0.0)
+    client = ArmClient("127.0.0.1", emu.info["arm_port"], 2.0)
+    try:
+        assert client.request("inject", fault="garbage", stroke=1)["ok"]
+        with pytest.raises(HardwareError, match="BAD_REQUEST"):
+            client.request("inject", fault="meteor")
+    finally:
+        client.close()
+    out = run_cycles(hil_scenario(emu.info), [0.0])
+    assert out["fault"][0] == ports.ErrorCode.SENSOR_LINK
+    assert "garbled stream" in out["fault"][1]

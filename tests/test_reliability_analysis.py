@@ -108,3 +108,18 @@ def test_frontier_writes_csv_and_png(tmp_path):
         got = list(csv.DictReader(f))
     assert len(got) == len(rows) and float(got[0]["gamma"]) == 0.99
     assert (tmp_path / "f.png").stat().st_size > 1000
+
+
+def test_unsmoothed_filter_is_fooled_by_unseen_confusions():
+    # If the real perception can do what the 385-series test never showed (truth α = 0.5), the
+    # study's α = 0 filter meets "impossible" evidence with certainty (γ = 1 by elimination) and
+    # stops falsely more often than no memory at all; smoothing the filter repairs it.
+    truth = bf.matrix_from_counts(bf.STUDY_COUNTS, 0.5)
+    p_false = {}
+    for name, alpha in (("with_memory", 0.0), ("with_memory", 0.5), ("without_memory", 0.0)):
+        policy = make_policy(name, bf.matrix_from_counts(bf.STUDY_COUNTS, alpha),
+                             max_iterations=4)
+        p_false[(name, alpha)] = analyze(policy, truth_matrix=truth)["mean"]["p_false_stop"]
+    assert p_false[("with_memory", 0.0)] > 0.02
+    assert p_false[("with_memory", 0.0)] > p_false[("without_memory", 0.0)]
+    assert p_false[("with_memory", 0.5)] < 1e-3

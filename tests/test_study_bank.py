@@ -98,6 +98,11 @@ def test_bank_errors_name_the_problem(tmp_path):
         Bank(folder, length=66, n=N)
     with pytest.raises(BankError, match="not found"):
         Bank(tmp_path / "missing", length=66, n=N)
+    # Labels that disagree with the scenario's regions (a bank made with other edges).
+    good = _make_bank(tmp_path / "c")
+    Bank(good, length=66, n=N, edges_mm=EDGES, width_mm=WIDTH)
+    with pytest.raises(BankError, match=r"labelled differently from the scenario's regions"):
+        Bank(good, length=66, n=N, edges_mm=[-0.42, 0.42], width_mm=WIDTH)
 
 
 def test_perfect_perception_through_the_bank(tmp_path):
@@ -138,10 +143,13 @@ def test_bank_tier_cli_same_for_1_and_2_workers(tmp_path, random_model, capsys):
     from twin.cli import main
 
     bank = _make_bank(tmp_path / "bank")
+    scenario = tmp_path / "edges.yaml"  # the regions the bank was made with
+    scenario.write_text("Default:\n  regions:\n    edges_mm: [-0.25, 0.25]\n")
     rows = []
     for w in (1, 2):
         out = tmp_path / f"w{w}"
-        rc = main(["study", "--quiet", "--sensor", f"bank:{bank}", "--model", str(random_model),
+        rc = main(["study", "--quiet", "--scenario", str(scenario), "--sensor", f"bank:{bank}",
+                   "--model", str(random_model),
                    "--trials", "400", "--unit-size", "100", "--workers", str(w), "--out",
                    str(out)])
         captured = capsys.readouterr()

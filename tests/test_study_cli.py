@@ -48,12 +48,17 @@ def test_matrix_study_outputs_and_json(tmp_path, capsys):
     assert len(trials_csv) == 601 and trials_csv[0].startswith("variant,trial,initial_offset_mm")
     # The headline compares with the exact analysis of the memory's p(z|s).
     from reliability.analysis import analyze
+    from studies.summary import status_weights
     from studies.tiers import make_policy
     from twin.scenario import LoadScenario
 
     full = json.loads((out / "summary.json").read_text())
+    sc = LoadScenario()
+    e = sc.regions.edges_mm
+    w = status_weights(e[0] - 1.5, e[1] + 1.5, e, sc.regions.width_mm, sc.regions.n)
+    assert full["initial_status_weights"] == pytest.approx(w.tolist())
     for v in ("with_memory", "without_memory"):
-        exact = analyze(make_policy(LoadScenario(), v))["mean"]  # uniform s0 = the default range
+        exact = analyze(make_policy(sc, v), initial=w)["mean"]
         h = full["headline"][v]
         assert h["analysis_false_stop"] == pytest.approx(exact["p_false_stop"])
         assert h["analysis_e_insertions_all"] == pytest.approx(exact["e_insertions_all"])

@@ -71,7 +71,10 @@ def test_matrix_tier_agrees_with_exact_analysis():
     r = sc.regions
     lo, hi = spec.offset_range_mm
     w = summary.status_weights(lo, hi, r.edges_mm, r.width_mm, r.n)
-    np.testing.assert_allclose(w, np.full(7, 1 / 7))  # 7 regions of 0.5 mm over 3.5 mm
+    # e0 ~ U[P_L - 1.5, P_R + 1.5]: M gets its width, each other region δ of the range.
+    span = hi - lo
+    assert w[r.n] == pytest.approx((r.edges_mm[1] - r.edges_mm[0]) / span)
+    np.testing.assert_allclose(np.delete(w, r.n), r.width_mm / span)
     units = seeds.plan_units(spec.seed, spec.trials, spec.unit_size, spec.offset_range_mm)
     for v in spec.variants:
         cols = [tier.run_unit(u, v) for u in units]

@@ -4,7 +4,8 @@ real recordings.
 What is fitted (scipy `least_squares`, trust-region reflective, bounded, each parameter mapped
 to [0, 1] between its bounds, log-mapped where it spans decades):
 - sensor: gains x y z, wavelength λ, the chip's place in the pattern (x0, y0) and on the pad
-  (chip_position), drift; the noise std is measured directly from the pre-contact samples;
+  (chip_position); the noise std and the drift are measured directly from the pre-contact
+  samples (detrended std; mean slope);
 - contact (the quasi-static surrogate of `twin/dataset.py`): obstacle step, aligned-insertion
   force profile, in-plane tilt, FFC axial compliance, lateral force fraction, normal lever,
   contact-height scatter; and the stroke: approach height (the insertion depth follows from the
@@ -212,9 +213,6 @@ PARAMS = [
     ("y0", -1.0e-3, 1.0e-3, False),
     ("chip_px", -10e-3, 10e-3, False),
     ("chip_py", -10e-3, 10e-3, False),
-    ("drift_x", -40.0, 40.0, False),
-    ("drift_y", -40.0, 40.0, False),
-    ("drift_z", -40.0, 40.0, False),
     ("step_height", 0.0, 2.0e-3, False),
     ("step_distance", 0.3e-3, 1.6e-3, False),
     ("step_width", 0.03e-3, 0.4e-3, True),
@@ -259,7 +257,8 @@ def set_params(scenario, v: dict, *, stroke_samples_target=None, noise_std=None)
         s, gain=[float(v["gain_x"]), float(v["gain_y"]), float(v["gain_z"])],
         wavelength=float(v["wavelength"]), x0=float(v["x0"]), y0=float(v["y0"]),
         chip_position=[float(v["chip_px"]), float(v["chip_py"])],
-        drift=[float(v["drift_x"]), float(v["drift_y"]), float(v["drift_z"])], surrogate=g,
+        drift=[float(v.get(f"drift_{a}", d)) for a, d in zip(AXES, s.drift, strict=True)],
+        surrogate=g,
         noise_std=list(noise_std) if noise_std is not None else s.noise_std)
     # The physics station runs the same stroke as the surrogate.
     motion = dc.replace(scenario.motion, approach_height=g.approach_height,
@@ -278,6 +277,7 @@ def _to_unit(v: dict):
 
 
 def _from_unit(u) -> dict:
+    """PARAMS values from the unit cube (the measured drift is not among them)."""
     out = {}
     for (name, lo, hi, log), x in zip(PARAMS, u, strict=True):
         out[name] = lo * (hi / lo) ** x if log else lo + x * (hi - lo)
@@ -350,6 +350,9 @@ def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=
     base = set_params(scenario, get_params(scenario), stroke_samples_target=T_target,
                       noise_std=noise)
     v0 = _initial_guess(base, real_means, labels, T, T_target)
+    # The drift is measured (pre-contact slope), not fitted: the optimiser would use it to
+    # patch the contact phase.
+    base = set_params(base, v0, stroke_samples_target=T_target)
     u0 = _to_unit(v0)
     prior_w = 0.01 * math.sqrt(real_means.size)
     # Peak amplitude of each mean trace (log ratio), weighted like ~T/4 trace samples on x, y
@@ -605,7 +608,8 @@ def run(args) -> int:
     ValidateScenario(fitted)
     labels = info["labels"]
     T = info["T"]
-    counts = {lab: int((real.labels == lab).sum()) for lab in labels}
+    # At least 200 twin series per region so the twin side's sampling noise stays small.
+    counts = {lab: max(200, int((real.labels == lab).sum())) for lab in labels}
     twin_series, twin_labels = twin_report_set(fitted, labels, counts, args.seed)
     metrics = compare(real, twin_series, twin_labels, labels, T)
     targets = targets_met(metrics)

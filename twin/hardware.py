@@ -172,6 +172,8 @@ class ArmClient:
                     self._buf += chunk
                 line, self._buf = self._buf.split(b"\n", 1)
                 reply = json.loads(line)
+                if not isinstance(reply, dict):
+                    raise ValueError(f"reply is not a JSON object: {line[:80]!r}")
                 if reply.get("id") == rid:
                     break
         except TimeoutError as e:
@@ -461,10 +463,18 @@ class ArmCycleDriver(LeafSystem):
         return EventStatus.Succeeded()
 
     def _poll(self, s: ArmState) -> ArmState:
-        st = self._client.request("status")["status"]
-        s = dc.replace(s, pose_commanded=tuple(st["pose_commanded"]),
-                       pose_measured=tuple(st["pose_measured"]), q=tuple(st["q"]),
-                       v=tuple(st["v"]), last_poll=time.monotonic())
+        reply = self._client.request("status")
+        try:
+            st = reply["status"]
+            s = dc.replace(s, pose_commanded=tuple(float(v) for v in st["pose_commanded"]),
+                           pose_measured=tuple(float(v) for v in st["pose_measured"]),
+                           q=tuple(float(v) for v in st["q"]), v=tuple(float(v) for v in st["v"]),
+                           last_poll=time.monotonic())
+            if len(s.pose_measured) != 6 or len(s.q) != 6:
+                raise ValueError("pose/q must have 6 values")
+        except (KeyError, TypeError, ValueError) as e:
+            raise HardwareError(ErrorCode.ARM_LINK,
+                                f"arm link: malformed status reply {str(reply)[:200]}: {e}") from e
         why = check_joints(s.q, self._hw)
         if why:
             raise HardwareError(ErrorCode.COMMAND_REJECTED, f"arm: measured {why}")
@@ -479,6 +489,9 @@ class ArmCycleDriver(LeafSystem):
         if why:
             raise HardwareError(ErrorCode.COMMAND_REJECTED, f"safety: {why}")
         reply = self._client.request("move_to", pose=[float(v) for v in pose], speed=speed)
+        if not isinstance(reply.get("motion_id"), int):
+            raise HardwareError(ErrorCode.ARM_LINK, f"arm link: move_to reply without motion_id: "
+                                                    f"{str(reply)[:200]}")
         dist = float(np.linalg.norm(np.asarray(pose[:3]) - np.asarray(s.pose_measured[:3])))
         # Bounded wait: the nominal duration plus the configured motion timeout.
         deadline = time.monotonic() + dist / max(speed, 1e-9) + self._hw.motion_timeout

@@ -19,9 +19,21 @@ the public ports of `twin.ports` (PUBLIC_PORTS) plus sim-only `truth.*` ports:
 - The FFC hangs from the pad's clamp line: a chain of `ffc.links` thin boxes (the last one the
   stiffened tip) on revolute joints about world x with `RevoluteSpring` bending, or one rigid
   strip. Compliant hydroelastic, friction `ffc.friction`.
-- The socket on a PCB welded to world (twin/geometry in `SocketGeometry`): slot width = FFC width
-  + clearance along x, `slot_gap` along y, entry chamfers (`chamfer` lead-in, `chamfer_depth`),
-  housing top at z = housing_height; rigid (or compliant) hydroelastic boxes.
+- The socket on a PCB welded to world (`_socket_boxes`, `SocketGeometry`): slot width = FFC width
+  + clearance along x, `slot_gap` along y, entry chamfers (`chamfer` lead-in, `chamfer_depth`,
+  tilted boxes), housing top at z = housing_height; rigid (or compliant) hydroelastic boxes.
+  Geometric capture range P_R - P_L = clearance + 2·chamfer (0.8 mm by default); the twin's
+  bisection (`ffc-twin calibrate edges`) measures 0.839 mm.
+- `StationMonitor` (no bushing-deformation getter exists: it works from the two bushing frames'
+  poses) gives `pad.deformation` (the sensor's input), `arm.pose_measured` and the truth ports:
+  `truth.offset_mm` (tip centre x, mm), `truth.status` (twin.regions.status_of_offset),
+  `truth.inserted` (last stroke: the whole tip edge got `motion.inserted_depth` below the housing
+  top inside the slot), `truth.pad_deformation`, `truth.pad_wrench` (elastomer on the pad, pad
+  frame: torque then force; the lateral force points to the side of the offset when blocked),
+  `truth.tip_xz`. It stops the simulation (EventStatus.Failed → RuntimeError naming the time and
+  place) on NaN or on the tip more than `motion.max_penetration` inside the housing.
+- The sensor: `twin.sensor.MagneticTactileSensor` on `pad.deformation` and the primitive's
+  `stroke.state`, exporting `tactile.counts` and `tactile.stroke`.
 
 `run_cycle(scenario, offset_mm, lateral_move_mm=0, seed=0)` runs one study cycle in a fresh
 station and returns the stroke's series and ground truth (for tests, benchmarks, calibration and
@@ -40,9 +52,7 @@ from twin.ports import ErrorCode
 ARM_INSTANCE = "arm6"
 GRIPPER_INSTANCE = "gripper"
 FFC_INSTANCE = "ffc"
-DESIRED_STATE_PORT = "arm.desired_state"
-STROKE_STATE_PORT = "stroke.state"
-PAD_DEFORMATION_PORT = "pad.deformation"
+PAD_DEFORMATION_PORT = "pad.deformation"  # internal: monitor -> sensor
 
 # Pad frame P in a world-aligned body frame (columns x_P, y_P, z_P): x_P = +z, y_P = +x, z_P = +y.
 R_BODY_PAD = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
