@@ -76,7 +76,8 @@ class Classifier:
     `predict(series_batch)` takes a (T, 3) or (N, T, 3) array, or a list of (L_i, 3) arrays of any
     length; NaN samples are repaired and lengths fixed with the loader's policy
     (`perception.data`). It returns (z, probs): z (N,) int64 statuses in -n..n and probs (N, 7)
-    float32 class probabilities (columns = statuses -n..n). Runs under torch.no_grad on the
+    float32 class probabilities (columns = statuses -n..n). Runs under torch.inference_mode
+    (no_grad without autograd bookkeeping) on the
     current `torch.get_num_threads()` threads (it never changes that setting).
     """
 
@@ -122,7 +123,8 @@ class Classifier:
     def logits(self, series_batch) -> np.ndarray:
         x = self.prepare(series_batch)
         chunks = []
-        with torch.no_grad():
+        # inference_mode: no_grad without autograd bookkeeping (the outputs go straight to numpy)
+        with torch.inference_mode():
             for start in range(0, x.shape[0], self.batch_size):
                 chunks.append(self.fast(torch.from_numpy(x[start:start + self.batch_size])))
         if not chunks:
@@ -131,7 +133,9 @@ class Classifier:
 
     def predict(self, series_batch):
         logits = self.logits(series_batch)
-        probs = torch.softmax(torch.from_numpy(logits), dim=1).numpy().astype(np.float32)
+        shifted = logits - logits.max(axis=1, keepdims=True)
+        e = np.exp(shifted)
+        probs = (e / e.sum(axis=1, keepdims=True)).astype(np.float32)
         z = probs.argmax(axis=1).astype(np.int64) - self.n
         return z, probs
 

@@ -276,9 +276,9 @@ class LastStepTcn(nn.Module):
         if x.dim() != 3 or x.shape[1] != self.length or x.shape[2] != self.config.in_channels:
             raise ValueError(f"LastStepTcn input must be (N, {self.length}, "
                              f"{self.config.in_channels}), got {tuple(x.shape)}")
-        if self.config.normalize:
-            x = (x - self.input_mean) / self.input_std
         h = x[:, self.input_positions, :]
+        if self.config.normalize:
+            h = (h - self.input_mean) / self.input_std
         for i, has_ds in self._layers:
             b = getattr(self, f"idx1_{i}")
             mid = torch.relu(self._gather(h, b) @ getattr(self, f"w1_{i}") + getattr(self, f"wb1_{i}"))

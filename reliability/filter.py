@@ -155,10 +155,11 @@ def shift(P, u, n: int = None) -> np.ndarray:
     if P.ndim != 2 or ua.shape != (P.shape[0],):
         raise FilterError(f"{ua.shape} actions for beliefs of shape {P.shape}")
     # Gather from a zero-padded copy: entry s of row b reads P[b, s - u_b] or a pad zero.
-    B, width = P.shape[0], size + 4 * n
+    pad = min(int(np.abs(ua).max(initial=0)), size)
+    B, width = P.shape[0], size + 2 * pad
     padded = np.zeros((B, width))
-    padded[:, 2 * n: 2 * n + size] = P
-    start = np.arange(B) * width + 2 * n - ua
+    padded[:, pad: pad + size] = P
+    start = np.arange(B) * width + pad - np.clip(ua, -pad, pad)
     return padded.ravel()[start[:, None] + np.arange(size)[None, :]]
 
 

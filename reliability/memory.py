@@ -150,6 +150,9 @@ class NoMemoryPolicy(MemoryModule):
         return bool(s == 0) if s.ndim == 0 else (s == 0)
 
 
+_SHARED_MEMOS: dict = {}
+
+
 class BayesStopPolicy(MemoryModule):
     """Bayes-optimal stopping for the memory module's greedy actuator (a finite-horizon POMDP).
 
@@ -178,7 +181,12 @@ class BayesStopPolicy(MemoryModule):
         self.false_stop_cost = float(lam)
         self.no_stop_cost = float(no_stop_cost)
         self.prune = float(prune)
-        self._memo = {}
+        # Continue costs are a pure function of the model and costs: policies built alike (one
+        # per study unit, say) share them within the process.
+        key = (self.matrix.tobytes(), self.false_stop_cost, self.no_stop_cost, self.prune,
+               self.max_iterations, self.boundary,
+               None if self.kernel is None else np.asarray(self.kernel).tobytes())
+        self._memo = _SHARED_MEMOS.setdefault(key, {})
 
     def describe(self) -> dict:
         d = super().describe()

@@ -5,6 +5,7 @@ measures and returns its figures; `--json` prints that dict as the last stdout l
 never assert timings (tests assert behaviour).
 """
 
+import argparse
 import importlib
 import pkgutil
 
@@ -17,8 +18,8 @@ def add_arguments(parser):
     parser.add_argument("name", choices=BENCHES + ("all",), help="which benchmark to run")
     parser.add_argument("--json", action="store_true",
                         help="print the figures as one JSON object on the last stdout line")
-    parser.add_argument("bench_args", nargs="*", metavar="ARG",
-                        help="arguments passed to the benchmark (after `--`)")
+    parser.add_argument("bench_args", nargs=argparse.REMAINDER, metavar="ARG",
+                        help="arguments passed to the benchmark, e.g. `-- --beliefs 100000`")
 
 
 def _run_one(name, argv):
@@ -32,6 +33,8 @@ def _run_one(name, argv):
 
 
 def run(args) -> int:
+    if args.bench_args[:1] == ["--"]:
+        args.bench_args = args.bench_args[1:]
     names = BENCHES if args.name == "all" else (args.name,)
     figures = {}
     for name in names:

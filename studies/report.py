@@ -83,7 +83,7 @@ def analyses(scenario, variants, weights, its_by_variant, tier):
     n = scenario.regions.n
     for v in variants:
         policy = make_policy(scenario, v)
-        entry = {"model": analyze(policy, initial=weights)}
+        entry = {"model": analyze(policy, initial=weights), "matrix": policy.matrix.tolist()}
         if tier != "matrix" and its_by_variant[v]["trial"].size:
             emp, counts = empirical_confusion(its_by_variant[v], n, policy.matrix)
             entry["independent_measured"] = analyze(policy, truth_matrix=emp, initial=weights)
@@ -200,7 +200,7 @@ def build(store: StudyStore, out_dir, scenario, *, tier: str, variants, offset_r
 
     full = {"tier": tier, "variants": list(variants), "per_variant": per_variant,
             "headline": headline, "per_iteration": per_iter,
-            "analysis": {v: {k: (x if k == "measured_confusion" else
+            "analysis": {v: {k: (x if k in ("measured_confusion", "matrix") else
                                  {"mean": x["mean"], "per_status": x["per_status"]})
                              for k, x in e.items()} for v, e in exact.items()},
             "initial_status_weights": weights.tolist(), "offset_range_mm": list(offset_range_mm),
@@ -269,6 +269,29 @@ def _html(full, figs, scenario, info, trials_csv, its_csv, replay_html):
     per_status_table = _table(["variant", "s0", "P(correct)", "P(false stop)", "P(no stop)",
                                "E[ins | stop]"], per_status)
 
+    n = scenario.regions.n
+    names = [f"L{-s}" if s < 0 else ("M" if s == 0 else f"R{s}") for s in range(-n, n + 1)]
+    first = full["analysis"][variants[0]]
+    mat = np.asarray(first["matrix"])
+    matrix_table = _table(["true \\ perceived"] + names,
+                          [[names[i]] + [_fmt(float(x), 4) for x in row]
+                           for i, row in enumerate(mat)])
+    zeros = int(np.count_nonzero(mat == 0))
+    matrix_note = (f"<p>The memory's p(z|s) (memory.counts_file = "
+                   f"{html.escape(str(info.get('memory_counts_file', '')))}, memory.alpha = "
+                   f"{scenario.memory.alpha:g}) has {zeros} zero entries: a perception the "
+                   f"matrix calls impossible for a status rules that status out for good, so "
+                   f"one error of that kind can make the memory certain of a wrong status "
+                   f"(smoothing α > 0 avoids it).</p>" if zeros else "")
+    confusion = ""
+    if "measured_confusion" in first:
+        conf = np.asarray(first["measured_confusion"])
+        confusion = ("<p>Perception measured over this study's strokes (with-memory variant; "
+                     "counts, rows = true status):</p>" +
+                     _table(["true \\ perceived"] + names,
+                            [[names[i]] + [str(int(x)) for x in row]
+                             for i, row in enumerate(conf)]))
+
     def img(key, alt):
         return (f'<figure><img alt="{html.escape(alt)}" src="data:image/png;base64,'
                 f'{_b64_png(figs[key])}"/><figcaption>{html.escape(alt)}</figcaption></figure>')
@@ -310,6 +333,9 @@ study's strokes, which isolates the correlation).</p>
 <h2>Fig. 7 A–F (both variants side by side)</h2>
 {fig7}
 <h2>Exact analysis per initial status (memory's p(z|s))</h2>
+{matrix_table}
+{matrix_note}
+{confusion}
 {per_status_table}
 {replay}
 <h2>Run</h2>

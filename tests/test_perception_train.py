@@ -232,3 +232,26 @@ def test_default_model_validation_split_reproduces_its_card(published_data, caps
     assert res["confusion"] == saved["confusion"]
     matrix = load_matrix(d / "perception_matrix.json")
     assert matrix["counts"] == saved["confusion"]
+
+
+def test_cli_synthetic_data_joins_training_only(tmp_path, capsys):
+    x, y = _toy(n_per_class=6, length=70, seed=4)
+    real = D.write_folder(tmp_path / "real", list(x), y.tolist())
+    xs, ys = _toy(n_per_class=3, length=70, seed=5)
+    # one synthetic series is a copy of a real one: it must not train if that one validates
+    syn = D.write_folder(tmp_path / "syn", list(xs) + list(x), ys.tolist() + y.tolist(),
+                         names=[f"s{i}.txt" for i in range(len(ys) + len(y))])
+    model = tmp_path / "m"
+    rc, out, err = _run_cli(["perception", "train", "--data", str(real), "--synthetic", str(syn),
+                             "--out", str(model), "--seed", "0", "--epochs", "2", "--threads",
+                             "1", "--quiet", "--json"], capsys)
+    assert rc == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    split = json.loads((model / "split.json").read_text())
+    assert all("/real/" in item["file"] for item in split["validation"])
+    val_hashes = {item["sha1"] for item in split["validation"]}
+    assert not val_hashes & {item["sha1"] for item in split["train"]}
+    # real training series + all synthetic series except the copies of validation series
+    n_real_train = len(y) - summary["n_validation"]
+    assert summary["n_train"] == n_real_train + len(ys) + n_real_train
+    assert "--synthetic" in summary["command"]

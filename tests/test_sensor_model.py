@@ -10,9 +10,16 @@ from twin import sensor as S
 from twin.sensor_config import SensorConfig, ValidateSensorConfig
 
 
+def centred(**kw) -> SensorConfig:
+    """A sensor with the chip centred in the pattern and on the pad, no drift (any defaults)."""
+    base = dict(x0=0.0, y0=0.0, chip_position=[0.0, 0.0], drift=[0.0, 0.0, 0.0])
+    base.update(kw)
+    return SensorConfig(**base)
+
+
 def quiet(**kw) -> SensorConfig:
-    """A noise-free sensor with a fine lsb, so shapes can be compared exactly."""
-    c = SensorConfig(noise_std=[0.0, 0.0, 0.0], lsb=1e-6, **kw)
+    """A noise-free centred sensor with a fine lsb, so shapes can be compared exactly."""
+    c = centred(noise_std=[0.0, 0.0, 0.0], lsb=1e-6, **kw)
     ValidateSensorConfig(c)
     return c
 
@@ -22,7 +29,7 @@ def deformation(ux=0.0, uy=0.0, uz=0.0, roll=0.0, pitch=0.0, yaw=0.0):
 
 
 def test_zero_deformation_reads_zero_after_zeroing():
-    cfg = SensorConfig(x0=0.3e-3, y0=-0.2e-3, offset=[120.0, -40.0, 900.0])
+    cfg = centred(x0=0.3e-3, y0=-0.2e-3, offset=[120.0, -40.0, 900.0], noise_std=[1.0, 1.0, 1.0])
     out = S.stroke_counts(np.zeros((50, 6)), cfg, seed=3)
     # Only noise remains: the mean error is the zero's (σ/√8 ≈ 0.35) plus the samples' (σ/√50),
     # ≈ 0.4 counts; 1.5 is ~4σ. The spread is noise_std (1 count) plus the lsb rounding.
@@ -95,12 +102,12 @@ def test_quantisation_and_saturation():
     np.testing.assert_array_equal(S.quantize([1.9, 2.1, -6.1], cfg), [0.0, 4.0, -8.0])
     np.testing.assert_array_equal(S.quantize([99.0, 1e6, -1e6], cfg), [100.0, 100.0, -100.0])
     # In a stroke the ADC clips the raw reading, so a huge push holds at saturation − zero.
-    cfg = dc.replace(SensorConfig(), noise_std=[0.0, 0.0, 0.0], saturation=300.0)
+    cfg = dc.replace(centred(), noise_std=[0.0, 0.0, 0.0], saturation=300.0)
     defs = np.array([deformation(), deformation(ux=0.5e-3), deformation(ux=0.9e-3)])
     c = S.stroke_counts(defs, cfg, seed=0)
     assert c[1, 0] == c[2, 0] == 300.0
     # Zeroing after quantisation: counts stay multiples of the lsb relative to the zero.
-    cfg = SensorConfig(lsb=2.0, noise_std=[3.0, 3.0, 3.0])
+    cfg = centred(lsb=2.0, noise_std=[3.0, 3.0, 3.0])
     c = S.stroke_counts(np.zeros((20, 6)), cfg, seed=5)
     zero = S.zero_baseline(S.analog_counts(np.zeros(6), cfg), 5, 0, cfg)
     steps = (c + zero) / 2.0

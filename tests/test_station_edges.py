@@ -96,3 +96,12 @@ def test_bisection_in_the_twin_matches_the_geometric_capture_range(capsys):
     p_l, p_r = out["edges_mm"]
     assert p_l < 0 < p_r and abs(p_l + p_r) <= 0.04  # the geometry is symmetric
     assert out["non_monotonic"] == []
+
+
+def test_calibrate_cli_rejects_bad_options(capsys):
+    from twin.cli import main
+
+    assert main(["calibrate", "edges", "--tol-mm", "0"]) == 2
+    assert "--tol-mm" in capsys.readouterr().err
+    assert main(["calibrate", "edges", "--scenario", "/nonexistent.yaml"]) == 2
+    assert "not found" in capsys.readouterr().err

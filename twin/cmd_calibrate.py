@@ -43,7 +43,8 @@ def add_arguments(parser):
     edges.add_argument("--verify-step-mm", type=float, default=0.0,
                        help="re-probe offsets from 0 to each edge at this step (mm; 0 = off)")
     edges.add_argument("--write", metavar="FILE", default=None,
-                       help="set regions.edges_mm of --scenario-name in this scenario YAML")
+                       help="set regions.edges_mm of --scenario-name in this scenario YAML "
+                            "(the file is rewritten: its comments are lost)")
     add_json_argument(edges)
     add_quiet_argument(edges)
     fit = modes.add_parser("fit", help="fit the sensor/contact model to real recordings",

@@ -227,9 +227,13 @@ class InsertionPrimitive(LeafSystem):
 
     # -- the poll --------------------------------------------------------------------------
     def _DoPoll(self, context, discrete_state):
+        # `discrete_state` arrives holding the current values (Drake copies them in). This runs
+        # every poll period, so the idle path returns early and nothing is unpacked twice.
         x = discrete_state.get_mutable_value(self._state)
-        x[:] = context.get_discrete_state(self._state).get_value()
-        self._Accept(context, x)
+        was_busy = x[_ACCEPTED] > x[_COMPLETED]
+        changed = self._Accept(context, x)
+        if not (was_busy or changed):
+            return  # idle: the held reference (q at rest, v = 0) stays as it is
         # The reference for the coming period, sampled at its middle.
         s = context.get_time() - x[_T_ACCEPT] + 0.5 * self._period
         q, v, _ = interpolate_plan(self._plan_of(x), s)
@@ -238,18 +242,20 @@ class InsertionPrimitive(LeafSystem):
         ref[len(q):] = v
 
     def _Accept(self, context, x):
-        """Completes a finished cycle or accepts a new request (IK here, once per cycle)."""
+        """Completes a finished cycle or accepts/rejects a new request (IK here, once per
+        cycle); True when a request was accepted or rejected."""
         from twin.station import StationError, tool_height
 
         now = context.get_time()
-        old = self._plan_of(x)
         if x[_ACCEPTED] > x[_COMPLETED]:
-            if now - x[_T_ACCEPT] >= old["times"][-1] - 1e-9:
+            t_last = x[_HEADER + (PLAN_KNOTS - 1) * _KNOT]
+            if now - x[_T_ACCEPT] >= t_last - 1e-9:
                 x[_COMPLETED] = x[_ACCEPTED]
-            return
+            return False
         seq, move = self.command_input.Eval(context)
         if not (math.isfinite(seq) and seq > x[_ACCEPTED]):
-            return
+            return False
+        old = self._plan_of(x)
         target = x[_X_MM] + move
         error = ErrorCode.OK
         if not math.isfinite(move) or abs(target) > self._scenario.arm.max_lateral_mm:
@@ -264,8 +270,9 @@ class InsertionPrimitive(LeafSystem):
             x[_ACCEPTED] = x[_COMPLETED] = seq
             x[_ERROR] = error
             x[_HEADER:] = pack_plan(hold_plan(old["q"][-1], x[_X_MM], tool_height(self._scenario)))
-            return
+            return True
         x[_ACCEPTED] = seq
         x[_ERROR] = ErrorCode.OK
         x[_X_MM] = target
         x[_HEADER:] = pack_plan(plan)
+        return True

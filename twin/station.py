@@ -370,13 +370,10 @@ def _make_monitor_class():
             rate = bushing_deformation_rate(X_WA, X_WC, V_WA, V_WC)
             output.SetFromVector(bushing_wrench_on_pad(d, rate, self._scenario.pad))
 
-        def _tip_corners(self, poses):
-            X_WTip = poses[self._idx["tip"]]
-            return np.array([X_WTip.multiply(c) for c in self._idx["tip_corners"]])
-
         def _CalcTip(self, context, output):
-            corners = self._tip_corners(self.poses_input.Eval(context))
-            output.SetFromVector([corners[:, 0].mean(), corners[:, 2].max()])
+            edge = self.poses_input.Eval(context)[self._idx["tip"]].multiply(
+                self._idx["tip_edge"][:, self._idx["corner_columns"]])
+            output.SetFromVector([edge[0].mean(), edge[2].max()])
 
         def _CalcOffset(self, context, output):
             X_WTip = self.poses_input.Eval(context)[self._idx["tip"]]
@@ -400,36 +397,39 @@ def _make_monitor_class():
 
         def _DoCheck(self, context, discrete_state):
             poses = self.poses_input.Eval(context)
-            corners = self._tip_corners(poses)
-            if not np.all(np.isfinite(corners)) or not np.all(
+            edge = poses[self._idx["tip"]].multiply(self._idx["tip_edge"])  # (3, N) points
+            if not np.all(np.isfinite(edge)) or not np.all(
                     np.isfinite(poses[self._idx["pad"]].translation())):
                 # (Failed(self, ...) crashes pydrake 1.51; the message names the monitor.)
                 return EventStatus.Failed(
-                    None, f"station monitor: simulation diverged at t = {context.get_time():.4f} s: NaN in the "
-                    "pad/FFC state (lower plant_config.time_step or stiffen the contact)")
-            bound = self._scenario.motion.max_penetration
-            edge = poses[self._idx["tip"]].multiply(self._idx["tip_edge"])  # (3, N) points
-            depth = self._geom.penetration(edge[0], edge[2])
-            depth[np.abs(edge[0]) > 0.5 * self._scenario.socket.housing_width] = 0.0
-            k = int(np.argmax(depth))
-            if depth[k] > bound:
-                return EventStatus.Failed(
-                    None, f"station monitor: simulation diverged at t = "
-                    f"{context.get_time():.4f} s: the FFC tip edge at x = {edge[0, k] * 1e3:.3f} "
-                    f"mm, z = {edge[2, k] * 1e3:.3f} mm is {depth[k] * 1e3:.4f} mm inside the "
-                    f"housing (bound motion.max_penetration = {bound} m)")
+                    None, f"station monitor: simulation diverged at t = {context.get_time():.4f} "
+                    "s: NaN in the pad/FFC state (lower plant_config.time_step or stiffen the "
+                    "contact)")
+            if edge[2].min() < self._geom.top:  # (only then can the tip be inside a wall)
+                bound = self._scenario.motion.max_penetration
+                depth = self._geom.penetration(edge[0], edge[2])
+                depth[np.abs(edge[0]) > 0.5 * self._scenario.socket.housing_width] = 0.0
+                k = int(np.argmax(depth))
+                if depth[k] > bound:
+                    return EventStatus.Failed(
+                        None, f"station monitor: simulation diverged at t = "
+                        f"{context.get_time():.4f} s: the FFC tip edge at x = "
+                        f"{edge[0, k] * 1e3:.3f} mm, z = {edge[2, k] * 1e3:.3f} mm is "
+                        f"{depth[k] * 1e3:.4f} mm inside the housing (bound "
+                        f"motion.max_penetration = {bound} m)")
+            # `discrete_state` arrives holding the current values.
             x = discrete_state.get_mutable_value(self._state)
-            x[:] = context.get_discrete_state(self._state).get_value()
             active = self.active_input.Eval(context)[0] > 0.5
             # The shallowest tip corner: the whole tip edge must go in (a tilted, blocked tip
             # may dip one corner into the slot).
-            high = corners[:, 2].max()
+            corners = edge[:, self._idx["corner_columns"]]
+            high = corners[2].max()
             if active:
                 if x[1] < 0.5:
                     x[2], x[3] = math.inf, 0.0
                 if high < x[2]:
                     x[2] = high
-                    x[3] = corners[:, 0].mean()
+                    x[3] = corners[0].mean()
             elif x[1] > 0.5:
                 depth = self._geom.top - x[2]
                 slack = 0.5 * self._geom.slot_width + self._scenario.motion.max_penetration
@@ -638,7 +638,7 @@ def MakeStation(scenario, hardware: bool = False, meshcat=None, offset_mm: float
                           np.concatenate([np.full(33, -0.5), np.full(33, 0.5)]) * f.thickness,
                           np.full(66, -L_tip)])
     indices = dict(gripper=int(gripper_body.index()), pad=int(pad.index()), tip=int(tip.index()),
-                   tip_edge=tip_edge,
+                   tip_edge=tip_edge, corner_columns=[0, 32, 33, 65],
                    X_GA=frame_A.GetFixedPoseInBodyFrame(),
                    X_PC=frame_C.GetFixedPoseInBodyFrame(),
                    X_GT=tool.GetFixedPoseInBodyFrame(), tip_corners=corners)

@@ -12,14 +12,21 @@ import argparse
 import os
 import time
 
+_CPU = {}
 
-def _best(fn, repeats):
-    times = []
+
+def _best(fn, repeats, label=None):
+    """Best wall time of `repeats` runs; the CPU time of that run goes to _CPU[label] (on a
+    shared, oversubscribed machine the CPU time is the steadier figure)."""
+    times, cpus = [], []
     out = None
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = fn()
         times.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
+    if label is not None:
+        _CPU[label] = min(cpus)
     return min(times), out
 
 
@@ -36,7 +43,7 @@ def main(argv=None) -> dict:
     from reliability import filter as bf
     from reliability.algorithm1 import run_matrix_episodes
     from reliability.analysis import analyze
-    from reliability.memory import make_policy
+    from reliability.memory import _SHARED_MEMOS, make_policy
 
     rng = np.random.default_rng(np.random.SeedSequence(args.seed))
     M = bf.matrix_from_counts(bf.STUDY_COUNTS)
@@ -45,17 +52,22 @@ def main(argv=None) -> dict:
     u = rng.integers(-3, 4, size=B)
     z = rng.integers(-3, 4, size=B)
     fig = {"beliefs": B, "load_average_1min": os.getloadavg()[0]}
-    t_shift, Pt = _best(lambda: bf.shift(P, u), args.repeats)
-    t_update, (Pn, _) = _best(lambda: bf.update(Pt, z, M), args.repeats)
-    t_est, _ = _best(lambda: bf.estimate(Pn), args.repeats)
-    t_step, _ = _best(lambda: bf.estimate(bf.update(bf.shift(P, u), z, M)[0]), args.repeats)
+    t_shift, Pt = _best(lambda: bf.shift(P, u), args.repeats, "shift")
+    t_update, (Pn, _) = _best(lambda: bf.update(Pt, z, M), args.repeats, "update")
+    t_est, _ = _best(lambda: bf.estimate(Pn), args.repeats, "estimate")
+    t_step, _ = _best(lambda: bf.estimate(bf.update(bf.shift(P, u), z, M)[0]), args.repeats,
+                      "step")
     fig.update(shift_s=t_shift, update_s=t_update, estimate_s=t_est, step_s=t_step)
+    fig.update({f"{k}_cpu_s": v for k, v in _CPU.items()})
     print(f"filter on {B} beliefs: shift {t_shift:.3f} s, update {t_update:.3f} s, "
-          f"estimate {t_est:.3f} s, step {t_step:.3f} s "
-          f"(load average {fig['load_average_1min']:.2f})")
+          f"estimate {t_est:.3f} s, step {t_step:.3f} s wall (best of {args.repeats}; "
+          f"load average {fig['load_average_1min']:.2f})")
+    print(f"  CPU time: shift {_CPU['shift']:.3f} s, update {_CPU['update']:.3f} s, "
+          f"estimate {_CPU['estimate']:.3f} s, step {_CPU['step']:.3f} s")
 
     for name in ("with_memory", "bayes_stop"):
         def exact(name=name):
+            _SHARED_MEMOS.clear()  # cold: bayes_stop's DP values are not reused across runs
             return analyze(make_policy(name, M, gamma_target=0.999, max_iterations=8))
 
         t, res = _best(exact, max(1, args.repeats // 2))
