@@ -33,8 +33,15 @@ def _run_one(name, argv):
 
 
 def run(args) -> int:
-    if args.bench_args[:1] == ["--"]:
-        args.bench_args = args.bench_args[1:]
+    # REMAINDER swallows our own --json when it follows NAME; everything after `--` is the
+    # benchmark's.
+    rest = list(args.bench_args)
+    head, tail = (rest[:rest.index("--")], rest[rest.index("--") + 1:]) if "--" in rest \
+        else (rest, [])
+    if "--json" in head:
+        args.json = True
+        head.remove("--json")
+    args.bench_args = head + tail
     names = BENCHES if args.name == "all" else (args.name,)
     figures = {}
     for name in names:

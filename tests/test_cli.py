@@ -53,3 +53,20 @@ def test_emit_json_is_last_line_and_strict(capsys):
     emit_json({"x": float("nan"), "y": [1, 2]})
     last = capsys.readouterr().out.strip().splitlines()[-1]
     assert json.loads(last) == {"x": None, "y": [1, 2]}
+
+
+def test_bench_passes_arguments_and_json(monkeypatch, capsys):
+    import studies.bench as pkg
+    import studies.cmd_bench as cmd_bench
+
+    seen = {}
+
+    def fake_run_one(name, argv):
+        seen["name"], seen["argv"] = name, argv
+        return {"figure": 1.5}
+
+    monkeypatch.setattr(cmd_bench, "_run_one", fake_run_one)
+    assert pkg is not None
+    assert main(["bench", "reliability", "--json", "--", "--beliefs", "10"]) == 0
+    assert seen == {"name": "reliability", "argv": ["--beliefs", "10"]}
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == {"figure": 1.5}
