@@ -65,4 +65,5 @@ def test_bench_study_reports_figures(tmp_path):
                  "--physics-trials", "0", "--bank", str(bank)])
     assert fig["matrix_eps"] > 0 and fig["matrix_study_eps"] > 0
     assert fig["parallel_speedup_2w"] > 0 and fig["parallel_tier"] == "matrix tier"
+    assert fig["machine_speedup_2_processes"] > 0
     assert "bank_eps_cached" not in fig  # no bank there: skipped, said so

@@ -91,6 +91,31 @@ def _tier_eps(spec):
     return tier, build, wall, strokes
 
 
+def _spin(n):
+    x = 0
+    for i in range(n):
+        x += i * i % 7
+    return x
+
+
+def machine_speedup(n=3_000_000) -> float:
+    """Reference: two CPU-bound processes vs one after the other on this machine, now.
+
+    On a shared or loaded machine the runner's speedup cannot beat this; report both.
+    """
+    import multiprocessing as mp
+
+    t0 = time.perf_counter()
+    _spin(n)
+    _spin(n)
+    serial = time.perf_counter() - t0
+    with mp.get_context("fork").Pool(2) as pool:
+        t0 = time.perf_counter()
+        pool.map(_spin, [n, n])
+        parallel = time.perf_counter() - t0
+    return serial / parallel
+
+
 def _model_dir(requested, tmp):
     from perception.model import default_model_dir
 
@@ -161,11 +186,14 @@ def main(argv=None) -> dict:
             raise SystemExit(f"--parallel-tier bank: no bank at {args.bank}")
         w1 = _through_runner(par_spec, 1)
         w2 = _through_runner(par_spec, 2)
+        ref = machine_speedup()
         fig["parallel_speedup_2w"] = w1 / w2
         fig["parallel_tier"] = par_what
+        fig["machine_speedup_2_processes"] = ref
         print(f"parallel ({par_what}, {par_spec.trials} trials x 2): 1 worker {w1:.2f} s, "
               f"2 workers {w2:.2f} s, speedup {w1 / w2:.2f}x (CPUs here: {os.cpu_count()}, "
-              f"load average {os.getloadavg()[0]:.1f})")
+              f"load average {os.getloadavg()[0]:.1f}; two busy loops in parallel give "
+              f"{ref:.2f}x on this machine now)")
 
         from studies.tiers import physics_available
 
