@@ -83,3 +83,8 @@ def test_dump_round_trips(tmp_path):
     f.write_text(DumpScenario(s))
     t = LoadScenario(filename=f)
     assert t.random_seed == 5 and t.regions.edges_mm == [-0.4, 0.35]
+
+
+def test_exponent_without_sign_is_a_float():
+    s = LoadScenario(data="ffc: {hydroelastic_modulus: 1.0e9}")
+    assert s.ffc.hydroelastic_modulus == pytest.approx(1e9)

@@ -140,7 +140,15 @@ def _check_node(node, schema, path: str, where: str):
     elif schema is int:
         ok = isinstance(node, int) and not isinstance(node, bool)
     elif schema is float:
+        # YAML 1.1 reads `1.0e9` (no exponent sign) as a string; Drake's typed loader still
+        # parses it as a float, so accept any string that is a finite-or-not float literal.
         ok = isinstance(node, (int, float)) and not isinstance(node, bool)
+        if isinstance(node, str):
+            try:
+                float(node)
+                ok = True
+            except ValueError:
+                ok = False
     elif schema is str:
         ok = isinstance(node, str)
     else:
