@@ -91,7 +91,9 @@ def test_fit_recovers_twin_made_recordings(tmp_path, truth_scenario):
     sur = fitted.sensor.surrogate
     assert fitted.motion.approach_height == sur.approach_height
     assert fitted.motion.insert_depth == sur.insert_depth
-    assert fitted.sensor.noise_std[0] == pytest.approx(1.0, rel=0.35)
+    # The noise is measured from the pre-contact samples: the rig's (randomised ×0.8–1.25).
+    assert fitted.sensor.noise_std[0] == pytest.approx(truth_scenario.sensor.noise_std[0],
+                                                       rel=0.3)
 
 
 def test_fit_that_does_not_converge_writes_no_scenario(tmp_path, truth_scenario, capsys):

@@ -17,7 +17,7 @@ mean trace (noise-free, averaged over offsets spread across the region and 3 Gau
 contact heights), each axis scaled by the RMS of its real mean traces; the same for the
 per-sample std across the region's series (weight 1/2, twin std with the sensor noise added in
 quadrature), which rules out explaining a mean by a mixture of unlike strokes; the log ratio of the
-peak amplitudes of the mean traces (weight ~ T/2 samples on x, T on y, T/8 on z); and a weak pull
+peak amplitudes of the mean traces (weight ~ T/4 samples on x and y, half on z); and a weak pull
 of every parameter to its starting value (1 % of its range) so degenerate directions stay put.
 
 Report (written to --out): per region and axis, the normalised cross-correlation (Pearson, zero
@@ -355,11 +355,10 @@ def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=
     base = set_params(base, v0, stroke_samples_target=T_target)
     u0 = _to_unit(v0)
     prior_w = 0.01 * math.sqrt(real_means.size)
-    # Peak amplitude of each mean trace (log ratio), weighted like ~T/2 trace samples on x,
-    # ~T on y (the lateral amplitude is what tells neighbouring regions apart) and T/8 on z
-    # (small signals, mostly cross-talk).
+    # Peak amplitude of each mean trace (log ratio), weighted like ~T/4 trace samples on x, y
+    # and half that on z (whose small signals are mostly cross-talk).
     real_peaks = np.maximum(np.abs(real_means).max(axis=1), 1e-6)  # (R, 3)
-    amp_w = math.sqrt(T) * np.array([0.7, 1.0, 0.35])[None, :].repeat(len(labels), 0).ravel()
+    amp_w = math.sqrt(T / 4.0) * np.array([1.0, 1.0, 0.5])[None, :].repeat(len(labels), 0).ravel()
     # The per-sample std across a region's series, weight 1/2: it rules out explaining a mean
     # by a mixture of very different strokes.
     std_w = 0.5
