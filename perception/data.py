@@ -440,3 +440,23 @@ def stratified_split(labels: np.ndarray, fraction: float, seed: int):
         valid.extend(idx[:k].tolist())
         train.extend(idx[k:].tolist())
     return np.array(sorted(train), dtype=np.int64), np.array(sorted(valid), dtype=np.int64)
+
+
+def stratified_kfold(labels: np.ndarray, folds: int, seed: int):
+    """`folds` (train_idx, valid_idx) pairs: each class is shuffled (seeded) and dealt round-robin
+    over the folds, so every series is validated exactly once and fold class counts differ by
+    at most one."""
+    labels = np.asarray(labels)
+    if folds < 2:
+        raise ValueError(f"folds must be >= 2, got {folds}")
+    if len(labels) < folds:
+        raise ValueError(f"{len(labels)} series cannot fill {folds} folds")
+    rng = np.random.default_rng(np.random.SeedSequence(seed))
+    fold_of = np.empty(len(labels), dtype=np.int64)
+    offset = 0
+    for c in np.unique(labels):
+        idx = np.flatnonzero(labels == c)
+        idx = idx[rng.permutation(len(idx))]
+        fold_of[idx] = (np.arange(len(idx)) + offset) % folds
+        offset += len(idx)  # rotate so small classes do not all start in fold 0
+    return [(np.flatnonzero(fold_of != f), np.flatnonzero(fold_of == f)) for f in range(folds)]

@@ -289,3 +289,78 @@ class LastStepTcn(nn.Module):
                 res = res @ getattr(self, f"wd_{i}") + getattr(self, f"bd_{i}")
             h = torch.relu(out + res)
         return h[:, -1, :] @ self.head_w + self.head_b
+
+
+class LastStepEnsemble(nn.Module):
+    """The `LastStepTcn` computation of K Tcns with one shared configuration, stacked.
+
+    Each member's buffers get a leading K dimension and every layer runs as one batched
+    gather + matmul over the members, so batch-1 latency stays close to a single member's
+    (the same number of operations). `forward(x)` returns (K, N, n_classes) logits equal to
+    each member's `Tcn.forward` to float rounding.
+    """
+
+    def __init__(self, models):
+        super().__init__()
+        models = list(models)
+        if not models:
+            raise ValueError("LastStepEnsemble needs at least one model")
+        fast = [m if isinstance(m, LastStepTcn) else LastStepTcn(m) for m in models]
+        first = fast[0]
+        base = {k: v for k, v in first.config.to_dict().items()
+                if k not in ("channel_mean", "channel_std")}
+        for i, f in enumerate(fast[1:], 1):
+            other = {k: v for k, v in f.config.to_dict().items()
+                     if k not in ("channel_mean", "channel_std")}
+            if other != base or f.length != first.length:
+                raise ValueError(f"ensemble member {i} has another TcnConfig than member 0: "
+                                 f"{other} != {base}")
+        self.config = first.config
+        self.length = first.length
+        self.members = len(fast)
+        self.input_positions = first.input_positions
+        self._layers = first._layers
+        for name, buf in first.named_buffers():
+            if name.startswith(("idx", "res_")):
+                self.register_buffer(name, buf.clone())
+            else:
+                stacked = torch.stack([dict(f.named_buffers())[name] for f in fast])
+                if stacked.dim() == 2:  # biases, mean, std: (K, C) -> (K, 1, 1, C)
+                    stacked = stacked[:, None, None, :]
+                # weights stay (K, Cin, Cout): layers run as bmm on (K, N * Q, Cin)
+                self.register_buffer(name, stacked.contiguous())
+
+    @staticmethod
+    def _gather(x, idx):
+        # x (K, N, P, C) -> (K, N, Q, k * C) with a zero row for padding positions.
+        k_, n, _, c = x.shape
+        x = torch.cat([x, x.new_zeros(k_, n, 1, c)], dim=2)
+        q, k = idx.shape
+        return x[:, :, idx.reshape(-1), :].reshape(k_, n, q, k * c)
+
+    def forward(self, x):
+        if x.dim() != 3 or x.shape[1] != self.length or x.shape[2] != self.config.in_channels:
+            raise ValueError(f"LastStepEnsemble input must be (N, {self.length}, "
+                             f"{self.config.in_channels}), got {tuple(x.shape)}")
+        h = x[None, :, self.input_positions, :]
+        if self.config.normalize:
+            h = (h - self.input_mean) / self.input_std
+        else:
+            h = h.expand(self.members, -1, -1, -1)
+        for i, has_ds in self._layers:
+            mid = torch.relu(self._linear(self._gather(h, getattr(self, f"idx1_{i}")),
+                                          getattr(self, f"w1_{i}")) + getattr(self, f"wb1_{i}"))
+            out = torch.relu(self._linear(self._gather(mid, getattr(self, f"idx2_{i}")),
+                                          getattr(self, f"w2_{i}")) + getattr(self, f"wb2_{i}"))
+            res = h[:, :, getattr(self, f"res_{i}"), :]
+            if has_ds:
+                res = self._linear(res, getattr(self, f"wd_{i}")) + getattr(self, f"bd_{i}")
+            h = torch.relu(out + res)
+        return (self._linear(h[:, :, -1:, :], self.head_w) + self.head_b)[:, :, 0, :]
+
+    @staticmethod
+    def _linear(x, w):
+        # (K, N, Q, Cin) @ (K, Cin, Cout) as one bmm of (K, N * Q, Cin): a broadcast matmul
+        # would expand the weights per series and run N * K tiny products.
+        k_, n, q, c = x.shape
+        return torch.bmm(x.reshape(k_, n * q, c), w).reshape(k_, n, q, w.shape[2])

@@ -40,6 +40,10 @@ class TrainConfig:
     # >0: validation and the saved model use an exponential moving average of the weights
     # (per optimiser step); 0 = the raw weights.
     ema_decay: float = 0.0
+    # "best": keep the epoch with the best validation macro-F1 (early stopping, optimistic for
+    # the validation figure); "last": train all epochs and keep the final weights, so the
+    # validation split only measures (an honest estimate; epochs chosen by cross-validation).
+    select: str = "best"
 
     def validate(self):
         def bad(field, why):
@@ -64,6 +68,8 @@ class TrainConfig:
             bad("max_shift", "must be >= 0")
         if not 0.0 <= self.ema_decay < 1.0:
             bad("ema_decay", "must lie in [0, 1)")
+        if self.select not in ("best", "last"):
+            bad("select", 'must be "best" or "last"')
 
 
 @dc.dataclass
@@ -199,13 +205,17 @@ def train(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig | None =
         if on_epoch:
             on_epoch(rec)
         key = (val_f1, -val_loss)
-        if best is None or key > best[0]:
+        if cfg.select == "last":
+            if epoch == cfg.epochs:
+                state = {k: v.detach().clone() for k, v in scored.state_dict().items()}
+                best = (key, epoch, state, conf)
+        elif best is None or key > best[0]:
             state = {k: v.detach().clone() for k, v in scored.state_dict().items()}
             best = (key, epoch, state, conf)
             since_best = 0
         else:
             since_best += 1
-            if since_best >= cfg.patience:
+            if since_best >= cfg.patience and cfg.select == "best":
                 break
     _, best_epoch, state, conf = best
     model.load_state_dict(state)

@@ -138,3 +138,20 @@ def test_nan_samples_follow_the_loader_policy(tmp_path):
     assert real.repaired_nan == 1
     assert np.all(np.isfinite(real.series))
     assert len(real.labels) == 14
+
+
+@pytest.mark.slow
+def test_physics_engine_recovers_the_sensor_gains(tmp_path):
+    s = LoadScenario()
+    truth = dc.replace(s, sensor=dc.replace(s.sensor, gain=[g * 1.5 for g in s.sensor.gain]))
+    labels = list(range(-3, 4))
+    defs = C.physics_deformations(truth, labels, 1, log=lambda *a: None)
+    series, labs = C.physics_report_set(truth, defs, labels, {lab: 6 for lab in labels}, 1)
+    write_folder(tmp_path / "rec", list(series), [int(x) for x in labs])
+    real = C.load_real([tmp_path / "rec"], 3)
+    fitted, info = C.fit_physics(s, real, per_region=1, max_nfev=200, tol=1e-6,
+                                 log=lambda *a: None)
+    assert info["converged"], info["message"]
+    assert info["final_cost"] < info["start_cost"]
+    for k in range(3):
+        assert fitted.sensor.gain[k] / truth.sensor.gain[k] == pytest.approx(1.0, rel=0.25), k

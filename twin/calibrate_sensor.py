@@ -56,6 +56,10 @@ def add_arguments(parser):
                         help="twin offsets per region in the objective (default 15)")
     parser.add_argument("--max-nfev", type=int, default=4000,
                         help="cap on objective evaluations (default 4000)")
+    parser.add_argument("--engine", choices=("surrogate", "physics"), default="surrogate",
+                        help="surrogate: fit sensor + contact surrogate (default); physics: run "
+                             "the Drake station once per offset of the grid and fit the sensor "
+                             "parameters to its pad deformation (contact fixed)")
     parser.add_argument("--tol", type=float, default=1e-8,
                         help="relative cost/step tolerance of the optimiser (default 1e-8)")
     parser.add_argument("--starts", type=int, default=3,
@@ -452,6 +456,157 @@ def _initial_guess(base, real_means, labels, T, T_target):
     return v
 
 
+# --- the sensor on the physics station ---------------------------------------------------------
+SENSOR_PARAMS = [
+    # Signed gains: the physics fixes the sign of the pad's shear, so the fit finds the chip's
+    # mounting polarity per axis.
+    ("gain_x", -1e5, 1e5, False),
+    ("gain_y", -1e5, 1e5, False),
+    ("gain_z", -1e5, 1e5, False),
+    ("wavelength", 1.5e-3, 20e-3, True),
+    ("x0", -1.0e-3, 1.0e-3, False),
+    ("y0", -1.0e-3, 1.0e-3, False),
+    ("chip_px", -10e-3, 10e-3, False),
+    ("chip_py", -10e-3, 10e-3, False),
+]
+
+
+def physics_deformations(scenario, labels, per_region: int, seed: int = 0, log=print):
+    """{label: [(offset_mm, (T, 6) pad deformation)]} from one `twin.station.run_cycle` each."""
+    import numpy as np
+
+    from twin.regions import region_interval
+    from twin.station import run_cycle
+
+    r = scenario.regions
+    out = {}
+    for lab in labels:
+        lo, hi = region_interval(int(lab), r.edges_mm, r.width_mm)
+        out[int(lab)] = []
+        for e in lo + (np.arange(per_region) + 0.5) / per_region * (hi - lo):
+            res = run_cycle(scenario, float(e), seed=seed)
+            out[int(lab)].append((float(e), np.asarray(res["deformation"], float)))
+        log(f"  physics: region {lab:+d}: {per_region} strokes")
+    return out
+
+
+def _physics_traces(scenario, defs, labels, T):
+    import numpy as np
+
+    from twin.sensor import analog_counts
+
+    drift = np.asarray(scenario.sensor.drift)[None, :] * np.arange(T)[:, None] \
+        / scenario.sensor.sample_rate
+    noise = np.asarray(scenario.sensor.noise_std)[None, :]
+    means, stds = [], []
+    for lab in labels:
+        cs = []
+        for _, q in defs[lab]:
+            a = analog_counts(q, scenario.sensor)
+            c = a - a[0]
+            if len(c) < T:
+                c = np.vstack([c, np.repeat(c[-1:], T - len(c), axis=0)])
+            cs.append(c[:T])
+        cs = np.stack(cs)
+        means.append(cs.mean(axis=0) + drift)
+        stds.append(np.sqrt(cs.var(axis=0) + noise**2))
+    return np.stack(means), np.stack(stds)
+
+
+def fit_physics(scenario, real: RealSet, *, per_region=5, max_nfev=4000, tol=1e-8, log=print):
+    """Fit the sensor parameters to the real mean traces through the physics station's pad
+    deformation (simulated once per grid offset; the sensor is a pure function of it).
+    Returns (fitted scenario or None, info) like `fit`."""
+    import numpy as np
+    from scipy.optimize import least_squares
+
+    labels = sorted(int(x) for x in np.unique(real.labels))
+    T = int(np.min(real.lengths))
+    prof = real_profile(real, labels, T)
+    real_means = np.stack([prof[lab][0] for lab in labels])
+    real_stds = np.stack([prof[lab][1] for lab in labels])
+    scale = np.maximum(np.sqrt((real_means**2).mean(axis=(0, 1))), 1e-6)
+    real_peaks = np.maximum(np.abs(real_means).max(axis=1), 1e-6)
+    noise = noise_estimate(real)
+    v = get_params(scenario)
+    base = set_params(scenario, v, noise_std=noise)
+    pre = max(5, T // 2)
+    t = np.arange(pre) / base.sensor.sample_rate
+    base = dc.replace(base, sensor=dc.replace(base.sensor, drift=[
+        float(np.polyfit(t, real_means[:, :pre, k].mean(axis=0), 1)[0]) for k in range(3)]))
+    log(f"calibrate (physics): {len(real.labels)} real series, {len(labels)} regions, T = {T}; "
+        f"simulating {per_region} strokes per region")
+    defs = physics_deformations(base, labels, per_region, log=log)
+    names = [p[0] for p in SENSOR_PARAMS]
+
+    def values(u):
+        return {n: lo + x * (hi - lo) if not lg else lo * (hi / lo) ** x
+                for (n, lo, hi, lg), x in zip(SENSOR_PARAMS, u, strict=True)}
+
+    def unit(vals):
+        out = []
+        for n, lo, hi, lg in SENSOR_PARAMS:
+            x = min(max(float(vals[n]), lo), hi)
+            out.append(math.log(x / lo) / math.log(hi / lo) if lg else (x - lo) / (hi - lo))
+        return np.array(out)
+
+    def scen(u):
+        s = base.sensor
+        w = values(u)
+        return dc.replace(base, sensor=dc.replace(
+            s, gain=[w["gain_x"], w["gain_y"], w["gain_z"]], wavelength=w["wavelength"],
+            x0=w["x0"], y0=w["y0"], chip_position=[w["chip_px"], w["chip_py"]]))
+
+    def residuals(u):
+        tm, ts = _physics_traces(scen(u), defs, labels, T)
+        amp = np.log(np.maximum(np.abs(tm).max(axis=1), 1e-6) / real_peaks)
+        return np.concatenate([((tm - real_means) / scale).ravel(),
+                               0.5 * ((ts - real_stds) / scale).ravel(),
+                               math.sqrt(T / 4.0) * amp.ravel()])
+
+    # Start: gains (with sign) by linear least squares of each channel on the twin's trace.
+    u0 = unit({n: v[n] for n in names})
+    tm, _ = _physics_traces(scen(u0), defs, labels, T)
+    start = {n: v[n] for n in names}
+    for k, a in enumerate(AXES):
+        den = float((tm[:, :, k] ** 2).sum())
+        if den > 0:
+            start[f"gain_{a}"] *= float((tm[:, :, k] * real_means[:, :, k]).sum()) / den
+    u0 = unit(start)
+    r0 = residuals(u0)
+    res = least_squares(residuals, u0, bounds=(0.0, 1.0), method="trf", diff_step=1e-3,
+                        max_nfev=max_nfev, xtol=tol, ftol=tol)
+    tm, _ = _physics_traces(scen(res.x), defs, labels, T)
+    per = {lab: {a: float(np.sqrt(np.mean(((tm[i, :, k] - real_means[i, :, k]) / scale[k])**2)))
+                 for k, a in enumerate(AXES)} for i, lab in enumerate(labels)}
+    info = dict(status=int(res.status), message=str(res.message), nfev=int(res.nfev),
+                start_cost=float(0.5 * r0 @ r0), final_cost=float(res.cost), residual_rms=per,
+                values=values(res.x), T=T, T_target=int(np.median(real.lengths)),
+                noise_std=[float(x) for x in noise], labels=labels, scale=scale.tolist(),
+                engine="physics", physics_strokes=per_region * len(labels))
+    info["converged"] = bool(res.status > 0 and res.cost < 0.5 * r0 @ r0)
+    info["_defs"] = defs
+    return (scen(res.x) if info["converged"] else None), info
+
+
+def physics_report_set(scenario, defs, labels, per_region_counts: dict, seed: int):
+    """Noisy series from the simulated deformations (each reused with fresh sensor noise)."""
+    import numpy as np
+
+    from twin.sensor import stroke_counts
+
+    series, labs = [], []
+    for lab in labels:
+        strokes = defs[lab]
+        for j in range(per_region_counts[lab]):
+            q = strokes[j % len(strokes)][1]
+            series.append(stroke_counts(q, scenario.sensor, seed=seed * 100003 + (lab + 50) * 1009 + j))
+            labs.append(lab)
+    L = max(len(x) for x in series)
+    out = np.stack([np.vstack([x, np.repeat(x[-1:], L - len(x), axis=0)]) for x in series])
+    return out, np.asarray(labs)
+
+
 # --- report ----------------------------------------------------------------------------------
 def twin_report_set(scenario, labels, per_region_counts: dict, seed: int):
     """Noisy, randomised twin series (as `ffc-twin dataset generate` makes), per label."""
@@ -596,8 +751,13 @@ def run(args) -> int:
             raise CliError(f"{f}: data folder not found")
     real = load_real(folders, scenario.regions.n)
     say = (lambda *a, **k: None) if args.json else print
-    fitted, info = fit(scenario, real, per_region=args.offsets_per_region,
-                       max_nfev=args.max_nfev, starts=args.starts, tol=args.tol, log=say)
+    if args.engine == "physics":
+        fitted, info = fit_physics(scenario, real, per_region=args.offsets_per_region,
+                                   max_nfev=args.max_nfev, tol=args.tol, log=say)
+    else:
+        fitted, info = fit(scenario, real, per_region=args.offsets_per_region,
+                           max_nfev=args.max_nfev, starts=args.starts, tol=args.tol, log=say)
+    defs = info.pop("_defs", None)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if fitted is None:
@@ -619,7 +779,10 @@ def run(args) -> int:
     T = info["T"]
     # At least 200 twin series per region so the twin side's sampling noise stays small.
     counts = {lab: max(200, int((real.labels == lab).sum())) for lab in labels}
-    twin_series, twin_labels = twin_report_set(fitted, labels, counts, args.seed)
+    if defs is not None:
+        twin_series, twin_labels = physics_report_set(fitted, defs, labels, counts, args.seed)
+    else:
+        twin_series, twin_labels = twin_report_set(fitted, labels, counts, args.seed)
     metrics = compare(real, twin_series, twin_labels, labels, T)
     targets = targets_met(metrics)
     (out / "scenario.yaml").write_text(

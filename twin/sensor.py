@@ -151,6 +151,8 @@ def stroke_counts(deformations, config: SensorConfig, seed: int, k0: int = 0,
     if q.ndim != 2 or q.shape[1] != 6:
         raise ValueError(f"deformations must be (T, 6), got shape {q.shape}")
     ValidateSensorConfig(config)
+    if not (isinstance(seed, (int, np.integer)) and seed >= 0):
+        raise ValueError(f"sensor seed must be an integer >= 0, got {seed!r}")
     lag = latency_samples(config)
     rest = np.zeros(6) if rest_deformation is None else np.asarray(rest_deformation, float)
     a = analog_counts(np.vstack([np.repeat(rest[None, :], lag, axis=0), q]), config)

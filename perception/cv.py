@@ -1,0 +1,135 @@
+"""Stratified k-fold cross-validation of the TCN training recipe (single models and ensembles).
+
+`cross_validate(dataset, tcn_config, train_config, folds=5, members=1, repeats=1)` splits the
+labelled series into `folds` class-stratified folds (`perception.data.stratified_kfold`); for
+each fold it trains `members` TCNs on the other folds (member seeds derived from the training
+seed, the fold and the repeat) and scores them on the fold they never saw. It reports the
+accuracy of every single member and of the ensemble (mean of the members' softmax
+probabilities), as mean and standard deviation over folds x repeats, plus pooled confusion
+matrices. Used to choose training settings without touching a final hold-out
+(`ffc-twin perception train --cv K`).
+
+Held-out folds are only scored, never used to pick an epoch: the recipe must use
+`select="last"` (a fixed number of epochs), otherwise the fold accuracies would be optimistic.
+"""
+
+import dataclasses as dc
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from perception.data import Dataset, stratified_kfold
+from perception.evaluate import confusion_matrix
+from perception.tcn import TcnConfig
+
+
+def member_seed(seed: int, member: int, fold: int = 0, repeat: int = 0) -> int:
+    """Seed of ensemble member `member` (fold/repeat keep CV runs independent)."""
+    ss = np.random.SeedSequence([int(seed), int(member), int(fold), int(repeat)])
+    return int(ss.generate_state(1, dtype=np.uint32)[0])
+
+
+def softmax(logits: np.ndarray) -> np.ndarray:
+    z = logits - logits.max(axis=1, keepdims=True)
+    e = np.exp(z)
+    return e / e.sum(axis=1, keepdims=True)
+
+
+def member_probs(models, series: np.ndarray) -> np.ndarray:
+    """(K, N, n_classes) softmax probabilities of each model on (N, T, C) series."""
+    x = torch.from_numpy(np.ascontiguousarray(series, dtype=np.float32))
+    out = []
+    for m in models:
+        m.eval()
+        with torch.no_grad():
+            out.append(softmax(m(x).numpy().astype(np.float64)))
+    return np.stack(out)
+
+
+def train_members(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig, cfg,
+                  members: int, *, fold: int = 0, repeat: int = 0,
+                  on_member: Callable | None = None, epoch_iter: Callable | None = None,
+                  on_epoch: Callable | None = None):
+    """Train `members` TCNs on `train_set` (seeds from `member_seed`); list of TrainResult."""
+    from perception.train import train
+
+    if members < 1:
+        raise ValueError(f"members must be >= 1, got {members}")
+    results = []
+    for j in range(members):
+        mcfg = dc.replace(cfg, seed=member_seed(cfg.seed, j, fold, repeat))
+        res = train(train_set, valid_set, tcn_config, mcfg, on_epoch=on_epoch,
+                    epoch_iter=epoch_iter)
+        results.append(res)
+        if on_member:
+            on_member(j, res)
+    return results
+
+
+def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int = 5,
+                   members: int = 1, repeats: int = 1,
+                   log: Callable[[str], None] | None = None) -> dict:
+    """Stratified k-fold CV of the recipe (see the module doc). Returns a JSON-able report."""
+    if cfg.select != "last":
+        raise ValueError('cross-validation needs a fixed epoch count (TrainConfig.select = '
+                         f'"last"), got select={cfg.select!r}')
+    if dataset.labels is None:
+        raise ValueError("cross-validation needs labelled series")
+    if folds < 2:
+        raise ValueError(f"folds must be >= 2, got {folds}")
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
+    nc = tcn_config.n_classes
+    n = tcn_config.n
+    single, ensemble, rows = [], [], []
+    conf_single = np.zeros((nc, nc), dtype=np.int64)
+    conf_ens = np.zeros((nc, nc), dtype=np.int64)
+    t0 = time.perf_counter()
+    for r in range(repeats):
+        for f, (tr, va) in enumerate(stratified_kfold(dataset.labels, folds,
+                                                      seed=member_seed(cfg.seed, 10**6, 0, r))):
+            train_set, valid_set = dataset.subset(tr), dataset.subset(va)
+            results = train_members(train_set, valid_set, tcn_config, cfg, members,
+                                    fold=f, repeat=r)
+            probs = member_probs([res.model for res in results], valid_set.series)
+            y = valid_set.labels + n
+            accs = [float((p.argmax(1) == y).mean()) for p in probs]
+            ens_pred = probs.mean(0).argmax(1)
+            ens_acc = float((ens_pred == y).mean())
+            for p in probs:
+                conf_single += confusion_matrix(y, p.argmax(1), nc)
+            conf_ens += confusion_matrix(y, ens_pred, nc)
+            single.extend(accs)
+            ensemble.append(ens_acc)
+            rows.append({"repeat": r, "fold": f, "n_train": len(train_set),
+                         "n_valid": len(valid_set), "member_accuracy": accs,
+                         "ensemble_accuracy": ens_acc})
+            if log:
+                log(f"repeat {r} fold {f}: members "
+                    + " ".join(f"{100 * a:.2f}" for a in accs)
+                    + f" %, ensemble {100 * ens_acc:.2f} % ({time.perf_counter() - t0:.0f} s)")
+    single_a, ens_a = np.array(single), np.array(ensemble)
+    return {
+        "folds": folds, "members": members, "repeats": repeats, "n": len(dataset),
+        "train_config": dc.asdict(cfg),
+        "tcn_config": {k: v for k, v in tcn_config.to_dict().items()
+                       if k not in ("channel_mean", "channel_std")},
+        "single_mean": float(single_a.mean()), "single_std": float(single_a.std()),
+        "ensemble_mean": float(ens_a.mean()), "ensemble_std": float(ens_a.std()),
+        "single_confusion": conf_single.tolist(), "ensemble_confusion": conf_ens.tolist(),
+        "rows": rows, "seconds": round(time.perf_counter() - t0, 1),
+    }
+
+
+def format_cv(report: dict) -> str:
+    k = report["members"]
+    lines = [f"{report['folds']}-fold stratified CV x {report['repeats']} repeat(s) on "
+             f"{report['n']} series, {k} member(s) per fold ({report['seconds']:.0f} s):",
+             f"  single TCN: {100 * report['single_mean']:.2f} % +- "
+             f"{100 * report['single_std']:.2f} (over {len(report['rows']) * k} models)"]
+    if k > 1:
+        lines.append(f"  ensemble of {k}: {100 * report['ensemble_mean']:.2f} % +- "
+                     f"{100 * report['ensemble_std']:.2f} (over {len(report['rows'])} folds)")
+    return "\n".join(lines)
