@@ -4,7 +4,10 @@ Real folders (`--data`, several allowed) are deduplicated by content and split b
 train/validation (`--val-fraction`, seeded); `--synthetic` folders only join the training side.
 The output folder gets the weights (safetensors), config.json, training_curve.csv,
 validation_confusion.json, split.json (the files on each side, with content hashes) and
-MODEL_CARD.md.
+MODEL_CARD.md. `--ensemble K` trains K TCNs on the same training side (their probabilities are
+averaged); `--select last` trains a fixed `--epochs` and keeps the final weights, so the
+validation split only measures; `--cv FOLDS` first cross-validates the same recipe on all
+`--data` series and stores the report in training.json and the card.
 """
 
 from twin.cli_common import (
@@ -14,8 +17,9 @@ from twin.cli_common import (
     add_scenario_arguments,
 )
 
-TRAIN_OPTIONS = ("epochs", "patience", "val_fraction", "batch_size", "lr", "gain_jitter",
-                 "offset_jitter", "noise_std", "max_shift", "ema_decay")
+TRAIN_OPTIONS = ("epochs", "patience", "val_fraction", "batch_size", "lr", "weight_decay",
+                 "gain_jitter", "offset_jitter", "noise_std", "max_shift", "label_smoothing",
+                 "ema_decay", "select")
 
 
 def add_arguments(parser):
@@ -35,6 +39,23 @@ def add_arguments(parser):
                         help="fraction of each class held out for validation (default 0.2)")
     parser.add_argument("--batch-size", type=int, default=None)
     parser.add_argument("--lr", type=float, default=None, help="AdamW learning rate")
+    parser.add_argument("--weight-decay", type=float, default=None,
+                        help="AdamW weight decay (default 0.01)")
+    parser.add_argument("--label-smoothing", type=float, default=None,
+                        help="cross-entropy label smoothing (default 0)")
+    parser.add_argument("--select", choices=("best", "last"), default=None,
+                        help="best: keep the epoch with the best validation macro-F1 (early "
+                             "stopping; optimistic validation figure); last: train --epochs and "
+                             "keep the final weights (validation only measures). Default best")
+    parser.add_argument("--ensemble", type=int, default=1, metavar="K",
+                        help="train K TCNs on the same training series and average their "
+                             "probabilities (default 1)")
+    parser.add_argument("--cv", type=int, default=0, metavar="FOLDS",
+                        help="first run stratified FOLDS-fold cross-validation of the same recipe "
+                             "on all --data series (needs --select last) and print/store its "
+                             "report (default 0 = off)")
+    parser.add_argument("--cv-repeats", type=int, default=1,
+                        help="repeat the cross-validation with other fold splits (default 1)")
     parser.add_argument("--normalize", action=argparse.BooleanOptionalAction, default=None,
                         help="per-channel input normalisation (default: the scenario's "
                              "perception.normalize, off)")
@@ -68,7 +89,7 @@ def run(args) -> int:
     from perception import data as D
     from perception.model import WEIGHTS_NAME
     from perception.tcn import TcnConfig
-    from perception.train import TrainConfig, save_training, train
+    from perception.train import TrainConfig, save_training, train_ensemble
     from twin.cli_common import emit_json, load_scenario_from_args, progress
 
     scenario = load_scenario_from_args(args)
@@ -79,6 +100,12 @@ def run(args) -> int:
         raise CliError(f"{out / WEIGHTS_NAME} exists (use --force to overwrite)")
     if args.threads < 1:
         raise CliError(f"--threads must be >= 1, got {args.threads}")
+    if args.ensemble < 1:
+        raise CliError(f"--ensemble must be >= 1, got {args.ensemble}")
+    if args.cv < 0 or args.cv == 1:
+        raise CliError(f"--cv must be 0 (off) or >= 2 folds, got {args.cv}")
+    if args.cv_repeats < 1:
+        raise CliError(f"--cv-repeats must be >= 1, got {args.cv_repeats}")
     torch.set_num_threads(args.threads)
 
     cfg = TrainConfig(seed=seed)
@@ -90,6 +117,9 @@ def run(args) -> int:
         cfg.validate()
     except ValueError as e:
         raise CliError(str(e)) from None
+    if args.cv and cfg.select != "last":
+        raise CliError("--cv needs --select last (a fixed epoch count): folds are only scored, "
+                       "never used to pick an epoch")
 
     try:
         real = D.load_folders(args.data, pc.length, n=scenario.regions.n)
@@ -131,15 +161,36 @@ def run(args) -> int:
             bar.set_postfix(loss=f"{rec.train_loss:.3f}", val_acc=f"{rec.val_accuracy:.3f}",
                             val_f1=f"{rec.val_macro_f1:.3f}")
 
-    result = train(train_set, valid_set, tcn_config, cfg, on_epoch=on_epoch,
-                   epoch_iter=epoch_iter)
+    cv_report = None
+    if args.cv:
+        from perception.cv import cross_validate, format_cv
+
+        if args.synthetic:
+            print("note: cross-validation uses the --data series only (no --synthetic)")
+        print(f"cross-validating: {args.cv} folds x {args.cv_repeats} repeat(s), "
+              f"{args.ensemble} member(s) per fold")
+        cv_report = cross_validate(real, tcn_config, cfg, folds=args.cv,
+                                   members=args.ensemble, repeats=args.cv_repeats,
+                                   log=None if args.quiet else print)
+        print(format_cv(cv_report))
+
+    def on_member(j, res):
+        if args.ensemble > 1:
+            acc_j = float(np.trace(res.val_confusion) / res.val_confusion.sum())
+            print(f"member {j + 1}/{args.ensemble}: validation accuracy {100 * acc_j:.2f} % "
+                  f"(epoch {res.best_epoch})")
+
+    result = train_ensemble(train_set, valid_set, tcn_config, cfg, members=args.ensemble,
+                            on_member=on_member, on_epoch=on_epoch, epoch_iter=epoch_iter)
     command = _command_line(args, seed)
     summary = save_training(out, result, train_set=train_set, valid_set=valid_set,
                             train_config=cfg, data=args.data, synthetic=args.synthetic,
                             command=command, threads=args.threads,
-                            duplicates=len(real.duplicates))
+                            duplicates=len(real.duplicates), cv_report=cv_report)
     acc = summary["val_accuracy"]
-    print(f"best epoch {result.best_epoch} of {len(result.history)}: validation accuracy "
+    what = f"ensemble of {args.ensemble}" if args.ensemble > 1 else \
+        f"epoch {result.best_epoch} of {len(result.history)}"
+    print(f"{what}: validation accuracy "
           f"{100 * acc:.2f} % ({int(np.trace(result.val_confusion))}/{len(valid_set)}), "
           f"macro-F1 {summary['val_macro_f1']:.4f}, {result.seconds:.1f} s; wrote {out}")
     if args.json:
@@ -177,6 +228,12 @@ def _command_line(args, seed) -> str:
             words += ["--" + name.replace("_", "-"), str(value)]
     if args.normalize is not None:
         words.append("--normalize" if args.normalize else "--no-normalize")
+    if args.ensemble != 1:
+        words += ["--ensemble", str(args.ensemble)]
+    if args.cv:
+        words += ["--cv", str(args.cv)]
+        if args.cv_repeats != 1:
+            words += ["--cv-repeats", str(args.cv_repeats)]
     words += ["--threads", str(args.threads)]
     if args.scenario:
         words += ["--scenario", str(args.scenario)]

@@ -16,6 +16,7 @@ Held-out folds are only scored, never used to pick an epoch: the recipe must use
 import dataclasses as dc
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -86,6 +87,9 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
     single, ensemble, rows = [], [], []
     conf_single = np.zeros((nc, nc), dtype=np.int64)
     conf_ens = np.zeros((nc, nc), dtype=np.int64)
+    # Pooled correct/total per source folder (parent of each series file), single and ensemble.
+    folder = [Path(f).parent.name for f in dataset.files]
+    by_folder = {name: [0, 0, 0, 0] for name in dict.fromkeys(folder)}
     t0 = time.perf_counter()
     for r in range(repeats):
         for f, (tr, va) in enumerate(stratified_kfold(dataset.labels, folds,
@@ -101,6 +105,12 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
             for p in probs:
                 conf_single += confusion_matrix(y, p.argmax(1), nc)
             conf_ens += confusion_matrix(y, ens_pred, nc)
+            for i, gi in enumerate(va):
+                cell = by_folder[folder[gi]]
+                cell[0] += int(sum(p[i].argmax() == y[i] for p in probs))
+                cell[1] += len(probs)
+                cell[2] += int(ens_pred[i] == y[i])
+                cell[3] += 1
             single.extend(accs)
             ensemble.append(ens_acc)
             rows.append({"repeat": r, "fold": f, "n_train": len(train_set),
@@ -118,6 +128,8 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
                        if k not in ("channel_mean", "channel_std")},
         "single_mean": float(single_a.mean()), "single_std": float(single_a.std()),
         "ensemble_mean": float(ens_a.mean()), "ensemble_std": float(ens_a.std()),
+        "by_folder": {name: {"single_accuracy": c[0] / c[1], "ensemble_accuracy": c[2] / c[3],
+                             "n": c[3] // repeats} for name, c in by_folder.items()},
         "single_confusion": conf_single.tolist(), "ensemble_confusion": conf_ens.tolist(),
         "rows": rows, "seconds": round(time.perf_counter() - t0, 1),
     }
@@ -132,4 +144,7 @@ def format_cv(report: dict) -> str:
     if k > 1:
         lines.append(f"  ensemble of {k}: {100 * report['ensemble_mean']:.2f} % +- "
                      f"{100 * report['ensemble_std']:.2f} (over {len(report['rows'])} folds)")
+    for name, c in report.get("by_folder", {}).items():
+        lines.append(f"  {name} ({c['n']} series): single {100 * c['single_accuracy']:.2f} %"
+                     + (f", ensemble {100 * c['ensemble_accuracy']:.2f} %" if k > 1 else ""))
     return "\n".join(lines)

@@ -1,7 +1,10 @@
 """Saving, loading and running a trained TCN: `load_model(model_dir)` -> `Classifier`.
 
 A model folder holds `model.safetensors` (the state dict, pickle-free) and `config.json`
-(`TcnConfig`); training adds its curve, validation confusion, split and model card.
+(`TcnConfig`); training adds its curve, validation confusion, split and model card. An
+ensemble of K TCNs (one shared config) stores every member in the same safetensors file, keys
+prefixed `member<j>.`, with metadata `members = K`; `Classifier.predict` then averages the
+members' softmax probabilities.
 `model_dir` None or "" means the model shipped in `perception/default_model/`.
 """
 
@@ -12,7 +15,14 @@ import numpy as np
 import torch
 
 from perception.data import fix_length, repair_bad_samples
-from perception.tcn import CONFIG_NAME, LastStepTcn, Tcn, TcnConfig, inference_copy
+from perception.tcn import (
+    CONFIG_NAME,
+    LastStepEnsemble,
+    LastStepTcn,
+    Tcn,
+    TcnConfig,
+    inference_copy,
+)
 
 WEIGHTS_NAME = "model.safetensors"
 
@@ -29,19 +39,44 @@ def resolve_model_dir(model_dir=None) -> Path:
     return default_model_dir() if model_dir in (None, "") else Path(model_dir)
 
 
-def save_tcn(model: Tcn, model_dir) -> Path:
+def save_tcn(model, model_dir) -> Path:
+    """Write one Tcn, or a list of Tcns (an ensemble with one shared TcnConfig)."""
     from safetensors.torch import save_file
 
+    models = list(model) if isinstance(model, (list, tuple)) else [model]
+    if not models:
+        raise ValueError("no model to save")
+    config = models[0].config.to_dict()
+    for j, m in enumerate(models[1:], 1):
+        if m.config.to_dict() != config:
+            raise ValueError(f"ensemble member {j} has another TcnConfig than member 0 "
+                             "(members must share the config and input normalisation)")
     model_dir = Path(model_dir)
     model_dir.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().contiguous().clone() for k, v in model.state_dict().items()}
-    save_file(state, str(model_dir / WEIGHTS_NAME), metadata={"format": "pt"})
-    model.config.save(model_dir / CONFIG_NAME)
+    if len(models) == 1:
+        state = {k: v.detach().contiguous().clone() for k, v in models[0].state_dict().items()}
+        metadata = {"format": "pt"}
+    else:
+        state = {f"member{j}.{k}": v.detach().contiguous().clone()
+                 for j, m in enumerate(models) for k, v in m.state_dict().items()}
+        metadata = {"format": "pt", "members": str(len(models))}
+    save_file(state, str(model_dir / WEIGHTS_NAME), metadata=metadata)
+    models[0].config.save(model_dir / CONFIG_NAME)
     return model_dir
 
 
 def load_tcn(model_dir=None) -> Tcn:
-    """The Tcn of a model folder, in eval mode."""
+    """The Tcn of a single-model folder, in eval mode (an ensemble folder: `load_members`)."""
+    members = load_members(model_dir)
+    if len(members) != 1:
+        raise ModelError(f"{resolve_model_dir(model_dir) / WEIGHTS_NAME}: an ensemble of "
+                         f"{len(members)} TCNs (use load_members or load_model)")
+    return members[0]
+
+
+def load_members(model_dir=None) -> list[Tcn]:
+    """The Tcn(s) of a model folder, in eval mode: one, or every member of an ensemble."""
+    from safetensors import safe_open
     from safetensors.torch import load_file
 
     model_dir = resolve_model_dir(model_dir)
@@ -56,23 +91,49 @@ def load_tcn(model_dir=None) -> Tcn:
         config = TcnConfig.load(model_dir / CONFIG_NAME)
     except (ValueError, FileNotFoundError) as e:
         raise ModelError(str(e)) from None
-    model = Tcn(config)
     try:
         state = load_file(str(weights))
+        with safe_open(str(weights), framework="pt") as f:
+            metadata = f.metadata() or {}
     except Exception as e:  # safetensors raises its own error types
         raise ModelError(f"{weights}: cannot read weights: {e}") from None
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as e:
-        raise ModelError(f"{weights}: weights do not match {model_dir / CONFIG_NAME}: {e}") \
-            from None
-    model.eval()
-    return model
+    k = metadata.get("members")
+    if k is None:
+        states = [state]
+    else:
+        try:
+            k = int(k)
+            if k < 2:
+                raise ValueError
+        except ValueError:
+            raise ModelError(f"{weights}: metadata members = {metadata['members']!r} is not an "
+                             "integer >= 2") from None
+        states = [{} for _ in range(k)]
+        for key, v in state.items():
+            head, _, rest = key.partition(".")
+            j = head[len("member"):]
+            if not head.startswith("member") or not j.isdigit() or int(j) >= k or not rest:
+                raise ModelError(f"{weights}: tensor {key!r} is not member0..member{k - 1}.*")
+            states[int(j)][rest] = v
+    members = []
+    for j, st in enumerate(states):
+        model = Tcn(config)
+        try:
+            model.load_state_dict(st)
+        except RuntimeError as e:
+            who = "" if k is None else f" (member {j})"
+            raise ModelError(f"{weights}: weights{who} do not match "
+                             f"{model_dir / CONFIG_NAME}: {e}") from None
+        model.eval()
+        members.append(model)
+    return members
 
 
 class Classifier:
-    """Batched inference of a trained TCN on tactile series.
+    """Batched inference of a trained TCN, or an ensemble of TCNs, on tactile series.
 
+    `model`: a Tcn or a list of Tcns sharing one TcnConfig (an ensemble: the probabilities are
+    the mean of the members' softmax probabilities, computed in one stacked pass).
     `predict(series_batch)` takes a (T, 3) or (N, T, 3) array, or a list of (L_i, 3) arrays of any
     length; NaN samples are repaired and lengths fixed with the loader's policy
     (`perception.data`). It returns (z, probs): z (N,) int64 statuses in -n..n and probs (N, 7)
@@ -81,12 +142,22 @@ class Classifier:
     current `torch.get_num_threads()` threads (it never changes that setting).
     """
 
-    def __init__(self, model: Tcn, model_dir=None, batch_size: int = 4096):
-        self.model = inference_copy(model)
-        self.fast = LastStepTcn(model)
-        self.config = model.config
+    # Series per fast-path call: chunks of ~128 keep the per-layer activations in cache (on one
+    # core a 3-member ensemble ran ~2x faster per series than in chunks of 1024).
+    def __init__(self, model, model_dir=None, batch_size: int = 128):
+        members = list(model) if isinstance(model, (list, tuple)) else [model]
+        if not members:
+            raise ValueError("Classifier needs at least one Tcn")
+        self.models = [inference_copy(m) for m in members]
+        self.model = self.models[0]
+        self.fast = LastStepTcn(members[0]) if len(members) == 1 else LastStepEnsemble(members)
+        self.config = members[0].config
         self.model_dir = None if model_dir is None else str(model_dir)
         self.batch_size = int(batch_size)
+
+    @property
+    def members(self) -> int:
+        return len(self.models)
 
     @property
     def n(self) -> int:
@@ -120,27 +191,44 @@ class Classifier:
             out[i], _ = fix_length(s, length)
         return out
 
-    def logits(self, series_batch) -> np.ndarray:
+    def member_logits(self, series_batch) -> np.ndarray:
+        """(K, N, n_classes) logits of each member (K = 1 for a single TCN)."""
         x = self.prepare(series_batch)
         chunks = []
+        single = self.members == 1
         # inference_mode: no_grad without autograd bookkeeping (the outputs go straight to numpy)
         with torch.inference_mode():
             for start in range(0, x.shape[0], self.batch_size):
-                chunks.append(self.fast(torch.from_numpy(x[start:start + self.batch_size])))
+                out = self.fast(torch.from_numpy(x[start:start + self.batch_size]))
+                chunks.append(out[None] if single else out)
         if not chunks:
-            return np.zeros((0, self.config.n_classes), dtype=np.float32)
-        return torch.cat(chunks).numpy()
+            return np.zeros((self.members, 0, self.config.n_classes), dtype=np.float32)
+        return torch.cat(chunks, dim=1).numpy()
+
+    def logits(self, series_batch) -> np.ndarray:
+        """(N, n_classes): a single TCN's logits; for an ensemble the log of the averaged
+        probabilities (so that softmax(logits) is what `predict` returns)."""
+        member = self.member_logits(series_batch)
+        if self.members == 1:
+            return member[0]
+        return np.log(np.maximum(_softmax(member).mean(axis=0), 1e-30)).astype(np.float32)
 
     def predict(self, series_batch):
-        logits = self.logits(series_batch)
-        shifted = logits - logits.max(axis=1, keepdims=True)
-        e = np.exp(shifted)
-        probs = (e / e.sum(axis=1, keepdims=True)).astype(np.float32)
+        member = self.member_logits(series_batch)
+        probs = _softmax(member).mean(axis=0).astype(np.float32)
         z = probs.argmax(axis=1).astype(np.int64) - self.n
         return z, probs
 
 
+def _softmax(logits: np.ndarray) -> np.ndarray:
+    """Softmax over the last axis."""
+    e = np.exp(logits - logits.max(axis=-1, keepdims=True))
+    return e / e.sum(axis=-1, keepdims=True)
+
+
 def load_model(model_dir=None) -> Classifier:
-    """A Classifier for a model folder (None/"" = the shipped default model)."""
+    """A Classifier for a model folder (None/"" = the shipped default model, single or
+    ensemble)."""
     path = resolve_model_dir(model_dir)
-    return Classifier(load_tcn(path), model_dir=path)
+    members = load_members(path)
+    return Classifier(members if len(members) > 1 else members[0], model_dir=path)

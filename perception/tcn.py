@@ -332,11 +332,14 @@ class LastStepEnsemble(nn.Module):
 
     @staticmethod
     def _gather(x, idx):
-        # x (K, N, P, C) -> (K, N, Q, k * C) with a zero row for padding positions.
-        k_, n, _, c = x.shape
-        x = torch.cat([x, x.new_zeros(k_, n, 1, c)], dim=2)
+        # x (K, N, P, C) -> (K, N, Q, k * C); index P (past the end) is a zero row for causal
+        # padding, appended only when some tap needs it (never for T >= receptive field).
+        k_, n, p, c = x.shape
+        flat = idx.reshape(-1)
+        if idx.numel() and int(idx.max()) >= p:
+            x = torch.cat([x, x.new_zeros(k_, n, 1, c)], dim=2)
         q, k = idx.shape
-        return x[:, :, idx.reshape(-1), :].reshape(k_, n, q, k * c)
+        return torch.index_select(x, 2, flat).reshape(k_, n, q, k * c)
 
     def forward(self, x):
         if x.dim() != 3 or x.shape[1] != self.length or x.shape[2] != self.config.in_channels:

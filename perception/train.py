@@ -85,11 +85,18 @@ class EpochRecord:
 
 @dc.dataclass
 class TrainResult:
-    model: Tcn
+    # One Tcn, or a list of Tcns for an ensemble (`train_ensemble`).
+    model: Tcn | list
     history: list[EpochRecord]
     best_epoch: int
     val_confusion: np.ndarray
     seconds: float
+    # Ensemble: one TrainResult per member (their own curves and validation figures).
+    members: list = dc.field(default_factory=list)
+
+    @property
+    def models(self) -> list:
+        return list(self.model) if isinstance(self.model, (list, tuple)) else [self.model]
 
 
 def seed_everything(seed: int):
@@ -224,9 +231,32 @@ def train(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig | None =
                        seconds=time.perf_counter() - t0)
 
 
+def train_ensemble(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig | None = None,
+                   cfg: TrainConfig | None = None, members: int = 1,
+                   on_member: Callable | None = None, on_epoch: Callable | None = None,
+                   epoch_iter: Callable = None) -> TrainResult:
+    """Train `members` TCNs on the same training series (seeds `perception.cv.member_seed`
+    of `cfg.seed`); the validation confusion is that of the ensemble (mean of the members'
+    softmax probabilities). `members=1` is one TCN trained with the member-0 seed."""
+    from perception.cv import member_probs, train_members
+
+    cfg = cfg or TrainConfig()
+    t0 = time.perf_counter()
+    results = train_members(train_set, valid_set, tcn_config or TcnConfig(length=train_set.length),
+                            cfg, members, on_member=on_member, on_epoch=on_epoch,
+                            epoch_iter=epoch_iter)
+    models = [r.model for r in results]
+    n = models[0].config.n
+    probs = member_probs(models, valid_set.series).mean(0)
+    conf = confusion_matrix(valid_set.labels + n, probs.argmax(1), models[0].config.n_classes)
+    return TrainResult(model=models if members > 1 else models[0],
+                       history=results[0].history, best_epoch=results[0].best_epoch,
+                       val_confusion=conf, seconds=time.perf_counter() - t0, members=results)
+
+
 def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Dataset,
                   train_config: TrainConfig, data, synthetic=(), command: str = "",
-                  threads: int = 1, duplicates: int = 0) -> dict:
+                  threads: int = 1, duplicates: int = 0, cv_report: dict | None = None) -> dict:
     """Write a trained model folder (weights, config, curve, confusion, split, card)."""
     import csv
     import json
@@ -238,23 +268,31 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     from perception.tcn import count_parameters
 
     out = Path(out)
-    save_tcn(result.model, out)
+    models = result.models
+    model0 = models[0]
+    k = len(models)
+    member_results = result.members or [result]
+    save_tcn(models if k > 1 else model0, out)
     with open(out / "training_curve.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow([fld.name for fld in dc.fields(EpochRecord)])
-        for rec in result.history:
-            w.writerow([rec.epoch] + [f"{getattr(rec, fld.name):.6g}"
-                                      for fld in dc.fields(EpochRecord)[1:]])
-    n = result.model.config.n
+        w.writerow(["member"] + [fld.name for fld in dc.fields(EpochRecord)])
+        for j, mr in enumerate(member_results):
+            for rec in mr.history:
+                w.writerow([j, rec.epoch] + [f"{getattr(rec, fld.name):.6g}"
+                                             for fld in dc.fields(EpochRecord)[1:]])
+    n = model0.config.n
     conf = result.val_confusion
     per_class = per_class_accuracy(conf)
-    best = result.history[result.best_epoch - 1]
+    val_f1 = macro_f1(conf)
+    member_acc = [float(np.trace(mr.val_confusion) / mr.val_confusion.sum())
+                  for mr in member_results]
     (out / "validation_confusion.json").write_text(json.dumps({
         "statuses": list(range(-n, n + 1)),
         "confusion": conf.tolist(),
         "per_class_accuracy": [float(v) for v in per_class],
         "accuracy": float(np.trace(conf) / conf.sum()),
-        "macro_f1": float(best.val_macro_f1),
+        "macro_f1": float(val_f1),
+        "member_accuracy": member_acc,
         "n": int(conf.sum()),
         "best_epoch": result.best_epoch,
     }, indent=1) + "\n")
@@ -277,16 +315,20 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
         "best_epoch": result.best_epoch,
         "epochs_run": len(result.history),
         "val_accuracy": float(np.trace(conf) / conf.sum()),
-        "val_macro_f1": float(best.val_macro_f1),
+        "val_macro_f1": float(val_f1),
+        "members": k,
+        "member_val_accuracy": member_acc,
         "val_per_class_accuracy": [float(v) for v in per_class],
         "val_confusion": conf.tolist(),
         "train_seconds": round(result.seconds, 1),
         "threads": threads,
-        "parameters": count_parameters(result.model),
+        "parameters": sum(count_parameters(m) for m in models),
         "train_config": dc.asdict(train_config),
         "torch": torch.__version__,
         "python": platform.python_version(),
     }
+    if cv_report is not None:
+        summary["cv"] = {key: v for key, v in cv_report.items() if key != "train_config"}
     (out / "training.json").write_text(json.dumps(summary, indent=1) + "\n")
     names = status_names(n)
     counts_train = train_set.class_counts()
@@ -297,6 +339,35 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
         for i, s in enumerate(range(-n, n + 1)))
     conf_rows = "\n".join(f"| {names[i]} | " + " | ".join(str(v) for v in conf[i]) + " |"
                           for i in range(2 * n + 1))
+    cfg0 = model0.config
+    if train_config.select == "last":
+        selection = (f"a fixed {train_config.epochs} epochs (cosine schedule), final weights kept: "
+                     "the validation split only measured the model, it chose nothing")
+    else:
+        selection = (f"best epoch {result.best_epoch} of {len(result.history)} run (early stopping "
+                     f"on validation macro-F1, patience {train_config.patience})")
+    member_line = ""
+    if k > 1:
+        member_line = (f"- Ensemble of {k} TCNs trained on the same series with seeds derived "
+                       f"from seed {train_config.seed} (`perception.cv.member_seed`); predictions "
+                       "average the members' softmax probabilities. Members alone on the "
+                       "validation split: "
+                       + ", ".join(f"{100 * a:.2f} %" for a in member_acc) + ".\n")
+    cv_text = ""
+    if cv_report is not None:
+        from perception.cv import format_cv
+
+        cv_text = ("\n## Cross-validation estimate (the same recipe, all labelled series)\n\n"
+                   "```\n" + format_cv(cv_report) + "\n```\n")
+    if train_config.select == "last":
+        caveat = ("Nothing was selected on this validation split (fixed epoch count, settings "
+                  "chosen by cross-validation), so the figure above is an unbiased estimate; "
+                  f"each validation series is {100 / conf.sum():.1f} % of it, so expect a few "
+                  "points of spread between splits (the cross-validation figure is the steadier "
+                  "one).")
+    else:
+        caveat = ("The epoch was picked by this validation split's macro-F1 (early stopping), so "
+                  "the figure above is somewhat optimistic for unseen recordings.")
     card = f"""# TCN tactile classifier — model card
 
 Trained by this project's own command (`perception/cmd_train.py`):
@@ -306,17 +377,16 @@ Trained by this project's own command (`perception/cmd_train.py`):
 ```
 
 - Seed: {train_config.seed}; torch {torch.__version__} CPU, {threads} thread(s); trained in
-  {result.seconds:.0f} s; best epoch {result.best_epoch} of {len(result.history)} run
-  (early stopping on validation macro-F1, patience {train_config.patience}).
-- Model: TCN, channels {result.model.config.channels}, kernel {result.model.config.kernel_size},
-  dilations {result.model.config.dilations}, dropout {result.model.config.dropout},
-  {count_parameters(result.model)} parameters; input (N, {result.model.config.length}, 3) raw
-  counts{' normalised per channel' if result.model.config.normalize else ' (no normalisation)'};
-  series truncated to the first {result.model.config.length} samples, shorter ones padded with
+  {result.seconds:.0f} s; {selection}.
+{member_line}- Model: TCN, channels {cfg0.channels}, kernel {cfg0.kernel_size},
+  dilations {cfg0.dilations}, dropout {cfg0.dropout},
+  {count_parameters(model0)} parameters per member; input (N, {cfg0.length}, 3) raw
+  counts{' normalised per channel (training-set mean/std)' if cfg0.normalize else ' (no normalisation)'};
+  series truncated to the first {cfg0.length} samples, shorter ones padded with
   their last sample.
 - Data: {', '.join(f'`{d}`' for d in data)}{' + synthetic ' + ', '.join(f'`{d}`' for d in synthetic) if synthetic else ''};
   identical series kept once ({duplicates} duplicate(s) dropped); stratified split, a fraction
-  {train_config.val_fraction} of each class held out for validation. Training never saw the
+  {train_config.val_fraction} of each class held out for validation. No member saw the
   validation series (list with content hashes: `split.json`). Synthetic series, if any, were used
   for training only.
 - Augmentation (training only): gain jitter ±{train_config.gain_jitter}, offset jitter
@@ -328,7 +398,7 @@ Trained by this project's own command (`perception/cmd_train.py`):
 ## Validation (real series never trained on)
 
 Accuracy **{100 * np.trace(conf) / conf.sum():.2f} %** ({int(np.trace(conf))}/{int(conf.sum())}),
-macro-F1 {best.val_macro_f1:.4f}.
+macro-F1 {val_f1:.4f}.
 
 | status | train series | validation series | validation accuracy |
 |---|---|---|---|
@@ -340,12 +410,10 @@ Validation confusion (rows = true, columns = predicted):
 |---|{'---|' * len(names)}
 {conf_rows}
 
-Caveat: the epoch was picked by this validation split's macro-F1 (early stopping), so the
-figure above is somewhat optimistic for unseen recordings; each validation series is about
-1 % of the split.
-
-Files: `model.safetensors` (weights), `config.json` (TcnConfig), `training_curve.csv`,
-`validation_confusion.json`, `split.json`, `training.json`.
+{caveat}
+{cv_text}
+Files: `model.safetensors` (weights{', all members' if k > 1 else ''}), `config.json` (TcnConfig),
+`training_curve.csv` (per member), `validation_confusion.json`, `split.json`, `training.json`.
 """
     (out / "MODEL_CARD.md").write_text(card)
     return summary

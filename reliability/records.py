@@ -5,7 +5,6 @@ replay all produce these, so the study store, the report and the iteration table
 """
 
 import dataclasses as dc
-from typing import List
 
 OUTCOMES = ("correct_stop", "false_stop", "no_stop", "fault")
 
@@ -31,7 +30,7 @@ class EpisodeRecord:
     seed: int
     outcome: str  # one of OUTCOMES
     insertions: int  # strokes made
-    iterations: List[IterationRecord] = dc.field(default_factory=list)
+    iterations: list[IterationRecord] = dc.field(default_factory=list)
     fault: str = ""  # what went wrong when outcome == "fault"
 
     def __post_init__(self):

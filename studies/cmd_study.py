@@ -158,6 +158,11 @@ def prepare(args):
     model_dir, model_id = "", ""
     if tier in ("physics", "bank"):
         chosen = args.model if args.model is not None else scenario.perception.model_dir
+        if tier == "physics" and not chosen:
+            # The twin's own strokes are perceived by the model trained on twin strokes.
+            from twin.episode import model_dir_for
+
+            chosen = model_dir_for(scenario, "twin")
         try:
             mdir = resolve_model_dir(chosen)
         except TierError as e:

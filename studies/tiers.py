@@ -62,9 +62,10 @@ class PhysicsTier:
         self._run = run_episode
         self._kwargs = {}
         if "classifier" in inspect.signature(run_episode).parameters:
-            from perception.model import load_model
+            from twin.episode import scenario_classifier
 
-            self._kwargs["classifier"] = load_model(self.scenario.perception.model_dir or None)
+            # The physics station's strokes: the twin-domain model unless model_dir is set.
+            self._kwargs["classifier"] = scenario_classifier(self.scenario, "twin")
 
     def run_unit(self, unit, variant) -> Columns:
         episodes = []

@@ -43,6 +43,51 @@ def test_penetration_depth_of_points_in_the_walls(scenario):
     assert g.penetration(x + 1e-5, z - 1e-5) > 0
 
 
+def test_raised_lip_stands_on_the_housing_top_beyond_its_distance(scenario):
+    """The lip starts where the FFC corner lands `lip_distance` beyond the capture edge."""
+    from twin.station import _socket_boxes, socket_geometry
+
+    k, f = scenario.socket, scenario.ffc
+    g = socket_geometry(scenario)
+    assert k.lip_height > 0
+    # An FFC offset P_R + d puts its corner at slot/2 + chamfer + d.
+    p_r = 0.5 * (g.slot_width - f.width) + g.chamfer
+    assert g.lip_x == pytest.approx(p_r + k.lip_distance + 0.5 * f.width)
+    top, h = g.top, k.lip_height
+    for side in (-1.0, 1.0):
+        assert g.penetration(side * (g.lip_x + 2e-4), top + h - 3e-5) == pytest.approx(3e-5)
+        assert g.penetration(side * (g.lip_x + 2e-4), top + h + 1e-6) == 0.0  # above the lip
+        assert g.penetration(side * (g.lip_x - 1e-5), top + 1e-5) == 0.0  # before the lip
+    lips = {name: (size, X.translation()) for name, size, X in _socket_boxes(scenario)
+            if name.startswith("lip_")}
+    assert set(lips) == {"lip_left", "lip_right"}
+    for size, p in lips.values():
+        assert abs(p[0]) - 0.5 * size[0] == pytest.approx(g.lip_x)  # inner edge
+        assert abs(p[0]) + 0.5 * size[0] == pytest.approx(0.5 * k.housing_width)  # outer edge
+        assert p[2] - 0.5 * size[2] == pytest.approx(top) and size[2] == pytest.approx(h)
+    flat = _load("socket: {lip_height: 0.0}")
+    assert not any(n.startswith("lip_") for n, _, _ in _socket_boxes(flat))
+    assert socket_geometry(flat).penetration(g.lip_x + 2e-4, top + 1e-5) == 0.0
+
+
+@pytest.mark.parametrize("model", ["chain", "strip"])
+def test_ffc_roll_lowers_the_right_corner_with_the_tip_centre_under_the_tool(model):
+    from twin.station import MakeStation, ffc_link_lengths
+
+    roll = 0.01
+    s = _load(f"ffc: {{roll: {roll}, model: {model}}}")
+    station = MakeStation(s, offset_mm=0.3, with_sensor=False)
+    plant = station.GetSubsystemByName("plant")
+    ctx = plant.CreateDefaultContext()
+    f = s.ffc
+    tip = plant.GetBodyByName(f"ffc_link{len(ffc_link_lengths(f)) - 1}")
+    X = plant.EvalBodyPoseInWorld(ctx, tip)
+    L_tip = ffc_link_lengths(f)[-1]
+    left, right = (X.multiply(np.array([sx * 0.5 * f.width, 0.0, -L_tip])) for sx in (-1, 1))
+    assert left[2] - right[2] == pytest.approx(f.width * math.sin(roll), rel=2e-3)
+    assert 0.5 * (left[0] + right[0]) == pytest.approx(0.3e-3, abs=1e-6)
+
+
 def test_socket_boxes_leave_the_slot_and_chamfer_open(scenario):
     """Sample points: inside the slot/chamfer no box, inside the walls some box."""
     from twin.station import _socket_boxes, socket_geometry
@@ -97,6 +142,10 @@ def test_ffc_links_add_up_to_the_free_length(scenario):
     ("arm: {kp: [1.0, 2.0]}", "arm.kp"),
     ("motion: {insert_speed: -0.001}", "motion.insert_speed"),
     ("socket: {housing_width: 0.0168}", "socket.housing_width"),
+    ("socket: {lip_height: -0.0001}", "socket.lip_height"),
+    ("socket: {lip_distance: 0.003}", "socket.lip_distance"),
+    ("socket: {lip_height: 0.003}", "socket.lip_height"),
+    ("ffc: {roll: 0.2}", "ffc.roll"),
 ])
 def test_impossible_station_values_name_the_field(text, field):
     with pytest.raises(ScenarioError, match=field.replace(".", r"\.")):

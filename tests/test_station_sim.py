@@ -53,10 +53,11 @@ def test_aligned_insertion_inserts(scenario, aligned):
     assert aligned["truth"]["status"] == 0
     assert aligned["truth"]["tip_depth_mm"] > 1e3 * scenario.motion.inserted_depth
     assert abs(aligned["truth"]["offset_mm"]) < 0.01
-    # The sensor's series of the stroke: ~65 samples at 45 Hz, like the published ones.
+    # The sensor's series of the stroke: the recorded rig's stroke gives 66-70 samples at 45 Hz
+    # like the published ones (perception uses T = 66).
     series = aligned["series"]
     assert series is not None and series.seq == 1
-    assert 55 <= series.counts.shape[0] <= 80 and series.counts.shape[1] == 3
+    assert 66 <= series.counts.shape[0] <= 70 and series.counts.shape[1] == 3
 
 
 @pytest.mark.parametrize("side", [-1.0, 1.0])
@@ -72,6 +73,21 @@ def test_one_mm_misaligned_is_blocked_and_the_lateral_force_has_the_side_sign(
     # The elastomer's lateral force on the pad points to the side of the offset.
     assert np.sign(r["truth"]["lateral_force_n"]) == side
     assert abs(r["truth"]["lateral_force_n"]) > 0.05
+
+
+def test_a_stroke_far_beyond_the_edge_stands_on_the_raised_lip(scenario, misaligned):
+    """Beyond socket.lip_distance the tip lands on the lip: it stops higher and pushes harder."""
+    from twin.station import geometric_capture_range_mm, run_cycle
+
+    k = scenario.socket
+    e = 0.5 * geometric_capture_range_mm(scenario) + 1e3 * k.lip_distance + 0.2
+    r = run_cycle(scenario, e)
+    assert r["inserted"] is False
+    # The shallowest corner stays about lip_height above the housing top (tip_depth < 0).
+    assert r["truth"]["tip_depth_mm"] == pytest.approx(-1e3 * k.lip_height, abs=0.05)
+    flat = misaligned[1.0]  # blocked on the flat housing top, 1 mm right
+    assert r["truth"]["max_force_n"] > flat["truth"]["max_force_n"] + 0.5
+    assert r["deformation"][:, 0].max() > flat["deformation"][:, 0].max() + 0.2e-3
 
 
 def test_blocked_and_inserted_strokes_differ_in_the_tactile_series(aligned, misaligned):

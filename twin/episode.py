@@ -105,13 +105,50 @@ def _check_variant(variant):
 
 _CLASSIFIERS: dict = {}  # model folder -> Classifier, loaded once per process (read-only)
 
+# Which packaged model perceives which strokes when `perception.model_dir` is "": the simulated
+# station's strokes are perceived by the model trained on the twin's own strokes (the study's
+# pipeline repeated in the twin: record labelled strokes over offsets, train, export p(z|s));
+# recordings and hardware by the model trained on the published real recordings.
+DOMAINS = ("twin", "real")
 
-def scenario_classifier(scenario):
-    """The scenario's perception model (perception.model_dir, "" = shipped), cached per process
+
+def model_dir_for(scenario, domain: str = "twin") -> str:
+    """The model folder for strokes of `domain`: perception.model_dir when set, else the
+    packaged model of that domain (the twin model falls back to the real one if absent)."""
+    from perception.model import resolve_model_dir
+
+    if domain not in DOMAINS:
+        raise ValueError(f"domain must be one of {DOMAINS}, got {domain!r}")
+    if scenario.perception.model_dir:
+        return str(resolve_model_dir(scenario.perception.model_dir))
+    if domain == "twin":
+        from importlib import resources
+
+        twin = resources.files("perception") / "twin_model"
+        if (twin / "model.safetensors").is_file():
+            return str(twin)
+    return str(resolve_model_dir(None))
+
+
+def with_model_matrix(scenario, model_dir: str):
+    """The scenario with memory.counts_file set to the model's exported p(z|s) when the
+    scenario names none, so the memory believes what this perception actually does."""
+    from pathlib import Path
+
+    exported = Path(model_dir) / "perception_matrix.json"
+    if scenario.memory.counts_file or not exported.is_file():
+        return scenario
+    out = dc.replace(scenario, memory=dc.replace(scenario.memory,
+                                                 counts_file=str(exported)))
+    return out
+
+
+def scenario_classifier(scenario, domain: str = "twin"):
+    """The perception model for strokes of `domain` (see `model_dir_for`), cached per process
     so a study worker loads the weights once, not once per episode."""
-    from perception.model import load_model, resolve_model_dir
+    from perception.model import load_model
 
-    key = str(resolve_model_dir(scenario.perception.model_dir or None))
+    key = model_dir_for(scenario, domain)
     if key not in _CLASSIFIERS:
         _CLASSIFIERS[key] = load_model(key)
     return _CLASSIFIERS[key]
@@ -127,7 +164,8 @@ def BuildEpisodeDiagram(scenario, offset_mm: float, seed: int, variant: str, mes
 
     _check_variant(variant)
     if classifier is None:
-        classifier = scenario_classifier(scenario)
+        classifier = scenario_classifier(scenario, "twin")
+        scenario = with_model_matrix(scenario, model_dir_for(scenario, "twin"))
     builder = DiagramBuilder()
     station = builder.AddNamedSystem("station", MakeStation(
         scenario, offset_mm=offset_mm, seed=seed, meshcat=meshcat))
@@ -275,7 +313,8 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
     _check_variant(variant)
     h = scenario.hardware
     if classifier is None:
-        classifier = scenario_classifier(scenario)
+        classifier = scenario_classifier(scenario, "real")
+        scenario = with_model_matrix(scenario, model_dir_for(scenario, "real"))
     builder = DiagramBuilder()
     station = builder.AddNamedSystem("station", MakeHardwareStation(scenario))
     controller = builder.AddNamedSystem(

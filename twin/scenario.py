@@ -10,11 +10,9 @@ No `from __future__ import annotations` here: yaml_load_typed needs real type ob
 
 import dataclasses as dc
 import math
+import typing
 from importlib import resources
 from pathlib import Path
-from typing import List
-
-import typing
 
 from pydrake.common.yaml import yaml_dump_typed, yaml_load, yaml_load_typed
 from pydrake.multibody.plant import MultibodyPlantConfig
@@ -63,7 +61,7 @@ class RegionConfig:
     # Insertable region M = [P_L, P_R] (mm); `ffc-twin calibrate edges` measures it in the twin
     # (default station, bisection to 0.005 mm: clearance 0.5 + chamfers 2 × 0.15 = 0.8 mm
     # geometric, 0.839 mm measured).
-    edges_mm: List[float] = dc.field(default_factory=lambda: [-0.4193, 0.4193])
+    edges_mm: list[float] = dc.field(default_factory=lambda: [-0.4193, 0.4193])
 
 
 @dc.dataclass
@@ -127,7 +125,7 @@ def _check_node(node, schema, path: str, where: str):
             _check_node(value, known[key], sub, where)
         return
     origin = typing.get_origin(schema)
-    if origin in (list, List):
+    if origin is list:
         if not isinstance(node, list):
             raise ScenarioError(f"{where}: `{path}` must be a list, got {node!r}")
         (item,) = typing.get_args(schema) or (None,)

@@ -21,7 +21,9 @@ the public ports of `twin.ports` (PUBLIC_PORTS) plus sim-only `truth.*` ports:
   strip. Compliant hydroelastic, friction `ffc.friction`.
 - The socket on a PCB welded to world (`_socket_boxes`, `SocketGeometry`): slot width = FFC width
   + clearance along x, `slot_gap` along y, entry chamfers (`chamfer` lead-in, `chamfer_depth`,
-  tilted boxes), housing top at z = housing_height; rigid (or compliant) hydroelastic boxes.
+  tilted boxes), housing top at z = housing_height, a raised lip (`lip_height`) from
+  `lip_distance` beyond the capture edge out to the housing side; rigid (or compliant)
+  hydroelastic boxes.
   Geometric capture range P_R - P_L = clearance + 2·chamfer (0.8 mm by default); the twin's
   bisection (`ffc-twin calibrate edges`) measures 0.839 mm.
 - `StationMonitor` (no bushing-deformation getter exists: it works from the two bushing frames'
@@ -74,6 +76,9 @@ class SocketGeometry:
     top: float  # m, housing top (z)
     chamfer: float  # m, horizontal lead-in per side
     chamfer_depth: float  # m
+    lip_x: float = math.inf  # m, |x| of the raised lip's inner edge (inf: no lip)
+    lip_height: float = 0.0  # m, above the housing top
+    half_width: float = math.inf  # m, housing half-width (the lip's outer edge)
 
     def capture_half_width(self, ffc_width: float) -> float:
         """Largest |offset| (m) whose FFC corner still lands on the chamfer: c/2 + chamfer."""
@@ -94,14 +99,26 @@ class SocketGeometry:
             L = math.hypot(self.chamfer, self.chamfer_depth)
             d.append(((ax - half) * self.chamfer_depth - (z - self.top + self.chamfer_depth)
                       * self.chamfer) / L)
-        depth = np.maximum(np.min(np.stack(d), axis=0), 0.0)
+        depth = np.min(np.stack(d), axis=0)
+        if self.lip_height > 0:
+            # The lip box (lip_x <= |x| <= half_width, top <= z <= top + lip_height) on the
+            # wall: the union's depth is at least the larger of the two.
+            lip = np.min(np.stack([ax - self.lip_x, self.half_width - ax,
+                                   self.top + self.lip_height - z]), axis=0)
+            depth = np.maximum(depth, lip)
+        depth = np.maximum(depth, 0.0)
         return float(depth) if depth.ndim == 0 else depth
 
 
 def socket_geometry(scenario) -> SocketGeometry:
     k, f = scenario.socket, scenario.ffc
-    return SocketGeometry(slot_width=f.width + k.clearance, slot_gap=k.slot_gap,
-                          top=k.housing_height, chamfer=k.chamfer, chamfer_depth=k.chamfer_depth)
+    s = f.width + k.clearance
+    lip = k.lip_height > 0
+    return SocketGeometry(slot_width=s, slot_gap=k.slot_gap,
+                          top=k.housing_height, chamfer=k.chamfer, chamfer_depth=k.chamfer_depth,
+                          lip_x=0.5 * s + k.chamfer + k.lip_distance if lip else math.inf,
+                          lip_height=k.lip_height if lip else 0.0,
+                          half_width=0.5 * k.housing_width)
 
 
 def geometric_capture_range_mm(scenario) -> float:
@@ -155,6 +172,12 @@ def _socket_boxes(scenario):
             xa = np.array([side * ch, 0.0, cd]) / L
             R = RotationMatrix(np.column_stack([xa, np.cross(n, xa), n]))
             boxes.append((f"chamfer_{tag}", [L, D, t], RigidTransform(R, mid)))
+        if g.lip_height > 0:
+            # Raised lip on the housing top, from lip_x out to the housing side.
+            lw = 0.5 * W - g.lip_x
+            boxes.append((f"lip_{tag}", [lw, D, g.lip_height],
+                          RigidTransform([side * (g.lip_x + 0.5 * lw), 0.0,
+                                          H + 0.5 * g.lip_height])))
     # Front/back walls across the FFC thickness (world y).
     bw = 0.5 * (D - gap)
     for side in (-1.0, 1.0):
@@ -524,7 +547,11 @@ def _add_pad_and_ffc(plant, scenario, gripper_body):
     lengths = ffc_link_lengths(f)
     props = _contact_props(f.friction, True, f.hydroelastic_modulus, f.thickness)
     white = np.array([0.85, 0.75, 0.3, 1.0])
-    parent, X_parent_joint = pad, RigidTransform([0.0, -p_G_pad[1], -0.5 * sz])
+    # The clamp turned by `ffc.roll` about world y, shifted so the tip centre stays below the
+    # tool: RotY(roll) takes the tip centre (0, 0, -L) to (-L·sin(roll), 0, -L·cos(roll)).
+    R_roll = RotationMatrix.MakeYRotation(f.roll)
+    parent, X_parent_joint = pad, RigidTransform(
+        R_roll, [f.free_length * math.sin(f.roll), -p_G_pad[1], -0.5 * sz])
     links = []
     for i, L in enumerate(lengths):
         mass = f.density * f.width * f.thickness * L

@@ -87,6 +87,10 @@ class FfcConfig:
     # capture range; the real polyimide 2.5e9 made SAP return NaN (shared/docs/drake-notes.md).
     hydroelastic_modulus: float = 1.0e9
     friction: float = 0.3
+    # In-plane roll misalignment of the grip (rad, + lowers the right (+x) corner by about
+    # width/2·roll): the FFC is clamped turned about world y, its tip centre still under the
+    # tool. The recordings' fit is sensor.surrogate.tilt (0.00714 rad).
+    roll: float = 0.0
 
 
 @dc.dataclass
@@ -108,16 +112,25 @@ class SocketConfig:
     # "rigid" or "compliant" hydroelastic socket.
     compliance: str = "rigid"
     hydroelastic_modulus: float = 5.0e8
+    # Raised housing lip (m): a box on the housing top beyond each slot wall, from where the FFC
+    # corner lands when the offset is `lip_distance` beyond the geometric insertable-region edge
+    # (|x| = slot/2 + chamfer + lip_distance) out to the housing side, `lip_height` tall; a
+    # blocked stroke far from the slot stands on it and meets the obstacle earlier. 0 = no lip.
+    # Defaults: the calibrated surrogate's step (sensor.surrogate.step_distance, step_height).
+    lip_height: float = 0.646e-3
+    lip_distance: float = 1.341e-3
 
 
 @dc.dataclass
 class MotionConfig:
     # The study's cycle (Fig. 6C): translate by u·δ, insert (descend), ascend.
-    # Tip height above the housing top before/after a stroke, and the descent below it (m).
-    approach_height: float = 2.0e-3
-    insert_depth: float = 1.5e-3
-    # Speeds (m/s). The stroke (descent + dwell) of 3.5 mm at 2.5 mm/s lasts ~1.45 s, ~65 samples
-    # at 45 Hz, like the published series (62-75 samples).
+    # Tip height above the housing top before/after a stroke, and the descent below it (m):
+    # the recorded rig's stroke (sensor.surrogate.approach_height / insert_depth, fitted by
+    # `ffc-twin calibrate`).
+    approach_height: float = 2.741e-3
+    insert_depth: float = 0.981e-3
+    # Speeds (m/s). The stroke (descent + dwell) of 3.722 mm at 2.5 mm/s lasts ~1.54 s, ~69
+    # samples at 45 Hz, like the published series (62-75 samples; perception uses T = 66).
     insert_speed: float = 2.5e-3
     ascend_speed: float = 10.0e-3
     translate_speed: float = 10.0e-3
@@ -183,13 +196,16 @@ def station_problems(s):
         if not (_finite(v) and v > 0):
             yield name, v, "must be a finite number > 0"
             return
-    nonneg = {"socket.chamfer": k.chamfer, "ffc.bending_stiffness": f.bending_stiffness,
+    nonneg = {"socket.chamfer": k.chamfer, "socket.lip_height": k.lip_height,
+              "socket.lip_distance": k.lip_distance, "ffc.bending_stiffness": f.bending_stiffness,
               "ffc.bending_damping": f.bending_damping, "ffc.friction": f.friction,
               "socket.friction": k.friction, "motion.settle_time": m.settle_time}
     for name, v in nonneg.items():
         if not (_finite(v) and v >= 0):
             yield name, v, "must be a finite number >= 0"
             return
+    if not (_finite(f.roll) and abs(f.roll) <= 0.1):
+        yield "ffc.roll", f.roll, "must be a finite angle within ±0.1 rad"
     if f.model == "chain" and f.bending_stiffness <= 0:
         yield "ffc.bending_stiffness", f.bending_stiffness, "a chain needs a stiffness > 0"
     if f.tip_length >= f.free_length and f.model == "chain":
@@ -209,6 +225,14 @@ def station_problems(s):
         yield "socket.housing_width", k.housing_width, (
             f"needs at least 0.5 mm of wall beside the slot and chamfers "
             f"({slot + 2 * k.chamfer + 1e-3:.6g} m)")
+    if k.lip_height > 0 and 0.5 * slot + k.chamfer + k.lip_distance > 0.5 * k.housing_width - 0.1e-3:
+        yield "socket.lip_distance", k.lip_distance, (
+            f"puts the lip's inner edge at |x| = {0.5 * slot + k.chamfer + k.lip_distance:.6g} m, "
+            f"less than 0.1 mm from the housing side ({0.5 * k.housing_width:.6g} m)")
+    if k.lip_height >= m.approach_height:
+        yield "socket.lip_height", k.lip_height, (
+            f"must be below motion.approach_height = {m.approach_height:.6g} m (the FFC moves "
+            "sideways at the approach height)")
     if m.insert_depth >= k.slot_depth:
         yield "motion.insert_depth", m.insert_depth, (
             f"must be less than socket.slot_depth = {k.slot_depth:.6g} m")

@@ -4,6 +4,7 @@
 `ffc-twin bench perception -- [--model DIR] ...`. Prints figures; asserts nothing (timings are
 machine-dependent). Uses the shipped default model unless --model is given; with no trained
 model available it measures a freshly initialised TCN of the default configuration (same cost).
+An ensemble model is timed as shipped (all members, one stacked pass).
 """
 
 import argparse
@@ -62,16 +63,21 @@ def main(argv=None) -> dict:
     clf.predict(big)
     lat = _time_calls(lambda: clf.predict(one), args.repeats)
     thr = _time_calls(lambda: clf.predict(big), args.batches)
-    # Same figure through the plain full-sequence network, for reference.
+    # Same figure through the plain full-sequence network(s), for reference.
     x1 = torch.from_numpy(one)
+
+    def full(x):
+        return [m(x) for m in clf.models]
+
     with torch.no_grad():
-        lat_full = _time_calls(lambda: clf.model(x1), max(1, args.repeats // 4))
+        lat_full = _time_calls(lambda: full(x1), max(1, args.repeats // 4))
         xb = torch.from_numpy(big)
-        thr_full = _time_calls(lambda: clf.model(xb), max(1, args.batches // 2))
+        thr_full = _time_calls(lambda: full(xb), max(1, args.batches // 2))
     figures = {
         "model": source,
         "threads": torch.get_num_threads(),
-        "parameters": count_parameters(clf.model),
+        "members": clf.members,
+        "parameters": sum(count_parameters(m) for m in clf.models),
         "length": cfg.length,
         "batch1_latency_ms": lat * 1e3,
         "batch1024_series_per_s": 1024 / thr,
@@ -79,7 +85,7 @@ def main(argv=None) -> dict:
         "full_net_batch1024_series_per_s": 1024 / thr_full,
     }
     print(f"perception bench ({source}, {figures['threads']} thread(s), "
-          f"{figures['parameters']} parameters, T={cfg.length})")
+          f"{figures['members']} TCN(s), {figures['parameters']} parameters, T={cfg.length})")
     print(f"  predict, batch 1:     {figures['batch1_latency_ms']:.3f} ms per call "
           "(target <= 1 ms)")
     print(f"  predict, batch 1024:  {figures['batch1024_series_per_s']:,.0f} series/s "

@@ -53,6 +53,7 @@ OneOfEverything:
     density: 1400.0
     hydroelastic_modulus: 1.0e+9
     friction: 0.3
+    roll: 0.005
   socket:
     clearance: 0.0005
     chamfer: 0.00015
@@ -66,6 +67,8 @@ OneOfEverything:
     friction: 0.3
     compliance: rigid
     hydroelastic_modulus: 5.0e+8
+    lip_height: 0.0005
+    lip_distance: 0.0012
   motion:
     approach_height: 0.002
     insert_depth: 0.0015

@@ -1,0 +1,182 @@
+"""Ensembles of TCNs (stacked fast path, save/load, averaging), k-fold CV, --ensemble/--cv CLI."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from perception import data as D
+from perception.cv import cross_validate, member_seed
+from perception.model import Classifier, ModelError, load_members, load_model, load_tcn, save_tcn
+from perception.tcn import LastStepEnsemble, Tcn, TcnConfig
+from perception.train import TrainConfig, train
+from test_perception_train import SMALL, _dataset, _run_cli, _toy
+
+
+def _members(k=3, normalize=False, **cfg):
+    out = []
+    for s in range(k):
+        torch.manual_seed(100 + s)
+        m = Tcn(TcnConfig(normalize=normalize, channel_mean=[1.0, -2.0, 3.0],
+                          channel_std=[10.0, 20.0, 5.0], **cfg))
+        with torch.no_grad():  # move away from the tiny init so members differ visibly
+            for p in m.parameters():
+                p.add_(0.2 * torch.randn_like(p))
+        m.eval()
+        out.append(m)
+    return out
+
+
+def _softmax(z):
+    e = np.exp(z - z.max(-1, keepdims=True))
+    return e / e.sum(-1, keepdims=True)
+
+
+@pytest.mark.parametrize("normalize", [False, True])
+def test_stacked_fast_path_matches_each_full_member(normalize):
+    members = _members(3, normalize)
+    fast = LastStepEnsemble(members)
+    x = torch.randn(6, 66, 3) * 40
+    with torch.no_grad():
+        full = torch.stack([m(x) for m in members])
+        got = fast(x)
+    assert got.shape == (3, 6, 7)
+    assert torch.allclose(got, full, atol=1e-4, rtol=1e-4)
+    assert not torch.allclose(full[0], full[1])  # members really differ
+
+
+def test_ensemble_rejects_members_with_other_configs():
+    a = Tcn(TcnConfig())
+    b = Tcn(TcnConfig(kernel_size=3))
+    with pytest.raises(ValueError, match="member 1"):
+        LastStepEnsemble([a, b])
+
+
+def test_classifier_averages_member_probabilities():
+    members = _members(3, True)
+    clf = Classifier(members)
+    x = (np.random.default_rng(0).normal(0, 40, size=(5, 66, 3))).astype(np.float32)
+    z, probs = clf.predict(x)
+    with torch.no_grad():
+        want = np.mean([_softmax(m(torch.from_numpy(x)).numpy().astype(np.float64))
+                        for m in members], axis=0)
+    assert clf.members == 3
+    np.testing.assert_allclose(probs, want, atol=1e-5)
+    np.testing.assert_array_equal(z, want.argmax(1) - 3)
+    np.testing.assert_allclose(_softmax(clf.logits(x).astype(np.float64)), want, atol=1e-5)
+    # batch chunking gives the same answer
+    clf.batch_size = 2
+    np.testing.assert_allclose(clf.predict(x)[1], probs, atol=1e-6)
+
+
+def test_ensemble_save_load_round_trip(tmp_path):
+    members = _members(3, True)
+    save_tcn(members, tmp_path / "ens")
+    loaded = load_members(tmp_path / "ens")
+    assert len(loaded) == 3
+    x = torch.randn(4, 66, 3) * 30
+    with torch.no_grad():
+        for a, b in zip(members, loaded, strict=True):
+            assert torch.equal(a(x), b(x))
+    clf = load_model(tmp_path / "ens")
+    np.testing.assert_allclose(clf.predict(x.numpy())[1], Classifier(members).predict(x.numpy())[1],
+                               atol=1e-6)
+    with pytest.raises(ModelError, match="ensemble of 3"):
+        load_tcn(tmp_path / "ens")
+    # a single model still saves/loads in the plain format
+    save_tcn(members[0], tmp_path / "one")
+    assert load_model(tmp_path / "one").members == 1
+
+
+def test_save_refuses_members_with_other_configs(tmp_path):
+    a = Tcn(TcnConfig(normalize=True, channel_mean=[0.0, 0.0, 0.0]))
+    b = Tcn(TcnConfig(normalize=True, channel_mean=[1.0, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="member 1"):
+        save_tcn([a, b], tmp_path / "bad")
+
+
+def test_bad_ensemble_file_is_a_clear_error(tmp_path):
+    from safetensors.torch import save_file
+
+    members = _members(2)
+    save_tcn(members, tmp_path / "m")
+    state = {f"member{j}.{k}": v.contiguous() for j, m in enumerate(members)
+             for k, v in m.state_dict().items()}
+    state["member7.head.bias"] = state.pop("member1.head.bias")
+    save_file(state, str(tmp_path / "m" / "model.safetensors"), metadata={"members": "2"})
+    with pytest.raises(ModelError, match="member7"):
+        load_members(tmp_path / "m")
+    save_file({}, str(tmp_path / "m" / "model.safetensors"), metadata={"members": "x"})
+    with pytest.raises(ModelError, match="members"):
+        load_members(tmp_path / "m")
+
+
+def test_stratified_kfold_covers_every_series_once():
+    labels = np.repeat(np.arange(-3, 4), [10, 9, 8, 7, 6, 5, 4])
+    folds = D.stratified_kfold(labels, 4, seed=3)
+    seen = np.concatenate([va for _, va in folds])
+    assert sorted(seen.tolist()) == list(range(len(labels)))
+    for tr, va in folds:
+        assert not set(tr) & set(va) and len(tr) + len(va) == len(labels)
+        for c in range(-3, 4):
+            share = np.sum(labels[va] == c)
+            assert abs(share - np.sum(labels == c) / 4) <= 1
+    again = D.stratified_kfold(labels, 4, seed=3)
+    assert all(np.array_equal(a[1], b[1]) for a, b in zip(folds, again, strict=True))
+    with pytest.raises(ValueError, match="folds"):
+        D.stratified_kfold(labels, 1, seed=0)
+
+
+def test_select_last_keeps_the_final_epoch():
+    torch.set_num_threads(1)
+    x, y = _toy(n_per_class=6)
+    ds = _dataset(x, y)
+    tr, va = D.stratified_split(y, 0.25, seed=0)
+    cfg = TrainConfig(epochs=4, patience=1, lr=1e-2, batch_size=16, seed=2, select="last")
+    res = train(ds.subset(tr), ds.subset(va), TcnConfig(**SMALL), cfg)
+    assert res.best_epoch == 4 and len(res.history) == 4  # no early stop, last weights
+    with pytest.raises(ValueError, match="select"):
+        TrainConfig(select="median").validate()
+
+
+def test_cross_validate_reports_members_and_ensemble():
+    torch.set_num_threads(1)
+    x, y = _toy(n_per_class=9)
+    ds = _dataset(x, y)
+    cfg = TrainConfig(epochs=50, lr=1e-2, batch_size=16, seed=1, select="last")
+    rep = cross_validate(ds, TcnConfig(**SMALL), cfg, folds=3, members=2)
+    assert len(rep["rows"]) == 3 and all(len(r["member_accuracy"]) == 2 for r in rep["rows"])
+    assert sum(r["n_valid"] for r in rep["rows"]) == len(y)
+    assert np.array(rep["ensemble_confusion"]).sum() == len(y)
+    assert np.array(rep["single_confusion"]).sum() == 2 * len(y)
+    assert rep["single_mean"] > 0.7  # separable toy problem
+    json.dumps(rep)
+    with pytest.raises(ValueError, match="select"):
+        cross_validate(ds, TcnConfig(**SMALL), TrainConfig(select="best"), folds=3)
+    assert member_seed(1, 0) != member_seed(1, 1) != member_seed(1, 0, fold=1)
+
+
+def test_cli_train_ensemble_with_cv(tmp_path, capsys):
+    x, y = _toy(n_per_class=6, length=70, seed=3)
+    folder = D.write_folder(tmp_path / "toy", list(x), y.tolist())
+    model = tmp_path / "model"
+    rc, out, err = _run_cli(["perception", "train", "--data", str(folder), "--out", str(model),
+                             "--seed", "3", "--epochs", "2", "--select", "last", "--ensemble",
+                             "2", "--cv", "2", "--threads", "1", "--quiet", "--json"], capsys)
+    assert rc == 0, err
+    assert "2-fold stratified CV" in out
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["members"] == 2 and len(summary["member_val_accuracy"]) == 2
+    assert summary["cv"]["folds"] == 2 and summary["train_config"]["select"] == "last"
+    assert load_model(model).members == 2
+    card = (model / "MODEL_CARD.md").read_text()
+    assert "--ensemble 2" in card and "Ensemble of 2" in card and "Cross-validation" in card
+    curve = (model / "training_curve.csv").read_text().splitlines()
+    assert curve[0].startswith("member,epoch") and len(curve) == 1 + 2 * 2
+    rc, out, err = _run_cli(["perception", "train", "--data", str(folder), "--out",
+                             str(tmp_path / "m2"), "--cv", "3"], capsys)
+    assert rc == 2 and "--select last" in err
+    rc, out, err = _run_cli(["perception", "train", "--data", str(folder), "--out",
+                             str(tmp_path / "m3"), "--ensemble", "0"], capsys)
+    assert rc == 2 and "--ensemble" in err
