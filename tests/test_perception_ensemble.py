@@ -5,13 +5,13 @@ import json
 import numpy as np
 import pytest
 import torch
+from test_perception_train import SMALL, _dataset, _run_cli, _toy
 
 from perception import data as D
 from perception.cv import cross_validate, member_seed
 from perception.model import Classifier, ModelError, load_members, load_model, load_tcn, save_tcn
 from perception.tcn import LastStepEnsemble, Tcn, TcnConfig
 from perception.train import TrainConfig, train
-from test_perception_train import SMALL, _dataset, _run_cli, _toy
 
 
 def _members(k=3, normalize=False, **cfg):

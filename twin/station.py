@@ -18,7 +18,8 @@ the public ports of `twin.ports` (PUBLIC_PORTS) plus sim-only `truth.*` ports:
   C in A: [p_AoCo_A (m); roll, pitch, yaw of R_AC (rad)] — the sign conventions of twin/sensor.py.
 - The FFC hangs from the pad's clamp line: a chain of `ffc.links` thin boxes (the last one the
   stiffened tip) on revolute joints about world x with `RevoluteSpring` bending, or one rigid
-  strip. Compliant hydroelastic, friction `ffc.friction`.
+  strip, clamped turned in its plane by `ffc.roll` (the grip's roll misalignment; the tip
+  centre stays under the tool). Compliant hydroelastic, friction `ffc.friction`.
 - The socket on a PCB welded to world (`_socket_boxes`, `SocketGeometry`): slot width = FFC width
   + clearance along x, `slot_gap` along y, entry chamfers (`chamfer` lead-in, `chamfer_depth`,
   tilted boxes), housing top at z = housing_height, a raised lip (`lip_height`) from
