@@ -5,8 +5,8 @@ from twin.cli_common import CliError
 SPLITS = ("all", "validation", "train")
 
 
-def add_model_data_arguments(parser):
-    parser.add_argument("--data", metavar="DIR", action="append", required=True,
+def add_model_data_arguments(parser, data_required: bool = True):
+    parser.add_argument("--data", metavar="DIR", action="append", required=data_required,
                         help="labelled folder (index.txt + series files); repeat for more")
     parser.add_argument("--model", metavar="DIR", default=None,
                         help="model folder (default: the scenario's perception.model_dir, "

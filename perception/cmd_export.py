@@ -1,5 +1,8 @@
 """`ffc-twin perception export`: the perception probability matrix p(z|s) for the memory module,
-from a model's predictions on a labelled folder (the study built its Table 2 this way)."""
+from a model's predictions on a labelled folder (the study built its Table 2 this way), or with
+`--from-cv` from the pooled out-of-fold confusion of the cross-validation its training command
+ran (every labelled series perceived by ensembles that never trained on it: the largest unseen
+evaluation the data allows)."""
 
 from twin.cli_common import add_json_argument, add_scenario_arguments
 
@@ -7,7 +10,10 @@ from twin.cli_common import add_json_argument, add_scenario_arguments
 def add_arguments(parser):
     from perception.cmd_common import add_model_data_arguments
 
-    add_model_data_arguments(parser)
+    add_model_data_arguments(parser, data_required=False)
+    parser.add_argument("--from-cv", action="store_true",
+                        help="use the model's cross-validation confusion (training.json `cv`, "
+                             "ensemble, out-of-fold) instead of evaluating on --data")
     parser.add_argument("--out", metavar="FILE", required=True, help="p(z|s) JSON file to write")
     parser.add_argument("--smoothing", type=float, default=0.0,
                         help="pseudo-counts added to every cell before normalising (default 0)")
@@ -25,6 +31,10 @@ def run(args) -> int:
 
     torch.set_num_threads(1)
     scenario = load_scenario_from_args(args)
+    if args.from_cv:
+        return _run_from_cv(args, scenario)
+    if not args.data:
+        raise CliError("--data DIR is required (or --from-cv)")
     clf, ds, model_dir = load_model_and_data(args, scenario)
     result = evaluate(clf, ds)
     print(format_report(result, title=f"model {model_dir} on {', '.join(args.data)} "
@@ -41,6 +51,42 @@ def run(args) -> int:
     if args.json:
         emit_json({"out": str(path), "n_series": doc["n_series"],
                    "accuracy": result["accuracy"], "probabilities": doc["probabilities"]})
+    return 0
+
+
+def _run_from_cv(args, scenario) -> int:
+    import json
+
+    from perception.export import MatrixError, perception_matrix, write_matrix
+    from perception.model import resolve_model_dir
+    from twin.cli_common import CliError, emit_json
+
+    if args.data:
+        raise CliError("--from-cv takes no --data (the confusion comes from the model's CV)")
+    model_dir = resolve_model_dir(args.model if args.model is not None
+                                  else scenario.perception.model_dir)
+    info = model_dir / "training.json"
+    try:
+        cv = json.loads(info.read_text())["cv"]
+        key = "ensemble_confusion" if cv.get("members", 1) > 1 else "single_confusion"
+        confusion = cv[key]
+    except FileNotFoundError:
+        raise CliError(f"{info}: not found (--from-cv needs a model trained with --cv)") from None
+    except (KeyError, TypeError, json.JSONDecodeError):
+        raise CliError(f"{info}: no cross-validation confusion (train with --cv FOLDS)") from None
+    try:
+        doc = perception_matrix(confusion, model=_model_name(model_dir),
+                                smoothing=args.smoothing,
+                                accuracy=float(cv.get("ensemble_mean", cv.get("single_mean"))),
+                                source=f"{cv.get('folds')}-fold cross-validation, out-of-fold "
+                                       f"{key.split('_')[0]} predictions of the training recipe")
+    except MatrixError as e:
+        raise CliError(f"{info}: {e}") from None
+    path = write_matrix(doc, args.out)
+    print(f"wrote p(z|s) from {doc['n_series']} out-of-fold predictions to {path}")
+    if args.json:
+        emit_json({"out": str(path), "n_series": doc["n_series"], "accuracy": doc["accuracy"],
+                   "probabilities": doc["probabilities"]})
     return 0
 
 

@@ -1,0 +1,45 @@
+"""`perception export --from-cv`: p(z|s) from the training command's out-of-fold confusion."""
+
+import json
+
+import pytest
+
+from twin.cli import main
+
+
+def _model_with_cv(tmp_path, confusion, members=3):
+    d = tmp_path / "m"
+    d.mkdir()
+    (d / "training.json").write_text(json.dumps({"cv": {
+        "folds": 5, "members": members, "ensemble_mean": 0.9, "single_mean": 0.85,
+        "ensemble_confusion": confusion, "single_confusion": confusion}}))
+    return d
+
+
+def test_from_cv_writes_row_normalised_counts(tmp_path):
+    conf = [[9 if i == j else (1 if abs(i - j) == 1 else 0) for j in range(7)] for i in range(7)]
+    m = _model_with_cv(tmp_path, conf)
+    out = tmp_path / "pm.json"
+    assert main(["perception", "export", "--from-cv", "--model", str(m), "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["counts"] == conf and doc["n_series"] == sum(map(sum, conf))
+    for row, probs in zip(conf, doc["probabilities"], strict=True):
+        assert probs == pytest.approx([c / sum(row) for c in row])
+    assert "cross-validation" in doc["source"]
+
+
+def test_from_cv_refuses_data_and_models_without_cv(tmp_path, capsys):
+    m = tmp_path / "nocv"
+    m.mkdir()
+    (m / "training.json").write_text("{}")
+    assert main(["perception", "export", "--from-cv", "--model", str(m), "--out",
+                 str(tmp_path / "x.json")]) == 2
+    assert "no cross-validation confusion" in capsys.readouterr().err
+    m2 = _model_with_cv(tmp_path, [[1] * 7] * 7)
+    assert main(["perception", "export", "--from-cv", "--model", str(m2), "--data", str(tmp_path),
+                 "--out", str(tmp_path / "y.json")]) == 2
+
+
+def test_export_without_data_or_cv_is_an_error(tmp_path, capsys):
+    assert main(["perception", "export", "--out", str(tmp_path / "z.json")]) == 2
+    assert "--data DIR is required" in capsys.readouterr().err
