@@ -69,7 +69,9 @@ c,1,2,0,-1
 def test_replay(tmp_path, capsys):
     log, out = tmp_path / "log.csv", tmp_path / "out.csv"
     log.write_text(LOG)
-    assert main(["reliability", "replay", "--log", str(log), "--out", str(out), "--json"]) == 0
+    # The study's worked check holds for its unsmoothed counts (α = 0, not the default 0.5).
+    assert main(["reliability", "replay", "--log", str(log), "--out", str(out), "--alpha", "0",
+                 "--json"]) == 0
     d = _last_json(capsys)
     with open(out) as f:
         rows = list(csv.DictReader(f))
