@@ -25,10 +25,12 @@ TRAIN_OPTIONS = ("epochs", "patience", "val_fraction", "batch_size", "lr", "weig
 def add_arguments(parser):
     import argparse
 
-    parser.add_argument("--data", metavar="DIR", action="append", required=True,
+    parser.add_argument("--data", metavar="DIR", action="append", default=[],
                         help="labelled folder of real series (index.txt); repeat for more")
     parser.add_argument("--synthetic", metavar="DIR", action="append", default=[],
-                        help="labelled folder of twin series, used for training only; repeatable")
+                        help="labelled folder of twin series, used for training only; repeatable."
+                             " With no --data (twin-only training) the validation split is "
+                             "drawn from these")
     parser.add_argument("--out", metavar="DIR", required=True, help="model folder to write")
     parser.add_argument("--seed", type=int, default=None,
                         help="random seed (default: the scenario's random_seed)")
@@ -121,12 +123,17 @@ def run(args) -> int:
         raise CliError("--cv needs --select last (a fixed epoch count): folds are only scored, "
                        "never used to pick an epoch")
 
+    if not args.data and not args.synthetic:
+        raise CliError("give --data DIR (recordings) and/or --synthetic DIR (twin series)")
+    # Twin-only training (no --data): the twin series are split like recordings would be, so
+    # the validation figure is in-domain; evaluate on recordings with `perception evaluate`.
+    twin_only = not args.data
     try:
-        real = D.load_folders(args.data, pc.length, n=scenario.regions.n)
+        real = D.load_folders(args.data or args.synthetic, pc.length, n=scenario.regions.n)
         train_idx, valid_idx = D.stratified_split(real.labels, cfg.val_fraction, seed)
         train_set, valid_set = real.subset(train_idx), real.subset(valid_idx)
-        synthetic_n = 0
-        if args.synthetic:
+        synthetic_n = len(train_set) if twin_only else 0
+        if args.synthetic and not twin_only:
             syn = D.load_folders(args.synthetic, pc.length, n=scenario.regions.n)
             held = set(valid_set.hashes)
             keep = [i for i, h in enumerate(syn.hashes) if h not in held]
@@ -147,7 +154,8 @@ def run(args) -> int:
     except ValueError as e:
         raise CliError(str(e)) from None
     print(f"training on {len(train_set)} series ({synthetic_n} synthetic), validating on "
-          f"{len(valid_set)} real series; {len(real.duplicates)} duplicate(s) dropped; "
+          f"{len(valid_set)} {'twin' if twin_only else 'real'} series; "
+          f"{len(real.duplicates)} duplicate(s) dropped; "
           f"seed {seed}")
     bar = None
 
@@ -165,7 +173,7 @@ def run(args) -> int:
     if args.cv:
         from perception.cv import cross_validate, format_cv
 
-        if args.synthetic:
+        if args.synthetic and not twin_only:
             print("note: cross-validation uses the --data series only (no --synthetic)")
         print(f"cross-validating: {args.cv} folds x {args.cv_repeats} repeat(s), "
               f"{args.ensemble} member(s) per fold")
