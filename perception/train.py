@@ -346,6 +346,15 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     else:
         selection = (f"best epoch {result.best_epoch} of {len(result.history)} run (early stopping "
                      f"on validation macro-F1, patience {train_config.patience})")
+    twin_only = not data
+    domain = "twin" if twin_only else "real"
+    names_of = ", ".join
+    data_line = (f"twin series only: {names_of(f'`{d}`' for d in synthetic)}" if twin_only else
+                 names_of(f'`{d}`' for d in data)
+                 + (" + synthetic " + names_of(f'`{d}`' for d in synthetic) if synthetic else ""))
+    synthetic_line = ("Twin-only training: the validation split is twin series too, so it "
+                      "measures in-domain perception of the twin's strokes."
+                      if twin_only else "Synthetic series, if any, were used for training only.")
     member_line = ""
     if k > 1:
         member_line = (f"- Ensemble of {k} TCNs trained on the same series with seeds derived "
@@ -384,18 +393,17 @@ Trained by this project's own command (`perception/cmd_train.py`):
   counts{' normalised per channel (training-set mean/std)' if cfg0.normalize else ' (no normalisation)'};
   series truncated to the first {cfg0.length} samples, shorter ones padded with
   their last sample.
-- Data: {', '.join(f'`{d}`' for d in data)}{' + synthetic ' + ', '.join(f'`{d}`' for d in synthetic) if synthetic else ''};
+- Data: {data_line};
   identical series kept once ({duplicates} duplicate(s) dropped); stratified split, a fraction
   {train_config.val_fraction} of each class held out for validation. No member saw the
-  validation series (list with content hashes: `split.json`). Synthetic series, if any, were used
-  for training only.
+  validation series (list with content hashes: `split.json`). {synthetic_line}
 - Augmentation (training only): gain jitter ±{train_config.gain_jitter}, offset jitter
   ±{train_config.offset_jitter} counts, noise σ {train_config.noise_std} counts, time shift
   ±{train_config.max_shift} samples; label smoothing {train_config.label_smoothing}; AdamW lr
   {train_config.lr}, weight decay {train_config.weight_decay}, batch {train_config.batch_size},
   cosine schedule.
 
-## Validation (real series never trained on)
+## Validation ({domain} series never trained on)
 
 Accuracy **{100 * np.trace(conf) / conf.sum():.2f} %** ({int(np.trace(conf))}/{int(conf.sum())}),
 macro-F1 {val_f1:.4f}.

@@ -213,7 +213,9 @@ def test_default_model_shipped_files():
                  "validation_confusion.json", "training_curve.csv", "split.json"):
         assert (d / name).is_file(), name
     doc = load_matrix(d / "perception_matrix.json")
-    assert doc["split"] == "validation"
+    # p(z|s) comes from the training command's out-of-fold CV (`perception export --from-cv`).
+    cv = json.loads((d / "training.json").read_text())["cv"]
+    assert doc["counts"] == cv["ensemble_confusion"] and "cross-validation" in doc["source"]
     assert (d / "model.safetensors").stat().st_size < 1_000_000
 
 
@@ -230,8 +232,6 @@ def test_default_model_validation_split_reproduces_its_card(published_data, caps
     res = json.loads(out.strip().splitlines()[-1])
     assert res["n"] == saved["n"]
     assert res["confusion"] == saved["confusion"]
-    matrix = load_matrix(d / "perception_matrix.json")
-    assert matrix["counts"] == saved["confusion"]
 
 
 def test_cli_synthetic_data_joins_training_only(tmp_path, capsys):
