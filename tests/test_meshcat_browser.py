@@ -24,13 +24,21 @@ CHROMIUM = next((p for p in (shutil.which(n) for n in ("chromium", "chromium-bro
 REPLAY_SECONDS = 3.2
 
 
-def _chromium(args, tmp_path, timeout=120):
-    profile = tmp_path / "profile"
-    profile.mkdir(exist_ok=True)
-    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu",
-           "--disable-background-networking", "--no-first-run", "--disable-extensions",
-           f"--user-data-dir={profile}", *args]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, check=False)
+def _chromium(args, tmp_path, timeout=120, attempts=2):
+    """Run headless Chromium; software WebGL on 2 busy cores can stall a first start, so a
+    timed-out run is retried once with a fresh profile and twice the time."""
+    for attempt in range(attempts):
+        profile = tmp_path / f"profile{attempt}"
+        profile.mkdir(exist_ok=True)
+        cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu",
+               "--disable-background-networking", "--no-first-run", "--disable-extensions",
+               f"--user-data-dir={profile}", *args]
+        try:
+            return subprocess.run(cmd, capture_output=True, text=True,
+                                  timeout=timeout * (attempt + 1), check=False)
+        except subprocess.TimeoutExpired:
+            if attempt == attempts - 1:
+                raise
 
 
 @pytest.fixture(scope="module")
