@@ -35,8 +35,9 @@ def test_wheel_has_models_scenarios_and_default_model(wheel):
     assert any(n.startswith("urdf/") and n.endswith((".urdf", ".sdf")) for n in names), names
     assert "studies/scenarios/default.yaml" in names
     assert "studies/scenarios/test_scenarios.yaml" in names
-    assert any(n.startswith("perception/default_model/") and n.endswith(".safetensors")
-               for n in names)
+    for model in ("default_model", "twin_model"):
+        for f in ("model.safetensors", "config.json", "perception_matrix.json", "MODEL_CARD.md"):
+            assert f"perception/{model}/{f}" in names, (model, f)
     assert any(n.endswith("entry_points.txt") for n in names)
 
 
