@@ -160,7 +160,7 @@ def prepare(args):
         chosen = args.model if args.model is not None else scenario.perception.model_dir
         if tier == "physics" and not chosen:
             # The twin's own strokes are perceived by the model trained on twin strokes.
-            from twin.episode import model_dir_for
+            from perception.selection import model_dir_for
 
             chosen = model_dir_for(scenario, "twin")
         try:
@@ -181,10 +181,11 @@ def prepare(args):
                 raise CliError(f"--counts {args.counts}: file not found")
             scenario.memory.counts_file = str(Path(args.counts).resolve())
     elif tier != "matrix" and not scenario.memory.counts_file:
-        exported = mdir / "perception_matrix.json"
-        if exported.is_file():
-            scenario.memory.counts_file = str(exported.resolve())
-            notes.append(f"memory p(z|s): the model's export {exported}")
+        from perception.selection import with_model_matrix
+
+        scenario = with_model_matrix(scenario, str(mdir.resolve()))
+        if scenario.memory.counts_file:
+            notes.append(f"memory p(z|s): the model's export {scenario.memory.counts_file}")
     if scenario.memory.counts_file and not Path(scenario.memory.counts_file).is_file():
         raise CliError(f"memory.counts_file {scenario.memory.counts_file}: file not found")
     try:

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from twin.episode import model_dir_for, with_model_matrix
+from perception.selection import model_dir_for, with_model_matrix
 from twin.scenario import LoadScenario
 
 PKG = Path(__file__).resolve().parents[1] / "perception"

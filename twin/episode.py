@@ -21,6 +21,7 @@ import time
 import numpy as np
 from pydrake.systems.framework import EventStatus, LeafSystem
 
+from perception.selection import model_dir_for, with_model_matrix
 from reliability.records import EpisodeRecord, IterationRecord, classify_outcome
 from twin import ports
 from twin.controller import (
@@ -104,43 +105,6 @@ def _check_variant(variant):
 
 
 _CLASSIFIERS: dict = {}  # model folder -> Classifier, loaded once per process (read-only)
-
-# Which packaged model perceives which strokes when `perception.model_dir` is "": the simulated
-# station's strokes are perceived by the model trained on the twin's own strokes (the study's
-# pipeline repeated in the twin: record labelled strokes over offsets, train, export p(z|s));
-# recordings and hardware by the model trained on the published real recordings.
-DOMAINS = ("twin", "real")
-
-
-def model_dir_for(scenario, domain: str = "twin") -> str:
-    """The model folder for strokes of `domain`: perception.model_dir when set, else the
-    packaged model of that domain (the twin model falls back to the real one if absent)."""
-    from perception.model import resolve_model_dir
-
-    if domain not in DOMAINS:
-        raise ValueError(f"domain must be one of {DOMAINS}, got {domain!r}")
-    if scenario.perception.model_dir:
-        return str(resolve_model_dir(scenario.perception.model_dir))
-    if domain == "twin":
-        from importlib import resources
-
-        twin = resources.files("perception") / "twin_model"
-        if (twin / "model.safetensors").is_file():
-            return str(twin)
-    return str(resolve_model_dir(None))
-
-
-def with_model_matrix(scenario, model_dir: str):
-    """The scenario with memory.counts_file set to the model's exported p(z|s) when the
-    scenario names none, so the memory believes what this perception actually does."""
-    from pathlib import Path
-
-    exported = Path(model_dir) / "perception_matrix.json"
-    if scenario.memory.counts_file or not exported.is_file():
-        return scenario
-    out = dc.replace(scenario, memory=dc.replace(scenario.memory,
-                                                 counts_file=str(exported)))
-    return out
 
 
 def scenario_classifier(scenario, domain: str = "twin"):

@@ -1,0 +1,40 @@
+"""Which perception model perceives which strokes, and the memory matrix that goes with it.
+
+Path logic shared by the episode diagrams and the study runner; imports no pydrake (the
+study's bank tier uses it without building a diagram).
+"""
+
+import dataclasses as dc
+from importlib import resources
+from pathlib import Path
+
+# Which packaged model perceives which strokes when `perception.model_dir` is "": the simulated
+# station's strokes are perceived by the model trained on the twin's own strokes (the study's
+# pipeline repeated in the twin: record labelled strokes over offsets, train, export p(z|s));
+# recordings and hardware by the model trained on the published real recordings.
+DOMAINS = ("twin", "real")
+
+
+def model_dir_for(scenario, domain: str = "twin") -> str:
+    """The model folder for strokes of `domain`: perception.model_dir when set, else the
+    packaged model of that domain (the twin model falls back to the real one if absent)."""
+    from perception.model import resolve_model_dir
+
+    if domain not in DOMAINS:
+        raise ValueError(f"domain must be one of {DOMAINS}, got {domain!r}")
+    if scenario.perception.model_dir:
+        return str(resolve_model_dir(scenario.perception.model_dir))
+    if domain == "twin":
+        twin = resources.files("perception") / "twin_model"
+        if (twin / "model.safetensors").is_file():
+            return str(twin)
+    return str(resolve_model_dir(None))
+
+
+def with_model_matrix(scenario, model_dir: str):
+    """The scenario with memory.counts_file set to the model's exported p(z|s) when the
+    scenario names none, so the memory believes what this perception actually does."""
+    exported = Path(model_dir) / "perception_matrix.json"
+    if scenario.memory.counts_file or not exported.is_file():
+        return scenario
+    return dc.replace(scenario, memory=dc.replace(scenario.memory, counts_file=str(exported)))
