@@ -168,3 +168,24 @@ def test_drift_grows_linearly_from_the_zero():
     c = S.stroke_counts(np.zeros((46, 6)), cfg, seed=0)
     np.testing.assert_allclose(c[:, 0], -4.5 * np.arange(46) / 45.0, atol=1e-5)
     assert c[45, 2] == pytest.approx(9.0, abs=1e-5)
+
+
+def test_noise_is_a_pure_function_of_seed_and_sample_across_blocks():
+    """Block-memoised noise: the same (seed, k) always gives the same draw, neighbours across a
+    block boundary differ, the zeroing draws are their own stream, negative k is refused."""
+    cfg = SensorConfig()
+    b = S.NOISE_BLOCK
+    a = [S.sample_noise(3, k, cfg) for k in (0, b - 1, b, 5 * b + 7)]
+    S._noise_block.cache_clear()
+    again = [S.sample_noise(3, k, cfg) for k in (0, b - 1, b, 5 * b + 7)]
+    for x, y in zip(a, again, strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert not np.allclose(a[1], a[2])
+    assert not np.allclose(S.sample_noise(4, 0, cfg), a[0])
+    zero = S.sample_noise(3, 0, cfg, rows=cfg.zero_samples, tag=S._TAG_ZERO)
+    assert zero.shape == (cfg.zero_samples, 3) and not np.allclose(zero[0], a[0])
+    # Standard normals scaled by noise_std (per channel): over many samples the spread matches.
+    many = np.array([S.sample_noise(11, k, cfg) for k in range(4 * b)])
+    np.testing.assert_allclose(many.std(axis=0), np.asarray(cfg.noise_std), rtol=0.1)
+    with pytest.raises(ValueError, match="sample counter"):
+        S.sample_noise(3, -1, cfg)

@@ -89,18 +89,21 @@ def test_ffc_roll_lowers_the_right_corner_with_the_tip_centre_under_the_tool(mod
 
 
 def test_socket_boxes_leave_the_slot_and_chamfer_open(scenario):
-    """Sample points: inside the slot/chamfer no box, inside the walls some box."""
-    from twin.station import _socket_boxes, socket_geometry
+    """Sample points: inside the slot/chamfer no shape, inside the walls some shape."""
+    from scipy.spatial import Delaunay
+
+    from twin.station import _socket_boxes, _socket_wall_vertices, socket_geometry
 
     g = socket_geometry(scenario)
     boxes = _socket_boxes(scenario)
+    walls = [Delaunay(_socket_wall_vertices(scenario, side).T) for side in (-1.0, 1.0)]
 
     def covered(p):
         for _, size, X in boxes:
             q = X.inverse().multiply(np.asarray(p))
             if np.all(np.abs(q) <= 0.5 * np.asarray(size) + 1e-12):
                 return True
-        return False
+        return any(w.find_simplex(np.asarray(p), tol=1e-12) >= 0 for w in walls)
 
     half, top = 0.5 * g.slot_width, g.top
     rng = np.random.default_rng(0)

@@ -14,15 +14,20 @@ Cartesian waypoints of the tool frame T (axes parallel to world) become joint re
 Drake `InverseKinematics`, solved once per cycle when it is accepted (not per step): the
 translation's end, and `DESCENT_KNOTS` points along the descent (reused for the ascent). Between
 knots the joint reference is linear in time (its velocity the segment's slope), which keeps the
-tool within `knot_path_error` of the straight line (well under 1 µm, checked by a test). The
-plant tracks the references with its SAP PD actuators.
+tool within `knot_path_error` of the straight line (well under 1 µm, checked by a test). A
+native joint PD (`twin.station`) tracks the references.
 
 State (all in Drake state, one discrete vector, updated by a periodic discrete update every
 `motion.poll_period`): [accepted_seq, completed_seq, x_mm (lateral target of the current/last
 cycle), error_code, t_accept, then the plan: PLAN_KNOTS knots of (time, q (6), pose (6))], and
-the joint reference [q, v] (12) the plant tracks, held for one poll period and sampled at the
-period's middle (the descent moves 2.5 mm/s × 2 ms = 5 µm per period; a per-step Python output
-would cost more than the plant step).
+the reference velocity v (6) held for one poll period.
+
+The joint reference itself is not a Python output: a native `ReferenceInterpolator` (a discrete
+LinearSystem at the plant step h, q_ref[n+1] = q_ref[n] + h·v) integrates v, and each poll picks
+v so that q_ref meets the plan exactly one poll period later (`chord_velocity`). Between polls
+q_ref is a straight chord of the plan: exact along a knot segment, and within
+v·poll_period/4 of it at a knot (≤ 6 µm at 2.5 mm/s and 10 ms). Python then runs once per poll,
+not once per plant step (a Python callback costs about as much as the plant step itself).
 Discrete rather than abstract state: an unrestricted/abstract update copies the whole state at
 every poll, which cost more than the plant step.
 """
@@ -136,17 +141,29 @@ def knot_path_error(scenario, kin, plan, samples: int = 200) -> float:
     return worst
 
 
+def chord_velocity(plan, s: float, q_ref, v_old, period: float, step: float):
+    """Reference velocity for the coming poll period (rad/s, (6,)).
+
+    At a poll (time s since acceptance) the interpolator still applies `v_old` for one plant
+    step (simultaneous discrete updates read the pre-update state), then the new v for the
+    rest: q_ref(s + period + step) = q_ref + step·v_old + period·v, which is set equal to the
+    plan there, so the reference meets the plan at every poll instant (+ one step).
+    """
+    q_target, _, _ = interpolate_plan(plan, s + period + step)
+    return (q_target - np.asarray(q_ref) - step * np.asarray(v_old)) / period
+
+
 class InsertionPrimitive(LeafSystem):
     """Executes one insertion cycle per new `arm.cycle_command` [request_seq, lateral_move_mm].
 
-    Outputs: `arm.desired_state` (12: q, v references for the plant's PD actuators),
-    `arm.status` [completed_seq, phase, busy, error_code], `stroke.active` (1),
+    Input `arm.reference_state` (12: the interpolator's [q_ref, v]). Outputs:
+    `arm.reference_velocity` (6, rad/s: the interpolator's input), `arm.status` [completed_seq, phase, busy, error_code], `stroke.active` (1),
     `stroke.state` [active, request_seq] (the sensor's input), `arm.pose_commanded` (6).
     A request beyond `arm.max_lateral_mm` or an IK failure is rejected: completed at once with
     error_code COMMAND_REJECTED and no motion.
     """
 
-    def __init__(self, scenario, kin, q0, x0_mm: float):
+    def __init__(self, scenario, kin, q0, x0_mm: float, step: float):
         super().__init__()
         from twin.station import tool_height
 
@@ -156,13 +173,15 @@ class InsertionPrimitive(LeafSystem):
         x0 = np.concatenate([[0.0, 0.0, float(x0_mm), 0.0, 0.0],
                              pack_plan(hold_plan(q0, x0_mm, tool_height(scenario)))])
         self._state = self.DeclareDiscreteState(x0)
-        # The joint reference [q, v] held for one poll period (sampled at the period's middle):
-        # a Python output per plant step would cost more than the plant step itself.
-        self._ref = self.DeclareDiscreteState(np.concatenate([q0, np.zeros(len(q0))]))
+        # The reference velocity (rad/s) the interpolator integrates until the next poll.
+        self._ref = self.DeclareDiscreteState(np.zeros(len(q0)))
         self._period = scenario.motion.poll_period
+        self._step = float(step)  # the interpolator's (= the plant's) step (s)
         self.command_input = self.DeclareVectorInputPort(ports.ARM_CYCLE_COMMAND, 2)
-        self.desired_state_output = self.DeclareVectorOutputPort(
-            "arm.desired_state", 12, self._CalcDesiredState,
+        self.reference_input = self.DeclareVectorInputPort("arm.reference_state", 12)
+        # Depends on the state only (no feedthrough): the interpolator's output feeds back in.
+        self.reference_velocity_output = self.DeclareVectorOutputPort(
+            "arm.reference_velocity", len(q0), self._CalcReferenceVelocity,
             prerequisites_of_calc={self.discrete_state_ticket(self._ref)})
         self.status_output = self.DeclareVectorOutputPort(ports.ARM_STATUS, 4, self._CalcStatus)
         self.stroke_active_output = self.DeclareVectorOutputPort(
@@ -205,7 +224,7 @@ class InsertionPrimitive(LeafSystem):
         return 0.0
 
     # -- outputs ---------------------------------------------------------------------------
-    def _CalcDesiredState(self, context, output):
+    def _CalcReferenceVelocity(self, context, output):
         output.SetFromVector(context.get_discrete_state(self._ref).get_value())
 
     def _CalcPose(self, context, output):
@@ -232,14 +251,15 @@ class InsertionPrimitive(LeafSystem):
         x = discrete_state.get_mutable_value(self._state)
         was_busy = x[_ACCEPTED] > x[_COMPLETED]
         changed = self._Accept(context, x)
-        if not (was_busy or changed):
-            return  # idle: the held reference (q at rest, v = 0) stays as it is
-        # The reference for the coming period, sampled at its middle.
-        s = context.get_time() - x[_T_ACCEPT] + 0.5 * self._period
-        q, v, _ = interpolate_plan(self._plan_of(x), s)
-        ref = discrete_state.get_mutable_value(self._ref)
-        ref[:len(q)] = q
-        ref[len(q):] = v
+        v = discrete_state.get_mutable_value(self._ref)
+        if not (was_busy or changed or v.any()):
+            return  # idle and at rest: the interpolator holds q_ref
+        q_ref = self.reference_input.Eval(context)[:len(v)]
+        s = context.get_time() - x[_T_ACCEPT]
+        v_new = chord_velocity(self._plan_of(x), s, q_ref, v, self._period, self._step)
+        if not (was_busy or changed) and np.abs(v_new).max() < 1e-12:
+            v_new[:] = 0.0  # the hold is reached: stop the (rounding-level) corrections
+        v[:] = v_new
 
     def _Accept(self, context, x):
         """Completes a finished cycle or accepts/rejects a new request (IK here, once per

@@ -53,14 +53,17 @@ drift·(t − t_zero), to the analog value (the published series sag by ~5 count
 published series); every output is reading − zero. Before the first stroke the zero is the
 noise-free rest reading.
 
-Randomness: the noise of sample k is drawn from `numpy.random.default_rng([seed, k, tag])`, a pure
-function of the seed and the sample counter held in Drake state, so the same seed gives the same
-series however the simulation is cloned, rewound or parallelised.
+Randomness: the noise of sample k is row k mod B of a block of B = NOISE_BLOCK samples drawn from
+`numpy.random.default_rng([seed, k // B, tag, rows])`, a pure function of the seed and the sample
+counter held in Drake state, so the same seed gives the same series however the simulation is
+cloned, rewound or parallelised (blocks are memoised: seeding a generator per sample cost more
+than the rest of a sample).
 
 `MagneticTactileSensor(config, seed)` wraps these pure functions in a LeafSystem; a test checks
 that it and `stroke_counts` agree sample for sample.
 """
 
+import functools
 import math
 
 import numpy as np
@@ -118,11 +121,25 @@ def quantize(values, config: SensorConfig):
     return np.clip(q, -config.saturation, config.saturation)
 
 
+NOISE_BLOCK = 256
+
+
+@functools.lru_cache(maxsize=64)
+def _noise_block(seed: int, block: int, tag: int, rows: int) -> np.ndarray:
+    """Unit normals (NOISE_BLOCK, max(rows, 1), 3) of samples block·B … block·B + B − 1."""
+    rng = np.random.default_rng([seed, block, tag, rows])
+    out = rng.standard_normal((NOISE_BLOCK, max(rows, 1), 3))
+    out.flags.writeable = False  # shared by the cache
+    return out
+
+
 def sample_noise(seed: int, k: int, config: SensorConfig, rows: int = 0, tag: int = _TAG_SAMPLE):
     """Gaussian noise (counts) of sample k: (3,), or (rows, 3) for the zeroing readings."""
-    rng = np.random.default_rng([int(seed), int(k), int(tag)])
-    shape = (rows, 3) if rows else (3,)
-    return rng.standard_normal(shape) * np.asarray(config.noise_std)
+    k = int(k)
+    if k < 0:
+        raise ValueError(f"sample counter must be >= 0, got {k}")
+    z = _noise_block(int(seed), k // NOISE_BLOCK, int(tag), int(rows))[k % NOISE_BLOCK]
+    return (z if rows else z[0]) * np.asarray(config.noise_std)
 
 
 def reading(analog, seed: int, k: int, config: SensorConfig):
@@ -171,6 +188,8 @@ _K, _ACTIVE, _SEQ, _N, _T0, _T1 = 0, 1, 2, 3, 4, 5
 _ZERO = slice(6, 9)
 _COUNTS = slice(9, 12)
 _DELAY0 = 12
+# Layout of the published-stroke group.
+_PUB_SEQ, _PUB_N, _PUB_T0, _PUB_T1, _PUB_COUNTS = 0, 1, 2, 3, 4
 
 
 class MagneticTactileSensor(LeafSystem):
@@ -195,8 +214,11 @@ class MagneticTactileSensor(LeafSystem):
         x0[_ZERO] = rest
         x0[_DELAY0:] = np.tile(rest, self._lag)
         self._state_index = self.DeclareDiscreteState(x0)
+        # The stroke being recorded (3·max_samples counts), and the last completed one:
+        # [seq, n, t_start, t_end, 3·max_samples counts]. Discrete, not abstract: an abstract
+        # state is deep-copied at every update of this system.
         self._buffer_index = self.DeclareDiscreteState(np.zeros(3 * config.max_samples))
-        self._stroke_index = self.DeclareAbstractState(AbstractValue.Make(StrokeSeries()))
+        self._stroke_index = self.DeclareDiscreteState(np.zeros(_PUB_COUNTS + 3 * config.max_samples))
         self.deformation_input = self.DeclareVectorInputPort(DEFORMATION_PORT, 6)
         self.stroke_state_input = self.DeclareVectorInputPort(STROKE_STATE_PORT, 2)
         self.counts_output = self.DeclareVectorOutputPort(
@@ -204,8 +226,8 @@ class MagneticTactileSensor(LeafSystem):
             prerequisites_of_calc={self.discrete_state_ticket(self._state_index)})
         self.stroke_output = self.DeclareAbstractOutputPort(
             STROKE_PORT, lambda: AbstractValue.Make(StrokeSeries()), self._CalcStroke,
-            prerequisites_of_calc={self.abstract_state_ticket(self._stroke_index)})
-        self.DeclarePeriodicUnrestrictedUpdateEvent(self._period, 0.0, self._DoSample)
+            prerequisites_of_calc={self.discrete_state_ticket(self._stroke_index)})
+        self.DeclarePeriodicDiscreteUpdateEvent(self._period, 0.0, self._DoSample)
 
     def config(self) -> SensorConfig:
         return self._config
@@ -214,9 +236,14 @@ class MagneticTactileSensor(LeafSystem):
         output.SetFromVector(context.get_discrete_state(self._state_index).get_value()[_COUNTS])
 
     def _CalcStroke(self, context, output):
-        output.set_value(context.get_abstract_state(self._stroke_index).get_value())
+        p = context.get_discrete_state(self._stroke_index).get_value()
+        n = int(round(p[_PUB_N]))
+        output.set_value(StrokeSeries(
+            seq=int(round(p[_PUB_SEQ])), counts=np.array(p[_PUB_COUNTS:_PUB_COUNTS + 3 * n])
+            .reshape(n, 3), t_start=float(p[_PUB_T0]), t_end=float(p[_PUB_T1])))
 
     def _DoSample(self, context, state):
+        # `state` (DiscreteValues) arrives holding the current values.
         cfg = self._config
         s = context.get_discrete_state(self._state_index).get_value().copy()
         buf = context.get_discrete_state(self._buffer_index).get_value()
@@ -233,7 +260,6 @@ class MagneticTactileSensor(LeafSystem):
             s[_DELAY0:] = np.vstack([delay[1:], now[None, :]]).ravel()
         else:
             seen = now
-        new_buf = None
         # A seq change while active is a new stroke: publish the old one, zero again.
         if was_active and (not active or seq_in != int(round(s[_SEQ]))):
             self._Publish(state, s, buf)
@@ -248,19 +274,15 @@ class MagneticTactileSensor(LeafSystem):
         if active:
             n = int(round(s[_N]))
             if n < cfg.max_samples:
-                new_buf = buf.copy()
-                new_buf[3 * n:3 * n + 3] = s[_COUNTS]
+                state.get_mutable_value(self._buffer_index)[3 * n:3 * n + 3] = s[_COUNTS]
                 s[_N] = n + 1
                 s[_T1] = t
         s[_ACTIVE] = 1.0 if active else 0.0
         s[_K] = k + 1
-        state.get_mutable_discrete_state(self._state_index).set_value(s)
-        if new_buf is not None:
-            state.get_mutable_discrete_state(self._buffer_index).set_value(new_buf)
+        state.get_mutable_value(self._state_index)[:] = s
 
     def _Publish(self, state, s, buf):
         n = int(round(s[_N]))
-        series = StrokeSeries(seq=int(round(s[_SEQ])),
-                              counts=np.array(buf[:3 * n]).reshape(n, 3),
-                              t_start=float(s[_T0]), t_end=float(s[_T1]))
-        state.get_mutable_abstract_state(self._stroke_index).set_value(series)
+        p = state.get_mutable_value(self._stroke_index)
+        p[_PUB_SEQ], p[_PUB_N], p[_PUB_T0], p[_PUB_T1] = s[_SEQ], n, s[_T0], s[_T1]
+        p[_PUB_COUNTS:_PUB_COUNTS + 3 * n] = buf[:3 * n]

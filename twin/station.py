@@ -4,9 +4,9 @@
 the public ports of `twin.ports` (PUBLIC_PORTS) plus sim-only `truth.*` ports:
 
 - MultibodyPlant + SceneGraph from `scenario.plant_config` (discrete SAP, hydroelastic).
-- The 6-DoF arm of `urdf/arm/arm6.urdf`, base welded at `arm.base_xyz`, joint-level PD run by
-  SAP (PD-controlled actuators, implicit) on references from the `InsertionPrimitive`
-  (twin/primitive.py). The arm and gripper instances have gravity off: the arm's controller
+- The 6-DoF arm of `urdf/arm/arm6.urdf`, base welded at `arm.base_xyz`, joint-level PD (native
+  systems, explicit at the plant step: `_add_joint_control`) on references the
+  `InsertionPrimitive` (twin/primitive.py) steers through a native interpolator. The arm and gripper instances have gravity off: the arm's controller
   compensates gravity, as an industrial position-controlled arm does.
 - The gripper: one body (palm + two closed fingers, FFC clamped between them) welded to the
   flange `tool0` with its axes parallel to world when the tool points down. Its tool frame T
@@ -20,13 +20,14 @@ the public ports of `twin.ports` (PUBLIC_PORTS) plus sim-only `truth.*` ports:
   stiffened tip) on revolute joints about world x with `RevoluteSpring` bending, or one rigid
   strip, clamped turned in its plane by `ffc.roll` (the grip's roll misalignment; the tip
   centre stays under the tool). Compliant hydroelastic, friction `ffc.friction`.
-- The socket on a PCB welded to world (`_socket_boxes`, `SocketGeometry`): slot width = FFC width
-  + clearance along x, `slot_gap` along y, entry chamfers (`chamfer` lead-in, `chamfer_depth`,
-  tilted boxes), housing top at z = housing_height, a raised lip (`lip_height`) from
-  `lip_distance` beyond the capture edge out to the housing side; rigid (or compliant)
-  hydroelastic boxes.
+- The socket on a PCB welded to world (`_socket_wall_vertices`, `_socket_boxes`,
+  `SocketGeometry`): slot width = FFC width + clearance along x, `slot_gap` along y, entry
+  chamfers (`chamfer` lead-in, `chamfer_depth`), housing top at z = housing_height, each side
+  wall with its chamfer one convex prism; a raised lip (`lip_height`) from `lip_distance`
+  beyond the capture edge out to the housing side and the front/back walls as boxes; rigid
+  (or compliant) hydroelastic.
   Geometric capture range P_R - P_L = clearance + 2·chamfer (0.8 mm by default); the twin's
-  bisection (`ffc-twin calibrate edges`) measures 0.839 mm.
+  bisection (`ffc-twin calibrate edges`) measures 0.842–0.849 mm.
 - `StationMonitor` (no bushing-deformation getter exists: it works from the two bushing frames'
   poses) gives `pad.deformation` (the sensor's input), `arm.pose_measured` and the truth ports:
   `truth.offset_mm` (tip centre x, mm), `truth.status` (twin.regions.status_of_offset),
@@ -143,37 +144,45 @@ def tool_height(scenario, phase_depth: float = 0.0) -> float:
             + scenario.ffc.free_length - phase_depth)
 
 
+def _socket_wall_vertices(scenario, side: float) -> np.ndarray:
+    """(3, N) vertices of the upper housing wall on `side` (±1): chamfer and top, one convex prism.
+
+    Its cross-section (x, z) is the convex polygon chamfer foot (s/2, H − cd) → chamfer top
+    (s/2 + ch, H) → housing side (W/2, H) → (W/2, H − cd), extruded over the housing depth; the
+    wall below it is a box (`_socket_boxes`). One convex shape rather than a chamfer wedge and a
+    top box: a blocked FFC resting on (or overhanging) the chamfer edge meets one contact pair,
+    not two, with no box face inside the wall at the edge, and the hydroelastic contact costs a
+    third less per step. (A single convex for the whole wall let a strip at 2e9 Pa tunnel
+    through the slot face at a few edge offsets; this split ran clean.)
+    """
+    k = scenario.socket
+    g = socket_geometry(scenario)
+    H, s, W, D = g.top, g.slot_width, k.housing_width, k.housing_depth
+    ch, cd = g.chamfer, g.chamfer_depth
+    if ch > 0:
+        profile = [(0.5 * s, H - cd), (0.5 * s + ch, H), (0.5 * W, H), (0.5 * W, H - cd)]
+    else:  # no chamfer: the top slab of the wall, as deep as the chamfer would be
+        profile = [(0.5 * s, H - cd), (0.5 * s, H), (0.5 * W, H), (0.5 * W, H - cd)]
+    return np.array([[side * x, y, z] for x, z in profile for y in (-0.5 * D, 0.5 * D)]).T
+
+
 def _socket_boxes(scenario):
-    """(name, size xyz, X_W pose as (R, p)) of the housing pieces; the chamfers as tilted boxes."""
-    from pydrake.math import RigidTransform, RotationMatrix
+    """(name, size xyz, X_W) of the housing's box pieces: the side walls below the chamfer, the
+    raised lips on the top and the front/back walls across the FFC thickness (the chamfer and
+    the top of each side wall are `_socket_wall_vertices`)."""
+    from pydrake.math import RigidTransform
 
     k = scenario.socket
     g = socket_geometry(scenario)
     H, s, W, D = g.top, g.slot_width, k.housing_width, k.housing_depth
-    ch, cd, gap = g.chamfer, g.chamfer_depth, g.slot_gap
-    boxes = []
-    for side in (-1.0, 1.0):
-        tag = "right" if side > 0 else "left"
-        # Lower wall: from the slot edge out, up to the chamfer's foot.
-        lw = 0.5 * (W - s)
-        zl = H - cd if ch > 0 else H
-        boxes.append((f"wall_{tag}_low", [lw, D, zl],
-                      RigidTransform([side * (0.5 * s + 0.5 * lw), 0.0, 0.5 * zl])))
-        if ch > 0:
-            uw = 0.5 * (W - s) - ch
-            boxes.append((f"wall_{tag}_top", [uw, D, cd],
-                          RigidTransform([side * (0.5 * s + ch + 0.5 * uw), 0.0, H - 0.5 * cd])))
-            # Chamfer wedge: a box whose face lies on the chamfer plane from the foot
-            # B = (s/2, H-cd) to the top edge T = (s/2+ch, H), extending into the wall.
-            L = math.hypot(ch, cd)
-            t = 0.5 * min(ch, cd)
-            n = np.array([-side * cd, 0.0, ch]) / L  # outward normal (towards the slot, up)
-            mid = np.array([side * (0.5 * s + 0.5 * ch), 0.0, H - 0.5 * cd]) - 0.5 * t * n
-            # Box x axis along the chamfer line, z along the outward normal.
-            xa = np.array([side * ch, 0.0, cd]) / L
-            R = RotationMatrix(np.column_stack([xa, np.cross(n, xa), n]))
-            boxes.append((f"chamfer_{tag}", [L, D, t], RigidTransform(R, mid)))
-        if g.lip_height > 0:
+    ch, gap = g.chamfer, g.slot_gap
+    zl = H - g.chamfer_depth
+    lw = 0.5 * (W - s)
+    boxes = [(f"wall_{'right' if side > 0 else 'left'}_low", [lw, D, zl],
+              RigidTransform([side * (0.5 * s + 0.5 * lw), 0.0, 0.5 * zl])) for side in (-1.0, 1.0)]
+    if g.lip_height > 0:
+        for side in (-1.0, 1.0):
+            tag = "right" if side > 0 else "left"
             # Raised lip on the housing top, from lip_x out to the housing side.
             lw = 0.5 * W - g.lip_x
             boxes.append((f"lip_{tag}", [lw, D, g.lip_height],
@@ -493,7 +502,7 @@ def _contact_props(mu, compliant: bool, modulus: float, hint: float):
 
 
 def _add_socket(plant, scenario):
-    from pydrake.geometry import Box
+    from pydrake.geometry import Box, Convex
     from pydrake.math import RigidTransform
 
     k = scenario.socket
@@ -501,6 +510,11 @@ def _add_socket(plant, scenario):
     compliant = k.compliance == "compliant"
     props = _contact_props(k.friction, compliant, k.hydroelastic_modulus, 0.5e-3)
     grey = np.array([0.25, 0.25, 0.3, 1.0])
+    for side in (-1.0, 1.0):
+        name = f"socket_wall_{'right' if side > 0 else 'left'}_top"
+        shape = Convex(_socket_wall_vertices(scenario, side), name)
+        plant.RegisterCollisionGeometry(world, RigidTransform(), shape, name, props)
+        plant.RegisterVisualGeometry(world, RigidTransform(), shape, name, grey)
     for name, size, X in _socket_boxes(scenario):
         shape = Box(*size)
         plant.RegisterCollisionGeometry(world, X, shape, f"socket_{name}", props)
@@ -589,6 +603,60 @@ def _exclude_ffc_self_collisions(plant, scene_graph, bodies):
     manager.Apply(CollisionFilterDeclaration().ExcludeWithin(GeometrySet(ids)))
 
 
+def _add_joint_control(builder, plant, arm, scenario, q0, primitive):
+    """The arm's joint servo, all native systems (no Python per plant step).
+
+    reference interpolator: a discrete LinearSystem at the plant step h,
+        q_ref[n+1] = q_ref[n] + h·v,   output [q_ref, v]   (v from the primitive's poll);
+    PD: τ = kp ⊙ (q_ref − q) + kd ⊙ (v − q̇)   (N·m, a MatrixGain on [q_ref, v, q, q̇]),
+    clipped to the URDF's effort limits, into the arm's actuation input. The PD is explicit in
+    the plant step (SAP's implicit PD actuators cost ~40 µs per step more here); stable while
+    kd·h / I_reflected < 2 on every joint (the rotor inertias make I ≥ 0.05 kg·m²).
+    """
+    from pydrake.systems.primitives import LinearSystem, MatrixGain, Multiplexer, Saturation
+
+    from twin.scenario import ScenarioError
+
+    h = scenario.plant_config.time_step
+    n = len(q0)
+    ctx = plant.CreateDefaultContext()
+    plant.SetPositions(ctx, arm, q0)
+    M = plant.CalcMassMatrix(ctx)
+    dofs = [plant.get_joint_actuator(i).joint().velocity_start()
+            for i in plant.GetJointActuatorIndices(arm)]
+    for i, dof in enumerate(dofs):
+        m_ii = M[dof, dof]
+        for field, gain, ratio, bound in (("arm.kd", scenario.arm.kd[i], scenario.arm.kd[i] * h
+                                           / m_ii, 1.5),
+                                          ("arm.kp", scenario.arm.kp[i], scenario.arm.kp[i] * h * h
+                                           / m_ii, 0.5)):
+            if ratio >= bound:
+                raise ScenarioError(
+                    f"{field}[{i}] = {gain}: too stiff for the explicit joint servo at "
+                    f"plant_config.time_step = {h} s (gain·h{'' if field == 'arm.kd' else '²'}/M "
+                    f"= {ratio:.3g} ≥ {bound}, M = {m_ii:.4g} kg·m² on joint {i + 1})")
+    eye, zero = np.eye(n), np.zeros((n, n))
+    interp = builder.AddSystem(LinearSystem(
+        A=eye, B=h * eye, C=np.vstack([eye, zero]), D=np.vstack([zero, eye]), time_period=h))
+    interp.set_name("reference_interpolator")
+    interp.configure_default_state(np.asarray(q0, dtype=float))
+    kp, kd = np.diag(scenario.arm.kp), np.diag(scenario.arm.kd)
+    mux = builder.AddSystem(Multiplexer([2 * n, 2 * n]))
+    pd = builder.AddSystem(MatrixGain(np.hstack([kp, kd, -kp, -kd])))
+    pd.set_name("joint_pd")
+    actuators = [plant.get_joint_actuator(i) for i in plant.GetJointActuatorIndices(arm)]
+    limit = np.array([a.effort_limit() for a in actuators])
+    sat = builder.AddSystem(Saturation(-limit, limit))
+    sat.set_name("effort_limit")
+    builder.Connect(primitive.reference_velocity_output, interp.get_input_port())
+    builder.Connect(interp.get_output_port(), primitive.reference_input)
+    builder.Connect(interp.get_output_port(), mux.get_input_port(0))
+    builder.Connect(plant.get_state_output_port(arm), mux.get_input_port(1))
+    builder.Connect(mux.get_output_port(), pd.get_input_port())
+    builder.Connect(pd.get_output_port(), sat.get_input_port())
+    builder.Connect(sat.get_output_port(), plant.get_actuation_input_port(arm))
+
+
 def MakeStation(scenario, hardware: bool = False, meshcat=None, offset_mm: float = 0.0,
                 seed: int = 0, with_sensor: bool = True):
     """The station Diagram, FFC starting `offset_mm` right of the slot centre at approach height.
@@ -604,7 +672,6 @@ def MakeStation(scenario, hardware: bool = False, meshcat=None, offset_mm: float
     from pydrake.math import RigidTransform
     from pydrake.multibody.parsing import Parser
     from pydrake.multibody.plant import AddMultibodyPlant
-    from pydrake.multibody.tree import PdControllerGains
     from pydrake.systems.framework import DiagramBuilder
 
     from twin.primitive import InsertionPrimitive
@@ -633,12 +700,6 @@ def MakeStation(scenario, hardware: bool = False, meshcat=None, offset_mm: float
     _add_socket(plant, scenario)
     plant.set_gravity_enabled(arm, False)
     plant.set_gravity_enabled(gripper, False)
-    a = scenario.arm
-    # (GetJointActuatorIndices(instance) is empty before Finalize: go by the URDF's names.)
-    for i in range(6):
-        index = plant.GetJointActuatorByName(f"joint{i + 1}_motor", arm).index()
-        plant.get_mutable_joint_actuator(index).set_controller_gains(
-            PdControllerGains(p=a.kp[i], d=a.kd[i]))
     plant.Finalize()
     _exclude_ffc_self_collisions(plant, scene_graph, [pad] + links)
 
@@ -651,9 +712,10 @@ def MakeStation(scenario, hardware: bool = False, meshcat=None, offset_mm: float
     X_WPad = X_WG.multiply(RigidTransform(X_GP.translation() + [0.0, 0.0, -sag]))
     plant.SetDefaultFloatingBaseBodyPose(pad, X_WPad)
 
-    primitive = builder.AddSystem(InsertionPrimitive(scenario, kin, q0, offset_mm))
+    step = scenario.plant_config.time_step
+    primitive = builder.AddSystem(InsertionPrimitive(scenario, kin, q0, offset_mm, step))
     primitive.set_name("primitive")
-    builder.Connect(primitive.desired_state_output, plant.get_desired_state_input_port(arm))
+    _add_joint_control(builder, plant, arm, scenario, q0, primitive)
 
     f = scenario.ffc
     tip = links[-1]

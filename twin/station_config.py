@@ -20,8 +20,10 @@ class ArmConfig:
     model_url: str = "package://ffc_twin_models/arm/arm6.urdf"
     # Arm base position in world (m); the socket sits in front of the arm.
     base_xyz: list[float] = dc.field(default_factory=lambda: [-0.30, 0.0, -0.10])
-    # Joint-level PD tracking gains (per joint, N·m/rad and N·m·s/rad), run implicitly by SAP
-    # (PD-controlled actuators), so stiff gains stay stable at the plant step. The arm's own
+    # Joint-level PD tracking gains (per joint, N·m/rad and N·m·s/rad), applied explicitly at the
+    # plant step by a native servo (twin.station._add_joint_control): MakeStation rejects gains
+    # with kd·h/M_ii ≥ 1.5 or kp·h²/M_ii ≥ 0.5 (M = the arm's mass matrix with the reflected
+    # rotor inertias, h = plant_config.time_step), where an explicit PD rings or diverges. The arm's own
     # controller compensates gravity (the arm and gripper model instances have gravity off):
     # an industrial position-controlled arm has no static sag at the tool.
     kp: list[float] = dc.field(
@@ -81,11 +83,13 @@ class FfcConfig:
     # the real links weigh ~10 mg; keeps stiffness·dt²/inertia ≲ 1 (shared/docs/drake-notes.md).
     joint_inertia: float = 1.0e-7
     density: float = 1400.0
-    # Compliant-hydroelastic modulus of the FFC boxes (Pa). A thin compliant box is soft (its
-    # pressure field spans half the thickness): 2e8 let a tip 0.05 mm outside the chamfer edge
-    # sink in and slide into the slot; 1e9 gives P_R - P_L within 0.03 mm of the geometric
-    # capture range; the real polyimide 2.5e9 made SAP return NaN (shared/docs/drake-notes.md).
-    hydroelastic_modulus: float = 1.0e9
+    # Compliant-hydroelastic modulus of the FFC boxes (Pa): the real polyimide's ≈ 2.5e9. A thin
+    # compliant box is soft (its pressure field spans half the thickness), so a lower value lets
+    # a corner resting just beyond the chamfer edge sink over it and slide into the slot
+    # (bisection widths: 1e9 → 0.854 mm, 2.5e9 → 0.835 mm against the geometric 0.800 mm).
+    # With the convex socket walls and SAP at 1 ms, 2.5e9 ran stable at every offset tried
+    # (shared/docs/drake-notes.md saw NaN with it on a simpler probe plant).
+    hydroelastic_modulus: float = 1.5e9
     friction: float = 0.3
     # In-plane roll misalignment of the grip (rad, + lowers the right (+x) corner by about
     # width/2·roll): the FFC is clamped turned about world y, its tip centre still under the
@@ -143,8 +147,9 @@ class MotionConfig:
     inserted_depth: float = 0.75e-3
     # Divergence guard: an FFC corner deeper than this inside a housing wall (m) stops the run.
     max_penetration: float = 0.3e-3
-    # How often the primitive polls `arm.cycle_command` and refreshes the joint reference (s).
-    poll_period: float = 0.002
+    # How often the primitive polls `arm.cycle_command` and steers the joint reference (s; a
+    # whole number of plant steps: the reference is exact at each poll, see twin.primitive).
+    poll_period: float = 0.01
     # How often the station monitor checks divergence and tracks the stroke outcome (s).
     monitor_period: float = 0.01
 
@@ -238,6 +243,10 @@ def station_problems(s):
             f"must be less than socket.slot_depth = {k.slot_depth:.6g} m")
     if _finite(dt) and dt > 0 and m.poll_period < dt:
         yield "motion.poll_period", m.poll_period, f"must be >= plant_config.time_step = {dt} s"
+    elif _finite(dt) and dt > 0 and _finite(m.poll_period) and \
+            abs(m.poll_period / dt - round(m.poll_period / dt)) > 1e-6:
+        yield "motion.poll_period", m.poll_period, (
+            f"must be a whole number of plant steps (plant_config.time_step = {dt} s)")
     if m.inserted_depth >= m.insert_depth:
         yield "motion.inserted_depth", m.inserted_depth, (
             f"must be less than motion.insert_depth = {m.insert_depth:.6g} m")

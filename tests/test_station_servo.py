@@ -1,0 +1,81 @@
+"""The arm's joint servo: the native reference interpolator meets the plan at every poll, the
+explicit PD tracks it, and gains or poll periods it cannot honour are rejected by name."""
+
+import numpy as np
+import pytest
+
+from twin import ports
+from twin.scenario import LoadScenario, ScenarioError
+
+
+def _load(data=""):
+    return LoadScenario(data=data or "random_seed: 0")
+
+
+def test_chord_velocity_lands_on_the_plan_one_period_ahead():
+    from twin.primitive import chord_velocity, interpolate_plan
+
+    plan = {"times": np.array([0.0, 0.1, 0.3]),
+            "q": np.array([[0.0] * 6, [0.1] * 6, [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]]),
+            "pose": np.zeros((3, 6))}
+    h, period = 1e-3, 1e-2
+    q_ref = np.array([0.05, 0.0, 0.01, 0.02, -0.01, 0.0])
+    v_old = np.array([1.0, -1.0, 0.5, 0.0, 0.2, 0.3])
+    for s in (0.0, 0.095, 0.2, 0.31):  # in a segment, across a knot, past the end
+        v = chord_velocity(plan, s, q_ref, v_old, period, h)
+        q_next, _, _ = interpolate_plan(plan, s + period + h)
+        np.testing.assert_allclose(q_ref + h * v_old + period * v, q_next, atol=1e-15)
+
+
+@pytest.mark.slow
+def test_reference_meets_the_plan_at_each_poll_and_the_arm_follows():
+    """During a full cycle the interpolator's q_ref equals the plan one step after every poll,
+    and the measured tool position stays within 20 µm of the commanded one."""
+    from pydrake.systems.analysis import Simulator
+
+    from twin.primitive import interpolate_plan, unpack_plan
+    from twin.station import MakeStation, cycle_duration
+
+    s = _load()
+    station = MakeStation(s, offset_mm=0.0, with_sensor=False)
+    ctx = station.CreateDefaultContext()
+    station.GetInputPort(ports.ARM_CYCLE_COMMAND).FixValue(ctx, [1.0, 0.3])
+    interp = station.GetSubsystemByName("reference_interpolator")
+    prim = station.GetSubsystemByName("primitive")
+    sim = Simulator(station, ctx)
+    sim.Initialize()
+    h, period = s.plant_config.time_step, s.motion.poll_period
+    worst_ref, worst_tool = 0.0, 0.0
+    t_end = cycle_duration(s, 0.3)
+    for k in range(1, int(t_end / period)):
+        sim.AdvanceTo(k * period + h)
+        x = prim.GetMyContextFromRoot(ctx).get_discrete_state(0).get_value()
+        plan = unpack_plan(x[5:])
+        q_plan, _, _ = interpolate_plan(plan, ctx.get_time() - x[4])
+        q_ref = interp.GetMyContextFromRoot(ctx).get_discrete_state_vector().value()
+        worst_ref = max(worst_ref, float(np.abs(q_ref - q_plan).max()))
+        meas = station.GetOutputPort(ports.ARM_POSE_MEASURED).Eval(ctx)[:3]
+        cmd = station.GetOutputPort(ports.ARM_POSE_COMMANDED).Eval(ctx)[:3]
+        worst_tool = max(worst_tool, float(np.abs(meas - cmd).max()))
+    assert worst_ref < 1e-9
+    assert worst_tool < 20e-6
+    sim.AdvanceTo(t_end + 2 * period)
+    assert station.GetOutputPort(ports.ARM_STATUS).Eval(ctx)[0] == 1.0  # the cycle completed
+
+
+def test_gains_too_stiff_for_the_explicit_servo_are_rejected_by_name():
+    from twin.station import MakeStation
+
+    with pytest.raises(ScenarioError, match=r"arm\.kd\[0\] = 400000\.0: too stiff"):
+        MakeStation(_load("arm: {kd: [4.0e5, 400.0, 200.0, 40.0, 40.0, 20.0]}"),
+                    with_sensor=False)
+    with pytest.raises(ScenarioError, match=r"arm\.kp\[5\]"):
+        MakeStation(_load("arm: {kp: [2.0e4, 2.0e4, 1.0e4, 2.0e3, 2.0e3, 1.0e8]}"),
+                    with_sensor=False)
+
+
+def test_poll_period_must_be_whole_plant_steps():
+    with pytest.raises(ScenarioError, match=r"motion\.poll_period.*whole number of plant steps"):
+        from twin.scenario import ValidateScenario
+
+        ValidateScenario(_load("motion: {poll_period: 0.0025}"))
