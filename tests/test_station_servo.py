@@ -79,3 +79,20 @@ def test_poll_period_must_be_whole_plant_steps():
         from twin.scenario import ValidateScenario
 
         ValidateScenario(_load("motion: {poll_period: 0.0025}"))
+
+
+def test_tiny_lateral_moves_plan_without_ik_rejection():
+    """IK from a start a few µm away used to stop 1-1.5 µm outside its 0.1 µm box (the pull
+    toward the guess); the polish step makes these plans succeed, on the same IK branch."""
+    from twin.primitive import plan_cycle
+    from twin.station import Q_GUESS, ArmKinematics, tool_height
+
+    s = _load()
+    kin = ArmKinematics(s)
+    for x0, move in ((0.693449429103643, -0.0020777307449397764),
+                     (-1.6283943134538115, -0.0025915765307662486)):
+        q0 = kin.solve(np.array([1e-3 * x0, 0.0, tool_height(s)]), Q_GUESS)
+        plan = plan_cycle(s, kin, q0, x0, move)
+        assert np.abs(plan["q"][1] - q0).max() < 1e-4  # a 2 µm move: a tiny joint change
+        p = kin.fk(plan["q"][1]).translation()
+        assert abs(p[0] - 1e-3 * (x0 + move)) < 1e-6

@@ -268,13 +268,26 @@ class ArmKinematics:
         ik.AddOrientationConstraint(self.plant.world_frame(), RotationMatrix(), self.tool,
                                     RotationMatrix(), a.ik_orientation_tolerance)
         q = ik.q()
-        guess = np.clip(np.asarray(q_guess, dtype=float), self.lower, self.upper)
-        ik.prog().AddQuadraticErrorCost(np.eye(len(guess)), guess, q)
-        ik.prog().SetInitialGuess(q, guess)
-        result = Solve(ik.prog())
-        q_sol = result.GetSolution(q)
-        err = float(np.linalg.norm(self.fk(q_sol).translation() - p)) if result.is_success() \
-            else math.inf
+        # The cost pulling q toward the guess can stop the solver with the position a little
+        # outside the tolerance box when the guess is already close (seen: 1.5 µm for a 2 µm
+        # move); then polish from its own answer with the constraints alone.
+        err, result, q_sol = math.inf, None, None
+        for attempt in range(2):
+            guess = np.clip(np.asarray(q_guess, dtype=float) if attempt == 0 else q_sol,
+                            self.lower, self.upper)
+            cost = ik.prog().AddQuadraticErrorCost(np.eye(len(guess)), guess, q) \
+                if attempt == 0 else None
+            ik.prog().SetInitialGuess(q, guess)
+            result = Solve(ik.prog())
+            if cost is not None:
+                ik.prog().RemoveCost(cost)
+            q_prev, q_sol = q_sol, result.GetSolution(q)
+            err = float(np.linalg.norm(self.fk(q_sol).translation() - p)) \
+                if result.is_success() else math.inf
+            if attempt == 1 and np.abs(q_sol - q_prev).max() > 1e-3:
+                err = math.inf  # the polish jumped to another branch: no better answer
+            if err <= 10 * tol or not np.all(np.isfinite(q_sol)):
+                break
         if not result.is_success() or err > 10 * tol:
             raise StationError(
                 f"inverse kinematics failed for the {what}: tool at {np.round(p * 1e3, 4)} mm "
