@@ -7,6 +7,7 @@
 - `perception.model`: `load_model(model_dir=None) -> Classifier` with `predict(batch)` (one TCN
   or an ensemble: mean of the members' softmax probabilities).
 - `perception.train`, `perception.cv` (stratified k-fold cross-validation of a training
-  recipe), `perception.evaluate`, `perception.export` (p(z|s) file).
+  recipe), `perception.pseudo` (self-training on unlabelled series: teacher pseudo-labels,
+  student), `perception.evaluate`, `perception.export` (p(z|s) file).
 - `perception.system`: `PerceptionSystem`, the once-per-stroke LeafSystem.
 """

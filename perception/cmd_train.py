@@ -7,7 +7,10 @@ validation_confusion.json, split.json (the files on each side, with content hash
 MODEL_CARD.md. `--ensemble K` trains K TCNs on the same training side (their probabilities are
 averaged); `--select last` trains a fixed `--epochs` and keeps the final weights, so the
 validation split only measures; `--cv FOLDS` first cross-validates the same recipe on all
-`--data` series and stores the report in training.json and the card.
+`--data` series and stores the report in training.json and the card. `--unlabeled DIR` with
+`--pseudo-threshold P` makes the recipe self-training (`perception/pseudo.py`): a teacher trained
+on the training side pseudo-labels the unlabelled series it is confident about, and the saved
+model is a student trained on both (inside each fold as well, with `--cv`).
 """
 
 from twin.cli_common import (
@@ -19,7 +22,7 @@ from twin.cli_common import (
 
 TRAIN_OPTIONS = ("epochs", "patience", "val_fraction", "batch_size", "lr", "weight_decay",
                  "gain_jitter", "offset_jitter", "noise_std", "max_shift", "label_smoothing",
-                 "ema_decay", "select")
+                 "mixup", "ema_decay", "select")
 
 
 def add_arguments(parser):
@@ -31,6 +34,13 @@ def add_arguments(parser):
                         help="labelled folder of twin series, used for training only; repeatable."
                              " With no --data (twin-only training) the validation split is "
                              "drawn from these")
+    parser.add_argument("--unlabeled", metavar="DIR", action="append", default=[],
+                        help="folder of unlabelled real series (*.txt) for self-training: a "
+                             "teacher trained on the training side pseudo-labels them, the model "
+                             "is a student trained on both (perception/pseudo.py); repeatable")
+    parser.add_argument("--pseudo-threshold", type=float, default=None, metavar="P",
+                        help="keep an unlabelled series when the teacher's top class probability "
+                             "is >= P, in (0, 1] (needed with --unlabeled)")
     parser.add_argument("--out", metavar="DIR", required=True, help="model folder to write")
     parser.add_argument("--seed", type=int, default=None,
                         help="random seed (default: the scenario's random_seed)")
@@ -45,6 +55,8 @@ def add_arguments(parser):
                         help="AdamW weight decay (default 0.01)")
     parser.add_argument("--label-smoothing", type=float, default=None,
                         help="cross-entropy label smoothing (default 0)")
+    parser.add_argument("--mixup", type=float, default=None, metavar="ALPHA",
+                        help="mixup with a Beta(ALPHA, ALPHA) blend per batch (default 0 = off)")
     parser.add_argument("--select", choices=("best", "last"), default=None,
                         help="best: keep the epoch with the best validation macro-F1 (early "
                              "stopping; optimistic validation figure); last: train --epochs and "
@@ -123,6 +135,21 @@ def run(args) -> int:
         raise CliError("--cv needs --select last (a fixed epoch count): folds are only scored, "
                        "never used to pick an epoch")
 
+    if args.unlabeled and args.pseudo_threshold is None:
+        raise CliError("--unlabeled needs --pseudo-threshold P (the teacher confidence to keep "
+                       "a pseudo-label, e.g. 0.9)")
+    if args.pseudo_threshold is not None:
+        from perception.pseudo import check_threshold
+
+        if not args.unlabeled:
+            raise CliError("--pseudo-threshold needs --unlabeled DIR (the series to pseudo-label)")
+        try:
+            check_threshold(args.pseudo_threshold)
+        except ValueError as e:
+            raise CliError(f"--pseudo-threshold: {e}") from None
+    if args.unlabeled and not args.data:
+        raise CliError("--unlabeled needs --data (self-training starts from labelled recordings)")
+
     if not args.data and not args.synthetic:
         raise CliError("give --data DIR (recordings) and/or --synthetic DIR (twin series)")
     # Twin-only training (no --data): the twin series are split like recordings would be, so
@@ -139,7 +166,11 @@ def run(args) -> int:
             keep = [i for i, h in enumerate(syn.hashes) if h not in held]
             syn = syn.subset(keep)
             synthetic_n = len(syn)
-            train_set = _concat(train_set, syn)
+            train_set = D.concat(train_set, syn)
+        unlabeled = None
+        if args.unlabeled:
+            unlabeled = D.load_folders(args.unlabeled, pc.length, n=scenario.regions.n,
+                                       labelled=False)
     except D.DataError as e:
         raise CliError(str(e)) from None
     if len(valid_set) == 0:
@@ -179,7 +210,8 @@ def run(args) -> int:
               f"{args.ensemble} member(s) per fold")
         cv_report = cross_validate(real, tcn_config, cfg, folds=args.cv,
                                    members=args.ensemble, repeats=args.cv_repeats,
-                                   log=None if args.quiet else print)
+                                   log=None if args.quiet else print, unlabeled=unlabeled,
+                                   pseudo_threshold=args.pseudo_threshold)
         print(format_cv(cv_report))
 
     def on_member(j, res):
@@ -188,13 +220,35 @@ def run(args) -> int:
             print(f"member {j + 1}/{args.ensemble}: validation accuracy {100 * acc_j:.2f} % "
                   f"(epoch {res.best_epoch})")
 
-    result = train_ensemble(train_set, valid_set, tcn_config, cfg, members=args.ensemble,
-                            on_member=on_member, on_epoch=on_epoch, epoch_iter=epoch_iter)
+    pseudo = None
+    if unlabeled is not None:
+        from perception.pseudo import self_train
+
+        # Copies of any labelled series (either side, or a dropped duplicate) never train
+        # under a pseudo-label.
+        labelled = set(real.hashes) | set(train_set.hashes)
+        print(f"self-training: teacher of {args.ensemble} TCN(s) on the training side, then "
+              f"pseudo-labels for {len(unlabeled)} unlabelled series")
+        st = self_train(train_set, valid_set, tcn_config, cfg, args.ensemble, unlabeled,
+                        args.pseudo_threshold, exclude_hashes=labelled, log=print,
+                        on_member=on_member, on_epoch=on_epoch, epoch_iter=epoch_iter)
+        result = _ensemble_result(st.students, valid_set)
+        teacher = _ensemble_result(st.teachers, valid_set)
+        pseudo = dict(st.pseudo.summary(), threshold=args.pseudo_threshold,
+                      folders=[str(d) for d in args.unlabeled], n_unlabeled=len(unlabeled),
+                      teacher_val_accuracy=float(np.trace(teacher.val_confusion)
+                                                 / teacher.val_confusion.sum()),
+                      teacher_seconds=round(sum(t.seconds for t in st.teachers), 1))
+        result.seconds += pseudo["teacher_seconds"]
+    else:
+        result = train_ensemble(train_set, valid_set, tcn_config, cfg, members=args.ensemble,
+                                on_member=on_member, on_epoch=on_epoch, epoch_iter=epoch_iter)
     command = _command_line(args, seed)
     summary = save_training(out, result, train_set=train_set, valid_set=valid_set,
                             train_config=cfg, data=args.data, synthetic=args.synthetic,
                             command=command, threads=args.threads,
-                            duplicates=len(real.duplicates), cv_report=cv_report)
+                            duplicates=len(real.duplicates), cv_report=cv_report,
+                            pseudo=pseudo)
     acc = summary["val_accuracy"]
     what = f"ensemble of {args.ensemble}" if args.ensemble > 1 else \
         f"epoch {result.best_epoch} of {len(result.history)}"
@@ -206,18 +260,20 @@ def run(args) -> int:
     return 0
 
 
-def _concat(a, b):
-    import numpy as np
+def _ensemble_result(results, valid_set):
+    """One TrainResult for member results (validation confusion of their mean probabilities)."""
+    from perception.cv import member_probs
+    from perception.evaluate import confusion_matrix
+    from perception.train import TrainResult
 
-    from perception.data import Dataset
-
-    return Dataset(series=np.concatenate([a.series, b.series]),
-                   labels=np.concatenate([a.labels, b.labels]), files=a.files + b.files,
-                   lengths=np.concatenate([a.lengths, b.lengths]),
-                   padded=np.concatenate([a.padded, b.padded]),
-                   repaired_nan=a.repaired_nan + b.repaired_nan,
-                   duplicates=a.duplicates + b.duplicates, hashes=a.hashes + b.hashes, n=a.n,
-                   repaired=np.concatenate([a.repaired, b.repaired]))
+    models = [r.model for r in results]
+    n = models[0].config.n
+    probs = member_probs(models, valid_set.series).mean(0)
+    conf = confusion_matrix(valid_set.labels + n, probs.argmax(1), models[0].config.n_classes)
+    return TrainResult(model=models if len(models) > 1 else models[0],
+                       history=results[0].history, best_epoch=results[0].best_epoch,
+                       val_confusion=conf, seconds=sum(r.seconds for r in results),
+                       members=results)
 
 
 def _command_line(args, seed) -> str:
@@ -229,6 +285,10 @@ def _command_line(args, seed) -> str:
         words += ["--data", str(d)]
     for d in args.synthetic:
         words += ["--synthetic", str(d)]
+    for d in args.unlabeled:
+        words += ["--unlabeled", str(d)]
+    if args.pseudo_threshold is not None:
+        words += ["--pseudo-threshold", str(args.pseudo_threshold)]
     words += ["--out", str(args.out), "--seed", str(seed)]
     for name in TRAIN_OPTIONS + ("dropout",):
         value = getattr(args, name)

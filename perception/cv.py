@@ -52,15 +52,18 @@ def member_probs(models, series: np.ndarray) -> np.ndarray:
 def train_members(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig, cfg,
                   members: int, *, fold: int = 0, repeat: int = 0,
                   on_member: Callable | None = None, epoch_iter: Callable | None = None,
-                  on_epoch: Callable | None = None):
-    """Train `members` TCNs on `train_set` (seeds from `member_seed`); list of TrainResult."""
+                  on_epoch: Callable | None = None, member_offset: int = 0):
+    """Train `members` TCNs on `train_set` (seeds from `member_seed`); list of TrainResult.
+
+    Member j gets `member_seed(cfg.seed, member_offset + j, fold, repeat)` (an offset gives a
+    second, independent set of members, e.g. the student of self-training)."""
     from perception.train import train
 
     if members < 1:
         raise ValueError(f"members must be >= 1, got {members}")
     results = []
     for j in range(members):
-        mcfg = dc.replace(cfg, seed=member_seed(cfg.seed, j, fold, repeat))
+        mcfg = dc.replace(cfg, seed=member_seed(cfg.seed, member_offset + j, fold, repeat))
         res = train(train_set, valid_set, tcn_config, mcfg, on_epoch=on_epoch,
                     epoch_iter=epoch_iter)
         results.append(res)
@@ -71,8 +74,16 @@ def train_members(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig,
 
 def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int = 5,
                    members: int = 1, repeats: int = 1,
-                   log: Callable[[str], None] | None = None) -> dict:
-    """Stratified k-fold CV of the recipe (see the module doc). Returns a JSON-able report."""
+                   log: Callable[[str], None] | None = None,
+                   unlabeled: Dataset | None = None,
+                   pseudo_threshold: float | None = None) -> dict:
+    """Stratified k-fold CV of the recipe (see the module doc). Returns a JSON-able report.
+
+    With `unlabeled` (and `pseudo_threshold`) the recipe is self-training
+    (`perception.pseudo.self_train`), run whole inside each fold: the teacher trains on the
+    fold's training part only, unlabelled copies of any labelled series are dropped, and the
+    student is scored on the held-out fold.
+    """
     if cfg.select != "last":
         raise ValueError('cross-validation needs a fixed epoch count (TrainConfig.select = '
                          f'"last"), got select={cfg.select!r}')
@@ -82,6 +93,15 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
         raise ValueError(f"folds must be >= 2, got {folds}")
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
+    if (unlabeled is None) != (pseudo_threshold is None):
+        raise ValueError("self-training needs both an unlabelled set and a pseudo-label "
+                         f"threshold (got unlabeled={'set' if unlabeled is not None else None}, "
+                         f"pseudo_threshold={pseudo_threshold})")
+    if pseudo_threshold is not None:
+        from perception.pseudo import check_threshold, self_train
+
+        pseudo_threshold = check_threshold(pseudo_threshold)
+        labelled_hashes = set(dataset.hashes)
     nc = tcn_config.n_classes
     n = tcn_config.n
     single, ensemble, rows = [], [], []
@@ -95,10 +115,23 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
         for f, (tr, va) in enumerate(stratified_kfold(dataset.labels, folds,
                                                       seed=member_seed(cfg.seed, 10**6, 0, r))):
             train_set, valid_set = dataset.subset(tr), dataset.subset(va)
-            results = train_members(train_set, valid_set, tcn_config, cfg, members,
-                                    fold=f, repeat=r)
-            probs = member_probs([res.model for res in results], valid_set.series)
             y = valid_set.labels + n
+            extra = {}
+            if pseudo_threshold is None:
+                results = train_members(train_set, valid_set, tcn_config, cfg, members,
+                                        fold=f, repeat=r)
+            else:
+                st = self_train(train_set, valid_set, tcn_config, cfg, members, unlabeled,
+                                pseudo_threshold, fold=f, repeat=r,
+                                exclude_hashes=labelled_hashes)
+                results = st.students
+                teacher = member_probs([t.model for t in st.teachers], valid_set.series)
+                extra = {"pseudo": st.pseudo.summary(),
+                         "teacher_accuracy": float((teacher.mean(0).argmax(1) == y).mean())}
+                if log:
+                    log(f"repeat {r} fold {f}: teacher {100 * extra['teacher_accuracy']:.2f} %, "
+                        f"{len(st.pseudo.dataset)} pseudo-labelled series kept")
+            probs = member_probs([res.model for res in results], valid_set.series)
             accs = [float((p.argmax(1) == y).mean()) for p in probs]
             ens_pred = probs.mean(0).argmax(1)
             ens_acc = float((ens_pred == y).mean())
@@ -115,13 +148,13 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
             ensemble.append(ens_acc)
             rows.append({"repeat": r, "fold": f, "n_train": len(train_set),
                          "n_valid": len(valid_set), "member_accuracy": accs,
-                         "ensemble_accuracy": ens_acc})
+                         "ensemble_accuracy": ens_acc, **extra})
             if log:
                 log(f"repeat {r} fold {f}: members "
                     + " ".join(f"{100 * a:.2f}" for a in accs)
                     + f" %, ensemble {100 * ens_acc:.2f} % ({time.perf_counter() - t0:.0f} s)")
     single_a, ens_a = np.array(single), np.array(ensemble)
-    return {
+    report = {
         "folds": folds, "members": members, "repeats": repeats, "n": len(dataset),
         "train_config": dc.asdict(cfg),
         "tcn_config": {k: v for k, v in tcn_config.to_dict().items()
@@ -133,6 +166,12 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
         "single_confusion": conf_single.tolist(), "ensemble_confusion": conf_ens.tolist(),
         "rows": rows, "seconds": round(time.perf_counter() - t0, 1),
     }
+    if pseudo_threshold is not None:
+        report["pseudo_threshold"] = pseudo_threshold
+        report["unlabeled_n"] = len(unlabeled)
+        report["teacher_mean"] = float(np.mean([row["teacher_accuracy"] for row in rows]))
+        report["pseudo_kept_mean"] = float(np.mean([row["pseudo"]["kept"] for row in rows]))
+    return report
 
 
 def format_cv(report: dict) -> str:
@@ -144,6 +183,11 @@ def format_cv(report: dict) -> str:
     if k > 1:
         lines.append(f"  ensemble of {k}: {100 * report['ensemble_mean']:.2f} % +- "
                      f"{100 * report['ensemble_std']:.2f} (over {len(report['rows'])} folds)")
+    if "pseudo_threshold" in report:
+        lines.append(f"  self-training: teacher {100 * report['teacher_mean']:.2f} % (mean over "
+                     f"folds), {report['pseudo_kept_mean']:.0f} of {report['unlabeled_n']} "
+                     f"unlabelled series pseudo-labelled per fold (top probability >= "
+                     f"{report['pseudo_threshold']})")
     for name, c in report.get("by_folder", {}).items():
         lines.append(f"  {name} ({c['n']} series): single {100 * c['single_accuracy']:.2f} %"
                      + (f", ensemble {100 * c['ensemble_accuracy']:.2f} %" if k > 1 else ""))

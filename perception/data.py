@@ -460,3 +460,16 @@ def stratified_kfold(labels: np.ndarray, folds: int, seed: int):
         fold_of[idx] = (np.arange(len(idx)) + offset) % folds
         offset += len(idx)  # rotate so small classes do not all start in fold 0
     return [(np.flatnonzero(fold_of != f), np.flatnonzero(fold_of == f)) for f in range(folds)]
+
+
+def concat(a: Dataset, b: Dataset) -> Dataset:
+    """`a` followed by `b` (both labelled, same length)."""
+    if a.length != b.length:
+        raise ValueError(f"cannot join series of length {a.length} and {b.length}")
+    return Dataset(series=np.concatenate([a.series, b.series]),
+                   labels=np.concatenate([a.labels, b.labels]), files=a.files + b.files,
+                   lengths=np.concatenate([a.lengths, b.lengths]),
+                   padded=np.concatenate([a.padded, b.padded]),
+                   repaired_nan=a.repaired_nan + b.repaired_nan,
+                   duplicates=a.duplicates + b.duplicates, hashes=a.hashes + b.hashes, n=a.n,
+                   repaired=np.concatenate([a.repaired, b.repaired]))

@@ -37,6 +37,9 @@ class TrainConfig:
     noise_std: float = 0.0  # white noise (counts)
     max_shift: int = 0  # start shifted by +- this many samples (edge-padded)
     label_smoothing: float = 0.0
+    # >0: mixup (Zhang et al. 2018) with a Beta(mixup, mixup) weight per batch: each series is
+    # blended with another of the batch and the loss with both labels; 0 = off.
+    mixup: float = 0.0
     # >0: validation and the saved model use an exponential moving average of the weights
     # (per optimiser step); 0 = the raw weights.
     ema_decay: float = 0.0
@@ -61,7 +64,7 @@ class TrainConfig:
             bad("patience", "must be >= 1")
         if not 0.0 < self.val_fraction < 1.0:
             bad("val_fraction", "must lie in (0, 1)")
-        for f in ("gain_jitter", "offset_jitter", "noise_std", "label_smoothing"):
+        for f in ("gain_jitter", "offset_jitter", "noise_std", "label_smoothing", "mixup"):
             if getattr(self, f) < 0:
                 bad(f, "must be >= 0")
         if self.max_shift < 0:
@@ -194,8 +197,14 @@ def train(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig | None =
             xb = torch.from_numpy(augment(x_train[idx], cfg, rng))
             yb = torch.from_numpy(y_train[idx])
             opt.zero_grad()
-            logits = model(xb)
-            loss = loss_fn(logits, yb)
+            if cfg.mixup > 0:
+                lam = float(rng.beta(cfg.mixup, cfg.mixup))
+                perm = torch.from_numpy(rng.permutation(len(idx)))
+                logits = model(lam * xb + (1.0 - lam) * xb[perm])
+                loss = lam * loss_fn(logits, yb) + (1.0 - lam) * loss_fn(logits, yb[perm])
+            else:
+                logits = model(xb)
+                loss = loss_fn(logits, yb)
             loss.backward()
             opt.step()
             if ema is not None:
@@ -256,8 +265,12 @@ def train_ensemble(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig
 
 def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Dataset,
                   train_config: TrainConfig, data, synthetic=(), command: str = "",
-                  threads: int = 1, duplicates: int = 0, cv_report: dict | None = None) -> dict:
-    """Write a trained model folder (weights, config, curve, confusion, split, card)."""
+                  threads: int = 1, duplicates: int = 0, cv_report: dict | None = None,
+                  pseudo: dict | None = None) -> dict:
+    """Write a trained model folder (weights, config, curve, confusion, split, card).
+
+    `pseudo`: the self-training summary (`perception.pseudo`, as `cmd_train` builds it) when the
+    model is a student trained on pseudo-labelled series too."""
     import csv
     import json
     import platform
@@ -329,6 +342,8 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     }
     if cv_report is not None:
         summary["cv"] = {key: v for key, v in cv_report.items() if key != "train_config"}
+    if pseudo is not None:
+        summary["self_training"] = pseudo
     (out / "training.json").write_text(json.dumps(summary, indent=1) + "\n")
     names = status_names(n)
     counts_train = train_set.class_counts()
@@ -362,6 +377,18 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
                        "average the members' softmax probabilities. Members alone on the "
                        "validation split: "
                        + ", ".join(f"{100 * a:.2f} %" for a in member_acc) + ".\n")
+    pseudo_line = ""
+    if pseudo is not None:
+        pseudo_line = (
+            f"- Self-training (`perception/pseudo.py`): a teacher ({k} TCN(s), same recipe, "
+            "trained on the training side only) labelled the unlabelled series of "
+            + names_of(f"`{d}`" for d in pseudo["folders"])
+            + f" ({pseudo['n_unlabeled']} series; {pseudo['excluded']} copies of labelled series "
+            f"dropped); the {pseudo['kept']} with top probability >= {pseudo['threshold']} "
+            f"(per status -n..n: {pseudo['class_counts']}) joined the training side with the "
+            "teacher's label, and the saved model is a student trained from scratch on both. "
+            f"Teacher alone on the validation split: {100 * pseudo['teacher_val_accuracy']:.2f} %"
+            f" ({pseudo['teacher_seconds']:.0f} s, included in the training time).\n")
     cv_text = ""
     if cv_report is not None:
         from perception.cv import format_cv
@@ -387,7 +414,7 @@ Trained by this project's own command (`perception/cmd_train.py`):
 
 - Seed: {train_config.seed}; torch {torch.__version__} CPU, {threads} thread(s); trained in
   {result.seconds:.0f} s; {selection}.
-{member_line}- Model: TCN, channels {cfg0.channels}, kernel {cfg0.kernel_size},
+{member_line}{pseudo_line}- Model: TCN, channels {cfg0.channels}, kernel {cfg0.kernel_size},
   dilations {cfg0.dilations}, dropout {cfg0.dropout},
   {count_parameters(model0)} parameters per member; input (N, {cfg0.length}, 3) raw
   counts{' normalised per channel (training-set mean/std)' if cfg0.normalize else ' (no normalisation)'};
@@ -399,7 +426,8 @@ Trained by this project's own command (`perception/cmd_train.py`):
   validation series (list with content hashes: `split.json`). {synthetic_line}
 - Augmentation (training only): gain jitter ±{train_config.gain_jitter}, offset jitter
   ±{train_config.offset_jitter} counts, noise σ {train_config.noise_std} counts, time shift
-  ±{train_config.max_shift} samples; label smoothing {train_config.label_smoothing}; AdamW lr
+  ±{train_config.max_shift} samples; label smoothing {train_config.label_smoothing}; mixup
+  {train_config.mixup or 'off'}; AdamW lr
   {train_config.lr}, weight decay {train_config.weight_decay}, batch {train_config.batch_size},
   cosine schedule.
 

@@ -84,13 +84,15 @@ def test_replay_renders_in_headless_chromium(replay_html, tmp_path):
         assert name in titles, f"scene tree lacks {name!r}; has {sorted(titles)[:40]}"
 
     shot = tmp_path / "shot.png"
-    res = _chromium([f"--virtual-time-budget={budget}", "--window-size=1280,800",
+    # 960×600: SwiftShader renders every virtual-time frame on the CPU, so the area sets the cost
+    # (1280×800 stalled past 4 min on a busy 2-core machine).
+    res = _chromium([f"--virtual-time-budget={budget}", "--window-size=960,600",
                      f"--screenshot={shot}", url], tmp_path)
     assert res.returncode == 0 and shot.is_file(), res.stderr[-2000:]
     import matplotlib.image
 
     img = matplotlib.image.imread(str(shot))[..., :3]
-    assert img.shape[0] >= 600 and img.shape[1] >= 1000
+    assert img.shape[0] >= 550 and img.shape[1] >= 900
     flat = img.reshape(-1, 3)
     assert flat.std(axis=0).max() > 0.05, "screenshot is blank"
     r, g, b = flat[:, 0], flat[:, 1], flat[:, 2]
