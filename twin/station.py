@@ -623,8 +623,10 @@ def _add_joint_control(builder, plant, arm, scenario, q0, primitive):
         q_ref[n+1] = q_ref[n] + h·v,   output [q_ref, v]   (v from the primitive's poll);
     PD: τ = kp ⊙ (q_ref − q) + kd ⊙ (v − q̇)   (N·m, a MatrixGain on [q_ref, v, q, q̇]),
     clipped to the URDF's effort limits, into the arm's actuation input. The PD is explicit in
-    the plant step (SAP's implicit PD actuators cost ~40 µs per step more here); stable while
-    kd·h / I_reflected < 2 on every joint (the rotor inertias make I ≥ 0.05 kg·m²).
+    the plant step (SAP's implicit PD actuators cost ~40 µs per step more here). An explicit
+    PD on a joint of inertia M_ii (mass matrix at q0, reflected rotor inertia included) rings
+    or diverges as kd·h/M_ii nears 2 or kp·h²/M_ii nears 1: gains past 1.5 / 0.5 are refused
+    (defaults: ≤ 1.03 / 0.05; the arm's rotor inertias keep M_ii ≥ 0.05 kg·m²).
     """
     from pydrake.systems.primitives import LinearSystem, MatrixGain, Multiplexer, Saturation
 
