@@ -626,7 +626,7 @@ def _add_joint_control(builder, plant, arm, scenario, q0, primitive):
     the plant step (SAP's implicit PD actuators cost ~40 µs per step more here). An explicit
     PD on a joint of inertia M_ii (mass matrix at q0, reflected rotor inertia included) rings
     or diverges as kd·h/M_ii nears 2 or kp·h²/M_ii nears 1: gains past 1.5 / 0.5 are refused
-    (defaults: ≤ 1.03 / 0.05; the arm's rotor inertias keep M_ii ≥ 0.05 kg·m²).
+    (defaults: ≤ 1.03 / 0.052; the arm's rotor inertias keep M_ii ≥ 0.05 kg·m²).
     """
     from pydrake.systems.primitives import LinearSystem, MatrixGain, Multiplexer, Saturation
 
