@@ -22,8 +22,9 @@ State (all in Drake state, one discrete vector, updated by a periodic discrete u
 cycle), error_code, t_accept, then the plan: PLAN_KNOTS knots of (time, q (6), pose (6))], and
 the reference velocity v (6) held for one poll period.
 
-The joint reference itself is not a Python output: a native `ReferenceInterpolator` (a discrete
-LinearSystem at the plant step h, q_ref[n+1] = q_ref[n] + h·v) integrates v, and each poll picks
+The joint reference itself is not a Python output: the native `reference_interpolator` (a
+discrete LinearSystem at the plant step h, q_ref[n+1] = q_ref[n] + h·v, built by
+`twin.station._add_joint_control`) integrates v, and each poll picks
 v so that q_ref meets the plan exactly one poll period later (`chord_velocity`). Between polls
 q_ref is a straight chord of the plan: exact along a knot segment, and within
 v·poll_period/4 of it at a knot (≤ 6 µm at 2.5 mm/s and 10 ms). Python then runs once per poll,
@@ -157,7 +158,8 @@ class InsertionPrimitive(LeafSystem):
     """Executes one insertion cycle per new `arm.cycle_command` [request_seq, lateral_move_mm].
 
     Input `arm.reference_state` (12: the interpolator's [q_ref, v]). Outputs:
-    `arm.reference_velocity` (6, rad/s: the interpolator's input), `arm.status` [completed_seq, phase, busy, error_code], `stroke.active` (1),
+    `arm.reference_velocity` (6, rad/s: the interpolator's input), `arm.status`
+    [completed_seq, phase, busy, error_code], `stroke.active` (1),
     `stroke.state` [active, request_seq] (the sensor's input), `arm.pose_commanded` (6).
     A request beyond `arm.max_lateral_mm` or an IK failure is rejected: completed at once with
     error_code COMMAND_REJECTED and no motion.

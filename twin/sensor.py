@@ -218,7 +218,8 @@ class MagneticTactileSensor(LeafSystem):
         # [seq, n, t_start, t_end, 3·max_samples counts]. Discrete, not abstract: an abstract
         # state is deep-copied at every update of this system.
         self._buffer_index = self.DeclareDiscreteState(np.zeros(3 * config.max_samples))
-        self._stroke_index = self.DeclareDiscreteState(np.zeros(_PUB_COUNTS + 3 * config.max_samples))
+        self._stroke_index = self.DeclareDiscreteState(
+            np.zeros(_PUB_COUNTS + 3 * config.max_samples))
         self.deformation_input = self.DeclareVectorInputPort(DEFORMATION_PORT, 6)
         self.stroke_state_input = self.DeclareVectorInputPort(STROKE_STATE_PORT, 2)
         self.counts_output = self.DeclareVectorOutputPort(

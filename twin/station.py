@@ -6,8 +6,9 @@ the public ports of `twin.ports` (PUBLIC_PORTS) plus sim-only `truth.*` ports:
 - MultibodyPlant + SceneGraph from `scenario.plant_config` (discrete SAP, hydroelastic).
 - The 6-DoF arm of `urdf/arm/arm6.urdf`, base welded at `arm.base_xyz`, joint-level PD (native
   systems, explicit at the plant step: `_add_joint_control`) on references the
-  `InsertionPrimitive` (twin/primitive.py) steers through a native interpolator. The arm and gripper instances have gravity off: the arm's controller
-  compensates gravity, as an industrial position-controlled arm does.
+  `InsertionPrimitive` (twin/primitive.py) steers through a native interpolator. The arm and
+  gripper instances have gravity off: the arm's controller compensates gravity, as an
+  industrial position-controlled arm does.
 - The gripper: one body (palm + two closed fingers, FFC clamped between them) welded to the
   flange `tool0` with its axes parallel to world when the tool points down. Its tool frame T
   sits on the FFC clamp line (mid-plane of the FFC, bottom edge of the pad).
@@ -184,9 +185,9 @@ def _socket_boxes(scenario):
         for side in (-1.0, 1.0):
             tag = "right" if side > 0 else "left"
             # Raised lip on the housing top, from lip_x out to the housing side.
-            lw = 0.5 * W - g.lip_x
-            boxes.append((f"lip_{tag}", [lw, D, g.lip_height],
-                          RigidTransform([side * (g.lip_x + 0.5 * lw), 0.0,
+            lip_w = 0.5 * W - g.lip_x
+            boxes.append((f"lip_{tag}", [lip_w, D, g.lip_height],
+                          RigidTransform([side * (g.lip_x + 0.5 * lip_w), 0.0,
                                           H + 0.5 * g.lip_height])))
     # Front/back walls across the FFC thickness (world y).
     bw = 0.5 * (D - gap)
@@ -268,26 +269,27 @@ class ArmKinematics:
         ik.AddOrientationConstraint(self.plant.world_frame(), RotationMatrix(), self.tool,
                                     RotationMatrix(), a.ik_orientation_tolerance)
         q = ik.q()
-        # The cost pulling q toward the guess can stop the solver with the position a little
-        # outside the tolerance box when the guess is already close (seen: 1.5 µm for a 2 µm
-        # move); then polish from its own answer with the constraints alone.
-        err, result, q_sol = math.inf, None, None
-        for attempt in range(2):
-            guess = np.clip(np.asarray(q_guess, dtype=float) if attempt == 0 else q_sol,
-                            self.lower, self.upper)
-            cost = ik.prog().AddQuadraticErrorCost(np.eye(len(guess)), guess, q) \
-                if attempt == 0 else None
+
+        def attempt(guess, pull: bool):
+            guess = np.clip(np.asarray(guess, dtype=float), self.lower, self.upper)
+            cost = ik.prog().AddQuadraticErrorCost(np.eye(len(guess)), guess, q) if pull else None
             ik.prog().SetInitialGuess(q, guess)
-            result = Solve(ik.prog())
+            res = Solve(ik.prog())
             if cost is not None:
                 ik.prog().RemoveCost(cost)
-            q_prev, q_sol = q_sol, result.GetSolution(q)
-            err = float(np.linalg.norm(self.fk(q_sol).translation() - p)) \
-                if result.is_success() else math.inf
-            if attempt == 1 and np.abs(q_sol - q_prev).max() > 1e-3:
-                err = math.inf  # the polish jumped to another branch: no better answer
-            if err <= 10 * tol or not np.all(np.isfinite(q_sol)):
-                break
+            q_res = res.GetSolution(q)
+            e = float(np.linalg.norm(self.fk(q_res).translation() - p)) if res.is_success() \
+                else math.inf
+            return res, q_res, e
+
+        result, q_sol, err = attempt(q_guess, pull=True)
+        if result.is_success() and err > 10 * tol:
+            # The cost pulling q toward the guess can stop the solver a little outside the
+            # tolerance box when the guess is already close (seen: 1.5 µm for a 2 µm move):
+            # polish from its own answer with the constraints alone, on the same branch.
+            polished = attempt(q_sol, pull=False)
+            if polished[2] <= 10 * tol and np.abs(polished[1] - q_sol).max() <= 1e-3:
+                result, q_sol, err = polished
         if not result.is_success() or err > 10 * tol:
             raise StationError(
                 f"inverse kinematics failed for the {what}: tool at {np.round(p * 1e3, 4)} mm "
@@ -634,21 +636,20 @@ def _add_joint_control(builder, plant, arm, scenario, q0, primitive):
 
     h = scenario.plant_config.time_step
     n = len(q0)
+    actuators = [plant.get_joint_actuator(i) for i in plant.GetJointActuatorIndices(arm)]
     ctx = plant.CreateDefaultContext()
     plant.SetPositions(ctx, arm, q0)
     M = plant.CalcMassMatrix(ctx)
-    dofs = [plant.get_joint_actuator(i).joint().velocity_start()
-            for i in plant.GetJointActuatorIndices(arm)]
-    for i, dof in enumerate(dofs):
+    for i, act in enumerate(actuators):
+        dof = act.joint().velocity_start()
         m_ii = M[dof, dof]
-        for field, gain, ratio, bound in (("arm.kd", scenario.arm.kd[i], scenario.arm.kd[i] * h
-                                           / m_ii, 1.5),
-                                          ("arm.kp", scenario.arm.kp[i], scenario.arm.kp[i] * h * h
-                                           / m_ii, 0.5)):
+        for field, gain, power, bound in (("arm.kd", scenario.arm.kd[i], 1, 1.5),
+                                          ("arm.kp", scenario.arm.kp[i], 2, 0.5)):
+            ratio = gain * h**power / m_ii
             if ratio >= bound:
                 raise ScenarioError(
                     f"{field}[{i}] = {gain}: too stiff for the explicit joint servo at "
-                    f"plant_config.time_step = {h} s (gain·h{'' if field == 'arm.kd' else '²'}/M "
+                    f"plant_config.time_step = {h} s (gain·h{'' if power == 1 else '²'}/M "
                     f"= {ratio:.3g} ≥ {bound}, M = {m_ii:.4g} kg·m² on joint {i + 1})")
     eye, zero = np.eye(n), np.zeros((n, n))
     interp = builder.AddSystem(LinearSystem(
@@ -659,7 +660,6 @@ def _add_joint_control(builder, plant, arm, scenario, q0, primitive):
     mux = builder.AddSystem(Multiplexer([2 * n, 2 * n]))
     pd = builder.AddSystem(MatrixGain(np.hstack([kp, kd, -kp, -kd])))
     pd.set_name("joint_pd")
-    actuators = [plant.get_joint_actuator(i) for i in plant.GetJointActuatorIndices(arm)]
     limit = np.array([a.effort_limit() for a in actuators])
     sat = builder.AddSystem(Saturation(-limit, limit))
     sat.set_name("effort_limit")

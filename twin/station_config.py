@@ -23,9 +23,9 @@ class ArmConfig:
     # Joint-level PD tracking gains (per joint, N·m/rad and N·m·s/rad), applied explicitly at the
     # plant step by a native servo (twin.station._add_joint_control): MakeStation rejects gains
     # with kd·h/M_ii ≥ 1.5 or kp·h²/M_ii ≥ 0.5 (M = the arm's mass matrix with the reflected
-    # rotor inertias, h = plant_config.time_step), where an explicit PD rings or diverges. The arm's own
-    # controller compensates gravity (the arm and gripper model instances have gravity off):
-    # an industrial position-controlled arm has no static sag at the tool.
+    # rotor inertias, h = plant_config.time_step), where an explicit PD rings or diverges.
+    # The arm's own controller compensates gravity (the arm and gripper model instances have
+    # gravity off): an industrial position-controlled arm has no static sag at the tool.
     kp: list[float] = dc.field(
         default_factory=lambda: [2.0e4, 2.0e4, 1.0e4, 2.0e3, 2.0e3, 1.0e3])
     kd: list[float] = dc.field(default_factory=lambda: [400.0, 400.0, 200.0, 40.0, 40.0, 20.0])
@@ -83,12 +83,13 @@ class FfcConfig:
     # the real links weigh ~10 mg; keeps stiffness·dt²/inertia ≲ 1 (shared/docs/drake-notes.md).
     joint_inertia: float = 1.0e-7
     density: float = 1400.0
-    # Compliant-hydroelastic modulus of the FFC boxes (Pa): the real polyimide's ≈ 2.5e9. A thin
+    # Compliant-hydroelastic modulus of the FFC boxes (Pa); the real polyimide is ≈ 2.5e9. A thin
     # compliant box is soft (its pressure field spans half the thickness), so a lower value lets
-    # a corner resting just beyond the chamfer edge sink over it and slide into the slot
-    # (bisection widths: 1e9 → 0.854 mm, 2.5e9 → 0.835 mm against the geometric 0.800 mm).
-    # With the convex socket walls and SAP at 1 ms, 2.5e9 ran stable at every offset tried
-    # (shared/docs/drake-notes.md saw NaN with it on a simpler probe plant).
+    # a corner resting just beyond the chamfer edge sink over it and slide into the slot:
+    # 1.5e9 gives P_R - P_L = 0.842-0.849 mm against the geometric 0.800 mm. It is the stiffest
+    # value that ran clean (SAP, 1 ms) on dense offset grids across both edges and random sweeps
+    # for both FFC models; 2e9 and 2.5e9 each diverged (the tip driven through a wall) at a few
+    # edge offsets.
     hydroelastic_modulus: float = 1.5e9
     friction: float = 0.3
     # In-plane roll misalignment of the grip (rad, + lowers the right (+x) corner by about
