@@ -7,7 +7,8 @@ validation_confusion.json, split.json (the files on each side, with content hash
 MODEL_CARD.md. `--ensemble K` trains K TCNs on the same training side (their probabilities are
 averaged); `--select last` trains a fixed `--epochs` and keeps the final weights, so the
 validation split only measures; `--cv FOLDS` first cross-validates the same recipe on all
-`--data` series and stores the report in training.json and the card. `--unlabeled DIR` with
+`--data` series and stores the report in training.json and the card (`--cv-sessions`: also
+leave-one-recording-session-out, what a new session would see). `--unlabeled DIR` with
 `--pseudo-threshold P` makes the recipe self-training (`perception/pseudo.py`): a teacher trained
 on the training side pseudo-labels the unlabelled series it is confident about, and the saved
 model is a student trained on both (inside each fold as well, with `--cv`).
@@ -70,6 +71,10 @@ def add_arguments(parser):
                              "report (default 0 = off)")
     parser.add_argument("--cv-repeats", type=int, default=1,
                         help="repeat the cross-validation with other fold splits (default 1)")
+    parser.add_argument("--cv-sessions", action="store_true",
+                        help="also run leave-one-session-out cross-validation of the same recipe "
+                             "(each recording session, the YYMMDD prefix of the file names, held "
+                             "out once; needs --select last): what a new session would see")
     parser.add_argument("--normalize", action=argparse.BooleanOptionalAction, default=None,
                         help="per-channel input normalisation (default: the scenario's "
                              "perception.normalize, off)")
@@ -131,6 +136,9 @@ def run(args) -> int:
         cfg.validate()
     except ValueError as e:
         raise CliError(str(e)) from None
+    if args.cv_sessions and cfg.select != "last":
+        raise CliError("--cv-sessions needs --select last (a fixed epoch count): held-out "
+                       "sessions are only scored, never used to pick an epoch")
     if args.cv and cfg.select != "last":
         raise CliError("--cv needs --select last (a fixed epoch count): folds are only scored, "
                        "never used to pick an epoch")
@@ -214,6 +222,22 @@ def run(args) -> int:
                                    pseudo_threshold=args.pseudo_threshold)
         print(format_cv(cv_report))
 
+    session_report = None
+    if args.cv_sessions:
+        from perception.cv import cross_validate, format_cv
+
+        print(f"cross-validating: leave one recording session out, {args.ensemble} member(s) "
+              "per fold")
+        try:
+            session_report = cross_validate(real, tcn_config, cfg, members=args.ensemble,
+                                            log=None if args.quiet else print,
+                                            unlabeled=unlabeled,
+                                            pseudo_threshold=args.pseudo_threshold,
+                                            by_session=True)
+        except ValueError as e:
+            raise CliError(f"--cv-sessions: {e}") from None
+        print(format_cv(session_report))
+
     def on_member(j, res):
         if args.ensemble > 1:
             acc_j = float(np.trace(res.val_confusion) / res.val_confusion.sum())
@@ -248,7 +272,7 @@ def run(args) -> int:
                             train_config=cfg, data=args.data, synthetic=args.synthetic,
                             command=command, threads=args.threads,
                             duplicates=len(real.duplicates), cv_report=cv_report,
-                            pseudo=pseudo)
+                            pseudo=pseudo, session_report=session_report)
     acc = summary["val_accuracy"]
     what = f"ensemble of {args.ensemble}" if args.ensemble > 1 else \
         f"epoch {result.best_epoch} of {len(result.history)}"
@@ -302,6 +326,8 @@ def _command_line(args, seed) -> str:
         words += ["--cv", str(args.cv)]
         if args.cv_repeats != 1:
             words += ["--cv-repeats", str(args.cv_repeats)]
+    if args.cv_sessions:
+        words.append("--cv-sessions")
     words += ["--threads", str(args.threads)]
     if args.scenario:
         words += ["--scenario", str(args.scenario)]

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from perception.data import Dataset, stratified_kfold
+from perception.data import Dataset, session_folds, stratified_kfold
 from perception.evaluate import confusion_matrix
 from perception.tcn import TcnConfig
 
@@ -76,19 +76,27 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
                    members: int = 1, repeats: int = 1,
                    log: Callable[[str], None] | None = None,
                    unlabeled: Dataset | None = None,
-                   pseudo_threshold: float | None = None) -> dict:
+                   pseudo_threshold: float | None = None, by_session: bool = False) -> dict:
     """Stratified k-fold CV of the recipe (see the module doc). Returns a JSON-able report.
 
     With `unlabeled` (and `pseudo_threshold`) the recipe is self-training
     (`perception.pseudo.self_train`), run whole inside each fold: the teacher trains on the
     fold's training part only, unlabelled copies of any labelled series are dropped, and the
     student is scored on the held-out fold.
+
+    `by_session`: leave-one-session-out instead of stratified folds (`perception.data.
+    session_folds`; `folds` and `repeats` are ignored): each recording session is held out once
+    and scored by a recipe trained on the other sessions only. Random folds put recordings of
+    every session on both sides; this split says what a *new* session would see.
     """
     if cfg.select != "last":
         raise ValueError('cross-validation needs a fixed epoch count (TrainConfig.select = '
                          f'"last"), got select={cfg.select!r}')
     if dataset.labels is None:
         raise ValueError("cross-validation needs labelled series")
+    if by_session:
+        session_splits = session_folds(dataset.files)
+        folds, repeats = len(session_splits), 1
     if folds < 2:
         raise ValueError(f"folds must be >= 2, got {folds}")
     if repeats < 1:
@@ -112,8 +120,12 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
     by_folder = {name: [0, 0, 0, 0] for name in dict.fromkeys(folder)}
     t0 = time.perf_counter()
     for r in range(repeats):
-        for f, (tr, va) in enumerate(stratified_kfold(dataset.labels, folds,
-                                                      seed=member_seed(cfg.seed, 10**6, 0, r))):
+        if by_session:
+            splits = [(tr, va) for _, tr, va in session_splits]
+        else:
+            splits = stratified_kfold(dataset.labels, folds,
+                                      seed=member_seed(cfg.seed, 10**6, 0, r))
+        for f, (tr, va) in enumerate(splits):
             train_set, valid_set = dataset.subset(tr), dataset.subset(va)
             y = valid_set.labels + n
             extra = {}
@@ -146,15 +158,22 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
                 cell[3] += 1
             single.extend(accs)
             ensemble.append(ens_acc)
+            if by_session:
+                extra["session"] = session_splits[f][0]
+                extra["valid_class_counts"] = np.bincount(y, minlength=nc).tolist()
+                extra["ensemble_confusion"] = confusion_matrix(y, ens_pred, nc).tolist()
             rows.append({"repeat": r, "fold": f, "n_train": len(train_set),
                          "n_valid": len(valid_set), "member_accuracy": accs,
                          "ensemble_accuracy": ens_acc, **extra})
             if log:
-                log(f"repeat {r} fold {f}: members "
+                where = f"session {extra['session']}" if by_session else f"repeat {r} fold {f}"
+                log(f"{where}: members "
                     + " ".join(f"{100 * a:.2f}" for a in accs)
                     + f" %, ensemble {100 * ens_acc:.2f} % ({time.perf_counter() - t0:.0f} s)")
     single_a, ens_a = np.array(single), np.array(ensemble)
+    n_valid = np.array([row["n_valid"] for row in rows], dtype=float)
     report = {
+        "split": "session" if by_session else "stratified",
         "folds": folds, "members": members, "repeats": repeats, "n": len(dataset),
         "train_config": dc.asdict(cfg),
         "tcn_config": {k: v for k, v in tcn_config.to_dict().items()
@@ -166,6 +185,9 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
         "single_confusion": conf_single.tolist(), "ensemble_confusion": conf_ens.tolist(),
         "rows": rows, "seconds": round(time.perf_counter() - t0, 1),
     }
+    if by_session:
+        # Sessions differ in size (8 to 360 series): the pooled figure weights each series once.
+        report["ensemble_pooled"] = float((ens_a * n_valid).sum() / n_valid.sum())
     if pseudo_threshold is not None:
         report["pseudo_threshold"] = pseudo_threshold
         report["unlabeled_n"] = len(unlabeled)
@@ -176,8 +198,11 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
 
 def format_cv(report: dict) -> str:
     k = report["members"]
-    lines = [f"{report['folds']}-fold stratified CV x {report['repeats']} repeat(s) on "
-             f"{report['n']} series, {k} member(s) per fold ({report['seconds']:.0f} s):",
+    by_session = report.get("split") == "session"
+    head = (f"leave-one-session-out CV ({report['folds']} sessions)" if by_session else
+            f"{report['folds']}-fold stratified CV x {report['repeats']} repeat(s)")
+    lines = [f"{head} on {report['n']} series, {k} member(s) per fold "
+             f"({report['seconds']:.0f} s):",
              f"  single TCN: {100 * report['single_mean']:.2f} % +- "
              f"{100 * report['single_std']:.2f} (over {len(report['rows']) * k} models)"]
     if k > 1:
@@ -188,6 +213,14 @@ def format_cv(report: dict) -> str:
                      f"folds), {report['pseudo_kept_mean']:.0f} of {report['unlabeled_n']} "
                      f"unlabelled series pseudo-labelled per fold (top probability >= "
                      f"{report['pseudo_threshold']})")
+    if by_session:
+        lines.append(f"  pooled over series: ensemble {100 * report['ensemble_pooled']:.2f} %")
+        for row in report["rows"]:
+            teacher = (f", teacher {100 * row['teacher_accuracy']:.2f} %"
+                       if "teacher_accuracy" in row else "")
+            lines.append(f"  session {row['session']} ({row['n_valid']} series, per status "
+                         f"{row['valid_class_counts']}): ensemble "
+                         f"{100 * row['ensemble_accuracy']:.2f} %{teacher}")
     for name, c in report.get("by_folder", {}).items():
         lines.append(f"  {name} ({c['n']} series): single {100 * c['single_accuracy']:.2f} %"
                      + (f", ensemble {100 * c['ensemble_accuracy']:.2f} %" if k > 1 else ""))

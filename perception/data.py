@@ -24,6 +24,9 @@ Policy (what the loaders accept, repair or reject):
   several folders are loaded together (:func:`load_folders`): the published ``offset_sweep`` holds
   33 copies of ``train_valid_set`` files, which must never land on both sides of a split. A
   duplicate with a different label raises :class:`DataError` naming both files.
+- A series' *recording session* (:func:`session_of`) is the date prefix of the published file
+  names (``240623-105.txt`` -> ``240623``), otherwise the folder it is in; leave-one-session-out
+  folds (:func:`session_folds`) measure how perception carries over to a session it never saw.
 - Optional per-channel normalisation ``(x - mean) / std`` is off by default (the study used raw
   counts); the statistics come from the training set and are saved with the model.
 """
@@ -32,6 +35,7 @@ import dataclasses as dc
 import hashlib
 import math
 import os
+import re
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -460,6 +464,32 @@ def stratified_kfold(labels: np.ndarray, folds: int, seed: int):
         fold_of[idx] = (np.arange(len(idx)) + offset) % folds
         offset += len(idx)  # rotate so small classes do not all start in fold 0
     return [(np.flatnonzero(fold_of != f), np.flatnonzero(fold_of == f)) for f in range(folds)]
+
+
+# The published recordings are named <YYMMDD>-<number>.txt: one date = one recording session
+# (sensor mounting, zeroing and the edge search P_L/P_R that the labels are measured from).
+_SESSION_NAME = re.compile(r"^(\d{6})-\d+$")
+
+
+def session_of(path) -> str:
+    """Recording session of a series file: the date of a published name (``240623-105.txt`` ->
+    ``240623``), otherwise the name of the folder holding the file."""
+    p = Path(path)
+    m = _SESSION_NAME.match(p.stem)
+    return m.group(1) if m else p.parent.name
+
+
+def session_folds(files) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """Leave-one-session-out folds: ``(session, train_idx, valid_idx)`` per session of `files`
+    (sorted by session name). Needs at least two sessions."""
+    sessions = np.array([session_of(f) for f in files])
+    names = sorted(set(sessions.tolist()))
+    if len(names) < 2:
+        raise ValueError(f"leave-one-session-out needs at least two recording sessions, found "
+                         f"{names or 'none'} (session = the YYMMDD prefix of the file name, "
+                         "else its folder)")
+    return [(name, np.flatnonzero(sessions != name), np.flatnonzero(sessions == name))
+            for name in names]
 
 
 def concat(a: Dataset, b: Dataset) -> Dataset:

@@ -266,7 +266,7 @@ def train_ensemble(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig
 def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Dataset,
                   train_config: TrainConfig, data, synthetic=(), command: str = "",
                   threads: int = 1, duplicates: int = 0, cv_report: dict | None = None,
-                  pseudo: dict | None = None) -> dict:
+                  pseudo: dict | None = None, session_report: dict | None = None) -> dict:
     """Write a trained model folder (weights, config, curve, confusion, split, card).
 
     `pseudo`: the self-training summary (`perception.pseudo`, as `cmd_train` builds it) when the
@@ -342,6 +342,9 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     }
     if cv_report is not None:
         summary["cv"] = {key: v for key, v in cv_report.items() if key != "train_config"}
+    if session_report is not None:
+        summary["cv_sessions"] = {key: v for key, v in session_report.items()
+                                  if key != "train_config"}
     if pseudo is not None:
         summary["self_training"] = pseudo
     (out / "training.json").write_text(json.dumps(summary, indent=1) + "\n")
@@ -395,6 +398,11 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
 
         cv_text = ("\n## Cross-validation estimate (the same recipe, all labelled series)\n\n"
                    "```\n" + format_cv(cv_report) + "\n```\n")
+    if session_report is not None:
+        from perception.cv import format_cv
+
+        cv_text += ("\n## A new recording session (leave-one-session-out, the same recipe)\n\n"
+                    "```\n" + format_cv(session_report) + "\n```\n")
     if train_config.select == "last":
         caveat = ("Nothing was selected on this validation split (fixed epoch count, settings "
                   "chosen by cross-validation), so the figure above is an unbiased estimate; "

@@ -180,3 +180,60 @@ def test_cli_train_ensemble_with_cv(tmp_path, capsys):
     rc, out, err = _run_cli(["perception", "train", "--data", str(folder), "--out",
                              str(tmp_path / "m3"), "--ensemble", "0"], capsys)
     assert rc == 2 and "--ensemble" in err
+
+
+def test_session_of_reads_the_published_date_prefix_else_the_folder():
+    assert D.session_of("/data/offset_sweep/240623-105.txt") == "240623"
+    assert D.session_of("240621-7.txt") == "240621"
+    assert D.session_of("/data/run_b/00012.txt") == "run_b"  # not a published name
+    assert D.session_of("/data/x/2406231-5.txt") == "x"  # 7 digits: not a date prefix
+    folds = D.session_folds(["a/240623-1.txt", "a/240624-1.txt", "b/240623-2.txt"])
+    assert [(s, tr.tolist(), va.tolist()) for s, tr, va in folds] == [
+        ("240623", [1], [0, 2]), ("240624", [0, 2], [1])]
+    with pytest.raises(ValueError, match="at least two recording sessions"):
+        D.session_folds(["a/240623-1.txt", "b/240623-2.txt"])
+
+
+def test_cross_validate_by_session_holds_each_session_out_whole():
+    torch.set_num_threads(1)
+    x, y = _toy(n_per_class=9)
+    ds = _dataset(x, y)
+    # Three sessions dealt round-robin over the series (folds/repeats are then ignored).
+    day = np.array(["240601", "240602", "240603"])[np.arange(len(y)) % 3]
+    ds.files = [f"rec/{d}-{i}.txt" for i, d in enumerate(day)]
+    cfg = TrainConfig(epochs=50, lr=1e-2, batch_size=16, seed=1, select="last")
+    rep = cross_validate(ds, TcnConfig(**SMALL), cfg, folds=99, repeats=7, members=1,
+                         by_session=True)
+    assert rep["split"] == "session" and rep["folds"] == 3 and rep["repeats"] == 1
+    assert [r["session"] for r in rep["rows"]] == ["240601", "240602", "240603"]
+    for r in rep["rows"]:
+        assert r["n_valid"] == int((day == r["session"]).sum())
+        assert r["n_train"] == len(y) - r["n_valid"]
+        assert sum(r["valid_class_counts"]) == r["n_valid"]
+        assert np.array(r["ensemble_confusion"]).sum() == r["n_valid"]
+    pooled = sum(r["ensemble_accuracy"] * r["n_valid"] for r in rep["rows"]) / len(y)
+    assert rep["ensemble_pooled"] == pytest.approx(pooled)
+    assert rep["ensemble_pooled"] > 0.7  # the toy classes do not depend on the session
+    from perception.cv import format_cv
+
+    text = format_cv(rep)
+    assert "leave-one-session-out CV (3 sessions)" in text and "session 240603" in text
+    json.dumps(rep)
+
+
+def test_cli_train_cv_sessions_stores_the_report(tmp_path, capsys):
+    x, y = _toy(n_per_class=4, length=70, seed=3)
+    names = [f"24060{1 + i % 2}-{i}.txt" for i in range(len(y))]
+    folder = D.write_folder(tmp_path / "toy", list(x), y.tolist(), names=names)
+    model = tmp_path / "model"
+    argv = ["perception", "train", "--data", str(folder), "--out", str(model), "--seed", "3",
+            "--epochs", "2", "--cv-sessions", "--threads", "1", "--quiet", "--json"]
+    rc, out, err = _run_cli(argv, capsys)
+    assert rc != 0 and "--cv-sessions needs --select last" in err
+    rc, out, err = _run_cli(argv + ["--select", "last"], capsys)
+    assert rc == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert [r["session"] for r in summary["cv_sessions"]["rows"]] == ["240601", "240602"]
+    assert "--cv-sessions" in summary["command"]
+    card = (model / "MODEL_CARD.md").read_text()
+    assert "## A new recording session" in card and "session 240602" in card
