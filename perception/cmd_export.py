@@ -2,7 +2,8 @@
 from a model's predictions on a labelled folder (the study built its Table 2 this way), or with
 `--from-cv` from the pooled out-of-fold confusion of the cross-validation its training command
 ran (every labelled series perceived by ensembles that never trained on it: the largest unseen
-evaluation the data allows)."""
+evaluation the data allows); `--from-cv sessions` from its leave-one-session-out CV (every series
+perceived by ensembles that never saw its recording session: p(z|s) for a new session)."""
 
 from twin.cli_common import add_json_argument, add_scenario_arguments
 
@@ -11,9 +12,12 @@ def add_arguments(parser):
     from perception.cmd_common import add_model_data_arguments
 
     add_model_data_arguments(parser, data_required=False)
-    parser.add_argument("--from-cv", action="store_true",
-                        help="use the model's cross-validation confusion (training.json `cv`, "
-                             "ensemble, out-of-fold) instead of evaluating on --data")
+    parser.add_argument("--from-cv", nargs="?", const="folds", choices=("folds", "sessions"),
+                        default=None, metavar="folds|sessions",
+                        help="use the model's cross-validation confusion instead of evaluating "
+                             "on --data: `folds` (the default) the stratified CV (training.json "
+                             "`cv`, ensemble, out-of-fold), `sessions` the leave-one-session-out "
+                             "CV (`cv_sessions`: what a new recording session would see)")
     parser.add_argument("--out", metavar="FILE", required=True, help="p(z|s) JSON file to write")
     parser.add_argument("--smoothing", type=float, default=0.0,
                         help="pseudo-counts added to every cell before normalising (default 0)")
@@ -57,6 +61,8 @@ def run(args) -> int:
 def _run_from_cv(args, scenario) -> int:
     import json
 
+    import numpy as np
+
     from perception.export import MatrixError, perception_matrix, write_matrix
     from perception.model import resolve_model_dir
     from twin.cli_common import CliError, emit_json
@@ -66,20 +72,29 @@ def _run_from_cv(args, scenario) -> int:
     model_dir = resolve_model_dir(args.model if args.model is not None
                                   else scenario.perception.model_dir)
     info = model_dir / "training.json"
+    sessions = args.from_cv == "sessions"
+    field, flag = ("cv_sessions", "--cv-sessions") if sessions else ("cv", "--cv FOLDS")
     try:
-        cv = json.loads(info.read_text())["cv"]
+        cv = json.loads(info.read_text())[field]
         key = "ensemble_confusion" if cv.get("members", 1) > 1 else "single_confusion"
         confusion = cv[key]
     except FileNotFoundError:
-        raise CliError(f"{info}: not found (--from-cv needs a model trained with --cv)") from None
+        raise CliError(f"{info}: not found (--from-cv needs a model trained with {flag})") from None
     except (KeyError, TypeError, json.JSONDecodeError):
-        raise CliError(f"{info}: no cross-validation confusion (train with --cv FOLDS)") from None
+        raise CliError(f"{info}: no cross-validation confusion in `{field}` (train with "
+                       f"{flag})") from None
+    if sessions:
+        # Pooled over series: the sessions differ in size, each series counts once.
+        accuracy = float(np.trace(confusion) / np.sum(confusion))
+        source = (f"leave-one-session-out cross-validation ({cv.get('folds')} sessions), "
+                  f"out-of-session {key.split('_')[0]} predictions of the training recipe")
+    else:
+        accuracy = float(cv.get("ensemble_mean", cv.get("single_mean")))
+        source = (f"{cv.get('folds')}-fold cross-validation, out-of-fold "
+                  f"{key.split('_')[0]} predictions of the training recipe")
     try:
         doc = perception_matrix(confusion, model=_model_name(model_dir),
-                                smoothing=args.smoothing,
-                                accuracy=float(cv.get("ensemble_mean", cv.get("single_mean"))),
-                                source=f"{cv.get('folds')}-fold cross-validation, out-of-fold "
-                                       f"{key.split('_')[0]} predictions of the training recipe")
+                                smoothing=args.smoothing, accuracy=accuracy, source=source)
     except MatrixError as e:
         raise CliError(f"{info}: {e}") from None
     path = write_matrix(doc, args.out)

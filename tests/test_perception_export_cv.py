@@ -43,3 +43,26 @@ def test_from_cv_refuses_data_and_models_without_cv(tmp_path, capsys):
 def test_export_without_data_or_cv_is_an_error(tmp_path, capsys):
     assert main(["perception", "export", "--out", str(tmp_path / "z.json")]) == 2
     assert "--data DIR is required" in capsys.readouterr().err
+
+
+def test_from_cv_sessions_uses_the_leave_one_session_out_confusion(tmp_path, capsys):
+    folds_conf = [[9 if i == j else 0 for j in range(7)] for i in range(7)]
+    sess_conf = [[4 if i == j else (2 if j == i + 1 else 0) for j in range(7)] for i in range(7)]
+    m = _model_with_cv(tmp_path, folds_conf)
+    info = json.loads((m / "training.json").read_text())
+    out = tmp_path / "s.json"
+    assert main(["perception", "export", "--from-cv", "sessions", "--model", str(m), "--out",
+                 str(out)]) == 2  # trained without --cv-sessions
+    assert "no cross-validation confusion in `cv_sessions`" in capsys.readouterr().err
+    info["cv_sessions"] = {"split": "session", "folds": 5, "members": 3,
+                           "ensemble_mean": 0.5, "ensemble_confusion": sess_conf}
+    (m / "training.json").write_text(json.dumps(info))
+    assert main(["perception", "export", "--from-cv", "sessions", "--model", str(m), "--out",
+                 str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["counts"] == sess_conf and "leave-one-session-out" in doc["source"]
+    pooled = sum(sess_conf[i][i] for i in range(7)) / sum(map(sum, sess_conf))
+    assert doc["accuracy"] == pytest.approx(pooled)  # pooled over series, not 0.5
+    assert main(["perception", "export", "--from-cv", "--model", str(m), "--out",
+                 str(out)]) == 0
+    assert json.loads(out.read_text())["counts"] == folds_conf  # plain --from-cv: the folds
