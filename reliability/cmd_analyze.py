@@ -48,6 +48,11 @@ def add_arguments(parser):
     parser.add_argument("--truth-alpha", type=float, default=None, metavar="A",
                         help="smoothing of the counts for the *true* perception model "
                              "(default: the filter's alpha, a self-consistent model)")
+    parser.add_argument("--truth-counts", metavar="FILE", default=None,
+                        help="counts file of the *true* perception model when it differs from "
+                             "the filter's (e.g. `perception export --from-cv sessions`: a new "
+                             "recording session, while the filter keeps its --counts); smoothed "
+                             "by --truth-alpha (default 0)")
     parser.add_argument("--initial", type=float, nargs="+", default=None, metavar="W",
                         help="initial distribution over -n..n (2n+1 weights; default uniform)")
     parser.add_argument("--prune", type=float, default=1e-15,
@@ -142,7 +147,14 @@ def run(args) -> int:
 
     st = Settings(args)
     truth = st.matrix
-    if args.truth_alpha is not None:
+    if args.truth_counts is not None:
+        from reliability import memory as mem
+
+        try:
+            truth = mem.matrix_from_file(args.truth_counts, args.truth_alpha or 0.0, st.n)
+        except (OSError, bf.FilterError) as e:
+            raise CliError(f"--truth-counts: {e}") from None
+    elif args.truth_alpha is not None:
         if st.counts is None:
             raise CliError("--truth-alpha needs counts; the counts file gives only probabilities")
         try:
@@ -166,7 +178,9 @@ def run(args) -> int:
         raise CliError(str(e)) from None
     print(f"exact analysis: policy {policy.name}, γ = {st.gamma:g}, K = {st.max_iter}, "
           f"α = {st.alpha:g}, counts = {st.counts_file or 'study'}, σ = {st.sigma:g} mm, "
-          f"boundary {st.boundary}")
+          f"boundary {st.boundary}"
+          + (f"; truth: {args.truth_counts} (α {args.truth_alpha or 0:g})"
+             if args.truth_counts else ""))
     print(f"{'s0':>4} {'P(correct)':>11} {'P(false)':>11} {'P(no stop)':>11} "
           f"{'E[ins|stop]':>11} {'pruned':>11}")
     for r in res["per_status"]:
@@ -177,6 +191,8 @@ def run(args) -> int:
           f"{m['e_insertions']:>11.4f} {_fmt(m['pruned_mass'])}")
     out = {"per_status": res["per_status"], "mean": m, "settings": st.describe(),
            "nodes": res["nodes"]}
+    if args.truth_counts is not None:
+        out["settings"]["truth_counts"] = str(args.truth_counts)
     if args.frontier is not None:
         out["frontier"] = _frontier(args, st)
     if args.json:

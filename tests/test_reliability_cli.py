@@ -114,3 +114,30 @@ def test_bench_reliability_returns_figures(capsys):
         assert fig[key] > 0, key
     assert fig["exact_with_memory_p_false_stop"] == pytest.approx(2.929e-4, rel=1e-3)
     assert "episodes/s" in capsys.readouterr().out
+
+
+def test_analyze_truth_counts_differ_from_the_filters(tmp_path, capsys):
+    from reliability import filter as bf
+
+    # The filter keeps the study's matrix; a truth file with the same counts changes nothing,
+    # one where an M stroke reads R1 half the time (a shifted session) costs insertions.
+    own_file = tmp_path / "own.csv"
+    own_file.write_text("\n".join(",".join(map(str, r)) for r in bf.STUDY_COUNTS) + "\n")
+    shifted = [[50 if i == j else 0 for j in range(7)] for i in range(7)]
+    shifted[3][3], shifted[3][4] = 25, 25
+    f = tmp_path / "truth.csv"
+    f.write_text("\n".join(",".join(map(str, r)) for r in shifted) + "\n")
+    base = ["reliability", "analyze", "--max-iter", "6", "--json"]
+    assert main(base) == 0
+    own = _last_json(capsys)
+    assert main(base + ["--truth-counts", str(own_file)]) == 0
+    same = _last_json(capsys)
+    assert same["mean"] == pytest.approx(own["mean"], rel=1e-12)
+    assert main(base + ["--truth-counts", str(f)]) == 0
+    got = _last_json(capsys)
+    assert got["settings"]["truth_counts"] == str(f)
+    assert got["mean"]["e_insertions"] > own["mean"]["e_insertions"]
+    m0 = next(r for r in got["per_status"] if r["s0"] == 0)
+    assert m0["p_correct"] < 1.0  # an M start can now be moved away and lost
+    assert main(["reliability", "analyze", "--truth-counts", str(tmp_path / "no.csv")]) == 2
+    assert "--truth-counts" in capsys.readouterr().err
