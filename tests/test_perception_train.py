@@ -216,6 +216,13 @@ def test_default_model_shipped_files():
     # p(z|s) comes from the training command's out-of-fold CV (`perception export --from-cv`).
     cv = json.loads((d / "training.json").read_text())["cv"]
     assert doc["counts"] == cv["ensemble_confusion"] and "cross-validation" in doc["source"]
+    # The new-session p(z|s) is the leave-one-session-out CV of the same recipe.
+    sessions = json.loads((d / "training.json").read_text())["cv_sessions"]
+    assert sessions["split"] == "session" and sessions["n"] == doc["n_series"]
+    new = load_matrix(d / "perception_matrix_new_session.json")
+    assert new["counts"] == sessions["ensemble_confusion"]
+    assert "leave-one-session-out" in new["source"]
+    assert sum(r["n_valid"] for r in sessions["rows"]) == sessions["n"]
     assert (d / "model.safetensors").stat().st_size < 1_000_000
 
 
