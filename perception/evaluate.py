@@ -59,6 +59,15 @@ def evaluate(classifier, dataset) -> dict:
     conf = confusion_matrix(dataset.labels + n, z + n, 2 * n + 1)
     wrong = np.flatnonzero(z != dataset.labels)
     acc = float(np.trace(conf) / max(1, conf.sum()))
+    # Accuracy per recording session (perception.data.session_of): a model is much better on
+    # sessions it trained on than on a new one (default model card), so a low session stands out.
+    from perception.data import session_of
+
+    sessions = np.array([session_of(f) for f in dataset.files])
+    ok = z == dataset.labels
+    by_session = {str(name): {"n": int((sessions == name).sum()),
+                              "accuracy": float(ok[sessions == name].mean())}
+                  for name in sorted(set(sessions.tolist()))}
     return {
         "n": int(len(dataset)),
         "accuracy": acc,
@@ -70,6 +79,7 @@ def evaluate(classifier, dataset) -> dict:
         "macro_f1": macro_f1(conf),
         "padded": int(np.sum(dataset.padded)),
         "duplicates_dropped": len(dataset.duplicates),
+        "by_session": by_session,
         "misclassified": [{"file": dataset.files[i], "true": int(dataset.labels[i]),
                            "predicted": int(z[i]), "p": float(probs[i].max())} for i in wrong],
     }
@@ -90,6 +100,10 @@ def format_report(result: dict, title: str = "") -> str:
                               strict=True):
         acc_text = "    -" if acc is None else f"{100 * acc:7.2f} %"
         lines.append(f"{name:>6}" + "".join(f"{v:>6}" for v in row) + "  " + acc_text)
+    sessions = result.get("by_session", {})
+    if len(sessions) > 1:
+        lines.append("per recording session: " + ", ".join(
+            f"{name} {100 * c['accuracy']:.1f} % ({c['n']})" for name, c in sessions.items()))
     for m in result["misclassified"][:20]:
         lines.append(f"  wrong: {m['file']} true {m['true']:+d} predicted {m['predicted']:+d} "
                      f"(p={m['p']:.2f})")

@@ -262,3 +262,23 @@ def test_cli_synthetic_data_joins_training_only(tmp_path, capsys):
     n_real_train = len(y) - summary["n_validation"]
     assert summary["n_train"] == n_real_train + len(ys) + n_real_train
     assert "--synthetic" in summary["command"]
+
+
+def test_evaluate_reports_accuracy_per_recording_session():
+    from perception.evaluate import format_report
+
+    class Fixed:  # predicts status +1 for every series
+        n = 3
+
+        def predict(self, series):
+            z = np.ones(len(series), dtype=np.int64)
+            return z, np.full((len(series), 7), 1 / 7)
+
+    x, _ = _toy(n_per_class=1)
+    labels = np.array([1, 1, 1, 0, 0, 1, -1])  # 240601: 3/3 right, 240602: 1/4 right
+    ds = _dataset(x, labels)
+    ds.files = [f"d/24060{1 if i < 3 else 2}-{i}.txt" for i in range(7)]
+    res = evaluate(Fixed(), ds)
+    assert res["by_session"] == {"240601": {"n": 3, "accuracy": 1.0},
+                                 "240602": {"n": 4, "accuracy": 0.25}}
+    assert "per recording session: 240601 100.0 % (3), 240602 25.0 % (4)" in format_report(res)
