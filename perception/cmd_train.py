@@ -23,7 +23,7 @@ from twin.cli_common import (
 
 TRAIN_OPTIONS = ("epochs", "patience", "val_fraction", "batch_size", "lr", "weight_decay",
                  "gain_jitter", "offset_jitter", "noise_std", "max_shift", "label_smoothing",
-                 "mixup", "ema_decay", "select")
+                 "mixup", "ema_decay", "select", "session_transitions")
 
 
 def add_arguments(parser):
@@ -62,6 +62,11 @@ def add_arguments(parser):
                         help="best: keep the epoch with the best validation macro-F1 (early "
                              "stopping; optimistic validation figure); last: train --epochs and "
                              "keep the final weights (validation only measures). Default best")
+    parser.add_argument("--session-transitions", action="store_true", default=None,
+                        help="learn a label-transition matrix per recording session (file name "
+                             "date): the TCN keeps one scale (the largest session's), each "
+                             "session maps it to its own labels; evaluation applies the series' "
+                             "session (perception/sessions.py)")
     parser.add_argument("--ensemble", type=int, default=1, metavar="K",
                         help="train K TCNs on the same training series and average their "
                              "probabilities (default 1)")
@@ -292,7 +297,7 @@ def _ensemble_result(results, valid_set):
 
     models = [r.model for r in results]
     n = models[0].config.n
-    probs = member_probs(models, valid_set.series).mean(0)
+    probs = member_probs(models, valid_set.series, valid_set.sessions()).mean(0)
     conf = confusion_matrix(valid_set.labels + n, probs.argmax(1), models[0].config.n_classes)
     return TrainResult(model=models if len(models) > 1 else models[0],
                        history=results[0].history, best_epoch=results[0].best_epoch,
@@ -316,7 +321,9 @@ def _command_line(args, seed) -> str:
     words += ["--out", str(args.out), "--seed", str(seed)]
     for name in TRAIN_OPTIONS + ("dropout",):
         value = getattr(args, name)
-        if value is not None:
+        if value is True:  # a flag
+            words.append("--" + name.replace("_", "-"))
+        elif value is not None:
             words += ["--" + name.replace("_", "-"), str(value)]
     if args.normalize is not None:
         words.append("--normalize" if args.normalize else "--no-normalize")

@@ -38,14 +38,21 @@ def softmax(logits: np.ndarray) -> np.ndarray:
     return e / e.sum(axis=1, keepdims=True)
 
 
-def member_probs(models, series: np.ndarray) -> np.ndarray:
-    """(K, N, n_classes) softmax probabilities of each model on (N, T, C) series."""
+def member_probs(models, series: np.ndarray, sessions=None) -> np.ndarray:
+    """(K, N, n_classes) softmax probabilities of each model on (N, T, C) series.
+
+    `sessions` (one recording session per series, `Dataset.sessions()`): a model trained with
+    session transitions maps its probabilities to each series' session labels
+    (`perception.sessions.apply`); None reads every series on the anchor's scale."""
+    from perception.sessions import apply
+
     x = torch.from_numpy(np.ascontiguousarray(series, dtype=np.float32))
     out = []
     for m in models:
         m.eval()
         with torch.no_grad():
-            out.append(softmax(m(x).numpy().astype(np.float64)))
+            p = softmax(m(x).numpy().astype(np.float64))
+        out.append(apply(p, getattr(m, "session_transitions", None), sessions))
     return np.stack(out)
 
 
@@ -137,13 +144,15 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
                                 pseudo_threshold, fold=f, repeat=r,
                                 exclude_hashes=labelled_hashes)
                 results = st.students
-                teacher = member_probs([t.model for t in st.teachers], valid_set.series)
+                teacher = member_probs([t.model for t in st.teachers], valid_set.series,
+                                       valid_set.sessions())
                 extra = {"pseudo": st.pseudo.summary(),
                          "teacher_accuracy": float((teacher.mean(0).argmax(1) == y).mean())}
                 if log:
                     log(f"repeat {r} fold {f}: teacher {100 * extra['teacher_accuracy']:.2f} %, "
                         f"{len(st.pseudo.dataset)} pseudo-labelled series kept")
-            probs = member_probs([res.model for res in results], valid_set.series)
+            probs = member_probs([res.model for res in results], valid_set.series,
+                                 valid_set.sessions())
             accs = [float((p.argmax(1) == y).mean()) for p in probs]
             ens_pred = probs.mean(0).argmax(1)
             ens_acc = float((ens_pred == y).mean())

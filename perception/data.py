@@ -110,6 +110,10 @@ class Dataset:
             repaired=self.repaired[index],
         )
 
+    def sessions(self) -> list[str]:
+        """Recording session of each series (:func:`session_of` of its file)."""
+        return [session_of(f) for f in self.files]
+
     def class_counts(self) -> np.ndarray:
         if self.labels is None:
             raise DataError("dataset has no labels")

@@ -25,6 +25,8 @@ from perception.tcn import (
 )
 
 WEIGHTS_NAME = "model.safetensors"
+# Per-member session label-transition matrices (`perception.sessions`), when trained with them.
+TRANSITIONS_NAME = "session_transitions.json"
 
 
 class ModelError(ValueError):
@@ -62,6 +64,14 @@ def save_tcn(model, model_dir) -> Path:
         metadata = {"format": "pt", "members": str(len(models))}
     save_file(state, str(model_dir / WEIGHTS_NAME), metadata=metadata)
     models[0].config.save(model_dir / CONFIG_NAME)
+    transitions = [getattr(m, "session_transitions", None) for m in models]
+    stale = model_dir / TRANSITIONS_NAME
+    if any(t is not None for t in transitions):
+        import json
+
+        stale.write_text(json.dumps({"members": transitions}) + "\n")
+    elif stale.exists():  # an overwritten folder must not keep another model's maps
+        stale.unlink()
     return model_dir
 
 
@@ -126,7 +136,29 @@ def load_members(model_dir=None) -> list[Tcn]:
                              f"{model_dir / CONFIG_NAME}: {e}") from None
         model.eval()
         members.append(model)
+    _attach_transitions(model_dir, members)
     return members
+
+
+def _attach_transitions(model_dir: Path, members) -> None:
+    """Give each member its session transitions from `session_transitions.json`, if any."""
+    import json
+
+    from perception.sessions import check_transitions
+
+    path = model_dir / TRANSITIONS_NAME
+    if not path.is_file():
+        return
+    try:
+        docs = json.loads(path.read_text())["members"]
+        if not isinstance(docs, list) or len(docs) != len(members):
+            raise ValueError(f"expected a list of {len(members)} member entries")
+        for j, (m, doc) in enumerate(zip(members, docs, strict=True)):
+            if doc is not None:
+                m.session_transitions = check_transitions(doc, m.config.n_classes,
+                                                          f"member {j}")
+    except (KeyError, TypeError, ValueError) as e:  # JSONDecodeError is a ValueError
+        raise ModelError(f"{path}: {e}") from None
 
 
 class Classifier:
@@ -149,6 +181,8 @@ class Classifier:
         if not members:
             raise ValueError("Classifier needs at least one Tcn")
         self.models = [inference_copy(m) for m in members]
+        # Session label maps per member (None: trained without; `perception.sessions`).
+        self.transitions = [getattr(m, "session_transitions", None) for m in members]
         self.model = self.models[0]
         self.fast = LastStepTcn(members[0]) if len(members) == 1 else LastStepEnsemble(members)
         self.config = members[0].config
@@ -213,9 +247,19 @@ class Classifier:
             return member[0]
         return np.log(np.maximum(_softmax(member).mean(axis=0), 1e-30)).astype(np.float32)
 
-    def predict(self, series_batch):
-        member = self.member_logits(series_batch)
-        probs = _softmax(member).mean(axis=0).astype(np.float32)
+    def predict(self, series_batch, sessions=None):
+        """`sessions` (one recording session name per series, optional): a model trained with
+        session transitions reports each series in its own session's labels; without, or for a
+        session it never trained on, on its anchor session's scale."""
+        from perception.sessions import apply
+
+        member = _softmax(self.member_logits(series_batch))
+        if sessions is not None:
+            if len(sessions) != member.shape[1]:
+                raise ValueError(f"{len(sessions)} sessions for {member.shape[1]} series")
+            member = np.stack([apply(p, t, sessions)
+                               for p, t in zip(member, self.transitions, strict=True)])
+        probs = member.mean(axis=0).astype(np.float32)
         z = probs.argmax(axis=1).astype(np.int64) - self.n
         return z, probs
 

@@ -73,7 +73,7 @@ def pseudo_label(models, unlabeled: Dataset, threshold: float, *,
     pool = unlabeled.subset(offer)
     nc, n = cfg.n_classes, cfg.n
     if len(pool):
-        probs = member_probs(models, pool.series).mean(0)
+        probs = member_probs(models, pool.series, pool.sessions()).mean(0)
         conf = probs.max(1)
         keep = np.flatnonzero(conf >= threshold)
         labels = probs.argmax(1)[keep].astype(np.int64) - n

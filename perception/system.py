@@ -34,6 +34,8 @@ def classify_stroke(classifier, stroke: StrokeSeries, *,
     if bad > max_bad_fraction * counts.shape[0]:
         raise ValueError(f"stroke {stroke.seq}: {bad} of {counts.shape[0]} samples are NaN/inf "
                          f"(more than {max_bad_fraction:.0%})")
+    # A live stroke names no recording session: a model trained with session transitions
+    # (perception/sessions.py) reads it on its anchor session's scale.
     z, probs = classifier.predict([counts])
     return int(z[0]), probs[0].astype(np.float64)
 

@@ -43,6 +43,10 @@ class TrainConfig:
     # >0: validation and the saved model use an exponential moving average of the weights
     # (per optimiser step); 0 = the raw weights.
     ema_decay: float = 0.0
+    # Learn one row-stochastic label-transition matrix T_s per recording session
+    # (`perception.sessions`): the TCN's classes stay on one physical scale (the session with the
+    # most training series, T = identity), each other session maps them to its own labels.
+    session_transitions: bool = False
     # "best": keep the epoch with the best validation macro-F1 (early stopping, optimistic for
     # the validation figure); "last": train all epochs and keep the final weights, so the
     # validation split only measures (an honest estimate; epochs chosen by cross-validation).
@@ -71,6 +75,9 @@ class TrainConfig:
             bad("max_shift", "must be >= 0")
         if not 0.0 <= self.ema_decay < 1.0:
             bad("ema_decay", "must lie in [0, 1)")
+        if self.session_transitions and (self.mixup > 0 or self.label_smoothing > 0):
+            bad("session_transitions", "cannot be combined with mixup or label smoothing "
+                "(the transition layer is trained by the plain likelihood of the labels)")
         if self.select not in ("best", "last"):
             bad("select", 'must be "best" or "last"')
 
@@ -132,12 +139,18 @@ def augment(batch: np.ndarray, cfg: TrainConfig, rng: np.random.Generator) -> np
     return out
 
 
-def _evaluate(model: Tcn, x: torch.Tensor, y: torch.Tensor, n_classes: int):
+def _evaluate(model: Tcn, x: torch.Tensor, y: torch.Tensor, n_classes: int, layer=None,
+              sessions=None):
     model.eval()
     with torch.no_grad():
         logits = model(x)
-        loss = nn.functional.cross_entropy(logits, y).item()
-        pred = logits.argmax(1).numpy()
+        if layer is not None:
+            log_q = layer.log_probs(logits, layer.index(sessions))
+            loss = nn.functional.nll_loss(log_q, y).item()
+            pred = log_q.argmax(1).numpy()
+        else:
+            loss = nn.functional.cross_entropy(logits, y).item()
+            pred = logits.argmax(1).numpy()
     conf = confusion_matrix(y.numpy(), pred, n_classes)
     return loss, float((pred == y.numpy()).mean()), macro_f1(conf), conf
 
@@ -169,7 +182,17 @@ def train(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig | None =
                                 channel_std=[float(v) for v in std])
     rng = seed_everything(cfg.seed)
     model = Tcn(tcn_config)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    params = list(model.parameters())
+    layer = train_sessions = valid_sessions = None
+    if cfg.session_transitions:
+        from perception.sessions import SessionTransitions
+
+        train_sessions = train_set.sessions()
+        valid_sessions = valid_set.sessions()
+        layer = SessionTransitions(train_sessions, tcn_config.n_classes)
+        params.append(layer.logits)
+        s_train = layer.index(train_sessions).numpy()
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs,
                                                        eta_min=cfg.lr * 0.02)
     loss_fn = nn.CrossEntropyLoss(label_smoothing=cfg.label_smoothing)
@@ -183,7 +206,7 @@ def train(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig | None =
     x_val = torch.from_numpy(valid_set.series)
     y_val = torch.from_numpy(valid_set.labels + n)
     history: list[EpochRecord] = []
-    best = None  # (f1, -loss, epoch, state, conf)
+    best = None  # ((f1, -loss), epoch, state, conf, session transitions or None)
     since_best = 0
     t0 = time.perf_counter()
     epochs = range(1, cfg.epochs + 1)
@@ -197,7 +220,11 @@ def train(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig | None =
             xb = torch.from_numpy(augment(x_train[idx], cfg, rng))
             yb = torch.from_numpy(y_train[idx])
             opt.zero_grad()
-            if cfg.mixup > 0:
+            if layer is not None:
+                logits = model(xb)
+                loss = nn.functional.nll_loss(
+                    layer.log_probs(logits, torch.from_numpy(s_train[idx])), yb)
+            elif cfg.mixup > 0:
                 lam = float(rng.beta(cfg.mixup, cfg.mixup))
                 perm = torch.from_numpy(rng.permutation(len(idx)))
                 logits = model(lam * xb + (1.0 - lam) * xb[perm])
@@ -214,7 +241,8 @@ def train(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig | None =
             total += len(idx)
         sched.step()
         scored = model if ema is None else ema.module
-        val_loss, val_acc, val_f1, conf = _evaluate(scored, x_val, y_val, tcn_config.n_classes)
+        val_loss, val_acc, val_f1, conf = _evaluate(scored, x_val, y_val, tcn_config.n_classes,
+                                                    layer, valid_sessions)
         rec = EpochRecord(epoch, loss_sum / total, correct / total, val_loss, val_acc, val_f1,
                           time.perf_counter() - te)
         history.append(rec)
@@ -224,18 +252,20 @@ def train(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig | None =
         if cfg.select == "last":
             if epoch == cfg.epochs:
                 state = {k: v.detach().clone() for k, v in scored.state_dict().items()}
-                best = (key, epoch, state, conf)
+                best = (key, epoch, state, conf, layer and layer.to_dict())
         elif best is None or key > best[0]:
             state = {k: v.detach().clone() for k, v in scored.state_dict().items()}
-            best = (key, epoch, state, conf)
+            best = (key, epoch, state, conf, layer and layer.to_dict())
             since_best = 0
         else:
             since_best += 1
             if since_best >= cfg.patience and cfg.select == "best":
                 break
-    _, best_epoch, state, conf = best
+    _, best_epoch, state, conf, transitions = best
     model.load_state_dict(state)
     model.eval()
+    if transitions is not None:  # the layer of the kept epoch, carried with the TCN
+        model.session_transitions = transitions
     return TrainResult(model=model, history=history, best_epoch=best_epoch, val_confusion=conf,
                        seconds=time.perf_counter() - t0)
 
@@ -256,7 +286,7 @@ def train_ensemble(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig
                             epoch_iter=epoch_iter)
     models = [r.model for r in results]
     n = models[0].config.n
-    probs = member_probs(models, valid_set.series).mean(0)
+    probs = member_probs(models, valid_set.series, valid_set.sessions()).mean(0)
     conf = confusion_matrix(valid_set.labels + n, probs.argmax(1), models[0].config.n_classes)
     return TrainResult(model=models if members > 1 else models[0],
                        history=results[0].history, best_epoch=results[0].best_epoch,
@@ -380,6 +410,18 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
                        "average the members' softmax probabilities. Members alone on the "
                        "validation split: "
                        + ", ".join(f"{100 * a:.2f} %" for a in member_acc) + ".\n")
+    session_line = ""
+    transitions = getattr(model0, "session_transitions", None)
+    if transitions is not None:
+        session_line = (
+            "- Session transitions (`perception/sessions.py`): one learned label-transition "
+            "matrix per recording session of the training side ("
+            + ", ".join(f"`{s}`" for s in sorted([transitions["anchor"],
+                                                  *transitions["transitions"]]))
+            + f"); the TCN's classes are on the scale of `{transitions['anchor']}` (the anchor, "
+            "identity), and a series of a listed session is reported in that session's labels "
+            "(`session_transitions.json`). Strokes of other sessions, and live strokes, read "
+            "on the anchor's scale.\n")
     pseudo_line = ""
     if pseudo is not None:
         pseudo_line = (
@@ -422,7 +464,7 @@ Trained by this project's own command (`perception/cmd_train.py`):
 
 - Seed: {train_config.seed}; torch {torch.__version__} CPU, {threads} thread(s); trained in
   {result.seconds:.0f} s; {selection}.
-{member_line}{pseudo_line}- Model: TCN, channels {cfg0.channels}, kernel {cfg0.kernel_size},
+{member_line}{session_line}{pseudo_line}- Model: TCN, channels {cfg0.channels}, kernel {cfg0.kernel_size},
   dilations {cfg0.dilations}, dropout {cfg0.dropout},
   {count_parameters(model0)} parameters per member; input (N, {cfg0.length}, 3) raw
   counts{' normalised per channel (training-set mean/std)' if cfg0.normalize else ' (no normalisation)'};

@@ -270,7 +270,7 @@ def test_evaluate_reports_accuracy_per_recording_session():
     class Fixed:  # predicts status +1 for every series
         n = 3
 
-        def predict(self, series):
+        def predict(self, series, sessions=None):
             z = np.ones(len(series), dtype=np.int64)
             return z, np.full((len(series), 7), 1 / 7)
 
