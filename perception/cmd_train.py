@@ -113,7 +113,7 @@ def run(args) -> int:
     from perception import data as D
     from perception.model import WEIGHTS_NAME
     from perception.tcn import TcnConfig
-    from perception.train import TrainConfig, save_training, train_ensemble
+    from perception.train import TrainConfig, ensemble_result, save_training, train_ensemble
     from twin.cli_common import emit_json, load_scenario_from_args, progress
 
     scenario = load_scenario_from_args(args)
@@ -261,8 +261,8 @@ def run(args) -> int:
         st = self_train(train_set, valid_set, tcn_config, cfg, args.ensemble, unlabeled,
                         args.pseudo_threshold, exclude_hashes=labelled, log=print,
                         on_member=on_member, on_epoch=on_epoch, epoch_iter=epoch_iter)
-        result = _ensemble_result(st.students, valid_set)
-        teacher = _ensemble_result(st.teachers, valid_set)
+        result = ensemble_result(st.students, valid_set)
+        teacher = ensemble_result(st.teachers, valid_set)
         pseudo = dict(st.pseudo.summary(), threshold=args.pseudo_threshold,
                       folders=[str(d) for d in args.unlabeled], n_unlabeled=len(unlabeled),
                       teacher_val_accuracy=float(np.trace(teacher.val_confusion)
@@ -287,22 +287,6 @@ def run(args) -> int:
     if args.json:
         emit_json(summary)
     return 0
-
-
-def _ensemble_result(results, valid_set):
-    """One TrainResult for member results (validation confusion of their mean probabilities)."""
-    from perception.cv import member_probs
-    from perception.evaluate import confusion_matrix
-    from perception.train import TrainResult
-
-    models = [r.model for r in results]
-    n = models[0].config.n
-    probs = member_probs(models, valid_set.series, valid_set.sessions()).mean(0)
-    conf = confusion_matrix(valid_set.labels + n, probs.argmax(1), models[0].config.n_classes)
-    return TrainResult(model=models if len(models) > 1 else models[0],
-                       history=results[0].history, best_epoch=results[0].best_epoch,
-                       val_confusion=conf, seconds=sum(r.seconds for r in results),
-                       members=results)
 
 
 def _command_line(args, seed) -> str:

@@ -135,6 +135,7 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
         for f, (tr, va) in enumerate(splits):
             train_set, valid_set = dataset.subset(tr), dataset.subset(va)
             y = valid_set.labels + n
+            sessions = valid_set.sessions()
             extra = {}
             if pseudo_threshold is None:
                 results = train_members(train_set, valid_set, tcn_config, cfg, members,
@@ -145,14 +146,13 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
                                 exclude_hashes=labelled_hashes)
                 results = st.students
                 teacher = member_probs([t.model for t in st.teachers], valid_set.series,
-                                       valid_set.sessions())
+                                       sessions)
                 extra = {"pseudo": st.pseudo.summary(),
                          "teacher_accuracy": float((teacher.mean(0).argmax(1) == y).mean())}
                 if log:
                     log(f"repeat {r} fold {f}: teacher {100 * extra['teacher_accuracy']:.2f} %, "
                         f"{len(st.pseudo.dataset)} pseudo-labelled series kept")
-            probs = member_probs([res.model for res in results], valid_set.series,
-                                 valid_set.sessions())
+            probs = member_probs([res.model for res in results], valid_set.series, sessions)
             accs = [float((p.argmax(1) == y).mean()) for p in probs]
             ens_pred = probs.mean(0).argmax(1)
             ens_acc = float((ens_pred == y).mean())

@@ -55,13 +55,14 @@ def evaluate(classifier, dataset) -> dict:
     if dataset.n != n:
         raise ValueError(f"data labels are -{dataset.n}..{dataset.n} but the model has "
                          f"statuses -{n}..{n}")
-    z, probs = classifier.predict(dataset.series, sessions=dataset.sessions())
+    session_list = dataset.sessions()
+    z, probs = classifier.predict(dataset.series, sessions=session_list)
     conf = confusion_matrix(dataset.labels + n, z + n, 2 * n + 1)
     wrong = np.flatnonzero(z != dataset.labels)
     acc = float(np.trace(conf) / max(1, conf.sum()))
     # Accuracy per recording session (perception.data.session_of): a model is much better on
     # sessions it trained on than on a new one (default model card), so a low session stands out.
-    sessions = np.array(dataset.sessions())
+    sessions = np.array(session_list)
     ok = z == dataset.labels
     by_session = {str(name): {"n": int((sessions == name).sum()),
                               "accuracy": float(ok[sessions == name].mean())}

@@ -277,20 +277,31 @@ def train_ensemble(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig
     """Train `members` TCNs on the same training series (seeds `perception.cv.member_seed`
     of `cfg.seed`); the validation confusion is that of the ensemble (mean of the members'
     softmax probabilities). `members=1` is one TCN trained with the member-0 seed."""
-    from perception.cv import member_probs, train_members
+    from perception.cv import train_members
 
     cfg = cfg or TrainConfig()
     t0 = time.perf_counter()
     results = train_members(train_set, valid_set, tcn_config or TcnConfig(length=train_set.length),
                             cfg, members, on_member=on_member, on_epoch=on_epoch,
                             epoch_iter=epoch_iter)
+    return ensemble_result(results, valid_set, seconds=time.perf_counter() - t0)
+
+
+def ensemble_result(results, valid_set: Dataset, seconds: float | None = None) -> TrainResult:
+    """One TrainResult for trained members: the validation confusion of their mean
+    probabilities (each series in its own session's labels), `seconds` (default: the members'
+    training times summed)."""
+    from perception.cv import member_probs
+
     models = [r.model for r in results]
     n = models[0].config.n
     probs = member_probs(models, valid_set.series, valid_set.sessions()).mean(0)
     conf = confusion_matrix(valid_set.labels + n, probs.argmax(1), models[0].config.n_classes)
-    return TrainResult(model=models if members > 1 else models[0],
+    return TrainResult(model=models if len(models) > 1 else models[0],
                        history=results[0].history, best_epoch=results[0].best_epoch,
-                       val_confusion=conf, seconds=time.perf_counter() - t0, members=results)
+                       val_confusion=conf,
+                       seconds=sum(r.seconds for r in results) if seconds is None else seconds,
+                       members=results)
 
 
 def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Dataset,
@@ -434,15 +445,13 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
             "teacher's label, and the saved model is a student trained from scratch on both. "
             f"Teacher alone on the validation split: {100 * pseudo['teacher_val_accuracy']:.2f} %"
             f" ({pseudo['teacher_seconds']:.0f} s, included in the training time).\n")
+    from perception.cv import format_cv
+
     cv_text = ""
     if cv_report is not None:
-        from perception.cv import format_cv
-
         cv_text = ("\n## Cross-validation estimate (the same recipe, all labelled series)\n\n"
                    "```\n" + format_cv(cv_report) + "\n```\n")
     if session_report is not None:
-        from perception.cv import format_cv
-
         cv_text += ("\n## A new recording session (leave-one-session-out, the same recipe)\n\n"
                     "```\n" + format_cv(session_report) + "\n```\n")
     if train_config.select == "last":
