@@ -10,5 +10,11 @@ class PerceptionConfig:
     # Fixed series length T fed to the TCN (the study's minimum length).
     length: int = 66
     normalize: bool = False
+    # Recording session the real strokes belong to (hardware and `hil` episodes; simulated
+    # strokes are the twin's own and ignore it): a model trained with session transitions on
+    # labelled strokes of that session reports them in its labels.
+    # "" = the model's anchor session's scale. A session the model has no label map for is an
+    # error when the diagram is built.
+    session: str = ""
     # s between PerceptionSystem's checks for a new stroke (the TCN runs only on a new one).
     poll_period: float = 0.01

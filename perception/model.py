@@ -247,6 +247,28 @@ class Classifier:
             return member[0]
         return np.log(np.maximum(_softmax(member).mean(axis=0), 1e-30)).astype(np.float32)
 
+    def known_sessions(self) -> set:
+        """Recording sessions this model reads in their own labels: every member's anchor and
+        mapped sessions (empty for a model trained without session transitions)."""
+        out = set()
+        for t in self.transitions:
+            if t is not None:
+                out.update(t["transitions"])
+                if t.get("anchor"):
+                    out.add(t["anchor"])
+        return out
+
+    def check_session(self, session: str, where: str = "session") -> str:
+        """`session` ("" = the anchor's scale) if this model can read it, else ValueError naming
+        `where` and the sessions it knows. A model without session maps has one scale and
+        accepts only "" (a named session would silently read on that scale)."""
+        if session and session not in self.known_sessions():
+            known = ", ".join(sorted(self.known_sessions())) or "none (no session maps)"
+            raise ValueError(f"{where} = {session!r}: model {self.model_dir or '(in memory)'} "
+                             f"has no label map for that recording session (known: {known}; "
+                             "retrain with that session's labelled strokes as one more --data)")
+        return session
+
     def predict(self, series_batch, sessions=None):
         """`sessions` (one recording session name per series, optional): a model trained with
         session transitions reports each series in its own session's labels; without, or for a

@@ -4,6 +4,10 @@ Input `tactile.stroke` (abstract `twin.ports.StrokeSeries`, counts (T, 3)); outp
 `perception.status` = [stroke_seq, z] (z in -n..n; seq 0 = no stroke classified yet) and
 `perception.probabilities` = p(class) for statuses -n..n (zeros before the first stroke).
 
+`session` (scenario `perception.session`): the recording session whose labels a model trained
+with session transitions (the session among its training data) reports the strokes in;
+"" = its anchor session's scale. A session the model has no map for is an error at construction.
+
 A periodic discrete update (every `poll_period` s, default 10 ms) compares the stroke's seq with
 the last classified one and runs the TCN only when it increased; otherwise it reports "did
 nothing", so the network never runs per physics step and costs one cheap check per poll. The
@@ -23,9 +27,10 @@ DEFAULT_POLL_PERIOD = 0.01  # s
 
 
 def classify_stroke(classifier, stroke: StrokeSeries, *,
-                    max_bad_fraction: float = MAX_BAD_FRACTION):
+                    max_bad_fraction: float = MAX_BAD_FRACTION, session: str = ""):
     """(z, probs) of one stroke with the loader's policy: NaN samples repaired, too many (or an
-    empty or malformed series) raise ValueError naming the stroke seq."""
+    empty or malformed series) raise ValueError naming the stroke seq. `session`: the recording
+    session whose labels to report in (`perception.session`; "" = the model's anchor scale)."""
     counts = np.asarray(stroke.counts, dtype=np.float64)
     if counts.ndim != 2 or counts.shape[1] != 3 or counts.shape[0] < 1:
         raise ValueError(f"stroke {stroke.seq}: counts shape {counts.shape}, expected (T, 3) "
@@ -34,21 +39,32 @@ def classify_stroke(classifier, stroke: StrokeSeries, *,
     if bad > max_bad_fraction * counts.shape[0]:
         raise ValueError(f"stroke {stroke.seq}: {bad} of {counts.shape[0]} samples are NaN/inf "
                          f"(more than {max_bad_fraction:.0%})")
-    # A live stroke names no recording session: a model trained with session transitions
-    # (perception/sessions.py) reads it on its anchor session's scale.
-    z, probs = classifier.predict([counts])
+    # A live stroke names no recording session of its own: a model trained with session
+    # transitions (perception/sessions.py) reads it on its anchor session's scale unless the
+    # scenario names the session the setup is in.
+    z, probs = (classifier.predict([counts], sessions=[session]) if session
+                else classifier.predict([counts]))
     return int(z[0]), probs[0].astype(np.float64)
 
 
 class PerceptionSystem(LeafSystem):
     """Classifies each new stroke on `tactile.stroke`; see the module docstring."""
 
-    def __init__(self, classifier=None, *, model_dir=None, poll_period: float = None):
+    def __init__(self, classifier=None, *, model_dir=None, poll_period: float = None,
+                 session: str = ""):
         super().__init__()
         if classifier is None:
             from perception.model import load_model
 
             classifier = load_model(model_dir)
+        # Only a named session needs a real Classifier (duck-typed stand-ins have no maps).
+        self._session = ""
+        if session:
+            check = getattr(classifier, "check_session", None)
+            if check is None:
+                raise ValueError(f"perception.session = {session!r}: the classifier "
+                                 f"{type(classifier).__name__} has no session label maps")
+            self._session = check(session, "perception.session")
         poll_period = DEFAULT_POLL_PERIOD if poll_period is None else float(poll_period)
         if not poll_period > 0:
             raise ValueError(f"poll_period must be > 0 s, got {poll_period}")
@@ -71,7 +87,8 @@ class PerceptionSystem(LeafSystem):
     def from_scenario(cls, scenario, classifier=None):
         cfg = scenario.perception
         return cls(classifier, model_dir=cfg.model_dir or None,
-                   poll_period=getattr(cfg, "poll_period", DEFAULT_POLL_PERIOD))
+                   poll_period=getattr(cfg, "poll_period", DEFAULT_POLL_PERIOD),
+                   session=cfg.session)
 
     @property
     def classifier(self):
@@ -93,7 +110,7 @@ class PerceptionSystem(LeafSystem):
         last_seq = context.get_discrete_state(self._state).get_value()[0]
         if stroke.seq <= last_seq:
             return EventStatus.DidNothing()
-        z, probs = classify_stroke(self._classifier, stroke)
+        z, probs = classify_stroke(self._classifier, stroke, session=self._session)
         discrete_state.get_mutable_vector(self._state).SetFromVector(
             np.concatenate([[float(stroke.seq), float(z)], probs]))
         return EventStatus.Succeeded()

@@ -116,6 +116,10 @@ class Bank:
         self.series = np.ascontiguousarray(data.series, dtype=np.float32)
         self.labels = np.asarray(data.labels, dtype=np.int64)
         self.files = [Path(f).name for f in data.files]
+        # Recording session of each series (file-name date, else the folder): a model trained
+        # with session transitions perceives each in its own session's labels, the labels the
+        # bank's index gives it.
+        self.sessions = data.sessions()
         meta = _read_meta(folder)
         self.meta_path = next((folder / n for n in META_NAMES if (folder / n).is_file()), None)
         self.has_offsets = meta is not None
@@ -197,22 +201,25 @@ class BankPerceiver:
         self.batch = batch
         self.series_classified = 0  # series the TCN actually ran on (for the benchmark)
 
-    def _predict(self, series):
+    def _predict(self, idx):
+        """z of the bank series `idx`, each read in its recording session's labels."""
         zs = []
-        for a in range(0, len(series), self.batch):
-            z, _ = self.classifier.predict(series[a:a + self.batch])
+        for a in range(0, len(idx), self.batch):
+            sel = idx[a:a + self.batch]
+            z, _ = self.classifier.predict(self.bank.series[sel],
+                                           sessions=[self.bank.sessions[i] for i in sel])
             zs.append(np.asarray(z, dtype=np.int64))
-        self.series_classified += len(series)
+        self.series_classified += len(idx)
         return np.concatenate(zs) if zs else np.zeros(0, np.int64)
 
     def classify_all(self):
         """Classify every bank series once, in fixed batches (same z in every worker)."""
         if np.any(self.bank._z == -99):
-            self.bank._z[:] = self._predict(self.bank.series)
+            self.bank._z[:] = self._predict(np.arange(len(self.bank)))
         return self.bank._z
 
     def __call__(self, status, offset_mm, rng):
         idx = self.bank.draw(status, offset_mm, rng)
         if not self.cache:
-            return self._predict(self.bank.series[idx])
+            return self._predict(idx)
         return self.classify_all()[idx]

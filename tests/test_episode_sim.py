@@ -94,6 +94,9 @@ def test_false_stop_and_no_stop_are_classified():
     from twin.episode import run_episode
 
     s = LoadScenario()
+    # perception.session names a real setup: the simulated strokes ignore it (a stand-in
+    # classifier without session maps would refuse it)
+    s.perception.session = "240701"
     # a perception that always says M: without memory, the first stroke stops, in R2
     rec = run_episode(s, region_centres(s)[2], 0, "without_memory", classifier=Always(0))
     assert rec.outcome == "false_stop" and rec.insertions == 1

@@ -56,14 +56,18 @@ class StrokeSource(LeafSystem):
         output.set_value(self._strokes[min(k, 2)] if k >= 0 else StrokeSeries())
 
 
-@pytest.fixture(scope="module")
-def classifier():
+def _random_tcn():
     torch.manual_seed(0)
     model = Tcn(TcnConfig())
     with torch.no_grad():
         for p in model.parameters():
             p.add_(torch.randn_like(p) * 0.3)
-    return Classifier(model.eval())
+    return model.eval()
+
+
+@pytest.fixture(scope="module")
+def classifier():
+    return Classifier(_random_tcn())
 
 
 def test_classifies_once_per_stroke_and_matches_the_pure_function(classifier):
@@ -125,3 +129,41 @@ def test_too_many_nan_in_a_stroke_is_an_error(classifier):
 def test_bad_poll_period(classifier):
     with pytest.raises(ValueError, match="poll_period"):
         PerceptionSystem(classifier, poll_period=0.0)
+
+
+def test_named_session_reads_strokes_in_its_labels(classifier):
+    """perception.session picks the model's map for live strokes; one it has none for fails at
+    construction, naming the field and the sessions it knows."""
+    tcn = _random_tcn()
+    shift = np.roll(np.eye(7), 1, axis=1)  # the session labels every class one region higher
+    shift[-1] = np.eye(7)[-1]
+    tcn.session_transitions = {"anchor": "240623", "transitions": {"240701": shift.tolist()}}
+    mapped = Classifier(tcn)
+    assert mapped.known_sessions() == {"240623", "240701"}
+    stroke = _strokes()[0]
+    _, p_anchor = classify_stroke(mapped, stroke)
+    z, p = classify_stroke(mapped, stroke, session="240701")
+    np.testing.assert_allclose(p, p_anchor @ shift, rtol=1e-5, atol=1e-7)
+    assert z == int(np.argmax(p_anchor @ shift)) - 3
+    for session, expect in (("240701", z), ("240623", int(np.argmax(p_anchor)) - 3)):
+        perc = PerceptionSystem(mapped, session=session)
+        ctx = perc.CreateDefaultContext()
+        perc.get_input_port().FixValue(ctx, AbstractValue.Make(stroke))
+        assert perc.EvalUniquePeriodicDiscreteUpdate(ctx).get_vector().get_value()[1] == expect
+    with pytest.raises(ValueError, match=r"perception.session = '240702'.*known: 240623, 240701"):
+        PerceptionSystem(mapped, session="240702")
+    with pytest.raises(ValueError, match=r"known: none \(no session maps\)"):
+        PerceptionSystem(classifier, session="240701")
+    with pytest.raises(ValueError, match="CountingClassifier has no session label maps"):
+        PerceptionSystem(CountingClassifier(classifier), session="240701")
+
+
+def test_scenario_session_reaches_the_system(classifier):
+    from pydrake.common.yaml import yaml_load_typed
+
+    from twin.scenario import Scenario
+
+    scenario = yaml_load_typed(schema=Scenario, data="perception: {session: '240701'}")
+    assert scenario.perception.session == "240701"
+    with pytest.raises(ValueError, match="perception.session = '240701'"):
+        PerceptionSystem.from_scenario(scenario, classifier)

@@ -40,9 +40,11 @@ class LabelReader:
 
     def __init__(self):
         self.calls = 0
+        self.sessions = []
 
-    def predict(self, batch):
+    def predict(self, batch, sessions=None):
         self.calls += 1
+        self.sessions.extend(sessions)
         z = np.rint(np.asarray(batch)[:, :, 0].mean(axis=1) / 10.0).astype(np.int64)
         return z, np.zeros((len(z), 7))
 
@@ -124,6 +126,45 @@ def test_perfect_perception_through_the_bank(tmp_path):
     nocache = BankPerceiver(bank, LabelReader(), cache=False)
     z = nocache(np.array([1, -3]), np.array([0.3, -1.7]), np.random.default_rng(0))
     np.testing.assert_array_equal(z, [1, -3])
+
+
+def test_bank_reads_each_series_in_its_recording_session(tmp_path):
+    """Series named by recording date are perceived with that session's label map (the labels
+    the bank's index gives them), not on the model's anchor scale."""
+    import torch
+
+    from perception.model import Classifier
+    from perception.tcn import Tcn, TcnConfig
+
+    folder = tmp_path / "b"
+    _make_bank(folder, per_region=2, meta=False)
+    lines = (folder / "index.txt").read_text().splitlines()
+    # Half the series renamed into session 240701 (the rest: folder name "b", no map).
+    renamed = []
+    for i, line in enumerate(lines):
+        name, label = line.split()
+        new = f"240701-{i}.txt" if i % 2 else name
+        (folder / name).rename(folder / new)
+        renamed.append(f"{new} {label}")
+    (folder / "index.txt").write_text("\n".join(renamed) + "\n")
+    bank = Bank(folder, length=66, n=N)
+    assert bank.sessions == [("240701" if i % 2 else "b") for i in range(len(bank))]
+    reader = LabelReader()
+    BankPerceiver(bank, reader).classify_all()
+    assert reader.sessions == bank.sessions
+    torch.manual_seed(0)
+    tcn = Tcn(TcnConfig()).eval()
+    shift = np.roll(np.eye(7), 1, axis=1)  # the session labels every class one region higher
+    shift[-1] = np.eye(7)[-1]
+    tcn.session_transitions = {"anchor": "a", "transitions": {"240701": shift.tolist()}}
+    clf = Classifier(tcn)
+    bank = Bank(folder, length=66, n=N)  # a fresh bank: the first perceiver cached its z
+    z = BankPerceiver(bank, clf).classify_all()
+    plain, probs = clf.predict(bank.series)
+    mapped = np.array(bank.sessions) == "240701"
+    np.testing.assert_array_equal(z[~mapped], plain[~mapped])
+    np.testing.assert_array_equal(z[mapped], (probs[mapped] @ shift).argmax(1) - N)
+    assert (z[mapped] != plain[mapped]).any()
 
 
 @pytest.fixture(scope="module")

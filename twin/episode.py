@@ -130,6 +130,10 @@ def BuildEpisodeDiagram(scenario, offset_mm: float, seed: int, variant: str, mes
     if classifier is None:
         classifier = scenario_classifier(scenario, "twin")
         scenario = with_model_matrix(scenario, model_dir_for(scenario, "twin"))
+    if scenario.perception.session:
+        # perception.session names a real recording setup; the simulated station's strokes are
+        # the twin's own, read on the model's anchor scale.
+        scenario = dc.replace(scenario, perception=dc.replace(scenario.perception, session=""))
     builder = DiagramBuilder()
     station = builder.AddNamedSystem("station", MakeStation(
         scenario, offset_mm=offset_mm, seed=seed, meshcat=meshcat))
