@@ -204,11 +204,37 @@ class _Gather:
                 for q in out_pos]
 
     @staticmethod
+    def regular(idx) -> tuple[int, int] | None:
+        """(start, step) when row q of `idx` (Q, k) is start + q * step + [0, 1, ..., k-1] (the
+        taps contiguous, no padding): the gather is then a strided view, no index copy."""
+        t = torch.as_tensor(idx)
+        q, k = t.shape
+        start = int(t[0, 0])
+        step = int(t[1, 0] - t[0, 0]) if q > 1 else 1
+        expect = start + step * torch.arange(q)[:, None] + torch.arange(k)[None, :]
+        return (start, step) if step >= 1 and torch.equal(t, expect) else None
+
+    @staticmethod
     def index(needed, available):
         """Indices of `needed` positions in `available`; negative positions (causal zero
         padding) map to len(available), a zero row the caller appends."""
         where = {p: i for i, p in enumerate(available)}
         return [[where[p] if p >= 0 else len(available) for p in row] for row in needed]
+
+
+def _strided_taps(x, regular, q: int, k: int):
+    """The (..., Q, k * C) tap rows of x (..., P, C) for a `_Gather.regular` index, as one
+    strided view (row q = the k * C floats from position start + q * step on), or None when
+    the index is irregular or reads past P (causal padding): then gather by index."""
+    if regular is None:
+        return None
+    start, step = regular
+    p, c = x.shape[-2:]
+    if start + (q - 1) * step + k > p:
+        return None
+    x = x.contiguous()
+    return x.as_strided(tuple(x.shape[:-2]) + (q, k * c), tuple(x.stride()[:-2]) + (step * c, 1),
+                        x.storage_offset() + start * c)
 
 
 class LastStepTcn(nn.Module):
@@ -241,6 +267,7 @@ class LastStepTcn(nn.Module):
         specs.reverse()
         self.input_positions = specs[0][2]
         self._layers = []
+        self._regular = {}
         for i, (block, d, in_pos, mid_pos, out_pos) in enumerate(specs):
             conv1, conv2 = block.net[0], block.net[4 if k > 1 else 3]
             idx1 = _Gather.index(_Gather.taps(mid_pos, k, d), in_pos)
@@ -248,6 +275,10 @@ class LastStepTcn(nn.Module):
             res = [in_pos.index(p) for p in out_pos]
             self.register_buffer(f"idx1_{i}", torch.tensor(idx1, dtype=torch.long))
             self.register_buffer(f"idx2_{i}", torch.tensor(idx2, dtype=torch.long))
+            # Contiguous taps at a fixed step (all gathers for T >= the receptive field): a
+            # strided view instead of an index copy, about half the inference time.
+            self._regular[f"idx1_{i}"] = _Gather.regular(idx1)
+            self._regular[f"idx2_{i}"] = _Gather.regular(idx2)
             self.register_buffer(f"res_{i}", torch.tensor(res, dtype=torch.long))
             # (Cout, Cin, k) -> (k * Cin, Cout) matching the gathered (tap, channel) layout.
             for name, conv in (("w1", conv1), ("w2", conv2)):
@@ -264,12 +295,15 @@ class LastStepTcn(nn.Module):
         self.register_buffer("input_mean", plain.input_mean.clone())
         self.register_buffer("input_std", plain.input_std.clone())
 
-    @staticmethod
-    def _gather(x, idx):
+    def _gather(self, x, name):
         # x (N, P, C) -> (N, Q, k * C) with a zero row for padding positions.
+        idx = getattr(self, name)
+        q, k = idx.shape
+        view = _strided_taps(x, self._regular[name], q, k)
+        if view is not None:
+            return view
         n, _, c = x.shape
         x = torch.cat([x, x.new_zeros(n, 1, c)], dim=1)
-        q, k = idx.shape
         return x[:, idx.reshape(-1), :].reshape(n, q, k * c)
 
     def forward(self, x):
@@ -280,9 +314,9 @@ class LastStepTcn(nn.Module):
         if self.config.normalize:
             h = (h - self.input_mean) / self.input_std
         for i, has_ds in self._layers:
-            b = getattr(self, f"idx1_{i}")
-            mid = torch.relu(self._gather(h, b) @ getattr(self, f"w1_{i}") + getattr(self, f"wb1_{i}"))
-            out = torch.relu(self._gather(mid, getattr(self, f"idx2_{i}")) @ getattr(self, f"w2_{i}")
+            mid = torch.relu(self._gather(h, f"idx1_{i}") @ getattr(self, f"w1_{i}")
+                             + getattr(self, f"wb1_{i}"))
+            out = torch.relu(self._gather(mid, f"idx2_{i}") @ getattr(self, f"w2_{i}")
                              + getattr(self, f"wb2_{i}"))
             res = h[:, getattr(self, f"res_{i}"), :]
             if has_ds:
@@ -320,6 +354,7 @@ class LastStepEnsemble(nn.Module):
         self.members = len(fast)
         self.input_positions = first.input_positions
         self._layers = first._layers
+        self._regular = dict(first._regular)
         for name, buf in first.named_buffers():
             if name.startswith(("idx", "res_")):
                 self.register_buffer(name, buf.clone())
@@ -330,15 +365,18 @@ class LastStepEnsemble(nn.Module):
                 # weights stay (K, Cin, Cout): layers run as bmm on (K, N * Q, Cin)
                 self.register_buffer(name, stacked.contiguous())
 
-    @staticmethod
-    def _gather(x, idx):
+    def _gather(self, x, name):
         # x (K, N, P, C) -> (K, N, Q, k * C); index P (past the end) is a zero row for causal
         # padding, appended only when some tap needs it (never for T >= receptive field).
+        idx = getattr(self, name)
         k_, n, p, c = x.shape
+        q, k = idx.shape
+        view = _strided_taps(x, self._regular[name], q, k)  # the bmm's reshape copies it once
+        if view is not None:
+            return view
         flat = idx.reshape(-1)
         if idx.numel() and int(idx.max()) >= p:
             x = torch.cat([x, x.new_zeros(k_, n, 1, c)], dim=2)
-        q, k = idx.shape
         return torch.index_select(x, 2, flat).reshape(k_, n, q, k * c)
 
     def forward(self, x):
@@ -350,20 +388,23 @@ class LastStepEnsemble(nn.Module):
             h = (h - self.input_mean) / self.input_std
         else:
             h = h.expand(self.members, -1, -1, -1)
+        # Every intermediate below is a fresh tensor, so ReLU and the residual add run in place.
         for i, has_ds in self._layers:
-            mid = torch.relu(self._linear(self._gather(h, getattr(self, f"idx1_{i}")),
-                                          getattr(self, f"w1_{i}")) + getattr(self, f"wb1_{i}"))
-            out = torch.relu(self._linear(self._gather(mid, getattr(self, f"idx2_{i}")),
-                                          getattr(self, f"w2_{i}")) + getattr(self, f"wb2_{i}"))
+            mid = torch.relu_(self._linear(self._gather(h, f"idx1_{i}"),
+                                           getattr(self, f"w1_{i}"), getattr(self, f"wb1_{i}")))
+            out = torch.relu_(self._linear(self._gather(mid, f"idx2_{i}"),
+                                           getattr(self, f"w2_{i}"), getattr(self, f"wb2_{i}")))
             res = h[:, :, getattr(self, f"res_{i}"), :]
             if has_ds:
-                res = self._linear(res, getattr(self, f"wd_{i}")) + getattr(self, f"bd_{i}")
-            h = torch.relu(out + res)
-        return (self._linear(h[:, :, -1:, :], self.head_w) + self.head_b)[:, :, 0, :]
+                res = self._linear(res, getattr(self, f"wd_{i}"), getattr(self, f"bd_{i}"))
+            h = torch.relu_(out.add_(res))
+        return self._linear(h[:, :, -1:, :], self.head_w, self.head_b)[:, :, 0, :]
 
     @staticmethod
-    def _linear(x, w):
-        # (K, N, Q, Cin) @ (K, Cin, Cout) as one bmm of (K, N * Q, Cin): a broadcast matmul
-        # would expand the weights per series and run N * K tiny products.
+    def _linear(x, w, b):
+        # (K, N, Q, Cin) @ (K, Cin, Cout) + b as one baddbmm of (K, N * Q, Cin): a broadcast
+        # matmul would expand the weights per series and run N * K tiny products; the bias
+        # (K, 1, 1, Cout) rides in the same call.
         k_, n, q, c = x.shape
-        return torch.bmm(x.reshape(k_, n * q, c), w).reshape(k_, n, q, w.shape[2])
+        return torch.baddbmm(b.reshape(k_, 1, -1), x.reshape(k_, n * q, c), w).reshape(
+            k_, n, q, w.shape[2])

@@ -46,6 +46,28 @@ def test_stacked_fast_path_matches_each_full_member(normalize):
     assert not torch.allclose(full[0], full[1])  # members really differ
 
 
+@pytest.mark.parametrize("length", [66, 30])
+def test_strided_taps_equal_the_index_gather(length):
+    """The strided-view gather (taps contiguous at a fixed step) gives what the index gather
+    does, to float rounding; a net shorter than its receptive field pads and takes the index path."""
+    from perception.tcn import LastStepTcn
+
+    members = _members(3, True, length=length)
+    x = torch.randn(9, length, 3) * 40
+    for fast in (LastStepEnsemble(members), LastStepTcn(members[0])):
+        if length == 66:
+            assert all(v is not None for v in fast._regular.values())
+        slow = type(fast)(members) if isinstance(fast, LastStepEnsemble) else \
+            LastStepTcn(members[0])
+        slow._regular = {k: None for k in slow._regular}
+        with torch.no_grad():
+            got, ref = fast(x), slow(x)
+            full = torch.stack([m(x) for m in members])
+        torch.testing.assert_close(got, ref, rtol=1e-6, atol=1e-5)  # float rounding only
+        expect = full if isinstance(fast, LastStepEnsemble) else full[0]
+        assert torch.allclose(got, expect, atol=1e-4, rtol=1e-4)
+
+
 def test_ensemble_rejects_members_with_other_configs():
     a = Tcn(TcnConfig())
     b = Tcn(TcnConfig(kernel_size=3))

@@ -14,3 +14,8 @@ Default:
     emulator_offset_mm: 1.1
     emulator_speed: 2.0
     log_file: hil_episode.jsonl
+  perception:
+    # Recording session of the live strokes: the replayed offset_sweep is session 240623, the
+    # default model's anchor scale (""). On a rig of your own, name the session whose labelled
+    # strokes the model was trained with (README, "Two perception models").
+    session: ""
