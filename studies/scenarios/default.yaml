@@ -22,8 +22,8 @@ Default:
     # Additive smoothing α of the perception counts: 0, as the study. With α = 0 every zero in
     # the counts is a certainty, and one perception error the counts never showed can drive γ
     # to exactly 1 on a wrong status (`ffc-twin reliability analyze --counts
-    # perception/default_model/perception_matrix.json --truth-alpha 0.5`: 0.20 % false stops
-    # with α = 0 against 2.3e-4 with α = 0.5, at about 0.44 more insertions); set `alpha: 0.5`
+    # perception/default_model/perception_matrix.json --truth-alpha 0.5`: 0.18 % false stops
+    # with α = 0 against 3.4e-4 with α = 0.5, at about 0.45 more insertions); set `alpha: 0.5`
     # (or `--alpha 0.5`) for that robustness. The exact analysis in the study report is much
     # slower for α > 0 (no zero prunes a branch).
     alpha: 0.0
