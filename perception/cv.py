@@ -180,7 +180,6 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
                     + " ".join(f"{100 * a:.2f}" for a in accs)
                     + f" %, ensemble {100 * ens_acc:.2f} % ({time.perf_counter() - t0:.0f} s)")
     single_a, ens_a = np.array(single), np.array(ensemble)
-    n_valid = np.array([row["n_valid"] for row in rows], dtype=float)
     report = {
         "split": "session" if by_session else "stratified",
         "folds": folds, "members": members, "repeats": repeats, "n": len(dataset),
@@ -196,7 +195,7 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
     }
     if by_session:
         # Sessions differ in size (8 to 360 series): the pooled figure weights each series once.
-        report["ensemble_pooled"] = float((ens_a * n_valid).sum() / n_valid.sum())
+        report["ensemble_pooled"] = float(np.trace(conf_ens) / conf_ens.sum())
     if pseudo_threshold is not None:
         report["pseudo_threshold"] = pseudo_threshold
         report["unlabeled_n"] = len(unlabeled)

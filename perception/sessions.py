@@ -85,8 +85,9 @@ def apply(probs: np.ndarray, doc: dict | None, sessions) -> np.ndarray:
     if doc is None or sessions is None:
         return probs
     out = np.array(probs, dtype=np.float64, copy=True)
+    names = np.asarray(sessions, dtype=object)
     for name, m in doc["transitions"].items():
-        rows = np.flatnonzero(np.asarray([s == name for s in sessions], dtype=bool))
+        rows = np.flatnonzero(names == name)
         if rows.size:
             out[rows] = out[rows] @ np.asarray(m, dtype=np.float64)
     return out

@@ -204,15 +204,17 @@ class _Gather:
                 for q in out_pos]
 
     @staticmethod
-    def regular(idx) -> tuple[int, int] | None:
-        """(start, step) when row q of `idx` (Q, k) is start + q * step + [0, 1, ..., k-1] (the
-        taps contiguous, no padding): the gather is then a strided view, no index copy."""
+    def regular(idx, available: int) -> tuple[int, int] | None:
+        """(start, step) when row q of `idx` (Q, k) is start + q * step + [0, 1, ..., k-1] and
+        every tap lies among the `available` positions (no causal padding row): the gather is
+        then a strided view, no index copy."""
         t = torch.as_tensor(idx)
         q, k = t.shape
         start = int(t[0, 0])
         step = int(t[1, 0] - t[0, 0]) if q > 1 else 1
         expect = start + step * torch.arange(q)[:, None] + torch.arange(k)[None, :]
-        return (start, step) if step >= 1 and torch.equal(t, expect) else None
+        ok = step >= 1 and torch.equal(t, expect) and int(t.max()) < available
+        return (start, step) if ok else None
 
     @staticmethod
     def index(needed, available):
@@ -225,13 +227,11 @@ class _Gather:
 def _strided_taps(x, regular, q: int, k: int):
     """The (..., Q, k * C) tap rows of x (..., P, C) for a `_Gather.regular` index, as one
     strided view (row q = the k * C floats from position start + q * step on), or None when
-    the index is irregular or reads past P (causal padding): then gather by index."""
+    the index is irregular or needs the causal padding row: then gather by index."""
     if regular is None:
         return None
     start, step = regular
-    p, c = x.shape[-2:]
-    if start + (q - 1) * step + k > p:
-        return None
+    c = x.shape[-1]
     x = x.contiguous()
     return x.as_strided(tuple(x.shape[:-2]) + (q, k * c), tuple(x.stride()[:-2]) + (step * c, 1),
                         x.storage_offset() + start * c)
@@ -277,8 +277,8 @@ class LastStepTcn(nn.Module):
             self.register_buffer(f"idx2_{i}", torch.tensor(idx2, dtype=torch.long))
             # Contiguous taps at a fixed step (all gathers for T >= the receptive field): a
             # strided view instead of an index copy, about half the inference time.
-            self._regular[f"idx1_{i}"] = _Gather.regular(idx1)
-            self._regular[f"idx2_{i}"] = _Gather.regular(idx2)
+            self._regular[f"idx1_{i}"] = _Gather.regular(idx1, len(in_pos))
+            self._regular[f"idx2_{i}"] = _Gather.regular(idx2, len(mid_pos))
             self.register_buffer(f"res_{i}", torch.tensor(res, dtype=torch.long))
             # (Cout, Cin, k) -> (k * Cin, Cout) matching the gathered (tap, channel) layout.
             for name, conv in (("w1", conv1), ("w2", conv2)):
