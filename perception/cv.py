@@ -120,6 +120,10 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
     nc = tcn_config.n_classes
     n = tcn_config.n
     single, ensemble, rows = [], [], []
+    # Out-of-fold ensemble probabilities of every series, per repeat (each series is held out
+    # exactly once per repeat): which recordings the recipe misreads, not only how many.
+    oof = np.full((repeats, len(dataset), nc), np.nan)
+    oof_fold = np.full((repeats, len(dataset)), -1, dtype=np.int64)
     conf_single = np.zeros((nc, nc), dtype=np.int64)
     conf_ens = np.zeros((nc, nc), dtype=np.int64)
     # Pooled correct/total per source folder (parent of each series file), single and ensemble.
@@ -154,6 +158,8 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
                         f"{len(st.pseudo.dataset)} pseudo-labelled series kept")
             probs = member_probs([res.model for res in results], valid_set.series, sessions)
             accs = [float((p.argmax(1) == y).mean()) for p in probs]
+            oof[r, va] = probs.mean(0)
+            oof_fold[r, va] = f
             ens_pred = probs.mean(0).argmax(1)
             ens_acc = float((ens_pred == y).mean())
             for p in probs:
@@ -192,6 +198,8 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
                              "n": c[3] // repeats} for name, c in by_folder.items()},
         "single_confusion": conf_single.tolist(), "ensemble_confusion": conf_ens.tolist(),
         "rows": rows, "seconds": round(time.perf_counter() - t0, 1),
+        "predictions": _predictions(dataset, oof, oof_fold,
+                                    [s for s, _, _ in session_splits] if by_session else None),
     }
     if by_session:
         # Sessions differ in size (8 to 360 series): the pooled figure weights each series once.
@@ -202,6 +210,46 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
         report["teacher_mean"] = float(np.mean([row["teacher_accuracy"] for row in rows]))
         report["pseudo_kept_mean"] = float(np.mean([row["pseudo"]["kept"] for row in rows]))
     return report
+
+
+def _predictions(dataset: Dataset, oof: np.ndarray, oof_fold: np.ndarray,
+                 held_sessions: list[str] | None) -> list[dict]:
+    """One JSON-able row per series and repeat: its held-out fold (or held-out session), the
+    true status, the ensemble's out-of-fold prediction and probabilities (statuses -n..n)."""
+    n = (oof.shape[2] - 1) // 2
+    sessions = dataset.sessions()
+    out = []
+    for r in range(oof.shape[0]):
+        for i in range(len(dataset)):
+            p = oof[r, i]
+            f = int(oof_fold[r, i])
+            out.append({"file": dataset.files[i], "session": sessions[i], "repeat": r,
+                        "fold": held_sessions[f] if held_sessions else f,
+                        "true": int(dataset.labels[i]), "predicted": int(p.argmax()) - n,
+                        "p": [float(v) for v in p]})
+    return out
+
+
+def misread(report: dict) -> list[dict]:
+    """The rows of `report["predictions"]` whose out-of-fold prediction is wrong."""
+    return [row for row in report.get("predictions", []) if row["predicted"] != row["true"]]
+
+
+def write_predictions(report: dict, path, path_of: Callable[[str], str] = str) -> None:
+    """`report["predictions"]` as CSV: file, session, repeat, fold, true, predicted, p_<status>
+    (`path_of` spells each file's path)."""
+    import csv
+
+    rows = report["predictions"]
+    nc = len(rows[0]["p"]) if rows else 0
+    n = (nc - 1) // 2
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["file", "session", "repeat", "fold", "true", "predicted"]
+                   + [f"p_{s:+d}" for s in range(-n, n + 1)])
+        for row in rows:
+            w.writerow([path_of(row["file"]), row["session"], row["repeat"], row["fold"], row["true"],
+                        row["predicted"]] + [f"{v:.4f}" for v in row["p"]])
 
 
 def format_cv(report: dict) -> str:
@@ -232,4 +280,9 @@ def format_cv(report: dict) -> str:
     for name, c in report.get("by_folder", {}).items():
         lines.append(f"  {name} ({c['n']} series): single {100 * c['single_accuracy']:.2f} %"
                      + (f", ensemble {100 * c['ensemble_accuracy']:.2f} %" if k > 1 else ""))
+    if "predictions" in report:
+        wrong = misread(report)
+        near = sum(abs(row["predicted"] - row["true"]) == 1 for row in wrong)
+        lines.append(f"  misread out of fold: {len(wrong)} of {len(report['predictions'])} "
+                     f"({near} to a neighbouring region)")
     return "\n".join(lines)

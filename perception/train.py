@@ -381,11 +381,19 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
         "torch": torch.__version__,
         "python": platform.python_version(),
     }
-    if cv_report is not None:
-        summary["cv"] = {key: v for key, v in cv_report.items() if key != "train_config"}
-    if session_report is not None:
-        summary["cv_sessions"] = {key: v for key, v in session_report.items()
-                                  if key != "train_config"}
+    from perception.cv import format_cv, misread, write_predictions
+
+    # The per-series out-of-fold predictions go to CSV files beside training.json.
+    for field, report, csv_name in (("cv", cv_report, "cv_predictions.csv"),
+                                    ("cv_sessions", session_report,
+                                     "cv_sessions_predictions.csv")):
+        if report is None:
+            continue
+        summary[field] = {key: v for key, v in report.items()
+                          if key not in ("train_config", "predictions")}
+        if "predictions" in report:
+            write_predictions(report, out / csv_name, path_of=_portable)
+            summary[field]["predictions_file"] = csv_name
     if pseudo is not None:
         summary["self_training"] = pseudo
     (out / "training.json").write_text(json.dumps(summary, indent=1) + "\n")
@@ -445,12 +453,22 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
             "teacher's label, and the saved model is a student trained from scratch on both. "
             f"Teacher alone on the validation split: {100 * pseudo['teacher_val_accuracy']:.2f} %"
             f" ({pseudo['teacher_seconds']:.0f} s, included in the training time).\n")
-    from perception.cv import format_cv
+    def misread_text(report, csv_name, limit=30):
+        wrong = misread(report)
+        if not wrong:
+            return ""
+        lines = [f"- `{_portable(row['file'])}` ({row['session']}): true {row['true']:+d}, read "
+                 f"{row['predicted']:+d} (p = {max(row['p']):.2f})" for row in wrong[:limit]]
+        if len(wrong) > limit:
+            lines.append(f"- ... {len(wrong) - limit} more")
+        return (f"\nSeries misread out of fold (all rows with probabilities: `{csv_name}`):\n\n"
+                + "\n".join(lines) + "\n")
 
     cv_text = ""
     if cv_report is not None:
         cv_text = ("\n## Cross-validation estimate (the same recipe, all labelled series)\n\n"
-                   "```\n" + format_cv(cv_report) + "\n```\n")
+                   "```\n" + format_cv(cv_report) + "\n```\n"
+                   + misread_text(cv_report, "cv_predictions.csv"))
     if session_report is not None:
         cv_text += ("\n## A new recording session (leave-one-session-out, the same recipe)\n\n"
                     "```\n" + format_cv(session_report) + "\n```\n")
@@ -463,6 +481,9 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     else:
         caveat = ("The epoch was picked by this validation split's macro-F1 (early stopping), so "
                   "the figure above is somewhat optimistic for unseen recordings.")
+    files_cv = "".join(f", `{name}`" for report, name in (
+        (cv_report, "cv_predictions.csv"), (session_report, "cv_sessions_predictions.csv"))
+        if report is not None and "predictions" in report)
     card = f"""# TCN tactile classifier — model card
 
 Trained by this project's own command (`perception/cmd_train.py`):
@@ -508,7 +529,7 @@ Validation confusion (rows = true, columns = predicted):
 {caveat}
 {cv_text}
 Files: `model.safetensors` (weights{', all members' if k > 1 else ''}), `config.json` (TcnConfig),
-`training_curve.csv` (per member), `validation_confusion.json`, `split.json`, `training.json`.
+`training_curve.csv` (per member), `validation_confusion.json`, `split.json`, `training.json`{files_cv}.
 """
     (out / "MODEL_CARD.md").write_text(card)
     return summary

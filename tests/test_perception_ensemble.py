@@ -1,6 +1,8 @@
 """Ensembles of TCNs (stacked fast path, save/load, averaging), k-fold CV, --ensemble/--cv CLI."""
 
+import csv
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -173,6 +175,23 @@ def test_cross_validate_reports_members_and_ensemble():
     assert np.array(rep["ensemble_confusion"]).sum() == len(y)
     assert np.array(rep["single_confusion"]).sum() == 2 * len(y)
     assert rep["single_mean"] > 0.7  # separable toy problem
+    # One out-of-fold row per series; they add up to the pooled ensemble confusion.
+    pred = rep["predictions"]
+    assert sorted(row["file"] for row in pred) == sorted(ds.files)
+    conf = np.zeros((7, 7), dtype=int)
+    for row in pred:
+        assert row["fold"] in (0, 1, 2) and sum(row["p"]) == pytest.approx(1.0)
+        assert row["predicted"] == int(np.argmax(row["p"])) - 3
+        conf[row["true"] + 3, row["predicted"] + 3] += 1
+    assert conf.tolist() == rep["ensemble_confusion"]
+    for r in rep["rows"]:
+        in_fold = [row for row in pred if row["fold"] == r["fold"]]
+        assert len(in_fold) == r["n_valid"]
+        assert np.mean([row["predicted"] == row["true"] for row in in_fold]) == pytest.approx(
+            r["ensemble_accuracy"])
+    from perception.cv import misread
+
+    assert len(misread(rep)) == len(y) - np.trace(conf)
     json.dumps(rep)
     with pytest.raises(ValueError, match="select"):
         cross_validate(ds, TcnConfig(**SMALL), TrainConfig(select="best"), folds=3)
@@ -196,6 +215,20 @@ def test_cli_train_ensemble_with_cv(tmp_path, capsys):
     assert "--ensemble 2" in card and "Ensemble of 2" in card and "Cross-validation" in card
     curve = (model / "training_curve.csv").read_text().splitlines()
     assert curve[0].startswith("member,epoch") and len(curve) == 1 + 2 * 2
+    # Out-of-fold predictions: in a CSV beside training.json, not inside it.
+    assert "predictions" not in summary["cv"]
+    assert summary["cv"]["predictions_file"] == "cv_predictions.csv"
+    assert "cv_predictions.csv" in card and "misread out of fold" in card
+    with open(model / "cv_predictions.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == len(y)
+    assert list(rows[0]) == ["file", "session", "repeat", "fold", "true", "predicted",
+                             "p_-3", "p_-2", "p_-1", "p_+0", "p_+1", "p_+2", "p_+3"]
+    conf = np.zeros((7, 7), dtype=int)
+    for row in rows:
+        conf[int(row["true"]) + 3, int(row["predicted"]) + 3] += 1
+    assert {Path(row["file"]).name for row in rows} == {f"{i:05d}.txt" for i in range(len(y))}
+    assert conf.tolist() == summary["cv"]["ensemble_confusion"]
     rc, out, err = _run_cli(["perception", "train", "--data", str(folder), "--out",
                              str(tmp_path / "m2"), "--cv", "3"], capsys)
     assert rc == 2 and "--select last" in err
@@ -259,3 +292,7 @@ def test_cli_train_cv_sessions_stores_the_report(tmp_path, capsys):
     assert "--cv-sessions" in summary["command"]
     card = (model / "MODEL_CARD.md").read_text()
     assert "## A new recording session" in card and "session 240602" in card
+    with open(model / "cv_sessions_predictions.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert sorted(r["fold"] for r in rows) == sorted(D.session_of(n) for n in names)
+    assert all(r["fold"] == r["session"] for r in rows)  # each held out in its own session

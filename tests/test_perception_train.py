@@ -1,4 +1,6 @@
+import csv
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -224,6 +226,16 @@ def test_default_model_shipped_files():
     assert "leave-one-session-out" in new["source"]
     assert sum(r["n_valid"] for r in sessions["rows"]) == sessions["n"]
     assert (d / "model.safetensors").stat().st_size < 1_000_000
+    # The per-series out-of-fold predictions add up to the CV confusions p(z|s) is built from.
+    for name, report in (("cv_predictions.csv", cv), ("cv_sessions_predictions.csv", sessions)):
+        assert report["predictions_file"] == name
+        with open(d / name, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        conf = np.zeros((7, 7), dtype=int)
+        for row in rows:
+            conf[int(row["true"]) + 3, int(row["predicted"]) + 3] += 1
+            assert not Path(row["file"]).is_absolute(), row["file"]  # no machine paths shipped
+        assert conf.tolist() == report["ensemble_confusion"], name
 
 
 def test_default_model_validation_split_reproduces_its_card(published_data, capsys):
