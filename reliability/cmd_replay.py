@@ -7,6 +7,10 @@ uniform prior, shifts by the recorded action and updates with the recorded perce
 CSV has the input columns plus `estimate,reliability,stop,zero_mass`; the summary counts where the
 recorded run and this implementation disagree (the recorded next action vs -ŝ, the recorded end of
 a test vs the stop rule) and, with `actual`, the accuracy of perception and estimate.
+
+The project's own logs are read as they are: a study's `iterations.csv` (one test per variant
+and trial; a `without_memory` test disagrees with the memory's actions by design) and a
+`hil run --log` JSON-lines file (one test per episode).
 """
 
 import csv
@@ -20,7 +24,9 @@ OUT_EXTRA = ("estimate", "reliability", "stop", "zero_mass")
 
 
 def add_arguments(parser):
-    parser.add_argument("--log", required=True, metavar="FILE", help="recorded log (CSV)")
+    parser.add_argument("--log", required=True, metavar="FILE",
+                        help="recorded log: CSV test,iteration,action,perception[,actual], a "
+                             "study's iterations.csv, or a `hil run --log` JSON-lines file")
     parser.add_argument("--out", required=True, metavar="FILE", help="output CSV")
     add_policy_arguments(parser)
     add_json_argument(parser)
@@ -37,62 +43,124 @@ def _int(value, path, lineno, column):
 
 
 def read_log(path, n: int):
-    """Tests as {name: [row dicts]} in file order; errors name the file, line and column."""
+    """Tests as {name: [row dicts]} in file order; errors name the file, line and column.
+
+    Three formats, told apart by their first line: the CSV above; the study's own
+    `iterations.csv` (`variant,trial,iteration,action,true_status,...,perception,...`: one test
+    per variant and trial, named `variant/trial`, actual = true_status); and a `hil run` log
+    (JSON lines: one test per `start` event, its `iteration` events, actual = true_status where
+    the hardware reported it)."""
     try:
         f = open(path, newline="", encoding="utf-8-sig")
     except FileNotFoundError:
         raise FileNotFoundError(f"log file not found: {path}") from None
     with f:
-        reader = csv.reader(f)
-        header = next(reader, None)
-        if header is None:
-            raise CliError(f"{path}: empty file (expected a header {','.join(IN_COLUMNS)})")
-        header = [h.strip() for h in header]
-        missing = [c for c in IN_COLUMNS if c not in header]
-        if missing:
-            raise CliError(f"{path}: line 1: header {header} lacks {missing} "
-                           f"(expected {','.join(IN_COLUMNS)}[,actual])")
-        has_actual = "actual" in header
-        col = {c: header.index(c) for c in header}
-        tests, order, done = {}, [], set()
-        last = None
+        text = f.read()
+    first = text.lstrip()[:1]
+    header, records = (_jsonl_records(text, path) if first == "{" else
+                       _csv_records(text, path))
+    tests, order, done = {}, [], set()
+    last = None
+    for lineno, cells, test, it, u, z, actual in records:
+        it = _int(it, path, lineno, "iteration")
+        u = _int(u, path, lineno, "action")
+        z = _int(z, path, lineno, "perception")
+        if abs(z) > n:
+            raise CliError(f"{path}: line {lineno}: perception = {z} is outside the "
+                           f"statuses -{n}..{n}")
+        if abs(u) > 2 * n:
+            raise CliError(f"{path}: line {lineno}: action = {u} is beyond ±2n = ±{2 * n}")
+        if actual is not None and str(actual).strip() not in ("", "nan", "NaN"):
+            actual = _int(actual, path, lineno, "actual")
+        else:
+            actual = None
+        if test != last:
+            if test in done:
+                raise CliError(f"{path}: line {lineno}: rows of test {test!r} are not "
+                               "together")
+            if last is not None:
+                done.add(last)
+            tests[test] = []
+            order.append(test)
+            last = test
+        expected = len(tests[test])
+        if it != expected:
+            raise CliError(f"{path}: line {lineno}: test {test!r} iteration = {it}, "
+                           f"expected {expected} (iterations start at 0, one per row)")
+        tests[test].append({"line": lineno, "cells": cells, "test": test, "iteration": it,
+                            "action": u, "perception": z, "actual": actual})
+    if not tests:
+        raise CliError(f"{path}: no rows after the header")
+    return header, tests, order
+
+
+STUDY_COLUMNS = ("variant", "trial", "iteration", "action", "true_status", "perception")
+
+
+def _csv_records(text, path):
+    """(header, records) of a CSV log: the replay format or the study's iterations.csv."""
+    import io
+
+    reader = csv.reader(io.StringIO(text))
+    header = next(reader, None)
+    if header is None:
+        raise CliError(f"{path}: empty file (expected a header {','.join(IN_COLUMNS)})")
+    header = [h.strip() for h in header]
+    study = "test" not in header and "variant" in header and "trial" in header
+    need = STUDY_COLUMNS if study else IN_COLUMNS
+    missing = [c for c in need if c not in header]
+    if missing:
+        raise CliError(f"{path}: line 1: header {header} lacks {missing} "
+                       f"(expected {','.join(IN_COLUMNS)}[,actual], or the study's "
+                       "iterations.csv, or a `hil run` JSON-lines log)")
+    col = {c: header.index(c) for c in header}
+    actual_col = "true_status" if study else ("actual" if "actual" in header else None)
+
+    def records():
         for lineno, row in enumerate(reader, start=2):
             if not row or all(not c.strip() for c in row):
                 continue
             if len(row) != len(header):
                 raise CliError(f"{path}: line {lineno}: {len(row)} fields, header has "
                                f"{len(header)}")
-            test = row[col["test"]].strip()
-            it = _int(row[col["iteration"]], path, lineno, "iteration")
-            u = _int(row[col["action"]], path, lineno, "action")
-            z = _int(row[col["perception"]], path, lineno, "perception")
-            if abs(z) > n:
-                raise CliError(f"{path}: line {lineno}: perception = {z} is outside the "
-                               f"statuses -{n}..{n}")
-            if abs(u) > 2 * n:
-                raise CliError(f"{path}: line {lineno}: action = {u} is beyond ±2n = ±{2 * n}")
-            actual = None
-            if has_actual and row[col["actual"]].strip() not in ("", "nan", "NaN"):
-                actual = _int(row[col["actual"]], path, lineno, "actual")
-            if test != last:
-                if test in done:
-                    raise CliError(f"{path}: line {lineno}: rows of test {test!r} are not "
-                                   "together")
-                if last is not None:
-                    done.add(last)
-                tests[test] = []
-                order.append(test)
-                last = test
-            expected = len(tests[test])
-            if it != expected:
-                raise CliError(f"{path}: line {lineno}: test {test!r} iteration = {it}, "
-                               f"expected {expected} (iterations start at 0, one per row)")
-            tests[test].append({"line": lineno, "cells": [c.strip() for c in row], "test": test,
-                                "iteration": it, "action": u, "perception": z,
-                                "actual": actual})
-    if not tests:
-        raise CliError(f"{path}: no rows after the header")
-    return header, tests, order
+            cells = [c.strip() for c in row]
+            test = (f"{cells[col['variant']]}/{cells[col['trial']]}" if study
+                    else cells[col["test"]])
+            yield (lineno, cells, test, cells[col["iteration"]], cells[col["action"]],
+                   cells[col["perception"]],
+                   cells[col[actual_col]] if actual_col else None)
+
+    return header, records()
+
+
+def _jsonl_records(text, path):
+    """(header, records) of a `hil run` log: JSON lines with `event` start/iteration/end."""
+    import json
+
+    header = ["test", "iteration", "action", "perception", "actual"]
+    rows, episode = [], 0
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            obj = json.loads(line)
+        except json.JSONDecodeError as e:
+            raise CliError(f"{path}: line {lineno}: not JSON ({e.msg})") from None
+        if not isinstance(obj, dict) or "event" not in obj:
+            raise CliError(f"{path}: line {lineno}: expected a JSON object with an `event`")
+        if obj["event"] == "start":
+            episode += 1
+        elif obj["event"] == "iteration":
+            missing = [k for k in ("iteration", "action", "perception") if k not in obj]
+            if missing:
+                raise CliError(f"{path}: line {lineno}: iteration event lacks {missing}")
+            test = f"episode {max(episode, 1)}"
+            actual = obj.get("true_status")
+            cells = [test, str(obj["iteration"]), str(obj["action"]), str(obj["perception"]),
+                     "" if actual is None else str(actual)]
+            rows.append((lineno, cells, test, obj["iteration"], obj["action"],
+                         obj["perception"], actual))
+    return header, rows
 
 
 def replay(tests, order, policy):

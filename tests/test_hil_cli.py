@@ -62,6 +62,18 @@ def test_hil_run_cli_against_the_replay_emulator(tmp_path, published_data):
     assert log[0]["event"] == "start" and log[-1]["event"] == "end"
     assert log[-1]["outcome"] == record["outcome"]
     assert sum(e["event"] == "iteration" for e in log) == record["insertions"]
+    # `reliability replay` reads the log as written: one test, the controller's own actions.
+    from perception.model import default_model_dir
+
+    out = subprocess.run(
+        [sys.executable, "-m", "twin.cli", "reliability", "replay", "--log",
+         str(tmp_path / "log.jsonl"), "--out", str(tmp_path / "replayed.csv"), "--counts",
+         str(default_model_dir() / "perception_matrix.json"), "--json"],
+        capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    replayed = json.loads(out.stdout.strip().splitlines()[-1])
+    assert replayed["tests"] == 1 and replayed["rows"] == record["insertions"]
+    assert replayed["action_mismatches"] == 0
 
 
 @pytest.mark.slow

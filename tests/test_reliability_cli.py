@@ -95,6 +95,12 @@ def test_replay(tmp_path, capsys):
     ("test,iteration,action,perception\na,1,0,0\n", "iteration = 1, expected 0"),
     ("test,iteration,action,perception\na,0,0,x\n", "perception = 'x' is not a number"),
     ("test,iteration,action,perception\na,0,0,0\nb,0,0,0\na,1,0,0\n", "not together"),
+    ("variant,trial,iteration,action,perception\nw,0,0,0,0\n", "lacks ['true_status']"),
+    ('{"event": "start"}\n{"event": "iteration", "iteration": 0}\n',
+     "line 2: iteration event lacks ['action', 'perception']"),
+    ('{"event": "start"}\n{oops\n', "line 2: not JSON"),
+    ('{"event": "start"}\n{"event": "iteration", "iteration": 1, "action": 0, '
+     '"perception": 0}\n', "iteration = 1, expected 0"),
 ])
 def test_replay_bad_logs(tmp_path, capsys, body, message):
     log = tmp_path / "bad.csv"

@@ -46,6 +46,12 @@ def test_matrix_study_outputs_and_json(tmp_path, capsys):
     assert n_it == db.execute("SELECT SUM(insertions) FROM trials").fetchone()[0]
     trials_csv = (out / "trials.csv").read_text().splitlines()
     assert len(trials_csv) == 601 and trials_csv[0].startswith("variant,trial,initial_offset_mm")
+    # `reliability replay` reads the study's own iterations.csv: one test per variant and trial.
+    rc = main(["reliability", "replay", "--log", str(out / "iterations.csv"), "--out",
+               str(tmp_path / "replayed.csv"), "--json"])
+    replayed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rc == 0 and replayed["tests"] == 600 and replayed["rows"] == n_it
+    assert replayed["rows_with_actual"] == n_it and 0 < replayed["perception_accuracy"] <= 1
     # The headline compares with the exact analysis of the memory's p(z|s).
     from reliability.analysis import analyze
     from studies.summary import status_weights
