@@ -27,6 +27,7 @@ from twin.cli_common import (
     add_scenario_arguments,
     emit_json,
     progress,
+    seed_type,
 )
 
 STUDY_SCENARIO_NAME = "Study"
@@ -43,7 +44,7 @@ def add_arguments(parser):
                         help="output folder (default: scenario study.out_dir)")
     parser.add_argument("--resume", action="store_true",
                         help="continue the study in --out, redoing only unfinished trials")
-    parser.add_argument("--seed", type=int, default=None,
+    parser.add_argument("--seed", type=seed_type, default=None,
                         help="study seed (default: scenario random_seed)")
     parser.add_argument("--perception", choices=("tcn", "matrix"), default="tcn",
                         help="tcn: the TCN perceives tactile series (physics or bank); "

@@ -70,3 +70,16 @@ def test_bench_passes_arguments_and_json(monkeypatch, capsys):
     assert main(["bench", "reliability", "--json", "--", "--beliefs", "10"]) == 0
     assert seen == {"name": "reliability", "argv": ["--beliefs", "10"]}
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == {"figure": 1.5}
+
+
+@pytest.mark.parametrize("words", [["study", "--trials", "1"], ["simulate", "--offset", "0.3"],
+                                   ["dataset", "generate", "--per-region", "1"],
+                                   ["perception", "train", "--data", "x"]])
+def test_negative_seed_is_refused_before_any_output(tmp_path, words, capsys):
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exc:
+        main([*words, "--out", str(out), "--seed", "-1"] if words[0] != "simulate"
+             else [*words, "--seed", "-1"])
+    assert exc.value.code == 2
+    assert "--seed: must be an integer >= 0, got -1" in capsys.readouterr().err
+    assert not out.exists()

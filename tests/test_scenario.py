@@ -58,6 +58,25 @@ def test_file_error_names_file(tmp_path):
         LoadScenario(filename=f)
 
 
+@pytest.mark.parametrize("text, where", [
+    ("Default:\n  memory:\n    gamma_target: [0.5\n  x: 1\n", r"bad\.yaml:4:4: not valid YAML"),
+    ("Default:\n\tmemory: {}\n", r"bad\.yaml:2:1: not valid YAML.*'\\t'"),
+])
+def test_yaml_syntax_error_names_file_line_and_column(tmp_path, text, where):
+    f = tmp_path / "bad.yaml"
+    f.write_text(text)
+    with pytest.raises(ScenarioError, match=where):
+        LoadScenario(filename=f)
+
+
+def test_impossible_value_in_a_file_names_the_file(tmp_path):
+    f = tmp_path / "range.yaml"
+    f.write_text("Default:\n  memory:\n    gamma_target: 1.5\n")
+    with pytest.raises(ScenarioError, match=r"range\.yaml \(scenario `Default`\): .*"
+                                            r"memory\.gamma_target"):
+        LoadScenario(filename=f)
+
+
 def test_unknown_scenario_name(tmp_path):
     f = tmp_path / "s.yaml"
     f.write_text("A: {}\n")
@@ -71,6 +90,7 @@ def test_unknown_scenario_name(tmp_path):
     ("regions: {edges_mm: [0.3, -0.3]}", "regions.edges_mm"),
     ("study: {trials: 0}", "study.trials"),
     ("hardware: {arm_host: 10.0.0.5}", "hardware.arm_host"),
+    ("random_seed: -1", "random_seed"),
 ])
 def test_impossible_values_name_field(text, field):
     with pytest.raises(ScenarioError, match=field.replace(".", r"\.")):

@@ -41,6 +41,7 @@ from twin.cli_common import (
     add_quiet_argument,
     add_scenario_arguments,
     emit_json,
+    seed_type,
 )
 
 LOAD_LENGTH = 120  # longer than any recording; the loader pads, we mask by true length
@@ -64,7 +65,7 @@ def add_arguments(parser):
                         help="relative cost/step tolerance of the optimiser (default 1e-8)")
     parser.add_argument("--starts", type=int, default=3,
                         help="multi-start: lip positions tried, 0.9..1.4 mm (default 3)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the report's twin series")
+    parser.add_argument("--seed", type=seed_type, default=0, help="seed of the report's twin series")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     add_scenario_arguments(parser)
     add_json_argument(parser)

@@ -16,6 +16,20 @@ class CliError(Exception):
     """A user-facing error: printed as `ffc-twin: error: ...`, exit status 2."""
 
 
+def seed_type(text: str) -> int:
+    """argparse type of every `--seed`: numpy's SeedSequence takes integers >= 0 only, so a
+    negative seed is refused before any output is written."""
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {value}")
+    return value
+
+
 def add_scenario_arguments(parser):
     parser.add_argument("--scenario", metavar="FILE", default=None,
                         help="scenario YAML file (default: the packaged default.yaml)")

@@ -14,6 +14,7 @@ from twin.cli_common import (
     add_scenario_arguments,
     emit_json,
     progress,
+    seed_type,
 )
 
 
@@ -25,7 +26,7 @@ def add_arguments(parser):
     g.add_argument("--per-region", type=int, required=True, metavar="N",
                    help="series per region (label)")
     g.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    g.add_argument("--seed", type=int, default=None,
+    g.add_argument("--seed", type=seed_type, default=None,
                    help="random seed (default: the scenario's random_seed)")
     g.add_argument("--workers", type=int, default=1, help="processes (default 1)")
     g.add_argument("--engine", choices=("surrogate", "physics"), default="surrogate",

@@ -11,6 +11,7 @@ from twin.cli_common import (
     add_scenario_arguments,
     emit_json,
     load_scenario_from_args,
+    seed_type,
 )
 
 
@@ -29,7 +30,7 @@ def add_arguments(parser):
                           "hardware.emulator_data_dir)")
     emu.add_argument("--offset", type=float, metavar="MM", default=None,
                      help="hidden true initial offset (mm; default hardware.emulator_offset_mm)")
-    emu.add_argument("--seed", type=int, default=None, help="default: scenario random_seed")
+    emu.add_argument("--seed", type=seed_type, default=None, help="default: scenario random_seed")
     emu.add_argument("--host", default=None, help="listening address (default hardware.arm_host)")
     emu.add_argument("--port", type=int, default=None,
                      help="TCP port (default hardware.arm_port; 0 = any free port)")

@@ -9,6 +9,7 @@ from twin.cli_common import (
     add_scenario_arguments,
     emit_json,
     load_scenario_from_args,
+    seed_type,
 )
 
 
@@ -17,7 +18,7 @@ def add_arguments(parser):
     parser.add_argument("--offset", type=float, required=True, metavar="MM",
                         help="initial lateral offset of the FFC from the slot centre (mm, + = "
                              "right = world +x)")
-    parser.add_argument("--seed", type=int, default=None,
+    parser.add_argument("--seed", type=seed_type, default=None,
                         help="sensor-noise seed (default: the scenario's random_seed)")
     parser.add_argument("--no-memory", action="store_true",
                         help="the study's baseline: act on the raw perception (u = -z), stop at "

@@ -20,6 +20,7 @@ from twin.cli_common import (
     add_scenario_arguments,
     emit_json,
     load_scenario_from_args,
+    seed_type,
 )
 
 POLL_S = 0.05  # wall seconds between looks at the controls while paused
@@ -29,7 +30,7 @@ def add_arguments(parser):
     add_scenario_arguments(parser)
     parser.add_argument("--offset", type=float, default=0.0, metavar="MM",
                         help="initial lateral offset of the FFC (mm, + = right = world +x)")
-    parser.add_argument("--seed", type=int, default=None,
+    parser.add_argument("--seed", type=seed_type, default=None,
                         help="sensor-noise seed of the first episode (default: random_seed); "
                              "each further episode uses the next one")
     parser.add_argument("--variant", default="with_memory",

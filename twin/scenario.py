@@ -158,8 +158,17 @@ def _check_node(node, schema, path: str, where: str):
 
 
 def _precheck(*, filename=None, data=None, child_name=None):
+    import yaml
+
     where = str(filename) if filename is not None else "<scenario text>"
-    tree = yaml_load(filename=str(filename)) if filename is not None else yaml_load(data=data)
+    try:
+        tree = yaml_load(filename=str(filename)) if filename is not None else yaml_load(data=data)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        at = f":{mark.line + 1}:{mark.column + 1}" if mark is not None else ""
+        what = " ".join(str(x) for x in (getattr(e, "context", None),
+                                        getattr(e, "problem", None)) if x) or str(e)
+        raise ScenarioError(f"{where}{at}: not valid YAML: {what}") from None
     if child_name is not None:
         if not isinstance(tree, dict) or child_name not in tree:
             names = ", ".join(sorted(tree)) if isinstance(tree, dict) else "none"
@@ -196,7 +205,13 @@ def LoadScenario(*, filename=None, scenario_name=None, data=None, validate=True)
             _precheck(data=data)
             result = yaml_load_typed(schema=Scenario, data=data, defaults=result)
     if validate:
-        ValidateScenario(result)
+        try:
+            ValidateScenario(result)
+        except ScenarioError as e:
+            if filename is None:
+                raise
+            raise ScenarioError(f"{filename} (scenario `{scenario_name or DEFAULT_SCENARIO_NAME}`): "
+                                f"{e}") from None
     return result
 
 
@@ -221,6 +236,8 @@ def _finite_positive(field: str, value: float):
 
 def ValidateScenario(s: Scenario) -> None:
     """Reject impossible values before any work, naming the field and value."""
+    _check(isinstance(s.random_seed, int) and s.random_seed >= 0, "random_seed", s.random_seed,
+           "must be an integer >= 0 (numpy's SeedSequence)")
     r = s.regions
     _finite_positive("regions.width_mm", r.width_mm)
     _check(isinstance(r.n, int) and 1 <= r.n <= 10, "regions.n", r.n, "must be an integer 1..10")

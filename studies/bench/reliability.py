@@ -12,6 +12,8 @@ import argparse
 import os
 import time
 
+from twin.cli_common import seed_type
+
 _CPU = {}
 
 
@@ -35,7 +37,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--beliefs", type=int, default=1_000_000)
     parser.add_argument("--episodes", type=int, default=200_000)
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=seed_type, default=0)
     args = parser.parse_args(argv)
 
     import numpy as np
