@@ -223,12 +223,20 @@ def series_hash(values: np.ndarray) -> str:
     return hashlib.sha1(a.tobytes() + str(a.shape).encode()).hexdigest()
 
 
+def folder_not_found(folder) -> str:
+    """The message for a data folder that is not there, saying where a relative path led."""
+    folder = Path(folder)
+    where = "" if folder.is_absolute() else \
+        f" (a relative path, read from the working directory {os.getcwd()})"
+    return f"{folder}: data folder not found{where}"
+
+
 def read_index(folder, *, n: int = DEFAULT_N):
     """[(file name, label, line number)] from `folder/index.txt`, validated."""
     folder = Path(folder)
     index = folder / INDEX_NAME
     if not folder.is_dir():
-        raise DataError(f"{folder}: not a folder")
+        raise DataError(folder_not_found(folder))
     if not index.is_file():
         raise DataError(f"{index}: file not found (a labelled folder needs an index.txt)")
     entries = []
@@ -310,7 +318,7 @@ def load_folders(paths, length: int = DEFAULT_LENGTH, *, n: int = DEFAULT_N,
     kinds = []
     for p in paths:
         if not p.is_dir():
-            raise DataError(f"{p}: data folder not found")
+            raise DataError(folder_not_found(p))
         kinds.append((p / INDEX_NAME).is_file() if labelled is None else bool(labelled))
     if len(set(kinds)) > 1:
         raise DataError(f"mixing labelled and unlabelled folders: {[str(p) for p in paths]}")

@@ -39,7 +39,27 @@ def test_hil_run_names_a_missing_emulator_info_file(tmp_path, capsys):
 def test_hil_emulator_names_a_bad_replay_folder(tmp_path, capsys):
     assert main(["hil", "emulator", "--data", str(tmp_path), "--port", "0", "--serial-link",
                  "", "--max-seconds", "1"]) == 2
-    assert "no index.txt" in capsys.readouterr().err
+    assert "index.txt: file not found" in capsys.readouterr().err
+
+
+def test_hil_emulator_says_where_a_relative_replay_folder_led(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["hil", "emulator", "--data", "../no/such/offset_sweep", "--port", "0",
+                 "--serial-link", "", "--max-seconds", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "../no/such/offset_sweep: data folder not found" in err
+    assert f"working directory {tmp_path}" in err
+
+
+def test_hil_emulator_replay_folder_errors_name_file_and_line(tmp_path, capsys):
+    folder = tmp_path / "rec"
+    folder.mkdir()
+    (folder / "index.txt").write_text("a.txt 0\r\n")
+    (folder / "a.txt").write_text("1 2 3\r\n4 x 6\r\n")
+    assert main(["hil", "emulator", "--data", str(folder), "--port", "0", "--serial-link", "",
+                 "--max-seconds", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "a.txt:2" in err and "'x'" in err
 
 
 @pytest.mark.slow

@@ -54,36 +54,23 @@ def check_bind_address(host: str, allow_remote: bool) -> None:
             f"hardware.allow_remote / --allow-remote to serve other addresses)")
 
 
-def read_published_folder(folder) -> dict:
-    """{label: [series (T, 3)]} of a published-format folder; names file/line on bad input."""
+def read_published_folder(folder, n: int = 3) -> dict:
+    """{label: [series (L, 3)]} of a published-format folder, read by the project's loader
+    (`perception.data`: CRLF, blank lines, errors naming file and line); a recording with a
+    sensor glitch (a NaN sample) is left out of the replay rather than repaired."""
+    from perception import data as D
+
     folder = Path(folder)
-    index = folder / "index.txt"
-    if not index.is_file():
-        raise EmulatorError(f"replay folder {folder}: no index.txt")
     bank: dict = {}
-    for lineno, line in enumerate(index.read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        parts = line.split()
-        if len(parts) != 2:
-            raise EmulatorError(f"{index}:{lineno}: expected `<file> <label>`, got {line!r}")
-        name, label = parts
-        try:
-            label = int(label)
-        except ValueError as e:
-            raise EmulatorError(f"{index}:{lineno}: label {label!r} is not an integer") from e
-        path = folder / name
-        rows = []
-        for k, row in enumerate(path.read_text().splitlines(), 1):
-            if not row.strip():
-                continue
-            vals = row.split()
-            if len(vals) != 3:
-                raise EmulatorError(f"{path}:{k}: expected 3 numbers, got {row!r}")
-            rows.append([float(v) for v in vals])
-        series = np.array(rows, dtype=float).reshape(-1, 3)
-        if np.all(np.isfinite(series)):  # recordings with sensor glitches are not replayed
-            bank.setdefault(label, []).append(series)
+    try:
+        if not folder.is_dir():
+            raise D.DataError(D.folder_not_found(folder))
+        for name, label, _ in D.read_index(folder, n=n):
+            sf = D.read_series_file(folder / name)
+            if not sf.repaired_lines:
+                bank.setdefault(label, []).append(sf.values)
+    except D.DataError as e:
+        raise EmulatorError(f"replay folder: {e}") from None
     if not bank:
         raise EmulatorError(f"replay folder {folder}: no usable series")
     return bank
@@ -96,7 +83,7 @@ class ReplayBackend:
 
     def __init__(self, scenario, folder, offset_mm: float, rng):
         self._r = scenario.regions
-        self._bank = read_published_folder(folder)
+        self._bank = read_published_folder(folder, self._r.n)
         missing = [s for s in range(-self._r.n, self._r.n + 1) if s not in self._bank]
         if missing:
             raise EmulatorError(f"replay folder {folder}: no series for status {missing}")

@@ -1,6 +1,8 @@
 # Hardware-in-the-loop against the emulator on this machine (loopback only):
 #   ffc-twin hil emulator --scenario studies/scenarios/hil.yaml &      # replay of recordings
 #   ffc-twin hil run --scenario studies/scenarios/hil.yaml             # one Algorithm 1 episode
+# Run both from the repository root: emulator_data_dir below is a relative path, read from the
+# working directory.
 # The emulator links its pseudo-terminal at hardware.sensor_device and serves the arm protocol
 # (twin/hardware.py) on hardware.arm_host:arm_port. For the real rig, set the serial device and
 # the arm controller's address (allow_remote: true for a non-loopback controller).
