@@ -51,6 +51,11 @@ def test_stop_and_iteration_cap_and_faults():
     fault = step(base, status=(0, 9, 0, ErrorCode.MOTION_TIMEOUT))
     assert fault.done and fault.fault_code == ErrorCode.MOTION_TIMEOUT
     assert "MOTION_TIMEOUT" in fault.fault
+    # A rejected translation names the move and why an arm rejects one.
+    moving = ControllerLog(step=WAIT_CYCLE, seq=2, action=3)
+    rejected = step(moving, status=(2, 0, 0, ErrorCode.COMMAND_REJECTED))
+    assert "COMMAND_REJECTED) during cycle 2, which translates u = +3 regions" in rejected.fault
+    assert "arm.max_lateral_mm" in rejected.fault
     late = step(base, t=5.0, status=(1, 0, 0, 0), pseq=0)
     assert late.done and "no perception/memory update" in late.fault
     wild = step(base, status=(1, 0, 0, 0), pseq=1, it=1, u=5)

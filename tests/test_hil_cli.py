@@ -26,6 +26,13 @@ def test_simulate_refuses_offsets_outside_the_workspace(capsys):
     assert "outside the lateral workspace" in capsys.readouterr().err
 
 
+@pytest.mark.slow
+def test_simulate_notes_an_offset_beyond_the_regions(capsys):
+    main(["simulate", "--offset", "3.5", "--seed", "0"])
+    err = capsys.readouterr().err
+    assert "note: --offset 3.5 mm is beyond the 7 regions [-1.92, 1.92] mm" in err
+
+
 def test_simulate_requires_an_offset():
     with pytest.raises(SystemExit):
         main(["simulate"])

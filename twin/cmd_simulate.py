@@ -42,6 +42,14 @@ def run(args) -> int:
     if abs(args.offset) > limit:
         raise CliError(f"--offset {args.offset} mm is outside the lateral workspace "
                        f"±{limit} mm (arm.max_lateral_mm)")
+    r = scenario.regions
+    reach = (r.edges_mm[0] - r.n * r.width_mm, r.edges_mm[1] + r.n * r.width_mm)
+    if not reach[0] <= args.offset <= reach[1]:
+        # Beyond L3/R3 every stroke reads as the outermost region, so one move of n regions
+        # cannot reach M and later moves may pass the arm's lateral limit.
+        print(f"note: --offset {args.offset} mm is beyond the {2 * r.n + 1} regions "
+              f"[{reach[0]:.3g}, {reach[1]:.3g}] mm the perception and memory are built for",
+              file=sys.stderr)
     seed = scenario.random_seed if args.seed is None else args.seed
     variant = "without_memory" if args.no_memory else "with_memory"
     meshcat = None

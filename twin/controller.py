@@ -80,7 +80,11 @@ def next_step(log: ControllerLog, *, t: float, arm_status, perception_seq: int, 
     if error != ErrorCode.OK:
         name = ERROR_NAMES.get(error, str(error))
         return dc.replace(log, done=True, fault_code=error,
-                          fault=f"arm.status error {error} ({name}) during cycle {log.seq}")
+                          fault=f"arm.status error {error} ({name}) during cycle {log.seq}, "
+                                f"which translates u = {log.action:+d} regions"
+                                + (" (the arm refuses a lateral target beyond "
+                                   "arm.max_lateral_mm or one its IK cannot reach)"
+                                   if error == ErrorCode.COMMAND_REJECTED else ""))
     if log.step == REQUEST:
         if completed < log.seq:
             return log  # the previous cycle has not finished (cannot happen after WAIT_CYCLE)
