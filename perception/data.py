@@ -201,7 +201,7 @@ def load_series_file(path, *, max_bad_fraction: float = MAX_BAD_FRACTION) -> np.
     """The (L, 3) float64 samples of one series file, NaN samples repaired (with a warning)."""
     sf = read_series_file(path, max_bad_fraction=max_bad_fraction)
     if sf.repaired:
-        warnings.warn(f"{sf.path}: repaired {sf.repaired} NaN sample(s) by interpolation "
+        warnings.warn(f"{sf.path}: repaired {sf.repaired} NaN/inf sample(s) by interpolation "
                       f"(lines {_line_list(sf.repaired_lines)})", RepairWarning, stacklevel=2)
     return sf.values
 
@@ -347,7 +347,7 @@ def load_folders(paths, length: int = DEFAULT_LENGTH, *, n: int = DEFAULT_N,
         if item.sf.repaired:
             repaired[i] = item.sf.repaired
             if warn:
-                warnings.warn(f"{item.sf.path}: repaired {item.sf.repaired} NaN sample(s) by "
+                warnings.warn(f"{item.sf.path}: repaired {item.sf.repaired} NaN/inf sample(s) by "
                               f"interpolation (lines {_line_list(item.sf.repaired_lines)})",
                               RepairWarning, stacklevel=2)
     if normalize is not None:

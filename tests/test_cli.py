@@ -2,6 +2,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from twin.cli import COMMANDS, build_parser, main
@@ -83,3 +84,18 @@ def test_negative_seed_is_refused_before_any_output(tmp_path, words, capsys):
     assert exc.value.code == 2
     assert "--seed: must be an integer >= 0, got -1" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_own_warnings_print_as_one_line(tmp_path, capsys):
+    from perception import data as D
+
+    rng = np.random.default_rng(0)
+    series = [rng.normal(size=(70, 3)) for _ in range(3)]
+    folder = D.write_folder(tmp_path / "rec", series, [0, 1, -1])
+    lines = (folder / "00001.txt").read_text().splitlines()
+    lines[5] = "nan 1.0 2.0"
+    (folder / "00001.txt").write_text("\n".join(lines) + "\n")
+    assert main(["perception", "evaluate", "--data", str(folder)]) == 0
+    err = capsys.readouterr().err
+    assert "ffc-twin: warning: " in err and "repaired 1 NaN/inf sample(s)" in err
+    assert "RepairWarning" not in err and "cmd_common.py" not in err

@@ -65,7 +65,7 @@ def test_isolated_nan_repaired_by_interpolation_and_counted(tmp_path):
     rows[10] = ["NaN", rows[10][1], "nan"]
     rows[40] = [rows[40][0], "NaN", rows[40][2]]
     folder = _folder(tmp_path, {"a.txt": _series_text(rows, "\r\n")}, ["a.txt 0"])
-    with pytest.warns(D.RepairWarning, match=r"a\.txt: repaired 2 NaN sample\(s\).*lines 11, 41"):
+    with pytest.warns(D.RepairWarning, match=r"a\.txt: repaired 2 NaN/inf sample\(s\).*lines 11, 41"):
         ds = D.load_folder(folder)
     assert ds.repaired_nan == 2 and ds.subset([0]).repaired_nan == 2
     assert ds.subset([]).repaired_nan == 0

@@ -9,6 +9,7 @@ listed; running it exits 2 with "not implemented yet" instead of pretending.
 import argparse
 import importlib
 import sys
+import warnings
 
 from twin.cli_common import CliError
 
@@ -91,9 +92,30 @@ def build_parser():
     return parser
 
 
+_OWN_PACKAGES = ("perception", "reliability", "studies", "twin")
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    """The project's own warnings (a repaired NaN sample, ...) as one `ffc-twin: warning:` line,
+    without the source location a library user would want; others keep Python's format."""
+    stream = file if file is not None else sys.stderr
+    if category.__module__.split(".")[0] in _OWN_PACKAGES:
+        stream.write(f"ffc-twin: warning: {message}\n")
+    else:
+        stream.write(warnings.formatwarning(message, category, filename, lineno, line))
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    previous, warnings.showwarning = warnings.showwarning, _show_warning
+    try:
+        return _run(args)
+    finally:
+        warnings.showwarning = previous
+
+
+def _run(args) -> int:
     try:
         return int(args.func(args) or 0)
     except CliError as e:
