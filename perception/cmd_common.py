@@ -48,4 +48,23 @@ def load_model_and_data(args, scenario):
             raise CliError(f"none of the series in {', '.join(args.data)} is in the model's "
                            f"{args.split} split")
         ds = ds.subset(keep)
+    elif (seen := training_overlap(model_dir, ds)):
+        import sys
+
+        print(f"note: {seen} of the {len(ds)} series were in this model's training split "
+              f"({model_dir / 'split.json'}); `--split validation` keeps only series it never "
+              "trained on", file=sys.stderr)
     return clf, ds, model_dir
+
+
+def training_overlap(model_dir, ds) -> int:
+    """How many series of `ds` the model trained on (by content hash, its split.json); 0 when
+    the model has no readable split.json."""
+    import json
+
+    try:
+        split = json.loads((model_dir / "split.json").read_text())
+        trained = {item["sha1"] for item in split["train"]}
+    except (OSError, KeyError, TypeError, json.JSONDecodeError):
+        return 0
+    return sum(h in trained for h in ds.hashes)

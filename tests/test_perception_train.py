@@ -184,6 +184,13 @@ def test_cli_train_evaluate_export(tmp_path, capsys):
     assert res["n"] == summary["n_validation"]
     assert np.array(res["confusion"]).sum() == res["n"]
     assert png.stat().st_size > 1000
+    assert res["in_training_split"] == 0 and "training split" not in err
+    # The whole folder: the series the model trained on are counted and noted.
+    rc, out, err = _run_cli(["perception", "evaluate", "--data", str(folder), "--model",
+                             str(model), "--json"], capsys)
+    res = json.loads(out.strip().splitlines()[-1])
+    assert rc == 0 and res["n"] == 56 and res["in_training_split"] == summary["n_train"]
+    assert f"note: {summary['n_train']} of the 56 series were in this model's training" in err
     pm = tmp_path / "pm.json"
     rc, out, err = _run_cli(["perception", "export", "--data", str(folder), "--model",
                              str(model), "--out", str(pm)], capsys)
