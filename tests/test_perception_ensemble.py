@@ -296,3 +296,14 @@ def test_cli_train_cv_sessions_stores_the_report(tmp_path, capsys):
         rows = list(csv.DictReader(fh))
     assert sorted(r["fold"] for r in rows) == sorted(D.session_of(n) for n in names)
     assert all(r["fold"] == r["session"] for r in rows)  # each held out in its own session
+
+
+def test_bench_perception_counts_parameters_as_the_card_does(capsys):
+    from perception.model import default_model_dir
+    from studies.bench.perception import main as bench
+
+    figures = bench(["--repeats", "5", "--batches", "1", "--json"])
+    summary = json.loads((default_model_dir() / "training.json").read_text())
+    assert figures["parameters"] == summary["parameters"]  # the card's figure
+    assert figures["inference_weights"] < figures["parameters"]  # weight norm's g folded in
+    assert f"{summary['parameters']:,} parameters" in capsys.readouterr().out

@@ -79,7 +79,10 @@ def main(argv=None) -> dict:
         "model": source,
         "threads": torch.get_num_threads(),
         "members": clf.members,
-        "parameters": sum(count_parameters(m) for m in clf.models),
+        # As the model card counts them (weight norm's g and v apart); the inference copies
+        # fold g into the weights, one number per output channel fewer.
+        "parameters": clf.members * count_parameters(Tcn(cfg)),
+        "inference_weights": sum(count_parameters(m) for m in clf.models),
         "length": cfg.length,
         "batch1_latency_ms": lat * 1e3,
         "batch1024_series_per_s": 1024 / thr,
@@ -87,7 +90,9 @@ def main(argv=None) -> dict:
         "full_net_batch1024_series_per_s": 1024 / thr_full,
     }
     print(f"perception bench ({source}, {figures['threads']} thread(s), "
-          f"{figures['members']} TCN(s), {figures['parameters']} parameters, T={cfg.length})")
+          f"{figures['members']} TCN(s), {figures['parameters']:,} parameters "
+          f"({figures['inference_weights']:,} weights with the weight norm folded), "
+          f"T={cfg.length})")
     print(f"  predict, batch 1:     {figures['batch1_latency_ms']:.3f} ms per call "
           "(target <= 1 ms)")
     print(f"  predict, batch 1024:  {figures['batch1024_series_per_s']:,.0f} series/s "
