@@ -54,7 +54,27 @@ def load_model_and_data(args, scenario):
         print(f"note: {seen} of the {len(ds)} series were in this model's training split "
               f"({model_dir / 'split.json'}); `--split validation` keeps only series it never "
               "trained on", file=sys.stderr)
+    if (new := unknown_sessions(clf, ds)):
+        import sys
+
+        anchors = sorted({t["anchor"] for t in clf.transitions if t is not None})
+        print("note: recording session(s) "
+              + ", ".join(f"{name} ({count} series)" for name, count in new.items())
+              + f" not trained on: read on the scale of {', '.join(anchors)}; a new session "
+              "reads far lower than the sessions the model knows (its model card, "
+              "leave-one-session-out)", file=sys.stderr)
     return clf, ds, model_dir
+
+
+def unknown_sessions(clf, ds) -> dict:
+    """{session: series} of `ds`'s recording sessions a session-mapped model has no map for
+    (empty for a model trained without session transitions: it has one scale for all)."""
+    import collections
+
+    known = clf.known_sessions()
+    if not known:
+        return {}
+    return dict(sorted(collections.Counter(s for s in ds.sessions() if s not in known).items()))
 
 
 def training_overlap(model_dir, ds) -> int:

@@ -2,7 +2,8 @@
 
 The last stdout line (with --json) is `{"n", "accuracy", "confusion" (rows = true status -n..n,
 columns = predicted), "repaired_nan", ..., "in_training_split" (how many of the series the model
-trained on, by content hash: a figure over them is not a held-out one)}`.
+trained on, by content hash: a figure over them is not a held-out one), "sessions_not_trained_on"
+({session: series} read on the anchor's scale)}`.
 """
 
 from twin.cli_common import add_json_argument, add_scenario_arguments
@@ -24,7 +25,11 @@ def run(args) -> int:
 
     import torch
 
-    from perception.cmd_common import load_model_and_data, training_overlap
+    from perception.cmd_common import (
+        load_model_and_data,
+        training_overlap,
+        unknown_sessions,
+    )
     from perception.evaluate import evaluate, format_report, write_heatmap
     from twin.cli_common import CliError, emit_json, load_scenario_from_args
 
@@ -51,5 +56,6 @@ def run(args) -> int:
                    "macro_f1": result["macro_f1"], "padded": result["padded"],
                    "duplicates_dropped": result["duplicates_dropped"],
                    "misclassified": result["misclassified"], "model": str(model_dir),
-                   "split": args.split, "in_training_split": training_overlap(model_dir, ds)})
+                   "split": args.split, "in_training_split": training_overlap(model_dir, ds),
+                   "sessions_not_trained_on": unknown_sessions(clf, ds)})
     return 0

@@ -99,3 +99,19 @@ def test_own_warnings_print_as_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "ffc-twin: warning: " in err and "repaired 1 NaN/inf sample(s)" in err
     assert "RepairWarning" not in err and "cmd_common.py" not in err
+
+
+def test_evaluate_notes_sessions_the_model_never_trained_on(tmp_path, capsys):
+    from perception import data as D
+
+    rng = np.random.default_rng(1)
+    names = ["240799-1.txt", "240799-2.txt", "240623-9001.txt"]
+    folder = D.write_folder(tmp_path / "rec", [rng.normal(size=(68, 3)) for _ in names],
+                            [0, 1, 2], names=names)
+    assert main(["perception", "evaluate", "--data", str(folder), "--json"]) == 0
+    out, err = capsys.readouterr()
+    res = json.loads(out.strip().splitlines()[-1])
+    # The default model maps five published sessions; 240799 is not one of them.
+    assert res["sessions_not_trained_on"] == {"240799": 2}
+    assert "note: recording session(s) 240799 (2 series) not trained on" in err
+    assert res["in_training_split"] == 0 and "training split" not in err
