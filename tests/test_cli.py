@@ -115,3 +115,39 @@ def test_evaluate_notes_sessions_the_model_never_trained_on(tmp_path, capsys):
     assert res["sessions_not_trained_on"] == {"240799": 2}
     assert "note: recording session(s) 240799 (2 series) not trained on" in err
     assert res["in_training_split"] == 0 and "training split" not in err
+
+
+def _documented_commands():
+    """Every `ffc-twin ...` command in the project's fenced code blocks and scenario comments,
+    as (where, words): the examples a user copies must parse."""
+    import re
+    import shlex
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    tracked = subprocess.run(["git", "ls-files", "*.md", "studies/scenarios/*.yaml"], cwd=repo,
+                             capture_output=True, text=True, check=True).stdout.split()
+    found = []
+    for rel in tracked:
+        text = (repo / rel).read_text()
+        if rel.endswith(".md"):
+            blocks = [(m.start(), m.group(1)) for m in re.finditer(r"```[a-z]*\n(.*?)```", text,
+                                                                   re.S)]
+        else:
+            blocks = [(0, "\n".join(line.lstrip("# ") for line in text.splitlines()))]
+        for start, block in blocks:
+            first = text[:start].count("\n") + 2
+            for k, line in enumerate(block.splitlines()):
+                for part in re.split(r"&&|;", line):
+                    part = part.split(" #")[0].strip().rstrip("&").strip()
+                    if part.startswith("ffc-twin ") and "..." not in part:
+                        found.append((f"{rel}:{first + k}", shlex.split(part)[1:]))
+    return found
+
+
+@pytest.mark.parametrize("where, words", _documented_commands(), ids=lambda v: str(v)[:60])
+def test_documented_commands_parse(where, words):
+    try:
+        build_parser().parse_args(words)
+    except SystemExit as e:
+        pytest.fail(f"{where}: `ffc-twin {' '.join(words)}` does not parse (exit {e.code})")

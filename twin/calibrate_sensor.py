@@ -1,4 +1,4 @@
-"""`ffc-twin calibrate --data DIR [--also DIR] --out DIR`: fit the sensor and contact model to
+"""`ffc-twin calibrate fit --data DIR [--also DIR] --out DIR`: fit the sensor and contact model to
 real recordings.
 
 What is fitted (scipy `least_squares`, trust-region reflective, bounded, each parameter mapped
