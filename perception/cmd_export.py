@@ -5,7 +5,7 @@ ran (every labelled series perceived by ensembles that never trained on it: the 
 evaluation the data allows); `--from-cv sessions` from its leave-one-session-out CV (every series
 perceived by ensembles that never saw its recording session: p(z|s) for a new session)."""
 
-from twin.cli_common import add_json_argument, add_scenario_arguments
+from twin.cli_common import add_json_argument, add_scenario_arguments, out_file_type
 
 
 def add_arguments(parser):
@@ -18,7 +18,8 @@ def add_arguments(parser):
                              "on --data: `folds` (the default) the stratified CV (training.json "
                              "`cv`, ensemble, out-of-fold), `sessions` the leave-one-session-out "
                              "CV (`cv_sessions`: what a new recording session would see)")
-    parser.add_argument("--out", metavar="FILE", required=True, help="p(z|s) JSON file to write")
+    parser.add_argument("--out", metavar="FILE", required=True, type=out_file_type,
+                        help="p(z|s) JSON file to write")
     parser.add_argument("--smoothing", type=float, default=0.0,
                         help="pseudo-counts added to every cell before normalising (default 0)")
     add_scenario_arguments(parser)

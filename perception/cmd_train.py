@@ -19,6 +19,7 @@ from twin.cli_common import (
     add_json_argument,
     add_quiet_argument,
     add_scenario_arguments,
+    out_dir_type,
     seed_type,
 )
 
@@ -43,7 +44,8 @@ def add_arguments(parser):
     parser.add_argument("--pseudo-threshold", type=float, default=None, metavar="P",
                         help="keep an unlabelled series when the teacher's top class probability "
                              "is >= P, in (0, 1] (needed with --unlabeled)")
-    parser.add_argument("--out", metavar="DIR", required=True, help="model folder to write")
+    parser.add_argument("--out", metavar="DIR", required=True, type=out_dir_type,
+                        help="model folder to write")
     parser.add_argument("--seed", type=seed_type, default=None,
                         help="random seed (default: the scenario's random_seed)")
     parser.add_argument("--epochs", type=int, default=None, help="maximum epochs (default 300)")

@@ -17,7 +17,7 @@ import csv
 import math
 
 from reliability.cmd_analyze import Settings, add_policy_arguments
-from twin.cli_common import CliError, add_json_argument, emit_json
+from twin.cli_common import CliError, add_json_argument, emit_json, out_file_type
 
 IN_COLUMNS = ("test", "iteration", "action", "perception")
 OUT_EXTRA = ("estimate", "reliability", "stop", "zero_mass")
@@ -27,7 +27,8 @@ def add_arguments(parser):
     parser.add_argument("--log", required=True, metavar="FILE",
                         help="recorded log: CSV test,iteration,action,perception[,actual], a "
                              "study's iterations.csv, or a `hil run --log` JSON-lines file")
-    parser.add_argument("--out", required=True, metavar="FILE", help="output CSV")
+    parser.add_argument("--out", required=True, metavar="FILE", type=out_file_type,
+                        help="output CSV")
     add_policy_arguments(parser)
     add_json_argument(parser)
 

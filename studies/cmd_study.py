@@ -26,6 +26,7 @@ from twin.cli_common import (
     add_quiet_argument,
     add_scenario_arguments,
     emit_json,
+    out_dir_type,
     progress,
     seed_type,
 )
@@ -40,7 +41,7 @@ def add_arguments(parser):
                         help="trials per variant (default: scenario study.trials = 100)")
     parser.add_argument("--workers", type=int, default=None,
                         help="worker processes (default: scenario study.workers)")
-    parser.add_argument("--out", default=None,
+    parser.add_argument("--out", default=None, type=out_dir_type,
                         help="output folder (default: scenario study.out_dir)")
     parser.add_argument("--resume", action="store_true",
                         help="continue the study in --out, redoing only unfinished trials")
@@ -234,6 +235,8 @@ def prepare(args):
                      bank_neighbors=neighbors, bank_cache=not args.no_bank_cache)
     identity = spec.identity(scenario_hash(yaml_text), model_id, bank_id)
     out_dir = Path(args.out if args.out is not None else st.out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise CliError(f"study.out_dir / --out {out_dir} is a file, not a folder")
     return spec, scenario, out_dir, identity, workers, notes
 
 

@@ -151,3 +151,23 @@ def test_documented_commands_parse(where, words):
         build_parser().parse_args(words)
     except SystemExit as e:
         pytest.fail(f"{where}: `ffc-twin {' '.join(words)}` does not parse (exit {e.code})")
+
+
+@pytest.mark.parametrize("words", [["perception", "train", "--data", "x"],
+                                   ["dataset", "generate", "--per-region", "1"],
+                                   ["calibrate", "fit", "--data", "x"], ["study"]])
+def test_out_that_is_a_file_is_refused_before_any_work(tmp_path, words, capsys):
+    afile = tmp_path / "results"
+    afile.write_text("not a folder")
+    with pytest.raises(SystemExit) as exc:
+        main([*words, "--out", str(afile)])
+    assert exc.value.code == 2
+    assert f"--out: {afile} is a file, not a folder" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("words", [["perception", "export", "--from-cv"],
+                                   ["reliability", "replay", "--log", "x.csv"]])
+def test_out_file_that_is_a_folder_is_refused(tmp_path, words, capsys):
+    with pytest.raises(SystemExit):
+        main([*words, "--out", str(tmp_path)])
+    assert f"--out: {tmp_path} is a folder, not a file" in capsys.readouterr().err

@@ -41,6 +41,7 @@ from twin.cli_common import (
     add_quiet_argument,
     add_scenario_arguments,
     emit_json,
+    out_dir_type,
     seed_type,
 )
 
@@ -52,7 +53,8 @@ def add_arguments(parser):
                         help="labelled real recordings (published format), e.g. offset_sweep")
     parser.add_argument("--also", action="append", default=[], metavar="DIR",
                         help="further labelled folders fitted together (duplicates dropped)")
-    parser.add_argument("--out", required=True, metavar="DIR", help="report + scenario folder")
+    parser.add_argument("--out", required=True, metavar="DIR", type=out_dir_type,
+                        help="report + scenario folder")
     parser.add_argument("--offsets-per-region", type=int, default=15,
                         help="twin offsets per region in the objective (default 15)")
     parser.add_argument("--max-nfev", type=int, default=4000,

@@ -30,6 +30,27 @@ def seed_type(text: str) -> int:
     return value
 
 
+def out_dir_type(text: str) -> str:
+    """argparse type of an output folder: refused at once when the path is a file, before any
+    work whose results would then have nowhere to go."""
+    import argparse
+    from pathlib import Path
+
+    if Path(text).exists() and not Path(text).is_dir():
+        raise argparse.ArgumentTypeError(f"{text} is a file, not a folder")
+    return text
+
+
+def out_file_type(text: str) -> str:
+    """argparse type of an output file: refused at once when the path is a folder."""
+    import argparse
+    from pathlib import Path
+
+    if Path(text).is_dir():
+        raise argparse.ArgumentTypeError(f"{text} is a folder, not a file")
+    return text
+
+
 def add_scenario_arguments(parser):
     parser.add_argument("--scenario", metavar="FILE", default=None,
                         help="scenario YAML file (default: the packaged default.yaml)")

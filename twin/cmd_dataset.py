@@ -13,6 +13,7 @@ from twin.cli_common import (
     add_quiet_argument,
     add_scenario_arguments,
     emit_json,
+    out_dir_type,
     progress,
     seed_type,
 )
@@ -25,7 +26,7 @@ def add_arguments(parser):
                        description=__doc__.split("\n\n")[1])
     g.add_argument("--per-region", type=int, required=True, metavar="N",
                    help="series per region (label)")
-    g.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    g.add_argument("--out", required=True, metavar="DIR", type=out_dir_type, help="output folder")
     g.add_argument("--seed", type=seed_type, default=None,
                    help="random seed (default: the scenario's random_seed)")
     g.add_argument("--workers", type=int, default=1, help="processes (default 1)")
