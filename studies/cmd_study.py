@@ -116,6 +116,15 @@ def prepare(args):
         tier = "bank"
     else:
         raise CliError(f"--sensor {args.sensor!r}: expected `physics` or `bank:DIR`")
+    # Options of other tiers are refused rather than ignored (the summary would not show them).
+    if tier == "matrix" and args.model is not None:
+        raise CliError("--perception matrix runs no TCN: drop --model (the memory's p(z|s) "
+                       "comes from --counts, e.g. --counts MODEL_DIR/perception_matrix.json)")
+    if tier != "physics" and args.replay is not None:
+        raise CliError(f"--replay records a physics episode; the {tier} tier has none")
+    if tier != "bank" and (args.bank_neighbors is not None or args.no_bank_cache):
+        raise CliError("--bank-neighbors / --no-bank-cache apply to the bank tier "
+                       "(--sensor bank:DIR) only")
 
     trials = st.trials if args.trials is None else args.trials
     if trials <= 0:

@@ -95,6 +95,10 @@ def test_matrix_study_outputs_and_json(tmp_path, capsys):
     (["--sensor", "bank:/x", "--perception", "matrix"], "uses no sensor"),
     (["--counts", "/nonexistent/counts.json", "--perception", "matrix"], "file not found"),
     (["--variants", "with_memory,telepathy", "--perception", "matrix"], "unknown variant"),
+    (["--perception", "matrix", "--model", "/nonexistent"], "runs no TCN: drop --model"),
+    (["--perception", "matrix", "--replay", "auto"], "the matrix tier has none"),
+    (["--perception", "matrix", "--bank-neighbors", "3"], "apply to the bank tier"),
+    (["--no-bank-cache"], "apply to the bank tier"),
 ])
 def test_bad_input_is_refused_before_work(tmp_path, capsys, argv, message):
     out = tmp_path / "never"
