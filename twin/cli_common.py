@@ -30,6 +30,19 @@ def seed_type(text: str) -> int:
     return value
 
 
+def positive_int(text: str) -> int:
+    """argparse type of a count that must be >= 1 (trials, repeats, threads, ...)."""
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value}")
+    return value
+
+
 def out_dir_type(text: str) -> str:
     """argparse type of an output folder: refused at once when the path is a file, before any
     work whose results would then have nowhere to go."""

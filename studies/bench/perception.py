@@ -11,15 +11,15 @@ import argparse
 import sys
 import time
 
-from twin.cli_common import seed_type
+from twin.cli_common import positive_int, seed_type
 
 
 def _parser():
     p = argparse.ArgumentParser(prog="bench perception", description=__doc__.splitlines()[0])
     p.add_argument("--model", metavar="DIR", default=None, help="model folder (default: shipped)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
-    p.add_argument("--repeats", type=int, default=2000, help="batch-1 calls timed")
-    p.add_argument("--batches", type=int, default=20, help="batch-1024 calls timed")
+    p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
+    p.add_argument("--repeats", type=positive_int, default=2000, help="batch-1 calls timed")
+    p.add_argument("--batches", type=positive_int, default=20, help="batch-1024 calls timed")
     p.add_argument("--seed", type=seed_type, default=0)
     p.add_argument("--json", action="store_true", help="figures as JSON on the last line")
     return p

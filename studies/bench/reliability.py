@@ -12,7 +12,7 @@ import argparse
 import os
 import time
 
-from twin.cli_common import seed_type
+from twin.cli_common import positive_int, seed_type
 
 _CPU = {}
 
@@ -34,9 +34,9 @@ def _best(fn, repeats, label=None):
 
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(prog="ffc-twin bench reliability")
-    parser.add_argument("--beliefs", type=int, default=1_000_000)
-    parser.add_argument("--episodes", type=int, default=200_000)
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--beliefs", type=positive_int, default=1_000_000)
+    parser.add_argument("--episodes", type=positive_int, default=200_000)
+    parser.add_argument("--repeats", type=positive_int, default=5)
     parser.add_argument("--seed", type=seed_type, default=0)
     args = parser.parse_args(argv)
 

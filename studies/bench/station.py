@@ -14,6 +14,8 @@ Prints figures; asserts nothing.
 import argparse
 import time
 
+from twin.cli_common import positive_int
+
 
 def _one(scenario, offset_mm):
     from pydrake.systems.analysis import Simulator
@@ -39,7 +41,7 @@ def _one(scenario, offset_mm):
 
 def main(argv) -> dict:
     parser = argparse.ArgumentParser(prog="ffc-twin bench station")
-    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--repeats", type=positive_int, default=2)
     parser.add_argument("--step", type=float, default=None, help="plant time step (s)")
     parser.add_argument("--scenario", default=None)
     parser.add_argument("--scenario-name", default=None)

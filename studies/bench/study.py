@@ -21,19 +21,21 @@ import tempfile
 import time
 from pathlib import Path
 
+from twin.cli_common import positive_int
+
 DEFAULT_BANK = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "published" / \
     "offset_sweep"
 
 
 def _parser():
     p = argparse.ArgumentParser(prog="ffc-twin bench study", description=__doc__.splitlines()[0])
-    p.add_argument("--trials", type=int, default=100_000, help="matrix-tier episodes per variant")
-    p.add_argument("--bank-trials", type=int, default=20_000,
+    p.add_argument("--trials", type=positive_int, default=100_000, help="matrix-tier episodes per variant")
+    p.add_argument("--bank-trials", type=positive_int, default=20_000,
                    help="bank-tier episodes per variant")
     p.add_argument("--bank", default=str(DEFAULT_BANK), help="bank folder (published format)")
     p.add_argument("--model", default="", help="TCN model folder (default: the shipped model; "
                    "untrained weights of the same architecture if none is shipped — timing only)")
-    p.add_argument("--parallel-trials", type=int, default=20_000,
+    p.add_argument("--parallel-trials", type=positive_int, default=20_000,
                    help="trials per variant of the 1-vs-2-worker comparison")
     p.add_argument("--parallel-tier", choices=("auto", "bank", "matrix", "physics"),
                    default="auto", help="tier of the 1-vs-2-worker comparison (auto: bank "
@@ -105,15 +107,17 @@ def machine_speedup(n=3_000_000) -> float:
     """
     import multiprocessing as mp
 
-    t0 = time.perf_counter()
-    _spin(n)
-    _spin(n)
-    serial = time.perf_counter() - t0
+    serial, parallel = [], []
     with mp.get_context("fork").Pool(2) as pool:
-        t0 = time.perf_counter()
-        pool.map(_spin, [n, n])
-        parallel = time.perf_counter() - t0
-    return serial / parallel
+        for _ in range(3):  # best of three each: one slow run on a shared machine skews a ratio
+            t0 = time.perf_counter()
+            _spin(n)
+            _spin(n)
+            serial.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            pool.map(_spin, [n, n])
+            parallel.append(time.perf_counter() - t0)
+    return min(serial) / min(parallel)
 
 
 def _model_dir(requested, tmp):
@@ -184,8 +188,10 @@ def main(argv=None) -> dict:
             par_what = f"physics tier, {how}"
         elif args.parallel_tier == "bank" and not bank_ok:
             raise SystemExit(f"--parallel-tier bank: no bank at {args.bank}")
-        w1 = _through_runner(par_spec, 1)
-        w2 = _through_runner(par_spec, 2)
+        # Best of two runs each: the first run of a process pays one-time costs (imports, the
+        # model and bank loads) that would otherwise land on whichever worker count goes first.
+        w1 = min(_through_runner(par_spec, 1) for _ in range(2))
+        w2 = min(_through_runner(par_spec, 2) for _ in range(2))
         ref = machine_speedup()
         fig["parallel_speedup_2w"] = w1 / w2
         fig["parallel_tier"] = par_what
@@ -194,6 +200,9 @@ def main(argv=None) -> dict:
               f"2 workers {w2:.2f} s, speedup {w1 / w2:.2f}x (CPUs here: {os.cpu_count()}, "
               f"load average {os.getloadavg()[0]:.1f}; two busy loops in parallel give "
               f"{ref:.2f}x on this machine now)")
+        if min(w1, w2) < 2.0:
+            print("  note: runs under 2 s time start-up more than work; raise --parallel-trials "
+                  "for a speedup figure")
 
         from studies.tiers import physics_available
 
