@@ -58,6 +58,16 @@ def test_refuses_to_overwrite_and_bad_arguments(tmp_path, capsys):
     assert "--force" in capsys.readouterr().err
     assert main(["dataset", "generate", "--per-region", "1", "--out", str(out), "--force",
                  "--quiet"]) == 0
+    # A smaller dataset over a larger one leaves no stale series; other files stay.
+    (out / "notes.txt").write_text("mine")
+    assert main(["dataset", "generate", "--per-region", "3", "--out", str(out), "--force",
+                 "--quiet"]) == 0
+    assert main(["dataset", "generate", "--per-region", "2", "--out", str(out), "--force",
+                 "--quiet"]) == 0
+    series = sorted(p.name for p in out.glob("twin-*.txt"))
+    assert series == sorted(line.split()[0] for line in
+                            (out / "index.txt").read_text().splitlines()) and len(series) == 14
+    assert (out / "notes.txt").read_text() == "mine"
     assert main(["dataset", "generate", "--per-region", "0", "--out", str(out)]) == 2
     assert "--per-region" in capsys.readouterr().err
     assert main(["dataset", "generate", "--per-region", "1", "--out", str(out), "--workers",

@@ -298,12 +298,29 @@ def generate(scenario, per_region: int, seed: int, *, workers: int = 1,
     return results
 
 
+def _remove_previous_series(folder: Path) -> None:
+    """Delete the series files a previous dataset's index.txt lists under this module's names
+    (`twin-NNNNN.txt`), so a smaller dataset written over it leaves no stale series for a
+    loader that reads every `*.txt`; other files in the folder are left alone."""
+    import re
+
+    index = folder / "index.txt"
+    if not index.is_file():
+        return
+    for line in index.read_text(errors="replace").splitlines():
+        tokens = line.split()
+        if tokens and re.fullmatch(r"twin-\d{5}\.txt", tokens[0]):
+            (folder / tokens[0]).unlink(missing_ok=True)
+
+
 def write_dataset(folder, results, scenario, seed: int, engine: str, overwrite=False) -> Path:
     """Write `results` with `perception.data.write_folder`, plus `offsets.txt` (ground truth)."""
     from perception.data import write_folder
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    if overwrite:
+        _remove_previous_series(folder)
     names = [f"twin-{i:05d}.txt" for i, *_ in results]
     write_folder(folder, [r[3] for r in results], [r[1] for r in results], names,
                  n=scenario.regions.n, overwrite=overwrite)

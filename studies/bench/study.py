@@ -29,7 +29,8 @@ DEFAULT_BANK = Path(__file__).resolve().parents[2].parent / "shared" / "data" / 
 
 def _parser():
     p = argparse.ArgumentParser(prog="ffc-twin bench study", description=__doc__.splitlines()[0])
-    p.add_argument("--trials", type=positive_int, default=100_000, help="matrix-tier episodes per variant")
+    p.add_argument("--trials", type=positive_int, default=100_000,
+                   help="matrix-tier episodes per variant")
     p.add_argument("--bank-trials", type=positive_int, default=20_000,
                    help="bank-tier episodes per variant")
     p.add_argument("--bank", default=str(DEFAULT_BANK), help="bank folder (published format)")
