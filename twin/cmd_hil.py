@@ -42,7 +42,10 @@ def add_arguments(parser):
                      help="sample rate of the stream (default hardware.emulator_sample_rate)")
     emu.add_argument("--speed", type=float, default=None,
                      help="motion speed factor (default hardware.emulator_speed)")
-    emu.add_argument("--fault", default=None, help="inject a fault (hardware_config.FAULTS)")
+    from twin.hardware_config import FAULTS
+
+    emu.add_argument("--fault", default=None, metavar="NAME",
+                     help="inject a fault at --fault-stroke: " + ", ".join(FAULTS))
     emu.add_argument("--fault-stroke", type=int, default=None, help="1-based stroke of the fault")
     emu.add_argument("--journal", metavar="FILE", default="", help="JSON-lines event journal")
     emu.add_argument("--ready-file", metavar="FILE", default="",
