@@ -176,5 +176,9 @@ def test_view_step_mode_waits_for_the_button():
     assert episodes[1]["seed"] == episodes[0]["seed"] + 1
     # the first episode stopped after 2 strokes: it waited once between them
     assert episodes[0]["iterations"] == 2
+    from reliability.records import OUTCOMES
+
+    assert episodes[0]["outcome"] in OUTCOMES
+    assert f"after 2 iteration(s) ({episodes[0]['outcome']})" in text
     assert "iteration 0 done; click 'Run next iteration'" in text
     assert controls.next_clicks() == len(clicks)

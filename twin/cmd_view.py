@@ -112,7 +112,8 @@ class _Session:
 
 
 def _build(scenario, args, meshcat, seed, classifier=None):
-    """(diagram, done_fn, iteration_fn) of one episode, or of the idle station."""
+    """(diagram, done_fn, iteration_fn, outcome_fn) of one episode, or of the idle station
+    (whose outcome_fn gives None)."""
     from pydrake.systems.framework import DiagramBuilder
     from pydrake.systems.primitives import ConstantVectorSource
 
@@ -129,9 +130,9 @@ def _build(scenario, args, meshcat, seed, classifier=None):
         builder.Connect(idle.get_output_port(), station.GetInputPort(ports.ARM_CYCLE_COMMAND))
         AddEpisodeVisualization(builder, scenario, meshcat, sources=[station])
         diagram = builder.Build()
-        return diagram, (lambda root: False), (lambda root: 0)
+        return diagram, (lambda root: False), (lambda root: 0), (lambda root: None)
     from twin.controller import CONTROLLER_DONE
-    from twin.episode import BuildEpisodeDiagram
+    from twin.episode import BuildEpisodeDiagram, episode_record
 
     ep = BuildEpisodeDiagram(scenario, args.offset, seed, args.variant, meshcat=meshcat,
                              classifier=classifier)
@@ -144,7 +145,10 @@ def _build(scenario, args, meshcat, seed, classifier=None):
     def iteration(root):
         return int(it_port.Eval(ep.controller.GetMyContextFromRoot(root))[0])
 
-    return ep.diagram, done, iteration
+    def outcome(root):
+        return episode_record(ep, root, scenario, args.offset, seed, args.variant).outcome
+
+    return ep.diagram, done, iteration, outcome
 
 
 def serve(scenario, args, meshcat, controls, classifier=None, out=None, on_wait=None):
@@ -173,7 +177,7 @@ def serve(scenario, args, meshcat, controls, classifier=None, out=None, on_wait=
             gamma = controls.gamma_target()
             s = dc.replace(scenario, memory=dc.replace(scenario.memory, gamma_target=gamma))
             try:
-                diagram, done, iteration = _build(s, args, meshcat, seed, classifier)
+                diagram, done, iteration, outcome = _build(s, args, meshcat, seed, classifier)
             except Exception as e:  # the perception model, an impossible offset, ...
                 from perception.model import ModelError
 
@@ -207,10 +211,13 @@ def serve(scenario, args, meshcat, controls, classifier=None, out=None, on_wait=
                     clicks = controls.next_clicks()
                 simulator.AdvanceTo(root.get_time() + chunk)
             finished = done(root)
+            result = outcome(root) if finished else None
             episodes.append({"seed": seed, "gamma_target": gamma, "finished": bool(finished),
-                             "sim_time": root.get_time(), "iterations": iteration(root)})
+                             "sim_time": root.get_time(), "iterations": iteration(root),
+                             "outcome": result})
             print(f"  episode {len(episodes)}: {'finished' if finished else 'interrupted'} "
-                  f"after {iteration(root)} iteration(s), {root.get_time():.2f} s sim",
+                  f"after {iteration(root)} iteration(s)"
+                  + (f" ({result})" if result else "") + f", {root.get_time():.2f} s sim",
                   file=out, flush=True)
             if recorder is not None:
                 recorder.publish()

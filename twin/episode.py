@@ -223,11 +223,20 @@ def run_episode(scenario, offset_mm: float, seed: int, variant: str, *, meshcat=
     if recorder is not None:
         recorder.publish()
     seq = sequencer_of(ep.controller)
+    if not fault and not seq.get_log(seq.GetMyContextFromRoot(root)).done:
+        fault = f"episode not finished by t = {t_max:.2f} s (sim time limit)"
+    return episode_record(ep, root, scenario, offset_mm, seed, variant, fault=fault)
+
+
+def episode_record(ep: EpisodeDiagram, root, scenario, offset_mm: float, seed: int,
+                   variant: str, *, fault: str = "") -> EpisodeRecord:
+    """The EpisodeRecord of `ep` (a BuildEpisodeDiagram result) as its root context `root`
+    stands: the controller's iterations joined with the ground truth of each stroke, and the
+    outcome (`fault` marks a run stopped from outside, e.g. a diverged simulation)."""
+    seq = sequencer_of(ep.controller)
     log = seq.get_log(seq.GetMyContextFromRoot(root))
     truth = ep.truth.strokes(ep.truth.GetMyContextFromRoot(root))
     rows = _records(log, truth, scenario)
-    if not fault and not log.done:
-        fault = f"episode not finished by t = {t_max:.2f} s (sim time limit)"
     outcome, why = _outcome(log, rows, fault)
     return EpisodeRecord(variant=variant, initial_offset_mm=float(offset_mm), seed=int(seed),
                          outcome=outcome, insertions=len(rows), iterations=rows, fault=why)
