@@ -248,8 +248,8 @@ def write_predictions(report: dict, path, path_of: Callable[[str], str] = str) -
         w.writerow(["file", "session", "repeat", "fold", "true", "predicted"]
                    + [f"p_{s:+d}" for s in range(-n, n + 1)])
         for row in rows:
-            w.writerow([path_of(row["file"]), row["session"], row["repeat"], row["fold"], row["true"],
-                        row["predicted"]] + [f"{v:.4f}" for v in row["p"]])
+            w.writerow([path_of(row["file"]), row["session"], row["repeat"], row["fold"],
+                        row["true"], row["predicted"]] + [f"{v:.4f}" for v in row["p"]])
 
 
 def format_cv(report: dict) -> str:
