@@ -38,3 +38,31 @@ def with_model_matrix(scenario, model_dir: str):
     if scenario.memory.counts_file or not exported.is_file():
         return scenario
     return dc.replace(scenario, memory=dc.replace(scenario.memory, counts_file=str(exported)))
+
+
+_CLASSIFIERS: dict = {}  # model folder -> Classifier, loaded once per process (read-only)
+
+
+def scenario_classifier(scenario, domain: str = "twin"):
+    """The perception model for strokes of `domain` (see `model_dir_for`), cached per process
+    so a study worker loads the weights once, not once per episode."""
+    from perception.model import load_model
+
+    key = model_dir_for(scenario, domain)
+    if key not in _CLASSIFIERS:
+        _CLASSIFIERS[key] = load_model(key)
+    return _CLASSIFIERS[key]
+
+
+def perception_for(scenario, hardware: bool):
+    """(scenario, classifier) for a controller perceiving the simulated station's strokes
+    (`hardware` False: the model trained on the twin's strokes) or real ones (True: the model
+    trained on the recordings), with memory.counts_file set to that model's exported p(z|s)
+    when the scenario names none. Simulated strokes are the twin's own, so a perception.session
+    (a real recording setup) is cleared for them."""
+    domain = "real" if hardware else "twin"
+    model_dir = model_dir_for(scenario, domain)
+    scenario = with_model_matrix(scenario, model_dir)
+    if not hardware and scenario.perception.session:
+        scenario = dc.replace(scenario, perception=dc.replace(scenario.perception, session=""))
+    return scenario, scenario_classifier(scenario, domain)

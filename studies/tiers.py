@@ -62,7 +62,7 @@ class PhysicsTier:
         self._run = run_episode
         self._kwargs = {}
         if "classifier" in inspect.signature(run_episode).parameters:
-            from twin.episode import scenario_classifier
+            from perception.selection import scenario_classifier
 
             # The physics station's strokes: the twin-domain model unless model_dir is set.
             self._kwargs["classifier"] = scenario_classifier(self.scenario, "twin")

@@ -43,3 +43,34 @@ def test_controller_uses_only_public_station_ports():
     hw = MakeHardwareStation(s)
     hw_ins = {hw.get_input_port(i).get_name() for i in range(hw.num_input_ports())}
     assert hw_ins <= {c.get_output_port(i).get_name() for i in range(c.num_output_ports())}
+
+
+def test_controller_defaults_follow_the_station_it_drives():
+    """MakeController(scenario, hardware=...) picks the perception model trained on strokes of
+    that kind and the memory's p(z|s) from that model's export (a model reading the other kind
+    of strokes, or a memory trusting another model's p(z|s), stops falsely)."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from perception.selection import model_dir_for
+    from reliability.memory import matrix_from_file
+    from twin.controller import MakeController
+
+    s = LoadScenario()
+    for hardware, domain in ((False, "twin"), (True, "real")):
+        c = MakeController(s, hardware=hardware)
+        expected = Path(model_dir_for(s, domain))
+        perception = c.GetSubsystemByName("perception")
+        assert Path(perception.classifier.model_dir).resolve() == expected.resolve()
+        matrix = c.GetSubsystemByName("memory").policy.matrix
+        want = matrix_from_file(expected / "perception_matrix.json", s.memory.alpha, 3)
+        np.testing.assert_allclose(matrix, want)
+    twin_m = MakeController(s).GetSubsystemByName("memory").policy.matrix
+    real_m = MakeController(s, hardware=True).GetSubsystemByName("memory").policy.matrix
+    assert not np.allclose(twin_m, real_m)  # the two models' p(z|s) differ
+    # A scenario naming a counts file keeps it, whatever the station.
+    real_file = Path(model_dir_for(s, "real")) / "perception_matrix.json"
+    named = LoadScenario(data=f"memory: {{counts_file: '{real_file}'}}")
+    np.testing.assert_allclose(
+        MakeController(named).GetSubsystemByName("memory").policy.matrix, real_m)

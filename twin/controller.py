@@ -1,8 +1,9 @@
 """The controller subdiagram: Algorithm 1 sequencer + PerceptionSystem + MemorySystem.
 
-`MakeController(scenario, variant)` is built once and connects only to the public ports of
-twin/ports.py (input `arm.status`, `tactile.stroke`; output `arm.cycle_command`), so the same
-controller runs against the simulated station, the hardware emulator or the real rig.
+`MakeController(scenario, variant, hardware=...)` is built once and connects only to the public
+ports of twin/ports.py (input `arm.status`, `tactile.stroke`; output `arm.cycle_command`), so the
+same controller runs against the simulated station, the hardware emulator or the real rig;
+`hardware` only picks which perception model (and its p(z|s)) reads the strokes.
 
 Algorithm 1 on the port contract, one cycle per iteration i (0-based):
   request cycle seq = i + 1 with lateral move u_i·δ (u_0 = 0) → wait for `arm.status`
@@ -195,21 +196,31 @@ def make_policy(scenario, variant: str):
     return policy_from_scenario(variant, scenario)
 
 
-def MakeController(scenario, variant: str = "with_memory", *, classifier=None, policy=None,
-                   name: str = "controller"):
+def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = False,
+                   classifier=None, policy=None, name: str = "controller"):
     """The controller Diagram. Inputs `arm.status`, `tactile.stroke`; outputs
     `arm.cycle_command`, `controller.done`, `controller.log` and the perception/memory signals.
 
-    `classifier`: a perception.model.Classifier (default: the scenario's model); `policy`: a
-    reliability.memory policy (default: `variant` with the scenario's memory settings).
+    `hardware`: the station it will drive, as in `MakeStation(scenario, hardware=...)`. It
+    picks the default perception: for the simulated station the model trained on the twin's own
+    strokes, for hardware the model trained on the real recordings (`perception.model_dir`
+    overrides both), and the memory's p(z|s) is that model's export unless
+    `memory.counts_file` names one (`perception.selection.perception_for`). A perception model
+    reading strokes of the other kind misreads them, and a memory trusting another model's
+    p(z|s) stops falsely.
+    `classifier`: a perception.model.Classifier used as given (the memory's p(z|s) is then
+    `memory.counts_file`, or the study's counts); `policy`: a reliability.memory policy
+    (default: `variant` with the scenario's memory settings).
     """
+    from perception.selection import perception_for
     from perception.system import PerceptionSystem
     from reliability.system import MemorySystem
 
+    if classifier is None:
+        scenario, classifier = perception_for(scenario, hardware)
     if policy is None:
         policy = make_policy(scenario, variant)
     builder = DiagramBuilder()
-    # classifier None: the scenario's model folder (perception.model_dir, "" = shipped model)
     perception = builder.AddNamedSystem(
         "perception", PerceptionSystem.from_scenario(scenario, classifier))
     memory = builder.AddNamedSystem("memory", MemorySystem(policy))

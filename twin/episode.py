@@ -21,7 +21,7 @@ import time
 import numpy as np
 from pydrake.systems.framework import EventStatus, LeafSystem
 
-from perception.selection import model_dir_for, with_model_matrix
+from perception.selection import perception_for, scenario_classifier  # noqa: F401 (re-export)
 from reliability.records import EpisodeRecord, IterationRecord, classify_outcome
 from twin import ports
 from twin.controller import (
@@ -104,20 +104,6 @@ def _check_variant(variant):
             raise ValueError(f"variant {variant!r}: must be one of {', '.join(POLICIES)}")
 
 
-_CLASSIFIERS: dict = {}  # model folder -> Classifier, loaded once per process (read-only)
-
-
-def scenario_classifier(scenario, domain: str = "twin"):
-    """The perception model for strokes of `domain` (see `model_dir_for`), cached per process
-    so a study worker loads the weights once, not once per episode."""
-    from perception.model import load_model
-
-    key = model_dir_for(scenario, domain)
-    if key not in _CLASSIFIERS:
-        _CLASSIFIERS[key] = load_model(key)
-    return _CLASSIFIERS[key]
-
-
 def BuildEpisodeDiagram(scenario, offset_mm: float, seed: int, variant: str, meshcat=None,
                         classifier=None) -> EpisodeDiagram:
     """Station at `offset_mm` (sensor noise seeded by `seed`) + controller + truth recorder.
@@ -128,9 +114,8 @@ def BuildEpisodeDiagram(scenario, offset_mm: float, seed: int, variant: str, mes
 
     _check_variant(variant)
     if classifier is None:
-        classifier = scenario_classifier(scenario, "twin")
-        scenario = with_model_matrix(scenario, model_dir_for(scenario, "twin"))
-    if scenario.perception.session:
+        scenario, classifier = perception_for(scenario, hardware=False)
+    elif scenario.perception.session:
         # perception.session names a real recording setup; the simulated station's strokes are
         # the twin's own, read on the model's anchor scale.
         scenario = dc.replace(scenario, perception=dc.replace(scenario.perception, session=""))
@@ -290,12 +275,11 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
     _check_variant(variant)
     h = scenario.hardware
     if classifier is None:
-        classifier = scenario_classifier(scenario, "real")
-        scenario = with_model_matrix(scenario, model_dir_for(scenario, "real"))
+        scenario, classifier = perception_for(scenario, hardware=True)
     builder = DiagramBuilder()
     station = builder.AddNamedSystem("station", MakeHardwareStation(scenario))
     controller = builder.AddNamedSystem(
-        "controller", MakeController(scenario, variant, classifier=classifier))
+        "controller", MakeController(scenario, variant, hardware=True, classifier=classifier))
     ConnectController(builder, station, controller)
     diagram = builder.Build()
     simulator = Simulator(diagram)
