@@ -262,3 +262,39 @@ def test_faults_can_be_injected_over_the_protocol(emulator):
     out = run_cycles(hil_scenario(emu.info), [0.0])
     assert out["fault"][0] == ports.ErrorCode.SENSOR_LINK
     assert "garbled stream" in out["fault"][1]
+
+
+def test_a_stroke_before_any_sample_is_zeroed_on_its_first_sample():
+    """The tactile driver zeroes each stroke at its start; when no sample has arrived yet the
+    first sample of the stroke is the zero (not (0, 0, 0), which kept the raw bias)."""
+    from twin.hardware import STROKE_CONTROL, SerialTactileSensor, TactileState
+
+    class FakeSerial:
+        def __init__(self, chunks):
+            self.chunks = list(chunks)
+
+        def read(self, _n):
+            return self.chunks.pop(0) if self.chunks else b""
+
+        def close(self):
+            pass
+
+    sensor = SerialTactileSensor(LoadScenario())
+    ctx = sensor.CreateDefaultContext()
+    ctx.SetAbstractState(0, TactileState(last_sample_wall=time.monotonic()))
+    sensor._serial = FakeSerial([b"120 -80 40\n121 -78 43\n", b"", b"122 -80 40\n"])
+    control = sensor.GetInputPort(STROKE_CONTROL)
+    for active in (1, 1, 0):  # stroke 1 starts with no sample seen, runs, ends
+        control.FixValue(ctx, [1.0, float(active), 0.0])
+        sensor._DoPoll(ctx, ctx.get_mutable_state())
+    stroke = sensor.GetOutputPort(ports.TACTILE_STROKE).Eval(ctx)
+    assert stroke.seq == 1
+    np.testing.assert_allclose(stroke.counts, [[0, 0, 0], [1, 2, 3]])
+    # The next stroke starts with a sample in hand: zeroed on the latest one, as before.
+    sensor._serial = FakeSerial([b"", b"125 -80 41\n"])
+    for active in (1, 1, 0):
+        control.FixValue(ctx, [2.0, float(active), 0.0])
+        sensor._DoPoll(ctx, ctx.get_mutable_state())
+    stroke = sensor.GetOutputPort(ports.TACTILE_STROKE).Eval(ctx)
+    assert stroke.seq == 2
+    np.testing.assert_allclose(stroke.counts, [[3, 0, 1]])

@@ -197,6 +197,9 @@ class ArmClient:
 class TactileState:
     raw: tuple = (0.0, 0.0, 0.0)  # latest raw sample (counts)
     zero: tuple = (0.0, 0.0, 0.0)  # raw sample at the current stroke's start
+    # A stroke that starts before any sample has arrived is zeroed on its first sample, not on
+    # the (0, 0, 0) placeholder (which would leave the sensor's raw bias in the series).
+    zero_pending: bool = False
     have_sample: bool = False
     last_sample_wall: float = 0.0  # time.monotonic() of the latest sample
     recording: bool = False
@@ -278,8 +281,8 @@ class SerialTactileSensor(LeafSystem):
         t = context.get_time()
         # Stroke edges come from the arm driver; zero at the start, publish at the end.
         if active and not s.recording:
-            s = dc.replace(s, recording=True, seq=seq, samples=(), zero=s.raw, t_start=t,
-                           bad_lines=0, force=0.0)
+            s = dc.replace(s, recording=True, seq=seq, samples=(), zero=s.raw,
+                           zero_pending=not s.have_sample, t_start=t, bad_lines=0, force=0.0)
         elif not active and s.recording and aborted:
             s = dc.replace(s, recording=False, samples=())  # an aborted stroke is not published
         elif not active and s.recording:
@@ -309,6 +312,7 @@ class SerialTactileSensor(LeafSystem):
         *lines, rest = data.split(b"\n")
         samples = list(s.samples)
         raw, have, last, bad, force = s.raw, s.have_sample, s.last_sample_wall, s.bad_lines, s.force
+        zero, zero_pending = s.zero, s.zero_pending
         for line in lines:
             if not line.strip():
                 continue
@@ -326,11 +330,14 @@ class SerialTactileSensor(LeafSystem):
                 break
             raw, have = tuple(values.tolist()), True
             if s.recording:
-                zeroed = values - np.asarray(s.zero)
+                if zero_pending:
+                    zero, zero_pending = raw, False
+                zeroed = values - np.asarray(zero)
                 samples.append(tuple(zeroed.tolist()))
                 force = max(force, force_from_counts(zeroed, self._hw.counts_per_newton))
         return dc.replace(s, raw=raw, have_sample=have, last_sample_wall=last, bad_lines=bad,
-                          samples=tuple(samples), force=force, pending=rest[-4096:])
+                          samples=tuple(samples), force=force, pending=rest[-4096:], zero=zero,
+                          zero_pending=zero_pending)
 
     def _CalcCounts(self, context, output):
         s = self._get(context)
