@@ -143,6 +143,23 @@ def _parse_value(token: str, path: Path, lineno: int) -> float:
         raise DataError(f"{path}:{lineno}: not a number: {token!r}") from None
 
 
+def repaired_in_memory(values: np.ndarray, where: str,
+                       max_bad_fraction: float = MAX_BAD_FRACTION) -> np.ndarray:
+    """An in-memory (L, C) series with the file policy applied: isolated NaN/inf samples
+    repaired, more than `max_bad_fraction` of them (or an unrepairable channel) a ValueError
+    naming `where` (a series index, a stroke)."""
+    bad = int((~np.isfinite(values).all(axis=1)).sum())
+    if not bad:
+        return values
+    if bad > max_bad_fraction * values.shape[0]:
+        raise ValueError(f"{where}: {bad} of {values.shape[0]} samples are NaN/inf (more than "
+                         f"{max_bad_fraction:.0%})")
+    try:
+        return repair_bad_samples(values)
+    except ValueError as e:
+        raise ValueError(f"{where}: cannot repair NaN samples: {e}") from None
+
+
 def repair_bad_samples(values: np.ndarray) -> np.ndarray:
     """Replace non-finite values by linear interpolation per channel (nearest at the ends).
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from perception.data import fix_length, repair_bad_samples
+from perception.data import fix_length, repaired_in_memory
 from perception.tcn import (
     CONFIG_NAME,
     LastStepEnsemble,
@@ -220,9 +220,7 @@ class Classifier:
         for i, s in enumerate(items):
             if s.ndim != 2 or s.shape[1] != c or s.shape[0] < 1:
                 raise ValueError(f"series {i}: shape {s.shape}, expected (L, {c})")
-            if not np.isfinite(s).all():
-                s = repair_bad_samples(s)
-            out[i], _ = fix_length(s, length)
+            out[i], _ = fix_length(repaired_in_memory(s, f"series {i}"), length)
         return out
 
     def member_logits(self, series_batch) -> np.ndarray:

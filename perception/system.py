@@ -18,7 +18,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
-from perception.data import MAX_BAD_FRACTION
+from perception.data import MAX_BAD_FRACTION, repaired_in_memory
 from twin.ports import TACTILE_STROKE, StrokeSeries
 
 PERCEPTION_STATUS = "perception.status"  # vector 2: [stroke_seq, z]
@@ -35,10 +35,7 @@ def classify_stroke(classifier, stroke: StrokeSeries, *,
     if counts.ndim != 2 or counts.shape[1] != 3 or counts.shape[0] < 1:
         raise ValueError(f"stroke {stroke.seq}: counts shape {counts.shape}, expected (T, 3) "
                          "with T >= 1")
-    bad = int((~np.isfinite(counts).all(axis=1)).sum())
-    if bad > max_bad_fraction * counts.shape[0]:
-        raise ValueError(f"stroke {stroke.seq}: {bad} of {counts.shape[0]} samples are NaN/inf "
-                         f"(more than {max_bad_fraction:.0%})")
+    counts = repaired_in_memory(counts, f"stroke {stroke.seq}", max_bad_fraction)
     # A live stroke names no recording session of its own: a model trained with session
     # transitions (perception/sessions.py) reads it on its anchor session's scale unless the
     # scenario names the session the setup is in.

@@ -108,6 +108,13 @@ def test_classifier_accepts_single_series_and_ragged_lists(toy_result):
         clf.predict(np.zeros((2, 24, 4)))
     with pytest.raises(ValueError, match=r"series 1: shape \(5,\)"):
         clf.predict([ds.series[0], np.zeros(5)])
+    # The loader's NaN policy holds in memory too: more than 10 % bad samples is an error
+    # naming the series, whatever the input form.
+    mostly_nan = ds.series[1].copy()
+    mostly_nan[: len(mostly_nan) // 2] = np.nan
+    for batch in ([ds.series[0], mostly_nan], np.stack([ds.series[0], mostly_nan])):
+        with pytest.raises(ValueError, match=r"series 1: \d+ of \d+ samples are NaN/inf"):
+            clf.predict(batch)
 
 
 def test_load_model_errors(tmp_path):
