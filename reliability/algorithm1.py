@@ -77,6 +77,13 @@ def run_matrix_episodes(policy, s0_array, rng, truth_matrix=None, truth_kernel=N
     `record_iterations` also (B, K) arrays `action`, `true_status`, `perception`, `estimate`,
     `reliability` (entries after the stop are -99 / nan).
     """
+    if not isinstance(rng, np.random.Generator):
+        # An int seeds a Generator (numpy's convention); None would be an unseeded run.
+        if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool) and rng >= 0:
+            rng = np.random.default_rng(int(rng))
+        else:
+            raise bf.FilterError(f"rng must be a numpy Generator or an integer seed >= 0, "
+                                 f"got {rng!r}")
     M, T = _truth(policy, truth_matrix, truth_kernel)
     n, K = policy.n, policy.max_iterations
     size = 2 * n + 1

@@ -132,13 +132,28 @@ def _check_perceptions(z, n: int) -> np.ndarray:
     return za.astype(np.int64)
 
 
+def _check_belief(P) -> np.ndarray:
+    """P as a float array of beliefs (last axis = the 2n+1 statuses): finite and non-negative,
+    else FilterError. A NaN belief would otherwise pass for an impossible perception and
+    restart silently (zero mass)."""
+    P = np.asarray(P, dtype=float)
+    if P.ndim < 1:
+        raise FilterError(f"a belief is an array of 2n+1 entries, got the scalar {P!r}")
+    # One reduction: min() propagates NaN, so this refuses NaN and negative entries (update
+    # also refuses an infinite total); the filter is memory-bound, a second pass costs ~20 %.
+    if P.size and not P.min() >= 0:
+        raise FilterError("belief entries must be finite and >= 0 (got NaN or a negative "
+                          "value)")
+    return P
+
+
 def shift(P, u, n: int = None) -> np.ndarray:
     """Eq. 1: P̃(s) = P(s - u) where s - u ∈ S, else 0; the mass pushed past ±n is dropped.
 
     `u` is one int or one per belief of the batch. The result is *not* renormalised (as in the
     study; `update` normalises).
     """
-    P = np.asarray(P, dtype=float)
+    P = _check_belief(P)
     size = P.shape[-1]
     n = n_of(size) if n is None else int(n)
     if size != 2 * n + 1:
@@ -193,7 +208,7 @@ def predict(P, u, kernel=None, boundary: str = "drop") -> np.ndarray:
         if boundary == "clip":
             return shift_clipped(P, u)
         raise FilterError(f"boundary = {boundary!r} must be one of {BOUNDARIES}")
-    P = np.asarray(P, dtype=float)
+    P = _check_belief(P)
     n = n_of(P.shape[-1])
     if kernel.shape != (4 * n + 1, 2 * n + 1, 2 * n + 1):
         raise FilterError(f"transition kernel shape {kernel.shape} does not fit n = {n}")
@@ -209,23 +224,26 @@ def update(P_tilde, z, M):
     Zero mass (the perception is impossible under P̃) restarts from the normalised column
     p(z|·), or the uniform belief where that column is zero too (module docstring).
     """
-    P = np.asarray(P_tilde, dtype=float)
-    M = np.asarray(M, dtype=float)
+    P = _check_belief(P_tilde)
+    M = validate_matrix(M)
     size = P.shape[-1]
     if M.shape != (size, size):
         raise FilterError(f"perception matrix shape {M.shape} does not fit beliefs of {size}")
     n = n_of(size)
     za = _check_perceptions(z, n)
-    if za.ndim == 0:
-        unnorm = P * M[:, int(za) + n]
-    else:
-        if P.ndim != 2 or za.shape != (P.shape[0],):
-            raise FilterError(f"{za.shape} perceptions for beliefs of shape {P.shape}")
-        unnorm = np.take(M.T, za + n, axis=0)  # (B, S) likelihood rows, then in place
-        np.multiply(P, unnorm, out=unnorm)
-    # einsum and in-place division: a 1e6-row reduction without the temporaries of sum().
-    total = np.einsum("...s->...", unnorm)[..., None]
-    zero = ~(total > 0)  # also catches NaN
+    if za.ndim != 0 and (P.ndim != 2 or za.shape != (P.shape[0],)):
+        raise FilterError(f"{za.shape} perceptions for beliefs of shape {P.shape}")
+    with np.errstate(invalid="ignore"):  # inf · 0 = NaN: refused just below, not warned
+        if za.ndim == 0:
+            unnorm = P * M[:, int(za) + n]
+        else:
+            unnorm = np.take(M.T, za + n, axis=0)  # (B, S) likelihood rows, then in place
+            np.multiply(P, unnorm, out=unnorm)
+        # einsum and in-place division: a 1e6-row reduction without the temporaries of sum().
+        total = np.einsum("...s->...", unnorm)[..., None]
+    if not np.isfinite(total).all():
+        raise FilterError("belief entries must be finite (an infinite entry)")
+    zero = ~(total > 0)
     if P.ndim == 1:
         if not zero[0]:
             return unnorm / total, False
@@ -249,7 +267,7 @@ def _restart(like):
 
 def estimate(P):
     """(ŝ, γ): ŝ = argmax P as a status -n..n (ties: lowest status wins), γ = max P."""
-    P = np.asarray(P, dtype=float)
+    P = _check_belief(P)
     n = n_of(P.shape[-1])
     idx = np.argmax(P, axis=-1)
     if P.ndim == 1:

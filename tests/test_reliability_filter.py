@@ -135,3 +135,47 @@ def test_bad_perception_and_action():
         bf.shift(P, 1.5)
     with pytest.raises(bf.FilterError, match="alpha"):
         bf.matrix_from_counts(bf.STUDY_COUNTS, alpha=-1)
+
+
+@pytest.mark.parametrize("fn", [lambda P: bf.shift(P, 1), lambda P: bf.update(P, 0, M),
+                                lambda P: bf.estimate(P), lambda P: bf.predict(P, 1),
+                                lambda P: bf.shift_clipped(P, 1)])
+@pytest.mark.parametrize("bad", [np.nan, -0.1])
+def test_bad_beliefs_are_errors_not_a_restart(fn, bad):
+    """A NaN or negative belief is bad input: a FilterError, never the zero-mass restart that
+    an impossible perception legitimately gets (an infinite entry: next test)."""
+    P = bf.uniform_belief(3)
+    P[2] = bad
+    batch = np.tile(bf.uniform_belief(3), (4, 1))
+    batch[3, 5] = bad
+    for b in (P, batch):
+        with pytest.raises(bf.FilterError, match="finite and >= 0"):
+            fn(b)
+
+
+def test_update_refuses_an_infinite_belief_and_a_bad_matrix():
+    P = bf.uniform_belief(3)
+    P[1] = np.inf
+    with pytest.raises(bf.FilterError, match="finite"):
+        bf.update(P, 0, M)
+    bad = M.copy()
+    bad[0, 0] = 5.0
+    with pytest.raises(bf.FilterError, match="probabilities in"):
+        bf.update(bf.uniform_belief(3), 0, bad)
+    with pytest.raises(bf.FilterError, match="probabilities in"):
+        bf.update(bf.uniform_belief(3), 0, -M)
+    with pytest.raises(bf.FilterError, match="scalar"):
+        bf.estimate(0.5)
+
+
+def test_matrix_episodes_take_a_generator_or_a_seed():
+    from reliability.algorithm1 import run_matrix_episodes
+    from reliability.memory import make_policy
+
+    pol = make_policy("with_memory", M)
+    a = run_matrix_episodes(pol, [0, 2, -3], 7)
+    b = run_matrix_episodes(pol, [0, 2, -3], np.random.default_rng(7))
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    for rng in (None, -1, 1.5):
+        with pytest.raises(bf.FilterError, match="integer seed"):
+            run_matrix_episodes(pol, [0], rng)
