@@ -210,3 +210,18 @@ def test_nan_state_fails_the_monitor_with_a_clear_message(scenario):
     monitor.poses_input.FixValue(ctx, [RigidTransform([float("nan"), 0.0, 0.0])] * n)
     with pytest.raises(RuntimeError, match="diverged.*NaN"):
         monitor.EvalUniquePeriodicDiscreteUpdate(ctx)
+
+
+def test_sensor_noise_follows_the_scenario_seed_unless_given():
+    import dataclasses as dc
+
+    import numpy as np
+
+    from twin.scenario import LoadScenario
+    from twin.station import run_cycle
+
+    s = LoadScenario()
+    s7 = dc.replace(s, random_seed=7)
+    a = run_cycle(s7, 0.9)["series"].counts  # seed None: scenario.random_seed = 7
+    assert np.array_equal(a, run_cycle(s, 0.9, seed=7)["series"].counts)
+    assert not np.array_equal(a, run_cycle(s7, 0.9, seed=0)["series"].counts)

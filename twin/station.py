@@ -673,12 +673,13 @@ def _add_joint_control(builder, plant, arm, scenario, q0, primitive):
 
 
 def MakeStation(scenario, hardware: bool = False, meshcat=None, offset_mm: float = 0.0,
-                seed: int = 0, with_sensor: bool = True):
+                seed: int | None = None, with_sensor: bool = True):
     """The station Diagram, FFC starting `offset_mm` right of the slot centre at approach height.
 
-    `seed` seeds the sensor's noise. Ports: exactly twin.ports.PUBLIC_PORTS plus `truth.*`
-    (truth.tip_xz: mean x and the shallowest corner's z of the FFC tip, m). Without a sensor
-    (`with_sensor=False`) the `tactile.*` outputs are absent.
+    `seed` seeds the sensor's noise (None: the scenario's random_seed). Ports: exactly
+    twin.ports.PUBLIC_PORTS plus `truth.*` (truth.tip_xz: mean x and the shallowest corner's z
+    of the FFC tip, m). Without a sensor (`with_sensor=False`) the `tactile.*` outputs are
+    absent.
     """
     if hardware:
         from twin.hardware import MakeHardwareStation
@@ -765,7 +766,8 @@ def MakeStation(scenario, hardware: bool = False, meshcat=None, offset_mm: float
     if with_sensor:
         from twin.sensor import MagneticTactileSensor
 
-        sensor = builder.AddSystem(MagneticTactileSensor(scenario.sensor, seed))
+        sensor = builder.AddSystem(MagneticTactileSensor(
+            scenario.sensor, scenario.random_seed if seed is None else seed))
         sensor.set_name("sensor")
         builder.Connect(monitor.deformation_output, sensor.deformation_input)
         builder.Connect(primitive.stroke_state_output, sensor.stroke_state_input)
@@ -792,8 +794,8 @@ def cycle_duration(scenario, lateral_move_mm: float) -> float:
     return cycle_times(scenario, lateral_move_mm)[-1]
 
 
-def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0, seed: int = 0,
-              meshcat=None, log_period: float = 0.0) -> dict:
+def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0,
+              seed: int | None = None, meshcat=None, log_period: float = 0.0) -> dict:
     """Build a station at `offset_mm`, run one cycle moving by `lateral_move_mm`, return results.
 
     Returns a dict:
