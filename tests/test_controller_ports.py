@@ -74,3 +74,19 @@ def test_controller_defaults_follow_the_station_it_drives():
     named = LoadScenario(data=f"memory: {{counts_file: '{real_file}'}}")
     np.testing.assert_allclose(
         MakeController(named).GetSubsystemByName("memory").policy.matrix, real_m)
+
+
+def test_controller_refuses_perception_and_regions_of_different_sizes():
+    import numpy as np
+    import pytest
+
+    from twin.controller import MakeController
+
+    class Five:  # a classifier of statuses -2..2
+        n = 2
+
+        def predict(self, batch):
+            return np.zeros(len(batch), dtype=int), np.full((len(batch), 5), 0.2)
+
+    with pytest.raises(ValueError, match=r"regions.n = 3, perception model n = 2"):
+        MakeController(LoadScenario(), classifier=Five())

@@ -220,6 +220,12 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
         scenario, classifier = perception_for(scenario, hardware)
     if policy is None:
         policy = make_policy(scenario, variant)
+    # Perception, memory and regions must agree on n when built, not at the first z = ±n.
+    sizes = {"regions.n": scenario.regions.n, "perception model n": getattr(classifier, "n", None),
+             "memory policy n": getattr(policy, "n", None)}
+    if len({v for v in sizes.values() if v is not None}) > 1:
+        raise ValueError("controller: statuses disagree: "
+                         + ", ".join(f"{k} = {v}" for k, v in sizes.items() if v is not None))
     builder = DiagramBuilder()
     perception = builder.AddNamedSystem(
         "perception", PerceptionSystem.from_scenario(scenario, classifier))

@@ -9,7 +9,8 @@ opened in an initialization event, so building the diagram touches no I/O:
   `x y z` counts as in the published recordings (CRLF or LF). It keeps the latest raw sample, zeroes
   the counts at the start of a stroke, records the stroke's series and publishes it when the stroke
   ends. Stalled stream (no sample for `stall_timeout` s), dropped link, unparseable/NaN lines and
-  saturated samples are reported on `tactile.health`.
+  saturated samples are reported on the driver's `hw.tactile_health` port (and as the station's
+  fault, `arm.status` error code).
 - `ArmCycleDriver`: a TCP client of the arm controller speaking the JSON-lines protocol below. It
   turns each `arm.cycle_command` request into the study's cycle (Fig. 6C): translate by the lateral
   move, descend (the stroke; tactile recording on), ascend. Every command passes the safety checks

@@ -43,6 +43,7 @@ TRUTH_STATUS = "truth.status"  # vector 1: region status s(e) in -n..n
 TRUTH_INSERTED = "truth.inserted"  # vector 1: last stroke 1 inserted, 0 blocked, -1 none yet
 TRUTH_PAD_DEFORMATION = "truth.pad_deformation"  # vector 6: bushing x y z (m), r p y (rad)
 TRUTH_PAD_WRENCH = "truth.pad_wrench"  # vector 6: torque (N·m) then force (N), pad frame
+TRUTH_TIP_XZ = "truth.tip_xz"  # vector 2: FFC tip mean x, shallowest corner z (m, world)
 
 
 class Phase:

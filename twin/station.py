@@ -391,7 +391,7 @@ def _make_monitor_class():
                 prerequisites_of_calc={self.discrete_state_ticket(self._state)})
             self.pose_output = self.DeclareVectorOutputPort(
                 ports.ARM_POSE_MEASURED, 6, self._CalcPose)
-            self.tip_output = self.DeclareVectorOutputPort("truth.tip_xz", 2, self._CalcTip)
+            self.tip_output = self.DeclareVectorOutputPort(ports.TRUTH_TIP_XZ, 2, self._CalcTip)
             self.DeclarePeriodicDiscreteUpdateEvent(
                 scenario.motion.monitor_period, 0.0, self._DoCheck)
 
@@ -828,7 +828,7 @@ def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0,
     period = log_period or 1.0 / scenario.sensor.sample_rate
     logs = {name: LogVectorOutput(station.GetOutputPort(name), builder, period)
             for name in (ports.TRUTH_PAD_DEFORMATION, ports.TRUTH_PAD_WRENCH, ports.STROKE_ACTIVE,
-                         ports.TRUTH_OFFSET_MM, "truth.tip_xz")}
+                         ports.TRUTH_OFFSET_MM, ports.TRUTH_TIP_XZ)}
     diagram = builder.Build()
     simulator = Simulator(diagram)
     ApplySimulatorConfig(scenario.simulator_config, simulator)
@@ -855,7 +855,7 @@ def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0,
     deformation = data[ports.TRUTH_PAD_DEFORMATION].data().T[active]
     wrench = data[ports.TRUTH_PAD_WRENCH].data().T[active]
     offsets = data[ports.TRUTH_OFFSET_MM].data()[0][active]
-    tip = data["truth.tip_xz"].data().T[active]
+    tip = data[ports.TRUTH_TIP_XZ].data().T[active]
     inserted = station.GetOutputPort(ports.TRUTH_INSERTED).Eval(station_context)[0]
     r = scenario.regions
     from twin.regions import status_of_offset
