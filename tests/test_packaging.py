@@ -45,3 +45,16 @@ def test_package_xml_names_the_model_package(repo_root):
     from twin.models import PACKAGE_NAME, model_package_dir
 
     assert f"<name>{PACKAGE_NAME}</name>" in (model_package_dir() / "package.xml").read_text()
+
+
+def test_readme_python_example_runs_an_episode(repo_root, tmp_path):
+    """The README's "From Python" block, run as a user would paste it."""
+    readme = (repo_root / "README.md").read_text()
+    (block,) = re.findall(r"```python\n(.*?)\n```", readme, flags=re.S)
+    script = tmp_path / "example.py"
+    script.write_text(block + "\n")
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                       timeout=300, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    lines = r.stdout.strip().splitlines()
+    assert lines[-1].startswith("stopped") and len(lines) >= 2  # offset 0.9 mm: R1, then M
