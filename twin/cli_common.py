@@ -16,31 +16,27 @@ class CliError(Exception):
     """A user-facing error: printed as `ffc-twin: error: ...`, exit status 2."""
 
 
-def seed_type(text: str) -> int:
-    """argparse type of every `--seed`: numpy's SeedSequence takes integers >= 0 only, so a
-    negative seed is refused before any output is written."""
-    import argparse
+def _int_at_least(minimum: int):
+    def parse(text: str) -> int:
+        import argparse
 
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {value}")
-    return value
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"must be an integer >= {minimum}, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {value}")
+        return value
+
+    return parse
 
 
-def positive_int(text: str) -> int:
-    """argparse type of a count that must be >= 1 (trials, repeats, threads, ...)."""
-    import argparse
-
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value}")
-    return value
+# argparse type of every `--seed`: numpy's SeedSequence takes integers >= 0 only, so a negative
+# seed is refused before any output is written.
+seed_type = _int_at_least(0)
+# argparse type of a count that must be >= 1 (trials, repeats, threads, ...).
+positive_int = _int_at_least(1)
 
 
 def out_dir_type(text: str) -> str:
