@@ -48,7 +48,7 @@ def load_model_and_data(args, scenario):
             raise CliError(f"none of the series in {', '.join(args.data)} is in the model's "
                            f"{args.split} split")
         ds = ds.subset(keep)
-    elif (seen := training_overlap(model_dir, ds)):
+    elif (seen := training_overlap(model_dir, ds.hashes)):
         import sys
 
         print(f"note: {seen} of the {len(ds)} series were in this model's training split "
@@ -77,14 +77,15 @@ def unknown_sessions(clf, ds) -> dict:
     return dict(sorted(collections.Counter(s for s in ds.sessions() if s not in known).items()))
 
 
-def training_overlap(model_dir, ds) -> int:
-    """How many series of `ds` the model trained on (by content hash, its split.json); 0 when
-    the model has no readable split.json."""
+def training_overlap(model_dir, hashes) -> int:
+    """How many of the series with content `hashes` (`Dataset.hashes`) the model in
+    `model_dir` trained on (its split.json); 0 when it has no readable split.json."""
     import json
+    from pathlib import Path
 
     try:
-        split = json.loads((model_dir / "split.json").read_text())
+        split = json.loads((Path(model_dir) / "split.json").read_text())
         trained = {item["sha1"] for item in split["train"]}
     except (OSError, KeyError, TypeError, json.JSONDecodeError):
         return 0
-    return sum(h in trained for h in ds.hashes)
+    return sum(h in trained for h in hashes)

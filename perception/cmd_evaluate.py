@@ -56,6 +56,6 @@ def run(args) -> int:
                    "macro_f1": result["macro_f1"], "padded": result["padded"],
                    "duplicates_dropped": result["duplicates_dropped"],
                    "misclassified": result["misclassified"], "model": str(model_dir),
-                   "split": args.split, "in_training_split": training_overlap(model_dir, ds),
+                   "split": args.split, "in_training_split": training_overlap(model_dir, ds.hashes),
                    "sessions_not_trained_on": unknown_sessions(clf, ds)})
     return 0

@@ -116,6 +116,7 @@ class Bank:
         self.series = np.ascontiguousarray(data.series, dtype=np.float32)
         self.labels = np.asarray(data.labels, dtype=np.int64)
         self.files = [Path(f).name for f in data.files]
+        self.hashes = list(data.hashes)  # content hashes, to match a model's split.json
         # Recording session of each series (file-name date, else the folder): a model trained
         # with session transitions perceives each in its own session's labels, the labels the
         # bank's index gives it.

@@ -219,6 +219,13 @@ def prepare(args):
         notes.append(f"bank: {len(bank)} series, "
                      + ("offsets from meta.csv" if bank.has_offsets else "per region (no "
                         "meta.csv)"))
+        from perception.cmd_common import training_overlap
+
+        seen = training_overlap(mdir, bank.hashes)
+        if seen:
+            notes.append(f"bank: {seen} of its {len(bank)} series were in the model's training "
+                         "split (split.json): the TCN reads them better than strokes it never "
+                         "saw; a bank of held-out recordings measures perception as deployed")
     if tier == "physics" and not physics_available():
         raise CliError("the physics tier needs twin/episode.py (run_episode), which this build "
                        "does not have yet; use --perception matrix or --sensor bank:DIR")
@@ -314,6 +321,8 @@ def run(args) -> int:
                 "bank": spec.bank_dir or "–", "bank_neighbors": spec.bank_neighbors,
                 "units_run_now": run_fig["tasks_run"], "units_resumed": done_before,
                 "busy_s": round(run_fig["busy_s"], 3)}
+        if notes:
+            info["notes"] = "; ".join(notes)
         full = report.build(store, out_dir, scenario, tier=spec.tier, variants=spec.variants,
                             offset_range_mm=spec.offset_range_mm, wall_s=wall, info=info,
                             replay_html=replay_html)

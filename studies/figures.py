@@ -39,8 +39,25 @@ def _upto(series):
     return np.asarray(series["iteration"][:last]), last
 
 
-def draw_panel(ax, letter, series, gamma_target=None):
+# Per-iteration proportions from fewer strokes than this are drawn hollow: a late iteration
+# reached by one stuck trial swings between 0 and 1 and must not read as a trend.
+FEW_STROKES = 10
+
+
+def _mark_few(ax, it, y, strokes):
+    few = (strokes < FEW_STROKES) & np.isfinite(y)
+    if few.any():
+        ax.plot(it[few], y[few], "o", mfc="white", mec="black", ms=7, zorder=5,
+                label=f"from < {FEW_STROKES} strokes")
+
+
+def draw_panel(ax, letter, series, gamma_target=None, upto=None):
+    """One Fig. 7 panel of one variant; `upto`: iterations shown (default: up to the last with
+    strokes), the same for every variant of a figure."""
     it, k = _upto(series)
+    if upto is not None:
+        k = min(int(upto), len(series["iteration"]))
+        it = np.asarray(series["iteration"][:k])
     g = {key: np.asarray(v[:k], dtype=float) for key, v in series.items() if key != "iteration"}
     if letter == "A":
         if not np.any(g["revisions"] > 0):
@@ -56,6 +73,7 @@ def draw_panel(ax, letter, series, gamma_target=None):
     elif letter == "B":
         ax.plot(it, g["perception_accuracy"], "s--", label="perception z")
         ax.plot(it, g["memory_accuracy"], "o-", label="memory ŝ")
+        _mark_few(ax, it, g["memory_accuracy"], g["strokes"])
         ax.set_ylabel("accuracy")
         ax.set_ylim(0, 1.05)
     elif letter == "C":
@@ -66,6 +84,7 @@ def draw_panel(ax, letter, series, gamma_target=None):
             ax.plot(it, g["reliability_correct"], "o-", label="correct estimates")
             ax.plot(it, g["reliability_incorrect"], "x--", label="incorrect estimates")
             ax.plot(it, g["reliability_all"], "s:", label="all estimates")
+            _mark_few(ax, it, g["reliability_all"], g["strokes"])
             if gamma_target is not None:
                 ax.axhline(gamma_target, color="grey", lw=0.8, label=f"γ target {gamma_target}")
         ax.set_ylabel("mean reliability γ")
@@ -93,13 +112,19 @@ def draw_panel(ax, letter, series, gamma_target=None):
         ax.legend(fontsize=7, loc="lower right")
 
 
+def _common_upto(per_variant) -> int:
+    """Iterations to show in every column: up to the last with strokes in any variant."""
+    return max(_upto(series)[1] for series in per_variant.values())
+
+
 def fig7_panel(letter, per_variant, path, gamma_target=None):
     """One Fig. 7 panel, the variants side by side."""
     plt = _plt()
     names = list(per_variant)
     fig, axes = plt.subplots(1, len(names), figsize=(4.8 * len(names), 3.4), squeeze=False)
+    upto = _common_upto(per_variant)
     for ax, v in zip(axes[0], names, strict=True):
-        draw_panel(ax, letter, per_variant[v], gamma_target)
+        draw_panel(ax, letter, per_variant[v], gamma_target, upto)
         ax.set_title(f"{letter}: {LABELS.get(v, v)}", fontsize=10)
     fig.suptitle(f"Fig. 7{letter} — {PANELS[letter]}", fontsize=11)
     fig.tight_layout()
@@ -113,9 +138,10 @@ def fig7_grid(per_variant, path, gamma_target=None):
     plt = _plt()
     names = list(per_variant)
     fig, axes = plt.subplots(6, len(names), figsize=(5.0 * len(names), 19), squeeze=False)
+    upto = _common_upto(per_variant)
     for r, letter in enumerate(PANELS):
         for c, v in enumerate(names):
-            draw_panel(axes[r][c], letter, per_variant[v], gamma_target)
+            draw_panel(axes[r][c], letter, per_variant[v], gamma_target, upto)
             axes[r][c].set_title(f"{letter}: {PANELS[letter]} — {LABELS.get(v, v)}", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
@@ -142,7 +168,7 @@ def false_stop_vs_offset(by_offset, analysis_steps, region_edges, path, title):
     for e in region_edges:
         ax.axvline(e, color="grey", lw=0.5)
     ax.set_xlabel("initial offset e₀ (mm)")
-    ax.set_ylabel("false-stop rate")
+    ax.set_ylabel("false-stop rate (symlog: linear below 1e-3)")
     ax.set_yscale("symlog", linthresh=1e-3)
     ax.set_ylim(bottom=0)
     ax.set_title(title, fontsize=10)

@@ -55,6 +55,22 @@ def _fmt(x, digits=4):
     return html.escape(str(x))
 
 
+def _notes(info) -> str:
+    """The study command's notes (the memory's p(z|s), the bank and its overlap with the
+    model's training split) as a paragraph above the headline."""
+    if not info.get("notes"):
+        return ""
+    return "<p class=\"note\"><b>Notes.</b> " + html.escape(str(info["notes"])) + "</p>"
+
+
+def _sig(x, digits=3):
+    """`digits` significant figures, one format for every size (a fixed number of decimals
+    shows 0.003 as 0.00 beside 1.00e-04, inverting which is smaller)."""
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "–"
+    return f"{x:.{digits}g}"
+
+
 def _table(headers, rows):
     head = "".join(f"<th>{html.escape(h)}</th>" for h in headers)
     body = "".join("<tr>" + "".join(f"<td>{c}</td>" for c in r) + "</tr>" for r in rows)
@@ -187,14 +203,18 @@ def build(store: StudyStore, out_dir, scenario, *, tier: str, variants, offset_r
                "analysis_false_stop": m["p_false_stop"],
                "analysis_inside_ci": bool(ci[0] <= m["p_false_stop"] <= ci[1]),
                "measured_no_stop_rate": s["no_stop"] / s["trials"] if s["trials"] else None,
+               "measured_no_stop_ci95": summary.clopper_pearson(s["no_stop"], s["trials"]),
                "analysis_no_stop": m["p_no_stop"],
                "measured_mean_insertions": s["mean_insertions"],
                "analysis_e_insertions_all": m["e_insertions_all"],
                "measured_mean_insertions_stopped": s["mean_insertions_stopped"],
                "analysis_e_insertions_given_stop": m["e_insertions"]}
+        nci = row["measured_no_stop_ci95"]
+        row["analysis_no_stop_inside_ci"] = bool(nci[0] <= m["p_no_stop"] <= nci[1])
         if "independent_measured" in exact[v]:
             im = exact[v]["independent_measured"]["mean"]
             row["independent_measured_false_stop"] = im["p_false_stop"]
+            row["independent_measured_no_stop"] = im["p_no_stop"]
             row["independent_measured_e_insertions_all"] = im["e_insertions_all"]
         headline[v] = row
 
@@ -235,19 +255,21 @@ def _html(full, figs, scenario, info, trials_csv, its_csv, replay_html):
     head_rows = []
     for v in variants:
         h = hl[v]
-        ci = h["measured_ci95"]
+        for what, key, inside in (("false stops", "false_stop", "analysis_inside_ci"),
+                                  ("no stop within K", "no_stop", "analysis_no_stop_inside_ci")):
+            ci = h["measured_ci95"] if key == "false_stop" else h["measured_no_stop_ci95"]
+            head_rows.append([
+                label.get(v, v), what, _fmt(h[f"measured_{key}_rate"]),
+                f"[{_fmt(ci[0])}, {_fmt(ci[1])}]", _fmt(h[f"analysis_{key}"]),
+                "yes" if h[inside] else "<b>no</b>",
+                _fmt(h.get(f"independent_measured_{key}"))])
         head_rows.append([
-            label.get(v, v), _fmt(h["measured_false_stop_rate"]),
-            f"[{_fmt(ci[0])}, {_fmt(ci[1])}]", _fmt(h["analysis_false_stop"]),
-            "yes" if h["analysis_inside_ci"] else "<b>no</b>",
-            _fmt(h.get("independent_measured_false_stop")),
-            _fmt(h["measured_mean_insertions"], 3), _fmt(h["analysis_e_insertions_all"], 3),
-            _fmt(h["measured_mean_insertions_stopped"], 3),
-            _fmt(h["analysis_e_insertions_given_stop"], 3)])
+            label.get(v, v), "insertions (mean over all trials)",
+            _fmt(h["measured_mean_insertions"], 3), "", _fmt(h["analysis_e_insertions_all"], 3),
+            "", _fmt(h.get("independent_measured_e_insertions_all"), 3)])
     headline = _table(
-        ["variant", "false-stop rate (measured)", "CP 95 %", "exact analysis", "analysis in CI?",
-         "analysis, measured p(z|s) as independent", "mean insertions", "exact E[ins]",
-         "mean ins. | stop", "exact E[ins | stop]"], head_rows)
+        ["variant", "figure", "measured (rate over all trials)", "CP 95 %", "exact analysis",
+         "analysis in CI?", "analysis, measured p(z|s) as independent"], head_rows)
     sum_rows = []
     for v in variants:
         s = pv[v]
@@ -256,10 +278,11 @@ def _html(full, figs, scenario, info, trials_csv, its_csv, replay_html):
                          f"[{_fmt(s['ci95'][0])}, {_fmt(s['ci95'][1])}]", s["false_stops"],
                          s["no_stop"], s["faults"], _fmt(s["mean_insertions"], 3),
                          s["max_insertions"],
-                         " ".join(_fmt(x, 2) for x in s["mae_per_iteration"])])
+                         " ".join(_sig(x) for x in s["mae_per_iteration"])])
     summary_table = _table(["variant", "trials", "completed", "success rate (completed)",
                             "CP 95 %", "false stops", "no stop", "faults", "mean insertions",
-                            "max insertions", "MAE per iteration 0..K-1"], sum_rows)
+                            "max insertions", "MAE of |s| per iteration 0..K-1 (regions)"],
+                           sum_rows)
     per_status = []
     for v in variants:
         for p in full["analysis"][v]["model"]["per_status"]:
@@ -315,12 +338,15 @@ def _html(full, figs, scenario, info, trials_csv, its_csv, replay_html):
 <h1>Monte Carlo reliability study — {html.escape(tier)} tier</h1>
 <p>{pv[variants[0]]['trials']} trials per variant, initial offsets uniform over
 [{full['offset_range_mm'][0]:.3f}, {full['offset_range_mm'][1]:.3f}] mm, same offsets and seeds for
-every variant; wall time {full['wall_s']:.1f} s.</p>
+every variant; wall time of this invocation {full['wall_s']:.1f} s (after `--resume`: the
+last invocation only).</p>
 <p class="note"><b>Assumption of this tier.</b> {html.escape(ASSUMPTIONS.get(tier, ''))}</p>
+{_notes(info)}
 <h2>Headline: what correlated perception errors cost</h2>
 <p>The memory module assumes every stroke's perception is independent given the region. The exact
-analysis computes the false-stop rate and expected insertions under that assumption for the
-p(z|s) the memory uses; the measured figures come from this study. Where the analysis lies
+analysis computes the false-stop rate, the rate of episodes with no stop within K insertions and
+the expected insertions under that assumption for the p(z|s) the memory uses; the measured
+figures come from this study (rates over all trials). Where the analysis lies
 outside the measured Clopper–Pearson interval, the tier's perception errors are not independent
 given the region (or the tier's perception differs from the exported p(z|s): the column
 "measured p(z|s) as independent" re-runs the analysis with the confusion measured over this

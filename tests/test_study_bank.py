@@ -207,3 +207,27 @@ def test_bank_tier_cli_same_for_1_and_2_workers(tmp_path, random_model, capsys):
     first = {(r[0], r[1]): r[5] for r in rows[0][1] if r[2] == 0}
     for r in rows[0][0]:
         assert first[(r[0], r[1])] == pytest.approx(r[3])
+
+
+def test_bank_overlapping_the_models_training_split_is_noted(tmp_path, random_model, capsys):
+    import json
+    import shutil
+
+    from perception.data import load_folder
+    from twin.cli import main
+
+    bank = _make_bank(tmp_path / "bank")
+    model = tmp_path / "model"
+    shutil.copytree(random_model, model)
+    hashes = load_folder(bank).hashes
+    (model / "split.json").write_text(json.dumps(
+        {"train": [{"sha1": h} for h in hashes[:10]], "validation": []}))
+    scenario = tmp_path / "edges.yaml"
+    scenario.write_text("Default:\n  regions:\n    edges_mm: [-0.25, 0.25]\n")
+    out = tmp_path / "out"
+    assert main(["study", "--quiet", "--scenario", str(scenario), "--sensor", f"bank:{bank}",
+                 "--model", str(model), "--trials", "100", "--workers", "1", "--out",
+                 str(out)]) == 0
+    note = "bank: 10 of its 84 series were in the model's training split"
+    assert note in capsys.readouterr().out
+    assert note.replace("'", "&#x27;") in (out / "report.html").read_text()

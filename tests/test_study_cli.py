@@ -39,6 +39,13 @@ def test_matrix_study_outputs_and_json(tmp_path, capsys):
         assert (out / name).is_file(), name
     html = (out / "report.html").read_text()
     assert "data:image/png;base64," in html and 'src="http' not in html
+    # The headline compares false stops and no stops with the exact analysis.
+    for v in ("with_memory", "without_memory"):
+        h = json.loads((out / "summary.json").read_text())["headline"][v]
+        lo, hi = h["measured_no_stop_ci95"]
+        assert lo <= h["measured_no_stop_rate"] <= hi
+        assert h["analysis_no_stop_inside_ci"] == (lo <= h["analysis_no_stop"] <= hi)
+    assert "no stop within K" in html and "MAE of |s| per iteration 0..K-1 (regions)" in html
     assert html.count("<img") >= 8 and "exact analysis" in html
     db = sqlite3.connect(out / "study.sqlite")
     assert db.execute("SELECT COUNT(*) FROM trials").fetchone()[0] == 600
