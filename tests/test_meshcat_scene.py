@@ -220,3 +220,9 @@ def test_operator_controls_read_the_browser(meshcat, scenario):
     assert mv.GAMMA_SLIDER not in meshcat.GetSliderNames()
     with pytest.raises(ValueError, match="gamma_target"):
         mv.OperatorControls(meshcat, 1.5)
+    # A scenario's γ_target outside the slider's usual 0.5..0.9999, or finer than its step, is
+    # held exactly (the view's episodes start at the scenario's stop threshold).
+    for g in (0.99999, 0.3, 0.99995):
+        controls = mv.OperatorControls(meshcat, g)
+        assert controls.gamma_target() == g
+        controls.remove()

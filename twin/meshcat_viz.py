@@ -655,7 +655,11 @@ class OperatorControls(LeafSystem):
             raise ValueError(f"gamma_target must lie in (0, 1), got {g!r}")
         meshcat.AddButton(NEXT_BUTTON, "KeyN")
         meshcat.AddButton(STOP_BUTTON, "KeyQ")
-        meshcat.AddSlider(GAMMA_SLIDER, 0.5, 0.9999, 0.0001, g)
+        # The slider spans 0.5..0.9999 in steps of 1e-4, widened and refined to hold the
+        # scenario's own γ_target exactly: episodes start at the stop threshold the scenario
+        # names, not a clamped or rounded one.
+        self._digits = next((d for d in range(4, 10) if abs(round(g, d) - g) < 1e-12), 9)
+        meshcat.AddSlider(GAMMA_SLIDER, min(0.5, g), max(0.9999, g), 10.0 ** -self._digits, g)
         self.next_output = self.DeclareVectorOutputPort(
             "operator.next_clicks", 1, lambda c, o: o.SetAtIndex(0, self.next_clicks()))
         self.stop_output = self.DeclareVectorOutputPort(
@@ -673,7 +677,8 @@ class OperatorControls(LeafSystem):
         return self._meshcat.GetButtonClicks(STOP_BUTTON) > 0
 
     def gamma_target(self) -> float:
-        return float(self._meshcat.GetSliderValue(GAMMA_SLIDER))
+        # Rounded to the slider's step: the browser's value is min + k·step in floating point.
+        return round(float(self._meshcat.GetSliderValue(GAMMA_SLIDER)), self._digits)
 
     def remove(self) -> None:
         for name in (NEXT_BUTTON, STOP_BUTTON):
