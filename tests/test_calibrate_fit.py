@@ -71,7 +71,7 @@ def truth_scenario():
 
 
 @pytest.mark.slow
-def test_fit_recovers_twin_made_recordings(tmp_path, truth_scenario):
+def test_fit_recovers_twin_made_recordings(tmp_path, truth_scenario, capsys):
     data = tmp_path / "rec"
     _fake_recordings(data, truth_scenario, 12, seed=1)
     out = tmp_path / "cal"
@@ -79,6 +79,8 @@ def test_fit_recovers_twin_made_recordings(tmp_path, truth_scenario):
                "--offsets-per-region", "3", "--starts", "1", "--tol", "1e-3", "--no-plots",
                "--json"])
     assert rc == 0
+    # A written scenario says the perception models were trained on the previous sensor.
+    assert "retrain the twin model" in capsys.readouterr().err
     report = json.loads((out / "report.json").read_text())
     assert report["fit"]["converged"]
     assert report["fit"]["final_cost"] < report["fit"]["start_cost"]

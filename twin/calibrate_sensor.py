@@ -33,6 +33,7 @@ writes no scenario: it prints its final residuals per region and axis and exits 
 
 import dataclasses as dc
 import math
+import sys
 from pathlib import Path
 
 from twin.cli_common import (
@@ -769,7 +770,7 @@ def run(args) -> int:
         print(f"ffc-twin calibrate: the fit did not converge (status {info['status']}: "
               f"{info['message']}; cost {info['start_cost']:.4g} → {info['final_cost']:.4g}); "
               f"final RMS residuals per region and axis (in units of the axis' RMS): {rows}. "
-              f"No scenario written.", file=__import__("sys").stderr)
+              f"No scenario written.", file=sys.stderr)
         (out / "fit_failed.json").write_text(json.dumps(
             {k: v for k, v in info.items() if k != "values"} | {"values": info["values"]},
             indent=1, default=float))
@@ -803,6 +804,17 @@ def run(args) -> int:
     say(_markdown(metrics, info, targets, ", ".join(f.name for f in folders)))
     say(f"wrote {out / 'scenario.yaml'}, report.md, report.json"
         + ("" if args.no_plots else ", traces.png, trajectories.png"))
+    if not (targets["ncc_xy_ok"] and targets["amp_xy_ok"]):
+        print("ffc-twin calibrate: warning: the fit converged but misses the shape/amplitude "
+              "targets above; treat the written scenario as a starting point", file=sys.stderr)
+    # The shipped perception models and their p(z|s) were trained on strokes of the previous
+    # sensor/contact model: a changed one needs its own twin model before the memory's p(z|s)
+    # can be trusted (otherwise stops can be false).
+    print("ffc-twin calibrate: note: perception.model_dir is unchanged; retrain the twin model "
+          "on strokes of this scenario (`ffc-twin dataset generate --engine physics --scenario "
+          f"{out / 'scenario.yaml'} ...`, then `ffc-twin perception train --synthetic ...` and "
+          "`perception export --from-cv`) and set perception.model_dir before studies",
+          file=sys.stderr)
     if args.json:
         emit_json({"converged": True, "out": str(out), "targets": targets,
                    "metrics": metrics, "final_cost": info["final_cost"]})

@@ -146,7 +146,8 @@ def _build(scenario, args, meshcat, seed, classifier=None):
         return int(it_port.Eval(ep.controller.GetMyContextFromRoot(root))[0])
 
     def outcome(root):
-        return episode_record(ep, root, scenario, args.offset, seed, args.variant).outcome
+        record = episode_record(ep, root, scenario, args.offset, seed, args.variant)
+        return f"{record.outcome}: {record.fault}" if record.fault else record.outcome
 
     return ep.diagram, done, iteration, outcome
 
