@@ -105,3 +105,5 @@ def test_calibrate_cli_rejects_bad_options(capsys):
     assert "--tol-mm" in capsys.readouterr().err
     assert main(["calibrate", "edges", "--scenario", "/nonexistent.yaml"]) == 2
     assert "not found" in capsys.readouterr().err
+    assert main(["calibrate", "edges", "--verify-step-mm", "-1"]) == 2
+    assert "--verify-step-mm must be >= 0" in capsys.readouterr().err

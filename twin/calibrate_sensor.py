@@ -67,7 +67,9 @@ def add_arguments(parser):
     parser.add_argument("--tol", type=float, default=1e-8,
                         help="relative cost/step tolerance of the optimiser (default 1e-8)")
     parser.add_argument("--starts", type=int, default=3,
-                        help="multi-start: lip positions tried, 0.9..1.4 mm (default 3)")
+                        help="multi-start: lip positions tried, 0.9..1.4 mm (default 3; the "
+                             "surrogate engine only: --engine physics fits the sensor with the "
+                             "contact fixed)")
     parser.add_argument("--seed", type=seed_type, default=0, help="seed of the report's twin series")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     add_scenario_arguments(parser)

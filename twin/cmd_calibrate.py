@@ -65,6 +65,9 @@ def _run_edges(args) -> int:
         raise CliError(f"--tol-mm must be > 0, got {args.tol_mm}")
     if not (math.isfinite(args.search_mm) and args.search_mm > 0):
         raise CliError(f"--search-mm must be > 0, got {args.search_mm}")
+    if not (math.isfinite(args.verify_step_mm) and args.verify_step_mm >= 0):
+        raise CliError(f"--verify-step-mm must be >= 0 (0 = no verification), got "
+                       f"{args.verify_step_mm}")
     scenario = load_scenario_from_args(args)
 
     def progress(offset, inserted):
