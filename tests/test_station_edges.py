@@ -63,12 +63,15 @@ def test_write_edges_round_trips_through_load_scenario(tmp_path):
 
     f = tmp_path / "s.yaml"
     f.write_text("Default:\n  random_seed: 5\n  socket:\n    clearance: 0.0005\nOther: {}\n")
-    write_edges(f, None, [-0.41, 0.42])
+    assert write_edges(f, None, [-0.41, 0.42]) == "updated"
     s = LoadScenario(filename=f)
     assert s.regions.edges_mm == [-0.41, 0.42] and s.random_seed == 5
     assert LoadScenario(filename=f, scenario_name="Other").regions.edges_mm != [-0.41, 0.42]
     write_edges(f, "Other", [-0.3, 0.3])
     assert LoadScenario(filename=f, scenario_name="Other").regions.edges_mm == [-0.3, 0.3]
+    # A name the file lacks, or a file that is not there, is said so (the CLI prints it).
+    assert write_edges(f, "Third", [-0.2, 0.2]) == "new scenario"
+    assert write_edges(tmp_path / "fresh.yaml", None, [-0.2, 0.2]) == "new file"
 
 
 def test_region_labels_at_the_boundaries():

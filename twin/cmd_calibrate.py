@@ -86,8 +86,12 @@ def _run_edges(args) -> int:
     if result.non_monotonic:
         print(f"warning: blocked inside M at {result.non_monotonic} mm (non-monotonic outcome)")
     if args.write:
-        write_edges(args.write, args.scenario_name, result.edges_mm)
-        print(f"wrote regions.edges_mm = [{p_l:.4f}, {p_r:.4f}] to {args.write}")
+        what = write_edges(args.write, args.scenario_name, result.edges_mm)
+        where = {"updated": f"scenario `{args.scenario_name or 'Default'}`",
+                 "new scenario": f"a new scenario `{args.scenario_name or 'Default'}` (the file "
+                                 "had none of that name; pass --scenario-name to pick one)",
+                 "new file": "a new file"}[what]
+        print(f"wrote regions.edges_mm = [{p_l:.4f}, {p_r:.4f}] to {args.write}, {where}")
     if args.json:
         emit_json({"edges_mm": result.edges_mm, "width_mm": result.width_mm,
                    "geometric_range_mm": result.geometric_range_mm,

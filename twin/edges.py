@@ -98,8 +98,9 @@ def find_edges(scenario, tol_mm: float = 0.01, search_mm: float = 1.5, verify_st
                       geometric_range_mm=geometric, non_monotonic=bad)
 
 
-def write_edges(path, scenario_name: str, edges_mm) -> None:
-    """Set `regions.edges_mm` of one scenario in a YAML file, keeping everything else."""
+def write_edges(path, scenario_name: str, edges_mm) -> str:
+    """Set `regions.edges_mm` of one scenario in a YAML file, keeping everything else. Returns
+    what was there before: "updated", "new scenario" (the file lacked that name) or "new file"."""
     from pathlib import Path
 
     from pydrake.common.yaml import yaml_dump, yaml_load
@@ -113,9 +114,11 @@ def write_edges(path, scenario_name: str, edges_mm) -> None:
         tree = yaml_load(filename=str(p)) or {}
         if not isinstance(tree, dict):
             raise ValueError(f"{p}: not a map of named scenarios")
+    what = "updated" if name in tree else ("new scenario" if p.exists() else "new file")
     node = tree.setdefault(name, {}) or {}
     tree[name] = node
     regions = node.setdefault("regions", {}) or {}
     node["regions"] = regions
     regions["edges_mm"] = [round(float(e), 4) for e in edges_mm]
     p.write_text(yaml_dump(tree))
+    return what
