@@ -45,7 +45,9 @@ def add_arguments(parser):
     parser.add_argument("--realtime", type=float, default=1.0, metavar="RATE",
                         help="target real-time rate (default 1; 0 = as fast as possible)")
     parser.add_argument("--step", action="store_true",
-                        help="wait for 'Run next iteration' before each stroke")
+                        help="pause after each stroke until 'Run next iteration' is clicked "
+                             "(the button in the meshcat page's controls, or the N key; Q or "
+                             "'Stop' ends)")
     parser.add_argument("--station-only", action="store_true",
                         help="serve the idle station, no controller (no perception model needed)")
     parser.add_argument("--no-ghosts", action="store_true", help="no ghost FFCs")
@@ -216,10 +218,14 @@ def serve(scenario, args, meshcat, controls, classifier=None, out=None, on_wait=
             episodes.append({"seed": seed, "gamma_target": gamma, "finished": bool(finished),
                              "sim_time": root.get_time(), "iterations": iteration(root),
                              "outcome": result})
-            print(f"  episode {len(episodes)}: {'finished' if finished else 'interrupted'} "
-                  f"after {iteration(root)} iteration(s)"
-                  + (f" ({result})" if result else "") + f", {root.get_time():.2f} s sim",
-                  file=out, flush=True)
+            if args.station_only:
+                print(f"  idle station served for {root.get_time():.2f} s sim", file=out,
+                      flush=True)
+            else:
+                print(f"  episode {len(episodes)}: {'finished' if finished else 'interrupted'} "
+                      f"after {iteration(root)} iteration(s)"
+                      + (f" ({result})" if result else "") + f", {root.get_time():.2f} s sim",
+                      file=out, flush=True)
             if recorder is not None:
                 recorder.publish()
             if not finished or args.station_only:
