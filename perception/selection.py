@@ -58,11 +58,7 @@ def perception_for(scenario, hardware: bool):
     """(scenario, classifier) for a controller perceiving the simulated station's strokes
     (`hardware` False: the model trained on the twin's strokes) or real ones (True: the model
     trained on the recordings), with memory.counts_file set to that model's exported p(z|s)
-    when the scenario names none. Simulated strokes are the twin's own, so a perception.session
-    (a real recording setup) is cleared for them."""
+    when the scenario names none."""
     domain = "real" if hardware else "twin"
-    model_dir = model_dir_for(scenario, domain)
-    scenario = with_model_matrix(scenario, model_dir)
-    if not hardware and scenario.perception.session:
-        scenario = dc.replace(scenario, perception=dc.replace(scenario.perception, session=""))
+    scenario = with_model_matrix(scenario, model_dir_for(scenario, domain))
     return scenario, scenario_classifier(scenario, domain)

@@ -207,7 +207,7 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
     overrides both), and the memory's p(z|s) is that model's export unless
     `memory.counts_file` names one (`perception.selection.perception_for`). A perception model
     reading strokes of the other kind misreads them, and a memory trusting another model's
-    p(z|s) stops falsely.
+    p(z|s) stops falsely. For the simulated station `perception.session` is ignored.
     `classifier`: a perception.model.Classifier used as given (the memory's p(z|s) is then
     `memory.counts_file`, or the study's counts); `policy`: a reliability.memory policy
     (default: `variant` with the scenario's memory settings).
@@ -216,6 +216,10 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
     from perception.system import PerceptionSystem
     from reliability.system import MemorySystem
 
+    if not hardware and scenario.perception.session:
+        # perception.session names a real recording setup; the simulated station's strokes are
+        # the twin's own, read on the model's anchor scale.
+        scenario = dc.replace(scenario, perception=dc.replace(scenario.perception, session=""))
     if classifier is None:
         scenario, classifier = perception_for(scenario, hardware)
     if policy is None:

@@ -21,7 +21,6 @@ import time
 import numpy as np
 from pydrake.systems.framework import EventStatus, LeafSystem
 
-from perception.selection import perception_for, scenario_classifier  # noqa: F401 (re-export)
 from reliability.records import EpisodeRecord, IterationRecord, classify_outcome
 from twin import ports
 from twin.controller import (
@@ -107,18 +106,13 @@ def _check_variant(variant):
 def BuildEpisodeDiagram(scenario, offset_mm: float, seed: int, variant: str, meshcat=None,
                         classifier=None) -> EpisodeDiagram:
     """Station at `offset_mm` (sensor noise seeded by `seed`) + controller + truth recorder.
-    `classifier` defaults to the scenario's model (cached per process)."""
+    `classifier` defaults to the twin model and its p(z|s) (`MakeController`, cached per
+    process)."""
     from pydrake.systems.framework import DiagramBuilder
 
     from twin.station import MakeStation
 
     _check_variant(variant)
-    if classifier is None:
-        scenario, classifier = perception_for(scenario, hardware=False)
-    elif scenario.perception.session:
-        # perception.session names a real recording setup; the simulated station's strokes are
-        # the twin's own, read on the model's anchor scale.
-        scenario = dc.replace(scenario, perception=dc.replace(scenario.perception, session=""))
     builder = DiagramBuilder()
     station = builder.AddNamedSystem("station", MakeStation(
         scenario, offset_mm=offset_mm, seed=seed, meshcat=meshcat))
@@ -274,8 +268,6 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
 
     _check_variant(variant)
     h = scenario.hardware
-    if classifier is None:
-        scenario, classifier = perception_for(scenario, hardware=True)
     builder = DiagramBuilder()
     station = builder.AddNamedSystem("station", MakeHardwareStation(scenario))
     controller = builder.AddNamedSystem(
