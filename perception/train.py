@@ -384,6 +384,7 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     from perception.cv import format_cv, misread, write_predictions
 
     # The per-series out-of-fold predictions go to CSV files beside training.json.
+    prediction_files = []
     for field, report, csv_name in (("cv", cv_report, "cv_predictions.csv"),
                                     ("cv_sessions", session_report,
                                      "cv_sessions_predictions.csv")):
@@ -394,6 +395,7 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
         if "predictions" in report:
             write_predictions(report, out / csv_name, path_of=_portable)
             summary[field]["predictions_file"] = csv_name
+            prediction_files.append(csv_name)
     if pseudo is not None:
         summary["self_training"] = pseudo
     (out / "training.json").write_text(json.dumps(summary, indent=1) + "\n")
@@ -481,9 +483,7 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     else:
         caveat = ("The epoch was picked by this validation split's macro-F1 (early stopping), so "
                   "the figure above is somewhat optimistic for unseen recordings.")
-    files_cv = "".join(f", `{name}`" for report, name in (
-        (cv_report, "cv_predictions.csv"), (session_report, "cv_sessions_predictions.csv"))
-        if report is not None and "predictions" in report)
+    files_cv = "".join(f", `{name}`" for name in prediction_files)
     card = f"""# TCN tactile classifier — model card
 
 Trained by this project's own command (`perception/cmd_train.py`):
