@@ -1,5 +1,7 @@
 """Pieces shared by the perception subcommands: model and data options, split selection."""
 
+import sys
+
 from twin.cli_common import CliError
 
 SPLITS = ("all", "validation", "train")
@@ -49,14 +51,10 @@ def load_model_and_data(args, scenario):
                            f"{args.split} split")
         ds = ds.subset(keep)
     elif (seen := training_overlap(model_dir, ds.hashes)):
-        import sys
-
         print(f"note: {seen} of the {len(ds)} series were in this model's training split "
               f"({model_dir / 'split.json'}); `--split validation` keeps only series it never "
               "trained on", file=sys.stderr)
     if (new := unknown_sessions(clf, ds)):
-        import sys
-
         anchors = sorted({t["anchor"] for t in clf.transitions if t is not None})
         print("note: recording session(s) "
               + ", ".join(f"{name} ({count} series)" for name, count in new.items())

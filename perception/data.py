@@ -144,20 +144,21 @@ def _parse_value(token: str, path: Path, lineno: int) -> float:
 
 
 def repaired_in_memory(values: np.ndarray, where: str,
-                       max_bad_fraction: float = MAX_BAD_FRACTION) -> np.ndarray:
-    """An in-memory (L, C) series with the file policy applied: isolated NaN/inf samples
-    repaired, more than `max_bad_fraction` of them (or an unrepairable channel) a ValueError
-    naming `where` (a series index, a stroke)."""
+                       max_bad_fraction: float = MAX_BAD_FRACTION,
+                       detail: str = "") -> np.ndarray:
+    """An (L, C) series with the module's NaN policy applied: isolated NaN/inf samples
+    repaired, more than `max_bad_fraction` of them (or an unrepairable channel) a DataError
+    (a ValueError) naming `where` (a series index, a stroke, file:line) plus `detail`."""
     bad = int((~np.isfinite(values).all(axis=1)).sum())
     if not bad:
         return values
     if bad > max_bad_fraction * values.shape[0]:
-        raise ValueError(f"{where}: {bad} of {values.shape[0]} samples are NaN/inf (more than "
-                         f"{max_bad_fraction:.0%})")
+        raise DataError(f"{where}: {bad} of {values.shape[0]} samples are NaN/inf (more than "
+                        f"{max_bad_fraction:.0%}){detail}")
     try:
         return repair_bad_samples(values)
     except ValueError as e:
-        raise ValueError(f"{where}: cannot repair NaN samples: {e}") from None
+        raise DataError(f"{where}: cannot repair NaN samples: {e}") from None
 
 
 def repair_bad_samples(values: np.ndarray) -> np.ndarray:
@@ -198,14 +199,8 @@ def read_series_file(path, *, max_bad_fraction: float = MAX_BAD_FRACTION,
     bad = ~np.isfinite(values).all(axis=1)
     bad_lines = [linenos[i] for i in np.flatnonzero(bad)]
     if bad_lines:
-        if len(bad_lines) > max_bad_fraction * len(rows):
-            raise DataError(
-                f"{path}:{bad_lines[0]}: {len(bad_lines)} of {len(rows)} samples are NaN/inf "
-                f"(more than {max_bad_fraction:.0%}); lines {_line_list(bad_lines)}")
-        try:
-            values = repair_bad_samples(values)
-        except ValueError as e:
-            raise DataError(f"{path}:{bad_lines[0]}: cannot repair NaN samples: {e}") from None
+        values = repaired_in_memory(values, f"{path}:{bad_lines[0]}", max_bad_fraction,
+                                    detail=f"; lines {_line_list(bad_lines)}")
     return SeriesFile(path=str(path), values=values, repaired_lines=bad_lines)
 
 
