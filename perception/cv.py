@@ -235,6 +235,42 @@ def misread(report: dict) -> list[dict]:
     return [row for row in report.get("predictions", []) if row["predicted"] != row["true"]]
 
 
+# Strokes recorded within this many recordings of a stroke with another label (same session).
+LABEL_CHANGE_WINDOW = 5
+
+
+def label_change_split(predictions: list[dict], window: int = LABEL_CHANGE_WINDOW) -> dict | None:
+    """Out-of-fold errors near a change of label in recording order and elsewhere.
+
+    A stroke is "near" when its session holds a stroke with another true label whose recording
+    number (`perception.data.recording_number`) is at most `window` away. The published
+    sessions were recorded in blocks of one region each, stepping the offset (the study's
+    0.05 mm sweep), so strokes near a change are the ones whose offset lies near a region
+    boundary, if the blocks step in offset order (the published data do not say). Returns
+    {"window", "near": [misread, n], "far": [misread, n]}, or None when no prediction row has a
+    numbered file name."""
+    from perception.data import recording_number
+
+    by_session: dict[str, list[tuple[int, int]]] = {}
+    for row in predictions:
+        num = recording_number(row["file"])
+        if num is not None:
+            by_session.setdefault(row["session"], []).append((num, row["true"]))
+    if not by_session:
+        return None
+    out = {"window": window, "near": [0, 0], "far": [0, 0]}
+    for row in predictions:
+        num = recording_number(row["file"])
+        if num is None:
+            continue
+        near = any(t != row["true"] and abs(k - num) <= window
+                   for k, t in by_session[row["session"]])
+        cell = out["near" if near else "far"]
+        cell[0] += int(row["predicted"] != row["true"])
+        cell[1] += 1
+    return out
+
+
 def write_predictions(report: dict, path, path_of: Callable[[str], str] = str) -> None:
     """`report["predictions"]` as CSV: file, session, repeat, fold, true, predicted, p_<status>
     (`path_of` spells each file's path)."""
@@ -285,4 +321,10 @@ def format_cv(report: dict) -> str:
         near = sum(abs(row["predicted"] - row["true"]) == 1 for row in wrong)
         lines.append(f"  misread out of fold: {len(wrong)} of {len(report['predictions'])} "
                      f"({near} to a neighbouring region)")
+        split = label_change_split(report["predictions"])
+        if split is not None:
+            (wn, nn), (wf, nf) = split["near"], split["far"]
+            lines.append(f"  within {split['window']} recordings of a change of label (same "
+                         f"session, file-number order): {wn} misread of {nn}; further away: "
+                         f"{wf} of {nf}")
     return "\n".join(lines)

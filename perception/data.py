@@ -503,6 +503,13 @@ def session_of(path) -> str:
     return m.group(1) if m else p.parent.name
 
 
+def recording_number(path) -> int | None:
+    """Number of a published series name (``240623-105.txt`` -> 105): the recording order within
+    its session. None for any other name."""
+    p = Path(path)
+    return int(p.stem.rsplit("-", 1)[1]) if _SESSION_NAME.match(p.stem) else None
+
+
 def session_folds(files) -> list[tuple[str, np.ndarray, np.ndarray]]:
     """Leave-one-session-out folds: ``(session, train_idx, valid_idx)`` per session of `files`
     (sorted by session name). Needs at least two sessions."""

@@ -249,6 +249,33 @@ def test_session_of_reads_the_published_date_prefix_else_the_folder():
         D.session_folds(["a/240623-1.txt", "b/240623-2.txt"])
 
 
+def test_recording_number_reads_the_published_name_only():
+    assert D.recording_number("/data/offset_sweep/240623-105.txt") == 105
+    assert D.recording_number("240621-7.txt") == 7
+    assert D.recording_number("/data/run_b/00012.txt") is None
+    assert D.recording_number("/data/x/2406231-5.txt") is None
+
+
+def test_label_change_split_counts_errors_near_a_change_in_recording_order():
+    from perception.cv import label_change_split
+
+    def row(f, true, pred):
+        return {"file": f, "session": D.session_of(f), "true": true, "predicted": pred}
+
+    # Session 240601: a block of -1 (recordings 1..10), then +1 (14..23). Within 5 recordings
+    # of the other label: 9, 10 and 14, 15. Session 240602's lone stroke at 12 is another
+    # session, so it makes nothing in 240601 near a change; an unnumbered name is left out.
+    rows = [row(f"a/240601-{k}.txt", -1, -1) for k in range(1, 11)]
+    rows += [row(f"a/240601-{k}.txt", 1, 1) for k in range(14, 24)]
+    rows += [row("b/240602-12.txt", 3, 3), row("c/run-x.txt", 0, 2)]
+    for k in (0, 9, 10):  # misread 240601-1 (far), 240601-10 and 240601-14 (near)
+        rows[k]["predicted"] = 0
+    assert label_change_split(rows, window=5) == {"window": 5, "near": [2, 4], "far": [1, 17]}
+    # With a window of 3 the closest strokes of two labels (10 and 14) are too far apart.
+    assert label_change_split(rows, window=3) == {"window": 3, "near": [0, 0], "far": [3, 21]}
+    assert label_change_split([row("c/run-x.txt", 0, 0)]) is None
+
+
 def test_cross_validate_by_session_holds_each_session_out_whole():
     torch.set_num_threads(1)
     x, y = _toy(n_per_class=9)
@@ -273,6 +300,7 @@ def test_cross_validate_by_session_holds_each_session_out_whole():
 
     text = format_cv(rep)
     assert "leave-one-session-out CV (3 sessions)" in text and "session 240603" in text
+    assert "within 5 recordings of a change of label" in text  # the names are numbered
     json.dumps(rep)
 
 
