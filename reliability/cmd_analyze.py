@@ -75,12 +75,14 @@ def add_arguments(parser):
 class Settings:
     """The memory settings of a command: its options over the scenario's memory section."""
 
-    def __init__(self, args):
+    def __init__(self, args, scenario=None):
+        """`scenario`: the memory section to start from (default: the one `args` names)."""
         from reliability import filter as bf
         from reliability import memory as mem
         from twin.cli_common import load_scenario_from_args
 
-        scenario = load_scenario_from_args(args)
+        if scenario is None:
+            scenario = load_scenario_from_args(args)
         m, r = scenario.memory, scenario.regions
         self.n, self.width_mm, self.edges_mm = r.n, r.width_mm, list(r.edges_mm)
         self.gamma = m.gamma_target if args.gamma is None else args.gamma

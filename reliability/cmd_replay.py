@@ -4,17 +4,23 @@ Input CSV, one row per iteration: `test,iteration,action,perception[,actual]` (a
 rows of a test together, iteration 0, 1, 2, ...; action = the move in δ made before that stroke,
 perception = z, actual = the true status where known). For each test the filter restarts from the
 uniform prior, shifts by the recorded action and updates with the recorded perception. The output
-CSV has the input columns plus `estimate,reliability,stop,zero_mass`; the summary counts where the
-recorded run and this implementation disagree (the recorded next action vs -ŝ, the recorded end of
-a test vs the stop rule) and, with `actual`, the accuracy of perception and estimate.
+CSV has the input columns plus `estimate,reliability,stop,zero_mass` (prefixed `replay_` where the
+input already has a column of that name, as a study's `iterations.csv` does); the summary counts
+where the recorded run and this implementation disagree (the recorded next action vs -ŝ, the
+recorded end of a test vs the stop rule) and, with `actual`, the accuracy of perception and
+estimate.
 
 The project's own logs are read as they are: a study's `iterations.csv` (one test per variant
 and trial; a `without_memory` test disagrees with the memory's actions by design) and a
-`hil run --log` JSON-lines file (one test per episode).
+`hil run --log` JSON-lines file (one test per episode). A study's log is replayed with the
+memory settings the study ran with — p(z|s), α, γ, the iteration cap — read from the scenario
+stored in its `study.sqlite` beside the log, unless `--scenario` is given; the options still
+override single settings.
 """
 
 import csv
 import math
+import sys
 
 from reliability.cmd_analyze import Settings, add_policy_arguments
 from twin.cli_common import CliError, add_json_argument, emit_json, out_file_type
@@ -223,7 +229,7 @@ def write_out(path, header, tests, order):
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(list(header) + list(OUT_EXTRA))
+        w.writerow(list(header) + [f"replay_{c}" if c in header else c for c in OUT_EXTRA])
         for name in order:
             for r in tests[name]:
                 g = r["reliability"]
@@ -231,8 +237,49 @@ def write_out(path, header, tests, order):
                                          int(r["stop"]), int(r["zero_mass"])])
 
 
+def study_scenario(log_path, args):
+    """The scenario a study's `iterations.csv` was run with, from the `study.sqlite` beside it;
+    None for another log, or when `--scenario` names one. A study log without its store is
+    replayed with the default scenario, and a note says so."""
+    import sqlite3
+    from pathlib import Path
+
+    from studies.store import STORE_NAME
+
+    if getattr(args, "scenario", None):
+        return None
+    try:
+        with open(log_path, encoding="utf-8-sig") as f:
+            header = [h.strip() for h in next(csv.reader([f.readline()]), [])]
+    except OSError:
+        return None  # read_log reports it
+    if "test" in header or not {"variant", "trial"} <= set(header):
+        return None
+    store = Path(log_path).parent / STORE_NAME
+    if not store.is_file():
+        print(f"ffc-twin: note: {log_path} is a study's log but no {STORE_NAME} is beside it: "
+              "replaying with the default scenario's memory settings (give --scenario or "
+              "--counts/--alpha/--gamma to match the study)", file=sys.stderr)
+        return None
+    try:
+        conn = sqlite3.connect(f"{store.resolve().as_uri()}?mode=ro", uri=True)
+        try:
+            meta = dict(conn.execute("SELECT key, value FROM meta"))
+        finally:
+            conn.close()
+    except sqlite3.Error as e:
+        raise CliError(f"{store}: cannot read the study's stored scenario ({e})") from None
+    if "scenario_yaml" not in meta:
+        raise CliError(f"{store}: no stored scenario (not a study store?)")
+    from studies.cmd_study import STUDY_SCENARIO_NAME
+    from twin.scenario import LoadScenario
+
+    print(f"replaying with the memory settings of the study's stored scenario ({store})")
+    return LoadScenario(data=meta["scenario_yaml"], scenario_name=STUDY_SCENARIO_NAME)
+
+
 def run(args) -> int:
-    st = Settings(args)
+    st = Settings(args, scenario=study_scenario(args.log, args))
     header, tests, order = read_log(args.log, st.n)
     policy = st.policy()
     replay(tests, order, policy)

@@ -179,3 +179,44 @@ def test_report_embeds_a_replay_html(tmp_path, capsys):
     html = (out / "report.html").read_text()
     assert "<h2>Meshcat replay</h2>" in html and "srcdoc=" in html
     assert "meshcat &quot;scene&quot; &amp; &lt;b&gt;trial 0" in html
+
+
+def test_replay_of_a_study_log_uses_the_study_memory_settings(tmp_path, capsys):
+    """A study run with another p(z|s) (and γ) is replayed with those, read from its store."""
+    import csv
+    from pathlib import Path
+
+    counts = Path(__file__).resolve().parents[1] / "perception/default_model/perception_matrix.json"
+    scen = tmp_path / "alpha.yaml"
+    scen.write_text("Default:\n  memory:\n    gamma_target: 0.99\n")
+    out = tmp_path / "s"
+    rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 40, "--workers", 1,
+                      "--variants", "with_memory", "--counts", counts, "--scenario", scen,
+                      "--out", out)
+    assert rc == 0, err
+    log = out / "iterations.csv"
+    rc = main(["reliability", "replay", "--log", str(log), "--out", str(tmp_path / "r.csv"),
+               "--json"])
+    stdout = capsys.readouterr().out
+    assert rc == 0 and "memory settings of the study's stored scenario" in stdout
+    rep = json.loads(stdout.strip().splitlines()[-1])
+    assert rep["settings"]["gamma"] == 0.99 and rep["settings"]["counts"] == str(counts)
+    # The recorded run and the replay agree on every action and every stop.
+    assert rep["action_mismatches"] == 0 and rep["stops_before_log_end"] == 0
+    with open(tmp_path / "r.csv", newline="") as f:
+        header = next(csv.reader(f))
+    assert len(header) == len(set(header)), header  # the replay's columns do not shadow the log's
+    assert {"replay_estimate", "replay_reliability", "replay_stop", "estimate"} <= set(header)
+    with open(tmp_path / "r.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert rep["stopped_tests"] == sum(r["stop"] == "1" for r in rows) > 0
+    assert all(r["stop"] == r["replay_stop"] and r["estimate"] == r["replay_estimate"]
+               and abs(float(r["reliability"]) - float(r["replay_reliability"])) < 1e-6
+               for r in rows)
+    # Without the store beside it, the default settings are used and a note says so.
+    lone = tmp_path / "lone" / "iterations.csv"
+    lone.parent.mkdir()
+    lone.write_text(log.read_text())
+    rc = main(["reliability", "replay", "--log", str(lone), "--out", str(tmp_path / "r2.csv")])
+    _, err = capsys.readouterr()
+    assert rc == 0 and "no study.sqlite is beside it" in err
