@@ -384,6 +384,7 @@ class ArmState:
     last_poll: float = 0.0
     reached: bool = False  # the current motion_id is complete
     truth: tuple = ()  # (seq, offset_mm, status) per completed stroke, where the server tells
+    reports_truth: bool = False  # the server said (hello) it answers `truth` (an emulator)
 
 
 class ArmCycleDriver(LeafSystem):
@@ -396,7 +397,6 @@ class ArmCycleDriver(LeafSystem):
         self._s = scenario
         self._hw = scenario.hardware
         self._client = None  # ArmClient: an I/O handle, not state
-        self._truth = False
         self._state_index = self.DeclareAbstractState(AbstractValue.Make(ArmState()))
         self._command = self.DeclareVectorInputPort(ports.ARM_CYCLE_COMMAND, 2)
         self._health = self.DeclareVectorInputPort(TACTILE_HEALTH, 3)
@@ -459,8 +459,7 @@ class ArmCycleDriver(LeafSystem):
             raise HardwareError(ErrorCode.ARM_LINK,
                                 f"arm speaks protocol {hello.get('protocol')!r}, "
                                 f"this client {PROTOCOL_VERSION}")
-        self._truth = bool(hello.get("truth", False))
-        s = ArmState()
+        s = ArmState(reports_truth=bool(hello.get("truth", False)))
         try:
             s = self._poll(s)
             home = tuple(float(v) for v in self._hw.home_pose)
@@ -584,7 +583,7 @@ class ArmCycleDriver(LeafSystem):
             return self._move(s, target, m.ascend_speed, ASCEND)
         if s.step == ASCEND and done:
             truth = s.truth
-            if self._truth:
+            if s.reports_truth:
                 t = self._client.request("truth")
                 truth = truth + ((s.request_seq, float(t["offset_mm"]), int(t["status"])),)
             return dc.replace(s, step=IDLE, completed_seq=s.request_seq, truth=truth)
