@@ -6,14 +6,29 @@ trained on, by content hash: a figure over them is not a held-out one), "session
 ({session: series} read on the anchor's scale)}`.
 """
 
-from twin.cli_common import add_json_argument, add_scenario_arguments
+from twin.cli_common import add_json_argument, add_scenario_arguments, out_file_type
+
+# Formats matplotlib writes without extra packages.
+HEATMAP_FORMATS = (".png", ".pdf", ".svg", ".jpg", ".jpeg", ".eps", ".ps", ".tif", ".tiff",
+                   ".webp")
+
+
+def heatmap_type(text: str) -> str:
+    """argparse type of --heatmap: an image file name matplotlib can write."""
+    import argparse
+    from pathlib import Path
+
+    if Path(text).suffix.lower() not in HEATMAP_FORMATS:
+        raise argparse.ArgumentTypeError(f"{text}: not an image file name (one of "
+                                         f"{', '.join(HEATMAP_FORMATS)})")
+    return out_file_type(text)
 
 
 def add_arguments(parser):
     from perception.cmd_common import add_model_data_arguments
 
     add_model_data_arguments(parser)
-    parser.add_argument("--heatmap", metavar="PNG", default=None,
+    parser.add_argument("--heatmap", metavar="PNG", default=None, type=heatmap_type,
                         help="also write a confusion heat map to this PNG file")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     add_scenario_arguments(parser)

@@ -116,7 +116,7 @@ def run(args) -> int:
     from perception import data as D
     from perception.model import WEIGHTS_NAME
     from perception.tcn import TcnConfig
-    from perception.train import TrainConfig, ensemble_result, save_training, train_ensemble
+    from perception.train import TrainConfig, save_training
     from twin.cli_common import emit_json, load_scenario_from_args, progress
 
     scenario = load_scenario_from_args(args)
@@ -252,6 +252,38 @@ def run(args) -> int:
             print(f"member {j + 1}/{args.ensemble}: validation accuracy {100 * acc_j:.2f} % "
                   f"(epoch {res.best_epoch})")
 
+    from perception.train import TrainingDiverged
+
+    try:
+        result, pseudo = _train(args, cfg, tcn_config, train_set, valid_set, unlabeled, real,
+                                on_member, on_epoch, epoch_iter)
+    except TrainingDiverged as e:
+        raise CliError(str(e)) from None
+    command = _command_line(args, seed)
+    summary = save_training(out, result, train_set=train_set, valid_set=valid_set,
+                            train_config=cfg, data=args.data, synthetic=args.synthetic,
+                            command=command, threads=args.threads,
+                            duplicates=len(real.duplicates), cv_report=cv_report,
+                            pseudo=pseudo, session_report=session_report)
+    acc = summary["val_accuracy"]
+    what = f"ensemble of {args.ensemble}" if args.ensemble > 1 else \
+        f"epoch {result.best_epoch} of {len(result.history)}"
+    print(f"{what}: validation accuracy "
+          f"{100 * acc:.2f} % ({int(np.trace(result.val_confusion))}/{len(valid_set)}), "
+          f"macro-F1 {summary['val_macro_f1']:.4f}, {result.seconds:.1f} s; wrote {out}")
+    if args.json:
+        emit_json(summary)
+    return 0
+
+
+
+def _train(args, cfg, tcn_config, train_set, valid_set, unlabeled, real, on_member, on_epoch,
+           epoch_iter):
+    """(result, self-training summary or None) of the final model(s)."""
+    import numpy as np
+
+    from perception.train import ensemble_result, train_ensemble
+
     pseudo = None
     if unlabeled is not None:
         from perception.pseudo import self_train
@@ -275,21 +307,7 @@ def run(args) -> int:
     else:
         result = train_ensemble(train_set, valid_set, tcn_config, cfg, members=args.ensemble,
                                 on_member=on_member, on_epoch=on_epoch, epoch_iter=epoch_iter)
-    command = _command_line(args, seed)
-    summary = save_training(out, result, train_set=train_set, valid_set=valid_set,
-                            train_config=cfg, data=args.data, synthetic=args.synthetic,
-                            command=command, threads=args.threads,
-                            duplicates=len(real.duplicates), cv_report=cv_report,
-                            pseudo=pseudo, session_report=session_report)
-    acc = summary["val_accuracy"]
-    what = f"ensemble of {args.ensemble}" if args.ensemble > 1 else \
-        f"epoch {result.best_epoch} of {len(result.history)}"
-    print(f"{what}: validation accuracy "
-          f"{100 * acc:.2f} % ({int(np.trace(result.val_confusion))}/{len(valid_set)}), "
-          f"macro-F1 {summary['val_macro_f1']:.4f}, {result.seconds:.1f} s; wrote {out}")
-    if args.json:
-        emit_json(summary)
-    return 0
+    return result, pseudo
 
 
 def _command_line(args, seed) -> str:

@@ -63,6 +63,7 @@ class SeriesFile:
     path: str
     values: np.ndarray  # (L, 3) float64, finite
     repaired_lines: list[int]  # 1-based line numbers of the repaired samples
+    repaired_index: list[int] = dc.field(default_factory=list)  # their sample indices (0-based)
 
     @property
     def repaired(self) -> int:
@@ -143,12 +144,18 @@ def _parse_value(token: str, path: Path, lineno: int) -> float:
         raise DataError(f"{path}:{lineno}: not a number: {token!r}") from None
 
 
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
 def repaired_in_memory(values: np.ndarray, where: str,
                        max_bad_fraction: float = MAX_BAD_FRACTION,
                        detail: str = "") -> np.ndarray:
     """An (L, C) series with the module's NaN policy applied: isolated NaN/inf samples
     repaired, more than `max_bad_fraction` of them (or an unrepairable channel) a DataError
     (a ValueError) naming `where` (a series index, a stroke, file:line) plus `detail`."""
+    values = np.asarray(values, dtype=np.float64)
+    if (np.abs(values[np.isfinite(values)]) > FLOAT32_MAX).any():  # inf once cast to float32
+        values = np.where(np.abs(values) > FLOAT32_MAX, np.inf, values)
     bad = int((~np.isfinite(values).all(axis=1)).sum())
     if not bad:
         return values
@@ -196,12 +203,16 @@ def read_series_file(path, *, max_bad_fraction: float = MAX_BAD_FRACTION,
     if len(rows) < max(1, min_length):
         raise DataError(f"{path}: {len(rows)} samples, need at least {max(1, min_length)}")
     values = np.asarray(rows, dtype=np.float64)
+    # Beyond float32 (the model's input) a number is as unusable as inf: treated the same.
+    values[np.abs(values) > FLOAT32_MAX] = np.inf
     bad = ~np.isfinite(values).all(axis=1)
-    bad_lines = [linenos[i] for i in np.flatnonzero(bad)]
+    bad_index = np.flatnonzero(bad).tolist()
+    bad_lines = [linenos[i] for i in bad_index]
     if bad_lines:
         values = repaired_in_memory(values, f"{path}:{bad_lines[0]}", max_bad_fraction,
                                     detail=f"; lines {_line_list(bad_lines)}")
-    return SeriesFile(path=str(path), values=values, repaired_lines=bad_lines)
+    return SeriesFile(path=str(path), values=values, repaired_lines=bad_lines,
+                      repaired_index=bad_index)
 
 
 def _line_list(lines: Sequence[int], limit: int = 10) -> str:
@@ -354,6 +365,16 @@ def load_folders(paths, length: int = DEFAULT_LENGTH, *, n: int = DEFAULT_N,
     lengths = np.zeros(len(kept), dtype=np.int64)
     repaired = np.zeros(len(kept), dtype=np.int64)
     for i, item in enumerate(kept):
+        # The 10 % limit also holds for the samples the model reads: a long file could
+        # otherwise hide a mostly made-up window under its many good samples.
+        window = min(length, item.sf.values.shape[0])
+        in_window = [k for k in item.sf.repaired_index if k < length]
+        if len(in_window) > max_bad_fraction * window:
+            lines = [ln for k, ln in zip(item.sf.repaired_index, item.sf.repaired_lines,
+                                         strict=True) if k < length]
+            raise DataError(f"{item.sf.path}:{lines[0]}: {len(in_window)} of the first {window} "
+                            f"samples (the ones the model reads) are NaN/inf (more than "
+                            f"{max_bad_fraction:.0%}); lines {_line_list(lines)}")
         series[i], padded[i] = fix_length(item.sf.values, length)
         lengths[i] = item.sf.values.shape[0]
         if item.sf.repaired:

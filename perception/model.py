@@ -53,6 +53,11 @@ def save_tcn(model, model_dir) -> Path:
         if m.config.to_dict() != config:
             raise ValueError(f"ensemble member {j} has another TcnConfig than member 0 "
                              "(members must share the config and input normalisation)")
+    for j, m in enumerate(models):
+        bad = [k for k, v in m.state_dict().items() if not torch.isfinite(v).all()]
+        if bad:
+            who = f" of ensemble member {j}" if len(models) > 1 else ""
+            raise ValueError(f"non-finite weights{who} in {bad[:3]}: not a model (nothing saved)")
     model_dir = Path(model_dir)
     model_dir.mkdir(parents=True, exist_ok=True)
     if len(models) == 1:
@@ -127,6 +132,11 @@ def load_members(model_dir=None) -> list[Tcn]:
             states[int(j)][rest] = v
     members = []
     for j, st in enumerate(states):
+        bad = [key for key, v in st.items() if not torch.isfinite(v).all()]
+        if bad:
+            who = "" if k is None else f" (member {j})"
+            raise ModelError(f"{weights}: non-finite weights{who} in {bad[:3]}: not a usable "
+                             "model (retrain it)")
         model = Tcn(config)
         try:
             model.load_state_dict(st)

@@ -7,6 +7,7 @@ join the training side, so the validation figures are on real recordings the mod
 """
 
 import dataclasses as dc
+import math
 import time
 from collections.abc import Callable
 
@@ -56,6 +57,11 @@ class TrainConfig:
         def bad(field, why):
             raise ValueError(f"training option {field} = {getattr(self, field)!r}: {why}")
 
+        for f in ("lr", "weight_decay", "val_fraction", "gain_jitter", "offset_jitter",
+                  "noise_std", "label_smoothing", "mixup", "ema_decay"):
+            v = getattr(self, f)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                bad(f, "must be a finite number")
         if self.epochs < 1:
             bad("epochs", "must be >= 1")
         if self.batch_size < 1:
@@ -75,11 +81,17 @@ class TrainConfig:
             bad("max_shift", "must be >= 0")
         if not 0.0 <= self.ema_decay < 1.0:
             bad("ema_decay", "must lie in [0, 1)")
+        if self.label_smoothing >= 1.0:
+            bad("label_smoothing", "must be < 1 (1 would erase the labels)")
         if self.session_transitions and (self.mixup > 0 or self.label_smoothing > 0):
             bad("session_transitions", "cannot be combined with mixup or label smoothing "
                 "(the transition layer is trained by the plain likelihood of the labels)")
         if self.select not in ("best", "last"):
             bad("select", 'must be "best" or "last"')
+
+
+class TrainingDiverged(ValueError):
+    """The loss became NaN/inf: the weights are not a model (nothing is saved)."""
 
 
 @dc.dataclass
@@ -240,6 +252,10 @@ def train(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig | None =
             correct += int((logits.argmax(1) == yb).sum())
             total += len(idx)
         sched.step()
+        if not math.isfinite(loss_sum):
+            raise TrainingDiverged(f"training diverged at epoch {epoch}: the training loss is "
+                                   f"{loss_sum / total} (lower --lr, check the data); nothing "
+                                   "was saved")
         scored = model if ema is None else ema.module
         val_loss, val_acc, val_f1, conf = _evaluate(scored, x_val, y_val, tcn_config.n_classes,
                                                     layer, valid_sessions)

@@ -14,6 +14,7 @@ from twin.cli_common import (
     add_quiet_argument,
     add_scenario_arguments,
     emit_json,
+    out_file_type,
     progress,
 )
 
@@ -31,9 +32,10 @@ def add_policy_arguments(parser):
     parser.add_argument("--counts", metavar="FILE", default=None,
                         help="counts file from `perception export` (JSON) or a 7x7 CSV of counts "
                              "(default: scenario memory.counts_file, else the study's counts)")
-    parser.add_argument("--policy", choices=POLICY_CHOICES, default="with_memory",
+    parser.add_argument("--policy", choices=POLICY_CHOICES, default=None,
                         help="with_memory (the study), without_memory (its baseline) or "
-                             "bayes_stop (Bayes-optimal stop rule); default with_memory")
+                             "bayes_stop (Bayes-optimal stop rule); default with_memory (replay "
+                             "of a study's log: each variant's own policy)")
     parser.add_argument("--sigma", type=float, default=None, metavar="MM",
                         help="lateral actuation error σ in mm (default: scenario "
                              "memory.actuation_sigma_mm); 0 = exact shifts (Eq. 1)")
@@ -58,7 +60,7 @@ def add_arguments(parser):
     parser.add_argument("--prune", type=float, default=1e-15,
                         help="drop branches below this probability (default 1e-15)")
     parser.add_argument("--frontier", nargs="?", const="results/reliability/frontier",
-                        default=None, metavar="PREFIX",
+                        default=None, metavar="PREFIX", type=out_file_type,
                         help="also sweep γ and α for with_memory and bayes_stop (plus the "
                              "no-memory baseline) and write PREFIX.csv and PREFIX.png "
                              "(default PREFIX results/reliability/frontier)")
@@ -90,7 +92,7 @@ class Settings:
         self.alpha = m.alpha if args.alpha is None else args.alpha
         self.counts_file = m.counts_file if args.counts is None else args.counts
         self.sigma = m.actuation_sigma_mm if args.sigma is None else args.sigma
-        self.policy_name = args.policy
+        self.policy_name = args.policy or "with_memory"
         self.boundary = m.boundary if args.boundary is None else args.boundary
         if self.boundary not in bf.BOUNDARIES:
             raise CliError(f"memory.boundary = {self.boundary!r} must be one of {bf.BOUNDARIES}")

@@ -61,6 +61,8 @@ def read_log(path, n: int):
         f = open(path, newline="", encoding="utf-8-sig")
     except FileNotFoundError:
         raise FileNotFoundError(f"log file not found: {path}") from None
+    except IsADirectoryError:
+        raise CliError(f"--log {path} is a folder, not a log file") from None
     with f:
         text = f.read()
     first = text.lstrip()[:1]
@@ -104,6 +106,11 @@ def read_log(path, n: int):
 STUDY_COLUMNS = ("variant", "trial", "iteration", "action", "true_status", "perception")
 
 
+def is_study_header(header) -> bool:
+    """The header of a study's `iterations.csv` (tests named `variant/trial`)."""
+    return "test" not in header and "variant" in header and "trial" in header
+
+
 def _csv_records(text, path):
     """(header, records) of a CSV log: the replay format or the study's iterations.csv."""
     import io
@@ -113,7 +120,7 @@ def _csv_records(text, path):
     if header is None:
         raise CliError(f"{path}: empty file (expected a header {','.join(IN_COLUMNS)})")
     header = [h.strip() for h in header]
-    study = "test" not in header and "variant" in header and "trial" in header
+    study = is_study_header(header)
     need = STUDY_COLUMNS if study else IN_COLUMNS
     missing = [c for c in need if c not in header]
     if missing:
@@ -170,18 +177,20 @@ def _jsonl_records(text, path):
     return header, rows
 
 
-def replay(tests, order, policy):
-    """Run the policy along each test; adds estimate/reliability/stop/zero_mass to the rows."""
+def replay(tests, order, policy, policy_for=None):
+    """Run the policy along each test; adds estimate/reliability/stop/zero_mass to the rows.
+    `policy_for(test name)`, where given, picks each test's policy instead."""
     for name in order:
-        belief = policy.initial_belief()
+        policy_of = policy_for(name) if policy_for else policy
+        belief = policy_of.initial_belief()
         for row in tests[name]:
-            belief, s_hat, gamma, zero = policy.step(belief, row["action"], row["perception"])
+            belief, s_hat, gamma, zero = policy_of.step(belief, row["action"], row["perception"])
             row["estimate"] = int(s_hat)
             row["reliability"] = float(gamma)
-            row["stop"] = bool(policy.should_stop(s_hat, gamma, belief=belief,
-                                                  iteration=row["iteration"]))
+            row["stop"] = bool(policy_of.should_stop(s_hat, gamma, belief=belief,
+                                                     iteration=row["iteration"]))
             row["zero_mass"] = bool(zero)
-            row["next_action"] = int(policy.next_action(s_hat, belief=belief))
+            row["next_action"] = int(policy_of.next_action(s_hat, belief=belief))
     return tests
 
 
@@ -253,7 +262,7 @@ def study_scenario(log_path, args):
             header = [h.strip() for h in next(csv.reader([f.readline()]), [])]
     except OSError:
         return None  # read_log reports it
-    if "test" in header or not {"variant", "trial"} <= set(header):
+    if not is_study_header(header):
         return None
     store = Path(log_path).parent / STORE_NAME
     if not store.is_file():
@@ -275,17 +284,49 @@ def study_scenario(log_path, args):
     from twin.scenario import LoadScenario
 
     print(f"replaying with the memory settings of the study's stored scenario ({store})")
-    return LoadScenario(data=meta["scenario_yaml"], scenario_name=STUDY_SCENARIO_NAME)
+    scenario = LoadScenario(data=meta["scenario_yaml"], scenario_name=STUDY_SCENARIO_NAME)
+    text = meta.get("memory_counts_text")
+    if text is not None:
+        # The counts the study ran with, even if the file has changed or gone since.
+        import atexit
+        import os
+        import tempfile
+
+        path = Path(scenario.memory.counts_file)
+        if not path.is_file() or path.read_text() != text:
+            print(f"ffc-twin: note: {path} is {'gone' if not path.is_file() else 'changed'} "
+                  "since the study ran; replaying with the p(z|s) stored in the study",
+                  file=sys.stderr)
+        fd, copy = tempfile.mkstemp(suffix=path.suffix or ".json", prefix="ffc-twin-counts-")
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        atexit.register(os.remove, copy)
+        scenario.memory.counts_file = copy
+    return scenario
 
 
 def run(args) -> int:
     st = Settings(args, scenario=study_scenario(args.log, args))
     header, tests, order = read_log(args.log, st.n)
     policy = st.policy()
-    replay(tests, order, policy)
+    policy_for = None
+    variants = sorted({name.split("/", 1)[0] for name in order}) if is_study_header(header) else []
+    if variants and args.policy is None:
+        # A study's log: each variant is replayed with its own policy (variant = policy name).
+        from reliability.memory import POLICIES
+
+        unknown = [v for v in variants if v not in POLICIES]
+        if unknown:
+            raise CliError(f"{args.log}: variant(s) {unknown} are not policies "
+                           f"({sorted(POLICIES)}); give --policy")
+        policies = {v: st.policy(v) for v in variants}
+        policy_for = lambda name: policies[name.split("/", 1)[0]]  # noqa: E731
+        print(f"each variant replayed with its own policy: {', '.join(variants)}")
+    replay(tests, order, policy, policy_for)
     write_out(args.out, header, tests, order)
     s = summarize(tests, order)
-    print(f"replayed {s['tests']} tests, {s['rows']} rows with {policy.name} "
+    who = "each variant's own policy" if policy_for else policy.name
+    print(f"replayed {s['tests']} tests, {s['rows']} rows with {who} "
           f"(γ = {st.gamma:g}, α = {st.alpha:g}) -> {args.out}")
     print(f"  stopped tests {s['stopped_tests']}, without stop {s['tests_without_stop']}, "
           f"zero-mass events {s['zero_mass_events']}")

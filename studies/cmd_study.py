@@ -249,7 +249,15 @@ def prepare(args):
                      trials=trials, seed=seed, unit_size=unit_size, offset_range_mm=(lo, hi),
                      variants=variants, model_dir=model_dir, bank_dir=bank_dir,
                      bank_neighbors=neighbors, bank_cache=not args.no_bank_cache)
-    identity = spec.identity(scenario_hash(yaml_text), model_id, bank_id)
+    # The memory's p(z|s) file is named by path in the scenario: its content is part of the
+    # study (a resume after the file changed is refused), and kept in the store so that
+    # `reliability replay` of the log uses the counts the study ran with.
+    counts_text = (Path(scenario.memory.counts_file).read_text()
+                   if scenario.memory.counts_file else None)
+    identity = spec.identity(scenario_hash(yaml_text), model_id, bank_id,
+                             scenario_hash(counts_text) if counts_text else "study")
+    if counts_text:
+        identity["memory_counts_text"] = counts_text
     out_dir = Path(args.out if args.out is not None else st.out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise CliError(f"study.out_dir / --out {out_dir} is a file, not a folder")

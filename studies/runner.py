@@ -49,14 +49,16 @@ class StudySpec:
         d["variants"] = list(self.variants)
         return d
 
-    def identity(self, scenario_sha: str, model_id: str = "", bank_id: str = "") -> dict:
+    def identity(self, scenario_sha: str, model_id: str = "", bank_id: str = "",
+                 memory_counts: str = "study") -> dict:
+        """`memory_counts`: SHA-256 of the memory's p(z|s) file, "study" for the study's counts."""
         from studies.store import SCHEMA_VERSION, identity_json
 
         return {"schema": SCHEMA_VERSION, "scenario_sha256": scenario_sha, "tier": self.tier,
                 "seed": self.seed, "trials": self.trials, "unit_size": self.unit_size,
                 "variants": identity_json(list(self.variants)),
                 "offset_range_mm": identity_json([round(x, 12) for x in self.offset_range_mm]),
-                "model": model_id, "bank": bank_id}
+                "model": model_id, "bank": bank_id, "memory_counts": memory_counts}
 
 
 def _tier_for(spec: dict):

@@ -2,7 +2,8 @@
 
 Layout (`study.sqlite` in the output folder, WAL journal):
 - `meta(key, value)`: the study's identity — scenario YAML and its SHA-256, tier, seed, trials,
-  unit size, variants, offset range, model/bank fingerprints. Written once when the store is
+  unit size, variants, offset range, model/bank fingerprints, the memory's p(z|s) (its file's
+  SHA-256 `memory_counts`, its text `memory_counts_text`). Written once when the store is
   created; `--resume` refuses a folder whose identity differs and names what differs.
 - `trials(trial, variant, unit, initial_offset_mm, seed, outcome, insertions, fault)`.
 - `iterations(trial, variant, iteration, action, true_status, true_offset_mm, perception,
@@ -46,7 +47,7 @@ CREATE TABLE IF NOT EXISTS iterations (
 
 # Keys of `meta` that define the study; a resume must match all of them.
 IDENTITY_KEYS = ("schema", "scenario_sha256", "tier", "seed", "trials", "unit_size", "variants",
-                 "offset_range_mm", "model", "bank")
+                 "offset_range_mm", "model", "bank", "memory_counts")
 
 
 class StoreError(ValueError):
@@ -105,6 +106,9 @@ class StudyStore:
                     if k == "scenario_sha256":
                         diffs.append(f"scenario differs (stored sha256 {str(a)[:12]}…, "
                                      f"this run {b[:12]}…)")
+                    elif k == "memory_counts":
+                        diffs.append(f"the memory's p(z|s) differs (memory.counts_file's "
+                                     f"content: stored {str(a)[:12]}…, this run {b[:12]}…)")
                     else:
                         diffs.append(f"{k}: stored {a!r}, this run {b!r}")
             if diffs:

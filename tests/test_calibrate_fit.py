@@ -2,6 +2,7 @@
 
 import dataclasses as dc
 import json
+import math
 
 import numpy as np
 import pytest
@@ -46,10 +47,12 @@ def test_masked_stats_ignore_padding():
 
 def test_parameter_mapping_round_trip():
     v = C.get_params(LoadScenario())
-    back = C._from_unit(C._to_unit(v))
+    back = C._from_unit(C._to_unit(v), C.gain_signs(v))
     for name, lo, hi, _ in C.PARAMS:
-        expected = min(max(v[name], lo), hi)
+        sign = math.copysign(1.0, v[name]) if name in C.GAIN_NAMES else 1.0
+        expected = sign * min(max(sign * v[name], lo), hi)
         assert back[name] == pytest.approx(expected, rel=1e-9, abs=1e-15), name
+    assert v["gain_y"] < 0 and back["gain_y"] == pytest.approx(v["gain_y"])  # polarity kept
 
 
 def _fake_recordings(folder, scenario, per_region, seed):
@@ -168,3 +171,43 @@ def test_physics_engine_recovers_the_sensor_gains(tmp_path):
         for k in range(2):  # x and y, the channels the targets are about
             assert C.ncc(got[:, k], want[:, k]) > 0.98, (lab, k)
             assert C.amplitude_ratio(got[:, k], want[:, k]) == pytest.approx(1.0, abs=0.2)
+
+
+def test_fix_sensor_fits_the_contact_only_and_keeps_signed_gains(tmp_path, truth_scenario):
+    """The surrogate refit after a physics fit: sensor and stroke are kept exactly, a mirrored
+    (negative) gain included; only the contact surrogate moves."""
+    data = tmp_path / "rec"
+    _fake_recordings(data, truth_scenario, 4, seed=5)
+    real = C.load_real([data], 3)
+    s = LoadScenario()
+    g = s.sensor.gain
+    start = dc.replace(s, sensor=dc.replace(s.sensor, gain=[g[0], -g[1], g[2]]))
+    _, info = C.fit(start, real, per_region=2, max_nfev=25, starts=1, tol=1e-3,
+                    log=lambda *a: None, fix_sensor=True)
+    v = info["values"]
+    assert [v["gain_x"], v["gain_y"], v["gain_z"]] == [g[0], -g[1], g[2]]
+    for name in ("wavelength", "x0", "y0"):
+        assert v[name] == getattr(s.sensor, name), name
+    assert [v["chip_px"], v["chip_py"]] == list(s.sensor.chip_position)
+    assert v["approach_height"] == s.sensor.surrogate.approach_height
+    # The start keeps the scenario's drift too (a sensor property the physics fit measured).
+    means = np.zeros((7, 20, 3))
+    assert C._initial_guess(start, means, list(range(-3, 4)), 20, 68, keep_sensor=True) \
+        == C.get_params(start)
+    moved = [n for n, *_ in C.PARAMS if n not in (*C.SENSOR_NAMES, "approach_height")
+             and v[n] != C.get_params(s)[n]]
+    assert moved and info["final_cost"] < info["start_cost"]
+
+
+def test_physics_fit_keeps_the_chip_on_the_pad():
+    s = LoadScenario()
+    bounds = {n: (lo, hi) for n, lo, hi, _ in C.physics_sensor_params(s)}
+    assert bounds["chip_px"] == (-0.5 * s.pad.size[1], 0.5 * s.pad.size[1])  # axial: world z
+    assert bounds["chip_py"] == (-0.5 * s.pad.size[0], 0.5 * s.pad.size[0])  # lateral: world x
+    assert bounds["gain_y"][0] < 0 < bounds["gain_y"][1]  # the mounting polarity is fitted
+
+
+def test_fix_sensor_is_for_the_surrogate_engine(tmp_path, capsys):
+    rc = main(["calibrate", "fit", "--engine", "physics", "--fix-sensor", "--data",
+               str(tmp_path), "--out", str(tmp_path / "o")])
+    assert rc == 2 and "--fix-sensor is for --engine surrogate" in capsys.readouterr().err

@@ -171,3 +171,31 @@ def test_out_file_that_is_a_folder_is_refused(tmp_path, words, capsys):
     with pytest.raises(SystemExit):
         main([*words, "--out", str(tmp_path)])
     assert f"--out: {tmp_path} is a folder, not a file" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("words,option", [
+    (["study"], "--out"), (["perception", "train", "--data", "x"], "--out"),
+    (["perception", "export", "--data", "x"], "--out"),
+    (["perception", "evaluate", "--data", "x"], "--heatmap"),
+    (["reliability", "analyze"], "--frontier"), (["reliability", "replay", "--log", "x"], "--out"),
+    (["dataset", "generate", "--per-region", "1"], "--out"), (["calibrate", "edges"], "--write"),
+    (["hil", "run"], "--log"), (["hil", "emulator"], "--ready-file"),
+    (["hil", "emulator"], "--journal"), (["simulate", "--offset", "0"], "--record"),
+    (["view"], "--record")])
+def test_outputs_under_a_file_are_refused_before_any_work(tmp_path, words, option, capsys):
+    afile = tmp_path / "plain"
+    afile.write_text("a file, not a folder")
+    target = afile / "sub" / "out.png"
+    with pytest.raises(SystemExit) as exc:
+        main([*words, option, str(target)])
+    assert exc.value.code == 2
+    assert f"{target}: {afile} is a file, not a folder" in capsys.readouterr().err
+
+
+def test_heatmap_needs_an_image_name_and_replay_log_a_file(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["perception", "evaluate", "--data", "x", "--heatmap", str(tmp_path / "h.txt")])
+    assert "not an image file name" in capsys.readouterr().err
+    assert main(["reliability", "replay", "--log", str(tmp_path), "--out",
+                 str(tmp_path / "r.csv")]) == 2
+    assert "is a folder, not a log file" in capsys.readouterr().err

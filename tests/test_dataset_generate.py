@@ -97,7 +97,10 @@ def test_surrogate_blocked_pushes_harder_than_inserted(scenario):
     inserted = D.surrogate_deformation(0.0, s, p)
     blocked = D.surrogate_deformation(s.regions.edges_mm[1] + 0.3, s, p)
     assert np.all(inserted[:5] == 0.0) and np.all(blocked[:5] == 0.0)  # free descent first
-    assert blocked[-1, 0] > 2 * inserted[:, 0].max()
+    # The recordings' mean traces: blocked peaks ~3x M's; the fitted surrogate overshoots M's
+    # peak by ~1.4 (README, "How close the twin is to the recordings"), so > 1.5x here.
+    assert blocked[-1, 0] > 1.5 * inserted[:, 0].max()
+    assert inserted[-1, 0] < 0.6 * inserted[:, 0].max()  # then the tip slides in
     # Contact starts later for the aligned FFC (it enters the slot) than for a blocked one.
     assert np.argmax(inserted[:, 0] > 0) > np.argmax(blocked[:, 0] > 0)
 

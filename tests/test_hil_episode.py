@@ -104,6 +104,34 @@ def test_hil_fault_keeps_the_log_and_a_restart_works(tmp_path, published_data,
     assert again.outcome == "correct_stop"
 
 
+def test_ctrl_c_mid_episode_lifts_the_tool_and_ends_the_log(tmp_path, published_data,
+                                                            replay_classifier, monkeypatch):
+    from twin import episode
+
+    real_write = episode._LogWriter.write
+    fired = []
+
+    def write(self, obj):  # the user presses Ctrl-C as the first stroke is about to be logged
+        if obj.get("event") == "iteration" and not fired:
+            fired.append(1)
+            raise KeyboardInterrupt
+        real_write(self, obj)
+
+    monkeypatch.setattr(episode._LogWriter, "write", write)
+    with EmulatorProcess(["--data", published_data / "offset_sweep", "--offset", "1.1",
+                          *FAST], tmp_path) as emu:
+        s = hil_scenario(emu.info, tmp_path)
+        with pytest.raises(KeyboardInterrupt):
+            episode.run_hardware_episode(s, "with_memory", classifier=replay_classifier)
+        cmds = [e["cmd"] for e in emu.events("cmd")]
+    log = read_log(tmp_path / "hil.jsonl")
+    assert [e["event"] for e in log] == ["start", "iteration", "end"]
+    assert log[-1]["outcome"] == "fault"
+    assert "interrupted by the user" in log[-1]["fault"] and "tool lifted" in log[-1]["fault"]
+    # The retreat reached the arm: a stop, then a move (to the approach height).
+    assert "stop" in cmds and cmds[cmds.index("stop") + 1:].count("move_to") >= 1
+
+
 def test_hil_without_emulator_is_a_clear_fault(tmp_path):
     from twin.episode import run_hardware_episode
 
@@ -139,8 +167,8 @@ def test_twin_hil_episode_ends_in_correct_stop(tmp_path, twin_classifier):
     start = 0.5 * sum(region_interval(2, r.edges_mm, r.width_mm))  # middle of R2
     with EmulatorProcess(["--backend", "twin", "--offset", start, "--seed", "2", *FAST],
                          tmp_path, ready_timeout=60) as emu:
-        # the twin sensor is not calibrated to the real force scale yet: no force limit here
-        s = hil_scenario(emu.info, tmp_path, motion_timeout=20.0, max_force=1e4)
+        # the default force limit holds: the sensor is calibrated to the recordings' scale
+        s = hil_scenario(emu.info, tmp_path, motion_timeout=20.0)
         record = run_hardware_episode(s, "with_memory", classifier=twin_classifier)
     assert record.outcome == "correct_stop", format_iteration_table(record)
     assert record.iterations[0].true_status == 2

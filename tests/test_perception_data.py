@@ -92,6 +92,31 @@ def test_too_many_nan_is_an_error_naming_file_and_line(tmp_path):
         D.load_folder(folder)
 
 
+def test_the_nan_limit_holds_in_the_window_the_model_reads(tmp_path):
+    rows = _rows(500)
+    for i in range(0, 45):  # 9 % of the file, but 45 of the 66 samples the TCN reads
+        rows[i] = ["NaN", "NaN", "NaN"]
+    folder = _folder(tmp_path, {"long.txt": _series_text(rows)}, ["long.txt 1"])
+    with pytest.raises(D.DataError, match=r"long\.txt:1: 45 of the first 66 samples"):
+        D.load_folder(folder, 66)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", D.RepairWarning)
+        assert D.load_folder(folder, 460).repaired_nan == 45  # 45 of 460: within 10 %
+
+
+def test_numbers_beyond_float32_count_as_inf(tmp_path):
+    rows = _rows(70)
+    rows[20] = ["1e300", "0", "0"]  # finite in float64, inf once cast to the model's float32
+    folder = _folder(tmp_path, {"big.txt": _series_text(rows)}, ["big.txt 1"])
+    with pytest.warns(D.RepairWarning, match=r"big\.txt: repaired 1"):
+        ds = D.load_folder(folder)
+    assert np.isfinite(ds.series).all() and ds.repaired_nan == 1
+    stroke = np.zeros((30, 3))
+    stroke[7, 0] = 1e300
+    out = D.repaired_in_memory(stroke, "stroke 1")
+    assert np.isfinite(out.astype(np.float32)).all() and out[7, 0] == 0.0
+
+
 def test_wrong_column_count_names_file_and_line(tmp_path):
     rows = _rows(70)
     text = _series_text(rows).splitlines()

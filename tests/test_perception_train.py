@@ -92,6 +92,41 @@ def test_save_load_round_trip_identical_outputs(toy_result, tmp_path):
     assert np.array_equal(z1, z2) and np.array_equal(p1, p2)
 
 
+@pytest.mark.parametrize("field,value", [("lr", float("inf")), ("noise_std", float("nan")),
+                                         ("weight_decay", float("nan")), ("mixup", float("inf")),
+                                         ("label_smoothing", 1.5)])
+def test_non_finite_training_options_are_refused(field, value):
+    with pytest.raises(ValueError, match=f"training option {field}"):
+        _fast_cfg(**{field: value}).validate()
+
+
+def test_a_diverged_training_saves_nothing_and_nan_weights_never_load(toy_result, tmp_path):
+    from perception.train import TrainingDiverged
+
+    ds, tr, va, result = toy_result
+    with pytest.raises(TrainingDiverged, match="diverged at epoch"):
+        train(ds.subset(tr), ds.subset(va), TcnConfig(**SMALL), _fast_cfg(lr=1e30, epochs=3))
+    import copy
+
+    bad = copy.deepcopy(result.model)
+    with torch.no_grad():
+        next(bad.parameters()).fill_(float("nan"))
+    with pytest.raises(ValueError, match="non-finite weights"):
+        save_tcn(bad, tmp_path / "nan")
+    assert not (tmp_path / "nan" / "model.safetensors").exists()
+    # A weights file with NaN written by other means is refused when loaded.
+    save_tcn(result.model, tmp_path / "m2")
+    from safetensors.torch import load_file, save_file
+
+    w = tmp_path / "m2" / "model.safetensors"
+    state = load_file(str(w))
+    key = next(iter(state))
+    state[key] = torch.full_like(state[key], float("nan"))
+    save_file(state, str(w), metadata={"format": "pt"})
+    with pytest.raises(ModelError, match="non-finite weights"):
+        load_tcn(tmp_path / "m2")
+
+
 def test_classifier_accepts_single_series_and_ragged_lists(toy_result):
     ds, _, _, result = toy_result
     clf = Classifier(result.model)

@@ -91,10 +91,31 @@ def test_unknown_scenario_name(tmp_path):
     ("study: {trials: 0}", "study.trials"),
     ("hardware: {arm_host: 10.0.0.5}", "hardware.arm_host"),
     ("random_seed: -1", "random_seed"),
+    ("regions: {edges_mm: [-.inf, .inf]}", "regions.edges_mm"),
+    ("memory: {actuation_sigma_mm: .inf}", "memory.actuation_sigma_mm"),
+    ("memory: {boundary: wrap}", "memory.boundary"),
+    ("study: {offset_margin_mm: .inf}", "study.offset_margin_mm"),
+    ("study: {offset_range_mm: [-.inf, 1.0]}", "study.offset_range_mm"),
+    ("simulator_config: {integration_scheme: bogus}", "simulator_config.integration_scheme"),
 ])
 def test_impossible_values_name_field(text, field):
     with pytest.raises(ScenarioError, match=field.replace(".", r"\.")):
         LoadScenario(data=text)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("Default:\n  memory:\n", "`memory` is empty (YAML null)"),
+    ("Default:\n  plant_config:\n", "`plant_config` is empty"),
+    ("Default:\n", "the scenario is empty"),
+    ("Default:\n  memory:\n    alpha: 0.5\n    alpha: 0.7\n",
+     ":4:5: not valid YAML: duplicate key `alpha` (first at line 3)"),
+])
+def test_null_sections_and_repeated_keys_are_errors(tmp_path, text, message):
+    f = tmp_path / "s.yaml"
+    f.write_text(text)
+    with pytest.raises(ScenarioError) as e:
+        LoadScenario(filename=f)
+    assert message in str(e.value) and str(f) in str(e.value)
 
 
 def test_dump_round_trips(tmp_path):

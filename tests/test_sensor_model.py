@@ -11,8 +11,10 @@ from twin.sensor_config import SensorConfig, ValidateSensorConfig
 
 
 def centred(**kw) -> SensorConfig:
-    """A sensor with the chip centred in the pattern and on the pad, no drift (any defaults)."""
-    base = dict(x0=0.0, y0=0.0, chip_position=[0.0, 0.0], drift=[0.0, 0.0, 0.0])
+    """A sensor with the chip centred in the pattern and on the pad, no drift, and fixed
+    positive gains and period (the model's sign conventions, not the calibrated mounting)."""
+    base = dict(x0=0.0, y0=0.0, chip_position=[0.0, 0.0], drift=[0.0, 0.0, 0.0],
+                gain=[5757.0, 26203.0, 10929.0], wavelength=5.702e-3)
     base.update(kw)
     return SensorConfig(**base)
 

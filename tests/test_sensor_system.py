@@ -60,7 +60,8 @@ def test_leafsystem_matches_pure_functions_and_publishes_stroke():
 
 def test_rezeroes_at_each_stroke():
     cfg = SensorConfig(noise_std=[0.0, 0.0, 0.0], lsb=1e-6, drift=[0.0, 0.0, 0.0], x0=0.0, y0=0.0,
-                       chip_position=[0.0, 0.0])
+                       chip_position=[0.0, 0.0], gain=[5757.0, 26203.0, 10929.0],
+                       wavelength=5.702e-3)  # positive gains: the reading has the shear's sign
     held = np.array([2e-4, -1e-4, 1e-4, 0, 0, 0])  # a deformation left over from stroke 1
     sched = ([(np.zeros(6), [1, 1])] + [(held, [1, 1])] * 3 + [(held, [0, 1])]
              + [(held, [1, 2])] * 3 + [(held, [0, 2])])

@@ -3,6 +3,7 @@
 import json
 import sqlite3
 
+import numpy as np
 import pytest
 
 from studies.tiers import physics_available
@@ -58,6 +59,8 @@ def test_matrix_study_outputs_and_json(tmp_path, capsys):
                str(tmp_path / "replayed.csv"), "--json"])
     replayed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert rc == 0 and replayed["tests"] == 600 and replayed["rows"] == n_it
+    # Each variant with its own policy: the study's actions and stops come back exactly.
+    assert replayed["action_mismatches"] == 0 and replayed["stops_before_log_end"] == 0
     assert replayed["rows_with_actual"] == n_it and 0 < replayed["perception_accuracy"] <= 1
     # The headline compares with the exact analysis of the memory's p(z|s).
     from reliability.analysis import analyze
@@ -186,7 +189,9 @@ def test_replay_of_a_study_log_uses_the_study_memory_settings(tmp_path, capsys):
     import csv
     from pathlib import Path
 
-    counts = Path(__file__).resolve().parents[1] / "perception/default_model/perception_matrix.json"
+    shipped = Path(__file__).resolve().parents[1] / "perception/default_model/perception_matrix.json"
+    counts = tmp_path / "counts.json"
+    counts.write_text(shipped.read_text())
     scen = tmp_path / "alpha.yaml"
     scen.write_text("Default:\n  memory:\n    gamma_target: 0.99\n")
     out = tmp_path / "s"
@@ -195,12 +200,20 @@ def test_replay_of_a_study_log_uses_the_study_memory_settings(tmp_path, capsys):
                       "--out", out)
     assert rc == 0, err
     log = out / "iterations.csv"
+    # The counts file changes after the study: the replay uses the counts the study ran with.
+    counts.write_text(json.dumps({"counts": (np.eye(7, dtype=int) * 10 + 1).tolist()}))
     rc = main(["reliability", "replay", "--log", str(log), "--out", str(tmp_path / "r.csv"),
                "--json"])
-    stdout = capsys.readouterr().out
+    stdout, err = capsys.readouterr()
     assert rc == 0 and "memory settings of the study's stored scenario" in stdout
+    assert "changed since the study ran" in err
     rep = json.loads(stdout.strip().splitlines()[-1])
-    assert rep["settings"]["gamma"] == 0.99 and rep["settings"]["counts"] == str(counts)
+    assert rep["settings"]["gamma"] == 0.99
+    # ... and a resume of the study with the changed file is refused.
+    rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 40, "--workers", 1,
+                      "--variants", "with_memory", "--counts", counts, "--scenario", scen,
+                      "--out", out, "--resume")
+    assert rc == 2 and "p(z|s) differs" in err
     # The recorded run and the replay agree on every action and every stop.
     assert rep["action_mismatches"] == 0 and rep["stops_before_log_end"] == 0
     with open(tmp_path / "r.csv", newline="") as f:

@@ -11,10 +11,16 @@ to [0, 1] between its bounds, log-mapped where it spans decades):
   contact-height scatter; and the stroke: approach height (the insertion depth follows from the
   median series length at the stroke speed and sample rate). The stroke is also copied into
   `motion` of the written scenario so the physics station runs it.
+- `--engine physics`: the sensor only (signed gains, λ, x0, y0, the chip's place kept on the
+  pad), through the pad deformation of physics strokes across every region (the contact is the
+  plant's); `--fix-sensor` (surrogate engine) then fits the contact surrogate alone, keeping that
+  sensor, its drift and the stroke, so both engines read through one sensor. The packaged
+  defaults were made this way (README, "How close the twin is to the recordings").
 
-Objective: per region (label) and axis, the residual between the real mean trace and the twin's
-mean trace (noise-free, averaged over offsets spread across the region and 3 Gauss-Hermite
-contact heights), each axis scaled by the RMS of its real mean traces; the same for the
+Objective (over the median series length; each real sample averages the series that long): per
+region (label) and axis, the residual between the real mean trace and the twin's mean trace
+(noise-free, averaged over offsets spread across the region and 3 Gauss-Hermite contact
+heights), each axis scaled by the RMS of its real mean traces; the same for the
 per-sample std across the region's series (weight 1/2, twin std with the sensor noise added in
 quadrature), which rules out explaining a mean by a mixture of unlike strokes; the log ratio of the
 peak amplitudes of the mean traces (weight ~ T/4 samples on x and y, half on z); and a weak pull
@@ -70,6 +76,10 @@ def add_arguments(parser):
                         help="multi-start: lip positions tried, 0.9..1.4 mm (default 3; the "
                              "surrogate engine only: --engine physics fits the sensor with the "
                              "contact fixed)")
+    parser.add_argument("--fix-sensor", action="store_true",
+                        help="surrogate engine: keep the scenario's sensor and stroke (e.g. "
+                             "the scenario an `--engine physics` fit wrote) and fit only the "
+                             "contact surrogate, so that both engines read through one sensor")
     parser.add_argument("--seed", type=seed_type, default=0, help="seed of the report's twin series")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     add_scenario_arguments(parser)
@@ -215,7 +225,7 @@ def targets_met(metrics) -> dict:
 # --- the fitted parameters -------------------------------------------------------------------
 # (name, lower, upper, log-mapped)
 PARAMS = [
-    ("gain_x", 50.0, 5e5, True),
+    ("gain_x", 50.0, 5e5, True),  # |gain|; the sign is kept (GAIN_NAMES below)
     ("gain_y", 50.0, 5e5, True),
     ("gain_z", 50.0, 5e5, True),
     ("wavelength", 1.5e-3, 20e-3, True),
@@ -276,21 +286,34 @@ def set_params(scenario, v: dict, *, stroke_samples_target=None, noise_std=None)
     return dc.replace(scenario, sensor=sensor, motion=motion)
 
 
+# A gain's sign is the chip's mounting polarity on that axis (`--engine physics` finds it): the
+# surrogate fit maps the magnitude and keeps the sign it starts from.
+GAIN_NAMES = ("gain_x", "gain_y", "gain_z")
+
+
+def gain_signs(v: dict) -> dict:
+    return {name: math.copysign(1.0, float(v[name])) for name in GAIN_NAMES}
+
+
 def _to_unit(v: dict):
     import numpy as np
 
     u = []
     for name, lo, hi, log in PARAMS:
-        x = min(max(float(v[name]), lo), hi)
+        x = abs(float(v[name])) if name in GAIN_NAMES else float(v[name])
+        x = min(max(x, lo), hi)
         u.append((math.log(x / lo) / math.log(hi / lo)) if log else (x - lo) / (hi - lo))
     return np.clip(np.array(u), 0.0, 1.0)
 
 
-def _from_unit(u) -> dict:
-    """PARAMS values from the unit cube (the measured drift is not among them)."""
+def _from_unit(u, signs: dict | None = None) -> dict:
+    """PARAMS values from the unit cube (the measured drift is not among them); `signs` gives
+    each gain its sign (default +)."""
     out = {}
     for (name, lo, hi, log), x in zip(PARAMS, u, strict=True):
         out[name] = lo * (hi / lo) ** x if log else lo + x * (hi - lo)
+    for name, sign in (signs or {}).items():
+        out[name] *= sign
     return out
 
 
@@ -343,14 +366,22 @@ def twin_mean_traces(scenario, labels, T, per_region: int, with_std: bool = Fals
 
 
 def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=1e-8,
-        log=print):
-    """Least-squares fit; returns (fitted scenario or None, info dict)."""
+        log=print, fix_sensor=False):
+    """Least-squares fit; returns (fitted scenario or None, info dict).
+
+    `fix_sensor`: keep the scenario's sensor (gains, λ, x0, y0, chip position; e.g. from
+    `--engine physics`) and its stroke (the approach height the physics station ran) and fit
+    only the contact surrogate, so that the surrogate reads through the same sensor, on the
+    same stroke, as the physics station."""
     import numpy as np
     from scipy.optimize import least_squares
 
     labels = sorted(int(x) for x in np.unique(real.labels))
-    T = int(np.min(real.lengths))
+    # The traces are compared over the median length (each real sample averaged over the series
+    # that long): over the shortest one only, the samples after it — which the TCN reads — were
+    # left free, and an aligned stroke's force could rise there unseen.
     T_target = int(np.median(real.lengths))
+    T = T_target
     prof = real_profile(real, labels, T)
     real_means = np.stack([prof[lab][0] for lab in labels])  # (R, T, 3)
     real_stds = np.stack([prof[lab][1] for lab in labels])
@@ -359,11 +390,24 @@ def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=
     noise = noise_estimate(real)
     base = set_params(scenario, get_params(scenario), stroke_samples_target=T_target,
                       noise_std=noise)
-    v0 = _initial_guess(base, real_means, labels, T, T_target)
+    v0 = _initial_guess(base, real_means, labels, T, T_target, keep_sensor=fix_sensor)
     # The drift is measured (pre-contact slope), not fitted: the optimiser would use it to
     # patch the contact phase.
     base = set_params(base, v0, stroke_samples_target=T_target)
-    u0 = _to_unit(v0)
+    names = [p[0] for p in PARAMS]
+    # Fixed parameters keep their values (a signed gain has no place on the unit map).
+    kept = (*SENSOR_NAMES, "approach_height") if fix_sensor else ()
+    free = [i for i, name in enumerate(names) if name not in kept]
+    fixed = {name: v0[name] for i, name in enumerate(names) if i not in free}
+    u_all = _to_unit(v0)
+    signs = gain_signs(v0)
+    u0 = u_all[free]
+
+    def values_of(u):
+        full = u_all.copy()
+        full[free] = u
+        return {**_from_unit(full, signs), **fixed}
+
     prior_w = 0.01 * math.sqrt(real_means.size)
     # Peak amplitude of each mean trace (log ratio), weighted like ~T/4 trace samples on x, y
     # and half that on z (whose small signals are mostly cross-talk).
@@ -374,7 +418,7 @@ def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=
     std_w = 0.5
 
     def model(u):
-        sc = set_params(base, _from_unit(u), stroke_samples_target=T_target)
+        sc = set_params(base, values_of(u), stroke_samples_target=T_target)
         if sc.sensor.surrogate.insert_depth <= 0:
             return None
         tw = twin_mean_traces(sc, labels, T, per_region, with_std=True)
@@ -395,23 +439,24 @@ def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=
 
     r0 = residuals(u0)
     log(f"calibrate: {len(real.labels)} real series, {len(labels)} regions, T = {T} samples "
-        f"(median length {T_target}); {len(PARAMS)} parameters; start cost {0.5 * r0 @ r0:.4g}")
+        f"(median length {T_target}); {len(free)} parameters"
+        + (" (the sensor's fixed)" if fix_sensor else "") + f"; start cost {0.5 * r0 @ r0:.4g}")
     # Multi-start over where the housing lip begins (the objective has a local minimum per
     # choice of which region's strokes meet it); the best end point wins.
     res = None
-    names = [p[0] for p in PARAMS]
     for k in range(max(1, starts)):
         u_start = u0.copy()
         if starts > 1:
             lo, hi = PARAMS[names.index("step_distance")][1:3]
             d = 0.9e-3 + 0.5e-3 * k / (starts - 1)
-            u_start[names.index("step_distance")] = (min(max(d, lo), hi) - lo) / (hi - lo)
+            u_start[free.index(names.index("step_distance"))] = \
+                (min(max(d, lo), hi) - lo) / (hi - lo)
         r = least_squares(residuals, u_start, bounds=(0.0, 1.0), method="trf", x_scale=1.0,
                           diff_step=1e-2, max_nfev=max_nfev, xtol=tol, ftol=tol)
         log(f"  start {k + 1}/{max(1, starts)}: cost {r.cost:.4g} ({r.message})")
         if res is None or r.cost < res.cost:
             res = r
-    vals = _from_unit(res.x)
+    vals = values_of(res.x)
     tm = model(res.x)[0]
     per = {}
     for i, lab in enumerate(labels):
@@ -429,11 +474,15 @@ def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=
     return fitted, info
 
 
-def _initial_guess(base, real_means, labels, T, T_target):
-    """Start: onset from the data's blocked regions, gains by linear scaling of the twin."""
+def _initial_guess(base, real_means, labels, T, T_target, keep_sensor=False):
+    """Start: onset from the data's blocked regions, drift from the samples before it, gains by
+    linear scaling of the twin. With `keep_sensor`, the scenario's own values: its sensor, drift
+    and stroke are kept."""
     import numpy as np
 
     v = get_params(base)
+    if keep_sensor:
+        return v
     fs = base.sensor.sample_rate
     speed = base.sensor.surrogate.insert_speed
     blocked = [i for i, lab in enumerate(labels) if lab != 0]
@@ -463,6 +512,7 @@ def _initial_guess(base, real_means, labels, T, T_target):
 
 
 # --- the sensor on the physics station ---------------------------------------------------------
+SENSOR_NAMES = ("gain_x", "gain_y", "gain_z", "wavelength", "x0", "y0", "chip_px", "chip_py")
 SENSOR_PARAMS = [
     # Signed gains: the physics fixes the sign of the pad's shear, so the fit finds the chip's
     # mounting polarity per axis.
@@ -475,6 +525,14 @@ SENSOR_PARAMS = [
     ("chip_px", -10e-3, 10e-3, False),
     ("chip_py", -10e-3, 10e-3, False),
 ]
+
+
+def physics_sensor_params(scenario):
+    """SENSOR_PARAMS with the chip kept on the pad: |p_x| <= half the pad's axial size (world
+    z), |p_y| <= half its lateral size (world x); the bushing origin is the pad's centre."""
+    half = {"chip_px": 0.5 * scenario.pad.size[1], "chip_py": 0.5 * scenario.pad.size[0]}
+    return [(n, -half[n], half[n], lg) if n in half else (n, lo, hi, lg)
+            for n, lo, hi, lg in SENSOR_PARAMS]
 
 
 def physics_deformations(scenario, labels, per_region: int, seed: int = 0, log=print):
@@ -527,7 +585,7 @@ def fit_physics(scenario, real: RealSet, *, per_region=5, max_nfev=4000, tol=1e-
     from scipy.optimize import least_squares
 
     labels = sorted(int(x) for x in np.unique(real.labels))
-    T = int(np.min(real.lengths))
+    T = int(np.median(real.lengths))  # as `fit`: the median length, masked per sample
     prof = real_profile(real, labels, T)
     real_means = np.stack([prof[lab][0] for lab in labels])
     real_stds = np.stack([prof[lab][1] for lab in labels])
@@ -543,15 +601,16 @@ def fit_physics(scenario, real: RealSet, *, per_region=5, max_nfev=4000, tol=1e-
     log(f"calibrate (physics): {len(real.labels)} real series, {len(labels)} regions, T = {T}; "
         f"simulating {per_region} strokes per region")
     defs = physics_deformations(base, labels, per_region, log=log)
-    names = [p[0] for p in SENSOR_PARAMS]
+    params = physics_sensor_params(base)
+    names = [p[0] for p in params]
 
     def values(u):
         return {n: lo + x * (hi - lo) if not lg else lo * (hi / lo) ** x
-                for (n, lo, hi, lg), x in zip(SENSOR_PARAMS, u, strict=True)}
+                for (n, lo, hi, lg), x in zip(params, u, strict=True)}
 
     def unit(vals):
         out = []
-        for n, lo, hi, lg in SENSOR_PARAMS:
+        for n, lo, hi, lg in params:
             x = min(max(float(vals[n]), lo), hi)
             out.append(math.log(x / lo) / math.log(hi / lo) if lg else (x - lo) / (hi - lo))
         return np.array(out)
@@ -751,6 +810,9 @@ def run(args) -> int:
         raise CliError(f"--max-nfev must be >= 1, got {args.max_nfev}")
     if args.offsets_per_region < 1:
         raise CliError(f"--offsets-per-region must be >= 1, got {args.offsets_per_region}")
+    if args.fix_sensor and args.engine == "physics":
+        raise CliError("--fix-sensor is for --engine surrogate (the physics engine fits the "
+                       "sensor itself)")
     folders = [Path(args.data)] + [Path(p) for p in args.also]
     for f in folders:
         if not f.is_dir():
@@ -762,7 +824,8 @@ def run(args) -> int:
                                    max_nfev=args.max_nfev, tol=args.tol, log=say)
     else:
         fitted, info = fit(scenario, real, per_region=args.offsets_per_region,
-                           max_nfev=args.max_nfev, starts=args.starts, tol=args.tol, log=say)
+                           max_nfev=args.max_nfev, starts=args.starts, tol=args.tol, log=say,
+                           fix_sensor=args.fix_sensor)
     defs = info.pop("_defs", None)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -39,24 +39,42 @@ seed_type = _int_at_least(0)
 positive_int = _int_at_least(1)
 
 
+def _file_above(path) -> str:
+    """The nearest existing ancestor of `path` that is not a folder ('' if none): a path under
+    a file cannot be created."""
+    from pathlib import Path
+
+    for parent in Path(path).parents:
+        if parent.exists():
+            return "" if parent.is_dir() else str(parent)
+    return ""
+
+
 def out_dir_type(text: str) -> str:
-    """argparse type of an output folder: refused at once when the path is a file, before any
-    work whose results would then have nowhere to go."""
+    """argparse type of an output folder: refused at once when the path (or a folder above it)
+    is a file, before any work whose results would then have nowhere to go."""
     import argparse
     from pathlib import Path
 
     if Path(text).exists() and not Path(text).is_dir():
         raise argparse.ArgumentTypeError(f"{text} is a file, not a folder")
+    above = _file_above(text)
+    if above:
+        raise argparse.ArgumentTypeError(f"{text}: {above} is a file, not a folder")
     return text
 
 
 def out_file_type(text: str) -> str:
-    """argparse type of an output file: refused at once when the path is a folder."""
+    """argparse type of an output file: refused at once when the path is a folder or lies under
+    a file."""
     import argparse
     from pathlib import Path
 
     if Path(text).is_dir():
         raise argparse.ArgumentTypeError(f"{text} is a folder, not a file")
+    above = _file_above(text)
+    if above:
+        raise argparse.ArgumentTypeError(f"{text}: {above} is a file, not a folder")
     return text
 
 

@@ -16,6 +16,7 @@ from twin.cli_common import (
     add_scenario_arguments,
     emit_json,
     load_scenario_from_args,
+    out_file_type,
 )
 
 
@@ -42,7 +43,7 @@ def add_arguments(parser):
                        help="blocked bracket: this far beyond the geometric edge (mm)")
     edges.add_argument("--verify-step-mm", type=float, default=0.0,
                        help="re-probe offsets from 0 to each edge at this step (mm; 0 = off)")
-    edges.add_argument("--write", metavar="FILE", default=None,
+    edges.add_argument("--write", metavar="FILE", default=None, type=out_file_type,
                        help="set regions.edges_mm of --scenario-name in this scenario YAML "
                             "(the file is rewritten: its comments are lost)")
     add_json_argument(edges)

@@ -11,6 +11,7 @@ from twin.cli_common import (
     add_scenario_arguments,
     emit_json,
     load_scenario_from_args,
+    out_file_type,
     seed_type,
 )
 
@@ -47,8 +48,9 @@ def add_arguments(parser):
     emu.add_argument("--fault", default=None, metavar="NAME",
                      help="inject a fault at --fault-stroke: " + ", ".join(FAULTS))
     emu.add_argument("--fault-stroke", type=int, default=None, help="1-based stroke of the fault")
-    emu.add_argument("--journal", metavar="FILE", default="", help="JSON-lines event journal")
-    emu.add_argument("--ready-file", metavar="FILE", default="",
+    emu.add_argument("--journal", metavar="FILE", default="", type=_optional_out_file,
+                     help="JSON-lines event journal")
+    emu.add_argument("--ready-file", metavar="FILE", default="", type=_optional_out_file,
                      help="write {pid, host, arm_port, serial, ...} here once serving")
     emu.add_argument("--max-seconds", type=float, default=0.0,
                      help="exit after this many seconds (0 = run until SIGTERM)")
@@ -61,10 +63,15 @@ def add_arguments(parser):
                      help="ready file of `hil emulator`: takes the serial device and arm port")
     run.add_argument("--sensor-device", default=None, help="override hardware.sensor_device")
     run.add_argument("--arm-port", type=int, default=None, help="override hardware.arm_port")
-    run.add_argument("--log", metavar="FILE", default=None,
+    run.add_argument("--log", metavar="FILE", default=None, type=out_file_type,
                      help="episode log, JSON lines written as iterations happen "
                           "(default hardware.log_file)")
     add_json_argument(run)
+
+
+def _optional_out_file(text: str) -> str:
+    """An output file, or "" for none."""
+    return out_file_type(text) if text else text
 
 
 def run(args) -> int:

@@ -9,6 +9,7 @@ from twin.cli_common import (
     add_scenario_arguments,
     emit_json,
     load_scenario_from_args,
+    out_file_type,
     seed_type,
 )
 
@@ -26,7 +27,7 @@ def add_arguments(parser):
     parser.add_argument("--meshcat", action="store_true",
                         help="show the episode in meshcat on 127.0.0.1 (recorded; replayable)")
     parser.add_argument("--record", "--meshcat-html", dest="meshcat_html", metavar="FILE.html",
-                        default=None,
+                        default=None, type=out_file_type,
                         help="save the episode as a self-contained HTML replay (implies --meshcat)")
     add_json_argument(parser)
 

@@ -20,6 +20,7 @@ from twin.cli_common import (
     add_scenario_arguments,
     emit_json,
     load_scenario_from_args,
+    out_file_type,
     seed_type,
 )
 
@@ -51,7 +52,7 @@ def add_arguments(parser):
     parser.add_argument("--station-only", action="store_true",
                         help="serve the idle station, no controller (no perception model needed)")
     parser.add_argument("--no-ghosts", action="store_true", help="no ghost FFCs")
-    parser.add_argument("--record", metavar="FILE.html", default=None,
+    parser.add_argument("--record", metavar="FILE.html", default=None, type=out_file_type,
                         help="write the last episode as a self-contained HTML replay")
     add_json_argument(parser)
 

@@ -294,7 +294,7 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
             for rec in _records(dc.replace(log, rows=log.rows[writer.written:]), truth,
                                 scenario):
                 writer.write({"event": "iteration", **_nan_to_none(dc.asdict(rec))})
-            writer.written = len(log.rows)
+                writer.written += 1  # per row: an interrupt between rows loses or repeats none
         if done_port.Eval(controller.GetMyContextFromRoot(root))[0] > 0.5:
             return EventStatus.ReachedTermination(controller, "controller done")
         return EventStatus.DidNothing()
@@ -304,6 +304,7 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
     per_cycle = 3 * h.motion_timeout + 3 * h.read_timeout
     t_max = scenario.memory.max_iterations * per_cycle + 10.0
     fault = ""
+    interrupted = False
     try:
         try:
             simulator.Initialize()
@@ -312,6 +313,11 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
             fault = str(e)
         except RuntimeError as e:
             fault = f"hardware episode failed: {e}"
+        except KeyboardInterrupt:
+            # Ctrl-C mid-cycle: the arm may be descending. Retreat as a fault does, log the end,
+            # then let the interrupt through.
+            interrupted = True
+            fault = f"interrupted by the user; {arm.abort(arm.GetMyContextFromRoot(root))}"
         log = seq.get_log(seq.GetMyContextFromRoot(root))
         code, message = hardware_fault(station, root)
         if not fault and code != ErrorCode.OK:
@@ -330,6 +336,9 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
     writer.write({"event": "end", "outcome": record.outcome, "insertions": record.insertions,
                   "fault": record.fault, "wall": time.time()})
     writer.close()
+    if interrupted:
+        print(format_iteration_table(record), flush=True)
+        raise KeyboardInterrupt
     return record
 
 

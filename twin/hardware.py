@@ -38,7 +38,8 @@ Codes: BAD_REQUEST, UNSUPPORTED_VERSION, UNKNOWN_COMMAND, REJECTED (limits, safe
 | inject | fault (str), stroke (int) (emulators only) | - |
 
 A motion is complete when `status.reached` is true for the current motion_id. Poses are the tool
-(FFC tip) pose in the scenario world frame.
+(FFC tip) pose in the scenario world frame, as the controller's TCP gives it; the simulated
+station reports its clamp-line frame T instead (`twin.ports`: the lateral x is common to both).
 """
 
 import dataclasses as dc
@@ -432,6 +433,11 @@ class ArmCycleDriver(LeafSystem):
         if self._client is not None:
             self._client.close()
             self._client = None
+
+    def abort(self, context) -> str:
+        """Stop the arm and retreat to the approach height (the user interrupted the episode);
+        'tool lifted', or why not."""
+        return self._lift(self._get(context)) or "tool lifted"
 
     # ports
     def _CalcState(self, context, output):

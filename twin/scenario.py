@@ -113,7 +113,10 @@ def _check_node(node, schema, path: str, where: str):
     fields = _fields_of(schema)
     if fields is not None:
         if node is None:
-            return
+            # `memory:` with nothing under it is YAML null, which Drake's loader cannot apply.
+            what = f"`{path}`" if path else "the scenario"
+            raise ScenarioError(f"{where}: {what} is empty (YAML null): give its fields, write "
+                                "`{}` for its defaults, or leave the key out")
         if not isinstance(node, dict):
             raise ScenarioError(f"{where}: `{path or '<root>'}` must be a mapping, got {node!r}")
         known = dict(fields)
@@ -157,11 +160,45 @@ def _check_node(node, schema, path: str, where: str):
             f"{where}: scenario field `{path}` must be {schema.__name__}, got {node!r}")
 
 
+def _unique_key_loader():
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        pass
+
+    def mapping(loader, node, deep=False):
+        seen = {}
+        for key_node, _ in node.value:
+            key = loader.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"duplicate key `{key}` (first at line {seen[key]})",
+                    key_node.start_mark)
+            seen[key] = key_node.start_mark.line + 1
+        return loader.construct_mapping(node, deep)
+
+    def tagged(loader, suffix, node):  # Drake's `!Type` tags: only the keys matter here
+        if isinstance(node, yaml.MappingNode):
+            return mapping(loader, node)
+        if isinstance(node, yaml.SequenceNode):
+            return loader.construct_sequence(node)
+        return loader.construct_scalar(node)
+
+    Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, mapping)
+    Loader.add_multi_constructor("!", tagged)
+    return Loader
+
+
+_UniqueKeyLoader = _unique_key_loader()
+
+
 def _precheck(*, filename=None, data=None, child_name=None):
     import yaml
 
     where = str(filename) if filename is not None else "<scenario text>"
     try:
+        text = Path(filename).read_text() if filename is not None else data
+        yaml.load(text, Loader=_UniqueKeyLoader)  # a repeated key is an error, not "last wins"
         tree = yaml_load(filename=str(filename)) if filename is not None else yaml_load(data=data)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
@@ -241,8 +278,9 @@ def ValidateScenario(s: Scenario) -> None:
     r = s.regions
     _finite_positive("regions.width_mm", r.width_mm)
     _check(isinstance(r.n, int) and 1 <= r.n <= 10, "regions.n", r.n, "must be an integer 1..10")
-    _check(len(r.edges_mm) == 2 and r.edges_mm[0] <= r.edges_mm[1], "regions.edges_mm",
-           r.edges_mm, "must be [P_L, P_R] with P_L <= P_R")
+    _check(len(r.edges_mm) == 2 and all(math.isfinite(e) for e in r.edges_mm)
+           and r.edges_mm[0] <= r.edges_mm[1], "regions.edges_mm",
+           r.edges_mm, "must be finite [P_L, P_R] with P_L <= P_R")
     _finite_positive("plant_config.time_step", s.plant_config.time_step)
     _finite_positive("socket.clearance", s.socket.clearance)
     _finite_positive("ffc.width", s.ffc.width)
@@ -263,15 +301,26 @@ def ValidateScenario(s: Scenario) -> None:
            "must lie in (0, 1)")
     _check(m.max_iterations >= 1, "memory.max_iterations", m.max_iterations, "must be >= 1")
     _check(m.alpha >= 0 and math.isfinite(m.alpha), "memory.alpha", m.alpha, "must be >= 0")
-    _check(m.actuation_sigma_mm >= 0, "memory.actuation_sigma_mm", m.actuation_sigma_mm,
-           "must be >= 0")
+    _check(math.isfinite(m.actuation_sigma_mm) and m.actuation_sigma_mm >= 0,
+           "memory.actuation_sigma_mm", m.actuation_sigma_mm, "must be a finite number >= 0")
+    from reliability.filter import BOUNDARIES
+
+    _check(m.boundary in BOUNDARIES, "memory.boundary", m.boundary,
+           f"must be one of {', '.join(BOUNDARIES)}")
     _check(s.study.trials >= 1, "study.trials", s.study.trials, "must be >= 1")
     _check(s.study.workers >= 1, "study.workers", s.study.workers, "must be >= 1")
-    _check(s.study.offset_margin_mm >= 0, "study.offset_margin_mm", s.study.offset_margin_mm,
-           "must be >= 0")
-    _check(len(s.study.offset_range_mm) in (0, 2) and (
-        len(s.study.offset_range_mm) == 0 or s.study.offset_range_mm[0] <= s.study.offset_range_mm[1]),
-        "study.offset_range_mm", s.study.offset_range_mm, "must be [] or [lo, hi] with lo <= hi")
+    _check(math.isfinite(s.study.offset_margin_mm) and s.study.offset_margin_mm >= 0,
+           "study.offset_margin_mm", s.study.offset_margin_mm, "must be a finite number >= 0")
+    rng = s.study.offset_range_mm
+    _check(len(rng) in (0, 2) and (len(rng) == 0 or (all(math.isfinite(x) for x in rng)
+                                                      and rng[0] <= rng[1])),
+           "study.offset_range_mm", rng, "must be [] or finite [lo, hi] with lo <= hi")
+    from pydrake.systems.analysis import GetIntegrationSchemes
+
+    schemes = GetIntegrationSchemes()
+    _check(s.simulator_config.integration_scheme in schemes,
+           "simulator_config.integration_scheme", s.simulator_config.integration_scheme,
+           f"must be one of {', '.join(schemes)}")
     _check(s.study.bank_neighbors >= 1, "study.bank_neighbors", s.study.bank_neighbors,
            "must be >= 1")
     _check(s.perception.length >= 8, "perception.length", s.perception.length, "must be >= 8")

@@ -55,67 +55,73 @@ class ContactSurrogateConfig:
     insert_depth: float = 0.981e-3
     # Extra height of the obstacle met far from the slot (a raised housing lip), reached with a
     # logistic step of width `step_width` centred `step_distance` beyond the region edge.
-    step_height: float = 0.646e-3
-    step_distance: float = 1.341e-3
-    step_width: float = 0.0303e-3
+    step_height: float = 0.2781e-3
+    step_distance: float = 0.8733e-3
+    step_width: float = 0.4e-3
     # Depth below the housing top where an aligned FFC meets the contact springs, its force
     # rise per metre of further travel relative to a blocked stroke's, the travel to the peak
     # and the fraction of the peak force kept afterwards (the tip slides in).
-    insert_contact_depth: float = 0.256e-3
-    insert_stiffness_ratio: float = 0.814
-    insert_peak_travel: float = 0.316e-3
-    insert_hold_fraction: float = 0.296
+    insert_contact_depth: float = 0.4741e-3
+    insert_stiffness_ratio: float = 1.988
+    insert_peak_travel: float = 0.2585e-3
+    insert_hold_fraction: float = 0.01101
     # Roll misalignment of the FFC in its plane (rad): the right corner sits lower by w/2·tilt.
-    tilt: float = 0.00714
+    tilt: float = 3.656e-05
     # Axial compliance of the free FFC in series with the pad: k_ffc = axial_ratio·κ/L².
-    axial_ratio: float = 0.758
+    axial_ratio: float = 99.77
     # Lateral tip force of a blocked stroke as a signed fraction of the axial force, + = away
     # from the slot centre (friction-limited skid along the housing top).
-    lateral_fraction: float = 0.00821
+    lateral_fraction: float = 0.04629
     # ... growing by this much per region width (δ) further beyond the edge.
-    lateral_fraction_slope: float = 0.0427
+    lateral_fraction_slope: float = -0.1834
     # ... plus this much where the tip stands on the raised lip (weighted by the same logistic).
-    step_lateral_fraction: float = -0.139
+    step_lateral_fraction: float = -0.2992
     # The lip is softer or stiffer than the housing top: its contact stiffness relative to k_eff.
-    step_stiffness_ratio: float = 1.19
+    step_stiffness_ratio: float = 0.8051
     # Lateral force of an aligned insertion (fraction of F): a bias plus a part proportional to
     # the position within the insertable region (−1 at P_L, +1 at P_R): side-wall rubbing.
-    insert_lateral_bias: float = 0.0172
-    insert_lateral_slope: float = 0.295
+    insert_lateral_bias: float = -0.181
+    insert_lateral_slope: float = 0.2894
     # Normal distance of the FFC mid-plane from the bushing origin (m): pitch lever of F.
-    normal_lever: float = 1.595e-3
+    normal_lever: float = -1.669e-3
     # Std of the contact height from stroke to stroke (m): grip and PCB height scatter.
-    height_jitter: float = 0.0973e-3
+    height_jitter: float = 0.1838e-3
 
 
-# The defaults of SensorConfig and ContactSurrogateConfig are the values `ffc-twin calibrate fit
-# --data shared/data/published/offset_sweep` fitted (issue 3's calibration); the stroke
-# (approach_height, insert_depth, insert_speed) is the recorded rig's, which `motion` of a
-# calibrated scenario repeats for the physics station.
+# The defaults of SensorConfig are the values `ffc-twin calibrate fit --engine physics` fitted to
+# the published offset_sweep + train_valid_set through the physics station's pad deformation
+# (10 strokes per region; the chip kept on the pad), rounded to 4 digits; before it, the sensor
+# was fitted through the contact surrogate, and on the physics station it read the lateral (y)
+# channel mirrored and 4-17x too large (energy distance to the recordings 227-314 per blocked
+# region, against 3-12 now: README, "How close the twin is to the recordings"). ContactSurrogateConfig holds
+# the surrogate refitted with that sensor and stroke kept (`calibrate fit --fix-sensor`), so
+# both engines read through one sensor. The stroke (approach_height, insert_depth,
+# insert_speed) is the recorded rig's, which `motion` of a calibrated scenario repeats for the
+# physics station.
 @dc.dataclass
 class SensorConfig:
     # Magnetisation period λ of the sinusoidal film (m) and rest gap d0 film→Hall sensor (m).
-    wavelength: float = 5.702e-3
+    wavelength: float = 16.4e-3
     gap: float = 1.0e-3
     # Hall sensor position within one period of each pattern axis (m): x0 (axial), y0 (lateral).
-    x0: float = 0.119e-3
-    y0: float = -0.940e-3
+    x0: float = -0.1542e-3
+    y0: float = -1.000e-3
     # Hall chip position in the pad plane relative to the bushing frame origin (m, pad x, y):
     # pad rotations then move the film locally (shear from yaw, compression from tilt).
-    chip_position: list[float] = dc.field(default_factory=lambda: [-0.518e-3, 1.394e-3])
+    chip_position: list[float] = dc.field(default_factory=lambda: [4.993e-3, -2.285e-3])
     # The elastomer cannot close the gap completely: d >= min_gap_fraction·d0.
     min_gap_fraction: float = 0.1
     # Counts per unit normalised field (B / B0), per channel x, y, z. A negative gain is a chip
     # mounted with that axis reversed.
-    gain: list[float] = dc.field(default_factory=lambda: [5757.0, 26203.0, 10929.0])
+    gain: list[float] = dc.field(default_factory=lambda: [1916.0, -1221.0, -1459.0])
     offset: list[float] = dc.field(default_factory=lambda: [0.0, 0.0, 0.0])
-    noise_std: list[float] = dc.field(default_factory=lambda: [2.37, 2.37, 2.22])
+    noise_std: list[float] = dc.field(default_factory=lambda: [2.37, 2.37, 2.23])
     # Quantisation step (counts) and saturation (±counts) of the raw reading.
     lsb: float = 1.0
     saturation: float = 32767.0
     sample_rate: float = 45.0
     # Elastomer creep after the zero (counts/s per channel), added to the reading.
-    drift: list[float] = dc.field(default_factory=lambda: [-5.68, 0.89, 1.59])
+    drift: list[float] = dc.field(default_factory=lambda: [-5.999, 0.9635, 1.937])
     # Reading latency (s), rounded to whole samples.
     latency: float = 0.0
     # The zero taken at each stroke start averages this many readings (non-integer baseline,

@@ -28,7 +28,8 @@ the public ports of `twin.ports` (PUBLIC_PORTS) plus sim-only `truth.*` ports:
   beyond the capture edge out to the housing side and the front/back walls as boxes; rigid
   (or compliant) hydroelastic.
   Geometric capture range P_R - P_L = clearance + 2·chamfer (0.8 mm by default); the twin's
-  bisection (`ffc-twin calibrate edges`) measures 0.842–0.849 mm.
+  bisection (`ffc-twin calibrate edges`) measures 0.842 mm at `--tol-mm 0.005` (bracket
+  midpoints; its default 0.01 mm prints the brackets' inserted ends, 0.839 mm).
 - `StationMonitor` (no bushing-deformation getter exists: it works from the two bushing frames'
   poses) gives `pad.deformation` (the sensor's input), `arm.pose_measured` and the truth ports:
   `truth.offset_mm` (tip centre x, mm), `truth.status` (twin.regions.status_of_offset),

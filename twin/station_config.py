@@ -25,7 +25,9 @@ class ArmConfig:
     # with kd·h/M_ii ≥ 1.5 or kp·h²/M_ii ≥ 0.5 (M = the arm's mass matrix with the reflected
     # rotor inertias, h = plant_config.time_step), where an explicit PD rings or diverges.
     # The arm's own controller compensates gravity (the arm and gripper model instances have
-    # gravity off): an industrial position-controlled arm has no static sag at the tool.
+    # gravity off), as an industrial position-controlled arm does; the pad and FFC (gravity on,
+    # 0.2 N) still deflect the PD servo by ~1.4 µm laterally at the tool (no integral term), so
+    # an episode starts ~1 µm left of the commanded offset — 0.2 % of δ.
     kp: list[float] = dc.field(
         default_factory=lambda: [2.0e4, 2.0e4, 1.0e4, 2.0e3, 2.0e3, 1.0e3])
     kd: list[float] = dc.field(default_factory=lambda: [400.0, 400.0, 200.0, 40.0, 40.0, 20.0])
@@ -86,7 +88,7 @@ class FfcConfig:
     # Compliant-hydroelastic modulus of the FFC boxes (Pa); the real polyimide is ≈ 2.5e9. A thin
     # compliant box is soft (its pressure field spans half the thickness), so a lower value lets
     # a corner resting just beyond the chamfer edge sink over it and slide into the slot:
-    # 1.5e9 gives P_R - P_L = 0.842-0.849 mm against the geometric 0.800 mm. It is the stiffest
+    # 1.5e9 gives P_R - P_L ≈ 0.842 mm against the geometric 0.800 mm. It is the stiffest
     # value that ran clean (SAP, 1 ms) on dense offset grids across both edges and random sweeps
     # for both FFC models; 2e9 and 2.5e9 each diverged (the tip driven through a wall) at a few
     # edge offsets.
