@@ -149,6 +149,11 @@ def run(args) -> int:
     from reliability import analysis
     from reliability import filter as bf
 
+    sweep_options = [f"--frontier-{k}" for k in ("gammas", "alphas", "boundaries")
+                     if getattr(args, f"frontier_{k}", None)]
+    if sweep_options and args.frontier is None:
+        raise CliError(f"{', '.join(sweep_options)} set the sweep of --frontier, which is not "
+                       "given (add --frontier [PREFIX])")
     st = Settings(args)
     truth = st.matrix
     if args.truth_counts is not None:

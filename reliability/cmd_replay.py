@@ -23,6 +23,7 @@ import math
 import sys
 
 from reliability.cmd_analyze import Settings, add_policy_arguments
+from reliability.records import UNKNOWN_STATUS
 from twin.cli_common import CliError, add_json_argument, emit_json, out_file_type
 
 IN_COLUMNS = ("test", "iteration", "action", "perception")
@@ -40,6 +41,8 @@ def add_arguments(parser):
 
 
 def _int(value, path, lineno, column):
+    if isinstance(value, bool):  # JSON true/false is not a number here
+        raise CliError(f"{path}: line {lineno}: {column} = {value!r} is not an integer")
     try:
         f = float(value)
     except (TypeError, ValueError):
@@ -81,6 +84,11 @@ def read_log(path, n: int):
             raise CliError(f"{path}: line {lineno}: action = {u} is beyond ±2n = ±{2 * n}")
         if actual is not None and str(actual).strip() not in ("", "nan", "NaN"):
             actual = _int(actual, path, lineno, "actual")
+            if abs(actual) > n and actual != UNKNOWN_STATUS:
+                raise CliError(f"{path}: line {lineno}: actual = {actual} is outside the "
+                               f"statuses -{n}..{n}")
+            if actual == UNKNOWN_STATUS:
+                actual = None
         else:
             actual = None
         if test != last:

@@ -7,6 +7,8 @@ replay all produce these, so the study store, the report and the iteration table
 import dataclasses as dc
 
 OUTCOMES = ("correct_stop", "false_stop", "no_stop", "fault")
+# true_status of an iteration on hardware that reports no ground truth (real rig).
+UNKNOWN_STATUS = -99
 
 
 @dc.dataclass

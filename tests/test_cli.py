@@ -199,3 +199,18 @@ def test_heatmap_needs_an_image_name_and_replay_log_a_file(tmp_path, capsys):
     assert main(["reliability", "replay", "--log", str(tmp_path), "--out",
                  str(tmp_path / "r.csv")]) == 2
     assert "is a folder, not a log file" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["hil", "emulator", "--port", "70000"], "--port: must be a TCP port 0..65535"),
+    (["hil", "emulator", "--offset", "nan"], "--offset: must be a finite number"),
+    (["hil", "emulator", "--speed", "0"], "--speed: must be a finite number > 0"),
+    (["hil", "emulator", "--rate", "-1"], "--rate: must be a finite number >= 0"),
+    (["hil", "emulator", "--fault-stroke", "0"], "--fault-stroke: must be an integer >= 1"),
+    (["hil", "emulator", "--max-seconds", "-1"], "--max-seconds: must be a finite number >= 0"),
+    (["hil", "run", "--arm-port", "0"], "--arm-port: must be a TCP port 1..65535"),
+])
+def test_hil_numeric_options_are_checked(argv, message, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2 and message in capsys.readouterr().err

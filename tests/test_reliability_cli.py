@@ -39,6 +39,7 @@ def test_analyze_frontier(tmp_path, capsys):
     (["--gamma", "0"], "--gamma 0"),
     (["--max-iter", "0"], "--max-iter 0"),
     (["--alpha", "-1"], "--alpha -1"),
+    (["--frontier-gammas", "0.9"], "--frontier-gammas set the sweep of --frontier"),
 ])
 def test_analyze_bad_options(argv, message, capsys):
     assert main(["reliability", "analyze", *argv]) == 2
@@ -101,6 +102,9 @@ def test_replay(tmp_path, capsys):
     ('{"event": "start"}\n{oops\n', "line 2: not JSON"),
     ('{"event": "start"}\n{"event": "iteration", "iteration": 1, "action": 0, '
      '"perception": 0}\n', "iteration = 1, expected 0"),
+    ("test,iteration,action,perception,actual\na,0,0,1,9\n", "actual = 9 is outside"),
+    ('{"event": "start"}\n{"event": "iteration", "iteration": 0, "action": true, '
+     '"perception": 0}\n', "action = True is not an integer"),
 ])
 def test_replay_bad_logs(tmp_path, capsys, body, message):
     log = tmp_path / "bad.csv"
@@ -109,6 +113,17 @@ def test_replay_bad_logs(tmp_path, capsys, body, message):
                  str(tmp_path / "o.csv")]) == 2
     err = capsys.readouterr().err
     assert "bad.csv" in err and message in err
+
+
+def test_replay_of_a_hil_log_without_ground_truth_scores_nothing(tmp_path, capsys):
+    """A real rig reports no truth (true_status -99): those rows are not scored as truth."""
+    log = tmp_path / "hil.jsonl"
+    log.write_text('{"event": "start"}\n{"event": "iteration", "iteration": 0, "action": 0, '
+                   '"perception": 1, "true_status": -99}\n')
+    assert main(["reliability", "replay", "--log", str(log), "--out", str(tmp_path / "o.csv"),
+                 "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert "rows_with_actual" not in rep and rep["rows"] == 1
 
 
 def test_bench_reliability_returns_figures(capsys):

@@ -39,6 +39,45 @@ seed_type = _int_at_least(0)
 positive_int = _int_at_least(1)
 
 
+def _float_where(ok, what: str):
+    def parse(text: str) -> float:
+        import argparse
+
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}") from None
+        if not (math.isfinite(value) and ok(value)):
+            raise argparse.ArgumentTypeError(f"must be {what}, got {value}")
+        return value
+
+    return parse
+
+
+finite_float = _float_where(lambda v: True, "a finite number")
+positive_float = _float_where(lambda v: v > 0, "a finite number > 0")
+nonnegative_float = _float_where(lambda v: v >= 0, "a finite number >= 0")
+
+
+def _port(minimum: int):
+    def parse(text: str) -> int:
+        import argparse
+
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a TCP port, got {text!r}") from None
+        if not minimum <= value <= 65535:
+            raise argparse.ArgumentTypeError(f"must be a TCP port {minimum}..65535, got {value}")
+        return value
+
+    return parse
+
+
+listen_port_type = _port(0)  # 0 = any free port
+port_type = _port(1)
+
+
 def _file_above(path) -> str:
     """The nearest existing ancestor of `path` that is not a folder ('' if none): a path under
     a file cannot be created."""

@@ -10,8 +10,14 @@ from twin.cli_common import (
     add_json_argument,
     add_scenario_arguments,
     emit_json,
+    finite_float,
+    listen_port_type,
     load_scenario_from_args,
+    nonnegative_float,
     out_file_type,
+    port_type,
+    positive_float,
+    positive_int,
     seed_type,
 )
 
@@ -29,30 +35,32 @@ def add_arguments(parser):
     emu.add_argument("--data", metavar="DIR", default=None,
                      help="published-format folder for replay (default: "
                           "hardware.emulator_data_dir)")
-    emu.add_argument("--offset", type=float, metavar="MM", default=None,
+    emu.add_argument("--offset", type=finite_float, metavar="MM", default=None,
                      help="hidden true initial offset (mm; default hardware.emulator_offset_mm)")
     emu.add_argument("--seed", type=seed_type, default=None, help="default: scenario random_seed")
     emu.add_argument("--host", default=None, help="listening address (default hardware.arm_host)")
-    emu.add_argument("--port", type=int, default=None,
+    emu.add_argument("--port", type=listen_port_type, default=None,
                      help="TCP port (default hardware.arm_port; 0 = any free port)")
     emu.add_argument("--allow-remote", action="store_true",
                      help="allow a non-loopback listening address")
     emu.add_argument("--serial-link", metavar="PATH", default=None,
                      help="symlink to the pseudo-terminal (default hardware.sensor_device)")
-    emu.add_argument("--rate", type=float, default=None, metavar="HZ",
-                     help="sample rate of the stream (default hardware.emulator_sample_rate)")
-    emu.add_argument("--speed", type=float, default=None,
+    emu.add_argument("--rate", type=nonnegative_float, default=None, metavar="HZ",
+                     help="sample rate of the stream (default hardware.emulator_sample_rate; "
+                          "0 = the sensor's rate)")
+    emu.add_argument("--speed", type=positive_float, default=None,
                      help="motion speed factor (default hardware.emulator_speed)")
     from twin.hardware_config import FAULTS
 
     emu.add_argument("--fault", default=None, metavar="NAME",
                      help="inject a fault at --fault-stroke: " + ", ".join(FAULTS))
-    emu.add_argument("--fault-stroke", type=int, default=None, help="1-based stroke of the fault")
+    emu.add_argument("--fault-stroke", type=positive_int, default=None,
+                     help="1-based stroke of the fault")
     emu.add_argument("--journal", metavar="FILE", default="", type=_optional_out_file,
                      help="JSON-lines event journal")
     emu.add_argument("--ready-file", metavar="FILE", default="", type=_optional_out_file,
                      help="write {pid, host, arm_port, serial, ...} here once serving")
-    emu.add_argument("--max-seconds", type=float, default=0.0,
+    emu.add_argument("--max-seconds", type=nonnegative_float, default=0.0,
                      help="exit after this many seconds (0 = run until SIGTERM)")
     run = sub.add_parser("run", help="run one Algorithm 1 episode against the hardware ports",
                          description="Run one closed-loop episode on the hardware station "
@@ -62,7 +70,8 @@ def add_arguments(parser):
     run.add_argument("--emulator-info", metavar="FILE", default=None,
                      help="ready file of `hil emulator`: takes the serial device and arm port")
     run.add_argument("--sensor-device", default=None, help="override hardware.sensor_device")
-    run.add_argument("--arm-port", type=int, default=None, help="override hardware.arm_port")
+    run.add_argument("--arm-port", type=port_type, default=None,
+                     help="override hardware.arm_port")
     run.add_argument("--log", metavar="FILE", default=None, type=out_file_type,
                      help="episode log, JSON lines written as iterations happen "
                           "(default hardware.log_file)")

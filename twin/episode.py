@@ -21,7 +21,12 @@ import time
 import numpy as np
 from pydrake.systems.framework import EventStatus, LeafSystem
 
-from reliability.records import EpisodeRecord, IterationRecord, classify_outcome
+from reliability.records import (
+    UNKNOWN_STATUS,
+    EpisodeRecord,
+    IterationRecord,
+    classify_outcome,
+)
 from twin import ports
 from twin.controller import (
     CONTROLLER_DONE,
@@ -32,8 +37,6 @@ from twin.controller import (
 from twin.ports import ErrorCode
 
 VARIANTS = ("with_memory", "without_memory")
-# true_status of an iteration on hardware that reports no ground truth (real rig).
-UNKNOWN_STATUS = -99
 
 
 class TruthRecorder(LeafSystem):
