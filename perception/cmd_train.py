@@ -224,10 +224,13 @@ def run(args) -> int:
             print("note: cross-validation uses the --data series only (no --synthetic)")
         print(f"cross-validating: {args.cv} folds x {args.cv_repeats} repeat(s), "
               f"{args.ensemble} member(s) per fold")
-        cv_report = cross_validate(real, tcn_config, cfg, folds=args.cv,
-                                   members=args.ensemble, repeats=args.cv_repeats,
-                                   log=None if args.quiet else print, unlabeled=unlabeled,
-                                   pseudo_threshold=args.pseudo_threshold)
+        try:
+            cv_report = cross_validate(real, tcn_config, cfg, folds=args.cv,
+                                       members=args.ensemble, repeats=args.cv_repeats,
+                                       log=None if args.quiet else print, unlabeled=unlabeled,
+                                       pseudo_threshold=args.pseudo_threshold)
+        except ValueError as e:
+            raise CliError(f"--cv {args.cv}: {e}") from None
         print(format_cv(cv_report))
 
     session_report = None

@@ -314,6 +314,12 @@ def run(args) -> int:
         try:
             run_fig = execute(spec, store, workers=workers, backend=args.backend,
                               ray_address=args.ray_address, on_unit=on_unit)
+        except KeyboardInterrupt:
+            bar.close()
+            print(f"ffc-twin study: stopped; {len(store.done_units())} finished unit(s) are kept "
+                  f"in {out_dir / 'study.sqlite'}: run the same command with --resume to "
+                  "finish it", file=sys.stderr)
+            raise
         finally:
             bar.close()
         replay_html = None

@@ -80,8 +80,14 @@ def run_task(spec: dict, unit_index: int, variant: str):
 
 
 def _pool_init(spec):
+    import signal
+
     # One thread per worker process: W workers on W cores, no oversubscription.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    # Ctrl-C / SIGTERM are the parent's to handle (it keeps the finished units and stops the
+    # pool); a worker just ends, without a traceback of its own.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     _tier_for(spec)
 
 

@@ -233,3 +233,35 @@ def test_replay_of_a_study_log_uses_the_study_memory_settings(tmp_path, capsys):
     rc = main(["reliability", "replay", "--log", str(lone), "--out", str(tmp_path / "r2.csv")])
     _, err = capsys.readouterr()
     assert rc == 0 and "no study.sqlite is beside it" in err
+
+
+def test_sigterm_stops_a_study_cleanly_and_it_resumes(tmp_path):
+    """SIGTERM (a scheduler's stop) ends the study like Ctrl-C: finished units kept, a --resume
+    hint, no worker tracebacks."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "s"
+    argv = [sys.executable, "-m", "twin.cli", "study", "--perception", "matrix", "--trials",
+            "2000000", "--unit-size", "2000", "--workers", "2", "--quiet", "--out", str(out)]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    units = 0
+    while time.monotonic() < deadline and proc.poll() is None and units == 0:
+        time.sleep(0.5)
+        if (out / "study.sqlite").exists():
+            try:
+                units = sqlite3.connect(out / "study.sqlite").execute(
+                    "SELECT COUNT(*) FROM units").fetchone()[0]
+            except sqlite3.Error:
+                units = 0
+    assert units > 0 and proc.poll() is None
+    os.kill(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "--resume" in err and "Traceback" not in err and "ForkPoolWorker" not in err
+    kept = sqlite3.connect(out / "study.sqlite").execute("SELECT COUNT(*) FROM units").fetchone()
+    assert kept[0] >= units

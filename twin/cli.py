@@ -105,14 +105,26 @@ def _show_warning(message, category, filename, lineno, file=None, line=None):
         stream.write(warnings.formatwarning(message, category, filename, lineno, line))
 
 
+def _terminate(signum, frame):
+    raise KeyboardInterrupt  # SIGTERM ends a command as Ctrl-C does: cleanly, results kept
+
+
 def main(argv=None) -> int:
+    import signal
+    import threading
+
     parser = build_parser()
     args = parser.parse_args(argv)
     previous, warnings.showwarning = warnings.showwarning, _show_warning
+    on_term = None
+    if threading.current_thread() is threading.main_thread():
+        on_term = signal.signal(signal.SIGTERM, _terminate)
     try:
         return _run(args)
     finally:
         warnings.showwarning = previous
+        if on_term is not None:
+            signal.signal(signal.SIGTERM, on_term)
 
 
 def _run(args) -> int:
@@ -125,12 +137,26 @@ def _run(args) -> int:
         print("ffc-twin: interrupted", file=sys.stderr)
         return 130
     except Exception as e:
-        from twin.scenario import ScenarioError
-
-        if isinstance(e, (ScenarioError, FileNotFoundError)):
+        if isinstance(e, _user_errors()):
             print(f"ffc-twin: error: {e}", file=sys.stderr)
             return 2
         raise
+
+
+def _user_errors() -> tuple:
+    """The project's own error types for bad input (each message names the file/field), so that
+    one escaping a command is a one-line error, not a traceback."""
+    from perception.data import DataError
+    from perception.export import MatrixError
+    from perception.model import ModelError
+    from reliability.filter import FilterError
+    from studies.bank import BankError
+    from studies.store import StoreError
+    from studies.tiers import TierError
+    from twin.scenario import ScenarioError
+
+    return (ScenarioError, FileNotFoundError, DataError, MatrixError, ModelError, FilterError,
+            BankError, StoreError, TierError)
 
 
 if __name__ == "__main__":
