@@ -110,3 +110,6 @@ def test_calibrate_cli_rejects_bad_options(capsys):
     assert "not found" in capsys.readouterr().err
     assert main(["calibrate", "edges", "--verify-step-mm", "-1"]) == 2
     assert "--verify-step-mm must be >= 0" in capsys.readouterr().err
+    # A bracket of 1 mm would write edges [0, 0]: refused before any stroke.
+    assert main(["calibrate", "edges", "--tol-mm", "1"]) == 2
+    assert "at most 0.05 mm (a tenth of regions.width_mm)" in capsys.readouterr().err

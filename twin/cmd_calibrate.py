@@ -70,6 +70,11 @@ def _run_edges(args) -> int:
         raise CliError(f"--verify-step-mm must be >= 0 (0 = no verification), got "
                        f"{args.verify_step_mm}")
     scenario = load_scenario_from_args(args)
+    # An edge located more coarsely than a tenth of a region moves every status near it.
+    coarsest = 0.1 * scenario.regions.width_mm
+    if args.tol_mm > coarsest:
+        raise CliError(f"--tol-mm {args.tol_mm}: locates the edges only to within "
+                       f"{args.tol_mm} mm; at most {coarsest:g} mm (a tenth of regions.width_mm)")
 
     def progress(offset, inserted):
         if not args.quiet:
@@ -83,7 +88,8 @@ def _run_edges(args) -> int:
         raise CliError(str(e)) from None
     p_l, p_r = result.edges_mm
     print(f"P_L = {p_l:+.4f} mm, P_R = {p_r:+.4f} mm, width {result.width_mm:.4f} mm "
-          f"(geometric capture range {result.geometric_range_mm:.4f} mm; {result.probes} strokes)")
+          f"(geometric capture range {result.geometric_range_mm:.4f} mm; {result.probes} strokes;"
+          f" the inserted end of each bracket, within {args.tol_mm:g} mm of the blocked one)")
     if result.non_monotonic:
         print(f"warning: blocked inside M at {result.non_monotonic} mm (non-monotonic outcome)")
     if args.write:
