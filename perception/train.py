@@ -10,6 +10,7 @@ import dataclasses as dc
 import math
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -331,7 +332,6 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     import csv
     import json
     import platform
-    from pathlib import Path
 
     from perception.evaluate import per_class_accuracy, status_names
     from perception.model import save_tcn
@@ -547,8 +547,27 @@ Validation confusion (rows = true, columns = predicted):
 Files: `model.safetensors` (weights{', all members' if k > 1 else ''}), `config.json` (TcnConfig),
 `training_curve.csv` (per member), `validation_confusion.json`, `split.json`, `training.json`{files_cv}.
 """
-    (out / "MODEL_CARD.md").write_text(card)
+    write_card(out / "MODEL_CARD.md", card)
     return summary
+
+
+# The part of MODEL_CARD.md that training writes lies between these lines; what a person wrote
+# around them (a title, notes on the errors, how the recipe was chosen) survives a retraining.
+CARD_BEGIN = "<!-- written by `ffc-twin perception train`: replaced when retrained -->"
+CARD_END = "<!-- end of the part written by `ffc-twin perception train` -->"
+
+
+def write_card(path: Path, card: str) -> None:
+    """Write a generated card (title line, then body): into the markers of an existing card,
+    keeping the text outside them; otherwise as a new card with the markers."""
+    title, _, body = card.partition("\n")
+    generated = f"{CARD_BEGIN}\n{body.strip()}\n{CARD_END}"
+    old = path.read_text() if path.is_file() else ""
+    if CARD_BEGIN in old and CARD_END in old and old.index(CARD_BEGIN) < old.index(CARD_END):
+        text = old[:old.index(CARD_BEGIN)] + generated + old[old.index(CARD_END) + len(CARD_END):]
+    else:
+        text = f"{title}\n\n{generated}\n"
+    path.write_text(text)
 
 
 def _portable(path) -> str:
