@@ -105,7 +105,9 @@ class StudyStore:
                     a, b = stored.get(k), identity[k]
                     if k == "scenario_sha256":
                         diffs.append(f"scenario differs (stored sha256 {str(a)[:12]}…, "
-                                     f"this run {b[:12]}…)")
+                                     f"this run {b[:12]}…; the stored text is the full "
+                                     "scenario after defaults, so a new version of ffc-twin "
+                                     "with other packaged defaults differs too)")
                     elif k == "memory_counts":
                         diffs.append(f"the memory's p(z|s) differs (memory.counts_file's "
                                      f"content: stored {str(a)[:12]}…, this run {b[:12]}…)")

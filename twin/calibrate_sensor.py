@@ -49,6 +49,7 @@ from twin.cli_common import (
     add_scenario_arguments,
     emit_json,
     out_dir_type,
+    positive_int,
     seed_type,
 )
 
@@ -72,7 +73,7 @@ def add_arguments(parser):
                              "parameters to its pad deformation (contact fixed)")
     parser.add_argument("--tol", type=float, default=1e-8,
                         help="relative cost/step tolerance of the optimiser (default 1e-8)")
-    parser.add_argument("--starts", type=int, default=3,
+    parser.add_argument("--starts", type=positive_int, default=3,
                         help="multi-start: lip positions tried, 0.9..1.4 mm (default 3; the "
                              "surrogate engine only: --engine physics fits the sensor with the "
                              "contact fixed)")
