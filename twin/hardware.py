@@ -281,6 +281,19 @@ class SerialTactileSensor(LeafSystem):
         seq, active, aborted = (int(round(v)) for v in self._control.Eval(context))
         now = time.monotonic()
         t = context.get_time()
+        # The samples that arrived since the last poll belong to the state before this poll's
+        # edge: read them first, so a stroke's last samples are in it and its zero is the
+        # latest rest sample (read after the edge, they were dropped or mis-assigned).
+        data = b""
+        if self._serial is not None and s.error_code == ErrorCode.OK:
+            try:
+                data = self._serial.read(65536)
+            except (serial.SerialException, OSError) as e:
+                self.close()
+                s = self._fail(s, ErrorCode.SENSOR_LINK,
+                               f"link dropped on {self._hw.sensor_device} ({e})")
+        if data:
+            s = self._consume(s, s.pending + data, now)
         # Stroke edges come from the arm driver; zero at the start, publish at the end.
         if active and not s.recording:
             s = dc.replace(s, recording=True, seq=seq, samples=(), zero=s.raw,
@@ -292,16 +305,6 @@ class SerialTactileSensor(LeafSystem):
             s = dc.replace(s, recording=False,
                            stroke=StrokeSeries(seq=s.seq, counts=counts, t_start=s.t_start,
                                                t_end=t))
-        data = b""
-        if self._serial is not None and s.error_code == ErrorCode.OK:
-            try:
-                data = self._serial.read(65536)
-            except (serial.SerialException, OSError) as e:
-                self.close()
-                s = self._fail(s, ErrorCode.SENSOR_LINK,
-                               f"link dropped on {self._hw.sensor_device} ({e})")
-        if data:
-            s = self._consume(s, s.pending + data, now)
         if (s.error_code == ErrorCode.OK
                 and now - s.last_sample_wall > self._hw.stall_timeout):
             s = self._fail(s, ErrorCode.SENSOR_LINK,
