@@ -121,8 +121,9 @@ def test_ctrl_c_mid_episode_lifts_the_tool_and_ends_the_log(tmp_path, published_
     with EmulatorProcess(["--data", published_data / "offset_sweep", "--offset", "1.1",
                           *FAST], tmp_path) as emu:
         s = hil_scenario(emu.info, tmp_path)
-        with pytest.raises(KeyboardInterrupt):
+        with pytest.raises(episode.EpisodeInterrupted) as e:
             episode.run_hardware_episode(s, "with_memory", classifier=replay_classifier)
+        assert isinstance(e.value, KeyboardInterrupt) and e.value.record.insertions == 1
         cmds = [e["cmd"] for e in emu.events("cmd")]
     log = read_log(tmp_path / "hil.jsonl")
     assert [e["event"] for e in log] == ["start", "iteration", "end"]

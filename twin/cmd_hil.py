@@ -131,7 +131,7 @@ def _run_emulator(args) -> int:
 def _run_episode(args) -> int:
     import dataclasses as dc
 
-    from twin.episode import format_iteration_table, run_hardware_episode
+    from twin.episode import EpisodeInterrupted, format_iteration_table, run_hardware_episode
 
     scenario = load_scenario_from_args(args)
     h = scenario.hardware
@@ -158,6 +158,9 @@ def _run_episode(args) -> int:
         record = run_hardware_episode(scenario, variant)
     except ModelError as e:
         raise CliError(f"perception model: {e}") from e
+    except EpisodeInterrupted as e:
+        print(format_iteration_table(e.record), flush=True)
+        raise
     print(format_iteration_table(record))
     if args.json:
         emit_json(dc.asdict(record))

@@ -340,9 +340,17 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
                   "fault": record.fault, "wall": time.time()})
     writer.close()
     if interrupted:
-        print(format_iteration_table(record), flush=True)
-        raise KeyboardInterrupt
+        raise EpisodeInterrupted(record)
     return record
+
+
+class EpisodeInterrupted(KeyboardInterrupt):
+    """Ctrl-C during a hardware episode, after the tool was lifted and the log closed;
+    `.record` is the episode so far (outcome "fault")."""
+
+    def __init__(self, record: EpisodeRecord):
+        super().__init__(record.fault)
+        self.record = record
 
 
 OUTCOME_TEXT = {"correct_stop": "correct stop", "false_stop": "FALSE STOP",
