@@ -14,8 +14,9 @@ The project's own logs are read as they are: a study's `iterations.csv` (one tes
 and trial; a `without_memory` test disagrees with the memory's actions by design) and a
 `hil run --log` JSON-lines file (one test per episode). A study's log is replayed with the
 memory settings the study ran with — p(z|s), α, γ, the iteration cap — read from the scenario
-stored in its `study.sqlite` beside the log, unless `--scenario` is given; the options still
-override single settings.
+stored in its `study.sqlite` beside the log (its p(z|s) from the store, even if the file has
+changed since), unless `--scenario` is given; the options still override single settings, and
+each variant is replayed with its own policy unless `--policy` names one.
 """
 
 import csv
