@@ -68,6 +68,16 @@ def test_refuses_to_overwrite_and_bad_arguments(tmp_path, capsys):
     assert series == sorted(line.split()[0] for line in
                             (out / "index.txt").read_text().splitlines()) and len(series) == 14
     assert (out / "notes.txt").read_text() == "mine"
+    # A folder of recordings is not this command's dataset: --force does not replace its labels.
+    real = tmp_path / "recordings"
+    real.mkdir()
+    (real / "240623-1.txt").write_text("0 0 0\n" * 70)
+    (real / "index.txt").write_text("240623-1.txt 2\n")
+    assert main(["dataset", "generate", "--per-region", "1", "--out", str(real), "--force",
+                 "--quiet"]) == 2
+    assert "did not write" in capsys.readouterr().err
+    assert (real / "index.txt").read_text() == "240623-1.txt 2\n"
+    assert not list(real.glob("twin-*.txt"))
     assert main(["dataset", "generate", "--per-region", "0", "--out", str(out)]) == 2
     assert "--per-region" in capsys.readouterr().err
     assert main(["dataset", "generate", "--per-region", "1", "--out", str(out), "--workers",

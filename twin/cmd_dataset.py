@@ -39,6 +39,18 @@ def add_arguments(parser):
     add_quiet_argument(g)
 
 
+def _written_by_us(folder) -> bool:
+    """`folder` holds a dataset `dataset generate` wrote (so --force may replace it)."""
+    offsets = folder / "offsets.csv"
+    if not offsets.is_file() or not offsets.read_text().startswith("# ffc-twin dataset"):
+        return False
+    for line in (folder / "index.txt").read_text().splitlines():
+        name = line.split()[0] if line.split() else ""
+        if name and not (name.startswith("twin-") and name.endswith(".txt")):
+            return False
+    return True
+
+
 def run(args) -> int:
     import time
     from pathlib import Path
@@ -59,6 +71,10 @@ def run(args) -> int:
     out = Path(args.out)
     if (out / "index.txt").exists() and not args.force:
         raise CliError(f"{out / 'index.txt'} exists; pass --force to overwrite")
+    if (out / "index.txt").exists() and not _written_by_us(out):
+        raise CliError(f"{out} holds a dataset this command did not write (no `# ffc-twin "
+                       "dataset` offsets.csv, or series not named twin-NNNNN.txt): --force "
+                       "would replace its index.txt and labels; choose another --out")
     quiet = args.quiet or args.json
     t0 = time.perf_counter()
 
