@@ -251,18 +251,15 @@ def label_change_split(predictions: list[dict], window: int = LABEL_CHANGE_WINDO
     numbered file name."""
     from perception.data import recording_number
 
-    by_session: dict[str, list[tuple[int, int]]] = {}
-    for row in predictions:
-        num = recording_number(row["file"])
-        if num is not None:
-            by_session.setdefault(row["session"], []).append((num, row["true"]))
-    if not by_session:
+    numbered = [(recording_number(row["file"]), row) for row in predictions]
+    numbered = [(num, row) for num, row in numbered if num is not None]
+    if not numbered:
         return None
+    by_session: dict[str, list[tuple[int, int]]] = {}
+    for num, row in numbered:
+        by_session.setdefault(row["session"], []).append((num, row["true"]))
     out = {"window": window, "near": [0, 0], "far": [0, 0]}
-    for row in predictions:
-        num = recording_number(row["file"])
-        if num is None:
-            continue
+    for num, row in numbered:
         near = any(t != row["true"] and abs(k - num) <= window
                    for k, t in by_session[row["session"]])
         cell = out["near" if near else "far"]

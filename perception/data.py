@@ -147,15 +147,22 @@ def _parse_value(token: str, path: Path, lineno: int) -> float:
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
+def beyond_float32_as_inf(values: np.ndarray) -> np.ndarray:
+    """float64 `values` with every number beyond float32 (the model's input) set to inf: as
+    unusable as an inf sample, and counted as one."""
+    values = np.asarray(values, dtype=np.float64)
+    if (np.abs(values[np.isfinite(values)]) > FLOAT32_MAX).any():
+        values = np.where(np.abs(values) > FLOAT32_MAX, np.inf, values)
+    return values
+
+
 def repaired_in_memory(values: np.ndarray, where: str,
                        max_bad_fraction: float = MAX_BAD_FRACTION,
                        detail: str = "") -> np.ndarray:
     """An (L, C) series with the module's NaN policy applied: isolated NaN/inf samples
     repaired, more than `max_bad_fraction` of them (or an unrepairable channel) a DataError
     (a ValueError) naming `where` (a series index, a stroke, file:line) plus `detail`."""
-    values = np.asarray(values, dtype=np.float64)
-    if (np.abs(values[np.isfinite(values)]) > FLOAT32_MAX).any():  # inf once cast to float32
-        values = np.where(np.abs(values) > FLOAT32_MAX, np.inf, values)
+    values = beyond_float32_as_inf(values)
     bad = int((~np.isfinite(values).all(axis=1)).sum())
     if not bad:
         return values
@@ -202,9 +209,7 @@ def read_series_file(path, *, max_bad_fraction: float = MAX_BAD_FRACTION,
         linenos.append(lineno)
     if len(rows) < max(1, min_length):
         raise DataError(f"{path}: {len(rows)} samples, need at least {max(1, min_length)}")
-    values = np.asarray(rows, dtype=np.float64)
-    # Beyond float32 (the model's input) a number is as unusable as inf: treated the same.
-    values[np.abs(values) > FLOAT32_MAX] = np.inf
+    values = beyond_float32_as_inf(np.asarray(rows, dtype=np.float64))
     bad = ~np.isfinite(values).all(axis=1)
     bad_index = np.flatnonzero(bad).tolist()
     bad_lines = [linenos[i] for i in bad_index]

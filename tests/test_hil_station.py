@@ -282,29 +282,25 @@ def test_a_stroke_before_any_sample_is_zeroed_on_its_first_sample():
     sensor = SerialTactileSensor(LoadScenario())
     ctx = sensor.CreateDefaultContext()
     ctx.SetAbstractState(0, TactileState(last_sample_wall=time.monotonic()))
-    sensor._serial = FakeSerial([b"", b"120 -80 40\n121 -78 43\n", b"122 -80 40\n"])
     control = sensor.GetInputPort(STROKE_CONTROL)
-    for active in (1, 1, 0):  # stroke 1 starts with no sample seen, runs, ends
-        control.FixValue(ctx, [1.0, float(active), 0.0])
-        sensor._DoPoll(ctx, ctx.get_mutable_state())
-    stroke = sensor.GetOutputPort(ports.TACTILE_STROKE).Eval(ctx)
-    assert stroke.seq == 1
-    # ... and the samples that arrived before the end edge are the stroke's last ones.
-    np.testing.assert_allclose(stroke.counts, [[0, 0, 0], [1, 2, 3], [2, 0, 0]])
+
+    def stroke_of(seq, chunks):
+        """One stroke over three polls (start, running, end), each poll reading one chunk."""
+        sensor._serial = FakeSerial(chunks)
+        for active in (1, 1, 0):
+            control.FixValue(ctx, [float(seq), float(active), 0.0])
+            sensor._DoPoll(ctx, ctx.get_mutable_state())
+        stroke = sensor.GetOutputPort(ports.TACTILE_STROKE).Eval(ctx)
+        assert stroke.seq == seq
+        return stroke.counts
+
+    # Stroke 1 starts with no sample seen: zeroed on its first sample; the samples that arrived
+    # before the end edge are the stroke's last ones.
+    np.testing.assert_allclose(stroke_of(1, [b"", b"120 -80 40\n121 -78 43\n", b"122 -80 40\n"]),
+                               [[0, 0, 0], [1, 2, 3], [2, 0, 0]])
     # The next stroke starts with a sample in hand: zeroed on the latest one, as before.
-    sensor._serial = FakeSerial([b"", b"125 -80 41\n"])
-    for active in (1, 1, 0):
-        control.FixValue(ctx, [2.0, float(active), 0.0])
-        sensor._DoPoll(ctx, ctx.get_mutable_state())
-    stroke = sensor.GetOutputPort(ports.TACTILE_STROKE).Eval(ctx)
-    assert stroke.seq == 2
-    np.testing.assert_allclose(stroke.counts, [[3, 0, 1]])
+    np.testing.assert_allclose(stroke_of(2, [b"", b"125 -80 41\n"]), [[3, 0, 1]])
     # Samples waiting when a stroke starts arrived before it: rest samples, the zero is the
     # latest of them, not part of the stroke.
-    sensor._serial = FakeSerial([b"130 -70 50\n131 -70 50\n", b"133 -70 52\n", b""])
-    for active in (1, 1, 0):
-        control.FixValue(ctx, [3.0, float(active), 0.0])
-        sensor._DoPoll(ctx, ctx.get_mutable_state())
-    stroke = sensor.GetOutputPort(ports.TACTILE_STROKE).Eval(ctx)
-    assert stroke.seq == 3
-    np.testing.assert_allclose(stroke.counts, [[2, 0, 2]])
+    np.testing.assert_allclose(stroke_of(3, [b"130 -70 50\n131 -70 50\n", b"133 -70 52\n", b""]),
+                               [[2, 0, 2]])

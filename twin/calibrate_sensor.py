@@ -296,22 +296,24 @@ def gain_signs(v: dict) -> dict:
     return {name: math.copysign(1.0, float(v[name])) for name in GAIN_NAMES}
 
 
-def _to_unit(v: dict):
+def _to_unit(v: dict, params=PARAMS):
+    """`params` values on the unit cube (clamped to their bounds); a gain bounded above 0 maps
+    its magnitude (its sign is the caller's, `gain_signs`)."""
     import numpy as np
 
     u = []
-    for name, lo, hi, log in PARAMS:
-        x = abs(float(v[name])) if name in GAIN_NAMES else float(v[name])
+    for name, lo, hi, log in params:
+        x = abs(float(v[name])) if name in GAIN_NAMES and lo > 0 else float(v[name])
         x = min(max(x, lo), hi)
         u.append((math.log(x / lo) / math.log(hi / lo)) if log else (x - lo) / (hi - lo))
     return np.clip(np.array(u), 0.0, 1.0)
 
 
-def _from_unit(u, signs: dict | None = None) -> dict:
-    """PARAMS values from the unit cube (the measured drift is not among them); `signs` gives
+def _from_unit(u, signs: dict | None = None, params=PARAMS) -> dict:
+    """`params` values from the unit cube (the measured drift is not among them); `signs` gives
     each gain its sign (default +)."""
     out = {}
-    for (name, lo, hi, log), x in zip(PARAMS, u, strict=True):
+    for (name, lo, hi, log), x in zip(params, u, strict=True):
         out[name] = lo * (hi / lo) ** x if log else lo + x * (hi - lo)
     for name, sign in (signs or {}).items():
         out[name] *= sign
@@ -399,7 +401,7 @@ def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=
     # Fixed parameters keep their values (a signed gain has no place on the unit map).
     kept = (*SENSOR_NAMES, "approach_height") if fix_sensor else ()
     free = [i for i, name in enumerate(names) if name not in kept]
-    fixed = {name: v0[name] for i, name in enumerate(names) if i not in free}
+    fixed = {name: v0[name] for name in kept}
     u_all = _to_unit(v0)
     signs = gain_signs(v0)
     u0 = u_all[free]
@@ -513,7 +515,6 @@ def _initial_guess(base, real_means, labels, T, T_target, keep_sensor=False):
 
 
 # --- the sensor on the physics station ---------------------------------------------------------
-SENSOR_NAMES = ("gain_x", "gain_y", "gain_z", "wavelength", "x0", "y0", "chip_px", "chip_py")
 SENSOR_PARAMS = [
     # Signed gains: the physics fixes the sign of the pad's shear, so the fit finds the chip's
     # mounting polarity per axis.
@@ -526,6 +527,9 @@ SENSOR_PARAMS = [
     ("chip_px", -10e-3, 10e-3, False),
     ("chip_py", -10e-3, 10e-3, False),
 ]
+
+
+SENSOR_NAMES = tuple(p[0] for p in SENSOR_PARAMS)  # what `fit(..., fix_sensor=True)` keeps
 
 
 def physics_sensor_params(scenario):
@@ -606,15 +610,10 @@ def fit_physics(scenario, real: RealSet, *, per_region=5, max_nfev=4000, tol=1e-
     names = [p[0] for p in params]
 
     def values(u):
-        return {n: lo + x * (hi - lo) if not lg else lo * (hi / lo) ** x
-                for (n, lo, hi, lg), x in zip(params, u, strict=True)}
+        return _from_unit(u, params=params)
 
     def unit(vals):
-        out = []
-        for n, lo, hi, lg in params:
-            x = min(max(float(vals[n]), lo), hi)
-            out.append(math.log(x / lo) / math.log(hi / lo) if lg else (x - lo) / (hi - lo))
-        return np.array(out)
+        return _to_unit(vals, params)
 
     def scen(u):
         s = base.sensor

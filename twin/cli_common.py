@@ -16,7 +16,10 @@ class CliError(Exception):
     """A user-facing error: printed as `ffc-twin: error: ...`, exit status 2."""
 
 
-def _int_at_least(minimum: int):
+def _int_at_least(minimum: int, maximum: int | None = None, what: str = "an integer"):
+    """argparse type of an integer in [minimum, maximum] (no upper bound when None)."""
+    bounds = f">= {minimum}" if maximum is None else f"{minimum}..{maximum}"
+
     def parse(text: str) -> int:
         import argparse
 
@@ -24,9 +27,10 @@ def _int_at_least(minimum: int):
             value = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(
-                f"must be an integer >= {minimum}, got {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {value}")
+                f"must be {what}" + (f" {bounds}" if maximum is None else "")
+                + f", got {text!r}") from None
+        if value < minimum or (maximum is not None and value > maximum):
+            raise argparse.ArgumentTypeError(f"must be {what} {bounds}, got {value}")
         return value
 
     return parse
@@ -59,23 +63,8 @@ positive_float = _float_where(lambda v: v > 0, "a finite number > 0")
 nonnegative_float = _float_where(lambda v: v >= 0, "a finite number >= 0")
 
 
-def _port(minimum: int):
-    def parse(text: str) -> int:
-        import argparse
-
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be a TCP port, got {text!r}") from None
-        if not minimum <= value <= 65535:
-            raise argparse.ArgumentTypeError(f"must be a TCP port {minimum}..65535, got {value}")
-        return value
-
-    return parse
-
-
-listen_port_type = _port(0)  # 0 = any free port
-port_type = _port(1)
+listen_port_type = _int_at_least(0, 65535, "a TCP port")  # 0 = any free port
+port_type = _int_at_least(1, 65535, "a TCP port")
 
 
 def _file_above(path) -> str:
