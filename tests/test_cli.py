@@ -214,3 +214,29 @@ def test_hil_numeric_options_are_checked(argv, message, capsys):
     with pytest.raises(SystemExit) as exc:
         main(argv)
     assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_sigterm_handler_interrupts_the_command_but_kills_a_forked_worker():
+    """A multiprocessing worker forked from a running command inherits its SIGTERM handler;
+    it must die on SIGTERM (Pool.terminate) instead of raising KeyboardInterrupt."""
+    import os
+    import signal
+    import time
+
+    from twin.cli import sigterm_handler
+
+    handler = sigterm_handler(os.getpid())
+    with pytest.raises(KeyboardInterrupt):
+        handler(signal.SIGTERM, None)
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        child = os.fork()
+        if child == 0:  # the worker: wait to be terminated
+            time.sleep(30)
+            os._exit(0)
+        time.sleep(0.2)
+        os.kill(child, signal.SIGTERM)
+        _, status = os.waitpid(child, 0)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGTERM

@@ -105,11 +105,26 @@ def _show_warning(message, category, filename, lineno, file=None, line=None):
         stream.write(warnings.formatwarning(message, category, filename, lineno, line))
 
 
-def _terminate(signum, frame):
-    raise KeyboardInterrupt  # SIGTERM ends a command as Ctrl-C does: cleanly, results kept
+def sigterm_handler(pid: int):
+    """SIGTERM handler of the command running in process `pid`: it ends the command as Ctrl-C
+    does (cleanly, results kept). A process forked from it (a multiprocessing worker) inherits
+    the handler; there SIGTERM keeps its default and ends the process, as `Pool.terminate()`
+    expects (a worker raising KeyboardInterrupt instead could hang the pool's shutdown)."""
+    import os
+    import signal
+
+    def handle(signum, frame):
+        if os.getpid() != pid:
+            signal.signal(signum, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
+            return
+        raise KeyboardInterrupt
+
+    return handle
 
 
 def main(argv=None) -> int:
+    import os
     import signal
     import threading
 
@@ -118,7 +133,7 @@ def main(argv=None) -> int:
     previous, warnings.showwarning = warnings.showwarning, _show_warning
     on_term = None
     if threading.current_thread() is threading.main_thread():
-        on_term = signal.signal(signal.SIGTERM, _terminate)
+        on_term = signal.signal(signal.SIGTERM, sigterm_handler(os.getpid()))
     try:
         return _run(args)
     finally:
