@@ -9,7 +9,7 @@ import pytest
 from twin import ports
 from twin.hardware_config import FAULTS
 from twin.regions import status_of_offset
-from twin.scenario import LoadScenario
+from twin.scenario import LoadScenario, ScenarioError
 
 OFFSET_SWEEP = "offset_sweep"
 FAST = ["--rate", "300", "--speed", "5", "--port", "0", "--serial-link", ""]
@@ -229,8 +229,6 @@ def test_protocol_versions_agree():
 
 
 def test_hardware_config_validation_names_fields():
-    from twin.scenario import ScenarioError
-
     with pytest.raises(ScenarioError, match="hardware.fault"):
         LoadScenario(data="hardware: {fault: melt}")
     with pytest.raises(ScenarioError, match="hardware.workspace_max"):
@@ -264,9 +262,10 @@ def test_faults_can_be_injected_over_the_protocol(emulator):
     assert "garbled stream" in out["fault"][1]
 
 
-def test_a_stroke_before_any_sample_is_zeroed_on_its_first_sample():
-    """The tactile driver zeroes each stroke at its start; when no sample has arrived yet the
-    first sample of the stroke is the zero (not (0, 0, 0), which kept the raw bias)."""
+def scripted_tactile_driver(yaml: str):
+    """A tactile driver on a scripted serial line: `stroke(seq, chunks)` runs one stroke over
+    three polls (start, running, end), each poll reading one chunk; returns (sensor, context,
+    stroke)."""
     from twin.hardware import STROKE_CONTROL, SerialTactileSensor, TactileState
 
     class FakeSerial:
@@ -279,18 +278,28 @@ def test_a_stroke_before_any_sample_is_zeroed_on_its_first_sample():
         def close(self):
             pass
 
-    sensor = SerialTactileSensor(LoadScenario())
+    sensor = SerialTactileSensor(LoadScenario(data=yaml))
     ctx = sensor.CreateDefaultContext()
     ctx.SetAbstractState(0, TactileState(last_sample_wall=time.monotonic()))
     control = sensor.GetInputPort(STROKE_CONTROL)
 
-    def stroke_of(seq, chunks):
-        """One stroke over three polls (start, running, end), each poll reading one chunk."""
+    def stroke(seq, chunks):
         sensor._serial = FakeSerial(chunks)
         for active in (1, 1, 0):
             control.FixValue(ctx, [float(seq), float(active), 0.0])
             sensor._DoPoll(ctx, ctx.get_mutable_state())
-        stroke = sensor.GetOutputPort(ports.TACTILE_STROKE).Eval(ctx)
+        return sensor.GetOutputPort(ports.TACTILE_STROKE).Eval(ctx)
+
+    return sensor, ctx, stroke
+
+
+def test_a_stroke_before_any_sample_is_zeroed_on_its_first_sample():
+    """The tactile driver zeroes each stroke at its start; when no sample has arrived yet the
+    first sample of the stroke is the zero (not (0, 0, 0), which kept the raw bias)."""
+    _, _, run_stroke = scripted_tactile_driver("hardware: {min_stroke_samples: 0}")
+
+    def stroke_of(seq, chunks):
+        stroke = run_stroke(seq, chunks)
         assert stroke.seq == seq
         return stroke.counts
 
@@ -304,3 +313,22 @@ def test_a_stroke_before_any_sample_is_zeroed_on_its_first_sample():
     # latest of them, not part of the stroke.
     np.testing.assert_allclose(stroke_of(3, [b"130 -70 50\n131 -70 50\n", b"133 -70 52\n", b""]),
                                [[2, 0, 2]])
+
+
+def test_a_stroke_that_lost_samples_is_a_sensor_fault_not_perceived():
+    """A stroke ending with fewer than hardware.min_stroke_samples samples is not published (the
+    TCN would read it padded from a few samples) and latches a named SENSOR_LINK fault."""
+    from twin.hardware import TACTILE_HEALTH
+
+    rows = b"".join(b"%d 1 2\n" % i for i in range(10))
+    sensor, ctx, run_stroke = scripted_tactile_driver("hardware: {min_stroke_samples: 12}")
+    assert run_stroke(1, [b"", rows[:40], rows[40:] + b"10 1 2\n11 1 2\n"]).seq == 1  # 12 kept
+    stroke = run_stroke(2, [b"", rows])  # 10 samples: too few
+    assert stroke.seq == 1  # the short stroke 2 was not published
+    code, _, _ = sensor.GetOutputPort(TACTILE_HEALTH).Eval(ctx)
+    assert int(code) == ports.ErrorCode.SENSOR_LINK
+    message = sensor.fault_message(ctx)
+    assert "stroke 2 recorded 10 samples" in message
+    assert "hardware.min_stroke_samples = 12" in message and "not perceived" in message
+    with pytest.raises(ScenarioError, match="hardware.min_stroke_samples"):
+        LoadScenario(data="hardware: {min_stroke_samples: -1}")

@@ -8,8 +8,9 @@ opened in an initialization event, so building the diagram touches no I/O:
 - `SerialTactileSensor`: the tactile sensor on a serial line (pyserial), one sample per line,
   `x y z` counts as in the published recordings (CRLF or LF). It keeps the latest raw sample, zeroes
   the counts at the start of a stroke, records the stroke's series and publishes it when the stroke
-  ends. Stalled stream (no sample for `stall_timeout` s), dropped link, unparseable/NaN lines and
-  saturated samples are reported on the driver's `hw.tactile_health` port (and as the station's
+  ends. Stalled stream (no sample for `stall_timeout` s), dropped link, unparseable/NaN lines,
+  a stroke with fewer than `min_stroke_samples` samples (not published) and saturated samples
+  are reported on the driver's `hw.tactile_health` port (and as the station's
   fault, `arm.status` error code).
 - `ArmCycleDriver`: a TCP client of the arm controller speaking the JSON-lines protocol below. It
   turns each `arm.cycle_command` request into the study's cycle (Fig. 6C): translate by the lateral
@@ -300,6 +301,13 @@ class SerialTactileSensor(LeafSystem):
                            zero_pending=not s.have_sample, t_start=t, bad_lines=0, force=0.0)
         elif not active and s.recording and aborted:
             s = dc.replace(s, recording=False, samples=())  # an aborted stroke is not published
+        elif not active and s.recording and len(s.samples) < self._hw.min_stroke_samples:
+            # Perceiving a stroke padded from a few samples would be a silent wrong answer.
+            s = self._fail(dc.replace(s, recording=False), ErrorCode.SENSOR_LINK,
+                           f"stroke {s.seq} recorded {len(s.samples)} samples in "
+                           f"{t - s.t_start:.2f} s, fewer than hardware.min_stroke_samples = "
+                           f"{self._hw.min_stroke_samples}: samples were lost on "
+                           f"{self._hw.sensor_device or 'the serial link'}; not perceived")
         elif not active and s.recording:
             counts = np.array(s.samples, dtype=float).reshape(-1, 3)
             s = dc.replace(s, recording=False,

@@ -39,6 +39,10 @@ class HardwareConfig:
     stall_timeout: float = 0.5
     # Unparseable / NaN lines tolerated per stroke before the link counts as garbled.
     max_bad_lines: int = 0
+    # A stroke that ends with fewer samples than this lost samples on the way (a stream that
+    # restarted, a buffer that overflowed): it is a sensor fault, not perceived. The published
+    # strokes have 58-75 samples (45 Hz over the descent); 0 = no check.
+    min_stroke_samples: int = 58
     # Poll period of the I/O drivers (s) and the wall-clock pacing of the hardware diagram.
     update_period: float = 0.005
     target_realtime_rate: float = 1.0
@@ -102,6 +106,8 @@ def hardware_problems(h: HardwareConfig):
         yield "hardware.max_action_regions", h.max_action_regions, "must be >= 1"
     if h.max_bad_lines < 0:
         yield "hardware.max_bad_lines", h.max_bad_lines, "must be >= 0"
+    if h.min_stroke_samples < 0:
+        yield "hardware.min_stroke_samples", h.min_stroke_samples, "must be >= 0 (0 = no check)"
     if not 0 <= h.arm_port <= 65535:
         yield "hardware.arm_port", h.arm_port, "must be a TCP port 0..65535 (0 = any, emulator)"
     if h.sensor_baud <= 0:
