@@ -11,12 +11,15 @@ recorded end of a test vs the stop rule) and, with `actual`, the accuracy of per
 estimate.
 
 The project's own logs are read as they are: a study's `iterations.csv` (one test per variant
-and trial; a `without_memory` test disagrees with the memory's actions by design) and a
-`hil run --log` JSON-lines file (one test per episode). A study's log is replayed with the
-memory settings the study ran with — p(z|s), α, γ, the iteration cap — read from the scenario
-stored in its `study.sqlite` beside the log (its p(z|s) from the store, even if the file has
-changed since), unless `--scenario` is given; the options still override single settings, and
-each variant is replayed with its own policy unless `--policy` names one.
+and trial) and a `hil run --log` JSON-lines file (one test per episode). Both keep the run's
+own decisions (estimate, reliability, stop), and the summary counts the rows where the replay
+decides otherwise. A study's log is replayed with the memory settings the study ran with —
+p(z|s), α, γ, the iteration cap — read from the scenario stored in its `study.sqlite` beside
+the log (its p(z|s) from the store, even if the file has changed since); a hil log's episode
+with the scenario and p(z|s) text its `start` event stores. `--scenario` replaces the stored
+scenarios, the options override single settings, and each variant (episode) is replayed with
+its own policy unless `--policy` names one. A hil log's last line cut off mid-write is left
+out with a note.
 """
 
 import csv
@@ -53,14 +56,8 @@ def _int(value, path, lineno, column):
     return int(round(f))
 
 
-def read_log(path, n: int):
-    """Tests as {name: [row dicts]} in file order; errors name the file, line and column.
-
-    Three formats, told apart by their first line: the CSV above; the study's own
-    `iterations.csv` (`variant,trial,iteration,action,true_status,...,perception,...`: one test
-    per variant and trial, named `variant/trial`, actual = true_status); and a `hil run` log
-    (JSON lines: one test per `start` event, its `iteration` events, actual = true_status where
-    the hardware reported it)."""
+def read_log_text(path) -> str:
+    """The log's text; a missing file or a folder is named."""
     try:
         f = open(path, newline="", encoding="utf-8-sig")
     except FileNotFoundError:
@@ -68,13 +65,32 @@ def read_log(path, n: int):
     except IsADirectoryError:
         raise CliError(f"--log {path} is a folder, not a log file") from None
     with f:
-        text = f.read()
-    first = text.lstrip()[:1]
-    header, records = (_jsonl_records(text, path) if first == "{" else
+        return f.read()
+
+
+def is_jsonl(text: str) -> bool:
+    return text.lstrip()[:1] == "{"
+
+
+def read_log(path, n: int, text: str | None = None):
+    """(header, tests as {name: [row dicts]} in file order, order); errors name the file, line
+    and column.
+
+    Three formats, told apart by their first line: the CSV above; the study's own
+    `iterations.csv` (`variant,trial,iteration,action,true_status,...,perception,...`: one test
+    per variant and trial, named `variant/trial`, actual = true_status); and a `hil run` log
+    (JSON lines: one test per `start` event, its `iteration` events, actual = true_status where
+    the hardware reported it)."""
+    text = read_log_text(path) if text is None else text
+    header, records = (_jsonl_records(text, path)[:2] if is_jsonl(text) else
                        _csv_records(text, path))
+    return (header, *_tests_of(records, path, n))
+
+
+def _tests_of(records, path, n: int):
     tests, order, done = {}, [], set()
     last = None
-    for lineno, cells, test, it, u, z, actual in records:
+    for lineno, cells, test, it, u, z, actual, recorded in records:
         it = _int(it, path, lineno, "iteration")
         u = _int(u, path, lineno, "action")
         z = _int(z, path, lineno, "perception")
@@ -106,13 +122,37 @@ def read_log(path, n: int):
             raise CliError(f"{path}: line {lineno}: test {test!r} iteration = {it}, "
                            f"expected {expected} (iterations start at 0, one per row)")
         tests[test].append({"line": lineno, "cells": cells, "test": test, "iteration": it,
-                            "action": u, "perception": z, "actual": actual})
+                            "action": u, "perception": z, "actual": actual,
+                            "recorded": _recorded(recorded, path, lineno)})
     if not tests:
         raise CliError(f"{path}: no rows after the header")
-    return header, tests, order
+    return tests, order
+
+
+def _recorded(values: dict, path, lineno) -> dict:
+    """The recorded run's own estimate / reliability / stop where the log has them (a study's
+    iterations.csv, a hil log), to compare with the replay; absent fields are left out."""
+    out = {}
+    for key, value in values.items():
+        if value is None or str(value).strip() == "":
+            continue
+        if key == "reliability":
+            try:
+                out[key] = float(value)
+            except (TypeError, ValueError):
+                raise CliError(f"{path}: line {lineno}: reliability = {value!r} is not a "
+                               "number") from None
+        elif key == "stop" and isinstance(value, bool):
+            out[key] = value
+        else:
+            v = _int(value, path, lineno, key)
+            out[key] = bool(v) if key == "stop" else v
+    return out
 
 
 STUDY_COLUMNS = ("variant", "trial", "iteration", "action", "true_status", "perception")
+# What the recorded run itself decided, where its log keeps it (study and hil logs).
+RECORDED = ("estimate", "reliability", "stop")
 
 
 def is_study_header(header) -> bool:
@@ -151,39 +191,51 @@ def _csv_records(text, path):
                     else cells[col["test"]])
             yield (lineno, cells, test, cells[col["iteration"]], cells[col["action"]],
                    cells[col["perception"]],
-                   cells[col[actual_col]] if actual_col else None)
+                   cells[col[actual_col]] if actual_col else None,
+                   {k: cells[col[k]] for k in RECORDED if study and k in col})
 
     return header, records()
 
 
 def _jsonl_records(text, path):
-    """(header, records) of a `hil run` log: JSON lines with `event` start/iteration/end."""
+    """(header, records, starts) of a `hil run` log: JSON lines with `event`
+    start/iteration/end; `starts[i]` is episode i+1's start event ({} where none). A last line
+    cut off mid-write (no newline: the rig lost power, the process was killed) is left out with
+    a note; a broken line anywhere else is an error."""
     import json
 
     header = ["test", "iteration", "action", "perception", "actual"]
-    rows, episode = [], 0
-    for lineno, line in enumerate(text.splitlines(), start=1):
+    rows, starts = [], []
+    lines = text.splitlines()
+    last_line = max((i for i, line in enumerate(lines, start=1) if line.strip()), default=0)
+    for lineno, line in enumerate(lines, start=1):
         if not line.strip():
             continue
         try:
             obj = json.loads(line)
         except json.JSONDecodeError as e:
+            if lineno == last_line and not text.endswith(("\n", "\r")):
+                print(f"ffc-twin: note: {path}: line {lineno} is incomplete (the log was cut off "
+                      "mid-write); replaying the complete lines before it", file=sys.stderr)
+                break
             raise CliError(f"{path}: line {lineno}: not JSON ({e.msg})") from None
         if not isinstance(obj, dict) or "event" not in obj:
             raise CliError(f"{path}: line {lineno}: expected a JSON object with an `event`")
         if obj["event"] == "start":
-            episode += 1
+            starts.append(obj)
         elif obj["event"] == "iteration":
             missing = [k for k in ("iteration", "action", "perception") if k not in obj]
             if missing:
                 raise CliError(f"{path}: line {lineno}: iteration event lacks {missing}")
-            test = f"episode {max(episode, 1)}"
+            if not starts:
+                starts.append({})  # iterations before any start event: one episode
+            test = f"episode {len(starts)}"
             actual = obj.get("true_status")
             cells = [test, str(obj["iteration"]), str(obj["action"]), str(obj["perception"]),
                      "" if actual is None else str(actual)]
             rows.append((lineno, cells, test, obj["iteration"], obj["action"],
-                         obj["perception"], actual))
-    return header, rows
+                         obj["perception"], actual, {k: obj.get(k) for k in RECORDED}))
+    return header, rows, starts
 
 
 def replay(tests, order, policy, policy_for=None):
@@ -226,12 +278,27 @@ def summarize(tests, order) -> dict:
             if act is not None:
                 correct += act == 0
                 false += act != 0
+    # Where the log keeps the run's own decisions: do they come out again?
+    decided = {"estimate": [], "reliability": [], "stop": []}
+    for r in rows:
+        rec = r["recorded"]
+        if "estimate" in rec and rec["estimate"] != r["estimate"]:
+            decided["estimate"].append((r, rec["estimate"], r["estimate"]))
+        if "reliability" in rec and not _same_reliability(rec["reliability"], r["reliability"]):
+            decided["reliability"].append((r, rec["reliability"], r["reliability"]))
+        if "stop" in rec and rec["stop"] != r["stop"]:
+            decided["stop"].append((r, rec["stop"], r["stop"]))
     known = [r for r in rows if r["actual"] is not None]
     out = {"tests": len(order), "rows": len(rows),
            "zero_mass_events": sum(r["zero_mass"] for r in rows),
            "stopped_tests": stops, "tests_without_stop": len(not_stopped),
            "action_mismatches": len(action_mismatch), "stops_before_log_end": len(stop_early),
-           "mismatch_details": action_mismatch[:20], "early_stop_details": stop_early[:20]}
+           "rows_with_recorded_decisions": sum(bool(r["recorded"]) for r in rows),
+           **{f"{k}_mismatches": len(v) for k, v in decided.items()},
+           "mismatch_details": action_mismatch[:20], "early_stop_details": stop_early[:20],
+           "decision_mismatch_details": [
+               {"test": r["test"], "iteration": r["iteration"], "field": k, "recorded": a,
+                "implementation": b} for k, v in decided.items() for r, a, b in v][:20]}
     if known:
         out["rows_with_actual"] = len(known)
         out["perception_accuracy"] = sum(r["perception"] == r["actual"] for r in known) / len(known)
@@ -239,6 +306,13 @@ def summarize(tests, order) -> dict:
         out["correct_stops"] = int(correct)
         out["false_stops"] = int(false)
     return out
+
+
+def _same_reliability(recorded: float, replayed: float) -> bool:
+    """Equal to the precision a log keeps (9-17 digits); NaN (no memory) matches NaN."""
+    if math.isnan(recorded) or math.isnan(replayed):
+        return math.isnan(recorded) and math.isnan(replayed)
+    return abs(recorded - replayed) <= 1e-9
 
 
 def write_out(path, header, tests, order):
@@ -255,7 +329,7 @@ def write_out(path, header, tests, order):
                                          int(r["stop"]), int(r["zero_mass"])])
 
 
-def study_scenario(log_path, args):
+def study_scenario(log_path, header, args):
     """The scenario a study's `iterations.csv` was run with, from the `study.sqlite` beside it;
     None for another log, or when `--scenario` names one. A study log without its store is
     replayed with the default scenario, and a note says so."""
@@ -264,14 +338,7 @@ def study_scenario(log_path, args):
 
     from studies.store import STORE_NAME
 
-    if getattr(args, "scenario", None):
-        return None
-    try:
-        with open(log_path, encoding="utf-8-sig") as f:
-            header = [h.strip() for h in next(csv.reader([f.readline()]), [])]
-    except OSError:
-        return None  # read_log reports it
-    if not is_study_header(header):
+    if getattr(args, "scenario", None) or not is_study_header(header):
         return None
     store = Path(log_path).parent / STORE_NAME
     if not store.is_file():
@@ -290,33 +357,80 @@ def study_scenario(log_path, args):
     if "scenario_yaml" not in meta:
         raise CliError(f"{store}: no stored scenario (not a study store?)")
     from studies.cmd_study import STUDY_SCENARIO_NAME
-    from twin.scenario import LoadScenario
 
     print(f"replaying with the memory settings of the study's stored scenario ({store})")
-    scenario = LoadScenario(data=meta["scenario_yaml"], scenario_name=STUDY_SCENARIO_NAME)
-    text = meta.get("memory_counts_text")
-    if text is not None:
-        # The counts the study ran with, even if the file has changed or gone since.
+    return _stored_scenario(meta["scenario_yaml"], STUDY_SCENARIO_NAME,
+                            meta.get("memory_counts_text"), "the study", str(store))
+
+
+def _stored_scenario(yaml_text, name, counts_text, who, where):
+    """A scenario stored with a run, its memory reading the p(z|s) text stored with it (even
+    if the file has changed or gone since; None = the file as it is)."""
+    from pathlib import Path
+
+    from twin.scenario import LoadScenario, ScenarioError
+
+    try:
+        scenario = LoadScenario(data=yaml_text, scenario_name=name)
+    except ScenarioError as e:
+        raise CliError(f"{where}: the stored scenario does not load: {e}") from None
+    if counts_text is not None:
         import atexit
         import os
         import tempfile
 
         path = Path(scenario.memory.counts_file)
-        if not path.is_file() or path.read_text() != text:
+        if not path.is_file() or path.read_text() != counts_text:
             print(f"ffc-twin: note: {path} is {'gone' if not path.is_file() else 'changed'} "
-                  "since the study ran; replaying with the p(z|s) stored in the study",
+                  f"since {who} ran; replaying with the p(z|s) stored in {where}",
                   file=sys.stderr)
         fd, copy = tempfile.mkstemp(suffix=path.suffix or ".json", prefix="ffc-twin-counts-")
         with os.fdopen(fd, "w") as f:
-            f.write(text)
+            f.write(counts_text)
         atexit.register(os.remove, copy)
         scenario.memory.counts_file = copy
     return scenario
 
 
+def hil_settings(starts, args, path):
+    """Per episode (`starts[i]`, its start event): (Settings, policy name) — the scenario and
+    p(z|s) stored in the event and its variant, unless `--scenario` / `--policy` say otherwise.
+    A log from before the start event kept them uses the default scenario (a note says so)."""
+    from twin.episode import HIL_SCENARIO_NAME
+
+    cache, out, old = {}, [], 0
+    for i, start in enumerate(starts, start=1):
+        variant = args.policy or start.get("variant") or "with_memory"
+        key = (None, None) if getattr(args, "scenario", None) else (
+            start.get("scenario_yaml"), start.get("memory_counts_text"))
+        old += key[0] is None and not getattr(args, "scenario", None)
+        if key not in cache:
+            scenario = None if key[0] is None else _stored_scenario(
+                key[0], HIL_SCENARIO_NAME, key[1], "the episode", f"{path} (episode {i})")
+            cache[key] = Settings(args, scenario=scenario)
+        out.append((cache[key], variant))
+    if old:
+        print(f"ffc-twin: note: {path}: {old} episode(s) keep no scenario in their start event "
+              "(logged before ffc-twin stored it): replayed with the default scenario's memory "
+              "settings (give --scenario or --counts/--alpha/--gamma to match the run)",
+              file=sys.stderr)
+    elif starts and not getattr(args, "scenario", None):
+        print(f"replaying each episode with the memory settings and p(z|s) stored in its start "
+              f"event ({path})")
+    return out
+
+
 def run(args) -> int:
-    st = Settings(args, scenario=study_scenario(args.log, args))
-    header, tests, order = read_log(args.log, st.n)
+    text = read_log_text(args.log)
+    if is_jsonl(text):
+        header, records, starts = _jsonl_records(text, args.log)
+        per_episode = hil_settings(starts, args, args.log)
+        st = per_episode[0][0] if per_episode else Settings(args)
+    else:
+        header, records = _csv_records(text, args.log)
+        per_episode = None
+        st = Settings(args, scenario=study_scenario(args.log, header, args))
+    tests, order = _tests_of(records, args.log, st.n)
     policy = st.policy()
     policy_for = None
     variants = sorted({name.split("/", 1)[0] for name in order}) if is_study_header(header) else []
@@ -331,6 +445,22 @@ def run(args) -> int:
         policies = {v: st.policy(v) for v in variants}
         policy_for = lambda name: policies[name.split("/", 1)[0]]  # noqa: E731
         print(f"each variant replayed with its own policy: {', '.join(variants)}")
+    elif per_episode:
+        # A hil log: each episode with its own start event's variant and memory settings.
+        from reliability.memory import POLICIES
+
+        for i, (_, variant) in enumerate(per_episode, start=1):
+            if variant not in POLICIES:
+                raise CliError(f"{args.log}: episode {i}: variant {variant!r} is not a policy "
+                               f"({sorted(POLICIES)}); give --policy")
+        episode_policies = [s.policy(v) for s, v in per_episode]
+        policy_for = lambda name: episode_policies[int(name.split()[1]) - 1]  # noqa: E731
+        sizes = sorted({s.n for s, _ in per_episode})
+        if len(sizes) > 1:
+            raise CliError(f"{args.log}: its episodes were run with different regions.n "
+                           f"({sizes}); replay them one log at a time")
+        shown = sorted({v for _, v in per_episode})
+        print(f"each episode replayed with its own policy: {', '.join(shown)}")
     replay(tests, order, policy, policy_for)
     write_out(args.out, header, tests, order)
     s = summarize(tests, order)
@@ -341,6 +471,10 @@ def run(args) -> int:
           f"zero-mass events {s['zero_mass_events']}")
     print(f"  recorded action != -ŝ of the implementation: {s['action_mismatches']}; "
           f"stop rule met before the log ends: {s['stops_before_log_end']}")
+    if s["rows_with_recorded_decisions"]:
+        print(f"  recorded decisions != the implementation's ({s['rows_with_recorded_decisions']}"
+              f" rows): estimate {s['estimate_mismatches']}, reliability "
+              f"{s['reliability_mismatches']}, stop {s['stop_mismatches']}")
     if "rows_with_actual" in s:
         print(f"  accuracy vs actual ({s['rows_with_actual']} rows): perception "
               f"{s['perception_accuracy']:.4f}, estimate {s['estimate_accuracy']:.4f}; stops "

@@ -89,18 +89,26 @@ def test_hil_run_cli_against_the_replay_emulator(tmp_path, published_data):
     assert log[0]["event"] == "start" and log[-1]["event"] == "end"
     assert log[-1]["outcome"] == record["outcome"]
     assert sum(e["event"] == "iteration" for e in log) == record["insertions"]
-    # `reliability replay` reads the log as written: one test, the controller's own actions.
+    # The start event keeps the p(z|s) the memory used: the real-data model's export.
     from perception.model import default_model_dir
 
+    matrix = default_model_dir() / "perception_matrix.json"
+    assert log[0]["memory_counts_file"] == str(matrix)
+    assert log[0]["memory_counts_text"] == matrix.read_text()
+    assert log[0]["variant"] == "with_memory" and "Hil:" in log[0]["scenario_yaml"]
+    # `reliability replay` reads the log as written, with those settings and no options: the
+    # controller's own actions, estimates, reliabilities and stop come out again.
     out = subprocess.run(
         [sys.executable, "-m", "twin.cli", "reliability", "replay", "--log",
-         str(tmp_path / "log.jsonl"), "--out", str(tmp_path / "replayed.csv"), "--counts",
-         str(default_model_dir() / "perception_matrix.json"), "--json"],
+         str(tmp_path / "log.jsonl"), "--out", str(tmp_path / "replayed.csv"), "--json"],
         capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
+    assert "stored in its start event" in out.stdout
     replayed = json.loads(out.stdout.strip().splitlines()[-1])
     assert replayed["tests"] == 1 and replayed["rows"] == record["insertions"]
-    assert replayed["action_mismatches"] == 0
+    assert replayed["rows_with_recorded_decisions"] == record["insertions"]
+    for key in ("action", "estimate", "reliability", "stop"):
+        assert replayed[f"{key}_mismatches"] == 0, replayed
 
 
 @pytest.mark.slow

@@ -3,6 +3,7 @@
 import csv
 import json
 
+import numpy as np
 import pytest
 
 from twin.cli import main
@@ -124,6 +125,77 @@ def test_replay_of_a_hil_log_without_ground_truth_scores_nothing(tmp_path, capsy
                  "--json"]) == 0
     rep = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert "rows_with_actual" not in rep and rep["rows"] == 1
+
+
+def _hil_log(tmp_path, variant, rows, counts_text=None, cut=""):
+    """A hil log as `hil run` writes it: a start event keeping the scenario (memory settings)
+    and the p(z|s) text, then iteration events with the run's own decisions."""
+    from twin.episode import HIL_SCENARIO_NAME
+    from twin.scenario import DumpScenario, LoadScenario
+
+    scenario = LoadScenario(data="memory: {alpha: 0.0, gamma_target: 0.999}")
+    if counts_text is not None:
+        (tmp_path / "counts.json").write_text(counts_text)
+        scenario.memory.counts_file = str(tmp_path / "counts.json")
+    lines = [{"event": "start", "variant": variant,
+              "memory_counts_file": scenario.memory.counts_file,
+              "memory_counts_text": counts_text,
+              "scenario_yaml": DumpScenario(scenario, HIL_SCENARIO_NAME)}]
+    for i, (u, z, est, rel, stop) in enumerate(rows):
+        lines.append({"event": "iteration", "iteration": i, "action": u, "perception": z,
+                      "estimate": est, "reliability": rel, "stop": stop, "true_status": -99})
+    log = tmp_path / "hil.jsonl"
+    log.write_text("".join(json.dumps(x) + "\n" for x in lines) + cut)
+    return log
+
+
+def test_replay_of_a_hil_log_uses_its_stored_variant_and_settings(tmp_path, capsys):
+    """A without-memory episode (estimate = z, stop at z = 0) is replayed without memory, with
+    the stored α = 0 (the default scenario's α is 0.5), and its recorded stop compared."""
+    log = _hil_log(tmp_path, "without_memory",
+                   [(0, 1, 1, None, False), (-1, 2, 2, None, False), (-2, 0, 0, None, True)])
+    assert main(["reliability", "replay", "--log", str(log), "--out", str(tmp_path / "o.csv"),
+                 "--json"]) == 0
+    rep = _last_json(capsys)
+    assert rep["stopped_tests"] == 1 and rep["settings"]["alpha"] == 0.0
+    assert rep["action_mismatches"] == rep["stop_mismatches"] == rep["estimate_mismatches"] == 0
+    # The same log replayed with memory (--policy) disagrees where it should: readings 1, 2, 0
+    # after the moves -1, -2 contradict each other, and the memory does not stop.
+    assert main(["reliability", "replay", "--log", str(log), "--out", str(tmp_path / "o.csv"),
+                 "--policy", "with_memory", "--json"]) == 0
+    rep = _last_json(capsys)
+    assert rep["stop_mismatches"] == 1 and rep["tests_without_stop"] == 1
+
+
+def test_replay_of_a_hil_log_uses_the_stored_counts_and_names_a_changed_file(tmp_path, capsys):
+    """The episode's p(z|s) is the text stored in its start event, even if the file changed;
+    the recorded reliability is compared to 1e-9."""
+    from reliability import filter as bf
+
+    text = json.dumps({"counts": np.asarray(bf.STUDY_COUNTS).tolist()})
+    # The study's counts (α = 0): z = 2 from the uniform prior gives γ = 0.964262.
+    m = bf.matrix_from_counts(bf.STUDY_COUNTS, 0.0)
+    g0 = float(bf.update(bf.uniform_belief(3), 2, m)[0].max())
+    log = _hil_log(tmp_path, "with_memory", [(0, 2, 2, g0, False), (-2, 0, 0, 0.5, False)],
+                   counts_text=text)
+    (tmp_path / "counts.json").write_text(json.dumps({"counts": np.eye(7).tolist()}))
+    assert main(["reliability", "replay", "--log", str(log), "--out", str(tmp_path / "o.csv"),
+                 "--json"]) == 0
+    cap = capsys.readouterr()
+    rep = json.loads(cap.out.strip().splitlines()[-1])
+    assert "changed since the episode ran" in cap.err
+    assert rep["reliability_mismatches"] == 1  # the second row's 0.5 is not what the filter gives
+    assert rep["decision_mismatch_details"][0]["iteration"] == 1
+
+
+def test_replay_of_a_hil_log_cut_off_mid_line_keeps_the_complete_rows(tmp_path, capsys):
+    log = _hil_log(tmp_path, "without_memory", [(0, 1, 1, None, False)],
+                   cut='{"event": "iteration", "iter')
+    assert main(["reliability", "replay", "--log", str(log), "--out", str(tmp_path / "o.csv"),
+                 "--json"]) == 0
+    cap = capsys.readouterr()
+    assert "line 3 is incomplete" in cap.err
+    assert json.loads(cap.out.strip().splitlines()[-1])["rows"] == 1
 
 
 def test_bench_reliability_returns_figures(capsys):

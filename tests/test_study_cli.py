@@ -61,6 +61,10 @@ def test_matrix_study_outputs_and_json(tmp_path, capsys):
     assert rc == 0 and replayed["tests"] == 600 and replayed["rows"] == n_it
     # Each variant with its own policy: the study's actions and stops come back exactly.
     assert replayed["action_mismatches"] == 0 and replayed["stops_before_log_end"] == 0
+    # ... and so do its estimates, reliabilities and stop flags, row by row.
+    assert replayed["rows_with_recorded_decisions"] == n_it
+    for key in ("estimate", "reliability", "stop"):
+        assert replayed[f"{key}_mismatches"] == 0, replayed["decision_mismatch_details"]
     assert replayed["rows_with_actual"] == n_it and 0 < replayed["perception_accuracy"] <= 1
     # The headline compares with the exact analysis of the memory's p(z|s).
     from reliability.analysis import analyze

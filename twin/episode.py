@@ -256,6 +256,26 @@ def _nan_to_none(d: dict) -> dict:
             for k, v in d.items()}
 
 
+HIL_SCENARIO_NAME = "Hil"  # top-level name of the scenario stored in a hil log's start event
+
+
+def start_event(scenario, variant: str, model: str) -> dict:
+    """A hil log's `start` line: what `reliability replay` needs to rerun the memory exactly —
+    the policy (variant), the whole scenario (memory settings) and the p(z|s) text in use
+    (None = the study's built-in counts), as a study keeps them in its store."""
+    from pathlib import Path
+
+    from twin.scenario import DumpScenario
+
+    h = scenario.hardware
+    counts = scenario.memory.counts_file
+    return {"event": "start", "variant": variant, "arm": f"{h.arm_host}:{h.arm_port}",
+            "sensor": h.sensor_device, "wall": time.time(), "model": model,
+            "memory_counts_file": counts,
+            "memory_counts_text": Path(counts).read_text() if counts else None,
+            "scenario_yaml": DumpScenario(scenario, HIL_SCENARIO_NAME)}
+
+
 def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeRecord:
     """One episode on the hardware station (real rig or emulator), paced to wall clock."""
     from pydrake.systems.analysis import Simulator
@@ -270,6 +290,13 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
     )
 
     _check_variant(variant)
+    model = f"a given {type(classifier).__name__}"
+    if classifier is None:
+        from perception.selection import model_dir_for, perception_for
+
+        # Resolved here, not inside MakeController, so the log can name the p(z|s) in use.
+        scenario, classifier = perception_for(scenario, True)
+        model = model_dir_for(scenario, "real")
     h = scenario.hardware
     builder = DiagramBuilder()
     station = builder.AddNamedSystem("station", MakeHardwareStation(scenario))
@@ -282,8 +309,7 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
     seq = sequencer_of(controller)
     _, arm = hardware_drivers(station)
     writer = _LogWriter(h.log_file)
-    writer.write({"event": "start", "variant": variant, "arm": f"{h.arm_host}:{h.arm_port}",
-                  "sensor": h.sensor_device, "wall": time.time()})
+    writer.write(start_event(scenario, variant, model))
     done_port = controller.GetOutputPort(CONTROLLER_DONE)
 
     def truth_now(root):
