@@ -137,9 +137,23 @@ def _read_lines(path: Path) -> list[str]:
     return text.splitlines()
 
 
+# A number as the sensor writes it: ASCII digits, an optional exponent, or NaN/inf (which the
+# NaN policy handles). Python's float() alone also takes "1_000" and non-ASCII digits, which
+# no sensor sends: such a token is a garbled line, not a value.
+_NUMBER = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?"
+                     r"|[+-]?(?:nan|inf|infinity)", re.IGNORECASE)
+
+
+def parse_number(token: str) -> float:
+    """float(token) for a plain decimal number (or NaN/inf); ValueError otherwise."""
+    if not _NUMBER.fullmatch(token):
+        raise ValueError(f"not a number: {token!r}")
+    return float(token)
+
+
 def _parse_value(token: str, path: Path, lineno: int) -> float:
     try:
-        return float(token)
+        return parse_number(token)
     except ValueError:
         raise DataError(f"{path}:{lineno}: not a number: {token!r}") from None
 

@@ -43,6 +43,32 @@ def test_hil_run_names_a_missing_emulator_info_file(tmp_path, capsys):
     assert "none.json" in capsys.readouterr().err
 
 
+def test_hil_run_checks_a_ready_files_host_like_the_scenarios(tmp_path, capsys):
+    """Loopback only, unless hardware.allow_remote: a ready file's host is no way around it."""
+    ready = tmp_path / "ready.json"
+    ready.write_text(json.dumps({"serial": "/dev/null", "arm_port": 30010, "host": "192.0.2.1"}))
+    assert main(["hil", "run", "--emulator-info", str(ready)]) == 2
+    err = capsys.readouterr().err
+    assert "hardware.arm_host" in err and "192.0.2.1" in err and "--emulator-info" in err
+
+
+def test_hil_run_makes_the_log_folder_before_the_episode(tmp_path, monkeypatch, capsys):
+    from reliability.records import EpisodeRecord
+    from twin import episode
+
+    seen = {}
+
+    def fake_episode(scenario, variant):
+        seen["log_folder_made"] = (tmp_path / "new" / "deeper").is_dir()
+        return EpisodeRecord(variant=variant, initial_offset_mm=float("nan"), seed=0,
+                             outcome="fault", insertions=0, fault="no arm here")
+
+    monkeypatch.setattr(episode, "run_hardware_episode", fake_episode)
+    rc = main(["hil", "run", "--log", str(tmp_path / "new" / "deeper" / "log.jsonl")])
+    assert rc == 1 and seen == {"log_folder_made": True}
+    assert "no arm here" in capsys.readouterr().err
+
+
 def test_hil_emulator_names_a_bad_replay_folder(tmp_path, capsys):
     assert main(["hil", "emulator", "--data", str(tmp_path), "--port", "0", "--serial-link",
                  "", "--max-seconds", "1"]) == 2

@@ -220,6 +220,7 @@ def test_parse_sample_line():
     assert "non-numeric" in parse_sample_line(b"a b c")[1]
     assert "NaN" in parse_sample_line(b"NaN NaN NaN")[1]
     assert parse_sample_line(b"\xff\xfe 1 2")[0] is None
+    assert "non-numeric" in parse_sample_line(b"1_000 2 3")[1]  # float() would take it
 
 
 def test_protocol_versions_agree():
@@ -332,3 +333,49 @@ def test_a_stroke_that_lost_samples_is_a_sensor_fault_not_perceived():
     assert "hardware.min_stroke_samples = 12" in message and "not perceived" in message
     with pytest.raises(ScenarioError, match="hardware.min_stroke_samples"):
         LoadScenario(data="hardware: {min_stroke_samples: -1}")
+
+
+def test_a_slow_stroke_that_lost_samples_is_a_sensor_fault(monkeypatch):
+    """Enough samples by count but not for the stroke's duration at sensor.sample_rate (45 Hz):
+    every other line lost on a slow stroke is caught."""
+    from twin import hardware
+
+    clock = [100.0]
+
+    def monotonic():  # each poll 0.4 s after the last: a stroke of 0.8 s, 36 samples at 45 Hz
+        clock[0] += 0.4
+        return clock[0]
+
+    monkeypatch.setattr(hardware.time, "monotonic", monotonic)
+    rows = b"".join(b"%d 1 2\n" % i for i in range(40))
+    sensor, ctx, run_stroke = scripted_tactile_driver("hardware: {min_stroke_samples: 0}")
+    assert run_stroke(1, [b"", rows[:100], rows[100:]]).seq == 1  # 40 of 36: kept
+    assert run_stroke(2, [b"", rows[:40], rows[40:90]]).seq == 1  # 14 of 36: not published
+    message = sensor.fault_message(ctx)
+    assert "stroke 2 recorded 14 samples in 0.80 s, 39% of the 36" in message
+    assert "sensor.sample_rate = 45 Hz" in message and "min_sample_fraction = 0.8" in message
+    with pytest.raises(ScenarioError, match="hardware.min_sample_fraction"):
+        LoadScenario(data="hardware: {min_sample_fraction: 1.5}")
+
+
+def test_an_emulator_on_a_taken_port_names_it_and_leaves_no_link(tmp_path):
+    import socket
+
+    from twin.hil_emulator import Emulator, EmulatorError
+
+    class Backend:
+        def close(self):
+            pass
+
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    taken.listen(1)
+    port = taken.getsockname()[1]
+    link = tmp_path / "tty"
+    try:
+        with pytest.raises(EmulatorError, match=rf"cannot listen on 127.0.0.1:{port} "
+                                                r"\(--port / hardware.arm_port\)"):
+            Emulator(LoadScenario(), Backend(), port=port, serial_link=str(link))
+    finally:
+        taken.close()
+    assert not link.is_symlink() and not link.exists()

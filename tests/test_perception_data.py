@@ -1,3 +1,4 @@
+import math
 import warnings
 
 import numpy as np
@@ -126,12 +127,21 @@ def test_wrong_column_count_names_file_and_line(tmp_path):
         D.load_folder(folder)
 
 
-def test_non_numeric_token_names_file_and_line(tmp_path):
+@pytest.mark.parametrize("token", ["abc", "1_000", "\u0661\u0662", "0x1f", "1e"])
+def test_non_numeric_token_names_file_and_line(tmp_path, token):
+    """Python's float() takes "1_000" and Arabic-Indic digits; no sensor writes them."""
     text = _series_text(_rows(70)).splitlines()
-    text[3] = "1.0 abc 2.0"
+    text[3] = f"1.0 {token} 2.0"
     folder = _folder(tmp_path, {"d.txt": "\r\n".join(text)}, ["d.txt 1"])
-    with pytest.raises(D.DataError, match=r"d\.txt:4: not a number: 'abc'"):
+    with pytest.raises(D.DataError, match=rf"d\.txt:4: not a number: '{token}'"):
         D.load_folder(folder)
+
+
+def test_parse_number_takes_what_sensors_write():
+    for token, value in (("12", 12.0), ("-3.5", -3.5), ("+.5", 0.5), ("1e3", 1000.0),
+                         ("2.E-1", 0.2), ("7.", 7.0)):
+        assert D.parse_number(token) == value
+    assert math.isnan(D.parse_number("NaN")) and D.parse_number("-inf") == -math.inf
 
 
 @pytest.mark.parametrize("label, why", [("4", r"label 4 outside -3\.\.3"),

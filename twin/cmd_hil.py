@@ -151,6 +151,22 @@ def _run_episode(args) -> int:
     if args.log is not None:
         h = dc.replace(h, log_file=args.log)
     scenario = dc.replace(scenario, hardware=h)
+    from twin.scenario import ScenarioError, ValidateScenario
+
+    try:  # the overrides pass the scenario's checks too (a ready file's host: loopback only)
+        ValidateScenario(scenario)
+    except ScenarioError as e:
+        given = [o for o, v in (("--emulator-info", args.emulator_info),
+                                ("--sensor-device", args.sensor_device),
+                                ("--arm-port", args.arm_port)) if v is not None]
+        raise CliError(f"{e}" + (f" (set by {', '.join(given)})" if given else "")) from None
+    if h.log_file:
+        # Made before the model loads and the arm moves, so a bad folder fails first.
+        try:
+            Path(h.log_file).parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise CliError(f"--log / hardware.log_file {h.log_file}: cannot make its folder "
+                           f"({e})") from None
     variant = "without_memory" if args.no_memory else "with_memory"
     from perception.model import ModelError
 

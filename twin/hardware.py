@@ -9,7 +9,8 @@ opened in an initialization event, so building the diagram touches no I/O:
   `x y z` counts as in the published recordings (CRLF or LF). It keeps the latest raw sample, zeroes
   the counts at the start of a stroke, records the stroke's series and publishes it when the stroke
   ends. Stalled stream (no sample for `stall_timeout` s), dropped link, unparseable/NaN lines,
-  a stroke with fewer than `min_stroke_samples` samples (not published) and saturated samples
+  a stroke with fewer than `min_stroke_samples` samples or than `min_sample_fraction` of its
+  duration × `sensor.sample_rate` (not published) and saturated samples
   are reported on the driver's `hw.tactile_health` port (and as the station's
   fault, `arm.status` error code).
 - `ArmCycleDriver`: a TCP client of the arm controller speaking the JSON-lines protocol below. It
@@ -53,6 +54,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import DiagramBuilder, EventStatus, LeafSystem
 
+from perception.data import parse_number
 from twin import ports
 from twin.ports import ErrorCode, Phase, StrokeSeries
 
@@ -87,7 +89,7 @@ def parse_sample_line(line: bytes):
     if len(fields) != 3:
         return None, f"expected 3 numbers, got {len(fields)} in line {text[:40]!r}"
     try:
-        values = np.array([float(f) for f in fields])
+        values = np.array([parse_number(f) for f in fields])
     except ValueError:
         return None, f"non-numeric line {text[:40]!r}"
     if not np.all(np.isfinite(values)):
@@ -209,6 +211,7 @@ class TactileState:
     seq: int = 0  # stroke_seq being recorded
     samples: tuple = ()  # zeroed samples of the current stroke
     t_start: float = 0.0
+    wall_start: float = 0.0  # time.monotonic() at the stroke's start
     bad_lines: int = 0
     error_code: int = ErrorCode.OK
     error: str = ""
@@ -224,6 +227,7 @@ class SerialTactileSensor(LeafSystem):
         super().__init__()
         self._hw = scenario.hardware
         self._saturation = scenario.sensor.saturation
+        self._sample_rate = scenario.sensor.sample_rate  # Hz, the rate the sensor streams at
         self._serial = None  # the open port: an I/O handle, not state
         self._state_index = self.DeclareAbstractState(AbstractValue.Make(TactileState()))
         self._control = self.DeclareVectorInputPort(STROKE_CONTROL, 3)
@@ -298,15 +302,15 @@ class SerialTactileSensor(LeafSystem):
         # Stroke edges come from the arm driver; zero at the start, publish at the end.
         if active and not s.recording:
             s = dc.replace(s, recording=True, seq=seq, samples=(), zero=s.raw,
-                           zero_pending=not s.have_sample, t_start=t, bad_lines=0, force=0.0)
+                           zero_pending=not s.have_sample, t_start=t, wall_start=now,
+                           bad_lines=0, force=0.0)
         elif not active and s.recording and aborted:
             s = dc.replace(s, recording=False, samples=())  # an aborted stroke is not published
-        elif not active and s.recording and len(s.samples) < self._hw.min_stroke_samples:
-            # Perceiving a stroke padded from a few samples would be a silent wrong answer.
+        elif not active and s.recording and (why := self._lost_samples(s, now)):
+            # Perceiving a stroke with samples missing would be a silent wrong answer.
             s = self._fail(dc.replace(s, recording=False), ErrorCode.SENSOR_LINK,
                            f"stroke {s.seq} recorded {len(s.samples)} samples in "
-                           f"{t - s.t_start:.2f} s, fewer than hardware.min_stroke_samples = "
-                           f"{self._hw.min_stroke_samples}: samples were lost on "
+                           f"{now - s.wall_start:.2f} s, {why}: samples were lost on "
                            f"{self._hw.sensor_device or 'the serial link'}; not perceived")
         elif not active and s.recording:
             counts = np.array(s.samples, dtype=float).reshape(-1, 3)
@@ -320,6 +324,20 @@ class SerialTactileSensor(LeafSystem):
                            f"(hardware.stall_timeout = {self._hw.stall_timeout} s)")
         self._set(state, s)
         return EventStatus.Succeeded()
+
+    def _lost_samples(self, s: TactileState, now: float) -> str:
+        """Why the ending stroke has too few samples ("" = enough): fewer than
+        hardware.min_stroke_samples, or than min_sample_fraction of what the sensor's rate
+        (sensor.sample_rate) gives over the stroke's wall-clock duration."""
+        k, h = len(s.samples), self._hw
+        if k < h.min_stroke_samples:
+            return f"fewer than hardware.min_stroke_samples = {h.min_stroke_samples}"
+        expected = (now - s.wall_start) * self._sample_rate
+        if k < h.min_sample_fraction * expected:
+            return (f"{k / expected:.0%} of the {expected:.0f} that sensor.sample_rate = "
+                    f"{self._sample_rate:g} Hz gives (hardware.min_sample_fraction = "
+                    f"{h.min_sample_fraction:g})")
+        return ""
 
     def _consume(self, s: TactileState, data: bytes, now: float) -> TactileState:
         *lines, rest = data.split(b"\n")

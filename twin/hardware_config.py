@@ -41,8 +41,11 @@ class HardwareConfig:
     max_bad_lines: int = 0
     # A stroke that ends with fewer samples than this lost samples on the way (a stream that
     # restarted, a buffer that overflowed): it is a sensor fault, not perceived. The published
-    # strokes have 58-75 samples (45 Hz over the descent); 0 = no check.
+    # strokes have 58-75 samples (45 Hz over the descent); 0 = no check. A slower stroke has
+    # more: it also needs min_sample_fraction of its wall-clock duration × sensor.sample_rate
+    # (0 = no check; the stream's jitter is a sample or two).
     min_stroke_samples: int = 58
+    min_sample_fraction: float = 0.8
     # Poll period of the I/O drivers (s) and the wall-clock pacing of the hardware diagram.
     update_period: float = 0.005
     target_realtime_rate: float = 1.0
@@ -106,6 +109,8 @@ def hardware_problems(h: HardwareConfig):
         yield "hardware.max_action_regions", h.max_action_regions, "must be >= 1"
     if h.max_bad_lines < 0:
         yield "hardware.max_bad_lines", h.max_bad_lines, "must be >= 0"
+    if not (finite(h.min_sample_fraction) and 0 <= h.min_sample_fraction <= 1):
+        yield "hardware.min_sample_fraction", h.min_sample_fraction, "must lie in [0, 1]"
     if h.min_stroke_samples < 0:
         yield "hardware.min_stroke_samples", h.min_stroke_samples, "must be >= 0 (0 = no check)"
     if not 0 <= h.arm_port <= 65535:

@@ -199,27 +199,39 @@ class Emulator:
         self._prepared_x = 0.0
         self._x_twin = float(self.home[0])  # where the twin's FFC currently is (commanded x)
         self.stop_flag = False
-        self._journal = open(journal, "a") if journal else None  # noqa: SIM115
+        # Arm: a TCP server on loopback, bound first: a taken port fails before the serial link
+        # is made (a link left behind would point at a closed pseudo-terminal).
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        self.server = socket.socket(family, socket.SOCK_STREAM)
+        self.server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            self.server.bind((host, port))
+            self.server.listen(4)
+        except OSError as e:
+            self.server.close()
+            raise EmulatorError(f"cannot listen on {host}:{port} (--port / hardware.arm_port): "
+                                f"{e.strerror or e}") from None
+        self.host, self.port = host, self.server.getsockname()[1]
         # Sensor: a pseudo-terminal in raw mode; we keep the slave open so writes never EIO.
         self.master, self.slave = os.openpty()
         tty.setraw(self.slave)
         os.set_blocking(self.master, False)
         self.serial_path = os.ttyname(self.slave)
-        self.serial_link = serial_link
-        if serial_link:
-            link = Path(serial_link)
-            if link.is_symlink() or link.exists():
-                if not link.is_symlink():
-                    raise EmulatorError(f"--serial-link {link} exists and is not a symlink")
-                link.unlink()
-            link.symlink_to(self.serial_path)
-        # Arm: a TCP server on loopback.
-        family = socket.AF_INET6 if ":" in host else socket.AF_INET
-        self.server = socket.socket(family, socket.SOCK_STREAM)
-        self.server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self.server.bind((host, port))
-        self.server.listen(4)
-        self.host, self.port = host, self.server.getsockname()[1]
+        self.serial_link = ""
+        self._journal = None
+        try:
+            if serial_link:
+                link = Path(serial_link)
+                if link.is_symlink() or link.exists():
+                    if not link.is_symlink():
+                        raise EmulatorError(f"--serial-link {link} exists and is not a symlink")
+                    link.unlink()
+                link.symlink_to(self.serial_path)
+                self.serial_link = serial_link
+            self._journal = open(journal, "a") if journal else None  # noqa: SIM115
+        except BaseException:
+            self.close()
+            raise
         self.clients: dict = {}  # socket -> receive buffer
         self.log("start", backend=type(backend).__name__, fault=fault, fault_stroke=fault_stroke,
                  offset_mm=getattr(backend, "offset_mm", None))
@@ -237,7 +249,7 @@ class Emulator:
                 "protocol": PROTOCOL_VERSION, "backend": type(self.backend).__name__}
 
     def close(self):
-        for c in list(self.clients):
+        for c in list(getattr(self, "clients", {})):
             c.close()
         self.server.close()
         for fd in (self.master, self.slave):
