@@ -84,15 +84,19 @@ def _run_from_cv(args, scenario) -> int:
     except (KeyError, TypeError, json.JSONDecodeError):
         raise CliError(f"{info}: no cross-validation confusion in `{field}` (train with "
                        f"{flag})") from None
+    # The accuracy of this matrix itself, pooled over series (each counts once); the mean over
+    # folds (or sessions, which differ in size) is in the source line.
+    accuracy = float(np.trace(confusion) / np.sum(confusion))
+    fold_mean = cv.get("ensemble_mean", cv.get("single_mean"))
+    mean_text = ("" if fold_mean is None else
+                 f"; mean over the {'sessions' if sessions else 'folds'} {float(fold_mean):.4f}")
     if sessions:
-        # Pooled over series: the sessions differ in size, each series counts once.
-        accuracy = float(np.trace(confusion) / np.sum(confusion))
         source = (f"leave-one-session-out cross-validation ({cv.get('folds')} sessions), "
-                  f"out-of-session {key.split('_')[0]} predictions of the training recipe")
+                  f"out-of-session {key.split('_')[0]} predictions of the training recipe"
+                  f"{mean_text}")
     else:
-        accuracy = float(cv.get("ensemble_mean", cv.get("single_mean")))
         source = (f"{cv.get('folds')}-fold cross-validation, out-of-fold "
-                  f"{key.split('_')[0]} predictions of the training recipe")
+                  f"{key.split('_')[0]} predictions of the training recipe{mean_text}")
     try:
         doc = perception_matrix(confusion, model=_model_name(model_dir),
                                 smoothing=args.smoothing, accuracy=accuracy, source=source)

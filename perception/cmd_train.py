@@ -75,8 +75,8 @@ def add_arguments(parser):
                              "probabilities (default 1)")
     parser.add_argument("--cv", type=int, default=0, metavar="FOLDS",
                         help="first run stratified FOLDS-fold cross-validation of the same recipe "
-                             "on all --data series (needs --select last) and print/store its "
-                             "report (default 0 = off)")
+                             "on all --data series (the --synthetic ones when there is no --data; "
+                             "needs --select last) and print/store its report (default 0 = off)")
     parser.add_argument("--cv-repeats", type=int, default=1,
                         help="repeat the cross-validation with other fold splits (default 1)")
     parser.add_argument("--cv-sessions", action="store_true",

@@ -31,7 +31,8 @@ def add_policy_arguments(parser):
                         help="additive smoothing of the counts (default: scenario memory.alpha)")
     parser.add_argument("--counts", metavar="FILE", default=None,
                         help="counts file from `perception export` (JSON) or a 7x7 CSV of counts "
-                             "(default: scenario memory.counts_file, else the study's counts)")
+                             "(default: scenario memory.counts_file, else the study's counts; `replay` "
+                             "first takes the p(z|s) stored with a study's or hil run's log)")
     parser.add_argument("--policy", choices=POLICY_CHOICES, default=None,
                         help="with_memory (the study), without_memory (its baseline) or "
                              "bayes_stop (Bayes-optimal stop rule); default with_memory (replay "

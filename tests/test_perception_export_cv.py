@@ -26,6 +26,8 @@ def test_from_cv_writes_row_normalised_counts(tmp_path):
     for row, probs in zip(conf, doc["probabilities"], strict=True):
         assert probs == pytest.approx([c / sum(row) for c in row])
     assert "cross-validation" in doc["source"]
+    # The matrix's own accuracy (pooled over series); the folds' mean 0.9 is in the source.
+    assert doc["accuracy"] == pytest.approx(63 / 75) and "mean over the folds 0.9000" in doc["source"]
 
 
 def test_from_cv_refuses_data_and_models_without_cv(tmp_path, capsys):
