@@ -297,7 +297,7 @@ def scripted_tactile_driver(yaml: str):
 def test_a_stroke_before_any_sample_is_zeroed_on_its_first_sample():
     """The tactile driver zeroes each stroke at its start; when no sample has arrived yet the
     first sample of the stroke is the zero (not (0, 0, 0), which kept the raw bias)."""
-    _, _, run_stroke = scripted_tactile_driver("hardware: {min_stroke_samples: 0}")
+    _, _, run_stroke = scripted_tactile_driver("hardware: {min_stroke_samples: 0, min_stroke_peak_counts: 0}")
 
     def stroke_of(seq, chunks):
         stroke = run_stroke(seq, chunks)
@@ -322,7 +322,8 @@ def test_a_stroke_that_lost_samples_is_a_sensor_fault_not_perceived():
     from twin.hardware import TACTILE_HEALTH
 
     rows = b"".join(b"%d 1 2\n" % i for i in range(10))
-    sensor, ctx, run_stroke = scripted_tactile_driver("hardware: {min_stroke_samples: 12}")
+    sensor, ctx, run_stroke = scripted_tactile_driver("hardware: {min_stroke_samples: 12, "
+                                                     "min_stroke_peak_counts: 0}")
     assert run_stroke(1, [b"", rows[:40], rows[40:] + b"10 1 2\n11 1 2\n"]).seq == 1  # 12 kept
     stroke = run_stroke(2, [b"", rows])  # 10 samples: too few
     assert stroke.seq == 1  # the short stroke 2 was not published
@@ -348,7 +349,7 @@ def test_a_slow_stroke_that_lost_samples_is_a_sensor_fault(monkeypatch):
 
     monkeypatch.setattr(hardware.time, "monotonic", monotonic)
     rows = b"".join(b"%d 1 2\n" % i for i in range(40))
-    sensor, ctx, run_stroke = scripted_tactile_driver("hardware: {min_stroke_samples: 0}")
+    sensor, ctx, run_stroke = scripted_tactile_driver("hardware: {min_stroke_samples: 0, min_stroke_peak_counts: 0}")
     assert run_stroke(1, [b"", rows[:100], rows[100:]]).seq == 1  # 40 of 36: kept
     assert run_stroke(2, [b"", rows[:40], rows[40:90]]).seq == 1  # 14 of 36: not published
     message = sensor.fault_message(ctx)
@@ -379,3 +380,17 @@ def test_an_emulator_on_a_taken_port_names_it_and_leaves_no_link(tmp_path):
     finally:
         taken.close()
     assert not link.is_symlink() and not link.exists()
+
+
+def test_a_stroke_that_saw_no_contact_is_a_sensor_fault_not_perceived():
+    """Rest noise (a wrong or unplugged sensor device) would read as M and stop the memory
+    falsely: a stroke whose counts stay below hardware.min_stroke_peak_counts is a fault."""
+    sensor, ctx, run_stroke = scripted_tactile_driver(
+        "hardware: {min_stroke_samples: 0, min_sample_fraction: 0}")
+    contact = b"".join(b"%d 3 1\n" % (10 * i) for i in range(8))  # peaks at |(70, 3, 1)|
+    assert run_stroke(1, [b"0 0 0\n", contact, b""]).seq == 1
+    noise = b"".join(b"%d -2 3\n" % (i % 3 + 70) for i in range(30))  # rest noise around 70 0 0
+    assert run_stroke(2, [b"70 -1 2\n", noise, b""]).seq == 1  # stroke 2 not published
+    message = sensor.fault_message(ctx)
+    assert "stroke 2 saw no contact: its largest |counts| is 2.4" in message
+    assert "hardware.min_stroke_peak_counts = 30" in message and "not perceived" in message

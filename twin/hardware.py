@@ -10,7 +10,8 @@ opened in an initialization event, so building the diagram touches no I/O:
   the counts at the start of a stroke, records the stroke's series and publishes it when the stroke
   ends. Stalled stream (no sample for `stall_timeout` s), dropped link, unparseable/NaN lines,
   a stroke with fewer than `min_stroke_samples` samples or than `min_sample_fraction` of its
-  duration × `sensor.sample_rate` (not published) and saturated samples
+  duration × `sensor.sample_rate`, or one that saw no contact (counts below
+  `min_stroke_peak_counts`; neither is published) and saturated samples
   are reported on the driver's `hw.tactile_health` port (and as the station's
   fault, `arm.status` error code).
 - `ArmCycleDriver`: a TCP client of the arm controller speaking the JSON-lines protocol below. It
@@ -312,6 +313,9 @@ class SerialTactileSensor(LeafSystem):
                            f"stroke {s.seq} recorded {len(s.samples)} samples in "
                            f"{now - s.wall_start:.2f} s, {why}: samples were lost on "
                            f"{self._hw.sensor_device or 'the serial link'}; not perceived")
+        elif not active and s.recording and (why := self._no_contact(s)):
+            # Rest noise perceived reads as M: a false stop waiting to happen.
+            s = self._fail(dc.replace(s, recording=False), ErrorCode.SENSOR_LINK, why)
         elif not active and s.recording:
             counts = np.array(s.samples, dtype=float).reshape(-1, 3)
             s = dc.replace(s, recording=False,
@@ -338,6 +342,20 @@ class SerialTactileSensor(LeafSystem):
                     f"{self._sample_rate:g} Hz gives (hardware.min_sample_fraction = "
                     f"{h.min_sample_fraction:g})")
         return ""
+
+    def _no_contact(self, s: TactileState) -> str:
+        """Why the ending stroke saw no contact ("" = it did): its zeroed counts stay below
+        hardware.min_stroke_peak_counts."""
+        counts = np.asarray(s.samples, dtype=float).reshape(-1, 3)
+        peak = float(np.linalg.norm(counts, axis=1).max()) if len(counts) else 0.0
+        limit = self._hw.min_stroke_peak_counts
+        if peak >= limit:
+            return ""
+        return (f"stroke {s.seq} saw no contact: its largest |counts| is {peak:.1f}, below "
+                f"hardware.min_stroke_peak_counts = {limit:g} (every published stroke peaks "
+                f"at 56 or more): a wrong or unplugged sensor device "
+                f"({self._hw.sensor_device or 'hardware.sensor_device'}) or a pad off the FFC; "
+                "not perceived")
 
     def _consume(self, s: TactileState, data: bytes, now: float) -> TactileState:
         *lines, rest = data.split(b"\n")

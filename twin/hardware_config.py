@@ -46,6 +46,11 @@ class HardwareConfig:
     # (0 = no check; the stream's jitter is a sample or two).
     min_stroke_samples: int = 58
     min_sample_fraction: float = 0.8
+    # A stroke whose zeroed counts never reach this magnitude (|[x y z]|, counts) saw no contact:
+    # a wrong or unplugged sensor device, or a pad off the FFC. Perceived, such rest noise reads
+    # as M and the memory stops falsely. Every published stroke peaks at 56 counts or more
+    # (M strokes at 80 or more), the stream's rest noise at about 12; 0 = no check.
+    min_stroke_peak_counts: float = 30.0
     # Poll period of the I/O drivers (s) and the wall-clock pacing of the hardware diagram.
     update_period: float = 0.005
     target_realtime_rate: float = 1.0
@@ -111,6 +116,8 @@ def hardware_problems(h: HardwareConfig):
         yield "hardware.max_bad_lines", h.max_bad_lines, "must be >= 0"
     if not (finite(h.min_sample_fraction) and 0 <= h.min_sample_fraction <= 1):
         yield "hardware.min_sample_fraction", h.min_sample_fraction, "must lie in [0, 1]"
+    if not (finite(h.min_stroke_peak_counts) and h.min_stroke_peak_counts >= 0):
+        yield "hardware.min_stroke_peak_counts", h.min_stroke_peak_counts, "must be >= 0"
     if h.min_stroke_samples < 0:
         yield "hardware.min_stroke_samples", h.min_stroke_samples, "must be >= 0 (0 = no check)"
     if not 0 <= h.arm_port <= 65535:

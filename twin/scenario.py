@@ -60,9 +60,9 @@ class RegionConfig:
     n: int = 3
     # Insertable region M = [P_L, P_R] (mm); `ffc-twin calibrate edges` measures it in the twin
     # (default station, bisection to 0.005 mm: clearance 0.5 + chamfers 2 × 0.15 = 0.8 mm
-    # geometric; brackets' midpoints -0.4211 / +0.4249 mm, 0.846 mm wide; kept symmetric as the
+    # geometric; brackets' midpoints -0.4175 / +0.4212 mm, 0.839 mm wide; kept symmetric as the
     # geometry is, at their mean).
-    edges_mm: list[float] = dc.field(default_factory=lambda: [-0.423, 0.423])
+    edges_mm: list[float] = dc.field(default_factory=lambda: [-0.419, 0.419])
 
 
 @dc.dataclass

@@ -26,10 +26,12 @@ the public ports of `twin.ports` (PUBLIC_PORTS) plus sim-only `truth.*` ports:
   chamfers (`chamfer` lead-in, `chamfer_depth`), housing top at z = housing_height, each side
   wall with its chamfer one convex prism; a raised lip (`lip_height`) from `lip_distance`
   beyond the capture edge out to the housing side and the front/back walls as boxes; rigid
-  (or compliant) hydroelastic.
+  (or compliant) hydroelastic. Inside the slot the connector's contacts (`_contact_pads`): two
+  soft compliant pads `contact_depth` below the top that grip the FFC (gap `contact_gap` <
+  its thickness), so an aligned insertion meets friction (the recordings' M strokes).
   Geometric capture range P_R - P_L = clearance + 2·chamfer (0.8 mm by default); the twin's
-  bisection (`ffc-twin calibrate edges`) measures 0.842 mm at `--tol-mm 0.005` (bracket
-  midpoints; its default 0.01 mm prints the brackets' inserted ends, 0.839 mm).
+  bisection (`ffc-twin calibrate edges`) measures 0.839 mm at `--tol-mm 0.005` (bracket
+  midpoints; its default 0.01 mm prints the brackets' inserted ends, 0.831 mm).
 - `StationMonitor` (no bushing-deformation getter exists: it works from the two bushing frames'
   poses) gives `pad.deformation` (the sensor's input), `arm.pose_measured` and the truth ports:
   `truth.offset_mm` (tip centre x, mm), `truth.status` (twin.regions.status_of_offset),
@@ -197,6 +199,24 @@ def _socket_boxes(scenario):
         boxes.append((f"wall_{tag}", [s + 2 * ch, bw, H],
                       RigidTransform([0.0, side * (0.5 * gap + 0.5 * bw), 0.5 * H])))
     return boxes
+
+
+def _contact_pads(scenario):
+    """(name, size xyz, X_W) of the connector contacts' two pads (front, back): each fills the
+    slot gap from the wall to the contact gap, across the slot's width, `contact_length` tall
+    from `contact_depth` below the housing top. None when contact_gap >= slot_gap."""
+    from pydrake.math import RigidTransform
+
+    k = scenario.socket
+    g = socket_geometry(scenario)
+    if k.contact_gap >= g.slot_gap:
+        return []
+    t = 0.5 * (g.slot_gap - k.contact_gap)
+    top = g.top - k.contact_depth
+    bottom = top - k.contact_length
+    return [(f"contact_{'back' if side > 0 else 'front'}", [g.slot_width, t, top - bottom],
+             RigidTransform([0.0, side * (0.5 * k.contact_gap + 0.5 * t),
+                             0.5 * (top + bottom)])) for side in (-1.0, 1.0)]
 
 
 # --------------------------------------------------------------------------------------------
@@ -535,6 +555,12 @@ def _add_socket(plant, scenario):
         shape = Box(*size)
         plant.RegisterCollisionGeometry(world, X, shape, f"socket_{name}", props)
         plant.RegisterVisualGeometry(world, X, shape, f"socket_{name}", grey)
+    for name, size, X in _contact_pads(scenario):
+        shape = Box(*size)
+        pad_props = _contact_props(k.contact_friction, True, k.contact_modulus, size[1])
+        plant.RegisterCollisionGeometry(world, X, shape, f"socket_{name}", pad_props)
+        plant.RegisterVisualGeometry(world, X, shape, f"socket_{name}",
+                                     np.array([0.8, 0.65, 0.2, 1.0]))
     pcb = Box(0.06, 0.04, k.pcb_thickness)
     plant.RegisterVisualGeometry(world, RigidTransform([0.0, 0.0, -0.5 * k.pcb_thickness]), pcb,
                                  "pcb", np.array([0.1, 0.45, 0.15, 1.0]))

@@ -88,7 +88,7 @@ class FfcConfig:
     # Compliant-hydroelastic modulus of the FFC boxes (Pa); the real polyimide is ≈ 2.5e9. A thin
     # compliant box is soft (its pressure field spans half the thickness), so a lower value lets
     # a corner resting just beyond the chamfer edge sink over it and slide into the slot:
-    # 1.5e9 gives P_R - P_L ≈ 0.842 mm against the geometric 0.800 mm. It is the stiffest
+    # 1.5e9 gives P_R - P_L ≈ 0.84 mm against the geometric 0.800 mm. It is the stiffest
     # value that ran clean (SAP, 1 ms) on dense offset grids across both edges and random sweeps
     # for both FFC models; 2e9 and 2.5e9 each diverged (the tip driven through a wall) at a few
     # edge offsets.
@@ -126,6 +126,21 @@ class SocketConfig:
     # Defaults: the calibrated surrogate's step (sensor.surrogate.step_distance, step_height).
     lip_height: float = 0.646e-3
     lip_distance: float = 1.341e-3
+    # The connector's contacts: spring beams in the slot that grip the FFC once its tip is
+    # `contact_depth` (m) below the housing top, narrowing the gap across the FFC thickness to
+    # `contact_gap` (m; less than the FFC's: the beams' preload) over `contact_length` (m, the
+    # beams' contact bumps). Two compliant-hydroelastic pads (front and back, the slot's width)
+    # whose modulus (Pa)
+    # stands for the beams' stiffness, friction `contact_friction`: an aligned insertion meets
+    # an axial force that grows as the FFC slides in, as the recordings' M strokes do (x rises
+    # a few samples after a blocked stroke's onset). contact_gap >= slot_gap: no contacts.
+    # Defaults: fitted to the recordings' mean M trace (x, samples 40-66: rms 8.7 counts; a
+    # grid over depth 0.15-0.35 mm, length 0.15-0.6 mm, modulus 6e4-1e6 Pa, 4 strokes each).
+    contact_depth: float = 0.25e-3
+    contact_gap: float = 0.25e-3
+    contact_length: float = 0.15e-3
+    contact_modulus: float = 2.0e5
+    contact_friction: float = 0.3
 
 
 @dc.dataclass
@@ -194,6 +209,8 @@ def station_problems(s):
         "socket.slot_gap": k.slot_gap, "socket.housing_depth": k.housing_depth,
         "socket.housing_height": k.housing_height, "socket.pcb_thickness": k.pcb_thickness,
         "socket.hydroelastic_modulus": k.hydroelastic_modulus,
+        "socket.contact_depth": k.contact_depth, "socket.contact_gap": k.contact_gap,
+        "socket.contact_modulus": k.contact_modulus, "socket.contact_length": k.contact_length,
         "motion.approach_height": m.approach_height, "motion.insert_depth": m.insert_depth,
         "motion.insert_speed": m.insert_speed, "motion.ascend_speed": m.ascend_speed,
         "motion.translate_speed": m.translate_speed, "motion.inserted_depth": m.inserted_depth,
@@ -207,7 +224,8 @@ def station_problems(s):
     nonneg = {"socket.chamfer": k.chamfer, "socket.lip_height": k.lip_height,
               "socket.lip_distance": k.lip_distance, "ffc.bending_stiffness": f.bending_stiffness,
               "ffc.bending_damping": f.bending_damping, "ffc.friction": f.friction,
-              "socket.friction": k.friction, "motion.settle_time": m.settle_time}
+              "socket.friction": k.friction, "socket.contact_friction": k.contact_friction,
+              "motion.settle_time": m.settle_time}
     for name, v in nonneg.items():
         if not (_finite(v) and v >= 0):
             yield name, v, "must be a finite number >= 0"
@@ -222,6 +240,10 @@ def station_problems(s):
     if k.slot_gap <= f.thickness:
         yield "socket.slot_gap", k.slot_gap, (
             f"must exceed the FFC thickness {f.thickness:.6g} m")
+    if k.contact_gap < k.slot_gap and k.contact_depth + k.contact_length > k.slot_depth:
+        yield "socket.contact_length", k.contact_length, (
+            f"reaches below the slot bottom: contact_depth + contact_length must be <= "
+            f"socket.slot_depth = {k.slot_depth:.6g} m")
     if k.chamfer_depth >= k.housing_height:
         yield "socket.chamfer_depth", k.chamfer_depth, (
             f"must be below the housing height {k.housing_height:.6g} m")

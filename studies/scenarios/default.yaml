@@ -7,9 +7,9 @@ Default:
   regions:
     width_mm: 0.5
     n: 3
-    # Measured in the twin by `ffc-twin calibrate edges` (bisection, 0.005 mm: brackets'
-    # midpoints -0.4211 / +0.4249 mm; symmetric at their mean, as the geometry is).
-    edges_mm: [-0.423, 0.423]
+    # Measured in the twin by `ffc-twin calibrate edges --tol-mm 0.005` (brackets' midpoints
+    # -0.4175 / +0.4212 mm; symmetric at their mean, as the geometry is).
+    edges_mm: [-0.419, 0.419]
   ffc:
     pins: 15
     pitch: 0.001
