@@ -132,16 +132,19 @@ DEFAULT_ALPHAS = (0.0, 0.5, 1.0)
 
 def frontier(counts, gammas=DEFAULT_GAMMAS, alphas=DEFAULT_ALPHAS, max_iterations: int = 8,
              truth_alpha: float = 0.0, policies=("with_memory", "bayes_stop"), n: int = 3,
-             kernel=None, truth_kernel=None, boundary: str = "drop", progress=None) -> list:
+             kernel=None, truth_kernel=None, boundary: str = "drop", progress=None,
+             truth_matrix=None, initial=None, prune: float = 1e-15) -> list:
     """Exact P(false stop), P(no stop), E[insertions] over a γ × α grid for each policy.
 
-    The truth is fixed (counts smoothed with `truth_alpha`); α changes only the filter's matrix.
+    The truth is fixed (`truth_matrix` where given, else the counts smoothed with
+    `truth_alpha`); α changes only the filter's matrix. `initial`, `prune`: as in `analyze`.
     The no-memory baseline has no γ: it is one row per α (with its γ column nan). `boundary`
     is one rule or a sequence of them (swept too); `kernel` may be a {boundary: kernel} dict.
     """
     from reliability.memory import make_policy
 
-    truth = bf.matrix_from_counts(counts, truth_alpha)
+    truth = (bf.matrix_from_counts(counts, truth_alpha) if truth_matrix is None
+             else bf.validate_matrix(truth_matrix))
     boundaries = (boundary,) if isinstance(boundary, str) else tuple(boundary)
     rows = []
     jobs = []
@@ -163,7 +166,8 @@ def frontier(counts, gammas=DEFAULT_GAMMAS, alphas=DEFAULT_ALPHAS, max_iteration
         if not math.isnan(gamma):
             kw["gamma_target"] = gamma
         policy = make_policy(name, matrix, **kw)
-        res = analyze(policy, truth_matrix=truth, truth_kernel=truth_kernel)
+        res = analyze(policy, truth_matrix=truth, truth_kernel=truth_kernel, initial=initial,
+                      prune=prune)
         m = res["mean"]
         rows.append({"policy": name, "boundary": b, "alpha": alpha, "gamma": gamma,
                      "p_false_stop": m["p_false_stop"], "p_no_stop": m["p_no_stop"],

@@ -204,13 +204,15 @@ def run(args) -> int:
     if args.truth_counts is not None:
         out["settings"]["truth_counts"] = str(args.truth_counts)
     if args.frontier is not None:
-        out["frontier"] = _frontier(args, st)
+        out["frontier"] = _frontier(args, st, truth, initial)
     if args.json:
         emit_json(out)
     return 0
 
 
-def _frontier(args, st) -> dict:
+def _frontier(args, st, truth, initial) -> dict:
+    """The γ × α sweep against the same truth (--truth-counts / --truth-alpha), initial
+    distribution and pruning as the table above it."""
     from pathlib import Path
 
     from reliability import analysis
@@ -238,13 +240,16 @@ def _frontier(args, st) -> dict:
         st.counts, gammas=gammas, alphas=alphas, max_iterations=st.max_iter,
         truth_alpha=truth_alpha, policies=("with_memory", "bayes_stop", "without_memory"),
         n=st.n, kernel=kernel, truth_kernel=st.truth_kernel, boundary=boundaries,
-        progress=lambda it: progress(it, total=len(it), desc="frontier", quiet=args.quiet))
+        progress=lambda it: progress(it, total=len(it), desc="frontier", quiet=args.quiet),
+        truth_matrix=truth, initial=initial, prune=args.prune)
     prefix = Path(args.frontier)
     prefix.parent.mkdir(parents=True, exist_ok=True)
     csv_path, png_path = prefix.with_suffix(".csv"), prefix.with_suffix(".png")
     analysis.write_frontier_csv(rows, csv_path)
+    truth_name = (f"truth {args.truth_counts}" if args.truth_counts is not None
+                  else f"truth α = {truth_alpha:g}")
     analysis.plot_frontier(rows, png_path, title=(
-        f"Algorithm 1, exact (K = {st.max_iter}, truth α = {truth_alpha:g})"))
+        f"Algorithm 1, exact (K = {st.max_iter}, {truth_name})"))
     print(f"frontier: {len(rows)} points -> {csv_path}, {png_path}")
     for r in rows:
         print(f"  {r['policy']:<14} {r['boundary']:<4} α={r['alpha']:<4g} γ={r['gamma']:<12.10g} "

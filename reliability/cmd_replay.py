@@ -57,15 +57,27 @@ def _int(value, path, lineno, column):
 
 
 def read_log_text(path) -> str:
-    """The log's text; a missing file or a folder is named."""
+    """The log's text, gzip-compressed or not (a large study writes `iterations.csv.gz`); a
+    missing file, a folder or a file that is not text is named."""
+    import gzip
+
     try:
-        f = open(path, newline="", encoding="utf-8-sig")
+        with open(path, "rb") as f:
+            raw = f.read()
     except FileNotFoundError:
         raise FileNotFoundError(f"log file not found: {path}") from None
     except IsADirectoryError:
         raise CliError(f"--log {path} is a folder, not a log file") from None
-    with f:
-        return f.read()
+    if raw[:2] == b"\x1f\x8b":
+        try:
+            raw = gzip.decompress(raw)
+        except (OSError, EOFError) as e:
+            raise CliError(f"{path}: a damaged gzip file ({e})") from None
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        line = raw[: e.start].count(b"\n") + 1
+        raise CliError(f"{path}: line {line}: not UTF-8 text (not a log?)") from None
 
 
 def is_jsonl(text: str) -> bool:
@@ -330,26 +342,29 @@ def write_out(path, header, tests, order):
 
 
 def study_scenario(log_path, header, args):
-    """The scenario a study's `iterations.csv` was run with, from the `study.sqlite` beside it;
-    None for another log, or when `--scenario` names one. A study log without its store is
-    replayed with the default scenario, and a note says so."""
+    """(scenario, rows) of the study a study's `iterations.csv` was run with, from the
+    `study.sqlite` beside it (`rows`: (trials, iterations) the store holds, to check the log is
+    its own); (None, None) for another log, or when `--scenario` names one. A study log without
+    its store is replayed with the default scenario, and a note says so."""
     import sqlite3
     from pathlib import Path
 
     from studies.store import STORE_NAME
 
     if getattr(args, "scenario", None) or not is_study_header(header):
-        return None
+        return None, None
     store = Path(log_path).parent / STORE_NAME
     if not store.is_file():
         print(f"ffc-twin: note: {log_path} is a study's log but no {STORE_NAME} is beside it: "
               "replaying with the default scenario's memory settings (give --scenario or "
               "--counts/--alpha/--gamma to match the study)", file=sys.stderr)
-        return None
+        return None, None
     try:
         conn = sqlite3.connect(f"{store.resolve().as_uri()}?mode=ro", uri=True)
         try:
             meta = dict(conn.execute("SELECT key, value FROM meta"))
+            rows = tuple(conn.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0]
+                         for t in ("trials", "iterations"))
         finally:
             conn.close()
     except sqlite3.Error as e:
@@ -360,7 +375,7 @@ def study_scenario(log_path, header, args):
 
     print(f"replaying with the memory settings of the study's stored scenario ({store})")
     return _stored_scenario(meta["scenario_yaml"], STUDY_SCENARIO_NAME,
-                            meta.get("memory_counts_text"), "the study", str(store))
+                            meta.get("memory_counts_text"), "the study", str(store)), rows
 
 
 def _stored_scenario(yaml_text, name, counts_text, who, where):
@@ -429,8 +444,18 @@ def run(args) -> int:
     else:
         header, records = _csv_records(text, args.log)
         per_episode = None
-        st = Settings(args, scenario=study_scenario(args.log, header, args))
+        stored, store_rows = study_scenario(args.log, header, args)
+        st = Settings(args, scenario=stored)
     tests, order = _tests_of(records, args.log, st.n)
+    if not is_jsonl(text) and store_rows is not None:
+        logged = (len(order), sum(len(tests[name]) for name in order))
+        if logged != store_rows:
+            from studies.store import STORE_NAME
+
+            raise CliError(f"{args.log}: the {STORE_NAME} beside it holds {store_rows[0]} "
+                           f"trials and {store_rows[1]} iterations, the log {logged[0]} tests "
+                           f"and {logged[1]} rows: not this log's study (move the log next to "
+                           "its own store, or give --scenario to replay with other settings)")
     policy = st.policy()
     policy_for = None
     variants = sorted({name.split("/", 1)[0] for name in order}) if is_study_header(header) else []

@@ -76,7 +76,8 @@ def _read_meta(folder: Path):
 
 
 def bank_fingerprint(folder) -> str:
-    """SHA-256 over index.txt and meta.csv (identity of a bank for `--resume`)."""
+    """SHA-256 over index.txt, meta.csv and every series file the index names, in its order
+    (identity of a bank for `--resume`: a series edited or swapped since is a different bank)."""
     folder = Path(folder)
     h = hashlib.sha256()
     for name in ("index.txt",) + META_NAMES:
@@ -84,6 +85,15 @@ def bank_fingerprint(folder) -> str:
         h.update(name.encode())
         if p.is_file():
             h.update(p.read_bytes())
+    index = folder / "index.txt"
+    if index.is_file():
+        for line in index.read_text(encoding="utf-8-sig", errors="replace").splitlines():
+            fields = line.split()
+            if not fields:
+                continue
+            p = folder / fields[0]
+            h.update(b"\0" + fields[0].encode() + b"\0")
+            h.update(hashlib.sha256(p.read_bytes()).digest() if p.is_file() else b"missing")
     return h.hexdigest()
 
 

@@ -232,5 +232,23 @@ def test_analyze_truth_counts_differ_from_the_filters(tmp_path, capsys):
     assert got["mean"]["e_insertions"] > own["mean"]["e_insertions"]
     m0 = next(r for r in got["per_status"] if r["s0"] == 0)
     assert m0["p_correct"] < 1.0  # an M start can now be moved away and lost
+    # The frontier sweeps against the same truth: its row at the table's γ and α is the table.
+    assert main(base + ["--truth-counts", str(f), "--frontier", str(tmp_path / "fr"),
+                        "--frontier-gammas", "0.999", "--frontier-alphas", "0"]) == 0
+    fr = _last_json(capsys)
+    row = next(r for r in fr["frontier"]["rows"] if r["policy"] == "with_memory")
+    assert row["p_false_stop"] == pytest.approx(got["mean"]["p_false_stop"], rel=1e-9)
+    assert row["e_insertions"] == pytest.approx(got["mean"]["e_insertions_all"], rel=1e-9)
     assert main(["reliability", "analyze", "--truth-counts", str(tmp_path / "no.csv")]) == 2
     assert "--truth-counts" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("body, message", [(b"\x1f\x8b\x08\x00broken", "a damaged gzip file"),
+                                           (b"test,iteration\n\xff\xfe\x00", "line 2: not UTF-8")])
+def test_replay_names_a_log_that_is_not_text(tmp_path, capsys, body, message):
+    log = tmp_path / "bin.csv"
+    log.write_bytes(body)
+    assert main(["reliability", "replay", "--log", str(log), "--out",
+                 str(tmp_path / "o.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "bin.csv" in err and message in err

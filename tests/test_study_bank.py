@@ -231,3 +231,21 @@ def test_bank_overlapping_the_models_training_split_is_noted(tmp_path, random_mo
     note = "bank: 10 of its 84 series were in the model's training split"
     assert note in capsys.readouterr().out
     assert note.replace("'", "&#x27;") in (out / "report.html").read_text()
+
+
+def test_bank_fingerprint_covers_the_series_files(tmp_path):
+    """A bank whose series were edited or swapped since is another bank: `--resume` must not
+    mix the two (the index and meta.csv alone stay the same)."""
+    from studies.bank import bank_fingerprint
+
+    folder = _make_bank(tmp_path / "b")
+    before = bank_fingerprint(folder)
+    assert bank_fingerprint(folder) == before
+    a, b = folder / "s0_000.txt", folder / "s6_000.txt"
+    ta, tb = a.read_bytes(), b.read_bytes()
+    a.write_bytes(tb)
+    b.write_bytes(ta)
+    assert bank_fingerprint(folder) != before
+    a.write_bytes(ta)
+    b.write_bytes(tb)
+    assert bank_fingerprint(folder) == before

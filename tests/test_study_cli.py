@@ -237,6 +237,25 @@ def test_replay_of_a_study_log_uses_the_study_memory_settings(tmp_path, capsys):
     rc = main(["reliability", "replay", "--log", str(lone), "--out", str(tmp_path / "r2.csv")])
     _, err = capsys.readouterr()
     assert rc == 0 and "no study.sqlite is beside it" in err
+    # A gzip-compressed log (a large study writes iterations.csv.gz) replays the same.
+    import gzip
+
+    packed = out / "iterations.csv.gz"
+    packed.write_bytes(gzip.compress(log.read_bytes()))
+    rc = main(["reliability", "replay", "--log", str(packed), "--out", str(tmp_path / "r3.csv"),
+               "--json"])
+    rep3 = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rc == 0 and rep3["rows"] == rep["rows"] and rep3["reliability_mismatches"] == 0
+    packed.unlink()
+    # Another study's log beside this store is refused, not replayed with its settings.
+    other = tmp_path / "other"
+    rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 7, "--workers", 1,
+                      "--variants", "with_memory", "--out", other)
+    assert rc == 0, err
+    (out / "iterations.csv").write_text((other / "iterations.csv").read_text())
+    rc = main(["reliability", "replay", "--log", str(log), "--out", str(tmp_path / "r4.csv")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "holds 40 trials" in err and "not this log's study" in err
 
 
 def test_sigterm_stops_a_study_cleanly_and_it_resumes(tmp_path):
