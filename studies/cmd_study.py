@@ -282,7 +282,7 @@ def _pick_replay(store, spec, which):
 
 def run(args) -> int:
     from studies import report
-    from studies.runner import execute
+    from studies.runner import WorkerDied, execute
     from studies.store import StoreError, StudyStore
 
     t0 = time.perf_counter()
@@ -320,6 +320,11 @@ def run(args) -> int:
                   f"in {out_dir / 'study.sqlite'}: run the same command with --resume to "
                   "finish it", file=sys.stderr)
             raise
+        except WorkerDied as e:
+            bar.close()
+            print(f"ffc-twin study: {e} ({len(store.done_units())} finished unit(s) in "
+                  f"{out_dir / 'study.sqlite'})", file=sys.stderr)
+            return 1
         finally:
             bar.close()
         replay_html = None

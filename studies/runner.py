@@ -8,8 +8,11 @@ Because every unit is a pure function of (spec, unit index, variant), the summar
 for 1 or W workers, for the process pool or Ray, and for an interrupted-and-resumed study.
 
 Backends:
-- `process` (default): `multiprocessing` with the fork start method (spawn pays the pydrake /
-  torch import in every worker); W = 1 runs in-process.
+- `process` (default): a `concurrent.futures.ProcessPoolExecutor` on the fork start method (spawn
+  pays the pydrake / torch import in every worker), at most 2·W tasks in flight; W = 1 runs
+  in-process. A worker that dies (killed, out of memory) ends the study with `WorkerDied`, the
+  finished units kept; a `multiprocessing.Pool` waited for its lost task forever, and one whose
+  workers a process-group SIGTERM killed deadlocked in `terminate()`.
 - `ray`: the same task function as Ray tasks; `ray.init(address=RAY_ADDRESS)` joins a cluster
   (`--ray-address`, or the `RAY_ADDRESS` environment variable), else starts a local Ray with W
   CPUs. Install with `pip install 'ffc-twin[cluster]'`.
@@ -25,6 +28,10 @@ from studies.store import StudyStore
 from studies.tiers import make_tier, run_unit_timed
 
 _WORKER = {}  # per-process cache: spec key -> tier
+
+
+class WorkerDied(RuntimeError):
+    """A study worker process ended abruptly; the units finished before it are in the store."""
 
 
 @dc.dataclass
@@ -127,14 +134,70 @@ def execute(spec: StudySpec, store: StudyStore, *, workers: int = 1, backend: st
                 for u, v in tasks:
                     accept(run_task(sd, u, v))
             else:
-                ctx = mp.get_context("fork")
-                with ctx.Pool(processes=workers, initializer=_pool_init, initargs=(sd,)) as pool:
-                    for result in pool.imap_unordered(_pool_task, [(sd, u, v) for u, v in tasks],
-                                                      chunksize=1):
-                        accept(result)
+                _execute_pool(sd, tasks, workers, accept)
         else:
             raise ValueError(f"unknown backend {backend!r} (process | ray)")
     return {"tasks_run": len(tasks), "wall_s": time.perf_counter() - t0, "busy_s": busy}
+
+
+def _execute_pool(sd, tasks, workers, accept):
+    import concurrent.futures as cf
+    from concurrent.futures.process import BrokenProcessPool
+
+    ex = cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"),
+                                initializer=_pool_init, initargs=(sd,))
+    todo = iter(tasks)
+    pending = set()
+
+    def fill():  # a bounded window: results are not all held in memory at once
+        for u, v in todo:
+            pending.add(ex.submit(_pool_task, (sd, u, v)))
+            if len(pending) >= 2 * workers:
+                return
+
+    finished = False
+    try:
+        fill()
+        while pending:
+            done, pending = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
+            for fut in done:
+                accept(fut.result())
+            fill()
+        finished = True
+    except BrokenProcessPool:
+        raise WorkerDied("a study worker process died (killed, or out of memory?); the "
+                         "finished units are kept: run the same command with --resume to "
+                         "finish the study") from None
+    finally:
+        if finished:
+            ex.shutdown(wait=True)
+        else:  # interrupted or broken: stop now, do not wait for the running units
+            _kill_executor(ex)
+
+
+def _kill_executor(ex):
+    """Stop a ProcessPoolExecutor at once: kill its workers and free its manager thread, which
+    the interpreter joins at exit. A worker killed while sending a result (a process-group
+    SIGTERM reaches the workers too) leaves the manager blocked reading the rest of that
+    message for ever; closing the parent's end of the result pipe turns that read into EOF,
+    which the manager handles as a broken pool. (CPython 3.11's executor; private fields,
+    used only on this path and guarded.)"""
+    processes = list((getattr(ex, "_processes", None) or {}).values())
+    manager = getattr(ex, "_executor_manager_thread", None)
+    writer = getattr(getattr(ex, "_result_queue", None), "_writer", None)  # shutdown drops it
+    ex.shutdown(wait=False, cancel_futures=True)
+    for proc in processes:
+        if proc.is_alive():
+            proc.kill()
+    for proc in processes:
+        proc.join(timeout=5)
+    if writer is not None:
+        try:
+            writer.close()
+        except OSError:
+            pass
+    if manager is not None:
+        manager.join(timeout=5)
 
 
 def _execute_ray(sd, tasks, workers, ray_address, accept):

@@ -258,9 +258,12 @@ def test_replay_of_a_study_log_uses_the_study_memory_settings(tmp_path, capsys):
     assert rc == 2 and "holds 40 trials" in err and "not this log's study" in err
 
 
-def test_sigterm_stops_a_study_cleanly_and_it_resumes(tmp_path):
-    """SIGTERM (a scheduler's stop) ends the study like Ctrl-C: finished units kept, a --resume
-    hint, no worker tracebacks."""
+@pytest.mark.parametrize("how", ["sigterm", "group_sigterm", "worker_killed"])
+def test_a_stopped_study_keeps_its_units_and_says_so(tmp_path, how):
+    """SIGTERM (a scheduler's stop; Slurm's scancel signals the whole process group) ends the
+    study like Ctrl-C: finished units kept, a --resume hint, no worker tracebacks, no hang. A
+    worker killed outright (out of memory) ends it too, with exit status 1 and the same hint
+    (a multiprocessing.Pool waited for the lost task forever)."""
     import os
     import signal
     import subprocess
@@ -270,21 +273,36 @@ def test_sigterm_stops_a_study_cleanly_and_it_resumes(tmp_path):
     out = tmp_path / "s"
     argv = [sys.executable, "-m", "twin.cli", "study", "--perception", "matrix", "--trials",
             "2000000", "--unit-size", "2000", "--workers", "2", "--quiet", "--out", str(out)]
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    units = 0
-    while time.monotonic() < deadline and proc.poll() is None and units == 0:
-        time.sleep(0.5)
-        if (out / "study.sqlite").exists():
-            try:
-                units = sqlite3.connect(out / "study.sqlite").execute(
-                    "SELECT COUNT(*) FROM units").fetchone()[0]
-            except sqlite3.Error:
-                units = 0
-    assert units > 0 and proc.poll() is None
-    os.kill(proc.pid, signal.SIGTERM)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        units = 0
+        while time.monotonic() < deadline and proc.poll() is None and units == 0:
+            time.sleep(0.5)
+            if (out / "study.sqlite").exists():
+                try:
+                    units = sqlite3.connect(out / "study.sqlite").execute(
+                        "SELECT COUNT(*) FROM units").fetchone()[0]
+                except sqlite3.Error:
+                    units = 0
+        assert units > 0 and proc.poll() is None
+        if how == "sigterm":
+            os.kill(proc.pid, signal.SIGTERM)
+        elif how == "group_sigterm":
+            os.killpg(proc.pid, signal.SIGTERM)
+        else:
+            children = open(f"/proc/{proc.pid}/task/{proc.pid}/children").read().split()
+            assert children, "no worker processes"
+            os.kill(int(children[0]), signal.SIGKILL)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == (1 if how == "worker_killed" else 130), err
     assert "--resume" in err and "Traceback" not in err and "ForkPoolWorker" not in err
+    if how == "worker_killed":
+        assert "a study worker process died" in err
     kept = sqlite3.connect(out / "study.sqlite").execute("SELECT COUNT(*) FROM units").fetchone()
     assert kept[0] >= units
