@@ -8,30 +8,30 @@ Because every unit is a pure function of (spec, unit index, variant), the summar
 for 1 or W workers, for the process pool or Ray, and for an interrupted-and-resumed study.
 
 Backends:
-- `process` (default): a `concurrent.futures.ProcessPoolExecutor` on the fork start method (spawn
-  pays the pydrake / torch import in every worker), at most 2·W tasks in flight; W = 1 runs
-  in-process. A worker that dies (killed, out of memory) ends the study with `WorkerDied`, the
-  finished units kept; a `multiprocessing.Pool` waited for its lost task forever, and one whose
-  workers a process-group SIGTERM killed deadlocked in `terminate()`.
+- `process` (default): `twin.parallel.imap_unordered` (a fork ProcessPoolExecutor, at most 2·W
+  tasks in flight); W = 1 runs in-process. A worker that dies (killed, out of memory) ends the
+  study with `WorkerDied`, the finished units kept; an interrupt (also a process-group
+  SIGTERM) stops the workers at once.
 - `ray`: the same task function as Ray tasks; `ray.init(address=RAY_ADDRESS)` joins a cluster
   (`--ray-address`, or the `RAY_ADDRESS` environment variable), else starts a local Ray with W
   CPUs. Install with `pip install 'ffc-twin[cluster]'`.
 """
 
 import dataclasses as dc
-import multiprocessing as mp
 import os
 import time
 
 from studies import seeds as seeds_mod
 from studies.store import StudyStore
 from studies.tiers import make_tier, run_unit_timed
+from twin import parallel
 
 _WORKER = {}  # per-process cache: spec key -> tier
 
 
-class WorkerDied(RuntimeError):
-    """A study worker process ended abruptly; the units finished before it are in the store."""
+class WorkerDied(parallel.WorkerDied):
+    """A study worker process ended abruptly; the units finished before it are in the store
+    (the message says to --resume)."""
 
 
 @dc.dataclass
@@ -87,14 +87,7 @@ def run_task(spec: dict, unit_index: int, variant: str):
 
 
 def _pool_init(spec):
-    import signal
-
-    # One thread per worker process: W workers on W cores, no oversubscription.
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    # Ctrl-C / SIGTERM are the parent's to handle (it keeps the finished units and stops the
-    # pool); a worker just ends, without a traceback of its own.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    # (twin.parallel's worker setup ran first: one thread, SIGINT ignored, SIGTERM default.)
     _tier_for(spec)
 
 
@@ -141,63 +134,17 @@ def execute(spec: StudySpec, store: StudyStore, *, workers: int = 1, backend: st
 
 
 def _execute_pool(sd, tasks, workers, accept):
-    import concurrent.futures as cf
-    from concurrent.futures.process import BrokenProcessPool
+    from contextlib import closing
 
-    ex = cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"),
-                                initializer=_pool_init, initargs=(sd,))
-    todo = iter(tasks)
-    pending = set()
-
-    def fill():  # a bounded window: results are not all held in memory at once
-        for u, v in todo:
-            pending.add(ex.submit(_pool_task, (sd, u, v)))
-            if len(pending) >= 2 * workers:
-                return
-
-    finished = False
+    results = parallel.imap_unordered(_pool_task, [(sd, u, v) for u, v in tasks], workers,
+                             initializer=_pool_init, initargs=(sd,), what="study worker")
     try:
-        fill()
-        while pending:
-            done, pending = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
-            for fut in done:
-                accept(fut.result())
-            fill()
-        finished = True
-    except BrokenProcessPool:
-        raise WorkerDied("a study worker process died (killed, or out of memory?); the "
-                         "finished units are kept: run the same command with --resume to "
-                         "finish the study") from None
-    finally:
-        if finished:
-            ex.shutdown(wait=True)
-        else:  # interrupted or broken: stop now, do not wait for the running units
-            _kill_executor(ex)
-
-
-def _kill_executor(ex):
-    """Stop a ProcessPoolExecutor at once: kill its workers and free its manager thread, which
-    the interpreter joins at exit. A worker killed while sending a result (a process-group
-    SIGTERM reaches the workers too) leaves the manager blocked reading the rest of that
-    message for ever; closing the parent's end of the result pipe turns that read into EOF,
-    which the manager handles as a broken pool. (CPython 3.11's executor; private fields,
-    used only on this path and guarded.)"""
-    processes = list((getattr(ex, "_processes", None) or {}).values())
-    manager = getattr(ex, "_executor_manager_thread", None)
-    writer = getattr(getattr(ex, "_result_queue", None), "_writer", None)  # shutdown drops it
-    ex.shutdown(wait=False, cancel_futures=True)
-    for proc in processes:
-        if proc.is_alive():
-            proc.kill()
-    for proc in processes:
-        proc.join(timeout=5)
-    if writer is not None:
-        try:
-            writer.close()
-        except OSError:
-            pass
-    if manager is not None:
-        manager.join(timeout=5)
+        with closing(results):
+            for result in results:
+                accept(result)
+    except parallel.WorkerDied as e:
+        raise WorkerDied(f"{e}; the finished units are kept: run the same command with "
+                         "--resume to finish the study") from None
 
 
 def _execute_ray(sd, tasks, workers, ray_address, accept):

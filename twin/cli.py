@@ -107,9 +107,9 @@ def _show_warning(message, category, filename, lineno, file=None, line=None):
 
 def sigterm_handler(pid: int):
     """SIGTERM handler of the command running in process `pid`: it ends the command as Ctrl-C
-    does (cleanly, results kept). A process forked from it (a multiprocessing worker) inherits
-    the handler; there SIGTERM keeps its default and ends the process, as `Pool.terminate()`
-    expects (a worker raising KeyboardInterrupt instead could hang the pool's shutdown)."""
+    does (cleanly, results kept). A process forked from it (a `twin.parallel` worker) inherits
+    the handler; there SIGTERM keeps its default and ends the process, as a killed worker
+    should (one raising KeyboardInterrupt instead could hang the pool's shutdown)."""
     import os
     import signal
 
@@ -168,10 +168,11 @@ def _user_errors() -> tuple:
     from studies.bank import BankError
     from studies.store import StoreError
     from studies.tiers import TierError
+    from twin.parallel import WorkerDied
     from twin.scenario import ScenarioError
 
     return (ScenarioError, FileNotFoundError, DataError, MatrixError, ModelError, FilterError,
-            BankError, StoreError, TierError)
+            BankError, StoreError, TierError, WorkerDied)
 
 
 if __name__ == "__main__":

@@ -288,12 +288,13 @@ def generate(scenario, per_region: int, seed: int, *, workers: int = 1,
         for res in wrap(map(generate_one, tasks), len(tasks)):
             results[res[0]] = res
         return results
-    import multiprocessing as mp
+    from contextlib import closing
 
-    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
-    with ctx.Pool(workers) as pool:
-        chunks = max(1, len(tasks) // (workers * 8))
-        for res in wrap(pool.imap_unordered(generate_one, tasks, chunksize=chunks), len(tasks)):
+    from twin.parallel import imap_unordered
+
+    stream = imap_unordered(generate_one, tasks, workers, what="dataset worker")
+    with closing(stream):
+        for res in wrap(stream, len(tasks)):
             results[res[0]] = res
     return results
 

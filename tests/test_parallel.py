@@ -1,0 +1,48 @@
+"""`twin.parallel.imap_unordered`: every result once, a killed worker named, prompt stops."""
+
+import os
+import signal
+import time
+
+import pytest
+
+from twin.parallel import WorkerDied, imap_unordered
+
+
+def _square(x):
+    return x, x * x
+
+
+def _die_on_three(x):
+    if x == 3:
+        os.kill(os.getpid(), signal.SIGKILL)  # as the kernel's OOM killer would
+    return x
+
+
+def _slow_after_the_first(x):
+    if x > 0:
+        time.sleep(30)
+    return x
+
+
+def test_every_result_once_whatever_the_order():
+    got = dict(imap_unordered(_square, range(40), 2))
+    assert got == {x: x * x for x in range(40)}
+
+
+def test_a_killed_worker_is_an_error_not_a_hang():
+    seen = []
+    with pytest.raises(WorkerDied, match="a test worker process died"):
+        for x in imap_unordered(_die_on_three, range(20), 2, what="test worker"):
+            seen.append(x)
+    assert 3 not in seen
+
+
+def test_a_stopped_stream_kills_its_workers_at_once():
+    """Leaving the loop (a KeyboardInterrupt in the caller) closes the stream: the workers busy
+    with 30 s tasks are killed, not waited for."""
+    stream = imap_unordered(_slow_after_the_first, range(8), 2)
+    t0 = time.monotonic()
+    assert next(stream) == 0
+    stream.close()
+    assert time.monotonic() - t0 < 15

@@ -1,0 +1,95 @@
+"""Process-parallel map for the study runner and dataset generation, robust to dying workers.
+
+`imap_unordered(fn, tasks, workers)` yields `fn(task)` in completion order from a
+`concurrent.futures.ProcessPoolExecutor` on the fork start method (spawn pays the pydrake /
+torch import in every worker), with at most `window`·W tasks in flight so results are not all
+held at once. Callers make results independent of the order (each task carries its own seed).
+
+Why not `multiprocessing.Pool`: a worker killed outright (out of memory) left `imap_unordered`
+waiting for its task for ever, and a SIGTERM to the whole process group (Slurm's scancel) could
+deadlock `Pool.terminate()`. Here a dead worker raises `WorkerDied`; an interrupt (Ctrl-C, or
+SIGTERM through `twin.cli`'s handler) kills the workers at once and frees the executor's manager
+thread, which the interpreter joins at exit (`_kill_executor`).
+
+Workers ignore SIGINT (Ctrl-C is the parent's to handle: it keeps what has finished) and keep
+SIGTERM's default, so a stopped run ends without a traceback per worker.
+"""
+
+import multiprocessing as mp
+import os
+import signal
+
+
+class WorkerDied(RuntimeError):
+    """A worker process ended abruptly (killed, out of memory); results yielded before it are
+    the caller's to keep."""
+
+
+def _worker_init(initializer, initargs):
+    os.environ.setdefault("OMP_NUM_THREADS", "1")  # one thread per worker: W workers, W cores
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    if initializer is not None:
+        initializer(*initargs)
+
+
+def imap_unordered(fn, tasks, workers: int, *, initializer=None, initargs=(), window: int = 2,
+                   what: str = "worker"):
+    """Yield `fn(task)` for every task, in completion order, from `workers` processes. `fn` and
+    the tasks must be picklable; `initializer(*initargs)` runs once per worker. `what` names the
+    workers in `WorkerDied`'s message."""
+    import concurrent.futures as cf
+    from concurrent.futures.process import BrokenProcessPool
+
+    ex = cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"),
+                                initializer=_worker_init, initargs=(initializer, initargs))
+    todo = iter(tasks)
+    pending = set()
+
+    def fill():
+        for task in todo:
+            pending.add(ex.submit(fn, task))
+            if len(pending) >= window * workers:
+                return
+
+    finished = False
+    try:
+        fill()
+        while pending:
+            done, pending = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
+            for fut in done:
+                yield fut.result()
+            fill()
+        finished = True
+    except BrokenProcessPool:
+        raise WorkerDied(f"a {what} process died (killed, or out of memory?)") from None
+    finally:
+        if finished:
+            ex.shutdown(wait=True)
+        else:  # interrupted, broken or abandoned: stop now, do not wait for running tasks
+            _kill_executor(ex)
+
+
+def _kill_executor(ex):
+    """Stop a ProcessPoolExecutor at once: kill its workers and free its manager thread, which
+    the interpreter joins at exit. A worker killed while sending a result (a process-group
+    SIGTERM reaches the workers too) leaves the manager blocked reading the rest of that
+    message for ever; closing the parent's end of the result pipe turns that read into EOF,
+    which the manager handles as a broken pool. (CPython 3.11's executor; private fields,
+    read before `shutdown` drops them, used only on this path and guarded.)"""
+    processes = list((getattr(ex, "_processes", None) or {}).values())
+    manager = getattr(ex, "_executor_manager_thread", None)
+    writer = getattr(getattr(ex, "_result_queue", None), "_writer", None)
+    ex.shutdown(wait=False, cancel_futures=True)
+    for proc in processes:
+        if proc.is_alive():
+            proc.kill()
+    for proc in processes:
+        proc.join(timeout=5)
+    if writer is not None:
+        try:
+            writer.close()
+        except OSError:
+            pass
+    if manager is not None:
+        manager.join(timeout=5)
