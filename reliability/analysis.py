@@ -1,16 +1,22 @@
 """Exact reliability of Algorithm 1 under the matrix model, by enumerating perception sequences.
 
 Model (the matrix tier's, `reliability.algorithm1`): the true status moves with the executed
-action, s ← clip(s + u, -n, n), or by the clipped transition kernel T(s'|s, u); each stroke's
-perception is drawn from the truth matrix p(z|s). A deterministic policy's decisions depend only on
-its belief and the iteration, so the episode tree is enumerated level by level, nodes that share
-(initial status, true status, belief) are merged, and branches whose probability falls below
-`prune` (1e-15) are dropped; their total is reported as `pruned_mass` (so the figures of each
-initial status add up to 1 - pruned_mass).
+action, s ← clip(s + u, -n, n), or by the clipped transition kernel T(s'|s, u) (actuation
+noise); each stroke's perception is drawn from the truth matrix p(z|s). A deterministic policy's
+decisions depend only on its belief and the iteration, so the episode tree is enumerated level by
+level over beliefs: each node is one belief carrying the joint probability of (initial status,
+true status) that reached it, nodes with the same belief (to 1e-13) are merged, and nodes whose
+total probability falls below `prune` (1e-15) are dropped; their total is reported as
+`pruned_mass` (so the figures of each initial status add up to 1 - pruned_mass). With actuation
+noise one belief is reached from many true statuses: a node per belief rather than per (belief,
+true status) is what keeps K = 10 tractable (σ = 0.15 mm: 16 s at prune 1e-10, where the
+per-status tree did not finish in minutes).
 
 Per initial status s0: P(correct stop), P(false stop), P(no stop within K), E[insertions | stop]
 (and E[insertions] over all episodes, a no stop counting K); `mean` averages them over an initial
 distribution (uniform over S by default; E[insertions | stop] is averaged with the stop weights).
+Beliefs that tie exactly (a symmetric matrix) are broken by floating point as in the simulation,
+so figures can differ from another enumeration order in the 6th digit.
 """
 
 import math
@@ -19,9 +25,19 @@ import numpy as np
 
 from reliability import filter as bf
 
+PRUNE = 1e-15  # default: nothing of consequence dropped
+# With actuation noise the tree is far wider; below this a branch is dropped (its total is the
+# reported `pruned_mass`, about 1e-6 at σ = 0.15 mm, K = 10: the figures agree to 4 digits with
+# 1e-12, at half the time and memory).
+PRUNE_WITH_NOISE = 1e-10
+
+
+def default_prune(truth_kernel) -> float:
+    return PRUNE if truth_kernel is None else PRUNE_WITH_NOISE
+
 
 def analyze(policy, truth_matrix=None, truth_kernel=None, initial=None,
-            prune: float = 1e-15) -> dict:
+            prune: float = PRUNE) -> dict:
     """Exact outcome probabilities of `policy`; see the module docstring for the model."""
     n, K = policy.n, policy.max_iterations
     size = 2 * n + 1
@@ -36,71 +52,68 @@ def analyze(policy, truth_matrix=None, truth_kernel=None, initial=None,
                              f"got {np.asarray(initial).tolist()}")
     if not (0 <= prune < 1):
         raise bf.FilterError(f"prune = {prune!r} must lie in [0, 1)")
+    # T[u + 2n][s, s']: where the truth goes from s under the executed action u.
+    if truth_kernel is None:
+        T = np.zeros((4 * n + 1, size, size))
+        for ui, u in enumerate(range(-2 * n, 2 * n + 1)):
+            T[ui, np.arange(size), np.clip(np.arange(size) + u, 0, size - 1)] = 1.0
+    else:
+        T = truth_kernel / truth_kernel.sum(axis=2, keepdims=True)
 
     p_correct = np.zeros(size)
     p_false = np.zeros(size)
     p_nostop = np.zeros(size)
-    ins_stop = np.zeros(size)  # Σ prob·insertions over stops
+    ins_stop = np.zeros(size)
     pruned = np.zeros(size)
-    zero_mass = np.zeros(size)  # expected number of zero-mass events (strokes) per episode
+    zero_mass = np.zeros(size)
     nodes_total = 0
 
-    # Nodes: initial status index, true status (-n..n), belief, probability, next action.
-    s0 = np.arange(size)
-    st = np.arange(size) - n
-    belief = policy.initial_belief(size)
-    prob = np.ones(size)
-    u = np.zeros(size, dtype=np.int64)
+    # Nodes: a belief (the policy's whole state: its decisions depend on it and the iteration)
+    # with the joint mass of (initial status s0, true status st) that led to it.
+    belief = policy.initial_belief(1)
+    mass = np.eye(size)[None]  # (N, s0, st)
+    u = np.zeros(1, dtype=np.int64)
     for i in range(K):
-        if prob.size == 0:
+        if mass.shape[0] == 0:
             break
-        # The action's effect on the truth.
-        if truth_kernel is None:
-            st = np.clip(st + u, -n, n)
-        else:
-            tr = truth_kernel[u + 2 * n, st + n]  # (N, S)
-            tr = tr / tr.sum(axis=1, keepdims=True)
-            parent, new = np.nonzero(tr > 0)
-            s0, belief, u = s0[parent], belief[parent], u[parent]
-            prob = prob[parent] * tr[parent, new]
-            st = new - n
-        # Branch on the perception.
-        pz = M[st + n]  # (N, S)
-        parent, zi = np.nonzero(pz > 0)
-        s0, st, u = s0[parent], st[parent], u[parent]
-        prob = prob[parent] * pz[parent, zi]
-        belief, s_hat, gamma, zero = policy.step(belief[parent], u, zi - n)
+        mass = np.einsum("nas,nst->nat", mass, T[u + 2 * n])  # the action moves the truth
+        w = np.einsum("nas,sz->nz", mass, M)  # branch on the perception z
+        parent, zi = np.nonzero(w > 0)
+        mass = mass[parent] * M[:, zi].T[:, None, :]
+        belief, s_hat, gamma, zero = policy.step(belief[parent], u[parent], zi - n)
         zero = np.asarray(zero, dtype=bool)
-        np.add.at(zero_mass, s0[zero], prob[zero])
-        nodes_total += prob.size
-        stop = np.asarray(policy.should_stop(s_hat, gamma, belief=belief, iteration=i),
-                          dtype=bool)
-        good = stop & (st == 0)
-        bad = stop & (st != 0)
-        np.add.at(p_correct, s0[good], prob[good])
-        np.add.at(p_false, s0[bad], prob[bad])
-        np.add.at(ins_stop, s0[stop], prob[stop] * (i + 1))
+        per_s0 = mass.sum(axis=2)  # (N, s0)
+        zero_mass += per_s0[zero].sum(axis=0)
+        nodes_total += mass.shape[0]
+        stop = np.asarray(policy.should_stop(s_hat, gamma, belief=belief, iteration=i), dtype=bool)
+        good = mass[stop][:, :, n].sum(axis=0)
+        p_correct += good
+        p_false += per_s0[stop].sum(axis=0) - good
+        ins_stop += (i + 1) * per_s0[stop].sum(axis=0)
         keep = ~stop
-        s0, st, belief, prob = s0[keep], st[keep], belief[keep], prob[keep]
+        mass, belief, per_s0 = mass[keep], belief[keep], per_s0[keep]
         s_hat = np.asarray(s_hat)[keep]
         if i == K - 1:
-            np.add.at(p_nostop, s0, prob)
+            p_nostop += per_s0.sum(axis=0)
             break
-        small = prob < prune
-        np.add.at(pruned, s0[small], prob[small])
-        s0, st, belief, prob, s_hat = (s0[~small], st[~small], belief[~small], prob[~small],
-                                       s_hat[~small])
+        small = per_s0.sum(axis=1) < prune
+        pruned += per_s0[small].sum(axis=0)
+        mass, belief, s_hat = mass[~small], belief[~small], s_hat[~small]
         u = np.asarray(policy.next_action(s_hat, belief=belief), dtype=np.int64)
-        s0, st, belief, prob, u = _merge(s0, st, belief, prob, u)
-
+        if mass.shape[0] > 1:  # nodes with the same belief (to 1e-13) are one node
+            _, first, inv = np.unique(np.round(belief, 13), axis=0, return_index=True,
+                                      return_inverse=True)
+            inv = inv.ravel()
+            merged = np.zeros((first.size, size, size))
+            np.add.at(merged, inv, mass)
+            mass, belief, u = merged, belief[first], u[first]
     stop_p = p_correct + p_false
     per = []
     for k in range(size):
         e_stop = ins_stop[k] / stop_p[k] if stop_p[k] > 0 else math.nan
-        e_all = ins_stop[k] + K * p_nostop[k]
         per.append({"s0": k - n, "p_correct": p_correct[k], "p_false_stop": p_false[k],
                     "p_no_stop": p_nostop[k], "e_insertions": e_stop,
-                    "e_insertions_all": e_all, "pruned_mass": pruned[k],
+                    "e_insertions_all": ins_stop[k] + K * p_nostop[k], "pruned_mass": pruned[k],
                     "zero_mass": zero_mass[k]})
     mean_stop = float(w0 @ stop_p)
     mean = {"p_correct": float(w0 @ p_correct), "p_false_stop": float(w0 @ p_false),
@@ -110,18 +123,6 @@ def analyze(policy, truth_matrix=None, truth_kernel=None, initial=None,
             "pruned_mass": float(w0 @ pruned), "zero_mass": float(w0 @ zero_mass),
             "p_false_given_stop": float(w0 @ p_false) / mean_stop if mean_stop > 0 else math.nan}
     return {"policy": policy.describe(), "per_status": per, "mean": mean, "nodes": nodes_total}
-
-
-def _merge(s0, st, belief, prob, u):
-    """Sum the probability of nodes with the same initial status, true status and belief."""
-    if prob.size < 2:
-        return s0, st, belief, prob, u
-    key = np.concatenate([s0[:, None].astype(float), st[:, None].astype(float),
-                          np.round(belief, 13)], axis=1)
-    _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
-    inv = inv.ravel()
-    merged = np.bincount(inv, weights=prob, minlength=first.size)
-    return s0[first], st[first], belief[first], merged, u[first]
 
 
 # --- frontier -------------------------------------------------------------------------------

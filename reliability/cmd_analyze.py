@@ -58,8 +58,10 @@ def add_arguments(parser):
                              "by --truth-alpha (default 0)")
     parser.add_argument("--initial", type=float, nargs="+", default=None, metavar="W",
                         help="initial distribution over -n..n (2n+1 weights; default uniform)")
-    parser.add_argument("--prune", type=float, default=1e-15,
-                        help="drop branches below this probability (default 1e-15)")
+    parser.add_argument("--prune", type=float, default=None,
+                        help="drop branches below this probability (default 1e-15; 1e-10 with "
+                             "actuation noise, memory.actuation_sigma_mm > 0: the dropped mass "
+                             "is in the table's `pruned` column)")
     parser.add_argument("--frontier", nargs="?", const="results/reliability/frontier",
                         default=None, metavar="PREFIX", type=out_file_type,
                         help="also sweep γ and α for with_memory and bayes_stop (plus the "
@@ -171,6 +173,8 @@ def run(args) -> int:
             truth = bf.matrix_from_counts(st.counts, args.truth_alpha)
         except bf.FilterError as e:
             raise CliError(f"--truth-alpha: {e}") from None
+    if args.prune is None:
+        args.prune = analysis.default_prune(st.truth_kernel)
     if not (0 <= args.prune < 1):
         raise CliError(f"--prune {args.prune!r} must lie in [0, 1)")
     initial = None

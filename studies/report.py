@@ -92,17 +92,25 @@ def empirical_confusion(its: dict, n: int, fallback) -> np.ndarray:
 def analyses(scenario, variants, weights, its_by_variant, tier):
     """Exact analysis per variant: of the memory's p(z|s), and (surrogate/physics tiers) of the
     per-stroke confusion the study measured, treated as independent strokes."""
-    from reliability.analysis import analyze
-    from studies.tiers import make_policy
+    from reliability.analysis import analyze, default_prune
+    from studies.tiers import actuation_truth_kernel, make_policy
 
     out = {}
     n = scenario.regions.n
+    # The world the matrix tier simulates: with actuation noise the truth moves by the clipped
+    # kernel (an analysis without it described another world: every "in CI?" row said no).
+    truth_kernel = actuation_truth_kernel(scenario)
+    prune = default_prune(truth_kernel)
     for v in variants:
         policy = make_policy(scenario, v)
-        entry = {"model": analyze(policy, initial=weights), "matrix": policy.matrix.tolist()}
+        entry = {"model": analyze(policy, truth_kernel=truth_kernel, initial=weights,
+                                  prune=prune),
+                 "matrix": policy.matrix.tolist()}
         if tier != "matrix" and its_by_variant[v]["trial"].size:
             emp, counts = empirical_confusion(its_by_variant[v], n, policy.matrix)
-            entry["independent_measured"] = analyze(policy, truth_matrix=emp, initial=weights)
+            entry["independent_measured"] = analyze(policy, truth_matrix=emp,
+                                                    truth_kernel=truth_kernel, initial=weights,
+                                                    prune=prune)
             entry["measured_confusion"] = counts.tolist()
         out[v] = entry
     return out

@@ -29,6 +29,18 @@ def physics_available() -> bool:
     return importlib.util.find_spec("twin.episode") is not None
 
 
+def actuation_truth_kernel(scenario):
+    """How the matrix tier's true status moves under an action with actuation noise
+    (`memory.actuation_sigma_mm` > 0; the clipped kernel), None without noise."""
+    s = scenario
+    if s.memory.actuation_sigma_mm <= 0:
+        return None
+    from reliability.filter import transition_kernel
+
+    return transition_kernel(s.regions.n, s.regions.width_mm, s.memory.actuation_sigma_mm,
+                             s.regions.edges_mm, clip=True)
+
+
 def make_policy(scenario, variant: str):
     """The reliability Policy for a variant name (`reliability.memory.POLICIES`)."""
     from reliability import memory
@@ -113,14 +125,7 @@ class MatrixTier(_BatchedTier):
 
     def __init__(self, spec):
         super().__init__(spec)
-        s = self.scenario
-        self.truth_kernel = None
-        if s.memory.actuation_sigma_mm > 0:
-            from reliability.filter import transition_kernel
-
-            self.truth_kernel = transition_kernel(s.regions.n, s.regions.width_mm,
-                                                  s.memory.actuation_sigma_mm,
-                                                  s.regions.edges_mm, clip=True)
+        self.truth_kernel = actuation_truth_kernel(self.scenario)
 
     def run_unit(self, unit, variant) -> Columns:
         from reliability.algorithm1 import run_matrix_episodes

@@ -306,3 +306,23 @@ def test_a_stopped_study_keeps_its_units_and_says_so(tmp_path, how):
         assert "a study worker process died" in err
     kept = sqlite3.connect(out / "study.sqlite").execute("SELECT COUNT(*) FROM units").fetchone()
     assert kept[0] >= units
+
+
+def test_the_report_analyses_the_world_a_noisy_matrix_study_simulates(tmp_path, capsys):
+    """With actuation noise the matrix tier's truth moves by the clipped kernel; the report's
+    exact analysis must model that world too (it analysed a noise-free truth: every "in CI?"
+    row said no at 200k trials)."""
+    scen = tmp_path / "noisy.yaml"
+    scen.write_text("Default:\n  memory:\n    actuation_sigma_mm: 0.15\n    max_iterations: 4\n")
+    out = tmp_path / "s"
+    rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 20000, "--workers", 2,
+                      "--scenario", scen, "--out", out)
+    assert rc == 0, err
+    head = json.loads((out / "summary.json").read_text())["headline"]
+    for v in ("with_memory", "without_memory"):
+        h = head[v]
+        assert h["analysis_no_stop_inside_ci"], (v, h)
+        assert h["analysis_inside_ci"], (v, h)
+    # The memory keeps searching under noise (about two in three after 4 strokes), the
+    # analysis says so, and it is not the noise-free figure.
+    assert 0.6 < head["with_memory"]["analysis_no_stop"] < 0.7
