@@ -1,3 +1,5 @@
+import re
+
 import pytest
 
 from twin.scenario import DumpScenario, LoadScenario, Scenario, ScenarioError, default_scenario_file
@@ -72,7 +74,7 @@ def test_yaml_syntax_error_names_file_line_and_column(tmp_path, text, where):
 def test_impossible_value_in_a_file_names_the_file(tmp_path):
     f = tmp_path / "range.yaml"
     f.write_text("Default:\n  memory:\n    gamma_target: 1.5\n")
-    with pytest.raises(ScenarioError, match=r"range\.yaml \(scenario `Default`\): .*"
+    with pytest.raises(ScenarioError, match=r"range\.yaml:3 \(scenario `Default`\): .*"
                                             r"memory\.gamma_target"):
         LoadScenario(filename=f)
 
@@ -129,3 +131,19 @@ def test_dump_round_trips(tmp_path):
 def test_exponent_without_sign_is_a_float():
     s = LoadScenario(data="ffc: {hydroelastic_modulus: 1.0e9}")
     assert s.ffc.hydroelastic_modulus == pytest.approx(1e9)
+
+
+def test_value_errors_name_the_line_they_were_set_on(tmp_path):
+    """A bad value names file, line and field (not only the field), in a file and in text."""
+    f = tmp_path / "bad.yaml"
+    f.write_text("Default:\n  regions:\n    width_mm: 0.5\n  memory:\n    gamma_target: 0.999\n"
+                 "    alpha: .nan\n")
+    with pytest.raises(ScenarioError, match=rf"^{re.escape(str(f))}:6 \(scenario `Default`\): "
+                                            r"scenario field `memory.alpha`"):
+        LoadScenario(filename=f)
+    with pytest.raises(ScenarioError, match=r"^<scenario text>:3: scenario field "
+                                            r"`hardware.workspace_max`"):
+        LoadScenario(data="random_seed: 1\nhardware:\n  workspace_max: [0.1, 0.1]\n")
+    # A value the text does not set (a default made invalid by another field) has no line.
+    with pytest.raises(ScenarioError, match=r"^scenario field `socket.slot_gap`"):
+        LoadScenario(data="ffc: {thickness: 1.0e-3}")

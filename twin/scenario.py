@@ -192,13 +192,29 @@ def _unique_key_loader():
 _UniqueKeyLoader = _unique_key_loader()
 
 
-def _precheck(*, filename=None, data=None, child_name=None):
+def _field_lines(node, prefix="") -> dict:
+    """{dotted field path: 1-based line of its key} of a composed YAML mapping node."""
+    import yaml
+
+    lines = {}
+    if isinstance(node, yaml.MappingNode):
+        for key_node, value_node in node.value:
+            path = f"{prefix}{key_node.value}"
+            lines[path] = key_node.start_mark.line + 1
+            lines.update(_field_lines(value_node, path + "."))
+    return lines
+
+
+def _precheck(*, filename=None, data=None, child_name=None) -> dict:
+    """Check the YAML before Drake's loader sees it (syntax, repeated keys, unknown keys and
+    types, each named with file and line); returns {field path: line} for the value checks."""
     import yaml
 
     where = str(filename) if filename is not None else "<scenario text>"
     try:
         text = Path(filename).read_text() if filename is not None else data
         yaml.load(text, Loader=_UniqueKeyLoader)  # a repeated key is an error, not "last wins"
+        root = yaml.compose(text, Loader=yaml.SafeLoader)
         tree = yaml_load(filename=str(filename)) if filename is not None else yaml_load(data=data)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
@@ -206,12 +222,32 @@ def _precheck(*, filename=None, data=None, child_name=None):
         what = " ".join(str(x) for x in (getattr(e, "context", None),
                                         getattr(e, "problem", None)) if x) or str(e)
         raise ScenarioError(f"{where}{at}: not valid YAML: {what}") from None
+    lines = _field_lines(root)
     if child_name is not None:
         if not isinstance(tree, dict) or child_name not in tree:
             names = ", ".join(sorted(tree)) if isinstance(tree, dict) else "none"
             raise ScenarioError(f"{where}: no scenario named `{child_name}` (has: {names})")
         tree = tree[child_name]
+        lines = {k[len(child_name) + 1:]: v for k, v in lines.items()
+                 if k.startswith(child_name + ".")}
     _check_node(tree, Scenario, "", where)
+    return lines
+
+
+def _line_of(message: str, lines: dict):
+    """The line of the field a value error names (`scenario field `a.b` = ...`), or of its
+    nearest enclosing section; None when the field is not in the text (a default)."""
+    import re
+
+    m = re.search(r"`([A-Za-z0-9_.]+)`", message)
+    if not m:
+        return None
+    path = m.group(1)
+    while path:
+        if path in lines:
+            return lines[path]
+        path = path.rpartition(".")[0]
+    return None
 
 
 def LoadScenario(*, filename=None, scenario_name=None, data=None, validate=True) -> Scenario:
@@ -223,32 +259,39 @@ def LoadScenario(*, filename=None, scenario_name=None, data=None, validate=True)
     if filename is None and data is None:
         filename = default_scenario_file()
     result = Scenario()
+    file_lines, data_lines = {}, {}
     if filename is not None:
         name = scenario_name or DEFAULT_SCENARIO_NAME
         path = Path(filename)
         if not path.is_file():
             raise FileNotFoundError(f"scenario file not found: {path}")
-        _precheck(filename=path, child_name=name)
+        file_lines = _precheck(filename=path, child_name=name)
         result = yaml_load_typed(
             schema=Scenario, filename=str(path), child_name=name, defaults=result
         )
     if data is not None:
         if filename is None and scenario_name is not None:
-            _precheck(data=data, child_name=scenario_name)
+            data_lines = _precheck(data=data, child_name=scenario_name)
             result = yaml_load_typed(
                 schema=Scenario, data=data, child_name=scenario_name, defaults=result
             )
         else:
-            _precheck(data=data)
+            data_lines = _precheck(data=data)
             result = yaml_load_typed(schema=Scenario, data=data, defaults=result)
     if validate:
         try:
             ValidateScenario(result)
         except ScenarioError as e:
+            # Where the value was set: the text given on top of the file, else the file.
+            line = _line_of(str(e), data_lines) if data is not None else None
+            if line is not None:
+                raise ScenarioError(f"<scenario text>:{line}: {e}") from None
             if filename is None:
                 raise
-            raise ScenarioError(f"{filename} (scenario `{scenario_name or DEFAULT_SCENARIO_NAME}`): "
-                                f"{e}") from None
+            line = _line_of(str(e), file_lines)
+            at = f":{line}" if line is not None else ""
+            raise ScenarioError(f"{filename}{at} (scenario `{scenario_name or DEFAULT_SCENARIO_NAME}`"
+                                f"): {e}") from None
     return result
 
 
