@@ -489,7 +489,8 @@ def run(args) -> int:
     replay(tests, order, policy, policy_for)
     write_out(args.out, header, tests, order)
     s = summarize(tests, order)
-    who = "each variant's own policy" if policy_for else policy.name
+    who = (policy.name if not policy_for else
+           "each episode's own policy" if per_episode else "each variant's own policy")
     print(f"replayed {s['tests']} tests, {s['rows']} rows with {who} "
           f"(γ = {st.gamma:g}, α = {st.alpha:g}) -> {args.out}")
     print(f"  stopped tests {s['stopped_tests']}, without stop {s['tests_without_stop']}, "
