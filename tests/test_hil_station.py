@@ -349,7 +349,8 @@ def test_a_slow_stroke_that_lost_samples_is_a_sensor_fault(monkeypatch):
 
     monkeypatch.setattr(hardware.time, "monotonic", monotonic)
     rows = b"".join(b"%d 1 2\n" % i for i in range(40))
-    sensor, ctx, run_stroke = scripted_tactile_driver("hardware: {min_stroke_samples: 0, min_stroke_peak_counts: 0}")
+    sensor, ctx, run_stroke = scripted_tactile_driver(
+        "hardware: {min_stroke_samples: 0, min_stroke_peak_counts: 0}")
     assert run_stroke(1, [b"", rows[:100], rows[100:]]).seq == 1  # 40 of 36: kept
     assert run_stroke(2, [b"", rows[:40], rows[40:90]]).seq == 1  # 14 of 36: not published
     message = sensor.fault_message(ctx)

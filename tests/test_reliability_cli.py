@@ -106,10 +106,12 @@ def test_replay(tmp_path, capsys):
     ("test,iteration,action,perception,actual\na,0,0,1,9\n", "actual = 9 is outside"),
     ('{"event": "start"}\n{"event": "iteration", "iteration": 0, "action": true, '
      '"perception": 0}\n', "action = True is not an integer"),
+    (b"\x1f\x8b\x08\x00broken", "a damaged gzip file"),
+    (b"test,iteration\n\xff\xfe\x00", "line 2: not UTF-8"),
 ])
 def test_replay_bad_logs(tmp_path, capsys, body, message):
     log = tmp_path / "bad.csv"
-    log.write_text(body)
+    log.write_bytes(body if isinstance(body, bytes) else body.encode())
     assert main(["reliability", "replay", "--log", str(log), "--out",
                  str(tmp_path / "o.csv")]) == 2
     err = capsys.readouterr().err
@@ -241,14 +243,3 @@ def test_analyze_truth_counts_differ_from_the_filters(tmp_path, capsys):
     assert row["e_insertions"] == pytest.approx(got["mean"]["e_insertions_all"], rel=1e-9)
     assert main(["reliability", "analyze", "--truth-counts", str(tmp_path / "no.csv")]) == 2
     assert "--truth-counts" in capsys.readouterr().err
-
-
-@pytest.mark.parametrize("body, message", [(b"\x1f\x8b\x08\x00broken", "a damaged gzip file"),
-                                           (b"test,iteration\n\xff\xfe\x00", "line 2: not UTF-8")])
-def test_replay_names_a_log_that_is_not_text(tmp_path, capsys, body, message):
-    log = tmp_path / "bin.csv"
-    log.write_bytes(body)
-    assert main(["reliability", "replay", "--log", str(log), "--out",
-                 str(tmp_path / "o.csv")]) == 2
-    err = capsys.readouterr().err
-    assert "bin.csv" in err and message in err
