@@ -15,8 +15,9 @@ per-status tree did not finish in minutes).
 Per initial status s0: P(correct stop), P(false stop), P(no stop within K), E[insertions | stop]
 (and E[insertions] over all episodes, a no stop counting K); `mean` averages them over an initial
 distribution (uniform over S by default; E[insertions | stop] is averaged with the stop weights).
-Beliefs that tie exactly (a symmetric matrix) are broken by floating point as in the simulation,
-so figures can differ from another enumeration order in the 6th digit.
+Beliefs that tie exactly (common with α > 0) are broken by floating point and by the 1e-13
+merge, as in the simulation; two enumerations of the same tree can then differ by about 1e-4
+relative in P(no stop) (α = 0.5, K = 5-7), far inside any Monte Carlo interval.
 """
 
 import math
@@ -58,7 +59,14 @@ def analyze(policy, truth_matrix=None, truth_kernel=None, initial=None,
         for ui, u in enumerate(range(-2 * n, 2 * n + 1)):
             T[ui, np.arange(size), np.clip(np.arange(size) + u, 0, size - 1)] = 1.0
     else:
-        T = truth_kernel / truth_kernel.sum(axis=2, keepdims=True)
+        sums = truth_kernel.sum(axis=2, keepdims=True)
+        empty = np.argwhere(sums[..., 0] <= 0)
+        if empty.size:
+            u0, s0_ = empty[0]
+            raise bf.FilterError(f"truth kernel: action {u0 - 2 * n:+d} from status {s0_ - n:+d} "
+                                 "moves no mass anywhere; a world loses no probability (build "
+                                 "it with transition_kernel(..., clip=True))")
+        T = truth_kernel / sums
 
     p_correct = np.zeros(size)
     p_false = np.zeros(size)

@@ -64,8 +64,9 @@ def add_arguments(parser):
                              "is in the table's `pruned` column)")
     parser.add_argument("--frontier", nargs="?", const="results/reliability/frontier",
                         default=None, metavar="PREFIX", type=out_file_type,
-                        help="also sweep γ and α for with_memory and bayes_stop (plus the "
-                             "no-memory baseline) and write PREFIX.csv and PREFIX.png "
+                        help="also sweep γ and α of the filter for with_memory and bayes_stop "
+                             "(plus the no-memory baseline), against the same truth as the "
+                             "table, and write PREFIX.csv and PREFIX.png "
                              "(default PREFIX results/reliability/frontier)")
     parser.add_argument("--frontier-gammas", type=float, nargs="+", default=None, metavar="G",
                         help="γ values of the sweep (default 0.9 … 1-1e-9)")
@@ -232,7 +233,6 @@ def _frontier(args, st, truth, initial) -> dict:
     for a in alphas:
         if not (math.isfinite(a) and a >= 0):
             raise CliError(f"--frontier-alphas: α = {a!r} must be >= 0")
-    truth_alpha = 0.0 if args.truth_alpha is None else args.truth_alpha
     from reliability import filter as bf
 
     boundaries = tuple(args.frontier_boundaries or (st.boundary,))
@@ -242,7 +242,7 @@ def _frontier(args, st, truth, initial) -> dict:
                                           clip=b == "clip") for b in boundaries}
     rows = analysis.frontier(
         st.counts, gammas=gammas, alphas=alphas, max_iterations=st.max_iter,
-        truth_alpha=truth_alpha, policies=("with_memory", "bayes_stop", "without_memory"),
+        policies=("with_memory", "bayes_stop", "without_memory"),
         n=st.n, kernel=kernel, truth_kernel=st.truth_kernel, boundary=boundaries,
         progress=lambda it: progress(it, total=len(it), desc="frontier", quiet=args.quiet),
         truth_matrix=truth, initial=initial, prune=args.prune)
@@ -250,8 +250,11 @@ def _frontier(args, st, truth, initial) -> dict:
     prefix.parent.mkdir(parents=True, exist_ok=True)
     csv_path, png_path = prefix.with_suffix(".csv"), prefix.with_suffix(".png")
     analysis.write_frontier_csv(rows, csv_path)
+    # The table's truth: --truth-counts, the counts at --truth-alpha, else the filter's own
+    # p(z|s) at its α (as the table; the frontier's α then sweeps only the filter).
     truth_name = (f"truth {args.truth_counts}" if args.truth_counts is not None
-                  else f"truth α = {truth_alpha:g}")
+                  else f"truth α = {args.truth_alpha:g}" if args.truth_alpha is not None
+                  else f"truth = the counts at α = {st.alpha:g}")
     analysis.plot_frontier(rows, png_path, title=(
         f"Algorithm 1, exact (K = {st.max_iter}, {truth_name})"))
     print(f"frontier: {len(rows)} points -> {csv_path}, {png_path}")

@@ -363,8 +363,11 @@ def study_scenario(log_path, header, args):
         conn = sqlite3.connect(f"{store.resolve().as_uri()}?mode=ro", uri=True)
         try:
             meta = dict(conn.execute("SELECT key, value FROM meta"))
-            rows = tuple(conn.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0]
-                         for t in ("trials", "iterations"))
+            # Tests are the (variant, trial) pairs with iterations: a trial that faulted before
+            # its first stroke is in `trials` but not in the log.
+            rows = tuple(conn.execute(q).fetchone()[0] for q in (
+                "SELECT COUNT(*) FROM (SELECT DISTINCT variant, trial FROM iterations)",
+                "SELECT COUNT(*) FROM iterations"))
         finally:
             conn.close()
     except sqlite3.Error as e:
@@ -453,7 +456,7 @@ def run(args) -> int:
             from studies.store import STORE_NAME
 
             raise CliError(f"{args.log}: the {STORE_NAME} beside it holds {store_rows[0]} "
-                           f"trials and {store_rows[1]} iterations, the log {logged[0]} tests "
+                           f"tests and {store_rows[1]} iterations, the log {logged[0]} tests "
                            f"and {logged[1]} rows: not this log's study (move the log next to "
                            "its own store, or give --scenario to replay with other settings)")
     policy = st.policy()
@@ -491,8 +494,15 @@ def run(args) -> int:
     s = summarize(tests, order)
     who = (policy.name if not policy_for else
            "each episode's own policy" if per_episode else "each variant's own policy")
-    print(f"replayed {s['tests']} tests, {s['rows']} rows with {who} "
-          f"(γ = {st.gamma:g}, α = {st.alpha:g}) -> {args.out}")
+    distinct = list({id(e): e for e, _ in per_episode or []}.values())
+    shown = ("settings per episode, below" if len(distinct) > 1
+             else f"γ = {st.gamma:g}, α = {st.alpha:g}")
+    print(f"replayed {s['tests']} tests, {s['rows']} rows with {who} ({shown}) -> {args.out}")
+    if len(distinct) > 1:
+        for i, (e, variant) in enumerate(per_episode, start=1):
+            print(f"  episode {i}: {variant}, γ = {e.gamma:g}, α = {e.alpha:g}, "
+                  f"counts {e.counts_file or 'study'}")
+        s["episode_settings"] = [dict(e.describe(), policy=v) for e, v in per_episode]
     print(f"  stopped tests {s['stopped_tests']}, without stop {s['tests_without_stop']}, "
           f"zero-mass events {s['zero_mass_events']}")
     print(f"  recorded action != -ŝ of the implementation: {s['action_mismatches']}; "

@@ -46,3 +46,13 @@ def test_a_stopped_stream_kills_its_workers_at_once():
     assert next(stream) == 0
     stream.close()
     assert time.monotonic() - t0 < 15
+
+
+def _broken_init():
+    raise ValueError("cannot read weights from model.safetensors")
+
+
+def test_an_initializer_error_is_the_tasks_error_not_a_dead_worker():
+    """As with one in-process worker: a model that does not load is named, not "a worker died"."""
+    with pytest.raises(ValueError, match="cannot read weights"):
+        list(imap_unordered(_square, range(4), 2, initializer=_broken_init))

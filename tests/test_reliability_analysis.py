@@ -123,3 +123,13 @@ def test_unsmoothed_filter_is_fooled_by_unseen_confusions():
     assert p_false[("with_memory", 0.0)] > 0.02
     assert p_false[("with_memory", 0.0)] > p_false[("without_memory", 0.0)]
     assert p_false[("with_memory", 0.5)] < 1e-3
+
+
+def test_a_truth_kernel_that_loses_mass_is_refused():
+    """A world loses no probability: a non-clipped kernel (mass pushed past ±n dropped) is the
+    filter's, not the truth's; it is refused by name, not turned into NaN figures."""
+    k = bf.transition_kernel(3, 0.5, 0.0, [-0.419, 0.419], clip=False)
+    policy = make_policy("with_memory", bf.matrix_from_counts(bf.STUDY_COUNTS, 0.0),
+                         max_iterations=3, n=3)
+    with pytest.raises(bf.FilterError, match="moves no mass anywhere"):
+        analyze(policy, truth_kernel=k)

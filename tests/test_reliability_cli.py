@@ -129,13 +129,13 @@ def test_replay_of_a_hil_log_without_ground_truth_scores_nothing(tmp_path, capsy
     assert "rows_with_actual" not in rep and rep["rows"] == 1
 
 
-def _hil_log(tmp_path, variant, rows, counts_text=None, cut=""):
+def _hil_log(tmp_path, variant, rows, counts_text=None, cut="", alpha=0.0):
     """A hil log as `hil run` writes it: a start event keeping the scenario (memory settings)
     and the p(z|s) text, then iteration events with the run's own decisions."""
     from twin.episode import HIL_SCENARIO_NAME
     from twin.scenario import DumpScenario, LoadScenario
 
-    scenario = LoadScenario(data="memory: {alpha: 0.0, gamma_target: 0.999}")
+    scenario = LoadScenario(data=f"memory: {{alpha: {alpha}, gamma_target: 0.999}}")
     if counts_text is not None:
         (tmp_path / "counts.json").write_text(counts_text)
         scenario.memory.counts_file = str(tmp_path / "counts.json")
@@ -153,13 +153,14 @@ def _hil_log(tmp_path, variant, rows, counts_text=None, cut=""):
 
 def test_replay_of_a_hil_log_uses_its_stored_variant_and_settings(tmp_path, capsys):
     """A without-memory episode (estimate = z, stop at z = 0) is replayed without memory, with
-    the stored α = 0 (the default scenario's α is 0.5), and its recorded stop compared."""
+    the stored α = 0.5 (the default scenario's α is 0), and its recorded stop compared."""
     log = _hil_log(tmp_path, "without_memory",
-                   [(0, 1, 1, None, False), (-1, 2, 2, None, False), (-2, 0, 0, None, True)])
+                   [(0, 1, 1, None, False), (-1, 2, 2, None, False), (-2, 0, 0, None, True)],
+                   alpha=0.5)
     assert main(["reliability", "replay", "--log", str(log), "--out", str(tmp_path / "o.csv"),
                  "--json"]) == 0
     rep = _last_json(capsys)
-    assert rep["stopped_tests"] == 1 and rep["settings"]["alpha"] == 0.0
+    assert rep["stopped_tests"] == 1 and rep["settings"]["alpha"] == 0.5
     assert rep["action_mismatches"] == rep["stop_mismatches"] == rep["estimate_mismatches"] == 0
     # The same log replayed with memory (--policy) disagrees where it should: readings 1, 2, 0
     # after the moves -1, -2 contradict each other, and the memory does not stop.

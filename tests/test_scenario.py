@@ -144,6 +144,11 @@ def test_value_errors_name_the_line_they_were_set_on(tmp_path):
     with pytest.raises(ScenarioError, match=r"^<scenario text>:3: scenario field "
                                             r"`hardware.workspace_max`"):
         LoadScenario(data="random_seed: 1\nhardware:\n  workspace_max: [0.1, 0.1]\n")
+    # Text over a file: the line of whichever sets the field, not the text's enclosing section.
+    g = tmp_path / "edges.yaml"
+    g.write_text("Default:\n  random_seed: 1\n  regions:\n    edges_mm: [0.5, -0.5]\n")
+    with pytest.raises(ScenarioError, match=rf"^{re.escape(str(g))}:4 .*regions.edges_mm"):
+        LoadScenario(filename=g, data="regions: {width_mm: 0.5}")
     # A value the text does not set (a default made invalid by another field) has no line.
     with pytest.raises(ScenarioError, match=r"^scenario field `socket.slot_gap`"):
         LoadScenario(data="ffc: {thickness: 1.0e-3}")

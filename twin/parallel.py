@@ -25,12 +25,27 @@ class WorkerDied(RuntimeError):
     the caller's to keep."""
 
 
+_INIT_ERROR = None  # per worker: what its initializer raised, re-raised by every task
+
+
 def _worker_init(initializer, initargs):
+    global _INIT_ERROR
     os.environ.setdefault("OMP_NUM_THREADS", "1")  # one thread per worker: W workers, W cores
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     if initializer is not None:
-        initializer(*initargs)
+        # An initializer that raises would break the executor ("a worker died"); kept, it is
+        # the first task's error instead, the same as with one in-process worker.
+        try:
+            initializer(*initargs)
+        except Exception as e:  # noqa: BLE001 - re-raised by _call, in the parent
+            _INIT_ERROR = e
+
+
+def _call(fn, task):
+    if _INIT_ERROR is not None:
+        raise _INIT_ERROR
+    return fn(task)
 
 
 def imap_unordered(fn, tasks, workers: int, *, initializer=None, initargs=(), window: int = 2,
@@ -48,7 +63,7 @@ def imap_unordered(fn, tasks, workers: int, *, initializer=None, initargs=(), wi
 
     def fill():
         for task in todo:
-            pending.add(ex.submit(fn, task))
+            pending.add(ex.submit(_call, fn, task))
             if len(pending) >= window * workers:
                 return
 
@@ -57,7 +72,8 @@ def imap_unordered(fn, tasks, workers: int, *, initializer=None, initargs=(), wi
         fill()
         while pending:
             done, pending = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
-            for fut in done:
+            # The finished results first: a failed task's error then loses none of them.
+            for fut in sorted(done, key=lambda f: f.exception() is not None):
                 yield fut.result()
             fill()
         finished = True

@@ -234,19 +234,25 @@ def _precheck(*, filename=None, data=None, child_name=None) -> dict:
     return lines
 
 
-def _line_of(message: str, lines: dict):
-    """The line of the field a value error names (`scenario field `a.b` = ...`), or of its
-    nearest enclosing section; None when the field is not in the text (a default)."""
+def _line_of(message: str, sources):
+    """(where, line) of the field a value error names (`scenario field `a.b` = ...`) in the
+    first of `sources` ((where, {path: line}), the text applied last first) that sets it, else
+    of its nearest enclosing section there; None when no source mentions it (a default)."""
     import re
 
     m = re.search(r"`([A-Za-z0-9_.]+)`", message)
     if not m:
         return None
-    path = m.group(1)
-    while path:
-        if path in lines:
-            return lines[path]
-        path = path.rpartition(".")[0]
+    field = m.group(1)
+    for exact in (True, False):
+        for where, lines in sources:
+            path = field
+            while path:
+                if path in lines:
+                    return where, lines[path]
+                if exact:
+                    break
+                path = path.rpartition(".")[0]
     return None
 
 
@@ -283,13 +289,12 @@ def LoadScenario(*, filename=None, scenario_name=None, data=None, validate=True)
             ValidateScenario(result)
         except ScenarioError as e:
             # Where the value was set: the text given on top of the file, else the file.
-            line = _line_of(str(e), data_lines) if data is not None else None
-            if line is not None:
-                raise ScenarioError(f"<scenario text>:{line}: {e}") from None
+            found = _line_of(str(e), [("<scenario text>", data_lines), ("file", file_lines)])
+            if found is not None and found[0] == "<scenario text>":
+                raise ScenarioError(f"<scenario text>:{found[1]}: {e}") from None
             if filename is None:
                 raise
-            line = _line_of(str(e), file_lines)
-            at = f":{line}" if line is not None else ""
+            at = f":{found[1]}" if found is not None else ""
             raise ScenarioError(f"{filename}{at} (scenario `{scenario_name or DEFAULT_SCENARIO_NAME}`"
                                 f"): {e}") from None
     return result
