@@ -255,7 +255,7 @@ def test_replay_of_a_study_log_uses_the_study_memory_settings(tmp_path, capsys):
     (out / "iterations.csv").write_text((other / "iterations.csv").read_text())
     rc = main(["reliability", "replay", "--log", str(log), "--out", str(tmp_path / "r4.csv")])
     err = capsys.readouterr().err
-    assert rc == 2 and "holds 40 trials" in err and "not this log's study" in err
+    assert rc == 2 and "holds 40 tests" in err and "not this log's study" in err
 
 
 @pytest.mark.parametrize("how", ["sigterm", "group_sigterm", "worker_killed"])
