@@ -97,10 +97,11 @@ def analyses(scenario, variants, weights, its_by_variant, tier):
 
     out = {}
     n = scenario.regions.n
-    # The world the matrix and bank tiers simulate: with actuation noise the truth moves by the
-    # clipped kernel (an analysis without it described another world: every "in CI?" row said
-    # no). The physics tier moves the arm exactly; memory.actuation_sigma_mm is not in it.
-    truth_kernel = actuation_truth_kernel(scenario) if tier in ("matrix", "bank") else None
+    # The world every tier simulates: with actuation noise the truth moves by the clipped
+    # kernel (an analysis without it described another world: every "in CI?" row said no).
+    # The physics arm lands each cycle ε ~ N(0, σ²) off (twin.primitive); its offsets are
+    # continuous, so the status-level kernel is the model there, not an identity.
+    truth_kernel = actuation_truth_kernel(scenario)
     prune = default_prune(truth_kernel)
     for v in variants:
         policy = make_policy(scenario, v)

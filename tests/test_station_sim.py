@@ -225,3 +225,16 @@ def test_sensor_noise_follows_the_scenario_seed_unless_given():
     a = run_cycle(s7, 0.9)["series"].counts  # seed None: scenario.random_seed = 7
     assert np.array_equal(a, run_cycle(s, 0.9, seed=7)["series"].counts)
     assert not np.array_equal(a, run_cycle(s7, 0.9, seed=0)["series"].counts)
+
+
+def test_actuation_noise_moves_the_physics_arm_off_target():
+    """memory.actuation_sigma_mm is the arm's lateral positioning error: the physics station
+    lands each cycle ε off its commanded target, ε a pure function of (seed, request)."""
+    from twin.primitive import actuation_error_mm
+    from twin.station import run_cycle
+
+    noisy = LoadScenario(data="memory: {actuation_sigma_mm: 0.3}")
+    eps = actuation_error_mm(5, 1, 0.3)
+    assert eps != 0.0 and actuation_error_mm(5, 1, 0.3) == eps != actuation_error_mm(6, 1, 0.3)
+    got = run_cycle(noisy, 0.0, 0.2, seed=5)["truth"]["offset_end_mm"]
+    assert got == pytest.approx(0.2 + eps, abs=0.01)

@@ -10,6 +10,12 @@ A cycle, from the poll at which a new request_seq is accepted (times relative to
 The stroke (`stroke.active` = 1; the sensor zeroes at its rising edge) covers descend + dwell
 (+ ascend with `motion.stroke_includes_ascent`).
 
+Actuation error: with `memory.actuation_sigma_mm` = σ > 0 (the arm's lateral positioning error
+the memory's kernel models, and the matrix and bank tiers simulate) every accepted cycle,
+a zero move included, lands ε ~ N(0, σ²) mm off its commanded target. ε is a pure function
+of (seed, request_seq), so an episode is the same whatever else ran; the plan and
+`arm.pose_commanded` go to the landed target, as the arm's own controller would report it.
+
 Cartesian waypoints of the tool frame T (axes parallel to world) become joint references by
 Drake `InverseKinematics`, solved once per cycle when it is accepted (not per step): the
 translation's end, and `DESCENT_KNOTS` points along the descent (reused for the ascent). Between
@@ -154,6 +160,12 @@ def chord_velocity(plan, s: float, q_ref, v_old, period: float, step: float):
     return (q_target - np.asarray(q_ref) - step * np.asarray(v_old)) / period
 
 
+def actuation_error_mm(seed: int, request_seq: float, sigma_mm: float) -> float:
+    """The arm's lateral error (mm) for the cycle `request_seq` of a station seeded `seed`."""
+    rng = np.random.default_rng([int(seed), 0xAC7, int(round(request_seq))])
+    return float(rng.normal(0.0, sigma_mm))
+
+
 class InsertionPrimitive(LeafSystem):
     """Executes one insertion cycle per new `arm.cycle_command` [request_seq, lateral_move_mm].
 
@@ -165,11 +177,13 @@ class InsertionPrimitive(LeafSystem):
     error_code COMMAND_REJECTED and no motion.
     """
 
-    def __init__(self, scenario, kin, q0, x0_mm: float, step: float):
+    def __init__(self, scenario, kin, q0, x0_mm: float, step: float, seed: int = 0):
         super().__init__()
         from twin.station import tool_height
 
         self._scenario = scenario
+        self._sigma_mm = float(scenario.memory.actuation_sigma_mm)
+        self._seed = int(seed)
         self._kin = kin
         self._t = cycle_times(scenario, 0.0)
         x0 = np.concatenate([[0.0, 0.0, float(x0_mm), 0.0, 0.0],
@@ -278,6 +292,8 @@ class InsertionPrimitive(LeafSystem):
         if not (math.isfinite(seq) and seq > x[_ACCEPTED]):
             return False
         old = self._plan_of(x)
+        if self._sigma_mm > 0 and math.isfinite(move):
+            move = move + actuation_error_mm(self._seed, seq, self._sigma_mm)
         target = x[_X_MM] + move
         error = ErrorCode.OK
         if not math.isfinite(move) or abs(target) > self._scenario.arm.max_lateral_mm:

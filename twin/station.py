@@ -756,7 +756,9 @@ def MakeStation(scenario, hardware: bool = False, meshcat=None, offset_mm: float
     plant.SetDefaultFloatingBaseBodyPose(pad, X_WPad)
 
     step = scenario.plant_config.time_step
-    primitive = builder.AddSystem(InsertionPrimitive(scenario, kin, q0, offset_mm, step))
+    primitive = builder.AddSystem(InsertionPrimitive(
+        scenario, kin, q0, offset_mm, step,
+        seed=scenario.random_seed if seed is None else seed))
     primitive.set_name("primitive")
     _add_joint_control(builder, plant, arm, scenario, q0, primitive)
 
@@ -862,7 +864,13 @@ def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0,
     context = simulator.get_mutable_context()
     simulator.Initialize()
     station_context = station.GetMyContextFromRoot(context)
-    t_end = cycle_duration(scenario, lateral_move_mm) + 2 * max(scenario.motion.poll_period,
+    executed = lateral_move_mm
+    if scenario.memory.actuation_sigma_mm > 0:  # the arm lands off target (twin.primitive)
+        from twin.primitive import actuation_error_mm
+
+        executed += actuation_error_mm(scenario.random_seed if seed is None else seed, 1,
+                                       scenario.memory.actuation_sigma_mm)
+    t_end = cycle_duration(scenario, executed) + 2 * max(scenario.motion.poll_period,
                                                                  scenario.motion.monitor_period)
     try:
         simulator.AdvanceTo(t_end)
