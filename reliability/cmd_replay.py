@@ -500,8 +500,10 @@ def run(args) -> int:
     print(f"replayed {s['tests']} tests, {s['rows']} rows with {who} ({shown}) -> {args.out}")
     if len(distinct) > 1:
         for i, (e, variant) in enumerate(per_episode, start=1):
-            print(f"  episode {i}: {variant}, γ = {e.gamma:g}, α = {e.alpha:g}, "
-                  f"counts {e.counts_file or 'study'}")
+            start = starts[i - 1]  # its stored counts went through a temporary copy: its name
+            counts = (args.counts or (start.get("memory_counts_file") if start.get("scenario_yaml")
+                                      else e.counts_file) or "the study's counts")
+            print(f"  episode {i}: {variant}, γ = {e.gamma:g}, α = {e.alpha:g}, p(z|s) {counts}")
         s["episode_settings"] = [dict(e.describe(), policy=v) for e, v in per_episode]
     print(f"  stopped tests {s['stopped_tests']}, without stop {s['tests_without_stop']}, "
           f"zero-mass events {s['zero_mass_events']}")

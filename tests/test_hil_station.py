@@ -395,3 +395,8 @@ def test_a_stroke_that_saw_no_contact_is_a_sensor_fault_not_perceived():
     message = sensor.fault_message(ctx)
     assert "stroke 2 saw no contact: its largest |counts| is 2.4" in message
     assert "hardware.min_stroke_peak_counts = 30" in message and "not perceived" in message
+    # A stroke with no sample at all says so (with the count checks off).
+    sensor, ctx, run_stroke = scripted_tactile_driver(
+        "hardware: {min_stroke_samples: 0, min_sample_fraction: 0}")
+    assert run_stroke(1, [b"", b"", b""]).seq == 0
+    assert "stroke 1 recorded no samples" in sensor.fault_message(ctx)

@@ -244,3 +244,18 @@ def test_analyze_truth_counts_differ_from_the_filters(tmp_path, capsys):
     assert row["e_insertions"] == pytest.approx(got["mean"]["e_insertions_all"], rel=1e-9)
     assert main(["reliability", "analyze", "--truth-counts", str(tmp_path / "no.csv")]) == 2
     assert "--truth-counts" in capsys.readouterr().err
+
+
+def test_replay_of_episodes_with_different_settings_shows_each(tmp_path, capsys):
+    """Two episodes of one log run with other α: the summary lists each, not the first's."""
+    a = _hil_log(tmp_path, "without_memory", [(0, 0, 0, None, True)], alpha=0.5).read_text()
+    b = _hil_log(tmp_path, "without_memory", [(0, 0, 0, None, True)], alpha=0.0).read_text()
+    log = tmp_path / "two.jsonl"
+    log.write_text(a + b)
+    assert main(["reliability", "replay", "--log", str(log), "--out", str(tmp_path / "o.csv"),
+                 "--json"]) == 0
+    cap = capsys.readouterr()
+    assert "episode 1: without_memory, γ = 0.999, α = 0.5" in cap.out
+    assert "episode 2: without_memory, γ = 0.999, α = 0," in cap.out
+    rep = json.loads(cap.out.strip().splitlines()[-1])
+    assert [e["alpha"] for e in rep["episode_settings"]] == [0.5, 0.0]

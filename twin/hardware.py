@@ -347,7 +347,11 @@ class SerialTactileSensor(LeafSystem):
         """Why the ending stroke saw no contact ("" = it did): its zeroed counts stay below
         hardware.min_stroke_peak_counts."""
         counts = np.asarray(s.samples, dtype=float).reshape(-1, 3)
-        peak = float(np.linalg.norm(counts, axis=1).max()) if len(counts) else 0.0
+        if not len(counts):
+            return (f"stroke {s.seq} recorded no samples "
+                    f"({self._hw.sensor_device or 'hardware.sensor_device'} sent none during it); "
+                    "not perceived")
+        peak = float(np.linalg.norm(counts, axis=1).max())
         limit = self._hw.min_stroke_peak_counts
         if peak >= limit:
             return ""
