@@ -160,48 +160,24 @@ def _check_node(node, schema, path: str, where: str):
             f"{where}: scenario field `{path}` must be {schema.__name__}, got {node!r}")
 
 
-def _unique_key_loader():
-    import yaml
-
-    class Loader(yaml.SafeLoader):
-        pass
-
-    def mapping(loader, node, deep=False):
-        seen = {}
-        for key_node, _ in node.value:
-            key = loader.construct_object(key_node, deep=deep)
-            if key in seen:
-                raise yaml.constructor.ConstructorError(
-                    None, None, f"duplicate key `{key}` (first at line {seen[key]})",
-                    key_node.start_mark)
-            seen[key] = key_node.start_mark.line + 1
-        return loader.construct_mapping(node, deep)
-
-    def tagged(loader, suffix, node):  # Drake's `!Type` tags: only the keys matter here
-        if isinstance(node, yaml.MappingNode):
-            return mapping(loader, node)
-        if isinstance(node, yaml.SequenceNode):
-            return loader.construct_sequence(node)
-        return loader.construct_scalar(node)
-
-    Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, mapping)
-    Loader.add_multi_constructor("!", tagged)
-    return Loader
-
-
-_UniqueKeyLoader = _unique_key_loader()
-
-
-def _field_lines(node, prefix="") -> dict:
-    """{dotted field path: 1-based line of its key} of a composed YAML mapping node."""
+def _field_lines(node, where: str, prefix: str = "") -> dict:
+    """{dotted field path: 1-based line of its key} of a composed YAML mapping node. A key
+    repeated in one mapping is an error here: PyYAML and Drake's loader keep the last one
+    silently."""
     import yaml
 
     lines = {}
     if isinstance(node, yaml.MappingNode):
+        seen = {}
         for key_node, value_node in node.value:
-            path = f"{prefix}{key_node.value}"
-            lines[path] = key_node.start_mark.line + 1
-            lines.update(_field_lines(value_node, path + "."))
+            key, mark = key_node.value, key_node.start_mark
+            if isinstance(key_node, yaml.ScalarNode) and key in seen:
+                raise ScenarioError(f"{where}:{mark.line + 1}:{mark.column + 1}: not valid YAML: "
+                                    f"duplicate key `{key}` (first at line {seen[key]})")
+            seen[key] = mark.line + 1
+            path = f"{prefix}{key}"
+            lines[path] = mark.line + 1
+            lines.update(_field_lines(value_node, where, path + "."))
     return lines
 
 
@@ -213,8 +189,7 @@ def _precheck(*, filename=None, data=None, child_name=None) -> dict:
     where = str(filename) if filename is not None else "<scenario text>"
     try:
         text = Path(filename).read_text() if filename is not None else data
-        yaml.load(text, Loader=_UniqueKeyLoader)  # a repeated key is an error, not "last wins"
-        root = yaml.compose(text, Loader=yaml.SafeLoader)
+        root = yaml.compose(text, Loader=yaml.SafeLoader)  # Drake's `!Type` tags compose too
         tree = yaml_load(filename=str(filename)) if filename is not None else yaml_load(data=data)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
@@ -222,7 +197,7 @@ def _precheck(*, filename=None, data=None, child_name=None) -> dict:
         what = " ".join(str(x) for x in (getattr(e, "context", None),
                                         getattr(e, "problem", None)) if x) or str(e)
         raise ScenarioError(f"{where}{at}: not valid YAML: {what}") from None
-    lines = _field_lines(root)
+    lines = _field_lines(root, where)
     if child_name is not None:
         if not isinstance(tree, dict) or child_name not in tree:
             names = ", ".join(sorted(tree)) if isinstance(tree, dict) else "none"
