@@ -84,22 +84,14 @@ def is_jsonl(text: str) -> bool:
     return text.lstrip()[:1] == "{"
 
 
-def read_log(path, n: int, text: str | None = None):
-    """(header, tests as {name: [row dicts]} in file order, order); errors name the file, line
-    and column.
-
-    Three formats, told apart by their first line: the CSV above; the study's own
-    `iterations.csv` (`variant,trial,iteration,action,true_status,...,perception,...`: one test
-    per variant and trial, named `variant/trial`, actual = true_status); and a `hil run` log
-    (JSON lines: one test per `start` event, its `iteration` events, actual = true_status where
-    the hardware reported it)."""
-    text = read_log_text(path) if text is None else text
-    header, records = (_jsonl_records(text, path)[:2] if is_jsonl(text) else
-                       _csv_records(text, path))
-    return (header, *_tests_of(records, path, n))
-
-
 def _tests_of(records, path, n: int):
+    """(tests as {name: [row dicts]} in file order, order) from the records of one of three
+    formats, told apart by their first line (`is_jsonl`, `is_study_header`): the CSV above;
+    the study's own `iterations.csv` (`variant,trial,iteration,action,true_status,...,
+    perception,...`: one test per variant and trial, named `variant/trial`, actual =
+    true_status); and a `hil run` log (JSON lines: one test per `start` event, its `iteration`
+    events, actual = true_status where the hardware reported it). Errors name the file, line
+    and column."""
     tests, order, done = {}, [], set()
     last = None
     for lineno, cells, test, it, u, z, actual, recorded in records:
@@ -440,17 +432,17 @@ def hil_settings(starts, args, path):
 
 def run(args) -> int:
     text = read_log_text(args.log)
+    store_rows = per_episode = None
     if is_jsonl(text):
         header, records, starts = _jsonl_records(text, args.log)
         per_episode = hil_settings(starts, args, args.log)
         st = per_episode[0][0] if per_episode else Settings(args)
     else:
         header, records = _csv_records(text, args.log)
-        per_episode = None
         stored, store_rows = study_scenario(args.log, header, args)
         st = Settings(args, scenario=stored)
     tests, order = _tests_of(records, args.log, st.n)
-    if not is_jsonl(text) and store_rows is not None:
+    if store_rows is not None:
         logged = (len(order), sum(len(tests[name]) for name in order))
         if logged != store_rows:
             from studies.store import STORE_NAME
@@ -460,40 +452,41 @@ def run(args) -> int:
                            f"and {logged[1]} rows: not this log's study (move the log next to "
                            "its own store, or give --scenario to replay with other settings)")
     policy = st.policy()
-    policy_for = None
-    variants = sorted({name.split("/", 1)[0] for name in order}) if is_study_header(header) else []
-    if variants and args.policy is None:
-        # A study's log: each variant is replayed with its own policy (variant = policy name).
-        from reliability.memory import POLICIES
-
-        unknown = [v for v in variants if v not in POLICIES]
-        if unknown:
-            raise CliError(f"{args.log}: variant(s) {unknown} are not policies "
-                           f"({sorted(POLICIES)}); give --policy")
-        policies = {v: st.policy(v) for v in variants}
-        policy_for = lambda name: policies[name.split("/", 1)[0]]  # noqa: E731
-        print(f"each variant replayed with its own policy: {', '.join(variants)}")
-    elif per_episode:
-        # A hil log: each episode with its own start event's variant and memory settings.
-        from reliability.memory import POLICIES
-
-        for i, (_, variant) in enumerate(per_episode, start=1):
-            if variant not in POLICIES:
-                raise CliError(f"{args.log}: episode {i}: variant {variant!r} is not a policy "
-                               f"({sorted(POLICIES)}); give --policy")
-        episode_policies = [s.policy(v) for s, v in per_episode]
-        policy_for = lambda name: episode_policies[int(name.split()[1]) - 1]  # noqa: E731
-        sizes = sorted({s.n for s, _ in per_episode})
+    # Each test's (settings, policy name): a study's variant is its policy, a hil episode has
+    # its start event's variant and memory settings; --policy names one for all.
+    if per_episode:
+        sizes = sorted({e.n for e, _ in per_episode})
         if len(sizes) > 1:
             raise CliError(f"{args.log}: its episodes were run with different regions.n "
                            f"({sizes}); replay them one log at a time")
-        shown = sorted({v for _, v in per_episode})
-        print(f"each episode replayed with its own policy: {', '.join(shown)}")
+        of_test = {name: per_episode[int(name.split()[1]) - 1] for name in order}
+        kind = "episode"
+    elif is_study_header(header) and args.policy is None:
+        of_test = {name: (st, name.split("/", 1)[0]) for name in order}
+        kind = "variant"
+    else:
+        of_test = None
+    policy_for = None
+    if of_test is not None:
+        from reliability.memory import POLICIES
+
+        unknown = sorted({v for _, v in of_test.values()} - set(POLICIES))
+        if unknown:
+            where = "" if kind == "variant" else " (episode(s) " + ", ".join(
+                name.split()[1] for name in order if of_test[name][1] in unknown) + ")"
+            raise CliError(f"{args.log}: variant(s) {unknown}{where} are not policies "
+                           f"({sorted(POLICIES)}); give --policy")
+        built = {}
+        for settings, variant in of_test.values():
+            if (id(settings), variant) not in built:
+                built[id(settings), variant] = settings.policy(variant)
+        policy_for = lambda name: built[id(of_test[name][0]), of_test[name][1]]  # noqa: E731
+        print(f"each {kind} replayed with its own policy: "
+              f"{', '.join(sorted({v for _, v in of_test.values()}))}")
     replay(tests, order, policy, policy_for)
     write_out(args.out, header, tests, order)
     s = summarize(tests, order)
-    who = (policy.name if not policy_for else
-           "each episode's own policy" if per_episode else "each variant's own policy")
+    who = f"each {kind}'s own policy" if policy_for else policy.name
     distinct = list({id(e): e for e, _ in per_episode or []}.values())
     shown = ("settings per episode, below" if len(distinct) > 1
              else f"γ = {st.gamma:g}, α = {st.alpha:g}")
