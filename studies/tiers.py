@@ -30,8 +30,9 @@ def physics_available() -> bool:
 
 
 def actuation_truth_kernel(scenario):
-    """How the matrix tier's true status moves under an action with actuation noise
-    (`memory.actuation_sigma_mm` > 0; the clipped kernel), None without noise."""
+    """How the true status moves under an action with actuation noise (`memory.
+    actuation_sigma_mm` > 0; the clipped kernel: the matrix tier's world, and the status-level
+    model of the physics arm's), None without noise."""
     s = scenario
     if s.memory.actuation_sigma_mm <= 0:
         return None

@@ -307,14 +307,9 @@ class SerialTactileSensor(LeafSystem):
                            bad_lines=0, force=0.0)
         elif not active and s.recording and aborted:
             s = dc.replace(s, recording=False, samples=())  # an aborted stroke is not published
-        elif not active and s.recording and (why := self._lost_samples(s, now)):
-            # Perceiving a stroke with samples missing would be a silent wrong answer.
-            s = self._fail(dc.replace(s, recording=False), ErrorCode.SENSOR_LINK,
-                           f"stroke {s.seq} recorded {len(s.samples)} samples in "
-                           f"{now - s.wall_start:.2f} s, {why}: samples were lost on "
-                           f"{self._hw.sensor_device or 'the serial link'}; not perceived")
-        elif not active and s.recording and (why := self._no_contact(s)):
-            # Rest noise perceived reads as M: a false stop waiting to happen.
+        elif not active and s.recording and (why := self._unfit_stroke(s, now)):
+            # Perceived, a stroke with samples missing or rest noise only (read as M) would be
+            # a silent wrong answer.
             s = self._fail(dc.replace(s, recording=False), ErrorCode.SENSOR_LINK, why)
         elif not active and s.recording:
             counts = np.array(s.samples, dtype=float).reshape(-1, 3)
@@ -329,37 +324,34 @@ class SerialTactileSensor(LeafSystem):
         self._set(state, s)
         return EventStatus.Succeeded()
 
-    def _lost_samples(self, s: TactileState, now: float) -> str:
-        """Why the ending stroke has too few samples ("" = enough): fewer than
-        hardware.min_stroke_samples, or than min_sample_fraction of what the sensor's rate
-        (sensor.sample_rate) gives over the stroke's wall-clock duration."""
+    def _unfit_stroke(self, s: TactileState, now: float) -> str:
+        """Why the ending stroke must not be perceived ("" = it may): fewer samples than
+        hardware.min_stroke_samples, or than min_sample_fraction of what sensor.sample_rate
+        gives over its wall-clock duration (samples lost); none at all; or zeroed counts that
+        stay below hardware.min_stroke_peak_counts (no contact)."""
         k, h = len(s.samples), self._hw
-        if k < h.min_stroke_samples:
-            return f"fewer than hardware.min_stroke_samples = {h.min_stroke_samples}"
         expected = (now - s.wall_start) * self._sample_rate
-        if k < h.min_sample_fraction * expected:
-            return (f"{k / expected:.0%} of the {expected:.0f} that sensor.sample_rate = "
+        lost = ""
+        if k < h.min_stroke_samples:
+            lost = f"fewer than hardware.min_stroke_samples = {h.min_stroke_samples}"
+        elif k < h.min_sample_fraction * expected:
+            lost = (f"{k / expected:.0%} of the {expected:.0f} that sensor.sample_rate = "
                     f"{self._sample_rate:g} Hz gives (hardware.min_sample_fraction = "
                     f"{h.min_sample_fraction:g})")
-        return ""
-
-    def _no_contact(self, s: TactileState) -> str:
-        """Why the ending stroke saw no contact ("" = it did): its zeroed counts stay below
-        hardware.min_stroke_peak_counts."""
-        counts = np.asarray(s.samples, dtype=float).reshape(-1, 3)
-        if not len(counts):
-            return (f"stroke {s.seq} recorded no samples "
-                    f"({self._hw.sensor_device or 'hardware.sensor_device'} sent none during it); "
+        if lost:
+            return (f"stroke {s.seq} recorded {k} samples in {now - s.wall_start:.2f} s, {lost}: "
+                    f"samples were lost on {h.sensor_device or 'the serial link'}; not perceived")
+        device = h.sensor_device or "hardware.sensor_device"
+        if not k:
+            return (f"stroke {s.seq} recorded no samples ({device} sent none during it); "
                     "not perceived")
-        peak = float(np.linalg.norm(counts, axis=1).max())
-        limit = self._hw.min_stroke_peak_counts
-        if peak >= limit:
-            return ""
-        return (f"stroke {s.seq} saw no contact: its largest |counts| is {peak:.1f}, below "
-                f"hardware.min_stroke_peak_counts = {limit:g} (every published stroke peaks "
-                f"at 56 or more): a wrong or unplugged sensor device "
-                f"({self._hw.sensor_device or 'hardware.sensor_device'}) or a pad off the FFC; "
-                "not perceived")
+        peak = float(np.linalg.norm(np.asarray(s.samples, dtype=float), axis=1).max())
+        if peak < h.min_stroke_peak_counts:
+            return (f"stroke {s.seq} saw no contact: its largest |counts| is {peak:.1f}, below "
+                    f"hardware.min_stroke_peak_counts = {h.min_stroke_peak_counts:g} (every "
+                    f"published stroke peaks at 56 or more): a wrong or unplugged sensor device "
+                    f"({device}) or a pad off the FFC; not perceived")
+        return ""
 
     def _consume(self, s: TactileState, data: bytes, now: float) -> TactileState:
         *lines, rest = data.split(b"\n")

@@ -219,6 +219,7 @@ class Emulator:
         self.serial_path = os.ttyname(self.slave)
         self.serial_link = ""
         self._journal = None
+        self.clients: dict = {}  # socket -> receive buffer
         try:
             if serial_link:
                 link = Path(serial_link)
@@ -232,7 +233,6 @@ class Emulator:
         except BaseException:
             self.close()
             raise
-        self.clients: dict = {}  # socket -> receive buffer
         self.log("start", backend=type(backend).__name__, fault=fault, fault_stroke=fault_stroke,
                  offset_mm=getattr(backend, "offset_mm", None))
 
@@ -249,7 +249,7 @@ class Emulator:
                 "protocol": PROTOCOL_VERSION, "backend": type(self.backend).__name__}
 
     def close(self):
-        for c in list(getattr(self, "clients", {})):
+        for c in list(self.clients):
             c.close()
         self.server.close()
         for fd in (self.master, self.slave):

@@ -204,7 +204,8 @@ def _socket_boxes(scenario):
 def _contact_pads(scenario):
     """(name, size xyz, X_W) of the connector contacts' two pads (front, back): each fills the
     slot gap from the wall to the contact gap, across the slot's width, `contact_length` tall
-    from `contact_depth` below the housing top. None when contact_gap >= slot_gap."""
+    from `contact_depth` below the housing top. None (an empty list) when contact_gap >=
+    slot_gap."""
     from pydrake.math import RigidTransform
 
     k = scenario.socket
