@@ -408,12 +408,13 @@ def hil_settings(starts, args, path):
     A log from before the start event kept them uses the default scenario (a note says so)."""
     from twin.episode import HIL_SCENARIO_NAME
 
+    given = getattr(args, "scenario", None)
     cache, out, old = {}, [], 0
     for i, start in enumerate(starts, start=1):
         variant = args.policy or start.get("variant") or "with_memory"
-        key = (None, None) if getattr(args, "scenario", None) else (
-            start.get("scenario_yaml"), start.get("memory_counts_text"))
-        old += key[0] is None and not getattr(args, "scenario", None)
+        key = (None, None) if given else (start.get("scenario_yaml"),
+                                          start.get("memory_counts_text"))
+        old += key[0] is None and not given
         if key not in cache:
             scenario = None if key[0] is None else _stored_scenario(
                 key[0], HIL_SCENARIO_NAME, key[1], "the episode", f"{path} (episode {i})")
@@ -424,7 +425,7 @@ def hil_settings(starts, args, path):
               "(logged before ffc-twin stored it): replayed with the default scenario's memory "
               "settings (give --scenario or --counts/--alpha/--gamma to match the run)",
               file=sys.stderr)
-    elif starts and not getattr(args, "scenario", None):
+    elif starts and not given:
         print(f"replaying each episode with the memory settings and p(z|s) stored in its start "
               f"event ({path})")
     return out
