@@ -36,6 +36,7 @@ def add_arguments(parser):
 
 
 def run(args) -> int:
+    import sys
     import time
 
     import torch
@@ -59,10 +60,15 @@ def run(args) -> int:
     print(format_report(result, title=f"model {model_dir} on {', '.join(args.data)} "
                                       f"(split: {args.split})"))
     print(f"inference: {seconds * 1e3:.1f} ms for {result['n']} series")
+    failed = False
     if args.heatmap:
-        write_heatmap(result["confusion"], args.heatmap,
-                      title=f"{result['n']} series, accuracy {100 * result['accuracy']:.2f} %")
-        print(f"wrote {args.heatmap}")
+        try:
+            write_heatmap(result["confusion"], args.heatmap,
+                          title=f"{result['n']} series, accuracy {100 * result['accuracy']:.2f} %")
+            print(f"wrote {args.heatmap}")
+        except OSError as e:  # the figures above (and the JSON line below) still stand
+            print(f"error: --heatmap {args.heatmap}: cannot write: {e}", file=sys.stderr)
+            failed = True
     if args.json:
         emit_json({"n": result["n"], "accuracy": result["accuracy"],
                    "confusion": result["confusion"], "repaired_nan": result["repaired_nan"],
@@ -73,4 +79,4 @@ def run(args) -> int:
                    "misclassified": result["misclassified"], "model": str(model_dir),
                    "split": args.split, "in_training_split": training_overlap(model_dir, ds.hashes),
                    "sessions_not_trained_on": unknown_sessions(clf, ds)})
-    return 0
+    return 1 if failed else 0

@@ -98,7 +98,10 @@ def add_arguments(parser):
                         help="augmentation: time shift +- samples (default 0)")
     parser.add_argument("--ema-decay", type=float, default=None,
                         help="weight moving average per step, 0 = off (default 0)")
-    parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    parser.add_argument("--threads", type=int, default=2,
+                        help="torch threads (default 2). The same seed gives the same weights "
+                             "for the same thread count; another count sums in another order "
+                             "(weights within ~1e-3; the shipped models used 1)")
     parser.add_argument("--force", action="store_true",
                         help="overwrite a model already in --out")
     add_scenario_arguments(parser)

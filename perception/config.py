@@ -7,7 +7,9 @@ import dataclasses as dc
 class PerceptionConfig:
     # Model folder (weights + TcnConfig); "" = the model shipped in the package.
     model_dir: str = ""
-    # Fixed series length T fed to the TCN (the study's minimum length).
+    # Series length T that `ffc-twin perception train` cuts/pads the series to (the study's
+    # minimum length); the trained model saves it in its TcnConfig, and every inference path
+    # (diagrams, bank studies, evaluate, export) reads series at the model's own T.
     length: int = 66
     normalize: bool = False
     # Recording session the real strokes belong to (hardware and `hil` episodes; simulated

@@ -140,6 +140,7 @@ def _read_lines(path: Path) -> list[str]:
 # A number as the sensor writes it: ASCII digits, an optional exponent, or NaN/inf (which the
 # NaN policy handles). Python's float() alone also takes "1_000" and non-ASCII digits, which
 # no sensor sends: such a token is a garbled line, not a value.
+_INTEGER = re.compile(r"[+-]?[0-9]+")
 _NUMBER = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?"
                      r"|[+-]?(?:nan|inf|infinity)", re.IGNORECASE)
 
@@ -268,6 +269,9 @@ def series_hash(values: np.ndarray) -> str:
 def folder_not_found(folder) -> str:
     """The message for a data folder that is not there, saying where a relative path led."""
     folder = Path(folder)
+    if folder.is_file():
+        return (f"{folder}: a file, not a data folder (give the folder that holds "
+                f"{folder.name if folder.name == INDEX_NAME else INDEX_NAME})")
     where = "" if folder.is_absolute() else \
         f" (a relative path, read from the working directory {os.getcwd()})"
     return f"{folder}: data folder not found{where}"
@@ -290,10 +294,10 @@ def read_index(folder, *, n: int = DEFAULT_N):
         if len(tokens) != 2:
             raise DataError(f"{index}:{lineno}: expected `<file> <label>`, got {line.strip()!r}")
         name, label_text = tokens
-        try:
-            label = int(label_text)
-        except ValueError:
-            raise DataError(f"{index}:{lineno}: label {label_text!r} is not an integer") from None
+        # Plain ASCII digits only, as for the samples: int() also takes `0_1` and `２`.
+        if not _INTEGER.fullmatch(label_text):
+            raise DataError(f"{index}:{lineno}: label {label_text!r} is not an integer")
+        label = int(label_text)
         if not -n <= label <= n:
             raise DataError(f"{index}:{lineno}: label {label} outside -{n}..{n}")
         if os.path.isabs(name) or ".." in Path(name).parts:

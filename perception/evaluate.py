@@ -4,6 +4,8 @@ Confusion matrices put the true status on rows and the predicted status on colum
 ordered -n..n (L3 L2 L1 M R1 R2 R3 for n = 3, the study's Table 1 order).
 """
 
+from pathlib import Path
+
 import numpy as np
 
 
@@ -138,5 +140,6 @@ def write_heatmap(conf, path, title: str = "") -> None:
         ax.set_title(title, fontsize=9)
     fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04, label="row fraction")
     fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)  # as `perception export` does
     fig.savefig(path)
     plt.close(fig)

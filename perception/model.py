@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from perception.data import fix_length, repaired_in_memory
+from perception.data import FLOAT32_MAX, fix_length, repaired_in_memory
 from perception.tcn import (
     CONFIG_NAME,
     LastStepEnsemble,
@@ -78,6 +78,16 @@ def save_tcn(model, model_dir) -> Path:
     elif stale.exists():  # an overwritten folder must not keep another model's maps
         stale.unlink()
     return model_dir
+
+
+def model_length(model_dir=None) -> int:
+    """The series length T the model in `model_dir` reads (its TcnConfig), without loading
+    the weights."""
+    model_dir = resolve_model_dir(model_dir)
+    try:
+        return TcnConfig.load(model_dir / CONFIG_NAME).length
+    except (ValueError, FileNotFoundError) as e:
+        raise ModelError(str(e)) from None
 
 
 def load_tcn(model_dir=None) -> Tcn:
@@ -221,11 +231,17 @@ class Classifier:
                 arr = arr[None]
             if arr.ndim != 3 or arr.shape[2] != c:
                 raise ValueError(f"series batch must be (T, {c}) or (N, T, {c}), got {arr.shape}")
-            items = list(arr) if arr.shape[1] != length or not np.isfinite(arr).all() else None
-            if items is None:
-                return arr.astype(np.float32)
         else:
             items = [np.asarray(s, dtype=np.float64) for s in series_batch]
+            same = bool(items) and all(s.shape == items[0].shape for s in items)
+            arr = np.stack(items) if same and items[0].ndim == 2 else None
+        # The common case (long enough, every value a float32 number) needs no repair: one cut
+        # and cast for the batch (a list of 1024 raw 70-sample series: 8.7 -> 1.6 ms here).
+        if arr is not None and arr.shape[2] == c and arr.shape[1] >= length and \
+                bool((np.abs(arr) <= FLOAT32_MAX).all()):
+            return arr[:, :length].astype(np.float32)
+        if arr is not None:
+            items = list(arr)
         out = np.empty((len(items), length, c), dtype=np.float32)
         for i, s in enumerate(items):
             if s.ndim != 2 or s.shape[1] != c or s.shape[0] < 1:
@@ -290,14 +306,22 @@ class Classifier:
             member = np.stack([apply(p, t, sessions)
                                for p, t in zip(member, self.transitions, strict=True)])
         probs = member.mean(axis=0).astype(np.float32)
+        bad = np.flatnonzero(~np.isfinite(probs).all(axis=1))
+        if bad.size:
+            # argmax would read NaN as class 0 (status -n): refuse instead.
+            x = self.prepare(series_batch)[bad]
+            raise ValueError(f"series {', '.join(str(int(i)) for i in bad[:10])}: the network's "
+                             f"output is not finite (inputs up to {np.abs(x).max():.3g} counts, "
+                             "far beyond any sensor reading)")
         z = probs.argmax(axis=1).astype(np.int64) - self.n
         return z, probs
 
 
 def _softmax(logits: np.ndarray) -> np.ndarray:
     """Softmax over the last axis."""
-    e = np.exp(logits - logits.max(axis=-1, keepdims=True))
-    return e / e.sum(axis=-1, keepdims=True)
+    with np.errstate(over="ignore", invalid="ignore"):  # non-finite logits: predict refuses
+        e = np.exp(logits - logits.max(axis=-1, keepdims=True))
+        return e / e.sum(axis=-1, keepdims=True)
 
 
 def load_model(model_dir=None) -> Classifier:

@@ -8,17 +8,28 @@ Input `tactile.stroke` (abstract `twin.ports.StrokeSeries`, counts (T, 3)); outp
 with session transitions (the session among its training data) reports the strokes in;
 "" = its anchor session's scale. A session the model has no map for is an error at construction.
 
-A periodic discrete update (every `poll_period` s, default 10 ms) compares the stroke's seq with
-the last classified one and runs the TCN only when it increased; otherwise it reports "did
-nothing", so the network never runs per physics step and costs one cheap check per poll. The
-result lives in the discrete state [seq, z, p_-n..p_n].
+Event-driven by the stroke's sequence number: a periodic discrete update (every `poll_period`
+s, default 10 ms = 10 plant steps; the scenario refuses less than one) compares the stroke's seq
+with the last classified one and runs the TCN only when it increased; otherwise it reports "did
+nothing". So the network runs once per completed stroke and never per physics step, at the cost
+of one cheap comparison per poll and up to one poll of latency. (An event on an input change
+needs a C++ `DoCalcNextUpdateTime` override, as Drake's LCM subscriber has; pydrake's
+LeafSystem never calls a Python one.) The result lives in the discrete state
+[seq, z, p_-n..p_n].
 """
+
+import warnings
 
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
-from perception.data import MAX_BAD_FRACTION, repaired_in_memory
+from perception.data import (
+    MAX_BAD_FRACTION,
+    RepairWarning,
+    beyond_float32_as_inf,
+    repaired_in_memory,
+)
 from twin.ports import TACTILE_STROKE, StrokeSeries
 
 PERCEPTION_STATUS = "perception.status"  # vector 2: [stroke_seq, z]
@@ -28,14 +39,24 @@ DEFAULT_POLL_PERIOD = 0.01  # s
 
 def classify_stroke(classifier, stroke: StrokeSeries, *,
                     max_bad_fraction: float = MAX_BAD_FRACTION, session: str = ""):
-    """(z, probs) of one stroke with the loader's policy: NaN samples repaired, too many (or an
-    empty or malformed series) raise ValueError naming the stroke seq. `session`: the recording
+    """(z, probs) of one stroke with the loader's policy: NaN samples repaired (and counted in a
+    `RepairWarning`), too many, fewer than half the model's T samples, or a malformed series
+    raise ValueError naming the stroke seq. `session`: the recording
     session whose labels to report in (`perception.session`; "" = the model's anchor scale)."""
     counts = np.asarray(stroke.counts, dtype=np.float64)
-    if counts.ndim != 2 or counts.shape[1] != 3 or counts.shape[0] < 1:
+    config = getattr(classifier, "config", None)
+    # The loader's floor (`perception.data.load_folders`: half the model's T): a shorter series
+    # would be mostly padding, read with confidence as whatever its last sample resembles.
+    shortest, why = (max(1, config.length // 2), f" (half the model's {config.length} samples)") \
+        if config is not None else (1, "")
+    if counts.ndim != 2 or counts.shape[1] != 3 or counts.shape[0] < shortest:
         raise ValueError(f"stroke {stroke.seq}: counts shape {counts.shape}, expected (T, 3) "
-                         "with T >= 1")
+                         f"with T >= {shortest}{why}")
+    repaired = int((~np.isfinite(beyond_float32_as_inf(counts)).all(axis=1)).sum())
     counts = repaired_in_memory(counts, f"stroke {stroke.seq}", max_bad_fraction)
+    if repaired:
+        warnings.warn(f"stroke {stroke.seq}: repaired {repaired} NaN/inf sample(s) of "
+                      f"{counts.shape[0]} by interpolation", RepairWarning, stacklevel=2)
     # A live stroke names no recording session of its own: a model trained with session
     # transitions (perception/sessions.py) reads it on its anchor session's scale unless the
     # scenario names the session the setup is in.

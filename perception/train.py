@@ -500,6 +500,8 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
         caveat = ("The epoch was picked by this validation split's macro-F1 (early stopping), so "
                   "the figure above is somewhat optimistic for unseen recordings.")
     files_cv = "".join(f", `{name}`" for name in prediction_files)
+    files_maps = ", `session_transitions.json` (the session label maps)" \
+        if transitions is not None else ""
     card = f"""# TCN tactile classifier — model card
 
 Trained by this project's own command (`perception/cmd_train.py`):
@@ -545,7 +547,7 @@ Validation confusion (rows = true, columns = predicted):
 {caveat}
 {cv_text}
 Files: `model.safetensors` (weights{', all members' if k > 1 else ''}), `config.json` (TcnConfig),
-`training_curve.csv` (per member), `validation_confusion.json`, `split.json`, `training.json`{files_cv}.
+`training_curve.csv` (per member), `validation_confusion.json`, `split.json`, `training.json`{files_maps}{files_cv}.
 """
     write_card(out / "MODEL_CARD.md", card)
     return summary

@@ -207,14 +207,22 @@ def prepare(args):
 
     bank_dir, bank_id = "", ""
     if tier == "bank":
+        from perception.model import model_length
         from studies.bank import Bank, BankError, bank_fingerprint
 
         bank_dir = str(Path(args.sensor[5:]).resolve())
         try:
-            bank = Bank(bank_dir, length=scenario.perception.length, n=r.n, neighbors=neighbors,
+            # The bank is read at the length the model was trained at (its TcnConfig), not
+            # perception.length: that is `perception train`'s setting, and series cut to
+            # another length would be padded back to the model's with their last sample.
+            length = model_length(mdir)
+            bank = Bank(bank_dir, length=length, n=r.n, neighbors=neighbors,
                         edges_mm=r.edges_mm, width_mm=r.width_mm)
         except (BankError, ValueError, OSError) as e:
             raise CliError(f"--sensor {args.sensor}: {e}") from None
+        if scenario.perception.length != length:
+            notes.append(f"bank read at T = {length}, the model's length (perception.length = "
+                         f"{scenario.perception.length} is the training setting)")
         bank_id = bank_fingerprint(bank_dir)
         notes.append(f"bank: {len(bank)} series, "
                      + ("offsets from meta.csv" if bank.has_offsets else "per region (no "

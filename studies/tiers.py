@@ -187,10 +187,12 @@ class BankTier(_BatchedTier):
         super().__init__(spec)
         torch.set_num_threads(int(spec.get("torch_threads", 1)))
         s = self.scenario
-        self.bank = Bank(spec["bank_dir"], length=s.perception.length, n=s.regions.n,
+        self.classifier = load_model(spec["model_dir"] or None)
+        # At the model's own length (as the study command checked the bank), not
+        # perception.length, the training setting.
+        self.bank = Bank(spec["bank_dir"], length=self.classifier.config.length, n=s.regions.n,
                          neighbors=int(spec["bank_neighbors"]), edges_mm=s.regions.edges_mm,
                          width_mm=s.regions.width_mm)
-        self.classifier = load_model(spec["model_dir"] or None)
         self.perceive = BankPerceiver(self.bank, self.classifier,
                                       cache=bool(spec.get("bank_cache", True)))
 

@@ -147,7 +147,9 @@ def test_parse_number_takes_what_sensors_write():
 @pytest.mark.parametrize("label, why", [("4", r"label 4 outside -3\.\.3"),
                                         ("-7", r"label -7 outside"),
                                         ("1.5", r"label '1\.5' is not an integer"),
-                                        ("R1", r"label 'R1' is not an integer")])
+                                        ("R1", r"label 'R1' is not an integer"),
+                                        ("0_1", r"label '0_1' is not an integer"),
+                                        ("\uff12", r"label .\uff12. is not an integer")])
 def test_bad_label_names_index_line(tmp_path, label, why):
     files = {"a.txt": _series_text(_rows(70)), "b.txt": _series_text(_rows(70, 2.0))}
     folder = _folder(tmp_path, files, ["a.txt 1", f"b.txt {label}"])
@@ -165,6 +167,10 @@ def test_missing_series_file_and_index(tmp_path):
         D.load_folder(empty)
     with pytest.raises(D.DataError, match="data folder not found"):
         D.load_folder(tmp_path / "nowhere")
+    # The index file given for its folder: say so, not "not found".
+    with pytest.raises(D.DataError, match=r"index\.txt: a file, not a data folder \(give the "
+                                          r"folder that holds index\.txt\)"):
+        D.load_folder(folder / "index.txt")
 
 
 def test_index_line_shape_and_duplicate_names(tmp_path):

@@ -117,3 +117,4 @@ def test_cli_session_transitions_flag(tmp_path, capsys):
     assert (model / TRANSITIONS_NAME).is_file()
     card = (model / "MODEL_CARD.md").read_text()
     assert "Session transitions" in card and "`240601`" in card
+    assert "`session_transitions.json` (the session label maps)" in card  # the Files: line

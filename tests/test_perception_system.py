@@ -8,6 +8,7 @@ from pydrake.common.value import AbstractValue  # noqa: E402
 from pydrake.systems.analysis import Simulator  # noqa: E402
 from pydrake.systems.framework import DiagramBuilder, LeafSystem  # noqa: E402
 
+from perception.data import RepairWarning  # noqa: E402
 from perception.model import Classifier  # noqa: E402
 from perception.system import (  # noqa: E402
     PERCEPTION_PROBABILITIES,
@@ -120,15 +121,43 @@ def test_too_many_nan_in_a_stroke_is_an_error(classifier):
         classify_stroke(classifier, StrokeSeries(seq=7, counts=counts))
     counts[:10] = 0.0
     counts[20, 1] = np.nan
-    z, probs = classify_stroke(classifier, StrokeSeries(seq=7, counts=counts))
+    with pytest.warns(RepairWarning, match=r"stroke 7: repaired 1 NaN/inf sample\(s\) of 66"):
+        z, probs = classify_stroke(classifier, StrokeSeries(seq=7, counts=counts))
     assert np.isfinite(probs).all()
     with pytest.raises(ValueError, match=r"stroke 2: counts shape \(0, 3\)"):
         classify_stroke(classifier, StrokeSeries(seq=2))
 
 
+def test_a_stroke_shorter_than_the_loaders_floor_is_an_error(classifier):
+    """A 1-sample stroke padded to 66 was read with confidence; the file loader refuses
+    series under half the model's T, and so does a live stroke."""
+    for rows in (1, 10, 32):
+        with pytest.raises(ValueError, match=rf"stroke 3: counts shape \({rows}, 3\), expected "
+                                             r"\(T, 3\) with T >= 33 \(half the model's 66"):
+            classify_stroke(classifier, StrokeSeries(seq=3, counts=np.ones((rows, 3))))
+    z, _ = classify_stroke(classifier, StrokeSeries(seq=3, counts=np.ones((33, 3))))
+    assert -3 <= z <= 3
+
+
+def test_a_network_output_that_is_not_finite_is_refused(classifier):
+    """argmax over NaN probabilities reads status -3: an error instead."""
+    huge = np.full((66, 3), 3e38)  # a float32 number, overflows inside the network
+    with pytest.raises(ValueError, match=r"series 0: the network's output is not finite"):
+        classifier.predict(huge)
+    with pytest.raises(ValueError, match="not finite"):
+        classify_stroke(classifier, StrokeSeries(seq=4, counts=huge))
+
+
 def test_bad_poll_period(classifier):
+    from twin.scenario import LoadScenario, ScenarioError
+
     with pytest.raises(ValueError, match="poll_period"):
         PerceptionSystem(classifier, poll_period=0.0)
+    # Polls below a plant step would check several times per physics step for nothing.
+    with pytest.raises(ScenarioError, match=r"perception\.poll_period` = 0\.0005: must be >= "
+                                            r"plant_config\.time_step = 0\.001 s"):
+        LoadScenario(data="Default:\n  perception: {poll_period: 0.0005}\n",
+                     scenario_name="Default")
 
 
 def test_named_session_reads_strokes_in_its_labels(classifier):
@@ -167,3 +196,21 @@ def test_scenario_session_reaches_the_system(classifier):
     assert scenario.perception.session == "240701"
     with pytest.raises(ValueError, match="perception.session = '240701'"):
         PerceptionSystem.from_scenario(scenario, classifier)
+
+
+def test_prepare_takes_the_same_series_whatever_the_container(classifier):
+    """The batch fast path (one cut and cast) gives what the per-series repair policy gives,
+    and an array with a number beyond float32 is repaired like a list, not cast to inf."""
+    rng = np.random.default_rng(3)
+    raw = [rng.normal(0, 60, size=(70, 3)) for _ in range(5)]
+    ragged = raw + [rng.normal(0, 60, size=(61, 3))]  # ragged: every series on its own
+    fast = classifier.prepare(raw)
+    np.testing.assert_array_equal(fast, classifier.prepare(ragged)[:5])
+    np.testing.assert_array_equal(fast, classifier.prepare(np.stack(raw)))
+    np.testing.assert_array_equal(fast[0], raw[0][:66].astype(np.float32))
+    bad = np.stack(raw)
+    bad[2, 10, 1] = 1e39
+    out = classifier.prepare(bad)
+    assert np.isfinite(out).all()
+    np.testing.assert_array_equal(out, classifier.prepare(list(bad)))
+    assert out[2, 10, 1] == np.float32(0.5 * (bad[2, 9, 1] + bad[2, 11, 1]))

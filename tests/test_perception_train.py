@@ -216,7 +216,7 @@ def test_cli_train_evaluate_export(tmp_path, capsys):
                             capsys)
     assert rc == 2 and "--force" in err
 
-    png = tmp_path / "conf.png"
+    png = tmp_path / "figures" / "new" / "conf.png"  # folders made, as `export` makes them
     rc, out, err = _run_cli(["perception", "evaluate", "--data", str(folder), "--model",
                              str(model), "--json", "--heatmap", str(png), "--split",
                              "validation"], capsys)

@@ -233,6 +233,34 @@ def test_bank_overlapping_the_models_training_split_is_noted(tmp_path, random_mo
     assert note.replace("'", "&#x27;") in (out / "report.html").read_text()
 
 
+def test_bank_is_read_at_the_models_length_not_perception_length(tmp_path, random_model,
+                                                                  capsys):
+    """perception.length is `perception train`'s setting: a scenario setting 40 once cut the
+    bank to 40 samples that the classifier padded back to 66 (28 of 40 trials stopped falsely
+    on the real bank); the study reads the bank at the model's T and says so."""
+    import sqlite3
+
+    from twin.cli import main
+
+    bank = _make_bank(tmp_path / "bank")
+    rows = []
+    for length in (66, 40):
+        scenario = tmp_path / f"len{length}.yaml"
+        scenario.write_text("Default:\n  regions:\n    edges_mm: [-0.25, 0.25]\n"
+                            f"  perception:\n    length: {length}\n")
+        out = tmp_path / f"len{length}"
+        assert main(["study", "--quiet", "--scenario", str(scenario), "--sensor",
+                     f"bank:{bank}", "--model", str(random_model), "--trials", "60",
+                     "--workers", "1", "--out", str(out)]) == 0
+        printed = capsys.readouterr().out
+        note = "bank read at T = 66, the model's length (perception.length = 40"
+        assert (note in printed) == (length == 40)
+        con = sqlite3.connect(out / "study.sqlite")
+        rows.append(con.execute("SELECT * FROM iterations ORDER BY variant, trial, iteration"
+                                ).fetchall())
+    assert rows[0] == rows[1] and rows[0]
+
+
 def test_bank_fingerprint_covers_the_series_files(tmp_path):
     """A bank whose series were edited or swapped since is another bank: `--resume` must not
     mix the two (the index and meta.csv alone stay the same)."""

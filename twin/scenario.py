@@ -348,6 +348,12 @@ def ValidateScenario(s: Scenario) -> None:
            "must be >= 1")
     _check(s.perception.length >= 8, "perception.length", s.perception.length, "must be >= 8")
     _finite_positive("perception.poll_period", s.perception.poll_period)
+    dt = s.plant_config.time_step
+    # The check for a new stroke is cheap, but below a plant step it would run several times
+    # per physics step for nothing (strokes complete at the sensor's sample ticks).
+    _check(not (math.isfinite(dt) and dt > 0) or s.perception.poll_period >= dt,
+           "perception.poll_period", s.perception.poll_period,
+           f"must be >= plant_config.time_step = {dt} s")
     _finite_positive("sensor.sample_rate", s.sensor.sample_rate)
     _check(len(s.sensor.gain) == 3, "sensor.gain", s.sensor.gain, "needs 3 values (x, y, z)")
     _check(len(s.sensor.noise_std) == 3, "sensor.noise_std", s.sensor.noise_std,

@@ -1,5 +1,8 @@
 """Perception benchmark: TCN inference latency (batch 1) and throughput (batch 1024), one thread.
 
+Throughput is timed on a ready (1024, T, 3) float32 array and on a list of raw longer series
+(the input check, the cut to T and the stacking included).
+
 `python -m studies.bench.perception [--model DIR] [--repeats N] [--json]` or
 `ffc-twin bench perception -- [--model DIR] ...`. Prints figures; asserts nothing (timings are
 machine-dependent). Uses the shipped default model unless --model is given; with no trained
@@ -60,11 +63,15 @@ def main(argv=None) -> dict:
     rng = np.random.default_rng(np.random.SeedSequence(args.seed))
     one = (rng.normal(0, 50, size=(1, cfg.length, 3))).astype(np.float32)
     big = (rng.normal(0, 50, size=(1024, cfg.length, 3))).astype(np.float32)
+    # As a caller holds recordings: a list of raw (L, 3) float64 series longer than T (the
+    # published median is 68), which `prepare` checks, cuts and stacks.
+    raw = list(rng.normal(0, 50, size=(1024, cfg.length + 4, 3)))
     for _ in range(50):
         clf.predict(one)
     clf.predict(big)
     lat = _time_calls(lambda: clf.predict(one), args.repeats)
     thr = _time_calls(lambda: clf.predict(big), args.batches)
+    thr_raw = _time_calls(lambda: clf.predict(raw), args.batches)
     # Same figure through the plain full-sequence network(s), for reference.
     x1 = torch.from_numpy(one)
 
@@ -86,6 +93,7 @@ def main(argv=None) -> dict:
         "length": cfg.length,
         "batch1_latency_ms": lat * 1e3,
         "batch1024_series_per_s": 1024 / thr,
+        "batch1024_raw_list_series_per_s": 1024 / thr_raw,
         "full_net_batch1_latency_ms": lat_full * 1e3,
         "full_net_batch1024_series_per_s": 1024 / thr_full,
     }
@@ -97,6 +105,8 @@ def main(argv=None) -> dict:
           "(target <= 1 ms)")
     print(f"  predict, batch 1024:  {figures['batch1024_series_per_s']:,.0f} series/s "
           "(target >= 20,000)")
+    print(f"  the same from a list of raw {cfg.length + 4}-sample series: "
+          f"{figures['batch1024_raw_list_series_per_s']:,.0f} series/s")
     print(f"  full-sequence net:    {figures['full_net_batch1_latency_ms']:.3f} ms batch 1, "
           f"{figures['full_net_batch1024_series_per_s']:,.0f} series/s batch 1024")
     return figures
