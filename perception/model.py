@@ -288,7 +288,7 @@ class Classifier:
         accepts only "" (a named session would silently read on that scale)."""
         if session and session not in self.known_sessions():
             known = ", ".join(sorted(self.known_sessions())) or "none (no session maps)"
-            raise ValueError(f"{where} = {session!r}: model {self.model_dir or '(in memory)'} "
+            raise ModelError(f"{where} = {session!r}: model {self.model_dir or '(in memory)'} "
                              f"has no label map for that recording session (known: {known}; "
                              "retrain with that session's labelled strokes as one more --data)")
         return session

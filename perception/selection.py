@@ -5,6 +5,7 @@ study's bank tier uses it without building a diagram).
 """
 
 import dataclasses as dc
+import warnings
 from importlib import resources
 from pathlib import Path
 
@@ -31,11 +32,26 @@ def model_dir_for(scenario, domain: str = "twin") -> str:
     return str(resolve_model_dir(None))
 
 
+class MatrixFallbackWarning(UserWarning):
+    """The memory falls back to the study's counts for a model with no p(z|s) of its own."""
+
+
+def no_matrix_note(model_dir: str) -> str:
+    return (f"model {model_dir} has no perception_matrix.json: the memory uses the study's "
+            "published Table 2 counts, which describe the study's network, not this one (export "
+            "this model's with `ffc-twin perception export --model DIR --data DIR` or "
+            "`--from-cv`, or set memory.counts_file)")
+
+
 def with_model_matrix(scenario, model_dir: str):
     """The scenario with memory.counts_file set to the model's exported p(z|s) when the
-    scenario names none, so the memory believes what this perception actually does."""
+    scenario names none, so the memory believes what this perception actually does. A model
+    without an export leaves the study's counts in place, with a `MatrixFallbackWarning`."""
     exported = Path(model_dir) / "perception_matrix.json"
-    if scenario.memory.counts_file or not exported.is_file():
+    if scenario.memory.counts_file:
+        return scenario
+    if not exported.is_file():
+        warnings.warn(no_matrix_note(model_dir), MatrixFallbackWarning, stacklevel=2)
         return scenario
     return dc.replace(scenario, memory=dc.replace(scenario.memory, counts_file=str(exported)))
 

@@ -81,8 +81,10 @@ def add_arguments(parser):
 class Settings:
     """The memory settings of a command: its options over the scenario's memory section."""
 
-    def __init__(self, args, scenario=None):
-        """`scenario`: the memory section to start from (default: the one `args` names)."""
+    def __init__(self, args, scenario=None, counts_name=None):
+        """`scenario`: the memory section to start from (default: the one `args` names);
+        `counts_name`: the p(z|s) file to report when its memory reads a temporary copy of it
+        (a replay of the text stored with a run)."""
         from reliability import filter as bf
         from reliability import memory as mem
         from twin.cli_common import load_scenario_from_args
@@ -95,6 +97,7 @@ class Settings:
         self.max_iter = m.max_iterations if args.max_iter is None else args.max_iter
         self.alpha = m.alpha if args.alpha is None else args.alpha
         self.counts_file = m.counts_file if args.counts is None else args.counts
+        self.counts_name = counts_name if args.counts is None else None
         self.sigma = m.actuation_sigma_mm if args.sigma is None else args.sigma
         self.policy_name = args.policy or "with_memory"
         self.boundary = m.boundary if args.boundary is None else args.boundary
@@ -139,7 +142,7 @@ class Settings:
 
     def describe(self) -> dict:
         return {"gamma": self.gamma, "max_iter": self.max_iter, "alpha": self.alpha,
-                "counts": self.counts_file or "study", "sigma_mm": self.sigma,
+                "counts": self.counts_name or self.counts_file or "study", "sigma_mm": self.sigma,
                 "policy": self.policy_name, "n": self.n, "boundary": self.boundary}
 
 

@@ -334,9 +334,10 @@ def write_out(path, header, tests, order):
 
 
 def study_scenario(log_path, header, args):
-    """(scenario, rows) of the study a study's `iterations.csv` was run with, from the
-    `study.sqlite` beside it (`rows`: (trials, iterations) the store holds, to check the log is
-    its own); (None, None) for another log, or when `--scenario` names one. A study log without
+    """(scenario, rows, counts name) of the study a study's `iterations.csv` was run with, from
+    the `study.sqlite` beside it (`rows`: (trials, iterations) the store holds, to check the log
+    is its own; counts name: its p(z|s) file, see `_stored_scenario`); (None, None, None) for
+    another log, or when `--scenario` names one. A study log without
     its store is replayed with the default scenario, and a note says so."""
     import sqlite3
     from pathlib import Path
@@ -344,13 +345,13 @@ def study_scenario(log_path, header, args):
     from studies.store import STORE_NAME
 
     if getattr(args, "scenario", None) or not is_study_header(header):
-        return None, None
+        return None, None, None
     store = Path(log_path).parent / STORE_NAME
     if not store.is_file():
         print(f"ffc-twin: note: {log_path} is a study's log but no {STORE_NAME} is beside it: "
               "replaying with the default scenario's memory settings (give --scenario or "
               "--counts/--alpha/--gamma to match the study)", file=sys.stderr)
-        return None, None
+        return None, None, None
     try:
         conn = sqlite3.connect(f"{store.resolve().as_uri()}?mode=ro", uri=True)
         try:
@@ -369,13 +370,16 @@ def study_scenario(log_path, header, args):
     from studies.cmd_study import STUDY_SCENARIO_NAME
 
     print(f"replaying with the memory settings of the study's stored scenario ({store})")
-    return _stored_scenario(meta["scenario_yaml"], STUDY_SCENARIO_NAME,
-                            meta.get("memory_counts_text"), "the study", str(store)), rows
+    scenario, counts_name = _stored_scenario(meta["scenario_yaml"], STUDY_SCENARIO_NAME,
+                                             meta.get("memory_counts_text"), "the study",
+                                             str(store))
+    return scenario, rows, counts_name
 
 
 def _stored_scenario(yaml_text, name, counts_text, who, where):
-    """A scenario stored with a run, its memory reading the p(z|s) text stored with it (even
-    if the file has changed or gone since; None = the file as it is)."""
+    """(scenario, counts name): a scenario stored with a run, its memory reading the p(z|s)
+    text stored with it (even if the file has changed or gone since; None = the file as it
+    is) through a temporary copy, and the file name the run used, to report."""
     from pathlib import Path
 
     from twin.scenario import LoadScenario, ScenarioError
@@ -399,7 +403,8 @@ def _stored_scenario(yaml_text, name, counts_text, who, where):
             f.write(counts_text)
         atexit.register(os.remove, copy)
         scenario.memory.counts_file = copy
-    return scenario
+        return scenario, str(path)
+    return scenario, None
 
 
 def hil_settings(starts, args, path):
@@ -416,9 +421,9 @@ def hil_settings(starts, args, path):
                                           start.get("memory_counts_text"))
         old += key[0] is None and not given
         if key not in cache:
-            scenario = None if key[0] is None else _stored_scenario(
+            scenario, counts_name = (None, None) if key[0] is None else _stored_scenario(
                 key[0], HIL_SCENARIO_NAME, key[1], "the episode", f"{path} (episode {i})")
-            cache[key] = Settings(args, scenario=scenario)
+            cache[key] = Settings(args, scenario=scenario, counts_name=counts_name)
         out.append((cache[key], variant))
     if old:
         print(f"ffc-twin: note: {path}: {old} episode(s) keep no scenario in their start event "
@@ -440,8 +445,8 @@ def run(args) -> int:
         st = per_episode[0][0] if per_episode else Settings(args)
     else:
         header, records = _csv_records(text, args.log)
-        stored, store_rows = study_scenario(args.log, header, args)
-        st = Settings(args, scenario=stored)
+        stored, store_rows, counts_name = study_scenario(args.log, header, args)
+        st = Settings(args, scenario=stored, counts_name=counts_name)
     tests, order = _tests_of(records, args.log, st.n)
     if store_rows is not None:
         logged = (len(order), sum(len(tests[name]) for name in order))
@@ -494,9 +499,8 @@ def run(args) -> int:
     print(f"replayed {s['tests']} tests, {s['rows']} rows with {who} ({shown}) -> {args.out}")
     if len(distinct) > 1:
         for i, (e, variant) in enumerate(per_episode, start=1):
-            start = starts[i - 1]  # its stored counts went through a temporary copy: its name
-            counts = (args.counts or (start.get("memory_counts_file") if start.get("scenario_yaml")
-                                      else e.counts_file) or "the study's counts")
+            counts = e.describe()["counts"]
+            counts = "the study's counts" if counts == "study" else counts
             print(f"  episode {i}: {variant}, γ = {e.gamma:g}, α = {e.alpha:g}, p(z|s) {counts}")
         s["episode_settings"] = [dict(e.describe(), policy=v) for e, v in per_episode]
     print(f"  stopped tests {s['stopped_tests']}, without stop {s['tests_without_stop']}, "

@@ -192,11 +192,13 @@ def prepare(args):
                 raise CliError(f"--counts {args.counts}: file not found")
             scenario.memory.counts_file = str(Path(args.counts).resolve())
     elif tier != "matrix" and not scenario.memory.counts_file:
-        from perception.selection import with_model_matrix
+        from perception.selection import no_matrix_note, with_model_matrix
 
         scenario = with_model_matrix(scenario, str(mdir.resolve()))
         if scenario.memory.counts_file:
             notes.append(f"memory p(z|s): the model's export {scenario.memory.counts_file}")
+        else:
+            notes.append(f"memory p(z|s): the study's counts — {no_matrix_note(mdir.resolve())}")
     if scenario.memory.counts_file and not Path(scenario.memory.counts_file).is_file():
         raise CliError(f"memory.counts_file {scenario.memory.counts_file}: file not found")
     try:
@@ -285,7 +287,15 @@ def _pick_replay(store, spec, which):
         t = int(trial)
     except ValueError:
         raise CliError(f"--replay {which!r}: expected auto or TRIAL[:VARIANT]") from None
-    return t, (variant or spec.variants[0])
+    variant = variant or spec.variants[0]
+    # Checked before any work too: a finished study must not end in a refused replay.
+    if not 0 <= t < spec.trials:
+        raise CliError(f"--replay {which!r}: trial {t} is not one of this study's trials "
+                       f"0..{spec.trials - 1}")
+    if variant not in spec.variants:
+        raise CliError(f"--replay {which!r}: variant {variant!r} is not one of this study's "
+                       f"({', '.join(spec.variants)})")
+    return t, variant
 
 
 def run(args) -> int:
@@ -296,7 +306,7 @@ def run(args) -> int:
     t0 = time.perf_counter()
     spec, scenario, out_dir, identity, workers, notes = prepare(args)
     if args.replay is not None and args.replay != "auto":
-        _pick_replay(None, spec, args.replay)  # syntax check before work
+        _pick_replay(None, spec, args.replay)  # checked before work
     try:
         store = StudyStore.open_for(out_dir, identity, spec.scenario_yaml, resume=args.resume)
     except StoreError as e:

@@ -63,6 +63,33 @@ def _nan_to_none(x):
     return None if math.isnan(x) else x
 
 
+def scenario_differences(stored_yaml: str, this_yaml: str, most: int = 6) -> str:
+    """The dotted fields two dumped scenarios set differently, `a.b: stored X, this run Y`
+    joined ("" when either text does not parse, or they differ only in form)."""
+    import yaml
+
+    def flat(node, prefix=""):
+        if isinstance(node, dict):
+            out = {}
+            for key, value in node.items():
+                out.update(flat(value, f"{prefix}{key}."))
+            return out
+        return {prefix[:-1]: node}
+
+    def body(text):
+        node = yaml.safe_load(text) or {}
+        # The dump's one top-level key is the scenario's name, not a field.
+        return next(iter(node.values())) if isinstance(node, dict) and len(node) == 1 else node
+
+    try:
+        a, b = flat(body(stored_yaml)), flat(body(this_yaml))
+    except yaml.YAMLError:
+        return ""
+    keys = [k for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+    text = "; ".join(f"{k}: stored {a.get(k)!r}, this run {b.get(k)!r}" for k in keys[:most])
+    return text + (f"; and {len(keys) - most} more field(s)" if len(keys) > most else "")
+
+
 class StudyStore:
     """The single writer of a study's SQLite file (the parent process)."""
 
@@ -104,8 +131,10 @@ class StudyStore:
                 if stored.get(k) != identity[k]:
                     a, b = stored.get(k), identity[k]
                     if k == "scenario_sha256":
-                        diffs.append(f"scenario differs (stored sha256 {str(a)[:12]}…, "
-                                     f"this run {b[:12]}…; the stored text is the full "
+                        fields = scenario_differences(stored.get("scenario_yaml", ""),
+                                                      scenario_yaml)
+                        what = fields or f"stored sha256 {str(a)[:12]}…, this run {b[:12]}…"
+                        diffs.append(f"scenario differs ({what}; the stored text is the full "
                                      "scenario after defaults, so a new version of ffc-twin "
                                      "with other packaged defaults differs too)")
                     elif k == "memory_counts":
@@ -121,8 +150,12 @@ class StudyStore:
         if resume and out_dir.exists() and any(out_dir.iterdir()):
             raise StoreError(f"--resume: {out_dir} has no {STORE_NAME} but is not empty; "
                              f"nothing to resume")
-        out_dir.mkdir(parents=True, exist_ok=True)
-        store = cls(path)
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            store = cls(path)
+        except (OSError, sqlite3.Error) as e:
+            raise StoreError(f"{out_dir}: cannot write the study there ({e}); choose another "
+                             "--out") from None
         with store.transaction():
             rows = dict(identity)
             rows["scenario_yaml"] = scenario_yaml

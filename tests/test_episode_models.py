@@ -1,10 +1,11 @@
 """Which perception model perceives which strokes, and the memory's matrix that goes with it."""
 
+import warnings
 from pathlib import Path
 
 import pytest
 
-from perception.selection import model_dir_for, with_model_matrix
+from perception.selection import MatrixFallbackWarning, model_dir_for, with_model_matrix
 from twin.scenario import LoadScenario
 
 PKG = Path(__file__).resolve().parents[1] / "perception"
@@ -38,4 +39,11 @@ def test_memory_uses_the_models_export_unless_the_scenario_names_counts(tmp_path
     assert with_model_matrix(named, str(tmp_path)).memory.counts_file == "mine.json"
     empty = tmp_path / "none"
     empty.mkdir()
-    assert with_model_matrix(LoadScenario(), str(empty)).memory.counts_file == ""
+    # No export: the study's counts stay, and the fallback is said (it describes another
+    # network: a memory trusting it stopped falsely 2 of 2 times on a 3-epoch model).
+    with pytest.warns(MatrixFallbackWarning, match=r"none has no perception_matrix\.json: the "
+                                                   r"memory uses the study's published Table 2"):
+        assert with_model_matrix(LoadScenario(), str(empty)).memory.counts_file == ""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert with_model_matrix(named, str(empty)).memory.counts_file == "mine.json"

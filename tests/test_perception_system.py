@@ -9,7 +9,7 @@ from pydrake.systems.analysis import Simulator  # noqa: E402
 from pydrake.systems.framework import DiagramBuilder, LeafSystem  # noqa: E402
 
 from perception.data import RepairWarning  # noqa: E402
-from perception.model import Classifier  # noqa: E402
+from perception.model import Classifier, ModelError  # noqa: E402
 from perception.system import (  # noqa: E402
     PERCEPTION_PROBABILITIES,
     PERCEPTION_STATUS,
@@ -179,7 +179,8 @@ def test_named_session_reads_strokes_in_its_labels(classifier):
         ctx = perc.CreateDefaultContext()
         perc.get_input_port().FixValue(ctx, AbstractValue.Make(stroke))
         assert perc.EvalUniquePeriodicDiscreteUpdate(ctx).get_vector().get_value()[1] == expect
-    with pytest.raises(ValueError, match=r"perception.session = '240702'.*known: 240623, 240701"):
+    # A ModelError: the CLI's one-line user error (`hil run` printed a traceback).
+    with pytest.raises(ModelError, match=r"perception.session = '240702'.*known: 240623, 240701"):
         PerceptionSystem(mapped, session="240702")
     with pytest.raises(ValueError, match=r"known: none \(no session maps\)"):
         PerceptionSystem(classifier, session="240701")

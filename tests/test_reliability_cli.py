@@ -187,6 +187,7 @@ def test_replay_of_a_hil_log_uses_the_stored_counts_and_names_a_changed_file(tmp
     cap = capsys.readouterr()
     rep = json.loads(cap.out.strip().splitlines()[-1])
     assert "changed since the episode ran" in cap.err
+    assert rep["settings"]["counts"] == str(tmp_path / "counts.json")  # not the temp copy
     assert rep["reliability_mismatches"] == 1  # the second row's 0.5 is not what the filter gives
     assert rep["decision_mismatch_details"][0]["iteration"] == 1
 

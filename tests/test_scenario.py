@@ -99,6 +99,18 @@ def test_unknown_scenario_name(tmp_path):
     ("study: {offset_margin_mm: .inf}", "study.offset_margin_mm"),
     ("study: {offset_range_mm: [-.inf, 1.0]}", "study.offset_range_mm"),
     ("simulator_config: {integration_scheme: bogus}", "simulator_config.integration_scheme"),
+    # Drake's own enums and bounds, refused when loaded (a station build raised them raw, a
+    # negative max_step_size made every study trial a SIM_DIVERGED fault with exit 0).
+    ("plant_config: {discrete_contact_approximation: foo}",
+     "plant_config.discrete_contact_approximation` = 'foo': Drake refuses it"),
+    ("plant_config: {contact_model: foo}", "plant_config.contact_model"),
+    ("plant_config: {contact_surface_representation: foo}",
+     "plant_config.contact_surface_representation"),
+    ("plant_config: {penetration_allowance: 0.0}", "plant_config.penetration_allowance"),
+    ("simulator_config: {max_step_size: -1}", "simulator_config.max_step_size"),
+    ("simulator_config: {accuracy: 2}", "simulator_config.accuracy"),
+    ("simulator_config: {target_realtime_rate: -1}", "simulator_config.target_realtime_rate"),
+    ("visualization: {publish_period: 0}", "visualization.publish_period"),
 ])
 def test_impossible_values_name_field(text, field):
     with pytest.raises(ScenarioError, match=field.replace(".", r"\.")):
@@ -106,7 +118,18 @@ def test_impossible_values_name_field(text, field):
 
 
 @pytest.mark.parametrize("text, message", [
-    ("Default:\n  memory:\n", "`memory` is empty (YAML null)"),
+    ("Default:\n  memory:\n", ":2: `memory` is empty (YAML null)"),
+    # Unknown keys and wrong types name their line as value errors do.
+    ("Default:\n  random_seed: 1\n  memory: {gamma_targt: 0.9}\n",
+     ":3: unknown scenario key `memory.gamma_targt`"),
+    ("Default:\n  memory:\n    alpha: 0.1\n    gamma_target: high\n",
+     ":4: scenario field `memory.gamma_target` must be float, got 'high'"),
+    # A Drake variant tag on a plain section: said as such, not as an unknown key `_tag`.
+    ("Default:\n  memory: !MemoryConfig {alpha: 0.1}\n",
+     ":2: `memory` carries the YAML tag `!MemoryConfig`: no scenario field takes a tag"),
+    # Values of Drake's own types that its loader refuses: the file, not a raw RuntimeError.
+    ("Default:\n  visualization: {default_illustration_color: {rgba: [1, 2]}}\n",
+     ": Drake's loader refuses the scenario: Rgba must contain either 3 or 4 elements"),
     ("Default:\n  plant_config:\n", "`plant_config` is empty"),
     ("Default:\n", "the scenario is empty"),
     ("Default:\n  memory:\n    alpha: 0.5\n    alpha: 0.7\n",
@@ -152,3 +175,10 @@ def test_value_errors_name_the_line_they_were_set_on(tmp_path):
     # A value the text does not set (a default made invalid by another field) has no line.
     with pytest.raises(ScenarioError, match=r"^scenario field `socket.slot_gap`"):
         LoadScenario(data="ffc: {thickness: 1.0e-3}")
+
+
+def test_a_scenario_file_that_is_not_utf8_is_named(tmp_path):
+    f = tmp_path / "latin1.yaml"
+    f.write_bytes("Default:\n  # café\n  memory: {alpha: 0.5}\n".encode("latin-1"))
+    with pytest.raises(ScenarioError, match=rf"{f}: not UTF-8 text \(invalid continuation byte"):
+        LoadScenario(filename=f)

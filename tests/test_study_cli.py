@@ -111,6 +111,8 @@ def test_matrix_study_outputs_and_json(tmp_path, capsys):
     (["--variants", "with_memory,telepathy", "--perception", "matrix"], "unknown variant"),
     (["--perception", "matrix", "--model", "/nonexistent"], "runs no TCN: drop --model"),
     (["--perception", "matrix", "--replay", "auto"], "the matrix tier has none"),
+    (["--trials", "3", "--replay", "7"], "trial 7 is not one of this study's trials 0..2"),
+    (["--trials", "3", "--replay", "1:foo"], "variant 'foo' is not one of this study's"),
     (["--perception", "matrix", "--bank-neighbors", "3"], "apply to the bank tier"),
     (["--no-bank-cache"], "apply to the bank tier"),
 ])
@@ -120,6 +122,21 @@ def test_bad_input_is_refused_before_work(tmp_path, capsys, argv, message):
     assert rc == 2
     assert message in err
     assert not out.exists()
+
+
+def test_an_unwritable_out_folder_is_one_error_line(tmp_path, capsys, monkeypatch):
+    """A read-only --out raised sqlite3's `unable to open database file` as a traceback.
+    (Tests run as root here, which writes anywhere: the refusal is sqlite's, simulated.)"""
+    import studies.store
+
+    def refuse(*args, **kwargs):
+        raise sqlite3.OperationalError("unable to open database file")
+
+    monkeypatch.setattr(studies.store.sqlite3, "connect", refuse)
+    out = tmp_path / "ro"
+    rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 5, "--out", out)
+    assert rc == 2
+    assert f"{out}: cannot write the study there (unable to open database file)" in err
 
 
 def test_offset_margin_outside_workspace_names_the_field(tmp_path, capsys):
@@ -141,6 +158,8 @@ def test_refuses_to_resume_into_another_scenario(tmp_path, capsys):
                       "--out", out, "--resume")
     assert rc == 2
     assert "refusing to resume" in err and "scenario differs" in err
+    # The changed field is named, not only the texts' hashes.
+    assert "scenario differs (memory.gamma_target: stored 0.999, this run 0.99;" in err
     rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 60, "--out", out, "--resume")
     assert rc == 2 and "trials: stored '50', this run '60'" in err
     after = sqlite3.connect(out / "study.sqlite").execute(
@@ -213,6 +232,8 @@ def test_replay_of_a_study_log_uses_the_study_memory_settings(tmp_path, capsys):
     assert "changed since the study ran" in err
     rep = json.loads(stdout.strip().splitlines()[-1])
     assert rep["settings"]["gamma"] == 0.99
+    # The file the study used is named, not the temporary copy the replay read its text from.
+    assert rep["settings"]["counts"] == str(counts.resolve())
     # ... and a resume of the study with the changed file is refused.
     rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 40, "--workers", 1,
                       "--variants", "with_memory", "--counts", counts, "--scenario", scen,

@@ -104,38 +104,52 @@ def _fields_of(schema):
     return None
 
 
-def _check_node(node, schema, path: str, where: str):
+def _check_node(node, schema, path: str, where: str, lines=None):
     """Name the dotted field path of an unknown key or a wrong type before Drake parses it.
 
-    Drake's own message names the key but not its section; this walker adds the section and
-    the file. Types it does not know (e.g. Rgba) are left to Drake.
+    Drake's own message names the key but not its section; this walker adds the section, the
+    file and (from `lines`, {field path: line}) the line. Types it does not know (e.g. Rgba)
+    are left to Drake.
     """
+    lines = lines or {}
     fields = _fields_of(schema)
+
+    def at(p):
+        line = lines.get(p) or lines.get(p.rpartition(".")[0])
+        return f"{where}:{line}" if line else where
+
     if fields is not None:
         if node is None:
             # `memory:` with nothing under it is YAML null, which Drake's loader cannot apply.
             what = f"`{path}`" if path else "the scenario"
-            raise ScenarioError(f"{where}: {what} is empty (YAML null): give its fields, write "
+            raise ScenarioError(f"{at(path)}: {what} is empty (YAML null): give its fields, write "
                                 "`{}` for its defaults, or leave the key out")
         if not isinstance(node, dict):
-            raise ScenarioError(f"{where}: `{path or '<root>'}` must be a mapping, got {node!r}")
+            raise ScenarioError(f"{at(path)}: `{path or '<root>'}` must be a mapping, got {node!r}")
         known = dict(fields)
         for key, value in node.items():
             sub = f"{path}.{key}" if path else str(key)
+            if key == "_tag":
+                # pydrake's yaml_load turns `!Name {...}` into this key: a tag selects a
+                # variant's alternative, and no scenario field is a variant.
+                raise ScenarioError(
+                    f"{at(path)}: `{path or '<root>'}` carries the YAML tag `{value}`: no "
+                    "scenario field takes a tag (they select a variant's type in Drake's "
+                    "scenarios); write the mapping without it")
             if key not in known:
                 raise ScenarioError(
-                    f"{where}: unknown scenario key `{sub}` (known in `{path or '<root>'}`: "
+                    f"{at(sub)}: unknown scenario key `{sub}` (known in `{path or '<root>'}`: "
                     f"{', '.join(sorted(known))})")
-            _check_node(value, known[key], sub, where)
+            _check_node(value, known[key], sub, where, lines)
         return
     origin = typing.get_origin(schema)
     if origin is list:
         if not isinstance(node, list):
-            raise ScenarioError(f"{where}: `{path}` must be a list, got {node!r}")
+            raise ScenarioError(f"{at(path)}: `{path}` must be a list, got {node!r}")
         (item,) = typing.get_args(schema) or (None,)
         for i, value in enumerate(node):
             if item is not None:
-                _check_node(value, item, f"{path}[{i}]", where)
+                _check_node(value, item, f"{path}[{i}]", where, lines)
         return
     if schema is bool:
         ok = isinstance(node, bool)
@@ -157,7 +171,7 @@ def _check_node(node, schema, path: str, where: str):
         return
     if not ok:
         raise ScenarioError(
-            f"{where}: scenario field `{path}` must be {schema.__name__}, got {node!r}")
+            f"{at(path)}: scenario field `{path}` must be {schema.__name__}, got {node!r}")
 
 
 def _field_lines(node, where: str, prefix: str = "") -> dict:
@@ -191,6 +205,8 @@ def _precheck(*, filename=None, data=None, child_name=None) -> dict:
         text = Path(filename).read_text() if filename is not None else data
         root = yaml.compose(text, Loader=yaml.SafeLoader)  # Drake's `!Type` tags compose too
         tree = yaml_load(filename=str(filename)) if filename is not None else yaml_load(data=data)
+    except UnicodeDecodeError as e:
+        raise ScenarioError(f"{where}: not UTF-8 text ({e.reason} at byte {e.start})") from None
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         at = f":{mark.line + 1}:{mark.column + 1}" if mark is not None else ""
@@ -205,7 +221,7 @@ def _precheck(*, filename=None, data=None, child_name=None) -> dict:
         tree = tree[child_name]
         lines = {k[len(child_name) + 1:]: v for k, v in lines.items()
                  if k.startswith(child_name + ".")}
-    _check_node(tree, Scenario, "", where)
+    _check_node(tree, Scenario, "", where, lines)
     return lines
 
 
@@ -231,6 +247,15 @@ def _line_of(message: str, sources):
     return None
 
 
+def _load_typed(where: str, **kwargs) -> Scenario:
+    """Drake's typed loader; what it still refuses after the precheck (a value of one of its
+    own types, e.g. an Rgba of two numbers) is a ScenarioError naming `where`."""
+    try:
+        return yaml_load_typed(schema=Scenario, **kwargs)
+    except (RuntimeError, ValueError, TypeError) as e:
+        raise ScenarioError(f"{where}: Drake's loader refuses the scenario: {e}") from None
+
+
 def LoadScenario(*, filename=None, scenario_name=None, data=None, validate=True) -> Scenario:
     """Load a Scenario from a YAML file and/or text, on top of the dataclass defaults.
 
@@ -247,18 +272,15 @@ def LoadScenario(*, filename=None, scenario_name=None, data=None, validate=True)
         if not path.is_file():
             raise FileNotFoundError(f"scenario file not found: {path}")
         file_lines = _precheck(filename=path, child_name=name)
-        result = yaml_load_typed(
-            schema=Scenario, filename=str(path), child_name=name, defaults=result
-        )
+        result = _load_typed(str(path), filename=str(path), child_name=name, defaults=result)
     if data is not None:
         if filename is None and scenario_name is not None:
             data_lines = _precheck(data=data, child_name=scenario_name)
-            result = yaml_load_typed(
-                schema=Scenario, data=data, child_name=scenario_name, defaults=result
-            )
+            result = _load_typed("<scenario text>", data=data, child_name=scenario_name,
+                                 defaults=result)
         else:
             data_lines = _precheck(data=data)
-            result = yaml_load_typed(schema=Scenario, data=data, defaults=result)
+            result = _load_typed("<scenario text>", data=data, defaults=result)
     if validate:
         try:
             ValidateScenario(result)
@@ -294,6 +316,29 @@ def _finite_positive(field: str, value: float):
            "must be a finite number > 0")
 
 
+# Drake's words for a plant_config field in the error it raises for a value it does not know.
+_PLANT_FIELD_WORDS = {"contact_model": "contact_model",
+                      "discrete_contact_approximation": "discrete_contact_approximation",
+                      "hydroelastic contact representation": "contact_surface_representation"}
+
+
+def _check_plant_config(config) -> None:
+    """Drake's own check of plant_config (its enum names, its bounds): an empty plant built
+    from it, so a value Drake does not know fails here, named, not when the station is built."""
+    from pydrake.multibody.plant import AddMultibodyPlant
+    from pydrake.systems.framework import DiagramBuilder
+
+    for field in ("penetration_allowance", "stiction_tolerance"):
+        _finite_positive(f"plant_config.{field}", getattr(config, field))
+    try:
+        AddMultibodyPlant(config, DiagramBuilder())
+    except Exception as e:  # Drake raises RuntimeError/ValueError with its own wording
+        field = next((f for words, f in _PLANT_FIELD_WORDS.items() if words in str(e)), None)
+        name = f"plant_config.{field}" if field else "plant_config"
+        value = getattr(config, field) if field else "…"
+        _check(False, name, value, f"Drake refuses it: {e}")
+
+
 def ValidateScenario(s: Scenario) -> None:
     """Reject impossible values before any work, naming the field and value."""
     _check(isinstance(s.random_seed, int) and s.random_seed >= 0, "random_seed", s.random_seed,
@@ -305,6 +350,15 @@ def ValidateScenario(s: Scenario) -> None:
            and r.edges_mm[0] <= r.edges_mm[1], "regions.edges_mm",
            r.edges_mm, "must be finite [P_L, P_R] with P_L <= P_R")
     _finite_positive("plant_config.time_step", s.plant_config.time_step)
+    _check_plant_config(s.plant_config)
+    sim = s.simulator_config
+    _finite_positive("simulator_config.max_step_size", sim.max_step_size)
+    _check(math.isfinite(sim.accuracy) and 0 < sim.accuracy <= 1, "simulator_config.accuracy",
+           sim.accuracy, "must lie in (0, 1]")
+    _check(math.isfinite(sim.target_realtime_rate) and sim.target_realtime_rate >= 0,
+           "simulator_config.target_realtime_rate", sim.target_realtime_rate,
+           "must be a finite number >= 0 (0 = as fast as possible)")
+    _finite_positive("visualization.publish_period", s.visualization.publish_period)
     _finite_positive("socket.clearance", s.socket.clearance)
     _finite_positive("ffc.width", s.ffc.width)
     _finite_positive("ffc.thickness", s.ffc.thickness)
