@@ -111,6 +111,12 @@ class Settings:
             raise CliError(f"--alpha {self.alpha!r}: the smoothing must be a number >= 0")
         if not (math.isfinite(self.sigma) and self.sigma >= 0):
             raise CliError(f"--sigma {self.sigma!r}: the actuation error must be >= 0 mm")
+        from twin.scenario import workspace_width_mm
+
+        span = workspace_width_mm(self.edges_mm, self.n, self.width_mm)
+        if self.sigma > span:
+            raise CliError(f"--sigma {self.sigma:g}: more than the workspace width {span:.4g} mm "
+                           "(P_R - P_L + 2n·δ): a move that lands anywhere is no action")
         try:
             if self.counts_file:
                 kind, self.counts = mem.load_counts_file(self.counts_file, self.n)

@@ -212,6 +212,18 @@ def _jsonl_records(text, path):
     rows, starts = [], []
     lines = text.splitlines()
     last_line = max((i for i, line in enumerate(lines, start=1) if line.strip()), default=0)
+
+    def starts_next(lineno):
+        """True when the next non-blank line after `lineno` is a start event."""
+        for line in lines[lineno:]:
+            if line.strip():
+                try:
+                    obj = json.loads(line)
+                except json.JSONDecodeError:
+                    return False
+                return isinstance(obj, dict) and obj.get("event") == "start"
+        return False
+
     for lineno, line in enumerate(lines, start=1):
         if not line.strip():
             continue
@@ -222,9 +234,18 @@ def _jsonl_records(text, path):
                 print(f"ffc-twin: note: {path}: line {lineno} is incomplete (the log was cut off "
                       "mid-write); replaying the complete lines before it", file=sys.stderr)
                 break
+            if starts_next(lineno):
+                # An episode cut off mid-write, then another appended (`hil run` ends the
+                # fragment's line before it appends): the fragment is the cut-off episode's.
+                print(f"ffc-twin: note: {path}: line {lineno} is incomplete (its episode was "
+                      "cut off mid-write before the next one started); left out",
+                      file=sys.stderr)
+                continue
             raise CliError(f"{path}: line {lineno}: not JSON ({e.msg})") from None
         if not isinstance(obj, dict) or "event" not in obj:
             raise CliError(f"{path}: line {lineno}: expected a JSON object with an `event`")
+        if obj["event"] == "end" and starts:
+            starts[-1]["_end"] = obj  # how the episode ended (replay's summary says)
         if obj["event"] == "start":
             starts.append(obj)
         elif obj["event"] == "iteration":
@@ -240,6 +261,28 @@ def _jsonl_records(text, path):
             rows.append((lineno, cells, test, obj["iteration"], obj["action"],
                          obj["perception"], actual, {k: obj.get(k) for k in RECORDED}))
     return header, rows, starts
+
+
+def _say_episode_ends(summary, starts, order):
+    """How a hil log's episodes ended, from their end events: a fault or a cut-off episode is
+    replayed up to where it stopped and counts under "without stop", so say which they were;
+    an episode with no iteration has nothing to replay (its number is kept in the CSV)."""
+    ends = [start.get("_end") for start in starts]
+    groups = {
+        "episodes_ended_by_fault": [i for i, e in enumerate(ends, 1)
+                                    if e and e.get("outcome") == "fault"],
+        "episodes_without_end": [i for i, (st, e) in enumerate(zip(starts, ends, strict=True), 1)
+                                 if st and not e],
+        "episodes_without_iterations": [i for i in range(1, len(starts) + 1)
+                                        if f"episode {i}" not in order],
+    }
+    words = {"episodes_ended_by_fault": "ended by a fault (replayed up to it)",
+             "episodes_without_end": "have no end event (cut off: replayed up to the cut)",
+             "episodes_without_iterations": "have no iteration (not replayed)"}
+    for key, found in groups.items():
+        summary[key] = found
+        if found:
+            print(f"  episode(s) {', '.join(map(str, found))} {words[key]}")
 
 
 def replay(tests, order, policy, policy_for=None):
@@ -497,6 +540,8 @@ def run(args) -> int:
     shown = ("settings per episode, below" if len(distinct) > 1
              else f"γ = {st.gamma:g}, α = {st.alpha:g}")
     print(f"replayed {s['tests']} tests, {s['rows']} rows with {who} ({shown}) -> {args.out}")
+    if per_episode is not None:
+        _say_episode_ends(s, starts, order)
     if len(distinct) > 1:
         for i, (e, variant) in enumerate(per_episode, start=1):
             counts = e.describe()["counts"]

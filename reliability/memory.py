@@ -18,6 +18,7 @@ A policy is driven the same way by the matrix tier (`reliability.algorithm1`), t
 
 import json
 import math
+import re
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
@@ -298,15 +299,33 @@ def policy_from_scenario(name: str, scenario, **kwargs):
 
 
 # --- perception counts files ------------------------------------------------------------------
+# Keys a counts JSON may hold: `perception export`'s document and `perception evaluate --json`'s
+# line (whose "confusion" is the same counts). Any other key is refused: a misspelt "alpha" or
+# "smoothing" would otherwise be ignored in silence.
+_EXPORT_KEYS = {"statuses", "counts", "probabilities", "n_series", "model", "smoothing",
+                "accuracy", "source", "data", "split"}
+_EVALUATE_KEYS = {"n", "accuracy", "confusion", "repaired_nan", "statuses", "per_class_accuracy",
+                  "macro_f1", "padded", "duplicates_dropped", "misclassified", "model", "split",
+                  "in_training_split", "sessions_not_trained_on"}
+
+
 def load_counts_file(path, n: int = 3):
     """(matrix_source, kind) from a `perception export` JSON or a plain (2n+1)² CSV of counts.
 
     Returns ("counts", array) or ("probabilities", array); errors name the file and the line.
+    Counts must be whole numbers >= 0. An export's own `smoothing` (the pseudo-counts it added
+    to every cell of its probabilities) is applied to its counts, so the memory reads the
+    matrix the file states (memory.alpha then adds its own on top); a file whose counts and
+    probabilities disagree is refused.
     """
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"counts file not found: {p}")
-    text = p.read_text(encoding="utf-8-sig")
+    try:
+        text = p.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise bf.FilterError(f"{p}: not UTF-8 text ({e.reason} at byte {e.start}): not a counts "
+                             "file") from None
     size = 2 * n + 1
     if p.suffix.lower() == ".json" or text.lstrip().startswith("{"):
         try:
@@ -315,14 +334,37 @@ def load_counts_file(path, n: int = 3):
             raise bf.FilterError(f"{p}: line {e.lineno}: not valid JSON ({e.msg})") from None
         if not isinstance(data, dict):
             raise bf.FilterError(f"{p}: expected a JSON object with 'counts' or 'probabilities'")
+        unknown = sorted(set(data) - _EXPORT_KEYS - _EVALUATE_KEYS)
+        if unknown:
+            raise bf.FilterError(f"{p}: unknown key(s) {unknown} (a counts file holds "
+                                 "`perception export`'s keys: counts, probabilities, statuses, "
+                                 "smoothing, ...; memory settings go in the scenario)")
         statuses = data.get("statuses")
-        if statuses is not None and list(statuses) != list(range(-n, n + 1)):
+        if statuses is not None and (not isinstance(statuses, list)
+                                     or statuses != list(range(-n, n + 1))):
             raise bf.FilterError(f"{p}: 'statuses' = {statuses} must be {list(range(-n, n + 1))}")
+        smoothing = data.get("smoothing", 0.0)
+        if isinstance(smoothing, bool) or not isinstance(smoothing, (int, float)) or \
+                not (math.isfinite(smoothing) and smoothing >= 0):
+            raise bf.FilterError(f"{p}: 'smoothing' = {smoothing!r} must be a number >= 0")
+        probs = data.get("probabilities")
         # "confusion" is `perception evaluate`'s name for the same counts (rows = true status).
-        for key, kind in (("counts", "counts"), ("confusion", "counts"),
-                          ("probabilities", "probabilities")):
+        for key in ("counts", "confusion"):
             if data.get(key) is not None:
-                return kind, _matrix_of(data[key], f"{p}: '{key}'", size)
+                counts = _counts_of(data[key], f"{p}: '{key}'", size)
+                if probs is not None:
+                    stated = _matrix_of(probs, f"{p}: 'probabilities'", size)
+                    smoothed = counts + smoothing
+                    rows = smoothed.sum(axis=1, keepdims=True)
+                    with np.errstate(invalid="ignore", divide="ignore"):
+                        implied = smoothed / rows
+                    if not np.allclose(np.where(rows > 0, implied, stated), stated, atol=1e-6):
+                        raise bf.FilterError(
+                            f"{p}: its '{key}' and 'probabilities' disagree (the probabilities "
+                            f"are not the counts + smoothing {smoothing:g}, row-normalised)")
+                return "counts", counts + smoothing
+        if probs is not None:
+            return "probabilities", _matrix_of(probs, f"{p}: 'probabilities'", size)
         raise bf.FilterError(f"{p}: has neither 'counts' (or 'confusion') nor 'probabilities'")
     rows = []
     for lineno, line in enumerate(text.splitlines(), start=1):
@@ -332,13 +374,31 @@ def load_counts_file(path, n: int = 3):
         try:
             rows.append([float(c) for c in cells])
         except ValueError:
-            if not rows and lineno == 1:
+            if not rows and lineno == 1 and not _NUMBERS_ONLY.fullmatch(line.strip()):
                 continue  # a header line
-            raise bf.FilterError(f"{p}: line {lineno}: not a row of numbers: {line!r}") from None
+            raise bf.FilterError(f"{p}: line {lineno}: not a row of comma-separated numbers: "
+                                 f"{line!r}") from None
         if len(rows[-1]) != size:
             raise bf.FilterError(
                 f"{p}: line {lineno}: {len(rows[-1])} values, expected {size} (2n+1, n = {n})")
-    return "counts", _matrix_of(rows, str(p), size)
+    return "counts", _counts_of(rows, str(p), size)
+
+
+# A line of numbers separated by blanks is a mis-separated row, not a header.
+_NUMBERS_ONLY = re.compile(r"[-+0-9.eE]+(?:\s+[-+0-9.eE]+)+")
+
+
+def _counts_of(value, where, size):
+    """A square counts matrix of whole numbers >= 0 (a probability or a `true` where counts
+    belong changes every figure)."""
+    if any(isinstance(v, bool) for v in np.ravel(np.asarray(value, dtype=object))):
+        raise bf.FilterError(f"{where}: counts must be numbers, got true/false")
+    arr = _matrix_of(value, where, size)
+    finite = np.isfinite(arr)
+    if finite.all() and (arr >= 0).all() and not np.allclose(arr, np.round(arr)):
+        raise bf.FilterError(f"{where}: counts must be whole numbers (how many series were read "
+                             "as each status); probabilities go under 'probabilities'")
+    return arr
 
 
 def _matrix_of(value, where, size):

@@ -6,7 +6,10 @@ replay all produce these, so the study store, the report and the iteration table
 
 import dataclasses as dc
 
-OUTCOMES = ("correct_stop", "false_stop", "no_stop", "fault")
+# "unverified_stop": a stop on hardware that reports no ground truth (a real rig), where the
+# belief cannot tell a correct stop from a false one; studies never produce it.
+OUTCOMES = ("correct_stop", "false_stop", "no_stop", "fault", "unverified_stop")
+UNVERIFIED_STOP = "unverified_stop"
 # true_status of an iteration on hardware that reports no ground truth (real rig).
 UNKNOWN_STATUS = -99
 

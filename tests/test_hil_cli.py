@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -147,3 +148,62 @@ def test_simulate_cli_prints_the_table_and_json(capsys):
     assert rc in (0, 1)
     assert record["insertions"] == len(record["iterations"]) >= 1
     assert "outcome:" in out
+
+
+@pytest.mark.parametrize("content, message", [
+    ("[1, 2]", "not a ready file of `hil emulator` (a JSON object with serial, arm_port, host, "
+               "pid), got list"),
+    ("null", "got NoneType"),
+    ('{"serial": 5, "arm_port": 30010, "host": "127.0.0.1"}', "`serial` must be text, got 5"),
+    ('{"serial": "/dev/null", "arm_port": 30999.7, "host": "127.0.0.1"}',
+     "`arm_port` must be an integer, got 30999.7"),
+])
+def test_hil_run_refuses_a_malformed_ready_file(tmp_path, capsys, content, message):
+    ready = tmp_path / "ready.json"
+    ready.write_text(content)
+    assert main(["hil", "run", "--emulator-info", str(ready)]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_hil_run_refuses_a_stale_ready_file(tmp_path, capsys):
+    """A ready file left by an emulator that is gone names a pty another process may hold now:
+    opening it switched that terminal to raw mode."""
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    ready = tmp_path / "ready.json"
+    ready.write_text(json.dumps({"serial": "/dev/null", "arm_port": 30010, "host": "127.0.0.1",
+                                 "pid": gone.pid}))
+    assert main(["hil", "run", "--emulator-info", str(ready)]) == 2
+    err = capsys.readouterr().err
+    assert f"its emulator (pid {gone.pid}) is not running: a stale file" in err
+
+
+def test_hil_run_refuses_a_log_it_cannot_write(tmp_path, capsys):
+    """Refused before the model loads or the arm moves (a traceback before). The tests run as
+    root, which writes anywhere: a folder in the log's place stands for an unwritable file."""
+    folder = tmp_path / "a_folder.jsonl"
+    folder.mkdir()
+    scenario = tmp_path / "s.yaml"
+    scenario.write_text(f"Default:\n  hardware: {{log_file: {folder}}}\n")
+    assert main(["hil", "run", "--scenario", str(scenario)]) == 2
+    err = capsys.readouterr().err
+    assert f"--log / hardware.log_file {folder}: cannot write" in err, err
+
+
+def test_view_refuses_a_non_loopback_host_without_allow_remote(capsys):
+    assert main(["view", "--station-only", "--host", "0.0.0.0", "--duration", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "--host: refusing to listen on '0.0.0.0': not a loopback address" in err
+    assert "--allow-remote" in err
+
+
+def test_the_emulator_removes_its_ready_file_on_exit(tmp_path, published_data):
+    from twin.hil_emulator import EmulatorProcess
+
+    with EmulatorProcess(["--data", published_data / "offset_sweep", "--port", "0",
+                          "--serial-link", ""], tmp_path) as emu:
+        assert emu.ready_file.exists()
+    deadline = time.monotonic() + 10
+    while emu.ready_file.exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not emu.ready_file.exists()

@@ -174,3 +174,66 @@ def test_twin_hil_episode_ends_in_correct_stop(tmp_path, twin_classifier):
     assert record.outcome == "correct_stop", format_iteration_table(record)
     assert record.iterations[0].true_status == 2
     assert record.iterations[-1].true_status == 0
+
+
+@pytest.mark.slow
+def test_any_failure_mid_episode_lifts_the_tool_and_ends_the_log(tmp_path, published_data,
+                                                                replay_classifier, monkeypatch):
+    """A failure the drivers do not see (here the log's disk filling up as the first stroke is
+    logged) raised a traceback with no stop or lift sent and no end line."""
+    from twin import episode
+
+    real_write = episode._LogWriter.write
+    fired = []
+
+    def write(self, obj):
+        if obj.get("event") == "iteration" and not fired:
+            fired.append(1)
+            raise OSError(28, "No space left on device")
+        real_write(self, obj)
+
+    monkeypatch.setattr(episode._LogWriter, "write", write)
+    with EmulatorProcess(["--data", published_data / "offset_sweep", "--offset", "1.1",
+                          *FAST], tmp_path) as emu:
+        s = hil_scenario(emu.info, tmp_path)
+        record = episode.run_hardware_episode(s, "with_memory", classifier=replay_classifier)
+        cmds = [e["cmd"] for e in emu.events("cmd")]
+    assert record.outcome == "fault"
+    assert "hardware episode failed: OSError: [Errno 28] No space left on device" in record.fault
+    assert "tool lifted" in record.fault  # the retreat was confirmed reached
+    assert "stop" in cmds and cmds[cmds.index("stop") + 1:].count("move_to") >= 1
+    assert read_log(tmp_path / "hil.jsonl")[-1]["event"] == "end"
+
+
+def test_signals_are_held_while_an_episode_retreats_and_ends_its_log():
+    """A second Ctrl-C during the retreat left the tool in the slot: SIGINT and SIGTERM wait
+    for the block's end, and are reported after it."""
+    import os
+    import signal
+
+    from twin.episode import _signals_deferred
+
+    with _signals_deferred() as late:
+        os.kill(os.getpid(), signal.SIGINT)
+        os.kill(os.getpid(), signal.SIGTERM)
+        done = True
+    assert done and late == [signal.SIGINT, signal.SIGTERM]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_sigterm_and_a_stop_without_ground_truth_are_named():
+    from reliability.records import UNKNOWN_STATUS, IterationRecord
+    from twin.cli import Terminated
+    from twin.controller import ControllerLog
+    from twin.episode import OUTCOME_TEXT, _interruption, _outcome
+
+    assert _interruption(Terminated()) == "terminated (SIGTERM)"
+    assert _interruption(KeyboardInterrupt()) == "interrupted by the user"
+    # A real rig reports no ground truth: a stop's estimate is always M, so it is unverified,
+    # not "correct_stop" (the JSON and the log said correct).
+    rows = [IterationRecord(iteration=0, action=0, true_status=UNKNOWN_STATUS,
+                            true_offset_mm=float("nan"), perception=0, estimate=0,
+                            reliability=0.9995, inserted=-1, stop=True)]
+    log = ControllerLog(stopped=True, done=True)
+    assert _outcome(log, rows) == ("unverified_stop", "")
+    assert "unverified" in OUTCOME_TEXT["unverified_stop"]

@@ -400,3 +400,15 @@ def test_a_stroke_that_saw_no_contact_is_a_sensor_fault_not_perceived():
         "hardware: {min_stroke_samples: 0, min_sample_fraction: 0}")
     assert run_stroke(1, [b"", b"", b""]).seq == 0
     assert "stroke 1 recorded no samples" in sensor.fault_message(ctx)
+
+
+def test_cr_only_lines_are_samples_and_an_unterminated_stream_is_garbled():
+    """A CR-only device's lines are samples; bytes that never end a line (a wrong baud rate)
+    are a garbled stream, not "stalled: no sample" while data pours in."""
+    sensor, ctx, run_stroke = scripted_tactile_driver(
+        "hardware: {min_stroke_samples: 0, min_stroke_peak_counts: 0}")
+    stroke = run_stroke(1, [b"", b"120 -80 40\r121 -78 43\r\n", b"122 -80 40\r"])
+    np.testing.assert_allclose(stroke.counts, [[0, 0, 0], [1, 2, 3], [2, 0, 0]])
+    run_stroke(2, [b"", b"\x8f\x13" * 600, b""])
+    message = sensor.fault_message(ctx)
+    assert "garbled stream: 1200 bytes without a line end" in message, message

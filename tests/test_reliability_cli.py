@@ -260,3 +260,30 @@ def test_replay_of_episodes_with_different_settings_shows_each(tmp_path, capsys)
     assert "episode 2: without_memory, γ = 0.999, α = 0," in cap.out
     rep = json.loads(cap.out.strip().splitlines()[-1])
     assert [e["alpha"] for e in rep["episode_settings"]] == [0.5, 0.0]
+
+
+def test_an_episode_appended_after_a_cut_off_one_replays_both(tmp_path, capsys):
+    """`hil run` ends a cut-off last line before it appends (the new episode was unreplayable:
+    "line N: not JSON"); replay leaves the fragment out, says which episodes ended how."""
+    from twin.episode import _LogWriter
+
+    log = _hil_log(tmp_path, "without_memory", [(0, 1, 1, None, False)],
+                   cut='{"event": "iteration", "iter')
+    first = log.read_text().splitlines()[0]
+    writer = _LogWriter(str(log))
+    writer.write(json.loads(first))
+    writer.write({"event": "iteration", "iteration": 0, "action": 0, "perception": 0,
+                  "estimate": 0, "reliability": None, "stop": True, "true_status": -99})
+    writer.write({"event": "end", "outcome": "unverified_stop", "insertions": 1, "fault": ""})
+    writer.write(json.loads(first))  # a third episode that faulted before its first stroke
+    writer.write({"event": "end", "outcome": "fault", "insertions": 0, "fault": "arm link"})
+    writer.close()
+    assert main(["reliability", "replay", "--log", str(log), "--out", str(tmp_path / "o.csv"),
+                 "--json"]) == 0
+    cap = capsys.readouterr()
+    rep = json.loads(cap.out.strip().splitlines()[-1])
+    assert "line 3 is incomplete (its episode was cut off mid-write" in cap.err
+    assert rep["tests"] == 2 and rep["stopped_tests"] == 1
+    assert rep["episodes_without_end"] == [1] and rep["episodes_ended_by_fault"] == [3]
+    assert rep["episodes_without_iterations"] == [3]
+    assert "episode(s) 3 have no iteration (not replayed)" in cap.out

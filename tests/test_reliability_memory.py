@@ -185,3 +185,47 @@ def test_batch_is_seeded_and_consistent_with_records():
 def test_batch_rejects_bad_initial_status():
     with pytest.raises(bf.FilterError, match="initial status 4"):
         run_matrix_episodes(MemoryModule(M), np.array([0, 4]), np.random.default_rng(0))
+
+
+def test_an_exports_own_smoothing_is_the_matrix_the_memory_reads(tmp_path):
+    """`perception export --smoothing 1` states probabilities from counts + 1; the memory used
+    the bare counts (and refused an export whose empty row the smoothing had filled)."""
+    from perception.export import perception_matrix, write_matrix
+
+    f = write_matrix(perception_matrix(bf.STUDY_COUNTS, smoothing=1.0), tmp_path / "s1.json")
+    doc = json.loads(f.read_text())
+    np.testing.assert_allclose(matrix_from_file(f), doc["probabilities"], atol=1e-12)
+    np.testing.assert_allclose(matrix_from_file(f, alpha=0.5),
+                               bf.matrix_from_counts(np.asarray(bf.STUDY_COUNTS) + 1.0, 0.5))
+    rows = np.asarray(bf.STUDY_COUNTS).copy()
+    rows[3] = 0
+    g = write_matrix(perception_matrix(rows, smoothing=0.5), tmp_path / "empty_row.json")
+    np.testing.assert_allclose(matrix_from_file(g)[3], np.full(7, 1 / 7))
+
+
+@pytest.mark.parametrize("doc, message", [
+    ({"counts": bf.STUDY_COUNTS.tolist(), "probabilities": np.full((7, 7), 1 / 7).tolist()},
+     "its 'counts' and 'probabilities' disagree"),
+    ({"counts": bf.STUDY_COUNTS.tolist(), "alpah": 0.5}, r"unknown key\(s\) \['alpah'\]"),
+    ({"counts": M.tolist()}, "'counts': counts must be whole numbers"),
+    ({"counts": [[True] * 7] * 7}, "counts must be numbers, got true/false"),
+    ({"counts": bf.STUDY_COUNTS.tolist(), "statuses": 5}, "'statuses' = 5 must be"),
+    ({"counts": bf.STUDY_COUNTS.tolist(), "smoothing": -1}, "'smoothing' = -1 must be"),
+])
+def test_counts_files_that_would_change_every_figure_are_refused(tmp_path, doc, message):
+    f = tmp_path / "c.json"
+    f.write_text(json.dumps(doc))
+    with pytest.raises(bf.FilterError, match=message):
+        matrix_from_file(f)
+
+
+def test_counts_files_that_are_not_comma_separated_text_are_named(tmp_path):
+    spaced = tmp_path / "spaced.csv"
+    spaced.write_text("\n".join(" ".join(map(str, r)) for r in bf.STUDY_COUNTS) + "\n")
+    with pytest.raises(bf.FilterError, match=r"spaced\.csv: line 1: not a row of "
+                                             r"comma-separated numbers"):
+        matrix_from_file(spaced)
+    binary = tmp_path / "binary.csv"
+    binary.write_bytes(b"\xff\xfe\x00\x01")
+    with pytest.raises(bf.FilterError, match=r"binary\.csv: not UTF-8 text"):
+        matrix_from_file(binary)

@@ -95,6 +95,8 @@ def test_unknown_scenario_name(tmp_path):
     ("random_seed: -1", "random_seed"),
     ("regions: {edges_mm: [-.inf, .inf]}", "regions.edges_mm"),
     ("memory: {actuation_sigma_mm: .inf}", "memory.actuation_sigma_mm"),
+    ("memory: {actuation_sigma_mm: 50}", "memory.actuation_sigma_mm` = 50.0: must not exceed "
+                                          "the workspace width 3.838 mm"),
     ("memory: {boundary: wrap}", "memory.boundary"),
     ("study: {offset_margin_mm: .inf}", "study.offset_margin_mm"),
     ("study: {offset_range_mm: [-.inf, 1.0]}", "study.offset_range_mm"),

@@ -321,7 +321,7 @@ def test_a_stopped_study_keeps_its_units_and_says_so(tmp_path, how):
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-    assert proc.returncode == (1 if how == "worker_killed" else 130), err
+    assert proc.returncode == (1 if how == "worker_killed" else 143), err  # 128 + SIGTERM
     assert "--resume" in err and "Traceback" not in err and "ForkPoolWorker" not in err
     if how == "worker_killed":
         assert "a study worker process died" in err

@@ -118,9 +118,16 @@ def sigterm_handler(pid: int):
             signal.signal(signum, signal.SIG_DFL)
             os.kill(os.getpid(), signum)
             return
-        raise KeyboardInterrupt
+        raise Terminated()
 
     return handle
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where Ctrl-C raises KeyboardInterrupt (so every command's cleanup runs);
+    the command then exits 143 (128 + SIGTERM), not 130."""
+
+    signum = 15  # signal.SIGTERM on every POSIX system
 
 
 def main(argv=None) -> int:
@@ -148,7 +155,11 @@ def _run(args) -> int:
     except CliError as e:
         print(f"ffc-twin: error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
+        # An episode re-raises the interrupt that ended it with `terminated` set.
+        if isinstance(e, Terminated) or getattr(e, "terminated", False):
+            print("ffc-twin: terminated (SIGTERM)", file=sys.stderr)
+            return 143
         print("ffc-twin: interrupted", file=sys.stderr)
         return 130
     except Exception as e:

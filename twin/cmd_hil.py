@@ -68,7 +68,8 @@ def add_arguments(parser):
     add_scenario_arguments(run)
     run.add_argument("--no-memory", action="store_true", help="the study's no-memory baseline")
     run.add_argument("--emulator-info", metavar="FILE", default=None,
-                     help="ready file of `hil emulator`: takes the serial device and arm port")
+                     help="ready file of `hil emulator`: takes the serial device, arm port "
+                          "and host (refused when its emulator is no longer running)")
     run.add_argument("--sensor-device", default=None, help="override hardware.sensor_device")
     run.add_argument("--arm-port", type=port_type, default=None,
                      help="override hardware.arm_port")
@@ -116,34 +117,76 @@ def _run_emulator(args) -> int:
         raise CliError(f"hil emulator: {e}") from e
     emu.install_signal_handlers(emulator)
 
+    written = []
+
     def ready(info):
         if args.ready_file:
-            emu.write_ready_file(args.ready_file, info)
+            try:
+                emu.write_ready_file(args.ready_file, info)
+            except OSError as e:
+                raise CliError(f"--ready-file {args.ready_file}: cannot write ({e})") from None
+            written.append(Path(args.ready_file))
         print(json.dumps(info), flush=True)
 
     try:
         emulator.serve(max_seconds=args.max_seconds, ready=ready)
     finally:
         emulator.close()
+        # A ready file left behind names a pty that another process may hold later.
+        for path in written:
+            path.unlink(missing_ok=True)
     return 0
+
+
+def _read_ready_file(path: Path) -> dict:
+    """The serial device, arm port and host of a `hil emulator` ready file, checked: the right
+    types, and its emulator still running (a stale file's pty may belong to another process
+    now: opening it would take over that terminal)."""
+    import os
+
+    where = f"--emulator-info {path}"
+    try:
+        info = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise CliError(f"{where}: not a ready file of `hil emulator`: {e}") from None
+    if not isinstance(info, dict):
+        raise CliError(f"{where}: not a ready file of `hil emulator` (a JSON object with serial, "
+                       f"arm_port, host, pid), got {type(info).__name__}")
+    kinds = {"serial": str, "arm_port": int, "host": str, "pid": int}
+    for key, kind in kinds.items():
+        value = info.get(key)
+        if key == "pid" and value is None:
+            continue  # written by hand (the emulator always writes its pid)
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise CliError(f"{where}: `{key}` must be {'an integer' if kind is int else 'text'}, "
+                           f"got {value!r}")
+    try:
+        if info.get("pid") is not None:
+            os.kill(info["pid"], 0)
+    except ProcessLookupError:
+        raise CliError(f"{where}: its emulator (pid {info['pid']}) is not running: a stale file "
+                       "(start the emulator again)") from None
+    except PermissionError:
+        pass  # another user's live process
+    return info
 
 
 def _run_episode(args) -> int:
     import dataclasses as dc
 
-    from twin.episode import EpisodeInterrupted, format_iteration_table, run_hardware_episode
+    from twin.episode import (
+        EpisodeInterrupted,
+        EpisodeLogError,
+        format_iteration_table,
+        run_hardware_episode,
+    )
 
     scenario = load_scenario_from_args(args)
     h = scenario.hardware
     if args.emulator_info:
-        path = Path(args.emulator_info)
-        try:
-            info = json.loads(path.read_text())
-            h = dc.replace(h, sensor_device=info["serial"], arm_port=int(info["arm_port"]),
-                           arm_host=info["host"])
-        except (OSError, ValueError, KeyError) as e:
-            raise CliError(f"--emulator-info {path}: not a ready file of `hil emulator`: {e}") \
-                from e
+        info = _read_ready_file(Path(args.emulator_info))
+        h = dc.replace(h, sensor_device=info["serial"], arm_port=info["arm_port"],
+                       arm_host=info["host"])
     if args.sensor_device is not None:
         h = dc.replace(h, sensor_device=args.sensor_device)
     if args.arm_port is not None:
@@ -161,12 +204,18 @@ def _run_episode(args) -> int:
                                 ("--arm-port", args.arm_port)) if v is not None]
         raise CliError(f"{e}" + (f" (set by {', '.join(given)})" if given else "")) from None
     if h.log_file:
-        # Made before the model loads and the arm moves, so a bad folder fails first.
+        # Made and opened before the model loads and the arm moves, so a bad path fails first.
         try:
             Path(h.log_file).parent.mkdir(parents=True, exist_ok=True)
         except OSError as e:
             raise CliError(f"--log / hardware.log_file {h.log_file}: cannot make its folder "
                            f"({e})") from None
+        try:
+            with open(h.log_file, "a"):
+                pass
+        except OSError as e:
+            raise CliError(f"--log / hardware.log_file {h.log_file}: cannot write ({e})") \
+                from None
     variant = "without_memory" if args.no_memory else "with_memory"
     from perception.model import ModelError
 
@@ -174,6 +223,8 @@ def _run_episode(args) -> int:
         record = run_hardware_episode(scenario, variant)
     except ModelError as e:
         raise CliError(f"perception model: {e}") from e
+    except EpisodeLogError as e:
+        raise CliError(f"--log / {e}") from None
     except EpisodeInterrupted as e:
         print(format_iteration_table(e.record), flush=True)
         raise

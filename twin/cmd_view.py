@@ -37,7 +37,10 @@ def add_arguments(parser):
     parser.add_argument("--variant", default="with_memory",
                         help="controller variant: with_memory (default), without_memory, ...")
     parser.add_argument("--host", default="127.0.0.1",
-                        help="address to serve on (default 127.0.0.1, loopback only)")
+                        help="address to serve on (default 127.0.0.1; a non-loopback address "
+                             "needs --allow-remote: the page drives the twin)")
+    parser.add_argument("--allow-remote", action="store_true",
+                        help="serve on a non-loopback --host (every interface for 0.0.0.0)")
     parser.add_argument("--port", type=int, default=None,
                         help="meshcat port (default: first free from 7000); a busy one moves "
                              "to the next free port, and says so")
@@ -58,6 +61,12 @@ def add_arguments(parser):
 
 
 def _check_args(args, scenario):
+    from twin.hil_emulator import EmulatorError, check_bind_address
+
+    try:
+        check_bind_address(args.host, args.allow_remote)
+    except EmulatorError as e:
+        raise CliError(f"--host: {str(e).replace('hardware.allow_remote / ', '')}") from None
     if not math.isfinite(args.offset) or abs(args.offset) > scenario.arm.max_lateral_mm:
         raise CliError(f"--offset {args.offset}: must be a finite number of mm within "
                        f"±{scenario.arm.max_lateral_mm} (arm.max_lateral_mm)")
@@ -253,7 +262,8 @@ def run(args) -> int:
     try:
         meshcat = StartMeshcat(host=args.host, port=args.port, stream=sys.stdout)
     except (RuntimeError, ValueError) as e:
-        raise CliError(f"meshcat: {e}") from None
+        raise CliError(f"meshcat on --host {args.host} --port {args.port or 'auto'}: {e}") \
+            from None
     url = meshcat.web_url()
     print(f"meshcat: serving the twin at {url} (Ctrl-C to stop)", flush=True)
     controls = OperatorControls(meshcat, scenario.memory.gamma_target)

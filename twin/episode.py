@@ -10,12 +10,17 @@ controller to `twin.hardware.MakeHardwareStation`, paced to wall clock, writing 
 
 Outcomes: a stop with the FFC truly in M is `correct_stop`, elsewhere `false_stop`; K =
 `memory.max_iterations` strokes without a stop is `no_stop`; an arm/sensor/simulation fault is
-`fault` (with the message naming it).
+`fault` (with the message naming it); a stop on hardware that reports no ground truth (a real
+rig) is `unverified_stop`: the belief always says M at a stop, so it cannot tell.
 """
 
+import contextlib
 import dataclasses as dc
 import json
 import math
+import signal
+import sys
+import threading
 import time
 
 import numpy as np
@@ -23,6 +28,7 @@ from pydrake.systems.framework import EventStatus, LeafSystem
 
 from reliability.records import (
     UNKNOWN_STATUS,
+    UNVERIFIED_STOP,
     EpisodeRecord,
     IterationRecord,
     classify_outcome,
@@ -172,8 +178,10 @@ def _outcome(log, rows, extra_fault: str = ""):
         return "fault", (extra_fault or log.fault)
     if log.stopped:
         final = rows[-1].true_status if rows else 0
-        if final == UNKNOWN_STATUS:  # no ground truth: classified by the controller's belief
-            return classify_outcome(True, rows[-1].estimate), ""
+        if final == UNKNOWN_STATUS:
+            # No ground truth (a real rig): a stop's estimate is always M, so the belief cannot
+            # tell a correct stop from a false one.
+            return UNVERIFIED_STOP, ""
         return classify_outcome(True, final), ""
     return classify_outcome(False, 0), ""
 
@@ -231,6 +239,12 @@ class _LogWriter:
         self.path = path
         self.written = 0
         self._f = open(path, "a") if path else None  # noqa: SIM115
+        if self._f is not None and self._f.tell() > 0:
+            with open(path, "rb") as f:
+                f.seek(-1, 2)
+                cut = f.read(1) not in (b"\n", b"\r")
+            if cut:  # the last episode was cut off mid-line: end that line, keep this one whole
+                self._f.write("\n")
 
     def write(self, obj):
         if self._f is not None:
@@ -308,8 +322,11 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
     simulator.set_target_realtime_rate(h.target_realtime_rate)
     seq = sequencer_of(controller)
     _, arm = hardware_drivers(station)
-    writer = _LogWriter(h.log_file)
-    writer.write(start_event(scenario, variant, model))
+    try:  # before the links open: nothing has moved
+        writer = _LogWriter(h.log_file)
+        writer.write(start_event(scenario, variant, model))
+    except OSError as e:
+        raise EpisodeLogError(f"hardware.log_file {h.log_file}: cannot write ({e})") from None
     done_port = controller.GetOutputPort(CONTROLLER_DONE)
 
     def truth_now(root):
@@ -333,54 +350,106 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
     per_cycle = 3 * h.motion_timeout + 3 * h.read_timeout
     t_max = scenario.memory.max_iterations * per_cycle + 10.0
     fault = ""
-    interrupted = False
+    interrupted = None  # the KeyboardInterrupt (Ctrl-C, or the CLI's SIGTERM) that ended it
+    lift = False  # a failure mid-episode that the drivers did not see (they lift on their own)
     try:
-        try:
-            simulator.Initialize()
-            simulator.AdvanceTo(t_max)
-        except HardwareError as e:
-            fault = str(e)
-        except RuntimeError as e:
-            fault = f"hardware episode failed: {e}"
-        except KeyboardInterrupt:
+        simulator.Initialize()
+        simulator.AdvanceTo(t_max)
+    except HardwareError as e:  # raised only while connecting: nothing has moved yet
+        fault = str(e)
+    except RuntimeError as e:
+        fault, lift = f"hardware episode failed: {e}", True
+    except KeyboardInterrupt as e:
+        interrupted = e
+    except Exception as e:  # anything else (a log write on a full disk, a driver bug)
+        fault, lift = f"hardware episode failed: {type(e).__name__}: {e}", True
+    # The retreat, the log's end and closing the links run to the end: a second Ctrl-C during
+    # the retreat once left the tool in the slot with the log unfinished.
+    with _signals_deferred() as late:
+        if interrupted is not None:
             # Ctrl-C mid-cycle: the arm may be descending. Retreat as a fault does, log the end,
             # then let the interrupt through.
-            interrupted = True
-            fault = f"interrupted by the user; {arm.abort(arm.GetMyContextFromRoot(root))}"
-        log = seq.get_log(seq.GetMyContextFromRoot(root))
-        code, message = hardware_fault(station, root)
-        if not fault and code != ErrorCode.OK:
-            fault = message
-        if not fault and not log.done:
-            fault = f"episode not finished within {t_max:.0f} s"
-        rows = _records(log, truth_now(root), scenario)
-        monitor(root)  # rows recorded on the last step
-        outcome, why = _outcome(log, rows, fault)
-    finally:
-        close_hardware(station)
-    # the initial offset is known only where the hardware reports ground truth (emulator)
-    initial = rows[0].true_offset_mm if rows else math.nan
-    record = EpisodeRecord(variant=variant, initial_offset_mm=initial, seed=scenario.random_seed,
-                           outcome=outcome, insertions=len(rows), iterations=rows, fault=why)
-    writer.write({"event": "end", "outcome": record.outcome, "insertions": record.insertions,
-                  "fault": record.fault, "wall": time.time()})
-    writer.close()
-    if interrupted:
-        raise EpisodeInterrupted(record)
+            fault = f"{_interruption(interrupted)}; {arm.abort(arm.GetMyContextFromRoot(root))}"
+        elif lift:
+            fault = f"{fault}; {arm.abort(arm.GetMyContextFromRoot(root))}"
+        rows, outcome, why = [], "fault", fault
+        try:
+            log = seq.get_log(seq.GetMyContextFromRoot(root))
+            code, message = hardware_fault(station, root)
+            if not fault and code != ErrorCode.OK:
+                fault = message
+            if not fault and not log.done:
+                fault = f"episode not finished within {t_max:.0f} s"
+            rows = _records(log, truth_now(root), scenario)
+            monitor(root)  # rows recorded on the last step
+            outcome, why = _outcome(log, rows, fault)
+        except OSError as e:  # the log cannot take the last rows: the episode still ends
+            why = fault or f"hil log {h.log_file}: cannot write ({e})"
+        finally:
+            close_hardware(station)
+        # the initial offset is known only where the hardware reports ground truth (emulator)
+        initial = rows[0].true_offset_mm if rows else math.nan
+        record = EpisodeRecord(variant=variant, initial_offset_mm=initial,
+                               seed=scenario.random_seed, outcome=outcome,
+                               insertions=len(rows), iterations=rows, fault=why)
+        try:
+            writer.write({"event": "end", "outcome": record.outcome,
+                          "insertions": record.insertions, "fault": record.fault,
+                          "wall": time.time()})
+        except OSError as e:
+            print(f"ffc-twin: error: hil log {h.log_file}: cannot write its end ({e}); the "
+                  "episode's rows up to here are in it", file=sys.stderr)
+        finally:
+            writer.close()
+    if interrupted is not None or late:
+        raise EpisodeInterrupted(record, terminated=_is_termination(interrupted, late))
     return record
 
 
-class EpisodeInterrupted(KeyboardInterrupt):
-    """Ctrl-C during a hardware episode, after the tool was lifted and the log closed;
-    `.record` is the episode so far (outcome "fault")."""
+def _interruption(e) -> str:
+    return ("terminated (SIGTERM)" if getattr(e, "signum", None) == signal.SIGTERM
+            else "interrupted by the user")
 
-    def __init__(self, record: EpisodeRecord):
+
+def _is_termination(interrupted, late) -> bool:
+    return getattr(interrupted, "signum", None) == signal.SIGTERM or signal.SIGTERM in late
+
+
+@contextlib.contextmanager
+def _signals_deferred():
+    """SIGINT and SIGTERM held (the list yielded collects them) for the block's duration, in
+    the main thread; elsewhere a no-op (signals only reach the main thread)."""
+    late = []
+    if threading.current_thread() is not threading.main_thread():
+        yield late
+        return
+    previous = {}
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        previous[signum] = signal.signal(signum, lambda n, frame: late.append(n))
+    try:
+        yield late
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
+class EpisodeLogError(RuntimeError):
+    """The hil log cannot be written before the episode starts (nothing has moved)."""
+
+
+class EpisodeInterrupted(KeyboardInterrupt):
+    """Ctrl-C (or SIGTERM: `.terminated`) during a hardware episode, after the tool was lifted
+    and the log closed; `.record` is the episode so far (outcome "fault")."""
+
+    def __init__(self, record: EpisodeRecord, terminated: bool = False):
         super().__init__(record.fault)
         self.record = record
+        self.terminated = terminated
 
 
 OUTCOME_TEXT = {"correct_stop": "correct stop", "false_stop": "FALSE STOP",
-                "no_stop": "no stop within K", "fault": "FAULT"}
+                "no_stop": "no stop within K", "fault": "FAULT",
+                UNVERIFIED_STOP: "stop, unverified (no ground truth: correct or false unknown)"}
 
 
 def format_iteration_table(record: EpisodeRecord) -> str:
@@ -399,7 +468,5 @@ def format_iteration_table(record: EpisodeRecord) -> str:
              else f" from {record.initial_offset_mm:+.3f} mm")
     lines.append(f"outcome: {OUTCOME_TEXT[record.outcome]} after {record.insertions} "
                  f"insertion(s){start} ({record.variant})"
-                 + (f": {record.fault}" if record.fault else "")
-                 + (" [unverified: no ground truth]" if record.iterations and
-                    record.iterations[-1].true_status == UNKNOWN_STATUS else ""))
+                 + (f": {record.fault}" if record.fault else ""))
     return "\n".join(lines)

@@ -48,6 +48,7 @@ station reports its clamp-line frame T instead (`twin.ports`: the lateral x is c
 import dataclasses as dc
 import json
 import math
+import re
 import socket
 import time
 
@@ -353,8 +354,18 @@ class SerialTactileSensor(LeafSystem):
                     f"({device}) or a pad off the FFC; not perceived")
         return ""
 
+    # A sample line is about 20 bytes: this many without a line end is not a slow line but a
+    # stream the driver cannot split (wrong baud rate, another device, no terminator at all).
+    MAX_PENDING = 1024
+
     def _consume(self, s: TactileState, data: bytes, now: float) -> TactileState:
-        *lines, rest = data.split(b"\n")
+        # LF, CRLF or CR-only devices alike; the empty pieces between CR and LF are skipped.
+        *lines, rest = re.split(rb"[\r\n]", data)
+        if len(rest) > self.MAX_PENDING:
+            return self._fail(s, ErrorCode.SENSOR_LINK,
+                              f"garbled stream: {len(rest)} bytes without a line end (a wrong "
+                              f"baud rate, or a device that ends no line: "
+                              f"{bytes(rest[:24])!r}...)")
         samples = list(s.samples)
         raw, have, last, bad, force = s.raw, s.have_sample, s.last_sample_wall, s.bad_lines, s.force
         zero, zero_pending = s.zero, s.zero_pending
@@ -381,7 +392,7 @@ class SerialTactileSensor(LeafSystem):
                 samples.append(tuple(zeroed.tolist()))
                 force = max(force, force_from_counts(zeroed, self._hw.counts_per_newton))
         return dc.replace(s, raw=raw, have_sample=have, last_sample_wall=last, bad_lines=bad,
-                          samples=tuple(samples), force=force, pending=rest[-4096:], zero=zero,
+                          samples=tuple(samples), force=force, pending=rest, zero=zero,
                           zero_pending=zero_pending)
 
     def _CalcCounts(self, context, output):
@@ -554,8 +565,13 @@ class ArmCycleDriver(LeafSystem):
         return dc.replace(s, step=step, motion_id=int(reply["motion_id"]), deadline=deadline,
                           target=tuple(float(v) for v in pose), reached=False)
 
+    LIFT_POLL = 0.02  # s between status polls while waiting for the retreat to be reached
+
     def _lift(self, s: ArmState) -> str:
-        """Stop and retreat to the approach height; '' if the arm answered, else why not."""
+        """Stop and retreat to the approach height, waiting (bounded: the nominal duration plus
+        hardware.motion_timeout) for the controller to report it reached; '' when it did, else
+        why not. A controller that halts when its client disconnects would otherwise leave the
+        tool in the slot after a "lifted" that was only commanded."""
         if self._client is None:
             return "arm link down, no retreat"
         try:
@@ -565,10 +581,19 @@ class ArmCycleDriver(LeafSystem):
             why = check_pose_command(pose, self._hw)
             if why:
                 return f"retreat refused by safety: {why}"
-            self._client.request("move_to", pose=pose, speed=self._s.motion.ascend_speed)
+            speed = self._s.motion.ascend_speed
+            s = self._move(s, pose, speed, ASCEND)
+            wait = s.deadline - time.monotonic()
+            while True:
+                s = self._poll(s)
+                if s.reached:
+                    return ""
+                if time.monotonic() > s.deadline:
+                    return (f"retreat commanded but not confirmed within {wait:.1f} s (the arm "
+                            "never reported it reached): check the tool is out of the slot")
+                time.sleep(self.LIFT_POLL)
         except HardwareError as e:
             return f"retreat failed: {e}"
-        return ""
 
     def _DoStep(self, context, state):
         s = self._get(context)

@@ -45,8 +45,12 @@ def check_bind_address(host: str, allow_remote: bool) -> None:
         return
     try:
         infos = socket.getaddrinfo(host, None)
+    except OSError as e:
+        raise EmulatorError(f"cannot listen on {host!r}: the name does not resolve ({e})") \
+            from None
+    try:
         loop = all(ipaddress.ip_address(i[4][0]).is_loopback for i in infos)
-    except (OSError, ValueError):
+    except ValueError:
         loop = False
     if not loop:
         raise EmulatorError(
