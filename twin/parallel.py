@@ -68,22 +68,41 @@ def imap_unordered(fn, tasks, workers: int, *, initializer=None, initargs=(), wi
                 return
 
     finished = False
+    died = f"a {what} process died (killed, or out of memory?)"
     try:
         fill()
         while pending:
-            done, pending = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
+            done, pending = cf.wait(pending, timeout=LIVENESS_POLL_S,
+                                    return_when=cf.FIRST_COMPLETED)
+            if not done:
+                # The executor sees a dead worker only when its manager thread is free; one
+                # killed while sending a result leaves the manager reading the rest of that
+                # message for ever (1 run in 6 hung so), so look at the processes too.
+                if _a_worker_died(ex):
+                    raise WorkerDied(died)
+                continue
             # The finished results first: a failed task's error then loses none of them.
             for fut in sorted(done, key=lambda f: f.exception() is not None):
                 yield fut.result()
             fill()
         finished = True
     except BrokenProcessPool:
-        raise WorkerDied(f"a {what} process died (killed, or out of memory?)") from None
+        raise WorkerDied(died) from None
     finally:
         if finished:
             ex.shutdown(wait=True)
         else:  # interrupted, broken or abandoned: stop now, do not wait for running tasks
             _kill_executor(ex)
+
+
+LIVENESS_POLL_S = 0.5  # s between looks at the worker processes while no task finishes
+
+
+def _a_worker_died(ex) -> bool:
+    """True when a worker of `ex` has exited: the executor starts them once and replaces none,
+    so an exit before shutdown is a death (a private field, guarded: False when absent)."""
+    processes = (getattr(ex, "_processes", None) or {}).values()
+    return any(p.exitcode is not None for p in list(processes))
 
 
 def _kill_executor(ex):
