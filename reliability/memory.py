@@ -299,11 +299,12 @@ def policy_from_scenario(name: str, scenario, **kwargs):
 
 
 # --- perception counts files ------------------------------------------------------------------
-# Keys a counts JSON may hold: `perception export`'s document and `perception evaluate --json`'s
-# line (whose "confusion" is the same counts). Any other key is refused: a misspelt "alpha" or
-# "smoothing" would otherwise be ignored in silence.
+# Keys a counts JSON may hold: what the project writes with counts or probabilities in it —
+# `perception export`'s document (and its --json line), `perception evaluate --json`'s line and
+# `perception train`'s validation_confusion.json (whose "confusion" is the same counts). Any
+# other key is refused: a misspelt "alpha" or "smoothing" would otherwise be ignored in silence.
 _EXPORT_KEYS = {"statuses", "counts", "probabilities", "n_series", "model", "smoothing",
-                "accuracy", "source", "data", "split"}
+                "accuracy", "source", "data", "split", "out", "best_epoch", "member_accuracy"}
 _EVALUATE_KEYS = {"n", "accuracy", "confusion", "repaired_nan", "statuses", "per_class_accuracy",
                   "macro_f1", "padded", "duplicates_dropped", "misclassified", "model", "split",
                   "in_training_split", "sessions_not_trained_on"}

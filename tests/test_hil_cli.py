@@ -157,6 +157,11 @@ def test_simulate_cli_prints_the_table_and_json(capsys):
     ('{"serial": 5, "arm_port": 30010, "host": "127.0.0.1"}', "`serial` must be text, got 5"),
     ('{"serial": "/dev/null", "arm_port": 30999.7, "host": "127.0.0.1"}',
      "`arm_port` must be an integer, got 30999.7"),
+    # 0 and -1 signal a process group, or every process; a huge one overflowed os.kill.
+    ('{"serial": "/dev/null", "arm_port": 30010, "host": "127.0.0.1", "pid": 0}',
+     "`pid` = 0 is not a process id"),
+    ('{"serial": "/dev/null", "arm_port": 30010, "host": "127.0.0.1", "pid": 99999999999}',
+     "`pid` = 99999999999 is not a process id"),
 ])
 def test_hil_run_refuses_a_malformed_ready_file(tmp_path, capsys, content, message):
     ready = tmp_path / "ready.json"

@@ -206,19 +206,39 @@ def test_any_failure_mid_episode_lifts_the_tool_and_ends_the_log(tmp_path, publi
 
 
 def test_signals_are_held_while_an_episode_retreats_and_ends_its_log():
-    """A second Ctrl-C during the retreat left the tool in the slot: SIGINT and SIGTERM wait
-    for the block's end, and are reported after it."""
+    """The first Ctrl-C ends the run; a second one (during the retreat: it once left the tool
+    in the slot) and any during the episode's end are recorded, reported after it. Handlers
+    come back as they were, and a SIGINT the process inherited as ignored stays ignored."""
     import os
     import signal
 
-    from twin.episode import _signals_deferred
+    from twin.cli import Terminated
+    from twin.episode import _episode_signals
 
-    with _signals_deferred() as late:
-        os.kill(os.getpid(), signal.SIGINT)
+    before = signal.getsignal(signal.SIGINT)
+    with _episode_signals() as guard:
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(1000):  # the Python-level handler runs between bytecodes
+                pass
+        os.kill(os.getpid(), signal.SIGINT)  # during the retreat: recorded, no raise
         os.kill(os.getpid(), signal.SIGTERM)
         done = True
-    assert done and late == [signal.SIGINT, signal.SIGTERM]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert done and guard.late == [signal.SIGINT, signal.SIGTERM]
+    assert signal.getsignal(signal.SIGINT) is before
+    with _episode_signals() as guard:
+        with pytest.raises(Terminated):
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(1000):
+                pass
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with _episode_signals() as guard:
+            guard.record_only()
+            os.kill(os.getpid(), signal.SIGINT)
+        assert guard.late == [] and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def test_sigterm_and_a_stop_without_ground_truth_are_named():

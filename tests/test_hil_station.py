@@ -412,3 +412,47 @@ def test_cr_only_lines_are_samples_and_an_unterminated_stream_is_garbled():
     run_stroke(2, [b"", b"\x8f\x13" * 600, b""])
     message = sensor.fault_message(ctx)
     assert "garbled stream: 1200 bytes without a line end" in message, message
+
+
+def test_the_retreat_waits_for_reached_and_says_what_went_wrong():
+    """The retreat after a fault waits for the arm's `reached` (a controller error reported
+    meanwhile does not end the wait), and a reply it cannot read is said, never raised (a
+    raise there skipped closing the links and the log's end)."""
+    from twin.hardware import ArmCycleDriver, ArmState
+
+    scenario = LoadScenario()
+    home = list(scenario.hardware.home_pose)
+
+    class FakeArm:
+        def __init__(self, status):
+            self.status, self.cmds = status, []
+
+        def request(self, cmd, **fields):
+            self.cmds.append(cmd)
+            if cmd == "move_to":
+                return {"motion_id": 7}
+            if cmd == "status":
+                return {"status": {"pose_commanded": home, "pose_measured": home,
+                                   "q": [0.0] * 6, "v": [0.0] * 6, **self.status}}
+            return {}
+
+        def close(self):
+            pass
+
+    driver = ArmCycleDriver(scenario)
+    state = ArmState(pose_measured=tuple(home))
+    driver._client = FakeArm({"reached": True, "motion_id": 7, "error": "twin backend failed"})
+    assert driver._lift(state) == ""
+    assert driver._client.cmds == ["stop", "move_to", "status"]
+    driver._client = FakeArm({"reached": True, "motion_id": None})
+    assert driver._lift(state).startswith("retreat failed: arm link: malformed status reply")
+    driver._client = FakeArm({"reached": False, "motion_id": 7})
+    driver._hw = dc.replace(driver._hw, motion_timeout=0.05)
+    assert "retreat commanded but not confirmed" in driver._lift(state)
+
+    class Broken(FakeArm):
+        def request(self, cmd, **fields):
+            raise TypeError("a driver bug")
+
+    driver._client = Broken({})
+    assert driver._lift(state) == "retreat failed: TypeError: a driver bug"

@@ -56,3 +56,32 @@ def test_an_initializer_error_is_the_tasks_error_not_a_dead_worker():
     """As with one in-process worker: a model that does not load is named, not "a worker died"."""
     with pytest.raises(ValueError, match="cannot read weights"):
         list(imap_unordered(_square, range(4), 2, initializer=_broken_init))
+
+
+def _sleep_and_report(x):
+    time.sleep(0.2 if x else 30)
+    return os.getpid()
+
+
+def test_a_dead_worker_is_seen_without_the_executors_help(monkeypatch):
+    """A worker killed while sending its result left the executor's manager thread reading the
+    rest of the message for ever (it never marks the pool broken: the study hung 1 run in 6).
+    The pool looks at its processes itself: here the executor is blinded (it never breaks)
+    and a worker killed from outside still ends the stream with WorkerDied."""
+    import concurrent.futures.process as cfp
+
+    import twin.parallel as par
+
+    monkeypatch.setattr(par, "LIVENESS_POLL_S", 0.05)
+    # The manager thread never learns of a death: as when blocked in a half-sent result.
+    monkeypatch.setattr(cfp._ExecutorManagerThread, "terminate_broken",
+                        lambda self, cause: None, raising=False)
+    monkeypatch.setattr(cfp._ExecutorManagerThread, "flag_executor_shutting_down",
+                        lambda self: None, raising=False)
+    stream = imap_unordered(_sleep_and_report, [1, 0, 0], 2)
+    victim = next(stream)  # the worker that ran task 1 is idle now, then killed
+    os.kill(victim, signal.SIGKILL)
+    t0 = time.monotonic()
+    with pytest.raises(WorkerDied, match="process died"):
+        list(stream)
+    assert time.monotonic() - t0 < 10

@@ -229,3 +229,24 @@ def test_counts_files_that_are_not_comma_separated_text_are_named(tmp_path):
     binary.write_bytes(b"\xff\xfe\x00\x01")
     with pytest.raises(bf.FilterError, match=r"binary\.csv: not UTF-8 text"):
         matrix_from_file(binary)
+
+
+def test_every_counts_file_the_project_writes_loads(tmp_path):
+    """The shipped exports and training's validation confusions (keys beyond the export's),
+    and a saved `perception export --json` line, all read as the matrices they state."""
+    from pathlib import Path
+
+    pkg = Path(__file__).resolve().parents[1] / "perception"
+    files = sorted(pkg.glob("*/perception_matrix*.json")) + sorted(
+        pkg.glob("*/validation_confusion.json"))
+    assert len(files) >= 4
+    for f in files:
+        doc = json.loads(f.read_text())
+        m = matrix_from_file(f)
+        assert m.shape == (7, 7) and np.allclose(m.sum(axis=1), 1.0), f
+        if "probabilities" in doc:
+            np.testing.assert_allclose(m, doc["probabilities"], atol=1e-9)
+    line = tmp_path / "export_line.json"
+    line.write_text(json.dumps({"out": "x.json", "n_series": 385, "accuracy": 0.98,
+                                "probabilities": M.tolist()}))
+    np.testing.assert_allclose(matrix_from_file(line), M)

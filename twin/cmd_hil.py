@@ -2,6 +2,7 @@
 episode against real I/O or the emulator, same iteration table as `simulate`)."""
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -132,9 +133,14 @@ def _run_emulator(args) -> int:
         emulator.serve(max_seconds=args.max_seconds, ready=ready)
     finally:
         emulator.close()
-        # A ready file left behind names a pty that another process may hold later.
+        # A ready file left behind names a pty that another process may hold later (one a
+        # newer emulator has rewritten since is that one's to remove).
         for path in written:
-            path.unlink(missing_ok=True)
+            try:
+                if json.loads(path.read_text()).get("pid") == os.getpid():
+                    path.unlink()
+            except (OSError, ValueError, AttributeError):
+                pass
     return 0
 
 
@@ -142,8 +148,6 @@ def _read_ready_file(path: Path) -> dict:
     """The serial device, arm port and host of a `hil emulator` ready file, checked: the right
     types, and its emulator still running (a stale file's pty may belong to another process
     now: opening it would take over that terminal)."""
-    import os
-
     where = f"--emulator-info {path}"
     try:
         info = json.loads(path.read_text())
@@ -160,9 +164,12 @@ def _read_ready_file(path: Path) -> dict:
         if not isinstance(value, kind) or isinstance(value, bool):
             raise CliError(f"{where}: `{key}` must be {'an integer' if kind is int else 'text'}, "
                            f"got {value!r}")
+    pid = info.get("pid")
+    if pid is not None and not 0 < pid < 2 ** 31:  # 0 and -1 would signal a group, or all
+        raise CliError(f"{where}: `pid` = {pid} is not a process id")
     try:
-        if info.get("pid") is not None:
-            os.kill(info["pid"], 0)
+        if pid is not None:
+            os.kill(pid, 0)
     except ProcessLookupError:
         raise CliError(f"{where}: its emulator (pid {info['pid']}) is not running: a stale file "
                        "(start the emulator again)") from None

@@ -246,8 +246,10 @@ def serve(scenario, args, meshcat, controls, classifier=None, out=None, on_wait=
                 break
             clicks = controls.next_clicks()
             seed += 1
-    except KeyboardInterrupt:
-        session.reason = "Ctrl-C"
+    except KeyboardInterrupt as e:
+        from twin.cli import Terminated
+
+        session.reason = "SIGTERM" if isinstance(e, Terminated) else "Ctrl-C"
     if not session.reason:
         session.over()
     return episodes, session, recorder
@@ -276,4 +278,6 @@ def run(args) -> int:
     if args.json:
         emit_json({"url": url, "port": meshcat.port(), "stopped": session.reason or "done",
                    "episodes": episodes, "record": args.record})
-    return 0
+    # Stopped from outside: the replay and the JSON are written, the exit says how (as every
+    # command: 143 = 128 + SIGTERM).
+    return 143 if session.reason == "SIGTERM" else 0

@@ -322,10 +322,14 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
     simulator.set_target_realtime_rate(h.target_realtime_rate)
     seq = sequencer_of(controller)
     _, arm = hardware_drivers(station)
+    start = start_event(scenario, variant, model)  # (reads memory.counts_file: its own error)
+    writer = None
     try:  # before the links open: nothing has moved
         writer = _LogWriter(h.log_file)
-        writer.write(start_event(scenario, variant, model))
+        writer.write(start)
     except OSError as e:
+        if writer is not None:
+            writer.close()
         raise EpisodeLogError(f"hardware.log_file {h.log_file}: cannot write ({e})") from None
     done_port = controller.GetOutputPort(CONTROLLER_DONE)
 
@@ -350,30 +354,34 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
     per_cycle = 3 * h.motion_timeout + 3 * h.read_timeout
     t_max = scenario.memory.max_iterations * per_cycle + 10.0
     fault = ""
-    interrupted = None  # the KeyboardInterrupt (Ctrl-C, or the CLI's SIGTERM) that ended it
+    interrupted = None  # the KeyboardInterrupt (Ctrl-C, or SIGTERM) that ended it
     lift = False  # a failure mid-episode that the drivers did not see (they lift on their own)
-    try:
-        simulator.Initialize()
-        simulator.AdvanceTo(t_max)
-    except HardwareError as e:  # raised only while connecting: nothing has moved yet
-        fault = str(e)
-    except RuntimeError as e:
-        fault, lift = f"hardware episode failed: {e}", True
-    except KeyboardInterrupt as e:
-        interrupted = e
-    except Exception as e:  # anything else (a log write on a full disk, a driver bug)
-        fault, lift = f"hardware episode failed: {type(e).__name__}: {e}", True
-    # The retreat, the log's end and closing the links run to the end: a second Ctrl-C during
-    # the retreat once left the tool in the slot with the log unfinished.
-    with _signals_deferred() as late:
-        if interrupted is not None:
-            # Ctrl-C mid-cycle: the arm may be descending. Retreat as a fault does, log the end,
-            # then let the interrupt through.
-            fault = f"{_interruption(interrupted)}; {arm.abort(arm.GetMyContextFromRoot(root))}"
-        elif lift:
-            fault = f"{fault}; {arm.abort(arm.GetMyContextFromRoot(root))}"
+    # The first SIGINT/SIGTERM interrupts the run; any later one, and any during the retreat,
+    # the log's end and closing the links, is only recorded: a second Ctrl-C during the
+    # retreat once left the tool in the slot with the log unfinished.
+    with _episode_signals() as guard:
+        try:
+            simulator.Initialize()
+            simulator.AdvanceTo(t_max)
+        except HardwareError as e:  # raised only while connecting: nothing has moved yet
+            fault = str(e)
+        except RuntimeError as e:
+            fault, lift = f"hardware episode failed: {e}", True
+        except KeyboardInterrupt as e:
+            interrupted = e
+        except Exception as e:  # anything else (a log write on a full disk, a driver bug)
+            fault, lift = f"hardware episode failed: {type(e).__name__}: {e}", True
+        guard.record_only()
         rows, outcome, why = [], "fault", fault
         try:
+            if interrupted is not None:
+                # Ctrl-C mid-cycle: the arm may be descending. Retreat as a fault does, log the
+                # end, then let the interrupt through.
+                fault = (f"{_interruption(interrupted)}; "
+                         f"{arm.abort(arm.GetMyContextFromRoot(root))}")
+            elif lift:
+                fault = f"{fault}; {arm.abort(arm.GetMyContextFromRoot(root))}"
+            why = fault
             log = seq.get_log(seq.GetMyContextFromRoot(root))
             code, message = hardware_fault(station, root)
             if not fault and code != ErrorCode.OK:
@@ -401,6 +409,7 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
                   "episode's rows up to here are in it", file=sys.stderr)
         finally:
             writer.close()
+    late = guard.late
     if interrupted is not None or late:
         raise EpisodeInterrupted(record, terminated=_is_termination(interrupted, late))
     return record
@@ -415,22 +424,64 @@ def _is_termination(interrupted, late) -> bool:
     return getattr(interrupted, "signum", None) == signal.SIGTERM or signal.SIGTERM in late
 
 
+class _EpisodeSignals:
+    """SIGINT/SIGTERM handler of a hardware episode: the first one raises (KeyboardInterrupt,
+    or twin.cli's Terminated for SIGTERM) to end the run; after that, or once `record_only()`
+    is called, each is appended to `late` instead."""
+
+    def __init__(self):
+        self.late = []
+        self._raised = False
+
+    def record_only(self):
+        self._raised = True
+
+    def __call__(self, signum, frame):
+        if self._raised:
+            self.late.append(signum)
+            return
+        self._raised = True
+        if signum == signal.SIGTERM:
+            from twin.cli import Terminated
+
+            raise Terminated()
+        raise KeyboardInterrupt
+
+
+_HELD = {signal.SIGINT, signal.SIGTERM}
+
+
 @contextlib.contextmanager
-def _signals_deferred():
-    """SIGINT and SIGTERM held (the list yielded collects them) for the block's duration, in
-    the main thread; elsewhere a no-op (signals only reach the main thread)."""
-    late = []
+def _episode_signals():
+    """`_EpisodeSignals` installed for the block, in the main thread (elsewhere it only
+    collects nothing: signals reach the main thread alone). The handlers are swapped with both
+    signals blocked, so none lands between two swaps; one arriving then is delivered after
+    (during the block) or consumed into `late` (at its end). A signal the process inherited
+    as ignored (`nohup`, `cmd &` for SIGINT) stays ignored."""
+    guard = _EpisodeSignals()
     if threading.current_thread() is not threading.main_thread():
-        yield late
+        yield guard
         return
     previous = {}
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        previous[signum] = signal.signal(signum, lambda n, frame: late.append(n))
+    signal.pthread_sigmask(signal.SIG_BLOCK, _HELD)
     try:
-        yield late
+        for signum in sorted(_HELD):
+            if signal.getsignal(signum) is not signal.SIG_IGN:
+                previous[signum] = signal.signal(signum, guard)
     finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, _HELD)
+    try:
+        yield guard
+    finally:
+        signal.pthread_sigmask(signal.SIG_BLOCK, _HELD)
+        try:
+            while (info := signal.sigtimedwait(_HELD, 0)) is not None:
+                if info.si_signo in previous:
+                    guard.late.append(info.si_signo)
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
+        finally:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, _HELD)
 
 
 class EpisodeLogError(RuntimeError):
@@ -439,7 +490,8 @@ class EpisodeLogError(RuntimeError):
 
 class EpisodeInterrupted(KeyboardInterrupt):
     """Ctrl-C (or SIGTERM: `.terminated`) during a hardware episode, after the tool was lifted
-    and the log closed; `.record` is the episode so far (outcome "fault")."""
+    and the log closed; `.record` is the episode so far (outcome "fault" when the signal ended
+    the run; a signal that came only while the episode was ending leaves its real outcome)."""
 
     def __init__(self, record: EpisodeRecord, terminated: bool = False):
         super().__init__(record.fault)

@@ -529,7 +529,10 @@ class ArmCycleDriver(LeafSystem):
         self._set(state, s)
         return EventStatus.Succeeded()
 
-    def _poll(self, s: ArmState) -> ArmState:
+    def _poll(self, s: ArmState, *, retreating: bool = False) -> ArmState:
+        """The arm's status; a malformed reply is an ARM_LINK fault, a controller error or a
+        measured joint outside its limits a fault too, except while `retreating` (the retreat
+        after a fault only waits for `reached`)."""
         reply = self._client.request("status")
         try:
             st = reply["status"]
@@ -539,16 +542,18 @@ class ArmCycleDriver(LeafSystem):
                            last_poll=time.monotonic())
             if len(s.pose_measured) != 6 or len(s.q) != 6:
                 raise ValueError("pose/q must have 6 values")
+            # A motion is done when the controller reports `reached` for the motion we started.
+            reached = bool(st.get("reached")) and int(st.get("motion_id", -2)) == s.motion_id
         except (KeyError, TypeError, ValueError) as e:
             raise HardwareError(ErrorCode.ARM_LINK,
                                 f"arm link: malformed status reply {str(reply)[:200]}: {e}") from e
-        why = check_joints(s.q, self._hw)
-        if why:
-            raise HardwareError(ErrorCode.COMMAND_REJECTED, f"arm: measured {why}")
-        if st.get("error"):
-            raise HardwareError(ErrorCode.MOTION_TIMEOUT, f"arm controller error: {st['error']}")
-        # A motion is done when the controller reports `reached` for the motion we started.
-        reached = bool(st.get("reached")) and int(st.get("motion_id", -2)) == s.motion_id
+        if not retreating:
+            why = check_joints(s.q, self._hw)
+            if why:
+                raise HardwareError(ErrorCode.COMMAND_REJECTED, f"arm: measured {why}")
+            if st.get("error"):
+                raise HardwareError(ErrorCode.MOTION_TIMEOUT,
+                                    f"arm controller error: {st['error']}")
         return dc.replace(s, reached=reached)
 
     def _move(self, s: ArmState, pose, speed: float, step: int) -> ArmState:
@@ -585,7 +590,7 @@ class ArmCycleDriver(LeafSystem):
             s = self._move(s, pose, speed, ASCEND)
             wait = s.deadline - time.monotonic()
             while True:
-                s = self._poll(s)
+                s = self._poll(s, retreating=True)
                 if s.reached:
                     return ""
                 if time.monotonic() > s.deadline:
@@ -594,6 +599,8 @@ class ArmCycleDriver(LeafSystem):
                 time.sleep(self.LIFT_POLL)
         except HardwareError as e:
             return f"retreat failed: {e}"
+        except Exception as e:  # noqa: BLE001 - the retreat runs on fault paths: say, not raise
+            return f"retreat failed: {type(e).__name__}: {e}"
 
     def _DoStep(self, context, state):
         s = self._get(context)

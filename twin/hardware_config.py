@@ -43,7 +43,8 @@ class HardwareConfig:
     # restarted, a buffer that overflowed): it is a sensor fault, not perceived. The published
     # strokes have 58-75 samples (45 Hz over the descent); 0 = no check. A rig with a faster
     # descent records fewer: lower it there (the perception model reads the first T samples,
-    # its TcnConfig.length, and pads shorter strokes, which it was not trained on). A slower
+    # its TcnConfig.length, pads shorter strokes, which it was not trained on, and refuses
+    # strokes under T/2: 33 samples for the shipped models). A slower
     # stroke has more: it also needs min_sample_fraction of its wall-clock duration ×
     # sensor.sample_rate (0 = no check; the stream's jitter is a sample or two).
     min_stroke_samples: int = 58
