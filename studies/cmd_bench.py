@@ -43,6 +43,11 @@ def run(args) -> int:
         head.remove("--json")
     args.bench_args = head + tail
     names = BENCHES if args.name == "all" else (args.name,)
+    if args.name == "all" and args.bench_args:
+        # Each benchmark has its own options: one list for all of them fails in the first
+        # that lacks one (after the others ran).
+        raise CliError(f"bench all takes no benchmark options (got {' '.join(args.bench_args)}"
+                       "): run `ffc-twin bench NAME -- OPTIONS` for each")
     figures = {}
     for name in names:
         result = _run_one(name, args.bench_args)

@@ -227,8 +227,8 @@ def prepare(args):
                          f"{scenario.perception.length} is the training setting)")
         bank_id = bank_fingerprint(bank_dir)
         notes.append(f"bank: {len(bank)} series, "
-                     + ("offsets from meta.csv" if bank.has_offsets else "per region (no "
-                        "meta.csv)"))
+                     + (f"offsets from {bank.meta_path.name}" if bank.has_offsets
+                        else "per region (no meta.csv or offsets.csv)"))
         from perception.cmd_common import training_overlap
 
         seen = training_overlap(mdir, bank.hashes)
@@ -369,8 +369,9 @@ def run(args) -> int:
     if args.json:
         from studies.summary import json_summary
 
-        emit_json(json_summary({v: full["per_variant"][v] for v in spec.variants},
-                               time.perf_counter() - t0))
+        # The same wall time as summary.json and the report: this invocation up to the report
+        # (its figures are drawn after it is measured).
+        emit_json(json_summary({v: full["per_variant"][v] for v in spec.variants}, wall))
     return 0
 
 

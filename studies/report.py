@@ -348,8 +348,8 @@ def _html(full, figs, scenario, info, trials_csv, its_csv, replay_html):
 <h1>Monte Carlo reliability study — {html.escape(tier)} tier</h1>
 <p>{pv[variants[0]]['trials']} trials per variant, initial offsets uniform over
 [{full['offset_range_mm'][0]:.3f}, {full['offset_range_mm'][1]:.3f}] mm, same offsets and seeds for
-every variant; wall time of this invocation {full['wall_s']:.1f} s (after `--resume`: the
-last invocation only).</p>
+every variant; wall time of this invocation {full['wall_s']:.1f} s up to this report (after
+`--resume`: the last invocation only).</p>
 <p class="note"><b>Assumption of this tier.</b> {html.escape(ASSUMPTIONS.get(tier, ''))}</p>
 {_notes(info)}
 <h2>Headline: what correlated perception errors cost</h2>
@@ -366,7 +366,7 @@ study's strokes, which isolates the correlation).</p>
 {img('false_stop_within_region', 'False-stop rate against the position of the initial offset within its region')}
 <h2>Summary</h2>
 {summary_table}
-<h2>Fig. 7 A–F (both variants side by side)</h2>
+<h2>Fig. 7 A–F ({'the variants side by side' if len(variants) > 1 else variants[0]})</h2>
 {fig7}
 <h2>Exact analysis per initial status (memory's p(z|s))</h2>
 {matrix_table}

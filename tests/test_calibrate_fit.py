@@ -105,13 +105,17 @@ def test_fit_that_does_not_converge_writes_no_scenario(tmp_path, truth_scenario,
     data = tmp_path / "rec"
     _fake_recordings(data, truth_scenario, 3, seed=2)
     out = tmp_path / "cal"
+    # A previous converged fit's files in the folder: they must not stand beside this failure
+    # as its results.
+    out.mkdir()
+    for name in ("scenario.yaml", "report.md", "report.json", "traces.png"):
+        (out / name).write_text("from an earlier fit")
     rc = main(["calibrate", "fit", "--data", str(data), "--out", str(out), "--max-nfev", "1",
                "--offsets-per-region", "2", "--starts", "1", "--no-plots"])
     assert rc == 1
     err = capsys.readouterr().err
     assert "did not converge" in err and "residuals" in err
-    assert not (out / "scenario.yaml").exists()
-    assert (out / "fit_failed.json").exists()
+    assert sorted(p.name for p in out.iterdir()) == ["fit_failed.json"]
 
 
 def test_bad_recordings_are_named(tmp_path, capsys):

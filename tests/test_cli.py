@@ -71,6 +71,11 @@ def test_bench_passes_arguments_and_json(monkeypatch, capsys):
     assert main(["bench", "reliability", "--json", "--", "--beliefs", "10"]) == 0
     assert seen == {"name": "reliability", "argv": ["--beliefs", "10"]}
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == {"figure": 1.5}
+    # `all` runs benchmarks with different options: one list for all of them is refused first
+    # (it failed in the first benchmark lacking an option, after the others ran).
+    seen.clear()
+    assert main(["bench", "all", "--", "--beliefs", "10"]) == 2
+    assert seen == {} and "bench all takes no benchmark options" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("words", [["study", "--trials", "1"], ["simulate", "--offset", "0.3"],

@@ -84,6 +84,31 @@ def test_refuses_to_overwrite_and_bad_arguments(tmp_path, capsys):
                  "0"]) == 2
 
 
+def test_an_interrupted_overwrite_leaves_the_previous_dataset(tmp_path, monkeypatch):
+    """Ctrl-C while `--force` wrote over a dataset left new series under the old index.txt and
+    offsets.csv (an evaluate then failed on a missing series); the new files are written aside
+    and moved in at the end, so the previous dataset stays whole."""
+    import perception.data as PD
+
+    out = tmp_path / "ds"
+    assert main(["dataset", "generate", "--per-region", "3", "--out", str(out), "--seed", "1",
+                 "--quiet"]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    real_write = PD.write_folder
+
+    def interrupted_write(folder, series, *args, **kwargs):
+        real_write(folder, series[:5], *(a[:5] if isinstance(a, list) else a for a in args),
+                   **kwargs)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(PD, "write_folder", interrupted_write)
+    assert main(["dataset", "generate", "--per-region", "4", "--out", str(out), "--seed", "2",
+                 "--force", "--quiet"]) == 130
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no partial folder
+    assert len(load_folder(out, 66)) == 21
+
+
 def _nominal(scenario):
     sc = dc.replace(scenario.sensor.surrogate, tilt=0.0)
     return dc.replace(scenario, sensor=dc.replace(scenario.sensor, surrogate=sc))

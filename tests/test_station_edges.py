@@ -74,6 +74,23 @@ def test_write_edges_round_trips_through_load_scenario(tmp_path):
     assert write_edges(tmp_path / "fresh.yaml", None, [-0.2, 0.2]) == "new file"
 
 
+@pytest.mark.parametrize("text, message", [("not: [valid\n", "not a scenario YAML file"),
+                                           ("Default:\n  regions: [1, 2]\n",
+                                            "`Default.regions` is not a mapping"),
+                                           ("- 1\n- 2\n", "not a map of named scenarios")])
+def test_calibrate_edges_checks_its_write_file_before_any_stroke(tmp_path, capsys, text,
+                                                                 message):
+    """A --write file that cannot take the edges was read only after every stroke ran (a
+    traceback then); now it fails first, named."""
+    from twin.cli import main
+
+    f = tmp_path / "target.yaml"
+    f.write_text(text)
+    assert main(["calibrate", "edges", "--write", str(f)]) == 2
+    err = capsys.readouterr().err
+    assert f"--write: {f}: {message}" in err and "probe" not in err
+
+
 def test_region_labels_at_the_boundaries():
     """|s| = k for errors in ((k-1)δ, kδ] beyond the nearer edge; the edges belong to M."""
     from twin.regions import status_of_offset

@@ -797,6 +797,10 @@ def _markdown(metrics, info, targets, data_desc):
     return "\n".join(lines)
 
 
+# What a converged fit writes into --out (run removes these and fit_failed.json first).
+_FIT_OUTPUTS = ("scenario.yaml", "report.json", "report.md", "traces.png", "trajectories.png")
+
+
 def run(args) -> int:
     import json
 
@@ -829,6 +833,10 @@ def run(args) -> int:
     defs = info.pop("_defs", None)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    # One fit's results per folder: a previous run's outcome files (a failed fit's record, a
+    # converged fit's scenario, report and plots) would stand beside this run's as its own.
+    for name in (*_FIT_OUTPUTS, "fit_failed.json"):
+        (out / name).unlink(missing_ok=True)
     if fitted is None:
         rows = "; ".join(f"{lab}: " + ", ".join(f"{a} {v:.3f}" for a, v in r.items())
                          for lab, r in info["residual_rms"].items())
@@ -874,12 +882,14 @@ def run(args) -> int:
               "targets above; treat the written scenario as a starting point", file=sys.stderr)
     # The shipped perception models and their p(z|s) were trained on strokes of the previous
     # sensor/contact model: a changed one needs its own twin model before the memory's p(z|s)
-    # can be trusted (otherwise stops can be false).
-    print("ffc-twin calibrate: note: perception.model_dir is unchanged; retrain the twin model "
-          "on strokes of this scenario (`ffc-twin dataset generate --engine physics --scenario "
-          f"{out / 'scenario.yaml'} ...`, then `ffc-twin perception train --synthetic ...` and "
-          "`perception export --from-cv`) and set perception.model_dir before studies",
-          file=sys.stderr)
+    # can be trusted (otherwise stops can be false). A changed stroke (insert depth) also moves
+    # where the physics station inserts, which regions.edges_mm must follow.
+    print("ffc-twin calibrate: note: regions.edges_mm and perception.model_dir are unchanged; "
+          f"measure the edges of this scenario (`ffc-twin calibrate edges --scenario "
+          f"{out / 'scenario.yaml'} --write {out / 'scenario.yaml'}`), retrain the twin model "
+          "on its strokes (`ffc-twin dataset generate --engine physics --scenario ...`, then "
+          "`ffc-twin perception train --synthetic ...` and `perception export --from-cv`) and "
+          "set perception.model_dir before studies", file=sys.stderr)
     if args.json:
         emit_json({"converged": True, "out": str(out), "targets": targets,
                    "metrics": metrics, "final_cost": info["final_cost"]})

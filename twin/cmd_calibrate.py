@@ -60,7 +60,7 @@ def add_arguments(parser):
 def _run_edges(args) -> int:
     import math
 
-    from twin.edges import find_edges, write_edges
+    from twin.edges import edges_target, find_edges, write_edges
 
     if not (math.isfinite(args.tol_mm) and args.tol_mm > 0):
         raise CliError(f"--tol-mm must be > 0, got {args.tol_mm}")
@@ -75,6 +75,12 @@ def _run_edges(args) -> int:
     if args.tol_mm > coarsest:
         raise CliError(f"--tol-mm {args.tol_mm}: locates the edges only to within "
                        f"{args.tol_mm} mm; at most {coarsest:g} mm (a tenth of regions.width_mm)")
+
+    if args.write:  # before the strokes: a file that cannot take the edges fails first
+        try:
+            edges_target(args.write, args.scenario_name)
+        except ValueError as e:
+            raise CliError(f"--write: {e}") from None
 
     def progress(offset, inserted):
         if not args.quiet:
@@ -97,7 +103,8 @@ def _run_edges(args) -> int:
         where = {"updated": f"scenario `{args.scenario_name or 'Default'}`",
                  "new scenario": f"a new scenario `{args.scenario_name or 'Default'}` (the file "
                                  "had none of that name; pass --scenario-name to pick one)",
-                 "new file": "a new file"}[what]
+                 "new file": "a new file holding only regions.edges_mm (load it over the "
+                             "scenario they were measured on, or --write into that file)"}[what]
         print(f"wrote regions.edges_mm = [{p_l:.4f}, {p_r:.4f}] to {args.write}, {where}")
     if args.json:
         emit_json({"edges_mm": result.edges_mm, "width_mm": result.width_mm,

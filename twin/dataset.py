@@ -49,6 +49,7 @@ Seeding: series j of a run with seed S uses `SeedSequence(S).spawn` child j for 
 randomisation and noise, so the result is identical for any number of workers.
 """
 
+import contextlib
 import dataclasses as dc
 import math
 from pathlib import Path
@@ -315,20 +316,55 @@ def _remove_previous_series(folder: Path) -> None:
 
 
 def write_dataset(folder, results, scenario, seed: int, engine: str, overwrite=False) -> Path:
-    """Write `results` with `perception.data.write_folder`, plus `offsets.txt` (ground truth)."""
+    """Write `results` with `perception.data.write_folder`, plus `offsets.csv` (ground truth).
+
+    The files are written into a hidden sibling folder first and moved in at the end with
+    SIGINT/SIGTERM held, so an interrupted write leaves the previous dataset (or nothing), never
+    new series under the old index.txt and offsets.csv (a kill -9 mid-move still can)."""
+    import os
+    import shutil
+
     from perception.data import write_folder
 
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    if overwrite:
-        _remove_previous_series(folder)
-    names = [f"twin-{i:05d}.txt" for i, *_ in results]
-    write_folder(folder, [r[3] for r in results], [r[1] for r in results], names,
-                 n=scenario.regions.n, overwrite=overwrite)
-    # Not part of the published format (whose loaders read only index.txt and the series):
-    # the continuous offset behind each series, for analysis.
-    with open(folder / "offsets.csv", "w") as f:
-        f.write(f"# ffc-twin dataset: seed {seed}, engine {engine}\nfile,label,offset_mm\n")
-        for name, (_, label, offset, _) in zip(names, results, strict=True):
-            f.write(f"{name},{label},{offset:.6f}\n")
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = folder.parent / f".{folder.name}.writing-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        names = [f"twin-{i:05d}.txt" for i, *_ in results]
+        write_folder(tmp, [r[3] for r in results], [r[1] for r in results], names,
+                     n=scenario.regions.n)
+        # Not part of the published format (whose loaders read only index.txt and the
+        # series): the continuous offset behind each series, for analysis.
+        with open(tmp / "offsets.csv", "w") as f:
+            f.write(f"# ffc-twin dataset: seed {seed}, engine {engine}\nfile,label,offset_mm\n")
+            for name, (_, label, offset, _) in zip(names, results, strict=True):
+                f.write(f"{name},{label},{offset:.6f}\n")
+        with _interrupts_held():
+            folder.mkdir(exist_ok=True)
+            if overwrite:
+                _remove_previous_series(folder)
+                (folder / "offsets.csv").unlink(missing_ok=True)
+            # index.txt last: until it is in, the folder is no dataset at all.
+            for name in [*names, "offsets.csv", "index.txt"]:
+                os.replace(tmp / name, folder / name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return folder
+
+
+@contextlib.contextmanager
+def _interrupts_held():
+    """SIGINT and SIGTERM blocked for the block (delivered after it), in the main thread."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held = {signal.SIGINT, signal.SIGTERM}
+    signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, held)

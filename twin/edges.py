@@ -98,27 +98,51 @@ def find_edges(scenario, tol_mm: float = 0.01, search_mm: float = 1.5, verify_st
                       geometric_range_mm=geometric, non_monotonic=bad)
 
 
-def write_edges(path, scenario_name: str, edges_mm) -> str:
-    """Set `regions.edges_mm` of one scenario in a YAML file, keeping everything else. Returns
-    what was there before: "updated", "new scenario" (the file lacked that name) or "new file"."""
+def edges_target(path, scenario_name: str) -> tuple:
+    """(tree, what) of the YAML file `write_edges` will set `regions.edges_mm` in, checked
+    (call it before the strokes run, so a bad file fails first): what = "updated", "new
+    scenario" (the file lacks that name) or "new file". ValueError names the file."""
     from pathlib import Path
 
-    from pydrake.common.yaml import yaml_dump, yaml_load
+    import yaml
+    from pydrake.common.yaml import yaml_load
 
     from twin.scenario import DEFAULT_SCENARIO_NAME
 
     name = scenario_name or DEFAULT_SCENARIO_NAME
     p = Path(path)
-    tree = {}
-    if p.exists():
+    if not p.exists():
+        return {}, "new file"
+    try:
         tree = yaml_load(filename=str(p)) or {}
-        if not isinstance(tree, dict):
-            raise ValueError(f"{p}: not a map of named scenarios")
-    what = "updated" if name in tree else ("new scenario" if p.exists() else "new file")
-    node = tree.setdefault(name, {}) or {}
+    except (yaml.YAMLError, RuntimeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{p}: not a scenario YAML file ({str(e).splitlines()[0]})") from None
+    if not isinstance(tree, dict):
+        raise ValueError(f"{p}: not a map of named scenarios")
+    node = tree.get(name)
+    if node is not None and not isinstance(node, dict):
+        raise ValueError(f"{p}: scenario `{name}` is not a mapping")
+    regions = (node or {}).get("regions")
+    if regions is not None and not isinstance(regions, dict):
+        raise ValueError(f"{p}: `{name}.regions` is not a mapping")
+    return tree, ("updated" if name in tree else "new scenario")
+
+
+def write_edges(path, scenario_name: str, edges_mm) -> str:
+    """Set `regions.edges_mm` of one scenario in a YAML file, keeping everything else. Returns
+    what was there before (see `edges_target`)."""
+    from pathlib import Path
+
+    from pydrake.common.yaml import yaml_dump
+
+    from twin.scenario import DEFAULT_SCENARIO_NAME
+
+    name = scenario_name or DEFAULT_SCENARIO_NAME
+    tree, what = edges_target(path, scenario_name)
+    node = tree.get(name) or {}
     tree[name] = node
-    regions = node.setdefault("regions", {}) or {}
+    regions = node.get("regions") or {}
     node["regions"] = regions
     regions["edges_mm"] = [round(float(e), 4) for e in edges_mm]
-    p.write_text(yaml_dump(tree))
+    Path(path).write_text(yaml_dump(tree))
     return what

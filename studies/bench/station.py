@@ -51,7 +51,7 @@ def main(argv) -> dict:
     figures = {}
     for model in ("chain", "strip"):
         data = f"ffc: {{model: {model}}}"
-        if args.step:
+        if args.step is not None:  # (0 included: the scenario check refuses it, named)
             data += f"\nplant_config: {{time_step: {args.step!r}}}"
         scenario = LoadScenario(filename=args.scenario, scenario_name=args.scenario_name,
                                 data=data)
