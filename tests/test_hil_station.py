@@ -456,3 +456,18 @@ def test_the_retreat_waits_for_reached_and_says_what_went_wrong():
 
     driver._client = Broken({})
     assert driver._lift(state) == "retreat failed: TypeError: a driver bug"
+
+
+def test_an_emulator_names_the_flag_of_a_link_or_journal_it_cannot_write(tmp_path):
+    from twin.hil_emulator import Emulator, EmulatorError
+
+    class Backend:
+        def close(self):
+            pass
+
+    with pytest.raises(EmulatorError, match=r"--serial-link / hardware.sensor_device .*nodir.*"
+                                            r"cannot make the link"):
+        Emulator(LoadScenario(), Backend(), port=0, serial_link=str(tmp_path / "nodir" / "tty"))
+    with pytest.raises(EmulatorError, match=r"--journal .*nodir.*: cannot write"):
+        Emulator(LoadScenario(), Backend(), port=0, serial_link="",
+                 journal=str(tmp_path / "nodir" / "j.jsonl"))

@@ -231,9 +231,16 @@ class Emulator:
                     if not link.is_symlink():
                         raise EmulatorError(f"--serial-link {link} exists and is not a symlink")
                     link.unlink()
-                link.symlink_to(self.serial_path)
+                try:
+                    link.symlink_to(self.serial_path)
+                except OSError as e:
+                    raise EmulatorError(f"--serial-link / hardware.sensor_device {link}: cannot "
+                                        f"make the link ({e.strerror})") from None
                 self.serial_link = serial_link
-            self._journal = open(journal, "a") if journal else None  # noqa: SIM115
+            try:
+                self._journal = open(journal, "a") if journal else None  # noqa: SIM115
+            except OSError as e:
+                raise EmulatorError(f"--journal {journal}: cannot write ({e.strerror})") from None
         except BaseException:
             self.close()
             raise
