@@ -111,9 +111,10 @@ class Settings:
             raise CliError(f"--alpha {self.alpha!r}: the smoothing must be a number >= 0")
         if not (math.isfinite(self.sigma) and self.sigma >= 0):
             raise CliError(f"--sigma {self.sigma!r}: the actuation error must be >= 0 mm")
-        from twin.scenario import workspace_width_mm
+        from twin.regions import offset_range
 
-        span = workspace_width_mm(self.edges_mm, self.n, self.width_mm)
+        lo, hi = offset_range(self.edges_mm, self.n * self.width_mm)  # the statuses -n..n
+        span = hi - lo
         if self.sigma > span:
             raise CliError(f"--sigma {self.sigma:g}: more than the workspace width {span:.4g} mm "
                            "(P_R - P_L + 2n·δ): a move that lands anywhere is no action")

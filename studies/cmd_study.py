@@ -153,7 +153,7 @@ def prepare(args):
     else:
         lo, hi = offset_range(r.edges_mm, st.offset_margin_mm)
         where = f"scenario study.offset_margin_mm = {st.offset_margin_mm:g}"
-    ws_lo, ws_hi = r.edges_mm[0] - r.n * r.width_mm, r.edges_mm[1] + r.n * r.width_mm
+    ws_lo, ws_hi = offset_range(r.edges_mm, r.n * r.width_mm)  # the statuses -n..n
     if not (lo <= hi):
         raise CliError(f"{where}: the offset range [{lo:g}, {hi:g}] mm needs lo <= hi")
     tol = 1e-9

@@ -12,6 +12,7 @@ from twin.cli_common import (
     out_file_type,
     seed_type,
 )
+from twin.regions import offset_range
 
 
 def add_arguments(parser):
@@ -44,7 +45,7 @@ def run(args) -> int:
         raise CliError(f"--offset {args.offset} mm is outside the lateral workspace "
                        f"±{limit} mm (arm.max_lateral_mm)")
     r = scenario.regions
-    reach = (r.edges_mm[0] - r.n * r.width_mm, r.edges_mm[1] + r.n * r.width_mm)
+    reach = offset_range(r.edges_mm, r.n * r.width_mm)  # the statuses -n..n
     if not reach[0] <= args.offset <= reach[1]:
         # Beyond L3/R3 every stroke reads as the outermost region, so one move of n regions
         # cannot reach M and later moves may pass the arm's lateral limit.

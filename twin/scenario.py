@@ -23,6 +23,7 @@ from perception.config import PerceptionConfig
 from reliability.config import MemoryConfig
 from studies.config import StudyConfig
 from twin.hardware_config import HardwareConfig, hardware_problems
+from twin.regions import offset_range
 from twin.sensor_config import SensorConfig, ValidateSensorConfig
 from twin.station_config import (
     ArmConfig,
@@ -339,11 +340,6 @@ def _check_plant_config(config) -> None:
         _check(False, name, value, f"Drake refuses it: {e}")
 
 
-def workspace_width_mm(edges_mm, n: int, width_mm: float) -> float:
-    """Width of the status range -n..n (mm): M (P_R - P_L) plus n regions either side."""
-    return float(edges_mm[1] - edges_mm[0]) + 2 * n * width_mm
-
-
 def ValidateScenario(s: Scenario) -> None:
     """Reject impossible values before any work, naming the field and value."""
     _check(isinstance(s.random_seed, int) and s.random_seed >= 0, "random_seed", s.random_seed,
@@ -385,7 +381,8 @@ def ValidateScenario(s: Scenario) -> None:
     _check(m.alpha >= 0 and math.isfinite(m.alpha), "memory.alpha", m.alpha, "must be >= 0")
     _check(math.isfinite(m.actuation_sigma_mm) and m.actuation_sigma_mm >= 0,
            "memory.actuation_sigma_mm", m.actuation_sigma_mm, "must be a finite number >= 0")
-    span = workspace_width_mm(r.edges_mm, r.n, r.width_mm)
+    lo, hi = offset_range(r.edges_mm, r.n * r.width_mm)  # the statuses -n..n
+    span = hi - lo
     _check(m.actuation_sigma_mm <= span, "memory.actuation_sigma_mm", m.actuation_sigma_mm,
            f"must not exceed the workspace width {span:.4g} mm (P_R - P_L + 2n·δ): a move that "
            "lands anywhere is no action")
