@@ -173,10 +173,11 @@ def beyond_float32_as_inf(values: np.ndarray) -> np.ndarray:
 
 def repaired_in_memory(values: np.ndarray, where: str,
                        max_bad_fraction: float = MAX_BAD_FRACTION,
-                       detail: str = "") -> np.ndarray:
+                       detail: str = "", warn: bool = False) -> np.ndarray:
     """An (L, C) series with the module's NaN policy applied: isolated NaN/inf samples
-    repaired, more than `max_bad_fraction` of them (or an unrepairable channel) a DataError
-    (a ValueError) naming `where` (a series index, a stroke, file:line) plus `detail`."""
+    repaired (counted in a `RepairWarning` naming `where` when `warn`), more than
+    `max_bad_fraction` of them (or an unrepairable channel) a DataError (a ValueError) naming
+    `where` (a series index, a stroke, file:line) plus `detail`."""
     values = beyond_float32_as_inf(values)
     bad = int((~np.isfinite(values).all(axis=1)).sum())
     if not bad:
@@ -185,9 +186,13 @@ def repaired_in_memory(values: np.ndarray, where: str,
         raise DataError(f"{where}: {bad} of {values.shape[0]} samples are NaN/inf (more than "
                         f"{max_bad_fraction:.0%}){detail}")
     try:
-        return repair_bad_samples(values)
+        repaired = repair_bad_samples(values)
     except ValueError as e:
         raise DataError(f"{where}: cannot repair NaN samples: {e}") from None
+    if warn:
+        warnings.warn(f"{where}: repaired {bad} NaN/inf sample(s) of {values.shape[0]} by "
+                      "interpolation", RepairWarning, stacklevel=3)
+    return repaired
 
 
 def repair_bad_samples(values: np.ndarray) -> np.ndarray:

@@ -18,18 +18,11 @@ LeafSystem never calls a Python one.) The result lives in the discrete state
 [seq, z, p_-n..p_n].
 """
 
-import warnings
-
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
-from perception.data import (
-    MAX_BAD_FRACTION,
-    RepairWarning,
-    beyond_float32_as_inf,
-    repaired_in_memory,
-)
+from perception.data import MAX_BAD_FRACTION, repaired_in_memory
 from twin.ports import TACTILE_STROKE, StrokeSeries
 
 PERCEPTION_STATUS = "perception.status"  # vector 2: [stroke_seq, z]
@@ -52,11 +45,7 @@ def classify_stroke(classifier, stroke: StrokeSeries, *,
     if counts.ndim != 2 or counts.shape[1] != 3 or counts.shape[0] < shortest:
         raise ValueError(f"stroke {stroke.seq}: counts shape {counts.shape}, expected (T, 3) "
                          f"with T >= {shortest}{why}")
-    repaired = int((~np.isfinite(beyond_float32_as_inf(counts)).all(axis=1)).sum())
-    counts = repaired_in_memory(counts, f"stroke {stroke.seq}", max_bad_fraction)
-    if repaired:
-        warnings.warn(f"stroke {stroke.seq}: repaired {repaired} NaN/inf sample(s) of "
-                      f"{counts.shape[0]} by interpolation", RepairWarning, stacklevel=2)
+    counts = repaired_in_memory(counts, f"stroke {stroke.seq}", max_bad_fraction, warn=True)
     # A live stroke names no recording session of its own: a model trained with session
     # transitions (perception/sessions.py) reads it on its anchor session's scale unless the
     # scenario names the session the setup is in.
