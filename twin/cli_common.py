@@ -7,13 +7,34 @@ Conventions every subcommand follows:
 - a user error exits 2 with a message on stderr naming the file/field/value (`CliError`).
 """
 
+import contextlib
 import json
 import math
+import signal
 import sys
+import threading
 
 
 class CliError(Exception):
     """A user-facing error: printed as `ffc-twin: error: ...`, exit status 2."""
+
+
+INTERRUPTS = frozenset({signal.SIGINT, signal.SIGTERM})  # how a command is stopped from outside
+
+
+@contextlib.contextmanager
+def interrupts_held():
+    """SIGINT and SIGTERM blocked for the block (delivered after it), in the main thread (a
+    no-op elsewhere: signals reach the main thread alone). For steps that must not be cut in
+    two: files moved into place, signal handlers swapped."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    signal.pthread_sigmask(signal.SIG_BLOCK, INTERRUPTS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, INTERRUPTS)
 
 
 def _int_at_least(minimum: int, maximum: int | None = None, what: str = "an integer"):

@@ -49,7 +49,6 @@ Seeding: series j of a run with seed S uses `SeedSequence(S).spawn` child j for 
 randomisation and noise, so the result is identical for any number of workers.
 """
 
-import contextlib
 import dataclasses as dc
 import math
 from pathlib import Path
@@ -325,6 +324,7 @@ def write_dataset(folder, results, scenario, seed: int, engine: str, overwrite=F
     import shutil
 
     from perception.data import write_folder
+    from twin.cli_common import interrupts_held
 
     folder = Path(folder)
     folder.parent.mkdir(parents=True, exist_ok=True)
@@ -340,7 +340,7 @@ def write_dataset(folder, results, scenario, seed: int, engine: str, overwrite=F
             f.write(f"# ffc-twin dataset: seed {seed}, engine {engine}\nfile,label,offset_mm\n")
             for name, (_, label, offset, _) in zip(names, results, strict=True):
                 f.write(f"{name},{label},{offset:.6f}\n")
-        with _interrupts_held():
+        with interrupts_held():
             folder.mkdir(exist_ok=True)
             if overwrite:
                 _remove_previous_series(folder)
@@ -351,20 +351,3 @@ def write_dataset(folder, results, scenario, seed: int, engine: str, overwrite=F
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return folder
-
-
-@contextlib.contextmanager
-def _interrupts_held():
-    """SIGINT and SIGTERM blocked for the block (delivered after it), in the main thread."""
-    import signal
-    import threading
-
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    held = {signal.SIGINT, signal.SIGTERM}
-    signal.pthread_sigmask(signal.SIG_BLOCK, held)
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, held)

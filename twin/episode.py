@@ -454,9 +454,6 @@ class _EpisodeSignals:
         raise KeyboardInterrupt
 
 
-_HELD = {signal.SIGINT, signal.SIGTERM}
-
-
 @contextlib.contextmanager
 def _episode_signals():
     """`_EpisodeSignals` installed for the block, in the main thread (elsewhere it only
@@ -464,30 +461,26 @@ def _episode_signals():
     signals blocked, so none lands between two swaps; one arriving then is delivered after
     (during the block) or consumed into `late` (at its end). A signal the process inherited
     as ignored (`nohup`, `cmd &` for SIGINT) stays ignored."""
+    from twin.cli_common import INTERRUPTS, interrupts_held
+
     guard = _EpisodeSignals()
     if threading.current_thread() is not threading.main_thread():
         yield guard
         return
     previous = {}
-    signal.pthread_sigmask(signal.SIG_BLOCK, _HELD)
-    try:
-        for signum in sorted(_HELD):
+    with interrupts_held():
+        for signum in sorted(INTERRUPTS):
             if signal.getsignal(signum) is not signal.SIG_IGN:
                 previous[signum] = signal.signal(signum, guard)
-    finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, _HELD)
     try:
         yield guard
     finally:
-        signal.pthread_sigmask(signal.SIG_BLOCK, _HELD)
-        try:
-            while (info := signal.sigtimedwait(_HELD, 0)) is not None:
+        with interrupts_held():
+            while (info := signal.sigtimedwait(INTERRUPTS, 0)) is not None:
                 if info.si_signo in previous:
                     guard.late.append(info.si_signo)
             for signum, handler in previous.items():
                 signal.signal(signum, handler)
-        finally:
-            signal.pthread_sigmask(signal.SIG_UNBLOCK, _HELD)
 
 
 class EpisodeLogError(RuntimeError):
