@@ -360,23 +360,22 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
     # the log's end and closing the links, is only recorded: a second Ctrl-C during the
     # retreat once left the tool in the slot with the log unfinished.
     with _episode_signals() as guard:
-        # record_only() as soon as the run is over, inside the try: a signal after AdvanceTo
-        # returns is then still this try's KeyboardInterrupt, not one escaping the cleanup.
+        # record_only() in an inner finally, however the run ends: a signal that lands before
+        # it is still this try's KeyboardInterrupt (the retreat follows), and none can raise
+        # once an except clause below has begun (one there would escape the retreat).
         try:
-            simulator.Initialize()
-            simulator.AdvanceTo(t_max)
-            guard.record_only()
+            try:
+                simulator.Initialize()
+                simulator.AdvanceTo(t_max)
+            finally:
+                guard.record_only()
         except HardwareError as e:  # raised only while connecting: nothing has moved yet
-            guard.record_only()
             fault = str(e)
         except RuntimeError as e:
-            guard.record_only()
             fault, lift = f"hardware episode failed: {e}", True
         except KeyboardInterrupt as e:  # (raised by the guard, which records from now on)
-            guard.record_only()
             interrupted = e
         except Exception as e:  # anything else (a log write on a full disk, a driver bug)
-            guard.record_only()
             fault, lift = f"hardware episode failed: {type(e).__name__}: {e}", True
         rows, outcome, why = [], "fault", fault
         try:
