@@ -30,12 +30,25 @@ PERCEPTION_PROBABILITIES = "perception.probabilities"  # vector 2n+1: p(z = -n..
 DEFAULT_POLL_PERIOD = 0.01  # s
 
 
+class StrokeNotPerceived(ValueError):
+    """A stroke the classifier must not read (its message names the stroke seq and why)."""
+
+
+def stroke_peak(counts) -> float:
+    """The largest |[x y z]| of a zeroed stroke (counts; 0 for an empty one)."""
+    c = np.asarray(counts, dtype=np.float64).reshape(-1, 3)
+    return float(np.nanmax(np.linalg.norm(c, axis=1))) if len(c) else 0.0
+
+
 def classify_stroke(classifier, stroke: StrokeSeries, *,
-                    max_bad_fraction: float = MAX_BAD_FRACTION, session: str = ""):
+                    max_bad_fraction: float = MAX_BAD_FRACTION, session: str = "",
+                    min_peak_counts: float = 0.0):
     """(z, probs) of one stroke with the loader's policy: NaN samples repaired (and counted in a
-    `RepairWarning`), too many, fewer than half the model's T samples, or a malformed series
-    raise ValueError naming the stroke seq. `session`: the recording
-    session whose labels to report in (`perception.session`; "" = the model's anchor scale)."""
+    `RepairWarning`); too many, fewer than half the model's T samples, a malformed series, or
+    (with `min_peak_counts` > 0) one whose zeroed counts never reach that magnitude (no
+    contact: rest noise reads as M) raise StrokeNotPerceived naming the stroke seq.
+    `session`: the recording session whose labels to report in (`perception.session`; "" =
+    the model's anchor scale)."""
     counts = np.asarray(stroke.counts, dtype=np.float64)
     config = getattr(classifier, "config", None)
     # The loader's floor (`perception.data.load_folders`: half the model's T): a shorter series
@@ -43,9 +56,18 @@ def classify_stroke(classifier, stroke: StrokeSeries, *,
     shortest, why = (max(1, config.length // 2), f" (half the model's {config.length} samples)") \
         if config is not None else (1, "")
     if counts.ndim != 2 or counts.shape[1] != 3 or counts.shape[0] < shortest:
-        raise ValueError(f"stroke {stroke.seq}: counts shape {counts.shape}, expected (T, 3) "
-                         f"with T >= {shortest}{why}")
-    counts = repaired_in_memory(counts, f"stroke {stroke.seq}", max_bad_fraction, warn=True)
+        raise StrokeNotPerceived(f"stroke {stroke.seq}: counts shape {counts.shape}, expected "
+                                 f"(T, 3) with T >= {shortest}{why}")
+    try:
+        counts = repaired_in_memory(counts, f"stroke {stroke.seq}", max_bad_fraction, warn=True)
+    except ValueError as e:
+        raise StrokeNotPerceived(str(e)) from None
+    if min_peak_counts > 0 and (peak := stroke_peak(counts)) < min_peak_counts:
+        raise StrokeNotPerceived(
+            f"stroke {stroke.seq} saw no contact: its largest |counts| is {peak:.3g}, below "
+            f"{min_peak_counts:g} (hardware.min_stroke_peak_counts, which every stroke must "
+            "reach; every published stroke peaks at 56 or more): look at sensor.gain, lsb "
+            "and saturation")
     # A live stroke names no recording session of its own: a model trained with session
     # transitions (perception/sessions.py) reads it on its anchor session's scale unless the
     # scenario names the session the setup is in.
@@ -58,8 +80,9 @@ class PerceptionSystem(LeafSystem):
     """Classifies each new stroke on `tactile.stroke`; see the module docstring."""
 
     def __init__(self, classifier=None, *, model_dir=None, poll_period: float = None,
-                 session: str = ""):
+                 session: str = "", min_peak_counts: float = 0.0):
         super().__init__()
+        self._min_peak_counts = float(min_peak_counts)
         if classifier is None:
             from perception.model import load_model
 
@@ -95,7 +118,8 @@ class PerceptionSystem(LeafSystem):
         cfg = scenario.perception
         return cls(classifier, model_dir=cfg.model_dir or None,
                    poll_period=getattr(cfg, "poll_period", DEFAULT_POLL_PERIOD),
-                   session=cfg.session)
+                   session=cfg.session,
+                   min_peak_counts=scenario.hardware.min_stroke_peak_counts)
 
     @property
     def classifier(self):
@@ -117,7 +141,8 @@ class PerceptionSystem(LeafSystem):
         last_seq = context.get_discrete_state(self._state).get_value()[0]
         if stroke.seq <= last_seq:
             return EventStatus.DidNothing()
-        z, probs = classify_stroke(self._classifier, stroke, session=self._session)
+        z, probs = classify_stroke(self._classifier, stroke, session=self._session,
+                                   min_peak_counts=self._min_peak_counts)
         discrete_state.get_mutable_vector(self._state).SetFromVector(
             np.concatenate([[float(stroke.seq), float(z)], probs]))
         return EventStatus.Succeeded()

@@ -239,6 +239,19 @@ def prepare(args):
     if tier == "physics" and not physics_available():
         raise CliError("the physics tier needs twin/episode.py (run_episode), which this build "
                        "does not have yet; use --perception matrix or --sensor bank:DIR")
+    if tier == "physics":
+        # Checked here, before any work, and kept as the report's notes (each worker's
+        # controller would otherwise warn once per process).
+        from perception.model import ModelError, model_length
+        from twin.scenario_fit import edges_fit, stroke_fit
+
+        try:
+            errors, fit_notes = stroke_fit(scenario, model_length(mdir))
+        except ModelError as e:
+            raise CliError(str(e)) from None
+        if errors:
+            raise CliError("scenario: " + "; ".join(errors))
+        notes.extend(f"scenario: {n}" for n in fit_notes + edges_fit(scenario))
     if args.backend == "ray":
         import importlib.util
 
@@ -358,6 +371,15 @@ def run(args) -> int:
                 "bank": spec.bank_dir or "–", "bank_neighbors": spec.bank_neighbors,
                 "units_run_now": run_fig["tasks_run"], "units_resumed": done_before,
                 "busy_s": round(run_fig["busy_s"], 3)}
+        if spec.tier == "physics":
+            bad, known = store.truth_disagreements()
+            if bad:
+                note = (f"truth: {bad} of {known} strokes' labels disagree with the physics "
+                        "(truth.status M but not inserted, or inserted outside M): "
+                        "regions.edges_mm do not fit this geometry; measure them with "
+                        "`ffc-twin calibrate edges --write`")
+                notes.append(note)
+                print(f"  {note}")
         if notes:
             info["notes"] = "; ".join(notes)
         full = report.build(store, out_dir, scenario, tier=spec.tier, variants=spec.variants,

@@ -20,6 +20,7 @@ Backends:
 import dataclasses as dc
 import os
 import time
+import warnings
 
 from studies import seeds as seeds_mod
 from studies.store import StudyStore
@@ -79,10 +80,16 @@ def _tier_for(spec: dict):
 
 def run_task(spec: dict, unit_index: int, variant: str):
     """One (unit, variant): returns (unit_index, variant, trial rows, iteration rows, wall_s)."""
-    tier = _tier_for(spec)
-    (unit,) = seeds_mod.plan_units(spec["seed"], spec["trials"], spec["unit_size"],
-                                   spec["offset_range_mm"], only=[unit_index])
-    cols, wall = run_unit_timed(tier, unit, variant)
+    from twin.scenario_fit import ScenarioFitWarning
+
+    with warnings.catch_warnings():
+        # `ffc-twin study` checked the scenario once and keeps the warnings as report notes;
+        # each episode's controller would repeat them per worker.
+        warnings.simplefilter("ignore", ScenarioFitWarning)
+        tier = _tier_for(spec)
+        (unit,) = seeds_mod.plan_units(spec["seed"], spec["trials"], spec["unit_size"],
+                                       spec["offset_range_mm"], only=[unit_index])
+        cols, wall = run_unit_timed(tier, unit, variant)
     return unit_index, variant, cols.trial_rows(unit_index), cols.iteration_rows(), wall
 
 

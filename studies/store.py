@@ -203,6 +203,14 @@ class StudyStore:
             raise ValueError(table)
         return self.conn.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0]
 
+    def truth_disagreements(self) -> tuple[int, int]:
+        """(strokes whose label and physics disagree, strokes with a known physics outcome):
+        truth.status M but not inserted, or inserted outside M (stale regions.edges_mm)."""
+        bad, known = self.conn.execute(
+            "SELECT SUM((true_status = 0) != (inserted = 1)), COUNT(*) FROM iterations "
+            "WHERE inserted >= 0").fetchone()
+        return int(bad or 0), int(known)
+
     def trial_table(self, variant: str):
         """numpy columns of one variant's trials, in trial order."""
         import numpy as np

@@ -126,6 +126,7 @@ def test_controller_loop_matches_the_policy(variant):
     from twin.controller import CONTROLLER_DONE, ConnectController, MakeController, sequencer_of
 
     s = LoadScenario()
+    s.hardware.min_stroke_peak_counts = 0.0  # (the scripted strokes carry a status, no contact)
     script = [2, 1, 0, 0, 0, 0, 0, 0, 0, 0]
     b = DiagramBuilder()
     station = b.AddSystem(scripted_station(script))

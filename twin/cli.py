@@ -175,6 +175,7 @@ def _user_errors() -> tuple:
     from perception.data import DataError
     from perception.export import MatrixError
     from perception.model import ModelError
+    from perception.system import StrokeNotPerceived
     from reliability.filter import FilterError
     from studies.bank import BankError
     from studies.store import StoreError
@@ -183,7 +184,7 @@ def _user_errors() -> tuple:
     from twin.scenario import ScenarioError
 
     return (ScenarioError, FileNotFoundError, DataError, MatrixError, ModelError, FilterError,
-            BankError, StoreError, TierError, WorkerDied)
+            BankError, StoreError, TierError, WorkerDied, StrokeNotPerceived)
 
 
 if __name__ == "__main__":

@@ -74,13 +74,13 @@ def run(args) -> int:
     except ModelError as e:
         raise CliError(f"perception model: {e}") from e
     print(format_iteration_table(record))
+    saved = True
     if meshcat is not None and args.meshcat_html:
-        from twin.meshcat_replay import write_static_html
+        from twin.meshcat_replay import save_replay
 
-        write_static_html(meshcat, args.meshcat_html)
-        print(f"meshcat recording saved to {args.meshcat_html}", file=sys.stderr)
+        saved = save_replay(meshcat, args.meshcat_html)
     if args.json:
         emit_json(dc.asdict(record))
     if meshcat is not None and sys.stdin.isatty():
         input("meshcat: press Enter to exit ")
-    return 1 if record.outcome == "fault" else 0
+    return 1 if record.outcome == "fault" or not saved else 0

@@ -256,7 +256,7 @@ def serve(scenario, args, meshcat, controls, classifier=None, out=None, on_wait=
 
 
 def run(args) -> int:
-    from twin.meshcat_replay import write_static_html
+    from twin.meshcat_replay import save_replay
     from twin.meshcat_viz import OperatorControls, StartMeshcat
 
     scenario = load_scenario_from_args(args)
@@ -270,9 +270,9 @@ def run(args) -> int:
     print(f"meshcat: serving the twin at {url} (Ctrl-C to stop)", flush=True)
     controls = OperatorControls(meshcat, scenario.memory.gamma_target)
     episodes, session, recorder = serve(scenario, args, meshcat, controls)
+    saved = True
     if args.record and recorder is not None:
-        path = write_static_html(meshcat, args.record)
-        print(f"meshcat: replay written to {path}", flush=True)
+        saved = save_replay(meshcat, args.record, sys.stdout)
     print(f"meshcat: stopped ({session.reason or 'done'})", flush=True)
     controls.remove()
     if args.json:
@@ -280,4 +280,4 @@ def run(args) -> int:
                    "episodes": episodes, "record": args.record})
     # Stopped from outside: the replay and the JSON are written, the exit says how (as every
     # command: 143 = 128 + SIGTERM).
-    return 143 if session.reason == "SIGTERM" else 0
+    return 143 if session.reason == "SIGTERM" else 0 if saved else 1

@@ -215,6 +215,7 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
     from perception.selection import perception_for
     from perception.system import PerceptionSystem
     from reliability.system import MemorySystem
+    from twin.scenario_fit import check_fit
 
     if not hardware and scenario.perception.session:
         # perception.session names a real recording setup; the simulated station's strokes are
@@ -230,6 +231,9 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
     if len({v for v in sizes.values() if v is not None}) > 1:
         raise ValueError("controller: statuses disagree: "
                          + ", ".join(f"{k} = {v}" for k, v in sizes.items() if v is not None))
+    # (duck-typed classifier stand-ins name no T; the real rig's edges are measured on it)
+    check_fit(scenario, getattr(getattr(classifier, "config", None), "length", None),
+              edges=not hardware)
     builder = DiagramBuilder()
     perception = builder.AddNamedSystem(
         "perception", PerceptionSystem.from_scenario(scenario, classifier))

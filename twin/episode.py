@@ -191,6 +191,8 @@ def run_episode(scenario, offset_mm: float, seed: int, variant: str, *, meshcat=
     """One simulated episode of Algorithm 1 from `offset_mm`; an EpisodeRecord."""
     from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 
+    from perception.system import StrokeNotPerceived
+
     ep = BuildEpisodeDiagram(scenario, offset_mm, seed, variant, meshcat=meshcat,
                              classifier=classifier)
     simulator = Simulator(ep.diagram)
@@ -208,6 +210,8 @@ def run_episode(scenario, offset_mm: float, seed: int, variant: str, *, meshcat=
     try:
         simulator.Initialize()
         simulator.AdvanceTo(t_max)
+    except StrokeNotPerceived as e:  # the rig's sensor fault, as the hardware driver's
+        fault = f"stroke not perceived at t = {root.get_time():.3f} s: {e}"
     except RuntimeError as e:
         fault = f"simulation failed at t = {root.get_time():.3f} s (SIM_DIVERGED): {e}"
     if recorder is not None:

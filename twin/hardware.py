@@ -57,6 +57,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import DiagramBuilder, EventStatus, LeafSystem
 
 from perception.data import parse_number
+from perception.system import stroke_peak
 from twin import ports
 from twin.ports import ErrorCode, Phase, StrokeSeries
 
@@ -346,7 +347,7 @@ class SerialTactileSensor(LeafSystem):
         if not k:
             return (f"stroke {s.seq} recorded no samples ({device} sent none during it); "
                     "not perceived")
-        peak = float(np.linalg.norm(np.asarray(s.samples, dtype=float), axis=1).max())
+        peak = stroke_peak(s.samples)
         if peak < h.min_stroke_peak_counts:
             return (f"stroke {s.seq} saw no contact: its largest |counts| is {peak:.1f}, below "
                     f"hardware.min_stroke_peak_counts = {h.min_stroke_peak_counts:g} (every "

@@ -67,7 +67,30 @@ def check_html_path(out_html) -> Path:
         raise FileNotFoundError(f"replay file {out}: folder {parent} does not exist")
     if out.is_dir():
         raise IsADirectoryError(f"replay file {out} is a folder")
+    existed = out.exists()
+    try:  # (a read-only folder or file, /proc: refused now, not after the episode)
+        with open(out, "a", encoding="utf-8"):
+            pass
+    except OSError as e:
+        raise OSError(f"replay file {out}: cannot write it ({e.strerror or e})") from None
+    if not existed:
+        out.unlink(missing_ok=True)
     return out
+
+
+def save_replay(meshcat, out_html, stream=None) -> bool:
+    """`write_static_html`, saying where it went on `stream` (default stderr); a write that
+    fails (a full disk) is one `ffc-twin: error:` line and False, so the command still
+    prints its results (the episode's table and --json line) before exiting non-zero."""
+    stream = sys.stderr if stream is None else stream
+    try:
+        path = write_static_html(meshcat, out_html)
+    except OSError as e:
+        print(f"ffc-twin: error: --record {out_html}: cannot write the replay "
+              f"({e.strerror or e}); the episode's results are unaffected", file=sys.stderr)
+        return False
+    print(f"meshcat: replay written to {path}", file=stream, flush=True)
+    return True
 
 
 def write_static_html(meshcat, out_html) -> Path:

@@ -86,6 +86,12 @@ class Scenario:
     hardware: HardwareConfig = dc.field(default_factory=HardwareConfig)
 
 
+# Upper bounds of the integer fields that size arrays (a typo of 1e9 must not allocate GiB).
+MAX_FFC_LINKS = 100
+MAX_ITERATIONS = 1000
+MAX_SERIES_LENGTH = 1024
+
+
 class ScenarioError(ValueError):
     """A scenario that parses but describes something impossible; names the field and value."""
 
@@ -365,8 +371,9 @@ def ValidateScenario(s: Scenario) -> None:
     _finite_positive("ffc.thickness", s.ffc.thickness)
     _check(s.ffc.model in ("chain", "strip"), "ffc.model", s.ffc.model,
            "must be 'chain' or 'strip'")
-    _check(s.ffc.model == "strip" or s.ffc.links >= 2, "ffc.links", s.ffc.links,
-           "a chain needs at least 2 links")
+    _check(s.ffc.model == "strip" or 2 <= s.ffc.links <= MAX_FFC_LINKS, "ffc.links",
+           s.ffc.links, f"a chain needs 2 to {MAX_FFC_LINKS} links (each is a body and a joint "
+           "of the plant; the shipped model has 4)")
     _check(s.socket.compliance in ("rigid", "compliant"), "socket.compliance",
            s.socket.compliance, "must be 'rigid' or 'compliant'")
     slot = s.ffc.width + s.socket.clearance
@@ -377,7 +384,9 @@ def ValidateScenario(s: Scenario) -> None:
     m = s.memory
     _check(0.0 < m.gamma_target < 1.0, "memory.gamma_target", m.gamma_target,
            "must lie in (0, 1)")
-    _check(m.max_iterations >= 1, "memory.max_iterations", m.max_iterations, "must be >= 1")
+    _check(1 <= m.max_iterations <= MAX_ITERATIONS, "memory.max_iterations", m.max_iterations,
+           f"must lie in 1..{MAX_ITERATIONS} (the study's K is 10; the controller's log holds "
+           "K rows)")
     _check(m.alpha >= 0 and math.isfinite(m.alpha), "memory.alpha", m.alpha, "must be >= 0")
     _check(math.isfinite(m.actuation_sigma_mm) and m.actuation_sigma_mm >= 0,
            "memory.actuation_sigma_mm", m.actuation_sigma_mm, "must be a finite number >= 0")
@@ -406,7 +415,9 @@ def ValidateScenario(s: Scenario) -> None:
            f"must be one of {', '.join(schemes)}")
     _check(s.study.bank_neighbors >= 1, "study.bank_neighbors", s.study.bank_neighbors,
            "must be >= 1")
-    _check(s.perception.length >= 8, "perception.length", s.perception.length, "must be >= 8")
+    _check(8 <= s.perception.length <= MAX_SERIES_LENGTH, "perception.length",
+           s.perception.length, f"must lie in 8..{MAX_SERIES_LENGTH} (the published strokes "
+           "have 58-75 samples)")
     _finite_positive("perception.poll_period", s.perception.poll_period)
     dt = s.plant_config.time_step
     # The check for a new stroke is cheap, but below a plant step it would run several times

@@ -133,6 +133,10 @@ class SensorConfig:
     surrogate: ContactSurrogateConfig = dc.field(default_factory=ContactSurrogateConfig)
 
 
+MAX_ZERO_SAMPLES = 256
+MAX_STROKE_SAMPLES = 100_000
+
+
 def _ok_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
@@ -164,10 +168,11 @@ def ValidateSensorConfig(c: SensorConfig, prefix: str = "sensor") -> None:
         bad("noise_std", c.noise_std, "must be >= 0")
     if len(c.chip_position) != 2 or not all(_ok_number(x) for x in c.chip_position):
         bad("chip_position", c.chip_position, "needs 2 finite values (pad x, y) in m")
-    if not (isinstance(c.zero_samples, int) and c.zero_samples >= 1):
-        bad("zero_samples", c.zero_samples, "must be an integer >= 1")
-    if not (isinstance(c.max_samples, int) and c.max_samples >= 1):
-        bad("max_samples", c.max_samples, "must be an integer >= 1")
+    # Upper bounds: both size arrays (the zero's noise block, the stroke buffer in state).
+    if not (isinstance(c.zero_samples, int) and 1 <= c.zero_samples <= MAX_ZERO_SAMPLES):
+        bad("zero_samples", c.zero_samples, f"must be an integer in 1..{MAX_ZERO_SAMPLES}")
+    if not (isinstance(c.max_samples, int) and 1 <= c.max_samples <= MAX_STROKE_SAMPLES):
+        bad("max_samples", c.max_samples, f"must be an integer in 1..{MAX_STROKE_SAMPLES}")
     g = c.surrogate
     for f in dc.fields(g):
         v = getattr(g, f.name)

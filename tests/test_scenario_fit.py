@@ -1,0 +1,154 @@
+"""A scenario that the perception model or the region edges do not fit is refused or warned
+about before work, and a stroke without contact is a fault, never a confident wrong answer."""
+
+import dataclasses as dc
+import os
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pydrake")
+
+from perception.system import StrokeNotPerceived, classify_stroke, stroke_peak  # noqa: E402
+from twin.ports import StrokeSeries  # noqa: E402
+from twin.scenario import LoadScenario, ScenarioError  # noqa: E402
+from twin.scenario_fit import (  # noqa: E402
+    ScenarioFitWarning,
+    check_fit,
+    edges_fit,
+    stroke_fit,
+    stroke_samples,
+)
+
+
+def _with(section: str, **kw):
+    s = LoadScenario()
+    return dc.replace(s, **{section: dc.replace(getattr(s, section), **kw)})
+
+
+def test_the_default_scenario_fits():
+    s = LoadScenario()
+    assert 58 <= stroke_samples(s) <= 75  # the published strokes' range
+    assert stroke_fit(s, 66) == ([], []) and edges_fit(s) == []
+
+
+@pytest.mark.parametrize("section, kw, field", [
+    ("sensor", {"sample_rate": 100.0}, "sensor.sample_rate = 100 Hz"),
+    ("sensor", {"sample_rate": 1e6}, "under half of each stroke"),
+    ("sensor", {"latency": 1.0}, "sensor.latency = 1 s"),
+    ("sensor", {"max_samples": 40}, "sensor.max_samples = 40"),
+    ("motion", {"insert_speed": 1.0}, "every stroke would be refused"),
+])
+def test_strokes_the_model_cannot_read_are_refused(section, kw, field):
+    s = _with(section, **kw)
+    errors, _ = stroke_fit(s, 66)
+    assert errors and field in errors[0]
+    with pytest.raises(ScenarioError, match=field.replace(".", r"\.")):
+        check_fit(s, 66)
+
+
+@pytest.mark.parametrize("kw, text", [
+    ({"latency": 0.2}, "delays every reading by 9 sample"),
+    ({"saturation": 400.0}, "sensor.saturation = 400"),
+    ({"sample_rate": 55.0}, "trained on strokes of 58-75"),
+])
+def test_strokes_outside_the_training_range_warn(kw, text):
+    s = _with("sensor", **kw)
+    errors, notes = stroke_fit(s, 66)
+    assert not errors and any(text in n for n in notes)
+    with pytest.warns(ScenarioFitWarning, match=text):
+        check_fit(s, 66)
+
+
+def test_edges_measured_for_another_socket_warn():
+    s = _with("socket", clearance=0.2e-3)
+    (note,) = edges_fit(s)
+    assert "0.500 mm this socket and FFC can capture" in note and "calibrate edges" in note
+    with pytest.warns(ScenarioFitWarning, match="regions.edges_mm"):
+        check_fit(s)
+    assert check_fit(s, edges=False) == []  # (a real rig's edges are measured on the rig)
+
+
+def test_the_controller_refuses_a_sensor_the_model_cannot_read():
+    from perception.model import load_model
+    from twin.controller import MakeController
+
+    classifier = load_model(None)
+    with pytest.raises(ScenarioError, match=r"sensor\.sample_rate = 100 Hz"):
+        MakeController(_with("sensor", sample_rate=100.0), classifier=classifier)
+    MakeController(LoadScenario(), classifier=classifier)  # the default fits
+
+
+def test_a_stroke_without_contact_is_not_perceived():
+    class Never:
+        n = 3
+
+        def predict(self, batch):
+            raise AssertionError("a stroke without contact must not be classified")
+
+    rest = np.random.default_rng(0).normal(0, 2.4, size=(68, 3))
+    assert stroke_peak(rest) < 30
+    with pytest.raises(StrokeNotPerceived, match="stroke 4 saw no contact"):
+        classify_stroke(Never(), StrokeSeries(seq=4, counts=rest), min_peak_counts=30.0)
+    with pytest.raises(StrokeNotPerceived, match=r"stroke 5: counts shape \(0, 3\)"):
+        classify_stroke(Never(), StrokeSeries(seq=5), min_peak_counts=30.0)
+
+
+def test_a_sensor_that_reads_nothing_ends_the_episode_as_a_fault():
+    from twin.episode import run_episode
+
+    class Always:
+        n = 3
+
+        def predict(self, batch):
+            p = np.zeros((len(batch), 7), dtype=np.float32)
+            p[:, 3] = 1.0
+            return np.zeros(len(batch), dtype=int), p
+
+    # an lsb of 1e9 counts rounds every reading to 0: before, read as M, a false stop
+    rec = run_episode(_with("sensor", lsb=1e9), 1.0, 0, "without_memory", classifier=Always())
+    assert rec.outcome == "fault" and rec.insertions == 0
+    assert "saw no contact" in rec.fault and "hardware.min_stroke_peak_counts" in rec.fault
+
+
+@pytest.mark.parametrize("section, field, value", [
+    ("memory", "max_iterations", 1001), ("sensor", "zero_samples", 257),
+    ("sensor", "max_samples", 100_001), ("ffc", "links", 101), ("perception", "length", 1025),
+])
+def test_integer_fields_that_size_arrays_are_bounded(section, field, value):
+    with pytest.raises(ScenarioError, match=rf"`{section}\.{field}` = {value}"):
+        LoadScenario(data=f"{{{section}: {{{field}: {value}}}}}")
+
+
+def test_a_replay_file_that_cannot_be_written_is_refused_first_or_said(tmp_path, capsys):
+    from twin.meshcat_replay import check_html_path, save_replay
+
+    with pytest.raises(OSError, match="cannot write it"):
+        check_html_path("/proc/ffc_twin_test.html")
+    ok = tmp_path / "r.html"
+    assert check_html_path(ok) == ok and not ok.exists()  # the probe leaves nothing behind
+
+    class Scene:
+        def StaticHtml(self):
+            return "<html></html>"
+
+    full = tmp_path / "full.html"
+    if not os.path.exists("/dev/full"):
+        pytest.skip("no /dev/full to fill")
+    full.symlink_to("/dev/full")
+    assert save_replay(Scene(), full) is False
+    assert "cannot write the replay" in capsys.readouterr().err
+    assert save_replay(Scene(), ok) is True and ok.read_text() == "<html></html>"
+
+
+def test_the_study_store_counts_labels_the_physics_contradicts(tmp_path):
+    from studies.store import IDENTITY_KEYS, StudyStore
+
+    st = StudyStore.open_for(tmp_path / "s", {k: "x" for k in IDENTITY_KEYS}, "yaml",
+                             resume=False)
+    row = (0, "with_memory", 0, 0, 0, 0.1, 0, 0, 0.99)
+    st.write_rows(0, "with_memory", [(0, "with_memory", 0, 0.1, 5, "correct_stop", 3, "")],
+                  [row + (1, 0, 0), row[:2] + (1,) + row[3:] + (0, 0, 0),  # M, (not) inserted
+                   row[:2] + (2, 0, 1) + row[5:] + (1, 0, 1)], 0.01)  # R1 but inserted
+    assert st.truth_disagreements() == (2, 3)
+    st.close()
