@@ -76,5 +76,5 @@ def perception_for(scenario, hardware: bool):
     trained on the recordings), with memory.counts_file set to that model's exported p(z|s)
     when the scenario names none."""
     domain = "real" if hardware else "twin"
-    scenario = with_model_matrix(scenario, model_dir_for(scenario, domain))
-    return scenario, scenario_classifier(scenario, domain)
+    classifier = scenario_classifier(scenario, domain)  # (a missing model: its own error first)
+    return with_model_matrix(scenario, model_dir_for(scenario, domain)), classifier

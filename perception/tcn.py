@@ -11,6 +11,8 @@ time t depends on inputs at times <= t only (left zero padding, chomped on the r
 
 import dataclasses as dc
 import json
+import math
+import numbers
 from pathlib import Path
 
 import torch
@@ -41,6 +43,25 @@ class TcnConfig:
     def validate(self):
         def bad(field, why):
             raise ValueError(f"TcnConfig.{field} = {getattr(self, field)!r}: {why}")
+
+        def integer(v):
+            return isinstance(v, numbers.Integral) and not isinstance(v, bool)
+
+        def number(v):
+            return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+
+        for field in ("in_channels", "kernel_size", "n_classes", "length"):
+            if not integer(getattr(self, field)):
+                bad(field, "must be an integer")
+        for field in ("channels", "dilations", "channel_mean", "channel_std"):
+            v = getattr(self, field)
+            ok = integer if field in ("channels", "dilations") else number
+            if not isinstance(v, (list, tuple)) or not all(ok(x) for x in v):
+                bad(field, "must be a list of " + ("integers" if ok is integer else "numbers"))
+        if not number(self.dropout):
+            bad("dropout", "must be a number")
+        if not isinstance(self.normalize, bool):
+            bad("normalize", "must be true or false")
 
         if not self.channels or any(int(c) < 1 for c in self.channels):
             bad("channels", "needs one or more positive channel counts")

@@ -119,6 +119,8 @@ def out_file_type(text: str) -> str:
     import argparse
     from pathlib import Path
 
+    if not text.strip():
+        raise argparse.ArgumentTypeError("the path is empty")
     if Path(text).is_dir():
         raise argparse.ArgumentTypeError(f"{text} is a folder, not a file")
     above = _file_above(text)
@@ -141,6 +143,20 @@ def add_json_argument(parser):
 
 def add_quiet_argument(parser):
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def note_offset_beyond_regions(scenario, offset_mm: float) -> None:
+    """Say (stderr) when `offset_mm` lies beyond the 2n+1 regions: there every stroke reads as
+    the outermost region, so one move of n regions cannot reach M and later moves may pass the
+    arm's lateral limit."""
+    from twin.regions import offset_range
+
+    r = scenario.regions
+    lo, hi = offset_range(r.edges_mm, r.n * r.width_mm)  # the statuses -n..n
+    if not lo <= offset_mm <= hi:
+        print(f"note: --offset {offset_mm} mm is beyond the {2 * r.n + 1} regions "
+              f"[{lo:.3g}, {hi:.3g}] mm the perception and memory are built for",
+              file=sys.stderr)
 
 
 def load_scenario_from_args(args):

@@ -9,10 +9,10 @@ from twin.cli_common import (
     add_scenario_arguments,
     emit_json,
     load_scenario_from_args,
+    note_offset_beyond_regions,
     out_file_type,
     seed_type,
 )
-from twin.regions import offset_range
 
 
 def add_arguments(parser):
@@ -44,14 +44,7 @@ def run(args) -> int:
     if abs(args.offset) > limit:
         raise CliError(f"--offset {args.offset} mm is outside the lateral workspace "
                        f"±{limit} mm (arm.max_lateral_mm)")
-    r = scenario.regions
-    reach = offset_range(r.edges_mm, r.n * r.width_mm)  # the statuses -n..n
-    if not reach[0] <= args.offset <= reach[1]:
-        # Beyond L3/R3 every stroke reads as the outermost region, so one move of n regions
-        # cannot reach M and later moves may pass the arm's lateral limit.
-        print(f"note: --offset {args.offset} mm is beyond the {2 * r.n + 1} regions "
-              f"[{reach[0]:.3g}, {reach[1]:.3g}] mm the perception and memory are built for",
-              file=sys.stderr)
+    note_offset_beyond_regions(scenario, args.offset)
     seed = scenario.random_seed if args.seed is None else args.seed
     variant = "without_memory" if args.no_memory else "with_memory"
     meshcat = None

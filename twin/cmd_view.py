@@ -20,6 +20,7 @@ from twin.cli_common import (
     add_scenario_arguments,
     emit_json,
     load_scenario_from_args,
+    note_offset_beyond_regions,
     out_file_type,
     seed_type,
 )
@@ -70,6 +71,8 @@ def _check_args(args, scenario):
     if not math.isfinite(args.offset) or abs(args.offset) > scenario.arm.max_lateral_mm:
         raise CliError(f"--offset {args.offset}: must be a finite number of mm within "
                        f"±{scenario.arm.max_lateral_mm} (arm.max_lateral_mm)")
+    if not args.station_only:
+        note_offset_beyond_regions(scenario, args.offset)
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise CliError(f"--duration {args.duration}: must be a number of seconds > 0")
     if not (math.isfinite(args.realtime) and args.realtime >= 0):

@@ -59,6 +59,8 @@ class Recorder:
 
 def check_html_path(out_html) -> Path:
     """The replay path, refused before any work if it cannot be an HTML file we can write."""
+    if not str(out_html).strip():
+        raise ValueError("replay file: the path is empty")
     out = Path(out_html)
     if out.suffix.lower() not in (".html", ".htm"):
         raise ValueError(f"replay file {out}: the name must end in .html")

@@ -661,14 +661,22 @@ class OperatorControls(LeafSystem):
         self._digits = next((d for d in range(4, 10) if abs(round(g, d) - g) < 1e-12), 9)
         meshcat.AddSlider(GAMMA_SLIDER, min(0.5, g), max(0.9999, g), 10.0 ** -self._digits, g)
         self.next_output = self.DeclareVectorOutputPort(
-            "operator.next_clicks", 1, lambda c, o: o.SetAtIndex(0, self.next_clicks()))
-        self.stop_output = self.DeclareVectorOutputPort(
-            "operator.stop", 1, lambda c, o: o.SetAtIndex(0, float(self.stop_requested())))
+            "operator.next_clicks", 1, self._CalcNextClicks)
+        self.stop_output = self.DeclareVectorOutputPort("operator.stop", 1, self._CalcStop)
         self.gamma_output = self.DeclareVectorOutputPort(
-            "operator.gamma_target", 1, lambda c, o: o.SetAtIndex(0, self.gamma_target()))
+            "operator.gamma_target", 1, self._CalcGammaTarget)
         # The values change in the browser, not in the context: never serve a cached one.
         for port in (self.next_output, self.stop_output, self.gamma_output):
             port.disable_caching_by_default()
+
+    def _CalcNextClicks(self, context, output):
+        output.SetAtIndex(0, self.next_clicks())
+
+    def _CalcStop(self, context, output):
+        output.SetAtIndex(0, float(self.stop_requested()))
+
+    def _CalcGammaTarget(self, context, output):
+        output.SetAtIndex(0, self.gamma_target())
 
     def next_clicks(self) -> int:
         return self._meshcat.GetButtonClicks(NEXT_BUTTON)

@@ -269,6 +269,10 @@ def LoadScenario(*, filename=None, scenario_name=None, data=None, validate=True)
     With neither `filename` nor `data`, the packaged `default.yaml` is used. `scenario_name`
     selects a top-level key (default "Default"); `data` is applied on top of the file.
     """
+    if filename is not None and not str(filename).strip():
+        raise ScenarioError("scenario file: the path is empty")
+    if scenario_name is not None and not str(scenario_name).strip():
+        raise ScenarioError("scenario name: empty (leave it out for `Default`)")
     if filename is None and data is None:
         filename = default_scenario_file()
     result = Scenario()
@@ -379,6 +383,8 @@ def ValidateScenario(s: Scenario) -> None:
     slot = s.ffc.width + s.socket.clearance
     _check(s.socket.housing_width > slot, "socket.housing_width", s.socket.housing_width,
            f"must exceed the slot width {slot:.6g} m (FFC width + clearance)")
+    _check(s.ffc.pins >= 1, "ffc.pins", s.ffc.pins, "must be >= 1")
+    _finite_positive("ffc.pitch", s.ffc.pitch)
     _check(abs(s.ffc.pins * s.ffc.pitch - s.ffc.width) <= 2 * s.ffc.pitch, "ffc.width",
            s.ffc.width, f"inconsistent with {s.ffc.pins} pins at {s.ffc.pitch} m pitch")
     m = s.memory

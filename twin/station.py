@@ -712,6 +712,12 @@ def MakeStation(scenario, hardware: bool = False, meshcat=None, offset_mm: float
     if hardware:
         from twin.hardware import MakeHardwareStation
 
+        given = [name for name, value, default in (
+            ("meshcat", meshcat, None), ("offset_mm", offset_mm, 0.0), ("seed", seed, None),
+            ("with_sensor", with_sensor, True)) if value != default]
+        if given:  # the rig has its own offset, sensor and noise: never ignore them in silence
+            raise ValueError(f"MakeStation(hardware=True): {', '.join(given)} describe the "
+                             "simulated station only")
         return MakeHardwareStation(scenario)
     from pydrake.math import RigidTransform
     from pydrake.multibody.parsing import Parser
