@@ -36,8 +36,9 @@ class StrokeNotPerceived(ValueError):
 
 def stroke_peak(counts) -> float:
     """The largest |[x y z]| of a zeroed stroke (counts; 0 for an empty one)."""
-    c = np.asarray(counts, dtype=np.float64).reshape(-1, 3)
-    return float(np.nanmax(np.linalg.norm(c, axis=1))) if len(c) else 0.0
+    norms = np.linalg.norm(np.asarray(counts, dtype=np.float64).reshape(-1, 3), axis=1)
+    norms = norms[np.isfinite(norms)]  # (NaN samples show no contact: all-NaN peaks at 0)
+    return float(norms.max()) if norms.size else 0.0
 
 
 def classify_stroke(classifier, stroke: StrokeSeries, *,

@@ -18,6 +18,7 @@ store and report stay on the machine that runs the command; workers only return 
 
 import sys
 import time
+import warnings
 from pathlib import Path
 
 from twin.cli_common import (
@@ -30,6 +31,7 @@ from twin.cli_common import (
     progress,
     seed_type,
 )
+from twin.edges import DEFAULT_TOL_MM
 
 STUDY_SCENARIO_NAME = "Study"
 DEFAULT_UNIT = {"physics": 1, "matrix": 2000, "bank": 1000}
@@ -372,12 +374,13 @@ def run(args) -> int:
                 "units_run_now": run_fig["tasks_run"], "units_resumed": done_before,
                 "busy_s": round(run_fig["busy_s"], 3)}
         if spec.tier == "physics":
-            bad, known = store.truth_disagreements()
+            # (strokes within `calibrate edges`' default --tol-mm of an edge may go either way)
+            bad, known = store.truth_disagreements(scenario.regions.edges_mm, DEFAULT_TOL_MM)
             if bad:
-                note = (f"truth: {bad} of {known} strokes' labels disagree with the physics "
-                        "(truth.status M but not inserted, or inserted outside M): "
-                        "regions.edges_mm do not fit this geometry; measure them with "
-                        "`ffc-twin calibrate edges --write`")
+                note = (f"truth: {bad} of {known} strokes farther than {DEFAULT_TOL_MM} mm from "
+                        "the edges have a label the physics contradicts (truth.status M but "
+                        "not inserted, or inserted outside M): regions.edges_mm do not fit "
+                        "this geometry; measure them with `ffc-twin calibrate edges --write`")
                 notes.append(note)
                 print(f"  {note}")
         if notes:
@@ -414,7 +417,11 @@ def _record_replay(store, spec, scenario, out_dir, which):
     if row is None:
         raise CliError(f"--replay: no trial {trial} of variant {variant} in this study")
     path = out_dir / f"replay_trial{trial}_{variant}.html"
-    return Path(record_episode_html(scenario, float(row[0]), int(row[1]), variant, path))
+    from twin.scenario_fit import ScenarioFitWarning
+
+    with warnings.catch_warnings():  # (the report keeps them as notes already)
+        warnings.simplefilter("ignore", ScenarioFitWarning)
+        return Path(record_episode_html(scenario, float(row[0]), int(row[1]), variant, path))
 
 
 def _print_summary(full, out_dir):

@@ -203,12 +203,16 @@ class StudyStore:
             raise ValueError(table)
         return self.conn.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0]
 
-    def truth_disagreements(self) -> tuple[int, int]:
-        """(strokes whose label and physics disagree, strokes with a known physics outcome):
-        truth.status M but not inserted, or inserted outside M (stale regions.edges_mm)."""
+    def truth_disagreements(self, edges_mm, tol_mm: float) -> tuple[int, int]:
+        """(strokes whose label and physics disagree, strokes with a known physics outcome
+        farther than `tol_mm` from both edges `edges_mm`): truth.status M but not inserted, or
+        inserted outside M (stale regions.edges_mm). Strokes within the edges' measuring
+        tolerance may go either way and are left out."""
+        lo, hi = (float(e) for e in edges_mm)
         bad, known = self.conn.execute(
             "SELECT SUM((true_status = 0) != (inserted = 1)), COUNT(*) FROM iterations "
-            "WHERE inserted >= 0").fetchone()
+            "WHERE inserted >= 0 AND abs(true_offset_mm - ?) > ? AND abs(true_offset_mm - ?) > ?",
+            (lo, tol_mm, hi, tol_mm)).fetchone()
         return int(bad or 0), int(known)
 
     def trial_table(self, variant: str):

@@ -182,3 +182,19 @@ def test_view_step_mode_waits_for_the_button():
     assert f"after 2 iteration(s) ({episodes[0]['outcome']})" in text
     assert "iteration 0 done; click 'Run next iteration'" in text
     assert controls.next_clicks() == len(clicks)
+
+
+def test_a_view_episode_that_faults_keeps_its_replay_and_json(tmp_path):
+    """A stroke without contact ends the episode as a fault (as in `simulate`), and the replay
+    and the --json line are still written (before, an error line and neither)."""
+    import json
+
+    (tmp_path / "s.yaml").write_text("Default:\n  sensor: {lsb: 1.0e9}\n")
+    r = subprocess.run(FFC_TWIN + ["view", "--scenario", "s.yaml", "--offset", "1.0",
+                                   "--duration", "60", "--realtime", "0", "--port", "0",
+                                   "--json", "--record", "v.html"],
+                       capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert r.returncode == 1, r.stderr[-2000:]
+    (episode,) = json.loads(r.stdout.strip().splitlines()[-1])["episodes"]
+    assert episode["outcome"].startswith("fault: stroke not perceived")
+    assert "saw no contact" in episode["outcome"] and (tmp_path / "v.html").stat().st_size > 0

@@ -28,14 +28,28 @@ def _with(section: str, **kw):
 
 def test_the_default_scenario_fits():
     s = LoadScenario()
-    assert 58 <= stroke_samples(s) <= 75  # the published strokes' range
+    few, many = stroke_samples(s)
+    assert 58 <= few <= many <= 75  # the published strokes' range
     assert stroke_fit(s, 66) == ([], []) and edges_fit(s) == []
+
+
+@pytest.mark.parametrize("rate", [33.0, 45.0, 86.0, 100.0])
+def test_the_predicted_stroke_length_is_what_the_sensor_records(rate):
+    from twin.station import run_cycle
+
+    s = _with("sensor", sample_rate=rate)
+    recorded = len(run_cycle(s, 0.9)["series"].counts)
+    few, many = stroke_samples(s)
+    assert few <= recorded <= many and many - few <= 1
 
 
 @pytest.mark.parametrize("section, kw, field", [
     ("sensor", {"sample_rate": 100.0}, "sensor.sample_rate = 100 Hz"),
     ("sensor", {"sample_rate": 1e6}, "under half of each stroke"),
     ("sensor", {"latency": 1.0}, "sensor.latency = 1 s"),
+    # at 70 Hz the stroke is longer than T, but all T samples the model reads lie in the lag
+    ("sensor", {"latency": 1.0, "sample_rate": 70.0}, "reads, 0 would be the stroke"),
+    ("sensor", {"latency": 0.8}, "reads, 30 would be the stroke"),
     ("sensor", {"max_samples": 40}, "sensor.max_samples = 40"),
     ("motion", {"insert_speed": 1.0}, "every stroke would be refused"),
 ])
@@ -60,13 +74,23 @@ def test_strokes_outside_the_training_range_warn(kw, text):
         check_fit(s, 66)
 
 
-def test_edges_measured_for_another_socket_warn():
-    s = _with("socket", clearance=0.2e-3)
+@pytest.mark.parametrize("section, kw", [
+    ("socket", {"clearance": 0.2e-3}), ("socket", {"clearance": 0.4e-3}),
+    ("regions", {"edges_mm": [-0.1, 0.738]}),  # as wide as the shipped edges, but shifted
+])
+def test_edges_measured_for_another_geometry_warn(section, kw):
+    s = _with(section, **kw)
     (note,) = edges_fit(s)
-    assert "0.500 mm this socket and FFC can capture" in note and "calibrate edges" in note
+    assert "this socket and FFC can capture" in note and "calibrate edges" in note
     with pytest.warns(ScenarioFitWarning, match="regions.edges_mm"):
         check_fit(s)
-    assert check_fit(s, edges=False) == []  # (a real rig's edges are measured on the rig)
+    assert check_fit(s, hardware=True) == []  # (a real rig's edges are measured on the rig)
+
+
+def test_the_rig_is_not_held_to_the_simulated_sensors_fields():
+    s = _with("sensor", max_samples=40, latency=1.0)
+    assert stroke_fit(s, 66)[0]
+    assert stroke_fit(s, 66, hardware=True) == ([], [])
 
 
 def test_the_controller_refuses_a_sensor_the_model_cannot_read():
@@ -92,6 +116,7 @@ def test_a_stroke_without_contact_is_not_perceived():
         classify_stroke(Never(), StrokeSeries(seq=4, counts=rest), min_peak_counts=30.0)
     with pytest.raises(StrokeNotPerceived, match=r"stroke 5: counts shape \(0, 3\)"):
         classify_stroke(Never(), StrokeSeries(seq=5), min_peak_counts=30.0)
+    assert stroke_peak(np.full((68, 3), np.nan)) == 0.0  # all NaN shows no contact
 
 
 def test_a_sensor_that_reads_nothing_ends_the_episode_as_a_fault():
@@ -146,9 +171,18 @@ def test_the_study_store_counts_labels_the_physics_contradicts(tmp_path):
 
     st = StudyStore.open_for(tmp_path / "s", {k: "x" for k in IDENTITY_KEYS}, "yaml",
                              resume=False)
-    row = (0, "with_memory", 0, 0, 0, 0.1, 0, 0, 0.99)
+
+    def stroke(i, status, offset, inserted):
+        # (trial, variant, iteration, action, true_status, true_offset_mm, perception,
+        #  estimate, reliability, inserted, zero_mass, stop)
+        return (0, "with_memory", i, 0, status, offset, 0, 0, 0.99, inserted, 0, 0)
+
     st.write_rows(0, "with_memory", [(0, "with_memory", 0, 0.1, 5, "correct_stop", 3, "")],
-                  [row + (1, 0, 0), row[:2] + (1,) + row[3:] + (0, 0, 0),  # M, (not) inserted
-                   row[:2] + (2, 0, 1) + row[5:] + (1, 0, 1)], 0.01)  # R1 but inserted
-    assert st.truth_disagreements() == (2, 3)
+                  [stroke(0, 0, 0.1, 1),  # M, inserted: agrees
+                   stroke(1, 0, 0.4, 0),  # M, not inserted
+                   stroke(2, 1, 0.6, 1)],  # R1, inserted
+                  0.01)
+    assert st.truth_disagreements([-0.419, 0.419], 0.01) == (2, 3)
+    # a stroke within the edges' measuring tolerance may go either way: left out
+    assert st.truth_disagreements([-0.419, 0.405], 0.01) == (1, 2)
     st.close()

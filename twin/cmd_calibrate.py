@@ -18,6 +18,7 @@ from twin.cli_common import (
     load_scenario_from_args,
     out_file_type,
 )
+from twin.edges import DEFAULT_TOL_MM
 
 
 def _fit_module():
@@ -37,7 +38,7 @@ def add_arguments(parser):
         description="Find the insertable region M = [P_L, P_R] (mm) by bisection on twin "
                     "insertion strokes, as the study did on the rig.")
     add_scenario_arguments(edges)
-    edges.add_argument("--tol-mm", type=float, default=0.01,
+    edges.add_argument("--tol-mm", type=float, default=DEFAULT_TOL_MM,
                        help="bisection stops when the bracket is this narrow (mm, default 0.01)")
     edges.add_argument("--search-mm", type=float, default=1.5,
                        help="blocked bracket: this far beyond the geometric edge (mm)")

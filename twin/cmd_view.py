@@ -179,6 +179,7 @@ def serve(scenario, args, meshcat, controls, classifier=None, out=None, on_wait=
 
     from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 
+    from twin.episode import SIM_FAULTS, sim_fault
     from twin.meshcat_replay import Recorder
     from twin.meshcat_viz import GHOSTS
 
@@ -214,6 +215,7 @@ def serve(scenario, args, meshcat, controls, classifier=None, out=None, on_wait=
             chunk = s.visualization.publish_period
             belief = diagram.GetSubsystemByName("meshcat_belief")
             shown_gamma = gamma
+            fault = ""
             while not session.over() and not done(root):
                 if controls.gamma_target() != shown_gamma:  # the red line follows the slider
                     shown_gamma = controls.gamma_target()
@@ -225,9 +227,13 @@ def serve(scenario, args, meshcat, controls, classifier=None, out=None, on_wait=
                     if not session.wait_for_click(clicks):
                         break
                     clicks = controls.next_clicks()
-                simulator.AdvanceTo(root.get_time() + chunk)
+                try:
+                    simulator.AdvanceTo(root.get_time() + chunk)
+                except SIM_FAULTS as e:  # (as `simulate`: the episode ends, its results stay)
+                    fault = sim_fault(e, root.get_time())
+                    break
             finished = done(root)
-            result = outcome(root) if finished else None
+            result = f"fault: {fault}" if fault else outcome(root) if finished else None
             episodes.append({"seed": seed, "gamma_target": gamma, "finished": bool(finished),
                              "sim_time": root.get_time(), "iterations": iteration(root),
                              "outcome": result})
@@ -235,7 +241,7 @@ def serve(scenario, args, meshcat, controls, classifier=None, out=None, on_wait=
                 print(f"  idle station served for {root.get_time():.2f} s sim", file=out,
                       flush=True)
             else:
-                print(f"  episode {len(episodes)}: {'finished' if finished else 'interrupted'} "
+                print(f"  episode {len(episodes)}: {'finished' if finished else 'faulted' if fault else 'interrupted'} "
                       f"after {iteration(root)} iteration(s)"
                       + (f" ({result})" if result else "") + f", {root.get_time():.2f} s sim",
                       file=out, flush=True)
@@ -283,4 +289,5 @@ def run(args) -> int:
                    "episodes": episodes, "record": args.record})
     # Stopped from outside: the replay and the JSON are written, the exit says how (as every
     # command: 143 = 128 + SIGTERM).
-    return 143 if session.reason == "SIGTERM" else 0 if saved else 1
+    faulted = any(str(e["outcome"] or "").startswith("fault") for e in episodes)
+    return 143 if session.reason == "SIGTERM" else 0 if saved and not faulted else 1

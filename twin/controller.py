@@ -233,7 +233,7 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
                          + ", ".join(f"{k} = {v}" for k, v in sizes.items() if v is not None))
     # (duck-typed classifier stand-ins name no T; the real rig's edges are measured on it)
     check_fit(scenario, getattr(getattr(classifier, "config", None), "length", None),
-              edges=not hardware)
+              hardware=hardware)
     builder = DiagramBuilder()
     perception = builder.AddNamedSystem(
         "perception", PerceptionSystem.from_scenario(scenario, classifier))

@@ -16,6 +16,7 @@ import math
 from collections.abc import Callable
 
 VERIFY_BEYOND_MM = 0.25
+DEFAULT_TOL_MM = 0.01  # `ffc-twin calibrate edges --tol-mm`: the edges are known to this
 
 
 @dc.dataclass

@@ -26,6 +26,7 @@ import time
 import numpy as np
 from pydrake.systems.framework import EventStatus, LeafSystem
 
+from perception.system import StrokeNotPerceived
 from reliability.records import (
     UNKNOWN_STATUS,
     UNVERIFIED_STOP,
@@ -186,12 +187,22 @@ def _outcome(log, rows, extra_fault: str = ""):
     return classify_outcome(False, 0), ""
 
 
+# What ends a simulated episode as a fault rather than an error: a stroke the perception must
+# not read (the rig's sensor fault: no contact, too short) or a simulation that failed.
+SIM_FAULTS = (StrokeNotPerceived, RuntimeError)
+
+
+def sim_fault(e: Exception, t: float) -> str:
+    """The fault text of a SIM_FAULTS exception raised at sim time `t` (s)."""
+    if isinstance(e, StrokeNotPerceived):
+        return f"stroke not perceived at t = {t:.3f} s: {e}"
+    return f"simulation failed at t = {t:.3f} s (SIM_DIVERGED): {e}"
+
+
 def run_episode(scenario, offset_mm: float, seed: int, variant: str, *, meshcat=None,
                 classifier=None) -> EpisodeRecord:
     """One simulated episode of Algorithm 1 from `offset_mm`; an EpisodeRecord."""
     from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
-
-    from perception.system import StrokeNotPerceived
 
     ep = BuildEpisodeDiagram(scenario, offset_mm, seed, variant, meshcat=meshcat,
                              classifier=classifier)
@@ -210,10 +221,8 @@ def run_episode(scenario, offset_mm: float, seed: int, variant: str, *, meshcat=
     try:
         simulator.Initialize()
         simulator.AdvanceTo(t_max)
-    except StrokeNotPerceived as e:  # the rig's sensor fault, as the hardware driver's
-        fault = f"stroke not perceived at t = {root.get_time():.3f} s: {e}"
-    except RuntimeError as e:
-        fault = f"simulation failed at t = {root.get_time():.3f} s (SIM_DIVERGED): {e}"
+    except SIM_FAULTS as e:
+        fault = sim_fault(e, root.get_time())
     if recorder is not None:
         recorder.publish()
     seq = sequencer_of(ep.controller)

@@ -22,14 +22,16 @@ Region edges
 `regions.edges_mm` [P_L, P_R] are measured in the twin (`ffc-twin calibrate edges`) for one
 socket and FFC; they label every stroke (`truth.status`) and so decide whether a stop is
 correct. Changed geometry with the old edges labels strokes M that do not insert (socket
-clearance 0.2 mm: the twin captures ±0.25 mm, the default edges say ±0.419). `edges_fit`
-warns when P_R − P_L is more than EDGES_TOLERANCE off the capture range the geometry allows
-(clearance plus the chamfer lead-ins; the shipped edges are 5 % above it).
+clearance 0.2 mm: the geometry captures ±0.25 mm and the twin inserts up to about ±0.28, the
+default edges say ±0.419). `edges_fit` warns when an edge is more than EDGES_TOLERANCE of the
+half-width off ±half the capture range the geometry allows (clearance plus the chamfer
+lead-ins; the shipped edges ±0.419 are 4.8 % beyond its ±0.400).
 
 `check_fit` raises the errors as one ScenarioError and issues the warnings as
 `ScenarioFitWarning`.
 """
 
+import math
 import warnings
 
 from twin.scenario import ScenarioError
@@ -39,7 +41,7 @@ PUBLISHED_STROKE_SAMPLES = (58, 75)
 PUBLISHED_PEAK_COUNTS = 592.0
 
 
-EDGES_TOLERANCE = 0.25
+EDGES_TOLERANCE = 0.1  # of the half-width (the shipped edges: 4.8 %)
 
 
 class ScenarioFitWarning(UserWarning):
@@ -58,38 +60,48 @@ def stroke_duration(scenario) -> float:
     return t
 
 
-def stroke_samples(scenario) -> int:
-    """Samples the sensor takes over one stroke (the first at its rising edge)."""
-    return int(stroke_duration(scenario) * scenario.sensor.sample_rate) + 1
+def stroke_samples(scenario) -> tuple[int, int]:
+    """(fewest, most) samples the sensor takes over one stroke: the stroke is the half-open
+    window of `stroke_duration` D on the sensor's fixed grid, so it holds floor(D·f) or
+    ceil(D·f) samples, by where the grid falls (45 Hz: D·f = 69.3, recorded 69)."""
+    samples = stroke_duration(scenario) * scenario.sensor.sample_rate
+    return math.floor(samples), math.ceil(samples)
 
 
-def stroke_fit(scenario, model_length: int) -> tuple[list[str], list[str]]:
+def stroke_fit(scenario, model_length: int, *, hardware: bool = False
+               ) -> tuple[list[str], list[str]]:
+    """(errors, warnings) of the scenario's strokes for a model reading T = `model_length`
+    samples. `hardware`: the rig's sensor, which has no recorder capacity or modelled latency
+    of its own (`sensor.max_samples`, `sensor.latency` are the simulated sensor's)."""
     from twin.sensor import latency_samples
 
     s = scenario.sensor
-    n = stroke_samples(scenario)
-    lag = latency_samples(s)
+    few, many = stroke_samples(scenario)
+    lag = 0 if hardware else latency_samples(s)
     lo, hi = PUBLISHED_STROKE_SAMPLES
-    stroke = (f"a stroke lasts {stroke_duration(scenario):.3f} s (motion), {n} samples at "
+    count = f"{few}" if few == many else f"{few}-{many}"
+    stroke = (f"a stroke lasts {stroke_duration(scenario):.3f} s (motion), {count} samples at "
               f"sensor.sample_rate = {s.sample_rate:g} Hz")
     errors, notes = [], []
-    if s.max_samples < min(n, model_length):
+    if not hardware and s.max_samples < min(many, model_length):
         errors.append(f"sensor.max_samples = {s.max_samples} keeps only the first "
                       f"{s.max_samples} samples, and {stroke}: every stroke would be cut")
-    if n < model_length / 2:
+    if many < model_length / 2:
         errors.append(f"{stroke}, under half the perception model's T = {model_length}: "
                       "every stroke would be refused")
-    elif n > 2 * model_length:
+    elif few > 2 * model_length:
         errors.append(f"{stroke}: the perception model reads the first T = {model_length}, "
                       f"under half of each stroke (it was trained on strokes of {lo}-{hi} "
                       "samples)")
-    elif not lo <= n <= hi:
+    elif many < lo or few > hi:
         notes.append(f"{stroke}; the perception model was trained on strokes of {lo}-{hi} "
                      f"samples (it reads the first T = {model_length}): expect misreadings")
-    if lag and n - lag < model_length / 2:
+    # Of the T samples the model reads, the first `lag` show the pad before the stroke.
+    seen = min(many, model_length) - lag
+    if lag and seen < model_length / 2:
         errors.append(f"sensor.latency = {s.latency:g} s delays every reading by {lag} samples "
-                      f"and {stroke}: under half the model's T = {model_length} would be the "
-                      "stroke")
+                      f"and {stroke}: of the T = {model_length} samples the perception model "
+                      f"reads, {max(seen, 0)} would be the stroke")
     elif lag:
         notes.append(f"sensor.latency = {s.latency:g} s delays every reading by {lag} "
                      "sample(s): the first ones of each series read the pad at rest, which the "
@@ -103,28 +115,30 @@ def stroke_fit(scenario, model_length: int) -> tuple[list[str], list[str]]:
 
 
 def edges_fit(scenario) -> list[str]:
-    """Warnings (none or one) on `regions.edges_mm` against the twin's geometry."""
+    """Warnings (none or one) on `regions.edges_mm` against the twin's geometry: each edge
+    more than EDGES_TOLERANCE of the capture half-width away from ±half the capture range."""
     from twin.station import geometric_capture_range_mm
 
     lo, hi = scenario.regions.edges_mm
-    width, geometric = hi - lo, geometric_capture_range_mm(scenario)
-    if abs(width - geometric) <= EDGES_TOLERANCE * geometric:
+    half = 0.5 * geometric_capture_range_mm(scenario)
+    if max(abs(lo + half), abs(hi - half)) <= EDGES_TOLERANCE * half:
         return []
-    return [f"regions.edges_mm = [{lo:g}, {hi:g}] ({width:.3f} mm wide) is far from the "
-            f"{geometric:.3f} mm this socket and FFC can capture (socket.clearance plus the "
-            "chamfer lead-ins): the edges were measured for another geometry, and strokes "
-            "labelled M (truth.status 0) may not insert; measure them with "
-            "`ffc-twin calibrate edges --write`"]
+    return [f"regions.edges_mm = [{lo:g}, {hi:g}] is far from the ±{half:.3f} mm this socket "
+            "and FFC can capture (socket.clearance plus the chamfer lead-ins): the edges were "
+            "measured for another geometry, and strokes labelled M (truth.status 0) may not "
+            "insert, or others may; measure them with `ffc-twin calibrate edges --write`"]
 
 
-def check_fit(scenario, model_length: int | None = None, *, edges: bool = True) -> list[str]:
+def check_fit(scenario, model_length: int | None = None, *, hardware: bool = False) -> list[str]:
     """Raise ScenarioError with every error of `stroke_fit` (skipped when `model_length` is
-    None); warn (ScenarioFitWarning) each warning of it and, with `edges`, of `edges_fit`;
-    return the warnings (a study's notes)."""
-    errors, notes = stroke_fit(scenario, model_length) if model_length else ([], [])
+    None); warn (ScenarioFitWarning) each warning of it and, for the simulated station (not
+    `hardware`: a rig's edges are measured on it), of `edges_fit`; return the warnings (a
+    study's notes)."""
+    errors, notes = (stroke_fit(scenario, model_length, hardware=hardware) if model_length
+                     else ([], []))
     if errors:
         raise ScenarioError("; ".join(errors))
-    if edges:
+    if not hardware:
         notes = notes + edges_fit(scenario)
     for note in notes:
         warnings.warn(note, ScenarioFitWarning, stacklevel=2)
