@@ -30,6 +30,10 @@ PERCEPTION_PROBABILITIES = "perception.probabilities"  # vector 2n+1: p(z = -n..
 DEFAULT_POLL_PERIOD = 0.01  # s
 
 
+class PerceptionFailed(Exception):
+    """The classifier raised while reading a stroke (deliberately not a RuntimeError)."""
+
+
 class StrokeNotPerceived(ValueError):
     """A stroke the classifier must not read (its message names the stroke seq and why)."""
 
@@ -136,14 +140,18 @@ class PerceptionSystem(LeafSystem):
         return self._probs
 
     def _DoClassify(self, context, discrete_state):
-        if not self._stroke.HasValue(context):
-            return EventStatus.DidNothing()
-        stroke = self._stroke.Eval(context)
+        stroke = self._stroke.Eval(context)  # (unconnected: Drake's "not connected" error)
         last_seq = context.get_discrete_state(self._state).get_value()[0]
         if stroke.seq <= last_seq:
             return EventStatus.DidNothing()
-        z, probs = classify_stroke(self._classifier, stroke, session=self._session,
-                                   min_peak_counts=self._min_peak_counts)
+        try:
+            z, probs = classify_stroke(self._classifier, stroke, session=self._session,
+                                       min_peak_counts=self._min_peak_counts)
+        except RuntimeError as e:
+            # A classifier that fails (a torch shape error is a RuntimeError) is a bug, not a
+            # diverged simulation, which is what an episode records a RuntimeError as.
+            raise PerceptionFailed(f"stroke {stroke.seq}: the classifier "
+                                   f"{type(self._classifier).__name__} failed: {e}") from e
         discrete_state.get_mutable_vector(self._state).SetFromVector(
             np.concatenate([[float(stroke.seq), float(z)], probs]))
         return EventStatus.Succeeded()

@@ -43,6 +43,10 @@ def run(args) -> int:
         head.remove("--json")
     args.bench_args = head + tail
     names = BENCHES if args.name == "all" else (args.name,)
+    if args.name == "all" and args.bench_args in (["--help"], ["-h"]):
+        print(f"ffc-twin bench all: runs {', '.join(BENCHES)} with their default options, "
+              "one after the other; each one's options: ffc-twin bench NAME --help")
+        return 0
     if args.name == "all" and args.bench_args:
         # Each benchmark has its own options: one list for all of them fails in the first
         # that lacks one (after the others ran).

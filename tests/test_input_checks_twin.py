@@ -60,3 +60,67 @@ def test_a_missing_model_is_its_own_error_before_any_matrix_warning(tmp_path):
         warnings.simplefilter("error", MatrixFallbackWarning)
         with pytest.raises(ModelError, match="model folder not found"):
             perception_for(s, False)
+
+
+def test_a_failing_classifier_is_an_error_not_a_diverged_simulation():
+    from perception.system import PerceptionFailed
+    from twin.episode import run_episode
+
+    class Broken:
+        n = 3
+
+        def predict(self, batch, sessions=None):
+            raise RuntimeError("mat1 and mat2 shapes cannot be multiplied")
+
+    with pytest.raises(PerceptionFailed, match="stroke 1: the classifier Broken failed: mat1"):
+        run_episode(LoadScenario(), 0.9, 1, "with_memory", classifier=Broken())
+
+
+def test_an_unconnected_stroke_input_is_drakes_not_connected_error():
+    from pydrake.systems.analysis import Simulator
+
+    from perception.system import PerceptionSystem
+
+    class Never:
+        n = 3
+
+        def predict(self, batch):
+            raise AssertionError("nothing to classify")
+
+    system = PerceptionSystem(Never())
+    with pytest.raises(RuntimeError, match="not connected"):
+        Simulator(system).AdvanceTo(0.05)
+
+
+def test_the_controller_validates_a_scenario_edited_after_loading():
+    from twin.controller import MakeController
+
+    s = LoadScenario()
+    s.regions.width_mm = float("nan")
+    with pytest.raises(ScenarioError, match=r"regions\.width_mm"):
+        MakeController(s, classifier=object())
+
+
+def test_a_plant_threshold_drake_demands_is_named_not_an_exit():
+    s = LoadScenario()
+    s.plant_config.sap_near_rigid_threshold = float("nan")
+    from twin.scenario import ValidateScenario
+
+    with pytest.raises(ScenarioError, match=r"plant_config\.sap_near_rigid_threshold"):
+        ValidateScenario(s)
+
+
+@pytest.mark.parametrize("argv, code, text", [
+    (["study", "--", "--bank", "/nonexistent_bank"], 2, "--bank /nonexistent_bank: no index.txt"),
+    (["study", "--", "--physics-trials", "-3"], 2, "must be an integer >= 0, got -3"),
+    (["all", "--help"], 0, "runs perception, reliability, station, study"),
+])
+def test_bench_options_are_checked_before_work(argv, code, text, capsys):
+    from twin.cli import main
+
+    try:
+        rc = main(["bench"] + argv)
+    except SystemExit as e:
+        rc = e.code
+    out = capsys.readouterr()
+    assert rc == code and text in out.out + out.err

@@ -62,6 +62,8 @@ def _int_at_least(minimum: int, maximum: int | None = None, what: str = "an inte
 seed_type = _int_at_least(0)
 # argparse type of a count that must be >= 1 (trials, repeats, threads, ...).
 positive_int = _int_at_least(1)
+# ... and of one where 0 means "skip".
+count_or_zero = _int_at_least(0)
 
 
 def _float_where(ok, what: str):

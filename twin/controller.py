@@ -215,8 +215,10 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
     from perception.selection import perception_for
     from perception.system import PerceptionSystem
     from reliability.system import MemorySystem
+    from twin.scenario import ValidateScenario
     from twin.scenario_fit import check_fit
 
+    ValidateScenario(scenario)  # (a caller may have edited the object since it was loaded)
     if not hardware and scenario.perception.session:
         # perception.session names a real recording setup; the simulated station's strokes are
         # the twin's own, read on the model's anchor scale.

@@ -100,6 +100,8 @@ def hardware_problems(h: HardwareConfig):
             yield f"hardware.{name}", v, "must be a finite number > 0"
     if not (finite(h.target_realtime_rate) and h.target_realtime_rate >= 0):
         yield "hardware.target_realtime_rate", h.target_realtime_rate, "must be >= 0"
+    if not finite(h.emulator_offset_mm):
+        yield "hardware.emulator_offset_mm", h.emulator_offset_mm, "must be a finite number"
     if not (finite(h.emulator_sample_rate) and h.emulator_sample_rate >= 0):
         yield "hardware.emulator_sample_rate", h.emulator_sample_rate, "must be >= 0 (0 = sensor rate)"
     for name, size in (("workspace_min", 3), ("workspace_max", 3), ("joint_lower", 6),

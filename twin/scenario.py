@@ -341,9 +341,13 @@ def _check_plant_config(config) -> None:
 
     for field in ("penetration_allowance", "stiction_tolerance"):
         _finite_positive(f"plant_config.{field}", getattr(config, field))
+    # (Drake DEMANDs this one in its setter: pydrake ends the process with SystemExit)
+    _check(math.isfinite(config.sap_near_rigid_threshold)
+           and config.sap_near_rigid_threshold >= 0, "plant_config.sap_near_rigid_threshold",
+           config.sap_near_rigid_threshold, "must be a finite number >= 0")
     try:
         AddMultibodyPlant(config, DiagramBuilder())
-    except Exception as e:  # Drake raises RuntimeError/ValueError with its own wording
+    except (Exception, SystemExit) as e:  # Drake's own wording (a DEMAND: SystemExit)
         field = next((f for words, f in _PLANT_FIELD_WORDS.items() if words in str(e)), None)
         name = f"plant_config.{field}" if field else "plant_config"
         value = getattr(config, field) if field else "…"

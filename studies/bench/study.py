@@ -21,7 +21,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from twin.cli_common import positive_int
+from twin.cli_common import count_or_zero, positive_int
 
 DEFAULT_BANK = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "published" / \
     "offset_sweep"
@@ -33,7 +33,9 @@ def _parser():
                    help="matrix-tier episodes per variant")
     p.add_argument("--bank-trials", type=positive_int, default=20_000,
                    help="bank-tier episodes per variant")
-    p.add_argument("--bank", default=str(DEFAULT_BANK), help="bank folder (published format)")
+    p.add_argument("--bank", default=None, help="bank folder (published format; default: the "
+                   "published train_valid_set when ../shared is there, else the bank tier is "
+                   "skipped)")
     p.add_argument("--model", default="", help="TCN model folder (default: the shipped model; "
                    "untrained weights of the same architecture if none is shipped — timing only)")
     p.add_argument("--parallel-trials", type=positive_int, default=20_000,
@@ -41,7 +43,7 @@ def _parser():
     p.add_argument("--parallel-tier", choices=("auto", "bank", "matrix", "physics"),
                    default="auto", help="tier of the 1-vs-2-worker comparison (auto: bank "
                    "uncached when a bank exists, else matrix; physics uses --physics-trials)")
-    p.add_argument("--physics-trials", type=int, default=2,
+    p.add_argument("--physics-trials", type=count_or_zero, default=2,
                    help="trials per variant of the physics timing (0 = skip)")
     p.add_argument("--json", action="store_true", help="(python -m) print the figures as JSON")
     return p
@@ -139,7 +141,12 @@ def _model_dir(requested, tmp):
 
 
 def main(argv=None) -> dict:
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.bank is None:
+        args.bank = str(DEFAULT_BANK)
+    elif not Path(args.bank, "index.txt").is_file():  # named, so not skipped in silence
+        parser.error(f"--bank {args.bank}: no index.txt there (a labelled folder)")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
 
