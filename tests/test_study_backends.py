@@ -60,10 +60,9 @@ def test_ray_backend_equals_process_pool(tmp_path, capsys):
 def test_bench_study_reports_figures(tmp_path):
     from studies.bench.study import main as bench
 
-    bank = tmp_path / "nobank"
     fig = bench(["--trials", "2000", "--bank-trials", "300", "--parallel-trials", "1000",
-                 "--physics-trials", "0", "--bank", str(bank)])
+                 "--physics-trials", "0", "--no-bank"])
     assert fig["matrix_eps"] > 0 and fig["matrix_study_eps"] > 0
     assert fig["parallel_speedup_2w"] > 0 and fig["parallel_tier"] == "matrix tier"
     assert fig["machine_speedup_2_processes"] > 0
-    assert "bank_eps_cached" not in fig  # no bank there: skipped, said so
+    assert "bank_eps_cached" not in fig  # --no-bank: skipped, said so

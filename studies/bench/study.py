@@ -36,6 +36,7 @@ def _parser():
     p.add_argument("--bank", default=None, help="bank folder (published format; default: the "
                    "published train_valid_set when ../shared is there, else the bank tier is "
                    "skipped)")
+    p.add_argument("--no-bank", action="store_true", help="skip the bank tier")
     p.add_argument("--model", default="", help="TCN model folder (default: the shipped model; "
                    "untrained weights of the same architecture if none is shipped — timing only)")
     p.add_argument("--parallel-trials", type=positive_int, default=20_000,
@@ -143,8 +144,10 @@ def _model_dir(requested, tmp):
 def main(argv=None) -> dict:
     parser = _parser()
     args = parser.parse_args(argv)
+    if args.no_bank and args.bank is not None:
+        parser.error("--no-bank and --bank name opposite things")
     if args.bank is None:
-        args.bank = str(DEFAULT_BANK)
+        args.bank = "" if args.no_bank else str(DEFAULT_BANK)
     elif not Path(args.bank, "index.txt").is_file():  # named, so not skipped in silence
         parser.error(f"--bank {args.bank}: no index.txt there (a labelled folder)")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -164,7 +167,7 @@ def main(argv=None) -> dict:
     print(f"matrix tier through the runner (store writes included, 1 worker): "
           f"{fig['matrix_study_eps']:,.0f} episodes/s")
 
-    bank_ok = Path(args.bank, "index.txt").is_file()
+    bank_ok = bool(args.bank) and Path(args.bank, "index.txt").is_file()
     with tempfile.TemporaryDirectory() as tmp:
         par_spec = _spec("matrix", args.parallel_trials, 1000)
         par_what = "matrix tier"
@@ -187,7 +190,8 @@ def main(argv=None) -> dict:
                              model_dir=model_dir, bank_cache=False)
             par_what = "bank tier, TCN on every stroke"
         else:
-            print(f"bank tier skipped: no bank at {args.bank}")
+            print("bank tier skipped: " + ("--no-bank" if args.no_bank
+                                           else f"no bank at {args.bank}"))
         if args.parallel_tier == "matrix" or (args.parallel_tier == "auto" and not bank_ok):
             par_spec, par_what = _spec("matrix", args.parallel_trials, 1000), "matrix tier"
         elif args.parallel_tier == "physics":
