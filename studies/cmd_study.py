@@ -358,6 +358,12 @@ def run(args) -> int:
             print(f"ffc-twin study: {e} ({len(store.done_units())} finished unit(s) in "
                   f"{out_dir / 'study.sqlite'})", file=sys.stderr)
             return 1
+        except Exception:  # (a bug in a model or policy: its traceback follows)
+            bar.close()
+            print(f"ffc-twin study: stopped by the error below; {len(store.done_units())} "
+                  f"finished unit(s) are kept in {out_dir / 'study.sqlite'}: run the same "
+                  "command with --resume once it is fixed", file=sys.stderr)
+            raise
         finally:
             bar.close()
         replay_html = None

@@ -124,3 +124,25 @@ def test_bench_options_are_checked_before_work(argv, code, text, capsys):
         rc = e.code
     out = capsys.readouterr()
     assert rc == code and text in out.out + out.err
+
+
+@pytest.mark.parametrize("argv, text", [
+    (["--no-bank", "--parallel-tier", "bank"], "--parallel-tier bank needs a bank"),
+    (["--no-bank", "--bank", "x"], "--no-bank and --bank name opposite things"),
+])
+def test_bench_study_bank_options_conflict_before_work(argv, text, capsys):
+    from studies.bench.study import main as bench
+
+    with pytest.raises(SystemExit) as e:
+        bench(argv)
+    assert e.value.code == 2 and text in capsys.readouterr().err
+
+
+def test_a_gamma_finer_than_the_slider_reads_back_as_the_scenarios():
+    from twin.meshcat_viz import OperatorControls, StartMeshcat
+
+    controls = OperatorControls(StartMeshcat(), 0.9999999999)
+    try:
+        assert controls.gamma_target() == 0.9999999999  # (rounded to 9 digits it was 1.0)
+    finally:
+        controls.remove()

@@ -659,6 +659,7 @@ class OperatorControls(LeafSystem):
         # scenario's own γ_target exactly: episodes start at the stop threshold the scenario
         # names, not a clamped or rounded one.
         self._digits = next((d for d in range(4, 10) if abs(round(g, d) - g) < 1e-12), 9)
+        self._scenario_gamma = g
         meshcat.AddSlider(GAMMA_SLIDER, min(0.5, g), max(0.9999, g), 10.0 ** -self._digits, g)
         self.next_output = self.DeclareVectorOutputPort(
             "operator.next_clicks", 1, self._CalcNextClicks)
@@ -686,7 +687,11 @@ class OperatorControls(LeafSystem):
 
     def gamma_target(self) -> float:
         # Rounded to the slider's step: the browser's value is min + k·step in floating point.
-        return round(float(self._meshcat.GetSliderValue(GAMMA_SLIDER)), self._digits)
+        # A γ with more digits than the slider's 9 (0.9999999999) reads back as the scenario's
+        # own while the slider stands there; rounded, it would be 1.0, which no filter takes.
+        value = round(float(self._meshcat.GetSliderValue(GAMMA_SLIDER)), self._digits)
+        return self._scenario_gamma if value == round(self._scenario_gamma, self._digits) \
+            else value
 
     def remove(self) -> None:
         for name in (NEXT_BUTTON, STOP_BUTTON):

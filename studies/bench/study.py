@@ -34,7 +34,7 @@ def _parser():
     p.add_argument("--bank-trials", type=positive_int, default=20_000,
                    help="bank-tier episodes per variant")
     p.add_argument("--bank", default=None, help="bank folder (published format; default: the "
-                   "published train_valid_set when ../shared is there, else the bank tier is "
+                   "published offset_sweep when ../shared is there, else the bank tier is "
                    "skipped)")
     p.add_argument("--no-bank", action="store_true", help="skip the bank tier")
     p.add_argument("--model", default="", help="TCN model folder (default: the shipped model; "
@@ -150,6 +150,9 @@ def main(argv=None) -> dict:
         args.bank = "" if args.no_bank else str(DEFAULT_BANK)
     elif not Path(args.bank, "index.txt").is_file():  # named, so not skipped in silence
         parser.error(f"--bank {args.bank}: no index.txt there (a labelled folder)")
+    if args.parallel_tier == "bank" and not (args.bank and Path(args.bank, "index.txt").is_file()):
+        parser.error("--parallel-tier bank needs a bank (" + ("--no-bank given" if args.no_bank
+                     else f"none at the default {args.bank}") + ")")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
 
@@ -198,8 +201,6 @@ def main(argv=None) -> dict:
             model_dir, how = _model_dir(args.model, tmp)
             par_spec = _spec("physics", max(2, args.physics_trials), 1, model_dir=model_dir)
             par_what = f"physics tier, {how}"
-        elif args.parallel_tier == "bank" and not bank_ok:
-            raise SystemExit(f"--parallel-tier bank: no bank at {args.bank}")
         # Best of two runs each: the first run of a process pays one-time costs (imports, the
         # model and bank loads) that would otherwise land on whichever worker count goes first.
         w1 = min(_through_runner(par_spec, 1) for _ in range(2))
