@@ -186,3 +186,15 @@ def test_the_study_store_counts_labels_the_physics_contradicts(tmp_path):
     # a stroke within the edges' measuring tolerance may go either way: left out
     assert st.truth_disagreements([-0.419, 0.405], 0.01) == (1, 2)
     st.close()
+
+
+def test_an_episode_that_would_run_for_hours_warns():
+    from twin.scenario_fit import runtime_fit
+
+    assert runtime_fit(LoadScenario()) == []  # ~3 s of wall time at most
+    s = LoadScenario()
+    s.plant_config.time_step = 1e-9  # (a Drake config: no dataclasses.replace)
+    (note,) = runtime_fit(s)
+    assert "plant_config.time_step = 1e-09 s" in note and "h of wall time" in note
+    with pytest.warns(ScenarioFitWarning, match="h of wall time"):
+        check_fit(s)

@@ -129,6 +129,28 @@ def edges_fit(scenario) -> list[str]:
             "insert, or others may; measure them with `ffc-twin calibrate edges --write`"]
 
 
+# Wall time of one plant step of this station (shared/docs/drake-notes.md: ~120 µs for a 1 ms
+# step on one core), and the episode length past which a scenario is warned about.
+STEP_WALL_S = 120e-6
+SLOW_EPISODE_S = 3600.0
+
+
+def runtime_fit(scenario) -> list[str]:
+    """A warning (none or one) when the simulated episode's sim-time bound, in plant steps,
+    would take over SLOW_EPISODE_S of wall time (plant_config.time_step 1e-9, a settle_time of
+    1e9 s ran for hours before the episode's own limit)."""
+    from twin.episode import episode_time_limit
+
+    t_max, dt = episode_time_limit(scenario), scenario.plant_config.time_step
+    wall = t_max / dt * STEP_WALL_S
+    if wall <= SLOW_EPISODE_S:
+        return []
+    return [f"an episode may run up to {t_max:.4g} s of sim time (memory.max_iterations = "
+            f"{scenario.memory.max_iterations} cycles of the motion) in steps of "
+            f"plant_config.time_step = {dt:g} s: {t_max / dt:.3g} steps, about "
+            f"{wall / 3600:.3g} h of wall time at {STEP_WALL_S * 1e6:.0f} µs a step"]
+
+
 def check_fit(scenario, model_length: int | None = None, *, hardware: bool = False) -> list[str]:
     """Raise ScenarioError with every error of `stroke_fit` (skipped when `model_length` is
     None); warn (ScenarioFitWarning) each warning of it and, for the simulated station (not
@@ -139,7 +161,7 @@ def check_fit(scenario, model_length: int | None = None, *, hardware: bool = Fal
     if errors:
         raise ScenarioError("; ".join(errors))
     if not hardware:
-        notes = notes + edges_fit(scenario)
+        notes = notes + edges_fit(scenario) + runtime_fit(scenario)
     for note in notes:
         warnings.warn(note, ScenarioFitWarning, stacklevel=2)
     return notes
