@@ -1,5 +1,5 @@
 """Does a scenario fit its models: strokes the perception model can read, region edges the
-geometry gives?
+geometry gives, episodes that end in reasonable time?
 
 Strokes
 -------
@@ -27,6 +27,11 @@ default edges say ±0.419). `edges_fit` warns when an edge is more than EDGES_TO
 half-width off ±half the capture range the geometry allows (clearance plus the chamfer
 lead-ins; the shipped edges ±0.419 are 4.8 % beyond its ±0.400).
 
+Run time
+--------
+`runtime_fit` warns when one simulated episode's sim-time bound, in plant steps, would take
+over an hour of wall time (a 1e-9 s plant step: ~950 h).
+
 `check_fit` raises the errors as one ScenarioError and issues the warnings as
 `ScenarioFitWarning`.
 """
@@ -39,8 +44,6 @@ from twin.scenario import ScenarioError
 # The published strokes: 58–75 samples, and their largest |reading| on any channel.
 PUBLISHED_STROKE_SAMPLES = (58, 75)
 PUBLISHED_PEAK_COUNTS = 592.0
-
-
 EDGES_TOLERANCE = 0.1  # of the half-width (the shipped edges: 4.8 %)
 
 
