@@ -45,6 +45,17 @@ def stroke_peak(counts) -> float:
     return float(norms.max()) if norms.size else 0.0
 
 
+def no_contact(seq: int, counts, min_peak_counts: float) -> str:
+    """Why stroke `seq` saw no contact ("" when its zeroed counts reach `min_peak_counts`, or
+    the check is off: 0): rest noise, perceived, reads as M and the memory stops falsely. One
+    rule for the hardware driver and the simulated station's perception."""
+    if not min_peak_counts > 0 or (peak := stroke_peak(counts)) >= min_peak_counts:
+        return ""
+    return (f"stroke {seq} saw no contact: its largest |counts| is {peak:.1f}, below "
+            f"hardware.min_stroke_peak_counts = {min_peak_counts:g} (every published stroke "
+            "peaks at 56 or more)")
+
+
 def classify_stroke(classifier, stroke: StrokeSeries, *,
                     max_bad_fraction: float = MAX_BAD_FRACTION, session: str = "",
                     min_peak_counts: float = 0.0):
@@ -67,12 +78,8 @@ def classify_stroke(classifier, stroke: StrokeSeries, *,
         counts = repaired_in_memory(counts, f"stroke {stroke.seq}", max_bad_fraction, warn=True)
     except ValueError as e:
         raise StrokeNotPerceived(str(e)) from None
-    if min_peak_counts > 0 and (peak := stroke_peak(counts)) < min_peak_counts:
-        raise StrokeNotPerceived(
-            f"stroke {stroke.seq} saw no contact: its largest |counts| is {peak:.3g}, below "
-            f"{min_peak_counts:g} (hardware.min_stroke_peak_counts, which every stroke must "
-            "reach; every published stroke peaks at 56 or more): look at sensor.gain, lsb "
-            "and saturation")
+    if why := no_contact(stroke.seq, counts, min_peak_counts):
+        raise StrokeNotPerceived(f"{why}: look at sensor.gain, lsb and saturation")
     # A live stroke names no recording session of its own: a model trained with session
     # transitions (perception/sessions.py) reads it on its anchor session's scale unless the
     # scenario names the session the setup is in.

@@ -245,16 +245,15 @@ def prepare(args):
         # Checked here, before any work, and kept as the report's notes (each worker's
         # controller would otherwise warn once per process).
         from perception.model import ModelError, model_length
-        from twin.scenario_fit import edges_fit, runtime_fit, stroke_fit
+        from twin.scenario_fit import scenario_fit
 
         try:
-            errors, fit_notes = stroke_fit(scenario, model_length(mdir))
+            errors, fit_notes = scenario_fit(scenario, model_length(mdir))
         except ModelError as e:
             raise CliError(str(e)) from None
         if errors:
             raise CliError("scenario: " + "; ".join(errors))
-        notes.extend(f"scenario: {n}"
-                     for n in fit_notes + edges_fit(scenario) + runtime_fit(scenario))
+        notes.extend(f"scenario: {n}" for n in fit_notes)
     if args.backend == "ray":
         import importlib.util
 

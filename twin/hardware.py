@@ -57,7 +57,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import DiagramBuilder, EventStatus, LeafSystem
 
 from perception.data import parse_number
-from perception.system import stroke_peak
+from perception.system import no_contact
 from twin import ports
 from twin.ports import ErrorCode, Phase, StrokeSeries
 
@@ -347,12 +347,9 @@ class SerialTactileSensor(LeafSystem):
         if not k:
             return (f"stroke {s.seq} recorded no samples ({device} sent none during it); "
                     "not perceived")
-        peak = stroke_peak(s.samples)
-        if peak < h.min_stroke_peak_counts:
-            return (f"stroke {s.seq} saw no contact: its largest |counts| is {peak:.1f}, below "
-                    f"hardware.min_stroke_peak_counts = {h.min_stroke_peak_counts:g} (every "
-                    f"published stroke peaks at 56 or more): a wrong or unplugged sensor device "
-                    f"({device}) or a pad off the FFC; not perceived")
+        if why := no_contact(s.seq, s.samples, h.min_stroke_peak_counts):
+            return (f"{why}: a wrong or unplugged sensor device ({device}) or a pad off the "
+                    "FFC; not perceived")
         return ""
 
     # A sample line is about 20 bytes: this many without a line end is not a slow line but a

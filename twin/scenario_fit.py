@@ -154,17 +154,24 @@ def runtime_fit(scenario) -> list[str]:
             f"{wall / 3600:.3g} h of wall time at {STEP_WALL_S * 1e6:.0f} µs a step"]
 
 
-def check_fit(scenario, model_length: int | None = None, *, hardware: bool = False) -> list[str]:
-    """Raise ScenarioError with every error of `stroke_fit` (skipped when `model_length` is
-    None); warn (ScenarioFitWarning) each warning of it and, for the simulated station (not
-    `hardware`: a rig's edges are measured on it), of `edges_fit`; return the warnings (a
-    study's notes)."""
+def scenario_fit(scenario, model_length: int | None = None, *, hardware: bool = False
+                 ) -> tuple[list[str], list[str]]:
+    """(errors, warnings) of every check here: `stroke_fit` (skipped when `model_length` is
+    None) and, for the simulated station (not `hardware`: a rig's edges are measured on it,
+    and it runs at wall clock), `edges_fit` and `runtime_fit`."""
     errors, notes = (stroke_fit(scenario, model_length, hardware=hardware) if model_length
                      else ([], []))
-    if errors:
-        raise ScenarioError("; ".join(errors))
     if not hardware:
         notes = notes + edges_fit(scenario) + runtime_fit(scenario)
+    return errors, notes
+
+
+def check_fit(scenario, model_length: int | None = None, *, hardware: bool = False) -> list[str]:
+    """Raise ScenarioError with every error of `scenario_fit`; warn (ScenarioFitWarning) each
+    of its warnings and return them."""
+    errors, notes = scenario_fit(scenario, model_length, hardware=hardware)
+    if errors:
+        raise ScenarioError("; ".join(errors))
     for note in notes:
         warnings.warn(note, ScenarioFitWarning, stacklevel=2)
     return notes

@@ -146,11 +146,13 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     if args.no_bank and args.bank is not None:
         parser.error("--no-bank and --bank name opposite things")
-    if args.bank is None:
+    named = args.bank is not None  # (a named bank that is missing is refused, not skipped)
+    if not named:
         args.bank = "" if args.no_bank else str(DEFAULT_BANK)
-    elif not Path(args.bank, "index.txt").is_file():  # named, so not skipped in silence
+    bank_ok = bool(args.bank) and Path(args.bank, "index.txt").is_file()
+    if named and not bank_ok:
         parser.error(f"--bank {args.bank}: no index.txt there (a labelled folder)")
-    if args.parallel_tier == "bank" and not (args.bank and Path(args.bank, "index.txt").is_file()):
+    if args.parallel_tier == "bank" and not bank_ok:
         parser.error("--parallel-tier bank needs a bank (" + ("--no-bank given" if args.no_bank
                      else f"none at the default {args.bank}") + ")")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -170,7 +172,6 @@ def main(argv=None) -> dict:
     print(f"matrix tier through the runner (store writes included, 1 worker): "
           f"{fig['matrix_study_eps']:,.0f} episodes/s")
 
-    bank_ok = bool(args.bank) and Path(args.bank, "index.txt").is_file()
     with tempfile.TemporaryDirectory() as tmp:
         par_spec = _spec("matrix", args.parallel_trials, 1000)
         par_what = "matrix tier"
