@@ -32,6 +32,7 @@ def run(args) -> int:
     from perception.cmd_common import load_model_and_data
     from perception.evaluate import evaluate, format_report
     from perception.export import MatrixError, perception_matrix, write_matrix
+    from perception.model import weights_fingerprint
     from twin.cli_common import CliError, emit_json, load_scenario_from_args
 
     torch.set_num_threads(1)
@@ -48,7 +49,8 @@ def run(args) -> int:
     try:
         doc = perception_matrix(result["confusion"], model=model_name,
                                 smoothing=args.smoothing, accuracy=result["accuracy"],
-                                data=[str(d) for d in args.data], split=args.split)
+                                data=[str(d) for d in args.data], split=args.split,
+                                model_sha256=weights_fingerprint(model_dir))
     except MatrixError as e:
         raise CliError(str(e)) from None
     path = write_matrix(doc, args.out)
@@ -65,7 +67,7 @@ def _run_from_cv(args, scenario) -> int:
     import numpy as np
 
     from perception.export import MatrixError, perception_matrix, write_matrix
-    from perception.model import resolve_model_dir
+    from perception.model import ModelError, resolve_model_dir, weights_fingerprint
     from twin.cli_common import CliError, emit_json
 
     if args.data:
@@ -98,8 +100,14 @@ def _run_from_cv(args, scenario) -> int:
         source = (f"{cv.get('folds')}-fold cross-validation, out-of-fold "
                   f"{key.split('_')[0]} predictions of the training recipe{mean_text}")
     try:
+        # The CV is the training run's that saved these weights (training rewrites both).
+        fingerprint = weights_fingerprint(model_dir)
+    except ModelError as e:
+        raise CliError(str(e)) from None
+    try:
         doc = perception_matrix(confusion, model=_model_name(model_dir),
-                                smoothing=args.smoothing, accuracy=accuracy, source=source)
+                                smoothing=args.smoothing, accuracy=accuracy, source=source,
+                                model_sha256=fingerprint)
     except MatrixError as e:
         raise CliError(f"{info}: {e}") from None
     path = write_matrix(doc, args.out)

@@ -103,7 +103,8 @@ def add_arguments(parser):
                              "for the same thread count; another count sums in another order "
                              "(weights within ~1e-3; the shipped models used 1)")
     parser.add_argument("--force", action="store_true",
-                        help="overwrite a model already in --out")
+                        help="overwrite a model already in --out (the old model's CV predictions and "
+                             "perception_matrix*.json there are removed)")
     add_scenario_arguments(parser)
     add_quiet_argument(parser)
     add_json_argument(parser)
@@ -117,17 +118,24 @@ def run(args) -> int:
     import torch
 
     from perception import data as D
-    from perception.model import WEIGHTS_NAME
     from perception.tcn import TcnConfig
-    from perception.train import TrainConfig, save_training
+    from perception.train import (
+        TRAINING_OUTPUTS,
+        TrainConfig,
+        hand_written_card_lines,
+        remove_stale,
+        save_training,
+    )
     from twin.cli_common import emit_json, load_scenario_from_args, progress
 
     scenario = load_scenario_from_args(args)
     pc = scenario.perception
     seed = scenario.random_seed if args.seed is None else args.seed
     out = Path(args.out)
-    if (out / WEIGHTS_NAME).exists() and not args.force:
-        raise CliError(f"{out / WEIGHTS_NAME} exists (use --force to overwrite)")
+    present = [name for name in TRAINING_OUTPUTS if (out / name).exists()]
+    if present and not args.force:
+        raise CliError(f"{out} already holds {', '.join(present[:4])}"
+                       f"{' ...' if len(present) > 4 else ''} (use --force to overwrite)")
     if args.threads < 1:
         raise CliError(f"--threads must be >= 1, got {args.threads}")
     if args.ensemble < 1:
@@ -144,7 +152,7 @@ def run(args) -> int:
         if value is not None:
             cfg = dc.replace(cfg, **{name: value})
     try:
-        cfg.validate()
+        cfg.validate(length=pc.length)
     except ValueError as e:
         raise CliError(str(e)) from None
     if args.cv_sessions and cfg.select != "last":
@@ -266,6 +274,12 @@ def run(args) -> int:
     except TrainingDiverged as e:
         raise CliError(str(e)) from None
     command = _command_line(args, seed)
+    # Only now that a model exists: what the folder held of the model trained before goes.
+    removed = remove_stale(out)
+    if removed:
+        print(f"removed from {out}, as they describe the model trained before: "
+              + ", ".join(removed) + " (export the new model's p(z|s) again)")
+    kept = hand_written_card_lines(out / "MODEL_CARD.md")
     summary = save_training(out, result, train_set=train_set, valid_set=valid_set,
                             train_config=cfg, data=args.data, synthetic=args.synthetic,
                             command=command, threads=args.threads,
@@ -277,6 +291,9 @@ def run(args) -> int:
     print(f"{what}: validation accuracy "
           f"{100 * acc:.2f} % ({int(np.trace(result.val_confusion))}/{len(valid_set)}), "
           f"macro-F1 {summary['val_macro_f1']:.4f}, {result.seconds:.1f} s; wrote {out}")
+    if kept:
+        print(f"note: {out / 'MODEL_CARD.md'} keeps its {kept} hand-written line(s) outside the "
+              "generated part; they were written about the model trained before: review them")
     if args.json:
         emit_json(summary)
     return 0

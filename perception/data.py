@@ -17,6 +17,8 @@ Policy (what the loaders accept, repair or reject):
   ``min_length`` samples, a missing or unreadable file, a missing ``index.txt``, a duplicate file
   name in the index and a label that is not an integer in ``-n..n`` raise :class:`DataError`
   naming the file and the line.
+- A series with a sample beyond ``PLAUSIBLE_COUNTS`` (10,000 counts; the recordings saturate at
+  592) loads with a :class:`RangeWarning` naming the file: it is no sensor reading.
 - Every series gets a fixed length ``T`` (default 66, the study's minimum length): a longer one
   is truncated to its first ``T`` samples; a shorter one is padded by repeating its last sample
   and flagged in ``Dataset.padded``.
@@ -46,6 +48,10 @@ INDEX_NAME = "index.txt"
 DEFAULT_LENGTH = 66
 DEFAULT_N = 3
 MAX_BAD_FRACTION = 0.10
+# The published recordings peak at 592 counts (the sensor's saturation) and the twin's strokes
+# stay below it: a sample beyond this is a unit mix-up or a garbled stream, not a reading (the
+# network extrapolates and its answer means nothing), so loading such a file warns.
+PLAUSIBLE_COUNTS = 1e4
 
 
 class DataError(ValueError):
@@ -54,6 +60,10 @@ class DataError(ValueError):
 
 class RepairWarning(UserWarning):
     """Bad (NaN) samples were repaired by interpolation."""
+
+
+class RangeWarning(UserWarning):
+    """A series holds samples far beyond any sensor reading (`PLAUSIBLE_COUNTS`)."""
 
 
 @dc.dataclass
@@ -133,8 +143,12 @@ def _read_lines(path: Path) -> list[str]:
     except UnicodeDecodeError as e:
         line = raw[: e.start].count(b"\n") + 1
         raise DataError(f"{path}:{line}: not UTF-8 text") from None
-    # splitlines handles \r\n, \r and a missing final newline.
-    return text.splitlines()
+    # Lines end at \r\n, \r or \n (and a last one may have none); str.splitlines would also
+    # break at a form feed or U+2028, and every line number after it would be off by one.
+    lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
+    if lines and lines[-1] == "":
+        lines.pop()
+    return lines
 
 
 # A number as the sensor writes it: ASCII digits, an optional exponent, or NaN/inf (which the
@@ -310,6 +324,9 @@ def read_index(folder, *, n: int = DEFAULT_N):
         if name in seen:
             raise DataError(f"{index}:{lineno}: {name} already listed on line {seen[name]}")
         seen[name] = lineno
+        if (folder / name).is_dir():
+            raise DataError(f"{index}:{lineno}: {name} is a folder in {folder}, not a series "
+                            "file")
         if not (folder / name).is_file():
             raise DataError(f"{index}:{lineno}: series file {name} not found in {folder}")
         entries.append((name, label, lineno))
@@ -405,6 +422,12 @@ def load_folders(paths, length: int = DEFAULT_LENGTH, *, n: int = DEFAULT_N,
                             f"{max_bad_fraction:.0%}); lines {_line_list(lines)}")
         series[i], padded[i] = fix_length(item.sf.values, length)
         lengths[i] = item.sf.values.shape[0]
+        peak = float(np.abs(item.sf.values).max(initial=0.0))
+        if warn and peak > PLAUSIBLE_COUNTS:
+            warnings.warn(f"{item.sf.path}: samples up to {peak:.3g} counts, far beyond any "
+                          f"sensor reading (the recordings saturate at 592; over "
+                          f"{PLAUSIBLE_COUNTS:g} is not one): a unit mix-up or a garbled "
+                          "stream? Its class means nothing", RangeWarning, stacklevel=2)
         if item.sf.repaired:
             repaired[i] = item.sf.repaired
             if warn:

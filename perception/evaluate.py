@@ -57,8 +57,17 @@ def evaluate(classifier, dataset) -> dict:
     if dataset.n != n:
         raise ValueError(f"data labels are -{dataset.n}..{dataset.n} but the model has "
                          f"statuses -{n}..{n}")
+    from perception.data import DataError
+    from perception.model import OutputNotFinite
+
     session_list = dataset.sessions()
-    z, probs = classifier.predict(dataset.series, sessions=session_list)
+    try:
+        z, probs = classifier.predict(dataset.series, sessions=session_list)
+    except OutputNotFinite as e:
+        files = ", ".join(dataset.files[i] for i in e.indices[:5])
+        more = f" and {len(e.indices) - 5} more" if len(e.indices) > 5 else ""
+        raise DataError(f"{files}{more}: the network's output is not finite (samples far "
+                        "beyond any sensor reading)") from None
     conf = confusion_matrix(dataset.labels + n, z + n, 2 * n + 1)
     wrong = np.flatnonzero(z != dataset.labels)
     acc = float(np.trace(conf) / max(1, conf.sum()))
@@ -95,6 +104,9 @@ def format_report(result: dict, title: str = "") -> str:
     lines.append(f"series: {result['n']}  accuracy: {100 * result['accuracy']:.2f} %  "
                  f"macro-F1: {result['macro_f1']:.4f}  NaN samples repaired: "
                  f"{result['repaired_nan']}  padded: {result['padded']}")
+    if result.get("duplicates_dropped"):
+        lines.append(f"identical series kept once: {result['duplicates_dropped']} duplicate "
+                     "file(s) not counted (same values as another listed file)")
     lines.append("confusion (rows = true, columns = predicted):")
     lines.append("      " + "".join(f"{s:>6}" for s in names) + "   recall")
     for name, row, acc in zip(names, result["confusion"], result["per_class_accuracy"],

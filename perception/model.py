@@ -33,12 +33,40 @@ class ModelError(ValueError):
     """A model folder that cannot be loaded; the message names the folder/file."""
 
 
+class OutputNotFinite(ValueError):
+    """The network's output for some series is not finite (inputs far beyond any reading);
+    `indices` are those series' positions in the batch."""
+
+    def __init__(self, message: str, indices):
+        super().__init__(message)
+        self.indices = [int(i) for i in indices]
+
+
 def default_model_dir() -> Path:
     return Path(str(resources.files("perception.default_model")))
 
 
 def resolve_model_dir(model_dir=None) -> Path:
     return default_model_dir() if model_dir in (None, "") else Path(model_dir)
+
+
+def weights_fingerprint(model_dir=None) -> str:
+    """sha256 of the folder's weights file: what ties an export of this model (its p(z|s)) to
+    the weights it describes, so a retrained folder's old export is not taken for the new's."""
+    import hashlib
+
+    path = resolve_model_dir(model_dir) / WEIGHTS_NAME
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError as e:
+        raise ModelError(f"{path}: cannot read weights: {e.strerror or e}") from None
+
+
+def _config_json(config: dict) -> dict:
+    """A config dict as JSON gives it back (tuples as lists), for comparing saved and loaded."""
+    import json
+
+    return json.loads(json.dumps(config, sort_keys=True))
 
 
 def save_tcn(model, model_dir) -> Path:
@@ -58,16 +86,26 @@ def save_tcn(model, model_dir) -> Path:
         if bad:
             who = f" of ensemble member {j}" if len(models) > 1 else ""
             raise ValueError(f"non-finite weights{who} in {bad[:3]}: not a model (nothing saved)")
+    import json
+    import os
+
     model_dir = Path(model_dir)
     model_dir.mkdir(parents=True, exist_ok=True)
+    # The config travels inside the weights file too: config.json edited later (a length, the
+    # normalisation, a dilation: none changes a tensor's shape) is caught when loading.
+    metadata = {"format": "pt", "config": json.dumps(config, sort_keys=True)}
     if len(models) == 1:
         state = {k: v.detach().contiguous().clone() for k, v in models[0].state_dict().items()}
-        metadata = {"format": "pt"}
     else:
         state = {f"member{j}.{k}": v.detach().contiguous().clone()
                  for j, m in enumerate(models) for k, v in m.state_dict().items()}
-        metadata = {"format": "pt", "members": str(len(models))}
-    save_file(state, str(model_dir / WEIGHTS_NAME), metadata=metadata)
+        metadata["members"] = str(len(models))
+    weights = model_dir / WEIGHTS_NAME
+    save_file(state, str(weights), metadata=metadata)
+    # safetensors writes its file private (0600); give it the mode the folder's other files get.
+    umask = os.umask(0)
+    os.umask(umask)
+    weights.chmod(0o666 & ~umask)
     models[0].config.save(model_dir / CONFIG_NAME)
     transitions = [getattr(m, "session_transitions", None) for m in models]
     stale = model_dir / TRANSITIONS_NAME
@@ -101,6 +139,8 @@ def load_tcn(model_dir=None) -> Tcn:
 
 def load_members(model_dir=None) -> list[Tcn]:
     """The Tcn(s) of a model folder, in eval mode: one, or every member of an ensemble."""
+    import json
+
     from safetensors import safe_open
     from safetensors.torch import load_file
 
@@ -122,6 +162,19 @@ def load_members(model_dir=None) -> list[Tcn]:
             metadata = f.metadata() or {}
     except Exception as e:  # safetensors raises its own error types
         raise ModelError(f"{weights}: cannot read weights: {e}") from None
+    saved_config = metadata.get("config")
+    if saved_config is not None:  # weights saved before the config travelled with them: none
+        try:
+            saved = _config_json(json.loads(saved_config))
+        except ValueError:
+            raise ModelError(f"{weights}: metadata config is not JSON") from None
+        current = _config_json(config.to_dict())
+        changed = sorted(k for k in set(saved) | set(current) if saved.get(k) != current.get(k))
+        if changed:
+            detail = "; ".join(f"{k}: {current.get(k)!r} (saved {saved.get(k)!r})"
+                               for k in changed[:4])
+            raise ModelError(f"{model_dir / CONFIG_NAME}: does not match the config these weights "
+                             f"were trained with ({detail}); restore config.json or retrain")
     k = metadata.get("members")
     if k is None:
         states = [state]
@@ -310,9 +363,10 @@ class Classifier:
         if bad.size:
             # argmax would read NaN as class 0 (status -n): refuse instead.
             x = self.prepare(series_batch)[bad]
-            raise ValueError(f"series {', '.join(str(int(i)) for i in bad[:10])}: the network's "
-                             f"output is not finite (inputs up to {np.abs(x).max():.3g} counts, "
-                             "far beyond any sensor reading)")
+            raise OutputNotFinite(f"series {', '.join(str(int(i)) for i in bad[:10])}: the "
+                                  f"network's output is not finite (inputs up to "
+                                  f"{np.abs(x).max():.3g} counts, far beyond any sensor "
+                                  "reading)", bad)
         z = probs.argmax(axis=1).astype(np.int64) - self.n
         return z, probs
 

@@ -43,15 +43,46 @@ def no_matrix_note(model_dir: str) -> str:
             "`--from-cv`, or set memory.counts_file)")
 
 
+def model_matrix(model_dir: str):
+    """(path, "") of the model's own exported p(z|s), `perception_matrix.json` in its folder,
+    or (None, why not): none there, or one exported from other weights (a folder retrained
+    since: its `model_sha256` is not the weights' fingerprint). An export written before
+    exports carried the fingerprint is taken as the model's."""
+    import json
+
+    from perception.model import ModelError, weights_fingerprint
+
+    exported = Path(model_dir) / "perception_matrix.json"
+    if not exported.is_file():
+        return None, no_matrix_note(model_dir)
+    try:
+        recorded = json.loads(exported.read_text()).get("model_sha256")
+    except (OSError, ValueError, AttributeError):
+        recorded = None  # an unreadable file: the memory's loader names what is wrong with it
+    if recorded is not None:
+        try:
+            current = weights_fingerprint(model_dir)
+        except ModelError:
+            current = None  # no weights: loading the model says so
+        if current is not None and recorded != current:
+            return None, (f"{exported} was exported from other weights (model_sha256 "
+                          f"{str(recorded)[:12]}..., the folder's weights {current[:12]}...: "
+                          "retrained since), so the memory uses the study's published Table 2 "
+                          "counts instead; export this model's again (`ffc-twin perception "
+                          "export --model DIR ...`)")
+    return exported, ""
+
+
 def with_model_matrix(scenario, model_dir: str):
     """The scenario with memory.counts_file set to the model's exported p(z|s) when the
     scenario names none, so the memory believes what this perception actually does. A model
-    without an export leaves the study's counts in place, with a `MatrixFallbackWarning`."""
-    exported = Path(model_dir) / "perception_matrix.json"
+    without an export of its own (`model_matrix`) leaves the study's counts in place, with a
+    `MatrixFallbackWarning`."""
     if scenario.memory.counts_file:
         return scenario
-    if not exported.is_file():
-        warnings.warn(no_matrix_note(model_dir), MatrixFallbackWarning, stacklevel=2)
+    exported, why = model_matrix(model_dir)
+    if exported is None:
+        warnings.warn(why, MatrixFallbackWarning, stacklevel=2)
         return scenario
     return dc.replace(scenario, memory=dc.replace(scenario.memory, counts_file=str(exported)))
 

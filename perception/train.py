@@ -54,7 +54,9 @@ class TrainConfig:
     # validation split only measures (an honest estimate; epochs chosen by cross-validation).
     select: str = "best"
 
-    def validate(self):
+    def validate(self, length: int | None = None):
+        """Raise ValueError naming the first bad option; `length`: the series length T the
+        options will be used with (a time shift must leave part of the series)."""
         def bad(field, why):
             raise ValueError(f"training option {field} = {getattr(self, field)!r}: {why}")
 
@@ -80,6 +82,8 @@ class TrainConfig:
                 bad(f, "must be >= 0")
         if self.max_shift < 0:
             bad("max_shift", "must be >= 0")
+        if length is not None and self.max_shift >= length:
+            bad("max_shift", f"must be below the series length T = {length} (perception.length)")
         if not 0.0 <= self.ema_decay < 1.0:
             bad("ema_decay", "must lie in [0, 1)")
         if self.label_smoothing >= 1.0:
@@ -179,7 +183,7 @@ def train(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig | None =
     the epoch loop (a progress bar).
     """
     cfg = cfg or TrainConfig()
-    cfg.validate()
+    cfg.validate(length=train_set.length)
     tcn_config = tcn_config or TcnConfig(length=train_set.length)
     if train_set.labels is None or valid_set.labels is None:
         raise ValueError("training needs labelled train and validation sets")
@@ -551,6 +555,43 @@ Files: `model.safetensors` (weights{', all members' if k > 1 else ''}), `config.
 """
     write_card(out / "MODEL_CARD.md", card)
     return summary
+
+
+# What `save_training` writes into a model folder (some only with CV or session maps): an
+# existing one is not overwritten without --force.
+TRAINING_OUTPUTS = ("model.safetensors", "config.json", "training_curve.csv",
+                    "validation_confusion.json", "split.json", "training.json", "MODEL_CARD.md",
+                    "session_transitions.json", "cv_predictions.csv",
+                    "cv_sessions_predictions.csv")
+# Files in a model folder that describe the weights trained before: a retraining over the folder
+# removes them rather than leave them beside new weights (the memory module would read the old
+# model's p(z|s) as the new one's).
+STALE_AFTER_RETRAINING = ("cv_predictions.csv", "cv_sessions_predictions.csv",
+                          "perception_matrix.json", "perception_matrix_new_session.json")
+
+
+def remove_stale(out) -> list[str]:
+    """Remove the files of `STALE_AFTER_RETRAINING` from model folder `out` (before a retrained
+    model is saved into it; training rewrites those it produces); their names."""
+    removed = []
+    for name in STALE_AFTER_RETRAINING:
+        path = Path(out) / name
+        if path.is_file():
+            path.unlink()
+            removed.append(name)
+    return removed
+
+
+def hand_written_card_lines(path) -> int:
+    """Lines of an existing MODEL_CARD.md outside its generated part (what a person wrote,
+    which a retraining keeps: it may describe the model trained before)."""
+    if not Path(path).is_file():
+        return 0
+    old = Path(path).read_text()
+    if CARD_BEGIN not in old or CARD_END not in old:
+        return 0
+    outside = old[:old.index(CARD_BEGIN)] + old[old.index(CARD_END) + len(CARD_END):]
+    return sum(1 for line in outside.splitlines()[1:] if line.strip())  # the title kept too
 
 
 # The part of MODEL_CARD.md that training writes lies between these lines; what a person wrote

@@ -194,13 +194,14 @@ def prepare(args):
                 raise CliError(f"--counts {args.counts}: file not found")
             scenario.memory.counts_file = str(Path(args.counts).resolve())
     elif tier != "matrix" and not scenario.memory.counts_file:
-        from perception.selection import no_matrix_note, with_model_matrix
+        from perception.selection import model_matrix
 
-        scenario = with_model_matrix(scenario, str(mdir.resolve()))
-        if scenario.memory.counts_file:
-            notes.append(f"memory p(z|s): the model's export {scenario.memory.counts_file}")
+        exported, why = model_matrix(str(mdir.resolve()))
+        if exported is not None:
+            scenario.memory.counts_file = str(exported)
+            notes.append(f"memory p(z|s): the model's export {exported}")
         else:
-            notes.append(f"memory p(z|s): the study's counts — {no_matrix_note(mdir.resolve())}")
+            notes.append(f"memory p(z|s): the study's counts — {why}")
     if scenario.memory.counts_file and not Path(scenario.memory.counts_file).is_file():
         raise CliError(f"memory.counts_file {scenario.memory.counts_file}: file not found")
     try:

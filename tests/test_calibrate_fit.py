@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from perception.data import write_folder
+from perception.data import RepairWarning, write_folder
 from twin import calibrate_sensor as C
 from twin import dataset as D
 from twin.cli import main
@@ -110,8 +110,14 @@ def test_fit_that_does_not_converge_writes_no_scenario(tmp_path, truth_scenario,
     out.mkdir()
     for name in ("scenario.yaml", "report.md", "report.json", "traces.png"):
         (out / name).write_text("from an earlier fit")
-    rc = main(["calibrate", "fit", "--data", str(data), "--out", str(out), "--max-nfev", "1",
-               "--offsets-per-region", "2", "--starts", "1", "--no-plots"])
+    args = ["calibrate", "fit", "--data", str(data), "--out", str(out), "--max-nfev", "1",
+            "--offsets-per-region", "2", "--starts", "1", "--no-plots"]
+    # Without --force the earlier results are refused, before any fitting, and left in place.
+    assert main(args) == 2
+    assert "holds an earlier fit's results (scenario.yaml, report.json, report.md, " \
+        "traces.png): give another --out, or --force" in capsys.readouterr().err
+    assert (out / "scenario.yaml").read_text() == "from an earlier fit"
+    rc = main(args + ["--force"])
     assert rc == 1
     err = capsys.readouterr().err
     assert "did not converge" in err and "residuals" in err
@@ -128,6 +134,12 @@ def test_bad_recordings_are_named(tmp_path, capsys):
     assert "a.txt:2" in capsys.readouterr().err
     assert main(["calibrate", "fit", "--data", str(tmp_path / "missing"), "--out",
                  str(tmp_path / "o")]) == 2
+    assert "data folder not found" in capsys.readouterr().err
+    # The index file given for its folder: said so, not "not found".
+    assert main(["calibrate", "fit", "--data", str(folder / "index.txt"), "--out",
+                 str(tmp_path / "o")]) == 2
+    assert "a file, not a data folder (give the folder that holds index.txt)" in \
+        capsys.readouterr().err
 
 
 def test_nan_samples_follow_the_loader_policy(tmp_path):
@@ -143,7 +155,9 @@ def test_nan_samples_follow_the_loader_policy(tmp_path):
         (folder / name).write_text("\r\n".join(" ".join(f"{v:g}" for v in row) for row in a))
         lines.append(f"{name} {r[1]}")
     (folder / "index.txt").write_text("\r\n".join(lines))
-    real = C.load_real([folder], 3)
+    # The repair is said (it was once silenced inside calibrate).
+    with pytest.warns(RepairWarning, match=r"s000\.txt: repaired 1 NaN/inf sample"):
+        real = C.load_real([folder], 3)
     assert real.repaired_nan == 1
     assert np.all(np.isfinite(real.series))
     assert len(real.labels) == 14

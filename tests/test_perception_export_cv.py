@@ -8,8 +8,11 @@ from twin.cli import main
 
 
 def _model_with_cv(tmp_path, confusion, members=3):
-    d = tmp_path / "m"
-    d.mkdir()
+    from perception.model import save_tcn
+    from perception.tcn import Tcn, TcnConfig
+
+    # The export records the weights' fingerprint, so the folder holds a (tiny) model too.
+    d = save_tcn(Tcn(TcnConfig(channels=[4], dilations=[1])), tmp_path / "m")
     (d / "training.json").write_text(json.dumps({"cv": {
         "folds": 5, "members": members, "ensemble_mean": 0.9, "single_mean": 0.85,
         "ensemble_confusion": confusion, "single_confusion": confusion}}))
@@ -28,6 +31,9 @@ def test_from_cv_writes_row_normalised_counts(tmp_path):
     assert "cross-validation" in doc["source"]
     # The matrix's own accuracy (pooled over series); the folds' mean 0.9 is in the source.
     assert doc["accuracy"] == pytest.approx(63 / 75) and "mean over the folds 0.9000" in doc["source"]
+    from perception.model import weights_fingerprint
+
+    assert doc["model_sha256"] == weights_fingerprint(m)
 
 
 def test_from_cv_refuses_data_and_models_without_cv(tmp_path, capsys):

@@ -83,6 +83,10 @@ def add_arguments(parser):
                              "contact surrogate, so that both engines read through one sensor")
     parser.add_argument("--seed", type=seed_type, default=0, help="seed of the report's twin series")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    parser.add_argument("--force", action="store_true",
+                        help="--out holds an earlier fit's results: replace them with this "
+                             "run's outcome (a fit that does not converge leaves only its "
+                             "fit_failed.json)")
     add_scenario_arguments(parser)
     add_json_argument(parser)
     add_quiet_argument(parser)
@@ -101,17 +105,14 @@ class RealSet:
 
 def load_real(folders, n: int) -> RealSet:
     """Labelled real series via `perception.data.load_folders` (its NaN/format policy)."""
-    import warnings
-
     import numpy as np
 
     from perception.data import DataError, load_folders
 
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            ds = load_folders([str(f) for f in folders], LOAD_LENGTH, n=n, labelled=True,
-                              min_length=8)
+        # Its warnings (a repaired NaN sample, a sample beyond any reading) reach the user.
+        ds = load_folders([str(f) for f in folders], LOAD_LENGTH, n=n, labelled=True,
+                          min_length=8)
     except DataError as e:
         raise CliError(str(e)) from None
     return RealSet(np.asarray(ds.series, float), np.asarray(ds.labels), np.asarray(ds.lengths),
@@ -797,7 +798,8 @@ def _markdown(metrics, info, targets, data_desc):
     return "\n".join(lines)
 
 
-# What a converged fit writes into --out (run removes these and fit_failed.json first).
+# What a converged fit writes into --out (with --force, run removes these and fit_failed.json
+# first: one fit's outcome per folder).
 _FIT_OUTPUTS = ("scenario.yaml", "report.json", "report.md", "traces.png", "trajectories.png")
 
 
@@ -817,10 +819,17 @@ def run(args) -> int:
     if args.fix_sensor and args.engine == "physics":
         raise CliError("--fix-sensor is for --engine surrogate (the physics engine fits the "
                        "sensor itself)")
+    from perception.data import folder_not_found
+
     folders = [Path(args.data)] + [Path(p) for p in args.also]
     for f in folders:
         if not f.is_dir():
-            raise CliError(f"{f}: data folder not found")
+            raise CliError(folder_not_found(f))
+    out = Path(args.out)
+    earlier = [name for name in (*_FIT_OUTPUTS, "fit_failed.json") if (out / name).exists()]
+    if earlier and not args.force:
+        raise CliError(f"{out} holds an earlier fit's results ({', '.join(earlier)}): give "
+                       "another --out, or --force to replace them with this run's outcome")
     real = load_real(folders, scenario.regions.n)
     say = (lambda *a, **k: None) if args.json else print
     if args.engine == "physics":
@@ -831,7 +840,6 @@ def run(args) -> int:
                            max_nfev=args.max_nfev, starts=args.starts, tol=args.tol, log=say,
                            fix_sensor=args.fix_sensor)
     defs = info.pop("_defs", None)
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     # One fit's results per folder: a previous run's outcome files (a failed fit's record, a
     # converged fit's scenario, report and plots) would stand beside this run's as its own.

@@ -1,0 +1,171 @@
+"""A model folder stays one model: retraining over it, editing its config, exports of other
+weights, and inputs far beyond any sensor reading."""
+
+import json
+import os
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from perception import data as D
+from perception.evaluate import evaluate, format_report
+from perception.export import perception_matrix, write_matrix
+from perception.model import ModelError, load_members, load_model, save_tcn, weights_fingerprint
+from perception.selection import MatrixFallbackWarning, model_matrix, with_model_matrix
+from perception.tcn import Tcn, TcnConfig
+from perception.train import TrainConfig
+from twin.scenario import Scenario
+
+SMALL = dict(channels=[8, 8], dilations=[1, 2], kernel_size=3, dropout=0.0, length=24)
+
+
+def _model(tmp_path, seed=0, name="m", **config):
+    torch.manual_seed(seed)
+    return save_tcn(Tcn(TcnConfig(**(SMALL | config))), tmp_path / name)
+
+
+def _run_cli(argv, capsys):
+    from twin.cli import main
+
+    rc = main(argv)
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def test_an_export_of_other_weights_is_not_taken_for_the_model(tmp_path):
+    folder = _model(tmp_path)
+    doc = perception_matrix(np.diag([3] * 7), model="m", model_sha256=weights_fingerprint(folder))
+    write_matrix(doc, folder / "perception_matrix.json")
+    assert model_matrix(str(folder)) == (folder / "perception_matrix.json", "")
+    # The folder retrained (other weights): its old export describes another network.
+    _model(tmp_path, seed=1)
+    exported, why = model_matrix(str(folder))
+    assert exported is None and "was exported from other weights" in why and "retrained" in why
+    with pytest.warns(MatrixFallbackWarning, match="exported from other weights"):
+        scenario = with_model_matrix(Scenario(), str(folder))
+    assert scenario.memory.counts_file == ""
+    # An export from before exports carried the fingerprint is still the model's.
+    write_matrix(perception_matrix(np.diag([3] * 7), model="m"), folder / "perception_matrix.json")
+    assert model_matrix(str(folder))[0] == folder / "perception_matrix.json"
+
+
+def test_the_shipped_exports_belong_to_the_shipped_weights():
+    from importlib import resources
+
+    for name in ("default_model", "twin_model"):
+        folder = resources.files("perception") / name
+        exported, why = model_matrix(str(folder))
+        assert exported is not None, why
+        assert json.loads(exported.read_text())["model_sha256"] == weights_fingerprint(folder)
+
+
+def test_a_config_edited_after_training_is_refused(tmp_path):
+    folder = _model(tmp_path)
+    assert oct(os.stat(folder / "model.safetensors").st_mode & 0o777) == \
+        oct(os.stat(folder / "config.json").st_mode & 0o777)
+    load_members(folder)
+    cfg = json.loads((folder / "config.json").read_text())
+    # Edits that keep every tensor's shape, which once loaded silently and read wrongly.
+    for field, value in (("length", 40), ("normalize", True), ("dilations", [1, 4])):
+        (folder / "config.json").write_text(json.dumps(dict(cfg, **{field: value})))
+        with pytest.raises(ModelError, match=rf"config\.json: does not match the config these "
+                                             rf"weights were trained with \({field}: "):
+            load_model(folder)
+    (folder / "config.json").write_text(json.dumps(cfg))
+    load_model(folder)
+
+
+def test_inputs_far_beyond_any_reading_are_named(tmp_path):
+    rng = np.random.default_rng(0)
+    series = [rng.normal(0, 20, size=(68, 3)) for _ in range(7)]
+    series[2][:] = 3e38  # finite in float32, and the shipped network's output overflows
+    data = D.write_folder(tmp_path / "data", series, list(range(-3, 4)))
+    with pytest.warns(D.RangeWarning, match=r"s?\w*\.txt: samples up to 3e\+38 counts, far "
+                                            r"beyond any sensor reading"):
+        ds = D.load_folder(data)
+    with pytest.raises(D.DataError, match=rf"{ds.files[2]}: the network's output is not finite"):
+        evaluate(load_model(), ds)
+    # A reading in range is no warning.
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", D.RangeWarning)
+        D.load_folder(D.write_folder(tmp_path / "ok", series[:2], [0, 1]))
+
+
+def test_line_numbers_count_only_line_ends(tmp_path):
+    folder = tmp_path / "ff"
+    folder.mkdir()
+    rows = ["1 2 3"] * 40
+    rows[5] = "1 2\x0c3"  # a form feed inside a line is whitespace, not a line end
+    rows[20] = "1 2 x"
+    (folder / "a.txt").write_text("\r\n".join(rows))
+    (folder / "index.txt").write_text("a.txt 0\n")
+    with pytest.raises(D.DataError, match=r"a\.txt:21: not a number: 'x'"):
+        D.load_folder(folder)
+
+
+def test_an_index_entry_naming_a_folder_is_said_so(tmp_path):
+    folder = tmp_path / "d"
+    (folder / "sub.txt").mkdir(parents=True)
+    (folder / "index.txt").write_text("sub.txt 0\n")
+    with pytest.raises(D.DataError, match=r"index\.txt:1: sub\.txt is a folder in .*, not a "
+                                          r"series file"):
+        D.load_folder(folder)
+
+
+def test_the_readable_report_counts_dropped_duplicates(tmp_path):
+    folder = _model(tmp_path, length=66)
+    rng = np.random.default_rng(1)
+    series = [rng.normal(0, 20, size=(68, 3)) for _ in range(7)]
+    data = D.write_folder(tmp_path / "data", series + [series[0]], list(range(-3, 4)) + [-3])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = evaluate(load_model(folder), D.load_folder(data))
+    assert res["n"] == 7 and res["duplicates_dropped"] == 1
+    assert "identical series kept once: 1 duplicate file(s) not counted" in format_report(res)
+
+
+def test_a_time_shift_must_leave_part_of_the_series():
+    TrainConfig(max_shift=65).validate(length=66)
+    with pytest.raises(ValueError, match=r"max_shift = 66: must be below the series length "
+                                         r"T = 66"):
+        TrainConfig(max_shift=66).validate(length=66)
+
+
+def test_retraining_over_a_model_folder(tmp_path, capsys):
+    rng = np.random.default_rng(2)
+    t = np.arange(70)
+    series = [np.stack([k * t + rng.normal(0, 1, 70), -k * t * 0.5, np.full(70, k)], 1)
+              for k in range(-3, 4) for _ in range(6)]
+    labels = [k for k in range(-3, 4) for _ in range(6)]
+    data = D.write_folder(tmp_path / "toy", series, labels)
+    out = tmp_path / "model"
+    train = ["perception", "train", "--data", str(data), "--out", str(out), "--seed", "3",
+             "--epochs", "2", "--threads", "1", "--quiet", "--select", "last"]
+    # A folder holding only a card a person wrote is not overwritten without --force.
+    out.mkdir()
+    (out / "MODEL_CARD.md").write_text("# my notes\n")
+    rc, _, err = _run_cli(train, capsys)
+    assert rc == 2 and "already holds MODEL_CARD.md (use --force to overwrite)" in err
+    assert (out / "MODEL_CARD.md").read_text() == "# my notes\n"
+    (out / "MODEL_CARD.md").unlink()
+    rc, _, err = _run_cli(train + ["--cv", "2"], capsys)
+    assert rc == 0, err
+    assert (out / "cv_predictions.csv").is_file()
+    rc, _, err = _run_cli(["perception", "export", "--from-cv", "--model", str(out), "--out",
+                           str(out / "perception_matrix.json")], capsys)
+    assert rc == 0, err
+    assert model_matrix(str(out))[0] is not None
+    card = (out / "MODEL_CARD.md").read_text() + "\n## Notes\n\nThis model reads 99 %.\n"
+    (out / "MODEL_CARD.md").write_text(card)
+    rc, _, err = _run_cli(train, capsys)
+    assert rc == 2 and "use --force" in err
+    rc, stdout, err = _run_cli(train + ["--force", "--seed", "4"], capsys)
+    assert rc == 0, err
+    # What described the old weights is gone; the person's notes are kept, and flagged.
+    assert "removed from" in stdout and "cv_predictions.csv, perception_matrix.json" in stdout
+    assert not (out / "cv_predictions.csv").exists()
+    assert not (out / "perception_matrix.json").exists()
+    assert "This model reads 99 %." in (out / "MODEL_CARD.md").read_text()
+    assert "keeps its 2 hand-written line(s) outside the generated part" in stdout
