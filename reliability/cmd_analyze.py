@@ -191,10 +191,12 @@ def run(args) -> int:
     initial = None
     if args.initial is not None:
         w = np.asarray(args.initial, dtype=float)
-        if w.size != 2 * st.n + 1 or np.any(w < 0) or not w.sum() > 0:
-            raise CliError(f"--initial {args.initial}: needs {2 * st.n + 1} weights >= 0, "
-                           "not all zero")
+        if w.size != 2 * st.n + 1 or not np.isfinite(w).all() or np.any(w < 0) or \
+                not w.sum() > 0:
+            raise CliError(f"--initial {args.initial}: needs {2 * st.n + 1} finite weights "
+                           ">= 0, not all zero")
         initial = w / w.sum()
+    sweep = _frontier_sweep(args) if args.frontier is not None else None  # checked up front
     policy = st.policy()
     try:
         res = analysis.analyze(policy, truth_matrix=truth, truth_kernel=st.truth_kernel,
@@ -219,13 +221,28 @@ def run(args) -> int:
     if args.truth_counts is not None:
         out["settings"]["truth_counts"] = str(args.truth_counts)
     if args.frontier is not None:
-        out["frontier"] = _frontier(args, st, truth, initial)
+        out["frontier"] = _frontier(args, st, truth, initial, *sweep)
     if args.json:
         emit_json(out)
     return 0
 
 
-def _frontier(args, st, truth, initial) -> dict:
+def _frontier_sweep(args):
+    """(γ values, α values) of the --frontier sweep, checked before any analysis runs."""
+    from reliability import analysis
+
+    gammas = tuple(args.frontier_gammas or analysis.DEFAULT_GAMMAS)
+    alphas = tuple(args.frontier_alphas or analysis.DEFAULT_ALPHAS)
+    for g in gammas:
+        if not (0 < g < 1):
+            raise CliError(f"--frontier-gammas: γ = {g!r} must lie in (0, 1)")
+    for a in alphas:
+        if not (math.isfinite(a) and a >= 0):
+            raise CliError(f"--frontier-alphas: α = {a!r} must be >= 0")
+    return gammas, alphas
+
+
+def _frontier(args, st, truth, initial, gammas, alphas) -> dict:
     """The γ × α sweep against the same truth (--truth-counts / --truth-alpha), initial
     distribution and pruning as the table above it."""
     from pathlib import Path
@@ -235,14 +252,6 @@ def _frontier(args, st, truth, initial) -> dict:
     if st.counts is None:
         raise CliError("--frontier needs counts (α sweeps smooth them); the file gives only "
                        "probabilities")
-    gammas = tuple(args.frontier_gammas or analysis.DEFAULT_GAMMAS)
-    alphas = tuple(args.frontier_alphas or analysis.DEFAULT_ALPHAS)
-    for g in gammas:
-        if not (0 < g < 1):
-            raise CliError(f"--frontier-gammas: γ = {g!r} must lie in (0, 1)")
-    for a in alphas:
-        if not (math.isfinite(a) and a >= 0):
-            raise CliError(f"--frontier-alphas: α = {a!r} must be >= 0")
     from reliability import filter as bf
 
     boundaries = tuple(args.frontier_boundaries or (st.boundary,))

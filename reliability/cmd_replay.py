@@ -480,6 +480,12 @@ def hil_settings(starts, args, path):
 
 
 def run(args) -> int:
+    import os
+
+    if args.out and os.path.exists(args.out) and os.path.exists(args.log) and \
+            os.path.samefile(args.out, args.log):
+        # The replay's CSV would replace the record it replays (a hil log: its only copy).
+        raise CliError(f"--out {args.out} is the --log being replayed: give another file")
     text = read_log_text(args.log)
     store_rows = per_episode = None
     if is_jsonl(text):

@@ -5,7 +5,8 @@ import dataclasses as dc
 
 @dc.dataclass
 class MemoryConfig:
-    enabled: bool = True
+    # (Whether an episode uses the memory is the run's choice, not the scenario's: `simulate
+    # --no-memory`, `hil run --no-memory`, `study --variants`, `view --variant`.)
     gamma_target: float = 0.999
     # Iteration cap K: an episode that has not stopped after K insertions is a "no stop".
     max_iterations: int = 10

@@ -304,7 +304,8 @@ def policy_from_scenario(name: str, scenario, **kwargs):
 # `perception train`'s validation_confusion.json (whose "confusion" is the same counts). Any
 # other key is refused: a misspelt "alpha" or "smoothing" would otherwise be ignored in silence.
 _EXPORT_KEYS = {"statuses", "counts", "probabilities", "n_series", "model", "smoothing",
-                "accuracy", "source", "data", "split", "out", "best_epoch", "member_accuracy"}
+                "accuracy", "source", "data", "split", "out", "best_epoch", "member_accuracy",
+                "model_sha256"}
 _EVALUATE_KEYS = {"n", "accuracy", "confusion", "repaired_nan", "statuses", "per_class_accuracy",
                   "macro_f1", "padded", "duplicates_dropped", "misclassified", "model", "split",
                   "in_training_split", "sessions_not_trained_on"}
@@ -389,12 +390,18 @@ def load_counts_file(path, n: int = 3):
 _NUMBERS_ONLY = re.compile(r"[-+0-9.eE]+(?:\s+[-+0-9.eE]+)+")
 
 
+# Counts are whole numbers as float64 holds them exactly (2^53 ~ 9e15); beyond, a row's sum
+# loses the units and, near 1e308, overflows.
+MAX_COUNT = 1e15
+
+
 def _counts_of(value, where, size):
     """A square counts matrix of whole numbers >= 0 (a probability or a `true` where counts
     belong changes every figure)."""
-    if any(isinstance(v, bool) for v in np.ravel(np.asarray(value, dtype=object))):
-        raise bf.FilterError(f"{where}: counts must be numbers, got true/false")
-    arr = _matrix_of(value, where, size)
+    arr = _matrix_of(value, where, size, what="counts")
+    if (np.abs(arr[np.isfinite(arr)]) > MAX_COUNT).any():
+        raise bf.FilterError(f"{where}: a count of {np.nanmax(np.abs(arr)):.3g}: counts are "
+                             f"series read, at most {MAX_COUNT:.0e}")
     finite = np.isfinite(arr)
     if finite.all() and (arr >= 0).all() and not np.allclose(arr, np.round(arr)):
         raise bf.FilterError(f"{where}: counts must be whole numbers (how many series were read "
@@ -402,9 +409,19 @@ def _counts_of(value, where, size):
     return arr
 
 
-def _matrix_of(value, where, size):
+def _matrix_of(value, where, size, what: str = "values"):
+    # JSON numbers only: "10" (a string) or true (a bool) where a number belongs is a file
+    # written wrongly, which numpy would quietly convert.
+    cells = np.ravel(np.asarray(value, dtype=object)) if isinstance(value, list) else [value]
+    for v in cells:
+        if isinstance(v, bool):
+            raise bf.FilterError(f"{where}: {what} must be numbers, got true/false")
+        if isinstance(v, str):
+            raise bf.FilterError(f"{where}: {what} must be numbers, got the string {v!r}")
     try:
         arr = np.asarray(value, dtype=float)
+    except OverflowError:  # a JSON integer beyond float64 (10**400)
+        raise bf.FilterError(f"{where}: a number too large for a {what} matrix") from None
     except (TypeError, ValueError):
         raise bf.FilterError(f"{where}: not a numeric matrix") from None
     if arr.ndim != 2 or arr.shape[0] != arr.shape[1]:

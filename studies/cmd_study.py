@@ -35,6 +35,11 @@ from twin.edges import DEFAULT_TOL_MM
 
 STUDY_SCENARIO_NAME = "Study"
 DEFAULT_UNIT = {"physics": 1, "matrix": 2000, "bank": 1000}
+# A unit's trials are simulated and held in memory together (a matrix-tier unit of 1e5 trials:
+# ~0.1 GB of rows), and the study lists its units up front: a typo of 1e12 trials must be an
+# error, not an allocation until the OOM killer (2e9 matrix trials at the default unit size).
+MAX_UNIT_SIZE = 100_000
+MAX_UNITS = 1_000_000
 
 
 def add_arguments(parser):
@@ -137,9 +142,19 @@ def prepare(args):
     unit_size = DEFAULT_UNIT[tier] if args.unit_size is None else args.unit_size
     if unit_size <= 0:
         raise CliError(f"--unit-size {unit_size}: must be >= 1")
+    if unit_size > MAX_UNIT_SIZE:
+        raise CliError(f"--unit-size {unit_size}: at most {MAX_UNIT_SIZE:,} trials per unit (a "
+                       "unit is simulated and held in memory at once)")
+    if -(-trials // unit_size) > MAX_UNITS:
+        raise CliError(f"--trials {trials} in units of {unit_size} (--unit-size) is "
+                       f"{-(-trials // unit_size):,} units, more than {MAX_UNITS:,}: fewer "
+                       "trials, or larger units")
     neighbors = st.bank_neighbors if args.bank_neighbors is None else args.bank_neighbors
     if neighbors <= 0:
         raise CliError(f"--bank-neighbors {neighbors}: must be >= 1")
+    # Into the scenario, so that its text (the study's identity) holds it: a resume with another
+    # K would otherwise mix two studies' strokes under one report.
+    st.bank_neighbors = neighbors
     variants = tuple(v.strip() for v in args.variants.split(",") if v.strip())
     if not variants or len(set(variants)) != len(variants):
         raise CliError(f"--variants {args.variants!r}: give distinct policy names")
@@ -228,7 +243,9 @@ def prepare(args):
         if scenario.perception.length != length:
             notes.append(f"bank read at T = {length}, the model's length (perception.length = "
                          f"{scenario.perception.length} is the training setting)")
-        bank_id = bank_fingerprint(bank_dir)
+        # Batched per stroke instead of classified once: the same z up to float rounding, but a
+        # resume must not mix the two.
+        bank_id = bank_fingerprint(bank_dir) + ("" if not args.no_bank_cache else "|no-cache")
         notes.append(f"bank: {len(bank)} series, "
                      + (f"offsets from {bank.meta_path.name}" if bank.has_offsets
                         else "per region (no meta.csv or offsets.csv)"))
@@ -284,6 +301,8 @@ def prepare(args):
                              scenario_hash(counts_text) if counts_text else "study")
     if counts_text:
         identity["memory_counts_text"] = counts_text
+    if args.out is None and not st.out_dir.strip():
+        raise CliError("study.out_dir is empty (give a folder; `.` is the working directory)")
     out_dir = Path(args.out if args.out is not None else st.out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise CliError(f"study.out_dir / --out {out_dir} is a file, not a folder")
@@ -315,7 +334,6 @@ def _pick_replay(store, spec, which):
 
 
 def run(args) -> int:
-    from studies import report
     from studies.runner import WorkerDied, execute
     from studies.store import StoreError, StudyStore
 
@@ -367,34 +385,14 @@ def run(args) -> int:
             raise
         finally:
             bar.close()
-        replay_html = None
-        if args.replay is not None:
-            replay_html = _record_replay(store, spec, scenario, out_dir, args.replay)
-        wall = time.perf_counter() - t0
-        info = {"tier": spec.tier, "seed": spec.seed, "trials": spec.trials,
-                "variants": ",".join(spec.variants), "unit_size": spec.unit_size,
-                "workers": workers, "backend": args.backend,
-                "scenario_sha256": identity["scenario_sha256"],
-                "model": spec.model_dir or "(shipped default)" if spec.tier != "matrix" else "–",
-                "memory_counts_file": scenario.memory.counts_file or "(the study's counts)",
-                "bank": spec.bank_dir or "–", "bank_neighbors": spec.bank_neighbors,
-                "units_run_now": run_fig["tasks_run"], "units_resumed": done_before,
-                "busy_s": round(run_fig["busy_s"], 3)}
-        if spec.tier == "physics":
-            # (strokes within `calibrate edges`' default --tol-mm of an edge may go either way)
-            bad, known = store.truth_disagreements(scenario.regions.edges_mm, DEFAULT_TOL_MM)
-            if bad:
-                note = (f"truth: {bad} of {known} strokes farther than {DEFAULT_TOL_MM} mm from "
-                        "the edges have a label the physics contradicts (truth.status M but "
-                        "not inserted, or inserted outside M): regions.edges_mm do not fit "
-                        "this geometry; measure them with `ffc-twin calibrate edges --write`")
-                notes.append(note)
-                print(f"  {note}")
-        if notes:
-            info["notes"] = "; ".join(notes)
-        full = report.build(store, out_dir, scenario, tier=spec.tier, variants=spec.variants,
-                            offset_range_mm=spec.offset_range_mm, wall_s=wall, info=info,
-                            replay_html=replay_html)
+        try:
+            full = _report(args, store, spec, scenario, out_dir, identity, notes, run_fig,
+                           done_before, workers, t0)
+        except KeyboardInterrupt:
+            print(f"ffc-twin study: stopped while writing the report; every unit is kept in "
+                  f"{out_dir / 'study.sqlite'}: run the same command with --resume to write "
+                  "it", file=sys.stderr)
+            raise
     finally:
         store.close()
     _print_summary(full, out_dir)
@@ -403,8 +401,45 @@ def run(args) -> int:
 
         # The same wall time as summary.json and the report: this invocation up to the report
         # (its figures are drawn after it is measured).
-        emit_json(json_summary({v: full["per_variant"][v] for v in spec.variants}, wall))
+        emit_json(json_summary({v: full["per_variant"][v] for v in spec.variants},
+                               full["wall_s"]))
     return 0
+
+
+def _report(args, store, spec, scenario, out_dir, identity, notes, run_fig, done_before,
+            workers, t0):
+    """The replay (if asked) and the report of a study whose units are all in `store`."""
+    from studies import report
+
+    replay_html = None
+    if args.replay is not None:
+        replay_html = _record_replay(store, spec, scenario, out_dir, args.replay)
+    wall = time.perf_counter() - t0
+    info = {"tier": spec.tier, "seed": spec.seed, "trials": spec.trials,
+            "variants": ",".join(spec.variants), "unit_size": spec.unit_size,
+            "workers": workers, "backend": args.backend,
+            "scenario_sha256": identity["scenario_sha256"],
+            "model": spec.model_dir or "(shipped default)" if spec.tier != "matrix" else "–",
+            "memory_counts_file": scenario.memory.counts_file or "(the study's counts)",
+            "bank": spec.bank_dir or "–", "bank_neighbors": spec.bank_neighbors,
+            "units_run_now": run_fig["tasks_run"], "units_resumed": done_before,
+            "busy_s": round(run_fig["busy_s"], 3)}
+    if spec.tier == "physics":
+        # (strokes within `calibrate edges`' default --tol-mm of an edge may go either way)
+        bad, known = store.truth_disagreements(scenario.regions.edges_mm, DEFAULT_TOL_MM)
+        if bad:
+            note = (f"truth: {bad} of {known} strokes farther than {DEFAULT_TOL_MM} mm from "
+                    "the edges have a label the physics contradicts (truth.status M but "
+                    "not inserted, or inserted outside M): regions.edges_mm do not fit "
+                    "this geometry; measure them with `ffc-twin calibrate edges --write`")
+            notes.append(note)
+            print(f"  {note}")
+    if notes:
+        info["notes"] = "; ".join(notes)
+    full = report.build(store, out_dir, scenario, tier=spec.tier, variants=spec.variants,
+                        offset_range_mm=spec.offset_range_mm, wall_s=wall, info=info,
+                        replay_html=replay_html)
+    return dict(full, wall_s=wall)
 
 
 def _record_replay(store, spec, scenario, out_dir, which):

@@ -319,8 +319,8 @@ def _html(full, figs, scenario, info, trials_csv, its_csv, replay_html):
     confusion = ""
     if "measured_confusion" in first:
         conf = np.asarray(first["measured_confusion"])
-        confusion = ("<p>Perception measured over this study's strokes (with-memory variant; "
-                     "counts, rows = true status):</p>" +
+        confusion = (f"<p>Perception measured over this study's strokes (the "
+                     f"{html.escape(variants[0])} variant; counts, rows = true status):</p>" +
                      _table(["true \\ perceived"] + names,
                             [[names[i]] + [str(int(x)) for x in row]
                              for i, row in enumerate(conf)]))

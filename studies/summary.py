@@ -111,10 +111,14 @@ def per_iteration(trials: dict, its: dict, max_iterations: int) -> dict:
 
 
 def false_stop_by_offset(trials: dict, lo: float, hi: float, bin_mm: float = 0.05):
-    """False-stop rate per initial-offset bin: centres, rate, CI lo/hi, counts."""
-    edges = np.arange(lo, hi + bin_mm * 0.5, bin_mm)
-    if edges[-1] < hi:
-        edges = np.append(edges, hi)
+    """False-stop rate per initial-offset bin: centres, rate, CI lo/hi, counts (a study from
+    one fixed offset, lo == hi: one bin of zero width holding every trial)."""
+    if hi <= lo:
+        edges = np.array([lo, lo], dtype=float)
+    else:
+        edges = np.arange(lo, hi + bin_mm * 0.5, bin_mm)
+        if edges[-1] < hi:
+            edges = np.append(edges, hi)
     off = trials["initial_offset_mm"]
     fs = trials["outcome"] == "false_stop"
     which = np.clip(np.searchsorted(edges, off, side="right") - 1, 0, len(edges) - 2)

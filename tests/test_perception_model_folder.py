@@ -59,6 +59,11 @@ def test_the_shipped_exports_belong_to_the_shipped_weights():
         exported, why = model_matrix(str(folder))
         assert exported is not None, why
         assert json.loads(exported.read_text())["model_sha256"] == weights_fingerprint(folder)
+    # ... and the memory module reads every shipped export (its key check knows the field).
+    from reliability.memory import load_counts_file
+
+    for path in resources.files("perception").glob("*/perception_matrix*.json"):
+        assert load_counts_file(path)[0] in ("counts", "probabilities"), path
 
 
 def test_a_config_edited_after_training_is_refused(tmp_path):

@@ -41,6 +41,7 @@ def test_analyze_frontier(tmp_path, capsys):
     (["--max-iter", "0"], "--max-iter 0"),
     (["--alpha", "-1"], "--alpha -1"),
     (["--frontier-gammas", "0.9"], "--frontier-gammas set the sweep of --frontier"),
+    (["--initial", "inf", "1", "1", "1", "1", "1", "1"], "--initial [inf, 1.0, "),
 ])
 def test_analyze_bad_options(argv, message, capsys):
     assert main(["reliability", "analyze", *argv]) == 2
@@ -56,6 +57,27 @@ def test_analyze_bad_counts_file(tmp_path, capsys):
     assert "not found" in capsys.readouterr().err
 
 
+def test_a_bad_frontier_sweep_is_refused_before_the_analysis(tmp_path, capsys):
+    assert main(["reliability", "analyze", "--frontier", str(tmp_path / "fr"),
+                 "--frontier-gammas", "nan"]) == 2
+    out, err = capsys.readouterr()
+    assert "--frontier-gammas: γ = nan must lie in (0, 1)" in err and "exact analysis" not in out
+
+
+@pytest.mark.parametrize("counts, message", [
+    ([[str(10 if i == j else 1) for j in range(7)] for i in range(7)],
+     "counts must be numbers, got the string '10'"),
+    ([[10 ** 400 if i == j else 0 for j in range(7)] for i in range(7)],
+     "a number too large for a counts matrix"),
+    ([[1e308] * 7] * 7, "a count of 1e+308: counts are series read, at most 1e+15"),
+])
+def test_counts_that_are_no_counts_are_named(tmp_path, capsys, counts, message):
+    f = tmp_path / "c.json"
+    f.write_text(json.dumps({"counts": counts}))
+    assert main(["reliability", "analyze", "--counts", str(f)]) == 2
+    assert f"c.json: 'counts': {message}" in capsys.readouterr().err
+
+
 LOG = """test,iteration,action,perception,actual
 a,0,0,2,2
 a,1,-2,0,0
@@ -66,6 +88,15 @@ b,3,0,0,0
 c,0,0,-3,-3
 c,1,2,0,-1
 """
+
+
+def test_replay_never_writes_over_its_log(tmp_path, capsys):
+    log = tmp_path / "log.csv"
+    log.write_text(LOG)
+    assert main(["reliability", "replay", "--log", str(log), "--out",
+                 str(tmp_path / "." / "log.csv")]) == 2
+    assert "is the --log being replayed" in capsys.readouterr().err
+    assert log.read_text() == LOG
 
 
 def test_replay(tmp_path, capsys):

@@ -136,6 +136,8 @@ def test_impossible_values_name_field(text, field):
     ("Default:\n", "the scenario is empty"),
     ("Default:\n  memory:\n    alpha: 0.5\n    alpha: 0.7\n",
      ":4:5: not valid YAML: duplicate key `alpha` (first at line 3)"),
+    # memory.enabled was accepted and ignored (the memory ran); the run chooses the variant.
+    ("Default:\n  memory:\n    enabled: false\n", ":3: unknown scenario key `memory.enabled`"),
 ])
 def test_null_sections_and_repeated_keys_are_errors(tmp_path, text, message):
     f = tmp_path / "s.yaml"

@@ -209,6 +209,26 @@ def test_bank_tier_cli_same_for_1_and_2_workers(tmp_path, random_model, capsys):
         assert first[(r[0], r[1])] == pytest.approx(r[3])
 
 
+def test_a_resume_with_other_bank_settings_is_refused(tmp_path, random_model, capsys):
+    """--bank-neighbors once stayed out of the study's identity: a resume with another K
+    mixed two studies' strokes under one report (credited to the last K)."""
+    from twin.cli import main
+
+    bank = _make_bank(tmp_path / "bank")
+    scenario = tmp_path / "edges.yaml"
+    scenario.write_text("Default:\n  regions:\n    edges_mm: [-0.25, 0.25]\n")
+    out = tmp_path / "k1"
+    argv = ["study", "--quiet", "--scenario", str(scenario), "--sensor", f"bank:{bank}",
+            "--model", str(random_model), "--trials", "40", "--workers", "1", "--out", str(out)]
+    assert main(argv + ["--bank-neighbors", "1"]) == 0
+    capsys.readouterr()
+    assert main(argv + ["--bank-neighbors", "3", "--resume"]) == 2
+    assert "study.bank_neighbors: stored 1, this run 3" in capsys.readouterr().err
+    assert main(argv + ["--bank-neighbors", "1", "--no-bank-cache", "--resume"]) == 2
+    assert "bank: stored" in capsys.readouterr().err
+    assert main(argv + ["--bank-neighbors", "1", "--resume"]) == 0
+
+
 def test_bank_overlapping_the_models_training_split_is_noted(tmp_path, random_model, capsys):
     import json
     import shutil

@@ -115,6 +115,9 @@ def test_matrix_study_outputs_and_json(tmp_path, capsys):
     (["--trials", "3", "--replay", "1:foo"], "variant 'foo' is not one of this study's"),
     (["--perception", "matrix", "--bank-neighbors", "3"], "apply to the bank tier"),
     (["--no-bank-cache"], "apply to the bank tier"),
+    # A typo of 1e12 trials was a list of 5e8 units (MemoryError, or the OOM killer).
+    (["--perception", "matrix", "--trials", "1000000000000"], "units, more than 1,000,000"),
+    (["--perception", "matrix", "--unit-size", "1000000000"], "at most 100,000 trials per unit"),
 ])
 def test_bad_input_is_refused_before_work(tmp_path, capsys, argv, message):
     out = tmp_path / "never"
@@ -165,6 +168,42 @@ def test_refuses_to_resume_into_another_scenario(tmp_path, capsys):
     after = sqlite3.connect(out / "study.sqlite").execute(
         "SELECT COUNT(*) FROM trials").fetchone()[0]
     assert before == after
+
+
+def test_an_empty_out_path_is_refused(tmp_path, capsys, monkeypatch):
+    """Path("") is the working directory: a study wrote all its files there."""
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as e:
+        main(["study", "--perception", "matrix", "--trials", "5", "--out", ""])
+    assert e.value.code == 2 and "--out: an empty path" in capsys.readouterr().err
+    (tmp_path / "s.yaml").write_text("Default:\n  study:\n    out_dir: ''\n")
+    rc, _, err = _run(capsys, "--scenario", "s.yaml", "--perception", "matrix", "--trials", 5)
+    assert rc == 2 and "study.out_dir is empty" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.yaml"]
+
+
+def test_a_corrupt_store_is_named_on_resume(tmp_path, capsys):
+    out = tmp_path / "s"
+    rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 20, "--out", out)
+    assert rc == 0, err
+    (out / "study.sqlite").write_bytes(b"garbage\n")
+    for suffix in ("-wal", "-shm"):
+        (out / f"study.sqlite{suffix}").unlink(missing_ok=True)
+    rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 20, "--out", out, "--resume")
+    assert rc == 2
+    assert f"{out / 'study.sqlite'}: not a readable study store (file is not a database)" in err
+
+
+def test_a_study_from_one_fixed_offset_is_reported(tmp_path, capsys):
+    """lo == hi once ran every trial and then failed in the report (no offset bins), and
+    --resume failed the same way: the results could never be reported."""
+    out = tmp_path / "fixed"
+    rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 20, "--offset-range",
+                      "0.3", "0.3", "--out", out)
+    assert rc == 0, err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["per_variant"]["with_memory"]["trials"] == 20
+    assert (out / "report.html").is_file()
 
 
 def test_physics_tier_missing_fails_clearly(tmp_path, capsys, monkeypatch):

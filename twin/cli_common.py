@@ -107,6 +107,10 @@ def out_dir_type(text: str) -> str:
     import argparse
     from pathlib import Path
 
+    if not text.strip():
+        # Path("") is the working directory: a study would write all its files there.
+        raise argparse.ArgumentTypeError("an empty path (give a folder; `.` is the working "
+                                         "directory)")
     if Path(text).exists() and not Path(text).is_dir():
         raise argparse.ArgumentTypeError(f"{text} is a file, not a folder")
     above = _file_above(text)

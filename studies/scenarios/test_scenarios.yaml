@@ -136,7 +136,6 @@ OneOfEverything:
     normalize: false
     poll_period: 0.01
   memory:
-    enabled: true
     gamma_target: 0.999
     max_iterations: 10
     alpha: 0.0
