@@ -29,9 +29,12 @@ def test_simulate_refuses_offsets_outside_the_workspace(capsys):
 
 @pytest.mark.slow
 def test_simulate_notes_an_offset_beyond_the_regions(capsys):
-    main(["simulate", "--offset", "3.5", "--seed", "0"])
-    err = capsys.readouterr().err
+    main(["simulate", "--offset", "3.5", "--seed", "0", "--json"])
+    out, err = capsys.readouterr()
     assert "note: --offset 3.5 mm is beyond the 7 regions [-1.92, 1.92] mm" in err
+    # ... and a --json consumer, who reads no stderr, gets it with the record.
+    (note,) = json.loads(out.strip().splitlines()[-1])["notes"]
+    assert note.startswith("--offset 3.5 mm is beyond the 7 regions")
 
 
 def test_simulate_requires_an_offset():
@@ -102,14 +105,19 @@ def test_hil_run_cli_against_the_replay_emulator(tmp_path, published_data):
         pytest.skip("the shipped perception model is not trained yet (perception/default_model)")
     from twin.hil_emulator import EmulatorProcess
 
+    # The emulator streams at 300 Hz, not sensor.sample_rate's 45: no rate check.
+    scenario = tmp_path / "fast.yaml"
+    scenario.write_text("Default:\n  hardware:\n    min_sample_fraction: 0.0\n")
     with EmulatorProcess(["--data", published_data / "offset_sweep", "--offset", "0.6",
                           "--rate", "300", "--speed", "5", "--port", "0", "--serial-link", ""],
                          tmp_path) as emu:
         out = subprocess.run(
             [sys.executable, "-m", "twin.cli", "hil", "run", "--emulator-info",
-             str(emu.ready_file), "--log", str(tmp_path / "log.jsonl"), "--json"],
+             str(emu.ready_file), "--log", str(tmp_path / "log.jsonl"), "--json",
+             "--scenario", str(scenario)],
             capture_output=True, text=True, timeout=120)
     assert out.returncode in (0, 1), out.stderr
+    assert "streams faster" not in out.stderr
     record = json.loads(out.stdout.strip().splitlines()[-1])
     assert "outcome:" in out.stdout and "true e (mm)" in out.stdout
     log = [json.loads(x) for x in (tmp_path / "log.jsonl").read_text().splitlines()]
@@ -212,3 +220,22 @@ def test_the_emulator_removes_its_ready_file_on_exit(tmp_path, published_data):
     while emu.ready_file.exists() and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not emu.ready_file.exists()
+
+
+def test_an_interrupted_hil_run_still_ends_with_its_json_record(tmp_path, capsys, monkeypatch):
+    """`--json` promises the record on the last stdout line; Ctrl-C once left the table's
+    outcome line there instead."""
+    from twin import episode
+
+    record = episode.EpisodeRecord(variant="with_memory", initial_offset_mm=float("nan"), seed=0,
+                                   outcome="fault", insertions=0, iterations=[],
+                                   fault="interrupted by the user; tool lifted")
+
+    def interrupted(scenario, variant):
+        raise episode.EpisodeInterrupted(record)
+
+    monkeypatch.setattr(episode, "run_hardware_episode", interrupted)
+    rc = main(["hil", "run", "--log", str(tmp_path / "log.jsonl"), "--json"])
+    assert rc == 130
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert last["outcome"] == "fault" and last["fault"].startswith("interrupted by the user")

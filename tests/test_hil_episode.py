@@ -43,8 +43,11 @@ class NearestSeriesClassifier:
 
 def hil_scenario(info, tmp_path, **hw):
     s = LoadScenario()
+    # (min_sample_fraction 0: the FAST emulator streams at 300 Hz, not sensor.sample_rate's
+    # 45; the rate checks are tested on scripted strokes in test_hil_station.py.)
     fields = dict(sensor_device=info["serial"], arm_port=int(info["arm_port"]),
-                  motion_timeout=1.5, stall_timeout=0.5, log_file=str(tmp_path / "hil.jsonl"))
+                  motion_timeout=1.5, stall_timeout=0.5, log_file=str(tmp_path / "hil.jsonl"),
+                  min_sample_fraction=0.0)
     h = dc.replace(s.hardware, **{**fields, **hw})
     return dc.replace(s, hardware=h)
 
@@ -257,3 +260,30 @@ def test_sigterm_and_a_stop_without_ground_truth_are_named():
     log = ControllerLog(stopped=True, done=True)
     assert _outcome(log, rows) == ("unverified_stop", "")
     assert "unverified" in OUTCOME_TEXT["unverified_stop"]
+
+
+@pytest.mark.slow
+def test_an_episode_at_its_time_limit_lifts_the_tool(tmp_path, published_data, replay_classifier,
+                                                     monkeypatch):
+    """An arm that never reports reached while no driver sees a fault (here: a descent given
+    no deadline, as a NaN pose once made it) ends at the episode's time limit; that path once
+    sent neither stop nor lift, leaving the tool in the slot."""
+    from twin import episode, hardware
+
+    real_move = hardware.ArmCycleDriver._move
+
+    def move(self, s, pose, speed, step):
+        s = real_move(self, s, pose, speed, step)
+        return dc.replace(s, deadline=float("inf")) if step == hardware.DESCEND else s
+
+    monkeypatch.setattr(hardware.ArmCycleDriver, "_move", move)
+    with EmulatorProcess(["--data", published_data / "offset_sweep", "--offset", "1.1",
+                          "--fault", "arm_timeout", "--fault-stroke", "1", *FAST],
+                         tmp_path) as emu:
+        s = hil_scenario(emu.info, tmp_path, motion_timeout=0.2, read_timeout=0.2)
+        s = dc.replace(s, memory=dc.replace(s.memory, max_iterations=1))
+        record = episode.run_hardware_episode(s, "with_memory", classifier=replay_classifier)
+        cmds = [e["cmd"] for e in emu.events("cmd")]
+    assert record.outcome == "fault"
+    assert record.fault.startswith("episode not finished within 11 s; ")
+    assert "stop" in cmds and cmds[cmds.index("stop") + 1:].count("move_to") >= 1

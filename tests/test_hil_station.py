@@ -16,9 +16,12 @@ FAST = ["--rate", "300", "--speed", "5", "--port", "0", "--serial-link", ""]
 
 
 def hil_scenario(info, **hw):
+    # The FAST emulator streams at 300 Hz and moves 5x faster than sensor.sample_rate and the
+    # motion say: the sample-rate checks (min_sample_fraction, both ways) are for a sensor at
+    # its stated rate, tested on scripted strokes below.
     s = LoadScenario()
     h = dc.replace(s.hardware, sensor_device=info["serial"], arm_port=int(info["arm_port"]),
-                   motion_timeout=1.0, stall_timeout=0.3, **hw)
+                   motion_timeout=1.0, stall_timeout=0.3, **{"min_sample_fraction": 0.0, **hw})
     return dc.replace(s, hardware=h)
 
 
@@ -263,10 +266,11 @@ def test_faults_can_be_injected_over_the_protocol(emulator):
     assert "garbled stream" in out["fault"][1]
 
 
-def scripted_tactile_driver(yaml: str):
+def scripted_tactile_driver(yaml: str, rate_checks: bool = False):
     """A tactile driver on a scripted serial line: `stroke(seq, chunks)` runs one stroke over
     three polls (start, running, end), each poll reading one chunk; returns (sensor, context,
-    stroke)."""
+    stroke). Such a stroke lasts microseconds of wall time, so the sample-rate checks
+    (hardware.min_sample_fraction) are off unless `rate_checks` (a test with its own clock)."""
     from twin.hardware import STROKE_CONTROL, SerialTactileSensor, TactileState
 
     class FakeSerial:
@@ -279,7 +283,11 @@ def scripted_tactile_driver(yaml: str):
         def close(self):
             pass
 
-    sensor = SerialTactileSensor(LoadScenario(data=yaml))
+    scenario = LoadScenario(data=yaml)
+    if not rate_checks:
+        scenario = dc.replace(scenario, hardware=dc.replace(scenario.hardware,
+                                                            min_sample_fraction=0.0))
+    sensor = SerialTactileSensor(scenario)
     ctx = sensor.CreateDefaultContext()
     ctx.SetAbstractState(0, TactileState(last_sample_wall=time.monotonic()))
     control = sensor.GetInputPort(STROKE_CONTROL)
@@ -350,7 +358,7 @@ def test_a_slow_stroke_that_lost_samples_is_a_sensor_fault(monkeypatch):
     monkeypatch.setattr(hardware.time, "monotonic", monotonic)
     rows = b"".join(b"%d 1 2\n" % i for i in range(40))
     sensor, ctx, run_stroke = scripted_tactile_driver(
-        "hardware: {min_stroke_samples: 0, min_stroke_peak_counts: 0}")
+        "hardware: {min_stroke_samples: 0, min_stroke_peak_counts: 0}", rate_checks=True)
     assert run_stroke(1, [b"", rows[:100], rows[100:]]).seq == 1  # 40 of 36: kept
     assert run_stroke(2, [b"", rows[:40], rows[40:90]]).seq == 1  # 14 of 36: not published
     message = sensor.fault_message(ctx)
@@ -471,3 +479,166 @@ def test_an_emulator_names_the_flag_of_a_link_or_journal_it_cannot_write(tmp_pat
     with pytest.raises(EmulatorError, match=r"--journal .*nodir.*: cannot write"):
         Emulator(LoadScenario(), Backend(), port=0, serial_link="",
                  journal=str(tmp_path / "nodir" / "j.jsonl"))
+
+
+def test_a_sensor_streaming_faster_than_its_rate_is_a_fault(monkeypatch):
+    """The mirror of the lost-samples check: twice the samples sensor.sample_rate gives (another
+    firmware rate, each sample sent twice) would put only the stroke's start in the T samples
+    the model reads; it is a named fault, not perceived."""
+    from twin import hardware
+
+    clock = [100.0]
+
+    def monotonic():  # a stroke of 0.8 s: 36 samples at 45 Hz
+        clock[0] += 0.4
+        return clock[0]
+
+    monkeypatch.setattr(hardware.time, "monotonic", monotonic)
+    rows = [b"%d 1 2\n" % i for i in range(80)]
+    sensor, ctx, run_stroke = scripted_tactile_driver(
+        "hardware: {min_stroke_samples: 0, min_stroke_peak_counts: 0}", rate_checks=True)
+    # 44 of 36: within 1/0.8 of them (and the jitter)
+    assert run_stroke(1, [b"", b"".join(rows[:22]), b"".join(rows[22:44])]).seq == 1
+    # 80 of 36: not published
+    assert run_stroke(2, [b"", b"".join(rows[:40]), b"".join(rows[40:])]).seq == 1
+    message = sensor.fault_message(ctx)
+    assert "stroke 2 recorded 80 samples in 0.80 s, 222% of the 36" in message
+    assert "the sensor streams faster than sensor.sample_rate" in message
+
+
+class _ScriptedArm:
+    """An arm controller on 127.0.0.1 answering each request from a script: a reply dict, the
+    bytes to send instead, None (no reply), or "close" (drop the connection)."""
+
+    def __init__(self, script):
+        import socket
+        import threading
+
+        self.script, self.requests = list(script), []
+        self.server = socket.create_server(("127.0.0.1", 0))
+        self.port = self.server.getsockname()[1]
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
+
+    def _serve(self):
+        import json
+
+        conn, _ = self.server.accept()
+        buf = b""
+        with conn:
+            while True:
+                data = conn.recv(65536)
+                if not data:
+                    return
+                buf += data
+                while b"\n" in buf:
+                    line, buf = buf.split(b"\n", 1)
+                    msg = json.loads(line)
+                    self.requests.append(msg["cmd"])
+                    step = self.script.pop(0) if self.script else {}
+                    if step == "close":
+                        return
+                    if isinstance(step, bytes):
+                        conn.sendall(step)
+                    elif step is not None:
+                        conn.sendall((json.dumps({"id": msg["id"], "ok": True, **step})
+                                      + "\n").encode())
+
+    def close(self):
+        self.server.close()
+
+
+@pytest.mark.parametrize("reply, link_down, words", [
+    (b"\x00\xff garbage\n", False, "garbled reply to `status`"),
+    (None, False, "no reply to `status` within 0.2 s"),
+    ("close", True, "arm link lost during `status`"),
+])
+def test_an_arm_link_fault_lifts_over_a_connection_that_still_stands(reply, link_down, words):
+    """A late or garbled reply mid-descent once skipped the retreat as if the link were gone
+    ("arm link down, no retreat") and left "descend" the arm's last command; only a closed
+    connection has no one to lift the tool."""
+    from twin.hardware import ArmClient, ArmCycleDriver, ArmState, HardwareError
+
+    scenario = LoadScenario()
+    home = list(scenario.hardware.home_pose)
+    status = {"status": {"pose_commanded": home, "pose_measured": home, "q": [0.0] * 6,
+                         "v": [0.0] * 6, "reached": True, "motion_id": 1}}
+    arm = _ScriptedArm([reply, {}, {"motion_id": 1}, status])
+    try:
+        driver = ArmCycleDriver(scenario)
+        driver._client = ArmClient("127.0.0.1", arm.port, 0.2)
+        s = ArmState(pose_measured=tuple(home), motion_id=1)
+        with pytest.raises(HardwareError) as e:
+            driver._poll(s)
+        assert words in str(e.value) and e.value.link_down == link_down
+        faulted = driver._on_fault(s, e.value)
+        assert faulted.error_code == ports.ErrorCode.ARM_LINK
+        if link_down:
+            assert faulted.error.endswith("; arm link down, no retreat")
+            assert arm.requests == ["status"]
+        else:
+            assert faulted.error.endswith("; tool lifted")
+            assert arm.requests == ["status", "stop", "move_to", "status"]
+        assert driver._client is None  # closed after the fault either way
+    finally:
+        arm.close()
+
+
+def test_a_non_finite_pose_is_a_malformed_status_and_the_last_pose_stands():
+    """A NaN in pose_measured once made the motion deadline NaN (never passed: the episode
+    ran to its time limit) and the retreat's target NaN (refused)."""
+    from twin.hardware import ArmCycleDriver, ArmState, HardwareError
+
+    scenario = LoadScenario()
+    home = list(scenario.hardware.home_pose)
+    bad = list(home)
+    bad[1] = float("nan")
+
+    class FakeArm:
+        def request(self, cmd, **fields):
+            return {"status": {"pose_commanded": home, "pose_measured": bad, "q": [0.0] * 6,
+                               "v": [0.0] * 6}}
+
+    driver = ArmCycleDriver(scenario)
+    driver._client = FakeArm()
+    s = ArmState(pose_measured=tuple(home))
+    with pytest.raises(HardwareError, match="malformed status reply .*non-finite pose"):
+        driver._poll(s)
+    assert s.pose_measured == tuple(home)
+
+
+def test_an_emulator_never_takes_over_a_live_link(tmp_path):
+    """A second emulator with the same --serial-link once replaced the first one's link and
+    deleted it on exit, while the first kept serving."""
+    from twin.hil_emulator import Emulator, EmulatorError
+
+    class Backend:
+        def close(self):
+            pass
+
+    link = tmp_path / "tty"
+    first = Emulator(LoadScenario(), Backend(), port=0, serial_link=str(link))
+    try:
+        target = link.resolve()
+        with pytest.raises(EmulatorError, match=r"tty is in use \(it leads to /dev/"):
+            Emulator(LoadScenario(), Backend(), port=0, serial_link=str(link))
+        assert link.resolve() == target
+    finally:
+        first.close()
+    assert not link.is_symlink()
+    # A dead emulator's link (its pty gone) is replaced, and the new one removes only its own.
+    link.symlink_to(tmp_path / "gone")
+    second = Emulator(LoadScenario(), Backend(), port=0, serial_link=str(link))
+    link.unlink()
+    link.symlink_to(tmp_path / "someone-else")
+    second.close()
+    assert link.is_symlink()
+
+
+def test_the_hardware_station_validates_its_scenario():
+    from twin.station import MakeStation
+
+    s = LoadScenario()
+    bad = dc.replace(s, hardware=dc.replace(s.hardware, update_period=float("nan")))
+    with pytest.raises(ScenarioError, match="hardware.update_period"):
+        MakeStation(bad, hardware=True)

@@ -186,3 +186,21 @@ def test_a_scenario_file_that_is_not_utf8_is_named(tmp_path):
     f.write_bytes("Default:\n  # café\n  memory: {alpha: 0.5}\n".encode("latin-1"))
     with pytest.raises(ScenarioError, match=rf"{f}: not UTF-8 text \(invalid continuation byte"):
         LoadScenario(filename=f)
+
+
+@pytest.mark.parametrize("text, message", [
+    # A value merged from an anchor (`<<: *b`) names the line the anchor wrote it on.
+    ("Base: &b\n  memory:\n    gamma_target: 2.0\nDefault:\n  <<: *b\n",
+     ":3 (scenario `Default`): scenario field `memory.gamma_target` = 2.0"),
+    ("Base: &b\n  memory:\n    gama: 2.0\nDefault:\n  <<: *b\n",
+     ":3: unknown scenario key `memory.gama`"),
+    # The merge is shallow: a section written beside it replaces the merged one whole.
+    ("Base: &b\n  memory:\n    gamma_target: 2.0\nDefault:\n  <<: *b\n  memory:\n"
+     "    alpha: -1.0\n", ":7 (scenario `Default`): scenario field `memory.alpha` = -1.0"),
+])
+def test_merged_anchors_keep_their_line_numbers(tmp_path, text, message):
+    f = tmp_path / "anchor.yaml"
+    f.write_text(text)
+    with pytest.raises(ScenarioError) as e:
+        LoadScenario(filename=f)
+    assert f"{f}{message}" in str(e.value)

@@ -151,18 +151,20 @@ def add_quiet_argument(parser):
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def note_offset_beyond_regions(scenario, offset_mm: float) -> None:
+def note_offset_beyond_regions(scenario, offset_mm: float) -> str:
     """Say (stderr) when `offset_mm` lies beyond the 2n+1 regions: there every stroke reads as
     the outermost region, so one move of n regions cannot reach M and later moves may pass the
-    arm's lateral limit."""
+    arm's lateral limit. Returns the note ("" when none), for a --json record's `notes`."""
     from twin.regions import offset_range
 
     r = scenario.regions
     lo, hi = offset_range(r.edges_mm, r.n * r.width_mm)  # the statuses -n..n
-    if not lo <= offset_mm <= hi:
-        print(f"note: --offset {offset_mm} mm is beyond the {2 * r.n + 1} regions "
-              f"[{lo:.3g}, {hi:.3g}] mm the perception and memory are built for",
-              file=sys.stderr)
+    if lo <= offset_mm <= hi:
+        return ""
+    note = (f"--offset {offset_mm} mm is beyond the {2 * r.n + 1} regions [{lo:.3g}, {hi:.3g}] "
+            "mm the perception and memory are built for: its outcome says little about them")
+    print(f"note: {note}", file=sys.stderr)
+    return note
 
 
 def load_scenario_from_args(args):

@@ -234,6 +234,8 @@ def _run_episode(args) -> int:
         raise CliError(f"--log / {e}") from None
     except EpisodeInterrupted as e:
         print(format_iteration_table(e.record), flush=True)
+        if args.json:  # the record (outcome fault) is still the last stdout line
+            emit_json(dc.asdict(e.record))
         raise
     print(format_iteration_table(record))
     if args.json:

@@ -44,7 +44,7 @@ def run(args) -> int:
     if abs(args.offset) > limit:
         raise CliError(f"--offset {args.offset} mm is outside the lateral workspace "
                        f"±{limit} mm (arm.max_lateral_mm)")
-    note_offset_beyond_regions(scenario, args.offset)
+    notes = [n for n in [note_offset_beyond_regions(scenario, args.offset)] if n]
     seed = scenario.random_seed if args.seed is None else args.seed
     variant = "without_memory" if args.no_memory else "with_memory"
     meshcat = None
@@ -72,8 +72,8 @@ def run(args) -> int:
         from twin.meshcat_replay import save_replay
 
         saved = save_replay(meshcat, args.meshcat_html)
-    if args.json:
-        emit_json(dc.asdict(record))
+    if args.json:  # (the notes printed on stderr travel with the record)
+        emit_json(dc.asdict(record) | ({"notes": notes} if notes else {}))
     if meshcat is not None and sys.stdin.isatty():
         input("meshcat: press Enter to exit ")
     return 1 if record.outcome == "fault" or not saved else 0

@@ -61,7 +61,8 @@ def add_arguments(parser):
     add_json_argument(parser)
 
 
-def _check_args(args, scenario):
+def _check_args(args, scenario) -> list[str]:
+    """Refuse bad options (CliError) before meshcat starts; the notes for the --json line."""
     from twin.hil_emulator import EmulatorError, check_bind_address
 
     try:
@@ -71,8 +72,8 @@ def _check_args(args, scenario):
     if not math.isfinite(args.offset) or abs(args.offset) > scenario.arm.max_lateral_mm:
         raise CliError(f"--offset {args.offset}: must be a finite number of mm within "
                        f"±{scenario.arm.max_lateral_mm} (arm.max_lateral_mm)")
-    if not args.station_only:
-        note_offset_beyond_regions(scenario, args.offset)
+    notes = [] if args.station_only else \
+        [n for n in [note_offset_beyond_regions(scenario, args.offset)] if n]
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise CliError(f"--duration {args.duration}: must be a number of seconds > 0")
     if not (math.isfinite(args.realtime) and args.realtime >= 0):
@@ -93,6 +94,7 @@ def _check_args(args, scenario):
             _check_variant(args.variant)
         except ValueError as e:
             raise CliError(f"--variant: {e}") from None
+    return notes
 
 
 class _Session:
@@ -269,7 +271,7 @@ def run(args) -> int:
     from twin.meshcat_viz import OperatorControls, StartMeshcat
 
     scenario = load_scenario_from_args(args)
-    _check_args(args, scenario)
+    notes = _check_args(args, scenario)
     try:
         meshcat = StartMeshcat(host=args.host, port=args.port, stream=sys.stdout)
     except (RuntimeError, ValueError) as e:
@@ -286,7 +288,8 @@ def run(args) -> int:
     controls.remove()
     if args.json:
         emit_json({"url": url, "port": meshcat.port(), "stopped": session.reason or "done",
-                   "episodes": episodes, "record": args.record})
+                   "episodes": episodes, "record": args.record}
+                  | ({"notes": notes} if notes else {}))
     # Stopped from outside: the replay and the JSON are written, the exit says how (as every
     # command: 143 = 128 + SIGTERM).
     faulted = any(str(e["outcome"] or "").startswith("fault") for e in episodes)

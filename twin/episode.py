@@ -405,7 +405,10 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
             if not fault and code != ErrorCode.OK:
                 fault = message
             if not fault and not log.done:
-                fault = f"episode not finished within {t_max:.0f} s"
+                # No driver saw a fault, yet the cycle never ended (an arm that never reports
+                # reached, a stalled controller): the tool may be in the slot.
+                fault = (f"episode not finished within {t_max:.0f} s; "
+                         f"{arm.abort(arm.GetMyContextFromRoot(root))}")
             rows = _records(log, truth_now(root), scenario)
             monitor(root)  # rows recorded on the last step
             outcome, why = _outcome(log, rows, fault)

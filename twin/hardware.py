@@ -10,7 +10,8 @@ opened in an initialization event, so building the diagram touches no I/O:
   the counts at the start of a stroke, records the stroke's series and publishes it when the stroke
   ends. Stalled stream (no sample for `stall_timeout` s), dropped link, unparseable/NaN lines,
   a stroke with fewer than `min_stroke_samples` samples or than `min_sample_fraction` of its
-  duration × `sensor.sample_rate`, or one that saw no contact (counts below
+  duration × `sensor.sample_rate` (or more than that expectation / `min_sample_fraction`: a
+  faster stream), or one that saw no contact (counts below
   `min_stroke_peak_counts`; neither is published) and saturated samples
   are reported on the driver's `hw.tactile_health` port (and as the station's
   fault, `arm.status` error code).
@@ -73,11 +74,15 @@ _SENSOR_FAULT = "tactile sensor fault"
 
 
 class HardwareError(RuntimeError):
-    """A hardware fault, with the ports.ErrorCode it maps to."""
+    """A hardware fault, with the ports.ErrorCode it maps to. `link_down`: the arm's
+    connection itself is gone (closed, reset), so no command can reach it; an ARM_LINK fault
+    on a live connection (a late, malformed or non-JSON reply) still has one to stop and lift
+    the tool with."""
 
-    def __init__(self, code: int, message: str):
+    def __init__(self, code: int, message: str, *, link_down: bool = False):
         super().__init__(message)
         self.code = code
+        self.link_down = link_down
 
 
 # --- pure pieces -----------------------------------------------------------------------------
@@ -150,7 +155,8 @@ class ArmClient:
             self._sock = socket.create_connection((host, port), timeout=timeout)
         except OSError as e:
             raise HardwareError(ErrorCode.ARM_LINK,
-                                f"arm link: cannot connect to {host}:{port}: {e}") from e
+                                f"arm link: cannot connect to {host}:{port}: {e}",
+                                link_down=True) from e
         self._sock.settimeout(timeout)
         self.where = f"{host}:{port}"
 
@@ -184,13 +190,17 @@ class ArmClient:
                     raise ValueError(f"reply is not a JSON object: {line[:80]!r}")
                 if reply.get("id") == rid:
                     break
-        except TimeoutError as e:
+        except TimeoutError as e:  # (the late reply, if it comes, is skipped by its id)
             raise HardwareError(ErrorCode.ARM_LINK,
                                 f"arm link: no reply to `{cmd}` within {self.timeout} s "
                                 f"(hardware.read_timeout) from {self.where}") from e
-        except (OSError, ConnectionError, ValueError) as e:
+        except ValueError as e:  # a line that is no JSON object: the connection still stands
             raise HardwareError(ErrorCode.ARM_LINK,
-                                f"arm link lost during `{cmd}` ({self.where}): {e}") from e
+                                f"arm link: garbled reply to `{cmd}` ({self.where}): {e}") from e
+        except (OSError, ConnectionError) as e:
+            raise HardwareError(ErrorCode.ARM_LINK,
+                                f"arm link lost during `{cmd}` ({self.where}): {e}",
+                                link_down=True) from e
         if not reply.get("ok", False):
             err = reply.get("error") or {}
             raise HardwareError(ErrorCode.COMMAND_REJECTED,
@@ -343,6 +353,15 @@ class SerialTactileSensor(LeafSystem):
         if lost:
             return (f"stroke {s.seq} recorded {k} samples in {now - s.wall_start:.2f} s, {lost}: "
                     f"samples were lost on {h.sensor_device or 'the serial link'}; not perceived")
+        # The mirror check: a sensor streaming faster than sensor.sample_rate (another firmware
+        # rate, each sample sent twice) puts only the stroke's start in the T samples the model
+        # reads, a silent misreading. The same tolerance, inverted, plus the stream's jitter.
+        if h.min_sample_fraction > 0 and k > expected / h.min_sample_fraction + 2:
+            return (f"stroke {s.seq} recorded {k} samples in {now - s.wall_start:.2f} s, "
+                    f"{k / expected:.0%} of the {expected:.0f} that sensor.sample_rate = "
+                    f"{self._sample_rate:g} Hz gives: the sensor streams faster than "
+                    "sensor.sample_rate (set it to the device's rate; the model reads the first "
+                    "samples at that rate); not perceived")
         device = h.sensor_device or "hardware.sensor_device"
         if not k:
             return (f"stroke {s.seq} recorded no samples ({device} sent none during it); "
@@ -540,6 +559,11 @@ class ArmCycleDriver(LeafSystem):
                            last_poll=time.monotonic())
             if len(s.pose_measured) != 6 or len(s.q) != 6:
                 raise ValueError("pose/q must have 6 values")
+            # A NaN pose would make every motion deadline NaN (never passed) and the retreat's
+            # target NaN: the reply is malformed, the previous pose stands.
+            if not all(math.isfinite(v) for v in (*s.pose_commanded, *s.pose_measured, *s.q,
+                                                  *s.v)):
+                raise ValueError("non-finite pose, q or v")
             # A motion is done when the controller reports `reached` for the motion we started.
             reached = bool(st.get("reached")) and int(st.get("motion_id", -2)) == s.motion_id
         except (KeyError, TypeError, ValueError) as e:
@@ -563,8 +587,10 @@ class ArmCycleDriver(LeafSystem):
             raise HardwareError(ErrorCode.ARM_LINK, f"arm link: move_to reply without motion_id: "
                                                     f"{str(reply)[:200]}")
         dist = float(np.linalg.norm(np.asarray(pose[:3]) - np.asarray(s.pose_measured[:3])))
-        # Bounded wait: the nominal duration plus the configured motion timeout.
-        deadline = time.monotonic() + dist / max(speed, 1e-9) + self._hw.motion_timeout
+        # Bounded wait: the nominal duration plus the configured motion timeout (finite: a
+        # NaN deadline is never passed; `_poll` refuses a non-finite pose in the first place).
+        nominal = dist / max(speed, 1e-9) if math.isfinite(dist) else 0.0
+        deadline = time.monotonic() + nominal + self._hw.motion_timeout
         return dc.replace(s, step=step, motion_id=int(reply["motion_id"]), deadline=deadline,
                           target=tuple(float(v) for v in pose), reached=False)
 
@@ -607,13 +633,19 @@ class ArmCycleDriver(LeafSystem):
         try:
             s = self._step(context, s)
         except HardwareError as e:
-            retreat = self._lift(s) if e.code != ErrorCode.ARM_LINK else "arm link down, no retreat"
-            msg = str(e) + ("; tool lifted" if not retreat else f"; {retreat}")
-            s = dc.replace(s, step=FAULT, error_code=e.code, error=msg)
-            if e.code == ErrorCode.ARM_LINK:
-                self.close()
+            s = self._on_fault(s, e)
         self._set(state, s)
         return EventStatus.Succeeded()
+
+    def _on_fault(self, s: ArmState, e: HardwareError) -> ArmState:
+        """The latched FAULT state after `e`: the tool stopped and lifted over any connection
+        that still stands (a late or garbled reply mid-descent must not leave "descend" the
+        arm's last command), the link closed after an ARM_LINK fault."""
+        retreat = "arm link down, no retreat" if e.link_down else self._lift(s)
+        msg = str(e) + ("; tool lifted" if not retreat else f"; {retreat}")
+        if e.code == ErrorCode.ARM_LINK:
+            self.close()
+        return dc.replace(s, step=FAULT, error_code=e.code, error=msg)
 
     def _step(self, context, s: ArmState) -> ArmState:
         code, force, _ = self._health.Eval(context)

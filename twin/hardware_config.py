@@ -46,7 +46,8 @@ class HardwareConfig:
     # its TcnConfig.length, pads shorter strokes, which it was not trained on, and refuses
     # strokes under T/2: 33 samples for the shipped models). A slower
     # stroke has more: it also needs min_sample_fraction of its wall-clock duration ×
-    # sensor.sample_rate (0 = no check; the stream's jitter is a sample or two).
+    # sensor.sample_rate, and at most that expectation / min_sample_fraction (a faster
+    # stream); 0 = neither check; the stream's jitter is a sample or two.
     min_stroke_samples: int = 58
     min_sample_fraction: float = 0.8
     # A stroke whose zeroed counts never reach this magnitude (|[x y z]|, counts) saw no contact:

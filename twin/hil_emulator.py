@@ -230,7 +230,12 @@ class Emulator:
                 if link.is_symlink() or link.exists():
                     if not link.is_symlink():
                         raise EmulatorError(f"--serial-link {link} exists and is not a symlink")
-                    link.unlink()
+                    if link.exists():  # it leads to a live pseudo-terminal: another emulator's
+                        raise EmulatorError(
+                            f"--serial-link / hardware.sensor_device {link} is in use (it "
+                            f"leads to {os.readlink(link)}, another emulator's sensor): stop "
+                            "that emulator or give another --serial-link")
+                    link.unlink()  # a dead emulator's link: its pty is gone
                 try:
                     link.symlink_to(self.serial_path)
                 except OSError as e:
@@ -268,8 +273,10 @@ class Emulator:
                 os.close(fd)
             except OSError:
                 pass
-        if self.serial_link and Path(self.serial_link).is_symlink():
-            Path(self.serial_link).unlink()
+        link = Path(self.serial_link) if self.serial_link else None
+        # Only our own link: one another emulator has made since is not ours to remove.
+        if link is not None and link.is_symlink() and os.readlink(link) == self.serial_path:
+            link.unlink()
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
         self.backend.close()

@@ -190,8 +190,14 @@ def _field_lines(node, where: str, prefix: str = "") -> dict:
     lines = {}
     if isinstance(node, yaml.MappingNode):
         seen = {}
+        merged = []  # the mappings a `<<: *anchor` (or `<<: [*a, *b]`) brings in
         for key_node, value_node in node.value:
             key, mark = key_node.value, key_node.start_mark
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                sources = value_node.value if isinstance(value_node, yaml.SequenceNode) \
+                    else [value_node]
+                merged.extend(sources)
+                continue
             if isinstance(key_node, yaml.ScalarNode) and key in seen:
                 raise ScenarioError(f"{where}:{mark.line + 1}:{mark.column + 1}: not valid YAML: "
                                     f"duplicate key `{key}` (first at line {seen[key]})")
@@ -199,6 +205,14 @@ def _field_lines(node, where: str, prefix: str = "") -> dict:
             path = f"{prefix}{key}"
             lines[path] = mark.line + 1
             lines.update(_field_lines(value_node, where, path + "."))
+        # A merged key names the line where the anchor wrote it. The merge is shallow: a key
+        # written here replaces the merged one whole (its sub-keys too), and of several merged
+        # mappings the first to give a key wins, as YAML has it.
+        for source in merged:
+            for path, line in _field_lines(source, where, prefix).items():
+                top = path[len(prefix):].split(".", 1)[0]
+                if top not in seen:
+                    lines.setdefault(path, line)
     return lines
 
 

@@ -709,6 +709,9 @@ def MakeStation(scenario, hardware: bool = False, meshcat=None, offset_mm: float
     of the FFC tip, m). Without a sensor (`with_sensor=False`) the `tactile.*` outputs are
     absent.
     """
+    from twin.scenario import ScenarioError, ValidateScenario
+
+    ValidateScenario(scenario)  # either station: the rig's safety limits are scenario fields
     if hardware:
         from twin.hardware import MakeHardwareStation
 
@@ -725,9 +728,7 @@ def MakeStation(scenario, hardware: bool = False, meshcat=None, offset_mm: float
     from pydrake.systems.framework import DiagramBuilder
 
     from twin.primitive import InsertionPrimitive
-    from twin.scenario import ScenarioError, ValidateScenario
 
-    ValidateScenario(scenario)
     offset_mm = float(offset_mm)
     if not math.isfinite(offset_mm) or abs(offset_mm) > scenario.arm.max_lateral_mm:
         raise ScenarioError(
