@@ -5,7 +5,12 @@ ran (every labelled series perceived by ensembles that never trained on it: the 
 evaluation the data allows); `--from-cv sessions` from its leave-one-session-out CV (every series
 perceived by ensembles that never saw its recording session: p(z|s) for a new session)."""
 
-from twin.cli_common import add_json_argument, add_scenario_arguments, out_file_type
+from twin.cli_common import (
+    add_json_argument,
+    add_scenario_arguments,
+    nonnegative_float,
+    out_file_type,
+)
 
 
 def add_arguments(parser):
@@ -19,8 +24,10 @@ def add_arguments(parser):
                              "`cv`, ensemble, out-of-fold), `sessions` the leave-one-session-out "
                              "CV (`cv_sessions`: what a new recording session would see)")
     parser.add_argument("--out", metavar="FILE", required=True, type=out_file_type,
-                        help="p(z|s) JSON file to write")
-    parser.add_argument("--smoothing", type=float, default=0.0,
+                        help="p(z|s) JSON file to write (an existing one only with --force)")
+    parser.add_argument("--force", action="store_true",
+                        help="overwrite --out if it exists")
+    parser.add_argument("--smoothing", type=nonnegative_float, default=0.0,
                         help="pseudo-counts added to every cell before normalising (default 0)")
     add_scenario_arguments(parser)
     add_json_argument(parser)
@@ -37,6 +44,11 @@ def run(args) -> int:
 
     torch.set_num_threads(1)
     scenario = load_scenario_from_args(args)
+    from pathlib import Path
+
+    if Path(args.out).exists() and not args.force:
+        # before the evaluation: a p(z|s) someone wrote or exported is not replaced unasked
+        raise CliError(f"--out {args.out} exists; pass --force to overwrite it")
     if args.from_cv:
         return _run_from_cv(args, scenario)
     if not args.data:

@@ -120,11 +120,13 @@ def run(args) -> int:
     from perception import data as D
     from perception.tcn import TcnConfig
     from perception.train import (
+        STALE_AFTER_RETRAINING,
         TRAINING_OUTPUTS,
         TrainConfig,
         hand_written_card_lines,
         remove_stale,
         save_training,
+        set_aside_unmarked_card,
     )
     from twin.cli_common import emit_json, load_scenario_from_args, progress
 
@@ -132,7 +134,10 @@ def run(args) -> int:
     pc = scenario.perception
     seed = scenario.random_seed if args.seed is None else args.seed
     out = Path(args.out)
-    present = [name for name in TRAINING_OUTPUTS if (out / name).exists()]
+    # The p(z|s) exports too: a folder holding only a user's perception_matrix.json once lost
+    # it to remove_stale without --force.
+    present = [name for name in dict.fromkeys(TRAINING_OUTPUTS + STALE_AFTER_RETRAINING)
+               if (out / name).exists()]
     if present and not args.force:
         raise CliError(f"{out} already holds {', '.join(present[:4])}"
                        f"{' ...' if len(present) > 4 else ''} (use --force to overwrite)")
@@ -280,6 +285,10 @@ def run(args) -> int:
         print(f"removed from {out}, as they describe the model trained before: "
               + ", ".join(removed) + " (export the new model's p(z|s) again)")
     kept = hand_written_card_lines(out / "MODEL_CARD.md")
+    aside = set_aside_unmarked_card(out / "MODEL_CARD.md")
+    if aside is not None:
+        print(f"note: {out / 'MODEL_CARD.md'} had no generated part to update (no `perception "
+              f"train` markers): kept as {aside}; the new card is written beside it")
     summary = save_training(out, result, train_set=train_set, valid_set=valid_set,
                             train_config=cfg, data=args.data, synthetic=args.synthetic,
                             command=command, threads=args.threads,

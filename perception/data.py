@@ -141,7 +141,9 @@ def _read_lines(path: Path) -> list[str]:
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as e:
-        line = raw[: e.start].count(b"\n") + 1
+        # the same line ends as below: a CR-only file's bad byte on line 5 is not line 1
+        head = raw[: e.start].replace(b"\r\n", b"\n")
+        line = head.count(b"\n") + head.count(b"\r") + 1
         raise DataError(f"{path}:{line}: not UTF-8 text") from None
     # Lines end at \r\n, \r or \n (and a last one may have none); str.splitlines would also
     # break at a form feed or U+2028, and every line number after it would be off by one.

@@ -87,7 +87,6 @@ def save_tcn(model, model_dir) -> Path:
             who = f" of ensemble member {j}" if len(models) > 1 else ""
             raise ValueError(f"non-finite weights{who} in {bad[:3]}: not a model (nothing saved)")
     import json
-    import os
 
     model_dir = Path(model_dir)
     model_dir.mkdir(parents=True, exist_ok=True)
@@ -102,11 +101,10 @@ def save_tcn(model, model_dir) -> Path:
         metadata["members"] = str(len(models))
     weights = model_dir / WEIGHTS_NAME
     save_file(state, str(weights), metadata=metadata)
-    # safetensors writes its file private (0600); give it the mode the folder's other files get.
-    umask = os.umask(0)
-    os.umask(umask)
-    weights.chmod(0o666 & ~umask)
     models[0].config.save(model_dir / CONFIG_NAME)
+    # safetensors writes its file private (0600); give it the mode the folder's other files get
+    # (config.json's, made under the umask: reading the umask would set it process-wide).
+    weights.chmod((model_dir / CONFIG_NAME).stat().st_mode & 0o777)
     transitions = [getattr(m, "session_transitions", None) for m in models]
     stale = model_dir / TRANSITIONS_NAME
     if any(t is not None for t in transitions):
@@ -168,6 +166,8 @@ def load_members(model_dir=None) -> list[Tcn]:
             saved = _config_json(json.loads(saved_config))
         except ValueError:
             raise ModelError(f"{weights}: metadata config is not JSON") from None
+        if not isinstance(saved, dict):
+            raise ModelError(f"{weights}: metadata config is not a JSON object")
         current = _config_json(config.to_dict())
         changed = sorted(k for k in set(saved) | set(current) if saved.get(k) != current.get(k))
         if changed:

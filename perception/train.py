@@ -8,6 +8,7 @@ join the training side, so the validation figures are on real recordings the mod
 
 import dataclasses as dc
 import math
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -588,7 +589,7 @@ def hand_written_card_lines(path) -> int:
     if not Path(path).is_file():
         return 0
     old = Path(path).read_text()
-    if CARD_BEGIN not in old or CARD_END not in old:
+    if not _has_markers(old):
         return 0
     outside = old[:old.index(CARD_BEGIN)] + old[old.index(CARD_END) + len(CARD_END):]
     return sum(1 for line in outside.splitlines()[1:] if line.strip())  # the title kept too
@@ -600,13 +601,33 @@ CARD_BEGIN = "<!-- written by `ffc-twin perception train`: replaced when retrain
 CARD_END = "<!-- end of the part written by `ffc-twin perception train` -->"
 
 
+def _has_markers(text: str) -> bool:
+    """Whether `text` holds the generated part's markers in order (a card write_card merges
+    into; any other is replaced whole)."""
+    return CARD_BEGIN in text and CARD_END in text and text.index(CARD_BEGIN) < text.index(CARD_END)
+
+
+def set_aside_unmarked_card(path) -> Path | None:
+    """Move an existing MODEL_CARD.md that write_card would replace whole (no markers, or
+    swapped: a card a person wrote) to MODEL_CARD.previous.md, so a retraining loses no notes;
+    where it went, or None."""
+    path = Path(path)
+    if not path.is_file() or not path.read_text().strip() or _has_markers(path.read_text()):
+        return None
+    aside, k = path.with_name(path.stem + ".previous" + path.suffix), 1
+    while aside.exists():  # an earlier one set aside stays too
+        aside, k = path.with_name(f"{path.stem}.previous{k}{path.suffix}"), k + 1
+    os.replace(path, aside)
+    return aside
+
+
 def write_card(path: Path, card: str) -> None:
     """Write a generated card (title line, then body): into the markers of an existing card,
     keeping the text outside them; otherwise as a new card with the markers."""
     title, _, body = card.partition("\n")
     generated = f"{CARD_BEGIN}\n{body.strip()}\n{CARD_END}"
     old = path.read_text() if path.is_file() else ""
-    if CARD_BEGIN in old and CARD_END in old and old.index(CARD_BEGIN) < old.index(CARD_END):
+    if _has_markers(old):
         text = old[:old.index(CARD_BEGIN)] + generated + old[old.index(CARD_END) + len(CARD_END):]
     else:
         text = f"{title}\n\n{generated}\n"

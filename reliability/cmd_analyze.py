@@ -196,7 +196,7 @@ def run(args) -> int:
             raise CliError(f"--initial {args.initial}: needs {2 * st.n + 1} finite weights "
                            ">= 0, not all zero")
         initial = w / w.sum()
-    sweep = _frontier_sweep(args) if args.frontier is not None else None  # checked up front
+    sweep = _frontier_sweep(args, st) if args.frontier is not None else None  # checked first
     policy = st.policy()
     try:
         res = analysis.analyze(policy, truth_matrix=truth, truth_kernel=st.truth_kernel,
@@ -227,10 +227,13 @@ def run(args) -> int:
     return 0
 
 
-def _frontier_sweep(args):
+def _frontier_sweep(args, st):
     """(γ values, α values) of the --frontier sweep, checked before any analysis runs."""
     from reliability import analysis
 
+    if st.counts is None:
+        raise CliError("--frontier needs counts (α sweeps smooth them); the file gives only "
+                       "probabilities")
     gammas = tuple(args.frontier_gammas or analysis.DEFAULT_GAMMAS)
     alphas = tuple(args.frontier_alphas or analysis.DEFAULT_ALPHAS)
     for g in gammas:
@@ -248,10 +251,6 @@ def _frontier(args, st, truth, initial, gammas, alphas) -> dict:
     from pathlib import Path
 
     from reliability import analysis
-
-    if st.counts is None:
-        raise CliError("--frontier needs counts (α sweeps smooth them); the file gives only "
-                       "probabilities")
     from reliability import filter as bf
 
     boundaries = tuple(args.frontier_boundaries or (st.boundary,))

@@ -399,10 +399,11 @@ def _counts_of(value, where, size):
     """A square counts matrix of whole numbers >= 0 (a probability or a `true` where counts
     belong changes every figure)."""
     arr = _matrix_of(value, where, size, what="counts")
-    if (np.abs(arr[np.isfinite(arr)]) > MAX_COUNT).any():
-        raise bf.FilterError(f"{where}: a count of {np.nanmax(np.abs(arr)):.3g}: counts are "
-                             f"series read, at most {MAX_COUNT:.0e}")
     finite = np.isfinite(arr)
+    if (np.abs(arr[finite]) > MAX_COUNT).any():
+        # the largest finite one: an inf beside it is named by its own check
+        raise bf.FilterError(f"{where}: a count of {np.abs(arr[finite]).max():.3g}: counts "
+                             f"are series read, at most {MAX_COUNT:.0e}")
     if finite.all() and (arr >= 0).all() and not np.allclose(arr, np.round(arr)):
         raise bf.FilterError(f"{where}: counts must be whole numbers (how many series were read "
                              "as each status); probabilities go under 'probabilities'")

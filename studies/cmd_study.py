@@ -137,8 +137,10 @@ def prepare(args):
     if trials <= 0:
         raise CliError(f"--trials {trials}: must be >= 1")
     workers = st.workers if args.workers is None else args.workers
-    if workers <= 0:
-        raise CliError(f"--workers {workers}: must be >= 1")
+    from twin.parallel import MAX_WORKERS
+
+    if not 1 <= workers <= MAX_WORKERS:
+        raise CliError(f"--workers {workers}: must be 1..{MAX_WORKERS}")
     unit_size = DEFAULT_UNIT[tier] if args.unit_size is None else args.unit_size
     if unit_size <= 0:
         raise CliError(f"--unit-size {unit_size}: must be >= 1")

@@ -121,10 +121,13 @@ class StudyStore:
                 raise StoreError(
                     f"{out_dir} already holds a study ({path.name}); pass --resume to continue "
                     f"it, or choose another --out")
+            store = None
             try:
                 store = cls(path)
                 stored = store.meta()
             except sqlite3.Error as e:  # not a database, truncated, malformed
+                if store is not None:
+                    store.close()
                 raise StoreError(f"{path}: not a readable study store ({e}); the study cannot "
                                  "be resumed from it: choose another --out (its CSVs, if "
                                  "written, are beside it)") from None

@@ -124,6 +124,21 @@ def test_fit_that_does_not_converge_writes_no_scenario(tmp_path, truth_scenario,
     assert sorted(p.name for p in out.iterdir()) == ["fit_failed.json"]
 
 
+def test_a_sample_rate_leaving_no_stroke_is_named_before_the_fit(tmp_path, truth_scenario,
+                                                                 capsys):
+    """sensor.sample_rate: 1000 passes validation; the recordings' ~68 samples then span 67 ms,
+    less than the approach: the fit once ran and crashed with a TypeError, writing nothing."""
+    data = tmp_path / "rec"
+    _fake_recordings(data, truth_scenario, 1, seed=2)
+    f = tmp_path / "s.yaml"
+    f.write_text("Default: {sensor: {sample_rate: 1000.0}}\n")
+    rc = main(["calibrate", "fit", "--data", str(data), "--scenario", str(f), "--out",
+               str(tmp_path / "cal"), "--max-nfev", "1", "--offsets-per-region", "1",
+               "--starts", "1", "--no-plots"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "at sensor.sample_rate = 1000 Hz" in err and "no insertion depth" in err
+
+
 def test_bad_recordings_are_named(tmp_path, capsys):
     folder = tmp_path / "bad"
     folder.mkdir()

@@ -1,6 +1,8 @@
 import json
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -219,6 +221,63 @@ def test_hil_numeric_options_are_checked(argv, message, capsys):
     with pytest.raises(SystemExit) as exc:
         main(argv)
     assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux /proc (a folder "
+                    "no one can write in, root included)")
+@pytest.mark.parametrize("argv", [
+    ["dataset", "generate", "--per-region", "1", "--out", "/proc/ffc-twin-test/ds"],
+    ["perception", "export", "--from-cv", "--out", "/proc/ffc-twin-test.json"],
+    ["calibrate", "edges", "--write", "/proc/ffc-twin-test.yaml"],
+    ["study", "--out", "/proc/ffc-twin-test"],
+])
+def test_an_output_that_cannot_be_written_is_refused_before_the_work(argv, capsys):
+    """A read-only mount or /proc once failed with a traceback after the work (the generated
+    series, the fit or the bisection lost)."""
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2 and "cannot write in /proc" in capsys.readouterr().err
+
+
+def test_an_unreadable_input_is_an_error_not_a_traceback(tmp_path, capsys):
+    f = tmp_path / "noperm.json"
+    f.write_text("{}")
+    f.chmod(0)
+    if os.access(f, os.R_OK):  # root reads it anyway: stand in with a folder for a file
+        f = tmp_path
+    assert main(["reliability", "analyze", "--counts", str(f)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ffc-twin: error: ") and "Traceback" not in err
+
+
+def test_an_interrupt_during_an_import_waits_for_the_import(tmp_path):
+    """Raised inside a compiled module's initialisation (pydrake, torch), a Ctrl-C or SIGTERM
+    came out as ImportError (a traceback, exit 1) or was swallowed by a library's optional-
+    import guard; held until the import is done, it ends the command as usual."""
+    import subprocess
+    import sys
+
+    (tmp_path / "slowmod.py").write_text(
+        "import os, signal, time\n"
+        "os.kill(os.getpid(), signal.SIGTERM)\n"
+        "time.sleep(0.3)\n"
+        "DONE = True\n")
+    script = (
+        "import os, signal, sys, time\n"
+        f"sys.path.insert(0, {str(tmp_path)!r})\n"
+        "from twin.cli import _Interrupts\n"
+        "h = _Interrupts(os.getpid())\n"
+        "signal.signal(signal.SIGALRM, h.retry)\n"
+        "signal.signal(signal.SIGTERM, h.handle)\n"
+        "try:\n"
+        "    import slowmod\n"
+        "    time.sleep(5)\n"
+        "    print('not interrupted')\n"
+        "except KeyboardInterrupt as e:\n"
+        "    print(type(e).__name__, getattr(sys.modules.get('slowmod'), 'DONE', False))\n")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         timeout=60)
+    assert out.stdout.strip() == "Terminated True", out.stderr
 
 
 def test_sigterm_handler_interrupts_the_command_but_kills_a_forked_worker():

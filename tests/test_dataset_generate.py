@@ -1,6 +1,7 @@
 """`ffc-twin dataset generate`: published format, loader round trip, seeding, the surrogate."""
 
 import dataclasses as dc
+import re
 
 import numpy as np
 import pytest
@@ -82,6 +83,25 @@ def test_refuses_to_overwrite_and_bad_arguments(tmp_path, capsys):
     assert "--per-region" in capsys.readouterr().err
     assert main(["dataset", "generate", "--per-region", "1", "--out", str(out), "--workers",
                  "0"]) == 2
+    # A binary index.txt or offsets.csv is not this command's dataset either (no traceback).
+    (real / "index.txt").write_bytes(b"\xff\xfe\x00")
+    (real / "offsets.csv").write_bytes(b"\xff# ffc-twin dataset")
+    assert main(["dataset", "generate", "--per-region", "1", "--out", str(real), "--force",
+                 "--quiet"]) == 2
+    assert "did not write" in capsys.readouterr().err
+
+
+def test_strokes_far_from_the_published_ones_are_warned(tmp_path, capsys):
+    """simulate warns of a 1000 Hz sensor's 1500-sample strokes; dataset generate wrote them
+    silently."""
+    f = tmp_path / "s.yaml"
+    f.write_text("Default: {sensor: {sample_rate: 1000.0}}\n")
+    assert main(["dataset", "generate", "--per-region", "1", "--out", str(tmp_path / "d"),
+                 "--scenario", str(f), "--quiet"]) == 0
+    assert re.search(r"ffc-twin: warning: the dataset's strokes: a stroke lasts .* samples at "
+                     r"sensor\.sample_rate = 1000 Hz", capsys.readouterr().err)
+    assert main(["dataset", "generate", "--per-region", "100001", "--out",
+                 str(tmp_path / "e")]) == 2
 
 
 def test_an_interrupted_overwrite_leaves_the_previous_dataset(tmp_path, monkeypatch):
@@ -107,6 +127,10 @@ def test_an_interrupted_overwrite_leaves_the_previous_dataset(tmp_path, monkeypa
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no partial folder
     assert len(load_folder(out, 66)) == 21
+    # Into a new folder: interrupted, it leaves nothing at all.
+    assert main(["dataset", "generate", "--per-region", "4", "--out", str(tmp_path / "new"),
+                 "--quiet"]) == 130
+    assert not (tmp_path / "new").exists()
 
 
 def _nominal(scenario):

@@ -635,6 +635,53 @@ def test_an_emulator_never_takes_over_a_live_link(tmp_path):
     assert link.is_symlink()
 
 
+def test_a_dead_emulators_link_is_replaced_though_its_pty_number_lives_again(tmp_path):
+    """Linux reuses a freed /dev/pts number: a link left by a killed emulator usually leads to
+    a live pty again (this emulator's own, or a terminal's), and was refused as "another
+    emulator's sensor" until removed by hand."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from twin.hil_emulator import Emulator, EmulatorError
+
+    class Backend:
+        def close(self):
+            pass
+
+    link = tmp_path / "tty"
+    # Its pty closed before the new emulator opens one: the number comes back to it.
+    m, s = os.openpty()
+    link.symlink_to(os.ttyname(s))
+    os.close(m), os.close(s)
+    emu = Emulator(LoadScenario(), Backend(), port=0, serial_link=str(link))
+    try:
+        assert os.readlink(link) == emu.serial_path
+        owner = json.loads((tmp_path / "tty.owner").read_text())
+        assert owner == {"pid": os.getpid(), "serial": emu.serial_path}
+    finally:
+        emu.close()
+    assert not link.is_symlink() and not (tmp_path / "tty.owner").exists()
+    # Its pty taken by someone else meanwhile, its owner record naming a process gone.
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    m, s = os.openpty()
+    try:
+        link.symlink_to(os.ttyname(s))
+        (tmp_path / "tty.owner").write_text(json.dumps({"pid": gone.pid,
+                                                        "serial": os.ttyname(s)}))
+        emu = Emulator(LoadScenario(), Backend(), port=0, serial_link=str(link))
+        emu.close()
+        # A live pty with no record at all (a link made by hand): refused, saying what to do.
+        link.symlink_to(os.ttyname(s))
+        with pytest.raises(EmulatorError, match=r"no record of an emulator that made it: if "
+                                                r"no emulator runs, remove .*tty"):
+            Emulator(LoadScenario(), Backend(), port=0, serial_link=str(link))
+    finally:
+        os.close(m), os.close(s)
+
+
 def test_the_hardware_station_validates_its_scenario():
     from twin.station import MakeStation
 

@@ -30,6 +30,23 @@ def test_every_result_once_whatever_the_order():
     assert got == {x: x * x for x in range(40)}
 
 
+def test_no_more_workers_than_tasks_and_a_bounded_count():
+    """fork starts every worker at the first submit: 40 processes for 7 tasks once."""
+    import multiprocessing as mp
+
+    from twin.parallel import MAX_WORKERS
+
+    stream = imap_unordered(_square, [1, 2, 3], 40)
+    first = next(stream)
+    alive = len(mp.active_children())
+    rest = list(stream)
+    assert sorted([first, *rest]) == [(1, 1), (2, 4), (3, 9)]
+    assert 1 <= alive <= 3
+    with pytest.raises(ValueError, match=rf"workers = {MAX_WORKERS + 1}: must be "
+                                         rf"1\.\.{MAX_WORKERS}"):
+        list(imap_unordered(_square, [1], MAX_WORKERS + 1))
+
+
 def test_a_killed_worker_is_an_error_not_a_hang():
     seen = []
     with pytest.raises(WorkerDied, match="a test worker process died"):

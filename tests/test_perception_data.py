@@ -127,6 +127,15 @@ def test_wrong_column_count_names_file_and_line(tmp_path):
         D.load_folder(folder)
 
 
+@pytest.mark.parametrize("end", [b"\n", b"\r\n", b"\r"])
+def test_a_byte_that_is_not_utf8_names_its_line_whatever_the_line_ends(tmp_path, end):
+    lines = _series_text(_rows(70)).splitlines()
+    raw = end.join(s.encode() for s in lines[:4]) + end + b"1.0 \xff 2.0" + end
+    (tmp_path / "u.txt").write_bytes(raw)
+    with pytest.raises(D.DataError, match=r"u\.txt:5: not UTF-8 text"):
+        D.load_series_file(tmp_path / "u.txt")
+
+
 @pytest.mark.parametrize("token", ["abc", "1_000", "\u0661\u0662", "0x1f", "1e"])
 def test_non_numeric_token_names_file_and_line(tmp_path, token):
     """Python's float() takes "1_000" and Arabic-Indic digits; no sensor writes them."""

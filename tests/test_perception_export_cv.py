@@ -71,6 +71,11 @@ def test_from_cv_sessions_uses_the_leave_one_session_out_confusion(tmp_path, cap
     assert doc["counts"] == sess_conf and "leave-one-session-out" in doc["source"]
     pooled = sum(sess_conf[i][i] for i in range(7)) / sum(map(sum, sess_conf))
     assert doc["accuracy"] == pytest.approx(pooled)  # pooled over series, not 0.5
+    # An existing export is replaced only with --force (checked before any work).
     assert main(["perception", "export", "--from-cv", "--model", str(m), "--out",
-                 str(out)]) == 0
+                 str(out)]) == 2
+    assert f"--out {out} exists; pass --force to overwrite it" in capsys.readouterr().err
+    assert json.loads(out.read_text())["counts"] == sess_conf
+    assert main(["perception", "export", "--from-cv", "--model", str(m), "--out",
+                 str(out), "--force"]) == 0
     assert json.loads(out.read_text())["counts"] == folds_conf  # plain --from-cv: the folds

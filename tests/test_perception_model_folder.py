@@ -80,6 +80,14 @@ def test_a_config_edited_after_training_is_refused(tmp_path):
             load_model(folder)
     (folder / "config.json").write_text(json.dumps(cfg))
     load_model(folder)
+    # Weights whose travelling config is JSON but no object: named, not an AttributeError.
+    from safetensors.torch import load_file, save_file
+
+    weights = folder / "model.safetensors"
+    save_file(load_file(str(weights)), str(weights), metadata={"format": "pt", "config": "[1]"})
+    with pytest.raises(ModelError, match=r"model\.safetensors: metadata config is not a JSON "
+                                         r"object"):
+        load_model(folder)
 
 
 def test_inputs_far_beyond_any_reading_are_named(tmp_path):
@@ -155,6 +163,12 @@ def test_retraining_over_a_model_folder(tmp_path, capsys):
     assert rc == 2 and "already holds MODEL_CARD.md (use --force to overwrite)" in err
     assert (out / "MODEL_CARD.md").read_text() == "# my notes\n"
     (out / "MODEL_CARD.md").unlink()
+    # Nor one holding only a p(z|s) export (remove_stale once deleted it without --force).
+    (out / "perception_matrix.json").write_text("{}\n")
+    rc, _, err = _run_cli(train, capsys)
+    assert rc == 2 and "already holds perception_matrix.json (use --force" in err
+    assert (out / "perception_matrix.json").read_text() == "{}\n"
+    (out / "perception_matrix.json").unlink()
     rc, _, err = _run_cli(train + ["--cv", "2"], capsys)
     assert rc == 0, err
     assert (out / "cv_predictions.csv").is_file()
@@ -174,3 +188,10 @@ def test_retraining_over_a_model_folder(tmp_path, capsys):
     assert not (out / "perception_matrix.json").exists()
     assert "This model reads 99 %." in (out / "MODEL_CARD.md").read_text()
     assert "keeps its 2 hand-written line(s) outside the generated part" in stdout
+    # A card without the generated part's markers (all a person's): set aside, not lost.
+    (out / "MODEL_CARD.md").write_text("# notes by hand\n\nThe pad was replaced on 240624.\n")
+    rc, stdout, err = _run_cli(train + ["--force"], capsys)
+    assert rc == 0, err
+    assert "had no generated part to update" in stdout and "MODEL_CARD.previous.md" in stdout
+    assert (out / "MODEL_CARD.previous.md").read_text().endswith("replaced on 240624.\n")
+    assert "<!-- written by `ffc-twin perception train`" in (out / "MODEL_CARD.md").read_text()

@@ -62,6 +62,14 @@ def test_a_bad_frontier_sweep_is_refused_before_the_analysis(tmp_path, capsys):
                  "--frontier-gammas", "nan"]) == 2
     out, err = capsys.readouterr()
     assert "--frontier-gammas: γ = nan must lie in (0, 1)" in err and "exact analysis" not in out
+    # Probabilities only: nothing to smooth, said before the table rather than after it.
+    f = tmp_path / "p.json"
+    eye = [[0.94 if i == j else 0.01 for j in range(7)] for i in range(7)]
+    f.write_text(json.dumps({"probabilities": eye}))
+    assert main(["reliability", "analyze", "--counts", str(f), "--alpha", "0", "--frontier",
+                 str(tmp_path / "fr")]) == 2
+    out, err = capsys.readouterr()
+    assert "--frontier needs counts" in err and "exact analysis" not in out
 
 
 @pytest.mark.parametrize("counts, message", [
@@ -70,6 +78,9 @@ def test_a_bad_frontier_sweep_is_refused_before_the_analysis(tmp_path, capsys):
     ([[10 ** 400 if i == j else 0 for j in range(7)] for i in range(7)],
      "a number too large for a counts matrix"),
     ([[1e308] * 7] * 7, "a count of 1e+308: counts are series read, at most 1e+15"),
+    # the count that is too large named, not an inf beside it
+    ([[1e16, float("inf"), *[0] * 5], *[[0] * 7] * 6],
+     "a count of 1e+16: counts are series read, at most 1e+15"),
 ])
 def test_counts_that_are_no_counts_are_named(tmp_path, capsys, counts, message):
     f = tmp_path / "c.json"

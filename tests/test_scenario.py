@@ -79,6 +79,20 @@ def test_impossible_value_in_a_file_names_the_file(tmp_path):
         LoadScenario(filename=f)
 
 
+@pytest.mark.parametrize("text", ["", "\n\n", "# only a comment\n"])
+def test_an_empty_scenario_file_is_said_so(tmp_path, text):
+    f = tmp_path / "e.yaml"
+    f.write_text(text)
+    with pytest.raises(ScenarioError, match=r"e\.yaml: holds nothing \(empty, or comments "
+                                            r"only\): .*`Default: \{\}` for the defaults"):
+        LoadScenario(filename=f)
+
+
+def test_a_scenario_path_that_is_a_folder_is_said_so(tmp_path):
+    with pytest.raises(ScenarioError, match=r"scenario file .* is a folder \(give a YAML"):
+        LoadScenario(filename=tmp_path)
+
+
 def test_unknown_scenario_name(tmp_path):
     f = tmp_path / "s.yaml"
     f.write_text("A: {}\n")

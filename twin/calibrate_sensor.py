@@ -441,6 +441,16 @@ def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=
             np.log(np.maximum(np.abs(tm).max(axis=1), 1e-6) / real_peaks).ravel()
         return np.concatenate([data, amp_w * amp, prior_w * (u - u0)])
 
+    start = set_params(base, values_of(u0), stroke_samples_target=T_target)
+    if start.sensor.surrogate.insert_depth <= 0:
+        g = start.sensor.surrogate
+        raise CliError(
+            f"the recordings' strokes ({T_target} samples, the median length) last "
+            f"{(T_target - 1) / base.sensor.sample_rate:.3g} s at sensor.sample_rate = "
+            f"{base.sensor.sample_rate:g} Hz: at the stroke speed {g.insert_speed:g} m/s the "
+            f"tool travels {(T_target - 1) / base.sensor.sample_rate * g.insert_speed:.3g} m, "
+            f"less than the approach height {g.approach_height:g} m: no insertion depth left "
+            "to fit; set sensor.sample_rate to the recordings' rate")
     r0 = residuals(u0)
     log(f"calibrate: {len(real.labels)} real series, {len(labels)} regions, T = {T} samples "
         f"(median length {T_target}); {len(free)} parameters"
@@ -461,7 +471,13 @@ def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=
         if res is None or r.cost < res.cost:
             res = r
     vals = values_of(res.x)
-    tm = model(res.x)[0]
+    end = model(res.x)
+    if end is None:  # the optimiser stopped where the stroke has no insertion depth
+        raise CliError("the fit ended at parameters with no insertion depth left (insert_speed "
+                       f"{vals.get('insert_speed', float('nan')):g} m/s over {T_target} samples "
+                       f"at {base.sensor.sample_rate:g} Hz): nothing was written; check "
+                       "sensor.sample_rate and motion against the recordings")
+    tm = end[0]
     per = {}
     for i, lab in enumerate(labels):
         per[lab] = {a: float(np.sqrt(np.mean(((tm[i, :, k] - real_means[i, :, k]) / scale[k])**2)))

@@ -110,17 +110,66 @@ def sigterm_handler(pid: int):
     does (cleanly, results kept). A process forked from it (a `twin.parallel` worker) inherits
     the handler; there SIGTERM keeps its default and ends the process, as a killed worker
     should (one raising KeyboardInterrupt instead could hang the pool's shutdown)."""
-    import os
-    import signal
+    return _Interrupts(pid).handle
 
-    def handle(signum, frame):
-        if os.getpid() != pid:
+
+def _in_import(frame) -> bool:
+    """Whether `frame` runs inside an import (importlib's frames are on its stack)."""
+    while frame is not None:
+        if frame.f_code.co_filename.startswith("<frozen importlib._bootstrap"):
+            return True
+        frame = frame.f_back
+    return False
+
+
+class _Interrupts:
+    """SIGINT and SIGTERM of the command in process `pid`, raised as KeyboardInterrupt /
+    Terminated, except while a module is being imported: an exception raised inside a
+    compiled module's initialisation (pydrake, torch: pybind11) comes out as ImportError — a
+    traceback and exit 1 for a Ctrl-C in a command's first second — or is swallowed by a
+    library's optional-import guard (a SIGTERM once lost). There the signal is held and raised
+    by a SIGALRM retry once the import is done (every 50 ms)."""
+
+    RETRY_S = 0.05
+
+    def __init__(self, pid: int):
+        self.pid = pid
+        self.pending = None
+
+    def handle(self, signum, frame):
+        import os
+        import signal
+
+        if os.getpid() != self.pid:  # a forked worker: SIGTERM's default, SIGINT as Python's
+            if signum != signal.SIGTERM:
+                raise KeyboardInterrupt
             signal.signal(signum, signal.SIG_DFL)
             os.kill(os.getpid(), signum)
             return
-        raise Terminated()
+        if _in_import(frame):
+            self.pending = signum if self.pending is None else self.pending
+            signal.setitimer(signal.ITIMER_REAL, self.RETRY_S)
+            return
+        self._raise(signum)
 
-    return handle
+    def retry(self, signum, frame):
+        import signal
+
+        if self.pending is None:
+            return
+        if _in_import(frame):
+            signal.setitimer(signal.ITIMER_REAL, self.RETRY_S)
+            return
+        held, self.pending = self.pending, None
+        self._raise(held)
+
+    @staticmethod
+    def _raise(signum):
+        import signal
+
+        if signum == signal.SIGTERM:
+            raise Terminated()
+        raise KeyboardInterrupt
 
 
 class Terminated(KeyboardInterrupt):
@@ -138,15 +187,22 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     previous, warnings.showwarning = warnings.showwarning, _show_warning
-    on_term = None
+    saved = {}
     if threading.current_thread() is threading.main_thread():
-        on_term = signal.signal(signal.SIGTERM, sigterm_handler(os.getpid()))
+        interrupts = _Interrupts(os.getpid())
+        saved[signal.SIGALRM] = signal.signal(signal.SIGALRM, interrupts.retry)
+        saved[signal.SIGTERM] = signal.signal(signal.SIGTERM, interrupts.handle)
+        # Ctrl-C only where Python would raise it (not inherited as ignored: nohup, `cmd &`)
+        if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+            saved[signal.SIGINT] = signal.signal(signal.SIGINT, interrupts.handle)
     try:
         return _run(args)
     finally:
         warnings.showwarning = previous
-        if on_term is not None:
-            signal.signal(signal.SIGTERM, on_term)
+        if saved:
+            signal.setitimer(signal.ITIMER_REAL, 0)
+        for signum, handler in saved.items():
+            signal.signal(signum, handler)
 
 
 def _run(args) -> int:
@@ -183,8 +239,11 @@ def _user_errors() -> tuple:
     from twin.parallel import WorkerDied
     from twin.scenario import ScenarioError
 
-    return (ScenarioError, FileNotFoundError, DataError, MatrixError, ModelError, FilterError,
-            BankError, StoreError, TierError, WorkerDied, StrokeNotPerceived)
+    # OSErrors about a path the user gave (each names it): missing, unreadable, a folder where
+    # a file belongs or the reverse.
+    return (ScenarioError, FileNotFoundError, PermissionError, IsADirectoryError,
+            NotADirectoryError, DataError, MatrixError, ModelError, FilterError, BankError,
+            StoreError, TierError, WorkerDied, StrokeNotPerceived)
 
 
 if __name__ == "__main__":

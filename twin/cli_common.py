@@ -101,6 +101,33 @@ def _file_above(path) -> str:
     return ""
 
 
+def _unwritable(text: str, folder: bool) -> str:
+    """Why output path `text` cannot be written ("" = it can), found by trying: a probe file in
+    the nearest existing folder (an existing output file: opened for writing, unchanged). A
+    read-only mount, /proc or a folder without write permission once failed only after the
+    work, with a traceback and the results lost."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    path = Path(text)
+    if not folder and path.exists():
+        try:
+            with open(path, "r+b"):
+                pass
+        except OSError as e:
+            return f"{text}: cannot write it ({e.strerror or e})"
+        return ""
+    where = path if path.is_dir() else next((q for q in path.parents if q.exists()), Path("."))
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".ffc-twin-probe-", dir=where)
+    except OSError as e:
+        return f"{text}: cannot write in {where} ({e.strerror or e})"
+    os.close(fd)
+    os.unlink(probe)
+    return ""
+
+
 def out_dir_type(text: str) -> str:
     """argparse type of an output folder: refused at once when the path (or a folder above it)
     is a file, before any work whose results would then have nowhere to go."""
@@ -116,6 +143,8 @@ def out_dir_type(text: str) -> str:
     above = _file_above(text)
     if above:
         raise argparse.ArgumentTypeError(f"{text}: {above} is a file, not a folder")
+    if why := _unwritable(text, folder=True):
+        raise argparse.ArgumentTypeError(why)
     return text
 
 
@@ -132,6 +161,8 @@ def out_file_type(text: str) -> str:
     above = _file_above(text)
     if above:
         raise argparse.ArgumentTypeError(f"{text}: {above} is a file, not a folder")
+    if why := _unwritable(text, folder=False):
+        raise argparse.ArgumentTypeError(why)
     return text
 
 

@@ -39,12 +39,34 @@ def add_arguments(parser):
     add_quiet_argument(g)
 
 
+MAX_PER_REGION = 100_000
+
+
+def _warn_stroke_fit(scenario) -> None:
+    """The checks `simulate` applies to a scenario's strokes, as warnings: a dataset may be
+    meant for a model of another length, but series far from the published 58-75 samples (a
+    1000 Hz sensor: ~1500) or clipped by sensor.saturation should not pass unremarked."""
+    import warnings
+
+    from twin.scenario_fit import ScenarioFitWarning, stroke_fit
+
+    errors, notes = stroke_fit(scenario, scenario.perception.length)
+    for why in errors + notes:
+        warnings.warn(f"the dataset's strokes: {why}", ScenarioFitWarning, stacklevel=2)
+
+
 def _written_by_us(folder) -> bool:
     """`folder` holds a dataset `dataset generate` wrote (so --force may replace it)."""
     offsets = folder / "offsets.csv"
-    if not offsets.is_file() or not offsets.read_text().startswith("# ffc-twin dataset"):
-        return False
-    for line in (folder / "index.txt").read_text().splitlines():
+    try:
+        # errors="replace": a binary or corrupted file is simply not ours (no traceback)
+        if not offsets.is_file() or \
+                not offsets.read_text(errors="replace").startswith("# ffc-twin dataset"):
+            return False
+        index = (folder / "index.txt").read_text(errors="replace")
+    except OSError as e:
+        raise CliError(f"{folder}: cannot read the dataset there ({e.strerror or e})") from None
+    for line in index.splitlines():
         name = line.split()[0] if line.split() else ""
         if name and not (name.startswith("twin-") and name.endswith(".txt")):
             return False
@@ -60,11 +82,15 @@ def run(args) -> int:
     from twin import dataset as D
     from twin.cli_common import load_scenario_from_args
 
-    if args.per_region < 1:
-        raise CliError(f"--per-region must be >= 1, got {args.per_region}")
-    if args.workers < 1:
-        raise CliError(f"--workers must be >= 1, got {args.workers}")
+    if not 1 <= args.per_region <= MAX_PER_REGION:
+        raise CliError(f"--per-region must be 1..{MAX_PER_REGION:,} (every series is held in "
+                       f"memory until written), got {args.per_region}")
+    from twin.parallel import MAX_WORKERS
+
+    if not 1 <= args.workers <= MAX_WORKERS:
+        raise CliError(f"--workers must be 1..{MAX_WORKERS}, got {args.workers}")
     scenario = load_scenario_from_args(args)
+    _warn_stroke_fit(scenario)
     seed = scenario.random_seed if args.seed is None else args.seed
     if seed < 0:
         raise CliError(f"--seed must be >= 0, got {seed}")

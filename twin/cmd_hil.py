@@ -49,9 +49,10 @@ def add_arguments(parser):
     emu.add_argument("--rate", type=nonnegative_float, default=None, metavar="HZ",
                      help="sample rate of the stream (default hardware.emulator_sample_rate; "
                           "0 = the sensor's rate). Another rate than the scenario's "
-                          "sensor.sample_rate (or a --speed other than 1) is a fast test mode: "
-                          "`hil run` then faults its strokes as lost or too many samples unless "
-                          "its scenario sets hardware.min_sample_fraction: 0")
+                          "sensor.sample_rate is a test mode: `hil run` then faults its "
+                          "strokes as lost or too many samples unless its scenario sets "
+                          "hardware.min_sample_fraction: 0 (--speed alone does not: a descent "
+                          "lasts at least its series at --rate)")
     emu.add_argument("--speed", type=positive_float, default=None,
                      help="motion speed factor (default hardware.emulator_speed)")
     from twin.hardware_config import FAULTS

@@ -317,9 +317,12 @@ def _remove_previous_series(folder: Path) -> None:
 def write_dataset(folder, results, scenario, seed: int, engine: str, overwrite=False) -> Path:
     """Write `results` with `perception.data.write_folder`, plus `offsets.csv` (ground truth).
 
-    The files are written into a hidden sibling folder first and moved in at the end with
-    SIGINT/SIGTERM held, so an interrupted write leaves the previous dataset (or nothing), never
-    new series under the old index.txt and offsets.csv (a kill -9 mid-move still can)."""
+    The files are written into a hidden folder inside `folder` first (the same filesystem, so
+    each move is a rename: beside it, a mount point as --out made every rename fail across
+    devices) and moved in at the end with SIGINT/SIGTERM held, so an interrupted write leaves
+    the previous dataset (or nothing), never new series under the old index.txt and
+    offsets.csv (a kill -9 mid-move still can). A loader reads only the folder's own files,
+    never the hidden one's."""
     import os
     import shutil
 
@@ -327,8 +330,9 @@ def write_dataset(folder, results, scenario, seed: int, engine: str, overwrite=F
     from twin.cli_common import interrupts_held
 
     folder = Path(folder)
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = folder.parent / f".{folder.name}.writing-{os.getpid()}"
+    created = not folder.exists()
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = folder / f".writing-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     try:
         names = [f"twin-{i:05d}.txt" for i, *_ in results]
@@ -341,7 +345,6 @@ def write_dataset(folder, results, scenario, seed: int, engine: str, overwrite=F
             for name, (_, label, offset, _) in zip(names, results, strict=True):
                 f.write(f"{name},{label},{offset:.6f}\n")
         with interrupts_held():
-            folder.mkdir(exist_ok=True)
             if overwrite:
                 _remove_previous_series(folder)
                 (folder / "offsets.csv").unlink(missing_ok=True)
@@ -350,4 +353,6 @@ def write_dataset(folder, results, scenario, seed: int, engine: str, overwrite=F
                 os.replace(tmp / name, folder / name)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+        if created and not any(folder.iterdir()):  # interrupted before anything moved in
+            folder.rmdir()
     return folder

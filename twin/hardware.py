@@ -211,7 +211,11 @@ class ArmClient:
 
 # --- the tactile sensor ----------------------------------------------------------------------
 
-@dc.dataclass(frozen=True)
+_NO_SAMPLES = np.zeros((0, 3))
+_NO_SAMPLES.setflags(write=False)
+
+
+@dc.dataclass(frozen=True, eq=False)
 class TactileState:
     raw: tuple = (0.0, 0.0, 0.0)  # latest raw sample (counts)
     zero: tuple = (0.0, 0.0, 0.0)  # raw sample at the current stroke's start
@@ -222,7 +226,11 @@ class TactileState:
     last_sample_wall: float = 0.0  # time.monotonic() of the latest sample
     recording: bool = False
     seq: int = 0  # stroke_seq being recorded
-    samples: tuple = ()  # zeroed samples of the current stroke
+    # Zeroed samples of the current stroke, (k, 3) counts, read-only. An array, not a tuple of
+    # tuples: Drake copies abstract state on every update (deepcopy), and a stroke that never
+    # ends (an arm that never reports reached) made each copy, hence each poll, O(k) Python
+    # objects — 395 polls took 60 s at k ~ 600, the episode's time limit never came.
+    samples: np.ndarray = dc.field(default_factory=lambda: _NO_SAMPLES)
     t_start: float = 0.0
     wall_start: float = 0.0  # time.monotonic() at the stroke's start
     bad_lines: int = 0
@@ -314,17 +322,17 @@ class SerialTactileSensor(LeafSystem):
             s = self._consume(s, s.pending + data, now)
         # Stroke edges come from the arm driver; zero at the start, publish at the end.
         if active and not s.recording:
-            s = dc.replace(s, recording=True, seq=seq, samples=(), zero=s.raw,
+            s = dc.replace(s, recording=True, seq=seq, samples=_NO_SAMPLES, zero=s.raw,
                            zero_pending=not s.have_sample, t_start=t, wall_start=now,
                            bad_lines=0, force=0.0)
         elif not active and s.recording and aborted:
-            s = dc.replace(s, recording=False, samples=())  # an aborted stroke is not published
+            s = dc.replace(s, recording=False, samples=_NO_SAMPLES)  # an aborted stroke is not published
         elif not active and s.recording and (why := self._unfit_stroke(s, now)):
             # Perceived, a stroke with samples missing or rest noise only (read as M) would be
             # a silent wrong answer.
             s = self._fail(dc.replace(s, recording=False), ErrorCode.SENSOR_LINK, why)
         elif not active and s.recording:
-            counts = np.array(s.samples, dtype=float).reshape(-1, 3)
+            counts = np.array(s.samples, dtype=float)
             s = dc.replace(s, recording=False,
                            stroke=StrokeSeries(seq=s.seq, counts=counts, t_start=s.t_start,
                                                t_end=t))
@@ -383,7 +391,7 @@ class SerialTactileSensor(LeafSystem):
                               f"garbled stream: {len(rest)} bytes without a line end (a wrong "
                               f"baud rate, or a device that ends no line: "
                               f"{bytes(rest[:24])!r}...)")
-        samples = list(s.samples)
+        new = []
         raw, have, last, bad, force = s.raw, s.have_sample, s.last_sample_wall, s.bad_lines, s.force
         zero, zero_pending = s.zero, s.zero_pending
         for line in lines:
@@ -406,10 +414,14 @@ class SerialTactileSensor(LeafSystem):
                 if zero_pending:
                     zero, zero_pending = raw, False
                 zeroed = values - np.asarray(zero)
-                samples.append(tuple(zeroed.tolist()))
+                new.append(zeroed)
                 force = max(force, force_from_counts(zeroed, self._hw.counts_per_newton))
+        samples = s.samples
+        if new:
+            samples = np.concatenate([samples, np.asarray(new, dtype=float).reshape(-1, 3)])
+            samples.setflags(write=False)
         return dc.replace(s, raw=raw, have_sample=have, last_sample_wall=last, bad_lines=bad,
-                          samples=tuple(samples), force=force, pending=rest, zero=zero,
+                          samples=samples, force=force, pending=rest, zero=zero,
                           zero_pending=zero_pending)
 
     def _CalcCounts(self, context, output):

@@ -171,6 +171,44 @@ class Motion:
     stuck: bool = False  # injected arm_timeout: never reaches
 
 
+def _owner_file(link: Path) -> Path:
+    """The record of which emulator made `link` ({"pid", "serial"}), beside it."""
+    return link.with_name(link.name + ".owner")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process: alive
+        return True
+    return True
+
+
+def _link_in_use(link: Path, own_pty: str) -> str:
+    """Why the existing symlink `link` belongs to a running emulator ("" = a stale link, to
+    replace). A dead emulator's link cannot be told by its target alone: Linux hands the freed
+    /dev/pts number to the next process that opens a pseudo-terminal (often this emulator, or
+    a terminal), so the link's owner record names the process that made it."""
+    target = os.readlink(link)
+    try:
+        owner = json.loads(_owner_file(link).read_text())
+        pid, serial = int(owner["pid"]), str(owner["serial"])
+    except (OSError, ValueError, KeyError, TypeError):
+        owner = None
+    if owner is not None:
+        if serial == target and _pid_alive(pid):
+            return f"the sensor of the emulator with pid {pid}"
+        return ""
+    # No record (made by hand, or by an older ffc-twin): live only if it leads to a pty that is
+    # open and not our own.
+    if not link.exists() or os.path.realpath(link) == os.path.realpath(own_pty):
+        return ""
+    return ("a live device, and no record of an emulator that made it: if no emulator runs, "
+            f"remove {link}")
+
+
 class Emulator:
     def __init__(self, scenario, backend, *, host="127.0.0.1", port=0, serial_link="",
                  rate=0.0, speed=1.0, fault="", fault_stroke=1, journal="", seed=0,
@@ -230,14 +268,16 @@ class Emulator:
                 if link.is_symlink() or link.exists():
                     if not link.is_symlink():
                         raise EmulatorError(f"--serial-link {link} exists and is not a symlink")
-                    if link.exists():  # it leads to a live pseudo-terminal: another emulator's
+                    if why := _link_in_use(link, self.serial_path):
                         raise EmulatorError(
                             f"--serial-link / hardware.sensor_device {link} is in use (it "
-                            f"leads to {os.readlink(link)}, another emulator's sensor): stop "
-                            "that emulator or give another --serial-link")
-                    link.unlink()  # a dead emulator's link: its pty is gone
+                            f"leads to {os.readlink(link)}, {why}): stop that emulator or give "
+                            "another --serial-link")
+                    link.unlink()  # a dead emulator's link
                 try:
                     link.symlink_to(self.serial_path)
+                    _owner_file(link).write_text(json.dumps({"pid": os.getpid(),
+                                                             "serial": self.serial_path}))
                 except OSError as e:
                     raise EmulatorError(f"--serial-link / hardware.sensor_device {link}: cannot "
                                         f"make the link ({e.strerror})") from None
@@ -277,6 +317,7 @@ class Emulator:
         # Only our own link: one another emulator has made since is not ours to remove.
         if link is not None and link.is_symlink() and os.readlink(link) == self.serial_path:
             link.unlink()
+            _owner_file(link).unlink(missing_ok=True)
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
         self.backend.close()
@@ -596,6 +637,8 @@ def install_signal_handlers(emulator: Emulator):
 
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
+    # The terminal it runs in closed: end as on Ctrl-C (the link and its owner record removed).
+    signal.signal(signal.SIGHUP, stop)
 
 
 class EmulatorProcess:

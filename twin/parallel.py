@@ -19,6 +19,10 @@ import multiprocessing as mp
 import os
 import signal
 
+# More worker processes than any machine this runs on has cores for: a typo (--workers 100000)
+# would fork that many. The pool never starts more workers than there are tasks either.
+MAX_WORKERS = 1024
+
 
 class WorkerDied(RuntimeError):
     """A worker process ended abruptly (killed, out of memory); results yielded before it are
@@ -56,6 +60,10 @@ def imap_unordered(fn, tasks, workers: int, *, initializer=None, initargs=(), wi
     import concurrent.futures as cf
     from concurrent.futures.process import BrokenProcessPool
 
+    if not 1 <= workers <= MAX_WORKERS:
+        raise ValueError(f"workers = {workers}: must be 1..{MAX_WORKERS}")
+    if hasattr(tasks, "__len__"):  # fork starts every worker at the first submit
+        workers = max(1, min(workers, len(tasks)))
     ex = cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"),
                                 initializer=_worker_init, initargs=(initializer, initargs))
     todo = iter(tasks)

@@ -228,6 +228,8 @@ def _precheck(*, filename=None, data=None, child_name=None) -> dict:
         tree = yaml_load(filename=str(filename)) if filename is not None else yaml_load(data=data)
     except UnicodeDecodeError as e:
         raise ScenarioError(f"{where}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+    except OSError as e:  # unreadable (permissions), vanished since the check
+        raise ScenarioError(f"{where}: cannot read: {e.strerror or e}") from None
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         at = f":{mark.line + 1}:{mark.column + 1}" if mark is not None else ""
@@ -236,6 +238,10 @@ def _precheck(*, filename=None, data=None, child_name=None) -> dict:
         raise ScenarioError(f"{where}{at}: not valid YAML: {what}") from None
     lines = _field_lines(root, where)
     if child_name is not None:
+        if tree is None or (isinstance(text, str) and not text.strip()):
+            raise ScenarioError(f"{where}: holds nothing (empty, or comments only): a scenario "
+                                f"file holds `{child_name}:` and its fields (`{child_name}: {{}}` "
+                                "for the defaults)")
         if not isinstance(tree, dict) or child_name not in tree:
             names = ", ".join(sorted(tree)) if isinstance(tree, dict) else "none"
             raise ScenarioError(f"{where}: no scenario named `{child_name}` (has: {names})")
@@ -294,6 +300,8 @@ def LoadScenario(*, filename=None, scenario_name=None, data=None, validate=True)
     if filename is not None:
         name = scenario_name or DEFAULT_SCENARIO_NAME
         path = Path(filename)
+        if path.is_dir():
+            raise ScenarioError(f"scenario file {path} is a folder (give a YAML file)")
         if not path.is_file():
             raise FileNotFoundError(f"scenario file not found: {path}")
         file_lines = _precheck(filename=path, child_name=name)
@@ -424,7 +432,10 @@ def ValidateScenario(s: Scenario) -> None:
     _check(m.boundary in BOUNDARIES, "memory.boundary", m.boundary,
            f"must be one of {', '.join(BOUNDARIES)}")
     _check(s.study.trials >= 1, "study.trials", s.study.trials, "must be >= 1")
-    _check(s.study.workers >= 1, "study.workers", s.study.workers, "must be >= 1")
+    from twin.parallel import MAX_WORKERS
+
+    _check(1 <= s.study.workers <= MAX_WORKERS, "study.workers", s.study.workers,
+           f"must be 1..{MAX_WORKERS}")
     _check(math.isfinite(s.study.offset_margin_mm) and s.study.offset_margin_mm >= 0,
            "study.offset_margin_mm", s.study.offset_margin_mm, "must be a finite number >= 0")
     rng = s.study.offset_range_mm
