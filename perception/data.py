@@ -142,7 +142,7 @@ def _read_lines(path: Path) -> list[str]:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as e:
         # the same line ends as below: a CR-only file's bad byte on line 5 is not line 1
-        head = raw[: e.start].replace(b"\r\n", b"\n")
+        head = e.object[: e.start].replace(b"\r\n", b"\n")  # e.start counts after a BOM
         line = head.count(b"\n") + head.count(b"\r") + 1
         raise DataError(f"{path}:{line}: not UTF-8 text") from None
     # Lines end at \r\n, \r or \n (and a last one may have none); str.splitlines would also

@@ -139,8 +139,11 @@ def prepare(args):
     workers = st.workers if args.workers is None else args.workers
     from twin.parallel import MAX_WORKERS
 
-    if not 1 <= workers <= MAX_WORKERS:
-        raise CliError(f"--workers {workers}: must be 1..{MAX_WORKERS}")
+    if workers < 1 or (args.backend == "process" and workers > MAX_WORKERS):
+        # a Ray cluster may run more; local processes beyond this are a typo
+        raise CliError(f"--workers {workers}: must be 1..{MAX_WORKERS}"
+                       + (" with --backend process (a Ray cluster may take more)"
+                          if workers > MAX_WORKERS else ""))
     unit_size = DEFAULT_UNIT[tier] if args.unit_size is None else args.unit_size
     if unit_size <= 0:
         raise CliError(f"--unit-size {unit_size}: must be >= 1")

@@ -239,6 +239,23 @@ def test_an_output_that_cannot_be_written_is_refused_before_the_work(argv, capsy
     assert exc.value.code == 2 and "cannot write in /proc" in capsys.readouterr().err
 
 
+def test_the_write_probe_leaves_pipes_terminals_and_files_alone(tmp_path):
+    """The probe once opened an existing output read-write: /dev/stdout and FIFOs were refused
+    ("not seekable"), and a reader waiting on a FIFO saw an end of file."""
+    from twin.cli_common import out_dir_type, out_file_type
+
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    assert out_file_type(str(fifo)) == str(fifo)  # returns at once: never opened
+    assert out_file_type("/dev/stdout") == "/dev/stdout"
+    f = tmp_path / "kept.json"
+    f.write_text("{}")
+    assert out_file_type(str(f)) == str(f) and f.read_text() == "{}"
+    assert out_file_type(str(tmp_path / "new" / "deeper.json"))  # folders made later
+    assert out_dir_type("rel/out") == "rel/out" and out_dir_type(".") == "."
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".ffc-twin-probe")]
+
+
 def test_an_unreadable_input_is_an_error_not_a_traceback(tmp_path, capsys):
     f = tmp_path / "noperm.json"
     f.write_text("{}")
@@ -250,34 +267,45 @@ def test_an_unreadable_input_is_an_error_not_a_traceback(tmp_path, capsys):
     assert err.startswith("ffc-twin: error: ") and "Traceback" not in err
 
 
-def test_an_interrupt_during_an_import_waits_for_the_import(tmp_path):
+_IMPORT_SCRIPT = """
+import os, signal, sys, time
+sys.path.insert(0, {folder!r})
+from twin.cli import _Interrupts
+from twin.cli_common import interrupts_held
+h = _Interrupts(os.getpid())
+signal.signal(signal.SIGTERM, h.handle)  # SIGALRM's retry: installed by the handler itself
+try:
+    import slowmod
+    with interrupts_held():  # a block that must not be cut in two
+        time.sleep(0.2)
+        print("block done")
+    time.sleep(5)
+    print("not interrupted")
+except KeyboardInterrupt as e:
+    print(type(e).__name__, getattr(sys.modules.get("slowmod"), "DONE", False))
+"""
+
+
+@pytest.mark.parametrize("signals, expected", [
+    (1, ["block done", "Terminated True"]),  # held until the import is done, then the block's
+    (2, ["Terminated False"]),  # asked twice: the import is stopped
+])
+def test_an_interrupt_during_an_import_waits_for_the_import(tmp_path, signals, expected):
     """Raised inside a compiled module's initialisation (pydrake, torch), a Ctrl-C or SIGTERM
     came out as ImportError (a traceback, exit 1) or was swallowed by a library's optional-
-    import guard; held until the import is done, it ends the command as usual."""
-    import subprocess
-    import sys
-
+    import guard; held until the import is done, it ends the command as usual, and respects
+    a block that holds interrupts. A second one stops even an import that hangs."""
     (tmp_path / "slowmod.py").write_text(
         "import os, signal, time\n"
-        "os.kill(os.getpid(), signal.SIGTERM)\n"
-        "time.sleep(0.3)\n"
-        "DONE = True\n")
-    script = (
-        "import os, signal, sys, time\n"
-        f"sys.path.insert(0, {str(tmp_path)!r})\n"
-        "from twin.cli import _Interrupts\n"
-        "h = _Interrupts(os.getpid())\n"
-        "signal.signal(signal.SIGALRM, h.retry)\n"
-        "signal.signal(signal.SIGTERM, h.handle)\n"
-        "try:\n"
-        "    import slowmod\n"
-        "    time.sleep(5)\n"
-        "    print('not interrupted')\n"
-        "except KeyboardInterrupt as e:\n"
-        "    print(type(e).__name__, getattr(sys.modules.get('slowmod'), 'DONE', False))\n")
-    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                         timeout=60)
-    assert out.stdout.strip() == "Terminated True", out.stderr
+        + f"for _ in range({signals}):\n"
+        + "    os.kill(os.getpid(), signal.SIGTERM)\n"
+        + "    time.sleep(0.1)\n"
+        + "time.sleep(0.3)\n"
+        + "DONE = True\n")
+    out = subprocess.run([sys.executable, "-c", _IMPORT_SCRIPT.format(folder=str(tmp_path))],
+                         capture_output=True, text=True, timeout=60)
+    assert out.stdout.split("\n")[:-1] == expected, out.stderr
+    assert out.returncode == 0, out.stderr
 
 
 def test_sigterm_handler_interrupts_the_command_but_kills_a_forked_worker():

@@ -98,8 +98,15 @@ def test_strokes_far_from_the_published_ones_are_warned(tmp_path, capsys):
     f.write_text("Default: {sensor: {sample_rate: 1000.0}}\n")
     assert main(["dataset", "generate", "--per-region", "1", "--out", str(tmp_path / "d"),
                  "--scenario", str(f), "--quiet"]) == 0
-    assert re.search(r"ffc-twin: warning: the dataset's strokes: a stroke lasts .* samples at "
-                     r"sensor\.sample_rate = 1000 Hz", capsys.readouterr().err)
+    assert re.search(r"ffc-twin: warning: the dataset's series have 1\d{3}-1\d{3} samples \(at "
+                     r"sensor\.sample_rate = 1000 Hz and the stroke of sensor\.surrogate\)",
+                     capsys.readouterr().err)
+    # Motion does not drive the surrogate's strokes: no warning from it (once: "337 samples"
+    # for series of 68).
+    f.write_text("Default: {motion: {insert_speed: 0.0005}}\n")
+    assert main(["dataset", "generate", "--per-region", "1", "--out", str(tmp_path / "m"),
+                 "--scenario", str(f), "--quiet"]) == 0
+    assert "warning" not in capsys.readouterr().err
     assert main(["dataset", "generate", "--per-region", "100001", "--out",
                  str(tmp_path / "e")]) == 2
 
@@ -125,7 +132,7 @@ def test_an_interrupted_overwrite_leaves_the_previous_dataset(tmp_path, monkeypa
     assert main(["dataset", "generate", "--per-region", "4", "--out", str(out), "--seed", "2",
                  "--force", "--quiet"]) == 130
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
-    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no partial folder
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no partial folder
     assert len(load_folder(out, 66)) == 21
     # Into a new folder: interrupted, it leaves nothing at all.
     assert main(["dataset", "generate", "--per-region", "4", "--out", str(tmp_path / "new"),

@@ -127,10 +127,11 @@ def test_wrong_column_count_names_file_and_line(tmp_path):
         D.load_folder(folder)
 
 
-@pytest.mark.parametrize("end", [b"\n", b"\r\n", b"\r"])
-def test_a_byte_that_is_not_utf8_names_its_line_whatever_the_line_ends(tmp_path, end):
+@pytest.mark.parametrize("end, bom", [(b"\n", b""), (b"\r\n", b""), (b"\r", b""),
+                                      (b"\n", b"\xef\xbb\xbf")])
+def test_a_byte_that_is_not_utf8_names_its_line_whatever_the_line_ends(tmp_path, end, bom):
     lines = _series_text(_rows(70)).splitlines()
-    raw = end.join(s.encode() for s in lines[:4]) + end + b"1.0 \xff 2.0" + end
+    raw = bom + end.join(s.encode() for s in lines[:4]) + end + b"1.0 \xff 2.0" + end
     (tmp_path / "u.txt").write_bytes(raw)
     with pytest.raises(D.DataError, match=r"u\.txt:5: not UTF-8 text"):
         D.load_series_file(tmp_path / "u.txt")

@@ -101,7 +101,7 @@ def test_matrix_study_outputs_and_json(tmp_path, capsys):
     (["--trials", "0"], "--trials 0: must be >= 1"),
     (["--trials", "-3"], "--trials -3: must be >= 1"),
     (["--workers", "0"], "--workers 0: must be 1..1024"),
-    (["--workers", "100000"], "--workers 100000: must be 1..1024"),
+    (["--workers", "100000"], "--workers 100000: must be 1..1024 with --backend process"),
     (["--offset-range", "-5", "1"], "outside the workspace"),
     (["--offset-range", "1", "-1"], "lo <= hi"),
     (["--sensor", "bank:/nonexistent/bank", "--model", "/nonexistent/model"],

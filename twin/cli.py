@@ -127,14 +127,18 @@ class _Interrupts:
     Terminated, except while a module is being imported: an exception raised inside a
     compiled module's initialisation (pydrake, torch: pybind11) comes out as ImportError — a
     traceback and exit 1 for a Ctrl-C in a command's first second — or is swallowed by a
-    library's optional-import guard (a SIGTERM once lost). There the signal is held and raised
-    by a SIGALRM retry once the import is done (every 50 ms)."""
+    library's optional-import guard (a SIGTERM once lost). There the first signal is held and
+    re-sent (raise_signal: whatever mask and handler are in place by then, e.g. a block that
+    holds interrupts, apply) by a SIGALRM retry once the import is done, every 50 ms; a second
+    one while it is held is raised at once (an import that hangs can still be stopped), and
+    `escalated` says so for the ImportError it may become."""
 
     RETRY_S = 0.05
 
     def __init__(self, pid: int):
         self.pid = pid
         self.pending = None
+        self.escalated = None
 
     def handle(self, signum, frame):
         import os
@@ -146,8 +150,13 @@ class _Interrupts:
             signal.signal(signum, signal.SIG_DFL)
             os.kill(os.getpid(), signum)
             return
+        if self.pending is not None:  # asked twice: now, whatever it interrupts
+            self.pending, self.escalated = None, signum
+            self._raise(signum)
         if _in_import(frame):
-            self.pending = signum if self.pending is None else self.pending
+            self.pending = signum
+            if signal.getsignal(signal.SIGALRM) != self.retry:
+                signal.signal(signal.SIGALRM, self.retry)
             signal.setitimer(signal.ITIMER_REAL, self.RETRY_S)
             return
         self._raise(signum)
@@ -161,7 +170,7 @@ class _Interrupts:
             signal.setitimer(signal.ITIMER_REAL, self.RETRY_S)
             return
         held, self.pending = self.pending, None
-        self._raise(held)
+        signal.raise_signal(held)
 
     @staticmethod
     def _raise(signum):
@@ -186,23 +195,40 @@ def main(argv=None) -> int:
 
     parser = build_parser()
     args = parser.parse_args(argv)
+    global _ACTIVE
     previous, warnings.showwarning = warnings.showwarning, _show_warning
-    saved = {}
+    saved, interrupts = {}, None
     if threading.current_thread() is threading.main_thread():
-        interrupts = _Interrupts(os.getpid())
+        interrupts = _ACTIVE = _Interrupts(os.getpid())
         saved[signal.SIGALRM] = signal.signal(signal.SIGALRM, interrupts.retry)
         saved[signal.SIGTERM] = signal.signal(signal.SIGTERM, interrupts.handle)
         # Ctrl-C only where Python would raise it (not inherited as ignored: nohup, `cmd &`)
         if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
             saved[signal.SIGINT] = signal.signal(signal.SIGINT, interrupts.handle)
     try:
-        return _run(args)
+        rc = _run(args)
     finally:
         warnings.showwarning = previous
         if saved:
             signal.setitimer(signal.ITIMER_REAL, 0)
         for signum, handler in saved.items():
             signal.signal(signum, handler)
+        _ACTIVE = None
+    if interrupts is not None and interrupts.pending is not None:
+        # held during an import the command finished before the retry came: still its end
+        return _interrupted(interrupts.pending == signal.SIGTERM)
+    return rc
+
+
+_ACTIVE = None  # the running command's _Interrupts (main thread), for _run
+
+
+def _interrupted(terminated: bool) -> int:
+    if terminated:
+        print("ffc-twin: terminated (SIGTERM)", file=sys.stderr)
+        return 143
+    print("ffc-twin: interrupted", file=sys.stderr)
+    return 130
 
 
 def _run(args) -> int:
@@ -213,12 +239,14 @@ def _run(args) -> int:
         return 2
     except KeyboardInterrupt as e:
         # An episode re-raises the interrupt that ended it with `terminated` set.
-        if isinstance(e, Terminated) or getattr(e, "terminated", False):
-            print("ffc-twin: terminated (SIGTERM)", file=sys.stderr)
-            return 143
-        print("ffc-twin: interrupted", file=sys.stderr)
-        return 130
+        return _interrupted(isinstance(e, Terminated) or getattr(e, "terminated", False))
     except Exception as e:
+        import signal
+
+        if isinstance(e, ImportError) and _ACTIVE is not None and _ACTIVE.escalated:
+            # a second Ctrl-C/SIGTERM stopped an import (pybind11 reports it as ImportError);
+            # _user_errors() would import the half-loaded module again
+            return _interrupted(_ACTIVE.escalated == signal.SIGTERM)
         if isinstance(e, _user_errors()):
             print(f"ffc-twin: error: {e}", file=sys.stderr)
             return 2

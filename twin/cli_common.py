@@ -107,16 +107,19 @@ def _unwritable(text: str, folder: bool) -> str:
     read-only mount, /proc or a folder without write permission once failed only after the
     work, with a traceback and the results lost."""
     import os
+    import stat
     import tempfile
     from pathlib import Path
 
     path = Path(text)
     if not folder and path.exists():
-        try:
-            with open(path, "r+b"):
-                pass
-        except OSError as e:
-            return f"{text}: cannot write it ({e.strerror or e})"
+        # A regular file only: opening a FIFO would wake its reader with an end of file, and a
+        # terminal or /dev/stdout is the user's to give. O_WRONLY without O_TRUNC: unchanged.
+        if stat.S_ISREG(path.stat().st_mode):
+            try:
+                os.close(os.open(path, os.O_WRONLY))
+            except OSError as e:
+                return f"{text}: cannot write it ({e.strerror or e})"
         return ""
     where = path if path.is_dir() else next((q for q in path.parents if q.exists()), Path("."))
     try:

@@ -42,17 +42,33 @@ def add_arguments(parser):
 MAX_PER_REGION = 100_000
 
 
-def _warn_stroke_fit(scenario) -> None:
-    """The checks `simulate` applies to a scenario's strokes, as warnings: a dataset may be
-    meant for a model of another length, but series far from the published 58-75 samples (a
-    1000 Hz sensor: ~1500) or clipped by sensor.saturation should not pass unremarked."""
+def _warn_stroke_fit(scenario, engine: str, lengths) -> None:
+    """Series far from the published strokes, as warnings (a dataset may be meant for a model
+    of another length, but a 1000 Hz sensor's ~1500 samples, or strokes clipped by
+    sensor.saturation, should not pass unremarked as `simulate` warns of them). The lengths
+    are the generated ones: the surrogate engine's stroke comes from sensor.surrogate, the
+    physics engine's from motion, and both run at sensor.sample_rate."""
     import warnings
 
-    from twin.scenario_fit import ScenarioFitWarning, stroke_fit
+    from twin.scenario_fit import (
+        PUBLISHED_PEAK_COUNTS,
+        PUBLISHED_STROKE_SAMPLES,
+        ScenarioFitWarning,
+    )
 
-    errors, notes = stroke_fit(scenario, scenario.perception.length)
-    for why in errors + notes:
-        warnings.warn(f"the dataset's strokes: {why}", ScenarioFitWarning, stacklevel=2)
+    lo, hi = PUBLISHED_STROKE_SAMPLES
+    few, many = int(min(lengths)), int(max(lengths))
+    fields = "sensor.surrogate" if engine == "surrogate" else "motion"
+    if few < lo or many > hi:
+        warnings.warn(f"the dataset's series have {few}-{many} samples (at sensor.sample_rate "
+                      f"= {scenario.sensor.sample_rate:g} Hz and the stroke of {fields}); the "
+                      f"published strokes have {lo}-{hi}, and the shipped models read the "
+                      f"first {scenario.perception.length}", ScenarioFitWarning, stacklevel=2)
+    if scenario.sensor.saturation < PUBLISHED_PEAK_COUNTS:
+        warnings.warn(f"sensor.saturation = {scenario.sensor.saturation:g} counts is below the "
+                      f"largest published reading ({PUBLISHED_PEAK_COUNTS:g}): the dataset's "
+                      "strokes clip where the recorded sensor did not", ScenarioFitWarning,
+                      stacklevel=2)
 
 
 def _written_by_us(folder) -> bool:
@@ -90,7 +106,6 @@ def run(args) -> int:
     if not 1 <= args.workers <= MAX_WORKERS:
         raise CliError(f"--workers must be 1..{MAX_WORKERS}, got {args.workers}")
     scenario = load_scenario_from_args(args)
-    _warn_stroke_fit(scenario)
     seed = scenario.random_seed if args.seed is None else args.seed
     if seed < 0:
         raise CliError(f"--seed must be >= 0, got {seed}")
@@ -115,16 +130,18 @@ def run(args) -> int:
     D.write_dataset(out, results, scenario, seed, args.engine, overwrite=args.force)
     wall = time.perf_counter() - t0
     lengths = np.array([len(r[3]) for r in results])
+    _warn_stroke_fit(scenario, args.engine, lengths)
+    workers = min(args.workers, len(results))  # the pool starts no more than there are series
     n = scenario.regions.n
     counts = {lab: sum(1 for r in results if r[1] == lab) for lab in range(-n, n + 1)}
     summary = {"out": str(out), "series": len(results), "per_region": counts, "seed": seed,
-               "engine": args.engine, "workers": args.workers,
+               "engine": args.engine, "workers": workers,
                "length_min": int(lengths.min()), "length_max": int(lengths.max()),
                "wall_s": round(wall, 3)}
     if not args.json:
         print(f"wrote {len(results)} series ({args.per_region} per region, labels {-n}..{n}) "
               f"to {out} in {wall:.1f} s; lengths {lengths.min()}–{lengths.max()} samples; "
-              f"engine {args.engine}, seed {seed}, {args.workers} worker(s)")
+              f"engine {args.engine}, seed {seed}, {workers} worker(s)")
     else:
         emit_json(summary)
     return 0

@@ -197,12 +197,10 @@ def _link_in_use(link: Path, own_pty: str) -> str:
         pid, serial = int(owner["pid"]), str(owner["serial"])
     except (OSError, ValueError, KeyError, TypeError):
         owner = None
-    if owner is not None:
-        if serial == target and _pid_alive(pid):
-            return f"the sensor of the emulator with pid {pid}"
-        return ""
-    # No record (made by hand, or by an older ffc-twin): live only if it leads to a pty that is
-    # open and not our own.
+    if owner is not None and serial == target:
+        return f"the sensor of the emulator with pid {pid}" if _pid_alive(pid) else ""
+    # No record of this link (made by hand, by an older ffc-twin, or after the record's
+    # emulator was gone): live only if it leads to a pty that is open and not our own.
     if not link.exists() or os.path.realpath(link) == os.path.realpath(own_pty):
         return ""
     return ("a live device, and no record of an emulator that made it: if no emulator runs, "
@@ -276,8 +274,12 @@ class Emulator:
                     link.unlink()  # a dead emulator's link
                 try:
                     link.symlink_to(self.serial_path)
-                    _owner_file(link).write_text(json.dumps({"pid": os.getpid(),
-                                                             "serial": self.serial_path}))
+                    try:
+                        _owner_file(link).write_text(json.dumps({"pid": os.getpid(),
+                                                                 "serial": self.serial_path}))
+                    except OSError:
+                        link.unlink()  # no link without its record (it would look foreign)
+                        raise
                 except OSError as e:
                     raise EmulatorError(f"--serial-link / hardware.sensor_device {link}: cannot "
                                         f"make the link ({e.strerror})") from None
@@ -637,8 +639,10 @@ def install_signal_handlers(emulator: Emulator):
 
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
-    # The terminal it runs in closed: end as on Ctrl-C (the link and its owner record removed).
-    signal.signal(signal.SIGHUP, stop)
+    # The terminal it runs in closed: end as on Ctrl-C (the link and its owner record removed);
+    # not under nohup, which runs it with SIGHUP ignored to outlive the terminal.
+    if signal.getsignal(signal.SIGHUP) is not signal.SIG_IGN:
+        signal.signal(signal.SIGHUP, stop)
 
 
 class EmulatorProcess:

@@ -432,10 +432,8 @@ def ValidateScenario(s: Scenario) -> None:
     _check(m.boundary in BOUNDARIES, "memory.boundary", m.boundary,
            f"must be one of {', '.join(BOUNDARIES)}")
     _check(s.study.trials >= 1, "study.trials", s.study.trials, "must be >= 1")
-    from twin.parallel import MAX_WORKERS
-
-    _check(1 <= s.study.workers <= MAX_WORKERS, "study.workers", s.study.workers,
-           f"must be 1..{MAX_WORKERS}")
+    # (no upper bound here: `ffc-twin study` bounds local processes, a Ray cluster may run more)
+    _check(s.study.workers >= 1, "study.workers", s.study.workers, "must be >= 1")
     _check(math.isfinite(s.study.offset_margin_mm) and s.study.offset_margin_mm >= 0,
            "study.offset_margin_mm", s.study.offset_margin_mm, "must be a finite number >= 0")
     rng = s.study.offset_range_mm
