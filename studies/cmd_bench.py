@@ -27,7 +27,7 @@ def _run_one(name, argv):
 
     available = {m.name for m in pkgutil.iter_modules(pkg.__path__)}
     if name not in available:
-        raise CliError(f"benchmark `{name}` is not implemented yet")
+        raise CliError(f"unknown benchmark `{name}` (known: {', '.join(sorted(available))})")
     module = importlib.import_module(f"studies.bench.{name}")
     return module.main(list(argv))
 

@@ -31,20 +31,10 @@ def test_each_subcommand_has_help(words):
     assert "usage:" in r.stdout
 
 
-def test_unimplemented_subcommand_exits_2(monkeypatch, capsys):
-    import twin.cli as cli
-
-    monkeypatch.setattr(cli, "COMMANDS", [(("ghost",), "twin.no_such_module", "x")])
-    assert main(["ghost"]) == 2
-    assert "not implemented yet" in capsys.readouterr().err
-
-
 def test_scenario_options_on_scenario_commands():
     parser = build_parser()
     for words in (["simulate"], ["study"]):
         sub = parser._subparsers._group_actions[0].choices[words[0]]
-        if any(a.dest == "rest" for a in sub._actions):
-            continue  # not built yet: exits 2 "not implemented yet"
         opts = {o for a in sub._actions for o in a.option_strings}
         assert "--scenario" in opts and "--scenario-name" in opts
 

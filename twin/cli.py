@@ -2,8 +2,7 @@
 
 Subcommands are registered from a table: each row names a module that defines
 `add_arguments(parser)` and `run(args) -> int`. The modules keep heavy imports (pydrake, torch)
-inside `run`, so `ffc-twin --help` stays fast. A row whose module does not exist yet is still
-listed; running it exits 2 with "not implemented yet" instead of pretending.
+inside `run`, so `ffc-twin --help` stays fast.
 """
 
 import argparse
@@ -45,23 +44,6 @@ GROUP_HELP = {
 }
 
 
-def _load(module_name):
-    try:
-        return importlib.import_module(module_name)
-    except ModuleNotFoundError as e:
-        if e.name == module_name:
-            return None
-        raise
-
-
-def _not_implemented(words):
-    def run(args):
-        print(f"ffc-twin {' '.join(words)}: not implemented yet", file=sys.stderr)
-        return 2
-
-    return run
-
-
 def build_parser():
     parser = argparse.ArgumentParser(
         prog="ffc-twin",
@@ -82,13 +64,9 @@ def build_parser():
                 groups[words[0]] = g.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
                 groups[words[0]].required = True
             sub = groups[words[0]].add_parser(words[1], help=help_text, description=help_text)
-        module = _load(module_name)
-        if module is None:
-            sub.set_defaults(func=_not_implemented(words))
-            sub.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
-        else:
-            module.add_arguments(sub)
-            sub.set_defaults(func=module.run)
+        module = importlib.import_module(module_name)
+        module.add_arguments(sub)
+        sub.set_defaults(func=module.run)
     return parser
 
 

@@ -2,11 +2,9 @@
 
 - `edges`: find the insertable region M = [P_L, P_R] by bisection in the twin (twin/edges.py),
   print it and, with `--write FILE`, set `regions.edges_mm` of `--scenario-name` in FILE.
-- `fit`: fit the sensor/contact model to real recordings (twin/calibrate_sensor.py, the sensor
-  engineer's module); "not implemented yet" (exit 2) while that module is absent.
+- `fit`: fit the sensor/contact model to real recordings (twin/calibrate_sensor.py).
 """
 
-import importlib
 import sys
 
 from twin.cli_common import (
@@ -19,15 +17,6 @@ from twin.cli_common import (
     out_file_type,
 )
 from twin.edges import DEFAULT_TOL_MM
-
-
-def _fit_module():
-    try:
-        return importlib.import_module("twin.calibrate_sensor")
-    except ModuleNotFoundError as e:
-        if e.name == "twin.calibrate_sensor":
-            return None
-        raise
 
 
 def add_arguments(parser):
@@ -51,11 +40,9 @@ def add_arguments(parser):
     add_quiet_argument(edges)
     fit = modes.add_parser("fit", help="fit the sensor/contact model to real recordings",
                            description="Fit the sensor/contact model to real recordings.")
-    module = _fit_module()
-    if module is not None:
-        module.add_arguments(fit)
-    else:
-        fit.add_argument("rest", nargs="*", help="(not implemented yet)")
+    from twin import calibrate_sensor
+
+    calibrate_sensor.add_arguments(fit)
 
 
 def _run_edges(args) -> int:
@@ -118,8 +105,6 @@ def _run_edges(args) -> int:
 def run(args) -> int:
     if args.calibrate_mode == "edges":
         return _run_edges(args)
-    module = _fit_module()
-    if module is None:
-        print("ffc-twin calibrate fit: not implemented yet", file=sys.stderr)
-        return 2
-    return module.run(args)
+    from twin import calibrate_sensor
+
+    return calibrate_sensor.run(args)

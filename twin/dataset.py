@@ -212,13 +212,8 @@ def physics_scenario(scenario, p: StrokeParams, sensor_cfg):
 
 
 def _physics_series(scenario, offset_mm, seed):
-    try:
-        from twin import station
-    except ModuleNotFoundError as e:
-        if e.name == "twin.station":
-            raise RuntimeError("engine 'physics' needs twin/station.py (run_cycle), which is "
-                               "not in this checkout yet; use --engine surrogate") from None
-        raise
+    from twin import station
+
     result = station.run_cycle(scenario, offset_mm, seed=seed)
     series = result["series"]
     if series is None or len(series.counts) == 0:

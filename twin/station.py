@@ -836,7 +836,7 @@ def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0,
     """Build a station at `offset_mm`, run one cycle moving by `lateral_move_mm`, return results.
 
     Returns a dict:
-    - `series`: the stroke's `StrokeSeries` (tactile counts (T, 3)), None without a sensor;
+    - `series`: the stroke's `StrokeSeries` (tactile counts (T, 3));
     - `inserted`: True if the stroke inserted, False if blocked;
     - `truth`: offset_mm (at the stroke start), status, offset_end_mm, tip_depth_mm (how far the
       shallowest tip corner got below the housing top), max_force_n (max |pad force|), lateral_force_n (the lateral
@@ -850,14 +850,7 @@ def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0,
     from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
 
     t_wall = time.perf_counter()
-    try:
-        import twin.sensor  # noqa: F401
-
-        with_sensor = True
-    except ModuleNotFoundError:
-        with_sensor = False
-    station = MakeStation(scenario, offset_mm=offset_mm, seed=seed, meshcat=meshcat,
-                          with_sensor=with_sensor)
+    station = MakeStation(scenario, offset_mm=offset_mm, seed=seed, meshcat=meshcat)
     builder = DiagramBuilder()
     builder.AddSystem(station)
     cmd = builder.AddSystem(ConstantVectorSource([1.0, float(lateral_move_mm)]))
@@ -905,9 +898,7 @@ def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0,
 
     e0 = float(offsets[0]) if len(offsets) else math.nan
     peak = int(np.argmax(np.linalg.norm(wrench[:, 3:], axis=1))) if len(wrench) else 0
-    series = None
-    if with_sensor:
-        series = station.GetOutputPort(ports.TACTILE_STROKE).Eval(station_context)
+    series = station.GetOutputPort(ports.TACTILE_STROKE).Eval(station_context)
     return {
         "series": series,
         "inserted": bool(inserted > 0.5),
