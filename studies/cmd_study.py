@@ -16,6 +16,7 @@ then on the head: `ffc-twin study --backend ray --ray-address auto --workers W .
 store and report stay on the machine that runs the command; workers only return rows.
 """
 
+import math
 import sys
 import time
 import warnings
@@ -176,6 +177,8 @@ def prepare(args):
         lo, hi = offset_range(r.edges_mm, st.offset_margin_mm)
         where = f"scenario study.offset_margin_mm = {st.offset_margin_mm:g}"
     ws_lo, ws_hi = offset_range(r.edges_mm, r.n * r.width_mm)  # the statuses -n..n
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise CliError(f"{where}: the offset range [{lo:g}, {hi:g}] mm must be finite numbers")
     if not (lo <= hi):
         raise CliError(f"{where}: the offset range [{lo:g}, {hi:g}] mm needs lo <= hi")
     tol = 1e-9

@@ -130,3 +130,6 @@ def test_calibrate_cli_rejects_bad_options(capsys):
     # A bracket of 1 mm would write edges [0, 0]: refused before any stroke.
     assert main(["calibrate", "edges", "--tol-mm", "1"]) == 2
     assert "at most 0.05 mm (a tenth of regions.width_mm)" in capsys.readouterr().err
+    # A blocked probe the arm cannot reach: named as --search-mm, before any stroke.
+    assert main(["calibrate", "edges", "--search-mm", "10"]) == 2
+    assert "--search-mm: search_mm = 10: the blocked probe" in capsys.readouterr().err

@@ -104,6 +104,7 @@ def test_matrix_study_outputs_and_json(tmp_path, capsys):
     (["--workers", "100000"], "--workers 100000: must be 1..1024 with --backend process"),
     (["--offset-range", "-5", "1"], "outside the workspace"),
     (["--offset-range", "1", "-1"], "lo <= hi"),
+    (["--offset-range", "nan", "1"], "must be finite numbers"),
     (["--sensor", "bank:/nonexistent/bank", "--model", "/nonexistent/model"],
      "model folder not found: /nonexistent/model"),
     (["--sensor", "sideways"], "expected `physics` or `bank:DIR`"),

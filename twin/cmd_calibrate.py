@@ -48,7 +48,7 @@ def add_arguments(parser):
 def _run_edges(args) -> int:
     import math
 
-    from twin.edges import edges_target, find_edges, write_edges
+    from twin.edges import SearchRangeError, edges_target, find_edges, write_edges
 
     if not (math.isfinite(args.tol_mm) and args.tol_mm > 0):
         raise CliError(f"--tol-mm must be > 0, got {args.tol_mm}")
@@ -78,6 +78,8 @@ def _run_edges(args) -> int:
     try:
         result = find_edges(scenario, tol_mm=args.tol_mm, search_mm=args.search_mm,
                             verify_step_mm=args.verify_step_mm, progress=progress)
+    except SearchRangeError as e:
+        raise CliError(f"--search-mm: {e}") from None
     except RuntimeError as e:
         raise CliError(str(e)) from None
     p_l, p_r = result.edges_mm

@@ -50,6 +50,10 @@ def bisect_edge(inserts: Callable[[float], bool], inside_mm: float, outside_mm: 
     return inside_mm, outside_mm, probes
 
 
+class SearchRangeError(ValueError):
+    """`search_mm` puts the blocked probe beyond the arm's lateral workspace."""
+
+
 def find_edges(scenario, tol_mm: float = 0.01, search_mm: float = 1.5, verify_step_mm: float = 0.0,
                inserts: Callable[[float], bool] = None, progress=None) -> EdgeResult:
     """P_L and P_R (mm) of `scenario`'s station by bisection on run_cycle outcomes.
@@ -67,6 +71,13 @@ def find_edges(scenario, tol_mm: float = 0.01, search_mm: float = 1.5, verify_st
             return result["inserted"]
 
     geometric = geometric_capture_range_mm(scenario)
+    reach = scenario.arm.max_lateral_mm
+    if 0.5 * geometric + search_mm > reach:
+        raise SearchRangeError(f"search_mm = {search_mm:g}: the blocked probe at ±"
+                               f"{0.5 * geometric + search_mm:.3f} mm (half the geometric "
+                               f"capture range {geometric:.3f} mm plus search_mm) lies beyond "
+                               f"the lateral workspace ±arm.max_lateral_mm = ±{reach:g} mm; "
+                               f"at most {reach - 0.5 * geometric:.3f}")
     if not inserts(0.0):
         raise RuntimeError("the aligned stroke (offset 0 mm) does not insert: no region M to "
                            "bisect (check socket.clearance, socket.chamfer, motion.insert_depth)")

@@ -419,7 +419,8 @@ def ValidateScenario(s: Scenario) -> None:
     _check(1 <= m.max_iterations <= MAX_ITERATIONS, "memory.max_iterations", m.max_iterations,
            f"must lie in 1..{MAX_ITERATIONS} (the study's K is 10; the controller's log holds "
            "K rows)")
-    _check(m.alpha >= 0 and math.isfinite(m.alpha), "memory.alpha", m.alpha, "must be >= 0")
+    _check(m.alpha >= 0 and math.isfinite(m.alpha), "memory.alpha", m.alpha,
+           "must be a finite number >= 0")
     _check(math.isfinite(m.actuation_sigma_mm) and m.actuation_sigma_mm >= 0,
            "memory.actuation_sigma_mm", m.actuation_sigma_mm, "must be a finite number >= 0")
     lo, hi = offset_range(r.edges_mm, r.n * r.width_mm)  # the statuses -n..n
