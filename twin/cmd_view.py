@@ -290,7 +290,8 @@ def run(args) -> int:
         emit_json({"url": url, "port": meshcat.port(), "stopped": session.reason or "done",
                    "episodes": episodes, "record": args.record}
                   | ({"notes": notes} if notes else {}))
-    # Stopped from outside: the replay and the JSON are written, the exit says how (as every
-    # command: 143 = 128 + SIGTERM).
+    # Ctrl-C is how a viewer session normally ends (like Stop or --duration: 0, its replay and
+    # JSON written); stopped from outside by SIGTERM it exits 143 (= 128 + SIGTERM) as every
+    # command does, the replay and JSON written all the same.
     faulted = any(str(e["outcome"] or "").startswith("fault") for e in episodes)
     return 143 if session.reason == "SIGTERM" else 0 if saved and not faulted else 1
