@@ -84,33 +84,55 @@ def _run_from_cv(args, scenario) -> int:
 
     if args.data:
         raise CliError("--from-cv takes no --data (the confusion comes from the model's CV)")
+    if args.split != "all":
+        raise CliError(f"--from-cv takes no --split {args.split} (the confusion covers every "
+                       "series the cross-validation held out)")
     model_dir = resolve_model_dir(args.model if args.model is not None
                                   else scenario.perception.model_dir)
     info = model_dir / "training.json"
     sessions = args.from_cv == "sessions"
     field, flag = ("cv_sessions", "--cv-sessions") if sessions else ("cv", "--cv FOLDS")
+    missing = CliError(f"{info}: no cross-validation confusion in `{field}` (train with "
+                       f"{flag})")
     try:
         cv = json.loads(info.read_text())[field]
+        if not isinstance(cv, dict):
+            raise missing
         key = "ensemble_confusion" if cv.get("members", 1) > 1 else "single_confusion"
         confusion = cv[key]
+        repeats = cv.get("repeats", 1)
+        if repeats != 1:
+            # The pooled counts hold every series once per repeat: the p(z|s) counts (and the
+            # evidence memory.alpha's pseudo-counts are weighed against) must hold it once.
+            key = "ensemble_confusion_by_repeat"
+            confusion = cv[key][0]
     except FileNotFoundError:
         raise CliError(f"{info}: not found (--from-cv needs a model trained with {flag})") from None
-    except (KeyError, TypeError, json.JSONDecodeError):
-        raise CliError(f"{info}: no cross-validation confusion in `{field}` (train with "
-                       f"{flag})") from None
+    except (KeyError, IndexError, TypeError, json.JSONDecodeError):
+        raise missing from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise CliError(f"{info}: cannot read: {getattr(e, 'strerror', None) or e}") from None
+    try:
+        counts = np.asarray(confusion, dtype=float)
+        if counts.ndim != 2 or not counts.sum() > 0:
+            raise ValueError
+    except (TypeError, ValueError):
+        raise CliError(f"{info}: `{field}.{key}` is not a matrix of counts") from None
     # The accuracy of this matrix itself, pooled over series (each counts once); the mean over
     # folds (or sessions, which differ in size) is in the source line.
-    accuracy = float(np.trace(confusion) / np.sum(confusion))
+    accuracy = float(np.trace(counts) / counts.sum())
     fold_mean = cv.get("ensemble_mean", cv.get("single_mean"))
-    mean_text = ("" if fold_mean is None else
+    mean_text = ("" if isinstance(fold_mean, bool) or not isinstance(fold_mean, (int, float)) else
                  f"; mean over the {'sessions' if sessions else 'folds'} {float(fold_mean):.4f}")
+    kind = "ensemble" if cv.get("members", 1) > 1 else "single"
     if sessions:
         source = (f"leave-one-session-out cross-validation ({cv.get('folds')} sessions), "
-                  f"out-of-session {key.split('_')[0]} predictions of the training recipe"
-                  f"{mean_text}")
+                  f"out-of-session {kind} predictions of the training recipe{mean_text}")
     else:
         source = (f"{cv.get('folds')}-fold cross-validation, out-of-fold "
-                  f"{key.split('_')[0]} predictions of the training recipe{mean_text}")
+                  f"{kind} predictions of the training recipe{mean_text}")
+    if repeats != 1:
+        source += f"; the first of its {repeats} repeats (each series once)"
     try:
         # The CV is the training run's that saved these weights (training rewrites both).
         fingerprint = weights_fingerprint(model_dir)

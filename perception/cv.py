@@ -126,6 +126,8 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
     oof_fold = np.full((repeats, len(dataset)), -1, dtype=np.int64)
     conf_single = np.zeros((nc, nc), dtype=np.int64)
     conf_ens = np.zeros((nc, nc), dtype=np.int64)
+    # Per repeat: the pooled confusions above count every series once per repeat.
+    conf_ens_by_repeat = np.zeros((repeats, nc, nc), dtype=np.int64)
     # Pooled correct/total per source folder (parent of each series file), single and ensemble.
     folder = [Path(f).parent.name for f in dataset.files]
     by_folder = {name: [0, 0, 0, 0] for name in dict.fromkeys(folder)}
@@ -165,6 +167,7 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
             for p in probs:
                 conf_single += confusion_matrix(y, p.argmax(1), nc)
             conf_ens += confusion_matrix(y, ens_pred, nc)
+            conf_ens_by_repeat[r] += confusion_matrix(y, ens_pred, nc)
             for i, gi in enumerate(va):
                 cell = by_folder[folder[gi]]
                 cell[0] += int(sum(p[i].argmax() == y[i] for p in probs))
@@ -201,6 +204,9 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
         "predictions": _predictions(dataset, oof, oof_fold,
                                     [s for s, _, _ in session_splits] if by_session else None),
     }
+    if repeats > 1:
+        # p(z|s) counts must count each series once (`perception export --from-cv`).
+        report["ensemble_confusion_by_repeat"] = conf_ens_by_repeat.tolist()
     if by_session:
         # Sessions differ in size (8 to 360 series): the pooled figure weights each series once.
         report["ensemble_pooled"] = float(np.trace(conf_ens) / conf_ens.sum())

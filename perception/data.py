@@ -108,6 +108,7 @@ class Dataset:
 
     def subset(self, index) -> "Dataset":
         index = np.asarray(index, dtype=np.int64)
+        kept = {self.files[i] for i in index}
         return Dataset(
             series=self.series[index],
             labels=None if self.labels is None else self.labels[index],
@@ -115,7 +116,8 @@ class Dataset:
             lengths=self.lengths[index],
             padded=self.padded[index],
             repaired_nan=int(self.repaired[index].sum()),
-            duplicates=list(self.duplicates),
+            # only the copies of series this subset holds (a report counts them beside it)
+            duplicates=[pair for pair in self.duplicates if pair[1] in kept],
             hashes=[self.hashes[i] for i in index] if self.hashes else [],
             n=self.n,
             repaired=self.repaired[index],

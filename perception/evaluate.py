@@ -66,8 +66,7 @@ def evaluate(classifier, dataset) -> dict:
     except OutputNotFinite as e:
         files = ", ".join(dataset.files[i] for i in e.indices[:5])
         more = f" and {len(e.indices) - 5} more" if len(e.indices) > 5 else ""
-        raise DataError(f"{files}{more}: the network's output is not finite (samples far "
-                        "beyond any sensor reading)") from None
+        raise DataError(f"{files}{more}: {str(e).partition(': ')[2]}") from None
     conf = confusion_matrix(dataset.labels + n, z + n, 2 * n + 1)
     wrong = np.flatnonzero(z != dataset.labels)
     acc = float(np.trace(conf) / max(1, conf.sum()))

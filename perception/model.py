@@ -51,15 +51,42 @@ def resolve_model_dir(model_dir=None) -> Path:
 
 
 def weights_fingerprint(model_dir=None) -> str:
-    """sha256 of the folder's weights file: what ties an export of this model (its p(z|s)) to
-    the weights it describes, so a retrained folder's old export is not taken for the new's."""
+    """sha256 of the folder's weights: what ties an export of this model (its p(z|s)) to the
+    weights it describes, so a retrained folder's old export is not taken for the new's.
+
+    Taken over the content, not the file's bytes: every tensor (name, dtype, shape, data) in
+    name order and the metadata sorted by key (safetensors writes its metadata map in an order
+    that differs between processes), so the same weights saved twice give the same fingerprint.
+    The metadata holds the config and the session maps' sha256, so both are covered."""
     import hashlib
+    import json
 
     path = resolve_model_dir(model_dir) / WEIGHTS_NAME
     try:
-        return hashlib.sha256(path.read_bytes()).hexdigest()
+        raw = path.read_bytes()
     except OSError as e:
         raise ModelError(f"{path}: cannot read weights: {e.strerror or e}") from None
+    try:
+        # safetensors layout: u64 little-endian header size, JSON header, data buffer
+        size = int.from_bytes(raw[:8], "little")
+        header = json.loads(raw[8:8 + size])
+        data = memoryview(raw)[8 + size:]
+        h = hashlib.sha256()
+        h.update(json.dumps(header.pop("__metadata__", None) or {}, sort_keys=True).encode())
+        for name in sorted(header):
+            entry = header[name]
+            start, end = (int(v) for v in entry["data_offsets"])
+            h.update(json.dumps([name, entry["dtype"], entry["shape"]]).encode())
+            h.update(data[start:end])
+    except (ValueError, KeyError, TypeError, AttributeError) as e:
+        raise ModelError(f"{path}: not a safetensors file ({e})") from None
+    return h.hexdigest()
+
+
+def _text_sha256(text: str) -> str:
+    import hashlib
+
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _config_json(config: dict) -> dict:
@@ -99,20 +126,24 @@ def save_tcn(model, model_dir) -> Path:
         state = {f"member{j}.{k}": v.detach().contiguous().clone()
                  for j, m in enumerate(models) for k, v in m.state_dict().items()}
         metadata["members"] = str(len(models))
+    transitions = [getattr(m, "session_transitions", None) for m in models]
+    maps_text = None
+    if any(t is not None for t in transitions):
+        maps_text = json.dumps({"members": transitions}) + "\n"
+        # The maps are part of the model (a series of a listed session is read through them):
+        # the weights record their hash, so a folder that lost or changed them is refused.
+        metadata["session_transitions"] = _text_sha256(maps_text)
     weights = model_dir / WEIGHTS_NAME
     save_file(state, str(weights), metadata=metadata)
     models[0].config.save(model_dir / CONFIG_NAME)
     # safetensors writes its file private (0600); give it the mode the folder's other files get
     # (config.json's, made under the umask: reading the umask would set it process-wide).
     weights.chmod((model_dir / CONFIG_NAME).stat().st_mode & 0o777)
-    transitions = [getattr(m, "session_transitions", None) for m in models]
-    stale = model_dir / TRANSITIONS_NAME
-    if any(t is not None for t in transitions):
-        import json
-
-        stale.write_text(json.dumps({"members": transitions}) + "\n")
-    elif stale.exists():  # an overwritten folder must not keep another model's maps
-        stale.unlink()
+    maps = model_dir / TRANSITIONS_NAME
+    if maps_text is not None:
+        maps.write_text(maps_text)
+    elif maps.exists():  # an overwritten folder must not keep another model's maps
+        maps.unlink()
     return model_dir
 
 
@@ -209,21 +240,35 @@ def load_members(model_dir=None) -> list[Tcn]:
                              f"{model_dir / CONFIG_NAME}: {e}") from None
         model.eval()
         members.append(model)
-    _attach_transitions(model_dir, members)
+    _attach_transitions(model_dir, members, metadata.get("session_transitions"))
     return members
 
 
-def _attach_transitions(model_dir: Path, members) -> None:
-    """Give each member its session transitions from `session_transitions.json`, if any."""
+def _attach_transitions(model_dir: Path, members, recorded: str | None) -> None:
+    """Give each member its session transitions from `session_transitions.json`, if any.
+    `recorded`: the maps' sha256 the weights were saved with (None: saved without maps, or
+    before the weights recorded them)."""
     import json
 
     from perception.sessions import check_transitions
 
     path = model_dir / TRANSITIONS_NAME
-    if not path.is_file():
+    if not path.exists():
+        if recorded is not None:
+            raise ModelError(f"{path}: missing, but the weights in {model_dir / WEIGHTS_NAME} "
+                             "were trained with these session maps (without them every series "
+                             "would read on the anchor's scale): restore it or retrain")
         return
     try:
-        docs = json.loads(path.read_text())["members"]
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise ModelError(f"{path}: cannot read: {getattr(e, 'strerror', None) or e}") from None
+    if recorded is not None and _text_sha256(text) != recorded:
+        raise ModelError(f"{path}: not the session maps the weights in {model_dir / WEIGHTS_NAME} "
+                         "were saved with (edited or copied from another model): restore it "
+                         "or retrain")
+    try:
+        docs = json.loads(text)["members"]
         if not isinstance(docs, list) or len(docs) != len(members):
             raise ValueError(f"expected a list of {len(members)} member entries")
         for j, (m, doc) in enumerate(zip(members, docs, strict=True)):
@@ -362,11 +407,15 @@ class Classifier:
         bad = np.flatnonzero(~np.isfinite(probs).all(axis=1))
         if bad.size:
             # argmax would read NaN as class 0 (status -n): refuse instead.
-            x = self.prepare(series_batch)[bad]
+            from perception.data import PLAUSIBLE_COUNTS
+
+            peak = float(np.abs(self.prepare(series_batch)[bad]).max())
+            why = ("far beyond any sensor reading" if peak > PLAUSIBLE_COUNTS else
+                   "ordinary readings: the model itself is broken (a diverged training), "
+                   f"retrain {self.model_dir or 'it'}")
             raise OutputNotFinite(f"series {', '.join(str(int(i)) for i in bad[:10])}: the "
-                                  f"network's output is not finite (inputs up to "
-                                  f"{np.abs(x).max():.3g} counts, far beyond any sensor "
-                                  "reading)", bad)
+                                  f"network's output is not finite (inputs up to {peak:.3g} "
+                                  f"counts, {why})", bad)
         z = probs.argmax(axis=1).astype(np.int64) - self.n
         return z, probs
 

@@ -2,13 +2,14 @@
 
 The published recordings' labels are measured from each session's own reference edges, and the
 same label means a different force level from one session to the next (default model card:
-a session held out whole is perceived at 55-67 %). With `TrainConfig.session_transitions` the
+a session held out whole is perceived at 51-100 %, 77 % on average). With `TrainConfig.session_transitions` the
 TCN's softmax p(c|x) is trained through a learned row-stochastic matrix per recording session
 (`perception.data.session_of`): p(label | x, s) = sum_c p(c|x) T_s[c, label] (a noise-adaptation
 layer, Goldberger & Ben-Reuven 2017, one per session). The session with the most training series
 is the anchor (T = identity), so the TCN's classes are on its scale; each other session learns
 its own map. At inference the series' session picks its T; a session not trained on (or no
-session given, as in the diagram's `PerceptionSystem`) reads on the anchor's scale.
+session given: a live stroke without the scenario's `perception.session`) reads on the anchor's
+scale.
 """
 
 import collections
@@ -76,6 +77,10 @@ def check_transitions(doc, n_classes: int, where: str) -> dict:
                 or not np.allclose(a.sum(1), 1.0, atol=1e-5):
             raise ValueError(f"{where}: session {name!r}: not a {n_classes}x{n_classes} "
                              "row-stochastic matrix")
+    anchor = doc.get("anchor")
+    if not isinstance(anchor, str) or not anchor or anchor in doc["transitions"]:
+        raise ValueError(f"{where}: 'anchor' = {anchor!r}: expected the name of the session "
+                         "whose scale the TCN's classes are on (one without a map of its own)")
     return doc
 
 

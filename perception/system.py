@@ -83,8 +83,13 @@ def classify_stroke(classifier, stroke: StrokeSeries, *,
     # A live stroke names no recording session of its own: a model trained with session
     # transitions (perception/sessions.py) reads it on its anchor session's scale unless the
     # scenario names the session the setup is in.
-    z, probs = (classifier.predict([counts], sessions=[session]) if session
-                else classifier.predict([counts]))
+    from perception.model import OutputNotFinite
+
+    try:
+        z, probs = (classifier.predict([counts], sessions=[session]) if session
+                    else classifier.predict([counts]))
+    except OutputNotFinite as e:  # argmax of NaN would read as L3: no reading, a named fault
+        raise StrokeNotPerceived(f"stroke {stroke.seq}: {str(e).partition(': ')[2]}") from None
     return int(z[0]), probs[0].astype(np.float64)
 
 

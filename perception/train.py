@@ -72,6 +72,10 @@ class TrainConfig:
             bad("batch_size", "must be >= 1")
         if not self.lr > 0:
             bad("lr", "must be > 0")
+        # The weights are float32: a step or decay beyond its range is no learning rate.
+        for f in ("lr", "weight_decay"):
+            if getattr(self, f) > 1e6:
+                bad(f, "must be <= 1e6 (the weights are float32)")
         if self.weight_decay < 0:
             bad("weight_decay", "must be >= 0")
         if self.patience < 1:
@@ -162,6 +166,9 @@ def _evaluate(model: Tcn, x: torch.Tensor, y: torch.Tensor, n_classes: int, laye
     model.eval()
     with torch.no_grad():
         logits = model(x)
+        if not torch.isfinite(logits).all():
+            # finite weights can still overflow (a last optimiser step too large): not a model
+            return math.nan, math.nan, math.nan, None
         if layer is not None:
             log_q = layer.log_probs(logits, layer.index(sessions))
             loss = nn.functional.nll_loss(log_q, y).item()
@@ -265,6 +272,10 @@ def train(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig | None =
         scored = model if ema is None else ema.module
         val_loss, val_acc, val_f1, conf = _evaluate(scored, x_val, y_val, tcn_config.n_classes,
                                                     layer, valid_sessions)
+        if conf is None or (len(x_val) and not math.isfinite(val_loss)):
+            raise TrainingDiverged(f"training diverged at epoch {epoch}: the network's output on "
+                                   "the validation series is not finite (lower --lr, check the "
+                                   "data); nothing was saved")
         rec = EpochRecord(epoch, loss_sum / total, correct / total, val_loss, val_acc, val_f1,
                           time.perf_counter() - te)
         history.append(rec)
@@ -286,6 +297,11 @@ def train(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig | None =
     _, best_epoch, state, conf, transitions = best
     model.load_state_dict(state)
     model.eval()
+    with torch.no_grad():
+        if not torch.isfinite(model(torch.from_numpy(x_train))).all():
+            raise TrainingDiverged(f"training diverged by epoch {best_epoch}: the kept weights "
+                                   "give a non-finite output on training series (lower --lr); "
+                                   "nothing was saved")
     if transitions is not None:  # the layer of the kept epoch, carried with the TCN
         model.session_transitions = transitions
     return TrainResult(model=model, history=history, best_epoch=best_epoch, val_confusion=conf,
@@ -341,6 +357,7 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     from perception.evaluate import per_class_accuracy, status_names
     from perception.model import save_tcn
     from perception.tcn import count_parameters
+    from twin.cli_common import strict_json
 
     out = Path(out)
     models = result.models
@@ -361,7 +378,7 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     val_f1 = macro_f1(conf)
     member_acc = [float(np.trace(mr.val_confusion) / mr.val_confusion.sum())
                   for mr in member_results]
-    (out / "validation_confusion.json").write_text(json.dumps({
+    (out / "validation_confusion.json").write_text(strict_json({
         "statuses": list(range(-n, n + 1)),
         "confusion": conf.tolist(),
         "per_class_accuracy": [float(v) for v in per_class],
@@ -370,7 +387,7 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
         "member_accuracy": member_acc,
         "n": int(conf.sum()),
         "best_epoch": result.best_epoch,
-    }, indent=1) + "\n")
+    }, indent=1) + "\n")  # a class with no validation series: accuracy null
 
     def side(ds):
         return [{"file": _portable(f), "label": int(lbl), "sha1": h}
@@ -419,13 +436,14 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
             prediction_files.append(csv_name)
     if pseudo is not None:
         summary["self_training"] = pseudo
-    (out / "training.json").write_text(json.dumps(summary, indent=1) + "\n")
+    (out / "training.json").write_text(strict_json(summary, indent=1) + "\n")
     names = status_names(n)
     counts_train = train_set.class_counts()
     counts_val = valid_set.class_counts()
     rows = "\n".join(
         f"| {s:+d} ({names[i]}) | {counts_train[i]} | {counts_val[i]} | "
-        f"{int(conf[i, i])}/{int(conf[i].sum())} = {100 * per_class[i]:.2f} % |"
+        + (f"{int(conf[i, i])}/{int(conf[i].sum())} = {100 * per_class[i]:.2f} % |"
+           if conf[i].sum() else "none held out |")
         for i, s in enumerate(range(-n, n + 1)))
     conf_rows = "\n".join(f"| {names[i]} | " + " | ".join(str(v) for v in conf[i]) + " |"
                           for i in range(2 * n + 1))
@@ -462,8 +480,9 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
                                                   *transitions["transitions"]]))
             + f"); the TCN's classes are on the scale of `{transitions['anchor']}` (the anchor, "
             "identity), and a series of a listed session is reported in that session's labels "
-            "(`session_transitions.json`). Strokes of other sessions, and live strokes, read "
-            "on the anchor's scale.\n")
+            "(`session_transitions.json`). Strokes of other sessions, and live strokes unless "
+            "the scenario names their session (`perception.session`), read on the anchor's "
+            "scale.\n")
     pseudo_line = ""
     if pseudo is not None:
         pseudo_line = (

@@ -205,6 +205,8 @@ def test_duplicates_across_folders_kept_once(tmp_path):
     assert len(ds) == 3
     assert [p.split("/")[-1] for p in ds.files] == ["a.txt", "b.txt", "y.txt"]
     assert len(ds.duplicates) == 1 and ds.duplicates[0][0].endswith("x.txt")
+    # A subset reports only the copies of series it holds (a.txt's, not b.txt/y.txt's).
+    assert ds.subset([0]).duplicates == ds.duplicates and ds.subset([1, 2]).duplicates == []
     f3 = _folder(tmp_path, {"z.txt": same}, ["z.txt -1"], name="three")
     with pytest.raises(D.DataError, match=r"z\.txt: identical to .*a\.txt but labelled -1"):
         D.load_folders([f1, f3])

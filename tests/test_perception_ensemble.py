@@ -193,9 +193,20 @@ def test_cross_validate_reports_members_and_ensemble():
 
     assert len(misread(rep)) == len(y) - np.trace(conf)
     json.dumps(rep)
+    assert "ensemble_confusion_by_repeat" not in rep  # one repeat: the pooled counts are it
     with pytest.raises(ValueError, match="select"):
         cross_validate(ds, TcnConfig(**SMALL), TrainConfig(select="best"), folds=3)
     assert member_seed(1, 0) != member_seed(1, 1) != member_seed(1, 0, fold=1)
+
+
+def test_repeated_cross_validation_keeps_each_repeats_confusion():
+    torch.set_num_threads(1)
+    x, y = _toy(n_per_class=4)
+    cfg = TrainConfig(epochs=3, lr=1e-2, batch_size=16, seed=1, select="last")
+    rep = cross_validate(_dataset(x, y), TcnConfig(**SMALL), cfg, folds=2, repeats=2, members=1)
+    by_repeat = np.array(rep["ensemble_confusion_by_repeat"])
+    assert by_repeat.shape == (2, 7, 7) and (by_repeat.sum(axis=(1, 2)) == len(y)).all()
+    assert by_repeat.sum(axis=0).tolist() == rep["ensemble_confusion"]
 
 
 def test_cli_train_ensemble_with_cv(tmp_path, capsys):

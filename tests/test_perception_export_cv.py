@@ -46,6 +46,46 @@ def test_from_cv_refuses_data_and_models_without_cv(tmp_path, capsys):
     m2 = _model_with_cv(tmp_path, [[1] * 7] * 7)
     assert main(["perception", "export", "--from-cv", "--model", str(m2), "--data", str(tmp_path),
                  "--out", str(tmp_path / "y.json")]) == 2
+    assert "--from-cv takes no --data" in capsys.readouterr().err
+    # --split would be silently ignored: the confusion covers every series held out.
+    assert main(["perception", "export", "--from-cv", "--model", str(m2), "--split",
+                 "validation", "--out", str(tmp_path / "y.json")]) == 2
+    assert "--from-cv takes no --split validation" in capsys.readouterr().err
+    # A hand-edited training.json: named, no traceback.
+    for cv, why in ((None, "no cross-validation confusion in `cv`"),
+                    ([], "no cross-validation confusion in `cv`"),
+                    ({"members": 1, "single_confusion": [["a"] * 7] * 7},
+                     "`cv.single_confusion` is not a matrix of counts"),
+                    ({"members": 1, "single_confusion": [[0] * 7] * 7},
+                     "`cv.single_confusion` is not a matrix of counts")):
+        (m2 / "training.json").write_text(json.dumps({"cv": cv}))
+        assert main(["perception", "export", "--from-cv", "--model", str(m2), "--out",
+                     str(tmp_path / "y.json")]) == 2, cv
+        assert why in capsys.readouterr().err, cv
+    assert not (tmp_path / "y.json").exists()
+
+
+def test_from_cv_counts_each_series_once_over_repeats(tmp_path, capsys):
+    # --cv-repeats R pools every series R times; p(z|s) counts (the evidence memory.alpha's
+    # pseudo-counts are weighed against) must hold each once: the first repeat's.
+    first = [[8 if i == j else (1 if j == i + 1 else 0) for j in range(7)] for i in range(7)]
+    second = [[9 if i == j else 0 for j in range(7)] for i in range(7)]
+    pooled = [[a + b for a, b in zip(r1, r2, strict=True)]
+              for r1, r2 in zip(first, second, strict=True)]
+    m = _model_with_cv(tmp_path, pooled)
+    info = json.loads((m / "training.json").read_text())
+    info["cv"]["repeats"] = 2
+    (m / "training.json").write_text(json.dumps(info))
+    out = tmp_path / "r.json"
+    args = ["perception", "export", "--from-cv", "--model", str(m), "--out", str(out)]
+    assert main(args) == 2  # no per-repeat confusion recorded: not guessed
+    assert "no cross-validation confusion in `cv`" in capsys.readouterr().err
+    info["cv"]["ensemble_confusion_by_repeat"] = [first, second]
+    (m / "training.json").write_text(json.dumps(info))
+    assert main(args) == 0
+    doc = json.loads(out.read_text())
+    assert doc["counts"] == first and doc["n_series"] == sum(map(sum, first))
+    assert "the first of its 2 repeats" in doc["source"]
 
 
 def test_export_without_data_or_cv_is_an_error(tmp_path, capsys):

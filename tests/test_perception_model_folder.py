@@ -195,3 +195,47 @@ def test_retraining_over_a_model_folder(tmp_path, capsys):
     assert "had no generated part to update" in stdout and "MODEL_CARD.previous.md" in stdout
     assert (out / "MODEL_CARD.previous.md").read_text().endswith("replaced on 240624.\n")
     assert "<!-- written by `ffc-twin perception train`" in (out / "MODEL_CARD.md").read_text()
+
+
+def _rewrite_header(path, edit):
+    """Rewrite a safetensors file's JSON header through `edit(header) -> header` (data kept)."""
+    raw = path.read_bytes()
+    size = int.from_bytes(raw[:8], "little")
+    header = edit(json.loads(raw[8:8 + size]))
+    text = json.dumps(header).encode()
+    text += b" " * (-len(text) % 8)  # the format pads the header to 8 bytes
+    path.write_bytes(len(text).to_bytes(8, "little") + text + raw[8 + size:])
+
+
+def test_the_fingerprint_is_of_the_content_not_the_bytes(tmp_path):
+    # safetensors writes its metadata map in an order that differs between processes: the
+    # same weights saved twice must keep one fingerprint (an export stays the model's).
+    folder = _model(tmp_path)
+    weights = folder / "model.safetensors"
+    fp = weights_fingerprint(folder)
+    before = weights.read_bytes()
+
+    def reorder(h):
+        h["__metadata__"] = dict(reversed(list(h["__metadata__"].items())))
+        return {k: h[k] for k in reversed(list(h))}
+
+    _rewrite_header(weights, reorder)
+    assert weights.read_bytes() != before
+    assert weights_fingerprint(folder) == fp
+    load_members(folder)
+    # ... but any tensor value or metadata value is part of it.
+    raw = bytearray(weights.read_bytes())
+    raw[-1] ^= 1
+    weights.write_bytes(bytes(raw))
+    assert weights_fingerprint(folder) != fp
+    weights.write_bytes(before)
+
+    def other_meta(h):
+        h["__metadata__"]["format"] = "pt2"
+        return h
+
+    _rewrite_header(weights, other_meta)
+    assert weights_fingerprint(folder) != fp
+    weights.write_bytes(b"not a safetensors file")
+    with pytest.raises(ModelError, match="model.safetensors: not a safetensors file"):
+        weights_fingerprint(folder)

@@ -86,10 +86,40 @@ def test_bad_transitions_file_and_options(tmp_path):
                                                       session_transitions=True))
     save_tcn(res.model, tmp_path / "m")
     f = tmp_path / "m" / TRANSITIONS_NAME
-    doc = json.loads(f.read_text())
+    saved = f.read_text()
+    # The maps are part of the model: the weights record them, so a folder that lost them
+    # (every series would silently read on the anchor's scale) or changed them is refused.
+    f.unlink()
+    with pytest.raises(ModelError, match="session_transitions.json: missing, but the weights "
+                                         ".*were trained with these session maps"):
+        load_model(tmp_path / "m")
+    f.mkdir()
+    with pytest.raises(ModelError, match="session_transitions.json: cannot read"):
+        load_model(tmp_path / "m")
+    f.rmdir()
+    doc = json.loads(saved)
     doc["members"][0]["transitions"]["240602"][0][0] = 5.0
     f.write_text(json.dumps(doc))
+    with pytest.raises(ModelError, match="session_transitions.json: not the session maps the "
+                                         "weights .* were saved with"):
+        load_model(tmp_path / "m")
+    f.write_text(saved)
+    load_model(tmp_path / "m")
+    # Weights saved before they recorded their maps: the file itself is checked.
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    w = str(tmp_path / "m" / "model.safetensors")
+    with safe_open(w, framework="pt") as g:
+        meta = {k: v for k, v in g.metadata().items() if k != "session_transitions"}
+    save_file(load_file(w), w, metadata=meta)
+    f.write_text(json.dumps(doc))
     with pytest.raises(ModelError, match="session_transitions.json.*240602.*row-stochastic"):
+        load_model(tmp_path / "m")
+    no_anchor = json.loads(saved)
+    del no_anchor["members"][0]["anchor"]
+    f.write_text(json.dumps(no_anchor))
+    with pytest.raises(ModelError, match="session_transitions.json: member 0: 'anchor' = None"):
         load_model(tmp_path / "m")
     f.write_text("{not json")
     with pytest.raises(ModelError, match="session_transitions.json"):

@@ -14,6 +14,7 @@ from perception.system import (  # noqa: E402
     PERCEPTION_PROBABILITIES,
     PERCEPTION_STATUS,
     PerceptionSystem,
+    StrokeNotPerceived,
     classify_stroke,
 )
 from perception.tcn import Tcn, TcnConfig  # noqa: E402
@@ -144,8 +145,17 @@ def test_a_network_output_that_is_not_finite_is_refused(classifier):
     huge = np.full((66, 3), 3e38)  # a float32 number, overflows inside the network
     with pytest.raises(ValueError, match=r"series 0: the network's output is not finite"):
         classifier.predict(huge)
-    with pytest.raises(ValueError, match="not finite"):
+    # A named fault of the stroke (a simulated episode ends with it), not a traceback.
+    with pytest.raises(StrokeNotPerceived, match="stroke 4: the network's output is not finite "
+                                                 ".*far beyond any sensor reading"):
         classify_stroke(classifier, StrokeSeries(seq=4, counts=huge))
+    # Ordinary readings through a broken (diverged) model: the model is named, not the data.
+    broken = _random_tcn()
+    with torch.no_grad():
+        for w in broken.parameters():
+            w.fill_(1e20)
+    with pytest.raises(StrokeNotPerceived, match="ordinary readings: the model itself is broken"):
+        classify_stroke(Classifier(broken), StrokeSeries(seq=5, counts=np.full((66, 3), 50.0)))
 
 
 def test_bad_poll_period(classifier):

@@ -92,7 +92,29 @@ def test_save_load_round_trip_identical_outputs(toy_result, tmp_path):
     assert np.array_equal(z1, z2) and np.array_equal(p1, p2)
 
 
-@pytest.mark.parametrize("field,value", [("lr", float("inf")), ("noise_std", float("nan")),
+def test_a_last_step_that_breaks_the_network_saves_nothing(toy_result, monkeypatch):
+    # One optimiser step per epoch, and that step leaves finite weights whose output overflows:
+    # the training loss (taken before the step) is finite, the network is not a model.
+    ds, tr, va, _ = toy_result
+    from perception.train import TrainingDiverged
+
+    step = torch.optim.AdamW.step
+
+    def overflowing_step(self, *a, **kw):
+        out = step(self, *a, **kw)
+        with torch.no_grad():
+            for w in self.param_groups[0]["params"]:
+                w.fill_(1e20)  # finite weights; two layers of them overflow float32
+        return out
+
+    monkeypatch.setattr(torch.optim.AdamW, "step", overflowing_step)
+    with pytest.raises(TrainingDiverged, match="epoch 1: the network's output on the "
+                                               "validation series is not finite"):
+        train(ds.subset(tr), ds.subset(va), TcnConfig(**SMALL),
+              _fast_cfg(epochs=1, batch_size=1000, select="last"))
+
+
+@pytest.mark.parametrize("field,value", [("lr", float("inf")), ("lr", 1e39), ("noise_std", float("nan")),
                                          ("weight_decay", float("nan")), ("mixup", float("inf")),
                                          ("label_smoothing", 1.5)])
 def test_non_finite_training_options_are_refused(field, value):
@@ -105,7 +127,7 @@ def test_a_diverged_training_saves_nothing_and_nan_weights_never_load(toy_result
 
     ds, tr, va, result = toy_result
     with pytest.raises(TrainingDiverged, match="diverged at epoch"):
-        train(ds.subset(tr), ds.subset(va), TcnConfig(**SMALL), _fast_cfg(lr=1e30, epochs=3))
+        train(ds.subset(tr), ds.subset(va), TcnConfig(**SMALL), _fast_cfg(lr=1e5, epochs=3))
     import copy
 
     bad = copy.deepcopy(result.model)
@@ -212,6 +234,19 @@ def test_cli_train_evaluate_export(tmp_path, capsys):
                  "validation_confusion.json", "split.json", "MODEL_CARD.md"):
         assert (model / name).is_file(), name
     assert "--seed 3" in (model / "MODEL_CARD.md").read_text()
+    # The folder's JSON is strict (bare NaN is not JSON): a class without validation series.
+    one = D.write_folder(tmp_path / "one_r3", list(x[:48]) + [x[-1]], y[:48].tolist() + [3])
+    rc, out, err = _run_cli(["perception", "train", "--data", str(one), "--out",
+                             str(tmp_path / "m_one"), "--seed", "3", "--epochs", "1",
+                             "--select", "last", "--threads", "1", "--quiet"], capsys)
+    assert rc == 0, err
+
+    def no_nan(token):
+        raise AssertionError(f"non-standard JSON constant {token}")
+
+    for name in ("validation_confusion.json", "training.json"):
+        json.loads((tmp_path / "m_one" / name).read_text(), parse_constant=no_nan)
+    assert "none held out" in (tmp_path / "m_one" / "MODEL_CARD.md").read_text()
     rc, out, err = _run_cli(["perception", "train", "--data", str(folder), "--out", str(model)],
                             capsys)
     assert rc == 2 and "--force" in err

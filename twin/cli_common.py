@@ -224,10 +224,16 @@ def _jsonable(obj):
     return obj
 
 
+def strict_json(obj, indent=None) -> str:
+    """`obj` as strict JSON text: NaN/inf become null (bare NaN is not JSON; other readers
+    refuse it), numpy values plain numbers."""
+    return json.dumps(_jsonable(obj), allow_nan=False, indent=indent)
+
+
 def emit_json(obj, stream=None):
     """Print `obj` as one JSON line (NaN/inf become null so the line is strict JSON)."""
     stream = stream or sys.stdout
-    stream.write(json.dumps(_jsonable(obj), allow_nan=False) + "\n")
+    stream.write(strict_json(obj) + "\n")
     stream.flush()
 
 
