@@ -24,8 +24,17 @@ def _truth(policy, truth_matrix, truth_kernel):
         raise bf.FilterError(f"truth matrix shape {M.shape} differs from the policy's "
                              f"{policy.matrix.shape}")
     n = policy.n
-    if truth_kernel is not None and truth_kernel.shape != (4 * n + 1, 2 * n + 1, 2 * n + 1):
-        raise bf.FilterError(f"truth kernel shape {truth_kernel.shape} does not fit n = {n}")
+    if truth_kernel is not None:
+        T = np.asarray(truth_kernel, dtype=float)
+        if T.shape != (4 * n + 1, 2 * n + 1, 2 * n + 1):
+            raise bf.FilterError(f"truth kernel shape {T.shape} does not fit n = {n}")
+        # A row that loses mass (an unclipped kernel) has no next status to draw: normalising
+        # it would divide by zero and send the truth to -n.
+        sums = T.sum(axis=2)
+        if not np.isfinite(T).all() or (T < 0).any() or (sums <= 0).any():
+            raise bf.FilterError("truth kernel rows must be finite, non-negative and hold mass "
+                                 "(build it with transition_kernel(..., clip=True))")
+        truth_kernel = T
     return M, truth_kernel
 
 
@@ -75,7 +84,7 @@ def run_matrix_episodes(policy, s0_array, rng, truth_matrix=None, truth_kernel=N
     Keys: `outcome` (0 correct stop, 1 false stop, 2 no stop; OUTCOME_CODES), `insertions`,
     `final_status`, `stop_iteration` (-1 without a stop), `zero_mass_events`; with
     `record_iterations` also (B, K) arrays `action`, `true_status`, `perception`, `estimate`,
-    `reliability` (entries after the stop are -99 / nan).
+    `reliability` (entries after the stop are -99 / nan) and `zero_mass` (bool, False after it).
     """
     if not isinstance(rng, np.random.Generator):
         # An int seeds a Generator (numpy's convention); None would be an unseeded run.
@@ -102,6 +111,7 @@ def run_matrix_episodes(policy, s0_array, rng, truth_matrix=None, truth_kernel=N
         rec = {k: np.full((B, K), -99, dtype=np.int64)
                for k in ("action", "true_status", "perception", "estimate")}
         rec["reliability"] = np.full((B, K), np.nan)
+        rec["zero_mass"] = np.zeros((B, K), dtype=bool)
     idx = np.arange(B)
     for i in range(K):
         if idx.size == 0:
@@ -126,6 +136,7 @@ def run_matrix_episodes(policy, s0_array, rng, truth_matrix=None, truth_kernel=N
             rec["perception"][idx, i] = z
             rec["estimate"][idx, i] = s_hat
             rec["reliability"][idx, i] = gamma
+            rec["zero_mass"][idx, i] = zero
         stop_it[idx[stop]] = i
         active[idx[stop]] = False
         keep = ~stop

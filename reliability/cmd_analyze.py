@@ -266,7 +266,11 @@ def _frontier(args, st, truth, initial, gammas, alphas) -> dict:
         truth_matrix=truth, initial=initial, prune=args.prune)
     prefix = Path(args.frontier)
     prefix.parent.mkdir(parents=True, exist_ok=True)
-    csv_path, png_path = prefix.with_suffix(".csv"), prefix.with_suffix(".png")
+    # PREFIX.csv / PREFIX.png, a dot in PREFIX kept (`pre.v2` -> `pre.v2.csv`); a PREFIX given
+    # as one of the two files names both.
+    if prefix.suffix in (".csv", ".png"):
+        prefix = prefix.with_suffix("")
+    csv_path, png_path = (prefix.with_name(prefix.name + ext) for ext in (".csv", ".png"))
     analysis.write_frontier_csv(rows, csv_path)
     # The table's truth: --truth-counts, the counts at --truth-alpha, else the filter's own
     # p(z|s) at its α (as the table; the frontier's α then sweeps only the filter).

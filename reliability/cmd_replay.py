@@ -12,7 +12,7 @@ estimate.
 
 The project's own logs are read as they are: a study's `iterations.csv` (one test per variant
 and trial) and a `hil run --log` JSON-lines file (one test per episode). Both keep the run's
-own decisions (estimate, reliability, stop), and the summary counts the rows where the replay
+own decisions (estimate, reliability, stop, zero mass), and the summary counts the rows where the replay
 decides otherwise. A study's log is replayed with the memory settings the study ran with —
 p(z|s), α, γ, the iteration cap — read from the scenario stored in its `study.sqlite` beside
 the log (its p(z|s) from the store, even if the file has changed since); a hil log's episode
@@ -146,17 +146,17 @@ def _recorded(values: dict, path, lineno) -> dict:
             except (TypeError, ValueError):
                 raise CliError(f"{path}: line {lineno}: reliability = {value!r} is not a "
                                "number") from None
-        elif key == "stop" and isinstance(value, bool):
+        elif key in ("stop", "zero_mass") and isinstance(value, bool):
             out[key] = value
         else:
             v = _int(value, path, lineno, key)
-            out[key] = bool(v) if key == "stop" else v
+            out[key] = bool(v) if key in ("stop", "zero_mass") else v
     return out
 
 
 STUDY_COLUMNS = ("variant", "trial", "iteration", "action", "true_status", "perception")
 # What the recorded run itself decided, where its log keeps it (study and hil logs).
-RECORDED = ("estimate", "reliability", "stop")
+RECORDED = ("estimate", "reliability", "stop", "zero_mass")
 
 
 def is_study_header(header) -> bool:
@@ -173,6 +173,10 @@ def _csv_records(text, path):
     if header is None:
         raise CliError(f"{path}: empty file (expected a header {','.join(IN_COLUMNS)})")
     header = [h.strip() for h in header]
+    twice = sorted({h for h in header if header.count(h) > 1})
+    if twice:
+        raise CliError(f"{path}: line 1: column(s) {twice} appear more than once in the header "
+                       "(which one holds the values?)")
     study = is_study_header(header)
     need = STUDY_COLUMNS if study else IN_COLUMNS
     missing = [c for c in need if c not in header]
@@ -326,15 +330,16 @@ def summarize(tests, order) -> dict:
                 correct += act == 0
                 false += act != 0
     # Where the log keeps the run's own decisions: do they come out again?
-    decided = {"estimate": [], "reliability": [], "stop": []}
+    decided = {"estimate": [], "reliability": [], "stop": [], "zero_mass": []}
     for r in rows:
         rec = r["recorded"]
         if "estimate" in rec and rec["estimate"] != r["estimate"]:
             decided["estimate"].append((r, rec["estimate"], r["estimate"]))
         if "reliability" in rec and not _same_reliability(rec["reliability"], r["reliability"]):
             decided["reliability"].append((r, rec["reliability"], r["reliability"]))
-        if "stop" in rec and rec["stop"] != r["stop"]:
-            decided["stop"].append((r, rec["stop"], r["stop"]))
+        for k in ("stop", "zero_mass"):
+            if k in rec and rec[k] != r[k]:
+                decided[k].append((r, rec[k], r[k]))
     known = [r for r in rows if r["actual"] is not None]
     out = {"tests": len(order), "rows": len(rows),
            "zero_mass_events": sum(r["zero_mass"] for r in rows),
@@ -561,7 +566,8 @@ def run(args) -> int:
     if s["rows_with_recorded_decisions"]:
         print(f"  recorded decisions != the implementation's ({s['rows_with_recorded_decisions']}"
               f" rows): estimate {s['estimate_mismatches']}, reliability "
-              f"{s['reliability_mismatches']}, stop {s['stop_mismatches']}")
+              f"{s['reliability_mismatches']}, stop {s['stop_mismatches']}, zero mass "
+              f"{s['zero_mass_mismatches']}")
     if "rows_with_actual" in s:
         print(f"  accuracy vs actual ({s['rows_with_actual']} rows): perception "
               f"{s['perception_accuracy']:.4f}, estimate {s['estimate_accuracy']:.4f}; stops "

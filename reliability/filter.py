@@ -74,6 +74,9 @@ def matrix_from_counts(counts, alpha: float = 0.0) -> np.ndarray:
         raise FilterError(
             f"confusion counts row {row} (true status {row - n_of(c.shape[0])}) is all zero: "
             "p(z|s) undefined (give alpha > 0 to smooth it)")
+    if alpha > 1:
+        # the same ratio divided through by alpha: alpha * (2n+1) overflows near float max
+        return (c / alpha + 1) / (sums[:, None] / alpha + c.shape[1])
     return (c + alpha) / (sums[:, None] + alpha * c.shape[1])
 
 

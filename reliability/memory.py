@@ -311,6 +311,19 @@ _EVALUATE_KEYS = {"n", "accuracy", "confusion", "repaired_nan", "statuses", "per
                   "in_training_split", "sessions_not_trained_on"}
 
 
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _no_duplicate_keys(pairs):
+    seen = {}
+    for key, value in pairs:
+        if key in seen:
+            raise _DuplicateKey(repr(key))
+        seen[key] = value
+    return seen
+
+
 def load_counts_file(path, n: int = 3):
     """(matrix_source, kind) from a `perception export` JSON or a plain (2n+1)² CSV of counts.
 
@@ -331,11 +344,18 @@ def load_counts_file(path, n: int = 3):
     size = 2 * n + 1
     if p.suffix.lower() == ".json" or text.lstrip().startswith("{"):
         try:
-            data = json.loads(text)
+            data = json.loads(text, object_pairs_hook=_no_duplicate_keys)
         except json.JSONDecodeError as e:
             raise bf.FilterError(f"{p}: line {e.lineno}: not valid JSON ({e.msg})") from None
+        except _DuplicateKey as e:
+            raise bf.FilterError(f"{p}: key {e} given twice (JSON keeps only the last: which "
+                                 "matrix was meant?)") from None
         if not isinstance(data, dict):
             raise bf.FilterError(f"{p}: expected a JSON object with 'counts' or 'probabilities'")
+        if data.get("counts") is not None and data.get("confusion") is not None and \
+                data["counts"] != data["confusion"]:
+            raise bf.FilterError(f"{p}: 'counts' and 'confusion' (the same counts under "
+                                 "`perception evaluate`'s name) disagree")
         unknown = sorted(set(data) - _EXPORT_KEYS - _EVALUATE_KEYS)
         if unknown:
             raise bf.FilterError(f"{p}: unknown key(s) {unknown} (a counts file holds "

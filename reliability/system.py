@@ -87,6 +87,8 @@ class MemorySystem(LeafSystem):
     def _DoStrokeUpdate(self, context, discrete_state):
         seq, z = (float(v) for v in self.perception_port.Eval(context))
         x = context.get_discrete_state(self._state).get_value()
+        if not math.isfinite(seq):  # NaN compares false: every stroke would pass unseen
+            raise ValueError(f"{PERCEPTION_STATUS}: stroke sequence number {seq:g} is not finite")
         if not seq > x[self._i_seq]:
             return EventStatus.DidNothing()
         if not (math.isfinite(z) and z == round(z) and abs(z) <= self._n):

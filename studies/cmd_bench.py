@@ -38,9 +38,11 @@ def run(args) -> int:
     rest = list(args.bench_args)
     head, tail = (rest[:rest.index("--")], rest[rest.index("--") + 1:]) if "--" in rest \
         else (rest, [])
-    if "--json" in head:
+    # --json is always ffc-twin's (the last stdout line), after `--` too: the modules' own
+    # --json is for `python -m studies.bench.NAME`, and not every module has one.
+    if "--json" in head + tail:
         args.json = True
-        head.remove("--json")
+        head, tail = [a for a in head if a != "--json"], [a for a in tail if a != "--json"]
     args.bench_args = head + tail
     names = BENCHES if args.name == "all" else (args.name,)
     if args.name == "all" and args.bench_args in (["--help"], ["-h"]):

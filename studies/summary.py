@@ -162,18 +162,20 @@ def false_stop_within_region(trials: dict, edges_mm, width_mm: float, n_regions:
 
 def status_weights(lo: float, hi: float, edges_mm, width_mm: float, n_regions: int):
     """P(s0 = s) for e0 ~ U[lo, hi] with clipped labels, s = -n..n (for the exact analysis)."""
-    from twin.regions import region_interval
+    from twin.regions import region_interval, status_of_offset
 
     w = np.zeros(2 * n_regions + 1)
     span = hi - lo
+    if span <= 0:
+        # One offset: its own status, by the labelling rule the trials use (an edge shared by
+        # two closed intervals belongs to one region: M's edges are insertable).
+        w[status_of_offset(lo, edges_mm, width_mm, n_regions) + n_regions] = 1.0
+        return w
     for k, s in enumerate(range(-n_regions, n_regions + 1)):
         a, b = region_interval(s, edges_mm, width_mm)
         if s == -n_regions:
             a = -math.inf
         if s == n_regions:
             b = math.inf
-        if span <= 0:
-            w[k] = 1.0 if a <= lo <= b else 0.0
-        else:
-            w[k] = max(0.0, min(b, hi) - max(a, lo)) / span
+        w[k] = max(0.0, min(b, hi) - max(a, lo)) / span
     return w / w.sum()

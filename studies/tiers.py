@@ -162,9 +162,7 @@ def columns_from_matrix(variant, unit, res) -> Columns:
         "estimate": res["estimate"][b_idx, k_idx],
         "reliability": res["reliability"][b_idx, k_idx],
         "inserted": (true_status == 0).astype(np.int64),
-        # Per-stroke zero-mass flags, where the array form carries them (else False).
-        "zero_mass": (np.asarray(res["zero_mass"])[b_idx, k_idx].astype(bool)
-                      if "zero_mass" in res else np.zeros(b_idx.size, dtype=bool)),
+        "zero_mass": np.asarray(res["zero_mass"])[b_idx, k_idx].astype(bool),
         "stop": (stop_it[b_idx] == k_idx),
     }
     names = np.array([OUTCOME_CODES[c] for c in sorted(OUTCOME_CODES)], dtype=object)

@@ -63,6 +63,10 @@ def test_bench_passes_arguments_and_json(monkeypatch, capsys):
     assert main(["bench", "reliability", "--json", "--", "--beliefs", "10"]) == 0
     assert seen == {"name": "reliability", "argv": ["--beliefs", "10"]}
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == {"figure": 1.5}
+    # --json after `--` is ours too (a module without its own --json would refuse it).
+    assert main(["bench", "study", "--", "--trials", "5", "--json"]) == 0
+    assert seen == {"name": "study", "argv": ["--trials", "5"]}
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == {"figure": 1.5}
     # `all` runs benchmarks with different options: one list for all of them is refused first
     # (it failed in the first benchmark lacking an option, after the others ran).
     seen.clear()

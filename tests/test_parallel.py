@@ -102,3 +102,56 @@ def test_a_dead_worker_is_seen_without_the_executors_help(monkeypatch):
     with pytest.raises(WorkerDied, match="process died"):
         list(stream)
     assert time.monotonic() - t0 < 10
+
+
+_ORPHAN_SCRIPT = """
+import os, sys, time
+sys.path.insert(0, {root!r})
+from twin.parallel import imap_unordered
+
+def work(x):
+    print(os.getpid(), flush=True)  # each worker names itself once it runs a task
+    time.sleep(60)
+    return x
+
+for _ in imap_unordered(work, range(2), 2):
+    pass
+"""
+
+
+@pytest.mark.skipif(not os.uname().sysname == "Linux", reason="PR_SET_PDEATHSIG is Linux's")
+def test_workers_die_with_a_parent_killed_outright(tmp_path):
+    """kill -9 of the parent (or the OOM killer) runs no cleanup: the workers must not stay
+    blocked on their pipes for ever, holding cores and the caller's stdout."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = tmp_path / "orphans.py"
+    script.write_text(_ORPHAN_SCRIPT.format(root=str(Path(__file__).resolve().parents[1])))
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    try:
+        workers = {int(proc.stdout.readline()) for _ in range(2)}
+        assert len(workers) == 2
+        proc.kill()
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 10
+        alive = set(workers)
+        while alive and time.monotonic() < deadline:
+            alive = {pid for pid in alive if _alive(pid)}
+            time.sleep(0.1)
+        assert not alive, f"workers {sorted(alive)} outlived their parent"
+    finally:
+        proc.kill()
+        for pid in workers if "workers" in locals() else ():
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+def _alive(pid: int) -> bool:
+    """A process that exists and is not a zombie (reaped by init or not yet)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError, IndexError):
+        return False

@@ -133,3 +133,11 @@ def test_a_truth_kernel_that_loses_mass_is_refused():
                          max_iterations=3, n=3)
     with pytest.raises(bf.FilterError, match="moves no mass anywhere"):
         analyze(policy, truth_kernel=k)
+    # ... and so does the Monte Carlo that analyze cross-checks (it drew the truth to -n).
+    from reliability.algorithm1 import run_matrix_episode
+
+    for run in (lambda: run_matrix_episodes(policy, np.full(10, 3), 0, truth_kernel=k),
+                lambda: run_matrix_episode(policy, 3, np.random.default_rng(0), truth_kernel=k)):
+        with pytest.raises(bf.FilterError, match="truth kernel rows must be finite, "
+                                                 "non-negative and hold mass"):
+            run()

@@ -33,6 +33,13 @@ def test_analyze_frontier(tmp_path, capsys):
     assert (tmp_path / "fr.csv").is_file() and (tmp_path / "fr.png").is_file()
     assert {r["policy"] for r in d["frontier"]["rows"]} == {"with_memory", "bayes_stop",
                                                             "without_memory"}
+    # PREFIX.csv with a dot in PREFIX (not `pre.csv`); one of the two files names both.
+    for given, base in (("run.v2", "run.v2"), ("run.v3.csv", "run.v3")):
+        assert main(["reliability", "analyze", "--max-iter", "2", "--frontier",
+                     str(tmp_path / given), "--frontier-gammas", "0.99", "--frontier-alphas",
+                     "0", "--quiet"]) == 0
+        assert (tmp_path / f"{base}.csv").is_file() and (tmp_path / f"{base}.png").is_file()
+    assert not (tmp_path / "run.csv").exists()
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -134,6 +141,8 @@ def test_replay(tmp_path, capsys):
 
 @pytest.mark.parametrize("body, message", [
     ("test,iteration,action\n", "lacks ['perception']"),
+    ("test,test,iteration,action,perception\na,b,0,0,0\n",
+     "line 1: column(s) ['test'] appear more than once"),
     ("test,iteration,action,perception\na,0,0,4\n", "line 2: perception = 4"),
     ("test,iteration,action,perception\na,0,7,0\n", "line 2: action = 7"),
     ("test,iteration,action,perception\na,1,0,0\n", "iteration = 1, expected 0"),

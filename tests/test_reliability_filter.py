@@ -26,6 +26,11 @@ def test_matrix_from_counts_rows_and_smoothing():
     Ms = bf.matrix_from_counts(bf.STUDY_COUNTS, alpha=1.0)
     assert Ms[0, 6] == pytest.approx(1 / 62) and np.all(Ms > 0)
     assert np.allclose(Ms.sum(axis=1), 1)
+    c = np.asarray(bf.STUDY_COUNTS, dtype=float)
+    assert bf.matrix_from_counts(c, alpha=2.5) == pytest.approx(
+        (c + 2.5) / (c.sum(axis=1, keepdims=True) + 2.5 * 7))
+    # A huge (finite) alpha is the uniform matrix, not an overflow to "row sums to 0".
+    assert bf.matrix_from_counts(c, alpha=1e308) == pytest.approx(np.full((7, 7), 1 / 7))
 
 
 def test_shift_is_eq1_and_drops_mass():

@@ -219,6 +219,22 @@ def test_counts_files_that_would_change_every_figure_are_refused(tmp_path, doc, 
         matrix_from_file(f)
 
 
+def test_counts_files_with_two_matrices_are_refused(tmp_path):
+    """JSON keeps the last of a key given twice, and 'counts' would win over 'confusion':
+    either would pick a matrix in silence."""
+    study, flat = json.dumps(bf.STUDY_COUNTS.tolist()), json.dumps([[5] * 7] * 7)
+    f = tmp_path / "twice.json"
+    f.write_text(f'{{"counts": {study},\n "counts": {flat}}}')
+    with pytest.raises(bf.FilterError, match=r"twice.json: key 'counts' given twice"):
+        matrix_from_file(f)
+    f.write_text(f'{{"counts": {study}, "confusion": {flat}}}')
+    with pytest.raises(bf.FilterError, match="'counts' and 'confusion' .* disagree"):
+        matrix_from_file(f)
+    f.write_text(f'{{"counts": {study}, "confusion": {study}}}')
+    np.testing.assert_allclose(matrix_from_file(f, alpha=0.0),
+                               bf.matrix_from_counts(bf.STUDY_COUNTS, 0.0))
+
+
 def test_counts_files_that_are_not_comma_separated_text_are_named(tmp_path):
     spaced = tmp_path / "spaced.csv"
     spaced.write_text("\n".join(" ".join(map(str, r)) for r in bf.STUDY_COUNTS) + "\n")

@@ -78,6 +78,15 @@ def test_system_rejects_bad_inputs():
         _drive(make_policy("with_memory", M), [(0, 5)])
     with pytest.raises(ValueError, match="action u = 9"):
         _drive(make_policy("with_memory", M), [(9, 0)])
+    # A NaN sequence number compares false with the last one: no stroke would ever be taken.
+    system = MemorySystem(make_policy("with_memory", M), period_s=PERIOD)
+    sim = Simulator(system)
+    ctx = sim.get_mutable_context()
+    system.perception_port.FixValue(ctx, [float("nan"), 0.0])
+    system.action_port.FixValue(ctx, [0.0])
+    with pytest.raises(ValueError, match="stroke sequence number nan is not finite"):
+        sim.Initialize()
+        sim.AdvanceTo(3 * PERIOD)
 
 
 def test_ports_and_initial_outputs():

@@ -66,3 +66,18 @@ def test_bench_study_reports_figures(tmp_path):
     assert fig["parallel_speedup_2w"] > 0 and fig["parallel_tier"] == "matrix tier"
     assert fig["machine_speedup_2_processes"] > 0
     assert "bank_eps_cached" not in fig  # --no-bank: skipped, said so
+
+
+def test_bench_study_times_the_setup_the_study_runs():
+    """The physics timing takes `ffc-twin study`'s model (the twin model) and p(z|s) (that
+    model's export, where one z = 0 can stop), not the study's Table counts."""
+    from perception.selection import model_dir_for, model_matrix
+    from studies.bench.study import _as_the_study_runs
+    from twin.scenario import LoadScenario
+
+    spec = _as_the_study_runs("physics", "", trials=2, unit_size=1)
+    twin = model_dir_for(LoadScenario(), "twin")
+    exported, why = model_matrix(twin)
+    assert exported is not None, why
+    assert spec.model_dir == twin
+    assert str(exported) in spec.scenario_yaml  # memory.counts_file

@@ -206,6 +206,17 @@ def test_a_study_from_one_fixed_offset_is_reported(tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["per_variant"]["with_memory"]["trials"] == 20
     assert (out / "report.html").is_file()
+    # On a region edge: the analysis starts every trial where the trials start, in M (edges
+    # are insertable), not half in M and half in R1.
+    from twin.scenario import LoadScenario
+
+    p_r = LoadScenario().regions.edges_mm[1]
+    edge = tmp_path / "edge"
+    rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 20, "--offset-range",
+                      str(p_r), str(p_r), "--out", edge, "--variants", "without_memory")
+    assert rc == 0, err
+    summary = json.loads((edge / "summary.json").read_text())
+    assert summary["initial_status_weights"] == [0, 0, 0, 1, 0, 0, 0]
 
 
 def test_physics_tier_missing_fails_clearly(tmp_path, capsys, monkeypatch):
@@ -388,3 +399,26 @@ def test_the_report_analyses_the_world_a_noisy_matrix_study_simulates(tmp_path, 
     # The memory keeps searching under noise (about two in three after 4 strokes), the
     # analysis says so, and it is not the noise-free figure.
     assert 0.6 < head["with_memory"]["analysis_no_stop"] < 0.7
+
+
+def test_a_matrix_study_records_the_strokes_whose_belief_lost_all_mass(tmp_path, capsys):
+    """The R3 row also reads L3: the filter moves +3, R3's mass is pushed past +n, and the next
+    reading contradicts what is left (zero mass). The store keeps the flag per stroke, as the
+    replay of its own log recomputes it."""
+    counts = [[50 if i == j else 0 for j in range(7)] for i in range(7)]
+    counts[6] = [10, 0, 0, 0, 0, 0, 40]
+    cfile = tmp_path / "zm.json"
+    cfile.write_text(json.dumps({"counts": counts}))
+    out = tmp_path / "zm"
+    assert main(["study", "--perception", "matrix", "--trials", "400", "--counts", str(cfile),
+                 "--offset-range", "1.7", "1.9", "--variants", "with_memory", "--out", str(out),
+                 "--quiet"]) == 0
+    capsys.readouterr()
+    db = sqlite3.connect(out / "study.sqlite")
+    stored = db.execute("SELECT SUM(zero_mass) FROM iterations").fetchone()[0]
+    db.close()
+    assert stored > 0
+    assert main(["reliability", "replay", "--log", str(out / "iterations.csv"), "--out",
+                 str(tmp_path / "r.csv"), "--json"]) == 0
+    replayed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert replayed["zero_mass_events"] == stored and replayed["zero_mass_mismatches"] == 0

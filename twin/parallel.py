@@ -12,7 +12,9 @@ SIGTERM through `twin.cli`'s handler) kills the workers at once and frees the ex
 thread, which the interpreter joins at exit (`_kill_executor`).
 
 Workers ignore SIGINT (Ctrl-C is the parent's to handle: it keeps what has finished) and keep
-SIGTERM's default, so a stopped run ends without a traceback per worker.
+SIGTERM's default, so a stopped run ends without a traceback per worker. A parent killed outright
+(`kill -9`, the OOM killer) can run no cleanup: on Linux each worker asks the kernel for SIGKILL
+when its parent dies (`PR_SET_PDEATHSIG`), so no orphan keeps a core and its pipes.
 """
 
 import multiprocessing as mp
@@ -32,8 +34,30 @@ class WorkerDied(RuntimeError):
 _INIT_ERROR = None  # per worker: what its initializer raised, re-raised by every task
 
 
-def _worker_init(initializer, initargs):
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _die_with_parent(parent: int) -> None:
+    """Have the kernel SIGKILL this process when `parent` dies (Linux; elsewhere nothing). The
+    signal follows the thread that forked us: the pool forks from the caller's thread, the one
+    that iterates `imap_unordered` until the pool is shut down."""
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # it died before the request took effect
+        os._exit(1)
+
+
+def _worker_init(initializer, initargs, parent):
     global _INIT_ERROR
+    _die_with_parent(parent)
     os.environ.setdefault("OMP_NUM_THREADS", "1")  # one thread per worker: W workers, W cores
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
@@ -65,7 +89,8 @@ def imap_unordered(fn, tasks, workers: int, *, initializer=None, initargs=(), wi
     if hasattr(tasks, "__len__"):  # fork starts every worker at the first submit
         workers = max(1, min(workers, len(tasks)))
     ex = cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"),
-                                initializer=_worker_init, initargs=(initializer, initargs))
+                                initializer=_worker_init,
+                                initargs=(initializer, initargs, os.getpid()))
     todo = iter(tasks)
     pending = set()
 

@@ -124,6 +124,21 @@ def machine_speedup(n=3_000_000) -> float:
     return min(serial) / min(parallel)
 
 
+def _as_the_study_runs(tier, model_dir, **kw):
+    """`_spec` of `tier` with the model and p(z|s) `ffc-twin study` would take: the physics
+    tier's default model is the twin model, and the memory reads the model's own export (the
+    study's Table counts need more strokes per stop, so the timing would describe longer
+    episodes than the study runs)."""
+    from perception.selection import model_dir_for, model_matrix
+    from twin.scenario import LoadScenario
+
+    if tier == "physics" and not model_dir:
+        model_dir = model_dir_for(LoadScenario(), "twin")
+    exported, _ = model_matrix(model_dir or None)
+    overrides = {"memory.counts_file": str(exported)} if exported is not None else {}
+    return _spec(tier, model_dir=model_dir, scenario_overrides=overrides, **kw)
+
+
 def _model_dir(requested, tmp):
     from perception.model import default_model_dir
 
@@ -139,6 +154,14 @@ def _model_dir(requested, tmp):
     torch.manual_seed(0)
     return str(save_tcn(Tcn(TcnConfig()), Path(tmp) / "untrained")), \
         "untrained weights of the shipped architecture (timing only)"
+
+
+def _physics_model(requested, tmp):
+    """(model_dir, how) of the physics timing: "" = the study's default, the twin model."""
+    model_dir, how = _model_dir(requested, tmp)
+    if how == "shipped default":
+        return "", "the twin model, as `ffc-twin study` takes it"
+    return model_dir, how
 
 
 def main(argv=None) -> dict:
@@ -180,8 +203,9 @@ def main(argv=None) -> dict:
             print(f"bank: {args.bank}; model: {model_dir or 'shipped default'} ({how})")
             fig["bank_model"] = how
             for cache in (True, False):
-                bspec = _spec("bank", args.bank_trials, 5000, bank_dir=str(args.bank),
-                              model_dir=model_dir, bank_cache=cache)
+                bspec = _as_the_study_runs("bank", model_dir, trials=args.bank_trials,
+                                           unit_size=5000, bank_dir=str(args.bank),
+                                           bank_cache=cache)
                 tier, build, wall, strokes = _tier_eps(bspec)
                 key = "bank_eps_cached" if cache else "bank_eps_uncached"
                 fig[key] = 2 * args.bank_trials / wall
@@ -190,8 +214,9 @@ def main(argv=None) -> dict:
                       f"{tier.perceive.series_classified} series through the TCN in {wall:.2f} s"
                       f" = {fig[key]:,.0f} episodes/s on one core (bank of {len(tier.bank)} "
                       f"loaded in {build:.2f} s)")
-            par_spec = _spec("bank", args.parallel_trials, 1000, bank_dir=str(args.bank),
-                             model_dir=model_dir, bank_cache=False)
+            par_spec = _as_the_study_runs("bank", model_dir, trials=args.parallel_trials,
+                                          unit_size=1000, bank_dir=str(args.bank),
+                                          bank_cache=False)
             par_what = "bank tier, TCN on every stroke"
         else:
             print("bank tier skipped: " + ("--no-bank" if args.no_bank
@@ -199,8 +224,9 @@ def main(argv=None) -> dict:
         if args.parallel_tier == "matrix" or (args.parallel_tier == "auto" and not bank_ok):
             par_spec, par_what = _spec("matrix", args.parallel_trials, 1000), "matrix tier"
         elif args.parallel_tier == "physics":
-            model_dir, how = _model_dir(args.model, tmp)
-            par_spec = _spec("physics", max(2, args.physics_trials), 1, model_dir=model_dir)
+            model_dir, how = _physics_model(args.model, tmp)
+            par_spec = _as_the_study_runs("physics", model_dir,
+                                          trials=max(2, args.physics_trials), unit_size=1)
             par_what = f"physics tier, {how}"
         # Best of two runs each: the first run of a process pays one-time costs (imports, the
         # model and bank loads) that would otherwise land on whichever worker count goes first.
@@ -221,8 +247,9 @@ def main(argv=None) -> dict:
         from studies.tiers import physics_available
 
         if args.physics_trials > 0 and physics_available():
-            model_dir, how = _model_dir(args.model, tmp)
-            pspec = _spec("physics", args.physics_trials, 1, model_dir=model_dir)
+            model_dir, how = _physics_model(args.model, tmp)
+            pspec = _as_the_study_runs("physics", model_dir, trials=args.physics_trials,
+                                       unit_size=1)
             wall = _through_runner(pspec, 2)
             n_ep = 2 * args.physics_trials
             fig["physics_wall_s"] = wall
