@@ -198,3 +198,64 @@ def test_an_episode_that_would_run_for_hours_warns():
     assert "plant_config.time_step = 1e-09 s" in note and "h of wall time" in note
     with pytest.warns(ScenarioFitWarning, match="h of wall time"):
         check_fit(s)
+
+
+# --- the rig's thresholds against the sensor's rate and the motion (hardware_fit) ----------
+
+def test_the_default_hardware_thresholds_fit():
+    from twin.scenario_fit import hardware_fit
+
+    assert hardware_fit(LoadScenario()) == []
+    assert hardware_fit(LoadScenario(filename="studies/scenarios/hil.yaml")) == []
+
+
+@pytest.mark.parametrize("kw, words", [
+    # 45 Hz over the 1.54 s stroke: at most 70 samples; 100 faulted every stroke as "samples
+    # were lost on <link>", blaming the device for a setting
+    ({"min_stroke_samples": 100}, "hardware.min_stroke_samples = 100 is more than a stroke "
+                                  "gives: it lasts 1.539 s (motion), at most 70 samples"),
+    # a healthy 45 Hz stream has 22 ms between samples (+ a 5 ms poll): 15 ms faulted it as
+    # "stream stalled"
+    ({"stall_timeout": 0.015}, "hardware.stall_timeout = 0.015 s is not longer than the gap"),
+    ({"stall_timeout": 0.027}, "(27.2 ms in all)"),
+    # the descent's bottom (home z − approach − insert depth) below the box: every stroke refused
+    ({"workspace_min": [-0.004, -0.003, -0.001]}, "the descent ends at z = -0.001722 m"),
+])
+def test_hardware_thresholds_that_fault_every_stroke_are_refused(kw, words):
+    from twin.scenario_fit import hardware_fit
+
+    s = _with("hardware", **kw)
+    errors = hardware_fit(s)
+    assert len(errors) == 1 and words in errors[0], errors
+    with pytest.raises(ScenarioError, match=r"hardware\."):
+        check_fit(s, hardware=True)
+    assert check_fit(s) == []  # (the simulated station has no such thresholds)
+
+
+@pytest.mark.parametrize("kw", [{"min_stroke_samples": 72},  # 70 + the stream's jitter
+                                {"min_stroke_samples": 0}, {"stall_timeout": 0.03}])
+def test_hardware_thresholds_at_the_edge_still_fit(kw):
+    from twin.scenario_fit import hardware_fit
+
+    assert hardware_fit(_with("hardware", **kw)) == []
+
+
+def test_a_home_pose_outside_the_workspace_is_refused_at_load_naming_file_and_line(tmp_path):
+    f = tmp_path / "rig.yaml"
+    f.write_text("Default:\n  hardware:\n    home_pose: [0.01, 0, 0.002, 3.14, 0, 0]\n")
+    with pytest.raises(ScenarioError) as e:
+        LoadScenario(filename=f)
+    assert f"{f}:3" in str(e.value)
+    assert "`hardware.home_pose`" in str(e.value) and "x = 0.01 m lies outside" in str(e.value)
+
+
+def test_hil_run_names_a_threshold_that_faults_every_stroke_by_file_and_line(tmp_path, capsys):
+    from twin.cli import main
+
+    f = tmp_path / "rig.yaml"
+    log = tmp_path / "hil.jsonl"
+    f.write_text(f"Default:\n  hardware:\n    log_file: {log}\n    min_stroke_samples: 100\n")
+    assert main(["hil", "run", "--scenario", str(f)]) == 2
+    err = capsys.readouterr().err
+    assert f"{f}:4 (scenario `Default`): hardware.min_stroke_samples = 100" in err, err
+    assert not log.exists()  # refused before the log (and the model, and the arm)

@@ -3,6 +3,7 @@ episode against real I/O or the emulator, same iteration table as `simulate`).""
 
 import json
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -21,6 +22,36 @@ from twin.cli_common import (
     positive_int,
     seed_type,
 )
+from twin.hardware_config import FAULTS, MAX_EMULATOR_SAMPLE_RATE
+
+
+def _emulator_rate(text: str) -> float:
+    """argparse type of `hil emulator --rate`: a finite number in [0, MAX_EMULATOR_SAMPLE_RATE]
+    Hz (1e8 Hz kept the emulator writing samples for seconds between two looks at its sockets
+    and signals)."""
+    import argparse
+
+    value = nonnegative_float(text)
+    if value > MAX_EMULATOR_SAMPLE_RATE:
+        raise argparse.ArgumentTypeError(
+            f"must be at most {MAX_EMULATOR_SAMPLE_RATE:g} Hz (the real sensor streams at 45 Hz; "
+            f"0 = sensor.sample_rate), got {value:g}")
+    return value
+
+
+def _scenario_where(args, field: str) -> str:
+    """`file:line (scenario `Name`)` where the scenario given to the command sets `field`
+    (the dotted path), as LoadScenario names the values it refuses; the file alone where it
+    does not set it (the dataclass default)."""
+    from twin.scenario import DEFAULT_SCENARIO_NAME, _precheck, default_scenario_file
+
+    filename = getattr(args, "scenario", None) or default_scenario_file()
+    name = getattr(args, "scenario_name", None) or DEFAULT_SCENARIO_NAME
+    try:
+        line = _precheck(filename=Path(filename), child_name=name).get(field)
+    except Exception:  # noqa: BLE001 - it loaded a moment ago; a location is only a courtesy
+        line = None
+    return f"{filename}{f':{line}' if line else ''} (scenario `{name}`)"
 
 
 def add_arguments(parser):
@@ -46,17 +77,16 @@ def add_arguments(parser):
                      help="allow a non-loopback listening address")
     emu.add_argument("--serial-link", metavar="PATH", default=None,
                      help="symlink to the pseudo-terminal (default hardware.sensor_device)")
-    emu.add_argument("--rate", type=nonnegative_float, default=None, metavar="HZ",
+    emu.add_argument("--rate", type=_emulator_rate, default=None, metavar="HZ",
                      help="sample rate of the stream (default hardware.emulator_sample_rate; "
-                          "0 = the sensor's rate). Another rate than the scenario's "
+                          "0 = the sensor's rate; at most "
+                          f"{MAX_EMULATOR_SAMPLE_RATE:g}). Another rate than the scenario's "
                           "sensor.sample_rate is a test mode: `hil run` then faults its "
                           "strokes as lost or too many samples unless its scenario sets "
                           "hardware.min_sample_fraction: 0 (--speed alone does not: a descent "
                           "lasts at least its series at --rate)")
     emu.add_argument("--speed", type=positive_float, default=None,
                      help="motion speed factor (default hardware.emulator_speed)")
-    from twin.hardware_config import FAULTS
-
     emu.add_argument("--fault", default=None, metavar="NAME",
                      help="inject a fault at --fault-stroke: " + ", ".join(FAULTS))
     emu.add_argument("--fault-stroke", type=positive_int, default=None,
@@ -103,7 +133,18 @@ def _run_emulator(args) -> int:
     backend_name = args.backend or h.emulator_backend
     data = args.data if args.data is not None else h.emulator_data_dir
     offset = args.offset if args.offset is not None else h.emulator_offset_mm
+    # The option or the scenario field that set the offset, for its errors (the station's own
+    # message says `offset_mm`, the name of its Python argument).
+    given = (f"--offset {offset:g}" if args.offset is not None else
+             f"{_scenario_where(args, 'hardware.emulator_offset_mm')}: scenario field "
+             f"`hardware.emulator_offset_mm` = {offset!r}")
+    limit = scenario.arm.max_lateral_mm
+    if abs(offset) > limit:  # (the twin station's reach; a replay's offset alike)
+        raise CliError(f"hil emulator: {given}: outside the lateral workspace "
+                       f"±arm.max_lateral_mm = ±{limit:g} mm")
     seed = args.seed if args.seed is not None else scenario.random_seed
+    from twin.scenario import ScenarioError
+
     try:
         backend = emu.make_backend(scenario, backend_name, data_dir=data, offset_mm=offset,
                                    seed=seed)
@@ -118,6 +159,11 @@ def _run_emulator(args) -> int:
             fault_stroke=h.fault_stroke if args.fault_stroke is None else args.fault_stroke,
             journal=args.journal, seed=seed,
             allow_remote=args.allow_remote or h.allow_remote)
+    except ScenarioError as e:
+        message = str(e)
+        if message.startswith("offset_mm = "):  # (the twin station's start pose, unreachable)
+            message = f"{given}:" + message.split(":", 1)[1]
+        raise CliError(f"hil emulator: {message}") from None
     except (emu.EmulatorError, OSError) as e:
         raise CliError(f"hil emulator: {e}") from e
     emu.install_signal_handlers(emulator)
@@ -145,6 +191,24 @@ def _run_emulator(args) -> int:
                     path.unlink()
             except (OSError, ValueError, AttributeError):
                 pass
+    return _emulator_exit(emulator.stop_signal)
+
+
+def _emulator_exit(signum: int) -> int:
+    """The emulator's exit status once it has closed: 0 after --max-seconds, else as every
+    ffc-twin command ends on a signal (README, "Command line"): Ctrl-C 130, SIGTERM 143 (the
+    CLI's own handling of the KeyboardInterrupt raised here prints the line), SIGHUP 129."""
+    import signal
+
+    if signum in (signal.SIGTERM, signal.SIGINT):
+        # `terminated`, not twin.cli.Terminated: run as `python -m twin.cli` (EmulatorProcess)
+        # the running CLI is __main__, whose Terminated is another class than twin.cli's.
+        interrupt = KeyboardInterrupt()
+        interrupt.terminated = signum == signal.SIGTERM
+        raise interrupt
+    if signum:
+        print(f"ffc-twin: hung up (signal {signum})", file=sys.stderr)
+        return 128 + signum
     return 0
 
 
@@ -214,6 +278,13 @@ def _run_episode(args) -> int:
                                 ("--sensor-device", args.sensor_device),
                                 ("--arm-port", args.arm_port)) if v is not None]
         raise CliError(f"{e}" + (f" (set by {', '.join(given)})" if given else "")) from None
+    from twin.scenario_fit import hardware_fit
+
+    # The rig's thresholds against the sensor's rate and the motion (MakeController checks
+    # them too): named with the scenario file and line, before the log, the model or the arm.
+    for problem in hardware_fit(scenario):
+        field = re.search(r"hardware\.[a-z_]+", problem).group(0)
+        raise CliError(f"{_scenario_where(args, field)}: {problem}")
     if h.log_file:
         # Made and opened before the model loads and the arm moves, so a bad path fails first.
         try:

@@ -142,6 +142,25 @@ def check_action(lateral_move_mm: float, scenario) -> str:
     return ""
 
 
+def _is_number(v) -> bool:
+    """A JSON number (not a bool, which Python counts as an int, nor a numeric string)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _reply_vector(reply: dict, key: str, size: int) -> tuple:
+    """reply[key] as a tuple of `size` finite floats; KeyError / TypeError / ValueError naming
+    the field otherwise. A NaN pose would make every motion deadline NaN (never passed) and
+    the retreat's target NaN."""
+    value = reply[key]
+    if not isinstance(value, list) or len(value) != size:
+        raise ValueError(f"`{key}` must be a list of {size} numbers, got {str(value)[:80]}")
+    if not all(_is_number(v) for v in value):
+        raise TypeError(f"`{key}` must hold numbers only, got {str(value)[:80]}")
+    if not all(math.isfinite(v) for v in value):
+        raise ValueError(f"non-finite {key} {value}")
+    return tuple(float(v) for v in value)
+
+
 # --- the arm client --------------------------------------------------------------------------
 
 class ArmClient:
@@ -292,6 +311,14 @@ class SerialTactileSensor(LeafSystem):
         except (serial.SerialException, OSError) as e:
             raise HardwareError(ErrorCode.SENSOR_LINK,
                                 f"tactile sensor: cannot open {dev}: {e}") from e
+        except (ValueError, OverflowError) as e:
+            # pyserial refuses a baud rate it cannot give the kernel (ValueError) or one that
+            # does not fit a C int (OverflowError); the scenario's check bounds it, a driver
+            # built from an edited scenario object may still bring one. The arm is not
+            # connected yet: the sensor's own fault, not a lost arm link.
+            raise HardwareError(ErrorCode.SENSOR_LINK,
+                                f"tactile sensor: cannot open {dev} at hardware.sensor_baud = "
+                                f"{self._hw.sensor_baud!r}: {type(e).__name__}: {e}") from e
         self._set(state, TactileState(last_sample_wall=time.monotonic()))
         return EventStatus.Succeeded()
 
@@ -548,7 +575,12 @@ class ArmCycleDriver(LeafSystem):
             raise HardwareError(ErrorCode.ARM_LINK,
                                 f"arm speaks protocol {hello.get('protocol')!r}, "
                                 f"this client {PROTOCOL_VERSION}")
-        s = ArmState(reports_truth=bool(hello.get("truth", False)))
+        truth = hello.get("truth", False)
+        if not isinstance(truth, bool):  # ("false", a string, would read as true)
+            raise HardwareError(ErrorCode.ARM_LINK,
+                                f"arm link: malformed hello reply {str(hello)[:200]}: `truth` "
+                                f"must be true or false, got {truth!r}")
+        s = ArmState(reports_truth=truth)
         try:
             s = self._poll(s)
             home = tuple(float(v) for v in self._hw.home_pose)
@@ -565,19 +597,24 @@ class ArmCycleDriver(LeafSystem):
         reply = self._client.request("status")
         try:
             st = reply["status"]
-            s = dc.replace(s, pose_commanded=tuple(float(v) for v in st["pose_commanded"]),
-                           pose_measured=tuple(float(v) for v in st["pose_measured"]),
-                           q=tuple(float(v) for v in st["q"]), v=tuple(float(v) for v in st["v"]),
+            if not isinstance(st, dict):
+                raise TypeError(f"`status` must be an object, got {type(st).__name__}")
+            # Every field used is checked, not only converted: pose_commanded is the next
+            # translation's start (a 5-value one was taken), and float() takes "1" and true.
+            s = dc.replace(s, pose_commanded=_reply_vector(st, "pose_commanded", 6),
+                           pose_measured=_reply_vector(st, "pose_measured", 6),
+                           q=_reply_vector(st, "q", 6), v=_reply_vector(st, "v", 6),
                            last_poll=time.monotonic())
-            if len(s.pose_measured) != 6 or len(s.q) != 6:
-                raise ValueError("pose/q must have 6 values")
-            # A NaN pose would make every motion deadline NaN (never passed) and the retreat's
-            # target NaN: the reply is malformed, the previous pose stands.
-            if not all(math.isfinite(v) for v in (*s.pose_commanded, *s.pose_measured, *s.q,
-                                                  *s.v)):
-                raise ValueError("non-finite pose, q or v")
+            if not isinstance(st.get("reached"), bool):
+                raise TypeError(f"`reached` must be true or false, got {st.get('reached')!r}")
+            motion_id = st.get("motion_id")
+            if not isinstance(motion_id, int) or isinstance(motion_id, bool):
+                raise TypeError(f"`motion_id` must be an integer, got {motion_id!r}")
+            error = st.get("error")
+            if error is not None and not isinstance(error, str):
+                raise TypeError(f"`error` must be text, got {error!r}")
             # A motion is done when the controller reports `reached` for the motion we started.
-            reached = bool(st.get("reached")) and int(st.get("motion_id", -2)) == s.motion_id
+            reached = st["reached"] and motion_id == s.motion_id
         except (KeyError, TypeError, ValueError) as e:
             raise HardwareError(ErrorCode.ARM_LINK,
                                 f"arm link: malformed status reply {str(reply)[:200]}: {e}") from e
@@ -585,17 +622,35 @@ class ArmCycleDriver(LeafSystem):
             why = check_joints(s.q, self._hw)
             if why:
                 raise HardwareError(ErrorCode.COMMAND_REJECTED, f"arm: measured {why}")
-            if st.get("error"):
+            if error:
                 raise HardwareError(ErrorCode.MOTION_TIMEOUT,
-                                    f"arm controller error: {st['error']}")
+                                    f"arm controller error: {error}")
         return dc.replace(s, reached=reached)
+
+    def _truth(self) -> tuple:
+        """(offset_mm, status) of the emulator's `truth` reply, checked: a reply without them
+        is a malformed reply (an ARM_LINK fault over a link that still stands), not a
+        KeyError that ends the episode as a driver failure."""
+        reply = self._client.request("truth")
+        offset, status = reply.get("offset_mm"), reply.get("status")
+        n = self._s.regions.n
+        why = ""
+        if not _is_number(offset) or not math.isfinite(offset):
+            why = f"`offset_mm` must be a finite number (mm), got {offset!r}"
+        elif (not isinstance(status, int) or isinstance(status, bool)
+              or not -n <= status <= n):
+            why = f"`status` must be an integer -{n}..{n} (regions.n), got {status!r}"
+        if why:
+            raise HardwareError(ErrorCode.ARM_LINK,
+                                f"arm link: malformed truth reply {str(reply)[:200]}: {why}")
+        return float(offset), int(status)
 
     def _move(self, s: ArmState, pose, speed: float, step: int) -> ArmState:
         why = check_pose_command(pose, self._hw)
         if why:
             raise HardwareError(ErrorCode.COMMAND_REJECTED, f"safety: {why}")
         reply = self._client.request("move_to", pose=[float(v) for v in pose], speed=speed)
-        if not isinstance(reply.get("motion_id"), int):
+        if not isinstance(reply.get("motion_id"), int) or isinstance(reply["motion_id"], bool):
             raise HardwareError(ErrorCode.ARM_LINK, f"arm link: move_to reply without motion_id: "
                                                     f"{str(reply)[:200]}")
         dist = float(np.linalg.norm(np.asarray(pose[:3]) - np.asarray(s.pose_measured[:3])))
@@ -707,8 +762,7 @@ class ArmCycleDriver(LeafSystem):
         if s.step == ASCEND and done:
             truth = s.truth
             if s.reports_truth:
-                t = self._client.request("truth")
-                truth = truth + ((s.request_seq, float(t["offset_mm"]), int(t["status"])),)
+                truth = truth + ((s.request_seq, *self._truth()),)
             return dc.replace(s, step=IDLE, completed_seq=s.request_seq, truth=truth)
         return s
 

@@ -20,6 +20,15 @@ FAULTS = (
     "arm_timeout",  # the arm never reaches the descent target
 )
 EMULATOR_BACKENDS = ("replay", "twin")
+# Highest sample rate (Hz) the emulator streams at (`--rate`, hardware.emulator_sample_rate).
+# Each sample costs the emulator's single loop some 10-20 µs (noise, formatting, a write to the
+# pty) and the host's driver reads it on its next poll: 10 kHz is 220x the real sensor's 45 Hz
+# and still leaves the loop most of its time for the arm's requests; 1e8 Hz kept it writing
+# samples for seconds between two looks at its sockets and signals.
+MAX_EMULATOR_SAMPLE_RATE = 10_000.0
+# Baud rates a serial line can be opened at: Linux's termios defines B50 up to B4000000, and
+# pyserial passes a larger number to the kernel as a C int (2**31 overflowed inside the open).
+SENSOR_BAUD_RANGE = (50, 4_000_000)
 
 
 @dc.dataclass
@@ -77,7 +86,8 @@ class HardwareConfig:
     emulator_data_dir: str = ""
     # Hidden true lateral offset (mm) of the FFC at the start.
     emulator_offset_mm: float = 0.0
-    # Sample rate (Hz) of the emulated stream; 0 = sensor.sample_rate. Motion speed factor.
+    # Sample rate (Hz) of the emulated stream; 0 = sensor.sample_rate, at most
+    # MAX_EMULATOR_SAMPLE_RATE. Motion speed factor.
     emulator_sample_rate: float = 0.0
     emulator_speed: float = 1.0
     # Fault injection: one of FAULTS ("" = none), at the fault_stroke-th stroke (1-based).
@@ -103,8 +113,11 @@ def hardware_problems(h: HardwareConfig):
         yield "hardware.target_realtime_rate", h.target_realtime_rate, "must be >= 0"
     if not finite(h.emulator_offset_mm):
         yield "hardware.emulator_offset_mm", h.emulator_offset_mm, "must be a finite number"
-    if not (finite(h.emulator_sample_rate) and h.emulator_sample_rate >= 0):
-        yield "hardware.emulator_sample_rate", h.emulator_sample_rate, "must be >= 0 (0 = sensor rate)"
+    if not (finite(h.emulator_sample_rate)
+            and 0 <= h.emulator_sample_rate <= MAX_EMULATOR_SAMPLE_RATE):
+        yield ("hardware.emulator_sample_rate", h.emulator_sample_rate,
+               f"must lie in [0, {MAX_EMULATOR_SAMPLE_RATE:g}] Hz (0 = sensor.sample_rate; the "
+               "real sensor streams at 45 Hz)")
     for name, size in (("workspace_min", 3), ("workspace_max", 3), ("joint_lower", 6),
                        ("joint_upper", 6), ("counts_per_newton", 3), ("home_pose", 6)):
         v = getattr(h, name)
@@ -113,6 +126,18 @@ def hardware_problems(h: HardwareConfig):
     if len(h.workspace_min) == 3 and len(h.workspace_max) == 3 and any(
             lo >= hi for lo, hi in zip(h.workspace_min, h.workspace_max, strict=True)):
         yield "hardware.workspace_max", h.workspace_max, "must exceed workspace_min on every axis"
+    if (len(h.home_pose) == 6 and len(h.workspace_min) == 3 and len(h.workspace_max) == 3
+            and all(finite(x) for x in (*h.home_pose, *h.workspace_min, *h.workspace_max))):
+        # Every cycle starts at home_pose and the safety check refuses any target outside the
+        # box: a home outside it was refused only once the arm was connected.
+        out = [i for i in range(3)
+               if not h.workspace_min[i] <= h.home_pose[i] <= h.workspace_max[i]]
+        if out:
+            i = out[0]
+            yield ("hardware.home_pose", h.home_pose,
+                   f"its {'xyz'[i]} = {h.home_pose[i]:g} m lies outside the workspace box "
+                   f"[{h.workspace_min[i]:g}, {h.workspace_max[i]:g}] m "
+                   "(hardware.workspace_min/max): the arm would refuse to go home")
     if len(h.joint_lower) == 6 and len(h.joint_upper) == 6 and any(
             lo >= hi for lo, hi in zip(h.joint_lower, h.joint_upper, strict=True)):
         yield "hardware.joint_upper", h.joint_upper, "must exceed joint_lower on every joint"
@@ -130,8 +155,10 @@ def hardware_problems(h: HardwareConfig):
         yield "hardware.min_stroke_samples", h.min_stroke_samples, "must be >= 0 (0 = no check)"
     if not 0 <= h.arm_port <= 65535:
         yield "hardware.arm_port", h.arm_port, "must be a TCP port 0..65535 (0 = any, emulator)"
-    if h.sensor_baud <= 0:
-        yield "hardware.sensor_baud", h.sensor_baud, "must be > 0"
+    lo, hi = SENSOR_BAUD_RANGE
+    if isinstance(h.sensor_baud, bool) or not lo <= h.sensor_baud <= hi:
+        yield ("hardware.sensor_baud", h.sensor_baud,
+               f"must be a serial baud rate {lo}..{hi} (the sensor streams at 115200)")
     if h.emulator_backend not in EMULATOR_BACKENDS:
         yield "hardware.emulator_backend", h.emulator_backend, f"must be one of {EMULATOR_BACKENDS}"
     if h.fault and h.fault not in FAULTS:

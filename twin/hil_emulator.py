@@ -27,12 +27,32 @@ from pathlib import Path
 
 import numpy as np
 
-from twin.hardware_config import FAULTS
+from twin.hardware_config import FAULTS, MAX_EMULATOR_SAMPLE_RATE
 from twin.regions import status_of_offset
 
 PROTOCOL_VERSION = 1  # must equal twin.hardware.PROTOCOL_VERSION (a test checks)
 LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
 RAW_BIAS = np.array([120.0, -80.0, 40.0])  # counts the real sensor shows before zeroing
+# Samples written in one pass of the serve loop before it looks at its sockets, its stop flag
+# and --max-seconds again: at the highest --rate (10 kHz) and a pass every few ms, a backlog
+# (a suspended process, a slow pass) is worked off a few dozen samples at a time, each pass
+# a millisecond or so, so `status` replies and SIGTERM never wait for a second of samples.
+MAX_SAMPLES_PER_PASS = 32
+
+
+def _number(v) -> bool:
+    """A finite JSON number (not a bool, which Python counts as an int; not NaN/inf, which
+    Python's json reads)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+
+
+def _vector(v, size: int) -> bool:
+    return isinstance(v, list) and len(v) == size and all(_number(x) for x in v)
+
+
+def _json_default(v):
+    """numpy numbers as JSON numbers in the journal; anything else as its text."""
+    return float(v) if isinstance(v, (np.integer, np.floating)) else str(v)
 
 
 class EmulatorError(RuntimeError):
@@ -213,6 +233,17 @@ class Emulator:
                  allow_remote=False):
         if fault and fault not in FAULTS:
             raise EmulatorError(f"unknown fault {fault!r}; known: {', '.join(FAULTS)}")
+        if not (_number(rate) and 0 <= rate <= MAX_EMULATOR_SAMPLE_RATE):
+            raise EmulatorError(f"--rate / hardware.emulator_sample_rate = {rate!r}: must lie in "
+                                f"[0, {MAX_EMULATOR_SAMPLE_RATE:g}] Hz (0 = sensor.sample_rate)")
+        if not (_number(speed) and speed > 0):
+            raise EmulatorError(f"--speed / hardware.emulator_speed = {speed!r}: must be a "
+                                "finite number > 0")
+        if not rate and scenario.sensor.sample_rate > MAX_EMULATOR_SAMPLE_RATE:
+            raise EmulatorError(f"sensor.sample_rate = {scenario.sensor.sample_rate:g} Hz, the "
+                                "emulator's rate with --rate / hardware.emulator_sample_rate 0, "
+                                f"is above the {MAX_EMULATOR_SAMPLE_RATE:g} Hz it streams at: "
+                                "give a --rate")
         check_bind_address(host, allow_remote)
         self.s = scenario
         self.backend = backend
@@ -239,6 +270,7 @@ class Emulator:
         self._prepared_x = 0.0
         self._x_twin = float(self.home[0])  # where the twin's FFC currently is (commanded x)
         self.stop_flag = False
+        self.stop_signal = 0  # the signal that set stop_flag (0: none, or max_seconds)
         # Arm: a TCP server on loopback, bound first: a taken port fails before the serial link
         # is made (a link left behind would point at a closed pseudo-terminal).
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
@@ -295,10 +327,14 @@ class Emulator:
                  offset_mm=getattr(backend, "offset_mm", None))
 
     # --- bookkeeping
-    def log(self, event, **fields):
+    def log(self, event, /, **fields):
+        """One journal line. `event` is positional-only and the line's own `t` and `event`
+        come last: a request's fields are journalled as given, and one named `event` (or `t`)
+        once raised a TypeError that ended the emulator; here it is kept as `req_event`."""
         if self._journal is not None:
-            self._journal.write(json.dumps({"t": time.monotonic(), "event": event, **fields},
-                                           default=float) + "\n")
+            fields = {(f"req_{k}" if k in ("t", "event") else k): v for k, v in fields.items()}
+            self._journal.write(json.dumps({**fields, "t": time.monotonic(), "event": event},
+                                           default=_json_default) + "\n")
             self._journal.flush()
 
     def info(self) -> dict:
@@ -421,9 +457,12 @@ class Emulator:
         def err(code, message):
             return {**base, "ok": False, "error": {"code": code, "message": message}}
 
-        if req.get("v") != PROTOCOL_VERSION:
-            return err("UNSUPPORTED_VERSION", f"protocol {req.get('v')!r}, server speaks 1")
+        v = req.get("v")
+        if v != PROTOCOL_VERSION or isinstance(v, bool):
+            return err("UNSUPPORTED_VERSION", f"protocol {v!r}, server speaks 1")
         cmd = req.get("cmd")
+        if not isinstance(cmd, str):
+            return err("BAD_REQUEST", f"`cmd` must be a command name (text), got {cmd!r}")
         if cmd != "status":  # status is polled at 200 Hz: not journalled
             self.log("cmd", cmd=cmd, **{k: v for k, v in req.items() if k not in ("v", "id", "cmd")})
         if cmd == "hello":
@@ -444,9 +483,11 @@ class Emulator:
                 "error": self.motion_error}}
         if cmd == "move_to":
             pose, speed = req.get("pose"), req.get("speed")
-            if (not isinstance(pose, list) or len(pose) != 6
-                    or not isinstance(speed, (int, float)) or speed <= 0):
-                return err("BAD_REQUEST", "move_to needs pose [6] and speed > 0")
+            # (NaN passed `speed <= 0` and gave a NaN duration: the motion never reached)
+            if not _vector(pose, 6) or not _number(speed) or speed <= 0:
+                return err("BAD_REQUEST", "move_to needs pose [6 finite numbers] and a finite "
+                                          f"speed > 0 (m/s), got pose {str(pose)[:80]}, speed "
+                                          f"{speed!r}")
             if self.motion is not None and not self.reached(now):
                 return err("REJECTED", "busy: a motion is running (send stop first)")
             try:
@@ -456,8 +497,10 @@ class Emulator:
             return {**base, "ok": True, "motion_id": mid}
         if cmd == "move_joints":
             q, speed = req.get("q"), req.get("speed")
-            if not isinstance(q, list) or len(q) != 6 or not isinstance(speed, (int, float)):
-                return err("BAD_REQUEST", "move_joints needs q [6] and speed")
+            if not _vector(q, 6) or not _number(speed) or speed <= 0:
+                return err("BAD_REQUEST", "move_joints needs q [6 finite numbers] (rad) and a "
+                                          f"finite speed > 0 (rad/s), got q {str(q)[:80]}, "
+                                          f"speed {speed!r}")
             self.q = np.asarray(q, dtype=float)
             mid = self.next_motion_id
             self.next_motion_id += 1
@@ -475,10 +518,14 @@ class Emulator:
             return {**base, "ok": True, "offset_mm": self.backend.offset_mm,
                     "status": self.backend.status(), "strokes": self.strokes}
         if cmd == "inject":
-            fault = req.get("fault", "")
-            if fault and fault not in FAULTS:
-                return err("BAD_REQUEST", f"unknown fault {fault!r}")
-            self.fault, self.fault_stroke = fault, int(req.get("stroke", self.strokes + 1))
+            fault, stroke = req.get("fault", ""), req.get("stroke", self.strokes + 1)
+            if not isinstance(fault, str) or (fault and fault not in FAULTS):
+                return err("BAD_REQUEST", f"unknown fault {fault!r}; known: {', '.join(FAULTS)}"
+                                          " ('' = none)")
+            if not isinstance(stroke, int) or isinstance(stroke, bool) or stroke < 1:
+                return err("BAD_REQUEST", f"inject needs stroke: an integer >= 1 (1-based), got "
+                                          f"{str(stroke)[:80]}")
+            self.fault, self.fault_stroke = fault, stroke
             return {**base, "ok": True}
         return err("UNKNOWN_COMMAND", f"unknown command {cmd!r}")
 
@@ -567,7 +614,11 @@ class Emulator:
             if now >= t_end:
                 self.log("exit", why="max_seconds")
                 break
-            while now >= next_sample:
+            # At most MAX_SAMPLES_PER_PASS samples, then the sockets (select's timeout is 0
+            # while samples are due); the stop flag and the deadline are looked at per sample.
+            for _ in range(MAX_SAMPLES_PER_PASS):
+                if now < next_sample or self.stop_flag or time.monotonic() >= t_end:
+                    break
                 self.write_sample(now)
                 next_sample += period
                 if now - next_sample > 1.0:  # fell far behind (suspended): resynchronise
@@ -598,18 +649,36 @@ class Emulator:
                 for line in lines:
                     if not line.strip():
                         continue
-                    try:
-                        req = json.loads(line)
-                        if not isinstance(req, dict):
-                            raise ValueError("not an object")
-                        reply = self.handle(req, time.monotonic())
-                    except ValueError as e:
-                        reply = {"v": PROTOCOL_VERSION, "id": None, "ok": False,
-                                 "error": {"code": "BAD_REQUEST", "message": str(e)}}
+                    reply = self._reply(line)
                     try:
                         sock.sendall((json.dumps(reply) + "\n").encode())
                     except OSError:
                         break
+
+    def _reply(self, line: bytes) -> dict:
+        """The reply to one request line. Whatever the request holds, the answer is a reply
+        (BAD_REQUEST for a line or fields it cannot serve) and the emulator keeps serving: a
+        TypeError from a field of the wrong type once ended it with a traceback."""
+        req = None
+        try:
+            req = json.loads(line)
+            if not isinstance(req, dict):
+                raise ValueError(f"a request is a JSON object, got {type(req).__name__}")
+            return self.handle(req, time.monotonic())
+        except Exception as e:  # noqa: BLE001 - a bad request must not end the server
+            rid = req.get("id") if isinstance(req, dict) else None
+            message = str(e) if isinstance(e, ValueError) else f"{type(e).__name__}: {e}"
+            try:
+                self.log("bad_request", line=line[:200].decode("utf-8", "replace"),
+                         error=message)
+            except (OSError, ValueError):  # (a journal that cannot take it: still reply)
+                pass
+            try:
+                json.dumps(rid)
+            except (TypeError, ValueError):
+                rid = None
+            return {"v": PROTOCOL_VERSION, "id": rid, "ok": False,
+                    "error": {"code": "BAD_REQUEST", "message": message[:500]}}
 
 
 class _Reject(Exception):
@@ -635,7 +704,10 @@ def write_ready_file(path, info: dict):
 
 def install_signal_handlers(emulator: Emulator):
     def stop(signum, frame):
+        # The command exits as every ffc-twin command does once it has cleaned up: 130 for
+        # Ctrl-C, 143 for SIGTERM, 129 for SIGHUP (cmd_hil reads stop_signal).
         emulator.stop_flag = True
+        emulator.stop_signal = emulator.stop_signal or signum
 
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)

@@ -27,6 +27,17 @@ default edges say ±0.419). `edges_fit` warns when an edge is more than EDGES_TO
 half-width off ±half the capture range the geometry allows (clearance plus the chamfer
 lead-ins; the shipped edges ±0.419 are 4.8 % beyond its ±0.400).
 
+Hardware thresholds
+-------------------
+`hardware_fit` (the rig: `hardware=True`) refuses thresholds that fault every healthy stroke
+and blame the device for a setting: `hardware.min_stroke_samples` above the samples a stroke
+gives at `sensor.sample_rate` (every stroke "lost samples on <link>"), a
+`hardware.stall_timeout` no longer than the gap between two samples of a healthy stream as the
+driver sees it (one sample period plus one `hardware.update_period` poll: every stroke
+"stream stalled"), and a descent whose bottom (`home_pose` z − `motion.approach_height` −
+`insert_depth`) lies below `hardware.workspace_min` (every descent refused by the safety
+check). A home pose outside the workspace box is `ValidateScenario`'s (`hardware_problems`).
+
 Run time
 --------
 `runtime_fit` warns when one simulated episode's sim-time bound, in plant steps, would take
@@ -154,14 +165,56 @@ def runtime_fit(scenario) -> list[str]:
             f"{wall / 3600:.3g} h of wall time at {STEP_WALL_S * 1e6:.0f} µs a step"]
 
 
+# The stream's jitter (samples) a stroke's count may show beyond floor/ceil of its duration ×
+# rate, as the tactile driver allows it (twin.hardware: `_unfit_stroke`).
+STROKE_JITTER_SAMPLES = 2
+
+
+def hardware_fit(scenario) -> list[str]:
+    """Errors (each naming its fields) of the rig's thresholds against the sensor's rate and
+    the motion: settings under which every healthy stroke would end as a sensor fault or be
+    refused (module docstring, "Hardware thresholds")."""
+    h, rate = scenario.hardware, scenario.sensor.sample_rate
+    errors = []
+    _, most = stroke_samples(scenario)
+    if h.min_stroke_samples > most + STROKE_JITTER_SAMPLES:
+        errors.append(
+            f"hardware.min_stroke_samples = {h.min_stroke_samples} is more than a stroke gives: "
+            f"it lasts {stroke_duration(scenario):.3f} s (motion), at most {most} samples at "
+            f"sensor.sample_rate = {rate:g} Hz: every stroke would end as \"samples were lost\" "
+            f"(set it to {most} or fewer, 0 = no check)")
+    # The driver stamps a sample when its poll reads it: a healthy stream shows gaps of up to
+    # one sample period plus one poll period between two stamps.
+    gap = 1.0 / rate + h.update_period
+    if h.stall_timeout <= gap:
+        errors.append(
+            f"hardware.stall_timeout = {h.stall_timeout:g} s is not longer than the gap a "
+            f"healthy stream shows: one sample period at sensor.sample_rate = {rate:g} Hz "
+            f"({1e3 / rate:.3g} ms) plus one hardware.update_period = {h.update_period:g} s "
+            f"poll ({1e3 * gap:.3g} ms in all): every stroke would end as \"stream stalled\" "
+            "(the shipped 0.5 s allows about 20 samples' silence)")
+    m = scenario.motion
+    if len(h.home_pose) == 6 and len(h.workspace_min) == 3:
+        bottom = h.home_pose[2] - m.approach_height - m.insert_depth
+        if bottom < h.workspace_min[2]:
+            errors.append(
+                f"the descent ends at z = {bottom:.6g} m (hardware.home_pose z = "
+                f"{h.home_pose[2]:g} m − motion.approach_height − motion.insert_depth), below "
+                f"hardware.workspace_min z = {h.workspace_min[2]:g} m: the safety check would "
+                "refuse every stroke")
+    return errors
+
+
 def scenario_fit(scenario, model_length: int | None = None, *, hardware: bool = False
                  ) -> tuple[list[str], list[str]]:
     """(errors, warnings) of every check here: `stroke_fit` (skipped when `model_length` is
-    None) and, for the simulated station (not `hardware`: a rig's edges are measured on it,
-    and it runs at wall clock), `edges_fit` and `runtime_fit`."""
+    None), for the rig (`hardware`) `hardware_fit` and, for the simulated station (a rig's
+    edges are measured on it, and it runs at wall clock), `edges_fit` and `runtime_fit`."""
     errors, notes = (stroke_fit(scenario, model_length, hardware=hardware) if model_length
                      else ([], []))
-    if not hardware:
+    if hardware:
+        errors = errors + hardware_fit(scenario)
+    else:
         notes = notes + edges_fit(scenario) + runtime_fit(scenario)
     return errors, notes
 

@@ -1,0 +1,325 @@
+"""The emulator and the hardware drivers against bad input: a rate it cannot serve, requests
+with fields of the wrong type, a baud rate the kernel refuses, malformed arm replies, signals.
+Each is a named error or reply, never a traceback, a hang or a silent wrong answer."""
+
+import dataclasses as dc
+import json
+import os
+import signal
+import time
+
+import pytest
+
+from twin import ports
+from twin.scenario import LoadScenario, ScenarioError
+
+
+class _Backend:
+    """A replay-like backend that needs no recordings."""
+
+    has_truth = True
+    offset_mm = 0.0
+
+    def status(self):
+        return 0
+
+    def stroke(self, move_mm):
+        import numpy as np
+
+        return np.zeros((5, 3))
+
+    def close(self):
+        pass
+
+
+# --- defect 1: a sample rate the emulator cannot serve -----------------------------------
+
+def test_the_emulators_rate_is_bounded_naming_the_option_and_the_field(capsys):
+    from twin.cli import main
+    from twin.hil_emulator import Emulator, EmulatorError
+
+    with pytest.raises(SystemExit) as e:
+        main(["hil", "emulator", "--rate", "1e8", "--port", "0", "--serial-link", ""])
+    assert e.value.code == 2
+    assert "argument --rate: must be at most 10000 Hz" in capsys.readouterr().err
+    with pytest.raises(ScenarioError, match=r"`hardware.emulator_sample_rate` = 100000000.0: "
+                                            r"must lie in \[0, 10000\] Hz"):
+        LoadScenario(data="hardware: {emulator_sample_rate: 1.0e8}")
+    with pytest.raises(EmulatorError, match=r"--rate / hardware.emulator_sample_rate = 100000000.0: must lie in"):
+        Emulator(LoadScenario(), _Backend(), port=0, rate=1e8)
+
+
+def test_the_serve_loop_bounds_its_samples_per_pass_and_sees_its_stop_flag(monkeypatch):
+    """The inner sample loop once wrote up to a second's worth of samples (at 1e8 Hz: all of
+    them) before it looked at its sockets, its stop flag or --max-seconds again. Here each
+    sample takes 2 ms at 10 kHz: the loop can never catch up."""
+    from twin import hil_emulator as H
+
+    emu = H.Emulator(LoadScenario(), _Backend(), port=0, rate=10_000.0)
+    written, per_pass, real_select = [0], [0], H.select.select
+
+    def slow_sample(now):
+        time.sleep(0.002)
+        written[0] += 1
+        per_pass[-1] += 1
+        if written[0] == 100:
+            emu.stop_flag = True
+
+    def counting_select(*a):
+        per_pass.append(0)
+        return real_select(*a)
+
+    monkeypatch.setattr(emu, "write_sample", slow_sample)
+    monkeypatch.setattr(H.select, "select", counting_select)
+    try:
+        emu.serve(max_seconds=30.0)
+        assert written[0] == 100  # stopped at the sample that set the flag
+        assert max(per_pass) <= H.MAX_SAMPLES_PER_PASS and len(per_pass) >= 100 // 32
+        # --max-seconds is seen inside the loop too
+        written[0], emu.stop_flag = 0, False
+        t0 = time.monotonic()
+        emu.serve(max_seconds=0.2)
+        assert time.monotonic() - t0 < 0.5 and written[0] < 150
+    finally:
+        emu.close()
+
+
+# --- defect 2: requests the emulator cannot serve are replies, never its end --------------
+
+@pytest.mark.parametrize("line, words", [
+    (b'{"v":1,"id":1,"cmd":"inject","fault":"nan","stroke":[1]}', "inject needs stroke"),
+    (b'{"v":1,"id":1,"cmd":"inject","fault":"nan","stroke":true}', "inject needs stroke"),
+    (b'{"v":1,"id":1,"cmd":"inject","fault":["nan"]}', "unknown fault ['nan']"),
+    (b'{"v":1,"id":1,"cmd":"move_to","pose":[0,0,0.002,3.14,0,0],"speed":NaN}',
+     "finite speed > 0"),
+    (b'{"v":1,"id":1,"cmd":"move_to","pose":[0,0,"z",3.14,0,0],"speed":0.01}',
+     "pose [6 finite numbers]"),
+    (b'{"v":1,"id":1,"cmd":"move_to","pose":[0,0,NaN,3.14,0,0],"speed":0.01}',
+     "pose [6 finite numbers]"),
+    (b'{"v":1,"id":1,"cmd":"move_joints","q":[0,0,0,0,0,0],"speed":Infinity}',
+     "finite speed > 0"),
+    (b'{"v":1,"id":1,"cmd":{"a":1}}', "`cmd` must be a command name"),
+    (b"[" * 100_000 + b"]" * 100_000, "RecursionError"),
+])
+def test_a_request_with_fields_of_the_wrong_kind_is_a_bad_request(tmp_path, line, words):
+    from twin.hil_emulator import Emulator
+
+    emu = Emulator(LoadScenario(), _Backend(), port=0, journal=str(tmp_path / "j.jsonl"))
+    try:
+        reply = emu._reply(line)
+        assert reply["ok"] is False and reply["error"]["code"] == "BAD_REQUEST", reply
+        assert words in reply["error"]["message"]
+        assert emu.motion is None and emu.fault == ""  # nothing started, nothing armed
+        assert emu._reply(b'{"v":1,"id":9,"cmd":"status"}')["ok"]  # still serving
+    finally:
+        emu.close()
+
+
+def test_a_request_field_named_like_the_journals_own_is_journalled_as_given(tmp_path):
+    """`{"cmd": "hello", "event": "x"}` once ended the emulator: Emulator.log() got multiple
+    values for argument 'event'."""
+    from twin.hil_emulator import Emulator
+
+    journal = tmp_path / "j.jsonl"
+    emu = Emulator(LoadScenario(), _Backend(), port=0, journal=str(journal))
+    try:
+        reply = emu._reply(b'{"v":1,"id":3,"cmd":"hello","event":"x","t":5}')
+        assert reply["ok"] and reply["id"] == 3
+    finally:
+        emu.close()
+    rows = [json.loads(r) for r in journal.read_text().splitlines()]
+    cmd = [r for r in rows if r["event"] == "cmd"]
+    assert cmd and cmd[0]["cmd"] == "hello" and cmd[0]["req_event"] == "x"
+    assert cmd[0]["req_t"] == 5 and cmd[0]["t"] != 5
+
+
+def test_the_emulator_process_keeps_serving_after_bad_requests_and_exits_143_on_sigterm(
+        tmp_path, published_data):
+    """Over the socket, as a host would send them; then SIGTERM: README's 143 (it exited 0),
+    the link and its owner record removed."""
+    import socket
+
+    from twin.hil_emulator import EmulatorProcess
+
+    link = tmp_path / "tty"
+    emu = EmulatorProcess(["--data", published_data / "offset_sweep", "--port", "0",
+                           "--serial-link", link, "--rate", "10000"], tmp_path / "emu")
+    try:
+        with socket.create_connection(("127.0.0.1", emu.info["arm_port"]), timeout=5) as c:
+            f = c.makefile("rb")
+            for line in (b'{"v":1,"id":3,"cmd":"hello","event":"x"}',
+                         b'{"v":1,"id":1,"cmd":"inject","fault":"nan","stroke":[1]}'):
+                c.sendall(line + b"\n")
+                json.loads(f.readline())
+            t0 = time.monotonic()
+            c.sendall(b'{"v":1,"id":4,"cmd":"status"}\n')
+            reply = json.loads(f.readline())
+            assert reply["id"] == 4 and reply["ok"] and time.monotonic() - t0 < 0.5
+        assert (tmp_path / "tty.owner").exists()
+        emu.proc.send_signal(signal.SIGTERM)
+        assert emu.proc.wait(10) == 143
+    finally:
+        emu.stop()
+    assert "terminated (SIGTERM)" in (tmp_path / "emu" / "emulator_stderr.txt").read_text()
+    assert not os.path.lexists(link) and not (tmp_path / "tty.owner").exists()
+
+
+def test_the_emulator_exits_130_on_ctrl_c_and_0_after_max_seconds(tmp_path, published_data):
+    from twin.hil_emulator import EmulatorProcess
+
+    args = ["--data", published_data / "offset_sweep", "--port", "0", "--serial-link", ""]
+    with EmulatorProcess(args, tmp_path / "a") as emu:
+        emu.proc.send_signal(signal.SIGINT)
+        assert emu.proc.wait(10) == 130
+    with EmulatorProcess(args, tmp_path / "b", max_seconds=0.5) as emu:
+        assert emu.proc.wait(10) == 0
+
+
+# --- defect 6: the offset's errors name the option or the field --------------------------
+
+def test_an_offset_outside_the_workspace_names_the_option(capsys):
+    from twin.cli import main
+
+    assert main(["hil", "emulator", "--offset", "7", "--port", "0", "--serial-link", ""]) == 2
+    err = capsys.readouterr().err
+    assert "hil emulator: --offset 7: outside the lateral workspace ±arm.max_lateral_mm" in err
+    assert "offset_mm = " not in err
+
+
+def test_an_offset_outside_the_workspace_names_the_field_file_and_line(tmp_path, capsys):
+    from twin.cli import main
+
+    f = tmp_path / "emu.yaml"
+    f.write_text("Default:\n  hardware:\n    emulator_offset_mm: 7\n")
+    for backend in ("replay", "twin"):
+        assert main(["hil", "emulator", "--scenario", str(f), "--backend", backend,
+                     "--port", "0", "--serial-link", ""]) == 2
+        err = capsys.readouterr().err
+        assert (f"{f}:3 (scenario `Default`): scenario field `hardware.emulator_offset_mm` = "
+                "7.0: outside the lateral workspace ±arm.max_lateral_mm = ±6 mm") in err, err
+
+
+# --- defect 3: a baud rate the kernel refuses ---------------------------------------------
+
+def test_a_baud_rate_out_of_range_is_refused_at_load_and_by_the_driver():
+    from twin.hardware import HardwareError, SerialTactileSensor
+
+    with pytest.raises(ScenarioError, match=r"`hardware.sensor_baud` = 2147483648: must be a "
+                                            r"serial baud rate 50\.\.4000000"):
+        LoadScenario(data="hardware: {sensor_baud: 2147483648}")
+    with pytest.raises(ScenarioError, match="hardware.sensor_baud"):
+        LoadScenario(data="hardware: {sensor_baud: 0}")
+    # A scenario object edited after loading: the driver's open is the sensor's fault, named
+    # (it was "hardware episode failed: OverflowError ...; arm link down, no retreat").
+    s = LoadScenario()
+    master, slave = os.openpty()
+    try:
+        for baud in (2 ** 31, -5):
+            h = dc.replace(s.hardware, sensor_device=os.ttyname(slave), sensor_baud=baud)
+            sensor = SerialTactileSensor(dc.replace(s, hardware=h))
+            ctx = sensor.CreateDefaultContext()
+            with pytest.raises(HardwareError) as e:
+                sensor._DoOpen(ctx, ctx.get_mutable_state())
+            assert e.value.code == ports.ErrorCode.SENSOR_LINK
+            assert f"at hardware.sensor_baud = {baud}" in str(e.value)
+            sensor.close()
+    finally:
+        os.close(master), os.close(slave)
+
+
+# --- defect 4: every field of the arm's replies is checked --------------------------------
+
+def _status(**over):
+    home = list(LoadScenario().hardware.home_pose)
+    st = {"pose_commanded": home, "pose_measured": home, "q": [0.0] * 6, "v": [0.0] * 6,
+          "reached": True, "motion_id": 1, "error": ""}
+    st.update(over)
+    return {"ok": True, "status": st}
+
+
+class _FakeArm:
+    def __init__(self, status, truth=None):
+        self.status, self.truth, self.cmds = status, truth or {}, []
+
+    def request(self, cmd, **fields):
+        self.cmds.append(cmd)
+        if cmd == "status":
+            return self.status
+        if cmd == "move_to":
+            return {"ok": True, "motion_id": 1}
+        if cmd == "truth":
+            return {"ok": True, **self.truth}
+        return {"ok": True}
+
+    def close(self):
+        pass
+
+
+@pytest.mark.parametrize("over, words", [
+    # a 5-value pose_commanded was taken as the next translation's start
+    ({"pose_commanded": [0.0, 0.0, 0.002, 3.14, 0.0]}, "`pose_commanded` must be a list of 6"),
+    ({"v": [0.0] * 5}, "`v` must be a list of 6"),
+    ({"v": [0.0, 0.0, float("inf"), 0.0, 0.0, 0.0]}, "non-finite v"),
+    ({"q": ["0"] * 6}, "`q` must hold numbers only"),
+    ({"pose_commanded": [True] * 6}, "`pose_commanded` must hold numbers only"),
+    ({"reached": "false"}, "`reached` must be true or false"),
+    ({"motion_id": True}, "`motion_id` must be an integer"),
+    ({"error": ["jam"]}, "`error` must be text"),
+])
+def test_a_status_reply_with_a_malformed_field_is_an_arm_link_fault(over, words):
+    from twin.hardware import ArmCycleDriver, ArmState, HardwareError
+
+    driver = ArmCycleDriver(LoadScenario())
+    driver._client = _FakeArm(_status(**over))
+    s = ArmState(motion_id=1)
+    with pytest.raises(HardwareError) as e:
+        driver._poll(s)
+    assert e.value.code == ports.ErrorCode.ARM_LINK and not e.value.link_down
+    assert "malformed status reply" in str(e.value) and words in str(e.value), str(e.value)
+    driver._client = _FakeArm(_status())  # the same reply, well formed: accepted
+    assert driver._poll(s).reached
+
+
+@pytest.mark.parametrize("truth, words", [
+    ({"status": 1, "strokes": 1}, "`offset_mm` must be a finite number (mm), got None"),
+    ({"offset_mm": "0.9", "status": 1}, "`offset_mm` must be a finite number"),
+    ({"offset_mm": 0.9}, "`status` must be an integer -3..3 (regions.n), got None"),
+    ({"offset_mm": 0.9, "status": 9}, "`status` must be an integer -3..3"),
+])
+def test_a_truth_reply_without_its_fields_is_a_named_arm_link_fault(truth, words):
+    """A `truth` reply without offset_mm once ended the episode as "hardware episode failed:
+    KeyError: 'offset_mm'"."""
+    from twin.hardware import ASCEND, TACTILE_HEALTH, ArmCycleDriver, ArmState
+
+    driver = ArmCycleDriver(LoadScenario())
+    arm = _FakeArm(_status(), truth)
+    driver._client = arm
+    ctx = driver.CreateDefaultContext()
+    driver.GetInputPort(TACTILE_HEALTH).FixValue(ctx, [0.0, 0.0, 0.0])
+    driver.GetInputPort(ports.ARM_CYCLE_COMMAND).FixValue(ctx, [1.0, 0.0])
+    home = tuple(LoadScenario().hardware.home_pose)
+    ctx.SetAbstractState(0, ArmState(step=ASCEND, request_seq=1, motion_id=1,
+                                     deadline=time.monotonic() + 10, reports_truth=True,
+                                     pose_measured=home, pose_commanded=home))
+    driver._DoStep(ctx, ctx.get_mutable_state())
+    s = driver._get(ctx)
+    assert s.error_code == ports.ErrorCode.ARM_LINK
+    assert s.error.startswith("arm link: malformed truth reply") and words in s.error, s.error
+    assert s.error.endswith("; tool lifted")  # the link still stood: stopped and lifted
+    assert "truth" in arm.cmds and arm.cmds[-3:] == ["stop", "move_to", "status"]
+
+
+def test_a_hello_whose_truth_flag_is_not_a_bool_is_malformed(monkeypatch):
+    """"false" (text) once read as true: the driver asked a real rig for `truth`."""
+    import twin.hardware as hw
+
+    class Hello(_FakeArm):
+        def request(self, cmd, **fields):
+            return {"ok": True, "protocol": 1, "truth": "false"}
+
+    monkeypatch.setattr(hw, "ArmClient", lambda *a: Hello(None))
+    driver = hw.ArmCycleDriver(LoadScenario())
+    ctx = driver.CreateDefaultContext()
+    with pytest.raises(hw.HardwareError, match="malformed hello reply .*`truth` must be true or "
+                                               "false"):
+        driver._DoConnect(ctx, ctx.get_mutable_state())
