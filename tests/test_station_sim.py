@@ -5,7 +5,7 @@ import pytest
 
 from twin import ports
 from twin.ports import ErrorCode, Phase
-from twin.scenario import LoadScenario
+from twin.scenario import LoadScenario, ScenarioError
 
 pytestmark = pytest.mark.slow
 
@@ -139,9 +139,14 @@ def test_cycle_protocol_and_rejection(scenario):
 def test_penetration_beyond_the_bound_stops_with_a_clear_error():
     from twin.station import StationError, run_cycle
 
-    s = LoadScenario(data="motion: {max_penetration: 1.0e-6}")
+    # (a bound this tight needs a monitor tick per 0.4 µm of travel at 2.5 mm/s: the guard
+    # catches a tip within twice its bound)
+    s = LoadScenario(data="motion: {max_penetration: 1.0e-6, monitor_period: 4.0e-4}")
     with pytest.raises(StationError, match="inside the housing"):
         run_cycle(s, 1.0)
+    with pytest.raises(ScenarioError, match=r"`motion\.monitor_period` = 0\.01: must be at "
+                                            r"most 0\.0004 s: the divergence guard"):
+        LoadScenario(data="motion: {max_penetration: 1.0e-6}")
 
 
 def test_strip_model_inserts_and_blocks():

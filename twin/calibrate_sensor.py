@@ -54,6 +54,10 @@ from twin.cli_common import (
 )
 
 LOAD_LENGTH = 120  # longer than any recording; the loader pads, we mask by true length
+# --offsets-per-region: every objective evaluation models offsets x 3 contact heights strokes
+# per region (the physics engine runs one Drake stroke, ~2 s, per offset); the packaged fits
+# used 10-15. A typo of 1e9 allocated GiB.
+MAX_OFFSETS_PER_REGION = 1000
 
 
 def add_arguments(parser):
@@ -64,7 +68,8 @@ def add_arguments(parser):
     parser.add_argument("--out", required=True, metavar="DIR", type=out_dir_type,
                         help="report + scenario folder")
     parser.add_argument("--offsets-per-region", type=int, default=15,
-                        help="twin offsets per region in the objective (default 15)")
+                        help="twin offsets per region in the objective (default 15, at most "
+                             f"{MAX_OFFSETS_PER_REGION})")
     parser.add_argument("--max-nfev", type=int, default=4000,
                         help="cap on objective evaluations (default 4000)")
     parser.add_argument("--engine", choices=("surrogate", "physics"), default="surrogate",
@@ -830,8 +835,10 @@ def run(args) -> int:
         raise CliError(f"--tol must be > 0, got {args.tol}")
     if args.max_nfev < 1:
         raise CliError(f"--max-nfev must be >= 1, got {args.max_nfev}")
-    if args.offsets_per_region < 1:
-        raise CliError(f"--offsets-per-region must be >= 1, got {args.offsets_per_region}")
+    if not 1 <= args.offsets_per_region <= MAX_OFFSETS_PER_REGION:
+        raise CliError(f"--offsets-per-region must be 1..{MAX_OFFSETS_PER_REGION} (each "
+                       "objective evaluation models that many strokes per region and contact "
+                       f"height; the packaged fits used 10-15), got {args.offsets_per_region}")
     if args.fix_sensor and args.engine == "physics":
         raise CliError("--fix-sensor is for --engine surrogate (the physics engine fits the "
                        "sensor itself)")

@@ -40,6 +40,39 @@ def add_arguments(parser):
 
 
 MAX_PER_REGION = 100_000
+# Every series is held in memory (float64 x, y, z) until the dataset is written: refused
+# beyond this, before any work (the published-like default, 69 samples, fits 100,000 per
+# region of 7 regions in 1.1 GiB).
+MAX_DATASET_BYTES = 2 * 1024**3
+
+
+def _check_size(scenario, engine: str, per_region: int) -> None:
+    """Refuse (CliError) a dataset whose series would not fit MAX_DATASET_BYTES, and warn of
+    series the recorder cuts to `sensor.max_samples`, before any series is generated (as
+    `simulate` refuses a scenario whose strokes do not fit before it runs)."""
+    import warnings
+
+    from twin import dataset as D
+    from twin.scenario_fit import ScenarioFitWarning
+
+    s = scenario.sensor
+    _, many = D.expected_lengths(scenario, engine)
+    kept = min(many, s.max_samples)
+    series = per_region * (2 * scenario.regions.n + 1)
+    need = series * kept * 3 * 8
+    if need > MAX_DATASET_BYTES:
+        raise CliError(f"{series:,} series of up to {kept:,} samples (sensor.sample_rate = "
+                       f"{s.sample_rate:g} Hz, sensor.max_samples = {s.max_samples}) would "
+                       f"hold {need / 1024**3:.3g} GiB in memory; at most "
+                       f"{MAX_DATASET_BYTES / 1024**3:g} GiB: lower --per-region (at most "
+                       f"{max(1, per_region * MAX_DATASET_BYTES // need):,} here) or the "
+                       "samples per stroke")
+    if many > s.max_samples:
+        fields = "sensor.surrogate" if engine == "surrogate" else "motion"
+        warnings.warn(f"strokes of up to {many:,} samples (sensor.sample_rate = "
+                      f"{s.sample_rate:g} Hz and the stroke of {fields}) are cut to their "
+                      f"first sensor.max_samples = {s.max_samples}, as the sensor's recorder "
+                      "keeps them", ScenarioFitWarning, stacklevel=2)
 
 
 def _warn_stroke_fit(scenario, engine: str, lengths) -> None:
@@ -116,6 +149,7 @@ def run(args) -> int:
         raise CliError(f"{out} holds a dataset this command did not write (no `# ffc-twin "
                        "dataset` offsets.csv, or series not named twin-NNNNN.txt): --force "
                        "would replace its index.txt and labels; choose another --out")
+    _check_size(scenario, args.engine, args.per_region)
     quiet = args.quiet or args.json
     t0 = time.perf_counter()
 

@@ -213,6 +213,7 @@ def serve(scenario, args, meshcat, controls, classifier=None, out=None, on_wait=
             if args.no_ghosts:
                 meshcat.SetProperty(GHOSTS, "visible", False, 0.0)
             root = simulator.get_mutable_context()
+            t0 = root.get_time()  # simulator_config.start_time: "s sim" counts from it
             seen = 0
             chunk = s.visualization.publish_period
             belief = diagram.GetSubsystemByName("meshcat_belief")
@@ -237,15 +238,15 @@ def serve(scenario, args, meshcat, controls, classifier=None, out=None, on_wait=
             finished = done(root)
             result = f"fault: {fault}" if fault else outcome(root) if finished else None
             episodes.append({"seed": seed, "gamma_target": gamma, "finished": bool(finished),
-                             "sim_time": root.get_time(), "iterations": iteration(root),
+                             "sim_time": root.get_time() - t0, "iterations": iteration(root),
                              "outcome": result})
             if args.station_only:
-                print(f"  idle station served for {root.get_time():.2f} s sim", file=out,
+                print(f"  idle station served for {root.get_time() - t0:.2f} s sim", file=out,
                       flush=True)
             else:
                 print(f"  episode {len(episodes)}: {'finished' if finished else 'faulted' if fault else 'interrupted'} "
                       f"after {iteration(root)} iteration(s)"
-                      + (f" ({result})" if result else "") + f", {root.get_time():.2f} s sim",
+                      + (f" ({result})" if result else "") + f", {root.get_time() - t0:.2f} s sim",
                       file=out, flush=True)
             if recorder is not None:
                 recorder.publish()

@@ -39,6 +39,11 @@ CONTROLLER_LOG = "controller.log"  # abstract ControllerLog
 
 # Sequencer steps.
 REQUEST, WAIT_CYCLE, WAIT_MEMORY, DONE = range(4)
+# Sim seconds the sequencer waits, after a cycle completes, for the perception and memory of its
+# stroke before it ends the episode as a sensor-link fault. The perception polls every
+# `perception.poll_period` (at most a tenth of this: twin.scenario) and classifies within the
+# same event, and the memory updates within 5 ms, so a healthy stroke arrives far sooner.
+MEMORY_TIMEOUT_S = 1.0
 ERROR_NAMES = {v: k for k, v in vars(ErrorCode).items() if not k.startswith("_")}
 
 
@@ -123,7 +128,7 @@ def next_step(log: ControllerLog, *, t: float, arm_status, perception_seq: int, 
 class SequencerSystem(LeafSystem):
     """Algorithm 1's loop on the port contract; decisions in `next_step`."""
 
-    def __init__(self, scenario, period: float = 0.01, memory_timeout: float = 1.0):
+    def __init__(self, scenario, period: float = 0.01, memory_timeout: float = MEMORY_TIMEOUT_S):
         super().__init__()
         self._width = scenario.regions.width_mm
         self._n = scenario.regions.n

@@ -6,8 +6,11 @@ turns that into counts:
 
 - `surrogate` (default): the quasi-static contact model below, cheap enough for calibration
   (thousands of strokes per second) and for large datasets;
-- `physics`: one Drake insertion per series through `twin.station.run_cycle` (the station
-  engineer's module), when it exists.
+- `physics`: one Drake insertion per series through `twin.station.run_cycle` (the
+  MultibodyPlant station, ~2 s of wall time a stroke).
+
+Both keep the first `sensor.max_samples` samples of a longer stroke, as the sensor's recorder
+does.
 
 Contact surrogate (quasi-static, pad frame of `twin/sensor.py`: x axial +up, y lateral = world
 +x, z normal = compression)
@@ -95,15 +98,19 @@ def nominal_params(scenario) -> StrokeParams:
 
 
 def stroke_samples(p: StrokeParams, sample_rate: float) -> int:
-    """Samples in one stroke: from the approach height to the insertion depth, both ends."""
+    """Samples in one stroke: from the approach height to the insertion depth, both ends
+    (before the recorder's `sensor.max_samples` cut)."""
     return int(round(sample_rate * (p.approach + p.depth) / p.speed)) + 1
 
 
 def surrogate_deformation(offset_mm: float, scenario, p: StrokeParams, n_samples=None):
-    """(T, 6) pad deformation of one stroke at lateral offset `offset_mm` (module docstring)."""
+    """(T, 6) pad deformation of one stroke at lateral offset `offset_mm` (module docstring):
+    T = `stroke_samples`, at most `sensor.max_samples` (the recorder keeps the first ones),
+    or `n_samples`."""
     sc = scenario.sensor.surrogate
     fs = scenario.sensor.sample_rate
-    T = stroke_samples(p, fs) if n_samples is None else int(n_samples)
+    T = min(stroke_samples(p, fs), scenario.sensor.max_samples) if n_samples is None \
+        else int(n_samples)
     edges = scenario.regions.edges_mm
     e = float(offset_mm)
     if e > edges[1]:
@@ -185,6 +192,31 @@ def randomized(scenario, rng):
     noise = _uniform(rng, r.noise_scale_range)
     cfg = dc.replace(cfg, gain=gain, noise_std=[s * noise for s in cfg.noise_std])
     return p, cfg
+
+
+def expected_lengths(scenario, engine: str) -> tuple[int, int]:
+    """(fewest, most) samples a series of `engine` can have, before the `sensor.max_samples`
+    cut, over the randomisation's speed and depth ranges: the surrogate's stroke is
+    `sensor.surrogate`'s, the physics engine's `motion`'s (twin.scenario_fit.stroke_samples),
+    both at `sensor.sample_rate`."""
+    r = scenario.sensor.randomization
+    speeds = r.speed_scale_range if r.enabled else [1.0, 1.0]
+    depths = r.depth_scale_range if r.enabled else [1.0, 1.0]
+    if engine == "physics":
+        from twin.scenario_fit import stroke_samples as physics_samples
+
+        m = scenario.motion
+        ends = [physics_samples(dc.replace(scenario, motion=dc.replace(
+            m, insert_speed=m.insert_speed * v, insert_depth=m.insert_depth * d)))
+            for v, d in ((max(speeds), min(depths)), (min(speeds), max(depths)))]
+        return ends[0][0], ends[1][1]
+    p = nominal_params(scenario)
+    fs = scenario.sensor.sample_rate
+    few = stroke_samples(dc.replace(p, speed=p.speed * max(speeds), depth=p.depth * min(depths)),
+                         fs)
+    many = stroke_samples(dc.replace(p, speed=p.speed * min(speeds),
+                                     depth=p.depth * max(depths)), fs)
+    return few, many
 
 
 def draw_offset(label: int, scenario, rng) -> float:

@@ -8,7 +8,8 @@ until it is at most `tol_mm`; the edge reported is the last inserted offset.
 
 The outcome need not be monotonic in the offset (chamfer/corner riding, shared/docs/drake-notes):
 `verify_step_mm` > 0 re-probes offsets from the centre to 0.25 mm past each edge at that step and
-reports in `non_monotonic` those whose outcome disagrees with M (blocked inside, inserted outside).
+reports in `non_monotonic` those whose outcome disagrees with M (blocked inside, inserted outside);
+a step that would take more than MAX_VERIFY_PROBES strokes is refused before any stroke.
 """
 
 import dataclasses as dc
@@ -17,6 +18,9 @@ from collections.abc import Callable
 
 VERIFY_BEYOND_MM = 0.25
 DEFAULT_TOL_MM = 0.01  # `ffc-twin calibrate edges --tol-mm`: the edges are known to this
+# Strokes the verification scan may take (each a physics stroke, ~2 s): 0.0013 mm steps over
+# the default geometry; a step of 1e-9 mm asked for ~7e8.
+MAX_VERIFY_PROBES = 1000
 
 
 @dc.dataclass
@@ -54,6 +58,29 @@ class SearchRangeError(ValueError):
     """`search_mm` puts the blocked probe beyond the arm's lateral workspace."""
 
 
+class VerifyStepError(ValueError, RuntimeError):
+    """`verify_step_mm` asks the verification scan for more than MAX_VERIFY_PROBES strokes (a
+    RuntimeError too, which `ffc-twin calibrate edges` reports as a one-line error)."""
+
+
+def verify_probes(step_mm: float, edges_mm) -> int:
+    """Strokes the verification scan takes at `step_mm` from the centre to VERIFY_BEYOND_MM past
+    each edge of `edges_mm` (the final brackets' probes it skips not subtracted)."""
+    if not step_mm > 0:
+        return 0
+    return sum(int((abs(e) + VERIFY_BEYOND_MM + 1e-9) // step_mm) for e in edges_mm)
+
+
+def _check_verify_step(step_mm: float, edges_mm, what: str) -> None:
+    n = verify_probes(step_mm, edges_mm)
+    if n > MAX_VERIFY_PROBES:
+        reach = sum(abs(e) + VERIFY_BEYOND_MM for e in edges_mm)
+        raise VerifyStepError(
+            f"--verify-step-mm {step_mm:g}: the verification scan would take {n:,} strokes "
+            f"over {what}; at most {MAX_VERIFY_PROBES} (a step of at least "
+            f"{math.ceil(reach / MAX_VERIFY_PROBES * 1e4 - 1e-6) / 1e4:g} mm)")
+
+
 def find_edges(scenario, tol_mm: float = 0.01, search_mm: float = 1.5, verify_step_mm: float = 0.0,
                inserts: Callable[[float], bool] = None, progress=None) -> EdgeResult:
     """P_L and P_R (mm) of `scenario`'s station by bisection on run_cycle outcomes.
@@ -71,6 +98,9 @@ def find_edges(scenario, tol_mm: float = 0.01, search_mm: float = 1.5, verify_st
             return result["inserted"]
 
     geometric = geometric_capture_range_mm(scenario)
+    if verify_step_mm > 0:  # before any stroke, on the edges the geometry gives
+        _check_verify_step(verify_step_mm, [0.5 * geometric] * 2,
+                           "the geometric capture range")
     reach = scenario.arm.max_lateral_mm
     if 0.5 * geometric + search_mm > reach:
         raise SearchRangeError(f"search_mm = {search_mm:g}: the blocked probe at ±"
@@ -94,6 +124,8 @@ def find_edges(scenario, tol_mm: float = 0.01, search_mm: float = 1.5, verify_st
         brackets.append([inside, outside])
     bad = []
     if verify_step_mm > 0:
+        # Edges far wider than the geometry's would scan longer than the first check said.
+        _check_verify_step(verify_step_mm, edges, "the edges found")
         # Scan each side from the centre to `VERIFY_BEYOND_MM` past the edge: an outcome that
         # disagrees with M (blocked inside, inserted outside) is non-monotonic.
         for inside, outside in brackets:

@@ -143,7 +143,9 @@ def BuildEpisodeDiagram(scenario, offset_mm: float, seed: int, variant: str, mes
 
 
 def episode_time_limit(scenario) -> float:
-    """Sim seconds that K cycles with the largest actions cannot exceed (with margin)."""
+    """Sim seconds that K cycles with the largest actions cannot exceed (with margin): a
+    duration, counted from the clock's start (`simulator_config.start_time`, which
+    ApplySimulatorConfig puts on the context)."""
     from twin.station import cycle_duration
 
     n, width = scenario.regions.n, scenario.regions.width_mm
@@ -210,7 +212,9 @@ def run_episode(scenario, offset_mm: float, seed: int, variant: str, *, meshcat=
     ApplySimulatorConfig(scenario.simulator_config, simulator)
     simulator.set_monitor(_done_monitor(ep.controller))
     root = simulator.get_mutable_context()
-    t_max = episode_time_limit(scenario)
+    # The limit is a duration from the start time: an absolute one shortened the episode by
+    # start_time, and Drake aborts when asked to advance to a time already past.
+    t_max = root.get_time() + episode_time_limit(scenario)
     fault = ""
     recorder = None
     if meshcat is not None:

@@ -260,12 +260,20 @@ def make_layout(scenario) -> SceneLayout:
 
 
 def AddStationVisualization(builder, meshcat: Meshcat, scenario, plant=None, scene_graph=None,
-                            contacts: bool = True):
-    """MeshcatVisualizer (illustration) and ContactVisualizer for the station's plant.
+                            contacts: bool = None):
+    """MeshcatVisualizers and the ContactVisualizer of the station's plant, as
+    `scenario.visualization` asks.
 
     Used instead of `ApplyVisualizationConfig`, which with the scenario's `lcm_bus: ""` (no LCM
-    here) refuses to build and otherwise adds LCM publishers. Contact arrows are scaled for the
-    station's forces (~0.1–5 N): 200 N per metre, 5 mm per mN·m. Returns (visualizer, contact).
+    here) refuses to build and otherwise adds LCM publishers; the fields map as Drake maps
+    them: `publish_illustration` (prefix `illustration`, `default_illustration_color`),
+    `publish_proximity` (prefix `proximity`, hidden until switched on in meshcat's controls,
+    hydroelastic meshes shown, `default_proximity_color`, `initial_proximity_alpha`),
+    `publish_contacts`, and `publish_period`, `delete_on_initialization_event`,
+    `enable_alpha_sliders` for each (the fields that have no effect are refused by
+    twin.scenario). Contact arrows are scaled for the station's forces (~0.1–5 N): 200 N per
+    metre, 5 mm per mN·m. `contacts` overrides `publish_contacts`. Returns (illustration
+    visualizer, contact visualizer), None for one not asked for.
     """
     from pydrake.geometry import MeshcatVisualizer, MeshcatVisualizerParams, Role
     from pydrake.multibody.meshcat import ContactVisualizer, ContactVisualizerParams
@@ -274,18 +282,34 @@ def AddStationVisualization(builder, meshcat: Meshcat, scenario, plant=None, sce
         scene_graph = builder.GetSubsystemByName("scene_graph")
     if plant is None:
         plant = builder.GetSubsystemByName("plant")
-    period = scenario.visualization.publish_period
-    vis = MeshcatVisualizer.AddToBuilder(
-        builder, scene_graph, meshcat,
-        MeshcatVisualizerParams(publish_period=period, role=Role.kIllustration,
-                                prefix="illustration"))
+    v = scenario.visualization
+    contacts = v.publish_contacts if contacts is None else bool(contacts)
+    common = dict(publish_period=v.publish_period,
+                  delete_on_initialization_event=v.delete_on_initialization_event,
+                  enable_alpha_slider=v.enable_alpha_sliders)
+    vis = None
+    if v.publish_illustration:
+        vis = MeshcatVisualizer.AddToBuilder(
+            builder, scene_graph, meshcat,
+            MeshcatVisualizerParams(role=Role.kIllustration, prefix="illustration",
+                                    default_color=v.default_illustration_color, **common))
+    if v.publish_proximity:
+        MeshcatVisualizer.AddToBuilder(
+            builder, scene_graph, meshcat,
+            MeshcatVisualizerParams(role=Role.kProximity, prefix="proximity",
+                                    default_color=v.default_proximity_color,
+                                    initial_alpha_slider_value=v.initial_proximity_alpha,
+                                    visible_by_default=False, show_hydroelastic=True,
+                                    **common))
     contact = None
     if contacts:
         contact = ContactVisualizer.AddToBuilder(
             builder, plant, meshcat,
-            ContactVisualizerParams(publish_period=period, newtons_per_meter=200.0,
+            ContactVisualizerParams(publish_period=v.publish_period, newtons_per_meter=200.0,
                                     newton_meters_per_meter=5.0, radius=0.3e-3,
-                                    force_threshold=0.02, moment_threshold=1e-4))
+                                    force_threshold=0.02, moment_threshold=1e-4,
+                                    delete_on_initialization_event=(
+                                        v.delete_on_initialization_event)))
     frame_socket(meshcat, scenario)
     return vis, contact
 

@@ -54,6 +54,22 @@ def _default_visualization() -> VisualizationConfig:
     return VisualizationConfig(lcm_bus="", publish_period=1 / 32, enable_meshcat_creation=False)
 
 
+# `visualization` is Drake's VisualizationConfig, applied to the meshcat that `simulate
+# --meshcat` and `view` start (twin.meshcat_viz.AddStationVisualization) as Drake's
+# ApplyVisualizationConfig would, except for LCM: publish_period, publish_illustration,
+# default_illustration_color, publish_proximity (a "proximity" layer, hidden until switched on
+# in meshcat's controls), default_proximity_color, initial_proximity_alpha, publish_contacts
+# (the contact forces, scaled for this station's ~0.1-5 N), delete_on_initialization_event
+# and enable_alpha_sliders. The fields below have no effect here and must keep their default,
+# so a value set in them is refused rather than ignored:
+_UNUSED_VISUALIZATION = {
+    "lcm_bus": "this project publishes no LCM (meshcat only)",
+    "enable_meshcat_creation": "meshcat is started by `simulate --meshcat` and `view` alone",
+    "publish_inertia": "the meshcat views draw no inertia (pydrake binds no InertiaVisualizer), "
+                       "so Drake's default true stays as it is",
+}
+
+
 @dc.dataclass
 class RegionConfig:
     # Region width δ (mm) = connector clearance; n regions each side of M.
@@ -90,6 +106,15 @@ class Scenario:
 MAX_FFC_LINKS = 100
 MAX_ITERATIONS = 1000
 MAX_SERIES_LENGTH = 1024
+# sensor.sample_rate (Hz): each sample is a Drake event and a row of every stroke; the
+# published rig samples at 45 Hz, and a 1e9 Hz typo asked `dataset generate` for 11 GiB.
+MAX_SAMPLE_RATE = 10_000.0
+# simulator_config.start_time (s): the time limits count from it; beyond this, a double's
+# spacing (1e-10 s at 1e6) starts to eat into the plant step.
+MAX_START_TIME = 1.0e6
+# perception.poll_period (s) against the sequencer's wait for a stroke's perception
+# (twin.controller.MEMORY_TIMEOUT_S = 1 s): each stroke waits up to one poll for it.
+POLL_PERIOD_TIMEOUT_FRACTION = 0.1
 
 
 class ScenarioError(ValueError):
@@ -376,6 +401,66 @@ def _check_plant_config(config) -> None:
         _check(False, name, value, f"Drake refuses it: {e}")
 
 
+MODEL_SUFFIXES = (".urdf", ".sdf")
+
+
+def arm_model_problem(url) -> str:
+    """Why `arm.model_url` cannot be the station's arm ("" when it can): resolved with the
+    PackageMap the station's Parser uses (`twin.models.add_model_package`), a URDF/SDF file
+    that parses as one model with frames `base_link` and `tool0` and 6 actuated joints."""
+    from pydrake.multibody.parsing import Parser
+    from pydrake.multibody.plant import MultibodyPlant
+
+    from twin.models import PACKAGE_NAME, add_model_package
+
+    if not isinstance(url, str) or not url.strip():
+        return "is empty (give a package:// or file:// URL of a URDF/SDF arm model)"
+    if not url.startswith(("package://", "file://")):
+        return ("must be a package:// or file:// URL (Drake's Parser.AddModelsFromUrl; e.g. "
+                f"package://{PACKAGE_NAME}/arm/arm6.urdf, or file:///abs/path/arm.urdf)")
+    plant = MultibodyPlant(0.0)
+    parser = Parser(plant)
+    add_model_package(parser)
+    try:
+        path = Path(parser.package_map().ResolveUrl(url))
+    except RuntimeError as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        return (f"Drake cannot resolve it ({first.removeprefix('error: ')}; known packages: "
+                f"{', '.join(sorted(parser.package_map().GetPackageNames()))})")
+    if not path.is_file():
+        return f"resolves to {path}, which is {'a folder' if path.is_dir() else 'missing'}"
+    if path.suffix.lower() not in MODEL_SUFFIXES:
+        return f"resolves to {path}, not a URDF/SDF model file (.urdf or .sdf)"
+    try:
+        models = parser.AddModelsFromUrl(url)
+    except RuntimeError as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        return f"Drake cannot parse {path}: {first}"
+    if len(models) != 1:
+        return f"{path} holds {len(models)} models; the arm is one"
+    missing = [f for f in ("base_link", "tool0") if not plant.HasFrameNamed(f, models[0])]
+    if missing:
+        return (f"{path} has no frame {' or '.join(missing)} (the station welds `base_link` "
+                "to the world and the gripper to `tool0`)")
+    if plant.num_actuators() != 6:
+        return (f"{path} has {plant.num_actuators()} actuated joints; the station drives 6 "
+                "(arm.kp, arm.kd)")
+    return ""
+
+
+def _check_visualization(v) -> None:
+    _finite_positive("visualization.publish_period", v.publish_period)
+    _check(math.isfinite(v.initial_proximity_alpha) and 0 <= v.initial_proximity_alpha <= 1,
+           "visualization.initial_proximity_alpha", v.initial_proximity_alpha,
+           "must lie in [0, 1]")
+    default = _default_visualization()
+    for field, why in _UNUSED_VISUALIZATION.items():
+        value = getattr(v, field)
+        _check(value == getattr(default, field), f"visualization.{field}", value,
+               f"has no effect in ffc-twin: {why}; leave it out (default "
+               f"{getattr(default, field)!r})")
+
+
 def ValidateScenario(s: Scenario) -> None:
     """Reject impossible values before any work, naming the field and value."""
     _check(isinstance(s.random_seed, int) and s.random_seed >= 0, "random_seed", s.random_seed,
@@ -395,7 +480,13 @@ def ValidateScenario(s: Scenario) -> None:
     _check(math.isfinite(sim.target_realtime_rate) and sim.target_realtime_rate >= 0,
            "simulator_config.target_realtime_rate", sim.target_realtime_rate,
            "must be a finite number >= 0 (0 = as fast as possible)")
-    _finite_positive("visualization.publish_period", s.visualization.publish_period)
+    # Drake starts the context's clock there (ApplySimulatorConfig); every time limit here
+    # (a cycle, an episode) counts from it, so it moves the clock and changes nothing else.
+    _check(isinstance(sim.start_time, (int, float)) and math.isfinite(sim.start_time)
+           and 0 <= sim.start_time <= MAX_START_TIME, "simulator_config.start_time",
+           sim.start_time, f"must be a finite time in [0, {MAX_START_TIME:g}] s (the sim "
+           "clock's start; episodes and cycles run their full length from it)")
+    _check_visualization(s.visualization)
     _finite_positive("socket.clearance", s.socket.clearance)
     _finite_positive("ffc.width", s.ffc.width)
     _finite_positive("ffc.thickness", s.ffc.thickness)
@@ -453,6 +544,13 @@ def ValidateScenario(s: Scenario) -> None:
            s.perception.length, f"must lie in 8..{MAX_SERIES_LENGTH} (the published strokes "
            "have 58-75 samples)")
     _finite_positive("perception.poll_period", s.perception.poll_period)
+    from twin.controller import MEMORY_TIMEOUT_S
+
+    most = POLL_PERIOD_TIMEOUT_FRACTION * MEMORY_TIMEOUT_S
+    _check(s.perception.poll_period <= most, "perception.poll_period", s.perception.poll_period,
+           f"must be at most {most:g} s: the controller waits {MEMORY_TIMEOUT_S:g} s for a "
+           "stroke's perception before it faults the sensor link, and each stroke waits up "
+           "to one poll for it")
     dt = s.plant_config.time_step
     # The check for a new stroke is cheap, but below a plant step it would run several times
     # per physics step for nothing (strokes complete at the sensor's sample ticks).
@@ -460,6 +558,9 @@ def ValidateScenario(s: Scenario) -> None:
            "perception.poll_period", s.perception.poll_period,
            f"must be >= plant_config.time_step = {dt} s")
     _finite_positive("sensor.sample_rate", s.sensor.sample_rate)
+    _check(s.sensor.sample_rate <= MAX_SAMPLE_RATE, "sensor.sample_rate", s.sensor.sample_rate,
+           f"must be at most {MAX_SAMPLE_RATE:g} Hz (the published rig samples at 45 Hz; "
+           "every sample is a simulation event and a row of each stroke)")
     _check(len(s.sensor.gain) == 3, "sensor.gain", s.sensor.gain, "needs 3 values (x, y, z)")
     _check(len(s.sensor.noise_std) == 3, "sensor.noise_std", s.sensor.noise_std,
            "needs 3 values (x, y, z)")
@@ -475,3 +576,5 @@ def ValidateScenario(s: Scenario) -> None:
         _check(False, field, value, why)
     for field, value, why in station_problems(s):
         _check(False, field, value, why)
+    problem = arm_model_problem(s.arm.model_url)
+    _check(not problem, "arm.model_url", s.arm.model_url, problem)

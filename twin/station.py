@@ -231,7 +231,14 @@ def _add_arm_and_gripper(plant, parser, scenario):
     from twin.models import add_model_package
 
     add_model_package(parser)
-    (arm,) = parser.AddModelsFromUrl(scenario.arm.model_url)
+    url = scenario.arm.model_url
+    try:
+        (arm,) = parser.AddModelsFromUrl(url)
+    except (RuntimeError, ValueError) as e:  # (ValidateScenario checks it; a caller may not)
+        from twin.scenario import ScenarioError, arm_model_problem
+
+        raise ScenarioError(f"scenario field `arm.model_url` = {url!r}: "
+                            f"{arm_model_problem(url) or e}") from None
     plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("base_link", arm),
                      RigidTransform(list(scenario.arm.base_xyz)))
     gripper = plant.AddModelInstance(GRIPPER_INSTANCE)
@@ -384,7 +391,11 @@ def _make_monitor_class():
         A periodic discrete update at
         `motion.monitor_period` latches the stroke outcome at the falling edge of `stroke.active`
         and fails the simulation (EventStatus.Failed) on NaN or on penetration beyond
-        `motion.max_penetration` into the housing.
+        `motion.max_penetration` into the housing. Between the stroke's end and that tick
+        `truth.inserted` already gives the outcome of the stroke just ended (from the tracked
+        lowest point), so a reader at the cycle's completion never sees the previous one.
+        The ticks must be fine enough to see the stroke's bottom, the gap between strokes and
+        a wall in time: `twin.station_config.monitor_period_limit` bounds the period.
         """
 
         def __init__(self, scenario, indices):
@@ -410,7 +421,8 @@ def _make_monitor_class():
                 ports.TRUTH_STATUS, 1, self._CalcStatus)
             self.inserted_output = self.DeclareVectorOutputPort(
                 ports.TRUTH_INSERTED, 1, self._CalcInserted,
-                prerequisites_of_calc={self.discrete_state_ticket(self._state)})
+                prerequisites_of_calc={self.discrete_state_ticket(self._state),
+                                       self.input_port_ticket(self.active_input.get_index())})
             self.pose_output = self.DeclareVectorOutputPort(
                 ports.ARM_POSE_MEASURED, 6, self._CalcPose)
             self.tip_output = self.DeclareVectorOutputPort(ports.TRUTH_TIP_XZ, 2, self._CalcTip)
@@ -456,8 +468,22 @@ def _make_monitor_class():
             output.SetFromVector([status_of_offset(e, r.edges_mm, r.width_mm, r.n)
                                   if math.isfinite(e) else 0.0])
 
+        def _outcome(self, x) -> float:
+            """1.0 inserted / 0.0 blocked for the stroke tracked in state `x`: its shallowest
+            corner got motion.inserted_depth below the housing top with the tip inside the
+            slot (within the guard's slack)."""
+            depth = self._geom.top - x[2]
+            slack = 0.5 * self._geom.slot_width + self._scenario.motion.max_penetration
+            inside = abs(x[3]) + 0.5 * self._scenario.ffc.width <= slack
+            return 1.0 if (depth >= self._scenario.motion.inserted_depth and inside) else 0.0
+
         def _CalcInserted(self, context, output):
-            output.SetFromVector([context.get_discrete_state(self._state).get_value()[0]])
+            x = context.get_discrete_state(self._state).get_value()
+            if x[1] > 0.5 and not self.active_input.Eval(context)[0] > 0.5:
+                # The stroke has ended since the last tick, which latches it at the next one.
+                output.SetFromVector([self._outcome(x)])
+                return
+            output.SetFromVector([x[0]])
 
         def _CalcPose(self, context, output):
             X_WT = self.poses_input.Eval(context)[self._idx["gripper"]].multiply(
@@ -501,11 +527,7 @@ def _make_monitor_class():
                     x[2] = high
                     x[3] = corners[0].mean()
             elif x[1] > 0.5:
-                depth = self._geom.top - x[2]
-                slack = 0.5 * self._geom.slot_width + self._scenario.motion.max_penetration
-                inside = abs(x[3]) + 0.5 * self._scenario.ffc.width <= slack
-                x[0] = 1.0 if (depth >= self._scenario.motion.inserted_depth and inside) \
-                    else 0.0
+                x[0] = self._outcome(x)
             x[1] = 1.0 if active else 0.0
             return EventStatus.Succeeded()
 
@@ -811,8 +833,9 @@ def MakeStation(scenario, hardware: bool = False, meshcat=None, offset_mm: float
         builder.ExportOutput(sensor.counts_output, ports.TACTILE_COUNTS)
         builder.ExportOutput(sensor.stroke_output, ports.TACTILE_STROKE)
     if meshcat is not None:
-        # MeshcatVisualizer + ContactVisualizer without LCM (ApplyVisualizationConfig refuses
-        # the scenario's lcm_bus "" without an LcmBuses object).
+        # MeshcatVisualizers + ContactVisualizer as scenario.visualization asks, without LCM
+        # (ApplyVisualizationConfig refuses the scenario's lcm_bus "" without an LcmBuses
+        # object).
         from twin.meshcat_viz import AddStationVisualization
 
         AddStationVisualization(builder, meshcat, scenario, plant, scene_graph)
@@ -843,7 +866,7 @@ def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0,
       force y on the pad, N, where |pad force| peaks: its sign is the side of the offset);
     - `t`, `deformation` (T, 6), `wrench` (T, 6): the pad during the stroke, sampled at
       `log_period` (default: the sensor's sample period);
-    - `sim_time`, `wall_time` (s).
+    - `sim_time` (s simulated, from simulator_config.start_time), `wall_time` (s).
     """
     from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
     from pydrake.systems.framework import DiagramBuilder
@@ -871,8 +894,11 @@ def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0,
 
         executed += actuation_error_mm(scenario.random_seed if seed is None else seed, 1,
                                        scenario.memory.actuation_sigma_mm)
-    t_end = cycle_duration(scenario, executed) + 2 * max(scenario.motion.poll_period,
-                                                                 scenario.motion.monitor_period)
+    # From the clock's start (simulator_config.start_time): the cycle is accepted at the
+    # first poll, and two polls/ticks more let it complete and the monitor latch it.
+    t0 = context.get_time()
+    t_end = t0 + cycle_duration(scenario, executed) + 2 * max(scenario.motion.poll_period,
+                                                              scenario.motion.monitor_period)
     try:
         simulator.AdvanceTo(t_end)
     except RuntimeError as e:
@@ -915,6 +941,6 @@ def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0,
         "t": t[active],
         "deformation": deformation,
         "wrench": wrench,
-        "sim_time": float(context.get_time()),
+        "sim_time": float(context.get_time() - t0),
         "wall_time": time.perf_counter() - t_wall,
     }

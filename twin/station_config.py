@@ -167,13 +167,67 @@ class MotionConfig:
     max_penetration: float = 0.3e-3
     # How often the primitive polls `arm.cycle_command` and steers the joint reference (s; a
     # whole number of plant steps: the reference is exact at each poll, see twin.primitive).
+    # At most `poll_period_limit` (0.108 s for these defaults): a coarser poll cuts the
+    # stroke's bottom off the commanded path.
     poll_period: float = 0.01
-    # How often the station monitor checks divergence and tracks the stroke outcome (s).
+    # How often the station monitor checks divergence and tracks the stroke outcome (s). At
+    # most `monitor_period_limit` (0.096 s for these defaults): its ticks must see the stroke's
+    # bottom, the gap between two strokes, and a wall before the tip is deep inside it.
     monitor_period: float = 0.01
 
 
 def _finite(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def poll_period_limit(m: MotionConfig) -> float:
+    """Largest `motion.poll_period` (s) that still takes the tool to the stroke's bottom.
+
+    The joint reference meets the plan only at polls and is a straight chord between them
+    (twin.primitive), so a poll spanning the bottom of the stroke (descent at v_d =
+    insert_speed, dwell d = settle_time, ascent at v_a = ascend_speed) cuts the corner: the
+    deepest commanded point falls short of insert_depth by up to v_d·v_a/(v_d + v_a)·(P − d)
+    for a poll period P > d. That shortfall is held to half the margin insert_depth −
+    inserted_depth, so a tool that tracks its reference still inserts where it should (a
+    poll of 1 s left the tool 0.37 mm above the housing: no contact at all).
+    """
+    margin = m.insert_depth - m.inserted_depth
+    v = m.insert_speed * m.ascend_speed / (m.insert_speed + m.ascend_speed)
+    return m.settle_time + 0.5 * margin / v
+
+
+def monitor_period_limit(m: MotionConfig) -> tuple[float, str]:
+    """(largest `motion.monitor_period` (s), what sets it): the station monitor only sees the
+    tip at its ticks, and each of these needs one.
+
+    - the stroke's bottom: it tracks the tip's lowest point at its ticks during the stroke,
+      so one must fall while the commanded tip is within half the margin insert_depth −
+      inserted_depth of the bottom: settle_time + margin/(2·insert_speed) before the stroke
+      ends (at 0.6 s the ticks saw the tip at most 0.13 mm deep and an aligned insertion read
+      blocked);
+    - the divergence guard: between ticks the tip travels insert_speed·period, at most
+      motion.max_penetration (a tip inside a wall is caught within twice the bound);
+    - the gap between strokes: the outcome is latched (and the lowest point reset) at a tick
+      that sees stroke.active at 0, which lasts at least the rest of the cycle after the
+      stroke, one poll (the next cycle is accepted at a later poll) and the next cycle's
+      settle_time.
+    """
+    margin = m.insert_depth - m.inserted_depth
+    stroke = m.approach_height + m.insert_depth
+    after = m.settle_time + (0.0 if m.stroke_includes_ascent else stroke / m.ascend_speed
+                             + m.settle_time)
+    limits = [
+        (m.settle_time + 0.5 * margin / m.insert_speed,
+         "a tick must see the tip within half of insert_depth - inserted_depth of the stroke's "
+         "bottom (settle_time + that / insert_speed), or the stroke's outcome is misread"),
+        (m.max_penetration / m.insert_speed,
+         "the divergence guard must check before the tip travels motion.max_penetration "
+         "(max_penetration / insert_speed)"),
+        (after + m.poll_period + m.settle_time,
+         "a tick must fall between two strokes (the rest of the cycle after the stroke, one "
+         "motion.poll_period and settle_time), or the outcome is never latched"),
+    ]
+    return min(limits, key=lambda lw: lw[0])
 
 
 def station_problems(s):
@@ -275,6 +329,18 @@ def station_problems(s):
     if m.inserted_depth >= m.insert_depth:
         yield "motion.inserted_depth", m.inserted_depth, (
             f"must be less than motion.insert_depth = {m.insert_depth:.6g} m")
+    else:
+        limit = poll_period_limit(m)
+        if m.poll_period > limit * (1 + 1e-9):
+            yield "motion.poll_period", m.poll_period, (
+                f"must be at most {limit:.4g} s: the joint reference is a straight chord "
+                "between polls, and a longer one cuts the stroke's bottom by more than half "
+                "of motion.insert_depth - inserted_depth (the tool would stop short of the "
+                "housing or of an insertion)")
+        limit, why = monitor_period_limit(m)
+        if m.monitor_period > limit * (1 + 1e-9):
+            yield "motion.monitor_period", m.monitor_period, (
+                f"must be at most {limit:.4g} s: {why}")
     if m.inserted_depth <= k.chamfer_depth:
         yield "motion.inserted_depth", m.inserted_depth, (
             f"must exceed socket.chamfer_depth = {k.chamfer_depth:.6g} m (a tip resting on "

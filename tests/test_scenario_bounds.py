@@ -1,0 +1,220 @@
+"""Scenario values that once passed validation and then misbehaved: a coarse monitor or poll
+period, an arm model that is not one, a start time Drake aborts on, a perception poll longer
+than the controller waits, a sensor rate that asks for GiB."""
+
+import math
+import re
+
+import numpy as np
+import pytest
+
+from twin.scenario import LoadScenario, Scenario, ScenarioError, ValidateScenario
+
+
+def _load(text: str):
+    return LoadScenario(data=f"Default:\n  {text}\n", scenario_name="Default")
+
+
+def _file(tmp_path, body: str):
+    f = tmp_path / "s.yaml"
+    f.write_text("Default:\n" + body)
+    return f
+
+
+# --- 1. motion.monitor_period / motion.poll_period ------------------------------------------
+@pytest.mark.parametrize("text, field", [
+    ("motion: {monitor_period: 0.6}", "motion.monitor_period"),
+    ("motion: {poll_period: 1.0}", "motion.poll_period"),
+    # the divergence guard: 0.05 s at 10 mm/s is 0.5 mm inside a wall before a check
+    ("motion: {insert_speed: 0.01, monitor_period: 0.05}", "motion.monitor_period"),
+    # settle 0 and the ascent in the stroke: only one poll between two strokes
+    ("motion: {settle_time: 0.0, stroke_includes_ascent: true, monitor_period: 0.02}",
+     "motion.monitor_period"),
+])
+def test_coarse_periods_are_refused_naming_the_field(tmp_path, text, field):
+    f = _file(tmp_path, f"  random_seed: 0\n  {text}\n")
+    with pytest.raises(ScenarioError, match=rf"s\.yaml:3 .*`{re.escape(field)}` = .*must be "
+                                            r"at most [0-9.]+ s"):
+        LoadScenario(filename=f)
+
+
+def test_the_default_periods_are_well_inside_their_bounds():
+    from twin.station_config import monitor_period_limit, poll_period_limit
+
+    m = Scenario().motion
+    assert m.poll_period < 0.2 * poll_period_limit(m)
+    assert m.monitor_period < 0.2 * monitor_period_limit(m)[0]
+
+
+@pytest.mark.slow
+def test_periods_at_their_bounds_still_read_the_stroke_right():
+    """At the largest accepted periods an aligned stroke still inserts and a blocked one does
+    not (at monitor_period 0.6 an aligned one read blocked: the ticks missed its bottom)."""
+    from twin.station import run_cycle
+    from twin.station_config import monitor_period_limit, poll_period_limit
+
+    m = Scenario().motion
+    poll = math.floor(poll_period_limit(m) / 1e-3) * 1e-3  # a whole number of plant steps
+    s = _load(f"motion: {{poll_period: {poll}, monitor_period: "
+              f"{0.999 * monitor_period_limit(m)[0]}}}")
+    assert run_cycle(s, 0.0)["inserted"] is True
+    assert run_cycle(s, 0.7)["inserted"] is False
+
+
+def test_truth_inserted_gives_the_stroke_just_ended_before_the_monitor_latches_it():
+    """The cycle completes at a poll between two monitor ticks: truth.inserted must already be
+    this stroke's outcome there (it read -1, "none yet", until the next tick)."""
+    from pydrake.systems.analysis import Simulator
+
+    from twin import ports
+    from twin.primitive import cycle_times
+    from twin.station import MakeStation
+
+    # No settle and the ascent in the stroke: the stroke ends at the cycle's end, 1.861 s,
+    # completed at the poll at 1.862 s (14 ms polls), latched at the tick at 1.872 s (13 ms).
+    poll, period = 0.014, 0.013
+    s = _load(f"motion: {{settle_time: 0.0, stroke_includes_ascent: true, poll_period: {poll}, "
+              f"monitor_period: {period}}}")
+    station = MakeStation(s, offset_mm=0.0)
+    ctx = station.CreateDefaultContext()
+    station.GetInputPort(ports.ARM_CYCLE_COMMAND).FixValue(ctx, [1.0, 0.0])
+    sim = Simulator(station, ctx)
+    t_end = cycle_times(s, 0.0)[-1]
+    done = math.ceil(t_end / poll - 1e-9) * poll
+    tick = math.ceil(t_end / period - 1e-9) * period  # the monitor's first tick after it
+    assert done < tick - 5e-3
+    sim.AdvanceTo(0.5 * (done + tick))
+    assert station.GetOutputPort(ports.ARM_STATUS).Eval(ctx)[0] == 1  # completed
+    assert station.GetOutputPort(ports.TRUTH_INSERTED).Eval(ctx)[0] == 1.0
+    sim.AdvanceTo(tick + 0.01)  # latched: the same
+    assert station.GetOutputPort(ports.TRUTH_INSERTED).Eval(ctx)[0] == 1.0
+
+
+# --- 2. arm.model_url ------------------------------------------------------------------------
+@pytest.mark.parametrize("url, why", [
+    ("package://ffc_twin_models/arm/nope.urdf", "does not exist"),
+    ("/etc/passwd", "must be a package:// or file:// URL"),
+    ("file:///etc/passwd", "not a URDF/SDF model file"),
+    ("package://nopkg/arm.urdf", "unknown package 'nopkg'"),
+    ("package://drake/examples/pendulum/Pendulum.urdf", "no frame base_link or tool0"),
+    ("", "is empty"),
+])
+def test_a_bad_arm_model_url_names_file_line_and_field(tmp_path, url, why):
+    f = _file(tmp_path, f"  arm:\n    kp: [2.0e4, 2.0e4, 1.0e4, 2.0e3, 2.0e3, 1.0e3]\n"
+                        f"    model_url: '{url}'\n")
+    with pytest.raises(ScenarioError, match=rf"s\.yaml:4 .*`arm\.model_url` = .*{re.escape(why)}"):
+        LoadScenario(filename=f)
+
+
+def test_an_unparsable_arm_model_is_named(tmp_path):
+    bad = tmp_path / "arm.urdf"
+    bad.write_text("<robot name='x'><link name='a'/></robot")
+    with pytest.raises(ScenarioError, match=r"`arm\.model_url` = .*Drake cannot parse"):
+        _load(f"arm: {{model_url: 'file://{bad}'}}")
+
+
+def test_the_shipped_arm_and_a_file_url_of_it_are_accepted():
+    from twin.models import model_package_dir
+
+    _load(f"arm: {{model_url: 'file://{model_package_dir() / 'arm' / 'arm6.urdf'}'}}")
+
+
+def test_a_bad_arm_model_is_a_one_line_error_in_the_cli(tmp_path, capsys):
+    from twin.cli import main
+
+    f = _file(tmp_path, "  arm: {model_url: package://ffc_twin_models/arm/nope.urdf}\n")
+    assert main(["calibrate", "edges", "--scenario", str(f)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ffc-twin: error: ") and len(err.strip().splitlines()) == 1
+    assert "s.yaml:2" in err and "arm.model_url" in err and "Traceback" not in err
+
+
+def test_a_bad_arm_model_set_after_loading_is_a_scenario_error():
+    from twin.station import MakeStation
+
+    s = LoadScenario()
+    s.arm.model_url = "package://ffc_twin_models/arm/nope.urdf"
+    with pytest.raises(ScenarioError, match=r"arm\.model_url"):
+        MakeStation(s)
+
+
+# --- 3. simulator_config.start_time ----------------------------------------------------------
+@pytest.mark.parametrize("value", [".nan", ".inf", "-1.0", "1.0e9"])
+def test_start_time_must_be_finite_and_in_range(value):
+    with pytest.raises(ScenarioError, match=r"`simulator_config\.start_time` = .*must be a "
+                                            r"finite time in \[0, "):
+        _load(f"simulator_config: {{start_time: {value}}}")
+
+
+@pytest.mark.slow
+def test_a_cycle_from_a_later_start_time_is_the_same_cycle():
+    """start_time 100 made Drake abort (AdvanceTo a time already past); the cycle's limit now
+    counts from the start time and the stroke is the same."""
+    from twin.station import run_cycle
+
+    base = run_cycle(LoadScenario(), 0.3, seed=2)
+    late = run_cycle(_load("simulator_config: {start_time: 100.0}"), 0.3, seed=2)
+    assert late["inserted"] == base["inserted"]
+    assert late["sim_time"] == pytest.approx(base["sim_time"], abs=1e-6)
+    assert late["t"][0] >= 100.0
+    assert len(late["series"].counts) == len(base["series"].counts)
+
+
+@pytest.mark.slow
+def test_an_episode_from_a_later_start_time_runs_its_full_length():
+    """start_time 5 quietly shortened the episode (its limit was an absolute time): two
+    cycles that never stop end as no_stop, not as a time-limit fault."""
+    from test_episode_sim import Always
+
+    from twin.episode import run_episode
+
+    s = _load("simulator_config: {start_time: 5.0}\n  memory: {max_iterations: 2}")
+    rec = run_episode(s, 0.0, 0, "with_memory", classifier=Always(1))
+    assert rec.outcome == "no_stop" and rec.insertions == 2, rec.fault
+
+
+# --- 4. perception.poll_period ---------------------------------------------------------------
+def test_a_perception_poll_longer_than_the_controller_waits_is_refused():
+    from twin.controller import MEMORY_TIMEOUT_S
+
+    with pytest.raises(ScenarioError, match=r"`perception\.poll_period` = 5\.0: must be at most "
+                                            r"0\.1 s: the controller waits 1 s"):
+        _load("perception: {poll_period: 5.0}")
+    assert _load("perception: {poll_period: 0.1}").perception.poll_period <= \
+        0.1 * MEMORY_TIMEOUT_S
+
+
+def test_the_largest_perception_poll_is_perceived_within_the_timeout():
+    """A stroke completed right after a perception poll waits one whole poll for it: at the
+    largest accepted poll the sequencer still gets its perception before its timeout."""
+    from twin.controller import MEMORY_TIMEOUT_S, WAIT_MEMORY, ControllerLog, next_step
+    from twin.scenario import POLL_PERIOD_TIMEOUT_FRACTION
+
+    poll = POLL_PERIOD_TIMEOUT_FRACTION * MEMORY_TIMEOUT_S
+    log = ControllerLog(step=WAIT_MEMORY, seq=1, t_wait=0.0)
+    common = dict(arm_status=[1, 0, 0, 0], z=0, memory_stop=False, next_action=0, estimate=0,
+                  reliability=0.5, zero_mass=False, max_iterations=10, n=3,
+                  memory_timeout=MEMORY_TIMEOUT_S)
+    # no perception yet one poll later (+ the memory's 5 ms): still waiting, no fault
+    waiting = next_step(log, t=poll + 0.005, perception_seq=0, memory_iteration=0, **common)
+    assert not waiting.done
+    got = next_step(waiting, t=poll + 0.01, perception_seq=1, memory_iteration=1, **common)
+    assert len(got.rows) == 1 and got.fault == ""
+
+
+# --- 5. sensor.sample_rate -------------------------------------------------------------------
+def test_an_unbounded_sample_rate_is_refused(tmp_path):
+    f = _file(tmp_path, "  sensor: {sample_rate: 1.0e9}\n")
+    with pytest.raises(ScenarioError, match=r"s\.yaml:2 .*`sensor\.sample_rate` = 1000000000\.0: "
+                                            r"must be at most 10000 Hz"):
+        LoadScenario(filename=f)
+    assert _load("sensor: {sample_rate: 10000.0}").sensor.sample_rate == 10000.0
+
+
+# --- the one-of-everything scenario still passes every new bound ----------------------------
+def test_one_of_everything_passes_the_new_bounds(repo_root):
+    s = LoadScenario(filename=repo_root / "studies/scenarios/test_scenarios.yaml",
+                     scenario_name="OneOfEverything")
+    ValidateScenario(s)
+    assert np.isfinite(s.simulator_config.start_time)
+
