@@ -105,6 +105,10 @@ def _run_from_cv(args, scenario) -> int:
             # The pooled counts hold every series once per repeat: the p(z|s) counts (and the
             # evidence memory.alpha's pseudo-counts are weighed against) must hold it once.
             key = "ensemble_confusion_by_repeat"
+            if key not in cv:
+                raise CliError(f"{info}: `{field}` pools {repeats} CV repeats (each series "
+                               f"counted {repeats} times) and was written before the per-repeat "
+                               "confusions were recorded: retrain to export it")
             confusion = cv[key][0]
     except FileNotFoundError:
         raise CliError(f"{info}: not found (--from-cv needs a model trained with {flag})") from None

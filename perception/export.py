@@ -1,7 +1,8 @@
 """The perception probability matrix p(z|s) for the memory module (the study's Table 2).
 
 File format (JSON): {"statuses": [-3..3], "counts": [[7x7 ints]], "probabilities": [[7x7]],
-"n_series": N, "model": "...", "model_sha256": sha256 of the weights it describes, ...}; rows =
+"n_series": N, "model": "...", "model_sha256": the fingerprint of the weights it describes
+(`perception.model.weights_fingerprint`), ...}; rows =
 true status s, columns = perceived status z, each
 probability row sums to 1 (counts / row total, optionally with additive smoothing).
 """

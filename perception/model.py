@@ -34,12 +34,14 @@ class ModelError(ValueError):
 
 
 class OutputNotFinite(ValueError):
-    """The network's output for some series is not finite (inputs far beyond any reading);
-    `indices` are those series' positions in the batch."""
+    """The network's output for some series is not finite; `indices` are those series'
+    positions in the batch. `implausible_input`: their inputs lie far beyond any reading (the
+    data's fault); else the model itself is broken."""
 
-    def __init__(self, message: str, indices):
+    def __init__(self, message: str, indices, implausible_input: bool = True):
         super().__init__(message)
         self.indices = [int(i) for i in indices]
+        self.implausible_input = bool(implausible_input)
 
 
 def default_model_dir() -> Path:
@@ -58,10 +60,15 @@ def weights_fingerprint(model_dir=None) -> str:
     name order and the metadata sorted by key (safetensors writes its metadata map in an order
     that differs between processes), so the same weights saved twice give the same fingerprint.
     The metadata holds the config and the session maps' sha256, so both are covered."""
+    return safetensors_fingerprint(resolve_model_dir(model_dir) / WEIGHTS_NAME)
+
+
+def safetensors_fingerprint(path) -> str:
+    """`weights_fingerprint` of one safetensors file."""
     import hashlib
     import json
 
-    path = resolve_model_dir(model_dir) / WEIGHTS_NAME
+    path = Path(path)
     try:
         raw = path.read_bytes()
     except OSError as e:
@@ -415,7 +422,7 @@ class Classifier:
                    f"retrain {self.model_dir or 'it'}")
             raise OutputNotFinite(f"series {', '.join(str(int(i)) for i in bad[:10])}: the "
                                   f"network's output is not finite (inputs up to {peak:.3g} "
-                                  f"counts, {why})", bad)
+                                  f"counts, {why})", bad, peak > PLAUSIBLE_COUNTS)
         z = probs.argmax(axis=1).astype(np.int64) - self.n
         return z, probs
 

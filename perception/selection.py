@@ -43,14 +43,24 @@ def no_matrix_note(model_dir: str) -> str:
             "`--from-cv`, or set memory.counts_file)")
 
 
+def _file_sha256(path: Path) -> str | None:
+    import hashlib
+
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
 def model_matrix(model_dir: str):
     """(path, "") of the model's own exported p(z|s), `perception_matrix.json` in its folder,
     or (None, why not): none there, or one exported from other weights (a folder retrained
     since: its `model_sha256` is not the weights' fingerprint). An export written before
-    exports carried the fingerprint is taken as the model's."""
+    exports carried the fingerprint is taken as the model's, and so is one that recorded the
+    sha256 of the weights file's bytes (the fingerprint before it was taken over the content)."""
     import json
 
-    from perception.model import ModelError, weights_fingerprint
+    from perception.model import WEIGHTS_NAME, ModelError, weights_fingerprint
 
     exported = Path(model_dir) / "perception_matrix.json"
     if not exported.is_file():
@@ -64,7 +74,8 @@ def model_matrix(model_dir: str):
             current = weights_fingerprint(model_dir)
         except ModelError:
             current = None  # no weights: loading the model says so
-        if current is not None and recorded != current:
+        if current is not None and recorded != current and \
+                recorded != _file_sha256(Path(model_dir) / WEIGHTS_NAME):
             return None, (f"{exported} was exported from other weights (model_sha256 "
                           f"{str(recorded)[:12]}..., the folder's weights {current[:12]}...: "
                           "retrained since), so the memory uses the study's published Table 2 "

@@ -83,13 +83,17 @@ def classify_stroke(classifier, stroke: StrokeSeries, *,
     # A live stroke names no recording session of its own: a model trained with session
     # transitions (perception/sessions.py) reads it on its anchor session's scale unless the
     # scenario names the session the setup is in.
-    from perception.model import OutputNotFinite
+    from perception.model import ModelError, OutputNotFinite
 
     try:
         z, probs = (classifier.predict([counts], sessions=[session]) if session
                     else classifier.predict([counts]))
-    except OutputNotFinite as e:  # argmax of NaN would read as L3: no reading, a named fault
-        raise StrokeNotPerceived(f"stroke {stroke.seq}: {str(e).partition(': ')[2]}") from None
+    except OutputNotFinite as e:
+        # argmax of NaN would read as L3. A stroke far beyond any reading is this stroke's fault
+        # (the episode ends on it); a model broken on ordinary readings would fault every
+        # episode of a study: an error that stops it.
+        text = f"stroke {stroke.seq}: {str(e).partition(': ')[2]}"
+        raise (StrokeNotPerceived(text) if e.implausible_input else ModelError(text)) from None
     return int(z[0]), probs[0].astype(np.float64)
 
 

@@ -298,7 +298,9 @@ def train(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig | None =
     model.load_state_dict(state)
     model.eval()
     with torch.no_grad():
-        if not torch.isfinite(model(torch.from_numpy(x_train))).all():
+        # in chunks: a generated training set (700k series) would not fit one forward pass
+        if not all(torch.isfinite(model(torch.from_numpy(x_train[i:i + 4096]))).all()
+                   for i in range(0, len(x_train), 4096)):
             raise TrainingDiverged(f"training diverged by epoch {best_epoch}: the kept weights "
                                    "give a non-finite output on training series (lower --lr); "
                                    "nothing was saved")

@@ -74,8 +74,8 @@ def matrix_from_counts(counts, alpha: float = 0.0) -> np.ndarray:
         raise FilterError(
             f"confusion counts row {row} (true status {row - n_of(c.shape[0])}) is all zero: "
             "p(z|s) undefined (give alpha > 0 to smooth it)")
-    if alpha > 1:
-        # the same ratio divided through by alpha: alpha * (2n+1) overflows near float max
+    if not math.isfinite(alpha * c.shape[1] + float(sums.max())):
+        # the same ratio divided through by alpha (only here: it rounds differently)
         return (c / alpha + 1) / (sums[:, None] / alpha + c.shape[1])
     return (c + alpha) / (sums[:, None] + alpha * c.shape[1])
 

@@ -34,7 +34,7 @@ def _run_one(name, argv):
 
 def run(args) -> int:
     # REMAINDER swallows our own --json when it follows NAME; everything after `--` is the
-    # benchmark's.
+    # benchmark's, except --json (below).
     rest = list(args.bench_args)
     head, tail = (rest[:rest.index("--")], rest[rest.index("--") + 1:]) if "--" in rest \
         else (rest, [])

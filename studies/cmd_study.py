@@ -16,6 +16,7 @@ then on the head: `ffc-twin study --backend ray --ray-address auto --workers W .
 store and report stay on the machine that runs the command; workers only return rows.
 """
 
+import contextlib
 import math
 import sys
 import time
@@ -95,10 +96,19 @@ def add_arguments(parser):
 def _fingerprint_files(paths):
     import hashlib
 
+    from perception.model import ModelError, safetensors_fingerprint
+
     h = hashlib.sha256()
     for p in sorted(paths):
         h.update(Path(p).name.encode())
-        h.update(Path(p).read_bytes())
+        digest = None
+        if Path(p).suffix == ".safetensors":
+            # its content, not its bytes: safetensors writes its metadata in another order
+            # each time, and a re-saved identical model must still resume (a file that is no
+            # weights file: its bytes; loading the model names what is wrong with it)
+            with contextlib.suppress(ModelError):
+                digest = safetensors_fingerprint(p).encode()
+        h.update(digest if digest is not None else Path(p).read_bytes())
     return h.hexdigest()
 
 

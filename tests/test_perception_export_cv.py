@@ -79,7 +79,7 @@ def test_from_cv_counts_each_series_once_over_repeats(tmp_path, capsys):
     out = tmp_path / "r.json"
     args = ["perception", "export", "--from-cv", "--model", str(m), "--out", str(out)]
     assert main(args) == 2  # no per-repeat confusion recorded: not guessed
-    assert "no cross-validation confusion in `cv`" in capsys.readouterr().err
+    assert "pools 2 CV repeats" in capsys.readouterr().err
     info["cv"]["ensemble_confusion_by_repeat"] = [first, second]
     (m / "training.json").write_text(json.dumps(info))
     assert main(args) == 0

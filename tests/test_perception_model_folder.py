@@ -49,6 +49,15 @@ def test_an_export_of_other_weights_is_not_taken_for_the_model(tmp_path):
     # An export from before exports carried the fingerprint is still the model's.
     write_matrix(perception_matrix(np.diag([3] * 7), model="m"), folder / "perception_matrix.json")
     assert model_matrix(str(folder))[0] == folder / "perception_matrix.json"
+    # So is one that recorded the sha256 of the weights file's bytes (the fingerprint before it
+    # was taken over the content); another file's bytes are not.
+    import hashlib
+
+    raw = hashlib.sha256((folder / "model.safetensors").read_bytes()).hexdigest()
+    for sha, ours in ((raw, True), (hashlib.sha256(b"other").hexdigest(), False)):
+        write_matrix(perception_matrix(np.diag([3] * 7), model="m", model_sha256=sha),
+                     folder / "perception_matrix.json")
+        assert (model_matrix(str(folder))[0] is not None) == ours
 
 
 def test_the_shipped_exports_belong_to_the_shipped_weights():
@@ -219,10 +228,15 @@ def test_the_fingerprint_is_of_the_content_not_the_bytes(tmp_path):
         h["__metadata__"] = dict(reversed(list(h["__metadata__"].items())))
         return {k: h[k] for k in reversed(list(h))}
 
+    from studies.cmd_study import _fingerprint_files
+
+    study_id = _fingerprint_files([weights, folder / "config.json"])
     _rewrite_header(weights, reorder)
     assert weights.read_bytes() != before
     assert weights_fingerprint(folder) == fp
     load_members(folder)
+    # ... and a study of the model still resumes (its model id is of the content too).
+    assert _fingerprint_files([weights, folder / "config.json"]) == study_id
     # ... but any tensor value or metadata value is part of it.
     raw = bytearray(weights.read_bytes())
     raw[-1] ^= 1

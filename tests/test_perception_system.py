@@ -154,7 +154,7 @@ def test_a_network_output_that_is_not_finite_is_refused(classifier):
     with torch.no_grad():
         for w in broken.parameters():
             w.fill_(1e20)
-    with pytest.raises(StrokeNotPerceived, match="ordinary readings: the model itself is broken"):
+    with pytest.raises(ModelError, match="ordinary readings: the model itself is broken"):
         classify_stroke(Classifier(broken), StrokeSeries(seq=5, counts=np.full((66, 3), 50.0)))
 
 

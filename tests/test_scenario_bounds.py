@@ -217,4 +217,7 @@ def test_one_of_everything_passes_the_new_bounds(repo_root):
                      scenario_name="OneOfEverything")
     ValidateScenario(s)
     assert np.isfinite(s.simulator_config.start_time)
+    from twin.scenario_fit import hardware_fit
+
+    assert hardware_fit(s) == []  # hil run takes it too
 

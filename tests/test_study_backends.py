@@ -68,7 +68,7 @@ def test_bench_study_reports_figures(tmp_path):
     assert "bank_eps_cached" not in fig  # --no-bank: skipped, said so
 
 
-def test_bench_study_times_the_setup_the_study_runs():
+def test_bench_study_times_the_setup_the_study_runs(tmp_path):
     """The physics timing takes `ffc-twin study`'s model (the twin model) and p(z|s) (that
     model's export, where one z = 0 can stop), not the study's Table counts."""
     from perception.selection import model_dir_for, model_matrix
@@ -81,3 +81,11 @@ def test_bench_study_times_the_setup_the_study_runs():
     assert exported is not None, why
     assert spec.model_dir == twin
     assert str(exported) in spec.scenario_yaml  # memory.counts_file
+    # The bank tier with the shipped default model ("" = the default, as the study takes it).
+    from perception.model import default_model_dir
+
+    bank = _as_the_study_runs("bank", "", trials=2, unit_size=1, bank_dir=str(tmp_path),
+                              bank_cache=True)
+    exported, why = model_matrix(str(default_model_dir()))
+    assert exported is not None, why
+    assert bank.model_dir == "" and str(exported) in bank.scenario_yaml

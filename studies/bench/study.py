@@ -129,12 +129,13 @@ def _as_the_study_runs(tier, model_dir, **kw):
     tier's default model is the twin model, and the memory reads the model's own export (the
     study's Table counts need more strokes per stop, so the timing would describe longer
     episodes than the study runs)."""
+    from perception.model import resolve_model_dir
     from perception.selection import model_dir_for, model_matrix
     from twin.scenario import LoadScenario
 
     if tier == "physics" and not model_dir:
         model_dir = model_dir_for(LoadScenario(), "twin")
-    exported, _ = model_matrix(model_dir or None)
+    exported, _ = model_matrix(str(resolve_model_dir(model_dir or None)))
     overrides = {"memory.counts_file": str(exported)} if exported is not None else {}
     return _spec(tier, model_dir=model_dir, scenario_overrides=overrides, **kw)
 

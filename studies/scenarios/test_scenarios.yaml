@@ -157,6 +157,8 @@ OneOfEverything:
     motion_timeout: 10.0
     stall_timeout: 0.5
     max_bad_lines: 0
+    # this scenario's 0.925 s stroke gives at most 42 samples at 45 Hz (hardware_fit)
+    min_stroke_samples: 40
     update_period: 0.005
     target_realtime_rate: 1.0
     workspace_min: [-0.004, -0.003, -0.003]
