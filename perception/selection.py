@@ -98,17 +98,24 @@ def with_model_matrix(scenario, model_dir: str):
     return dc.replace(scenario, memory=dc.replace(scenario.memory, counts_file=str(exported)))
 
 
-_CLASSIFIERS: dict = {}  # model folder -> Classifier, loaded once per process (read-only)
+# (model folder, its weights' fingerprint) -> Classifier, loaded once per process (read-only);
+# the fingerprint in the key: a folder retrained in this process (a notebook) is loaded again,
+# as its p(z|s) export is checked against the new weights.
+_CLASSIFIERS: dict = {}
 
 
 def scenario_classifier(scenario, domain: str = "twin"):
     """The perception model for strokes of `domain` (see `model_dir_for`), cached per process
     so a study worker loads the weights once, not once per episode."""
-    from perception.model import load_model
+    from perception.model import ModelError, load_model, weights_fingerprint
 
-    key = model_dir_for(scenario, domain)
+    folder = model_dir_for(scenario, domain)
+    try:
+        key = (folder, weights_fingerprint(folder))
+    except ModelError:
+        return load_model(folder)  # (no readable weights: loading says what is wrong)
     if key not in _CLASSIFIERS:
-        _CLASSIFIERS[key] = load_model(key)
+        _CLASSIFIERS[key] = load_model(folder)
     return _CLASSIFIERS[key]
 
 

@@ -18,6 +18,8 @@ LeafSystem never calls a Python one.) The result lives in the discrete state
 [seq, z, p_-n..p_n].
 """
 
+import math
+
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
@@ -158,7 +160,12 @@ class PerceptionSystem(LeafSystem):
     def _DoClassify(self, context, discrete_state):
         stroke = self._stroke.Eval(context)  # (unconnected: Drake's "not connected" error)
         last_seq = context.get_discrete_state(self._state).get_value()[0]
-        if stroke.seq <= last_seq:
+        seq = float(stroke.seq)
+        if not (math.isfinite(seq) and seq == round(seq)):
+            # NaN compares false with the last number: the network would run on every poll
+            raise StrokeNotPerceived(f"{TACTILE_STROKE}: stroke sequence number {seq:g} is not "
+                                     "a whole number")
+        if seq <= last_seq:
             return EventStatus.DidNothing()
         try:
             z, probs = classify_stroke(self._classifier, stroke, session=self._session,

@@ -90,3 +90,28 @@ def test_controller_refuses_perception_and_regions_of_different_sizes():
 
     with pytest.raises(ValueError, match=r"regions.n = 3, perception model n = 2"):
         MakeController(LoadScenario(), classifier=Five())
+
+
+def test_a_controller_wired_to_the_other_station_kind_is_warned():
+    """`hardware` is chosen twice (station and controller): the perception model and p(z|s)
+    follow the controller's, so a mismatch is said when they are wired."""
+    import warnings
+
+    from pydrake.systems.framework import DiagramBuilder
+
+    from twin.controller import ConnectController, MakeController, StationMismatchWarning
+    from twin.station import MakeStation
+
+    scenario = LoadScenario()
+    for station_hw, controller_hw in ((False, False), (True, True), (False, True), (True, False)):
+        builder = DiagramBuilder()
+        station = builder.AddSystem(MakeStation(scenario, hardware=station_hw))
+        controller = builder.AddSystem(MakeController(scenario, hardware=controller_hw))
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            ConnectController(builder, station, controller)
+        mismatch = [w for w in caught if issubclass(w.category, StationMismatchWarning)]
+        assert len(mismatch) == (station_hw != controller_hw), (station_hw, controller_hw)
+        if mismatch:
+            kind = "hardware" if controller_hw else "simulated"
+            assert f"was made for the {kind} station" in str(mismatch[0].message)

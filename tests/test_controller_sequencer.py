@@ -158,3 +158,24 @@ def test_controller_loop_matches_the_policy(variant):
     assert log.stopped
     if variant == "without_memory":
         assert len(got) == 3  # stops at the first z = 0
+
+
+def test_a_non_finite_input_is_named_by_its_port():
+    """int(round(nan)) said only "cannot convert float NaN to integer"."""
+    from twin.controller import PERCEPTION_STATUS, SequencerSystem
+
+    seq = SequencerSystem(LoadScenario())
+    for bad in ("arm.status", PERCEPTION_STATUS):
+        ctx = seq.CreateDefaultContext()
+        for i in range(seq.num_input_ports()):
+            port = seq.get_input_port(i)
+            value = np.zeros(port.size())
+            if port.get_name() == bad:
+                value[0] = np.nan
+            port.FixValue(ctx, value)
+        from pydrake.systems.analysis import Simulator
+
+        sim = Simulator(seq, ctx)
+        with pytest.raises(ValueError, match=f"sequencer: input {bad} = .*nan.* is not finite"):
+            sim.Initialize()
+            sim.AdvanceTo(0.02)

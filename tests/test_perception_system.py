@@ -115,6 +115,20 @@ def test_result_lives_in_the_context(classifier):
     assert other.get_discrete_state_vector().get_value()[0] == 0
 
 
+def test_a_stroke_number_that_is_no_whole_number_is_refused(classifier):
+    """A NaN number compares false with the last one: the network ran on every poll and the
+    NaN went on to the memory."""
+    for seq in (float("nan"), 1.5):
+        perc = PerceptionSystem(classifier)
+        ctx = perc.CreateDefaultContext()
+        stroke = _strokes()[0]
+        stroke.seq = seq
+        perc.get_input_port().FixValue(ctx, AbstractValue.Make(stroke))
+        with pytest.raises(StrokeNotPerceived, match=f"stroke sequence number {seq:g} is not "
+                                                     "a whole number"):
+            perc.EvalUniquePeriodicDiscreteUpdate(ctx)
+
+
 def test_too_many_nan_in_a_stroke_is_an_error(classifier):
     counts = np.random.default_rng(1).normal(size=(66, 3))
     counts[:10] = np.nan

@@ -103,3 +103,18 @@ def test_same_seed_same_series_in_the_system():
 def test_bad_seed_rejected():
     with pytest.raises(ValueError, match="seed"):
         S.MagneticTactileSensor(SensorConfig(), seed=-1)
+
+
+@pytest.mark.parametrize("q, stroke, port", [
+    ([np.nan, 0, 0, 0, 0, 0], [1.0, 1.0], "pad.deformation"),
+    ([np.inf, 0, 0, 0, 0, 0], [1.0, 1.0], "pad.deformation"),
+    ([0.0] * 6, [1.0, np.nan], "stroke.state"),
+])
+def test_a_non_finite_input_is_a_simulation_failure_naming_its_port(q, stroke, port):
+    """The ADC model passed NaN through np.clip (and sin(inf) is NaN, not saturation): an
+    all-NaN stroke was published. An episode records the RuntimeError as SIM_DIVERGED."""
+    system = S.MagneticTactileSensor(SensorConfig(), 0)
+    name = system.deformation_input.get_name() if port == "pad.deformation" else port
+    with pytest.raises(RuntimeError, match=rf"tactile sensor at t = .* input {name} = .* is "
+                                           "not finite"):
+        drive(SensorConfig(), 0, [(q, stroke)] * 3)

@@ -182,6 +182,33 @@ def test_hardware_flavour_exports_the_same_public_ports(scenario):
                    for i in range(hw.num_output_ports()))
 
 
+def test_no_station_output_feeds_through_from_an_input_on_either_path(scenario):
+    """A controller that reads `arm.status` and commands `arm.cycle_command` from its own
+    state must build against both stations: a sim output declared with Drake's default
+    prerequisites (every input) reported an algebraic loop the hardware station does not."""
+    from pydrake.systems.framework import DiagramBuilder, LeafSystem
+
+    from twin.station import MakeStation
+
+    class Commander(LeafSystem):  # default prerequisites: its output depends on its input
+        def __init__(self):
+            super().__init__()
+            self.DeclareVectorInputPort("status", 4)
+            self.DeclareVectorOutputPort("command", 2, lambda c, o: o.SetFromVector([0.0, 0.0]))
+
+    for hardware in (False, True):
+        station = MakeStation(scenario, hardware=hardware)
+        assert [(i, o) for i in range(station.num_input_ports())
+                for o in range(station.num_output_ports())
+                if station.HasDirectFeedthrough(i, o)] == [], hardware
+        builder = DiagramBuilder()
+        builder.AddSystem(station)
+        me = builder.AddSystem(Commander())
+        builder.Connect(station.GetOutputPort(ports.ARM_STATUS), me.get_input_port())
+        builder.Connect(me.get_output_port(), station.GetInputPort(ports.ARM_CYCLE_COMMAND))
+        builder.Build()
+
+
 # --- IK and the cycle plan ---------------------------------------------------------------------
 def test_ik_reaches_the_waypoints_exactly(scenario):
     from twin.station import Q_GUESS, ArmKinematics, tool_height

@@ -128,8 +128,13 @@ def next_step(log: ControllerLog, *, t: float, arm_status, perception_seq: int, 
 class SequencerSystem(LeafSystem):
     """Algorithm 1's loop on the port contract; decisions in `next_step`."""
 
-    def __init__(self, scenario, period: float = 0.01, memory_timeout: float = MEMORY_TIMEOUT_S):
+    def __init__(self, scenario, period: float = 0.01, memory_timeout: float = MEMORY_TIMEOUT_S,
+                 *, hardware: bool | None = None):
         super().__init__()
+        # Configuration, not state: the station kind MakeController chose the perception for
+        # (None: a classifier given, or not said), which ConnectController compares with the
+        # station it wires.
+        self.for_hardware = hardware
         self._width = scenario.regions.width_mm
         self._n = scenario.regions.n
         self._K = scenario.memory.max_iterations
@@ -161,6 +166,12 @@ class SequencerSystem(LeafSystem):
         log = self.get_log(context)
         if log.done:
             return EventStatus.DidNothing()
+        # Whole-number inputs read as integers: a NaN is named by its port, not by int().
+        for port in (self._status, self._perception, self._iteration, self._next,
+                     self._estimate):
+            if not all(math.isfinite(v) for v in port.Eval(context)):
+                raise ValueError(f"sequencer: input {port.get_name()} = "
+                                 f"{list(port.Eval(context))} is not finite")
         seq, z = self._perception.Eval(context)
         zero = self._zero_mass.Eval(context)[0] if self._zero_mass.HasValue(context) else 0.0
         rel = float(self._reliability.Eval(context)[0])
@@ -228,8 +239,10 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
         # perception.session names a real recording setup; the simulated station's strokes are
         # the twin's own, read on the model's anchor scale.
         scenario = dc.replace(scenario, perception=dc.replace(scenario.perception, session=""))
+    chosen_for = None  # the station kind the perception was chosen for (None: given)
     if classifier is None:
         scenario, classifier = perception_for(scenario, hardware)
+        chosen_for = hardware
     if policy is None:
         policy = make_policy(scenario, variant)
     # Perception, memory and regions must agree on n when built, not at the first z = ±n.
@@ -245,7 +258,7 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
     perception = builder.AddNamedSystem(
         "perception", PerceptionSystem.from_scenario(scenario, classifier))
     memory = builder.AddNamedSystem("memory", MemorySystem(policy))
-    sequencer = builder.AddNamedSystem("sequencer", SequencerSystem(scenario))
+    sequencer = builder.AddNamedSystem("sequencer", SequencerSystem(scenario, hardware=chosen_for))
     status = perception.GetOutputPort(PERCEPTION_STATUS)
     builder.Connect(status, memory.GetInputPort(PERCEPTION_STATUS))
     builder.Connect(status, sequencer.GetInputPort(PERCEPTION_STATUS))
@@ -269,8 +282,32 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
     return diagram
 
 
+class StationMismatchWarning(UserWarning):
+    """A controller built for one station kind is wired to the other: its perception model
+    and p(z|s) describe strokes of the other kind."""
+
+
 def ConnectController(builder, station, controller):
-    """Wire a controller to a station (sim or hardware) through the public ports only."""
+    """Wire a controller to a station (sim or hardware) through the public ports only. A
+    controller whose perception `MakeController(hardware=...)` chose for the other kind (a
+    station without `truth.*` ports counts as hardware) is wired as asked, with a
+    `StationMismatchWarning`: the twin model reads real strokes poorly and the real-data model
+    twin strokes (README), and its memory trusts that model's p(z|s)."""
+    station_is_hardware = not any(
+        station.get_output_port(i).get_name().startswith(ports.TRUTH_PREFIX)
+        for i in range(station.num_output_ports()))
+    try:
+        made_for = sequencer_of(controller).for_hardware
+    except (RuntimeError, AttributeError):  # (a controller of the user's own: no sequencer)
+        made_for = None
+    if made_for is not None and made_for != station_is_hardware:
+        import warnings
+
+        kind = {True: "the hardware station", False: "the simulated station"}
+        warnings.warn(f"controller {controller.get_name()!r} was made for {kind[made_for]} "
+                      f"(MakeController(hardware={made_for})) and is wired to "
+                      f"{kind[station_is_hardware]}: its perception model and p(z|s) describe "
+                      "the other kind of strokes", StationMismatchWarning, stacklevel=2)
     builder.Connect(station.GetOutputPort(ports.ARM_STATUS),
                     controller.GetInputPort(ports.ARM_STATUS))
     builder.Connect(station.GetOutputPort(ports.TACTILE_STROKE),

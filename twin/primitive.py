@@ -199,13 +199,18 @@ class InsertionPrimitive(LeafSystem):
         self.reference_velocity_output = self.DeclareVectorOutputPort(
             "arm.reference_velocity", len(q0), self._CalcReferenceVelocity,
             prerequisites_of_calc={self.discrete_state_ticket(self._ref)})
-        self.status_output = self.DeclareVectorOutputPort(ports.ARM_STATUS, 4, self._CalcStatus)
+        # The plan and the time since it was accepted: no feedthrough from the command (which
+        # the poll reads), so a controller that reads these and commands back builds no
+        # algebraic loop, as against the hardware station's drivers.
+        plan_and_time = {self.discrete_state_ticket(self._state), self.time_ticket()}
+        self.status_output = self.DeclareVectorOutputPort(
+            ports.ARM_STATUS, 4, self._CalcStatus, prerequisites_of_calc=plan_and_time)
         self.stroke_active_output = self.DeclareVectorOutputPort(
-            ports.STROKE_ACTIVE, 1, self._CalcStrokeActive)
+            ports.STROKE_ACTIVE, 1, self._CalcStrokeActive, prerequisites_of_calc=plan_and_time)
         self.stroke_state_output = self.DeclareVectorOutputPort(
-            "stroke.state", 2, self._CalcStrokeState)
+            "stroke.state", 2, self._CalcStrokeState, prerequisites_of_calc=plan_and_time)
         self.pose_commanded_output = self.DeclareVectorOutputPort(
-            ports.ARM_POSE_COMMANDED, 6, self._CalcPose)
+            ports.ARM_POSE_COMMANDED, 6, self._CalcPose, prerequisites_of_calc=plan_and_time)
         self.DeclarePeriodicDiscreteUpdateEvent(
             scenario.motion.poll_period, 0.0, self._DoPoll)
 

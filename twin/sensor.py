@@ -251,10 +251,18 @@ class MagneticTactileSensor(LeafSystem):
         k = int(round(s[_K]))
         t = context.get_time()
         active_in, seq_in = self.stroke_state_input.Eval(context)
+        deformation = self.deformation_input.Eval(context)
+        for port, value in ((self.stroke_state_input, (active_in, seq_in)),
+                            (self.deformation_input, deformation)):
+            if not np.isfinite(value).all():
+                # A plant that diverged (the ADC would read NaN, and sin(inf) is NaN, not
+                # saturation): a simulation failure, which an episode records as SIM_DIVERGED.
+                raise RuntimeError(f"tactile sensor at t = {t:.4f} s: input {port.get_name()} "
+                                   f"= {list(value)} is not finite")
         active = bool(active_in > 0.5)
         seq_in = int(round(seq_in))
         was_active = bool(s[_ACTIVE] > 0.5)
-        now = analog_counts(self.deformation_input.Eval(context), cfg)
+        now = analog_counts(deformation, cfg)
         if self._lag:
             delay = s[_DELAY0:].reshape(self._lag, 3)
             seen = delay[0].copy()

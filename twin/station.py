@@ -409,23 +409,30 @@ def _make_monitor_class():
             self.velocities_input = self.DeclareAbstractInputPort(
                 "body_spatial_velocities", AbstractValue.Make([SpatialVelocity()]))
             self.active_input = self.DeclareVectorInputPort("stroke.active", 1)
+            # Each output reads only the inputs it names (the plant's body poses and
+            # velocities, state-only outputs of the plant): no feedthrough from the station's
+            # command input, as on the hardware station.
+            poses = {self.input_port_ticket(self.poses_input.get_index())}
+            moving = poses | {self.input_port_ticket(self.velocities_input.get_index())}
             self.deformation_output = self.DeclareVectorOutputPort(
-                PAD_DEFORMATION_PORT, 6, self._CalcDeformation)
+                PAD_DEFORMATION_PORT, 6, self._CalcDeformation, prerequisites_of_calc=poses)
             self.truth_deformation_output = self.DeclareVectorOutputPort(
-                ports.TRUTH_PAD_DEFORMATION, 6, self._CalcDeformation)
+                ports.TRUTH_PAD_DEFORMATION, 6, self._CalcDeformation,
+                prerequisites_of_calc=poses)
             self.wrench_output = self.DeclareVectorOutputPort(
-                ports.TRUTH_PAD_WRENCH, 6, self._CalcWrench)
+                ports.TRUTH_PAD_WRENCH, 6, self._CalcWrench, prerequisites_of_calc=moving)
             self.offset_output = self.DeclareVectorOutputPort(
-                ports.TRUTH_OFFSET_MM, 1, self._CalcOffset)
+                ports.TRUTH_OFFSET_MM, 1, self._CalcOffset, prerequisites_of_calc=poses)
             self.status_output = self.DeclareVectorOutputPort(
-                ports.TRUTH_STATUS, 1, self._CalcStatus)
+                ports.TRUTH_STATUS, 1, self._CalcStatus, prerequisites_of_calc=poses)
             self.inserted_output = self.DeclareVectorOutputPort(
                 ports.TRUTH_INSERTED, 1, self._CalcInserted,
                 prerequisites_of_calc={self.discrete_state_ticket(self._state),
                                        self.input_port_ticket(self.active_input.get_index())})
             self.pose_output = self.DeclareVectorOutputPort(
-                ports.ARM_POSE_MEASURED, 6, self._CalcPose)
-            self.tip_output = self.DeclareVectorOutputPort(ports.TRUTH_TIP_XZ, 2, self._CalcTip)
+                ports.ARM_POSE_MEASURED, 6, self._CalcPose, prerequisites_of_calc=poses)
+            self.tip_output = self.DeclareVectorOutputPort(ports.TRUTH_TIP_XZ, 2, self._CalcTip,
+                                                           prerequisites_of_calc=poses)
             self.DeclarePeriodicDiscreteUpdateEvent(
                 scenario.motion.monitor_period, 0.0, self._DoCheck)
 
@@ -708,6 +715,7 @@ def _add_joint_control(builder, plant, arm, scenario, q0, primitive):
     interp.configure_default_state(np.asarray(q0, dtype=float))
     kp, kd = np.diag(scenario.arm.kp), np.diag(scenario.arm.kd)
     mux = builder.AddSystem(Multiplexer([2 * n, 2 * n]))
+    mux.set_name("pd_error_mux")  # (unnamed it would carry its address: not found by name)
     pd = builder.AddSystem(MatrixGain(np.hstack([kp, kd, -kp, -kd])))
     pd.set_name("joint_pd")
     limit = np.array([a.effort_limit() for a in actuators])
