@@ -235,6 +235,11 @@ def prepare(args):
             notes.append(f"memory p(z|s): the model's export {exported}")
         else:
             notes.append(f"memory p(z|s): the study's counts — {why}")
+    if tier == "matrix":
+        notes.append("memory p(z|s) and the perceptions drawn: "
+                     + (f"memory.counts_file {scenario.memory.counts_file}"
+                        if scenario.memory.counts_file else
+                        "the study's published Table 2 counts (--counts FILE for another)"))
     if scenario.memory.counts_file and not Path(scenario.memory.counts_file).is_file():
         raise CliError(f"memory.counts_file {scenario.memory.counts_file}: file not found")
     try:
