@@ -196,7 +196,7 @@ def false_stop_within_region(within, path, analysis_mean=None):
                            label=f"exact analysis, {LABELS.get(v, v)}")
         ax.set_xlabel("position of e₀ within its region (0 = left edge, 1 = right edge)")
         ax.set_ylabel("false-stop rate")
-        ax.set_title("regions L3..L1, R1..R3 pooled" if part == "outside_M" else "region M")
+        ax.set_title("the regions outside M, pooled" if part == "outside_M" else "region M")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.tight_layout()

@@ -173,7 +173,8 @@ def build(store: StudyStore, out_dir, scenario, *, tier: str, variants, offset_r
     figs["fig7"] = figures.fig7_grid(per_iter, out_dir / "fig7.png", gamma)
     from twin.regions import region_interval
 
-    # Bins of >= 0.05 mm holding ~400 trials each (a region per bin for 100-trial studies).
+    # Bins of ~400 trials each where that leaves them >= 0.05 mm wide (else 0.05 mm: 77 bins
+    # over the default range; a region per bin for 100-trial studies).
     n_trials = max(int(trials[variants[0]]["trial"].size), 1)
     bin_mm = max(0.05, (hi - lo) / max(7, n_trials // 400)) if hi > lo else 1.0
     by_offset = {v: summary.false_stop_by_offset(trials[v], lo, hi, bin_mm) for v in variants}

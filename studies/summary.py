@@ -116,9 +116,9 @@ def false_stop_by_offset(trials: dict, lo: float, hi: float, bin_mm: float = 0.0
     if hi <= lo:
         edges = np.array([lo, lo], dtype=float)
     else:
-        edges = np.arange(lo, hi + bin_mm * 0.5, bin_mm)
-        if edges[-1] < hi:
-            edges = np.append(edges, hi)
+        # equal bins of about bin_mm covering exactly [lo, hi] (a last bin past hi would be
+        # part-empty and its centre off the range)
+        edges = np.linspace(lo, hi, max(1, round((hi - lo) / bin_mm)) + 1)
     off = trials["initial_offset_mm"]
     fs = trials["outcome"] == "false_stop"
     which = np.clip(np.searchsorted(edges, off, side="right") - 1, 0, len(edges) - 2)

@@ -33,7 +33,11 @@ def test_energy_distance_zero_for_same_distribution_positive_for_shift():
     shifted = C.energy_distance(X, Z)
     assert abs(same) < 0.1
     assert shifted > 10 * abs(same)
-    assert C.energy_distance(X, X) == pytest.approx(0.0, abs=1e-12)
+    # Unbiased: small samples of one distribution average 0 (the zero diagonal of E|X-X'| once
+    # added about 2 E|X-X'| / n, here ~0.6).
+    small = [C.energy_distance(rng.normal(size=(10, 5)), rng.normal(size=(10, 5)))
+             for _ in range(300)]
+    assert abs(np.mean(small)) < 0.1
 
 
 def test_masked_stats_ignore_padding():
@@ -121,6 +125,38 @@ def test_fit_that_does_not_converge_writes_no_scenario(tmp_path, truth_scenario,
     assert rc == 1
     err = capsys.readouterr().err
     assert "did not converge" in err and "residuals" in err
+    assert sorted(p.name for p in out.iterdir()) == ["fit_failed.json"]
+
+    def no_nan(token):
+        raise AssertionError(f"non-standard JSON constant {token}")
+
+    record = json.loads((out / "fit_failed.json").read_text(), parse_constant=no_nan)
+    # what was fitted, how, and how far it got
+    assert record["data"] == [str(data)] and record["engine"] == "surrogate"
+    assert record["options"]["max_nfev"] == 1 and record["options"]["offsets_per_region"] == 2
+    assert record["evaluations"] >= record["nfev"] >= 1
+
+
+def test_a_converged_fit_the_scenario_refuses_is_recorded_as_failed(tmp_path, truth_scenario,
+                                                                    capsys, monkeypatch):
+    """A fit scipy called converged at a stroke no deeper than motion.inserted_depth once
+    ended as exit 2 with --out emptied and no record of the fit."""
+    import dataclasses as dc
+
+    data = tmp_path / "rec"
+    _fake_recordings(data, truth_scenario, 1, seed=2)
+    bad = dc.replace(truth_scenario, motion=dc.replace(truth_scenario.motion,
+                                                       inserted_depth=1.0))
+    info = {"status": 1, "message": "ftol satisfied", "nfev": 3, "evaluations": 60,
+            "start_cost": 2.0, "final_cost": 1.0, "residual_rms": {0: {"x": 0.1}},
+            "values": {"gain_x": 1.0}, "labels": [0], "T": 66, "converged": True}
+    monkeypatch.setattr(C, "fit", lambda *a, **k: (bad, dict(info)))
+    out = tmp_path / "cal"
+    rc = main(["calibrate", "fit", "--data", str(data), "--out", str(out), "--no-plots"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "ended at an invalid scenario" in err and "inserted_depth" in err
+    record = json.loads((out / "fit_failed.json").read_text())
+    assert record["status"] == "invalid" and "not valid" in record["message"]
     assert sorted(p.name for p in out.iterdir()) == ["fit_failed.json"]
 
 

@@ -119,3 +119,22 @@ def test_per_iteration_series():
     assert p["stopped_success_rate"][0] == 0.0  # trial 1 stopped in R1
     assert p["mae"] == [pytest.approx(1.5), pytest.approx(1.0), pytest.approx(1.0)]
     assert p["cumulative_success_rate"] == [0.0, 0.0, 0.0]
+
+
+def test_false_stop_bins_cover_exactly_the_offset_range():
+    """np.arange bins once ran past hi (a last bin 1.931 mm for a range ending at 1.919):
+    part-empty, its centre plotted off the range."""
+    from studies.summary import false_stop_by_offset
+
+    rng = np.random.default_rng(0)
+    lo, hi = -1.919, 1.919
+    off = rng.uniform(lo, hi, 5000)
+    outcome = np.where(rng.random(5000) < 0.1, "false_stop", "correct_stop")
+    b = false_stop_by_offset({"initial_offset_mm": off, "outcome": outcome}, lo, hi, 0.05)
+    assert b["n"].sum() == 5000 and b["k"].sum() == (outcome == "false_stop").sum()
+    centres = np.asarray(b["centres"])
+    assert centres.min() > lo and centres.max() < hi
+    assert len(centres) == 77  # 3.838 mm in bins of ~0.05 mm
+    assert np.allclose(np.diff(b["edges"]), 3.838 / 77) and b["edges"][-1] == hi
+    # equal widths: each bin holds about the same number of uniform offsets
+    assert b["n"].min() > 0.6 * b["n"].mean()

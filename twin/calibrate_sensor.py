@@ -51,6 +51,7 @@ from twin.cli_common import (
     out_dir_type,
     positive_int,
     seed_type,
+    strict_json,
 )
 
 LOAD_LENGTH = 120  # longer than any recording; the loader pads, we mask by true length
@@ -71,7 +72,10 @@ def add_arguments(parser):
                         help="twin offsets per region in the objective (default 15, at most "
                              f"{MAX_OFFSETS_PER_REGION})")
     parser.add_argument("--max-nfev", type=int, default=4000,
-                        help="cap on objective evaluations (default 4000)")
+                        help="cap on the optimiser's function evaluations as scipy's "
+                             "least_squares counts them (default 4000; the finite-difference "
+                             "Jacobians' evaluations, one per free parameter each, come on top: "
+                             "the report gives both)")
     parser.add_argument("--engine", choices=("surrogate", "physics"), default="surrogate",
                         help="surrogate: fit sensor + contact surrogate (default); physics: run "
                              "the Drake station once per offset of the grid and fit the sensor "
@@ -173,7 +177,9 @@ def amplitude_ratio(twin, real) -> float:
 
 
 def energy_distance(X, Y) -> float:
-    """Energy distance 2E|X−Y| − E|X−X'| − E|Y−Y'| between two sample sets (rows)."""
+    """Energy distance 2E|X−Y| − E|X−X'| − E|Y−Y'| between two sample sets (rows), unbiased:
+    E|X−X'| over the pairs i ≠ j (the zero diagonal would add about E|X−X'|/n), so two samples
+    of one distribution score about 0 (either sign)."""
     import numpy as np
     from scipy.spatial.distance import cdist
 
@@ -181,10 +187,16 @@ def energy_distance(X, Y) -> float:
     Y = np.asarray(Y, float)
     if len(X) < 2 or len(Y) < 2:
         return math.nan
-    return float(2 * cdist(X, Y).mean() - cdist(X, X).mean() - cdist(Y, Y).mean())
+
+    def within(A):
+        n = len(A)
+        return cdist(A, A).sum() / (n * (n - 1))
+
+    return float(2 * cdist(X, Y).mean() - within(X) - within(Y))
 
 
 AXES = ("x", "y", "z")
+HALVES_SEED = 0  # the real set's random split into halves (`compare`)
 
 
 def compare(real: RealSet, twin_series, twin_labels, labels, T):
@@ -212,9 +224,11 @@ def compare(real: RealSet, twin_series, twin_labels, labels, T):
         X = (rs[:, :T] / scale).reshape(len(rs), -1)
         Y = (ts[:, :T] / scale).reshape(len(ts), -1)
         row["energy"] = energy_distance(X, Y)
-        # Reference: the same statistic between two halves of the real set (sampling floor).
+        # Reference: the same statistic between two random halves of the real set (sampling
+        # floor; file order would split recording blocks, not samples). Seeded per region.
         half = len(X) // 2
-        row["energy_real_halves"] = energy_distance(X[:half], X[half:2 * half])
+        order = np.random.default_rng([HALVES_SEED, int(lab) + 1000]).permutation(len(X))
+        row["energy_real_halves"] = energy_distance(X[order[:half]], X[order[half:2 * half]])
         row["n_real"] = int(len(rs))
         row["n_twin"] = int(len(ts))
         out[int(lab)] = row
@@ -327,7 +341,8 @@ def _from_unit(u, signs: dict | None = None, params=PARAMS) -> dict:
 
 
 _GH = ((-1.224744871391589, 0.2954089751509193), (0.0, 1.1816359006036772),
-       (1.224744871391589, 0.2954089751509193))  # 3-point Gauss-Hermite (probabilists'), Σw=√π·…
+       (1.224744871391589, 0.2954089751509193))  # 3-point Gauss-Hermite (physicists': Σw = √π;
+# E f(μ + σZ) = Σ w f(μ + √2 σ z) / √π)
 
 
 def twin_mean_traces(scenario, labels, T, per_region: int, with_std: bool = False):
@@ -418,8 +433,9 @@ def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=
         return {**_from_unit(full, signs), **fixed}
 
     prior_w = 0.01 * math.sqrt(real_means.size)
-    # Peak amplitude of each mean trace (log ratio), weighted like ~T/4 trace samples on x, y
-    # and half that on z (whose small signals are mostly cross-talk).
+    # Peak amplitude of each mean trace (log ratio), its residual weighted like ~T/4 trace
+    # samples on x, y and half that on z (a quarter of the weight in the squared cost: z's small
+    # signals are mostly cross-talk).
     real_peaks = np.maximum(np.abs(real_means).max(axis=1), 1e-6)  # (R, 3)
     amp_w = math.sqrt(T / 4.0) * np.array([1.0, 1.0, 0.5])[None, :].repeat(len(labels), 0).ravel()
     # The per-sample std across a region's series, weight 1/2: it rules out explaining a mean
@@ -428,13 +444,15 @@ def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=
 
     def model(u):
         sc = set_params(base, values_of(u), stroke_samples_target=T_target)
-        if sc.sensor.surrogate.insert_depth <= 0:
+        # (a stroke must go deeper than motion.inserted_depth, as ValidateScenario requires)
+        if sc.sensor.surrogate.insert_depth <= sc.motion.inserted_depth:
             return None
         tw = twin_mean_traces(sc, labels, T, per_region, with_std=True)
         return (np.stack([tw[lab][0] for lab in labels]),
                 np.stack([tw[lab][1] for lab in labels]))
 
     def residuals(u):
+        calls[0] += 1
         both = model(u)
         tm = None if both is None else both[0]
         if tm is None:
@@ -446,15 +464,17 @@ def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=
             np.log(np.maximum(np.abs(tm).max(axis=1), 1e-6) / real_peaks).ravel()
         return np.concatenate([data, amp_w * amp, prior_w * (u - u0)])
 
+    calls = [0]  # every evaluation, the finite-difference Jacobians' too (scipy's nfev omits them)
     start = set_params(base, values_of(u0), stroke_samples_target=T_target)
-    if start.sensor.surrogate.insert_depth <= 0:
+    if start.sensor.surrogate.insert_depth <= start.motion.inserted_depth:
         g = start.sensor.surrogate
         raise CliError(
             f"the recordings' strokes ({T_target} samples, the median length) last "
             f"{(T_target - 1) / base.sensor.sample_rate:.3g} s at sensor.sample_rate = "
             f"{base.sensor.sample_rate:g} Hz: at the stroke speed {g.insert_speed:g} m/s the "
             f"tool travels {(T_target - 1) / base.sensor.sample_rate * g.insert_speed:.3g} m, "
-            f"less than the approach height {g.approach_height:g} m: no insertion depth left "
+            f"less than the approach height {g.approach_height:g} m plus "
+            f"motion.inserted_depth {base.motion.inserted_depth:g} m: no insertion depth left "
             "to fit; set sensor.sample_rate to the recordings' rate")
     r0 = residuals(u0)
     log(f"calibrate: {len(real.labels)} real series, {len(labels)} regions, T = {T} samples "
@@ -488,6 +508,7 @@ def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=
         per[lab] = {a: float(np.sqrt(np.mean(((tm[i, :, k] - real_means[i, :, k]) / scale[k])**2)))
                     for k, a in enumerate(AXES)}
     info = dict(status=int(res.status), message=str(res.message), nfev=int(res.nfev),
+                evaluations=int(calls[0]),
                 start_cost=float(0.5 * r0 @ r0), final_cost=float(res.cost),
                 residual_rms=per, values=vals, T=T, T_target=T_target,
                 noise_std=[float(x) for x in noise], labels=labels, scale=scale.tolist())
@@ -644,7 +665,10 @@ def fit_physics(scenario, real: RealSet, *, per_region=5, max_nfev=4000, tol=1e-
             s, gain=[w["gain_x"], w["gain_y"], w["gain_z"]], wavelength=w["wavelength"],
             x0=w["x0"], y0=w["y0"], chip_position=[w["chip_px"], w["chip_py"]]))
 
+    calls = [0]  # every evaluation, the finite-difference Jacobian's too (nfev omits them)
+
     def residuals(u):
+        calls[0] += 1
         tm, ts = _physics_traces(scen(u), defs, labels, T)
         amp = np.log(np.maximum(np.abs(tm).max(axis=1), 1e-6) / real_peaks)
         return np.concatenate([((tm - real_means) / scale).ravel(),
@@ -667,6 +691,7 @@ def fit_physics(scenario, real: RealSet, *, per_region=5, max_nfev=4000, tol=1e-
     per = {lab: {a: float(np.sqrt(np.mean(((tm[i, :, k] - real_means[i, :, k]) / scale[k])**2)))
                  for k, a in enumerate(AXES)} for i, lab in enumerate(labels)}
     info = dict(status=int(res.status), message=str(res.message), nfev=int(res.nfev),
+                evaluations=int(calls[0]),
                 start_cost=float(0.5 * r0 @ r0), final_cost=float(res.cost), residual_rms=per,
                 values=values(res.x), T=T, T_target=int(np.median(real.lengths)),
                 noise_std=[float(x) for x in noise], labels=labels, scale=scale.tolist(),
@@ -804,7 +829,9 @@ def plot_trajectories(path, real: RealSet, twin_series, twin_labels, labels, T):
 
 def _markdown(metrics, info, targets, data_desc):
     lines = [f"# Sensor/contact calibration ({data_desc})", "",
-             f"fit: status {info['status']} ({info['message']}), {info['nfev']} evaluations, "
+             f"fit: status {info['status']} ({info['message']}), {info['nfev']} optimiser "
+             f"evaluations ({info.get('evaluations', '?')} objective evaluations with the "
+             "finite-difference Jacobians), "
              f"cost {info['start_cost']:.4g} → {info['final_cost']:.4g}", "",
              "| region | NCC x | NCC y | NCC z | amp x | amp y | amp z | energy | energy (real halves) |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -825,10 +852,9 @@ _FIT_OUTPUTS = ("scenario.yaml", "report.json", "report.md", "traces.png", "traj
 
 
 def run(args) -> int:
-    import json
 
     from twin.cli_common import load_scenario_from_args
-    from twin.scenario import DumpScenario, ValidateScenario
+    from twin.scenario import DumpScenario, ScenarioError, ValidateScenario
 
     scenario = load_scenario_from_args(args)
     if not (args.tol > 0 and math.isfinite(args.tol)):
@@ -863,6 +889,17 @@ def run(args) -> int:
                            max_nfev=args.max_nfev, starts=args.starts, tol=args.tol, log=say,
                            fix_sensor=args.fix_sensor)
     defs = info.pop("_defs", None)
+    if fitted is not None:
+        try:  # before anything in --out is replaced: an invalid fit is a failed fit, recorded
+            ValidateScenario(fitted)
+        except ScenarioError as e:
+            fitted = None
+            info.update(status="invalid", message=f"the fitted scenario is not valid: {e}",
+                        converged=False)
+    run = {"data": [str(f) for f in folders], "engine": args.engine,
+           "options": {"offsets_per_region": args.offsets_per_region,
+                       "max_nfev": args.max_nfev, "tol": args.tol, "starts": args.starts,
+                       "seed": args.seed, "fix_sensor": args.fix_sensor}}
     out.mkdir(parents=True, exist_ok=True)
     # One fit's results per folder: a previous run's outcome files (a failed fit's record, a
     # converged fit's scenario, report and plots) would stand beside this run's as its own.
@@ -871,18 +908,19 @@ def run(args) -> int:
     if fitted is None:
         rows = "; ".join(f"{lab}: " + ", ".join(f"{a} {v:.3f}" for a, v in r.items())
                          for lab, r in info["residual_rms"].items())
-        print(f"ffc-twin calibrate: the fit did not converge (status {info['status']}: "
+        what = "ended at an invalid scenario" if info["status"] == "invalid" else \
+            "did not converge"
+        print(f"ffc-twin calibrate: the fit {what} (status {info['status']}: "
               f"{info['message']}; cost {info['start_cost']:.4g} → {info['final_cost']:.4g}); "
               f"final RMS residuals per region and axis (in units of the axis' RMS): {rows}. "
               f"No scenario written.", file=sys.stderr)
-        (out / "fit_failed.json").write_text(json.dumps(
-            {k: v for k, v in info.items() if k != "values"} | {"values": info["values"]},
-            indent=1, default=float))
+        (out / "fit_failed.json").write_text(strict_json(
+            run | {k: v for k, v in info.items() if k != "values"} | {"values": info["values"]},
+            indent=1) + "\n")
         if args.json:
             emit_json({"converged": False, **{k: info[k] for k in
                                               ("status", "message", "final_cost")}})
         return 1
-    ValidateScenario(fitted)
     labels = info["labels"]
     T = info["T"]
     # At least 200 twin series per region so the twin side's sampling noise stays small.
@@ -899,10 +937,10 @@ def run(args) -> int:
     if not args.no_plots:
         plot_traces(out / "traces.png", real, twin_series, twin_labels, labels, T)
         plot_trajectories(out / "trajectories.png", real, twin_series, twin_labels, labels, T)
-    report = {"data": [str(f) for f in folders], "series": int(len(real.labels)),
+    report = run | {"series": int(len(real.labels)),
               "duplicates_dropped": real.duplicates, "nan_repaired": real.repaired_nan,
               "fit": {k: v for k, v in info.items()}, "metrics": metrics, "targets": targets}
-    (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
+    (out / "report.json").write_text(strict_json(report, indent=1) + "\n")
     (out / "report.md").write_text(_markdown(metrics, info, targets,
                                              ", ".join(f.name for f in folders)))
     say(_markdown(metrics, info, targets, ", ".join(f.name for f in folders)))
