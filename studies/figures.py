@@ -44,11 +44,14 @@ def _upto(series):
 FEW_STROKES = 10
 
 
-def _mark_few(ax, it, y, strokes):
-    few = (strokes < FEW_STROKES) & np.isfinite(y)
+def _mark_few(ax, it, y, counts):
+    """Hollow markers where a proportion or mean `y` rests on fewer than FEW_STROKES `counts`
+    (its own: strokes, stops or incorrect estimates); the legend names it once per axes."""
+    few = (np.asarray(counts) < FEW_STROKES) & np.isfinite(y)
     if few.any():
+        label = f"from < {FEW_STROKES} samples"
         ax.plot(it[few], y[few], "o", mfc="white", mec="black", ms=7, zorder=5,
-                label=f"from < {FEW_STROKES} strokes")
+                label=None if label in ax.get_legend_handles_labels()[1] else label)
 
 
 def draw_panel(ax, letter, series, gamma_target=None, upto=None):
@@ -85,6 +88,8 @@ def draw_panel(ax, letter, series, gamma_target=None, upto=None):
             ax.plot(it, g["reliability_incorrect"], "x--", label="incorrect estimates")
             ax.plot(it, g["reliability_all"], "s:", label="all estimates")
             _mark_few(ax, it, g["reliability_all"], g["strokes"])
+            if "incorrect_estimates" in g:  # (a summary written before it counted them)
+                _mark_few(ax, it, g["reliability_incorrect"], g["incorrect_estimates"])
             if gamma_target is not None:
                 ax.axhline(gamma_target, color="grey", lw=0.8, label=f"γ target {gamma_target}")
         ax.set_ylabel("mean reliability γ")
@@ -96,6 +101,7 @@ def draw_panel(ax, letter, series, gamma_target=None, upto=None):
         ax2.plot(it, g["stopped_success_rate"], "o-", color="tab:purple",
                  label="success rate of stops")
         ax2.set_ylabel("success rate of stops", color="tab:purple")
+        _mark_few(ax2, it, g["stopped_success_rate"], g["stopped"])
         ax2.set_ylim(0, 1.05)
     elif letter == "E":
         ax.plot(it, g["mae"], "o-")

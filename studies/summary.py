@@ -77,7 +77,8 @@ def per_iteration(trials: dict, its: dict, max_iterations: int) -> dict:
     n = int(trials["trial"].size)
     out = {k: [] for k in ("iteration", "strokes", "revisions", "mean_abs_revision",
                            "perception_accuracy", "memory_accuracy", "reliability_correct",
-                           "reliability_incorrect", "reliability_all", "stopped",
+                           "reliability_incorrect", "incorrect_estimates", "reliability_all",
+                           "stopped",
                            "stopped_success_rate", "mae", "cumulative_success_rate")}
     # MAE with carry-forward: status per trial at iteration i.
     pos = {int(t): j for j, t in enumerate(trials["trial"].tolist())}
@@ -99,6 +100,8 @@ def per_iteration(trials: dict, its: dict, max_iterations: int) -> dict:
         ok = est == s
         out["reliability_correct"].append(_mean(rel[ok][np.isfinite(rel[ok])]))
         out["reliability_incorrect"].append(_mean(rel[~ok][np.isfinite(rel[~ok])]))
+        # (how many: a mean of a few is drawn hollow, `figures._mark_few`)
+        out["incorrect_estimates"].append(int(np.count_nonzero(~ok & np.isfinite(rel))))
         out["reliability_all"].append(_mean(rel[np.isfinite(rel)]))
         out["stopped"].append(int(stop.sum()))
         good = int(np.count_nonzero(stop & (s == 0)))

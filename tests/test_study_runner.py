@@ -138,3 +138,29 @@ def test_false_stop_bins_cover_exactly_the_offset_range():
     assert np.allclose(np.diff(b["edges"]), 3.838 / 77) and b["edges"][-1] == hi
     # equal widths: each bin holds about the same number of uniform offsets
     assert b["n"].min() > 0.6 * b["n"].mean()
+
+
+def test_fig7_marks_a_mean_of_few_estimates_hollow_by_its_own_count():
+    """The incorrect-estimate reliability and the success rate of stops rest on far fewer
+    samples than the strokes: their hollow markers follow their own counts."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from studies.figures import draw_panel
+
+    series = {"iteration": [0, 1, 2], "strokes": [500, 400, 300],
+              "reliability_correct": [0.9, 0.95, 0.99], "reliability_incorrect": [0.5, 0.6, 0.7],
+              "incorrect_estimates": [50, 5, 3], "reliability_all": [0.85, 0.9, 0.98],
+              "stopped": [100, 4, 60], "stopped_success_rate": [1.0, 0.5, 1.0]}
+    hollow = {}
+    for letter in ("C", "D"):
+        fig, ax = plt.subplots()
+        draw_panel(ax, letter, series, gamma_target=0.999)
+        axes = fig.get_axes()
+        hollow[letter] = [list(line.get_ydata()) for a in axes for line in a.get_lines()
+                          if line.get_markerfacecolor() == "white"]
+        plt.close(fig)
+    assert hollow["C"] == [[0.6, 0.7]]  # iterations 1, 2: 5 and 3 incorrect estimates
+    assert hollow["D"] == [[0.5]]  # iteration 1: 4 stops
