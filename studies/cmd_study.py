@@ -358,12 +358,14 @@ def _pick_replay(store, spec, which):
 
 def run(args) -> int:
     from studies.runner import WorkerDied, execute
-    from studies.store import StoreError, StudyStore
+    from studies.store import STORE_NAME, StoreError, StudyStore
 
     t0 = time.perf_counter()
     spec, scenario, out_dir, identity, workers, notes = prepare(args)
     if args.replay is not None and args.replay != "auto":
         _pick_replay(None, spec, args.replay)  # checked before work
+    # --resume where no study is (a requeued job passes it every time): a new study, said.
+    nothing_to_resume = args.resume and not (out_dir / STORE_NAME).exists()
     try:
         store = StudyStore.open_for(out_dir, identity, spec.scenario_yaml, resume=args.resume)
     except StoreError as e:
@@ -378,6 +380,8 @@ def run(args) -> int:
             print(f"  {note}")
         if done_before:
             print(f"  resuming: {done_before} unit(s) already committed")
+        elif nothing_to_resume:
+            print(f"  --resume: no study in {out_dir} yet: starting one")
         from studies import seeds as seeds_mod
 
         total = seeds_mod.n_units(spec.trials, spec.unit_size) * len(spec.variants) - done_before

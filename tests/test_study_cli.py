@@ -153,8 +153,15 @@ def test_offset_margin_outside_workspace_names_the_field(tmp_path, capsys):
 
 def test_refuses_to_resume_into_another_scenario(tmp_path, capsys):
     out = tmp_path / "s"
-    rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 50, "--out", out)
+    # --resume where no study is yet (a requeued job passes it every time): one is started,
+    # and it says so (a mistyped --out would otherwise rerun everything in silence).
+    rc, stdout, err = _run(capsys, "--perception", "matrix", "--trials", 50, "--out", out,
+                           "--resume")
     assert rc == 0, err
+    assert f"--resume: no study in {out} yet: starting one" in stdout
+    rc, stdout, err = _run(capsys, "--perception", "matrix", "--trials", 50, "--out", out,
+                           "--resume")
+    assert rc == 0 and "resuming:" in stdout and "starting one" not in stdout
     other = tmp_path / "other.yaml"
     other.write_text("Default:\n  memory:\n    gamma_target: 0.99\n")
     before = sqlite3.connect(out / "study.sqlite").execute(
