@@ -60,6 +60,7 @@ from pydrake.systems.framework import DiagramBuilder, EventStatus, LeafSystem
 from perception.data import parse_number
 from perception.system import no_contact
 from twin import ports
+from twin.hardware_config import is_json_number
 from twin.ports import ErrorCode, Phase, StrokeSeries
 
 PROTOCOL_VERSION = 1
@@ -142,11 +143,6 @@ def check_action(lateral_move_mm: float, scenario) -> str:
     return ""
 
 
-def _is_number(v) -> bool:
-    """A JSON number (not a bool, which Python counts as an int, nor a numeric string)."""
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
 def _reply_vector(reply: dict, key: str, size: int) -> tuple:
     """reply[key] as a tuple of `size` finite floats; KeyError / TypeError / ValueError naming
     the field otherwise. A NaN pose would make every motion deadline NaN (never passed) and
@@ -154,7 +150,7 @@ def _reply_vector(reply: dict, key: str, size: int) -> tuple:
     value = reply[key]
     if not isinstance(value, list) or len(value) != size:
         raise ValueError(f"`{key}` must be a list of {size} numbers, got {str(value)[:80]}")
-    if not all(_is_number(v) for v in value):
+    if not all(is_json_number(v) for v in value):
         raise TypeError(f"`{key}` must hold numbers only, got {str(value)[:80]}")
     if not all(math.isfinite(v) for v in value):
         raise ValueError(f"non-finite {key} {value}")
@@ -635,7 +631,7 @@ class ArmCycleDriver(LeafSystem):
         offset, status = reply.get("offset_mm"), reply.get("status")
         n = self._s.regions.n
         why = ""
-        if not _is_number(offset) or not math.isfinite(offset):
+        if not is_json_number(offset) or not math.isfinite(offset):
             why = f"`offset_mm` must be a finite number (mm), got {offset!r}"
         elif (not isinstance(status, int) or isinstance(status, bool)
               or not -n <= status <= n):

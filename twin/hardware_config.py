@@ -26,6 +26,13 @@ EMULATOR_BACKENDS = ("replay", "twin")
 # and still leaves the loop most of its time for the arm's requests; 1e8 Hz kept it writing
 # samples for seconds between two looks at its sockets and signals.
 MAX_EMULATOR_SAMPLE_RATE = 10_000.0
+def is_json_number(v) -> bool:
+    """A JSON number of the arm protocol (both ends: the driver and the emulator): an int or a
+    float, not a bool, which Python counts as an int (NaN/inf pass: callers that need a finite
+    number say so)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
 # Baud rates a serial line can be opened at: Linux's termios defines B50 up to B4000000, and
 # pyserial passes a larger number to the kernel as a C int (2**31 overflowed inside the open).
 SENSOR_BAUD_RANGE = (50, 4_000_000)

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from twin.hardware_config import FAULTS, MAX_EMULATOR_SAMPLE_RATE
+from twin.hardware_config import FAULTS, MAX_EMULATOR_SAMPLE_RATE, is_json_number
 from twin.regions import status_of_offset
 
 PROTOCOL_VERSION = 1  # must equal twin.hardware.PROTOCOL_VERSION (a test checks)
@@ -43,7 +43,7 @@ MAX_SAMPLES_PER_PASS = 32
 def _number(v) -> bool:
     """A finite JSON number (not a bool, which Python counts as an int; not NaN/inf, which
     Python's json reads)."""
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+    return is_json_number(v) and np.isfinite(v)
 
 
 def _vector(v, size: int) -> bool:

@@ -421,11 +421,13 @@ def arm_model_problem(url) -> str:
     plant = MultibodyPlant(0.0)
     parser = Parser(plant)
     add_model_package(parser)
+    def first_line(e):  # (Drake's messages run over several lines)
+        return str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+
     try:
         path = Path(parser.package_map().ResolveUrl(url))
     except RuntimeError as e:
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        return (f"Drake cannot resolve it ({first.removeprefix('error: ')}; known packages: "
+        return (f"Drake cannot resolve it ({first_line(e).removeprefix('error: ')}; known packages: "
                 f"{', '.join(sorted(parser.package_map().GetPackageNames()))})")
     if not path.is_file():
         return f"resolves to {path}, which is {'a folder' if path.is_dir() else 'missing'}"
@@ -434,8 +436,7 @@ def arm_model_problem(url) -> str:
     try:
         models = parser.AddModelsFromUrl(url)
     except RuntimeError as e:
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        return f"Drake cannot parse {path}: {first}"
+        return f"Drake cannot parse {path}: {first_line(e)}"
     if len(models) != 1:
         return f"{path} holds {len(models)} models; the arm is one"
     missing = [f for f in ("base_link", "tool0") if not plant.HasFrameNamed(f, models[0])]
