@@ -110,7 +110,9 @@ sys.path.insert(0, {root!r})
 from twin.parallel import imap_unordered
 
 def work(x):
-    print(os.getpid(), flush=True)  # each worker names itself once it runs a task
+    # each worker names itself once it runs a task, in one write (print's text and its line
+    # end are two writes, which two workers interleave on the shared pipe)
+    os.write(1, (str(os.getpid()) + "\\n").encode())
     time.sleep(60)
     return x
 
