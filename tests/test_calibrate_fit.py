@@ -96,6 +96,14 @@ def test_fit_recovers_twin_made_recordings(tmp_path, truth_scenario, capsys):
         if lab != "0":
             assert 0.75 < m["amp_x"] < 1.33, (lab, m)
     fitted = LoadScenario(filename=out / "scenario.yaml")
+    # The written scenario carries the optimiser's end point, and that point moved (the cost
+    # figures alone would pass a scenario written from the start point).
+    written, start = C.get_params(fitted), report["fit"]["start_values"]
+    for name, value in report["fit"]["values"].items():
+        assert written[name] == pytest.approx(value, rel=1e-9, abs=1e-15), name
+    moved = {name: abs(value - start[name]) / max(abs(start[name]), 1e-9)
+             for name, value in report["fit"]["values"].items()}
+    assert max(moved.values()) > 0.01, moved
     # The stroke lands on the recordings' median length, and the physics gets the same stroke.
     sur = fitted.sensor.surrogate
     assert fitted.motion.approach_height == sur.approach_height

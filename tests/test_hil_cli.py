@@ -37,9 +37,10 @@ def test_simulate_notes_an_offset_beyond_the_regions(capsys):
     assert note.startswith("--offset 3.5 mm is beyond the 7 regions")
 
 
-def test_simulate_requires_an_offset():
-    with pytest.raises(SystemExit):
+def test_simulate_requires_an_offset(capsys):
+    with pytest.raises(SystemExit) as e:
         main(["simulate"])
+    assert e.value.code == 2 and "--offset" in capsys.readouterr().err
 
 
 def test_hil_run_names_a_missing_emulator_info_file(tmp_path, capsys):

@@ -57,6 +57,7 @@ def test_start_meshcat_rejects_privileged_port():
 
 def test_view_serves_on_loopback_until_duration(tmp_path):
     sock, port = _busy_port()
+    proc = None
     try:
         if port > 65000 or not _free_ports_after(port):
             pytest.skip(f"ports after {port} are not free on this machine")
@@ -77,13 +78,15 @@ def test_view_serves_on_loopback_until_duration(tmp_path):
             if m:
                 url = m.group(1)
         assert url == f"http://127.0.0.1:{port + 1}", "".join(lines)
-        with urllib.request.urlopen(url, timeout=10) as page:
+        # No proxy: an http_proxy without no_proxy would route 127.0.0.1 elsewhere.
+        opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+        with opener.open(url, timeout=10) as page:
             body = page.read().decode("utf-8", "replace")
         assert page.status == 200 and "meshcat" in body.lower()
         out, err = proc.communicate(timeout=120)
     finally:
         sock.close()
-        if proc.poll() is None:
+        if proc is not None and proc.poll() is None:
             proc.kill()
     text = "".join(lines) + out
     assert proc.returncode == 0, err[-3000:]

@@ -1,6 +1,7 @@
 """The distribution ships what a non-editable `pip install .` needs, and CI runs the README."""
 
 import re
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -18,11 +19,35 @@ def test_ci_runs_exactly_the_readme_test_command(repo_root):
     assert "ffc-twin" in blocks[0] and "pip install torch==2.13.0" in blocks[0]
 
 
+def _source_tree_copy(repo_root, dest):
+    """The files a fresh clone has (tracked, plus untracked ones git does not ignore), copied.
+
+    Building in the checkout itself would write `build/` and `*.egg-info/` there, and setuptools
+    re-ships whatever an old `SOURCES.txt` lists, whatever `package-data` now says: the wheel test
+    would pass with a model file dropped from the package data."""
+    r = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=repo_root,
+                       capture_output=True, timeout=60)
+    if r.returncode == 0:
+        files = [f for f in r.stdout.decode().split("\0") if f]
+    else:  # an unpacked sdist: everything but build leftovers
+        files = [str(p.relative_to(repo_root)) for p in repo_root.rglob("*")
+                 if p.is_file() and not any(part in (".venv", "build") or part.endswith(".egg-info")
+                                            for part in p.relative_to(repo_root).parts)]
+    for f in files:
+        src = repo_root / f
+        if src.is_file():
+            (dest / f).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dest / f)
+    return dest
+
+
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory, repo_root):
     out = tmp_path_factory.mktemp("wheel")
+    src = _source_tree_copy(repo_root, tmp_path_factory.mktemp("src"))
+    assert not list(src.glob("*.egg-info")) and not (src / "build").exists()
     r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
-                        "-q", "-w", str(out), str(repo_root)], capture_output=True, text=True,
+                        "-q", "-w", str(out), str(src)], capture_output=True, text=True,
                        timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     (whl,) = out.glob("ffc_twin-*.whl")

@@ -93,6 +93,31 @@ def test_too_many_nan_is_an_error_naming_file_and_line(tmp_path):
         D.load_folder(folder)
 
 
+def test_exactly_ten_percent_nan_is_repaired(tmp_path):
+    """The policy's limit is "more than 10 %": 7 of a 70-sample file (3 of them in the 66 the
+    model reads) and 46 of a 460-sample window pass; 47 of 460 do not."""
+    rows = _rows(70)
+    for i in range(63, 70):
+        rows[i] = ["NaN", "NaN", "NaN"]
+    folder = _folder(tmp_path, {"ok.txt": _series_text(rows)}, ["ok.txt 1"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", D.RepairWarning)
+        assert D.load_folder(folder).repaired_nan == 7
+    long_rows = _rows(500)
+    for i in range(0, 46):
+        long_rows[i] = ["NaN", "NaN", "NaN"]
+    folder = _folder(tmp_path, {"long.txt": _series_text(long_rows)}, ["long.txt 1"],
+                     name="long")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", D.RepairWarning)
+        assert D.load_folder(folder, 460).repaired_nan == 46
+    long_rows[46] = ["NaN", "NaN", "NaN"]
+    folder = _folder(tmp_path, {"long.txt": _series_text(long_rows)}, ["long.txt 1"],
+                     name="long47")
+    with pytest.raises(D.DataError, match=r"long\.txt:1: 47 of the first 460 samples"):
+        D.load_folder(folder, 460)
+
+
 def test_the_nan_limit_holds_in_the_window_the_model_reads(tmp_path):
     rows = _rows(500)
     for i in range(0, 45):  # 9 % of the file, but 45 of the 66 samples the TCN reads

@@ -1,5 +1,7 @@
 """Study plan, store and batched Algorithm 1 (no tiers, no CLI)."""
 
+import sqlite3
+
 import numpy as np
 import pytest
 
@@ -53,7 +55,7 @@ def test_store_refuses_other_study_and_duplicates(tmp_path):
     st = StudyStore.open_for(out, _identity(scenario_sha256="aaa"), "yaml", resume=False)
     st.write_rows(0, "with_memory", [(0, "with_memory", 0, 0.1, 5, "correct_stop", 1, "")],
                   [(0, "with_memory", 0, 0, 0, 0.1, 0, 0, 0.99, 1, 0, 1)], 0.01)
-    with pytest.raises(Exception, match="UNIQUE|PRIMARY"):
+    with pytest.raises(sqlite3.IntegrityError, match="UNIQUE|PRIMARY"):
         st.write_rows(0, "with_memory", [(0, "with_memory", 0, 0.1, 5, "correct_stop", 1, "")],
                       [], 0.01)
     assert st.count("trials") == 1 and st.done_units() == {(0, "with_memory")}

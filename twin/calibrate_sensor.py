@@ -510,7 +510,7 @@ def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=
     info = dict(status=int(res.status), message=str(res.message), nfev=int(res.nfev),
                 evaluations=int(calls[0]),
                 start_cost=float(0.5 * r0 @ r0), final_cost=float(res.cost),
-                residual_rms=per, values=vals, T=T, T_target=T_target,
+                residual_rms=per, values=vals, start_values=values_of(u0), T=T, T_target=T_target,
                 noise_std=[float(x) for x in noise], labels=labels, scale=scale.tolist())
     converged = res.status > 0 and res.cost < 0.5 * r0 @ r0
     info["converged"] = bool(converged)
