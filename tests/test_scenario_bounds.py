@@ -149,7 +149,8 @@ def test_start_time_must_be_finite_and_in_range(value):
 @pytest.mark.slow
 def test_a_cycle_from_a_later_start_time_is_the_same_cycle():
     """start_time 100 made Drake abort (AdvanceTo a time already past); the cycle's limit now
-    counts from the start time and the stroke is the same."""
+    counts from the start time and the stroke is the same cycle (its length, outcome and
+    timing; its samples may fall at another phase of the free-running 45 Hz grid)."""
     from twin.station import run_cycle
 
     base = run_cycle(LoadScenario(), 0.3, seed=2)

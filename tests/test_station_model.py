@@ -88,6 +88,22 @@ def test_ffc_roll_lowers_the_right_corner_with_the_tip_centre_under_the_tool(mod
     assert 0.5 * (left[0] + right[0]) == pytest.approx(0.3e-3, abs=1e-6)
 
 
+def test_truth_offset_and_status_read_the_tip_bottom_edge_not_the_link_frame():
+    """The tip link's frame is tip_length above the edge the slot meets: with a roll of 0.05 rad
+    that frame sits 0.15 mm to the side (it read 0.55 mm, R1, for an edge at 0.40 mm, M)."""
+    from twin import ports
+    from twin.station import MakeStation
+
+    for roll in (0.0, 0.05):
+        station = MakeStation(_load(f"ffc: {{roll: {roll}}}"), offset_mm=0.40, with_sensor=False)
+        ctx = station.CreateDefaultContext()
+        station.GetInputPort(ports.ARM_CYCLE_COMMAND).FixValue(ctx, [0.0, 0.0])
+        offset = station.GetOutputPort(ports.TRUTH_OFFSET_MM).Eval(ctx)[0]
+        assert offset == pytest.approx(0.40, abs=1e-3), roll
+        assert offset == pytest.approx(1e3 * station.GetOutputPort(ports.TRUTH_TIP_XZ).Eval(ctx)[0])
+        assert station.GetOutputPort(ports.TRUTH_STATUS).Eval(ctx)[0] == 0.0, roll
+
+
 def test_socket_boxes_leave_the_slot_and_chamfer_open(scenario):
     """Sample points: inside the slot/chamfer no shape, inside the walls some shape."""
     from scipy.spatial import Delaunay

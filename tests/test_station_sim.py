@@ -136,6 +136,38 @@ def test_cycle_protocol_and_rejection(scenario):
                                                                                       abs=0.01)
 
 
+def test_an_arm_that_cannot_follow_its_path_faults_motion_timeout(scenario):
+    """Gains 1000x weaker than the defaults left the tool millimetres off its path while
+    arm.status reported the cycle completed, OK (the FFC never reached the housing)."""
+    from pydrake.systems.analysis import Simulator
+
+    from twin.station import MakeStation, StationError, run_cycle
+
+    weak = LoadScenario(data="arm: {kp: [20.0, 20.0, 10.0, 2.0, 2.0, 1.0], "
+                             "kd: [4.0, 4.0, 2.0, 0.4, 0.4, 0.2]}")
+    with pytest.raises(StationError, match=r"did not follow its path within "
+                                           r"arm\.tracking_tolerance = 0\.0001 m.*MOTION_TIMEOUT"):
+        run_cycle(weak, 0.0)
+    station = MakeStation(weak, offset_mm=0.0, with_sensor=False)
+    ctx = station.CreateDefaultContext()
+    station.GetInputPort(ports.ARM_CYCLE_COMMAND).FixValue(ctx, [1.0, 0.0])
+    sim = Simulator(station, ctx)
+    sim.AdvanceTo(1.0)
+    completed, phase, busy, error = station.GetOutputPort(ports.ARM_STATUS).Eval(ctx)
+    assert (completed, phase, busy, error) == (1.0, Phase.IDLE, 0.0, ErrorCode.MOTION_TIMEOUT)
+    # It stopped where it was: the reference holds, the tool settles onto it.
+    q = station.GetSubsystemByName("plant").GetPositions(
+        station.GetSubsystemByName("plant").GetMyContextFromRoot(ctx))
+    sim.AdvanceTo(1.5)
+    q2 = station.GetSubsystemByName("plant").GetPositions(
+        station.GetSubsystemByName("plant").GetMyContextFromRoot(ctx))
+    assert np.all(np.isfinite(q2)) and np.abs(q2 - q).max() < 0.05
+    # The defaults follow the path well within the bound: a blocked stroke completes, OK.
+    assert run_cycle(scenario, 1.0)["inserted"] is False
+    with pytest.raises(ScenarioError, match=r"`arm\.tracking_tolerance` = 0\.0: must be a finite"):
+        LoadScenario(data="arm: {tracking_tolerance: 0.0}")
+
+
 def test_penetration_beyond_the_bound_stops_with_a_clear_error():
     from twin.station import StationError, run_cycle
 

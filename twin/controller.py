@@ -23,7 +23,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import DiagramBuilder, EventStatus, LeafSystem
 
 from twin import ports
-from twin.ports import ErrorCode
+from twin.ports import ERROR_NAMES, ErrorCode
 
 # Controller-internal port names (between the sequencer and the memory).
 PERCEPTION_STATUS = "perception.status"  # [stroke_seq, z]
@@ -44,7 +44,6 @@ REQUEST, WAIT_CYCLE, WAIT_MEMORY, DONE = range(4)
 # `perception.poll_period` (at most a tenth of this: twin.scenario) and classifies within the
 # same event, and the memory updates within 5 ms, so a healthy stroke arrives far sooner.
 MEMORY_TIMEOUT_S = 1.0
-ERROR_NAMES = {v: k for k, v in vars(ErrorCode).items() if not k.startswith("_")}
 
 
 @dc.dataclass(frozen=True)
@@ -75,6 +74,15 @@ class ControllerLog:
     t_wait: float = 0.0
 
 
+_ERROR_HINTS = {
+    ErrorCode.COMMAND_REJECTED: " (the arm refuses a lateral target beyond arm.max_lateral_mm "
+                                "or one its IK cannot reach)",
+    ErrorCode.MOTION_TIMEOUT: " (the arm did not reach its target in time, or, in the twin, "
+                              "left its path by more than arm.tracking_tolerance: weak "
+                              "arm.kp / arm.kd?)",
+}
+
+
 def next_step(log: ControllerLog, *, t: float, arm_status, perception_seq: int, z: int,
               memory_iteration: int, memory_stop: bool, next_action: int, estimate: int,
               reliability: float, zero_mass: bool, max_iterations: int, n: int,
@@ -88,9 +96,7 @@ def next_step(log: ControllerLog, *, t: float, arm_status, perception_seq: int, 
         return dc.replace(log, done=True, fault_code=error,
                           fault=f"arm.status error {error} ({name}) during cycle {log.seq}, "
                                 f"which translates u = {log.action:+d} regions"
-                                + (" (the arm refuses a lateral target beyond "
-                                   "arm.max_lateral_mm or one its IK cannot reach)"
-                                   if error == ErrorCode.COMMAND_REJECTED else ""))
+                                + _ERROR_HINTS.get(error, ""))
     if log.step == REQUEST:
         if completed < log.seq:
             return log  # the previous cycle has not finished (cannot happen after WAIT_CYCLE)

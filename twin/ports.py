@@ -44,7 +44,7 @@ PUBLIC_PORTS = {
 
 # --- sim-only ground truth -------------------------------------------------------------------
 TRUTH_PREFIX = "truth."
-TRUTH_OFFSET_MM = "truth.offset_mm"  # vector 1: FFC centre - slot centre along world x (mm)
+TRUTH_OFFSET_MM = "truth.offset_mm"  # vector 1: FFC tip bottom-edge centre - slot centre, world x (mm)
 TRUTH_STATUS = "truth.status"  # vector 1: region status s(e) in -n..n
 TRUTH_INSERTED = "truth.inserted"  # vector 1: last stroke 1 inserted, 0 blocked, -1 none yet
 TRUTH_PAD_DEFORMATION = "truth.pad_deformation"  # vector 6: bushing x y z (m), r p y (rad)
@@ -68,6 +68,9 @@ class ErrorCode:
     FORCE_LIMIT = 4  # tactile force above the safety limit: stroke aborted, lifted
     ARM_LINK = 5  # arm controller connection lost
     SIM_DIVERGED = 6  # NaN state or penetration beyond bound
+
+
+ERROR_NAMES = {v: k for k, v in vars(ErrorCode).items() if not k.startswith("_")}
 
 
 @dc.dataclass

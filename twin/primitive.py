@@ -174,7 +174,9 @@ class InsertionPrimitive(LeafSystem):
     [completed_seq, phase, busy, error_code], `stroke.active` (1),
     `stroke.state` [active, request_seq] (the sensor's input), `arm.pose_commanded` (6).
     A request beyond `arm.max_lateral_mm` or an IK failure is rejected: completed at once with
-    error_code COMMAND_REJECTED and no motion.
+    error_code COMMAND_REJECTED and no motion. A tool that falls more than
+    `arm.tracking_tolerance` behind its plan (input `arm.pose_measured`, read at each poll)
+    ends the cycle there with error_code MOTION_TIMEOUT, holding its reference.
     """
 
     def __init__(self, scenario, kin, q0, x0_mm: float, step: float, seed: int = 0):
@@ -195,6 +197,10 @@ class InsertionPrimitive(LeafSystem):
         self._step = float(step)  # the interpolator's (= the plant's) step (s)
         self.command_input = self.DeclareVectorInputPort(ports.ARM_CYCLE_COMMAND, 2)
         self.reference_input = self.DeclareVectorInputPort("arm.reference_state", 12)
+        # The tool's measured pose (the monitor's, from the plant's body poses: no feedthrough),
+        # read at each poll of a cycle against the plan (arm.tracking_tolerance).
+        self.pose_measured_input = self.DeclareVectorInputPort("arm.pose_measured", 6)
+        self._tolerance = float(scenario.arm.tracking_tolerance)
         # Depends on the state only (no feedthrough): the interpolator's output feeds back in.
         self.reference_velocity_output = self.DeclareVectorOutputPort(
             "arm.reference_velocity", len(q0), self._CalcReferenceVelocity,
@@ -270,9 +276,11 @@ class InsertionPrimitive(LeafSystem):
         # `discrete_state` arrives holding the current values (Drake copies them in). This runs
         # every poll period, so the idle path returns early and nothing is unpacked twice.
         x = discrete_state.get_mutable_value(self._state)
-        was_busy = x[_ACCEPTED] > x[_COMPLETED]
-        changed = self._Accept(context, x)
         v = discrete_state.get_mutable_value(self._ref)
+        was_busy = x[_ACCEPTED] > x[_COMPLETED]
+        if was_busy and self._Untracked(context, x, v):
+            return
+        changed = self._Accept(context, x)
         if not (was_busy or changed or v.any()):
             return  # idle and at rest: the interpolator holds q_ref
         q_ref = self.reference_input.Eval(context)[:len(v)]
@@ -281,6 +289,25 @@ class InsertionPrimitive(LeafSystem):
         if not (was_busy or changed) and np.abs(v_new).max() < 1e-12:
             v_new[:] = 0.0  # the hold is reached: stop the (rounding-level) corrections
         v[:] = v_new
+
+    def _Untracked(self, context, x, v) -> bool:
+        """Ends the cycle with MOTION_TIMEOUT when the tool is more than arm.tracking_tolerance
+        from the plan's pose now; the reference then holds where it is (v = 0) and
+        `arm.pose_commanded` stays at the pose the arm failed to follow."""
+        s = context.get_time() - x[_T_ACCEPT]
+        _, _, pose = interpolate_plan(self._plan_of(x), s)
+        measured = np.asarray(self.pose_measured_input.Eval(context))
+        miss = float(np.linalg.norm(measured[:3] - pose[:3]))
+        if not miss > self._tolerance:  # (NaN is the monitor's to report: it fails the run)
+            return False
+        q_ref = np.asarray(self.reference_input.Eval(context)[:len(v)], dtype=float)
+        x[_COMPLETED] = x[_ACCEPTED]
+        x[_ERROR] = ErrorCode.MOTION_TIMEOUT
+        x[_T_ACCEPT] = context.get_time()
+        x[_HEADER:] = pack_plan({"times": np.zeros(PLAN_KNOTS), "q": np.tile(q_ref, (PLAN_KNOTS, 1)),
+                                 "pose": np.tile(pose, (PLAN_KNOTS, 1))})
+        v[:] = 0.0
+        return True
 
     def _Accept(self, context, x):
         """Completes a finished cycle or accepts/rejects a new request (IK here, once per

@@ -482,7 +482,11 @@ def ValidateScenario(s: Scenario) -> None:
            "simulator_config.target_realtime_rate", sim.target_realtime_rate,
            "must be a finite number >= 0 (0 = as fast as possible)")
     # Drake starts the context's clock there (ApplySimulatorConfig); every time limit here
-    # (a cycle, an episode) counts from it, so it moves the clock and changes nothing else.
+    # (a cycle, an episode) counts from it. The periodic events (the plant's 1 ms step, the
+    # sensor's 1/sample_rate samples, the polls) stay on grids from t = 0, as a free-running
+    # rig's clocks do: a start time off those grids moves where the samples fall in a stroke
+    # (up to one sample period; the series differ by that phase, ~15 counts in a sample at
+    # the default 45 Hz) but not the stroke's length or physics.
     _check(isinstance(sim.start_time, (int, float)) and math.isfinite(sim.start_time)
            and 0 <= sim.start_time <= MAX_START_TIME, "simulator_config.start_time",
            sim.start_time, f"must be a finite time in [0, {MAX_START_TIME:g}] s (the sim "

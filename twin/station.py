@@ -34,7 +34,7 @@ the public ports of `twin.ports` (PUBLIC_PORTS) plus sim-only `truth.*` ports:
   midpoints; its default 0.01 mm prints the brackets' inserted ends, 0.831 mm).
 - `StationMonitor` (no bushing-deformation getter exists: it works from the two bushing frames'
   poses) gives `pad.deformation` (the sensor's input), `arm.pose_measured` and the truth ports:
-  `truth.offset_mm` (tip centre x, mm), `truth.status` (twin.regions.status_of_offset),
+  `truth.offset_mm` (x of the tip's bottom-edge centre, mm), `truth.status` (twin.regions.status_of_offset),
   `truth.inserted` (last stroke: the whole tip edge got `motion.inserted_depth` below the housing
   top inside the slot), `truth.pad_deformation`, `truth.pad_wrench` (elastomer on the pad, pad
   frame: torque then force; the lateral force points to the side of the offset when blocked),
@@ -464,14 +464,20 @@ def _make_monitor_class():
                 self._idx["tip_edge"][:, self._idx["corner_columns"]])
             output.SetFromVector([edge[0].mean(), edge[2].max()])
 
+        def _tip_centre_x_mm(self, context) -> float:
+            """World x (mm) of the centre of the tip's bottom edge, the part the slot meets:
+            the tip link's frame sits at its top, tip_length above, so a roll of the cable or
+            the pad's yaw in a blocked stroke (~0.02 rad) would move that point ~50 µm."""
+            corners = self.poses_input.Eval(context)[self._idx["tip"]].multiply(
+                self._idx["tip_edge"][:, self._idx["corner_columns"]])
+            return 1e3 * float(corners[0].mean())
+
         def _CalcOffset(self, context, output):
-            X_WTip = self.poses_input.Eval(context)[self._idx["tip"]]
-            output.SetFromVector([1e3 * X_WTip.translation()[0]])
+            output.SetFromVector([self._tip_centre_x_mm(context)])
 
         def _CalcStatus(self, context, output):
-            X_WTip = self.poses_input.Eval(context)[self._idx["tip"]]
             r = self._scenario.regions
-            e = 1e3 * X_WTip.translation()[0]
+            e = self._tip_centre_x_mm(context)
             output.SetFromVector([status_of_offset(e, r.edges_mm, r.width_mm, r.n)
                                   if math.isfinite(e) else 0.0])
 
@@ -820,6 +826,7 @@ def MakeStation(scenario, hardware: bool = False, meshcat=None, offset_mm: float
     builder.Connect(plant.get_body_poses_output_port(), monitor.poses_input)
     builder.Connect(plant.get_body_spatial_velocities_output_port(), monitor.velocities_input)
     builder.Connect(primitive.stroke_active_output, monitor.active_input)
+    builder.Connect(monitor.pose_output, primitive.pose_measured_input)
 
     builder.ExportInput(primitive.command_input, ports.ARM_CYCLE_COMMAND)
     builder.ExportOutput(primitive.pose_commanded_output, ports.ARM_POSE_COMMANDED)
@@ -917,7 +924,11 @@ def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0,
         raise StationError(f"the cycle did not complete by t = {t_end:.3f} s "
                            f"(arm.status = {list(status)})")
     if int(status[3]) != ErrorCode.OK:
-        raise StationError(f"the arm rejected the cycle: error code {int(status[3])} "
+        code = int(status[3])
+        why = (f"the arm did not follow its path within arm.tracking_tolerance = "
+               f"{scenario.arm.tracking_tolerance:g} m (weak arm.kp / arm.kd?)"
+               if code == ErrorCode.MOTION_TIMEOUT else "the arm rejected the cycle")
+        raise StationError(f"{why}: error code {code} ({ports.ERROR_NAMES.get(code, '?')}) "
                            f"(offset_mm={offset_mm}, lateral_move_mm={lateral_move_mm})")
     data = {k: v.FindLog(context) for k, v in logs.items()}
     active = data[ports.STROKE_ACTIVE].data()[0] > 0.5

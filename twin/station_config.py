@@ -36,6 +36,11 @@ class ArmConfig:
     ik_orientation_tolerance: float = 1.0e-6
     # Lateral workspace the primitive accepts around the slot centre (mm).
     max_lateral_mm: float = 6.0
+    # The simulated arm's path-following bound (m): a tool farther than this from its commanded
+    # position at a poll ends the cycle with MOTION_TIMEOUT, as a real arm's controller faults
+    # a motion it cannot follow (weak arm.kp / arm.kd). The default gains stay within 0.03 mm
+    # on every stroke (blocked ones included); 0.1 mm is a fifth of a region.
+    tracking_tolerance: float = 1.0e-4
 
 
 @dc.dataclass
@@ -96,7 +101,8 @@ class FfcConfig:
     friction: float = 0.3
     # In-plane roll misalignment of the grip (rad, + lowers the right (+x) corner by about
     # width/2·roll): the FFC is clamped turned about world y, its tip centre still under the
-    # tool. The recordings' fit is sensor.surrogate.tilt (0.00714 rad).
+    # tool. The surrogate's counterpart, fitted to the recordings, is sensor.surrogate.tilt
+    # (3.656e-5 rad by default).
     roll: float = 0.0
 
 
@@ -253,7 +259,7 @@ def station_problems(s):
     positive = {
         "arm.ik_position_tolerance": a.ik_position_tolerance,
         "arm.ik_orientation_tolerance": a.ik_orientation_tolerance,
-        "arm.max_lateral_mm": a.max_lateral_mm,
+        "arm.max_lateral_mm": a.max_lateral_mm, "arm.tracking_tolerance": a.tracking_tolerance,
         "gripper.grasp_offset": g.grasp_offset, "gripper.mass": g.mass,
         "pad.mass": p.mass, "pad.inertia": p.inertia,
         "ffc.pitch": f.pitch, "ffc.free_length": f.free_length, "ffc.tip_length": f.tip_length,

@@ -27,6 +27,7 @@ OneOfEverything:
     ik_position_tolerance: 1.0e-7
     ik_orientation_tolerance: 1.0e-6
     max_lateral_mm: 6.0
+    tracking_tolerance: 1.0e-4
   gripper:
     grasp_offset: 0.06
     mass: 0.35
