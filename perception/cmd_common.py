@@ -43,7 +43,11 @@ def load_model_and_data(args, scenario):
         except FileNotFoundError:
             raise CliError(f"{split_file}: not found (--split needs a model trained by "
                            "`ffc-twin perception train`)") from None
-        except (KeyError, TypeError, json.JSONDecodeError) as e:
+        except UnicodeDecodeError as e:  # a ValueError: before the malformed-JSON case
+            raise CliError(f"{split_file}: not UTF-8 text ({e.reason} at byte {e.start})") \
+                from None
+        except (KeyError, TypeError, ValueError) as e:  # ValueError: JSONDecodeError, or an
+            # integer beyond Python's digit limit
             raise CliError(f"{split_file}: malformed ({e})") from None
         keep = [i for i, h in enumerate(ds.hashes) if h in wanted]
         if not keep:
@@ -77,13 +81,14 @@ def unknown_sessions(clf, ds) -> dict:
 
 def training_overlap(model_dir, hashes) -> int:
     """How many of the series with content `hashes` (`Dataset.hashes`) the model in
-    `model_dir` trained on (its split.json); 0 when it has no readable split.json."""
+    `model_dir` trained on (its split.json); 0 when it has no readable split.json (not UTF-8
+    text or not JSON included: only a note depends on it, `--split` names the fault)."""
     import json
     from pathlib import Path
 
     try:
         split = json.loads((Path(model_dir) / "split.json").read_text())
         trained = {item["sha1"] for item in split["train"]}
-    except (OSError, KeyError, TypeError, json.JSONDecodeError):
+    except (OSError, KeyError, TypeError, ValueError):  # ValueError: JSON, UnicodeDecodeError
         return 0
     return sum(h in trained for h in hashes)

@@ -309,7 +309,7 @@ def read_index(folder, *, n: int = DEFAULT_N):
     if not index.is_file():
         raise DataError(f"{index}: file not found (a labelled folder needs an index.txt)")
     entries = []
-    seen = {}
+    seen = {}  # normalised name -> (line, name as listed)
     for lineno, line in enumerate(_read_lines(index), start=1):
         tokens = line.split()
         if not tokens or tokens[0].startswith("#"):
@@ -325,9 +325,13 @@ def read_index(folder, *, n: int = DEFAULT_N):
             raise DataError(f"{index}:{lineno}: label {label} outside -{n}..{n}")
         if os.path.isabs(name) or ".." in Path(name).parts:
             raise DataError(f"{index}:{lineno}: file name {name!r} must be inside the folder")
-        if name in seen:
-            raise DataError(f"{index}:{lineno}: {name} already listed on line {seen[name]}")
-        seen[name] = lineno
+        # `./a.txt` and `sub//a.txt` name the file `a.txt` / `sub/a.txt` do (no `..` here)
+        key = os.path.normpath(name)
+        if key in seen:
+            first, as_listed = seen[key]
+            also = "" if as_listed == name else f" (as {as_listed})"
+            raise DataError(f"{index}:{lineno}: {name} already listed on line {first}{also}")
+        seen[key] = (lineno, name)
         if (folder / name).is_dir():
             raise DataError(f"{index}:{lineno}: {name} is a folder in {folder}, not a series "
                             "file")

@@ -27,6 +27,10 @@ from perception.tcn import (
 WEIGHTS_NAME = "model.safetensors"
 # Per-member session label-transition matrices (`perception.sessions`), when trained with them.
 TRANSITIONS_NAME = "session_transitions.json"
+# The weights' `session_transitions` metadata for a model trained without maps: a maps file
+# later found in its folder (copied from another model) is refused, not read. (Weights saved
+# before this was recorded have neither value; their folder's file is read as it is.)
+NO_TRANSITIONS = "none"
 
 
 class ModelError(ValueError):
@@ -140,6 +144,8 @@ def save_tcn(model, model_dir) -> Path:
         # The maps are part of the model (a series of a listed session is read through them):
         # the weights record their hash, so a folder that lost or changed them is refused.
         metadata["session_transitions"] = _text_sha256(maps_text)
+    else:
+        metadata["session_transitions"] = NO_TRANSITIONS
     weights = model_dir / WEIGHTS_NAME
     save_file(state, str(weights), metadata=metadata)
     models[0].config.save(model_dir / CONFIG_NAME)
@@ -253,13 +259,20 @@ def load_members(model_dir=None) -> list[Tcn]:
 
 def _attach_transitions(model_dir: Path, members, recorded: str | None) -> None:
     """Give each member its session transitions from `session_transitions.json`, if any.
-    `recorded`: the maps' sha256 the weights were saved with (None: saved without maps, or
-    before the weights recorded them)."""
+    `recorded`: the maps' sha256 the weights were saved with (NO_TRANSITIONS: saved without
+    maps; None: saved before the weights recorded either)."""
     import json
 
     from perception.sessions import check_transitions
 
     path = model_dir / TRANSITIONS_NAME
+    if recorded == NO_TRANSITIONS:
+        # A stray file, if read, would move every series of its sessions to other labels.
+        if path.exists() or path.is_symlink():
+            raise ModelError(f"{path}: this model was trained without session maps (its weights "
+                             f"{model_dir / WEIGHTS_NAME} record none): remove "
+                             f"{TRANSITIONS_NAME} (copied from another model?) or retrain")
+        return
     if not path.exists():
         if recorded is not None:
             raise ModelError(f"{path}: missing, but the weights in {model_dir / WEIGHTS_NAME} "

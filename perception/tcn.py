@@ -118,6 +118,10 @@ class TcnConfig:
             raise FileNotFoundError(f"{path}: model config not found") from None
         except json.JSONDecodeError as e:
             raise ValueError(f"{path}:{e.lineno}: invalid JSON: {e.msg}") from None
+        except UnicodeDecodeError as e:  # a ValueError whose message names no file
+            raise ValueError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+        except ValueError as e:  # an integer beyond Python's digit limit (4300)
+            raise ValueError(f"{path}: invalid JSON: {e}") from None
         if not isinstance(data, dict):
             raise ValueError(f"{path}: expected a JSON object")
         return cls.from_dict(data, where=str(path))

@@ -44,13 +44,23 @@ def add_arguments(parser):
     add_json_argument(parser)
 
 
+def _shown(value) -> str:
+    """repr of a log value, cut short (a JSON integer of 400 digits would fill the screen)."""
+    text = repr(value)
+    return text if len(text) <= 40 else f"{text[:20]}... ({len(text)} characters)"
+
+
 def _int(value, path, lineno, column):
     if isinstance(value, bool):  # JSON true/false is not a number here
         raise CliError(f"{path}: line {lineno}: {column} = {value!r} is not an integer")
     try:
         f = float(value)
     except (TypeError, ValueError):
-        raise CliError(f"{path}: line {lineno}: {column} = {value!r} is not a number") from None
+        raise CliError(f"{path}: line {lineno}: {column} = {_shown(value)} is not a "
+                       "number") from None
+    except OverflowError:  # a JSON integer beyond float64 (10**400)
+        raise CliError(f"{path}: line {lineno}: {column} = {_shown(value)} is out of "
+                       "range") from None
     if not (math.isfinite(f) and f == round(f)):
         raise CliError(f"{path}: line {lineno}: {column} = {value!r} is not an integer")
     return int(round(f))
@@ -143,9 +153,9 @@ def _recorded(values: dict, path, lineno) -> dict:
         if key == "reliability":
             try:
                 out[key] = float(value)
-            except (TypeError, ValueError):
-                raise CliError(f"{path}: line {lineno}: reliability = {value!r} is not a "
-                               "number") from None
+            except (TypeError, ValueError, OverflowError):  # Overflow: a JSON int of 400 digits
+                raise CliError(f"{path}: line {lineno}: reliability = {_shown(value)} is not a "
+                               "number in range") from None
         elif key in ("stop", "zero_mass") and isinstance(value, bool):
             out[key] = value
         else:
@@ -164,12 +174,28 @@ def is_study_header(header) -> bool:
     return "test" not in header and "variant" in header and "trial" in header
 
 
+def _csv_rows(reader, path):
+    """The rows of `reader`; a line the csv module refuses is an error naming it."""
+    while True:
+        try:
+            row = next(reader)
+        except StopIteration:
+            return
+        except csv.Error as e:  # a field over csv's size limit, a stray quote under strict
+            raise CliError(f"{path}: line {reader.line_num}: not a CSV row ({e})") from None
+        yield row
+
+
 def _csv_records(text, path):
     """(header, records) of a CSV log: the replay format or the study's iterations.csv."""
     import io
 
+    # Lines end at \r\n, \r or \n (perception.data reads its files so): csv.reader takes a
+    # CR-only file's lone \r for a new line inside an unquoted field and refuses it.
+    text = text.replace("\r\n", "\n").replace("\r", "\n")
     reader = csv.reader(io.StringIO(text))
-    header = next(reader, None)
+    rows = _csv_rows(reader, path)
+    header = next(rows, None)
     if header is None:
         raise CliError(f"{path}: empty file (expected a header {','.join(IN_COLUMNS)})")
     header = [h.strip() for h in header]
@@ -188,7 +214,7 @@ def _csv_records(text, path):
     actual_col = "true_status" if study else ("actual" if "actual" in header else None)
 
     def records():
-        for lineno, row in enumerate(reader, start=2):
+        for lineno, row in enumerate(rows, start=2):
             if not row or all(not c.strip() for c in row):
                 continue
             if len(row) != len(header):
@@ -223,7 +249,7 @@ def _jsonl_records(text, path):
             if line.strip():
                 try:
                     obj = json.loads(line)
-                except json.JSONDecodeError:
+                except ValueError:  # JSONDecodeError, or an integer beyond Python's digit limit
                     return False
                 return isinstance(obj, dict) and obj.get("event") == "start"
         return False
@@ -246,11 +272,18 @@ def _jsonl_records(text, path):
                       file=sys.stderr)
                 continue
             raise CliError(f"{path}: line {lineno}: not JSON ({e.msg})") from None
+        except ValueError:
+            # json parses an integer through int(), which refuses more than
+            # sys.get_int_max_str_digits() (4300) digits: no log value is one.
+            raise CliError(f"{path}: line {lineno}: {_long_number(line)} has more digits "
+                           f"than Python reads ({sys.get_int_max_str_digits()}): not a log "
+                           "value") from None
         if not isinstance(obj, dict) or "event" not in obj:
             raise CliError(f"{path}: line {lineno}: expected a JSON object with an `event`")
         if obj["event"] == "end" and starts:
             starts[-1]["_end"] = obj  # how the episode ended (replay's summary says)
         if obj["event"] == "start":
+            _check_start(obj, path, lineno)
             starts.append(obj)
         elif obj["event"] == "iteration":
             missing = [k for k in ("iteration", "action", "perception") if k not in obj]
@@ -265,6 +298,28 @@ def _jsonl_records(text, path):
             rows.append((lineno, cells, test, obj["iteration"], obj["action"],
                          obj["perception"], actual, {k: obj.get(k) for k in RECORDED}))
     return header, rows, starts
+
+
+def _long_number(line: str) -> str:
+    """Which field of a JSON line holds an integer too long to read, as `field 'x'`."""
+    import re
+
+    digits = sys.get_int_max_str_digits() + 1
+    found = re.search(r'"((?:[^"\\]|\\.)*)"\s*:\s*-?[0-9]{' + str(digits) + "}", line)
+    return f"field {found.group(1)!r}" if found else "a number"
+
+
+# A start event's fields the replay reads, and what each must hold (None: absent, or a log from
+# before it was kept): the text of the scenario and p(z|s) the episode ran with, its policy.
+START_TEXT_FIELDS = ("variant", "scenario_yaml", "memory_counts_text")
+
+
+def _check_start(obj, path, lineno):
+    for key in START_TEXT_FIELDS:
+        value = obj.get(key)
+        if value is not None and not isinstance(value, str):
+            raise CliError(f"{path}: line {lineno}: start event's {key} = {_shown(value)} is "
+                           "not a string")
 
 
 def _say_episode_ends(summary, starts, order):
@@ -436,6 +491,9 @@ def _stored_scenario(yaml_text, name, counts_text, who, where):
         scenario = LoadScenario(data=yaml_text, scenario_name=name)
     except ScenarioError as e:
         raise CliError(f"{where}: the stored scenario does not load: {e}") from None
+    except RecursionError:  # the YAML reader recurses once per nesting level
+        raise CliError(f"{where}: the stored scenario does not load: nested too "
+                       "deeply") from None
     if counts_text is not None:
         import atexit
         import os

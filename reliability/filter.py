@@ -68,15 +68,21 @@ def matrix_from_counts(counts, alpha: float = 0.0) -> np.ndarray:
         raise FilterError(f"confusion count [{bad[0]}][{bad[1]}] = {c[tuple(bad)]:g} is negative")
     if not (isinstance(alpha, (int, float, np.floating)) and math.isfinite(alpha) and alpha >= 0):
         raise FilterError(f"smoothing alpha = {alpha!r} must be a finite number >= 0")
-    sums = c.sum(axis=1)
+    with np.errstate(over="ignore"):  # a sum beyond float64: divided through below
+        sums = c.sum(axis=1)
     if alpha == 0 and np.any(sums <= 0):
         row = int(np.argmax(sums <= 0))
         raise FilterError(
             f"confusion counts row {row} (true status {row - n_of(c.shape[0])}) is all zero: "
             "p(z|s) undefined (give alpha > 0 to smooth it)")
     if not math.isfinite(alpha * c.shape[1] + float(sums.max())):
-        # the same ratio divided through by alpha (only here: it rounds differently)
-        return (c / alpha + 1) / (sums[:, None] / alpha + c.shape[1])
+        # A row's sum overflows: the same ratio with each row divided through by k, the larger
+        # of alpha and its largest count (only here: it rounds differently). k > 0 (alpha = 0:
+        # an all-zero row was refused above), and every term is then <= 1, so nothing
+        # overflows (dividing by alpha alone did, and by alpha = 0 gave NaN).
+        k = np.maximum(c.max(axis=1, keepdims=True), alpha)
+        scaled, a = c / k, alpha / k
+        return (scaled + a) / (scaled.sum(axis=1, keepdims=True) + a * c.shape[1])
     return (c + alpha) / (sums[:, None] + alpha * c.shape[1])
 
 

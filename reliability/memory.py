@@ -350,6 +350,13 @@ def load_counts_file(path, n: int = 3):
         except _DuplicateKey as e:
             raise bf.FilterError(f"{p}: key {e} given twice (JSON keeps only the last: which "
                                  "matrix was meant?)") from None
+        except ValueError:
+            # json reads an integer through int(), which refuses more than
+            # sys.get_int_max_str_digits() (4300) digits: far beyond any count (MAX_COUNT).
+            import sys
+
+            raise bf.FilterError(f"{p}: a number of more than {sys.get_int_max_str_digits()} "
+                                 "digits: not a counts file") from None
         if not isinstance(data, dict):
             raise bf.FilterError(f"{p}: expected a JSON object with 'counts' or 'probabilities'")
         if data.get("counts") is not None and data.get("confusion") is not None and \
@@ -366,9 +373,15 @@ def load_counts_file(path, n: int = 3):
                                      or statuses != list(range(-n, n + 1))):
             raise bf.FilterError(f"{p}: 'statuses' = {statuses} must be {list(range(-n, n + 1))}")
         smoothing = data.get("smoothing", 0.0)
+        # Bounded as the counts are (it is added to every one): 1e308 would overflow a row's sum.
+        # (Compared, not math.isfinite'd: that overflows on a JSON integer of 400 digits; NaN
+        # and inf fail the comparison.)
         if isinstance(smoothing, bool) or not isinstance(smoothing, (int, float)) or \
-                not (math.isfinite(smoothing) and smoothing >= 0):
-            raise bf.FilterError(f"{p}: 'smoothing' = {smoothing!r} must be a number >= 0")
+                not 0 <= smoothing <= MAX_COUNT:
+            shown = repr(smoothing)
+            shown = shown if len(shown) <= 40 else f"{shown[:20]}... ({len(shown)} characters)"
+            raise bf.FilterError(f"{p}: 'smoothing' = {shown} must be a number in "
+                                 f"[0, {MAX_COUNT:.0e}] (pseudo-counts added to every count)")
         probs = data.get("probabilities")
         # "confusion" is `perception evaluate`'s name for the same counts (rows = true status).
         for key in ("counts", "confusion"):
@@ -388,16 +401,20 @@ def load_counts_file(path, n: int = 3):
         if probs is not None:
             return "probabilities", _matrix_of(probs, f"{p}: 'probabilities'", size)
         raise bf.FilterError(f"{p}: has neither 'counts' (or 'confusion') nor 'probabilities'")
+    # The series loader's number syntax: float() alone also takes "7_2" and full-width digits.
+    from perception.data import parse_number
+
     rows = []
     for lineno, line in enumerate(text.splitlines(), start=1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
         cells = [c.strip() for c in line.replace(";", ",").split(",")]
         try:
-            rows.append([float(c) for c in cells])
+            rows.append([parse_number(c) for c in cells])
         except ValueError:
-            if not rows and lineno == 1 and not _NUMBERS_ONLY.fullmatch(line.strip()):
-                continue  # a header line
+            if not rows and lineno == 1 and not _NUMBERS_ONLY.fullmatch(line.strip()) and \
+                    not any(_loose_number(c) for c in cells):
+                continue  # a header line (a "7_2" in it makes it a garbled first row)
             raise bf.FilterError(f"{p}: line {lineno}: not a row of comma-separated numbers: "
                                  f"{line!r}") from None
         if len(rows[-1]) != size:
@@ -408,6 +425,21 @@ def load_counts_file(path, n: int = 3):
 
 # A line of numbers separated by blanks is a mis-separated row, not a header.
 _NUMBERS_ONLY = re.compile(r"[-+0-9.eE]+(?:\s+[-+0-9.eE]+)+")
+
+
+def _loose_number(cell: str) -> bool:
+    """A cell float() reads that the strict parser refuses ("7_2", full-width digits)."""
+    from perception.data import parse_number
+
+    try:
+        float(cell)
+    except ValueError:
+        return False
+    try:
+        parse_number(cell)
+    except ValueError:
+        return True
+    return False
 
 
 # Counts are whole numbers as float64 holds them exactly (2^53 ~ 9e15); beyond, a row's sum

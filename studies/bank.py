@@ -46,8 +46,21 @@ def _read_meta(folder: Path):
     path = next((folder / n for n in META_NAMES if (folder / n).is_file()), None)
     if path is None:
         return None
-    with open(path, newline="", encoding="utf-8-sig") as f:
-        lines = list(f)
+    import io
+
+    from perception.data import parse_number
+
+    raw = path.read_bytes()
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        # line numbers as the lines below count them (ends \r\n, \r or \n); e.start counts
+        # after a BOM
+        head = e.object[: e.start].replace(b"\r\n", b"\n")
+        line = head.count(b"\n") + head.count(b"\r") + 1
+        raise BankError(f"{path}:{line}: not UTF-8 text ({e.reason})") from None
+    # newline="": the lines as open(newline="") gave them (ends kept; csv reads each line)
+    lines = io.StringIO(text, newline="").readlines()
     # Comment (`#`) and blank lines are skipped; errors still name the file's own line numbers.
     keep = [(i, ln) for i, ln in enumerate(lines, start=1)
             if ln.strip() and not ln.lstrip().startswith("#")]
@@ -64,7 +77,8 @@ def _read_meta(folder: Path):
             raise BankError(f"{path}:{lineno}: {len(cells)} columns, header has {len(header)}")
         name, text = cells[i_file], cells[i_off]
         try:
-            off = float(text)
+            # the series loader's number syntax: float() also takes "1_0" and full-width digits
+            off = parse_number(text)
         except ValueError:
             raise BankError(f"{path}:{lineno}: offset_mm {text!r} is not a number") from None
         if not np.isfinite(off):

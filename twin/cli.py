@@ -225,6 +225,12 @@ def _run(args) -> int:
             # a second Ctrl-C/SIGTERM stopped an import (pybind11 reports it as ImportError);
             # _user_errors() would import the half-loaded module again
             return _interrupted(_ACTIVE.escalated == signal.SIGTERM)
+        if isinstance(e, OSError) and e.filename is not None:
+            # An OSError about a path (each reader's own: a name over 255 bytes, a full disk,
+            # too many symlinks, ...): the path the user gave and what the system said of it.
+            where = e.filename if e.filename2 is None else f"{e.filename} -> {e.filename2}"
+            print(f"ffc-twin: error: {where}: {e.strerror or e}", file=sys.stderr)
+            return 2
         if isinstance(e, _user_errors()):
             print(f"ffc-twin: error: {e}", file=sys.stderr)
             return 2
@@ -246,7 +252,7 @@ def _user_errors() -> tuple:
     from twin.scenario import ScenarioError
 
     # OSErrors about a path the user gave (each names it): missing, unreadable, a folder where
-    # a file belongs or the reverse.
+    # a file belongs or the reverse. (Any OSError that carries its path is one too: _run.)
     return (ScenarioError, FileNotFoundError, PermissionError, IsADirectoryError,
             NotADirectoryError, DataError, MatrixError, ModelError, FilterError, BankError,
             StoreError, TierError, WorkerDied, StrokeNotPerceived)
