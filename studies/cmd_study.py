@@ -445,6 +445,9 @@ def _report(args, store, spec, scenario, out_dir, identity, notes, run_fig, done
     info = {"tier": spec.tier, "seed": spec.seed, "trials": spec.trials,
             "variants": ",".join(spec.variants), "unit_size": spec.unit_size,
             "workers": workers, "backend": args.backend,
+            # (on --resume the file given now: its content matches the study's, or it is refused)
+            "scenario": f"{getattr(args, 'scenario', None) or 'the packaged default.yaml'} "
+                        f"(`{getattr(args, 'scenario_name', None) or 'Default'}`)",
             "scenario_sha256": identity["scenario_sha256"],
             "model": spec.model_dir or "(shipped default)" if spec.tier != "matrix" else "–",
             "memory_counts_file": scenario.memory.counts_file or "(the study's counts)",

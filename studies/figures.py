@@ -155,30 +155,78 @@ def fig7_grid(per_variant, path, gamma_target=None):
     return Path(path)
 
 
+def _runs(mask):
+    """(start, stop) of each run of consecutive True entries of `mask` (stop exclusive)."""
+    m = np.r_[False, np.asarray(mask, dtype=bool), False]
+    d = np.flatnonzero(np.diff(m.astype(int)))
+    return list(zip(d[::2], d[1::2], strict=True))
+
+
+def _point_with_ci(ax, x, rate, lo, hi, color, label, marker="o"):
+    """One measured rate at `x` with its CP 95 % interval as an error bar (a lone bin: a
+    stair or band of one point draws nothing)."""
+    ax.errorbar([x], [rate], yerr=[[max(rate - lo, 0.0)], [max(hi - rate, 0.0)]], fmt=marker,
+                color=color, capsize=4, ms=6, label=label)
+
+
+def draw_false_stop_vs_offset(ax, by_offset, analysis_steps, region_edges):
+    """The false-stop-vs-offset plot on `ax` (see `false_stop_vs_offset`).
+
+    Each bin is drawn over its own edges (`stairs`: the outer bins at full width) with its CP
+    band; bins without trials are gaps, not a [0, 1] band. A study from one fixed offset (one
+    bin of zero width, and analysis steps with lo == hi) is a point with its error bar and a
+    marker for the analysis."""
+    colors = {"with_memory": "tab:blue", "without_memory": "tab:orange"}
+    single = []  # the x of zero-width bins (a fixed-offset study), for the x limits
+    for v, b in by_offset.items():
+        c = colors.get(v)
+        label = f"measured, {LABELS.get(v, v)}"
+        edges = np.asarray(b["edges"], dtype=float)
+        n = np.asarray(b["n"])
+        rate, lo, hi = (np.asarray(b[key], dtype=float) for key in ("rate", "lo", "hi"))
+        if len(edges) == 2 and edges[1] <= edges[0]:
+            if n[0] > 0:
+                _point_with_ci(ax, edges[0], rate[0], lo[0], hi[0], c, label)
+            single.append(edges[0])
+        else:
+            runs = _runs(n > 0)
+            for a, z in runs:
+                ax.stairs(rate[a:z], edges[a:z + 1], baseline=None, color=c, lw=1.5,
+                          label=label if (a, z) == runs[0] else None)
+                ax.stairs(hi[a:z], edges[a:z + 1], baseline=lo[a:z], fill=True, color=c,
+                          alpha=0.10, lw=0)
+        for k, (lo_mm, hi_mm, p) in enumerate(analysis_steps.get(v, [])):
+            alabel = f"exact analysis, {LABELS.get(v, v)}" if k == 0 else None
+            if hi_mm > lo_mm:
+                ax.hlines(p, lo_mm, hi_mm, colors=c, linestyles="--", lw=1.5, label=alabel)
+            else:  # the analysis at one offset: a marker beside the measured point
+                ax.plot([lo_mm], [p], "D", mfc="none", mec=c, mew=1.5, ms=9, ls="none",
+                        label=alabel)
+                single.append(lo_mm)
+    for e in region_edges:
+        ax.axvline(e, color="grey", lw=0.5)
+    if single and not region_edges:
+        x = float(np.mean(single))
+        ax.set_xlim(x - 0.25, x + 0.25)
+
+
 def false_stop_vs_offset(by_offset, analysis_steps, region_edges, path, title):
     """False-stop rate per initial-offset bin (with CP 95 % band) vs the exact analysis.
 
     `by_offset`: {variant: summary.false_stop_by_offset(...)}; `analysis_steps`: {variant:
-    [(lo, hi, p_false_stop), ...]} per region (the model's constant rate over each region).
+    [(lo, hi, p_false_stop), ...]} per region (the model's constant rate over each region; one
+    step with lo == hi for a study from one fixed offset).
     """
     plt = _plt()
     fig, ax = plt.subplots(figsize=(9, 4))
-    colors = {"with_memory": "tab:blue", "without_memory": "tab:orange"}
-    for v, b in by_offset.items():
-        c = colors.get(v)
-        ax.step(b["centres"], b["rate"], where="mid", color=c, label=f"measured, {LABELS.get(v, v)}")
-        ax.fill_between(b["centres"], b["lo"], b["hi"], step="mid", color=c, alpha=0.10, lw=0)
-        for k, (lo, hi, p) in enumerate(analysis_steps.get(v, [])):
-            ax.hlines(p, lo, hi, colors=c, linestyles="--", lw=1.5,
-                      label=f"exact analysis, {LABELS.get(v, v)}" if k == 0 else None)
-    for e in region_edges:
-        ax.axvline(e, color="grey", lw=0.5)
+    draw_false_stop_vs_offset(ax, by_offset, analysis_steps, region_edges)
     ax.set_xlabel("initial offset e₀ (mm)")
     ax.set_ylabel("false-stop rate (symlog: linear below 1e-3)")
     ax.set_yscale("symlog", linthresh=1e-3)
     ax.set_ylim(bottom=0)
     ax.set_title(title, fontsize=10)
-    ax.legend(fontsize=7)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -186,25 +234,47 @@ def false_stop_vs_offset(by_offset, analysis_steps, region_edges, path, title):
     return Path(path)
 
 
+def draw_false_stop_within_region(ax, part, within, analysis_mean=None):
+    """One panel of `false_stop_within_region` on `ax`: `part` is "outside_M" or "M". Bins
+    without trials are left out (a gap, not a [0, 1] band); a lone bin is a point with its
+    error bar."""
+    colors = {"with_memory": "tab:blue", "without_memory": "tab:orange"}
+    drawn = False
+    for v, w in within.items():
+        b = w[part]
+        c = colors.get(v)
+        x = np.asarray(b["centres"], dtype=float)
+        rate, lo, hi = (np.asarray(b[key], dtype=float) for key in ("rate", "lo", "hi"))
+        runs = _runs(np.asarray(b["n"]) > 0)
+        for a, z in runs:
+            label = LABELS.get(v, v) if (a, z) == runs[0] else None
+            if z - a == 1:
+                _point_with_ci(ax, x[a], rate[a], lo[a], hi[a], c, label)
+            else:
+                ax.plot(x[a:z], rate[a:z], "o-", color=c, label=label)
+                ax.fill_between(x[a:z], lo[a:z], hi[a:z], color=c, alpha=0.15)
+        drawn = drawn or bool(runs)
+        if analysis_mean and v in analysis_mean and analysis_mean[v].get(part) is not None:
+            ax.axhline(analysis_mean[v][part], color=c, ls="--", lw=1,
+                       label=f"exact analysis, {LABELS.get(v, v)}")
+    if not drawn:
+        ax.text(0.5, 0.5, "no trials started here", ha="center", va="center",
+                transform=ax.transAxes)
+    ax.set_xlim(0, 1)
+
+
 def false_stop_within_region(within, path, analysis_mean=None):
     """False-stop rate vs the position of e₀ inside its region (pooled outside M, and M)."""
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), squeeze=False)
-    colors = {"with_memory": "tab:blue", "without_memory": "tab:orange"}
     for ax, part in zip(axes[0], ("outside_M", "M"), strict=True):
-        for v, w in within.items():
-            b = w[part]
-            c = colors.get(v)
-            ax.plot(b["centres"], b["rate"], "o-", color=c, label=LABELS.get(v, v))
-            ax.fill_between(b["centres"], b["lo"], b["hi"], color=c, alpha=0.15)
-            if analysis_mean and v in analysis_mean and analysis_mean[v].get(part) is not None:
-                ax.axhline(analysis_mean[v][part], color=c, ls="--", lw=1,
-                           label=f"exact analysis, {LABELS.get(v, v)}")
+        draw_false_stop_within_region(ax, part, within, analysis_mean)
         ax.set_xlabel("position of e₀ within its region (0 = left edge, 1 = right edge)")
         ax.set_ylabel("false-stop rate")
         ax.set_title("the regions outside M, pooled" if part == "outside_M" else "region M")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -174,7 +174,9 @@ def build(store: StudyStore, out_dir, scenario, *, tier: str, variants, offset_r
     from twin.regions import region_interval
 
     # Bins of ~400 trials each where that leaves them >= 0.05 mm wide (else 0.05 mm: 77 bins
-    # over the default range; a region per bin for 100-trial studies).
+    # over the default range), and at least 7: studies under 2,800 trials get 7 equal bins
+    # (0.548 mm over the default range, about a region's width but not aligned with the region
+    # edges: M is wider than the others, and summary.false_stop_by_offset bins equally).
     n_trials = max(int(trials[variants[0]]["trial"].size), 1)
     bin_mm = max(0.05, (hi - lo) / max(7, n_trials // 400)) if hi > lo else 1.0
     by_offset = {v: summary.false_stop_by_offset(trials[v], lo, hi, bin_mm) for v in variants}
@@ -186,11 +188,15 @@ def build(store: StudyStore, out_dir, scenario, *, tier: str, variants, offset_r
             a, b = max(a, lo), min(b, hi)
             if b > a:
                 steps[v].append((a, b, exact[v]["model"]["per_status"][k]["p_false_stop"]))
+        if hi <= lo:  # one fixed offset: the analysis of its own status, at that offset
+            k = int(np.argmax(weights))  # (status_weights: 1 for that status, by its rule)
+            steps[v].append((lo, lo, exact[v]["model"]["per_status"][k]["p_false_stop"]))
+    binning = f"bins {bin_mm:.3g} mm" if hi > lo else f"one fixed offset {lo:g} mm"
     edges = sorted({x for s in range(-r.n, r.n + 1) for x in region_interval(s, r.edges_mm,
                                                                             r.width_mm)})
     figs["false_stop_vs_offset"] = figures.false_stop_vs_offset(
         by_offset, steps, [e for e in edges if lo <= e <= hi], out_dir / "false_stop_vs_offset.png",
-        f"{tier} tier: false-stop rate vs initial offset (bins {bin_mm:.3g} mm, CP 95 % band) "
+        f"{tier} tier: false-stop rate vs initial offset ({binning}, CP 95 % band) "
         f"vs exact analysis per region")
     within = {v: summary.false_stop_within_region(trials[v], r.edges_mm, r.width_mm, r.n)
               for v in variants}

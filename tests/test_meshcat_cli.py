@@ -2,6 +2,7 @@
 
 import os
 import re
+import signal
 import socket
 import subprocess
 import sys
@@ -48,6 +49,68 @@ def test_busy_port_moves_to_the_next_free_one(capsys):
         assert f"port {port} is busy; using {port + 1}" in capsys.readouterr().out
     finally:
         sock.close()
+
+
+@pytest.mark.parametrize("host, url", [
+    ("127.0.0.1", "http://127.0.0.1:7000"),
+    ("localhost", "http://localhost:7000"),
+    ("::1", "http://[::1]:7000"),
+    ("fe80::1%eth0", "http://[fe80::1%25eth0]:7000"),
+])
+def test_web_url_brackets_ipv6_hosts(host, url):
+    """An IPv6 host in the printed URL needs brackets (http://::1:7000 opens nowhere)."""
+    from twin.meshcat_viz import web_url_pattern
+
+    pattern = web_url_pattern(host)
+    assert pattern.replace("{host}", host).replace("{port}", "7000") == url
+
+
+def _ipv6_loopback() -> bool:
+    try:
+        with socket.socket(socket.AF_INET6) as s:
+            s.bind(("::1", 0))
+        return True
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not _ipv6_loopback(), reason="no IPv6 loopback on this machine")
+def test_meshcat_on_ipv6_loopback_serves_at_its_printed_url():
+    meshcat = StartMeshcat(host="::1", port=0)
+    url = meshcat.web_url()
+    assert url == f"http://[::1]:{meshcat.port()}"
+    assert meshcat.ws_url() == f"ws://[::1]:{meshcat.port()}"
+    opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+    with opener.open(url, timeout=10) as page:
+        assert page.status == 200 and "meshcat" in page.read().decode("utf-8", "replace").lower()
+
+
+def test_no_free_port_names_only_ports_that_exist(monkeypatch):
+    """Near 65535 the search (and its error) stop at 65535, not at port + tries - 1."""
+    from twin import meshcat_viz as mv
+
+    asked = []
+
+    def busy(params):
+        asked.append(params.port)
+        raise RuntimeError("address in use")
+
+    monkeypatch.setattr(mv, "Meshcat", busy)
+    with pytest.raises(RuntimeError, match=r"no free port in 65530\.\.65535 on 127\.0\.0\.1"):
+        mv.StartMeshcat(port=65530)
+    assert asked == list(range(65530, 65536))
+    with pytest.raises(RuntimeError, match=r"no free port 65535 on"):
+        mv.StartMeshcat(port=65535)
+
+
+def test_view_help_says_port_0_takes_any_free_port():
+    import argparse
+
+    from twin import cmd_view
+
+    parser = argparse.ArgumentParser()
+    cmd_view.add_arguments(parser)
+    assert "0 = any free port" in " ".join(parser.format_help().split())
 
 
 def test_start_meshcat_rejects_privileged_port():
@@ -98,7 +161,54 @@ def test_view_serves_on_loopback_until_duration(tmp_path):
     assert summary["port"] == port + 1
     assert summary["episodes"][0]["sim_time"] > 0.5
     html = (tmp_path / "idle.html").read_text(encoding="utf-8")
-    assert "set_animation" in html and len(html) > 1_000_000
+    assert _animations(html) == 1 and len(html) > 1_000_000
+
+
+def _animations(html: str) -> int:
+    """How many `set_animation` commands a StaticHtml replay sends (its base64 msgpack
+    messages; the viewer's inlined JavaScript names set_animation in any page)."""
+    import base64
+
+    msgs = re.findall(r'data:application/octet-binary;base64,([A-Za-z0-9+/=]+)"', html)
+    return sum(b"\xadset_animation" in base64.b64decode(m) for m in msgs)
+
+
+@pytest.mark.parametrize("signum, rc, reason", [(signal.SIGINT, 0, "Ctrl-C"),
+                                                (signal.SIGTERM, 143, "SIGTERM")])
+def test_a_signal_mid_episode_keeps_the_episode_and_its_replay(signum, rc, reason, tmp_path):
+    """Ctrl-C (or SIGTERM) while an episode runs ends `view` as Stop does: the episode is in
+    the --json line and printed as interrupted, and the replay holds its animation (before,
+    neither, yet "replay written")."""
+    import json
+
+    proc = subprocess.Popen(
+        FFC_TWIN + ["view", "--offset", "0.9", "--step", "--realtime", "0", "--port", "0",
+                    "--duration", "120", "--json", "--record", str(tmp_path / "v.html")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # (as a terminal's)
+    lines = []
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:  # paused mid-episode, waiting for the button
+            line = proc.stdout.readline()
+            lines.append(line)
+            if not line or "iteration 0 done" in line:
+                break
+        assert "iteration 0 done" in lines[-1], "".join(lines)
+        proc.send_signal(signum)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    text = "".join(lines) + out
+    assert proc.returncode == rc, err[-3000:]
+    assert "episode 1: interrupted after 1 iteration(s)" in text
+    assert f"stopped ({reason})" in text
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["stopped"] == reason
+    (episode,) = summary["episodes"]
+    assert episode["iterations"] == 1 and not episode["finished"] and episode["outcome"] is None
+    assert _animations((tmp_path / "v.html").read_text(encoding="utf-8")) == 1
 
 
 @pytest.mark.parametrize("extra, message", [
@@ -185,6 +295,49 @@ def test_view_step_mode_waits_for_the_button():
     assert f"after 2 iteration(s) ({episodes[0]['outcome']})" in text
     assert "iteration 0 done; click 'Run next iteration'" in text
     assert controls.next_clicks() == len(clicks)
+
+
+@pytest.mark.slow
+def test_an_interrupt_inside_a_simulation_chunk_ends_the_episode_as_stop(tmp_path):
+    """Ctrl-C raised inside `AdvanceTo` (here by the perception, as a signal handler would in
+    any Python system): the episode is listed and its animation published, then the session
+    ends with the reason "Ctrl-C" (before, no episode and no animation)."""
+    import argparse
+    import io
+
+    import numpy as np
+    from test_meshcat_browser import ConstantClassifier
+
+    from twin import cmd_view
+    from twin import meshcat_viz as mv
+    from twin.scenario import LoadScenario
+
+    class InterruptedClassifier(ConstantClassifier):
+        calls = 0
+
+        def predict(self, batch):
+            self.calls += 1
+            if self.calls == 2:
+                raise KeyboardInterrupt
+            return super().predict(batch)
+
+    scenario = LoadScenario()
+    meshcat = StartMeshcat()
+    controls = mv.OperatorControls(meshcat, scenario.memory.gamma_target)
+    parser = argparse.ArgumentParser()
+    cmd_view.add_arguments(parser)
+    args = parser.parse_args(["--realtime", "0", "--offset", "0.9", "--duration", "120",
+                              "--record", str(tmp_path / "v.html")])
+    out = io.StringIO()
+    episodes, session, recorder = cmd_view.serve(scenario, args, meshcat, controls,
+                                                 classifier=InterruptedClassifier(), out=out)
+    text = out.getvalue()
+    assert session.reason == "Ctrl-C", text
+    (episode,) = episodes
+    assert episode["iterations"] == 1 and not episode["finished"], text
+    assert "episode 1: interrupted after 1 iteration(s)" in text
+    assert recorder is not None and _animations(meshcat.StaticHtml()) == 1
+    assert np.isfinite(episode["sim_time"]) and episode["sim_time"] > 0
 
 
 def test_a_view_episode_that_faults_keeps_its_replay_and_json(tmp_path):

@@ -48,6 +48,7 @@ def test_matrix_study_outputs_and_json(tmp_path, capsys):
         assert h["analysis_no_stop_inside_ci"] == (lo <= h["analysis_no_stop"] <= hi)
     assert "no stop within K" in html and "MAE of |s| per iteration 0..K-1 (regions)" in html
     assert html.count("<img") >= 8 and "exact analysis" in html
+    assert "the packaged default.yaml (`Default`)" in html  # the scenario by name, not only hash
     db = sqlite3.connect(out / "study.sqlite")
     assert db.execute("SELECT COUNT(*) FROM trials").fetchone()[0] == 600
     n_it = db.execute("SELECT COUNT(*) FROM iterations").fetchone()[0]
@@ -172,6 +173,11 @@ def test_refuses_to_resume_into_another_scenario(tmp_path, capsys):
     assert "refusing to resume" in err and "scenario differs" in err
     # The changed field is named, not only the texts' hashes.
     assert "scenario differs (memory.gamma_target: stored 0.999, this run 0.99;" in err
+    named = tmp_path / "named"
+    rc, _, err = _run(capsys, "--scenario", other, "--perception", "matrix", "--trials", 50,
+                      "--out", named)
+    assert rc == 0, err
+    assert f"{other} (`Default`)" in (named / "report.html").read_text()
     rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 60, "--out", out, "--resume")
     assert rc == 2 and "trials: stored '50', this run '60'" in err
     after = sqlite3.connect(out / "study.sqlite").execute(

@@ -43,8 +43,9 @@ def add_arguments(parser):
     parser.add_argument("--allow-remote", action="store_true",
                         help="serve on a non-loopback --host (every interface for 0.0.0.0)")
     parser.add_argument("--port", type=int, default=None,
-                        help="meshcat port (default: first free from 7000); a busy one moves "
-                             "to the next free port, and says so")
+                        help="meshcat port (default: first free from 7000; 0 = any free "
+                             "port, the one taken is printed); a busy one moves to the next "
+                             "free port, and says so")
     parser.add_argument("--duration", type=float, default=None, metavar="S",
                         help="stop after S seconds of wall clock (default: until Ctrl-C/Stop)")
     parser.add_argument("--realtime", type=float, default=1.0, metavar="RATE",
@@ -126,6 +127,15 @@ class _Session:
             if self.controls.next_clicks() > clicks_seen:
                 return True
             time.sleep(POLL_S)
+
+
+def _interrupt_reason(e: KeyboardInterrupt) -> str:
+    """The session's stop reason for a KeyboardInterrupt: SIGTERM (twin.cli.Terminated) or
+    Ctrl-C. By its `signum`, not its class: run as `python -m twin.cli`, the raised class is
+    `__main__.Terminated`, another class than twin.cli's."""
+    import signal
+
+    return "SIGTERM" if getattr(e, "signum", None) == signal.SIGTERM else "Ctrl-C"
 
 
 def _build(scenario, args, meshcat, seed, classifier=None):
@@ -219,22 +229,28 @@ def serve(scenario, args, meshcat, controls, classifier=None, out=None, on_wait=
             belief = diagram.GetSubsystemByName("meshcat_belief")
             shown_gamma = gamma
             fault = ""
-            while not session.over() and not done(root):
-                if controls.gamma_target() != shown_gamma:  # the red line follows the slider
-                    shown_gamma = controls.gamma_target()
-                    belief.set_gamma_target(root.get_time(), shown_gamma)
-                if args.step and iteration(root) > seen:
-                    seen = iteration(root)
-                    print(f"  iteration {seen - 1} done; click 'Run next iteration'",
-                          file=out, flush=True)
-                    if not session.wait_for_click(clicks):
+            try:
+                while not session.over() and not done(root):
+                    if controls.gamma_target() != shown_gamma:  # the red line follows the slider
+                        shown_gamma = controls.gamma_target()
+                        belief.set_gamma_target(root.get_time(), shown_gamma)
+                    if args.step and iteration(root) > seen:
+                        seen = iteration(root)
+                        print(f"  iteration {seen - 1} done; click 'Run next iteration'",
+                              file=out, flush=True)
+                        if not session.wait_for_click(clicks):
+                            break
+                        clicks = controls.next_clicks()
+                    try:
+                        simulator.AdvanceTo(root.get_time() + chunk)
+                    except SIM_FAULTS as e:  # (as `simulate`: the episode ends, its results stay)
+                        fault = sim_fault(e, root.get_time())
                         break
-                    clicks = controls.next_clicks()
-                try:
-                    simulator.AdvanceTo(root.get_time() + chunk)
-                except SIM_FAULTS as e:  # (as `simulate`: the episode ends, its results stay)
-                    fault = sim_fault(e, root.get_time())
-                    break
+            except KeyboardInterrupt as e:
+                # Ctrl-C / SIGTERM mid-episode ends it as Stop does: the episode is still listed,
+                # printed and published below (else the replay had no animation, the JSON no
+                # episode), and the session then ends.
+                session.reason = _interrupt_reason(e)
             finished = done(root)
             result = f"fault: {fault}" if fault else outcome(root) if finished else None
             episodes.append({"seed": seed, "gamma_target": gamma, "finished": bool(finished),
@@ -258,10 +274,8 @@ def serve(scenario, args, meshcat, controls, classifier=None, out=None, on_wait=
                 break
             clicks = controls.next_clicks()
             seed += 1
-    except KeyboardInterrupt as e:
-        from twin.cli import Terminated
-
-        session.reason = "SIGTERM" if isinstance(e, Terminated) else "Ctrl-C"
+    except KeyboardInterrupt as e:  # while building an episode or waiting between two
+        session.reason = _interrupt_reason(e)
     if not session.reason:
         session.over()
     return episodes, session, recorder

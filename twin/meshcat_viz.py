@@ -77,15 +77,17 @@ def StartMeshcat(host: str = "127.0.0.1", port=None, tries: int = 50, stream=Non
     only serves the page; rendering happens in whatever browser connects.
     """
     stream = stream or sys.stderr
+    pattern = web_url_pattern(host)
     if port is None:
-        return Meshcat(MeshcatParams(host=host))
+        return Meshcat(MeshcatParams(host=host, web_url_pattern=pattern))
     port = int(port)
     if not (port == 0 or 1024 <= port <= 65535):
         raise ValueError(f"meshcat port must be 0 or 1024..65535, got {port}")
+    last_port = min(port + tries, 65536) - 1  # (the ports end at 65535)
     last = None
-    for candidate in ([0] if port == 0 else range(port, min(port + tries, 65536))):
+    for candidate in ([0] if port == 0 else range(port, last_port + 1)):
         try:
-            meshcat = Meshcat(MeshcatParams(host=host, port=candidate))
+            meshcat = Meshcat(MeshcatParams(host=host, port=candidate, web_url_pattern=pattern))
         except RuntimeError as e:
             last = e
             continue
@@ -93,7 +95,19 @@ def StartMeshcat(host: str = "127.0.0.1", port=None, tries: int = 50, stream=Non
             print(f"meshcat: port {port} is busy; using {meshcat.port()} instead",
                   file=stream)
         return meshcat
-    raise RuntimeError(f"meshcat: no free port in {port}..{port + tries - 1} on {host}: {last}")
+    where = "" if port == 0 else f" in {port}..{last_port}" if last_port > port else f" {port}"
+    raise RuntimeError(f"meshcat: no free port{where} on {host}: {last}")
+
+
+def web_url_pattern(host: str) -> str:
+    """Drake's MeshcatParams.web_url_pattern for `host`: an IPv6 address goes in brackets
+    (http://[::1]:7000; Drake's default gives http://::1:7000, which no browser opens), its
+    zone index "%" written %25 as a URL needs (RFC 6874). Drake fills {port}, and {host} (with
+    "localhost" for its all-interfaces placeholders)."""
+    host = str(host)
+    if ":" in host and not host.startswith("["):
+        return "http://[" + host.replace("%", "%25") + "]:{port}"
+    return "http://{host}:{port}"
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,0 +1,130 @@
+"""The report's false-stop figures, checked through the artists they draw (not pixels): the
+measured curve spans every bin's full width, bins without trials are gaps (not a [0, 1] band),
+and a study from one fixed offset draws a point, its error bar and the analysis marker (it once
+drew empty axes)."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("matplotlib")
+
+from studies import figures, summary  # noqa: E402
+
+LO, HI = -1.919, 1.919  # the default offset range (regions L3..R3)
+
+
+def _axes():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots()
+    return fig, ax
+
+
+def _trials(offsets, false_every=7):
+    offsets = np.asarray(offsets, dtype=float)
+    outcome = np.array(["correct_stop"] * offsets.size, dtype=object)
+    outcome[::false_every] = "false_stop"
+    return {"initial_offset_mm": offsets, "outcome": outcome}
+
+
+def _x_extent(artists):
+    xs = np.concatenate([np.asarray(a.get_path().vertices)[:, 0] for a in artists])
+    xs = xs[np.isfinite(xs)]
+    return xs.min(), xs.max()
+
+
+def _measured_patches(ax):
+    from matplotlib.patches import StepPatch
+
+    return [p for p in ax.patches if isinstance(p, StepPatch)]
+
+
+def test_the_measured_curve_spans_the_outer_bins_in_full():
+    """7 bins over [-1.919, 1.919]: the curve and its band run edge to edge (where="mid" drew
+    the outer bins at half width, from -1.645 to 1.645)."""
+    rng = np.random.default_rng(0)
+    b = summary.false_stop_by_offset(_trials(rng.uniform(LO, HI, 700)), LO, HI, (HI - LO) / 7)
+    fig, ax = _axes()
+    figures.draw_false_stop_vs_offset(ax, {"with_memory": b}, {}, [])
+    line = [p for p in _measured_patches(ax) if not p.get_fill()]
+    band = [p for p in _measured_patches(ax) if p.get_fill()]
+    assert line and band
+    assert _x_extent(line) == pytest.approx((LO, HI))
+    assert _x_extent(band) == pytest.approx((LO, HI))
+    (stairs,) = line
+    np.testing.assert_allclose(stairs.get_data().values, b["rate"])
+    fig.clf()
+
+
+def test_bins_without_trials_are_gaps_not_a_full_band():
+    """Trials only left of 0: nothing is drawn over the empty bins right of 0 (a [0, 1] band
+    once covered them)."""
+    rng = np.random.default_rng(1)
+    b = summary.false_stop_by_offset(_trials(rng.uniform(LO, 0.0, 400)), LO, HI, (HI - LO) / 8)
+    assert (b["n"][4:] == 0).all() and (b["n"][:4] > 0).all()
+    fig, ax = _axes()
+    figures.draw_false_stop_vs_offset(ax, {"with_memory": b}, {}, [])
+    patches = _measured_patches(ax)
+    assert patches and _x_extent(patches)[1] == pytest.approx(0.0, abs=1e-9)
+    assert not ax.collections  # (fill_between over the empty bins drew a PolyCollection)
+    fig.clf()
+
+
+def test_a_fixed_offset_study_draws_a_point_its_error_bar_and_the_analysis():
+    b = summary.false_stop_by_offset(_trials(np.full(500, 0.6)), 0.6, 0.6, 1.0)
+    assert b["n"].tolist() == [500]
+    fig, ax = _axes()
+    figures.draw_false_stop_vs_offset(ax, {"with_memory": b}, {"with_memory": [(0.6, 0.6, 0.1)]},
+                                      [])
+    markers = {ln.get_marker(): ln for ln in ax.lines if len(ln.get_xdata()) == 1}
+    assert "o" in markers and "D" in markers
+    point, analysis = markers["o"], markers["D"]
+    assert list(point.get_xdata()) == [0.6]
+    assert point.get_ydata()[0] == pytest.approx(b["rate"][0])
+    assert list(analysis.get_xdata()) == [0.6] and list(analysis.get_ydata()) == [0.1]
+    # the error bar is the CP interval of that bin
+    (bar,) = [c for c in ax.collections if len(c.get_segments()) == 1]
+    (seg,) = bar.get_segments()
+    assert seg[:, 0].tolist() == [0.6, 0.6]
+    assert sorted(seg[:, 1]) == pytest.approx([b["lo"][0], b["hi"][0]])
+    lo, hi = ax.get_xlim()
+    assert lo < 0.6 < hi and hi - lo >= 0.4  # not a zero-width view
+    labels = ax.get_legend_handles_labels()[1]
+    assert "measured, with memory" in labels and "exact analysis, with memory" in labels
+    fig.clf()
+
+
+def test_within_region_leaves_empty_bins_out():
+    """A fixed-offset study fills one bin of one panel: that bin is a point with its error bar,
+    the other bins draw nothing (each had a [0, 1] band) and the empty panel says so."""
+    from twin.scenario import LoadScenario
+
+    r = LoadScenario().regions
+    w = summary.false_stop_within_region(_trials(np.full(500, 0.6)), r.edges_mm, r.width_mm,
+                                         r.n)
+    assert int(np.count_nonzero(w["outside_M"]["n"])) == 1 and not w["M"]["n"].any()
+    within = {"with_memory": w}
+    fig, ax = _axes()
+    figures.draw_false_stop_within_region(ax, "outside_M", within)
+    k = int(np.flatnonzero(w["outside_M"]["n"])[0])
+    (point,) = [ln for ln in ax.lines if ln.get_marker() == "o"]
+    assert point.get_xdata()[0] == pytest.approx(w["outside_M"]["centres"][k])
+    for c in ax.collections:  # only the error bar: no band reaching 1
+        for path in c.get_paths():
+            assert path.vertices[:, 1].max() <= w["outside_M"]["hi"][k] + 1e-12 < 1.0
+    fig.clf()
+    fig, ax = _axes()
+    figures.draw_false_stop_within_region(ax, "M", within)
+    assert not ax.collections and not [ln for ln in ax.lines if ln.get_marker() == "o"]
+    assert [t.get_text() for t in ax.texts] == ["no trials started here"]
+    fig.clf()
+
+
+def test_the_figures_write_pngs_for_a_fixed_offset(tmp_path):
+    b = summary.false_stop_by_offset(_trials(np.full(50, 0.6)), 0.6, 0.6, 1.0)
+    p = figures.false_stop_vs_offset({"with_memory": b}, {"with_memory": [(0.6, 0.6, 0.05)]},
+                                     [], tmp_path / "f.png", "fixed")
+    assert p.stat().st_size > 1000
