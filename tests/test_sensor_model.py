@@ -124,6 +124,18 @@ def test_zero_is_an_average_of_several_readings():
     assert np.all(np.abs(zero - [10, 20, 30]) < 4.0)
 
 
+def test_default_strokes_have_the_published_zero_resolution():
+    """The published values are multiples of 0.02 counts with one fractional part per file and
+    channel (a zero averaged over 50 readings); the twin's default strokes are too."""
+    from twin import dataset as D
+    from twin.scenario import LoadScenario
+
+    for _, _, _, series in D.generate(LoadScenario(), 1, 0)[:3]:
+        a = np.asarray(series) * 50
+        np.testing.assert_allclose(a, np.round(a), atol=1e-6)
+        assert np.ptp(np.round(a) % 50, axis=0).max() == 0  # one zero per channel
+
+
 def test_same_seed_same_series_other_seed_other_series():
     cfg = SensorConfig()
     rng = np.random.default_rng(0)

@@ -125,8 +125,10 @@ class SensorConfig:
     # Reading latency (s), rounded to whole samples.
     latency: float = 0.0
     # The zero taken at each stroke start averages this many readings (non-integer baseline,
-    # as in the published series).
-    zero_samples: int = 8
+    # as in the published series): every published value is a whole multiple of 0.02 counts,
+    # with one fractional part per file and channel (e.g. 5.76, -0.24, 1.76): integer readings
+    # minus a mean of 50.
+    zero_samples: int = 50
     # Recorder capacity per stroke (samples); a longer stroke keeps its first max_samples.
     max_samples: int = 2000
     randomization: SensorRandomization = dc.field(default_factory=SensorRandomization)
