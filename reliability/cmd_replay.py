@@ -491,9 +491,6 @@ def _stored_scenario(yaml_text, name, counts_text, who, where):
         scenario = LoadScenario(data=yaml_text, scenario_name=name)
     except ScenarioError as e:
         raise CliError(f"{where}: the stored scenario does not load: {e}") from None
-    except RecursionError:  # the YAML reader recurses once per nesting level
-        raise CliError(f"{where}: the stored scenario does not load: nested too "
-                       "deeply") from None
     if counts_text is not None:
         import atexit
         import os

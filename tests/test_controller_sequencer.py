@@ -54,7 +54,8 @@ def test_stop_and_iteration_cap_and_faults():
     # A rejected translation names the move and why an arm rejects one.
     moving = ControllerLog(step=WAIT_CYCLE, seq=2, action=3)
     rejected = step(moving, status=(2, 0, 0, ErrorCode.COMMAND_REJECTED))
-    assert "COMMAND_REJECTED) during cycle 2, which translates u = +3 regions" in rejected.fault
+    assert "error 1 (COMMAND_REJECTED: " in rejected.fault
+    assert "cannot reach) during cycle 2, which translates u = +3 regions" in rejected.fault
     assert "arm.max_lateral_mm" in rejected.fault
     late = step(base, t=5.0, status=(1, 0, 0, 0), pseq=0)
     assert late.done and "no perception/memory update" in late.fault

@@ -94,7 +94,8 @@ def test_replay_a_stored_scenario_nested_too_deeply(tmp_path, capsys):
     deep = "a: " + "[" * 5000 + "]" * 5000 + "\n"
     rc, cap, log, _ = _replay(tmp_path, capsys, _jsonl(start={"scenario_yaml": deep}))
     assert rc == 2
-    assert f"{log} (episode 1): the stored scenario does not load: nested too deeply" in cap.err
+    assert f"{log} (episode 1): the stored scenario does not load: <scenario text>: nested too " \
+           "deeply" in cap.err
 
 
 def _counts_json(tmp_path, name="c.json", **extra):

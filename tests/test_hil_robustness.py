@@ -323,3 +323,18 @@ def test_a_hello_whose_truth_flag_is_not_a_bool_is_malformed(monkeypatch):
     with pytest.raises(hw.HardwareError, match="malformed hello reply .*`truth` must be true or "
                                                "false"):
         driver._DoConnect(ctx, ctx.get_mutable_state())
+
+
+def test_the_emulators_twin_backend_names_a_station_fault():
+    """A tracking fault on the emulator's simulated station was 'station error code 2'."""
+    from twin.hil_emulator import EmulatorError, TwinBackend
+
+    weak = LoadScenario(data="arm: {kp: [20.0, 20.0, 10.0, 2.0, 2.0, 1.0], "
+                             "kd: [4.0, 4.0, 2.0, 0.4, 0.4, 0.2]}")
+    backend = TwinBackend(weak, 0.0, 3)
+    try:
+        with pytest.raises(EmulatorError, match=r"station error code 2 \(MOTION_TIMEOUT: .*"
+                                                r"arm\.tracking_tolerance: weak arm\.kp"):
+            backend.stroke(0.0)
+    finally:
+        backend.close()

@@ -318,10 +318,23 @@ def test_a_stroke_before_any_sample_is_zeroed_on_its_first_sample():
                                [[0, 0, 0], [1, 2, 3], [2, 0, 0]])
     # The next stroke starts with a sample in hand: zeroed on the latest one, as before.
     np.testing.assert_allclose(stroke_of(2, [b"", b"125 -80 41\n"]), [[3, 0, 1]])
-    # Samples waiting when a stroke starts arrived before it: rest samples, the zero is the
-    # latest of them, not part of the stroke.
+    # Samples waiting when a stroke starts arrived before it: rest samples, not part of the
+    # stroke; the zero is their mean (as the recordings', over sensor.zero_samples of them).
     np.testing.assert_allclose(stroke_of(3, [b"130 -70 50\n131 -70 50\n", b"133 -70 52\n", b""]),
-                               [[2, 0, 2]])
+                               [[2.5, 0, 2]])
+
+
+def test_the_zero_is_the_mean_of_the_last_zero_samples_rest_samples():
+    """The recordings were zeroed on a mean of 50 readings (their values are whole 1/50
+    counts); the driver's zero is the mean of the last `sensor.zero_samples` samples since the
+    previous stroke ended."""
+    _, _, run_stroke = scripted_tactile_driver(
+        "hardware: {min_stroke_samples: 0, min_stroke_peak_counts: 0}\nsensor: {zero_samples: 2}")
+    rest = b"100 0 0\n110 10 -10\n120 20 -20\n"  # only the last two count
+    np.testing.assert_allclose(run_stroke(1, [rest, b"125 15 -15\n", b""]).counts, [[10, 0, 0]])
+    # After a stroke, only the samples since its end are rest samples.
+    np.testing.assert_allclose(run_stroke(2, [b"200 0 0\n", b"210 5 5\n", b""]).counts,
+                               [[10, 5, 5]])
 
 
 def test_a_stroke_that_lost_samples_is_a_sensor_fault_not_perceived():

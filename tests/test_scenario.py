@@ -218,3 +218,13 @@ def test_merged_anchors_keep_their_line_numbers(tmp_path, text, message):
     with pytest.raises(ScenarioError) as e:
         LoadScenario(filename=f)
     assert f"{f}{message}" in str(e.value)
+
+
+def test_a_scenario_nested_thousands_deep_is_a_scenario_error_naming_the_file(tmp_path):
+    """Every reader of scenarios (bench station too) gets it from LoadScenario itself."""
+    deep = tmp_path / "deep.yaml"
+    deep.write_text("Default:\n  a: " + "[" * 3000 + "]" * 3000 + "\n")
+    with pytest.raises(ScenarioError, match=r"deep\.yaml: nested too deeply"):
+        LoadScenario(filename=deep)
+    with pytest.raises(ScenarioError, match=r"<scenario text>: nested too deeply"):
+        LoadScenario(data="a: " + "{b: " * 3000 + "1" + "}" * 3000)

@@ -136,6 +136,30 @@ def test_cycle_protocol_and_rejection(scenario):
                                                                                       abs=0.01)
 
 
+def _max_tracking_miss(scenario, offset_mm: float) -> float:
+    """Largest |measured - commanded| tool position (m) over one zero-move cycle, at 100 Hz."""
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
+
+    from twin.primitive import cycle_times
+    from twin.station import MakeStation
+
+    builder = DiagramBuilder()
+    station = builder.AddSystem(MakeStation(scenario, offset_mm=offset_mm, with_sensor=False))
+    command = builder.AddSystem(ConstantVectorSource([1.0, 0.0]))
+    builder.Connect(command.get_output_port(), station.GetInputPort(ports.ARM_CYCLE_COMMAND))
+    logs = [LogVectorOutput(station.GetOutputPort(name), builder, 0.01)
+            for name in (ports.ARM_POSE_COMMANDED, ports.ARM_POSE_MEASURED)]
+    diagram = builder.Build()
+    sim = Simulator(diagram)
+    sim.AdvanceTo(cycle_times(scenario, 0.0)[-1])
+    commanded, measured = (log.FindLog(sim.get_context()).data()[:3] for log in logs)
+    assert list(station.GetOutputPort(ports.ARM_STATUS).Eval(
+        station.GetMyContextFromRoot(sim.get_context())))[3] == ErrorCode.OK
+    return float(np.linalg.norm(measured - commanded, axis=0).max())
+
+
 def test_an_arm_that_cannot_follow_its_path_faults_motion_timeout(scenario):
     """Gains 1000x weaker than the defaults left the tool millimetres off its path while
     arm.status reported the cycle completed, OK (the FFC never reached the housing)."""
@@ -145,8 +169,8 @@ def test_an_arm_that_cannot_follow_its_path_faults_motion_timeout(scenario):
 
     weak = LoadScenario(data="arm: {kp: [20.0, 20.0, 10.0, 2.0, 2.0, 1.0], "
                              "kd: [4.0, 4.0, 2.0, 0.4, 0.4, 0.2]}")
-    with pytest.raises(StationError, match=r"did not follow its path within "
-                                           r"arm\.tracking_tolerance = 0\.0001 m.*MOTION_TIMEOUT"):
+    with pytest.raises(StationError, match=r"error code 2 \(MOTION_TIMEOUT: .*left its path by "
+                                           r"more than arm\.tracking_tolerance.*= 0\.0001 m"):
         run_cycle(weak, 0.0)
     station = MakeStation(weak, offset_mm=0.0, with_sensor=False)
     ctx = station.CreateDefaultContext()
@@ -162,8 +186,14 @@ def test_an_arm_that_cannot_follow_its_path_faults_motion_timeout(scenario):
     q2 = station.GetSubsystemByName("plant").GetPositions(
         station.GetSubsystemByName("plant").GetMyContextFromRoot(ctx))
     assert np.all(np.isfinite(q2)) and np.abs(q2 - q).max() < 0.05
-    # The defaults follow the path well within the bound: a blocked stroke completes, OK.
-    assert run_cycle(scenario, 1.0)["inserted"] is False
+    # Latched: a further request completes at once with the fault, and nothing moves.
+    station.GetInputPort(ports.ARM_CYCLE_COMMAND).FixValue(ctx, [2.0, 0.0])
+    sim.AdvanceTo(1.6)
+    assert list(station.GetOutputPort(ports.ARM_STATUS).Eval(ctx)) == [
+        2.0, Phase.IDLE, 0.0, ErrorCode.MOTION_TIMEOUT]
+    # The defaults follow the path within the bound with a margin, the worst stroke included
+    # (a blocked L3 one at the range's end: 0.046 mm of 0.1).
+    assert _max_tracking_miss(scenario, -1.92) < 0.6 * scenario.arm.tracking_tolerance
     with pytest.raises(ScenarioError, match=r"`arm\.tracking_tolerance` = 0\.0: must be a finite"):
         LoadScenario(data="arm: {tracking_tolerance: 0.0}")
 

@@ -204,14 +204,8 @@ def note_offset_beyond_regions(scenario, offset_mm: float) -> str:
 def load_scenario_from_args(args):
     from twin.scenario import LoadScenario
 
-    filename = getattr(args, "scenario", None)
-    try:
-        return LoadScenario(filename=filename, scenario_name=getattr(args, "scenario_name", None))
-    except RecursionError:
-        # The YAML reader recurses once per level: thousands of nested `[`/`{` exhaust
-        # Python's stack (no scenario is nested more than a few levels).
-        raise CliError(f"{filename or 'the scenario'}: nested too deeply (YAML more than "
-                       f"~{sys.getrecursionlimit()} levels deep): not a scenario") from None
+    return LoadScenario(filename=getattr(args, "scenario", None),
+                        scenario_name=getattr(args, "scenario_name", None))
 
 
 def _jsonable(obj):

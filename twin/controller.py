@@ -23,7 +23,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import DiagramBuilder, EventStatus, LeafSystem
 
 from twin import ports
-from twin.ports import ERROR_NAMES, ErrorCode
+from twin.ports import ErrorCode, describe_error
 
 # Controller-internal port names (between the sequencer and the memory).
 PERCEPTION_STATUS = "perception.status"  # [stroke_seq, z]
@@ -74,15 +74,6 @@ class ControllerLog:
     t_wait: float = 0.0
 
 
-_ERROR_HINTS = {
-    ErrorCode.COMMAND_REJECTED: " (the arm refuses a lateral target beyond arm.max_lateral_mm "
-                                "or one its IK cannot reach)",
-    ErrorCode.MOTION_TIMEOUT: " (the arm did not reach its target in time, or, in the twin, "
-                              "left its path by more than arm.tracking_tolerance: weak "
-                              "arm.kp / arm.kd?)",
-}
-
-
 def next_step(log: ControllerLog, *, t: float, arm_status, perception_seq: int, z: int,
               memory_iteration: int, memory_stop: bool, next_action: int, estimate: int,
               reliability: float, zero_mass: bool, max_iterations: int, n: int,
@@ -92,11 +83,9 @@ def next_step(log: ControllerLog, *, t: float, arm_status, perception_seq: int, 
         return log
     completed, _phase, _busy, error = (int(round(v)) for v in arm_status)
     if error != ErrorCode.OK:
-        name = ERROR_NAMES.get(error, str(error))
         return dc.replace(log, done=True, fault_code=error,
-                          fault=f"arm.status error {error} ({name}) during cycle {log.seq}, "
-                                f"which translates u = {log.action:+d} regions"
-                                + _ERROR_HINTS.get(error, ""))
+                          fault=f"arm.status error {describe_error(error)} during cycle "
+                                f"{log.seq}, which translates u = {log.action:+d} regions")
     if log.step == REQUEST:
         if completed < log.seq:
             return log  # the previous cycle has not finished (cannot happen after WAIT_CYCLE)

@@ -7,7 +7,8 @@ opened in an initialization event, so building the diagram touches no I/O:
 
 - `SerialTactileSensor`: the tactile sensor on a serial line (pyserial), one sample per line,
   `x y z` counts as in the published recordings (CRLF or LF). It keeps the latest raw sample, zeroes
-  the counts at the start of a stroke, records the stroke's series and publishes it when the stroke
+  the counts at the start of a stroke on the mean of the last `sensor.zero_samples` rest samples
+  (as the recordings were zeroed), records the stroke's series and publishes it when the stroke
   ends. Stalled stream (no sample for `stall_timeout` s), dropped link, unparseable/NaN lines,
   a stroke with fewer than `min_stroke_samples` samples or than `min_sample_fraction` of its
   duration × `sensor.sample_rate` (or more than that expectation / `min_sample_fraction`: a
@@ -233,7 +234,11 @@ _NO_SAMPLES.setflags(write=False)
 @dc.dataclass(frozen=True, eq=False)
 class TactileState:
     raw: tuple = (0.0, 0.0, 0.0)  # latest raw sample (counts)
-    zero: tuple = (0.0, 0.0, 0.0)  # raw sample at the current stroke's start
+    # The current stroke's zero: the mean of the last `sensor.zero_samples` raw samples before
+    # its start (50 by default, as the recordings': their values are whole 1/50 counts), or the
+    # latest one when fewer arrived since the last stroke ended.
+    zero: tuple = (0.0, 0.0, 0.0)
+    rest_raw: np.ndarray = dc.field(default_factory=lambda: _NO_SAMPLES)  # read-only, (k, 3)
     # A stroke that starts before any sample has arrived is zeroed on its first sample, not on
     # the (0, 0, 0) placeholder (which would leave the sensor's raw bias in the series).
     zero_pending: bool = False
@@ -263,6 +268,7 @@ class SerialTactileSensor(LeafSystem):
         super().__init__()
         self._hw = scenario.hardware
         self._saturation = scenario.sensor.saturation
+        self._zero_samples = int(scenario.sensor.zero_samples)
         self._sample_rate = scenario.sensor.sample_rate  # Hz, the rate the sensor streams at
         self._serial = None  # the open port: an I/O handle, not state
         self._state_index = self.DeclareAbstractState(AbstractValue.Make(TactileState()))
@@ -345,7 +351,9 @@ class SerialTactileSensor(LeafSystem):
             s = self._consume(s, s.pending + data, now)
         # Stroke edges come from the arm driver; zero at the start, publish at the end.
         if active and not s.recording:
-            s = dc.replace(s, recording=True, seq=seq, samples=_NO_SAMPLES, zero=s.raw,
+            zero = tuple(s.rest_raw.mean(axis=0).tolist()) if len(s.rest_raw) else s.raw
+            s = dc.replace(s, recording=True, seq=seq, samples=_NO_SAMPLES, zero=zero,
+                           rest_raw=_NO_SAMPLES,
                            zero_pending=not s.have_sample, t_start=t, wall_start=now,
                            bad_lines=0, force=0.0)
         elif not active and s.recording and aborted:
@@ -414,7 +422,7 @@ class SerialTactileSensor(LeafSystem):
                               f"garbled stream: {len(rest)} bytes without a line end (a wrong "
                               f"baud rate, or a device that ends no line: "
                               f"{bytes(rest[:24])!r}...)")
-        new = []
+        new, resting = [], []
         raw, have, last, bad, force = s.raw, s.have_sample, s.last_sample_wall, s.bad_lines, s.force
         zero, zero_pending = s.zero, s.zero_pending
         for line in lines:
@@ -433,19 +441,25 @@ class SerialTactileSensor(LeafSystem):
                                f"saturated sample {values.tolist()} (±{self._saturation} counts)")
                 break
             raw, have = tuple(values.tolist()), True
+            if not s.recording:
+                resting.append(values)
             if s.recording:
                 if zero_pending:
                     zero, zero_pending = raw, False
                 zeroed = values - np.asarray(zero)
                 new.append(zeroed)
                 force = max(force, force_from_counts(zeroed, self._hw.counts_per_newton))
-        samples = s.samples
+        samples, rest_raw = s.samples, s.rest_raw
         if new:
             samples = np.concatenate([samples, np.asarray(new, dtype=float).reshape(-1, 3)])
             samples.setflags(write=False)
+        if resting:
+            rest_raw = np.concatenate([rest_raw, np.asarray(resting, dtype=float)])[
+                -self._zero_samples:]
+            rest_raw.setflags(write=False)
         return dc.replace(s, raw=raw, have_sample=have, last_sample_wall=last, bad_lines=bad,
                           samples=samples, force=force, pending=rest, zero=zero,
-                          zero_pending=zero_pending)
+                          zero_pending=zero_pending, rest_raw=rest_raw)
 
     def _CalcCounts(self, context, output):
         s = self._get(context)

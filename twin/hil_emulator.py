@@ -169,7 +169,8 @@ class TwinBackend:
             self._sim.AdvanceTo(min(t_end, self._ctx.get_time() + 0.05))
             status = status_port.Eval(self._ctx)
             if int(status[3]) != 0:
-                raise EmulatorError(f"twin backend: station error code {int(status[3])}")
+                raise EmulatorError(f"twin backend: station error code "
+                                    f"{self._ports.describe_error(status[3])}")
             if int(status[0]) >= self._seq:
                 break
         else:

@@ -63,7 +63,7 @@ class Phase:
 class ErrorCode:
     OK = 0
     COMMAND_REJECTED = 1  # the arm refused a command (limits, safety)
-    MOTION_TIMEOUT = 2  # the arm did not reach a target in time
+    MOTION_TIMEOUT = 2  # the arm did not reach a target in time (twin: left its path)
     SENSOR_LINK = 3  # tactile stream dropped, stalled or garbled
     FORCE_LIMIT = 4  # tactile force above the safety limit: stroke aborted, lifted
     ARM_LINK = 5  # arm controller connection lost
@@ -71,6 +71,21 @@ class ErrorCode:
 
 
 ERROR_NAMES = {v: k for k, v in vars(ErrorCode).items() if not k.startswith("_")}
+# What an arm error code most likely means, for the messages that report it.
+ERROR_HINTS = {
+    ErrorCode.COMMAND_REJECTED: "the arm refuses a lateral target beyond arm.max_lateral_mm "
+                                "or one its IK cannot reach",
+    ErrorCode.MOTION_TIMEOUT: "the arm did not reach its target in time, or, in the twin, "
+                              "left its path by more than arm.tracking_tolerance: weak "
+                              "arm.kp / arm.kd?",
+}
+
+
+def describe_error(code: int) -> str:
+    """'2 (MOTION_TIMEOUT: the arm did not reach ...)' for messages naming an arm error."""
+    code = int(code)
+    hint = ERROR_HINTS.get(code)
+    return f"{code} ({ERROR_NAMES.get(code, 'unknown code')}{': ' + hint if hint else ''})"
 
 
 @dc.dataclass

@@ -176,7 +176,8 @@ class InsertionPrimitive(LeafSystem):
     A request beyond `arm.max_lateral_mm` or an IK failure is rejected: completed at once with
     error_code COMMAND_REJECTED and no motion. A tool that falls more than
     `arm.tracking_tolerance` behind its plan (input `arm.pose_measured`, read at each poll)
-    ends the cycle there with error_code MOTION_TIMEOUT, holding its reference.
+    ends the cycle there with error_code MOTION_TIMEOUT, holding its reference; the fault is
+    latched (every later request completes at once with it, no motion).
     """
 
     def __init__(self, scenario, kin, q0, x0_mm: float, step: float, seed: int = 0):
@@ -274,7 +275,8 @@ class InsertionPrimitive(LeafSystem):
     # -- the poll --------------------------------------------------------------------------
     def _DoPoll(self, context, discrete_state):
         # `discrete_state` arrives holding the current values (Drake copies them in). This runs
-        # every poll period, so the idle path returns early and nothing is unpacked twice.
+        # every poll period, so the idle path returns early (a busy poll unpacks the plan for the
+        # tracking check and again for the chord: ~10 µs).
         x = discrete_state.get_mutable_value(self._state)
         v = discrete_state.get_mutable_value(self._ref)
         was_busy = x[_ACCEPTED] > x[_COMPLETED]
@@ -323,6 +325,12 @@ class InsertionPrimitive(LeafSystem):
         seq, move = self.command_input.Eval(context)
         if not (math.isfinite(seq) and seq > x[_ACCEPTED]):
             return False
+        if x[_ERROR] == ErrorCode.MOTION_TIMEOUT:
+            # Latched, as a real arm's controller latches a motion fault: the held reference is
+            # mid-path, and a new plan from the approach height would jump it (and fault again).
+            x[_ACCEPTED] = x[_COMPLETED] = seq
+            x[_T_ACCEPT] = now
+            return True
         old = self._plan_of(x)
         if self._sigma_mm > 0 and math.isfinite(move):
             move = move + actuation_error_mm(self._seed, seq, self._sigma_mm)

@@ -10,6 +10,7 @@ No `from __future__ import annotations` here: yaml_load_typed needs real type ob
 
 import dataclasses as dc
 import math
+import sys
 import typing
 from importlib import resources
 from pathlib import Path
@@ -244,9 +245,19 @@ def _field_lines(node, where: str, prefix: str = "") -> dict:
 def _precheck(*, filename=None, data=None, child_name=None) -> dict:
     """Check the YAML before Drake's loader sees it (syntax, repeated keys, unknown keys and
     types, each named with file and line); returns {field path: line} for the value checks."""
+    where = str(filename) if filename is not None else "<scenario text>"
+    try:
+        return _precheck_text(where, filename=filename, data=data, child_name=child_name)
+    except RecursionError:
+        # The YAML reader and the walkers recurse once per level: thousands of nested `[`/`{`
+        # exhaust Python's stack (no scenario is nested more than a few levels).
+        raise ScenarioError(f"{where}: nested too deeply (YAML more than "
+                            f"~{sys.getrecursionlimit()} levels deep): not a scenario") from None
+
+
+def _precheck_text(where, *, filename, data, child_name) -> dict:
     import yaml
 
-    where = str(filename) if filename is not None else "<scenario text>"
     try:
         text = Path(filename).read_text() if filename is not None else data
         root = yaml.compose(text, Loader=yaml.SafeLoader)  # Drake's `!Type` tags compose too

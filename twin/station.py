@@ -924,12 +924,10 @@ def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0,
         raise StationError(f"the cycle did not complete by t = {t_end:.3f} s "
                            f"(arm.status = {list(status)})")
     if int(status[3]) != ErrorCode.OK:
-        code = int(status[3])
-        why = (f"the arm did not follow its path within arm.tracking_tolerance = "
-               f"{scenario.arm.tracking_tolerance:g} m (weak arm.kp / arm.kd?)"
-               if code == ErrorCode.MOTION_TIMEOUT else "the arm rejected the cycle")
-        raise StationError(f"{why}: error code {code} ({ports.ERROR_NAMES.get(code, '?')}) "
-                           f"(offset_mm={offset_mm}, lateral_move_mm={lateral_move_mm})")
+        raise StationError(f"the arm faulted the cycle: error code "
+                           f"{ports.describe_error(status[3])} (offset_mm={offset_mm}, "
+                           f"lateral_move_mm={lateral_move_mm}; arm.tracking_tolerance = "
+                           f"{scenario.arm.tracking_tolerance:g} m)")
     data = {k: v.FindLog(context) for k, v in logs.items()}
     active = data[ports.STROKE_ACTIVE].data()[0] > 0.5
     t = data[ports.STROKE_ACTIVE].sample_times()

@@ -38,8 +38,9 @@ class ArmConfig:
     max_lateral_mm: float = 6.0
     # The simulated arm's path-following bound (m): a tool farther than this from its commanded
     # position at a poll ends the cycle with MOTION_TIMEOUT, as a real arm's controller faults
-    # a motion it cannot follow (weak arm.kp / arm.kd). The default gains stay within 0.03 mm
-    # on every stroke (blocked ones included); 0.1 mm is a fifth of a region.
+    # a motion it cannot follow (weak arm.kp / arm.kd). The default gains stay within 0.05 mm
+    # (0.046 mm on a blocked L3 stroke at -1.92 mm, 0.01-0.03 mm elsewhere); 0.1 mm is a fifth
+    # of a region. The fault is latched: the station takes no further cycle.
     tracking_tolerance: float = 1.0e-4
 
 
