@@ -112,6 +112,7 @@ def add_arguments(parser):
 
 def run(args) -> int:
     import dataclasses as dc
+    import warnings
     from pathlib import Path
 
     import numpy as np
@@ -184,6 +185,17 @@ def run(args) -> int:
 
     if not args.data and not args.synthetic:
         raise CliError("give --data DIR (recordings) and/or --synthetic DIR (twin series)")
+    # The slots decide what the card calls real and what the validation split measures.
+    for d in args.data:
+        if D.is_twin_dataset(d):
+            raise CliError(f"--data {d} is a twin dataset (its offsets.csv was written by "
+                           "`ffc-twin dataset generate`): pass it as --synthetic DIR (--data "
+                           "is for recordings, which the validation split is drawn from)")
+    for d in args.synthetic:
+        if not D.is_twin_dataset(d):
+            warnings.warn(f"--synthetic {d} has no offsets.csv from `ffc-twin dataset "
+                          "generate`: its series are taken as twin strokes (recordings go in "
+                          "--data)", UserWarning, stacklevel=2)
     # Twin-only training (no --data): the twin series are split like recordings would be, so
     # the validation figure is in-domain; evaluate on recordings with `perception evaluate`.
     twin_only = not args.data

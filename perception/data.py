@@ -48,6 +48,18 @@ INDEX_NAME = "index.txt"
 DEFAULT_LENGTH = 66
 DEFAULT_N = 3
 MAX_BAD_FRACTION = 0.10
+# First line of the `offsets.csv` that `ffc-twin dataset generate` writes beside a twin
+# dataset (not part of the published format): how a folder of twin series is told apart.
+TWIN_DATASET_STAMP = "# ffc-twin dataset"
+
+
+def is_twin_dataset(folder) -> bool:
+    """True for a folder `ffc-twin dataset generate` wrote (its offsets.csv's first line)."""
+    try:
+        with open(Path(folder) / "offsets.csv", encoding="utf-8", errors="replace") as f:
+            return f.readline().startswith(TWIN_DATASET_STAMP)
+    except OSError:
+        return False
 # The published recordings peak at 592 counts (the sensor's saturation) and the twin's strokes
 # stay below it: a sample beyond this is a unit mix-up or a garbled stream, not a reading (the
 # network extrapolates and its answer means nothing), so loading such a file warns.

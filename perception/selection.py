@@ -58,30 +58,56 @@ def model_matrix(model_dir: str):
     since: its `model_sha256` is not the weights' fingerprint). An export written before
     exports carried the fingerprint is taken as the model's, and so is one that recorded the
     sha256 of the weights file's bytes (the fingerprint before it was taken over the content)."""
+    exported = Path(model_dir) / "perception_matrix.json"
+    if not exported.is_file():
+        return None, no_matrix_note(model_dir)
+    other = exported_from_other_weights(exported, model_dir)
+    if other:
+        return None, (f"{other}: retrained since), so the memory uses the study's published "
+                      "Table 2 counts instead; export this model's again (`ffc-twin perception "
+                      "export --model DIR ...`)")
+    return exported, ""
+
+
+def exported_from_other_weights(counts_file, model_dir) -> str:
+    """'' when the p(z|s) export `counts_file` describes the weights in `model_dir` (or says
+    nothing of its weights: the study's Table 2, a hand-written file), else why not (its
+    `model_sha256` against the folder's fingerprint; an export stamped with the weights file's
+    byte hash, as before the fingerprint was taken over the content, still belongs)."""
     import json
 
     from perception.model import WEIGHTS_NAME, ModelError, weights_fingerprint
 
-    exported = Path(model_dir) / "perception_matrix.json"
-    if not exported.is_file():
-        return None, no_matrix_note(model_dir)
     try:
-        recorded = json.loads(exported.read_text()).get("model_sha256")
+        recorded = json.loads(Path(counts_file).read_text()).get("model_sha256")
     except (OSError, ValueError, AttributeError):
-        recorded = None  # an unreadable file: the memory's loader names what is wrong with it
-    if recorded is not None:
-        try:
-            current = weights_fingerprint(model_dir)
-        except ModelError:
-            current = None  # no weights: loading the model says so
-        if current is not None and recorded != current and \
-                recorded != _file_sha256(Path(model_dir) / WEIGHTS_NAME):
-            return None, (f"{exported} was exported from other weights (model_sha256 "
-                          f"{str(recorded)[:12]}..., the folder's weights {current[:12]}...: "
-                          "retrained since), so the memory uses the study's published Table 2 "
-                          "counts instead; export this model's again (`ffc-twin perception "
-                          "export --model DIR ...`)")
-    return exported, ""
+        return ""  # an unreadable file: the memory's loader names what is wrong with it
+    if recorded is None:
+        return ""
+    try:
+        current = weights_fingerprint(model_dir)
+    except ModelError:
+        return ""  # no weights: loading the model says so
+    if recorded in (current, _file_sha256(Path(model_dir) / WEIGHTS_NAME)):
+        return ""
+    return (f"{counts_file} was exported from other weights (model_sha256 "
+            f"{str(recorded)[:12]}..., the weights in {model_dir} {current[:12]}...")
+
+
+class CountsModelMismatchWarning(UserWarning):
+    """memory.counts_file (or --counts) is the p(z|s) of other weights than the perception's."""
+
+
+def counts_mismatch_note(counts_file, model_dir) -> str:
+    """A note for a named counts file that describes other weights than the model perceiving
+    ('' when it fits or says nothing of its weights): it is used as named, but the memory then
+    believes another network's errors."""
+    other = exported_from_other_weights(counts_file, model_dir)
+    if not other:
+        return ""
+    return (f"memory.counts_file {other}, which perceive the strokes): the memory believes "
+            "another network's errors (export this model's p(z|s) with `ffc-twin perception "
+            "export --model DIR ...`, or name its own)")
 
 
 def with_model_matrix(scenario, model_dir: str):
@@ -90,6 +116,9 @@ def with_model_matrix(scenario, model_dir: str):
     without an export of its own (`model_matrix`) leaves the study's counts in place, with a
     `MatrixFallbackWarning`."""
     if scenario.memory.counts_file:
+        note = counts_mismatch_note(scenario.memory.counts_file, model_dir)
+        if note:
+            warnings.warn(note, CountsModelMismatchWarning, stacklevel=2)
         return scenario
     exported, why = model_matrix(model_dir)
     if exported is None:

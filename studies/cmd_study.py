@@ -215,9 +215,14 @@ def prepare(args):
             raise CliError(str(e)) from None
         model_dir = str(mdir.resolve()) if chosen else ""
         scenario.perception.model_dir = model_dir
-        weights = [p for p in mdir.iterdir() if p.is_file() and p.suffix in
-                   (".safetensors", ".pt", ".json")]
-        model_id = _fingerprint_files(weights)
+        from perception.model import CONFIG_NAME, TRANSITIONS_NAME, WEIGHTS_NAME
+
+        # What the model is: its weights, config and session maps (not every JSON beside them:
+        # a new export in the folder changed the id and refused the resume; the study's own
+        # p(z|s) is stored and checked by itself).
+        model_id = _fingerprint_files([mdir / name for name in
+                                       (WEIGHTS_NAME, CONFIG_NAME, TRANSITIONS_NAME)
+                                       if (mdir / name).is_file()])
     notes = []
     if args.counts is not None:
         if args.counts == "study":
@@ -242,6 +247,14 @@ def prepare(args):
                         "the study's published Table 2 counts (--counts FILE for another)"))
     if scenario.memory.counts_file and not Path(scenario.memory.counts_file).is_file():
         raise CliError(f"memory.counts_file {scenario.memory.counts_file}: file not found")
+    if tier != "matrix" and scenario.memory.counts_file:
+        from perception.selection import counts_mismatch_note
+
+        # A named p(z|s) is used as named, but one exported from other weights is said
+        # (the memory then believes another network's errors: analysis and measurement part).
+        note = counts_mismatch_note(scenario.memory.counts_file, str(mdir.resolve()))
+        if note:
+            notes.append(f"warning: {note}")
     try:
         for v in variants:
             make_policy(scenario, v)

@@ -226,8 +226,13 @@ def resolve_model_dir(model_dir: str) -> Path:
         p = Path(dm.__file__).parent
     if not p.is_dir():
         raise TierError(f"model folder not found: {p}")
-    weights = list(p.glob("*.safetensors")) + list(p.glob("*.pt"))
-    if not weights:
-        raise TierError(f"model folder {p} has no weights file (*.safetensors / *.pt); train "
-                        f"one with `ffc-twin perception train`")
+    from perception.model import WEIGHTS_NAME
+
+    if not (p / WEIGHTS_NAME).is_file():
+        others = sorted(q.name for q in p.glob("*.safetensors")) + sorted(
+            q.name for q in p.glob("*.pt"))
+        raise TierError(f"model folder {p} has no {WEIGHTS_NAME}"
+                        + (f" (it has {', '.join(others)}: the loader reads {WEIGHTS_NAME} only)"
+                           if others else "")
+                        + "; train one with `ffc-twin perception train`")
     return p

@@ -326,3 +326,28 @@ def test_sigterm_handler_interrupts_the_command_but_kills_a_forked_worker():
     finally:
         signal.signal(signal.SIGTERM, previous)
     assert os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGTERM
+
+
+def test_a_closed_stdout_pipe_ends_quietly_with_128_plus_sigpipe(tmp_path):
+    """`ffc-twin ... | head` ended in a BrokenPipeError traceback once the reader left."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "pipe.py"
+    # A command whose output outruns a reader that has gone: every write after it fails.
+    script.write_text(
+        "import sys\n"
+        "from twin import cli\n"
+        "def flood(args):\n"
+        "    for _ in range(100000):\n"
+        "        print('x' * 80)\n"
+        "args = cli.build_parser().parse_args(['reliability', 'analyze'])\n"
+        "args.func = flood\n"
+        "sys.exit(cli._run(args))\n")
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    proc.stdout.readline()
+    proc.stdout.close()  # the reader goes, as `head -1` does
+    err = proc.stderr.read()
+    assert proc.wait(timeout=60) == 141, err
+    assert "Traceback" not in err and "BrokenPipeError" not in err, err

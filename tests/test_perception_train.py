@@ -378,3 +378,23 @@ def test_evaluate_reports_accuracy_per_recording_session():
     assert res["by_session"] == {"240601": {"n": 3, "accuracy": 1.0},
                                  "240602": {"n": 4, "accuracy": 0.25}}
     assert "per recording session: 240601 100.0 % (3), 240602 25.0 % (4)" in format_report(res)
+
+
+def test_a_twin_dataset_in_the_data_slot_is_refused_and_unstamped_synthetic_is_warned(
+        tmp_path, capsys):
+    """A twin folder passed as --data was validated on and carded as 'real series never
+    trained on'; recordings passed as --synthetic were carded as twin series."""
+    x, y = _toy(n_per_class=6, length=70, seed=4)
+    twin = D.write_folder(tmp_path / "twin", list(x), y.tolist())
+    (twin / "offsets.csv").write_text(f"{D.TWIN_DATASET_STAMP}: seed 0, engine surrogate\n"
+                                      "file,label,offset_mm\n")
+    assert D.is_twin_dataset(twin)
+    base = ["perception", "train", "--out", str(tmp_path / "m"), "--epochs", "1", "--threads",
+            "1", "--quiet"]
+    rc, _, err = _run_cli(base + ["--data", str(twin)], capsys)
+    assert rc == 2 and f"--data {twin} is a twin dataset" in err and "--synthetic" in err
+    assert not (tmp_path / "m").exists()
+    plain = D.write_folder(tmp_path / "plain", list(x), y.tolist())
+    rc, _, err = _run_cli(base + ["--synthetic", str(plain)], capsys)
+    assert rc == 0, err
+    assert f"--synthetic {plain} has no offsets.csv from `ffc-twin dataset generate`" in err

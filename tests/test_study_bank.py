@@ -1,5 +1,7 @@
 """The bank surrogate tier: nearest-offset draws, batched TCN, same results for 1 and 2 workers."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -297,3 +299,49 @@ def test_bank_fingerprint_covers_the_series_files(tmp_path):
     a.write_bytes(ta)
     b.write_bytes(tb)
     assert bank_fingerprint(folder) == before
+
+
+def test_a_named_counts_file_of_other_weights_is_a_warning_and_the_model_id_is_its_weights(
+        tmp_path, random_model, capsys):
+    """--counts / memory.counts_file exported from another model was paired with this one in
+    silence (the memory believed another network's errors); a new JSON beside the weights
+    changed the model id and refused a resume; a model folder with another weights name was
+    accepted by the check and failed after the store was made."""
+    import shutil
+    import warnings
+
+    from perception.selection import CountsModelMismatchWarning, with_model_matrix
+    from twin.cli import main
+    from twin.scenario import LoadScenario
+
+    other = Path(__file__).resolve().parents[1] / "perception" / "twin_model" / \
+        "perception_matrix.json"  # the twin model's export: other weights than random_model's
+    bank = _make_bank(tmp_path / "bank")
+    scenario = tmp_path / "edges.yaml"
+    scenario.write_text("Default:\n  regions:\n    edges_mm: [-0.25, 0.25]\n")
+    model = tmp_path / "model"
+    shutil.copytree(random_model, model)
+    out = tmp_path / "s"
+    argv = ["study", "--quiet", "--scenario", str(scenario), "--sensor", f"bank:{bank}",
+            "--model", str(model), "--counts", str(other), "--trials", "20", "--workers", "1",
+            "--out", str(out)]
+    assert main(argv) == 0
+    captured = capsys.readouterr()
+    assert f"warning: memory.counts_file {other} was exported from other weights" in captured.out
+    assert "exported from other weights" in (out / "report.html").read_text()
+    with pytest.warns(CountsModelMismatchWarning, match="another network's errors"):
+        with_model_matrix(LoadScenario(data=f"memory: {{counts_file: {other}}}"), str(model))
+    with warnings.catch_warnings():  # the folder's own export, or none recorded: no warning
+        warnings.simplefilter("error", CountsModelMismatchWarning)
+        twin = other.parent
+        with_model_matrix(LoadScenario(data=f"memory: {{counts_file: {other}}}"), str(twin))
+    # A new export beside the weights is not the model: the study resumes.
+    (model / "perception_matrix_extra.json").write_text("{}")
+    assert main(argv + ["--resume"]) == 0, capsys.readouterr().err
+    # Weights under another name: refused before any store is made.
+    (model / "model.safetensors").rename(model / "weights.safetensors")
+    fresh = tmp_path / "fresh"
+    assert main(argv[:-1] + [str(fresh)]) == 2
+    err = capsys.readouterr().err
+    assert "has no model.safetensors (it has weights.safetensors" in err
+    assert not (fresh / "study.sqlite").exists()

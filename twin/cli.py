@@ -225,6 +225,18 @@ def _run(args) -> int:
             # a second Ctrl-C/SIGTERM stopped an import (pybind11 reports it as ImportError);
             # _user_errors() would import the half-loaded module again
             return _interrupted(_ACTIVE.escalated == signal.SIGTERM)
+        if isinstance(e, BrokenPipeError):
+            # The reader of stdout went away (`ffc-twin ... | head`): as a shell tool does,
+            # stop quietly with 128 + SIGPIPE; stdout goes to /dev/null so that the exit's
+            # flush does not raise again.
+            import os
+
+            try:
+                devnull = os.open(os.devnull, os.O_WRONLY)
+                os.dup2(devnull, sys.stdout.fileno())
+            except (OSError, ValueError, AttributeError):
+                pass  # (a captured stdout in tests has no descriptor)
+            return 141
         if isinstance(e, OSError) and e.filename is not None:
             # An OSError about a path (each reader's own: a name over 255 bytes, a full disk,
             # too many symlinks, ...): the path the user gave and what the system said of it.

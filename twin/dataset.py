@@ -353,7 +353,7 @@ def write_dataset(folder, results, scenario, seed: int, engine: str, overwrite=F
     import os
     import shutil
 
-    from perception.data import write_folder
+    from perception.data import TWIN_DATASET_STAMP, write_folder
     from twin.cli_common import interrupts_held
 
     folder = Path(folder)
@@ -368,7 +368,8 @@ def write_dataset(folder, results, scenario, seed: int, engine: str, overwrite=F
         # Not part of the published format (whose loaders read only index.txt and the
         # series): the continuous offset behind each series, for analysis.
         with open(tmp / "offsets.csv", "w") as f:
-            f.write(f"# ffc-twin dataset: seed {seed}, engine {engine}\nfile,label,offset_mm\n")
+            f.write(f"{TWIN_DATASET_STAMP}: seed {seed}, engine {engine}\n"
+                    "file,label,offset_mm\n")
             for name, (_, label, offset, _) in zip(names, results, strict=True):
                 f.write(f"{name},{label},{offset:.6f}\n")
         with interrupts_held():
