@@ -1,7 +1,10 @@
 """Perception benchmark: TCN inference latency (batch 1) and throughput (batch 1024), one thread.
 
 Throughput is timed on a ready (1024, T, 3) float32 array and on a list of raw longer series
-(the input check, the cut to T and the stacking included).
+(the input check, the cut to T and the stacking included). Batch 1 is also timed with a recording
+session named (`predict(..., sessions=...)`, as live strokes with perception.session and the
+bank tier call it) when the model has session maps. Each figure is the best of 5 rounds, the
+median round printed beside it.
 
 `python -m studies.bench.perception [--model DIR] [--repeats N] [--json]` or
 `ffc-twin bench perception -- [--model DIR] ...`. Prints figures; asserts nothing (timings are
@@ -21,23 +24,54 @@ def _parser():
     p = argparse.ArgumentParser(prog="bench perception", description=__doc__.splitlines()[0])
     p.add_argument("--model", metavar="DIR", default=None, help="model folder (default: shipped)")
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
-    p.add_argument("--repeats", type=positive_int, default=2000, help="batch-1 calls timed")
-    p.add_argument("--batches", type=positive_int, default=20, help="batch-1024 calls timed")
+    p.add_argument("--repeats", type=positive_int, default=2000,
+                   help=f"batch-1 calls timed per figure, as {ROUNDS} rounds of N // {ROUNDS} "
+                   f"calls (N rounded down to a multiple of {ROUNDS}, at least {ROUNDS}; the "
+                   "best and the median round's mean are reported; the full-sequence net's "
+                   "figure times N // 4)")
+    p.add_argument("--batches", type=positive_int, default=20,
+                   help=f"batch-1024 calls timed per figure, in {ROUNDS} rounds as --repeats "
+                   "(the full-sequence net's: N // 2)")
     p.add_argument("--seed", type=seed_type, default=0)
     p.add_argument("--json", action="store_true", help="figures as JSON on the last line")
     return p
 
 
-def _time_calls(fn, calls: int, rounds: int = 5):
-    """Best mean seconds per call over `rounds` rounds (the least disturbed by other load)."""
-    best = float("inf")
-    per_round = max(1, calls // rounds)
+ROUNDS = 5
+
+
+def _calls_per_round(calls: int, rounds: int = ROUNDS) -> int:
+    return max(1, calls // rounds)
+
+
+def _time_calls(fn, calls: int, rounds: int = ROUNDS):
+    """(best, median) mean seconds per call over `rounds` rounds of `_calls_per_round(calls)`
+    calls: the best is the least disturbed by other load, the median shows the spread."""
+    import statistics
+
+    per_round = _calls_per_round(calls, rounds)
+    means = []
     for _ in range(rounds):
         t0 = time.perf_counter()
         for _ in range(per_round):
             fn()
-        best = min(best, (time.perf_counter() - t0) / per_round)
-    return best
+        means.append((time.perf_counter() - t0) / per_round)
+    return min(means), statistics.median(means)
+
+
+def _mapped_session(clf) -> str:
+    """A recording session the model maps to its own labels (the first by name; "" if it has no
+    session maps): the anchor session is read unmapped, so naming it would time nothing more."""
+    names = set()
+    for t in clf.transitions:
+        if t is not None:
+            names.update(t["transitions"])
+    return clf.check_session(min(names)) if names else ""
+
+
+def _rounds(calls: int) -> str:
+    k = _calls_per_round(calls)
+    return f"best of {ROUNDS} rounds of {k} call{'s' if k != 1 else ''}"
 
 
 def main(argv=None) -> dict:
@@ -69,9 +103,18 @@ def main(argv=None) -> dict:
     for _ in range(50):
         clf.predict(one)
     clf.predict(big)
-    lat = _time_calls(lambda: clf.predict(one), args.repeats)
-    thr = _time_calls(lambda: clf.predict(big), args.batches)
-    thr_raw = _time_calls(lambda: clf.predict(raw), args.batches)
+    lat, lat_med = _time_calls(lambda: clf.predict(one), args.repeats)
+    # As live strokes with perception.session and the bank tier call it: each member's
+    # probabilities through that session's label map too.
+    session = _mapped_session(clf)
+    lat_ses = lat_ses_med = None
+    if session:
+        for _ in range(50):
+            clf.predict(one, sessions=[session])
+        lat_ses, lat_ses_med = _time_calls(lambda: clf.predict(one, sessions=[session]),
+                                           args.repeats)
+    thr, thr_med = _time_calls(lambda: clf.predict(big), args.batches)
+    thr_raw, thr_raw_med = _time_calls(lambda: clf.predict(raw), args.batches)
     # Same figure through the plain full-sequence network(s), for reference.
     x1 = torch.from_numpy(one)
 
@@ -79,9 +122,10 @@ def main(argv=None) -> dict:
         return [m(x) for m in clf.models]
 
     with torch.no_grad():
-        lat_full = _time_calls(lambda: full(x1), max(1, args.repeats // 4))
+        full_repeats, full_batches = max(1, args.repeats // 4), max(1, args.batches // 2)
+        lat_full, lat_full_med = _time_calls(lambda: full(x1), full_repeats)
         xb = torch.from_numpy(big)
-        thr_full = _time_calls(lambda: full(xb), max(1, args.batches // 2))
+        thr_full, thr_full_med = _time_calls(lambda: full(xb), full_batches)
     figures = {
         "model": source,
         "threads": torch.get_num_threads(),
@@ -96,19 +140,43 @@ def main(argv=None) -> dict:
         "batch1024_raw_list_series_per_s": 1024 / thr_raw,
         "full_net_batch1_latency_ms": lat_full * 1e3,
         "full_net_batch1024_series_per_s": 1024 / thr_full,
+        "rounds": ROUNDS,
+        "batch1_calls_per_round": _calls_per_round(args.repeats),
+        "batch1024_calls_per_round": _calls_per_round(args.batches),
+        "batch1_latency_median_ms": lat_med * 1e3,
+        "batch1024_median_series_per_s": 1024 / thr_med,
+        "batch1024_raw_list_median_series_per_s": 1024 / thr_raw_med,
+        "full_net_batch1_latency_median_ms": lat_full_med * 1e3,
+        "full_net_batch1024_median_series_per_s": 1024 / thr_full_med,
+        # None: the model has no session maps (then a named session reads unmapped).
+        "session": session or None,
+        "batch1_session_latency_ms": None if lat_ses is None else lat_ses * 1e3,
+        "batch1_session_latency_median_ms": None if lat_ses is None else lat_ses_med * 1e3,
     }
     print(f"perception bench ({source}, {figures['threads']} thread(s), "
           f"{figures['members']} TCN(s), {figures['parameters']:,} parameters "
           f"({figures['inference_weights']:,} weights with the weight norm folded), "
           f"T={cfg.length})")
     print(f"  predict, batch 1:     {figures['batch1_latency_ms']:.3f} ms per call "
-          "(target <= 1 ms)")
+          f"(target <= 1 ms; {_rounds(args.repeats)}, median "
+          f"{figures['batch1_latency_median_ms']:.3f} ms)")
+    if session:
+        print(f"  predict, batch 1, session {session}: "
+              f"{figures['batch1_session_latency_ms']:.3f} ms per call ({_rounds(args.repeats)}"
+              f", median {figures['batch1_session_latency_median_ms']:.3f} ms)")
+    else:
+        print("  predict, batch 1, with a session: not timed (the model has no session maps)")
     print(f"  predict, batch 1024:  {figures['batch1024_series_per_s']:,.0f} series/s "
-          "(target >= 20,000)")
+          f"(target >= 20,000; {_rounds(args.batches)}, median "
+          f"{figures['batch1024_median_series_per_s']:,.0f})")
     print(f"  the same from a list of raw {cfg.length + 4}-sample series: "
-          f"{figures['batch1024_raw_list_series_per_s']:,.0f} series/s")
-    print(f"  full-sequence net:    {figures['full_net_batch1_latency_ms']:.3f} ms batch 1, "
-          f"{figures['full_net_batch1024_series_per_s']:,.0f} series/s batch 1024")
+          f"{figures['batch1024_raw_list_series_per_s']:,.0f} series/s ({_rounds(args.batches)}"
+          f", median {figures['batch1024_raw_list_median_series_per_s']:,.0f})")
+    print(f"  full-sequence net:    {figures['full_net_batch1_latency_ms']:.3f} ms batch 1 "
+          f"({_rounds(full_repeats)}, median {figures['full_net_batch1_latency_median_ms']:.3f}"
+          f" ms), {figures['full_net_batch1024_series_per_s']:,.0f} series/s batch 1024 "
+          f"({_rounds(full_batches)}, median "
+          f"{figures['full_net_batch1024_median_series_per_s']:,.0f})")
     return figures
 
 

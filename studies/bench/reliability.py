@@ -1,11 +1,14 @@
 """`ffc-twin bench reliability`: timings of the memory module (prints figures, asserts nothing).
 
-Figures (best of --repeats runs, one process; numpy's element-wise kernels use one core):
+Figures (one process; numpy's element-wise kernels use one core; each printed line says
+how many runs it is the best of):
 - the batched filter on --beliefs beliefs (default 10^6): shift (Eq. 1), update (Eq. 2),
-  estimate, and the whole step;
-- the exact analysis at γ = 0.999, K = 8 (study counts) for with_memory and bayes_stop;
-- the matrix tier: episodes per second of `run_matrix_episodes` (with_memory, K = 10);
-- the MemorySystem LeafSystem: seconds per processed stroke and per idle periodic check.
+  estimate, and the whole step, best of --repeats runs;
+- the exact analysis at γ = 0.999, K = 8 (study counts) for with_memory and bayes_stop, and
+- the matrix tier: episodes per second of `run_matrix_episodes` (with_memory, K = 10), each
+  best of max(1, --repeats // 2) runs;
+- the MemorySystem LeafSystem: seconds per processed stroke and per idle periodic check, best
+  of --repeats runs after one warm-up run.
 """
 
 import argparse
@@ -67,56 +70,67 @@ def main(argv=None) -> dict:
     print(f"  CPU time: shift {_CPU['shift']:.3f} s, update {_CPU['update']:.3f} s, "
           f"estimate {_CPU['estimate']:.3f} s, step {_CPU['step']:.3f} s")
 
+    half = max(1, args.repeats // 2)
     for name in ("with_memory", "bayes_stop"):
         def exact(name=name):
             _SHARED_MEMOS.clear()  # cold: bayes_stop's DP values are not reused across runs
             return analyze(make_policy(name, M, gamma_target=0.999, max_iterations=8))
 
-        t, res = _best(exact, max(1, args.repeats // 2))
+        t, res = _best(exact, half)
         fig[f"exact_{name}_s"] = t
         fig[f"exact_{name}_p_false_stop"] = res["mean"]["p_false_stop"]
         fig[f"exact_{name}_e_insertions"] = res["mean"]["e_insertions"]
         print(f"exact analysis {name} (γ = 0.999, K = 8): {t:.4f} s, P(false stop) "
-              f"{res['mean']['p_false_stop']:.4e}, E[ins|stop] {res['mean']['e_insertions']:.4f}")
+              f"{res['mean']['p_false_stop']:.4e}, E[ins|stop] {res['mean']['e_insertions']:.4f} "
+              f"(best of {half})")
 
     policy = make_policy("with_memory", M, gamma_target=0.999, max_iterations=10)
     s0 = rng.integers(-3, 4, size=args.episodes)
     t, _ = _best(lambda: run_matrix_episodes(policy, s0, np.random.default_rng(args.seed)),
-                 max(1, args.repeats // 2))
+                 half)
     fig["matrix_episodes_per_s"] = args.episodes / t
     print(f"matrix tier: {args.episodes} episodes in {t:.3f} s = "
-          f"{args.episodes / t:,.0f} episodes/s")
+          f"{args.episodes / t:,.0f} episodes/s (best of {half})")
 
     fig.update(_bench_system(M, args.repeats))
     print(f"MemorySystem: {fig['system_stroke_s'] * 1e6:.1f} µs per stroke, "
-          f"{fig['system_idle_check_s'] * 1e6:.1f} µs per idle check")
+          f"{fig['system_idle_check_s'] * 1e6:.1f} µs per idle check (best of {args.repeats}, "
+          "after a warm-up run)")
     return fig
 
 
 def _bench_system(M, repeats):
+    """Best (seconds per stroke, seconds per idle check) of `repeats` runs, each on a fresh
+    MemorySystem (a run's strokes change the memory the next run would start from), after one
+    untimed warm-up run (the first pays Drake's and numpy's first-call costs)."""
     from pydrake.systems.analysis import Simulator
 
     from reliability.memory import MemoryModule
     from reliability.system import MemorySystem
 
     period = 0.001
-    system = MemorySystem(MemoryModule(M), period_s=period)
-    sim = Simulator(system)
-    ctx = sim.get_mutable_context()
-    system.perception_port.FixValue(ctx, [0.0, 0.0])
-    system.action_port.FixValue(ctx, [0.0])
-    sim.Initialize()
-    idle_steps = 2000
-    t0 = time.perf_counter()
-    sim.AdvanceTo(idle_steps * period)
-    idle = (time.perf_counter() - t0) / idle_steps
-    strokes = 200
-    t0 = time.perf_counter()
-    for k in range(1, strokes + 1):
-        system.perception_port.FixValue(ctx, [float(k), 0.0])
-        sim.AdvanceTo(ctx.get_time() + period)
-    stroke = (time.perf_counter() - t0) / strokes
-    return {"system_stroke_s": stroke, "system_idle_check_s": idle}
+    idle_steps, strokes = 2000, 200
+
+    def run():
+        system = MemorySystem(MemoryModule(M), period_s=period)
+        sim = Simulator(system)
+        ctx = sim.get_mutable_context()
+        system.perception_port.FixValue(ctx, [0.0, 0.0])
+        system.action_port.FixValue(ctx, [0.0])
+        sim.Initialize()
+        t0 = time.perf_counter()
+        sim.AdvanceTo(idle_steps * period)
+        idle = (time.perf_counter() - t0) / idle_steps
+        t0 = time.perf_counter()
+        for k in range(1, strokes + 1):
+            system.perception_port.FixValue(ctx, [float(k), 0.0])
+            sim.AdvanceTo(ctx.get_time() + period)
+        return (time.perf_counter() - t0) / strokes, idle
+
+    run()
+    runs = [run() for _ in range(repeats)]
+    return {"system_stroke_s": min(r[0] for r in runs),
+            "system_idle_check_s": min(r[1] for r in runs)}
 
 
 if __name__ == "__main__":

@@ -4,7 +4,9 @@
 (hydroelastic contact), aligned and 1 mm misaligned, it times one complete cycle
 (translate/settle, descent, dwell, ascent, settle: `twin.primitive.cycle_times`) at the
 scenario's plant step on one thread, excluding the diagram build, and reports the best of
-`--repeats` runs:
+`--repeats` runs. The scenario is `--scenario` (default: the packaged default.yaml) under
+`--scenario-name`, its `simulator_config` applied as `run_cycle` applies it (a
+`target_realtime_rate` paces the figures too):
 - `rtf_*`: simulated s / wall s;
 - `cpu_rtf_*`: simulated s / process CPU s (less sensitive to other load on the machine);
 - `build_s_*`: building the station diagram (s), which `run_cycle` also pays per stroke.
@@ -18,7 +20,7 @@ from twin.cli_common import positive_int
 
 
 def _one(scenario, offset_mm):
-    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 
     from twin import ports
     from twin.station import MakeStation, cycle_duration
@@ -29,32 +31,46 @@ def _one(scenario, offset_mm):
     ctx = station.CreateDefaultContext()
     station.GetInputPort(ports.ARM_CYCLE_COMMAND).FixValue(ctx, [1.0, 0.0])
     sim = Simulator(station, ctx)
+    # As `run_cycle` runs a stroke: without the scenario's simulator_config the bench timed
+    # another integrator, pacing and start time than the twin runs.
+    ApplySimulatorConfig(scenario.simulator_config, sim)
     sim.Initialize()
     m = scenario.motion
-    t_end = cycle_duration(scenario, 0.0) + 2 * max(m.poll_period, m.monitor_period)
+    # From the clock's start (simulator_config.start_time), as `run_cycle` times the cycle.
+    t0 = ctx.get_time()
+    span = cycle_duration(scenario, 0.0) + 2 * max(m.poll_period, m.monitor_period)
     w0, c0 = time.perf_counter(), time.process_time()
-    sim.AdvanceTo(t_end)
+    sim.AdvanceTo(t0 + span)
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     inserted = station.GetOutputPort(ports.TRUTH_INSERTED).Eval(ctx)[0]
-    return t_end / wall, t_end / cpu, build, int(inserted)
+    return span / wall, span / cpu, build, int(inserted)
 
 
 def main(argv) -> dict:
     parser = argparse.ArgumentParser(prog="ffc-twin bench station")
     parser.add_argument("--repeats", type=positive_int, default=2)
     parser.add_argument("--step", type=float, default=None, help="plant time step (s)")
-    parser.add_argument("--scenario", default=None)
-    parser.add_argument("--scenario-name", default=None)
+    parser.add_argument("--scenario", default=None,
+                        help="scenario YAML file (default: the packaged default.yaml)")
+    parser.add_argument("--scenario-name", default=None,
+                        help="top-level scenario of that file (default: Default)")
     args = parser.parse_args(argv)
-    from twin.scenario import LoadScenario
+    from twin.scenario import LoadScenario, default_scenario_file
+
+    # Named explicitly: with the bench's own `data=` text and no file, LoadScenario reads no
+    # file at all (the dataclass defaults, not default.yaml) and looks --scenario-name up in
+    # that text.
+    filename = args.scenario if args.scenario is not None else default_scenario_file()
 
     figures = {}
     for model in ("chain", "strip"):
         data = f"ffc: {{model: {model}}}"
         if args.step is not None:  # (0 included: the scenario check refuses it, named)
             data += f"\nplant_config: {{time_step: {args.step!r}}}"
-        scenario = LoadScenario(filename=args.scenario, scenario_name=args.scenario_name,
+        scenario = LoadScenario(filename=filename, scenario_name=args.scenario_name,
                                 data=data)
+        rate = scenario.simulator_config.target_realtime_rate
+        pace = f"; paced at {rate}x by simulator_config" if rate > 0 else ""
         for label, offset in (("aligned", 0.0), ("misaligned", 1.0)):
             best = None
             for _ in range(max(1, args.repeats)):
@@ -67,7 +83,18 @@ def main(argv) -> dict:
             figures[f"build_s_{key}"] = round(build, 3)
             figures[f"inserted_{key}"] = inserted
             print(f"{key:18s} rtf {rtf:6.2f}x  cpu_rtf {cpu_rtf:6.2f}x  build {build:.3f} s  "
-                  f"inserted {inserted}  (time_step {scenario.plant_config.time_step} s)",
+                  f"inserted {inserted}  (time_step {scenario.plant_config.time_step} s{pace})",
                   flush=True)
     figures["time_step"] = scenario.plant_config.time_step
+    figures["target_realtime_rate"] = scenario.simulator_config.target_realtime_rate
     return figures
+
+
+if __name__ == "__main__":
+    import sys
+
+    from twin.cli_common import emit_json
+
+    figures = main([a for a in sys.argv[1:] if a != "--json"])
+    if "--json" in sys.argv[1:]:
+        emit_json(figures)

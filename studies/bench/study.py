@@ -38,7 +38,8 @@ def _parser():
                    "skipped)")
     p.add_argument("--no-bank", action="store_true", help="skip the bank tier")
     p.add_argument("--model", default="", help="TCN model folder (default: the shipped model; "
-                   "untrained weights of the same architecture if none is shipped — timing only)")
+                   "untrained weights of the same architecture if none is shipped — timing only); loaded "
+                   "before any timing, and refused when no enabled tier takes it")
     p.add_argument("--parallel-trials", type=positive_int, default=20_000,
                    help="trials per variant of the 1-vs-2-worker comparison")
     p.add_argument("--parallel-tier", choices=("auto", "bank", "matrix", "physics"),
@@ -165,6 +166,34 @@ def _physics_model(requested, tmp):
     return model_dir, how
 
 
+def _check_model(parser, args, bank_ok):
+    """Refuse a --model that no enabled tier takes, or one that does not load, before any
+    timing: else it was ignored in silence, or refused only after the matrix timings ran."""
+    if not args.model:
+        return
+    from studies.tiers import physics_available
+
+    users = []
+    if bank_ok:
+        users.append("the bank tier")
+    if args.parallel_tier == "physics":
+        users.append("--parallel-tier physics")
+    if args.physics_trials > 0 and physics_available():
+        users.append("the physics timing")
+    if not users:
+        why = ["no bank (" + ("--no-bank" if args.no_bank else f"none at {args.bank}") + ")",
+               "--physics-trials 0" if args.physics_trials == 0 else "no twin/episode.py"]
+        parser.error(f"--model {args.model}: no enabled tier takes a model ({', '.join(why)}; "
+                     f"--parallel-tier {args.parallel_tier}): leave --model out, or enable a "
+                     "tier that classifies strokes")
+    from perception.model import ModelError, load_model
+
+    try:
+        load_model(args.model)  # (the loader the tiers use: folder, weights, config, maps)
+    except ModelError as e:
+        parser.error(f"--model {args.model}: {e}")
+
+
 def main(argv=None) -> dict:
     parser = _parser()
     args = parser.parse_args(argv)
@@ -179,6 +208,7 @@ def main(argv=None) -> dict:
     if args.parallel_tier == "bank" and not bank_ok:
         parser.error("--parallel-tier bank needs a bank (" + ("--no-bank given" if args.no_bank
                      else f"none at the default {args.bank}") + ")")
+    _check_model(parser, args, bank_ok)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
 

@@ -1,0 +1,160 @@
+"""The benchmarks time what they say they time, with the options and scenario they were given
+(behaviour only: no timing is asserted)."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("pydrake")
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _simulators(monkeypatch):
+    """Every Simulator `studies.bench.*` makes from now on (they import it when called)."""
+    import pydrake.systems.analysis as analysis
+
+    real, made = analysis.Simulator, []
+
+    def make(*a):
+        made.append(real(*a))
+        return made[-1]
+
+    monkeypatch.setattr(analysis, "Simulator", make)
+    return made
+
+
+def test_bench_station_applies_the_scenarios_simulator_config(monkeypatch):
+    from studies.bench.station import _one
+    from twin.scenario import LoadScenario
+    from twin.station import cycle_duration
+
+    # A rate above what the machine reaches paces nothing (no timing is asserted).
+    s = LoadScenario(data="ffc: {model: chain}\n"
+                          "simulator_config: {start_time: 1.0, target_realtime_rate: 1000.0}")
+    made = _simulators(monkeypatch)
+    *_, inserted = _one(s, 0.0)
+    assert inserted == 1
+    (sim,) = made
+    assert sim.get_target_realtime_rate() == 1000.0
+    m = s.motion
+    # Timed from the clock's start, as run_cycle times the cycle.
+    assert sim.get_context().get_time() == pytest.approx(
+        1.0 + cycle_duration(s, 0.0) + 2 * max(m.poll_period, m.monitor_period))
+
+
+def _scenarios(monkeypatch):
+    import studies.bench.station as station
+
+    seen = []
+    monkeypatch.setattr(station, "_one", lambda sc, off: seen.append(sc) or (1.0, 1.0, 0.0, 1))
+    return seen
+
+
+def test_bench_station_reads_the_packaged_default_and_takes_a_scenario_name(monkeypatch,
+                                                                            tmp_path):
+    import twin.scenario
+    from studies.bench.station import main
+
+    default = tmp_path / "default.yaml"
+    default.write_text("Default:\n  random_seed: 7\nOther:\n  random_seed: 9\n")
+    monkeypatch.setattr(twin.scenario, "default_scenario_file", lambda: default)
+    seen = _scenarios(monkeypatch)
+    main(["--repeats", "1"])
+    assert {sc.random_seed for sc in seen} == {7}  # default.yaml, not the dataclass defaults
+    assert [sc.ffc.model for sc in seen] == ["chain", "chain", "strip", "strip"]
+    seen.clear()
+    main(["--repeats", "1", "--scenario-name", "Other"])
+    assert {sc.random_seed for sc in seen} == {9}
+
+
+def test_bench_station_names_an_unknown_scenario_of_the_default_file():
+    from studies.bench.station import main
+    from twin.scenario import ScenarioError, default_scenario_file
+
+    with pytest.raises(ScenarioError, match=r"no scenario named `Nope` \(has: Default\)") as e:
+        main(["--scenario-name", "Nope"])
+    assert str(default_scenario_file()) in str(e.value)
+
+
+def test_python_m_studies_bench_station_runs_the_bench():
+    r = subprocess.run([sys.executable, "-m", "studies.bench.station", "--scenario-name",
+                        "Nope"], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0 and "no scenario named `Nope`" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "studies.bench.station", "--help"], cwd=REPO,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "--scenario-name" in r.stdout
+
+
+@pytest.mark.parametrize("argv, text", [
+    (["--no-bank", "--physics-trials", "0"], "--model {m}: no enabled tier takes a model"),
+    (["--no-bank", "--physics-trials", "0", "--parallel-tier", "matrix"],
+     "--model {m}: no enabled tier takes a model"),
+])
+def test_bench_study_refuses_a_model_no_tier_takes_before_work(argv, text, capsys, monkeypatch,
+                                                                tmp_path):
+    import studies.bench.study as study
+
+    monkeypatch.setattr(study, "_tier_eps", lambda spec: pytest.fail("timed before the check"))
+    from perception.model import default_model_dir
+
+    m = str(default_model_dir())
+    with pytest.raises(SystemExit) as e:
+        study.main(["--model", m] + argv)
+    assert e.value.code == 2 and text.format(m=m) in capsys.readouterr().err
+
+
+def test_bench_study_checks_a_given_model_before_work(capsys, monkeypatch, tmp_path):
+    import studies.bench.study as study
+
+    monkeypatch.setattr(study, "_tier_eps", lambda spec: pytest.fail("timed before the check"))
+    empty = tmp_path / "empty_model"
+    empty.mkdir()
+    # The physics timing takes --model (when twin/episode.py is there), so it is loaded first.
+    with pytest.raises(SystemExit) as e:
+        study.main(["--no-bank", "--physics-trials", "1", "--parallel-tier", "physics",
+                    "--model", str(empty)])
+    assert e.value.code == 2
+    assert f"--model {empty}: {empty}/model.safetensors: weights not found" in \
+        capsys.readouterr().err
+
+
+def test_bench_reliability_says_and_takes_its_repeats(monkeypatch, capsys):
+    import reliability.system
+    from studies.bench.reliability import main
+
+    real, built = reliability.system.MemorySystem, []
+
+    def make(*a, **kw):
+        built.append(real(*a, **kw))
+        return built[-1]
+
+    monkeypatch.setattr(reliability.system, "MemorySystem", make)
+    main(["--beliefs", "100", "--episodes", "100", "--repeats", "3"])
+    assert len(built) == 1 + 3  # a warm-up run, then best of --repeats
+    out = capsys.readouterr().out
+    lines = [ln for ln in out.splitlines() if ln and not ln.startswith("  CPU time")]
+    assert all("best of" in ln for ln in lines), out
+    assert "(best of 1)" in next(ln for ln in lines if ln.startswith("exact analysis bayes"))
+    assert "best of 3" in next(ln for ln in lines if ln.startswith("MemorySystem"))
+
+
+def test_bench_perception_says_its_rounds_and_times_a_session(capsys):
+    from perception.model import load_model
+    from studies.bench.perception import main as bench
+
+    clf = load_model()
+    mapped = {s for t in clf.transitions if t is not None for s in t["transitions"]}
+    if not mapped:
+        pytest.skip("the shipped model has no session maps")
+    figures = bench(["--repeats", "12", "--batches", "1", "--json"])
+    out = capsys.readouterr().out
+    assert figures["session"] in mapped
+    assert figures["batch1_session_latency_ms"] > 0
+    assert figures["batch1_calls_per_round"] == 2 and figures["rounds"] == 5
+    assert figures["batch1_latency_median_ms"] >= figures["batch1_latency_ms"]
+    assert f"predict, batch 1, session {figures['session']}:" in out
+    assert out.count("best of 5 rounds of 2 calls") == 2  # batch 1, with and without a session
+    assert "best of 5 rounds of 1 call," in out and "median" in out
