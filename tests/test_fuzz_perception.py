@@ -7,6 +7,7 @@ import re
 import numpy as np
 import pytest
 import torch
+from cli_run import run_cli as _run_cli
 
 from perception import data as D
 from perception.model import (
@@ -33,14 +34,6 @@ def _one_member_maps():
     one-member model: under the old rule it loaded and moved the answers in silence)."""
     doc = json.loads((default_model_dir() / TRANSITIONS_NAME).read_text())
     return json.dumps({"members": doc["members"][:1]}) + "\n"
-
-
-def _run_cli(argv, capsys):
-    from twin.cli import main
-
-    rc = main(argv)
-    out = capsys.readouterr()
-    return rc, out.out, out.err
 
 
 def test_a_stray_maps_file_in_a_model_trained_without_maps_is_refused(tmp_path):

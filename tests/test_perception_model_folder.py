@@ -8,6 +8,7 @@ import warnings
 import numpy as np
 import pytest
 import torch
+from cli_run import run_cli as _run_cli
 
 from perception import data as D
 from perception.evaluate import evaluate, format_report
@@ -24,14 +25,6 @@ SMALL = dict(channels=[8, 8], dilations=[1, 2], kernel_size=3, dropout=0.0, leng
 def _model(tmp_path, seed=0, name="m", **config):
     torch.manual_seed(seed)
     return save_tcn(Tcn(TcnConfig(**(SMALL | config))), tmp_path / name)
-
-
-def _run_cli(argv, capsys):
-    from twin.cli import main
-
-    rc = main(argv)
-    out = capsys.readouterr()
-    return rc, out.out, out.err
 
 
 def test_an_export_of_other_weights_is_not_taken_for_the_model(tmp_path):

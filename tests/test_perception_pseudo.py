@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from cli_run import run_cli as _run_cli
 from test_perception_train import _toy
 
 from perception import data as D
@@ -102,14 +103,6 @@ def test_cross_validation_runs_self_training_inside_each_fold(toy):
         assert 0 <= row["pseudo"]["kept"] <= row["pseudo"]["offered"]
         assert sum(row["pseudo"]["class_counts"]) == row["pseudo"]["kept"]
         assert 0 <= row["teacher_accuracy"] <= 1
-
-
-def _run_cli(argv, capsys):
-    from twin.cli import main
-
-    rc = main(argv)
-    out = capsys.readouterr()
-    return rc, out.out, out.err
 
 
 def test_cli_unlabeled_options(tmp_path, capsys):

@@ -5,6 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from cli_run import run_cli as _run_cli
 
 from perception import data as D
 from perception.evaluate import confusion_matrix, evaluate, macro_f1, per_class_accuracy
@@ -210,14 +211,6 @@ def test_perception_matrix_rows_normalised(tmp_path):
     write_matrix(bad, tmp_path / "bad.json")
     with pytest.raises(MatrixError, match="row for status -3 sums to 7"):
         load_matrix(tmp_path / "bad.json")
-
-
-def _run_cli(argv, capsys):
-    from twin.cli import main
-
-    rc = main(argv)
-    out = capsys.readouterr()
-    return rc, out.out, out.err
 
 
 def test_cli_train_evaluate_export(tmp_path, capsys):
