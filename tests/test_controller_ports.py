@@ -1,5 +1,7 @@
 """One port contract, two stations: the controller connects to either through the same ports."""
 
+import pytest
+
 from twin import ports
 from twin.ports import PUBLIC_PORTS, public_port_names
 from twin.scenario import LoadScenario
@@ -69,11 +71,15 @@ def test_controller_defaults_follow_the_station_it_drives():
     twin_m = MakeController(s).GetSubsystemByName("memory").policy.matrix
     real_m = MakeController(s, hardware=True).GetSubsystemByName("memory").policy.matrix
     assert not np.allclose(twin_m, real_m)  # the two models' p(z|s) differ
-    # A scenario naming a counts file keeps it, whatever the station.
+    # A scenario naming a counts file keeps it, whatever the station — the real model's export
+    # driving the twin model's memory is said (another network's errors).
+    from perception.selection import CountsModelMismatchWarning
+
     real_file = Path(model_dir_for(s, "real")) / "perception_matrix.json"
     named = LoadScenario(data=f"memory: {{counts_file: '{real_file}'}}")
-    np.testing.assert_allclose(
-        MakeController(named).GetSubsystemByName("memory").policy.matrix, real_m)
+    with pytest.warns(CountsModelMismatchWarning, match="exported from other weights"):
+        controller = MakeController(named)
+    np.testing.assert_allclose(controller.GetSubsystemByName("memory").policy.matrix, real_m)
 
 
 def test_controller_refuses_perception_and_regions_of_different_sizes():
