@@ -334,6 +334,9 @@ def load_counts_file(path, n: int = 3):
     probabilities disagree is refused.
     """
     p = Path(path)
+    if p.is_dir():
+        raise IsADirectoryError(f"counts file {p} is a folder (give a perception export JSON or "
+                                "a CSV of counts)")
     if not p.is_file():
         raise FileNotFoundError(f"counts file not found: {p}")
     try:
@@ -499,7 +502,10 @@ def matrix_from_file(path, alpha: float = 0.0, n: int = 3) -> np.ndarray:
 def matrix_from_config(memory_config, n: int) -> np.ndarray:
     """p(z|s) for a MemoryConfig: its counts_file, else the study's counts, smoothed by alpha."""
     if memory_config.counts_file:
-        return matrix_from_file(memory_config.counts_file, memory_config.alpha, n)
+        try:
+            return matrix_from_file(memory_config.counts_file, memory_config.alpha, n)
+        except (OSError, bf.FilterError) as e:  # (the scenario's field, not only the file)
+            raise type(e)(f"memory.counts_file: {e}") from None
     if n != 3:
         raise bf.FilterError(
             f"regions.n = {n} but the study's counts are 7x7: set memory.counts_file")

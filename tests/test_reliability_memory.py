@@ -266,3 +266,19 @@ def test_every_counts_file_the_project_writes_loads(tmp_path):
     line.write_text(json.dumps({"out": "x.json", "n_series": 385, "accuracy": 0.98,
                                 "probabilities": M.tolist()}))
     np.testing.assert_allclose(matrix_from_file(line), M)
+
+
+def test_a_scenario_counts_file_missing_or_a_folder_names_the_field(tmp_path):
+    """'counts file not found: PATH' named neither the scenario field nor, for a folder, what
+    was wrong."""
+    from reliability.memory import matrix_from_config
+    from twin.scenario import LoadScenario
+
+    missing = LoadScenario(data=f"memory: {{counts_file: '{tmp_path / 'nope.json'}'}}")
+    with pytest.raises(FileNotFoundError, match=r"memory\.counts_file: counts file not found"):
+        matrix_from_config(missing.memory, 3)
+    (tmp_path / "d.json").mkdir()
+    folder = LoadScenario(data=f"memory: {{counts_file: '{tmp_path / 'd.json'}'}}")
+    with pytest.raises(IsADirectoryError, match=r"memory\.counts_file: counts file .*d\.json "
+                                                r"is a folder"):
+        matrix_from_config(folder.memory, 3)
