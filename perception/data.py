@@ -145,6 +145,13 @@ class Dataset:
         return np.bincount(self.labels + self.n, minlength=2 * self.n + 1)
 
 
+def undecodable_line(e: UnicodeDecodeError) -> int:
+    """The line (1-based; ends \\r\\n, \\r or \\n, as `_read_lines` splits) holding the byte a
+    UTF-8 decode refused: a CR-only file's bad byte on line 5 is not line 1."""
+    head = e.object[: e.start].replace(b"\r\n", b"\n")  # e.start counts after a BOM
+    return head.count(b"\n") + head.count(b"\r") + 1
+
+
 def _read_lines(path: Path) -> list[str]:
     try:
         raw = path.read_bytes()
@@ -155,10 +162,7 @@ def _read_lines(path: Path) -> list[str]:
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as e:
-        # the same line ends as below: a CR-only file's bad byte on line 5 is not line 1
-        head = e.object[: e.start].replace(b"\r\n", b"\n")  # e.start counts after a BOM
-        line = head.count(b"\n") + head.count(b"\r") + 1
-        raise DataError(f"{path}:{line}: not UTF-8 text") from None
+        raise DataError(f"{path}:{undecodable_line(e)}: not UTF-8 text") from None
     # Lines end at \r\n, \r or \n (and a last one may have none); str.splitlines would also
     # break at a form feed or U+2028, and every line number after it would be off by one.
     lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")

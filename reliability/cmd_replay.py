@@ -27,6 +27,7 @@ import math
 import sys
 
 from reliability.cmd_analyze import Settings, add_policy_arguments
+from reliability.filter import short_repr
 from reliability.records import UNKNOWN_STATUS
 from twin.cli_common import CliError, add_json_argument, emit_json, out_file_type
 
@@ -44,22 +45,16 @@ def add_arguments(parser):
     add_json_argument(parser)
 
 
-def _shown(value) -> str:
-    """repr of a log value, cut short (a JSON integer of 400 digits would fill the screen)."""
-    text = repr(value)
-    return text if len(text) <= 40 else f"{text[:20]}... ({len(text)} characters)"
-
-
 def _int(value, path, lineno, column):
     if isinstance(value, bool):  # JSON true/false is not a number here
         raise CliError(f"{path}: line {lineno}: {column} = {value!r} is not an integer")
     try:
         f = float(value)
     except (TypeError, ValueError):
-        raise CliError(f"{path}: line {lineno}: {column} = {_shown(value)} is not a "
+        raise CliError(f"{path}: line {lineno}: {column} = {short_repr(value)} is not a "
                        "number") from None
     except OverflowError:  # a JSON integer beyond float64 (10**400)
-        raise CliError(f"{path}: line {lineno}: {column} = {_shown(value)} is out of "
+        raise CliError(f"{path}: line {lineno}: {column} = {short_repr(value)} is out of "
                        "range") from None
     if not (math.isfinite(f) and f == round(f)):
         raise CliError(f"{path}: line {lineno}: {column} = {value!r} is not an integer")
@@ -86,8 +81,10 @@ def read_log_text(path) -> str:
     try:
         return raw.decode("utf-8-sig")
     except UnicodeDecodeError as e:
-        line = raw[: e.start].count(b"\n") + 1
-        raise CliError(f"{path}: line {line}: not UTF-8 text (not a log?)") from None
+        from perception.data import undecodable_line
+
+        raise CliError(f"{path}: line {undecodable_line(e)}: not UTF-8 text (not a log?)") \
+            from None
 
 
 def is_jsonl(text: str) -> bool:
@@ -154,8 +151,8 @@ def _recorded(values: dict, path, lineno) -> dict:
             try:
                 out[key] = float(value)
             except (TypeError, ValueError, OverflowError):  # Overflow: a JSON int of 400 digits
-                raise CliError(f"{path}: line {lineno}: reliability = {_shown(value)} is not a "
-                               "number in range") from None
+                raise CliError(f"{path}: line {lineno}: reliability = {short_repr(value)} is "
+                               "not a number in range") from None
         elif key in ("stop", "zero_mass") and isinstance(value, bool):
             out[key] = value
         else:
@@ -318,8 +315,8 @@ def _check_start(obj, path, lineno):
     for key in START_TEXT_FIELDS:
         value = obj.get(key)
         if value is not None and not isinstance(value, str):
-            raise CliError(f"{path}: line {lineno}: start event's {key} = {_shown(value)} is "
-                           "not a string")
+            raise CliError(f"{path}: line {lineno}: start event's {key} = "
+                           f"{short_repr(value)} is not a string")
 
 
 def _say_episode_ends(summary, starts, order):

@@ -41,6 +41,13 @@ class FilterError(ValueError):
     """A bad matrix, belief, perception or action; the message names the value."""
 
 
+def short_repr(value) -> str:
+    """repr of a value read from a file, cut short for a message (a JSON integer of 400 digits
+    would fill the screen)."""
+    text = repr(value)
+    return text if len(text) <= 40 else f"{text[:20]}... ({len(text)} characters)"
+
+
 def n_of(size: int) -> int:
     """n from the number of statuses 2n+1."""
     if size < 3 or size % 2 != 1:

@@ -381,10 +381,9 @@ def load_counts_file(path, n: int = 3):
         # and inf fail the comparison.)
         if isinstance(smoothing, bool) or not isinstance(smoothing, (int, float)) or \
                 not 0 <= smoothing <= MAX_COUNT:
-            shown = repr(smoothing)
-            shown = shown if len(shown) <= 40 else f"{shown[:20]}... ({len(shown)} characters)"
-            raise bf.FilterError(f"{p}: 'smoothing' = {shown} must be a number in "
-                                 f"[0, {MAX_COUNT:.0e}] (pseudo-counts added to every count)")
+            raise bf.FilterError(f"{p}: 'smoothing' = {bf.short_repr(smoothing)} must be a "
+                                 f"number in [0, {MAX_COUNT:.0e}] (pseudo-counts added to every "
+                                 "count)")
         probs = data.get("probabilities")
         # "confusion" is `perception evaluate`'s name for the same counts (rows = true status).
         for key in ("counts", "confusion"):

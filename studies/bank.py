@@ -48,17 +48,13 @@ def _read_meta(folder: Path):
         return None
     import io
 
-    from perception.data import parse_number
+    from perception.data import parse_number, undecodable_line
 
     raw = path.read_bytes()
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as e:
-        # line numbers as the lines below count them (ends \r\n, \r or \n); e.start counts
-        # after a BOM
-        head = e.object[: e.start].replace(b"\r\n", b"\n")
-        line = head.count(b"\n") + head.count(b"\r") + 1
-        raise BankError(f"{path}:{line}: not UTF-8 text ({e.reason})") from None
+        raise BankError(f"{path}:{undecodable_line(e)}: not UTF-8 text ({e.reason})") from None
     # newline="": the lines as open(newline="") gave them (ends kept; csv reads each line)
     lines = io.StringIO(text, newline="").readlines()
     # Comment (`#`) and blank lines are skipped; errors still name the file's own line numbers.

@@ -42,6 +42,8 @@ def _upto(series):
 # Per-iteration proportions from fewer strokes than this are drawn hollow: a late iteration
 # reached by one stuck trial swings between 0 and 1 and must not read as a trend.
 FEW_STROKES = 10
+# One colour per variant in the false-stop figures.
+VARIANT_COLORS = {"with_memory": "tab:blue", "without_memory": "tab:orange"}
 
 
 def _mark_few(ax, it, y, counts):
@@ -176,10 +178,9 @@ def draw_false_stop_vs_offset(ax, by_offset, analysis_steps, region_edges):
     band; bins without trials are gaps, not a [0, 1] band. A study from one fixed offset (one
     bin of zero width, and analysis steps with lo == hi) is a point with its error bar and a
     marker for the analysis."""
-    colors = {"with_memory": "tab:blue", "without_memory": "tab:orange"}
     single = []  # the x of zero-width bins (a fixed-offset study), for the x limits
     for v, b in by_offset.items():
-        c = colors.get(v)
+        c = VARIANT_COLORS.get(v)
         label = f"measured, {LABELS.get(v, v)}"
         edges = np.asarray(b["edges"], dtype=float)
         n = np.asarray(b["n"])
@@ -238,11 +239,10 @@ def draw_false_stop_within_region(ax, part, within, analysis_mean=None):
     """One panel of `false_stop_within_region` on `ax`: `part` is "outside_M" or "M". Bins
     without trials are left out (a gap, not a [0, 1] band); a lone bin is a point with its
     error bar."""
-    colors = {"with_memory": "tab:blue", "without_memory": "tab:orange"}
     drawn = False
     for v, w in within.items():
         b = w[part]
-        c = colors.get(v)
+        c = VARIANT_COLORS.get(v)
         x = np.asarray(b["centres"], dtype=float)
         rate, lo, hi = (np.asarray(b[key], dtype=float) for key in ("rate", "lo", "hi"))
         runs = _runs(np.asarray(b["n"]) > 0)

@@ -443,7 +443,7 @@ class SerialTactileSensor(LeafSystem):
             raw, have = tuple(values.tolist()), True
             if not s.recording:
                 resting.append(values)
-            if s.recording:
+            else:
                 if zero_pending:
                     zero, zero_pending = raw, False
                 zeroed = values - np.asarray(zero)

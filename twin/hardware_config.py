@@ -26,6 +26,8 @@ EMULATOR_BACKENDS = ("replay", "twin")
 # and still leaves the loop most of its time for the arm's requests; 1e8 Hz kept it writing
 # samples for seconds between two looks at its sockets and signals.
 MAX_EMULATOR_SAMPLE_RATE = 10_000.0
+
+
 def is_json_number(v) -> bool:
     """A JSON number of the arm protocol (both ends: the driver and the emulator): an int or a
     float, not a bool, which Python counts as an int (NaN/inf pass: callers that need a finite

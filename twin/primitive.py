@@ -122,11 +122,16 @@ def plan_cycle(scenario, kin, q_start, x_start_mm: float, lateral_move_mm: float
     return {"times": np.array(times), "q": np.array(qs), "pose": pose6}
 
 
-def hold_plan(q, x_mm: float, z: float):
-    """A plan that holds q (all knots equal, all times 0)."""
-    pose = np.tile([1e-3 * x_mm, 0.0, z, 0.0, 0.0, 0.0], (PLAN_KNOTS, 1))
+def held_plan(q, pose):
+    """A plan that holds q (all knots equal, all times 0) with the tool pose `pose` (6)."""
     return {"times": np.zeros(PLAN_KNOTS), "q": np.tile(np.asarray(q, dtype=float),
-                                                        (PLAN_KNOTS, 1)), "pose": pose}
+                                                        (PLAN_KNOTS, 1)),
+            "pose": np.tile(np.asarray(pose, dtype=float), (PLAN_KNOTS, 1))}
+
+
+def hold_plan(q, x_mm: float, z: float):
+    """A plan that holds q with the tool at lateral x_mm, height z, axes parallel to world."""
+    return held_plan(q, [1e-3 * x_mm, 0.0, z, 0.0, 0.0, 0.0])
 
 
 def pack_plan(plan) -> np.ndarray:
@@ -302,12 +307,11 @@ class InsertionPrimitive(LeafSystem):
         miss = float(np.linalg.norm(measured[:3] - pose[:3]))
         if not miss > self._tolerance:  # (NaN is the monitor's to report: it fails the run)
             return False
-        q_ref = np.asarray(self.reference_input.Eval(context)[:len(v)], dtype=float)
+        q_ref = self.reference_input.Eval(context)[:len(v)]
         x[_COMPLETED] = x[_ACCEPTED]
         x[_ERROR] = ErrorCode.MOTION_TIMEOUT
         x[_T_ACCEPT] = context.get_time()
-        x[_HEADER:] = pack_plan({"times": np.zeros(PLAN_KNOTS), "q": np.tile(q_ref, (PLAN_KNOTS, 1)),
-                                 "pose": np.tile(pose, (PLAN_KNOTS, 1))})
+        x[_HEADER:] = pack_plan(held_plan(q_ref, pose))
         v[:] = 0.0
         return True
 

@@ -93,8 +93,8 @@ class ContactSurrogateConfig:
 # (10 strokes per region; the chip kept on the pad), rounded to 4 digits. Two ended on their
 # bounds, so the fit wanted more than the model allows: y0 at -1.0 mm (of ±1 mm, in a 16.4 mm
 # period) and the chip's pad-x at 4.993 mm, 7 µm inside the pad's 5 mm half-height. Before
-# it, the sensor was fitted through the contact surrogate, and on the physics station it read the lateral (y)
-# channel mirrored and 4-17x too large (energy distance to the recordings 227-314 per blocked
+# it, the sensor was fitted through the contact surrogate, and on the physics station it read
+# the lateral (y) channel mirrored and 4-17x too large (energy distance to the recordings 227-314 per blocked
 # region, against 3-12 now: README, "How close the twin is to the recordings"). ContactSurrogateConfig holds
 # the surrogate refitted with that sensor and stroke kept (`calibrate fit --fix-sensor`), so
 # both engines read through one sensor. The stroke (approach_height, insert_depth,

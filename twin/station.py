@@ -459,18 +459,21 @@ def _make_monitor_class():
             rate = bushing_deformation_rate(X_WA, X_WC, V_WA, V_WC)
             output.SetFromVector(bushing_wrench_on_pad(d, rate, self._scenario.pad))
 
-        def _CalcTip(self, context, output):
-            edge = self.poses_input.Eval(context)[self._idx["tip"]].multiply(
+        def _tip_corners(self, context):
+            """World positions (3, 4) of the tip's bottom-edge corners, the part the slot
+            meets (the tip link's frame sits tip_length above them)."""
+            return self.poses_input.Eval(context)[self._idx["tip"]].multiply(
                 self._idx["tip_edge"][:, self._idx["corner_columns"]])
+
+        def _CalcTip(self, context, output):
+            edge = self._tip_corners(context)
             output.SetFromVector([edge[0].mean(), edge[2].max()])
 
         def _tip_centre_x_mm(self, context) -> float:
-            """World x (mm) of the centre of the tip's bottom edge, the part the slot meets:
-            the tip link's frame sits at its top, tip_length above, so a roll of the cable or
-            the pad's yaw in a blocked stroke (~0.02 rad) would move that point ~50 µm."""
-            corners = self.poses_input.Eval(context)[self._idx["tip"]].multiply(
-                self._idx["tip_edge"][:, self._idx["corner_columns"]])
-            return 1e3 * float(corners[0].mean())
+            """World x (mm) of the centre of the tip's bottom edge: not the tip link's frame,
+            which a roll of the cable or the pad's yaw in a blocked stroke (~0.02 rad) moves
+            ~50 µm from it."""
+            return 1e3 * float(self._tip_corners(context)[0].mean())
 
         def _CalcOffset(self, context, output):
             output.SetFromVector([self._tip_centre_x_mm(context)])

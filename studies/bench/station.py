@@ -16,7 +16,7 @@ Prints figures; asserts nothing.
 import argparse
 import time
 
-from twin.cli_common import positive_int
+from twin.cli_common import add_scenario_arguments, positive_int
 
 
 def _one(scenario, offset_mm):
@@ -50,10 +50,7 @@ def main(argv) -> dict:
     parser = argparse.ArgumentParser(prog="ffc-twin bench station")
     parser.add_argument("--repeats", type=positive_int, default=2)
     parser.add_argument("--step", type=float, default=None, help="plant time step (s)")
-    parser.add_argument("--scenario", default=None,
-                        help="scenario YAML file (default: the packaged default.yaml)")
-    parser.add_argument("--scenario-name", default=None,
-                        help="top-level scenario of that file (default: Default)")
+    add_scenario_arguments(parser)
     args = parser.parse_args(argv)
     from twin.scenario import LoadScenario, default_scenario_file
 
