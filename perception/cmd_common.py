@@ -18,8 +18,11 @@ def add_model_data_arguments(parser, data_required: bool = True):
                              "trained on), matched by content via the model's split.json")
 
 
-def load_model_and_data(args, scenario):
-    """(classifier, dataset, model_dir) for --model/--data/--split; user errors -> CliError."""
+def load_model_and_data(args, scenario, deduplicate: bool = True):
+    """(classifier, dataset, model_dir) for --model/--data/--split; user errors -> CliError.
+
+    `deduplicate`: identical series kept once (perception.data.load_folders); evaluation
+    passes False unless asked, so that every listed file is scored."""
     import json
 
     from perception import data as D
@@ -32,7 +35,7 @@ def load_model_and_data(args, scenario):
     except ModelError as e:
         raise CliError(str(e)) from None
     try:
-        ds = D.load_folders(args.data, clf.config.length, n=clf.n)
+        ds = D.load_folders(args.data, clf.config.length, n=clf.n, deduplicate=deduplicate)
     except D.DataError as e:
         raise CliError(str(e)) from None
     if args.split != "all":
@@ -61,10 +64,13 @@ def load_model_and_data(args, scenario):
     if (new := unknown_sessions(clf, ds)):
         anchors = sorted({t["anchor"] for t in clf.transitions if t is not None})
         print("note: recording session(s) "
-              + ", ".join(f"{name} ({count} series)" for name, count in new.items())
+              + ", ".join(f"{name or '(no name)'} ({count} series)"
+                        for name, count in new.items())
               + f" not trained on: read on the scale of {', '.join(anchors)}; a new session "
               "reads far lower than the sessions the model knows (its model card, "
-              "leave-one-session-out)", file=sys.stderr)
+              "leave-one-session-out). The session is the YYMMDD of a `YYMMDD-N.txt` file "
+              "name, else the folder's name: recordings of a known session keep its maps only "
+              "under their published names", file=sys.stderr)
     return clf, ds, model_dir
 
 

@@ -3,7 +3,13 @@
 The last stdout line (with --json) is `{"n", "accuracy", "confusion" (rows = true status -n..n,
 columns = predicted), "repaired_nan", ..., "in_training_split" (how many of the series the model
 trained on, by content hash: a figure over them is not a held-out one), "sessions_not_trained_on"
-({session: series} read on the anchor's scale)}`.
+({session: series} read on the anchor's scale)}`. "by_session" gives each recording session's n,
+accuracy, the labels it was read in ("own" map, the "anchor"'s scale, or a model's "single
+scale") and whether its name came from the "file name" (`YYMMDD-N.txt`) or the "folder".
+Every file the index lists is scored ("identical_files" counts repeats of another file's
+values, "identical_label_conflicts" lists `[file, label, earlier file, its label]` for repeats
+labelled otherwise); `--deduplicate` (and `--split`, a selection by content) counts them once
+("duplicates_dropped").
 """
 
 from twin.cli_common import add_json_argument, add_scenario_arguments, out_file_type
@@ -30,6 +36,10 @@ def add_arguments(parser):
     add_model_data_arguments(parser)
     parser.add_argument("--heatmap", metavar="PNG", default=None, type=heatmap_type,
                         help="also write a confusion heat map to this PNG file")
+    parser.add_argument("--deduplicate", action="store_true",
+                        help="count series with identical values once (default: every file the "
+                             "index lists is scored, and repeats are reported; with --split, "
+                             "which selects by content, always once)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     add_scenario_arguments(parser)
     add_json_argument(parser)
@@ -53,7 +63,10 @@ def run(args) -> int:
         raise CliError(f"--threads must be >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)
     scenario = load_scenario_from_args(args)
-    clf, ds, model_dir = load_model_and_data(args, scenario)
+    # --split picks the model's own split by content hash (split.json): content-level, like the
+    # training that made it, so a series two folders share counts once there.
+    clf, ds, model_dir = load_model_and_data(
+        args, scenario, deduplicate=args.deduplicate or args.split != "all")
     t0 = time.perf_counter()
     result = evaluate(clf, ds)
     seconds = time.perf_counter() - t0
@@ -76,6 +89,9 @@ def run(args) -> int:
                    "per_class_accuracy": result["per_class_accuracy"],
                    "macro_f1": result["macro_f1"], "padded": result["padded"],
                    "duplicates_dropped": result["duplicates_dropped"],
+                   "identical_files": result["identical_files"],
+                   "identical_label_conflicts": result["identical_label_conflicts"],
+                   "by_session": result["by_session"],
                    "misclassified": result["misclassified"], "model": str(model_dir),
                    "split": args.split, "in_training_split": training_overlap(model_dir, ds.hashes),
                    "sessions_not_trained_on": unknown_sessions(clf, ds)})

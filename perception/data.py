@@ -13,7 +13,9 @@ Policy (what the loaders accept, repair or reject):
   at either end) and counted; one warning per file names the file and the lines repaired. A series
   with more than ``max_bad_fraction`` (10 %) bad samples raises :class:`DataError` naming the
   file and the first bad line.
-- A line without exactly 3 columns, a token that is not a number, a series shorter than
+- A line of only ``NaN`` tokens but fewer than 3 (``NaN NaN``: a dropped reading) is a bad
+  sample like ``NaN NaN NaN``, repaired and counted as above.
+- Any other line without exactly 3 columns, a token that is not a number, a series shorter than
   ``min_length`` samples, a missing or unreadable file, a missing ``index.txt``, a duplicate file
   name in the index and a label that is not an integer in ``-n..n`` raise :class:`DataError`
   naming the file and the line.
@@ -179,6 +181,9 @@ _NUMBER = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?"
                      r"|[+-]?(?:nan|inf|infinity)", re.IGNORECASE)
 
 
+_NAN_TOKEN = re.compile(r"[+-]?nan", re.IGNORECASE)
+
+
 def parse_number(token: str) -> float:
     """float(token) for a plain decimal number (or NaN/inf); ValueError otherwise."""
     if not _NUMBER.fullmatch(token):
@@ -257,6 +262,14 @@ def read_series_file(path, *, max_bad_fraction: float = MAX_BAD_FRACTION,
         if not tokens:
             continue
         if len(tokens) != 3:
+            if len(tokens) < 3 and all(_NAN_TOKEN.fullmatch(tok) for tok in tokens):
+                # A dropped reading written with fewer NaN tokens (the published README calls
+                # its glitch a `NaN NaN` sample; the published line itself has three tokens):
+                # no value survives, so it is a bad sample, repaired and counted like
+                # `NaN NaN NaN` rather than ending a whole evaluation on a column count.
+                rows.append([math.nan] * 3)
+                linenos.append(lineno)
+                continue
             raise DataError(f"{path}:{lineno}: expected 3 columns `x y z`, got {len(tokens)}: "
                             f"{line.strip()!r}")
         rows.append([_parse_value(tok, path, lineno) for tok in tokens])
@@ -423,8 +436,8 @@ def load_folders(paths, length: int = DEFAULT_LENGTH, *, n: int = DEFAULT_N,
             first = by_hash.get(item.digest)
             if first is not None and deduplicate:
                 if first.label != item.label:
-                    raise DataError(f"{item.sf.path}: identical to {first.sf.path} but labelled "
-                                    f"{item.label} there {first.label}")
+                    raise DataError(f"{item.sf.path}: labelled {item.label}, but its values "
+                                    f"are identical to {first.sf.path}, labelled {first.label}")
                 duplicates.append([item.sf.path, first.sf.path])
                 continue
             by_hash.setdefault(item.digest, item)
@@ -596,7 +609,14 @@ def session_of(path) -> str:
     ``240623``), otherwise the name of the folder holding the file."""
     p = Path(path)
     m = _SESSION_NAME.match(p.stem)
-    return m.group(1) if m else p.parent.name
+    # abspath: a file given as `x.txt` or `../x.txt` is named for the folder it is in, never
+    # "" or ".." (`..` folded, symlinks kept: the name the user sees)
+    return m.group(1) if m else Path(os.path.abspath(p)).parent.name
+
+
+def session_named_by(path) -> str:
+    """How :func:`session_of` named `path`'s session: "file name" or "folder"."""
+    return "file name" if _SESSION_NAME.match(Path(path).stem) else "folder"
 
 
 def recording_number(path) -> int | None:

@@ -57,7 +57,7 @@ def evaluate(classifier, dataset) -> dict:
     if dataset.n != n:
         raise ValueError(f"data labels are -{dataset.n}..{dataset.n} but the model has "
                          f"statuses -{n}..{n}")
-    from perception.data import DataError
+    from perception.data import DataError, session_named_by
     from perception.model import OutputNotFinite
 
     session_list = dataset.sessions()
@@ -72,11 +72,32 @@ def evaluate(classifier, dataset) -> dict:
     acc = float(np.trace(conf) / max(1, conf.sum()))
     # Accuracy per recording session (perception.data.session_of): a model is much better on
     # sessions it trained on than on a new one (default model card), so a low session stands out.
+    # "map": which labels a session was read in (its own map, the anchor's scale for a session
+    # the model never trained on, or the one scale of a model without session maps); "named_by":
+    # a published `YYMMDD-N.txt` name or, for any other name, the folder (data.session_of).
     sessions = np.array(session_list)
     ok = z == dataset.labels
-    by_session = {str(name): {"n": int((sessions == name).sum()),
-                              "accuracy": float(ok[sessions == name].mean())}
-                  for name in sorted(set(sessions.tolist()))}
+    known = classifier.known_sessions() if hasattr(classifier, "known_sessions") else set()
+    by_session = {}
+    for name in sorted(set(sessions.tolist())):
+        members = np.flatnonzero(sessions == name)
+        by_session[str(name)] = {
+            "n": int(members.size), "accuracy": float(ok[members].mean()),
+            "map": ("own" if name in known else "anchor") if known else "single scale",
+            "named_by": sorted({session_named_by(dataset.files[i]) for i in members})}
+    # Files whose values repeat an earlier listed file's: each is scored (a measurer's n is the
+    # index's line count); identical values under two labels cannot both be read right.
+    first_of: dict = {}
+    identical, conflicts = 0, []
+    for i, digest in enumerate(dataset.hashes or []):
+        if digest in first_of:
+            identical += 1
+            j = first_of[digest]
+            if dataset.labels[i] != dataset.labels[j]:
+                conflicts.append([dataset.files[i], int(dataset.labels[i]), dataset.files[j],
+                                  int(dataset.labels[j])])
+        else:
+            first_of[digest] = i
     return {
         "n": int(len(dataset)),
         "accuracy": acc,
@@ -88,6 +109,8 @@ def evaluate(classifier, dataset) -> dict:
         "macro_f1": macro_f1(conf),
         "padded": int(np.sum(dataset.padded)),
         "duplicates_dropped": len(dataset.duplicates),
+        "identical_files": identical,
+        "identical_label_conflicts": conflicts,
         "by_session": by_session,
         "misclassified": [{"file": dataset.files[i], "true": int(dataset.labels[i]),
                            "predicted": int(z[i]), "p": float(probs[i].max())} for i in wrong],
@@ -106,6 +129,12 @@ def format_report(result: dict, title: str = "") -> str:
     if result.get("duplicates_dropped"):
         lines.append(f"identical series kept once: {result['duplicates_dropped']} duplicate "
                      "file(s) not counted (same values as another listed file)")
+    if result.get("identical_files"):
+        lines.append(f"identical series: {result['identical_files']} file(s) repeat the values "
+                     "of another listed file, each scored (--deduplicate counts them once)")
+    for f, lab, g, other in result.get("identical_label_conflicts", [])[:5]:
+        lines.append(f"  identical values, two labels: {f} ({lab:+d}) and {g} ({other:+d}): "
+                     "one of them is necessarily misread")
     lines.append("confusion (rows = true, columns = predicted):")
     lines.append("      " + "".join(f"{s:>6}" for s in names) + "   recall")
     for name, row, acc in zip(names, result["confusion"], result["per_class_accuracy"],
@@ -113,9 +142,17 @@ def format_report(result: dict, title: str = "") -> str:
         acc_text = "    -" if acc is None else f"{100 * acc:7.2f} %"
         lines.append(f"{name:>6}" + "".join(f"{v:>6}" for v in row) + "  " + acc_text)
     sessions = result.get("by_session", {})
-    if len(sessions) > 1:
-        lines.append("per recording session: " + ", ".join(
-            f"{name} {100 * c['accuracy']:.1f} % ({c['n']})" for name, c in sessions.items()))
+    if sessions:
+        def label(c):
+            where = "" if c.get("named_by", ["file name"]) == ["file name"] else ", by folder"
+            return f"{c.get('map', 'single scale')}{where}"
+        lines.append("per recording session (series, labels read in): " + ", ".join(
+            f"{name or '(no name)'} {100 * c['accuracy']:.1f} % ({c['n']}, {label(c)})"
+            for name, c in sessions.items()))
+        if any(c.get("map") == "anchor" for c in sessions.values()):
+            lines.append("  anchor = a session the model has no map for, read on its anchor "
+                         "session's scale; the session is the YYMMDD of a `YYMMDD-N.txt` file "
+                         "name, else the folder's name")
     for m in result["misclassified"][:20]:
         lines.append(f"  wrong: {m['file']} true {m['true']:+d} predicted {m['predicted']:+d} "
                      f"(p={m['p']:.2f})")

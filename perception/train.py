@@ -656,10 +656,14 @@ def write_card(path: Path, card: str) -> None:
 
 
 def _portable(path) -> str:
-    """A file path relative to the working directory when below it (no home paths in cards)."""
+    """A file path relative to the working directory when below it or a sibling of it, as the
+    published data are (`../shared/...`: no home paths in cards), else as given (`/tmp/x`, not
+    `../../tmp/x`)."""
     import os
 
     try:
-        return os.path.relpath(path)
+        rel = os.path.relpath(path)
     except ValueError:
         return str(path)
+    # at most one level up: further up, the absolute path says more than a chain of `..`
+    return rel if not rel.startswith(os.path.join(os.pardir, os.pardir)) else str(path)

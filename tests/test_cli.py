@@ -118,6 +118,57 @@ def test_evaluate_notes_sessions_the_model_never_trained_on(tmp_path, capsys):
     assert res["in_training_split"] == 0 and "training split" not in err
 
 
+def test_evaluate_scores_every_listed_file_and_names_each_sessions_map(tmp_path, capsys):
+    """A measurer's n is the index's line count: a file repeating another's values is scored
+    (and reported), `--deduplicate` counts it once; each session says which labels it was read
+    in and whether a file name or the folder named it (a folder named for a training session
+    puts its series on that session's map)."""
+    from perception import data as D
+
+    rng = np.random.default_rng(2)
+    series = [rng.normal(size=(68, 3)) for _ in range(3)]
+    names = ["240799-1.txt", "240623-9001.txt", "other.txt", "copy.txt"]
+    folder = D.write_folder(tmp_path / "240624", series + [series[0]], [0, 1, 2, -1],
+                            names=names)
+    assert main(["perception", "evaluate", "--data", str(folder), "--json"]) == 0
+    out, err = capsys.readouterr()
+    res = json.loads(out.strip().splitlines()[-1])
+    assert res["n"] == 4 and sum(map(sum, res["confusion"])) == 4
+    assert res["identical_files"] == 1 and res["duplicates_dropped"] == 0
+    assert "identical series: 1 file(s) repeat the values of another listed file" in out
+    assert "identical values, two labels: " in out and "copy.txt (-1)" in out
+    ((f, lab, g, other),) = res["identical_label_conflicts"]
+    assert (f.endswith("copy.txt"), lab, g.endswith("240799-1.txt"), other) == (True, -1, True, 0)
+    by = res["by_session"]
+    assert {k: (v["n"], v["map"], v["named_by"]) for k, v in by.items()} == {
+        "240623": (1, "own", ["file name"]), "240624": (2, "own", ["folder"]),
+        "240799": (1, "anchor", ["file name"])}
+    assert "240624 " in out and "(2, own, by folder)" in out and "(1, anchor)" in out
+    assert res["sessions_not_trained_on"] == {"240799": 1}
+    assert "else the folder's name" in err
+    assert main(["perception", "evaluate", "--data", str(folder), "--json",
+                 "--deduplicate"]) == 2
+    assert "copy.txt: labelled -1, but its values are identical to" in capsys.readouterr().err
+    D.write_folder(tmp_path / "same", series + [series[0]], [0, 1, 2, 0], names=names)
+    assert main(["perception", "evaluate", "--data", str(tmp_path / "same"), "--json",
+                 "--deduplicate"]) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["n"] == 3 and res["duplicates_dropped"] == 1 and res["identical_files"] == 0
+
+
+def test_a_file_in_the_working_folder_is_named_for_that_folder(tmp_path, monkeypatch):
+    from perception import data as D
+
+    monkeypatch.chdir(tmp_path)
+    assert D.session_of("x.txt") == tmp_path.name and D.session_named_by("x.txt") == "folder"
+    assert D.session_of("240623-5.txt") == "240623"
+    (tmp_path / "sub").mkdir()
+    monkeypatch.chdir(tmp_path / "sub")
+    assert D.session_of("../x.txt") == tmp_path.name
+    assert D.session_of("a/../x.txt") == "sub"
+    assert D.session_named_by("sub/240623-5.txt") == "file name"
+
+
 def _documented_commands():
     """Every `ffc-twin ...` command in the project's fenced code blocks and scenario comments,
     as (where, words): the examples a user copies must parse."""

@@ -152,6 +152,26 @@ def test_wrong_column_count_names_file_and_line(tmp_path):
         D.load_folder(folder)
 
 
+@pytest.mark.parametrize("glitch", ["NaN NaN", "nan", "NaN\tNaN"])
+def test_a_short_all_nan_line_is_a_dropped_sample_repaired(tmp_path, glitch):
+    """A dropped reading written with fewer NaN tokens (the published README calls its glitch
+    a `NaN NaN` sample): no value survives, so it is repaired like `NaN NaN NaN`, while a
+    short line with a number stays an error."""
+    lines = _series_text(_rows(70)).splitlines()
+    lines[9] = glitch
+    folder = _folder(tmp_path, {"g.txt": "\r\n".join(lines)}, ["g.txt 1"])
+    with pytest.warns(D.RepairWarning, match=r"g\.txt: repaired 1 NaN/inf sample\(s\) by "
+                                             r"interpolation \(lines 10\)"):
+        ds = D.load_folder(folder)
+    assert ds.repaired_nan == 1 and np.isfinite(ds.series).all()
+    rows = np.array(_rows(70), dtype=float)
+    np.testing.assert_allclose(ds.series[0, 9], (rows[8] + rows[10]) / 2, rtol=1e-6)
+    lines[9] = "NaN 1.0"
+    folder = _folder(tmp_path, {"g.txt": "\n".join(lines)}, ["g.txt 1"], name="mixed")
+    with pytest.raises(D.DataError, match=r"g\.txt:10: expected 3 columns `x y z`, got 2"):
+        D.load_folder(folder)
+
+
 @pytest.mark.parametrize("end, bom", [(b"\n", b""), (b"\r\n", b""), (b"\r", b""),
                                       (b"\n", b"\xef\xbb\xbf")])
 def test_a_byte_that_is_not_utf8_names_its_line_whatever_the_line_ends(tmp_path, end, bom):
@@ -233,7 +253,8 @@ def test_duplicates_across_folders_kept_once(tmp_path):
     # A subset reports only the copies of series it holds (a.txt's, not b.txt/y.txt's).
     assert ds.subset([0]).duplicates == ds.duplicates and ds.subset([1, 2]).duplicates == []
     f3 = _folder(tmp_path, {"z.txt": same}, ["z.txt -1"], name="three")
-    with pytest.raises(D.DataError, match=r"z\.txt: identical to .*a\.txt but labelled -1"):
+    with pytest.raises(D.DataError, match=r"z\.txt: labelled -1, but its values are identical to "
+                                          r".*a\.txt, labelled 1$"):
         D.load_folders([f1, f3])
 
 

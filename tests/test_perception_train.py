@@ -368,9 +368,11 @@ def test_evaluate_reports_accuracy_per_recording_session():
     ds = _dataset(x, labels)
     ds.files = [f"d/24060{1 if i < 3 else 2}-{i}.txt" for i in range(7)]
     res = evaluate(Fixed(), ds)
-    assert res["by_session"] == {"240601": {"n": 3, "accuracy": 1.0},
-                                 "240602": {"n": 4, "accuracy": 0.25}}
-    assert "per recording session: 240601 100.0 % (3), 240602 25.0 % (4)" in format_report(res)
+    assert res["by_session"] == {
+        "240601": {"n": 3, "accuracy": 1.0, "map": "single scale", "named_by": ["file name"]},
+        "240602": {"n": 4, "accuracy": 0.25, "map": "single scale", "named_by": ["file name"]}}
+    assert ("per recording session (series, labels read in): 240601 100.0 % (3, single scale), "
+            "240602 25.0 % (4, single scale)") in format_report(res)
 
 
 def test_a_twin_dataset_in_the_data_slot_is_refused_and_unstamped_synthetic_is_warned(
@@ -391,3 +393,16 @@ def test_a_twin_dataset_in_the_data_slot_is_refused_and_unstamped_synthetic_is_w
     rc, _, err = _run_cli(base + ["--synthetic", str(plain)], capsys)
     assert rc == 0, err
     assert f"--synthetic {plain} has no offsets.csv from `ffc-twin dataset generate`" in err
+
+
+def test_card_paths_stay_readable(tmp_path, monkeypatch):
+    """Cards name data below or beside the working folder relatively (`../shared/...`, as the
+    shipped card does) and anything further away as given (`/tmp/x`, never `../../tmp/x`)."""
+    from perception.train import _portable
+
+    work = tmp_path / "a" / "repo"
+    work.mkdir(parents=True)
+    monkeypatch.chdir(work)
+    assert _portable(work / "d" / "x.txt") == "d/x.txt"
+    assert _portable(tmp_path / "a" / "shared" / "x.txt") == "../shared/x.txt"
+    assert _portable(tmp_path / "far" / "x.txt") == str(tmp_path / "far" / "x.txt")
