@@ -288,3 +288,20 @@ def test_fix_sensor_is_for_the_surrogate_engine(tmp_path, capsys):
     rc = main(["calibrate", "fit", "--engine", "physics", "--fix-sensor", "--data",
                str(tmp_path), "--out", str(tmp_path / "o")])
     assert rc == 2 and "--fix-sensor is for --engine surrogate" in capsys.readouterr().err
+
+
+def test_the_fit_treats_a_chip_placement_the_scenario_refuses_as_infeasible():
+    """The surrogate's unit cube reaches x0/y0 beyond λ/2 (λ down to 1.5 mm, x0 ±1 mm) and the
+    chip ±10 mm on a 10 mm-wide pad: such points are infeasible for the optimiser (else a fit
+    could end where ValidateScenario refuses the scenario and waste the run)."""
+    import dataclasses as dc
+
+    from twin.calibrate_sensor import sensor_placement_ok
+    from twin.scenario import LoadScenario
+
+    s = LoadScenario()
+    assert sensor_placement_ok(s)
+    narrow = dc.replace(s, sensor=dc.replace(s.sensor, wavelength=1.5e-3, x0=0.9e-3))
+    assert not sensor_placement_ok(narrow)
+    off = dc.replace(s, sensor=dc.replace(s.sensor, chip_position=[6e-3, 0.0]))  # pad x: 5 mm half
+    assert not sensor_placement_ok(off)

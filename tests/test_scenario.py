@@ -28,14 +28,64 @@ def test_defaults_equal_dataclass_defaults(repo_root):
     assert DumpScenario(s) == DumpScenario(Scenario())
 
 
-def test_one_of_everything_sets_every_section(repo_root):
+def scenario_leaf_paths(schema=Scenario, prefix=""):
+    """{dotted path: type} of every leaf of our dataclasses under `schema` (lists and dicts are
+    leaves). Drake's config structs (plant_config, simulator_config, visualization) are leaves
+    too: their fields are Drake's, not ours to add."""
+    import dataclasses
+    import typing
+
+    hints = typing.get_type_hints(schema)
+    out = {}
+    for f in dataclasses.fields(schema):
+        t = hints[f.name]
+        if dataclasses.is_dataclass(t):
+            out.update(scenario_leaf_paths(t, f"{prefix}{f.name}."))
+        else:
+            out[prefix + f.name] = t
+    return out
+
+
+def _flat_keys(node, prefix=""):
+    if not isinstance(node, dict):
+        return {prefix.rstrip(".")}
+    keys = {prefix.rstrip(".")} if prefix else set()
+    for k, v in node.items():
+        keys |= _flat_keys(v, f"{prefix}{k}.")
+    return keys
+
+
+def test_one_of_everything_sets_every_field(repo_root):
+    """CONTRIBUTING: every key goes into OneOfEverything; 11 were missing while this test
+    compared only the top-level sections."""
     from pydrake.common.yaml import yaml_load
 
     tree = yaml_load(filename=str(repo_root / "studies/scenarios/test_scenarios.yaml"))
-    import dataclasses
+    missing = set(scenario_leaf_paths()) - _flat_keys(tree["OneOfEverything"])
+    assert not missing, f"add to OneOfEverything: {sorted(missing)}"
 
-    sections = {f.name for f in dataclasses.fields(Scenario)}
-    assert sections <= set(tree["OneOfEverything"]), sections - set(tree["OneOfEverything"])
+
+def test_the_leaf_walker_sees_nested_fields():
+    paths = scenario_leaf_paths()
+    assert paths["socket.contact_friction"] is float
+    assert paths["sensor.surrogate.tilt"] is float
+    assert "sensor.randomization.gain_scale_range" in paths and "plant_config" in paths
+    assert "sensor" not in paths and "sensor.surrogate" not in paths
+
+
+def test_one_of_everything_paths_load(repo_root, monkeypatch):
+    """Its path-valued fields name real files, read the way the runs read them (relative to
+    the working directory: the repository root)."""
+    from perception.model import load_model
+    from reliability.memory import load_counts_file
+
+    monkeypatch.chdir(repo_root)
+    s = LoadScenario(filename=repo_root / "studies/scenarios/test_scenarios.yaml",
+                     scenario_name="OneOfEverything")
+    model = load_model(s.perception.model_dir)
+    assert model.check_session(s.perception.session) == s.perception.session != ""
+    kind, _ = load_counts_file(s.memory.counts_file, s.regions.n)
+    assert kind in ("counts", "probabilities")
 
 
 def test_misspelt_key_names_field():
@@ -167,6 +217,23 @@ def test_dump_round_trips(tmp_path):
     f.write_text(DumpScenario(s))
     t = LoadScenario(filename=f)
     assert t.random_seed == 5 and t.regions.edges_mm == [-0.4, 0.35]
+
+
+def test_dump_round_trips_the_documented_ways(tmp_path, repo_root):
+    """DumpScenario's text loads back field for field from a file or as data= with the name;
+    as data= alone it is a body, and its top-level name an unknown key."""
+    s = LoadScenario(filename=repo_root / "studies/scenarios/test_scenarios.yaml",
+                     scenario_name="OneOfEverything")
+    text = DumpScenario(s, "Mine")
+    f = tmp_path / "mine.yaml"
+    f.write_text(text)
+    assert DumpScenario(LoadScenario(filename=f, scenario_name="Mine"), "Mine") == text
+    assert DumpScenario(LoadScenario(data=text, scenario_name="Mine"), "Mine") == text
+    default = DumpScenario(s)
+    f.write_text(default)
+    assert DumpScenario(LoadScenario(filename=f)) == default  # "Default": no name needed
+    with pytest.raises(ScenarioError, match=r"<scenario text>:1: unknown scenario key `Default`"):
+        LoadScenario(data=default)
 
 
 def test_exponent_without_sign_is_a_float():

@@ -222,3 +222,107 @@ def test_one_of_everything_passes_the_new_bounds(repo_root):
 
     assert hardware_fit(s) == []  # hil run takes it too
 
+
+
+# --- every float: NaN and inf refused, named ---------------------------------------------------
+# No field takes inf for "no limit" (each limit has a finite off value, 0 = no check, or none),
+# so every one refuses NaN and ±inf. `socket.housing_width: .inf` got through to a Drake
+# assertion before this.
+
+
+def _float_leaves(schema=Scenario, prefix=""):
+    """(dotted path, type) of every float and list[float] leaf, through our dataclasses and
+    Drake's bound config structs (their `__fields__`)."""
+    import dataclasses
+    import typing
+
+    if dataclasses.is_dataclass(schema):
+        hints = typing.get_type_hints(schema)
+        fields = [(f.name, hints[f.name]) for f in dataclasses.fields(schema)]
+    else:
+        fields = [(f.name, f.type) for f in getattr(schema, "__fields__", None) or ()]
+    for name, t in fields:
+        if t is float or t == list[float]:
+            yield prefix + name, t
+        elif dataclasses.is_dataclass(t) or getattr(t, "__fields__", None):
+            yield from _float_leaves(t, f"{prefix}{name}.")
+
+
+FLOAT_LEAVES = list(_float_leaves())
+
+
+def _body(path: str, value: str) -> str:
+    *sections, leaf = path.split(".")
+    return "".join(f"{'  ' * i}{s}:\n" for i, s in enumerate(sections)) + \
+        f"{'  ' * len(sections)}{leaf}: {value}\n"
+
+
+def _values(path, t):
+    """YAML texts of the non-finite values to try: the value itself, or each list element in
+    turn (the rest at their defaults)."""
+    specials = (".nan", ".inf", "-.inf")
+    if t is float:
+        return list(specials)
+    current = LoadScenario(validate=False)
+    for p in path.split("."):
+        current = getattr(current, p)
+    items = [repr(float(x)) for x in current] or ["0.0"]
+    return ["[" + ", ".join(v if j == i else x for j, x in enumerate(items)) + "]"
+            for i in range(len(items)) for v in specials]
+
+
+def test_the_float_walk_reaches_every_section():
+    paths = {p for p, _ in FLOAT_LEAVES}
+    assert {"plant_config.time_step", "simulator_config.start_time", "socket.housing_width",
+            "sensor.surrogate.tilt", "sensor.randomization.yaw_deg_range", "hardware.home_pose",
+            "visualization.publish_period", "memory.actuation_sigma_mm"} <= paths
+    assert len(paths) > 120
+
+
+@pytest.mark.parametrize("path, t", FLOAT_LEAVES, ids=[p for p, _ in FLOAT_LEAVES])
+def test_non_finite_values_are_refused_naming_the_field(path, t):
+    for text in _values(path, t):
+        with pytest.raises(ScenarioError) as e:
+            LoadScenario(data=_body(path, text))
+        assert f"`{path}`" in str(e.value), (text, str(e.value))
+
+
+# --- sensor.x0 / y0 within one period, the chip on the pad -----------------------------------
+@pytest.mark.parametrize("text, field, why", [
+    # mm typed as m: loaded, and moved the rest y reading from -311.2 to +127.1 counts
+    ("sensor: {y0: -1.0}", "sensor.y0", r"\|y0\| <= sensor.wavelength/2 = 0.0082 m"),
+    ("sensor: {x0: 0.00821}", "sensor.x0", r"\|x0\| <= sensor.wavelength/2 = 0.0082 m"),
+    ("sensor: {wavelength: 0.004, x0: -0.0021}", "sensor.x0", r"= 0.002 m"),
+    ("sensor: {chip_position: [0.0051, 0.0]}", "sensor.chip_position",
+     r"pad-x = 0.0051 m lies off the pad: \|p_x\| must be <= pad.size\[1\]/2 = 0.005 m"),
+    ("sensor: {chip_position: [0.0, -0.0091]}", "sensor.chip_position",
+     r"pad-y = -0.0091 m lies off the pad: \|p_y\| must be <= pad.size\[0\]/2 = 0.009 m"),
+])
+def test_sensor_positions_out_of_their_range_are_refused(tmp_path, text, field, why):
+    f = _file(tmp_path, f"  random_seed: 0\n  {text}\n")
+    with pytest.raises(ScenarioError, match=rf"s\.yaml:3 .*`{re.escape(field)}` = .*{why}"):
+        LoadScenario(filename=f)
+
+
+def test_sensor_positions_at_their_bounds_and_the_calibrated_ones_load():
+    s = Scenario()
+    half = 0.5 * s.sensor.wavelength
+    _load(f"sensor: {{x0: {half}, y0: {-half}}}")
+    _load(f"sensor: {{chip_position: [{0.5 * s.pad.size[1]}, {-0.5 * s.pad.size[0]}]}}")
+    assert abs(s.sensor.y0) < half and abs(s.sensor.x0) < half
+    ValidateScenario(s)
+    # A smaller pad puts the calibrated chip off it (a default: no line to name).
+    with pytest.raises(ScenarioError, match=r"^scenario field `sensor\.chip_position` = "
+                                            r".*pad\.size\[1\]/2 = 0\.004 m"):
+        _load("pad: {size: [0.018, 0.008, 0.001]}")
+
+
+def test_the_physics_fit_keeps_the_chip_where_the_check_accepts_it():
+    """`calibrate fit --engine physics` bounds the chip to the pad: its corners load."""
+    from twin.calibrate_sensor import physics_sensor_params
+
+    s = Scenario()
+    b = {n: (lo, hi) for n, lo, hi, _ in physics_sensor_params(s)}
+    for px in b["chip_px"]:
+        for py in b["chip_py"]:
+            _load(f"sensor: {{chip_position: [{px}, {py}]}}")

@@ -127,9 +127,74 @@ def test_calibrate_cli_rejects_bad_options(capsys):
     assert "not found" in capsys.readouterr().err
     assert main(["calibrate", "edges", "--verify-step-mm", "-1"]) == 2
     assert "--verify-step-mm must be >= 0" in capsys.readouterr().err
-    # A bracket of 1 mm would write edges [0, 0]: refused before any stroke.
+    # A bracket of 1 mm places each edge only within ±0.5 mm (its inserted ends were [0, 0]):
+    # refused before any stroke.
     assert main(["calibrate", "edges", "--tol-mm", "1"]) == 2
     assert "at most 0.05 mm (a tenth of regions.width_mm)" in capsys.readouterr().err
     # A blocked probe the arm cannot reach: named as --search-mm, before any stroke.
     assert main(["calibrate", "edges", "--search-mm", "10"]) == 2
     assert "--search-mm: search_mm = 10: the blocked probe" in capsys.readouterr().err
+
+
+def _fake_find_edges(monkeypatch, brackets):
+    """find_edges without strokes: the final brackets [inserted, blocked] given."""
+    import twin.edges
+    from twin.edges import EdgeResult
+
+    def fake(scenario, **kwargs):
+        return EdgeResult(edges_mm=[b[0] for b in brackets], brackets_mm=brackets, probes=9,
+                          geometric_range_mm=0.8)
+
+    monkeypatch.setattr(twin.edges, "find_edges", fake)
+
+
+def test_calibrate_edges_writes_and_reports_the_brackets_midpoints(tmp_path, monkeypatch,
+                                                                    capsys):
+    """The packaged edges are bracket midpoints; --write wrote the inserted ends (up to a
+    bracket inside the edge)."""
+    from twin.cli import main
+
+    _fake_find_edges(monkeypatch, [[-0.412, -0.42], [0.418, 0.426]])
+    f = tmp_path / "s.yaml"
+    f.write_text("Default:\n  random_seed: 2\n")
+    assert main(["calibrate", "edges", "--write", str(f), "--json", "--quiet"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert LoadScenario(filename=f).regions.edges_mm == pytest.approx([-0.416, 0.422])
+    out = json.loads(lines[-1])
+    assert out["edges_mm"] == pytest.approx([-0.416, 0.422])
+    assert out["width_mm"] == pytest.approx(0.838)
+    assert out["brackets_mm"] == [[-0.412, -0.42], [0.418, 0.426]]
+    assert lines[0].startswith("P_L = -0.4160 mm, P_R = +0.4220 mm, width 0.8380 mm")
+    assert "wrote regions.edges_mm = [-0.4160, 0.4220]" in lines[1]
+
+
+def test_calibrate_help_states_its_defaults(capsys):
+    from twin.cli import build_parser
+
+    parser = build_parser()
+    with pytest.raises(SystemExit):
+        parser.parse_args(["calibrate", "edges", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(mm, default 1.5)" in text and "(mm, default 0.01)" in text
+    with pytest.raises(SystemExit):
+        parser.parse_args(["calibrate", "fit", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--seed SEED seed of the report's twin series (default: the scenario's " \
+           "random_seed)" in text
+
+
+def test_calibrate_fit_seed_defaults_to_the_scenario_random_seed(tmp_path, monkeypatch):
+    """It was a silent 0 whatever the scenario's random_seed."""
+    from twin import calibrate_sensor
+    from twin.cli import main
+
+    seen = []
+    monkeypatch.setattr(calibrate_sensor, "run", lambda args: seen.append(args.seed) or 0)
+    f = tmp_path / "s.yaml"
+    f.write_text("Default:\n  random_seed: 7\n")
+    data = tmp_path / "rec"
+    data.mkdir()
+    base = ["calibrate", "fit", "--data", str(data), "--out", str(tmp_path / "o"),
+            "--scenario", str(f)]
+    assert main(base) == 0 and main([*base, "--seed", "3"]) == 0
+    assert seen == [7, 3]

@@ -90,7 +90,9 @@ def add_arguments(parser):
                         help="surrogate engine: keep the scenario's sensor and stroke (e.g. "
                              "the scenario an `--engine physics` fit wrote) and fit only the "
                              "contact surrogate, so that both engines read through one sensor")
-    parser.add_argument("--seed", type=seed_type, default=0, help="seed of the report's twin series")
+    parser.add_argument("--seed", type=seed_type, default=None,
+                        help="seed of the report's twin series (default: the scenario's "
+                             "random_seed)")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     parser.add_argument("--force", action="store_true",
                         help="--out holds an earlier fit's results: replace them with this "
@@ -312,6 +314,16 @@ def set_params(scenario, v: dict, *, stroke_samples_target=None, noise_std=None)
 GAIN_NAMES = ("gain_x", "gain_y", "gain_z")
 
 
+def sensor_placement_ok(scenario) -> bool:
+    """The Hall chip's place as ValidateScenario accepts it: |x0|, |y0| <= λ/2 and the chip on
+    the pad (twin.sensor_config.chip_position_problem)."""
+    from twin.sensor_config import chip_position_problem
+
+    c = scenario.sensor
+    return (max(abs(c.x0), abs(c.y0)) <= 0.5 * c.wavelength
+            and not chip_position_problem(c, scenario.pad.size))
+
+
 def gain_signs(v: dict) -> dict:
     return {name: math.copysign(1.0, float(v[name])) for name in GAIN_NAMES}
 
@@ -444,8 +456,11 @@ def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=
 
     def model(u):
         sc = set_params(base, values_of(u), stroke_samples_target=T_target)
-        # (a stroke must go deeper than motion.inserted_depth, as ValidateScenario requires)
-        if sc.sensor.surrogate.insert_depth <= sc.motion.inserted_depth:
+        # (a stroke must go deeper than motion.inserted_depth, and the Hall chip must sit within
+        # one period of the pattern and on the pad, as ValidateScenario requires: the unit cube
+        # allows x0/y0 beyond λ/2 when λ < 2 mm and the chip ±10 mm on a 10 mm-wide pad)
+        if sc.sensor.surrogate.insert_depth <= sc.motion.inserted_depth or \
+                not sensor_placement_ok(sc):
             return None
         tw = twin_mean_traces(sc, labels, T, per_region, with_std=True)
         return (np.stack([tw[lab][0] for lab in labels]),
@@ -667,9 +682,14 @@ def fit_physics(scenario, real: RealSet, *, per_region=5, max_nfev=4000, tol=1e-
 
     calls = [0]  # every evaluation, the finite-difference Jacobian's too (nfev omits them)
 
+    n_res = 2 * real_means.size + real_peaks.size
+
     def residuals(u):
         calls[0] += 1
-        tm, ts = _physics_traces(scen(u), defs, labels, T)
+        sc = scen(u)
+        if not sensor_placement_ok(sc):  # |x0|, |y0| > λ/2 (λ down to 1.5 mm, x0 ±1 mm):
+            return np.full(n_res, 10.0)  # infeasible, as the surrogate fit treats it
+        tm, ts = _physics_traces(sc, defs, labels, T)
         amp = np.log(np.maximum(np.abs(tm).max(axis=1), 1e-6) / real_peaks)
         return np.concatenate([((tm - real_means) / scale).ravel(),
                                0.5 * ((ts - real_stds) / scale).ravel(),

@@ -1,7 +1,10 @@
 """`ffc-twin calibrate edges|fit`: twin calibration.
 
 - `edges`: find the insertable region M = [P_L, P_R] by bisection in the twin (twin/edges.py),
-  print it and, with `--write FILE`, set `regions.edges_mm` of `--scenario-name` in FILE.
+  print it and, with `--write FILE`, set `regions.edges_mm` of `--scenario-name` in FILE. The
+  edges it prints, writes and gives in --json `edges_mm` are the final brackets' midpoints (each
+  within tol/2 of the true edge; the packaged regions.edges_mm were made so); `brackets_mm`
+  keeps each bracket's [inserted, blocked] ends.
 - `fit`: fit the sensor/contact model to real recordings (twin/calibrate_sensor.py).
 """
 
@@ -18,6 +21,14 @@ from twin.cli_common import (
 )
 from twin.edges import DEFAULT_TOL_MM
 
+DEFAULT_SEARCH_MM = 1.5  # (twin.edges.find_edges's default too)
+
+
+def bracket_midpoints(brackets_mm) -> list:
+    """[P_L, P_R] (mm): the middle of each side's final [inserted, blocked] bracket, the
+    estimate of an edge somewhere inside it (the inserted end is up to a bracket inside)."""
+    return [0.5 * (inside + outside) for inside, outside in brackets_mm]
+
 
 def add_arguments(parser):
     modes = parser.add_subparsers(dest="calibrate_mode", metavar="MODE")
@@ -28,14 +39,17 @@ def add_arguments(parser):
                     "insertion strokes, as the study did on the rig.")
     add_scenario_arguments(edges)
     edges.add_argument("--tol-mm", type=float, default=DEFAULT_TOL_MM,
-                       help="bisection stops when the bracket is this narrow (mm, default 0.01)")
-    edges.add_argument("--search-mm", type=float, default=1.5,
-                       help="blocked bracket: this far beyond the geometric edge (mm)")
+                       help=f"bisection stops when the bracket is this narrow (mm, default "
+                            f"{DEFAULT_TOL_MM:g})")
+    edges.add_argument("--search-mm", type=float, default=DEFAULT_SEARCH_MM,
+                       help="blocked bracket: this far beyond the geometric edge (mm, default "
+                            f"{DEFAULT_SEARCH_MM:g})")
     edges.add_argument("--verify-step-mm", type=float, default=0.0,
                        help="re-probe offsets from 0 to each edge at this step (mm; 0 = off)")
     edges.add_argument("--write", metavar="FILE", default=None, type=out_file_type,
-                       help="set regions.edges_mm of --scenario-name in this scenario YAML "
-                            "(the file is rewritten: its comments are lost)")
+                       help="set regions.edges_mm of --scenario-name in this scenario YAML to "
+                            "the brackets' midpoints (the file is rewritten: its comments are "
+                            "lost)")
     add_json_argument(edges)
     add_quiet_argument(edges)
     fit = modes.add_parser("fit", help="fit the sensor/contact model to real recordings",
@@ -82,14 +96,17 @@ def _run_edges(args) -> int:
         raise CliError(f"--search-mm: {e}") from None
     except RuntimeError as e:
         raise CliError(str(e)) from None
-    p_l, p_r = result.edges_mm
-    print(f"P_L = {p_l:+.4f} mm, P_R = {p_r:+.4f} mm, width {result.width_mm:.4f} mm "
+    edges = bracket_midpoints(result.brackets_mm)
+    p_l, p_r = edges
+    (li, lb), (ri, rb) = result.brackets_mm
+    print(f"P_L = {p_l:+.4f} mm, P_R = {p_r:+.4f} mm, width {p_r - p_l:.4f} mm "
           f"(geometric capture range {result.geometric_range_mm:.4f} mm; {result.probes} strokes;"
-          f" the inserted end of each bracket, within {args.tol_mm:g} mm of the blocked one)")
+          f" the midpoints of the brackets [inserted, blocked] = [{li:+.4f}, {lb:+.4f}], "
+          f"[{ri:+.4f}, {rb:+.4f}] mm, each at most {args.tol_mm:g} mm wide)")
     if result.non_monotonic:
         print(f"warning: blocked inside M at {result.non_monotonic} mm (non-monotonic outcome)")
     if args.write:
-        what = write_edges(args.write, args.scenario_name, result.edges_mm)
+        what = write_edges(args.write, args.scenario_name, edges)
         where = {"updated": f"scenario `{args.scenario_name or 'Default'}`",
                  "new scenario": f"a new scenario `{args.scenario_name or 'Default'}` (the file "
                                  "had none of that name; pass --scenario-name to pick one)",
@@ -97,7 +114,7 @@ def _run_edges(args) -> int:
                              "scenario they were measured on, or --write into that file)"}[what]
         print(f"wrote regions.edges_mm = [{p_l:.4f}, {p_r:.4f}] to {args.write}, {where}")
     if args.json:
-        emit_json({"edges_mm": result.edges_mm, "width_mm": result.width_mm,
+        emit_json({"edges_mm": edges, "width_mm": p_r - p_l,
                    "geometric_range_mm": result.geometric_range_mm,
                    "brackets_mm": result.brackets_mm, "probes": result.probes,
                    "non_monotonic": result.non_monotonic})
@@ -108,5 +125,8 @@ def run(args) -> int:
     if args.calibrate_mode == "edges":
         return _run_edges(args)
     from twin import calibrate_sensor
+
+    if args.seed is None:
+        args.seed = load_scenario_from_args(args).random_seed
 
     return calibrate_sensor.run(args)

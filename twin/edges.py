@@ -25,7 +25,9 @@ MAX_VERIFY_PROBES = 1000
 
 @dc.dataclass
 class EdgeResult:
-    edges_mm: list[float]  # [P_L, P_R]
+    # [P_L, P_R] as the last offsets that inserted (each bracket's inner end); `calibrate
+    # edges` prints and writes the brackets' midpoints instead (cmd_calibrate.bracket_midpoints)
+    edges_mm: list[float]
     brackets_mm: list[list[float]]  # per side [inserted, blocked] at the end
     probes: int
     geometric_range_mm: float  # clearance + 2 chamfer lead-ins

@@ -1,8 +1,15 @@
 """Scenario section for hardware-in-the-loop (real I/O or the emulator).
 
-Units: SI (m, s, N, rad) unless the name says otherwise. Poses are the tool (FFC tip) pose in the
-scenario's world frame (slot centre at the origin on the PCB top, z up), as the arm controller
-reports it once its TCP is set to the FFC tip. No `from __future__ import annotations` here.
+Units: SI (m, s, N, rad) unless the name says otherwise. Poses (`home_pose`, the workspace box,
+the poses the arm reports) are the tool (FFC tip) pose in the arm controller's own frame, as it
+reports it once its TCP is set to the FFC tip: x along the scenario's world x (+x = "right", the
+lateral moves u·δ; home x = the nominal slot centre), z up. Heights count only relative to
+`home_pose`: a cycle starts there and descends `motion.approach_height + motion.insert_depth`
+below it (twin/hardware.py), so home z is wherever that frame puts the tip approach_height above
+the housing top. The defaults are such a frame (home z = 2 mm, the descent ending at -1.722 mm,
+the box's z -3..20 mm), not the simulated station's world (origin on the PCB top, housing top at
+`socket.housing_height`), where the same tip starts at 5.741 mm and bottoms at 2.019 mm: compare
+heights within one binding (twin.ports). No `from __future__ import annotations` here.
 """
 
 import dataclasses as dc
@@ -78,7 +85,8 @@ class HardwareConfig:
     # Poll period of the I/O drivers (s) and the wall-clock pacing of the hardware diagram.
     update_period: float = 0.005
     target_realtime_rate: float = 1.0
-    # Safety: tool position box in world (m), joint limits (rad), largest action (regions),
+    # Safety: tool position box in the controller's frame (m; the descent must end inside it,
+    # twin.scenario_fit), joint limits (rad), largest action (regions),
     # tactile force limit from calibrated counts (counts per N, per axis x y z).
     workspace_min: list[float] = dc.field(default_factory=lambda: [-0.004, -0.003, -0.003])
     workspace_max: list[float] = dc.field(default_factory=lambda: [0.004, 0.003, 0.02])
@@ -87,7 +95,8 @@ class HardwareConfig:
     max_action_regions: int = 3
     counts_per_newton: list[float] = dc.field(default_factory=lambda: [100.0, 100.0, 100.0])
     max_force: float = 15.0
-    # Pose of the tool above the slot where an episode starts (m, rad; world).
+    # Pose of the tool above the slot where an episode starts and each cycle returns (m, rad;
+    # the controller's frame): the tip motion.approach_height above the housing top.
     home_pose: list[float] = dc.field(
         default_factory=lambda: [0.0, 0.0, 0.002, 3.141592653589793, 0.0, 0.0])
     # Emulator (`ffc-twin hil emulator`): backend "replay" (published-format folder) or "twin".

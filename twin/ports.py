@@ -23,9 +23,11 @@ ARM_CYCLE_COMMAND = "arm.cycle_command"  # vector, 2
 # arm.pose_*: the tool pose in the binding's world frame, x y z (m), r p y (rad). The lateral
 # x (world +x = "right") is what both bindings share exactly; the tool frame itself is each
 # binding's own: the simulated station's frame T sits on the FFC clamp line (8 mm above the tip
-# with the default FFC) with axes parallel to world when the tool points down (r p y = 0); on
-# hardware it is the arm controller's TCP (set to the FFC tip; `hardware.home_pose`, r p y =
-# (pi, 0, 0) for a TCP whose z points down). Compare heights and angles within one binding.
+# with the default FFC) with axes parallel to world when the tool points down (r p y = 0), world
+# = origin on the PCB top; on hardware it is the arm controller's TCP (set to the FFC tip) in the
+# controller's frame, whose height origin is its own: `hardware.home_pose` z is the tip
+# motion.approach_height above the housing top there (r p y = (pi, 0, 0) for a TCP whose z
+# points down). Compare heights and angles within one binding.
 ARM_POSE_COMMANDED = "arm.pose_commanded"  # vector 6: tool pose in world, x y z (m), r p y (rad)
 ARM_POSE_MEASURED = "arm.pose_measured"  # vector 6: same layout, measured
 ARM_STATE_MEASURED = "arm.state_measured"  # vector 12: joint q (rad) then v (rad/s)

@@ -25,7 +25,7 @@ from reliability.config import MemoryConfig
 from studies.config import StudyConfig
 from twin.hardware_config import HardwareConfig, hardware_problems
 from twin.regions import offset_range
-from twin.sensor_config import SensorConfig, ValidateSensorConfig
+from twin.sensor_config import SensorConfig, ValidateSensorConfig, chip_position_problem
 from twin.station_config import (
     ArmConfig,
     FfcConfig,
@@ -322,8 +322,15 @@ def _load_typed(where: str, **kwargs) -> Scenario:
 def LoadScenario(*, filename=None, scenario_name=None, data=None, validate=True) -> Scenario:
     """Load a Scenario from a YAML file and/or text, on top of the dataclass defaults.
 
-    With neither `filename` nor `data`, the packaged `default.yaml` is used. `scenario_name`
-    selects a top-level key (default "Default"); `data` is applied on top of the file.
+    - Neither `filename` nor `data`: the packaged `default.yaml`, its scenario `scenario_name`
+      (default "Default").
+    - `filename`: a file of named scenarios (top-level keys); `scenario_name` picks one
+      (default "Default"). `data`, if given too, is a scenario *body* (its fields at the top,
+      no name: `data="random_seed: 3"`) applied on top of the file's scenario.
+    - `data` alone: a scenario body on top of the dataclass defaults (not on default.yaml); with
+      `scenario_name` as well, `data` is instead a text of named scenarios like a file's, and
+      `scenario_name` picks one (`LoadScenario(data="Default:\\n  random_seed: 3\\n")` without
+      it fails: `Default` is then read as an unknown field).
     """
     if filename is not None and not str(filename).strip():
         raise ScenarioError("scenario file: the path is empty")
@@ -367,7 +374,10 @@ def LoadScenario(*, filename=None, scenario_name=None, data=None, validate=True)
 
 
 def DumpScenario(scenario: Scenario, name: str = DEFAULT_SCENARIO_NAME) -> str:
-    """YAML text of a scenario under one top-level name (round-trips through LoadScenario)."""
+    """YAML text of a scenario under the top-level key `name`: a file's form, so it loads back
+    (every field equal) with `LoadScenario(filename=<a file holding it>, scenario_name=name)` or
+    `LoadScenario(data=text, scenario_name=name)`. A file's `scenario_name` may be left out when
+    `name` is "Default"; `data=`'s never (text without it is read as a body)."""
     return f"{name}:\n" + _indent(yaml_dump_typed(scenario))
 
 
@@ -584,6 +594,8 @@ def ValidateScenario(s: Scenario) -> None:
         ValidateSensorConfig(s.sensor)
     except ValueError as e:
         raise ScenarioError(str(e)) from None
+    problem = chip_position_problem(s.sensor, s.pad.size)
+    _check(not problem, "sensor.chip_position", s.sensor.chip_position, problem)
     h = s.hardware
     _check(h.allow_remote or h.arm_host in ("127.0.0.1", "localhost", "::1"), "hardware.arm_host",
            h.arm_host, "only loopback addresses unless hardware.allow_remote is true")

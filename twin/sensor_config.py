@@ -105,11 +105,15 @@ class SensorConfig:
     # Magnetisation period λ of the sinusoidal film (m) and rest gap d0 film→Hall sensor (m).
     wavelength: float = 16.4e-3
     gap: float = 1.0e-3
-    # Hall sensor position within one period of each pattern axis (m): x0 (axial), y0 (lateral).
+    # Hall sensor position within one period of each pattern axis (m): x0 (axial), y0 (lateral),
+    # each in [-wavelength/2, +wavelength/2] (the field is periodic in them: a value beyond is
+    # the same phase as one inside, most likely mm typed as m).
     x0: float = -0.1542e-3
     y0: float = -1.000e-3
     # Hall chip position in the pad plane relative to the bushing frame origin (m, pad x, y):
-    # pad rotations then move the film locally (shear from yaw, compression from tilt).
+    # pad rotations then move the film locally (shear from yaw, compression from tilt). The
+    # origin is the pad's centre, so the chip lies on the pad: |p_x| <= pad.size[1]/2 (pad x =
+    # world z, the pad's height), |p_y| <= pad.size[0]/2 (pad y = world x, its width).
     chip_position: list[float] = dc.field(default_factory=lambda: [4.993e-3, -2.285e-3])
     # The elastomer cannot close the gap completely: d >= min_gap_fraction·d0.
     min_gap_fraction: float = 0.1
@@ -156,8 +160,13 @@ def ValidateSensorConfig(c: SensorConfig, prefix: str = "sensor") -> None:
         if not (_ok_number(v) and v > 0):
             bad(name, v, "must be a finite number > 0")
     for name in ("x0", "y0"):
-        if not _ok_number(getattr(c, name)):
-            bad(name, getattr(c, name), "must be a finite number")
+        v = getattr(c, name)
+        if not _ok_number(v):
+            bad(name, v, "must be a finite number")
+        # (wavelength is checked above; inclusive: ±λ/2 are the same phase)
+        if abs(v) > 0.5 * c.wavelength:
+            bad(name, v, f"must lie within one period, |{name}| <= sensor.wavelength/2 = "
+                         f"{0.5 * c.wavelength:.6g} m (a position in the pattern, in m)")
     if not (_ok_number(c.latency) and c.latency >= 0):
         bad("latency", c.latency, "must be a finite number >= 0")
     if not (_ok_number(c.min_gap_fraction) and 0 < c.min_gap_fraction < 1):
@@ -201,3 +210,19 @@ def ValidateSensorConfig(c: SensorConfig, prefix: str = "sensor") -> None:
             bad(f"randomization.{f.name}", v, "must be [low, high] with low <= high")
         if "scale" in f.name and v[0] <= 0:
             bad(f"randomization.{f.name}", v, "scale factors must be > 0")
+
+
+def chip_position_problem(c: SensorConfig, pad_size, prefix: str = "sensor") -> str:
+    """Why `chip_position` lies off a pad of `pad_size` (`pad.size`, m along world x, z, y: the
+    pad's y, x and normal), "" when it is on it (edges included) or either is malformed (their
+    own checks name that)."""
+    if len(c.chip_position) != 2 or len(pad_size) != 3 or not all(
+            _ok_number(v) for v in (*c.chip_position, *pad_size)):
+        return ""
+    half = (0.5 * pad_size[1], 0.5 * pad_size[0])  # pad x = world z (height), pad y = world x
+    for i, (v, h, what) in enumerate(zip(c.chip_position, half, ("pad.size[1]", "pad.size[0]"),
+                                         strict=True)):
+        if abs(v) > h:
+            return (f"its pad-{'xy'[i]} = {v:.6g} m lies off the pad: |p_{'xy'[i]}| must be <= "
+                    f"{what}/2 = {h:.6g} m (the bushing origin is the pad's centre)")
+    return ""

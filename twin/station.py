@@ -30,8 +30,9 @@ the public ports of `twin.ports` (PUBLIC_PORTS) plus sim-only `truth.*` ports:
   soft compliant pads `contact_depth` below the top that grip the FFC (gap `contact_gap` <
   its thickness), so an aligned insertion meets friction (the recordings' M strokes).
   Geometric capture range P_R - P_L = clearance + 2·chamfer (0.8 mm by default); the twin's
-  bisection (`ffc-twin calibrate edges`) measures 0.839 mm at `--tol-mm 0.005` (bracket
-  midpoints; its default 0.01 mm prints the brackets' inserted ends, 0.831 mm).
+  bisection (`ffc-twin calibrate edges`) measures 0.839 mm at `--tol-mm 0.005` (the brackets'
+  midpoints, which it prints and `--write`s; their inserted ends span 0.831 mm at its default
+  `--tol-mm 0.01`).
 - `StationMonitor` (no bushing-deformation getter exists: it works from the two bushing frames'
   poses) gives `pad.deformation` (the sensor's input), `arm.pose_measured` and the truth ports:
   `truth.offset_mm` (x of the tip's bottom-edge centre, mm), `truth.status` (twin.regions.status_of_offset),
@@ -43,9 +44,9 @@ the public ports of `twin.ports` (PUBLIC_PORTS) plus sim-only `truth.*` ports:
 - The sensor: `twin.sensor.MagneticTactileSensor` on `pad.deformation` and the primitive's
   `stroke.state`, exporting `tactile.counts` and `tactile.stroke`.
 
-`run_cycle(scenario, offset_mm, lateral_move_mm=0, seed=0)` runs one study cycle in a fresh
+`run_cycle(scenario, offset_mm, lateral_move_mm=0.0, seed=None)` runs one study cycle in a fresh
 station and returns the stroke's series and ground truth (for tests, benchmarks, calibration and
-dataset generation).
+dataset generation); seed None = the scenario's `random_seed`.
 """
 
 import dataclasses as dc

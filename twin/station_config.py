@@ -114,6 +114,9 @@ class SocketConfig:
     # Entry chamfer lead-in per side (m, horizontal) and its depth (m, vertical).
     chamfer: float = 0.15e-3
     chamfer_depth: float = 0.3e-3
+    # Usable slot depth below the housing top (m): the stroke (motion.insert_depth) and the
+    # contact pads must end within it. No floor is built there: the slot runs through the
+    # housing (housing_height) onto the PCB, which is drawn but not in contact.
     slot_depth: float = 3.0e-3
     # Slot opening across the FFC thickness (world y, m).
     slot_gap: float = 0.7e-3
@@ -267,7 +270,8 @@ def station_problems(s):
         "ffc.density": f.density, "ffc.hydroelastic_modulus": f.hydroelastic_modulus,
         "ffc.joint_inertia": f.joint_inertia,
         "socket.chamfer_depth": k.chamfer_depth, "socket.slot_depth": k.slot_depth,
-        "socket.slot_gap": k.slot_gap, "socket.housing_depth": k.housing_depth,
+        "socket.slot_gap": k.slot_gap, "socket.housing_width": k.housing_width,
+        "socket.housing_depth": k.housing_depth,
         "socket.housing_height": k.housing_height, "socket.pcb_thickness": k.pcb_thickness,
         "socket.hydroelastic_modulus": k.hydroelastic_modulus,
         "socket.contact_depth": k.contact_depth, "socket.contact_gap": k.contact_gap,

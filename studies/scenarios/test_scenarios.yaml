@@ -70,6 +70,11 @@ OneOfEverything:
     hydroelastic_modulus: 5.0e+8
     lip_height: 0.0005
     lip_distance: 0.0012
+    contact_depth: 0.0003
+    contact_gap: 0.0002
+    contact_length: 0.0002
+    contact_modulus: 3.0e+5
+    contact_friction: 0.25
   motion:
     approach_height: 0.002
     insert_depth: 0.0015
@@ -133,13 +138,19 @@ OneOfEverything:
       normal_lever: 0.001
       height_jitter: 0.0001
   perception:
+    # Paths are read from the working directory: the tests run from the repository root.
+    model_dir: perception/default_model
     length: 66
     normalize: false
     poll_period: 0.01
+    # a session the default model has a label map for (its session_transitions.json)
+    session: "240624"
   memory:
     gamma_target: 0.999
     max_iterations: 10
     alpha: 0.0
+    counts_file: perception/default_model/perception_matrix.json
+    actuation_sigma_mm: 0.05
     boundary: drop
   study:
     trials: 4
@@ -160,6 +171,8 @@ OneOfEverything:
     max_bad_lines: 0
     # this scenario's 0.925 s stroke gives at most 42 samples at 45 Hz (hardware_fit)
     min_stroke_samples: 40
+    min_sample_fraction: 0.7
+    min_stroke_peak_counts: 25.0
     update_period: 0.005
     target_realtime_rate: 1.0
     workspace_min: [-0.004, -0.003, -0.003]
