@@ -1,19 +1,25 @@
 """`ffc-twin reliability replay --log FILE --out FILE`: the memory filter along a recorded log.
 
-Input CSV, one row per iteration: `test,iteration,action,perception[,actual]` (a header line; the
-rows of a test together, iteration 0, 1, 2, ...; action = the move in δ made before that stroke,
-perception = z, actual = the true status where known). For each test the filter restarts from the
-uniform prior, shifts by the recorded action and updates with the recorded perception. The output
-CSV has the input columns plus `estimate,reliability,stop,zero_mass` (prefixed `replay_` where the
-input already has a column of that name, as a study's `iterations.csv` does); the summary counts
-where the recorded run and this implementation disagree (the recorded next action vs -ŝ, the
-recorded end of a test vs the stop rule) and, with `actual`, the accuracy of perception and
-estimate.
+Input CSV, one row per iteration: `test,iteration,action,perception[,actual]` (a header line
+naming the columns, in any order and letter case; the rows of a test together, iteration 0, 1,
+2, ... without gaps; action = the move in δ made before that row's stroke, so iteration 0's is
+0; perception = z and actual = the true status, integers -n..n, actual -99 or empty = unknown;
+`true_status` is read as `actual`). A log that also keeps its run's own decisions, columns
+`estimate`, `reliability`, `stop`, `zero_mass` (any of them), has them compared with the
+replay's, reliability within `PLAIN_RELIABILITY_TOL` (a log rounded to 4 decimals); another
+column is copied to the output as it is, and a note names it. For each test the filter restarts
+from the uniform prior, shifts by the recorded action and updates with the recorded perception.
+The output CSV has the input columns plus `estimate,reliability,stop,zero_mass` (prefixed
+`replay_` where the input already has a column of that name, as a study's `iterations.csv`
+does); the summary counts where the recorded run and this implementation disagree (the recorded
+next action vs -ŝ, the recorded end of a test vs the stop rule, the recorded decisions) and,
+with `actual`, the accuracy of perception and estimate.
 
 The project's own logs are read as they are: a study's `iterations.csv` (one test per variant
 and trial) and a `hil run --log` JSON-lines file (one test per episode). Both keep the run's
-own decisions (estimate, reliability, stop, zero mass), and the summary counts the rows where the replay
-decides otherwise. A study's log is replayed with the memory settings the study ran with —
+own decisions (estimate, reliability, stop, zero mass) at full precision, and the summary
+counts the rows where the replay decides otherwise (reliability within 1e-9). A study's log is
+replayed with the memory settings the study ran with —
 p(z|s), α, γ, the iteration cap — read from the scenario stored in its `study.sqlite` beside
 the log (its p(z|s) from the store, even if the file has changed since); a hil log's episode
 with the scenario and p(z|s) text its `start` event stores. `--scenario` replaces the stored
@@ -33,12 +39,41 @@ from twin.cli_common import CliError, add_json_argument, emit_json, out_file_typ
 
 IN_COLUMNS = ("test", "iteration", "action", "perception")
 OUT_EXTRA = ("estimate", "reliability", "stop", "zero_mass")
+# A recorded reliability of a plain CSV agrees with the replay's within this (a log rounded to
+# 4 decimals); the project's own logs (study, hil) keep full precision.
+PLAIN_RELIABILITY_TOL = 5e-5
+STORED_RELIABILITY_TOL = 1e-9
+
+HELP_EPILOG = f"""\
+plain CSV log: a header line naming the columns (any order, any letter case), then one row
+per stroke:
+  test         the test's name; its rows together
+  iteration    0, 1, 2, ... within each test, one per row, no gaps
+  action       the move in units of δ made BEFORE this row's stroke (iteration 0: 0), an
+               integer within ±2n
+  perception   the perceived status z, an integer -n..n (-3..3 for 7 regions, L3..R3)
+  actual       optional: the true status -n..n; {UNKNOWN_STATUS} or empty = unknown
+               (a column `true_status` is read as `actual`)
+  estimate, reliability, stop, zero_mass
+               optional: the recorded run's own decisions (stop, zero_mass 0/1), compared
+               with the replay's, reliability within {PLAIN_RELIABILITY_TOL:g}
+Any other column is copied to the output as it is (a note names it). Example:
+  test,iteration,action,perception,actual
+  1,0,0,2,2
+  1,1,-2,0,0
+A study's iterations.csv and a `hil run --log` file are read as they are.
+"""
 
 
 def add_arguments(parser):
+    import argparse
+
+    parser.epilog = HELP_EPILOG
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter  # keeps the epilog's table
     parser.add_argument("--log", required=True, metavar="FILE",
-                        help="recorded log: CSV test,iteration,action,perception[,actual], a "
-                             "study's iterations.csv, or a `hil run --log` JSON-lines file")
+                        help="recorded log: CSV test,iteration,action,perception[,actual] (columns "
+                             "below), a study's iterations.csv, or a `hil run --log` "
+                             "JSON-lines file")
     parser.add_argument("--out", required=True, metavar="FILE", type=out_file_type,
                         help="output CSV")
     add_policy_arguments(parser)
@@ -141,8 +176,9 @@ def _tests_of(records, path, n: int):
 
 
 def _recorded(values: dict, path, lineno) -> dict:
-    """The recorded run's own estimate / reliability / stop where the log has them (a study's
-    iterations.csv, a hil log), to compare with the replay; absent fields are left out."""
+    """The recorded run's own estimate / reliability / stop / zero mass where the log has them
+    (a study's iterations.csv, a hil log, a plain CSV with those columns), to compare with the
+    replay; absent fields are left out."""
     out = {}
     for key, value in values.items():
         if value is None or str(value).strip() == "":
@@ -153,8 +189,14 @@ def _recorded(values: dict, path, lineno) -> dict:
             except (TypeError, ValueError, OverflowError):  # Overflow: a JSON int of 400 digits
                 raise CliError(f"{path}: line {lineno}: reliability = {short_repr(value)} is "
                                "not a number in range") from None
+            # γ = max of a belief: 0..1 (plus rounding), NaN where the run kept no memory.
+            if not (math.isnan(out[key]) or 0.0 <= out[key] <= 1.0 + 1e-9):
+                raise CliError(f"{path}: line {lineno}: reliability = {short_repr(value)} is "
+                               "not a probability (0..1, or nan without memory)")
         elif key in ("stop", "zero_mass") and isinstance(value, bool):
             out[key] = value
+        elif key in ("stop", "zero_mass") and str(value).strip().lower() in ("true", "false"):
+            out[key] = str(value).strip().lower() == "true"  # a CSV written from booleans
         else:
             v = _int(value, path, lineno, key)
             out[key] = bool(v) if key in ("stop", "zero_mass") else v
@@ -162,8 +204,13 @@ def _recorded(values: dict, path, lineno) -> dict:
 
 
 STUDY_COLUMNS = ("variant", "trial", "iteration", "action", "true_status", "perception")
-# What the recorded run itself decided, where its log keeps it (study and hil logs).
+# What the recorded run itself decided, where its log keeps it (study and hil logs, a plain CSV
+# with these columns).
 RECORDED = ("estimate", "reliability", "stop", "zero_mass")
+# Columns a study's iterations.csv has that the replay does not read (copied to the output).
+STUDY_UNREAD = ("true_offset_mm", "inserted")
+# Any name of these on the first line makes it a header; without one it is taken for data.
+KNOWN_COLUMNS = frozenset(IN_COLUMNS + STUDY_COLUMNS + RECORDED + STUDY_UNREAD + ("actual",))
 
 
 def is_study_header(header) -> bool:
@@ -184,7 +231,9 @@ def _csv_rows(reader, path):
 
 
 def _csv_records(text, path):
-    """(header, records) of a CSV log: the replay format or the study's iterations.csv."""
+    """(header, records, names) of a CSV log: the replay format or the study's iterations.csv.
+    `header`: the column names as matched (stripped, lower case), `names`: as the file spells
+    them (the output keeps them)."""
     import io
 
     # Lines end at \r\n, \r or \n (perception.data reads its files so): csv.reader takes a
@@ -192,10 +241,16 @@ def _csv_records(text, path):
     text = text.replace("\r\n", "\n").replace("\r", "\n")
     reader = csv.reader(io.StringIO(text))
     rows = _csv_rows(reader, path)
-    header = next(rows, None)
-    if header is None:
+    first = next(rows, None)
+    if first is None:
         raise CliError(f"{path}: empty file (expected a header {','.join(IN_COLUMNS)})")
-    header = [h.strip() for h in header]
+    names = [h.strip() for h in first]
+    header = [h.lower() for h in names]
+    if not KNOWN_COLUMNS.intersection(header):
+        # A file without its header: its first data row would be read as column names.
+        raise CliError(f"{path}: line 1: no header line: the first line must name the columns "
+                       f"{','.join(IN_COLUMNS)}[,actual] (it reads "
+                       f"{short_repr(','.join(names))})")
     twice = sorted({h for h in header if header.count(h) > 1})
     if twice:
         raise CliError(f"{path}: line 1: column(s) {twice} appear more than once in the header "
@@ -204,11 +259,29 @@ def _csv_records(text, path):
     need = STUDY_COLUMNS if study else IN_COLUMNS
     missing = [c for c in need if c not in header]
     if missing:
-        raise CliError(f"{path}: line 1: header {header} lacks {missing} "
+        raise CliError(f"{path}: line 1: header {names} lacks {missing} "
                        f"(expected {','.join(IN_COLUMNS)}[,actual], or the study's "
                        "iterations.csv, or a `hil run` JSON-lines log)")
     col = {c: header.index(c) for c in header}
-    actual_col = "true_status" if study else ("actual" if "actual" in header else None)
+    if study:
+        actual_col = "true_status"
+        read = set(STUDY_COLUMNS + RECORDED + STUDY_UNREAD)
+    else:
+        if "actual" in header and "true_status" in header:
+            raise CliError(f"{path}: line 1: both `actual` and `true_status` columns: the true "
+                           "status is read from `actual` (`true_status` is its other name); "
+                           "keep one")
+        actual_col = next((c for c in ("actual", "true_status") if c in header), None)
+        read = set(IN_COLUMNS + RECORDED + ("actual", "true_status"))
+    unread = [names[i] for i, h in enumerate(header) if h not in read]
+    if unread and not study:
+        print(f"ffc-twin: note: {path}: column(s) {unread} are not read by the replay (copied "
+              f"to the output as they are; it reads {','.join(IN_COLUMNS)}, actual and the "
+              f"recorded {','.join(RECORDED)})", file=sys.stderr)
+    elif unread:
+        print(f"ffc-twin: note: {path}: column(s) {unread} are not a study log's; copied to "
+              "the output as they are", file=sys.stderr)
+    recorded = [k for k in RECORDED if k in col]
 
     def records():
         for lineno, row in enumerate(rows, start=2):
@@ -223,9 +296,9 @@ def _csv_records(text, path):
             yield (lineno, cells, test, cells[col["iteration"]], cells[col["action"]],
                    cells[col["perception"]],
                    cells[col[actual_col]] if actual_col else None,
-                   {k: cells[col[k]] for k in RECORDED if study and k in col})
+                   {k: cells[col[k]] for k in recorded})
 
-    return header, records()
+    return header, records(), names
 
 
 def _jsonl_records(text, path):
@@ -341,6 +414,18 @@ def _say_episode_ends(summary, starts, order):
             print(f"  episode(s) {', '.join(map(str, found))} {words[key]}")
 
 
+def _note_first_actions(tests, order, path):
+    """A plain log whose iteration 0 has a move: `action` is the move made before the row's
+    stroke (u_0 = 0), so a log keeping the move made after it is one row off; replayed as
+    written, with a note."""
+    moved = [name for name in order if tests[name][0]["action"] != 0]
+    if moved:
+        shown = ", ".join(repr(name) for name in moved[:5]) + (", ..." if len(moved) > 5 else "")
+        print(f"ffc-twin: note: {path}: {len(moved)} test(s) ({shown}) have an action at "
+              "iteration 0: `action` is the move made before the row's stroke (0 before the "
+              "first); a log of the move made after each stroke is one row off", file=sys.stderr)
+
+
 def replay(tests, order, policy, policy_for=None):
     """Run the policy along each test; adds estimate/reliability/stop/zero_mass to the rows.
     `policy_for(test name)`, where given, picks each test's policy instead."""
@@ -358,7 +443,8 @@ def replay(tests, order, policy, policy_for=None):
     return tests
 
 
-def summarize(tests, order) -> dict:
+def summarize(tests, order, reliability_tol: float = STORED_RELIABILITY_TOL) -> dict:
+    """The summary of a replayed log; a recorded reliability agrees within `reliability_tol`."""
     rows = [r for name in order for r in tests[name]]
     action_mismatch, stop_early, not_stopped = [], [], []
     stops = correct = false = 0
@@ -387,7 +473,8 @@ def summarize(tests, order) -> dict:
         rec = r["recorded"]
         if "estimate" in rec and rec["estimate"] != r["estimate"]:
             decided["estimate"].append((r, rec["estimate"], r["estimate"]))
-        if "reliability" in rec and not _same_reliability(rec["reliability"], r["reliability"]):
+        if "reliability" in rec and not _same_reliability(rec["reliability"], r["reliability"],
+                                                          reliability_tol):
             decided["reliability"].append((r, rec["reliability"], r["reliability"]))
         for k in ("stop", "zero_mass"):
             if k in rec and rec[k] != r[k]:
@@ -398,6 +485,7 @@ def summarize(tests, order) -> dict:
            "stopped_tests": stops, "tests_without_stop": len(not_stopped),
            "action_mismatches": len(action_mismatch), "stops_before_log_end": len(stop_early),
            "rows_with_recorded_decisions": sum(bool(r["recorded"]) for r in rows),
+           "reliability_tolerance": reliability_tol,
            **{f"{k}_mismatches": len(v) for k, v in decided.items()},
            "mismatch_details": action_mismatch[:20], "early_stop_details": stop_early[:20],
            "decision_mismatch_details": [
@@ -412,20 +500,35 @@ def summarize(tests, order) -> dict:
     return out
 
 
-def _same_reliability(recorded: float, replayed: float) -> bool:
-    """Equal to the precision a log keeps (9-17 digits); NaN (no memory) matches NaN."""
+def _same_reliability(recorded: float, replayed: float, tol: float) -> bool:
+    """Equal within `tol`, the precision the log keeps; NaN (no memory) matches NaN."""
     if math.isnan(recorded) or math.isnan(replayed):
         return math.isnan(recorded) and math.isnan(replayed)
-    return abs(recorded - replayed) <= 1e-9
+    return abs(recorded - replayed) <= tol
+
+
+def out_columns(header) -> list:
+    """The names of the replay's own columns: `replay_` before each one the input already has
+    (a study's iterations.csv, a plain log's recorded decisions), again until it is new (the
+    output of a replay replayed again); compared in lower case, as the header is read."""
+    taken = {h.lower() for h in header}
+    out = []
+    for c in OUT_EXTRA:
+        while c in taken:
+            c = f"replay_{c}"
+        taken.add(c)
+        out.append(c)
+    return out
 
 
 def write_out(path, header, tests, order):
+    """The input's columns (`header`: as the file names them) and the replay's."""
     from pathlib import Path
 
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(list(header) + [f"replay_{c}" if c in header else c for c in OUT_EXTRA])
+        w.writerow(list(header) + out_columns(header))
         for name in order:
             for r in tests[name]:
                 g = r["reliability"]
@@ -545,15 +648,21 @@ def run(args) -> int:
         raise CliError(f"--out {args.out} is the --log being replayed: give another file")
     text = read_log_text(args.log)
     store_rows = per_episode = None
+    tol = STORED_RELIABILITY_TOL
     if is_jsonl(text):
         header, records, starts = _jsonl_records(text, args.log)
+        names = header
         per_episode = hil_settings(starts, args, args.log)
         st = per_episode[0][0] if per_episode else Settings(args)
     else:
-        header, records = _csv_records(text, args.log)
+        header, records, names = _csv_records(text, args.log)
+        if not is_study_header(header):
+            tol = PLAIN_RELIABILITY_TOL
         stored, store_rows, counts_name = study_scenario(args.log, header, args)
         st = Settings(args, scenario=stored, counts_name=counts_name)
     tests, order = _tests_of(records, args.log, st.n)
+    if tol == PLAIN_RELIABILITY_TOL:
+        _note_first_actions(tests, order, args.log)
     if store_rows is not None:
         logged = (len(order), sum(len(tests[name]) for name in order))
         if logged != store_rows:
@@ -596,8 +705,8 @@ def run(args) -> int:
         print(f"each {kind} replayed with its own policy: "
               f"{', '.join(sorted({v for _, v in of_test.values()}))}")
     replay(tests, order, policy, policy_for)
-    write_out(args.out, header, tests, order)
-    s = summarize(tests, order)
+    write_out(args.out, names, tests, order)
+    s = summarize(tests, order, tol)
     who = f"each {kind}'s own policy" if policy_for else policy.name
     distinct = list({id(e): e for e, _ in per_episode or []}.values())
     shown = ("settings per episode, below" if len(distinct) > 1
@@ -618,7 +727,7 @@ def run(args) -> int:
     if s["rows_with_recorded_decisions"]:
         print(f"  recorded decisions != the implementation's ({s['rows_with_recorded_decisions']}"
               f" rows): estimate {s['estimate_mismatches']}, reliability "
-              f"{s['reliability_mismatches']}, stop {s['stop_mismatches']}, zero mass "
+              f"{s['reliability_mismatches']} (beyond {tol:g}), stop {s['stop_mismatches']}, zero mass "
               f"{s['zero_mass_mismatches']}")
     if "rows_with_actual" in s:
         print(f"  accuracy vs actual ({s['rows_with_actual']} rows): perception "

@@ -12,7 +12,7 @@ class MemoryConfig:
     max_iterations: int = 10
     # Additive smoothing α of the confusion counts (0 reproduces the study).
     alpha: float = 0.0
-    # Perception counts file (from `ffc-twin perception export`); "" = the study's Table counts.
+    # Perception counts file (from `ffc-twin perception export`); "" = the study's Table 2 counts.
     counts_file: str = ""
     # Lateral positioning error σ (mm) of an action; 0 gives the study's pure shift (Eq. 1).
     actuation_sigma_mm: float = 0.0

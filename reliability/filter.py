@@ -21,8 +21,10 @@ import math
 import numpy as np
 from scipy.special import ndtr
 
-# The study's confusion counts (its Table 1 test set, 385 series): rows = true status L3..R3,
-# columns = perceived status L3..R3.
+# The study's confusion counts behind its Table 2 (the perception distribution matrix p(z|s)):
+# 383 series, 55 per true region and 53 for R2 (52/53 = 0.9811). Its Table 1 (385 test series,
+# 55 per region) is a different confusion. Rows = true status L3..R3, columns = perceived status
+# L3..R3.
 STUDY_COUNTS = np.array(
     [
         [55, 0, 0, 0, 0, 0, 0],

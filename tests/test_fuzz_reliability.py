@@ -69,6 +69,38 @@ def test_replay_a_recorded_reliability_beyond_float64(tmp_path, capsys):
     assert f"{log}: line 2: reliability = 1000" in cap.err and "not a number in range" in cap.err
 
 
+@pytest.mark.parametrize("field, value, message", [
+    ("reliability", "1e400", "reliability = '1e400' is not a probability"),
+    ("reliability", "-inf", "reliability = '-inf' is not a probability"),
+    ("reliability", "1.5", "reliability = '1.5' is not a probability"),
+    ("estimate", "1e400", "estimate = '1e400' is not an integer"),
+    ("stop", "yes", "stop = 'yes' is not a number"),
+    ("zero_mass", "0.5", "zero_mass = '0.5' is not an integer"),
+])
+def test_replay_a_plain_logs_bad_recorded_decision_is_named(tmp_path, capsys, field, value,
+                                                            message):
+    text = _csv("\n").replace("actual\n", f"actual,{field}\n", 1)
+    lines = text.splitlines()
+    text = "\n".join([lines[0]] + [line + "," for line in lines[1:]]) + "\n"
+    text = text.replace("a,1,-2,0,0,", f"a,1,-2,0,0,{value}")  # line 3; the rest left empty
+    rc, cap, log, _ = _replay(tmp_path, capsys, text, "log.csv")
+    assert rc == 2, cap.err
+    assert f"{log}: line 3: {message}" in cap.err
+
+
+def test_replay_a_plain_logs_nan_reliability_is_a_mismatch_not_an_error(tmp_path, capsys):
+    """nan is what a no-memory run records: against the with-memory replay, a mismatch."""
+    text = _csv("\n").replace("actual\n", "actual,reliability\n", 1)
+    text = text.replace("a,0,0,2,2\n", "a,0,0,2,2,nan\n").replace("a,1,-2,0,0\n",
+                                                                 "a,1,-2,0,0,\n")
+    text = text.replace("b,0,0,-1,-1\n", "b,0,0,-1,-1,\n").replace("b,1,1,0,0\n",
+                                                                   "b,1,1,0,0,\n")
+    rc, cap, log, _ = _replay(tmp_path, capsys, text, "log.csv")
+    assert rc == 0, cap.err
+    s = json.loads(cap.out.strip().splitlines()[-1])
+    assert (s["rows_with_recorded_decisions"], s["reliability_mismatches"]) == (1, 1)
+
+
 def test_replay_an_integer_beyond_pythons_digit_limit(tmp_path, capsys):
     text = _jsonl().replace('"perception": 2', '"perception": ' + "9" * 5000)
     rc, cap, log, _ = _replay(tmp_path, capsys, text)

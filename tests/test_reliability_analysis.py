@@ -111,7 +111,7 @@ def test_frontier_writes_csv_and_png(tmp_path):
 
 
 def test_unsmoothed_filter_is_fooled_by_unseen_confusions():
-    # If the real perception can do what the 385-series test never showed (truth α = 0.5), the
+    # If the real perception can do what Table 2's 383 series never showed (truth α = 0.5), the
     # study's α = 0 filter meets "impossible" evidence with certainty (γ = 1 by elimination) and
     # stops falsely more often than no memory at all; smoothing the filter repairs it.
     truth = bf.matrix_from_counts(bf.STUDY_COUNTS, 0.5)

@@ -159,6 +159,14 @@ def test_replay(tmp_path, capsys):
      '"perception": 0}\n', "action = True is not an integer"),
     (b"\x1f\x8b\x08\x00broken", "a damaged gzip file"),
     (b"test,iteration\n\xff\xfe\x00", "line 2: not UTF-8"),
+    # A file without its header: its first row is not taken for column names ('0' twice).
+    ("1,0,0,0\n1,1,0,0\n", "line 1: no header line: the first line must name the columns "
+                          "test,iteration,action,perception"),
+    ("test,iteration,action,perception\na,0,0.5,0\n", "line 2: action = '0.5' is not an integer"),
+    ("test,iteration,action,perception,actual,true_status\na,0,0,0,0,0\n",
+     "both `actual` and `true_status` columns"),
+    ("test,iteration,action,perception,stop\na,0,0,0,maybe\n",
+     "line 2: stop = 'maybe' is not a number"),
 ])
 def test_replay_bad_logs(tmp_path, capsys, body, message):
     log = tmp_path / "bad.csv"
@@ -167,6 +175,86 @@ def test_replay_bad_logs(tmp_path, capsys, body, message):
                  str(tmp_path / "o.csv")]) == 2
     err = capsys.readouterr().err
     assert "bad.csv" in err and message in err
+
+
+def test_replay_compares_a_plain_logs_recorded_decisions(tmp_path, capsys):
+    """A per-test log that keeps its run's estimate / reliability / stop has them compared, as
+    a study log's are: here every recorded value disagrees with the replay (ŝ = 2, γ = 0.964,
+    no stop; then ŝ = 0, γ = 0.99965, stop)."""
+    log, out = tmp_path / "extra.csv", tmp_path / "o.csv"
+    log.write_text("test,iteration,action,perception,actual,estimate,reliability,stop\n"
+                   "1,0,0,2,2,1,0.5,1\n1,1,-2,0,0,0,0.1,0\n")
+    assert main(["reliability", "replay", "--log", str(log), "--out", str(out), "--alpha", "0",
+                 "--json"]) == 0
+    cap = capsys.readouterr()
+    d = json.loads(cap.out.strip().splitlines()[-1])
+    assert d["rows_with_recorded_decisions"] == 2 and d["reliability_tolerance"] == 5e-5
+    assert (d["estimate_mismatches"], d["reliability_mismatches"], d["stop_mismatches"],
+            d["zero_mass_mismatches"]) == (1, 2, 2, 0)
+    assert {(m["iteration"], m["field"]) for m in d["decision_mismatch_details"]} == {
+        (0, "estimate"), (0, "reliability"), (1, "reliability"), (0, "stop"), (1, "stop")}
+    assert "recorded decisions != the implementation's (2 rows): estimate 1, reliability 2 " \
+           "(beyond 5e-05), stop 2, zero mass 0" in cap.out
+    # The replay's own columns do not overwrite the recorded ones: each name once.
+    with open(out) as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0]) == ["test", "iteration", "action", "perception", "actual", "estimate",
+                             "reliability", "stop", "replay_estimate", "replay_reliability",
+                             "replay_stop", "zero_mass"]
+    assert (rows[0]["estimate"], rows[0]["replay_estimate"]) == ("1", "2")
+    assert (rows[1]["stop"], rows[1]["replay_stop"]) == ("0", "1")
+
+
+def test_replay_of_a_plain_log_rounded_to_4_decimals_agrees(tmp_path, capsys):
+    """Headers read in any letter case, `true_status` read as `actual`, stop/zero_mass as 0/1
+    or true/false, reliability within 5e-5; another column is named in a note and copied."""
+    log, out = tmp_path / "log.csv", tmp_path / "o.csv"
+    log.write_text("Test,Iteration,ACTION,Perception,true_status,Estimate,Reliability,Stop,"
+                   "zero_mass,operator\n"
+                   "1,0,0,2,2,2,0.9643,0,0,ann\n1,1,-2,0,0,0,0.9997,True,false,ann\n")
+    assert main(["reliability", "replay", "--log", str(log), "--out", str(out), "--alpha", "0",
+                 "--json"]) == 0
+    cap = capsys.readouterr()
+    d = json.loads(cap.out.strip().splitlines()[-1])
+    assert d["rows_with_recorded_decisions"] == 2
+    assert (d["estimate_mismatches"], d["reliability_mismatches"], d["stop_mismatches"],
+            d["zero_mass_mismatches"]) == (0, 0, 0, 0)
+    assert d["rows_with_actual"] == 2 and d["correct_stops"] == 1
+    assert "column(s) ['operator'] are not read by the replay" in cap.err
+    header = out.read_text().splitlines()[0].split(",")
+    assert header[:10] == ["Test", "Iteration", "ACTION", "Perception", "true_status",
+                           "Estimate", "Reliability", "Stop", "zero_mass", "operator"]
+    assert header[10:] == ["replay_estimate", "replay_reliability", "replay_stop",
+                           "replay_zero_mass"]
+    # Its output replayed in turn: the replay's columns again get names of their own.
+    out2 = tmp_path / "o2.csv"
+    assert main(["reliability", "replay", "--log", str(out), "--out", str(out2), "--alpha",
+                 "0"]) == 0
+    header2 = out2.read_text().splitlines()[0].split(",")
+    assert len(set(header2)) == len(header2) == 18
+    assert header2[14:] == ["replay_replay_estimate", "replay_replay_reliability",
+                            "replay_replay_stop", "replay_replay_zero_mass"]
+
+
+def test_replay_notes_a_plain_log_with_a_move_before_its_first_stroke(tmp_path, capsys):
+    """The move made *after* each stroke logged as `action` (one row off) shows at iteration 0."""
+    log = tmp_path / "after.csv"
+    log.write_text("test,iteration,action,perception\n1,0,-2,2\n1,1,0,0\n2,0,0,0\n")
+    assert main(["reliability", "replay", "--log", str(log), "--out",
+                 str(tmp_path / "o.csv")]) == 0
+    err = capsys.readouterr().err
+    assert "1 test(s) ('1') have an action at iteration 0" in err
+
+
+def test_replay_help_defines_the_columns(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["reliability", "replay", "--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    for text in ("made BEFORE this row's stroke (iteration 0: 0)", "0, 1, 2, ... within each test",
+                 "an integer -n..n", "-99 or empty = unknown", "`true_status` is read as `actual`",
+                 "reliability within 5e-05", "1,1,-2,0,0"):
+        assert text in out, text
 
 
 def test_replay_of_a_hil_log_without_ground_truth_scores_nothing(tmp_path, capsys):

@@ -40,6 +40,27 @@ def _drive(policy, strokes, idle_checks=3):
     return outs
 
 
+def _assert_system_matches(name, matrix, max_iterations, sequences):
+    """The LeafSystem's outputs after each stroke equal the policy's pure functions, the stop
+    decided for the 0-based iteration of that stroke."""
+    policy = make_policy(name, matrix, max_iterations=max_iterations)
+    for strokes in sequences:
+        outs = _drive(make_policy(name, matrix, max_iterations=max_iterations), strokes)
+        b = policy.initial_belief()
+        zeros = 0
+        for i, ((u, z), o) in enumerate(zip(strokes, outs, strict=True)):
+            b, s, g, zero = policy.step(b, int(u), int(z))
+            zeros += zero
+            assert np.array_equal(o["belief"], b)
+            assert o["estimate"] == s
+            assert (math.isnan(o["reliability"]) and math.isnan(g)) or o["reliability"] == g
+            assert o["stop"] == float(policy.should_stop(s, g, belief=b, iteration=i)), \
+                (strokes, i)
+            assert o["next_action"] == policy.next_action(s, belief=b)
+            assert o["iteration"] == i + 1  # each stroke processed once despite idle checks
+            assert o["zero_mass"] == zeros
+
+
 @pytest.mark.parametrize("name", ["with_memory", "without_memory", "bayes_stop"])
 def test_system_equals_pure_functions(name):
     policy = make_policy(name, M, max_iterations=10)
@@ -49,20 +70,43 @@ def test_system_equals_pure_functions(name):
     sequences = [list(zip(rec["action"][i, :rec["insertions"][i]],
                           rec["perception"][i, :rec["insertions"][i]], strict=True))
                  for i in range(rec["outcome"].size)] + [[(0, 3), (-3, 3), (0, -3), (3, 0)]]
-    for strokes in sequences:
-        outs = _drive(make_policy(name, M, max_iterations=10), strokes)
-        b = policy.initial_belief()
-        zeros = 0
-        for i, ((u, z), o) in enumerate(zip(strokes, outs, strict=True)):
-            b, s, g, zero = policy.step(b, int(u), int(z))
-            zeros += zero
-            assert np.array_equal(o["belief"], b)
-            assert o["estimate"] == s
-            assert (math.isnan(o["reliability"]) and math.isnan(g)) or o["reliability"] == g
-            assert o["stop"] == float(policy.should_stop(s, g, belief=b, iteration=i))
-            assert o["next_action"] == policy.next_action(s, belief=b)
-            assert o["iteration"] == i + 1  # each stroke processed once despite idle checks
-            assert o["zero_mass"] == zeros
+    _assert_system_matches(name, M, 10, sequences)
+
+
+# Up to the iteration cap K = 6 with a noisy p(z|s) (the study's counts at α = 0.5): confusing
+# perceptions around M keep P(M) near γ = 0.999, where bayes_stop's decision depends on the
+# strokes left, K - iteration - 1. In A it stops at iteration 4 (one stroke left) but would not
+# at the cap; in B P(M) < 0.999 at the cap (no stop) though with all K strokes ahead it would.
+M_NOISY = bf.matrix_from_counts(bf.STUDY_COUNTS, alpha=0.5)
+K_NOISY = 6
+NEAR_CAP = {
+    "A": [(0, 0), (0, -1), (0, 0), (0, -1), (0, 0), (0, 0)],
+    "B": [(0, 1), (-1, 1), (-1, 0), (0, 0), (0, 1), (0, -1)],
+}
+
+
+def test_near_cap_sequences_make_the_stop_depend_on_the_iteration():
+    """NEAR_CAP checks the iteration the system passes to the stop rule only while bayes_stop's
+    decision there changes with it; the logged actions are the policy's own, u = -ŝ."""
+    policy = make_policy("bayes_stop", M_NOISY, max_iterations=K_NOISY)
+    changes = set()
+    for key, strokes in NEAR_CAP.items():
+        b, u = policy.initial_belief(), 0
+        for i, (u_logged, z) in enumerate(strokes):
+            assert u_logged == u
+            b, s, g, _ = policy.step(b, u, z)
+            here = policy.should_stop(s, g, belief=b, iteration=i)
+            for label, other in (("next", i + 1), ("first", 0)):
+                if policy.should_stop(s, g, belief=b, iteration=other) != here:
+                    changes.add((key, i, label))
+            u = policy.next_action(s, belief=b)
+    # A system passing iteration + 1 would not stop A at 4; one passing 0 would stop B at 5.
+    assert {("A", 4, "next"), ("B", 5, "first")} <= changes, changes
+
+
+@pytest.mark.parametrize("name", ["with_memory", "without_memory", "bayes_stop"])
+def test_system_equals_pure_functions_up_to_the_cap(name):
+    _assert_system_matches(name, M_NOISY, K_NOISY, list(NEAR_CAP.values()))
 
 
 def test_study_worked_check_through_the_system():
