@@ -1,8 +1,10 @@
 """`ffc-twin bench NAME`: run a benchmark module `studies.bench.NAME` and print its figures.
 
-Each benchmark module defines `main(argv) -> dict`: it prints human-readable lines while it
-measures and returns its figures; `--json` prints that dict as the last stdout line. Benchmarks
-never assert timings (tests assert behaviour).
+Each benchmark module defines `main(argv, prog=None) -> dict`, its options parsed by
+`studies.bench.bench_parser` (usage `ffc-twin bench NAME`, or `python -m studies.bench.NAME`
+when run as a script): it prints human-readable lines while it measures and returns its
+figures; `--json` prints that dict as the last stdout line. Benchmarks never assert timings
+(tests assert behaviour).
 """
 
 import argparse
@@ -39,7 +41,7 @@ def run(args) -> int:
     head, tail = (rest[:rest.index("--")], rest[rest.index("--") + 1:]) if "--" in rest \
         else (rest, [])
     # --json is always ffc-twin's (the last stdout line), after `--` too: the modules' own
-    # --json is for `python -m studies.bench.NAME`, and not every module has one.
+    # --json is for `python -m studies.bench.NAME`.
     if "--json" in head + tail:
         args.json = True
         head, tail = [a for a in head if a != "--json"], [a for a in tail if a != "--json"]

@@ -7,7 +7,8 @@ Tiers (one per run):
 
 Every bad input is reported before any work: trials <= 0, an offset range outside the regions
 the perception can name, an output folder holding another study (or any study without
-`--resume`), a missing model / counts file / bank, the physics tier without `twin/episode.py`.
+`--resume`), a missing model / counts file / bank. (A module missing from the build, e.g.
+`twin/episode.py`, is an ImportError like any other, not a refusal.)
 
 Running on a Ray cluster: install the `cluster` extra on every node (`pip install
 'ffc-twin[cluster]'`, same ffc-twin version and the same model/bank paths on each node), start
@@ -63,19 +64,26 @@ def add_arguments(parser):
                         help="where strokes' series come from: the Drake twin (physics) or a "
                              "bank folder in the published format (bank:DIR)")
     parser.add_argument("--model", default=None, metavar="DIR",
-                        help="TCN model folder (default: scenario perception.model_dir, "
-                             "else the shipped model)")
+                        help="TCN model folder (default: scenario perception.model_dir, else "
+                             "the shipped model of the tier's strokes: physics tier "
+                             "perception/twin_model, trained on twin strokes (perception/"
+                             "default_model if absent); bank tier perception/default_model, "
+                             "trained on the published recordings)")
     parser.add_argument("--counts", default=None, metavar="FILE|study",
                         help="p(z|s) counts file for the memory module (default: scenario "
                              "memory.counts_file; for TCN tiers with none set, the model's "
-                             "perception_matrix.json; `study` = the study's Table counts)")
+                             "perception_matrix.json; `study` = the study's published Table 2 "
+                             "counts)")
     parser.add_argument("--offset-range", nargs=2, type=float, default=None,
                         metavar=("LO", "HI"),
                         help="initial offsets uniform in [LO, HI] mm (default: "
                              "[P_L - margin, P_R + margin])")
     parser.add_argument("--variants", default="with_memory,without_memory",
-                        help="comma-separated policies (reliability.memory.POLICIES)")
-    parser.add_argument("--backend", choices=("process", "ray"), default="process")
+                        help="comma-separated policies of reliability.memory.POLICIES, each run "
+                             "on the same offsets and seeds (default: with_memory,without_memory)")
+    parser.add_argument("--backend", choices=("process", "ray"), default="process",
+                        help="process: a local process pool of --workers; ray: Ray tasks on "
+                             "--ray-address (default: process)")
     parser.add_argument("--ray-address", default=None,
                         help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray)")
     parser.add_argument("--unit-size", type=int, default=None,
@@ -199,7 +207,7 @@ def prepare(args):
             f"{list(r.edges_mm)}, n = {r.n}, width_mm = {r.width_mm:g})")
 
     # Model (TCN tiers) and the memory's p(z|s).
-    from studies.tiers import TierError, make_policy, physics_available, resolve_model_dir
+    from studies.tiers import TierError, make_policy, resolve_model_dir
 
     model_dir, model_id = "", ""
     if tier in ("physics", "bank"):
@@ -292,10 +300,10 @@ def prepare(args):
             notes.append(f"bank: {seen} of its {len(bank)} series were in the model's training "
                          "split (split.json): the TCN reads them better than strokes it never "
                          "saw; a bank of held-out recordings measures perception as deployed")
-    if tier == "physics" and not physics_available():
-        raise CliError("the physics tier needs twin/episode.py (run_episode), which this build "
-                       "does not have yet; use --perception matrix or --sensor bank:DIR")
     if tier == "physics":
+        # Imported here, before any work: a build without it fails now, not in each worker.
+        import twin.episode  # noqa: F401
+
         # Checked here, before any work, and kept as the report's notes (each worker's
         # controller would otherwise warn once per process).
         from perception.model import ModelError, model_length
@@ -518,7 +526,8 @@ def _print_summary(full, out_dir):
         print(f"{v:>15}: {s['trials']} trials, completed {s['completed']}, success rate "
               f"(completed) {_fmt(s['success_rate_completed'])} CI95 [{_fmt(s['ci95'][0])}, "
               f"{_fmt(s['ci95'][1])}], false stops {s['false_stops']}, no stop {s['no_stop']}, "
-              f"mean insertions {_fmt(s['mean_insertions'], 3)} (max {s['max_insertions']}); "
+              f"faults {s['faults']}, mean insertions {_fmt(s['mean_insertions'], 3)} "
+              f"(max {s['max_insertions']}); "
               f"exact analysis: false stop {_fmt(h['analysis_false_stop'])}, "
               f"E[ins] {_fmt(h['analysis_e_insertions_all'], 3)}")
     print(f"report: {out_dir / 'report.html'}")

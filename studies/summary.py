@@ -47,9 +47,9 @@ def variant_summary(trials: dict) -> dict:
         "no_stop": counts["no_stop"],
         "mean_insertions": float(ins.mean()) if n else None,
         "max_insertions": int(ins.max()) if n else 0,
-        # Beyond the issue's JSON schema (kept out of the --json line, shown in the report):
+        "faults": counts["fault"],  # completed + no_stop + faults = trials
+        # Beyond the --json line (in summary.json and the report):
         "correct_stops": counts["correct_stop"],
-        "faults": counts["fault"],
         "mean_insertions_stopped": float(ins[stopped].mean()) if stopped.any() else None,
         "false_stop_rate": counts["false_stop"] / n if n else None,
         "false_stop_ci95": clopper_pearson(counts["false_stop"], n),
@@ -57,11 +57,12 @@ def variant_summary(trials: dict) -> dict:
 
 
 JSON_KEYS = ("trials", "completed", "success_rate_completed", "ci95", "false_stops", "no_stop",
-             "mean_insertions", "max_insertions")
+             "faults", "mean_insertions", "max_insertions")
 
 
 def json_summary(per_variant: dict, wall_s: float) -> dict:
-    """The `--json` line of the issue: exactly its keys per variant, plus wall_s."""
+    """The `--json` line: the issue's keys per variant plus `faults` (so that the outcomes add
+    up to the trials), and wall_s."""
     out = {v: {k: s[k] for k in JSON_KEYS} for v, s in per_variant.items()}
     out["wall_s"] = float(wall_s)
     return out

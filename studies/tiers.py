@@ -9,7 +9,6 @@ A tier is built inside each worker from a picklable `spec` dict (scenario YAML t
 diagrams, models and policies are never pickled. `make_tier(spec)` is the only entry point.
 """
 
-import importlib.util
 import time
 from pathlib import Path
 
@@ -23,10 +22,6 @@ TIERS = ("physics", "matrix", "bank")
 
 class TierError(ValueError):
     """A tier that cannot run here (missing module, model or bank); says what to do."""
-
-
-def physics_available() -> bool:
-    return importlib.util.find_spec("twin.episode") is not None
 
 
 def actuation_truth_kernel(scenario):
@@ -198,10 +193,6 @@ class BankTier(_BatchedTier):
 def make_tier(spec):
     tier = spec["tier"]
     if tier == "physics":
-        if not physics_available():
-            raise TierError(
-                "the physics tier needs twin/episode.py (run_episode), which this build does "
-                "not have yet; use --perception matrix or --sensor bank:DIR")
         return PhysicsTier(spec)
     if tier == "matrix":
         return MatrixTier(spec)

@@ -86,6 +86,35 @@ def test_python_m_studies_bench_station_runs_the_bench():
     r = subprocess.run([sys.executable, "-m", "studies.bench.station", "--help"], cwd=REPO,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "--scenario-name" in r.stdout
+    assert r.stdout.startswith("usage: python -m studies.bench.station [-h] [--json]")
+
+
+@pytest.mark.parametrize("name", ["perception", "reliability", "station", "study"])
+def test_bench_help_names_the_command_and_says_what_every_option_is(name, capsys, monkeypatch):
+    import argparse
+    import importlib
+
+    from twin.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["bench", name, "--help"])
+    out = capsys.readouterr().out
+    assert e.value.code == 0
+    # (`bench perception`'s usage lacked `ffc-twin`)
+    assert out.startswith(f"usage: ffc-twin bench {name} [-h] [--json]"), out
+    assert "(python -m)" not in out
+    # Every option has a help text (bench reliability's had none).
+    parsers = []
+
+    def capture(self, *a, **kw):
+        parsers.append(self)
+        raise SystemExit(0)
+
+    monkeypatch.setattr(argparse.ArgumentParser, "parse_args", capture)
+    with pytest.raises(SystemExit):
+        importlib.import_module(f"studies.bench.{name}").main([])
+    (parser,) = parsers
+    assert [a.option_strings for a in parser._actions if not a.help] == []
 
 
 @pytest.mark.parametrize("argv, text", [

@@ -5,7 +5,6 @@ import sqlite3
 
 import pytest
 
-from studies.tiers import physics_available
 from twin.cli import main
 
 
@@ -21,7 +20,6 @@ def random_model(tmp_path_factory):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not physics_available(), reason="twin/episode.py (run_episode) is absent")
 def test_physics_tier_runs_run_episode(tmp_path, random_model, capsys):
     from reliability.records import OUTCOMES
 

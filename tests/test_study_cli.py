@@ -6,11 +6,10 @@ import sqlite3
 import numpy as np
 import pytest
 
-from studies.tiers import physics_available
 from twin.cli import main
 
 JSON_KEYS = {"trials", "completed", "success_rate_completed", "ci95", "false_stops", "no_stop",
-             "mean_insertions", "max_insertions"}
+             "faults", "mean_insertions", "max_insertions"}
 
 
 def _run(capsys, *argv):
@@ -30,7 +29,7 @@ def test_matrix_study_outputs_and_json(tmp_path, capsys):
         s = last[v]
         assert set(s) == JSON_KEYS
         assert s["trials"] == 300
-        assert s["completed"] + s["no_stop"] <= 300
+        assert s["completed"] + s["no_stop"] + s["faults"] == 300
         lo, hi = s["ci95"]
         assert 0 <= lo <= s["success_rate_completed"] <= hi <= 1
         assert 1 <= s["mean_insertions"] <= s["max_insertions"] <= 10
@@ -232,19 +231,62 @@ def test_a_study_from_one_fixed_offset_is_reported(tmp_path, capsys):
     assert summary["initial_status_weights"] == [0, 0, 0, 1, 0, 0, 0]
 
 
-def test_physics_tier_missing_fails_clearly(tmp_path, capsys, monkeypatch):
-    """Without twin/episode.py the default (physics) study fails; it never falls back."""
-    import studies.tiers
+def test_physics_tier_without_twin_episode_is_an_import_error(tmp_path, capsys, monkeypatch):
+    """A build without twin/episode.py fails as any missing module does (CONTRIBUTING: no
+    "not implemented yet" fallback), before any work."""
+    import sys
 
-    if physics_available():
-        monkeypatch.setattr(studies.tiers, "physics_available", lambda: False)
-    model = tmp_path / "m"  # a model folder, so the missing physics is what is reported
-    model.mkdir()
-    (model / "model.safetensors").write_bytes(b"x")
+    monkeypatch.setitem(sys.modules, "twin.episode", None)  # `import twin.episode` raises
     out = tmp_path / "p"
-    rc, _, err = _run(capsys, "--model", model, "--out", out)
-    assert rc == 2 and "physics tier needs twin/episode.py" in err
+    with pytest.raises(ImportError, match="twin.episode"):
+        _run(capsys, "--trials", 1, "--out", out)
     assert not out.exists()
+
+
+def _faulting_episodes(monkeypatch):
+    """run_episode replaced by one whose episodes all end on a named fault (a stroke the
+    perception could not read) after 1 + seed % 5 logged strokes."""
+    import twin.episode
+    from reliability.records import EpisodeRecord, IterationRecord
+
+    def run_episode(scenario, offset_mm, seed, variant):
+        k = 1 + seed % 5
+        rows = [IterationRecord(iteration=i, action=0, true_status=1, true_offset_mm=offset_mm,
+                                perception=1, estimate=1, reliability=0.5, inserted=0)
+                for i in range(k)]
+        return EpisodeRecord(variant=variant, initial_offset_mm=offset_mm, seed=seed,
+                             outcome="fault", insertions=k, iterations=rows,
+                             fault="stroke not perceived at t = 1.000 s: no contact")
+
+    monkeypatch.setattr(twin.episode, "run_episode", run_episode)
+
+
+def test_faults_are_counted_in_the_console_line_and_the_json(tmp_path, capsys, monkeypatch):
+    """Faulted trials are neither completed nor no stop: the console line and --json name
+    them, so that completed + no stop + faults = trials (they were missing from both)."""
+    _faulting_episodes(monkeypatch)
+    out = tmp_path / "f"
+    rc, stdout, err = _run(capsys, "--trials", 2, "--workers", 1, "--offset-range", 0.8, 0.9,
+                           "--out", out, "--json")
+    assert rc == 0, err
+    last = json.loads(stdout.strip().splitlines()[-1])
+    summary = json.loads((out / "summary.json").read_text())["per_variant"]
+    for v in ("with_memory", "without_memory"):
+        s = last[v]
+        assert set(s) == JSON_KEYS
+        assert (s["completed"], s["no_stop"], s["faults"]) == (0, 0, 2)
+        assert s["faults"] == summary[v]["faults"]
+        # a fault's strokes count in the mean / max over all trials (not in the stopped mean)
+        rows = [r.split(",") for r in (out / "trials.csv").read_text().splitlines()[1:]
+                if r.startswith(v + ",")]
+        assert [r[4] for r in rows] == ["fault", "fault"]
+        ins = [1 + int(r[3]) % 5 for r in rows]
+        assert [int(r[5]) for r in rows] == ins
+        assert s["mean_insertions"] == pytest.approx(np.mean(ins))
+        assert s["max_insertions"] == max(ins)
+        assert summary[v]["mean_insertions_stopped"] is None
+        line = next(ln for ln in stdout.splitlines() if ln.lstrip().startswith(f"{v}:"))
+        assert "completed 0," in line and "no stop 0, faults 2," in line
 
 
 def test_report_embeds_a_replay_html(tmp_path, capsys):

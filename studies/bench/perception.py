@@ -13,16 +13,16 @@ model available it measures a freshly initialised TCN of the default configurati
 An ensemble model is timed as shipped (all members, one stacked pass).
 """
 
-import argparse
-import sys
 import time
 
+from studies.bench import bench_parser, run_as_script
 from twin.cli_common import positive_int, seed_type
 
 
-def _parser():
-    p = argparse.ArgumentParser(prog="bench perception", description=__doc__.splitlines()[0])
-    p.add_argument("--model", metavar="DIR", default=None, help="model folder (default: shipped)")
+def _parser(prog=None):
+    p = bench_parser("perception", prog, description=__doc__.splitlines()[0])
+    p.add_argument("--model", metavar="DIR", default=None,
+                   help="model folder (default: the shipped perception/default_model)")
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
     p.add_argument("--repeats", type=positive_int, default=2000,
                    help=f"batch-1 calls timed per figure, as {ROUNDS} rounds of N // {ROUNDS} "
@@ -32,8 +32,9 @@ def _parser():
     p.add_argument("--batches", type=positive_int, default=20,
                    help=f"batch-1024 calls timed per figure, in {ROUNDS} rounds as --repeats "
                    "(the full-sequence net's: N // 2)")
-    p.add_argument("--seed", type=seed_type, default=0)
-    p.add_argument("--json", action="store_true", help="figures as JSON on the last line")
+    p.add_argument("--seed", type=seed_type, default=0,
+                   help="seed of the random input series timed (and of the untrained TCN's "
+                   "weights when no model is shipped; default 0)")
     return p
 
 
@@ -74,8 +75,8 @@ def _rounds(calls: int) -> str:
     return f"best of {ROUNDS} rounds of {k} call{'s' if k != 1 else ''}"
 
 
-def main(argv=None) -> dict:
-    args = _parser().parse_args(argv)
+def main(argv=None, prog=None) -> dict:
+    args = _parser(prog).parse_args(argv)
     import numpy as np
     import torch
 
@@ -181,8 +182,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    from twin.cli_common import emit_json
-
-    result = main(sys.argv[1:])
-    if "--json" in sys.argv[1:]:
-        emit_json(result)
+    run_as_script("perception", main)

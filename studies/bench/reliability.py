@@ -11,10 +11,10 @@ how many runs it is the best of):
   of --repeats runs after one warm-up run.
 """
 
-import argparse
 import os
 import time
 
+from studies.bench import bench_parser, run_as_script
 from twin.cli_common import positive_int, seed_type
 
 _CPU = {}
@@ -35,12 +35,21 @@ def _best(fn, repeats, label=None):
     return min(times), out
 
 
-def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(prog="ffc-twin bench reliability")
-    parser.add_argument("--beliefs", type=positive_int, default=1_000_000)
-    parser.add_argument("--episodes", type=positive_int, default=200_000)
-    parser.add_argument("--repeats", type=positive_int, default=5)
-    parser.add_argument("--seed", type=seed_type, default=0)
+def main(argv=None, prog=None) -> dict:
+    parser = bench_parser("reliability", prog,
+                          description="timings of the memory module (prints figures, asserts "
+                                      "nothing)")
+    parser.add_argument("--beliefs", type=positive_int, default=1_000_000,
+                        help="beliefs in the batched-filter timings (default 1,000,000)")
+    parser.add_argument("--episodes", type=positive_int, default=200_000,
+                        help="matrix-tier episodes (with_memory, K = 10) per timing of "
+                             "run_matrix_episodes (default 200,000)")
+    parser.add_argument("--repeats", type=positive_int, default=5,
+                        help="runs per filter and MemorySystem figure, the best kept; the "
+                             "exact analysis and matrix tier take max(1, N // 2) (default 5)")
+    parser.add_argument("--seed", type=seed_type, default=0,
+                        help="seed of the random beliefs, actions, perceptions and episodes "
+                             "(default 0)")
     args = parser.parse_args(argv)
 
     import numpy as np
@@ -134,10 +143,4 @@ def _bench_system(M, repeats):
 
 
 if __name__ == "__main__":
-    import sys
-
-    from twin.cli_common import emit_json
-
-    figures = main([a for a in sys.argv[1:] if a != "--json"])
-    if "--json" in sys.argv[1:]:
-        emit_json(figures)
+    run_as_script("reliability", main)

@@ -13,9 +13,9 @@ scenario's plant step on one thread, excluding the diagram build, and reports th
 Prints figures; asserts nothing.
 """
 
-import argparse
 import time
 
+from studies.bench import bench_parser, run_as_script
 from twin.cli_common import add_scenario_arguments, positive_int
 
 
@@ -46,10 +46,13 @@ def _one(scenario, offset_mm):
     return span / wall, span / cpu, build, int(inserted)
 
 
-def main(argv) -> dict:
-    parser = argparse.ArgumentParser(prog="ffc-twin bench station")
-    parser.add_argument("--repeats", type=positive_int, default=2)
-    parser.add_argument("--step", type=float, default=None, help="plant time step (s)")
+def main(argv, prog=None) -> dict:
+    parser = bench_parser("station", prog, description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=positive_int, default=2,
+                        help="cycles timed per FFC model and offset, the best kept (default 2)")
+    parser.add_argument("--step", type=float, default=None,
+                        help="plant time step (s) (default: the scenario's "
+                             "plant_config.time_step)")
     add_scenario_arguments(parser)
     args = parser.parse_args(argv)
     from twin.scenario import LoadScenario, default_scenario_file
@@ -88,10 +91,4 @@ def main(argv) -> dict:
 
 
 if __name__ == "__main__":
-    import sys
-
-    from twin.cli_common import emit_json
-
-    figures = main([a for a in sys.argv[1:] if a != "--json"])
-    if "--json" in sys.argv[1:]:
-        emit_json(figures)
+    run_as_script("station", main)

@@ -14,40 +14,42 @@ Figures (printed, and returned as a dict; nothing is asserted):
 `python -m studies.bench.study [--trials N] [--bank DIR] [--model DIR] [--physics-trials N]`.
 """
 
-import argparse
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
 
+from studies.bench import bench_parser, run_as_script
 from twin.cli_common import count_or_zero, positive_int
 
 DEFAULT_BANK = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "published" / \
     "offset_sweep"
 
 
-def _parser():
-    p = argparse.ArgumentParser(prog="ffc-twin bench study", description=__doc__.splitlines()[0])
+def _parser(prog=None):
+    p = bench_parser("study", prog, description="throughput of the study tiers and parallel "
+                     "efficiency (prints figures, asserts nothing)")
     p.add_argument("--trials", type=positive_int, default=100_000,
-                   help="matrix-tier episodes per variant")
+                   help="matrix-tier episodes per variant (default 100,000)")
     p.add_argument("--bank-trials", type=positive_int, default=20_000,
-                   help="bank-tier episodes per variant")
-    p.add_argument("--bank", default=None, help="bank folder (published format; default: the "
-                   "published offset_sweep when ../shared is there, else the bank tier is "
-                   "skipped)")
+                   help="bank-tier episodes per variant (default 20,000)")
+    p.add_argument("--bank", default=None, metavar="DIR",
+                   help="bank folder (published format; default: the published offset_sweep "
+                   "when ../shared is there, else the bank tier is skipped)")
     p.add_argument("--no-bank", action="store_true", help="skip the bank tier")
-    p.add_argument("--model", default="", help="TCN model folder (default: the shipped model; "
-                   "untrained weights of the same architecture if none is shipped — timing only); loaded "
-                   "before any timing, and refused when no enabled tier takes it")
+    p.add_argument("--model", default="", metavar="DIR",
+                   help="TCN model folder (default: the shipped models as `ffc-twin study` "
+                   "takes them, perception/default_model for the bank tier and perception/"
+                   "twin_model for the physics one; untrained weights of the same "
+                   "architecture if none is shipped — timing only); loaded before any timing, "
+                   "and refused when no enabled tier takes it")
     p.add_argument("--parallel-trials", type=positive_int, default=20_000,
-                   help="trials per variant of the 1-vs-2-worker comparison")
+                   help="trials per variant of the 1-vs-2-worker comparison (default 20,000)")
     p.add_argument("--parallel-tier", choices=("auto", "bank", "matrix", "physics"),
                    default="auto", help="tier of the 1-vs-2-worker comparison (auto: bank "
                    "uncached when a bank exists, else matrix; physics uses --physics-trials)")
     p.add_argument("--physics-trials", type=count_or_zero, default=2,
-                   help="trials per variant of the physics timing (0 = skip)")
-    p.add_argument("--json", action="store_true", help="(python -m) print the figures as JSON")
+                   help="trials per variant of the physics timing (default 2; 0 = skip)")
     return p
 
 
@@ -171,18 +173,16 @@ def _check_model(parser, args, bank_ok):
     timing: else it was ignored in silence, or refused only after the matrix timings ran."""
     if not args.model:
         return
-    from studies.tiers import physics_available
-
     users = []
     if bank_ok:
         users.append("the bank tier")
     if args.parallel_tier == "physics":
         users.append("--parallel-tier physics")
-    if args.physics_trials > 0 and physics_available():
+    if args.physics_trials > 0:
         users.append("the physics timing")
     if not users:
         why = ["no bank (" + ("--no-bank" if args.no_bank else f"none at {args.bank}") + ")",
-               "--physics-trials 0" if args.physics_trials == 0 else "no twin/episode.py"]
+               "--physics-trials 0"]
         parser.error(f"--model {args.model}: no enabled tier takes a model ({', '.join(why)}; "
                      f"--parallel-tier {args.parallel_tier}): leave --model out, or enable a "
                      "tier that classifies strokes")
@@ -194,8 +194,8 @@ def _check_model(parser, args, bank_ok):
         parser.error(f"--model {args.model}: {e}")
 
 
-def main(argv=None) -> dict:
-    parser = _parser()
+def main(argv=None, prog=None) -> dict:
+    parser = _parser(prog)
     args = parser.parse_args(argv)
     if args.no_bank and args.bank is not None:
         parser.error("--no-bank and --bank name opposite things")
@@ -275,9 +275,7 @@ def main(argv=None) -> dict:
             print("  note: runs under 2 s time start-up more than work; raise --parallel-trials "
                   "for a speedup figure")
 
-        from studies.tiers import physics_available
-
-        if args.physics_trials > 0 and physics_available():
+        if args.physics_trials > 0:
             model_dir, how = _physics_model(args.model, tmp)
             pspec = _as_the_study_runs("physics", model_dir, trials=args.physics_trials,
                                        unit_size=1)
@@ -295,8 +293,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    from twin.cli_common import emit_json
-
-    result = main(sys.argv[1:])
-    if "--json" in sys.argv:
-        emit_json(result)
+    run_as_script("study", main)
