@@ -9,12 +9,17 @@ for 1 or W workers, for the process pool or Ray, and for an interrupted-and-resu
 
 Backends:
 - `process` (default): `twin.parallel.imap_unordered` (a fork ProcessPoolExecutor, at most 2·W
-  tasks in flight); W = 1 runs in-process. A worker that dies (killed, out of memory) ends the
-  study with `WorkerDied`, the finished units kept; an interrupt (also a process-group
-  SIGTERM) stops the workers at once.
+  tasks in flight). pydrake never frees a physics episode's diagram (~3 MB each), so for the
+  physics tier the worker processes are replaced after `twin.parallel.TASKS_PER_WORKER`
+  episodes each: `TASKS_PER_WORKER // unit_size` tasks (units), at least one (`worker_share`);
+  the matrix and bank tiers build no diagram and keep their workers. W = 1 runs in-process,
+  but a physics study of more episodes than one worker's share runs in one recycled worker. A
+  worker that dies (killed, out of memory) ends the study with `WorkerDied`, the finished units
+  kept; an interrupt (also a process-group SIGTERM) stops the workers at once.
 - `ray`: the same task function as Ray tasks; `ray.init(address=RAY_ADDRESS)` joins a cluster
   (`--ray-address`, or the `RAY_ADDRESS` environment variable), else starts a local Ray with W
-  CPUs. Install with `pip install 'ffc-twin[cluster]'`.
+  CPUs. For the physics tier each Ray worker process is replaced after the same share of
+  tasks (`max_calls`), for the same leak. Install with `pip install 'ffc-twin[cluster]'`.
 """
 
 import dataclasses as dc
@@ -103,6 +108,22 @@ def _pool_task(args):
     return run_task(spec, unit_index, variant)
 
 
+def worker_share(sd: dict):
+    """Tasks a worker process runs before it is replaced (`twin.parallel`), None for never. A
+    physics task is a unit of `unit_size` episodes, each leaving its diagram in memory: a worker
+    runs `TASKS_PER_WORKER` episodes' worth of units, at least one. The matrix and bank tiers
+    build no diagram."""
+    per = parallel.TASKS_PER_WORKER
+    if sd["tier"] != "physics" or per is None:
+        return None
+    return max(1, per // int(sd["unit_size"]))
+
+
+def _episodes(spec: StudySpec, tasks) -> int:
+    """Trials (one episode each) in the (unit, variant) tasks; the last unit may be short."""
+    return sum(min(spec.unit_size, spec.trials - u * spec.unit_size) for u, _ in tasks)
+
+
 def pending_tasks(spec: StudySpec, done: set):
     count = seeds_mod.n_units(spec.trials, spec.unit_size)
     return [(u, v) for u in range(count) for v in spec.variants if (u, v) not in done]
@@ -130,7 +151,11 @@ def execute(spec: StudySpec, store: StudyStore, *, workers: int = 1, backend: st
         if backend == "ray":
             _execute_ray(sd, tasks, workers, ray_address, accept)
         elif backend == "process":
-            if workers <= 1:
+            # W = 1: in-process, except a physics study of more episodes than one worker's
+            # share, which runs in one recycled worker (its diagrams leak; the other tiers
+            # build none)
+            if workers <= 1 and (spec.tier != "physics"
+                                 or parallel.runs_in_process(workers, _episodes(spec, tasks))):
                 for u, v in tasks:
                     accept(run_task(sd, u, v))
             else:
@@ -144,7 +169,8 @@ def _execute_pool(sd, tasks, workers, accept):
     from contextlib import closing
 
     results = parallel.imap_unordered(_pool_task, [(sd, u, v) for u, v in tasks], workers,
-                             initializer=_pool_init, initargs=(sd,), what="study worker")
+                                      initializer=_pool_init, initargs=(sd,),
+                                      what="study worker", tasks_per_worker=worker_share(sd))
     try:
         with closing(results):
             for result in results:
@@ -169,7 +195,8 @@ def _execute_ray(sd, tasks, workers, ray_address, accept):
             ray.init(num_cpus=max(1, workers), include_dashboard=False)
         started = True
     try:
-        remote = ray.remote(num_cpus=1)(run_task)
+        share = worker_share(sd)  # (max_calls=0: never replaced)
+        remote = ray.remote(num_cpus=1, max_calls=share or 0)(run_task)
         spec_ref = ray.put(sd)
         pending = [remote.remote(spec_ref, u, v) for u, v in tasks]
         while pending:

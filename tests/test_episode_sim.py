@@ -112,3 +112,73 @@ def test_bad_variant_is_refused():
 
     with pytest.raises(ValueError, match="variant 'sometimes'"):
         run_episode(LoadScenario(), 0.0, 0, "sometimes", classifier=Always(0))
+
+
+def test_the_sequencer_itself_ends_the_simulation():
+    """No per-step monitor (a Python call after every 1 ms plant step): the sequencer's event
+    returns ReachedTermination from the decision that ends the episode on."""
+    from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
+
+    from twin.episode import BuildEpisodeDiagram, episode_time_limit, run_episode
+
+    s = LoadScenario()
+    ep = BuildEpisodeDiagram(s, region_centres(s)[2], 0, "without_memory", classifier=Always(0))
+    sim = Simulator(ep.diagram)
+    ApplySimulatorConfig(s.simulator_config, sim)
+    sim.Initialize()
+    t_max = episode_time_limit(s)
+    status = sim.AdvanceTo(t_max)
+    assert status.reason() == status.ReturnReason.kReachedTerminationCondition
+    assert "controller done" in status.FormatMessage()
+    seq = ep.controller.GetSubsystemByName("sequencer")
+    log = seq.get_log(seq.GetMyContextFromRoot(sim.get_context()))
+    assert log.done and log.stopped and len(log.rows) == 1
+    assert sim.get_context().get_time() < t_max
+    # advanced again after the end, it ends again at once (as the monitor did)
+    t_end = sim.get_context().get_time()
+    status = sim.AdvanceTo(t_max)
+    assert status.reason() == status.ReturnReason.kReachedTerminationCondition
+    assert sim.get_context().get_time() - t_end <= 0.011
+    rec = run_episode(s, region_centres(s)[2], 0, "without_memory", classifier=Always(0))
+    assert rec.outcome == "false_stop" and rec.insertions == 1
+
+
+def test_the_controller_log_is_shared_not_copied_and_a_rewind_reruns_the_same():
+    """ControllerLog is immutable, so Drake's copies of the abstract state (two per 10 ms event)
+    share it. A context cloned mid-episode and simulated again gives the same episode."""
+    import copy
+    import dataclasses as dc
+
+    from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
+
+    from twin.controller import ControllerLog, IterationRow
+    from twin.episode import BuildEpisodeDiagram, episode_record, episode_time_limit
+
+    log = ControllerLog(rows=(IterationRow(0, 1, 0, 1, 1, 0.5, False, False, 1.0),))
+    assert copy.deepcopy(log) is log and copy.copy(log) is log
+    with pytest.raises(dc.FrozenInstanceError):
+        log.rows[0].stop = True
+
+    s = LoadScenario()
+    ep = BuildEpisodeDiagram(s, 0.0, 4, "with_memory", classifier=Always(0))
+    sim = Simulator(ep.diagram)
+    ApplySimulatorConfig(s.simulator_config, sim)
+    seq = ep.controller.GetSubsystemByName("sequencer")
+    root = sim.get_mutable_context()
+    t_max = root.get_time() + episode_time_limit(s)
+    sim.Initialize()
+    while not seq.get_log(seq.GetMyContextFromRoot(root)).rows:
+        sim.AdvanceTo(root.get_time() + 0.05)
+    saved = root.Clone()
+    mid = seq.get_log(seq.GetMyContextFromRoot(saved))
+    assert mid is seq.get_log(seq.GetMyContextFromRoot(root))  # shared, not deep-copied
+    sim.AdvanceTo(t_max)
+    first = episode_record(ep, root, s, 0.0, 4, "with_memory")
+    assert first.insertions > len(mid.rows) and not mid.done  # the clone kept its own log
+    assert seq.get_log(seq.GetMyContextFromRoot(saved)) is mid
+    sim.reset_context(saved)
+    sim.Initialize()
+    sim.AdvanceTo(t_max)
+    again = episode_record(ep, sim.get_context(), s, 0.0, 4, "with_memory")
+    assert first.outcome == "correct_stop"
+    assert repr(dc.asdict(again)) == repr(dc.asdict(first))

@@ -12,8 +12,9 @@ Algorithm 1 on the port contract, one cycle per iteration i (0-based):
   records the iteration and either stops (`memory.stop`), gives up after K =
   scenario.memory.max_iterations strokes ("no stop"), or requests the next cycle with
   u_{i+1} = `memory.next_action`. An arm fault (`arm.status` error_code ≠ 0) ends the episode at
-  once, without a further insertion. Its end is on `controller.done` (a monitor turns it into
-  `EventStatus.ReachedTermination`); the iteration log is in the sequencer's state.
+  once, without a further insertion. Its end is on `controller.done`, and the sequencer's event
+  returns `EventStatus.ReachedTermination` from the decision that ends it on (the Simulator
+  stops there, no per-step monitor needed); the iteration log is in the sequencer's state.
 """
 
 import dataclasses as dc
@@ -72,6 +73,17 @@ class ControllerLog:
     fault_code: int = ErrorCode.OK
     fault: str = ""
     t_wait: float = 0.0
+
+    # The log lives in Drake abstract state, which copies its value (copy.deepcopy) whenever a
+    # context or state is copied: twice per 10 ms event, 15-50 us each for a deep copy of the
+    # rows. It is immutable all the way down (frozen; ints, floats, bools, a str and a tuple of
+    # frozen IterationRows of scalars; next_step makes a new log with dc.replace, never edits
+    # one), so a copy can be the object itself.
+    def __copy__(self):
+        return self
+
+    def __deepcopy__(self, memo):
+        return self
 
 
 def next_step(log: ControllerLog, *, t: float, arm_status, perception_seq: int, z: int,
@@ -159,8 +171,8 @@ class SequencerSystem(LeafSystem):
 
     def _DoStep(self, context, state):
         log = self.get_log(context)
-        if log.done:
-            return EventStatus.DidNothing()
+        if log.done:  # (a simulation advanced again after the end: it ends here again)
+            return EventStatus.ReachedTermination(self, "controller done")
         # Whole-number inputs read as integers: a NaN is named by its port, not by int().
         for port in (self._status, self._perception, self._iteration, self._next,
                      self._estimate):
@@ -182,6 +194,9 @@ class SequencerSystem(LeafSystem):
             memory_timeout=self._memory_timeout)
         if new is not log:
             state.get_mutable_abstract_state(self._log).set_value(new)
+        if new.done:
+            # Drake applies this update, then stops the simulation after this step.
+            return EventStatus.ReachedTermination(self, "controller done")
         return EventStatus.Succeeded()
 
     def _CalcCommand(self, context, output):

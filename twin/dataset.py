@@ -311,15 +311,18 @@ def generate(scenario, per_region: int, seed: int, *, workers: int = 1,
     tasks = plan(scenario, per_region, seed, engine)
     wrap = progress or (lambda it, total: it)
     results = [None] * len(tasks)
-    if workers <= 1:
+    from twin.parallel import imap_unordered, runs_in_process
+
+    # One process runs no more physics strokes than a recycled worker: each one's diagram stays
+    # in memory for good (pydrake's leak; twin.parallel). The surrogate builds no diagram.
+    if workers <= 1 and (engine != "physics" or runs_in_process(workers, len(tasks))):
         for res in wrap(map(generate_one, tasks), len(tasks)):
             results[res[0]] = res
         return results
     from contextlib import closing
 
-    from twin.parallel import imap_unordered
-
-    stream = imap_unordered(generate_one, tasks, workers, what="dataset worker")
+    stream = imap_unordered(generate_one, tasks, workers, what="dataset worker",
+                            tasks_per_worker="default" if engine == "physics" else None)
     with closing(stream):
         for res in wrap(stream, len(tasks)):
             results[res[0]] = res

@@ -3,7 +3,7 @@
 `BuildEpisodeDiagram(scenario, offset_mm, seed, variant, meshcat=None)`: station (with its
 MagneticTactileSensor) + the controller subdiagram of twin/controller.py + a truth recorder
 (sim-only `truth.*` ports, sampled at each stroke). `run_episode(...)` simulates it until the
-controller is done (a monitor returns `EventStatus.ReachedTermination`) and returns a
+controller is done (the sequencer's event returns `EventStatus.ReachedTermination`) and returns a
 `reliability.records.EpisodeRecord`. `run_hardware_episode(scenario, variant)` binds the same
 controller to `twin.hardware.MakeHardwareStation`, paced to wall clock, writing the episode log
 (JSON lines) as iterations happen.
@@ -153,18 +153,6 @@ def episode_time_limit(scenario) -> float:
     return scenario.memory.max_iterations * per_cycle + 2.0
 
 
-def _done_monitor(controller):
-    port = controller.GetOutputPort(CONTROLLER_DONE)
-
-    def monitor(root_context):
-        done = port.Eval(controller.GetMyContextFromRoot(root_context))
-        if done[0] > 0.5:
-            return EventStatus.ReachedTermination(controller, "controller done")
-        return EventStatus.DidNothing()
-
-    return monitor
-
-
 def _records(log, truth: dict, scenario):
     rows = []
     for r in log.rows:
@@ -210,7 +198,8 @@ def run_episode(scenario, offset_mm: float, seed: int, variant: str, *, meshcat=
                              classifier=classifier)
     simulator = Simulator(ep.diagram)
     ApplySimulatorConfig(scenario.simulator_config, simulator)
-    simulator.set_monitor(_done_monitor(ep.controller))
+    # No monitor: the sequencer's own event ends the run (ReachedTermination) once the
+    # controller is done; a monitor would be a Python call after every 1 ms plant step.
     root = simulator.get_mutable_context()
     # The limit is a duration from the start time: an absolute one shortened the episode by
     # start_time, and Drake aborts when asked to advance to a time already past.
