@@ -83,3 +83,33 @@ def test_readme_python_example_runs_an_episode(repo_root, tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     lines = r.stdout.strip().splitlines()
     assert lines[-1].startswith("stopped") and len(lines) >= 2  # offset 0.9 mm: R1, then M
+
+
+def test_readme_python_example_with_the_switch_flipped_drives_the_emulator(repo_root, tmp_path,
+                                                                           published_data):
+    """`hardware = True` in the README's block, as its comment says: the same code drives the
+    rig named in the scenario (here the replay emulator, started as a user would)."""
+    from twin.hil_emulator import EmulatorProcess
+
+    readme = (repo_root / "README.md").read_text()
+    (block,) = re.findall(r"```python\n(.*?)\n```", readme, flags=re.S)
+    assert "\nhardware = False\n" in block and "scenario = LoadScenario()" in block
+    with EmulatorProcess(["--data", published_data / "offset_sweep", "--offset", "0.6",
+                          "--rate", "300", "--speed", "5", "--port", "0", "--serial-link", ""],
+                         tmp_path) as emu:
+        # The emulator's own link and port; it streams at 300 Hz, not sensor.sample_rate's
+        # 45, so the rate check is off (tested on scripted strokes in test_hil_station.py).
+        scenario = tmp_path / "rig.yaml"
+        scenario.write_text(
+            "Default:\n  hardware:\n"
+            f"    sensor_device: {emu.info['serial']}\n    arm_port: {int(emu.info['arm_port'])}\n"
+            f"    log_file: {tmp_path / 'hil.jsonl'}\n    min_sample_fraction: 0.0\n")
+        flipped = block.replace("\nhardware = False\n", "\nhardware = True\n").replace(
+            "scenario = LoadScenario()", f"scenario = LoadScenario(filename={str(scenario)!r})")
+        script = tmp_path / "example_rig.py"
+        script.write_text(flipped + "\n")
+        r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                           timeout=300, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    lines = r.stdout.strip().splitlines()
+    assert lines[-1].startswith(("stopped", "no stop")) and len(lines) >= 2, r.stdout
