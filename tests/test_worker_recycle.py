@@ -30,12 +30,17 @@ def _pid_after_a_nap(x):
     return x, os.getpid()
 
 
-def _log_init():
-    fd = os.open(_INIT_LOG, os.O_WRONLY | os.O_APPEND | os.O_CREAT)
+def _append_line(path, text):
+    # one os.write per line: workers append to the same file at once
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT)
     try:
-        os.write(fd, f"{os.getpid()}\n".encode())
+        os.write(fd, f"{text}\n".encode())
     finally:
         os.close(fd)
+
+
+def _log_init():
+    _append_line(_INIT_LOG, os.getpid())
 
 
 def test_workers_are_replaced_after_their_share_of_tasks(tmp_path, monkeypatch):
@@ -135,11 +140,7 @@ def _live_children(pid):
 def _count_siblings():
     # Counted by each new worker: the count only grows at a fork, and the last worker of a
     # generation is forked after the others, so the largest count is the most that existed.
-    fd = os.open(_COUNT_LOG, os.O_WRONLY | os.O_APPEND | os.O_CREAT)
-    try:
-        os.write(fd, f"{len(_live_children(os.getppid()))}\n".encode())
-    finally:
-        os.close(fd)
+    _append_line(_COUNT_LOG, len(_live_children(os.getppid())))
 
 
 def _every_third_waits(x):
