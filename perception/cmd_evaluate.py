@@ -34,6 +34,11 @@ def add_arguments(parser):
     from perception.cmd_common import add_model_data_arguments
 
     add_model_data_arguments(parser)
+    parser.epilog = ("A model trained with session transitions reads each series in the labels "
+                     "of its recording session: the YYMMDD of a `YYMMDD-N.txt` file name, else "
+                     "the name of the folder holding the file; a session it never trained on "
+                     "is read on its anchor's scale. The report says which labels each session "
+                     "was read in (`by_session` in the JSON).")
     parser.add_argument("--heatmap", metavar="PNG", default=None, type=heatmap_type,
                         help="also write a confusion heat map to this PNG file")
     parser.add_argument("--deduplicate", action="store_true",

@@ -156,6 +156,13 @@ def test_evaluate_scores_every_listed_file_and_names_each_sessions_map(tmp_path,
     assert res["n"] == 3 and res["duplicates_dropped"] == 1 and res["identical_files"] == 0
 
 
+def test_evaluate_help_states_how_a_session_is_named(capsys):
+    with pytest.raises(SystemExit):
+        main(["perception", "evaluate", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "the YYMMDD of a `YYMMDD-N.txt` file name, else the name of the folder" in text
+
+
 def test_a_file_in_the_working_folder_is_named_for_that_folder(tmp_path, monkeypatch):
     from perception import data as D
 
