@@ -252,6 +252,56 @@ def test_a_failed_task_stops_every_generation(monkeypatch):
     assert set(threading.enumerate()) == threads
 
 
+def _signal_state(x):
+    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, [])
+    return (signal.getsignal(signal.SIGINT) == signal.SIG_IGN,
+            bool({signal.SIGINT, signal.SIGTERM} & blocked))
+
+
+def test_generations_fork_with_signals_held_and_workers_let_them_through(monkeypatch):
+    """A process-group Ctrl-C at a switch landed inside os.fork (swallowed: a hang) or in a
+    worker before its handlers were set (a false WorkerDied): forks happen with SIGINT/SIGTERM
+    blocked, each worker sets its handlers and then unblocks them, and the caller's mask is
+    restored."""
+    fork, masks = os.fork, []
+
+    def recording_fork():
+        mask = signal.pthread_sigmask(signal.SIG_BLOCK, [])
+        pid = fork()
+        if pid:
+            masks.append(mask)
+        return pid
+
+    monkeypatch.setattr(os, "fork", recording_fork)
+    before = signal.pthread_sigmask(signal.SIG_BLOCK, [])
+    states = set(imap_unordered(_signal_state, range(8), 2, tasks_per_worker=1))
+    assert len(masks) == 8 and all({signal.SIGINT, signal.SIGTERM} <= m for m in masks)
+    assert states == {(True, False)}  # SIGINT ignored, nothing blocked, in every generation
+    assert signal.pthread_sigmask(signal.SIG_BLOCK, []) == before
+
+
+def test_an_interrupt_as_a_generation_starts_stops_cleanly(monkeypatch):
+    """Ctrl-C as a new executor's manager thread is being started (not yet running): the
+    interrupt, not `RuntimeError: cannot join thread before it is started`, and no worker
+    left."""
+    import concurrent.futures.process as cfp
+
+    start = cfp._ExecutorManagerThread.start
+    calls = [0]
+
+    def interrupted_start(self):
+        calls[0] += 1
+        if calls[0] == 3:  # the third generation's
+            raise KeyboardInterrupt
+        return start(self)
+
+    monkeypatch.setattr(cfp._ExecutorManagerThread, "start", interrupted_start)
+    with pytest.raises(KeyboardInterrupt):
+        for _ in imap_unordered(_pid_after_a_nap, range(20), 2, tasks_per_worker=1):
+            pass
+    assert calls[0] == 3 and _live_children(os.getpid()) == []
+
+
 def test_none_means_never_recycled_whatever_the_default(monkeypatch):
     monkeypatch.setattr(par, "TASKS_PER_WORKER", 2)
     got = list(imap_unordered(_pid_after_a_nap, range(24), 2, tasks_per_worker=None))

@@ -80,12 +80,21 @@ def _die_with_parent(parent: int) -> None:
         os._exit(1)
 
 
+# Held off while a generation forks (see fill in imap_unordered): a process-group Ctrl-C inside
+# os.fork or its at-fork hooks was swallowed (the run hung, 2 in 15 switches under a storm of
+# them) or killed a worker in its initializer (a false WorkerDied).
+_FORK_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+
+
 def _worker_init(initializer, initargs, parent):
     global _INIT_ERROR
-    _die_with_parent(parent)
-    os.environ.setdefault("OMP_NUM_THREADS", "1")  # one thread per worker: W workers, W cores
+    # Forked with SIGINT/SIGTERM blocked (imap_unordered's fill): the handlers are set before
+    # they are let through, so a Ctrl-C to the process group cannot land in a half-made worker.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, _FORK_SIGNALS)
+    _die_with_parent(parent)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")  # one thread per worker: W workers, W cores
     if initializer is not None:
         # An initializer that raises would break the executor ("a worker died"); kept, it is
         # the first task's error instead, the same as with one in-process worker.
@@ -164,7 +173,7 @@ class _Generation:
     def ended(self, wait: float) -> bool:
         """Whether the manager thread has ended (it joins the workers first), waiting up to
         `wait` s."""
-        if self.manager is not None:
+        if self.manager is not None and self.manager.ident is not None:  # started
             self.manager.join(timeout=wait)
             return not self.manager.is_alive()
         return True
@@ -263,8 +272,19 @@ def imap_unordered(fn, tasks, workers: int, *, initializer=None, initargs=(), wi
                     max_workers=workers, mp_context=mp.get_context("fork"),
                     initializer=_worker_init, initargs=(initializer, initargs, parent))))
                 cur = gens[-1]
-            fut = cur.ex.submit(_call, fn, taken.pop())
-            cur.keep_manager()
+            if new:
+                # The first submit forks the workers and starts the manager thread: signals
+                # wait until both exist (the workers unblock them once their handlers are set;
+                # the manager keeps them blocked, so they reach the main thread).
+                old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, _FORK_SIGNALS)
+                try:
+                    fut = cur.ex.submit(_call, fn, taken.pop())
+                    cur.keep_manager()
+                finally:
+                    signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
+            else:
+                fut = cur.ex.submit(_call, fn, taken.pop())
+                cur.keep_manager()
             cur.submitted += 1
             cur.outstanding += 1
             pending[fut] = cur
