@@ -59,7 +59,6 @@ def run(args) -> int:
     from perception.cmd_common import (
         load_model_and_data,
         training_overlap,
-        unknown_sessions,
     )
     from perception.evaluate import evaluate, format_report, write_heatmap
     from twin.cli_common import CliError, emit_json, load_scenario_from_args
@@ -99,5 +98,8 @@ def run(args) -> int:
                    "by_session": result["by_session"],
                    "misclassified": result["misclassified"], "model": str(model_dir),
                    "split": args.split, "in_training_split": training_overlap(model_dir, ds.hashes),
-                   "sessions_not_trained_on": unknown_sessions(clf, ds)})
+                   # (the sessions evaluate read on the anchor's scale: unknown_sessions)
+                   "sessions_not_trained_on": {
+                       name: c["n"] for name, c in result["by_session"].items()
+                       if c["map"] == "anchor"}})
     return 1 if failed else 0

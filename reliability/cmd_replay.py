@@ -648,7 +648,7 @@ def run(args) -> int:
         raise CliError(f"--out {args.out} is the --log being replayed: give another file")
     text = read_log_text(args.log)
     store_rows = per_episode = None
-    tol = STORED_RELIABILITY_TOL
+    plain = False  # a plain CSV log (not a study's iterations.csv, not a hil log)
     if is_jsonl(text):
         header, records, starts = _jsonl_records(text, args.log)
         names = header
@@ -656,12 +656,12 @@ def run(args) -> int:
         st = per_episode[0][0] if per_episode else Settings(args)
     else:
         header, records, names = _csv_records(text, args.log)
-        if not is_study_header(header):
-            tol = PLAIN_RELIABILITY_TOL
+        plain = not is_study_header(header)
         stored, store_rows, counts_name = study_scenario(args.log, header, args)
         st = Settings(args, scenario=stored, counts_name=counts_name)
     tests, order = _tests_of(records, args.log, st.n)
-    if tol == PLAIN_RELIABILITY_TOL:
+    tol = PLAIN_RELIABILITY_TOL if plain else STORED_RELIABILITY_TOL
+    if plain:
         _note_first_actions(tests, order, args.log)
     if store_rows is not None:
         logged = (len(order), sum(len(tests[name]) for name in order))

@@ -19,15 +19,7 @@ from twin.cli_common import (
     load_scenario_from_args,
     out_file_type,
 )
-from twin.edges import DEFAULT_TOL_MM
-
-DEFAULT_SEARCH_MM = 1.5  # (twin.edges.find_edges's default too)
-
-
-def bracket_midpoints(brackets_mm) -> list:
-    """[P_L, P_R] (mm): the middle of each side's final [inserted, blocked] bracket, the
-    estimate of an edge somewhere inside it (the inserted end is up to a bracket inside)."""
-    return [0.5 * (inside + outside) for inside, outside in brackets_mm]
+from twin.edges import DEFAULT_SEARCH_MM, DEFAULT_TOL_MM
 
 
 def add_arguments(parser):
@@ -96,7 +88,7 @@ def _run_edges(args) -> int:
         raise CliError(f"--search-mm: {e}") from None
     except RuntimeError as e:
         raise CliError(str(e)) from None
-    edges = bracket_midpoints(result.brackets_mm)
+    edges = result.midpoints_mm
     p_l, p_r = edges
     (li, lb), (ri, rb) = result.brackets_mm
     print(f"P_L = {p_l:+.4f} mm, P_R = {p_r:+.4f} mm, width {p_r - p_l:.4f} mm "

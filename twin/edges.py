@@ -18,6 +18,7 @@ from collections.abc import Callable
 
 VERIFY_BEYOND_MM = 0.25
 DEFAULT_TOL_MM = 0.01  # `ffc-twin calibrate edges --tol-mm`: the edges are known to this
+DEFAULT_SEARCH_MM = 1.5  # `--search-mm`: the blocked bracket's start beyond the geometric edge
 # Strokes the verification scan may take (each a physics stroke, ~2 s): 0.0013 mm steps over
 # the default geometry; a step of 1e-9 mm asked for ~7e8.
 MAX_VERIFY_PROBES = 1000
@@ -26,7 +27,7 @@ MAX_VERIFY_PROBES = 1000
 @dc.dataclass
 class EdgeResult:
     # [P_L, P_R] as the last offsets that inserted (each bracket's inner end); `calibrate
-    # edges` prints and writes the brackets' midpoints instead (cmd_calibrate.bracket_midpoints)
+    # edges` prints and writes `midpoints_mm` instead
     edges_mm: list[float]
     brackets_mm: list[list[float]]  # per side [inserted, blocked] at the end
     probes: int
@@ -36,6 +37,13 @@ class EdgeResult:
     @property
     def width_mm(self) -> float:
         return self.edges_mm[1] - self.edges_mm[0]
+
+    @property
+    def midpoints_mm(self) -> list[float]:
+        """[P_L, P_R] (mm): the middle of each side's final [inserted, blocked] bracket, the
+        estimate of an edge somewhere inside it (the inserted end is up to a bracket inside;
+        the packaged regions.edges_mm were made so)."""
+        return [0.5 * (inside + outside) for inside, outside in self.brackets_mm]
 
 
 def bisect_edge(inserts: Callable[[float], bool], inside_mm: float, outside_mm: float,
@@ -83,8 +91,9 @@ def _check_verify_step(step_mm: float, edges_mm, what: str) -> None:
             f"{math.ceil(reach / MAX_VERIFY_PROBES * 1e4 - 1e-6) / 1e4:g} mm)")
 
 
-def find_edges(scenario, tol_mm: float = 0.01, search_mm: float = 1.5, verify_step_mm: float = 0.0,
-               inserts: Callable[[float], bool] = None, progress=None) -> EdgeResult:
+def find_edges(scenario, tol_mm: float = DEFAULT_TOL_MM, search_mm: float = DEFAULT_SEARCH_MM,
+               verify_step_mm: float = 0.0, inserts: Callable[[float], bool] = None,
+               progress=None) -> EdgeResult:
     """P_L and P_R (mm) of `scenario`'s station by bisection on run_cycle outcomes.
 
     `inserts(offset_mm) -> bool` defaults to one twin stroke at that offset; `search_mm` is how

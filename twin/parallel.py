@@ -284,7 +284,6 @@ def imap_unordered(fn, tasks, workers: int, *, initializer=None, initargs=(), wi
                     signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
             else:
                 fut = cur.ex.submit(_call, fn, taken.pop())
-                cur.keep_manager()
             cur.submitted += 1
             cur.outstanding += 1
             pending[fut] = cur
