@@ -95,7 +95,9 @@ def add_arguments(parser):
     parser.add_argument("--noise-std", type=float, default=None,
                         help="augmentation: white noise sigma in counts (default 0)")
     parser.add_argument("--max-shift", type=int, default=None,
-                        help="augmentation: time shift +- samples (default 0)")
+                        help="augmentation: the recording's start moved up to +- this many "
+                        "samples (the window runs on along the series' own later samples, or "
+                        "holds its zeroed first sample; default 0)")
     parser.add_argument("--ema-decay", type=float, default=None,
                         help="weight moving average per step, 0 = off (default 0)")
     parser.add_argument("--threads", type=int, default=2,

@@ -23,7 +23,9 @@ Policy (what the loaders accept, repair or reject):
   592) loads with a :class:`RangeWarning` naming the file: it is no sensor reading.
 - Every series gets a fixed length ``T`` (default 66, the study's minimum length): a longer one
   is truncated to its first ``T`` samples; a shorter one is padded by repeating its last sample
-  and flagged in ``Dataset.padded``.
+  and flagged in ``Dataset.padded``. The next ``TAIL_SAMPLES`` samples after the first ``T``
+  are kept beside them (``Dataset.tail``, padded the same way) for training's time-shift
+  augmentation: a recording that started later shows the stroke's own later samples.
 - Identical series (same values after parsing, whatever the line endings) are kept once when
   several folders are loaded together (:func:`load_folders`): the published ``offset_sweep`` holds
   33 copies of ``train_valid_set`` files, which must never land on both sides of a split. A
@@ -50,6 +52,9 @@ INDEX_NAME = "index.txt"
 DEFAULT_LENGTH = 66
 DEFAULT_N = 3
 MAX_BAD_FRACTION = 0.10
+# Samples kept after the first T (`Dataset.tail`): the recordings run 58-75 samples and end at
+# the stroke's peak force, so a time shift of up to this many samples can show real samples.
+TAIL_SAMPLES = 16
 # First line of the `offsets.csv` that `ffc-twin dataset generate` writes beside a twin
 # dataset (not part of the published format): how a folder of twin series is told apart.
 TWIN_DATASET_STAMP = "# ffc-twin dataset"
@@ -108,10 +113,15 @@ class Dataset:
     hashes: list[str] = dc.field(default_factory=list)  # content hash of each series
     n: int = DEFAULT_N
     repaired: np.ndarray = None  # (N,) int, repaired samples per series (zeros if not given)
+    # (N, K, 3): samples T..T+K-1 of each series (the length policy's padding past its end),
+    # normalised like `series`; K = 0 when not given (a time shift then holds the last sample).
+    tail: np.ndarray = None
 
     def __post_init__(self):
         if self.repaired is None:
             self.repaired = np.zeros(len(self.series), dtype=np.int64)
+        if self.tail is None:
+            self.tail = np.zeros((len(self.series), 0, self.series.shape[2]), dtype=np.float32)
 
     def __len__(self) -> int:
         return int(self.series.shape[0])
@@ -135,6 +145,7 @@ class Dataset:
             hashes=[self.hashes[i] for i in index] if self.hashes else [],
             n=self.n,
             repaired=self.repaired[index],
+            tail=self.tail[index],
         )
 
     def sessions(self) -> list[str]:
@@ -443,6 +454,7 @@ def load_folders(paths, length: int = DEFAULT_LENGTH, *, n: int = DEFAULT_N,
             by_hash.setdefault(item.digest, item)
             kept.append(item)
     series = np.empty((len(kept), length, 3), dtype=np.float32)
+    tail = np.empty((len(kept), TAIL_SAMPLES, 3), dtype=np.float32)
     padded = np.zeros(len(kept), dtype=bool)
     lengths = np.zeros(len(kept), dtype=np.int64)
     repaired = np.zeros(len(kept), dtype=np.int64)
@@ -458,6 +470,7 @@ def load_folders(paths, length: int = DEFAULT_LENGTH, *, n: int = DEFAULT_N,
                             f"samples (the ones the model reads) are NaN/inf (more than "
                             f"{max_bad_fraction:.0%}); lines {_line_list(lines)}")
         series[i], padded[i] = fix_length(item.sf.values, length)
+        tail[i] = fix_length(item.sf.values, length + TAIL_SAMPLES)[0][length:]
         lengths[i] = item.sf.values.shape[0]
         peak = float(np.abs(item.sf.values).max(initial=0.0))
         if warn and peak > PLAUSIBLE_COUNTS:
@@ -474,11 +487,12 @@ def load_folders(paths, length: int = DEFAULT_LENGTH, *, n: int = DEFAULT_N,
     if normalize is not None:
         mean, std = normalize
         series = normalize_series(series, mean, std)
+        tail = normalize_series(tail, mean, std)
     labels = np.array([it.label for it in kept], dtype=np.int64) if is_labelled else None
     return Dataset(series=series, labels=labels, files=[it.sf.path for it in kept],
                    lengths=lengths, padded=padded, repaired_nan=int(repaired.sum()),
                    duplicates=duplicates, hashes=[it.digest for it in kept], n=n,
-                   repaired=repaired)
+                   repaired=repaired, tail=tail)
 
 
 def load_folder(path, length: int = DEFAULT_LENGTH, **kwargs) -> Dataset:
@@ -649,4 +663,7 @@ def concat(a: Dataset, b: Dataset) -> Dataset:
                    padded=np.concatenate([a.padded, b.padded]),
                    repaired_nan=a.repaired_nan + b.repaired_nan,
                    duplicates=a.duplicates + b.duplicates, hashes=a.hashes + b.hashes, n=a.n,
-                   repaired=np.concatenate([a.repaired, b.repaired]))
+                   repaired=np.concatenate([a.repaired, b.repaired]),
+                   # the shorter tail of the two (a time shift past it holds the last sample)
+                   tail=np.concatenate([t[:, :min(a.tail.shape[1], b.tail.shape[1])]
+                                        for t in (a.tail, b.tail)]))

@@ -38,7 +38,10 @@ class TrainConfig:
     gain_jitter: float = 0.0  # per-series per-channel gain factor 1 +- U(gain_jitter)
     offset_jitter: float = 0.0  # per-series per-channel additive offset +- U(counts)
     noise_std: float = 0.0  # white noise (counts)
-    max_shift: int = 0  # start shifted by +- this many samples (edge-padded)
+    # The recording started up to +- this many samples later/earlier: the window [s, s + T) of
+    # the whole series (`Dataset.tail` holds its samples past T; past its end the last sample is
+    # held, as the length policy pads) or, for s < 0, its zeroed first sample held longer.
+    max_shift: int = 0
     label_smoothing: float = 0.0
     # >0: mixup (Zhang et al. 2018) with a Beta(mixup, mixup) weight per batch: each series is
     # blended with another of the batch and the loss with both labels; 0 = off.
@@ -139,15 +142,22 @@ def seed_everything(seed: int):
     return np.random.default_rng(np_seed)
 
 
-def augment(batch: np.ndarray, cfg: TrainConfig, rng: np.random.Generator) -> np.ndarray:
-    """Gain/offset jitter, a time shift and noise on (B, T, C) raw-count series."""
+def augment(batch: np.ndarray, cfg: TrainConfig, rng: np.random.Generator,
+            tail: np.ndarray | None = None) -> np.ndarray:
+    """Gain/offset jitter, a time shift and noise on (B, T, C) raw-count series; `tail`
+    (B, K, C): each series' samples after its first T (`Dataset.tail`), which a later start
+    brings into the window."""
     b, t, c = batch.shape
     out = batch.astype(np.float32, copy=True)
     if cfg.max_shift > 0:
         shifts = rng.integers(-cfg.max_shift, cfg.max_shift + 1, size=b)
         for i, s in enumerate(shifts):
-            if s > 0:  # recording started later: drop the first s samples, hold the last
-                out[i] = np.concatenate([batch[i, s:], np.repeat(batch[i, -1:], s, 0)])
+            if s > 0:  # recording started later: the window moves s samples on
+                ahead = batch[i, s:] if tail is None else np.concatenate([batch[i, s:],
+                                                                          tail[i, :s]])
+                held = t - len(ahead)  # past the kept samples: hold the last (length policy)
+                out[i] = np.concatenate([ahead, np.repeat(ahead[-1:], held, 0)]) if held \
+                    else ahead
             elif s < 0:  # started earlier: hold the first sample (the zeroed start) longer
                 out[i] = np.concatenate([np.repeat(batch[i, :1], -s, 0), batch[i, :t + s]])
     if cfg.gain_jitter > 0:
@@ -227,6 +237,7 @@ def train(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig | None =
             model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(cfg.ema_decay),
             use_buffers=True)
     x_train = train_set.series
+    tail_train = train_set.tail
     y_train = train_set.labels + n
     x_val = torch.from_numpy(valid_set.series)
     y_val = torch.from_numpy(valid_set.labels + n)
@@ -242,7 +253,7 @@ def train(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig | None =
         total, correct, loss_sum = 0, 0, 0.0
         for start in range(0, len(order), cfg.batch_size):
             idx = order[start:start + cfg.batch_size]
-            xb = torch.from_numpy(augment(x_train[idx], cfg, rng))
+            xb = torch.from_numpy(augment(x_train[idx], cfg, rng, tail_train[idx]))
             yb = torch.from_numpy(y_train[idx])
             opt.zero_grad()
             if layer is not None:

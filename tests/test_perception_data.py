@@ -324,3 +324,28 @@ def test_published_unlabelled_nan_sample(published_data):
     with pytest.warns(D.RepairWarning, match="240307-86.txt"):
         values = D.load_series_file(published_data / "unlabeled" / "240307-86.txt")
     assert np.isfinite(values).all() and values.shape == (66, 3)
+
+
+def test_the_samples_after_the_window_are_kept_as_its_tail(tmp_path):
+    # A 70-sample file: 4 real samples after T = 66, then its last sample held (as padding).
+    long_rows, short_rows = _rows(70), _rows(60, 1.0)
+    folder = _folder(tmp_path, {"a.txt": _series_text(long_rows), "b.txt":
+                                _series_text(short_rows)}, ["a.txt 1", "b.txt 0"])
+    ds = D.load_folder(folder)
+    assert ds.tail.shape == (2, D.TAIL_SAMPLES, 3) and ds.tail.dtype == np.float32
+    np.testing.assert_allclose(ds.tail[0, :4], np.array(long_rows)[66:], rtol=1e-6)
+    np.testing.assert_allclose(ds.tail[0, 4:], np.repeat([long_rows[-1]], D.TAIL_SAMPLES - 4, 0),
+                               rtol=1e-6)
+    np.testing.assert_allclose(ds.tail[1], np.repeat([short_rows[-1]], D.TAIL_SAMPLES, 0),
+                               rtol=1e-6)
+    # subsets and joins carry it row for row; normalisation applies to it as to the window
+    np.testing.assert_array_equal(ds.subset([1]).tail, ds.tail[1:])
+    both = D.concat(ds.subset([1]), ds.subset([0]))
+    np.testing.assert_array_equal(both.tail, ds.tail[[1, 0]])
+    norm = D.load_folder(folder, normalize=([1.0, 2.0, 3.0], [2.0, 2.0, 2.0]))
+    np.testing.assert_allclose(norm.tail, (ds.tail - [1.0, 2.0, 3.0]) / 2.0, rtol=1e-6)
+    # a Dataset built without one has an empty tail; joining it keeps the shorter
+    bare = D.Dataset(series=ds.series, labels=ds.labels, files=ds.files, lengths=ds.lengths,
+                     padded=ds.padded)
+    assert bare.tail.shape == (2, 0, 3)
+    assert D.concat(ds, bare).tail.shape == (4, 0, 3)

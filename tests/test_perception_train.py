@@ -12,7 +12,7 @@ from perception.evaluate import confusion_matrix, evaluate, macro_f1, per_class_
 from perception.export import MatrixError, load_matrix, perception_matrix, write_matrix
 from perception.model import Classifier, ModelError, load_model, load_tcn, save_tcn
 from perception.tcn import TcnConfig
-from perception.train import TrainConfig, train
+from perception.train import TrainConfig, augment, train
 
 SMALL = dict(channels=[16, 16], dilations=[1, 2], kernel_size=3, dropout=0.0, length=24)
 
@@ -406,3 +406,35 @@ def test_card_paths_stay_readable(tmp_path, monkeypatch):
     assert _portable(work / "d" / "x.txt") == "d/x.txt"
     assert _portable(tmp_path / "a" / "shared" / "x.txt") == "../shared/x.txt"
     assert _portable(tmp_path / "far" / "x.txt") == str(tmp_path / "far" / "x.txt")
+
+
+def test_a_time_shift_shows_the_series_own_later_samples():
+    # One 80-sample ramp: window = its first 16, tail = the next 16 (TAIL_SAMPLES).
+    ramp = np.arange(80 * 3, dtype=np.float32).reshape(80, 3)
+    window, tail = ramp[None, :16].repeat(200, 0), ramp[None, 16:32].repeat(200, 0)
+    cfg = TrainConfig(max_shift=5)
+    out = augment(window, cfg, np.random.default_rng(0), tail)
+    seen = set()
+    for o in out:
+        start = int(o[-1, 0] // 3) - 15  # the ramp's sample index at the window's end
+        if start >= 0:  # a later start: exactly the ramp's samples start..start+15
+            np.testing.assert_array_equal(o, ramp[start:start + 16])
+        else:  # an earlier one: the first sample held for -start samples, then the ramp
+            np.testing.assert_array_equal(o, np.concatenate([ramp[:1].repeat(-start, 0),
+                                                             ramp[:16 + start]]))
+        seen.add(start)
+    assert seen == set(range(-5, 6))
+    # a tail shorter than the shift (or none): past the kept samples the last one is held
+    short = augment(window, cfg, np.random.default_rng(0), tail[:, :2])
+    none = augment(window, cfg, np.random.default_rng(0))
+    for o, s, n in zip(out, short, none, strict=True):
+        start = int(o[-1, 0] // 3) - 15
+        if start > 2:
+            np.testing.assert_array_equal(s, np.concatenate([ramp[start:18], ramp[17:18].repeat(
+                start - 2, 0)]))
+        if start > 0:
+            np.testing.assert_array_equal(n, np.concatenate([ramp[start:16], ramp[15:16].repeat(
+                start, 0)]))
+        else:
+            np.testing.assert_array_equal(s, o)
+            np.testing.assert_array_equal(n, o)
