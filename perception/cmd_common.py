@@ -61,27 +61,56 @@ def load_model_and_data(args, scenario, deduplicate: bool = True):
         print(f"note: {seen} of the {len(ds)} series were in this model's training split "
               f"({model_dir / 'split.json'}); `--split validation` keeps only series it never "
               "trained on", file=sys.stderr)
-    if (new := unknown_sessions(clf, ds)):
+    new = unknown_sessions(clf, ds, model_dir)
+    if new:
         anchors = sorted({t["anchor"] for t in clf.transitions if t is not None})
+        how = (f"read on the scale of {', '.join(anchors)}" if anchors else
+               "not in this model's training split (split.json), read on its one scale")
+        card = model_dir / "MODEL_CARD.md"
+        try:
+            measured = "leave-one-session-out" in card.read_text(errors="replace")
+        except OSError:
+            measured = False
         print("note: recording session(s) "
               + ", ".join(f"{name or '(no name)'} ({count} series)"
                         for name, count in new.items())
-              + f" not trained on: read on the scale of {', '.join(anchors)}; a new session "
-              "reads far lower than the sessions the model knows (its model card, "
-              "leave-one-session-out). The session is the YYMMDD of a `YYMMDD-N.txt` file "
+              + f" not trained on: {how}; a new session reads lower than the sessions a "
+              "model knows ("
+              + ("its model card's leave-one-session-out figure" if measured else
+                 "`perception train --cv-sessions` measures by how much")
+              + "). The session is the YYMMDD of a `YYMMDD-N.txt` file "
               "name, else the folder's name: recordings of a known session keep its maps only "
               "under their published names", file=sys.stderr)
     return clf, ds, model_dir
 
 
-def unknown_sessions(clf, ds) -> dict:
-    """{session: series} of `ds`'s recording sessions a session-mapped model has no map for
-    (empty for a model trained without session transitions: it has one scale for all)."""
+def trained_sessions(model_dir) -> set | None:
+    """The recording sessions (`perception.data.session_of`) of the model's training side, from
+    its split.json; None when it has no readable one."""
+    import json
+    from pathlib import Path
+
+    from perception.data import session_of
+
+    try:
+        split = json.loads((Path(model_dir) / "split.json").read_text())
+        return {session_of(item["file"]) for item in split["train"]}
+    except (OSError, KeyError, TypeError, ValueError):  # ValueError: JSON, UnicodeDecodeError
+        return None
+
+
+def unknown_sessions(clf, ds, model_dir=None) -> dict | None:
+    """{session: series} of `ds`'s recording sessions the model never trained on: for a
+    session-mapped model those it has no map for (read on its anchor's scale); for a model with
+    one scale those not on its split.json's training side (None: no readable split.json to
+    tell, or no `model_dir`)."""
     import collections
 
     known = clf.known_sessions()
     if not known:
-        return {}
+        known = None if model_dir is None else trained_sessions(model_dir)
+        if known is None:
+            return None
     return dict(sorted(collections.Counter(s for s in ds.sessions() if s not in known).items()))
 
 

@@ -3,7 +3,9 @@
 The last stdout line (with --json) is `{"n", "accuracy", "confusion" (rows = true status -n..n,
 columns = predicted), "repaired_nan", ..., "in_training_split" (how many of the series the model
 trained on, by content hash: a figure over them is not a held-out one), "sessions_not_trained_on"
-({session: series} read on the anchor's scale)}`. "by_session" gives each recording session's n,
+({session: series} the model never trained on: read on the anchor's scale by a session-mapped
+model; absent from its split.json's training side for a model with one scale, null when it has
+no split.json)}`. "by_session" gives each recording session's n,
 accuracy, the labels it was read in ("own" map, the "anchor"'s scale, or a model's "single
 scale") and whether its name came from the "file name" (`YYMMDD-N.txt`) or the "folder".
 Every file the index lists is scored ("identical_files" counts repeats of another file's
@@ -59,6 +61,7 @@ def run(args) -> int:
     from perception.cmd_common import (
         load_model_and_data,
         training_overlap,
+        unknown_sessions,
     )
     from perception.evaluate import evaluate, format_report, write_heatmap
     from twin.cli_common import CliError, emit_json, load_scenario_from_args
@@ -87,6 +90,11 @@ def run(args) -> int:
             print(f"error: --heatmap {args.heatmap}: cannot write: {e}", file=sys.stderr)
             failed = True
     if args.json:
+        if clf.known_sessions():  # (those read on the anchor's scale, as by_session says)
+            not_trained = {name: c["n"] for name, c in result["by_session"].items()
+                           if c["map"] == "anchor"}
+        else:
+            not_trained = unknown_sessions(clf, ds, model_dir)
         emit_json({"n": result["n"], "accuracy": result["accuracy"],
                    "confusion": result["confusion"], "repaired_nan": result["repaired_nan"],
                    "statuses": result["statuses"],
@@ -98,8 +106,5 @@ def run(args) -> int:
                    "by_session": result["by_session"],
                    "misclassified": result["misclassified"], "model": str(model_dir),
                    "split": args.split, "in_training_split": training_overlap(model_dir, ds.hashes),
-                   # (the sessions evaluate read on the anchor's scale: unknown_sessions)
-                   "sessions_not_trained_on": {
-                       name: c["n"] for name, c in result["by_session"].items()
-                       if c["map"] == "anchor"}})
+                   "sessions_not_trained_on": not_trained})
     return 1 if failed else 0

@@ -206,10 +206,22 @@ def run(args) -> int:
         train_idx, valid_idx = D.stratified_split(real.labels, cfg.val_fraction, seed)
         train_set, valid_set = real.subset(train_idx), real.subset(valid_idx)
         synthetic_n = len(train_set) if twin_only else 0
+        synthetic_duplicates = 0
         if args.synthetic and not twin_only:
             syn = D.load_folders(args.synthetic, pc.length, n=scenario.regions.n)
-            held = set(valid_set.hashes)
-            keep = [i for i, h in enumerate(syn.hashes) if h not in held]
+            # A twin series identical to a recording is that recording (kept once, on its own
+            # side of the split: a copy of a validation series would leak it into training).
+            recorded = dict(zip(real.hashes, zip(real.files, real.labels.tolist(), strict=True),
+                                strict=True))
+            keep = []
+            for i, h in enumerate(syn.hashes):
+                if h not in recorded:
+                    keep.append(i)
+                elif recorded[h][1] != int(syn.labels[i]):
+                    raise D.DataError(f"{syn.files[i]}: labelled {int(syn.labels[i])}, but its "
+                                      f"values are identical to {recorded[h][0]}, labelled "
+                                      f"{recorded[h][1]}")
+            synthetic_duplicates = len(syn.duplicates) + len(syn) - len(keep)
             syn = syn.subset(keep)
             synthetic_n = len(syn)
             train_set = D.concat(train_set, syn)
@@ -232,7 +244,8 @@ def run(args) -> int:
         raise CliError(str(e)) from None
     print(f"training on {len(train_set)} series ({synthetic_n} synthetic), validating on "
           f"{len(valid_set)} {'twin' if twin_only else 'real'} series; "
-          f"{len(real.duplicates)} duplicate(s) dropped; "
+          f"{len(real.duplicates) + synthetic_duplicates} duplicate(s) dropped"
+          f"{f' ({synthetic_duplicates} synthetic)' if synthetic_duplicates else ''}; "
           f"seed {seed}")
     bar = None
 
@@ -306,7 +319,8 @@ def run(args) -> int:
     summary = save_training(out, result, train_set=train_set, valid_set=valid_set,
                             train_config=cfg, data=args.data, synthetic=args.synthetic,
                             command=command, threads=args.threads,
-                            duplicates=len(real.duplicates), cv_report=cv_report,
+                            duplicates=len(real.duplicates) + synthetic_duplicates,
+                            synthetic_duplicates=synthetic_duplicates, cv_report=cv_report,
                             pseudo=pseudo, session_report=session_report)
     acc = summary["val_accuracy"]
     what = f"ensemble of {args.ensemble}" if args.ensemble > 1 else \

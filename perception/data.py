@@ -52,8 +52,10 @@ INDEX_NAME = "index.txt"
 DEFAULT_LENGTH = 66
 DEFAULT_N = 3
 MAX_BAD_FRACTION = 0.10
-# Samples kept after the first T (`Dataset.tail`): the recordings run 58-75 samples and end at
-# the stroke's peak force, so a time shift of up to this many samples can show real samples.
+# Samples kept after the first T (`Dataset.tail`) for a training time shift of up to this many
+# samples: the recordings run 58-75 samples and end at the stroke's peak force, so a later start
+# shows the series' own later samples as far as it has them (at T = 66 up to 9, median 2 in the
+# published sets), then its last sample held, as the length policy pads.
 TAIL_SAMPLES = 16
 # First line of the `offsets.csv` that `ffc-twin dataset generate` writes beside a twin
 # dataset (not part of the published format): how a folder of twin series is told apart.

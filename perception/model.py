@@ -148,6 +148,7 @@ def save_tcn(model, model_dir) -> Path:
         metadata["session_transitions"] = NO_TRANSITIONS
     weights = model_dir / WEIGHTS_NAME
     save_file(state, str(weights), metadata=metadata)
+    _canonical_header(weights)
     models[0].config.save(model_dir / CONFIG_NAME)
     # safetensors writes its file private (0600); give it the mode the folder's other files get
     # (config.json's, made under the umask: reading the umask would set it process-wide).
@@ -160,6 +161,26 @@ def save_tcn(model, model_dir) -> Path:
     return model_dir
 
 
+def _canonical_header(path: Path) -> None:
+    """Rewrite a safetensors file's JSON header with its metadata in key order.
+
+    safetensors writes the metadata map in an order that changes between saves (a hash map),
+    so the same weights gave different bytes (a `cmp` or `sha256sum` of two same-seed trainings
+    disagreed). The tensors' entries and the data buffer are kept as written; their offsets are
+    relative to the buffer, so only the header and its size change (padded with spaces to a
+    multiple of 8, as safetensors pads it)."""
+    import json
+
+    raw = path.read_bytes()
+    size = int.from_bytes(raw[:8], "little")
+    header = json.loads(raw[8:8 + size])
+    meta = header.pop("__metadata__", None)
+    ordered = ({"__metadata__": dict(sorted(meta.items()))} if meta else {}) | header
+    text = json.dumps(ordered, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)
+    path.write_bytes(len(text).to_bytes(8, "little") + text + raw[8 + size:])
+
+
 def model_length(model_dir=None) -> int:
     """The series length T the model in `model_dir` reads (its TcnConfig), without loading
     the weights."""
@@ -168,6 +189,27 @@ def model_length(model_dir=None) -> int:
         return TcnConfig.load(model_dir / CONFIG_NAME).length
     except (ValueError, FileNotFoundError) as e:
         raise ModelError(str(e)) from None
+
+
+def model_statuses(model_dir=None) -> int:
+    """n of the statuses -n..n the model in `model_dir` reports (its TcnConfig), without
+    loading the weights."""
+    model_dir = resolve_model_dir(model_dir)
+    try:
+        return TcnConfig.load(model_dir / CONFIG_NAME).n
+    except (ValueError, FileNotFoundError) as e:
+        raise ModelError(str(e)) from None
+
+
+def regions_mismatch(model_n: int, regions_n: int, model_dir) -> str | None:
+    """The message for a model whose statuses are not the scenario's regions (None: they are):
+    the memory would read its -n..n on another scale."""
+    if model_n == regions_n:
+        return None
+    return (f"{model_dir} reports statuses -{model_n}..{model_n} "
+            f"({2 * model_n + 1} regions), the scenario's regions.n = {regions_n} "
+            f"({2 * regions_n + 1}): train one with this scenario (`ffc-twin perception train "
+            f"--scenario ...`) or give the scenario the model's regions")
 
 
 def load_tcn(model_dir=None) -> Tcn:

@@ -357,11 +357,13 @@ def ensemble_result(results, valid_set: Dataset, seconds: float | None = None) -
 
 def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Dataset,
                   train_config: TrainConfig, data, synthetic=(), command: str = "",
-                  threads: int = 1, duplicates: int = 0, cv_report: dict | None = None,
+                  threads: int = 1, duplicates: int = 0, synthetic_duplicates: int = 0,
+                  cv_report: dict | None = None,
                   pseudo: dict | None = None, session_report: dict | None = None) -> dict:
     """Write a trained model folder (weights, config, curve, confusion, split, card).
 
-    `pseudo`: the self-training summary (`perception.pseudo`, as `cmd_train` builds it) when the
+    `duplicates`: identical series dropped in all, `synthetic_duplicates` of them twin series
+    (copies among the twin folders or of a recording). `pseudo`: the self-training summary (`perception.pseudo`, as `cmd_train` builds it) when the
     model is a student trained on pseudo-labelled series too."""
     import csv
     import json
@@ -417,6 +419,7 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
         "n_train": len(train_set),
         "n_validation": len(valid_set),
         "duplicates_dropped": duplicates,
+        "synthetic_duplicates_dropped": synthetic_duplicates,
         "best_epoch": result.best_epoch,
         "epochs_run": len(result.history),
         "val_accuracy": float(np.trace(conf) / conf.sum()),
@@ -539,6 +542,8 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     files_cv = "".join(f", `{name}`" for name in prediction_files)
     files_maps = ", `session_transitions.json` (the session label maps)" \
         if transitions is not None else ""
+    syn_dup_text = f", {synthetic_duplicates} of them twin series" if synthetic_duplicates \
+        else ""
     card = f"""# TCN tactile classifier — model card
 
 Trained by this project's own command (`perception/cmd_train.py`):
@@ -556,7 +561,7 @@ Trained by this project's own command (`perception/cmd_train.py`):
   series truncated to the first {cfg0.length} samples, shorter ones padded with
   their last sample.
 - Data: {data_line};
-  identical series kept once ({duplicates} duplicate(s) dropped); stratified split, a fraction
+  identical series kept once ({duplicates} duplicate(s) dropped{syn_dup_text}); stratified split, a fraction
   {train_config.val_fraction} of each class held out for validation. No member saw the
   validation series (list with content hashes: `split.json`). {synthetic_line}
 - Augmentation (training only): gain jitter ±{train_config.gain_jitter}, offset jitter

@@ -223,6 +223,16 @@ def prepare(args):
             raise CliError(str(e)) from None
         model_dir = str(mdir.resolve()) if chosen else ""
         scenario.perception.model_dir = model_dir
+        from perception.model import ModelError, model_statuses, regions_mismatch
+
+        # Before any work (the physics workers' controllers would refuse it one by one; the
+        # bank tier would read the model's -n..n on the regions' scale in silence).
+        try:
+            why = regions_mismatch(model_statuses(mdir), r.n, mdir)
+        except ModelError as e:
+            raise CliError(f"perception model: {e}") from None
+        if why:
+            raise CliError(f"perception model: {why}")
         from perception.model import CONFIG_NAME, TRANSITIONS_NAME, WEIGHTS_NAME
 
         # What the model is: its weights, config and session maps (not every JSON beside them:

@@ -116,6 +116,41 @@ def test_evaluate_notes_sessions_the_model_never_trained_on(tmp_path, capsys):
     assert res["sessions_not_trained_on"] == {"240799": 2}
     assert "note: recording session(s) 240799 (2 series) not trained on" in err
     assert res["in_training_split"] == 0 and "training split" not in err
+    assert "its model card's leave-one-session-out figure" in err
+
+
+def test_evaluate_names_sessions_a_single_scale_model_never_trained_on(tmp_path, capsys):
+    """A model without session maps reads every session on its one scale; the sessions its
+    split.json's training side never held are still not trained on (null: no split.json)."""
+    import shutil
+
+    from perception import data as D
+
+    rng = np.random.default_rng(3)
+    names = [f"240701-{i}.txt" for i in range(14)]
+    train = D.write_folder(tmp_path / "train", [rng.normal(size=(68, 3)) for _ in names],
+                           [i % 7 - 3 for i in range(14)], names=names)
+    model = tmp_path / "m"
+    assert main(["perception", "train", "--data", str(train), "--out", str(model), "--seed",
+                 "0", "--epochs", "1", "--threads", "1", "--quiet"]) == 0
+    other = D.write_folder(tmp_path / "rec", [rng.normal(size=(68, 3)) for _ in range(3)],
+                           [0, 1, 2], names=["240799-1.txt", "240799-2.txt", "240701-99.txt"])
+    capsys.readouterr()
+    assert main(["perception", "evaluate", "--data", str(other), "--model", str(model),
+                 "--json"]) == 0
+    out, err = capsys.readouterr()
+    assert json.loads(out.strip().splitlines()[-1])["sessions_not_trained_on"] == {"240799": 2}
+    assert ("note: recording session(s) 240799 (2 series) not trained on: not in this model's "
+            "training split (split.json), read on its one scale") in err
+    assert "`perception train --cv-sessions` measures by how much" in err
+    bare = tmp_path / "bare"
+    shutil.copytree(model, bare)
+    (bare / "split.json").unlink()
+    assert main(["perception", "evaluate", "--data", str(other), "--model", str(bare),
+                 "--json"]) == 0
+    out, err = capsys.readouterr()
+    assert json.loads(out.strip().splitlines()[-1])["sessions_not_trained_on"] is None
+    assert "not trained on" not in err
 
 
 def test_evaluate_scores_every_listed_file_and_names_each_sessions_map(tmp_path, capsys):

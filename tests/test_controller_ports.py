@@ -83,18 +83,22 @@ def test_controller_defaults_follow_the_station_it_drives():
 
 
 def test_controller_refuses_perception_and_regions_of_different_sizes():
+    # A ModelError naming both: every command that builds a controller (simulate, hil, view)
+    # reports one as a line, not a traceback.
     import numpy as np
-    import pytest
 
+    from perception.model import ModelError
     from twin.controller import MakeController
 
     class Five:  # a classifier of statuses -2..2
         n = 2
+        model_dir = "my_model"
 
         def predict(self, batch):
             return np.zeros(len(batch), dtype=int), np.full((len(batch), 5), 0.2)
 
-    with pytest.raises(ValueError, match=r"regions.n = 3, perception model n = 2"):
+    with pytest.raises(ModelError, match=r"my_model reports statuses -2\.\.2 \(5 regions\), "
+                                         r"the scenario's regions\.n = 3 \(7\)"):
         MakeController(LoadScenario(), classifier=Five())
 
 
@@ -121,3 +125,4 @@ def test_a_controller_wired_to_the_other_station_kind_is_warned():
         if mismatch:
             kind = "hardware" if controller_hw else "simulated"
             assert f"was made for the {kind} station" in str(mismatch[0].message)
+

@@ -157,6 +157,11 @@ def test_simulate_cli_prints_the_table_and_json(capsys):
     assert rc in (0, 1)
     assert record["insertions"] == len(record["iterations"]) >= 1
     assert "outcome:" in out
+    # which model perceived and which p(z|s) the memory believed (the packaged twin model's)
+    assert record["perception_model"].endswith("twin_model")
+    assert record["counts_file"].endswith("twin_model/perception_matrix.json")
+    assert f"perception: {record['perception_model']}; memory p(z|s): " \
+        f"{record['counts_file']}" in out
 
 
 @pytest.mark.parametrize("content, message", [

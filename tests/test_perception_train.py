@@ -93,6 +93,27 @@ def test_save_load_round_trip_identical_outputs(toy_result, tmp_path):
     assert np.array_equal(z1, z2) and np.array_equal(p1, p2)
 
 
+def test_the_same_weights_saved_again_give_the_same_bytes(toy_result, tmp_path):
+    # safetensors orders its metadata map differently from one save to the next (5 of 6
+    # saves differed): the header is rewritten in key order, and the file still loads.
+    import safetensors
+
+    _, _, _, result = toy_result
+    members = [result.model, result.model]
+    files = []
+    for i in range(6):
+        save_tcn(members, tmp_path / f"m{i}")
+        files.append((tmp_path / f"m{i}" / "model.safetensors").read_bytes())
+    assert all(f == files[0] for f in files)
+    size = int.from_bytes(files[0][:8], "little")
+    assert size % 8 == 0
+    with safetensors.safe_open(str(tmp_path / "m0" / "model.safetensors"), "pt") as f:
+        assert sorted(f.metadata()) == ["config", "format", "members", "session_transitions"]
+        assert torch.equal(f.get_tensor(next(iter(f.keys()))),
+                           dict(result.model.state_dict())[next(iter(f.keys())).split(".", 1)[1]])
+    assert len(load_model(tmp_path / "m0").models) == 2
+
+
 def test_a_last_step_that_breaks_the_network_saves_nothing(toy_result, monkeypatch):
     # One optimiser step per epoch, and that step leaves finite weights whose output overflows:
     # the training loss (taken before the step) is finite, the network is not a model.
@@ -347,10 +368,30 @@ def test_cli_synthetic_data_joins_training_only(tmp_path, capsys):
     assert all("/real/" in item["file"] for item in split["validation"])
     val_hashes = {item["sha1"] for item in split["validation"]}
     assert not val_hashes & {item["sha1"] for item in split["train"]}
-    # real training series + all synthetic series except the copies of validation series
+    # real training series + the synthetic series that copy no recording, each counted once
     n_real_train = len(y) - summary["n_validation"]
-    assert summary["n_train"] == n_real_train + len(ys) + n_real_train
+    assert summary["n_train"] == n_real_train + len(ys)
+    assert summary["duplicates_dropped"] == summary["synthetic_duplicates_dropped"] == len(y)
+    assert f"({len(y)} duplicate(s) dropped, {len(y)} of them twin series)" in \
+        (model / "MODEL_CARD.md").read_text()
     assert "--synthetic" in summary["command"]
+    # a second twin folder repeating the first: its copies are counted too
+    D.write_folder(tmp_path / "syn2", list(xs), ys.tolist())
+    rc, out, err = _run_cli(["perception", "train", "--data", str(real), "--synthetic", str(syn),
+                             "--synthetic", str(tmp_path / "syn2"), "--out", str(model),
+                             "--seed", "0", "--epochs", "1", "--threads", "1", "--quiet",
+                             "--json", "--force"], capsys)
+    assert rc == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["n_train"] == n_real_train + len(ys)
+    assert summary["synthetic_duplicates_dropped"] == len(y) + len(ys)
+    # a twin copy of a recording under another label: named, not trained on
+    D.write_folder(tmp_path / "syn3", [x[0]], [int(y[0]) + 1 if y[0] < 3 else 2],
+                   names=["odd.txt"])
+    rc, out, err = _run_cli(["perception", "train", "--data", str(real), "--synthetic",
+                             str(tmp_path / "syn3"), "--out", str(tmp_path / "m3"), "--seed",
+                             "0", "--epochs", "1", "--threads", "1", "--quiet"], capsys)
+    assert rc == 2 and "odd.txt: labelled" in err and "identical to" in err, err
 
 
 def test_evaluate_reports_accuracy_per_recording_session():

@@ -345,3 +345,25 @@ def test_a_named_counts_file_of_other_weights_is_a_warning_and_the_model_id_is_i
     err = capsys.readouterr().err
     assert "has no model.safetensors (it has weights.safetensors" in err
     assert not (fresh / "study.sqlite").exists()
+
+
+@pytest.mark.parametrize("sensor", ["bank", "physics"])
+def test_a_model_for_other_regions_is_refused_before_any_work(tmp_path, capsys, sensor):
+    # A 5-class model (n = 2) under the default 7 regions: the bank tier read its -2..2 on the
+    # regions' scale and reported a study; the physics tier failed in its first worker.
+    import torch
+
+    from perception.model import save_tcn
+    from perception.tcn import Tcn, TcnConfig
+    from twin.cli import main
+
+    torch.manual_seed(0)
+    model = save_tcn(Tcn(TcnConfig(n_classes=5)), tmp_path / "m5")
+    bank = _make_bank(tmp_path / "bank")
+    out = tmp_path / "out"
+    rc = main(["study", "--quiet", "--sensor", f"bank:{bank}" if sensor == "bank" else sensor,
+               "--model", str(model), "--trials", "20", "--workers", "1", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "reports statuses -2..2 (5 regions), the scenario's regions.n = 3 (7)" in err
+    assert "Traceback" not in err and not out.exists()

@@ -14,6 +14,8 @@ from twin.cli_common import (
     seed_type,
 )
 
+STUDY_COUNTS_WORDS = "the study's published Table 2 counts"
+
 
 def add_arguments(parser):
     add_scenario_arguments(parser)
@@ -60,20 +62,28 @@ def run(args) -> int:
         meshcat = StartMeshcat(host="127.0.0.1")  # loopback; a busy port moves on, and says so
         print(f"meshcat: {meshcat.web_url()}", file=sys.stderr)
     from perception.model import ModelError
+    from perception.selection import model_dir_for, model_matrix
     from twin.episode import format_iteration_table, run_episode
 
     try:
+        # What perceives and what the memory believes, as the controller picks them
+        # (`perception.selection.perception_for`): said, so a user's model is seen to be used.
+        model = model_dir_for(scenario, "twin")
+        counts = scenario.memory.counts_file or str(model_matrix(model)[0] or "")
         record = run_episode(scenario, args.offset, seed, variant, meshcat=meshcat)
     except ModelError as e:
         raise CliError(f"perception model: {e}") from e
     print(format_iteration_table(record))
+    print(f"perception: {model}; memory p(z|s): "
+          f"{counts or STUDY_COUNTS_WORDS}")
     saved = True
     if meshcat is not None and args.meshcat_html:
         from twin.meshcat_replay import save_replay
 
         saved = save_replay(meshcat, args.meshcat_html)
     if args.json:  # (the notes printed on stderr travel with the record)
-        emit_json(dc.asdict(record) | ({"notes": notes} if notes else {}))
+        emit_json(dc.asdict(record) | {"perception_model": model, "counts_file": counts}
+                  | ({"notes": notes} if notes else {}))
     if meshcat is not None and sys.stdin.isatty():
         input("meshcat: press Enter to exit ")
     return 1 if record.outcome == "fault" or not saved else 0

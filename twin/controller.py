@@ -256,7 +256,16 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
     if policy is None:
         policy = make_policy(scenario, variant)
     # Perception, memory and regions must agree on n when built, not at the first z = ±n.
-    sizes = {"regions.n": scenario.regions.n, "perception model n": getattr(classifier, "n", None),
+    # A model trained for other regions is the user's model choice (ModelError: every command
+    # that builds a controller reports it as one line).
+    from perception.model import ModelError, regions_mismatch
+
+    model_n = getattr(classifier, "n", None)
+    why = None if model_n is None else regions_mismatch(
+        model_n, scenario.regions.n, getattr(classifier, "model_dir", None) or "(in memory)")
+    if why:
+        raise ModelError(why)
+    sizes = {"regions.n": scenario.regions.n, "perception model n": model_n,
              "memory policy n": getattr(policy, "n", None)}
     if len({v for v in sizes.values() if v is not None}) > 1:
         raise ValueError("controller: statuses disagree: "
