@@ -242,6 +242,10 @@ def run(args) -> int:
             tcn_config = TcnConfig.from_dict(dict(tcn_config.to_dict(), dropout=args.dropout))
     except ValueError as e:
         raise CliError(str(e)) from None
+    padded = int(train_set.padded.sum() + valid_set.padded.sum())
+    if padded:
+        print(f"note: {padded} series shorter than T = {pc.length} samples (perception.length), "
+              "padded with their last sample")
     print(f"training on {len(train_set)} series ({synthetic_n} synthetic), validating on "
           f"{len(valid_set)} {'twin' if twin_only else 'real'} series; "
           f"{len(real.duplicates) + synthetic_duplicates} duplicate(s) dropped"

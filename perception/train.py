@@ -411,6 +411,8 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     (out / "split.json").write_text(json.dumps({
         "note": "series on each side, by content hash (sha1 of the parsed float64 values)",
         "train": side(train_set), "validation": side(valid_set)}, indent=0) + "\n")
+    padded_n = int(train_set.padded.sum() + valid_set.padded.sum())
+    repaired_n = int(train_set.repaired.sum() + valid_set.repaired.sum())
     summary = {
         "command": command,
         "seed": train_config.seed,
@@ -420,6 +422,10 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
         "n_validation": len(valid_set),
         "duplicates_dropped": duplicates,
         "synthetic_duplicates_dropped": synthetic_duplicates,
+        # series shorter than T (padded with their last sample) and NaN/inf samples repaired,
+        # over both sides
+        "padded": padded_n,
+        "repaired_nan": repaired_n,
         "best_epoch": result.best_epoch,
         "epochs_run": len(result.history),
         "val_accuracy": float(np.trace(conf) / conf.sum()),
@@ -559,7 +565,8 @@ Trained by this project's own command (`perception/cmd_train.py`):
   {count_parameters(model0)} parameters per member; input (N, {cfg0.length}, 3) raw
   counts{' normalised per channel (training-set mean/std)' if cfg0.normalize else ' (no normalisation)'};
   series truncated to the first {cfg0.length} samples, shorter ones padded with
-  their last sample.
+  their last sample ({padded_n} of the {len(train_set) + len(valid_set)} padded; {repaired_n} NaN/inf
+  sample(s) repaired by interpolation).
 - Data: {data_line};
   identical series kept once ({duplicates} duplicate(s) dropped{syn_dup_text}); stratified split, a fraction
   {train_config.val_fraction} of each class held out for validation. No member saw the

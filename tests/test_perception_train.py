@@ -479,3 +479,22 @@ def test_a_time_shift_shows_the_series_own_later_samples():
         else:
             np.testing.assert_array_equal(s, o)
             np.testing.assert_array_equal(n, o)
+
+
+def test_training_reports_padded_and_repaired_series(tmp_path, capsys):
+    x, y = _toy(n_per_class=4, length=70, seed=6)
+    series = [s[:60] if i % 5 == 0 else s for i, s in enumerate(x)]  # 6 of 28 shorter than T
+    folder = D.write_folder(tmp_path / "rec", series, y.tolist())
+    lines = (folder / "00001.txt").read_text().splitlines()
+    lines[7] = "nan 1.0 2.0"
+    (folder / "00001.txt").write_text("\n".join(lines) + "\n")
+    model = tmp_path / "m"
+    rc, out, err = _run_cli(["perception", "train", "--data", str(folder), "--out", str(model),
+                             "--seed", "0", "--epochs", "1", "--threads", "1", "--quiet",
+                             "--json"], capsys)
+    assert rc == 0, err
+    assert "note: 6 series shorter than T = 66 samples (perception.length), padded" in out
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert (summary["padded"], summary["repaired_nan"]) == (6, 1)
+    assert "(6 of the 28 padded; 1 NaN/inf\n  sample(s) repaired" in \
+        (model / "MODEL_CARD.md").read_text()
