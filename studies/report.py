@@ -15,6 +15,7 @@ import base64
 import csv
 import gzip
 import html
+import io
 import json
 import math
 from pathlib import Path
@@ -119,8 +120,13 @@ def analyses(scenario, variants, weights, its_by_variant, tier):
 
 
 def _write_csv(path, header, rows):
-    opener = gzip.open if str(path).endswith(".gz") else open
-    with opener(path, "wt", newline="") as f:
+    if str(path).endswith(".gz"):
+        # mtime 0: gzip's header would carry the time of writing, so the same study (another
+        # worker count, a rerun) gave other bytes for the same rows
+        f = io.TextIOWrapper(gzip.GzipFile(path, "wb", mtime=0), newline="")
+    else:
+        f = open(path, "w", newline="")
+    with f:
         w = csv.writer(f)
         w.writerow(header)
         w.writerows(rows)

@@ -19,6 +19,7 @@ inserted; primary keys make a duplicated row an error instead of a silent double
 import hashlib
 import json
 import math
+import os
 import sqlite3
 from pathlib import Path
 
@@ -95,6 +96,7 @@ class StudyStore:
 
     def __init__(self, path: Path):
         self.path = Path(path)
+        self._lock_fd = None  # the study's lock (`open_for`), released by close()
         self.conn = sqlite3.connect(str(self.path), isolation_level=None)  # explicit BEGIN
         self.conn.execute("PRAGMA journal_mode=WAL")
         # NORMAL in WAL mode: a committed unit survives a process kill (not an OS crash);
@@ -108,7 +110,8 @@ class StudyStore:
         """Create a new store in `out_dir`, or reopen it for `--resume` after checking identity.
 
         Raises StoreError before any work when the folder holds another study (or any study
-        without `--resume`).
+        without `--resume`), or when another running study holds it: the store keeps an
+        exclusive lock on its file until `close` (`_lock_study`).
         """
         out_dir = Path(out_dir)
         path = out_dir / STORE_NAME
@@ -116,7 +119,18 @@ class StudyStore:
         missing = [k for k in IDENTITY_KEYS if k not in identity]
         if missing:
             raise ValueError(f"study identity lacks {missing}")
-        if path.exists():
+        lock = _lock_study(out_dir, path) if path.exists() else None
+        try:
+            store = cls._open_locked(out_dir, path, identity, scenario_yaml, resume, lock)
+        except BaseException:
+            if lock is not None:
+                os.close(lock)
+            raise
+        return store
+
+    @classmethod
+    def _open_locked(cls, out_dir, path, identity, scenario_yaml, resume, lock):
+        if lock is not None:  # the store existed (locked by open_for)
             if not resume:
                 raise StoreError(
                     f"{out_dir} already holds a study ({path.name}); pass --resume to continue "
@@ -154,16 +168,29 @@ class StudyStore:
                 store.close()
                 raise StoreError(f"refusing to resume into {out_dir}: it holds another study — "
                                  + "; ".join(diffs))
+            store._lock_fd = lock
             return store
         if resume and out_dir.exists() and any(out_dir.iterdir()):
             raise StoreError(f"--resume: {out_dir} has no {STORE_NAME} but is not empty; "
                              f"nothing to resume")
         try:
             out_dir.mkdir(parents=True, exist_ok=True)
-            store = cls(path)
-        except (OSError, sqlite3.Error) as e:
+        except OSError as e:
             raise StoreError(f"{out_dir}: cannot write the study there ({e}); choose another "
                              "--out") from None
+        # Locked before the store exists: of two runs starting together one makes it.
+        lock = _lock_study(out_dir, path)
+        try:
+            store = cls(path)
+            store._lock_fd = lock
+        except (OSError, sqlite3.Error) as e:
+            os.close(lock)
+            raise StoreError(f"{out_dir}: cannot write the study there ({e}); choose another "
+                             "--out") from None
+        if store.meta():  # made by a run that held the lock just before this one
+            store.close()
+            raise StoreError(f"{out_dir} already holds a study ({path.name}); pass "
+                             "--resume to continue it, or choose another --out")
         with store.transaction():
             rows = dict(identity)
             rows["scenario_yaml"] = scenario_yaml
@@ -277,6 +304,31 @@ class StudyStore:
 
     def close(self):
         self.conn.close()
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)
+            self._lock_fd = None
+
+
+def _lock_study(out_dir: Path, path: Path) -> int:
+    """An exclusive lock on the study's store file (a descriptor; flock, separate from SQLite's
+    own locks), or StoreError when another running study holds it: two runs on one --out (a
+    requeued job beside the old one) would compute the same units and the second to commit one
+    would fail on it."""
+    import fcntl
+
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
+    except OSError as e:
+        raise StoreError(f"{out_dir}: cannot write the study there ({e}); choose another "
+                         "--out") from None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        raise StoreError(f"{out_dir} is in use by another ffc-twin study that is still running "
+                         f"(it holds {path.name}); wait for it to end, or choose another --out"
+                         ) from None
+    return fd
 
 
 class _Transaction:

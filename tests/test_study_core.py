@@ -70,6 +70,47 @@ def test_store_refuses_other_study_and_duplicates(tmp_path):
     ep = st.episode(0, "with_memory")
     assert ep.outcome == "correct_stop" and ep.iterations[0].stop
     assert st.meta()["scenario_yaml"] == "yaml"
+    # while it is open, no other store takes the folder (the refusals above let it go)
+    for resume in (True, False):
+        with pytest.raises(StoreError, match="in use by another ffc-twin study"):
+            StudyStore.open_for(out, _identity(scenario_sha256="aaa"), "yaml", resume=resume)
+    st.close()
+    StudyStore.open_for(out, _identity(scenario_sha256="aaa"), "yaml", resume=True).close()
+
+
+def test_a_new_study_locks_its_folder_before_the_store_exists(tmp_path):
+    import fcntl
+    import os
+
+    out = tmp_path / "s"
+    out.mkdir()
+    held = os.open(out / "study.sqlite", os.O_RDWR | os.O_CREAT)  # another run, mid-creation
+    try:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        with pytest.raises(StoreError, match="in use by another ffc-twin study"):
+            StudyStore.open_for(tmp_path / "s", _identity(scenario_sha256="aaa"), "y",
+                                resume=False)
+    finally:
+        os.close(held)
+
+
+def test_a_study_made_while_this_one_waited_for_the_lock_is_not_written_twice(tmp_path,
+                                                                             monkeypatch):
+    import studies.store as store_mod
+
+    out = tmp_path / "s"
+    real_lock = store_mod._lock_study
+
+    def racing_lock(out_dir, path):  # another run makes its store just before this one locks
+        monkeypatch.setattr(store_mod, "_lock_study", real_lock)
+        StudyStore.open_for(out_dir, _identity(scenario_sha256="bbb"), "other", False).close()
+        return real_lock(out_dir, path)
+
+    monkeypatch.setattr(store_mod, "_lock_study", racing_lock)
+    with pytest.raises(StoreError, match="already holds a study"):
+        StudyStore.open_for(out, _identity(scenario_sha256="aaa"), "y", resume=False)
+    st = StudyStore.open_for(out, _identity(scenario_sha256="bbb"), "other", resume=True)
+    assert st.meta()["scenario_yaml"] == "other"
     st.close()
 
 
@@ -105,3 +146,23 @@ def test_batched_matches_study_rules():
 
     c = to_episodes(run_batched(nom, "without_memory", [0], [-0.5], [0], biased, rng, **kw))
     assert c[0].outcome == "false_stop" and c[0].iterations[0].true_status == -1
+
+
+def test_a_compressed_log_has_the_same_bytes_whenever_it_is_written(tmp_path, monkeypatch):
+    import gzip
+    import time
+
+    from studies.report import _write_csv
+
+    rows = [(i, "with_memory", i % 3) for i in range(50)]
+    files = []
+    for k, now in enumerate((1.0e9, 1.7e9)):  # gzip's header carried the time of writing
+        monkeypatch.setattr(time, "time", lambda now=now: now)
+        path = tmp_path / f"run{k}" / "iterations.csv.gz"
+        path.parent.mkdir()
+        _write_csv(path, ["trial", "variant", "x"], rows)
+        files.append(path.read_bytes())
+    assert files[0] == files[1]
+    with gzip.open(tmp_path / "run0" / "iterations.csv.gz", "rt", newline="") as f:
+        text = f.read()
+    assert text.startswith("trial,variant,x\r\n0,with_memory,0\r\n") and text.count("\r\n") == 51

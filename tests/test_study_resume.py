@@ -92,3 +92,31 @@ def test_kill9_then_resume_equals_uninterrupted(tmp_path):
     jb = json.loads(r2.stdout.strip().splitlines()[-1])
     ja.pop("wall_s"), jb.pop("wall_s")
     assert ja == jb
+
+
+@pytest.mark.slow
+def test_a_second_run_on_a_running_studys_folder_is_refused(tmp_path):
+    # A requeued job beside the old one: both computed the same units and the second to commit
+    # one died on its primary key (a traceback advising --resume). Now the store's lock refuses
+    # the second at once, and the first finishes every unit.
+    out = tmp_path / "s"
+    db = out / "study.sqlite"
+    proc = subprocess.Popen(_study(out), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while _units(db) < 5:
+            assert proc.poll() is None, "the study ended before the second run started"
+            assert time.monotonic() < deadline, "the study committed nothing in 120 s"
+            time.sleep(0.02)
+        second = subprocess.run(_study(out, "--resume"), capture_output=True, text=True,
+                                timeout=120)
+        assert proc.poll() is None, "the first run ended before the second was refused"
+    except BaseException:
+        os.killpg(proc.pid, signal.SIGKILL)
+        raise
+    assert second.returncode == 2, second.stderr
+    assert "is in use by another ffc-twin study that is still running" in second.stderr
+    assert "Traceback" not in second.stderr
+    assert proc.wait(timeout=300) == 0, proc.stderr.read()
+    assert _units(db) == TOTAL_UNITS
