@@ -141,6 +141,7 @@ def test_fit_that_does_not_converge_writes_no_scenario(tmp_path, truth_scenario,
     record = json.loads((out / "fit_failed.json").read_text(), parse_constant=no_nan)
     # what was fitted, how, and how far it got
     assert record["data"] == [str(data)] and record["engine"] == "surrogate"
+    assert record["start"] == {"scenario": "the packaged default.yaml", "scenario_name": "Default"}
     assert record["options"]["max_nfev"] == 1 and record["options"]["offsets_per_region"] == 2
     assert record["evaluations"] >= record["nfev"] >= 1
 
@@ -305,3 +306,52 @@ def test_the_fit_treats_a_chip_placement_the_scenario_refuses_as_infeasible():
     assert not sensor_placement_ok(narrow)
     off = dc.replace(s, sensor=dc.replace(s.sensor, chip_position=[6e-3, 0.0]))  # pad x: 5 mm half
     assert not sensor_placement_ok(off)
+
+
+def test_a_folder_missing_regions_is_refused_before_the_fit(tmp_path, truth_scenario, capsys):
+    """An M-only folder was fitted (26 parameters to 3 series, no blocked stroke to place the
+    contact by) and written as a usable scenario, exit 0."""
+    data = tmp_path / "rec"
+    results = [r for r in D.generate(truth_scenario, 2, 4) if r[1] in (0, 1)]
+    write_folder(data, [r[3] for r in results], [r[1] for r in results],
+                 [f"rec-{i:04d}.txt" for i in range(len(results))])
+    out = tmp_path / "cal"
+    assert main(["calibrate", "fit", "--data", str(data), "--out", str(out), "--max-nfev", "1",
+                 "--offsets-per-region", "1", "--starts", "1", "--no-plots"]) == 2
+    err = capsys.readouterr().err
+    assert f"{data}: no recording of region(s) -3, -2, -1, +2, +3; the fit needs every " \
+           "region -3..3" in err, err
+    assert not out.exists()
+
+
+def test_an_interrupt_while_the_outputs_are_written_keeps_the_earlier_fit(
+        tmp_path, truth_scenario, capsys, monkeypatch):
+    """--force deleted the earlier fit first, then wrote the new one: a Ctrl-C while its plots
+    were drawn left nothing (or a scenario.yaml without its report)."""
+    data = tmp_path / "rec"
+    _fake_recordings(data, truth_scenario, 2, seed=5)
+    out = tmp_path / "cal"
+    out.mkdir()
+    earlier = {name: f"earlier {name}" for name in ("scenario.yaml", "report.json",
+                                                    "report.md")}
+    for name, text in earlier.items():
+        (out / name).write_text(text)
+    info = {"status": 1, "message": "ftol satisfied", "nfev": 3, "evaluations": 60,
+            "start_cost": 2.0, "final_cost": 1.0, "residual_rms": {},
+            "values": {"gain_x": 1.0}, "labels": list(range(-3, 4)),
+            "T": int(np.median(C.load_real([data], 3).lengths)), "converged": True}
+    monkeypatch.setattr(C, "fit", lambda *a, **k: (truth_scenario, dict(info)))
+
+    def ctrl_c(path, *a):
+        path.write_bytes(b"half a png")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(C, "plot_trajectories", ctrl_c)
+    args = ["calibrate", "fit", "--data", str(data), "--out", str(out), "--force"]
+    assert main(args) == 130
+    assert {p.name: p.read_text() for p in out.iterdir()} == earlier  # whole, no staging left
+    # uninterrupted, the new fit replaces the earlier one whole
+    monkeypatch.setattr(C, "plot_trajectories", lambda path, *a: path.write_bytes(b"png"))
+    assert main(args) == 0
+    assert sorted(p.name for p in out.iterdir()) == sorted(C._FIT_OUTPUTS)
+    assert (out / "scenario.yaml").read_text().startswith("# Fitted by `ffc-twin calibrate`")

@@ -22,7 +22,7 @@ def step(log, t=0.0, status=(0, 0, 0, 0), pseq=0, z=0, it=0, stop=False, u=0, es
          K=10):
     return next_step(log, t=t, arm_status=status, perception_seq=pseq, z=z, memory_iteration=it,
                      memory_stop=stop, next_action=u, estimate=est, reliability=rel,
-                     zero_mass=False, max_iterations=K, n=3, memory_timeout=1.0)
+                     zero_mass_count=0, max_iterations=K, n=3, memory_timeout=1.0)
 
 
 def test_one_iteration_then_next_request():
@@ -119,7 +119,11 @@ def scripted_station(script):
 
 
 @pytest.mark.parametrize("variant", ["with_memory", "without_memory"])
-def test_controller_loop_matches_the_policy(variant):
+@pytest.mark.parametrize("script", [[2, 1, 0, 0, 0, 0, 0, 0, 0, 0],
+                                    # z = -3 where the belief puts s = 0 (p = 0 in Table 2):
+                                    # one zero-mass stroke, then ordinary ones
+                                    [3, -3, 0, 0, 0, 0, 0, 0, 0, 0]])
+def test_controller_loop_matches_the_policy(variant, script):
     from pydrake.systems.analysis import Simulator
     from pydrake.systems.framework import DiagramBuilder
 
@@ -128,7 +132,6 @@ def test_controller_loop_matches_the_policy(variant):
 
     s = LoadScenario()
     s.hardware.min_stroke_peak_counts = 0.0  # (the scripted strokes carry a status, no contact)
-    script = [2, 1, 0, 0, 0, 0, 0, 0, 0, 0]
     b = DiagramBuilder()
     station = b.AddSystem(scripted_station(script))
     controller = b.AddSystem(MakeController(s, variant, classifier=CountsClassifier()))
@@ -144,17 +147,20 @@ def test_controller_loop_matches_the_policy(variant):
     policy = policy_from_scenario(variant, s)
     b_, u, expected = policy.initial_belief(), 0, []
     for i, z in enumerate(script):
-        b_, s_hat, gamma, _ = policy.step(b_, u, z)
+        b_, s_hat, gamma, zero = policy.step(b_, u, z)
         stop = policy.should_stop(s_hat, gamma, belief=b_, iteration=i)
-        expected.append((i, u, z, int(s_hat), gamma, stop))
+        expected.append((i, u, z, int(s_hat), gamma, stop, bool(zero)))
         if stop:
             break
         u = int(policy.next_action(s_hat, belief=b_))
-    got = [(r.iteration, r.action, r.perception, r.estimate, r.reliability, r.stop)
-           for r in log.rows]
+    got = [(r.iteration, r.action, r.perception, r.estimate, r.reliability, r.stop,
+            r.zero_mass) for r in log.rows]
     assert len(got) == len(expected)
+    # (the memory's zero_mass output is a running count; each row flags its own stroke)
+    assert variant == "without_memory" or script[0] != 3 or \
+        [e[6] for e in expected][:3] == [False, True, False]
     for g, e in zip(got, expected, strict=True):
-        assert g[:4] == e[:4] and g[5] == e[5]
+        assert g[:4] == e[:4] and g[5:] == e[5:]
         assert (math.isnan(g[4]) and math.isnan(e[4])) or g[4] == pytest.approx(e[4])
     assert log.stopped
     if variant == "without_memory":
@@ -166,7 +172,7 @@ def test_a_non_finite_input_is_named_by_its_port():
     from twin.controller import PERCEPTION_STATUS, SequencerSystem
 
     seq = SequencerSystem(LoadScenario())
-    for bad in ("arm.status", PERCEPTION_STATUS):
+    for bad in ("arm.status", PERCEPTION_STATUS, "memory.zero_mass"):
         ctx = seq.CreateDefaultContext()
         for i in range(seq.num_input_ports()):
             port = seq.get_input_port(i)

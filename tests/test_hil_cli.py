@@ -245,3 +245,19 @@ def test_an_interrupted_hil_run_still_ends_with_its_json_record(tmp_path, capsys
     assert rc == 130
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert last["outcome"] == "fault" and last["fault"].startswith("interrupted by the user")
+
+
+def test_hil_run_refuses_port_0_and_names_the_field_the_file_sets(tmp_path, capsys):
+    # arm_port 0 ("any free port", the emulator's) passed and failed 7 s later, after the model
+    # loaded, as "cannot connect to 127.0.0.1:0".
+    scenario = tmp_path / "s.yaml"
+    scenario.write_text("Default:\n  hardware:\n    arm_port: 0\n")
+    assert main(["hil", "run", "--scenario", str(scenario)]) == 2
+    err = capsys.readouterr().err
+    assert f"{scenario}:3 (scenario `Default`): hardware.arm_port = 0 (any free port) is for " \
+           "`hil emulator`" in err, err
+    # a problem naming two fields points at the line of the one the file sets
+    scenario.write_text("Default:\n  hardware:\n    update_period: 1000.0\n")
+    assert main(["hil", "run", "--scenario", str(scenario)]) == 2
+    err = capsys.readouterr().err
+    assert f"{scenario}:3 (scenario `Default`): " in err and "hardware.update_period" in err, err

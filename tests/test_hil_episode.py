@@ -95,10 +95,12 @@ def test_hil_fault_keeps_the_log_and_a_restart_works(tmp_path, published_data,
         assert len(emu.events("stroke_start")) == 2  # no insertion after the fault
     assert record.outcome == "fault"
     assert "NaN" in record.fault and "tool lifted" in record.fault
+    # the error code's name leads (the README's "a named error code"; rig scripts branch on it)
+    assert record.fault.startswith("SENSOR_LINK: tactile sensor: ")
     assert record.insertions == 1
     log = read_log(tmp_path / "hil.jsonl")
     assert [e["event"] for e in log] == ["start", "iteration", "end"]
-    assert "NaN" in log[-1]["fault"]
+    assert "NaN" in log[-1]["fault"] and log[-1]["fault"] == record.fault
     # the emulator process killed → restart against a fresh one works
     with EmulatorProcess(["--data", published_data / "offset_sweep", "--offset", "-0.6",
                           *FAST], tmp_path / "b") as emu:
@@ -146,6 +148,7 @@ def test_hil_without_emulator_is_a_clear_fault(tmp_path):
                                   classifier=NearestSeriesClassifier({0: [np.zeros((5, 3))]}))
     assert record.outcome == "fault"
     assert "cannot" in record.fault and record.insertions == 0
+    assert record.fault.split(": ", 1)[0] in ("SENSOR_LINK", "ARM_LINK"), record.fault
 
 
 @pytest.fixture(scope="module")

@@ -354,3 +354,27 @@ def test_a_view_episode_that_faults_keeps_its_replay_and_json(tmp_path):
     (episode,) = json.loads(r.stdout.strip().splitlines()[-1])["episodes"]
     assert episode["outcome"].startswith("fault: stroke not perceived")
     assert "saw no contact" in episode["outcome"] and (tmp_path / "v.html").stat().st_size > 0
+
+
+def test_a_view_stopped_before_its_first_episode_says_no_replay_was_written(tmp_path, capsys,
+                                                                            monkeypatch):
+    """A Ctrl-C while the first episode was built left no recorder: the command said nothing,
+    exited 0 and gave the --record path in its JSON, where an older replay stayed."""
+    import argparse
+    import json
+    import types
+
+    from twin import cmd_view
+
+    stale = tmp_path / "v.html"
+    stale.write_text("OLD")
+    monkeypatch.setattr(cmd_view, "serve", lambda scenario, args, meshcat, controls: (
+        [], types.SimpleNamespace(reason="Ctrl-C"), None))
+    parser = argparse.ArgumentParser()
+    cmd_view.add_arguments(parser)
+    args = parser.parse_args(["--port", "0", "--json", "--record", str(stale)])
+    assert cmd_view.run(args) == 1
+    out, err = capsys.readouterr()
+    assert f"meshcat: no replay written to {stale}: stopped before an episode was shown" in err
+    assert json.loads(out.strip().splitlines()[-1])["record"] is None
+    assert stale.read_text() == "OLD"

@@ -194,7 +194,7 @@ def test_the_largest_perception_poll_is_perceived_within_the_timeout():
     poll = POLL_PERIOD_TIMEOUT_FRACTION * MEMORY_TIMEOUT_S
     log = ControllerLog(step=WAIT_MEMORY, seq=1, t_wait=0.0)
     common = dict(arm_status=[1, 0, 0, 0], z=0, memory_stop=False, next_action=0, estimate=0,
-                  reliability=0.5, zero_mass=False, max_iterations=10, n=3,
+                  reliability=0.5, zero_mass_count=0, max_iterations=10, n=3,
                   memory_timeout=MEMORY_TIMEOUT_S)
     # no perception yet one poll later (+ the memory's 5 ms): still waiting, no fault
     waiting = next_step(log, t=poll + 0.005, perception_seq=0, memory_iteration=0, **common)

@@ -43,6 +43,15 @@ def _tables(db):
     return trials, its, units
 
 
+def _wait_for_units(proc, db, units, before):
+    """Until the running study `proc` has committed `units` units to `db`."""
+    deadline = time.monotonic() + 120
+    while _units(db) < units:
+        assert proc.poll() is None, f"the study ended before {before}"
+        assert time.monotonic() < deadline, "the study committed nothing in 120 s"
+        time.sleep(0.02)
+
+
 def _strip(summary):
     summary = dict(summary)
     summary.pop("wall_s")
@@ -57,11 +66,7 @@ def test_kill9_then_resume_equals_uninterrupted(tmp_path):
     proc = subprocess.Popen(_study(killed), stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
     try:
-        deadline = time.monotonic() + 120
-        while _units(db) < 10:
-            assert proc.poll() is None, "the study ended before it could be killed"
-            assert time.monotonic() < deadline, "the study committed nothing in 120 s"
-            time.sleep(0.02)
+        _wait_for_units(proc, db, 10, "it could be killed")
     finally:
         # The study and the pool workers it forked share the new session's process group.
         os.killpg(proc.pid, signal.SIGKILL)
@@ -104,11 +109,7 @@ def test_a_second_run_on_a_running_studys_folder_is_refused(tmp_path):
     proc = subprocess.Popen(_study(out), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             text=True, start_new_session=True)
     try:
-        deadline = time.monotonic() + 120
-        while _units(db) < 5:
-            assert proc.poll() is None, "the study ended before the second run started"
-            assert time.monotonic() < deadline, "the study committed nothing in 120 s"
-            time.sleep(0.02)
+        _wait_for_units(proc, db, 5, "the second run started")
         second = subprocess.run(_study(out, "--resume"), capture_output=True, text=True,
                                 timeout=120)
         assert proc.poll() is None, "the first run ended before the second was refused"

@@ -871,6 +871,37 @@ def _markdown(metrics, info, targets, data_desc):
 _FIT_OUTPUTS = ("scenario.yaml", "report.json", "report.md", "traces.png", "trajectories.png")
 
 
+def _replace_outputs(out: Path, files: dict) -> None:
+    """Put one fit's outcome in `out` in place of the previous fit's (every `_FIT_OUTPUTS` name
+    and fit_failed.json): `files` maps a name to its text or to a function writing that path.
+    All are written into a staging folder inside `out` first; then, with Ctrl-C and SIGTERM
+    held, the previous fit's files go and the new ones move in, in `files`' order (the
+    scenario last). An interrupt while writing or drawing leaves the previous fit whole (it
+    deleted it first and could leave a scenario.yaml with no report)."""
+    import os
+    import shutil
+    import tempfile
+
+    from twin.cli_common import interrupts_held
+
+    out.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=".calibrate-", dir=out))
+    try:
+        for name, content in files.items():
+            if callable(content):
+                content(stage / name)
+            else:
+                (stage / name).write_text(content)
+        with interrupts_held():
+            for name in (*_FIT_OUTPUTS, "fit_failed.json"):
+                if name not in files:
+                    (out / name).unlink(missing_ok=True)
+            for name in files:
+                os.replace(stage / name, out / name)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+
+
 def run(args) -> int:
 
     from twin.cli_common import load_scenario_from_args
@@ -900,6 +931,15 @@ def run(args) -> int:
         raise CliError(f"{out} holds an earlier fit's results ({', '.join(earlier)}): give "
                        "another --out, or --force to replace them with this run's outcome")
     real = load_real(folders, scenario.regions.n)
+    n = scenario.regions.n
+    missing = sorted(set(range(-n, n + 1)) - {int(v) for v in real.labels})
+    if missing:
+        # Fitted regardless, the sensor and contact would be set by the regions present only
+        # (an M-only folder has no blocked stroke to place the housing's contact by) and the
+        # written scenario would look as good as any.
+        raise CliError(f"{', '.join(str(f) for f in folders)}: no recording of region(s) "
+                       f"{', '.join(f'{m:+d}' for m in missing)}; the fit needs every region "
+                       f"-{n}..{n} (add a folder with --also)")
     say = (lambda *a, **k: None) if args.json else print
     if args.engine == "physics":
         fitted, info = fit_physics(scenario, real, per_region=args.offsets_per_region,
@@ -916,15 +956,14 @@ def run(args) -> int:
             fitted = None
             info.update(status="invalid", message=f"the fitted scenario is not valid: {e}",
                         converged=False)
-    run = {"data": [str(f) for f in folders], "engine": args.engine,
+    # where the fit started (with --fix-sensor, also where its sensor comes from)
+    start = {"scenario": str(Path(args.scenario).resolve()) if getattr(args, "scenario", None)
+             else "the packaged default.yaml",
+             "scenario_name": getattr(args, "scenario_name", None) or "Default"}
+    run = {"data": [str(f) for f in folders], "engine": args.engine, "start": start,
            "options": {"offsets_per_region": args.offsets_per_region,
                        "max_nfev": args.max_nfev, "tol": args.tol, "starts": args.starts,
                        "seed": args.seed, "fix_sensor": args.fix_sensor}}
-    out.mkdir(parents=True, exist_ok=True)
-    # One fit's results per folder: a previous run's outcome files (a failed fit's record, a
-    # converged fit's scenario, report and plots) would stand beside this run's as its own.
-    for name in (*_FIT_OUTPUTS, "fit_failed.json"):
-        (out / name).unlink(missing_ok=True)
     if fitted is None:
         rows = "; ".join(f"{lab}: " + ", ".join(f"{a} {v:.3f}" for a, v in r.items())
                          for lab, r in info["residual_rms"].items())
@@ -934,9 +973,9 @@ def run(args) -> int:
               f"{info['message']}; cost {info['start_cost']:.4g} → {info['final_cost']:.4g}); "
               f"final RMS residuals per region and axis (in units of the axis' RMS): {rows}. "
               f"No scenario written.", file=sys.stderr)
-        (out / "fit_failed.json").write_text(strict_json(
+        _replace_outputs(out, {"fit_failed.json": strict_json(
             run | {k: v for k, v in info.items() if k != "values"} | {"values": info["values"]},
-            indent=1) + "\n")
+            indent=1) + "\n"})
         if args.json:
             emit_json({"converged": False, **{k: info[k] for k in
                                               ("status", "message", "final_cost")}})
@@ -951,18 +990,21 @@ def run(args) -> int:
         twin_series, twin_labels = twin_report_set(fitted, labels, counts, args.seed)
     metrics = compare(real, twin_series, twin_labels, labels, T)
     targets = targets_met(metrics)
-    (out / "scenario.yaml").write_text(
-        "# Fitted by `ffc-twin calibrate` on " + ", ".join(str(f) for f in folders) + "\n"
-        + DumpScenario(fitted, "Default"))
-    if not args.no_plots:
-        plot_traces(out / "traces.png", real, twin_series, twin_labels, labels, T)
-        plot_trajectories(out / "trajectories.png", real, twin_series, twin_labels, labels, T)
     report = run | {"series": int(len(real.labels)),
               "duplicates_dropped": real.duplicates, "nan_repaired": real.repaired_nan,
               "fit": {k: v for k, v in info.items()}, "metrics": metrics, "targets": targets}
-    (out / "report.json").write_text(strict_json(report, indent=1) + "\n")
-    (out / "report.md").write_text(_markdown(metrics, info, targets,
-                                             ", ".join(f.name for f in folders)))
+    files = {"report.json": strict_json(report, indent=1) + "\n",
+             "report.md": _markdown(metrics, info, targets, ", ".join(f.name for f in folders))}
+    if not args.no_plots:
+        files["traces.png"] = lambda path: plot_traces(path, real, twin_series, twin_labels,
+                                                       labels, T)
+        files["trajectories.png"] = lambda path: plot_trajectories(
+            path, real, twin_series, twin_labels, labels, T)
+    # last: a scenario.yaml in --out always has its report beside it
+    files["scenario.yaml"] = ("# Fitted by `ffc-twin calibrate` on "
+                              + ", ".join(str(f) for f in folders) + "\n"
+                              + DumpScenario(fitted, "Default"))
+    _replace_outputs(out, files)
     say(_markdown(metrics, info, targets, ", ".join(f.name for f in folders)))
     say(f"wrote {out / 'scenario.yaml'}, report.md, report.json"
         + ("" if args.no_plots else ", traces.png, trajectories.png"))

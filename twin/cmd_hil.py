@@ -39,16 +39,17 @@ def _emulator_rate(text: str) -> float:
     return value
 
 
-def _scenario_where(args, field: str) -> str:
-    """`file:line (scenario `Name`)` where the scenario given to the command sets `field`
-    (the dotted path), as LoadScenario names the values it refuses; the file alone where it
-    does not set it (the dataclass default)."""
+def _scenario_where(args, *fields: str) -> str:
+    """`file:line (scenario `Name`)` where the scenario given to the command sets the first of
+    `fields` (dotted paths) it sets, as LoadScenario names the values it refuses; the file alone
+    where it sets none (the dataclass defaults)."""
     from twin.scenario import DEFAULT_SCENARIO_NAME, _precheck, default_scenario_file
 
     filename = getattr(args, "scenario", None) or default_scenario_file()
     name = getattr(args, "scenario_name", None) or DEFAULT_SCENARIO_NAME
     try:
-        line = _precheck(filename=Path(filename), child_name=name).get(field)
+        lines = _precheck(filename=Path(filename), child_name=name)
+        line = next((lines[f] for f in fields if lines.get(f)), None)
     except Exception:  # noqa: BLE001 - it loaded a moment ago; a location is only a courtesy
         line = None
     return f"{filename}{f':{line}' if line else ''} (scenario `{name}`)"
@@ -283,8 +284,16 @@ def _run_episode(args) -> int:
     # The rig's thresholds against the sensor's rate and the motion (MakeController checks
     # them too): named with the scenario file and line, before the log, the model or the arm.
     for problem in hardware_fit(scenario):
-        field = re.search(r"hardware\.[a-z_]+", problem).group(0)
-        raise CliError(f"{_scenario_where(args, field)}: {problem}")
+        # (a problem may name several fields: the line of one the file sets)
+        raise CliError(f"{_scenario_where(args, *re.findall(r'hardware[.][a-z_]+', problem))}: "
+                       f"{problem}")
+    if h.arm_port == 0:
+        # 0 = any free port: what the emulator may serve on, never what a run can connect to
+        given = " (set by --emulator-info)" if args.emulator_info else ""
+        raise CliError(f"{_scenario_where(args, 'hardware.arm_port')}: hardware.arm_port = 0 "
+                       f"(any free port) is for `hil emulator`; `hil run` connects to the "
+                       f"arm controller's port: give it (--arm-port, or --emulator-info of a "
+                       f"running emulator){given}")
     if h.log_file:
         # Made and opened before the model loads and the arm moves, so a bad path fails first.
         try:

@@ -299,11 +299,17 @@ def run(args) -> int:
     saved = True
     if args.record and recorder is not None:
         saved = save_replay(meshcat, args.record, sys.stdout)
+    elif args.record:
+        # Stopped before the first episode was built: nothing was recorded, and a file already
+        # at that path is another session's (it stays as it was).
+        print(f"meshcat: no replay written to {args.record}: stopped before an episode was "
+              "shown", file=sys.stderr, flush=True)
+        saved = False
     print(f"meshcat: stopped ({session.reason or 'done'})", flush=True)
     controls.remove()
     if args.json:
         emit_json({"url": url, "port": meshcat.port(), "stopped": session.reason or "done",
-                   "episodes": episodes, "record": args.record}
+                   "episodes": episodes, "record": args.record if saved else None}
                   | ({"notes": notes} if notes else {}))
     # Ctrl-C is how a viewer session normally ends (like Stop or --duration: 0, its replay and
     # JSON written); stopped from outside by SIGTERM it exits 143 (= 128 + SIGTERM) as every

@@ -88,9 +88,12 @@ class ControllerLog:
 
 def next_step(log: ControllerLog, *, t: float, arm_status, perception_seq: int, z: int,
               memory_iteration: int, memory_stop: bool, next_action: int, estimate: int,
-              reliability: float, zero_mass: bool, max_iterations: int, n: int,
+              reliability: float, zero_mass_count: int, max_iterations: int, n: int,
               memory_timeout: float) -> ControllerLog:
-    """One decision of the sequencer (pure; the LeafSystem is a thin wrapper)."""
+    """One decision of the sequencer (pure; the LeafSystem is a thin wrapper).
+
+    `zero_mass_count`: memory.zero_mass, the strokes so far whose perception was impossible
+    under the belief (a running count); a row is flagged when it rose with that row's stroke."""
     if log.done:
         return log
     completed, _phase, _busy, error = (int(round(v)) for v in arm_status)
@@ -112,7 +115,8 @@ def next_step(log: ControllerLog, *, t: float, arm_status, perception_seq: int, 
             stop = bool(memory_stop)
             row = IterationRow(iteration=i, seq=log.seq, action=log.action, perception=int(z),
                                estimate=int(estimate), reliability=float(reliability),
-                               zero_mass=bool(zero_mass), stop=stop, t_done=t)
+                               zero_mass=zero_mass_count > sum(r.zero_mass for r in log.rows),
+                               stop=stop, t_done=t)
             rows = log.rows + (row,)
             if stop:
                 return dc.replace(log, rows=rows, done=True, stopped=True)
@@ -181,6 +185,8 @@ class SequencerSystem(LeafSystem):
                                  f"{list(port.Eval(context))} is not finite")
         seq, z = self._perception.Eval(context)
         zero = self._zero_mass.Eval(context)[0] if self._zero_mass.HasValue(context) else 0.0
+        if not math.isfinite(zero):
+            raise ValueError(f"sequencer: input {MEMORY_ZERO_MASS} = {zero} is not finite")
         rel = float(self._reliability.Eval(context)[0])
         new = next_step(
             log, t=context.get_time(), arm_status=self._status.Eval(context),
@@ -190,7 +196,8 @@ class SequencerSystem(LeafSystem):
             next_action=int(round(self._next.Eval(context)[0])),
             estimate=int(round(self._estimate.Eval(context)[0])),
             reliability=rel if math.isfinite(rel) else math.nan,
-            zero_mass=bool(zero > 0.5), max_iterations=self._K, n=self._n,
+            zero_mass_count=int(round(zero)),
+            max_iterations=self._K, n=self._n,
             memory_timeout=self._memory_timeout)
         if new is not log:
             state.get_mutable_abstract_state(self._log).set_value(new)

@@ -41,7 +41,7 @@ from twin.controller import (
     MakeController,
     sequencer_of,
 )
-from twin.ports import ErrorCode
+from twin.ports import ERROR_NAMES, ErrorCode
 
 VARIANTS = ("with_memory", "without_memory")
 
@@ -360,6 +360,7 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
     per_cycle = 3 * h.motion_timeout + 3 * h.read_timeout
     t_max = scenario.memory.max_iterations * per_cycle + 10.0
     fault = ""
+    code = ErrorCode.OK  # the fault's ports.ErrorCode, named in its text (README: exit 1)
     interrupted = None  # the KeyboardInterrupt (Ctrl-C, or SIGTERM) that ended it
     lift = False  # a failure mid-episode that the drivers did not see (they lift on their own)
     # The first SIGINT/SIGTERM interrupts the run; any later one, and any during the retreat,
@@ -376,7 +377,7 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
             finally:
                 guard.record_only()
         except HardwareError as e:  # raised only while connecting: nothing has moved yet
-            fault = str(e)
+            fault, code = str(e), e.code
         except RuntimeError as e:
             fault, lift = f"hardware episode failed: {e}", True
         except KeyboardInterrupt as e:  # (raised by the guard, which records from now on)
@@ -394,9 +395,11 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
                 fault = f"{fault}; {arm.abort(arm.GetMyContextFromRoot(root))}"
             why = fault
             log = seq.get_log(seq.GetMyContextFromRoot(root))
-            code, message = hardware_fault(station, root)
-            if not fault and code != ErrorCode.OK:
+            latched, message = hardware_fault(station, root)
+            if not fault and latched != ErrorCode.OK:
                 fault = message
+            if code == ErrorCode.OK:
+                code = latched if latched != ErrorCode.OK else log.fault_code
             if not fault and not log.done:
                 # No driver saw a fault, yet the cycle never ended (an arm that never reports
                 # reached, a stalled controller): the tool may be in the slot.
@@ -409,6 +412,11 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
             why = fault or f"hil log {h.log_file}: cannot write ({e})"
         finally:
             close_hardware(station)
+        # A rig script branches on the cause: the code's name leads the text (the sequencer's
+        # own "arm.status error 3 (SENSOR_LINK) ..." names it already).
+        name = ERROR_NAMES.get(int(code)) if code != ErrorCode.OK else None
+        if why and name and name not in why:
+            why = f"{name}: {why}"
         # the initial offset is known only where the hardware reports ground truth (emulator)
         initial = rows[0].true_offset_mm if rows else math.nan
         record = EpisodeRecord(variant=variant, initial_offset_mm=initial,
