@@ -52,10 +52,21 @@ def test_find_edges_rejects_a_station_that_never_inserts():
 
 
 def test_bad_tolerance_is_rejected():
-    from twin.edges import bisect_edge
+    from twin.edges import ToleranceError, bisect_edge, find_edges
 
     with pytest.raises(ValueError, match="tol_mm"):
         bisect_edge(lambda e: True, 0.0, 1.0, 0.0)
+    # finer than 40 strokes reach: refused before the first (it ran ~60 s of strokes, then
+    # "bisection did not reach 1e-14 mm in 40 probes")
+    strokes = []
+    with pytest.raises(ToleranceError, match=r"tol_mm = 1e-14: 40 bisection strokes per side "
+                                             r"narrow the 1\.900 mm bracket to 1\.73e-12 mm"):
+        find_edges(LoadScenario(), tol_mm=1e-14, inserts=lambda e: strokes.append(e) or True)
+    assert strokes == []
+    strokes.clear()
+    r = find_edges(LoadScenario(), tol_mm=2e-12, inserts=lambda e: strokes.append(e) or
+                   -0.4 <= e <= 0.4)
+    assert len(strokes) == r.probes == 3 + 2 * 40
 
 
 def test_write_edges_round_trips_through_load_scenario(tmp_path):
@@ -77,7 +88,9 @@ def test_write_edges_round_trips_through_load_scenario(tmp_path):
 @pytest.mark.parametrize("text, message", [("not: [valid\n", "not a scenario YAML file"),
                                            ("Default:\n  regions: [1, 2]\n",
                                             "`Default.regions` is not a mapping"),
-                                           ("- 1\n- 2\n", "not a map of named scenarios")])
+                                           ("- 1\n- 2\n", "not a map of named scenarios"),
+                                           ("Default:\n  random_sed: 5\n",
+                                            "scenario `Default` there does not load (")])
 def test_calibrate_edges_checks_its_write_file_before_any_stroke(tmp_path, capsys, text,
                                                                  message):
     """A --write file that cannot take the edges was read only after every stroke ran (a

@@ -32,7 +32,9 @@ def add_arguments(parser):
     add_scenario_arguments(edges)
     edges.add_argument("--tol-mm", type=float, default=DEFAULT_TOL_MM,
                        help=f"bisection stops when the bracket is this narrow (mm, default "
-                            f"{DEFAULT_TOL_MM:g})")
+                            f"{DEFAULT_TOL_MM:g}); each probe is one physics stroke (1-2 s "
+                            "here): 3 + 2·ceil(log2(bracket / tol)) strokes in all, bracket "
+                            "= half the capture range + --search-mm (19 at the defaults)")
     edges.add_argument("--search-mm", type=float, default=DEFAULT_SEARCH_MM,
                        help="blocked bracket: this far beyond the geometric edge (mm, default "
                             f"{DEFAULT_SEARCH_MM:g})")
@@ -54,7 +56,13 @@ def add_arguments(parser):
 def _run_edges(args) -> int:
     import math
 
-    from twin.edges import SearchRangeError, edges_target, find_edges, write_edges
+    from twin.edges import (
+        SearchRangeError,
+        ToleranceError,
+        edges_target,
+        find_edges,
+        write_edges,
+    )
 
     if not (math.isfinite(args.tol_mm) and args.tol_mm > 0):
         raise CliError(f"--tol-mm must be > 0, got {args.tol_mm}")
@@ -86,6 +94,8 @@ def _run_edges(args) -> int:
                             verify_step_mm=args.verify_step_mm, progress=progress)
     except SearchRangeError as e:
         raise CliError(f"--search-mm: {e}") from None
+    except ToleranceError as e:
+        raise CliError(f"--tol-mm: {e}") from None
     except RuntimeError as e:
         raise CliError(str(e)) from None
     edges = result.midpoints_mm

@@ -46,8 +46,15 @@ class EdgeResult:
         return [0.5 * (inside + outside) for inside, outside in self.brackets_mm]
 
 
+MAX_PROBES = 40  # bisection strokes per side
+
+
+class ToleranceError(ValueError):
+    """`tol_mm` finer than `MAX_PROBES` bisection strokes can reach from the search bracket."""
+
+
 def bisect_edge(inserts: Callable[[float], bool], inside_mm: float, outside_mm: float,
-                tol_mm: float, max_probes: int = 40):
+                tol_mm: float, max_probes: int = MAX_PROBES):
     """Bisection between an inserted and a blocked offset; returns (inside, outside, probes)."""
     if not (math.isfinite(tol_mm) and tol_mm > 0):
         raise ValueError(f"tol_mm must be > 0, got {tol_mm!r}")
@@ -119,6 +126,11 @@ def find_edges(scenario, tol_mm: float = DEFAULT_TOL_MM, search_mm: float = DEFA
                                f"capture range {geometric:.3f} mm plus search_mm) lies beyond "
                                f"the lateral workspace ±arm.max_lateral_mm = ±{reach:g} mm; "
                                f"at most {reach - 0.5 * geometric:.3f}")
+    bracket = 0.5 * geometric + search_mm
+    if bracket / 2.0 ** MAX_PROBES > tol_mm:  # before any stroke (each is a physics run)
+        raise ToleranceError(f"tol_mm = {tol_mm:g}: {MAX_PROBES} bisection strokes per side "
+                             f"narrow the {bracket:.3f} mm bracket to "
+                             f"{bracket / 2.0 ** MAX_PROBES:.3g} mm at best")
     if not inserts(0.0):
         raise RuntimeError("the aligned stroke (offset 0 mm) does not insert: no region M to "
                            "bisect (check socket.clearance, socket.chamfer, motion.insert_depth)")
@@ -180,6 +192,16 @@ def edges_target(path, scenario_name: str) -> tuple:
     regions = (node or {}).get("regions")
     if regions is not None and not isinstance(regions, dict):
         raise ValueError(f"{p}: `{name}.regions` is not a mapping")
+    if node is not None:
+        # The scenario the edges go into must load: written into one with a misspelt key it
+        # stayed unloadable, with no word.
+        from twin.scenario import LoadScenario, ScenarioError
+
+        try:
+            LoadScenario(filename=p, scenario_name=name)
+        except ScenarioError as e:
+            raise ValueError(f"{p}: scenario `{name}` there does not load ({e}); mend it first") \
+                from None
     return tree, ("updated" if name in tree else "new scenario")
 
 
