@@ -84,9 +84,10 @@ def load_model_and_data(args, scenario, deduplicate: bool = True):
     return clf, ds, model_dir
 
 
-def trained_sessions(model_dir) -> set | None:
-    """The recording sessions (`perception.data.session_of`) of the model's training side, from
-    its split.json; None when it has no readable one."""
+def training_side(model_dir) -> tuple[set, set] | None:
+    """(recording sessions, content hashes) of the model's training side, from its split.json;
+    None when it has no readable one. A session named by its folder comes from a path written
+    relative to the training's working directory: match the series by hash as well."""
     import json
     from pathlib import Path
 
@@ -94,7 +95,8 @@ def trained_sessions(model_dir) -> set | None:
 
     try:
         split = json.loads((Path(model_dir) / "split.json").read_text())
-        return {session_of(item["file"]) for item in split["train"]}
+        return ({session_of(item["file"]) for item in split["train"]},
+                {item["sha1"] for item in split["train"]})
     except (OSError, KeyError, TypeError, ValueError):  # ValueError: JSON, UnicodeDecodeError
         return None
 
@@ -102,16 +104,21 @@ def trained_sessions(model_dir) -> set | None:
 def unknown_sessions(clf, ds, model_dir=None) -> dict | None:
     """{session: series} of `ds`'s recording sessions the model never trained on: for a
     session-mapped model those it has no map for (read on its anchor's scale); for a model with
-    one scale those not on its split.json's training side (None: no readable split.json to
-    tell, or no `model_dir`)."""
+    one scale those neither on its split.json's training side nor holding a series trained on
+    (None: no readable split.json to tell, or no `model_dir`)."""
     import collections
 
+    sessions = ds.sessions()
     known = clf.known_sessions()
     if not known:
-        known = None if model_dir is None else trained_sessions(model_dir)
-        if known is None:
+        side = None if model_dir is None else training_side(model_dir)
+        if side is None:
             return None
-    return dict(sorted(collections.Counter(s for s in ds.sessions() if s not in known).items()))
+        names, hashes = side
+        # (a Dataset built by hand may carry no hashes: its sessions by name only)
+        known = names | {s for s, h in zip(sessions, ds.hashes or [None] * len(sessions),
+                                           strict=True) if h in hashes}
+    return dict(sorted(collections.Counter(s for s in sessions if s not in known).items()))
 
 
 def training_overlap(model_dir, hashes) -> int:

@@ -179,7 +179,7 @@ class StudyStore:
             raise StoreError(f"{out_dir}: cannot write the study there ({e}); choose another "
                              "--out") from None
         # Locked before the store exists: of two runs starting together one makes it.
-        lock = _lock_study(out_dir, path)
+        lock = _lock_study(out_dir, path, new=True)
         try:
             store = cls(path)
             store._lock_fd = lock
@@ -187,10 +187,9 @@ class StudyStore:
             os.close(lock)
             raise StoreError(f"{out_dir}: cannot write the study there ({e}); choose another "
                              "--out") from None
-        if store.meta():  # made by a run that held the lock just before this one
+        if store.meta():  # made by a run that held the lock just before this one: as found
             store.close()
-            raise StoreError(f"{out_dir} already holds a study ({path.name}); pass "
-                             "--resume to continue it, or choose another --out")
+            return cls.open_for(out_dir, identity, scenario_yaml, resume)
         with store.transaction():
             rows = dict(identity)
             rows["scenario_yaml"] = scenario_yaml
@@ -309,24 +308,41 @@ class StudyStore:
             self._lock_fd = None
 
 
-def _lock_study(out_dir: Path, path: Path) -> int:
+def _lock_study(out_dir: Path, path: Path, new: bool = False) -> int:
     """An exclusive lock on the study's store file (a descriptor; flock, separate from SQLite's
     own locks), or StoreError when another running study holds it: two runs on one --out (a
     requeued job beside the old one) would compute the same units and the second to commit one
-    would fail on it."""
+    would fail on it. `new`: the store is about to be made; a file this call creates is removed
+    again when it cannot be locked (an empty study.sqlite would read as a study)."""
+    import errno
     import fcntl
 
+    created = False
     try:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
+        if new:
+            try:
+                fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o666)
+                created = True
+            except FileExistsError:  # made by a run that started just before this one
+                fd = os.open(path, os.O_RDWR | os.O_CLOEXEC)
+        else:
+            fd = os.open(path, os.O_RDWR | os.O_CLOEXEC)
     except OSError as e:
         raise StoreError(f"{out_dir}: cannot write the study there ({e}); choose another "
                          "--out") from None
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
+    except OSError as e:
         os.close(fd)
-        raise StoreError(f"{out_dir} is in use by another ffc-twin study that is still running "
-                         f"(it holds {path.name}); wait for it to end, or choose another --out"
+        if created:
+            path.unlink(missing_ok=True)
+        if isinstance(e, BlockingIOError):
+            raise StoreError(f"{out_dir} is in use by another ffc-twin study that is still "
+                             f"running (it holds {path.name}); wait for it to end, or choose "
+                             "another --out") from None
+        raise StoreError(f"{out_dir}: cannot lock {path.name} there "
+                         f"({errno.errorcode.get(e.errno, e.errno)}: {e.strerror}; a network "
+                         "file system without locking?): choose another --out on a local disk"
                          ) from None
     return fd
 

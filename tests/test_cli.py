@@ -117,6 +117,14 @@ def test_evaluate_notes_sessions_the_model_never_trained_on(tmp_path, capsys):
     assert "note: recording session(s) 240799 (2 series) not trained on" in err
     assert res["in_training_split"] == 0 and "training split" not in err
     assert "its model card's leave-one-session-out figure" in err
+    # evaluate's --json line is a counts file for the memory (its confusion): every key it
+    # writes is one the loader knows (by_session and the identical-file keys were refused)
+    from reliability.memory import load_counts_file
+
+    line = tmp_path / "evaluate.json"
+    line.write_text(out.strip().splitlines()[-1] + "\n")
+    kind, counts = load_counts_file(line)
+    assert kind == "counts" and counts.tolist() == res["confusion"]
 
 
 def test_evaluate_names_sessions_a_single_scale_model_never_trained_on(tmp_path, capsys):
@@ -150,6 +158,28 @@ def test_evaluate_names_sessions_a_single_scale_model_never_trained_on(tmp_path,
                  "--json"]) == 0
     out, err = capsys.readouterr()
     assert json.loads(out.strip().splitlines()[-1])["sessions_not_trained_on"] is None
+    assert "not trained on" not in err
+
+
+def test_a_folder_named_session_trained_from_inside_its_folder_is_known(tmp_path, capsys,
+                                                                        monkeypatch):
+    """split.json keeps paths relative to the training's working directory: trained with
+    `--data .`, the folder's session read as "not trained on" from anywhere else."""
+    from perception import data as D
+
+    rng = np.random.default_rng(4)
+    rig = D.write_folder(tmp_path / "rig1", [rng.normal(size=(68, 3)) for _ in range(14)],
+                         [i % 7 - 3 for i in range(14)],
+                         names=[f"stroke{i}.txt" for i in range(14)])
+    monkeypatch.chdir(rig)
+    assert main(["perception", "train", "--data", ".", "--out", str(tmp_path / "m"), "--seed",
+                 "0", "--epochs", "1", "--threads", "1", "--quiet"]) == 0
+    monkeypatch.chdir(tmp_path)
+    capsys.readouterr()
+    assert main(["perception", "evaluate", "--data", "rig1", "--model", "m", "--json"]) == 0
+    out, err = capsys.readouterr()
+    res = json.loads(out.strip().splitlines()[-1])
+    assert res["sessions_not_trained_on"] == {} and res["in_training_split"] > 0
     assert "not trained on" not in err
 
 

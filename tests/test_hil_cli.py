@@ -162,6 +162,11 @@ def test_simulate_cli_prints_the_table_and_json(capsys):
     assert record["counts_file"].endswith("twin_model/perception_matrix.json")
     assert f"perception: {record['perception_model']}; memory p(z|s): " \
         f"{record['counts_file']}" in out
+    # the baseline has no belief: no p(z|s) is named for it
+    assert main(["simulate", "--offset", "0.1", "--seed", "1", "--json", "--no-memory"]) in (0, 1)
+    out = capsys.readouterr().out
+    assert json.loads(out.strip().splitlines()[-1])["counts_file"] is None
+    assert "memory p(z|s): not used (--no-memory)" in out
 
 
 @pytest.mark.parametrize("content, message", [

@@ -104,6 +104,25 @@ def test_calibrate_edges_checks_its_write_file_before_any_stroke(tmp_path, capsy
     assert f"--write: {f}: {message}" in err and "probe" not in err
 
 
+def test_calibrate_edges_writes_over_edges_that_were_the_scenarios_only_fault(tmp_path):
+    # (the load check refused the very scenario the command repairs)
+    from twin.edges import edges_target, write_edges
+
+    f = tmp_path / "w.yaml"
+    f.write_text("Default:\n  random_seed: 4\n  regions:\n    edges_mm: [0.5, -0.5]\n")
+    assert edges_target(f, "Default")[1] == "updated"
+    write_edges(f, "Default", [-0.41, 0.42])
+    s = LoadScenario(filename=f)
+    assert s.regions.edges_mm == [-0.41, 0.42] and s.random_seed == 4
+    # any other fault beside them is still refused
+    f.write_text("Default:\n  random_sed: 4\n  regions:\n    edges_mm: [0.5, -0.5]\n")
+    with pytest.raises(ValueError, match="there does not load .*unknown scenario key"):
+        edges_target(f, "Default")
+    f.write_text("Default:\n  regions:\n    edges_mm: [0.5, -0.5]\n    width_mm: -1.0\n")
+    with pytest.raises(ValueError, match="there does not load .*width_mm"):
+        edges_target(f, "Default")
+
+
 def test_region_labels_at_the_boundaries():
     """|s| = k for errors in ((k-1)δ, kδ] beyond the nearer edge; the edges belong to M."""
     from twin.regions import status_of_offset

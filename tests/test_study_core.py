@@ -101,10 +101,10 @@ def test_a_study_made_while_this_one_waited_for_the_lock_is_not_written_twice(tm
     out = tmp_path / "s"
     real_lock = store_mod._lock_study
 
-    def racing_lock(out_dir, path):  # another run makes its store just before this one locks
+    def racing_lock(out_dir, path, new=False):  # another run makes its store just before
         monkeypatch.setattr(store_mod, "_lock_study", real_lock)
         StudyStore.open_for(out_dir, _identity(scenario_sha256="bbb"), "other", False).close()
-        return real_lock(out_dir, path)
+        return real_lock(out_dir, path, new=new)
 
     monkeypatch.setattr(store_mod, "_lock_study", racing_lock)
     with pytest.raises(StoreError, match="already holds a study"):
@@ -112,6 +112,30 @@ def test_a_study_made_while_this_one_waited_for_the_lock_is_not_written_twice(tm
     st = StudyStore.open_for(out, _identity(scenario_sha256="bbb"), "other", resume=True)
     assert st.meta()["scenario_yaml"] == "other"
     st.close()
+    # a --resume of that very study, racing so, resumes it (was: "pass --resume")
+    (out / "study.sqlite").unlink()
+    monkeypatch.setattr(store_mod, "_lock_study", racing_lock)
+    st = StudyStore.open_for(out, _identity(scenario_sha256="bbb"), "other", resume=True)
+    assert st.meta()["scenario_yaml"] == "other"
+    st.close()
+
+
+def test_a_folder_that_cannot_be_locked_is_named_so_and_left_without_a_store(tmp_path,
+                                                                             monkeypatch):
+    # flock failing for another reason than a holder (NFS without lockd, Lustre without flock)
+    # read "in use by another study", and left an empty study.sqlite that read as a study.
+    import errno
+    import fcntl
+
+    def no_locks(fd, op):
+        raise OSError(errno.ENOSYS, "Function not implemented")
+
+    monkeypatch.setattr(fcntl, "flock", no_locks)
+    out = tmp_path / "s"
+    with pytest.raises(StoreError, match=r"cannot lock study\.sqlite there \(ENOSYS: Function "
+                                         r"not implemented; a network file system"):
+        StudyStore.open_for(out, _identity(scenario_sha256="aaa"), "y", resume=False)
+    assert list(out.iterdir()) == []
 
 
 def test_batched_matches_study_rules():

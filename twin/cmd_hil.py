@@ -289,11 +289,11 @@ def _run_episode(args) -> int:
                        f"{problem}")
     if h.arm_port == 0:
         # 0 = any free port: what the emulator may serve on, never what a run can connect to
-        given = " (set by --emulator-info)" if args.emulator_info else ""
-        raise CliError(f"{_scenario_where(args, 'hardware.arm_port')}: hardware.arm_port = 0 "
-                       f"(any free port) is for `hil emulator`; `hil run` connects to the "
-                       f"arm controller's port: give it (--arm-port, or --emulator-info of a "
-                       f"running emulator){given}")
+        where = (f"--emulator-info {args.emulator_info}" if args.emulator_info and
+                 args.arm_port is None else _scenario_where(args, "hardware.arm_port"))
+        raise CliError(f"{where}: hardware.arm_port = 0 (any free port) is for `hil emulator`; "
+                       f"`hil run` connects to the arm controller's port: give it (--arm-port, "
+                       f"or --emulator-info of a running emulator)")
     if h.log_file:
         # Made and opened before the model loads and the arm moves, so a bad path fails first.
         try:

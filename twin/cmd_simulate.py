@@ -74,15 +74,17 @@ def run(args) -> int:
     except ModelError as e:
         raise CliError(f"perception model: {e}") from e
     print(format_iteration_table(record))
+    # (--no-memory acts on the raw perception: no belief, no p(z|s))
     print(f"perception: {model}; memory p(z|s): "
-          f"{counts or STUDY_COUNTS_WORDS}")
+          + ("not used (--no-memory)" if args.no_memory else counts or STUDY_COUNTS_WORDS))
     saved = True
     if meshcat is not None and args.meshcat_html:
         from twin.meshcat_replay import save_replay
 
         saved = save_replay(meshcat, args.meshcat_html)
     if args.json:  # (the notes printed on stderr travel with the record)
-        emit_json(dc.asdict(record) | {"perception_model": model, "counts_file": counts}
+        emit_json(dc.asdict(record) | {"perception_model": model,
+                                       "counts_file": None if args.no_memory else counts}
                   | ({"notes": notes} if notes else {}))
     if meshcat is not None and sys.stdin.isatty():
         input("meshcat: press Enter to exit ")

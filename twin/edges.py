@@ -194,14 +194,26 @@ def edges_target(path, scenario_name: str) -> tuple:
         raise ValueError(f"{p}: `{name}.regions` is not a mapping")
     if node is not None:
         # The scenario the edges go into must load: written into one with a misspelt key it
-        # stayed unloadable, with no word.
-        from twin.scenario import LoadScenario, ScenarioError
+        # stayed unloadable, with no word. Its edges are what this command replaces, so a
+        # scenario whose only fault they are is taken (checked with valid ones in their place).
+        from twin.scenario import LoadScenario, RegionConfig, ScenarioError
 
         try:
             LoadScenario(filename=p, scenario_name=name)
         except ScenarioError as e:
-            raise ValueError(f"{p}: scenario `{name}` there does not load ({e}); mend it first") \
-                from None
+            problem = e
+            if "regions.edges_mm" in str(e):
+                patched = dict(tree)
+                patched[name] = dict(node, regions=dict(regions or {},
+                                                        edges_mm=RegionConfig().edges_mm))
+                try:
+                    LoadScenario(data=yaml.safe_dump(patched), scenario_name=name)
+                    problem = None
+                except ScenarioError as e2:
+                    problem = e2
+            if problem is not None:
+                raise ValueError(f"{p}: scenario `{name}` there does not load ({problem}); "
+                                 "mend it first") from None
     return tree, ("updated" if name in tree else "new scenario")
 
 
