@@ -207,7 +207,9 @@ def run(args) -> int:
           f"α = {st.alpha:g}, counts = {st.counts_file or 'study'}, σ = {st.sigma:g} mm, "
           f"boundary {st.boundary}"
           + (f"; truth: {args.truth_counts} (α {args.truth_alpha or 0:g})"
-             if args.truth_counts else ""))
+             if args.truth_counts else
+             f"; truth: the counts at α {args.truth_alpha:g}" if args.truth_alpha is not None
+             else ""))
     print(f"{'s0':>4} {'P(correct)':>11} {'P(false)':>11} {'P(no stop)':>11} "
           f"{'E[ins|stop]':>11} {'pruned':>11}")
     for r in res["per_status"]:
@@ -220,6 +222,9 @@ def run(args) -> int:
            "nodes": res["nodes"]}
     if args.truth_counts is not None:
         out["settings"]["truth_counts"] = str(args.truth_counts)
+    if args.truth_counts is not None or args.truth_alpha is not None:
+        # the perceptions the analysis draws are not the filter's own p(z|s)
+        out["settings"]["truth_alpha"] = float(args.truth_alpha or 0.0)
     if args.frontier is not None:
         out["frontier"] = _frontier(args, st, truth, initial, *sweep)
     if args.json:

@@ -24,6 +24,20 @@ def test_analyze_json(capsys):
     assert d["settings"]["gamma"] == 0.999
 
 
+def test_analyze_says_when_the_perceptions_drawn_are_the_counts_at_another_alpha(capsys):
+    # --truth-alpha alone changed the figures (1.8e-3 against 3.2e-4) with no word of it in
+    # the header or the JSON settings
+    assert main(["reliability", "analyze", "--max-iter", "8", "--json"]) == 0
+    plain = capsys.readouterr().out
+    assert "truth" not in plain.splitlines()[0]
+    assert "truth_alpha" not in json.loads(plain.strip().splitlines()[-1])["settings"]
+    assert main(["reliability", "analyze", "--max-iter", "8", "--truth-alpha", "0.5",
+                 "--json"]) == 0
+    out = capsys.readouterr().out
+    assert out.splitlines()[0].endswith("; truth: the counts at α 0.5")
+    assert json.loads(out.strip().splitlines()[-1])["settings"]["truth_alpha"] == 0.5
+
+
 def test_analyze_frontier(tmp_path, capsys):
     prefix = tmp_path / "fr"
     assert main(["reliability", "analyze", "--max-iter", "4", "--frontier", str(prefix),
