@@ -15,9 +15,10 @@ per-status tree did not finish in minutes).
 Per initial status s0: P(correct stop), P(false stop), P(no stop within K), E[insertions | stop]
 (and E[insertions] over all episodes, a no stop counting K); `mean` averages them over an initial
 distribution (uniform over S by default; E[insertions | stop] is averaged with the stop weights).
-Beliefs that tie exactly (common with α > 0) are broken by floating point and by the 1e-13
-merge, as in the simulation; two enumerations of the same tree can then differ by about 1e-4
-relative in P(no stop) (α = 0.5, K = 5-7), far inside any Monte Carlo interval.
+Beliefs that tie exactly (common with α > 0) are broken as in the simulation, by
+`filter.estimate`'s rule (the lowest status among entries within 1e-12 relative of the largest),
+so an enumeration that sums in another order decides them the same way (plain argmax once left
+them to the last bits: up to 16 % apart in a small P(no stop), 1.7 % at α = 0.5, K = 6).
 """
 
 import math

@@ -209,7 +209,10 @@ def run(args) -> int:
           + (f"; truth: {args.truth_counts} (α {args.truth_alpha or 0:g})"
              if args.truth_counts else
              f"; truth: the counts at α {args.truth_alpha:g}" if args.truth_alpha is not None
-             else ""))
+             else "")
+          + ("" if initial is None else
+             "; initial " + " ".join(f"{v:.4g}" for v in initial))
+          + f"; prune {args.prune:g}")
     print(f"{'s0':>4} {'P(correct)':>11} {'P(false)':>11} {'P(no stop)':>11} "
           f"{'E[ins|stop]':>11} {'pruned':>11}")
     for r in res["per_status"]:
@@ -222,6 +225,9 @@ def run(args) -> int:
            "nodes": res["nodes"]}
     if args.truth_counts is not None:
         out["settings"]["truth_counts"] = str(args.truth_counts)
+    # what weights the mean row and what the enumeration dropped below (both change figures)
+    out["settings"]["initial"] = "uniform" if initial is None else [float(v) for v in initial]
+    out["settings"]["prune"] = float(args.prune)
     if args.truth_counts is not None or args.truth_alpha is not None:
         # the perceptions the analysis draws are not the filter's own p(z|s)
         out["settings"]["truth_alpha"] = float(args.truth_alpha or 0.0)

@@ -199,7 +199,12 @@ def _recorded(values: dict, path, lineno) -> dict:
             out[key] = str(value).strip().lower() == "true"  # a CSV written from booleans
         else:
             v = _int(value, path, lineno, key)
-            out[key] = bool(v) if key in ("stop", "zero_mass") else v
+            if key in ("stop", "zero_mass"):
+                if v not in (0, 1):  # (2 or -1 read as True before: a flag, or a typo?)
+                    raise CliError(f"{path}: line {lineno}: {key} = {short_repr(value)} must be "
+                                   "0 or 1 (or true/false)")
+                v = bool(v)
+            out[key] = v
     return out
 
 
@@ -735,6 +740,8 @@ def run(args) -> int:
               f"correct {s['correct_stops']}, false {s['false_stops']}")
     if args.json:
         s["settings"] = st.describe()
+        if policy_for:  # (st names one policy; each variant/episode had its own)
+            s["settings"]["policy"] = sorted({v for _, v in of_test.values()})
         s["out"] = str(args.out)
         emit_json(s)
     return 0

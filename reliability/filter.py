@@ -8,8 +8,10 @@ The perception matrix M has M[s, z] = p(z | s), rows = true status, columns = pe
 both in the order -n..n (the study's L3..R3).
 
 Rules decided here (the study leaves them open):
-- ties in argmax: the *lowest* status index wins (numpy's argmax, i.e. the most negative status),
-  which is what a plain `argmax`/`list.index(max(...))` script does;
+- ties in argmax: the *lowest* status index wins (the most negative status), which is what a
+  plain `argmax`/`list.index(max(...))` script does on exact ties; entries within `TIE_RTOL`
+  (1e-12) relative of the largest count as tied, so a tie computed in another order (a few ulps
+  apart) is broken the same way;
 - zero mass (every p(z|s)·P̃(s) = 0, which the study's script turns into a division by zero): the
   event is flagged and the belief restarts from the normalised likelihood column p(z|·), i.e. the
   posterior of a uniform prior given this one perception; if that column is all zero too, the belief
@@ -283,11 +285,19 @@ def _restart(like):
     return np.where(tot > 0, like / np.where(tot > 0, tot, 1.0), 1.0 / like.shape[-1])
 
 
+# Entries within this relative distance of the largest count as tied: an exact tie computed in
+# another order differs in its last bits, and argmax alone then picked either status (the exact
+# analysis and a hand recursion disagreed on ~4 % of the mass from s0 = -2 at α = 0.5).
+TIE_RTOL = 1e-12
+
+
 def estimate(P):
-    """(ŝ, γ): ŝ = argmax P as a status -n..n (ties: lowest status wins), γ = max P."""
+    """(ŝ, γ): ŝ = argmax P as a status -n..n (ties, to `TIE_RTOL` relative: the lowest status
+    wins), γ = P[ŝ]."""
     P = _check_belief(P)
     n = n_of(P.shape[-1])
-    idx = np.argmax(P, axis=-1)
+    top = P.max(axis=-1, keepdims=True)
+    idx = np.argmax(P >= top * (1.0 - TIE_RTOL), axis=-1)
     if P.ndim == 1:
         return int(idx) - n, float(P[idx])
     if P.ndim == 2:

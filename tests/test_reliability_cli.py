@@ -34,8 +34,16 @@ def test_analyze_says_when_the_perceptions_drawn_are_the_counts_at_another_alpha
     assert main(["reliability", "analyze", "--max-iter", "8", "--truth-alpha", "0.5",
                  "--json"]) == 0
     out = capsys.readouterr().out
-    assert out.splitlines()[0].endswith("; truth: the counts at α 0.5")
+    assert "; truth: the counts at α 0.5; prune 1e-15" in out.splitlines()[0]
     assert json.loads(out.strip().splitlines()[-1])["settings"]["truth_alpha"] == 0.5
+    # the initial weights and the prune threshold change the figures too: both said
+    assert main(["reliability", "analyze", "--max-iter", "8", "--initial", "1", "0", "0", "0",
+                 "0", "0", "3", "--prune", "1e-12", "--json"]) == 0
+    out = capsys.readouterr().out
+    assert out.splitlines()[0].endswith("; initial 0.25 0 0 0 0 0 0.75; prune 1e-12")
+    settings = json.loads(out.strip().splitlines()[-1])["settings"]
+    assert settings["initial"] == [0.25, 0, 0, 0, 0, 0, 0.75] and settings["prune"] == 1e-12
+    assert json.loads(plain.strip().splitlines()[-1])["settings"]["initial"] == "uniform"
 
 
 def test_analyze_frontier(tmp_path, capsys):
@@ -181,6 +189,10 @@ def test_replay(tmp_path, capsys):
      "both `actual` and `true_status` columns"),
     ("test,iteration,action,perception,stop\na,0,0,0,maybe\n",
      "line 2: stop = 'maybe' is not a number"),
+    # a flag of 2 or -1 read as True
+    ("test,iteration,action,perception,stop,zero_mass\na,0,0,0,0,-1\n",
+     "line 2: zero_mass = '-1' must be 0 or 1 (or true/false)"),
+    ("test,iteration,action,perception,stop\na,0,0,0,2\n", "line 2: stop = '2' must be 0 or 1"),
 ])
 def test_replay_bad_logs(tmp_path, capsys, body, message):
     log = tmp_path / "bad.csv"

@@ -80,6 +80,20 @@ def test_tie_rule_lowest_status():
     assert (s, g) == (-2, 0.4)
     s, g = bf.estimate(np.array([[0, 0, 0, 0.5, 0.5, 0, 0]]))
     assert s[0] == 0 and g[0] == 0.5
+    # An exact tie summed in another order lands a few ulps either way: still the lowest.
+    # (The helper's α = 0.5 log (0,-2),(2,1),(0,0),(0,1) ended so; argmax picked by the bits.)
+    a = 0.5 + 1.1e-16
+    for P in ([0, 0, 0, 0.5, a, 0, 0], [0, 0, 0, a, 0.5, 0, 0]):
+        s, g = bf.estimate(np.array(P))
+        assert s == 0 and g == pytest.approx(0.5, rel=1e-15)
+    s, _ = bf.estimate(np.array([[0, 0, 0, 0.5, a, 0, 0], [0, 0, 0, 0.49, 0.51, 0, 0]]))
+    assert s.tolist() == [0, 1]  # a real difference is no tie
+    # the filter's own recursion on that log (boundary clip): an exact tie of 0 and +1, read 0
+    M = bf.matrix_from_counts(bf.STUDY_COUNTS, 0.5)
+    P = bf.uniform_belief(3)
+    for u, z in [(0, -2), (2, 1), (0, 0), (0, 1)]:
+        P = bf.update(bf.shift_clipped(P, u), z, M)[0]
+    assert P[3] == pytest.approx(P[4], rel=1e-14) and bf.estimate(P)[0] == 0
 
 
 def test_kernel_sigma_zero_is_eq1():

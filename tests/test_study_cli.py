@@ -61,6 +61,7 @@ def test_matrix_study_outputs_and_json(tmp_path, capsys):
     assert rc == 0 and replayed["tests"] == 600 and replayed["rows"] == n_it
     # Each variant with its own policy: the study's actions and stops come back exactly.
     assert replayed["action_mismatches"] == 0 and replayed["stops_before_log_end"] == 0
+    assert replayed["settings"]["policy"] == ["with_memory", "without_memory"]
     # ... and so do its estimates, reliabilities and stop flags, row by row.
     assert replayed["rows_with_recorded_decisions"] == n_it
     for key in ("estimate", "reliability", "stop"):
