@@ -23,6 +23,11 @@ from twin.cli_common import (
     seed_type,
 )
 
+
+class UnstampedSyntheticWarning(UserWarning):
+    """A --synthetic folder that `ffc-twin dataset generate` did not write (no offsets.csv)."""
+
+
 TRAIN_OPTIONS = ("epochs", "patience", "val_fraction", "batch_size", "lr", "weight_decay",
                  "gain_jitter", "offset_jitter", "noise_std", "max_shift", "label_smoothing",
                  "mixup", "ema_decay", "select", "session_transitions")
@@ -194,10 +199,10 @@ def run(args) -> int:
                            "`ffc-twin dataset generate`): pass it as --synthetic DIR (--data "
                            "is for recordings, which the validation split is drawn from)")
     for d in args.synthetic:
-        if not D.is_twin_dataset(d):
+        if Path(d).is_dir() and not D.is_twin_dataset(d):  # (a missing one: its own error)
             warnings.warn(f"--synthetic {d} has no offsets.csv from `ffc-twin dataset "
                           "generate`: its series are taken as twin strokes (recordings go in "
-                          "--data)", UserWarning, stacklevel=2)
+                          "--data)", UnstampedSyntheticWarning, stacklevel=2)
     # Twin-only training (no --data): the twin series are split like recordings would be, so
     # the validation figure is in-domain; evaluate on recordings with `perception evaluate`.
     twin_only = not args.data
@@ -263,6 +268,13 @@ def run(args) -> int:
             bar.set_postfix(loss=f"{rec.train_loss:.3f}", val_acc=f"{rec.val_accuracy:.3f}",
                             val_f1=f"{rec.val_macro_f1:.3f}")
 
+    if args.cv_sessions:
+        # Before any training: a single-session set (a twin dataset: one folder) fails here
+        # at once, not after the stratified cross-validation has run.
+        try:
+            D.session_folds(real.files)
+        except (ValueError, D.DataError) as e:
+            raise CliError(f"--cv-sessions: {e}") from None
     cv_report = None
     if args.cv:
         from perception.cv import cross_validate, format_cv

@@ -212,6 +212,16 @@ def regions_mismatch(model_n: int, regions_n: int, model_dir) -> str | None:
             f"--scenario ...`) or give the scenario the model's regions")
 
 
+def model_folder_not_found(model_dir) -> str:
+    """The message for a model folder that is not there, saying where a relative path led (a
+    scenario's perception.model_dir is read from the working directory, not the file's)."""
+    import os
+
+    where = "" if Path(model_dir).is_absolute() else \
+        f" (a relative path, read from the working directory {os.getcwd()})"
+    return f"{model_dir}: model folder not found{where}"
+
+
 def load_tcn(model_dir=None) -> Tcn:
     """The Tcn of a single-model folder, in eval mode (an ensemble folder: `load_members`)."""
     members = load_members(model_dir)
@@ -231,7 +241,7 @@ def load_members(model_dir=None) -> list[Tcn]:
     model_dir = resolve_model_dir(model_dir)
     weights = model_dir / WEIGHTS_NAME
     if not model_dir.is_dir():
-        raise ModelError(f"{model_dir}: model folder not found")
+        raise ModelError(model_folder_not_found(model_dir))
     if not weights.is_file():
         hint = (" (the default model is not trained yet: run `ffc-twin perception train ... "
                 "--out perception/default_model`)" if model_dir == default_model_dir() else "")

@@ -216,7 +216,9 @@ def resolve_model_dir(model_dir: str) -> Path:
 
         p = Path(dm.__file__).parent
     if not p.is_dir():
-        raise TierError(f"model folder not found: {p}")
+        from perception.model import model_folder_not_found
+
+        raise TierError(model_folder_not_found(p))
     from perception.model import WEIGHTS_NAME
 
     if not (p / WEIGHTS_NAME).is_file():

@@ -196,9 +196,14 @@ def test_classifier_accepts_single_series_and_ragged_lists(toy_result):
             clf.predict(batch)
 
 
-def test_load_model_errors(tmp_path):
+def test_load_model_errors(tmp_path, monkeypatch):
     with pytest.raises(ModelError, match="model folder not found"):
         load_model(tmp_path / "nothing")
+    # a relative one (a scenario's perception.model_dir) says where it was looked for
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ModelError, match=r"^M2: model folder not found \(a relative path, read "
+                                         r"from the working directory .+\)$"):
+        load_model("M2")
     (tmp_path / "empty").mkdir()
     with pytest.raises(ModelError, match="weights not found"):
         load_model(tmp_path / "empty")
@@ -433,7 +438,17 @@ def test_a_twin_dataset_in_the_data_slot_is_refused_and_unstamped_synthetic_is_w
     plain = D.write_folder(tmp_path / "plain", list(x), y.tolist())
     rc, _, err = _run_cli(base + ["--synthetic", str(plain)], capsys)
     assert rc == 0, err
-    assert f"--synthetic {plain} has no offsets.csv from `ffc-twin dataset generate`" in err
+    # one project warning line (it printed Python's format, with a source line)
+    assert f"ffc-twin: warning: --synthetic {plain} has no offsets.csv from `ffc-twin dataset " \
+           "generate`" in err and "UserWarning" not in err
+    # a folder that is not there: its own error, and no warning about its offsets.csv
+    rc, _, err = _run_cli(base + ["--synthetic", str(tmp_path / "nope"), "--force"], capsys)
+    assert rc == 2 and "data folder not found" in err and "offsets.csv" not in err, err
+    # --cv-sessions on one session (a twin folder) fails before any cross-validation runs
+    rc, out, err = _run_cli(base + ["--synthetic", str(twin), "--select", "last", "--cv", "2",
+                                    "--cv-sessions", "--force"], capsys)
+    assert rc == 2 and "--cv-sessions: leave-one-session-out needs at least two" in err
+    assert "cross-validating" not in out and "fold" not in out
 
 
 def test_card_paths_stay_readable(tmp_path, monkeypatch):

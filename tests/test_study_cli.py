@@ -107,7 +107,7 @@ def test_matrix_study_outputs_and_json(tmp_path, capsys):
     (["--offset-range", "1", "-1"], "lo <= hi"),
     (["--offset-range", "nan", "1"], "must be finite numbers"),
     (["--sensor", "bank:/nonexistent/bank", "--model", "/nonexistent/model"],
-     "model folder not found: /nonexistent/model"),
+     "/nonexistent/model: model folder not found"),
     (["--sensor", "sideways"], "expected `physics` or `bank:DIR`"),
     (["--sensor", "bank:/x", "--perception", "matrix"], "uses no sensor"),
     (["--counts", "/nonexistent/counts.json", "--perception", "matrix"], "file not found"),
