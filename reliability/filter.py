@@ -70,13 +70,18 @@ def matrix_from_counts(counts, alpha: float = 0.0) -> np.ndarray:
         raise FilterError(f"confusion counts are not a numeric matrix: {e}") from None
     if c.ndim != 2 or c.shape[0] != c.shape[1]:
         raise FilterError(f"confusion counts must be a square matrix, got shape {c.shape}")
-    n_of(c.shape[0])
+    n = n_of(c.shape[0])
+
+    def cell(bad):  # by status and by position (row r is a CSV's line r + 1, 1-based)
+        return (f"confusion count of true status {bad[0] - n:+d}, perceived {bad[1] - n:+d} "
+                f"(row {bad[0] + 1}, column {bad[1] + 1})")
+
     if not np.all(np.isfinite(c)):
         bad = np.argwhere(~np.isfinite(c))[0]
-        raise FilterError(f"confusion count [{bad[0]}][{bad[1]}] = {c[tuple(bad)]} is not finite")
+        raise FilterError(f"{cell(bad)} = {c[tuple(bad)]} is not finite")
     if np.any(c < 0):
         bad = np.argwhere(c < 0)[0]
-        raise FilterError(f"confusion count [{bad[0]}][{bad[1]}] = {c[tuple(bad)]:g} is negative")
+        raise FilterError(f"{cell(bad)} = {c[tuple(bad)]:g} is negative")
     if not (isinstance(alpha, (int, float, np.floating)) and math.isfinite(alpha) and alpha >= 0):
         raise FilterError(f"smoothing alpha = {alpha!r} must be a finite number >= 0")
     with np.errstate(over="ignore"):  # a sum beyond float64: divided through below

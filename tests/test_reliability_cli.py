@@ -84,6 +84,13 @@ def test_analyze_bad_counts_file(tmp_path, capsys):
     assert "c.csv: line 1: 3 values, expected 7" in capsys.readouterr().err
     assert main(["reliability", "analyze", "--counts", str(tmp_path / "none.csv")]) == 2
     assert "not found" in capsys.readouterr().err
+    # a bad cell by its statuses and its row/column (was 0-based [2][3], i.e. CSV line 3)
+    rows = [["1"] * 7 for _ in range(7)]
+    rows[2][3] = "-4"
+    f.write_text("\n".join(",".join(r) for r in rows) + "\n")
+    assert main(["reliability", "analyze", "--counts", str(f)]) == 2
+    assert "confusion count of true status -1, perceived +0 (row 3, column 4) = -4 is " \
+           "negative" in capsys.readouterr().err
 
 
 def test_a_bad_frontier_sweep_is_refused_before_the_analysis(tmp_path, capsys):
