@@ -90,11 +90,9 @@ def run(args) -> int:
             print(f"error: --heatmap {args.heatmap}: cannot write: {e}", file=sys.stderr)
             failed = True
     if args.json:
-        if clf.known_sessions():  # (those read on the anchor's scale, as by_session says)
-            not_trained = {name: c["n"] for name, c in result["by_session"].items()
-                           if c["map"] == "anchor"}
-        else:
-            not_trained = unknown_sessions(clf, ds, model_dir)
+        # (for a session-mapped model: the sessions by_session says were read on the anchor's
+        # scale; for one with one scale: those its split.json's training side never held)
+        not_trained = unknown_sessions(clf, ds, model_dir)
         emit_json({"n": result["n"], "accuracy": result["accuracy"],
                    "confusion": result["confusion"], "repaired_nan": result["repaired_nan"],
                    "statuses": result["statuses"],

@@ -471,8 +471,10 @@ def load_folders(paths, length: int = DEFAULT_LENGTH, *, n: int = DEFAULT_N,
             raise DataError(f"{item.sf.path}:{lines[0]}: {len(in_window)} of the first {window} "
                             f"samples (the ones the model reads) are NaN/inf (more than "
                             f"{max_bad_fraction:.0%}); lines {_line_list(lines)}")
-        series[i], padded[i] = fix_length(item.sf.values, length)
-        tail[i] = fix_length(item.sf.values, length + TAIL_SAMPLES)[0][length:]
+        # (one fixed-length copy: the window and the tail after it, padded alike)
+        full, _ = fix_length(item.sf.values, length + TAIL_SAMPLES)
+        series[i], tail[i] = full[:length], full[length:]
+        padded[i] = item.sf.values.shape[0] < length
         lengths[i] = item.sf.values.shape[0]
         peak = float(np.abs(item.sf.values).max(initial=0.0))
         if warn and peak > PLAUSIBLE_COUNTS:

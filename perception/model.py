@@ -181,24 +181,19 @@ def _canonical_header(path: Path) -> None:
     path.write_bytes(len(text).to_bytes(8, "little") + text + raw[8 + size:])
 
 
-def model_length(model_dir=None) -> int:
-    """The series length T the model in `model_dir` reads (its TcnConfig), without loading
+def model_config(model_dir=None) -> TcnConfig:
+    """The TcnConfig of the model in `model_dir` (what it reads and reports), without loading
     the weights."""
     model_dir = resolve_model_dir(model_dir)
     try:
-        return TcnConfig.load(model_dir / CONFIG_NAME).length
+        return TcnConfig.load(model_dir / CONFIG_NAME)
     except (ValueError, FileNotFoundError) as e:
         raise ModelError(str(e)) from None
 
 
-def model_statuses(model_dir=None) -> int:
-    """n of the statuses -n..n the model in `model_dir` reports (its TcnConfig), without
-    loading the weights."""
-    model_dir = resolve_model_dir(model_dir)
-    try:
-        return TcnConfig.load(model_dir / CONFIG_NAME).n
-    except (ValueError, FileNotFoundError) as e:
-        raise ModelError(str(e)) from None
+def model_length(model_dir=None) -> int:
+    """The series length T the model in `model_dir` reads (its TcnConfig)."""
+    return model_config(model_dir).length
 
 
 def regions_mismatch(model_n: int, regions_n: int, model_dir) -> str | None:

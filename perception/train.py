@@ -363,8 +363,9 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     """Write a trained model folder (weights, config, curve, confusion, split, card).
 
     `duplicates`: identical series dropped in all, `synthetic_duplicates` of them twin series
-    (copies among the twin folders or of a recording). `pseudo`: the self-training summary (`perception.pseudo`, as `cmd_train` builds it) when the
-    model is a student trained on pseudo-labelled series too."""
+    (copies among the twin folders or of a recording). `pseudo`: the self-training summary
+    (`perception.pseudo`, as `cmd_train` builds it) when the model is a student trained on
+    pseudo-labelled series too."""
     import csv
     import json
     import platform

@@ -223,17 +223,25 @@ def prepare(args):
             raise CliError(str(e)) from None
         model_dir = str(mdir.resolve()) if chosen else ""
         scenario.perception.model_dir = model_dir
-        from perception.model import ModelError, model_statuses, regions_mismatch
+        from perception.model import (
+            CONFIG_NAME,
+            TRANSITIONS_NAME,
+            WEIGHTS_NAME,
+            ModelError,
+            model_config,
+            regions_mismatch,
+        )
 
-        # Before any work (the physics workers' controllers would refuse it one by one; the
-        # bank tier would read the model's -n..n on the regions' scale in silence).
+        # Read once, before any work: its statuses (the physics workers' controllers would
+        # refuse another n one by one; the bank tier would read the model's -n..n on the
+        # regions' scale in silence) and its length T (the bank's, the strokes' fit below).
         try:
-            why = regions_mismatch(model_statuses(mdir), r.n, mdir)
+            model_cfg = model_config(mdir)
         except ModelError as e:
             raise CliError(f"perception model: {e}") from None
+        why = regions_mismatch(model_cfg.n, r.n, mdir)
         if why:
             raise CliError(f"perception model: {why}")
-        from perception.model import CONFIG_NAME, TRANSITIONS_NAME, WEIGHTS_NAME
 
         # What the model is: its weights, config and session maps (not every JSON beside them:
         # a new export in the folder changed the id and refused the resume; the study's own
@@ -281,7 +289,6 @@ def prepare(args):
 
     bank_dir, bank_id = "", ""
     if tier == "bank":
-        from perception.model import model_length
         from studies.bank import Bank, BankError, bank_fingerprint
 
         bank_dir = str(Path(args.sensor[5:]).resolve())
@@ -289,7 +296,7 @@ def prepare(args):
             # The bank is read at the length the model was trained at (its TcnConfig), not
             # perception.length: that is `perception train`'s setting, and series cut to
             # another length would be padded back to the model's with their last sample.
-            length = model_length(mdir)
+            length = model_cfg.length
             bank = Bank(bank_dir, length=length, n=r.n, neighbors=neighbors,
                         edges_mm=r.edges_mm, width_mm=r.width_mm)
         except (BankError, ValueError, OSError) as e:
@@ -316,13 +323,9 @@ def prepare(args):
 
         # Checked here, before any work, and kept as the report's notes (each worker's
         # controller would otherwise warn once per process).
-        from perception.model import ModelError, model_length
         from twin.scenario_fit import scenario_fit
 
-        try:
-            errors, fit_notes = scenario_fit(scenario, model_length(mdir))
-        except ModelError as e:
-            raise CliError(str(e)) from None
+        errors, fit_notes = scenario_fit(scenario, model_cfg.length)
         if errors:
             raise CliError("scenario: " + "; ".join(errors))
         notes.extend(f"scenario: {n}" for n in fit_notes)

@@ -272,11 +272,10 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
         model_n, scenario.regions.n, getattr(classifier, "model_dir", None) or "(in memory)")
     if why:
         raise ModelError(why)
-    sizes = {"regions.n": scenario.regions.n, "perception model n": model_n,
-             "memory policy n": getattr(policy, "n", None)}
-    if len({v for v in sizes.values() if v is not None}) > 1:
-        raise ValueError("controller: statuses disagree: "
-                         + ", ".join(f"{k} = {v}" for k, v in sizes.items() if v is not None))
+    policy_n = getattr(policy, "n", None)  # (the model agrees with the regions by now)
+    if policy_n is not None and policy_n != scenario.regions.n:
+        raise ValueError(f"controller: statuses disagree: regions.n = {scenario.regions.n}, "
+                         f"memory policy n = {policy_n}")
     # (duck-typed classifier stand-ins name no T; the real rig's edges are measured on it)
     check_fit(scenario, getattr(getattr(classifier, "config", None), "length", None),
               hardware=hardware)
