@@ -338,3 +338,57 @@ def test_the_emulators_twin_backend_names_a_station_fault():
             backend.stroke(0.0)
     finally:
         backend.close()
+
+
+# --- the hardware cycle keeps the simulated primitive's timing ------------------------------
+
+@pytest.mark.parametrize("includes_ascent", [False, True])
+def test_the_hardware_cycle_settles_dwells_and_flags_rest_like_the_primitive(
+        monkeypatch, includes_ascent):
+    """The driver's cycle is the primitive's (twin.primitive): settle after the translation,
+    the stroke = descent + dwell (+ ascent with motion.stroke_includes_ascent), settle after the
+    ascent; the stroke control's at_rest is 0 from the descent to the end of the ascent (the
+    pad still presses on the FFC then). Without the dwell and settles, a hardware stroke was
+    2-3 samples shorter than `scenario_fit`'s expectation (85 with the ascent: all of them),
+    and the zero averaged the unloading ascent."""
+    import twin.hardware as hw
+
+    clock = [1000.0]
+    monkeypatch.setattr(hw.time, "monotonic", lambda: clock[0])
+    s = LoadScenario(data=f"motion: {{stroke_includes_ascent: {str(includes_ascent).lower()}, "
+                          "settle_time: 0.2}")
+    driver = hw.ArmCycleDriver(s)
+    driver._client = _FakeArm(_status())  # every motion reached at the next poll
+    ctx = driver.CreateDefaultContext()
+    driver.GetInputPort(hw.TACTILE_HEALTH).FixValue(ctx, [0.0, 0.0, 0.0])
+    driver.GetInputPort(ports.ARM_CYCLE_COMMAND).FixValue(ctx, [1.0, 0.5])
+    home = tuple(s.hardware.home_pose)
+    ctx.SetAbstractState(0, hw.ArmState(step=hw.IDLE, pose_measured=home, pose_commanded=home))
+    names = {v: k for k, v in vars(hw).items()
+             if k in ("IDLE", "TRANSLATE", "SETTLE", "DESCEND_START", "DESCEND", "DWELL",
+                      "ASCEND", "SETTLE_AFTER")}
+    seen = []  # (step, time since the command, active, at_rest) at each change of step
+    for _ in range(400):
+        driver._DoStep(ctx, ctx.get_mutable_state())
+        st = driver._get(ctx)
+        _, active, aborted, at_rest = driver.GetOutputPort(hw.STROKE_CONTROL).Eval(ctx)
+        assert st.error_code == ports.ErrorCode.OK and not aborted, st.error
+        if not seen or seen[-1][0] != names[st.step]:
+            seen.append((names[st.step], round(clock[0] - 1000.0, 3), active, at_rest))
+        if st.step == hw.IDLE and st.completed_seq == 1:
+            break
+        clock[0] += 0.01
+    steps = [x[0] for x in seen]
+    assert steps == ["TRANSLATE", "SETTLE", "DESCEND_START", "DESCEND", "DWELL", "ASCEND",
+                     "SETTLE_AFTER", "IDLE"], seen
+    at = {x[0]: x for x in seen}
+    assert at["DESCEND_START"][1] - at["SETTLE"][1] == pytest.approx(0.2, abs=0.011)
+    assert at["ASCEND"][1] - at["DWELL"][1] == pytest.approx(0.2, abs=0.011)
+    assert at["IDLE"][1] - at["SETTLE_AFTER"][1] == pytest.approx(0.2, abs=0.011)
+    for step in ("DESCEND_START", "DESCEND", "DWELL"):
+        assert at[step][2] == 1.0, seen
+    assert at["ASCEND"][2] == (1.0 if includes_ascent else 0.0)
+    for step in ("TRANSLATE", "SETTLE", "DESCEND_START", "SETTLE_AFTER", "IDLE"):
+        assert at[step][3] == 1.0, seen
+    for step in ("DESCEND", "DWELL", "ASCEND"):
+        assert at[step][3] == 0.0, seen

@@ -268,9 +268,11 @@ def test_faults_can_be_injected_over_the_protocol(emulator):
 
 def scripted_tactile_driver(yaml: str, rate_checks: bool = False):
     """A tactile driver on a scripted serial line: `stroke(seq, chunks)` runs one stroke over
-    three polls (start, running, end), each poll reading one chunk; returns (sensor, context,
-    stroke). Such a stroke lasts microseconds of wall time, so the sample-rate checks
-    (hardware.min_sample_fraction) are off unless `rate_checks` (a test with its own clock)."""
+    three polls (start, running, end), each poll reading one chunk (the first arrived at rest,
+    before the stroke); `stroke.between(seq, chunk, at_rest)` is one poll between strokes;
+    returns (sensor, context, stroke). Such a stroke lasts microseconds of wall time, so the
+    sample-rate checks (hardware.min_sample_fraction) are off unless `rate_checks` (a test
+    with its own clock)."""
     from twin.hardware import STROKE_CONTROL, SerialTactileSensor, TactileState
 
     class FakeSerial:
@@ -294,11 +296,17 @@ def scripted_tactile_driver(yaml: str, rate_checks: bool = False):
 
     def stroke(seq, chunks):
         sensor._serial = FakeSerial(chunks)
-        for active in (1, 1, 0):
-            control.FixValue(ctx, [float(seq), float(active), 0.0])
+        for active, at_rest in ((1, 1), (1, 0), (0, 0)):
+            control.FixValue(ctx, [float(seq), float(active), 0.0, float(at_rest)])
             sensor._DoPoll(ctx, ctx.get_mutable_state())
         return sensor.GetOutputPort(ports.TACTILE_STROKE).Eval(ctx)
 
+    def between(seq, chunk, at_rest):
+        sensor._serial = FakeSerial([chunk])
+        control.FixValue(ctx, [float(seq), 0.0, 0.0, float(at_rest)])
+        sensor._DoPoll(ctx, ctx.get_mutable_state())
+
+    stroke.between = between
     return sensor, ctx, stroke
 
 
@@ -316,8 +324,10 @@ def test_a_stroke_before_any_sample_is_zeroed_on_its_first_sample():
     # before the end edge are the stroke's last ones.
     np.testing.assert_allclose(stroke_of(1, [b"", b"120 -80 40\n121 -78 43\n", b"122 -80 40\n"]),
                                [[0, 0, 0], [1, 2, 3], [2, 0, 0]])
-    # The next stroke starts with a sample in hand: zeroed on the latest one, as before.
-    np.testing.assert_allclose(stroke_of(2, [b"", b"125 -80 41\n"]), [[3, 0, 1]])
+    # No rest sample since the last stroke: zeroed on its own first sample too (the latest
+    # sample in hand is the last stroke's, taken with the pad pressed).
+    np.testing.assert_allclose(stroke_of(2, [b"", b"125 -80 41\n126 -80 41\n"]),
+                               [[0, 0, 0], [1, 0, 0]])
     # Samples waiting when a stroke starts arrived before it: rest samples, not part of the
     # stroke; the zero is their mean (as the recordings', over sensor.zero_samples of them).
     np.testing.assert_allclose(stroke_of(3, [b"130 -70 50\n131 -70 50\n", b"133 -70 52\n", b""]),
@@ -335,6 +345,57 @@ def test_the_zero_is_the_mean_of_the_last_zero_samples_rest_samples():
     # After a stroke, only the samples since its end are rest samples.
     np.testing.assert_allclose(run_stroke(2, [b"200 0 0\n", b"210 5 5\n", b""]).counts,
                                [[10, 5, 5]])
+
+
+def test_the_zero_never_averages_the_samples_of_the_unloading_ascent():
+    """After a stroke the pad still presses on the FFC until the tip is out of the slot: those
+    samples (the arm not at rest) are not rest samples. Averaged into the next zero (the ~20
+    samples between two strokes at 45 Hz, the ascent among them), they shifted every later
+    stroke by tens of counts."""
+    _, _, run_stroke = scripted_tactile_driver(
+        "hardware: {min_stroke_samples: 0, min_stroke_peak_counts: 0}")
+    assert run_stroke(1, [b"100 0 0\n", b"400 50 20\n", b"500 60 30\n"]).seq == 1
+    run_stroke.between(1, b"450 55 25\n300 40 15\n", at_rest=False)  # the dwell, the ascent
+    run_stroke.between(1, b"101 1 -1\n99 -1 1\n", at_rest=True)  # back at the approach height
+    np.testing.assert_allclose(run_stroke(2, [b"", b"130 10 5\n", b""]).counts, [[30, 10, 5]])
+    # Only unloading samples since the last stroke: the stroke's own first sample is the zero.
+    run_stroke.between(2, b"450 55 25\n", at_rest=False)
+    np.testing.assert_allclose(run_stroke(3, [b"", b"102 0 0\n140 5 5\n", b""]).counts,
+                               [[0, 0, 0], [38, 5, 5]])
+
+
+def test_a_tolerated_bad_line_stays_a_sample_at_its_place():
+    """With hardware.max_bad_lines, a NaN or garbled line inside a stroke is a NaN sample where
+    it came (perception repairs it there, as the loader repairs a file), not dropped: dropped,
+    every later sample moved one step earlier and the live reading differed from the same
+    series read from a file."""
+    import warnings
+
+    from perception.data import RepairWarning
+    from perception.system import classify_stroke
+
+    _, _, run_stroke = scripted_tactile_driver(
+        "hardware: {min_stroke_samples: 0, min_stroke_peak_counts: 0, max_bad_lines: 2}")
+    rows = [b"%d %d 0\n" % (100 + 10 * i, i) for i in range(70)]
+    rows[20], rows[40] = b"NaN NaN NaN\n", b"7 7\n"
+    counts = run_stroke(1, [b"100 0 0\n", b"".join(rows[:35]), b"".join(rows[35:])]).counts
+    assert counts.shape == (70, 3)
+    assert np.isnan(counts[[20, 40]]).all() and np.isfinite(np.delete(counts, [20, 40], 0)).all()
+    np.testing.assert_allclose(counts[21], [210, 21, 0])
+
+    class Linear:  # a stand-in classifier that hands back what it was given
+        n, config = 3, None
+
+        def predict(self, series):
+            self.seen = np.asarray(series[0])
+            return np.array([0]), np.full((1, 7), 1 / 7)
+
+    clf = Linear()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        classify_stroke(clf, ports.StrokeSeries(seq=1, counts=counts))
+    assert any(issubclass(w.category, RepairWarning) for w in caught)
+    np.testing.assert_allclose(clf.seen[:, 0], 10.0 * np.arange(70))  # repaired in place
 
 
 def test_a_stroke_that_lost_samples_is_a_sensor_fault_not_perceived():

@@ -143,6 +143,20 @@ def test_too_many_nan_in_a_stroke_is_an_error(classifier):
         classify_stroke(classifier, StrokeSeries(seq=2))
 
 
+def test_the_nan_limit_holds_for_the_samples_the_model_reads(classifier):
+    """As the loader: 10 NaN among the first 66 of a 207-sample stroke are too many for the
+    window the model reads, though few for the whole stroke (accepted live, refused from a
+    file, before)."""
+    counts = np.random.default_rng(2).normal(size=(207, 3))
+    counts[10:20] = np.nan
+    with pytest.raises(ValueError, match=r"stroke 4: 10 of the first 66 samples \(the ones the "
+                                         r"model reads\) are NaN/inf"):
+        classify_stroke(classifier, StrokeSeries(seq=4, counts=counts))
+    counts[10:16] = 0.0  # 4 of the first 66: repaired
+    with pytest.warns(RepairWarning, match=r"stroke 4: repaired 4 NaN/inf sample\(s\) of 207"):
+        classify_stroke(classifier, StrokeSeries(seq=4, counts=counts))
+
+
 def test_a_stroke_shorter_than_the_loaders_floor_is_an_error(classifier):
     """A 1-sample stroke padded to 66 was read with confidence; the file loader refuses
     series under half the model's T, and so does a live stroke."""

@@ -8,7 +8,8 @@ opened in an initialization event, so building the diagram touches no I/O:
 - `SerialTactileSensor`: the tactile sensor on a serial line (pyserial), one sample per line,
   `x y z` counts as in the published recordings (CRLF or LF). It keeps the latest raw sample, zeroes
   the counts at the start of a stroke on the mean of the last `sensor.zero_samples` rest samples
-  (as the recordings were zeroed), records the stroke's series and publishes it when the stroke
+  (as the recordings were zeroed; rest = the arm says the pad is unloaded, not the samples of the
+  ascent after a stroke, when the pad still presses on the FFC), records the stroke's series and publishes it when the stroke
   ends. Stalled stream (no sample for `stall_timeout` s), dropped link, unparseable/NaN lines,
   a stroke with fewer than `min_stroke_samples` samples or than `min_sample_fraction` of its
   duration × `sensor.sample_rate` (or more than that expectation / `min_sample_fraction`: a
@@ -17,8 +18,11 @@ opened in an initialization event, so building the diagram touches no I/O:
   are reported on the driver's `hw.tactile_health` port (and as the station's
   fault, `arm.status` error code).
 - `ArmCycleDriver`: a TCP client of the arm controller speaking the JSON-lines protocol below. It
-  turns each `arm.cycle_command` request into the study's cycle (Fig. 6C): translate by the lateral
-  move, descend (the stroke; tactile recording on), ascend. Every command passes the safety checks
+  turns each `arm.cycle_command` request into the study's cycle (Fig. 6C) with the simulated
+  primitive's timing (twin.primitive): translate by the lateral move, settle `motion.settle_time`,
+  descend, dwell `settle_time` at the bottom, ascend, settle; the stroke (tactile recording on)
+  is the descent and the dwell (+ the ascent with `motion.stroke_includes_ascent`), and the
+  zero's rest samples are those from the end of the ascent to the stroke's start. Every command passes the safety checks
   (workspace box, joint limits, largest action) first; a fault (rejected command, motion timeout,
   sensor fault, force limit, lost link) stops the cycle, lifts the tool where the arm still answers
   and latches `arm.status` = FAULT with an ErrorCode. The message naming the fault is in the
@@ -68,7 +72,9 @@ PROTOCOL_VERSION = 1
 ERROR_CODES = ("BAD_REQUEST", "UNSUPPORTED_VERSION", "UNKNOWN_COMMAND", "REJECTED")
 
 # Internal ports between the two drivers (not exported).
-STROKE_CONTROL = "hw.stroke_control"  # vector 3: [stroke_seq, active, aborted]
+# [stroke_seq, active, aborted, at_rest]: at_rest = the pad is unloaded (the tool at the approach
+# height, not just back from a stroke), so the samples then are the ones a zero may average.
+STROKE_CONTROL = "hw.stroke_control"
 TACTILE_HEALTH = "hw.tactile_health"  # vector 3: [error_code, force_N, samples_this_stroke]
 
 
@@ -234,15 +240,16 @@ _NO_SAMPLES.setflags(write=False)
 @dc.dataclass(frozen=True, eq=False)
 class TactileState:
     raw: tuple = (0.0, 0.0, 0.0)  # latest raw sample (counts)
-    # The current stroke's zero: the mean of the last `sensor.zero_samples` raw samples before
-    # its start (50 by default, as the recordings': their values are whole 1/50 counts), or the
-    # latest one when fewer arrived since the last stroke ended.
+    # The current stroke's zero: the mean of the last `sensor.zero_samples` rest samples before
+    # its start (50 by default, as the recordings': their values are whole 1/50 counts; rest =
+    # while the arm driver's control says at_rest, so never the unloading ascent), or, when
+    # none arrived since the previous stroke began, the stroke's own first sample (taken at
+    # the approach height).
     zero: tuple = (0.0, 0.0, 0.0)
     rest_raw: np.ndarray = dc.field(default_factory=lambda: _NO_SAMPLES)  # read-only, (k, 3)
-    # A stroke that starts before any sample has arrived is zeroed on its first sample, not on
-    # the (0, 0, 0) placeholder (which would leave the sensor's raw bias in the series).
+    # The zero is to be the stroke's first sample (no rest sample to average, or none at all:
+    # not the (0, 0, 0) placeholder, which would leave the sensor's raw bias in the series).
     zero_pending: bool = False
-    have_sample: bool = False
     last_sample_wall: float = 0.0  # time.monotonic() of the latest sample
     recording: bool = False
     seq: int = 0  # stroke_seq being recorded
@@ -272,7 +279,7 @@ class SerialTactileSensor(LeafSystem):
         self._sample_rate = scenario.sensor.sample_rate  # Hz, the rate the sensor streams at
         self._serial = None  # the open port: an I/O handle, not state
         self._state_index = self.DeclareAbstractState(AbstractValue.Make(TactileState()))
-        self._control = self.DeclareVectorInputPort(STROKE_CONTROL, 3)
+        self._control = self.DeclareVectorInputPort(STROKE_CONTROL, 4)
         self.DeclareVectorOutputPort(ports.TACTILE_COUNTS, 3, self._CalcCounts,
             prerequisites_of_calc={self.all_state_ticket()})
         self.DeclareAbstractOutputPort(
@@ -333,7 +340,8 @@ class SerialTactileSensor(LeafSystem):
         import serial
 
         s = self._get(context)
-        seq, active, aborted = (int(round(v)) for v in self._control.Eval(context))
+        # (the control is the arm's step over the interval the samples read now arrived in)
+        seq, active, aborted, at_rest = (int(round(v)) for v in self._control.Eval(context))
         now = time.monotonic()
         t = context.get_time()
         # The samples that arrived since the last poll belong to the state before this poll's
@@ -348,13 +356,13 @@ class SerialTactileSensor(LeafSystem):
                 s = self._fail(s, ErrorCode.SENSOR_LINK,
                                f"link dropped on {self._hw.sensor_device} ({e})")
         if data:
-            s = self._consume(s, s.pending + data, now)
+            s = self._consume(s, s.pending + data, now, bool(at_rest))
         # Stroke edges come from the arm driver; zero at the start, publish at the end.
         if active and not s.recording:
-            zero = tuple(s.rest_raw.mean(axis=0).tolist()) if len(s.rest_raw) else s.raw
+            zero = tuple(s.rest_raw.mean(axis=0).tolist()) if len(s.rest_raw) else s.zero
             s = dc.replace(s, recording=True, seq=seq, samples=_NO_SAMPLES, zero=zero,
                            rest_raw=_NO_SAMPLES,
-                           zero_pending=not s.have_sample, t_start=t, wall_start=now,
+                           zero_pending=not len(s.rest_raw), t_start=t, wall_start=now,
                            bad_lines=0, force=0.0)
         elif not active and s.recording and aborted:
             s = dc.replace(s, recording=False, samples=_NO_SAMPLES)  # an aborted stroke is not published
@@ -414,7 +422,8 @@ class SerialTactileSensor(LeafSystem):
     # stream the driver cannot split (wrong baud rate, another device, no terminator at all).
     MAX_PENDING = 1024
 
-    def _consume(self, s: TactileState, data: bytes, now: float) -> TactileState:
+    def _consume(self, s: TactileState, data: bytes, now: float,
+                 at_rest: bool = True) -> TactileState:
         # LF, CRLF or CR-only devices alike; the empty pieces between CR and LF are skipped.
         *lines, rest = re.split(rb"[\r\n]", data)
         if len(rest) > self.MAX_PENDING:
@@ -423,7 +432,7 @@ class SerialTactileSensor(LeafSystem):
                               f"baud rate, or a device that ends no line: "
                               f"{bytes(rest[:24])!r}...)")
         new, resting = [], []
-        raw, have, last, bad, force = s.raw, s.have_sample, s.last_sample_wall, s.bad_lines, s.force
+        raw, last, bad, force = s.raw, s.last_sample_wall, s.bad_lines, s.force
         zero, zero_pending = s.zero, s.zero_pending
         for line in lines:
             if not line.strip():
@@ -434,15 +443,21 @@ class SerialTactileSensor(LeafSystem):
                 if bad > self._hw.max_bad_lines:
                     s = self._fail(s, ErrorCode.SENSOR_LINK, f"garbled stream: {why}")
                     break
+                if s.recording:
+                    # A tolerated bad line is a sample lost at its place: kept as NaN, so
+                    # perception repairs it there (perception.data's policy, as for a file);
+                    # dropped, every later sample would move one step earlier.
+                    new.append(np.full(3, np.nan))
                 continue
             last = now
             if np.any(np.abs(values) >= self._saturation):
                 s = self._fail(s, ErrorCode.FORCE_LIMIT,
                                f"saturated sample {values.tolist()} (±{self._saturation} counts)")
                 break
-            raw, have = tuple(values.tolist()), True
+            raw = tuple(values.tolist())
             if not s.recording:
-                resting.append(values)
+                if at_rest:
+                    resting.append(values)
             else:
                 if zero_pending:
                     zero, zero_pending = raw, False
@@ -457,7 +472,7 @@ class SerialTactileSensor(LeafSystem):
             rest_raw = np.concatenate([rest_raw, np.asarray(resting, dtype=float)])[
                 -self._zero_samples:]
             rest_raw.setflags(write=False)
-        return dc.replace(s, raw=raw, have_sample=have, last_sample_wall=last, bad_lines=bad,
+        return dc.replace(s, raw=raw, last_sample_wall=last, bad_lines=bad,
                           samples=samples, force=force, pending=rest, zero=zero,
                           zero_pending=zero_pending, rest_raw=rest_raw)
 
@@ -482,10 +497,16 @@ class SerialTactileSensor(LeafSystem):
 # --- the arm cycle driver --------------------------------------------------------------------
 
 # Cycle steps of the driver (finer than ports.Phase, which arm.status reports).
-HOMING, IDLE, TRANSLATE, DESCEND_START, DESCEND, ASCEND, FAULT = range(7)
+HOMING, IDLE, TRANSLATE, SETTLE, DESCEND_START, DESCEND, DWELL, ASCEND, SETTLE_AFTER, FAULT = \
+    range(10)
+# (the simulated primitive reports its settle as TRANSLATE, the dwell as DESCEND and the last
+# settle as ASCEND: the same phases at the same times)
 _STEP_PHASE = {HOMING: Phase.IDLE, IDLE: Phase.IDLE, TRANSLATE: Phase.TRANSLATE,
-               DESCEND_START: Phase.DESCEND, DESCEND: Phase.DESCEND, ASCEND: Phase.ASCEND,
+               SETTLE: Phase.TRANSLATE, DESCEND_START: Phase.DESCEND, DESCEND: Phase.DESCEND,
+               DWELL: Phase.DESCEND, ASCEND: Phase.ASCEND, SETTLE_AFTER: Phase.ASCEND,
                FAULT: Phase.FAULT}
+# The pad is unloaded: at the approach height, the ascent over (HOMING may start anywhere).
+_AT_REST = (IDLE, TRANSLATE, SETTLE, DESCEND_START, SETTLE_AFTER)
 
 
 @dc.dataclass(frozen=True)
@@ -495,6 +516,7 @@ class ArmState:
     completed_seq: int = 0
     motion_id: int = -1
     deadline: float = 0.0  # time.monotonic() by which the current motion must be done
+    hold_until: float = 0.0  # time.monotonic() at which a SETTLE / DWELL / SETTLE_AFTER ends
     target: tuple = (0.0,) * 6
     pose_commanded: tuple = (0.0,) * 6
     pose_measured: tuple = (0.0,) * 6
@@ -531,7 +553,7 @@ class ArmCycleDriver(LeafSystem):
             prerequisites_of_calc={self.all_state_ticket()})
         self.DeclareVectorOutputPort(ports.ARM_STATUS, 4, self._CalcStatus,
             prerequisites_of_calc={self.all_state_ticket()})
-        self.DeclareVectorOutputPort(STROKE_CONTROL, 3, self._CalcStrokeControl,
+        self.DeclareVectorOutputPort(STROKE_CONTROL, 4, self._CalcStrokeControl,
             prerequisites_of_calc={self.all_state_ticket()})
         self.DeclareInitializationUnrestrictedUpdateEvent(self._DoConnect)
         self.DeclarePeriodicUnrestrictedUpdateEvent(self._hw.update_period, 0.0, self._DoStep)
@@ -570,11 +592,15 @@ class ArmCycleDriver(LeafSystem):
         output.SetFromVector([float(s.completed_seq), float(_STEP_PHASE[s.step]), busy,
                               float(s.error_code)])
 
+    def _stroke_active(self, step: int) -> bool:
+        return step in (DESCEND_START, DESCEND, DWELL) or (
+            step == ASCEND and self._s.motion.stroke_includes_ascent)
+
     def _CalcStrokeControl(self, context, output):
         s = self._get(context)
-        active = s.step in (DESCEND_START, DESCEND)
-        output.SetFromVector([float(s.request_seq), 1.0 if active else 0.0,
-                              1.0 if s.step == FAULT else 0.0])
+        output.SetFromVector([float(s.request_seq), 1.0 if self._stroke_active(s.step) else 0.0,
+                              1.0 if s.step == FAULT else 0.0,
+                              1.0 if s.step in _AT_REST else 0.0])
 
     # I/O
     def _DoConnect(self, context, state):
@@ -728,7 +754,7 @@ class ArmCycleDriver(LeafSystem):
         code, force, _ = self._health.Eval(context)
         if int(code) != ErrorCode.OK:
             raise HardwareError(int(code), self._tactile_message(context))
-        if s.step in (DESCEND_START, DESCEND) and force > self._hw.max_force:
+        if (self._stroke_active(s.step) or s.step == ASCEND) and force > self._hw.max_force:
             raise HardwareError(ErrorCode.FORCE_LIMIT,
                                 f"safety: tactile force {force:.3g} N above hardware.max_force "
                                 f"= {self._hw.max_force} N; stroke aborted")
@@ -758,6 +784,8 @@ class ArmCycleDriver(LeafSystem):
                 return self._move(s, target, m.translate_speed, TRANSLATE)
             return s
         if s.step == TRANSLATE and done:
+            return dc.replace(s, step=SETTLE, hold_until=now + m.settle_time)
+        if s.step == SETTLE and now >= s.hold_until:
             # Recording starts one update before the descent command, so the zero is taken
             # at rest and the stroke's first sample is not missed.
             return dc.replace(s, step=DESCEND_START)
@@ -766,6 +794,8 @@ class ArmCycleDriver(LeafSystem):
             target[2] = float(self._hw.home_pose[2]) - m.approach_height - m.insert_depth
             return self._move(s, target, m.insert_speed, DESCEND)
         if s.step == DESCEND and done:
+            return dc.replace(s, step=DWELL, hold_until=now + m.settle_time)
+        if s.step == DWELL and now >= s.hold_until:
             target = list(s.target)
             target[2] = float(self._hw.home_pose[2])
             return self._move(s, target, m.ascend_speed, ASCEND)
@@ -773,7 +803,9 @@ class ArmCycleDriver(LeafSystem):
             truth = s.truth
             if s.reports_truth:
                 truth = truth + ((s.request_seq, *self._truth()),)
-            return dc.replace(s, step=IDLE, completed_seq=s.request_seq, truth=truth)
+            return dc.replace(s, step=SETTLE_AFTER, hold_until=now + m.settle_time, truth=truth)
+        if s.step == SETTLE_AFTER and now >= s.hold_until:
+            return dc.replace(s, step=IDLE, completed_seq=s.request_seq)
         return s
 
     @staticmethod

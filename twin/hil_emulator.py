@@ -552,9 +552,11 @@ class Emulator:
         noise = self.rng.normal(0.0, 1.0, 3) * np.asarray(self.s.sensor.noise_std)
         if self.series is None or self.series_i >= len(self.series):
             last = self.series[-1] if self.series is not None and len(self.series) else np.zeros(3)
-            held = last if self.motion is not None and not self.reached(now) and \
-                self.motion.target[2] < self.home[2] - 0.5 * self.s.motion.approach_height \
-                else np.zeros(3)
+            # The pad stays loaded while the tip is below the housing top: through the dwell
+            # at the bottom and the start of the ascent (a driver that zeroed on those samples
+            # biased the next stroke), then back to rest.
+            below = self.measured_pose(now)[2] < self.home[2] - self.s.motion.approach_height
+            held = last if self.motion is not None and below else np.zeros(3)
             value = RAW_BIAS + held + noise
             return ("{:.2f} {:.2f} {:.2f}\r\n".format(*value)).encode()
         i = self.series_i

@@ -166,9 +166,11 @@ class MotionConfig:
     insert_speed: float = 2.5e-3
     ascend_speed: float = 10.0e-3
     translate_speed: float = 10.0e-3
-    # Dwell after the translation and at the bottom of the stroke (s).
+    # Dwell after the translation, at the bottom of the stroke and after the ascent (s); the
+    # hardware driver keeps the same cycle (twin.hardware).
     settle_time: float = 0.05
-    # Record the ascent in the stroke too (stroke.active stays 1 until the tip is back up).
+    # Record the ascent in the stroke too (stroke.active stays 1 until the tip is back up), on
+    # either station.
     stroke_includes_ascent: bool = False
     # Inserted = the tip's lowest point ends the stroke at least this far below the housing top
     # (m) with the tip inside the slot; blocked otherwise.
