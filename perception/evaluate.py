@@ -163,17 +163,15 @@ def format_report(result: dict, title: str = "") -> str:
 
 def write_heatmap(conf, path, title: str = "") -> None:
     """Confusion heat map PNG, row-normalised colours, counts printed in the cells."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # (no pyplot: the caller's backend stays as it is)
 
     conf = np.asarray(conf)
     n = (conf.shape[0] - 1) // 2
     names = status_names(n)
     rows = conf.sum(axis=1, keepdims=True)
     frac = np.divide(conf, np.where(rows > 0, rows, 1))
-    fig, ax = plt.subplots(figsize=(5.2, 4.4), dpi=120)
+    fig = Figure(figsize=(5.2, 4.4), dpi=120)
+    ax = fig.subplots()
     im = ax.imshow(frac, cmap="Blues", vmin=0, vmax=1)
     for i in range(conf.shape[0]):
         for j in range(conf.shape[1]):
@@ -190,4 +188,3 @@ def write_heatmap(conf, path, title: str = "") -> None:
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)  # as `perception export` does
     fig.savefig(path)
-    plt.close(fig)

@@ -8,13 +8,22 @@ members' softmax probabilities.
 `model_dir` None or "" means the model shipped in `perception/default_model/`.
 """
 
+import warnings
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from perception.data import FLOAT32_MAX, fix_length, repaired_in_memory
+from perception.data import (
+    FLOAT32_MAX,
+    MAX_BAD_FRACTION,
+    PLAUSIBLE_COUNTS,
+    RangeWarning,
+    beyond_float32_as_inf,
+    fix_length,
+    repaired_in_memory,
+)
 from perception.tcn import (
     CONFIG_NAME,
     LastStepEnsemble,
@@ -346,14 +355,23 @@ def _attach_transitions(model_dir: Path, members, recorded: str | None) -> None:
         raise ModelError(f"{path}: {e}") from None
 
 
+def _warn_implausible(peak: float, what: str):
+    if peak > PLAUSIBLE_COUNTS:
+        warnings.warn(f"{what}: samples up to {peak:.3g} counts, far beyond any sensor reading "
+                      f"(the recordings saturate at 592; over {PLAUSIBLE_COUNTS:g} is not one): "
+                      "a unit mix-up? Its class means nothing", RangeWarning, stacklevel=4)
+
+
 class Classifier:
     """Batched inference of a trained TCN, or an ensemble of TCNs, on tactile series.
 
     `model`: a Tcn or a list of Tcns sharing one TcnConfig (an ensemble: the probabilities are
     the mean of the members' softmax probabilities, computed in one stacked pass).
     `predict(series_batch)` takes a (T, 3) or (N, T, 3) array, or a list of (L_i, 3) arrays of any
-    length; NaN samples are repaired and lengths fixed with the loader's policy
-    (`perception.data`). It returns (z, probs): z (N,) int64 statuses in -n..n and probs (N, 7)
+    length; NaN samples are repaired (a `RepairWarning`) and lengths fixed with the loader's
+    policy (`perception.data`): a series under half the model's T samples, or with more than
+    10 % NaN/inf samples in all or in its first T, is a ValueError naming its index, counts
+    beyond any sensor reading a `RangeWarning`. It returns (z, probs): z (N,) int64 statuses in -n..n and probs (N, 7)
     float32 class probabilities (columns = statuses -n..n). Runs under torch.inference_mode
     (no_grad without autograd bookkeeping) on the
     current `torch.get_num_threads()` threads (it never changes that setting).
@@ -402,16 +420,34 @@ class Classifier:
             arr = np.stack(items) if same and items[0].ndim == 2 else None
         # The common case (long enough, every value a float32 number) needs no repair: one cut
         # and cast for the batch (a list of 1024 raw 70-sample series: 8.7 -> 1.6 ms here).
-        if arr is not None and arr.shape[2] == c and arr.shape[1] >= length and \
-                bool((np.abs(arr) <= FLOAT32_MAX).all()):
-            return arr[:, :length].astype(np.float32)
+        if arr is not None and arr.shape[2] == c and arr.shape[1] >= length:
+            peak = float(np.abs(arr[:, :length]).max(initial=0.0))  # NaN propagates: slow path
+            if peak <= FLOAT32_MAX:
+                if peak > PLAUSIBLE_COUNTS:  # (rare: name the series)
+                    worst = np.abs(arr[:, :length]).max(axis=(1, 2)) > PLAUSIBLE_COUNTS
+                    which = np.flatnonzero(worst)
+                    _warn_implausible(peak, f"series {', '.join(map(str, which[:10]))}"
+                                            + (" ..." if which.size > 10 else ""))
+                return arr[:, :length].astype(np.float32)
         if arr is not None:
             items = list(arr)
         out = np.empty((len(items), length, c), dtype=np.float32)
+        # (the loader's floor: a shorter series would be mostly padding, read with confidence
+        # as whatever its last sample resembles)
+        shortest = max(1, length // 2)
         for i, s in enumerate(items):
-            if s.ndim != 2 or s.shape[1] != c or s.shape[0] < 1:
-                raise ValueError(f"series {i}: shape {s.shape}, expected (L, {c})")
-            out[i], _ = fix_length(repaired_in_memory(s, f"series {i}"), length)
+            if s.ndim != 2 or s.shape[1] != c or s.shape[0] < shortest:
+                raise ValueError(f"series {i}: shape {s.shape}, expected (L, {c}) with L >= "
+                                 f"{shortest} (half the model's {length} samples)")
+            window = beyond_float32_as_inf(s[:length])
+            bad = int((~np.isfinite(window).all(axis=1)).sum())
+            if len(s) > length and bad > MAX_BAD_FRACTION * length:
+                raise ValueError(f"series {i}: {bad} of the first {length} samples (the ones "
+                                 f"the model reads) are NaN/inf (more than "
+                                 f"{MAX_BAD_FRACTION:.0%})")
+            repaired = repaired_in_memory(s, f"series {i}", warn=True)
+            _warn_implausible(float(np.abs(repaired[:length]).max(initial=0.0)), f"series {i}")
+            out[i], _ = fix_length(repaired, length)
         return out
 
     def member_logits(self, series_batch) -> np.ndarray:
@@ -474,8 +510,6 @@ class Classifier:
         bad = np.flatnonzero(~np.isfinite(probs).all(axis=1))
         if bad.size:
             # argmax would read NaN as class 0 (status -n): refuse instead.
-            from perception.data import PLAUSIBLE_COUNTS
-
             peak = float(np.abs(self.prepare(series_batch)[bad]).max())
             why = ("far beyond any sensor reading" if peak > PLAUSIBLE_COUNTS else
                    "ordinary readings: the model itself is broken (a diverged training), "

@@ -198,8 +198,20 @@ def train(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig | None =
 
     `tcn_config.length` must equal the series length. With `tcn_config.normalize` the channel
     statistics are taken from `train_set` and stored in the config. `epoch_iter(range)` may wrap
-    the epoch loop (a progress bar).
+    the epoch loop (a progress bar). Seeded by `cfg.seed` alone, under torch's deterministic
+    algorithms; the caller's torch RNG state and deterministic setting are restored after.
     """
+    # (a notebook's own torch seed, and its non-deterministic ops, must survive a training)
+    deterministic = torch.are_deterministic_algorithms_enabled()
+    warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
+    with torch.random.fork_rng(devices=[]):
+        try:
+            return _train(train_set, valid_set, tcn_config, cfg, on_epoch, epoch_iter)
+        finally:
+            torch.use_deterministic_algorithms(deterministic, warn_only=warn_only)
+
+
+def _train(train_set, valid_set, tcn_config, cfg, on_epoch, epoch_iter) -> TrainResult:
     cfg = cfg or TrainConfig()
     cfg.validate(length=train_set.length)
     tcn_config = tcn_config or TcnConfig(length=train_set.length)

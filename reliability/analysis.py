@@ -13,7 +13,10 @@ true status) is what keeps K = 10 tractable (σ = 0.15 mm: 16 s at prune 1e-10, 
 per-status tree did not finish in minutes).
 
 Per initial status s0: P(correct stop), P(false stop), P(no stop within K), E[insertions | stop]
-(and E[insertions] over all episodes, a no stop counting K); `mean` averages them over an initial
+(and E[insertions] over all episodes, a no stop counting K), and `e_zero_mass_updates`, the
+expected number of updates per episode whose perception was impossible under the belief (zero
+mass: the memory restarts from p(z|·), `filter.update`), a count, not a probability; `mean`
+averages them over an initial
 distribution (uniform over S by default; E[insertions | stop] is averaged with the stop weights).
 Beliefs that tie exactly (common with α > 0) are broken as in the simulation, by
 `filter.estimate`'s rule (the lowest status among entries within 1e-12 relative of the largest),
@@ -123,13 +126,14 @@ def analyze(policy, truth_matrix=None, truth_kernel=None, initial=None,
         per.append({"s0": k - n, "p_correct": p_correct[k], "p_false_stop": p_false[k],
                     "p_no_stop": p_nostop[k], "e_insertions": e_stop,
                     "e_insertions_all": ins_stop[k] + K * p_nostop[k], "pruned_mass": pruned[k],
-                    "zero_mass": zero_mass[k]})
+                    "e_zero_mass_updates": zero_mass[k]})
     mean_stop = float(w0 @ stop_p)
     mean = {"p_correct": float(w0 @ p_correct), "p_false_stop": float(w0 @ p_false),
             "p_no_stop": float(w0 @ p_nostop),
             "e_insertions": float(w0 @ ins_stop) / mean_stop if mean_stop > 0 else math.nan,
             "e_insertions_all": float(w0 @ (ins_stop + K * p_nostop)),
-            "pruned_mass": float(w0 @ pruned), "zero_mass": float(w0 @ zero_mass),
+            "pruned_mass": float(w0 @ pruned),
+            "e_zero_mass_updates": float(w0 @ zero_mass),
             "p_false_given_stop": float(w0 @ p_false) / mean_stop if mean_stop > 0 else math.nan}
     return {"policy": policy.describe(), "per_status": per, "mean": mean, "nodes": nodes_total}
 
@@ -205,19 +209,17 @@ def write_frontier_csv(rows, path):
 def plot_frontier(rows, path, title="Algorithm 1: exact P(false stop) vs E[insertions]"):
     """One panel per boundary rule; colour = α, line = policy, × = the no-memory baseline."""
     import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # (no pyplot: the caller's backend stays as it is)
 
     floor = 1e-18  # a zero probability drawn on the log axis
     boundaries = sorted({r["boundary"] for r in rows if r["policy"] != "without_memory"}) or [""]
     alphas = sorted({r["alpha"] for r in rows})
-    colours = {a: plt.cm.viridis(i / max(1, len(alphas) - 1) * 0.85) for i, a in
+    colours = {a: matplotlib.colormaps["viridis"](i / max(1, len(alphas) - 1) * 0.85) for i, a in
                enumerate(alphas)}
     styles = {"with_memory": ("o", "-"), "bayes_stop": ("s", "--")}
     base = [r for r in rows if r["policy"] == "without_memory"]
-    fig, axes = plt.subplots(1, len(boundaries), figsize=(6.5 * len(boundaries), 5),
-                             sharey=True, squeeze=False)
+    fig = Figure(figsize=(6.5 * len(boundaries), 5))
+    axes = fig.subplots(1, len(boundaries), sharey=True, squeeze=False)
     for ax, b in zip(axes[0], boundaries, strict=True):
         for name in sorted({r["policy"] for r in rows} - {"without_memory"}):
             for a in alphas:
@@ -238,4 +240,3 @@ def plot_frontier(rows, path, title="Algorithm 1: exact P(false stop) vs E[inser
     axes[0][0].set_ylabel("P(false stop)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)

@@ -23,13 +23,13 @@ LABELS = {"with_memory": "with memory", "without_memory": "without memory",
           "bayes_stop": "Bayes-optimal stop"}
 
 
-def _plt():
-    import matplotlib
+def _subplots(*grid, figsize, **kwargs):
+    """(Figure, axes) drawn off-screen without pyplot: the process's matplotlib backend (a
+    notebook's inline one) stays as it was (`matplotlib.use("Agg")` switched it for good)."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(*grid, **kwargs)
 
 
 def _upto(series):
@@ -127,9 +127,8 @@ def _common_upto(per_variant) -> int:
 
 def fig7_panel(letter, per_variant, path, gamma_target=None):
     """One Fig. 7 panel, the variants side by side."""
-    plt = _plt()
     names = list(per_variant)
-    fig, axes = plt.subplots(1, len(names), figsize=(4.8 * len(names), 3.4), squeeze=False)
+    fig, axes = _subplots(1, len(names), figsize=(4.8 * len(names), 3.4), squeeze=False)
     upto = _common_upto(per_variant)
     for ax, v in zip(axes[0], names, strict=True):
         draw_panel(ax, letter, per_variant[v], gamma_target, upto)
@@ -137,15 +136,13 @@ def fig7_panel(letter, per_variant, path, gamma_target=None):
     fig.suptitle(f"Fig. 7{letter} — {PANELS[letter]}", fontsize=11)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return Path(path)
 
 
 def fig7_grid(per_variant, path, gamma_target=None):
     """All six panels: rows A–F, one column per variant."""
-    plt = _plt()
     names = list(per_variant)
-    fig, axes = plt.subplots(6, len(names), figsize=(5.0 * len(names), 19), squeeze=False)
+    fig, axes = _subplots(6, len(names), figsize=(5.0 * len(names), 19), squeeze=False)
     upto = _common_upto(per_variant)
     for r, letter in enumerate(PANELS):
         for c, v in enumerate(names):
@@ -153,7 +150,6 @@ def fig7_grid(per_variant, path, gamma_target=None):
             axes[r][c].set_title(f"{letter}: {PANELS[letter]} — {LABELS.get(v, v)}", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
-    plt.close(fig)
     return Path(path)
 
 
@@ -218,8 +214,7 @@ def false_stop_vs_offset(by_offset, analysis_steps, region_edges, path, title):
     [(lo, hi, p_false_stop), ...]} per region (the model's constant rate over each region; one
     step with lo == hi for a study from one fixed offset).
     """
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(9, 4))
+    fig, ax = _subplots(figsize=(9, 4))
     draw_false_stop_vs_offset(ax, by_offset, analysis_steps, region_edges)
     ax.set_xlabel("initial offset e₀ (mm)")
     ax.set_ylabel("false-stop rate (symlog: linear below 1e-3)")
@@ -231,7 +226,6 @@ def false_stop_vs_offset(by_offset, analysis_steps, region_edges, path, title):
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return Path(path)
 
 
@@ -265,8 +259,7 @@ def draw_false_stop_within_region(ax, part, within, analysis_mean=None):
 
 def false_stop_within_region(within, path, analysis_mean=None):
     """False-stop rate vs the position of e₀ inside its region (pooled outside M, and M)."""
-    plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), squeeze=False)
+    fig, axes = _subplots(1, 2, figsize=(10, 3.6), squeeze=False)
     for ax, part in zip(axes[0], ("outside_M", "M"), strict=True):
         draw_false_stop_within_region(ax, part, within, analysis_mean)
         ax.set_xlabel("position of e₀ within its region (0 = left edge, 1 = right edge)")
@@ -277,5 +270,4 @@ def false_stop_within_region(within, path, analysis_mean=None):
             ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return Path(path)

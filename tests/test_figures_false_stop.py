@@ -128,3 +128,36 @@ def test_the_figures_write_pngs_for_a_fixed_offset(tmp_path):
     p = figures.false_stop_vs_offset({"with_memory": b}, {"with_memory": [(0.6, 0.6, 0.05)]},
                                      [], tmp_path / "f.png", "fixed")
     assert p.stat().st_size > 1000
+
+
+def test_plotting_leaves_the_callers_matplotlib_backend_alone(tmp_path):
+    """The library's plots switched the process to Agg (`matplotlib.use`), so a notebook's
+    inline figures stopped showing after one call; they draw on off-screen Figures now. In a
+    subprocess: the backend is process-wide."""
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent(f"""
+        import matplotlib
+        matplotlib.use("svg")
+        import numpy as np
+        from perception.evaluate import write_heatmap
+        from reliability.analysis import frontier, plot_frontier
+        from reliability.filter import STUDY_COUNTS
+        from studies import figures, summary
+        out = {str(tmp_path)!r}
+        write_heatmap(np.eye(7, dtype=int) * 5, out + "/h.png")
+        plot_frontier(frontier(STUDY_COUNTS, gammas=(0.99,), alphas=(0.0,), max_iterations=4),
+                      out + "/f.png")
+        trials = {{"initial_offset_mm": np.linspace(-1.9, 1.9, 70),
+                   "outcome": np.array(["correct_stop"] * 70, dtype=object)}}
+        b = summary.false_stop_by_offset(trials, -1.919, 1.919, 3.838 / 7)
+        figures.false_stop_vs_offset({{"with_memory": b}}, {{}}, [], out + "/o.png", "t")
+        print(matplotlib.get_backend())
+    """)
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.split()[-1] == "svg"
+    assert all((tmp_path / f).stat().st_size > 1000 for f in ("h.png", "f.png", "o.png"))

@@ -346,3 +346,33 @@ def test_bench_perception_counts_parameters_as_the_card_does(capsys):
     assert figures["parameters"] == summary["parameters"]  # the card's figure
     assert figures["inference_weights"] < figures["parameters"]  # weight norm's g folded in
     assert f"{summary['parameters']:,} parameters" in capsys.readouterr().out
+
+
+def test_predict_applies_the_loaders_policy_to_raw_series():
+    """predict promised the loader's policy but read a 1-sample series (padded to T) with
+    confidence, repaired 30 % NaN in the window it reads in silence and said nothing of counts
+    a million times a sensor's: now the loader's floor, window limit and warnings."""
+    import warnings
+
+    clf = Classifier(_members(1)[0])
+    T = clf.config.length
+    rng = np.random.default_rng(3)
+    with pytest.raises(ValueError, match=rf"series 1: shape \(1, 3\), expected \(L, 3\) with "
+                                         rf"L >= {T // 2} \(half the model's {T} samples\)"):
+        clf.predict([rng.normal(size=(T, 3)), rng.normal(size=(1, 3))])
+    long = rng.normal(size=(3 * T, 3))
+    long[5:5 + T // 5] = np.nan  # 20 % of the window, under 10 % of the whole series
+    with pytest.raises(ValueError, match=rf"series 0: {T // 5} of the first {T} samples \(the "
+                                         r"ones the model reads\) are NaN/inf"):
+        clf.predict(long)
+    one = rng.normal(size=(T, 3))
+    one[4] = np.nan
+    with pytest.warns(D.RepairWarning, match=r"series 0: repaired 1 NaN/inf sample"):
+        clf.predict(one)
+    huge = rng.normal(size=(3, T, 3)) * 300
+    huge[1] *= 1e4
+    with pytest.warns(D.RangeWarning, match=r"series 1: samples up to .* far beyond any sensor"):
+        clf.predict(huge)
+    with warnings.catch_warnings():  # ordinary counts: no warning
+        warnings.simplefilter("error")
+        clf.predict(rng.normal(size=(2, T, 3)) * 300)

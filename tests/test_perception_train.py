@@ -80,6 +80,26 @@ def test_training_is_deterministic_with_the_seed():
                a.model.state_dict().items())
 
 
+def test_training_leaves_the_callers_torch_rng_and_settings_as_they_were():
+    """train() seeded the global torch RNG and switched deterministic algorithms on for good:
+    a notebook's own seed was overwritten and its non-deterministic ops raised afterwards."""
+    torch.set_num_threads(1)
+    x, y = _toy(n_per_class=4)
+    ds = _dataset(x, y)
+    tr, va = D.stratified_split(y, 0.3, seed=0)
+    before = torch.are_deterministic_algorithms_enabled()
+    torch.manual_seed(1234)
+    expected = torch.rand(3)
+    torch.manual_seed(1234)
+    first = train(ds.subset(tr), ds.subset(va), TcnConfig(**SMALL), _fast_cfg(epochs=2))
+    np.testing.assert_array_equal(torch.rand(3).numpy(), expected.numpy())
+    assert torch.are_deterministic_algorithms_enabled() == before
+    torch.manual_seed(99)  # another caller state: the same model (seeded by cfg.seed alone)
+    second = train(ds.subset(tr), ds.subset(va), TcnConfig(**SMALL), _fast_cfg(epochs=2))
+    for k, v in first.model.state_dict().items():
+        assert torch.equal(v, second.model.state_dict()[k]), k
+
+
 def test_save_load_round_trip_identical_outputs(toy_result, tmp_path):
     ds, _, _, result = toy_result
     save_tcn(result.model, tmp_path / "m")

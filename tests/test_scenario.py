@@ -138,6 +138,17 @@ def test_an_empty_scenario_file_is_said_so(tmp_path, text):
         LoadScenario(filename=f)
 
 
+@pytest.mark.parametrize("kwargs, words", [
+    # Drake's yaml_load read data="" as no data and opened filename None: a TypeError
+    ({"data": ""}, r"<scenario text>: the scenario is empty \(YAML null\)"),
+    ({"data": "", "scenario_name": "Default"}, r"<scenario text>: holds nothing"),
+    ({"data": {"random_seed": 3}}, r"`data` must be YAML text \(a str\), got dict"),
+])
+def test_scenario_text_that_is_empty_or_no_text_is_said_so(kwargs, words):
+    with pytest.raises(ScenarioError, match=words):
+        LoadScenario(**kwargs)
+
+
 def test_a_scenario_path_that_is_a_folder_is_said_so(tmp_path):
     with pytest.raises(ScenarioError, match=r"scenario file .* is a folder \(give a YAML"):
         LoadScenario(filename=tmp_path)

@@ -326,3 +326,14 @@ def test_the_physics_fit_keeps_the_chip_where_the_check_accepts_it():
     for px in b["chip_px"]:
         for py in b["chip_py"]:
             _load(f"sensor: {{chip_position: [{px}, {py}]}}")
+
+
+@pytest.mark.parametrize("move", [float("nan"), float("inf"), "1.0", True])
+def test_run_cycle_refuses_a_lateral_move_that_is_no_finite_number(move):
+    """NaN became Simulator.AdvanceTo's end time (Drake aborted the process) and inf never
+    returned; both are refused before anything is built."""
+    from twin.station import run_cycle
+
+    with pytest.raises(ValueError, match=r"run_cycle: lateral_move_mm must be a finite number "
+                                         r"\(mm\), got"):
+        run_cycle(LoadScenario(), 0.0, move)

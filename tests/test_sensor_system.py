@@ -38,6 +38,23 @@ def test_ports_and_names():
     assert isinstance(series, StrokeSeries) and series.seq == 0 and series.counts.shape == (0, 3)
 
 
+def test_the_creep_before_the_first_stroke_runs_from_the_start_time():
+    """With simulator_config.start_time = 100 s the rest counts before any stroke read
+    drift·100 s off zero (−500 counts on x here), as if the sensor had crept since t = 0."""
+    cfg = SensorConfig(noise_std=[0.0, 0.0, 0.0], drift=[-5.0, 1.0, 2.0])
+    system = S.MagneticTactileSensor(cfg, seed=0)
+    sim = Simulator(system)
+    ctx = sim.get_mutable_context()
+    ctx.SetTime(100.0)
+    system.deformation_input.FixValue(ctx, np.zeros(6))
+    system.stroke_state_input.FixValue(ctx, np.zeros(2))
+    sim.Initialize()
+    dt = 1.0 / cfg.sample_rate
+    sim.AdvanceTo(100.0 + 9.25 * dt)
+    np.testing.assert_allclose(system.counts_output.Eval(ctx), np.array([-5.0, 1.0, 2.0]) * 9 * dt,
+                               atol=cfg.lsb)
+
+
 def test_leafsystem_matches_pure_functions_and_publishes_stroke():
     cfg = SensorConfig(noise_std=[1.5, 1.0, 2.0], latency=2 / 45.0, x0=0.2e-3, drift=[-5.0, 1.0, 2.0])
     rng = np.random.default_rng(1)

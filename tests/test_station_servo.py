@@ -96,3 +96,38 @@ def test_tiny_lateral_moves_plan_without_ik_rejection():
         assert np.abs(plan["q"][1] - q0).max() < 1e-4  # a 2 µm move: a tiny joint change
         p = kin.fk(plan["q"][1]).translation()
         assert abs(p[0] - 1e-3 * (x0 + move)) < 1e-6
+
+
+def test_a_built_station_keeps_its_scenario_when_the_caller_edits_the_object():
+    """A notebook's "edit, build again, compare": the primitive, the monitor and the sensor
+    read their scenario at run time, so an edit after building changed the station already
+    built, unvalidated (here a lateral limit that refuses the move it was built to make)."""
+    from pydrake.systems.analysis import Simulator
+
+    from twin.station import MakeStation
+
+    s = _load()
+    station = MakeStation(s, offset_mm=0.0, with_sensor=False)
+    s.arm.max_lateral_mm = 0.1  # after the build: for the next station only
+    ctx = station.CreateDefaultContext()
+    station.GetInputPort(ports.ARM_CYCLE_COMMAND).FixValue(ctx, [1.0, 0.3])
+    sim = Simulator(station, ctx)
+    sim.Initialize()
+    sim.AdvanceTo(5 * s.motion.poll_period)
+    status = station.GetOutputPort(ports.ARM_STATUS).Eval(ctx)
+    assert status[3] == ports.ErrorCode.OK and status[2] == 1.0, status  # accepted, running
+    edited = MakeStation(s, offset_mm=0.0, with_sensor=False)  # the edit holds for a new one
+    ctx = edited.CreateDefaultContext()
+    edited.GetInputPort(ports.ARM_CYCLE_COMMAND).FixValue(ctx, [1.0, 0.3])
+    sim = Simulator(edited, ctx)
+    sim.Initialize()
+    sim.AdvanceTo(5 * s.motion.poll_period)
+    assert edited.GetOutputPort(ports.ARM_STATUS).Eval(ctx)[3] == ports.ErrorCode.COMMAND_REJECTED
+
+
+def test_the_hardware_switch_takes_a_bool_only():
+    """A truthy "no" built the rig's station (and tried to reach its arm)."""
+    from twin.station import MakeStation
+
+    with pytest.raises(TypeError, match=r"hardware must be True or False, got 'no'"):
+        MakeStation(_load(), hardware="no")

@@ -772,15 +772,12 @@ def _dump(scenario):
 
 
 def plot_traces(path, real: RealSet, twin_series, twin_labels, labels, T):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
+    from matplotlib.figure import Figure  # (no pyplot: the caller's backend stays as it is)
 
     names = {-3: "L3", -2: "L2", -1: "L1", 0: "M", 1: "R1", 2: "R2", 3: "R3"}
-    fig, axes = plt.subplots(3, len(labels), figsize=(2.6 * len(labels), 7), sharex=True,
-                             squeeze=False)
+    fig = Figure(figsize=(2.6 * len(labels), 7))
+    axes = fig.subplots(3, len(labels), sharex=True, squeeze=False)
     t = np.arange(T)
     tl = np.full(len(twin_series), twin_series.shape[1])
     for j, lab in enumerate(labels):
@@ -803,18 +800,15 @@ def plot_traces(path, real: RealSet, twin_series, twin_labels, labels, T):
     fig.suptitle("real vs twin: mean ± std per region and axis")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
-    plt.close(fig)
 
 
 def plot_trajectories(path, real: RealSet, twin_series, twin_labels, labels, T):
     import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
+    from matplotlib.figure import Figure
 
-    fig = plt.figure(figsize=(11, 5))
-    cmap = plt.get_cmap("coolwarm")
+    fig = Figure(figsize=(11, 5))
+    cmap = matplotlib.colormaps["coolwarm"]
     tl = np.full(len(twin_series), twin_series.shape[1])
     means = [masked_stats(real.series[real.labels == lab], real.lengths[real.labels == lab], T)[0]
              for lab in labels]
@@ -844,7 +838,6 @@ def plot_trajectories(path, real: RealSet, twin_series, twin_labels, labels, T):
             ax.legend(fontsize=7, title="label")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
-    plt.close(fig)
 
 
 def _markdown(metrics, info, targets, data_desc):

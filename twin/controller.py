@@ -17,6 +17,7 @@ Algorithm 1 on the port contract, one cycle per iteration i (0-based):
   stops there, no per-step monitor needed); the iteration log is in the sequencer's state.
 """
 
+import copy
 import dataclasses as dc
 import math
 
@@ -252,6 +253,7 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
     from twin.scenario_fit import check_fit
 
     ValidateScenario(scenario)  # (a caller may have edited the object since it was loaded)
+    scenario = copy.deepcopy(scenario)  # and may edit it again: the diagram keeps this one
     if not hardware and scenario.perception.session:
         # perception.session names a real recording setup; the simulated station's strokes are
         # the twin's own, read on the model's anchor scale.

@@ -51,6 +51,7 @@ A motion is complete when `status.reached` is true for the current motion_id. Po
 station reports its clamp-line frame T instead (`twin.ports`: the lateral x is common to both).
 """
 
+import copy
 import dataclasses as dc
 import json
 import math
@@ -815,6 +816,7 @@ class ArmCycleDriver(LeafSystem):
 
 def MakeHardwareStation(scenario, *, name: str = "hardware_station"):
     """The hardware station Diagram: public ports only, drivers opened at initialization."""
+    scenario = copy.deepcopy(scenario)  # (its own: later edits of the caller's object stay out)
     builder = DiagramBuilder()
     sensor = builder.AddNamedSystem("tactile_driver", SerialTactileSensor(scenario))
     arm = builder.AddNamedSystem("arm_driver", ArmCycleDriver(scenario))

@@ -258,10 +258,15 @@ def _precheck(*, filename=None, data=None, child_name=None) -> dict:
 def _precheck_text(where, *, filename, data, child_name) -> dict:
     import yaml
 
+    if filename is None and not isinstance(data, str):
+        raise ScenarioError(f"{where}: `data` must be YAML text (a str), got "
+                            f"{type(data).__name__} (a file: `filename=`)")
     try:
         text = Path(filename).read_text() if filename is not None else data
         root = yaml.compose(text, Loader=yaml.SafeLoader)  # Drake's `!Type` tags compose too
-        tree = yaml_load(filename=str(filename)) if filename is not None else yaml_load(data=data)
+        # (Drake's yaml_load reads data="" as no data and then opens filename None)
+        tree = yaml_load(filename=str(filename)) if filename is not None else \
+            (yaml_load(data=data) if data.strip() else None)
     except UnicodeDecodeError as e:
         raise ScenarioError(f"{where}: not UTF-8 text ({e.reason} at byte {e.start})") from None
     except OSError as e:  # unreadable (permissions), vanished since the check
@@ -483,8 +488,42 @@ def _check_visualization(v) -> None:
                f"{getattr(default, field)!r})")
 
 
+def _check_types(value, schema, path: str):
+    """Each field of a Scenario edited in Python holds its declared type (the YAML loader's
+    values always do): `study.trials = 1.5`, `memory.gamma_target = "0.9"` or `memory = None`
+    failed later as a TypeError or ran with the wrong number."""
+    import numbers
+
+    fields = _fields_of(schema)
+    if fields is not None:
+        _check(isinstance(value, schema), path or "<root>", value,
+               f"must be a {schema.__name__}")
+        if dc.is_dataclass(schema):  # (Drake's structs type their attributes themselves)
+            for name, sub in fields:
+                _check_types(getattr(value, name), sub, f"{path}.{name}" if path else name)
+        return
+    if typing.get_origin(schema) is list:
+        _check(isinstance(value, list), path, value, "must be a list")
+        (item,) = typing.get_args(schema)
+        for i, v in enumerate(value):
+            _check_types(v, item, f"{path}[{i}]")
+        return
+    if schema is bool:
+        ok = isinstance(value, bool)
+    elif schema is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif schema is float:
+        ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    elif schema is str:
+        ok = isinstance(value, str)
+    else:
+        return
+    _check(ok, path, value, f"must be {schema.__name__}, got {type(value).__name__}")
+
+
 def ValidateScenario(s: Scenario) -> None:
     """Reject impossible values before any work, naming the field and value."""
+    _check_types(s, Scenario, "")
     _check(isinstance(s.random_seed, int) and s.random_seed >= 0, "random_seed", s.random_seed,
            "must be an integer >= 0 (numpy's SeedSequence)")
     r = s.regions

@@ -51,7 +51,7 @@ n ~ N(0, noise_std²) per channel and sample, L = round(latency·f_s) whole samp
 drift·(t − t_zero), to the analog value (the published series sag by ~5 counts on x before contact). At the rising edge of a stroke the sensor takes its zero: the mean of
 `zero_samples` independent readings of the current value (a non-integer baseline, as in the
 published series); every output is reading − zero. Before the first stroke the zero is the
-noise-free rest reading.
+noise-free rest reading, and the creep runs from the first sample (the simulator's start time).
 
 Randomness: the noise of sample k is row k mod B of a block of B = NOISE_BLOCK samples drawn from
 `numpy.random.default_rng([seed, k // B, tag, rows])`, a pure function of the seed and the sample
@@ -273,6 +273,8 @@ class MagneticTactileSensor(LeafSystem):
         if was_active and (not active or seq_in != int(round(s[_SEQ]))):
             self._Publish(state, s, buf)
             was_active = False
+        if k == 0:  # the creep runs from the first sample, whatever the start time
+            s[_T0] = t
         if active and not was_active:
             s[_ZERO] = zero_baseline(seen, self._seed, k, cfg)
             s[_SEQ] = seq_in

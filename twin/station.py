@@ -49,6 +49,7 @@ station and returns the stroke's series and ground truth (for tests, benchmarks,
 dataset generation); seed None = the scenario's `random_seed`.
 """
 
+import copy
 import dataclasses as dc
 import math
 import time
@@ -751,7 +752,12 @@ def MakeStation(scenario, hardware: bool = False, meshcat=None, offset_mm: float
     """
     from twin.scenario import ScenarioError, ValidateScenario
 
+    if not isinstance(hardware, bool):  # ("no", a non-empty string, would build the rig's)
+        raise TypeError(f"MakeStation: hardware must be True or False, got {hardware!r}")
     ValidateScenario(scenario)  # either station: the rig's safety limits are scenario fields
+    # The station keeps what it was built with: a caller editing the object afterwards (to
+    # build a second, other station) must not change this one, unvalidated.
+    scenario = copy.deepcopy(scenario)
     if hardware:
         from twin.hardware import MakeHardwareStation
 
@@ -887,10 +893,18 @@ def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0,
       `log_period` (default: the sensor's sample period);
     - `sim_time` (s simulated, from simulator_config.start_time), `wall_time` (s).
     """
+    import numbers
+
     from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
     from pydrake.systems.framework import DiagramBuilder
     from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
 
+    if (not isinstance(lateral_move_mm, numbers.Real) or isinstance(lateral_move_mm, bool)
+            or not math.isfinite(lateral_move_mm)):
+        # (NaN reached Simulator.AdvanceTo as the end time, which aborts the process; inf
+        # never returned)
+        raise ValueError(f"run_cycle: lateral_move_mm must be a finite number (mm), got "
+                         f"{lateral_move_mm!r}")
     t_wall = time.perf_counter()
     station = MakeStation(scenario, offset_mm=offset_mm, seed=seed, meshcat=meshcat)
     builder = DiagramBuilder()
