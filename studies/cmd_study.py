@@ -90,7 +90,8 @@ def add_arguments(parser):
                         help="trials per unit of work / commit (default: 1 physics, 2000 "
                              "matrix, 1000 bank)")
     parser.add_argument("--bank-neighbors", type=int, default=None,
-                        help="bank tier with meta.csv: draw among the K nearest series "
+                        help="bank tier with per-series offsets (meta.csv, or the offsets.csv "
+                             "`dataset generate` writes): draw among the K nearest series "
                              "(default: scenario study.bank_neighbors)")
     parser.add_argument("--no-bank-cache", action="store_true",
                         help="bank tier: run the TCN on every stroke instead of once per series")

@@ -131,6 +131,10 @@ def test_hil_run_cli_against_the_replay_emulator(tmp_path, published_data):
     matrix = default_model_dir() / "perception_matrix.json"
     assert log[0]["memory_counts_file"] == str(matrix)
     assert log[0]["memory_counts_text"] == matrix.read_text()
+    # ... and the run says so, as `simulate` does (text and JSON)
+    assert record["perception_model"] == str(default_model_dir())
+    assert record["counts_file"] == str(matrix)
+    assert f"perception: {default_model_dir()}; memory p(z|s): {matrix}" in out.stdout
     assert log[0]["variant"] == "with_memory" and "Hil:" in log[0]["scenario_yaml"]
     # `reliability replay` reads the log as written, with those settings and no options: the
     # controller's own actions, estimates, reliabilities and stop come out again.
@@ -250,6 +254,7 @@ def test_an_interrupted_hil_run_still_ends_with_its_json_record(tmp_path, capsys
     assert rc == 130
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert last["outcome"] == "fault" and last["fault"].startswith("interrupted by the user")
+    assert last["perception_model"] and last["counts_file"]
 
 
 def test_hil_run_refuses_port_0_and_names_the_field_the_file_sets(tmp_path, capsys):

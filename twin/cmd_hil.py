@@ -309,8 +309,15 @@ def _run_episode(args) -> int:
                 from None
     variant = "without_memory" if args.no_memory else "with_memory"
     from perception.model import ModelError
+    from perception.selection import model_dir_for, model_matrix
+    from twin.cmd_simulate import STUDY_COUNTS_WORDS
 
     try:
+        # What perceives and what the memory believes, as `simulate` says them
+        # (`perception.selection.perception_for`, the real recordings' domain).
+        model = model_dir_for(scenario, "real")
+        counts = None if args.no_memory else \
+            scenario.memory.counts_file or str(model_matrix(model)[0] or "")
         record = run_hardware_episode(scenario, variant)
     except ModelError as e:
         raise CliError(f"perception model: {e}") from e
@@ -319,11 +326,13 @@ def _run_episode(args) -> int:
     except EpisodeInterrupted as e:
         print(format_iteration_table(e.record), flush=True)
         if args.json:  # the record (outcome fault) is still the last stdout line
-            emit_json(dc.asdict(e.record))
+            emit_json(dc.asdict(e.record) | {"perception_model": model, "counts_file": counts})
         raise
     print(format_iteration_table(record))
+    print(f"perception: {model}; memory p(z|s): "
+          + ("not used (--no-memory)" if args.no_memory else counts or STUDY_COUNTS_WORDS))
     if args.json:
-        emit_json(dc.asdict(record))
+        emit_json(dc.asdict(record) | {"perception_model": model, "counts_file": counts})
     if record.outcome == "fault":
         print(f"ffc-twin hil run: fault: {record.fault}", file=sys.stderr)
         return 1
