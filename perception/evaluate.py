@@ -62,7 +62,8 @@ def evaluate(classifier, dataset) -> dict:
 
     session_list = dataset.sessions()
     try:
-        z, probs = classifier.predict(dataset.series, sessions=session_list)
+        # (the loader warned of repairs and ranges already, naming the files)
+        z, probs = classifier.predict(dataset.series, sessions=session_list, warn=False)
     except OutputNotFinite as e:
         files = ", ".join(dataset.files[i] for i in e.indices[:5])
         more = f" and {len(e.indices) - 5} more" if len(e.indices) > 5 else ""

@@ -404,8 +404,10 @@ class Classifier:
     def statuses(self) -> np.ndarray:
         return np.arange(-self.n, self.n + 1)
 
-    def prepare(self, series_batch) -> np.ndarray:
-        """(N, T, 3) float32 array at the model's length from any accepted input."""
+    def prepare(self, series_batch, *, warn: bool = True) -> np.ndarray:
+        """(N, T, 3) float32 array at the model's length from any accepted input. `warn`:
+        False for series the loader read (`perception.data`: it warned of their repairs and
+        ranges already, naming their files)."""
         length = self.config.length
         c = self.config.in_channels
         if isinstance(series_batch, np.ndarray) or torch.is_tensor(series_batch):
@@ -421,14 +423,15 @@ class Classifier:
         # The common case (long enough, every value a float32 number) needs no repair: one cut
         # and cast for the batch (a list of 1024 raw 70-sample series: 8.7 -> 1.6 ms here).
         if arr is not None and arr.shape[2] == c and arr.shape[1] >= length:
-            peak = float(np.abs(arr[:, :length]).max(initial=0.0))  # NaN propagates: slow path
-            if peak <= FLOAT32_MAX:
-                if peak > PLAUSIBLE_COUNTS:  # (rare: name the series)
-                    worst = np.abs(arr[:, :length]).max(axis=(1, 2)) > PLAUSIBLE_COUNTS
-                    which = np.flatnonzero(worst)
+            # Over the whole series (a NaN anywhere propagates: the slow path counts them), as
+            # the loader's limit holds for all of it too.
+            if float(np.abs(arr).max(initial=0.0)) <= FLOAT32_MAX:
+                window = arr[:, :length]
+                if warn and (peak := float(np.abs(window).max(initial=0.0))) > PLAUSIBLE_COUNTS:
+                    which = np.flatnonzero(np.abs(window).max(axis=(1, 2)) > PLAUSIBLE_COUNTS)
                     _warn_implausible(peak, f"series {', '.join(map(str, which[:10]))}"
                                             + (" ..." if which.size > 10 else ""))
-                return arr[:, :length].astype(np.float32)
+                return window.astype(np.float32)
         if arr is not None:
             items = list(arr)
         out = np.empty((len(items), length, c), dtype=np.float32)
@@ -445,14 +448,16 @@ class Classifier:
                 raise ValueError(f"series {i}: {bad} of the first {length} samples (the ones "
                                  f"the model reads) are NaN/inf (more than "
                                  f"{MAX_BAD_FRACTION:.0%})")
-            repaired = repaired_in_memory(s, f"series {i}", warn=True)
-            _warn_implausible(float(np.abs(repaired[:length]).max(initial=0.0)), f"series {i}")
+            repaired = repaired_in_memory(s, f"series {i}", warn=warn)
+            if warn:
+                _warn_implausible(float(np.abs(repaired[:length]).max(initial=0.0)),
+                                  f"series {i}")
             out[i], _ = fix_length(repaired, length)
         return out
 
-    def member_logits(self, series_batch) -> np.ndarray:
+    def member_logits(self, series_batch, *, warn: bool = True) -> np.ndarray:
         """(K, N, n_classes) logits of each member (K = 1 for a single TCN)."""
-        x = self.prepare(series_batch)
+        x = self.prepare(series_batch, warn=warn)
         chunks = []
         single = self.members == 1
         # inference_mode: no_grad without autograd bookkeeping (the outputs go straight to numpy)
@@ -494,13 +499,14 @@ class Classifier:
                              "retrain with that session's labelled strokes as one more --data)")
         return session
 
-    def predict(self, series_batch, sessions=None):
+    def predict(self, series_batch, sessions=None, *, warn: bool = True):
         """`sessions` (one recording session name per series, optional): a model trained with
         session transitions reports each series in its own session's labels; without, or for a
-        session it never trained on, on its anchor session's scale."""
+        session it never trained on, on its anchor session's scale. `warn`: False for series
+        the loader read (it warned already, naming the files; see `prepare`)."""
         from perception.sessions import apply
 
-        member = _softmax(self.member_logits(series_batch))
+        member = _softmax(self.member_logits(series_batch, warn=warn))
         if sessions is not None:
             if len(sessions) != member.shape[1]:
                 raise ValueError(f"{len(sessions)} sessions for {member.shape[1]} series")
@@ -510,7 +516,7 @@ class Classifier:
         bad = np.flatnonzero(~np.isfinite(probs).all(axis=1))
         if bad.size:
             # argmax would read NaN as class 0 (status -n): refuse instead.
-            peak = float(np.abs(self.prepare(series_batch)[bad]).max())
+            peak = float(np.abs(self.prepare(series_batch, warn=False)[bad]).max())
             why = ("far beyond any sensor reading" if peak > PLAUSIBLE_COUNTS else
                    "ordinary readings: the model itself is broken (a diverged training), "
                    f"retrain {self.model_dir or 'it'}")

@@ -199,7 +199,8 @@ def train(train_set: Dataset, valid_set: Dataset, tcn_config: TcnConfig | None =
     `tcn_config.length` must equal the series length. With `tcn_config.normalize` the channel
     statistics are taken from `train_set` and stored in the config. `epoch_iter(range)` may wrap
     the epoch loop (a progress bar). Seeded by `cfg.seed` alone, under torch's deterministic
-    algorithms; the caller's torch RNG state and deterministic setting are restored after.
+    algorithms; the caller's torch CPU RNG state and deterministic setting are restored after
+    (training runs on the CPU).
     """
     # (a notebook's own torch seed, and its non-deterministic ops, must survive a training)
     deterministic = torch.are_deterministic_algorithms_enabled()

@@ -2,10 +2,12 @@
 
 import dataclasses as dc
 import json
+import time
 
 import numpy as np
 import pytest
 
+from twin import ports
 from twin.hil_emulator import EmulatorProcess, read_published_folder
 from twin.regions import status_of_offset
 from twin.scenario import LoadScenario
@@ -290,3 +292,51 @@ def test_an_episode_at_its_time_limit_lifts_the_tool(tmp_path, published_data, r
     assert record.outcome == "fault"
     assert record.fault.startswith("episode not finished within 11 s; ")
     assert "stop" in cmds and cmds[cmds.index("stop") + 1:].count("move_to") >= 1
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("includes_ascent", [False, True])
+def test_twin_emulated_strokes_have_the_simulated_strokes_length_and_zero(tmp_path,
+                                                                          includes_ascent):
+    """At the sensor's rate the emulated rig's strokes are as long as `scenario_fit` and the
+    simulated station say (69-70 samples; 85-86 with the ascent), each zeroed at rest: the
+    twin's series already holds the dwell (and the ascent), so streaming it all before the
+    descent counted as reached added the driver's own dwell on top (71-72; 106 samples)."""
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import ConstantVectorSource
+
+    from twin.hardware import MakeHardwareStation, close_hardware
+    from twin.scenario_fit import stroke_samples
+
+    yaml = tmp_path / "s.yaml"
+    yaml.write_text(f"Default:\n  motion: {{stroke_includes_ascent: "
+                    f"{str(includes_ascent).lower()}}}\n")
+    s = LoadScenario(filename=yaml)
+    lo, hi = stroke_samples(s)
+    with EmulatorProcess(["--backend", "twin", "--offset", "1.6", "--seed", "2", "--scenario",
+                          yaml, "--port", "0", "--serial-link", ""], tmp_path,
+                         ready_timeout=60) as emu:
+        h = dc.replace(s.hardware, sensor_device=emu.info["serial"],
+                       arm_port=int(emu.info["arm_port"]), motion_timeout=20.0)
+        b = DiagramBuilder()
+        station = b.AddSystem(MakeHardwareStation(dc.replace(s, hardware=h)))
+        cmd = b.AddSystem(ConstantVectorSource([1.0, 0.0]))
+        b.Connect(cmd.get_output_port(), station.GetInputPort(ports.ARM_CYCLE_COMMAND))
+        sim = Simulator(b.Build())
+        sim.set_target_realtime_rate(1.0)
+        ctx = station.GetMyContextFromRoot(sim.get_mutable_context())
+        try:
+            sim.Initialize()
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 40:
+                sim.AdvanceTo(sim.get_context().get_time() + 0.1)
+                status = station.GetOutputPort(ports.ARM_STATUS).Eval(ctx)
+                if status[3] != 0 or (status[0] == 1 and status[2] == 0):
+                    break
+            stroke = station.GetOutputPort(ports.TACTILE_STROKE).Eval(ctx)
+        finally:
+            close_hardware(station)
+    assert status[3] == 0 and stroke.seq == 1, status
+    assert lo - 1 <= len(stroke.counts) <= hi + 1, (len(stroke.counts), lo, hi)
+    assert np.all(np.abs(stroke.counts[0]) < 15), stroke.counts[0]

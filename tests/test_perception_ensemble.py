@@ -365,6 +365,11 @@ def test_predict_applies_the_loaders_policy_to_raw_series():
     with pytest.raises(ValueError, match=rf"series 0: {T // 5} of the first {T} samples \(the "
                                          r"ones the model reads\) are NaN/inf"):
         clf.predict(long)
+    tail = rng.normal(size=(3 * T, 3))
+    tail[T:] = np.nan  # the window is clean, the series two-thirds NaN: refused, alone too
+    for batch in (tail[None], [tail], [tail, tail[:T]]):
+        with pytest.raises(ValueError, match=rf"series 0: {2 * T} of {3 * T} samples are NaN"):
+            clf.predict(batch)
     one = rng.normal(size=(T, 3))
     one[4] = np.nan
     with pytest.warns(D.RepairWarning, match=r"series 0: repaired 1 NaN/inf sample"):
@@ -373,6 +378,22 @@ def test_predict_applies_the_loaders_policy_to_raw_series():
     huge[1] *= 1e4
     with pytest.warns(D.RangeWarning, match=r"series 1: samples up to .* far beyond any sensor"):
         clf.predict(huge)
-    with warnings.catch_warnings():  # ordinary counts: no warning
+    with warnings.catch_warnings():  # ordinary counts: no warning; loaded ones: the loader's
         warnings.simplefilter("error")
         clf.predict(rng.normal(size=(2, T, 3)) * 300)
+        clf.predict(huge, warn=False)
+
+
+def test_evaluate_leaves_the_range_warning_to_the_loader():
+    """The loader warns of a file's implausible counts naming the file; evaluate's predict
+    warned again, naming a batch index (every evaluate and bank run printed it twice)."""
+    import warnings
+
+    from perception.evaluate import evaluate
+
+    clf = Classifier(_members(1)[0])
+    x, y = _toy(length=clf.config.length)
+    x[3] *= 1e5
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", D.RangeWarning)
+        evaluate(clf, _dataset(x, y))

@@ -85,7 +85,8 @@ def add_arguments(parser):
                           "sensor.sample_rate is a test mode: `hil run` then faults its "
                           "strokes as lost or too many samples unless its scenario sets "
                           "hardware.min_sample_fraction: 0 (--speed alone does not: a descent "
-                          "lasts at least its series at --rate)")
+                          "lasts at least its series at --rate, the twin's dwell and ascent "
+                          "streamed while the arm dwells and ascends)")
     emu.add_argument("--speed", type=positive_float, default=None,
                      help="motion speed factor (default hardware.emulator_speed)")
     emu.add_argument("--fault", default=None, metavar="NAME",

@@ -755,7 +755,7 @@ class ArmCycleDriver(LeafSystem):
         code, force, _ = self._health.Eval(context)
         if int(code) != ErrorCode.OK:
             raise HardwareError(int(code), self._tactile_message(context))
-        if (self._stroke_active(s.step) or s.step == ASCEND) and force > self._hw.max_force:
+        if self._stroke_active(s.step) and force > self._hw.max_force:
             raise HardwareError(ErrorCode.FORCE_LIMIT,
                                 f"safety: tactile force {force:.3g} N above hardware.max_force "
                                 f"= {self._hw.max_force} N; stroke aborted")

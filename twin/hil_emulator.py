@@ -261,6 +261,10 @@ class Emulator:
         self.x_at_last_stroke = self.pose[0]
         self.series = None  # the stroke's series being streamed
         self.series_i = 0
+        # Samples at the series' end that follow the descent: the twin's stroke holds its dwell
+        # at the bottom (and its ascent with motion.stroke_includes_ascent), streamed while the
+        # driver dwells (and ascends); a replayed recording ends at the stroke's bottom (0).
+        self.series_tail = 0
         self.stalled = False
         self.sensor_dead = False
         self._pool = None  # worker thread of the twin backend
@@ -383,7 +387,17 @@ class Emulator:
         if m is None:
             return True
         return (not m.stuck and now - m.t0 >= m.duration and self._pending is None
-                and (self.series is None or self.series_i >= len(self.series)))
+                and (self.series is None
+                     or self.series_i >= len(self.series) - self.series_tail))
+
+    def _twin_tail(self) -> int:
+        """Samples of a twin stroke after its descent (see `series_tail`), at the sensor's
+        rate as the twin recorded them."""
+        m, rate = self.s.motion, self.s.sensor.sample_rate
+        tail = round(m.settle_time * rate)
+        if m.stroke_includes_ascent:
+            tail += round((m.approach_height + m.insert_depth) / m.ascend_speed * rate)
+        return tail
 
     def _start_motion(self, target, speed, now) -> int:
         start = self.measured_pose(now)
@@ -407,7 +421,8 @@ class Emulator:
                 if self._prepared is not None and self._prepared_x == start[0]:
                     # simulated during the translation (see _prepare_twin_stroke)
                     self.series, self.series_i, self._prepared = self._prepared, 0, None
-                    duration = max(duration, len(self.series) / self.rate)
+                    self.series_tail = min(self._twin_tail(), len(self.series))
+                    duration = max(duration, (len(self.series) - self.series_tail) / self.rate)
                 else:  # no translation before: simulate now, rest samples stream meanwhile
                     self._submit_twin(start[0], "stroke")
                     self.series, self.series_i = None, 0
@@ -416,7 +431,7 @@ class Emulator:
                          status=None if self._pending else self.backend.status())
             else:
                 self.series = np.asarray(self.backend.stroke(move_mm), dtype=float)
-                self.series_i = 0
+                self.series_i, self.series_tail = 0, 0
                 duration = max(duration, len(self.series) / self.rate)
                 self.log("stroke_start", stroke=self.strokes, offset_mm=self.backend.offset_mm,
                          status=self.backend.status(), samples=len(self.series),
@@ -544,6 +559,7 @@ class Emulator:
             self._prepared = series
         else:
             self.series, self.series_i = series, 0
+            self.series_tail = min(self._twin_tail(), len(series))
         self.log("twin_series", kind=self._pending_kind, offset_mm=self.backend.offset_mm,
                  status=self.backend.status(), samples=len(series))
 
