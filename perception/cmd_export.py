@@ -5,6 +5,8 @@ ran (every labelled series perceived by ensembles that never trained on it: the 
 evaluation the data allows); `--from-cv sessions` from its leave-one-session-out CV (every series
 perceived by ensembles that never saw its recording session: p(z|s) for a new session)."""
 
+from pathlib import Path
+
 from twin.cli_common import (
     add_json_argument,
     add_scenario_arguments,
@@ -24,7 +26,9 @@ def add_arguments(parser):
                              "`cv`, ensemble, out-of-fold), `sessions` the leave-one-session-out "
                              "CV (`cv_sessions`: what a new recording session would see)")
     parser.add_argument("--out", metavar="FILE", required=True, type=out_file_type,
-                        help="p(z|s) JSON file to write (an existing one only with --force)")
+                        help="p(z|s) JSON file to write (an existing one only with --force; "
+                             "never a file the export reads: the model folder's own files, "
+                             "--scenario, the --data index and series)")
     parser.add_argument("--force", action="store_true",
                         help="overwrite --out if it exists")
     parser.add_argument("--smoothing", type=nonnegative_float, default=0.0,
@@ -44,8 +48,9 @@ def run(args) -> int:
 
     torch.set_num_threads(1)
     scenario = load_scenario_from_args(args)
-    from pathlib import Path
-
+    # Even with --force: an export over the model's own weights or training record destroyed
+    # the model it describes.
+    _refuse_out_onto_inputs(args, _inputs(args, scenario))
     if Path(args.out).exists() and not args.force:
         # before the evaluation: a p(z|s) someone wrote or exported is not replaced unasked
         raise CliError(f"--out {args.out} exists; pass --force to overwrite it")
@@ -54,6 +59,7 @@ def run(args) -> int:
     if not args.data:
         raise CliError("--data DIR is required (or --from-cv)")
     clf, ds, model_dir = load_model_and_data(args, scenario)
+    _refuse_out_onto_inputs(args, [("the --data series file", f) for f in ds.files])
     result = evaluate(clf, ds)
     print(format_report(result, title=f"model {model_dir} on {', '.join(args.data)} "
                                       f"(split: {args.split})"))
@@ -154,6 +160,32 @@ def _run_from_cv(args, scenario) -> int:
         emit_json({"out": str(path), "n_series": doc["n_series"], "accuracy": doc["accuracy"],
                    "probabilities": doc["probabilities"]})
     return 0
+
+
+def _inputs(args, scenario) -> list:
+    """(what, path) of the files the export reads or that make up its model: the model
+    folder's training outputs (its weights, config, training record, split, session maps, CV
+    predictions, model card), --scenario and each --data folder's index."""
+    from perception.data import INDEX_NAME
+    from perception.model import resolve_model_dir
+    from perception.train import TRAINING_OUTPUTS
+
+    model_dir = resolve_model_dir(args.model if args.model is not None
+                                  else scenario.perception.model_dir)
+    out = [("the model file", model_dir / name) for name in TRAINING_OUTPUTS]
+    if getattr(args, "scenario", None):
+        out.append(("--scenario", args.scenario))
+    out += [("the --data index", Path(d) / INDEX_NAME) for d in (args.data or [])]
+    return out
+
+
+def _refuse_out_onto_inputs(args, inputs) -> None:
+    from twin.cli_common import CliError, same_file
+
+    for what, path in inputs:
+        if same_file(args.out, path):
+            raise CliError(f"--out {args.out} is the same file as {what} {path}: the export "
+                           "would replace it (even with --force); give another file")
 
 
 def _model_name(model_dir) -> str:

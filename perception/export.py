@@ -55,10 +55,12 @@ def perception_matrix(confusion, *, model: str = "", smoothing: float = 0.0, **e
 
 
 def write_matrix(doc: dict, path) -> Path:
+    """`path` holds the p(z|s) document whole, or stays as it was (a full disk once left an
+    empty file that the memory then refused, and --force lost the old one)."""
+    from twin.cli_common import write_atomic
+
     path = Path(path)
-    if path.parent and not path.parent.exists():
-        path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(doc, indent=1) + "\n")
+    write_atomic(path, json.dumps(doc, indent=1) + "\n")
     return path
 
 

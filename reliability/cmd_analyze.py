@@ -16,9 +16,20 @@ from twin.cli_common import (
     emit_json,
     out_file_type,
     progress,
+    same_file,
 )
 
 POLICY_CHOICES = ("with_memory", "without_memory", "bayes_stop")
+
+
+def refuse_output_onto_inputs(out_option: str, out, inputs) -> None:
+    """CliError naming both when output `out` is one of the files the command reads
+    (`inputs`: (option, path) pairs, path None = not given): the output written over its own
+    input once turned a study store or a counts file into a CSV table, exit 0."""
+    for option, path in inputs:
+        if path is not None and same_file(out, path):
+            raise CliError(f"{out_option} {out} is the same file as {option} {path}: the "
+                           "output would replace it; give another file")
 
 
 def add_policy_arguments(parser):
@@ -66,7 +77,8 @@ def add_arguments(parser):
                         default=None, metavar="PREFIX", type=out_file_type,
                         help="also sweep γ and α of the filter for with_memory and bayes_stop "
                              "(plus the no-memory baseline), against the same truth as the "
-                             "table, and write PREFIX.csv and PREFIX.png "
+                             "table, and write PREFIX.csv and PREFIX.png, neither of them "
+                             "an input file (--counts, --truth-counts, --scenario) "
                              "(default PREFIX results/reliability/frontier)")
     parser.add_argument("--frontier-gammas", type=float, nargs="+", default=None, metavar="G",
                         help="γ values of the sweep (default 0.9 … 1-1e-9)")
@@ -168,6 +180,7 @@ def run(args) -> int:
     if sweep_options and args.frontier is None:
         raise CliError(f"{', '.join(sweep_options)} set the sweep of --frontier, which is not "
                        "given (add --frontier [PREFIX])")
+    files = frontier_files(args.frontier) if args.frontier is not None else ()
     st = Settings(args)
     truth = st.matrix
     if args.truth_counts is not None:
@@ -196,6 +209,11 @@ def run(args) -> int:
             raise CliError(f"--initial {args.initial}: needs {2 * st.n + 1} finite weights "
                            ">= 0, not all zero")
         initial = w / w.sum()
+    for path in files:
+        refuse_output_onto_inputs("--frontier", path, [
+            ("--counts" if args.counts is not None else "the scenario's memory.counts_file",
+             st.counts_file), ("--truth-counts", args.truth_counts),
+            ("--scenario", getattr(args, "scenario", None))])
     sweep = _frontier_sweep(args, st) if args.frontier is not None else None  # checked first
     policy = st.policy()
     try:
@@ -238,6 +256,28 @@ def run(args) -> int:
     return 0
 
 
+def frontier_files(prefix) -> tuple:
+    """(PREFIX.csv, PREFIX.png) of `--frontier PREFIX`, a dot in PREFIX kept (`pre.v2` ->
+    `pre.v2.csv`; a PREFIX given as one of the two files names both), each refused as
+    `out_file_type` refuses an output (a folder, a path under a file, unwritable) before the
+    sweep rather than after it."""
+    import argparse
+    from pathlib import Path
+
+    from twin.cli_common import out_file_type
+
+    given, prefix = prefix, Path(prefix)
+    if prefix.suffix in (".csv", ".png"):
+        prefix = prefix.with_suffix("")
+    paths = tuple(prefix.with_name(prefix.name + ext) for ext in (".csv", ".png"))
+    for path in paths:
+        try:
+            out_file_type(str(path))
+        except argparse.ArgumentTypeError as e:
+            raise CliError(f"--frontier {given}: {e}") from None
+    return paths
+
+
 def _frontier_sweep(args, st):
     """(γ values, α values) of the --frontier sweep, checked before any analysis runs."""
     from reliability import analysis
@@ -259,10 +299,13 @@ def _frontier_sweep(args, st):
 def _frontier(args, st, truth, initial, gammas, alphas) -> dict:
     """The γ × α sweep against the same truth (--truth-counts / --truth-alpha), initial
     distribution and pruning as the table above it."""
-    from pathlib import Path
+    import csv
+
+    import matplotlib
 
     from reliability import analysis
     from reliability import filter as bf
+    from twin.cli_common import atomic_output
 
     boundaries = tuple(args.frontier_boundaries or (st.boundary,))
     kernel = None
@@ -275,21 +318,23 @@ def _frontier(args, st, truth, initial, gammas, alphas) -> dict:
         n=st.n, kernel=kernel, truth_kernel=st.truth_kernel, boundary=boundaries,
         progress=lambda it: progress(it, total=len(it), desc="frontier", quiet=args.quiet),
         truth_matrix=truth, initial=initial, prune=args.prune)
-    prefix = Path(args.frontier)
-    prefix.parent.mkdir(parents=True, exist_ok=True)
-    # PREFIX.csv / PREFIX.png, a dot in PREFIX kept (`pre.v2` -> `pre.v2.csv`); a PREFIX given
-    # as one of the two files names both.
-    if prefix.suffix in (".csv", ".png"):
-        prefix = prefix.with_suffix("")
-    csv_path, png_path = (prefix.with_name(prefix.name + ext) for ext in (".csv", ".png"))
-    analysis.write_frontier_csv(rows, csv_path)
+    csv_path, png_path = frontier_files(args.frontier)
+    # Each file whole or as it was (an interrupt or a full disk once left a cut table).
+    with atomic_output(csv_path, newline="") as f:
+        w = csv.DictWriter(f, fieldnames=analysis.FRONTIER_COLUMNS)  # as write_frontier_csv
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (f"{r[k]:.12g}" if isinstance(r[k], float) else r[k])
+                        for k in analysis.FRONTIER_COLUMNS})
     # The table's truth: --truth-counts, the counts at --truth-alpha, else the filter's own
     # p(z|s) at its α (as the table; the frontier's α then sweeps only the filter).
     truth_name = (f"truth {args.truth_counts}" if args.truth_counts is not None
                   else f"truth α = {args.truth_alpha:g}" if args.truth_alpha is not None
                   else f"truth = the counts at α = {st.alpha:g}")
-    analysis.plot_frontier(rows, png_path, title=(
-        f"Algorithm 1, exact (K = {st.max_iter}, {truth_name})"))
+    # (a file object has no extension to tell matplotlib the format: PNG, whatever the rc)
+    with atomic_output(png_path, "wb") as f, matplotlib.rc_context({"savefig.format": "png"}):
+        analysis.plot_frontier(rows, f, title=(
+            f"Algorithm 1, exact (K = {st.max_iter}, {truth_name})"))
     print(f"frontier: {len(rows)} points -> {csv_path}, {png_path}")
     for r in rows:
         print(f"  {r['policy']:<14} {r['boundary']:<4} α={r['alpha']:<4g} γ={r['gamma']:<12.10g} "

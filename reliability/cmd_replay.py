@@ -32,10 +32,21 @@ import csv
 import math
 import sys
 
-from reliability.cmd_analyze import Settings, add_policy_arguments
+from reliability.cmd_analyze import (
+    Settings,
+    add_policy_arguments,
+    refuse_output_onto_inputs,
+)
 from reliability.filter import short_repr
 from reliability.records import UNKNOWN_STATUS
-from twin.cli_common import CliError, add_json_argument, emit_json, out_file_type
+from twin.cli_common import (
+    CliError,
+    add_json_argument,
+    atomic_output,
+    emit_json,
+    out_file_type,
+    same_file,
+)
 
 IN_COLUMNS = ("test", "iteration", "action", "perception")
 OUT_EXTRA = ("estimate", "reliability", "stop", "zero_mass")
@@ -75,7 +86,8 @@ def add_arguments(parser):
                              "below), a study's iterations.csv, or a `hil run --log` "
                              "JSON-lines file")
     parser.add_argument("--out", required=True, metavar="FILE", type=out_file_type,
-                        help="output CSV")
+                        help="output CSV (not a file the replay reads: the log, the "
+                             "study.sqlite beside a study's log, --counts, --scenario)")
     add_policy_arguments(parser)
     add_json_argument(parser)
 
@@ -528,10 +540,8 @@ def out_columns(header) -> list:
 
 def write_out(path, header, tests, order):
     """The input's columns (`header`: as the file names them) and the replay's."""
-    from pathlib import Path
-
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="") as f:
+    # Whole or as it was: an interrupt or a full disk once left a cut table over the old one.
+    with atomic_output(path, newline="") as f:
         w = csv.writer(f)
         w.writerow(list(header) + out_columns(header))
         for name in order:
@@ -644,13 +654,29 @@ def hil_settings(starts, args, path):
     return out
 
 
-def run(args) -> int:
-    import os
+def _refuse_out_onto_inputs(args, header=None, settings=()) -> None:
+    """--out is none of the files the replay reads: the log (a hil log: its run's only copy),
+    the study store beside a study's log (`header`: the log's columns, once read), --counts,
+    --scenario and the counts file of each memory setting used (`settings`)."""
+    from pathlib import Path
 
-    if args.out and os.path.exists(args.out) and os.path.exists(args.log) and \
-            os.path.samefile(args.out, args.log):
+    from studies.store import STORE_NAME
+
+    if same_file(args.out, args.log):
         # The replay's CSV would replace the record it replays (a hil log: its only copy).
         raise CliError(f"--out {args.out} is the --log being replayed: give another file")
+    inputs = [("--counts", args.counts), ("--scenario", getattr(args, "scenario", None))]
+    if header is not None and is_study_header(header):
+        # (refused with --scenario too, when the store is not read: it is the log's study)
+        inputs.append((f"the {STORE_NAME} beside --log",
+                       str(Path(args.log).parent / STORE_NAME)))
+    inputs += [("memory.counts_file", e.counts_file) for e in settings
+               if e.counts_name is None and e.counts_file]  # (not a stored text's temp copy)
+    refuse_output_onto_inputs("--out", args.out, inputs)
+
+
+def run(args) -> int:
+    _refuse_out_onto_inputs(args)
     text = read_log_text(args.log)
     store_rows = per_episode = None
     plain = False  # a plain CSV log (not a study's iterations.csv, not a hil log)
@@ -661,9 +687,11 @@ def run(args) -> int:
         st = per_episode[0][0] if per_episode else Settings(args)
     else:
         header, records, names = _csv_records(text, args.log)
+        _refuse_out_onto_inputs(args, header)
         plain = not is_study_header(header)
         stored, store_rows, counts_name = study_scenario(args.log, header, args)
         st = Settings(args, scenario=stored, counts_name=counts_name)
+    _refuse_out_onto_inputs(args, settings=[st] + [e for e, _ in per_episode or []])
     tests, order = _tests_of(records, args.log, st.n)
     tol = PLAIN_RELIABILITY_TOL if plain else STORED_RELIABILITY_TOL
     if plain:

@@ -19,6 +19,7 @@ store and report stay on the machine that runs the command; workers only return 
 
 import contextlib
 import math
+import sqlite3
 import sys
 import time
 import warnings
@@ -439,6 +440,14 @@ def run(args) -> int:
             print(f"ffc-twin study: {e} ({len(store.done_units())} finished unit(s) in "
                   f"{out_dir / 'study.sqlite'})", file=sys.stderr)
             return 1
+        except sqlite3.OperationalError as e:
+            bar.close()
+            if "full" not in str(e) and "disk" not in str(e):
+                raise
+            raise CliError(f"the study store {out_dir / 'study.sqlite'}: {e}; "
+                           f"{len(store.done_units())} finished unit(s) are kept in it: free the "
+                           "space, then run the same command with --resume to finish it") \
+                from None
         except Exception:  # (a bug in a model or policy: its traceback follows)
             bar.close()
             print(f"ffc-twin study: stopped by the error below; {len(store.done_units())} "
@@ -455,6 +464,12 @@ def run(args) -> int:
                   f"{out_dir / 'study.sqlite'}: run the same command with --resume to write "
                   "it", file=sys.stderr)
             raise
+        except OSError as e:  # a full disk, a folder gone read-only: the units are safe
+            where = e.filename or out_dir
+            raise CliError(f"cannot write the report ({where}: {e.strerror or e}); every unit "
+                           f"is kept in {out_dir / 'study.sqlite'}: free the space or fix the "
+                           "folder, then run the same command with --resume to write it") \
+                from None
     finally:
         store.close()
     _print_summary(full, out_dir)

@@ -12,6 +12,7 @@
 """
 
 import base64
+import contextlib
 import csv
 import gzip
 import html
@@ -24,6 +25,7 @@ import numpy as np
 
 from studies import figures, summary
 from studies.store import StudyStore
+from twin.cli_common import atomic_output, write_atomic
 
 PLAIN_CSV_MAX_ROWS = 200_000
 
@@ -120,16 +122,23 @@ def analyses(scenario, variants, weights, its_by_variant, tier):
 
 
 def _write_csv(path, header, rows):
-    if str(path).endswith(".gz"):
-        # mtime 0: gzip's header would carry the time of writing, so the same study (another
-        # worker count, a rerun) gave other bytes for the same rows
-        f = io.TextIOWrapper(gzip.GzipFile(path, "wb", mtime=0), newline="")
-    else:
-        f = open(path, "w", newline="")
-    with f:
-        w = csv.writer(f)
-        w.writerow(header)
-        w.writerows(rows)
+    """In one piece (a full disk once left a cut trials.csv beside a finished summary)."""
+
+    with atomic_output(path, "wb") as raw:
+        if str(path).endswith(".gz"):
+            # mtime 0: gzip's header would carry the time of writing, so the same study
+            # (another worker count, a rerun) gave other bytes for the same rows; the name in
+            # the header is the output's, not the temporary file's.
+            z = gzip.GzipFile(filename=str(path), mode="wb", fileobj=raw, mtime=0)
+        else:
+            z = contextlib.nullcontext(raw)
+        with z as zf:  # (GzipFile's close writes its trailer, not closing `raw`)
+            f = io.TextIOWrapper(zf, newline="", write_through=True)
+            w = csv.writer(f)
+            w.writerow(header)
+            w.writerows(rows)
+            f.flush()
+            f.detach()  # (`raw` is closed by atomic_output, after its fsync)
 
 
 def write_raw(store: StudyStore, out_dir: Path):
@@ -248,8 +257,8 @@ def build(store: StudyStore, out_dir, scenario, *, tier: str, variants, offset_r
                              for k, x in e.items()} for v, e in exact.items()},
             "initial_status_weights": weights.tolist(), "offset_range_mm": list(offset_range_mm),
             "wall_s": wall_s, "info": info}
-    (out_dir / "summary.json").write_text(json.dumps(summary_jsonable(full), indent=1,
-                                                     allow_nan=False))
+    write_atomic(out_dir / "summary.json", json.dumps(summary_jsonable(full), indent=1,
+                                                      allow_nan=False))
     cols = ["trials", "completed", "success_rate_completed", "ci95", "false_stops", "no_stop",
             "faults", "mean_insertions", "max_insertions", "mean_insertions_stopped"]
     _write_csv(out_dir / "summary.csv", ["variant"] + cols,
@@ -259,8 +268,9 @@ def build(store: StudyStore, out_dir, scenario, *, tier: str, variants, offset_r
                [[v, i] + [per_iter[v][k][i] for k in pi_keys] for v in variants
                 for i in per_iter[v]["iteration"]])
     trials_csv, its_csv = write_raw(store, out_dir)
-    (out_dir / "report.html").write_text(_html(full, figs, scenario, info, trials_csv, its_csv,
-                                               replay_html), encoding="utf-8")
+    write_atomic(out_dir / "report.html",
+                 _html(full, figs, scenario, info, trials_csv, its_csv, replay_html)
+                 .encode("utf-8"))
     return full
 
 

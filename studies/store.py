@@ -51,6 +51,11 @@ IDENTITY_KEYS = ("schema", "scenario_sha256", "tier", "seed", "trials", "unit_si
                  "offset_range_mm", "model", "bank", "memory_counts")
 
 
+# What a finished study writes beside its store (studies/report.py).
+REPORT_FILES = ("summary.json", "summary.csv", "trials.csv", "iterations.csv",
+                "iterations.csv.gz", "per_iteration.csv", "report.html")
+
+
 class StoreError(ValueError):
     """The output folder cannot hold / continue this study (message says why)."""
 
@@ -173,6 +178,13 @@ class StudyStore:
         if resume and out_dir.exists() and any(out_dir.iterdir()):
             raise StoreError(f"--resume: {out_dir} has no {STORE_NAME} but is not empty; "
                              f"nothing to resume")
+        # A study's report without its store (deleted to save space: it is the largest file)
+        # is still a study's results: not replaced in silence.
+        found = [n for n in REPORT_FILES if (out_dir / n).exists()]
+        if found:
+            raise StoreError(f"{out_dir} holds a study's results ({', '.join(found)}) but no "
+                             f"{STORE_NAME}: a new study there would replace them; choose "
+                             "another --out, or move them away")
         try:
             out_dir.mkdir(parents=True, exist_ok=True)
         except OSError as e:

@@ -213,6 +213,35 @@ def test_any_failure_mid_episode_lifts_the_tool_and_ends_the_log(tmp_path, publi
     assert read_log(tmp_path / "hil.jsonl")[-1]["event"] == "end"
 
 
+def test_a_log_that_cannot_be_closed_still_returns_the_record(tmp_path, published_data,
+                                                             replay_classifier, monkeypatch,
+                                                             capsys):
+    """A full disk fails the log's end line and then its close's flush: the close raised a
+    traceback over the finished episode (no table, no --json)."""
+    from twin import episode
+
+    real_write = episode._LogWriter.write
+
+    def write(self, obj):
+        if obj.get("event") == "end":
+            raise OSError(28, "No space left on device")
+        real_write(self, obj)
+
+    def close(self):
+        self._f = None
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(episode._LogWriter, "write", write)
+    monkeypatch.setattr(episode._LogWriter, "close", close)
+    with EmulatorProcess(["--data", published_data / "offset_sweep", "--offset", "0.0",
+                          *FAST], tmp_path) as emu:
+        s = hil_scenario(emu.info, tmp_path)
+        record = episode.run_hardware_episode(s, "with_memory", classifier=replay_classifier)
+    assert record.outcome != "fault" and record.insertions >= 1
+    err = capsys.readouterr().err
+    assert err.count("hil log") == 1 and "cannot write its end" in err, err
+
+
 def test_signals_are_held_while_an_episode_retreats_and_ends_its_log():
     """The first Ctrl-C ends the run; a second one (during the retreat: it once left the tool
     in the slot) and any during the episode's end are recorded, reported after it. Handlers

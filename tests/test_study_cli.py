@@ -478,3 +478,51 @@ def test_a_matrix_study_records_the_strokes_whose_belief_lost_all_mass(tmp_path,
                  str(tmp_path / "r.csv"), "--json"]) == 0
     replayed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert replayed["zero_mass_events"] == stored and replayed["zero_mass_mismatches"] == 0
+
+
+def test_a_report_that_cannot_be_written_keeps_every_unit_and_says_resume(tmp_path, capsys,
+                                                                         monkeypatch):
+    """A full disk while writing the report once ended in a traceback (no summary, no hint) and
+    left a cut trials.csv beside a written summary.json: now one line naming the path and
+    --resume, no cut file, and --resume writes the report."""
+    import errno
+    import os
+
+    out = tmp_path / "s"
+    real_fsync = os.fsync
+    calls = {"n": 0}
+
+    def fsync(fd):  # the third output (per_iteration.csv's, after summary.json/.csv) fails
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 40, "--out", out)
+    assert rc == 2, err
+    assert "cannot write the report (" in err and "No space left on device" in err
+    assert "run the same command with --resume to write it" in err
+    assert not (out / "per_iteration.csv").exists() and not (out / "trials.csv").exists()
+    assert not [p for p in os.listdir(out) if p.endswith(".tmp")]
+    monkeypatch.undo()
+    rc, stdout, err = _run(capsys, "--perception", "matrix", "--trials", 40, "--out", out,
+                           "--resume", "--json")
+    assert rc == 0, err
+    assert len((out / "trials.csv").read_text().splitlines()) == 2 * 40 + 1
+
+
+def test_a_studys_results_without_their_store_are_not_replaced(tmp_path, capsys):
+    """The store deleted to save space (the largest file), a new study on the folder replaced
+    trials.csv, summary.json and the report in silence."""
+    out = tmp_path / "s"
+    rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 30, "--out", out)
+    assert rc == 0, err
+    before = (out / "trials.csv").read_bytes()
+    for p in out.glob("study.sqlite*"):
+        p.unlink()
+    rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 10, "--out", out)
+    assert rc == 2
+    assert f"{out} holds a study's results (summary.json, summary.csv, trials.csv" in err
+    assert "no study.sqlite" in err
+    assert (out / "trials.csv").read_bytes() == before

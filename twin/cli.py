@@ -6,6 +6,7 @@ inside `run`, so `ffc-twin --help` stays fast.
 """
 
 import argparse
+import errno
 import importlib
 import sys
 import warnings
@@ -71,6 +72,8 @@ def build_parser():
 
 
 _OWN_PACKAGES = ("perception", "reliability", "studies", "twin")
+# OSErrors of the storage itself (full disk or quota, read-only, I/O error, file too large).
+_STORAGE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EIO, errno.EFBIG})
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None):
@@ -242,6 +245,12 @@ def _run(args) -> int:
             # too many symlinks, ...): the path the user gave and what the system said of it.
             where = e.filename if e.filename2 is None else f"{e.filename} -> {e.filename2}"
             print(f"ffc-twin: error: {where}: {e.strerror or e}", file=sys.stderr)
+            return 2
+        if isinstance(e, OSError) and e.errno in _STORAGE_ERRNOS:
+            # A write's own error names no path (a full disk found by write/flush/close): what
+            # the system said, not a traceback; outputs written in one piece stay whole.
+            print(f"ffc-twin: error: cannot write an output: {e.strerror or e} (free the space "
+                  "or fix the folder, then rerun)", file=sys.stderr)
             return 2
         if isinstance(e, _user_errors()):
             print(f"ffc-twin: error: {e}", file=sys.stderr)

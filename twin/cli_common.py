@@ -37,6 +37,87 @@ def interrupts_held():
         signal.pthread_sigmask(signal.SIG_UNBLOCK, INTERRUPTS)
 
 
+def same_file(a, b) -> bool:
+    """`a` and `b` name one file: os.path.samefile where both exist (a link, `./`, a hard
+    link), else the same resolved path. For an output refused over its own input."""
+    import os
+    from pathlib import Path
+
+    try:
+        if os.path.exists(a) and os.path.exists(b):
+            return os.path.samefile(a, b)
+        return Path(a).resolve() == Path(b).resolve()
+    except (OSError, RuntimeError):  # (RuntimeError: a symlink loop on older Pythons)
+        return False
+
+
+def _umask() -> int:
+    """The process's umask, read without setting it (os.umask would, racing other threads)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    return 0o022
+
+
+@contextlib.contextmanager
+def atomic_output(path, mode: str = "w", **open_kwargs):
+    """A file object writing `path` in one piece: a temporary file beside it (same folder, so
+    the rename is atomic), flushed to disk, then moved over `path` with interrupts held. A full
+    disk, an interrupt or an error in the block leaves the old file (or none) as it was, never
+    a cut one; the temporary file is removed. An OSError carries `path` as its filename (a
+    write's ENOSPC names none)."""
+    import os
+    import stat
+    import tempfile
+    from pathlib import Path
+
+    path = Path(path)
+    if path.is_symlink():  # the file it names is replaced, the link stays a link
+        path = Path(os.path.realpath(path))
+    if path.exists() and not stat.S_ISREG(path.stat().st_mode):
+        # A device, FIFO or /dev/stdout the user named: written to as it is, never replaced
+        # by a regular file.
+        try:
+            with open(path, mode, **open_kwargs) as f:
+                yield f
+        except OSError as e:
+            if e.filename is None:
+                raise OSError(e.errno, e.strerror or str(e), str(path)) from e
+            raise
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        try:
+            with os.fdopen(fd, mode, **open_kwargs) as f:
+                yield f
+                f.flush()
+                os.fsync(f.fileno())
+            if path.exists():  # (keep the old file's permissions, not mkstemp's 0600)
+                os.chmod(tmp, path.stat().st_mode & 0o7777)
+            else:
+                os.chmod(tmp, 0o666 & ~_umask())
+            with interrupts_held():
+                os.replace(tmp, path)
+        except OSError as e:
+            if e.filename is None:
+                raise OSError(e.errno, e.strerror or str(e), str(path)) from e
+            raise
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def write_atomic(path, data) -> None:
+    """`path` holds `data` (str or bytes) whole, or is left as it was (see atomic_output)."""
+    with atomic_output(path, "wb" if isinstance(data, bytes) else "w") as f:
+        f.write(data)
+
+
 def _int_at_least(minimum: int, maximum: int | None = None, what: str = "an integer"):
     """argparse type of an integer in [minimum, maximum] (no upper bound when None)."""
     bounds = f">= {minimum}" if maximum is None else f"{minimum}..{maximum}"

@@ -220,8 +220,6 @@ def edges_target(path, scenario_name: str) -> tuple:
 def write_edges(path, scenario_name: str, edges_mm) -> str:
     """Set `regions.edges_mm` of one scenario in a YAML file, keeping everything else. Returns
     what was there before (see `edges_target`)."""
-    from pathlib import Path
-
     from pydrake.common.yaml import yaml_dump
 
     from twin.scenario import DEFAULT_SCENARIO_NAME
@@ -233,5 +231,9 @@ def write_edges(path, scenario_name: str, edges_mm) -> str:
     regions = node.get("regions") or {}
     node["regions"] = regions
     regions["edges_mm"] = [round(float(e), 4) for e in edges_mm]
-    Path(path).write_text(yaml_dump(tree))
+    # In one piece: the file is usually the user's only copy of their scenarios (a full disk
+    # once cut it mid-line, unloadable).
+    from twin.cli_common import write_atomic
+
+    write_atomic(path, yaml_dump(tree))
     return what

@@ -259,8 +259,8 @@ class _LogWriter:
 
     def close(self):
         if self._f is not None:
-            self._f.close()
-            self._f = None
+            f, self._f = self._f, None
+            f.close()
 
 
 def _json_default(v):
@@ -422,15 +422,22 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
         record = EpisodeRecord(variant=variant, initial_offset_mm=initial,
                                seed=scenario.random_seed, outcome=outcome,
                                insertions=len(rows), iterations=rows, fault=why)
+        said = False
         try:
             writer.write({"event": "end", "outcome": record.outcome,
                           "insertions": record.insertions, "fault": record.fault,
                           "wall": time.time()})
         except OSError as e:
+            said = True
             print(f"ffc-twin: error: hil log {h.log_file}: cannot write its end ({e}); the "
                   "episode's rows up to here are in it", file=sys.stderr)
         finally:
-            writer.close()
+            try:  # (a full disk fails the close's flush again: the record is still returned)
+                writer.close()
+            except OSError as e:
+                if not said:
+                    print(f"ffc-twin: error: hil log {h.log_file}: cannot close it ({e}); the "
+                          "episode's rows up to here are in it", file=sys.stderr)
     late = guard.late
     if interrupted is not None or late:
         raise EpisodeInterrupted(record, terminated=_is_termination(interrupted, late))

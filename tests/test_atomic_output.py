@@ -1,0 +1,99 @@
+"""Outputs replaced in one piece: a full disk or an error mid-write leaves the old file as it
+was (a user's scenario file, a p(z|s)), never a cut or empty one, and names the path."""
+
+import errno
+import os
+
+import pytest
+
+from twin.cli_common import atomic_output, write_atomic
+
+
+def _full_disk(monkeypatch):
+    def fsync(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")  # (no filename, as a write's)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+
+
+def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path, monkeypatch):
+    path = tmp_path / "out.txt"
+    path.write_text("old\n")
+    os.chmod(path, 0o640)
+    with pytest.raises(RuntimeError), atomic_output(path) as f:
+        f.write("half")
+        raise RuntimeError("the writer failed")
+    assert path.read_text() == "old\n" and os.listdir(tmp_path) == ["out.txt"]
+    _full_disk(monkeypatch)
+    with pytest.raises(OSError) as e:
+        write_atomic(path, "new\n")
+    assert e.value.filename == str(path) and e.value.errno == errno.ENOSPC
+    assert path.read_text() == "old\n" and os.listdir(tmp_path) == ["out.txt"]
+    monkeypatch.undo()
+    write_atomic(path, b"new\n")
+    assert path.read_bytes() == b"new\n" and os.stat(path).st_mode & 0o777 == 0o640
+
+
+def test_edges_write_and_the_matrix_export_keep_the_old_file_on_a_full_disk(tmp_path,
+                                                                           monkeypatch):
+    """`calibrate edges --write` rewrote the user's scenario file in place (a full disk cut it
+    mid-line, unloadable); `perception export` left a 0-byte p(z|s) that then blocked a
+    rerun."""
+    from perception.export import write_matrix
+    from twin.edges import write_edges
+
+    scenario = tmp_path / "s.yaml"
+    text = "Default: {}\nOther:\n  random_seed: 3\n"
+    scenario.write_text(text)
+    matrix = tmp_path / "pm.json"
+    matrix.write_text('{"old": true}\n')
+    _full_disk(monkeypatch)
+    with pytest.raises(OSError, match="No space left"):
+        write_edges(scenario, "Default", [-0.4, 0.4])
+    with pytest.raises(OSError, match="No space left"):
+        write_matrix({"new": True}, matrix)
+    assert scenario.read_text() == text and matrix.read_text() == '{"old": true}\n'
+    assert sorted(os.listdir(tmp_path)) == ["pm.json", "s.yaml"]
+    monkeypatch.undo()
+    write_edges(scenario, "Default", [-0.4, 0.4])
+    from twin.scenario import LoadScenario
+
+    assert LoadScenario(filename=scenario).regions.edges_mm == [-0.4, 0.4]
+    assert LoadScenario(filename=scenario, scenario_name="Other").random_seed == 3
+
+
+def test_a_device_is_written_to_not_replaced(tmp_path):
+    """An output named /dev/null (or a FIFO, /dev/stdout) is written as it is: a rename over it
+    would have replaced the device with a regular file (as root, /dev/full once)."""
+    import stat
+
+    write_atomic("/dev/null", "discarded\n")
+    assert stat.S_ISCHR(os.stat("/dev/null").st_mode)
+    with pytest.raises(OSError) as e:
+        write_atomic("/dev/full", "x" * 10000)
+    assert e.value.filename == "/dev/full" and e.value.errno == errno.ENOSPC
+    assert stat.S_ISCHR(os.stat("/dev/full").st_mode)
+
+
+def test_a_full_disk_is_one_line_naming_the_output(tmp_path, capsys):
+    """A write's ENOSPC carries no filename: the command tracebacked (`reliability replay --out
+    /dev/full`); now one line, exit 2."""
+    from twin.cli import main
+
+    log = tmp_path / "log.csv"
+    log.write_text("test,iteration,action,perception\n0,0,0,0\n")
+    assert main(["reliability", "replay", "--log", str(log), "--out", "/dev/full"]) == 2
+    err = capsys.readouterr().err
+    assert "ffc-twin: error:" in err and "No space left on device" in err, err
+    assert "Traceback" not in err
+
+
+def test_a_symlinked_output_replaces_the_file_it_names(tmp_path):
+    """Renamed over, the link itself became a regular file and the file it named kept the old
+    contents."""
+    target = tmp_path / "real.json"
+    target.write_text("old\n")
+    link = tmp_path / "link.json"
+    link.symlink_to(target)
+    write_atomic(link, "new\n")
+    assert link.is_symlink() and target.read_text() == "new\n"
