@@ -97,8 +97,11 @@ def save_replay(meshcat, out_html, stream=None) -> bool:
 
 def write_static_html(meshcat, out_html) -> Path:
     """Meshcat's current scene + published animation as one HTML file (no server needed)."""
+    from twin.cli_common import write_atomic
+
     out = check_html_path(out_html)
-    out.write_text(meshcat.StaticHtml(), encoding="utf-8")
+    # (in one piece: a full disk left a 1 MB cut page, the old replay destroyed)
+    write_atomic(out, meshcat.StaticHtml().encode("utf-8"))
     return out
 
 
