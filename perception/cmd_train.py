@@ -132,9 +132,8 @@ def run(args) -> int:
         TRAINING_OUTPUTS,
         TrainConfig,
         hand_written_card_lines,
-        remove_stale,
+        replace_model,
         save_training,
-        set_aside_unmarked_card,
     )
     from twin.cli_common import emit_json, load_scenario_from_args, progress
 
@@ -322,33 +321,46 @@ def run(args) -> int:
     except TrainingDiverged as e:
         raise CliError(str(e)) from None
     command = _command_line(args, seed)
-    # Only now that a model exists: what the folder held of the model trained before goes.
-    removed = remove_stale(out)
-    if removed:
-        print(f"removed from {out}, as they describe the model trained before: "
-              + ", ".join(removed) + " (export the new model's p(z|s) again)")
     kept = hand_written_card_lines(out / "MODEL_CARD.md")
-    aside = set_aside_unmarked_card(out / "MODEL_CARD.md")
-    if aside is not None:
-        print(f"note: {out / 'MODEL_CARD.md'} had no generated part to update (no `perception "
-              f"train` markers): kept as {aside}; the new card is written beside it")
-    summary = save_training(out, result, train_set=train_set, valid_set=valid_set,
-                            train_config=cfg, data=args.data, synthetic=args.synthetic,
-                            command=command, threads=args.threads,
-                            duplicates=len(real.duplicates) + synthetic_duplicates,
-                            synthetic_duplicates=synthetic_duplicates, cv_report=cv_report,
-                            pseudo=pseudo, session_report=session_report)
-    acc = summary["val_accuracy"]
-    what = f"ensemble of {args.ensemble}" if args.ensemble > 1 else \
-        f"epoch {result.best_epoch} of {len(result.history)}"
-    print(f"{what}: validation accuracy "
-          f"{100 * acc:.2f} % ({int(np.trace(result.val_confusion))}/{len(valid_set)}), "
-          f"macro-F1 {summary['val_macro_f1']:.4f}, {result.seconds:.1f} s; wrote {out}")
-    if kept:
-        print(f"note: {out / 'MODEL_CARD.md'} keeps its {kept} hand-written line(s) outside the "
-              "generated part; they were written about the model trained before: review them")
-    if args.json:
-        emit_json(summary)
+
+    def write(stage):
+        return save_training(stage, result, train_set=train_set, valid_set=valid_set,
+                             train_config=cfg, data=args.data, synthetic=args.synthetic,
+                             command=command, threads=args.threads,
+                             duplicates=len(real.duplicates) + synthetic_duplicates,
+                             synthetic_duplicates=synthetic_duplicates, cv_report=cv_report,
+                             pseudo=pseudo, session_report=session_report)
+
+    def report(summary, removed, aside):  # (as the new model moves in, interrupts held)
+        if removed:
+            print(f"removed from {out}, as they describe the model trained before: "
+                  + ", ".join(removed) + " (export the new model's p(z|s) again)")
+        if aside is not None:
+            print(f"note: {out / 'MODEL_CARD.md'} had no generated part to update (no "
+                  f"`perception train` markers): kept as {aside}; the new card is written "
+                  "beside it")
+        acc = summary["val_accuracy"]
+        what = f"ensemble of {args.ensemble}" if args.ensemble > 1 else \
+            f"epoch {result.best_epoch} of {len(result.history)}"
+        print(f"{what}: validation accuracy "
+              f"{100 * acc:.2f} % ({int(np.trace(result.val_confusion))}/{len(valid_set)}), "
+              f"macro-F1 {summary['val_macro_f1']:.4f}, {result.seconds:.1f} s; wrote {out}")
+        if kept:
+            print(f"note: {out / 'MODEL_CARD.md'} keeps its {kept} hand-written line(s) outside "
+                  "the generated part; they were written about the model trained before: "
+                  "review them")
+        if args.json:
+            emit_json(summary)
+
+    # The whole new model is written aside first; only then do the old model's files (its
+    # p(z|s) exports, CV predictions) go and the new ones move in, in one step.
+    try:
+        replace_model(out, write, report)
+    except OSError as e:
+        if e.filename is None:
+            raise
+        raise CliError(f"{e.filename}: {e.strerror or e}: the new model was not saved (the "
+                       "folder is left as it was)") from None
     return 0
 
 

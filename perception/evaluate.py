@@ -58,12 +58,11 @@ def evaluate(classifier, dataset) -> dict:
         raise ValueError(f"data labels are -{dataset.n}..{dataset.n} but the model has "
                          f"statuses -{n}..{n}")
     from perception.data import DataError, session_named_by
-    from perception.model import OutputNotFinite
+    from perception.model import OutputNotFinite, predict_loaded
 
     session_list = dataset.sessions()
     try:
-        # (the loader warned of repairs and ranges already, naming the files)
-        z, probs = classifier.predict(dataset.series, sessions=session_list, warn=False)
+        z, probs = predict_loaded(classifier, dataset.series, session_list)
     except OutputNotFinite as e:
         files = ", ".join(dataset.files[i] for i in e.indices[:5])
         more = f" and {len(e.indices) - 5} more" if len(e.indices) > 5 else ""

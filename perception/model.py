@@ -118,7 +118,7 @@ def _config_json(config: dict) -> dict:
 
 def save_tcn(model, model_dir) -> Path:
     """Write one Tcn, or a list of Tcns (an ensemble with one shared TcnConfig)."""
-    from safetensors.torch import save_file
+    from safetensors.torch import save
 
     models = list(model) if isinstance(model, (list, tuple)) else [model]
     if not models:
@@ -156,11 +156,19 @@ def save_tcn(model, model_dir) -> Path:
     else:
         metadata["session_transitions"] = NO_TRANSITIONS
     weights = model_dir / WEIGHTS_NAME
-    save_file(state, str(weights), metadata=metadata)
-    _canonical_header(weights)
+    # Serialised in memory, written by Python: a full disk is an OSError naming the file
+    # (safetensors' own writer raised a SafetensorError that named only its temporary file).
+    try:
+        weights.write_bytes(save(state, metadata=metadata))
+        _canonical_header(weights)
+    except OSError as e:
+        if e.filename is None:  # (a write's ENOSPC carries no path)
+            raise OSError(e.errno, e.strerror or str(e), str(weights)) from e
+        raise
     models[0].config.save(model_dir / CONFIG_NAME)
-    # safetensors writes its file private (0600); give it the mode the folder's other files get
-    # (config.json's, made under the umask: reading the umask would set it process-wide).
+    # A file written over keeps its mode (older saves made it private, 0600); give it the mode
+    # the folder's other files get (config.json's, made under the umask: reading the umask
+    # would set it process-wide).
     weights.chmod((model_dir / CONFIG_NAME).stat().st_mode & 0o777)
     maps = model_dir / TRANSITIONS_NAME
     if maps_text is not None:
@@ -353,6 +361,15 @@ def _attach_transitions(model_dir: Path, members, recorded: str | None) -> None:
                                                           f"member {j}")
     except (KeyError, TypeError, ValueError) as e:  # JSONDecodeError is a ValueError
         raise ModelError(f"{path}: {e}") from None
+
+
+def predict_loaded(classifier, series, sessions):
+    """`classifier.predict(series, sessions=...)` for series the loader read: it warned of
+    their repairs and ranges already, naming the files, so a Classifier's own warnings stay
+    off (they named batch indices a second time); a stand-in's predict is called as it is."""
+    if isinstance(classifier, Classifier):
+        return classifier.predict(series, sessions=sessions, warn=False)
+    return classifier.predict(series, sessions=sessions)
 
 
 def _warn_implausible(peak: float, what: str):

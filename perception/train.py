@@ -630,8 +630,8 @@ STALE_AFTER_RETRAINING = ("cv_predictions.csv", "cv_sessions_predictions.csv",
 
 
 def remove_stale(out) -> list[str]:
-    """Remove the files of `STALE_AFTER_RETRAINING` from model folder `out` (before a retrained
-    model is saved into it; training rewrites those it produces); their names."""
+    """Remove the files of `STALE_AFTER_RETRAINING` from model folder `out` (as a retrained
+    model moves in: `replace_model`; training rewrites those it produces); their names."""
     removed = []
     for name in STALE_AFTER_RETRAINING:
         path = Path(out) / name
@@ -639,6 +639,62 @@ def remove_stale(out) -> list[str]:
             path.unlink()
             removed.append(name)
     return removed
+
+
+def replace_model(out, write: Callable[[Path], dict],
+                  on_replaced: Callable[[dict, list[str], Path | None], None] | None = None) -> dict:
+    """Put a retrained model into folder `out` in place of the one there, in one step.
+
+    `write(stage)` writes the whole new model (`save_training`) into a hidden staging folder
+    inside `out` (same file system, so the moves are renames) and returns its summary. Only
+    then, with Ctrl-C and SIGTERM held, the old model's stale files go (`remove_stale`), an
+    unmarked MODEL_CARD.md is set aside (`set_aside_unmarked_card`), the `TRAINING_OUTPUTS`
+    the new model lacks go (an old model's session maps or CV predictions), the new files move
+    in and `on_replaced(summary, removed, aside)` reports it (so a Ctrl-C in the swap cannot
+    cut off the report of a model already in place). A failure or interrupt before the swap
+    leaves `out` as it was, byte for byte, and the staging folder removed; an OSError names
+    the file in `out` it was writing (or `out`, when the system named none)."""
+    import shutil
+    import tempfile
+
+    from twin.cli_common import interrupts_held
+
+    out = Path(out)
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=".training-", dir=out))
+    try:
+        card = out / "MODEL_CARD.md"
+        try:
+            if card.is_file() and _has_markers(card.read_text()):
+                # write_card merges the generated part into it, keeping what a person wrote
+                shutil.copy2(card, stage / card.name)
+            summary = write(stage)
+        except OSError as e:
+            if e.filename is None:
+                where = out
+            else:
+                inside = Path(e.filename).resolve()
+                if not inside.is_relative_to(stage.resolve()):
+                    raise  # about another path than the new model's files
+                where = out / inside.relative_to(stage.resolve())
+            raise OSError(e.errno, e.strerror or str(e), str(where)) from e
+        new = sorted(p.name for p in stage.iterdir())
+        with interrupts_held():
+            removed = remove_stale(out)
+            aside = set_aside_unmarked_card(card)
+            for name in TRAINING_OUTPUTS:
+                if name not in new:
+                    (out / name).unlink(missing_ok=True)
+            for name in new:
+                os.replace(stage / name, out / name)
+            if on_replaced is not None:
+                on_replaced(summary, removed, aside)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+        if created and not any(out.iterdir()):  # failed before anything moved in
+            out.rmdir()
+    return summary
 
 
 def hand_written_card_lines(path) -> int:

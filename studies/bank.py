@@ -218,11 +218,6 @@ class BankPerceiver:
     def __init__(self, bank: Bank, classifier, *, cache: bool = True, batch: int = 4096):
         self.bank = bank
         self.classifier = classifier
-        from perception.model import Classifier
-
-        # The bank's series came through the loader, which warned of their repairs and ranges
-        # (naming the files); a stand-in classifier takes no such option.
-        self._loaded = {"warn": False} if isinstance(classifier, Classifier) else {}
         self.cache = cache
         self.batch = batch
         self.series_classified = 0  # series the TCN actually ran on (for the benchmark)
@@ -232,9 +227,11 @@ class BankPerceiver:
         zs = []
         for a in range(0, len(idx), self.batch):
             sel = idx[a:a + self.batch]
-            z, _ = self.classifier.predict(self.bank.series[sel],
-                                           sessions=[self.bank.sessions[i] for i in sel],
-                                           **self._loaded)
+            from perception.model import predict_loaded
+
+            # (the loader read the bank: its warnings named the files already)
+            z, _ = predict_loaded(self.classifier, self.bank.series[sel],
+                                  [self.bank.sessions[i] for i in sel])
             zs.append(np.asarray(z, dtype=np.int64))
         self.series_classified += len(idx)
         return np.concatenate(zs) if zs else np.zeros(0, np.int64)

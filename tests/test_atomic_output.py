@@ -97,3 +97,31 @@ def test_a_symlinked_output_replaces_the_file_it_names(tmp_path):
     link.symlink_to(target)
     write_atomic(link, "new\n")
     assert link.is_symlink() and target.read_text() == "new\n"
+
+
+def test_interrupts_held_defers_ctrl_c_while_other_threads_run():
+    """Blocking the signal in the main thread alone did not hold it once another thread ran
+    (torch's pool): the kernel handed it to that thread and Python raised KeyboardInterrupt
+    inside the held block."""
+    import signal
+    import threading
+    import time
+
+    from twin.cli_common import interrupts_held
+
+    stop = threading.Event()
+    others = [threading.Thread(target=stop.wait) for _ in range(4)]
+    for t in others:
+        t.start()
+    done = []
+    try:
+        with pytest.raises(KeyboardInterrupt), interrupts_held():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.1)  # (time for a handler to run, were it to)
+            done.append("the block ran to its end")
+    finally:
+        stop.set()
+        for t in others:
+            t.join()
+    assert done == ["the block ran to its end"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
