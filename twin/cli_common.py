@@ -23,28 +23,50 @@ INTERRUPTS = frozenset({signal.SIGINT, signal.SIGTERM})  # how a command is stop
 
 
 @contextlib.contextmanager
+def signals_blocked():
+    """SIGINT and SIGTERM blocked in the main thread for the block (a no-op elsewhere), for a
+    block that swaps the signal handlers themselves (`twin.episode._episode_signals`): none
+    lands between two swaps of the main thread's; pending ones are delivered after it (or
+    consumed with sigtimedwait). It does not hold a signal the kernel hands to another thread
+    (`interrupts_held` does)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    signal.pthread_sigmask(signal.SIG_BLOCK, INTERRUPTS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, INTERRUPTS)
+
+
+@contextlib.contextmanager
 def interrupts_held():
     """SIGINT and SIGTERM held for the block and delivered after it, in the main thread (a
     no-op elsewhere: Python runs handlers in the main thread alone). For steps that must not be
-    cut in two: files moved into place, signal handlers swapped. Blocking them in the main
-    thread is not enough once other threads run (torch's pool): the kernel hands the signal to
-    one of those and Python still ran the handler inside the block. So the Python handlers are
-    also swapped, for the block, for one that notes the signal, raised again after it."""
+    cut in two: files moved into place (a block that swaps handlers uses `signals_blocked`).
+    Blocking them in the main thread is not enough once other threads run (torch's pool): the
+    kernel hands the signal to one of those and Python still ran the handler inside the block.
+    So the Python handlers are also swapped, for the block, for one that notes the signal,
+    raised again after it."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     noted = []
+
+    def note(signum, frame):
+        noted.append(signum)
+
     saved = {s: signal.getsignal(s) for s in INTERRUPTS}
     for s, handler in saved.items():
         if handler not in (signal.SIG_IGN, None):  # (an ignored one stays ignored)
-            signal.signal(s, lambda signum, frame: noted.append(signum))
+            signal.signal(s, note)
     signal.pthread_sigmask(signal.SIG_BLOCK, INTERRUPTS)
     try:
         yield
     finally:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, INTERRUPTS)
         for s, handler in saved.items():
-            if handler is not None:
+            if signal.getsignal(s) is note:
                 signal.signal(s, handler)
         for s in dict.fromkeys(noted):  # (a held one: delivered now, to its own handler)
             signal.raise_signal(s)

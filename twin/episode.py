@@ -484,21 +484,21 @@ def _episode_signals():
     signals blocked, so none lands between two swaps; one arriving then is delivered after
     (during the block) or consumed into `late` (at its end). A signal the process inherited
     as ignored (`nohup`, `cmd &` for SIGINT) stays ignored."""
-    from twin.cli_common import INTERRUPTS, interrupts_held
+    from twin.cli_common import INTERRUPTS, signals_blocked
 
     guard = _EpisodeSignals()
     if threading.current_thread() is not threading.main_thread():
         yield guard
         return
     previous = {}
-    with interrupts_held():
+    with signals_blocked():
         for signum in sorted(INTERRUPTS):
             if signal.getsignal(signum) is not signal.SIG_IGN:
                 previous[signum] = signal.signal(signum, guard)
     try:
         yield guard
     finally:
-        with interrupts_held():
+        with signals_blocked():
             while (info := signal.sigtimedwait(INTERRUPTS, 0)) is not None:
                 if info.si_signo in previous:
                     guard.late.append(info.si_signo)
