@@ -654,46 +654,52 @@ def replace_model(out, write: Callable[[Path], dict],
     cut off the report of a model already in place). A failure or interrupt before the swap
     leaves `out` as it was, byte for byte, and the staging folder removed; an OSError names
     the file in `out` it was writing (or `out`, when the system named none)."""
-    import shutil
-    import tempfile
-
-    from twin.cli_common import interrupts_held
+    from twin.cli_common import staging_folder
 
     out = Path(out)
     created = not out.exists()
-    out.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=".training-", dir=out))
     try:
-        card = out / "MODEL_CARD.md"
-        try:
-            if card.is_file() and _has_markers(card.read_text()):
-                # write_card merges the generated part into it, keeping what a person wrote
-                shutil.copy2(card, stage / card.name)
-            summary = write(stage)
-        except OSError as e:
-            if e.filename is None:
-                where = out
-            else:
-                inside = Path(e.filename).resolve()
-                if not inside.is_relative_to(stage.resolve()):
-                    raise  # about another path than the new model's files
-                where = out / inside.relative_to(stage.resolve())
-            raise OSError(e.errno, e.strerror or str(e), str(where)) from e
-        new = sorted(p.name for p in stage.iterdir())
-        with interrupts_held():
-            removed = remove_stale(out)
-            aside = set_aside_unmarked_card(card)
-            for name in TRAINING_OUTPUTS:
-                if name not in new:
-                    (out / name).unlink(missing_ok=True)
-            for name in new:
-                os.replace(stage / name, out / name)
-            if on_replaced is not None:
-                on_replaced(summary, removed, aside)
+        with staging_folder(out, ".training-") as stage:
+            summary = _stage_and_swap(out, stage, write, on_replaced)
     finally:
-        shutil.rmtree(stage, ignore_errors=True)
-        if created and not any(out.iterdir()):  # failed before anything moved in
+        if created and out.is_dir() and not any(out.iterdir()):  # nothing moved in
             out.rmdir()
+    return summary
+
+
+def _stage_and_swap(out: Path, stage: Path, write, on_replaced) -> dict:
+    """replace_model's work inside its staging folder: the new model written there, then the
+    swap with interrupts held."""
+    import shutil
+
+    from twin.cli_common import interrupts_held
+
+    card = out / "MODEL_CARD.md"
+    try:
+        if card.is_file() and _has_markers(card.read_text()):
+            # write_card merges the generated part into it, keeping what a person wrote
+            shutil.copy2(card, stage / card.name)
+        summary = write(stage)
+    except OSError as e:
+        if e.filename is None:
+            where = out
+        else:
+            inside = Path(e.filename).resolve()
+            if not inside.is_relative_to(stage.resolve()):
+                raise  # about another path than the new model's files
+            where = out / inside.relative_to(stage.resolve())
+        raise OSError(e.errno, e.strerror or str(e), str(where)) from e
+    new = sorted(p.name for p in stage.iterdir())
+    with interrupts_held():
+        removed = remove_stale(out)
+        aside = set_aside_unmarked_card(card)
+        for name in TRAINING_OUTPUTS:
+            if name not in new:
+                (out / name).unlink(missing_ok=True)
+        for name in new:
+            os.replace(stage / name, out / name)
+        if on_replaced is not None:
+            on_replaced(summary, removed, aside)
     return summary
 
 

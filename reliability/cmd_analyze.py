@@ -299,13 +299,9 @@ def _frontier_sweep(args, st):
 def _frontier(args, st, truth, initial, gammas, alphas) -> dict:
     """The γ × α sweep against the same truth (--truth-counts / --truth-alpha), initial
     distribution and pruning as the table above it."""
-    import csv
-
-    import matplotlib
-
     from reliability import analysis
     from reliability import filter as bf
-    from twin.cli_common import atomic_output
+    from twin.cli_common import interrupts_held
 
     boundaries = tuple(args.frontier_boundaries or (st.boundary,))
     kernel = None
@@ -319,7 +315,27 @@ def _frontier(args, st, truth, initial, gammas, alphas) -> dict:
         progress=lambda it: progress(it, total=len(it), desc="frontier", quiet=args.quiet),
         truth_matrix=truth, initial=initial, prune=args.prune)
     csv_path, png_path = frontier_files(args.frontier)
-    # Each file whole or as it was (an interrupt or a full disk once left a cut table).
+    # The pair whole or as it was: each file in one piece (an interrupt or a full disk once
+    # left a cut table), and both with interrupts held (a Ctrl-C between the two left the new
+    # table beside the old figure); the figure takes about a second.
+    with interrupts_held():
+        _write_frontier(rows, csv_path, png_path, args, st)
+    print(f"frontier: {len(rows)} points -> {csv_path}, {png_path}")
+    for r in rows:
+        print(f"  {r['policy']:<14} {r['boundary']:<4} α={r['alpha']:<4g} γ={r['gamma']:<12.10g} "
+              f"P(false)={r['p_false_stop']:.3e} P(no stop)={r['p_no_stop']:.3e} "
+              f"E[ins]={r['e_insertions']:.4f}")
+    return {"csv": str(csv_path), "png": str(png_path), "rows": rows}
+
+
+def _write_frontier(rows, csv_path, png_path, args, st):
+    import csv
+
+    import matplotlib
+
+    from reliability import analysis
+    from twin.cli_common import atomic_output
+
     with atomic_output(csv_path, newline="") as f:
         w = csv.DictWriter(f, fieldnames=analysis.FRONTIER_COLUMNS)  # as write_frontier_csv
         w.writeheader()
@@ -335,9 +351,3 @@ def _frontier(args, st, truth, initial, gammas, alphas) -> dict:
     with atomic_output(png_path, "wb") as f, matplotlib.rc_context({"savefig.format": "png"}):
         analysis.plot_frontier(rows, f, title=(
             f"Algorithm 1, exact (K = {st.max_iter}, {truth_name})"))
-    print(f"frontier: {len(rows)} points -> {csv_path}, {png_path}")
-    for r in rows:
-        print(f"  {r['policy']:<14} {r['boundary']:<4} α={r['alpha']:<4g} γ={r['gamma']:<12.10g} "
-              f"P(false)={r['p_false_stop']:.3e} P(no stop)={r['p_no_stop']:.3e} "
-              f"E[ins]={r['e_insertions']:.4f}")
-    return {"csv": str(csv_path), "png": str(png_path), "rows": rows}

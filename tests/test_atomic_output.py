@@ -125,3 +125,72 @@ def test_interrupts_held_defers_ctrl_c_while_other_threads_run():
             t.join()
     assert done == ["the block ran to its end"]
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_a_staging_folder_is_removed_after_and_a_killed_runs_before(tmp_path):
+    """Staging folders of killed runs (SIGKILL, or a second Ctrl-C during the clean-up) were
+    never removed and piled up; one of a live run is left alone."""
+    import subprocess
+    import sys
+
+    from twin.cli_common import staging_folder
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f".writing-{dead.pid}-abcd"
+    stale.mkdir()
+    (stale / "twin-00001.txt").write_text("1 2 3\n")
+    live = tmp_path / f".writing-{os.getpid()}-efgh"  # (this process: alive)
+    live.mkdir()
+    with staging_folder(tmp_path, ".writing-") as stage:
+        assert stage.parent == tmp_path and stage.name.startswith(f".writing-{os.getpid()}-")
+        (stage / "x").write_text("y")
+        assert not stale.exists() and live.exists()
+    assert not stage.exists() and live.exists()
+
+
+def test_the_frontiers_table_and_figure_change_together(tmp_path, monkeypatch, capsys):
+    """A Ctrl-C after PREFIX.csv was in place and before PREFIX.png left the new table beside
+    the old figure: both are written with interrupts held, the Ctrl-C comes after."""
+    import signal
+
+    from reliability import analysis
+    from twin.cli import main
+
+    prefix = tmp_path / "fr"
+    sweep = ["reliability", "analyze", "--quiet", "--frontier", str(prefix),
+             "--frontier-gammas", "0.9", "0.99", "--max-iter", "4"]
+    assert main([*sweep, "--frontier-alphas", "0"]) == 0
+    old = {p: (tmp_path / p).read_bytes() for p in ("fr.csv", "fr.png")}
+    real_plot = analysis.plot_frontier
+
+    def plot(rows, path, **kw):
+        os.kill(os.getpid(), signal.SIGINT)  # while the figure is drawn, the table written
+        real_plot(rows, path, **kw)
+
+    monkeypatch.setattr(analysis, "plot_frontier", plot)
+    assert main([*sweep, "--frontier-alphas", "1"]) == 130
+    new = {p: (tmp_path / p).read_bytes() for p in ("fr.csv", "fr.png")}
+    assert new["fr.csv"] != old["fr.csv"] and new["fr.png"] != old["fr.png"]
+    assert sorted(os.listdir(tmp_path)) == ["fr.csv", "fr.png"]
+
+
+def test_a_ctrl_c_while_meshcat_starts_is_not_swallowed(monkeypatch):
+    """Drake logs from C++ while it starts Meshcat, and spdlog swallowed the KeyboardInterrupt
+    raised in that logging callback: the command ran on to exit 0."""
+    import signal
+
+    from twin import meshcat_viz
+
+    def swallowing_start(params):
+        try:  # as spdlog around a Python logging call
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(10000):  # (the handler runs between bytecodes)
+                pass
+        except BaseException:  # noqa: BLE001
+            pass
+        return object()
+
+    monkeypatch.setattr(meshcat_viz, "Meshcat", swallowing_start)
+    with pytest.raises(KeyboardInterrupt):
+        meshcat_viz.StartMeshcat()

@@ -872,14 +872,10 @@ def _replace_outputs(out: Path, files: dict) -> None:
     scenario last). An interrupt while writing or drawing leaves the previous fit whole (it
     deleted it first and could leave a scenario.yaml with no report)."""
     import os
-    import shutil
-    import tempfile
 
-    from twin.cli_common import interrupts_held
+    from twin.cli_common import interrupts_held, staging_folder
 
-    out.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=".calibrate-", dir=out))
-    try:
+    with staging_folder(out, ".calibrate-") as stage:
         for name, content in files.items():
             if callable(content):
                 content(stage / name)
@@ -891,8 +887,6 @@ def _replace_outputs(out: Path, files: dict) -> None:
                     (out / name).unlink(missing_ok=True)
             for name in files:
                 os.replace(stage / name, out / name)
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
 
 
 def run(args) -> int:

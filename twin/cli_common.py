@@ -125,8 +125,10 @@ def atomic_output(path, mode: str = "w", **open_kwargs):
             raise
         return
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    tmp = None
     try:
+        with interrupts_held():  # (a signal as mkstemp returned left the file behind)
+            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
         try:
             with os.fdopen(fd, mode, **open_kwargs) as f:
                 yield f
@@ -143,8 +145,49 @@ def atomic_output(path, mode: str = "w", **open_kwargs):
                 raise OSError(e.errno, e.strerror or str(e), str(path)) from e
             raise
     finally:
-        if os.path.exists(tmp):
+        if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def _pid_alive(pid: int) -> bool:
+    import os
+
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
+@contextlib.contextmanager
+def staging_folder(out, prefix: str):
+    """A hidden folder `{prefix}{pid}-XXXX` inside folder `out` (the same file system, so its
+    files move into `out` by rename) for the block, removed after it with interrupts held (a
+    second Ctrl-C cut the removal short and left it). Those of `prefix` that killed runs left
+    (their process is gone) are removed first: hidden, they never read as results, but piled
+    up."""
+    import os
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    for old in out.glob(f"{prefix}*"):
+        pid = old.name[len(prefix):].split("-", 1)[0]
+        if old.is_dir() and pid.isdigit() and not _pid_alive(int(pid)):
+            shutil.rmtree(old, ignore_errors=True)
+    stage = None
+    try:
+        with interrupts_held():  # (a signal as mkdtemp returned left the folder behind)
+            stage = Path(tempfile.mkdtemp(prefix=f"{prefix}{os.getpid()}-", dir=out))
+        yield stage
+    finally:
+        if stage is not None:
+            with interrupts_held():
+                shutil.rmtree(stage, ignore_errors=True)
 
 
 def write_atomic(path, data) -> None:

@@ -353,37 +353,41 @@ def write_dataset(folder, results, scenario, seed: int, engine: str, overwrite=F
     the previous dataset (or nothing), never new series under the old index.txt and
     offsets.csv (a kill -9 mid-move still can). A loader reads only the folder's own files,
     never the hidden one's."""
+    from twin.cli_common import staging_folder
+
+    folder = Path(folder)
+    created = not folder.exists()
+    try:
+        with staging_folder(folder, ".writing-") as tmp:
+            _stage_and_swap(folder, tmp, results, seed, engine, overwrite, scenario)
+    finally:
+        if created and folder.is_dir() and not any(folder.iterdir()):  # nothing moved in
+            folder.rmdir()
+    return folder
+
+
+def _stage_and_swap(folder: Path, tmp: Path, results, seed, engine, overwrite, scenario):
+    """write_dataset's files written into the staging folder `tmp`, then moved into `folder`
+    with interrupts held (index.txt last)."""
     import os
-    import shutil
 
     from perception.data import TWIN_DATASET_STAMP, write_folder
     from twin.cli_common import interrupts_held
 
-    folder = Path(folder)
-    created = not folder.exists()
-    folder.mkdir(parents=True, exist_ok=True)
-    tmp = folder / f".writing-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
-        names = [f"twin-{i:05d}.txt" for i, *_ in results]
-        write_folder(tmp, [r[3] for r in results], [r[1] for r in results], names,
-                     n=scenario.regions.n)
-        # Not part of the published format (whose loaders read only index.txt and the
-        # series): the continuous offset behind each series, for analysis.
-        with open(tmp / "offsets.csv", "w") as f:
-            f.write(f"{TWIN_DATASET_STAMP}: seed {seed}, engine {engine}\n"
-                    "file,label,offset_mm\n")
-            for name, (_, label, offset, _) in zip(names, results, strict=True):
-                f.write(f"{name},{label},{offset:.6f}\n")
-        with interrupts_held():
-            if overwrite:
-                _remove_previous_series(folder)
-                (folder / "offsets.csv").unlink(missing_ok=True)
-            # index.txt last: until it is in, the folder is no dataset at all.
-            for name in [*names, "offsets.csv", "index.txt"]:
-                os.replace(tmp / name, folder / name)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if created and not any(folder.iterdir()):  # interrupted before anything moved in
-            folder.rmdir()
-    return folder
+    names = [f"twin-{i:05d}.txt" for i, *_ in results]
+    write_folder(tmp, [r[3] for r in results], [r[1] for r in results], names,
+                 n=scenario.regions.n)
+    # Not part of the published format (whose loaders read only index.txt and the
+    # series): the continuous offset behind each series, for analysis.
+    with open(tmp / "offsets.csv", "w") as f:
+        f.write(f"{TWIN_DATASET_STAMP}: seed {seed}, engine {engine}\n"
+                "file,label,offset_mm\n")
+        for name, (_, label, offset, _) in zip(names, results, strict=True):
+            f.write(f"{name},{label},{offset:.6f}\n")
+    with interrupts_held():
+        if overwrite:
+            _remove_previous_series(folder)
+            (folder / "offsets.csv").unlink(missing_ok=True)
+        # index.txt last: until it is in, the folder is no dataset at all.
+        for name in [*names, "offsets.csv", "index.txt"]:
+            os.replace(tmp / name, folder / name)

@@ -70,6 +70,16 @@ TRACE_COLOURS = (Rgba(0.85, 0.1, 0.1, 1.0), Rgba(0.1, 0.6, 0.1, 1.0), Rgba(0.1, 
 # --------------------------------------------------------------------------------------------
 # Meshcat on loopback, busy port -> next free one
 # --------------------------------------------------------------------------------------------
+def _new_meshcat(params) -> Meshcat:
+    """Drake logs from C++ while it starts the server: a Ctrl-C or SIGTERM raised inside that
+    logging callback was swallowed by spdlog, and the command ran on to exit 0 (replacing its
+    --record). Held for the start, raised after it."""
+    from twin.cli_common import interrupts_held
+
+    with interrupts_held():
+        return Meshcat(params)
+
+
 def StartMeshcat(host: str = "127.0.0.1", port=None, tries: int = 50, stream=None) -> Meshcat:
     """A Meshcat server on `host`; with `port` busy, the next free one, saying so on `stream`.
 
@@ -79,7 +89,7 @@ def StartMeshcat(host: str = "127.0.0.1", port=None, tries: int = 50, stream=Non
     stream = stream or sys.stderr
     pattern = web_url_pattern(host)
     if port is None:
-        return Meshcat(MeshcatParams(host=host, web_url_pattern=pattern))
+        return _new_meshcat(MeshcatParams(host=host, web_url_pattern=pattern))
     port = int(port)
     if not (port == 0 or 1024 <= port <= 65535):
         raise ValueError(f"meshcat port must be 0 or 1024..65535, got {port}")
@@ -87,7 +97,8 @@ def StartMeshcat(host: str = "127.0.0.1", port=None, tries: int = 50, stream=Non
     last = None
     for candidate in ([0] if port == 0 else range(port, last_port + 1)):
         try:
-            meshcat = Meshcat(MeshcatParams(host=host, port=candidate, web_url_pattern=pattern))
+            meshcat = _new_meshcat(MeshcatParams(host=host, port=candidate,
+                                                 web_url_pattern=pattern))
         except RuntimeError as e:
             last = e
             continue
