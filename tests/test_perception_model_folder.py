@@ -148,13 +148,18 @@ def test_a_time_shift_must_leave_part_of_the_series():
         TrainConfig(max_shift=66).validate(length=66)
 
 
-def test_retraining_over_a_model_folder(tmp_path, capsys):
+def write_toy_ramps(folder):
+    """A published-format folder of 42 separable 70-sample ramps, 6 per status -3..3."""
     rng = np.random.default_rng(2)
     t = np.arange(70)
     series = [np.stack([k * t + rng.normal(0, 1, 70), -k * t * 0.5, np.full(70, k)], 1)
               for k in range(-3, 4) for _ in range(6)]
     labels = [k for k in range(-3, 4) for _ in range(6)]
-    data = D.write_folder(tmp_path / "toy", series, labels)
+    return D.write_folder(folder, series, labels)
+
+
+def test_retraining_over_a_model_folder(tmp_path, capsys):
+    data = write_toy_ramps(tmp_path / "toy")
     out = tmp_path / "model"
     train = ["perception", "train", "--data", str(data), "--out", str(out), "--seed", "3",
              "--epochs", "2", "--threads", "1", "--quiet", "--select", "last"]

@@ -9,11 +9,9 @@ import signal
 import stat
 from pathlib import Path
 
-import numpy as np
 import pytest
 from cli_run import run_cli as _run_cli
-
-from perception import data as D
+from test_perception_model_folder import write_toy_ramps
 
 
 def _snapshot(folder: Path) -> dict:
@@ -31,12 +29,7 @@ def _train_args(data, out, *extra):
 def old_model(tmp_path_factory):
     """(data folder, a trained model folder with its CV predictions and p(z|s) export)."""
     tmp = tmp_path_factory.mktemp("staging")
-    rng = np.random.default_rng(2)
-    t = np.arange(70)
-    series = [np.stack([k * t + rng.normal(0, 1, 70), -k * t * 0.5, np.full(70, k)], 1)
-              for k in range(-3, 4) for _ in range(6)]
-    labels = [k for k in range(-3, 4) for _ in range(6)]
-    data = D.write_folder(tmp / "toy", series, labels)
+    data = write_toy_ramps(tmp / "toy")
     out = tmp / "model"
     capsys = _NoCapture()
     rc, _, err = _run_cli(_train_args(data, out, "--cv", "2"), capsys)

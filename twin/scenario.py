@@ -137,6 +137,22 @@ def _fields_of(schema):
     return None
 
 
+def _scalar_fits(value, schema):
+    """Whether `value` is of scalar field type `schema` (bool, int, float, str; a bool is no
+    number here); None for any other type."""
+    import numbers
+
+    if schema is bool:
+        return isinstance(value, bool)
+    if schema is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if schema is float:
+        return isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if schema is str:
+        return isinstance(value, str)
+    return None
+
+
 def _check_node(node, schema, path: str, where: str, lines=None):
     """Name the dotted field path of an unknown key or a wrong type before Drake parses it.
 
@@ -184,24 +200,17 @@ def _check_node(node, schema, path: str, where: str, lines=None):
             if item is not None:
                 _check_node(value, item, f"{path}[{i}]", where, lines)
         return
-    if schema is bool:
-        ok = isinstance(node, bool)
-    elif schema is int:
-        ok = isinstance(node, int) and not isinstance(node, bool)
-    elif schema is float:
+    ok = _scalar_fits(node, schema)
+    if ok is None:
+        return
+    if schema is float and isinstance(node, str):
         # YAML 1.1 reads `1.0e9` (no exponent sign) as a string; Drake's typed loader still
         # parses it as a float, so accept any string that is a finite-or-not float literal.
-        ok = isinstance(node, (int, float)) and not isinstance(node, bool)
-        if isinstance(node, str):
-            try:
-                float(node)
-                ok = True
-            except ValueError:
-                ok = False
-    elif schema is str:
-        ok = isinstance(node, str)
-    else:
-        return
+        try:
+            float(node)
+            ok = True
+        except ValueError:
+            ok = False
     if not ok:
         raise ScenarioError(
             f"{at(path)}: scenario field `{path}` must be {schema.__name__}, got {node!r}")
@@ -492,7 +501,6 @@ def _check_types(value, schema, path: str):
     """Each field of a Scenario edited in Python holds its declared type (the YAML loader's
     values always do): `study.trials = 1.5`, `memory.gamma_target = "0.9"` or `memory = None`
     failed later as a TypeError or ran with the wrong number."""
-    import numbers
 
     fields = _fields_of(schema)
     if fields is not None:
@@ -508,17 +516,9 @@ def _check_types(value, schema, path: str):
         for i, v in enumerate(value):
             _check_types(v, item, f"{path}[{i}]")
         return
-    if schema is bool:
-        ok = isinstance(value, bool)
-    elif schema is int:
-        ok = isinstance(value, int) and not isinstance(value, bool)
-    elif schema is float:
-        ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
-    elif schema is str:
-        ok = isinstance(value, str)
-    else:
-        return
-    _check(ok, path, value, f"must be {schema.__name__}, got {type(value).__name__}")
+    ok = _scalar_fits(value, schema)
+    if ok is not None:
+        _check(ok, path, value, f"must be {schema.__name__}, got {type(value).__name__}")
 
 
 def ValidateScenario(s: Scenario) -> None:
