@@ -474,3 +474,16 @@ def test_a_closed_stdout_pipe_ends_quietly_with_128_plus_sigpipe(tmp_path):
     err = proc.stderr.read()
     assert proc.wait(timeout=60) == 141, err
     assert "Traceback" not in err and "BrokenPipeError" not in err, err
+
+
+def test_a_ctrl_c_while_the_commands_load_is_the_usual_line(monkeypatch, capsys):
+    """Before the handlers exist, building the parser imports every subcommand (~0.5 s): a
+    Ctrl-C there printed a traceback instead of `ffc-twin: interrupted`, exit 130."""
+    from twin import cli
+
+    def interrupted():
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "build_parser", interrupted)
+    assert cli.main(["study", "--help"]) == 130
+    assert capsys.readouterr().err == "ffc-twin: interrupted\n"

@@ -174,8 +174,13 @@ def main(argv=None) -> int:
     import signal
     import threading
 
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        # (imports every subcommand's module, scipy's among them: ~0.5 s before the handlers
+        # below exist, where a Ctrl-C printed a traceback)
+        parser = build_parser()
+        args = parser.parse_args(argv)
+    except KeyboardInterrupt:
+        return _interrupted(False)
     global _ACTIVE
     previous, warnings.showwarning = warnings.showwarning, _show_warning
     saved, interrupts = {}, None
