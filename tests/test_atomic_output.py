@@ -194,3 +194,21 @@ def test_a_ctrl_c_while_meshcat_starts_is_not_swallowed(monkeypatch):
     monkeypatch.setattr(meshcat_viz, "Meshcat", swallowing_start)
     with pytest.raises(KeyboardInterrupt):
         meshcat_viz.StartMeshcat()
+
+
+def test_progress_bars_start_no_monitor_thread():
+    """tqdm's monitor thread (started even for a disabled bar) ran the garbage collector off
+    the main thread, where collecting a Meshcat aborted the test process once. In a fresh
+    interpreter: the monitor is process-wide."""
+    import subprocess
+    import sys
+
+    code = ("import threading\n"
+            "from twin.cli_common import progress\n"
+            "for _ in progress(range(3), quiet=True):\n"
+            "    pass\n"
+            "print(sorted(type(t).__name__ for t in threading.enumerate()))\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert "TMonitor" not in res.stdout, res.stdout

@@ -400,6 +400,10 @@ def progress(iterable=None, *, total=None, desc=None, quiet=False):
     """A tqdm bar on stderr when it is a terminal and not quiet; otherwise a plain iterator."""
     from tqdm import tqdm
 
+    # No monitor thread (tqdm starts one per process, even for a disabled bar, to retune
+    # miniters): its wake-ups ran Python's garbage collector off the main thread, where
+    # collecting a Drake object (Meshcat) aborts the whole process (seen once in the suite).
+    tqdm.monitor_interval = 0
     disable = quiet or not sys.stderr.isatty()
     return tqdm(iterable, total=total, desc=desc, disable=disable, file=sys.stderr,
                 dynamic_ncols=True, leave=False)
