@@ -225,13 +225,22 @@ def beyond_float32_as_inf(values: np.ndarray) -> np.ndarray:
 
 def repaired_in_memory(values: np.ndarray, where: str,
                        max_bad_fraction: float = MAX_BAD_FRACTION,
-                       detail: str = "", warn: bool = False) -> np.ndarray:
+                       detail: str = "", warn: bool = False,
+                       window: int | None = None) -> np.ndarray:
     """An (L, C) series with the module's NaN policy applied: isolated NaN/inf samples
     repaired (counted in a `RepairWarning` naming `where` when `warn`), more than
     `max_bad_fraction` of them (or an unrepairable channel) a DataError (a ValueError) naming
-    `where` (a series index, a stroke, file:line) plus `detail`."""
+    `where` (a series index, a stroke, file:line) plus `detail`. With `window` (the model's
+    T), the limit also holds for the first `window` samples of a longer series, the ones the
+    model reads (as the file loader's)."""
     values = beyond_float32_as_inf(values)
-    bad = int((~np.isfinite(values).all(axis=1)).sum())
+    finite = np.isfinite(values).all(axis=1)
+    if window is not None and len(values) > window:
+        in_window = int((~finite[:window]).sum())
+        if in_window > max_bad_fraction * window:
+            raise DataError(f"{where}: {in_window} of the first {window} samples (the ones the "
+                            f"model reads) are NaN/inf (more than {max_bad_fraction:.0%})")
+    bad = int((~finite).sum())
     if not bad:
         return values
     if bad > max_bad_fraction * values.shape[0]:

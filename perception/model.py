@@ -17,10 +17,8 @@ import torch
 
 from perception.data import (
     FLOAT32_MAX,
-    MAX_BAD_FRACTION,
     PLAUSIBLE_COUNTS,
     RangeWarning,
-    beyond_float32_as_inf,
     fix_length,
     repaired_in_memory,
 )
@@ -442,10 +440,12 @@ class Classifier:
         if arr is not None and arr.shape[2] == c and arr.shape[1] >= length:
             # Over the whole series (a NaN anywhere propagates: the slow path counts them), as
             # the loader's limit holds for all of it too.
-            if float(np.abs(arr).max(initial=0.0)) <= FLOAT32_MAX:
+            magnitude = np.abs(arr)
+            if float(magnitude.max(initial=0.0)) <= FLOAT32_MAX:
                 window = arr[:, :length]
-                if warn and (peak := float(np.abs(window).max(initial=0.0))) > PLAUSIBLE_COUNTS:
-                    which = np.flatnonzero(np.abs(window).max(axis=(1, 2)) > PLAUSIBLE_COUNTS)
+                peaks = magnitude[:, :length].max(axis=(1, 2), initial=0.0)
+                if warn and (peak := float(peaks.max(initial=0.0))) > PLAUSIBLE_COUNTS:
+                    which = np.flatnonzero(peaks > PLAUSIBLE_COUNTS)
                     _warn_implausible(peak, f"series {', '.join(map(str, which[:10]))}"
                                             + (" ..." if which.size > 10 else ""))
                 return window.astype(np.float32)
@@ -459,13 +459,7 @@ class Classifier:
             if s.ndim != 2 or s.shape[1] != c or s.shape[0] < shortest:
                 raise ValueError(f"series {i}: shape {s.shape}, expected (L, {c}) with L >= "
                                  f"{shortest} (half the model's {length} samples)")
-            window = beyond_float32_as_inf(s[:length])
-            bad = int((~np.isfinite(window).all(axis=1)).sum())
-            if len(s) > length and bad > MAX_BAD_FRACTION * length:
-                raise ValueError(f"series {i}: {bad} of the first {length} samples (the ones "
-                                 f"the model reads) are NaN/inf (more than "
-                                 f"{MAX_BAD_FRACTION:.0%})")
-            repaired = repaired_in_memory(s, f"series {i}", warn=warn)
+            repaired = repaired_in_memory(s, f"series {i}", warn=warn, window=length)
             if warn:
                 _warn_implausible(float(np.abs(repaired[:length]).max(initial=0.0)),
                                   f"series {i}")

@@ -24,7 +24,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
-from perception.data import MAX_BAD_FRACTION, beyond_float32_as_inf, repaired_in_memory
+from perception.data import MAX_BAD_FRACTION, repaired_in_memory
 from twin.ports import TACTILE_STROKE, StrokeSeries
 
 PERCEPTION_STATUS = "perception.status"  # vector 2: [stroke_seq, z]
@@ -78,14 +78,9 @@ def classify_stroke(classifier, stroke: StrokeSeries, *,
                                  f"(T, 3) with T >= {shortest}{why}")
     # The loader's 10 % limit holds for the whole series and for the samples the model reads
     # (its first T): a long stroke must not hide a mostly made-up window under good samples.
-    window = counts[:config.length] if config is not None else counts
-    bad_in_window = int((~np.isfinite(beyond_float32_as_inf(window)).all(axis=1)).sum())
-    if len(window) < len(counts) and bad_in_window > max_bad_fraction * len(window):
-        raise StrokeNotPerceived(f"stroke {stroke.seq}: {bad_in_window} of the first "
-                                 f"{len(window)} samples (the ones the model reads) are NaN/inf "
-                                 f"(more than {max_bad_fraction:.0%})")
     try:
-        counts = repaired_in_memory(counts, f"stroke {stroke.seq}", max_bad_fraction, warn=True)
+        counts = repaired_in_memory(counts, f"stroke {stroke.seq}", max_bad_fraction, warn=True,
+                                    window=config.length if config is not None else None)
     except ValueError as e:
         raise StrokeNotPerceived(str(e)) from None
     if why := no_contact(stroke.seq, counts, min_peak_counts):

@@ -196,9 +196,12 @@ FRONTIER_COLUMNS = ("policy", "boundary", "alpha", "gamma", "p_false_stop", "p_n
 
 
 def write_frontier_csv(rows, path):
+    """The frontier table at `path`, in one piece (twin.cli_common.atomic_output)."""
     import csv
 
-    with open(path, "w", newline="") as f:
+    from twin.cli_common import atomic_output
+
+    with atomic_output(path, newline="") as f:
         w = csv.DictWriter(f, fieldnames=FRONTIER_COLUMNS)
         w.writeheader()
         for r in rows:

@@ -329,19 +329,12 @@ def _frontier(args, st, truth, initial, gammas, alphas) -> dict:
 
 
 def _write_frontier(rows, csv_path, png_path, args, st):
-    import csv
-
     import matplotlib
 
     from reliability import analysis
     from twin.cli_common import atomic_output
 
-    with atomic_output(csv_path, newline="") as f:
-        w = csv.DictWriter(f, fieldnames=analysis.FRONTIER_COLUMNS)  # as write_frontier_csv
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: (f"{r[k]:.12g}" if isinstance(r[k], float) else r[k])
-                        for k in analysis.FRONTIER_COLUMNS})
+    analysis.write_frontier_csv(rows, csv_path)
     # The table's truth: --truth-counts, the counts at --truth-alpha, else the filter's own
     # p(z|s) at its α (as the table; the frontier's α then sweeps only the filter).
     truth_name = (f"truth {args.truth_counts}" if args.truth_counts is not None

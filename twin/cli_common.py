@@ -149,7 +149,8 @@ def atomic_output(path, mode: str = "w", **open_kwargs):
             os.unlink(tmp)
 
 
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Process `pid` runs (another user's counts: alive)."""
     import os
 
     try:
@@ -177,7 +178,7 @@ def staging_folder(out, prefix: str):
     out.mkdir(parents=True, exist_ok=True)
     for old in out.glob(f"{prefix}*"):
         pid = old.name[len(prefix):].split("-", 1)[0]
-        if old.is_dir() and pid.isdigit() and not _pid_alive(int(pid)):
+        if old.is_dir() and pid.isdigit() and not pid_alive(int(pid)):
             shutil.rmtree(old, ignore_errors=True)
     stage = None
     try:

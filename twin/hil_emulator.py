@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from twin.cli_common import pid_alive
 from twin.hardware_config import FAULTS, MAX_EMULATOR_SAMPLE_RATE, is_json_number
 from twin.regions import status_of_offset
 
@@ -197,16 +198,6 @@ def _owner_file(link: Path) -> Path:
     return link.with_name(link.name + ".owner")
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's process: alive
-        return True
-    return True
-
-
 def _link_in_use(link: Path, own_pty: str) -> str:
     """Why the existing symlink `link` belongs to a running emulator ("" = a stale link, to
     replace). A dead emulator's link cannot be told by its target alone: Linux hands the freed
@@ -219,7 +210,7 @@ def _link_in_use(link: Path, own_pty: str) -> str:
     except (OSError, ValueError, KeyError, TypeError):
         owner = None
     if owner is not None and serial == target:
-        return f"the sensor of the emulator with pid {pid}" if _pid_alive(pid) else ""
+        return f"the sensor of the emulator with pid {pid}" if pid_alive(pid) else ""
     # No record of this link (made by hand, by an older ffc-twin, or after the record's
     # emulator was gone): live only if it leads to a pty that is open and not our own.
     if not link.exists() or os.path.realpath(link) == os.path.realpath(own_pty):
