@@ -400,12 +400,14 @@ try:
     print("not interrupted")
 except KeyboardInterrupt as e:
     print(type(e).__name__, getattr(sys.modules.get("slowmod"), "DONE", False))
+    # nothing left armed: a retry after the exit began is SIGALRM's default (killed, -14)
+    print("timer", signal.getitimer(signal.ITIMER_REAL)[0])
 """
 
 
 @pytest.mark.parametrize("signals, expected", [
-    (1, ["block done", "Terminated True"]),  # held until the import is done, then the block's
-    (2, ["Terminated False"]),  # asked twice: the import is stopped
+    (1, ["block done", "Terminated True", "timer 0.0"]),  # held until the import is done,
+    (2, ["Terminated False", "timer 0.0"]),  # then the block's; asked twice: import stopped
 ])
 def test_an_interrupt_during_an_import_waits_for_the_import(tmp_path, signals, expected):
     """Raised inside a compiled module's initialisation (pydrake, torch), a Ctrl-C or SIGTERM

@@ -133,6 +133,9 @@ class _Interrupts:
             return
         if self.pending is not None:  # asked twice: now, whatever it interrupts
             self.pending, self.escalated = None, signum
+            # The retry has nothing left to send: disarmed, or it could come after the
+            # process's exit began (Python's SIGALRM handler gone, the default kills: -14).
+            signal.setitimer(signal.ITIMER_REAL, 0)
             self._raise(signum)
         if _in_import(frame):
             self.pending = signum
