@@ -8,6 +8,7 @@ members' softmax probabilities.
 `model_dir` None or "" means the model shipped in `perception/default_model/`.
 """
 
+import threading
 import warnings
 from importlib import resources
 from pathlib import Path
@@ -25,9 +26,9 @@ from perception.data import (
 from perception.tcn import (
     CONFIG_NAME,
     LastStepEnsemble,
-    LastStepTcn,
     Tcn,
     TcnConfig,
+    Workspace,
     inference_copy,
 )
 
@@ -392,9 +393,10 @@ class Classifier:
     current `torch.get_num_threads()` threads (it never changes that setting).
     """
 
-    # Series per fast-path call: chunks of ~128 keep the per-layer activations in cache (on one
-    # core a 3-member ensemble ran ~2x faster per series than in chunks of 1024).
-    def __init__(self, model, model_dir=None, batch_size: int = 128):
+    # Series per fast-path call: chunks of 32-128 keep the per-layer activations in cache (on
+    # one core a 3-member ensemble ran ~2x faster per series than in chunks of 1024; with the
+    # workspace 32, 64 and 128 were within the machine's noise, 64 a little ahead).
+    def __init__(self, model, model_dir=None, batch_size: int = 64):
         members = list(model) if isinstance(model, (list, tuple)) else [model]
         if not members:
             raise ValueError("Classifier needs at least one Tcn")
@@ -402,7 +404,10 @@ class Classifier:
         # Session label maps per member (None: trained without; `perception.sessions`).
         self.transitions = [getattr(m, "session_transitions", None) for m in members]
         self.model = self.models[0]
-        self.fast = LastStepTcn(members[0]) if len(members) == 1 else LastStepEnsemble(members)
+        # One member is an ensemble of one (its planned path and workspace too).
+        self.fast = LastStepEnsemble(members)
+        # The fast path's intermediates, reused per thread (`perception.tcn.Workspace`).
+        self._workspaces = threading.local()
         self.config = members[0].config
         self.model_dir = None if model_dir is None else str(model_dir)
         self.batch_size = int(batch_size)
@@ -470,15 +475,20 @@ class Classifier:
         """(K, N, n_classes) logits of each member (K = 1 for a single TCN)."""
         x = self.prepare(series_batch, warn=warn)
         chunks = []
-        single = self.members == 1
         # inference_mode: no_grad without autograd bookkeeping (the outputs go straight to numpy)
         with torch.inference_mode():
             for start in range(0, x.shape[0], self.batch_size):
-                out = self.fast(torch.from_numpy(x[start:start + self.batch_size]))
-                chunks.append(out[None] if single else out)
+                chunk = torch.from_numpy(x[start:start + self.batch_size])
+                chunks.append(self.fast(chunk, self._workspace()))
         if not chunks:
             return np.zeros((self.members, 0, self.config.n_classes), dtype=np.float32)
         return torch.cat(chunks, dim=1).numpy()
+
+    def _workspace(self) -> Workspace:
+        ws = getattr(self._workspaces, "ws", None)
+        if ws is None:
+            ws = self._workspaces.ws = Workspace()
+        return ws
 
     def logits(self, series_batch) -> np.ndarray:
         """(N, n_classes): a single TCN's logits; for an ensemble the log of the averaged

@@ -350,6 +350,39 @@ class LastStepTcn(nn.Module):
         return h[:, -1, :] @ self.head_w + self.head_b
 
 
+class Workspace:
+    """Intermediate tensors of `LastStepEnsemble.forward`, reused from call to call: one set
+    per batch size, the two most recent sizes kept (a full chunk and a remainder). Not for
+    two threads at once: keep one per thread."""
+
+    KEEP = 2
+
+    def __init__(self):
+        self._sets = {}
+
+    def tensors(self, n: int) -> "_TensorSet":
+        got = self._sets.pop(n, None) or _TensorSet()
+        self._sets[n] = got  # most recent last
+        while len(self._sets) > self.KEEP:
+            del self._sets[next(iter(self._sets))]
+        return got
+
+
+class _TensorSet:
+    def __init__(self):
+        self._held = {}
+
+    def take(self, key, shape, dtype):
+        """The tensor held under `key`, made anew when its shape or dtype changed or it was
+        made on the other side of `torch.inference_mode` (an inference tensor cannot be
+        written outside it)."""
+        t = self._held.get(key)
+        if t is None or t.shape != shape or t.dtype != dtype \
+                or t.is_inference() != torch.is_inference_mode_enabled():
+            t = self._held[key] = torch.empty(shape, dtype=dtype)
+        return t
+
+
 class LastStepEnsemble(nn.Module):
     """The `LastStepTcn` computation of K Tcns with one shared configuration, stacked.
 
@@ -389,6 +422,52 @@ class LastStepEnsemble(nn.Module):
                     stacked = stacked[:, None, None, :]
                 # weights stay (K, Cin, Cout): layers run as bmm on (K, N * Q, Cin)
                 self.register_buffer(name, stacked.contiguous())
+        self._plan = self._make_plan()
+
+    def _make_plan(self):
+        """The layers as fixed-shape steps when every gather is a strided view (T >= the
+        receptive field, no causal padding) and the first block has a downsample: then the
+        input normalisation folds into the first block's weights, whose input all members
+        share (one matmul of K * Cout columns instead of K of Cout), the residual picks are
+        slices, and every intermediate can live in a reusable `Workspace`. None: the general
+        path (`_forward_general`)."""
+        if not self._layers or any(v is None for v in self._regular.values()) \
+                or not self._layers[0][1]:
+            return None
+        k = self.config.kernel_size
+        c_in = self.config.in_channels
+        p0 = self.input_positions[0]
+        if self.input_positions != list(range(p0, self.length)):
+            return None
+        steps = []
+        for i, has_ds in self._layers:
+            res = getattr(self, f"res_{i}").tolist()
+            step = res[1] - res[0] if len(res) > 1 else 1
+            if step < 1 or res != list(range(res[0], res[0] + step * len(res), step)):
+                return None
+            steps.append(dict(i=i, ds=has_ds, q1=getattr(self, f"idx1_{i}").shape[0],
+                              q2=getattr(self, f"idx2_{i}").shape[0], r=(res[0], step),
+                              g1=self._regular[f"idx1_{i}"], g2=self._regular[f"idx2_{i}"]))
+        # First block on the raw counts: W (x - m) / s + b = (W / s) x + (b - W m / s), tiled
+        # per tap; weights laid out (Cin_taps, K * Cout) for the shared input.
+        kk = self.members
+        if self.config.normalize:
+            mean, std = self.input_mean.reshape(kk, c_in), self.input_std.reshape(kk, c_in)
+        else:
+            mean, std = torch.zeros(kk, c_in), torch.ones(kk, c_in)
+
+        def fold(w, b, taps):
+            scale, shift = (1.0 / std).repeat(1, taps), (mean / std).repeat(1, taps)
+            w_raw = w * scale[:, :, None]
+            b_raw = b.reshape(kk, -1) - torch.einsum("kc,kco->ko", shift, w)
+            return (w_raw.permute(1, 0, 2).reshape(w.shape[1], -1).contiguous(),
+                    b_raw.reshape(-1).contiguous())
+
+        self.register_buffer("w1_raw", fold(self.w1_0, self.wb1_0, k)[0])
+        self.register_buffer("wb1_raw", fold(self.w1_0, self.wb1_0, k)[1])
+        self.register_buffer("wd_raw", fold(self.wd_0, self.bd_0, 1)[0])
+        self.register_buffer("bd_raw", fold(self.wd_0, self.bd_0, 1)[1])
+        return dict(p0=p0, steps=steps, c_in=c_in)
 
     def _gather(self, x, name):
         # x (K, N, P, C) -> (K, N, Q, k * C); index P (past the end) is a zero row for causal
@@ -404,10 +483,93 @@ class LastStepEnsemble(nn.Module):
             x = torch.cat([x, x.new_zeros(k_, n, 1, c)], dim=2)
         return torch.index_select(x, 2, flat).reshape(k_, n, q, k * c)
 
-    def forward(self, x):
+    def forward(self, x, workspace: "Workspace" = None):
+        """(K, N, n_classes) logits of (N, T, C) input. `workspace`: intermediates to reuse
+        across calls (one per thread); None allocates them."""
         if x.dim() != 3 or x.shape[1] != self.length or x.shape[2] != self.config.in_channels:
             raise ValueError(f"LastStepEnsemble input must be (N, {self.length}, "
                              f"{self.config.in_channels}), got {tuple(x.shape)}")
+        if self._plan is None:
+            return self._forward_general(x)
+        return self._forward_planned(x, workspace or Workspace())
+
+    def _forward_planned(self, x, ws: "Workspace"):
+        # Every result goes into a workspace tensor: a 1024-series call otherwise allocates
+        # and frees ~50 MB in MB-sized blocks, which glibc maps and unmaps (page faults: ~13k
+        # per call measured, a fifth of its time).
+        plan, kk = self._plan, self.members
+        x = x.contiguous()
+        n, t, c = x.shape
+        k = self.config.kernel_size
+        sn = t * c  # series stride of x
+        base = x.storage_offset() + plan["p0"] * c
+        held = ws.tensors(n)
+
+        def buf(key, shape):
+            return held.take(key, shape, x.dtype)
+
+        h = None  # (K, N, P, C) block input after the first block
+        for st in plan["steps"]:
+            i, q1, q2 = st["i"], st["q1"], st["q2"]
+            w1, b1 = getattr(self, f"w1_{i}"), getattr(self, f"wb1_{i}")
+            w2, b2 = getattr(self, f"w2_{i}"), getattr(self, f"wb2_{i}")
+            c_mid = w1.shape[2]
+            (s1, d1), (s2, d2), (r0, dr) = st["g1"], st["g2"], st["r"]
+            if h is None:
+                # Shared input: taps (N * q1, k * C) of the raw counts, one matmul for all
+                # members; mid is laid out (N, q1, K, c_mid).
+                taps = buf(("t1", i), (n, q1, k * c))
+                taps.copy_(x.as_strided((n, q1, k * c), (sn, d1 * c, 1), base + s1 * c))
+                mid = buf(("m", i), (n * q1, kk * c_mid))
+                torch.addmm(self.wb1_raw, taps.view(n * q1, k * c), self.w1_raw, out=mid)
+                mid_strides = (c_mid, q1 * kk * c_mid, d2 * kk * c_mid, kk * c_mid, 1)
+                mid_offset = s2 * kk * c_mid
+            else:
+                cin = h.shape[3]
+                p = h.shape[2]
+                taps = buf(("t1", i), (kk, n, q1, k * cin))
+                taps.copy_(h.as_strided((kk, n, q1, k * cin),
+                                        (n * p * cin, p * cin, d1 * cin, 1),
+                                        h.storage_offset() + s1 * cin))
+                mid = buf(("m", i), (kk, n * q1, c_mid))
+                torch.baddbmm(b1.reshape(kk, 1, -1), taps.view(kk, n * q1, k * cin), w1,
+                              out=mid)
+                mid_strides = (n * q1 * c_mid, q1 * c_mid, d2 * c_mid, c_mid, 1)
+                mid_offset = s2 * c_mid
+            torch.relu_(mid)
+            # conv2 taps per member: (K, N, q2, k, c_mid), permuting the shared layout if any
+            taps2 = buf(("t2", i), (kk, n, q2, k, c_mid))
+            taps2.copy_(mid.as_strided((kk, n, q2, k, c_mid), mid_strides,
+                                       mid.storage_offset() + mid_offset))
+            c_out = w2.shape[2]
+            out = buf(("o", i), (kk, n * q2, c_out))
+            torch.baddbmm(b2.reshape(kk, 1, -1), taps2.view(kk, n * q2, k * c_mid), w2, out=out)
+            torch.relu_(out)
+            out4 = out.view(kk, n, q2, c_out)
+            if h is None:
+                r = buf(("r", i), (n, q2, c))
+                r.copy_(x.as_strided((n, q2, c), (sn, dr * c, 1), base + r0 * c))
+                res = buf(("d", i), (n * q2, kk * c_out))
+                torch.addmm(self.bd_raw, r.view(n * q2, c), self.wd_raw, out=res)
+                out4.add_(res.view(n, q2, kk, c_out).permute(2, 0, 1, 3))
+            else:
+                cin, p = h.shape[3], h.shape[2]
+                picked = h.as_strided((kk, n, q2, cin), (n * p * cin, p * cin, dr * cin, 1),
+                                      h.storage_offset() + r0 * cin)
+                if st["ds"]:
+                    r = buf(("r", i), (kk, n, q2, cin))
+                    r.copy_(picked)
+                    res = buf(("d", i), (kk, n * q2, c_out))
+                    torch.baddbmm(getattr(self, f"bd_{i}").reshape(kk, 1, -1),
+                                  r.view(kk, n * q2, cin), getattr(self, f"wd_{i}"), out=res)
+                    out4.add_(res.view(kk, n, q2, c_out))
+                else:
+                    out4.add_(picked)
+            h = torch.relu_(out4)
+        last = h[:, :, -1, :]
+        return torch.baddbmm(self.head_b.reshape(kk, 1, -1), last, self.head_w)
+
+    def _forward_general(self, x):
         h = x[None, :, self.input_positions, :]
         if self.config.normalize:
             h = (h - self.input_mean) / self.input_std

@@ -62,12 +62,52 @@ def test_strided_taps_equal_the_index_gather(length):
         slow = type(fast)(members) if isinstance(fast, LastStepEnsemble) else \
             LastStepTcn(members[0])
         slow._regular = {k: None for k in slow._regular}
+        slow._plan = None
         with torch.no_grad():
             got, ref = fast(x), slow(x)
             full = torch.stack([m(x) for m in members])
         torch.testing.assert_close(got, ref, rtol=1e-6, atol=1e-5)  # float rounding only
         expect = full if isinstance(fast, LastStepEnsemble) else full[0]
         assert torch.allclose(got, expect, atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("normalize", [False, True])
+def test_planned_path_with_a_reused_workspace_matches_the_general_path(normalize):
+    """The planned path (normalisation folded into the first block, shared first-block
+    matmul, slices, workspace tensors) gives the general path's logits to float rounding,
+    whatever the batch sizes a workspace sees in turn and on either side of inference_mode."""
+    from perception.tcn import Workspace
+
+    members = _members(3, normalize)
+    fast = LastStepEnsemble(members)
+    assert fast._plan is not None
+    ws = Workspace()
+    rng = torch.Generator().manual_seed(3)
+    for n, mode in [(6, "inference"), (1, "inference"), (6, "no_grad"), (130, "inference"),
+                    (6, "inference"), (2, "no_grad")]:
+        x = torch.randn(n, 66, 3, generator=rng) * 40
+        ctx = torch.inference_mode() if mode == "inference" else torch.no_grad()
+        with ctx:
+            got = fast(x, ws)
+            ref = fast._forward_general(x)
+            full = torch.stack([m(x) for m in members])
+        torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-4)
+        assert torch.allclose(got, full, atol=1e-4, rtol=1e-4)
+    assert len(ws._sets) == Workspace.KEEP  # the two most recent batch sizes only
+
+
+def test_planned_path_is_not_taken_where_it_would_be_wrong():
+    """Shorter than the receptive field (causal padding) or no first-block downsample: the
+    general path, still exact."""
+    short = LastStepEnsemble(_members(2, True, length=30))
+    assert short._plan is None
+    same = _members(2, True, channels=[3, 32, 64])
+    no_ds = LastStepEnsemble(same)
+    assert no_ds._plan is None
+    x = torch.randn(4, 66, 3) * 40
+    with torch.no_grad():
+        torch.testing.assert_close(no_ds(x), torch.stack([m(x) for m in same]),
+                                   rtol=1e-4, atol=1e-4)
 
 
 def test_ensemble_rejects_members_with_other_configs():
@@ -397,3 +437,19 @@ def test_evaluate_leaves_the_range_warning_to_the_loader():
     with warnings.catch_warnings():
         warnings.simplefilter("error", D.RangeWarning)
         evaluate(clf, _dataset(x, y))
+
+
+def test_classifier_threads_each_have_their_own_workspace():
+    """Concurrent predict calls on one Classifier (a workspace per thread) read what one
+    thread alone reads."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    clf = Classifier(_members(3, True), batch_size=8)
+    rng = np.random.default_rng(1)
+    batches = [rng.normal(0, 40, size=(n, 66, 3)).astype(np.float32) for n in (13, 5, 21, 8)]
+    alone = [clf.predict(b)[1] for b in batches]
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        for _ in range(5):
+            got = list(pool.map(lambda b: clf.predict(b)[1], batches))
+            for g, a in zip(got, alone, strict=True):
+                np.testing.assert_array_equal(g, a)
