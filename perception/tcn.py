@@ -463,10 +463,10 @@ class LastStepEnsemble(nn.Module):
             return (w_raw.permute(1, 0, 2).reshape(w.shape[1], -1).contiguous(),
                     b_raw.reshape(-1).contiguous())
 
-        self.register_buffer("w1_raw", fold(self.w1_0, self.wb1_0, k)[0])
-        self.register_buffer("wb1_raw", fold(self.w1_0, self.wb1_0, k)[1])
-        self.register_buffer("wd_raw", fold(self.wd_0, self.bd_0, 1)[0])
-        self.register_buffer("bd_raw", fold(self.wd_0, self.bd_0, 1)[1])
+        for w_name, b_name, (w, b) in (("w1_raw", "wb1_raw", fold(self.w1_0, self.wb1_0, k)),
+                                       ("wd_raw", "bd_raw", fold(self.wd_0, self.bd_0, 1))):
+            self.register_buffer(w_name, w)
+            self.register_buffer(b_name, b)
         return dict(p0=p0, steps=steps, c_in=c_in)
 
     def _gather(self, x, name):
