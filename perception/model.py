@@ -390,7 +390,9 @@ class Classifier:
     beyond any sensor reading a `RangeWarning`. It returns (z, probs): z (N,) int64 statuses in -n..n and probs (N, 7)
     float32 class probabilities (columns = statuses -n..n). Runs under torch.inference_mode
     (no_grad without autograd bookkeeping) on the
-    current `torch.get_num_threads()` threads (it never changes that setting).
+    current `torch.get_num_threads()` threads (it never changes that setting). Safe to call
+    from several threads at once: each thread keeps its own fast-path workspace (about 9 MB
+    for the shipped 5-TCN ensemble in chunks of 64, held while the Classifier lives).
     """
 
     # Series per fast-path call: chunks of 32-128 keep the per-layer activations in cache (on
