@@ -582,7 +582,14 @@ def study_scenario(log_path, header, args):
         finally:
             conn.close()
     except sqlite3.Error as e:
-        raise CliError(f"{store}: cannot read the study's stored scenario ({e})") from None
+        hint = ""
+        if Path(f"{store}-wal").exists() or "readonly" in str(e):
+            # A store a run still has open, or one whose run was killed: its WAL needs a
+            # -shm file beside it, which a reader must be able to create.
+            hint = ("; the store still has its write-ahead log (a study running or killed "
+                    "before it closed the store): finish it with --resume, or replay from a "
+                    "copy of the folder you can write")
+        raise CliError(f"{store}: cannot read the study's stored scenario ({e}){hint}") from None
     if "scenario_yaml" not in meta:
         raise CliError(f"{store}: no stored scenario (not a study store?)")
     from studies.cmd_study import STUDY_SCENARIO_NAME

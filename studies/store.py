@@ -1,6 +1,8 @@
 """Append-only SQLite store of a study: one row per iteration, one per trial and variant.
 
-Layout (`study.sqlite` in the output folder, WAL journal):
+Layout (`study.sqlite` in the output folder; a WAL journal while a run writes it, switched back
+to a rollback journal when the run closes it, so that a finished store is one file that a
+reader without write access to its folder can open — a WAL file needs its `-shm` beside it):
 - `meta(key, value)`: the study's identity — scenario YAML and its SHA-256, tier, seed, trials,
   unit size, variants, offset range, model/bank fingerprints, the memory's p(z|s) (its file's
   SHA-256 `memory_counts`, its text `memory_counts_text`). Written once when the store is
@@ -314,6 +316,12 @@ class StudyStore:
                              outcome=row[2], insertions=row[3], iterations=its, fault=row[4])
 
     def close(self):
+        try:
+            # At rest as one plain file (checkpoints the WAL, removes -wal and -shm; see the
+            # module docstring). A store this fails on (full disk) stays a valid WAL store.
+            self.conn.execute("PRAGMA journal_mode=DELETE")
+        except sqlite3.Error:
+            pass
         self.conn.close()
         if self._lock_fd is not None:
             os.close(self._lock_fd)

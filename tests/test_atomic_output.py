@@ -212,3 +212,52 @@ def test_progress_bars_start_no_monitor_thread():
                          timeout=60)
     assert res.returncode == 0, res.stderr
     assert "TMonitor" not in res.stdout, res.stdout
+
+
+def test_a_temporary_that_cannot_be_made_is_reported_for_the_output(tmp_path, monkeypatch):
+    """mkstemp's refusal named the hidden temporary (`.rep.csv.l3q9p3mt.tmp: Permission
+    denied`), a file the user never named."""
+    import tempfile
+
+    def refuse(prefix="", suffix="", dir=None):
+        raise PermissionError(errno.EACCES, "Permission denied", f"{dir}/{prefix}x{suffix}")
+
+    monkeypatch.setattr(tempfile, "mkstemp", refuse)
+    out = tmp_path / "rep.csv"
+    with pytest.raises(PermissionError) as exc:
+        write_atomic(out, "a\n")
+    assert exc.value.filename == str(out) and "temporary file beside it" in str(exc.value)
+
+
+@pytest.mark.skipif(not os.path.isfile("/proc/self/comm"), reason="needs Linux /proc (a file "
+                    "one may write in a folder no one can create files in, root included)")
+def test_a_writable_file_in_a_folder_one_cannot_write_is_refused_before_the_work(tmp_path,
+                                                                                 capsys):
+    """The probe opened an existing output for writing and stopped there; the atomic writer
+    then could not make its temporary beside it, after the work (results lost)."""
+    import argparse
+
+    from twin.cli import main
+    from twin.cli_common import out_file_type
+
+    with pytest.raises(argparse.ArgumentTypeError, match=r"cannot write in /proc/self .*"
+                       "replaced in one piece"):
+        out_file_type("/proc/self/comm")
+    log = tmp_path / "log.csv"
+    log.write_text("test,iteration,action,perception\n0,0,0,0\n")
+    with pytest.raises(SystemExit) as exc:
+        main(["reliability", "replay", "--log", str(log), "--out", "/proc/self/comm"])
+    assert exc.value.code == 2 and "cannot write in /proc/self" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("kind", ["out_file_type", "out_dir_type"])
+def test_an_output_path_that_cannot_be_looked_at_is_an_argument_error(tmp_path, kind):
+    """A name over 255 bytes (or a folder above it without search permission) raised OSError
+    out of argparse: a traceback."""
+    import argparse
+
+    import twin.cli_common as cc
+
+    too_long = str(tmp_path / ("a" * 300))
+    with pytest.raises(argparse.ArgumentTypeError, match="File name too long"):
+        getattr(cc, kind)(too_long)

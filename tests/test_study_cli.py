@@ -48,7 +48,11 @@ def test_matrix_study_outputs_and_json(tmp_path, capsys):
     assert "no stop within K" in html and "MAE of |s| per iteration 0..K-1 (regions)" in html
     assert html.count("<img") >= 8 and "exact analysis" in html
     assert "the packaged default.yaml (`Default`)" in html  # the scenario by name, not only hash
+    # At rest the store is one plain file (no -wal/-shm: a reader who cannot write the
+    # folder can open it) ...
+    assert sorted(p.name for p in out.glob("study.sqlite*")) == ["study.sqlite"]
     db = sqlite3.connect(out / "study.sqlite")
+    assert db.execute("PRAGMA journal_mode").fetchone()[0] == "delete"
     assert db.execute("SELECT COUNT(*) FROM trials").fetchone()[0] == 600
     n_it = db.execute("SELECT COUNT(*) FROM iterations").fetchone()[0]
     assert n_it == db.execute("SELECT SUM(insertions) FROM trials").fetchone()[0]
@@ -59,6 +63,7 @@ def test_matrix_study_outputs_and_json(tmp_path, capsys):
                str(tmp_path / "replayed.csv"), "--json"])
     replayed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert rc == 0 and replayed["tests"] == 600 and replayed["rows"] == n_it
+    assert sorted(p.name for p in out.glob("study.sqlite*")) == ["study.sqlite"]  # ... read only
     # Each variant with its own policy: the study's actions and stops come back exactly.
     assert replayed["action_mismatches"] == 0 and replayed["stops_before_log_end"] == 0
     assert replayed["settings"]["policy"] == ["with_memory", "without_memory"]

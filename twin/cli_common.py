@@ -127,8 +127,14 @@ def atomic_output(path, mode: str = "w", **open_kwargs):
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = None
     try:
-        with interrupts_held():  # (a signal as mkstemp returned left the file behind)
-            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            with interrupts_held():  # (a signal as mkstemp returned left the file behind)
+                fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp",
+                                           dir=path.parent)
+        except OSError as e:  # named for the user's path, not the hidden temporary's
+            raise OSError(e.errno, f"{e.strerror or e} (it is replaced in one piece through "
+                                   f"a temporary file beside it, in {path.parent})",
+                          str(path)) from e
         try:
             with os.fdopen(fd, mode, **open_kwargs) as f:
                 yield f
@@ -141,7 +147,7 @@ def atomic_output(path, mode: str = "w", **open_kwargs):
             with interrupts_held():
                 os.replace(tmp, path)
         except OSError as e:
-            if e.filename is None:
+            if e.filename is None or e.filename == tmp:
                 raise OSError(e.errno, e.strerror or str(e), str(path)) from e
             raise
     finally:
@@ -272,20 +278,26 @@ def _unwritable(text: str, folder: bool) -> str:
     from pathlib import Path
 
     path = Path(text)
+    replaced = ""
     if not folder and path.exists():
         # A regular file only: opening a FIFO would wake its reader with an end of file, and a
         # terminal or /dev/stdout is the user's to give. O_WRONLY without O_TRUNC: unchanged.
-        if stat.S_ISREG(path.stat().st_mode):
-            try:
-                os.close(os.open(path, os.O_WRONLY))
-            except OSError as e:
-                return f"{text}: cannot write it ({e.strerror or e})"
-        return ""
-    where = path if path.is_dir() else next((q for q in path.parents if q.exists()), Path("."))
+        if not stat.S_ISREG(path.stat().st_mode):
+            return ""
+        try:
+            os.close(os.open(path, os.O_WRONLY))
+        except OSError as e:
+            return f"{text}: cannot write it ({e.strerror or e})"
+        # It is replaced through a temporary file beside it (`atomic_output`): its folder too.
+        replaced = " (the file is replaced in one piece through a temporary file beside it)"
+        where = path.parent
+    else:
+        where = path if path.is_dir() else next((q for q in path.parents if q.exists()),
+                                                Path("."))
     try:
         fd, probe = tempfile.mkstemp(prefix=".ffc-twin-probe-", dir=where)
     except OSError as e:
-        return f"{text}: cannot write in {where} ({e.strerror or e})"
+        return f"{text}: cannot write in {where} ({e.strerror or e}){replaced}"
     os.close(fd)
     os.unlink(probe)
     return ""
@@ -301,14 +313,23 @@ def out_dir_type(text: str) -> str:
         # Path("") is the working directory: a study would write all its files there.
         raise argparse.ArgumentTypeError("an empty path (give a folder; `.` is the working "
                                          "directory)")
-    if Path(text).exists() and not Path(text).is_dir():
-        raise argparse.ArgumentTypeError(f"{text} is a file, not a folder")
-    above = _file_above(text)
-    if above:
-        raise argparse.ArgumentTypeError(f"{text}: {above} is a file, not a folder")
-    if why := _unwritable(text, folder=True):
+    try:
+        if Path(text).exists() and not Path(text).is_dir():
+            raise argparse.ArgumentTypeError(f"{text} is a file, not a folder")
+        above = _file_above(text)
+        if above:
+            raise argparse.ArgumentTypeError(f"{text}: {above} is a file, not a folder")
+        why = _unwritable(text, folder=True)
+    except OSError as e:  # a folder above it that cannot be searched, a name too long, ...
+        raise argparse.ArgumentTypeError(_stat_error(text, e)) from None
+    if why:
         raise argparse.ArgumentTypeError(why)
     return text
+
+
+def _stat_error(text: str, e: OSError) -> str:
+    where = "" if e.filename in (None, text) else f" ({e.filename})"
+    return f"{text}: cannot look at it{where}: {e.strerror or e}"
 
 
 def out_file_type(text: str) -> str:
@@ -319,12 +340,16 @@ def out_file_type(text: str) -> str:
 
     if not text.strip():
         raise argparse.ArgumentTypeError("the path is empty")
-    if Path(text).is_dir():
-        raise argparse.ArgumentTypeError(f"{text} is a folder, not a file")
-    above = _file_above(text)
-    if above:
-        raise argparse.ArgumentTypeError(f"{text}: {above} is a file, not a folder")
-    if why := _unwritable(text, folder=False):
+    try:
+        if Path(text).is_dir():
+            raise argparse.ArgumentTypeError(f"{text} is a folder, not a file")
+        above = _file_above(text)
+        if above:
+            raise argparse.ArgumentTypeError(f"{text}: {above} is a file, not a folder")
+        why = _unwritable(text, folder=False)
+    except OSError as e:
+        raise argparse.ArgumentTypeError(_stat_error(text, e)) from None
+    if why:
         raise argparse.ArgumentTypeError(why)
     return text
 
