@@ -340,15 +340,24 @@ def series_hash(values: np.ndarray) -> str:
     return hashlib.sha1(a.tobytes() + str(a.shape).encode()).hexdigest()
 
 
+def path_note(path) -> str:
+    """Where a path that is not there led (for its error message): nothing for an absolute
+    one; a relative one is read from the working directory, not from the file naming it; a
+    leading `~` is a folder named `~` there (paths are read as written, never expanded)."""
+    if str(path).startswith("~"):
+        return (f" ('~' is not expanded: read as written, from the working directory "
+                f"{os.getcwd()}; write the full path)")
+    return "" if Path(path).is_absolute() else \
+        f" (a relative path, read from the working directory {os.getcwd()})"
+
+
 def folder_not_found(folder) -> str:
     """The message for a data folder that is not there, saying where a relative path led."""
     folder = Path(folder)
     if folder.is_file():
         return (f"{folder}: a file, not a data folder (give the folder that holds "
                 f"{folder.name if folder.name == INDEX_NAME else INDEX_NAME})")
-    where = "" if folder.is_absolute() else \
-        f" (a relative path, read from the working directory {os.getcwd()})"
-    return f"{folder}: data folder not found{where}"
+    return f"{folder}: data folder not found{path_note(folder)}"
 
 
 def read_index(folder, *, n: int = DEFAULT_N):

@@ -226,11 +226,9 @@ def regions_mismatch(model_n: int, regions_n: int, model_dir) -> str | None:
 def model_folder_not_found(model_dir) -> str:
     """The message for a model folder that is not there, saying where a relative path led (a
     scenario's perception.model_dir is read from the working directory, not the file's)."""
-    import os
+    from perception.data import path_note
 
-    where = "" if Path(model_dir).is_absolute() else \
-        f" (a relative path, read from the working directory {os.getcwd()})"
-    return f"{model_dir}: model folder not found{where}"
+    return f"{model_dir}: model folder not found{path_note(model_dir)}"
 
 
 def load_tcn(model_dir=None) -> Tcn:

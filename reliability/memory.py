@@ -339,7 +339,9 @@ def load_counts_file(path, n: int = 3):
         raise IsADirectoryError(f"counts file {p} is a folder (give a perception export JSON or "
                                 "a CSV of counts)")
     if not p.is_file():
-        raise FileNotFoundError(f"counts file not found: {p}")
+        from perception.data import path_note
+
+        raise FileNotFoundError(f"counts file not found: {p}{path_note(p)}")
     try:
         text = p.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError as e:

@@ -489,3 +489,35 @@ def test_a_ctrl_c_while_the_commands_load_is_the_usual_line(monkeypatch, capsys)
     monkeypatch.setattr(cli, "build_parser", interrupted)
     assert cli.main(["study", "--help"]) == 130
     assert capsys.readouterr().err == "ffc-twin: interrupted\n"
+
+
+def test_pydrakes_failure_under_a_non_utf8_locale_says_what_to_set(monkeypatch, capsys):
+    """Under an ISO-8859-1 locale pydrake's import fails with a bare 'initialization failed'
+    (a traceback); the command now says the locale is the cause and what to set."""
+    import locale
+
+    import twin.cmd_simulate
+
+    def fails(args):
+        raise ImportError("initialization failed")
+
+    monkeypatch.setattr(twin.cmd_simulate, "run", fails)
+    monkeypatch.setattr(locale, "getpreferredencoding", lambda do_setlocale=True: "ISO-8859-1")
+    assert main(["simulate", "--offset", "0.9"]) == 2
+    err = capsys.readouterr().err
+    assert "initialization failed: this locale's encoding is ISO-8859-1" in err
+    assert "PYTHONUTF8=1" in err
+    monkeypatch.setattr(locale, "getpreferredencoding", lambda do_setlocale=True: "UTF-8")
+    with pytest.raises(ImportError):  # under UTF-8 an ImportError is a real one: not hidden
+        main(["simulate", "--offset", "0.9"])
+
+
+@pytest.mark.parametrize("field", ["perception:\n    model_dir", "memory:\n    counts_file"])
+def test_a_tilde_path_in_a_scenario_says_it_is_not_expanded(tmp_path, capsys, field):
+    """`model_dir: ~/models/x` was 'not found (a relative path, read from the working
+    directory)' or, for counts_file, named nothing of where it was looked for."""
+    sc = tmp_path / "tilde.yaml"
+    sc.write_text(f"Default:\n  {field}: ~/ffc-twin-no-such/x\n")
+    assert main(["simulate", "--offset", "0.9", "--scenario", str(sc)]) == 2
+    err = capsys.readouterr().err
+    assert "~/ffc-twin-no-such/x" in err and "'~' is not expanded" in err, err

@@ -157,3 +157,27 @@ def _alive(pid: int) -> bool:
             return f.read().rsplit(")", 1)[1].split()[0] != "Z"
     except (FileNotFoundError, ProcessLookupError, IndexError):
         return False
+
+
+def test_a_system_without_semaphores_is_a_clear_error_not_a_write_failure(monkeypatch, capsys,
+                                                                           tmp_path):
+    """Without a writable /dev/shm the pool's queues cannot be made: an OSError naming no path,
+    which the CLI then reported as a full disk ('cannot write an output: Read-only file
+    system')."""
+    import concurrent.futures as cf
+    import errno
+
+    from twin.cli import main
+    from twin.parallel import WorkersUnavailable
+
+    def refuse(*args, **kwargs):
+        raise OSError(errno.EROFS, "Read-only file system")
+
+    monkeypatch.setattr(cf, "ProcessPoolExecutor", refuse)
+    with pytest.raises(WorkersUnavailable, match="writable /dev/shm.*--workers 1"):
+        list(imap_unordered(_square, range(4), workers=2))
+    argv = ["dataset", "generate", "--engine", "surrogate", "--per-region", "2", "--quiet"]
+    assert main([*argv, "--workers", "2", "--out", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err
+    assert "cannot start 2 worker processes" in err and "cannot write an output" not in err
+    assert main([*argv, "--workers", "1", "--out", str(tmp_path / "b")]) == 0  # as it says

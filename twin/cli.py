@@ -236,6 +236,13 @@ def _run(args) -> int:
             # a second Ctrl-C/SIGTERM stopped an import (pybind11 reports it as ImportError);
             # _user_errors() would import the half-loaded module again
             return _interrupted(_ACTIVE.escalated == signal.SIGTERM)
+        if isinstance(e, ImportError) and (encoding := _non_utf8_locale()):
+            # pydrake's initialisation fails under a non-UTF-8 locale ("initialization
+            # failed": a decode error inside pybind11), with nothing that says why.
+            print(f"ffc-twin: error: {e}: this locale's encoding is {encoding}, and Drake "
+                  "needs UTF-8: set PYTHONUTF8=1 (or a UTF-8 locale, e.g. LC_ALL=C.UTF-8) "
+                  "and rerun", file=sys.stderr)
+            return 2
         if isinstance(e, BrokenPipeError):
             # The reader of stdout went away (`ffc-twin ... | head`): as a shell tool does,
             # stop quietly with 128 + SIGPIPE; stdout goes to /dev/null so that the exit's
@@ -266,6 +273,16 @@ def _run(args) -> int:
         raise
 
 
+def _non_utf8_locale() -> str:
+    """The locale's encoding when it is not UTF-8 and Python's UTF-8 mode is off, else ""."""
+    import locale
+
+    if sys.flags.utf8_mode:
+        return ""
+    encoding = locale.getpreferredencoding(False)
+    return "" if encoding.lower().replace("-", "").replace("_", "") == "utf8" else encoding
+
+
 def _user_errors() -> tuple:
     """The project's own error types for bad input (each message names the file/field), so that
     one escaping a command is a one-line error, not a traceback."""
@@ -277,14 +294,14 @@ def _user_errors() -> tuple:
     from studies.bank import BankError
     from studies.store import StoreError
     from studies.tiers import TierError
-    from twin.parallel import WorkerDied
+    from twin.parallel import WorkerDied, WorkersUnavailable
     from twin.scenario import ScenarioError
 
     # OSErrors about a path the user gave (each names it): missing, unreadable, a folder where
     # a file belongs or the reverse. (Any OSError that carries its path is one too: _run.)
     return (ScenarioError, FileNotFoundError, PermissionError, IsADirectoryError,
             NotADirectoryError, DataError, MatrixError, ModelError, FilterError, BankError,
-            StoreError, TierError, WorkerDied, StrokeNotPerceived)
+            StoreError, TierError, WorkerDied, WorkersUnavailable, StrokeNotPerceived)
 
 
 if __name__ == "__main__":

@@ -56,6 +56,11 @@ class WorkerDied(RuntimeError):
     the caller's to keep."""
 
 
+class WorkersUnavailable(RuntimeError):
+    """The system refuses the pool's worker processes or their queues (no writable /dev/shm
+    for the POSIX semaphores, a process limit): nothing has run."""
+
+
 _INIT_ERROR = None  # per worker: what its initializer raised, re-raised by every task
 
 
@@ -102,6 +107,20 @@ def _worker_init(initializer, initargs, parent):
             initializer(*initargs)
         except Exception as e:  # noqa: BLE001 - re-raised by _call, in the parent
             _INIT_ERROR = e
+
+
+def _new_pool(workers, initializer, initargs, parent):
+    import concurrent.futures as cf
+
+    try:
+        return cf.ProcessPoolExecutor(
+            max_workers=workers, mp_context=mp.get_context("fork"),
+            initializer=_worker_init, initargs=(initializer, initargs, parent))
+    except OSError as e:  # its queues' semaphores live in /dev/shm (the error names no path)
+        raise WorkersUnavailable(
+            f"cannot start {workers} worker processes: {e.strerror or e} (their queues need "
+            "POSIX semaphores, i.e. a writable /dev/shm); run with one worker (--workers 1 or "
+            "the scenario's workers field): the results are the same for any number") from e
 
 
 def _call(fn, task):
@@ -268,9 +287,7 @@ def imap_unordered(fn, tasks, workers: int, *, initializer=None, initargs=(), wi
                     del retired[0]
                 # Its first submit forks the workers from this thread (the caller's), the
                 # thread that PR_SET_PDEATHSIG follows.
-                gens.append(_Generation(cf.ProcessPoolExecutor(
-                    max_workers=workers, mp_context=mp.get_context("fork"),
-                    initializer=_worker_init, initargs=(initializer, initargs, parent))))
+                gens.append(_Generation(_new_pool(workers, initializer, initargs, parent)))
                 cur = gens[-1]
             if new:
                 # The first submit forks the workers and starts the manager thread: signals
