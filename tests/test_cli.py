@@ -521,3 +521,17 @@ def test_a_tilde_path_in_a_scenario_says_it_is_not_expanded(tmp_path, capsys, fi
     assert main(["simulate", "--offset", "0.9", "--scenario", str(sc)]) == 2
     err = capsys.readouterr().err
     assert "~/ffc-twin-no-such/x" in err and "'~' is not expanded" in err, err
+
+
+def test_a_deleted_working_directory_is_one_line(tmp_path):
+    """In a folder deleted since the shell entered it, torch's MKL aborted the import
+    ('Intel oneMKL FATAL ERROR: Cannot load libtorch_cpu.so'), naming nothing of the cause."""
+    gone = tmp_path / "gone"
+    gone.mkdir()
+    script = (f"import os, sys; sys.path.insert(0, {str(Path(__file__).parents[1])!r}); "
+              f"os.chdir({str(gone)!r}); os.rmdir({str(gone)!r}); "
+              "from twin.cli import main; sys.exit(main(['reliability', 'analyze']))")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 2, out.stderr
+    assert "the working directory no longer exists" in out.stderr

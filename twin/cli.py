@@ -178,6 +178,13 @@ def main(argv=None) -> int:
     import threading
 
     try:
+        os.getcwd()
+    except FileNotFoundError:
+        # (torch's MKL then aborts the import with 'Cannot load libtorch_cpu.so', exit 2)
+        print("ffc-twin: error: the working directory no longer exists (deleted since the "
+              "shell entered it): cd to a folder that does and rerun", file=sys.stderr)
+        return 2
+    try:
         # (imports every subcommand's module, scipy's among them: ~0.5 s before the handlers
         # below exist, where a Ctrl-C printed a traceback)
         parser = build_parser()
