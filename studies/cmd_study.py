@@ -162,7 +162,10 @@ def prepare(args):
 
     if workers < 1 or (args.backend == "process" and workers > MAX_WORKERS):
         # a Ray cluster may run more; local processes beyond this are a typo
-        raise CliError(f"--workers {workers}: must be 1..{MAX_WORKERS}"
+        source = getattr(args, "scenario", None) or "the packaged default.yaml"
+        given = f"--workers {workers}" if args.workers is not None else \
+            f"study.workers = {workers} ({source})"
+        raise CliError(f"{given}: must be 1..{MAX_WORKERS}"
                        + (" with --backend process (a Ray cluster may take more)"
                           if workers > MAX_WORKERS else ""))
     unit_size = DEFAULT_UNIT[tier] if args.unit_size is None else args.unit_size
@@ -393,7 +396,7 @@ def _pick_replay(store, spec, which):
 
 
 def run(args) -> int:
-    from studies.runner import WorkerDied, execute
+    from studies.runner import UnitOutOfMemory, WorkerDied, execute
     from studies.store import STORE_NAME, StoreError, StudyStore
 
     t0 = time.perf_counter()
@@ -440,14 +443,24 @@ def run(args) -> int:
             print(f"ffc-twin study: {e} ({len(store.done_units())} finished unit(s) in "
                   f"{out_dir / 'study.sqlite'})", file=sys.stderr)
             return 1
+        except UnitOutOfMemory as e:
+            bar.close()
+            raise CliError(f"{e}; {len(store.done_units())} finished unit(s) are kept in "
+                           f"{out_dir / 'study.sqlite'}: run the same command with --resume "
+                           "with fewer --workers or more memory (a smaller --unit-size is a "
+                           "new study)") from None
         except sqlite3.OperationalError as e:
             bar.close()
-            if "full" not in str(e) and "disk" not in str(e):
-                raise
+            if "full" in str(e) or "disk" in str(e):
+                fix = "free the space, then run"
+            elif "locked" in str(e):
+                fix = ("another program holds a lock on it (an sqlite3 shell, a backup): "
+                       "close it, then run")
+            else:
+                fix = "run"
             raise CliError(f"the study store {out_dir / 'study.sqlite'}: {e}; "
-                           f"{len(store.done_units())} finished unit(s) are kept in it: free the "
-                           "space, then run the same command with --resume to finish it") \
-                from None
+                           f"{len(store.done_units())} finished unit(s) are kept in it: {fix} "
+                           "the same command with --resume to finish it") from None
         except Exception:  # (a bug in a model or policy: its traceback follows)
             bar.close()
             print(f"ffc-twin study: stopped by the error below; {len(store.done_units())} "
@@ -469,6 +482,11 @@ def run(args) -> int:
             raise CliError(f"cannot write the report ({where}: {e.strerror or e}); every unit "
                            f"is kept in {out_dir / 'study.sqlite'}: free the space or fix the "
                            "folder, then run the same command with --resume to write it") \
+                from None
+        except MemoryError as e:  # (the report reads every iteration row of the store)
+            raise CliError(f"out of memory while writing the report ({e or 'MemoryError'}); "
+                           f"every unit is kept in {out_dir / 'study.sqlite'}: run the same "
+                           "command with --resume where more memory is free to write it") \
                 from None
     finally:
         store.close()

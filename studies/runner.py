@@ -35,6 +35,11 @@ from twin import parallel
 _WORKER = {}  # per-process cache: spec key -> tier
 
 
+class UnitOutOfMemory(RuntimeError):
+    """A (unit, variant) ran out of memory (a MemoryError, in a worker or in process); the
+    units finished before it are in the store."""
+
+
 class WorkerDied(parallel.WorkerDied):
     """A study worker process ended abruptly; the units finished before it are in the store
     (the message says to --resume)."""
@@ -87,15 +92,20 @@ def run_task(spec: dict, unit_index: int, variant: str):
     """One (unit, variant): returns (unit_index, variant, trial rows, iteration rows, wall_s)."""
     from twin.scenario_fit import ScenarioFitWarning
 
-    with warnings.catch_warnings():
-        # `ffc-twin study` checked the scenario once and keeps the warnings as report notes;
-        # each episode's controller would repeat them per worker.
-        warnings.simplefilter("ignore", ScenarioFitWarning)
-        tier = _tier_for(spec)
-        (unit,) = seeds_mod.plan_units(spec["seed"], spec["trials"], spec["unit_size"],
-                                       spec["offset_range_mm"], only=[unit_index])
-        cols, wall = run_unit_timed(tier, unit, variant)
-    return unit_index, variant, cols.trial_rows(unit_index), cols.iteration_rows(), wall
+    try:
+        with warnings.catch_warnings():
+            # `ffc-twin study` checked the scenario once and keeps the warnings as report
+            # notes; each episode's controller would repeat them per worker.
+            warnings.simplefilter("ignore", ScenarioFitWarning)
+            tier = _tier_for(spec)
+            (unit,) = seeds_mod.plan_units(spec["seed"], spec["trials"], spec["unit_size"],
+                                           spec["offset_range_mm"], only=[unit_index])
+            cols, wall = run_unit_timed(tier, unit, variant)
+            return (unit_index, variant, cols.trial_rows(unit_index), cols.iteration_rows(),
+                    wall)
+    except MemoryError as e:  # (numpy's names the allocation; sent back whole, pickled)
+        raise UnitOutOfMemory(f"unit {unit_index} ({variant}) ran out of memory "
+                              f"({e or type(e).__name__})") from None
 
 
 def _pool_init(spec):
@@ -176,8 +186,15 @@ def _execute_pool(sd, tasks, workers, accept):
             for result in results:
                 accept(result)
     except parallel.WorkerDied as e:
-        raise WorkerDied(f"{e}; the finished units are kept: run the same command with "
-                         "--resume to finish the study") from None
+        units = sorted((u, v) for _, u, v in e.in_flight)
+        named = ", ".join(f"{u} ({v})" for u, v in units[:8]) + (" ..." if len(units) > 8
+                                                                 else "")
+        flight = f"; unit(s) then unfinished, the one it ran among them: {named}" if units \
+            else ""
+        raise WorkerDied(f"{e}{flight}; the finished units are kept: run the same command "
+                         "with --resume to finish the study (if one unit runs out of memory "
+                         "every time: fewer --workers or a smaller --unit-size)",
+                         e.in_flight) from None
 
 
 def _execute_ray(sd, tasks, workers, ray_address, accept):

@@ -194,21 +194,35 @@ class StudyStore:
                              "--out") from None
         # Locked before the store exists: of two runs starting together one makes it.
         lock = _lock_study(out_dir, path, new=True)
+        store, found = None, False
         try:
             store = cls(path)
             store._lock_fd = lock
+            # made by a run that held the lock just before this one: as found (below)
+            found = bool(store.meta())
+            if not found:
+                with store.transaction():
+                    rows = dict(identity)
+                    rows["scenario_yaml"] = scenario_yaml
+                    store.conn.executemany("INSERT INTO meta(key, value) VALUES (?, ?)",
+                                           sorted(rows.items()))
         except (OSError, sqlite3.Error) as e:
+            # (a full disk) A store without its identity holds nothing, but would block the
+            # folder ("already holds a study", then "not a study store"): removed, under the
+            # lock, so no other run is writing it.
+            if store is not None:
+                store.conn.close()
+            for leftover in () if found else (path, Path(f"{path}-wal"), Path(f"{path}-shm")):
+                try:
+                    leftover.unlink()
+                except OSError:
+                    pass
             os.close(lock)
-            raise StoreError(f"{out_dir}: cannot write the study there ({e}); choose another "
-                             "--out") from None
-        if store.meta():  # made by a run that held the lock just before this one: as found
+            raise StoreError(f"{out_dir}: cannot write the study there ({e}); free the space "
+                             "or choose another --out") from None
+        if found:
             store.close()
             return cls.open_for(out_dir, identity, scenario_yaml, resume)
-        with store.transaction():
-            rows = dict(identity)
-            rows["scenario_yaml"] = scenario_yaml
-            store.conn.executemany("INSERT INTO meta(key, value) VALUES (?, ?)",
-                                   sorted(rows.items()))
         return store
 
     def meta(self) -> dict:
@@ -318,7 +332,8 @@ class StudyStore:
     def close(self):
         try:
             # At rest as one plain file (checkpoints the WAL, removes -wal and -shm; see the
-            # module docstring). A store this fails on (full disk) stays a valid WAL store.
+            # module docstring). A store this fails on (a full disk; another connection still
+            # open on it, an sqlite3 shell: "database is locked") stays a valid WAL store.
             self.conn.execute("PRAGMA journal_mode=DELETE")
         except sqlite3.Error:
             pass

@@ -511,6 +511,14 @@ def test_pydrakes_failure_under_a_non_utf8_locale_says_what_to_set(monkeypatch, 
     with pytest.raises(ImportError):  # under UTF-8 an ImportError is a real one: not hidden
         main(["simulate", "--offset", "0.9"])
 
+    def missing(args):
+        import ffc_twin_no_such_module  # noqa: F401
+
+    monkeypatch.setattr(locale, "getpreferredencoding", lambda do_setlocale=True: "ISO-8859-1")
+    monkeypatch.setattr(twin.cmd_simulate, "run", missing)
+    with pytest.raises(ModuleNotFoundError):  # not Drake's locale trouble: as it is
+        main(["simulate", "--offset", "0.9"])
+
 
 @pytest.mark.parametrize("field", ["perception:\n    model_dir", "memory:\n    counts_file"])
 def test_a_tilde_path_in_a_scenario_says_it_is_not_expanded(tmp_path, capsys, field):
@@ -535,3 +543,16 @@ def test_a_deleted_working_directory_is_one_line(tmp_path):
                          timeout=120)
     assert out.returncode == 2, out.stderr
     assert "the working directory no longer exists" in out.stderr
+
+
+def test_out_of_memory_is_one_line(monkeypatch, capsys):
+    import twin.cmd_simulate
+
+    def fails(args):
+        raise MemoryError("Unable to allocate 8.00 GiB for an array with shape (1000000, 1000)")
+
+    monkeypatch.setattr(twin.cmd_simulate, "run", fails)
+    assert main(["simulate", "--offset", "0.9"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("ffc-twin: error: out of memory (Unable to allocate 8.00 GiB")
+    assert "Traceback" not in err

@@ -49,10 +49,13 @@ def test_no_more_workers_than_tasks_and_a_bounded_count():
 
 def test_a_killed_worker_is_an_error_not_a_hang():
     seen = []
-    with pytest.raises(WorkerDied, match="a test worker process died"):
+    with pytest.raises(WorkerDied, match="a test worker process died") as exc:
         for x in imap_unordered(_die_on_three, range(20), 2, what="test worker"):
             seen.append(x)
     assert 3 not in seen
+    # how it ended, and the tasks whose results had not come (the dead one's among them)
+    assert "killed by SIGKILL" in str(exc.value), exc.value
+    assert 3 in exc.value.in_flight and not set(exc.value.in_flight) & set(seen)
 
 
 def test_a_stopped_stream_kills_its_workers_at_once():
@@ -181,3 +184,19 @@ def test_a_system_without_semaphores_is_a_clear_error_not_a_write_failure(monkey
     err = capsys.readouterr().err
     assert "cannot start 2 worker processes" in err and "cannot write an output" not in err
     assert main([*argv, "--workers", "1", "--out", str(tmp_path / "b")]) == 0  # as it says
+
+
+def test_a_refused_fork_is_a_clear_error(monkeypatch):
+    """The workers fork at the first submit, past the pool's constructor: a fork refused by a
+    process limit (EAGAIN) came out as a BlockingIOError traceback."""
+    import errno
+    from multiprocessing import popen_fork
+
+    from twin.parallel import WorkersUnavailable
+
+    def refuse(self, process_obj):
+        raise BlockingIOError(errno.EAGAIN, "Resource temporarily unavailable")
+
+    monkeypatch.setattr(popen_fork.Popen, "_launch", refuse)
+    with pytest.raises(WorkersUnavailable, match="refused to fork.*--workers 1"):
+        list(imap_unordered(_square, range(4), workers=2))

@@ -531,3 +531,88 @@ def test_a_studys_results_without_their_store_are_not_replaced(tmp_path, capsys)
     assert f"{out} holds a study's results (summary.json, summary.csv, trials.csv" in err
     assert "no study.sqlite" in err
     assert (out / "trials.csv").read_bytes() == before
+
+
+def _fail_unit(monkeypatch, error, unit=2):
+    import studies.runner
+
+    real = studies.runner.run_unit_timed
+
+    def run_unit_timed(tier, u, variant):
+        if u.index == unit:
+            raise error
+        return real(tier, u, variant)
+
+    monkeypatch.setattr(studies.runner, "run_unit_timed", run_unit_timed)
+
+
+@pytest.mark.parametrize("error, says", [
+    (MemoryError("Unable to allocate 1.53 MiB for an array"),
+     "unit 2 (with_memory) ran out of memory (Unable to allocate 1.53 MiB"),
+    (sqlite3.OperationalError("database is locked"),
+     "database is locked; 2 finished unit(s) are kept in it: another program holds a lock"),
+])
+def test_a_unit_out_of_memory_or_a_locked_store_is_one_line_with_the_units_kept(
+        tmp_path, capsys, monkeypatch, error, says):
+    """A worker's MemoryError was 'stopped by the error below' and a 40-line traceback naming
+    no unit; another program's lock on the store a bare traceback without the units kept."""
+    if isinstance(error, sqlite3.OperationalError):
+        from studies.store import StudyStore
+
+        real = StudyStore.write_rows
+
+        def write_rows(self, unit_index, *args):
+            if unit_index == 1:
+                raise error
+            return real(self, unit_index, *args)
+
+        monkeypatch.setattr(StudyStore, "write_rows", write_rows)
+    else:
+        _fail_unit(monkeypatch, error)
+    out = tmp_path / "s"
+    rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 50, "--unit-size", 10,
+                      "--workers", 1, "--out", out)
+    assert rc == 2 and says in err, err
+    assert "--resume" in err and "Traceback" not in err
+    monkeypatch.undo()
+    rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 50, "--unit-size", 10,
+                      "--workers", 1, "--out", out, "--resume")
+    assert rc == 0, err
+
+
+def test_out_of_memory_while_writing_the_report_keeps_the_units_and_says_resume(
+        tmp_path, capsys, monkeypatch):
+    import studies.cmd_study
+
+    def report(*args, **kwargs):
+        raise MemoryError()
+
+    monkeypatch.setattr(studies.cmd_study, "_report", report)
+    out = tmp_path / "s"
+    rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 20, "--out", out)
+    assert rc == 2 and "out of memory while writing the report" in err and "--resume" in err
+
+
+def test_the_user_error_types_are_found_without_importing_anything(tmp_path):
+    """Handling an error imported torch (perception.model) to know its error types: out of
+    memory, the import itself failed (a second traceback)."""
+    import subprocess
+    import sys
+
+    script = ("import sys; from twin.cli import _user_errors, _USER_ERRORS; _user_errors(); "
+              "print(sorted(m for m in ('torch', 'pydrake', 'scipy') if m in sys.modules)); "
+              "import importlib; "
+              "print(all(isinstance(getattr(importlib.import_module(m), n), type) "
+              "for m, n in _USER_ERRORS))")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         timeout=120)
+    assert out.stdout.split() == ["[]", "True"], out.stderr
+
+
+def test_a_scenarios_worker_count_out_of_range_names_the_field_and_file(tmp_path, capsys):
+    """`study.workers: 2000` in a scenario was reported as '--workers 2000', an option the user
+    never gave."""
+    sc = tmp_path / "w.yaml"
+    sc.write_text("Default:\n  study:\n    workers: 2000\n")
+    rc, _, err = _run(capsys, "--scenario", sc, "--perception", "matrix", "--out", tmp_path / "o")
+    assert rc == 2 and f"study.workers = 2000 ({sc}): must be 1..1024" in err, err

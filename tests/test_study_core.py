@@ -50,6 +50,37 @@ def _identity(**kw):
     return d
 
 
+@pytest.mark.parametrize("fails", ["connect", "identity"])
+def test_a_store_that_cannot_be_made_leaves_nothing_that_blocks_the_folder(tmp_path,
+                                                                          monkeypatch, fails):
+    """A full disk while the store was made left an empty study.sqlite (then 'already holds a
+    study', and with --resume 'not a study store') or, writing the identity, an sqlite
+    traceback."""
+    import studies.store as store_mod
+
+    out = tmp_path / "s"
+    full = sqlite3.OperationalError("database or disk is full")
+    if fails == "connect":
+        real = store_mod.sqlite3.connect
+
+        def connect(*args, **kwargs):
+            real(*args, **kwargs).close()  # (sqlite made its file, as on a full disk)
+            raise full
+
+        monkeypatch.setattr(store_mod.sqlite3, "connect", connect)
+    else:
+        def transaction(self):
+            raise full
+
+        monkeypatch.setattr(StudyStore, "transaction", transaction)
+    with pytest.raises(StoreError, match="cannot write the study there .*disk is full.*free "
+                                         "the space"):
+        StudyStore.open_for(out, _identity(), "yaml", resume=False)
+    assert not list(out.glob("study.sqlite*"))
+    monkeypatch.undo()  # space freed: the same command works
+    StudyStore.open_for(out, _identity(), "yaml", resume=False).close()
+
+
 def test_store_refuses_other_study_and_duplicates(tmp_path):
     out = tmp_path / "s"
     st = StudyStore.open_for(out, _identity(scenario_sha256="aaa"), "yaml", resume=False)

@@ -240,10 +240,11 @@ def _run(args) -> int:
         import signal
 
         if isinstance(e, ImportError) and _ACTIVE is not None and _ACTIVE.escalated:
-            # a second Ctrl-C/SIGTERM stopped an import (pybind11 reports it as ImportError);
-            # _user_errors() would import the half-loaded module again
+            # a second Ctrl-C/SIGTERM stopped an import (pybind11 reports it as ImportError):
+            # the interrupt it is
             return _interrupted(_ACTIVE.escalated == signal.SIGTERM)
-        if isinstance(e, ImportError) and (encoding := _non_utf8_locale()):
+        if isinstance(e, ImportError) and not isinstance(e, ModuleNotFoundError) \
+                and "initialization failed" in str(e) and (encoding := _non_utf8_locale()):
             # pydrake's initialisation fails under a non-UTF-8 locale ("initialization
             # failed": a decode error inside pybind11), with nothing that says why.
             print(f"ffc-twin: error: {e}: this locale's encoding is {encoding}, and Drake "
@@ -274,6 +275,12 @@ def _run(args) -> int:
             print(f"ffc-twin: error: cannot write an output: {e.strerror or e} (free the space "
                   "or fix the folder, then rerun)", file=sys.stderr)
             return 2
+        if isinstance(e, MemoryError):
+            # (numpy's names the allocation and its shape; a traceback adds nothing)
+            print(f"ffc-twin: error: out of memory ({e or type(e).__name__}): free memory or "
+                  "ask for less (fewer --workers, a smaller batch), then rerun",
+                  file=sys.stderr)
+            return 1
         if isinstance(e, _user_errors()):
             print(f"ffc-twin: error: {e}", file=sys.stderr)
             return 2
@@ -290,25 +297,27 @@ def _non_utf8_locale() -> str:
     return "" if encoding.lower().replace("-", "").replace("_", "") == "utf8" else encoding
 
 
-def _user_errors() -> tuple:
-    """The project's own error types for bad input (each message names the file/field), so that
-    one escaping a command is a one-line error, not a traceback."""
-    from perception.data import DataError
-    from perception.export import MatrixError
-    from perception.model import ModelError
-    from perception.system import StrokeNotPerceived
-    from reliability.filter import FilterError
-    from studies.bank import BankError
-    from studies.store import StoreError
-    from studies.tiers import TierError
-    from twin.parallel import WorkerDied, WorkersUnavailable
-    from twin.scenario import ScenarioError
+# The project's own error types for bad input (each message names the file/field), so that
+# one escaping a command is a one-line error, not a traceback: (module, class) pairs, looked
+# up among the modules already imported (an error of a module never imported cannot have
+# been raised; importing torch or pydrake while handling an error, out of memory, failed).
+_USER_ERRORS = (
+    ("twin.scenario", "ScenarioError"), ("perception.data", "DataError"),
+    ("perception.export", "MatrixError"), ("perception.model", "ModelError"),
+    ("reliability.filter", "FilterError"), ("studies.bank", "BankError"),
+    ("studies.store", "StoreError"), ("studies.tiers", "TierError"),
+    ("twin.parallel", "WorkerDied"), ("twin.parallel", "WorkersUnavailable"),
+    ("perception.system", "StrokeNotPerceived"),
+)
 
-    # OSErrors about a path the user gave (each names it): missing, unreadable, a folder where
-    # a file belongs or the reverse. (Any OSError that carries its path is one too: _run.)
-    return (ScenarioError, FileNotFoundError, PermissionError, IsADirectoryError,
-            NotADirectoryError, DataError, MatrixError, ModelError, FilterError, BankError,
-            StoreError, TierError, WorkerDied, WorkersUnavailable, StrokeNotPerceived)
+
+def _user_errors() -> tuple:
+    """The user-error types (see _USER_ERRORS), with the OSErrors about a path the user gave
+    (each names it): missing, unreadable, a folder where a file belongs or the reverse. (Any
+    OSError that carries its path is one too: _run.)"""
+    found = [getattr(sys.modules.get(module), name, None) for module, name in _USER_ERRORS]
+    return (FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError,
+            *(t for t in found if isinstance(t, type)))
 
 
 if __name__ == "__main__":

@@ -35,9 +35,11 @@ Which worker runs a task, and when, never changes its result: callers make every
 its own seed.
 """
 
+import errno
 import multiprocessing as mp
 import os
 import signal
+import time
 
 # More worker processes than any machine this runs on has cores for: a typo (--workers 100000)
 # would fork that many. The pool never starts more workers than there are tasks either.
@@ -53,12 +55,18 @@ TASKS_PER_WORKER = 50
 
 class WorkerDied(RuntimeError):
     """A worker process ended abruptly (killed, out of memory); results yielded before it are
-    the caller's to keep."""
+    the caller's to keep. `in_flight`: the tasks submitted whose results had not come (the
+    dead worker's among them), for the caller to name."""
+
+    def __init__(self, message: str, in_flight=()):
+        super().__init__(message)
+        self.in_flight = list(in_flight)
 
 
 class WorkersUnavailable(RuntimeError):
     """The system refuses the pool's worker processes or their queues (no writable /dev/shm
-    for the POSIX semaphores, a process limit): nothing has run."""
+    for the POSIX semaphores, a process limit refusing the fork); results yielded before it
+    (a later generation's fork) are the caller's to keep."""
 
 
 _INIT_ERROR = None  # per worker: what its initializer raised, re-raised by every task
@@ -117,10 +125,16 @@ def _new_pool(workers, initializer, initargs, parent):
             max_workers=workers, mp_context=mp.get_context("fork"),
             initializer=_worker_init, initargs=(initializer, initargs, parent))
     except OSError as e:  # its queues' semaphores live in /dev/shm (the error names no path)
-        raise WorkersUnavailable(
-            f"cannot start {workers} worker processes: {e.strerror or e} (their queues need "
-            "POSIX semaphores, i.e. a writable /dev/shm); run with one worker (--workers 1 or "
-            "the scenario's workers field): the results are the same for any number") from e
+        raise _unavailable(workers, e) from e
+
+
+def _unavailable(workers: int, e: OSError) -> WorkersUnavailable:
+    why = ("their queues need POSIX semaphores, i.e. a writable /dev/shm"
+           if e.errno != errno.EAGAIN else "the system refused to fork: a process limit?")
+    return WorkersUnavailable(
+        f"cannot start {workers} worker processes: {e.strerror or e} ({why}); run with one "
+        "worker (--workers 1 or the scenario's workers field): the results are the same for "
+        "any number")
 
 
 def _call(fn, task):
@@ -159,6 +173,7 @@ class _Generation:
             self.processes = {}
         self.result_queue = getattr(ex, "_result_queue", None)
         self.manager = None  # the executor's manager thread, started at the first submit
+        self.known = {}  # pid -> Process, every worker seen (`note_workers`)
 
     def keep_manager(self):
         if self.manager is None:
@@ -166,6 +181,31 @@ class _Generation:
 
     def workers(self):
         return list(self.processes.values())
+
+    def note_workers(self):
+        """Remember the worker processes: a broken executor forgets them (and SIGTERMs the
+        survivors) before its error reaches us."""
+        self.known.update(self.processes)
+
+    def deaths(self) -> list[str]:
+        """How the workers that exited early ended ('pid 12 killed by SIGKILL', 'pid 13
+        exited with status 1'); those the broken executor itself then terminated (SIGTERM)
+        are left out when another cause is there."""
+        out = []
+        for pid, proc in list({**self.known, **self.processes}.items()):
+            code = proc.exitcode
+            if code is None:
+                continue
+            if code < 0:
+                try:
+                    how = f"killed by {signal.Signals(-code).name}"
+                except ValueError:
+                    how = f"killed by signal {-code}"
+            else:
+                how = f"exited with status {code}"
+            out.append((code == -signal.SIGTERM, f"pid {pid} {how}"))
+        others = [text for by_term, text in out if not by_term]
+        return others or [text for _, text in out]
 
     def a_worker_died(self) -> bool:
         """True when a worker has exited before `shutdown`: the executor starts them once and
@@ -212,6 +252,7 @@ class _Generation:
                 except OSError:
                     pass
         self.processes = {}
+        self.known = {}
 
     def stop(self, wait: float):
         """A shut-down generation: wait up to `wait` s for its workers (idle, told to exit) and
@@ -250,6 +291,7 @@ def imap_unordered(fn, tasks, workers: int, *, initializer=None, initargs=(), wi
     gens = []  # generations with tasks outstanding (at most 2); the last one takes new tasks
     retired = []  # generations whose tasks are all done, shut down, workers on their way out
     pending = {}  # future -> its generation
+    task_of = {}  # future -> its task (named in WorkerDied)
 
     def is_full(gen):
         return quota is not None and gen.submitted >= quota
@@ -295,15 +337,22 @@ def imap_unordered(fn, tasks, workers: int, *, initializer=None, initargs=(), wi
                 # the manager keeps them blocked, so they reach the main thread).
                 old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, _FORK_SIGNALS)
                 try:
-                    fut = cur.ex.submit(_call, fn, taken.pop())
+                    task = taken.pop()
+                    try:
+                        fut = cur.ex.submit(_call, fn, task)
+                    except OSError as e:  # the fork refused (EAGAIN: a process limit)
+                        raise _unavailable(workers, e) from e
                     cur.keep_manager()
                 finally:
                     signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
             else:
-                fut = cur.ex.submit(_call, fn, taken.pop())
+                task = taken.pop()
+                fut = cur.ex.submit(_call, fn, task)
             cur.submitted += 1
             cur.outstanding += 1
             pending[fut] = cur
+            task_of[fut] = task
+            cur.note_workers()
 
     def retire(gen):
         # Its workers get the executor's exit sentinel and end on their own (not a death: only
@@ -315,7 +364,16 @@ def imap_unordered(fn, tasks, workers: int, *, initializer=None, initargs=(), wi
         retired.append(gen)
 
     finished = False
-    died = f"a {what} process died (killed, or out of memory?)"
+
+    def died():
+        # (a broken pipe can reach the executor before the dead worker can be waited for:
+        # a moment's grace to say how it ended)
+        deadline = time.monotonic() + 1.0
+        while not (how := [d for g in gens + retired for d in g.deaths()]) \
+                and time.monotonic() < deadline:
+            time.sleep(0.02)
+        return WorkerDied(f"a {what} process died ({'; '.join(how) or 'killed'}: out of "
+                          "memory, or stopped by someone?)", list(task_of.values()))
     try:
         fill()
         while pending:
@@ -327,7 +385,7 @@ def imap_unordered(fn, tasks, workers: int, *, initializer=None, initargs=(), wi
                 # killed while sending a result leaves the manager reading the rest of that
                 # message for ever (1 run in 6 hung so), so look at the processes too.
                 if any(g.a_worker_died() for g in gens):
-                    raise WorkerDied(died)
+                    raise died()
                 continue
             # The finished results first: a failed task's error then loses none of them.
             for fut in sorted(done, key=lambda f: f.exception() is not None):
@@ -335,11 +393,13 @@ def imap_unordered(fn, tasks, workers: int, *, initializer=None, initargs=(), wi
                 gen.outstanding -= 1
                 if gen.outstanding == 0 and (gen is not gens[-1] or is_full(gen)):
                     retire(gen)
-                yield fut.result()
+                result = fut.result()  # (a broken pool raises here: its task stays named)
+                del task_of[fut]
+                yield result
             fill()
         finished = True
     except BrokenProcessPool:
-        raise WorkerDied(died) from None
+        raise died() from None
     finally:
         _stop_all(gens, retired, finished)
 
