@@ -389,8 +389,9 @@ class Classifier:
     float32 class probabilities (columns = statuses -n..n). Runs under torch.inference_mode
     (no_grad without autograd bookkeeping) on the
     current `torch.get_num_threads()` threads (it never changes that setting). Safe to call
-    from several threads at once: each thread keeps its own fast-path workspace (about 9 MB
-    for the shipped 5-TCN ensemble in chunks of 64, held while the Classifier lives).
+    from several threads at once: each thread keeps its own fast-path workspace (for the
+    shipped 5-TCN ensemble in chunks of 64: 8.6 MB, up to ~17 MB with a remainder's set, held
+    while the Classifier lives; a deep copy starts without).
     """
 
     # Series per fast-path call: chunks of 32-128 keep the per-layer activations in cache (on
@@ -483,6 +484,15 @@ class Classifier:
         if not chunks:
             return np.zeros((self.members, 0, self.config.n_classes), dtype=np.float32)
         return torch.cat(chunks, dim=1).numpy()
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        del state["_workspaces"]  # (a threading.local cannot be copied; caches only)
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._workspaces = threading.local()
 
     def _workspace(self) -> Workspace:
         ws = getattr(self._workspaces, "ws", None)

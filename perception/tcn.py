@@ -453,6 +453,11 @@ class LastStepEnsemble(nn.Module):
         kk = self.members
         if self.config.normalize:
             mean, std = self.input_mean.reshape(kk, c_in), self.input_std.reshape(kk, c_in)
+            # Folded, the mean's term is computed from raw counts: its float32 rounding grows
+            # with |mean| / std (1e-6 relative at the shipped 0.5, 3e-3 at 1e4): beyond 10,
+            # normalise first (the general path).
+            if float((mean.abs() / std).max()) > 10.0:
+                return None
         else:
             mean, std = torch.zeros(kk, c_in), torch.ones(kk, c_in)
 

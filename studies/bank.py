@@ -111,7 +111,9 @@ def check_bank_folder(folder, n: int):
     """Cheap checks before any work: the folder and its index exist."""
     folder = Path(folder)
     if not folder.is_dir():
-        raise BankError(f"bank folder not found: {folder}")
+        from perception.data import path_note
+
+        raise BankError(f"bank folder not found: {folder}{path_note(folder)}")
     if not (folder / "index.txt").is_file():
         raise BankError(f"bank folder {folder} has no index.txt (published format needed)")
 

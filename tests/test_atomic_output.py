@@ -243,6 +243,13 @@ def test_a_writable_file_in_a_folder_one_cannot_write_is_refused_before_the_work
     with pytest.raises(argparse.ArgumentTypeError, match=r"cannot write in /proc/self .*"
                        "replaced in one piece"):
         out_file_type("/proc/self/comm")
+    # through a link in a folder one can write: the file it names is what gets replaced
+    for target in ("/proc/self/comm", "/proc/self/ffc-twin-no-such-output.csv"):
+        link = tmp_path / "link.csv"
+        link.unlink(missing_ok=True)
+        link.symlink_to(target)
+        with pytest.raises(argparse.ArgumentTypeError, match=r"cannot write in /proc/"):
+            out_file_type(str(link))
     log = tmp_path / "log.csv"
     log.write_text("test,iteration,action,perception\n0,0,0,0\n")
     with pytest.raises(SystemExit) as exc:

@@ -453,3 +453,25 @@ def test_classifier_threads_each_have_their_own_workspace():
             got = list(pool.map(lambda b: clf.predict(b)[1], batches))
             for g, a in zip(got, alone, strict=True):
                 np.testing.assert_array_equal(g, a)
+
+
+def test_a_classifier_deep_copies_without_its_workspaces():
+    """copy.deepcopy of a Classifier failed once it held a threading.local."""
+    import copy
+
+    clf = Classifier(_members(2, True))
+    x = np.random.default_rng(2).normal(0, 40, size=(3, 66, 3)).astype(np.float32)
+    want = clf.predict(x)[1]
+    np.testing.assert_array_equal(copy.deepcopy(clf).predict(x)[1], want)
+
+
+def test_a_large_mean_to_std_ratio_takes_the_general_path():
+    """The folded normalisation's rounding grows with |mean| / std (2.8e-3 at 1e4 against
+    1e-6 normalising first): such members are not planned."""
+    members = []
+    for s in range(2):
+        torch.manual_seed(s)
+        members.append(Tcn(TcnConfig(normalize=True, channel_mean=[1e4, 0.0, 0.0],
+                                     channel_std=[1.0, 1.0, 1.0])).eval())
+    assert LastStepEnsemble(members)._plan is None
+    assert LastStepEnsemble(_members(2, True))._plan is not None

@@ -278,6 +278,10 @@ def _unwritable(text: str, folder: bool) -> str:
     from pathlib import Path
 
     path = Path(text)
+    if not folder and path.is_symlink():
+        # `atomic_output` replaces the file the link names, through a temporary beside it
+        # (a dangling link: the file it would name)
+        path = Path(os.path.realpath(path))
     replaced = ""
     if not folder and path.exists():
         # A regular file only: opening a FIFO would wake its reader with an end of file, and a
