@@ -268,3 +268,29 @@ def test_an_output_path_that_cannot_be_looked_at_is_an_argument_error(tmp_path, 
     too_long = str(tmp_path / ("a" * 300))
     with pytest.raises(argparse.ArgumentTypeError, match="File name too long"):
         getattr(cc, kind)(too_long)
+
+
+def test_progress_in_a_log_is_a_plain_line_now_and_then(monkeypatch, capsys):
+    """With stderr not a terminal (a batch job) an hours-long study said nothing until its
+    end; a tqdm bar there would be carriage returns on one line."""
+    import twin.cli_common as cc
+
+    monkeypatch.setattr(cc, "LOG_EVERY_S", 0.0)
+    bar = cc.progress(total=4, desc="study")
+    for _ in range(2):
+        bar.update(1)
+    bar.close()
+    assert [line.split(",")[0] for line in capsys.readouterr().err.splitlines()] == \
+        ["study: 1/4 (25 %)", "study: 2/4 (50 %)"]
+    seen = []
+    epochs = cc.progress(range(3), desc="epochs")
+    for e in epochs:
+        epochs.set_postfix(loss="0.123")
+        seen.append(e)
+    err = capsys.readouterr().err
+    assert seen == [0, 1, 2] and err.count("\n") == 3 and "; loss 0.123" in err and "\r" not in err
+    assert list(cc.progress(range(3), quiet=True)) == [0, 1, 2]
+    assert capsys.readouterr().err == ""
+    monkeypatch.setattr(cc, "LOG_EVERY_S", 3600.0)  # a short run: no line at all
+    list(cc.progress(range(3), desc="x"))
+    assert capsys.readouterr().err == ""

@@ -427,13 +427,65 @@ def emit_json(obj, stream=None):
 
 
 def progress(iterable=None, *, total=None, desc=None, quiet=False):
-    """A tqdm bar on stderr when it is a terminal and not quiet; otherwise a plain iterator."""
+    """A tqdm bar on stderr when it is a terminal; a plain line every `LOG_EVERY_S` s when it
+    is not (a batch job's log: a bar's carriage returns would be one endless line, and no
+    output at all left an hours-long study silent to its end); nothing when quiet. Each has
+    tqdm's `update`, `set_postfix` and `close` and passes `iterable` through."""
+    if not quiet and not sys.stderr.isatty():
+        return _LogProgress(iterable, total, desc)
     from tqdm import tqdm
 
     # No monitor thread (tqdm starts one per process, even for a disabled bar, to retune
     # miniters): its wake-ups ran Python's garbage collector off the main thread, where
     # collecting a Drake object (Meshcat) aborts the whole process (seen once in the suite).
     tqdm.monitor_interval = 0
-    disable = quiet or not sys.stderr.isatty()
-    return tqdm(iterable, total=total, desc=desc, disable=disable, file=sys.stderr,
+    return tqdm(iterable, total=total, desc=desc, disable=quiet, file=sys.stderr,
                 dynamic_ncols=True, leave=False)
+
+
+LOG_EVERY_S = 60.0  # s between progress lines in a log (`progress`)
+
+
+class _LogProgress:
+    def __init__(self, iterable, total, desc):
+        import time
+
+        self.iterable = iterable
+        if total is None and hasattr(iterable, "__len__"):
+            total = len(iterable)
+        self.total, self.desc, self.n, self.postfix = total, desc or "progress", 0, ""
+        self.t0 = self.last = time.monotonic()
+
+    def __iter__(self):
+        for item in self.iterable:
+            yield item
+            self.update(1)
+
+    def update(self, n=1):
+        import time
+
+        self.n += n
+        now = time.monotonic()
+        if now - self.last >= LOG_EVERY_S:
+            self.last = now
+            print(self._line(now - self.t0), file=sys.stderr, flush=True)
+
+    def set_postfix(self, **values):
+        self.postfix = ", ".join(f"{k} {v}" for k, v in values.items())
+
+    def close(self):
+        pass
+
+    def _line(self, elapsed: float) -> str:
+        def clock(s):
+            s = int(round(s))
+            return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
+
+        done = f"{self.n}"
+        if self.total:
+            left = elapsed * (self.total - self.n) / self.n if self.n else float("nan")
+            done += (f"/{self.total} ({100 * self.n / self.total:.0f} %), {clock(elapsed)} "
+                     "elapsed" + (f", ~{clock(left)} left" if math.isfinite(left) else ""))
+        else:
+            done += f", {clock(elapsed)} elapsed"
+        return f"{self.desc}: {done}" + (f"; {self.postfix}" if self.postfix else "")
