@@ -411,19 +411,22 @@ def run(args) -> int:
         raise CliError(str(e)) from None
     try:
         done_before = len(store.done_units())
+        from studies import seeds as seeds_mod
+
+        total = seeds_mod.n_units(spec.trials, spec.unit_size) * len(spec.variants) - done_before
+        # (a local pool starts no more processes than there are (unit, variant) tasks)
+        started = f" ({max(total, 1)} started: one per unfinished unit)" \
+            if args.backend == "process" and 0 < total < workers else ""
         print(f"study: {spec.tier} tier, {spec.trials} trials x {len(spec.variants)} variants "
               f"({', '.join(spec.variants)}), seed {spec.seed}, offsets "
               f"[{spec.offset_range_mm[0]:.3f}, {spec.offset_range_mm[1]:.3f}] mm, {workers} "
-              f"worker(s), backend {args.backend}, out {out_dir}")
+              f"worker(s){started}, backend {args.backend}, out {out_dir}")
         for note in notes:
             print(f"  {note}")
         if done_before:
             print(f"  resuming: {done_before} unit(s) already committed")
         elif nothing_to_resume:
             print(f"  --resume: no study in {out_dir} yet: starting one")
-        from studies import seeds as seeds_mod
-
-        total = seeds_mod.n_units(spec.trials, spec.unit_size) * len(spec.variants) - done_before
         bar = progress(total=total, desc="study", quiet=args.quiet)
 
         def on_unit(done, n, k):

@@ -616,3 +616,10 @@ def test_a_scenarios_worker_count_out_of_range_names_the_field_and_file(tmp_path
     sc.write_text("Default:\n  study:\n    workers: 2000\n")
     rc, _, err = _run(capsys, "--scenario", sc, "--perception", "matrix", "--out", tmp_path / "o")
     assert rc == 2 and f"study.workers = 2000 ({sc}): must be 1..1024" in err, err
+
+
+def test_the_header_says_how_many_workers_start_when_units_are_fewer(tmp_path, capsys):
+    """--workers 8 on a study of 2 (unit, variant) tasks said '8 worker(s)'; 2 start."""
+    rc, out, _ = _run(capsys, "--perception", "matrix", "--trials", 20, "--workers", 8,
+                      "--out", tmp_path / "s")
+    assert rc == 0 and "8 worker(s) (2 started: one per unfinished unit)" in out
