@@ -299,16 +299,23 @@ class StudyStore:
 
         cols = ("trial", "iteration", "action", "true_status", "true_offset_mm", "perception",
                 "estimate", "reliability", "inserted", "zero_mass", "stop")
-        rows = self.conn.execute(
+        floats = ("true_offset_mm", "reliability")  # NULL (a fault's row) -> NaN
+        n = self.conn.execute("SELECT COUNT(*) FROM iterations WHERE variant = ?",
+                              (variant,)).fetchone()[0]
+        out = {c: np.empty(n, float if c in floats else np.int64) for c in cols}
+        cursor = self.conn.execute(
             f"SELECT {', '.join(cols)} FROM iterations WHERE variant = ? "
-            "ORDER BY trial, iteration", (variant,)).fetchall()
-        out = {}
-        for i, c in enumerate(cols):
-            vals = [r[i] for r in rows]
-            if c in ("true_offset_mm", "reliability"):
-                out[c] = np.array([np.nan if v is None else v for v in vals], float)
-            else:
-                out[c] = np.array(vals, dtype=np.int64)
+            "ORDER BY trial, iteration", (variant,))
+        # In blocks into the columns: all rows as Python tuples at once took ~1 GB at 10^6
+        # trials (the columns: ~90 bytes a row). float64 holds every integer column exactly.
+        at = 0
+        while rows := cursor.fetchmany(65536):
+            block = np.array(rows, dtype=np.float64)
+            for j, c in enumerate(cols):
+                out[c][at:at + len(rows)] = block[:, j]
+            at += len(rows)
+        if at != n:  # (a store is written by one study at a time: never, unless changed now)
+            raise StoreError(f"{self.path}: {variant}'s iterations changed while read")
         return out
 
     def episode(self, trial: int, variant: str) -> EpisodeRecord:
