@@ -41,7 +41,7 @@ def add_policy_arguments(parser):
     parser.add_argument("--alpha", type=float, default=None, metavar="A",
                         help="additive smoothing of the counts (default: scenario memory.alpha)")
     parser.add_argument("--counts", metavar="FILE", default=None,
-                        help="counts file from `perception export` (JSON) or a 7x7 CSV of counts "
+                        help="counts file from `perception export` (JSON) or a (2n+1)x(2n+1) CSV of counts "
                              "(default: scenario memory.counts_file, else the study's counts; `replay` "
                              "first takes the p(z|s) stored with a study's or hil run's log)")
     parser.add_argument("--policy", choices=POLICY_CHOICES, default=None,

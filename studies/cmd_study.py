@@ -154,15 +154,18 @@ def prepare(args):
         raise CliError("--bank-neighbors / --no-bank-cache apply to the bank tier "
                        "(--sensor bank:DIR) only")
 
+    # Where a scenario field's value came from, for its messages.
+    source = getattr(args, "scenario", None) or "the packaged default.yaml"
     trials = st.trials if args.trials is None else args.trials
+    trials_given = f"--trials {trials}" if args.trials is not None else \
+        f"study.trials = {trials} ({source})"
     if trials <= 0:
-        raise CliError(f"--trials {trials}: must be >= 1")
+        raise CliError(f"{trials_given}: must be >= 1")
     workers = st.workers if args.workers is None else args.workers
     from twin.parallel import MAX_WORKERS
 
     if workers < 1 or (args.backend == "process" and workers > MAX_WORKERS):
         # a Ray cluster may run more; local processes beyond this are a typo
-        source = getattr(args, "scenario", None) or "the packaged default.yaml"
         given = f"--workers {workers}" if args.workers is not None else \
             f"study.workers = {workers} ({source})"
         raise CliError(f"{given}: must be 1..{MAX_WORKERS}"
@@ -175,7 +178,7 @@ def prepare(args):
         raise CliError(f"--unit-size {unit_size}: at most {MAX_UNIT_SIZE:,} trials per unit (a "
                        "unit is simulated and held in memory at once)")
     if -(-trials // unit_size) > MAX_UNITS:
-        raise CliError(f"--trials {trials} in units of {unit_size} (--unit-size) is "
+        raise CliError(f"{trials_given} in units of {unit_size} (--unit-size) is "
                        f"{-(-trials // unit_size):,} units, more than {MAX_UNITS:,}: fewer "
                        "trials, or larger units")
     neighbors = st.bank_neighbors if args.bank_neighbors is None else args.bank_neighbors
@@ -195,10 +198,10 @@ def prepare(args):
         where = f"--offset-range {lo:g} {hi:g}"
     elif st.offset_range_mm:
         lo, hi = st.offset_range_mm
-        where = f"scenario study.offset_range_mm = {list(st.offset_range_mm)}"
+        where = f"scenario study.offset_range_mm = {list(st.offset_range_mm)} ({source})"
     else:
         lo, hi = offset_range(r.edges_mm, st.offset_margin_mm)
-        where = f"scenario study.offset_margin_mm = {st.offset_margin_mm:g}"
+        where = f"scenario study.offset_margin_mm = {st.offset_margin_mm:g} ({source})"
     ws_lo, ws_hi = offset_range(r.edges_mm, r.n * r.width_mm)  # the statuses -n..n
     if not (math.isfinite(lo) and math.isfinite(hi)):
         raise CliError(f"{where}: the offset range [{lo:g}, {hi:g}] mm must be finite numbers")
@@ -210,6 +213,13 @@ def prepare(args):
             f"{where}: the offset range [{lo:g}, {hi:g}] mm lies outside the workspace "
             f"[{ws_lo:g}, {ws_hi:g}] mm (P_L - n·δ .. P_R + n·δ, regions.edges_mm = "
             f"{list(r.edges_mm)}, n = {r.n}, width_mm = {r.width_mm:g})")
+    reach = scenario.arm.max_lateral_mm
+    if tier == "physics" and max(abs(lo), abs(hi)) > reach + tol:
+        # (the arm starts every trial at its offset: the first one beyond its reach stopped
+        # the study after work, and a narrower range is then another study, not a --resume)
+        raise CliError(f"{where}: the offset range [{lo:g}, {hi:g}] mm goes beyond the arm's "
+                       f"lateral reach ±arm.max_lateral_mm = ±{reach:g} mm, where the physics "
+                       "tier starts its trials: narrow the range or widen the reach")
 
     # Model (TCN tiers) and the memory's p(z|s).
     from studies.tiers import TierError, make_policy, resolve_model_dir

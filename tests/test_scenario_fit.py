@@ -82,8 +82,12 @@ def test_edges_measured_for_another_geometry_warn(section, kw):
     s = _with(section, **kw)
     (note,) = edges_fit(s)
     assert "this socket and FFC can capture" in note and "calibrate edges" in note
-    with pytest.warns(ScenarioFitWarning, match="regions.edges_mm"):
+    with pytest.warns(ScenarioFitWarning) as seen:
         check_fit(s)
+    said = [str(w.message) for w in seen]
+    assert any("regions.edges_mm" in m for m in said)
+    # another clearance is also another δ than regions.width_mm (width_fit)
+    assert any("differs from socket.clearance" in m for m in said) == (section == "socket")
     assert check_fit(s, hardware=True) == []  # (a real rig's edges are measured on the rig)
 
 
@@ -259,3 +263,16 @@ def test_hil_run_names_a_threshold_that_faults_every_stroke_by_file_and_line(tmp
     err = capsys.readouterr().err
     assert f"{f}:4 (scenario `Default`): hardware.min_stroke_samples = 100" in err, err
     assert not log.exists()  # refused before the log (and the model, and the arm)
+
+
+def test_a_region_width_other_than_the_clearance_is_warned():
+    """`regions.width_mm: 0.3` with the 0.5 mm socket read the shipped model's classes on
+    their 0.5 mm scale (0.8 mm perceived +1 where truth.status was +2), without a word."""
+    from twin.scenario import LoadScenario
+    from twin.scenario_fit import scenario_fit, width_fit
+
+    assert width_fit(LoadScenario(data="{}")) == []
+    narrow = LoadScenario(data="regions: {width_mm: 0.3}")
+    (note,) = width_fit(narrow)
+    assert "regions.width_mm = 0.3 differs from socket.clearance = 0.5 mm" in note
+    assert note in scenario_fit(narrow)[1] and note not in scenario_fit(narrow, hardware=True)[1]

@@ -623,3 +623,19 @@ def test_the_header_says_how_many_workers_start_when_units_are_fewer(tmp_path, c
     rc, out, _ = _run(capsys, "--perception", "matrix", "--trials", 20, "--workers", 8,
                       "--out", tmp_path / "s")
     assert rc == 0 and "8 worker(s) (2 started: one per unfinished unit)" in out
+
+
+def test_an_offset_range_beyond_the_arms_reach_is_refused_before_work(tmp_path, capsys):
+    """The physics tier starts every trial at its offset: an arm with less reach than the
+    range ran units, then stopped on the first offset beyond it (naming `offset_mm`, and a
+    narrower range is another study, not a --resume)."""
+    sc = tmp_path / "reach.yaml"
+    sc.write_text("Default:\n  arm: {max_lateral_mm: 1.0}\n  study: {trials: 1000000000000}\n")
+    out = tmp_path / "o"
+    rc, _, err = _run(capsys, "--scenario", sc, "--trials", 4, "--out", out)
+    assert rc == 2 and f"study.offset_margin_mm = 1.5 ({sc})" in err, err
+    assert "beyond the arm's lateral reach ±arm.max_lateral_mm = ±1 mm" in err
+    assert not out.exists()
+    # the matrix tier moves no arm; a scenario's trial count is named as the field it is
+    rc, _, err = _run(capsys, "--scenario", sc, "--perception", "matrix", "--out", out)
+    assert rc == 2 and f"study.trials = 1000000000000 ({sc}) in units of" in err, err

@@ -143,6 +143,19 @@ def edges_fit(scenario) -> list[str]:
             "insert, or others may; measure them with `ffc-twin calibrate edges --write`"]
 
 
+def width_fit(scenario) -> list[str]:
+    """Warnings (none or one) on `regions.width_mm` against the twin's socket: the study's
+    region width δ is the connector clearance, and a perception model (and its p(z|s)) reads
+    the regions at the width its training strokes were labelled with."""
+    width, clearance = scenario.regions.width_mm, scenario.socket.clearance * 1e3
+    if abs(width - clearance) <= 1e-6 * max(width, clearance):
+        return []
+    return [f"regions.width_mm = {width:g} differs from socket.clearance = {clearance:g} mm (the "
+            "study's δ is the connector clearance): a status then means another mm range than "
+            "the socket's, and a perception model trained on δ = clearance strokes (the "
+            "shipped ones: 0.5 mm) reads its classes on its own scale"]
+
+
 # Wall time of one plant step of this station (shared/docs/drake-notes.md: ~120 µs for a 1 ms
 # step on one core), and the episode length past which a scenario is warned about.
 STEP_WALL_S = 120e-6
@@ -209,13 +222,14 @@ def scenario_fit(scenario, model_length: int | None = None, *, hardware: bool = 
                  ) -> tuple[list[str], list[str]]:
     """(errors, warnings) of every check here: `stroke_fit` (skipped when `model_length` is
     None), for the rig (`hardware`) `hardware_fit` and, for the simulated station (a rig's
-    edges are measured on it, and it runs at wall clock), `edges_fit` and `runtime_fit`."""
+    edges are measured on it, and it runs at wall clock), `edges_fit`, `width_fit` and
+    `runtime_fit`."""
     errors, notes = (stroke_fit(scenario, model_length, hardware=hardware) if model_length
                      else ([], []))
     if hardware:
         errors = errors + hardware_fit(scenario)
     else:
-        notes = notes + edges_fit(scenario) + runtime_fit(scenario)
+        notes = notes + edges_fit(scenario) + width_fit(scenario) + runtime_fit(scenario)
     return errors, notes
 
 

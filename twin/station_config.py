@@ -179,8 +179,9 @@ class MotionConfig:
     max_penetration: float = 0.3e-3
     # How often the primitive polls `arm.cycle_command` and steers the joint reference (s; a
     # whole number of plant steps: the reference is exact at each poll, see twin.primitive).
-    # At most `poll_period_limit` (0.108 s for these defaults): a coarser poll cuts the
-    # stroke's bottom off the commanded path.
+    # At most `poll_period_limit` (0.10775 s for these defaults; 0.107 s the largest whole
+    # number of 1 ms plant steps under it): a coarser poll cuts the stroke's bottom off the
+    # commanded path.
     poll_period: float = 0.01
     # How often the station monitor checks divergence and tracks the stroke outcome (s). At
     # most `monitor_period_limit` (0.096 s for these defaults): its ticks must see the stroke's
