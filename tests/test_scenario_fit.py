@@ -276,3 +276,16 @@ def test_a_region_width_other_than_the_clearance_is_warned():
     (note,) = width_fit(narrow)
     assert "regions.width_mm = 0.3 differs from socket.clearance = 0.5 mm" in note
     assert note in scenario_fit(narrow)[1] and note not in scenario_fit(narrow, hardware=True)[1]
+
+
+def test_a_largest_correction_beyond_the_rigs_box_is_warned():
+    """δ = 2 mm with max_action_regions 3: a 6 mm move from home leaves the ±4 mm box; the
+    first such correction faulted the rig after its first stroke, with nothing said before."""
+    from twin.scenario import LoadScenario
+    from twin.scenario_fit import reach_fit, scenario_fit
+
+    assert reach_fit(LoadScenario(data="{}")) == []
+    wide = LoadScenario(data="regions: {width_mm: 2.0}")
+    (note,) = reach_fit(wide)
+    assert "max_action_regions = 3 × regions.width_mm = 2 mm = 6 mm" in note
+    assert note in scenario_fit(wide, hardware=True)[1] and note not in scenario_fit(wide)[1]

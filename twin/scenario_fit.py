@@ -218,16 +218,35 @@ def hardware_fit(scenario) -> list[str]:
     return errors
 
 
+def reach_fit(scenario) -> list[str]:
+    """Warnings (none or one) for the rig: the largest move the driver accepts
+    (`hardware.max_action_regions` regions of δ) taken from the home pose must stay inside the
+    workspace box, or the first such correction faults the rig (the safety check refuses it)."""
+    h = scenario.hardware
+    if len(h.home_pose) != 6 or len(h.workspace_min) != 3 or len(h.workspace_max) != 3:
+        return []
+    move = h.max_action_regions * scenario.regions.width_mm * 1e-3
+    x, lo, hi = h.home_pose[0], h.workspace_min[0], h.workspace_max[0]
+    if lo <= x - move and x + move <= hi:
+        return []
+    return [f"the largest correction the driver accepts, hardware.max_action_regions = "
+            f"{h.max_action_regions} × regions.width_mm = {scenario.regions.width_mm:g} mm "
+            f"= {1e3 * move:g} mm from hardware.home_pose x = {x:g} m, leaves the workspace x "
+            f"[{lo:g}, {hi:g}] m: the safety check would refuse it and fault the rig (lower "
+            "max_action_regions or widen the box)"]
+
+
 def scenario_fit(scenario, model_length: int | None = None, *, hardware: bool = False
                  ) -> tuple[list[str], list[str]]:
     """(errors, warnings) of every check here: `stroke_fit` (skipped when `model_length` is
-    None), for the rig (`hardware`) `hardware_fit` and, for the simulated station (a rig's
-    edges are measured on it, and it runs at wall clock), `edges_fit`, `width_fit` and
-    `runtime_fit`."""
+    None), for the rig (`hardware`) `hardware_fit` and `reach_fit` and, for the simulated
+    station (a rig's edges are measured on it, and it runs at wall clock), `edges_fit`,
+    `width_fit` and `runtime_fit`."""
     errors, notes = (stroke_fit(scenario, model_length, hardware=hardware) if model_length
                      else ([], []))
     if hardware:
         errors = errors + hardware_fit(scenario)
+        notes = notes + reach_fit(scenario)
     else:
         notes = notes + edges_fit(scenario) + width_fit(scenario) + runtime_fit(scenario)
     return errors, notes
