@@ -449,8 +449,6 @@ def load_folders(paths, length: int = DEFAULT_LENGTH, *, n: int = DEFAULT_N,
         raise DataError("no data folder given")
     if length < 1:
         raise ValueError(f"length must be >= 1, got {length}")
-    if min_length is None:
-        min_length = max(1, length // 2)
     kinds = []
     for p in paths:
         if not p.is_dir():
@@ -462,8 +460,19 @@ def load_folders(paths, length: int = DEFAULT_LENGTH, *, n: int = DEFAULT_N,
     kept: list[_Loaded] = []
     by_hash = {}
     duplicates = []
+    defaulted = min_length is None
+    if defaulted:
+        min_length = max(1, length // 2)
     for p in paths:
-        for item in _load_entries(p, is_labelled, n, max_bad_fraction, min_length):
+        try:
+            entries = _load_entries(p, is_labelled, n, max_bad_fraction, min_length)
+        except DataError as e:
+            if defaulted and "samples, need at least" in str(e):
+                # (the floor is half of T: a T beyond the recordings reads as a short file)
+                raise DataError(f"{e}; the floor is half the series length T = {length} "
+                                "(perception.length, or the model's)") from None
+            raise
+        for item in entries:
             first = by_hash.get(item.digest)
             if first is not None and deduplicate:
                 if first.label != item.label:

@@ -349,3 +349,15 @@ def test_the_samples_after_the_window_are_kept_as_its_tail(tmp_path):
                      padded=ds.padded)
     assert bare.tail.shape == (2, 0, 3)
     assert D.concat(ds, bare).tail.shape == (4, 0, 3)
+
+
+def test_a_series_under_half_of_t_says_the_floor_comes_from_t(tmp_path):
+    """With perception.length = 200, the published 70-sample strokes were 'need at least 100',
+    naming the file but not the cause."""
+    (tmp_path / "a.txt").write_text("1 2 3\n" * 70)
+    (tmp_path / "index.txt").write_text("a.txt 0\n")
+    with pytest.raises(D.DataError, match=r"a\.txt: 70 samples, need at least 100 .*the floor "
+                                          r"is half the series length T = 200"):
+        D.load_folders(tmp_path, 200)
+    with pytest.raises(D.DataError, match=r"need at least 80 \(listed in [^;]*$"):
+        D.load_folders(tmp_path, 200, min_length=80)  # a floor the caller set: as it is
