@@ -342,7 +342,7 @@ def prepare(args):
 
         errors, fit_notes = scenario_fit(scenario, model_cfg.length)
         if errors:
-            raise CliError("scenario: " + "; ".join(errors))
+            raise CliError(f"scenario {source}: " + "; ".join(errors))
         notes.extend(f"scenario: {n}" for n in fit_notes)
     if args.backend == "ray":
         import importlib.util

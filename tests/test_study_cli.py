@@ -639,3 +639,10 @@ def test_an_offset_range_beyond_the_arms_reach_is_refused_before_work(tmp_path, 
     # the matrix tier moves no arm; a scenario's trial count is named as the field it is
     rc, _, err = _run(capsys, "--scenario", sc, "--perception", "matrix", "--out", out)
     assert rc == 2 and f"study.trials = 1000000000000 ({sc}) in units of" in err, err
+
+
+def test_a_scenario_the_stroke_checks_refuse_is_named_with_its_file(tmp_path, capsys):
+    sc = tmp_path / "sr20.yaml"
+    sc.write_text("Default:\n  sensor: {sample_rate: 20}\n")
+    rc, _, err = _run(capsys, "--scenario", sc, "--trials", 2, "--out", tmp_path / "o")
+    assert rc == 2 and f"scenario {sc}: a stroke lasts" in err, err
