@@ -193,7 +193,7 @@ def _execute_pool(sd, tasks, workers, accept):
             else ""
         raise WorkerDied(f"{e}{flight}; the finished units are kept: run the same command "
                          "with --resume to finish the study (if one unit runs out of memory "
-                         "every time: fewer --workers or a smaller --unit-size)",
+                         "every time: fewer --workers; a smaller --unit-size is a new study)",
                          e.in_flight) from None
 
 
