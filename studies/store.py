@@ -306,8 +306,8 @@ class StudyStore:
         cursor = self.conn.execute(
             f"SELECT {', '.join(cols)} FROM iterations WHERE variant = ? "
             "ORDER BY trial, iteration", (variant,))
-        # In blocks into the columns: all rows as Python tuples at once took ~1 GB at 10^6
-        # trials (the columns: ~90 bytes a row). float64 holds every integer column exactly.
+        # In blocks into the columns (all rows as Python tuples at once: a peak of 133 MB for
+        # 418,680 rows, 76 MB so). float64 holds every integer column exactly.
         at = 0
         while rows := cursor.fetchmany(65536):
             block = np.array(rows, dtype=np.float64)
