@@ -274,8 +274,9 @@ def repair_bad_samples(values: np.ndarray) -> np.ndarray:
 
 
 def read_series_file(path, *, max_bad_fraction: float = MAX_BAD_FRACTION,
-                     min_length: int = 1) -> SeriesFile:
-    """Parse one `x y z` series file, repairing isolated NaN samples (see the module policy)."""
+                     min_length: int = 1, min_length_why: str = "") -> SeriesFile:
+    """Parse one `x y z` series file, repairing isolated NaN samples (see the module policy).
+    `min_length_why`: where `min_length` comes from, for the too-short message."""
     path = Path(path)
     rows = []
     linenos = []
@@ -297,7 +298,8 @@ def read_series_file(path, *, max_bad_fraction: float = MAX_BAD_FRACTION,
         rows.append([_parse_value(tok, path, lineno) for tok in tokens])
         linenos.append(lineno)
     if len(rows) < max(1, min_length):
-        raise DataError(f"{path}: {len(rows)} samples, need at least {max(1, min_length)}")
+        why = f" ({min_length_why})" if min_length_why else ""
+        raise DataError(f"{path}: {len(rows)} samples, need at least {max(1, min_length)}{why}")
     values = beyond_float32_as_inf(np.asarray(rows, dtype=np.float64))
     bad = ~np.isfinite(values).all(axis=1)
     bad_index = np.flatnonzero(bad).tolist()
@@ -411,13 +413,13 @@ class _Loaded:
 
 
 def _load_entries(folder: Path, labelled: bool, n: int, max_bad_fraction: float,
-                  min_length: int) -> list[_Loaded]:
+                  min_length: int, min_length_why: str) -> list[_Loaded]:
     out = []
     if labelled:
         for name, label, lineno in read_index(folder, n=n):
             try:
                 sf = read_series_file(folder / name, max_bad_fraction=max_bad_fraction,
-                                      min_length=min_length)
+                                      min_length=min_length, min_length_why=min_length_why)
             except DataError as e:
                 raise DataError(f"{e} (listed in {folder / INDEX_NAME}:{lineno})") from None
             out.append(_Loaded(sf, label, series_hash(sf.values)))
@@ -427,7 +429,7 @@ def _load_entries(folder: Path, labelled: bool, n: int, max_bad_fraction: float,
             raise DataError(f"{folder}: no series files (*.txt)")
         for name in names:
             sf = read_series_file(folder / name, max_bad_fraction=max_bad_fraction,
-                                  min_length=min_length)
+                                  min_length=min_length, min_length_why=min_length_why)
             out.append(_Loaded(sf, None, series_hash(sf.values)))
     return out
 
@@ -460,19 +462,13 @@ def load_folders(paths, length: int = DEFAULT_LENGTH, *, n: int = DEFAULT_N,
     kept: list[_Loaded] = []
     by_hash = {}
     duplicates = []
-    defaulted = min_length is None
-    if defaulted:
+    why = ""
+    if min_length is None:
+        # (a T beyond the recordings otherwise reads as short files)
         min_length = max(1, length // 2)
+        why = f"the floor is half the series length T = {length}: perception.length, or the model's"
     for p in paths:
-        try:
-            entries = _load_entries(p, is_labelled, n, max_bad_fraction, min_length)
-        except DataError as e:
-            if defaulted and "samples, need at least" in str(e):
-                # (the floor is half of T: a T beyond the recordings reads as a short file)
-                raise DataError(f"{e}; the floor is half the series length T = {length} "
-                                "(perception.length, or the model's)") from None
-            raise
-        for item in entries:
+        for item in _load_entries(p, is_labelled, n, max_bad_fraction, min_length, why):
             first = by_hash.get(item.digest)
             if first is not None and deduplicate:
                 if first.label != item.label:
