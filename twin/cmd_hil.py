@@ -17,6 +17,7 @@ from twin.cli_common import (
     load_scenario_from_args,
     nonnegative_float,
     out_file_type,
+    pid_alive,
     port_type,
     positive_float,
     positive_int,
@@ -237,14 +238,9 @@ def _read_ready_file(path: Path) -> dict:
     pid = info.get("pid")
     if pid is not None and not 0 < pid < 2 ** 31:  # 0 and -1 would signal a group, or all
         raise CliError(f"{where}: `pid` = {pid} is not a process id")
-    try:
-        if pid is not None:
-            os.kill(pid, 0)
-    except ProcessLookupError:
-        raise CliError(f"{where}: its emulator (pid {info['pid']}) is not running: a stale file "
-                       "(start the emulator again)") from None
-    except PermissionError:
-        pass  # another user's live process
+    if pid is not None and not pid_alive(pid):
+        raise CliError(f"{where}: its emulator (pid {pid}) is not running: a stale file "
+                       "(start the emulator again)")
     return info
 
 
