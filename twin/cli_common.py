@@ -113,20 +113,15 @@ def atomic_output(path, mode: str = "w", **open_kwargs):
     path = Path(path)
     if path.is_symlink():  # the file it names is replaced, the link stays a link
         path = Path(os.path.realpath(path))
-    if path.exists() and not stat.S_ISREG(path.stat().st_mode):
-        # A device, FIFO or /dev/stdout the user named: written to as it is, never replaced
-        # by a regular file.
-        try:
-            with open(path, mode, **open_kwargs) as f:
-                yield f
-        except OSError as e:
-            if e.filename is None:
-                raise OSError(e.errno, e.strerror or str(e), str(path)) from e
-            raise
-        return
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = None
     try:
+        if path.exists() and not stat.S_ISREG(path.stat().st_mode):
+            # A device, FIFO or /dev/stdout the user named: written to as it is, never
+            # replaced by a regular file.
+            with open(path, mode, **open_kwargs) as f:
+                yield f
+            return
+        path.parent.mkdir(parents=True, exist_ok=True)
         try:
             with interrupts_held():  # (a signal as mkstemp returned left the file behind)
                 fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp",
@@ -135,21 +130,22 @@ def atomic_output(path, mode: str = "w", **open_kwargs):
             raise OSError(e.errno, f"{e.strerror or e} (it is replaced in one piece through "
                                    f"a temporary file beside it, in {path.parent})",
                           str(path)) from e
-        try:
-            with os.fdopen(fd, mode, **open_kwargs) as f:
-                yield f
-                f.flush()
-                os.fsync(f.fileno())
-            if path.exists():  # (keep the old file's permissions, not mkstemp's 0600)
-                os.chmod(tmp, path.stat().st_mode & 0o7777)
-            else:
-                os.chmod(tmp, 0o666 & ~_umask())
-            with interrupts_held():
-                os.replace(tmp, path)
-        except OSError as e:
-            if e.filename is None or e.filename == tmp:
-                raise OSError(e.errno, e.strerror or str(e), str(path)) from e
-            raise
+        with os.fdopen(fd, mode, **open_kwargs) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        if path.exists():  # (keep the old file's permissions, not mkstemp's 0600)
+            os.chmod(tmp, path.stat().st_mode & 0o7777)
+        else:
+            os.chmod(tmp, 0o666 & ~_umask())
+        with interrupts_held():
+            os.replace(tmp, path)
+    except OSError as e:
+        # A write's error names no file (ENOSPC), the temporary's names a hidden one: both
+        # are about `path`. (An error about another file, the folder above, stays as it is.)
+        if e.filename is None or (tmp is not None and e.filename == tmp):
+            raise OSError(e.errno, e.strerror or str(e), str(path)) from e
+        raise
     finally:
         if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
