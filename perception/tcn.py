@@ -427,14 +427,12 @@ class LastStepEnsemble(nn.Module):
     def _make_plan(self):
         """The layers as fixed-shape steps when every gather is a strided view (T >= the
         receptive field, no causal padding) and the first block has a downsample: then the
-        input normalisation folds into the first block's weights, whose input all members
-        share (one matmul of K * Cout columns instead of K of Cout), the residual picks are
-        slices, and every intermediate can live in a reusable `Workspace`. None: the general
-        path (`_forward_general`)."""
+        input normalisation folds into the first block's weights, the residual picks are
+        slices, every intermediate lives in a reusable `Workspace`, and no matmul adds a bias
+        (see `_deferred_biases`). None: the general path (`_forward_general`)."""
         if not self._layers or any(v is None for v in self._regular.values()) \
                 or not self._layers[0][1]:
             return None
-        k = self.config.kernel_size
         c_in = self.config.in_channels
         p0 = self.input_positions[0]
         if self.input_positions != list(range(p0, self.length)):
@@ -448,8 +446,6 @@ class LastStepEnsemble(nn.Module):
             steps.append(dict(i=i, ds=has_ds, q1=getattr(self, f"idx1_{i}").shape[0],
                               q2=getattr(self, f"idx2_{i}").shape[0], r=(res[0], step),
                               g1=self._regular[f"idx1_{i}"], g2=self._regular[f"idx2_{i}"]))
-        # First block on the raw counts: W (x - m) / s + b = (W / s) x + (b - W m / s), tiled
-        # per tap; weights laid out (Cin_taps, K * Cout) for the shared input.
         kk = self.members
         if self.config.normalize:
             mean, std = self.input_mean.reshape(kk, c_in), self.input_std.reshape(kk, c_in)
@@ -460,19 +456,59 @@ class LastStepEnsemble(nn.Module):
                 return None
         else:
             mean, std = torch.zeros(kk, c_in), torch.ones(kk, c_in)
-
-        def fold(w, b, taps):
-            scale, shift = (1.0 / std).repeat(1, taps), (mean / std).repeat(1, taps)
-            w_raw = w * scale[:, :, None]
-            b_raw = b.reshape(kk, -1) - torch.einsum("kc,kco->ko", shift, w)
-            return (w_raw.permute(1, 0, 2).reshape(w.shape[1], -1).contiguous(),
-                    b_raw.reshape(-1).contiguous())
-
-        for w_name, b_name, (w, b) in (("w1_raw", "wb1_raw", fold(self.w1_0, self.wb1_0, k)),
-                                       ("wd_raw", "bd_raw", fold(self.wd_0, self.bd_0, 1))):
-            self.register_buffer(w_name, w)
-            self.register_buffer(b_name, b)
+        for name, t in self._deferred_biases(steps, mean, std).items():
+            self.register_buffer(name, t, persistent=False)
         return dict(p0=p0, steps=steps, c_in=c_in)
+
+    def _deferred_biases(self, steps, mean, std) -> dict:
+        """The planned path's weights. Every matmul runs without its bias, which would cost a
+        broadcast copy of the bias into each output (a pass over it; no cheaper as a column of
+        ones in the operand): a tensor y' = y - b is kept with its bias b deferred, and its
+        consumer computes relu(y) = max(y', -b) + b while it gathers its taps (one clamp with a
+        per-channel floor, which is also the ReLU's pass), the + b folded into the consumer's
+        own bias: W relu(y) + c = W max(y', -b) + (c + W b). The head finally adds its bias.
+        First block on the raw counts: W (x - m) / s + c = (W / s) x + (c - W m / s)."""
+        kk, k = self.members, self.config.kernel_size
+        out = {}
+
+        def through(w, b, taps=1):  # W b, b (K, Cin) tiled per tap, w (K, taps * Cin, Cout)
+            return torch.einsum("kc,kco->ko", b.repeat(1, taps), w)
+
+        def floor(b, shape):  # -b on a gathered (K, ..., C) operand, C innermost
+            return (-b).reshape(shape).contiguous()
+
+        w1, w_ds = self.w1_0 / std.repeat(1, k)[:, :, None], self.wd_0 / std[:, :, None]
+        b1 = self.wb1_0.reshape(kk, -1) - through(self.w1_0, mean / std, k)
+        b_res = self.bd_0.reshape(kk, -1) - through(self.wd_0, mean / std)
+        bias = None  # the block input's deferred bias (K, C); none for the raw counts
+        for st in steps:
+            i = st["i"]
+            if i == 0:
+                out["p_wd_0"] = w_ds.contiguous()
+            else:
+                w1 = getattr(self, f"w1_{i}")
+                b1 = getattr(self, f"wb1_{i}").reshape(kk, -1) + through(w1, bias, k)
+                # taps (K, N, q1, k * Cin): the floor tiled per tap keeps its rows one run
+                out[f"p_f1_{i}"] = floor(bias.repeat(1, k), (kk, 1, 1, -1))
+                out[f"p_fr_{i}"] = floor(bias, (kk, 1, 1, -1))
+                if st["ds"]:
+                    wd = getattr(self, f"wd_{i}")
+                    out[f"p_wd_{i}"] = wd
+                    b_res = getattr(self, f"bd_{i}").reshape(kk, -1) + through(wd, bias)
+                else:
+                    b_res = bias
+            out[f"p_w1_{i}"] = w1.contiguous()
+            w2 = getattr(self, f"w2_{i}")
+            b2 = getattr(self, f"wb2_{i}").reshape(kk, -1) + through(w2, b1, k)
+            # conv2 taps (K, N, q2, k, Cmid): tiled over the taps too, or the clamp runs in
+            # rows of Cmid floats (5x slower for the study's first block, measured)
+            out[f"p_f2_{i}"] = floor(b1[:, None, :].expand(-1, k, -1), (kk, 1, 1, k, -1))
+            out[f"p_fo_{i}"] = floor(b2, (kk, 1, -1))
+            bias = b2 + b_res  # relu(conv2) + residual, both biases still to come
+        out["p_fh"] = floor(bias, (kk, 1, -1))
+        out["p_wh"] = self.head_w.transpose(1, 2).contiguous()  # (K, classes, C)
+        out["p_bh"] = (self.head_b.reshape(kk, -1) + through(self.head_w, bias))[:, :, None]
+        return out
 
     def _gather(self, x, name):
         # x (K, N, P, C) -> (K, N, Q, k * C); index P (past the end) is a zero row for causal
@@ -501,7 +537,8 @@ class LastStepEnsemble(nn.Module):
     def _forward_planned(self, x, ws: "Workspace"):
         # Every result goes into a workspace tensor: a 1024-series call otherwise allocates
         # and frees ~50 MB in MB-sized blocks, which glibc maps and unmaps (page faults: ~13k
-        # per call measured, a fifth of its time).
+        # per call measured, a fifth of its time). Matmul outputs carry deferred biases
+        # (`_deferred_biases`): each clamp below applies the ReLU and the bias before it.
         plan, kk = self._plan, self.members
         x = x.contiguous()
         n, t, c = x.shape
@@ -513,66 +550,58 @@ class LastStepEnsemble(nn.Module):
         def buf(key, shape):
             return held.take(key, shape, x.dtype)
 
-        h = None  # (K, N, P, C) block input after the first block
+        def rows(h, q, width, offset, step):
+            # (K, N, q, width) view of h (K, N, P, C): row j starts at position offset + j * step
+            return h.as_strided((kk, n, q, width), (h.stride(0), h.stride(1), step * h.shape[3], 1),
+                                h.storage_offset() + offset * h.shape[3])
+
+        h = None  # (K, N, P, C) block output, bias deferred
         for st in plan["steps"]:
             i, q1, q2 = st["i"], st["q1"], st["q2"]
-            w1, b1 = getattr(self, f"w1_{i}"), getattr(self, f"wb1_{i}")
-            w2, b2 = getattr(self, f"w2_{i}"), getattr(self, f"wb2_{i}")
-            c_mid = w1.shape[2]
+            w1, w2 = getattr(self, f"p_w1_{i}"), getattr(self, f"w2_{i}")
+            c_mid, c_out = w1.shape[2], w2.shape[2]
             (s1, d1), (s2, d2), (r0, dr) = st["g1"], st["g2"], st["r"]
             if h is None:
-                # Shared input: taps (N * q1, k * C) of the raw counts, one matmul for all
-                # members; mid is laid out (N, q1, K, c_mid).
+                # Shared input: the taps of the raw counts, once for all members; the
+                # broadcast matmul writes mid per member (a shared (N * q1, K * Cmid) product
+                # would make the next gather a transpose, 5x slower).
                 taps = buf(("t1", i), (n, q1, k * c))
                 taps.copy_(x.as_strided((n, q1, k * c), (sn, d1 * c, 1), base + s1 * c))
-                mid = buf(("m", i), (n * q1, kk * c_mid))
-                torch.addmm(self.wb1_raw, taps.view(n * q1, k * c), self.w1_raw, out=mid)
-                mid_strides = (c_mid, q1 * kk * c_mid, d2 * kk * c_mid, kk * c_mid, 1)
-                mid_offset = s2 * kk * c_mid
+                mid = buf(("m", i), (kk, n * q1, c_mid))
+                torch.matmul(taps.view(n * q1, k * c), w1, out=mid)
             else:
                 cin = h.shape[3]
-                p = h.shape[2]
                 taps = buf(("t1", i), (kk, n, q1, k * cin))
-                taps.copy_(h.as_strided((kk, n, q1, k * cin),
-                                        (n * p * cin, p * cin, d1 * cin, 1),
-                                        h.storage_offset() + s1 * cin))
+                torch.clamp_min(rows(h, q1, k * cin, s1, d1), getattr(self, f"p_f1_{i}"),
+                                out=taps)
                 mid = buf(("m", i), (kk, n * q1, c_mid))
-                torch.baddbmm(b1.reshape(kk, 1, -1), taps.view(kk, n * q1, k * cin), w1,
-                              out=mid)
-                mid_strides = (n * q1 * c_mid, q1 * c_mid, d2 * c_mid, c_mid, 1)
-                mid_offset = s2 * c_mid
-            torch.relu_(mid)
-            # conv2 taps per member: (K, N, q2, k, c_mid), permuting the shared layout if any
+                torch.bmm(taps.view(kk, n * q1, k * cin), w1, out=mid)
             taps2 = buf(("t2", i), (kk, n, q2, k, c_mid))
-            taps2.copy_(mid.as_strided((kk, n, q2, k, c_mid), mid_strides,
-                                       mid.storage_offset() + mid_offset))
-            c_out = w2.shape[2]
+            torch.clamp_min(mid.as_strided((kk, n, q2, k, c_mid),
+                                           (n * q1 * c_mid, q1 * c_mid, d2 * c_mid, c_mid, 1),
+                                           mid.storage_offset() + s2 * c_mid),
+                            getattr(self, f"p_f2_{i}"), out=taps2)
             out = buf(("o", i), (kk, n * q2, c_out))
-            torch.baddbmm(b2.reshape(kk, 1, -1), taps2.view(kk, n * q2, k * c_mid), w2, out=out)
-            torch.relu_(out)
-            out4 = out.view(kk, n, q2, c_out)
+            torch.bmm(taps2.view(kk, n * q2, k * c_mid), w2, out=out)
+            torch.clamp_min(out, getattr(self, f"p_fo_{i}"), out=out)
+            # + the residual, its bias deferred with conv2's
             if h is None:
-                r = buf(("r", i), (n, q2, c))
+                r = buf(("r", i), (kk, n, q2, c))
                 r.copy_(x.as_strided((n, q2, c), (sn, dr * c, 1), base + r0 * c))
-                res = buf(("d", i), (n * q2, kk * c_out))
-                torch.addmm(self.bd_raw, r.view(n * q2, c), self.wd_raw, out=res)
-                out4.add_(res.view(n, q2, kk, c_out).permute(2, 0, 1, 3))
+                out.baddbmm_(r.view(kk, n * q2, c), self.p_wd_0)
             else:
-                cin, p = h.shape[3], h.shape[2]
-                picked = h.as_strided((kk, n, q2, cin), (n * p * cin, p * cin, dr * cin, 1),
-                                      h.storage_offset() + r0 * cin)
+                cin = h.shape[3]
+                r = buf(("r", i), (kk, n, q2, cin))
+                torch.clamp_min(rows(h, q2, cin, r0, dr), getattr(self, f"p_fr_{i}"), out=r)
                 if st["ds"]:
-                    r = buf(("r", i), (kk, n, q2, cin))
-                    r.copy_(picked)
-                    res = buf(("d", i), (kk, n * q2, c_out))
-                    torch.baddbmm(getattr(self, f"bd_{i}").reshape(kk, 1, -1),
-                                  r.view(kk, n * q2, cin), getattr(self, f"wd_{i}"), out=res)
-                    out4.add_(res.view(kk, n, q2, c_out))
+                    out.baddbmm_(r.view(kk, n * q2, cin), getattr(self, f"p_wd_{i}"))
                 else:
-                    out4.add_(picked)
-            h = torch.relu_(out4)
-        last = h[:, :, -1, :]
-        return torch.baddbmm(self.head_b.reshape(kk, 1, -1), last, self.head_w)
+                    out.view(kk, n, q2, c_out).add_(r)
+            h = out.view(kk, n, q2, c_out)
+        last = torch.clamp_min(h[:, :, -1, :], self.p_fh)
+        # Transposed, (K, classes, N): this small product ran 3x faster so (18 vs 53 us for a
+        # chunk of 64 here). A new tensor: the caller keeps it.
+        return torch.baddbmm(self.p_bh, self.p_wh, last.transpose(1, 2)).transpose(1, 2)
 
     def _forward_general(self, x):
         h = x[None, :, self.input_positions, :]

@@ -96,6 +96,45 @@ def test_planned_path_with_a_reused_workspace_matches_the_general_path(normalize
     assert len(ws._sets) == Workspace.KEEP  # the two most recent batch sizes only
 
 
+@pytest.mark.parametrize("cfg", [
+    dict(channels=[8, 8, 16], dilations=[1, 2, 4]),  # a later block without downsample
+    dict(channels=[4, 4], dilations=[1, 1], kernel_size=2, in_channels=2,
+         channel_mean=[5.0, -3.0], channel_std=[7.0, 30.0]),
+    dict(channels=[16, 32], dilations=[1, 3], kernel_size=3, n_classes=3),
+    dict(channels=[8], dilations=[1], kernel_size=5, length=9),  # T = the receptive field
+])
+@pytest.mark.parametrize("normalize", [False, True])
+def test_planned_path_matches_members_beyond_the_study_net(cfg, normalize):
+    """The deferred biases (each matmul without its bias, applied by the next clamp) give
+    every member's logits for other shapes too: identity residuals, other kernels, T at the
+    receptive field, a remainder batch after a full one in one workspace."""
+    from perception.tcn import Workspace
+
+    cfg = dict(cfg)
+    c_in = cfg.pop("in_channels", 3)
+    mean, std = cfg.pop("channel_mean", [1.0, -2.0, 3.0]), cfg.pop("channel_std", [10.0, 20.0, 5.0])
+    members = []
+    for s in range(3):
+        torch.manual_seed(200 + s)
+        m = Tcn(TcnConfig(in_channels=c_in, normalize=normalize, channel_mean=mean,
+                          channel_std=std, **cfg))
+        with torch.no_grad():
+            for p in m.parameters():
+                p.add_(0.3 * torch.randn_like(p))  # biases well away from zero
+        m.eval()
+        members.append(m)
+    fast = LastStepEnsemble(members)
+    assert fast._plan is not None
+    ws = Workspace()
+    for n in (33, 5, 1):
+        x = torch.randn(n, fast.length, c_in) * 40
+        with torch.inference_mode():
+            got = fast(x, ws)
+            full = torch.stack([m(x) for m in members])
+        assert got.shape == full.shape
+        torch.testing.assert_close(got, full, rtol=1e-4, atol=1e-4 * float(full.abs().max()))
+
+
 def test_planned_path_is_not_taken_where_it_would_be_wrong():
     """Shorter than the receptive field (causal padding) or no first-block downsample: the
     general path, still exact."""
