@@ -8,6 +8,7 @@ members' softmax probabilities.
 `model_dir` None or "" means the model shipped in `perception/default_model/`.
 """
 
+import numbers
 import threading
 import warnings
 from importlib import resources
@@ -401,6 +402,9 @@ class Classifier:
         members = list(model) if isinstance(model, (list, tuple)) else [model]
         if not members:
             raise ValueError("Classifier needs at least one Tcn")
+        if isinstance(batch_size, bool) or not isinstance(batch_size, numbers.Integral) \
+                or batch_size < 1:
+            raise ValueError(f"batch_size = {batch_size!r}: must be an integer >= 1")
         self.models = [inference_copy(m) for m in members]
         # Session label maps per member (None: trained without; `perception.sessions`).
         self.transitions = [getattr(m, "session_transitions", None) for m in members]
@@ -432,13 +436,13 @@ class Classifier:
         length = self.config.length
         c = self.config.in_channels
         if isinstance(series_batch, np.ndarray) or torch.is_tensor(series_batch):
-            arr = np.asarray(series_batch, dtype=np.float64)
+            arr = _as_float64(series_batch)
             if arr.ndim == 2:
                 arr = arr[None]
             if arr.ndim != 3 or arr.shape[2] != c:
                 raise ValueError(f"series batch must be (T, {c}) or (N, T, {c}), got {arr.shape}")
         else:
-            items = [np.asarray(s, dtype=np.float64) for s in series_batch]
+            items = [_as_float64(s) for s in series_batch]
             same = bool(items) and all(s.shape == items[0].shape for s in items)
             arr = np.stack(items) if same and items[0].ndim == 2 else None
         # The common case (long enough, every value a float32 number) needs no repair: one cut
@@ -556,6 +560,14 @@ class Classifier:
                                   f"counts, {why})", bad, peak > PLAUSIBLE_COUNTS)
         z = probs.argmax(axis=1).astype(np.int64) - self.n
         return z, probs
+
+
+def _as_float64(series) -> np.ndarray:
+    """A float64 array of `series`; a torch tensor of any dtype and device, also one that
+    requires grad (numpy has no bfloat16 and refuses a tensor in an autograd graph)."""
+    if torch.is_tensor(series):
+        series = series.detach().cpu().to(torch.float64).numpy()
+    return np.asarray(series, dtype=np.float64)
 
 
 def _softmax(logits: np.ndarray) -> np.ndarray:

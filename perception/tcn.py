@@ -138,12 +138,13 @@ class Chomp1d(nn.Module):
         return x[:, :, : -self.chomp]
 
 
-def _causal_conv(c_in, c_out, kernel_size, dilation):
+def _causal_conv(c_in, c_out, kernel_size, dilation, normed=True):
     padding = (kernel_size - 1) * dilation
     conv = nn.Conv1d(c_in, c_out, kernel_size, padding=padding, dilation=dilation)
     # The reference TCN's init, applied before weight norm so that g = ||v|| starts consistent.
     nn.init.normal_(conv.weight, 0.0, 0.01)
-    conv = weight_norm(conv)
+    if normed:
+        conv = weight_norm(conv)
     layers = [conv]
     if padding > 0:
         layers.append(Chomp1d(padding))
@@ -151,11 +152,13 @@ def _causal_conv(c_in, c_out, kernel_size, dilation):
 
 
 class TemporalBlock(nn.Module):
-    def __init__(self, c_in, c_out, kernel_size, dilation, dropout):
+    def __init__(self, c_in, c_out, kernel_size, dilation, dropout, normed=True):
         super().__init__()
         self.net = nn.Sequential(
-            *_causal_conv(c_in, c_out, kernel_size, dilation), nn.ReLU(), nn.Dropout(dropout),
-            *_causal_conv(c_out, c_out, kernel_size, dilation), nn.ReLU(), nn.Dropout(dropout),
+            *_causal_conv(c_in, c_out, kernel_size, dilation, normed), nn.ReLU(),
+            nn.Dropout(dropout),
+            *_causal_conv(c_out, c_out, kernel_size, dilation, normed), nn.ReLU(),
+            nn.Dropout(dropout),
         )
         self.downsample = None
         if c_in != c_out:
@@ -169,16 +172,19 @@ class TemporalBlock(nn.Module):
 
 
 class Tcn(nn.Module):
-    """(N, T, in_channels) -> (N, n_classes) logits from the last time step."""
+    """(N, T, in_channels) -> (N, n_classes) logits from the last time step. `normed`: the
+    convolutions under weight norm (training, the saved weights); False: plain weights
+    (`inference_copy`)."""
 
-    def __init__(self, config: TcnConfig = None):
+    def __init__(self, config: TcnConfig = None, normed: bool = True):
         super().__init__()
         self.config = config or TcnConfig()
         cfg = self.config
         blocks = []
         c_in = cfg.in_channels
         for c_out, d in zip(cfg.channels, cfg.dilations, strict=True):
-            blocks.append(TemporalBlock(c_in, int(c_out), cfg.kernel_size, int(d), cfg.dropout))
+            blocks.append(TemporalBlock(c_in, int(c_out), cfg.kernel_size, int(d), cfg.dropout,
+                                        normed))
             c_in = int(c_out)
         self.blocks = nn.Sequential(*blocks)
         self.head = nn.Linear(c_in, cfg.n_classes)
@@ -204,15 +210,22 @@ def count_parameters(model: nn.Module) -> int:
 
 
 def inference_copy(model: Tcn) -> Tcn:
-    """A separate eval-mode Tcn with the weight norm folded into plain weights (same outputs,
-    no per-call norm recomputation). `copy.deepcopy` of a parametrized module shares state, so
-    the copy is rebuilt from the state dict."""
-    from torch.nn.utils import parametrize
-
-    out = Tcn(TcnConfig.from_dict(model.config.to_dict()))
-    out.load_state_dict(model.state_dict())
-    for module in [m for m in out.modules() if parametrize.is_parametrized(m)]:
-        parametrize.remove_parametrizations(module, "weight", leave_parametrized=True)
+    """A separate eval-mode float32 Tcn with plain weights: a weight-normed Tcn's norm folded
+    in (same outputs, no per-call norm recomputation), or a copy of such a copy. Built without
+    weight norm rather than by removing it, as that leaves weight norm's load hook, a local
+    function that cannot be pickled (a Classifier handed to a spawned worker). Not
+    `copy.deepcopy`: that of a parametrized module shares state."""
+    if not isinstance(model, Tcn):
+        raise TypeError(f"inference_copy needs a Tcn, got {type(model).__name__}")
+    # (float32 whatever torch's default dtype: the inference paths compute in float32)
+    out = Tcn(TcnConfig.from_dict(model.config.to_dict()), normed=False).float()
+    with torch.no_grad():
+        for name, module in out.named_modules():
+            source = model.get_submodule(name)
+            # (a weight-normed source's `weight` is its folded g * v / ||v||)
+            for attr, tensor in [*module.named_parameters(recurse=False),
+                                 *module.named_buffers(recurse=False)]:
+                tensor.copy_(getattr(source, attr))
     out.eval()
     for p in out.parameters():
         p.requires_grad_(False)
@@ -372,14 +385,17 @@ class _TensorSet:
     def __init__(self):
         self._held = {}
 
-    def take(self, key, shape, dtype):
+    def take(self, key, shape, dtype, ones_last: bool = False):
         """The tensor held under `key`, made anew when its shape or dtype changed or it was
         made on the other side of `torch.inference_mode` (an inference tensor cannot be
-        written outside it)."""
+        written outside it). `ones_last`: its last column is 1 (set when made; the caller
+        writes only the others)."""
         t = self._held.get(key)
         if t is None or t.shape != shape or t.dtype != dtype \
                 or t.is_inference() != torch.is_inference_mode_enabled():
             t = self._held[key] = torch.empty(shape, dtype=dtype)
+            if ones_last:
+                t[..., -1] = 1.0
         return t
 
 
@@ -389,7 +405,8 @@ class LastStepEnsemble(nn.Module):
     Each member's buffers get a leading K dimension and every layer runs as one batched
     gather + matmul over the members, so batch-1 latency stays close to a single member's
     (the same number of operations). `forward(x)` returns (K, N, n_classes) logits equal to
-    each member's `Tcn.forward` to float rounding.
+    each member's `Tcn.forward` to float rounding, for float32 input outside autograd (the
+    planned path writes into preallocated tensors; `Classifier` prepares its input so).
     """
 
     def __init__(self, models):
@@ -455,18 +472,23 @@ class LastStepEnsemble(nn.Module):
             if float((mean.abs() / std).max()) > 10.0:
                 return None
         else:
-            mean, std = torch.zeros(kk, c_in), torch.ones(kk, c_in)
+            mean = torch.zeros(kk, c_in, dtype=self.w1_0.dtype)
+            std = torch.ones(kk, c_in, dtype=self.w1_0.dtype)
         for name, t in self._deferred_biases(steps, mean, std).items():
             self.register_buffer(name, t, persistent=False)
         return dict(p0=p0, steps=steps, c_in=c_in)
 
     def _deferred_biases(self, steps, mean, std) -> dict:
-        """The planned path's weights. Every matmul runs without its bias, which would cost a
-        broadcast copy of the bias into each output (a pass over it; no cheaper as a column of
-        ones in the operand): a tensor y' = y - b is kept with its bias b deferred, and its
-        consumer computes relu(y) = max(y', -b) + b while it gathers its taps (one clamp with a
-        per-channel floor, which is also the ReLU's pass), the + b folded into the consumer's
-        own bias: W relu(y) + c = W max(y', -b) + (c + W b). The head finally adds its bias.
+        """The planned path's weights. The convolutions' matmuls run without their bias, which
+        would cost a broadcast copy of the bias into each output (a pass over it; no cheaper
+        as a column of ones in their operand): a tensor y' = y - b is kept with its bias b
+        deferred, and its consumer computes relu(y) = max(y', -b) + b while it gathers its
+        taps (one clamp with a per-channel floor, which is also the ReLU's pass), the + b
+        folded into the consumer's own bias: W relu(y) + c = W max(y', -b) + (c + W b). A
+        downsample's small matmul adds the block's whole deferred bias through a column of
+        ones in its operand, so a block's output is exact again (deferred through the whole
+        net, the folded biases grew to ~100 against logits of ~10: float32 rounding 10x
+        worse); after an identity residual it stays deferred, the head adds what is left.
         First block on the raw counts: W (x - m) / s + c = (W / s) x + (c - W m / s)."""
         kk, k = self.members, self.config.kernel_size
         out = {}
@@ -483,18 +505,15 @@ class LastStepEnsemble(nn.Module):
         bias = None  # the block input's deferred bias (K, C); none for the raw counts
         for st in steps:
             i = st["i"]
-            if i == 0:
-                out["p_wd_0"] = w_ds.contiguous()
-            else:
+            if i > 0:
                 w1 = getattr(self, f"w1_{i}")
                 b1 = getattr(self, f"wb1_{i}").reshape(kk, -1) + through(w1, bias, k)
                 # taps (K, N, q1, k * Cin): the floor tiled per tap keeps its rows one run
                 out[f"p_f1_{i}"] = floor(bias.repeat(1, k), (kk, 1, 1, -1))
                 out[f"p_fr_{i}"] = floor(bias, (kk, 1, 1, -1))
                 if st["ds"]:
-                    wd = getattr(self, f"wd_{i}")
-                    out[f"p_wd_{i}"] = wd
-                    b_res = getattr(self, f"bd_{i}").reshape(kk, -1) + through(wd, bias)
+                    w_ds = getattr(self, f"wd_{i}")
+                    b_res = getattr(self, f"bd_{i}").reshape(kk, -1) + through(w_ds, bias)
                 else:
                     b_res = bias
             out[f"p_w1_{i}"] = w1.contiguous()
@@ -505,6 +524,9 @@ class LastStepEnsemble(nn.Module):
             out[f"p_f2_{i}"] = floor(b1[:, None, :].expand(-1, k, -1), (kk, 1, 1, k, -1))
             out[f"p_fo_{i}"] = floor(b2, (kk, 1, -1))
             bias = b2 + b_res  # relu(conv2) + residual, both biases still to come
+            if st["ds"]:  # (K, Cin + 1, Cout): the ones column adds them
+                out[f"p_wd_{i}"] = torch.cat([w_ds, bias[:, None, :]], dim=1).contiguous()
+                bias = torch.zeros_like(bias)
         out["p_fh"] = floor(bias, (kk, 1, -1))
         out["p_wh"] = self.head_w.transpose(1, 2).contiguous()  # (K, classes, C)
         out["p_bh"] = (self.head_b.reshape(kk, -1) + through(self.head_w, bias))[:, :, None]
@@ -538,7 +560,8 @@ class LastStepEnsemble(nn.Module):
         # Every result goes into a workspace tensor: a 1024-series call otherwise allocates
         # and frees ~50 MB in MB-sized blocks, which glibc maps and unmaps (page faults: ~13k
         # per call measured, a fifth of its time). Matmul outputs carry deferred biases
-        # (`_deferred_biases`): each clamp below applies the ReLU and the bias before it.
+        # (`_deferred_biases`): each clamp below applies the ReLU and the bias before it, and
+        # each downsample's adds its block's.
         plan, kk = self._plan, self.members
         x = x.contiguous()
         n, t, c = x.shape
@@ -586,21 +609,24 @@ class LastStepEnsemble(nn.Module):
             torch.clamp_min(out, getattr(self, f"p_fo_{i}"), out=out)
             # + the residual, its bias deferred with conv2's
             if h is None:
-                r = buf(("r", i), (kk, n, q2, c))
-                r.copy_(x.as_strided((n, q2, c), (sn, dr * c, 1), base + r0 * c))
-                out.baddbmm_(r.view(kk, n * q2, c), self.p_wd_0)
-            else:
+                r = held.take(("r", i), (kk, n, q2, c + 1), x.dtype, ones_last=True)
+                r[..., :c].copy_(x.as_strided((n, q2, c), (sn, dr * c, 1), base + r0 * c))
+                out.baddbmm_(r.view(kk, n * q2, c + 1), self.p_wd_0)
+            elif st["ds"]:
                 cin = h.shape[3]
-                r = buf(("r", i), (kk, n, q2, cin))
-                torch.clamp_min(rows(h, q2, cin, r0, dr), getattr(self, f"p_fr_{i}"), out=r)
-                if st["ds"]:
-                    out.baddbmm_(r.view(kk, n * q2, cin), getattr(self, f"p_wd_{i}"))
-                else:
-                    out.view(kk, n, q2, c_out).add_(r)
+                r = held.take(("r", i), (kk, n, q2, cin + 1), x.dtype, ones_last=True)
+                torch.clamp_min(rows(h, q2, cin, r0, dr), getattr(self, f"p_fr_{i}"),
+                                out=r[..., :cin])
+                out.baddbmm_(r.view(kk, n * q2, cin + 1), getattr(self, f"p_wd_{i}"))
+            else:
+                r = buf(("r", i), (kk, n, q2, h.shape[3]))
+                torch.clamp_min(rows(h, q2, h.shape[3], r0, dr), getattr(self, f"p_fr_{i}"),
+                                out=r)
+                out.view(kk, n, q2, c_out).add_(r)
             h = out.view(kk, n, q2, c_out)
         last = torch.clamp_min(h[:, :, -1, :], self.p_fh)
-        # Transposed, (K, classes, N): this small product ran 3x faster so (18 vs 53 us for a
-        # chunk of 64 here). A new tensor: the caller keeps it.
+        # As (K, classes, N): MKL ran this small product 3x faster transposed (18 vs 53 us
+        # for a chunk of 64 here). A new tensor: the caller keeps it.
         return torch.baddbmm(self.p_bh, self.p_wh, last.transpose(1, 2)).transpose(1, 2)
 
     def _forward_general(self, x):

@@ -135,6 +135,31 @@ def test_planned_path_matches_members_beyond_the_study_net(cfg, normalize):
         torch.testing.assert_close(got, full, rtol=1e-4, atol=1e-4 * float(full.abs().max()))
 
 
+@pytest.mark.parametrize("which", ["default_model", "twin_model"])
+def test_planned_path_keeps_float32_rounding_on_the_shipped_models(which):
+    """Against a float64 reference, the planned path is as close as the general one: biases
+    deferred through the whole net grew to ~100 against logits of ~10 (the twin model's worst
+    series 5.8e-6 relative, 10x the general path's); each downsample now adds its block's."""
+    import copy
+
+    from perception.model import default_model_dir
+
+    folder = default_model_dir().parent / which
+    if not (folder / "model.safetensors").is_file():
+        pytest.skip(f"{folder} is not shipped in this checkout")
+    clf = load_model(folder)
+    x = torch.from_numpy(np.random.default_rng(1).normal(0, 80, (300, 66, 3)).astype(np.float32))
+    with torch.inference_mode():
+        ref = torch.stack([copy.deepcopy(m).double()(x.double()) for m in clf.models])
+
+        def worst(logits):
+            return float(((logits.double() - ref).abs().amax(-1) / ref.abs().amax(-1)).max())
+
+        planned, general = worst(clf.fast(x)), worst(clf.fast._forward_general(x))
+    assert clf.fast._plan is not None
+    assert planned < max(3 * general, 1e-6), (planned, general)
+
+
 def test_planned_path_is_not_taken_where_it_would_be_wrong():
     """Shorter than the receptive field (causal padding) or no first-block downsample: the
     general path, still exact."""

@@ -1,4 +1,4 @@
-"""Perception benchmark: TCN inference latency (batch 1) and throughput (batch 1024), one thread.
+"""Perception benchmark: TCN inference latency (batch 1) and throughput (batch 1024), one thread by default.
 
 Throughput is timed on a ready (1024, T, 3) float32 array and on a list of raw longer series
 (the input check, the cut to T and the stacking included). Batch 1 is also timed with a recording
@@ -28,10 +28,10 @@ def _parser(prog=None):
                    help=f"batch-1 calls timed per figure, as {ROUNDS} rounds of N // {ROUNDS} "
                    f"calls (N rounded down to a multiple of {ROUNDS}, at least {ROUNDS}; the "
                    "best and the median round's mean are reported; the full-sequence net's "
-                   "figure times N // 4)")
+                   "figure times N // 4, at least one call a round)")
     p.add_argument("--batches", type=positive_int, default=20,
                    help=f"batch-1024 calls timed per figure, in {ROUNDS} rounds as --repeats "
-                   "(the full-sequence net's: N // 2)")
+                   "(the full-sequence net's: N // 2, at least one a round)")
     p.add_argument("--seed", type=seed_type, default=0,
                    help="seed of the random input series timed (and of the untrained TCN's "
                    "weights when no model is shipped; default 0)")
