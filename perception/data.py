@@ -346,7 +346,9 @@ def path_note(path) -> str:
     """Where a path that is not there led (for its error message): nothing for an absolute
     one; a relative one is read from the working directory, not from the file naming it; a
     leading `~` is a folder named `~` there (paths are read as written, never expanded)."""
-    if any(part.startswith("~") for part in Path(path).parts):  # (also `bank:~/x`, joined)
+    parts = Path(path).parts
+    # (only a leading one: `/tmp/~x` or `x/~y` are ordinary names, read where they say)
+    if parts and parts[0].startswith("~"):
         return (f" ('~' is not expanded: read as written, from the working directory "
                 f"{os.getcwd()}; write the full path)")
     return "" if Path(path).is_absolute() else \

@@ -70,7 +70,10 @@ def load_matrix(path) -> dict:
     try:
         doc = json.loads(path.read_text())
     except FileNotFoundError:
-        raise MatrixError(f"{path}: perception matrix file not found") from None
+        from perception.data import path_note
+
+        raise MatrixError(f"{path}: perception matrix file not found{path_note(path)}") \
+            from None
     except json.JSONDecodeError as e:
         raise MatrixError(f"{path}:{e.lineno}: invalid JSON: {e.msg}") from None
     if not isinstance(doc, dict):

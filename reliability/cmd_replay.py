@@ -117,7 +117,9 @@ def read_log_text(path) -> str:
         with open(path, "rb") as f:
             raw = f.read()
     except FileNotFoundError:
-        raise FileNotFoundError(f"log file not found: {path}") from None
+        from perception.data import path_note
+
+        raise FileNotFoundError(f"log file not found: {path}{path_note(path)}") from None
     except IsADirectoryError:
         raise CliError(f"--log {path} is a folder, not a log file") from None
     if raw[:2] == b"\x1f\x8b":

@@ -46,6 +46,12 @@ MAX_UNIT_SIZE = 100_000
 MAX_UNITS = 1_000_000
 
 
+def _runs(n: int) -> str:
+    """A count of (unit, variant) runs, the store's unit of work (a --unit-size block of trials
+    under one policy variant): the counts the messages give."""
+    return f"{n} (unit, variant) run{'' if n == 1 else 's'}"
+
+
 def add_arguments(parser):
     add_scenario_arguments(parser)
     parser.add_argument("--trials", type=int, default=None,
@@ -270,7 +276,10 @@ def prepare(args):
             scenario.memory.counts_file = ""
         else:
             if not Path(args.counts).is_file():
-                raise CliError(f"--counts {args.counts}: file not found")
+                from perception.data import path_note
+
+                raise CliError(f"--counts {args.counts}: file not found"
+                               f"{path_note(args.counts)}")
             scenario.memory.counts_file = str(Path(args.counts).resolve())
     elif tier != "matrix" and not scenario.memory.counts_file:
         from perception.selection import model_matrix
@@ -287,7 +296,10 @@ def prepare(args):
                         if scenario.memory.counts_file else
                         "the study's published Table 2 counts (--counts FILE for another)"))
     if scenario.memory.counts_file and not Path(scenario.memory.counts_file).is_file():
-        raise CliError(f"memory.counts_file {scenario.memory.counts_file}: file not found")
+        from perception.data import path_note
+
+        raise CliError(f"memory.counts_file {scenario.memory.counts_file}: file not found"
+                       f"{path_note(scenario.memory.counts_file)}")
     if tier != "matrix" and scenario.memory.counts_file:
         from perception.selection import counts_mismatch_note
 
@@ -424,8 +436,8 @@ def run(args) -> int:
         from studies import seeds as seeds_mod
 
         total = seeds_mod.n_units(spec.trials, spec.unit_size) * len(spec.variants) - done_before
-        # (a local pool starts no more processes than there are (unit, variant) tasks)
-        started = f" ({max(total, 1)} started: one per unfinished unit)" \
+        # (a local pool starts no more processes than there are (unit, variant) runs)
+        started = f" ({max(total, 1)} started: one per unfinished (unit, variant) run)" \
             if args.backend == "process" and 0 < total < workers else ""
         print(f"study: {spec.tier} tier, {spec.trials} trials x {len(spec.variants)} variants "
               f"({', '.join(spec.variants)}), seed {spec.seed}, offsets "
@@ -434,7 +446,7 @@ def run(args) -> int:
         for note in notes:
             print(f"  {note}")
         if done_before:
-            print(f"  resuming: {done_before} unit(s) already committed")
+            print(f"  resuming: {_runs(done_before)} already committed")
         elif nothing_to_resume:
             print(f"  --resume: no study in {out_dir} yet: starting one")
         bar = progress(total=total, desc="study", quiet=args.quiet)
@@ -447,21 +459,23 @@ def run(args) -> int:
                               ray_address=args.ray_address, on_unit=on_unit)
         except KeyboardInterrupt:
             bar.close()
-            print(f"ffc-twin study: stopped; {len(store.done_units())} finished unit(s) are kept "
+            print(f"ffc-twin study: stopped; {_runs(len(store.done_units()))} finished, kept "
                   f"in {out_dir / 'study.sqlite'}: run the same command with --resume to "
                   "finish it", file=sys.stderr)
             raise
         except WorkerDied as e:
             bar.close()
-            print(f"ffc-twin study: {e} ({len(store.done_units())} finished unit(s) in "
+            print(f"ffc-twin study: {e} ({_runs(len(store.done_units()))} finished, in "
                   f"{out_dir / 'study.sqlite'})", file=sys.stderr)
             return 1
         except UnitOutOfMemory as e:
             bar.close()
-            raise CliError(f"{e}; {len(store.done_units())} finished unit(s) are kept in "
-                           f"{out_dir / 'study.sqlite'}: run the same command with --resume "
-                           "with fewer --workers or more memory (a smaller --unit-size is a "
-                           "new study)") from None
+            # (exit 1, as any command out of memory: the command ran, its resources failed)
+            fewer = "fewer --workers or " if workers > 1 else ""
+            print(f"ffc-twin study: {e}; {_runs(len(store.done_units()))} finished, kept in "
+                  f"{out_dir / 'study.sqlite'}: run the same command with --resume with "
+                  f"{fewer}more memory (a smaller --unit-size is a new study)", file=sys.stderr)
+            return 1
         except sqlite3.OperationalError as e:
             bar.close()
             if "full" in str(e) or "disk" in str(e):
@@ -472,13 +486,14 @@ def run(args) -> int:
             else:
                 fix = "run"
             raise CliError(f"the study store {out_dir / 'study.sqlite'}: {e}; "
-                           f"{len(store.done_units())} finished unit(s) are kept in it: {fix} "
+                           f"{_runs(len(store.done_units()))} finished, kept in it: {fix} "
                            "the same command with --resume to finish it") from None
         except Exception:  # (a bug in a model or policy: its traceback follows)
             bar.close()
-            print(f"ffc-twin study: stopped by the error below; {len(store.done_units())} "
-                  f"finished unit(s) are kept in {out_dir / 'study.sqlite'}: run the same "
-                  "command with --resume once it is fixed", file=sys.stderr)
+            print(f"ffc-twin study: stopped by the error below; "
+                  f"{_runs(len(store.done_units()))} finished, kept in "
+                  f"{out_dir / 'study.sqlite'}: run the same command with --resume once it is "
+                  "fixed", file=sys.stderr)
             raise
         finally:
             bar.close()
@@ -497,10 +512,11 @@ def run(args) -> int:
                            "folder, then run the same command with --resume to write it") \
                 from None
         except MemoryError as e:  # (the report reads every iteration row of the store)
-            raise CliError(f"out of memory while writing the report ({e or 'MemoryError'}); "
-                           f"every unit is kept in {out_dir / 'study.sqlite'}: run the same "
-                           "command with --resume where more memory is free to write it") \
-                from None
+            print(f"ffc-twin study: out of memory while writing the report "
+                  f"({e or 'MemoryError'}); every run is kept in {out_dir / 'study.sqlite'}: "
+                  "run the same command with --resume where more memory is free to write it",
+                  file=sys.stderr)
+            return 1
     finally:
         store.close()
     _print_summary(full, out_dir)

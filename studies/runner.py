@@ -191,10 +191,12 @@ def _execute_pool(sd, tasks, workers, accept):
                                                                  else "")
         flight = f"; unit(s) then unfinished, the one it ran among them: {named}" if units \
             else ""
+        # (one worker that dies, e.g. killed for memory, with --workers 1: more memory only)
+        fewer = "fewer --workers or " if workers > 1 else ""
         raise WorkerDied(f"{e}{flight}; the finished units are kept: run the same command "
                          "with --resume to finish the study (if one unit runs out of memory "
-                         "every time: fewer --workers; a smaller --unit-size is a new study)",
-                         e.in_flight) from None
+                         f"every time: {fewer}more memory; a smaller --unit-size is a new "
+                         "study)", e.in_flight) from None
 
 
 def _execute_ray(sd, tasks, workers, ray_address, accept):

@@ -87,6 +87,19 @@ def test_negative_seed_is_refused_before_any_output(tmp_path, words, capsys):
     assert not out.exists()
 
 
+@pytest.mark.parametrize("words", [["study"], ["perception", "evaluate", "--data", "x"],
+                                   ["reliability", "analyze"]])
+def test_an_unknown_option_prints_the_commands_usage(words, capsys):
+    """As a malformed value does (the top parser alone would print its one-line usage)."""
+    with pytest.raises(SystemExit) as exc:
+        main([*words, "--bogus", "1"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    name = " ".join(w for w in words if not w.startswith("-") and w != "x")
+    assert f"usage: ffc-twin {name} " in err
+    assert err.rstrip().endswith(f"ffc-twin {name}: error: unrecognized arguments: --bogus 1")
+
+
 def test_own_warnings_print_as_one_line(tmp_path, capsys):
     from perception import data as D
 
@@ -556,3 +569,46 @@ def test_out_of_memory_is_one_line(monkeypatch, capsys):
     err = capsys.readouterr().err
     assert err.startswith("ffc-twin: error: out of memory (Unable to allocate 8.00 GiB")
     assert "Traceback" not in err
+
+
+def test_the_program_ignores_ctrl_c_while_the_interpreter_shuts_down():
+    """A second Ctrl-C landing in torch's exit hooks, after the command's result and message,
+    printed 'Exception ignored in atexit callback' and a traceback: the program (console
+    script, `python -m twin.cli`) ignores SIGINT once `main` returned."""
+    script = ("import signal, sys, twin.cli as c; c.main = lambda: 0; rc = c.console_main(); "
+              "print(rc, signal.getsignal(signal.SIGINT) is signal.SIG_IGN)")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         timeout=60, cwd=Path(__file__).parents[1])
+    assert out.stdout.split() == ["0", "True"], out.stderr
+    toml = (Path(__file__).parents[1] / "pyproject.toml").read_text()
+    assert 'ffc-twin = "twin.cli:console_main"' in toml
+
+
+def test_only_a_leading_tilde_gets_the_not_expanded_note(tmp_path, monkeypatch):
+    """`/tmp/~pub` (absolute) and `x/~y` were told '~' is not expanded and that they were read
+    from the working directory: only a relative path's first component is a shell's `~`."""
+    from perception.data import path_note
+
+    monkeypatch.chdir(tmp_path)
+    assert "'~' is not expanded" in path_note("~/data")
+    assert "'~' is not expanded" in path_note("~user/data")
+    assert path_note(tmp_path / "~pub") == ""
+    assert path_note("x/~y") == f" (a relative path, read from the working directory {tmp_path})"
+
+
+@pytest.mark.parametrize("argv", [
+    ["simulate", "--offset", "1", "--scenario", "~/ffc-twin-no-such.yaml"],
+    ["reliability", "replay", "--log", "~/ffc-twin-no-such.csv", "--out", "{tmp}/r.csv"],
+    ["study", "--perception", "matrix", "--trials", "1", "--out", "{tmp}/s",
+     "--counts", "~/ffc-twin-no-such.json"],
+    ["reliability", "analyze", "--counts", "~/ffc-twin-no-such.json"],
+])
+def test_a_missing_scenario_log_or_counts_file_with_a_tilde_says_so(argv, tmp_path, capsys):
+    """The model, data and bank folders said '~' is not expanded; these files did not."""
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    try:
+        rc = main(argv)
+    except SystemExit as e:  # (an argparse refusal would be another defect: shown below)
+        rc = e.code
+    err = capsys.readouterr().err
+    assert rc == 2 and "'~' is not expanded" in err, err

@@ -550,7 +550,8 @@ def _fail_unit(monkeypatch, error, unit=2):
     (MemoryError("Unable to allocate 1.53 MiB for an array"),
      "unit 2 (with_memory) ran out of memory (Unable to allocate 1.53 MiB"),
     (sqlite3.OperationalError("database is locked"),
-     "database is locked; 2 finished unit(s) are kept in it: another program holds a lock"),
+     "database is locked; 2 (unit, variant) runs finished, kept in it: another program holds "
+     "a lock"),
 ])
 def test_a_unit_out_of_memory_or_a_locked_store_is_one_line_with_the_units_kept(
         tmp_path, capsys, monkeypatch, error, says):
@@ -572,8 +573,10 @@ def test_a_unit_out_of_memory_or_a_locked_store_is_one_line_with_the_units_kept(
     out = tmp_path / "s"
     rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 50, "--unit-size", 10,
                       "--workers", 1, "--out", out)
-    assert rc == 2 and says in err, err
-    assert "--resume" in err and "Traceback" not in err
+    # out of memory: exit 1 as any command's (it ran; its resources failed), one worker: no
+    # "fewer --workers"; a locked store: exit 2
+    assert rc == (1 if isinstance(error, MemoryError) else 2) and says in err, err
+    assert "--resume" in err and "Traceback" not in err and "fewer --workers" not in err
     monkeypatch.undo()
     rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 50, "--unit-size", 10,
                       "--workers", 1, "--out", out, "--resume")
@@ -590,7 +593,7 @@ def test_out_of_memory_while_writing_the_report_keeps_the_units_and_says_resume(
     monkeypatch.setattr(studies.cmd_study, "_report", report)
     out = tmp_path / "s"
     rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 20, "--out", out)
-    assert rc == 2 and "out of memory while writing the report" in err and "--resume" in err
+    assert rc == 1 and "out of memory while writing the report" in err and "--resume" in err
 
 
 def test_the_user_error_types_are_found_without_importing_anything(tmp_path):
@@ -619,10 +622,10 @@ def test_a_scenarios_worker_count_out_of_range_names_the_field_and_file(tmp_path
 
 
 def test_the_header_says_how_many_workers_start_when_units_are_fewer(tmp_path, capsys):
-    """--workers 8 on a study of 2 (unit, variant) tasks said '8 worker(s)'; 2 start."""
+    """--workers 8 on a study of 2 (unit, variant) runs said '8 worker(s)'; 2 start."""
     rc, out, _ = _run(capsys, "--perception", "matrix", "--trials", 20, "--workers", 8,
                       "--out", tmp_path / "s")
-    assert rc == 0 and "8 worker(s) (2 started: one per unfinished unit)" in out
+    assert rc == 0 and "8 worker(s) (2 started: one per unfinished (unit, variant) run)" in out
 
 
 def test_an_offset_range_beyond_the_arms_reach_is_refused_before_work(tmp_path, capsys):

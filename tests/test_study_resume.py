@@ -80,7 +80,7 @@ def test_kill9_then_resume_equals_uninterrupted(tmp_path):
     r = subprocess.run(_study(killed, "--resume", "--json"), capture_output=True, text=True,
                        timeout=300)
     assert r.returncode == 0, r.stderr
-    assert f"resuming: {done} unit(s) already committed" in r.stdout
+    assert f"resuming: {done} (unit, variant) runs already committed" in r.stdout
     resumed_info = json.loads((killed / "summary.json").read_text())["info"]
     assert resumed_info["units_run_now"] == TOTAL_UNITS - done
 

@@ -67,7 +67,8 @@ def build_parser():
             sub = groups[words[0]].add_parser(words[1], help=help_text, description=help_text)
         module = importlib.import_module(module_name)
         module.add_arguments(sub)
-        sub.set_defaults(func=module.run)
+        # (_parser: the command's own, whose usage an unknown option's error prints)
+        sub.set_defaults(func=module.run, _parser=sub)
     return parser
 
 
@@ -188,7 +189,12 @@ def main(argv=None) -> int:
         # (imports every subcommand's module, scipy's among them: ~0.5 s before the handlers
         # below exist, where a Ctrl-C printed a traceback)
         parser = build_parser()
-        args = parser.parse_args(argv)
+        # The top parser would report an unknown option with its own one-line usage: the
+        # command's parser reports it instead, with the command's usage (as a bad value does).
+        args, unknown = parser.parse_known_args(argv)
+        if unknown:
+            args._parser.error(f"unrecognized arguments: {' '.join(unknown)}")
+        del args._parser
     except KeyboardInterrupt:
         return _interrupted(False)
     global _ACTIVE
@@ -217,6 +223,18 @@ def main(argv=None) -> int:
 
 
 _ACTIVE = None  # the running command's _Interrupts (main thread), for _run
+
+
+def console_main() -> int:
+    """The `ffc-twin` program (`python -m twin.cli` too): `main`, then Ctrl-C ignored while the
+    interpreter shuts down, its result and message already out (a second Ctrl-C landing in
+    torch's exit hooks printed 'Exception ignored in atexit callback' and a traceback).
+    `main` itself restores the handlers it found, for a caller in the same process."""
+    import signal
+
+    rc = main()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    return rc
 
 
 def _interrupted(terminated: bool) -> int:
@@ -321,4 +339,4 @@ def _user_errors() -> tuple:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(console_main())

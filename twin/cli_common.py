@@ -3,7 +3,8 @@
 Conventions every subcommand follows:
 - `--scenario FILE` / `--scenario-name NAME` (the packaged default scenario when omitted);
 - `--json`: one JSON object as the *last* line of stdout (human-readable text may precede it);
-- long work shows a tqdm progress bar on stderr only when stderr is a TTY and not `--quiet`;
+- long work shows progress on stderr unless `--quiet`: a tqdm bar on a terminal, else (a batch
+  job's log) a plain line about every `LOG_EVERY_S` (60 s), none for shorter work;
 - a user error exits 2 with a message on stderr naming the file/field/value (`CliError`).
 """
 
@@ -367,7 +368,8 @@ def add_json_argument(parser):
 
 
 def add_quiet_argument(parser):
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--quiet", action="store_true",
+                        help="no progress output (neither the bar nor a batch job's log lines)")
 
 
 def note_offset_beyond_regions(scenario, offset_mm: float) -> str:

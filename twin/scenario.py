@@ -360,7 +360,9 @@ def LoadScenario(*, filename=None, scenario_name=None, data=None, validate=True)
         if path.is_dir():
             raise ScenarioError(f"scenario file {path} is a folder (give a YAML file)")
         if not path.is_file():
-            raise FileNotFoundError(f"scenario file not found: {path}")
+            from perception.data import path_note
+
+            raise FileNotFoundError(f"scenario file not found: {path}{path_note(path)}")
         file_lines = _precheck(filename=path, child_name=name)
         result = _load_typed(str(path), filename=str(path), child_name=name, defaults=result)
     if data is not None:
