@@ -221,7 +221,7 @@ def run(args) -> int:
                                initial=initial, prune=args.prune)
     except bf.FilterError as e:
         raise CliError(str(e)) from None
-    print(f"exact analysis: policy {policy.name}, γ = {st.gamma:g}, K = {st.max_iter}, "
+    print(f"exact analysis: policy {policy.name}, γ = {st.gamma:.12g}, K = {st.max_iter}, "
           f"α = {st.alpha:g}, counts = {st.counts_file or 'study'}, σ = {st.sigma:g} mm, "
           f"boundary {st.boundary}"
           + (f"; truth: {args.truth_counts} (α {args.truth_alpha or 0:g})"

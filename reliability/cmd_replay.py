@@ -752,7 +752,7 @@ def run(args) -> int:
     who = f"each {kind}'s own policy" if policy_for else policy.name
     distinct = list({id(e): e for e, _ in per_episode or []}.values())
     shown = ("settings per episode, below" if len(distinct) > 1
-             else f"γ = {st.gamma:g}, α = {st.alpha:g}")
+             else f"γ = {st.gamma:.12g}, α = {st.alpha:g}")  # (:g shows 0.99999999 as 1)
     print(f"replayed {s['tests']} tests, {s['rows']} rows with {who} ({shown}) -> {args.out}")
     if per_episode is not None:
         _say_episode_ends(s, starts, order)
@@ -760,7 +760,8 @@ def run(args) -> int:
         for i, (e, variant) in enumerate(per_episode, start=1):
             counts = e.describe()["counts"]
             counts = "the study's counts" if counts == "study" else counts
-            print(f"  episode {i}: {variant}, γ = {e.gamma:g}, α = {e.alpha:g}, p(z|s) {counts}")
+            print(f"  episode {i}: {variant}, γ = {e.gamma:.12g}, α = {e.alpha:g}, "
+                  f"p(z|s) {counts}")
         s["episode_settings"] = [dict(e.describe(), policy=v) for e, v in per_episode]
     print(f"  stopped tests {s['stopped_tests']}, without stop {s['tests_without_stop']}, "
           f"zero-mass events {s['zero_mass_events']}")

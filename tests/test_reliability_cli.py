@@ -24,6 +24,12 @@ def test_analyze_json(capsys):
     assert d["settings"]["gamma"] == 0.999
 
 
+def test_a_gamma_target_close_to_one_is_printed_as_given(capsys):
+    """`:g` printed γ = 0.99999999 as 'γ = 1', a target no belief reaches."""
+    assert main(["reliability", "analyze", "--max-iter", "4", "--gamma", "0.99999999"]) == 0
+    assert "γ = 0.99999999," in capsys.readouterr().out
+
+
 def test_analyze_says_when_the_perceptions_drawn_are_the_counts_at_another_alpha(capsys):
     # --truth-alpha alone changed the figures (1.8e-3 against 3.2e-4) with no word of it in
     # the header or the JSON settings
