@@ -57,20 +57,25 @@ def test_hil_run_checks_a_ready_files_host_like_the_scenarios(tmp_path, capsys):
     assert "hardware.arm_host" in err and "192.0.2.1" in err and "--emulator-info" in err
 
 
-def test_hil_run_makes_the_log_folder_before_the_episode(tmp_path, monkeypatch, capsys):
+def test_hil_run_leaves_the_log_and_its_folder_to_the_episode(tmp_path, monkeypatch, capsys):
+    """The CLI only checks the log can be written; the episode makes its folders and the file
+    when it starts (a run refused before once left an empty log and folders:
+    tests/test_hil_safety.py)."""
     from reliability.records import EpisodeRecord
     from twin import episode
 
     seen = {}
 
     def fake_episode(scenario, variant):
-        seen["log_folder_made"] = (tmp_path / "new" / "deeper").is_dir()
+        seen["log_folder_made"] = (tmp_path / "new" / "deeper").exists()
+        seen["log_file"] = scenario.hardware.log_file
         return EpisodeRecord(variant=variant, initial_offset_mm=float("nan"), seed=0,
                              outcome="fault", insertions=0, fault="no arm here")
 
     monkeypatch.setattr(episode, "run_hardware_episode", fake_episode)
-    rc = main(["hil", "run", "--log", str(tmp_path / "new" / "deeper" / "log.jsonl")])
-    assert rc == 1 and seen == {"log_folder_made": True}
+    log = str(tmp_path / "new" / "deeper" / "log.jsonl")
+    rc = main(["hil", "run", "--log", log])
+    assert rc == 1 and seen == {"log_folder_made": False, "log_file": log}
     assert "no arm here" in capsys.readouterr().err
 
 

@@ -41,19 +41,12 @@ def _emulator_rate(text: str) -> float:
 
 
 def _scenario_where(args, *fields: str) -> str:
-    """`file:line (scenario `Name`)` where the scenario given to the command sets the first of
-    `fields` (dotted paths) it sets, as LoadScenario names the values it refuses; the file alone
-    where it sets none (the dataclass defaults)."""
-    from twin.scenario import DEFAULT_SCENARIO_NAME, _precheck, default_scenario_file
+    """`file:line (scenario `Name`)` where the command's scenario sets the first of `fields`
+    (`twin.scenario_fit.scenario_where`)."""
+    from twin.scenario_fit import scenario_where
 
-    filename = getattr(args, "scenario", None) or default_scenario_file()
-    name = getattr(args, "scenario_name", None) or DEFAULT_SCENARIO_NAME
-    try:
-        lines = _precheck(filename=Path(filename), child_name=name)
-        line = next((lines[f] for f in fields if lines.get(f)), None)
-    except Exception:  # noqa: BLE001 - it loaded a moment ago; a location is only a courtesy
-        line = None
-    return f"{filename}{f':{line}' if line else ''} (scenario `{name}`)"
+    return scenario_where(getattr(args, "scenario", None), getattr(args, "scenario_name", None),
+                          *fields)
 
 
 def add_arguments(parser):
@@ -97,7 +90,8 @@ def add_arguments(parser):
     emu.add_argument("--journal", metavar="FILE", default="", type=_optional_out_file,
                      help="JSON-lines event journal")
     emu.add_argument("--ready-file", metavar="FILE", default="", type=_optional_out_file,
-                     help="write {pid, host, arm_port, serial, ...} here once serving")
+                     help="write {pid, host, arm_port, serial, ...} here once serving "
+                          "(rewritten with serial null once the sensor is gone: sensor_drop)")
     emu.add_argument("--max-seconds", type=nonnegative_float, default=0.0,
                      help="exit after this many seconds (0 = run until SIGTERM)")
     run = sub.add_parser("run", help="run one Algorithm 1 episode against the hardware ports",
@@ -174,12 +168,20 @@ def _run_emulator(args) -> int:
     written = []
 
     def ready(info):
+        # Called once serving, and again when the info changes (the sensor gone: serial null).
         if args.ready_file:
             try:
                 emu.write_ready_file(args.ready_file, info)
             except OSError as e:
-                raise CliError(f"--ready-file {args.ready_file}: cannot write ({e})") from None
-            written.append(Path(args.ready_file))
+                if not written:
+                    raise CliError(f"--ready-file {args.ready_file}: cannot write ({e})") \
+                        from None
+                # A rewrite that failed: the old file names a closed pty, so it goes.
+                Path(args.ready_file).unlink(missing_ok=True)
+                print(f"ffc-twin hil emulator: --ready-file {args.ready_file}: cannot rewrite "
+                      f"it ({e}); removed", file=sys.stderr, flush=True)
+            if not written:
+                written.append(Path(args.ready_file))
         print(json.dumps(info), flush=True)
 
     try:
@@ -227,6 +229,10 @@ def _read_ready_file(path: Path) -> dict:
     if not isinstance(info, dict):
         raise CliError(f"{where}: not a ready file of `hil emulator` (a JSON object with serial, "
                        f"arm_port, host, pid), got {type(info).__name__}")
+    if "serial" in info and info["serial"] is None:
+        raise CliError(f"{where}: its emulator's tactile sensor is gone (`serial` is null: its "
+                       "pseudo-terminal was closed, as an injected sensor_drop does, and another "
+                       "process may hold its number now): start the emulator again")
     kinds = {"serial": str, "arm_port": int, "host": str, "pid": int}
     for key, kind in kinds.items():
         value = info.get(key)
@@ -242,6 +248,29 @@ def _read_ready_file(path: Path) -> dict:
         raise CliError(f"{where}: its emulator (pid {pid}) is not running: a stale file "
                        "(start the emulator again)")
     return info
+
+
+def _check_log(path: str) -> None:
+    """Refuse a hil log that cannot be written, or that another `hil run` is writing (its
+    lock), before the model loads and the arm moves, creating nothing: the episode makes its
+    folders and the file when it starts (a refused run once left an empty log and folders)."""
+    import argparse
+
+    from twin.episode import LogLockedError, lock_log
+
+    where = f"--log / hardware.log_file {path}"
+    try:
+        out_file_type(path)  # (the nearest existing folder probed, nothing left behind)
+    except argparse.ArgumentTypeError as e:
+        raise CliError(f"{where}: cannot write ({e})") from None
+    try:
+        if Path(path).is_file():
+            with open(path, "a") as f:  # (exists: nothing made; the lock goes with the close)
+                lock_log(f)
+    except LogLockedError as e:
+        raise CliError(f"{where}: {e}") from None
+    except OSError as e:
+        raise CliError(f"{where}: cannot write ({e})") from None
 
 
 def _run_episode(args) -> int:
@@ -292,18 +321,7 @@ def _run_episode(args) -> int:
                        f"`hil run` connects to the arm controller's port: give it (--arm-port, "
                        f"or --emulator-info of a running emulator)")
     if h.log_file:
-        # Made and opened before the model loads and the arm moves, so a bad path fails first.
-        try:
-            Path(h.log_file).parent.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise CliError(f"--log / hardware.log_file {h.log_file}: cannot make its folder "
-                           f"({e})") from None
-        try:
-            with open(h.log_file, "a"):
-                pass
-        except OSError as e:
-            raise CliError(f"--log / hardware.log_file {h.log_file}: cannot write ({e})") \
-                from None
+        _check_log(h.log_file)
     variant = "without_memory" if args.no_memory else "with_memory"
     from perception.model import ModelError
     from perception.selection import model_dir_for, model_matrix
@@ -315,7 +333,11 @@ def _run_episode(args) -> int:
         model = model_dir_for(scenario, "real")
         counts = None if args.no_memory else \
             scenario.memory.counts_file or str(model_matrix(model)[0] or "")
-        record = run_hardware_episode(scenario, variant)
+        from twin.scenario_fit import scenario_source
+
+        # (the fit checks' warnings, reach_fit's among them, name the file and scenario)
+        with scenario_source(getattr(args, "scenario", None), getattr(args, "scenario_name", None)):
+            record = run_hardware_episode(scenario, variant)
     except ModelError as e:
         raise CliError(f"perception model: {e}") from e
     except EpisodeLogError as e:

@@ -6,7 +6,8 @@ MagneticTactileSensor) + the controller subdiagram of twin/controller.py + a tru
 controller is done (the sequencer's event returns `EventStatus.ReachedTermination`) and returns a
 `reliability.records.EpisodeRecord`. `run_hardware_episode(scenario, variant)` binds the same
 controller to `twin.hardware.MakeHardwareStation`, paced to wall clock, writing the episode log
-(JSON lines) as iterations happen.
+(JSON lines, made when the episode starts and locked for it: one episode per log at a time) as
+iterations happen.
 
 Outcomes: a stop with the FFC truly in M is `correct_stop`, elsewhere `false_stop`; K =
 `memory.max_iterations` strokes without a stop is `no_stop`; an arm/sensor/simulation fault is
@@ -238,14 +239,54 @@ def episode_record(ep: EpisodeDiagram, root, scenario, offset_mm: float, seed: i
                          outcome=outcome, insertions=len(rows), iterations=rows, fault=why)
 
 
+class LogLockedError(OSError):
+    """Another process (a second `hil run`) holds the hil log's lock."""
+
+
+def lock_log(f) -> None:
+    """Take a non-blocking exclusive flock on the open hil log `f` (held until it is closed);
+    LogLockedError when another process holds it: two episodes interleaved in one log made it
+    one that `reliability replay` refuses."""
+    import fcntl
+
+    try:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        raise LogLockedError("locked by another process (another `ffc-twin hil run` writing "
+                             "its episode to it: one episode per log at a time)") from None
+
+
 class _LogWriter:
-    """Appends one JSON line per iteration as soon as the controller records it."""
+    """Appends one JSON line per iteration as soon as the controller records it. Its folders
+    and the file are made here, when the episode starts (a run refused before leaves none),
+    and the file is locked (flock) for the episode."""
 
     def __init__(self, path):
+        from pathlib import Path
+
         self.path = path
         self.written = 0
-        self._f = open(path, "a") if path else None  # noqa: SIM115
-        if self._f is not None and self._f.tell() > 0:
+        self._f = None
+        if not path:
+            return
+        made = [q for q in Path(path).parents if not q.exists()]  # deepest first
+        try:
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+            self._f = open(path, "a")  # noqa: SIM115
+            try:
+                lock_log(self._f)
+            except OSError:  # (the file is the other run's: left as it is)
+                f, self._f = self._f, None
+                f.close()
+                raise
+        except OSError:
+            for q in made:  # the folders this call made, emptied of nothing it wrote
+                try:
+                    q.rmdir()
+                except OSError:
+                    break
+            raise
+        if self._f.tell() > 0:
             with open(path, "rb") as f:
                 f.seek(-1, 2)
                 cut = f.read(1) not in (b"\n", b"\r")
@@ -336,7 +377,8 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
     except OSError as e:
         if writer is not None:
             writer.close()
-        raise EpisodeLogError(f"hardware.log_file {h.log_file}: cannot write ({e})") from None
+        why = str(e) if isinstance(e, LogLockedError) else f"cannot write ({e})"
+        raise EpisodeLogError(f"hardware.log_file {h.log_file}: {why}") from None
     done_port = controller.GetOutputPort(CONTROLLER_DONE)
 
     def truth_now(root):

@@ -16,7 +16,8 @@ opened in an initialization event, so building the diagram touches no I/O:
   faster stream), or one that saw no contact (counts below
   `min_stroke_peak_counts`; neither is published) and saturated samples
   are reported on the driver's `hw.tactile_health` port (and as the station's
-  fault, `arm.status` error code).
+  fault, `arm.status` error code). The device is opened exclusively (flock): one held by another
+  process (a second `hil run`) is a SENSOR_LINK error at connection.
 - `ArmCycleDriver`: a TCP client of the arm controller speaking the JSON-lines protocol below. It
   turns each `arm.cycle_command` request into the study's cycle (Fig. 6C) with the simulated
   primitive's timing (twin.primitive): translate by the lateral move, settle `motion.settle_time`,
@@ -26,7 +27,9 @@ opened in an initialization event, so building the diagram touches no I/O:
   (workspace box, joint limits, largest action) first; a fault (rejected command, motion timeout,
   sensor fault, force limit, lost link) stops the cycle, lifts the tool where the arm still answers
   and latches `arm.status` = FAULT with an ErrorCode. The message naming the fault is in the
-  driver's state (`ArmCycleDriver.fault_message(context)`).
+  driver's state (`ArmCycleDriver.fault_message(context)`). On connecting it homes from the
+  measured pose: straight up to the home z at `motion.ascend_speed` first where the tool is below
+  it (a run killed mid-stroke left it in the slot), then across to `hardware.home_pose`.
 
 Arm protocol, version 1 (PROTOCOL_VERSION)
 ------------------------------------------
@@ -53,6 +56,7 @@ station reports its clamp-line frame T instead (`twin.ports`: the lateral x is c
 
 import copy
 import dataclasses as dc
+import errno
 import json
 import math
 import re
@@ -316,9 +320,17 @@ class SerialTactileSensor(LeafSystem):
             raise HardwareError(ErrorCode.SENSOR_LINK,
                                 "tactile sensor: hardware.sensor_device is empty")
         try:
-            self._serial = serial.Serial(dev, baudrate=self._hw.sensor_baud, timeout=0)
+            # Exclusive (flock): a second `hil run` on the same sensor split its samples with the
+            # first and both failed later with misleading arm faults.
+            self._serial = serial.Serial(dev, baudrate=self._hw.sensor_baud, timeout=0,
+                                         exclusive=True)
             self._serial.reset_input_buffer()
         except (serial.SerialException, OSError) as e:
+            if getattr(e, "errno", None) in (errno.EAGAIN, errno.EWOULDBLOCK):
+                raise HardwareError(ErrorCode.SENSOR_LINK,
+                                    f"tactile sensor: {dev} is in use: another process holds "
+                                    "it open exclusively (likely another `ffc-twin hil run` "
+                                    "on this sensor; one episode at a time)") from e
             raise HardwareError(ErrorCode.SENSOR_LINK,
                                 f"tactile sensor: cannot open {dev}: {e}") from e
         except (ValueError, OverflowError) as e:
@@ -500,13 +512,17 @@ class SerialTactileSensor(LeafSystem):
 # Cycle steps of the driver (finer than ports.Phase, which arm.status reports).
 HOMING, IDLE, TRANSLATE, SETTLE, DESCEND_START, DESCEND, DWELL, ASCEND, SETTLE_AFTER, FAULT = \
     range(10)
+# Homing from below the home height (a crashed run left the tool in the slot): the vertical
+# retreat to the home z that comes before the translation home (HOMING).
+HOME_LIFT = 10
 # (the simulated primitive reports its settle as TRANSLATE, the dwell as DESCEND and the last
 # settle as ASCEND: the same phases at the same times)
 _STEP_PHASE = {HOMING: Phase.IDLE, IDLE: Phase.IDLE, TRANSLATE: Phase.TRANSLATE,
                SETTLE: Phase.TRANSLATE, DESCEND_START: Phase.DESCEND, DESCEND: Phase.DESCEND,
                DWELL: Phase.DESCEND, ASCEND: Phase.ASCEND, SETTLE_AFTER: Phase.ASCEND,
-               FAULT: Phase.FAULT}
-# The pad is unloaded: at the approach height, the ascent over (HOMING may start anywhere).
+               FAULT: Phase.FAULT, HOME_LIFT: Phase.ASCEND}
+# The pad is unloaded: at the approach height, the ascent over (HOMING may start anywhere,
+# HOME_LIFT starts in the slot).
 _AT_REST = (IDLE, TRANSLATE, SETTLE, DESCEND_START, SETTLE_AFTER)
 
 
@@ -620,12 +636,28 @@ class ArmCycleDriver(LeafSystem):
         s = ArmState(reports_truth=truth)
         try:
             s = self._poll(s)
-            home = tuple(float(v) for v in self._hw.home_pose)
-            s = self._move(s, home, self._s.motion.translate_speed, HOMING)
+            s = self._start_homing(s)
         except HardwareError as e:  # connected, but unsafe or failing: latch it, no cycle runs
             s = dc.replace(s, step=FAULT, error_code=e.code, error=f"{e} (at connection)")
         self._set(state, s)
         return EventStatus.Succeeded()
+
+    # m below the home z that counts as "below" (the emulator reports a reached pose exactly;
+    # a rig's measured z jitters by a few µm at the home height)
+    HOME_Z_TOLERANCE = 5e-5
+
+    def _start_homing(self, s: ArmState) -> ArmState:
+        """The first motion after connecting, from the measured pose: with the tool below the
+        home z (a run killed mid-stroke left it in the slot), a vertical retreat to the home z
+        at motion.ascend_speed (HOME_LIFT; `_step` translates home once it is reached), else
+        the move home (HOMING). A straight move home from the slot dragged the FFC sideways
+        through the housing."""
+        home = tuple(float(v) for v in self._hw.home_pose)
+        if s.pose_measured[2] < home[2] - self.HOME_Z_TOLERANCE:
+            lift = list(s.pose_measured)
+            lift[2] = home[2]
+            return self._move(s, lift, self._s.motion.ascend_speed, HOME_LIFT)
+        return self._move(s, home, self._s.motion.translate_speed, HOMING)
 
     def _poll(self, s: ArmState, *, retreating: bool = False) -> ArmState:
         """The arm's status; a malformed reply is an ARM_LINK fault, a controller error or a
@@ -760,7 +792,7 @@ class ArmCycleDriver(LeafSystem):
                                 f"safety: tactile force {force:.3g} N above hardware.max_force "
                                 f"= {self._hw.max_force} N; stroke aborted")
         now = time.monotonic()
-        moving = s.step in (HOMING, TRANSLATE, DESCEND, ASCEND)
+        moving = s.step in (HOME_LIFT, HOMING, TRANSLATE, DESCEND, ASCEND)
         if moving or now - s.last_poll >= self.IDLE_POLL:
             s = self._poll(s)
         done = moving and s.reached
@@ -769,6 +801,9 @@ class ArmCycleDriver(LeafSystem):
                                 f"arm did not reach {[round(v, 6) for v in s.target[:3]]} in time "
                                 f"(hardware.motion_timeout = {self._hw.motion_timeout} s)")
         m = self._s.motion
+        if s.step == HOME_LIFT and done:  # out of the slot: now across to the home x, y
+            home = tuple(float(v) for v in self._hw.home_pose)
+            return self._move(s, home, m.translate_speed, HOMING)
         if s.step == HOMING and done:
             return dc.replace(s, step=IDLE)
         if s.step == IDLE:

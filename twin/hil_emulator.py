@@ -258,6 +258,8 @@ class Emulator:
         self.series_tail = 0
         self.stalled = False
         self.sensor_dead = False
+        self.sensor_gone = ""  # why the sensor is gone (`_drop_sensor`)
+        self._ready = None  # serve's ready callback, told again when the sensor is gone
         self._pool = None  # worker thread of the twin backend
         self.motion_error = ""
         self._pending = None  # the twin's stroke being simulated
@@ -334,9 +336,42 @@ class Emulator:
             self._journal.flush()
 
     def info(self) -> dict:
+        """What `serve`'s ready callback is given. `serial` is None (and `serial_link` "") once
+        the sensor is gone (`_drop_sensor`): the pty closed, its number free for another
+        process's terminal."""
         return {"pid": os.getpid(), "host": self.host, "arm_port": self.port,
-                "serial": self.serial_path, "serial_link": self.serial_link,
+                "serial": None if self.sensor_dead else self.serial_path,
+                "serial_link": self.serial_link,
                 "protocol": PROTOCOL_VERSION, "backend": type(self.backend).__name__}
+
+    def _drop_sensor(self, why: str):
+        """The sensor is gone (an injected sensor_drop, or its pty failing): close the pty,
+        remove our --serial-link and tell `serve`'s ready callback (the ready file then says
+        `serial`: null). A closed pty's number is handed to the next process that opens one:
+        a link or a ready file still naming it led a later `hil run` into a stranger's
+        terminal."""
+        if self.sensor_dead:
+            return
+        self.sensor_dead, self.sensor_gone = True, why
+        for fd in (self.master, self.slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        # (-1: close() must not close the numbers again, which a later socket may hold)
+        self.master = self.slave = -1
+        self._remove_link()
+        self.serial_link = ""
+        self.log("sensor_gone", why=why)
+        if self._ready is not None:
+            self._ready(self.info())
+
+    def _remove_link(self):
+        link = Path(self.serial_link) if self.serial_link else None
+        # Only our own link: one another emulator has made since is not ours to remove.
+        if link is not None and link.is_symlink() and os.readlink(link) == self.serial_path:
+            link.unlink()
+            _owner_file(link).unlink(missing_ok=True)
 
     def close(self):
         for c in list(self.clients):
@@ -347,11 +382,8 @@ class Emulator:
                 os.close(fd)
             except OSError:
                 pass
-        link = Path(self.serial_link) if self.serial_link else None
-        # Only our own link: one another emulator has made since is not ours to remove.
-        if link is not None and link.is_symlink() and os.readlink(link) == self.serial_path:
-            link.unlink()
-            _owner_file(link).unlink(missing_ok=True)
+        self.master = self.slave = -1
+        self._remove_link()
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
         self.backend.close()
@@ -399,6 +431,12 @@ class Emulator:
         self.pose = start
         descend = target[2] < self.home[2] - 0.5 * self.s.motion.approach_height
         stuck = False
+        if descend and self.sensor_dead:
+            # (the stroke's series would never stream: the descent never reached, and the
+            # host saw a MOTION_TIMEOUT naming the arm)
+            raise _Reject(f"descent refused: the tactile sensor is gone ({self.sensor_gone}: "
+                          "its pseudo-terminal is closed), no stroke can be recorded; start the "
+                          "emulator again")
         if descend:
             self.strokes += 1
             move_mm = (start[0] - self.x_at_last_stroke) * 1e3
@@ -575,12 +613,7 @@ class Emulator:
                      "force_spike"):
                 self.log("fault", fault=f, stroke=self.strokes, sample=i)
             if f == "sensor_drop":
-                self.sensor_dead = True
-                for fd in (self.master, self.slave):
-                    try:
-                        os.close(fd)
-                    except OSError:
-                        pass
+                self._drop_sensor(f"injected fault sensor_drop at stroke {self.strokes}")
                 return None
             if f == "sensor_stall":
                 self.stalled = True
@@ -609,11 +642,14 @@ class Emulator:
             os.write(self.master, line)
         except BlockingIOError:
             pass  # nobody reads: a serial line without flow control drops the sample
-        except OSError:
-            self.sensor_dead = True
+        except OSError as e:
+            self._drop_sensor(f"pseudo-terminal write failed: {e}")
 
     # --- main loop
     def serve(self, max_seconds: float = 0.0, ready=None):
+        """Serve until the stop flag or `max_seconds`. `ready(info)` is called once serving,
+        and again whenever `info()` changes (the sensor gone: `serial` None)."""
+        self._ready = ready
         if ready is not None:
             ready(self.info())
         t_end = time.monotonic() + max_seconds if max_seconds > 0 else float("inf")
