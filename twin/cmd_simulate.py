@@ -64,13 +64,16 @@ def run(args) -> int:
     from perception.model import ModelError
     from perception.selection import model_dir_for, model_matrix
     from twin.episode import format_iteration_table, run_episode
+    from twin.scenario_fit import scenario_source
 
     try:
         # What perceives and what the memory believes, as the controller picks them
         # (`perception.selection.perception_for`): said, so a user's model is seen to be used.
         model = model_dir_for(scenario, "twin")
         counts = scenario.memory.counts_file or str(model_matrix(model)[0] or "")
-        record = run_episode(scenario, args.offset, seed, variant, meshcat=meshcat)
+        # (the controller's scenario-fit warnings and errors name the file and scenario)
+        with scenario_source(args.scenario, args.scenario_name):
+            record = run_episode(scenario, args.offset, seed, variant, meshcat=meshcat)
     except ModelError as e:
         raise CliError(f"perception model: {e}") from e
     print(format_iteration_table(record))

@@ -19,6 +19,7 @@ from twin.cli_common import (
     add_json_argument,
     add_scenario_arguments,
     emit_json,
+    interrupts_held,
     load_scenario_from_args,
     note_offset_beyond_regions,
     out_file_type,
@@ -29,6 +30,12 @@ POLL_S = 0.05  # wall seconds between looks at the controls while paused
 
 
 def add_arguments(parser):
+    # Measured: 25 episodes at --realtime 0, +3.1 MB of resident memory each after the third.
+    parser.epilog = (
+        "Memory: each episode builds a new diagram (its sensor seed and γ_target are fixed when "
+        "it is built), and pydrake never frees a diagram holding Python systems (Drake issue "
+        "#22515): the process grows by about 3 MB an episode, some 300 MB over 100. Restart "
+        "`view` for a long session; `study` recycles its workers and does not grow.")
     add_scenario_arguments(parser)
     parser.add_argument("--offset", type=float, default=0.0, metavar="MM",
                         help="initial lateral offset of the FFC (mm, + = right = world +x)")
@@ -107,6 +114,17 @@ class _Session:
         self.duration = duration
         self.controls = controls
         self.reason = ""
+        self.late = []  # SIGINT/SIGTERM that came once the session was ending (signal numbers)
+
+    def interrupted(self, e: KeyboardInterrupt) -> None:
+        """A Ctrl-C / SIGTERM: the session's end, or, once it is ending, a late signal."""
+        import signal
+
+        if self.reason:
+            self.late.append(signal.SIGTERM if _interrupt_reason(e) == "SIGTERM" else
+                             signal.SIGINT)
+        else:
+            self.reason = _interrupt_reason(e)
 
     def over(self) -> bool:
         if self.reason:
@@ -250,22 +268,25 @@ def serve(scenario, args, meshcat, controls, classifier=None, out=None, on_wait=
                 # Ctrl-C / SIGTERM mid-episode ends it as Stop does: the episode is still listed,
                 # printed and published below (else the replay had no animation, the JSON no
                 # episode), and the session then ends.
-                session.reason = _interrupt_reason(e)
-            finished = done(root)
-            result = f"fault: {fault}" if fault else outcome(root) if finished else None
-            episodes.append({"seed": seed, "gamma_target": gamma, "finished": bool(finished),
-                             "sim_time": root.get_time() - t0, "iterations": iteration(root),
-                             "outcome": result})
-            if args.station_only:
-                print(f"  idle station served for {root.get_time() - t0:.2f} s sim", file=out,
-                      flush=True)
-            else:
-                print(f"  episode {len(episodes)}: {'finished' if finished else 'faulted' if fault else 'interrupted'} "
-                      f"after {iteration(root)} iteration(s)"
-                      + (f" ({result})" if result else "") + f", {root.get_time() - t0:.2f} s sim",
-                      file=out, flush=True)
-            if recorder is not None:
-                recorder.publish()
+                session.interrupted(e)
+            # A signal while the episode is listed and published comes after it (a second
+            # Ctrl-C here once lost the episode from the JSON and cut its animation short).
+            with interrupts_held():
+                finished = done(root)
+                result = f"fault: {fault}" if fault else outcome(root) if finished else None
+                episodes.append({"seed": seed, "gamma_target": gamma,
+                                 "finished": bool(finished), "sim_time": root.get_time() - t0,
+                                 "iterations": iteration(root), "outcome": result})
+                if args.station_only:
+                    print(f"  idle station served for {root.get_time() - t0:.2f} s sim",
+                          file=out, flush=True)
+                else:
+                    ended = "finished" if finished else "faulted" if fault else "interrupted"
+                    print(f"  episode {len(episodes)}: {ended} after {iteration(root)} "
+                          "iteration(s)" + (f" ({result})" if result else "")
+                          + f", {root.get_time() - t0:.2f} s sim", file=out, flush=True)
+                if recorder is not None:
+                    recorder.publish()
             if not finished or args.station_only:
                 break
             print("  click 'Run next iteration' for another episode (γ_target from the "
@@ -274,16 +295,20 @@ def serve(scenario, args, meshcat, controls, classifier=None, out=None, on_wait=
                 break
             clicks = controls.next_clicks()
             seed += 1
+        if not session.reason:
+            session.over()
     except KeyboardInterrupt as e:  # while building an episode or waiting between two
-        session.reason = _interrupt_reason(e)
-    if not session.reason:
-        session.over()
+        session.interrupted(e)
     return episodes, session, recorder
 
 
 def run(args) -> int:
+    import signal
+
+    from twin.episode import _episode_signals
     from twin.meshcat_replay import save_replay
     from twin.meshcat_viz import OperatorControls, StartMeshcat
+    from twin.scenario_fit import scenario_source
 
     scenario = load_scenario_from_args(args)
     notes = _check_args(args, scenario)
@@ -295,24 +320,45 @@ def run(args) -> int:
     url = meshcat.web_url()
     print(f"meshcat: serving the twin at {url} (Ctrl-C to stop)", flush=True)
     controls = OperatorControls(meshcat, scenario.memory.gamma_target)
-    episodes, session, recorder = serve(scenario, args, meshcat, controls)
-    saved = True
-    if args.record and recorder is not None:
-        saved = save_replay(meshcat, args.record, sys.stdout)
-    elif args.record:
-        # Stopped before the first episode was built: nothing was recorded, and a file already
-        # at that path is another session's (it stays as it was).
-        print(f"meshcat: no replay written to {args.record}: stopped before an episode was "
-              "shown", file=sys.stderr, flush=True)
-        saved = False
-    print(f"meshcat: stopped ({session.reason or 'done'})", flush=True)
-    controls.remove()
-    if args.json:
-        emit_json({"url": url, "port": meshcat.port(), "stopped": session.reason or "done",
-                   "episodes": episodes, "record": args.record if saved else None}
-                  | ({"notes": notes} if notes else {}))
+    with scenario_source(args.scenario, args.scenario_name):  # (its fit warnings name the file)
+        episodes, session, recorder = serve(scenario, args, meshcat, controls)
+    # The session has ended: a Ctrl-C or SIGTERM from now on (a second press, a supervisor's
+    # SIGTERM after it) is noted, not raised, until the replay and the --json line are out
+    # (one raised from the replay's write lost both, with nothing said).
+    with _episode_signals() as guard:
+        guard.record_only()
+        saved = True
+        if args.record and recorder is not None:
+            saved = save_replay(meshcat, args.record, sys.stdout)
+        elif args.record:
+            # Stopped before the first episode was built: nothing was recorded, and a file
+            # already at that path is another session's (it stays as it was).
+            print(f"meshcat: no replay written to {args.record}: stopped before an episode was "
+                  "shown", file=sys.stderr, flush=True)
+            saved = False
+        print(f"meshcat: stopped ({session.reason or 'done'})", flush=True)
+        controls.remove()
+        if args.json:  # (with the signals noted up to now)
+            late = list(getattr(session, "late", [])) + guard.late
+            said = notes + [_late_note(s, session.reason) for s in dict.fromkeys(late)]
+            emit_json({"url": url, "port": meshcat.port(), "stopped": session.reason or "done",
+                       "episodes": episodes, "record": args.record if saved else None}
+                      | ({"notes": said} if said else {}))
+    late = list(getattr(session, "late", [])) + guard.late
+    for signum in dict.fromkeys(late):
+        print(f"note: {_late_note(signum, session.reason)}", file=sys.stderr, flush=True)
     # Ctrl-C is how a viewer session normally ends (like Stop or --duration: 0, its replay and
-    # JSON written); stopped from outside by SIGTERM it exits 143 (= 128 + SIGTERM) as every
-    # command does, the replay and JSON written all the same.
+    # JSON written), a second one too; stopped from outside by SIGTERM, first or late, it exits
+    # 143 (= 128 + SIGTERM) as every command does, the replay and JSON written all the same.
     faulted = any(str(e["outcome"] or "").startswith("fault") for e in episodes)
-    return 143 if session.reason == "SIGTERM" else 0 if saved and not faulted else 1
+    terminated = session.reason == "SIGTERM" or signal.SIGTERM in late
+    return 143 if terminated else 0 if saved and not faulted else 1
+
+
+def _late_note(signum: int, reason: str) -> str:
+    """What a SIGINT/SIGTERM that came while the session was ending did: nothing but wait."""
+    import signal
+
+    what = "SIGTERM" if signum == signal.SIGTERM else "Ctrl-C"
+    return (f"{what} while the session was ending ({reason or 'done'}): noted; the replay and "
+            "--json line are written all the same" + (", exit 143" if what == "SIGTERM" else ""))

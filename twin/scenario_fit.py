@@ -38,6 +38,14 @@ driver sees it (one sample period plus one `hardware.update_period` poll: every 
 `insert_depth`) lies below `hardware.workspace_min` (every descent refused by the safety
 check). A home pose outside the workspace box is `ValidateScenario`'s (`hardware_problems`).
 
+Region width and reach
+----------------------
+`width_fit` (the twin) warns when `regions.width_mm` (δ) differs from `socket.clearance`: the
+shipped models learned regions δ = the clearance wide (at δ = 0.3 mm the default model read a
+0.8 mm offset +1 where the truth was +2). `reach_fit` (the rig) warns when the largest
+correction the driver accepts, `hardware.max_action_regions` × δ from `hardware.home_pose`,
+leaves the workspace box in x (δ = 2 mm faulted the run on its first large correction).
+
 Run time
 --------
 `runtime_fit` warns when one simulated episode's sim-time bound, in plant steps, would take
@@ -45,9 +53,20 @@ over an hour of wall time (a 1e-9 s plant step: ~950 h).
 
 `check_fit` raises the errors as one ScenarioError and issues the warnings as
 `ScenarioFitWarning`.
+
+Where
+-----
+The scenario object does not know the file it was loaded from, and the controller that runs
+`check_fit` is built deep inside a command. A command names its scenario for the block that
+builds controllers with `scenario_source(filename, scenario_name)`: inside it each error and
+warning of `check_fit` leads with `scenario_where(...)`, `file:line (scenario `Name`)` of the
+first field it names that the file sets, as the commands' own scenario errors do.
 """
 
+import contextlib
+import contextvars
 import math
+import re
 import warnings
 
 from twin.scenario import ScenarioError
@@ -252,12 +271,69 @@ def scenario_fit(scenario, model_length: int | None = None, *, hardware: bool = 
     return errors, notes
 
 
+def scenario_where(filename, scenario_name, *fields: str) -> str:
+    """`file:line (scenario `Name`)` where scenario `scenario_name` (None: "Default") of
+    `filename` (None: the packaged default.yaml) sets the first of `fields` (dotted paths) it
+    sets, as LoadScenario names the values it refuses; the file alone where it sets none (the
+    dataclass defaults)."""
+    from pathlib import Path
+
+    from twin.scenario import DEFAULT_SCENARIO_NAME, _precheck, default_scenario_file
+
+    filename = filename or default_scenario_file()
+    name = scenario_name or DEFAULT_SCENARIO_NAME
+    try:
+        lines = _precheck(filename=Path(filename), child_name=name)
+        line = next((lines[f] for f in fields if lines.get(f)), None)
+    except Exception:  # noqa: BLE001 - it loaded a moment ago; a location is only a courtesy
+        line = None
+    return f"{filename}{f':{line}' if line else ''} (scenario `{name}`)"
+
+
+def named_fields(message: str) -> list[str]:
+    """The scenario fields (`section.field`, dotted) `message` names, in order."""
+    import dataclasses as dc
+
+    from twin.scenario import Scenario
+
+    sections = {f.name for f in dc.fields(Scenario)}
+    return [f for f in dict.fromkeys(re.findall(r"\b[a-z_]+(?:\.[a-z_]+)+\b", message))
+            if f.split(".", 1)[0] in sections]
+
+
+# (filename, scenario_name) of the scenario the running command loaded (`scenario_source`)
+_SOURCE = contextvars.ContextVar("scenario_fit_source", default=None)
+
+
+@contextlib.contextmanager
+def scenario_source(filename, scenario_name):
+    """Within the block, `check_fit`'s errors and warnings lead with `scenario_where` of the
+    scenario file `filename` (None: the packaged default) and its scenario `scenario_name`:
+    for a command whose controllers (`MakeController` runs `check_fit`) are built from it."""
+    token = _SOURCE.set((filename, scenario_name))
+    try:
+        yield
+    finally:
+        _SOURCE.reset(token)
+
+
+def _located(message: str) -> str:
+    """`message` led by where the scenario of `scenario_source` sets the first field it
+    names; as it is outside such a block."""
+    source = _SOURCE.get()
+    if source is None:
+        return message
+    return f"{scenario_where(*source, *named_fields(message))}: {message}"
+
+
 def check_fit(scenario, model_length: int | None = None, *, hardware: bool = False) -> list[str]:
     """Raise ScenarioError with every error of `scenario_fit`; warn (ScenarioFitWarning) each
-    of its warnings and return them."""
+    of its warnings and return them. Inside `scenario_source` each leads with its file, line
+    and scenario name (the returned warnings too)."""
     errors, notes = scenario_fit(scenario, model_length, hardware=hardware)
     if errors:
-        raise ScenarioError("; ".join(errors))
+        raise ScenarioError("; ".join(_located(e) for e in errors))
+    notes = [_located(note) for note in notes]
     for note in notes:
         warnings.warn(note, ScenarioFitWarning, stacklevel=2)
     return notes
