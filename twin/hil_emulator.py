@@ -353,18 +353,22 @@ class Emulator:
         if self.sensor_dead:
             return
         self.sensor_dead, self.sensor_gone = True, why
-        for fd in (self.master, self.slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
-        # (-1: close() must not close the numbers again, which a later socket may hold)
-        self.master = self.slave = -1
-        self._remove_link()
+        self._close_pty()
         self.serial_link = ""
         self.log("sensor_gone", why=why)
         if self._ready is not None:
             self._ready(self.info())
+
+    def _close_pty(self):
+        for fd in (self.master, self.slave):
+            if fd >= 0:
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+        # (-1: a second close must not close the numbers again, which a later socket may hold)
+        self.master = self.slave = -1
+        self._remove_link()
 
     def _remove_link(self):
         link = Path(self.serial_link) if self.serial_link else None
@@ -377,13 +381,7 @@ class Emulator:
         for c in list(self.clients):
             c.close()
         self.server.close()
-        for fd in (self.master, self.slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
-        self.master = self.slave = -1
-        self._remove_link()
+        self._close_pty()
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
         self.backend.close()
