@@ -250,10 +250,10 @@ def test_signals_are_held_while_an_episode_retreats_and_ends_its_log():
     import signal
 
     from twin.cli import Terminated
-    from twin.episode import _episode_signals
+    from twin.episode import episode_signals
 
     before = signal.getsignal(signal.SIGINT)
-    with _episode_signals() as guard:
+    with episode_signals() as guard:
         with pytest.raises(KeyboardInterrupt):
             os.kill(os.getpid(), signal.SIGINT)
             for _ in range(1000):  # the Python-level handler runs between bytecodes
@@ -263,14 +263,14 @@ def test_signals_are_held_while_an_episode_retreats_and_ends_its_log():
         done = True
     assert done and guard.late == [signal.SIGINT, signal.SIGTERM]
     assert signal.getsignal(signal.SIGINT) is before
-    with _episode_signals() as guard:
+    with episode_signals() as guard:
         with pytest.raises(Terminated):
             os.kill(os.getpid(), signal.SIGTERM)
             for _ in range(1000):
                 pass
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        with _episode_signals() as guard:
+        with episode_signals() as guard:
             guard.record_only()
             os.kill(os.getpid(), signal.SIGINT)
         assert guard.late == [] and signal.getsignal(signal.SIGINT) is signal.SIG_IGN

@@ -26,7 +26,7 @@ INTERRUPTS = frozenset({signal.SIGINT, signal.SIGTERM})  # how a command is stop
 @contextlib.contextmanager
 def signals_blocked():
     """SIGINT and SIGTERM blocked in the main thread for the block (a no-op elsewhere), for a
-    block that swaps the signal handlers themselves (`twin.episode._episode_signals`): none
+    block that swaps the signal handlers themselves (`twin.episode.episode_signals`): none
     lands between two swaps of the main thread's; pending ones are delivered after it (or
     consumed with sigtimedwait). It does not hold a signal the kernel hands to another thread
     (`interrupts_held` does)."""

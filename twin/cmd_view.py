@@ -305,7 +305,7 @@ def serve(scenario, args, meshcat, controls, classifier=None, out=None, on_wait=
 def run(args) -> int:
     import signal
 
-    from twin.episode import _episode_signals
+    from twin.episode import episode_signals
     from twin.meshcat_replay import save_replay
     from twin.meshcat_viz import OperatorControls, StartMeshcat
     from twin.scenario_fit import scenario_source
@@ -325,7 +325,7 @@ def run(args) -> int:
     # The session has ended: a Ctrl-C or SIGTERM from now on (a second press, a supervisor's
     # SIGTERM after it) is noted, not raised, until the replay and the --json line are out
     # (one raised from the replay's write lost both, with nothing said).
-    with _episode_signals() as guard:
+    with episode_signals() as guard:
         guard.record_only()
         saved = True
         if args.record and recorder is not None:

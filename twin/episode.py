@@ -408,7 +408,7 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
     # The first SIGINT/SIGTERM interrupts the run; any later one, and any during the retreat,
     # the log's end and closing the links, is only recorded: a second Ctrl-C during the
     # retreat once left the tool in the slot with the log unfinished.
-    with _episode_signals() as guard:
+    with episode_signals() as guard:
         # record_only() in an inner finally, however the run ends: a signal that lands before
         # it is still this try's KeyboardInterrupt (the retreat follows), and none can raise
         # once an except clause below has begun (one there would escape the retreat).
@@ -520,7 +520,7 @@ class _EpisodeSignals:
 
 
 @contextlib.contextmanager
-def _episode_signals():
+def episode_signals():
     """`_EpisodeSignals` installed for the block, in the main thread (elsewhere it only
     collects nothing: signals reach the main thread alone). The handlers are swapped with both
     signals blocked, so none lands between two swaps; one arriving then is delivered after
