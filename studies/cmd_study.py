@@ -318,7 +318,13 @@ def prepare(args):
     if tier == "bank":
         from studies.bank import Bank, BankError, bank_fingerprint
 
-        bank_dir = str(Path(args.sensor[5:]).resolve())
+        given = args.sensor[5:]
+        if not Path(given).is_dir():  # (named as given: resolved, a `~` would be a folder)
+            from perception.data import path_note
+
+            raise CliError(f"--sensor {args.sensor}: bank folder not found: {given}"
+                           f"{path_note(given)}")
+        bank_dir = str(Path(given).resolve())
         try:
             # The bank is read at the length the model was trained at (its TcnConfig), not
             # perception.length: that is `perception train`'s setting, and series cut to

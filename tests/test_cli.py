@@ -88,14 +88,16 @@ def test_negative_seed_is_refused_before_any_output(tmp_path, words, capsys):
 
 
 @pytest.mark.parametrize("words", [["study"], ["perception", "evaluate", "--data", "x"],
-                                   ["reliability", "analyze"]])
+                                   ["reliability", "analyze"], ["hil", "run"],
+                                   ["calibrate", "edges"],
+                                   ["dataset", "generate", "--per-region", "1", "--out", "x"]])
 def test_an_unknown_option_prints_the_commands_usage(words, capsys):
     """As a malformed value does (the top parser alone would print its one-line usage)."""
     with pytest.raises(SystemExit) as exc:
         main([*words, "--bogus", "1"])
     assert exc.value.code == 2
     err = capsys.readouterr().err
-    name = " ".join(w for w in words if not w.startswith("-") and w != "x")
+    name = " ".join(w for w in words if w.isalpha() and w != "x")
     assert f"usage: ffc-twin {name} " in err
     assert err.rstrip().endswith(f"ffc-twin {name}: error: unrecognized arguments: --bogus 1")
 
@@ -602,6 +604,7 @@ def test_only_a_leading_tilde_gets_the_not_expanded_note(tmp_path, monkeypatch):
     ["study", "--perception", "matrix", "--trials", "1", "--out", "{tmp}/s",
      "--counts", "~/ffc-twin-no-such.json"],
     ["reliability", "analyze", "--counts", "~/ffc-twin-no-such.json"],
+    ["study", "--sensor", "bank:~/ffc-twin-no-such", "--trials", "1", "--out", "{tmp}/b"],
 ])
 def test_a_missing_scenario_log_or_counts_file_with_a_tilde_says_so(argv, tmp_path, capsys):
     """The model, data and bank folders said '~' is not expanded; these files did not."""

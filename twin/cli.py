@@ -67,9 +67,20 @@ def build_parser():
             sub = groups[words[0]].add_parser(words[1], help=help_text, description=help_text)
         module = importlib.import_module(module_name)
         module.add_arguments(sub)
-        # (_parser: the command's own, whose usage an unknown option's error prints)
-        sub.set_defaults(func=module.run, _parser=sub)
+        sub.set_defaults(func=module.run)
+        _name_parsers(sub)
     return parser
+
+
+def _name_parsers(parser):
+    """Each parser's `_parser` default is itself, down into the subcommands a command adds
+    (`hil run`, `calibrate edges`, ...; the innermost parser's defaults win): the parser whose
+    usage an unknown option's error prints."""
+    parser.set_defaults(_parser=parser)
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in action.choices.values():
+                _name_parsers(child)
 
 
 _OWN_PACKAGES = ("perception", "reliability", "studies", "twin")

@@ -165,7 +165,7 @@ def _run_emulator(args) -> int:
         raise CliError(f"hil emulator: {e}") from e
     emu.install_signal_handlers(emulator)
 
-    written = []
+    written, announced = [], []
 
     def ready(info):
         # Called once serving, and again when the info changes (the sensor gone: serial null).
@@ -176,13 +176,23 @@ def _run_emulator(args) -> int:
                 if not written:
                     raise CliError(f"--ready-file {args.ready_file}: cannot write ({e})") \
                         from None
-                # A rewrite that failed: the old file names a closed pty, so it goes.
-                Path(args.ready_file).unlink(missing_ok=True)
+                # A rewrite that failed: the old file names a closed pty, so it goes (or is
+                # said to be stale; the emulator serves on either way, mid-stroke maybe).
+                try:
+                    Path(args.ready_file).unlink(missing_ok=True)
+                    fate = "removed"
+                except OSError as gone:
+                    fate = f"and cannot remove it ({gone}): it names a closed pty"
                 print(f"ffc-twin hil emulator: --ready-file {args.ready_file}: cannot rewrite "
-                      f"it ({e}); removed", file=sys.stderr, flush=True)
+                      f"it ({e}); {fate}", file=sys.stderr, flush=True)
             if not written:
                 written.append(Path(args.ready_file))
-        print(json.dumps(info), flush=True)
+        try:
+            print(json.dumps(info), flush=True)
+        except OSError:  # (BrokenPipeError: the reader of stdout went away)
+            if not announced:
+                raise  # serving's first line: how a caller without --ready-file learns the ports
+        announced.append(True)
 
     try:
         emulator.serve(max_seconds=args.max_seconds, ready=ready)
