@@ -391,7 +391,7 @@ class Classifier:
     (no_grad without autograd bookkeeping) on the
     current `torch.get_num_threads()` threads (it never changes that setting). Safe to call
     from several threads at once: each thread keeps its own fast-path workspace (for the
-    shipped 5-TCN ensemble in chunks of 64: 7.9 MB, up to ~16 MB with a remainder's set, held
+    shipped 5-TCN ensemble in chunks of 64: 8.0 MB, up to ~16 MB with a remainder's set, held
     while the Classifier lives; a deep copy starts without).
     """
 

@@ -243,9 +243,10 @@ def console_main() -> int:
     `main` itself restores the handlers it found, for a caller in the same process."""
     import signal
 
-    rc = main()
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    return rc
+    try:
+        return main()
+    finally:  # (also after argparse's SystemExit: --help, a usage error)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _interrupted(terminated: bool) -> int:
