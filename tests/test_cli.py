@@ -578,10 +578,11 @@ def test_the_program_ignores_ctrl_c_while_the_interpreter_shuts_down():
     printed 'Exception ignored in atexit callback' and a traceback: the program (console
     script, `python -m twin.cli`) ignores SIGINT once `main` returned."""
     script = ("import signal, sys, twin.cli as c; c.main = lambda: 0; rc = c.console_main(); "
-              "print(rc, signal.getsignal(signal.SIGINT) is signal.SIG_IGN)")
+              "print(rc, signal.getsignal(signal.SIGINT) is signal.SIG_IGN, "
+              "signal.getsignal(signal.SIGTERM) is signal.SIG_IGN)")
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                          timeout=60, cwd=Path(__file__).parents[1])
-    assert out.stdout.split() == ["0", "True"], out.stderr
+    assert out.stdout.split() == ["0", "True", "True"], out.stderr
     toml = (Path(__file__).parents[1] / "pyproject.toml").read_text()
     assert 'ffc-twin = "twin.cli:console_main"' in toml
 

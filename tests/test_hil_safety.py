@@ -97,6 +97,26 @@ def test_homing_from_the_home_height_is_one_move(monkeypatch):
     assert [np.allclose(p, home) for p, _ in arm.moves()] == [True]
 
 
+def test_an_abort_before_the_state_knows_the_pose_measures_it_first(monkeypatch):
+    """Interrupted inside the connection (its homing move sent, the state not yet set), the
+    retreat took the default pose's x and orientation (zeros): a diagonal move from the slot."""
+    import twin.hardware as hw
+
+    s = LoadScenario()
+    home = list(s.hardware.home_pose)
+    bottom = home[2] - s.motion.approach_height - s.motion.insert_depth
+    in_slot = [-0.001, 0.0, bottom, *home[3:]]
+    arm = _RecordingArm(in_slot)
+    monkeypatch.setattr(hw, "ArmClient", lambda *a: arm)
+    driver = hw.ArmCycleDriver(s)
+    ctx = driver.CreateDefaultContext()
+    driver._client = arm  # (connected; the state still the default, never polled)
+    assert driver.abort(ctx) == "tool lifted"
+    (lift, speed), = arm.moves()
+    assert lift[:2] == in_slot[:2] and lift[3:] == in_slot[3:] and math.isclose(lift[2], home[2])
+    assert speed == s.motion.ascend_speed
+
+
 def test_the_emulated_tool_left_in_the_slot_is_lifted_before_homing(tmp_path, published_data):
     """The same against the emulator: its journal's motions after a client left the tool at
     the bottom of a stroke 1 mm off home."""

@@ -237,16 +237,20 @@ _ACTIVE = None  # the running command's _Interrupts (main thread), for _run
 
 
 def console_main() -> int:
-    """The `ffc-twin` program (`python -m twin.cli` too): `main`, then Ctrl-C ignored while the
-    interpreter shuts down, its result and message already out (a second Ctrl-C landing in
-    torch's exit hooks printed 'Exception ignored in atexit callback' and a traceback).
+    """The `ffc-twin` program (`python -m twin.cli` too): `main`, then Ctrl-C and SIGTERM
+    ignored while the interpreter shuts down, its result and message already out (a second
+    Ctrl-C landing in torch's exit hooks printed 'Exception ignored in atexit callback' and a
+    traceback).
     `main` itself restores the handlers it found, for a caller in the same process."""
     import signal
 
     try:
         return main()
     finally:  # (also after argparse's SystemExit: --help, a usage error)
+        # SIGTERM too: by default it killed the process there (-15 to a parent, not 143, and
+        # the exit hooks skipped); a shutdown that hangs still yields to SIGKILL.
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 def _interrupted(terminated: bool) -> int:

@@ -741,6 +741,11 @@ class ArmCycleDriver(LeafSystem):
             return "arm link down, no retreat"
         try:
             self._client.request("stop")
+            if not s.last_poll:
+                # Never polled (interrupted inside the connection, its homing move sent but
+                # not yet in the state): the default pose (0, 0, 0, 0, 0, 0) would make this
+                # "vertical" retreat a diagonal move with another orientation. Measure first.
+                s = self._poll(s, retreating=True)
             pose = list(s.pose_measured)
             pose[2] = float(self._hw.home_pose[2])
             why = check_pose_command(pose, self._hw)
