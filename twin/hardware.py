@@ -596,7 +596,16 @@ class ArmCycleDriver(LeafSystem):
     def abort(self, context) -> str:
         """Stop the arm and retreat to the approach height (the user interrupted the episode);
         'tool lifted', or why not."""
-        return self._lift(self._get(context)) or "tool lifted"
+        s = self._get(context)
+        if self._client is not None and not s.last_poll:
+            # Interrupted inside the connection (its homing move maybe sent, the state still
+            # the default): the default pose (zeros) would make the "vertical" retreat a
+            # diagonal move with another orientation. Measured first.
+            try:
+                s = self._poll(s, retreating=True)
+            except HardwareError as e:
+                return f"retreat failed: {e}"
+        return self._lift(s) or "tool lifted"
 
     # ports
     def _CalcState(self, context, output):
@@ -741,11 +750,6 @@ class ArmCycleDriver(LeafSystem):
             return "arm link down, no retreat"
         try:
             self._client.request("stop")
-            if not s.last_poll:
-                # Never polled (interrupted inside the connection, its homing move sent but
-                # not yet in the state): the default pose (0, 0, 0, 0, 0, 0) would make this
-                # "vertical" retreat a diagonal move with another orientation. Measure first.
-                s = self._poll(s, retreating=True)
             pose = list(s.pose_measured)
             pose[2] = float(self._hw.home_pose[2])
             why = check_pose_command(pose, self._hw)
