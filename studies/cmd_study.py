@@ -319,18 +319,15 @@ def prepare(args):
         from studies.bank import Bank, BankError, bank_fingerprint
 
         given = args.sensor[5:]
-        if not Path(given).is_dir():  # (named as given: resolved, a `~` would be a folder)
-            from perception.data import path_note
-
-            raise CliError(f"--sensor {args.sensor}: bank folder not found: {given}"
-                           f"{path_note(given)}")
         bank_dir = str(Path(given).resolve())
         try:
             # The bank is read at the length the model was trained at (its TcnConfig), not
             # perception.length: that is `perception train`'s setting, and series cut to
             # another length would be padded back to the model's with their last sample.
             length = model_cfg.length
-            bank = Bank(bank_dir, length=length, n=r.n, neighbors=neighbors,
+            # (opened as given, so that its errors name the path so: resolved, a leading `~`
+            # would be a folder of the working directory, with no note that it is one)
+            bank = Bank(given, length=length, n=r.n, neighbors=neighbors,
                         edges_mm=r.edges_mm, width_mm=r.width_mm)
         except (BankError, ValueError, OSError) as e:
             raise CliError(f"--sensor {args.sensor}: {e}") from None
