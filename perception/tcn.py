@@ -476,7 +476,7 @@ class LastStepEnsemble(nn.Module):
             std = torch.ones(kk, c_in, dtype=self.w1_0.dtype)
         for name, t in self._deferred_biases(steps, mean, std).items():
             self.register_buffer(name, t, persistent=False)
-        return dict(p0=p0, steps=steps, c_in=c_in)
+        return dict(p0=p0, steps=steps)
 
     def _deferred_biases(self, steps, mean, std) -> dict:
         """The planned path's weights. The convolutions' matmuls run without their bias, which
