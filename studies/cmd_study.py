@@ -160,11 +160,16 @@ def prepare(args):
         raise CliError("--bank-neighbors / --no-bank-cache apply to the bank tier "
                        "(--sensor bank:DIR) only")
 
-    # Where a scenario field's value came from, for its messages.
-    source = getattr(args, "scenario", None) or "the packaged default.yaml"
+    # Where a scenario field's value came from, for its messages: file:line (scenario `Name`).
+    from twin.scenario_fit import named_fields, scenario_where
+
+    def set_at(*fields: str) -> str:
+        return scenario_where(getattr(args, "scenario", None),
+                              getattr(args, "scenario_name", None), *fields)
+
     trials = st.trials if args.trials is None else args.trials
     trials_given = f"--trials {trials}" if args.trials is not None else \
-        f"study.trials = {trials} ({source})"
+        f"study.trials = {trials} ({set_at('study.trials')})"
     if trials <= 0:
         raise CliError(f"{trials_given}: must be >= 1")
     workers = st.workers if args.workers is None else args.workers
@@ -173,7 +178,7 @@ def prepare(args):
     if workers < 1 or (args.backend == "process" and workers > MAX_WORKERS):
         # a Ray cluster may run more; local processes beyond this are a typo
         given = f"--workers {workers}" if args.workers is not None else \
-            f"study.workers = {workers} ({source})"
+            f"study.workers = {workers} ({set_at('study.workers')})"
         raise CliError(f"{given}: must be 1..{MAX_WORKERS}"
                        + (" with --backend process (a Ray cluster may take more)"
                           if workers > MAX_WORKERS else ""))
@@ -204,10 +209,12 @@ def prepare(args):
         where = f"--offset-range {lo:g} {hi:g}"
     elif st.offset_range_mm:
         lo, hi = st.offset_range_mm
-        where = f"scenario study.offset_range_mm = {list(st.offset_range_mm)} ({source})"
+        where = (f"scenario study.offset_range_mm = {list(st.offset_range_mm)} "
+                 f"({set_at('study.offset_range_mm')})")
     else:
         lo, hi = offset_range(r.edges_mm, st.offset_margin_mm)
-        where = f"scenario study.offset_margin_mm = {st.offset_margin_mm:g} ({source})"
+        where = (f"scenario study.offset_margin_mm = {st.offset_margin_mm:g} "
+                 f"({set_at('study.offset_margin_mm')})")
     ws_lo, ws_hi = offset_range(r.edges_mm, r.n * r.width_mm)  # the statuses -n..n
     if not (math.isfinite(lo) and math.isfinite(hi)):
         raise CliError(f"{where}: the offset range [{lo:g}, {hi:g}] mm must be finite numbers")
@@ -357,7 +364,8 @@ def prepare(args):
 
         errors, fit_notes = scenario_fit(scenario, model_cfg.length)
         if errors:
-            raise CliError(f"scenario {source}: " + "; ".join(errors))
+            raise CliError("; ".join(f"scenario {set_at(*named_fields(e))}: {e}"
+                                     for e in errors))
         notes.extend(f"scenario: {n}" for n in fit_notes)
     if args.backend == "ray":
         import importlib.util

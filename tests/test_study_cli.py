@@ -154,7 +154,8 @@ def test_offset_margin_outside_workspace_names_the_field(tmp_path, capsys):
     sc = tmp_path / "wide.yaml"
     sc.write_text("Default:\n  study:\n    offset_margin_mm: 2.0\n")
     rc, _, err = _run(capsys, "--scenario", sc, "--perception", "matrix", "--out", tmp_path / "o")
-    assert rc == 2 and "study.offset_margin_mm = 2" in err and "workspace" in err
+    assert rc == 2 and f"study.offset_margin_mm = 2 ({sc}:3 (scenario `Default`))" in err
+    assert "workspace" in err
 
 
 def test_refuses_to_resume_into_another_scenario(tmp_path, capsys):
@@ -618,7 +619,7 @@ def test_a_scenarios_worker_count_out_of_range_names_the_field_and_file(tmp_path
     sc = tmp_path / "w.yaml"
     sc.write_text("Default:\n  study:\n    workers: 2000\n")
     rc, _, err = _run(capsys, "--scenario", sc, "--perception", "matrix", "--out", tmp_path / "o")
-    assert rc == 2 and f"study.workers = 2000 ({sc}): must be 1..1024" in err, err
+    assert rc == 2 and f"study.workers = 2000 ({sc}:3 (scenario `Default`)): must be 1..1024" in err, err
 
 
 def test_the_header_says_how_many_workers_start_when_units_are_fewer(tmp_path, capsys):
@@ -636,16 +637,16 @@ def test_an_offset_range_beyond_the_arms_reach_is_refused_before_work(tmp_path, 
     sc.write_text("Default:\n  arm: {max_lateral_mm: 1.0}\n  study: {trials: 1000000000000}\n")
     out = tmp_path / "o"
     rc, _, err = _run(capsys, "--scenario", sc, "--trials", 4, "--out", out)
-    assert rc == 2 and f"study.offset_margin_mm = 1.5 ({sc})" in err, err
+    assert rc == 2 and f"study.offset_margin_mm = 1.5 ({sc} (scenario `Default`))" in err, err
     assert "beyond the arm's lateral reach ±arm.max_lateral_mm = ±1 mm" in err
     assert not out.exists()
     # the matrix tier moves no arm; a scenario's trial count is named as the field it is
     rc, _, err = _run(capsys, "--scenario", sc, "--perception", "matrix", "--out", out)
-    assert rc == 2 and f"study.trials = 1000000000000 ({sc}) in units of" in err, err
+    assert rc == 2 and f"study.trials = 1000000000000 ({sc}:3 (scenario `Default`)) in units of" in err, err
 
 
 def test_a_scenario_the_stroke_checks_refuse_is_named_with_its_file(tmp_path, capsys):
     sc = tmp_path / "sr20.yaml"
     sc.write_text("Default:\n  sensor: {sample_rate: 20}\n")
     rc, _, err = _run(capsys, "--scenario", sc, "--trials", 2, "--out", tmp_path / "o")
-    assert rc == 2 and f"scenario {sc}: a stroke lasts" in err, err
+    assert rc == 2 and f"scenario {sc}:2 (scenario `Default`): " in err and "a stroke lasts" in err, err
