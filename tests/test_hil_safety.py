@@ -324,3 +324,31 @@ def test_a_dropped_sensor_is_no_longer_advertised_and_refuses_descents(tmp_path,
         assert "the tactile sensor is gone" in reply["error"]["message"]
         assert [e["why"] for e in emu.events("sensor_gone")] == \
             ["injected fault sensor_drop at stroke 1"]
+
+
+def test_the_emulator_serves_one_arm_controller_at_a_time(tmp_path, published_data):
+    """A second client's moves interleaved with the first's (one arm, two cycles): it is
+    refused from its hello (IN_USE, naming the holder) until the first has hung up."""
+    from twin.hil_emulator import EmulatorProcess
+
+    with EmulatorProcess(["--data", published_data / "offset_sweep", *FAST, "--serial-link",
+                          ""], tmp_path, max_seconds=60) as emu:
+        first = _Client(emu.info)
+        try:
+            second = socket.create_connection((emu.info["host"], emu.info["arm_port"]),
+                                              timeout=5)
+            with second, second.makefile("rwb") as f:
+                for rid, cmd in ((7, "hello"), (8, "status")):
+                    f.write((json.dumps({"v": 1, "id": rid, "cmd": cmd}) + "\n").encode())
+                    f.flush()
+                    reply = json.loads(f.readline())
+                    assert reply["id"] == rid and not reply["ok"], reply
+                    assert reply["error"]["code"] == "IN_USE", reply
+                    assert "holds the arm: one controller at a time" in \
+                        reply["error"]["message"]
+            assert first.request("status")["ok"]  # the holder is served throughout
+        finally:
+            first.__exit__()
+        with _Client(emu.info) as again:  # the next run, right after the first hung up
+            assert again.request("status")["ok"]
+    assert [e["event"] for e in emu.events("refused_client")] == ["refused_client"] * 2

@@ -37,7 +37,8 @@ TCP, UTF-8, one JSON object per line (`\\n`-terminated). The client sends reques
 `{"v": 1, "id": <int>, "cmd": <name>, ...}`; the server answers each with exactly one line carrying
 the same id: `{"v": 1, "id": <int>, "ok": true, ...}` or
 `{"v": 1, "id": <int>, "ok": false, "error": {"code": <CODE>, "message": <text>}}`.
-Codes: BAD_REQUEST, UNSUPPORTED_VERSION, UNKNOWN_COMMAND, REJECTED (limits, safety, busy).
+Codes: BAD_REQUEST, UNSUPPORTED_VERSION, UNKNOWN_COMMAND, REJECTED (limits, safety, busy),
+IN_USE (another client commands the arm: one controller at a time; to every request, hello too).
 
 | cmd | request fields | reply fields |
 |---|---|---|
@@ -74,7 +75,7 @@ from twin.hardware_config import is_json_number
 from twin.ports import ErrorCode, Phase, StrokeSeries
 
 PROTOCOL_VERSION = 1
-ERROR_CODES = ("BAD_REQUEST", "UNSUPPORTED_VERSION", "UNKNOWN_COMMAND", "REJECTED")
+ERROR_CODES = ("BAD_REQUEST", "UNSUPPORTED_VERSION", "UNKNOWN_COMMAND", "REJECTED", "IN_USE")
 
 # Internal ports between the two drivers (not exported).
 # [stroke_seq, active, aborted, at_rest]: at_rest = the pad is unloaded (the tool at the approach

@@ -14,6 +14,7 @@ samples stream (bias + noise). Faults (`hardware_config.FAULTS`) hit the `fault_
 stroke. A journal (JSON lines) records commands, strokes and faults for the tests.
 """
 
+import contextlib
 import dataclasses as dc
 import ipaddress
 import json
@@ -290,6 +291,9 @@ class Emulator:
         self.serial_link = ""
         self._journal = None
         self.clients: dict = {}  # socket -> receive buffer
+        # The client that commands the arm: the first to send while no other holds it. A second
+        # controller's moves would interleave with the first's (one arm, two cycles).
+        self._arm_owner = None
         try:
             if serial_link:
                 link = Path(serial_link)
@@ -684,8 +688,7 @@ class Emulator:
                 except OSError:
                     chunk = b""
                 if not chunk:
-                    del self.clients[sock]
-                    sock.close()
+                    self._drop_client(sock)
                     continue
                 buf = self.clients[sock] + chunk
                 *lines, buf = buf.split(b"\n")
@@ -693,11 +696,57 @@ class Emulator:
                 for line in lines:
                     if not line.strip():
                         continue
-                    reply = self._reply(line)
+                    reply = self._reply(line) if self._holds_arm(sock) else self._in_use(line)
                     try:
                         sock.sendall((json.dumps(reply) + "\n").encode())
                     except OSError:
                         break
+
+    def _drop_client(self, sock):
+        del self.clients[sock]
+        sock.close()
+        if sock is self._arm_owner:
+            self._arm_owner = None
+
+    def _holds_arm(self, sock) -> bool:
+        """Whether `sock` may command the arm: it holds it, or no connected client does. An
+        owner that has hung up (its end-of-file not yet read in this pass) is let go first, so
+        a run that starts right after another ended is not refused."""
+        owner = self._arm_owner
+        if owner is not None and owner is not sock:
+            try:
+                gone = owner.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) == b""
+            except BlockingIOError:
+                gone = False
+            except OSError:
+                gone = True
+            if gone:
+                self._drop_client(owner)
+                owner = None
+        if owner is None:
+            self._arm_owner = owner = sock
+        return owner is sock
+
+    def _in_use(self, line: bytes) -> dict:
+        """The reply to a client while another holds the arm (every command, hello too: such
+        a client fails at connection, before it moves anything)."""
+        try:
+            req = json.loads(line)
+            rid = req.get("id") if isinstance(req, dict) else None
+            json.dumps(rid)
+        except (TypeError, ValueError):
+            rid = None
+        try:
+            host, port = self._arm_owner.getpeername()[:2]
+            holder = f"another client ({host}:{port})"
+        except (AttributeError, OSError):
+            holder = "another client"
+        with contextlib.suppress(OSError, ValueError):  # (a journal that cannot take it)
+            self.log("refused_client", line=line[:200].decode("utf-8", "replace"))
+        return {"v": PROTOCOL_VERSION, "id": rid, "ok": False,
+                "error": {"code": "IN_USE", "message":
+                          f"{holder} holds the arm: one controller at a time (end the other "
+                          "run first)"}}
 
     def _reply(self, line: bytes) -> dict:
         """The reply to one request line. Whatever the request holds, the answer is a reply
