@@ -18,6 +18,7 @@ store and report stay on the machine that runs the command; workers only return 
 """
 
 import contextlib
+import dataclasses as dc
 import math
 import sqlite3
 import sys
@@ -392,8 +393,14 @@ def prepare(args):
     # `reliability replay` of the log uses the counts the study ran with.
     counts_text = (Path(scenario.memory.counts_file).read_text()
                    if scenario.memory.counts_file else None)
-    identity = spec.identity(scenario_hash(yaml_text), model_id, bank_id,
+    # The identity's scenario hash leaves out the model folder's and the p(z|s) file's paths:
+    # their contents are keys of their own (`model`, `memory_counts`), and the packaged ones'
+    # paths move with the install (site-packages, a checkout), which refused an unchanged study.
+    identity = spec.identity(scenario_hash(_without_content_paths(scenario, model_id)),
+                             model_id, bank_id,
                              scenario_hash(counts_text) if counts_text else "study")
+    # (the hash over the whole text, paths included, as studies before this took it)
+    accept = {"scenario_sha256": scenario_hash(yaml_text)}
     if counts_text:
         identity["memory_counts_text"] = counts_text
     if args.out is None and not st.out_dir.strip():
@@ -401,7 +408,27 @@ def prepare(args):
     out_dir = Path(args.out if args.out is not None else st.out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise CliError(f"study.out_dir / --out {out_dir} is a file, not a folder")
-    return spec, scenario, out_dir, identity, workers, notes
+    return spec, scenario, out_dir, identity, accept, workers, notes
+
+
+# Scenario fields the study's identity holds by content, not by path (`_without_content_paths`).
+BY_CONTENT = ("perception.model_dir", "memory.counts_file")
+
+
+def _without_content_paths(scenario, model_id: str) -> str:
+    """The study scenario's text with BY_CONTENT's paths replaced by what identifies them
+    elsewhere: the model folder by the identity's `model`, a p(z|s) file by `memory_counts`."""
+    from twin.scenario import DumpScenario
+
+    blank = dc.replace(
+        scenario,
+        perception=dc.replace(scenario.perception, model_dir=(
+            "(by content: the identity's model)" if model_id else
+            scenario.perception.model_dir)),
+        memory=dc.replace(scenario.memory, counts_file=(
+            "(by content: the identity's memory_counts)" if scenario.memory.counts_file
+            else "")))
+    return DumpScenario(blank, STUDY_SCENARIO_NAME)
 
 
 def _pick_replay(store, spec, which):
@@ -433,13 +460,14 @@ def run(args) -> int:
     from studies.store import STORE_NAME, StoreError, StudyStore
 
     t0 = time.perf_counter()
-    spec, scenario, out_dir, identity, workers, notes = prepare(args)
+    spec, scenario, out_dir, identity, accept, workers, notes = prepare(args)
     if args.replay is not None and args.replay != "auto":
         _pick_replay(None, spec, args.replay)  # checked before work
     # --resume where no study is (a requeued job passes it every time): a new study, said.
     nothing_to_resume = args.resume and not (out_dir / STORE_NAME).exists()
     try:
-        store = StudyStore.open_for(out_dir, identity, spec.scenario_yaml, resume=args.resume)
+        store = StudyStore.open_for(out_dir, identity, spec.scenario_yaml, resume=args.resume,
+                                    also_accept=accept, by_content=BY_CONTENT)
     except StoreError as e:
         raise CliError(str(e)) from None
     try:

@@ -71,9 +71,11 @@ def _nan_to_none(x):
     return None if math.isnan(x) else x
 
 
-def scenario_differences(stored_yaml: str, this_yaml: str, most: int = 6) -> str:
+def scenario_differences(stored_yaml: str, this_yaml: str, most: int = 6,
+                         ignore=()) -> str:
     """The dotted fields two dumped scenarios set differently, `a.b: stored X, this run Y`
-    joined ("" when either text does not parse, or they differ only in form)."""
+    joined ("" when either text does not parse, or they differ only in form), leaving out the
+    fields in `ignore`."""
     import yaml
 
     def flat(node, prefix=""):
@@ -93,7 +95,7 @@ def scenario_differences(stored_yaml: str, this_yaml: str, most: int = 6) -> str
         a, b = flat(body(stored_yaml)), flat(body(this_yaml))
     except yaml.YAMLError:
         return ""
-    keys = [k for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+    keys = [k for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k) and k not in ignore]
     text = "; ".join(f"{k}: stored {a.get(k)!r}, this run {b.get(k)!r}" for k in keys[:most])
     return text + (f"; and {len(keys) - most} more field(s)" if len(keys) > most else "")
 
@@ -113,8 +115,14 @@ class StudyStore:
 
     # -- identity ---------------------------------------------------------------------------
     @classmethod
-    def open_for(cls, out_dir: Path, identity: dict, scenario_yaml: str, resume: bool):
+    def open_for(cls, out_dir: Path, identity: dict, scenario_yaml: str, resume: bool, *,
+                 also_accept: dict | None = None, by_content=()):
         """Create a new store in `out_dir`, or reopen it for `--resume` after checking identity.
+
+        `also_accept`: identity key -> another value a stored study may hold for it and still
+        be this one (the scenario hash as an earlier version took it). `by_content`: scenario
+        fields (dotted) the scenario hash leaves out because their content is checked by
+        another key; not named as a difference.
 
         Raises StoreError before any work when the folder holds another study (or any study
         without `--resume`), or when another running study holds it: the store keeps an
@@ -128,7 +136,9 @@ class StudyStore:
             raise ValueError(f"study identity lacks {missing}")
         lock = _lock_study(out_dir, path) if path.exists() else None
         try:
-            store = cls._open_locked(out_dir, path, identity, scenario_yaml, resume, lock)
+            store = cls._open_locked(out_dir, path, identity, scenario_yaml, resume, lock,
+                                     {k: str(v) for k, v in (also_accept or {}).items()},
+                                     tuple(by_content))
         except BaseException:
             if lock is not None:
                 os.close(lock)
@@ -136,7 +146,8 @@ class StudyStore:
         return store
 
     @classmethod
-    def _open_locked(cls, out_dir, path, identity, scenario_yaml, resume, lock):
+    def _open_locked(cls, out_dir, path, identity, scenario_yaml, resume, lock, also_accept,
+                     by_content):
         if lock is not None:  # the store existed (locked by open_for)
             if not resume:
                 raise StoreError(
@@ -157,11 +168,12 @@ class StudyStore:
                 raise StoreError(f"{path}: not a study store (no meta); choose another --out")
             diffs = []
             for k in IDENTITY_KEYS:
-                if stored.get(k) != identity[k]:
+                if stored.get(k) != identity[k] and not (k in also_accept
+                                                         and stored.get(k) == also_accept[k]):
                     a, b = stored.get(k), identity[k]
                     if k == "scenario_sha256":
                         fields = scenario_differences(stored.get("scenario_yaml", ""),
-                                                      scenario_yaml)
+                                                      scenario_yaml, ignore=by_content)
                         what = fields or f"stored sha256 {str(a)[:12]}…, this run {b[:12]}…"
                         diffs.append(f"scenario differs ({what}; the stored text is the full "
                                      "scenario after defaults, so a new version of ffc-twin "
@@ -222,7 +234,8 @@ class StudyStore:
                              "or choose another --out") from None
         if found:
             store.close()
-            return cls.open_for(out_dir, identity, scenario_yaml, resume)
+            return cls.open_for(out_dir, identity, scenario_yaml, resume,
+                                also_accept=also_accept, by_content=by_content)
         return store
 
     def meta(self) -> dict:

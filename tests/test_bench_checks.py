@@ -187,3 +187,17 @@ def test_bench_perception_says_its_rounds_and_times_a_session(capsys):
     assert f"predict, batch 1, session {figures['session']}:" in out
     assert out.count("best of 5 rounds of 2 calls") == 2  # batch 1, with and without a session
     assert "best of 5 rounds of 1 call," in out and "median" in out
+
+
+def test_bench_studys_default_bank_is_found_as_the_tests_find_the_data(monkeypatch, tmp_path):
+    """The default bank was taken beside the module's checkout: installed (site-packages) it
+    was never found and the bank tier was skipped, other figures than the same command gave
+    from the repository."""
+    from studies.bench.study import default_bank
+
+    monkeypatch.delenv("FFC_TWIN_PUBLISHED", raising=False)
+    monkeypatch.chdir(tmp_path)
+    assert default_bank() == Path("../shared/data/published/offset_sweep")
+    assert default_bank().resolve() == tmp_path.parent / "shared/data/published/offset_sweep"
+    monkeypatch.setenv("FFC_TWIN_PUBLISHED", str(tmp_path / "pub"))
+    assert default_bank() == tmp_path / "pub" / "offset_sweep"

@@ -66,6 +66,35 @@ def test_wheel_has_models_scenarios_and_default_model(wheel):
     assert any(n.endswith("entry_points.txt") for n in names)
 
 
+def test_the_sdist_holds_what_its_tests_need(tmp_path, repo_root):
+    """setuptools leaves tests/conftest.py and tests/cli_run.py out of an sdist by itself: its
+    tests stopped at `fixture 'repo_root' not found`."""
+    import tarfile
+
+    src = _source_tree_copy(repo_root, tmp_path / "src")
+    r = subprocess.run([sys.executable, "-c", "import setuptools.build_meta as b, sys; "
+                        "print(b.build_sdist(sys.argv[1]))", str(tmp_path / "dist")],
+                       cwd=src, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    with tarfile.open(tmp_path / "dist" / r.stdout.split()[-1]) as sdist:
+        names = {n.split("/", 1)[1] for n in sdist.getnames() if "/" in n}
+    tracked = subprocess.run(["git", "ls-files"], cwd=repo_root, capture_output=True,
+                             text=True, timeout=60).stdout.split()
+    missing = [f for f in tracked if f not in names and f != ".gitignore"]
+    assert not missing, missing
+    assert "LICENSE" in names and "PKG-INFO" in names
+
+
+def test_the_version_has_one_source(repo_root):
+    """`ffc-twin --version` and the distribution's metadata read the same string."""
+    import importlib.metadata
+
+    import twin
+
+    assert 'dynamic = ["version"]' in (repo_root / "pyproject.toml").read_text()
+    assert importlib.metadata.version("ffc-twin") == twin.__version__
+
+
 def test_package_xml_names_the_model_package(repo_root):
     from twin.models import PACKAGE_NAME, model_package_dir
 

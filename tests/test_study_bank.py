@@ -367,3 +367,54 @@ def test_a_model_for_other_regions_is_refused_before_any_work(tmp_path, capsys, 
     assert rc == 2, err
     assert "reports statuses -2..2 (5 regions), the scenario's regions.n = 3 (7)" in err
     assert "Traceback" not in err and not out.exists()
+
+
+def test_a_moved_model_and_counts_file_resume_the_same_study(tmp_path, random_model, capsys):
+    """The model folder's and the p(z|s) file's absolute paths were hashed into the study's
+    identity: the packaged model, installed elsewhere (site-packages, then a checkout), refused
+    to resume an unchanged study. Their contents are the identity; a path alone is not."""
+    import shutil
+    import sqlite3
+
+    from twin.cli import main
+
+    counts = Path(__file__).resolve().parents[1] / "perception" / "twin_model" / \
+        "perception_matrix.json"
+    bank = _make_bank(tmp_path / "bank")
+    scenario = tmp_path / "edges.yaml"
+    scenario.write_text("Default:\n  regions:\n    edges_mm: [-0.25, 0.25]\n")
+    for place in ("a", "b"):
+        shutil.copytree(random_model, tmp_path / place / "model")
+        shutil.copy(counts, tmp_path / place / "pm.json")
+    out = tmp_path / "s"
+
+    def argv(place, scenario=scenario):
+        return ["study", "--quiet", "--scenario", str(scenario), "--sensor", f"bank:{bank}",
+                "--model", str(tmp_path / place / "model"), "--counts",
+                str(tmp_path / place / "pm.json"), "--trials", "40", "--unit-size", "20",
+                "--workers", "1", "--out", str(out)]
+
+    assert main(argv("a")) == 0
+    con = sqlite3.connect(out / "study.sqlite")
+    with con:
+        con.execute("DELETE FROM trials WHERE trial >= 20")  # (as if stopped after a unit)
+        con.execute("DELETE FROM iterations WHERE trial >= 20")
+        con.execute("DELETE FROM units WHERE unit > 0")
+    con.close()
+    capsys.readouterr()
+    assert main(argv("b") + ["--resume"]) == 0, capsys.readouterr().err
+    con = sqlite3.connect(out / "study.sqlite")
+    assert con.execute("SELECT COUNT(*) FROM trials").fetchone()[0] == 80
+    con.close()
+    # Another scenario is still refused, and the paths are not named as its difference.
+    other = tmp_path / "other.yaml"
+    other.write_text("Default:\n  regions:\n    edges_mm: [-0.25, 0.25]\n"
+                     "  memory: {gamma_target: 0.99}\n")
+    assert main(argv("b", other) + ["--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "scenario differs (memory.gamma_target: stored 0.999, this run 0.99;" in err, err
+    assert "model_dir" not in err and "counts_file" not in err
+    # Another p(z|s) content is another study, whatever its path.
+    (tmp_path / "b" / "pm.json").write_text(counts.read_text().replace("\n", "\n\n", 1))
+    assert main(argv("b") + ["--resume"]) == 2
+    assert "the memory's p(z|s) differs" in capsys.readouterr().err

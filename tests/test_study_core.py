@@ -9,7 +9,7 @@ from reliability.filter import STUDY_COUNTS, matrix_from_counts
 from reliability.memory import MemoryModule, NoMemoryPolicy
 from studies import seeds
 from studies.batched import run_batched, to_episodes
-from studies.store import IDENTITY_KEYS, StoreError, StudyStore
+from studies.store import IDENTITY_KEYS, StoreError, StudyStore, scenario_differences
 
 
 def test_unit_size_one_is_seedsequence_spawn():
@@ -221,3 +221,25 @@ def test_a_compressed_log_has_the_same_bytes_whenever_it_is_written(tmp_path, mo
     with gzip.open(tmp_path / "run0" / "iterations.csv.gz", "rt", newline="") as f:
         text = f.read()
     assert text.startswith("trial,variant,x\r\n0,with_memory,0\r\n") and text.count("\r\n") == 51
+
+
+def test_a_store_hashed_as_before_resumes_under_its_other_accepted_hash(tmp_path):
+    """The scenario hash now leaves out the model's and p(z|s)'s paths: a study an earlier
+    version stored (the hash over the whole text) still resumes; nothing else does."""
+    out = tmp_path / "s"
+    StudyStore.open_for(out, _identity(scenario_sha256="whole"), "y", resume=False).close()
+    with pytest.raises(StoreError, match="scenario differs"):
+        StudyStore.open_for(out, _identity(scenario_sha256="paths-left-out"), "y", resume=True)
+    with pytest.raises(StoreError, match="scenario differs"):  # another key's value is not it
+        StudyStore.open_for(out, _identity(scenario_sha256="paths-left-out"), "y", resume=True,
+                            also_accept={"tier": "whole"})
+    StudyStore.open_for(out, _identity(scenario_sha256="paths-left-out"), "y", resume=True,
+                        also_accept={"scenario_sha256": "whole"}).close()
+
+
+def test_the_fields_held_by_content_are_not_named_as_a_difference():
+    a = "S:\n  perception: {model_dir: /a}\n  memory: {gamma_target: 0.999}\n"
+    b = "S:\n  perception: {model_dir: /b}\n  memory: {gamma_target: 0.99}\n"
+    assert "model_dir" in scenario_differences(a, b)
+    assert scenario_differences(a, b, ignore=("perception.model_dir",)) == \
+        "memory.gamma_target: stored 0.999, this run 0.99"

@@ -22,8 +22,14 @@ from pathlib import Path
 from studies.bench import bench_parser, run_as_script
 from twin.cli_common import count_or_zero, positive_int
 
-DEFAULT_BANK = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "published" / \
-    "offset_sweep"
+def default_bank() -> Path:
+    """The published offset_sweep, found as the tests find the published data:
+    FFC_TWIN_PUBLISHED, else `../shared/data/published` from the working directory (the
+    repository root, as the README runs its examples). It was taken beside this file's
+    checkout: an installed package looked in site-packages' parent and skipped the bank tier."""
+    root = os.environ.get("FFC_TWIN_PUBLISHED") or str(Path("..", "shared", "data",
+                                                             "published"))
+    return Path(root) / "offset_sweep"
 
 
 def _parser(prog=None):
@@ -34,8 +40,9 @@ def _parser(prog=None):
     p.add_argument("--bank-trials", type=positive_int, default=20_000,
                    help="bank-tier episodes per variant (default 20,000)")
     p.add_argument("--bank", default=None, metavar="DIR",
-                   help="bank folder (published format; default: the published offset_sweep "
-                   "when ../shared is there, else the bank tier is skipped)")
+                   help="bank folder (published format; default: $FFC_TWIN_PUBLISHED/"
+                   "offset_sweep, else ../shared/data/published/offset_sweep from the working "
+                   "directory, when there; else the bank tier is skipped)")
     p.add_argument("--no-bank", action="store_true", help="skip the bank tier")
     p.add_argument("--model", default="", metavar="DIR",
                    help="TCN model folder (default: the shipped models as `ffc-twin study` "
@@ -201,7 +208,7 @@ def main(argv=None, prog=None) -> dict:
         parser.error("--no-bank and --bank name opposite things")
     named = args.bank is not None  # (a named bank that is missing is refused, not skipped)
     if not named:
-        args.bank = "" if args.no_bank else str(DEFAULT_BANK)
+        args.bank = "" if args.no_bank else str(default_bank())
     bank_ok = bool(args.bank) and Path(args.bank, "index.txt").is_file()
     if named and not bank_ok:
         parser.error(f"--bank {args.bank}: no index.txt there (a labelled folder)")
