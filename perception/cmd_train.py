@@ -53,13 +53,17 @@ def add_arguments(parser):
                         help="model folder to write")
     parser.add_argument("--seed", type=seed_type, default=None,
                         help="random seed (default: the scenario's random_seed)")
-    parser.add_argument("--epochs", type=int, default=None, help="maximum epochs (default 300)")
+    parser.add_argument("--epochs", type=int, default=None,
+                        help="maximum epochs, 1 to 1_000_000 (default 300)")
     parser.add_argument("--patience", type=int, default=None,
-                        help="early-stopping patience in epochs (default 100)")
+                        help="early-stopping patience in epochs, 1 to 1_000_000 (default 100; "
+                             "--select best only)")
     parser.add_argument("--val-fraction", type=float, default=None,
                         help="fraction of each class held out for validation (default 0.2)")
-    parser.add_argument("--batch-size", type=int, default=None)
-    parser.add_argument("--lr", type=float, default=None, help="AdamW learning rate")
+    parser.add_argument("--batch-size", type=int, default=None,
+                        help="training series per optimiser step (default 32)")
+    parser.add_argument("--lr", type=float, default=None,
+                        help="AdamW learning rate, cosine-annealed to 2 %% of it (default 3e-3)")
     parser.add_argument("--weight-decay", type=float, default=None,
                         help="AdamW weight decay (default 0.01)")
     parser.add_argument("--label-smoothing", type=float, default=None,
@@ -83,7 +87,8 @@ def add_arguments(parser):
                              "on all --data series (the --synthetic ones when there is no --data; "
                              "needs --select last) and print/store its report (default 0 = off)")
     parser.add_argument("--cv-repeats", type=int, default=1,
-                        help="repeat the cross-validation with other fold splits (default 1)")
+                        help="repeat the --cv cross-validation with other fold splits (default 1; "
+                             "needs --cv)")
     parser.add_argument("--cv-sessions", action="store_true",
                         help="also run leave-one-session-out cross-validation of the same recipe "
                              "(each recording session, the YYMMDD prefix of the file names, held "
@@ -106,9 +111,11 @@ def add_arguments(parser):
     parser.add_argument("--ema-decay", type=float, default=None,
                         help="weight moving average per step, 0 = off (default 0)")
     parser.add_argument("--threads", type=int, default=2,
-                        help="torch threads (default 2). The same seed gives the same weights "
-                             "for the same thread count; another count sums in another order "
-                             "(weights within ~1e-3; the shipped models used 1)")
+                        help="torch threads (default 2). The same seed, thread count and "
+                             "machine give identical weights; another thread count (or CPU) sums "
+                             "in another order, which gives a different but equivalent model "
+                             "whose weights drift further apart with every epoch (the shipped "
+                             "models used 1)")
     parser.add_argument("--force", action="store_true",
                         help="overwrite a model already in --out (the old model's CV predictions and "
                              "perception_matrix*.json there are removed)")
@@ -156,6 +163,11 @@ def run(args) -> int:
         raise CliError(f"--cv must be 0 (off) or >= 2 folds, got {args.cv}")
     if args.cv_repeats < 1:
         raise CliError(f"--cv-repeats must be >= 1, got {args.cv_repeats}")
+    if args.cv_repeats > 1 and not args.cv:
+        # (--cv-sessions has one split only: the sessions, each held out once)
+        raise CliError(f"--cv-repeats {args.cv_repeats} needs --cv FOLDS (it repeats the "
+                       "stratified cross-validation with other fold splits; --cv-sessions has "
+                       "one split)")
     torch.set_num_threads(args.threads)
 
     cfg = TrainConfig(seed=seed)
@@ -173,6 +185,10 @@ def run(args) -> int:
     if args.cv and cfg.select != "last":
         raise CliError("--cv needs --select last (a fixed epoch count): folds are only scored, "
                        "never used to pick an epoch")
+    if args.patience is not None and cfg.select == "last":
+        raise CliError(f"--patience {args.patience} does nothing with --select last (all "
+                       "--epochs are trained, the final weights kept): drop it, or use "
+                       "--select best for early stopping")
 
     if args.unlabeled and args.pseudo_threshold is None:
         raise CliError("--unlabeled needs --pseudo-threshold P (the teacher confidence to keep "

@@ -92,9 +92,9 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
     student is scored on the held-out fold.
 
     `by_session`: leave-one-session-out instead of stratified folds (`perception.data.
-    session_folds`; `folds` and `repeats` are ignored): each recording session is held out once
-    and scored by a recipe trained on the other sessions only. Random folds put recordings of
-    every session on both sides; this split says what a *new* session would see.
+    session_folds`; `folds` is ignored, `repeats` must stay 1): each recording session is held
+    out once and scored by a recipe trained on the other sessions only. Random folds put
+    recordings of every session on both sides; this split says what a *new* session would see.
     """
     if cfg.select != "last":
         raise ValueError('cross-validation needs a fixed epoch count (TrainConfig.select = '
@@ -102,8 +102,11 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
     if dataset.labels is None:
         raise ValueError("cross-validation needs labelled series")
     if by_session:
+        if repeats != 1:  # (a repeat would score the very same split again)
+            raise ValueError(f"repeats = {repeats}: leave-one-session-out has one split only "
+                             "(repeats must be 1)")
         session_splits = session_folds(dataset.files)
-        folds, repeats = len(session_splits), 1
+        folds = len(session_splits)
     if folds < 2:
         raise ValueError(f"folds must be >= 2, got {folds}")
     if repeats < 1:

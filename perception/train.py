@@ -1,8 +1,10 @@
 """Training the TCN: stratified split, augmentation, AdamW, early stopping on validation macro-F1.
 
-Deterministic on CPU for a given seed (and thread count): torch and numpy RNGs are seeded from
-`numpy.random.SeedSequence(seed)`, deterministic algorithms are on, batches are drawn in a fixed
-order. Real series are split into train/validation by class; synthetic (twin) series only ever
+Deterministic on CPU for a given seed, thread count and machine: torch and numpy RNGs are seeded
+from `numpy.random.SeedSequence(seed)`, deterministic algorithms are on, batches are drawn in a
+fixed order. Another thread count (or CPU) sums in another order: a different but equivalent
+model, whose weights drift further apart with the epochs (not a rounding-level difference).
+Real series are split into train/validation by class; synthetic (twin) series only ever
 join the training side, so the validation figures are on real recordings the model never saw.
 """
 
@@ -20,6 +22,9 @@ from torch import nn
 from perception.data import Dataset, channel_stats
 from perception.evaluate import confusion_matrix, macro_f1
 from perception.tcn import Tcn, TcnConfig
+
+# Upper bound of `TrainConfig.epochs` and `.patience`.
+MAX_EPOCHS = 1_000_000
 
 
 @dc.dataclass
@@ -64,13 +69,27 @@ class TrainConfig:
         def bad(field, why):
             raise ValueError(f"training option {field} = {getattr(self, field)!r}: {why}")
 
+        for f in ("seed", "epochs", "batch_size", "patience", "max_shift"):
+            v = getattr(self, f)
+            # (numpy integers are ints too; a bool is not a count)
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+                bad(f, "must be a whole number (int)")
         for f in ("lr", "weight_decay", "val_fraction", "gain_jitter", "offset_jitter",
                   "noise_std", "label_smoothing", "mixup", "ema_decay"):
             v = getattr(self, f)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 bad(f, "must be a finite number")
+        if not isinstance(self.session_transitions, (bool, np.bool_)):
+            bad("session_transitions", "must be true or false")
+        if self.seed < 0:
+            bad("seed", "must be >= 0")
         if self.epochs < 1:
             bad("epochs", "must be >= 1")
+        # Far beyond any training run (days of epochs on the published data); a count past
+        # sys.maxsize overflowed the epoch range's len() (tqdm) in a traceback.
+        for f in ("epochs", "patience"):
+            if getattr(self, f) > MAX_EPOCHS:
+                bad(f, f"must be <= {MAX_EPOCHS:_}")
         if self.batch_size < 1:
             bad("batch_size", "must be >= 1")
         if not self.lr > 0:
@@ -122,8 +141,10 @@ class EpochRecord:
 class TrainResult:
     # One Tcn, or a list of Tcns for an ensemble (`train_ensemble`).
     model: Tcn | list
+    # An ensemble of K > 1 has no curve of its own (empty: its members' are in `members`), and
+    # a kept epoch only when every member kept the same one after running as many (else None).
     history: list[EpochRecord]
-    best_epoch: int
+    best_epoch: int | None
     val_confusion: np.ndarray
     seconds: float
     # Ensemble: one TrainResult per member (their own curves and validation figures).
@@ -361,8 +382,15 @@ def ensemble_result(results, valid_set: Dataset, seconds: float | None = None) -
     n = models[0].config.n
     probs = member_probs(models, valid_set.series, valid_set.sessions()).mean(0)
     conf = confusion_matrix(valid_set.labels + n, probs.argmax(1), models[0].config.n_classes)
+    if len(results) == 1:
+        history, best_epoch = results[0].history, results[0].best_epoch
+    else:
+        # (member 0's epoch said nothing of the others: with --select best each stops on its own)
+        history = []
+        same = len({(r.best_epoch, len(r.history)) for r in results}) == 1
+        best_epoch = results[0].best_epoch if same else None
     return TrainResult(model=models if len(models) > 1 else models[0],
-                       history=results[0].history, best_epoch=results[0].best_epoch,
+                       history=history, best_epoch=best_epoch,
                        val_confusion=conf,
                        seconds=sum(r.seconds for r in results) if seconds is None else seconds,
                        members=results)
@@ -407,6 +435,14 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     val_f1 = macro_f1(conf)
     member_acc = [float(np.trace(mr.val_confusion) / mr.val_confusion.sum())
                   for mr in member_results]
+    member_best = [int(mr.best_epoch) for mr in member_results]
+    member_run = [len(mr.history) for mr in member_results]
+    # One kept epoch for the whole model only where every member kept it after as many epochs
+    # (one TCN, --select last, or a coincidence); otherwise the per-member lists alone.
+    whole = {"best_epoch": member_best[0], "epochs_run": member_run[0]} \
+        if len(set(zip(member_best, member_run, strict=True))) == 1 else {}
+    # (validation_confusion.json is also a counts file `reliability.memory` reads, which refuses
+    # keys it does not know: the per-member lists are in training.json)
     (out / "validation_confusion.json").write_text(strict_json({
         "statuses": list(range(-n, n + 1)),
         "confusion": conf.tolist(),
@@ -415,7 +451,7 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
         "macro_f1": float(val_f1),
         "member_accuracy": member_acc,
         "n": int(conf.sum()),
-        "best_epoch": result.best_epoch,
+        **{key: whole[key] for key in ("best_epoch",) if key in whole},
     }, indent=1) + "\n")  # a class with no validation series: accuracy null
 
     def side(ds):
@@ -440,8 +476,10 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
         # over both sides
         "padded": padded_n,
         "repaired_nan": repaired_n,
-        "best_epoch": result.best_epoch,
-        "epochs_run": len(result.history),
+        **whole,
+        # per ensemble member (one entry for a single TCN): the epoch kept, of how many run
+        "member_best_epoch": member_best,
+        "member_epochs_run": member_run,
         "val_accuracy": float(np.trace(conf) / conf.sum()),
         "val_macro_f1": float(val_f1),
         "members": k,
@@ -488,8 +526,12 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
         selection = (f"a fixed {train_config.epochs} epochs (cosine schedule), final weights kept: "
                      "the validation split only measured the model, it chose nothing")
     else:
-        selection = (f"best epoch {result.best_epoch} of {len(result.history)} run (early stopping "
-                     f"on validation macro-F1, patience {train_config.patience})")
+        kept_epochs = ("best epoch " + (f"{member_best[0]} of {member_run[0]} run" if k == 1
+                       else "of each member: " + ", ".join(
+                           f"{b} of {r} run" for b, r in zip(member_best, member_run,
+                                                             strict=True))))
+        selection = (f"{kept_epochs} (early stopping on validation macro-F1, patience "
+                     f"{train_config.patience})")
     twin_only = not data
     domain = "twin" if twin_only else "real"
     names_of = ", ".join
