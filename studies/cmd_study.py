@@ -463,7 +463,8 @@ def run(args) -> int:
     spec, scenario, out_dir, identity, accept, workers, notes = prepare(args)
     if args.replay is not None and args.replay != "auto":
         _pick_replay(None, spec, args.replay)  # checked before work
-    # --resume where no study is (a requeued job passes it every time): a new study, said.
+    # --resume where no study is (a requeued job passes it every time): a new study, said,
+    # under a plain run's rules (StudyStore.open_for).
     nothing_to_resume = args.resume and not (out_dir / STORE_NAME).exists()
     try:
         store = StudyStore.open_for(out_dir, identity, spec.scenario_yaml, resume=args.resume,
@@ -590,6 +591,8 @@ def _report(args, store, spec, scenario, out_dir, identity, notes, run_fig, done
             "bank": spec.bank_dir or "–", "bank_neighbors": spec.bank_neighbors,
             "units_run_now": run_fig["tasks_run"], "units_resumed": done_before,
             "busy_s": round(run_fig["busy_s"], 3)}
+    if spec.tier == "bank":  # (the report's assumption names it)
+        info["bank_offsets"] = _bank_offsets_file(spec.bank_dir) or "none (drawn per region)"
     if spec.tier == "physics":
         # (strokes within `calibrate edges`' default --tol-mm of an edge may go either way)
         bad, known = store.truth_disagreements(scenario.regions.edges_mm, DEFAULT_TOL_MM)
@@ -606,6 +609,16 @@ def _report(args, store, spec, scenario, out_dir, identity, notes, run_fig, done
                         offset_range_mm=spec.offset_range_mm, wall_s=wall, info=info,
                         replay_html=replay_html)
     return dict(full, wall_s=wall)
+
+
+def _bank_offsets_file(bank_dir: str) -> str:
+    """The offsets file the bank tier read (`studies.bank.Bank`'s rule: meta.csv first), ""
+    for none or no bank."""
+    if not bank_dir:
+        return ""
+    from studies.bank import META_NAMES
+
+    return next((n for n in META_NAMES if (Path(bank_dir) / n).is_file()), "")
 
 
 def _record_replay(store, spec, scenario, out_dir, which):
@@ -633,16 +646,29 @@ def _record_replay(store, spec, scenario, out_dir, which):
 
 
 def _print_summary(full, out_dir):
-    from studies.report import _fmt
+    from studies.report import _fmt, fault_text, in_ci_text
 
     for v in full["variants"]:
         s = full["per_variant"][v]
         h = full["headline"][v]
+        # The analysis has no faults: compared over the trials without one (n/a if none).
+        fs, ns = _fmt(h["analysis_false_stop"]), _fmt(h["analysis_no_stop"])
+        ins = _fmt(h["analysis_e_insertions_all"], 3)
+        if not h["trials_compared"]:
+            exact = (f"exact analysis: false stop {fs}, no stop {ns}, E[ins] {ins}; compared: "
+                     f"{in_ci_text(h, 'analysis_inside_ci')}")
+        else:
+            over = (f" vs the {h['trials_compared']} trials without a fault" if h["faults"]
+                    else "")
+            exact = (f"exact analysis{over}: false stop {fs} (in the measured CI95: "
+                     f"{in_ci_text(h, 'analysis_inside_ci')}), no stop {ns} "
+                     f"({in_ci_text(h, 'analysis_no_stop_inside_ci')}), E[ins] {ins} "
+                     f"(measured {_fmt(h['measured_mean_insertions'], 3)})")
         print(f"{v:>15}: {s['trials']} trials, completed {s['completed']}, success rate "
               f"(completed) {_fmt(s['success_rate_completed'])} CI95 [{_fmt(s['ci95'][0])}, "
               f"{_fmt(s['ci95'][1])}], false stops {s['false_stops']}, no stop {s['no_stop']}, "
               f"faults {s['faults']}, mean insertions {_fmt(s['mean_insertions'], 3)} "
-              f"(max {s['max_insertions']}); "
-              f"exact analysis: false stop {_fmt(h['analysis_false_stop'])}, "
-              f"E[ins] {_fmt(h['analysis_e_insertions_all'], 3)}")
+              f"(max {s['max_insertions']}); {exact}")
+        if s["faults"]:
+            print(f"{'':>15}  faults: {fault_text(s)}")
     print(f"report: {out_dir / 'report.html'}")

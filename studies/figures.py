@@ -42,8 +42,32 @@ def _upto(series):
 # Per-iteration proportions from fewer strokes than this are drawn hollow: a late iteration
 # reached by one stuck trial swings between 0 and 1 and must not read as a trend.
 FEW_STROKES = 10
-# One colour per variant in the false-stop figures.
-VARIANT_COLORS = {"with_memory": "tab:blue", "without_memory": "tab:orange"}
+# One colour per variant in the false-stop figures: a variant's measured curve and its analysis
+# line share it, and no two variants of a figure do (`variant_colors`).
+VARIANT_COLORS = {"with_memory": "tab:blue", "without_memory": "tab:orange",
+                  "bayes_stop": "tab:green"}
+PALETTE = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown",
+           "tab:pink", "tab:olive", "tab:cyan", "tab:gray")
+
+
+def variant_colors(names) -> dict:
+    """{variant: colour} for the variants of one figure. A policy of reliability.memory.POLICIES
+    has its own colour in every figure (VARIANT_COLORS, then PALETTE's others in POLICIES'
+    order); any other name the first PALETTE colour no variant of `names` has (the palette
+    repeats past its 10 colours)."""
+    from reliability.memory import POLICIES
+
+    fixed = dict(VARIANT_COLORS)
+    spare = [c for c in PALETTE if c not in fixed.values()]
+    for k, v in enumerate(v for v in POLICIES if v not in VARIANT_COLORS):
+        fixed[v] = spare[k % len(spare)]
+    names = list(dict.fromkeys(names))
+    out = {v: fixed[v] for v in names if v in fixed}
+    for v in names:
+        if v not in out:
+            unused = [c for c in PALETTE if c not in out.values()]
+            out[v] = unused[0] if unused else PALETTE[len(out) % len(PALETTE)]
+    return out
 
 
 def _mark_few(ax, it, y, counts):
@@ -175,8 +199,9 @@ def draw_false_stop_vs_offset(ax, by_offset, analysis_steps, region_edges):
     bin of zero width, and analysis steps with lo == hi) is a point with its error bar and a
     marker for the analysis."""
     single = []  # the x of zero-width bins (a fixed-offset study), for the x limits
+    colors = variant_colors(list(by_offset) + list(analysis_steps))
     for v, b in by_offset.items():
-        c = VARIANT_COLORS.get(v)
+        c = colors[v]
         label = f"measured, {LABELS.get(v, v)}"
         edges = np.asarray(b["edges"], dtype=float)
         n = np.asarray(b["n"])
@@ -217,7 +242,8 @@ def false_stop_vs_offset(by_offset, analysis_steps, region_edges, path, title):
     fig, ax = _subplots(figsize=(9, 4))
     draw_false_stop_vs_offset(ax, by_offset, analysis_steps, region_edges)
     ax.set_xlabel("initial offset e₀ (mm)")
-    ax.set_ylabel("false-stop rate (symlog: linear below 1e-3)")
+    ax.set_ylabel("false-stop rate, trials without a fault\n(symlog: linear below 1e-3)",
+                  fontsize=9)
     ax.set_yscale("symlog", linthresh=1e-3)
     ax.set_ylim(bottom=0)
     ax.set_title(title, fontsize=10)
@@ -234,9 +260,10 @@ def draw_false_stop_within_region(ax, part, within, analysis_mean=None):
     without trials are left out (a gap, not a [0, 1] band); a lone bin is a point with its
     error bar."""
     drawn = False
+    colors = variant_colors(within)
     for v, w in within.items():
         b = w[part]
-        c = VARIANT_COLORS.get(v)
+        c = colors[v]
         x = np.asarray(b["centres"], dtype=float)
         rate, lo, hi = (np.asarray(b[key], dtype=float) for key in ("rate", "lo", "hi"))
         runs = _runs(np.asarray(b["n"]) > 0)
@@ -263,7 +290,7 @@ def false_stop_within_region(within, path, analysis_mean=None):
     for ax, part in zip(axes[0], ("outside_M", "M"), strict=True):
         draw_false_stop_within_region(ax, part, within, analysis_mean)
         ax.set_xlabel("position of e₀ within its region (0 = left edge, 1 = right edge)")
-        ax.set_ylabel("false-stop rate")
+        ax.set_ylabel("false-stop rate (trials without a fault)", fontsize=9)
         ax.set_title("the regions outside M, pooled" if part == "outside_M" else "region M")
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:

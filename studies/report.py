@@ -3,7 +3,9 @@
 - `report.html`: self-contained (figures base64-embedded, no external file, opens from disk).
   Headline: measured false-stop rate and mean insertions against the exact analysis of the
   p(z|s) the memory module uses (the matrix the TCN was exported with), and the false-stop rate
-  against the initial offset within the regions — what correlated perception errors cost.
+  against the initial offset within the regions — what correlated perception errors cost. The
+  comparison is over the trials without a fault (the analysis has none); where there are faults
+  the headline says how many and names the most common.
 - `fig7_A.png` … `fig7_F.png` (the study's Fig. 7, variants side by side), `fig7.png` (all six),
   `false_stop_vs_offset.png`, `false_stop_within_region.png`.
 - `summary.json` (everything below), `summary.csv` (one row per variant), `per_iteration.csv`.
@@ -19,6 +21,7 @@ import html
 import io
 import json
 import math
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -36,12 +39,45 @@ ASSUMPTIONS = {
     "matrix": "Perceptions drawn independently from p(z|s) given the region status (the memory "
               "module's own model); the status follows the actions exactly. This tier must "
               "reproduce the exact analysis; any difference is Monte Carlo noise.",
-    "bank": "Each stroke's series drawn from a bank of recorded/generated series of the true "
-            "region: strokes are assumed independent given the offset (with meta.csv, the "
-            "nearest series to the continuous offset) or given the region (without); the "
-            "within-episode noise of one physical cable/socket is not modelled beyond the "
-            "bank's own spread. The TCN perceives every drawn series.",
 }
+
+
+def assumption(tier: str, info: dict) -> str:
+    """The tier's assumption as the report states it (the bank's: with its K and offsets file,
+    as `studies.bank.Bank.draw` draws)."""
+    if tier != "bank":
+        return ASSUMPTIONS.get(tier, "")
+    k = info.get("bank_neighbors", "study.bank_neighbors")
+    source = str(info.get("bank_offsets", ""))
+    this = (f"This bank's offsets come from its {source}." if source.endswith(".csv") else
+            "This bank has neither file: its series are drawn per region.")
+    return ("Each stroke's series is drawn from a bank of recorded/generated series of the true "
+            "region. With an offsets file (meta.csv, or the offsets.csv `ffc-twin dataset "
+            "generate` writes; meta.csv read first) it is drawn uniformly among the "
+            f"K = study.bank_neighbors = {k} series of the true region whose offsets are nearest "
+            "to the stroke's continuous offset (all of the region's series where it has fewer; "
+            "K = 1 is the nearest one): strokes are assumed independent given the offset. "
+            "Without either file it is drawn uniformly among the true region's series: strokes "
+            f"are assumed independent given the region. {this} The within-episode noise of one "
+            "physical cable/socket is not modelled beyond the bank's own spread. The TCN "
+            "perceives every drawn series.")
+
+
+def provenance() -> dict:
+    """What wrote the report and when (into `info`: neither hashed nor compared on resume)."""
+    from importlib import metadata
+
+    from twin import __version__
+
+    def version(dist):
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            return "not installed"
+
+    return {"ffc_twin_version": __version__, "drake_version": version("drake"),
+            "torch_version": version("torch"), "numpy_version": np.__version__,
+            "report_written_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")}
 
 
 def _b64_png(path: Path) -> str:
@@ -81,7 +117,8 @@ def _table(headers, rows):
 
 
 def empirical_confusion(its: dict, n: int, fallback) -> np.ndarray:
-    """p(z|s) measured over every stroke of a study (rows without strokes: `fallback`'s)."""
+    """(p(z|s), counts) measured over every stroke of a study (rows without strokes:
+    `fallback`'s; `counts` tells which)."""
     size = 2 * n + 1
     c = np.zeros((size, size))
     np.add.at(c, (its["true_status"] + n, its["perception"] + n), 1.0)
@@ -117,6 +154,9 @@ def analyses(scenario, variants, weights, its_by_variant, tier):
                                                     truth_kernel=truth_kernel, initial=weights,
                                                     prune=prune)
             entry["measured_confusion"] = counts.tolist()
+            # statuses no stroke visited: their rows are the model's (said in the report)
+            entry["model_rows_for"] = [int(k - n) for k in
+                                       np.flatnonzero(counts.sum(axis=1) == 0)]
         out[v] = entry
     return out
 
@@ -163,10 +203,15 @@ def write_raw(store: StudyStore, out_dir: Path):
     return trials_path, it_path
 
 
+# Entries of `analyses` kept as they are in summary.json (the others: an analysis' figures).
+_AS_IS = ("measured_confusion", "matrix", "model_rows_for")
+
+
 def build(store: StudyStore, out_dir, scenario, *, tier: str, variants, offset_range_mm,
           wall_s: float, info: dict, replay_html: Path = None) -> dict:
     """Write every output of a finished study; returns the full summary dict."""
     out_dir = Path(out_dir)
+    info = dict(info, **provenance())
     r = scenario.regions
     K = scenario.memory.max_iterations
     lo, hi = offset_range_mm
@@ -228,21 +273,19 @@ def build(store: StudyStore, out_dir, scenario, *, tier: str, variants, offset_r
     # Headline comparison.
     headline = {}
     for v in variants:
-        s = per_variant[v]
         m = exact[v]["model"]["mean"]
-        ci = s["false_stop_ci95"]
-        row = {"measured_false_stop_rate": s["false_stop_rate"], "measured_ci95": ci,
-               "analysis_false_stop": m["p_false_stop"],
-               "analysis_inside_ci": bool(ci[0] <= m["p_false_stop"] <= ci[1]),
-               "measured_no_stop_rate": s["no_stop"] / s["trials"] if s["trials"] else None,
-               "measured_no_stop_ci95": summary.clopper_pearson(s["no_stop"], s["trials"]),
-               "analysis_no_stop": m["p_no_stop"],
-               "measured_mean_insertions": s["mean_insertions"],
-               "analysis_e_insertions_all": m["e_insertions_all"],
-               "measured_mean_insertions_stopped": s["mean_insertions_stopped"],
-               "analysis_e_insertions_given_stop": m["e_insertions"]}
-        nci = row["measured_no_stop_ci95"]
-        row["analysis_no_stop_inside_ci"] = bool(nci[0] <= m["p_no_stop"] <= nci[1])
+        # Over the trials without a fault; None ("n/a") where every trial faulted.
+        row = summary.headline_measured(per_variant[v])
+        ci, nci = row["measured_ci95"], row["measured_no_stop_ci95"]
+        row.update({
+            "analysis_false_stop": m["p_false_stop"],
+            "analysis_inside_ci": bool(ci[0] <= m["p_false_stop"] <= ci[1]) if ci else None,
+            "analysis_no_stop": m["p_no_stop"],
+            "analysis_no_stop_inside_ci": (bool(nci[0] <= m["p_no_stop"] <= nci[1]) if nci
+                                           else None),
+            "analysis_e_insertions_all": m["e_insertions_all"],
+            "analysis_e_insertions_given_stop": m["e_insertions"],
+            "analysis_pruned_mass": m["pruned_mass"]})
         if "independent_measured" in exact[v]:
             im = exact[v]["independent_measured"]["mean"]
             row["independent_measured_false_stop"] = im["p_false_stop"]
@@ -252,7 +295,7 @@ def build(store: StudyStore, out_dir, scenario, *, tier: str, variants, offset_r
 
     full = {"tier": tier, "variants": list(variants), "per_variant": per_variant,
             "headline": headline, "per_iteration": per_iter,
-            "analysis": {v: {k: (x if k in ("measured_confusion", "matrix") else
+            "analysis": {v: {k: (x if k in _AS_IS else
                                  {"mean": x["mean"], "per_status": x["per_status"]})
                              for k, x in e.items()} for v, e in exact.items()},
             "initial_status_weights": weights.tolist(), "offset_range_mm": list(offset_range_mm),
@@ -280,29 +323,70 @@ def summary_jsonable(obj):
     return _jsonable(obj)
 
 
+def status_name(s: int) -> str:
+    return f"L{-s}" if s < 0 else ("M" if s == 0 else f"R{s}")
+
+
+def fault_text(s: dict) -> str:
+    """One variant's faults as the headline states them ("" without faults), from its
+    `variant_summary`."""
+    if not s["faults"]:
+        return ""
+    return (f"{s['faults']} of {s['trials']} trials ended on a fault; the most common "
+            f"({s['most_common_fault_count']} of them, alike up to their numbers): "
+            f"{s['most_common_fault']}")
+
+
+def in_ci_text(h: dict, key: str) -> str:
+    """The headline's "analysis in CI?" answer as plain text: yes / no / n/a (N faults)."""
+    inside = h[key]
+    if inside is None:
+        return f"n/a ({h['faults']} fault{'' if h['faults'] == 1 else 's'}, no trial without one)"
+    return "yes" if inside else "no"
+
+
 def _html(full, figs, scenario, info, trials_csv, its_csv, replay_html):
     tier = full["tier"]
     pv, hl = full["per_variant"], full["headline"]
     variants = full["variants"]
     label = figures.LABELS
+    K = scenario.memory.max_iterations
     head_rows = []
     for v in variants:
         h = hl[v]
+        compared = (f"{h['trials_compared']}" + (f" ({h['faults']} faulted trials left out)"
+                                                 if h["faults"] else ""))
         for what, key, inside in (("false stops", "false_stop", "analysis_inside_ci"),
                                   ("no stop within K", "no_stop", "analysis_no_stop_inside_ci")):
             ci = h["measured_ci95"] if key == "false_stop" else h["measured_no_stop_ci95"]
+            answer = in_ci_text(h, inside)
             head_rows.append([
                 label.get(v, v), what, _fmt(h[f"measured_{key}_rate"]),
-                f"[{_fmt(ci[0])}, {_fmt(ci[1])}]", _fmt(h[f"analysis_{key}"]),
-                "yes" if h[inside] else "<b>no</b>",
+                f"[{_fmt(ci[0])}, {_fmt(ci[1])}]" if ci else "–", compared,
+                _fmt(h[f"analysis_{key}"]),
+                "<b>no</b>" if answer == "no" else html.escape(answer),
                 _fmt(h.get(f"independent_measured_{key}"))])
         head_rows.append([
-            label.get(v, v), "insertions (mean over all trials)",
-            _fmt(h["measured_mean_insertions"], 3), "", _fmt(h["analysis_e_insertions_all"], 3),
-            "", _fmt(h.get("independent_measured_e_insertions_all"), 3)])
+            label.get(v, v), "insertions (mean)", _fmt(h["measured_mean_insertions"], 3), "",
+            compared, _fmt(h["analysis_e_insertions_all"], 3), "",
+            _fmt(h.get("independent_measured_e_insertions_all"), 3)])
+        head_rows.append([
+            label.get(v, v), "probability mass the analysis pruned", "", "", "",
+            _sig(h["analysis_pruned_mass"]), "", ""])
     headline = _table(
-        ["variant", "figure", "measured (rate over all trials)", "CP 95 %", "exact analysis",
-         "analysis in CI?", "analysis, measured p(z|s) as independent"], head_rows)
+        ["variant", "figure", "measured (over the trials compared)", "CP 95 %",
+         "trials compared (without a fault)", "exact analysis", "analysis in CI?",
+         "analysis, measured p(z|s) as independent"], head_rows)
+    faults = [f"{label.get(v, v)}: {fault_text(pv[v])}" for v in variants if pv[v]["faults"]]
+    fault_note = ""
+    if faults:
+        fault_note = (
+            "<p class=\"note\"><b>Faults.</b> " + html.escape("; ".join(faults)) + ". A fault "
+            "is neither a stop nor a no stop, and the exact analysis has none: the comparison "
+            "below is over the trials without a fault (n/a where there are none). If faults "
+            "depend on the offset, those trials are not uniform over the offset range as the "
+            "analysis assumes. Every fault's text is in trials.csv's <code>fault</code> "
+            "column.</p>")
     sum_rows = []
     for v in variants:
         s = pv[v]
@@ -313,20 +397,21 @@ def _html(full, figs, scenario, info, trials_csv, its_csv, replay_html):
                          s["max_insertions"],
                          " ".join(_sig(x) for x in s["mae_per_iteration"])])
     summary_table = _table(["variant", "trials", "completed", "success rate (completed)",
-                            "CP 95 %", "false stops", "no stop", "faults", "mean insertions",
-                            "max insertions", "MAE of |s| per iteration 0..K-1 (regions)"],
+                            "CP 95 %", "false stops", "no stop", "faults",
+                            "mean insertions (all trials)", "max insertions",
+                            "MAE of |s| per iteration 0..K-1 (regions)"],
                            sum_rows)
     per_status = []
     for v in variants:
         for p in full["analysis"][v]["model"]["per_status"]:
             per_status.append([label.get(v, v), p["s0"], _fmt(p["p_correct"]),
                                _fmt(p["p_false_stop"]), _fmt(p["p_no_stop"]),
-                               _fmt(p["e_insertions"], 3)])
+                               _fmt(p["e_insertions"], 3), _sig(p["pruned_mass"])])
     per_status_table = _table(["variant", "s0", "P(correct)", "P(false stop)", "P(no stop)",
-                               "E[ins | stop]"], per_status)
+                               "E[ins | stop]", "pruned mass"], per_status)
 
     n = scenario.regions.n
-    names = [f"L{-s}" if s < 0 else ("M" if s == 0 else f"R{s}") for s in range(-n, n + 1)]
+    names = [status_name(s) for s in range(-n, n + 1)]
     first = full["analysis"][variants[0]]
     mat = np.asarray(first["matrix"])
     matrix_table = _table(["true \\ perceived"] + names,
@@ -347,6 +432,40 @@ def _html(full, figs, scenario, info, trials_csv, its_csv, replay_html):
                      _table(["true \\ perceived"] + names,
                             [[names[i]] + [str(int(x)) for x in row]
                              for i, row in enumerate(conf)]))
+    fallback = [f"{label.get(v, v)}: {', '.join(status_name(s) for s in rows)}"
+                for v in variants
+                if (rows := full["analysis"][v].get("model_rows_for"))]
+    fallback_note = ""
+    if fallback:
+        fallback_note = (
+            "<p class=\"note\">In the column \"analysis, measured p(z|s) as independent\", "
+            "the rows of statuses no stroke of this study visited are the memory's own p(z|s) "
+            "rows, not measured ones (" + html.escape("; ".join(fallback)) + ").</p>")
+    terms = (
+        "<h2>Terms</h2><ul>"
+        "<li><b>insertion</b>: one stroke of Algorithm 1 (a try at inserting the FFC, perceived "
+        "by the tactile sensor); <b>K</b> = memory.max_iterations = "
+        f"{K}, the most insertions a trial makes.</li>"
+        "<li><b>correct stop</b>: the policy stops (declares the FFC inserted) while its true "
+        "status is M; <b>false stop</b>: a stop while the true status is outside M.</li>"
+        "<li><b>no stop</b>: K insertions without a stop (counts K insertions).</li>"
+        "<li><b>fault</b>: the episode ended on a named error (an arm, sensor or simulation "
+        "fault, e.g. a stroke that saw no contact) before a stop or K insertions: neither a stop "
+        "nor a no stop; its insertions are the strokes its memory processed before it.</li>"
+        "<li><b>completed</b> = correct stops + false stops; completed + no stop + faults = "
+        "trials. The summary's mean insertions are over all trials; the headline's are over "
+        "the trials without a fault, as the analysis' E[insertions] (a no stop counting K).</li>"
+        "<li><b>MAE of |s|</b> at iteration i: the mean |true status| over the trials that "
+        "made at least one stroke (a trial that faulted before its first has no status "
+        "logged), a trial that stopped or faulted keeping the status of its last stroke.</li>"
+        "<li><b>pruned mass</b>: the probability of the perception sequences the exact "
+        "analysis dropped as too unlikely (below its threshold); its figures add up to 1 − "
+        "that.</li></ul>")
+    written = (f"<p>Written {html.escape(str(info.get('report_written_utc', '')))} (UTC) by "
+               f"ffc-twin {html.escape(str(info.get('ffc_twin_version', '')))} (drake "
+               f"{html.escape(str(info.get('drake_version', '')))}, torch "
+               f"{html.escape(str(info.get('torch_version', '')))}, numpy "
+               f"{html.escape(str(info.get('numpy_version', '')))}).</p>")
 
     def img(key, alt):
         return (f'<figure><img alt="{html.escape(alt)}" src="data:image/png;base64,'
@@ -373,18 +492,22 @@ def _html(full, figs, scenario, info, trials_csv, its_csv, replay_html):
 [{full['offset_range_mm'][0]:.3f}, {full['offset_range_mm'][1]:.3f}] mm, same offsets and seeds for
 every variant; wall time of this invocation {full['wall_s']:.1f} s up to this report (after
 `--resume`: the last invocation only).</p>
-<p class="note"><b>Assumption of this tier.</b> {html.escape(ASSUMPTIONS.get(tier, ''))}</p>
+{written}
+<p class="note"><b>Assumption of this tier.</b> {html.escape(assumption(tier, info))}</p>
 {_notes(info)}
 <h2>Headline: what correlated perception errors cost</h2>
+{fault_note}
 <p>The memory module assumes every stroke's perception is independent given the region. The exact
 analysis computes the false-stop rate, the rate of episodes with no stop within K insertions and
 the expected insertions under that assumption for the p(z|s) the memory uses; the measured
-figures come from this study (rates over all trials). Where the analysis lies
+figures come from this study (rates and means over the trials without a fault, the column
+"trials compared"). Where the analysis lies
 outside the measured Clopper–Pearson interval, the tier's perception errors are not independent
 given the region (or the tier's perception differs from the exported p(z|s): the column
 "measured p(z|s) as independent" re-runs the analysis with the confusion measured over this
 study's strokes, which isolates the correlation).</p>
 {headline}
+{fallback_note}
 {img('false_stop_vs_offset', 'False-stop rate against the initial offset, with the exact analysis per region')}
 {img('false_stop_within_region', 'False-stop rate against the position of the initial offset within its region')}
 <h2>Summary</h2>
@@ -396,6 +519,7 @@ study's strokes, which isolates the correlation).</p>
 {matrix_note}
 {confusion}
 {per_status_table}
+{terms}
 {replay}
 <h2>Run</h2>
 {_table(['key', 'value'], info_rows)}

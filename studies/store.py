@@ -189,11 +189,10 @@ class StudyStore:
                                  + "; ".join(diffs))
             store._lock_fd = lock
             return store
-        if resume and out_dir.exists() and any(out_dir.iterdir()):
-            raise StoreError(f"--resume: {out_dir} has no {STORE_NAME} but is not empty; "
-                             f"nothing to resume")
-        # A study's report without its store (deleted to save space: it is the largest file)
-        # is still a study's results: not replaced in silence.
+        # No store: `--resume` starts the study as a plain run would (a requeued job passes
+        # it every time), by the same rule. A study's report without its store (deleted to
+        # save space: it is the largest file) is still a study's results: not replaced in
+        # silence; any other file in the folder is not a study's and stays as it is.
         found = [n for n in REPORT_FILES if (out_dir / n).exists()]
         if found:
             raise StoreError(f"{out_dir} holds a study's results ({', '.join(found)}) but no "
@@ -291,20 +290,21 @@ class StudyStore:
         return int(bad or 0), int(known)
 
     def trial_table(self, variant: str):
-        """numpy columns of one variant's trials, in trial order."""
+        """numpy columns of one variant's trials, in trial order (`fault`: the fault's text,
+        "" where the trial did not end on one)."""
         import numpy as np
 
         rows = self.conn.execute(
-            "SELECT trial, initial_offset_mm, seed, outcome, insertions FROM trials "
+            "SELECT trial, initial_offset_mm, seed, outcome, insertions, fault FROM trials "
             "WHERE variant = ? ORDER BY trial", (variant,)).fetchall()
         if not rows:
             return {"trial": np.zeros(0, int), "initial_offset_mm": np.zeros(0),
                     "seed": np.zeros(0, int), "outcome": np.zeros(0, "<U12"),
-                    "insertions": np.zeros(0, int)}
-        t, off, seed, outcome, ins = zip(*rows, strict=True)
+                    "insertions": np.zeros(0, int), "fault": np.zeros(0, object)}
+        t, off, seed, outcome, ins, fault = zip(*rows, strict=True)
         return {"trial": np.array(t), "initial_offset_mm": np.array(off, float),
                 "seed": np.array(seed), "outcome": np.array(outcome),
-                "insertions": np.array(ins)}
+                "insertions": np.array(ins), "fault": np.array(fault, dtype=object)}
 
     def iteration_table(self, variant: str):
         """numpy columns of one variant's iterations, ordered by (trial, iteration)."""

@@ -8,11 +8,17 @@ Definitions (per variant, N trials):
 - mean_insertions / max_insertions over all N trials (strokes made, a no-stop counts K);
   `mean_insertions_stopped` is the mean over completed trials (the exact analysis' E[insertions
   | stop]);
-- per-iteration MAE (Fig. 7E): the mean |true status| over all N trials at iteration i, a trial
-  that has stopped keeping the status it stopped at (the FFC stays where it was).
+- per-iteration MAE (Fig. 7E): the mean |true status| at iteration i over the trials that made
+  at least one stroke (a trial that faulted before its first stroke has no status logged), a
+  trial that has stopped or faulted keeping the status of its last stroke (the FFC stays where
+  it was);
+- the comparison with the exact analysis (`headline_measured`, the false-stop-by-offset bins) is
+  over the trials without a fault (correct stops + false stops + no stops): the analysis has no
+  faults, and a fault counted as "neither" would pull every measured rate towards 0.
 """
 
 import math
+import re
 
 import numpy as np
 
@@ -38,6 +44,8 @@ def variant_summary(trials: dict) -> dict:
     completed = counts["correct_stop"] + counts["false_stop"]
     ins = trials["insertions"]
     stopped = (outcome == "correct_stop") | (outcome == "false_stop")
+    faulted = outcome == "fault"
+    kinds = fault_kinds(trials["fault"][faulted].tolist()) if "fault" in trials else []
     return {
         "trials": n,
         "completed": completed,
@@ -53,7 +61,43 @@ def variant_summary(trials: dict) -> dict:
         "mean_insertions_stopped": float(ins[stopped].mean()) if stopped.any() else None,
         "false_stop_rate": counts["false_stop"] / n if n else None,
         "false_stop_ci95": clopper_pearson(counts["false_stop"], n),
+        # What the exact analysis is compared with: the trials without a fault.
+        "trials_without_fault": n - counts["fault"],
+        "mean_insertions_without_fault": (float(ins[~faulted].mean()) if (~faulted).any()
+                                          else None),
+        "most_common_fault": kinds[0][1] if kinds else None,
+        "most_common_fault_count": kinds[0][0] if kinds else 0,
     }
+
+
+_NUMBER = re.compile(r"[-+]?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?")
+
+
+def fault_kinds(texts) -> list:
+    """[(count, text)] of fault texts, most common first (ties: the first seen first). Texts
+    alike up to their numbers (a stroke's index, a sim time, a measured peak) are one kind,
+    named by the first of them: the same fault at another time is not another fault."""
+    kinds = {}
+    for t in texts:
+        entry = kinds.setdefault(_NUMBER.sub("#", str(t)), [0, str(t)])
+        entry[0] += 1
+    return sorted(((c, t) for c, t in kinds.values()), key=lambda ct: -ct[0])
+
+
+def headline_measured(s: dict) -> dict:
+    """The measured figures the exact analysis is compared with, from `variant_summary` `s`:
+    rates and mean insertions over the trials without a fault (None, with no interval, where
+    every trial faulted: nothing to compare)."""
+    m = s["trials_without_fault"]
+    return {"trials_compared": m, "faults": s["faults"],
+            "measured_false_stop_rate": s["false_stops"] / m if m else None,
+            "measured_ci95": clopper_pearson(s["false_stops"], m) if m else None,
+            "measured_no_stop_rate": s["no_stop"] / m if m else None,
+            "measured_no_stop_ci95": clopper_pearson(s["no_stop"], m) if m else None,
+            "measured_mean_insertions": s["mean_insertions_without_fault"],
+            "measured_mean_insertions_stopped": s["mean_insertions_stopped"],
+            "most_common_fault": s["most_common_fault"],
+            "most_common_fault_count": s["most_common_fault_count"]}
 
 
 JSON_KEYS = ("trials", "completed", "success_rate_completed", "ci95", "false_stops", "no_stop",
@@ -115,16 +159,18 @@ def per_iteration(trials: dict, its: dict, max_iterations: int) -> dict:
 
 
 def false_stop_by_offset(trials: dict, lo: float, hi: float, bin_mm: float = 0.05):
-    """False-stop rate per initial-offset bin: centres, rate, CI lo/hi, counts (a study from
-    one fixed offset, lo == hi: one bin of zero width holding every trial)."""
+    """False-stop rate per initial-offset bin over the trials without a fault (the analysis'
+    denominator): centres, rate, CI lo/hi, counts (a study from one fixed offset, lo == hi: one
+    bin of zero width holding every such trial)."""
     if hi <= lo:
         edges = np.array([lo, lo], dtype=float)
     else:
         # equal bins of about bin_mm covering exactly [lo, hi] (a last bin past hi would be
         # part-empty and its centre off the range)
         edges = np.linspace(lo, hi, max(1, round((hi - lo) / bin_mm)) + 1)
-    off = trials["initial_offset_mm"]
-    fs = trials["outcome"] == "false_stop"
+    keep = trials["outcome"] != "fault"
+    off = np.asarray(trials["initial_offset_mm"], dtype=float)[keep]
+    fs = trials["outcome"][keep] == "false_stop"
     which = np.clip(np.searchsorted(edges, off, side="right") - 1, 0, len(edges) - 2)
     n = np.bincount(which, minlength=len(edges) - 1)
     k = np.bincount(which, weights=fs, minlength=len(edges) - 1).astype(int)
@@ -140,17 +186,19 @@ def false_stop_within_region(trials: dict, edges_mm, width_mm: float, n_regions:
     """False-stop rate vs the position within the initial region (0 = its left edge, 1 = right).
 
     Pooled over the regions other than M (whose width differs); shows whether offsets near a
-    region boundary fail more often than the region's average (correlated misperception).
+    region boundary fail more often than the region's average (correlated misperception). Over
+    the trials without a fault, as the analysis it is drawn against.
     """
     from twin.regions import region_interval, status_of_offset
 
-    off = trials["initial_offset_mm"]
+    keep = trials["outcome"] != "fault"
+    off = np.asarray(trials["initial_offset_mm"], dtype=float)[keep]
     s0 = np.atleast_1d(status_of_offset(off, edges_mm, width_mm, n_regions, clip=True))
     lo = np.array([region_interval(int(s), edges_mm, width_mm)[0] for s in s0])
     hi = np.array([region_interval(int(s), edges_mm, width_mm)[1] for s in s0])
     with np.errstate(invalid="ignore", divide="ignore"):
         frac = np.clip((off - lo) / np.where(hi > lo, hi - lo, 1.0), 0, 1)
-    fs = trials["outcome"] == "false_stop"
+    fs = trials["outcome"][keep] == "false_stop"
     out = {}
     for name, mask in (("outside_M", s0 != 0), ("M", s0 == 0)):
         which = np.minimum((frac[mask] * bins).astype(int), bins - 1)

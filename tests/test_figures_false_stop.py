@@ -161,3 +161,39 @@ def test_plotting_leaves_the_callers_matplotlib_backend_alone(tmp_path):
     assert res.returncode == 0, res.stderr
     assert res.stdout.split()[-1] == "svg"
     assert all((tmp_path / f).stat().st_size > 1000 for f in ("h.png", "f.png", "o.png"))
+
+
+def test_every_policy_has_its_own_colour_shared_by_its_measured_and_analysis_lines():
+    """`--variants bayes_stop,with_memory` drew bayes_stop's measured line in the default colour
+    and its analysis line in the same blue dashes as with_memory's."""
+    from matplotlib.colors import to_rgba
+
+    from reliability.memory import POLICIES
+
+    colors = figures.variant_colors(list(POLICIES) + ["not_a_policy"])
+    assert len(set(colors.values())) == len(colors)
+    rng = np.random.default_rng(2)
+    b = summary.false_stop_by_offset(_trials(rng.uniform(LO, HI, 300)), LO, HI, (HI - LO) / 7)
+    names = ["bayes_stop", "with_memory", "without_memory"]
+    fig, ax = _axes()
+    figures.draw_false_stop_vs_offset(ax, {v: b for v in names},
+                                      {v: [(LO, HI, 0.01 * (k + 1))] for k, v in
+                                       enumerate(names)}, [])
+    line = [p for p in _measured_patches(ax) if not p.get_fill()]
+    analysis = [c for c in ax.collections if c.get_linestyle()[0][1] is not None]
+    assert len(line) == len(analysis) == 3
+    measured = [to_rgba(p.get_edgecolor()) for p in line]
+    dashed = [to_rgba(c.get_color()[0]) for c in analysis]
+    assert measured == dashed  # each variant's pair in one colour ...
+    assert len(set(measured)) == 3  # ... and no two variants alike
+    assert measured[0] == to_rgba(figures.variant_colors(names)["bayes_stop"])
+    fig.clf()
+    w = summary.false_stop_within_region(_trials(rng.uniform(LO, HI, 300)),
+                                         (-0.274, 0.274), 0.548, 3)
+    fig, ax = _axes()
+    figures.draw_false_stop_within_region(ax, "outside_M", {v: w for v in names},
+                                          {v: {"outside_M": 0.1} for v in names})
+    curves = [to_rgba(ln.get_color()) for ln in ax.lines if ln.get_marker() == "o"]
+    levels = [to_rgba(ln.get_color()) for ln in ax.lines if ln.get_linestyle() == "--"]
+    assert curves == levels and len(set(curves)) == 3
+    fig.clf()

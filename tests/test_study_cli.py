@@ -534,6 +534,27 @@ def test_a_studys_results_without_their_store_are_not_replaced(tmp_path, capsys)
     assert (out / "trials.csv").read_bytes() == before
 
 
+def test_resume_where_no_store_is_follows_a_plain_runs_rules(tmp_path, capsys):
+    """A requeued job passes --resume every time: in a folder with other files and no store it
+    was refused ("not empty; nothing to resume") where the same command without --resume
+    started the study. It starts one now, says so, and leaves the other files alone; a study's
+    results without their store are refused as a plain run refuses them."""
+    out = tmp_path / "X"
+    out.mkdir()
+    (out / "notes.txt").write_text("hi\n")
+    rc, stdout, err = _run(capsys, "--perception", "matrix", "--trials", 3, "--out", out,
+                           "--resume")
+    assert rc == 0, err
+    assert f"--resume: no study in {out} yet: starting one" in stdout
+    assert (out / "notes.txt").read_text() == "hi\n" and (out / "report.html").is_file()
+    for p in out.glob("study.sqlite*"):
+        p.unlink()
+    before = (out / "trials.csv").read_bytes()
+    rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 3, "--out", out, "--resume")
+    assert rc == 2 and f"{out} holds a study's results (summary.json" in err
+    assert (out / "trials.csv").read_bytes() == before
+
+
 def _fail_unit(monkeypatch, error, unit=2):
     import studies.runner
 

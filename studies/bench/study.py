@@ -22,6 +22,7 @@ from pathlib import Path
 from studies.bench import bench_parser, run_as_script
 from twin.cli_common import count_or_zero, positive_int
 
+
 def default_bank() -> Path:
     """The published offset_sweep, found as the tests find the published data:
     FFC_TWIN_PUBLISHED, else `../shared/data/published` from the working directory (the
