@@ -20,10 +20,15 @@ def test_sim_and_hardware_stations_export_the_same_public_ports():
     assert all(n.startswith(ports.TRUTH_PREFIX) for n in sim_outputs - set(PUBLIC_PORTS["outputs"]))
     hw_outputs = {hw.get_output_port(i).get_name() for i in range(hw.num_output_ports())}
     assert not any(n.startswith(ports.TRUTH_PREFIX) for n in hw_outputs)
+    from pydrake.systems.framework import PortDataType
+
     for name in PUBLIC_PORTS["outputs"]:
         a, b = sim.GetOutputPort(name), hw.GetOutputPort(name)
         assert a.get_data_type() == b.get_data_type(), name
         assert a.size() == b.size(), name
+        if a.get_data_type() == PortDataType.kAbstractValued:  # the same value type too
+            va, vb = a.Allocate().get_value(), b.Allocate().get_value()
+            assert type(va) is type(vb), (name, type(va), type(vb))
 
 
 def test_controller_uses_only_public_station_ports():

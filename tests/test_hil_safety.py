@@ -352,3 +352,20 @@ def test_the_emulator_serves_one_arm_controller_at_a_time(tmp_path, published_da
         with _Client(emu.info) as again:  # the next run, right after the first hung up
             assert again.request("status")["ok"]
     assert [e["event"] for e in emu.events("refused_client")] == ["refused_client"] * 2
+
+
+def test_the_sensors_stroke_output_cannot_edit_the_drivers_state():
+    """`tactile.stroke` was the state's own StrokeSeries with writeable counts: a reader that
+    edited its input in place edited the driver's state."""
+    from twin.hardware import SerialTactileSensor, TactileState
+    from twin.ports import TACTILE_STROKE, StrokeSeries
+
+    s = SerialTactileSensor(LoadScenario())
+    ctx = s.CreateDefaultContext()
+    ctx.get_mutable_abstract_state(0).set_value(
+        TactileState(stroke=StrokeSeries(seq=1, counts=np.zeros((3, 3)))))
+    out = s.GetOutputPort(TACTILE_STROKE).Eval(ctx)
+    assert out.seq == 1 and out.counts.shape == (3, 3)
+    with pytest.raises(ValueError, match="read-only"):
+        out.counts[0, 0] = 99.0
+    assert ctx.get_abstract_state(0).get_value().stroke.counts[0, 0] == 0.0

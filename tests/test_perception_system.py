@@ -102,17 +102,21 @@ def test_classifies_once_per_stroke_and_matches_the_pure_function(classifier):
 
 
 def test_result_lives_in_the_context(classifier):
+    """A system keeping its result on `self` (and serving the status from there) passed the
+    earlier form of this test: it only evaluated an update, which writes no context."""
     perc = PerceptionSystem(classifier)
-    ctx = perc.CreateDefaultContext()
+    ctx, other = perc.CreateDefaultContext(), perc.CreateDefaultContext()
     stroke = _strokes()[0]
     perc.get_input_port().FixValue(ctx, AbstractValue.Make(stroke))
-    values = ctx.get_discrete_state_vector().get_value()
-    assert values[0] == 0
-    update = perc.EvalUniquePeriodicDiscreteUpdate(ctx)
-    assert update.get_vector().get_value()[0] == 1
-    # a second context of the same system is untouched
-    other = perc.CreateDefaultContext()
-    assert other.get_discrete_state_vector().get_value()[0] == 0
+    perc.get_input_port().FixValue(other, AbstractValue.Make(StrokeSeries()))
+    assert ctx.get_discrete_state_vector().get_value()[0] == 0
+    before = ctx.Clone()
+    ctx.SetDiscreteState(perc.EvalUniquePeriodicDiscreteUpdate(ctx))
+    status = perc.get_status_output_port()
+    assert status.Eval(ctx)[0] == 1  # seq 1 perceived, in this context
+    # the other context, and a clone taken before the stroke, never saw it
+    np.testing.assert_array_equal(status.Eval(other), [0, 0])
+    assert status.Eval(before)[0] == 0
 
 
 def test_a_stroke_number_that_is_no_whole_number_is_refused(classifier):

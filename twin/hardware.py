@@ -495,7 +495,12 @@ class SerialTactileSensor(LeafSystem):
         output.SetFromVector(np.asarray(s.raw) - np.asarray(s.zero))
 
     def _CalcStroke(self, context, output):
-        output.set_value(self._get(context).stroke)
+        # A read-only view, not the state's own array: a reader editing its input in place
+        # would have edited this driver's state (the simulated sensor builds a fresh one).
+        stroke = self._get(context).stroke
+        counts = stroke.counts.view()
+        counts.setflags(write=False)
+        output.set_value(dc.replace(stroke, counts=counts))
 
     def _CalcActive(self, context, output):
         output.SetFromVector([1.0 if self._get(context).recording else 0.0])

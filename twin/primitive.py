@@ -193,7 +193,6 @@ class InsertionPrimitive(LeafSystem):
         self._sigma_mm = float(scenario.memory.actuation_sigma_mm)
         self._seed = int(seed)
         self._kin = kin
-        self._t = cycle_times(scenario, 0.0)
         x0 = np.concatenate([[0.0, 0.0, float(x0_mm), 0.0, 0.0],
                              pack_plan(hold_plan(q0, x0_mm, tool_height(scenario)))])
         self._state = self.DeclareDiscreteState(x0)
