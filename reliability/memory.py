@@ -182,8 +182,12 @@ class BayesStopPolicy(MemoryModule):
         self.false_stop_cost = float(lam)
         self.no_stop_cost = float(no_stop_cost)
         self.prune = float(prune)
-        # Continue costs are a pure function of the model and costs: policies built alike (one
-        # per study unit, say) share them within the process.
+        # Continue costs are a pure function of the model, the costs and the (rounded) belief:
+        # policies built alike (one per study unit, say) share them within the process. Only
+        # decisions' own roots are kept, each computed from its key's belief: an entry does
+        # not depend on what the process decided before (an inner node's value, pruned
+        # relative to another root, would have: a stop could then depend on the unit order,
+        # and so on the number of workers).
         key = (self.matrix.tobytes(), self.false_stop_cost, self.no_stop_cost, self.prune,
                self.max_iterations, self.boundary,
                None if self.kernel is None else np.asarray(self.kernel).tobytes())
@@ -202,9 +206,7 @@ class BayesStopPolicy(MemoryModule):
         """1 + E_z[V_{remaining-1}(b')] for one belief, strokes `remaining` >= 1 left.
 
         The tree is expanded level by level (level j: beliefs after j more strokes); equal
-        beliefs of a level are merged, so its size is the number of distinct beliefs. Continue
-        costs of inner nodes reached with probability >= 1e-3 are memoised for later decisions
-        (their own pruning is then still <= 1e-9 relative).
+        beliefs of a level are merged, so its size is the number of distinct beliefs.
         """
         b = np.asarray(belief, dtype=float)[None, :]
         w = np.ones(1)
@@ -239,8 +241,6 @@ class BayesStopPolicy(MemoryModule):
                 v = stop
             else:
                 v = np.minimum(stop, value)
-                for j in np.flatnonzero(w_u >= 1e-3):
-                    self._memo.setdefault(self._key(child_u[j], left), float(value[j]))
             n_parent = 1 if depth == 0 else levels[depth - 1][3].shape[0]
             tot = np.bincount(parent, weights=p, minlength=n_parent)
             acc = np.bincount(parent, weights=p * v[inv], minlength=n_parent)
@@ -256,8 +256,8 @@ class BayesStopPolicy(MemoryModule):
             return bool(stop_cost < self.no_stop_cost)
         key = self._key(b, remaining)
         cont = self._memo.get(key)
-        if cont is None:
-            cont = self._continue_cost(b, remaining)
+        if cont is None:  # (from the key's belief: equal keys, equal costs, whichever came first)
+            cont = self._continue_cost(np.frombuffer(key[1]), remaining)
             self._memo[key] = cont
         return bool(stop_cost <= cont)
 

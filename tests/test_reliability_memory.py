@@ -282,3 +282,32 @@ def test_a_scenario_counts_file_missing_or_a_folder_names_the_field(tmp_path):
     with pytest.raises(IsADirectoryError, match=r"memory\.counts_file: counts file .*d\.json "
                                                 r"is a folder"):
         matrix_from_config(folder.memory, 3)
+
+
+def test_bayes_stop_costs_do_not_depend_on_what_the_process_decided_before():
+    """Inner nodes' continue costs were memoised (process-wide) from earlier decisions' trees,
+    pruned relative to those roots: the same belief's cost, and so a stop near a tie, depended
+    on the decisions made before it in the process — on the unit order, so on --workers."""
+    from reliability.memory import _SHARED_MEMOS
+
+    b0 = np.array([0.05, 0.1, 0.2, 0.3, 0.2, 0.1, 0.05])
+    s_hat, _ = bf.estimate(b0[None, :])
+    pred = bf.predict(b0[None, :], -s_hat, None, "drop")
+    pred = pred / pred.sum()
+    pz = pred @ M
+    # the beliefs after the next stroke, as the policy's own tree makes them
+    children = [pred[0] * M.T[z] / pz[0, z] for z in range(7)]
+
+    def costs(decided_before):
+        _SHARED_MEMOS.clear()
+        p = BayesStopPolicy(M, gamma_target=0.999, max_iterations=6, prune=1e-4)
+        if decided_before:
+            p.stop_decision(b0, 0)
+        for c in children:
+            p.stop_decision(c, 1)
+        return [p._memo[p._key(c, 4)] for c in children]
+
+    try:
+        assert costs(decided_before=True) == costs(decided_before=False)
+    finally:
+        _SHARED_MEMOS.clear()
