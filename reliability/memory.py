@@ -187,7 +187,9 @@ class BayesStopPolicy(MemoryModule):
         # decisions' own roots are kept, each computed from its key's belief: an entry does
         # not depend on what the process decided before (an inner node's value, pruned
         # relative to another root, would have: a stop could then depend on the unit order,
-        # and so on the number of workers).
+        # and so on the number of workers). The price, measured: `reliability analyze --policy
+        # bayes_stop --sigma 0.1` 144 s against 86 s with inner nodes kept; at σ = 0 (the
+        # default) a decision takes ~5 ms either way.
         key = (self.matrix.tobytes(), self.false_stop_cost, self.no_stop_cost, self.prune,
                self.max_iterations, self.boundary,
                None if self.kernel is None else np.asarray(self.kernel).tobytes())
