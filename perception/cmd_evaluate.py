@@ -14,7 +14,12 @@ labelled otherwise); `--deduplicate` (and `--split`, a selection by content) cou
 ("duplicates_dropped").
 """
 
-from twin.cli_common import add_json_argument, add_scenario_arguments, out_file_type
+from twin.cli_common import (
+    add_json_argument,
+    add_scenario_arguments,
+    out_file_type,
+    thread_count,
+)
 
 # Formats matplotlib writes without extra packages.
 HEATMAP_FORMATS = (".png", ".pdf", ".svg", ".jpg", ".jpeg", ".eps", ".ps", ".tif", ".tiff",
@@ -47,7 +52,8 @@ def add_arguments(parser):
                         help="count series with identical values once (default: every file the "
                              "index lists is scored, and repeats are reported; with --split, "
                              "which selects by content, always once)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    parser.add_argument("--threads", type=thread_count, default=1,
+                        help="torch threads, 1..256 (default 1)")
     add_scenario_arguments(parser)
     add_json_argument(parser)
 
@@ -64,10 +70,8 @@ def run(args) -> int:
         unknown_sessions,
     )
     from perception.evaluate import evaluate, format_report, write_heatmap
-    from twin.cli_common import CliError, emit_json, load_scenario_from_args
+    from twin.cli_common import emit_json, load_scenario_from_args
 
-    if args.threads < 1:
-        raise CliError(f"--threads must be >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)
     scenario = load_scenario_from_args(args)
     # --split picks the model's own split by content hash (split.json): content-level, like the

@@ -21,6 +21,7 @@ from twin.cli_common import (
     add_scenario_arguments,
     out_dir_type,
     seed_type,
+    thread_count,
 )
 
 
@@ -110,8 +111,8 @@ def add_arguments(parser):
                         "holds its zeroed first sample; default 0)")
     parser.add_argument("--ema-decay", type=float, default=None,
                         help="weight moving average per step, 0 = off (default 0)")
-    parser.add_argument("--threads", type=int, default=2,
-                        help="torch threads (default 2). The same seed, thread count and "
+    parser.add_argument("--threads", type=thread_count, default=2,
+                        help="torch threads, 1..256 (default 2). The same seed, thread count and "
                              "machine give identical weights; another thread count (or CPU) sums "
                              "in another order, which gives a different but equivalent model "
                              "whose weights drift further apart with every epoch (the shipped "
@@ -155,8 +156,6 @@ def run(args) -> int:
     if present and not args.force:
         raise CliError(f"{out} already holds {', '.join(present[:4])}"
                        f"{' ...' if len(present) > 4 else ''} (use --force to overwrite)")
-    if args.threads < 1:
-        raise CliError(f"--threads must be >= 1, got {args.threads}")
     if args.ensemble < 1:
         raise CliError(f"--ensemble must be >= 1, got {args.ensemble}")
     if args.cv < 0 or args.cv == 1:

@@ -146,3 +146,20 @@ def test_a_gamma_finer_than_the_slider_reads_back_as_the_scenarios():
         assert controls.gamma_target() == 0.9999999999  # (rounded to 9 digits it was 1.0)
     finally:
         controls.remove()
+
+
+@pytest.mark.parametrize("argv", [
+    ["perception", "evaluate", "--data", "x", "--threads", "100000"],
+    ["perception", "train", "--data", "x", "--out", "y", "--threads", "100000"],
+    ["bench", "perception", "--", "--threads", "4096"],
+    ["perception", "evaluate", "--data", "x", "--threads", "0"],
+])
+def test_thread_counts_are_bounded_before_torch_sees_them(argv, capsys):
+    """--threads 100000 crashed torch's pool (a segmentation fault, exit 139) and 4096 stalled
+    the machine: a thread count beyond 256 is refused by name, as one below 1."""
+    from twin.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "--threads: must be a thread count 1..256" in err, err

@@ -227,6 +227,10 @@ seed_type = _int_at_least(0)
 positive_int = _int_at_least(1)
 # ... and of one where 0 means "skip".
 count_or_zero = _int_at_least(0)
+# torch threads (`--threads`): beyond this a typo, and torch's pool crashed (100,000: a
+# segmentation fault) or stalled the machine (4,096) rather than refusing it.
+MAX_THREADS = 256
+thread_count = _int_at_least(1, MAX_THREADS, "a thread count")
 
 
 def _float_where(ok, what: str):

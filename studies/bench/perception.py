@@ -16,14 +16,15 @@ An ensemble model is timed as shipped (all members, one stacked pass).
 import time
 
 from studies.bench import bench_parser, run_as_script
-from twin.cli_common import positive_int, seed_type
+from twin.cli_common import positive_int, seed_type, thread_count
 
 
 def _parser(prog=None):
     p = bench_parser("perception", prog, description=__doc__.splitlines()[0])
     p.add_argument("--model", metavar="DIR", default=None,
                    help="model folder (default: the shipped perception/default_model)")
-    p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
+    p.add_argument("--threads", type=thread_count, default=1,
+                   help="torch threads, 1..256 (default 1)")
     p.add_argument("--repeats", type=positive_int, default=2000,
                    help=f"batch-1 calls timed per figure, as {ROUNDS} rounds of N // {ROUNDS} "
                    f"calls (N rounded down to a multiple of {ROUNDS}, at least {ROUNDS}; the "
