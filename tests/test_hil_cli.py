@@ -175,7 +175,27 @@ def test_simulate_cli_prints_the_table_and_json(capsys):
     assert main(["simulate", "--offset", "0.1", "--seed", "1", "--json", "--no-memory"]) in (0, 1)
     out = capsys.readouterr().out
     assert json.loads(out.strip().splitlines()[-1])["counts_file"] is None
-    assert "memory p(z|s): not used (--no-memory)" in out
+    assert "memory p(z|s): not used (without_memory)" in out
+
+
+def test_simulate_runs_every_variant_a_study_runs(capsys, tmp_path):
+    """`study --variants` and `view --variant` take bayes_stop; simulate had only --no-memory:
+    a bayes_stop study trial could not be run again alone. Smoothing is said where applied."""
+    if not _has_default_model():
+        pytest.skip("the shipped perception model is not trained yet (perception/default_model)")
+    sc = tmp_path / "a.yaml"
+    sc.write_text("Default:\n  memory: {alpha: 0.5}\n")
+    rc = main(["simulate", "--offset", "0.1", "--seed", "1", "--json", "--variant",
+               "bayes_stop", "--scenario", str(sc)])
+    out = capsys.readouterr().out
+    record = json.loads(out.strip().splitlines()[-1])
+    assert rc in (0, 1) and record["variant"] == "bayes_stop" and record["alpha"] == 0.5
+    assert ", smoothed by memory.alpha = 0.5" in out
+    for argv, text in ((["--variant", "sideways"], "--variant 'sideways': must be one of"),
+                       (["--variant", "bayes_stop", "--no-memory"],
+                        "--no-memory is --variant without_memory: not with --variant bayes_stop")):
+        assert main(["simulate", "--offset", "0.1", *argv]) == 2
+        assert text in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("content, message", [

@@ -24,9 +24,13 @@ def add_arguments(parser):
                              "right = world +x)")
     parser.add_argument("--seed", type=seed_type, default=None,
                         help="sensor-noise seed (default: the scenario's random_seed)")
+    parser.add_argument("--variant", default=None, metavar="POLICY",
+                        help="controller variant, as `study --variants` names them: with_memory "
+                             "(default, the study's memory module), without_memory (its "
+                             "baseline), bayes_stop (Bayes-optimal stop rule)")
     parser.add_argument("--no-memory", action="store_true",
-                        help="the study's baseline: act on the raw perception (u = -z), stop at "
-                             "the first z = 0")
+                        help="the study's baseline (= --variant without_memory): act on the raw "
+                             "perception (u = -z), stop at the first z = 0")
     parser.add_argument("--meshcat", action="store_true",
                         help="show the episode in meshcat on 127.0.0.1 (recorded; replayable)")
     parser.add_argument("--record", "--meshcat-html", dest="meshcat_html", metavar="FILE.html",
@@ -48,7 +52,15 @@ def run(args) -> int:
                        f"±{limit} mm (arm.max_lateral_mm)")
     notes = [n for n in [note_offset_beyond_regions(scenario, args.offset)] if n]
     seed = scenario.random_seed if args.seed is None else args.seed
-    variant = "without_memory" if args.no_memory else "with_memory"
+    from reliability.memory import POLICIES
+
+    if args.variant is not None and args.variant not in POLICIES:
+        raise CliError(f"--variant {args.variant!r}: must be one of {', '.join(POLICIES)}")
+    if args.no_memory and args.variant not in (None, "without_memory"):
+        raise CliError(f"--no-memory is --variant without_memory: not with --variant "
+                       f"{args.variant}")
+    variant = args.variant or ("without_memory" if args.no_memory else "with_memory")
+    no_memory = variant == "without_memory"
     meshcat = None
     if args.meshcat or args.meshcat_html:
         from twin.meshcat_replay import check_html_path
@@ -77,9 +89,11 @@ def run(args) -> int:
     except ModelError as e:
         raise CliError(f"perception model: {e}") from e
     print(format_iteration_table(record))
-    # (--no-memory acts on the raw perception: no belief, no p(z|s))
+    # (without_memory acts on the raw perception: no belief, no p(z|s))
+    alpha = scenario.memory.alpha
     print(f"perception: {model}; memory p(z|s): "
-          + ("not used (--no-memory)" if args.no_memory else counts or STUDY_COUNTS_WORDS))
+          + ("not used (without_memory)" if no_memory else (counts or STUDY_COUNTS_WORDS)
+             + (f", smoothed by memory.alpha = {alpha:g}" if alpha > 0 else "")))
     saved = True
     if meshcat is not None and args.meshcat_html:
         from twin.meshcat_replay import save_replay
@@ -87,7 +101,8 @@ def run(args) -> int:
         saved = save_replay(meshcat, args.meshcat_html)
     if args.json:  # (the notes printed on stderr travel with the record)
         emit_json(dc.asdict(record) | {"perception_model": model,
-                                       "counts_file": None if args.no_memory else counts}
+                                       "counts_file": None if no_memory else counts,
+                                       "alpha": None if no_memory else alpha}
                   | ({"notes": notes} if notes else {}))
     if meshcat is not None and sys.stdin.isatty():
         input("meshcat: press Enter to exit ")

@@ -89,7 +89,8 @@ def main(argv=None, prog=None) -> dict:
         fig[f"exact_{name}_s"] = t
         fig[f"exact_{name}_p_false_stop"] = res["mean"]["p_false_stop"]
         fig[f"exact_{name}_e_insertions"] = res["mean"]["e_insertions"]
-        print(f"exact analysis {name} (γ = 0.999, K = 8): {t:.4f} s, P(false stop) "
+        print(f"exact analysis {name} (γ = 0.999, K = 8, the study's Table 2 p(z|s)): "
+              f"{t:.4f} s, P(false stop) "
               f"{res['mean']['p_false_stop']:.4e}, E[ins|stop] {res['mean']['e_insertions']:.4f} "
               f"(best of {half})")
 
