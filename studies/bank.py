@@ -27,6 +27,7 @@ both).
 
 import csv
 import hashlib
+import os
 from pathlib import Path
 
 import numpy as np
@@ -71,7 +72,7 @@ def _read_meta(folder: Path):
         cells = [c.strip() for c in next(csv.reader([line]))]
         if len(cells) != len(header):
             raise BankError(f"{path}:{lineno}: {len(cells)} columns, header has {len(header)}")
-        name, text = cells[i_file], cells[i_off]
+        name, text = os.path.normpath(cells[i_file]), cells[i_off]  # (`./a.txt` is `a.txt`)
         try:
             # the series loader's number syntax: float() also takes "1_0" and full-width digits
             off = parse_number(text)
@@ -137,7 +138,9 @@ class Bank:
         self.neighbors = int(neighbors)
         self.series = np.ascontiguousarray(data.series, dtype=np.float32)
         self.labels = np.asarray(data.labels, dtype=np.int64)
-        self.files = [Path(f).name for f in data.files]
+        # As index.txt names them (a sub-folder kept: `sub/a.txt` and `sub2/a.txt` are two
+        # series), the names meta.csv / offsets.csv give the offsets by.
+        self.files = [os.path.normpath(os.path.relpath(f, folder)) for f in data.files]
         self.hashes = list(data.hashes)  # content hashes, to match a model's split.json
         # Recording session of each series (file-name date, else the folder): a model trained
         # with session transitions perceives each in its own session's labels, the labels the

@@ -369,3 +369,37 @@ def test_the_sensors_stroke_output_cannot_edit_the_drivers_state():
     with pytest.raises(ValueError, match="read-only"):
         out.counts[0, 0] = 99.0
     assert ctx.get_abstract_state(0).get_value().stroke.counts[0, 0] == 0.0
+
+
+def _published_like(folder, series):
+    folder.mkdir()
+    for k, (_label, text) in enumerate(series):
+        (folder / f"s{k}.txt").write_text(text)
+    (folder / "index.txt").write_text("".join(f"s{k}.txt {label}\n"
+                                              for k, (label, _) in enumerate(series)))
+    return folder
+
+
+def test_the_replay_emulator_reads_recordings_by_the_loaders_policy(tmp_path):
+    """The replay backend left a glitched recording (a NaN sample) out in silence — a label
+    whose every file had one was 'no series for status' naming no file — and took series of
+    any length, streaming strokes the host then faulted as lost samples."""
+    from perception.data import RepairWarning
+    from twin.hil_emulator import EmulatorError, ReplayBackend
+
+    s = LoadScenario()
+    good = "".join(f"{k} {k} {k}\n" for k in range(70))
+    glitch = good.replace("5 5 5\n", "NaN NaN NaN\n")
+    folder = _published_like(tmp_path / "a", [(z, glitch if z == 0 else good)
+                                              for z in range(-3, 4)])
+    with pytest.warns(RepairWarning, match=r"s3.txt: repaired 1 NaN/inf sample\(s\) by "
+                                           r"interpolation \(lines 6\)"):
+        backend = ReplayBackend(s, folder, 0.0, np.random.default_rng(0))
+    np.testing.assert_allclose(backend.stroke(0.0)[5], [5, 5, 5])  # repaired, streamed
+    short = "".join(f"{k} {k} {k}\n" for k in range(10))
+    folder = _published_like(tmp_path / "b", [(z, short if z == 1 else good)
+                                              for z in range(-3, 4)])
+    with pytest.raises(EmulatorError, match=r"s4.txt: 10 samples, need at least 58 "
+                                            r"\(hardware.min_stroke_samples: the host faults a "
+                                            r"shorter stroke\) \(listed in .*index.txt:5\)"):
+        ReplayBackend(s, folder, 0.0, np.random.default_rng(0))

@@ -418,3 +418,26 @@ def test_a_moved_model_and_counts_file_resume_the_same_study(tmp_path, random_mo
     (tmp_path / "b" / "pm.json").write_text(counts.read_text().replace("\n", "\n\n", 1))
     assert main(argv("b") + ["--resume"]) == 2
     assert "the memory's p(z|s) differs" in capsys.readouterr().err
+
+
+def test_a_bank_in_sub_folders_is_keyed_by_the_names_index_txt_gives(tmp_path):
+    """meta.csv was looked up by the files' base names: `sub/a.txt` (which index.txt accepts)
+    was 'missing' its offset, and `sub/a.txt` and `sub2/a.txt` could not both have one."""
+    flat = _make_bank(tmp_path / "flat")
+    folder = tmp_path / "nested"
+    (folder / "sub").mkdir(parents=True)
+    (folder / "sub2").mkdir()
+    index, meta = [], ["file,offset_mm"]
+    offsets = dict(line.split(",") for line in (flat / "meta.csv").read_text().splitlines()[1:])
+    for k, line in enumerate((flat / "index.txt").read_text().splitlines()):
+        name, label = line.split()
+        # the first two: one base name in two sub-folders
+        where = (f"{'sub' if k else 'sub2'}/same.txt" if k < 2 else f"sub/{name}")
+        (folder / where).write_text((flat / name).read_text())
+        index.append(f"{where} {label}")
+        meta.append(f"./{where},{offsets[name]}")
+    (folder / "index.txt").write_text("\n".join(index) + "\n")
+    (folder / "meta.csv").write_text("\n".join(meta) + "\n")
+    bank = Bank(folder, length=66, n=N)
+    assert bank.has_offsets and bank.files[:2] == ["sub2/same.txt", "sub/same.txt"]
+    np.testing.assert_array_equal(bank.offsets, Bank(flat, length=66, n=N).offsets)

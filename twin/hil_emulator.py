@@ -24,6 +24,7 @@ import signal
 import socket
 import time
 import tty
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -80,10 +81,14 @@ def check_bind_address(host: str, allow_remote: bool) -> None:
             f"hardware.allow_remote / --allow-remote to serve other addresses)")
 
 
-def read_published_folder(folder, n: int = 3) -> dict:
-    """{label: [series (L, 3)]} of a published-format folder, read by the project's loader
-    (`perception.data`: CRLF, blank lines, errors naming file and line); a recording with a
-    sensor glitch (a NaN sample) is left out of the replay rather than repaired."""
+def read_published_folder(folder, n: int = 3, min_length: int = 1,
+                          min_length_why: str = "") -> dict:
+    """{label: [series (L, 3)]} of a published-format folder, read by the project's loader and
+    its policy (`perception.data`: CRLF, blank lines, isolated NaN samples repaired by
+    interpolation with a RepairWarning naming the file and lines, errors naming file and line).
+    A series shorter than `min_length` is refused (`min_length_why`: where it comes from): it
+    would stream a stroke the host faults. (A glitched recording was once left out in silence:
+    a label whose every file had one was then "no series for status".)"""
     from perception import data as D
 
     folder = Path(folder)
@@ -91,10 +96,17 @@ def read_published_folder(folder, n: int = 3) -> dict:
     try:
         if not folder.is_dir():
             raise D.DataError(D.folder_not_found(folder))
-        for name, label, _ in D.read_index(folder, n=n):
-            sf = D.read_series_file(folder / name)
-            if not sf.repaired_lines:
-                bank.setdefault(label, []).append(sf.values)
+        for name, label, lineno in D.read_index(folder, n=n):
+            try:
+                sf = D.read_series_file(folder / name, min_length=min_length,
+                                        min_length_why=min_length_why)
+            except D.DataError as e:
+                raise D.DataError(f"{e} (listed in {folder / D.INDEX_NAME}:{lineno})") from None
+            if sf.repaired:
+                warnings.warn(f"{sf.path}: repaired {sf.repaired} NaN/inf sample(s) by "
+                              f"interpolation (lines {D._line_list(sf.repaired_lines)})",
+                              D.RepairWarning, stacklevel=2)
+            bank.setdefault(label, []).append(sf.values)
     except D.DataError as e:
         raise EmulatorError(f"replay folder: {e}") from None
     if not bank:
@@ -109,7 +121,10 @@ class ReplayBackend:
 
     def __init__(self, scenario, folder, offset_mm: float, rng):
         self._r = scenario.regions
-        self._bank = read_published_folder(folder, self._r.n)
+        h = scenario.hardware
+        self._bank = read_published_folder(
+            folder, self._r.n, min_length=h.min_stroke_samples,
+            min_length_why="hardware.min_stroke_samples: the host faults a shorter stroke")
         missing = [s for s in range(-self._r.n, self._r.n + 1) if s not in self._bank]
         if missing:
             raise EmulatorError(f"replay folder {folder}: no series for status {missing}")
