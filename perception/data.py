@@ -8,7 +8,8 @@ Policy (what the loaders accept, repair or reject):
 
 - Line endings CRLF, LF or CR, a last line without newline, a UTF-8 BOM, and blank lines are
   accepted everywhere; in ``index.txt`` lines starting with ``#`` are comments.
-- A sample with a ``NaN`` (or ``inf``) value is *bad*. Bad values are repaired by linear
+- A sample with a ``NaN`` (or ``inf``, or a number beyond float32's range, ~3.4e38, which the
+  model could only read as inf) value is *bad*. Bad values are repaired by linear
   interpolation per channel from that channel's neighbouring good values (the nearest good value
   at either end) and counted; one warning per file names the file and the lines repaired. A series
   with more than ``max_bad_fraction`` (10 %) bad samples raises :class:`DataError` naming the
