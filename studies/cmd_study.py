@@ -13,8 +13,11 @@ the perception can name, an output folder holding another study (or any study wi
 Running on a Ray cluster: install the `cluster` extra on every node (`pip install
 'ffc-twin[cluster]'`, same ffc-twin version and the same model/bank paths on each node), start
 the cluster (`ray start --head` on one machine, `ray start --address HEAD:6379` on the others),
-then on the head: `ffc-twin study --backend ray --ray-address auto --workers W ...`. The study
-store and report stay on the machine that runs the command; workers only return rows.
+then on the head: `ffc-twin study --backend ray --ray-address auto --workers W ...`: at most W
+tasks (one CPU each) run on the cluster at once. The study store and report stay on the machine
+that runs the command; workers only return rows. Without --ray-address a local Ray of W CPUs is
+started, listening on 127.0.0.1 only. Ray is joined or started before the study store is made: a
+missing `ray` or an unreachable address is a refusal, not an empty study.
 """
 
 import contextlib
@@ -54,11 +57,16 @@ def _runs(n: int) -> str:
 
 
 def add_arguments(parser):
+    from twin.parallel import MAX_WORKERS
+
     add_scenario_arguments(parser)
     parser.add_argument("--trials", type=int, default=None,
                         help="trials per variant (default: scenario study.trials = 100)")
     parser.add_argument("--workers", type=int, default=None,
-                        help="worker processes (default: scenario study.workers)")
+                        help=f"worker processes, 1..{MAX_WORKERS} (default: scenario "
+                             "study.workers); --backend ray: the local Ray's CPUs, or "
+                             "with --ray-address the most tasks run on the cluster at once "
+                             "(any number)")
     parser.add_argument("--out", default=None, type=out_dir_type,
                         help="output folder (default: scenario study.out_dir)")
     parser.add_argument("--resume", action="store_true",
@@ -91,9 +99,12 @@ def add_arguments(parser):
                              "on the same offsets and seeds (default: with_memory,without_memory)")
     parser.add_argument("--backend", choices=("process", "ray"), default="process",
                         help="process: a local process pool of --workers; ray: Ray tasks on "
-                             "--ray-address (default: process)")
+                             "--ray-address, else on a local Ray listening on 127.0.0.1 only "
+                             "(needs the `cluster` extra; default: process)")
     parser.add_argument("--ray-address", default=None,
-                        help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray)")
+                        help="Ray cluster address, HOST:PORT or auto (default: $RAY_ADDRESS, "
+                             "else a local Ray); a HOST:PORT is checked reachable within 10 s "
+                             "before any work")
     parser.add_argument("--unit-size", type=int, default=None,
                         help="trials per unit of work / commit (default: 1 physics, 2000 "
                              "matrix, 1000 bank)")
@@ -174,14 +185,18 @@ def prepare(args):
     if trials <= 0:
         raise CliError(f"{trials_given}: must be >= 1")
     workers = st.workers if args.workers is None else args.workers
+    from studies.runner import ray_address_of
     from twin.parallel import MAX_WORKERS
 
-    if workers < 1 or (args.backend == "process" and workers > MAX_WORKERS):
-        # a Ray cluster may run more; local processes beyond this are a typo
+    on_cluster = args.backend == "ray" and ray_address_of(args.ray_address) is not None
+    if workers < 1 or (not on_cluster and workers > MAX_WORKERS):
+        # a Ray cluster may run more; local processes (a local Ray's CPUs) beyond this are a typo
         given = f"--workers {workers}" if args.workers is not None else \
             f"study.workers = {workers} ({set_at('study.workers')})"
         raise CliError(f"{given}: must be 1..{MAX_WORKERS}"
-                       + (" with --backend process (a Ray cluster may take more)"
+                       + (f" with --backend {args.backend}"
+                          + (" and no --ray-address" if args.backend == "ray" else "")
+                          + " (a Ray cluster given by --ray-address may take more)"
                           if workers > MAX_WORKERS else ""))
     unit_size = DEFAULT_UNIT[tier] if args.unit_size is None else args.unit_size
     if unit_size <= 0:
@@ -369,11 +384,14 @@ def prepare(args):
                                      for e in errors))
         notes.extend(f"scenario: {n}" for n in fit_notes)
     if args.backend == "ray":
-        import importlib.util
+        from studies.runner import RayUnavailable, _import_ray
 
-        if importlib.util.find_spec("ray") is None:
-            raise CliError("--backend ray needs the `ray` package: pip install "
-                           "'ffc-twin[cluster]'")
+        try:
+            # imported, not only found: a ray whose import fails (a broken install, a
+            # shadowing folder) would fail after the study store was made
+            _import_ray()
+        except RayUnavailable as e:
+            raise CliError(str(e)) from None
 
     # Canonical scenario text (after overrides) and its hash: the study's identity.
     try:
@@ -456,13 +474,28 @@ def _pick_replay(store, spec, which):
 
 
 def run(args) -> int:
-    from studies.runner import UnitOutOfMemory, WorkerDied, execute
-    from studies.store import STORE_NAME, StoreError, StudyStore
+    from studies.runner import RayUnavailable, ray_session
 
     t0 = time.perf_counter()
     spec, scenario, out_dir, identity, accept, workers, notes = prepare(args)
     if args.replay is not None and args.replay != "auto":
         _pick_replay(None, spec, args.replay)  # checked before work
+    with contextlib.ExitStack() as stack:
+        if args.backend == "ray":
+            # Ray joined or started before the study store is made: an address that cannot be
+            # reached (ray.init retries one for minutes, silently) is a refusal, not an empty
+            # study
+            try:
+                stack.enter_context(ray_session(workers, args.ray_address,
+                                                note=lambda text: print(f"  {text}")))
+            except RayUnavailable as e:
+                raise CliError(str(e)) from None
+        return _run(args, t0, spec, scenario, out_dir, identity, accept, workers, notes)
+
+
+def _run(args, t0, spec, scenario, out_dir, identity, accept, workers, notes) -> int:
+    from studies.runner import UnitOutOfMemory, WorkerDied, execute
+    from studies.store import STORE_NAME, StoreError, StudyStore
     # --resume where no study is (a requeued job passes it every time): a new study, said,
     # under a plain run's rules (StudyStore.open_for).
     nothing_to_resume = args.resume and not (out_dir / STORE_NAME).exists()

@@ -16,14 +16,18 @@ Backends:
   but a physics study of more episodes than one worker's share runs in one recycled worker. A
   worker that dies (killed, out of memory) ends the study with `WorkerDied`, the finished units
   kept; an interrupt (also a process-group SIGTERM) stops the workers at once.
-- `ray`: the same task function as Ray tasks; `ray.init(address=RAY_ADDRESS)` joins a cluster
-  (`--ray-address`, or the `RAY_ADDRESS` environment variable), else starts a local Ray with W
-  CPUs. For the physics tier each Ray worker process is replaced after the same share of
+- `ray`: the same task function as Ray tasks (`ray_session`); `ray.init(address=RAY_ADDRESS)`
+  joins a cluster (`--ray-address`, or the `RAY_ADDRESS` environment variable) and runs at most
+  W tasks there at once, else starts a local Ray with W CPUs whose servers listen on 127.0.0.1
+  only. For the physics tier each Ray worker process is replaced after the same share of
   tasks (`max_calls`), for the same leak. Install with `pip install 'ffc-twin[cluster]'`.
 """
 
+import contextlib
 import dataclasses as dc
+import itertools
 import os
+import socket
 import time
 import warnings
 
@@ -38,6 +42,11 @@ _WORKER = {}  # per-process cache: spec key -> tier
 class UnitOutOfMemory(RuntimeError):
     """A (unit, variant) ran out of memory (a MemoryError, in a worker or in process); the
     units finished before it are in the store."""
+
+
+class RayUnavailable(RuntimeError):
+    """Ray cannot be imported, or its cluster cannot be reached or started (said before any
+    work: `ray_session` runs before the study store is made)."""
 
 
 class WorkerDied(parallel.WorkerDied):
@@ -199,29 +208,146 @@ def _execute_pool(sd, tasks, workers, accept):
                          "study)", e.in_flight) from None
 
 
-def _execute_ray(sd, tasks, workers, ray_address, accept):
+RAY_CONNECT_TIMEOUT_S = 10.0  # a TCP connect to the cluster's address, before ray.init
+LOOPBACK = "127.0.0.1"
+
+
+def ray_address_of(ray_address: str = None):
+    """The Ray cluster a `--backend ray` study joins (`--ray-address`, else $RAY_ADDRESS), None
+    for a local Ray (`local` is Ray's name for one too)."""
+    address = ray_address or os.environ.get("RAY_ADDRESS") or None
+    return None if address == "local" else address
+
+
+def _import_ray():
     try:
         import ray
+    except ImportError as e:  # (also a ray whose own import fails: its message is named)
+        raise RayUnavailable(f"--backend ray needs the `ray` package, which cannot be imported "
+                             f"here ({e}): pip install 'ffc-twin[cluster]'") from None
+    return ray
+
+
+@contextlib.contextmanager
+def _kept_signal_handlers():
+    """ray.init sets its own SIGTERM handler (sys.exit) and its core worker a native one (a
+    stack dump, exit 15): the command's handlers are put back after it (twin.cli: SIGTERM ends
+    a study as Ctrl-C does, exit 143 and the --resume message)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    saved = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield
+    finally:
+        for signum, handler in saved.items():
+            if handler is not None:  # (None: set outside Python, not restorable)
+                signal.signal(signum, handler)
+
+
+@contextlib.contextmanager
+def _loopback_node():
+    """A local Ray node on 127.0.0.1: Ray replaces a loopback node IP by the machine's
+    routable one (`services.resolve_ip_for_localhost`) unless clusters are off (its Windows /
+    macOS setting, `ENABLE_RAY_CLUSTER`); with 127.0.0.1 as the node IP its GCS, raylet and
+    worker servers bind 127.0.0.1 instead of every interface. Ray 2.x; without the setting
+    nothing changes (`ray_session` checks the node IP Ray took)."""
+    try:
+        from ray._private import ray_constants
     except ImportError:
-        raise RuntimeError("--backend ray needs the `ray` package: pip install "
-                           "'ffc-twin[cluster]'") from None
-    address = ray_address or os.environ.get("RAY_ADDRESS")
+        yield
+        return
+    if not hasattr(ray_constants, "ENABLE_RAY_CLUSTER"):
+        yield
+        return
+    saved = ray_constants.ENABLE_RAY_CLUSTER
+    ray_constants.ENABLE_RAY_CLUSTER = False
+    try:
+        yield
+    finally:
+        ray_constants.ENABLE_RAY_CLUSTER = saved
+
+
+def _check_reachable(address: str):
+    """A TCP connect to a `HOST:PORT` (or `ray://HOST:PORT`) address, bounded: ray.init itself
+    retries an address where nothing listens for minutes, saying nothing. `auto` is Ray's
+    own lookup, which fails at once where no cluster runs."""
+    host, sep, port = address.split("://", 1)[-1].rpartition(":")
+    if not sep or not port.isdigit():
+        return
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)),
+                                      timeout=RAY_CONNECT_TIMEOUT_S):
+            pass
+    except OSError as e:
+        why = (f"no answer in {RAY_CONNECT_TIMEOUT_S:g} s" if isinstance(e, TimeoutError)
+               else e.strerror or str(e))
+        raise RayUnavailable(
+            f"cannot reach a Ray cluster at {address} ({why}): "
+            "start it (`ray start --head` on the head node) or fix --ray-address / "
+            "RAY_ADDRESS; on one machine --backend process needs no Ray") from None
+
+
+@contextlib.contextmanager
+def ray_session(workers: int, ray_address: str = None, note=None):
+    """Ray initialised for a study (joined or started, and shut down after if started here);
+    where Ray already runs in this process, that one. `note(text)` is told what it does.
+    Raises RayUnavailable before anything runs where Ray cannot be imported or reached."""
+    ray = _import_ray()
+    say = note or (lambda text: None)
+    address = ray_address_of(ray_address)
     started = False
     if not ray.is_initialized():
-        if address:
-            ray.init(address=address)
-        else:
-            ray.init(num_cpus=max(1, workers), include_dashboard=False)
+        try:
+            if address:
+                say(f"ray: connecting to the cluster at {address}")
+                _check_reachable(address)
+                with _kept_signal_handlers():
+                    ray.init(address=address)
+            else:
+                with _kept_signal_handlers(), _loopback_node():
+                    ctx = ray.init(num_cpus=max(1, workers), include_dashboard=False,
+                                   _node_ip_address=LOOPBACK)
+                node_ip = ctx.address_info.get("node_ip_address")
+                if node_ip == LOOPBACK:
+                    say(f"ray: a local Ray with {max(1, workers)} CPUs, listening on "
+                        f"{LOOPBACK} only")
+                else:
+                    say(f"ray: note: this local Ray listens on every network interface (node "
+                        f"IP {node_ip}); on one machine --backend process opens no ports")
+        except RayUnavailable:
+            raise
+        except Exception as e:  # (ConnectionError, a malformed address, an auth refusal)
+            with contextlib.suppress(Exception):
+                ray.shutdown()
+            where = f"join the Ray cluster at {address}" if address else "start a local Ray"
+            raise RayUnavailable(f"cannot {where}: {type(e).__name__}: {e}") from None
         started = True
     try:
-        share = worker_share(sd)  # (max_calls=0: never replaced)
-        remote = ray.remote(num_cpus=1, max_calls=share or 0)(run_task)
-        spec_ref = ray.put(sd)
-        pending = [remote.remote(spec_ref, u, v) for u, v in tasks]
-        while pending:
-            ready, pending = ray.wait(pending, num_returns=1)
-            for ref in ready:
-                accept(ray.get(ref))
+        yield ray
     finally:
         if started:
             ray.shutdown()
+
+
+def _execute_ray(sd, tasks, workers, ray_address, accept):
+    with ray_session(workers, ray_address) as ray:
+        share = worker_share(sd)  # (max_calls=0: never replaced)
+        remote = ray.remote(num_cpus=1, max_calls=share or 0)(run_task)
+        spec_ref = ray.put(sd)
+        # In flight: on a cluster --workers tasks at once; a local Ray has W CPUs and runs W
+        # at a time anyway, 2·W keep them busy (as the process pool does)
+        limit = max(1, workers) * (1 if ray_address_of(ray_address) else 2)
+        todo = iter(tasks)
+        pending = []
+        while True:
+            pending += [remote.remote(spec_ref, u, v)
+                        for u, v in itertools.islice(todo, limit - len(pending))]
+            if not pending:
+                break
+            ready, pending = ray.wait(pending, num_returns=1)
+            for ref in ready:
+                accept(ray.get(ref))
