@@ -2,7 +2,11 @@
 real recordings.
 
 What is fitted (scipy `least_squares`, trust-region reflective, bounded, each parameter mapped
-to [0, 1] between its bounds, log-mapped where it spans decades):
+to [0, 1] between its bounds, log-mapped where it spans decades; forward-difference Jacobians
+with a fixed step of 1 % of each range (0.1 % for `--engine physics`), taken back from a bound;
+the bounds hold only scenarios ValidateScenario accepts: the chip on the scenario's pad, λ >= 2
+mm so |x0|, |y0| <= 1 mm <= λ/2, an approach height that leaves the stroke deeper than
+motion.inserted_depth):
 - sensor: gains x y z, wavelength λ, the chip's place in the pattern (x0, y0) and on the pad
   (chip_position); the noise std and the drift are measured directly from the pre-contact
   samples (detrended std; mean slope);
@@ -33,8 +37,14 @@ per-axis std; 0 = same distribution); plots `traces.png` (real vs twin mean ± s
 axis) and `trajectories.png` (the study's Fig. 3B: 3-D x, y, z mean trajectories, real beside
 twin); `report.json`, `report.md`; the fitted scenario `scenario.yaml` (name `Default`).
 
-A fit that does not converge (scipy status <= 0) or whose cost did not fall below the start
-writes no scenario: it prints its final residuals per region and axis and exits 1.
+A fit that does not converge writes no scenario: it prints its stop, cost, evaluation counts and
+final residuals per region and axis, writes fit_failed.json (its end point's values included)
+and exits 1. Not converged: scipy status <= 0 (the --max-nfev cap), a cost not below the start,
+or a stall — a stop on --tol (scipy's `ftol`/`xtol`: the cost or the step stopped changing)
+while one Jacobian step along the gradient (first-order optimality × the step) would still
+lower the cost by more than 1 % (STALL_SHARE): the trust region shrank on failing steps, not at
+a minimum. With several --starts the lowest cost wins; the report gives its evaluation counts
+and the whole run's, each labelled, and each start's stop.
 """
 
 import dataclasses as dc
@@ -81,7 +91,9 @@ def add_arguments(parser):
                              "the Drake station once per offset of the grid and fit the sensor "
                              "parameters to its pad deformation (contact fixed)")
     parser.add_argument("--tol", type=float, default=1e-8,
-                        help="relative cost/step tolerance of the optimiser (default 1e-8)")
+                        help="relative cost/step tolerance of the optimiser (default 1e-8); a "
+                             "stop on it with the gradient still large is a stall: reported "
+                             "as not converged, no scenario written")
     parser.add_argument("--starts", type=positive_int, default=3,
                         help="multi-start: lip positions tried, 0.9..1.4 mm (default 3; the "
                              "surrogate engine only: --engine physics fits the sensor with the "
@@ -246,12 +258,17 @@ def targets_met(metrics) -> dict:
 
 
 # --- the fitted parameters -------------------------------------------------------------------
-# (name, lower, upper, log-mapped)
+# (name, lower, upper, log-mapped). Every point of the box must be a scenario ValidateScenario
+# accepts (an infeasible point has no residual a least-squares method can use: a flat penalty
+# there once stalled the fit at its start): λ starts at 2 mm = 2·max|x0|, |y0|, so |x0|, |y0|
+# <= λ/2 holds throughout; the chip's and the approach height's bounds depend on the scenario
+# (`surrogate_params`: the chip on the pad, a stroke deeper than motion.inserted_depth). The
+# ±10 mm chip bounds below are placeholders that `chip_bounds` replaces.
 PARAMS = [
     ("gain_x", 50.0, 5e5, True),  # |gain|; the sign is kept (GAIN_NAMES below)
     ("gain_y", 50.0, 5e5, True),
     ("gain_z", 50.0, 5e5, True),
-    ("wavelength", 1.5e-3, 20e-3, True),
+    ("wavelength", 2.0e-3, 20e-3, True),
     ("x0", -1.0e-3, 1.0e-3, False),
     ("y0", -1.0e-3, 1.0e-3, False),
     ("chip_px", -10e-3, 10e-3, False),
@@ -324,6 +341,48 @@ def sensor_placement_ok(scenario) -> bool:
             and not chip_position_problem(c, scenario.pad.size))
 
 
+def chip_bounds(scenario) -> dict:
+    """The chip's half-ranges on the pad, as chip_position_problem accepts them: |p_x| <= half
+    the pad's axial size (pad.size[1], world z), |p_y| <= half its lateral size (pad.size[0],
+    world x); the bushing origin is the pad's centre."""
+    return {"chip_px": 0.5 * scenario.pad.size[1], "chip_py": 0.5 * scenario.pad.size[0]}
+
+
+# A stroke must end this much deeper than motion.inserted_depth at the least (m): the smallest
+# margin the fit may leave, so the fitted stroke still inserts (strictly deeper).
+MIN_INSERT_MARGIN = 1e-6
+
+
+def approach_height_limit(scenario, T_target: int) -> float:
+    """Largest approach height (m) that leaves the stroke of `T_target` samples (its depth
+    follows: `set_params`) deeper than motion.inserted_depth by the margin that
+    motion.poll_period and motion.monitor_period need (twin.station_config's limits), and by
+    MIN_INSERT_MARGIN at least."""
+    s, m = scenario.sensor, scenario.motion
+    travel = (T_target - 1) * s.surrogate.insert_speed / s.sample_rate
+    # poll_period <= settle + margin / (2 v), v = the descent and ascent speeds in series;
+    # monitor_period <= settle + margin / (2 insert_speed)
+    v = m.insert_speed * m.ascend_speed / (m.insert_speed + m.ascend_speed)
+    margin = max(MIN_INSERT_MARGIN, 2.0 * v * (m.poll_period - m.settle_time),
+                 2.0 * m.insert_speed * (m.monitor_period - m.settle_time))
+    return travel - m.inserted_depth - margin
+
+
+def surrogate_params(scenario, T_target: int):
+    """PARAMS bounded for `scenario`: the chip on its pad (`chip_bounds`), the approach height
+    at most `approach_height_limit`. Inside these bounds every point is a scenario
+    ValidateScenario accepts."""
+    half = chip_bounds(scenario)
+    out = []
+    for n, lo, hi, lg in PARAMS:
+        if n in half:
+            lo, hi = -half[n], half[n]
+        elif n == "approach_height":
+            hi = min(hi, approach_height_limit(scenario, T_target))
+        out.append((n, lo, hi, lg))
+    return out
+
+
 def gain_signs(v: dict) -> dict:
     return {name: math.copysign(1.0, float(v[name])) for name in GAIN_NAMES}
 
@@ -346,7 +405,8 @@ def _from_unit(u, signs: dict | None = None, params=PARAMS) -> dict:
     each gain its sign (default +)."""
     out = {}
     for (name, lo, hi, log), x in zip(params, u, strict=True):
-        out[name] = lo * (hi / lo) ** x if log else lo + x * (hi - lo)
+        # clamped: lo + 1.0·(hi − lo) can round past hi (a chip 1 ulp off the pad)
+        out[name] = min(max(lo * (hi / lo) ** x if log else lo + x * (hi - lo), lo), hi)
     for name, sign in (signs or {}).items():
         out[name] *= sign
     return out
@@ -357,11 +417,12 @@ _GH = ((-1.224744871391589, 0.2954089751509193), (0.0, 1.1816359006036772),
 # E f(μ + σZ) = Σ w f(μ + √2 σ z) / √π)
 
 
-def twin_mean_traces(scenario, labels, T, per_region: int, with_std: bool = False):
+def twin_mean_traces(scenario, labels, T, per_region: int, with_std: bool = False, peak=None):
     """Noise-free twin mean trace (T, 3) per label, averaged over offsets and contact heights.
 
     With `with_std`, {label: (mean, std)}: the std over offsets and heights, with the sensor
-    noise added in quadrature (what the real per-sample std holds).
+    noise added in quadrature (what the real per-sample std holds). `peak` (3,), if given, is
+    raised to the largest |analog reading| (counts, before the zero) of any stroke per channel.
     """
     import numpy as np
 
@@ -386,6 +447,8 @@ def twin_mean_traces(scenario, labels, T, per_region: int, with_std: bool = Fals
                 p = dc.replace(p0, height_offset=math.sqrt(2.0) * jit * z)
                 q = D.surrogate_deformation(e, scenario, p)
                 a = analog_counts(q, scenario.sensor)
+                if peak is not None:
+                    peak[:] = np.maximum(peak, np.abs(a).max(axis=0))
                 c = a - a[0]
                 if len(c) < T:
                     c = np.vstack([c, np.repeat(c[-1:], T - len(c), axis=0)])
@@ -399,6 +462,76 @@ def twin_mean_traces(scenario, labels, T, per_region: int, with_std: bool = Fals
         else:
             out[int(lab)] = mean + drift
     return out
+
+
+# Forward-difference step of the Jacobians on the unit cube (each coordinate's share of its
+# range; 1 % for the surrogate, whose traces move in whole samples, 0.1 % for the physics fit's
+# sensor, a smooth function of fixed deformations).
+FIT_JAC_STEP = 1e-2
+PHYSICS_JAC_STEP = 1e-3
+
+
+def _unit_cube_jacobian(residuals, step):
+    """(fun, jac) for `least_squares` on [0, 1]^n: a forward-difference Jacobian with the
+    absolute step `step` per coordinate, taken backwards where x + step leaves the cube, so
+    every evaluation stays inside the bounds. (scipy's `diff_step` is relative to |x|: at a
+    coordinate on its lower bound, x = 0, its step was ~1e-8 of the range, at x = 1e-3 1e-5,
+    too small for an objective that moves in whole samples.) `fun` keeps the last point and
+    its residuals, which `jac` (called at the point just evaluated) reuses."""
+    import numpy as np
+
+    last = {}
+
+    def fun(u):
+        r = residuals(u)
+        last["u"], last["r"] = np.array(u, float), r
+        return r
+
+    def jac(u):
+        u = np.asarray(u, float)
+        r0 = last["r"] if "u" in last and np.array_equal(last["u"], u) else residuals(u)
+        J = np.empty((len(r0), len(u)))
+        for i in range(len(u)):
+            h = step if u[i] + step <= 1.0 else -step
+            x = u.copy()
+            x[i] += h
+            J[:, i] = (residuals(x) - r0) / h
+        return J
+
+    return fun, jac
+
+
+# A tolerance stop (scipy's ftol/xtol: the cost or the step stopped changing) is a stall, not a
+# minimum, where one Jacobian step along the gradient would still lower the cost by more than
+# this share of it: first-order optimality (scipy's `optimality`, the largest bound-scaled
+# gradient component of the cost on the unit cube) × the step > STALL_SHARE × cost. Measured on
+# offset_sweep at the defaults: a start whose Jacobian steps left the pad stopped at 11831 ×
+# 0.01 = 1.2 × its cost; the bounded fit at 1.35 × 0.01 = 2.5e-4 × its cost, and a rerun from
+# its end point at 2.8e-4.
+STALL_SHARE = 0.01
+
+
+def _stop_record(r, start_cost: float, step: float) -> dict:
+    """How one `least_squares` run stopped: its counts, cost, first-order optimality, and
+    whether it is a stall (`STALL_SHARE`) rather than a minimum."""
+    drop = (start_cost - float(r.cost)) / start_cost if start_cost > 0 else 0.0
+    opt = float(r.optimality)
+    gain = opt * step / float(r.cost) if r.cost > 0 else 0.0
+    stalled = int(r.status) in (2, 3, 4) and gain > STALL_SHARE
+    verdict = (f"stalled: it stopped on a tolerance with the cost down {100 * drop:.1f} % while "
+               f"a {step:g} step along its gradient (first-order optimality {opt:.3g}) would "
+               f"still lower the cost by about {100 * gain:.0f} % (a minimum: under "
+               f"{100 * STALL_SHARE:g} %)") if stalled else ""
+    return {"status": int(r.status), "message": str(r.message), "cost": float(r.cost),
+            "nfev": int(r.nfev), "optimality": opt, "cost_drop": drop, "stalled": stalled,
+            "verdict": verdict}
+
+
+def converged_fit(info: dict) -> bool:
+    """A fit that ends a run: scipy status > 0 (not the --max-nfev cap), not a stall, and a cost
+    below the start's."""
+    return bool(info["status"] > 0 and not info.get("stalled", False)
+                and info["final_cost"] < info["start_cost"])
 
 
 def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=1e-8,
@@ -426,23 +559,38 @@ def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=
     noise = noise_estimate(real)
     base = set_params(scenario, get_params(scenario), stroke_samples_target=T_target,
                       noise_std=noise)
+    names = [p[0] for p in PARAMS]
+    kept = (*SENSOR_NAMES, "approach_height") if fix_sensor else ()
+    params = surrogate_params(base, T_target)
+    lowest = get_params(base)["approach_height"] if fix_sensor else \
+        params[names.index("approach_height")][1]
+    if lowest >= approach_height_limit(base, T_target):
+        g = base.sensor.surrogate
+        travel = (T_target - 1) / base.sensor.sample_rate * g.insert_speed
+        raise CliError(
+            f"the recordings' strokes ({T_target} samples, the median length) last "
+            f"{(T_target - 1) / base.sensor.sample_rate:.3g} s at sensor.sample_rate = "
+            f"{base.sensor.sample_rate:g} Hz: at the stroke speed {g.insert_speed:g} m/s the "
+            f"tool travels {travel:.3g} m, not more than the "
+            + ("approach height" if fix_sensor else "smallest approach height fitted")
+            + f" {lowest:g} m plus motion.inserted_depth {base.motion.inserted_depth:g} m (and "
+            "the margin motion.poll_period/monitor_period need): no insertion depth left to "
+            "fit; set sensor.sample_rate to the recordings' rate")
     v0 = _initial_guess(base, real_means, labels, T, T_target, keep_sensor=fix_sensor)
     # The drift is measured (pre-contact slope), not fitted: the optimiser would use it to
     # patch the contact phase.
     base = set_params(base, v0, stroke_samples_target=T_target)
-    names = [p[0] for p in PARAMS]
     # Fixed parameters keep their values (a signed gain has no place on the unit map).
-    kept = (*SENSOR_NAMES, "approach_height") if fix_sensor else ()
     free = [i for i, name in enumerate(names) if name not in kept]
     fixed = {name: v0[name] for name in kept}
-    u_all = _to_unit(v0)
+    u_all = _to_unit(v0, params)  # a start outside the bounds is clamped onto them
     signs = gain_signs(v0)
     u0 = u_all[free]
 
     def values_of(u):
         full = u_all.copy()
         full[free] = u
-        return {**_from_unit(full, signs), **fixed}
+        return {**_from_unit(full, signs, params), **fixed}
 
     prior_w = 0.01 * math.sqrt(real_means.size)
     # Peak amplitude of each mean trace (log ratio), its residual weighted like ~T/4 trace
@@ -456,80 +604,82 @@ def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=
 
     def model(u):
         sc = set_params(base, values_of(u), stroke_samples_target=T_target)
-        # (a stroke must go deeper than motion.inserted_depth, and the Hall chip must sit within
-        # one period of the pattern and on the pad, as ValidateScenario requires: the unit cube
-        # allows x0/y0 beyond λ/2 when λ < 2 mm and the chip ±10 mm on a 10 mm-wide pad)
+        # The bounds keep every point valid (a stroke deeper than motion.inserted_depth, the
+        # Hall chip within half a period of the pattern and on the pad): a point outside
+        # would be a defect of `surrogate_params`, not a region to penalise.
         if sc.sensor.surrogate.insert_depth <= sc.motion.inserted_depth or \
                 not sensor_placement_ok(sc):
-            return None
-        tw = twin_mean_traces(sc, labels, T, per_region, with_std=True)
+            raise RuntimeError(f"calibrate: the bounded fit reached an invalid scenario at "
+                               f"{values_of(u)}")
+        peak = np.zeros(3)
+        tw = twin_mean_traces(sc, labels, T, per_region, with_std=True, peak=peak)
         return (np.stack([tw[lab][0] for lab in labels]),
-                np.stack([tw[lab][1] for lab in labels]))
+                np.stack([tw[lab][1] for lab in labels]), peak / sc.sensor.saturation)
+
+    # The ADC's rail: every reading saturates at ±sensor.saturation (twin.sensor), which the
+    # zeroed, unquantised traces above do not see. Left free, a fit raised the gains ×150
+    # (axial_ratio 100 → 0.016) until the rest reading lay beyond the rail: every generated
+    # stroke was flat. A hinge on the peak |reading| (0 inside, C¹ in the squared cost) keeps it inside:
+    # 1 % beyond costs about 7, against a data cost of ~50 at the packaged fit.
+    rail_w = 10.0 * math.sqrt(real_means.size)
 
     def residuals(u):
         calls[0] += 1
-        both = model(u)
-        tm = None if both is None else both[0]
-        if tm is None:
-            data = np.full(2 * real_means.size, 10.0)
-        else:
-            data = np.concatenate([((tm - real_means) / scale).ravel(),
-                                   std_w * ((both[1] - real_stds) / scale).ravel()])
-        amp = np.full(real_peaks.size, 10.0) if tm is None else \
-            np.log(np.maximum(np.abs(tm).max(axis=1), 1e-6) / real_peaks).ravel()
-        return np.concatenate([data, amp_w * amp, prior_w * (u - u0)])
+        tm, ts, peak = model(u)
+        data = np.concatenate([((tm - real_means) / scale).ravel(),
+                               std_w * ((ts - real_stds) / scale).ravel()])
+        amp = np.log(np.maximum(np.abs(tm).max(axis=1), 1e-6) / real_peaks).ravel()
+        return np.concatenate([data, amp_w * amp, prior_w * (u - u0),
+                               rail_w * np.maximum(peak - 1.0, 0.0)])
 
     calls = [0]  # every evaluation, the finite-difference Jacobians' too (scipy's nfev omits them)
-    start = set_params(base, values_of(u0), stroke_samples_target=T_target)
-    if start.sensor.surrogate.insert_depth <= start.motion.inserted_depth:
-        g = start.sensor.surrogate
-        raise CliError(
-            f"the recordings' strokes ({T_target} samples, the median length) last "
-            f"{(T_target - 1) / base.sensor.sample_rate:.3g} s at sensor.sample_rate = "
-            f"{base.sensor.sample_rate:g} Hz: at the stroke speed {g.insert_speed:g} m/s the "
-            f"tool travels {(T_target - 1) / base.sensor.sample_rate * g.insert_speed:.3g} m, "
-            f"less than the approach height {g.approach_height:g} m plus "
-            f"motion.inserted_depth {base.motion.inserted_depth:g} m: no insertion depth left "
-            "to fit; set sensor.sample_rate to the recordings' rate")
     r0 = residuals(u0)
+    start_cost = float(0.5 * r0 @ r0)
     log(f"calibrate: {len(real.labels)} real series, {len(labels)} regions, T = {T} samples "
         f"(median length {T_target}); {len(free)} parameters"
-        + (" (the sensor's fixed)" if fix_sensor else "") + f"; start cost {0.5 * r0 @ r0:.4g}")
+        + (" (the sensor's fixed)" if fix_sensor else "") + f"; start cost {start_cost:.4g}")
+    fun, jac = _unit_cube_jacobian(residuals, FIT_JAC_STEP)
     # Multi-start over where the housing lip begins (the objective has a local minimum per
     # choice of which region's strokes meet it); the best end point wins.
-    res = None
+    res, runs = None, []
     for k in range(max(1, starts)):
         u_start = u0.copy()
+        row = {"start": k + 1}
         if starts > 1:
-            lo, hi = PARAMS[names.index("step_distance")][1:3]
-            d = 0.9e-3 + 0.5e-3 * k / (starts - 1)
-            u_start[free.index(names.index("step_distance"))] = \
-                (min(max(d, lo), hi) - lo) / (hi - lo)
-        r = least_squares(residuals, u_start, bounds=(0.0, 1.0), method="trf", x_scale=1.0,
-                          diff_step=1e-2, max_nfev=max_nfev, xtol=tol, ftol=tol)
-        log(f"  start {k + 1}/{max(1, starts)}: cost {r.cost:.4g} ({r.message})")
+            lo, hi = params[names.index("step_distance")][1:3]
+            d = min(max(0.9e-3 + 0.5e-3 * k / (starts - 1), lo), hi)
+            u_start[free.index(names.index("step_distance"))] = (d - lo) / (hi - lo)
+            row["step_distance"] = d
+        before = calls[0]
+        r = least_squares(fun, u_start, jac=jac, bounds=(0.0, 1.0), method="trf",
+                          x_scale=1.0, max_nfev=max_nfev, xtol=tol, ftol=tol)
+        row.update(_stop_record(r, start_cost, FIT_JAC_STEP),
+                   evaluations=calls[0] - before)
+        runs.append(row)
+        log(f"  start {k + 1}/{max(1, starts)}: cost {r.cost:.4g} ({r.message}; "
+            f"{row['nfev']} optimiser / {row['evaluations']} objective evaluations)"
+            + (f" — {row['verdict']}" if row["stalled"] else ""))
         if res is None or r.cost < res.cost:
-            res = r
+            res, best = r, row
     vals = values_of(res.x)
-    end = model(res.x)
-    if end is None:  # the optimiser stopped where the stroke has no insertion depth
-        raise CliError("the fit ended at parameters with no insertion depth left (insert_speed "
-                       f"{vals.get('insert_speed', float('nan')):g} m/s over {T_target} samples "
-                       f"at {base.sensor.sample_rate:g} Hz): nothing was written; check "
-                       "sensor.sample_rate and motion against the recordings")
-    tm = end[0]
+    tm = model(res.x)[0]
     per = {}
     for i, lab in enumerate(labels):
         per[lab] = {a: float(np.sqrt(np.mean(((tm[i, :, k] - real_means[i, :, k]) / scale[k])**2)))
                     for k, a in enumerate(AXES)}
-    info = dict(status=int(res.status), message=str(res.message), nfev=int(res.nfev),
-                evaluations=int(calls[0]),
-                start_cost=float(0.5 * r0 @ r0), final_cost=float(res.cost),
+    info = dict(status=int(res.status), message=str(res.message),
+                **{k: best[k] for k in ("nfev", "evaluations", "optimality", "cost_drop",
+                                        "stalled", "verdict")},
+                best_start=best["start"], starts=runs,
+                peak_reading_of_saturation=model(res.x)[2].tolist(),
+                nfev_total=sum(row["nfev"] for row in runs),
+                evaluations_total=int(calls[0]),  # the start cost's evaluation included
+                start_cost=start_cost, final_cost=float(res.cost),
                 residual_rms=per, values=vals, start_values=values_of(u0), T=T, T_target=T_target,
-                noise_std=[float(x) for x in noise], labels=labels, scale=scale.tolist())
-    converged = res.status > 0 and res.cost < 0.5 * r0 @ r0
-    info["converged"] = bool(converged)
-    if not converged:
+                noise_std=[float(x) for x in noise], labels=labels, scale=scale.tolist(),
+                bounds={n: [lo, hi] for n, lo, hi, _ in params})
+    info["converged"] = converged_fit(info)
+    if not info["converged"]:
         return None, info
     fitted = set_params(base, vals, stroke_samples_target=T_target, noise_std=noise)
     return fitted, info
@@ -579,10 +729,10 @@ SENSOR_PARAMS = [
     ("gain_x", -1e5, 1e5, False),
     ("gain_y", -1e5, 1e5, False),
     ("gain_z", -1e5, 1e5, False),
-    ("wavelength", 1.5e-3, 20e-3, True),
+    ("wavelength", 2.0e-3, 20e-3, True),  # >= 2·max|x0|, |y0| (PARAMS)
     ("x0", -1.0e-3, 1.0e-3, False),
     ("y0", -1.0e-3, 1.0e-3, False),
-    ("chip_px", -10e-3, 10e-3, False),
+    ("chip_px", -10e-3, 10e-3, False),  # placeholders: `chip_bounds` (the pad) replaces them
     ("chip_py", -10e-3, 10e-3, False),
 ]
 
@@ -591,9 +741,8 @@ SENSOR_NAMES = tuple(p[0] for p in SENSOR_PARAMS)  # what `fit(..., fix_sensor=T
 
 
 def physics_sensor_params(scenario):
-    """SENSOR_PARAMS with the chip kept on the pad: |p_x| <= half the pad's axial size (world
-    z), |p_y| <= half its lateral size (world x); the bushing origin is the pad's centre."""
-    half = {"chip_px": 0.5 * scenario.pad.size[1], "chip_py": 0.5 * scenario.pad.size[0]}
+    """SENSOR_PARAMS with the chip kept on the pad (`chip_bounds`)."""
+    half = chip_bounds(scenario)
     return [(n, -half[n], half[n], lg) if n in half else (n, lo, hi, lg)
             for n, lo, hi, lg in SENSOR_PARAMS]
 
@@ -682,13 +831,12 @@ def fit_physics(scenario, real: RealSet, *, per_region=5, max_nfev=4000, tol=1e-
 
     calls = [0]  # every evaluation, the finite-difference Jacobian's too (nfev omits them)
 
-    n_res = 2 * real_means.size + real_peaks.size
-
     def residuals(u):
         calls[0] += 1
         sc = scen(u)
-        if not sensor_placement_ok(sc):  # |x0|, |y0| > λ/2 (λ down to 1.5 mm, x0 ±1 mm):
-            return np.full(n_res, 10.0)  # infeasible, as the surrogate fit treats it
+        if not sensor_placement_ok(sc):  # the bounds keep |x0|, |y0| <= λ/2, the chip on the pad
+            raise RuntimeError(f"calibrate: the bounded fit reached an invalid sensor at "
+                               f"{values(u)}")
         tm, ts = _physics_traces(sc, defs, labels, T)
         amp = np.log(np.maximum(np.abs(tm).max(axis=1), 1e-6) / real_peaks)
         return np.concatenate([((tm - real_means) / scale).ravel(),
@@ -705,18 +853,27 @@ def fit_physics(scenario, real: RealSet, *, per_region=5, max_nfev=4000, tol=1e-
             start[f"gain_{a}"] *= float((tm[:, :, k] * real_means[:, :, k]).sum()) / den
     u0 = unit(start)
     r0 = residuals(u0)
-    res = least_squares(residuals, u0, bounds=(0.0, 1.0), method="trf", diff_step=1e-3,
+    start_cost = float(0.5 * r0 @ r0)
+    fun, jac = _unit_cube_jacobian(residuals, PHYSICS_JAC_STEP)
+    before = calls[0]
+    res = least_squares(fun, u0, jac=jac, bounds=(0.0, 1.0), method="trf",
                         max_nfev=max_nfev, xtol=tol, ftol=tol)
+    row = _stop_record(res, start_cost, PHYSICS_JAC_STEP) | {"start": 1,
+                                                               "evaluations": calls[0] - before}
     tm, _ = _physics_traces(scen(res.x), defs, labels, T)
     per = {lab: {a: float(np.sqrt(np.mean(((tm[i, :, k] - real_means[i, :, k]) / scale[k])**2)))
                  for k, a in enumerate(AXES)} for i, lab in enumerate(labels)}
-    info = dict(status=int(res.status), message=str(res.message), nfev=int(res.nfev),
-                evaluations=int(calls[0]),
-                start_cost=float(0.5 * r0 @ r0), final_cost=float(res.cost), residual_rms=per,
+    info = dict(status=int(res.status), message=str(res.message),
+                **{k: row[k] for k in ("nfev", "evaluations", "optimality", "cost_drop",
+                                        "stalled", "verdict")},
+                best_start=1, starts=[row], nfev_total=row["nfev"],
+                evaluations_total=int(calls[0]),  # the start cost's evaluation included
+                start_cost=start_cost, final_cost=float(res.cost), residual_rms=per,
                 values=values(res.x), T=T, T_target=int(np.median(real.lengths)),
                 noise_std=[float(x) for x in noise], labels=labels, scale=scale.tolist(),
                 engine="physics", physics_strokes=per_region * len(labels))
-    info["converged"] = bool(res.status > 0 and res.cost < 0.5 * r0 @ r0)
+    info["bounds"] = {n: [lo, hi] for n, lo, hi, _ in params}
+    info["converged"] = converged_fit(info)
     info["_defs"] = defs
     return (scen(res.x) if info["converged"] else None), info
 
@@ -840,12 +997,39 @@ def plot_trajectories(path, real: RealSet, twin_series, twin_labels, labels, T):
     fig.savefig(path, dpi=90)
 
 
+def fit_summary(info) -> list:
+    """The fit's stop, cost and evaluation counts as report lines: the winning start's counts
+    and the run's totals, each labelled (with several --starts they differ)."""
+    runs = info.get("starts") or []
+    drop = info.get("cost_drop")
+    lines = [f"fit: status {info['status']} ({info['message']}), cost "
+             f"{info['start_cost']:.4g} → {info['final_cost']:.4g}"
+             + (f" ({-100 * drop:+.1f} %)" if drop is not None else "")
+             + (f", first-order optimality {info['optimality']:.3g}"
+                if info.get("optimality") is not None else "")]
+    if info.get("stalled"):
+        lines.append(f"**not converged — {info['verdict']}**")
+    which = f"start {info['best_start']} of {len(runs)}, the lowest cost" if len(runs) > 1 \
+        else "the fit"
+    lines.append(f"{which}: {info['nfev']} optimiser evaluations ({info['evaluations']} "
+                 "objective evaluations with the finite-difference Jacobians)")
+    if "evaluations_total" in info:
+        lines.append(f"whole run ({len(runs)} start{'s' if len(runs) != 1 else ''}): "
+                     f"{info['nfev_total']} optimiser evaluations, {info['evaluations_total']} "
+                     "objective evaluations (the start cost's included)")
+    if len(runs) > 1:
+        lines += ["", "| start | step_distance (mm) | cost | stop | optimality | optimiser "
+                  "evaluations | objective evaluations |", "|---|---|---|---|---|---|---|"]
+        for r in runs:
+            lines.append(f"| {r['start']} | {1e3 * r.get('step_distance', math.nan):.3f} | "
+                         f"{r['cost']:.4g} | {r['message']}"
+                         + (" (stalled)" if r["stalled"] else "")
+                         + f" | {r['optimality']:.3g} | {r['nfev']} | {r['evaluations']} |")
+    return lines
+
+
 def _markdown(metrics, info, targets, data_desc):
-    lines = [f"# Sensor/contact calibration ({data_desc})", "",
-             f"fit: status {info['status']} ({info['message']}), {info['nfev']} optimiser "
-             f"evaluations ({info.get('evaluations', '?')} objective evaluations with the "
-             "finite-difference Jacobians), "
-             f"cost {info['start_cost']:.4g} → {info['final_cost']:.4g}", "",
+    lines = [f"# Sensor/contact calibration ({data_desc})", "", *fit_summary(info), "",
              "| region | NCC x | NCC y | NCC z | amp x | amp y | amp z | energy | energy (real halves) |",
              "|---|---|---|---|---|---|---|---|---|"]
     for lab, m in metrics.items():
@@ -954,18 +1138,29 @@ def run(args) -> int:
     if fitted is None:
         rows = "; ".join(f"{lab}: " + ", ".join(f"{a} {v:.3f}" for a, v in r.items())
                          for lab, r in info["residual_rms"].items())
-        what = "ended at an invalid scenario" if info["status"] == "invalid" else \
-            "did not converge"
+        if info["status"] == "invalid":
+            what = "ended at an invalid scenario"
+        elif info.get("stalled"):
+            what = f"did not converge ({info['verdict']})"
+        else:
+            what = "did not converge"
+        # the counts (the verdict is said above; each start's stop is in fit_failed.json)
+        counts = "; ".join(line for line in fit_summary(info)[1:]
+                           if line and line[0] not in "|*")
         print(f"ffc-twin calibrate: the fit {what} (status {info['status']}: "
-              f"{info['message']}; cost {info['start_cost']:.4g} → {info['final_cost']:.4g}); "
-              f"final RMS residuals per region and axis (in units of the axis' RMS): {rows}. "
-              f"No scenario written.", file=sys.stderr)
+              f"{info['message']}; cost {info['start_cost']:.4g} → {info['final_cost']:.4g}; "
+              f"{counts}); final RMS residuals per region and axis (in units of the axis' "
+              f"RMS): {rows}. No scenario written"
+              + ("; the end point's values are in fit_failed.json (rerun with --scenario set "
+                 "to a scenario holding them, other --starts or a looser --tol)"
+                 if info.get("stalled") else "") + ".", file=sys.stderr)
         _replace_outputs(out, {"fit_failed.json": strict_json(
             run | {k: v for k, v in info.items() if k != "values"} | {"values": info["values"]},
             indent=1) + "\n"})
         if args.json:
-            emit_json({"converged": False, **{k: info[k] for k in
-                                              ("status", "message", "final_cost")}})
+            emit_json({"converged": False, **{k: info.get(k) for k in
+                                              ("status", "message", "start_cost", "final_cost",
+                                               "stalled", "verdict")}})
         return 1
     labels = info["labels"]
     T = info["T"]
@@ -996,8 +1191,11 @@ def run(args) -> int:
     say(f"wrote {out / 'scenario.yaml'}, report.md, report.json"
         + ("" if args.no_plots else ", traces.png, trajectories.png"))
     if not (targets["ncc_xy_ok"] and targets["amp_xy_ok"]):
+        # under --json the table is not printed: say where it is
+        where = "(report.md; `targets` in the JSON line)" if args.json else "above"
         print("ffc-twin calibrate: warning: the fit converged but misses the shape/amplitude "
-              "targets above; treat the written scenario as a starting point", file=sys.stderr)
+              f"targets {where}; treat the written scenario as a starting point",
+              file=sys.stderr)
     # The shipped perception models and their p(z|s) were trained on strokes of the previous
     # sensor/contact model: a changed one needs its own twin model before the memory's p(z|s)
     # can be trusted (otherwise stops can be false). A changed stroke (insert depth) also moves
@@ -1010,5 +1208,6 @@ def run(args) -> int:
           "set perception.model_dir before studies", file=sys.stderr)
     if args.json:
         emit_json({"converged": True, "out": str(out), "targets": targets,
-                   "metrics": metrics, "final_cost": info["final_cost"]})
+                   "metrics": metrics, "start_cost": info["start_cost"],
+                   "final_cost": info["final_cost"]})
     return 0

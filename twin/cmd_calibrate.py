@@ -32,7 +32,7 @@ def add_arguments(parser):
     add_scenario_arguments(edges)
     edges.add_argument("--tol-mm", type=float, default=DEFAULT_TOL_MM,
                        help=f"bisection stops when the bracket is this narrow (mm, default "
-                            f"{DEFAULT_TOL_MM:g}); each probe is one physics stroke (1-2 s "
+                            f"{DEFAULT_TOL_MM:g}); each probe is one physics stroke (about 1 s "
                             "here): 3 + 2·ceil(log2(bracket / tol)) strokes in all, bracket "
                             "= half the capture range + --search-mm (19 at the defaults)")
     edges.add_argument("--search-mm", type=float, default=DEFAULT_SEARCH_MM,
@@ -46,8 +46,17 @@ def add_arguments(parser):
                             "lost)")
     add_json_argument(edges)
     add_quiet_argument(edges)
-    fit = modes.add_parser("fit", help="fit the sensor/contact model to real recordings",
-                           description="Fit the sensor/contact model to real recordings.")
+    fit = modes.add_parser(
+        "fit", help="fit the sensor/contact model to real recordings",
+        description="Fit the sensor/contact model to real recordings. A converged fit writes "
+                    "scenario.yaml beside its report (exit 0). One that does not converge "
+                    "writes only fit_failed.json (its end point's values included) and exits 1: "
+                    "stopped by --max-nfev, a cost not below the start, or a stall: a stop on "
+                    "--tol (the cost or the step stopped changing) while one Jacobian step "
+                    "along the gradient would still lower the cost by more than 1 %, i.e. the "
+                    "optimiser's steps kept failing short of a minimum. The report gives the "
+                    "stop, the first-order optimality, and the evaluation counts of the "
+                    "winning start and of the whole run.")
     from twin import calibrate_sensor
 
     calibrate_sensor.add_arguments(fit)

@@ -143,12 +143,17 @@ def run(args) -> int:
     if seed < 0:
         raise CliError(f"--seed must be >= 0, got {seed}")
     out = Path(args.out)
-    if (out / "index.txt").exists() and not args.force:
-        raise CliError(f"{out / 'index.txt'} exists; pass --force to overwrite")
+    # Whose dataset first: --force is no way out of a folder of recordings (it is refused
+    # there), so that folder is never answered with "pass --force".
     if (out / "index.txt").exists() and not _written_by_us(out):
         raise CliError(f"{out} holds a dataset this command did not write (no `# ffc-twin "
                        "dataset` offsets.csv, or series not named twin-NNNNN.txt): --force "
-                       "would replace its index.txt and labels; choose another --out")
+                       "would replace its index.txt and labels, so it is refused there; choose "
+                       "another --out (a new or empty folder, or one an earlier `dataset "
+                       "generate` wrote)")
+    if (out / "index.txt").exists() and not args.force:
+        raise CliError(f"{out / 'index.txt'} exists (an earlier `dataset generate`); pass "
+                       "--force to overwrite")
     _check_size(scenario, args.engine, args.per_region)
     quiet = args.quiet or args.json
     t0 = time.perf_counter()

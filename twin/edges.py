@@ -72,7 +72,8 @@ def bisect_edge(inserts: Callable[[float], bool], inside_mm: float, outside_mm: 
 
 
 class SearchRangeError(ValueError):
-    """`search_mm` puts the blocked probe beyond the arm's lateral workspace."""
+    """`search_mm` puts the blocked probe beyond the arm's lateral workspace, or too near the
+    centre (that probe still inserts)."""
 
 
 class VerifyStepError(ValueError, RuntimeError):
@@ -140,7 +141,12 @@ def find_edges(scenario, tol_mm: float = DEFAULT_TOL_MM, search_mm: float = DEFA
         far = side * (0.5 * geometric + search_mm)
         probes += 1
         if inserts(far):
-            raise RuntimeError(f"an offset of {far:+.3f} mm still inserts: widen search_mm")
+            # A SearchRangeError, as the workspace check's: the CLI names --search-mm.
+            raise SearchRangeError(
+                f"search_mm = {search_mm:g}: the probe at {far:+.3f} mm (half the geometric "
+                f"capture range {geometric:.3f} mm plus search_mm) still inserts, so the edge "
+                "lies beyond it: a larger value is needed (at most "
+                f"{reach - 0.5 * geometric:.3f}, the lateral workspace)")
         inside, outside, n = bisect_edge(inserts, 0.0, far, tol_mm)
         probes += n
         edges.append(inside)
