@@ -417,8 +417,16 @@ def prepare(args):
     identity = spec.identity(scenario_hash(_without_content_paths(scenario, model_id)),
                              model_id, bank_id,
                              scenario_hash(counts_text) if counts_text else "study")
-    # (the hash over the whole text, paths included, as studies before this took it)
-    accept = {"scenario_sha256": scenario_hash(yaml_text)}
+    # A study an earlier version stored (hashed over the whole text, paths included) is this
+    # one where its text, read and hashed as this run's is, gives this run's hash.
+    def rehash(stored_yaml):
+        stored = LoadScenario(data=stored_yaml, scenario_name=STUDY_SCENARIO_NAME)
+        return scenario_hash(_without_content_paths(stored, model_id))
+
+    # the fields left out of this run's hash (not named as a difference when one is refused)
+    by_content = tuple(f for f, left_out in zip(
+        BY_CONTENT, (bool(model_id), bool(scenario.memory.counts_file)), strict=True) if left_out)
+    accept = (rehash, by_content)
     if counts_text:
         identity["memory_counts_text"] = counts_text
     if args.out is None and not st.out_dir.strip():
@@ -501,7 +509,7 @@ def _run(args, t0, spec, scenario, out_dir, identity, accept, workers, notes) ->
     nothing_to_resume = args.resume and not (out_dir / STORE_NAME).exists()
     try:
         store = StudyStore.open_for(out_dir, identity, spec.scenario_yaml, resume=args.resume,
-                                    also_accept=accept, by_content=BY_CONTENT)
+                                    rehash=accept[0], by_content=accept[1])
     except StoreError as e:
         raise CliError(str(e)) from None
     try:

@@ -116,7 +116,7 @@ def _table(headers, rows):
     return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
-def empirical_confusion(its: dict, n: int, fallback) -> np.ndarray:
+def empirical_confusion(its: dict, n: int, fallback) -> tuple[np.ndarray, np.ndarray]:
     """(p(z|s), counts) measured over every stroke of a study (rows without strokes:
     `fallback`'s; `counts` tells which)."""
     size = 2 * n + 1

@@ -100,6 +100,18 @@ def scenario_differences(stored_yaml: str, this_yaml: str, most: int = 6,
     return text + (f"; and {len(keys) - most} more field(s)" if len(keys) > most else "")
 
 
+def _rehashed(stored: dict, rehash):
+    """`rehash` of a stored study's scenario text where that study was hashed over its whole
+    text (an earlier version's identity), else None."""
+    text = stored.get("scenario_yaml")
+    if rehash is None or text is None or stored.get("scenario_sha256") != scenario_hash(text):
+        return None
+    try:
+        return rehash(text)
+    except Exception:  # noqa: BLE001 - a text this version cannot read is another study
+        return None
+
+
 class StudyStore:
     """The single writer of a study's SQLite file (the parent process)."""
 
@@ -116,12 +128,13 @@ class StudyStore:
     # -- identity ---------------------------------------------------------------------------
     @classmethod
     def open_for(cls, out_dir: Path, identity: dict, scenario_yaml: str, resume: bool, *,
-                 also_accept: dict | None = None, by_content=()):
+                 rehash=None, by_content=()):
         """Create a new store in `out_dir`, or reopen it for `--resume` after checking identity.
 
-        `also_accept`: identity key -> another value a stored study may hold for it and still
-        be this one (the scenario hash as an earlier version took it). `by_content`: scenario
-        fields (dotted) the scenario hash leaves out because their content is checked by
+        `rehash(scenario_yaml)`: this run's scenario hash of a stored scenario text, for a study
+        an earlier version stored with the hash over its whole text (its `scenario_sha256` is
+        the text's own sha256): it is this study where that gives this run's hash. `by_content`:
+        scenario fields (dotted) this run's hash leaves out because their content is checked by
         another key; not named as a difference.
 
         Raises StoreError before any work when the folder holds another study (or any study
@@ -137,8 +150,7 @@ class StudyStore:
         lock = _lock_study(out_dir, path) if path.exists() else None
         try:
             store = cls._open_locked(out_dir, path, identity, scenario_yaml, resume, lock,
-                                     {k: str(v) for k, v in (also_accept or {}).items()},
-                                     tuple(by_content))
+                                     rehash, tuple(by_content))
         except BaseException:
             if lock is not None:
                 os.close(lock)
@@ -146,7 +158,7 @@ class StudyStore:
         return store
 
     @classmethod
-    def _open_locked(cls, out_dir, path, identity, scenario_yaml, resume, lock, also_accept,
+    def _open_locked(cls, out_dir, path, identity, scenario_yaml, resume, lock, rehash,
                      by_content):
         if lock is not None:  # the store existed (locked by open_for)
             if not resume:
@@ -168,8 +180,8 @@ class StudyStore:
                 raise StoreError(f"{path}: not a study store (no meta); choose another --out")
             diffs = []
             for k in IDENTITY_KEYS:
-                if stored.get(k) != identity[k] and not (k in also_accept
-                                                         and stored.get(k) == also_accept[k]):
+                if stored.get(k) != identity[k] and not (
+                        k == "scenario_sha256" and _rehashed(stored, rehash) == identity[k]):
                     a, b = stored.get(k), identity[k]
                     if k == "scenario_sha256":
                         fields = scenario_differences(stored.get("scenario_yaml", ""),
@@ -234,7 +246,7 @@ class StudyStore:
         if found:
             store.close()
             return cls.open_for(out_dir, identity, scenario_yaml, resume,
-                                also_accept=also_accept, by_content=by_content)
+                                rehash=rehash, by_content=by_content)
         return store
 
     def meta(self) -> dict:

@@ -153,6 +153,7 @@ def test_a_gamma_finer_than_the_slider_reads_back_as_the_scenarios():
     ["perception", "train", "--data", "x", "--out", "y", "--threads", "100000"],
     ["bench", "perception", "--", "--threads", "4096"],
     ["perception", "evaluate", "--data", "x", "--threads", "0"],
+    ["perception", "evaluate", "--data", "x", "--threads", "abc"],
 ])
 def test_thread_counts_are_bounded_before_torch_sees_them(argv, capsys):
     """--threads 100000 crashed torch's pool (a segmentation fault, exit 139) and 4096 stalled

@@ -441,3 +441,50 @@ def test_a_bank_in_sub_folders_is_keyed_by_the_names_index_txt_gives(tmp_path):
     bank = Bank(folder, length=66, n=N)
     assert bank.has_offsets and bank.files[:2] == ["sub2/same.txt", "sub/same.txt"]
     np.testing.assert_array_equal(bank.offsets, Bank(flat, length=66, n=N).offsets)
+
+
+def test_a_study_hashed_as_before_resumes_after_its_model_moved(tmp_path, random_model,
+                                                                 capsys):
+    """A study stored by the previous version (its scenario hash over the whole text, the
+    model's path in it) was refused once its model moved, and the refusal named no field."""
+    import shutil
+    import sqlite3
+
+    from studies.store import scenario_hash
+    from twin.cli import main
+
+    bank = _make_bank(tmp_path / "bank")
+    scenario = tmp_path / "edges.yaml"
+    scenario.write_text("Default:\n  regions:\n    edges_mm: [-0.25, 0.25]\n")
+    shutil.copytree(random_model, tmp_path / "a")
+    out = tmp_path / "s"
+
+    def argv(model):
+        return ["study", "--quiet", "--scenario", str(scenario), "--sensor", f"bank:{bank}",
+                "--model", str(model), "--trials", "20", "--workers", "1", "--out", str(out)]
+
+    assert main(argv(tmp_path / "a")) == 0
+    con = sqlite3.connect(out / "study.sqlite")
+    with con:  # as the previous version stored it
+        text = con.execute("SELECT value FROM meta WHERE key = 'scenario_yaml'").fetchone()[0]
+        con.execute("UPDATE meta SET value = ? WHERE key = 'scenario_sha256'",
+                    (scenario_hash(text),))
+    con.close()
+    shutil.move(tmp_path / "a", tmp_path / "b")
+    capsys.readouterr()
+    assert main(argv(tmp_path / "b") + ["--resume"]) == 0, capsys.readouterr().err
+
+
+def test_a_path_the_hash_keeps_is_named_when_it_differs(tmp_path, capsys):
+    """The matrix tier runs no model: its scenario's perception.model_dir stays in the hash,
+    and a resume refused for it names it (the refusal had left it out)."""
+    from twin.cli import main
+
+    out = tmp_path / "mx"
+    for k, model in enumerate(("default_model", "twin_model")):
+        sc = tmp_path / f"p{k}.yaml"
+        sc.write_text(f"Default:\n  perception: {{model_dir: perception/{model}}}\n")
+        rc = main(["study", "--quiet", "--scenario", str(sc), "--perception", "matrix",
+                   "--trials", "50", "--out", str(out)] + (["--resume"] if k else []))
+    err = capsys.readouterr().err
+    assert rc == 2 and "scenario differs (perception.model_dir: stored " in err, err

@@ -223,18 +223,29 @@ def test_a_compressed_log_has_the_same_bytes_whenever_it_is_written(tmp_path, mo
     assert text.startswith("trial,variant,x\r\n0,with_memory,0\r\n") and text.count("\r\n") == 51
 
 
-def test_a_store_hashed_as_before_resumes_under_its_other_accepted_hash(tmp_path):
+def test_a_store_hashed_as_before_resumes_where_its_text_rehashes_to_this_runs(tmp_path):
     """The scenario hash now leaves out the model's and p(z|s)'s paths: a study an earlier
-    version stored (the hash over the whole text) still resumes; nothing else does."""
+    version stored (the hash over its whole text) resumes where its text, hashed as this run's
+    is, gives this run's hash; a stored hash that is not its text's own is never rehashed."""
+    from studies.store import scenario_hash
+
     out = tmp_path / "s"
-    StudyStore.open_for(out, _identity(scenario_sha256="whole"), "y", resume=False).close()
+    text = "S:\n  perception: {model_dir: /old/place}\n"
+    StudyStore.open_for(out, _identity(scenario_sha256=scenario_hash(text)), text,
+                        resume=False).close()
+    new = "paths-left-out"
     with pytest.raises(StoreError, match="scenario differs"):
-        StudyStore.open_for(out, _identity(scenario_sha256="paths-left-out"), "y", resume=True)
-    with pytest.raises(StoreError, match="scenario differs"):  # another key's value is not it
-        StudyStore.open_for(out, _identity(scenario_sha256="paths-left-out"), "y", resume=True,
-                            also_accept={"tier": "whole"})
-    StudyStore.open_for(out, _identity(scenario_sha256="paths-left-out"), "y", resume=True,
-                        also_accept={"scenario_sha256": "whole"}).close()
+        StudyStore.open_for(out, _identity(scenario_sha256=new), "y", resume=True)
+    with pytest.raises(StoreError, match="scenario differs"):  # another text's hash
+        StudyStore.open_for(out, _identity(scenario_sha256=new), "y", resume=True,
+                            rehash=lambda t: "something else")
+    StudyStore.open_for(out, _identity(scenario_sha256=new), "y", resume=True,
+                        rehash=lambda t: new if "/old/place" in t else "").close()
+    other = tmp_path / "o"  # stored by this version: its hash is not its text's own
+    StudyStore.open_for(other, _identity(scenario_sha256="h"), text, resume=False).close()
+    with pytest.raises(StoreError, match="scenario differs"):
+        StudyStore.open_for(other, _identity(scenario_sha256=new), "y", resume=True,
+                            rehash=lambda t: new)
 
 
 def test_the_fields_held_by_content_are_not_named_as_a_difference():

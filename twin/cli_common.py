@@ -210,9 +210,7 @@ def _int_at_least(minimum: int, maximum: int | None = None, what: str = "an inte
         try:
             value = int(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"must be {what}" + (f" {bounds}" if maximum is None else "")
-                + f", got {text!r}") from None
+            raise argparse.ArgumentTypeError(f"must be {what} {bounds}, got {text!r}") from None
         if value < minimum or (maximum is not None and value > maximum):
             raise argparse.ArgumentTypeError(f"must be {what} {bounds}, got {value}")
         return value
