@@ -440,12 +440,14 @@ def _load_entries(folder: Path, labelled: bool, n: int, max_bad_fraction: float,
 def load_folders(paths, length: int = DEFAULT_LENGTH, *, n: int = DEFAULT_N,
                  labelled: bool | None = True, normalize=None,
                  max_bad_fraction: float = MAX_BAD_FRACTION, min_length: int | None = None,
-                 deduplicate: bool = True, warn: bool = True) -> Dataset:
+                 deduplicate: bool = True, warn: bool = True,
+                 min_length_why: str = "") -> Dataset:
     """Load several folders as one Dataset, identical series kept once (first occurrence).
 
     `labelled`: True needs `index.txt`; False reads every `*.txt` without labels; None picks per
     folder (index.txt present or not; all folders must agree). `normalize`: None (raw counts) or
-    `(mean, std)` per channel. `min_length`: shortest series accepted (default `length // 2`).
+    `(mean, std)` per channel. `min_length`: shortest series accepted (default `length // 2`;
+    `min_length_why`: where a given one comes from, for the too-short message).
     """
     if isinstance(paths, (str, os.PathLike)):
         paths = [paths]
@@ -465,7 +467,7 @@ def load_folders(paths, length: int = DEFAULT_LENGTH, *, n: int = DEFAULT_N,
     kept: list[_Loaded] = []
     by_hash = {}
     duplicates = []
-    why = ""
+    why = min_length_why
     if min_length is None:
         # (a T beyond the recordings otherwise reads as short files)
         min_length = max(1, length // 2)

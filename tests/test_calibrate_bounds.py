@@ -255,3 +255,19 @@ def test_the_fit_keeps_the_readings_inside_the_adc_rail(recordings, monkeypatch)
     excess = np.abs(rest) / loud.sensor.saturation - 1
     assert costs["loud"] > 0.5 * (10 * np.sqrt(n)) ** 2 * float(excess @ excess)
     assert costs["quiet"] < 1e3
+
+
+def test_calibrate_reads_recordings_with_the_other_readers_length_floor(tmp_path):
+    """`calibrate fit` took series down to 8 samples, in silence, that perception and the bank
+    refuse (under 33): the same floor, named."""
+    from twin.calibrate_sensor import load_real
+    from twin.cli_common import CliError
+
+    folder = tmp_path / "short"
+    folder.mkdir()
+    for z in range(-3, 4):
+        (folder / f"s{z + 3}.txt").write_text("".join(f"{k} 0 0\n" for k in range(20)))
+    (folder / "index.txt").write_text("".join(f"s{z + 3}.txt {z}\n" for z in range(-3, 4)))
+    with pytest.raises(CliError, match=r"s0.txt: 20 samples, need at least 33 \(the floor the "
+                                       r"perception and bank readers apply"):
+        load_real([folder], 3)

@@ -130,12 +130,16 @@ def load_real(folders, n: int) -> RealSet:
     """Labelled real series via `perception.data.load_folders` (its NaN/format policy)."""
     import numpy as np
 
-    from perception.data import DataError, load_folders
+    from perception.data import DEFAULT_LENGTH, DataError, load_folders
 
     try:
         # Its warnings (a repaired NaN sample, a sample beyond any reading) reach the user.
+        # (the floor every other reader of recordings applies at the default T = 66: a series
+        # far shorter is no stroke of the published kind; it once took down to 8 samples)
         ds = load_folders([str(f) for f in folders], LOAD_LENGTH, n=n, labelled=True,
-                          min_length=8)
+                          min_length=DEFAULT_LENGTH // 2,
+                          min_length_why=f"the floor the perception and bank readers apply: "
+                                         f"half the default series length {DEFAULT_LENGTH}")
     except DataError as e:
         raise CliError(str(e)) from None
     return RealSet(np.asarray(ds.series, float), np.asarray(ds.labels), np.asarray(ds.lengths),
