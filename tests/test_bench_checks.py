@@ -201,3 +201,27 @@ def test_bench_studys_default_bank_is_found_as_the_tests_find_the_data(monkeypat
     assert default_bank().resolve() == tmp_path.parent / "shared/data/published/offset_sweep"
     monkeypatch.setenv("FFC_TWIN_PUBLISHED", str(tmp_path / "pub"))
     assert default_bank() == tmp_path / "pub" / "offset_sweep"
+
+
+@pytest.mark.parametrize("step, field", [("nan", "plant_config.time_step"),
+                                         ("1e9", "perception.poll_period")])
+def test_bench_stations_step_is_named_when_the_scenario_refuses_it(step, field, capsys):
+    """--step nan was reported as a field of `<scenario text>`, --step 1e9 as
+    perception.poll_period: the option the user gave is named first."""
+    from studies.bench.station import main as bench
+
+    with pytest.raises(SystemExit) as e:
+        bench(["--step", step])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and f"--step {float(step):g}: the scenario refuses it" in err, err
+    assert field in err
+
+
+def test_bench_studys_missing_bank_folder_is_said_so(tmp_path, capsys):
+    from studies.bench.study import main as bench
+
+    for folder, text in ((tmp_path / "nope", "folder not found"),
+                         (tmp_path, "no index.txt there (a labelled folder)")):
+        with pytest.raises(SystemExit) as e:
+            bench(["--bank", str(folder)])
+        assert e.value.code == 2 and f"--bank {folder}: {text}" in capsys.readouterr().err

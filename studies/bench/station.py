@@ -55,7 +55,7 @@ def main(argv, prog=None) -> dict:
                              "plant_config.time_step)")
     add_scenario_arguments(parser)
     args = parser.parse_args(argv)
-    from twin.scenario import LoadScenario, default_scenario_file
+    from twin.scenario import LoadScenario, ScenarioError, default_scenario_file
 
     # Named explicitly: with the bench's own `data=` text and no file, LoadScenario reads no
     # file at all (the dataclass defaults, not default.yaml) and looks --scenario-name up in
@@ -67,8 +67,17 @@ def main(argv, prog=None) -> dict:
         data = f"ffc: {{model: {model}}}"
         if args.step is not None:  # (0 included: the scenario check refuses it, named)
             data += f"\nplant_config: {{time_step: {args.step!r}}}"
-        scenario = LoadScenario(filename=filename, scenario_name=args.scenario_name,
-                                data=data)
+        try:
+            scenario = LoadScenario(filename=filename, scenario_name=args.scenario_name,
+                                    data=data)
+        except ScenarioError as e:
+            if args.step is None:
+                raise
+            # Which of the two it is: the scenario as it is, or the step given for it.
+            LoadScenario(filename=filename, scenario_name=args.scenario_name,
+                         data=f"ffc: {{model: {model}}}")
+            parser.error(f"--step {args.step:g}: the scenario refuses it as its "
+                         f"plant_config.time_step ({e})")
         rate = scenario.simulator_config.target_realtime_rate
         pace = f"; paced at {rate}x by simulator_config" if rate > 0 else ""
         for label, offset in (("aligned", 0.0), ("misaligned", 1.0)):

@@ -55,7 +55,8 @@ def _parser(prog=None):
                    help="trials per variant of the 1-vs-2-worker comparison (default 20,000)")
     p.add_argument("--parallel-tier", choices=("auto", "bank", "matrix", "physics"),
                    default="auto", help="tier of the 1-vs-2-worker comparison (auto: bank "
-                   "uncached when a bank exists, else matrix; physics uses --physics-trials)")
+                   "uncached when a bank exists, else matrix; physics runs --physics-trials per "
+                   "variant, at least 2 so that both workers have one)")
     p.add_argument("--physics-trials", type=count_or_zero, default=2,
                    help="trials per variant of the physics timing (default 2; 0 = skip)")
     return p
@@ -212,7 +213,9 @@ def main(argv=None, prog=None) -> dict:
         args.bank = "" if args.no_bank else str(default_bank())
     bank_ok = bool(args.bank) and Path(args.bank, "index.txt").is_file()
     if named and not bank_ok:
-        parser.error(f"--bank {args.bank}: no index.txt there (a labelled folder)")
+        parser.error(f"--bank {args.bank}: " + ("no index.txt there (a labelled folder)"
+                                                 if Path(args.bank).is_dir() else
+                                                 "folder not found"))
     if args.parallel_tier == "bank" and not bank_ok:
         parser.error("--parallel-tier bank needs a bank (" + ("--no-bank given" if args.no_bank
                      else f"none at the default {args.bank}") + ")")
