@@ -395,12 +395,12 @@ def test_cross_validate_by_session_holds_each_session_out_whole():
     torch.set_num_threads(1)
     x, y = _toy(n_per_class=9)
     ds = _dataset(x, y)
-    # Three sessions dealt round-robin over the series (folds/repeats are then ignored).
+    # Three sessions dealt round-robin over the series (folds is then ignored; repeats other
+    # than 1 are refused: tests/test_perception_train_options.py).
     day = np.array(["240601", "240602", "240603"])[np.arange(len(y)) % 3]
     ds.files = [f"rec/{d}-{i}.txt" for i, d in enumerate(day)]
     cfg = TrainConfig(epochs=50, lr=1e-2, batch_size=16, seed=1, select="last")
-    rep = cross_validate(ds, TcnConfig(**SMALL), cfg, folds=99, repeats=7, members=1,
-                         by_session=True)
+    rep = cross_validate(ds, TcnConfig(**SMALL), cfg, folds=99, members=1, by_session=True)
     assert rep["split"] == "session" and rep["folds"] == 3 and rep["repeats"] == 1
     assert [r["session"] for r in rep["rows"]] == ["240601", "240602", "240603"]
     for r in rep["rows"]:
