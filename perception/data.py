@@ -317,12 +317,19 @@ def _line_list(lines: Sequence[int], limit: int = 10) -> str:
     return shown + (", ..." if len(lines) > limit else "")
 
 
+def warn_repaired(sf: SeriesFile, stacklevel: int = 2) -> None:
+    """The policy's one warning per file (a RepairWarning naming the file and the lines
+    repaired), where `sf` had bad samples; `stacklevel` as warnings.warn's, from the caller."""
+    if sf.repaired:
+        warnings.warn(f"{sf.path}: repaired {sf.repaired} NaN/inf sample(s) by interpolation "
+                      f"(lines {_line_list(sf.repaired_lines)})", RepairWarning,
+                      stacklevel=stacklevel + 1)
+
+
 def load_series_file(path, *, max_bad_fraction: float = MAX_BAD_FRACTION) -> np.ndarray:
     """The (L, 3) float64 samples of one series file, NaN samples repaired (with a warning)."""
     sf = read_series_file(path, max_bad_fraction=max_bad_fraction)
-    if sf.repaired:
-        warnings.warn(f"{sf.path}: repaired {sf.repaired} NaN/inf sample(s) by interpolation "
-                      f"(lines {_line_list(sf.repaired_lines)})", RepairWarning, stacklevel=2)
+    warn_repaired(sf)
     return sf.values
 
 
@@ -513,9 +520,7 @@ def load_folders(paths, length: int = DEFAULT_LENGTH, *, n: int = DEFAULT_N,
         if item.sf.repaired:
             repaired[i] = item.sf.repaired
             if warn:
-                warnings.warn(f"{item.sf.path}: repaired {item.sf.repaired} NaN/inf sample(s) by "
-                              f"interpolation (lines {_line_list(item.sf.repaired_lines)})",
-                              RepairWarning, stacklevel=2)
+                warn_repaired(item.sf)
     if normalize is not None:
         mean, std = normalize
         series = normalize_series(series, mean, std)

@@ -42,9 +42,14 @@ class BankError(ValueError):
     """A bank folder that cannot serve the study (names file, line and value)."""
 
 
+def offsets_file(folder) -> Path | None:
+    """The offsets file a bank reads (meta.csv first, else offsets.csv), None for neither."""
+    return next((Path(folder) / n for n in META_NAMES if (Path(folder) / n).is_file()), None)
+
+
 def _read_meta(folder: Path):
     """{file name: offset_mm} from meta.csv / offsets.csv, or None when neither exists."""
-    path = next((folder / n for n in META_NAMES if (folder / n).is_file()), None)
+    path = offsets_file(folder)
     if path is None:
         return None
     import io
@@ -147,7 +152,7 @@ class Bank:
         # bank's index gives it.
         self.sessions = data.sessions()
         meta = _read_meta(folder)
-        self.meta_path = next((folder / n for n in META_NAMES if (folder / n).is_file()), None)
+        self.meta_path = offsets_file(folder)
         self.has_offsets = meta is not None
         if meta is not None:
             missing = [f for f in self.files if f not in meta]

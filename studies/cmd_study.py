@@ -657,9 +657,10 @@ def _bank_offsets_file(bank_dir: str) -> str:
     for none or no bank."""
     if not bank_dir:
         return ""
-    from studies.bank import META_NAMES
+    from studies.bank import offsets_file
 
-    return next((n for n in META_NAMES if (Path(bank_dir) / n).is_file()), "")
+    path = offsets_file(bank_dir)
+    return path.name if path is not None else ""
 
 
 def _record_replay(store, spec, scenario, out_dir, which):

@@ -24,7 +24,6 @@ import signal
 import socket
 import time
 import tty
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -102,10 +101,7 @@ def read_published_folder(folder, n: int = 3, min_length: int = 1,
                                         min_length_why=min_length_why)
             except D.DataError as e:
                 raise D.DataError(f"{e} (listed in {folder / D.INDEX_NAME}:{lineno})") from None
-            if sf.repaired:
-                warnings.warn(f"{sf.path}: repaired {sf.repaired} NaN/inf sample(s) by "
-                              f"interpolation (lines {D._line_list(sf.repaired_lines)})",
-                              D.RepairWarning, stacklevel=2)
+            D.warn_repaired(sf)
             bank.setdefault(label, []).append(sf.values)
     except D.DataError as e:
         raise EmulatorError(f"replay folder: {e}") from None
@@ -747,21 +743,30 @@ class Emulator:
         a client fails at connection, before it moves anything)."""
         try:
             req = json.loads(line)
-            rid = req.get("id") if isinstance(req, dict) else None
-            json.dumps(rid)
-        except (TypeError, ValueError):
-            rid = None
+        except ValueError:
+            req = None
         try:
             host, port = self._arm_owner.getpeername()[:2]
             holder = f"another client ({host}:{port})"
         except (AttributeError, OSError):
             holder = "another client"
-        with contextlib.suppress(OSError, ValueError):  # (a journal that cannot take it)
-            self.log("refused_client", line=line[:200].decode("utf-8", "replace"))
+        return self._error_reply(line, req, "refused_client", "IN_USE",
+                                 f"{holder} holds the arm: one controller at a time (end the "
+                                 "other run first)")
+
+    def _error_reply(self, line: bytes, req, event: str, code: str, message: str, **fields):
+        """An error reply to the request `line` (parsed: `req`, None if it is no JSON),
+        journalled as `event` with `fields`; it carries the request's id where that is
+        JSON-able, else null. A journal that cannot take the line does not stop the reply."""
+        rid = req.get("id") if isinstance(req, dict) else None
+        try:
+            json.dumps(rid)
+        except (TypeError, ValueError):
+            rid = None
+        with contextlib.suppress(OSError, ValueError):
+            self.log(event, line=line[:200].decode("utf-8", "replace"), **fields)
         return {"v": PROTOCOL_VERSION, "id": rid, "ok": False,
-                "error": {"code": "IN_USE", "message":
-                          f"{holder} holds the arm: one controller at a time (end the other "
-                          "run first)"}}
+                "error": {"code": code, "message": message}}
 
     def _reply(self, line: bytes) -> dict:
         """The reply to one request line. Whatever the request holds, the answer is a reply
@@ -774,19 +779,9 @@ class Emulator:
                 raise ValueError(f"a request is a JSON object, got {type(req).__name__}")
             return self.handle(req, time.monotonic())
         except Exception as e:  # noqa: BLE001 - a bad request must not end the server
-            rid = req.get("id") if isinstance(req, dict) else None
             message = str(e) if isinstance(e, ValueError) else f"{type(e).__name__}: {e}"
-            try:
-                self.log("bad_request", line=line[:200].decode("utf-8", "replace"),
-                         error=message)
-            except (OSError, ValueError):  # (a journal that cannot take it: still reply)
-                pass
-            try:
-                json.dumps(rid)
-            except (TypeError, ValueError):
-                rid = None
-            return {"v": PROTOCOL_VERSION, "id": rid, "ok": False,
-                    "error": {"code": "BAD_REQUEST", "message": message[:500]}}
+            return self._error_reply(line, req, "bad_request", "BAD_REQUEST", message[:500],
+                                     error=message)
 
 
 class _Reject(Exception):
