@@ -323,10 +323,6 @@ def summary_jsonable(obj):
     return _jsonable(obj)
 
 
-def status_name(s: int) -> str:
-    return f"L{-s}" if s < 0 else ("M" if s == 0 else f"R{s}")
-
-
 def fault_text(s: dict) -> str:
     """One variant's faults as the headline states them ("" without faults), from its
     `variant_summary`."""
@@ -411,7 +407,9 @@ def _html(full, figs, scenario, info, trials_csv, its_csv, replay_html):
                                "E[ins | stop]", "pruned mass"], per_status)
 
     n = scenario.regions.n
-    names = [status_name(s) for s in range(-n, n + 1)]
+    from perception.evaluate import status_names
+
+    names = status_names(n)
     first = full["analysis"][variants[0]]
     mat = np.asarray(first["matrix"])
     matrix_table = _table(["true \\ perceived"] + names,
@@ -432,7 +430,7 @@ def _html(full, figs, scenario, info, trials_csv, its_csv, replay_html):
                      _table(["true \\ perceived"] + names,
                             [[names[i]] + [str(int(x)) for x in row]
                              for i, row in enumerate(conf)]))
-    fallback = [f"{label.get(v, v)}: {', '.join(status_name(s) for s in rows)}"
+    fallback = [f"{label.get(v, v)}: {', '.join(names[s + n] for s in rows)}"
                 for v in variants
                 if (rows := full["analysis"][v].get("model_rows_for"))]
     fallback_note = ""
