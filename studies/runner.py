@@ -236,10 +236,12 @@ def _kept_signal_handlers():
     import signal
     import threading
 
+    from twin.cli_common import INTERRUPTS
+
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    saved = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+    saved = {s: signal.getsignal(s) for s in INTERRUPTS}
     try:
         yield
     finally:
