@@ -32,7 +32,7 @@ class IterationRecord:
 class EpisodeRecord:
     variant: str  # "with_memory" | "without_memory" | another policy's name
     initial_offset_mm: float
-    seed: int
+    seed: int | None  # None: a hardware episode on a rig that draws no seed (`hil run`)
     outcome: str  # one of OUTCOMES
     insertions: int  # strokes made
     iterations: list[IterationRecord] = dc.field(default_factory=list)

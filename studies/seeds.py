@@ -6,8 +6,13 @@ unit's initial offsets (uniform over the study range, mm) and one 31-bit integer
 the second seeds the generator a vectorised tier uses inside the unit. With unit size 1 (the
 physics tier) every trial has its own spawned child, i.e. `SeedSequence(seed).spawn(trials)`.
 The vectorised tiers use larger units (spawning 10⁶ children alone costs ~20 s), so a unit's
-results depend only on (seed, unit size, unit index) — never on the number of workers or on
-the order in which units finish.
+results depend only on (seed, unit size, unit index, the unit's trial count) — never on the
+number of workers or on the order in which units finish. The unit's trial count is
+min(unit size, trials − index · unit size): every unit but the last is full, but the last is
+shorter, and its per-trial seeds are drawn after its offsets, so they (and its vectorised
+draws) change with `--trials` (its offsets are a prefix and do not). E.g. with the default unit
+of 2000, `--trials 50` and `--trials 60` give trial 0 the same offset but another seed; studies
+of the same seed and unit size agree trial for trial only in the units both have in full.
 
 Both variants (with / without memory) of a trial share its offset and seed (common random
 numbers), so their difference is not diluted by different draws.

@@ -66,7 +66,7 @@ def test_hil_run_leaves_the_log_and_its_folder_to_the_episode(tmp_path, monkeypa
 
     seen = {}
 
-    def fake_episode(scenario, variant):
+    def fake_episode(scenario, variant, **_):
         seen["log_folder_made"] = (tmp_path / "new" / "deeper").exists()
         seen["log_file"] = scenario.hardware.log_file
         return EpisodeRecord(variant=variant, initial_offset_mm=float("nan"), seed=0,
@@ -271,7 +271,7 @@ def test_an_interrupted_hil_run_still_ends_with_its_json_record(tmp_path, capsys
                                    outcome="fault", insertions=0, iterations=[],
                                    fault="interrupted by the user; tool lifted")
 
-    def interrupted(scenario, variant):
+    def interrupted(scenario, variant, **_):
         raise episode.EpisodeInterrupted(record)
 
     monkeypatch.setattr(episode, "run_hardware_episode", interrupted)

@@ -906,30 +906,22 @@ def twin_report_set(scenario, labels, per_region_counts: dict, seed: int):
     import numpy as np
 
     from twin import dataset as D
+    from twin.scenario import DumpScenario
 
+    # Dumped once per call, never cached across calls: a scenario changed in place (or a new
+    # object reusing a freed id) must not be served a stale YAML.
+    text = DumpScenario(scenario, "Twin")
     series, labs = [], []
     for lab in labels:
         k = per_region_counts[lab]
         ss = np.random.SeedSequence([seed, lab + 100])
         for child in ss.spawn(k):
-            _, _, _, counts = D.generate_one((0, lab, _dump(scenario), child, "surrogate"))
+            _, _, _, counts = D.generate_one((0, lab, text, child, "surrogate"))
             series.append(counts)
             labs.append(lab)
     L = max(len(s) for s in series)
     out = np.stack([np.vstack([s, np.repeat(s[-1:], L - len(s), axis=0)]) for s in series])
     return out, np.asarray(labs)
-
-
-_DUMPS = {}
-
-
-def _dump(scenario):
-    from twin.scenario import DumpScenario
-
-    key = id(scenario)
-    if key not in _DUMPS:
-        _DUMPS[key] = DumpScenario(scenario, "Twin")
-    return _DUMPS[key]
 
 
 def plot_traces(path, real: RealSet, twin_series, twin_labels, labels, T):

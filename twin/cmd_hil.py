@@ -64,7 +64,10 @@ def add_arguments(parser):
                           "hardware.emulator_data_dir)")
     emu.add_argument("--offset", type=finite_float, metavar="MM", default=None,
                      help="hidden true initial offset (mm; default hardware.emulator_offset_mm)")
-    emu.add_argument("--seed", type=seed_type, default=None, help="default: scenario random_seed")
+    emu.add_argument("--seed", type=seed_type, default=None,
+                     help="seed of the idle noise, the replay's series choice and the twin's "
+                          "sensor noise (default: scenario random_seed); in the ready file, "
+                          "and a `hil run --emulator-info` record's seed / emulator_seed")
     emu.add_argument("--host", default=None, help="listening address (default hardware.arm_host)")
     emu.add_argument("--port", type=listen_port_type, default=None,
                      help="TCP port (default hardware.arm_port; 0 = any free port)")
@@ -90,7 +93,7 @@ def add_arguments(parser):
     emu.add_argument("--journal", metavar="FILE", default="", type=_optional_out_file,
                      help="JSON-lines event journal")
     emu.add_argument("--ready-file", metavar="FILE", default="", type=_optional_out_file,
-                     help="write {pid, host, arm_port, serial, ...} here once serving "
+                     help="write {pid, host, arm_port, serial, seed, ...} here once serving "
                           "(rewritten with serial null once the sensor is gone: sensor_drop)")
     emu.add_argument("--max-seconds", type=nonnegative_float, default=0.0,
                      help="exit after this many seconds (0 = run until SIGTERM)")
@@ -101,7 +104,9 @@ def add_arguments(parser):
     run.add_argument("--no-memory", action="store_true", help="the study's no-memory baseline")
     run.add_argument("--emulator-info", metavar="FILE", default=None,
                      help="ready file of `hil emulator`: takes the serial device, arm port "
-                          "and host (refused when its emulator is no longer running)")
+                          "and host, and records its seed as the episode's seed / "
+                          "emulator_seed (null without it: a real rig); refused when its "
+                          "emulator is no longer running")
     run.add_argument("--sensor-device", default=None, help="override hardware.sensor_device")
     run.add_argument("--arm-port", type=port_type, default=None,
                      help="override hardware.arm_port")
@@ -251,6 +256,10 @@ def _read_ready_file(path: Path) -> dict:
         if not isinstance(value, kind) or isinstance(value, bool):
             raise CliError(f"{where}: `{key}` must be {'an integer' if kind is int else 'text'}, "
                            f"got {value!r}")
+    seed = info.get("seed")  # (absent or null: written by hand, or by an older ffc-twin)
+    if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool) or seed < 0):
+        raise CliError(f"{where}: `seed` must be an integer >= 0 (the emulator's --seed) or "
+                       f"null, got {seed!r}")
     pid = info.get("pid")
     if pid is not None and not 0 < pid < 2 ** 31:  # 0 and -1 would signal a group, or all
         raise CliError(f"{where}: `pid` = {pid} is not a process id")
@@ -295,12 +304,17 @@ def _run_episode(args) -> int:
 
     scenario = load_scenario_from_args(args)
     h = scenario.hardware
+    # The seed of the emulator whose sensor streams (its noise and its choice of series): None
+    # on a real rig, and where --sensor-device names another sensor than the ready file's.
+    emulator_seed = None
     if args.emulator_info:
         info = _read_ready_file(Path(args.emulator_info))
         h = dc.replace(h, sensor_device=info["serial"], arm_port=info["arm_port"],
                        arm_host=info["host"])
+        emulator_seed = info.get("seed")
     if args.sensor_device is not None:
         h = dc.replace(h, sensor_device=args.sensor_device)
+        emulator_seed = None
     if args.arm_port is not None:
         h = dc.replace(h, arm_port=args.arm_port)
     if args.log is not None:
@@ -347,7 +361,7 @@ def _run_episode(args) -> int:
 
         # (the fit checks' warnings, reach_fit's among them, name the file and scenario)
         with scenario_source(getattr(args, "scenario", None), getattr(args, "scenario_name", None)):
-            record = run_hardware_episode(scenario, variant)
+            record = run_hardware_episode(scenario, variant, emulator_seed=emulator_seed)
     except ModelError as e:
         raise CliError(f"perception model: {e}") from e
     except EpisodeLogError as e:
@@ -355,13 +369,15 @@ def _run_episode(args) -> int:
     except EpisodeInterrupted as e:
         print(format_iteration_table(e.record), flush=True)
         if args.json:  # the record (outcome fault) is still the last stdout line
-            emit_json(dc.asdict(e.record) | {"perception_model": model, "counts_file": counts})
+            emit_json(dc.asdict(e.record) | {"emulator_seed": emulator_seed,
+                                             "perception_model": model, "counts_file": counts})
         raise
     print(format_iteration_table(record))
     print(f"perception: {model}; memory p(z|s): "
           + ("not used (--no-memory)" if args.no_memory else counts or STUDY_COUNTS_WORDS))
     if args.json:
-        emit_json(dc.asdict(record) | {"perception_model": model, "counts_file": counts})
+        emit_json(dc.asdict(record) | {"emulator_seed": emulator_seed,
+                                       "perception_model": model, "counts_file": counts})
     if record.outcome == "fault":
         print(f"ffc-twin hil run: fault: {record.fault}", file=sys.stderr)
         return 1

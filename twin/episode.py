@@ -337,8 +337,14 @@ def start_event(scenario, variant: str, model: str) -> dict:
             "scenario_yaml": DumpScenario(scenario, HIL_SCENARIO_NAME)}
 
 
-def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeRecord:
-    """One episode on the hardware station (real rig or emulator), paced to wall clock."""
+def run_hardware_episode(scenario, variant: str, *, classifier=None,
+                         emulator_seed: int | None = None) -> EpisodeRecord:
+    """One episode on the hardware station (real rig or emulator), paced to wall clock.
+
+    The host draws no random numbers: the record's `seed` is `emulator_seed`, the seed the
+    emulator served with (its ready file's `seed`, which `hil run --emulator-info` passes),
+    and None on a real rig or where it is not known; the log's `end` line says it as
+    `emulator_seed`. (It once said the scenario's random_seed, whatever the emulator used.)"""
     from pydrake.systems.analysis import Simulator
     from pydrake.systems.framework import DiagramBuilder
 
@@ -462,13 +468,13 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None) -> EpisodeR
         # the initial offset is known only where the hardware reports ground truth (emulator)
         initial = rows[0].true_offset_mm if rows else math.nan
         record = EpisodeRecord(variant=variant, initial_offset_mm=initial,
-                               seed=scenario.random_seed, outcome=outcome,
+                               seed=emulator_seed, outcome=outcome,
                                insertions=len(rows), iterations=rows, fault=why)
         said = False
         try:
             writer.write({"event": "end", "outcome": record.outcome,
                           "insertions": record.insertions, "fault": record.fault,
-                          "wall": time.time()})
+                          "emulator_seed": emulator_seed, "wall": time.time()})
         except OSError as e:
             said = True
             print(f"ffc-twin: error: hil log {h.log_file}: cannot write its end ({e}); the "

@@ -61,6 +61,25 @@ class EmulatorError(RuntimeError):
     pass
 
 
+# Spawn tags of the emulator's own streams. numpy's SeedSequence drops trailing zeros, so
+# default_rng(seed) is the stream of default_rng([seed, 0, 0, 0]): the twin sensor's first
+# noise block (twin/sensor.py), and a plain default_rng(seed) for both streams here once made
+# the idle noise and the replay's series choice one bit stream, and the twin backend's idle
+# noise a copy of its own sensor's noise. Non-zero tags give each its own stream.
+IDLE_NOISE_TAG = 0x1D1E
+REPLAY_CHOICE_TAG = 0x5E1EC7
+
+
+def idle_noise_rng(seed: int) -> np.random.Generator:
+    """The stream of the rest samples' noise (unit normals, scaled by sensor.noise_std)."""
+    return np.random.default_rng([int(seed), IDLE_NOISE_TAG])
+
+
+def replay_choice_rng(seed: int) -> np.random.Generator:
+    """The stream of the replay backend's choice of a recorded series per stroke."""
+    return np.random.default_rng([int(seed), REPLAY_CHOICE_TAG])
+
+
 def check_bind_address(host: str, allow_remote: bool) -> None:
     """Refuse non-loopback listening addresses unless explicitly allowed."""
     if allow_remote:
@@ -254,7 +273,8 @@ class Emulator:
         self.rate = rate or scenario.sensor.sample_rate
         self.speed = speed
         self.fault, self.fault_stroke = fault, fault_stroke
-        self.rng = np.random.default_rng(seed)
+        self.seed = int(seed)
+        self.rng = idle_noise_rng(seed)
         self.home = np.array(scenario.hardware.home_pose, dtype=float)
         self.pose = self.home.copy()
         self.q = np.zeros(6)
@@ -353,11 +373,14 @@ class Emulator:
     def info(self) -> dict:
         """What `serve`'s ready callback is given. `serial` is None (and `serial_link` "") once
         the sensor is gone (`_drop_sensor`): the pty closed, its number free for another
-        process's terminal."""
+        process's terminal. `seed` is the emulator's (--seed): its idle noise, the replay's
+        series choice and the twin backend's sensor noise; `hil run --emulator-info` records
+        it as the episode's `emulator_seed`."""
         return {"pid": os.getpid(), "host": self.host, "arm_port": self.port,
                 "serial": None if self.sensor_dead else self.serial_path,
                 "serial_link": self.serial_link,
-                "protocol": PROTOCOL_VERSION, "backend": type(self.backend).__name__}
+                "protocol": PROTOCOL_VERSION, "backend": type(self.backend).__name__,
+                "seed": self.seed}
 
     def _drop_sensor(self, why: str):
         """The sensor is gone (an injected sensor_drop, or its pty failing): close the pty,
@@ -793,7 +816,7 @@ def make_backend(scenario, backend: str, *, data_dir: str, offset_mm: float, see
         if not data_dir:
             raise EmulatorError("replay backend needs a data folder (--data or "
                                 "hardware.emulator_data_dir)")
-        return ReplayBackend(scenario, data_dir, offset_mm, np.random.default_rng(seed))
+        return ReplayBackend(scenario, data_dir, offset_mm, replay_choice_rng(seed))
     if backend == "twin":
         return TwinBackend(scenario, offset_mm, seed)
     raise EmulatorError(f"unknown emulator backend {backend!r} (replay, twin)")
