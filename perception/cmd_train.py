@@ -111,8 +111,11 @@ def add_arguments(parser):
                         "holds its zeroed first sample; default 0)")
     parser.add_argument("--ema-decay", type=float, default=None,
                         help="weight moving average per step, 0 = off (default 0)")
-    parser.add_argument("--threads", type=thread_count, default=2,
-                        help="torch threads, 1..256 (default 2). The same seed, thread count and "
+    # One thread by default: the shipped models' count, so the same command gives the same
+    # weights on any machine; and on 2 shared cores the small convolutions ran 3-8x faster on
+    # one thread than on two (2026-12-24).
+    parser.add_argument("--threads", type=thread_count, default=1,
+                        help="torch threads, 1..256 (default 1). The same seed, thread count and "
                              "machine give identical weights; another thread count (or CPU) sums "
                              "in another order, which gives a different but equivalent model "
                              "whose weights drift further apart with every epoch (the shipped "
@@ -136,12 +139,12 @@ def run(args) -> int:
     from perception import data as D
     from perception.tcn import TcnConfig
     from perception.train import (
-        STALE_AFTER_RETRAINING,
         TRAINING_OUTPUTS,
         TrainConfig,
         hand_written_card_lines,
         replace_model,
         save_training,
+        stale_files,
     )
     from twin.cli_common import emit_json, load_scenario_from_args, progress
 
@@ -151,7 +154,7 @@ def run(args) -> int:
     out = Path(args.out)
     # The p(z|s) exports too: a folder holding only a user's perception_matrix.json once lost
     # it to remove_stale without --force.
-    present = [name for name in dict.fromkeys(TRAINING_OUTPUTS + STALE_AFTER_RETRAINING)
+    present = [name for name in dict.fromkeys(TRAINING_OUTPUTS + tuple(stale_files(out)))
                if (out / name).exists()]
     if present and not args.force:
         raise CliError(f"{out} already holds {', '.join(present[:4])}"

@@ -669,17 +669,25 @@ TRAINING_OUTPUTS = ("model.safetensors", "config.json", "training_curve.csv",
 # model's p(z|s) as the new one's).
 STALE_AFTER_RETRAINING = ("cv_predictions.csv", "cv_sessions_predictions.csv",
                           "perception_matrix.json", "perception_matrix_new_session.json")
+# Any other p(z|s) export a user wrote beside the model (`perception export --out
+# MODEL/perception_matrix_<name>.json`) counted the old weights' errors too.
+STALE_EXPORT_PATTERN = "perception_matrix*.json"
+
+
+def stale_files(out) -> list[str]:
+    """The names of the files in model folder `out` that a retraining makes stale:
+    `STALE_AFTER_RETRAINING` and every `STALE_EXPORT_PATTERN` export, sorted."""
+    out = Path(out)
+    names = set(STALE_AFTER_RETRAINING) | {p.name for p in out.glob(STALE_EXPORT_PATTERN)}
+    return sorted(name for name in names if (out / name).is_file())
 
 
 def remove_stale(out) -> list[str]:
-    """Remove the files of `STALE_AFTER_RETRAINING` from model folder `out` (as a retrained
-    model moves in: `replace_model`; training rewrites those it produces); their names."""
-    removed = []
-    for name in STALE_AFTER_RETRAINING:
-        path = Path(out) / name
-        if path.is_file():
-            path.unlink()
-            removed.append(name)
+    """Remove `stale_files(out)` from model folder `out` (as a retrained model moves in:
+    `replace_model`; training rewrites those it produces); their names."""
+    removed = stale_files(out)
+    for name in removed:
+        (Path(out) / name).unlink()
     return removed
 
 

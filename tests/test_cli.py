@@ -616,3 +616,9 @@ def test_a_missing_scenario_log_or_counts_file_with_a_tilde_says_so(argv, tmp_pa
         rc = e.code
     err = capsys.readouterr().err
     assert rc == 2 and "'~' is not expanded" in err, err
+
+
+def test_training_defaults_to_one_torch_thread():
+    # The shipped models' thread count: the same command gives the same weights on any machine.
+    args = build_parser().parse_args(["perception", "train", "--data", "d", "--out", "m"])
+    assert args.threads == 1

@@ -176,6 +176,11 @@ def test_retraining_over_a_model_folder(tmp_path, capsys):
     assert rc == 2 and "already holds perception_matrix.json (use --force" in err
     assert (out / "perception_matrix.json").read_text() == "{}\n"
     (out / "perception_matrix.json").unlink()
+    # An export under a name of the user's counts as one too.
+    (out / "perception_matrix_rig2.json").write_text("{}\n")
+    rc, _, err = _run_cli(train, capsys)
+    assert rc == 2 and "already holds perception_matrix_rig2.json (use --force" in err
+    (out / "perception_matrix_rig2.json").unlink()
     rc, _, err = _run_cli(train + ["--cv", "2"], capsys)
     assert rc == 0, err
     assert (out / "cv_predictions.csv").is_file()
@@ -183,6 +188,7 @@ def test_retraining_over_a_model_folder(tmp_path, capsys):
                            str(out / "perception_matrix.json")], capsys)
     assert rc == 0, err
     assert model_matrix(str(out))[0] is not None
+    (out / "perception_matrix_rig2.json").write_bytes((out / "perception_matrix.json").read_bytes())
     card = (out / "MODEL_CARD.md").read_text() + "\n## Notes\n\nThis model reads 99 %.\n"
     (out / "MODEL_CARD.md").write_text(card)
     rc, _, err = _run_cli(train, capsys)
@@ -190,9 +196,11 @@ def test_retraining_over_a_model_folder(tmp_path, capsys):
     rc, stdout, err = _run_cli(train + ["--force", "--seed", "4"], capsys)
     assert rc == 0, err
     # What described the old weights is gone; the person's notes are kept, and flagged.
-    assert "removed from" in stdout and "cv_predictions.csv, perception_matrix.json" in stdout
+    assert "removed from" in stdout
+    assert "cv_predictions.csv, perception_matrix.json, perception_matrix_rig2.json" in stdout
     assert not (out / "cv_predictions.csv").exists()
     assert not (out / "perception_matrix.json").exists()
+    assert not (out / "perception_matrix_rig2.json").exists()
     assert "This model reads 99 %." in (out / "MODEL_CARD.md").read_text()
     assert "keeps its 2 hand-written line(s) outside the generated part" in stdout
     # A card without the generated part's markers (all a person's): set aside, not lost.
