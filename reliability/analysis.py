@@ -113,9 +113,7 @@ def analyze(policy, truth_matrix=None, truth_kernel=None, initial=None,
         mass, belief, s_hat = mass[~small], belief[~small], s_hat[~small]
         u = np.asarray(policy.next_action(s_hat, belief=belief), dtype=np.int64)
         if mass.shape[0] > 1:  # nodes with the same belief (to 1e-13) are one node
-            _, first, inv = np.unique(np.round(belief, 13), axis=0, return_index=True,
-                                      return_inverse=True)
-            inv = inv.ravel()
+            first, inv = bf.unique_rows(np.round(belief, 13))
             merged = np.zeros((first.size, size, size))
             np.add.at(merged, inv, mass)
             mass, belief, u = merged, belief[first], u[first]
@@ -136,6 +134,51 @@ def analyze(policy, truth_matrix=None, truth_kernel=None, initial=None,
             "e_zero_mass_updates": float(w0 @ zero_mass),
             "p_false_given_stop": float(w0 @ p_false) / mean_stop if mean_stop > 0 else math.nan}
     return {"policy": policy.describe(), "per_status": per, "mean": mean, "nodes": nodes_total}
+
+
+def gamma_ceiling(policy, max_strokes: int = 10_000) -> float:
+    """The γ the policy's filter settles at when every stroke perceives M (z = 0) and nothing
+    moves (u = 0): the fixed point of b <- update(predict(b, 0), z = 0), from its prior.
+
+    With an actuation kernel each stroke leaks part of M's mass into ±1 even at u = 0 (σ = 0.1
+    mm: 9.5 %), so repeated perceptions of M stop raising γ at this value; below γ_target an
+    episode of the threshold rule that reaches M often ends without a stop (README.md here). Without a kernel (σ = 0) the
+    shift with u = 0 keeps the belief and γ tends to 1. nan for a policy without a belief
+    (without_memory).
+    """
+    if getattr(policy, "kernel", None) is None:
+        return 1.0
+    b = policy.initial_belief()
+    for _ in range(int(max_strokes)):
+        nb, _s_hat, g, _zero = policy.step(b, 0, 0)
+        if math.isnan(g):
+            return math.nan
+        settled = np.max(np.abs(nb - b)) <= 1e-15
+        b = nb
+        if settled:
+            break
+    return float(b[policy.n])  # P(M): what the threshold rule compares with γ_target
+
+
+class GammaCeilingWarning(UserWarning):
+    """γ_target lies above what repeated perceptions of M reach under the actuation noise."""
+
+
+def warn_gamma_ceiling(policy, sigma_mm: float) -> float:
+    """`gamma_ceiling(policy)`, with a GammaCeilingWarning when the threshold rule
+    (with_memory) can then hardly stop from M: its γ_target is above the ceiling."""
+    ceiling = gamma_ceiling(policy)
+    if policy.name == "with_memory" and ceiling < policy.gamma_target:
+        import warnings
+
+        leak = 1.0 - float(policy.kernel[2 * policy.n][policy.n, policy.n])  # u = 0, from M
+        warnings.warn(
+            f"actuation σ = {sigma_mm:g} mm moves {leak:.1%} of M's mass out of M per stroke "
+            f"even with u = 0, so repeated perceptions of M settle the memory at γ = "
+            f"{ceiling:.6g}, below γ_target = {policy.gamma_target:.12g}: an episode that "
+            "reaches M often ends without stop (see P(no stop); reliability/README.md)",
+            GammaCeilingWarning, stacklevel=2)
+    return ceiling
 
 
 # --- frontier -------------------------------------------------------------------------------

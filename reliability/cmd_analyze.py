@@ -79,7 +79,11 @@ def add_arguments(parser):
                              "(plus the no-memory baseline), against the same truth as the "
                              "table, and write PREFIX.csv and PREFIX.png, neither of them "
                              "an input file (--counts, --truth-counts, --scenario) "
-                             "(default PREFIX results/reliability/frontier)")
+                             "(default PREFIX results/reliability/frontier). Slow where the "
+                             "filter is smoothed: each bayes_stop point at α > 0 solves a wide "
+                             "perception tree, 20-80 s at α = 0.5 or 1, K = 10, the longer "
+                             "the higher γ (1 s at α = 0), so the default sweep takes some 20 "
+                             "minutes; --frontier-alphas 0 or a smaller --max-iter is quick")
     parser.add_argument("--frontier-gammas", type=float, nargs="+", default=None, metavar="G",
                         help="γ values of the sweep (default 0.9 … 1-1e-9)")
     parser.add_argument("--frontier-alphas", type=float, nargs="+", default=None, metavar="A",
@@ -216,6 +220,7 @@ def run(args) -> int:
             ("--scenario", getattr(args, "scenario", None))])
     sweep = _frontier_sweep(args, st) if args.frontier is not None else None  # checked first
     policy = st.policy()
+    ceiling = analysis.warn_gamma_ceiling(policy, st.sigma) if st.sigma > 0 else None
     try:
         res = analysis.analyze(policy, truth_matrix=truth, truth_kernel=st.truth_kernel,
                                initial=initial, prune=args.prune)
@@ -246,6 +251,8 @@ def run(args) -> int:
     # what weights the mean row and what the enumeration dropped below (both change figures)
     out["settings"]["initial"] = "uniform" if initial is None else [float(v) for v in initial]
     out["settings"]["prune"] = float(args.prune)
+    if ceiling is not None:  # γ that repeated perceptions of M with u = 0 settle at (σ > 0)
+        out["gamma_ceiling"] = ceiling
     if args.truth_counts is not None or args.truth_alpha is not None:
         # the perceptions the analysis draws are not the filter's own p(z|s)
         out["settings"]["truth_alpha"] = float(args.truth_alpha or 0.0)

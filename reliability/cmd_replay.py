@@ -13,7 +13,8 @@ The output CSV has the input columns plus `estimate,reliability,stop,zero_mass` 
 `replay_` where the input already has a column of that name, as a study's `iterations.csv`
 does); the summary counts where the recorded run and this implementation disagree (the recorded
 next action vs -ŝ, the recorded end of a test vs the stop rule, the recorded decisions) and,
-with `actual`, the accuracy of perception and estimate.
+with `actual`, the accuracy of perception and estimate. Rows past the iteration cap K are
+replayed too (the log has them) and their tests counted (`tests_past_cap`, `stops_past_cap`).
 
 The project's own logs are read as they are: a study's `iterations.csv` (one test per variant
 and trial) and a `hil run --log` JSON-lines file (one test per episode). Both keep the run's
@@ -73,6 +74,11 @@ Any other column is copied to the output as it is (a note names it). Example:
   1,0,0,2,2
   1,1,-2,0,0
 A study's iterations.csv and a `hil run --log` file are read as they are.
+--max-iter K (default: the scenario's memory.max_iterations): every row of the log is
+replayed, also a test's rows past iteration K-1, which a run with this cap never makes; the
+summary counts those tests (tests_past_cap) and those whose first stop lies past the cap
+(stops_past_cap: a run with this K ends them at K without stop). bayes_stop also decides
+its stops with K strokes in view.
 """
 
 
@@ -459,13 +465,16 @@ def replay(tests, order, policy, policy_for=None):
                                                      iteration=row["iteration"]))
             row["zero_mass"] = bool(zero)
             row["next_action"] = int(policy_of.next_action(s_hat, belief=belief))
+            # The test's cap K: rows from iteration K on, which a run with this cap never
+            # makes, are replayed all the same (the log has them) and flagged in the summary.
+            row["cap"] = policy_of.max_iterations
     return tests
 
 
 def summarize(tests, order, reliability_tol: float = STORED_RELIABILITY_TOL) -> dict:
     """The summary of a replayed log; a recorded reliability agrees within `reliability_tol`."""
     rows = [r for name in order for r in tests[name]]
-    action_mismatch, stop_early, not_stopped = [], [], []
+    action_mismatch, stop_early, not_stopped, past_cap = [], [], [], []
     stops = correct = false = 0
     for name in order:
         t = tests[name]
@@ -478,6 +487,10 @@ def summarize(tests, order, reliability_tol: float = STORED_RELIABILITY_TOL) -> 
         if first_stop is not None and first_stop < len(t) - 1:
             stop_early.append({"test": name, "stop_iteration": first_stop,
                                "recorded_iterations": len(t)})
+        cap = t[0].get("cap")
+        if cap is not None and len(t) > cap:
+            past_cap.append({"test": name, "recorded_iterations": len(t), "cap": cap,
+                             "stop_iteration": first_stop})
         if first_stop is None:
             not_stopped.append(name)
         else:
@@ -506,7 +519,13 @@ def summarize(tests, order, reliability_tol: float = STORED_RELIABILITY_TOL) -> 
            "rows_with_recorded_decisions": sum(bool(r["recorded"]) for r in rows),
            "reliability_tolerance": reliability_tol,
            **{f"{k}_mismatches": len(v) for k, v in decided.items()},
+           # tests logged past the cap K, and those whose first stop lies past it (a run
+           # with this K ends them at K without stop)
+           "tests_past_cap": len(past_cap),
+           "stops_past_cap": sum(d["stop_iteration"] is not None
+                                 and d["stop_iteration"] >= d["cap"] for d in past_cap),
            "mismatch_details": action_mismatch[:20], "early_stop_details": stop_early[:20],
+           "past_cap_details": past_cap[:20],
            "decision_mismatch_details": [
                {"test": r["test"], "iteration": r["iteration"], "field": k, "recorded": a,
                 "implementation": b} for k, v in decided.items() for r, a, b in v][:20]}
@@ -765,6 +784,14 @@ def run(args) -> int:
         s["episode_settings"] = [dict(e.describe(), policy=v) for e, v in per_episode]
     print(f"  stopped tests {s['stopped_tests']}, without stop {s['tests_without_stop']}, "
           f"zero-mass events {s['zero_mass_events']}")
+    if s["tests_past_cap"]:
+        caps = sorted({d["cap"] for d in s["past_cap_details"]})
+        cap = f"K = {caps[0]}" if len(caps) == 1 else "their cap K"
+        print(f"  note: {s['tests_past_cap']} test(s) logged past {cap} (--max-iter, scenario "
+              f"memory.max_iterations), their rows kept and replayed; {s['stops_past_cap']} of "
+              f"them first meet the stop rule past it, where a run with this K ends without "
+              f"stop: {', '.join(repr(d['test']) for d in s['past_cap_details'][:5])}"
+              + (", ..." if s["tests_past_cap"] > 5 else ""))
     print(f"  recorded action != -ŝ of the implementation: {s['action_mismatches']}; "
           f"stop rule met before the log ends: {s['stops_before_log_end']}")
     if s["rows_with_recorded_decisions"]:

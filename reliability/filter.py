@@ -88,8 +88,8 @@ def matrix_from_counts(counts, alpha: float = 0.0) -> np.ndarray:
         sums = c.sum(axis=1)
     if alpha == 0 and np.any(sums <= 0):
         row = int(np.argmax(sums <= 0))
-        raise FilterError(
-            f"confusion counts row {row} (true status {row - n_of(c.shape[0])}) is all zero: "
+        raise FilterError(  # 1-based, as cell() (a CSV's line row + 1)
+            f"confusion counts row {row + 1} (true status {row - n:+d}) is all zero: "
             "p(z|s) undefined (give alpha > 0 to smooth it)")
     if not math.isfinite(alpha * c.shape[1] + float(sums.max())):
         # A row's sum overflows: the same ratio with each row divided through by k, the larger
@@ -113,7 +113,8 @@ def validate_matrix(M) -> np.ndarray:
     sums = m.sum(axis=1)
     bad = np.flatnonzero(np.abs(sums - 1) > 1e-6)
     if bad.size:
-        raise FilterError(f"perception matrix row {bad[0]} sums to {sums[bad[0]]:.6g}, not 1")
+        raise FilterError(f"perception matrix row {bad[0] + 1} (true status "
+                          f"{bad[0] - n_of(m.shape[0]):+d}) sums to {sums[bad[0]]:.6g}, not 1")
     return m
 
 
@@ -273,14 +274,40 @@ def update(P_tilde, z, M):
         if not zero[0]:
             return unnorm / total, False
         return _restart(M[:, int(za) + n]), True
-    zero = zero[:, 0]
+    zero = zero[..., 0]
     if not zero.any():
         unnorm /= total
         return unnorm, zero
     total[zero] = 1.0
     unnorm /= total
-    unnorm[zero] = _restart(M.T[za[zero] + n])
+    # One perception for the whole batch (a scalar z): every zero-mass row restarts alike.
+    like = M[:, int(za) + n] if za.ndim == 0 else M.T[za[zero] + n]
+    unnorm[zero] = _restart(like)
     return unnorm, zero
+
+
+def unique_rows(a):
+    """(first, inverse) of the distinct rows of a 2-D float array, as `np.unique(a, axis=0,
+    return_index=True, return_inverse=True)` gives them (rows in lexicographic order, `first`
+    the first occurrence of each, `a[first][inverse] == a`), the same arrays to the bit.
+
+    np.unique sorts the rows as structured records, about 6x slower than this lexsort (a
+    bayes_stop decision at α = 1, K = 10 spent 8 of its 10 s there, on levels of 1.5e6 rows;
+    2 s with this).
+    """
+    a = np.asarray(a)
+    if a.ndim != 2:
+        raise FilterError(f"unique_rows needs a 2-D array, got shape {a.shape}")
+    if a.shape[0] == 0:
+        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
+    order = np.lexsort(a.T[::-1])  # stable: equal rows keep their order, the first leads
+    rows = a[order]
+    new = np.empty(a.shape[0], dtype=bool)
+    new[0] = True
+    np.any(rows[1:] != rows[:-1], axis=1, out=new[1:])
+    inverse = np.empty(a.shape[0], dtype=np.intp)
+    inverse[order] = np.cumsum(new) - 1
+    return order[new], inverse
 
 
 def _restart(like):

@@ -136,8 +136,17 @@ class NoMemoryPolicy(MemoryModule):
 
     def step(self, belief, u, z):
         za = bf._check_perceptions(z, self.n)
-        bf._check_actions(u, self.n)
+        ua = bf._check_actions(u, self.n)
         size = 2 * self.n + 1
+        b = np.asarray(belief)
+        # Batch sizes the inputs state: a (B, 2n+1) belief, one action per belief.
+        batch = {x.shape[0] for x, batched in ((b, b.ndim == 2), (ua, ua.ndim == 1)) if batched}
+        if za.ndim == 0 and batch:
+            # One perception for a batch (as MemoryModule.step takes it): one per belief.
+            za = np.full(min(batch), int(za))
+        if batch and (za.ndim != 1 or batch != {za.shape[0]}):
+            raise bf.FilterError(f"{za.shape} perceptions for beliefs of shape {b.shape} and "
+                                 f"actions of shape {ua.shape}")
         if za.ndim == 0:
             out = np.zeros(size)
             out[int(za) + self.n] = 1.0
@@ -180,6 +189,11 @@ class BayesStopPolicy(MemoryModule):
         if not (math.isfinite(no_stop_cost) and no_stop_cost >= 0):
             raise bf.FilterError(f"no_stop_cost = {no_stop_cost!r} must be a finite number >= 0")
         self.false_stop_cost = float(lam)
+        # λ·(1 - P(M)) as (1 - P(M))/(1 - γ_target) when λ is the default: λ = 1/(1 - γ) is
+        # rounded, so λ·(1 - P(M)) at P(M) = γ_target is 1 only to an ulp. The quotient is 1
+        # exactly there and monotone (1 - P(M) is exact for P(M) >= 1/2), so at the cap
+        # P(M) >= γ_target <=> stop cost <= μ = 1, the threshold rule's own test.
+        self._stop_divisor = 1.0 - self.gamma_target if false_stop_cost is None else None
         self.no_stop_cost = float(no_stop_cost)
         self.prune = float(prune)
         # Continue costs are a pure function of the model, the costs and the (rounded) belief:
@@ -190,7 +204,8 @@ class BayesStopPolicy(MemoryModule):
         # and so on the number of workers). The price, measured: `reliability analyze --policy
         # bayes_stop --sigma 0.1` 144 s against 86 s with inner nodes kept; at σ = 0 (the
         # default) a decision takes ~5 ms either way.
-        key = (self.matrix.tobytes(), self.false_stop_cost, self.no_stop_cost, self.prune,
+        key = (self.matrix.tobytes(), self.false_stop_cost, self._stop_divisor,
+               self.no_stop_cost, self.prune,
                self.max_iterations, self.boundary,
                None if self.kernel is None else np.asarray(self.kernel).tobytes())
         self._memo = _SHARED_MEMOS.setdefault(key, {})
@@ -199,6 +214,13 @@ class BayesStopPolicy(MemoryModule):
         d = super().describe()
         d.update(false_stop_cost=self.false_stop_cost, no_stop_cost=self.no_stop_cost)
         return d
+
+    def stop_cost(self, p_m):
+        """The expected cost of stopping now, λ·(1 - P(M)), for P(M) (a number or an array)."""
+        miss = 1.0 - np.asarray(p_m, dtype=float)
+        if self._stop_divisor is not None:
+            return miss / self._stop_divisor
+        return self.false_stop_cost * miss
 
     @staticmethod
     def _key(belief, remaining):
@@ -222,9 +244,7 @@ class BayesStopPolicy(MemoryModule):
             parent, zi = np.nonzero((pz * w[:, None]) > self.prune)
             p = pz[parent, zi]
             child = pred[parent] * self.matrix.T[zi] / p[:, None]
-            _, first, inv = np.unique(np.round(child, 12), axis=0, return_index=True,
-                                      return_inverse=True)
-            inv = inv.ravel()
+            first, inv = bf.unique_rows(np.round(child, 12))
             child_u = child[first]
             w_u = np.bincount(inv, weights=w[parent] * p, minlength=first.size)
             levels.append((parent, p, inv, child_u, w_u))
@@ -235,7 +255,7 @@ class BayesStopPolicy(MemoryModule):
         value = None
         for depth in range(len(levels) - 1, -1, -1):
             parent, p, inv, child_u, w_u = levels[depth]
-            stop = self.false_stop_cost * (1.0 - child_u[:, self.n])
+            stop = self.stop_cost(child_u[:, self.n])
             left = remaining - depth - 1  # strokes left after this child's stroke
             if left == 0:
                 v = np.minimum(stop, self.no_stop_cost)
@@ -253,9 +273,11 @@ class BayesStopPolicy(MemoryModule):
     def stop_decision(self, belief, iteration) -> bool:
         remaining = self.max_iterations - int(iteration) - 1
         b = np.asarray(belief, dtype=float)
-        stop_cost = self.false_stop_cost * (1.0 - b[self.n])
+        stop_cost = float(self.stop_cost(b[self.n]))
         if remaining <= 0:
-            return bool(stop_cost < self.no_stop_cost)
+            # A tie stops (as `stop_cost <= cont` below): with the default costs, exactly when
+            # P(M) >= γ_target, the threshold rule's own test.
+            return bool(stop_cost <= self.no_stop_cost)
         key = self._key(b, remaining)
         cont = self._memo.get(key)
         if cont is None:  # (from the key's belief: equal keys, equal costs, whichever came first)
@@ -274,9 +296,9 @@ class BayesStopPolicy(MemoryModule):
         it = np.broadcast_to(np.asarray(iteration), (b.shape[0],))
         # A batch repeats few distinct beliefs: decide each (belief, iteration) once.
         key = np.concatenate([it[:, None].astype(float), np.round(b, 12)], axis=1)
-        _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+        first, inv = bf.unique_rows(key)
         decided = np.array([self.stop_decision(b[i], it[i]) for i in first], dtype=bool)
-        return decided[inv.ravel()]
+        return decided[inv]
 
 
 POLICIES = {

@@ -128,7 +128,7 @@ def test_kernel_with_sigma_spreads_symmetrically():
     (np.ones((7, 6)), "square"),
     (np.ones((6, 6)), "2n\\+1"),
     (np.where(np.eye(7) > 0, 5, 0) - np.eye(7, k=1), "negative"),
-    (np.vstack([np.zeros((1, 7)), np.ones((6, 7))]), "row 0 .*all zero"),
+    (np.vstack([np.zeros((1, 7)), np.ones((6, 7))]), "row 1 .*true status -3.*all zero"),
 ])
 def test_bad_counts(counts, match):
     with pytest.raises(bf.FilterError, match=match):

@@ -141,7 +141,7 @@ def test_counts_files(tmp_path):
     rows = bf.STUDY_COUNTS.copy()
     rows[4] = 0
     zr.write_text(json.dumps({"counts": rows.tolist()}))
-    with pytest.raises(bf.FilterError, match="row 4 .*true status 1.*all zero"):
+    with pytest.raises(bf.FilterError, match="row 5 .*true status \\+1.*all zero"):
         matrix_from_file(zr)
     with pytest.raises(bf.FilterError, match="statuses"):
         js.write_text(json.dumps({"statuses": [0, 1], "counts": M.tolist()}))
