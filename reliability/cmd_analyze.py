@@ -212,6 +212,7 @@ def run(args) -> int:
                 not w.sum() > 0:
             raise CliError(f"--initial {args.initial}: needs {2 * st.n + 1} finite weights "
                            ">= 0, not all zero")
+        w = w / w.max()  # weights near 1e308 summed to inf (and normalised to all zeros)
         initial = w / w.sum()
     for path in files:
         refuse_output_onto_inputs("--frontier", path, [

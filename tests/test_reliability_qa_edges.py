@@ -201,3 +201,15 @@ def test_unique_rows_is_numpys_unique_to_the_bit():
     assert f.size == 0 and i.size == 0
     with pytest.raises(bf.FilterError, match="2-D"):
         bf.unique_rows(np.zeros(3))
+
+
+def test_huge_initial_weights_are_normalised_not_overflowed(capsys):
+    # Weights near 1e308 once summed to inf: a distribution of zeros, refused under another name.
+    assert main(["reliability", "analyze", "--initial", "1e308", "1e308", "1e308", "1", "1", "1",
+                 "1", "--json"]) == 0
+    huge = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert main(["reliability", "analyze", "--initial", "1", "1", "1", "0", "0", "0", "0",
+                 "--json"]) == 0
+    plain = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert huge["mean"] == pytest.approx(plain["mean"], rel=1e-9)
+    assert plain["mean"]["p_false_stop"] > 0
