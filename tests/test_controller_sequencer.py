@@ -186,3 +186,21 @@ def test_a_non_finite_input_is_named_by_its_port():
         with pytest.raises(ValueError, match=f"sequencer: input {bad} = .*nan.* is not finite"):
             sim.Initialize()
             sim.AdvanceTo(0.02)
+
+
+def test_a_controller_whose_memory_cannot_reach_gamma_target_warns():
+    import dataclasses as dc
+    import warnings
+
+    from reliability.analysis import GammaCeilingWarning
+    from reliability.memory import MemoryModule
+    from twin.controller import MakeController
+
+    s = LoadScenario()
+    s.memory = dc.replace(s.memory, actuation_sigma_mm=0.1)  # the study's counts: γ ≤ 0.99899
+    with pytest.warns(GammaCeilingWarning, match="below γ_target = 0.999"):
+        MakeController(s, policy=MemoryModule.from_scenario(s))
+    s.memory = dc.replace(s.memory, actuation_sigma_mm=0.05)  # γ settles at 0.99952
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", GammaCeilingWarning)
+        MakeController(s, policy=MemoryModule.from_scenario(s))

@@ -278,6 +278,12 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
     if policy_n is not None and policy_n != scenario.regions.n:
         raise ValueError(f"controller: statuses disagree: regions.n = {scenario.regions.n}, "
                          f"memory policy n = {policy_n}")
+    if getattr(policy, "kernel", None) is not None:
+        from reliability.analysis import warn_gamma_ceiling
+
+        # With the p(z|s) this memory really uses (the perceiving model's own export, where
+        # chosen): a σ that caps γ below γ_target makes most episodes end without a stop.
+        warn_gamma_ceiling(policy, scenario.memory.actuation_sigma_mm)
     # (duck-typed classifier stand-ins name no T; the real rig's edges are measured on it)
     check_fit(scenario, getattr(getattr(classifier, "config", None), "length", None),
               hardware=hardware)
