@@ -323,9 +323,11 @@ def test_bushing_math_agrees_with_drake(scenario):
                   [__import__("pydrake.multibody.tree", fromlist=["ForceElementIndex"])
                    .ForceElementIndex(k) for k in range(plant.num_force_elements())]
                   if type(plant.get_force_element(i)).__name__.startswith("LinearBushing")]
-    # pydrake 1.51 returns this spatial force in the pad frame (checked without rotation, where
-    # only the pad-x = world-z stiffness can carry the static sag). With the pad rotated
-    # 0.027 rad the two differ by a few % (small-angle torque map, halfway-frame detail).
+    # pydrake 1.51 returns this spatial force expressed in frame C (pad_skin), bushing_wrench_
+    # on_pad in frame A (pad_mount): the same frame without rotation, where only the pad-x =
+    # world-z stiffness can carry the static sag. With the pad rotated 0.027 rad the force
+    # differs by ~3 % from that frame alone (R_CA·force matches Drake's to 1e-14), the torque
+    # by ~1.4 % (the frame and the small-angle N(q) torque map): test_physics_qa_items.py.
     F = bushing.CalcBushingSpatialForceOnFrameC(pc)
     assert np.allclose(mine[3:], F.translational(), rtol=0.05, atol=1e-2)
     assert np.allclose(mine[:3], F.rotational(), rtol=0.05, atol=2e-4)

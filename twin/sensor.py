@@ -10,11 +10,18 @@ sinusoidal pattern of period λ (`wavelength`, m), k = 2π/λ (rad/m):
 The film is a magnetic surface charge σ = M_z; its scalar potential is harmonic and, for each
 Fourier term, decays away from the film as e^(−k·|z|). At the Hall chip, a distance d below the
 film, H = −∇φ gives for the ξ term  B_ξ ∝ sin(kξ)·e^(−kd),  B_z ∝ cos(kξ)·e^(−kd)  (same for η).
-Normalising by the surface amplitude B0, with the chip at film coordinates (ξ, η):
+Each term of M_z has amplitude ½, so normalising by the surface amplitude B0 gives, with the
+chip at film coordinates (ξ, η), B_x/B0 = ½·e^(−k·d)·sin(k·ξ), B_y/B0 = ½·e^(−k·d)·sin(k·η) and
+B_z/B0 = e^(−k·d)·[cos(k·ξ) + cos(k·η)]/2. The code computes the shear channels without that ½:
 
-    b_x = e^(−k·d) · sin(k·ξ)
-    b_y = e^(−k·d) · sin(k·η)
-    b_z = e^(−k·d) · [cos(k·ξ) + cos(k·η)] / 2
+    b_x = e^(−k·d) · sin(k·ξ)                     (= 2·B_x/B0)
+    b_y = e^(−k·d) · sin(k·η)                     (= 2·B_y/B0)
+    b_z = e^(−k·d) · [cos(k·ξ) + cos(k·η)] / 2    (= B_z/B0)
+
+The factor does not matter: each channel has its own fitted, signed gain (`gain`, counts per
+unit b, below), so a constant per-channel factor only rescales the fitted gain_x and gain_y
+(each half of what it would be with the ½ kept); the counts, the field direction's dependence
+on shear alone and the decoupling below are the same. (The ratios quoted below are of these b.)
 
 Shear moves the film over the fixed chip: with the chip at rest at (x0, y0) within one period and
 the skin displaced by (u_x, u_y), the chip sits at ξ = x0 − u_x, η = y0 − u_y. Normal load
@@ -51,7 +58,10 @@ n ~ N(0, noise_std²) per channel and sample, L = round(latency·f_s) whole samp
 drift·(t − t_zero), to the analog value (the published series sag by ~5 counts on x before contact). At the rising edge of a stroke the sensor takes its zero: the mean of
 `zero_samples` independent readings of the current value (a non-integer baseline, as in the
 published series); every output is reading − zero. Before the first stroke the zero is the
-noise-free rest reading, and the creep runs from the first sample (the simulator's start time).
+noise-free rest reading (of `rest_deformation`: the pad's sag under gravity on the station,
+zero deformation by default), and the creep runs from the first sample (the simulator's start
+time). The latency line starts full of that rest reading too, so with a latency a first stroke
+that begins within L samples of the start takes its zero from the rest the pad really had.
 
 Randomness: the noise of sample k is row k mod B of a block of B = NOISE_BLOCK samples drawn from
 `numpy.random.default_rng([seed, k // B, tag, rows])`, a pure function of the seed and the sample
@@ -161,8 +171,11 @@ def stroke_counts(deformations, config: SensorConfig, seed: int, k0: int = 0,
                   rest_deformation=None):
     """The zeroed series (T, 3) of one stroke whose samples k0, k0+1, … see `deformations` (T, 6).
 
-    Latency: the first L samples read the deformation before the stroke (`rest_deformation`,
-    default zero), exactly as the LeafSystem does when the pad was at rest before the stroke.
+    Latency: the first L samples read the deformation before the stroke (`rest_deformation`
+    (6,), default None = zero deformation, the LeafSystem's default too), exactly as the
+    LeafSystem does when the pad was at rest there before the stroke. For a stroke of the
+    station's pad pass its rest (MakeStation's sag; `twin.station.pad_rest_deformation`), or
+    the stroke's first deformation where the pad was still before it.
     """
     q = np.asarray(deformations, dtype=float)
     if q.ndim != 2 or q.shape[1] != 6:
@@ -171,7 +184,7 @@ def stroke_counts(deformations, config: SensorConfig, seed: int, k0: int = 0,
     if not (isinstance(seed, (int, np.integer)) and seed >= 0):
         raise ValueError(f"sensor seed must be an integer >= 0, got {seed!r}")
     lag = latency_samples(config)
-    rest = np.zeros(6) if rest_deformation is None else np.asarray(rest_deformation, float)
+    rest = _rest(rest_deformation)
     a = analog_counts(np.vstack([np.repeat(rest[None, :], lag, axis=0), q]), config)
     a = a[:len(q)]  # sample i reads the analog value of i - lag
     out = np.empty((len(q), 3))
@@ -180,6 +193,17 @@ def stroke_counts(deformations, config: SensorConfig, seed: int, k0: int = 0,
     for i in range(len(q)):
         out[i] = reading(a[i] + drift * i, seed, k0 + i, config) - zero
     return out
+
+
+def _rest(rest_deformation) -> np.ndarray:
+    """The pad deformation (6,) the sensor rests at before a stroke; None = zero deformation."""
+    if rest_deformation is None:
+        return np.zeros(6)
+    rest = np.asarray(rest_deformation, dtype=float)
+    if rest.shape != (6,) or not np.isfinite(rest).all():
+        raise ValueError(f"rest_deformation must be 6 finite numbers (m, m, m, rad, rad, rad in "
+                         f"the pad frame), got {rest_deformation!r}")
+    return rest
 
 
 # --- the LeafSystem ------------------------------------------------------------------------
@@ -197,10 +221,13 @@ class MagneticTactileSensor(LeafSystem):
 
     Inputs: `pad.deformation` (6: m, m, m, rad, rad, rad in the pad frame; z = compression),
     `stroke.state` (2: [active 0/1, seq]). Outputs: `tactile.counts` (3, counts, zeroed at
-    the stroke start), `tactile.stroke` (StrokeSeries of the last completed stroke).
+    the stroke start; before the first stroke, at the noise-free reading of
+    `rest_deformation`), `tactile.stroke` (StrokeSeries of the last completed stroke).
+    `rest_deformation` (6, pad frame as the input; None = zero deformation) is where the pad
+    starts: the zero before the first stroke and the latency line's initial contents.
     """
 
-    def __init__(self, config: SensorConfig, seed: int):
+    def __init__(self, config: SensorConfig, seed: int, rest_deformation=None):
         super().__init__()
         ValidateSensorConfig(config)
         if not (isinstance(seed, (int, np.integer)) and seed >= 0):
@@ -209,7 +236,9 @@ class MagneticTactileSensor(LeafSystem):
         self._seed = int(seed)
         self._lag = latency_samples(config)
         self._period = 1.0 / config.sample_rate
-        rest = analog_counts(np.zeros(6), config)
+        # The initial zero and latency line (Drake state) read the pad's rest, not zero
+        # deformation: on the station the pad starts sagged (−51 counts on x before the fix).
+        rest = analog_counts(_rest(rest_deformation), config)
         x0 = np.zeros(_DELAY0 + 3 * self._lag)
         x0[_ZERO] = rest
         x0[_DELAY0:] = np.tile(rest, self._lag)

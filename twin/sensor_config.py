@@ -117,7 +117,9 @@ class SensorConfig:
     chip_position: list[float] = dc.field(default_factory=lambda: [4.993e-3, -2.285e-3])
     # The elastomer cannot close the gap completely: d >= min_gap_fraction·d0.
     min_gap_fraction: float = 0.1
-    # Counts per unit normalised field (B / B0), per channel x, y, z. A negative gain is a chip
+    # Counts per unit normalised field b, per channel x, y, z (twin.sensor: b_x, b_y are
+    # 2·B_x/B0, 2·B_y/B0 and b_z is B_z/B0, so gain_x, gain_y are half of what counts per unit
+    # B/B0 would be; fitted, the factor does not change a reading). A negative gain is a chip
     # mounted with that axis reversed.
     gain: list[float] = dc.field(default_factory=lambda: [1916.0, -1221.0, -1459.0])
     offset: list[float] = dc.field(default_factory=lambda: [0.0, 0.0, 0.0])

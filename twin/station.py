@@ -28,7 +28,8 @@ the public ports of `twin.ports` (PUBLIC_PORTS) plus sim-only `truth.*` ports:
   beyond the capture edge out to the housing side and the front/back walls as boxes; rigid
   (or compliant) hydroelastic. Inside the slot the connector's contacts (`_contact_pads`): two
   soft compliant pads `contact_depth` below the top that grip the FFC (gap `contact_gap` <
-  its thickness), so an aligned insertion meets friction (the recordings' M strokes).
+  its thickness), so an aligned insertion meets friction (the recordings' M strokes) — most of
+  the grip is SAP's speed-proportional dissipation (`socket.contact_relaxation_time`).
   Geometric capture range P_R - P_L = clearance + 2·chamfer (0.8 mm by default); the twin's
   bisection (`ffc-twin calibrate edges`) measures 0.839 mm at `--tol-mm 0.005` (the brackets'
   midpoints, which it prints and `--write`s; their inserted ends span 0.831 mm at its default
@@ -42,7 +43,8 @@ the public ports of `twin.ports` (PUBLIC_PORTS) plus sim-only `truth.*` ports:
   `truth.tip_xz`. It stops the simulation (EventStatus.Failed → RuntimeError naming the time and
   place) on NaN or on the tip more than `motion.max_penetration` inside the housing.
 - The sensor: `twin.sensor.MagneticTactileSensor` on `pad.deformation` and the primitive's
-  `stroke.state`, exporting `tactile.counts` and `tactile.stroke`.
+  `stroke.state`, exporting `tactile.counts` and `tactile.stroke`; its rest (the zero and the
+  latency line before the first stroke) is the pad's initial sag under gravity.
 
 `run_cycle(scenario, offset_mm, lateral_move_mm=0.0, seed=None)` runs one study cycle in a fresh
 station and returns the stroke's series and ground truth (for tests, benchmarks, calibration and
@@ -142,6 +144,20 @@ def ffc_link_lengths(ffc) -> list:
     n_flex = ffc.links - 1
     flex = (ffc.free_length - ffc.tip_length) / n_flex
     return [flex] * n_flex + [ffc.tip_length]
+
+
+def pad_rest_deformation(scenario) -> np.ndarray:
+    """`pad.deformation` (6,) of the pad resting on the finger at the start: hanging with the FFC
+    under gravity, sagged by sag = (pad.mass + FFC mass)·g / pad.force_stiffness[0] (m) along
+    −x of the pad frame (x = world +z), no rotation; 0.098 mm by default (the scaled pad mass,
+    twin.station_config.PadConfig). MakeStation starts the pad there, and its sensor rests
+    there (zero and latency line before the first stroke)."""
+    f = scenario.ffc
+    # The FFC bodies' masses as MakeStation gives them, summed in the same order.
+    hanging = scenario.pad.mass + sum(f.density * f.width * f.thickness * L
+                                      for L in ffc_link_lengths(f))
+    sag = hanging * 9.81 / scenario.pad.force_stiffness[0]
+    return np.array([-sag, 0.0, 0.0, 0.0, 0.0, 0.0])
 
 
 def tool_height(scenario, phase_depth: float = 0.0) -> float:
@@ -561,7 +577,16 @@ def _friction(mu):
     return CoulombFriction(mu, mu)
 
 
-def _contact_props(mu, compliant: bool, modulus: float, hint: float):
+def _contact_props(mu, compliant: bool, modulus: float, hint: float, relaxation_time: float):
+    """Proximity properties: friction mu, hydroelastic (compliant with `modulus` Pa, or rigid)
+    at resolution `hint` (m), and SAP's `material/relaxation_time` (s).
+
+    The relaxation time is set explicitly: left out, the plant uses a default of 0.1 s unseen
+    (the value of Drake's DefaultProximityProperties; measured: an explicit 0.1 gives the same
+    forces bit for bit), and SAP damps a contact by k·τ·φ̇ with τ the sum of both geometries'
+    times — most of the connector's grip (see twin.station_config.SocketConfig). The scenario
+    defaults are that 0.1 s, so the plant is the one the fits ran with.
+    """
     from pydrake.geometry import (
         AddCompliantHydroelasticProperties,
         AddContactMaterial,
@@ -571,6 +596,7 @@ def _contact_props(mu, compliant: bool, modulus: float, hint: float):
 
     props = ProximityProperties()
     AddContactMaterial(friction=_friction(mu), properties=props)
+    props.AddProperty("material", "relaxation_time", float(relaxation_time))
     if compliant:
         AddCompliantHydroelasticProperties(hint, modulus, props)
     else:
@@ -585,7 +611,8 @@ def _add_socket(plant, scenario):
     k = scenario.socket
     world = plant.world_body()
     compliant = k.compliance == "compliant"
-    props = _contact_props(k.friction, compliant, k.hydroelastic_modulus, 0.5e-3)
+    props = _contact_props(k.friction, compliant, k.hydroelastic_modulus, 0.5e-3,
+                           k.relaxation_time)
     grey = np.array([0.25, 0.25, 0.3, 1.0])
     for side in (-1.0, 1.0):
         name = f"socket_wall_{'right' if side > 0 else 'left'}_top"
@@ -598,7 +625,8 @@ def _add_socket(plant, scenario):
         plant.RegisterVisualGeometry(world, X, shape, f"socket_{name}", grey)
     for name, size, X in _contact_pads(scenario):
         shape = Box(*size)
-        pad_props = _contact_props(k.contact_friction, True, k.contact_modulus, size[1])
+        pad_props = _contact_props(k.contact_friction, True, k.contact_modulus, size[1],
+                                   k.contact_relaxation_time)
         plant.RegisterCollisionGeometry(world, X, shape, f"socket_{name}", pad_props)
         plant.RegisterVisualGeometry(world, X, shape, f"socket_{name}",
                                      np.array([0.8, 0.65, 0.2, 1.0]))
@@ -643,7 +671,8 @@ def _add_pad_and_ffc(plant, scenario, gripper_body):
         list(p.force_stiffness), list(p.force_damping)))
     # The FFC bodies: frames at their top edge (mid-plane), world-aligned at rest.
     lengths = ffc_link_lengths(f)
-    props = _contact_props(f.friction, True, f.hydroelastic_modulus, f.thickness)
+    props = _contact_props(f.friction, True, f.hydroelastic_modulus, f.thickness,
+                           f.relaxation_time)
     white = np.array([0.85, 0.75, 0.3, 1.0])
     # The clamp turned by `ffc.roll` about world y, shifted so the tip centre stays below the
     # tool: RotY(roll) takes the tip centre (0, 0, -L) to (-L·sin(roll), 0, -L·cos(roll)).
@@ -802,11 +831,12 @@ def MakeStation(scenario, hardware: bool = False, meshcat=None, offset_mm: float
 
     # Initial state: arm at q0, pad at its rest pose on the finger, sagged by its own weight.
     plant.SetDefaultPositions(arm, q0)
+    # The sensor rests there too: its zero and latency line before the first stroke (the sag
+    # reads −49 counts on x against zero deformation by default).
     X_WG = kin.fk_gripper(q0)
-    hanging = scenario.pad.mass + sum(b.default_mass() for b in links)
-    sag = hanging * 9.81 / scenario.pad.force_stiffness[0]
+    rest_deformation = pad_rest_deformation(scenario)
     X_GP = frame_A.GetFixedPoseInBodyFrame()
-    X_WPad = X_WG.multiply(RigidTransform(X_GP.translation() + [0.0, 0.0, -sag]))
+    X_WPad = X_WG.multiply(RigidTransform(X_GP.translation() + [0.0, 0.0, rest_deformation[0]]))
     plant.SetDefaultFloatingBaseBodyPose(pad, X_WPad)
 
     step = scenario.plant_config.time_step
@@ -851,7 +881,8 @@ def MakeStation(scenario, hardware: bool = False, meshcat=None, offset_mm: float
         from twin.sensor import MagneticTactileSensor
 
         sensor = builder.AddSystem(MagneticTactileSensor(
-            scenario.sensor, scenario.random_seed if seed is None else seed))
+            scenario.sensor, scenario.random_seed if seed is None else seed,
+            rest_deformation=rest_deformation))
         sensor.set_name("sensor")
         builder.Connect(monitor.deformation_output, sensor.deformation_input)
         builder.Connect(primitive.stroke_state_output, sensor.stroke_state_input)

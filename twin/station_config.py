@@ -61,9 +61,15 @@ class PadConfig:
     force_damping: list[float] = dc.field(default_factory=lambda: [5.0, 5.0, 10.0])
     torque_stiffness: list[float] = dc.field(default_factory=lambda: [0.5, 0.5, 0.5])
     torque_damping: list[float] = dc.field(default_factory=lambda: [0.002, 0.002, 0.002])
-    # Moving mass of the pad: elastomer skin + magnetic film + the FFC clamp plate (kg), and its
-    # rotational inertia about each axis (kg·m²). SAP applies bushings explicitly: stability needs
-    # stiffness·dt²/mass ≲ 1 per axis (checked by `station_problems`).
+    # Moving mass of the pad (kg) and its rotational inertia about each axis (kg·m²). Not the
+    # real part's: 20 g in the 18 × 10 × 1 mm pad is ~111 g/cm³, some 100× an elastomer skin
+    # with its magnetic film and clamp plate. It is numerical mass scaling for SAP, which
+    # applies the bushing explicitly: stability needs stiffness·dt²/mass ≲ 1 per axis (checked
+    # by `station_problems`), i.e. mass ≥ 5 g for the 5000 N/m normal axis at the 1 ms step.
+    # The scaled mass has effects of its own: the pad starts (and rests) sagged by
+    # (pad + FFC mass)·g / force_stiffness[0] = 0.098 mm under gravity, which the sensor reads
+    # as its rest (twin.station.MakeStation passes it on), and the pad rings at
+    # √(k/m)/2π ≈ 50 Hz axially and laterally (80 Hz normal), not at a real pad's kHz.
     mass: float = 0.02
     inertia: float = 2.0e-6
     # Pad size (m): along world x (width), world z (height), world y (thickness).
@@ -100,6 +106,12 @@ class FfcConfig:
     # edge offsets.
     hydroelastic_modulus: float = 1.5e9
     friction: float = 0.3
+    # SAP's dissipation of the FFC boxes' contacts, `material/relaxation_time` (s): SAP damps a
+    # contact as k·(φ + τ·φ̇) with τ the SUM of the two geometries' times (measured: moving
+    # 0.1 s from one to the other leaves the forces bit-identical), so this enters the
+    # connector's grip (socket.contact_relaxation_time) and the wall contacts alike. Default:
+    # Drake's DefaultProximityProperties value, the one every fit ran with.
+    relaxation_time: float = 0.1
     # In-plane roll misalignment of the grip (rad, + lowers the right (+x) corner by about
     # width/2·roll): the FFC is clamped turned about world y, its tip centre still under the
     # tool. The surrogate's counterpart, fitted to the recordings, is sensor.surrogate.tilt
@@ -129,6 +141,10 @@ class SocketConfig:
     # "rigid" or "compliant" hydroelastic socket.
     compliance: str = "rigid"
     hydroelastic_modulus: float = 5.0e8
+    # SAP relaxation time (s) of the housing's geometry (walls, chamfers, lips), rigid or
+    # compliant: it adds to ffc.relaxation_time in a wall contact (both 0: a blocked stroke's
+    # peak pad force at +1.5 mm drops 0.35 %). Default: Drake's, the value the fits ran with.
+    relaxation_time: float = 0.1
     # Raised housing lip (m): a box on the housing top beyond each slot wall, from where the FFC
     # corner lands when the offset is `lip_distance` beyond the geometric insertable-region edge
     # (|x| = slot/2 + chamfer + lip_distance) out to the housing side, `lip_height` tall; a
@@ -139,11 +155,19 @@ class SocketConfig:
     # The connector's contacts: spring beams in the slot that grip the FFC once its tip is
     # `contact_depth` (m) below the housing top, narrowing the gap across the FFC thickness to
     # `contact_gap` (m; less than the FFC's: the beams' preload) over `contact_length` (m, the
-    # beams' contact bumps). Two compliant-hydroelastic pads (front and back, the slot's width)
-    # whose modulus (Pa)
-    # stands for the beams' stiffness, friction `contact_friction`: an aligned insertion meets
-    # an axial force that grows as the FFC slides in, as the recordings' M strokes do (x rises
-    # a few samples after a blocked stroke's onset). contact_gap >= slot_gap: no contacts.
+    # beams' contact bumps). Two compliant-hydroelastic pads (front and back, the slot's width),
+    # modulus `contact_modulus` (Pa), friction `contact_friction`, SAP relaxation time
+    # `contact_relaxation_time` (s): an aligned insertion meets an axial force that grows as the
+    # FFC slides in, as the recordings' M strokes do (x rises a few samples after a blocked
+    # stroke's onset). contact_gap >= slot_gap: no contacts.
+    # The grip is mostly dissipation, not the beams' stiffness: SAP's contact force is
+    # k·(φ + τ·φ̇) (Kelvin–Voigt), τ = contact_relaxation_time + ffc.relaxation_time (SAP adds
+    # the two geometries' times) = 0.2 s by default. At the default speed (2.5 mm/s) the pads'
+    # peak normal force is 0.74 N, 0.14 N with both times 0: about 80 % of the grip is the
+    # speed-proportional term (0.45 / 0.74 / 1.18 N at motion.insert_speed 1.25 / 2.5 / 5 mm/s,
+    # 0.14 N at each with τ = 0), so the M strokes' axial rise scales with motion.insert_speed.
+    # contact_modulus was fitted with these times at Drake's default 0.1 s each (set implicitly
+    # then); changing a time, or the speed, needs a refit of these fields.
     # Defaults: fitted to the recordings' mean M trace (x, samples 40-66: rms 8.7 counts; a
     # grid over depth 0.15-0.35 mm, length 0.15-0.6 mm, modulus 6e4-1e6 Pa, 4 strokes each).
     contact_depth: float = 0.25e-3
@@ -151,6 +175,7 @@ class SocketConfig:
     contact_length: float = 0.15e-3
     contact_modulus: float = 2.0e5
     contact_friction: float = 0.3
+    contact_relaxation_time: float = 0.1
 
 
 @dc.dataclass
@@ -293,6 +318,9 @@ def station_problems(s):
               "socket.lip_distance": k.lip_distance, "ffc.bending_stiffness": f.bending_stiffness,
               "ffc.bending_damping": f.bending_damping, "ffc.friction": f.friction,
               "socket.friction": k.friction, "socket.contact_friction": k.contact_friction,
+              "ffc.relaxation_time": f.relaxation_time,
+              "socket.relaxation_time": k.relaxation_time,
+              "socket.contact_relaxation_time": k.contact_relaxation_time,
               "motion.settle_time": m.settle_time}
     for name, v in nonneg.items():
         if not (_finite(v) and v >= 0):

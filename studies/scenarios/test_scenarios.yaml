@@ -54,6 +54,7 @@ OneOfEverything:
     density: 1400.0
     hydroelastic_modulus: 1.0e+9
     friction: 0.3
+    relaxation_time: 0.12
     roll: 0.005
   socket:
     clearance: 0.0005
@@ -68,6 +69,7 @@ OneOfEverything:
     friction: 0.3
     compliance: rigid
     hydroelastic_modulus: 5.0e+8
+    relaxation_time: 0.08
     lip_height: 0.0005
     lip_distance: 0.0012
     contact_depth: 0.0003
@@ -75,6 +77,7 @@ OneOfEverything:
     contact_length: 0.0002
     contact_modulus: 3.0e+5
     contact_friction: 0.25
+    contact_relaxation_time: 0.15
   motion:
     approach_height: 0.002
     insert_depth: 0.0015
