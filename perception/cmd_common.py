@@ -8,9 +8,12 @@ SPLITS = ("all", "validation", "train")
 
 
 def add_model_data_arguments(parser, data_required: bool = True):
+    from twin.cli_common import in_path_type
+
     parser.add_argument("--data", metavar="DIR", action="append", required=data_required,
+                        type=in_path_type,
                         help="labelled folder (index.txt + series files); repeat for more")
-    parser.add_argument("--model", metavar="DIR", default=None,
+    parser.add_argument("--model", metavar="DIR", default=None, type=in_path_type,
                         help="model folder (default: the scenario's perception.model_dir, "
                              "else the shipped default model)")
     parser.add_argument("--split", choices=SPLITS, default="all",

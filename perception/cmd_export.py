@@ -10,7 +10,7 @@ from pathlib import Path
 from twin.cli_common import (
     add_json_argument,
     add_scenario_arguments,
-    nonnegative_float,
+    float_between,
     out_file_type,
 )
 
@@ -31,8 +31,13 @@ def add_arguments(parser):
                              "--scenario, the --data index and series)")
     parser.add_argument("--force", action="store_true",
                         help="overwrite --out if it exists")
-    parser.add_argument("--smoothing", type=nonnegative_float, default=0.0,
-                        help="pseudo-counts added to every cell before normalising (default 0)")
+    from reliability.memory import MAX_COUNT
+
+    # Bounded as the memory's reader bounds it (its counts): 1e308 overflowed the row sums
+    # into an all-zero p(z|s) that the memory then refused.
+    parser.add_argument("--smoothing", type=float_between(0.0, MAX_COUNT), default=0.0,
+                        help="pseudo-counts added to every cell before normalising, 0 to "
+                             f"{MAX_COUNT:.0e} (default 0)")
     add_scenario_arguments(parser)
     add_json_argument(parser)
 

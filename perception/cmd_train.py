@@ -19,6 +19,8 @@ from twin.cli_common import (
     add_json_argument,
     add_quiet_argument,
     add_scenario_arguments,
+    in_path_type,
+    int_between,
     out_dir_type,
     seed_type,
     thread_count,
@@ -29,6 +31,14 @@ class UnstampedSyntheticWarning(UserWarning):
     """A --synthetic folder that `ffc-twin dataset generate` did not write (no offsets.csv)."""
 
 
+# Each member is a whole training run (and each CV fold trains as many): 1e20 ran without end.
+# 100 members average away member noise long before; the shipped models use 5.
+MAX_ENSEMBLE = 100
+# The CV holds every repeat's out-of-fold probabilities at once ((repeats, N, classes), from the
+# start): 1e20 failed in numpy's allocation, named as --cv. 1000 repeats of 5 folds are 5000
+# trainings of the recipe.
+MAX_CV_REPEATS = 1000
+
 TRAIN_OPTIONS = ("epochs", "patience", "val_fraction", "batch_size", "lr", "weight_decay",
                  "gain_jitter", "offset_jitter", "noise_std", "max_shift", "label_smoothing",
                  "mixup", "ema_decay", "select", "session_transitions")
@@ -38,12 +48,15 @@ def add_arguments(parser):
     import argparse
 
     parser.add_argument("--data", metavar="DIR", action="append", default=[],
+                        type=in_path_type,
                         help="labelled folder of real series (index.txt); repeat for more")
     parser.add_argument("--synthetic", metavar="DIR", action="append", default=[],
+                        type=in_path_type,
                         help="labelled folder of twin series, used for training only; repeatable."
                              " With no --data (twin-only training) the validation split is "
                              "drawn from these")
     parser.add_argument("--unlabeled", metavar="DIR", action="append", default=[],
+                        type=in_path_type,
                         help="folder of unlabelled real series (*.txt) for self-training: a "
                              "teacher trained on the training side pseudo-labels them, the model "
                              "is a student trained on both (perception/pseudo.py); repeatable")
@@ -80,16 +93,18 @@ def add_arguments(parser):
                              "date): the TCN keeps one scale (the largest session's), each "
                              "session maps it to its own labels; evaluation applies the series' "
                              "session (perception/sessions.py)")
-    parser.add_argument("--ensemble", type=int, default=1, metavar="K",
+    parser.add_argument("--ensemble", type=int_between(1, MAX_ENSEMBLE, "a member count"),
+                        default=1, metavar="K",
                         help="train K TCNs on the same training series and average their "
-                             "probabilities (default 1)")
+                             f"probabilities, 1 to {MAX_ENSEMBLE} (default 1)")
     parser.add_argument("--cv", type=int, default=0, metavar="FOLDS",
                         help="first run stratified FOLDS-fold cross-validation of the same recipe "
                              "on all --data series (the --synthetic ones when there is no --data; "
                              "needs --select last) and print/store its report (default 0 = off)")
-    parser.add_argument("--cv-repeats", type=int, default=1,
-                        help="repeat the --cv cross-validation with other fold splits (default 1; "
-                             "needs --cv)")
+    parser.add_argument("--cv-repeats", type=int_between(1, MAX_CV_REPEATS, "a repeat count"),
+                        default=1,
+                        help="repeat the --cv cross-validation with other fold splits, 1 to "
+                             f"{MAX_CV_REPEATS} (default 1; needs --cv)")
     parser.add_argument("--cv-sessions", action="store_true",
                         help="also run leave-one-session-out cross-validation of the same recipe "
                              "(each recording session, the YYMMDD prefix of the file names, held "
@@ -159,12 +174,8 @@ def run(args) -> int:
     if present and not args.force:
         raise CliError(f"{out} already holds {', '.join(present[:4])}"
                        f"{' ...' if len(present) > 4 else ''} (use --force to overwrite)")
-    if args.ensemble < 1:
-        raise CliError(f"--ensemble must be >= 1, got {args.ensemble}")
     if args.cv < 0 or args.cv == 1:
         raise CliError(f"--cv must be 0 (off) or >= 2 folds, got {args.cv}")
-    if args.cv_repeats < 1:
-        raise CliError(f"--cv-repeats must be >= 1, got {args.cv_repeats}")
     if args.cv_repeats > 1 and not args.cv:
         # (--cv-sessions has one split only: the sessions, each held out once)
         raise CliError(f"--cv-repeats {args.cv_repeats} needs --cv FOLDS (it repeats the "

@@ -8,7 +8,6 @@ probability row sums to 1 (counts / row total, optionally with additive smoothin
 """
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -22,16 +21,23 @@ def perception_matrix(confusion, *, model: str = "", smoothing: float = 0.0, **e
     """The p(z|s) document from a confusion matrix (rows true, columns perceived).
 
     `smoothing` adds that many pseudo-counts to every cell before normalising (0 = the
-    empirical frequencies, as in the study). A true status with no series is an error unless
-    smoothing > 0 (its row would be undefined).
+    empirical frequencies, as in the study; at most `reliability.memory.MAX_COUNT`, what the
+    memory reads). A true status with no series is an error unless smoothing > 0 (its row
+    would be undefined).
     """
     counts = np.asarray(confusion)
     if counts.ndim != 2 or counts.shape[0] != counts.shape[1] or counts.shape[0] % 2 != 1:
         raise MatrixError(f"confusion must be a square odd-sized matrix, got shape {counts.shape}")
     if (counts < 0).any() or not np.allclose(counts, np.round(counts)):
         raise MatrixError("confusion counts must be non-negative integers")
-    if not (math.isfinite(smoothing) and smoothing >= 0):
-        raise MatrixError(f"smoothing must be a finite number >= 0, got {smoothing}")
+    from reliability.memory import MAX_COUNT
+
+    # (the memory's reader refuses more: beyond it a row's sum loses the counts, near 1e308
+    # it overflows into an all-zero row; compared, not math.isfinite'd, which overflows on an
+    # integer of 400 digits; NaN fails the comparison)
+    if not 0 <= smoothing <= MAX_COUNT:
+        raise MatrixError(f"smoothing must be a number in [0, {MAX_COUNT:.0e}], got "
+                          f"{smoothing}")
     counts = np.round(counts).astype(np.int64)
     n = counts.shape[0] // 2
     statuses = list(range(-n, n + 1))

@@ -35,6 +35,8 @@ from twin.cli_common import (
     add_quiet_argument,
     add_scenario_arguments,
     emit_json,
+    host_type,
+    in_path_type,
     out_dir_type,
     progress,
     seed_type,
@@ -79,13 +81,13 @@ def add_arguments(parser):
     parser.add_argument("--sensor", default="physics", metavar="physics|bank:DIR",
                         help="where strokes' series come from: the Drake twin (physics) or a "
                              "bank folder in the published format (bank:DIR)")
-    parser.add_argument("--model", default=None, metavar="DIR",
+    parser.add_argument("--model", default=None, metavar="DIR", type=in_path_type,
                         help="TCN model folder (default: scenario perception.model_dir, else "
                              "the shipped model of the tier's strokes: physics tier "
                              "perception/twin_model, trained on twin strokes (perception/"
                              "default_model if absent); bank tier perception/default_model, "
                              "trained on the published recordings)")
-    parser.add_argument("--counts", default=None, metavar="FILE|study",
+    parser.add_argument("--counts", default=None, metavar="FILE|study", type=in_path_type,
                         help="p(z|s) counts file for the memory module (default: scenario "
                              "memory.counts_file; for TCN tiers with none set, the model's "
                              "perception_matrix.json; `study` = the study's published Table 2 "
@@ -101,10 +103,10 @@ def add_arguments(parser):
                         help="process: a local process pool of --workers; ray: Ray tasks on "
                              "--ray-address, else on a local Ray listening on 127.0.0.1 only "
                              "(needs the `cluster` extra; default: process)")
-    parser.add_argument("--ray-address", default=None,
+    parser.add_argument("--ray-address", default=None, type=host_type,
                         help="Ray cluster address, HOST:PORT or auto (default: $RAY_ADDRESS, "
                              "else a local Ray); a HOST:PORT is checked reachable within 10 s "
-                             "before any work")
+                             "before any work; --backend ray only")
     parser.add_argument("--unit-size", type=int, default=None,
                         help="trials per unit of work / commit (default: 1 physics, 2000 "
                              "matrix, 1000 bank)")
@@ -171,6 +173,10 @@ def prepare(args):
     if tier != "bank" and (args.bank_neighbors is not None or args.no_bank_cache):
         raise CliError("--bank-neighbors / --no-bank-cache apply to the bank tier "
                        "(--sensor bank:DIR) only")
+    if args.backend != "ray" and args.ray_address is not None:
+        raise CliError(f"--ray-address {args.ray_address} is for --backend ray; --backend "
+                       f"{args.backend} runs local processes: drop --ray-address, or give "
+                       "--backend ray")
 
     # Where a scenario field's value came from, for its messages: file:line (scenario `Name`).
     from twin.scenario_fit import named_fields, scenario_where
@@ -299,10 +305,8 @@ def prepare(args):
             scenario.memory.counts_file = ""
         else:
             if not Path(args.counts).is_file():
-                from perception.data import path_note
-
-                raise CliError(f"--counts {args.counts}: file not found"
-                               f"{path_note(args.counts)}")
+                raise CliError(f"--counts {args.counts}: {_not_a_file(args.counts)}")
+            _check_counts(args.counts, scenario)
             scenario.memory.counts_file = str(Path(args.counts).resolve())
     elif tier != "matrix" and not scenario.memory.counts_file:
         from perception.selection import model_matrix
@@ -319,10 +323,8 @@ def prepare(args):
                         if scenario.memory.counts_file else
                         "the study's published Table 2 counts (--counts FILE for another)"))
     if scenario.memory.counts_file and not Path(scenario.memory.counts_file).is_file():
-        from perception.data import path_note
-
-        raise CliError(f"memory.counts_file {scenario.memory.counts_file}: file not found"
-                       f"{path_note(scenario.memory.counts_file)}")
+        raise CliError(f"memory.counts_file {scenario.memory.counts_file}: "
+                       f"{_not_a_file(scenario.memory.counts_file)}")
     if tier != "matrix" and scenario.memory.counts_file:
         from perception.selection import counts_mismatch_note
 
@@ -332,10 +334,20 @@ def prepare(args):
         if note:
             notes.append(f"warning: {note}")
     try:
-        for v in variants:
-            make_policy(scenario, v)
+        policies = [make_policy(scenario, v) for v in variants]
     except (TierError, ValueError) as e:
         raise CliError(f"memory policy: {e}") from None
+    if tier == "matrix":  # (the other tiers' memory takes the model's p(z|s): MakeController)
+        import warnings
+
+        from reliability.analysis import GammaCeilingWarning, warn_gamma_ceiling
+
+        for policy in policies:
+            if getattr(policy, "kernel", None) is not None:
+                with warnings.catch_warnings(record=True) as said:
+                    warnings.simplefilter("always", GammaCeilingWarning)
+                    warn_gamma_ceiling(policy, scenario.memory.actuation_sigma_mm)
+                notes += [f"warning: {w.message}" for w in said]
 
     bank_dir, bank_id = "", ""
     if tier == "bank":
@@ -435,6 +447,28 @@ def prepare(args):
     if out_dir.exists() and not out_dir.is_dir():
         raise CliError(f"study.out_dir / --out {out_dir} is a file, not a folder")
     return spec, scenario, out_dir, identity, accept, workers, notes
+
+
+def _not_a_file(path) -> str:
+    """Why input file `path` (not a file) cannot be read: a folder, or not there."""
+    from perception.data import path_note
+
+    if Path(path).is_dir():
+        return "a folder, not a file (give the p(z|s) counts file)"
+    return f"file not found{path_note(path)}"
+
+
+def _check_counts(path: str, scenario) -> None:
+    """--counts read as the memory reads it, its errors named by the option (the policies'
+    name it memory.counts_file, the scenario field it is put in)."""
+    from reliability import filter as bf
+    from reliability.memory import matrix_from_file
+
+    try:
+        matrix_from_file(path, scenario.memory.alpha, scenario.regions.n)
+    except (OSError, bf.FilterError) as e:
+        raise CliError(f"--counts {e}" if str(e).startswith(f"{path}:") else
+                       f"--counts {path}: {e}") from None
 
 
 # Scenario fields the study's identity holds by content, not by path (`_without_content_paths`).

@@ -347,9 +347,10 @@ def test_cli_train_ensemble_with_cv(tmp_path, capsys):
     rc, out, err = _run_cli(["perception", "train", "--data", str(folder), "--out",
                              str(tmp_path / "m2"), "--cv", "3"], capsys)
     assert rc == 2 and "--select last" in err
-    rc, out, err = _run_cli(["perception", "train", "--data", str(folder), "--out",
-                             str(tmp_path / "m3"), "--ensemble", "0"], capsys)
-    assert rc == 2 and "--ensemble" in err
+    with pytest.raises(SystemExit) as exc:  # (refused by its argparse type, 1..100)
+        _run_cli(["perception", "train", "--data", str(folder), "--out",
+                  str(tmp_path / "m3"), "--ensemble", "0"], capsys)
+    assert exc.value.code == 2 and "argument --ensemble" in capsys.readouterr().err
 
 
 def test_session_of_reads_the_published_date_prefix_else_the_folder():

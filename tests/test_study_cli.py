@@ -450,8 +450,8 @@ def test_the_report_analyses_the_world_a_noisy_matrix_study_simulates(tmp_path, 
     scen = tmp_path / "noisy.yaml"
     scen.write_text("Default:\n  memory:\n    actuation_sigma_mm: 0.15\n    max_iterations: 4\n")
     out = tmp_path / "s"
-    rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 20000, "--workers", 2,
-                      "--scenario", scen, "--out", out)
+    rc, said, err = _run(capsys, "--perception", "matrix", "--trials", 20000, "--workers", 2,
+                         "--scenario", scen, "--out", out)
     assert rc == 0, err
     head = json.loads((out / "summary.json").read_text())["headline"]
     for v in ("with_memory", "without_memory"):
@@ -461,6 +461,9 @@ def test_the_report_analyses_the_world_a_noisy_matrix_study_simulates(tmp_path, 
     # The memory keeps searching under noise (about two in three after 4 strokes), the
     # analysis says so, and it is not the noise-free figure.
     assert 0.6 < head["with_memory"]["analysis_no_stop"] < 0.7
+    # And the study said why before it ran: σ caps γ below γ_target (a kept note).
+    assert "settle the memory at γ = 0.998405, below γ_target = 0.999" in said
+    assert "settle the memory" in (out / "report.html").read_text()
 
 
 def test_a_matrix_study_records_the_strokes_whose_belief_lost_all_mass(tmp_path, capsys):

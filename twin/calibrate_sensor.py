@@ -58,8 +58,9 @@ from twin.cli_common import (
     add_quiet_argument,
     add_scenario_arguments,
     emit_json,
+    in_path_type,
+    int_between,
     out_dir_type,
-    positive_int,
     seed_type,
     strict_json,
 )
@@ -69,12 +70,16 @@ LOAD_LENGTH = 120  # longer than any recording; the loader pads, we mask by true
 # per region (the physics engine runs one Drake stroke, ~2 s, per offset); the packaged fits
 # used 10-15. A typo of 1e9 allocated GiB.
 MAX_OFFSETS_PER_REGION = 1000
+# --starts: lip positions spread evenly over 0.5 mm; 100 of them are 5 µm apart, far finer than
+# the fit resolves (each start is a whole least-squares run: 1e20 ran without end).
+DEFAULT_STARTS = 3
+MAX_STARTS = 100
 
 
 def add_arguments(parser):
-    parser.add_argument("--data", required=True, metavar="DIR",
+    parser.add_argument("--data", required=True, metavar="DIR", type=in_path_type,
                         help="labelled real recordings (published format), e.g. offset_sweep")
-    parser.add_argument("--also", action="append", default=[], metavar="DIR",
+    parser.add_argument("--also", action="append", default=[], metavar="DIR", type=in_path_type,
                         help="further labelled folders fitted together (duplicates dropped)")
     parser.add_argument("--out", required=True, metavar="DIR", type=out_dir_type,
                         help="report + scenario folder")
@@ -94,10 +99,12 @@ def add_arguments(parser):
                         help="relative cost/step tolerance of the optimiser (default 1e-8); a "
                              "stop on it with the gradient still large is a stall: reported "
                              "as not converged, no scenario written")
-    parser.add_argument("--starts", type=positive_int, default=3,
-                        help="multi-start: lip positions tried, 0.9..1.4 mm (default 3; the "
-                             "surrogate engine only: --engine physics fits the sensor with the "
-                             "contact fixed)")
+    # default None: a --starts given with --engine physics is refused, not ignored
+    parser.add_argument("--starts", type=int_between(1, MAX_STARTS, "a number of starts"),
+                        default=None,
+                        help=f"multi-start: lip positions tried, evenly over 0.9..1.4 mm, 1 to "
+                             f"{MAX_STARTS} (default {DEFAULT_STARTS}; the surrogate engine "
+                             "only: --engine physics fits the sensor with the contact fixed)")
     parser.add_argument("--fix-sensor", action="store_true",
                         help="surrogate engine: keep the scenario's sensor and stroke (e.g. "
                              "the scenario an `--engine physics` fit wrote) and fit only the "
@@ -1086,6 +1093,11 @@ def run(args) -> int:
     if args.fix_sensor and args.engine == "physics":
         raise CliError("--fix-sensor is for --engine surrogate (the physics engine fits the "
                        "sensor itself)")
+    if args.starts is not None and args.engine == "physics":
+        raise CliError(f"--starts {args.starts} is for --engine surrogate (--engine physics "
+                       "fits the sensor with the contact fixed, from one start): drop it")
+    if args.starts is None and args.engine == "surrogate":  # (physics: null in the report)
+        args.starts = DEFAULT_STARTS
     from perception.data import folder_not_found
 
     folders = [Path(args.data)] + [Path(p) for p in args.also]

@@ -255,6 +255,40 @@ listen_port_type = _int_at_least(0, 65535, "a TCP port")  # 0 = any free port
 port_type = _int_at_least(1, 65535, "a TCP port")
 
 
+def int_between(minimum: int, maximum: int, what: str = "an integer"):
+    """argparse type of an integer in [minimum, maximum], for a count whose typo (1e20) would
+    otherwise run without end or allocate beyond any memory."""
+    return _int_at_least(minimum, maximum, what)
+
+
+def float_between(minimum: float, maximum: float, what: str = "a number"):
+    """argparse type of a finite number in [minimum, maximum]."""
+    return _float_where(lambda v: minimum <= v <= maximum,
+                        f"{what} in [{minimum:g}, {maximum:g}]")
+
+
+def in_path_type(text: str) -> str:
+    """argparse type of an input file or folder: an empty value is refused (Path("") is the
+    working directory, and "" in place of an option once meant its default in silence)."""
+    import argparse
+
+    if not text.strip():
+        raise argparse.ArgumentTypeError("an empty path (it is no default: leave the option "
+                                         "out for that; `.` is the working directory)")
+    return text
+
+
+def host_type(text: str) -> str:
+    """argparse type of a host name or address: an empty one is refused (it once meant the
+    default host in silence)."""
+    import argparse
+
+    if not text.strip():
+        raise argparse.ArgumentTypeError("an empty host (give a name or address, e.g. "
+                                         "127.0.0.1)")
+    return text
+
+
 def _file_above(path) -> str:
     """The nearest existing ancestor of `path` that is not a folder ('' if none): a path under
     a file cannot be created."""

@@ -13,6 +13,8 @@ from twin.cli_common import (
     add_scenario_arguments,
     emit_json,
     finite_float,
+    host_type,
+    in_path_type,
     listen_port_type,
     load_scenario_from_args,
     nonnegative_float,
@@ -59,7 +61,7 @@ def add_arguments(parser):
     add_scenario_arguments(emu)
     emu.add_argument("--backend", choices=("replay", "twin"), default=None,
                      help="default: hardware.emulator_backend")
-    emu.add_argument("--data", metavar="DIR", default=None,
+    emu.add_argument("--data", metavar="DIR", default=None, type=in_path_type,
                      help="published-format folder for replay (default: "
                           "hardware.emulator_data_dir)")
     emu.add_argument("--offset", type=finite_float, metavar="MM", default=None,
@@ -68,13 +70,15 @@ def add_arguments(parser):
                      help="seed of the idle noise, the replay's series choice and the twin's "
                           "sensor noise (default: scenario random_seed); in the ready file, "
                           "and a `hil run --emulator-info` record's seed / emulator_seed")
-    emu.add_argument("--host", default=None, help="listening address (default hardware.arm_host)")
+    emu.add_argument("--host", default=None, type=host_type,
+                     help="listening address (default hardware.arm_host)")
     emu.add_argument("--port", type=listen_port_type, default=None,
                      help="TCP port (default hardware.arm_port; 0 = any free port)")
     emu.add_argument("--allow-remote", action="store_true",
                      help="allow a non-loopback listening address")
     emu.add_argument("--serial-link", metavar="PATH", default=None,
-                     help="symlink to the pseudo-terminal (default hardware.sensor_device)")
+                     help="symlink to the pseudo-terminal (default hardware.sensor_device; "
+                          "\"\" = none: the pty's own name is in the ready file)")
     emu.add_argument("--rate", type=_emulator_rate, default=None, metavar="HZ",
                      help="sample rate of the stream (default hardware.emulator_sample_rate; "
                           "0 = the sensor's rate; at most "
@@ -89,7 +93,8 @@ def add_arguments(parser):
     emu.add_argument("--fault", default=None, metavar="NAME",
                      help="inject a fault at --fault-stroke: " + ", ".join(FAULTS))
     emu.add_argument("--fault-stroke", type=positive_int, default=None,
-                     help="1-based stroke of the fault")
+                     help="1-based stroke of the fault (default hardware.fault_stroke; needs "
+                          "--fault or hardware.fault)")
     emu.add_argument("--journal", metavar="FILE", default="", type=_optional_out_file,
                      help="JSON-lines event journal")
     emu.add_argument("--ready-file", metavar="FILE", default="", type=_optional_out_file,
@@ -102,12 +107,13 @@ def add_arguments(parser):
                                      "(real rig or emulator) and print the iteration table.")
     add_scenario_arguments(run)
     run.add_argument("--no-memory", action="store_true", help="the study's no-memory baseline")
-    run.add_argument("--emulator-info", metavar="FILE", default=None,
+    run.add_argument("--emulator-info", metavar="FILE", default=None, type=in_path_type,
                      help="ready file of `hil emulator`: takes the serial device, arm port "
                           "and host, and records its seed as the episode's seed / "
                           "emulator_seed (null without it: a real rig); refused when its "
                           "emulator is no longer running")
-    run.add_argument("--sensor-device", default=None, help="override hardware.sensor_device")
+    run.add_argument("--sensor-device", metavar="PATH", default=None, type=in_path_type,
+                     help="override hardware.sensor_device")
     run.add_argument("--arm-port", type=port_type, default=None,
                      help="override hardware.arm_port")
     run.add_argument("--log", metavar="FILE", default=None, type=out_file_type,
@@ -145,22 +151,32 @@ def _run_emulator(args) -> int:
         raise CliError(f"hil emulator: {given}: outside the lateral workspace "
                        f"±arm.max_lateral_mm = ±{limit:g} mm")
     seed = args.seed if args.seed is not None else scenario.random_seed
+    fault = h.fault if args.fault is None else args.fault
+    if args.fault_stroke is not None and not fault:
+        # (a stroke with no fault to inject there injected nothing, said nothing)
+        raise CliError(f"hil emulator: --fault-stroke {args.fault_stroke} needs --fault NAME "
+                       f"(or hardware.fault): there is no fault to inject ({', '.join(FAULTS)})")
+    host = h.arm_host if args.host is None else args.host
+    allow_remote = args.allow_remote or h.allow_remote
     from twin.scenario import ScenarioError
 
     try:
+        # Before the backend (the twin's station takes seconds to build): an address that
+        # cannot be served is named at once.
+        emu.check_bind_address(host, allow_remote)
         backend = emu.make_backend(scenario, backend_name, data_dir=data, offset_mm=offset,
                                    seed=seed)
         emulator = emu.Emulator(
             scenario, backend,
-            host=args.host or h.arm_host,
+            host=host,
             port=h.arm_port if args.port is None else args.port,
             serial_link=h.sensor_device if args.serial_link is None else args.serial_link,
             rate=h.emulator_sample_rate if args.rate is None else args.rate,
             speed=h.emulator_speed if args.speed is None else args.speed,
-            fault=h.fault if args.fault is None else args.fault,
+            fault=fault,
             fault_stroke=h.fault_stroke if args.fault_stroke is None else args.fault_stroke,
             journal=args.journal, seed=seed,
-            allow_remote=args.allow_remote or h.allow_remote)
+            allow_remote=allow_remote)
     except ScenarioError as e:
         message = str(e)
         if message.startswith("offset_mm = "):  # (the twin station's start pose, unreachable)

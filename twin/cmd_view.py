@@ -19,6 +19,7 @@ from twin.cli_common import (
     add_json_argument,
     add_scenario_arguments,
     emit_json,
+    host_type,
     interrupts_held,
     load_scenario_from_args,
     note_offset_beyond_regions,
@@ -27,6 +28,7 @@ from twin.cli_common import (
 )
 
 POLL_S = 0.05  # wall seconds between looks at the controls while paused
+DEFAULT_VARIANT = "with_memory"
 
 
 def add_arguments(parser):
@@ -42,9 +44,12 @@ def add_arguments(parser):
     parser.add_argument("--seed", type=seed_type, default=None,
                         help="sensor-noise seed of the first episode (default: random_seed); "
                              "each further episode uses the next one")
-    parser.add_argument("--variant", default="with_memory",
-                        help="controller variant: with_memory (default), without_memory, ...")
-    parser.add_argument("--host", default="127.0.0.1",
+    # default None: a --variant given with --station-only (no controller) is refused
+    parser.add_argument("--variant", default=None,
+                        help=f"controller variant: {DEFAULT_VARIANT} (default), without_memory, "
+                             "or a policy of reliability.memory.POLICIES (not with "
+                             "--station-only)")
+    parser.add_argument("--host", default="127.0.0.1", type=host_type,
                         help="address to serve on (default 127.0.0.1; a non-loopback address "
                              "needs --allow-remote: the page drives the twin)")
     parser.add_argument("--allow-remote", action="store_true",
@@ -95,14 +100,21 @@ def _check_args(args, scenario) -> list[str]:
             check_html_path(args.record)
         except (ValueError, OSError) as e:
             raise CliError(f"--record: {e}") from None
-    if not args.station_only:
+    if args.variant is not None:
         from twin.episode import _check_variant
 
         try:
             _check_variant(args.variant)
         except ValueError as e:
             raise CliError(f"--variant: {e}") from None
+        if args.station_only:
+            raise CliError(f"--variant {args.variant}: --station-only serves the idle station, "
+                           "with no controller to run a variant: drop one of them")
     return notes
+
+
+def _variant(args) -> str:
+    return DEFAULT_VARIANT if args.variant is None else args.variant
 
 
 class _Session:
@@ -179,7 +191,7 @@ def _build(scenario, args, meshcat, seed, classifier=None):
     from twin.controller import CONTROLLER_DONE
     from twin.episode import BuildEpisodeDiagram, episode_record
 
-    ep = BuildEpisodeDiagram(scenario, args.offset, seed, args.variant, meshcat=meshcat,
+    ep = BuildEpisodeDiagram(scenario, args.offset, seed, _variant(args), meshcat=meshcat,
                              classifier=classifier)
     done_port = ep.controller.GetOutputPort(CONTROLLER_DONE)
     it_port = ep.controller.GetOutputPort("memory.iteration")
@@ -191,7 +203,7 @@ def _build(scenario, args, meshcat, seed, classifier=None):
         return int(it_port.Eval(ep.controller.GetMyContextFromRoot(root))[0])
 
     def outcome(root):
-        record = episode_record(ep, root, scenario, args.offset, seed, args.variant)
+        record = episode_record(ep, root, scenario, args.offset, seed, _variant(args))
         return f"{record.outcome}: {record.fault}" if record.fault else record.outcome
 
     return ep.diagram, done, iteration, outcome

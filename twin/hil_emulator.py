@@ -81,14 +81,19 @@ def replay_choice_rng(seed: int) -> np.random.Generator:
 
 
 def check_bind_address(host: str, allow_remote: bool) -> None:
-    """Refuse non-loopback listening addresses unless explicitly allowed."""
-    if allow_remote:
-        return
+    """Refuse a listening address that does not resolve, and a non-loopback one unless
+    explicitly allowed. Resolved with allow_remote too: an unresolvable host went on to
+    Meshcat, whose server retried the name for minutes, deaf to SIGTERM."""
+    if not host.strip():
+        raise EmulatorError(f"cannot listen on {host!r}: an empty host (give a name or "
+                            "address, e.g. 127.0.0.1)")
     try:
         infos = socket.getaddrinfo(host, None)
-    except OSError as e:
+    except (OSError, UnicodeError) as e:  # (UnicodeError: a label IDNA cannot encode)
         raise EmulatorError(f"cannot listen on {host!r}: the name does not resolve ({e})") \
             from None
+    if allow_remote:
+        return
     try:
         loop = all(ipaddress.ip_address(i[4][0]).is_loopback for i in infos)
     except ValueError:
