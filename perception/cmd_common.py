@@ -29,7 +29,7 @@ def load_model_and_data(args, scenario, deduplicate: bool = True):
     import json
 
     from perception import data as D
-    from perception.model import ModelError, load_model, resolve_model_dir
+    from perception.model import ModelError, load_model, resolve_model_dir, stamp_mismatch
 
     model_arg = args.model if args.model is not None else scenario.perception.model_dir
     model_dir = resolve_model_dir(model_arg)
@@ -46,6 +46,9 @@ def load_model_and_data(args, scenario, deduplicate: bool = True):
         try:
             split = json.loads(split_file.read_text())
             wanted = {item["sha1"] for item in split[args.split]}
+            why = stamp_mismatch(split, model_dir, "split.json")
+        except ModelError as e:  # (the weights' fingerprint, for the split's stamp)
+            raise CliError(str(e)) from None
         except FileNotFoundError:
             raise CliError(f"{split_file}: not found (--split needs a model trained by "
                            "`ffc-twin perception train`)") from None
@@ -55,6 +58,8 @@ def load_model_and_data(args, scenario, deduplicate: bool = True):
         except (KeyError, TypeError, ValueError) as e:  # ValueError: JSONDecodeError, or an
             # integer beyond Python's digit limit
             raise CliError(f"{split_file}: malformed ({e})") from None
+        if why:
+            raise CliError(why)
         keep = [i for i, h in enumerate(ds.hashes) if h in wanted]
         if not keep:
             raise CliError(f"none of the series in {', '.join(args.data)} is in the model's "
@@ -95,12 +100,15 @@ def training_side(model_dir) -> tuple[set, set] | None:
     from pathlib import Path
 
     from perception.data import session_of
+    from perception.model import ModelError, stamp_mismatch
 
     try:
         split = json.loads((Path(model_dir) / "split.json").read_text())
+        if stamp_mismatch(split, model_dir, "split.json"):
+            return None  # (another model's split: `--split` names it)
         return ({session_of(item["file"]) for item in split["train"]},
                 {item["sha1"] for item in split["train"]})
-    except (OSError, KeyError, TypeError, ValueError):  # ValueError: JSON, UnicodeDecodeError
+    except (OSError, KeyError, TypeError, ValueError, ModelError):  # ValueError: JSON, UTF-8
         return None
 
 
@@ -131,9 +139,13 @@ def training_overlap(model_dir, hashes) -> int:
     import json
     from pathlib import Path
 
+    from perception.model import ModelError, stamp_mismatch
+
     try:
         split = json.loads((Path(model_dir) / "split.json").read_text())
+        if stamp_mismatch(split, model_dir, "split.json"):
+            return 0  # (another model's split: `--split` names it)
         trained = {item["sha1"] for item in split["train"]}
-    except (OSError, KeyError, TypeError, ValueError):  # ValueError: JSON, UnicodeDecodeError
+    except (OSError, KeyError, TypeError, ValueError, ModelError):  # ValueError: JSON, UTF-8
         return 0
     return sum(h in trained for h in hashes)

@@ -90,7 +90,12 @@ def _run_from_cv(args, scenario) -> int:
     import numpy as np
 
     from perception.export import MatrixError, perception_matrix, write_matrix
-    from perception.model import ModelError, resolve_model_dir, weights_fingerprint
+    from perception.model import (
+        ModelError,
+        resolve_model_dir,
+        stamp_mismatch,
+        weights_fingerprint,
+    )
     from twin.cli_common import CliError, emit_json
 
     if args.data:
@@ -106,7 +111,8 @@ def _run_from_cv(args, scenario) -> int:
     missing = CliError(f"{info}: no cross-validation confusion in `{field}` (train with "
                        f"{flag})")
     try:
-        cv = json.loads(info.read_text())[field]
+        whole = json.loads(info.read_text())
+        cv = whole[field]
         if not isinstance(cv, dict):
             raise missing
         key = "ensemble_confusion" if cv.get("members", 1) > 1 else "single_confusion"
@@ -149,10 +155,14 @@ def _run_from_cv(args, scenario) -> int:
     if repeats != 1:
         source += f"; the first of its {repeats} repeats (each series once)"
     try:
-        # The CV is the training run's that saved these weights (training rewrites both).
+        # The CV is the training run's that saved these weights (training rewrites both, and
+        # stamps training.json with their fingerprint: one copied in is refused).
         fingerprint = weights_fingerprint(model_dir)
+        why = stamp_mismatch(whole, model_dir, "training.json")
     except ModelError as e:
         raise CliError(str(e)) from None
+    if why:
+        raise CliError(why)
     try:
         doc = perception_matrix(confusion, model=_model_name(model_dir),
                                 smoothing=args.smoothing, accuracy=accuracy, source=source,

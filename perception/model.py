@@ -76,6 +76,21 @@ def weights_fingerprint(model_dir=None) -> str:
     return safetensors_fingerprint(resolve_model_dir(model_dir) / WEIGHTS_NAME)
 
 
+def stamp_mismatch(doc, model_dir, name: str) -> str:
+    """Why `doc` (a model folder's split.json or training.json, parsed) does not describe the
+    folder's weights: its `model_sha256` (written by `perception train`) is another
+    `weights_fingerprint`; "" when it matches or has none (written before the stamp)."""
+    stamp = doc.get("model_sha256") if isinstance(doc, dict) else None
+    if stamp is None:
+        return ""
+    mine = weights_fingerprint(model_dir)
+    if stamp == mine:
+        return ""
+    return (f"{Path(model_dir) / name}: written for other weights (model_sha256 {str(stamp)[:12]}…, "
+            f"this folder's weights {mine[:12]}…): copied from another model folder? Retrain, "
+            f"or put back the {name} its training wrote")
+
+
 def safetensors_fingerprint(path) -> str:
     """`weights_fingerprint` of one safetensors file."""
     import hashlib

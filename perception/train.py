@@ -422,6 +422,11 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     k = len(models)
     member_results = result.members or [result]
     save_tcn(models if k > 1 else model0, out)
+    from perception.model import weights_fingerprint
+
+    # split.json and training.json describe these weights: stamped with their fingerprint, so
+    # one copied in from another model folder is refused (evaluate --split, export --from-cv).
+    stamp = weights_fingerprint(out)
     with open(out / "training_curve.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["member"] + [fld.name for fld in dc.fields(EpochRecord)])
@@ -460,10 +465,12 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
 
     (out / "split.json").write_text(json.dumps({
         "note": "series on each side, by content hash (sha1 of the parsed float64 values)",
+        "model_sha256": stamp,
         "train": side(train_set), "validation": side(valid_set)}, indent=0) + "\n")
     padded_n = int(train_set.padded.sum() + valid_set.padded.sum())
     repaired_n = int(train_set.repaired.sum() + valid_set.repaired.sum())
     summary = {
+        "model_sha256": stamp,
         "command": command,
         "seed": train_config.seed,
         "data": [str(d) for d in data],

@@ -259,3 +259,39 @@ def test_the_fingerprint_is_of_the_content_not_the_bytes(tmp_path):
     weights.write_bytes(b"not a safetensors file")
     with pytest.raises(ModelError, match="model.safetensors: not a safetensors file"):
         weights_fingerprint(folder)
+
+
+def test_a_split_or_cv_copied_from_another_model_is_refused(tmp_path, capsys):
+    """split.json and training.json are stamped with the weights' fingerprint: one copied in
+    from another model folder once made `--split validation` score training series as held
+    out, and `export --from-cv` stamp another model's CV with these weights."""
+    data = write_toy_ramps(tmp_path / "toy")
+    models = []
+    for seed in ("3", "4"):
+        out = tmp_path / f"model{seed}"
+        rc, _, err = _run_cli(["perception", "train", "--data", str(data), "--out", str(out),
+                               "--seed", seed, "--epochs", "2", "--quiet", "--select", "last",
+                               "--cv", "2"], capsys)
+        assert rc == 0, err
+        models.append(out)
+    a, b = models
+    stamp = weights_fingerprint(a)
+    for name in ("split.json", "training.json"):
+        assert json.loads((a / name).read_text())["model_sha256"] == stamp
+    evaluate = ["perception", "evaluate", "--data", str(data), "--model", str(a), "--split",
+                "validation", "--json"]
+    export = ["perception", "export", "--from-cv", "--model", str(a), "--out",
+              str(tmp_path / "pm.json"), "--force"]
+    assert _run_cli(evaluate, capsys)[0] == 0 and _run_cli(export, capsys)[0] == 0
+    (a / "split.json").write_bytes((b / "split.json").read_bytes())
+    rc, _, err = _run_cli(evaluate, capsys)
+    assert rc == 2 and "split.json: written for other weights" in err
+    (a / "training.json").write_bytes((b / "training.json").read_bytes())
+    rc, _, err = _run_cli(export, capsys)
+    assert rc == 2 and "training.json: written for other weights" in err
+    # A file from before the stamp (the shipped models') is read as it was.
+    for name in ("split.json", "training.json"):
+        doc = json.loads((b / name).read_text())
+        del doc["model_sha256"]
+        (a / name).write_text(json.dumps(doc))
+    assert _run_cli(evaluate, capsys)[0] == 0 and _run_cli(export, capsys)[0] == 0
