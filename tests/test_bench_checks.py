@@ -220,7 +220,9 @@ def test_bench_stations_step_is_named_when_the_scenario_refuses_it(step, field, 
 def test_bench_studys_missing_bank_folder_is_said_so(tmp_path, capsys):
     from studies.bench.study import main as bench
 
-    for folder, text in ((tmp_path / "nope", "folder not found"),
+    (tmp_path / "afile").write_text("x\n")
+    for folder, text in ((tmp_path / "nope", "data folder not found"),
+                         (tmp_path / "afile", "a file, not a data folder"),
                          (tmp_path, "no index.txt there (a labelled folder)")):
         with pytest.raises(SystemExit) as e:
             bench(["--bank", str(folder)])

@@ -244,3 +244,20 @@ def test_drakes_bushing_force_is_expressed_in_frame_c():
     np.testing.assert_allclose(R_CA @ mine[3:], F.translational(), rtol=0, atol=1e-12 * scale)
     np.testing.assert_allclose(R_CA @ mine[:3], F.rotational(), rtol=0.03,
                                atol=0.03 * np.abs(F.rotational()).max())
+
+
+def test_the_calibration_report_reads_a_latency_from_the_pads_rest():
+    # The physics report's series once took the latency's first samples from zero deformation
+    # (about -50 counts on x against the station's sagged pad).
+    import dataclasses as dc
+
+    from twin.calibrate_sensor import physics_report_set
+    from twin.scenario import LoadScenario
+    from twin.station import pad_rest_deformation
+
+    s = LoadScenario()
+    s.sensor = dc.replace(s.sensor, latency=0.1)
+    still = np.tile(pad_rest_deformation(s), (60, 1))  # a stroke that never touches
+    series, labels = physics_report_set(s, {0: [(None, still)]}, [0], {0: 3}, seed=1)
+    assert series.shape == (3, 60, 3) and list(labels) == [0, 0, 0]
+    assert abs(series[:, :20, 0].mean()) < 5.0

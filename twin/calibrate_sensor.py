@@ -894,13 +894,18 @@ def physics_report_set(scenario, defs, labels, per_region_counts: dict, seed: in
     import numpy as np
 
     from twin.sensor import stroke_counts
+    from twin.station import pad_rest_deformation
 
+    # (the pad rests sagged before each stroke, as in the station: what a sensor latency reads)
+    rest = pad_rest_deformation(scenario)
     series, labs = [], []
     for lab in labels:
         strokes = defs[lab]
         for j in range(per_region_counts[lab]):
             q = strokes[j % len(strokes)][1]
-            series.append(stroke_counts(q, scenario.sensor, seed=seed * 100003 + (lab + 50) * 1009 + j))
+            series.append(stroke_counts(q, scenario.sensor,
+                                        seed=seed * 100003 + (lab + 50) * 1009 + j,
+                                        rest_deformation=rest))
             labs.append(lab)
     L = max(len(x) for x in series)
     out = np.stack([np.vstack([x, np.repeat(x[-1:], L - len(x), axis=0)]) for x in series])

@@ -213,9 +213,10 @@ def main(argv=None, prog=None) -> dict:
         args.bank = "" if args.no_bank else str(default_bank())
     bank_ok = bool(args.bank) and Path(args.bank, "index.txt").is_file()
     if named and not bank_ok:
-        parser.error(f"--bank {args.bank}: " + ("no index.txt there (a labelled folder)"
-                                                 if Path(args.bank).is_dir() else
-                                                 "folder not found"))
+        from perception.data import folder_not_found
+
+        parser.error(f"--bank {args.bank}: no index.txt there (a labelled folder)"
+                     if Path(args.bank).is_dir() else f"--bank {folder_not_found(args.bank)}")
     if args.parallel_tier == "bank" and not bank_ok:
         parser.error("--parallel-tier bank needs a bank (" + ("--no-bank given" if args.no_bank
                      else f"none at the default {args.bank}") + ")")
