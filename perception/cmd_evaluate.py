@@ -101,6 +101,8 @@ def run(args) -> int:
                    "confusion": result["confusion"], "repaired_nan": result["repaired_nan"],
                    "statuses": result["statuses"],
                    "per_class_accuracy": result["per_class_accuracy"],
+                   "per_class_precision": result["per_class_precision"],
+                   "per_class_f1": result["per_class_f1"],
                    "macro_f1": result["macro_f1"], "padded": result["padded"],
                    "duplicates_dropped": result["duplicates_dropped"],
                    "identical_files": result["identical_files"],

@@ -35,6 +35,18 @@ def per_class_accuracy(conf: np.ndarray) -> np.ndarray:
         return np.where(rows > 0, np.diag(conf) / rows, np.nan)
 
 
+def per_class_precision_f1(conf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(precision, F1) per class of a confusion matrix (rows = true, columns = predicted); nan
+    where a class is never predicted (precision) or neither true nor predicted (F1)."""
+    conf = np.asarray(conf, dtype=np.float64)
+    tp = np.diag(conf)
+    rows, cols = conf.sum(axis=1), conf.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        precision = np.where(cols > 0, tp / cols, np.nan)
+        f1 = np.where(rows + cols > 0, 2 * tp / (rows + cols), np.nan)
+    return precision, f1
+
+
 def macro_f1(conf: np.ndarray) -> float:
     """Mean F1 over the classes present in the truth (absent classes are left out)."""
     conf = np.asarray(conf, dtype=np.float64)
@@ -106,6 +118,9 @@ def evaluate(classifier, dataset) -> dict:
         "statuses": list(range(-n, n + 1)),
         "per_class_accuracy": [None if np.isnan(v) else float(v)
                                for v in per_class_accuracy(conf)],
+        **{key: [None if np.isnan(v) else float(v) for v in values]
+           for key, values in zip(("per_class_precision", "per_class_f1"),
+                                  per_class_precision_f1(conf), strict=True)},
         "macro_f1": macro_f1(conf),
         "padded": int(np.sum(dataset.padded)),
         "duplicates_dropped": len(dataset.duplicates),
@@ -136,11 +151,17 @@ def format_report(result: dict, title: str = "") -> str:
         lines.append(f"  identical values, two labels: {f} ({lab:+d}) and {g} ({other:+d}): "
                      "one of them is necessarily misread")
     lines.append("confusion (rows = true, columns = predicted):")
-    lines.append("      " + "".join(f"{s:>6}" for s in names) + "   recall")
-    for name, row, acc in zip(names, result["confusion"], result["per_class_accuracy"],
-                              strict=True):
-        acc_text = "    -" if acc is None else f"{100 * acc:7.2f} %"
-        lines.append(f"{name:>6}" + "".join(f"{v:>6}" for v in row) + "  " + acc_text)
+    lines.append("      " + "".join(f"{s:>6}" for s in names)
+                 + "     recall  precision      F1")
+    # (results written before precision/F1 were recorded: recall alone)
+    none = [None] * len(names)
+    for name, row, acc, prec, f1 in zip(names, result["confusion"], result["per_class_accuracy"],
+                                        result.get("per_class_precision", none),
+                                        result.get("per_class_f1", none), strict=True):
+        def pct(v):
+            return "        -" if v is None else f"{100 * v:7.2f} %"
+        lines.append(f"{name:>6}" + "".join(f"{v:>6}" for v in row) + "  " + pct(acc)
+                     + "  " + pct(prec) + "  " + ("     -" if f1 is None else f"{f1:6.4f}"))
     sessions = result.get("by_session", {})
     if sessions:
         def label(c):

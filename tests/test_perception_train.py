@@ -8,7 +8,13 @@ import torch
 from cli_run import run_cli as _run_cli
 
 from perception import data as D
-from perception.evaluate import confusion_matrix, evaluate, macro_f1, per_class_accuracy
+from perception.evaluate import (
+    confusion_matrix,
+    evaluate,
+    macro_f1,
+    per_class_accuracy,
+    per_class_precision_f1,
+)
 from perception.export import MatrixError, load_matrix, perception_matrix, write_matrix
 from perception.model import Classifier, ModelError, load_model, load_tcn, save_tcn
 from perception.tcn import TcnConfig
@@ -235,6 +241,13 @@ def test_confusion_and_scores():
     np.testing.assert_allclose(per_class_accuracy(conf), [0.5, 1.0, 2 / 3])
     f1 = [2 * 1 / (2 + 2), 2 * 1 / (1 + 2), 2 * 2 / (3 + 2)]
     assert macro_f1(conf) == pytest.approx(np.mean(f1))
+    precision, per_f1 = per_class_precision_f1(conf)
+    np.testing.assert_allclose(precision, [1 / 2, 1 / 2, 2 / 2])
+    np.testing.assert_allclose(per_f1, f1)
+    # A class never predicted has no precision; one neither true nor predicted no F1.
+    precision, per_f1 = per_class_precision_f1(confusion_matrix([0, 1], [0, 0], 3))
+    assert precision[0] == 0.5 and np.isnan(precision[1]) and np.isnan(precision[2])
+    assert per_f1[1] == 0.0 and np.isnan(per_f1[2])
     with pytest.raises(ValueError, match="outside"):
         confusion_matrix([3], [0], 3)
 
