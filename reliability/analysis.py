@@ -142,9 +142,9 @@ def gamma_ceiling(policy, max_strokes: int = 10_000) -> float:
 
     With an actuation kernel each stroke leaks part of M's mass into ±1 even at u = 0 (σ = 0.1
     mm: 9.5 %), so repeated perceptions of M stop raising γ at this value; below γ_target an
-    episode of the threshold rule that reaches M often ends without a stop (README.md here). Without a kernel (σ = 0) the
-    shift with u = 0 keeps the belief and γ tends to 1. nan for a policy without a belief
-    (without_memory).
+    episode of the threshold rule that reaches M often ends without a stop (README.md here).
+    Without a kernel (σ = 0) the shift with u = 0 keeps the belief and γ tends to 1: 1.0 is
+    returned, for any policy. With a kernel, nan for a policy without a belief (without_memory).
     """
     if getattr(policy, "kernel", None) is None:
         return 1.0

@@ -337,17 +337,18 @@ def prepare(args):
         policies = [make_policy(scenario, v) for v in variants]
     except (TierError, ValueError) as e:
         raise CliError(f"memory policy: {e}") from None
-    if tier == "matrix":  # (the other tiers' memory takes the model's p(z|s): MakeController)
-        import warnings
+    # Said once, as a kept note (the workers' controllers are silenced: studies.runner), with
+    # the p(z|s) every tier's memory takes: scenario.memory.counts_file by now.
+    import warnings
 
-        from reliability.analysis import GammaCeilingWarning, warn_gamma_ceiling
+    from reliability.analysis import GammaCeilingWarning, warn_gamma_ceiling
 
-        for policy in policies:
-            if getattr(policy, "kernel", None) is not None:
-                with warnings.catch_warnings(record=True) as said:
-                    warnings.simplefilter("always", GammaCeilingWarning)
-                    warn_gamma_ceiling(policy, scenario.memory.actuation_sigma_mm)
-                notes += [f"warning: {w.message}" for w in said]
+    for policy in policies:
+        if getattr(policy, "kernel", None) is not None:
+            with warnings.catch_warnings(record=True) as said:
+                warnings.simplefilter("always", GammaCeilingWarning)
+                warn_gamma_ceiling(policy, scenario.memory.actuation_sigma_mm)
+            notes += [f"warning: {w.message}" for w in said]
 
     bank_dir, bank_id = "", ""
     if tier == "bank":

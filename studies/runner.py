@@ -99,6 +99,7 @@ def _tier_for(spec: dict):
 
 def run_task(spec: dict, unit_index: int, variant: str):
     """One (unit, variant): returns (unit_index, variant, trial rows, iteration rows, wall_s)."""
+    from reliability.analysis import GammaCeilingWarning
     from twin.scenario_fit import ScenarioFitWarning
 
     try:
@@ -106,6 +107,7 @@ def run_task(spec: dict, unit_index: int, variant: str):
             # `ffc-twin study` checked the scenario once and keeps the warnings as report
             # notes; each episode's controller would repeat them per worker.
             warnings.simplefilter("ignore", ScenarioFitWarning)
+            warnings.simplefilter("ignore", GammaCeilingWarning)
             tier = _tier_for(spec)
             (unit,) = seeds_mod.plan_units(spec["seed"], spec["trials"], spec["unit_size"],
                                            spec["offset_range_mm"], only=[unit_index])

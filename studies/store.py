@@ -101,10 +101,15 @@ def scenario_differences(stored_yaml: str, this_yaml: str, most: int = 6,
 
 
 def _rehashed(stored: dict, rehash):
-    """`rehash` of a stored study's scenario text where that study was hashed over its whole
-    text (an earlier version's identity), else None."""
+    """`rehash` of a stored study's scenario text: that text read by this version and hashed
+    as this run's is (None without one). It gives this run's hash for a study an earlier
+    version stored under another identity — hashed over its whole text, or before this
+    version added a scenario field (absent from the stored text, read at its default: a new
+    field's default is the behaviour before it, e.g. the plant's relaxation times) — and for
+    no other study: the stored text is the full scenario after defaults, so any field it sets
+    otherwise still differs."""
     text = stored.get("scenario_yaml")
-    if rehash is None or text is None or stored.get("scenario_sha256") != scenario_hash(text):
+    if rehash is None or text is None:
         return None
     try:
         return rehash(text)

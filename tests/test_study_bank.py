@@ -180,6 +180,25 @@ def random_model(tmp_path_factory):
     return save_tcn(Tcn(TcnConfig()), tmp_path_factory.mktemp("model"))
 
 
+def test_a_bank_study_says_once_when_actuation_noise_caps_gamma(tmp_path, random_model, capsys):
+    # (the check once ran for the matrix tier alone; the other tiers' workers are silenced)
+    from twin.cli import main
+
+    bank = _make_bank(tmp_path / "bank")
+    scenario = tmp_path / "noisy.yaml"
+    scenario.write_text("Default:\n  regions:\n    edges_mm: [-0.25, 0.25]\n"
+                        "  memory:\n    actuation_sigma_mm: 0.1\n    max_iterations: 3\n")
+    out = tmp_path / "s"
+    rc = main(["study", "--quiet", "--scenario", str(scenario), "--sensor", f"bank:{bank}",
+               "--model", str(random_model), "--trials", "20", "--unit-size", "5",
+               "--workers", "2", "--variants", "with_memory", "--out", str(out)])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    assert captured.out.count("settle the memory at γ") == 1
+    assert "settle the memory" not in captured.err
+    assert "settle the memory" in (out / "report.html").read_text()
+
+
 def test_bank_tier_cli_same_for_1_and_2_workers(tmp_path, random_model, capsys):
     import sqlite3
 

@@ -674,3 +674,17 @@ def test_a_scenario_the_stroke_checks_refuse_is_named_with_its_file(tmp_path, ca
     sc.write_text("Default:\n  sensor: {sample_rate: 20}\n")
     rc, _, err = _run(capsys, "--scenario", sc, "--trials", 2, "--out", tmp_path / "o")
     assert rc == 2 and f"scenario {sc}:2 (scenario `Default`): " in err and "a stroke lasts" in err, err
+
+
+def test_a_physics_study_says_once_when_actuation_noise_caps_gamma(tmp_path, capfd):
+    # Each worker's controller warned again, on stderr and never in the report (capfd: the
+    # workers' stderr is their own file descriptor 2).
+    scen = tmp_path / "noisy.yaml"
+    scen.write_text("Default:\n  memory:\n    actuation_sigma_mm: 0.1\n    max_iterations: 2\n")
+    out = tmp_path / "s"
+    rc, said, err = _run(capfd, "--trials", 2, "--workers", 2, "--variants", "with_memory",
+                         "--counts", "study", "--scenario", scen, "--out", out)
+    assert rc == 0, err
+    assert said.count("settle the memory at γ = 0.998991") == 1
+    assert "settle the memory" not in err
+    assert "settle the memory" in (out / "report.html").read_text()

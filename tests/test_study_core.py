@@ -226,7 +226,8 @@ def test_a_compressed_log_has_the_same_bytes_whenever_it_is_written(tmp_path, mo
 def test_a_store_hashed_as_before_resumes_where_its_text_rehashes_to_this_runs(tmp_path):
     """The scenario hash now leaves out the model's and p(z|s)'s paths: a study an earlier
     version stored (the hash over its whole text) resumes where its text, hashed as this run's
-    is, gives this run's hash; a stored hash that is not its text's own is never rehashed."""
+    is, gives this run's hash; so does one stored before a scenario field was added (its text,
+    read now, takes the field's default)."""
     from studies.store import scenario_hash
 
     out = tmp_path / "s"
@@ -241,11 +242,13 @@ def test_a_store_hashed_as_before_resumes_where_its_text_rehashes_to_this_runs(t
                             rehash=lambda t: "something else")
     StudyStore.open_for(out, _identity(scenario_sha256=new), "y", resume=True,
                         rehash=lambda t: new if "/old/place" in t else "").close()
-    other = tmp_path / "o"  # stored by this version: its hash is not its text's own
+    other = tmp_path / "o"  # stored with the paths left out, before a field was added
     StudyStore.open_for(other, _identity(scenario_sha256="h"), text, resume=False).close()
     with pytest.raises(StoreError, match="scenario differs"):
         StudyStore.open_for(other, _identity(scenario_sha256=new), "y", resume=True,
-                            rehash=lambda t: new)
+                            rehash=lambda t: "h")  # its text, read now, is still not this run
+    StudyStore.open_for(other, _identity(scenario_sha256=new), "y", resume=True,
+                        rehash=lambda t: new).close()
 
 
 def test_the_fields_held_by_content_are_not_named_as_a_difference():

@@ -273,8 +273,9 @@ def in_path_type(text: str) -> str:
     import argparse
 
     if not text.strip():
-        raise argparse.ArgumentTypeError("an empty path (it is no default: leave the option "
-                                         "out for that; `.` is the working directory)")
+        raise argparse.ArgumentTypeError("an empty path (it is no default: name the file or "
+                                         "folder, or leave the option out for the scenario's "
+                                         "or the packaged one; `.` is the working directory)")
     return text
 
 

@@ -237,7 +237,7 @@ class MagneticTactileSensor(LeafSystem):
         self._lag = latency_samples(config)
         self._period = 1.0 / config.sample_rate
         # The initial zero and latency line (Drake state) read the pad's rest, not zero
-        # deformation: on the station the pad starts sagged (−51 counts on x before the fix).
+        # deformation: on the station the pad starts sagged (−49 counts on x against zero deformation).
         rest = analog_counts(_rest(rest_deformation), config)
         x0 = np.zeros(_DELAY0 + 3 * self._lag)
         x0[_ZERO] = rest

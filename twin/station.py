@@ -146,16 +146,19 @@ def ffc_link_lengths(ffc) -> list:
     return [flex] * n_flex + [ffc.tip_length]
 
 
+def ffc_link_masses(ffc) -> list:
+    """The FFC bodies' masses (kg), root to tip: density · width · thickness · link length."""
+    return [ffc.density * ffc.width * ffc.thickness * L for L in ffc_link_lengths(ffc)]
+
+
 def pad_rest_deformation(scenario) -> np.ndarray:
     """`pad.deformation` (6,) of the pad resting on the finger at the start: hanging with the FFC
     under gravity, sagged by sag = (pad.mass + FFC mass)·g / pad.force_stiffness[0] (m) along
     −x of the pad frame (x = world +z), no rotation; 0.098 mm by default (the scaled pad mass,
     twin.station_config.PadConfig). MakeStation starts the pad there, and its sensor rests
     there (zero and latency line before the first stroke)."""
-    f = scenario.ffc
     # The FFC bodies' masses as MakeStation gives them, summed in the same order.
-    hanging = scenario.pad.mass + sum(f.density * f.width * f.thickness * L
-                                      for L in ffc_link_lengths(f))
+    hanging = scenario.pad.mass + sum(ffc_link_masses(scenario.ffc))
     sag = hanging * 9.81 / scenario.pad.force_stiffness[0]
     return np.array([-sag, 0.0, 0.0, 0.0, 0.0, 0.0])
 
@@ -680,8 +683,7 @@ def _add_pad_and_ffc(plant, scenario, gripper_body):
     parent, X_parent_joint = pad, RigidTransform(
         R_roll, [f.free_length * math.sin(f.roll), -p_G_pad[1], -0.5 * sz])
     links = []
-    for i, L in enumerate(lengths):
-        mass = f.density * f.width * f.thickness * L
+    for i, (L, mass) in enumerate(zip(lengths, ffc_link_masses(f), strict=True)):
         M = SpatialInertia.MakeFromCentralInertia(
             mass, [0.0, 0.0, -0.5 * L], UnitInertia.SolidBox(f.width, f.thickness, L) * mass)
         body = plant.AddRigidBody(f"ffc_link{i}", inst, M)
