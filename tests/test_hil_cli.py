@@ -74,7 +74,7 @@ def test_hil_run_leaves_the_log_and_its_folder_to_the_episode(tmp_path, monkeypa
 
     monkeypatch.setattr(episode, "run_hardware_episode", fake_episode)
     log = str(tmp_path / "new" / "deeper" / "log.jsonl")
-    rc = main(["hil", "run", "--log", log])
+    rc = main(["hil", "run", "--sensor-device", "/dev/null", "--log", log])
     assert rc == 1 and seen == {"log_folder_made": False, "log_file": log}
     assert "no arm here" in capsys.readouterr().err
 
@@ -275,7 +275,8 @@ def test_an_interrupted_hil_run_still_ends_with_its_json_record(tmp_path, capsys
         raise episode.EpisodeInterrupted(record)
 
     monkeypatch.setattr(episode, "run_hardware_episode", interrupted)
-    rc = main(["hil", "run", "--log", str(tmp_path / "log.jsonl"), "--json"])
+    rc = main(["hil", "run", "--sensor-device", "/dev/null", "--log", str(tmp_path / "log.jsonl"),
+               "--json"])
     assert rc == 130
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert last["outcome"] == "fault" and last["fault"].startswith("interrupted by the user")

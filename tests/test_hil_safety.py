@@ -274,7 +274,8 @@ def test_a_refused_hil_run_leaves_no_log_and_no_folders(tmp_path, monkeypatch, f
         raise KeyboardInterrupt
 
     monkeypatch.setattr(selection, "model_dir_for", model_dir_for)
-    assert main(["hil", "run", "--log", str(tmp_path / "new" / "deeper" / "log.jsonl")]) == rc
+    assert main(["hil", "run", "--sensor-device", "/dev/null", "--log",
+                 str(tmp_path / "new" / "deeper" / "log.jsonl")]) == rc
     assert list(tmp_path.iterdir()) == []
 
 

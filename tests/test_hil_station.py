@@ -291,7 +291,8 @@ def scripted_tactile_driver(yaml: str, rate_checks: bool = False):
                                                             min_sample_fraction=0.0))
     sensor = SerialTactileSensor(scenario)
     ctx = sensor.CreateDefaultContext()
-    ctx.SetAbstractState(0, TactileState(last_sample_wall=time.monotonic()))
+    # (synced: the script's first chunk starts at a line's start, not mid-line as after a flush)
+    ctx.SetAbstractState(0, TactileState(last_sample_wall=time.monotonic(), synced=True))
     control = sensor.GetInputPort(STROKE_CONTROL)
 
     def stroke(seq, chunks):
@@ -336,15 +337,16 @@ def test_a_stroke_before_any_sample_is_zeroed_on_its_first_sample():
 
 def test_the_zero_is_the_mean_of_the_last_zero_samples_rest_samples():
     """The recordings were zeroed on a mean of 50 readings (their values are whole 1/50
-    counts); the driver's zero is the mean of the last `sensor.zero_samples` samples since the
-    previous stroke ended."""
+    counts); the driver's zero is the mean of the latest `sensor.zero_samples` rest samples,
+    a window across strokes (tests/test_hil_qa_serial.py: fewer only while fewer arrived)."""
     _, _, run_stroke = scripted_tactile_driver(
         "hardware: {min_stroke_samples: 0, min_stroke_peak_counts: 0}\nsensor: {zero_samples: 2}")
     rest = b"100 0 0\n110 10 -10\n120 20 -20\n"  # only the last two count
     np.testing.assert_allclose(run_stroke(1, [rest, b"125 15 -15\n", b""]).counts, [[10, 0, 0]])
-    # After a stroke, only the samples since its end are rest samples.
+    # The window runs on across the stroke: the latest two are 120 20 -20 (before stroke 1)
+    # and 200 0 0 (since its end), never the stroke's own samples.
     np.testing.assert_allclose(run_stroke(2, [b"200 0 0\n", b"210 5 5\n", b""]).counts,
-                               [[10, 5, 5]])
+                               [[50, -5, 15]])
 
 
 def test_the_zero_never_averages_the_samples_of_the_unloading_ascent():
@@ -358,10 +360,11 @@ def test_the_zero_never_averages_the_samples_of_the_unloading_ascent():
     run_stroke.between(1, b"450 55 25\n300 40 15\n", at_rest=False)  # the dwell, the ascent
     run_stroke.between(1, b"101 1 -1\n99 -1 1\n", at_rest=True)  # back at the approach height
     np.testing.assert_allclose(run_stroke(2, [b"", b"130 10 5\n", b""]).counts, [[30, 10, 5]])
-    # Only unloading samples since the last stroke: the stroke's own first sample is the zero.
+    # Only unloading samples since the last stroke: the zero is still the earlier rest
+    # samples' (100 0 0, 101 1 -1, 99 -1 1), none of the unloading ones.
     run_stroke.between(2, b"450 55 25\n", at_rest=False)
     np.testing.assert_allclose(run_stroke(3, [b"", b"102 0 0\n140 5 5\n", b""]).counts,
-                               [[0, 0, 0], [38, 5, 5]])
+                               [[2, 0, 0], [40, 5, 5]])
 
 
 def test_a_tolerated_bad_line_stays_a_sample_at_its_place():
@@ -470,8 +473,9 @@ def test_a_stroke_that_saw_no_contact_is_a_sensor_fault_not_perceived():
     falsely: a stroke whose counts stay below hardware.min_stroke_peak_counts is a fault."""
     sensor, ctx, run_stroke = scripted_tactile_driver(
         "hardware: {min_stroke_samples: 0, min_sample_fraction: 0}")
-    contact = b"".join(b"%d 3 1\n" % (10 * i) for i in range(8))  # peaks at |(70, 3, 1)|
-    assert run_stroke(1, [b"0 0 0\n", contact, b""]).seq == 1
+    # (the rest 70 -1 2 for both strokes: the zero's window spans them)
+    contact = b"".join(b"%d 3 1\n" % (10 * i) for i in range(8))  # peaks at |(-70, 4, -1)|
+    assert run_stroke(1, [b"70 -1 2\n", contact, b""]).seq == 1
     noise = b"".join(b"%d -2 3\n" % (i % 3 + 70) for i in range(30))  # rest noise around 70 0 0
     assert run_stroke(2, [b"70 -1 2\n", noise, b""]).seq == 1  # stroke 2 not published
     message = sensor.fault_message(ctx)

@@ -44,6 +44,10 @@ def test_emulator_streams_are_their_own():
         assert not np.allclose(choice, sensor)
         # (why tags: trailing zeros are no part of a SeedSequence's entropy)
         np.testing.assert_array_equal(np.random.default_rng(seed).standard_normal(64), sensor)
+        # and why in the spawn key: an entropy [seed, TAG] was the sensor's block TAG
+        for tag in (emu.IDLE_NOISE_TAG, emu.REPLAY_CHOICE_TAG):
+            block = np.asarray(_noise_block(seed, tag, 0, 0)).reshape(-1)[:64]
+            assert not np.allclose(idle, block) and not np.allclose(choice, block)
     np.testing.assert_array_equal(emu.idle_noise_rng(3).standard_normal(8),
                                   emu.idle_noise_rng(3).standard_normal(8))
 
@@ -128,7 +132,7 @@ def test_hil_run_without_a_ready_file_records_no_seed(tmp_path, monkeypatch, cap
     s = tmp_path / "s.yaml"
     s.write_text("Default:\n  random_seed: 9\n")  # the host uses none: a rig's record says null
     assert main(["hil", "run", "--scenario", str(s), "--log", str(tmp_path / "log.jsonl"),
-                 "--json"]) == 1
+                 "--sensor-device", "/dev/null", "--json"]) == 1
     assert seen == {"emulator_seed": None}
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert last["emulator_seed"] is None and last["seed"] is None

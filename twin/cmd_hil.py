@@ -68,8 +68,10 @@ def add_arguments(parser):
                      help="hidden true initial offset (mm; default hardware.emulator_offset_mm)")
     emu.add_argument("--seed", type=seed_type, default=None,
                      help="seed of the idle noise, the replay's series choice and the twin's "
-                          "sensor noise (default: scenario random_seed); in the ready file, "
-                          "and a `hil run --emulator-info` record's seed / emulator_seed")
+                          "sensor noise (default: scenario random_seed), each restarted for "
+                          "every arm client from (seed, session 0, 1, ...); in the ready file, "
+                          "and a `hil run --emulator-info` record's seed / emulator_seed, with "
+                          "its emulator_session")
     emu.add_argument("--host", default=None, type=host_type,
                      help="listening address (default hardware.arm_host)")
     emu.add_argument("--port", type=listen_port_type, default=None,
@@ -110,10 +112,13 @@ def add_arguments(parser):
     run.add_argument("--emulator-info", metavar="FILE", default=None, type=in_path_type,
                      help="ready file of `hil emulator`: takes the serial device, arm port "
                           "and host, and records its seed as the episode's seed / "
-                          "emulator_seed (null without it: a real rig); refused when its "
-                          "emulator is no longer running")
+                          "emulator_seed, with the emulator_session its hello gives (null "
+                          "without it: a real rig); refused when its emulator is no longer "
+                          "running")
     run.add_argument("--sensor-device", metavar="PATH", default=None, type=in_path_type,
-                     help="override hardware.sensor_device")
+                     help="override hardware.sensor_device (with --emulator-info too: the "
+                          "record's seed / emulator_seed is then null, the stream not known "
+                          "to be that emulator's)")
     run.add_argument("--arm-port", type=port_type, default=None,
                      help="override hardware.arm_port")
     run.add_argument("--log", metavar="FILE", default=None, type=out_file_type,
@@ -285,15 +290,30 @@ def _read_ready_file(path: Path) -> dict:
     return info
 
 
-def _check_log(path: str) -> None:
-    """Refuse a hil log that cannot be written, or that another `hil run` is writing (its
-    lock), before the model loads and the arm moves, creating nothing: the episode makes its
-    folders and the file when it starts (a refused run once left an empty log and folders)."""
+def _same_file(a: str, b: str) -> bool:
+    """Whether paths `a` and `b` name one file: os.path.samefile where both exist (links,
+    `..`), else their resolved paths."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return Path(a).resolve() == Path(b).resolve()
+
+
+def _check_log(path: str, inputs=()) -> None:
+    """Refuse a hil log that cannot be written, that another `hil run` is writing (its
+    lock), or that is one of the run's `inputs` ((what names it, path): the ready file, the
+    sensor device, the scenario: the log appended to it once corrupted a ready file), before
+    the model loads and the arm moves, creating nothing: the episode makes its folders and
+    the file when it starts (a refused run once left an empty log and folders)."""
     import argparse
 
     from twin.episode import LogLockedError, lock_log
 
     where = f"--log / hardware.log_file {path}"
+    for what, other in inputs:
+        if other and _same_file(path, other):
+            raise CliError(f"{where}: the same file as {what} {other}: the episode's log "
+                           "would be appended to it; give another --log")
     try:
         out_file_type(path)  # (the nearest existing folder probed, nothing left behind)
     except argparse.ArgumentTypeError as e:
@@ -321,7 +341,8 @@ def _run_episode(args) -> int:
     scenario = load_scenario_from_args(args)
     h = scenario.hardware
     # The seed of the emulator whose sensor streams (its noise and its choice of series): None
-    # on a real rig, and where --sensor-device names another sensor than the ready file's.
+    # on a real rig, and where --sensor-device names another sensor than the ready file's
+    # (the session, from the emulator's hello, is then still recorded: it is the arm's).
     emulator_seed = None
     if args.emulator_info:
         info = _read_ready_file(Path(args.emulator_info))
@@ -361,7 +382,20 @@ def _run_episode(args) -> int:
                        f"`hil run` connects to the arm controller's port: give it (--arm-port, "
                        f"or --emulator-info of a running emulator)")
     if h.log_file:
-        _check_log(h.log_file)
+        device = "--sensor-device" if args.sensor_device is not None else (
+            f"the sensor device of --emulator-info {args.emulator_info}" if args.emulator_info
+            else "hardware.sensor_device")
+        _check_log(h.log_file, (("--emulator-info", args.emulator_info),
+                                (device, h.sensor_device),
+                                ("--scenario", getattr(args, "scenario", None))))
+    if not h.sensor_device:
+        # (the driver's own SENSOR_LINK fault came after the model loaded and an empty table)
+        where = (f"--emulator-info {args.emulator_info}: its `serial`" if args.emulator_info
+                 else _scenario_where(args, "hardware.sensor_device"))
+        raise CliError(f"{where}: hardware.sensor_device is empty: no tactile sensor to read; "
+                       "give its serial device (--sensor-device PATH, or "
+                       "hardware.sensor_device), or --emulator-info FILE of a running "
+                       "`ffc-twin hil emulator`")
     variant = "without_memory" if args.no_memory else "with_memory"
     from perception.model import ModelError
     from perception.selection import model_dir_for, model_matrix
@@ -385,16 +419,23 @@ def _run_episode(args) -> int:
     except EpisodeInterrupted as e:
         print(format_iteration_table(e.record), flush=True)
         if args.json:  # the record (outcome fault) is still the last stdout line
-            emit_json(dc.asdict(e.record) | {"emulator_seed": emulator_seed,
-                                             "perception_model": model, "counts_file": counts})
+            emit_json(dc.asdict(e.record) | _emulator_fields(e.record, emulator_seed)
+                      | {"perception_model": model, "counts_file": counts})
         raise
     print(format_iteration_table(record))
     print(f"perception: {model}; memory p(z|s): "
           + ("not used (--no-memory)" if args.no_memory else counts or STUDY_COUNTS_WORDS))
     if args.json:
-        emit_json(dc.asdict(record) | {"emulator_seed": emulator_seed,
-                                       "perception_model": model, "counts_file": counts})
+        emit_json(dc.asdict(record) | _emulator_fields(record, emulator_seed)
+                  | {"perception_model": model, "counts_file": counts})
     if record.outcome == "fault":
         print(f"ffc-twin hil run: fault: {record.fault}", file=sys.stderr)
         return 1
     return 0
+
+
+def _emulator_fields(record, emulator_seed) -> dict:
+    """The record's `emulator_seed` and `emulator_session` (twin.episode.HardwareEpisodeRecord;
+    None where the record has none): together they name the emulator's draws for the run."""
+    return {"emulator_seed": emulator_seed,
+            "emulator_session": getattr(record, "emulator_session", None)}

@@ -7,7 +7,7 @@ controller is done (the sequencer's event returns `EventStatus.ReachedTerminatio
 `reliability.records.EpisodeRecord`. `run_hardware_episode(scenario, variant)` binds the same
 controller to `twin.hardware.MakeHardwareStation`, paced to wall clock, writing the episode log
 (JSON lines, made when the episode starts and locked for it: one episode per log at a time) as
-iterations happen.
+iterations happen; it returns a `HardwareEpisodeRecord` (the emulator's session with its seed).
 
 Outcomes: a stop with the FFC truly in M is `correct_stop`, elsewhere `false_stop`; K =
 `memory.max_iterations` strokes without a stop is `no_stop`; an arm/sensor/simulation fault is
@@ -320,6 +320,15 @@ def _nan_to_none(d: dict) -> dict:
 HIL_SCENARIO_NAME = "Hil"  # top-level name of the scenario stored in a hil log's start event
 
 
+@dc.dataclass
+class HardwareEpisodeRecord(EpisodeRecord):
+    """The EpisodeRecord of a hardware episode, with the emulator's `session` for this run
+    (its hello; None on a real rig or where the link never came up): `seed` alone does not tell
+    the draws of an emulator that served other runs before (twin.hil_emulator)."""
+
+    emulator_session: int | None = None
+
+
 def start_event(scenario, variant: str, model: str) -> dict:
     """A hil log's `start` line: what `reliability replay` needs to rerun the memory exactly —
     the policy (variant), the whole scenario (memory settings) and the p(z|s) text in use
@@ -338,13 +347,16 @@ def start_event(scenario, variant: str, model: str) -> dict:
 
 
 def run_hardware_episode(scenario, variant: str, *, classifier=None,
-                         emulator_seed: int | None = None) -> EpisodeRecord:
+                         emulator_seed: int | None = None) -> HardwareEpisodeRecord:
     """One episode on the hardware station (real rig or emulator), paced to wall clock.
 
     The host draws no random numbers: the record's `seed` is `emulator_seed`, the seed the
     emulator served with (its ready file's `seed`, which `hil run --emulator-info` passes),
-    and None on a real rig or where it is not known; the log's `end` line says it as
-    `emulator_seed`. (It once said the scenario's random_seed, whatever the emulator used.)"""
+    and None on a real rig or where it is not known; `emulator_session` is the session the
+    emulator's hello gave this run's connection. The log's `start` and `end` lines say both
+    (`emulator_seed`, `emulator_session`); the `start` line is written once the arm link is up
+    (the session is known then; the log is opened and locked before), or at the end where it
+    never came up. (It once said the scenario's random_seed, whatever the emulator used.)"""
     from pydrake.systems.analysis import Simulator
     from pydrake.systems.framework import DiagramBuilder
 
@@ -376,10 +388,10 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None,
     seq = sequencer_of(controller)
     _, arm = hardware_drivers(station)
     start = start_event(scenario, variant, model)  # (reads memory.counts_file: its own error)
+    start["emulator_seed"] = emulator_seed
     writer = None
     try:  # before the links open: nothing has moved
         writer = _LogWriter(h.log_file)
-        writer.write(start)
     except OSError as e:
         if writer is not None:
             writer.close()
@@ -387,11 +399,22 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None,
         raise EpisodeLogError(f"hardware.log_file {h.log_file}: {why}") from None
     done_port = controller.GetOutputPort(CONTROLLER_DONE)
 
+    def session_now(root):
+        return arm.emulator_session(arm.GetMyContextFromRoot(root))
+
+    def write_start(root):
+        """The `start` line, once: at the first monitor call (the end of Initialize: the arm
+        connected, its hello read), else before the `end` line."""
+        if "emulator_session" not in start:
+            start["emulator_session"] = session_now(root)
+            writer.write(start)
+
     def truth_now(root):
         return {k: (off, st, 1 if st == 0 else 0)
                 for k, (off, st) in arm.truth(arm.GetMyContextFromRoot(root)).items()}
 
     def monitor(root):
+        write_start(root)
         log = seq.get_log(seq.GetMyContextFromRoot(root))
         if len(log.rows) > writer.written:
             truth = truth_now(root)
@@ -467,14 +490,18 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None,
             why = f"{name}: {why}"
         # the initial offset is known only where the hardware reports ground truth (emulator)
         initial = rows[0].true_offset_mm if rows else math.nan
-        record = EpisodeRecord(variant=variant, initial_offset_mm=initial,
-                               seed=emulator_seed, outcome=outcome,
-                               insertions=len(rows), iterations=rows, fault=why)
+        session = session_now(root)
+        record = HardwareEpisodeRecord(variant=variant, initial_offset_mm=initial,
+                                       seed=emulator_seed, outcome=outcome,
+                                       insertions=len(rows), iterations=rows, fault=why,
+                                       emulator_session=session)
         said = False
         try:
+            write_start(root)  # (where the link never came up)
             writer.write({"event": "end", "outcome": record.outcome,
                           "insertions": record.insertions, "fault": record.fault,
-                          "emulator_seed": emulator_seed, "wall": time.time()})
+                          "emulator_seed": emulator_seed, "emulator_session": session,
+                          "wall": time.time()})
         except OSError as e:
             said = True
             print(f"ffc-twin: error: hil log {h.log_file}: cannot write its end ({e}); the "

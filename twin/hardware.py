@@ -6,11 +6,13 @@ Two drivers, both polled by periodic unrestricted updates (every `hardware.updat
 opened in an initialization event, so building the diagram touches no I/O:
 
 - `SerialTactileSensor`: the tactile sensor on a serial line (pyserial), one sample per line,
-  `x y z` counts as in the published recordings (CRLF or LF). It keeps the latest raw sample, zeroes
-  the counts at the start of a stroke on the mean of the last `sensor.zero_samples` rest samples
-  (as the recordings were zeroed; rest = the arm says the pad is unloaded, not the samples of the
-  ascent after a stroke, when the pad still presses on the FFC), records the stroke's series and publishes it when the stroke
-  ends. Stalled stream (no sample for `stall_timeout` s), dropped link, unparseable/NaN lines,
+  `x y z` counts as in the published recordings (CRLF or LF). The bytes up to the first line end
+  after opening are dropped (the port's input flushed, a streaming device's next bytes are the
+  tail of a line). It keeps the latest raw sample, zeroes the counts at the start of a stroke on
+  the mean of the latest `sensor.zero_samples` rest samples received since the port was opened
+  (as the recordings were zeroed; fewer where fewer have arrived; rest = the arm says the pad is
+  unloaded, not the samples of the ascent after a stroke, when the pad still presses on the
+  FFC), records the stroke's series and publishes it when the stroke ends. Stalled stream (no sample for `stall_timeout` s), dropped link, unparseable/NaN lines,
   a stroke with fewer than `min_stroke_samples` samples or than `min_sample_fraction` of its
   duration × `sensor.sample_rate` (or more than that expectation / `min_sample_fraction`: a
   faster stream), or one that saw no contact (counts below
@@ -42,7 +44,7 @@ IN_USE (another client commands the arm: one controller at a time; to every requ
 
 | cmd | request fields | reply fields |
 |---|---|---|
-| hello | client (str) | protocol (int), server (str), truth (bool: `truth` available) |
+| hello | client (str) | protocol (int), server (str), truth (bool: `truth` available), session (int >= 0, emulators only: this client's number, 0 for its first; absent or null elsewhere) |
 | move_to | pose [x y z (m), r p y (rad)], speed (m/s) | motion_id (int); motion starts |
 | move_joints | q [6] (rad), speed (rad/s) | motion_id (int) |
 | status | - | status: {motion_id, moving, reached, pose_commanded [6], pose_measured [6], q [6], v [6], error (str)} |
@@ -246,16 +248,25 @@ _NO_SAMPLES.setflags(write=False)
 @dc.dataclass(frozen=True, eq=False)
 class TactileState:
     raw: tuple = (0.0, 0.0, 0.0)  # latest raw sample (counts)
-    # The current stroke's zero: the mean of the last `sensor.zero_samples` rest samples before
-    # its start (50 by default, as the recordings': their values are whole 1/50 counts; rest =
-    # while the arm driver's control says at_rest, so never the unloading ascent), or, when
-    # none arrived since the previous stroke began, the stroke's own first sample (taken at
-    # the approach height).
+    # The current stroke's zero: the mean of `rest_raw` at its start, or, when no rest sample
+    # has arrived since the port was opened, the stroke's own first sample (taken at the
+    # approach height).
     zero: tuple = (0.0, 0.0, 0.0)
-    rest_raw: np.ndarray = dc.field(default_factory=lambda: _NO_SAMPLES)  # read-only, (k, 3)
+    # The latest `sensor.zero_samples` rest samples (50 by default, as the recordings': their
+    # values are whole 1/50 counts; rest = while the arm driver's control says at_rest, so
+    # never the unloading ascent), raw counts, read-only (k, 3), k <= zero_samples: fewer only
+    # while fewer have arrived. A rolling window across strokes, not restarted at a stroke's
+    # start (the ~0.2-0.3 s of rest between two strokes gave 2-14 samples, not 50); emptied
+    # only with the whole state when the port is opened (a new connection: the pad's rest
+    # may have changed). A fault latches and reads no more samples, so none is averaged after.
+    rest_raw: np.ndarray = dc.field(default_factory=lambda: _NO_SAMPLES)
     # The zero is to be the stroke's first sample (no rest sample to average, or none at all:
     # not the (0, 0, 0) placeholder, which would leave the sensor's raw bias in the series).
     zero_pending: bool = False
+    # A line end has been seen since the port was opened: before it, the bytes are the tail of
+    # a line the device was sending when the input was flushed ("0.10 -80.20 40.30" of
+    # "120.10 -80.20 40.30" read as a rest sample gave a zero 120 counts off on x).
+    synced: bool = False
     last_sample_wall: float = 0.0  # time.monotonic() of the latest sample
     recording: bool = False
     seq: int = 0  # stroke_seq being recorded
@@ -375,7 +386,6 @@ class SerialTactileSensor(LeafSystem):
         if active and not s.recording:
             zero = tuple(s.rest_raw.mean(axis=0).tolist()) if len(s.rest_raw) else s.zero
             s = dc.replace(s, recording=True, seq=seq, samples=_NO_SAMPLES, zero=zero,
-                           rest_raw=_NO_SAMPLES,
                            zero_pending=not len(s.rest_raw), t_start=t, wall_start=now,
                            bad_lines=0, force=0.0)
         elif not active and s.recording and aborted:
@@ -438,6 +448,12 @@ class SerialTactileSensor(LeafSystem):
 
     def _consume(self, s: TactileState, data: bytes, now: float,
                  at_rest: bool = True) -> TactileState:
+        if not s.synced:
+            # Dropped up to the first line end after opening: the tail of a line (`synced`).
+            # Without one yet, all of it stays pending (no line to split off), bounded below.
+            end = re.search(rb"[\r\n]", data)
+            if end is not None:
+                data, s = data[end.end():], dc.replace(s, synced=True)
         # LF, CRLF or CR-only devices alike; the empty pieces between CR and LF are skipped.
         *lines, rest = re.split(rb"[\r\n]", data)
         if len(rest) > self.MAX_PENDING:
@@ -551,6 +567,9 @@ class ArmState:
     reached: bool = False  # the current motion_id is complete
     truth: tuple = ()  # (seq, offset_mm, status) per completed stroke, where the server tells
     reports_truth: bool = False  # the server said (hello) it answers `truth` (an emulator)
+    # The emulator's number for this client (hello `session`): with its seed, what identifies
+    # the run's random draws; None from a real controller.
+    emulator_session: int | None = None
 
 
 class ArmCycleDriver(LeafSystem):
@@ -589,6 +608,11 @@ class ArmCycleDriver(LeafSystem):
 
     def fault_message(self, context) -> str:
         return self._get(context).error
+
+    def emulator_session(self, context) -> int | None:
+        """The session the emulator gave this connection (its hello); None on a real rig or
+        before connecting."""
+        return self._get(context).emulator_session
 
     def truth(self, context) -> dict:
         """{seq: (offset_mm, status)} reported by an emulator; empty on real hardware."""
@@ -648,7 +672,13 @@ class ArmCycleDriver(LeafSystem):
             raise HardwareError(ErrorCode.ARM_LINK,
                                 f"arm link: malformed hello reply {str(hello)[:200]}: `truth` "
                                 f"must be true or false, got {truth!r}")
-        s = ArmState(reports_truth=truth)
+        session = hello.get("session")
+        if session is not None and (not isinstance(session, int) or isinstance(session, bool)
+                                    or session < 0):
+            raise HardwareError(ErrorCode.ARM_LINK,
+                                f"arm link: malformed hello reply {str(hello)[:200]}: `session` "
+                                f"must be an integer >= 0 or null, got {session!r}")
+        s = ArmState(reports_truth=truth, emulator_session=session)
         try:
             s = self._poll(s)
             s = self._start_homing(s)

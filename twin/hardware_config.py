@@ -42,6 +42,40 @@ def is_json_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+def loopback_problem(host: str, addresses=None) -> str:
+    """'' if `host` is a loopback address, else why not: the one rule of both ends, the
+    emulator's listening address (`hil_emulator.check_bind_address`) and the address a run
+    connects to (hardware.arm_host, ValidateScenario). An IP literal is judged as written
+    (127.0.0.2 and ::1 are loopback, 0.0.0.0 is not) and `localhost` is loopback, without a
+    look-up; any other name is resolved (getaddrinfo: a DNS query for a name the hosts file
+    does not have) and is loopback only where every address it gives is. `addresses`: the
+    getaddrinfo results in hand (the emulator has resolved the name already)."""
+    import ipaddress
+    import socket
+
+    name = host.strip()
+    if not name:
+        return "an empty host"
+    try:
+        return "" if ipaddress.ip_address(name).is_loopback else "not a loopback address"
+    except ValueError:
+        pass
+    if name.lower().rstrip(".") == "localhost":
+        return ""
+    if addresses is None:
+        try:
+            addresses = socket.getaddrinfo(name, None)
+        except (OSError, UnicodeError) as e:  # (UnicodeError: a label IDNA cannot encode)
+            return f"the name does not resolve ({e})"
+    try:
+        remote = [a[4][0] for a in addresses if not ipaddress.ip_address(a[4][0]).is_loopback]
+    except ValueError:
+        return "not a loopback address (it resolves to an address that is no IP address)"
+    if remote or not addresses:
+        return f"not a loopback address (it resolves to {', '.join(dict.fromkeys(remote))})"
+    return ""
+
+
 # Baud rates a serial line can be opened at: Linux's termios defines B50 up to B4000000, and
 # pyserial passes a larger number to the kernel as a C int (2**31 overflowed inside the open).
 SENSOR_BAUD_RANGE = (50, 4_000_000)

@@ -12,11 +12,16 @@ below the approach height is a stroke, during which the stroke's series streams 
 top of a constant raw bias (so the host's zeroing at the stroke start matters); otherwise rest
 samples stream (bias + noise). Faults (`hardware_config.FAULTS`) hit the `fault_stroke`-th
 stroke. A journal (JSON lines) records commands, strokes and faults for the tests.
+
+Sessions: each client that takes the arm (one at a time) is the next session, 0, 1, ..., told
+in its hello reply (`session`). The random draws restart per session from (--seed, session):
+the idle noise, the replay's series choice, and the twin's station (built again at the FFC's
+current offset for every session after the first, with `twin_station_seed`). What carries over
+from one client to the next is the rig's physical state: the arm's pose and the hidden offset.
 """
 
 import contextlib
 import dataclasses as dc
-import ipaddress
 import json
 import os
 import select
@@ -29,11 +34,15 @@ from pathlib import Path
 import numpy as np
 
 from twin.cli_common import pid_alive
-from twin.hardware_config import FAULTS, MAX_EMULATOR_SAMPLE_RATE, is_json_number
+from twin.hardware_config import (
+    FAULTS,
+    MAX_EMULATOR_SAMPLE_RATE,
+    is_json_number,
+    loopback_problem,
+)
 from twin.regions import status_of_offset
 
 PROTOCOL_VERSION = 1  # must equal twin.hardware.PROTOCOL_VERSION (a test checks)
-LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
 RAW_BIAS = np.array([120.0, -80.0, 40.0])  # counts the real sensor shows before zeroing
 # Samples written in one pass of the serve loop before it looks at its sockets, its stop flag
 # and --max-seconds again: at the highest --rate (10 kHz) and a pass every few ms, a backlog
@@ -61,29 +70,49 @@ class EmulatorError(RuntimeError):
     pass
 
 
-# Spawn tags of the emulator's own streams. numpy's SeedSequence drops trailing zeros, so
-# default_rng(seed) is the stream of default_rng([seed, 0, 0, 0]): the twin sensor's first
-# noise block (twin/sensor.py), and a plain default_rng(seed) for both streams here once made
-# the idle noise and the replay's series choice one bit stream, and the twin backend's idle
-# noise a copy of its own sensor's noise. Non-zero tags give each its own stream.
+# Spawn tags of the emulator's own streams. numpy's SeedSequence drops trailing zeros of its
+# entropy, so default_rng(seed) is the stream of default_rng([seed, 0, 0, 0]): the twin
+# sensor's first noise block (twin/sensor.py, entropy [seed, block, 0, 0]), and a plain
+# default_rng(seed) for both streams here once made the idle noise and the replay's series
+# choice one bit stream, and the twin backend's idle noise a copy of its own sensor's noise.
+# The tags go in the SeedSequence's spawn key, which no entropy list reaches (an entropy
+# [seed, TAG] was the sensor's block TAG, 7454 samples·1024 in). Each stream restarts for
+# every arm client (session 0, 1, ... of this emulator) from (seed; TAG, session): a run's
+# draws are a function of the (seed, session) it records, not of the runs served before it.
 IDLE_NOISE_TAG = 0x1D1E
 REPLAY_CHOICE_TAG = 0x5E1EC7
+TWIN_SESSION_TAG = 0x7A1135
 
 
-def idle_noise_rng(seed: int) -> np.random.Generator:
+def idle_noise_rng(seed: int, session: int = 0) -> np.random.Generator:
     """The stream of the rest samples' noise (unit normals, scaled by sensor.noise_std)."""
-    return np.random.default_rng([int(seed), IDLE_NOISE_TAG])
+    return np.random.default_rng(
+        np.random.SeedSequence(int(seed), spawn_key=(IDLE_NOISE_TAG, int(session))))
 
 
-def replay_choice_rng(seed: int) -> np.random.Generator:
+def replay_choice_rng(seed: int, session: int = 0) -> np.random.Generator:
     """The stream of the replay backend's choice of a recorded series per stroke."""
-    return np.random.default_rng([int(seed), REPLAY_CHOICE_TAG])
+    return np.random.default_rng(
+        np.random.SeedSequence(int(seed), spawn_key=(REPLAY_CHOICE_TAG, int(session))))
+
+
+def twin_station_seed(seed: int, session: int = 0) -> int:
+    """The seed of the twin backend's station (its sensor noise and actuation error, pure
+    functions of that seed and the station's sample / cycle counters) for `session`: the
+    emulator's seed for session 0, a 32-bit draw of [seed, TWIN_SESSION_TAG, session] after
+    (MakeStation takes one integer)."""
+    if not session:
+        return int(seed)
+    state = np.random.SeedSequence([int(seed), TWIN_SESSION_TAG, int(session)]).generate_state(1)
+    return int(state[0])
 
 
 def check_bind_address(host: str, allow_remote: bool) -> None:
     """Refuse a listening address that does not resolve, and a non-loopback one unless
     explicitly allowed. Resolved with allow_remote too: an unresolvable host went on to
-    Meshcat, whose server retried the name for minutes, deaf to SIGTERM."""
+    Meshcat, whose server retried the name for minutes, deaf to SIGTERM. Loopback is
+    `hardware_config.loopback_problem`'s rule, the one `hil run`'s hardware.arm_host check
+    applies (an address served here is one a run may connect to)."""
     if not host.strip():
         raise EmulatorError(f"cannot listen on {host!r}: an empty host (give a name or "
                             "address, e.g. 127.0.0.1)")
@@ -94,13 +123,10 @@ def check_bind_address(host: str, allow_remote: bool) -> None:
             from None
     if allow_remote:
         return
-    try:
-        loop = all(ipaddress.ip_address(i[4][0]).is_loopback for i in infos)
-    except ValueError:
-        loop = False
-    if not loop:
+    problem = loopback_problem(host, infos)
+    if problem:
         raise EmulatorError(
-            f"refusing to listen on {host!r}: not a loopback address (use 127.0.0.1, or set "
+            f"refusing to listen on {host!r}: {problem} (use 127.0.0.1, or set "
             f"hardware.allow_remote / --allow-remote to serve other addresses)")
 
 
@@ -150,6 +176,12 @@ class ReplayBackend:
             raise EmulatorError(f"replay folder {folder}: no series for status {missing}")
         self._rng = rng
         self.offset_mm = float(offset_mm)
+        self.last_choice = None  # (status, index into its series) of the last stroke
+
+    def begin_session(self, seed: int, session: int) -> dict:
+        """A new arm client: the series choice restarts from (seed, session)."""
+        self._rng = replay_choice_rng(seed, session)
+        return {}
 
     def status(self) -> int:
         return int(status_of_offset(self.offset_mm, self._r.edges_mm, self._r.width_mm,
@@ -158,7 +190,9 @@ class ReplayBackend:
     def stroke(self, lateral_move_mm: float) -> np.ndarray:
         self.offset_mm += lateral_move_mm
         choices = self._bank[self.status()]
-        return choices[int(self._rng.integers(len(choices)))]
+        i = int(self._rng.integers(len(choices)))
+        self.last_choice = (self.status(), i)
+        return choices[i]
 
     def close(self):
         pass
@@ -171,22 +205,38 @@ class TwinBackend:
     has_truth = True
 
     def __init__(self, scenario, offset_mm: float, seed: int):
-        from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
-
         from twin import ports
-        from twin.station import MakeStation
 
         self._ports = ports
         self._scenario = scenario
-        self._station = MakeStation(scenario, offset_mm=offset_mm, seed=seed)
+        self._build(offset_mm, seed)
+        self._offset0 = float(offset_mm)
+        self._rebuild_seed = None  # a new session's station seed, built at its first stroke
+
+    def _build(self, offset_mm: float, seed: int):
+        """The station (physics + sensor, seeded `seed`) with the FFC at `offset_mm`, its
+        simulator initialized, its sample and cycle counters at 0."""
+        from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
+
+        from twin.station import MakeStation
+
+        self._station = MakeStation(self._scenario, offset_mm=offset_mm, seed=seed)
         self._sim = Simulator(self._station)
-        ApplySimulatorConfig(scenario.simulator_config, self._sim)
+        ApplySimulatorConfig(self._scenario.simulator_config, self._sim)
         self._ctx = self._sim.get_mutable_context()
-        self._cmd = self._station.GetInputPort(ports.ARM_CYCLE_COMMAND)
+        self._cmd = self._station.GetInputPort(self._ports.ARM_CYCLE_COMMAND)
         self._cmd.FixValue(self._ctx, [0.0, 0.0])
         self._sim.Initialize()
         self._seq = 0
-        self._offset0 = float(offset_mm)
+
+    def begin_session(self, seed: int, session: int) -> dict:
+        """A new arm client: after the first, the station is built again (at the FFC's
+        current offset, in the worker before the session's first stroke: it takes seconds)
+        with `twin_station_seed(seed, session)`, its noise and actuation error restarting
+        from their first sample and cycle. Its first client uses the station as built."""
+        if session:
+            self._rebuild_seed = twin_station_seed(seed, session)
+        return {"station_seed": twin_station_seed(seed, session)}
 
     @property
     def offset_mm(self) -> float:
@@ -198,6 +248,9 @@ class TwinBackend:
     def stroke(self, lateral_move_mm: float) -> np.ndarray:
         from twin.station import cycle_duration
 
+        if self._rebuild_seed is not None:  # (in the worker thread, as the stroke is)
+            seed, self._rebuild_seed = self._rebuild_seed, None
+            self._build(self.offset_mm, seed)
         self._seq += 1
         self._cmd.FixValue(self._ctx, [float(self._seq), float(lateral_move_mm)])
         status_port = self._station.GetOutputPort(self._ports.ARM_STATUS)
@@ -280,6 +333,10 @@ class Emulator:
         self.fault, self.fault_stroke = fault, fault_stroke
         self.seed = int(seed)
         self.rng = idle_noise_rng(seed)
+        # Arm clients served (`_begin_session`): the current one's number is `session` (None
+        # before the first), told in its hello reply and journalled.
+        self.sessions = 0
+        self.session = None
         self.home = np.array(scenario.hardware.home_pose, dtype=float)
         self.pose = self.home.copy()
         self.q = np.zeros(6)
@@ -380,7 +437,8 @@ class Emulator:
         the sensor is gone (`_drop_sensor`): the pty closed, its number free for another
         process's terminal. `seed` is the emulator's (--seed): its idle noise, the replay's
         series choice and the twin backend's sensor noise; `hil run --emulator-info` records
-        it as the episode's `emulator_seed`."""
+        it as the episode's `emulator_seed`; each arm client's hello reply tells its
+        `session` (0, 1, ...), which the run records as `emulator_session`."""
         return {"pid": os.getpid(), "host": self.host, "arm_port": self.port,
                 "serial": None if self.sensor_dead else self.serial_path,
                 "serial_link": self.serial_link,
@@ -505,7 +563,8 @@ class Emulator:
                 duration = max(duration, len(self.series) / self.rate)
                 self.log("stroke_start", stroke=self.strokes, offset_mm=self.backend.offset_mm,
                          status=self.backend.status(), samples=len(self.series),
-                         move_mm=move_mm)
+                         move_mm=move_mm, session=self.session,
+                         series=getattr(self.backend, "last_choice", None))
             if stuck:
                 self.log("fault", fault="arm_timeout", stroke=self.strokes)
         elif isinstance(self.backend, TwinBackend) and abs(target[2] - start[2]) < 1e-9:
@@ -552,8 +611,11 @@ class Emulator:
         if cmd != "status":  # status is polled at 200 Hz: not journalled
             self.log("cmd", cmd=cmd, **{k: v for k, v in req.items() if k not in ("v", "id", "cmd")})
         if cmd == "hello":
+            # `session` (an added field; protocol 1 clients that do not know it ignore it):
+            # with the ready file's seed, what identifies this client's random draws.
             return {**base, "ok": True, "protocol": PROTOCOL_VERSION,
-                    "server": "ffc-twin-emulator", "truth": self.backend.has_truth}
+                    "server": "ffc-twin-emulator", "truth": self.backend.has_truth,
+                    "session": self.session}
         if cmd == "status":
             reached = self.reached(now)
             pose = self.measured_pose(now)
@@ -625,7 +687,9 @@ class Emulator:
         except Exception as e:  # noqa: BLE001 - reported as the controller's error
             self.motion_error = f"twin backend failed: {e}"
             series = np.zeros((0, 3))
-        if self._pending_kind == "prepare":
+        if self._pending_kind == "stale":
+            pass
+        elif self._pending_kind == "prepare":
             self._prepared = series
         else:
             self.series, self.series_i = series, 0
@@ -764,7 +828,22 @@ class Emulator:
                 owner = None
         if owner is None:
             self._arm_owner = owner = sock
+            self._begin_session()
         return owner is sock
+
+    def _begin_session(self):
+        """A new client holds the arm: the next session. The idle noise and the backend's
+        draws restart from (seed, session) (see IDLE_NOISE_TAG): a run against an emulator
+        that served others before draws what a run of that session always draws."""
+        self.session, self.sessions = self.sessions, self.sessions + 1
+        self.rng = idle_noise_rng(self.seed, self.session)
+        # A twin stroke simulated for the last client (ahead, or still in the worker) is of
+        # its session's station: not streamed to this one.
+        self._prepared = None
+        if self._pending is not None:
+            self._pending_kind = "stale"
+        extra = self.backend.begin_session(self.seed, self.session)
+        self.log("session", session=self.session, seed=self.seed, **extra)
 
     def _in_use(self, line: bytes) -> dict:
         """The reply to a client while another holds the arm (every command, hello too: such

@@ -23,7 +23,7 @@ from pydrake.visualization import VisualizationConfig
 from perception.config import PerceptionConfig
 from reliability.config import MemoryConfig
 from studies.config import StudyConfig
-from twin.hardware_config import HardwareConfig, hardware_problems
+from twin.hardware_config import HardwareConfig, hardware_problems, loopback_problem
 from twin.regions import offset_range
 from twin.sensor_config import SensorConfig, ValidateSensorConfig, chip_position_problem
 from twin.station_config import (
@@ -638,8 +638,10 @@ def ValidateScenario(s: Scenario) -> None:
     problem = chip_position_problem(s.sensor, s.pad.size)
     _check(not problem, "sensor.chip_position", s.sensor.chip_position, problem)
     h = s.hardware
-    _check(h.allow_remote or h.arm_host in ("127.0.0.1", "localhost", "::1"), "hardware.arm_host",
-           h.arm_host, "only loopback addresses unless hardware.allow_remote is true")
+    # (the emulator's rule for its listening address: what it serves, a run may connect to)
+    problem = "" if h.allow_remote else loopback_problem(h.arm_host)
+    _check(not problem, "hardware.arm_host", h.arm_host,
+           f"{problem}: only loopback addresses unless hardware.allow_remote is true")
     _finite_positive("hardware.read_timeout", h.read_timeout)
     for field, value, why in hardware_problems(h):
         _check(False, field, value, why)
