@@ -331,7 +331,7 @@ _EXPORT_KEYS = {"statuses", "counts", "probabilities", "n_series", "model", "smo
                 "accuracy", "source", "data", "split", "out", "best_epoch", "member_accuracy",
                 "model_sha256"}
 _EVALUATE_KEYS = {"n", "accuracy", "confusion", "repaired_nan", "statuses", "per_class_accuracy",
-                  "macro_f1", "padded", "duplicates_dropped", "identical_files",
+                  "per_class_precision", "per_class_f1", "macro_f1", "padded", "duplicates_dropped", "identical_files",
                   "identical_label_conflicts", "by_session", "misclassified", "model", "split",
                   "in_training_split", "sessions_not_trained_on"}
 

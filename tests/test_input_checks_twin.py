@@ -111,7 +111,7 @@ def test_a_plant_threshold_drake_demands_is_named_not_an_exit():
 
 
 @pytest.mark.parametrize("argv, code, text", [
-    (["study", "--", "--bank", "/nonexistent_bank"], 2, "--bank /nonexistent_bank: folder not found"),
+    (["study", "--", "--bank", "/nonexistent_bank"], 2, "--bank /nonexistent_bank: data folder not found"),
     (["study", "--", "--physics-trials", "-3"], 2, "must be an integer >= 0, got -3"),
     (["all", "--help"], 0, "runs perception, reliability, station, study"),
 ])
