@@ -493,6 +493,8 @@ def _without_content_paths(scenario, model_id: str) -> str:
 
 
 def _pick_replay(store, spec, which):
+    import re
+
     if which == "auto":
         for v in spec.variants:
             row = store.conn.execute("SELECT trial FROM trials WHERE variant = ? AND outcome = "
@@ -500,11 +502,13 @@ def _pick_replay(store, spec, which):
             if row:
                 return row[0], v
         return 0, spec.variants[0]
-    trial, _, variant = which.partition(":")
-    try:
-        t = int(trial)
-    except ValueError:
-        raise CliError(f"--replay {which!r}: expected auto or TRIAL[:VARIANT]") from None
+    trial, colon, variant = which.partition(":")
+    # TRIAL is digits (int() took " 1" and "1_0" too); a ':' must name a VARIANT ("1:" once
+    # replayed the first variant, as if no ':' were there).
+    if not re.fullmatch(r"-?[0-9]+", trial) or (colon and not variant):
+        raise CliError(f"--replay {which!r}: expected auto or TRIAL[:VARIANT], e.g. 0 or "
+                       f"0:{spec.variants[0]}")
+    t = int(trial)
     variant = variant or spec.variants[0]
     # Checked before any work too: a finished study must not end in a refused replay.
     if not 0 <= t < spec.trials:

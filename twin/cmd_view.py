@@ -2,8 +2,8 @@
 
 By default it runs closed-loop episodes (Algorithm 1) in real time with the belief bars, ghost
 FFCs, overlay text and tactile traces of `twin.meshcat_viz`, and the operator controls in the
-meshcat panel: "Run next iteration" (with `--step`, each stroke waits for it; after an episode,
-it starts the next one), "Stop", and the γ_target slider (applied from the next episode; the red
+meshcat panel: "Run next iteration" (with `--step`, each stroke but an episode's last waits for
+it; after an episode, it starts the next one), "Stop", and the γ_target slider (applied from the next episode; the red
 line in the bars moves at once). `--station-only` serves the idle station instead (no perception
 model needed). It runs until Ctrl-C, the Stop button, or `--duration S` seconds of wall clock.
 No display is needed: the server only serves the page. `--record FILE.html` writes the last
@@ -63,9 +63,9 @@ def add_arguments(parser):
     parser.add_argument("--realtime", type=float, default=1.0, metavar="RATE",
                         help="target real-time rate (default 1; 0 = as fast as possible)")
     parser.add_argument("--step", action="store_true",
-                        help="pause after each stroke until 'Run next iteration' is clicked "
-                             "(the button in the meshcat page's controls, or the N key; Q or "
-                             "'Stop' ends)")
+                        help="pause after each stroke but an episode's last until 'Run next "
+                             "iteration' is clicked (the button in the meshcat page's controls, "
+                             "or the N key; Q or 'Stop' ends); not with --station-only")
     parser.add_argument("--station-only", action="store_true",
                         help="serve the idle station, no controller (no perception model needed)")
     parser.add_argument("--no-ghosts", action="store_true", help="no ghost FFCs")
@@ -110,11 +110,22 @@ def _check_args(args, scenario) -> list[str]:
         if args.station_only:
             raise CliError(f"--variant {args.variant}: --station-only serves the idle station, "
                            "with no controller to run a variant: drop one of them")
+    if args.step and args.station_only:
+        raise CliError("--step: --station-only serves the idle station, which runs no strokes "
+                       "to pause after: drop one of them")
     return notes
 
 
 def _variant(args) -> str:
     return DEFAULT_VARIANT if args.variant is None else args.variant
+
+
+def _wait_after_stroke(step: bool, iteration: int, seen: int, last: bool) -> bool:
+    """--step: pause for a click once a new stroke was processed (`iteration` > `seen`), unless
+    it was the episode's last (`last`: memory.stop, or the cap of memory.max_iterations
+    strokes): the episode then only ascends to its end (controller.done), so a click would run
+    no stroke; the between-episodes prompt follows instead."""
+    return bool(step) and iteration > seen and not last
 
 
 class _Session:
@@ -169,8 +180,9 @@ def _interrupt_reason(e: KeyboardInterrupt) -> str:
 
 
 def _build(scenario, args, meshcat, seed, classifier=None):
-    """(diagram, done_fn, iteration_fn, outcome_fn) of one episode, or of the idle station
-    (whose outcome_fn gives None)."""
+    """(diagram, done_fn, iteration_fn, last_fn, outcome_fn) of one episode, or of the idle
+    station (whose outcome_fn gives None). last_fn: the latest stroke ends the episode (the
+    policy stopped, or it was the memory.max_iterations-th)."""
     from pydrake.systems.framework import DiagramBuilder
     from pydrake.systems.primitives import ConstantVectorSource
 
@@ -187,7 +199,8 @@ def _build(scenario, args, meshcat, seed, classifier=None):
         builder.Connect(idle.get_output_port(), station.GetInputPort(ports.ARM_CYCLE_COMMAND))
         AddEpisodeVisualization(builder, scenario, meshcat, sources=[station])
         diagram = builder.Build()
-        return diagram, (lambda root: False), (lambda root: 0), (lambda root: None)
+        return (diagram, (lambda root: False), (lambda root: 0), (lambda root: False),
+                (lambda root: None))
     from twin.controller import CONTROLLER_DONE
     from twin.episode import BuildEpisodeDiagram, episode_record
 
@@ -195,6 +208,7 @@ def _build(scenario, args, meshcat, seed, classifier=None):
                              classifier=classifier)
     done_port = ep.controller.GetOutputPort(CONTROLLER_DONE)
     it_port = ep.controller.GetOutputPort("memory.iteration")
+    stop_port = ep.controller.GetOutputPort("memory.stop")
 
     def done(root):
         return done_port.Eval(ep.controller.GetMyContextFromRoot(root))[0] > 0.5
@@ -202,11 +216,16 @@ def _build(scenario, args, meshcat, seed, classifier=None):
     def iteration(root):
         return int(it_port.Eval(ep.controller.GetMyContextFromRoot(root))[0])
 
+    def last(root):
+        ctx = ep.controller.GetMyContextFromRoot(root)
+        return (stop_port.Eval(ctx)[0] > 0.5
+                or it_port.Eval(ctx)[0] >= scenario.memory.max_iterations)
+
     def outcome(root):
         record = episode_record(ep, root, scenario, args.offset, seed, _variant(args))
         return f"{record.outcome}: {record.fault}" if record.fault else record.outcome
 
-    return ep.diagram, done, iteration, outcome
+    return ep.diagram, done, iteration, last, outcome
 
 
 def serve(scenario, args, meshcat, controls, classifier=None, out=None, on_wait=None):
@@ -236,7 +255,8 @@ def serve(scenario, args, meshcat, controls, classifier=None, out=None, on_wait=
             gamma = controls.gamma_target()
             s = dc.replace(scenario, memory=dc.replace(scenario.memory, gamma_target=gamma))
             try:
-                diagram, done, iteration, outcome = _build(s, args, meshcat, seed, classifier)
+                diagram, done, iteration, last, outcome = _build(s, args, meshcat, seed,
+                                                                 classifier)
             except Exception as e:  # the perception model, an impossible offset, ...
                 from perception.model import ModelError
 
@@ -264,7 +284,7 @@ def serve(scenario, args, meshcat, controls, classifier=None, out=None, on_wait=
                     if controls.gamma_target() != shown_gamma:  # the red line follows the slider
                         shown_gamma = controls.gamma_target()
                         belief.set_gamma_target(root.get_time(), shown_gamma)
-                    if args.step and iteration(root) > seen:
+                    if _wait_after_stroke(args.step, iteration(root), seen, last(root)):
                         seen = iteration(root)
                         print(f"  iteration {seen - 1} done; click 'Run next iteration'",
                               file=out, flush=True)
@@ -287,7 +307,9 @@ def serve(scenario, args, meshcat, controls, classifier=None, out=None, on_wait=
                 finished = done(root)
                 result = f"fault: {fault}" if fault else outcome(root) if finished else None
                 episodes.append({"seed": seed, "gamma_target": gamma,
-                                 "finished": bool(finished), "sim_time": root.get_time() - t0,
+                                 "finished": bool(finished),
+                                 # (to 1 ns: 0.059, not 0.059000000000000004)
+                                 "sim_time": round(root.get_time() - t0, 9),
                                  "iterations": iteration(root), "outcome": result})
                 if args.station_only:
                     print(f"  idle station served for {root.get_time() - t0:.2f} s sim",
@@ -319,7 +341,7 @@ def run(args) -> int:
 
     from twin.episode import episode_signals
     from twin.meshcat_replay import save_replay
-    from twin.meshcat_viz import OperatorControls, StartMeshcat
+    from twin.meshcat_viz import OperatorControls, StartMeshcat, listens_on_all_interfaces
     from twin.scenario_fit import scenario_source
 
     scenario = load_scenario_from_args(args)
@@ -327,10 +349,16 @@ def run(args) -> int:
     try:
         meshcat = StartMeshcat(host=args.host, port=args.port, stream=sys.stdout)
     except (RuntimeError, ValueError) as e:
-        raise CliError(f"meshcat on --host {args.host} --port {args.port or 'auto'}: {e}") \
-            from None
+        # StartMeshcat's own errors name meshcat, the host and the ports tried; Drake's do not.
+        what = str(e)
+        if not what.startswith("meshcat: "):
+            what = f"meshcat on --host {args.host} --port {args.port or 'auto'}: {what}"
+        raise CliError(what) from None
     url = meshcat.web_url()
     print(f"meshcat: serving the twin at {url} (Ctrl-C to stop)", flush=True)
+    if listens_on_all_interfaces(args.host):
+        print(f"meshcat: listening on all interfaces (--host {args.host}): from another "
+              f"machine, open port {meshcat.port()} at this machine's address", flush=True)
     controls = OperatorControls(meshcat, scenario.memory.gamma_target)
     with scenario_source(args.scenario, args.scenario_name):  # (its fit warnings name the file)
         episodes, session, recorder = serve(scenario, args, meshcat, controls)

@@ -10,7 +10,9 @@ How the recording works: the MeshcatVisualizers of the diagram record the plant'
 (`StartRecording`, frames at 1/publish_period); the overlay systems pass their context time as
 `time_in_recording`, so bars, ghosts, texts and traces are keyframes in the same animation.
 `PublishRecording` turns it into the page's animation and `StaticHtml` snapshots the scene tree
-plus the animation into one file (~2.5 MB: the viewer's JavaScript is inlined).
+plus the animation into one file. Measured: 2.42 MB for an episode cut after 0.06 s (the
+viewer's JavaScript is inlined), then about 0.1 MB per simulated second of an episode, some
+0.2 MB per stroke: 2.80 MB for a 2-stroke episode of 4.1 s, 2.99 MB for a 3-stroke one.
 """
 
 import sys

@@ -110,12 +110,25 @@ def StartMeshcat(host: str = "127.0.0.1", port=None, tries: int = 50, stream=Non
     raise RuntimeError(f"meshcat: no free port{where} on {host}: {last}")
 
 
+def listens_on_all_interfaces(host: str) -> bool:
+    """`host` is a wildcard address (0.0.0.0, ::): the server listens on every interface."""
+    import ipaddress
+
+    try:
+        return ipaddress.ip_address(str(host).split("%")[0]).is_unspecified
+    except ValueError:
+        return False
+
+
 def web_url_pattern(host: str) -> str:
     """Drake's MeshcatParams.web_url_pattern for `host`: an IPv6 address goes in brackets
     (http://[::1]:7000; Drake's default gives http://::1:7000, which no browser opens), its
-    zone index "%" written %25 as a URL needs (RFC 6874). Drake fills {port}, and {host} (with
-    "localhost" for its all-interfaces placeholders)."""
+    zone index "%" written %25 as a URL needs (RFC 6874). A wildcard host (0.0.0.0, ::) is
+    no address to open: its URL names loopback (127.0.0.1, [::1]), where the server also
+    listens. Drake fills {port}, and {host}."""
     host = str(host)
+    if listens_on_all_interfaces(host):
+        return "http://[::1]:{port}" if ":" in host else "http://127.0.0.1:{port}"
     if ":" in host and not host.startswith("["):
         return "http://[" + host.replace("%", "%25") + "]:{port}"
     return "http://{host}:{port}"
@@ -353,12 +366,15 @@ def bar_heights(belief, layout: SceneLayout) -> np.ndarray:
     return np.maximum(b, 1e-3) * layout.bar_height
 
 
-def ghost_levels(belief, estimate: int, n: int) -> list:
-    """Per status s = -n..n the opacity step shown (index into GHOST_ALPHAS) or -1 (hidden)."""
+def ghost_levels(belief, estimate, n: int) -> list:
+    """Per status s = -n..n the opacity step shown (index into GHOST_ALPHAS) or -1 (hidden).
+
+    ŝ's ghost is the most opaque; `estimate` None (no ŝ, e.g. the idle station) gives none
+    that step."""
     b = np.asarray(belief, float)
     levels = []
     for i, p in enumerate(b):
-        if i - n == int(estimate):
+        if estimate is not None and i - n == int(estimate):
             levels.append(len(GHOST_ALPHAS) - 1)
         elif p < GHOST_THRESHOLDS[0]:
             levels.append(-1)
@@ -425,17 +441,21 @@ class BeliefVisualizer(LeafSystem):
     Inputs (each optional; an unconnected one shows as '-'): `memory.belief` (2n+1),
     `memory.estimate` (1), `memory.reliability` (1), `perception.status` (2: [seq, z]),
     `memory.iteration` (1: strokes processed; else `arm.status` (4) completed_seq),
-    `memory.stop` (1, > 0.5 = the policy stopped). Without a belief input the bars stay uniform.
+    `memory.stop` (1, > 0.5 = the policy stopped). Without a belief input the bars stay uniform;
+    without an estimate input there is no ŝ: '-' in the overlay, no marker, no ŝ ghost.
+    `reliability=False` (a policy that gives no γ, e.g. without_memory) shows γ as '-' from the
+    start, where the memory's output holds the prior's max until the first stroke.
     Redraws only when a value changes; what it drew last lives in abstract state.
     """
 
     def __init__(self, meshcat: Meshcat, scenario, period: float = None, ghosts: bool = True,
-                 gamma_target: float = None):
+                 gamma_target: float = None, reliability: bool = True):
         super().__init__()
         self._meshcat = meshcat
         self._n = scenario.regions.n
         self._layout = make_layout(scenario)
         self._ghosts = bool(ghosts)
+        self._reliability = bool(reliability)
         self._centres_m = 1e-3 * region_centres_mm(scenario.regions)
         self._gamma_target = (scenario.memory.gamma_target if gamma_target is None
                               else float(gamma_target))
@@ -507,8 +527,11 @@ class BeliefVisualizer(LeafSystem):
             mc.SetTransform(path, RigidTransform([L.bar_x(i - n), L.panel_y,
                                                   L.bar_base_z + 0.5 * h]), t)
             mc.SetProperty(path, "scale", [1.0, 1.0, float(h)], t)
-        mc.SetTransform(f"{BELIEF}/marker", RigidTransform(
-            [L.bar_x(max(-n, min(n, int(est)))), L.panel_y, L.bar_base_z - 0.25e-3]), t)
+        # No ŝ (no memory.estimate input): the marker hidden, not parked under L_n.
+        mc.SetProperty(f"{BELIEF}/marker", "visible", est is not None, t)
+        if est is not None:
+            mc.SetTransform(f"{BELIEF}/marker", RigidTransform(
+                [L.bar_x(max(-n, min(n, int(est)))), L.panel_y, L.bar_base_z - 0.25e-3]), t)
 
     # -- events --------------------------------------------------------------------------------
     def _DoInitialize(self, context, state):
@@ -526,8 +549,8 @@ class BeliefVisualizer(LeafSystem):
         if belief is None:
             belief = np.full(2 * n + 1, 1.0 / (2 * n + 1))
         est = self._read(self.estimate_input, context)
-        est = int(round(est[0])) if est is not None else int(np.argmax(belief)) - n
-        rel = self._read(self.reliability_input, context)
+        est = int(round(est[0])) if est is not None else None
+        rel = self._read(self.reliability_input, context) if self._reliability else None
         rel = float(rel[0]) if rel is not None else None
         z = self._read(self.perception_input, context)
         z = float(z[1]) if z is not None and z[0] > 0 else None
@@ -591,7 +614,8 @@ class TactileTracePlot(LeafSystem):
     """x/y/z tactile counts of the current stroke as a line plot beside the socket.
 
     Inputs: `tactile.counts` (3), `stroke.active` (1), `tactile.stroke` (StrokeSeries). It samples
-    the counts at the sensor rate while the stroke records and redraws `tactile/live`; when a
+    the counts at the sensor rate while the stroke records (the sensor's samples of the stroke,
+    from its zeroed first one, a tick late) and redraws `tactile/live`; when a
     stroke completes (a new `seq` on `tactile.stroke`), its whole series becomes
     `tactile/stroke<seq>`, keyed visible from its start in a recording.
     """
@@ -646,16 +670,20 @@ class TactileTracePlot(LeafSystem):
         counts = (np.asarray(self.counts_input.Eval(context), float)
                   if self.counts_input.HasValue(context) else np.zeros(3))
         new = s
+        # This update runs before the sensor's discrete update of the same tick, so
+        # `tactile.counts` holds the sensor's previous sample: at the rising edge still the
+        # last stroke's (pre-zero) reading, at the falling edge the stroke's last sample. Appended
+        # while the previous tick was active, the trace holds exactly the stroke's series.
+        if s.active:
+            samples = s.samples + ((t, *counts),)
+            new = dc.replace(new, samples=samples)
+            self._draw(f"{TACTILE}/live", samples, duration=max(self._window, t - s.t_start))
         if active and not s.active:
             new = dc.replace(new, active=True, t_start=t, samples=())
             mc.SetProperty(f"{TACTILE}/live", "visible", True)
             if s.shown:
                 mc.SetProperty(s.shown, "visible", False)
-        if active:
-            samples = new.samples + ((t, *counts),)
-            new = dc.replace(new, samples=samples)
-            self._draw(f"{TACTILE}/live", samples, duration=max(self._window, t - new.t_start))
-        elif s.active:
+        elif s.active and not active:
             new = dc.replace(new, active=False)
         if self.stroke_input.HasValue(context):
             series = self.stroke_input.Eval(context)
@@ -758,6 +786,26 @@ class EpisodeVisualization:
     connected: dict  # input port name -> "subsystem.port" it was connected to
 
 
+def _policy_gives_gamma(systems) -> bool:
+    """False where a MemorySystem in `systems` (or their sub-diagrams) runs a policy whose step
+    gives γ = nan (without_memory): its `memory.reliability` is the prior's max only until the
+    first stroke, then nan. True otherwise (no memory found: the output is shown as it is)."""
+    from pydrake.systems.framework import Diagram
+
+    from reliability.system import MemorySystem
+
+    stack = list(systems)
+    while stack:
+        sys_ = stack.pop()
+        if isinstance(sys_, Diagram):
+            stack.extend(sys_.GetSystems())
+        elif isinstance(sys_, MemorySystem):
+            policy = sys_.policy
+            gamma = policy.step(policy.initial_belief(), 0, 0)[2]
+            return bool(np.isfinite(gamma))
+    return True
+
+
 def _find_output(systems, name):
     for sys_ in systems:
         if sys_.HasOutputPort(name):
@@ -773,9 +821,10 @@ def AddEpisodeVisualization(builder, scenario, meshcat: Meshcat, sources=(), gho
     input is connected to the first source exporting an output of the same name
     (`memory.belief`, `memory.estimate`, `memory.reliability`, `perception.status`,
     `arm.status`, `tactile.counts`, `stroke.active`, `tactile.stroke`). Inputs nobody exports
-    stay unconnected and show as '-'.
+    stay unconnected and show as '-'; so does γ where the memory's policy gives none.
     """
-    belief = builder.AddSystem(BeliefVisualizer(meshcat, scenario, ghosts=ghosts))
+    belief = builder.AddSystem(BeliefVisualizer(meshcat, scenario, ghosts=ghosts,
+                                                reliability=_policy_gives_gamma(sources)))
     belief.set_name("meshcat_belief")
     tactile = builder.AddSystem(TactileTracePlot(meshcat, scenario))
     tactile.set_name("meshcat_tactile")
