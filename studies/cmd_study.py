@@ -430,8 +430,9 @@ def prepare(args):
     identity = spec.identity(scenario_hash(_without_content_paths(scenario, model_id)),
                              model_id, bank_id,
                              scenario_hash(counts_text) if counts_text else "study")
-    # A study an earlier version stored (hashed over the whole text, paths included) is this
-    # one where its text, read and hashed as this run's is, gives this run's hash.
+    # A study an earlier version stored (hashed over the whole text, paths included, or before
+    # a scenario field was added) is this one where its text, read by this version and hashed
+    # as this run's is, gives this run's hash.
     def rehash(stored_yaml):
         stored = LoadScenario(data=stored_yaml, scenario_name=STUDY_SCENARIO_NAME)
         return scenario_hash(_without_content_paths(stored, model_id))

@@ -136,9 +136,10 @@ class StudyStore:
                  rehash=None, by_content=()):
         """Create a new store in `out_dir`, or reopen it for `--resume` after checking identity.
 
-        `rehash(scenario_yaml)`: this run's scenario hash of a stored scenario text, for a study
-        an earlier version stored with the hash over its whole text (its `scenario_sha256` is
-        the text's own sha256): it is this study where that gives this run's hash. `by_content`:
+        `rehash(scenario_yaml)`: this run's scenario hash of a stored scenario text (read by
+        this version: a field added since takes its default), for a study an earlier version
+        stored under another hash (over its whole text, or before a field was added): it is
+        this study where that gives this run's hash (`_rehashed`). `by_content`:
         scenario fields (dotted) this run's hash leaves out because their content is checked by
         another key; not named as a difference.
 

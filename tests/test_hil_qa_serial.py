@@ -248,6 +248,15 @@ def test_the_scenario_and_the_emulator_share_one_loopback_rule(monkeypatch):
         check_bind_address("rig.lan", False)
     with pytest.raises(ScenarioError, match="does not resolve"):
         ValidateScenario(scenario("nowhere.invalid"))
+    # Judged as written, as both ends then use it: "localhost." is a name to resolve (it did
+    # not, here, and passed as localhost), and blanks are refused (the socket looked them up).
+    with pytest.raises(ScenarioError, match="does not resolve"):
+        ValidateScenario(scenario("localhost."))
+    for host in ("127.0.0.1 ", " localhost"):
+        assert "blanks around the host name" in loopback_problem(host)
+        with pytest.raises(ScenarioError, match="blanks around the host name"):
+            ValidateScenario(scenario(host))
+    ValidateScenario(scenario("LocalHost"))
 
 
 def _ready(tmp_path, **fields):
@@ -306,6 +315,21 @@ def test_hil_run_refuses_a_log_that_is_its_ready_file_or_sensor(tmp_path, monkey
                  str(tmp_path / "." / "tty-like")]) == 2
     assert "the same file as --sensor-device" in capsys.readouterr().err
     assert calls == [] and ready.read_text() == text and device.read_text() == ""
+    # nor the memory's p(z|s), nor a file in the model's folder (the packaged export by default)
+    counts = tmp_path / "counts.json"
+    counts.write_text("{}")
+    scenario = tmp_path / "s.yaml"
+    scenario.write_text(f"Default:\n  memory:\n    counts_file: {counts}\n")
+    assert main(["hil", "run", "--scenario", str(scenario), "--sensor-device", str(device),
+                 "--log", str(counts)]) == 2
+    assert "the same file as memory.counts_file" in capsys.readouterr().err
+    model_dir = tmp_path / "model"
+    model_dir.mkdir()
+    scenario.write_text(f"Default:\n  perception:\n    model_dir: {model_dir}\n")
+    assert main(["hil", "run", "--scenario", str(scenario), "--sensor-device", str(device),
+                 "--log", str(model_dir / "perception_matrix.json")]) == 2
+    assert "inside the perception model's folder" in capsys.readouterr().err
+    assert calls == [] and counts.read_text() == "{}"
 
 
 # --- an unset sensor device -------------------------------------------------------------------

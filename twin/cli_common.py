@@ -273,9 +273,8 @@ def in_path_type(text: str) -> str:
     import argparse
 
     if not text.strip():
-        raise argparse.ArgumentTypeError("an empty path (it is no default: name the file or "
-                                         "folder, or leave the option out for the scenario's "
-                                         "or the packaged one; `.` is the working directory)")
+        raise argparse.ArgumentTypeError("an empty path (it stands for no default: name the "
+                                         "file or folder; `.` is the working directory)")
     return text
 
 

@@ -299,12 +299,14 @@ def _same_file(a: str, b: str) -> bool:
         return Path(a).resolve() == Path(b).resolve()
 
 
-def _check_log(path: str, inputs=()) -> None:
+def _check_log(path: str, inputs=(), model_dir=None) -> None:
     """Refuse a hil log that cannot be written, that another `hil run` is writing (its
-    lock), or that is one of the run's `inputs` ((what names it, path): the ready file, the
-    sensor device, the scenario: the log appended to it once corrupted a ready file), before
-    the model loads and the arm moves, creating nothing: the episode makes its folders and
-    the file when it starts (a refused run once left an empty log and folders)."""
+    lock), that is one of the run's `inputs` ((what names it, path): the ready file, the
+    sensor device, the scenario, the memory's p(z|s): the log appended to it once corrupted a
+    ready file) or lies in the perception model's folder `model_dir` (its files are the
+    model's), before the model loads and the arm moves, creating nothing: the episode makes
+    its folders and the file when it starts (a refused run once left an empty log and
+    folders)."""
     import argparse
 
     from twin.episode import LogLockedError, lock_log
@@ -314,6 +316,12 @@ def _check_log(path: str, inputs=()) -> None:
         if other and _same_file(path, other):
             raise CliError(f"{where}: the same file as {what} {other}: the episode's log "
                            "would be appended to it; give another --log")
+    if model_dir is not None:
+        folder = Path(model_dir).resolve()
+        if folder in Path(path).resolve().parents:
+            raise CliError(f"{where}: inside the perception model's folder {folder} (its "
+                           "files are the model's: the default p(z|s) export is one); give "
+                           "another --log")
     try:
         out_file_type(path)  # (the nearest existing folder probed, nothing left behind)
     except argparse.ArgumentTypeError as e:
@@ -385,9 +393,13 @@ def _run_episode(args) -> int:
         device = "--sensor-device" if args.sensor_device is not None else (
             f"the sensor device of --emulator-info {args.emulator_info}" if args.emulator_info
             else "hardware.sensor_device")
+        from perception.model import resolve_model_dir
+
         _check_log(h.log_file, (("--emulator-info", args.emulator_info),
                                 (device, h.sensor_device),
-                                ("--scenario", getattr(args, "scenario", None))))
+                                ("--scenario", getattr(args, "scenario", None)),
+                                ("memory.counts_file", scenario.memory.counts_file)),
+                   model_dir=resolve_model_dir(scenario.perception.model_dir))
     if not h.sensor_device:
         # (the driver's own SENSOR_LINK fault came after the model loaded and an empty table)
         where = (f"--emulator-info {args.emulator_info}: its `serial`" if args.emulator_info

@@ -45,22 +45,26 @@ def is_json_number(v) -> bool:
 def loopback_problem(host: str, addresses=None) -> str:
     """'' if `host` is a loopback address, else why not: the one rule of both ends, the
     emulator's listening address (`hil_emulator.check_bind_address`) and the address a run
-    connects to (hardware.arm_host, ValidateScenario). An IP literal is judged as written
-    (127.0.0.2 and ::1 are loopback, 0.0.0.0 is not) and `localhost` is loopback, without a
-    look-up; any other name is resolved (getaddrinfo: a DNS query for a name the hosts file
-    does not have) and is loopback only where every address it gives is. `addresses`: the
-    getaddrinfo results in hand (the emulator has resolved the name already)."""
+    connects to (hardware.arm_host, ValidateScenario). The host is judged as written (what
+    both ends then use): an IP literal as it is (127.0.0.2 and ::1 are loopback, 0.0.0.0 is
+    not) and `localhost` (any case) as loopback, without a look-up; blanks around it are
+    refused (the socket takes them as part of the name); any other name, `localhost.`
+    included, is resolved (getaddrinfo: a DNS query for a name the hosts file does not have)
+    and is loopback only where every address it gives is. `addresses`: the getaddrinfo
+    results in hand (the emulator has resolved the name already)."""
     import ipaddress
     import socket
 
-    name = host.strip()
-    if not name:
+    if not host.strip():
         return "an empty host"
+    if host != host.strip():
+        return f"blanks around the host name {host!r} (the socket would look them up)"
+    name = host
     try:
         return "" if ipaddress.ip_address(name).is_loopback else "not a loopback address"
     except ValueError:
         pass
-    if name.lower().rstrip(".") == "localhost":
+    if name.lower() == "localhost":
         return ""
     if addresses is None:
         try:

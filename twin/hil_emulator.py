@@ -210,7 +210,6 @@ class TwinBackend:
         self._ports = ports
         self._scenario = scenario
         self._build(offset_mm, seed)
-        self._offset0 = float(offset_mm)
         self._rebuild_seed = None  # a new session's station seed, built at its first stroke
 
     def _build(self, offset_mm: float, seed: int):
