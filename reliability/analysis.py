@@ -164,20 +164,27 @@ class GammaCeilingWarning(UserWarning):
     """γ_target lies above what repeated perceptions of M reach under the actuation noise."""
 
 
-def warn_gamma_ceiling(policy, sigma_mm: float) -> float:
-    """`gamma_ceiling(policy)`, with a GammaCeilingWarning when the threshold rule
-    (with_memory) can then hardly stop from M: its γ_target is above the ceiling."""
+def gamma_ceiling_note(policy, sigma_mm: float) -> tuple[float, str]:
+    """(`gamma_ceiling(policy)`, why the threshold rule (with_memory) can then hardly stop from
+    M — its γ_target above the ceiling — or "")."""
     ceiling = gamma_ceiling(policy)
-    if policy.name == "with_memory" and ceiling < policy.gamma_target:
+    if policy.name != "with_memory" or not ceiling < policy.gamma_target:
+        return ceiling, ""
+    leak = 1.0 - float(policy.kernel[2 * policy.n][policy.n, policy.n])  # u = 0, from M
+    return ceiling, (
+        f"actuation σ = {sigma_mm:g} mm moves {leak:.1%} of M's mass out of M per stroke "
+        f"even with u = 0, so repeated perceptions of M settle the memory at γ = "
+        f"{ceiling:.6g}, below γ_target = {policy.gamma_target:.12g}: an episode that "
+        "reaches M often ends without stop (see P(no stop); reliability/README.md)")
+
+
+def warn_gamma_ceiling(policy, sigma_mm: float) -> float:
+    """`gamma_ceiling(policy)`, with a GammaCeilingWarning saying `gamma_ceiling_note`'s why."""
+    ceiling, why = gamma_ceiling_note(policy, sigma_mm)
+    if why:
         import warnings
 
-        leak = 1.0 - float(policy.kernel[2 * policy.n][policy.n, policy.n])  # u = 0, from M
-        warnings.warn(
-            f"actuation σ = {sigma_mm:g} mm moves {leak:.1%} of M's mass out of M per stroke "
-            f"even with u = 0, so repeated perceptions of M settle the memory at γ = "
-            f"{ceiling:.6g}, below γ_target = {policy.gamma_target:.12g}: an episode that "
-            "reaches M often ends without stop (see P(no stop); reliability/README.md)",
-            GammaCeilingWarning, stacklevel=2)
+        warnings.warn(why, GammaCeilingWarning, stacklevel=2)
     return ceiling
 
 

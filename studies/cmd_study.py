@@ -339,16 +339,12 @@ def prepare(args):
         raise CliError(f"memory policy: {e}") from None
     # Said once, as a kept note (the workers' controllers are silenced: studies.runner), with
     # the p(z|s) every tier's memory takes: scenario.memory.counts_file by now.
-    import warnings
-
-    from reliability.analysis import GammaCeilingWarning, warn_gamma_ceiling
+    from reliability.analysis import gamma_ceiling_note
 
     for policy in policies:
-        if getattr(policy, "kernel", None) is not None:
-            with warnings.catch_warnings(record=True) as said:
-                warnings.simplefilter("always", GammaCeilingWarning)
-                warn_gamma_ceiling(policy, scenario.memory.actuation_sigma_mm)
-            notes += [f"warning: {w.message}" for w in said]
+        _, why = gamma_ceiling_note(policy, scenario.memory.actuation_sigma_mm)
+        if why:
+            notes.append(f"warning: {why}")
 
     bank_dir, bank_id = "", ""
     if tier == "bank":
