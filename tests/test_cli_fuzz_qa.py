@@ -7,21 +7,11 @@ import socket
 
 import numpy as np
 import pytest
+from cli_run import refused as _refused
 
 from twin.cli import main
 
 MISSING = "/nonexistent/ffc_qa_folder"  # (a run that got past the option fails on this)
-
-
-def _refused(capsys, argv):
-    """stderr of a command refused with exit 2 (by argparse, which exits, or by the command)."""
-    try:
-        rc = main(argv)
-    except SystemExit as e:
-        rc = e.code
-    err = capsys.readouterr().err
-    assert rc == 2, err
-    return err
 
 
 # --- 1. perception export --smoothing: bounded as the memory reads it -----------------------

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_run import refused as _refused
 
 pytest.importorskip("pydrake")
 
@@ -22,7 +23,6 @@ from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem  #
 
 from twin import meshcat_viz as mv  # noqa: E402
 from twin import ports  # noqa: E402
-from twin.cli import main  # noqa: E402
 from twin.scenario import LoadScenario  # noqa: E402
 
 
@@ -46,16 +46,6 @@ def _visible(meshcat, path) -> bool:
 
 def _belief_state(diagram, viz, context):
     return diagram.GetSubsystemContext(viz.belief, context).get_abstract_state(0).get_value()
-
-
-def _refused(capsys, argv):
-    try:
-        rc = main(argv)
-    except SystemExit as e:
-        rc = e.code
-    err = capsys.readouterr().err
-    assert rc == 2, err
-    return err
 
 
 def _view_args(*argv):
