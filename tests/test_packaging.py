@@ -19,21 +19,28 @@ def test_ci_runs_exactly_the_readme_test_command(repo_root):
     assert "ffc-twin" in blocks[0] and "pip install torch==2.13.0" in blocks[0]
 
 
+_NOT_SOURCE = (".venv", "build", "__pycache__", ".pytest_cache", ".ruff_cache")
+
+
+def _source_files(repo_root) -> list[str]:
+    """The files a fresh clone has (tracked, plus untracked ones git does not ignore); in an
+    unpacked sdist (no git), everything but build and test-run leftovers."""
+    r = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=repo_root,
+                       capture_output=True, timeout=60)
+    if r.returncode == 0:
+        return [f for f in r.stdout.decode().split("\0") if f]
+    return [str(p.relative_to(repo_root)) for p in repo_root.rglob("*")
+            if p.is_file() and not any(part in _NOT_SOURCE or part.endswith(".egg-info")
+                                       for part in p.relative_to(repo_root).parts)]
+
+
 def _source_tree_copy(repo_root, dest):
-    """The files a fresh clone has (tracked, plus untracked ones git does not ignore), copied.
+    """`_source_files`, copied.
 
     Building in the checkout itself would write `build/` and `*.egg-info/` there, and setuptools
     re-ships whatever an old `SOURCES.txt` lists, whatever `package-data` now says: the wheel test
     would pass with a model file dropped from the package data."""
-    r = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=repo_root,
-                       capture_output=True, timeout=60)
-    if r.returncode == 0:
-        files = [f for f in r.stdout.decode().split("\0") if f]
-    else:  # an unpacked sdist: everything but build leftovers
-        files = [str(p.relative_to(repo_root)) for p in repo_root.rglob("*")
-                 if p.is_file() and not any(part in (".venv", "build") or part.endswith(".egg-info")
-                                            for part in p.relative_to(repo_root).parts)]
-    for f in files:
+    for f in _source_files(repo_root):
         src = repo_root / f
         if src.is_file():
             (dest / f).parent.mkdir(parents=True, exist_ok=True)
@@ -78,9 +85,11 @@ def test_the_sdist_holds_what_its_tests_need(tmp_path, repo_root):
     assert r.returncode == 0, r.stderr[-2000:]
     with tarfile.open(tmp_path / "dist" / r.stdout.split()[-1]) as sdist:
         names = {n.split("/", 1)[1] for n in sdist.getnames() if "/" in n}
-    tracked = subprocess.run(["git", "ls-files"], cwd=repo_root, capture_output=True,
-                             text=True, timeout=60).stdout.split()
-    missing = [f for f in tracked if f not in names and f != ".gitignore"]
+    # Against the source's own file list, git's or (in an unpacked sdist, where `git ls-files`
+    # fails) the tree's: an empty list here once let an sdist without tests/conftest.py pass.
+    source = _source_files(repo_root)
+    assert "tests/conftest.py" in source and "tests/cli_run.py" in source
+    missing = [f for f in source if f not in names and f != ".gitignore"]
     assert not missing, missing
     assert "LICENSE" in names and "PKG-INFO" in names
 
