@@ -226,6 +226,11 @@ def run(args) -> int:
             raise CliError(f"--data {d} is a twin dataset (its offsets.csv was written by "
                            "`ffc-twin dataset generate`): pass it as --synthetic DIR (--data "
                            "is for recordings, which the validation split is drawn from)")
+    for d in args.unlabeled:
+        if D.is_twin_dataset(d):
+            raise CliError(f"--unlabeled {d} is a twin dataset (its offsets.csv was written by "
+                           "`ffc-twin dataset generate`): pass it as --synthetic DIR (--unlabeled "
+                           "is for unlabelled recordings, which self-training pseudo-labels)")
     for d in args.synthetic:
         if Path(d).is_dir() and not D.is_twin_dataset(d):  # (a missing one: its own error)
             warnings.warn(f"--synthetic {d} has no offsets.csv from `ffc-twin dataset "

@@ -202,6 +202,22 @@ def test_bad_recordings_are_named(tmp_path, capsys):
         capsys.readouterr().err
 
 
+def test_a_twin_dataset_is_refused_as_recordings(tmp_path, capsys):
+    """`calibrate fit` took a `dataset generate` folder for recordings (the twin fitted to its
+    own series), as `perception train --data` refuses it."""
+    twin = tmp_path / "twin"
+    assert main(["dataset", "generate", "--per-region", "1", "--out", str(twin), "--quiet"]) == 0
+    rec = tmp_path / "rec"
+    write_folder(rec, [np.zeros((70, 3))], [0])
+    for argv, option in ((["--data", str(twin)], "--data"),
+                         (["--data", str(rec), "--also", str(twin)], "--also")):
+        assert main(["calibrate", "fit", *argv, "--out", str(tmp_path / "o"), "--no-plots"]) == 2
+        err = capsys.readouterr().err
+        assert f"{option} {twin} is a twin dataset (its offsets.csv was written by `ffc-twin " \
+               "dataset generate`)" in err and "real recordings" in err
+    assert not (tmp_path / "o").exists()
+
+
 def test_nan_samples_follow_the_loader_policy(tmp_path):
     results = D.generate(LoadScenario(), 2, 3)
     folder = tmp_path / "nan"

@@ -140,6 +140,148 @@ def test_an_interrupted_overwrite_leaves_the_previous_dataset(tmp_path, monkeypa
     assert not (tmp_path / "new").exists()
 
 
+def _gen(out, per_region, *extra):
+    return main(["dataset", "generate", "--per-region", str(per_region), "--out", str(out),
+                 "--quiet", *extra])
+
+
+def _files(folder):
+    return {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()}
+
+
+def test_a_folder_in_the_way_of_a_series_is_refused_before_anything_is_touched(tmp_path, capsys):
+    """A folder named like a new series failed the --force swap halfway: the old index.txt was
+    left over the new series (a complete-looking, mislabelled dataset)."""
+    out = tmp_path / "ds"
+    assert _gen(out, 1, "--seed", "1") == 0
+    (out / "twin-00010.txt").mkdir()
+    before = _files(out)
+    assert _gen(out, 2, "--seed", "2", "--force") == 2
+    assert f"{out / 'twin-00010.txt'} is a folder" in capsys.readouterr().err
+    assert _files(out) == before
+    assert len(load_folder(out, 66)) == 7
+    # In the place of a series the old index lists (removed by the swap): refused as well.
+    (out / "twin-00010.txt").rmdir()
+    (out / "twin-00003.txt").unlink()
+    (out / "twin-00003.txt").mkdir()
+    assert _gen(out, 1, "--seed", "2", "--force") == 2
+    assert "twin-00003.txt is a folder" in capsys.readouterr().err
+
+
+def test_a_move_that_fails_midway_leaves_a_folder_no_loader_takes_for_data(tmp_path, capsys,
+                                                                           monkeypatch):
+    import os
+
+    from perception.data import DataError, is_twin_dataset
+
+    out = tmp_path / "ds"
+    assert _gen(out, 1, "--seed", "1") == 0
+    real_replace = os.replace
+    moved = []
+
+    def failing(src, dst):
+        if len(moved) == 4:
+            raise OSError(28, "No space left on device")
+        moved.append(dst)
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", failing)
+    assert _gen(out, 2, "--seed", "2", "--force") == 2
+    monkeypatch.setattr(os, "replace", real_replace)
+    err = capsys.readouterr().err
+    assert "moving the new dataset in failed at twin-00003.txt (No space left on device)" in err
+    assert "run `dataset generate` again with --force" in err
+    # No index.txt over the new series; the stamped offsets.csv marks them as twin series.
+    assert not (out / "index.txt").exists() and is_twin_dataset(out)
+    with pytest.raises(DataError):
+        load_folder(out, 66)
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]
+    assert _gen(out, 1) == 2
+    err = capsys.readouterr().err
+    assert "whose write was cut short" in err and "pass --force" in err
+    assert _gen(out, 1, "--seed", "3", "--force") == 0
+    assert sorted(p.name for p in out.glob("twin-*.txt")) == [f"twin-{i:05d}.txt"
+                                                               for i in range(7)]
+
+
+def test_a_non_empty_folder_that_holds_no_dataset_is_refused(tmp_path, capsys):
+    """Recordings without index.txt, a copied model folder, a user's own twin-00003.txt were
+    written into (and over) silently."""
+    import os
+
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "240306-1.txt").write_text("0 0 0\n" * 70)
+    (out / "twin-00003.txt").write_text("0 0 0\n")
+    before = _files(out)
+    for extra in ([], ["--force"]):
+        assert _gen(out, 1, *extra) == 2
+        err = capsys.readouterr().err
+        assert f"{out} is not empty (240306-1.txt, twin-00003.txt)" in err
+        assert "choose another --out" in err and "pass --force" not in err
+        assert _files(out) == before and sorted(os.listdir(out)) == sorted(before)
+    # An empty folder, or one holding only a dead run's staging folder, is written.
+    empty = tmp_path / "empty"
+    (empty / ".writing-4194305-abcd").mkdir(parents=True)  # (beyond any pid: a dead run's)
+    assert _gen(empty, 1) == 0
+    assert len(load_folder(empty, 66)) == 7 and not (empty / ".writing-4194305-abcd").exists()
+
+
+def test_force_removes_the_stale_series_of_six_digit_names(tmp_path):
+    out = tmp_path / "ds"
+    assert _gen(out, 1) == 0
+    # As a run of over 100,000 series names them (twin-100000.txt on).
+    (out / "twin-100000.txt").write_bytes((out / "twin-00000.txt").read_bytes())
+    with open(out / "index.txt", "a") as f:
+        f.write("twin-100000.txt -3\n")
+    assert _gen(out, 1, "--force") == 0
+    assert not (out / "twin-100000.txt").exists()
+    assert D.series_name(100_000) == "twin-100000.txt"
+    assert D.SERIES_NAME.fullmatch(D.series_name(699_999))
+
+
+def test_a_second_run_into_a_locked_folder_is_refused(tmp_path, capsys, monkeypatch):
+    """Two runs into one new --out both exited 0, the second replacing the first's dataset
+    without --force."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "ds"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from twin.dataset import output_lock\n"
+         f"with output_lock({str(out)!r}):\n    print('locked', flush=True); sys.stdin.read()"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline() == "locked\n"
+        assert _gen(out, 1) == 2
+        assert f"another `dataset generate` (pid {holder.pid}) is writing {out}" in \
+            capsys.readouterr().err
+    finally:
+        holder.communicate("")
+    assert not out.exists()  # the holder made it, and removed it empty
+    # A lock file a killed run left (its flock died with it) blocks no one and is no content.
+    out.mkdir()
+    (out / D.LOCK_NAME).write_text("4194305\n")
+    assert _gen(out, 1) == 0
+    assert not (out / D.LOCK_NAME).exists() and len(load_folder(out, 66)) == 7
+    # Just before the swap the folder is checked again: a dataset written meanwhile by a
+    # process that took no lock is not replaced without --force.
+    other, elsewhere = tmp_path / "other", tmp_path / "elsewhere"
+    assert _gen(elsewhere, 1, "--seed", "4") == 0
+    real_generate = D.generate
+
+    def meanwhile(*args, **kwargs):
+        results = real_generate(*args, **kwargs)
+        for p in elsewhere.iterdir():
+            p.rename(other / p.name)
+        return results
+
+    monkeypatch.setattr(D, "generate", meanwhile)
+    assert _gen(other, 1) == 2
+    assert f"{other / 'index.txt'} exists" in capsys.readouterr().err
+    assert len(load_folder(other, 66)) == 7 and not (other / D.LOCK_NAME).exists()
+
+
 def _nominal(scenario):
     sc = dc.replace(scenario.sensor.surrogate, tilt=0.0)
     return dc.replace(scenario, sensor=dc.replace(scenario.sensor, surrogate=sc))

@@ -153,6 +153,19 @@ def test_patience_with_select_last_is_refused(tmp_path, capsys):
     assert "--patience 5 does nothing with --select last" in err
 
 
+def test_a_twin_dataset_as_unlabelled_recordings_is_refused(tmp_path, capsys):
+    """--unlabeled took a `dataset generate` folder for unlabelled recordings (its series
+    pseudo-labelled as real ones), where --data refuses it."""
+    x, y = _toy(n_per_class=4, length=70, seed=4)
+    twin = D.write_folder(tmp_path / "twin", list(x), y.tolist())
+    (twin / "offsets.csv").write_text(f"{D.TWIN_DATASET_STAMP}: seed 0, engine surrogate\n"
+                                      "file,label,offset_mm\n")
+    err = _refused(capsys, tmp_path, "--unlabeled", str(twin), "--pseudo-threshold", "0.9",
+                   "--epochs", "1")
+    assert f"--unlabeled {twin} is a twin dataset (its offsets.csv was written by `ffc-twin " \
+           "dataset generate`): pass it as --synthetic DIR" in err
+
+
 def _help(option):
     import argparse
 

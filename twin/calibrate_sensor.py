@@ -80,7 +80,8 @@ def add_arguments(parser):
     parser.add_argument("--data", required=True, metavar="DIR", type=in_path_type,
                         help="labelled real recordings (published format), e.g. offset_sweep")
     parser.add_argument("--also", action="append", default=[], metavar="DIR", type=in_path_type,
-                        help="further labelled folders fitted together (duplicates dropped)")
+                        help="further labelled folders of real recordings fitted together "
+                             "(duplicates dropped)")
     parser.add_argument("--out", required=True, metavar="DIR", type=out_dir_type,
                         help="report + scenario folder")
     parser.add_argument("--offsets-per-region", type=int, default=15,
@@ -1103,12 +1104,18 @@ def run(args) -> int:
                        "fits the sensor with the contact fixed, from one start): drop it")
     if args.starts is None and args.engine == "surrogate":  # (physics: null in the report)
         args.starts = DEFAULT_STARTS
-    from perception.data import folder_not_found
+    from perception.data import folder_not_found, is_twin_dataset
 
     folders = [Path(args.data)] + [Path(p) for p in args.also]
-    for f in folders:
+    for option, f in zip(["--data"] + ["--also"] * len(args.also), folders, strict=True):
         if not f.is_dir():
             raise CliError(folder_not_found(f))
+        # (as `perception train --data` refuses one): fitted to its own series, the twin
+        # would reproduce itself and the report would read as a fit to the rig.
+        if is_twin_dataset(f):
+            raise CliError(f"{option} {f} is a twin dataset (its offsets.csv was written by "
+                           "`ffc-twin dataset generate`): calibrate fit fits the twin to "
+                           "recordings; give a folder of labelled real recordings")
     out = Path(args.out)
     earlier = [name for name in (*_FIT_OUTPUTS, "fit_failed.json") if (out / name).exists()]
     if earlier and not args.force:

@@ -4,7 +4,9 @@ Runs the twin over continuous offsets drawn uniformly within each region (labels
 scenario) with the scenario's domain randomisation (`sensor.randomization`) and writes the series
 in the published format (`index.txt` + one `x y z` file per series, via
 `perception.data.write_folder`) plus `offsets.csv` (the true offset of each series). Series j is
-seeded from child j of `SeedSequence(S)`, so any `--workers` gives the same files.
+seeded from child j of `SeedSequence(S)`, so any `--workers` gives the same files. DIR is a new
+or empty folder, or one an earlier `dataset generate` wrote (replaced with --force); one run
+writes it at a time.
 """
 
 from twin.cli_common import (
@@ -33,7 +35,9 @@ def add_arguments(parser):
     g.add_argument("--engine", choices=("surrogate", "physics"), default="surrogate",
                    help="surrogate: the calibrated quasi-static contact model (fast, default); "
                         "physics: one Drake insertion per series (twin.station.run_cycle)")
-    g.add_argument("--force", action="store_true", help="overwrite an existing dataset in DIR")
+    g.add_argument("--force", action="store_true",
+                   help="replace a dataset an earlier `dataset generate` wrote in DIR (any other "
+                        "non-empty DIR is refused, with --force too)")
     add_scenario_arguments(g)
     add_json_argument(g)
     add_quiet_argument(g)
@@ -104,29 +108,8 @@ def _warn_stroke_fit(scenario, engine: str, lengths) -> None:
                       stacklevel=2)
 
 
-def _written_by_us(folder) -> bool:
-    """`folder` holds a dataset `dataset generate` wrote (so --force may replace it)."""
-    offsets = folder / "offsets.csv"
-    try:
-        # errors="replace": a binary or corrupted file is simply not ours (no traceback)
-        if not offsets.is_file() or \
-                not offsets.read_text(errors="replace").startswith("# ffc-twin dataset"):
-            return False
-        index = (folder / "index.txt").read_text(errors="replace")
-    except OSError as e:
-        raise CliError(f"{folder}: cannot read the dataset there ({e.strerror or e})") from None
-    for line in index.splitlines():
-        name = line.split()[0] if line.split() else ""
-        if name and not (name.startswith("twin-") and name.endswith(".txt")):
-            return False
-    return True
-
-
 def run(args) -> int:
-    import time
     from pathlib import Path
-
-    import numpy as np
 
     from twin import dataset as D
     from twin.cli_common import load_scenario_from_args
@@ -143,17 +126,25 @@ def run(args) -> int:
     if seed < 0:
         raise CliError(f"--seed must be >= 0, got {seed}")
     out = Path(args.out)
-    # Whose dataset first: --force is no way out of a folder of recordings (it is refused
-    # there), so that folder is never answered with "pass --force".
-    if (out / "index.txt").exists() and not _written_by_us(out):
-        raise CliError(f"{out} holds a dataset this command did not write (no `# ffc-twin "
-                       "dataset` offsets.csv, or series not named twin-NNNNN.txt): --force "
-                       "would replace its index.txt and labels, so it is refused there; choose "
-                       "another --out (a new or empty folder, or one an earlier `dataset "
-                       "generate` wrote)")
-    if (out / "index.txt").exists() and not args.force:
-        raise CliError(f"{out / 'index.txt'} exists (an earlier `dataset generate`); pass "
-                       "--force to overwrite")
+    try:
+        # Locked for the whole run (a second run into it is refused at once), and checked under
+        # the lock, before any work (write_dataset checks again just before its swap).
+        with D.output_lock(out):
+            D.check_output(out, args.force)
+            series = args.per_region * (2 * scenario.regions.n + 1)
+            D.check_destinations(out, [D.series_name(i) for i in range(series)])
+            return _generate(args, scenario, seed, out)
+    except D.DatasetFolderError as e:
+        raise CliError(str(e)) from None
+
+
+def _generate(args, scenario, seed, out) -> int:
+    import time
+
+    import numpy as np
+
+    from twin import dataset as D
+
     _check_size(scenario, args.engine, args.per_region)
     quiet = args.quiet or args.json
     t0 = time.perf_counter()

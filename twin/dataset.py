@@ -52,8 +52,10 @@ Seeding: series j of a run with seed S uses `SeedSequence(S).spawn` child j for 
 randomisation and noise, so the result is identical for any number of workers.
 """
 
+import contextlib
 import dataclasses as dc
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -329,52 +331,255 @@ def generate(scenario, per_region: int, seed: int, *, workers: int = 1,
     return results
 
 
-def _remove_previous_series(folder: Path) -> None:
-    """Delete the series files a previous dataset's index.txt lists under this module's names
-    (`twin-NNNNN.txt`), so a smaller dataset written over it leaves no stale series for a
-    loader that reads every `*.txt`; other files in the folder are left alone."""
-    import re
+# The series' names: `twin-NNNNN.txt`, six digits and more beyond 99,999 (a run may write up to
+# 7 × 100,000 series: twin.cmd_dataset.MAX_PER_REGION).
+SERIES_NAME = re.compile(r"twin-\d{5,}\.txt")
+# Held (flock) by the run writing a folder, inside it: hidden and no `*.txt`, so no loader reads
+# it (an unlabelled folder is read as its `*.txt`), and removed when the run ends.
+LOCK_NAME = ".dataset-generate.lock"
+STAGING_PREFIX = ".writing-"
 
-    index = folder / "index.txt"
-    if not index.is_file():
+
+class DatasetFolderError(Exception):
+    """An output folder `write_dataset` may not (or could not) write; the message names it and
+    says what to do."""
+
+
+def _listed_series(folder: Path) -> list[str]:
+    """The series names (SERIES_NAME only) a dataset in `folder` lists: its index.txt's and its
+    offsets.csv's (a swap cut short by kill -9 leaves series that only offsets.csv lists)."""
+    names = []
+    for file, sep in (("index.txt", None), ("offsets.csv", ",")):
+        try:
+            text = (folder / file).read_text(errors="replace")
+        except (FileNotFoundError, NotADirectoryError, IsADirectoryError):
+            continue
+        except OSError as e:
+            raise DatasetFolderError(f"{folder / file}: cannot read it ({e.strerror or e})") \
+                from None
+        for line in text.splitlines():
+            tokens = line.split(sep)
+            name = tokens[0].strip() if tokens else ""
+            if SERIES_NAME.fullmatch(name):
+                names.append(name)
+    return list(dict.fromkeys(names))
+
+
+def written_by_us(folder) -> bool:
+    """`folder` holds a dataset `dataset generate` wrote, so --force may replace it: its
+    offsets.csv carries the stamp and its index.txt (if any) lists only `twin-NNNNN.txt` series.
+    A stamped offsets.csv without index.txt is one whose swap was cut short (kill -9, a failed
+    move): no dataset, but this command's files."""
+    from perception.data import TWIN_DATASET_STAMP
+
+    folder = Path(folder)
+    offsets = folder / "offsets.csv"
+    try:
+        # errors="replace": a binary or corrupted file is simply not ours (no traceback)
+        if not offsets.is_file() or \
+                not offsets.read_text(errors="replace").startswith(TWIN_DATASET_STAMP):
+            return False
+        if not (folder / "index.txt").exists():
+            return True
+        index = (folder / "index.txt").read_text(errors="replace")
+    except OSError as e:
+        raise DatasetFolderError(f"{folder}: cannot read the dataset there "
+                                 f"({e.strerror or e})") from None
+    for line in index.splitlines():
+        name = line.split()[0] if line.split() else ""
+        if name and not SERIES_NAME.fullmatch(name):
+            return False
+    return True
+
+
+def _not_content(p: Path) -> bool:
+    """An entry of an output folder that does not make it non-empty: the lock, and a staging
+    folder of this process or of a dead run (twin.cli_common.staging_folder names them
+    `.writing-PID-XXXX` and removes a dead run's)."""
+    import os
+
+    from twin.cli_common import pid_alive
+
+    if p.name == LOCK_NAME:
+        return True
+    if not p.name.startswith(STAGING_PREFIX) or p.is_symlink() or not p.is_dir():
+        return False
+    pid = p.name[len(STAGING_PREFIX):].split("-", 1)[0]
+    return pid.isdigit() and (int(pid) == os.getpid() or not pid_alive(int(pid)))
+
+
+def check_output(folder, overwrite: bool) -> None:
+    """Refuse (DatasetFolderError) an output folder `write_dataset` must not write: one that is
+    not empty and holds no dataset `dataset generate` wrote (recordings, a model, a user's own
+    `twin-00003.txt`: --force is no way out of those), or, without `overwrite`, one holding such
+    a dataset. A new or empty folder passes."""
+    folder = Path(folder)
+    if not folder.is_dir():
         return
-    for line in index.read_text(errors="replace").splitlines():
-        tokens = line.split()
-        if tokens and re.fullmatch(r"twin-\d{5}\.txt", tokens[0]):
-            (folder / tokens[0]).unlink(missing_ok=True)
+    try:
+        entries = sorted(p.name for p in folder.iterdir() if not _not_content(p))
+    except OSError as e:
+        raise DatasetFolderError(f"{folder}: cannot list it ({e.strerror or e})") from None
+    if not entries:
+        return
+    # Whose files first: a folder of recordings is never answered with "pass --force".
+    if not written_by_us(folder):
+        if (folder / "index.txt").exists():
+            raise DatasetFolderError(
+                f"{folder} holds a dataset this command did not write (no `# ffc-twin "
+                "dataset` offsets.csv, or series not named twin-NNNNN.txt): --force would "
+                "replace its index.txt and labels, so it is refused there; choose another "
+                "--out (a new or empty folder, or one an earlier `dataset generate` wrote)")
+        shown = ", ".join(entries[:3]) + (f", ... ({len(entries)} entries)"
+                                          if len(entries) > 3 else "")
+        raise DatasetFolderError(
+            f"{folder} is not empty ({shown}) and holds no dataset `dataset generate` wrote "
+            "(no `# ffc-twin dataset` offsets.csv): its files would be mixed with the series "
+            "(or overwritten), so it is refused, with --force too; choose another --out (a "
+            "new or empty folder, or one an earlier `dataset generate` wrote)")
+    if not overwrite:
+        if (folder / "index.txt").exists():
+            raise DatasetFolderError(f"{folder / 'index.txt'} exists (an earlier `dataset "
+                                     "generate`); pass --force to overwrite")
+        raise DatasetFolderError(f"{folder / 'offsets.csv'} exists (an earlier `dataset "
+                                 "generate` whose write was cut short: no index.txt, no "
+                                 "dataset); pass --force to overwrite")
+
+
+_HELD = {}  # realpath of a folder this process locks -> [lock fd, depth]
+_FORK_HOOK = False  # _close_held_in_child registered
+
+
+def _close_held_in_child():
+    # A forked worker holds no lock of ours: were it to outlive a killed parent, its copy of the
+    # descriptor kept the folder locked (the parent's copy keeps the lock while it runs).
+    import os
+
+    for fd, _ in _HELD.values():
+        try:
+            os.close(fd)
+        except OSError:
+            pass
+    _HELD.clear()
+
+
+@contextlib.contextmanager
+def output_lock(folder):
+    """The output folder `folder` locked for the block (made if it is missing, and removed after
+    it if this call made it and it is empty): an exclusive flock on its LOCK_NAME file, which
+    holds this process's id. DatasetFolderError at once where another process holds it. The
+    kernel drops a flock when its process dies, so a killed run's lock blocks no one; the file
+    is removed as the block ends. Re-entrant within a process."""
+    import os
+
+    from twin.cli_common import interrupts_held
+
+    folder = Path(folder)
+    key = os.path.realpath(folder)
+    if key in _HELD:
+        _HELD[key][1] += 1
+        try:
+            yield
+        finally:
+            _HELD[key][1] -= 1
+        return
+    global _FORK_HOOK
+    if not _FORK_HOOK:
+        os.register_at_fork(after_in_child=_close_held_in_child)
+        _FORK_HOOK = True
+    lock = folder / LOCK_NAME
+    created = not folder.exists()
+    fd = None
+    try:
+        # (held: a signal between the open and the bookkeeping left it open; one noted there is
+        # raised as the block ends, inside this try)
+        with interrupts_held():
+            fd = _acquire(folder, lock)
+            _HELD[key] = [fd, 0]
+        yield
+    finally:
+        with interrupts_held():
+            if fd is not None:
+                del _HELD[key]
+                # Removed while still held: a run that opened it meanwhile finds it gone and
+                # locks a new one (the samestat check in _acquire).
+                lock.unlink(missing_ok=True)
+                os.close(fd)
+            if created:
+                try:
+                    folder.rmdir()  # only when nothing else is in it
+                except OSError:
+                    pass
+
+
+def _acquire(folder: Path, lock: Path) -> int:
+    """output_lock's lock: the descriptor of `lock`, flocked, holding this process's id."""
+    import fcntl
+    import os
+
+    for _ in range(100):
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise DatasetFolderError(f"{folder}: cannot create it ({e.strerror or e})") from None
+        try:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        except FileNotFoundError:  # the folder went meanwhile (another run's cleanup)
+            continue
+        except OSError as e:
+            raise DatasetFolderError(f"{folder}: cannot create its lock file {LOCK_NAME} "
+                                     f"({e.strerror or e})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            try:
+                pid = os.pread(fd, 32, 0).decode(errors="replace").strip()
+            finally:
+                os.close(fd)
+            who = f" (pid {pid})" if pid.isdigit() else ""
+            raise DatasetFolderError(f"another `dataset generate`{who} is writing {folder}: "
+                                     "wait for it to end, or choose another --out") from None
+        except OSError:
+            pass  # a file system without flock (ENOLCK): written unlocked, as before
+        try:
+            if os.path.samestat(os.fstat(fd), os.stat(lock)):
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+                return fd
+        except FileNotFoundError:
+            pass
+        except OSError as e:
+            os.close(fd)
+            raise DatasetFolderError(f"{lock}: cannot write it ({e.strerror or e})") from None
+        # The file was a finishing run's, removed as it ended: lock the one now there.
+        os.close(fd)
+    raise DatasetFolderError(f"{folder}: could not lock it (its {LOCK_NAME} kept changing)")
 
 
 def write_dataset(folder, results, scenario, seed: int, engine: str, overwrite=False) -> Path:
     """Write `results` with `perception.data.write_folder`, plus `offsets.csv` (ground truth).
 
-    The files are written into a hidden folder inside `folder` first (the same filesystem, so
-    each move is a rename: beside it, a mount point as --out made every rename fail across
-    devices) and moved in at the end with SIGINT/SIGTERM held, so an interrupted write leaves
-    the previous dataset (or nothing), never new series under the old index.txt and
-    offsets.csv (a kill -9 mid-move still can). A loader reads only the folder's own files,
-    never the hidden one's."""
+    The folder is locked (`output_lock`) and must pass `check_output` (again just before the
+    swap). The files are written into a hidden folder inside `folder` first (the same
+    filesystem, so each move is a rename: beside it, a mount point as --out made every rename
+    fail across devices) and moved in at the end with SIGINT/SIGTERM held (`_swap`), so an
+    interrupted write leaves the previous dataset (or nothing). A loader reads only the folder's
+    own files, never the hidden one's."""
     from twin.cli_common import staging_folder
 
     folder = Path(folder)
-    created = not folder.exists()
-    try:
-        with staging_folder(folder, ".writing-") as tmp:
-            _stage_and_swap(folder, tmp, results, seed, engine, overwrite, scenario)
-    finally:
-        if created and folder.is_dir() and not any(folder.iterdir()):  # nothing moved in
-            folder.rmdir()
+    with output_lock(folder), staging_folder(folder, STAGING_PREFIX) as tmp:
+        _stage_and_swap(folder, tmp, results, seed, engine, overwrite, scenario)
     return folder
 
 
 def _stage_and_swap(folder: Path, tmp: Path, results, seed, engine, overwrite, scenario):
     """write_dataset's files written into the staging folder `tmp`, then moved into `folder`
-    with interrupts held (index.txt last)."""
-    import os
-
+    with interrupts held (`_swap`)."""
     from perception.data import TWIN_DATASET_STAMP, write_folder
     from twin.cli_common import interrupts_held
 
-    names = [f"twin-{i:05d}.txt" for i, *_ in results]
+    names = [series_name(i) for i, *_ in results]
     write_folder(tmp, [r[3] for r in results], [r[1] for r in results], names,
                  n=scenario.regions.n)
     # Not part of the published format (whose loaders read only index.txt and the
@@ -385,9 +590,65 @@ def _stage_and_swap(folder: Path, tmp: Path, results, seed, engine, overwrite, s
         for name, (_, label, offset, _) in zip(names, results, strict=True):
             f.write(f"{name},{label},{offset:.6f}\n")
     with interrupts_held():
-        if overwrite:
-            _remove_previous_series(folder)
-            (folder / "offsets.csv").unlink(missing_ok=True)
-        # index.txt last: until it is in, the folder is no dataset at all.
-        for name in [*names, "offsets.csv", "index.txt"]:
+        # Under the lock, but a process that takes none may have written meanwhile.
+        check_output(folder, overwrite)
+        _swap(folder, tmp, names)
+
+
+def series_name(index: int) -> str:
+    """The file name of series `index` (SERIES_NAME)."""
+    return f"twin-{index:05d}.txt"
+
+
+def check_destinations(folder, names) -> list[str]:
+    """Refuse (DatasetFolderError) a folder where the swap of a dataset of series `names`
+    would fail halfway: a folder (not a file) in the place of a series, offsets.csv, index.txt
+    or a previous series to remove. Returns those previous series (not among `names`)."""
+    folder = Path(folder)
+    new = set(names)
+    old = [n for n in _listed_series(folder) if n not in new]
+    for name in [*old, *names, "offsets.csv", "index.txt"]:
+        p = folder / name
+        if p.is_dir() and not p.is_symlink():
+            raise DatasetFolderError(f"{p} is a folder: `dataset generate` writes a file of that "
+                                     f"name there; move it away (nothing was written)")
+    return old
+
+
+def _swap(folder: Path, tmp: Path, names) -> None:
+    """Move the staged dataset (`names`, offsets.csv, index.txt in `tmp`) into `folder` over
+    the previous one (its series removed: a smaller dataset leaves no stale series for a loader
+    that reads every `*.txt`; other files are left alone).
+
+    Nothing is touched before every destination is known to take a file (a folder of a
+    series' name failed the move halfway). Then, in this order: the old index.txt goes (the
+    folder is no dataset from here), the old series go (offsets.csv, stamped, still lists
+    those left), the new offsets.csv comes in (stamped: listing the series to come), the series,
+    and index.txt last. At every step each series there is listed in offsets.csv and no
+    index.txt labels another dataset's series: a move that fails (or a kill -9) leaves a folder
+    that no loader takes for a dataset or for recordings (`perception.data.is_twin_dataset`),
+    which `--force` then replaces whole."""
+    import os
+
+    old = check_destinations(folder, names)
+    step, touched = "index.txt", False
+    try:
+        if (folder / "index.txt").exists() or (folder / "index.txt").is_symlink():
+            (folder / "index.txt").unlink()
+            touched = True
+        for name in old:
+            step = name
+            (folder / name).unlink(missing_ok=True)
+            touched = True
+        for name in ["offsets.csv", *names, "index.txt"]:
+            step = name
             os.replace(tmp / name, folder / name)
+            touched = True
+    except OSError as e:
+        why = f"{folder}: moving the new dataset in failed at {step} ({e.strerror or e})"
+        if not touched:
+            raise DatasetFolderError(f"{why}; the folder is left as it was") from None
+        raise DatasetFolderError(
+            f"{why}; the folder holds no dataset now (no index.txt: no loader takes it for "
+            "one, and its offsets.csv marks it as twin series, not recordings): fix that and "
+            "run `dataset generate` again with --force") from None
