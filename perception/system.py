@@ -24,7 +24,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
-from perception.data import MAX_BAD_FRACTION, repaired_in_memory
+from perception.data import MAX_BAD_FRACTION, PLAUSIBLE_COUNTS, repaired_in_memory
 from twin.ports import TACTILE_STROKE, StrokeSeries
 
 PERCEPTION_STATUS = "perception.status"  # vector 2: [stroke_seq, z]
@@ -62,11 +62,19 @@ def classify_stroke(classifier, stroke: StrokeSeries, *,
                     max_bad_fraction: float = MAX_BAD_FRACTION, session: str = "",
                     min_peak_counts: float = 0.0):
     """(z, probs) of one stroke with the loader's policy: NaN samples repaired (and counted in a
-    `RepairWarning`); too many, fewer than half the model's T samples, a malformed series, or
-    (with `min_peak_counts` > 0) one whose zeroed counts never reach that magnitude (no
-    contact: rest noise reads as M) raise StrokeNotPerceived naming the stroke seq.
-    `session`: the recording session whose labels to report in (`perception.session`; "" =
-    the model's anchor scale)."""
+    `RepairWarning`); too many, fewer than half the model's T samples, a malformed series, one
+    with a sample beyond `perception.data.PLAUSIBLE_COUNTS` (no sensor reading: a unit mix-up
+    or a garbled stream), or (with `min_peak_counts` > 0) one whose zeroed counts never reach
+    that magnitude (no contact: rest noise reads as M) raise StrokeNotPerceived naming the
+    stroke seq. `session`: the recording session whose labels to report in
+    (`perception.session`; "" = the model's anchor scale).
+
+    The range check refuses where the loader only warns (a `RangeWarning`): a file's class is
+    read for a report, a live stroke's z may stop the episode, and the network's answer far
+    beyond its training data means nothing. The threshold, 1e4 counts, is 16x the largest
+    published sample (606.5 counts over the 1538 files) and 12x the largest twin stroke seen
+    (799 counts in 3500 surrogate and 758 in 21 physics strokes, with domain randomisation);
+    on the rig the driver's FORCE_LIMIT (1500 counts at the defaults) trips first."""
     counts = np.asarray(stroke.counts, dtype=np.float64)
     config = getattr(classifier, "config", None)
     # The loader's floor (`perception.data.load_folders`: half the model's T): a shorter series
@@ -83,6 +91,15 @@ def classify_stroke(classifier, stroke: StrokeSeries, *,
                                     window=config.length if config is not None else None)
     except ValueError as e:
         raise StrokeNotPerceived(str(e)) from None
+    # Over the whole stroke, as the loader's warning for a file (a sample beyond the window the
+    # model reads is the same stream's fault); the classifier's own warning named the batch
+    # index ("series 0"), not the stroke, and let its meaningless z through.
+    if (peak := float(np.abs(counts).max(initial=0.0))) > PLAUSIBLE_COUNTS:
+        raise StrokeNotPerceived(f"stroke {stroke.seq}: samples up to {peak:.3g} counts, far "
+                                 "beyond any sensor reading (the recordings saturate at 592; "
+                                 f"over {PLAUSIBLE_COUNTS:g} is not one): a unit mix-up or a "
+                                 "garbled stream? Its class would mean nothing: look at "
+                                 "sensor.gain and the stream's units")
     if why := no_contact(stroke.seq, counts, min_peak_counts):
         raise StrokeNotPerceived(f"{why}: look at sensor.gain, lsb and saturation")
     # A live stroke names no recording session of its own: a model trained with session
@@ -95,8 +112,8 @@ def classify_stroke(classifier, stroke: StrokeSeries, *,
                     else classifier.predict([counts]))
     except OutputNotFinite as e:
         # argmax of NaN would read as L3. A stroke far beyond any reading is this stroke's fault
-        # (the episode ends on it); a model broken on ordinary readings would fault every
-        # episode of a study: an error that stops it.
+        # (the episode ends on it; refused above already, for a Classifier); a model broken on
+        # ordinary readings would fault every episode of a study: an error that stops it.
         text = f"stroke {stroke.seq}: {str(e).partition(': ')[2]}"
         raise (StrokeNotPerceived(text) if e.implausible_input else ModelError(text)) from None
     return int(z[0]), probs[0].astype(np.float64)

@@ -87,6 +87,17 @@ def test_controller_defaults_follow_the_station_it_drives():
     np.testing.assert_allclose(controller.GetSubsystemByName("memory").policy.matrix, real_m)
 
 
+@pytest.mark.parametrize("hardware", ["no", 1, None])
+def test_controller_hardware_must_be_true_or_false(hardware):
+    """As MakeStation: "no" (truthy) once built the real-data model's controller, and
+    ConnectController then failed on it with a bare KeyError 'no'."""
+    from twin.controller import MakeController
+
+    with pytest.raises(TypeError, match=f"MakeController: hardware must be True or False, got "
+                                        f"{hardware!r}"):
+        MakeController(LoadScenario(), hardware=hardware)
+
+
 def test_controller_refuses_perception_and_regions_of_different_sizes():
     # A ModelError naming both: every command that builds a controller (simulate, hil, view)
     # reports one as a line, not a traceback.

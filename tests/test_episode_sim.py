@@ -182,3 +182,78 @@ def test_the_controller_log_is_shared_not_copied_and_a_rewind_reruns_the_same():
     again = episode_record(ep, sim.get_context(), s, 0.0, 4, "with_memory")
     assert first.outcome == "correct_stop"
     assert repr(dc.asdict(again)) == repr(dc.asdict(first))
+
+
+def test_the_hardware_time_limit_comes_from_the_rigs_timeouts():
+    """One home for the hardware episode's limit: `episode_time_limit(hardware=True)` is the
+    formula `run_hardware_episode` used (three motions and three replies per cycle, 10 s to
+    connect and home), not the simulated cycles' (28.6 s here, which a paced rig overran)."""
+    import dataclasses as dc
+
+    from twin.episode import episode_time_limit
+
+    s = LoadScenario()
+    s = dc.replace(s, hardware=dc.replace(s.hardware, motion_timeout=1.5, read_timeout=0.2),
+                   memory=dc.replace(s.memory, max_iterations=4))
+    assert episode_time_limit(s, hardware=True) == 4 * (3 * 1.5 + 3 * 0.2) + 10.0
+    assert episode_time_limit(s, hardware=False) == episode_time_limit(s)
+    with pytest.raises(TypeError, match="hardware must be True or False, got 'no'"):
+        episode_time_limit(s, hardware="no")
+
+
+def _readme_python_block(repo_root) -> str:
+    import re
+
+    (block,) = re.findall(r"```python\n(.*?)\n```", (repo_root / "README.md").read_text(),
+                          flags=re.S)
+    return block
+
+
+def _run_script(text, tmp_path, name):
+    """`text` run as a script of its own: (stdout lines, stderr)."""
+    import subprocess
+    import sys
+
+    script = tmp_path / name
+    script.write_text(text + "\n")
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                       timeout=300, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return r.stdout.strip().splitlines(), r.stderr
+
+
+@pytest.mark.slow
+def test_the_readme_hardware_example_keeps_pace_with_the_rig(repo_root, tmp_path,
+                                                             published_data):
+    """The README's "From Python" block with `hardware = True`, against the replay emulator at
+    studies/scenarios/hil.yaml's pace (speed 2, the sensor's 45 Hz). It once ran at
+    simulator_config's realtime rate 0 with the simulated episode's limit: 28.6 sim s went by
+    in ~1.5 s of wall clock, before the first stroke ended, and it printed "no stop" for an
+    episode that never ended (the arm left mid-descent)."""
+    from twin.hil_emulator import EmulatorProcess
+
+    block = _readme_python_block(repo_root)
+    pace = "    simulator.set_target_realtime_rate(scenario.hardware.target_realtime_rate)\n"
+    limit = "episode_time_limit(scenario, hardware=hardware)"
+    assert "\nhardware = False\n" in block and pace in block and limit in block
+    with EmulatorProcess(["--data", published_data / "offset_sweep", "--offset", "1.1",
+                          "--speed", "2", "--port", "0", "--serial-link", ""], tmp_path) as emu:
+        scenario = tmp_path / "rig.yaml"
+        scenario.write_text(
+            "Default:\n  hardware:\n"
+            f"    sensor_device: {emu.info['serial']}\n    arm_port: {int(emu.info['arm_port'])}\n"
+            f"    log_file: {tmp_path / 'hil.jsonl'}\n")
+        flipped = block.replace("\nhardware = False\n", "\nhardware = True\n").replace(
+            "scenario = LoadScenario()", f"scenario = LoadScenario(filename={str(scenario)!r})")
+        # A limit that comes first (paced, 0.5 s is less than one cycle of the rig's): the
+        # block says so and lifts the tool, not "no stop".
+        short, err = _run_script(flipped.replace(limit, "0.5"), tmp_path, "short.py")
+        assert "PacingWarning" not in err, err
+        assert short[-2].startswith("unfinished") and short[-1] == "tool lifted", short
+        lines, err = _run_script(flipped, tmp_path, "paced.py")
+        assert "PacingWarning" not in err, err
+        # from R1 (1.1 mm): a stroke, a move of -2 regions, a stroke in M and the stop
+        assert lines[-1] == "stopped" and len(lines) >= 3, lines
+        # Unpaced (the rate line taken out), the station warns once: its clock runs ahead.
+        unpaced, err = _run_script(flipped.replace(pace, "    pass\n"), tmp_path, "unpaced.py")
+    assert err.count("PacingWarning") == 1, err

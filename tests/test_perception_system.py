@@ -177,9 +177,10 @@ def test_a_network_output_that_is_not_finite_is_refused(classifier):
     huge = np.full((66, 3), 3e38)  # a float32 number, overflows inside the network
     with pytest.raises(ValueError, match=r"series 0: the network's output is not finite"):
         classifier.predict(huge)
-    # A named fault of the stroke (a simulated episode ends with it), not a traceback.
-    with pytest.raises(StrokeNotPerceived, match="stroke 4: the network's output is not finite "
-                                                 ".*far beyond any sensor reading"):
+    # A named fault of the stroke (a simulated episode ends with it), not a traceback: refused
+    # for its range before the network runs.
+    with pytest.raises(StrokeNotPerceived, match=r"stroke 4: samples up to 3e\+38 counts, far "
+                                                 "beyond any sensor reading"):
         classify_stroke(classifier, StrokeSeries(seq=4, counts=huge))
     # Ordinary readings through a broken (diverged) model: the model is named, not the data.
     broken = _random_tcn()
@@ -188,6 +189,34 @@ def test_a_network_output_that_is_not_finite_is_refused(classifier):
             w.fill_(1e20)
     with pytest.raises(ModelError, match="ordinary readings: the model itself is broken"):
         classify_stroke(Classifier(broken), StrokeSeries(seq=5, counts=np.full((66, 3), 50.0)))
+
+
+def test_a_stroke_beyond_any_sensor_reading_is_not_perceived(classifier):
+    """2e4 counts (the recordings saturate at 592, the twin's strokes stay under 800) was
+    perceived and published (z = 0, M: a stop), with a RangeWarning naming "series 0", the
+    batch index, not the stroke. Refused now, naming the stroke; under PLAUSIBLE_COUNTS the
+    same stroke is read, without a warning."""
+    import warnings
+
+    from perception.data import PLAUSIBLE_COUNTS
+
+    system = PerceptionSystem(classifier)
+    context = system.CreateDefaultContext()
+    for where in (slice(None), slice(68, 69)):  # all of it, or one sample past the 66 read
+        counts = np.full((70, 3), 50.0)
+        counts[where] = 2e4
+        system.get_stroke_input_port().FixValue(context, StrokeSeries(seq=7, counts=counts))
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            with pytest.raises(StrokeNotPerceived, match=r"stroke 7: samples up to 2e\+04 counts, "
+                                                         "far beyond any sensor reading"):
+                system.EvalUniquePeriodicDiscreteUpdate(context)
+        assert not caught, [str(w.message) for w in caught]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        z, probs = classify_stroke(classifier, StrokeSeries(
+            seq=8, counts=np.full((66, 3), PLAUSIBLE_COUNTS)))
+    assert -3 <= z <= 3 and np.isfinite(probs).all()
 
 
 def test_bad_poll_period(classifier):

@@ -235,9 +235,9 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
     """The controller Diagram. Inputs `arm.status`, `tactile.stroke`; outputs
     `arm.cycle_command`, `controller.done`, `controller.log` and the perception/memory signals.
 
-    `hardware`: the station it will drive, as in `MakeStation(scenario, hardware=...)`. It
-    picks the default perception: for the simulated station the model trained on the twin's own
-    strokes, for hardware the model trained on the real recordings (`perception.model_dir`
+    `hardware`: the station it will drive, True or False (a TypeError otherwise), as in
+    `MakeStation(scenario, hardware=...)`. It picks the default perception: for the simulated
+    station the model trained on the twin's own strokes, for hardware the model trained on the real recordings (`perception.model_dir`
     overrides both), and the memory's p(z|s) is that model's export unless
     `memory.counts_file` names one (`perception.selection.perception_for`). A perception model
     reading strokes of the other kind misreads them, and a memory trusting another model's
@@ -252,6 +252,8 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
     from twin.scenario import ValidateScenario
     from twin.scenario_fit import check_fit
 
+    if not isinstance(hardware, bool):  # ("no", a non-empty string, would pick the rig's model)
+        raise TypeError(f"MakeController: hardware must be True or False, got {hardware!r}")
     ValidateScenario(scenario)  # (a caller may have edited the object since it was loaded)
     scenario = copy.deepcopy(scenario)  # and may edit it again: the diagram keeps this one
     if not hardware and scenario.perception.session:

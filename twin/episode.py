@@ -143,10 +143,23 @@ def BuildEpisodeDiagram(scenario, offset_mm: float, seed: int, variant: str, mes
     return EpisodeDiagram(diagram, station, controller, truth)
 
 
-def episode_time_limit(scenario) -> float:
+def episode_time_limit(scenario, hardware: bool = False) -> float:
     """Sim seconds that K cycles with the largest actions cannot exceed (with margin): a
     duration, counted from the clock's start (`simulator_config.start_time`, which
-    ApplySimulatorConfig puts on the context)."""
+    ApplySimulatorConfig puts on the context).
+
+    `hardware`: the limit for the hardware station (`run_hardware_episode`'s), from the rig's
+    own timeouts: per cycle three motions (`hardware.motion_timeout` each) and three replies
+    (`hardware.read_timeout`), plus 10 s to connect and home. It is in sim seconds too, so it
+    bounds the rig's wall-clock cycles only with the diagram paced to the wall clock
+    (`simulator.set_target_realtime_rate(scenario.hardware.target_realtime_rate)`; at Drake's
+    default rate 0 the clock runs ahead, and the limit can pass with the arm mid-cycle)."""
+    if not isinstance(hardware, bool):  # ("no", a non-empty string, would pick the rig's)
+        raise TypeError(f"episode_time_limit: hardware must be True or False, got {hardware!r}")
+    if hardware:
+        h = scenario.hardware
+        per_cycle = 3 * h.motion_timeout + 3 * h.read_timeout
+        return scenario.memory.max_iterations * per_cycle + 10.0
     from twin.station import cycle_duration
 
     n, width = scenario.regions.n, scenario.regions.width_mm
@@ -428,8 +441,8 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None,
 
     simulator.set_monitor(monitor)
     root = simulator.get_mutable_context()
-    per_cycle = 3 * h.motion_timeout + 3 * h.read_timeout
-    t_max = scenario.memory.max_iterations * per_cycle + 10.0
+    # (from 0: the hardware diagram applies no simulator_config)
+    t_max = root.get_time() + episode_time_limit(scenario, hardware=True)
     fault = ""
     code = ErrorCode.OK  # the fault's ports.ErrorCode, named in its text (README: exit 1)
     interrupted = None  # the KeyboardInterrupt (Ctrl-C, or SIGTERM) that ended it

@@ -33,6 +33,11 @@ opened in an initialization event, so building the diagram touches no I/O:
   measured pose: straight up to the home z at `motion.ascend_speed` first where the tool is below
   it (a run killed mid-stroke left it in the slot), then across to `hardware.home_pose`.
 
+The drivers time the rig by the wall clock; the controller's and the episode's limits count sim
+seconds, so the diagram is simulated paced to the wall clock
+(`simulator.set_target_realtime_rate(hardware.target_realtime_rate)`, as `run_hardware_episode`
+does). The arm driver warns once (`PacingWarning`) when the sim clock runs far ahead of it.
+
 Arm protocol, version 1 (PROTOCOL_VERSION)
 ------------------------------------------
 TCP, UTF-8, one JSON object per line (`\\n`-terminated). The client sends requests
@@ -87,6 +92,10 @@ TACTILE_HEALTH = "hw.tactile_health"  # vector 3: [error_code, force_N, samples_
 
 
 _SENSOR_FAULT = "tactile sensor fault"
+
+
+class PacingWarning(UserWarning):
+    """The hardware diagram's sim clock runs far ahead of the wall clock (not paced to it)."""
 
 
 class HardwareError(RuntimeError):
@@ -570,6 +579,12 @@ class ArmState:
     # The emulator's number for this client (hello `session`): with its seed, what identifies
     # the run's random draws; None from a real controller.
     emulator_session: int | None = None
+    # Sim time and time.monotonic() as the connection began (wall 0: not connected), and
+    # whether the sim clock was found running ahead of the wall clock (warned once:
+    # `_check_pace`).
+    t_connected: float = 0.0
+    wall_connected: float = 0.0
+    pace_warned: bool = False
 
 
 class ArmCycleDriver(LeafSystem):
@@ -660,6 +675,9 @@ class ArmCycleDriver(LeafSystem):
 
     # I/O
     def _DoConnect(self, context, state):
+        # (before connecting: Drake's pacing counts from Initialize, before this event, and
+        # lets the sim clock catch up on a slow connection at once)
+        wall0 = time.monotonic()
         self.close()
         self._client = ArmClient(self._hw.arm_host, self._hw.arm_port, self._hw.read_timeout)
         hello = self._client.request("hello", client="ffc-twin")
@@ -678,7 +696,8 @@ class ArmCycleDriver(LeafSystem):
             raise HardwareError(ErrorCode.ARM_LINK,
                                 f"arm link: malformed hello reply {str(hello)[:200]}: `session` "
                                 f"must be an integer >= 0 or null, got {session!r}")
-        s = ArmState(reports_truth=truth, emulator_session=session)
+        s = ArmState(reports_truth=truth, emulator_session=session,
+                     t_connected=context.get_time(), wall_connected=wall0)
         try:
             s = self._poll(s)
             s = self._start_homing(s)
@@ -807,10 +826,38 @@ class ArmCycleDriver(LeafSystem):
         except Exception as e:  # noqa: BLE001 - the retreat runs on fault paths: say, not raise
             return f"retreat failed: {type(e).__name__}: {e}"
 
+    # The sim clock may run ahead of the wall clock by this factor, plus PACE_SLACK_S, before
+    # `_check_pace` warns: paced (Drake's target realtime rate 1), it never gets ahead.
+    PACE_FACTOR = 2.0
+    PACE_SLACK_S = 1.0
+
+    def _check_pace(self, context, s: ArmState) -> ArmState:
+        """`s`, marked pace_warned after a PacingWarning the first time the sim clock has run
+        far ahead of the wall clock since connecting while the arm is busy. The drivers time
+        the rig by the wall clock, every episode limit counts sim seconds (the sequencer's
+        wait for a perception, `episode_time_limit`): an unpaced diagram (Drake's default
+        target realtime rate 0) can reach its limit with the arm still mid-cycle."""
+        if s.pace_warned or not s.wall_connected or s.step in (IDLE, FAULT):
+            return s
+        sim = context.get_time() - s.t_connected
+        wall = time.monotonic() - s.wall_connected
+        if sim <= self.PACE_FACTOR * wall + self.PACE_SLACK_S:
+            return s
+        import warnings
+
+        warnings.warn(f"hardware station: the simulation runs faster than real time ({sim:.1f} "
+                      f"sim s in {wall:.1f} s since connecting): the episode's time limits, "
+                      "in sim seconds, can run out with the arm still mid-cycle. Pace it: "
+                      "simulator.set_target_realtime_rate(scenario.hardware"
+                      ".target_realtime_rate)", PacingWarning,
+                      stacklevel=3)  # (_DoStep, then the caller's AdvanceTo: no C++ frames)
+        return dc.replace(s, pace_warned=True)
+
     def _DoStep(self, context, state):
         s = self._get(context)
         if s.step == FAULT:
             return EventStatus.Succeeded()
+        s = self._check_pace(context, s)
         try:
             s = self._step(context, s)
         except HardwareError as e:
@@ -895,7 +942,14 @@ class ArmCycleDriver(LeafSystem):
 
 
 def MakeHardwareStation(scenario, *, name: str = "hardware_station"):
-    """The hardware station Diagram: public ports only, drivers opened at initialization."""
+    """The hardware station Diagram: public ports only, drivers opened at initialization.
+    The scenario is validated first (ScenarioError naming the field), as by `MakeStation`: a
+    NaN `hardware.max_force` made the force check never true. Simulate it paced to the wall
+    clock (`simulator.set_target_realtime_rate(scenario.hardware.target_realtime_rate)`):
+    the arm driver warns once (PacingWarning) when the sim clock runs far ahead."""
+    from twin.scenario import ValidateScenario
+
+    ValidateScenario(scenario)  # (~1.5 ms: MakeStation's check before it is no cost to speak of)
     scenario = copy.deepcopy(scenario)  # (its own: later edits of the caller's object stay out)
     builder = DiagramBuilder()
     sensor = builder.AddNamedSystem("tactile_driver", SerialTactileSensor(scenario))
