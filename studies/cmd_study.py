@@ -663,7 +663,7 @@ def _report(args, store, spec, scenario, out_dir, identity, notes, run_fig, done
             "scenario": f"{getattr(args, 'scenario', None) or 'the packaged default.yaml'} "
                         f"(`{getattr(args, 'scenario_name', None) or 'Default'}`)",
             "scenario_sha256": identity["scenario_sha256"],
-            "model": spec.model_dir or "(shipped default)" if spec.tier != "matrix" else "–",
+            "model": _model_named(spec),
             "memory_counts_file": scenario.memory.counts_file or "(the study's counts)",
             "bank": spec.bank_dir or "–", "bank_neighbors": spec.bank_neighbors,
             "units_run_now": run_fig["tasks_run"], "units_resumed": done_before,
@@ -686,6 +686,21 @@ def _report(args, store, spec, scenario, out_dir, identity, notes, run_fig, done
                         offset_range_mm=spec.offset_range_mm, wall_s=wall, info=info,
                         replay_html=replay_html)
     return dict(full, wall_s=wall)
+
+
+def _model_named(spec) -> str:
+    """The model folder the study's TCN perceived with, as the report names it: resolved (the
+    bank tier's "" is the shipped perception/default_model, `studies.tiers.resolve_model_dir`);
+    the matrix tier perceives nothing. (Not the study's identity: that keys the model by its
+    content, `prepare`.)"""
+    if spec.tier == "matrix":
+        return "none (p(z|s) draws: no TCN)"
+    from studies.tiers import TierError, resolve_model_dir
+
+    try:
+        return str(resolve_model_dir(spec.model_dir).resolve())
+    except TierError as e:  # (checked before the work; gone since, the report says so)
+        return f"{spec.model_dir or 'the shipped default'} ({e})"
 
 
 def _bank_offsets_file(bank_dir: str) -> str:

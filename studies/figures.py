@@ -39,8 +39,9 @@ def _upto(series):
     return np.asarray(series["iteration"][:last]), last
 
 
-# Per-iteration proportions from fewer strokes than this are drawn hollow: a late iteration
-# reached by one stuck trial swings between 0 and 1 and must not read as a trend.
+# Every per-iteration proportion or mean of Fig. 7 from fewer samples than this is drawn hollow,
+# each by its own count (strokes, revisions, correct / incorrect estimates, stops, trials): a
+# late iteration reached by one stuck trial swings between 0 and 1 and must not read as a trend.
 FEW_STROKES = 10
 # One colour per variant in the false-stop figures: a variant's measured curve and its analysis
 # line share it, and no two variants of a figure do (`variant_colors`).
@@ -80,6 +81,21 @@ def _mark_few(ax, it, y, counts):
                 label=None if label in ax.get_legend_handles_labels()[1] else label)
 
 
+def _trials_of(g) -> float:
+    """The trials the cumulative success rate is over (`summary.per_iteration`: correct stops
+    so far / every trial), read back from the series: correct stops / that rate where any trial
+    stopped correctly; else the trials with a stroke (those that faulted before their first
+    stroke are in neither series), a lower bound."""
+    if "stopped" in g and "stopped_success_rate" in g:
+        good = np.cumsum(np.rint(np.nan_to_num(g["stopped"] * g["stopped_success_rate"])))
+        rate = g["cumulative_success_rate"]
+        known = np.flatnonzero(np.isfinite(rate) & (rate > 0))
+        if known.size:
+            j = known[-1]
+            return float(np.rint(good[j] / rate[j]))
+    return float(g["strokes"][0])
+
+
 def draw_panel(ax, letter, series, gamma_target=None, upto=None):
     """One Fig. 7 panel of one variant; `upto`: iterations shown (default: up to the last with
     strokes), the same for every variant of a figure."""
@@ -98,10 +114,12 @@ def draw_panel(ax, letter, series, gamma_target=None, upto=None):
         ax2 = ax.twinx()
         ax2.plot(it, g["mean_abs_revision"], "o-", color="tab:red", label="mean |revision|")
         ax2.set_ylabel("mean |ŝ − z| of revisions", color="tab:red")
+        _mark_few(ax2, it, g["mean_abs_revision"], g["revisions"])
         ax2.set_ylim(0, max(3.0, np.nanmax(np.r_[g["mean_abs_revision"], 0]) * 1.1))
     elif letter == "B":
         ax.plot(it, g["perception_accuracy"], "s--", label="perception z")
         ax.plot(it, g["memory_accuracy"], "o-", label="memory ŝ")
+        _mark_few(ax, it, g["perception_accuracy"], g["strokes"])
         _mark_few(ax, it, g["memory_accuracy"], g["strokes"])
         ax.set_ylabel("accuracy")
         ax.set_ylim(0, 1.05)
@@ -115,7 +133,12 @@ def draw_panel(ax, letter, series, gamma_target=None, upto=None):
             ax.plot(it, g["reliability_all"], "s:", label="all estimates")
             _mark_few(ax, it, g["reliability_all"], g["strokes"])
             if "incorrect_estimates" in g:  # (a summary written before it counted them)
+                _mark_few(ax, it, g["reliability_correct"],
+                          g["strokes"] - g["incorrect_estimates"])
                 _mark_few(ax, it, g["reliability_incorrect"], g["incorrect_estimates"])
+            elif "memory_accuracy" in g:  # the correct estimates: accuracy × strokes
+                _mark_few(ax, it, g["reliability_correct"],
+                          np.rint(np.nan_to_num(g["memory_accuracy"]) * g["strokes"]))
             if gamma_target is not None:
                 ax.axhline(gamma_target, color="grey", lw=0.8, label=f"γ target {gamma_target}")
         ax.set_ylabel("mean reliability γ")
@@ -131,10 +154,14 @@ def draw_panel(ax, letter, series, gamma_target=None, upto=None):
         ax2.set_ylim(0, 1.05)
     elif letter == "E":
         ax.plot(it, g["mae"], "o-")
+        # (over the trials with a stroke so far, each keeping its last status: every trial
+        # with a stroke made one at iteration 0)
+        _mark_few(ax, it, g["mae"], np.full(len(it), g["strokes"][0]))
         ax.set_ylabel("MAE of |s| (regions)")
         ax.set_ylim(bottom=0)
     elif letter == "F":
         ax.plot(it, g["cumulative_success_rate"], "o-")
+        _mark_few(ax, it, g["cumulative_success_rate"], np.full(len(it), _trials_of(g)))
         ax.set_ylabel("cumulative success rate")
         ax.set_ylim(0, 1.05)
     ax.set_xlabel("iteration")

@@ -85,12 +85,25 @@ def _b64_png(path: Path) -> str:
 
 
 def _fmt(x, digits=4):
+    """`digits` decimals, with the figures that tell a value from 0 and 1 where those would
+    hide them: below 1e-3 (or where `digits` decimals round it to 0) 3 significant figures
+    (2.05e-05); below 1 where `digits` decimals round it to 1, the decimals that show its
+    distance from 1 to 2 significant figures (0.99999, 0.9999988: a success rate of 0.99999
+    beside 2 false stops printed 1.0000), and closer than 1e-8 to 1 that distance
+    (1 - 5.77e-10). Exactly 0 and 1 keep `digits` decimals."""
     if x is None or (isinstance(x, float) and not math.isfinite(x)):
         return "–"
     if isinstance(x, float):
-        if x != 0 and abs(x) < 1e-3:
+        fixed = f"{x:.{digits}f}"
+        if x != 0 and (abs(x) < 1e-3 or float(fixed) == 0):
             return f"{x:.2e}"
-        return f"{x:.{digits}f}"
+        if x < 1 and float(fixed) == 1:
+            gap = 1.0 - x  # (exact: x is within a factor 2 of 1)
+            if gap < 1e-8:  # (more 9s than one reads: 1 - 1.11e-16, a sum's rounding)
+                return f"1 - {gap:.2e}"
+            decimals = max(digits, 1 - math.floor(math.log10(gap)))
+            return f"{x:.{decimals}f}".rstrip("0")
+        return fixed
     return html.escape(str(x))
 
 

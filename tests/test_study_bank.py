@@ -507,3 +507,23 @@ def test_a_path_the_hash_keeps_is_named_when_it_differs(tmp_path, capsys):
                    "--trials", "50", "--out", str(out)] + (["--resume"] if k else []))
     err = capsys.readouterr().err
     assert rc == 2 and "scenario differs (perception.model_dir: stored " in err, err
+
+
+def test_a_bank_study_names_the_model_folder_it_perceived_with(tmp_path, capsys):
+    """Without --model the bank tier perceives with the shipped perception/default_model: the
+    report names that folder (it once said "(shipped default)", and two models are shipped)."""
+    import json
+
+    import perception.default_model
+    from twin.cli import main
+
+    bank = _make_bank(tmp_path / "bank")
+    scenario = tmp_path / "edges.yaml"
+    scenario.write_text("Default:\n  regions:\n    edges_mm: [-0.25, 0.25]\n")
+    out = tmp_path / "out"
+    assert main(["study", "--quiet", "--scenario", str(scenario), "--sensor", f"bank:{bank}",
+                 "--trials", "20", "--workers", "1", "--variants", "with_memory", "--out",
+                 str(out)]) == 0, capsys.readouterr().err
+    shipped = str(Path(perception.default_model.__file__).parent.resolve())
+    assert json.loads((out / "summary.json").read_text())["info"]["model"] == shipped
+    assert f"<td>model</td><td>{shipped}</td>" in (out / "report.html").read_text()

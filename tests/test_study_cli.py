@@ -48,6 +48,10 @@ def test_matrix_study_outputs_and_json(tmp_path, capsys):
     assert "no stop within K" in html and "MAE of |s| per iteration 0..K-1 (regions)" in html
     assert html.count("<img") >= 8 and "exact analysis" in html
     assert "the packaged default.yaml (`Default`)" in html  # the scenario by name, not only hash
+    # The matrix tier perceives with no model, and its Run table says so (it once showed "–").
+    info = json.loads((out / "summary.json").read_text())["info"]
+    assert info["model"] == "none (p(z|s) draws: no TCN)"
+    assert "<td>model</td><td>none (p(z|s) draws: no TCN)</td>" in html
     # At rest the store is one plain file (no -wal/-shm: a reader who cannot write the
     # folder can open it) ...
     assert sorted(p.name for p in out.glob("study.sqlite*")) == ["study.sqlite"]

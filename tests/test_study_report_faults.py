@@ -10,6 +10,7 @@ tier's assumption as `studies.bank.Bank.draw` draws."""
 
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -164,3 +165,33 @@ def test_the_bank_assumption_says_what_the_draw_does():
                                       "bank_offsets": "none (drawn per region)"})
     assert "K = study.bank_neighbors = 1" in text and "drawn per region" in text
     assert "nearest series to the continuous offset" not in text
+
+
+@pytest.mark.parametrize(("x", "digits", "text"), [
+    (0.99999, 4, "0.99999"), (0.9999638770334925, 4, "0.999964"),
+    (0.999998788951313, 4, "0.9999988"), (0.99999999942, 4, "1 - 5.80e-10"),
+    (1 - 2 ** -53, 4, "1 - 1.11e-16"), (0.99996, 3, "0.99996"), (0.9996, 3, "0.9996"),
+    (1.0, 4, "1.0000"), (0.0, 4, "0.0000"), (0.9999, 4, "0.9999"), (0.5, 4, "0.5000"),
+    (2.05e-05, 4, "2.05e-05"), (0.00099999, 4, "1.00e-03"), (0.001, 3, "0.001"),
+    (2.47384, 3, "2.474"), (None, 4, "–"), (float("nan"), 4, "–"), (7, 4, "7")])
+def test_a_rate_below_1_never_reads_as_1_nor_one_above_0_as_0(x, digits, text):
+    """A success rate of 0.99999 (2 false stops in 200,000) and its CI printed 1.0000 and
+    [1.0000, 1.0000] beside the false stops, in the report's tables and the console line."""
+    assert report._fmt(x, digits) == text
+
+
+def test_the_console_line_shows_a_rate_just_below_1(capsys):
+    from studies.cmd_study import _print_summary
+
+    s = {"trials": 200000, "completed": 200000, "success_rate_completed": 0.99999,
+         "ci95": [0.9999638770334925, 0.999998788951313], "false_stops": 2, "no_stop": 0,
+         "faults": 0, "mean_insertions": 2.47384, "max_insertions": 6}
+    h = {"analysis_false_stop": 2.05e-05, "analysis_no_stop": 1.33e-10,
+         "analysis_e_insertions_all": 2.473, "trials_compared": 200000, "faults": 0,
+         "analysis_inside_ci": True, "analysis_no_stop_inside_ci": True,
+         "measured_mean_insertions": 2.47384}
+    _print_summary({"variants": ["with_memory"], "per_variant": {"with_memory": s},
+                    "headline": {"with_memory": h}}, Path("out"))
+    line = capsys.readouterr().out
+    assert "success rate (completed) 0.99999 CI95 [0.999964, 0.9999988], false stops 2" in line
+    assert "1.0000" not in line

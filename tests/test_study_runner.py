@@ -164,3 +164,53 @@ def test_fig7_marks_a_mean_of_few_estimates_hollow_by_its_own_count():
         plt.close(fig)
     assert hollow["C"] == [[0.6, 0.7]]  # iterations 1, 2: 5 and 3 incorrect estimates
     assert hollow["D"] == [[0.5]]  # iteration 1: 4 stops
+
+
+def test_fig7_marks_every_proportion_and_mean_of_few_samples_hollow():
+    """Every per-iteration proportion or mean of Fig. 7 from fewer than FEW_STROKES samples is
+    hollow, by its own count: the perception accuracy beside the memory's (6 strokes), the
+    correct estimates' reliability (5 of them), the mean |revision| (2 revisions), the MAE and
+    the cumulative success rate (6 trials). Only the memory accuracy, the reliability of all
+    and of incorrect estimates and the success rate of stops once were."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from studies.figures import draw_panel
+
+    nan = float("nan")
+    series = {"iteration": [0, 1], "strokes": [6, 6], "revisions": [2, 0],
+              "mean_abs_revision": [1.0, nan], "perception_accuracy": [0.5, 1.0],
+              "memory_accuracy": [0.83, 1.0], "reliability_correct": [0.55, 1.0],
+              "reliability_incorrect": [0.4, nan], "incorrect_estimates": [1, 0],
+              "reliability_all": [0.53, 1.0], "stopped": [0, 6],
+              "stopped_success_rate": [nan, 1.0], "mae": [1.7, 0.0],
+              "cumulative_success_rate": [0.0, 1.0]}
+
+    def hollow(letter, s):
+        fig, ax = plt.subplots()
+        draw_panel(ax, letter, s, gamma_target=0.999)
+        out = [[float(y) for y in line.get_ydata()] for a in fig.get_axes()
+               for line in a.get_lines() if line.get_markerfacecolor() == "white"]
+        plt.close(fig)
+        return out
+
+    assert hollow("A", series) == [[1.0]]  # iteration 0: 2 revisions (1: none, no mean)
+    assert hollow("B", series) == [[0.5, 1.0], [0.83, 1.0]]
+    assert hollow("C", series) == [[0.53, 1.0], [0.55, 1.0], [0.4]]
+    assert hollow("D", series) == [[1.0]]
+    assert hollow("E", series) == [[1.7, 0.0]]
+    assert hollow("F", series) == [[0.0, 1.0]]
+    # From many samples: solid, each by its own count (5 correct estimates of 500 strokes
+    # hollow; the cumulative rate is over 1,000 trials: 12 correct stops / 0.012).
+    many = dict(series, strokes=[500, 12], revisions=[40, 0], incorrect_estimates=[495, 1],
+                stopped=[0, 12], stopped_success_rate=[nan, 1.0],
+                cumulative_success_rate=[0.0, 0.012])
+    assert hollow("A", many) == []
+    assert hollow("B", many) == []
+    assert hollow("C", many) == [[0.55]]
+    assert hollow("E", many) == []
+    assert hollow("F", many) == []
+    # 6 correct stops of 1,000 trials (994 faulted before their first stroke): not few
+    assert hollow("F", dict(series, cumulative_success_rate=[0.0, 0.006])) == []
