@@ -111,6 +111,71 @@ def test_strokes_far_from_the_published_ones_are_warned(tmp_path, capsys):
                  str(tmp_path / "e")]) == 2
 
 
+def test_series_that_saw_no_contact_are_warned_of(tmp_path, capsys):
+    """Series whose counts never reach hardware.min_stroke_peak_counts (the no-contact rule of
+    `simulate` and the rig) were written as labelled data in silence: all-zero series for a
+    sensor saturated by its gain, no-contact M strokes for an insertion that touches nothing."""
+    f = tmp_path / "s.yaml"
+    f.write_text("Default: {sensor: {randomization: {gain_scale_range: [1.0e+9, 1.0e+9]}}}\n")
+    out = tmp_path / "dead"
+    assert main(["dataset", "generate", "--per-region", "2", "--out", str(out),
+                 "--scenario", str(f), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "ffc-twin: warning: every one of the 14 series saw no contact: their largest " \
+        "|counts| stays below hardware.min_stroke_peak_counts = 30, the rule by which " \
+        "`simulate` and the rig refuse a stroke; e.g. twin-00000.txt (L3, peak 0.0), " \
+        "twin-00001.txt (L3, peak 0.0), twin-00002.txt (L2, peak 0.0), .... They are written" \
+        in err, err
+    assert len((out / "index.txt").read_text().splitlines()) == 14
+    # ... not where the check is off (its switch, 0).
+    f.write_text("Default: {sensor: {randomization: {gain_scale_range: [1.0e+9, 1.0e+9]}},\n"
+                 "          hardware: {min_stroke_peak_counts: 0}}\n")
+    assert main(["dataset", "generate", "--per-region", "1", "--out", str(tmp_path / "off"),
+                 "--scenario", str(f), "--quiet"]) == 0
+    assert "no contact" not in capsys.readouterr().err
+    # An insertion that touches nothing: the M series are rest noise, counted and named.
+    f.write_text("Default: {sensor: {surrogate: {insert_contact_depth: -1}}}\n")
+    assert main(["dataset", "generate", "--per-region", "4", "--out", str(tmp_path / "m"),
+                 "--scenario", str(f), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert re.search(r"ffc-twin: warning: 4 of 28 series \(M 4 of 4\) saw no contact: their "
+                     r"largest \|counts\| stays below hardware\.min_stroke_peak_counts = 30, "
+                     r".*; e\.g\. twin-00012\.txt \(M, peak \d+\.\d\), twin-00013\.txt .*, "
+                     r"\.\.\.\. They are written", err), err
+    # The default scenario's (a stray M stroke below 30 counts, 1 of these 20, is no warning).
+    assert main(["dataset", "generate", "--per-region", "20", "--out", str(tmp_path / "d"),
+                 "--quiet"]) == 0
+    assert "warning" not in capsys.readouterr().err
+
+
+def test_the_physics_engine_warns_of_a_misalignment_it_does_not_draw(scenario):
+    """`--engine physics` ignores the yaw/pitch ranges (its station holds the FFC square): the
+    files were byte-identical with them set, and nothing said so."""
+    import warnings
+
+    from twin.cmd_dataset import _warn_misalignment_unused
+    from twin.scenario_fit import ScenarioFitWarning
+
+    def said(yaw, pitch, engine="physics"):
+        r = dc.replace(scenario.sensor.randomization, yaw_deg_range=yaw, pitch_deg_range=pitch)
+        s = dc.replace(scenario, sensor=dc.replace(scenario.sensor, randomization=r))
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            _warn_misalignment_unused(s, engine)
+        assert all(w.category is ScenarioFitWarning for w in caught)
+        return [str(w.message) for w in caught]
+
+    (text,) = said([-2.0, 2.0], [0.0, 0.0])
+    assert text.startswith("sensor.randomization.yaw_deg_range = [-2, 2] (deg) not applied: "
+                           "--engine physics draws no grip misalignment")
+    (text,) = said([-2.0, 2.0], [-1.0, 1.0])  # once, both named
+    assert "yaw_deg_range = [-2, 2] and sensor.randomization.pitch_deg_range = [-1, 1]" in text
+    assert said([-2.0, 2.0], [0.0, 0.0], "surrogate") == []  # the surrogate draws them
+    assert said([0.0, 0.0], [0.0, 0.0]) == []  # none asked for
+    packaged = scenario.sensor.randomization
+    assert said(packaged.yaw_deg_range, packaged.pitch_deg_range) == []  # --help, README
+
+
 def test_an_interrupted_overwrite_leaves_the_previous_dataset(tmp_path, monkeypatch):
     """Ctrl-C while `--force` wrote over a dataset left new series under the old index.txt and
     offsets.csv (an evaluate then failed on a missing series); the new files are written aside
@@ -297,6 +362,27 @@ def test_surrogate_mirror_symmetry(scenario):
     np.testing.assert_allclose(right[:, [0, 2, 4]], left[:, [0, 2, 4]], atol=1e-15)
     np.testing.assert_allclose(right[:, [1, 3, 5]], -left[:, [1, 3, 5]], atol=1e-15)
     assert right[-1, 0] > 0  # the blocked tip is pushed back up into the gripper
+
+
+def test_a_narrow_step_survives_the_logistic(scenario, tmp_path):
+    """sensor.surrogate.step_width below ~1.2 µm overflowed math.exp (OverflowError, a
+    traceback) for a stroke just beyond the edge, far below the step."""
+    import math
+
+    sc = dc.replace(scenario.sensor.surrogate, step_width=1.0e-6)
+    s = dc.replace(scenario, sensor=dc.replace(scenario.sensor, surrogate=sc))
+    p = D.nominal_params(s)
+    near = D.surrogate_deformation(s.regions.edges_mm[1] + 0.05, s, p)  # (d - d_r)/w_r ≈ -820
+    far = D.surrogate_deformation(s.regions.edges_mm[1] + 1.5, s, p)  # on the step
+    assert np.all(np.isfinite(near)) and np.all(np.isfinite(far))
+    assert D._logistic(-820.0) == 0.0 and D._logistic(-720.0) == math.exp(-720.0) > 0
+    # The plain form, bit for bit, wherever it did not overflow (the default datasets' files).
+    for x in (-709.0, -30.0, -1.5, 0.0, 0.3, 40.0, 1e6):
+        assert D._logistic(x) == 1.0 / (1.0 + math.exp(-x)), x
+    f = tmp_path / "s.yaml"
+    f.write_text("Default: {sensor: {surrogate: {step_width: 1.0e-6}}}\n")
+    assert main(["dataset", "generate", "--per-region", "2", "--out", str(tmp_path / "d"),
+                 "--scenario", str(f), "--quiet"]) == 0
 
 
 def test_surrogate_blocked_pushes_harder_than_inserted(scenario):

@@ -37,6 +37,27 @@ def test_simulate_notes_an_offset_beyond_the_regions(capsys):
     assert note.startswith("--offset 3.5 mm is beyond the 7 regions")
 
 
+def test_simulate_notes_strokes_whose_label_the_physics_contradicts(tmp_path, capsys):
+    """A stiff socket blocks a stroke labelled M: the outcome (by the label) read "correct
+    stop" and nothing said the physics disagreed, which a physics study does say (the same
+    check, `StudyStore.truth_disagreements`). The default scenario gets no such note."""
+    sc = tmp_path / "stiff.yaml"
+    sc.write_text("Default:\n  socket: {contact_modulus: 1.0e+6}\n")
+    main(["simulate", "--scenario", str(sc), "--offset", "0.9", "--json"])
+    out, err = capsys.readouterr()
+    record = json.loads(out.strip().splitlines()[-1])
+    last = record["iterations"][-1]
+    assert (last["true_status"], last["inserted"]) == (0, 0)  # M, but blocked
+    assert record["outcome"] == "correct_stop"  # classify_outcome: the label's
+    assert "note: truth: 1 of 2 strokes farther than 0.01 mm from the edges have a label " \
+        "the physics contradicts" in err and "the outcome (correct stop) is the label's" in err
+    (note,) = record["notes"]
+    assert note.startswith("truth: 1 of 2 strokes") and "calibrate edges --write" in note
+    main(["simulate", "--offset", "0.9", "--json"])
+    out, err = capsys.readouterr()
+    assert "truth:" not in err and "notes" not in json.loads(out.strip().splitlines()[-1])
+
+
 def test_simulate_requires_an_offset(capsys):
     with pytest.raises(SystemExit) as e:
         main(["simulate"])

@@ -34,7 +34,10 @@ def add_arguments(parser):
     g.add_argument("--workers", type=int, default=1, help="processes (default 1)")
     g.add_argument("--engine", choices=("surrogate", "physics"), default="surrogate",
                    help="surrogate: the calibrated quasi-static contact model (fast, default); "
-                        "physics: one Drake insertion per series (twin.station.run_cycle)")
+                        "physics: one Drake insertion per series (twin.station.run_cycle; "
+                        "it draws no grip misalignment: sensor.randomization's yaw_deg_range "
+                        "and pitch_deg_range act only in the surrogate, warned of when set "
+                        "otherwise than packaged)")
     g.add_argument("--force", action="store_true",
                    help="replace a dataset an earlier `dataset generate` wrote in DIR (any other "
                         "non-empty DIR is refused, with --force too)")
@@ -108,6 +111,75 @@ def _warn_stroke_fit(scenario, engine: str, lengths) -> None:
                       stacklevel=2)
 
 
+def _warn_misalignment_unused(scenario, engine: str) -> None:
+    """Warn (once, before any work) that `--engine physics` applies no yaw/pitch draw: its
+    station holds the FFC square in the gripper (`twin.dataset.physics_scenario`); only the
+    surrogate tips the stroke. Said where the scenario asks for a misalignment other than the
+    packaged ranges' (those are the surrogate's, as --help and the README say; a warning on every
+    default physics dataset would be noise) and other than none ([0, 0])."""
+    import warnings
+
+    from twin.scenario_fit import ScenarioFitWarning
+    from twin.sensor_config import SensorRandomization
+
+    r = scenario.sensor.randomization
+    if engine != "physics" or not r.enabled:
+        return
+    packaged = SensorRandomization()
+    asked = []
+    for name in ("yaw_deg_range", "pitch_deg_range"):
+        lo, hi = (float(v) for v in getattr(r, name))
+        if (lo, hi) != (0.0, 0.0) and [lo, hi] != [float(v) for v in getattr(packaged, name)]:
+            asked.append(f"sensor.randomization.{name} = [{lo:g}, {hi:g}]")
+    if asked:
+        warnings.warn(f"{' and '.join(asked)} (deg) not applied: --engine physics draws no "
+                      "grip misalignment (its station holds the FFC square); only the "
+                      "surrogate engine applies yaw and pitch", ScenarioFitWarning,
+                      stacklevel=2)
+
+
+# Series named in a warning of series that saw no contact (all are counted).
+NAMED_SERIES = 3
+
+
+def _warn_no_contact(scenario, results) -> None:
+    """Warn of series that saw no contact (`twin.dataset.no_contact_series`: the rule by which
+    `simulate`'s perception and the rig's driver refuse a stroke, hardware.min_stroke_peak_counts,
+    0 = off): rest noise, or nothing, under a region's label. Said where every series is so, or
+    most of one label's (the dataset cannot teach that region), counted and a few named; they
+    are written all the same (a dataset cut before contact by `sensor.max_samples` may be meant).
+    A stray one is not said: about 0.6 % of the default surrogate's M strokes peak below the 30
+    counts (3 of 500 at --seed 0), though every published stroke peaks at 56 or more."""
+    import warnings
+
+    from perception.evaluate import status_names
+    from twin import dataset as D
+    from twin.scenario_fit import ScenarioFitWarning
+
+    floor = scenario.hardware.min_stroke_peak_counts
+    dead = D.no_contact_series(results, floor)
+    n = scenario.regions.n
+    names = dict(zip(range(-n, n + 1), status_names(n), strict=True))
+    total = {lab: sum(1 for r in results if r[1] == lab) for lab in names}
+    bad = {lab: sum(1 for _, label, _ in dead if label == lab) for lab in names}
+    most = [lab for lab in names if bad[lab] > total[lab] / 2]
+    if not most:
+        return
+    shown = ", ".join(f"{D.series_name(i)} ({names[label]}, peak {peak:.1f})"
+                      for i, label, peak in dead[:NAMED_SERIES])
+    which = (f"every one of the {len(results)} series" if len(dead) == len(results) else
+             f"{len(dead)} of {len(results)} series ("
+             + ", ".join(f"{names[lab]} {bad[lab]} of {total[lab]}" for lab in most) + ")")
+    warnings.warn(f"{which} saw no contact: their largest |counts| stays below "
+                  f"hardware.min_stroke_peak_counts = {floor:g}, the rule by which `simulate` "
+                  f"and the rig refuse a stroke; e.g. {shown}"
+                  f"{', ...' if len(dead) > NAMED_SERIES else ''}. They are written with their "
+                  "regions' labels, as rest noise: look at the scenario's sensor (gain, lsb, "
+                  "saturation, sensor.randomization, max_samples), pad and ffc stiffness and the "
+                  "stroke (sensor.surrogate; motion for --engine physics)",
+                  ScenarioFitWarning, stacklevel=2)
+
+
 def run(args) -> int:
     from pathlib import Path
 
@@ -146,6 +218,7 @@ def _generate(args, scenario, seed, out) -> int:
     from twin import dataset as D
 
     _check_size(scenario, args.engine, args.per_region)
+    _warn_misalignment_unused(scenario, args.engine)
     quiet = args.quiet or args.json
     t0 = time.perf_counter()
 
@@ -161,6 +234,7 @@ def _generate(args, scenario, seed, out) -> int:
     wall = time.perf_counter() - t0
     lengths = np.array([len(r[3]) for r in results])
     _warn_stroke_fit(scenario, args.engine, lengths)
+    _warn_no_contact(scenario, results)
     workers = min(args.workers, len(results))  # the pool starts no more than there are series
     n = scenario.regions.n
     counts = {lab: sum(1 for r in results if r[1] == lab) for lab in range(-n, n + 1)}

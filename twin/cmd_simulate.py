@@ -89,6 +89,9 @@ def run(args) -> int:
     except ModelError as e:
         raise CliError(f"perception model: {e}") from e
     print(format_iteration_table(record))
+    note = _note_truth_disagreements(scenario, record)
+    if note:
+        notes.append(note)
     # (without_memory acts on the raw perception: no belief, no p(z|s))
     alpha = scenario.memory.alpha
     print(f"perception: {model}; memory p(z|s): "
@@ -107,3 +110,33 @@ def run(args) -> int:
     if meshcat is not None and sys.stdin.isatty():
         input("meshcat: press Enter to exit ")
     return 1 if record.outcome == "fault" or not saved else 0
+
+
+def _note_truth_disagreements(scenario, record) -> str:
+    """Say (stderr) when the episode's strokes contradict their labels, as a physics study does
+    (`study`'s note, by the same check: `StudyStore.truth_disagreements`): the outcome is
+    classified by the label (`reliability.records.classify_outcome`: a stop where truth.status
+    is M is correct), which regions.edges_mm give, not by whether the stroke inserted. Returns
+    the note ("" when none), for the --json record's `notes`."""
+    from pathlib import Path
+
+    from studies.store import StudyStore
+    from twin.edges import DEFAULT_TOL_MM
+
+    # The study's check reads its store: this one episode in a throwaway in-memory store.
+    store = StudyStore(Path(":memory:"))
+    try:
+        store.write_unit(0, record.variant, [0], [record], 0.0)
+        bad, known = store.truth_disagreements(scenario.regions.edges_mm, DEFAULT_TOL_MM)
+    finally:
+        store.close()
+    if not bad:
+        return ""
+    outcome = record.outcome.replace("_", " ")
+    note = (f"truth: {bad} of {known} strokes farther than {DEFAULT_TOL_MM} mm from the edges "
+            "have a label the physics contradicts (truth.status M but not inserted, or "
+            f"inserted outside M), and the outcome ({outcome}) is the label's, not the "
+            "physics': regions.edges_mm do not fit this geometry; measure them with "
+            "`ffc-twin calibrate edges --write`")
+    print(f"note: {note}", file=sys.stderr)
+    return note

@@ -105,6 +105,16 @@ def stroke_samples(p: StrokeParams, sample_rate: float) -> int:
     return int(round(sample_rate * (p.approach + p.depth) / p.speed)) + 1
 
 
+def _logistic(x: float) -> float:
+    """1 / (1 + e^−x), for any x: far below the step (x < −709.78, a narrow `step_width`) e^−x
+    overflows a float (math.exp raises) and the value is e^x, to double precision. Elsewhere the
+    plain form, so the results are the ones it always gave."""
+    try:
+        return 1.0 / (1.0 + math.exp(-x))
+    except OverflowError:
+        return math.exp(x)
+
+
 def surrogate_deformation(offset_mm: float, scenario, p: StrokeParams, n_samples=None):
     """(T, 6) pad deformation of one stroke at lateral offset `offset_mm` (module docstring):
     T = `stroke_samples`, at most `sensor.max_samples` (the recorder keeps the first ones),
@@ -129,7 +139,7 @@ def surrogate_deformation(offset_mm: float, scenario, p: StrokeParams, n_samples
     on_step = 0.0
     if side != 0.0:
         cw, cd = scenario.socket.chamfer, scenario.socket.chamfer_depth
-        on_step = 1.0 / (1.0 + math.exp(-(d - sc.step_distance) / sc.step_width))
+        on_step = _logistic((d - sc.step_distance) / sc.step_width)
         z_s = -cd * max(0.0, 1.0 - d / cw) + sc.step_height * on_step + side * 0.5 * w * tilt
     else:
         z_s = -sc.insert_contact_depth
@@ -230,7 +240,8 @@ def draw_offset(label: int, scenario, rng) -> float:
 def physics_scenario(scenario, p: StrokeParams, sensor_cfg):
     """The scenario of one randomised physics stroke: friction, pad and FFC stiffness, stroke
     speed and depth and the sensor from the draw. (The station takes no grip misalignment, so
-    the yaw/pitch draws only act in the surrogate.)"""
+    the yaw/pitch draws only act in the surrogate: `ffc-twin dataset generate` warns of ranges
+    other than the packaged ones, `twin.cmd_dataset`.)"""
     nominal = nominal_params(scenario)
     pad_scale = float(p.k_pad[0] / nominal.k_pad[0])
     rot_scale = float(p.k_rot[0] / nominal.k_rot[0])
@@ -286,6 +297,17 @@ def generate_one(task):
         q = surrogate_deformation(offset, scenario, p)
         counts = stroke_counts(q, cfg, seed=sensor_seed)
     return index, label, offset, counts
+
+
+def no_contact_series(results, min_peak_counts: float) -> list[tuple[int, int, float]]:
+    """(index, label, peak |counts|) of each series of `results` (`generate`'s) that saw no
+    contact by the rule `simulate`'s perception and the rig's driver apply
+    (`perception.system.no_contact`: zeroed counts that never reach `min_peak_counts`; 0 = no
+    check): rest noise, or nothing at all, however it is labelled."""
+    from perception.system import no_contact, stroke_peak
+
+    return [(int(i), int(label), stroke_peak(counts)) for i, label, _, counts in results
+            if no_contact(i, counts, min_peak_counts)]
 
 
 def plan(scenario, per_region: int, seed: int, engine: str = "surrogate"):
