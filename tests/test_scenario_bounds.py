@@ -337,3 +337,182 @@ def test_run_cycle_refuses_a_lateral_move_that_is_no_finite_number(move):
     with pytest.raises(ValueError, match=r"run_cycle: lateral_move_mm must be a finite number "
                                          r"\(mm\), got"):
         run_cycle(LoadScenario(), 0.0, move)
+
+
+# --- 6. values that passed validation and then crashed, hung or faulted unnamed -------------
+def test_a_latency_line_beyond_the_stroke_buffer_is_refused(tmp_path):
+    """latency 1e9 s passed and then asked numpy for 1006 GiB when the sensor was built."""
+    from twin.sensor_config import MAX_STROKE_SAMPLES, SensorConfig, ValidateSensorConfig
+
+    f = _file(tmp_path, "  sensor: {latency: 1.0e+9}\n")
+    with pytest.raises(ScenarioError, match=r"s\.yaml:2 .*`sensor\.latency` = 1000000000\.0: "
+                                            r"must be at most 100000 samples at "
+                                            r"sensor\.sample_rate = 45 Hz"):
+        LoadScenario(filename=f)
+    with pytest.raises(ValueError, match=r"`sensor\.latency`"):
+        ValidateSensorConfig(SensorConfig(latency=1.0, sample_rate=1e6))
+    most = MAX_STROKE_SAMPLES / 45.0  # just inside: exactly the buffer's length
+    assert _load(f"sensor: {{latency: {most!r}}}").sensor.latency == most
+    with pytest.raises(ScenarioError, match=r"`sensor\.latency`"):
+        _load(f"sensor: {{latency: {(MAX_STROKE_SAMPLES + 1) / 45.0!r}}}")
+    ValidateSensorConfig(SensorConfig())
+
+
+@pytest.mark.parametrize("text", ["socket: {slot_gap: 0.005}", "socket: {housing_depth: 0.0007}",
+                                  "socket: {housing_depth: 0.0016}",
+                                  "socket: {slot_gap: 0.0031}"])
+def test_a_slot_gap_that_leaves_no_front_and_back_wall_is_refused(tmp_path, text):
+    """slot_gap >= housing_depth passed and then Drake aborted the process in Box() (the
+    front/back walls' thickness (housing_depth - slot_gap)/2 <= 0)."""
+    f = _file(tmp_path, f"  {text}\n")
+    with pytest.raises(ScenarioError, match=r"s\.yaml:2 .*`socket\.slot_gap` = .*front/back "
+                                            r"housing walls .*socket\.housing_depth = .*at least "
+                                            r"0\.5 mm"):
+        LoadScenario(filename=f)
+
+
+@pytest.mark.parametrize("text", ["socket: {}", "socket: {housing_depth: 0.0017}",
+                                  "socket: {slot_gap: 0.003}"])
+def test_the_thinnest_accepted_walls_are_boxes_drake_builds(text):
+    from twin.station import _contact_pads, _socket_boxes
+
+    s = _load(text)
+    sizes = [size for _, size, _ in _socket_boxes(s) + _contact_pads(s)]
+    assert all(v > 0 for size in sizes for v in size)
+    assert min(size[1] for name, size, _ in _socket_boxes(s) if name.startswith("wall_") and
+               "low" not in name) >= 0.5e-3 - 1e-12
+
+
+def test_the_default_pad_damping_ratios_are_as_documented():
+    from twin.station_config import MAX_DAMPING_RATIO
+
+    s = Scenario()
+    dt, p = s.plant_config.time_step, s.pad
+    assert [c * dt / p.mass for c in p.force_damping] == pytest.approx([0.25, 0.25, 0.5])
+    assert [c * dt / p.inertia for c in p.torque_damping] == pytest.approx([1.0, 1.0, 1.0])
+    assert max(c * dt / p.inertia for c in p.torque_damping) <= MAX_DAMPING_RATIO * (1 + 1e-9)
+    ValidateScenario(s)
+
+
+@pytest.mark.parametrize("text, field, why", [
+    # SIM_DIVERGED at t = 0.03 s, blaming motion.max_penetration
+    ("pad: {force_damping: [50, 50, 50]}", "pad.force_damping",
+     r"\[0\] = 50 N·s/m gives c·dt/pad\.mass = 2\.5 .*must be at most 1 \(at most 20 N·s/m"),
+    ("pad: {force_damping: [5, 5, 21]}", "pad.force_damping", r"\[2\] = 21 N·s/m"),
+    # Drake: "initial guess for line search is NaN"
+    ("pad: {torque_damping: [0.01, 0.01, 0.01]}", "pad.torque_damping",
+     r"c·dt/pad\.inertia = 5 .*must be at most 1"),
+    ("pad: {torque_damping: [0.002, 0.0021, 0.002]}", "pad.torque_damping", r"\[1\] = 0\.0021"),
+    # gravity sag past the approach height: "diverged" at t = 0
+    ("pad: {force_stiffness: [1, 1, 1]}", "pad.force_stiffness", r"sag 0\.1967 m"),
+    ("pad: {mass: 10}", "pad.force_stiffness", r"sag 0\.04905 m .*pad\.mass"),
+])
+def test_explicit_pad_damping_and_sag_beyond_their_bounds_are_refused(tmp_path, text, field,
+                                                                      why):
+    f = _file(tmp_path, f"  {text}\n")
+    with pytest.raises(ScenarioError, match=rf"s\.yaml:2 .*`{re.escape(field)}` = .*{why}"):
+        LoadScenario(filename=f)
+
+
+def test_pad_damping_and_sag_just_inside_their_bounds_load():
+    from twin.station import pad_rest_deformation
+
+    s = Scenario()
+    _load("pad: {force_damping: [20.0, 20.0, 20.0]}")  # c·dt/m = 1.0
+    # the sag just under approach_height - lip_height (the formula the station starts from)
+    clear = s.motion.approach_height - s.socket.lip_height
+    hanging = float(-pad_rest_deformation(s)[0] * s.pad.force_stiffness[0])
+    k = 1.001 * hanging / clear
+    t = _load(f"pad: {{force_stiffness: [{k!r}, 2000.0, 5000.0]}}")
+    assert -pad_rest_deformation(t)[0] < clear
+    with pytest.raises(ScenarioError, match=r"`pad\.force_stiffness`.* sag "):
+        _load(f"pad: {{force_stiffness: [{0.999 * hanging / clear!r}, 2000.0, 5000.0]}}")
+
+
+@pytest.mark.slow
+def test_the_largest_accepted_pad_damping_and_ik_tolerances_still_run_a_cycle():
+    """At the bounds a cycle runs clean and still tells an insertion from a block (50 N·s/m
+    diverged in 0.03 s)."""
+    from twin.station import run_cycle
+
+    s = _load("pad: {force_damping: [20.0, 20.0, 20.0]}\n"
+              "  arm: {ik_position_tolerance: 5.0e-6, ik_orientation_tolerance: 6.25e-3}")
+    assert run_cycle(s, 0.0)["inserted"] is True
+    assert run_cycle(s, 0.9)["inserted"] is False
+
+
+@pytest.mark.parametrize("text, field, why", [
+    # MOTION_TIMEOUT blaming arm.kp / arm.kd
+    ("arm: {ik_position_tolerance: 1.0e+9}", "arm.ik_position_tolerance",
+     r"must be at most 5e-06 m: the IK accepts a waypoint up to 10× it off"),
+    ("arm: {ik_position_tolerance: 5.1e-6}", "arm.ik_position_tolerance", r"at most 5e-06 m"),
+    ("arm: {tracking_tolerance: 1.0e-6}", "arm.ik_position_tolerance", r"at most 5e-08 m"),
+    ("arm: {ik_orientation_tolerance: 1.0e+9}", "arm.ik_orientation_tolerance",
+     r"must be at most 0\.00625 rad: .*ffc\.free_length"),
+    ("arm: {ik_orientation_tolerance: 0.2, tracking_tolerance: 0.1}",
+     "arm.ik_orientation_tolerance", r"at most 0\.1 rad"),
+])
+def test_ik_tolerances_beyond_the_tracking_bound_are_refused(text, field, why):
+    with pytest.raises(ScenarioError, match=rf"`{re.escape(field)}` = .*{why}"):
+        _load(text)
+
+
+def test_ik_tolerances_at_their_bounds_load():
+    _load("arm: {ik_position_tolerance: 5.0e-6, ik_orientation_tolerance: 6.25e-3}")
+    _load("arm: {ik_position_tolerance: 5.0e-5, tracking_tolerance: 1.0e-3}")
+
+
+@pytest.mark.parametrize("text, why", [
+    # 1e-6 ran silently for hours (wall time ~ 1/period)
+    ("motion: {monitor_period: 1.0e-6}", r"must be >= plant_config\.time_step = 0\.001 s"),
+    ("motion: {monitor_period: 9.0e-4}", r"must be >= plant_config\.time_step = 0\.001 s"),
+    ("plant_config: {time_step: 0.002}\n  motion: {monitor_period: 0.001}",
+     r"must be >= plant_config\.time_step = 0\.002 s"),
+    # a tight divergence bound asks for sub-step ticks, but not below a tenth of a step
+    ("motion: {max_penetration: 1.0e-6, monitor_period: 1.0e-5}",
+     r"must be >= plant_config\.time_step / 10 = 0\.0001 s"),
+])
+def test_a_monitor_period_below_the_plant_step_is_refused(tmp_path, text, why):
+    with pytest.raises(ScenarioError, match=rf"`motion\.monitor_period` = .*{why}"):
+        _load(text)
+
+
+def test_monitor_periods_at_their_lower_bounds_load():
+    _load("motion: {monitor_period: 0.001}")
+    # (tests/test_station_sim.py's tight guard: 0.4 ms ticks at a 1 ms step)
+    _load("motion: {max_penetration: 1.0e-6, monitor_period: 4.0e-4}")
+    _load("motion: {max_penetration: 1.0e-6, monitor_period: 1.0e-4}")
+    _load("motion: {max_penetration: 2.5e-7, monitor_period: 1.0e-4}")
+    with pytest.raises(ScenarioError, match=r"`motion\.max_penetration` = 1e-09: must be at "
+                                            r"least .* = 2\.5e-07 m"):
+        _load("motion: {max_penetration: 1.0e-9}")
+
+
+@pytest.mark.parametrize("section", ["simulator_config", "hardware"])
+def test_a_tiny_positive_realtime_rate_is_refused(section):
+    """1e-9 hung in Drake's C++ pacing sleep, deaf to SIGTERM (`simulate`; `hil run`)."""
+    for rate in ("1.0e-9", "0.0099"):
+        with pytest.raises(ScenarioError, match=rf"`{section}\.target_realtime_rate` = .*must "
+                                                r"be 0 \(as fast as possible\) or at least "
+                                                r"0\.01"):
+            _load(f"{section}: {{target_realtime_rate: {rate}}}")
+    for rate in (0.0, 0.01, 1.0, 1000.0):
+        _load(f"{section}: {{target_realtime_rate: {rate}}}")
+
+
+def test_the_surrogate_tilt_is_bounded_as_the_grip_roll_is(tmp_path):
+    f = _file(tmp_path, "  sensor:\n    surrogate: {tilt: 1.0e+9}\n")
+    with pytest.raises(ScenarioError, match=r"s\.yaml:3 .*`sensor\.surrogate\.tilt` = "
+                                            r"1000000000\.0: must be an angle within ±0\.1 rad"):
+        LoadScenario(filename=f)
+    _load("sensor: {surrogate: {tilt: -0.09}, randomization: {yaw_deg_range: [0.0, 0.0]}}")
+    _load("ffc: {roll: 0.1}")
+    with pytest.raises(ScenarioError, match=r"`ffc\.roll`"):
+        _load("ffc: {roll: 0.1001}")
+    # each series' yaw draw adds to the tilt (twin.dataset.randomized)
+    with pytest.raises(ScenarioError, match=r"`sensor\.randomization\.yaw_deg_range` = "
+                                            r"\[-10\.0, 10\.0\]: its end -10 deg .* beyond "
+                                            r"±0\.1 rad"):
+        _load("sensor: {randomization: {yaw_deg_range: [-10.0, 10.0]}}")
+    _load("sensor: {randomization: {yaw_deg_range: [-5.0, 5.0]}}")
+    _load("sensor: {randomization: {enabled: false, yaw_deg_range: [-10.0, 10.0]}}")

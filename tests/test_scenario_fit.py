@@ -3,6 +3,7 @@ about before work, and a stroke without contact is a fault, never a confident wr
 
 import dataclasses as dc
 import os
+import re
 
 import numpy as np
 import pytest
@@ -289,3 +290,75 @@ def test_a_largest_correction_beyond_the_rigs_box_is_warned():
     (note,) = reach_fit(wide)
     assert "max_action_regions = 3 × regions.width_mm = 2 mm = 6 mm" in note
     assert note in scenario_fit(wide, hardware=True)[1] and note not in scenario_fit(wide)[1]
+
+
+# --- sensor.randomization against the physics engine's station --------------------------------
+@pytest.mark.parametrize("ranges, field, why", [
+    # was "`motion.insert_depth` = 0.003924: must be less than socket.slot_depth", unasked
+    ("depth_scale_range: [4.0, 4.0]", "depth_scale_range",
+     r"at its draw ×4, .*motion\.insert_depth = 0\.003924: must be less than "
+     r"socket\.slot_depth"),
+    # was "`motion.monitor_period` ... must be at most 1.2e-10 s"
+    ("speed_scale_range: [1.0e+9, 1.0e+9]", "speed_scale_range",
+     r"at its draw ×1e\+09, .*motion\.max_penetration"),
+    ("speed_scale_range: [1.0, 20.0]", "speed_scale_range",
+     r"at its draw ×20, .*motion\.monitor_period = 0\.01: must be at most"),
+    ("depth_scale_range: [0.7, 1.0]", "depth_scale_range",
+     r"at its draw ×0\.7, .*motion\.inserted_depth"),
+    ("pad_stiffness_scale_range: [0.9, 30.0]", "pad_stiffness_scale_range",
+     r"at its draw ×30, .*pad\.mass = 0\.02: too light for pad\.force_stiffness\[0\] = 60000"),
+    ("pad_stiffness_scale_range: [0.04, 1.0]", "pad_stiffness_scale_range",
+     r"at its draw ×0\.04, .*pad\.force_stiffness = \[80, 80, 200\]: .* sag "),
+])
+def test_a_randomization_range_the_physics_station_cannot_take_is_named(ranges, field, why):
+    from twin.scenario_fit import randomization_fit
+
+    s = LoadScenario(data=f"sensor: {{randomization: {{{ranges}}}}}")  # loads: not its check
+    (error,) = randomization_fit(s)
+    assert re.match(rf"scenario field `sensor\.randomization\.{field}` = \[.*\]: {why}", error), \
+        error
+
+
+def test_ranges_that_fail_only_together_are_named_together():
+    from twin.scenario_fit import randomization_fit
+
+    text = ("motion: {monitor_period: 0.07}\nsensor: {randomization: {speed_scale_range: "
+            "[1.0, 1.5], depth_scale_range: [0.9, 1.0]}}")
+    (error,) = randomization_fit(LoadScenario(data=text))
+    assert "`sensor.randomization.speed_scale_range` = [1.0, 1.5]: at its draw ×1.5 and " \
+           "sensor.randomization.depth_scale_range's ×0.9" in error
+    assert "motion.monitor_period = 0.07: must be at most 0.06772 s" in error
+    for alone in ("speed_scale_range: [1.0, 1.5]", "depth_scale_range: [0.9, 1.0]"):
+        assert randomization_fit(LoadScenario(
+            data=f"motion: {{monitor_period: 0.07}}\nsensor: {{randomization: {{{alone}}}}}")) \
+            == []
+    off = text.replace("{speed_scale_range", "{enabled: false, speed_scale_range")
+    assert randomization_fit(LoadScenario(data=off)) == []
+
+
+def test_the_shipped_randomization_fits_and_a_scenario_at_a_bound_still_loads(repo_root):
+    from twin.scenario_fit import randomization_fit
+
+    for f in ("default.yaml", "hil.yaml"):
+        assert randomization_fit(LoadScenario(filename=repo_root / "studies/scenarios" / f)) == []
+    assert randomization_fit(LoadScenario(
+        filename=repo_root / "studies/scenarios/test_scenarios.yaml",
+        scenario_name="OneOfEverything")) == []
+    # Its monitor period at the guard's bound: simulate takes it, the ±1 % speed draw does not.
+    s = LoadScenario(data="motion: {max_penetration: 1.0e-6, monitor_period: 4.0e-4}")
+    (error,) = randomization_fit(s)
+    assert "sensor.randomization.speed_scale_range` = [0.99, 1.01]: at its draw ×1.01" in error
+
+
+def test_check_randomization_fit_names_file_and_line(tmp_path):
+    from twin.scenario_fit import check_randomization_fit, scenario_source
+
+    f = tmp_path / "s.yaml"
+    f.write_text("Default:\n  random_seed: 0\n  sensor:\n    randomization:\n"
+                 "      depth_scale_range: [4.0, 4.0]\n")
+    s = LoadScenario(filename=f)
+    with scenario_source(f, None), pytest.raises(
+            ScenarioError, match=r"s\.yaml:5 \(scenario `Default`\): scenario field "
+                                 r"`sensor\.randomization\.depth_scale_range`"):
+        check_randomization_fit(s)
+    check_randomization_fit(LoadScenario())

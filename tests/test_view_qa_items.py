@@ -285,3 +285,15 @@ def test_study_replay_malformed_is_refused(tmp_path, capsys, value):
                             "--out", str(tmp_path / "never")])
     assert f"--replay {value!r}: expected auto or TRIAL[:VARIANT]" in err
     assert not (tmp_path / "never").exists()
+
+
+def test_a_tiny_positive_realtime_rate_is_refused(monkeypatch, capsys):
+    """Drake's pacing at --realtime 1e-9 slept in C++ for hours, deaf to SIGTERM: 0 (as fast
+    as possible) or at least hardware_config.MIN_REALTIME_RATE, as the scenario's rates."""
+    def no_meshcat(*a, **k):
+        raise AssertionError("meshcat started")
+
+    monkeypatch.setattr(mv, "StartMeshcat", no_meshcat)
+    for rate in ("1e-9", "0.0099"):
+        err = _refused(capsys, ["view", "--realtime", rate, "--duration", "1"])
+        assert f"--realtime {float(rate)}" in err and "at least 0.01" in err

@@ -218,6 +218,17 @@ def _generate(args, scenario, seed, out) -> int:
     from twin import dataset as D
 
     _check_size(scenario, args.engine, args.per_region)
+    if args.engine == "physics":
+        # Every randomised extreme must be a station the physics can build and run (a depth
+        # scale of 4 was refused per series as `motion.insert_depth`, a field never set).
+        from twin.scenario import ScenarioError
+        from twin.scenario_fit import check_randomization_fit, scenario_source
+
+        try:
+            with scenario_source(args.scenario, args.scenario_name):
+                check_randomization_fit(scenario)
+        except ScenarioError as e:
+            raise CliError(str(e)) from None
     _warn_misalignment_unused(scenario, args.engine)
     quiet = args.quiet or args.json
     t0 = time.perf_counter()

@@ -89,8 +89,13 @@ def _check_args(args, scenario) -> list[str]:
         [n for n in [note_offset_beyond_regions(scenario, args.offset)] if n]
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise CliError(f"--duration {args.duration}: must be a number of seconds > 0")
-    if not (math.isfinite(args.realtime) and args.realtime >= 0):
-        raise CliError(f"--realtime {args.realtime}: must be >= 0")
+    from twin.hardware_config import MIN_REALTIME_RATE
+
+    # (a tiny positive rate made Drake's pacing sleep in C++ for hours, deaf to SIGTERM)
+    if not (math.isfinite(args.realtime)
+            and (args.realtime == 0 or args.realtime >= MIN_REALTIME_RATE)):
+        raise CliError(f"--realtime {args.realtime}: must be 0 (as fast as possible) or at "
+                       f"least {MIN_REALTIME_RATE:g}")
     if args.port is not None and not (args.port == 0 or 1024 <= args.port <= 65535):
         raise CliError(f"--port {args.port}: must be 0 or 1024..65535")
     if args.record is not None:

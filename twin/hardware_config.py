@@ -80,6 +80,12 @@ def loopback_problem(host: str, addresses=None) -> str:
     return ""
 
 
+# Smallest positive target_realtime_rate (hardware.*, simulator_config.*; 0 = as fast as
+# possible): Drake's Simulator paces itself by sleeping in C++, deaf to SIGINT/SIGTERM, so a rate
+# of 1e-9 hung a run for good. 0.01 is a hundredth of real time (a 1.5 s stroke in 2.5 min).
+MIN_REALTIME_RATE = 0.01
+
+
 # Baud rates a serial line can be opened at: Linux's termios defines B50 up to B4000000, and
 # pyserial passes a larger number to the kernel as a C int (2**31 overflowed inside the open).
 SENSOR_BAUD_RANGE = (50, 4_000_000)
@@ -120,7 +126,8 @@ class HardwareConfig:
     # simulated station's perception applies it too (a sensor whose lsb or saturation swallows
     # the stroke is the same fault there).
     min_stroke_peak_counts: float = 30.0
-    # Poll period of the I/O drivers (s) and the wall-clock pacing of the hardware diagram.
+    # Poll period of the I/O drivers (s) and the wall-clock pacing of the hardware diagram
+    # (0 = as fast as possible, else at least MIN_REALTIME_RATE).
     update_period: float = 0.005
     target_realtime_rate: float = 1.0
     # Safety: tool position box in the controller's frame (m; the descent must end inside it,
@@ -165,8 +172,12 @@ def hardware_problems(h: HardwareConfig):
         v = getattr(h, name)
         if not (finite(v) and v > 0):
             yield f"hardware.{name}", v, "must be a finite number > 0"
-    if not (finite(h.target_realtime_rate) and h.target_realtime_rate >= 0):
-        yield "hardware.target_realtime_rate", h.target_realtime_rate, "must be >= 0"
+    if not (finite(h.target_realtime_rate) and (h.target_realtime_rate == 0
+                                                or h.target_realtime_rate >= MIN_REALTIME_RATE)):
+        yield ("hardware.target_realtime_rate", h.target_realtime_rate,
+               f"must be 0 (as fast as possible) or at least {MIN_REALTIME_RATE:g} (the wall "
+               "clock's pace: 1 = real time; Drake's pacing sleeps in C++, where a signal does "
+               "not reach it, and 1e-9 slept ~30 years per simulated second)")
     if not finite(h.emulator_offset_mm):
         yield "hardware.emulator_offset_mm", h.emulator_offset_mm, "must be a finite number"
     if not (finite(h.emulator_sample_rate)

@@ -23,7 +23,12 @@ from pydrake.visualization import VisualizationConfig
 from perception.config import PerceptionConfig
 from reliability.config import MemoryConfig
 from studies.config import StudyConfig
-from twin.hardware_config import HardwareConfig, hardware_problems, loopback_problem
+from twin.hardware_config import (
+    MIN_REALTIME_RATE,
+    HardwareConfig,
+    hardware_problems,
+    loopback_problem,
+)
 from twin.regions import offset_range
 from twin.sensor_config import SensorConfig, ValidateSensorConfig, chip_position_problem
 from twin.station_config import (
@@ -540,9 +545,12 @@ def ValidateScenario(s: Scenario) -> None:
     _finite_positive("simulator_config.max_step_size", sim.max_step_size)
     _check(math.isfinite(sim.accuracy) and 0 < sim.accuracy <= 1, "simulator_config.accuracy",
            sim.accuracy, "must lie in (0, 1]")
-    _check(math.isfinite(sim.target_realtime_rate) and sim.target_realtime_rate >= 0,
+    _check(math.isfinite(sim.target_realtime_rate) and (
+        sim.target_realtime_rate == 0 or sim.target_realtime_rate >= MIN_REALTIME_RATE),
            "simulator_config.target_realtime_rate", sim.target_realtime_rate,
-           "must be a finite number >= 0 (0 = as fast as possible)")
+           f"must be 0 (as fast as possible) or at least {MIN_REALTIME_RATE:g} (the wall "
+           "clock's pace: 1 = real time; Drake's pacing sleeps in C++, where a signal does not "
+           "reach it, and 1e-9 slept ~30 years per simulated second)")
     # Drake starts the context's clock there (ApplySimulatorConfig); every time limit here
     # (a cycle, an episode) counts from it. The periodic events (the plant's 1 ms step, the
     # sensor's 1/sample_rate samples, the polls) stay on grids from t = 0, as a free-running

@@ -46,6 +46,17 @@ shipped models learned regions δ = the clearance wide (at δ = 0.3 mm the defau
 correction the driver accepts, `hardware.max_action_regions` × δ from `hardware.home_pose`,
 leaves the workspace box in x (δ = 2 mm faulted the run on its first large correction).
 
+Randomisation
+-------------
+`randomization_fit` (for `dataset generate --engine physics`) refuses a `sensor.randomization`
+range whose extreme draw gives a station ValidateScenario would refuse
+(`twin.station_config.randomization_problems`: the engine builds each series' station with the
+pad and FFC stiffness, FFC friction, stroke speed and depth scaled by the draw). Unchecked, the
+first such series failed naming the scaled field, one the user never set (depth ×4: "motion.
+insert_depth = 0.003924: must be less than socket.slot_depth"). It is not ValidateScenario's:
+the ranges act only there, and a scenario whose motion sits within the default ±1 % speed
+draw of a bound still simulates.
+
 Run time
 --------
 `runtime_fit` warns when one simulated episode's sim-time bound, in plant steps, would take
@@ -173,6 +184,25 @@ def width_fit(scenario) -> list[str]:
             "study's δ is the connector clearance): a status then means another mm range than "
             "the socket's, and a perception model trained on δ = clearance strokes (the "
             "shipped ones: 0.5 mm) reads its classes on its own scale"]
+
+
+def randomization_fit(scenario) -> list[str]:
+    """Errors (none or one) of `sensor.randomization` for the physics engine of `dataset
+    generate`, each as ValidateScenario words it (`scenario field `sensor.randomization.X` =
+    [lo, hi]: ...`), naming the scaled field and its bound (module docstring, "Randomisation").
+    Run on a validated scenario."""
+    from twin.station_config import randomization_problems
+
+    return [f"scenario field `{field}` = {value!r}: {why}"
+            for field, value, why in randomization_problems(scenario)]
+
+
+def check_randomization_fit(scenario) -> None:
+    """Raise ScenarioError with `randomization_fit`'s error (led by its file and line inside
+    `scenario_source`, as `check_fit`'s)."""
+    errors = randomization_fit(scenario)
+    if errors:
+        raise ScenarioError("; ".join(_located(e) for e in errors))
 
 
 # Wall time of one plant step of this station (shared/docs/drake-notes.md: ~120 µs for a 1 ms

@@ -8,6 +8,8 @@ Units: SI (m, s, rad); gains, offsets, noise, lsb and saturation in sensor count
 import dataclasses as dc
 import math
 
+from twin.station_config import MAX_GRIP_ROLL
+
 
 @dc.dataclass
 class SensorRandomization:
@@ -66,6 +68,8 @@ class ContactSurrogateConfig:
     insert_peak_travel: float = 0.2585e-3
     insert_hold_fraction: float = 0.01101
     # Roll misalignment of the FFC in its plane (rad): the right corner sits lower by w/2·tilt.
+    # The angle ffc.roll gives the physics station, bounded as it is (±0.1 rad, with the
+    # randomisation's yaw draws added).
     tilt: float = 3.656e-05
     # Axial compliance of the free FFC in series with the pad: k_ffc = axial_ratio·κ/L².
     axial_ratio: float = 99.77
@@ -130,7 +134,7 @@ class SensorConfig:
     sample_rate: float = 45.0
     # Elastomer creep after the zero (counts/s per channel), added to the reading.
     drift: list[float] = dc.field(default_factory=lambda: [-5.999, 0.9635, 1.937])
-    # Reading latency (s), rounded to whole samples.
+    # Reading latency (s), rounded to whole samples: at most MAX_STROKE_SAMPLES of them.
     latency: float = 0.0
     # The zero taken at each stroke start averages this many readings (non-integer baseline,
     # as in the published series): every published value is a whole multiple of 0.02 counts,
@@ -171,6 +175,16 @@ def ValidateSensorConfig(c: SensorConfig, prefix: str = "sensor") -> None:
                          f"{0.5 * c.wavelength:.6g} m (a position in the pattern, in m)")
     if not (_ok_number(c.latency) and c.latency >= 0):
         bad("latency", c.latency, "must be a finite number >= 0")
+    # The latency line (Drake state, twin.sensor) holds round(latency·sample_rate) readings and
+    # is allocated when the sensor is built: 1e9 s at 45 Hz asked for 1006 GiB. The bound is
+    # the stroke buffer's (the sample rate is checked > 0 above).
+    lag = c.latency * c.sample_rate  # (twin.sensor.latency_samples rounds it)
+    if lag > MAX_STROKE_SAMPLES + 0.5:
+        bad("latency", c.latency, f"must be at most {MAX_STROKE_SAMPLES} samples at "
+                                  f"sensor.sample_rate = {c.sample_rate:g} Hz, i.e. "
+                                  f"{MAX_STROKE_SAMPLES / c.sample_rate:.6g} s (the latency line "
+                                  f"holds latency·sample_rate = {lag:.4g} readings; the "
+                                  "calibrated sensor has latency 0)")
     if not (_ok_number(c.min_gap_fraction) and 0 < c.min_gap_fraction < 1):
         bad("min_gap_fraction", c.min_gap_fraction, "must lie in (0, 1)")
     for name in ("gain", "offset", "noise_std", "drift"):
@@ -203,6 +217,11 @@ def ValidateSensorConfig(c: SensorConfig, prefix: str = "sensor") -> None:
             bad(f"surrogate.{name}", getattr(g, name), "must be >= 0")
     if not 0 <= g.insert_hold_fraction <= 1:
         bad("surrogate.insert_hold_fraction", g.insert_hold_fraction, "must lie in [0, 1]")
+    # The surrogate's tilt is the grip's in-plane roll (the right corner lower by w/2·tilt),
+    # the angle ffc.roll gives the physics station: the same bound.
+    if abs(g.tilt) > MAX_GRIP_ROLL:
+        bad("surrogate.tilt", g.tilt, f"must be an angle within ±{MAX_GRIP_ROLL:g} rad (the "
+                                      "grip's roll misalignment, bounded as ffc.roll is)")
     r = c.randomization
     for f in dc.fields(r):
         if not f.name.endswith("_range"):
@@ -212,6 +231,16 @@ def ValidateSensorConfig(c: SensorConfig, prefix: str = "sensor") -> None:
             bad(f"randomization.{f.name}", v, "must be [low, high] with low <= high")
         if "scale" in f.name and v[0] <= 0:
             bad(f"randomization.{f.name}", v, "scale factors must be > 0")
+    # Each series' yaw draw adds to the surrogate's tilt (twin.dataset.randomized): both ends
+    # stay within the grip roll's bound too.
+    if r.enabled:
+        for end in r.yaw_deg_range:
+            if abs(g.tilt + math.radians(end)) > MAX_GRIP_ROLL:
+                bad("randomization.yaw_deg_range", r.yaw_deg_range,
+                    f"its end {end:g} deg added to sensor.surrogate.tilt = {g.tilt:.6g} rad "
+                    f"gives a roll of {g.tilt + math.radians(end):.6g} rad, beyond "
+                    f"±{MAX_GRIP_ROLL:g} rad ({math.degrees(MAX_GRIP_ROLL):.4g} deg; the "
+                    "grip's roll misalignment, bounded as ffc.roll is)")
 
 
 def chip_position_problem(c: SensorConfig, pad_size, prefix: str = "sensor") -> str:

@@ -11,7 +11,34 @@ positive status R1..Rn, as in the published labels L3..R3 = -3..3).
 """
 
 import dataclasses as dc
+import itertools
 import math
+
+# The grip's in-plane roll misalignment (rad): ffc.roll, and the contact surrogate's
+# counterpart sensor.surrogate.tilt (twin.sensor_config), each within ±this.
+MAX_GRIP_ROLL = 0.1
+# Explicit bushing damping (SAP applies the pad's LinearBushingRollPitchYaw at the previous
+# state): per axis, b = c·dt/m (c·dt/I for a rotation) removes b of the relative velocity in one
+# step. Past 1 the step reverses the velocity (the damper rings instead of damping), and the
+# explicit step diverges at b = 2 − k·dt²/(2m) (measured on the default pad: force damping 39
+# N·s/m, b = 1.95, diverged at 0.19 s, 30 (1.5) ran; torque damping 0.0039 N·m·s/rad diverged,
+# 0.01 gave NaN). With k·dt²/m <= 1 as well, b <= 1 keeps the step's stability condition
+# k·dt²/m + 2b <= 4 with margin. The defaults: c·dt/m = 0.25, 0.25, 0.5 (force damping 5, 5,
+# 10 N·s/m on the 20 g pad at 1 ms) and c·dt/I = 1.0 on each axis (0.002 N·m·s/rad on 2e-6 kg·m²).
+MAX_DAMPING_RATIO = 1.0
+# Front/back walls of the housing across the FFC thickness (twin.station._socket_boxes): each
+# (housing_depth − slot_gap)/2 thick, at least this (m), as the side walls' 0.5 mm beside the
+# slot and chamfers (socket.housing_width).
+MIN_SOCKET_WALL = 0.5e-3
+# Accepted IK miss: twin.station.ArmKinematics.solve takes a solution up to 10 × the position
+# tolerance from its target, and the tracking check (arm.tracking_tolerance) counts that miss
+# against the tool; at most half of that bound goes to the IK, the rest is the servo's lag (the
+# default gains use up to 0.046 mm of the 0.1 mm).
+IK_ACCEPTED_MISS = 10.0
+IK_TRACKING_SHARE = 0.5
+# The station monitor's ticks per plant step at most (motion.monitor_period >= time_step / this).
+MAX_MONITOR_TICKS_PER_STEP = 10
+GRAVITY = 9.81  # m/s² (twin.station.pad_rest_deformation)
 
 
 @dc.dataclass
@@ -31,7 +58,9 @@ class ArmConfig:
     kp: list[float] = dc.field(
         default_factory=lambda: [2.0e4, 2.0e4, 1.0e4, 2.0e3, 2.0e3, 1.0e3])
     kd: list[float] = dc.field(default_factory=lambda: [400.0, 400.0, 200.0, 40.0, 40.0, 20.0])
-    # Inverse kinematics tolerances for the Cartesian waypoints (m, rad).
+    # Inverse kinematics tolerances for the Cartesian waypoints (m, rad): the position's at
+    # most tracking_tolerance/20 (the IK accepts 10× it, half the tracking bound), the
+    # orientation's at most tracking_tolerance/2 / ffc.free_length (the tip's swing) and 0.1 rad.
     ik_position_tolerance: float = 1.0e-7
     ik_orientation_tolerance: float = 1.0e-6
     # Lateral workspace the primitive accepts around the slot centre (mm).
@@ -56,7 +85,9 @@ class GripperConfig:
 class PadConfig:
     # LinearBushingRollPitchYaw of the soft elastomer pad, per axis in the pad frame
     # (x axial, + = up against the insertion; y lateral = world +x; z normal, + = into the finger):
-    # N/m, N·s/m, N·m/rad, N·m·s/rad.
+    # N/m, N·s/m, N·m/rad, N·m·s/rad. The damping is explicit in SAP as the stiffness is:
+    # damping·dt/mass (dt/inertia) <= 1 per axis (MAX_DAMPING_RATIO; the defaults 0.25, 0.25,
+    # 0.5 and 1.0), and the rest sag (below) must stay under approach_height - lip_height.
     force_stiffness: list[float] = dc.field(default_factory=lambda: [2000.0, 2000.0, 5000.0])
     force_damping: list[float] = dc.field(default_factory=lambda: [5.0, 5.0, 10.0])
     torque_stiffness: list[float] = dc.field(default_factory=lambda: [0.5, 0.5, 0.5])
@@ -210,7 +241,9 @@ class MotionConfig:
     poll_period: float = 0.01
     # How often the station monitor checks divergence and tracks the stroke outcome (s). At
     # most `monitor_period_limit` (0.096 s for these defaults): its ticks must see the stroke's
-    # bottom, the gap between two strokes, and a wall before the tip is deep inside it.
+    # bottom, the gap between two strokes, and a wall before the tip is deep inside it. At
+    # least plant_config.time_step (as poll_period), a tenth of it where max_penetration /
+    # insert_speed asks for finer ticks.
     monitor_period: float = 0.01
 
 
@@ -326,8 +359,27 @@ def station_problems(s):
         if not (_finite(v) and v >= 0):
             yield name, v, "must be a finite number >= 0"
             return
-    if not (_finite(f.roll) and abs(f.roll) <= 0.1):
-        yield "ffc.roll", f.roll, "must be a finite angle within ±0.1 rad"
+    if not (_finite(f.roll) and abs(f.roll) <= MAX_GRIP_ROLL):
+        yield "ffc.roll", f.roll, f"must be a finite angle within ±{MAX_GRIP_ROLL:g} rad"
+    # The IK's tolerances: a solution within them is taken as the waypoint, and the arm then
+    # tracks it (a 1e9 m tolerance put the tool anywhere and faulted the first cycle as
+    # MOTION_TIMEOUT, blaming arm.kp / arm.kd).
+    budget = IK_TRACKING_SHARE * a.tracking_tolerance
+    if IK_ACCEPTED_MISS * a.ik_position_tolerance > budget * (1 + 1e-9):
+        yield "arm.ik_position_tolerance", a.ik_position_tolerance, (
+            f"must be at most {budget / IK_ACCEPTED_MISS:.4g} m: the IK accepts a waypoint up "
+            f"to {IK_ACCEPTED_MISS:g}× it off its target, which the path-following check "
+            f"counts against arm.tracking_tolerance = {a.tracking_tolerance:g} m (half of that "
+            "is left to the IK, the rest to the servo's lag)")
+    # A tool tilted by θ swings the FFC tip ffc.free_length·θ sideways, which the tracking
+    # check (the tool's position) does not see: held to the position's share, and a tilt
+    # about world y is a grip roll (bounded as ffc.roll is).
+    most = min(budget / f.free_length, MAX_GRIP_ROLL)
+    if a.ik_orientation_tolerance > most * (1 + 1e-9):
+        yield "arm.ik_orientation_tolerance", a.ik_orientation_tolerance, (
+            f"must be at most {most:.4g} rad: a tool tilted by that swings the FFC tip "
+            f"ffc.free_length·θ sideways, {IK_TRACKING_SHARE:g} × arm.tracking_tolerance = "
+            f"{budget:.4g} m at most (and within ±{MAX_GRIP_ROLL:g} rad, the grip roll's bound)")
     if f.model == "chain" and f.bending_stiffness <= 0:
         yield "ffc.bending_stiffness", f.bending_stiffness, "a chain needs a stiffness > 0"
     if f.tip_length >= f.free_length and f.model == "chain":
@@ -336,6 +388,13 @@ def station_problems(s):
     if k.slot_gap <= f.thickness:
         yield "socket.slot_gap", k.slot_gap, (
             f"must exceed the FFC thickness {f.thickness:.6g} m")
+    if k.housing_depth - k.slot_gap < 2 * MIN_SOCKET_WALL * (1 - 1e-9):
+        # (a wall of zero or negative thickness aborted the process in Drake's Box())
+        yield "socket.slot_gap", k.slot_gap, (
+            f"leaves front/back housing walls of {0.5 * (k.housing_depth - k.slot_gap):.6g} m "
+            f"each in socket.housing_depth = {k.housing_depth:.6g} m (half their difference): "
+            f"each needs at least {MIN_SOCKET_WALL * 1e3:g} mm, so housing_depth >= slot_gap "
+            f"+ {2 * MIN_SOCKET_WALL * 1e3:g} mm = {k.slot_gap + 2 * MIN_SOCKET_WALL:.6g} m")
     if k.contact_gap < k.slot_gap and k.contact_depth + k.contact_length > k.slot_depth:
         yield "socket.contact_length", k.contact_length, (
             f"reaches below the slot bottom: contact_depth + contact_length must be <= "
@@ -368,6 +427,31 @@ def station_problems(s):
             abs(m.poll_period / dt - round(m.poll_period / dt)) > 1e-6:
         yield "motion.poll_period", m.poll_period, (
             f"must be a whole number of plant steps (plant_config.time_step = {dt} s)")
+    # The monitor's ticks are Drake events, each costing wall time (a cycle took 0.5 s at the
+    # default 10 ms, 1.2 s at 0.1 ms, 6.9 s at 10 µs: 1e-6 s ran silently for hours), and the
+    # plant's state changes once a plant step: as motion.poll_period and perception.poll_period,
+    # at least plant_config.time_step, unless the divergence guard's bound asks for less
+    # (max_penetration / insert_speed, `monitor_period_limit`), and never under a tenth of it.
+    if _finite(dt) and dt > 0:
+        guard = m.max_penetration / m.insert_speed
+        floor = dt / MAX_MONITOR_TICKS_PER_STEP
+        if guard < floor * (1 - 1e-9):
+            yield "motion.max_penetration", m.max_penetration, (
+                f"must be at least motion.insert_speed · plant_config.time_step / "
+                f"{MAX_MONITOR_TICKS_PER_STEP} = {floor * m.insert_speed:.4g} m: the divergence "
+                f"guard checks before the tip travels it, so a finer bound asks the station "
+                f"monitor for more than {MAX_MONITOR_TICKS_PER_STEP} ticks per plant step, "
+                "all seeing the same state")
+            return
+        if guard >= dt and m.monitor_period < dt * (1 - 1e-9):
+            yield "motion.monitor_period", m.monitor_period, (
+                f"must be >= plant_config.time_step = {dt} s (the plant's state changes once "
+                "a step; each tick costs wall time)")
+        elif m.monitor_period < floor * (1 - 1e-9):
+            yield "motion.monitor_period", m.monitor_period, (
+                f"must be >= plant_config.time_step / {MAX_MONITOR_TICKS_PER_STEP} = "
+                f"{floor:.4g} s (below the step only as far as the divergence guard's "
+                f"motion.max_penetration / insert_speed = {guard:.4g} s asks)")
     if m.inserted_depth >= m.insert_depth:
         yield "motion.inserted_depth", m.inserted_depth, (
             f"must be less than motion.insert_depth = {m.insert_depth:.6g} m")
@@ -407,3 +491,95 @@ def station_problems(s):
             yield "ffc.joint_inertia", f.joint_inertia, (
                 f"too small for ffc.bending_stiffness = {f.bending_stiffness} at time_step "
                 f"{dt} s (needs >= {f.bending_stiffness * dt * dt:.3g} kg·m²)")
+            return
+        # Explicit bushing damping: c·dt/m <= MAX_DAMPING_RATIO per axis (see there).
+        for name, vals, inertia, unit, what in (
+                ("pad.force_damping", p.force_damping, p.mass, "N·s/m", "pad.mass"),
+                ("pad.torque_damping", p.torque_damping, p.inertia, "N·m·s/rad", "pad.inertia")):
+            for i, c in enumerate(vals):
+                if c * dt / inertia > MAX_DAMPING_RATIO * (1 + 1e-9):
+                    yield name, vals, (
+                        f"[{i}] = {c:g} {unit} gives c·dt/{what} = {c * dt / inertia:.3g} at "
+                        f"time_step {dt} s: must be at most {MAX_DAMPING_RATIO:g} (at most "
+                        f"{MAX_DAMPING_RATIO * inertia / dt:.3g} {unit} here; the bushing's "
+                        f"damping is explicit in SAP: beyond it a step reverses the velocity "
+                        f"and the pad rings, then diverges)")
+                    return
+    # The pad's rest sag under its and the FFC's weight along its axial x (= world z; as
+    # twin.station.pad_rest_deformation gives it): the tip starts that far below the approach
+    # height, and must still clear the housing top and its lips as it moves sideways there.
+    if p.force_stiffness[0] > 0:
+        hanging = p.mass + f.density * f.width * f.thickness * f.free_length
+        sag = hanging * GRAVITY / p.force_stiffness[0]
+        clear = m.approach_height - k.lip_height
+        if sag >= clear:
+            yield "pad.force_stiffness", p.force_stiffness, (
+                f"[0] = {p.force_stiffness[0]:g} N/m lets the pad sag {sag:.4g} m under "
+                f"pad.mass + the FFC's mass ({hanging:.4g} kg): the tip would start at or below "
+                f"the housing (and lip) top; the sag must stay under motion.approach_height - "
+                f"socket.lip_height = {clear:.4g} m (stiffen the pad or lighten pad.mass)")
+
+
+# The station fields the physics engine of `dataset generate` scales per series by one draw
+# from each of these `sensor.randomization` ranges (twin.dataset.physics_scenario); the sensor's
+# own ranges (gain, noise) and the yaw/pitch draws do not reach the station.
+RANDOMIZED_STATION_FIELDS = {
+    "friction_scale_range": (("ffc", "friction"),),
+    "pad_stiffness_scale_range": (("pad", "force_stiffness"), ("pad", "torque_stiffness")),
+    "ffc_stiffness_scale_range": (("ffc", "bending_stiffness"),),
+    "speed_scale_range": (("motion", "insert_speed"),),
+    "depth_scale_range": (("motion", "insert_depth"),),
+}
+
+
+def _scaled(s, factors: dict):
+    """The scenario `s` with the fields of each range in `factors` ({range name: factor})
+    scaled as the physics engine scales them."""
+    sections = {}
+    for name, factor in factors.items():
+        for section, field in RANDOMIZED_STATION_FIELDS[name]:
+            part = sections.get(section) or getattr(s, section)
+            v = getattr(part, field)
+            v = [x * factor for x in v] if isinstance(v, list) else v * factor
+            sections[section] = dc.replace(part, **{field: v})
+    return dc.replace(s, **sections)
+
+
+def randomization_problems(s):
+    """(field, value, why) of the first `sensor.randomization` range whose extreme draw gives a
+    station `station_problems` refuses (`dataset generate --engine physics` builds one per
+    series: depth ×4 was refused there as `motion.insert_depth`, a field the user never set).
+    Run on a scenario whose own station passes. Every station bound is monotonic in each
+    factor, so the corners of the ranges are the extreme draws; a failing corner is blamed on
+    the fewest ranges that fail together."""
+    r = s.sensor.randomization
+    if not r.enabled:
+        return
+    ranges = {name: getattr(r, name) for name in RANDOMIZED_STATION_FIELDS}
+    if not all(len(v) == 2 and all(_finite(x) and x > 0 for x in v) for v in ranges.values()):
+        return  # (ValidateSensorConfig names a malformed range)
+
+    def first_problem(factors):
+        return next(iter(station_problems(_scaled(s, factors))), None)
+
+    names = list(ranges)
+    if first_problem({}) is not None or all(
+            first_problem(dict(zip(names, corner, strict=True))) is None
+            for corner in itertools.product(*ranges.values())):
+        return
+    for size in range(1, len(names) + 1):
+        for subset in itertools.combinations(names, size):
+            for corner in itertools.product(*(ranges[n] for n in subset)):
+                factors = dict(zip(subset, corner, strict=True))
+                problem = first_problem(factors)
+                if problem is None:
+                    continue
+                field, value, why = problem
+                shown = (f"[{', '.join(f'{x:.6g}' for x in value)}]" if isinstance(value, list)
+                         else f"{value:.6g}" if _finite(value) else repr(value))
+                (first, f0), *others = factors.items()
+                also = "".join(f" and sensor.randomization.{n}'s ×{f:g}" for n, f in others)
+                yield (f"sensor.randomization.{first}", ranges[first],
+                       f"at its draw ×{f0:g}{also}, `dataset generate --engine physics` "
+                       f"builds its station with {field} = {shown}: {why}")
+                return
