@@ -183,8 +183,13 @@ def format_report(result: dict, title: str = "") -> str:
 
 
 def write_heatmap(conf, path, title: str = "") -> None:
-    """Confusion heat map PNG, row-normalised colours, counts printed in the cells."""
+    """Confusion heat map PNG, row-normalised colours, counts printed in the cells; in the
+    format `path`'s extension names (PNG without one). Written in one piece
+    (`twin.cli_common.atomic_output`): a full disk or an interrupt while it is drawn or saved
+    leaves the earlier file as it was, never a cut one; an OSError names `path`."""
     from matplotlib.figure import Figure  # (no pyplot: the caller's backend stays as it is)
+
+    from twin.cli_common import atomic_output
 
     conf = np.asarray(conf)
     n = (conf.shape[0] - 1) // 2
@@ -207,5 +212,8 @@ def write_heatmap(conf, path, title: str = "") -> None:
         ax.set_title(title, fontsize=9)
     fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04, label="row fraction")
     fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)  # as `perception export` does
-    fig.savefig(path)
+    # (a file object has no extension to tell matplotlib the format: the name's, else PNG;
+    # atomic_output makes the folders, as `perception export` does)
+    fmt = Path(path).suffix[1:].lower() or "png"
+    with atomic_output(path, "wb") as f:
+        fig.savefig(f, format=fmt)

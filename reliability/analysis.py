@@ -197,29 +197,23 @@ DEFAULT_ALPHAS = (0.0, 0.5, 1.0)
 def frontier(counts, gammas=DEFAULT_GAMMAS, alphas=DEFAULT_ALPHAS, max_iterations: int = 8,
              truth_alpha: float = 0.0, policies=("with_memory", "bayes_stop"), n: int = 3,
              kernel=None, truth_kernel=None, boundary: str = "drop", progress=None,
-             truth_matrix=None, initial=None, prune: float = 1e-15) -> list:
+             truth_matrix=None, initial=None, prune: float = 1e-15, on_row=None) -> list:
     """Exact P(false stop), P(no stop), E[insertions] over a γ × α grid for each policy.
 
     The truth is fixed (`truth_matrix` where given, else the counts smoothed with
     `truth_alpha`); α changes only the filter's matrix. `initial`, `prune`: as in `analyze`.
     The no-memory baseline has no γ: it is one row per α (with its γ column nan). `boundary`
     is one rule or a sequence of them (swept too); `kernel` may be a {boundary: kernel} dict.
+    The points are computed in `frontier_jobs`' order; `on_row(rows)`, where given, is called
+    with the rows finished so far as each point is finished, so a caller interrupted mid-sweep
+    still holds them (the first len(rows) of `frontier_jobs`).
     """
     from reliability.memory import make_policy
 
     truth = (bf.matrix_from_counts(counts, truth_alpha) if truth_matrix is None
              else bf.validate_matrix(truth_matrix))
-    boundaries = (boundary,) if isinstance(boundary, str) else tuple(boundary)
     rows = []
-    jobs = []
-    for b in boundaries:
-        for alpha in alphas:
-            for name in policies:
-                if name == "without_memory":
-                    if b == boundaries[0]:  # the baseline has no filter: one row per α
-                        jobs.append((name, b, alpha, math.nan))
-                else:
-                    jobs.extend((name, b, alpha, g) for g in gammas)
+    jobs = frontier_jobs(gammas, alphas, policies, boundary)
     it = jobs if progress is None else progress(jobs)
     for name, b, alpha, gamma in it:
         matrix = bf.matrix_from_counts(counts, alpha)
@@ -238,7 +232,27 @@ def frontier(counts, gammas=DEFAULT_GAMMAS, alphas=DEFAULT_ALPHAS, max_iteration
                      "p_correct": m["p_correct"], "e_insertions": m["e_insertions_all"],
                      "e_insertions_given_stop": m["e_insertions"],
                      "pruned_mass": m["pruned_mass"]})
+        if on_row is not None:
+            on_row(rows)
     return rows
+
+
+def frontier_jobs(gammas=DEFAULT_GAMMAS, alphas=DEFAULT_ALPHAS,
+                  policies=("with_memory", "bayes_stop"), boundary="drop") -> list:
+    """The points of `frontier`'s sweep, (policy, boundary, α, γ), in the order it computes
+    them: per boundary rule, per α, per policy, per γ (the no-memory baseline: γ nan, one per
+    α, under the first boundary rule alone)."""
+    boundaries = (boundary,) if isinstance(boundary, str) else tuple(boundary)
+    jobs = []
+    for b in boundaries:
+        for alpha in alphas:
+            for name in policies:
+                if name == "without_memory":
+                    if b == boundaries[0]:  # the baseline has no filter: one row per α
+                        jobs.append((name, b, alpha, math.nan))
+                else:
+                    jobs.extend((name, b, alpha, g) for g in gammas)
+    return jobs
 
 
 FRONTIER_COLUMNS = ("policy", "boundary", "alpha", "gamma", "p_false_stop", "p_no_stop", "p_correct",

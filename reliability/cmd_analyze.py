@@ -3,7 +3,8 @@
 Enumerates perception sequences (reliability.analysis) and prints, per initial status, P(correct
 stop), P(false stop), P(no stop within K) and E[insertions | stop], then their mean over the
 initial distribution (uniform over S unless --initial). `--frontier [PREFIX]` sweeps γ and α
-for the study's policy and the Bayes-optimal stop and writes PREFIX.csv and PREFIX.png.
+for the study's policy and the Bayes-optimal stop and writes PREFIX.csv and PREFIX.png (an
+interrupted sweep: the points it finished, to PREFIX.partial.csv).
 """
 
 import math
@@ -83,7 +84,10 @@ def add_arguments(parser):
                              "filter is smoothed: each bayes_stop point at α > 0 solves a wide "
                              "perception tree, 20-80 s at α = 0.5 or 1, K = 10, the longer "
                              "the higher γ (1 s at α = 0), so the default sweep takes some 20 "
-                             "minutes; --frontier-alphas 0 or a smaller --max-iter is quick")
+                             "minutes; --frontier-alphas 0 or a smaller --max-iter is quick. "
+                             "A Ctrl-C or SIGTERM mid-sweep writes the points finished to "
+                             "PREFIX.partial.csv (PREFIX.csv and PREFIX.png left as they were) "
+                             "and names those missing")
     parser.add_argument("--frontier-gammas", type=float, nargs="+", default=None, metavar="G",
                         help="γ values of the sweep (default 0.9 … 1-1e-9)")
     parser.add_argument("--frontier-alphas", type=float, nargs="+", default=None, metavar="A",
@@ -214,7 +218,7 @@ def run(args) -> int:
                            ">= 0, not all zero")
         w = w / w.max()  # weights near 1e308 summed to inf (and normalised to all zeros)
         initial = w / w.sum()
-    for path in files:
+    for path in (*files, *(partial_frontier_file(f) for f in files[:1])):
         refuse_output_onto_inputs("--frontier", path, [
             ("--counts" if args.counts is not None else "the scenario's memory.counts_file",
              st.counts_file), ("--truth-counts", args.truth_counts),
@@ -312,17 +316,30 @@ def _frontier(args, st, truth, initial, gammas, alphas) -> dict:
     from twin.cli_common import interrupts_held
 
     boundaries = tuple(args.frontier_boundaries or (st.boundary,))
+    policies = ("with_memory", "bayes_stop", "without_memory")
     kernel = None
     if st.sigma > 0:
         kernel = {b: bf.transition_kernel(st.n, st.width_mm, st.sigma, st.edges_mm,
                                           clip=b == "clip") for b in boundaries}
-    rows = analysis.frontier(
-        st.counts, gammas=gammas, alphas=alphas, max_iterations=st.max_iter,
-        policies=("with_memory", "bayes_stop", "without_memory"),
-        n=st.n, kernel=kernel, truth_kernel=st.truth_kernel, boundary=boundaries,
-        progress=lambda it: progress(it, total=len(it), desc="frontier", quiet=args.quiet),
-        truth_matrix=truth, initial=initial, prune=args.prune)
     csv_path, png_path = frontier_files(args.frontier)
+    kept, bars = {}, []  # kept["rows"]: the points finished so far (analysis.frontier's list)
+
+    def bar(it):
+        bars.append(progress(it, total=len(it), desc="frontier", quiet=args.quiet))
+        return bars[-1]
+
+    try:
+        rows = analysis.frontier(
+            st.counts, gammas=gammas, alphas=alphas, max_iterations=st.max_iter,
+            policies=policies, n=st.n, kernel=kernel, truth_kernel=st.truth_kernel,
+            boundary=boundaries, progress=bar, truth_matrix=truth, initial=initial,
+            prune=args.prune, on_row=lambda done: kept.update(rows=done))
+    except KeyboardInterrupt:  # (SIGTERM too: Terminated) what had finished is kept
+        for b in bars:
+            b.close()
+        _keep_partial_frontier(list(kept.get("rows", ())), analysis.frontier_jobs(
+            gammas, alphas, policies, boundaries), csv_path, png_path)
+        raise
     # The pair whole or as it was: each file in one piece (an interrupt or a full disk once
     # left a cut table), and both with interrupts held (a Ctrl-C between the two left the new
     # table beside the old figure); the figure takes about a second.
@@ -334,6 +351,51 @@ def _frontier(args, st, truth, initial, gammas, alphas) -> dict:
               f"P(false)={r['p_false_stop']:.3e} P(no stop)={r['p_no_stop']:.3e} "
               f"E[ins]={r['e_insertions']:.4f}")
     return {"csv": str(csv_path), "png": str(png_path), "rows": rows}
+
+
+def partial_frontier_file(csv_path):
+    """PREFIX.partial.csv beside PREFIX.csv: the points an interrupted sweep had finished."""
+    from pathlib import Path
+
+    csv_path = Path(csv_path)
+    return csv_path.with_name(csv_path.name[:-len(".csv")] + ".partial.csv")
+
+
+def _keep_partial_frontier(rows, jobs, csv_path, png_path) -> None:
+    """An interrupted sweep (Ctrl-C, SIGTERM): the `rows` it had finished (the first of
+    `jobs`, in order) written to PREFIX.partial.csv, in one piece with interrupts held, and
+    stderr says how many of the sweep's points they are and which are missing. PREFIX.csv and
+    PREFIX.png are a whole sweep's: left as they were (no figure is drawn from a part)."""
+    import sys
+
+    from reliability import analysis
+    from twin.cli_common import interrupts_held
+
+    if not rows:
+        print(f"ffc-twin reliability analyze: the frontier sweep was interrupted before its "
+              f"first of {len(jobs)} points finished: nothing written ({csv_path} and "
+              f"{png_path} left as they were)", file=sys.stderr, flush=True)
+        return
+    partial = partial_frontier_file(csv_path)
+    try:
+        with interrupts_held():
+            analysis.write_frontier_csv(rows, partial)
+    except OSError as e:
+        print(f"ffc-twin reliability analyze: the frontier sweep was interrupted after "
+              f"{len(rows)} of {len(jobs)} points, which could not be written to {partial} "
+              f"({e.strerror or e})", file=sys.stderr, flush=True)
+        return
+    missing = {}  # (policy, boundary, α) -> the γ not computed, in order
+    for name, b, alpha, gamma in jobs[len(rows):]:
+        missing.setdefault((name, b, alpha), []).append(gamma)
+    left = "; ".join(
+        f"{name} α={alpha:g}" if name == "without_memory" else  # (no γ: one point per α)
+        f"{name} {b} α={alpha:g} γ={', '.join(f'{g:.10g}' for g in gammas)}"
+        for (name, b, alpha), gammas in missing.items())
+    print(f"ffc-twin reliability analyze: the frontier sweep was interrupted: {len(rows)} of "
+          f"{len(jobs)} points finished, written to {partial} (a partial sweep: no figure; "
+          f"{csv_path} and {png_path} left as they were); not computed: {left}",
+          file=sys.stderr, flush=True)
 
 
 def _write_frontier(rows, csv_path, png_path, args, st):
@@ -352,3 +414,5 @@ def _write_frontier(rows, csv_path, png_path, args, st):
     with atomic_output(png_path, "wb") as f, matplotlib.rc_context({"savefig.format": "png"}):
         analysis.plot_frontier(rows, f, title=(
             f"Algorithm 1, exact (K = {st.max_iter}, {truth_name})"))
+    # an earlier interrupted sweep's part, superseded by this whole one
+    partial_frontier_file(csv_path).unlink(missing_ok=True)

@@ -175,12 +175,10 @@ class StudyStore:
             try:
                 store = cls(path)
                 stored = store.meta()
-            except sqlite3.Error as e:  # not a database, truncated, malformed
+            except sqlite3.Error as e:
                 if store is not None:
                     store.close()
-                raise StoreError(f"{path}: not a readable study store ({e}); the study cannot "
-                                 "be resumed from it: choose another --out (its CSVs, if "
-                                 "written, are beside it)") from None
+                raise StoreError(_unreadable_store(path, e)) from None
             if not stored:
                 store.close()
                 raise StoreError(f"{path}: not a study store (no meta); choose another --out")
@@ -379,6 +377,37 @@ class StudyStore:
         if self._lock_fd is not None:
             os.close(self._lock_fd)
             self._lock_fd = None
+
+
+# SQLite's primary result codes of the storage, not of the store's content: a full disk or
+# quota, an I/O error, a read-only file or folder (the -wal and -shm files a run makes beside the
+# store), a file it cannot open. The store itself is whole: once fixed, the same --resume works.
+_STORAGE_CODES = frozenset({sqlite3.SQLITE_FULL, sqlite3.SQLITE_IOERR, sqlite3.SQLITE_READONLY,
+                            sqlite3.SQLITE_CANTOPEN, sqlite3.SQLITE_PERM})
+# ... and of another program's lock on it (an sqlite3 shell, a backup).
+_LOCK_CODES = frozenset({sqlite3.SQLITE_BUSY, sqlite3.SQLITE_LOCKED})
+
+
+def _unreadable_store(path: Path, e: sqlite3.Error) -> str:
+    """Why `--resume` cannot open the study store `path` (sqlite3 error `e`) and what to do.
+    Only an error of its content ("file is not a database", "malformed": SQLITE_NOTADB,
+    SQLITE_CORRUPT, or a schema that is no study's) means the store is lost; a full disk, an
+    I/O error, a read-only folder or a lock leave every finished unit in it (a full disk once
+    read as a corrupt store: "choose another --out", for a study that resumed whole once
+    space was freed). By the extended result code's primary part (`sqlite_errorcode`)."""
+    code = getattr(e, "sqlite_errorcode", None)
+    code = None if code is None else code & 0xFF
+    if code in _STORAGE_CODES:
+        return (f"{path}: cannot resume the study from it ({e}); free the space (or fix the "
+                "permission), then run the same command with --resume (every finished unit "
+                "is kept in it)")
+    if code in _LOCK_CODES:
+        return (f"{path}: cannot resume the study from it ({e}); another program holds a lock "
+                "on it (an sqlite3 shell, a backup): close it, then run the same command with "
+                "--resume (every finished unit is kept in it)")
+    # not a database, truncated, malformed
+    return (f"{path}: not a readable study store ({e}); the study cannot be resumed from it: "
+            "choose another --out (its CSVs, if written, are beside it)")
 
 
 def _lock_study(out_dir: Path, path: Path, new: bool = False) -> int:

@@ -371,3 +371,77 @@ def test_an_interrupt_while_the_outputs_are_written_keeps_the_earlier_fit(
     assert main(args) == 0
     assert sorted(p.name for p in out.iterdir()) == sorted(C._FIT_OUTPUTS)
     assert (out / "scenario.yaml").read_text().startswith("# Fitted by `ffc-twin calibrate`")
+
+
+@pytest.mark.parametrize("failing", ["report.json", "traces.png"])
+def test_a_full_disk_while_the_outputs_are_written_names_the_file_and_keeps_the_fit(
+        tmp_path, truth_scenario, capsys, monkeypatch, failing):
+    """A write's ENOSPC names no file: the fit ran to its end, then `cannot write an output: No
+    space left on device`, no path, the fitted values printed nowhere and --out left empty."""
+    import errno
+    from pathlib import Path
+
+    data = tmp_path / "rec"
+    _fake_recordings(data, truth_scenario, 2, seed=5)
+    info = {"status": 1, "message": "ftol satisfied", "nfev": 3, "evaluations": 60,
+            "start_cost": 2.0, "final_cost": 1.0, "residual_rms": {},
+            "values": {"gain_x": 1.0}, "labels": list(range(-3, 4)),
+            "T": int(np.median(C.load_real([data], 3).lengths)), "converged": True}
+    monkeypatch.setattr(C, "fit", lambda *a, **k: (truth_scenario, dict(info)))
+    full = OSError(errno.ENOSPC, "No space left on device")  # as write() raises it: no file
+    monkeypatch.setattr(C, "plot_trajectories", lambda path, *a: path.write_bytes(b"png"))
+    if failing == "traces.png":
+        def plot(path, *a):
+            path.write_bytes(b"half a p")
+            raise full
+
+        monkeypatch.setattr(C, "plot_traces", plot)
+    else:
+        monkeypatch.setattr(C, "plot_traces", lambda path, *a: path.write_bytes(b"png"))
+        real_write_text = Path.write_text
+
+        def write_text(self, text, *a, **k):
+            if self.name == failing:
+                raise full
+            return real_write_text(self, text, *a, **k)
+
+        monkeypatch.setattr(Path, "write_text", write_text)
+    out = tmp_path / "cal"
+    rc = main(["calibrate", "fit", "--data", str(data), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert f"ffc-twin: error: {out / failing}: No space left on device" in err
+    # the fitted scenario on stderr, whole: it loads and carries the fit
+    assert "nothing there was replaced. The fitted scenario follows" in err
+    yaml_text = err.split("(save it to a file to keep it):\n", 1)[1].split("\nffc-twin: ")[0]
+    (tmp_path / "kept.yaml").write_text(yaml_text)
+    kept = LoadScenario(filename=tmp_path / "kept.yaml")
+    assert kept.sensor.gain == truth_scenario.sensor.gain
+    assert not out.exists()  # made by this run, nothing moved in: no staging left either
+
+
+def test_a_failed_fits_record_that_cannot_be_written_is_printed(tmp_path, truth_scenario,
+                                                                capsys, monkeypatch):
+    import errno
+    from pathlib import Path
+
+    data = tmp_path / "rec"
+    _fake_recordings(data, truth_scenario, 1, seed=2)
+    info = {"status": 0, "message": "max_nfev", "nfev": 3, "evaluations": 60,
+            "start_cost": 2.0, "final_cost": 1.0, "residual_rms": {0: {"x": 0.1}},
+            "values": {"gain_x": 1.25}, "labels": [0], "T": 66, "converged": False}
+    monkeypatch.setattr(C, "fit", lambda *a, **k: (None, dict(info)))
+
+    def write_text(self, text, *a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Path, "write_text", write_text)
+    out = tmp_path / "cal"
+    out.mkdir()
+    rc = main(["calibrate", "fit", "--data", str(data), "--out", str(out), "--no-plots"])
+    err = capsys.readouterr().err
+    assert rc == 2 and f"ffc-twin: error: {out / 'fit_failed.json'}: No space left" in err
+    record = json.loads(err.split("(save it to a file to keep it):\n", 1)[1]
+                        .split("\nffc-twin: ")[0])
+    assert record["values"] == {"gain_x": 1.25} and record["status"] == 0
+    assert list(out.iterdir()) == []  # its own folder (not made by this run) stays

@@ -205,6 +205,45 @@ def test_an_interrupted_overwrite_leaves_the_previous_dataset(tmp_path, monkeypa
     assert not (tmp_path / "new").exists()
 
 
+@pytest.mark.parametrize("fails", ["series", "offsets"])
+def test_a_full_disk_while_the_dataset_is_written_names_the_folder(tmp_path, monkeypatch,
+                                                                   capsys, fails):
+    """A write's ENOSPC names no file: `cannot write an output: No space left on device`,
+    with no path; it names --out (or the file of --out being written) now."""
+    import builtins
+    import errno
+
+    import perception.data as PD
+
+    out = tmp_path / "ds"
+    assert main(["dataset", "generate", "--per-region", "2", "--out", str(out), "--seed", "1",
+                 "--quiet"]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    full = OSError(errno.ENOSPC, "No space left on device")
+    if fails == "series":
+        def write_folder(folder, *args, **kwargs):
+            raise full
+
+        monkeypatch.setattr(PD, "write_folder", write_folder)
+        where = out
+    else:
+        real_open = builtins.open
+
+        def open_(file, *args, **kwargs):
+            if str(file).endswith("offsets.csv") and ".writing-" in str(file):
+                raise OSError(errno.ENOSPC, "No space left on device", str(file))
+            return real_open(file, *args, **kwargs)
+
+        monkeypatch.setattr(builtins, "open", open_)
+        where = out / "offsets.csv"
+    assert main(["dataset", "generate", "--per-region", "3", "--out", str(out), "--seed", "2",
+                 "--force", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert f"ffc-twin: error: {where}: No space left on device (writing the new dataset; " \
+           "the folder is left as it was)" in err, err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
 def _gen(out, per_region, *extra):
     return main(["dataset", "generate", "--per-region", str(per_region), "--out", str(out),
                  "--quiet", *extra])
@@ -434,3 +473,18 @@ def test_physics_scenario_carries_the_draw(scenario):
         p.k_ffc / n.k_ffc)
     assert s.sensor.gain == cfg.gain
     assert s.motion.insert_speed / scenario.motion.insert_speed == pytest.approx(p.speed / n.speed)
+
+
+def test_a_randomised_extreme_the_physics_cannot_take_is_refused_by_its_field(tmp_path, capsys):
+    """A depth scale of 4 with --engine physics was refused per series as
+    `motion.insert_depth`, a field the scenario never set: the randomisation range is named,
+    with its file and line, before any work (no folder made)."""
+    from cli_run import refused
+
+    yaml = tmp_path / "deep.yaml"
+    yaml.write_text("Default:\n  sensor:\n    randomization: {depth_scale_range: [4, 4]}\n")
+    out = tmp_path / "ds"
+    err = refused(capsys, ["dataset", "generate", "--per-region", "1", "--out", str(out),
+                           "--engine", "physics", "--scenario", str(yaml), "--quiet"])
+    assert f"{yaml}:3" in err and "sensor.randomization.depth_scale_range" in err
+    assert "socket.slot_depth" in err and not out.exists()

@@ -559,6 +559,81 @@ def test_an_emulator_names_the_flag_of_a_link_or_journal_it_cannot_write(tmp_pat
                  journal=str(tmp_path / "nodir" / "j.jsonl"))
 
 
+@pytest.mark.parametrize("existing", [False, True])
+def test_an_emulator_on_a_full_disk_names_its_journal(tmp_path, monkeypatch, existing):
+    """The journal opened on a full disk, its first line did not go in: `hil emulator: [Errno
+    28] No space left on device` (no path) and an empty j.jsonl left behind."""
+    import builtins
+    import errno
+
+    from twin import hil_emulator as H
+
+    class Backend:
+        def close(self):
+            pass
+
+    class FullDisk:  # the file opens; no write goes in
+        def __init__(self, f):
+            self.f = f
+
+        def write(self, text):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def flush(self):
+            pass
+
+        def close(self):
+            self.f.close()
+
+    journal = tmp_path / "j.jsonl"
+    if existing:
+        journal.write_text("")  # the user's own (empty) file: appended to, never removed
+    real_open = builtins.open
+    monkeypatch.setattr(builtins, "open", lambda file, *a, **k: FullDisk(real_open(file, *a, **k))
+                        if str(file) == str(journal) else real_open(file, *a, **k))
+    with pytest.raises(H.EmulatorError,
+                       match=rf"--journal {journal}: cannot write \(No space left on device\)"):
+        H.Emulator(LoadScenario(), Backend(), port=0, journal=str(journal))
+    assert journal.exists() == existing
+    # a later line the disk cannot take names the journal too
+    monkeypatch.setattr(builtins, "open", real_open)
+    emu = H.Emulator(LoadScenario(), Backend(), port=0, journal=str(journal))
+    try:
+        emu._journal = FullDisk(emu._journal)
+        with pytest.raises(OSError) as e:
+            emu.log("sensor_gone", why="test")
+        assert e.value.filename == str(journal) and e.value.errno == errno.ENOSPC
+        assert "cannot write the --journal (No space left on device)" in str(e.value)
+    finally:
+        emu.close()
+
+
+@pytest.mark.parametrize("fails", ["fsync", "replace"])
+def test_a_ready_file_that_cannot_be_written_leaves_no_temporary(tmp_path, monkeypatch, fails):
+    """write_ready_file wrote a fixed `PATH.tmp`, never removed: a full disk left an empty
+    ready.json.tmp beside no ready file."""
+    import errno
+    import json
+    import os
+
+    from twin.hil_emulator import write_ready_file
+
+    ready = tmp_path / "ready.json"
+    write_ready_file(ready, {"pid": 1, "serial": "/dev/pts/9"})
+    assert json.loads(ready.read_text()) == {"pid": 1, "serial": "/dev/pts/9"}
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, fails, full)
+    with pytest.raises(OSError) as e:
+        write_ready_file(ready, {"pid": 1, "serial": None})
+    assert e.value.errno == errno.ENOSPC and e.value.filename == str(ready)
+    monkeypatch.undo()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ready.json"]  # the earlier, whole
+    assert json.loads(ready.read_text())["serial"] == "/dev/pts/9"
+
+
 def test_a_sensor_streaming_faster_than_its_rate_is_a_fault(monkeypatch):
     """The mirror of the lost-samples check: twice the samples sensor.sample_rate gives (another
     firmware rate, each sample sent twice) would put only the stroke's start in the T samples

@@ -252,6 +252,49 @@ def test_confusion_and_scores():
         confusion_matrix([3], [0], 3)
 
 
+@pytest.mark.parametrize("failure", ["full disk", "interrupt"])
+def test_a_heatmap_that_cannot_be_written_leaves_the_earlier_one(tmp_path, monkeypatch,
+                                                                  failure):
+    """write_heatmap saved straight onto --heatmap: a full disk (or a Ctrl-C) while saving
+    left a cut PNG in place of the earlier one."""
+    import errno
+
+    from matplotlib.figure import Figure
+
+    from perception.evaluate import write_heatmap
+
+    png = tmp_path / "conf.png"
+    write_heatmap(np.eye(7, dtype=int) * 5, png, title="earlier")
+    earlier = png.read_bytes()
+    assert earlier.startswith(b"\x89PNG")
+    real_savefig = Figure.savefig
+
+    def savefig(self, fname, **kwargs):  # half the file written, then the failure
+        if isinstance(fname, (str, Path)):
+            with open(fname, "wb") as f:
+                f.write(earlier[:100])
+        else:
+            fname.write(earlier[:100])
+        if failure == "interrupt":
+            raise KeyboardInterrupt
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Figure, "savefig", savefig)
+    if failure == "interrupt":
+        with pytest.raises(KeyboardInterrupt):
+            write_heatmap(np.eye(7, dtype=int) * 6, png)
+    else:
+        with pytest.raises(OSError) as e:
+            write_heatmap(np.eye(7, dtype=int) * 6, png)
+        assert e.value.errno == errno.ENOSPC and e.value.filename == str(png)
+    assert png.read_bytes() == earlier
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["conf.png"]  # no temporary left
+    monkeypatch.setattr(Figure, "savefig", real_savefig)
+    svg = tmp_path / "new" / "conf.svg"  # the format of the name, the folders made
+    write_heatmap(np.eye(7, dtype=int) * 6, svg)
+    assert b"<svg" in svg.read_bytes()
+
+
 def test_perception_matrix_rows_normalised(tmp_path):
     conf = np.diag([5, 4, 3, 2, 3, 4, 5])
     conf[1, 2] = 1

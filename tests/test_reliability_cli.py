@@ -465,3 +465,62 @@ def test_an_episode_appended_after_a_cut_off_one_replays_both(tmp_path, capsys):
     assert rep["episodes_without_end"] == [1] and rep["episodes_ended_by_fault"] == [3]
     assert rep["episodes_without_iterations"] == [3]
     assert "episode(s) 3 have no iteration (not replayed)" in cap.out
+
+
+@pytest.mark.parametrize("signame, rc", [("SIGINT", 130), ("SIGTERM", 143)])
+def test_an_interrupted_frontier_keeps_the_points_it_finished(tmp_path, capsys, monkeypatch,
+                                                              signame, rc):
+    """Every point was computed before anything was written: a Ctrl-C or SIGTERM mid-sweep
+    (exit 130 / 143) threw away every finished one. They go to PREFIX.partial.csv, marked as
+    a part, and PREFIX.csv / PREFIX.png stay a whole sweep's."""
+    import os
+    import signal
+
+    from reliability import analysis
+
+    prefix = tmp_path / "fr"
+    sweep = ["reliability", "analyze", "--max-iter", "4", "--quiet", "--frontier", str(prefix),
+             "--frontier-gammas", "0.9", "0.99", "--frontier-alphas", "0", "1"]
+    assert main([*sweep[:-1], "0"]) == 0  # an earlier whole sweep (α 0 alone)
+    earlier = {p: (tmp_path / p).read_bytes() for p in ("fr.csv", "fr.png")}
+    full = main(sweep) == 0 and list(csv.DictReader(open(tmp_path / "fr.csv")))
+    for p, data in earlier.items():
+        (tmp_path / p).write_bytes(data)
+    capsys.readouterr()
+    real, calls = analysis.analyze, []
+
+    def analyze(*a, **k):
+        calls.append(1)
+        if len(calls) == 5:  # the table's, then the sweep's 4th point: 3 finished
+            os.kill(os.getpid(), getattr(signal, signame))
+        return real(*a, **k)
+
+    monkeypatch.setattr(analysis, "analyze", analyze)
+    assert main(sweep) == rc
+    err = capsys.readouterr().err
+    assert {p: (tmp_path / p).read_bytes() for p in ("fr.csv", "fr.png")} == earlier
+    partial = tmp_path / "fr.partial.csv"
+    assert sorted(os.listdir(tmp_path)) == ["fr.csv", "fr.partial.csv", "fr.png"]
+    rows = list(csv.DictReader(open(partial)))
+    assert rows == full[:3]  # the first points of the sweep, as the whole sweep has them
+    assert f"3 of 10 points finished, written to {partial} (a partial sweep: no figure" in err
+    assert "not computed: bayes_stop drop α=0 γ=0.99; without_memory α=0; with_memory drop " \
+           "α=1 γ=0.9, 0.99; bayes_stop drop α=1 γ=0.9, 0.99; without_memory α=1" in err
+    # a whole sweep supersedes the part
+    monkeypatch.setattr(analysis, "analyze", real)
+    assert main(sweep) == 0
+    assert sorted(os.listdir(tmp_path)) == ["fr.csv", "fr.png"]
+    # interrupted before any point finished: nothing written
+    calls.clear()
+    monkeypatch.setattr(analysis, "analyze", analyze)
+    real_frontier = analysis.frontier
+
+    def frontier(*a, **k):
+        os.kill(os.getpid(), getattr(signal, signame))
+        return real_frontier(*a, **k)
+
+    monkeypatch.setattr(analysis, "frontier", frontier)
+    assert main(sweep) == rc
+    assert "interrupted before its first of 10 points finished: nothing written" in \
+        capsys.readouterr().err
+    assert sorted(os.listdir(tmp_path)) == ["fr.csv", "fr.png"]

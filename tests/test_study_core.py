@@ -81,6 +81,62 @@ def test_a_store_that_cannot_be_made_leaves_nothing_that_blocks_the_folder(tmp_p
     StudyStore.open_for(out, _identity(), "yaml", resume=False).close()
 
 
+def _sqlite_error(kind, tmp_path):
+    """A real sqlite3 error of `kind` (its sqlite_errorcode set by SQLite itself)."""
+    if kind == "full":
+        conn = sqlite3.connect(":memory:")
+        conn.execute("CREATE TABLE t (x)")
+        conn.execute("PRAGMA max_page_count = 2")
+        statement = "INSERT INTO t VALUES (zeroblob(100000))"
+    elif kind == "readonly":
+        db = tmp_path / "ro.sqlite"
+        sqlite3.connect(db).execute("CREATE TABLE t (x)").connection.close()
+        conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+        statement = "INSERT INTO t VALUES (1)"
+    else:  # "notadb"
+        (tmp_path / "junk.sqlite").write_bytes(b"garbage\n" * 100)
+        conn = sqlite3.connect(tmp_path / "junk.sqlite")
+        statement = "SELECT * FROM sqlite_master"
+    with pytest.raises(sqlite3.Error) as e:
+        conn.execute(statement)
+    conn.close()
+    return e.value
+
+
+@pytest.mark.parametrize("kind, message", [
+    ("full", r"cannot resume the study from it \(database or disk is full\); free the space "
+             r"\(or fix the permission\), then run the same command with --resume \(every "
+             r"finished unit is kept in it\)"),
+    ("readonly", r"cannot resume the study from it \(attempt to write a readonly database\); "
+                 r"free the space \(or fix the permission\)"),
+    ("notadb", r"not a readable study store \(file is not a database\); the study cannot be "
+               r"resumed from it: choose another --out"),
+])
+def test_a_store_that_cannot_be_opened_for_resume_says_whether_it_is_kept(
+        tmp_path, monkeypatch, kind, message):
+    """A full disk while --resume opened the store read as a corrupt one: 'not a readable
+    study store (database or disk is full) ... choose another --out', for a store that resumed
+    whole once space was freed. Only an error of its content means it is lost."""
+    out = tmp_path / "s"
+    st = StudyStore.open_for(out, _identity(), "yaml", resume=False)
+    st.write_rows(0, "with_memory", [(0, "with_memory", 0, 0.1, 5, "correct_stop", 1, "")],
+                  [], 0.01)
+    st.close()
+    error = _sqlite_error(kind, tmp_path)
+    real_meta = StudyStore.meta
+
+    def meta(self):
+        raise error
+
+    monkeypatch.setattr(StudyStore, "meta", meta)
+    with pytest.raises(StoreError, match=message):
+        StudyStore.open_for(out, _identity(), "yaml", resume=True)
+    monkeypatch.setattr(StudyStore, "meta", real_meta)  # fixed: the same resume works
+    st = StudyStore.open_for(out, _identity(), "yaml", resume=True)
+    assert st.done_units() == {(0, "with_memory")}
+    st.close()
+
+
 def test_store_refuses_other_study_and_duplicates(tmp_path):
     out = tmp_path / "s"
     st = StudyStore.open_for(out, _identity(scenario_sha256="aaa"), "yaml", resume=False)

@@ -39,11 +39,13 @@ twin); `report.json`, `report.md`; the fitted scenario `scenario.yaml` (name `De
 
 A fit that does not converge writes no scenario: it prints its stop, cost, evaluation counts and
 final residuals per region and axis, writes fit_failed.json (its end point's values included)
-and exits 1. Not converged: scipy status <= 0 (the --max-nfev cap), a cost not below the start,
-or a stall — a stop on --tol (scipy's `ftol`/`xtol`: the cost or the step stopped changing)
-while one Jacobian step along the gradient (first-order optimality × the step) would still
-lower the cost by more than 1 % (STALL_SHARE): the trust region shrank on failing steps, not at
-a minimum. With several --starts the lowest cost wins; the report gives its evaluation counts
+and exits 1. Outputs that cannot be written (a full disk) replace nothing in --out: the error
+names the file, and the fitted scenario (or fit_failed.json's record) is printed to stderr
+before it, so the fit is not lost. Not converged: scipy status <= 0 (the --max-nfev cap), a
+cost not below the start, or a stall — a stop on --tol (scipy's `ftol`/`xtol`: the cost or the
+step stopped changing) while one Jacobian step along the gradient (first-order optimality × the
+step) would still lower the cost by more than 1 % (STALL_SHARE): the trust region shrank on
+failing steps, not at a minimum. With several --starts the lowest cost wins; the report gives its evaluation counts
 and the whole run's, each labelled, and each start's stop.
 """
 
@@ -1063,23 +1065,62 @@ def _replace_outputs(out: Path, files: dict) -> None:
     All are written into a staging folder inside `out` first; then, with Ctrl-C and SIGTERM
     held, the previous fit's files go and the new ones move in, in `files`' order (the
     scenario last). An interrupt while writing or drawing leaves the previous fit whole (it
-    deleted it first and could leave a scenario.yaml with no report)."""
+    deleted it first and could leave a scenario.yaml with no report). So does a failed write
+    (a full disk): its OSError names the file in `out` being written (a write's ENOSPC names
+    none, the staging folder's a hidden path), and an `out` this call made is removed again
+    when nothing moved in."""
     import os
 
     from twin.cli_common import interrupts_held, staging_folder
 
-    with staging_folder(out, ".calibrate-") as stage:
-        for name, content in files.items():
-            if callable(content):
-                content(stage / name)
-            else:
-                (stage / name).write_text(content)
-        with interrupts_held():
-            for name in (*_FIT_OUTPUTS, "fit_failed.json"):
-                if name not in files:
-                    (out / name).unlink(missing_ok=True)
-            for name in files:
-                os.replace(stage / name, out / name)
+    created = not out.exists()
+    try:
+        with staging_folder(out, ".calibrate-") as stage:
+            for name, content in files.items():
+                try:
+                    if callable(content):
+                        content(stage / name)
+                    else:
+                        (stage / name).write_text(content)
+                except OSError as e:
+                    raise _named_for(e, out, stage, name) from e
+            with interrupts_held():
+                for name in (*_FIT_OUTPUTS, "fit_failed.json"):
+                    if name not in files:
+                        (out / name).unlink(missing_ok=True)
+                for name in files:
+                    os.replace(stage / name, out / name)
+    finally:
+        if created and out.is_dir() and not any(out.iterdir()):  # nothing moved in
+            out.rmdir()
+
+
+def _named_for(e: OSError, out: Path, stage: Path, name: str) -> OSError:
+    """OSError `e` of writing `name` into the staging folder `stage`, about the file of `out`
+    it stands for: the system named no file (a write's ENOSPC, found at write or close) or the
+    hidden staged one. One about another path stays as it is."""
+    where = out / name
+    if e.filename is not None:
+        inside = Path(e.filename).resolve()
+        if not inside.is_relative_to(stage.resolve()):
+            return e
+        where = out / inside.relative_to(stage.resolve())
+    return OSError(e.errno, e.strerror or str(e), str(where))
+
+
+def _write_outputs(out: Path, files: dict, keep: str, what: str) -> None:
+    """`_replace_outputs(out, files)`; where that fails (a full disk, a folder gone read-only),
+    the text of `files[keep]`, the file holding the fit's values, is printed to stderr first
+    (`what` says what it is), so a fit that ran for minutes is not lost with the write. The
+    OSError then goes on (the CLI names the file and exits 2)."""
+    try:
+        _replace_outputs(out, files)
+    except OSError as e:
+        print(f"ffc-twin calibrate: the outputs could not be written to {out} "
+              f"({e.strerror or e}); nothing there was replaced. {what} follows, as {keep} "
+              "would have held it (save it to a file to keep it):\n"
+              + files[keep].rstrip("\n"), file=sys.stderr, flush=True)
+        raise
 
 
 def run(args) -> int:
@@ -1174,9 +1215,10 @@ def run(args) -> int:
               + ("; the end point's values are in fit_failed.json (rerun with --scenario set "
                  "to a scenario holding them, other --starts or a looser --tol)"
                  if info.get("stalled") else "") + ".", file=sys.stderr)
-        _replace_outputs(out, {"fit_failed.json": strict_json(
+        _write_outputs(out, {"fit_failed.json": strict_json(
             run | {k: v for k, v in info.items() if k != "values"} | {"values": info["values"]},
-            indent=1) + "\n"})
+            indent=1) + "\n"}, "fit_failed.json", "The failed fit's record (its end point's "
+            "values included)")
         if args.json:
             emit_json({"converged": False, **{k: info.get(k) for k in
                                               ("status", "message", "start_cost", "final_cost",
@@ -1206,7 +1248,7 @@ def run(args) -> int:
     files["scenario.yaml"] = ("# Fitted by `ffc-twin calibrate` on "
                               + ", ".join(str(f) for f in folders) + "\n"
                               + DumpScenario(fitted, "Default"))
-    _replace_outputs(out, files)
+    _write_outputs(out, files, "scenario.yaml", "The fitted scenario")
     say(_markdown(metrics, info, targets, ", ".join(f.name for f in folders)))
     say(f"wrote {out / 'scenario.yaml'}, report.md, report.json"
         + ("" if args.no_plots else ", traces.png, trajectories.png"))

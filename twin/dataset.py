@@ -602,15 +602,29 @@ def _stage_and_swap(folder: Path, tmp: Path, results, seed, engine, overwrite, s
     from twin.cli_common import interrupts_held
 
     names = [series_name(i) for i, *_ in results]
-    write_folder(tmp, [r[3] for r in results], [r[1] for r in results], names,
-                 n=scenario.regions.n)
-    # Not part of the published format (whose loaders read only index.txt and the
-    # series): the continuous offset behind each series, for analysis.
-    with open(tmp / "offsets.csv", "w") as f:
-        f.write(f"{TWIN_DATASET_STAMP}: seed {seed}, engine {engine}\n"
-                "file,label,offset_mm\n")
-        for name, (_, label, offset, _) in zip(names, results, strict=True):
-            f.write(f"{name},{label},{offset:.6f}\n")
+    try:
+        write_folder(tmp, [r[3] for r in results], [r[1] for r in results], names,
+                     n=scenario.regions.n)
+        # Not part of the published format (whose loaders read only index.txt and the
+        # series): the continuous offset behind each series, for analysis.
+        with open(tmp / "offsets.csv", "w") as f:
+            f.write(f"{TWIN_DATASET_STAMP}: seed {seed}, engine {engine}\n"
+                    "file,label,offset_mm\n")
+            for name, (_, label, offset, _) in zip(names, results, strict=True):
+                f.write(f"{name},{label},{offset:.6f}\n")
+    except OSError as e:
+        # About the user's folder, not the hidden staging one: a write's ENOSPC names no file
+        # (then `folder`), a staged file's open names the hidden path (then the file of
+        # `folder` it stands for). Nothing in `folder` was touched yet.
+        if e.filename is None:
+            where = folder
+        else:
+            inside = Path(e.filename).resolve()
+            if not inside.is_relative_to(tmp.resolve()):
+                raise  # about another path than the new dataset's files
+            where = folder / inside.relative_to(tmp.resolve())
+        raise OSError(e.errno, f"{e.strerror or e} (writing the new dataset; the folder is "
+                               "left as it was)", str(where)) from e
     with interrupts_held():
         # Under the lock, but a process that takes none may have written meanwhile.
         check_output(folder, overwrite)

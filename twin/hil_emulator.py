@@ -382,6 +382,8 @@ class Emulator:
         self.serial_path = os.ttyname(self.slave)
         self.serial_link = ""
         self._journal = None
+        self.journal_path = journal  # (--journal: named in a write's error, `log`)
+        made_journal = False  # whether this run created it (removed again, empty, on a failure)
         self.clients: dict = {}  # socket -> receive buffer
         # The client that commands the arm: the first to send while no other holds it. A second
         # controller's moves would interleave with the first's (one arm, two cycles).
@@ -411,20 +413,44 @@ class Emulator:
                                         f"make the link ({e.strerror})") from None
                 self.serial_link = serial_link
             try:
-                self._journal = open(journal, "a") if journal else None  # noqa: SIM115
+                if journal:
+                    try:
+                        self._journal = open(journal, "x")  # noqa: SIM115
+                        made_journal = True
+                    except FileExistsError:  # appended to
+                        self._journal = open(journal, "a")  # noqa: SIM115
             except OSError as e:
                 raise EmulatorError(f"--journal {journal}: cannot write ({e.strerror})") from None
+            try:
+                self._log_line("start", {"backend": type(backend).__name__, "fault": fault,
+                                         "fault_stroke": fault_stroke,
+                                         "offset_mm": getattr(backend, "offset_mm", None)})
+            except OSError as e:  # (a full disk: the open succeeds, the first write fails)
+                raise EmulatorError(f"--journal {journal}: cannot write ({e.strerror or e})") \
+                    from None
         except BaseException:
             self.close()
+            if made_journal:  # an empty journal this run made goes with it (one it appended
+                with contextlib.suppress(OSError):  # to stays as it was)
+                    if os.path.getsize(journal) == 0:
+                        os.unlink(journal)
             raise
-        self.log("start", backend=type(backend).__name__, fault=fault, fault_stroke=fault_stroke,
-                 offset_mm=getattr(backend, "offset_mm", None))
 
     # --- bookkeeping
     def log(self, event, /, **fields):
         """One journal line. `event` is positional-only and the line's own `t` and `event`
         come last: a request's fields are journalled as given, and one named `event` (or `t`)
-        once raised a TypeError that ended the emulator; here it is kept as `req_event`."""
+        once raised a TypeError that ended the emulator; here it is kept as `req_event`. A
+        line the journal cannot take (a full disk) raises an OSError naming the --journal."""
+        try:
+            self._log_line(event, fields)
+        except OSError as e:
+            # A write's error names no file (a full disk): this one is about --journal.
+            raise OSError(e.errno, f"cannot write the --journal ({e.strerror or e})",
+                          self.journal_path) from e
+
+    def _log_line(self, event, fields):
+        """`log`'s work; its OSError as the system raised it."""
         if self._journal is not None:
             fields = {(f"req_{k}" if k in ("t", "event") else k): v for k, v in fields.items()}
             self._journal.write(json.dumps({**fields, "t": time.monotonic(), "event": event},
@@ -486,7 +512,10 @@ class Emulator:
             self._pool.shutdown(wait=True, cancel_futures=True)
         self.backend.close()
         if self._journal is not None:
-            self._journal.close()
+            # (a line the disk could not take stays in the buffer, and close's flush would
+            # raise it again, hiding the error `log` named the journal in)
+            with contextlib.suppress(OSError):
+                self._journal.close()
             self._journal = None
 
     def _fault_now(self, name) -> bool:
@@ -906,9 +935,12 @@ def make_backend(scenario, backend: str, *, data_dir: str, offset_mm: float, see
 
 
 def write_ready_file(path, info: dict):
-    tmp = Path(str(path) + ".tmp")
-    tmp.write_text(json.dumps(info) + "\n")
-    os.replace(tmp, path)
+    """`info` as JSON in `path`, in one piece (`twin.cli_common.write_atomic`): a reader never
+    sees a cut file, and a full disk leaves the previous file (or none) and no temporary one
+    behind (a fixed `PATH.tmp` once stayed, empty); the OSError names `path`."""
+    from twin.cli_common import write_atomic
+
+    write_atomic(path, json.dumps(info) + "\n")
 
 
 def install_signal_handlers(emulator: Emulator):
