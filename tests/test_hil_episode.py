@@ -369,3 +369,34 @@ def test_twin_emulated_strokes_have_the_simulated_strokes_length_and_zero(tmp_pa
     assert status[3] == 0 and stroke.seq == 1, status
     assert lo - 1 <= len(stroke.counts) <= hi + 1, (len(stroke.counts), lo, hi)
     assert np.all(np.abs(stroke.counts[0]) < 15), stroke.counts[0]
+
+
+def test_a_slow_sensor_open_is_no_pacing_fault(tmp_path, published_data, replay_classifier,
+                                               monkeypatch):
+    """Drake's pacing clock starts as Initialize begins: the sensor's open (the station's first
+    initialization event, before the arm's connect) taking 1.6 s let the paced sim clock catch
+    up at once after it, and the arm driver, counting from its own connect, warned "faster
+    than real time" of a run paced at 1."""
+    import warnings
+
+    from twin import hardware
+    from twin.episode import run_hardware_episode
+
+    import serial
+
+    opened = serial.Serial
+
+    def slow_serial(*args, **kwargs):
+        time.sleep(1.6)  # (a Bluetooth rfcomm port connects on open)
+        return opened(*args, **kwargs)
+
+    monkeypatch.setattr(serial, "Serial", slow_serial)
+    with EmulatorProcess(["--data", published_data / "offset_sweep", "--offset", "1.1",
+                          *FAST], tmp_path) as emu:
+        s = hil_scenario(emu.info, tmp_path)
+        with warnings.catch_warnings(record=True) as seen:
+            warnings.simplefilter("always")
+            record = run_hardware_episode(s, "with_memory", classifier=replay_classifier)
+    assert record.outcome == "correct_stop"
+    assert not [w for w in seen if issubclass(w.category, hardware.PacingWarning)], \
+        [str(w.message) for w in seen]

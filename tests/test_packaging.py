@@ -85,9 +85,13 @@ def test_the_sdist_holds_what_its_tests_need(tmp_path, repo_root):
     assert r.returncode == 0, r.stderr[-2000:]
     with tarfile.open(tmp_path / "dist" / r.stdout.split()[-1]) as sdist:
         names = {n.split("/", 1)[1] for n in sdist.getnames() if "/" in n}
-    # Against the source's own file list, git's or (in an unpacked sdist, where `git ls-files`
-    # fails) the tree's: an empty list here once let an sdist without tests/conftest.py pass.
-    source = _source_files(repo_root)
+    # Against the tracked files (a developer's untracked scratch file need not ship) or, in an
+    # unpacked sdist where `git ls-files` fails, the tree's: an empty list here once let an
+    # sdist without tests/conftest.py pass.
+    r = subprocess.run(["git", "ls-files", "-z"], cwd=repo_root, capture_output=True,
+                       timeout=60)
+    source = ([f for f in r.stdout.decode().split("\0") if f] if r.returncode == 0
+              else _source_files(repo_root))
     assert "tests/conftest.py" in source and "tests/cli_run.py" in source
     missing = [f for f in source if f not in names and f != ".gitignore"]
     assert not missing, missing

@@ -488,16 +488,27 @@ def test_monitor_periods_at_their_lower_bounds_load():
         _load("motion: {max_penetration: 1.0e-9}")
 
 
-@pytest.mark.parametrize("section", ["simulator_config", "hardware"])
-def test_a_tiny_positive_realtime_rate_is_refused(section):
-    """1e-9 hung in Drake's C++ pacing sleep, deaf to SIGTERM (`simulate`; `hil run`)."""
+def test_a_tiny_positive_realtime_rate_is_refused():
+    """1e-9 hung in Drake's C++ pacing sleep, deaf to SIGTERM (`simulate`)."""
     for rate in ("1.0e-9", "0.0099"):
-        with pytest.raises(ScenarioError, match=rf"`{section}\.target_realtime_rate` = .*must "
-                                                r"be 0 \(as fast as possible\) or at least "
-                                                r"0\.01"):
-            _load(f"{section}: {{target_realtime_rate: {rate}}}")
+        with pytest.raises(ScenarioError, match=r"`simulator_config\.target_realtime_rate` = "
+                                                r".*must be 0 \(as fast as possible\) or at "
+                                                r"least 0\.01"):
+            _load(f"simulator_config: {{target_realtime_rate: {rate}}}")
     for rate in (0.0, 0.01, 1.0, 1000.0):
-        _load(f"{section}: {{target_realtime_rate: {rate}}}")
+        _load(f"simulator_config: {{target_realtime_rate: {rate}}}")
+
+
+def test_the_hardware_diagram_is_never_run_faster_than_real_time():
+    """`hil run` paces the hardware diagram at hardware.target_realtime_rate; its drivers keep
+    wall-clock time and its limits count sim seconds: at 3 (or 0, unpaced) a limit could pass
+    with the arm mid-cycle (a PacingWarning told the user to make the call hil run makes)."""
+    for rate in ("1.0e-9", "0.0099", "0.0", "1.01", "3.0"):
+        with pytest.raises(ScenarioError, match=r"`hardware\.target_realtime_rate` = .*must be "
+                                                r"0\.01\.\.1 \(1 = real time"):
+            _load(f"hardware: {{target_realtime_rate: {rate}}}")
+    for rate in (0.01, 0.5, 1.0):
+        _load(f"hardware: {{target_realtime_rate: {rate}}}")
 
 
 def test_the_surrogate_tilt_is_bounded_as_the_grip_roll_is(tmp_path):

@@ -304,6 +304,10 @@ class SerialTactileSensor(LeafSystem):
         self._zero_samples = int(scenario.sensor.zero_samples)
         self._sample_rate = scenario.sensor.sample_rate  # Hz, the rate the sensor streams at
         self._serial = None  # the open port: an I/O handle, not state
+        # time.monotonic() as the latest open began (I/O bookkeeping, as the handle): the
+        # station's first initialization event, where Drake's pacing clock already runs
+        # (`ArmCycleDriver`'s pacing check counts from it).
+        self.open_started = 0.0
         self._state_index = self.DeclareAbstractState(AbstractValue.Make(TactileState()))
         self._control = self.DeclareVectorInputPort(STROKE_CONTROL, 4)
         self.DeclareVectorOutputPort(ports.TACTILE_COUNTS, 3, self._CalcCounts,
@@ -335,6 +339,7 @@ class SerialTactileSensor(LeafSystem):
     def _DoOpen(self, context, state):
         import serial
 
+        self.open_started = time.monotonic()
         self.close()
         dev = self._hw.sensor_device
         if not dev:
@@ -592,10 +597,14 @@ class ArmCycleDriver(LeafSystem):
 
     IDLE_POLL = 0.1  # s between heartbeat status polls while idle
 
-    def __init__(self, scenario):
+    def __init__(self, scenario, io_started=None):
+        """`io_started`: a callable giving the time.monotonic() at which the station's
+        initialization began, if it began before this driver's (the sensor's open: a slow one
+        let the paced sim clock catch up at once after it, read as running ahead)."""
         super().__init__()
         self._s = scenario
         self._hw = scenario.hardware
+        self._io_started = io_started
         self._client = None  # ArmClient: an I/O handle, not state
         self._state_index = self.DeclareAbstractState(AbstractValue.Make(ArmState()))
         self._command = self.DeclareVectorInputPort(ports.ARM_CYCLE_COMMAND, 2)
@@ -675,9 +684,12 @@ class ArmCycleDriver(LeafSystem):
 
     # I/O
     def _DoConnect(self, context, state):
-        # (before connecting: Drake's pacing counts from Initialize, before this event, and
-        # lets the sim clock catch up on a slow connection at once)
+        # (before connecting, and before the sensor's open where that came first: Drake's
+        # pacing counts from Initialize, before the initialization events, and lets the sim
+        # clock catch up on a slow open or connection at once)
         wall0 = time.monotonic()
+        if self._io_started is not None and 0 < (started := self._io_started()) <= wall0:
+            wall0 = started
         self.close()
         self._client = ArmClient(self._hw.arm_host, self._hw.arm_port, self._hw.read_timeout)
         hello = self._client.request("hello", client="ffc-twin")
@@ -953,7 +965,9 @@ def MakeHardwareStation(scenario, *, name: str = "hardware_station"):
     scenario = copy.deepcopy(scenario)  # (its own: later edits of the caller's object stay out)
     builder = DiagramBuilder()
     sensor = builder.AddNamedSystem("tactile_driver", SerialTactileSensor(scenario))
-    arm = builder.AddNamedSystem("arm_driver", ArmCycleDriver(scenario))
+    # (the sensor first: its open is the station's first initialization event)
+    arm = builder.AddNamedSystem(
+        "arm_driver", ArmCycleDriver(scenario, io_started=lambda: sensor.open_started))
     builder.Connect(arm.GetOutputPort(STROKE_CONTROL), sensor.GetInputPort(STROKE_CONTROL))
     builder.Connect(sensor.GetOutputPort(TACTILE_HEALTH), arm.GetInputPort(TACTILE_HEALTH))
     builder.ExportInput(arm.GetInputPort(ports.ARM_CYCLE_COMMAND), ports.ARM_CYCLE_COMMAND)

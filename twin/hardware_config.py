@@ -127,7 +127,9 @@ class HardwareConfig:
     # the stroke is the same fault there).
     min_stroke_peak_counts: float = 30.0
     # Poll period of the I/O drivers (s) and the wall-clock pacing of the hardware diagram
-    # (0 = as fast as possible, else at least MIN_REALTIME_RATE).
+    # (MIN_REALTIME_RATE..1: the drivers keep the rig's wall-clock time and every limit counts
+    # sim seconds, so a diagram faster than real time, 0 included, runs out of its limits with
+    # the arm mid-cycle; slower only polls less often).
     update_period: float = 0.005
     target_realtime_rate: float = 1.0
     # Safety: tool position box in the controller's frame (m; the descent must end inside it,
@@ -172,12 +174,13 @@ def hardware_problems(h: HardwareConfig):
         v = getattr(h, name)
         if not (finite(v) and v > 0):
             yield f"hardware.{name}", v, "must be a finite number > 0"
-    if not (finite(h.target_realtime_rate) and (h.target_realtime_rate == 0
-                                                or h.target_realtime_rate >= MIN_REALTIME_RATE)):
+    if not (finite(h.target_realtime_rate)
+            and MIN_REALTIME_RATE <= h.target_realtime_rate <= 1):
         yield ("hardware.target_realtime_rate", h.target_realtime_rate,
-               f"must be 0 (as fast as possible) or at least {MIN_REALTIME_RATE:g} (the wall "
-               "clock's pace: 1 = real time; Drake's pacing sleeps in C++, where a signal does "
-               "not reach it, and 1e-9 slept ~30 years per simulated second)")
+               f"must be {MIN_REALTIME_RATE:g}..1 (1 = real time: the drivers keep the rig's "
+               "wall-clock time and every episode limit counts sim seconds, so a diagram run "
+               "faster, 0 = as fast as possible included, ran out of its limits with the arm "
+               "mid-cycle; below 0.01 Drake's pacing sleeps in C++, deaf to signals)")
     if not finite(h.emulator_offset_mm):
         yield "hardware.emulator_offset_mm", h.emulator_offset_mm, "must be a finite number"
     if not (finite(h.emulator_sample_rate)
