@@ -672,12 +672,7 @@ def _report(args, store, spec, scenario, out_dir, identity, notes, run_fig, done
         info["bank_offsets"] = _bank_offsets_file(spec.bank_dir) or "none (drawn per region)"
     if spec.tier == "physics":
         # (strokes within `calibrate edges`' default --tol-mm of an edge may go either way)
-        bad, known = store.truth_disagreements(scenario.regions.edges_mm, DEFAULT_TOL_MM)
-        if bad:
-            note = (f"truth: {bad} of {known} strokes farther than {DEFAULT_TOL_MM} mm from "
-                    "the edges have a label the physics contradicts (truth.status M but "
-                    "not inserted, or inserted outside M): regions.edges_mm do not fit "
-                    "this geometry; measure them with `ffc-twin calibrate edges --write`")
+        if note := store.truth_note(scenario.regions.edges_mm, DEFAULT_TOL_MM):
             notes.append(note)
             print(f"  {note}")
     if notes:

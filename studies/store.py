@@ -305,6 +305,19 @@ class StudyStore:
             (lo, tol_mm, hi, tol_mm)).fetchone()
         return int(bad or 0), int(known)
 
+    def truth_note(self, edges_mm, tol_mm: float, outcome: str = "") -> str:
+        """`truth_disagreements` as the note a physics study and `simulate` print ("" when
+        none); `outcome`: the one episode's (simulate), said to be the label's."""
+        bad, known = self.truth_disagreements(edges_mm, tol_mm)
+        if not bad:
+            return ""
+        whose = (f", and the outcome ({outcome.replace('_', ' ')}) is the label's, not the "
+                 "physics'" if outcome else "")
+        return (f"truth: {bad} of {known} strokes farther than {tol_mm} mm from the edges have "
+                "a label the physics contradicts (truth.status M but not inserted, or inserted "
+                f"outside M){whose}: regions.edges_mm do not fit this geometry; measure them "
+                "with `ffc-twin calibrate edges --write`")
+
     def trial_table(self, variant: str):
         """numpy columns of one variant's trials, in trial order (`fault`: the fault's text,
         "" where the trial did not end on one)."""

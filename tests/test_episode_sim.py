@@ -5,6 +5,7 @@ import math
 
 import numpy as np
 import pytest
+from readme_example import readme_python_block, run_script
 
 from twin.scenario import LoadScenario
 
@@ -201,27 +202,6 @@ def test_the_hardware_time_limit_comes_from_the_rigs_timeouts():
         episode_time_limit(s, hardware="no")
 
 
-def _readme_python_block(repo_root) -> str:
-    import re
-
-    (block,) = re.findall(r"```python\n(.*?)\n```", (repo_root / "README.md").read_text(),
-                          flags=re.S)
-    return block
-
-
-def _run_script(text, tmp_path, name):
-    """`text` run as a script of its own: (stdout lines, stderr)."""
-    import subprocess
-    import sys
-
-    script = tmp_path / name
-    script.write_text(text + "\n")
-    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
-                       timeout=300, cwd=tmp_path)
-    assert r.returncode == 0, r.stderr[-2000:]
-    return r.stdout.strip().splitlines(), r.stderr
-
-
 @pytest.mark.slow
 def test_the_readme_hardware_example_keeps_pace_with_the_rig(repo_root, tmp_path,
                                                              published_data):
@@ -232,7 +212,7 @@ def test_the_readme_hardware_example_keeps_pace_with_the_rig(repo_root, tmp_path
     episode that never ended (the arm left mid-descent)."""
     from twin.hil_emulator import EmulatorProcess
 
-    block = _readme_python_block(repo_root)
+    block = readme_python_block(repo_root)
     pace = "    simulator.set_target_realtime_rate(scenario.hardware.target_realtime_rate)\n"
     limit = "episode_time_limit(scenario, hardware=hardware)"
     assert "\nhardware = False\n" in block and pace in block and limit in block
@@ -247,13 +227,13 @@ def test_the_readme_hardware_example_keeps_pace_with_the_rig(repo_root, tmp_path
             "scenario = LoadScenario()", f"scenario = LoadScenario(filename={str(scenario)!r})")
         # A limit that comes first (paced, 0.5 s is less than one cycle of the rig's): the
         # block says so and lifts the tool, not "no stop".
-        short, err = _run_script(flipped.replace(limit, "0.5"), tmp_path, "short.py")
+        short, err = run_script(flipped.replace(limit, "0.5"), tmp_path, "short.py")
         assert "PacingWarning" not in err, err
         assert short[-2].startswith("unfinished") and short[-1] == "tool lifted", short
-        lines, err = _run_script(flipped, tmp_path, "paced.py")
+        lines, err = run_script(flipped, tmp_path, "paced.py")
         assert "PacingWarning" not in err, err
         # from R1 (1.1 mm): a stroke, a move of -2 regions, a stroke in M and the stop
         assert lines[-1] == "stopped" and len(lines) >= 3, lines
         # Unpaced (the rate line taken out), the station warns once: its clock runs ahead.
-        unpaced, err = _run_script(flipped.replace(pace, "    pass\n"), tmp_path, "unpaced.py")
+        unpaced, err = run_script(flipped.replace(pace, "    pass\n"), tmp_path, "unpaced.py")
     assert err.count("PacingWarning") == 1, err

@@ -379,10 +379,10 @@ def test_a_slow_sensor_open_is_no_pacing_fault(tmp_path, published_data, replay_
     than real time" of a run paced at 1."""
     import warnings
 
+    import serial
+
     from twin import hardware
     from twin.episode import run_hardware_episode
-
-    import serial
 
     opened = serial.Serial
 

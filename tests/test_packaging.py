@@ -7,6 +7,7 @@ import sys
 import zipfile
 
 import pytest
+from readme_example import readme_python_block, run_script
 
 
 def test_ci_runs_exactly_the_readme_test_command(repo_root):
@@ -114,25 +115,9 @@ def test_package_xml_names_the_model_package(repo_root):
     assert f"<name>{PACKAGE_NAME}</name>" in (model_package_dir() / "package.xml").read_text()
 
 
-def _readme_python_block(repo_root) -> str:
-    readme = (repo_root / "README.md").read_text()
-    (block,) = re.findall(r"```python\n(.*?)\n```", readme, flags=re.S)
-    return block
-
-
-def _run_script(text, tmp_path, name) -> list:
-    """`text` run as a script pasted into a file of its own; its stdout lines."""
-    script = tmp_path / name
-    script.write_text(text + "\n")
-    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
-                       timeout=300, cwd=tmp_path)
-    assert r.returncode == 0, r.stderr[-2000:]
-    return r.stdout.strip().splitlines()
-
-
 def test_readme_python_example_runs_an_episode(repo_root, tmp_path):
     """The README's "From Python" block, run as a user would paste it."""
-    lines = _run_script(_readme_python_block(repo_root), tmp_path, "example.py")
+    lines, _ = run_script(readme_python_block(repo_root), tmp_path, "example.py")
     assert lines[-1].startswith("stopped") and len(lines) >= 2  # offset 0.9 mm: R1, then M
 
 
@@ -142,7 +127,7 @@ def test_readme_python_example_with_the_switch_flipped_drives_the_emulator(repo_
     rig named in the scenario (here the replay emulator, started as a user would)."""
     from twin.hil_emulator import EmulatorProcess
 
-    block = _readme_python_block(repo_root)
+    block = readme_python_block(repo_root)
     assert "\nhardware = False\n" in block and "scenario = LoadScenario()" in block
     with EmulatorProcess(["--data", published_data / "offset_sweep", "--offset", "0.6",
                           "--rate", "300", "--speed", "5", "--port", "0", "--serial-link", ""],
@@ -156,5 +141,5 @@ def test_readme_python_example_with_the_switch_flipped_drives_the_emulator(repo_
             f"    log_file: {tmp_path / 'hil.jsonl'}\n    min_sample_fraction: 0.0\n")
         flipped = block.replace("\nhardware = False\n", "\nhardware = True\n").replace(
             "scenario = LoadScenario()", f"scenario = LoadScenario(filename={str(scenario)!r})")
-        lines = _run_script(flipped, tmp_path, "example_rig.py")
-    assert lines[-1].startswith(("stopped", "no stop")) and len(lines) >= 2, lines
+        lines, _ = run_script(flipped, tmp_path, "example_rig.py")
+    assert lines[-1] == "stopped" and len(lines) >= 2, lines  # (0.6 mm: R1, then M)

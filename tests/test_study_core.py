@@ -313,3 +313,31 @@ def test_the_fields_held_by_content_are_not_named_as_a_difference():
     assert "model_dir" in scenario_differences(a, b)
     assert scenario_differences(a, b, ignore=("perception.model_dir",)) == \
         "memory.gamma_target: stored 0.999, this run 0.99"
+
+
+def test_the_truth_note_counts_strokes_whose_label_the_physics_contradicts():
+    """One text for a physics study's note and simulate's (`StudyStore.truth_note`): an M
+    stroke that did not insert, far from the edges, is counted; one within the tolerance of an
+    edge, which may go either way, is not; simulate's names the outcome as the label's."""
+    from pathlib import Path
+
+    from reliability.records import EpisodeRecord, IterationRecord
+
+    def stroke(i, status, offset, inserted):
+        return IterationRecord(iteration=i, action=0, true_status=status, true_offset_mm=offset,
+                               perception=status, estimate=status, reliability=0.9,
+                               inserted=inserted)
+
+    store = StudyStore(Path(":memory:"))
+    try:
+        assert store.truth_note((-0.25, 0.25), 0.02) == ""
+        ep = EpisodeRecord("with_memory", 0.0, 1, "correct_stop", 3,
+                           [stroke(0, 0, 0.0, 0), stroke(1, 0, 0.24, 0), stroke(2, 0, 0.1, 1)])
+        store.write_unit(0, "with_memory", [0], [ep], 0.0)
+        note = store.truth_note((-0.25, 0.25), 0.02)
+        assert note.startswith("truth: 1 of 2 strokes farther than 0.02 mm from the edges")
+        assert "outcome" not in note and "calibrate edges --write" in note
+        assert "and the outcome (correct stop) is the label's" in \
+            store.truth_note((-0.25, 0.25), 0.02, "correct_stop")
+    finally:
+        store.close()

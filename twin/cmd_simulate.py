@@ -114,7 +114,7 @@ def run(args) -> int:
 
 def _note_truth_disagreements(scenario, record) -> str:
     """Say (stderr) when the episode's strokes contradict their labels, as a physics study does
-    (`study`'s note, by the same check: `StudyStore.truth_disagreements`): the outcome is
+    (`study`'s note, by the same check: `StudyStore.truth_note`): the outcome is
     classified by the label (`reliability.records.classify_outcome`: a stop where truth.status
     is M is correct), which regions.edges_mm give, not by whether the stroke inserted. Returns
     the note ("" when none), for the --json record's `notes`."""
@@ -123,20 +123,14 @@ def _note_truth_disagreements(scenario, record) -> str:
     from studies.store import StudyStore
     from twin.edges import DEFAULT_TOL_MM
 
-    # The study's check reads its store: this one episode in a throwaway in-memory store.
+    # The study's check and note read its store: this one episode in a throwaway in-memory one.
     store = StudyStore(Path(":memory:"))
     try:
         store.write_unit(0, record.variant, [0], [record], 0.0)
-        bad, known = store.truth_disagreements(scenario.regions.edges_mm, DEFAULT_TOL_MM)
+        note = store.truth_note(scenario.regions.edges_mm, DEFAULT_TOL_MM, record.outcome)
     finally:
         store.close()
-    if not bad:
+    if not note:
         return ""
-    outcome = record.outcome.replace("_", " ")
-    note = (f"truth: {bad} of {known} strokes farther than {DEFAULT_TOL_MM} mm from the edges "
-            "have a label the physics contradicts (truth.status M but not inserted, or "
-            f"inserted outside M), and the outcome ({outcome}) is the label's, not the "
-            "physics': regions.edges_mm do not fit this geometry; measure them with "
-            "`ffc-twin calibrate edges --write`")
     print(f"note: {note}", file=sys.stderr)
     return note
