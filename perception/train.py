@@ -729,7 +729,7 @@ def _stage_and_swap(out: Path, stage: Path, write, on_replaced) -> dict:
     swap with interrupts held."""
     import shutil
 
-    from twin.cli_common import interrupts_held
+    from twin.cli_common import interrupts_held, staged_error
 
     card = out / "MODEL_CARD.md"
     try:
@@ -738,14 +738,10 @@ def _stage_and_swap(out: Path, stage: Path, write, on_replaced) -> dict:
             shutil.copy2(card, stage / card.name)
         summary = write(stage)
     except OSError as e:
-        if e.filename is None:
-            where = out
-        else:
-            inside = Path(e.filename).resolve()
-            if not inside.is_relative_to(stage.resolve()):
-                raise  # about another path than the new model's files
-            where = out / inside.relative_to(stage.resolve())
-        raise OSError(e.errno, e.strerror or str(e), str(where)) from e
+        named = staged_error(e, stage, out)
+        if named is e:
+            raise  # about another path than the new model's files
+        raise named from e
     new = sorted(p.name for p in stage.iterdir())
     with interrupts_held():
         removed = remove_stale(out)

@@ -20,3 +20,16 @@ def run_script(text, tmp_path, name):
                        timeout=300, cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-2000:]
     return r.stdout.strip().splitlines(), r.stderr
+
+
+def flipped_to_rig(block: str, emulator_info: dict, tmp_path, extra: str = "") -> str:
+    """The README block with `hardware = True`, loading a scenario (written in `tmp_path`) that
+    names the emulator's sensor link and arm port; `extra`: more `hardware` lines."""
+    scenario = tmp_path / "rig.yaml"
+    scenario.write_text(
+        "Default:\n  hardware:\n"
+        f"    sensor_device: {emulator_info['serial']}\n"
+        f"    arm_port: {int(emulator_info['arm_port'])}\n"
+        f"    log_file: {tmp_path / 'hil.jsonl'}\n{extra}")
+    return block.replace("\nhardware = False\n", "\nhardware = True\n").replace(
+        "scenario = LoadScenario()", f"scenario = LoadScenario(filename={str(scenario)!r})")

@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 import pytest
-from readme_example import readme_python_block, run_script
+from readme_example import flipped_to_rig, readme_python_block, run_script
 
 from twin.scenario import LoadScenario
 
@@ -218,13 +218,7 @@ def test_the_readme_hardware_example_keeps_pace_with_the_rig(repo_root, tmp_path
     assert "\nhardware = False\n" in block and pace in block and limit in block
     with EmulatorProcess(["--data", published_data / "offset_sweep", "--offset", "1.1",
                           "--speed", "2", "--port", "0", "--serial-link", ""], tmp_path) as emu:
-        scenario = tmp_path / "rig.yaml"
-        scenario.write_text(
-            "Default:\n  hardware:\n"
-            f"    sensor_device: {emu.info['serial']}\n    arm_port: {int(emu.info['arm_port'])}\n"
-            f"    log_file: {tmp_path / 'hil.jsonl'}\n")
-        flipped = block.replace("\nhardware = False\n", "\nhardware = True\n").replace(
-            "scenario = LoadScenario()", f"scenario = LoadScenario(filename={str(scenario)!r})")
+        flipped = flipped_to_rig(block, emu.info, tmp_path)
         # A limit that comes first (paced, 0.5 s is less than one cycle of the rig's): the
         # block says so and lifts the tool, not "no stop".
         short, err = run_script(flipped.replace(limit, "0.5"), tmp_path, "short.py")

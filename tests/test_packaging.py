@@ -7,7 +7,7 @@ import sys
 import zipfile
 
 import pytest
-from readme_example import readme_python_block, run_script
+from readme_example import flipped_to_rig, readme_python_block, run_script
 
 
 def test_ci_runs_exactly_the_readme_test_command(repo_root):
@@ -134,12 +134,6 @@ def test_readme_python_example_with_the_switch_flipped_drives_the_emulator(repo_
                          tmp_path) as emu:
         # The emulator's own link and port; it streams at 300 Hz, not sensor.sample_rate's
         # 45, so the rate check is off (tested on scripted strokes in test_hil_station.py).
-        scenario = tmp_path / "rig.yaml"
-        scenario.write_text(
-            "Default:\n  hardware:\n"
-            f"    sensor_device: {emu.info['serial']}\n    arm_port: {int(emu.info['arm_port'])}\n"
-            f"    log_file: {tmp_path / 'hil.jsonl'}\n    min_sample_fraction: 0.0\n")
-        flipped = block.replace("\nhardware = False\n", "\nhardware = True\n").replace(
-            "scenario = LoadScenario()", f"scenario = LoadScenario(filename={str(scenario)!r})")
+        flipped = flipped_to_rig(block, emu.info, tmp_path, "    min_sample_fraction: 0.0\n")
         lines, _ = run_script(flipped, tmp_path, "example_rig.py")
     assert lines[-1] == "stopped" and len(lines) >= 2, lines  # (0.6 mm: R1, then M)

@@ -1071,7 +1071,7 @@ def _replace_outputs(out: Path, files: dict) -> None:
     when nothing moved in."""
     import os
 
-    from twin.cli_common import interrupts_held, staging_folder
+    from twin.cli_common import interrupts_held, staged_error, staging_folder
 
     created = not out.exists()
     try:
@@ -1083,7 +1083,7 @@ def _replace_outputs(out: Path, files: dict) -> None:
                     else:
                         (stage / name).write_text(content)
                 except OSError as e:
-                    raise _named_for(e, out, stage, name) from e
+                    raise staged_error(e, stage, out, out / name) from e
             with interrupts_held():
                 for name in (*_FIT_OUTPUTS, "fit_failed.json"):
                     if name not in files:
@@ -1093,19 +1093,6 @@ def _replace_outputs(out: Path, files: dict) -> None:
     finally:
         if created and out.is_dir() and not any(out.iterdir()):  # nothing moved in
             out.rmdir()
-
-
-def _named_for(e: OSError, out: Path, stage: Path, name: str) -> OSError:
-    """OSError `e` of writing `name` into the staging folder `stage`, about the file of `out`
-    it stands for: the system named no file (a write's ENOSPC, found at write or close) or the
-    hidden staged one. One about another path stays as it is."""
-    where = out / name
-    if e.filename is not None:
-        inside = Path(e.filename).resolve()
-        if not inside.is_relative_to(stage.resolve()):
-            return e
-        where = out / inside.relative_to(stage.resolve())
-    return OSError(e.errno, e.strerror or str(e), str(where))
 
 
 def _write_outputs(out: Path, files: dict, keep: str, what: str) -> None:

@@ -165,6 +165,22 @@ def pid_alive(pid: int) -> bool:
     return True
 
 
+def staged_error(e: OSError, stage, out, default=None, note: str = "") -> OSError:
+    """OSError `e` of writing into the staging folder `stage` (`staging_folder`), about the
+    path of `out` it stands for: the system named no file (a write's ENOSPC, found at write or
+    close: then `default`, else `out`) or the hidden staged one. One about another path is
+    returned as it is. `note` follows the reason (what was left as it was)."""
+    from pathlib import Path
+
+    where = Path(default if default is not None else out)
+    if e.filename is not None:
+        inside = Path(e.filename).resolve()
+        if not inside.is_relative_to(Path(stage).resolve()):
+            return e
+        where = Path(out) / inside.relative_to(Path(stage).resolve())
+    return OSError(e.errno, f"{e.strerror or e}{note}", str(where))
+
+
 @contextlib.contextmanager
 def staging_folder(out, prefix: str):
     """A hidden folder `{prefix}{pid}-XXXX` inside folder `out` (the same file system, so its

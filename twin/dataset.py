@@ -599,7 +599,7 @@ def _stage_and_swap(folder: Path, tmp: Path, results, seed, engine, overwrite, s
     """write_dataset's files written into the staging folder `tmp`, then moved into `folder`
     with interrupts held (`_swap`)."""
     from perception.data import TWIN_DATASET_STAMP, write_folder
-    from twin.cli_common import interrupts_held
+    from twin.cli_common import interrupts_held, staged_error
 
     names = [series_name(i) for i, *_ in results]
     try:
@@ -616,15 +616,11 @@ def _stage_and_swap(folder: Path, tmp: Path, results, seed, engine, overwrite, s
         # About the user's folder, not the hidden staging one: a write's ENOSPC names no file
         # (then `folder`), a staged file's open names the hidden path (then the file of
         # `folder` it stands for). Nothing in `folder` was touched yet.
-        if e.filename is None:
-            where = folder
-        else:
-            inside = Path(e.filename).resolve()
-            if not inside.is_relative_to(tmp.resolve()):
-                raise  # about another path than the new dataset's files
-            where = folder / inside.relative_to(tmp.resolve())
-        raise OSError(e.errno, f"{e.strerror or e} (writing the new dataset; the folder is "
-                               "left as it was)", str(where)) from e
+        named = staged_error(e, tmp, folder, note=" (writing the new dataset; the folder is "
+                                                  "left as it was)")
+        if named is e:
+            raise  # about another path than the new dataset's files
+        raise named from e
     with interrupts_held():
         # Under the lock, but a process that takes none may have written meanwhile.
         check_output(folder, overwrite)
