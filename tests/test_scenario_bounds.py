@@ -397,12 +397,12 @@ def test_the_default_pad_damping_ratios_are_as_documented():
 @pytest.mark.parametrize("text, field, why", [
     # SIM_DIVERGED at t = 0.03 s, blaming motion.max_penetration
     ("pad: {force_damping: [50, 50, 50]}", "pad.force_damping",
-     r"\[0\] = 50 N·s/m gives c·dt/pad\.mass = 2\.5 .*must be at most 1 \(at most 20 N·s/m"),
-    ("pad: {force_damping: [5, 5, 21]}", "pad.force_damping", r"\[2\] = 21 N·s/m"),
+     r"\[0\] = 50 N·s/m gives c·dt/pad\.mass = 2\.5 .*must be at most 1\.5 \(at most 30 N·s/m"),
+    ("pad: {force_damping: [5, 5, 31]}", "pad.force_damping", r"\[2\] = 31 N·s/m"),
     # Drake: "initial guess for line search is NaN"
     ("pad: {torque_damping: [0.01, 0.01, 0.01]}", "pad.torque_damping",
-     r"c·dt/pad\.inertia = 5 .*must be at most 1"),
-    ("pad: {torque_damping: [0.002, 0.0021, 0.002]}", "pad.torque_damping", r"\[1\] = 0\.0021"),
+     r"c·dt/pad\.inertia = 5 .*must be at most 1\.5"),
+    ("pad: {torque_damping: [0.002, 0.0031, 0.002]}", "pad.torque_damping", r"\[1\] = 0\.0031"),
     # gravity sag past the approach height: "diverged" at t = 0
     ("pad: {force_stiffness: [1, 1, 1]}", "pad.force_stiffness", r"sag 0\.1967 m"),
     ("pad: {mass: 10}", "pad.force_stiffness", r"sag 0\.04905 m .*pad\.mass"),
@@ -418,7 +418,11 @@ def test_pad_damping_and_sag_just_inside_their_bounds_load():
     from twin.station import pad_rest_deformation
 
     s = Scenario()
-    _load("pad: {force_damping: [20.0, 20.0, 20.0]}")  # c·dt/m = 1.0
+    _load("pad: {force_damping: [30.0, 30.0, 30.0]}")  # c·dt/m = 1.5
+    # The defaults leave room for a coarser step (c·dt/I = 1.0 at 1 ms: a bound of 1 refused
+    # any step over 1 ms, or a pad.inertia 0.5 % smaller)
+    _load("plant_config: {time_step: 0.00125}")
+    _load("pad: {inertia: 1.99e-6}")
     # the sag just under approach_height - lip_height (the formula the station starts from)
     clear = s.motion.approach_height - s.socket.lip_height
     hanging = float(-pad_rest_deformation(s)[0] * s.pad.force_stiffness[0])
@@ -435,7 +439,7 @@ def test_the_largest_accepted_pad_damping_and_ik_tolerances_still_run_a_cycle():
     diverged in 0.03 s)."""
     from twin.station import run_cycle
 
-    s = _load("pad: {force_damping: [20.0, 20.0, 20.0]}\n"
+    s = _load("pad: {force_damping: [30.0, 30.0, 30.0]}\n"
               "  arm: {ik_position_tolerance: 5.0e-6, ik_orientation_tolerance: 6.25e-3}")
     assert run_cycle(s, 0.0)["inserted"] is True
     assert run_cycle(s, 0.9)["inserted"] is False

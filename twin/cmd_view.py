@@ -61,7 +61,8 @@ def add_arguments(parser):
     parser.add_argument("--duration", type=float, default=None, metavar="S",
                         help="stop after S seconds of wall clock (default: until Ctrl-C/Stop)")
     parser.add_argument("--realtime", type=float, default=1.0, metavar="RATE",
-                        help="target real-time rate (default 1; 0 = as fast as possible)")
+                        help="target real-time rate (default 1; 0 = as fast as possible, else at "
+                             "least 0.01)")
     parser.add_argument("--step", action="store_true",
                         help="pause after each stroke but an episode's last until 'Run next "
                              "iteration' is clicked (the button in the meshcat page's controls, "

@@ -845,7 +845,8 @@ class ArmCycleDriver(LeafSystem):
 
     def _check_pace(self, context, s: ArmState) -> ArmState:
         """`s`, marked pace_warned after a PacingWarning the first time the sim clock has run
-        far ahead of the wall clock since connecting while the arm is busy. The drivers time
+        far ahead of the wall clock since the station began opening its links (the sensor's
+        open, else the arm's connect) while the arm is busy. The drivers time
         the rig by the wall clock, every episode limit counts sim seconds (the sequencer's
         wait for a perception, `episode_time_limit`): an unpaced diagram (Drake's default
         target realtime rate 0) can reach its limit with the arm still mid-cycle."""
@@ -858,7 +859,8 @@ class ArmCycleDriver(LeafSystem):
         import warnings
 
         warnings.warn(f"hardware station: the simulation runs faster than real time ({sim:.1f} "
-                      f"sim s in {wall:.1f} s since connecting): the episode's time limits, "
+                      f"sim s in {wall:.1f} s since the station opened its links): the episode's "
+                      "time limits, "
                       "in sim seconds, can run out with the arm still mid-cycle. Pace it: "
                       "simulator.set_target_realtime_rate(scenario.hardware"
                       ".target_realtime_rate)", PacingWarning,

@@ -60,6 +60,7 @@ import numpy as np
 
 from twin import ports
 from twin.ports import ErrorCode
+from twin.station_config import IK_ACCEPTED_MISS  # (the miss station_problems bounds)
 
 ARM_INSTANCE = "arm6"
 GRIPPER_INSTANCE = "gripper"
@@ -333,14 +334,14 @@ class ArmKinematics:
             return res, q_res, e
 
         result, q_sol, err = attempt(q_guess, pull=True)
-        if result.is_success() and err > 10 * tol:
+        if result.is_success() and err > IK_ACCEPTED_MISS * tol:
             # The cost pulling q toward the guess can stop the solver a little outside the
             # tolerance box when the guess is already close (seen: 1.5 µm for a 2 µm move):
             # polish from its own answer with the constraints alone, on the same branch.
             polished = attempt(q_sol, pull=False)
-            if polished[2] <= 10 * tol and np.abs(polished[1] - q_sol).max() <= 1e-3:
+            if polished[2] <= IK_ACCEPTED_MISS * tol and np.abs(polished[1] - q_sol).max() <= 1e-3:
                 result, q_sol, err = polished
-        if not result.is_success() or err > 10 * tol:
+        if not result.is_success() or err > IK_ACCEPTED_MISS * tol:
             raise StationError(
                 f"inverse kinematics failed for the {what}: tool at {np.round(p * 1e3, 4)} mm "
                 f"(world) is not reachable by the arm with base at {a.base_xyz} m "

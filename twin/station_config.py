@@ -21,11 +21,13 @@ MAX_GRIP_ROLL = 0.1
 # state): per axis, b = c·dt/m (c·dt/I for a rotation) removes b of the relative velocity in one
 # step. Past 1 the step reverses the velocity (the damper rings instead of damping), and the
 # explicit step diverges at b = 2 − k·dt²/(2m) (measured on the default pad: force damping 39
-# N·s/m, b = 1.95, diverged at 0.19 s, 30 (1.5) ran; torque damping 0.0039 N·m·s/rad diverged,
-# 0.01 gave NaN). With k·dt²/m <= 1 as well, b <= 1 keeps the step's stability condition
-# k·dt²/m + 2b <= 4 with margin. The defaults: c·dt/m = 0.25, 0.25, 0.5 (force damping 5, 5,
-# 10 N·s/m on the 20 g pad at 1 ms) and c·dt/I = 1.0 on each axis (0.002 N·m·s/rad on 2e-6 kg·m²).
-MAX_DAMPING_RATIO = 1.0
+# N·s/m, b = 1.95, diverged; 30 (1.5) ran to a correct stop; torque damping 0.0039 N·m·s/rad,
+# 1.95, diverged, 0.003, 1.5, ran). With k·dt²/m <= 1 as well, b <= 1.5 keeps the step's
+# stability condition k·dt²/m + 2b <= 4. The defaults: c·dt/m = 0.25, 0.25, 0.5 (force damping
+# 5, 5, 10 N·s/m on the 20 g pad at 1 ms) and c·dt/I = 1.0 on each axis (0.002 N·m·s/rad on
+# 2e-6 kg·m²): room for a 1.5 ms step (a bound of 1 refused any step over 1 ms, the default
+# torque damping exactly on it).
+MAX_DAMPING_RATIO = 1.5
 # Front/back walls of the housing across the FFC thickness (twin.station._socket_boxes): each
 # (housing_depth − slot_gap)/2 thick, at least this (m), as the side walls' 0.5 mm beside the
 # slot and chamfers (socket.housing_width).
@@ -86,7 +88,7 @@ class PadConfig:
     # LinearBushingRollPitchYaw of the soft elastomer pad, per axis in the pad frame
     # (x axial, + = up against the insertion; y lateral = world +x; z normal, + = into the finger):
     # N/m, N·s/m, N·m/rad, N·m·s/rad. The damping is explicit in SAP as the stiffness is:
-    # damping·dt/mass (dt/inertia) <= 1 per axis (MAX_DAMPING_RATIO; the defaults 0.25, 0.25,
+    # damping·dt/mass (dt/inertia) <= 1.5 per axis (MAX_DAMPING_RATIO; the defaults 0.25, 0.25,
     # 0.5 and 1.0), and the rest sag (below) must stay under approach_height - lip_height.
     force_stiffness: list[float] = dc.field(default_factory=lambda: [2000.0, 2000.0, 5000.0])
     force_damping: list[float] = dc.field(default_factory=lambda: [5.0, 5.0, 10.0])
@@ -501,9 +503,10 @@ def station_problems(s):
                     yield name, vals, (
                         f"[{i}] = {c:g} {unit} gives c·dt/{what} = {c * dt / inertia:.3g} at "
                         f"time_step {dt} s: must be at most {MAX_DAMPING_RATIO:g} (at most "
-                        f"{MAX_DAMPING_RATIO * inertia / dt:.3g} {unit} here; the bushing's "
-                        f"damping is explicit in SAP: beyond it a step reverses the velocity "
-                        f"and the pad rings, then diverges)")
+                        f"{MAX_DAMPING_RATIO * inertia / dt:.3g} {unit} here: lower it, "
+                        f"plant_config.time_step, or raise {what}; the bushing's damping is "
+                        f"explicit in SAP: near 2 a step overshoots the rest, and the pad "
+                        f"rings, then diverges)")
                     return
     # The pad's rest sag under its and the FFC's weight along its axial x (= world z; as
     # twin.station.pad_rest_deformation gives it): the tip starts that far below the approach
@@ -517,7 +520,8 @@ def station_problems(s):
                 f"[0] = {p.force_stiffness[0]:g} N/m lets the pad sag {sag:.4g} m under "
                 f"pad.mass + the FFC's mass ({hanging:.4g} kg): the tip would start at or below "
                 f"the housing (and lip) top; the sag must stay under motion.approach_height - "
-                f"socket.lip_height = {clear:.4g} m (stiffen the pad or lighten pad.mass)")
+                f"socket.lip_height = {clear:.4g} m (stiffen the pad, lighten pad.mass, raise "
+                f"motion.approach_height or lower socket.lip_height)")
 
 
 # The station fields the physics engine of `dataset generate` scales per series by one draw
