@@ -539,7 +539,7 @@ def run(args) -> int:
 
 def _run(args, t0, spec, scenario, out_dir, identity, accept, workers, notes) -> int:
     from studies.runner import UnitOutOfMemory, WorkerDied, execute
-    from studies.store import STORE_NAME, StoreError, StudyStore
+    from studies.store import STORE_NAME, StoreError, StudyStore, corrupt_store_message
     # --resume where no study is (a requeued job passes it every time): a new study, said,
     # under a plain run's rules (StudyStore.open_for).
     nothing_to_resume = args.resume and not (out_dir / STORE_NAME).exists()
@@ -605,8 +605,10 @@ def _run(args, t0, spec, scenario, out_dir, identity, accept, workers, notes) ->
             raise CliError(f"the study store {out_dir / 'study.sqlite'}: {e}; "
                            f"{_runs(len(store.done_units()))} finished, kept in it: {fix} "
                            "the same command with --resume to finish it") from None
-        except Exception:  # (a bug in a model or policy: its traceback follows)
+        except Exception as e:  # (a bug in a model or policy: its traceback follows)
             bar.close()
+            if corrupt_store_message(store.path, e):
+                raise  # (the store is lost: said below, with no "--resume once fixed")
             print(f"ffc-twin study: stopped by the error below; "
                   f"{_runs(len(store.done_units()))} finished, kept in "
                   f"{out_dir / 'study.sqlite'}: run the same command with --resume once it is "
@@ -634,6 +636,12 @@ def _run(args, t0, spec, scenario, out_dir, identity, accept, workers, notes) ->
                   "run the same command with --resume where more memory is free to write it",
                   file=sys.stderr)
             return 1
+    except sqlite3.DatabaseError as e:
+        # A read of the store met a corrupt page (its rows, read by the work and the report):
+        # the corrupt store's message, as --resume's quick_check gives, not a traceback.
+        if why := corrupt_store_message(store.path, e):
+            raise CliError(why) from None
+        raise
     finally:
         store.close()
     _print_summary(full, out_dir)

@@ -203,6 +203,21 @@ class StudyStore:
                 store.close()
                 raise StoreError(f"refusing to resume into {out_dir}: it holds another study — "
                                  + "; ".join(diffs))
+            # Its pages beyond meta: a store corrupt there resumed, then the report's read of
+            # its rows ended the run in a traceback ("database disk image is malformed").
+            # quick_check reads every page once (no index cross-check): measured 0.065 s on a
+            # 100,000-trial matrix study's 29 MB store (page cache warm), whose --resume takes
+            # 8 s, its rows read by the report anyway.
+            try:
+                problems = [r[0] for r in store.conn.execute("PRAGMA quick_check(3)")]
+                if problems != ["ok"]:  # (one line each, less the "*** in database main ***")
+                    lines = [ln for p in problems for ln in str(p).splitlines()
+                             if ln.strip() and not ln.startswith("***")]
+                    raise sqlite3.DatabaseError("database disk image is malformed (PRAGMA "
+                                                f"quick_check: {'; '.join(lines[:3])})")
+            except sqlite3.Error as e:
+                store.close()
+                raise StoreError(_unreadable_store(path, e)) from None
             store._lock_fd = lock
             return store
         # No store: `--resume` starts the study as a plain run would (a requeued job passes
@@ -421,6 +436,21 @@ def _unreadable_store(path: Path, e: sqlite3.Error) -> str:
     # not a database, truncated, malformed
     return (f"{path}: not a readable study store ({e}); the study cannot be resumed from it: "
             "choose another --out (its CSVs, if written, are beside it)")
+
+
+# ... and of its content: the store is lost (not a database, a page malformed).
+_CORRUPT_CODES = frozenset({sqlite3.SQLITE_CORRUPT, sqlite3.SQLITE_NOTADB})
+
+
+def corrupt_store_message(path: Path, e: BaseException) -> str:
+    """`_unreadable_store`'s message where `e` is an sqlite3 error of a store's content
+    (SQLITE_CORRUPT, SQLITE_NOTADB) met by a read after the store opened (a page `--resume`'s
+    quick_check passed and that went bad since, a store written corrupt this run); "" for any
+    other error, which its reader handles as before."""
+    code = getattr(e, "sqlite_errorcode", None) if isinstance(e, sqlite3.DatabaseError) else None
+    if code is None or code & 0xFF not in _CORRUPT_CODES:
+        return ""
+    return _unreadable_store(path, e)
 
 
 def _lock_study(out_dir: Path, path: Path, new: bool = False) -> int:

@@ -67,6 +67,42 @@ def test_the_approach_height_bound_leaves_a_stroke_the_scenario_accepts():
                 ValidateScenario(over)
 
 
+def test_the_approach_height_floor_clears_the_lip_and_the_pads_sag():
+    """The box's 0.3 mm floor lay below the housing lip (0.646 mm): a fit of series with an
+    early onset ended "the fit ended at an invalid scenario ... socket.lip_height = 0.000646:
+    must be below motion.approach_height = 0.000536". The fit's lower bound on the approach
+    height's unit map is now above the lip plus the pad's rest sag (station_problems' checks);
+    the map itself, and every other bound, as they were."""
+    s = LoadScenario()
+    params = C.surrogate_params(s, T_REAL)
+    bounds = {n: (lo, hi) for n, lo, hi, _ in params}
+    lb = C.unit_lower_bounds(s, params)
+    names = [p[0] for p in params]
+    i = names.index("approach_height")
+    assert np.count_nonzero(lb) == 1 and 0 < lb[i] < 1
+    floor = C._from_unit(lb, params=params)["approach_height"]
+    assert floor == pytest.approx(C.approach_height_floor(s), rel=1e-12)
+    assert floor > s.socket.lip_height
+    # every corner of the box, the approach height on its floor, is a scenario it accepts
+    signs = C.gain_signs(C.get_params(s))
+    for u in (lb, np.maximum(np.ones(len(params)) * 0.5, lb)):
+        ValidateScenario(C.set_params(s, C._from_unit(u, signs, params),
+                                      stroke_samples_target=T_REAL))
+    below = C.set_params(s, C.get_params(s) | {"approach_height": floor - 2e-6},
+                         stroke_samples_target=T_REAL)
+    with pytest.raises(Exception, match="sag"):
+        ValidateScenario(below)
+    # the map as it was: PARAMS' bounds (the chip's from the pad, the top from the stroke)
+    for n, lo, hi, _ in C.PARAMS:
+        if n not in ("chip_px", "chip_py"):
+            assert bounds[n] == (lo, hi if n != "approach_height"
+                                 else C.approach_height_limit(s, T_REAL)), n
+    # no lip and a stiff pad: the floor stays below 0.3 mm, no bound inside the map
+    flat = dc.replace(s, socket=dc.replace(s.socket, lip_height=0.0),
+                      pad=dc.replace(s.pad, force_stiffness=[2e5, *s.pad.force_stiffness[1:]]))
+    assert not C.unit_lower_bounds(flat, C.surrogate_params(flat, T_REAL)).any()
+
+
 def test_jacobian_steps_are_absolute_and_stay_in_the_cube():
     """scipy's diff_step is relative to |x|: a coordinate on its lower bound (the packaged y0)
     got a step of 1.5e-8 of its range."""
@@ -124,7 +160,8 @@ def _fake_least_squares(optimality, calls_per_start, cost):
     k = [0]
 
     def fake(fun, x0, jac=None, bounds=None, **kw):
-        assert bounds == (0.0, 1.0)
+        lb, ub = np.asarray(bounds[0]), bounds[1]  # (the approach height's floor: lb > 0)
+        assert ub == 1.0 and ((0 <= lb) & (lb < 1)).all() and (np.asarray(x0) >= lb).all()
         r = fun(x0)
         for _ in range(calls_per_start[k[0]] - 1 - len(x0)):
             fun(x0)

@@ -595,15 +595,57 @@ def test_an_emulator_on_a_full_disk_names_its_journal(tmp_path, monkeypatch, exi
                        match=rf"--journal {journal}: cannot write \(No space left on device\)"):
         H.Emulator(LoadScenario(), Backend(), port=0, journal=str(journal))
     assert journal.exists() == existing
-    # a later line the disk cannot take names the journal too
-    monkeypatch.setattr(builtins, "open", real_open)
+    # a later line the disk cannot take: test_a_full_journal_stops_journalling_not_serving
+
+
+def test_a_full_journal_stops_journalling_not_serving(tmp_path, capsys):
+    """A journal that filled up mid-run (a full disk, `ulimit -f`) made `log` raise, and
+    `handle` journals each command before serving it: every later request, `stop` and `hello`
+    included, was answered BAD_REQUEST, nothing on stderr. Now one warning names the --journal,
+    journalling stops, and the emulator serves on."""
+    import errno
+    import json
+
+    from twin import hil_emulator as H
+
+    class Backend:
+        has_truth = False
+
+        def close(self):
+            pass
+
+    class FillsUp:  # takes one line, then the disk is full
+        def __init__(self, f):
+            self.f, self.lines = f, 0
+
+        def write(self, text):
+            if self.lines >= 1:
+                raise OSError(errno.ENOSPC, "No space left on device")
+            self.lines += 1
+            return self.f.write(text)
+
+        def flush(self):
+            self.f.flush()
+
+        def close(self):
+            self.f.close()
+
+    journal = tmp_path / "j.jsonl"
     emu = H.Emulator(LoadScenario(), Backend(), port=0, journal=str(journal))
     try:
-        emu._journal = FullDisk(emu._journal)
-        with pytest.raises(OSError) as e:
-            emu.log("sensor_gone", why="test")
-        assert e.value.filename == str(journal) and e.value.errno == errno.ENOSPC
-        assert "cannot write the --journal (No space left on device)" in str(e.value)
+        before = len(journal.read_text().splitlines())  # the start line
+        emu._journal = FillsUp(emu._journal)
+        replies = [emu._reply(json.dumps({"v": 1, "id": i, "cmd": cmd}).encode())
+                   for i, cmd in enumerate(["hello", "hello", "stop", "hello"])]
+        assert all(r["ok"] for r in replies), replies
+        assert replies[-1]["server"] == "ffc-twin-emulator"
+        err = capsys.readouterr().err
+        assert err.count("warning") == 1, err
+        assert (f"--journal {journal}: cannot write (No space left on device); journalling "
+                "stopped") in err
+        assert emu._journal is None
+        # the line it took went in; none after it
+        assert len(journal.read_text().splitlines()) == before + 1
     finally:
         emu.close()
 

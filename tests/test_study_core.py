@@ -137,6 +137,67 @@ def test_a_store_that_cannot_be_opened_for_resume_says_whether_it_is_kept(
     st.close()
 
 
+def _corrupt_beyond_meta(path):
+    """A store whose meta page reads and whose rows' pages are garbage (the reviewer's repro:
+    8000 bytes of 0xff at 60000 in a 300-trial study's store)."""
+    size = path.stat().st_size
+    with open(path, "r+b") as f:
+        f.seek(8 * 4096)  # (pages 1-7: the schema, meta, units and the tables' roots)
+        f.write(b"\xff" * (size - 8 * 4096))
+
+
+def _store_with_rows(out, n=400):
+    st = StudyStore.open_for(out, _identity(), "yaml", resume=False)
+    st.write_rows(0, "with_memory",
+                  [(t, "with_memory", 0, 0.1, t, "correct_stop", 1, "") for t in range(n)],
+                  [(t, "with_memory", i, 0, 0, 0.1, 0, 0, 0.99, 1, 0, 1)
+                   for t in range(n) for i in range(3)], 0.01)
+    st.close()
+    return out / "study.sqlite"
+
+
+def test_a_store_corrupt_beyond_its_meta_is_refused_on_resume(tmp_path):
+    """Only the meta page was read on --resume: a store corrupt beyond it resumed, then the
+    report's read of its rows ended in a traceback ("database disk image is malformed"). Its
+    quick_check now refuses it as the corrupt store it is."""
+    path = _store_with_rows(tmp_path / "s")
+    assert path.stat().st_size > 12 * 4096
+    _corrupt_beyond_meta(path)
+    st = StudyStore(path)  # (its meta still reads: what --resume checked before)
+    assert st.meta()["tier"] == "x"
+    st.conn.close()
+    # (quick_check's own error, or the problems it lists)
+    with pytest.raises(StoreError, match=r"study.sqlite: not a readable study store \(database "
+                                         r"disk image is malformed.*\); the study cannot be "
+                                         r"resumed from it: choose another --out"):
+        StudyStore.open_for(tmp_path / "s", _identity(), "yaml", resume=True)
+    # refused, the folder is not left locked: the refusal repeats (not "in use")
+    with pytest.raises(StoreError, match="not a readable study store"):
+        StudyStore.open_for(tmp_path / "s", _identity(), "yaml", resume=True)
+
+
+def test_a_corrupt_page_met_by_a_later_read_has_the_corrupt_stores_message(tmp_path):
+    """`corrupt_store_message`: what `ffc-twin study` says for SQLITE_CORRUPT / NOTADB met after
+    the store opened (the report's reads); "" for an error of the storage, handled as before."""
+    from studies.store import corrupt_store_message
+
+    path = _store_with_rows(tmp_path / "s")
+    _corrupt_beyond_meta(path)
+    st = StudyStore(path)
+    try:
+        with pytest.raises(sqlite3.DatabaseError) as e:
+            st.iteration_table("with_memory")
+    finally:
+        st.conn.close()
+    assert corrupt_store_message(path, e.value) == (
+        f"{path}: not a readable study store (database disk image is malformed); the study "
+        "cannot be resumed from it: choose another --out (its CSVs, if written, are beside it)")
+    assert "not a readable study store (file is not a database)" in corrupt_store_message(
+        path, _sqlite_error("notadb", tmp_path))
+    assert corrupt_store_message(path, _sqlite_error("full", tmp_path)) == ""
+    assert corrupt_store_message(path, ValueError("malformed")) == ""
+
+
 def test_store_refuses_other_study_and_duplicates(tmp_path):
     out = tmp_path / "s"
     st = StudyStore.open_for(out, _identity(scenario_sha256="aaa"), "yaml", resume=False)

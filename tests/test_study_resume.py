@@ -121,3 +121,55 @@ def test_a_second_run_on_a_running_studys_folder_is_refused(tmp_path):
     assert "Traceback" not in second.stderr
     assert proc.wait(timeout=300) == 0, proc.stderr.read()
     assert _units(db) == TOTAL_UNITS
+
+
+def _corrupt(db):
+    """The reviewer's repro: 8000 bytes of 0xff at 60000, beyond the meta page."""
+    with open(db, "r+b") as f:
+        f.seek(60000)
+        f.write(b"\xff" * 8000)
+
+
+def test_a_store_corrupt_beyond_its_meta_is_one_error_line_on_resume(tmp_path, capsys,
+                                                                    monkeypatch):
+    """--resume read only the meta page: a store corrupt beyond it resumed, then the report died
+    in a traceback (`sqlite3.DatabaseError: database disk image is malformed` in
+    iteration_table). Its quick_check refuses it; a corrupt page met later (past the check) is
+    the same one line, not a traceback."""
+    from studies.store import StudyStore
+    from twin.cli import main
+
+    out = tmp_path / "s"
+    argv = ["study", "--perception", "matrix", "--trials", "300", "--workers", "1", "--out",
+            str(out), "--quiet"]
+    assert main(argv) == 0
+    db = out / "study.sqlite"
+    real = db.read_bytes()
+    _corrupt(db)
+    capsys.readouterr()
+    assert main([*argv, "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert (f"{db}: not a readable study store (database disk image is malformed" in err
+            and "choose another --out" in err), err
+    # a corrupt page the check did not see (gone bad since): the report's read of it
+    db.write_bytes(real)
+    broken = tmp_path / "broken.sqlite"
+    broken.write_bytes(real)
+    _corrupt(broken)
+    con = sqlite3.connect(broken)
+    try:
+        with pytest.raises(sqlite3.DatabaseError) as e:
+            con.execute("SELECT * FROM iterations").fetchall()
+    finally:
+        con.close()
+
+    def iteration_table(self, variant):
+        raise e.value
+
+    monkeypatch.setattr(StudyStore, "iteration_table", iteration_table)
+    assert main([*argv, "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert err.strip().splitlines() == [
+        f"ffc-twin: error: {db}: not a readable study store (database disk image is "
+        "malformed); the study cannot be resumed from it: choose another --out (its CSVs, if "
+        "written, are beside it)"], err

@@ -5,8 +5,8 @@ What is fitted (scipy `least_squares`, trust-region reflective, bounded, each pa
 to [0, 1] between its bounds, log-mapped where it spans decades; forward-difference Jacobians
 with a fixed step of 1 % of each range (0.1 % for `--engine physics`), taken back from a bound;
 the bounds hold only scenarios ValidateScenario accepts: the chip on the scenario's pad, λ >= 2
-mm so |x0|, |y0| <= 1 mm <= λ/2, an approach height that leaves the stroke deeper than
-motion.inserted_depth):
+mm so |x0|, |y0| <= 1 mm <= λ/2, an approach height above the housing lip and the pad's rest
+sag that leaves the stroke deeper than motion.inserted_depth):
 - sensor: gains x y z, wavelength λ, the chip's place in the pattern (x0, y0) and on the pad
   (chip_position); the noise std and the drift are measured directly from the pre-contact
   samples (detrended std; mean slope);
@@ -276,8 +276,9 @@ def targets_met(metrics) -> dict:
 # accepts (an infeasible point has no residual a least-squares method can use: a flat penalty
 # there once stalled the fit at its start): λ starts at 2 mm = 2·max|x0|, |y0|, so |x0|, |y0|
 # <= λ/2 holds throughout; the chip's and the approach height's bounds depend on the scenario
-# (`surrogate_params`: the chip on the pad, a stroke deeper than motion.inserted_depth). The
-# ±10 mm chip bounds below are placeholders that `chip_bounds` replaces.
+# (`surrogate_params`: the chip on the pad, a stroke deeper than motion.inserted_depth; and
+# `unit_lower_bounds`: an approach height above the lip and the pad's rest sag). The ±10 mm chip
+# bounds below are placeholders that `chip_bounds` replaces.
 PARAMS = [
     ("gain_x", 50.0, 5e5, True),  # |gain|; the sign is kept (GAIN_NAMES below)
     ("gain_y", 50.0, 5e5, True),
@@ -382,10 +383,31 @@ def approach_height_limit(scenario, T_target: int) -> float:
     return travel - m.inserted_depth - margin
 
 
+# The tip must clear the lip and the pad's rest sag by this much at the approach height (m) at
+# the least: the fitted approach height stays strictly above both (twin.station_config).
+MIN_LIP_CLEARANCE = 1e-6
+
+
+def approach_height_floor(scenario) -> float:
+    """Smallest approach height (m) twin.station_config's checks accept, by MIN_LIP_CLEARANCE:
+    above socket.lip_height (the FFC moves sideways at the approach height) plus the pad's rest
+    sag under its and the FFC's weight (the tip starts that far below the approach height;
+    station_problems' sag check, computed as there)."""
+    from twin.station_config import GRAVITY
+
+    p, f = scenario.pad, scenario.ffc
+    sag = 0.0
+    if p.force_stiffness[0] > 0:
+        hanging = p.mass + f.density * f.width * f.thickness * f.free_length
+        sag = hanging * GRAVITY / p.force_stiffness[0]
+    return scenario.socket.lip_height + sag + MIN_LIP_CLEARANCE
+
+
 def surrogate_params(scenario, T_target: int):
-    """PARAMS bounded for `scenario`: the chip on its pad (`chip_bounds`), the approach height
-    at most `approach_height_limit`. Inside these bounds every point is a scenario
-    ValidateScenario accepts."""
+    """PARAMS mapped for `scenario`: the chip on its pad (`chip_bounds`), the approach height
+    at most `approach_height_limit`, and at least `approach_height_floor` inside its map
+    (`unit_lower_bounds`). Inside these bounds every point is a scenario ValidateScenario
+    accepts."""
     half = chip_bounds(scenario)
     out = []
     for n, lo, hi, lg in PARAMS:
@@ -395,6 +417,24 @@ def surrogate_params(scenario, T_target: int):
             hi = min(hi, approach_height_limit(scenario, T_target))
         out.append((n, lo, hi, lg))
     return out
+
+
+def unit_lower_bounds(scenario, params):
+    """Each of `params`' lower bounds on its unit map: 0, but the approach height's, at
+    `approach_height_floor` (PARAMS' 0.3 mm lay below the lip: a fit of series with an early
+    onset ended "the fit ended at an invalid scenario ... socket.lip_height ... must be below
+    motion.approach_height"). A bound inside the map, not a new `lo`: a new `lo` rescales the
+    coordinate, and a fit of twin recordings far above the floor then stalled; inside the map
+    only the trust region's scaling near the bound changes (that fit's end point moved by
+    0.05 %, its cost by 0.007 %)."""
+    import numpy as np
+
+    lb = np.zeros(len(params))
+    for i, (n, lo, hi, _) in enumerate(params):  # (the approach height's map is linear)
+        if n == "approach_height":
+            floor = approach_height_floor(scenario)
+            lb[i] = min(max((floor - lo) / (hi - lo), 0.0), 1.0) if hi > lo else 0.0
+    return lb
 
 
 def gain_signs(v: dict) -> dict:
@@ -577,7 +617,7 @@ def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=
     kept = (*SENSOR_NAMES, "approach_height") if fix_sensor else ()
     params = surrogate_params(base, T_target)
     lowest = get_params(base)["approach_height"] if fix_sensor else \
-        params[names.index("approach_height")][1]
+        max(params[names.index("approach_height")][1], approach_height_floor(base))
     if lowest >= approach_height_limit(base, T_target):
         g = base.sensor.surrogate
         travel = (T_target - 1) / base.sensor.sample_rate * g.insert_speed
@@ -597,7 +637,9 @@ def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=
     # Fixed parameters keep their values (a signed gain has no place on the unit map).
     free = [i for i, name in enumerate(names) if name not in kept]
     fixed = {name: v0[name] for name in kept}
-    u_all = _to_unit(v0, params)  # a start outside the bounds is clamped onto them
+    lb_all = unit_lower_bounds(base, params)
+    # a start outside the bounds is clamped onto them
+    u_all = np.maximum(_to_unit(v0, params), lb_all)
     signs = gain_signs(v0)
     u0 = u_all[free]
 
@@ -665,7 +707,7 @@ def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=
             u_start[free.index(names.index("step_distance"))] = (d - lo) / (hi - lo)
             row["step_distance"] = d
         before = calls[0]
-        r = least_squares(fun, u_start, jac=jac, bounds=(0.0, 1.0), method="trf",
+        r = least_squares(fun, u_start, jac=jac, bounds=(lb_all[free], 1.0), method="trf",
                           x_scale=1.0, max_nfev=max_nfev, xtol=tol, ftol=tol)
         row.update(_stop_record(r, start_cost, FIT_JAC_STEP),
                    evaluations=calls[0] - before)
@@ -691,7 +733,8 @@ def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=
                 start_cost=start_cost, final_cost=float(res.cost),
                 residual_rms=per, values=vals, start_values=values_of(u0), T=T, T_target=T_target,
                 noise_std=[float(x) for x in noise], labels=labels, scale=scale.tolist(),
-                bounds={n: [lo, hi] for n, lo, hi, _ in params})
+                bounds={n: [float(_from_unit(lb_all, params=params)[n]) if b else lo, hi]
+                        for (n, lo, hi, _), b in zip(params, lb_all, strict=True)})
     info["converged"] = converged_fit(info)
     if not info["converged"]:
         return None, info

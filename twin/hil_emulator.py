@@ -27,6 +27,7 @@ import os
 import select
 import signal
 import socket
+import sys
 import time
 import tty
 from pathlib import Path
@@ -441,13 +442,27 @@ class Emulator:
         """One journal line. `event` is positional-only and the line's own `t` and `event`
         come last: a request's fields are journalled as given, and one named `event` (or `t`)
         once raised a TypeError that ended the emulator; here it is kept as `req_event`. A
-        line the journal cannot take (a full disk) raises an OSError naming the --journal."""
+        line the journal cannot take (a full disk, a file-size limit) stops the journal, with
+        one warning on stderr naming the --journal, and the emulator serves on: it once raised,
+        and `handle` (which journals each command first) answered every later request, `stop`
+        and `hello` included, BAD_REQUEST, its stderr silent."""
         try:
             self._log_line(event, fields)
         except OSError as e:
-            # A write's error names no file (a full disk): this one is about --journal.
-            raise OSError(e.errno, f"cannot write the --journal ({e.strerror or e})",
-                          self.journal_path) from e
+            self._stop_journal(e)
+
+    def _stop_journal(self, e: OSError):
+        """The journal could not take a line: warn once (a write's error names no file: this
+        one is about --journal) and journal no more (a later line would fail the same way, and
+        one with a hole before it would mislead the tests that read it)."""
+        journal, self._journal = self._journal, None
+        if journal is not None:
+            with contextlib.suppress(OSError):  # (close's flush of the line it could not take)
+                journal.close()
+        with contextlib.suppress(OSError, ValueError):  # (a stderr gone too: serve on)
+            print(f"ffc-twin hil emulator: warning: --journal {self.journal_path}: cannot "
+                  f"write ({e.strerror or e}); journalling stopped, serving on",
+                  file=sys.stderr, flush=True)
 
     def _log_line(self, event, fields):
         """`log`'s work; its OSError as the system raised it."""
