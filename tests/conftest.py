@@ -12,6 +12,14 @@ def repo_root() -> Path:
     return REPO
 
 
+@pytest.fixture(scope="module")
+def meshcat():
+    """A Meshcat server on loopback, one per test module (its scene is that module's)."""
+    from pydrake.geometry import Meshcat, MeshcatParams
+
+    return Meshcat(MeshcatParams(host="127.0.0.1"))
+
+
 @pytest.fixture(scope="session")
 def published_data() -> Path:
     """The study's published recordings (../shared/data/published relative to the repo root)."""

@@ -12,7 +12,7 @@ import pytest
 pydrake = pytest.importorskip("pydrake")
 
 from pydrake.common.value import AbstractValue  # noqa: E402
-from pydrake.geometry import Box, Meshcat, MeshcatParams  # noqa: E402
+from pydrake.geometry import Box  # noqa: E402
 from pydrake.math import RigidTransform  # noqa: E402
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig  # noqa: E402
 from pydrake.multibody.tree import PrismaticJoint, SpatialInertia  # noqa: E402
@@ -144,11 +144,6 @@ def build_scene(meshcat, scenario, controls=False):
         ctl = builder.AddSystem(mv.OperatorControls(meshcat, scenario.memory.gamma_target))
     diagram = builder.Build()
     return diagram, viz, ctl
-
-
-@pytest.fixture(scope="module")
-def meshcat():
-    return Meshcat(MeshcatParams(host="127.0.0.1"))
 
 
 @pytest.fixture(scope="module")

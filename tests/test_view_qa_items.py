@@ -17,18 +17,12 @@ from cli_run import refused as _refused
 
 pytest.importorskip("pydrake")
 
-from pydrake.geometry import Meshcat, MeshcatParams  # noqa: E402
 from pydrake.systems.analysis import Simulator  # noqa: E402
 from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem  # noqa: E402
 
 from twin import meshcat_viz as mv  # noqa: E402
 from twin import ports  # noqa: E402
 from twin.scenario import LoadScenario  # noqa: E402
-
-
-@pytest.fixture(scope="module")
-def meshcat():
-    return Meshcat(MeshcatParams(host="127.0.0.1"))
 
 
 @pytest.fixture(scope="module")

@@ -2,16 +2,11 @@
 refused where it has no effect: `publish_contacts: false` once still drew contact arrows."""
 
 import pytest
-from pydrake.geometry import Meshcat, MeshcatParams, MeshcatVisualizer
+from pydrake.geometry import MeshcatVisualizer
 from pydrake.multibody.meshcat import ContactVisualizer
 from pydrake.systems.framework import Diagram
 
 from twin.scenario import LoadScenario, ScenarioError
-
-
-@pytest.fixture(scope="module")
-def meshcat():
-    return Meshcat(MeshcatParams(host="127.0.0.1"))
 
 
 def _load(text: str = ""):
