@@ -392,15 +392,10 @@ def approach_height_floor(scenario) -> float:
     """Smallest approach height (m) twin.station_config's checks accept, by MIN_LIP_CLEARANCE:
     above socket.lip_height (the FFC moves sideways at the approach height) plus the pad's rest
     sag under its and the FFC's weight (the tip starts that far below the approach height;
-    station_problems' sag check, computed as there)."""
-    from twin.station_config import GRAVITY
+    `twin.station_config.pad_rest_sag`, station_problems' sag check's)."""
+    from twin.station_config import pad_rest_sag
 
-    p, f = scenario.pad, scenario.ffc
-    sag = 0.0
-    if p.force_stiffness[0] > 0:
-        hanging = p.mass + f.density * f.width * f.thickness * f.free_length
-        sag = hanging * GRAVITY / p.force_stiffness[0]
-    return scenario.socket.lip_height + sag + MIN_LIP_CLEARANCE
+    return scenario.socket.lip_height + pad_rest_sag(scenario)[1] + MIN_LIP_CLEARANCE
 
 
 def surrogate_params(scenario, T_target: int):

@@ -303,6 +303,17 @@ def monitor_period_limit(m: MotionConfig) -> tuple[float, str]:
     return min(limits, key=lambda lw: lw[0])
 
 
+def pad_rest_sag(scenario) -> tuple[float, float]:
+    """(hanging mass kg, sag m) of the pad at rest: pad.mass plus the FFC's (density · width ·
+    thickness · free_length) on pad.force_stiffness[0] under GRAVITY; sag 0 where that
+    stiffness is not positive (refused elsewhere). The bound `station_problems` sets the
+    approach height by, and `calibrate fit`'s floor for it (twin.calibrate_sensor)."""
+    p, f = scenario.pad, scenario.ffc
+    hanging = p.mass + f.density * f.width * f.thickness * f.free_length
+    return hanging, (hanging * GRAVITY / p.force_stiffness[0] if p.force_stiffness[0] > 0
+                     else 0.0)
+
+
 def station_problems(s):
     """(field, value, why) for each impossible station value of a Scenario, in order."""
     a, g, p, f, k, m = s.arm, s.gripper, s.pad, s.ffc, s.socket, s.motion
@@ -512,8 +523,7 @@ def station_problems(s):
     # twin.station.pad_rest_deformation gives it): the tip starts that far below the approach
     # height, and must still clear the housing top and its lips as it moves sideways there.
     if p.force_stiffness[0] > 0:
-        hanging = p.mass + f.density * f.width * f.thickness * f.free_length
-        sag = hanging * GRAVITY / p.force_stiffness[0]
+        hanging, sag = pad_rest_sag(s)
         clear = m.approach_height - k.lip_height
         if sag >= clear:
             yield "pad.force_stiffness", p.force_stiffness, (
