@@ -141,7 +141,7 @@ def test_bench_study_checks_a_given_model_before_work(capsys, monkeypatch, tmp_p
     monkeypatch.setattr(study, "_tier_eps", lambda spec: pytest.fail("timed before the check"))
     empty = tmp_path / "empty_model"
     empty.mkdir()
-    # The physics timing takes --model (when twin/episode.py is there), so it is loaded first.
+    # The physics timing takes --model, so it is loaded first.
     with pytest.raises(SystemExit) as e:
         study.main(["--no-bank", "--physics-trials", "1", "--parallel-tier", "physics",
                     "--model", str(empty)])
@@ -227,3 +227,102 @@ def test_bench_studys_missing_bank_folder_is_said_so(tmp_path, capsys):
         with pytest.raises(SystemExit) as e:
             bench(["--bank", str(folder)])
         assert e.value.code == 2 and f"--bank {folder}: {text}" in capsys.readouterr().err
+
+
+def test_bench_station_refuses_a_cycle_the_arm_faulted(tmp_path, capsys):
+    """A tracking bound the arm cannot hold faulted the cycle (MOTION_TIMEOUT: the arm stops
+    where it is) and the bench printed its rtf ~18x, `inserted -1`, exit 0; run_cycle raises
+    StationError on the same scenario."""
+    from studies.bench.station import _one
+    from twin.cli import main as cli
+    from twin.scenario import LoadScenario
+    from twin.station import StationError
+
+    tight = tmp_path / "tight.yaml"
+    tight.write_text("Tight:\n  arm: {tracking_tolerance: 2.0e-6, ik_position_tolerance: 1.0e-7}\n")
+    s = LoadScenario(filename=tight, scenario_name="Tight", data="ffc: {model: chain}")
+    with pytest.raises(StationError, match=r"error code 2 \(MOTION_TIMEOUT"):
+        _one(s, 0.0)
+    rc = cli(["bench", "station", "--json", "--", "--repeats", "1", "--scenario", str(tight),
+              "--scenario-name", "Tight"])
+    out, err = capsys.readouterr()
+    assert rc == 2 and "rtf" not in out, out
+    (line,) = err.splitlines()  # one error line, no traceback
+    assert line.startswith("ffc-twin: error: bench station: the chain FFC's aligned cycle")
+    assert "MOTION_TIMEOUT" in line and "arm.tracking_tolerance = 2e-06 m" in line
+
+
+def test_python_m_studies_bench_prints_a_cli_error_as_one_line(monkeypatch, capsys):
+    """`python -m studies.bench.station` showed a bench's CliError (a faulted cycle) as a
+    traceback, where `ffc-twin bench station` prints one line and exits 2."""
+    from studies.bench import run_as_script
+    from twin.cli_common import CliError
+
+    def main(argv, prog=None):
+        raise CliError("bench station: the chain FFC's aligned cycle: faulted")
+
+    monkeypatch.setattr(sys, "argv", ["station", "--json"])
+    with pytest.raises(SystemExit) as e:
+        run_as_script("station", main)
+    assert e.value.code == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err == ("python -m studies.bench.station: error: bench station: the "
+                                 "chain FFC's aligned cycle: faulted\n")
+
+
+def test_bench_station_warns_before_timing_cycles_that_would_run_for_hours(monkeypatch):
+    """--step 1e-9 ran silently for hours (~540 h), where `simulate` warns with an estimate."""
+    import warnings
+
+    import studies.bench.station as station
+    from twin.scenario_fit import ScenarioFitWarning
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        timed = []
+
+        def one(sc, off):
+            # the warning came first, before any cycle was timed
+            timed.append([w for w in caught if issubclass(w.category, ScenarioFitWarning)])
+            return 1.0, 1.0, 0.0, 1
+
+        monkeypatch.setattr(station, "_one", one)
+        station.main(["--repeats", "3", "--step", "1e-9"])
+    (note,) = timed[0]
+    text = str(note.message)
+    assert "12 cycles (2 FFC models × 2 offsets × --repeats 3)" in text, text
+    assert "(--step) in steps of plant_config.time_step = 1e-09 s" in text and "h of wall time" in text
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        station.main(["--repeats", "1"])  # the default step: seconds, no warning
+    assert not [w for w in caught if issubclass(w.category, ScenarioFitWarning)]
+
+
+def test_bench_study_loads_the_bank_before_work(tmp_path, capsys, monkeypatch):
+    """A bank whose index.txt lists nothing was refused only after the matrix timings ran."""
+    import studies.bench.study as study
+
+    monkeypatch.setattr(study, "_tier_eps", lambda spec: pytest.fail("timed before the check"))
+    (tmp_path / "index.txt").write_text("")
+    with pytest.raises(SystemExit) as e:
+        study.main(["--trials", "1", "--bank-trials", "1", "--parallel-trials", "1",
+                    "--physics-trials", "0", "--bank", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and f"--bank {tmp_path}: {tmp_path}/index.txt: lists no series" \
+        in err, err
+
+
+def test_bench_reliability_keeps_the_cpu_time_of_the_best_wall_run(monkeypatch):
+    """_best kept min(cpus) over all runs, another run's CPU time than its best wall time."""
+    import types
+
+    import studies.bench.reliability as rel
+
+    # run 1: 1 s wall, 0.5 s CPU; run 2: 2 s wall, 0.1 s CPU
+    walls, cpus = iter([0.0, 1.0, 10.0, 12.0]), iter([0.0, 0.5, 5.0, 5.1])
+    monkeypatch.setattr(rel, "time", types.SimpleNamespace(perf_counter=lambda: next(walls),
+                                                           process_time=lambda: next(cpus)))
+    monkeypatch.setattr(rel, "_CPU", {})
+    t, out = rel._best(lambda: "x", 2, "f")
+    assert (t, out) == (1.0, "x")
+    assert rel._CPU["f"] == pytest.approx(0.5)

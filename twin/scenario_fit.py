@@ -158,19 +158,34 @@ def stroke_fit(scenario, model_length: int, *, hardware: bool = False
     return errors, notes
 
 
-def edges_fit(scenario) -> list[str]:
-    """Warnings (none or one) on `regions.edges_mm` against the twin's geometry: each edge
-    more than EDGES_TOLERANCE of the capture half-width away from ±half the capture range."""
+def edges_off_geometry(scenario, edges_mm=None) -> tuple[float, float]:
+    """(share, half): how far `edges_mm` (default: the scenario's regions.edges_mm) lie from
+    ±half, half the capture range the twin's geometry allows (mm), as the larger of the two
+    edges' distances in units of half (`edges_fit` warns above EDGES_TOLERANCE)."""
     from twin.station import geometric_capture_range_mm
 
-    lo, hi = scenario.regions.edges_mm
+    lo, hi = scenario.regions.edges_mm if edges_mm is None else edges_mm
     half = 0.5 * geometric_capture_range_mm(scenario)
-    if max(abs(lo + half), abs(hi - half)) <= EDGES_TOLERANCE * half:
+    return max(abs(lo + half), abs(hi - half)) / half, half
+
+
+def edges_fit(scenario) -> list[str]:
+    """Warnings (none or one) on `regions.edges_mm` against the twin's geometry: each edge
+    more than EDGES_TOLERANCE of the capture half-width away from ±half the capture range.
+    Edges `calibrate edges` measured may lie that far off too (an asymmetric socket, chamfer
+    or corner riding): the warning says how far, not that they are wrong."""
+    lo, hi = scenario.regions.edges_mm
+    share, half = edges_off_geometry(scenario)
+    if share <= EDGES_TOLERANCE:
         return []
-    return [f"regions.edges_mm = [{lo:g}, {hi:g}] is far from the ±{half:.3f} mm this socket "
-            "and FFC can capture (socket.clearance plus the chamfer lead-ins): the edges were "
-            "measured for another geometry, and strokes labelled M (truth.status 0) may not "
-            "insert, or others may; measure them with `ffc-twin calibrate edges --write`"]
+    return [f"regions.edges_mm = [{lo:g}, {hi:g}] lies {100 * share:.1f} % of the half-width "
+            f"off the ±{half:.3f} mm this socket and FFC can capture geometrically "
+            f"(socket.clearance plus the chamfer lead-ins; warned above "
+            f"{100 * EDGES_TOLERANCE:g} %). Edges measured on this scenario can lie so far off "
+            "(`calibrate edges` says so); edges set by hand or measured before its geometry "
+            "changed label strokes M (truth.status 0) that may not insert, or others that may: "
+            "measure this scenario's with `ffc-twin calibrate edges --scenario FILE --write "
+            "FILE`"]
 
 
 def width_fit(scenario) -> list[str]:
@@ -211,20 +226,29 @@ STEP_WALL_S = 120e-6
 SLOW_EPISODE_S = 3600.0
 
 
+def slow_run(sim_s: float, dt: float) -> str | None:
+    """None, or the tail of a warning ("… steps, about … h of wall time …") when `sim_s`
+    seconds of sim time in plant steps of `dt` s would take over SLOW_EPISODE_S of wall time
+    at STEP_WALL_S a step (for `runtime_fit` and `ffc-twin bench station`)."""
+    wall = sim_s / dt * STEP_WALL_S
+    if wall <= SLOW_EPISODE_S:
+        return None
+    return (f"in steps of plant_config.time_step = {dt:g} s: {sim_s / dt:.3g} steps, about "
+            f"{wall / 3600:.3g} h of wall time at {STEP_WALL_S * 1e6:.0f} µs a step")
+
+
 def runtime_fit(scenario) -> list[str]:
     """A warning (none or one) when the simulated episode's sim-time bound, in plant steps,
     would take over SLOW_EPISODE_S of wall time (plant_config.time_step 1e-9, a settle_time of
     1e9 s ran for hours before the episode's own limit)."""
     from twin.episode import episode_time_limit
 
-    t_max, dt = episode_time_limit(scenario), scenario.plant_config.time_step
-    wall = t_max / dt * STEP_WALL_S
-    if wall <= SLOW_EPISODE_S:
+    t_max = episode_time_limit(scenario)
+    slow = slow_run(t_max, scenario.plant_config.time_step)
+    if slow is None:
         return []
     return [f"an episode may run up to {t_max:.4g} s of sim time (memory.max_iterations = "
-            f"{scenario.memory.max_iterations} cycles of the motion) in steps of "
-            f"plant_config.time_step = {dt:g} s: {t_max / dt:.3g} steps, about "
-            f"{wall / 3600:.3g} h of wall time at {STEP_WALL_S * 1e6:.0f} µs a step"]
+            f"{scenario.memory.max_iterations} cycles of the motion) {slow}"]
 
 
 # The stream's jitter (samples) a stroke's count may show beyond floor/ceil of its duration ×

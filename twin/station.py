@@ -48,7 +48,8 @@ the public ports of `twin.ports` (PUBLIC_PORTS) plus sim-only `truth.*` ports:
 
 `run_cycle(scenario, offset_mm, lateral_move_mm=0.0, seed=None)` runs one study cycle in a fresh
 station and returns the stroke's series and ground truth (for tests, benchmarks, calibration and
-dataset generation); seed None = the scenario's `random_seed`.
+dataset generation); seed None = the scenario's `random_seed`. `check_cycle_status` is its
+end-of-cycle check (completed, no fault; StationError), for a caller that runs a cycle itself.
 """
 
 import copy
@@ -913,6 +914,23 @@ def cycle_duration(scenario, lateral_move_mm: float) -> float:
     return cycle_times(scenario, lateral_move_mm)[-1]
 
 
+def check_cycle_status(station, station_context, t_end: float, scenario, offset_mm: float,
+                       lateral_move_mm: float = 0.0) -> None:
+    """Raise StationError unless the station's one cycle, run to `t_end` (s), completed
+    (`arm.status` completed = 1) without a fault (error code OK): `run_cycle`'s checks, for
+    every caller that runs a cycle itself (`studies.bench.station`: a faulted arm stops where
+    it is and the cycle's figures would describe a stroke that never happened)."""
+    status = station.GetOutputPort(ports.ARM_STATUS).Eval(station_context)
+    if int(status[0]) != 1:
+        raise StationError(f"the cycle did not complete by t = {t_end:.3f} s "
+                           f"(arm.status = {list(status)})")
+    if int(status[3]) != ErrorCode.OK:
+        raise StationError(f"the arm faulted the cycle: error code "
+                           f"{ports.describe_error(status[3])} (offset_mm={offset_mm}, "
+                           f"lateral_move_mm={lateral_move_mm}; arm.tracking_tolerance = "
+                           f"{scenario.arm.tracking_tolerance:g} m)")
+
+
 def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0,
               seed: int | None = None, meshcat=None, log_period: float = 0.0) -> dict:
     """Build a station at `offset_mm`, run one cycle moving by `lateral_move_mm`, return results.
@@ -971,15 +989,7 @@ def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0,
     except RuntimeError as e:
         raise StationError(f"run_cycle(offset_mm={offset_mm}, lateral_move_mm="
                            f"{lateral_move_mm}): {e}") from None
-    status = station.GetOutputPort(ports.ARM_STATUS).Eval(station_context)
-    if int(status[0]) != 1:
-        raise StationError(f"the cycle did not complete by t = {t_end:.3f} s "
-                           f"(arm.status = {list(status)})")
-    if int(status[3]) != ErrorCode.OK:
-        raise StationError(f"the arm faulted the cycle: error code "
-                           f"{ports.describe_error(status[3])} (offset_mm={offset_mm}, "
-                           f"lateral_move_mm={lateral_move_mm}; arm.tracking_tolerance = "
-                           f"{scenario.arm.tracking_tolerance:g} m)")
+    check_cycle_status(station, station_context, t_end, scenario, offset_mm, lateral_move_mm)
     data = {k: v.FindLog(context) for k, v in logs.items()}
     active = data[ports.STROKE_ACTIVE].data()[0] > 0.5
     t = data[ports.STROKE_ACTIVE].sample_times()

@@ -23,9 +23,14 @@ def run_as_script(name: str, main) -> None:
     `--json` is among ARGS."""
     import sys
 
-    from twin.cli_common import emit_json
+    from twin.cli_common import CliError, emit_json
 
     argv = sys.argv[1:]
-    figures = main(argv, prog=f"python -m studies.bench.{name}")
+    prog = f"python -m studies.bench.{name}"
+    try:
+        figures = main(argv, prog=prog)
+    except CliError as e:  # (one error line and exit 2, as `ffc-twin bench NAME` says it)
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
     if "--json" in argv:
         emit_json(figures)

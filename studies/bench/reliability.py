@@ -31,7 +31,7 @@ def _best(fn, repeats, label=None):
         times.append(time.perf_counter() - t)
         cpus.append(time.process_time() - c)
     if label is not None:
-        _CPU[label] = min(cpus)
+        _CPU[label] = cpus[times.index(min(times))]  # (not min(cpus): another run's)
     return min(times), out
 
 

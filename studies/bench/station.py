@@ -10,20 +10,35 @@ scenario's plant step on one thread, excluding the diagram build, and reports th
 - `rtf_*`: simulated s / wall s;
 - `cpu_rtf_*`: simulated s / process CPU s (less sensitive to other load on the machine);
 - `build_s_*`: building the station diagram (s), which `run_cycle` also pays per stroke.
-Prints figures; asserts nothing.
+Prints figures; asserts nothing. A cycle that diverges, does not complete or faults the arm
+is an error, as in `run_cycle` (`twin.station.check_cycle_status`): its figures would time a
+stroke that never happened. Cycles whose plant steps would take over an hour of wall time
+are warned of before any timing, as `simulate` warns of a slow episode.
 """
 
 import time
 
 from studies.bench import bench_parser, run_as_script
-from twin.cli_common import add_scenario_arguments, positive_int
+from twin.cli_common import CliError, add_scenario_arguments, positive_int
+
+
+def _span(scenario) -> float:
+    """Sim seconds one timed cycle runs (from the clock's start, as `run_cycle` times it): the
+    cycle, and two polls/ticks more for it to complete and the monitor to latch it."""
+    from twin.station import cycle_duration
+
+    m = scenario.motion
+    return cycle_duration(scenario, 0.0) + 2 * max(m.poll_period, m.monitor_period)
 
 
 def _one(scenario, offset_mm):
+    """(rtf, cpu_rtf, build s, inserted) of one cycle at `offset_mm`; StationError, as
+    `run_cycle` raises it, for a cycle that diverged, did not complete or faulted (the arm
+    stops where it is, and its figures timed a stroke that never happened)."""
     from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 
     from twin import ports
-    from twin.station import MakeStation, cycle_duration
+    from twin.station import MakeStation, StationError, check_cycle_status
 
     t0 = time.perf_counter()
     station = MakeStation(scenario, offset_mm=offset_mm)
@@ -35,15 +50,38 @@ def _one(scenario, offset_mm):
     # another integrator, pacing and start time than the twin runs.
     ApplySimulatorConfig(scenario.simulator_config, sim)
     sim.Initialize()
-    m = scenario.motion
     # From the clock's start (simulator_config.start_time), as `run_cycle` times the cycle.
-    t0 = ctx.get_time()
-    span = cycle_duration(scenario, 0.0) + 2 * max(m.poll_period, m.monitor_period)
+    span = _span(scenario)
+    t_end = ctx.get_time() + span
     w0, c0 = time.perf_counter(), time.process_time()
-    sim.AdvanceTo(t0 + span)
+    try:
+        sim.AdvanceTo(t_end)
+    except RuntimeError as e:  # (the divergence guard: time and place, as run_cycle says it)
+        raise StationError(f"offset_mm={offset_mm}: {e}") from None
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    # After the timing (an Eval is no part of the cycle), the checks run_cycle makes.
+    check_cycle_status(station, ctx, t_end, scenario, offset_mm)
     inserted = station.GetOutputPort(ports.TRUTH_INSERTED).Eval(ctx)[0]
     return span / wall, span / cpu, build, int(inserted)
+
+
+def _warn_if_slow(scenarios, repeats: int, step_given: bool) -> None:
+    """Warn (ScenarioFitWarning, as `simulate` warns of a slow episode: twin.scenario_fit's
+    `slow_run`) before timing cycles that would run for hours: 2 offsets × `repeats` cycles
+    of each scenario (a 1e-9 s step: ~540 h at the default --repeats 2)."""
+    import warnings
+
+    from twin.scenario_fit import ScenarioFitWarning, slow_run
+
+    dt = scenarios[0].plant_config.time_step  # (one step for both models: --step or the file)
+    cycles = 2 * repeats * len(scenarios)
+    sim_s = sum(2 * repeats * _span(sc) for sc in scenarios)
+    slow = slow_run(sim_s, dt)
+    if slow is not None:
+        where = "--step" if step_given else "the scenario's plant_config.time_step"
+        warnings.warn(f"bench station: {cycles} cycles ({len(scenarios)} FFC models × 2 offsets "
+                      f"× --repeats {repeats}) run {sim_s:.4g} s of sim time ({where}) {slow}",
+                      ScenarioFitWarning, stacklevel=2)
 
 
 def main(argv, prog=None) -> dict:
@@ -62,14 +100,14 @@ def main(argv, prog=None) -> dict:
     # that text.
     filename = args.scenario if args.scenario is not None else default_scenario_file()
 
-    figures = {}
+    scenarios = {}
     for model in ("chain", "strip"):
         data = f"ffc: {{model: {model}}}"
         if args.step is not None:  # (0 included: the scenario check refuses it, named)
             data += f"\nplant_config: {{time_step: {args.step!r}}}"
         try:
-            scenario = LoadScenario(filename=filename, scenario_name=args.scenario_name,
-                                    data=data)
+            scenarios[model] = LoadScenario(filename=filename, scenario_name=args.scenario_name,
+                                            data=data)
         except ScenarioError as e:
             if args.step is None:
                 raise
@@ -78,12 +116,24 @@ def main(argv, prog=None) -> dict:
                          data=f"ffc: {{model: {model}}}")
             parser.error(f"--step {args.step:g}: the scenario refuses it as its "
                          f"plant_config.time_step ({e})")
+    # Both loaded before any timing: the estimate covers every cycle the bench will run.
+    _warn_if_slow(list(scenarios.values()), max(1, args.repeats), args.step is not None)
+
+    from twin.station import StationError
+
+    figures = {}
+    for model, scenario in scenarios.items():
         rate = scenario.simulator_config.target_realtime_rate
         pace = f"; paced at {rate}x by simulator_config" if rate > 0 else ""
         for label, offset in (("aligned", 0.0), ("misaligned", 1.0)):
             best = None
             for _ in range(max(1, args.repeats)):
-                r = _one(scenario, offset)
+                try:
+                    r = _one(scenario, offset)
+                except StationError as e:
+                    # (one error line, nonzero exit: a faulted cycle has no figures to report)
+                    raise CliError(f"bench station: the {model} FFC's {label} cycle (time_step "
+                                   f"{scenario.plant_config.time_step:g} s): {e}") from None
                 best = r if best is None or r[0] > best[0] else best
             rtf, cpu_rtf, build, inserted = best
             key = f"{model}_{label}"

@@ -9,7 +9,10 @@ Figures (printed, and returned as a dict; nothing is asserted):
 - `parallel_speedup_2w`: wall(1 worker) / wall(2 workers) of the same study through the runner
   (bank tier uncached when a bank is available — compute-bound; else the matrix tier);
 - `physics_wall_s`, `physics_s_per_episode`, `physics_100x2_estimate_s`: a small physics study
-  (2 workers) when `twin.episode` exists (`--physics-trials`, 0 to skip).
+  (2 workers; `--physics-trials`, 0 to skip).
+
+A given `--model` and the bank (given or the default) are loaded before any timing: one that
+cannot serve is refused at once, not after the matrix timings.
 
 `python -m studies.bench.study [--trials N] [--bank DIR] [--model DIR] [--physics-trials N]`.
 """
@@ -203,6 +206,29 @@ def _check_model(parser, args, bank_ok):
         parser.error(f"--model {args.model}: {e}")
 
 
+def _check_bank(parser, args, named: bool):
+    """Load the bank as the bank tier will (at the length of the model it takes, with the
+    study scenario's regions: `_spec`'s) before any timing: a bank that cannot serve (an empty
+    index.txt, a region with no series, unlabelled) was refused only after the matrix timings
+    ran (100,000 trials by default)."""
+    from perception.model import ModelError, default_model_dir, model_length
+    from perception.tcn import TcnConfig
+    from studies.bank import Bank, BankError
+    from twin.scenario import LoadScenario
+
+    if args.model or (default_model_dir() / "model.safetensors").is_file():
+        length = model_length(args.model or None)  # (_check_model loaded a given one)
+    else:
+        length = TcnConfig().length  # (the untrained stand-in `_model_dir` saves)
+    r = LoadScenario().regions
+    try:
+        Bank(args.bank, length=length, n=r.n, edges_mm=r.edges_mm, width_mm=r.width_mm)
+    except (BankError, ModelError, ValueError, OSError) as e:
+        what = f"--bank {args.bank}" if named else (f"the default bank {args.bank} (--no-bank "
+                                                    "skips it)")
+        parser.error(f"{what}: {e}")
+
+
 def main(argv=None, prog=None) -> dict:
     parser = _parser(prog)
     args = parser.parse_args(argv)
@@ -221,6 +247,8 @@ def main(argv=None, prog=None) -> dict:
         parser.error("--parallel-tier bank needs a bank (" + ("--no-bank given" if args.no_bank
                      else f"none at the default {args.bank}") + ")")
     _check_model(parser, args, bank_ok)
+    if bank_ok:
+        _check_bank(parser, args, named)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
 
@@ -299,8 +327,6 @@ def main(argv=None, prog=None) -> dict:
             print(f"physics tier ({how}): {n_ep} episodes with 2 workers in {wall:.1f} s = "
                   f"{wall / n_ep:.1f} s/episode; 100 trials x 2 ≈ {wall / n_ep * 200:.0f} s "
                   f"(episode lengths depend on the model's perception)")
-        elif args.physics_trials > 0:
-            print("physics tier skipped: twin/episode.py is absent")
     return fig
 
 
