@@ -187,11 +187,107 @@ def test_a_stalled_fit_writes_no_scenario_and_says_so(tmp_path, recordings, caps
     assert rc == 1
     assert "did not converge (stalled: it stopped on a tolerance with the cost down 1.0 %" \
         in cap.err and "No scenario written" in cap.err
+    # A stall is a stop on --tol short of a minimum: a smaller one cures it (measured: --tol
+    # 0.1 stalled, 1e-3 converged); the advice said "a looser --tol".
+    assert "other --starts or a smaller --tol than 1e-08: the stop on it came before a " \
+        "minimum" in cap.err and "looser" not in cap.err
     assert sorted(p.name for p in out.iterdir()) == ["fit_failed.json"]
     record = json.loads((out / "fit_failed.json").read_text())
     assert record["stalled"] and not record["converged"] and record["optimality"] == 1e4
     line = json.loads(cap.out.strip().splitlines()[-1])
     assert line["converged"] is False and line["stalled"] is True
+
+
+def test_quiet_silences_the_fits_progress_not_its_report(tmp_path, recordings, capsys,
+                                                        monkeypatch):
+    """--quiet did nothing: "calibrate: ...", "start 1/1: ..." still printed."""
+    import scipy.optimize
+
+    monkeypatch.setattr(scipy.optimize, "least_squares", _fake_least_squares(
+        0.0, [30, 30], lambda k, r: 1e-3))
+    for extra in ([], ["--quiet"]):
+        out = tmp_path / f"cal{len(extra)}"
+        assert main(["calibrate", "fit", "--data", str(recordings), "--out", str(out),
+                     "--offsets-per-region", "1", "--starts", "1", "--no-plots", *extra]) == 0
+        text = capsys.readouterr().out
+        progress = [line for line in text.splitlines()
+                    if line.startswith(("calibrate:", "  start 1/1:"))]
+        assert len(progress) == (0 if extra else 2), progress
+        assert "| region |" in text and f"wrote {out / 'scenario.yaml'}" in text  # the report
+
+
+def test_a_second_fit_into_a_locked_out_is_refused_naming_the_first(tmp_path, recordings,
+                                                                      capsys, monkeypatch):
+    """Two `calibrate fit` into one --out both exited 0, the second replacing the first's
+    finished fit without --force: it checked for earlier results only before its fit."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "cal"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys\nfrom twin.cli_common import output_lock\n"
+         "from twin.calibrate_sensor import LOCK_NAME\n"
+         f"with output_lock({str(out)!r}, LOCK_NAME, '`calibrate fit`'):\n"
+         "    print('locked', flush=True); sys.stdin.read()"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline() == "locked\n"
+        assert main(["calibrate", "fit", "--data", str(recordings), "--out", str(out),
+                     "--offsets-per-region", "1", "--starts", "1", "--no-plots"]) == 2
+        assert f"another `calibrate fit` (pid {holder.pid}) is writing {out}: wait for it to " \
+            "end, or choose another --out" in capsys.readouterr().err
+    finally:
+        holder.communicate("")
+    assert not out.exists()  # the holder made it, and removed it empty
+    # An earlier fit's outcome that appears during the fit (a process that took no lock) is
+    # not replaced without --force; the fitted scenario is printed, not lost.
+    s = LoadScenario()
+    info = {"status": 1, "message": "`gtol` termination condition is satisfied.", "nfev": 3,
+            "evaluations": 60, "start_cost": 2.0, "final_cost": 1.0, "residual_rms": {},
+            "values": {"gain_x": 1.0}, "labels": list(range(-3, 4)),
+            "T": int(np.median(C.load_real([recordings], 3).lengths)), "converged": True}
+
+    def meanwhile(*a, **k):
+        (out / "report.json").write_text("the other run's\n")
+        return s, dict(info)
+
+    monkeypatch.setattr(C, "fit", meanwhile)
+    args = ["calibrate", "fit", "--data", str(recordings), "--out", str(out), "--no-plots"]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert f"ffc-twin: error: {out / 'report.json'}: an earlier fit's result appeared there " \
+        "during this run" in err and "The fitted scenario follows" in err
+    assert sorted(p.name for p in out.iterdir()) == ["report.json"]
+    assert (out / "report.json").read_text() == "the other run's\n"
+    (out / "report.json").unlink()
+    monkeypatch.setattr(C, "fit", meanwhile)
+    assert main([*args, "--force"]) == 0  # with --force: replaced
+    assert sorted(p.name for p in out.iterdir()) == ["report.json", "report.md", "scenario.yaml"]
+
+
+def test_fix_sensor_keeps_the_scenarios_noise_std(recordings, monkeypatch):
+    """--fix-sensor ("keep the scenario's sensor") re-measured sensor.noise_std from --data;
+    the insertion depth still follows from the recordings' median length (its help says so)."""
+    import scipy.optimize
+
+    s = LoadScenario()
+    start = dc.replace(s, sensor=dc.replace(s.sensor, noise_std=[7.0, 8.0, 9.0]))
+    real = C.load_real([recordings], 3)
+    monkeypatch.setattr(scipy.optimize, "least_squares", _fake_least_squares(
+        0.0, [30], lambda k, r: 1e-3))
+    fitted, info = C.fit(start, real, per_region=1, starts=1, fix_sensor=True,
+                         log=lambda *a: None)
+    assert fitted.sensor.noise_std == [7.0, 8.0, 9.0] and info["noise_std"] == [7.0, 8.0, 9.0]
+    assert fitted.sensor.drift == start.sensor.drift
+    T = int(np.median(real.lengths))
+    g = fitted.sensor.surrogate
+    assert fitted.motion.insert_depth == g.insert_depth == pytest.approx(
+        (T - 1) * g.insert_speed / fitted.sensor.sample_rate - g.approach_height)
+    # without it the noise is measured from the pre-contact samples
+    monkeypatch.setattr(scipy.optimize, "least_squares", _fake_least_squares(
+        0.0, [40], lambda k, r: 1e-3))
+    fitted, _ = C.fit(start, real, per_region=1, starts=1, log=lambda *a: None)
+    assert fitted.sensor.noise_std == pytest.approx(list(C.noise_estimate(real)))
 
 
 def test_several_starts_report_the_winners_counts_and_the_totals(recordings, monkeypatch):

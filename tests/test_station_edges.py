@@ -44,6 +44,34 @@ def test_find_edges_reports_non_monotonic_outcomes():
     assert r.non_monotonic == [0.3, 0.35, 0.4]  # scanned to 0.25 mm past the found edge
 
 
+def test_find_edges_counts_its_verification_strokes_and_refuses_a_step_beyond_the_scan():
+    """A step of 5 mm "verified" with no stroke at all: the scan reaches 0.25 mm past each edge
+    (±0.65 mm over the default geometry's ±0.4)."""
+    from twin.edges import VerifyStepError, find_edges
+
+    s = LoadScenario()
+    calls = []
+
+    def inserts(e):
+        calls.append(e)
+        return -0.4 <= e <= 0.45
+
+    assert find_edges(s, tol_mm=0.005, inserts=inserts).verify_probes == 0
+    bisection = len(calls)
+    calls.clear()
+    r = find_edges(s, tol_mm=0.005, verify_step_mm=0.05, inserts=inserts)
+    assert r.verify_probes == len(calls) - bisection == r.probes - bisection > 20
+    calls.clear()
+    with pytest.raises(VerifyStepError, match=r"--verify-step-mm 0\.66: .* ±0\.650 mm over the "
+                                              r"geometric capture range 0\.800 mm: a longer "
+                                              r"step probes nothing"):
+        find_edges(s, tol_mm=0.005, verify_step_mm=0.66, inserts=inserts)
+    assert calls == []  # before any stroke
+    # at the longest step, +0.65 only (the left edge, found a little inside -0.4, leaves the
+    # scan short of -0.65): the count says so
+    assert find_edges(s, tol_mm=0.005, verify_step_mm=0.65, inserts=inserts).verify_probes == 1
+
+
 def test_find_edges_rejects_a_station_that_never_inserts():
     from twin.edges import find_edges
 

@@ -9,7 +9,7 @@ mm so |x0|, |y0| <= 1 mm <= λ/2, an approach height above the housing lip and t
 sag that leaves the stroke deeper than motion.inserted_depth):
 - sensor: gains x y z, wavelength λ, the chip's place in the pattern (x0, y0) and on the pad
   (chip_position); the noise std and the drift are measured directly from the pre-contact
-  samples (detrended std; mean slope);
+  samples (detrended std; mean slope; with `--fix-sensor` the scenario's are kept);
 - contact (the quasi-static surrogate of `twin/dataset.py`): obstacle step, aligned-insertion
   force profile, in-plane tilt, FFC axial compliance, lateral force fraction, normal lever,
   contact-height scatter; and the stroke: approach height (the insertion depth follows from the
@@ -18,8 +18,9 @@ sag that leaves the stroke deeper than motion.inserted_depth):
 - `--engine physics`: the sensor only (signed gains, λ, x0, y0, the chip's place kept on the
   pad), through the pad deformation of physics strokes across every region (the contact is the
   plant's); `--fix-sensor` (surrogate engine) then fits the contact surrogate alone, keeping that
-  sensor, its drift and the stroke, so both engines read through one sensor. The packaged
-  defaults were made this way (README, "How close the twin is to the recordings").
+  sensor (its noise std and drift included) and the approach height, so both engines read
+  through one sensor (the insertion depth follows from the median length, as without it). The
+  packaged defaults were made this way (README, "How close the twin is to the recordings").
 
 Objective (over the median series length; each real sample averages the series that long): per
 region (label) and axis, the residual between the real mean trace and the twin's mean trace
@@ -101,7 +102,8 @@ def add_arguments(parser):
     parser.add_argument("--tol", type=float, default=1e-8,
                         help="relative cost/step tolerance of the optimiser (default 1e-8); a "
                              "stop on it with the gradient still large is a stall: reported "
-                             "as not converged, no scenario written")
+                             "as not converged, no scenario written (a smaller --tol lets the "
+                             "optimiser go on)")
     # default None: a --starts given with --engine physics is refused, not ignored
     parser.add_argument("--starts", type=int_between(1, MAX_STARTS, "a number of starts"),
                         default=None,
@@ -109,9 +111,12 @@ def add_arguments(parser):
                              f"{MAX_STARTS} (default {DEFAULT_STARTS}; the surrogate engine "
                              "only: --engine physics fits the sensor with the contact fixed)")
     parser.add_argument("--fix-sensor", action="store_true",
-                        help="surrogate engine: keep the scenario's sensor and stroke (e.g. "
-                             "the scenario an `--engine physics` fit wrote) and fit only the "
-                             "contact surrogate, so that both engines read through one sensor")
+                        help="surrogate engine: keep the scenario's sensor (gains, wavelength, "
+                             "x0, y0, chip position, noise std, drift) and approach height "
+                             "(e.g. the scenario an `--engine physics` fit wrote) and fit only "
+                             "the contact surrogate, so that both engines read through one "
+                             "sensor; the insertion depth (motion.insert_depth) still follows "
+                             "from the recordings' median length")
     parser.add_argument("--seed", type=seed_type, default=None,
                         help="seed of the report's twin series (default: the scenario's "
                              "random_seed)")
@@ -587,10 +592,11 @@ def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=
         log=print, fix_sensor=False):
     """Least-squares fit; returns (fitted scenario or None, info dict).
 
-    `fix_sensor`: keep the scenario's sensor (gains, λ, x0, y0, chip position; e.g. from
-    `--engine physics`) and its stroke (the approach height the physics station ran) and fit
-    only the contact surrogate, so that the surrogate reads through the same sensor, on the
-    same stroke, as the physics station."""
+    `fix_sensor`: keep the scenario's sensor (gains, λ, x0, y0, chip position, noise std and
+    drift; e.g. from `--engine physics`) and its approach height (the stroke the physics
+    station ran) and fit only the contact surrogate, so that the surrogate reads through the
+    same sensor, on the same stroke, as the physics station. The insertion depth follows from
+    the recordings' median length either way (`set_params`; motion.insert_depth too)."""
     import numpy as np
     from scipy.optimize import least_squares
 
@@ -605,7 +611,9 @@ def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=
     real_stds = np.stack([prof[lab][1] for lab in labels])
     scale = np.sqrt((real_means**2).mean(axis=(0, 1)))
     scale = np.maximum(scale, 1e-6)
-    noise = noise_estimate(real)
+    # Measured from the pre-contact samples; with `fix_sensor` the scenario's (the help's "keep
+    # the scenario's sensor": it was re-measured from --data, unlike the drift).
+    noise = (list(scenario.sensor.noise_std) if fix_sensor else noise_estimate(real))
     base = set_params(scenario, get_params(scenario), stroke_samples_target=T_target,
                       noise_std=noise)
     names = [p[0] for p in PARAMS]
@@ -1095,9 +1103,18 @@ def _markdown(metrics, info, targets, data_desc):
 # What a converged fit writes into --out (with --force, run removes these and fit_failed.json
 # first: one fit's outcome per folder).
 _FIT_OUTPUTS = ("scenario.yaml", "report.json", "report.md", "traces.png", "trajectories.png")
+# Held (flock, twin.cli_common.output_lock) inside --out by the run writing it, for the whole
+# run; hidden, removed when the run ends. (Not `.calibrate-*`, the staging folders' names,
+# which `staging_folder` globs for a dead run's.)
+LOCK_NAME = ".calibrate.lock"
 
 
-def _replace_outputs(out: Path, files: dict) -> None:
+def _earlier_outputs(out: Path) -> list:
+    """The names of an earlier fit's outcome in `out` (`_FIT_OUTPUTS`, fit_failed.json)."""
+    return [name for name in (*_FIT_OUTPUTS, "fit_failed.json") if (out / name).exists()]
+
+
+def _replace_outputs(out: Path, files: dict, force: bool = True) -> None:
     """Put one fit's outcome in `out` in place of the previous fit's (every `_FIT_OUTPUTS` name
     and fit_failed.json): `files` maps a name to its text or to a function writing that path.
     All are written into a staging folder inside `out` first; then, with Ctrl-C and SIGTERM
@@ -1106,7 +1123,10 @@ def _replace_outputs(out: Path, files: dict) -> None:
     deleted it first and could leave a scenario.yaml with no report). So does a failed write
     (a full disk): its OSError names the file in `out` being written (a write's ENOSPC names
     none, the staging folder's a hidden path), and an `out` this call made is removed again
-    when nothing moved in."""
+    when nothing moved in. Without `force`, an earlier fit's outcome found in `out` just
+    before the move (written meanwhile by a process that took no lock: `run` checked the
+    folder at its start) is kept: FileExistsError naming it, nothing moved in."""
+    import errno
     import os
 
     from twin.cli_common import interrupts_held, staged_error, staging_folder
@@ -1123,6 +1143,12 @@ def _replace_outputs(out: Path, files: dict) -> None:
                 except OSError as e:
                     raise staged_error(e, stage, out, out / name) from e
             with interrupts_held():
+                earlier = [] if force else _earlier_outputs(out)
+                if earlier:
+                    raise FileExistsError(
+                        errno.EEXIST, "an earlier fit's result appeared there during this run, "
+                        "written by a process that took no lock: give another --out, or "
+                        "--force to replace it", str(out / earlier[0]))
                 for name in (*_FIT_OUTPUTS, "fit_failed.json"):
                     if name not in files:
                         (out / name).unlink(missing_ok=True)
@@ -1133,13 +1159,14 @@ def _replace_outputs(out: Path, files: dict) -> None:
             out.rmdir()
 
 
-def _write_outputs(out: Path, files: dict, keep: str, what: str) -> None:
-    """`_replace_outputs(out, files)`; where that fails (a full disk, a folder gone read-only),
-    the text of `files[keep]`, the file holding the fit's values, is printed to stderr first
-    (`what` says what it is), so a fit that ran for minutes is not lost with the write. The
-    OSError then goes on (the CLI names the file and exits 2)."""
+def _write_outputs(out: Path, files: dict, keep: str, what: str, force: bool = True) -> None:
+    """`_replace_outputs(out, files, force)`; where that fails (a full disk, a folder gone
+    read-only, an earlier fit's outcome that appeared meanwhile), the text of `files[keep]`,
+    the file holding the fit's values, is printed to stderr first (`what` says what it is), so
+    a fit that ran for minutes is not lost with the write. The OSError then goes on (the CLI
+    names the file and exits 2)."""
     try:
-        _replace_outputs(out, files)
+        _replace_outputs(out, files, force)
     except OSError as e:
         print(f"ffc-twin calibrate: the outputs could not be written to {out} "
               f"({e.strerror or e}); nothing there was replaced. {what} follows, as {keep} "
@@ -1149,9 +1176,7 @@ def _write_outputs(out: Path, files: dict, keep: str, what: str) -> None:
 
 
 def run(args) -> int:
-
     from twin.cli_common import load_scenario_from_args
-    from twin.scenario import DumpScenario, ScenarioError, ValidateScenario
 
     scenario = load_scenario_from_args(args)
     if not (args.tol > 0 and math.isfinite(args.tol)):
@@ -1183,10 +1208,23 @@ def run(args) -> int:
                            "`ffc-twin dataset generate`): calibrate fit fits the twin to "
                            "recordings; give a folder of labelled real recordings")
     out = Path(args.out)
-    earlier = [name for name in (*_FIT_OUTPUTS, "fit_failed.json") if (out / name).exists()]
-    if earlier and not args.force:
-        raise CliError(f"{out} holds an earlier fit's results ({', '.join(earlier)}): give "
-                       "another --out, or --force to replace them with this run's outcome")
+    from twin.cli_common import output_lock
+
+    # Locked for the whole run, and checked under the lock: two runs into one --out both exited
+    # 0, the second replacing the first's finished fit without --force; a second one is now
+    # refused at once, naming the first's pid.
+    with output_lock(out, LOCK_NAME, "`calibrate fit`"):
+        earlier = _earlier_outputs(out)
+        if earlier and not args.force:
+            raise CliError(f"{out} holds an earlier fit's results ({', '.join(earlier)}): give "
+                           "another --out, or --force to replace them with this run's outcome")
+        return _fit_into(args, scenario, folders, out)
+
+
+def _fit_into(args, scenario, folders, out: Path) -> int:
+    """`run`'s fit and its outputs in `out` (locked by `run`)."""
+    from twin.scenario import DumpScenario, ScenarioError, ValidateScenario
+
     real = load_real(folders, scenario.regions.n)
     n = scenario.regions.n
     missing = sorted(set(range(-n, n + 1)) - {int(v) for v in real.labels})
@@ -1197,13 +1235,16 @@ def run(args) -> int:
         raise CliError(f"{', '.join(str(f) for f in folders)}: no recording of region(s) "
                        f"{', '.join(f'{m:+d}' for m in missing)}; the fit needs every region "
                        f"-{n}..{n} (add a folder with --also)")
+    # The report (its table, what was written) is printed unless --json; the fit's progress
+    # lines (start cost, each start's stop, the physics strokes) unless --json or --quiet.
     say = (lambda *a, **k: None) if args.json else print
+    log = (lambda *a, **k: None) if args.json or args.quiet else print
     if args.engine == "physics":
         fitted, info = fit_physics(scenario, real, per_region=args.offsets_per_region,
-                                   max_nfev=args.max_nfev, tol=args.tol, log=say)
+                                   max_nfev=args.max_nfev, tol=args.tol, log=log)
     else:
         fitted, info = fit(scenario, real, per_region=args.offsets_per_region,
-                           max_nfev=args.max_nfev, starts=args.starts, tol=args.tol, log=say,
+                           max_nfev=args.max_nfev, starts=args.starts, tol=args.tol, log=log,
                            fix_sensor=args.fix_sensor)
     defs = info.pop("_defs", None)
     if fitted is not None:
@@ -1237,13 +1278,17 @@ def run(args) -> int:
               f"{info['message']}; cost {info['start_cost']:.4g} → {info['final_cost']:.4g}; "
               f"{counts}); final RMS residuals per region and axis (in units of the axis' "
               f"RMS): {rows}. No scenario written"
+              # A stall is a stop on --tol (the cost or the step changed by less than it)
+              # short of a minimum: a smaller --tol lets the optimiser go on (measured: --tol
+              # 0.1 stalled, 1e-3 converged).
               + ("; the end point's values are in fit_failed.json (rerun with --scenario set "
-                 "to a scenario holding them, other --starts or a looser --tol)"
+                 f"to a scenario holding them, other --starts or a smaller --tol than "
+                 f"{args.tol:g}: the stop on it came before a minimum)"
                  if info.get("stalled") else "") + ".", file=sys.stderr)
         _write_outputs(out, {"fit_failed.json": strict_json(
             run | {k: v for k, v in info.items() if k != "values"} | {"values": info["values"]},
             indent=1) + "\n"}, "fit_failed.json", "The failed fit's record (its end point's "
-            "values included)")
+            "values included)", force=args.force)
         if args.json:
             emit_json({"converged": False, **{k: info.get(k) for k in
                                               ("status", "message", "start_cost", "final_cost",
@@ -1273,7 +1318,7 @@ def run(args) -> int:
     files["scenario.yaml"] = ("# Fitted by `ffc-twin calibrate` on "
                               + ", ".join(str(f) for f in folders) + "\n"
                               + DumpScenario(fitted, "Default"))
-    _write_outputs(out, files, "scenario.yaml", "The fitted scenario")
+    _write_outputs(out, files, "scenario.yaml", "The fitted scenario", force=args.force)
     say(_markdown(metrics, info, targets, ", ".join(f.name for f in folders)))
     say(f"wrote {out / 'scenario.yaml'}, report.md, report.json"
         + ("" if args.no_plots else ", traces.png, trajectories.png"))

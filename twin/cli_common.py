@@ -165,6 +165,117 @@ def pid_alive(pid: int) -> bool:
     return True
 
 
+_HELD = {}  # realpath of a lock file this process holds -> [lock fd, depth]
+_FORK_HOOK = False  # _close_held_in_child registered
+
+
+def _close_held_in_child():
+    # A forked worker holds no lock of ours: were it to outlive a killed parent, its copy of the
+    # descriptor kept the folder locked (the parent's copy keeps the lock while it runs).
+    import os
+
+    for fd, _ in _HELD.values():
+        try:
+            os.close(fd)
+        except OSError:
+            pass
+    _HELD.clear()
+
+
+@contextlib.contextmanager
+def output_lock(folder, lock_name: str, holder: str, error=CliError):
+    """The output folder `folder` locked for the block (made if it is missing, and removed after
+    it if this call made it and it is empty): an exclusive flock on its `lock_name` file, which
+    holds this process's id. `error` (its message naming `holder`, the command that writes the
+    folder, and the other run's pid) at once where another process holds it. The kernel drops a
+    flock when its process dies, so a killed run's lock blocks no one; the file is removed as
+    the block ends. Re-entrant within a process. (`twin.dataset.output_lock`, `calibrate
+    fit`'s --out.)"""
+    import os
+    from pathlib import Path
+
+    folder = Path(folder)
+    lock = folder / lock_name
+    key = os.path.realpath(lock)
+    if key in _HELD:
+        _HELD[key][1] += 1
+        try:
+            yield
+        finally:
+            _HELD[key][1] -= 1
+        return
+    global _FORK_HOOK
+    if not _FORK_HOOK:
+        os.register_at_fork(after_in_child=_close_held_in_child)
+        _FORK_HOOK = True
+    created = not folder.exists()
+    fd = None
+    try:
+        # (held: a signal between the open and the bookkeeping left it open; one noted there is
+        # raised as the block ends, inside this try)
+        with interrupts_held():
+            fd = _acquire(folder, lock, holder, error)
+            _HELD[key] = [fd, 0]
+        yield
+    finally:
+        with interrupts_held():
+            if fd is not None:
+                del _HELD[key]
+                # Removed while still held: a run that opened it meanwhile finds it gone and
+                # locks a new one (the samestat check in _acquire).
+                lock.unlink(missing_ok=True)
+                os.close(fd)
+            if created:
+                try:
+                    folder.rmdir()  # only when nothing else is in it
+                except OSError:
+                    pass
+
+
+def _acquire(folder, lock, holder: str, error) -> int:
+    """output_lock's lock: the descriptor of `lock`, flocked, holding this process's id."""
+    import fcntl
+    import os
+
+    for _ in range(100):
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise error(f"{folder}: cannot create it ({e.strerror or e})") from None
+        try:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        except FileNotFoundError:  # the folder went meanwhile (another run's cleanup)
+            continue
+        except OSError as e:
+            raise error(f"{folder}: cannot create its lock file {lock.name} "
+                        f"({e.strerror or e})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            try:
+                pid = os.pread(fd, 32, 0).decode(errors="replace").strip()
+            finally:
+                os.close(fd)
+            who = f" (pid {pid})" if pid.isdigit() else ""
+            raise error(f"another {holder}{who} is writing {folder}: wait for it to end, or "
+                        "choose another --out") from None
+        except OSError:
+            pass  # a file system without flock (ENOLCK): written unlocked, as before
+        try:
+            if os.path.samestat(os.fstat(fd), os.stat(lock)):
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+                return fd
+        except FileNotFoundError:
+            pass
+        except OSError as e:
+            os.close(fd)
+            raise error(f"{lock}: cannot write it ({e.strerror or e})") from None
+        # The file was a finishing run's, removed as it ended: lock the one now there.
+        os.close(fd)
+    raise error(f"{folder}: could not lock it (its {lock.name} kept changing)")
+
+
 def staged_error(e: OSError, stage, out, default=None, note: str = "") -> OSError:
     """OSError `e` of writing into the staging folder `stage` (`staging_folder`), about the
     path of `out` it stands for: the system named no file (a write's ENOSPC, found at write or

@@ -2,9 +2,13 @@
 
 - `edges`: find the insertable region M = [P_L, P_R] by bisection in the twin (twin/edges.py),
   print it and, with `--write FILE`, set `regions.edges_mm` of `--scenario-name` in FILE. The
-  edges it prints, writes and gives in --json `edges_mm` are the final brackets' midpoints (each
-  within tol/2 of the true edge; the packaged regions.edges_mm were made so); `brackets_mm`
-  keeps each bracket's [inserted, blocked] ends.
+  scenario measured is `--scenario`'s; without `--scenario`, FILE's own where FILE holds that
+  scenario (it once measured the packaged default, writing its edges into FILE), else the
+  packaged default; the output names it. The edges it prints, writes and gives in --json
+  `edges_mm` are the final brackets' midpoints (each within tol/2 of the true edge; the
+  packaged regions.edges_mm were made so); `brackets_mm` keeps each bracket's [inserted,
+  blocked] ends. Edges further off the geometric capture range than the controllers' warning
+  allows (twin.scenario_fit.edges_fit) are noted.
 - `fit`: fit the sensor/contact model to real recordings (twin/calibrate_sensor.py).
 """
 
@@ -19,7 +23,7 @@ from twin.cli_common import (
     load_scenario_from_args,
     out_file_type,
 )
-from twin.edges import DEFAULT_SEARCH_MM, DEFAULT_TOL_MM
+from twin.edges import DEFAULT_SEARCH_MM, DEFAULT_TOL_MM, VERIFY_BEYOND_MM
 
 
 def add_arguments(parser):
@@ -39,11 +43,17 @@ def add_arguments(parser):
                        help="blocked bracket: this far beyond the geometric edge (mm, default "
                             f"{DEFAULT_SEARCH_MM:g})")
     edges.add_argument("--verify-step-mm", type=float, default=0.0,
-                       help="re-probe offsets from 0 to each edge at this step (mm; 0 = off)")
+                       help="re-probe offsets from 0 to "
+                            f"{VERIFY_BEYOND_MM:g} mm past each edge found at this step "
+                            "(mm; 0 = off; those inside an edge's final bracket skipped) and "
+                            "report the outcomes that disagree with M; at most half the "
+                            f"geometric capture range + {VERIFY_BEYOND_MM:g} mm")
     edges.add_argument("--write", metavar="FILE", default=None, type=out_file_type,
                        help="set regions.edges_mm of --scenario-name in this scenario YAML to "
                             "the brackets' midpoints (the file is rewritten: its comments are "
-                            "lost)")
+                            "lost). Without --scenario the scenario measured is FILE's own "
+                            "(--scenario-name in it) where FILE holds it, else the packaged "
+                            "default; --scenario measures another (the output names which)")
     add_json_argument(edges)
     add_quiet_argument(edges)
     fit = modes.add_parser(
@@ -65,13 +75,17 @@ def add_arguments(parser):
 def _run_edges(args) -> int:
     import math
 
+    from twin.cli_common import same_file
     from twin.edges import (
         SearchRangeError,
         ToleranceError,
         edges_target,
         find_edges,
+        target_scenario,
         write_edges,
     )
+    from twin.scenario import DEFAULT_SCENARIO_NAME
+    from twin.scenario_fit import EDGES_TOLERANCE, edges_off_geometry
 
     if not (math.isfinite(args.tol_mm) and args.tol_mm > 0):
         raise CliError(f"--tol-mm must be > 0, got {args.tol_mm}")
@@ -80,18 +94,28 @@ def _run_edges(args) -> int:
     if not (math.isfinite(args.verify_step_mm) and args.verify_step_mm >= 0):
         raise CliError(f"--verify-step-mm must be >= 0 (0 = no verification), got "
                        f"{args.verify_step_mm}")
-    scenario = load_scenario_from_args(args)
+    name = args.scenario_name or DEFAULT_SCENARIO_NAME
+    scenario = None
+    if args.write:  # before the strokes: a file that cannot take the edges fails first
+        try:
+            edges_target(args.write, args.scenario_name)
+            if args.scenario is None:
+                # The file's own scenario, which the edges are for (the packaged default's
+                # were measured and written into it, with no word).
+                scenario = target_scenario(args.write, args.scenario_name)
+        except ValueError as e:
+            raise CliError(f"--write: {e}") from None
+    source = args.write if scenario is not None else args.scenario  # None: the packaged one
+    if scenario is None:
+        scenario = load_scenario_from_args(args)
+    measured = (f"the packaged default scenario `{name}`" if source is None
+                else f"scenario `{name}` of {source}" + (" itself" if source == args.write
+                                                          else ""))
     # An edge located more coarsely than a tenth of a region moves every status near it.
     coarsest = 0.1 * scenario.regions.width_mm
     if args.tol_mm > coarsest:
         raise CliError(f"--tol-mm {args.tol_mm}: locates the edges only to within "
                        f"{args.tol_mm} mm; at most {coarsest:g} mm (a tenth of regions.width_mm)")
-
-    if args.write:  # before the strokes: a file that cannot take the edges fails first
-        try:
-            edges_target(args.write, args.scenario_name)
-        except ValueError as e:
-            raise CliError(f"--write: {e}") from None
 
     def progress(offset, inserted):
         if not args.quiet:
@@ -114,21 +138,44 @@ def _run_edges(args) -> int:
           f"(geometric capture range {result.geometric_range_mm:.4f} mm; {result.probes} strokes;"
           f" the midpoints of the brackets [inserted, blocked] = [{li:+.4f}, {lb:+.4f}], "
           f"[{ri:+.4f}, {rb:+.4f}] mm, each at most {args.tol_mm:g} mm wide)")
+    if args.verify_step_mm > 0:
+        print(f"verified at {result.verify_probes} offsets (every {args.verify_step_mm:g} mm to "
+              f"{VERIFY_BEYOND_MM:g} mm past each edge): "
+              + ("monotonic" if not result.non_monotonic else "see the warning below"))
     if result.non_monotonic:
         print(f"warning: blocked inside M at {result.non_monotonic} mm (non-monotonic outcome)")
+    share, half = edges_off_geometry(scenario, edges)
+    if share > EDGES_TOLERANCE:
+        # (the controllers' and studies' warning, twin.scenario_fit.edges_fit, then says so too)
+        print(f"note: these edges lie {100 * share:.1f} % of the half-width off ±{half:.3f} mm, "
+              "half the geometric capture range (socket.clearance plus the chamfer lead-ins): "
+              f"more than the {100 * EDGES_TOLERANCE:g} % past which loading them in a "
+              "controller or study warns (chamfer or corner riding moves an edge; "
+              "--verify-step-mm checks that the outcome is monotonic)")
     if args.write:
-        what = write_edges(args.write, args.scenario_name, edges)
-        where = {"updated": f"scenario `{args.scenario_name or 'Default'}`",
-                 "new scenario": f"a new scenario `{args.scenario_name or 'Default'}` (the file "
-                                 "had none of that name; pass --scenario-name to pick one)",
+        try:
+            what = write_edges(args.write, args.scenario_name, edges)
+        except ValueError as e:  # the file changed during the strokes (checked before them)
+            raise CliError(f"--write: {e}") from None
+        where = {"updated": f"scenario `{name}`",
+                 "new scenario": f"a new scenario `{name}` (the file had none of that name; pass "
+                                 "--scenario-name to pick one)",
                  "new file": "a new file holding only regions.edges_mm (load it over the "
                              "scenario they were measured on, or --write into that file)"}[what]
+        if args.scenario is not None and not same_file(args.scenario, args.write):
+            where += f"; measured on {measured} (--scenario)"
+        elif args.scenario is None:
+            where += f"; measured on {measured}"
         print(f"wrote regions.edges_mm = [{p_l:.4f}, {p_r:.4f}] to {args.write}, {where}")
     if args.json:
         emit_json({"edges_mm": edges, "width_mm": p_r - p_l,
                    "geometric_range_mm": result.geometric_range_mm,
+                   "off_geometry_share": share,
                    "brackets_mm": result.brackets_mm, "probes": result.probes,
-                   "non_monotonic": result.non_monotonic})
+                   "verify_probes": result.verify_probes,
+                   "non_monotonic": result.non_monotonic,
+                   # the scenario measured (file null: the packaged default.yaml)
+                   "scenario": {"file": source, "scenario_name": name}})
     return 0
 
 

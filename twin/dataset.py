@@ -52,7 +52,6 @@ Seeding: series j of a run with seed S uses `SeedSequence(S).spawn` child j for 
 randomisation and noise, so the result is identical for any number of workers.
 """
 
-import contextlib
 import dataclasses as dc
 import math
 import re
@@ -468,114 +467,13 @@ def check_output(folder, overwrite: bool) -> None:
                                  "dataset); pass --force to overwrite")
 
 
-_HELD = {}  # realpath of a folder this process locks -> [lock fd, depth]
-_FORK_HOOK = False  # _close_held_in_child registered
-
-
-def _close_held_in_child():
-    # A forked worker holds no lock of ours: were it to outlive a killed parent, its copy of the
-    # descriptor kept the folder locked (the parent's copy keeps the lock while it runs).
-    import os
-
-    for fd, _ in _HELD.values():
-        try:
-            os.close(fd)
-        except OSError:
-            pass
-    _HELD.clear()
-
-
-@contextlib.contextmanager
 def output_lock(folder):
-    """The output folder `folder` locked for the block (made if it is missing, and removed after
-    it if this call made it and it is empty): an exclusive flock on its LOCK_NAME file, which
-    holds this process's id. DatasetFolderError at once where another process holds it. The
-    kernel drops a flock when its process dies, so a killed run's lock blocks no one; the file
-    is removed as the block ends. Re-entrant within a process."""
-    import os
+    """The output folder `folder` locked for the block against another `dataset generate`
+    (`twin.cli_common.output_lock` on its LOCK_NAME file): DatasetFolderError at once where
+    another process holds it."""
+    from twin.cli_common import output_lock as folder_lock
 
-    from twin.cli_common import interrupts_held
-
-    folder = Path(folder)
-    key = os.path.realpath(folder)
-    if key in _HELD:
-        _HELD[key][1] += 1
-        try:
-            yield
-        finally:
-            _HELD[key][1] -= 1
-        return
-    global _FORK_HOOK
-    if not _FORK_HOOK:
-        os.register_at_fork(after_in_child=_close_held_in_child)
-        _FORK_HOOK = True
-    lock = folder / LOCK_NAME
-    created = not folder.exists()
-    fd = None
-    try:
-        # (held: a signal between the open and the bookkeeping left it open; one noted there is
-        # raised as the block ends, inside this try)
-        with interrupts_held():
-            fd = _acquire(folder, lock)
-            _HELD[key] = [fd, 0]
-        yield
-    finally:
-        with interrupts_held():
-            if fd is not None:
-                del _HELD[key]
-                # Removed while still held: a run that opened it meanwhile finds it gone and
-                # locks a new one (the samestat check in _acquire).
-                lock.unlink(missing_ok=True)
-                os.close(fd)
-            if created:
-                try:
-                    folder.rmdir()  # only when nothing else is in it
-                except OSError:
-                    pass
-
-
-def _acquire(folder: Path, lock: Path) -> int:
-    """output_lock's lock: the descriptor of `lock`, flocked, holding this process's id."""
-    import fcntl
-    import os
-
-    for _ in range(100):
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise DatasetFolderError(f"{folder}: cannot create it ({e.strerror or e})") from None
-        try:
-            fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
-        except FileNotFoundError:  # the folder went meanwhile (another run's cleanup)
-            continue
-        except OSError as e:
-            raise DatasetFolderError(f"{folder}: cannot create its lock file {LOCK_NAME} "
-                                     f"({e.strerror or e})") from None
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            try:
-                pid = os.pread(fd, 32, 0).decode(errors="replace").strip()
-            finally:
-                os.close(fd)
-            who = f" (pid {pid})" if pid.isdigit() else ""
-            raise DatasetFolderError(f"another `dataset generate`{who} is writing {folder}: "
-                                     "wait for it to end, or choose another --out") from None
-        except OSError:
-            pass  # a file system without flock (ENOLCK): written unlocked, as before
-        try:
-            if os.path.samestat(os.fstat(fd), os.stat(lock)):
-                os.ftruncate(fd, 0)
-                os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-                return fd
-        except FileNotFoundError:
-            pass
-        except OSError as e:
-            os.close(fd)
-            raise DatasetFolderError(f"{lock}: cannot write it ({e.strerror or e})") from None
-        # The file was a finishing run's, removed as it ended: lock the one now there.
-        os.close(fd)
-    raise DatasetFolderError(f"{folder}: could not lock it (its {LOCK_NAME} kept changing)")
+    return folder_lock(folder, LOCK_NAME, "`dataset generate`", DatasetFolderError)
 
 
 def write_dataset(folder, results, scenario, seed: int, engine: str, overwrite=False) -> Path:

@@ -7,9 +7,12 @@ bisection keeps an inserted offset `inside` and a blocked offset `outside` and h
 until it is at most `tol_mm`; the edge reported is the last inserted offset.
 
 The outcome need not be monotonic in the offset (chamfer/corner riding, shared/docs/drake-notes):
-`verify_step_mm` > 0 re-probes offsets from the centre to 0.25 mm past each edge at that step and
-reports in `non_monotonic` those whose outcome disagrees with M (blocked inside, inserted outside);
-a step that would take more than MAX_VERIFY_PROBES strokes is refused before any stroke.
+`verify_step_mm` > 0 re-probes offsets from the centre to VERIFY_BEYOND_MM (0.25 mm) past each
+edge at that step (skipping those inside an edge's final bracket, where either outcome is
+consistent) and reports in `non_monotonic` those whose outcome disagrees with M (blocked inside,
+inserted outside), and in `verify_probes` how many it made; a step that would take more than
+MAX_VERIFY_PROBES strokes, or one longer than the scan (half the geometric capture range plus
+VERIFY_BEYOND_MM: it probed nothing), is refused before any stroke.
 """
 
 import dataclasses as dc
@@ -33,6 +36,7 @@ class EdgeResult:
     probes: int
     geometric_range_mm: float  # clearance + 2 chamfer lead-ins
     non_monotonic: list[float] = dc.field(default_factory=list)  # outcomes disagreeing with M
+    verify_probes: int = 0  # strokes of the verification scan (among `probes`)
 
     @property
     def width_mm(self) -> float:
@@ -77,8 +81,9 @@ class SearchRangeError(ValueError):
 
 
 class VerifyStepError(ValueError, RuntimeError):
-    """`verify_step_mm` asks the verification scan for more than MAX_VERIFY_PROBES strokes (a
-    RuntimeError too, which `ffc-twin calibrate edges` reports as a one-line error)."""
+    """`verify_step_mm` asks the verification scan for more than MAX_VERIFY_PROBES strokes, or
+    is longer than the scan (a RuntimeError too, which `ffc-twin calibrate edges` reports as a
+    one-line error)."""
 
 
 def verify_probes(step_mm: float, edges_mm) -> int:
@@ -87,6 +92,12 @@ def verify_probes(step_mm: float, edges_mm) -> int:
     if not step_mm > 0:
         return 0
     return sum(int((abs(e) + VERIFY_BEYOND_MM + 1e-9) // step_mm) for e in edges_mm)
+
+
+def verify_reach_mm(edges_mm) -> float:
+    """How far from the centre the verification scan reaches on the nearer side of `edges_mm`
+    (mm): VERIFY_BEYOND_MM past that edge. A longer step probes nothing on that side."""
+    return min(abs(e) for e in edges_mm) + VERIFY_BEYOND_MM
 
 
 def _check_verify_step(step_mm: float, edges_mm, what: str) -> None:
@@ -120,6 +131,13 @@ def find_edges(scenario, tol_mm: float = DEFAULT_TOL_MM, search_mm: float = DEFA
     if verify_step_mm > 0:  # before any stroke, on the edges the geometry gives
         _check_verify_step(verify_step_mm, [0.5 * geometric] * 2,
                            "the geometric capture range")
+        scan = verify_reach_mm([0.5 * geometric] * 2)
+        if verify_step_mm > scan + 1e-9:  # (a step of 5 mm once "verified" with no probe)
+            raise VerifyStepError(
+                f"--verify-step-mm {verify_step_mm:g}: the verification scan runs from the "
+                f"centre to {VERIFY_BEYOND_MM:g} mm past each edge, ±{scan:.3f} mm over the "
+                f"geometric capture range {geometric:.3f} mm: a longer step probes nothing; at "
+                f"most {scan:.3f} mm (a fraction of it for a scan of several offsets)")
     reach = scenario.arm.max_lateral_mm
     if 0.5 * geometric + search_mm > reach:
         raise SearchRangeError(f"search_mm = {search_mm:g}: the blocked probe at ±"
@@ -151,7 +169,7 @@ def find_edges(scenario, tol_mm: float = DEFAULT_TOL_MM, search_mm: float = DEFA
         probes += n
         edges.append(inside)
         brackets.append([inside, outside])
-    bad = []
+    bad, checked = [], 0
     if verify_step_mm > 0:
         # Edges far wider than the geometry's would scan longer than the first check said.
         _check_verify_step(verify_step_mm, edges, "the edges found")
@@ -165,10 +183,11 @@ def find_edges(scenario, tol_mm: float = DEFAULT_TOL_MM, search_mm: float = DEFA
                 if abs(inside) < abs(e) < abs(outside):
                     continue  # inside the final bracket: either outcome is consistent
                 probes += 1
+                checked += 1
                 if inserts(e) != (abs(e) <= abs(inside)):
                     bad.append(round(e, 6))
     return EdgeResult(edges_mm=edges, brackets_mm=brackets, probes=probes,
-                      geometric_range_mm=geometric, non_monotonic=bad)
+                      geometric_range_mm=geometric, non_monotonic=bad, verify_probes=checked)
 
 
 def edges_target(path, scenario_name: str) -> tuple:
@@ -221,6 +240,33 @@ def edges_target(path, scenario_name: str) -> tuple:
                 raise ValueError(f"{p}: scenario `{name}` there does not load ({problem}); "
                                  "mend it first") from None
     return tree, ("updated" if name in tree else "new scenario")
+
+
+def target_scenario(path, scenario_name: str):
+    """The scenario `scenario_name` (None: Default) of the YAML file `path`, as `calibrate edges
+    --write path` measures it when no --scenario is given: loaded, with valid edges in place of
+    its own where they are its only fault (their values do not enter a stroke; `edges_target`
+    takes such a scenario). None where the file, or that scenario in it, is not there.
+    ValueError (naming the file) as `edges_target`'s."""
+    from pathlib import Path
+
+    import yaml
+
+    from twin.scenario import DEFAULT_SCENARIO_NAME, LoadScenario, RegionConfig, ScenarioError
+
+    tree, what = edges_target(path, scenario_name)
+    if what != "updated":
+        return None
+    name = scenario_name or DEFAULT_SCENARIO_NAME
+    try:
+        return LoadScenario(filename=Path(path), scenario_name=name)
+    except ScenarioError:
+        pass  # its edges (edges_target took the scenario): measured with valid ones in place
+    node = tree[name]
+    patched = dict(tree)
+    patched[name] = dict(node, regions=dict(node.get("regions") or {},
+                                            edges_mm=RegionConfig().edges_mm))
+    return LoadScenario(data=yaml.safe_dump(patched), scenario_name=name)
 
 
 def write_edges(path, scenario_name: str, edges_mm) -> str:
