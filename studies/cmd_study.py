@@ -433,9 +433,13 @@ def prepare(args):
         stored = LoadScenario(data=stored_yaml, scenario_name=STUDY_SCENARIO_NAME)
         return scenario_hash(_without_content_paths(stored, model_id))
 
-    # the fields left out of this run's hash (not named as a difference when one is refused)
-    by_content = tuple(f for f, left_out in zip(
-        BY_CONTENT, (bool(model_id), bool(scenario.memory.counts_file)), strict=True) if left_out)
+    # the fields left out of this run's hash (not named as a difference when one is refused):
+    # the model folder where a model perceives; the p(z|s) file's path always, given or not
+    # (the hashed text has one blank for a file, another for none; `memory_counts` holds its
+    # content or "study": a resume with --counts FILE of a study made without was refused by a
+    # bare pair of hashes, or the path, beside the p(z|s) line that names it)
+    by_content = tuple(f for f, left_out in zip(BY_CONTENT, (bool(model_id), True),
+                                                strict=True) if left_out)
     accept = (rehash, by_content)
     if counts_text:
         identity["memory_counts_text"] = counts_text
@@ -564,6 +568,10 @@ def _run(args, t0, spec, scenario, out_dir, identity, accept, workers, notes) ->
             print(f"  {note}")
         if done_before:
             print(f"  resuming: {_runs(done_before)} already committed")
+        elif store.leftover:
+            # (a run stopped by kill -9 while it made the store: nothing of a study in it)
+            print(f"  {'--resume: ' if args.resume else ''}{out_dir / STORE_NAME} held no "
+                  "study yet (left by a run stopped while it made it): starting one")
         elif nothing_to_resume:
             print(f"  --resume: no study in {out_dir} yet: starting one")
         bar = progress(total=total, desc="study", quiet=args.quiet)

@@ -20,11 +20,16 @@ Backends:
   joins a cluster (`--ray-address`, or the `RAY_ADDRESS` environment variable) and runs at most
   W tasks there at once, else starts a local Ray with W CPUs whose servers listen on 127.0.0.1
   only. For the physics tier each Ray worker process is replaced after the same share of
-  tasks (`max_calls`), for the same leak. Install with `pip install 'ffc-twin[cluster]'`.
+  tasks (`max_calls`), for the same leak. A task whose worker process (or node) dies is retried
+  by Ray (the task's `max_retries`, 3 by default); once it is spent the study ends with the
+  same `WorkerDied` (`RAY_WORKER_DEATHS`). A Ctrl-C or SIGTERM while Ray starts is acted on
+  once the Ray started is shut down again (`_kept_signal_handlers`). Install with `pip install
+  'ffc-twin[cluster]'`.
 """
 
 import contextlib
 import dataclasses as dc
+import importlib
 import itertools
 import os
 import socket
@@ -197,17 +202,21 @@ def _execute_pool(sd, tasks, workers, accept):
             for result in results:
                 accept(result)
     except parallel.WorkerDied as e:
-        units = sorted((u, v) for _, u, v in e.in_flight)
-        named = ", ".join(f"{u} ({v})" for u, v in units[:8]) + (" ..." if len(units) > 8
-                                                                 else "")
-        flight = f"; unit(s) then unfinished, the one it ran among them: {named}" if units \
-            else ""
-        # (one worker that dies, e.g. killed for memory, with --workers 1: more memory only)
-        fewer = "fewer --workers or " if workers > 1 else ""
-        raise WorkerDied(f"{e}{flight}; the finished units are kept: run the same command "
-                         "with --resume to finish the study (if one unit runs out of memory "
-                         f"every time: {fewer}more memory; a smaller --unit-size is a new "
-                         "study)", e.in_flight) from None
+        raise _worker_died(str(e), e.in_flight, workers) from None
+
+
+def _worker_died(what: str, in_flight, workers: int) -> WorkerDied:
+    """The study's WorkerDied: `what` died, the (spec, unit, variant) tasks `in_flight` then
+    unfinished named (the dead worker's among them), and --resume advised."""
+    units = sorted((u, v) for _, u, v in in_flight)
+    named = ", ".join(f"{u} ({v})" for u, v in units[:8]) + (" ..." if len(units) > 8 else "")
+    flight = f"; unit(s) then unfinished, the one it ran among them: {named}" if units else ""
+    # (one worker that dies, e.g. killed for memory, with --workers 1: more memory only)
+    fewer = "fewer --workers or " if workers > 1 else ""
+    return WorkerDied(f"{what}{flight}; the finished units are kept: run the same command "
+                      "with --resume to finish the study (if one unit runs out of memory "
+                      f"every time: {fewer}more memory; a smaller --unit-size is a new "
+                      "study)", list(in_flight))
 
 
 RAY_CONNECT_TIMEOUT_S = 10.0  # a TCP connect to the cluster's address, before ray.init
@@ -232,24 +241,75 @@ def _import_ray():
 
 @contextlib.contextmanager
 def _kept_signal_handlers():
-    """ray.init sets its own SIGTERM handler (sys.exit) and its core worker a native one (a
-    stack dump, exit 15): the command's handlers are put back after it (twin.cli: SIGTERM ends
-    a study as Ctrl-C does, exit 143 and the --resume message)."""
+    """Around ray.init: a SIGINT or SIGTERM is recorded, not acted on, and the command's
+    handlers are put back after it; yields the list of the signals received (the caller acts
+    on them once Ray is shut down again: `_raise_interrupt`). A second one while it runs
+    raises KeyboardInterrupt at once (a ray.init that hangs can still be stopped; the caller
+    shuts Ray down).
+
+    ray.init sets its own SIGTERM handler (sys.exit(15): a SystemExit from inside ray.init,
+    its processes left running) and its core worker a native failure handler on SIGTERM among
+    others (a stack dump, then whatever handler was there; once a segfault, exit 139): neither
+    is set here (Ray's `set_sigterm_handler`, and `RAY_DISABLE_FAILURE_SIGNAL_HANDLER` for
+    this process's core worker, so a crash of this process in Ray's C++ code dumps no stack;
+    its workers, other processes, keep theirs). twin.cli: SIGTERM ends a study as Ctrl-C does,
+    exit 143 and the --resume message."""
     import signal
     import threading
 
     from twin.cli_common import INTERRUPTS
 
     if threading.current_thread() is not threading.main_thread():
-        yield
+        yield []
         return
+    got = []
+
+    def record(signum, frame):
+        got.append(signum)
+        if len(got) > 1:  # asked twice: stop ray.init now
+            e = KeyboardInterrupt()
+            e.terminated = signal.SIGTERM in got  # (twin.cli: exit 143)
+            raise e
+
     saved = {s: signal.getsignal(s) for s in INTERRUPTS}
+    undo = []
     try:
-        yield
-    finally:
         for signum, handler in saved.items():
-            if handler is not None:  # (None: set outside Python, not restorable)
+            # (None: set outside Python, not restorable; SIG_IGN: ignored, as it stays)
+            if handler is not None and handler != signal.SIG_IGN:
+                signal.signal(signum, record)
+        for module, name, value in (("ray._private.utils", "set_sigterm_handler",
+                                     lambda handler: None),
+                                    ("ray._private.ray_constants",
+                                     "RAY_DISABLE_FAILURE_SIGNAL_HANDLER", True)):
+            try:
+                target = importlib.import_module(module)
+            except ImportError:
+                continue
+            if hasattr(target, name):  # (Ray 2.x; another version: as it does)
+                undo.append((target, name, getattr(target, name)))
+                setattr(target, name, value)
+        yield got
+    finally:
+        for target, name, value in reversed(undo):
+            setattr(target, name, value)
+        for signum, handler in saved.items():
+            if handler is not None:
                 signal.signal(signum, handler)
+
+
+def _raise_interrupt(got):
+    """The interrupt `_kept_signal_handlers` recorded, raised the usual way: sent again to the
+    command's own handler (twin.cli's: KeyboardInterrupt, or Terminated for SIGTERM, exit
+    143; Python's default: KeyboardInterrupt; SIGTERM's default ends the process). A handler
+    that does not raise: KeyboardInterrupt, `terminated` set for SIGTERM (twin.cli's exit 143)."""
+    import signal
+
+    signum = signal.SIGTERM if signal.SIGTERM in got else got[0]
+    signal.raise_signal(signum)
+    e = KeyboardInterrupt()
+    e.terminated = signum == signal.SIGTERM
+    raise e
 
 
 @contextlib.contextmanager
@@ -303,42 +363,73 @@ def ray_session(workers: int, ray_address: str = None, note=None):
     ray = _import_ray()
     say = note or (lambda text: None)
     address = ray_address_of(ray_address)
-    started = False
+    started, ctx = False, None
     if not ray.is_initialized():
-        try:
-            if address:
-                say(f"ray: connecting to the cluster at {address}")
-                _check_reachable(address)
-                with _kept_signal_handlers():
+        if address:
+            say(f"ray: connecting to the cluster at {address}")
+            _check_reachable(address)
+        failed = None
+        # Interrupts recorded while ray.init runs (Ray's own handlers kept out) and acted on
+        # once Ray is shut down again: a Ctrl-C or SIGTERM there left Ray's processes running
+        # (ray::DashboardAgent, ray::RuntimeEnvAgent, orphaned) and ended in a SystemExit
+        # (exit 15), a native stack dump (139), or was lost.
+        with _kept_signal_handlers() as interrupts:
+            try:
+                if address:
                     ray.init(address=address)
-            else:
-                with _kept_signal_handlers(), _loopback_node():
-                    ctx = ray.init(num_cpus=max(1, workers), include_dashboard=False,
-                                   _node_ip_address=LOOPBACK)
-                node_ip = ctx.address_info.get("node_ip_address")
-                if node_ip == LOOPBACK:
-                    say(f"ray: a local Ray with {max(1, workers)} CPUs, listening on "
-                        f"{LOOPBACK} only")
+                    ctx = None
                 else:
-                    say(f"ray: note: this local Ray listens on every network interface (node "
-                        f"IP {node_ip}); on one machine --backend process opens no ports")
-        except RayUnavailable:
-            raise
-        except Exception as e:  # (ConnectionError, a malformed address, an auth refusal)
-            with contextlib.suppress(Exception):
-                ray.shutdown()
+                    with _loopback_node():
+                        ctx = ray.init(num_cpus=max(1, workers), include_dashboard=False,
+                                       _node_ip_address=LOOPBACK)
+            except BaseException as e:
+                with contextlib.suppress(Exception):
+                    ray.shutdown()
+                if not isinstance(e, Exception) and not interrupts:
+                    raise
+                # (ConnectionError, a malformed address, an auth refusal)
+                failed = None if interrupts else e
+            else:
+                if interrupts:
+                    with contextlib.suppress(Exception):
+                        ray.shutdown()
+        if interrupts:  # (the command's handlers are back)
+            _raise_interrupt(interrupts)
+        if failed is not None:
             where = f"join the Ray cluster at {address}" if address else "start a local Ray"
-            raise RayUnavailable(f"cannot {where}: {type(e).__name__}: {e}") from None
+            raise RayUnavailable(f"cannot {where}: {type(failed).__name__}: {failed}")
         started = True
     try:
+        if ctx is not None:
+            node_ip = ctx.address_info.get("node_ip_address")
+            if node_ip == LOOPBACK:
+                say(f"ray: a local Ray with {max(1, workers)} CPUs, listening on {LOOPBACK} "
+                    "only")
+            else:
+                say(f"ray: note: this local Ray listens on every network interface (node IP "
+                    f"{node_ip}); on one machine --backend process opens no ports")
         yield ray
     finally:
         if started:
             ray.shutdown()
 
 
+# Ray's errors of a task whose worker process (or node) died rather than raised: its process
+# crashed or was killed (SIGKILL, the kernel's OOM killer), Ray's memory monitor killed it, its
+# node died. Ray retries such a task first (the task's max_retries: Ray's default, 3; its
+# memory monitor's kills by its own count): these come once the retries are spent.
+RAY_WORKER_DEATHS = ("WorkerCrashedError", "OutOfMemoryError", "NodeDiedError")
+
+
+def _ray_worker_deaths(ray) -> tuple:
+    """The RAY_WORKER_DEATHS classes the installed Ray has."""
+    found = (getattr(getattr(ray, "exceptions", None), name, None) for name in RAY_WORKER_DEATHS)
+    return tuple(t for t in found if isinstance(t, type) and issubclass(t, BaseException))
+
+
 def _execute_ray(sd, tasks, workers, ray_address, accept):
     with ray_session(workers, ray_address) as ray:
+        deaths = _ray_worker_deaths(ray)
         share = worker_share(sd)  # (max_calls=0: never replaced)
         remote = ray.remote(num_cpus=1, max_calls=share or 0)(run_task)
         spec_ref = ray.put(sd)
@@ -346,12 +437,37 @@ def _execute_ray(sd, tasks, workers, ray_address, accept):
         # at a time anyway, 2·W keep them busy (as the process pool does)
         limit = max(1, workers) * (1 if ray_address_of(ray_address) else 2)
         todo = iter(tasks)
-        pending = []
+        pending, task_of = [], {}
         while True:
-            pending += [remote.remote(spec_ref, u, v)
-                        for u, v in itertools.islice(todo, limit - len(pending))]
+            for u, v in itertools.islice(todo, limit - len(pending)):
+                ref = remote.remote(spec_ref, u, v)
+                task_of[_ref_key(ref)] = (sd, u, v)
+                pending.append(ref)
             if not pending:
                 break
             ready, pending = ray.wait(pending, num_returns=1)
             for ref in ready:
-                accept(ray.get(ref))
+                try:
+                    result = ray.get(ref)
+                except deaths as e:
+                    # (a traceback of Ray's internals, 35 lines, said nothing the pool's one
+                    # line does not)
+                    (first, *_) = str(e).strip().splitlines() or [""]
+                    (u, v) = task_of[_ref_key(ref)][1:]
+                    raise _worker_died(
+                        f"a Ray worker running unit {u} ({v}) died ({type(e).__name__}: "
+                        f"{first.strip().rstrip('.') or 'no message'}), after Ray's retries "
+                        "of the task", [task_of[_ref_key(r)] for r in (ref, *pending)],
+                        workers) from None
+                del task_of[_ref_key(ref)]
+                accept(result)
+
+
+def _ref_key(ref):
+    """A task's key by its object ref (hashed by its object id; a stand-in's unhashable ref:
+    the object itself, alive while pending)."""
+    try:
+        hash(ref)
+    except TypeError:
+        return id(ref)
+    return ref

@@ -15,7 +15,9 @@ reader without write access to its folder can open — a WAL file needs its `-sh
 A unit's trial rows, iteration rows and its marker are written in ONE transaction, committed as
 soon as the unit finishes. A `kill -9` therefore leaves whole units or nothing (SQLite's
 atomic commit), and `--resume` reruns exactly the units without a marker. Rows are only ever
-inserted; primary keys make a duplicated row an error instead of a silent double count.
+inserted; primary keys make a duplicated row an error instead of a silent double count. A store
+killed while it was made (before its meta was committed) holds no study: the next run, plain or
+`--resume`, starts the study in it (`_holds_no_study`); one with any row is never taken over.
 """
 
 import hashlib
@@ -51,6 +53,11 @@ CREATE TABLE IF NOT EXISTS iterations (
 # Keys of `meta` that define the study; a resume must match all of them.
 IDENTITY_KEYS = ("schema", "scenario_sha256", "tier", "seed", "trials", "unit_size", "variants",
                  "offset_range_mm", "model", "bank", "memory_counts")
+
+
+# ... of them, those that hold by content what the scenario names by path (`open_for`'s
+# `by_content` fields: the model folder, the memory's p(z|s) file).
+CONTENT_KEYS = ("model", "memory_counts")
 
 
 # What a finished study writes beside its store (studies/report.py).
@@ -123,6 +130,8 @@ class StudyStore:
     def __init__(self, path: Path):
         self.path = Path(path)
         self._lock_fd = None  # the study's lock (`open_for`), released by close()
+        # made by `open_for` over a store file that held no study (`_holds_no_study`)
+        self.leftover = False
         self.conn = sqlite3.connect(str(self.path), isolation_level=None)  # explicit BEGIN
         self.conn.execute("PRAGMA journal_mode=WAL")
         # NORMAL in WAL mode: a committed unit survives a process kill (not an OS crash);
@@ -166,7 +175,8 @@ class StudyStore:
     @classmethod
     def _open_locked(cls, out_dir, path, identity, scenario_yaml, resume, lock, rehash,
                      by_content):
-        if lock is not None:  # the store existed (locked by open_for)
+        leftover = lock is not None and _holds_no_study(path)
+        if lock is not None and not leftover:  # the store existed (locked by open_for)
             if not resume:
                 raise StoreError(
                     f"{out_dir} already holds a study ({path.name}); pass --resume to continue "
@@ -188,15 +198,23 @@ class StudyStore:
                         k == "scenario_sha256" and _rehashed(stored, rehash) == identity[k]):
                     a, b = stored.get(k), identity[k]
                     if k == "scenario_sha256":
-                        fields = scenario_differences(stored.get("scenario_yaml", ""),
-                                                      scenario_yaml, ignore=by_content)
+                        stored_yaml = stored.get("scenario_yaml", "")
+                        fields = scenario_differences(stored_yaml, scenario_yaml,
+                                                      ignore=by_content)
+                        if not fields and any(stored.get(c) != identity[c]
+                                              for c in CONTENT_KEYS):
+                            # Only fields held by content differ, and their content does (a
+                            # p(z|s) file given now and not then: the hashed text blanks its
+                            # path one way with a file, another without): that key's own line
+                            # names it (below), not a bare pair of hashes.
+                            continue
                         what = fields or f"stored sha256 {str(a)[:12]}…, this run {b[:12]}…"
                         diffs.append(f"scenario differs ({what}; the stored text is the full "
                                      "scenario after defaults, so a new version of ffc-twin "
                                      "with other packaged defaults differs too)")
                     elif k == "memory_counts":
-                        diffs.append(f"the memory's p(z|s) differs (memory.counts_file's "
-                                     f"content: stored {str(a)[:12]}…, this run {b[:12]}…)")
+                        diffs.append(f"the memory's p(z|s) differs (stored: {_counts_named(a)}; "
+                                     f"this run: {_counts_named(b)})")
                     else:
                         diffs.append(f"{k}: stored {a!r}, this run {b!r}")
             if diffs:
@@ -220,22 +238,29 @@ class StudyStore:
                 raise StoreError(_unreadable_store(path, e)) from None
             store._lock_fd = lock
             return store
-        # No store: `--resume` starts the study as a plain run would (a requeued job passes
-        # it every time), by the same rule. A study's report without its store (deleted to
-        # save space: it is the largest file) is still a study's results: not replaced in
-        # silence; any other file in the folder is not a study's and stays as it is.
+        # No store, or one that holds no study (`leftover`: a run stopped while it made it, by
+        # kill -9 or a power loss, before its identity was committed): `--resume` starts the
+        # study as a plain run would (a requeued job passes it every time), by the same rule.
+        # A study's report without its store (deleted to save space: it is the largest file)
+        # is still a study's results: not replaced in silence; any other file in the folder is
+        # not a study's and stays as it is.
         found = [n for n in REPORT_FILES if (out_dir / n).exists()]
         if found:
-            raise StoreError(f"{out_dir} holds a study's results ({', '.join(found)}) but no "
-                             f"{STORE_NAME}: a new study there would replace them; choose "
-                             "another --out, or move them away")
+            held = f"no study in its {STORE_NAME}" if leftover else f"no {STORE_NAME}"
+            raise StoreError(f"{out_dir} holds a study's results ({', '.join(found)}) but "
+                             f"{held}: a new study there would replace them; choose another "
+                             "--out, or move them away")
         try:
             out_dir.mkdir(parents=True, exist_ok=True)
         except OSError as e:
             raise StoreError(f"{out_dir}: cannot write the study there ({e}); choose another "
                              "--out") from None
-        # Locked before the store exists: of two runs starting together one makes it.
-        lock = _lock_study(out_dir, path, new=True)
+        # Locked before the store exists: of two runs starting together one makes it. (A
+        # leftover is made into the study in place, under open_for's lock: no other run can
+        # take the folder between.)
+        own_lock = lock is None
+        if own_lock:
+            lock = _lock_study(out_dir, path, new=True)
         store, found = None, False
         try:
             store = cls(path)
@@ -248,20 +273,25 @@ class StudyStore:
                     rows["scenario_yaml"] = scenario_yaml
                     store.conn.executemany("INSERT INTO meta(key, value) VALUES (?, ?)",
                                            sorted(rows.items()))
-        except (OSError, sqlite3.Error) as e:
-            # (a full disk) A store without its identity holds nothing, but would block the
-            # folder ("already holds a study", then "not a study store"): removed, under the
-            # lock, so no other run is writing it.
+        except BaseException as e:
+            # A store without its identity holds nothing, but would block the folder
+            # ("already holds a study", then "not a study store"): removed, under the lock, so
+            # no other run is writing it. On a full disk, and on an interrupt (Ctrl-C, SIGTERM)
+            # while it is made: the study never started, and the same command starts it.
             if store is not None:
                 store.conn.close()
-            for leftover in () if found else (path, Path(f"{path}-wal"), Path(f"{path}-shm")):
+            for part in () if found else (path, Path(f"{path}-wal"), Path(f"{path}-shm")):
                 try:
-                    leftover.unlink()
+                    part.unlink()
                 except OSError:
                     pass
-            os.close(lock)
+            if own_lock:  # (else open_for's, closed by open_for)
+                os.close(lock)
+            if not isinstance(e, (OSError, sqlite3.Error)):
+                raise
             raise StoreError(f"{out_dir}: cannot write the study there ({e}); free the space "
                              "or choose another --out") from None
+        store.leftover = leftover
         if found:
             store.close()
             return cls.open_for(out_dir, identity, scenario_yaml, resume,
@@ -451,6 +481,39 @@ def corrupt_store_message(path: Path, e: BaseException) -> str:
     if code is None or code & 0xFF not in _CORRUPT_CODES:
         return ""
     return _unreadable_store(path, e)
+
+
+def _counts_named(memory_counts: str) -> str:
+    """An identity's `memory_counts` as a resume's refusal names it."""
+    if memory_counts == "study":
+        return "the study's published Table 2 counts (no memory.counts_file)"
+    return f"memory.counts_file, content sha256 {str(memory_counts)[:12]}…"
+
+
+_STUDY_TABLES = frozenset({"meta", "units", "trials", "iterations"})
+
+
+def _holds_no_study(path: Path) -> bool:
+    """Whether the store file `path` holds no study at all: no identity (meta) and no rows, and
+    no table but a study's (an empty file, or the schema without rows: a run killed while it
+    made the store, before its identity was committed). Read under the study's lock (no
+    other run writes it); a file SQLite cannot read (not a database, unreadable) is not said
+    to be empty: its own refusal follows."""
+    try:
+        conn = sqlite3.connect(str(path), isolation_level=None)  # (it exists: locked)
+    except sqlite3.Error:
+        return False
+    try:
+        tables = {r[0] for r in conn.execute(
+            "SELECT name FROM sqlite_master WHERE type = 'table'")}
+        if not tables <= _STUDY_TABLES:
+            return False
+        return not any(conn.execute(f"SELECT EXISTS (SELECT 1 FROM {t})").fetchone()[0]
+                       for t in sorted(tables))
+    except sqlite3.Error:
+        return False
+    finally:
+        conn.close()
 
 
 def _lock_study(out_dir: Path, path: Path, new: bool = False) -> int:

@@ -468,6 +468,33 @@ def test_sigterm_handler_interrupts_the_command_but_kills_a_forked_worker():
     assert os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGTERM
 
 
+@pytest.mark.parametrize("signame, rc, line", [("SIGTERM", 143, "terminated (SIGTERM)"),
+                                                ("SIGINT", 130, "interrupted")])
+def test_an_interrupt_a_library_reraises_as_a_plain_keyboardinterrupt_keeps_its_signal(
+        monkeypatch, capsys, signame, rc, line):
+    """Ray's compiled ray.wait turns the Terminated a SIGTERM raised inside it into a plain
+    KeyboardInterrupt: a Ray study stopped by SIGTERM exited 130, 'interrupted'. The signal
+    the handler raised last decides."""
+    import os
+    import signal
+    import time
+
+    import reliability.cmd_analyze
+    from twin import cli
+
+    def run(args):
+        try:
+            os.kill(os.getpid(), getattr(signal, signame))
+            time.sleep(5)
+        except KeyboardInterrupt:
+            raise KeyboardInterrupt from None  # (what the compiled wait raises instead)
+        return 0
+
+    monkeypatch.setattr(reliability.cmd_analyze, "run", run)
+    assert cli.main(["reliability", "analyze"]) == rc
+    assert capsys.readouterr().err == f"ffc-twin: {line}\n"
+
+
 def test_a_closed_stdout_pipe_ends_quietly_with_128_plus_sigpipe(tmp_path):
     """`ffc-twin ... | head` ended in a BrokenPipeError traceback once the reader left."""
     import subprocess

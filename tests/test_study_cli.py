@@ -692,3 +692,37 @@ def test_a_physics_study_says_once_when_actuation_noise_caps_gamma(tmp_path, cap
     assert said.count("settle the memory at γ = 0.998991") == 1
     assert "settle the memory" not in err
     assert "settle the memory" in (out / "report.html").read_text()
+
+
+def test_a_resume_with_another_pz_s_names_the_memorys_counts_not_two_hashes(tmp_path, capsys):
+    """`--resume --counts FILE` on a study made without --counts (or the reverse) was refused
+    with 'scenario differs (stored sha256 …, this run …)' beside the p(z|s) line: the hashed
+    text blanks memory.counts_file one way with a file and another without. The refusal
+    stays, and names the memory's p(z|s) only."""
+    from pathlib import Path
+
+    shipped = Path(__file__).resolve().parents[1] / "perception/default_model/perception_matrix.json"
+    counts = tmp_path / "counts.json"
+    counts.write_text(shipped.read_text())
+    made = {"plain": [], "counts": ["--counts", counts]}
+    for first, then in (("plain", "counts"), ("counts", "plain")):
+        out = tmp_path / first
+        rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 20, "--out", out,
+                          *made[first])
+        assert rc == 0, err
+        rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 20, "--out", out,
+                          "--resume", *made[then])
+        assert rc == 2, err
+        assert "refusing to resume" in err and "the memory's p(z|s) differs" in err, err
+        assert "scenario differs" not in err and "stored sha256" not in err, err
+        table2 = "the study's published Table 2 counts (no memory.counts_file)"
+        named = "memory.counts_file, content sha256 "
+        a, b = (table2, named) if first == "plain" else (named, table2)
+        assert f"(stored: {a}" in err and f"this run: {b}" in err, err
+    # another field beside it is still named, by field
+    other = tmp_path / "other.yaml"
+    other.write_text("Default:\n  memory:\n    gamma_target: 0.99\n")
+    rc, _, err = _run(capsys, "--scenario", other, "--perception", "matrix", "--trials", 20,
+                      "--out", tmp_path / "plain", "--resume", "--counts", counts)
+    assert rc == 2 and "scenario differs (memory.gamma_target: stored 0.999, this run 0.99" in err
+    assert "the memory's p(z|s) differs" in err

@@ -159,19 +159,7 @@ def test_local_ray_listens_on_loopback_and_keeps_the_handlers(tmp_path, monkeypa
 def _tree_listeners(root: int):
     """Local addresses (hex, as /proc/net/tcp* give them) of the TCP sockets that `root` and
     its descendants listen on."""
-    parents = {}
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                stat = (d / "stat").read_text()
-            except OSError:
-                continue
-            parents[int(d.name)] = int(stat.rsplit(")", 1)[1].split()[1])
-    tree, grew = {root}, True
-    while grew:
-        more = {p for p, pp in parents.items() if pp in tree} - tree
-        tree |= more
-        grew = bool(more)
+    tree = {root, *_descendants(root)}
     inodes = set()
     for pid in tree:
         try:
@@ -199,3 +187,208 @@ def _loopback(local: str) -> bool:
     return addr in ("00000000000000000000000001000000",  # ::1
                     "0000000000000000FFFF00000100007F")  # ::ffff:127.0.0.1
 
+
+
+def _fake_ray(init=None, get=None):
+    """A stand-in `ray` module: tasks run in this process (`runner.run_task`) unless `get`
+    says otherwise; `init` is ray.init (Ray counted as running once it returns); `calls`
+    records init and shutdown."""
+    import types
+
+    import studies.runner as runner
+
+    class Ref:
+        def __init__(self, args):
+            self.args = args
+
+    class Ctx:
+        address_info = {"node_ip_address": "127.0.0.1"}
+
+    calls = []
+    ray = types.SimpleNamespace(calls=calls, up=False)
+
+    def fake_init(**kw):
+        calls.append("init")
+        if init is not None:
+            init()
+        ray.up = True
+        return Ctx()
+
+    def shutdown():
+        calls.append("shutdown")
+        ray.up = False
+
+    def remote(**kw):
+        class Remote:
+            @staticmethod
+            def remote(*args):
+                return Ref(args)
+        return lambda fn: Remote
+
+    ray.is_initialized = lambda: ray.up
+    ray.init = fake_init
+    ray.shutdown = shutdown
+    ray.remote = remote
+    ray.put = lambda x: x
+    ray.wait = lambda pending, num_returns: (pending[:num_returns], pending[num_returns:])
+    ray.get = get or (lambda ref: runner.run_task(*ref.args))
+    ray.exceptions = types.SimpleNamespace()
+    return ray
+
+
+@pytest.mark.parametrize("signals, error, rc, line", [
+    (["SIGTERM"], None, 143, "terminated (SIGTERM)"),
+    (["SIGINT"], None, 130, "interrupted"),
+    (["SIGTERM"], RuntimeError("failed while stopped"), 143, "terminated (SIGTERM)"),
+    (["SIGINT", "SIGTERM"], None, 143, "terminated (SIGTERM)"),  # asked twice: init stopped
+])
+def test_an_interrupt_while_ray_starts_stops_the_study_and_ray(tmp_path, monkeypatch, capsys,
+                                                               signals, error, rc, line):
+    """A Ctrl-C or SIGTERM inside ray.init acted through Ray's handlers (sys.exit(15), exit 15;
+    a native stack dump, exit 139) or was lost, and ray.shutdown never ran (Ray's agents left
+    running, orphaned). It is recorded while ray.init runs, Ray is shut down, and the study
+    ends as one stopped anywhere else does, before its store is made."""
+    import signal
+    import time
+
+    def init():
+        for name in signals:
+            os.kill(os.getpid(), getattr(signal, name))
+            time.sleep(0.05)  # (the handler runs between bytecodes, as in ray.init's Python)
+        if error is not None:
+            raise error
+
+    ray = _fake_ray(init)
+    monkeypatch.setitem(sys.modules, "ray", ray)
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    out = tmp_path / "o"
+    assert main(MATRIX + ["--workers", "1", "--out", str(out)]) == rc
+    assert capsys.readouterr().err.splitlines() == [f"ffc-twin: {line}"]
+    assert ray.calls == ["init", "shutdown"] and not out.exists()
+
+
+def test_a_baseexception_from_ray_init_shuts_ray_down(monkeypatch):
+    """A SystemExit (Ray's own SIGTERM handler's sys.exit) or KeyboardInterrupt raised out of
+    ray.init passed `except Exception`: ray.shutdown never ran."""
+    import studies.runner as runner
+
+    for error in (SystemExit(15), KeyboardInterrupt()):
+        def init(error=error):
+            raise error
+
+        ray = _fake_ray(init)
+        monkeypatch.setitem(sys.modules, "ray", ray)
+        monkeypatch.delenv("RAY_ADDRESS", raising=False)
+        with pytest.raises(type(error)):
+            with runner.ray_session(1):
+                pass
+        assert ray.calls == ["init", "shutdown"]
+
+
+def test_a_ray_worker_death_is_the_pools_one_line_naming_the_unfinished_runs(
+        tmp_path, monkeypatch, capsys):
+    """A Ray worker killed (SIGKILL, out of memory) ended, after Ray's retries, in a 35-line
+    traceback of ray.exceptions.WorkerCrashedError, exit 1; the process pool's one line names
+    the unfinished (unit, variant) runs and says --resume. Ray's is that line now."""
+    import studies.runner as runner
+
+    real_ray = importlib.import_module("ray") if HAVE_RAY else None
+
+    class WorkerCrashedError(Exception):
+        pass
+
+    def get(ref):
+        _, unit, variant = ref.args
+        if unit == 3:
+            raise WorkerCrashedError("The worker died unexpectedly while executing this "
+                                     "task. Check python-core-worker-*.log files for more "
+                                     "information.\nmore lines")
+        return runner.run_task(*ref.args)
+
+    ray = _fake_ray(get=get)
+    ray.exceptions.WorkerCrashedError = WorkerCrashedError
+    monkeypatch.setitem(sys.modules, "ray", ray)
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    out = tmp_path / "o"
+    rc = main(MATRIX + ["--workers", "2", "--unit-size", "100", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 1, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert ("a Ray worker running unit 3 (with_memory) died (WorkerCrashedError: The worker "
+            "died unexpectedly while executing this task. Check python-core-worker-*.log files "
+            "for more information), after Ray's retries of the task; unit(s) then unfinished, "
+            "the one it ran among them: 3 (with_memory), ") in err, err
+    assert "run the same command with --resume" in err
+    assert "(6 (unit, variant) runs finished, in" in err, err
+    # ... and the other worker deaths, each of which the installed Ray has
+    assert runner.RAY_WORKER_DEATHS == ("WorkerCrashedError", "OutOfMemoryError",
+                                        "NodeDiedError")
+    if real_ray is not None:
+        assert {t.__name__ for t in runner._ray_worker_deaths(real_ray)} == set(
+            runner.RAY_WORKER_DEATHS)
+
+
+# Starts a local Ray (a few seconds).
+@needs_ray
+def test_a_sigterm_once_rays_core_worker_exists_is_143_and_leaves_no_ray_process(
+        tmp_path, monkeypatch, capfd):
+    """Late in ray.init the core worker's native handler took SIGTERM (a stack dump, exit 15
+    or a segfault, 139) and Ray's processes outlived the study (ray::DashboardAgent,
+    ray::RuntimeEnvAgent, reparented to init). Now: the usual line, exit 143, Ray shut down."""
+    import signal
+    import time
+
+    import ray
+    import ray._private.worker as ray_worker
+
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    started = {}
+    connect = ray_worker.connect
+
+    def connect_then_sigterm(*args, **kwargs):
+        result = connect(*args, **kwargs)
+        started["pids"] = _descendants(os.getpid())
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.2)  # (inside ray.init still)
+        return result
+
+    monkeypatch.setattr(ray_worker, "connect", connect_then_sigterm)
+    out = tmp_path / "o"
+    assert main(MATRIX + ["--workers", "1", "--out", str(out)]) == 143
+    err = capfd.readouterr().err
+    # (not "no Traceback": Ray's log handler may hold an earlier test's closed capture stream,
+    # a "--- Logging error ---" of pytest's making)
+    assert err.rstrip().endswith("ffc-twin: terminated (SIGTERM)"), err
+    assert "SIGTERM received" not in err, err  # (the native handler's stack dump)
+    assert not ray.is_initialized() and not out.exists()
+    assert started["pids"], "no Ray process found"
+    deadline = time.monotonic() + 20
+    while (alive := [p for p in started["pids"] if _alive(p)]) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not alive, f"Ray processes left running: {alive}"
+
+
+def _descendants(root: int):
+    """The pids of `root`'s descendants (Linux /proc)."""
+    parents = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            parents[int(d.name)] = int(stat.rsplit(")", 1)[1].split()[1])
+    tree, grew = {root}, True
+    while grew:
+        more = {p for p, pp in parents.items() if pp in tree} - tree
+        tree |= more
+        grew = bool(more)
+    return sorted(tree - {root})
+
+
+def _alive(pid: int) -> bool:
+    """Running, not a zombie waiting to be reaped."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False

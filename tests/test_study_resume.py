@@ -173,3 +173,113 @@ def test_a_store_corrupt_beyond_its_meta_is_one_error_line_on_resume(tmp_path, c
         f"ffc-twin: error: {db}: not a readable study store (database disk image is "
         "malformed); the study cannot be resumed from it: choose another --out (its CSVs, if "
         "written, are beside it)"], err
+
+
+MATRIX = ["study", "--perception", "matrix", "--trials", "2000", "--quiet"]
+
+
+def test_an_interrupt_while_the_store_is_made_leaves_nothing_that_blocks_the_folder(
+        tmp_path, monkeypatch, capsys):
+    """A SIGTERM (or Ctrl-C) right after the store file was made, before its identity: the
+    half-made study.sqlite stayed (only a full disk's error removed it) and blocked the folder
+    for good ('not a study store (no meta)' on --resume, 'already holds a study' without)."""
+    from studies.store import StudyStore
+    from twin.cli import main
+
+    out = tmp_path / "s"
+    real_init = StudyStore.__init__
+    sent = []
+
+    def init(self, path):
+        real_init(self, path)
+        if not sent:
+            sent.append(1)
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(StudyStore, "__init__", init)
+    assert main([*MATRIX, "--out", str(out)]) == 143
+    assert "terminated (SIGTERM)" in capsys.readouterr().err
+    assert not list(out.glob("study.sqlite*"))
+    assert main([*MATRIX, "--out", str(out), "--resume"]) == 0, capsys.readouterr().err
+    assert f"--resume: no study in {out} yet: starting one" in capsys.readouterr().out
+
+
+def _leftover(db, kind):
+    """The study.sqlite a run killed (-9) while it made the store leaves: the empty file its
+    lock made, the 4096-byte file of WAL mode and no tables, or the schema without its meta."""
+    db.parent.mkdir(parents=True)
+    if kind == "empty":
+        db.write_bytes(b"")
+    elif kind == "no_tables":
+        con = sqlite3.connect(db)
+        con.execute("PRAGMA journal_mode=WAL")
+        con.close()
+    else:
+        from studies.store import StudyStore
+
+        st = StudyStore(db)
+        st.close()
+
+
+@pytest.mark.parametrize("kind", ["empty", "no_tables", "schema"])
+@pytest.mark.parametrize("resume", [True, False])
+def test_a_store_killed_while_it_was_made_is_no_study_yet(tmp_path, capsys, kind, resume):
+    """kill -9 while the store was made (no handler runs: nothing removes it) left a store with
+    no identity and no rows, which refused the folder for good. It holds no study: a fresh run
+    and --resume start one in it, and say so in one line."""
+    from twin.cli import main
+
+    out = tmp_path / "s"
+    db = out / "study.sqlite"
+    _leftover(db, kind)
+    argv = [*MATRIX, "--out", str(out)] + (["--resume"] if resume else [])
+    assert main(argv) == 0, capsys.readouterr().err
+    said = [ln for ln in capsys.readouterr().out.splitlines() if "held no study" in ln]
+    assert said == [f"  {'--resume: ' if resume else ''}{db} held no study yet (left by a run "
+                    "stopped while it made it): starting one"], said
+    assert _units(db) == 2 and (out / "report.html").is_file()
+
+
+def test_a_store_without_meta_but_with_results_is_never_taken_over(tmp_path, capsys):
+    """Only a store that holds nothing of a study is one to start in: one with rows but no meta
+    (or a table that is no study's) is refused as before, and left as it is."""
+    from studies.store import StudyStore
+    from twin.cli import main
+
+    for name, fill in (("rows", "INSERT INTO units VALUES (0, 'with_memory', 1, 0.1)"),
+                       ("other", "CREATE TABLE notes (x)")):
+        out = tmp_path / name
+        out.mkdir()
+        db = out / "study.sqlite"
+        StudyStore(db).close()
+        con = sqlite3.connect(db)
+        con.execute(fill)
+        con.commit()
+        con.close()
+        before = _dump(db)
+        assert main([*MATRIX, "--out", str(out), "--resume"]) == 2
+        assert "not a study store (no meta); choose another --out" in capsys.readouterr().err
+        assert main([*MATRIX, "--out", str(out)]) == 2
+        assert "already holds a study" in capsys.readouterr().err
+        assert _dump(db) == before
+
+
+def _dump(db):
+    con = sqlite3.connect(db)
+    try:
+        return list(con.iterdump())
+    finally:
+        con.close()
+
+
+def test_a_leftover_store_beside_a_studys_results_is_refused(tmp_path, capsys):
+    """The leftover rule is a plain run's: a folder with a study's results is not replaced."""
+    from twin.cli import main
+
+    out = tmp_path / "s"
+    _leftover(out / "study.sqlite", "empty")
+    (out / "summary.json").write_text("{}")
+    assert main([*MATRIX, "--out", str(out), "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert f"{out} holds a study's results (summary.json) but no study in its study.sqlite" in err
+    assert (out / "summary.json").read_text() == "{}"

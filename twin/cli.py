@@ -132,6 +132,9 @@ class _Interrupts:
         self.pid = pid
         self.pending = None
         self.escalated = None
+        # the signal last raised as an interrupt: a compiled library that turns the Terminated
+        # raised inside it into a plain KeyboardInterrupt (Ray's ray.wait) loses its class
+        self.raised = None
 
     def handle(self, signum, frame):
         import os
@@ -148,6 +151,7 @@ class _Interrupts:
             # The retry has nothing left to send: disarmed, or it could come after the
             # process's exit began (Python's SIGALRM handler gone, the default kills: -14).
             signal.setitimer(signal.ITIMER_REAL, 0)
+            self.raised = signum
             self._raise(signum)
         if _in_import(frame):
             self.pending = signum
@@ -155,6 +159,7 @@ class _Interrupts:
                 signal.signal(signal.SIGALRM, self.retry)
             signal.setitimer(signal.ITIMER_REAL, self.RETRY_S)
             return
+        self.raised = signum
         self._raise(signum)
 
     def retry(self, signum, frame):
@@ -268,8 +273,14 @@ def _run(args) -> int:
         print(f"ffc-twin: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:
-        # An episode re-raises the interrupt that ended it with `terminated` set.
-        return _interrupted(isinstance(e, Terminated) or getattr(e, "terminated", False))
+        import signal
+
+        # An episode re-raises the interrupt that ended it with `terminated` set; a plain
+        # KeyboardInterrupt is the signal the handler raised last (Ray's compiled ray.wait
+        # raises one in place of the Terminated its wait was interrupted by).
+        return _interrupted(isinstance(e, Terminated) or getattr(e, "terminated", False) or (
+            type(e) is KeyboardInterrupt and _ACTIVE is not None
+            and _ACTIVE.raised == signal.SIGTERM))
     except Exception as e:
         import signal
 
