@@ -39,6 +39,17 @@ MAX_ENSEMBLE = 100
 # trainings of the recipe.
 MAX_CV_REPEATS = 1000
 
+# Held (flock, twin.cli_common.output_lock) inside --out by the run writing it, for the whole
+# run; hidden and no `*.txt` (no loader reads it), not a model file (`model_files`), removed
+# when the run ends. (Not `.training-*`, the staging folders' names, which `staging_folder`
+# globs for a dead run's.)
+LOCK_NAME = ".perception-train.lock"
+
+
+class MissingClassWarning(UserWarning):
+    """A status -n..n with no training series: the model never learns it."""
+
+
 TRAIN_OPTIONS = ("epochs", "patience", "val_fraction", "batch_size", "lr", "weight_decay",
                  "gain_jitter", "offset_jitter", "noise_std", "max_shift", "label_smoothing",
                  "mixup", "ema_decay", "select", "session_transitions")
@@ -148,32 +159,16 @@ def run(args) -> int:
     import warnings
     from pathlib import Path
 
-    import numpy as np
     import torch
 
     from perception import data as D
-    from perception.tcn import TcnConfig
-    from perception.train import (
-        TRAINING_OUTPUTS,
-        TrainConfig,
-        hand_written_card_lines,
-        replace_model,
-        save_training,
-        stale_files,
-    )
-    from twin.cli_common import emit_json, load_scenario_from_args, progress
+    from perception.train import TrainConfig
+    from twin.cli_common import load_scenario_from_args, output_lock
 
     scenario = load_scenario_from_args(args)
     pc = scenario.perception
     seed = scenario.random_seed if args.seed is None else args.seed
     out = Path(args.out)
-    # The p(z|s) exports too: a folder holding only a user's perception_matrix.json once lost
-    # it to remove_stale without --force.
-    present = [name for name in dict.fromkeys(TRAINING_OUTPUTS + tuple(stale_files(out)))
-               if (out / name).exists()]
-    if present and not args.force:
-        raise CliError(f"{out} already holds {', '.join(present[:4])}"
-                       f"{' ...' if len(present) > 4 else ''} (use --force to overwrite)")
     if args.cv < 0 or args.cv == 1:
         raise CliError(f"--cv must be 0 (off) or >= 2 folds, got {args.cv}")
     if args.cv_repeats > 1 and not args.cv:
@@ -236,6 +231,46 @@ def run(args) -> int:
             warnings.warn(f"--synthetic {d} has no offsets.csv from `ffc-twin dataset "
                           "generate`: its series are taken as twin strokes (recordings go in "
                           "--data)", UnstampedSyntheticWarning, stacklevel=2)
+    # Locked for the whole run, and checked under the lock: two runs into one new --out both
+    # exited 0, the second replacing the first's model without --force; a second one is now
+    # refused at once, naming the first's pid (and the swap checks again: `replace_model`).
+    with output_lock(out, LOCK_NAME, "`perception train`"):
+        _check_out(out, args.force)
+        return _train_into(args, scenario, cfg, seed, out)
+
+
+def _check_out(out, force: bool) -> None:
+    """Refuse (CliError) an --out holding a model without `force`, and one with a folder
+    under a model file's name (the swap would not replace it) with it."""
+    from perception.train import model_files
+
+    # The p(z|s) exports too: a folder holding only a user's perception_matrix.json once lost
+    # it to a retraining without --force.
+    present = model_files(out)
+    if present and not force:
+        raise CliError(f"{out} already holds {', '.join(present[:4])}"
+                       f"{' ...' if len(present) > 4 else ''} (use --force to overwrite)")
+    folders = [name for name in present if (out / name).is_dir() and not (out / name).is_symlink()]
+    if folders:
+        raise CliError(f"{out / folders[0]} is a folder where the model's file goes: --force "
+                       "replaces model files only; move it away, or give another --out")
+
+
+def _train_into(args, scenario, cfg, seed, out) -> int:
+    """`run`'s loading, training and the new model's move into `out` (locked by `run`)."""
+    import numpy as np
+
+    from perception import data as D
+    from perception.tcn import TcnConfig
+    from perception.train import (
+        ModelSwapError,
+        hand_written_card_lines,
+        replace_model,
+        save_training,
+    )
+    from twin.cli_common import emit_json, progress
+
+    pc = scenario.perception
     # Twin-only training (no --data): the twin series are split like recordings would be, so
     # the validation figure is in-domain; evaluate on recordings with `perception evaluate`.
     twin_only = not args.data
@@ -269,8 +304,14 @@ def run(args) -> int:
                                        labelled=False)
     except D.DataError as e:
         raise CliError(str(e)) from None
+    # Twin-only: every duplicate dropped was a twin series (the training folders' own copies).
+    if twin_only:
+        synthetic_duplicates = len(real.duplicates)
+    duplicates = synthetic_duplicates + (0 if twin_only else len(real.duplicates))
+    _check_classes(train_set, args.synthetic if twin_only else args.data + args.synthetic)
     if len(valid_set) == 0:
         raise CliError("validation split is empty (more data or a larger --val-fraction)")
+    _check_validation_classes(train_set, valid_set, args.synthetic if twin_only else args.data)
 
     normalize = pc.normalize if args.normalize is None else args.normalize
     try:
@@ -286,7 +327,7 @@ def run(args) -> int:
               "padded with their last sample")
     print(f"training on {len(train_set)} series ({synthetic_n} synthetic), validating on "
           f"{len(valid_set)} {'twin' if twin_only else 'real'} series; "
-          f"{len(real.duplicates) + synthetic_duplicates} duplicate(s) dropped"
+          f"{duplicates} duplicate(s) dropped"
           f"{f' ({synthetic_duplicates} synthetic)' if synthetic_duplicates else ''}; "
           f"seed {seed}")
     bar = None
@@ -361,7 +402,7 @@ def run(args) -> int:
         return save_training(stage, result, train_set=train_set, valid_set=valid_set,
                              train_config=cfg, data=args.data, synthetic=args.synthetic,
                              command=command, threads=args.threads,
-                             duplicates=len(real.duplicates) + synthetic_duplicates,
+                             duplicates=duplicates,
                              synthetic_duplicates=synthetic_duplicates, cv_report=cv_report,
                              pseudo=pseudo, session_report=session_report)
 
@@ -387,9 +428,13 @@ def run(args) -> int:
             emit_json(summary)
 
     # The whole new model is written aside first; only then do the old model's files (its
-    # p(z|s) exports, CV predictions) go and the new ones move in, in one step.
+    # p(z|s) exports, CV predictions) go and the new ones move in, in one step, undone on a
+    # file error. The errors name the path in `out`; one the swap could not undo says what
+    # `out` holds (not "left as it was").
     try:
-        replace_model(out, write, report)
+        replace_model(out, write, report, force=args.force)
+    except ModelSwapError as e:
+        raise CliError(f"{e.filename}: {e.strerror or e}") from None
     except OSError as e:
         if e.filename is None:
             raise
@@ -397,6 +442,57 @@ def run(args) -> int:
                        "folder is left as it was)") from None
     return 0
 
+
+
+def _check_validation_classes(train_set, valid_set, folders) -> None:
+    """Warn (MissingClassWarning) when the validation split lacks statuses the training side
+    has: it is drawn from `folders` only (--data, the real series), so --synthetic can train
+    statuses the recordings lack, and the validation accuracy then says nothing of them (a
+    one-status --data headlined 100 %)."""
+    import warnings
+
+    from perception.evaluate import status_names
+
+    n = train_set.n
+    names = status_names(n)
+    trained, validated = train_set.class_counts(), valid_set.class_counts()
+    unchecked = [f"{s:+d} ({names[i]})" for i, s in enumerate(range(-n, n + 1))
+                 if trained[i] and not validated[i]]
+    if unchecked:
+        where = ", ".join(str(d) for d in folders)
+        warnings.warn(f"{where}: the validation split holds no series of status(es) "
+                      f"{', '.join(unchecked)}, which the model is trained on: its validation "
+                      "accuracy is of the other statuses only (a status with one series goes "
+                      "to training: more recordings of it, or `perception evaluate` on "
+                      "recordings that hold it)", MissingClassWarning, stacklevel=2)
+
+
+def _check_classes(train_set, folders) -> None:
+    """Refuse (CliError) a training side of fewer than two statuses: a one-class model reads
+    every stroke as that status, and its validation split, that status alone, headlined
+    100 %. Warn (MissingClassWarning) of each status -n..n with no training series: the model
+    never learns it (training.json and the card record them: `save_training`)."""
+    import warnings
+
+    from perception.evaluate import status_names
+
+    n = train_set.n
+    counts = train_set.class_counts()
+    names = status_names(n)
+    present = [f"{s:+d} ({names[i]})" for i, s in enumerate(range(-n, n + 1)) if counts[i]]
+    missing = [f"{s:+d} ({names[i]})" for i, s in enumerate(range(-n, n + 1)) if not counts[i]]
+    where = ", ".join(str(d) for d in folders)
+    if len(present) < 2:
+        held = f"status {present[0]} only" if present else "no series"
+        raise CliError(f"{where}: the training side holds {held}; a classifier needs series of "
+                       f"two or more of the statuses -{n}..{n} (one trained on a single status "
+                       "reads every stroke as it, and its validation figure is that status "
+                       "alone)")
+    if missing:
+        warnings.warn(f"{where}: no training series of status(es) {', '.join(missing)}: the "
+                      f"model is trained on {len(present)} of the {2 * n + 1} statuses and "
+                      "never reads the others (recorded in training.json and the model card)",
+                      MissingClassWarning, stacklevel=2)
 
 
 def _train(args, cfg, tcn_config, train_set, valid_set, unlabeled, real, on_member, on_epoch,

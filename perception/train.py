@@ -469,6 +469,10 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
         "train": side(train_set), "validation": side(valid_set)}, indent=0) + "\n")
     padded_n = int(train_set.padded.sum() + valid_set.padded.sum())
     repaired_n = int(train_set.repaired.sum() + valid_set.repaired.sum())
+    counts_train = train_set.class_counts()
+    counts_val = valid_set.class_counts()
+    # Statuses the model never saw a series of (it cannot read them; `cmd_train` warns)
+    missing = [s for i, s in enumerate(range(-n, n + 1)) if not counts_train[i]]
     summary = {
         "model_sha256": stamp,
         "command": command,
@@ -483,6 +487,8 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
         # over both sides
         "padded": padded_n,
         "repaired_nan": repaired_n,
+        # statuses -n..n with no training series
+        "missing_statuses": missing,
         **whole,
         # per ensemble member (one entry for a single TCN): the epoch kept, of how many run
         "member_best_epoch": member_best,
@@ -519,8 +525,6 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
         summary["self_training"] = pseudo
     (out / "training.json").write_text(strict_json(summary, indent=1) + "\n")
     names = status_names(n)
-    counts_train = train_set.class_counts()
-    counts_val = valid_set.class_counts()
     rows = "\n".join(
         f"| {s:+d} ({names[i]}) | {counts_train[i]} | {counts_val[i]} | "
         + (f"{int(conf[i, i])}/{int(conf[i].sum())} = {100 * per_class[i]:.2f} % |"
@@ -613,6 +617,16 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
         if transitions is not None else ""
     syn_dup_text = f", {synthetic_duplicates} of them twin series" if synthetic_duplicates \
         else ""
+    coverage = ""
+    if missing:  # (a figure over the classes present only: say so where it is read)
+        k_train = int((counts_train > 0).sum())
+        k_val = int((counts_val > 0).sum())
+        sides = (f"trained and validated on {k_train}" if k_val == k_train
+                 else f"trained on {k_train} and validated on {k_val}")
+        coverage = (f"\n{sides[0].upper()}{sides[1:]} of {2 * n + 1} classes; no training "
+                    "series of " + ", ".join(f"{s:+d} ({names[s + n]})" for s in missing)
+                    + ": the figures cover the classes present, the model never reads the "
+                    "others.")
     card = f"""# TCN tactile classifier — model card
 
 Trained by this project's own command (`perception/cmd_train.py`):
@@ -644,7 +658,7 @@ Trained by this project's own command (`perception/cmd_train.py`):
 ## Validation ({domain} series never trained on)
 
 Accuracy **{100 * np.trace(conf) / conf.sum():.2f} %** ({int(np.trace(conf))}/{int(conf.sum())}),
-macro-F1 {val_f1:.4f}.
+macro-F1 {val_f1:.4f}.{coverage}
 
 | status | train series | validation series | validation accuracy |
 |---|---|---|---|
@@ -689,44 +703,56 @@ def stale_files(out) -> list[str]:
     return sorted(name for name in names if (out / name).is_file())
 
 
-def remove_stale(out) -> list[str]:
-    """Remove `stale_files(out)` from model folder `out` (as a retrained model moves in:
-    `replace_model`; training rewrites those it produces); their names."""
-    removed = stale_files(out)
-    for name in removed:
-        (Path(out) / name).unlink()
-    return removed
+def model_files(out) -> list[str]:
+    """The names of what a model folder `out` holds of a trained model: the `TRAINING_OUTPUTS`
+    there and its `stale_files` (a folder holding only a user's perception_matrix.json counts:
+    a retraining would remove it). Not the lock or hidden staging folders of a run."""
+    out = Path(out)
+    return [name for name in dict.fromkeys(TRAINING_OUTPUTS + tuple(stale_files(out)))
+            if (out / name).exists() or (out / name).is_symlink()]
+
+
+class ModelSwapError(OSError):
+    """The swap of `replace_model` failed and could not be undone: the model folder holds part
+    of the old model and part of the new one (the message says which, and where the rest is)."""
 
 
 def replace_model(out, write: Callable[[Path], dict],
-                  on_replaced: Callable[[dict, list[str], Path | None], None] | None = None) -> dict:
+                  on_replaced: Callable[[dict, list[str], Path | None], None] | None = None,
+                  force: bool = True) -> dict:
     """Put a retrained model into folder `out` in place of the one there, in one step.
 
     `write(stage)` writes the whole new model (`save_training`) into a hidden staging folder
     inside `out` (same file system, so the moves are renames) and returns its summary. Only
-    then, with Ctrl-C and SIGTERM held, the old model's stale files go (`remove_stale`), an
-    unmarked MODEL_CARD.md is set aside (`set_aside_unmarked_card`), the `TRAINING_OUTPUTS`
-    the new model lacks go (an old model's session maps or CV predictions), the new files move
-    in and `on_replaced(summary, removed, aside)` reports it (so a Ctrl-C in the swap cannot
-    cut off the report of a model already in place). A failure or interrupt before the swap
-    leaves `out` as it was, byte for byte, and the staging folder removed; an OSError names
-    the file in `out` it was writing (or `out`, when the system named none)."""
+    then, with Ctrl-C and SIGTERM held: without `force`, a model found in `out` now
+    (`model_files`: written meanwhile by a process that took no lock; the caller checked at its
+    start) is kept, FileExistsError naming it and nothing moved; an unmarked MODEL_CARD.md is
+    set aside (`set_aside_unmarked_card`); the old model's files (its `TRAINING_OUTPUTS`, and
+    the `stale_files` that describe its weights: p(z|s) exports, CV predictions) move into a
+    hidden backup folder beside the staging one; the new files move in; the backup is removed
+    and `on_replaced(summary, removed, aside)` reports it (so a Ctrl-C in the swap cannot cut
+    off the report of a model already in place). A failure or interrupt before the swap leaves
+    `out` as it was, byte for byte, and the staging folder removed. So does an OSError in the
+    swap (a file that cannot be moved): the files moved so far are moved back first. Every
+    OSError names the file in `out` (or `out`, when the system named none); one whose undoing
+    failed too is a ModelSwapError saying what `out` holds and keeping the backup."""
     from twin.cli_common import staging_folder
 
     out = Path(out)
     created = not out.exists()
     try:
         with staging_folder(out, ".training-") as stage:
-            summary = _stage_and_swap(out, stage, write, on_replaced)
+            summary = _stage_and_swap(out, stage, write, on_replaced, force)
     finally:
         if created and out.is_dir() and not any(out.iterdir()):  # nothing moved in
             out.rmdir()
     return summary
 
 
-def _stage_and_swap(out: Path, stage: Path, write, on_replaced) -> dict:
+def _stage_and_swap(out: Path, stage: Path, write, on_replaced, force: bool) -> dict:
     """replace_model's work inside its staging folder: the new model written there, then the
     swap with interrupts held."""
+    import errno
     import shutil
 
     from twin.cli_common import interrupts_held, staged_error
@@ -744,16 +770,92 @@ def _stage_and_swap(out: Path, stage: Path, write, on_replaced) -> dict:
         raise named from e
     new = sorted(p.name for p in stage.iterdir())
     with interrupts_held():
-        removed = remove_stale(out)
-        aside = set_aside_unmarked_card(card)
-        for name in TRAINING_OUTPUTS:
-            if name not in new:
-                (out / name).unlink(missing_ok=True)
-        for name in new:
-            os.replace(stage / name, out / name)
+        earlier = [] if force else model_files(out)
+        if earlier:
+            raise FileExistsError(errno.EEXIST, "a model appeared there during this run, "
+                                  "written by a process that took no lock: give another --out, "
+                                  "or --force to replace it", str(out / earlier[0]))
+        removed, aside = _swap(out, stage, new)
         if on_replaced is not None:
             on_replaced(summary, removed, aside)
     return summary
+
+
+def _move(src: Path, dst: Path, named: Path) -> None:
+    """os.replace(src, dst); its OSError names `named` (the path in the model folder: one of
+    the two is a hidden staging or backup path, which says nothing to the user)."""
+    try:
+        os.replace(src, dst)
+    except OSError as e:
+        raise OSError(e.errno, e.strerror or str(e), str(named)) from e
+
+
+def _swap(out: Path, stage: Path, new: list[str]) -> tuple[list[str], Path | None]:
+    """The old model in `out` replaced by the files `new` of `stage` (interrupts held by the
+    caller): (the stale files removed, where an unmarked card went or None). The old files go
+    to a hidden backup folder first, then the new ones move in; on an OSError every move made
+    is undone (the new files back to `stage`, the old ones from the backup) and the error
+    raised again, `out` as it was; a failure of that undoing is a ModelSwapError."""
+    import errno
+    import shutil
+    import tempfile
+
+    removed = stale_files(out)
+    # Everything that leaves `out`: the new model's names are replaced, the rest of the old
+    # model's (an old model's session maps or CV predictions) and its stale exports go.
+    old = list(dict.fromkeys([name for name in TRAINING_OUTPUTS
+                              if (out / name).exists() or (out / name).is_symlink()] + removed))
+    for name in old:  # (a folder under a model file's name is a user's: never moved or removed)
+        if (out / name).is_dir() and not (out / name).is_symlink():
+            raise IsADirectoryError(errno.EISDIR, "a folder where the model's file goes: move it "
+                                    "away, or give another --out", str(out / name))
+    card = out / "MODEL_CARD.md"
+    aside = None
+    backup = None
+    backed, placed = [], []  # names moved out of `out` into the backup; into `out` from stage
+    try:
+        aside = set_aside_unmarked_card(card)
+        old = [name for name in old if not (aside is not None and name == card.name)]
+        if old:
+            # hidden, beside the staging folder (the same file system: the moves are renames)
+            backup = Path(tempfile.mkdtemp(prefix=f".training-backup-{os.getpid()}-", dir=out))
+        for name in old:
+            _move(out / name, backup / name, out / name)
+            backed.append(name)
+        for name in new:
+            _move(stage / name, out / name, out / name)
+            placed.append(name)
+    except OSError as e:
+        try:
+            while placed:
+                _move(out / placed[-1], stage / placed[-1], out / placed[-1])
+                placed.pop()
+            while backed:
+                _move(backup / backed[-1], out / backed[-1], out / backed[-1])
+                backed.pop()
+            if aside is not None:
+                _move(aside, card, card)
+                aside = None
+        except OSError as undo:
+            left = [name for name in old if name not in backed]
+            holds = "; ".join(part for part in (
+                f"the new model's {', '.join(placed)}" if placed else "",
+                f"the old model's {', '.join(left)}" if left else "",
+                f"the old hand-written card as {aside.name}" if aside is not None else "")
+                if part)
+            if backup is not None and not backed:
+                shutil.rmtree(backup, ignore_errors=True)
+            raise ModelSwapError(
+                e.errno, f"{e.strerror or e}, and undoing the swap failed too ({undo.filename}: "
+                f"{undo.strerror or undo}): {out} now holds {holds or 'no model file'}"
+                + (f"; the old model's {', '.join(backed)} are in {backup} (move them back by "
+                   "hand)" if backed else ""), e.filename) from e
+        if backup is not None:
+            shutil.rmtree(backup, ignore_errors=True)
+        raise
+    if backup is not None:  # the new model is in place: the old one's files go
+        shutil.rmtree(backup, ignore_errors=True)
+    return removed, aside
 
 
 def hand_written_card_lines(path) -> int:

@@ -170,7 +170,7 @@ def test_retraining_over_a_model_folder(tmp_path, capsys):
     assert rc == 2 and "already holds MODEL_CARD.md (use --force to overwrite)" in err
     assert (out / "MODEL_CARD.md").read_text() == "# my notes\n"
     (out / "MODEL_CARD.md").unlink()
-    # Nor one holding only a p(z|s) export (remove_stale once deleted it without --force).
+    # Nor one holding only a p(z|s) export (its stale-file removal once deleted it without --force).
     (out / "perception_matrix.json").write_text("{}\n")
     rc, _, err = _run_cli(train, capsys)
     assert rc == 2 and "already holds perception_matrix.json (use --force" in err

@@ -589,3 +589,66 @@ def test_training_reports_padded_and_repaired_series(tmp_path, capsys):
     assert (summary["padded"], summary["repaired_nan"]) == (6, 1)
     assert "(6 of the 28 padded; 1 NaN/inf\n  sample(s) repaired" in \
         (model / "MODEL_CARD.md").read_text()
+
+
+def test_a_training_side_of_one_status_is_refused(tmp_path, capsys):
+    """A folder of one status trained in silence and headlined 'validation accuracy 100.00 %
+    (4/4), macro-F1 1.0000'."""
+    x, y = _toy(n_per_class=6, length=70, seed=4)
+    one = D.write_folder(tmp_path / "one", list(x[y == -3]), y[y == -3].tolist())
+    rc, out, err = _run_cli(["perception", "train", "--data", str(one), "--out",
+                             str(tmp_path / "m"), "--epochs", "1", "--threads", "1", "--quiet",
+                             "--select", "last"], capsys)
+    assert rc == 2 and "training on" not in out
+    assert f"ffc-twin: error: {one}: the training side holds status -3 (L3) only; a " \
+        "classifier needs series of two or more of the statuses -3..3" in err
+    assert not (tmp_path / "m").exists()  # (nor its lock)
+
+
+def test_a_status_with_no_training_series_is_warned_and_recorded(tmp_path, capsys):
+    x, y = _toy(n_per_class=6, length=70, seed=4)
+    keep = (y != 0) & (y != 3)
+    data = D.write_folder(tmp_path / "no_m", list(x[keep]), y[keep].tolist())
+    model = tmp_path / "m"
+    rc, out, err = _run_cli(["perception", "train", "--data", str(data), "--out", str(model),
+                             "--epochs", "1", "--threads", "1", "--quiet", "--select", "last"],
+                            capsys)
+    assert rc == 0, err
+    assert f"ffc-twin: warning: {data}: no training series of status(es) +0 (M), +3 (R3): the " \
+        "model is trained on 5 of the 7 statuses and never reads the others" in err
+    assert json.loads((model / "training.json").read_text())["missing_statuses"] == [0, 3]
+    card = (model / "MODEL_CARD.md").read_text()
+    accuracy = card[card.index("## Validation"):card.index("| status |")]
+    assert "Trained and validated on 5 of 7 classes; no training series of +0 (M), +3 (R3)" \
+        in accuracy
+    # all statuses present: no such line, nothing missing recorded
+    full = D.write_folder(tmp_path / "full", list(x), y.tolist())
+    rc, out, err = _run_cli(["perception", "train", "--data", str(full), "--out", str(model),
+                             "--epochs", "1", "--threads", "1", "--quiet", "--select", "last",
+                             "--force"], capsys)
+    assert rc == 0 and "warning" not in err, err
+    assert json.loads((model / "training.json").read_text())["missing_statuses"] == []
+    assert "classes; no training series" not in (model / "MODEL_CARD.md").read_text()
+
+
+def test_a_validation_split_without_statuses_the_model_trains_is_warned(tmp_path, capsys):
+    """--data of one status with --synthetic of all seven trained (two statuses on the training
+    side) and validated on that one status alone, headlining 100 % in silence."""
+    x, y = _toy(n_per_class=6, length=70, seed=4)
+    real = D.write_folder(tmp_path / "real", list(x[y == -3]), y[y == -3].tolist())
+    xs, ys = _toy(n_per_class=3, length=70, seed=5)
+    syn = D.write_folder(tmp_path / "syn", list(xs), ys.tolist(),
+                         names=[f"s{i}.txt" for i in range(len(ys))])
+    model = tmp_path / "m"
+    rc, out, err = _run_cli(["perception", "train", "--data", str(real), "--synthetic", str(syn),
+                             "--out", str(model), "--epochs", "1", "--threads", "1", "--quiet",
+                             "--select", "last"], capsys)
+    assert rc == 0, err
+    assert (f"ffc-twin: warning: {real}: the validation split holds no series of status(es) -2 "
+            "(L2), -1 (L1), +0 (M), +1 (R1), +2 (R2), +3 (R3), which the model is trained on"
+            in err), err
+    # a validation split of every status trained: no such warning
+    rc, out, err = _run_cli(["perception", "train", "--data", str(syn), "--out", str(model),
+                             "--epochs", "1", "--threads", "1", "--quiet", "--select", "last",
+                             "--force"], capsys)
+    assert rc == 0 and "validation split holds no series" not in err, err

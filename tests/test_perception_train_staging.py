@@ -138,13 +138,13 @@ def test_an_interrupt_during_the_swap_waits_for_the_new_model_and_its_report(mod
     import perception.train
 
     data, out = model
-    real_remove = perception.train.remove_stale
+    real_set_aside = perception.train.set_aside_unmarked_card
 
-    def interrupted(folder):  # Ctrl-C the moment the swap starts
+    def interrupted(card):  # Ctrl-C the moment the swap starts
         os.kill(os.getpid(), signal.SIGINT)
-        return real_remove(folder)
+        return real_set_aside(card)
 
-    monkeypatch.setattr(perception.train, "remove_stale", interrupted)
+    monkeypatch.setattr(perception.train, "set_aside_unmarked_card", interrupted)
     rc, stdout, err = _run_cli(_train_args(data, out, "--force", "--seed", "4"), capsys)
     assert rc == 130, err
     # The swap ran to its end and said so; the interrupt came after it.
@@ -152,3 +152,171 @@ def test_an_interrupt_during_the_swap_waits_for_the_new_model_and_its_report(mod
     assert json.loads((out / "training.json").read_text())["seed"] == 4
     assert not (out / "perception_matrix.json").exists()
     assert _no_stage_left(out)
+
+
+def _refused_in_the_swap(err, out, name):
+    assert err.strip().splitlines() == [
+        f"ffc-twin: error: {out / name}: Operation not permitted: the new model was not saved "
+        "(the folder is left as it was)"], err
+
+
+@pytest.mark.parametrize("nth", [1, 5, 9, 10, 16])
+def test_a_file_that_cannot_be_moved_in_the_swap_leaves_the_old_model(model, capsys,
+                                                                      monkeypatch, nth):
+    """One file of --out that cannot be replaced (an immutable training.json) left a folder of
+    old and new files, and a message naming a hidden staging path that said the folder was left
+    as it was. The swap's moves (9 old files aside, then 7 new ones in: calls 1-9 and 10-16)
+    are undone on an OSError, and the message names the file in --out."""
+    data, out = model
+    before = _snapshot(out)
+    real_replace = os.replace
+    calls = []
+
+    def flaky(src, dst, *a, **kw):  # the Nth move into or out of the model folder fails
+        if out in (Path(src).parent, Path(dst).parent):
+            calls.append((Path(src), Path(dst)))
+            if len(calls) == nth:
+                raise PermissionError(errno.EPERM, os.strerror(errno.EPERM), str(src), str(dst))
+        return real_replace(src, dst, *a, **kw)
+
+    monkeypatch.setattr(os, "replace", flaky)
+    rc, stdout, err = _run_cli(_train_args(data, out, "--force", "--seed", "4"), capsys)
+    assert rc == 2, err
+    src, dst = calls[nth - 1]
+    _refused_in_the_swap(err, out, (src if src.parent == out else dst).name)
+    assert len(calls) == 2 * nth - 1  # every move made before it undone, one by one
+    assert "removed from" not in stdout and "wrote" not in stdout
+    assert _snapshot(out) == before  # the old model whole, its p(z|s) export included
+    assert _no_stage_left(out)  # neither staging nor backup folder left
+
+
+def test_a_swap_whose_undoing_fails_says_what_the_folder_holds(model, capsys, monkeypatch):
+    data, out = model
+    real_replace = os.replace
+    calls = []
+
+    def flaky(src, dst, *a, **kw):  # the first new file moves in, the second fails, then the
+        if out in (Path(src).parent, Path(dst).parent):  # first's undoing fails too
+            calls.append(1)
+            if len(calls) in (11, 12):
+                raise PermissionError(errno.EPERM, os.strerror(errno.EPERM), str(src), str(dst))
+        return real_replace(src, dst, *a, **kw)
+
+    monkeypatch.setattr(os, "replace", flaky)
+    rc, stdout, err = _run_cli(_train_args(data, out, "--force", "--seed", "4"), capsys)
+    assert rc == 2, err
+    assert "left as it was" not in err and "wrote" not in stdout
+    backup = [p for p in out.iterdir() if p.name.startswith(".training-backup-")]
+    assert len(backup) == 1  # kept: it holds the old model
+    assert sorted(p.name for p in backup[0].iterdir()) == sorted(
+        ["MODEL_CARD.md", "config.json", "cv_predictions.csv", "model.safetensors",
+         "perception_matrix.json", "split.json", "training.json", "training_curve.csv",
+         "validation_confusion.json"])
+    assert err.strip().splitlines() == [
+        f"ffc-twin: error: {out / 'config.json'}: Operation not permitted, and undoing the swap "
+        f"failed too ({out / 'MODEL_CARD.md'}: Operation not permitted): {out} now holds the "
+        "new model's MODEL_CARD.md; the old model's model.safetensors, config.json, "
+        "training_curve.csv, validation_confusion.json, split.json, training.json, "
+        f"MODEL_CARD.md, cv_predictions.csv, perception_matrix.json are in {backup[0]} (move "
+        "them back by hand)"]
+    assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == \
+        ["MODEL_CARD.md"]
+
+
+def test_a_folder_under_a_model_files_name_is_refused_before_training(model, capsys):
+    data, out = model
+    (out / "training.json").unlink()
+    (out / "training.json").mkdir()
+    (out / "training.json" / "notes.txt").write_text("mine\n")
+    before = _snapshot(out)
+    rc, stdout, err = _run_cli(_train_args(data, out, "--force", "--seed", "4"), capsys)
+    assert rc == 2 and "training on" not in stdout
+    assert f"{out / 'training.json'} is a folder where the model's file goes" in err
+    assert _snapshot(out) == before
+
+
+def test_the_swap_refuses_a_folder_under_a_model_files_name(tmp_path):
+    """(`_check_out` refuses one at the start: the swap's own check, for one made meanwhile)"""
+    from perception.train import replace_model
+
+    out = tmp_path / "m"
+    (out / "config.json").mkdir(parents=True)
+
+    def write(stage):
+        for name in ("config.json", "model.safetensors"):
+            (stage / name).write_text("new\n")
+        return {}
+
+    with pytest.raises(IsADirectoryError) as e:
+        replace_model(out, write)
+    assert e.value.filename == str(out / "config.json")
+    assert sorted(p.name for p in out.iterdir()) == ["config.json"]
+
+
+def test_a_second_run_into_a_locked_out_is_refused_naming_the_first(tmp_path, capsys):
+    """Two `perception train` into one new --out both exited 0, the second silently replacing
+    the first's model: it checked for a model only at its start."""
+    import subprocess
+    import sys
+
+    data = write_toy_ramps(tmp_path / "toy")
+    out = tmp_path / "model"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys\nfrom twin.cli_common import output_lock\n"
+         "from perception.cmd_train import LOCK_NAME\n"
+         f"with output_lock({str(out)!r}, LOCK_NAME, '`perception train`'):\n"
+         "    print('locked', flush=True); sys.stdin.read()"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline() == "locked\n"
+        rc, stdout, err = _run_cli(_train_args(data, out), capsys)
+        assert rc == 2 and "training on" not in stdout
+        assert f"another `perception train` (pid {holder.pid}) is writing {out}: wait for it " \
+            "to end, or choose another --out" in err
+    finally:
+        holder.communicate("")
+    assert not out.exists()  # the holder made it, and removed it empty
+
+
+def test_a_model_written_meanwhile_is_kept_without_force(tmp_path, capsys, monkeypatch):
+    """Just before the swap the folder is checked again: a model written meanwhile by a process
+    that took no lock is not replaced without --force."""
+    import perception.train
+
+    data = write_toy_ramps(tmp_path / "toy")
+    out = tmp_path / "model"
+    real_save = perception.train.save_training
+
+    def meanwhile(stage, *a, **kw):
+        (out / "model.safetensors").write_bytes(b"the other run's")
+        return real_save(stage, *a, **kw)
+
+    monkeypatch.setattr(perception.train, "save_training", meanwhile)
+    rc, stdout, err = _run_cli(_train_args(data, out), capsys)
+    assert rc == 2 and "wrote" not in stdout
+    assert err.strip().splitlines() == [
+        f"ffc-twin: error: {out / 'model.safetensors'}: a model appeared there during this "
+        "run, written by a process that took no lock: give another --out, or --force to "
+        "replace it: the new model was not saved (the folder is left as it was)"]
+    assert sorted(p.name for p in out.iterdir()) == ["model.safetensors"]  # no lock, no stage
+    assert (out / "model.safetensors").read_bytes() == b"the other run's"
+
+
+def test_the_lock_is_no_model_and_a_killed_runs_lock_blocks_no_one(tmp_path, capsys):
+    from perception.cmd_train import LOCK_NAME
+    from perception.model import load_model
+
+    data = write_toy_ramps(tmp_path / "toy")
+    out = tmp_path / "model"
+    out.mkdir()
+    # hidden, no `*.txt` (an unlabelled folder's loader reads those), no staging name
+    assert LOCK_NAME.startswith(".") and not LOCK_NAME.endswith(".txt")
+    assert not LOCK_NAME.startswith(".training-")
+    (out / LOCK_NAME).write_text("4194305\n")  # a killed run's (its flock died with it)
+    rc, stdout, err = _run_cli(_train_args(data, out), capsys)
+    assert rc == 0, err
+    assert not (out / LOCK_NAME).exists() and _no_stage_left(out)
+    load_model(out)
+    rc, _, err = _run_cli(["perception", "evaluate", "--data", str(data), "--model", str(out)],
+                          capsys)
+    assert rc == 0, err
