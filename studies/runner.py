@@ -368,7 +368,7 @@ def ray_session(workers: int, ray_address: str = None, note=None):
         if address:
             say(f"ray: connecting to the cluster at {address}")
             _check_reachable(address)
-        failed = None
+        failed, shut = None, False
         # Interrupts recorded while ray.init runs (Ray's own handlers kept out) and acted on
         # once Ray is shut down again: a Ctrl-C or SIGTERM there left Ray's processes running
         # (ray::DashboardAgent, ray::RuntimeEnvAgent, orphaned) and ended in a SystemExit
@@ -383,17 +383,18 @@ def ray_session(workers: int, ray_address: str = None, note=None):
                         ctx = ray.init(num_cpus=max(1, workers), include_dashboard=False,
                                        _node_ip_address=LOOPBACK)
             except BaseException as e:
+                shut = True
                 with contextlib.suppress(Exception):
                     ray.shutdown()
                 if not isinstance(e, Exception) and not interrupts:
                     raise
                 # (ConnectionError, a malformed address, an auth refusal)
                 failed = None if interrupts else e
-            else:
-                if interrupts:
-                    with contextlib.suppress(Exception):
-                        ray.shutdown()
-        if interrupts:  # (the command's handlers are back)
+        if interrupts:  # (the command's handlers are back; one recorded up to their return
+            # counts too, so Ray is shut down here, after the block)
+            if not shut:
+                with contextlib.suppress(Exception):
+                    ray.shutdown()
             _raise_interrupt(interrupts)
         if failed is not None:
             where = f"join the Ray cluster at {address}" if address else "start a local Ray"

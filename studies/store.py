@@ -487,6 +487,8 @@ def _counts_named(memory_counts: str) -> str:
     """An identity's `memory_counts` as a resume's refusal names it."""
     if memory_counts == "study":
         return "the study's published Table 2 counts (no memory.counts_file)"
+    if memory_counts is None:  # (a store written before its identity held the counts)
+        return "none recorded (a study made before ffc-twin stored its p(z|s))"
     return f"memory.counts_file, content sha256 {str(memory_counts)[:12]}…"
 
 

@@ -253,8 +253,8 @@ def test_bench_station_refuses_a_cycle_the_arm_faulted(tmp_path, capsys):
 
 
 def test_python_m_studies_bench_prints_a_cli_error_as_one_line(monkeypatch, capsys):
-    """`python -m studies.bench.station` showed a bench's CliError (a faulted cycle) as a
-    traceback, where `ffc-twin bench station` prints one line and exits 2."""
+    """`python -m studies.bench.station` showed a bench's CliError (a faulted cycle) or a
+    missing file as a traceback, where `ffc-twin bench station` prints one line and exits 2."""
     from studies.bench import run_as_script
     from twin.cli_common import CliError
 
@@ -266,8 +266,14 @@ def test_python_m_studies_bench_prints_a_cli_error_as_one_line(monkeypatch, caps
         run_as_script("station", main)
     assert e.value.code == 2
     out, err = capsys.readouterr()
-    assert out == "" and err == ("python -m studies.bench.station: error: bench station: the "
-                                 "chain FFC's aligned cycle: faulted\n")
+    assert out == "" and err == ("ffc-twin: error: bench station: the chain FFC's aligned "
+                                 "cycle: faulted\n")
+    # a missing scenario file: one line too, as `ffc-twin bench station` says it
+    r = subprocess.run([sys.executable, "-m", "studies.bench.station", "--scenario",
+                        "/nonexistent.yaml"], cwd=REPO, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        "ffc-twin: error: scenario file not found: /nonexistent.yaml"], r.stderr
 
 
 def test_bench_station_warns_before_timing_cycles_that_would_run_for_hours(monkeypatch):

@@ -138,6 +138,23 @@ def test_a_verify_step_longer_than_the_scan_is_refused_before_any_stroke(monkeyp
     assert json.loads(lines[-1])["verify_probes"] == 4
 
 
+def test_a_verify_step_longer_than_the_scan_past_the_edges_found_is_not_called_monotonic(
+        monkeypatch, capsys):
+    """Edges found inside the geometric ones (±0.32 against ±0.40) shorten the scan to ±0.57
+    mm: a step of 0.6 mm passed the check against the geometry, probed nothing and printed
+    'verified at 0 offsets …: monotonic'."""
+    import twin.station
+
+    monkeypatch.setattr(twin.station, "run_cycle",
+                        lambda s, e, **k: {"inserted": abs(e) <= 0.32})
+    assert main(["calibrate", "edges", "--quiet", "--verify-step-mm", "0.6", "--json"]) == 0
+    out = capsys.readouterr().out
+    assert ": monotonic" not in out and "verified at" not in out, out
+    assert "warning: nothing verified: --verify-step-mm 0.6 is longer than the scan to 0.25 mm " \
+        "past the edges found (±0.57" in out, out
+    assert json.loads(out.strip().splitlines()[-1])["verify_probes"] == 0
+
+
 def test_the_edges_help_says_what_is_measured_and_how_far_the_scan_goes(capsys):
     from twin.cli import build_parser
 

@@ -726,3 +726,19 @@ def test_a_resume_with_another_pz_s_names_the_memorys_counts_not_two_hashes(tmp_
                       "--out", tmp_path / "plain", "--resume", "--counts", counts)
     assert rc == 2 and "scenario differs (memory.gamma_target: stored 0.999, this run 0.99" in err
     assert "the memory's p(z|s) differs" in err
+
+
+def test_a_resume_of_a_store_with_no_pz_s_record_says_none_was_recorded(tmp_path, capsys):
+    """A store made before its identity held `memory_counts` was refused naming a p(z|s) file
+    'content sha256 None…' it never had."""
+    import sqlite3
+
+    out = tmp_path / "old"
+    rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 20, "--out", out)
+    assert rc == 0, err
+    with sqlite3.connect(out / "study.sqlite") as db:
+        db.execute("delete from meta where key = 'memory_counts'")
+    rc, _, err = _run(capsys, "--perception", "matrix", "--trials", 20, "--out", out, "--resume")
+    assert rc == 2 and "the memory's p(z|s) differs (stored: none recorded (a study made " \
+        "before ffc-twin stored its p(z|s))" in err, err
+    assert "sha256 None" not in err

@@ -267,6 +267,31 @@ def test_an_interrupt_while_ray_starts_stops_the_study_and_ray(tmp_path, monkeyp
     assert ray.calls == ["init", "shutdown"] and not out.exists()
 
 
+def test_an_interrupt_recorded_as_the_handlers_come_back_still_shuts_ray_down(monkeypatch):
+    """A signal recorded after ray.init returned, while `_kept_signal_handlers` put the
+    command's handlers back, was raised with the Ray started still running (its shutdown was
+    decided inside the block)."""
+    import contextlib
+    import signal
+
+    import studies.runner as runner
+
+    @contextlib.contextmanager
+    def late():
+        got = []
+        yield got
+        got.append(signal.SIGINT)  # (recorded by the last step of the restore)
+
+    ray = _fake_ray(lambda: None)
+    monkeypatch.setitem(sys.modules, "ray", ray)
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    monkeypatch.setattr(runner, "_kept_signal_handlers", late)
+    with pytest.raises(KeyboardInterrupt):
+        with runner.ray_session(1):
+            pytest.fail("the study ran after the interrupt")
+    assert ray.calls == ["init", "shutdown"]
+
+
 def test_a_baseexception_from_ray_init_shuts_ray_down(monkeypatch):
     """A SystemExit (Ray's own SIGTERM handler's sys.exit) or KeyboardInterrupt raised out of
     ray.init passed `except Exception`: ray.shutdown never ran."""

@@ -82,6 +82,7 @@ def _run_edges(args) -> int:
         edges_target,
         find_edges,
         target_scenario,
+        verify_reach_mm,
         write_edges,
     )
     from twin.scenario import DEFAULT_SCENARIO_NAME
@@ -138,7 +139,12 @@ def _run_edges(args) -> int:
           f"(geometric capture range {result.geometric_range_mm:.4f} mm; {result.probes} strokes;"
           f" the midpoints of the brackets [inserted, blocked] = [{li:+.4f}, {lb:+.4f}], "
           f"[{ri:+.4f}, {rb:+.4f}] mm, each at most {args.tol_mm:g} mm wide)")
-    if args.verify_step_mm > 0:
+    if args.verify_step_mm > 0 and result.verify_probes == 0:
+        # (edges found inside the geometric ones: the scan is shorter than the check allowed)
+        print(f"warning: nothing verified: --verify-step-mm {args.verify_step_mm:g} is longer "
+              f"than the scan to {VERIFY_BEYOND_MM:g} mm past the edges found (±"
+              f"{verify_reach_mm(edges):.3f} mm); a smaller step verifies them")
+    elif args.verify_step_mm > 0:
         print(f"verified at {result.verify_probes} offsets (every {args.verify_step_mm:g} mm to "
               f"{VERIFY_BEYOND_MM:g} mm past each edge): "
               + ("monotonic" if not result.non_monotonic else "see the warning below"))

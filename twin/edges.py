@@ -11,8 +11,10 @@ The outcome need not be monotonic in the offset (chamfer/corner riding, shared/d
 edge at that step (skipping those inside an edge's final bracket, where either outcome is
 consistent) and reports in `non_monotonic` those whose outcome disagrees with M (blocked inside,
 inserted outside), and in `verify_probes` how many it made; a step that would take more than
-MAX_VERIFY_PROBES strokes, or one longer than the scan (half the geometric capture range plus
-VERIFY_BEYOND_MM: it probed nothing), is refused before any stroke.
+MAX_VERIFY_PROBES strokes, or one longer than the scan over the geometry (half the geometric
+capture range plus VERIFY_BEYOND_MM: it would probe nothing), is refused before any stroke; edges
+found inside the geometric ones shorten the scan, and a step longer than that one probes nothing
+(`verify_probes` 0, which `calibrate edges` warns of rather than call the outcome monotonic).
 """
 
 import dataclasses as dc
@@ -194,6 +196,21 @@ def edges_target(path, scenario_name: str) -> tuple:
     """(tree, what) of the YAML file `write_edges` will set `regions.edges_mm` in, checked
     (call it before the strokes run, so a bad file fails first): what = "updated", "new
     scenario" (the file lacks that name) or "new file". ValueError names the file."""
+    return _edges_target(path, scenario_name)[:2]
+
+
+def target_scenario(path, scenario_name: str):
+    """The scenario `scenario_name` (None: Default) of the YAML file `path`, as `calibrate edges
+    --write path` measures it when no --scenario is given: loaded, with valid edges in place of
+    its own where they are its only fault (their values do not enter a stroke; `edges_target`
+    takes such a scenario). None where the file, or that scenario in it, is not there.
+    ValueError (naming the file) as `edges_target`'s."""
+    return _edges_target(path, scenario_name)[2]
+
+
+def _edges_target(path, scenario_name: str) -> tuple:
+    """(tree, what, scenario) for `edges_target` and `target_scenario`; scenario None unless
+    what is "updated"."""
     from pathlib import Path
 
     import yaml
@@ -204,7 +221,7 @@ def edges_target(path, scenario_name: str) -> tuple:
     name = scenario_name or DEFAULT_SCENARIO_NAME
     p = Path(path)
     if not p.exists():
-        return {}, "new file"
+        return {}, "new file", None
     try:
         tree = yaml_load(filename=str(p)) or {}
     except (yaml.YAMLError, RuntimeError, UnicodeDecodeError) as e:
@@ -217,56 +234,27 @@ def edges_target(path, scenario_name: str) -> tuple:
     regions = (node or {}).get("regions")
     if regions is not None and not isinstance(regions, dict):
         raise ValueError(f"{p}: `{name}.regions` is not a mapping")
-    if node is not None:
-        # The scenario the edges go into must load: written into one with a misspelt key it
-        # stayed unloadable, with no word. Its edges are what this command replaces, so a
-        # scenario whose only fault they are is taken (checked with valid ones in their place).
-        from twin.scenario import LoadScenario, RegionConfig, ScenarioError
+    if name not in tree:
+        return tree, "new scenario", None
+    # The scenario the edges go into must load: written into one with a misspelt key it
+    # stayed unloadable, with no word. Its edges are what this command replaces, so a
+    # scenario whose only fault they are is taken (loaded with valid ones in their place).
+    from twin.scenario import LoadScenario, RegionConfig, ScenarioError
 
-        try:
-            LoadScenario(filename=p, scenario_name=name)
-        except ScenarioError as e:
-            problem = e
-            if "regions.edges_mm" in str(e):
-                patched = dict(tree)
-                patched[name] = dict(node, regions=dict(regions or {},
-                                                        edges_mm=RegionConfig().edges_mm))
-                try:
-                    LoadScenario(data=yaml.safe_dump(patched), scenario_name=name)
-                    problem = None
-                except ScenarioError as e2:
-                    problem = e2
-            if problem is not None:
-                raise ValueError(f"{p}: scenario `{name}` there does not load ({problem}); "
-                                 "mend it first") from None
-    return tree, ("updated" if name in tree else "new scenario")
-
-
-def target_scenario(path, scenario_name: str):
-    """The scenario `scenario_name` (None: Default) of the YAML file `path`, as `calibrate edges
-    --write path` measures it when no --scenario is given: loaded, with valid edges in place of
-    its own where they are its only fault (their values do not enter a stroke; `edges_target`
-    takes such a scenario). None where the file, or that scenario in it, is not there.
-    ValueError (naming the file) as `edges_target`'s."""
-    from pathlib import Path
-
-    import yaml
-
-    from twin.scenario import DEFAULT_SCENARIO_NAME, LoadScenario, RegionConfig, ScenarioError
-
-    tree, what = edges_target(path, scenario_name)
-    if what != "updated":
-        return None
-    name = scenario_name or DEFAULT_SCENARIO_NAME
     try:
-        return LoadScenario(filename=Path(path), scenario_name=name)
-    except ScenarioError:
-        pass  # its edges (edges_target took the scenario): measured with valid ones in place
-    node = tree[name]
-    patched = dict(tree)
-    patched[name] = dict(node, regions=dict(node.get("regions") or {},
-                                            edges_mm=RegionConfig().edges_mm))
-    return LoadScenario(data=yaml.safe_dump(patched), scenario_name=name)
+        return tree, "updated", LoadScenario(filename=p, scenario_name=name)
+    except ScenarioError as e:
+        problem = e
+    if "regions.edges_mm" in str(problem):
+        patched = dict(tree)
+        patched[name] = dict(node or {}, regions=dict(regions or {},
+                                                edges_mm=RegionConfig().edges_mm))
+        try:
+            return tree, "updated", LoadScenario(data=yaml.safe_dump(patched),
+                                                 scenario_name=name)
+        except ScenarioError as e2:
+            problem = e2
+    raise ValueError(f"{p}: scenario `{name}` there does not load ({problem}); mend it first")
 
 
 def write_edges(path, scenario_name: str, edges_mm) -> str:

@@ -914,6 +914,13 @@ def cycle_duration(scenario, lateral_move_mm: float) -> float:
     return cycle_times(scenario, lateral_move_mm)[-1]
 
 
+def cycle_span(scenario, lateral_move_mm: float) -> float:
+    """Sim seconds `run_cycle` runs one cycle from the clock's start: the cycle is accepted at
+    the first poll, and two polls/ticks more let it complete and the monitor latch it."""
+    m = scenario.motion
+    return cycle_duration(scenario, lateral_move_mm) + 2 * max(m.poll_period, m.monitor_period)
+
+
 def check_cycle_status(station, station_context, t_end: float, scenario, offset_mm: float,
                        lateral_move_mm: float = 0.0) -> None:
     """Raise StationError unless the station's one cycle, run to `t_end` (s), completed
@@ -979,11 +986,9 @@ def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0,
 
         executed += actuation_error_mm(scenario.random_seed if seed is None else seed, 1,
                                        scenario.memory.actuation_sigma_mm)
-    # From the clock's start (simulator_config.start_time): the cycle is accepted at the
-    # first poll, and two polls/ticks more let it complete and the monitor latch it.
+    # From the clock's start (simulator_config.start_time).
     t0 = context.get_time()
-    t_end = t0 + cycle_duration(scenario, executed) + 2 * max(scenario.motion.poll_period,
-                                                              scenario.motion.monitor_period)
+    t_end = t0 + cycle_span(scenario, executed)
     try:
         simulator.AdvanceTo(t_end)
     except RuntimeError as e:

@@ -20,17 +20,22 @@ def bench_parser(name: str, prog: str | None = None, description: str | None = N
 
 def run_as_script(name: str, main) -> None:
     """`python -m studies.bench.NAME ARGS`: run `main`, then print its figures as JSON when
-    `--json` is among ARGS."""
+    `--json` is among ARGS. A bad input is the one error line and exit status `ffc-twin bench
+    NAME` gives (twin.cli's error handling, not a traceback)."""
+    import argparse
     import sys
 
-    from twin.cli_common import CliError, emit_json
+    from twin.cli import _run
+    from twin.cli_common import emit_json
 
     argv = sys.argv[1:]
-    prog = f"python -m studies.bench.{name}"
-    try:
-        figures = main(argv, prog=prog)
-    except CliError as e:  # (one error line and exit 2, as `ffc-twin bench NAME` says it)
-        print(f"{prog}: error: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
+    figures = {}
+
+    def run(_args):
+        figures.update(main(argv, prog=f"python -m studies.bench.{name}"))
+
+    rc = _run(argparse.Namespace(func=run))
+    if rc:
+        raise SystemExit(rc)
     if "--json" in argv:
         emit_json(figures)

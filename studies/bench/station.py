@@ -23,12 +23,10 @@ from twin.cli_common import CliError, add_scenario_arguments, positive_int
 
 
 def _span(scenario) -> float:
-    """Sim seconds one timed cycle runs (from the clock's start, as `run_cycle` times it): the
-    cycle, and two polls/ticks more for it to complete and the monitor to latch it."""
-    from twin.station import cycle_duration
+    """Sim seconds one timed cycle runs (`run_cycle`'s span of an aligned cycle)."""
+    from twin.station import cycle_span
 
-    m = scenario.motion
-    return cycle_duration(scenario, 0.0) + 2 * max(m.poll_period, m.monitor_period)
+    return cycle_span(scenario, 0.0)
 
 
 def _one(scenario, offset_mm):
