@@ -473,6 +473,10 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     counts_val = valid_set.class_counts()
     # Statuses the model never saw a series of (it cannot read them; `cmd_train` warns)
     missing = [s for i, s in enumerate(range(-n, n + 1)) if not counts_train[i]]
+    # ... and those it trained on that the validation split holds none of (--synthetic beside
+    # recordings that lack them, a status of one series): its figure says nothing of them
+    unvalidated = [s for i, s in enumerate(range(-n, n + 1))
+                   if counts_train[i] and not counts_val[i]]
     summary = {
         "model_sha256": stamp,
         "command": command,
@@ -489,6 +493,8 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
         "repaired_nan": repaired_n,
         # statuses -n..n with no training series
         "missing_statuses": missing,
+        # statuses trained on with no validation series
+        "unvalidated_statuses": unvalidated,
         **whole,
         # per ensemble member (one entry for a single TCN): the epoch kept, of how many run
         "member_best_epoch": member_best,
@@ -618,15 +624,21 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     syn_dup_text = f", {synthetic_duplicates} of them twin series" if synthetic_duplicates \
         else ""
     coverage = ""
-    if missing:  # (a figure over the classes present only: say so where it is read)
+    if missing or unvalidated:  # (a figure over the classes present only: say so where read)
         k_train = int((counts_train > 0).sum())
         k_val = int((counts_val > 0).sum())
         sides = (f"trained and validated on {k_train}" if k_val == k_train
                  else f"trained on {k_train} and validated on {k_val}")
-        coverage = (f"\n{sides[0].upper()}{sides[1:]} of {2 * n + 1} classes; no training "
-                    "series of " + ", ".join(f"{s:+d} ({names[s + n]})" for s in missing)
-                    + ": the figures cover the classes present, the model never reads the "
-                    "others.")
+
+        def listed(statuses):
+            return ", ".join(f"{s:+d} ({names[s + n]})" for s in statuses)
+
+        gaps = ([f"no training series of {listed(missing)}"] if missing else []) + \
+            ([f"no validation series of {listed(unvalidated)}"] if unvalidated else [])
+        coverage = (f"\n{sides[0].upper()}{sides[1:]} of {2 * n + 1} classes; "
+                    + "; ".join(gaps) + ": the figures cover the classes validated"
+                    + (", the model never reads those it was not trained on." if missing
+                       else "."))
     card = f"""# TCN tactile classifier — model card
 
 Trained by this project's own command (`perception/cmd_train.py`):

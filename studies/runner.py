@@ -418,8 +418,11 @@ def ray_session(workers: int, ray_address: str = None, note=None):
 # Ray's errors of a task whose worker process (or node) died rather than raised: its process
 # crashed or was killed (SIGKILL, the kernel's OOM killer), Ray's memory monitor killed it, its
 # node died. Ray retries such a task first (the task's max_retries: Ray's default, 3; its
-# memory monitor's kills by its own count): these come once the retries are spent.
-RAY_WORKER_DEATHS = ("WorkerCrashedError", "OutOfMemoryError", "NodeDiedError")
+# memory monitor's kills by its own count): these come once the retries are spent. This
+# process's own raylet lost (killed, e.g. for memory) or another failure of Ray itself ends
+# the study alike: the finished units are kept, --resume finishes it.
+RAY_WORKER_DEATHS = ("WorkerCrashedError", "OutOfMemoryError", "NodeDiedError",
+                     "LocalRayletDiedError", "RaySystemError")
 
 
 def _ray_worker_deaths(ray) -> tuple:

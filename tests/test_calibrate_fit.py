@@ -40,6 +40,28 @@ def test_energy_distance_zero_for_same_distribution_positive_for_shift():
     assert abs(np.mean(small)) < 0.1
 
 
+def test_the_real_halves_floor_does_not_depend_on_the_folders_order():
+    """`--data A --also B` and `--data B --also A` load the same series in another order: the
+    floor's seeded halves were drawn over that order (0.85 against -0.07 for the published
+    L3), so the README's figure held for one order only."""
+    rng = np.random.default_rng(3)
+    n, T = 40, 12
+    series = rng.normal(size=(n, C.LOAD_LENGTH, 3))
+    labels = np.repeat([-1, 0, 1, 2], n // 4)
+    lengths = np.full(n, T)
+    twin = rng.normal(size=(n, T, 3))
+
+    def floor(order):
+        real = C.RealSet(series[order], labels[order], lengths[order],
+                         [f"s{i}" for i in order])
+        out = C.compare(real, twin, labels, [-1, 0, 1, 2], T)
+        return [out[lab]["energy_real_halves"] for lab in (-1, 0, 1, 2)]
+
+    forward = floor(np.arange(n))
+    assert floor(rng.permutation(n)) == pytest.approx(forward, rel=1e-12, abs=1e-12)
+    assert floor(np.arange(n)[::-1]) == pytest.approx(forward, rel=1e-12, abs=1e-12)
+
+
 def test_masked_stats_ignore_padding():
     s = np.zeros((2, 4, 3))
     s[0, :, 0] = [1, 2, 3, 3]  # length 3, padded with its last value

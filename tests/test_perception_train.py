@@ -647,8 +647,19 @@ def test_a_validation_split_without_statuses_the_model_trains_is_warned(tmp_path
     assert (f"ffc-twin: warning: {real}: the validation split holds no series of status(es) -2 "
             "(L2), -1 (L1), +0 (M), +1 (R1), +2 (R2), +3 (R3), which the model is trained on"
             in err), err
+    # ... and recorded, as a status with no training series is
+    summary = json.loads((model / "training.json").read_text())
+    assert summary["missing_statuses"] == [] and summary["unvalidated_statuses"] == [
+        -2, -1, 0, 1, 2, 3]
+    card = (model / "MODEL_CARD.md").read_text()
+    accuracy = card[card.index("## Validation"):card.index("| status |")]
+    assert "Trained on 7 and validated on 1 of 7 classes; no validation series of -2 (L2), " \
+        "-1 (L1), +0 (M), +1 (R1), +2 (R2), +3 (R3): the figures cover the classes " \
+        "validated." in accuracy, accuracy
     # a validation split of every status trained: no such warning
     rc, out, err = _run_cli(["perception", "train", "--data", str(syn), "--out", str(model),
                              "--epochs", "1", "--threads", "1", "--quiet", "--select", "last",
                              "--force"], capsys)
     assert rc == 0 and "validation split holds no series" not in err, err
+    assert json.loads((model / "training.json").read_text())["unvalidated_statuses"] == []
+    assert "classes; no" not in (model / "MODEL_CARD.md").read_text()

@@ -310,17 +310,17 @@ def test_a_baseexception_from_ray_init_shuts_ray_down(monkeypatch):
         assert ray.calls == ["init", "shutdown"]
 
 
+@pytest.mark.parametrize("death", ["WorkerCrashedError", "LocalRayletDiedError"])
 def test_a_ray_worker_death_is_the_pools_one_line_naming_the_unfinished_runs(
-        tmp_path, monkeypatch, capsys):
+        tmp_path, monkeypatch, capsys, death):
     """A Ray worker killed (SIGKILL, out of memory) ended, after Ray's retries, in a 35-line
     traceback of ray.exceptions.WorkerCrashedError, exit 1; the process pool's one line names
-    the unfinished (unit, variant) runs and says --resume. Ray's is that line now."""
+    the unfinished (unit, variant) runs and says --resume. Ray's is that line now, and so is
+    the local raylet's death (LocalRayletDiedError: killed, e.g. for memory)."""
     import studies.runner as runner
 
     real_ray = importlib.import_module("ray") if HAVE_RAY else None
-
-    class WorkerCrashedError(Exception):
-        pass
+    WorkerCrashedError = type(death, (Exception,), {})
 
     def get(ref):
         _, unit, variant = ref.args
@@ -331,7 +331,7 @@ def test_a_ray_worker_death_is_the_pools_one_line_naming_the_unfinished_runs(
         return runner.run_task(*ref.args)
 
     ray = _fake_ray(get=get)
-    ray.exceptions.WorkerCrashedError = WorkerCrashedError
+    setattr(ray.exceptions, death, WorkerCrashedError)
     monkeypatch.setitem(sys.modules, "ray", ray)
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
     out = tmp_path / "o"
@@ -339,7 +339,7 @@ def test_a_ray_worker_death_is_the_pools_one_line_naming_the_unfinished_runs(
     err = capsys.readouterr().err
     assert rc == 1, err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
-    assert ("a Ray worker running unit 3 (with_memory) died (WorkerCrashedError: The worker "
+    assert (f"a Ray worker running unit 3 (with_memory) died ({death}: The worker "
             "died unexpectedly while executing this task. Check python-core-worker-*.log files "
             "for more information), after Ray's retries of the task; unit(s) then unfinished, "
             "the one it ran among them: 3 (with_memory), ") in err, err
@@ -347,7 +347,8 @@ def test_a_ray_worker_death_is_the_pools_one_line_naming_the_unfinished_runs(
     assert "(6 (unit, variant) runs finished, in" in err, err
     # ... and the other worker deaths, each of which the installed Ray has
     assert runner.RAY_WORKER_DEATHS == ("WorkerCrashedError", "OutOfMemoryError",
-                                        "NodeDiedError")
+                                        "NodeDiedError", "LocalRayletDiedError",
+                                        "RaySystemError")
     if real_ray is not None:
         assert {t.__name__ for t in runner._ray_worker_deaths(real_ray)} == set(
             runner.RAY_WORKER_DEATHS)

@@ -258,7 +258,10 @@ def compare(real: RealSet, twin_series, twin_labels, labels, T):
         Y = (ts[:, :T] / scale).reshape(len(ts), -1)
         row["energy"] = energy_distance(X, Y)
         # Reference: the same statistic between two random halves of the real set (sampling
-        # floor; file order would split recording blocks, not samples). Seeded per region.
+        # floor; file order would split recording blocks, not samples). Seeded per region, and
+        # permuted from the series' content order: the folders' order (--data A --also B or
+        # --data B --also A) once drew other halves of the same series.
+        X = X[np.lexsort(X.T[::-1])]
         half = len(X) // 2
         order = np.random.default_rng([HALVES_SEED, int(lab) + 1000]).permutation(len(X))
         row["energy_real_halves"] = energy_distance(X[order[:half]], X[order[half:2 * half]])
