@@ -220,24 +220,16 @@ def test_a_second_fit_into_a_locked_out_is_refused_naming_the_first(tmp_path, re
                                                                       capsys, monkeypatch):
     """Two `calibrate fit` into one --out both exited 0, the second replacing the first's
     finished fit without --force: it checked for earlier results only before its fit."""
-    import subprocess
-    import sys
+    from lock_holder import held_lock
+
+    from twin.calibrate_sensor import LOCK_NAME
 
     out = tmp_path / "cal"
-    holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys\nfrom twin.cli_common import output_lock\n"
-         "from twin.calibrate_sensor import LOCK_NAME\n"
-         f"with output_lock({str(out)!r}, LOCK_NAME, '`calibrate fit`'):\n"
-         "    print('locked', flush=True); sys.stdin.read()"],
-        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-    try:
-        assert holder.stdout.readline() == "locked\n"
+    with held_lock(out, f"output_lock(out, {LOCK_NAME!r}, '`calibrate fit`')") as pid:
         assert main(["calibrate", "fit", "--data", str(recordings), "--out", str(out),
                      "--offsets-per-region", "1", "--starts", "1", "--no-plots"]) == 2
-        assert f"another `calibrate fit` (pid {holder.pid}) is writing {out}: wait for it to " \
+        assert f"another `calibrate fit` (pid {pid}) is writing {out}: wait for it to " \
             "end, or choose another --out" in capsys.readouterr().err
-    finally:
-        holder.communicate("")
     assert not out.exists()  # the holder made it, and removed it empty
     # An earlier fit's outcome that appears during the fit (a process that took no lock) is
     # not replaced without --force; the fitted scenario is printed, not lost.

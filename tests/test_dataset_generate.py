@@ -347,21 +347,13 @@ def test_force_removes_the_stale_series_of_six_digit_names(tmp_path):
 def test_a_second_run_into_a_locked_folder_is_refused(tmp_path, capsys, monkeypatch):
     """Two runs into one new --out both exited 0, the second replacing the first's dataset
     without --force."""
-    import subprocess
-    import sys
+    from lock_holder import held_lock
 
     out = tmp_path / "ds"
-    holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys; from twin.dataset import output_lock\n"
-         f"with output_lock({str(out)!r}):\n    print('locked', flush=True); sys.stdin.read()"],
-        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-    try:
-        assert holder.stdout.readline() == "locked\n"
+    with held_lock(out, "dataset_lock(out)") as pid:
         assert _gen(out, 1) == 2
-        assert f"another `dataset generate` (pid {holder.pid}) is writing {out}" in \
+        assert f"another `dataset generate` (pid {pid}) is writing {out}" in \
             capsys.readouterr().err
-    finally:
-        holder.communicate("")
     assert not out.exists()  # the holder made it, and removed it empty
     # A lock file a killed run left (its flock died with it) blocks no one and is no content.
     out.mkdir()

@@ -256,25 +256,17 @@ def test_the_swap_refuses_a_folder_under_a_model_files_name(tmp_path):
 def test_a_second_run_into_a_locked_out_is_refused_naming_the_first(tmp_path, capsys):
     """Two `perception train` into one new --out both exited 0, the second silently replacing
     the first's model: it checked for a model only at its start."""
-    import subprocess
-    import sys
+    from lock_holder import held_lock
+
+    from perception.cmd_train import LOCK_NAME
 
     data = write_toy_ramps(tmp_path / "toy")
     out = tmp_path / "model"
-    holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys\nfrom twin.cli_common import output_lock\n"
-         "from perception.cmd_train import LOCK_NAME\n"
-         f"with output_lock({str(out)!r}, LOCK_NAME, '`perception train`'):\n"
-         "    print('locked', flush=True); sys.stdin.read()"],
-        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-    try:
-        assert holder.stdout.readline() == "locked\n"
+    with held_lock(out, f"output_lock(out, {LOCK_NAME!r}, '`perception train`')") as pid:
         rc, stdout, err = _run_cli(_train_args(data, out), capsys)
         assert rc == 2 and "training on" not in stdout
-        assert f"another `perception train` (pid {holder.pid}) is writing {out}: wait for it " \
+        assert f"another `perception train` (pid {pid}) is writing {out}: wait for it " \
             "to end, or choose another --out" in err
-    finally:
-        holder.communicate("")
     assert not out.exists()  # the holder made it, and removed it empty
 
 
