@@ -419,10 +419,11 @@ def ray_session(workers: int, ray_address: str = None, note=None):
 # crashed or was killed (SIGKILL, the kernel's OOM killer), Ray's memory monitor killed it, its
 # node died. Ray retries such a task first (the task's max_retries: Ray's default, 3; its
 # memory monitor's kills by its own count): these come once the retries are spent. This
-# process's own raylet lost (killed, e.g. for memory) or another failure of Ray itself ends
-# the study alike: the finished units are kept, --resume finishes it.
+# process's own raylet lost (killed, e.g. for memory) ends the study alike: the finished units
+# are kept, --resume finishes it. (Not RaySystemError: Ray raises it too for a result the
+# driver cannot unpickle, which no worker death explains and --resume would meet again.)
 RAY_WORKER_DEATHS = ("WorkerCrashedError", "OutOfMemoryError", "NodeDiedError",
-                     "LocalRayletDiedError", "RaySystemError")
+                     "LocalRayletDiedError")
 
 
 def _ray_worker_deaths(ray) -> tuple:

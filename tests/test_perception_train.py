@@ -597,12 +597,13 @@ def test_a_training_side_of_one_status_is_refused(tmp_path, capsys):
     x, y = _toy(n_per_class=6, length=70, seed=4)
     one = D.write_folder(tmp_path / "one", list(x[y == -3]), y[y == -3].tolist())
     rc, out, err = _run_cli(["perception", "train", "--data", str(one), "--out",
-                             str(tmp_path / "m"), "--epochs", "1", "--threads", "1", "--quiet",
-                             "--select", "last"], capsys)
+                             str(tmp_path / "a" / "b" / "m"), "--epochs", "1", "--threads", "1",
+                             "--quiet", "--select", "last"], capsys)
     assert rc == 2 and "training on" not in out
     assert f"ffc-twin: error: {one}: the training side holds status -3 (L3) only; a " \
         "classifier needs series of two or more of the statuses -3..3" in err
-    assert not (tmp_path / "m").exists()  # (nor its lock)
+    # nor its lock, nor the parents the lock made (they were left behind, empty)
+    assert not (tmp_path / "a").exists()
 
 
 def test_a_status_with_no_training_series_is_warned_and_recorded(tmp_path, capsys):

@@ -347,8 +347,7 @@ def test_a_ray_worker_death_is_the_pools_one_line_naming_the_unfinished_runs(
     assert "(6 (unit, variant) runs finished, in" in err, err
     # ... and the other worker deaths, each of which the installed Ray has
     assert runner.RAY_WORKER_DEATHS == ("WorkerCrashedError", "OutOfMemoryError",
-                                        "NodeDiedError", "LocalRayletDiedError",
-                                        "RaySystemError")
+                                        "NodeDiedError", "LocalRayletDiedError")
     if real_ray is not None:
         assert {t.__name__ for t in runner._ray_worker_deaths(real_ray)} == set(
             runner.RAY_WORKER_DEATHS)

@@ -208,7 +208,13 @@ def output_lock(folder, lock_name: str, holder: str, error=CliError):
     if not _FORK_HOOK:
         os.register_at_fork(after_in_child=_close_held_in_child)
         _FORK_HOOK = True
-    created = not folder.exists()
+    # The folder and any of its parents this lock makes, innermost first: removed again when
+    # they stay empty (a refusal under the lock once left `--out`'s missing parents behind).
+    created = []
+    for made in (folder, *folder.parents):
+        if made.exists():
+            break
+        created.append(made)
     fd = None
     try:
         # (held: a signal between the open and the bookkeeping left it open; one noted there is
@@ -225,11 +231,11 @@ def output_lock(folder, lock_name: str, holder: str, error=CliError):
                 # locks a new one (the samestat check in _acquire).
                 lock.unlink(missing_ok=True)
                 os.close(fd)
-            if created:
+            for made in created:
                 try:
-                    folder.rmdir()  # only when nothing else is in it
+                    made.rmdir()  # only when nothing else is in it
                 except OSError:
-                    pass
+                    break
 
 
 def _acquire(folder, lock, holder: str, error) -> int:
