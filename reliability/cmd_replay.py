@@ -653,6 +653,20 @@ def _stored_scenario(yaml_text, name, counts_text, who, where):
     return scenario, None
 
 
+def _stored_settings(args, scenario, counts_name, where):
+    """Settings of a stored scenario (`_stored_scenario`'s; None: the default one). A stored
+    p(z|s) text that does not load is named where it is stored (`where`, its field
+    memory_counts_text), not by the temporary copy it is read through (gone on exit)."""
+    try:
+        return Settings(args, scenario=scenario, counts_name=counts_name)
+    except CliError as e:
+        copy = scenario.memory.counts_file if scenario is not None and counts_name else None
+        if copy and copy in str(e):
+            raise CliError(str(e).replace(copy, f"{where}: memory_counts_text (the p(z|s) "
+                                                f"stored for {counts_name})")) from None
+        raise
+
+
 def hil_settings(starts, args, path):
     """Per episode (`starts[i]`, its start event): (Settings, policy name) — the scenario and
     p(z|s) stored in the event and its variant, unless `--scenario` / `--policy` say otherwise.
@@ -669,7 +683,7 @@ def hil_settings(starts, args, path):
         if key not in cache:
             scenario, counts_name = (None, None) if key[0] is None else _stored_scenario(
                 key[0], HIL_SCENARIO_NAME, key[1], "the episode", f"{path} (episode {i})")
-            cache[key] = Settings(args, scenario=scenario, counts_name=counts_name)
+            cache[key] = _stored_settings(args, scenario, counts_name, f"{path} (episode {i})")
         out.append((cache[key], variant))
     if old:
         print(f"ffc-twin: note: {path}: {old} episode(s) keep no scenario in their start event "
@@ -718,7 +732,12 @@ def run(args) -> int:
         _refuse_out_onto_inputs(args, header)
         plain = not is_study_header(header)
         stored, store_rows, counts_name = study_scenario(args.log, header, args)
-        st = Settings(args, scenario=stored, counts_name=counts_name)
+        from pathlib import Path
+
+        from studies.store import STORE_NAME
+
+        st = _stored_settings(args, stored, counts_name,
+                              str(Path(args.log).parent / STORE_NAME))
     _refuse_out_onto_inputs(args, settings=[st] + [e for e, _ in per_episode or []])
     tests, order = _tests_of(records, args.log, st.n)
     tol = PLAIN_RELIABILITY_TOL if plain else STORED_RELIABILITY_TOL

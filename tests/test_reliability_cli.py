@@ -524,3 +524,16 @@ def test_an_interrupted_frontier_keeps_the_points_it_finished(tmp_path, capsys, 
     assert "interrupted before its first of 10 points finished: nothing written" in \
         capsys.readouterr().err
     assert sorted(os.listdir(tmp_path)) == ["fr.csv", "fr.png"]
+
+
+def test_a_corrupt_pz_s_stored_in_a_hil_log_is_named_where_it_is_stored(tmp_path, capsys):
+    """A start event's memory_counts_text that does not load was named by the temporary copy
+    it is read through (/tmp/ffc-twin-counts-….json, gone on exit), not the log."""
+    log = _hil_log(tmp_path, "with_memory", [(0, 0, 0, 0.9, False)],
+                   counts_text='{"counts": [[1, 2]]}')
+    assert main(["reliability", "replay", "--log", str(log), "--out",
+                 str(tmp_path / "o.csv")]) == 2
+    err = capsys.readouterr().err
+    assert f"ffc-twin: error: {log} (episode 1): memory_counts_text (the p(z|s) stored for " \
+        f"{tmp_path / 'counts.json'}): 'counts': must be a square matrix" in err, err
+    assert "ffc-twin-counts-" not in err

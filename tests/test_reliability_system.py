@@ -40,12 +40,13 @@ def _drive(policy, strokes, idle_checks=3):
     return outs
 
 
-def _assert_system_matches(name, matrix, max_iterations, sequences):
+def _assert_system_matches(name, matrix, max_iterations, sequences, **options):
     """The LeafSystem's outputs after each stroke equal the policy's pure functions, the stop
     decided for the 0-based iteration of that stroke."""
-    policy = make_policy(name, matrix, max_iterations=max_iterations)
+    policy = make_policy(name, matrix, max_iterations=max_iterations, **options)
     for strokes in sequences:
-        outs = _drive(make_policy(name, matrix, max_iterations=max_iterations), strokes)
+        outs = _drive(make_policy(name, matrix, max_iterations=max_iterations, **options),
+                      strokes)
         b = policy.initial_belief()
         zeros = 0
         for i, ((u, z), o) in enumerate(zip(strokes, outs, strict=True)):
@@ -71,6 +72,31 @@ def test_system_equals_pure_functions(name):
                           rec["perception"][i, :rec["insertions"][i]], strict=True))
                  for i in range(rec["outcome"].size)] + [[(0, 3), (-3, 3), (0, -3), (3, 0)]]
     _assert_system_matches(name, M, 10, sequences)
+
+
+@pytest.mark.parametrize("name, options", [
+    ("with_memory", {}), ("with_memory", {"boundary": "clip"}),
+    ("with_memory", {"kernel": bf.transition_kernel(3, 0.5, 0.05)}),
+    ("without_memory", {}), ("bayes_stop", {})])
+def test_system_filters_with_the_executed_action_not_its_own(name, options):
+    """Every sequence above executes the policy's own u = -ŝ: a system that filtered with its
+    stored next_action instead of the `memory.action_executed` input passed them all. Random
+    executed actions within ±2n (an operator's, a clipped or refused move) tell them apart."""
+    rng = np.random.default_rng(7)
+    matrix = bf.matrix_from_counts(bf.STUDY_COUNTS, alpha=0.3)
+    sequences = [[(int(rng.integers(-6, 7)), int(rng.integers(-3, 4)))
+                  for _ in range(int(rng.integers(2, 8)))] for _ in range(6)]
+    policy = make_policy(name, matrix, max_iterations=8, **options)
+    own = []  # whether each executed u after the first was the policy's own next action
+    for strokes in sequences:
+        b = policy.initial_belief()
+        for u, z in strokes:
+            b, s, g, _ = policy.step(b, u, z)
+            own.append(policy.next_action(s, belief=b))
+        own.pop()
+    executed = [u for strokes in sequences for u, _ in strokes[1:]]
+    assert any(u != o for u, o in zip(executed, own, strict=True))
+    _assert_system_matches(name, matrix, 8, sequences, **options)
 
 
 # Up to the iteration cap K = 6 with a noisy p(z|s) (the study's counts at α = 0.5): confusing
