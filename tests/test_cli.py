@@ -495,6 +495,39 @@ def test_an_interrupt_a_library_reraises_as_a_plain_keyboardinterrupt_keeps_its_
     assert capsys.readouterr().err == f"ffc-twin: {line}\n"
 
 
+@pytest.mark.parametrize("signame, rc, line", [("SIGTERM", 143, "terminated (SIGTERM)"),
+                                                ("SIGINT", 130, "interrupted")])
+def test_an_interrupt_while_the_parser_is_built_is_the_usual_exit(monkeypatch, capsys,
+                                                                  signame, rc, line):
+    """A SIGTERM in a command's first ~0.3 s (the subcommands' imports of build_parser, before
+    the command's handlers exist) killed the process (-15, no message); Ctrl-C there was 130."""
+    import os
+    import signal
+
+    from twin import cli
+
+    built = cli.build_parser
+
+    def build():
+        os.kill(os.getpid(), getattr(signal, signame))
+        return built()
+
+    class Killed(Exception):
+        pass
+
+    def killed(signum, frame):  # (SIGTERM's default here would end the test run itself)
+        raise Killed()
+
+    monkeypatch.setattr(cli, "build_parser", build)
+    outer = signal.signal(signal.SIGTERM, killed)
+    try:
+        assert cli.main(["reliability", "analyze"]) == rc
+        assert signal.getsignal(signal.SIGTERM) is killed  # (put back)
+    finally:
+        signal.signal(signal.SIGTERM, outer)
+    assert capsys.readouterr().err == f"ffc-twin: {line}\n"
+
+
 def test_a_closed_stdout_pipe_ends_quietly_with_128_plus_sigpipe(tmp_path):
     """`ffc-twin ... | head` ended in a BrokenPipeError traceback once the reader left."""
     import subprocess

@@ -201,6 +201,17 @@ def main(argv=None) -> int:
         print("ffc-twin: error: the working directory no longer exists (deleted since the "
               "shell entered it): cd to a folder that does and rerun", file=sys.stderr)
         return 2
+    # SIGTERM while the parser is built (~0.3 s of imports, before the command's handlers
+    # below exist) killed the process by its default action (-15, no message, no cleanup);
+    # it raises Terminated there, as Ctrl-C raises KeyboardInterrupt.
+    early = []
+
+    def terminate(signum, frame):
+        early.append(signum)
+        raise Terminated()
+
+    main_thread = threading.current_thread() is threading.main_thread()
+    before = signal.signal(signal.SIGTERM, terminate) if main_thread else None
     try:
         # (imports every subcommand's module, scipy's among them: ~0.5 s before the handlers
         # below exist, where a Ctrl-C printed a traceback)
@@ -211,8 +222,15 @@ def main(argv=None) -> int:
         if unknown:
             args._parser.error(f"unrecognized arguments: {' '.join(unknown)}")
         del args._parser
-    except KeyboardInterrupt:
-        return _interrupted(False)
+    except KeyboardInterrupt as e:
+        return _interrupted(isinstance(e, Terminated))
+    except ImportError:
+        if early:  # (pybind11 reports an exception raised inside its import as ImportError)
+            return _interrupted(True)
+        raise
+    finally:
+        if main_thread and before is not None:  # (None: set outside Python, not restorable)
+            signal.signal(signal.SIGTERM, before)
     global _ACTIVE
     previous, warnings.showwarning = warnings.showwarning, _show_warning
     saved, interrupts = {}, None
