@@ -455,8 +455,18 @@ def test_the_largest_accepted_pad_damping_and_ik_tolerances_still_run_a_cycle():
      r"must be at most 0\.00625 rad: .*ffc\.free_length"),
     ("arm: {ik_orientation_tolerance: 0.2, tracking_tolerance: 0.1}",
      "arm.ik_orientation_tolerance", r"at most 0\.1 rad"),
+    # 1e-6 ran silently for hours (wall time ~ 1/period)
+    ("motion: {monitor_period: 1.0e-6}", "motion.monitor_period",
+     r"must be >= plant_config\.time_step = 0\.001 s"),
+    ("motion: {monitor_period: 9.0e-4}", "motion.monitor_period",
+     r"must be >= plant_config\.time_step = 0\.001 s"),
+    ("plant_config: {time_step: 0.002}\n  motion: {monitor_period: 0.001}",
+     "motion.monitor_period", r"must be >= plant_config\.time_step = 0\.002 s"),
+    # a tight divergence bound asks for sub-step ticks, but not below a tenth of a step
+    ("motion: {max_penetration: 1.0e-6, monitor_period: 1.0e-5}", "motion.monitor_period",
+     r"must be >= plant_config\.time_step / 10 = 0\.0001 s"),
 ])
-def test_ik_tolerances_beyond_the_tracking_bound_are_refused(text, field, why):
+def test_ik_tolerances_and_monitor_periods_beyond_their_bounds_are_refused(text, field, why):
     with pytest.raises(ScenarioError, match=rf"`{re.escape(field)}` = .*{why}"):
         _load(text)
 
@@ -464,21 +474,6 @@ def test_ik_tolerances_beyond_the_tracking_bound_are_refused(text, field, why):
 def test_ik_tolerances_at_their_bounds_load():
     _load("arm: {ik_position_tolerance: 5.0e-6, ik_orientation_tolerance: 6.25e-3}")
     _load("arm: {ik_position_tolerance: 5.0e-5, tracking_tolerance: 1.0e-3}")
-
-
-@pytest.mark.parametrize("text, why", [
-    # 1e-6 ran silently for hours (wall time ~ 1/period)
-    ("motion: {monitor_period: 1.0e-6}", r"must be >= plant_config\.time_step = 0\.001 s"),
-    ("motion: {monitor_period: 9.0e-4}", r"must be >= plant_config\.time_step = 0\.001 s"),
-    ("plant_config: {time_step: 0.002}\n  motion: {monitor_period: 0.001}",
-     r"must be >= plant_config\.time_step = 0\.002 s"),
-    # a tight divergence bound asks for sub-step ticks, but not below a tenth of a step
-    ("motion: {max_penetration: 1.0e-6, monitor_period: 1.0e-5}",
-     r"must be >= plant_config\.time_step / 10 = 0\.0001 s"),
-])
-def test_a_monitor_period_below_the_plant_step_is_refused(tmp_path, text, why):
-    with pytest.raises(ScenarioError, match=rf"`motion\.monitor_period` = .*{why}"):
-        _load(text)
 
 
 def test_monitor_periods_at_their_lower_bounds_load():
