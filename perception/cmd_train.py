@@ -451,12 +451,10 @@ def _check_validation_classes(train_set, valid_set, folders) -> None:
     one-status --data headlined 100 %)."""
     import warnings
 
-    from perception.evaluate import status_names
+    from perception.evaluate import status_labels
 
-    n = train_set.n
-    names = status_names(n)
     trained, validated = train_set.class_counts(), valid_set.class_counts()
-    unchecked = [f"{s:+d} ({names[i]})" for i, s in enumerate(range(-n, n + 1))
+    unchecked = [label for i, label in enumerate(status_labels(train_set.n))
                  if trained[i] and not validated[i]]
     if unchecked:
         where = ", ".join(str(d) for d in folders)
@@ -474,13 +472,13 @@ def _check_classes(train_set, folders) -> None:
     never learns it (training.json and the card record them: `save_training`)."""
     import warnings
 
-    from perception.evaluate import status_names
+    from perception.evaluate import status_labels
 
     n = train_set.n
     counts = train_set.class_counts()
-    names = status_names(n)
-    present = [f"{s:+d} ({names[i]})" for i, s in enumerate(range(-n, n + 1)) if counts[i]]
-    missing = [f"{s:+d} ({names[i]})" for i, s in enumerate(range(-n, n + 1)) if not counts[i]]
+    labels = status_labels(n)
+    present = [label for i, label in enumerate(labels) if counts[i]]
+    missing = [label for i, label in enumerate(labels) if not counts[i]]
     where = ", ".join(str(d) for d in folders)
     if len(present) < 2:
         held = f"status {present[0]} only" if present else "no series"

@@ -13,6 +13,12 @@ def status_names(n: int):
     return [f"L{-s}" if s < 0 else ("M" if s == 0 else f"R{s}") for s in range(-n, n + 1)]
 
 
+def status_labels(n: int):
+    """Each status -n..n with its region's name, as messages and the model card write it:
+    '-3 (L3)', ..., '+0 (M)', ..., '+3 (R3)'."""
+    return [f"{s:+d} ({name})" for s, name in zip(range(-n, n + 1), status_names(n), strict=True)]
+
+
 def confusion_matrix(true_idx, pred_idx, n_classes: int) -> np.ndarray:
     """(n_classes, n_classes) int counts; inputs are class indices 0..n_classes-1."""
     true_idx = np.asarray(true_idx, dtype=np.int64)

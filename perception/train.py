@@ -411,7 +411,7 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     import json
     import platform
 
-    from perception.evaluate import per_class_accuracy, status_names
+    from perception.evaluate import per_class_accuracy, status_labels, status_names
     from perception.model import save_tcn
     from perception.tcn import count_parameters
     from twin.cli_common import strict_json
@@ -530,12 +530,12 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     if pseudo is not None:
         summary["self_training"] = pseudo
     (out / "training.json").write_text(strict_json(summary, indent=1) + "\n")
-    names = status_names(n)
+    names, labels = status_names(n), status_labels(n)
     rows = "\n".join(
-        f"| {s:+d} ({names[i]}) | {counts_train[i]} | {counts_val[i]} | "
+        f"| {label} | {counts_train[i]} | {counts_val[i]} | "
         + (f"{int(conf[i, i])}/{int(conf[i].sum())} = {100 * per_class[i]:.2f} % |"
            if conf[i].sum() else "none held out |")
-        for i, s in enumerate(range(-n, n + 1)))
+        for i, label in enumerate(labels))
     conf_rows = "\n".join(f"| {names[i]} | " + " | ".join(str(v) for v in conf[i]) + " |"
                           for i in range(2 * n + 1))
     cfg0 = model0.config
@@ -631,7 +631,7 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
                  else f"trained on {k_train} and validated on {k_val}")
 
         def listed(statuses):
-            return ", ".join(f"{s:+d} ({names[s + n]})" for s in statuses)
+            return ", ".join(labels[s + n] for s in statuses)
 
         gaps = ([f"no training series of {listed(missing)}"] if missing else []) + \
             ([f"no validation series of {listed(unvalidated)}"] if unvalidated else [])
