@@ -77,13 +77,16 @@ def test_bench_passes_arguments_and_json(monkeypatch, capsys):
 @pytest.mark.parametrize("words", [["study", "--trials", "1"], ["simulate", "--offset", "0.3"],
                                    ["dataset", "generate", "--per-region", "1"],
                                    ["perception", "train", "--data", "x"]])
-def test_negative_seed_is_refused_before_any_output(tmp_path, words, capsys):
+@pytest.mark.parametrize("seed", ["-1", str(2**63)])
+def test_out_of_range_seed_is_refused_before_any_output(tmp_path, words, seed, capsys):
+    # 2**63: past the stores' int64, `simulate` ran and then lost its record in a traceback.
     out = tmp_path / "out"
     with pytest.raises(SystemExit) as exc:
-        main([*words, "--out", str(out), "--seed", "-1"] if words[0] != "simulate"
-             else [*words, "--seed", "-1"])
+        main([*words, "--out", str(out), "--seed", seed] if words[0] != "simulate"
+             else [*words, "--seed", seed])
     assert exc.value.code == 2
-    assert "--seed: must be an integer >= 0, got -1" in capsys.readouterr().err
+    assert (f"--seed: must be an integer 0..9223372036854775807, got {seed}"
+            in capsys.readouterr().err)
     assert not out.exists()
 
 

@@ -168,6 +168,8 @@ def test_unknown_scenario_name(tmp_path):
     ("study: {trials: 0}", "study.trials"),
     ("hardware: {arm_host: 10.0.0.5}", "hardware.arm_host"),
     ("random_seed: -1", "random_seed"),
+    ("random_seed: 9223372036854775808", "random_seed` = 9223372036854775808: must be an integer "
+                                         "0..9223372036854775807"),
     ("regions: {edges_mm: [-.inf, .inf]}", "regions.edges_mm"),
     ("memory: {actuation_sigma_mm: .inf}", "memory.actuation_sigma_mm"),
     ("memory: {actuation_sigma_mm: 50}", "memory.actuation_sigma_mm` = 50.0: must not exceed "

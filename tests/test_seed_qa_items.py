@@ -138,7 +138,7 @@ def test_hil_run_without_a_ready_file_records_no_seed(tmp_path, monkeypatch, cap
     assert last["emulator_seed"] is None and last["seed"] is None
 
 
-@pytest.mark.parametrize("seed", ['"3"', "-1", "true", "2.5"])
+@pytest.mark.parametrize("seed", ['"3"', "-1", "true", "2.5", str(2**63)])
 def test_hil_run_refuses_a_ready_files_bad_seed(tmp_path, capsys, seed):
     from twin.cli import main
 
@@ -146,7 +146,7 @@ def test_hil_run_refuses_a_ready_files_bad_seed(tmp_path, capsys, seed):
     path.write_text('{"serial": "/dev/null", "arm_port": 30010, "host": "127.0.0.1", '
                     f'"seed": {seed}}}')
     assert main(["hil", "run", "--emulator-info", str(path)]) == 2
-    assert "`seed` must be an integer >= 0" in capsys.readouterr().err
+    assert "`seed` must be an integer 0..9223372036854775807" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("emulator_seed", [2, None])

@@ -352,8 +352,11 @@ def _int_at_least(minimum: int, maximum: int | None = None, what: str = "an inte
 
 
 # argparse type of every `--seed`: numpy's SeedSequence takes integers >= 0 only, so a negative
-# seed is refused before any output is written.
-seed_type = _int_at_least(0)
+# seed is refused before any output is written; above 2**63 - 1 the seed no longer fits the
+# stores' SQLite INTEGER (int64), and `simulate` lost its record after the run (`SEED_MAX`, the
+# same bound as the scenario's `random_seed`).
+SEED_MAX = 2**63 - 1
+seed_type = _int_at_least(0, SEED_MAX)
 # argparse type of a count that must be >= 1 (trials, repeats, threads, ...).
 positive_int = _int_at_least(1)
 # ... and of one where 0 means "skip".

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from twin.cli_common import (
+    SEED_MAX,
     CliError,
     add_json_argument,
     add_scenario_arguments,
@@ -278,9 +279,10 @@ def _read_ready_file(path: Path) -> dict:
             raise CliError(f"{where}: `{key}` must be {'an integer' if kind is int else 'text'}, "
                            f"got {value!r}")
     seed = info.get("seed")  # (absent or null: written by hand, or by an older ffc-twin)
-    if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool) or seed < 0):
-        raise CliError(f"{where}: `seed` must be an integer >= 0 (the emulator's --seed) or "
-                       f"null, got {seed!r}")
+    if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool)
+                             or not 0 <= seed <= SEED_MAX):
+        raise CliError(f"{where}: `seed` must be an integer 0..{SEED_MAX} (the emulator's "
+                       f"--seed) or null, got {seed!r}")
     pid = info.get("pid")
     if pid is not None and not 0 < pid < 2 ** 31:  # 0 and -1 would signal a group, or all
         raise CliError(f"{where}: `pid` = {pid} is not a process id")

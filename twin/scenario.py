@@ -531,8 +531,10 @@ def _check_types(value, schema, path: str):
 def ValidateScenario(s: Scenario) -> None:
     """Reject impossible values before any work, naming the field and value."""
     _check_types(s, Scenario, "")
-    _check(isinstance(s.random_seed, int) and s.random_seed >= 0, "random_seed", s.random_seed,
-           "must be an integer >= 0 (numpy's SeedSequence)")
+    # The upper bound is the stores' SQLite INTEGER (int64); `twin.cli_common.SEED_MAX` for --seed.
+    _check(isinstance(s.random_seed, int) and 0 <= s.random_seed <= 2**63 - 1, "random_seed",
+           s.random_seed, "must be an integer 0..9223372036854775807 (numpy's SeedSequence; "
+           "stored as a 64-bit integer)")
     r = s.regions
     _finite_positive("regions.width_mm", r.width_mm)
     _check(isinstance(r.n, int) and 1 <= r.n <= 10, "regions.n", r.n, "must be an integer 1..10")

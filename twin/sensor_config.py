@@ -16,8 +16,8 @@ class SensorRandomization:
     """Domain-randomisation ranges for `ffc-twin dataset generate`, one draw per series.
 
     Each `*_range` is [low, high] (uniform), given as a multiplicative factor on the scenario's
-    value (`*_scale_range`) or as an absolute value (`*_deg_range`, `offset_jitter_mm`).
-    [1, 1] / [0, 0] switch a randomisation off.
+    value (`*_scale_range`) or as an absolute angle (`*_deg_range`). [1, 1] / [0, 0] switch a
+    randomisation off.
     """
 
     enabled: bool = True
