@@ -34,7 +34,8 @@ import numpy as np
 
 META_NAME = "meta.csv"
 # The twin's dataset generator (`ffc-twin dataset`) writes `offsets.csv` (file,label,offset_mm,
-# after a `#` comment line); either name is read, meta.csv first.
+# and `inserted` for its physics engine, after a `#` comment line; columns are taken by header
+# name); either name is read, meta.csv first.
 META_NAMES = (META_NAME, "offsets.csv")
 
 

@@ -1,4 +1,5 @@
-"""`ffc-twin dataset generate`: published format, loader round trip, seeding, the surrogate."""
+"""`ffc-twin dataset generate`: published format, loader round trip, seeding, the surrogate,
+its warnings."""
 
 import dataclasses as dc
 import re
@@ -98,9 +99,25 @@ def test_strokes_far_from_the_published_ones_are_warned(tmp_path, capsys):
     f.write_text("Default: {sensor: {sample_rate: 1000.0}}\n")
     assert main(["dataset", "generate", "--per-region", "1", "--out", str(tmp_path / "d"),
                  "--scenario", str(f), "--quiet"]) == 0
+    err = capsys.readouterr().err
     assert re.search(r"ffc-twin: warning: the dataset's series have 1\d{3}-1\d{3} samples \(at "
                      r"sensor\.sample_rate = 1000 Hz and the stroke of sensor\.surrogate\)",
-                     capsys.readouterr().err)
+                     err), err
+    from perception.model import model_length
+
+    shipped = model_length()
+    assert f"and the shipped models read the first {shipped}\n" in err, err
+    # A scenario's perception.length is the T a model trained on it reads, not the shipped
+    # models' (the warning said "read the first 75" for models that read 66).
+    f.write_text("Default:\n  perception: {length: 75}\n  sensor: {sample_rate: 60.0}\n")
+    assert main(["dataset", "generate", "--per-region", "1", "--out", str(tmp_path / "l75"),
+                 "--scenario", str(f), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert re.search(r"warning: the dataset's series have 9\d-9\d samples \(at "
+                     r"sensor\.sample_rate = 60 Hz", err), err
+    assert f"the published strokes have 58-75, and the shipped models read the first {shipped} " \
+        "(a model trained with this scenario would read the first perception.length = 75)" \
+        in err, err
     # Motion does not drive the surrogate's strokes: no warning from it (once: "337 samples"
     # for series of 68).
     f.write_text("Default: {motion: {insert_speed: 0.0005}}\n")
@@ -174,6 +191,75 @@ def test_the_physics_engine_warns_of_a_misalignment_it_does_not_draw(scenario):
     assert said([0.0, 0.0], [0.0, 0.0]) == []  # none asked for
     packaged = scenario.sensor.randomization
     assert said(packaged.yaw_deg_range, packaged.pitch_deg_range) == []  # --help, README
+
+
+def test_physics_labels_the_physics_contradicts_are_warned_of_and_recorded(tmp_path, capsys):
+    """Edges off the geometry ([-0.8, 0.2] for a ±0.40 mm capture) labelled a stroke at
+    -0.534 mm M that did not insert, in silence: `simulate` and `study` warn of such edges and
+    strokes, and this is training data. The edges are warned of before the run (file and line),
+    the contradicted labels after it, and offsets.csv records each stroke's outcome."""
+    from perception.data import is_twin_dataset
+    from studies.bank import _read_meta
+
+    f = tmp_path / "asym.yaml"
+    f.write_text("Default:\n  regions: {edges_mm: [-0.8, 0.2]}\n")
+    out = tmp_path / "ds"
+    assert main(["dataset", "generate", "--engine", "physics", "--per-region", "1", "--out",
+                 str(out), "--scenario", str(f), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert f"ffc-twin: warning: {f}:2 (scenario `Default`): regions.edges_mm = [-0.8, 0.2] " \
+        "lies 100.0 % of the half-width off the ±0.400 mm" in err, err
+    assert "ffc-twin: warning: 1 of 7 series farther than 0.01 mm from the edges have a label " \
+        "the physics contradicts (M but not inserted, or inserted outside M; offsets.csv's " \
+        "`inserted` column), e.g. twin-00003.txt (M, offset -0.534 mm, not inserted): " \
+        "regions.edges_mm = [-0.8, 0.2] do not fit this geometry, and the dataset teaches " \
+        "those labels; measure them with `ffc-twin calibrate edges --write`" in err, err
+    lines = (out / "offsets.csv").read_text().splitlines()
+    assert lines[1] == "file,label,offset_mm,inserted"
+    assert lines[5] == "twin-00003.txt,0,-0.534056,0"
+    assert all(line.split(",")[3] == "0" for line in lines[2:])  # (blocked, L3..R3 here)
+    # Its readers take the new column: the bank's offsets, the twin-dataset stamp, the loader.
+    assert _read_meta(out)["twin-00003.txt"] == pytest.approx(-0.534056)
+    assert is_twin_dataset(out) and len(load_folder(out, 66)) == 7
+
+
+def test_the_surrogate_warns_of_the_edges_only_and_keeps_its_offsets_csv(tmp_path, capsys):
+    f = tmp_path / "asym.yaml"
+    f.write_text("Default:\n  regions: {edges_mm: [-0.8, 0.2]}\n")
+    out = tmp_path / "ds"
+    assert main(["dataset", "generate", "--per-region", "1", "--out", str(out), "--scenario",
+                 str(f), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert f"{f}:2 (scenario `Default`): regions.edges_mm = [-0.8, 0.2] lies" in err, err
+    assert "contradicts" not in err  # (no physics outcome to contradict a label)
+    assert (out / "offsets.csv").read_text().splitlines()[1] == "file,label,offset_mm"
+    # The shipped edges fit: no warning of them.
+    assert main(["dataset", "generate", "--per-region", "1", "--out", str(tmp_path / "d"),
+                 "--quiet"]) == 0
+    assert "warning" not in capsys.readouterr().err
+
+
+def test_label_contradictions_count_as_the_study_truth_check():
+    """M but not inserted, or inserted outside M, farther than the tolerance from both edges;
+    the surrogate's series (no outcome) and plain 4-tuples are not counted. A Series keeps its
+    outcome through the workers' pickling and unpacks as four."""
+    import pickle
+
+    edges, tol = [-0.4, 0.4], 0.01
+    counts = np.zeros((3, 3))
+    results = [D.Series((0, 0, 0.1, counts), False),  # M, blocked: contradicted
+               D.Series((1, 0, -0.2, counts), True),  # M, inserted
+               D.Series((2, 1, 0.6, counts), True),  # R1, inserted: contradicted
+               D.Series((3, -1, -0.6, counts), False),  # L1, blocked
+               D.Series((4, 0, 0.395, counts), False),  # within the tolerance of an edge
+               D.Series((5, 0, 0.0, counts)),  # the surrogate's: no outcome
+               (6, 0, 0.0, counts)]
+    bad, known = D.label_contradictions(results, edges, tol)
+    assert bad == [(0, 0, 0.1, False), (2, 1, 0.6, True)] and known == 4
+    back = pickle.loads(pickle.dumps(results[2]))
+    assert back.inserted is True and tuple(back)[:3] == (2, 1, 0.6)
+    index, label, offset, series = back
+    assert series.shape == (3, 3)
 
 
 def test_an_interrupted_overwrite_leaves_the_previous_dataset(tmp_path, monkeypatch):

@@ -3,7 +3,9 @@
 Runs the twin over continuous offsets drawn uniformly within each region (labels −n..n of the
 scenario) with the scenario's domain randomisation (`sensor.randomization`) and writes the series
 in the published format (`index.txt` + one `x y z` file per series, via
-`perception.data.write_folder`) plus `offsets.csv` (the true offset of each series). Series j is
+`perception.data.write_folder`) plus `offsets.csv` (the true offset of each series and, for
+`--engine physics`, whether its stroke inserted: a label the physics contradicts, from
+regions.edges_mm that do not fit the geometry, is warned of). Series j is
 seeded from child j of `SeedSequence(S)`, so any `--workers` gives the same files. DIR is a new
 or empty folder, or one an earlier `dataset generate` wrote (replaced with --force); one run
 writes it at a time.
@@ -82,6 +84,34 @@ def _check_size(scenario, engine: str, per_region: int) -> None:
                       "keeps them", ScenarioFitWarning, stacklevel=2)
 
 
+def _models_read(scenario) -> str:
+    """What the shipped models read of a series: their own T (each model's TcnConfig, its
+    config.json: 66 for both), not the scenario's perception.length, which is the T a model
+    `perception train` trains on this scenario's strokes would read (every inference path reads
+    at the model's own T: perception.config.PerceptionConfig)."""
+    import dataclasses as dc
+
+    from perception.model import ModelError, model_length
+    from perception.selection import DOMAINS, model_dir_for
+
+    # The packaged models (the twin's and the recordings'), as perception.model_dir "" picks
+    # them; one folder where the twin model is absent.
+    shipped = dc.replace(scenario, perception=dc.replace(scenario.perception, model_dir=""))
+    folders = dict.fromkeys(model_dir_for(shipped, domain) for domain in DOMAINS)
+    try:
+        lengths = sorted({model_length(folder) for folder in folders})
+    except ModelError:  # (a broken install: say only the scenario's own T)
+        lengths = []
+    length = scenario.perception.length
+    said = (f"the shipped models read the first {' or '.join(str(t) for t in lengths)}"
+            if lengths else "")
+    if lengths == [length]:
+        return said
+    trained = (f"a model trained with this scenario would read the first perception.length = "
+               f"{length}")
+    return f"{said} ({trained})" if said else trained
+
+
 def _warn_stroke_fit(scenario, engine: str, lengths) -> None:
     """Series far from the published strokes, as warnings (a dataset may be meant for a model
     of another length, but a 1000 Hz sensor's ~1500 samples, or strokes clipped by
@@ -102,8 +132,8 @@ def _warn_stroke_fit(scenario, engine: str, lengths) -> None:
     if few < lo or many > hi:
         warnings.warn(f"the dataset's series have {few}-{many} samples (at sensor.sample_rate "
                       f"= {scenario.sensor.sample_rate:g} Hz and the stroke of {fields}); the "
-                      f"published strokes have {lo}-{hi}, and the shipped models read the "
-                      f"first {scenario.perception.length}", ScenarioFitWarning, stacklevel=2)
+                      f"published strokes have {lo}-{hi}, and {_models_read(scenario)}",
+                      ScenarioFitWarning, stacklevel=2)
     if scenario.sensor.saturation < PUBLISHED_PEAK_COUNTS:
         warnings.warn(f"sensor.saturation = {scenario.sensor.saturation:g} counts is below the "
                       f"largest published reading ({PUBLISHED_PEAK_COUNTS:g}): the dataset's "
@@ -138,8 +168,56 @@ def _warn_misalignment_unused(scenario, engine: str) -> None:
                       stacklevel=2)
 
 
-# Series named in a warning of series that saw no contact (all are counted).
+def _warn_edges_fit(scenario, filename, scenario_name) -> None:
+    """Warn (before any work) of regions.edges_mm off the twin's geometry
+    (`twin.scenario_fit.edges_fit`, the warning `simulate` and `study` give, led as theirs by
+    the file and line that set the edges): they label every series, so stale edges write
+    strokes that do not insert as M, and others that do as blocked, into training data."""
+    import warnings
+
+    from twin.scenario_fit import ScenarioFitWarning, edges_fit, named_fields, scenario_where
+
+    for note in edges_fit(scenario):
+        where = scenario_where(filename, scenario_name, *named_fields(note))
+        warnings.warn(f"{where}: {note}", ScenarioFitWarning, stacklevel=2)
+
+
+# Series named in a warning of series that saw no contact, or whose label the physics
+# contradicts (all are counted).
 NAMED_SERIES = 3
+
+
+def _warn_label_contradictions(scenario, results) -> None:
+    """Warn (after a physics run) of series whose label the physics contradicts
+    (`twin.dataset.label_contradictions`: labelled M but not inserted, or inserted outside M,
+    farther than the edges' measuring tolerance from both edges), counted and a few named, as
+    `simulate` and `study` note such strokes (`studies.store.StudyStore.truth_note`, the same
+    rule). They are written all the same, with offsets.csv's `inserted` column saying which;
+    the surrogate has no physics outcome (its strokes follow the labels)."""
+    import warnings
+
+    from perception.evaluate import status_names
+    from twin import dataset as D
+    from twin.edges import DEFAULT_TOL_MM
+    from twin.scenario_fit import ScenarioFitWarning
+
+    edges = scenario.regions.edges_mm
+    bad, known = D.label_contradictions(results, edges, DEFAULT_TOL_MM)
+    if not bad:
+        return
+    n = scenario.regions.n
+    names = dict(zip(range(-n, n + 1), status_names(n), strict=True))
+    shown = ", ".join(f"{D.series_name(i)} ({names[label]}, offset {offset:+.3f} mm, "
+                      f"{'inserted' if inserted else 'not inserted'})"
+                      for i, label, offset, inserted in bad[:NAMED_SERIES])
+    lo, hi = (float(e) for e in edges)
+    warnings.warn(f"{len(bad)} of {known} series farther than {DEFAULT_TOL_MM:g} mm from the "
+                  "edges have a label the physics contradicts (M but not inserted, or inserted "
+                  f"outside M; offsets.csv's `inserted` column), e.g. {shown}"
+                  f"{', ...' if len(bad) > NAMED_SERIES else ''}: regions.edges_mm = "
+                  f"[{lo:g}, {hi:g}] do not fit this geometry, and the dataset teaches those "
+                  "labels; measure them with `ffc-twin calibrate edges --write`",
+                  ScenarioFitWarning, stacklevel=2)
 
 
 def _warn_no_contact(scenario, results) -> None:
@@ -230,6 +308,7 @@ def _generate(args, scenario, seed, out) -> int:
         except ScenarioError as e:
             raise CliError(str(e)) from None
     _warn_misalignment_unused(scenario, args.engine)
+    _warn_edges_fit(scenario, args.scenario, args.scenario_name)
     quiet = args.quiet or args.json
     t0 = time.perf_counter()
 
@@ -246,6 +325,7 @@ def _generate(args, scenario, seed, out) -> int:
     lengths = np.array([len(r[3]) for r in results])
     _warn_stroke_fit(scenario, args.engine, lengths)
     _warn_no_contact(scenario, results)
+    _warn_label_contradictions(scenario, results)
     workers = min(args.workers, len(results))  # the pool starts no more than there are series
     n = scenario.regions.n
     counts = {lab: sum(1 for r in results if r[1] == lab) for lab in range(-n, n + 1)}

@@ -255,7 +255,20 @@ def physics_scenario(scenario, p: StrokeParams, sensor_cfg):
     return dc.replace(scenario, ffc=ffc, pad=pad, motion=motion, sensor=sensor_cfg)
 
 
-def _physics_series(scenario, offset_mm, seed):
+class Series(tuple):
+    """One generated series: (index, label, offset_mm, counts (T, 3)), a tuple its callers
+    unpack as four, with `inserted`: whether its physics stroke inserted (the station's
+    `run_cycle` "inserted"), None for the surrogate, which has no physics outcome (its label,
+    from regions.edges_mm, decides its stroke). Pickles with `inserted` (the workers' results)."""
+
+    def __new__(cls, items, inserted: bool | None = None):
+        self = super().__new__(cls, items)
+        self.inserted = inserted
+        return self
+
+
+def _physics_series(scenario, offset_mm, seed) -> tuple[np.ndarray, bool]:
+    """(counts (T, 3), inserted) of one station stroke at `offset_mm`."""
     from twin import station
 
     result = station.run_cycle(scenario, offset_mm, seed=seed)
@@ -263,7 +276,7 @@ def _physics_series(scenario, offset_mm, seed):
     if series is None or len(series.counts) == 0:
         raise RuntimeError(f"the physics stroke at offset {offset_mm:+.3f} mm recorded no "
                            f"tactile series")
-    return np.asarray(series.counts, float)
+    return np.asarray(series.counts, float), bool(result["inserted"])
 
 
 _SCENARIOS = {}
@@ -280,22 +293,46 @@ def _scenario_from_text(text):
     return _SCENARIOS[text]
 
 
-def generate_one(task):
-    """One series: (index, label, offset_mm, counts (T, 3)). `task` is picklable."""
+def generate_one(task) -> Series:
+    """One series: (index, label, offset_mm, counts (T, 3)), a `Series` (`inserted`: the
+    physics stroke's outcome, None for the surrogate). `task` is picklable."""
     index, label, scenario_text, child_seed, engine = task
     scenario = _scenario_from_text(scenario_text)
     off_seed, rand_seed, noise_seed = child_seed.spawn(3)
     offset = draw_offset(label, scenario, np.random.default_rng(off_seed))
     rng = np.random.default_rng(rand_seed)
     sensor_seed = int(noise_seed.generate_state(1)[0])
+    inserted = None
     if engine == "physics":
         p, cfg = randomized(scenario, rng)
-        counts = _physics_series(physics_scenario(scenario, p, cfg), offset, sensor_seed)
+        counts, inserted = _physics_series(physics_scenario(scenario, p, cfg), offset,
+                                           sensor_seed)
     else:
         p, cfg = randomized(scenario, rng)
         q = surrogate_deformation(offset, scenario, p)
         counts = stroke_counts(q, cfg, seed=sensor_seed)
-    return index, label, offset, counts
+    return Series((index, label, offset, counts), inserted)
+
+
+def label_contradictions(results, edges_mm, tol_mm: float
+                         ) -> tuple[list[tuple[int, int, float, bool]], int]:
+    """(index, label, offset_mm, inserted) of each series of `results` whose label the physics
+    contradicts (label 0, M, but not inserted, or inserted outside M: regions.edges_mm that do
+    not fit the geometry), and how many series have a known outcome (`Series.inserted`; the
+    surrogate's have none) farther than `tol_mm` from both edges. Series within the edges'
+    measuring tolerance may go either way and are left out, as a study's truth check leaves
+    them (`studies.store.StudyStore.truth_disagreements`, the same rule)."""
+    lo, hi = (float(e) for e in edges_mm)
+    bad, known = [], 0
+    for r in results:
+        inserted = getattr(r, "inserted", None)
+        index, label, offset, _ = r
+        if inserted is None or abs(offset - lo) <= tol_mm or abs(offset - hi) <= tol_mm:
+            continue
+        known += 1
+        if (label == 0) != bool(inserted):
+            bad.append((int(index), int(label), float(offset), bool(inserted)))
+    return bad, known
 
 
 def no_contact_series(results, min_peak_counts: float) -> list[tuple[int, int, float]]:
@@ -504,12 +541,19 @@ def _stage_and_swap(folder: Path, tmp: Path, results, seed, engine, overwrite, s
         write_folder(tmp, [r[3] for r in results], [r[1] for r in results], names,
                      n=scenario.regions.n)
         # Not part of the published format (whose loaders read only index.txt and the
-        # series): the continuous offset behind each series, for analysis.
+        # series): the continuous offset behind each series, for analysis, and for the
+        # physics engine whether its stroke inserted (1/0: a label the physics contradicts,
+        # `label_contradictions`, is seen in the file). Its readers take columns by the
+        # header's names (studies.bank) or the first one (`_listed_series`).
+        outcome = engine == "physics"
         with open(tmp / "offsets.csv", "w") as f:
             f.write(f"{TWIN_DATASET_STAMP}: seed {seed}, engine {engine}\n"
-                    "file,label,offset_mm\n")
-            for name, (_, label, offset, _) in zip(names, results, strict=True):
-                f.write(f"{name},{label},{offset:.6f}\n")
+                    f"file,label,offset_mm{',inserted' if outcome else ''}\n")
+            for name, r in zip(names, results, strict=True):
+                _, label, offset, _ = r
+                inserted = getattr(r, "inserted", None)
+                tail = "" if not outcome else f",{'' if inserted is None else int(inserted)}"
+                f.write(f"{name},{label},{offset:.6f}{tail}\n")
     except OSError as e:
         # About the user's folder, not the hidden staging one: a write's ENOSPC names no file
         # (then `folder`), a staged file's open names the hidden path (then the file of
