@@ -30,6 +30,14 @@ from pathlib import Path
 from reliability.records import EpisodeRecord, IterationRecord
 
 STORE_NAME = "study.sqlite"
+# How much deeper than motion.inserted_depth the default station's aligned stroke must be
+# commanded to insert (mm): measured by bisection of motion.insert_depth at offset 0, inserted
+# from 0.7841 mm, blocked at 0.7821 mm (inserted_depth 0.75 mm). The tip ends the stroke ~0.04
+# mm above its commanded depth, the connector's grip pushing the pad up; 0.11 mm at
+# insert_speed 5 mm/s or half the pad's axial stiffness, 0.003 mm without contacts, 0.8-1.25
+# mm at socket.contact_modulus 1e6 (blocked at 1.3 mm, inserted at 2 mm): too dependent on the
+# station for a bound on motion.insert_depth, quoted by `truth_note` as the default's.
+DEFAULT_INSERT_MARGIN_MM = 0.035
 SCHEMA_VERSION = "1"
 
 _SCHEMA = """
@@ -350,18 +358,45 @@ class StudyStore:
             (lo, tol_mm, hi, tol_mm)).fetchone()
         return int(bad or 0), int(known)
 
-    def truth_note(self, edges_mm, tol_mm: float, outcome: str = "") -> str:
+    def inserted_strokes(self) -> int:
+        """Strokes with a known physics outcome that inserted (anywhere, labels aside)."""
+        return int(self.conn.execute(
+            "SELECT COUNT(*) FROM iterations WHERE inserted = 1").fetchone()[0])
+
+    def truth_note(self, edges_mm, tol_mm: float, outcome: str = "", motion=None) -> str:
         """`truth_disagreements` as the note a physics study and `simulate` print ("" when
-        none); `outcome`: the one episode's (simulate), said to be the label's."""
+        none); `outcome`: the one episode's (simulate), said to be the label's; `motion`: the
+        scenario's MotionConfig, whose depths the note quotes where it blames them.
+
+        Where no stroke inserted at all, the contradictions are all M strokes that did not
+        insert, and nothing places the insertable region elsewhere: stale edges would leave
+        the strokes that do insert outside M, so the note names the stroke's depth
+        (motion.insert_depth against inserted_depth: a 0.76 mm stroke was accepted and never
+        inserted, while `calibrate edges` refuses such a station, its aligned stroke blocked;
+        a firm grip, socket.contact_modulus 1e6, blocks the default stroke alike) rather than
+        regions.edges_mm; a study's that inserted anywhere names the edges."""
         bad, known = self.truth_disagreements(edges_mm, tol_mm)
         if not bad:
             return ""
         whose = (f", and the outcome ({outcome.replace('_', ' ')}) is the label's, not the "
                  "physics'" if outcome else "")
-        return (f"truth: {bad} of {known} strokes farther than {tol_mm} mm from the edges have "
-                "a label the physics contradicts (truth.status M but not inserted, or inserted "
-                f"outside M){whose}: regions.edges_mm do not fit this geometry; measure them "
-                "with `ffc-twin calibrate edges --write`")
+        head = f"truth: {bad} of {known} strokes farther than {tol_mm} mm from the edges have "
+        if not self.inserted_strokes():
+            depths = ("" if motion is None else
+                      f" ({motion.insert_depth * 1e3:.4g} mm against "
+                      f"{motion.inserted_depth * 1e3:.4g} mm)")
+            return (head + f"a label the physics contradicts (truth.status M but not "
+                    f"inserted){whose}: no stroke inserted at all, so none got "
+                    "motion.inserted_depth below the housing top: motion.insert_depth must "
+                    f"exceed it{depths} by what the connector's grip (socket.contact_*) pushes "
+                    f"the pad back (about {DEFAULT_INSERT_MARGIN_MM:g} mm with the default "
+                    "station, more at a faster motion.insert_speed, a softer pad or a firmer "
+                    "grip); deepen the stroke or ease the grip, then measure regions.edges_mm "
+                    "with `ffc-twin calibrate edges --write` (which needs an aligned stroke "
+                    "that inserts)")
+        return (head + "a label the physics contradicts (truth.status M but not inserted, or "
+                f"inserted outside M){whose}: regions.edges_mm do not fit this geometry; "
+                "measure them with `ffc-twin calibrate edges --write`")
 
     def trial_table(self, variant: str):
         """numpy columns of one variant's trials, in trial order (`fault`: the fault's text,

@@ -230,16 +230,18 @@ def test_bench_studys_missing_bank_folder_is_said_so(tmp_path, capsys):
 
 
 def test_bench_station_refuses_a_cycle_the_arm_faulted(tmp_path, capsys):
-    """A tracking bound the arm cannot hold faulted the cycle (MOTION_TIMEOUT: the arm stops
-    where it is) and the bench printed its rtf ~18x, `inserted -1`, exit 0; run_cycle raises
-    StationError on the same scenario."""
+    """Gains too weak to hold the tracking bound faulted the cycle (MOTION_TIMEOUT: the arm
+    stops where it is) and the bench printed its rtf ~18x, `inserted -1`, exit 0; run_cycle
+    raises StationError on the same scenario. (A tracking bound of 2e-6 m now is refused at
+    load: the motion speeds must stay within the servo's lag, `station_problems`.)"""
     from studies.bench.station import _one
     from twin.cli import main as cli
     from twin.scenario import LoadScenario
     from twin.station import StationError
 
     tight = tmp_path / "tight.yaml"
-    tight.write_text("Tight:\n  arm: {tracking_tolerance: 2.0e-6, ik_position_tolerance: 1.0e-7}\n")
+    tight.write_text("Tight:\n  arm: {kp: [20.0, 20.0, 10.0, 2.0, 2.0, 1.0], "
+                     "kd: [4.0, 4.0, 2.0, 0.4, 0.4, 0.2]}\n")
     s = LoadScenario(filename=tight, scenario_name="Tight", data="ffc: {model: chain}")
     with pytest.raises(StationError, match=r"error code 2 \(MOTION_TIMEOUT"):
         _one(s, 0.0)
@@ -249,7 +251,7 @@ def test_bench_station_refuses_a_cycle_the_arm_faulted(tmp_path, capsys):
     assert rc == 2 and "rtf" not in out, out
     (line,) = err.splitlines()  # one error line, no traceback
     assert line.startswith("ffc-twin: error: bench station: the chain FFC's aligned cycle")
-    assert "MOTION_TIMEOUT" in line and "arm.tracking_tolerance = 2e-06 m" in line
+    assert "MOTION_TIMEOUT" in line and "arm.tracking_tolerance = 0.0001 m" in line
 
 
 def test_python_m_studies_bench_prints_a_cli_error_as_one_line(monkeypatch, capsys):

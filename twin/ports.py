@@ -79,7 +79,8 @@ ERROR_HINTS = {
                                 "or one its IK cannot reach",
     ErrorCode.MOTION_TIMEOUT: "the arm did not reach its target in time, or, in the twin, "
                               "left its path by more than arm.tracking_tolerance: weak "
-                              "arm.kp / arm.kd?",
+                              "arm.kp / arm.kd for the motion.translate_speed / insert_speed "
+                              "/ ascend_speed it follows?",
 }
 
 

@@ -1,0 +1,134 @@
+"""Motion values that passed validation and then misled: a speed the arm's servo cannot follow
+(every cycle faulted MOTION_TIMEOUT, blaming arm.kp / arm.kd), and a stroke too shallow to
+insert (the truth note blamed regions.edges_mm, which `calibrate edges` then refused to
+measure, pointing at motion.insert_depth)."""
+
+import re
+from pathlib import Path
+
+import pytest
+import yaml
+
+from twin.scenario import LoadScenario, Scenario, ScenarioError
+
+
+def _load(text: str):
+    return LoadScenario(data=f"Default:\n  {text}\n", scenario_name="Default")
+
+
+# --- motion.*_speed against the servo's one-step lag -----------------------------------------
+@pytest.mark.parametrize("text, field, most", [
+    ("motion: {ascend_speed: 0.1}", "motion.ascend_speed", "0.05"),
+    ("motion: {translate_speed: 1.0}", "motion.translate_speed", "0.05"),
+    ("motion: {insert_speed: 0.06}", "motion.insert_speed", "0.05"),
+    # the bound is the servo's share of the tracking bound over the plant step
+    ("arm: {tracking_tolerance: 5.0e-5, ik_position_tolerance: 1.0e-7}\n"
+     "  motion: {ascend_speed: 0.03}", "motion.ascend_speed", "0.025"),
+    ("plant_config: {time_step: 0.0005}\n  motion: {ascend_speed: 0.11}",
+     "motion.ascend_speed", "0.1"),
+])
+def test_speeds_the_servo_cannot_follow_are_refused_naming_the_field(text, field, most):
+    """0.1 m/s ascended 0.105 mm behind its path (0.1 mm allowed) with the default gains, and
+    every episode faulted MOTION_TIMEOUT; the lag is one plant step's travel whatever the
+    gains (0.094-0.114 mm from kp ×0.5..×2, kd ×0.5..×1.4)."""
+    with pytest.raises(ScenarioError, match=rf"`{re.escape(field)}` = .*must be at most "
+                                            rf"{re.escape(most)} m/s: the arm's explicit joint "
+                                            r"servo .*arm\.tracking_tolerance"):
+        _load(text)
+
+
+def test_speeds_at_their_bound_and_the_packaged_scenarios_load():
+    from twin.station_config import station_problems
+
+    _load("motion: {ascend_speed: 0.05, translate_speed: 0.05, insert_speed: 0.05, "
+          "monitor_period: 0.005}")
+    _load("plant_config: {time_step: 0.0005}\n  motion: {ascend_speed: 0.1}")
+    scenarios = Path(__file__).resolve().parents[1] / "studies" / "scenarios"
+    for f in sorted(scenarios.glob("*.yaml")):
+        for name in yaml.safe_load(f.read_text()):
+            assert list(station_problems(LoadScenario(filename=f, scenario_name=name))) == []
+    m = Scenario().motion
+    assert max(m.insert_speed, m.ascend_speed, m.translate_speed) <= 0.2 * 0.05
+
+
+@pytest.mark.slow
+def test_a_cycle_at_the_speed_bound_follows_its_path():
+    """At the largest accepted speeds (0.05 m/s) the ascent and a 3 mm translation run clean:
+    run_cycle raises StationError on a MOTION_TIMEOUT (0.058 mm of 0.1 measured)."""
+    from twin.station import run_cycle
+
+    s = _load("motion: {ascend_speed: 0.05, translate_speed: 0.05}")
+    assert run_cycle(s, -1.5, 3.0)["inserted"] is False
+    assert run_cycle(s, 0.0)["inserted"] is True
+
+
+def test_the_motion_timeout_hint_names_the_speeds_beside_the_gains():
+    from twin.ports import ErrorCode, describe_error
+
+    text = describe_error(ErrorCode.MOTION_TIMEOUT)
+    assert "arm.tracking_tolerance: weak arm.kp / arm.kd" in text
+    assert all(f in text for f in ("motion.translate_speed", "insert_speed", "ascend_speed"))
+
+
+# --- a stroke that never inserts: the note names motion.insert_depth -------------------------
+def _store_with(strokes):
+    """An in-memory study store holding one episode of `strokes` [(status, offset, inserted)]."""
+    from reliability.records import EpisodeRecord, IterationRecord
+    from studies.store import StudyStore
+
+    its = [IterationRecord(iteration=i, action=0, true_status=st, true_offset_mm=off,
+                           perception=st, estimate=st, reliability=0.9, inserted=ins)
+           for i, (st, off, ins) in enumerate(strokes)]
+    store = StudyStore(Path(":memory:"))
+    store.write_unit(0, "with_memory", [0], [EpisodeRecord("with_memory", 0.9, 1,
+                                                             "correct_stop", len(its), its)], 0.0)
+    return store
+
+
+def test_the_truth_note_names_the_stroke_depth_when_no_stroke_inserted():
+    """motion.insert_depth 0.76 mm (inserted_depth 0.75) was accepted and no stroke inserted,
+    not even an aligned one; the note said the edges do not fit the geometry, and `calibrate
+    edges` refused them (the aligned stroke does not insert). With no insertion at all
+    nothing places the insertable region elsewhere: the note names the depth."""
+    edges = (-0.419, 0.419)
+    m = _load("motion: {insert_depth: 0.00076}").motion
+    store = _store_with([(1, 0.899, 0), (0, -0.101, 0)])  # simulate --offset 0.9's strokes
+    try:
+        note = store.truth_note(edges, 0.01, "correct_stop", motion=m)
+        assert note.startswith("truth: 1 of 2 strokes farther than 0.01 mm from the edges")
+        assert "(truth.status M but not inserted), and the outcome (correct stop)" in note
+        assert "no stroke inserted at all" in note and "do not fit this geometry" not in note
+        assert "motion.insert_depth must exceed it (0.76 mm against 0.75 mm)" in note
+        assert "motion.inserted_depth" in note and "calibrate edges --write" in note
+        # (a study's note, without the scenario's motion: the fields, not their values)
+        bare = store.truth_note(edges, 0.01)
+        assert "motion.insert_depth must exceed it by" in bare and "mm against" not in bare
+    finally:
+        store.close()
+    # A stroke that inserted anywhere (here outside M: the edges are stale) keeps the edges'.
+    store = _store_with([(1, 0.899, 0), (0, -0.101, 0), (-1, -0.6, 1)])
+    try:
+        note = store.truth_note(edges, 0.01, motion=m)
+        assert note.startswith("truth: 2 of 3 strokes") and "do not fit this geometry" in note
+        assert "motion.insert_depth" not in note
+    finally:
+        store.close()
+
+
+@pytest.mark.slow
+def test_simulate_with_a_shallow_stroke_names_motion_insert_depth(tmp_path, capsys):
+    """The repro: `simulate --offset 0.9` on insert_depth 0.76 mm stops "correctly" on an M
+    stroke that did not insert; its note now points at the depth, as calibrate edges does."""
+    import json
+
+    from twin.cli import main
+
+    sc = tmp_path / "shallow.yaml"
+    sc.write_text("Default:\n  motion: {insert_depth: 0.00076}\n")
+    main(["simulate", "--scenario", str(sc), "--offset", "0.9", "--json"])
+    out, err = capsys.readouterr()
+    record = json.loads(out.strip().splitlines()[-1])
+    assert not any(it["inserted"] == 1 for it in record["iterations"])
+    (note,) = record["notes"]
+    assert "no stroke inserted at all" in note and "(0.76 mm against 0.75 mm)" in note
+    assert "do not fit this geometry" not in note and f"note: {note}" in err
