@@ -30,14 +30,6 @@ from pathlib import Path
 from reliability.records import EpisodeRecord, IterationRecord
 
 STORE_NAME = "study.sqlite"
-# How much deeper than motion.inserted_depth the default station's aligned stroke must be
-# commanded to insert (mm): measured by bisection of motion.insert_depth at offset 0, inserted
-# from 0.7841 mm, blocked at 0.7821 mm (inserted_depth 0.75 mm). The tip ends the stroke ~0.04
-# mm above its commanded depth, the connector's grip pushing the pad up; 0.11 mm at
-# insert_speed 5 mm/s or half the pad's axial stiffness, 0.003 mm without contacts, 0.8-1.25
-# mm at socket.contact_modulus 1e6 (blocked at 1.3 mm, inserted at 2 mm): too dependent on the
-# station for a bound on motion.insert_depth, quoted by `truth_note` as the default's.
-DEFAULT_INSERT_MARGIN_MM = 0.035
 SCHEMA_VERSION = "1"
 
 _SCHEMA = """
@@ -382,18 +374,10 @@ class StudyStore:
                  "physics'" if outcome else "")
         head = f"truth: {bad} of {known} strokes farther than {tol_mm} mm from the edges have "
         if not self.inserted_strokes():
-            depths = ("" if motion is None else
-                      f" ({motion.insert_depth * 1e3:.4g} mm against "
-                      f"{motion.inserted_depth * 1e3:.4g} mm)")
+            from twin.edges import no_insertion_advice
+
             return (head + f"a label the physics contradicts (truth.status M but not "
-                    f"inserted){whose}: no stroke inserted at all, so none got "
-                    "motion.inserted_depth below the housing top: motion.insert_depth must "
-                    f"exceed it{depths} by what the connector's grip (socket.contact_*) pushes "
-                    f"the pad back (about {DEFAULT_INSERT_MARGIN_MM:g} mm with the default "
-                    "station, more at a faster motion.insert_speed, a softer pad or a firmer "
-                    "grip); deepen the stroke or ease the grip, then measure regions.edges_mm "
-                    "with `ffc-twin calibrate edges --write` (which needs an aligned stroke "
-                    "that inserts)")
+                    f"inserted){whose}: {no_insertion_advice(motion)}")
         return (head + "a label the physics contradicts (truth.status M but not inserted, or "
                 f"inserted outside M){whose}: regions.edges_mm do not fit this geometry; "
                 "measure them with `ffc-twin calibrate edges --write`")

@@ -132,3 +132,26 @@ def test_simulate_with_a_shallow_stroke_names_motion_insert_depth(tmp_path, caps
     (note,) = record["notes"]
     assert "no stroke inserted at all" in note and "(0.76 mm against 0.75 mm)" in note
     assert "do not fit this geometry" not in note and f"note: {note}" in err
+
+
+@pytest.mark.parametrize("inserted, says", [
+    ((False, False, False), "motion.insert_depth must exceed it (0.76 mm against 0.75 mm)"),
+    ((False, True, False), "] do not fit this geometry, and the dataset teaches")])
+def test_a_physics_datasets_contradicted_labels_name_the_depth_when_nothing_inserted(
+        inserted, says):
+    """`dataset generate --engine physics` names the stroke depth as the study's note does
+    where none of its strokes inserted (it named the edges, which `calibrate edges` cannot
+    measure on such a station), and the edges where any did."""
+    import numpy as np
+
+    from twin.cmd_dataset import _warn_label_contradictions
+    from twin.dataset import Series
+    from twin.scenario_fit import ScenarioFitWarning
+
+    s = LoadScenario(data="motion: {insert_depth: 0.00076}")
+    results = [Series((i, label, offset, np.zeros((66, 3))), ins) for i, (label, offset, ins)
+               in enumerate(zip((0, 2, 0), (0.0, 1.1, 0.1), inserted, strict=True))]
+    with pytest.warns(ScenarioFitWarning) as seen:
+        _warn_label_contradictions(s, results)
+    (w,) = seen
+    assert says in str(w.message), str(w.message)

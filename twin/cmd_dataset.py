@@ -198,7 +198,7 @@ def _warn_label_contradictions(scenario, results) -> None:
 
     from perception.evaluate import status_names
     from twin import dataset as D
-    from twin.edges import DEFAULT_TOL_MM
+    from twin.edges import DEFAULT_TOL_MM, no_insertion_advice
     from twin.scenario_fit import ScenarioFitWarning
 
     edges = scenario.regions.edges_mm
@@ -211,12 +211,15 @@ def _warn_label_contradictions(scenario, results) -> None:
                       f"{'inserted' if inserted else 'not inserted'})"
                       for i, label, offset, inserted in bad[:NAMED_SERIES])
     lo, hi = (float(e) for e in edges)
+    if any(getattr(r, "inserted", None) for r in results):
+        why = (f"regions.edges_mm = [{lo:g}, {hi:g}] do not fit this geometry, and the dataset "
+               "teaches those labels; measure them with `ffc-twin calibrate edges --write`")
+    else:
+        why = f"the dataset teaches those labels, and {no_insertion_advice(scenario.motion)}"
     warnings.warn(f"{len(bad)} of {known} series farther than {DEFAULT_TOL_MM:g} mm from the "
                   "edges have a label the physics contradicts (M but not inserted, or inserted "
                   f"outside M; offsets.csv's `inserted` column), e.g. {shown}"
-                  f"{', ...' if len(bad) > NAMED_SERIES else ''}: regions.edges_mm = "
-                  f"[{lo:g}, {hi:g}] do not fit this geometry, and the dataset teaches those "
-                  "labels; measure them with `ffc-twin calibrate edges --write`",
+                  f"{', ...' if len(bad) > NAMED_SERIES else ''}: {why}",
                   ScenarioFitWarning, stacklevel=2)
 
 

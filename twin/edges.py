@@ -27,6 +27,30 @@ DEFAULT_SEARCH_MM = 1.5  # `--search-mm`: the blocked bracket's start beyond the
 # Strokes the verification scan may take (each a physics stroke, ~2 s): 0.0013 mm steps over
 # the default geometry; a step of 1e-9 mm asked for ~7e8.
 MAX_VERIFY_PROBES = 1000
+# How much deeper than motion.inserted_depth the default station's aligned stroke must be
+# commanded to insert (mm): measured by bisection of motion.insert_depth at offset 0, inserted
+# from 0.7841 mm, blocked at 0.7821 mm (inserted_depth 0.75 mm). The tip ends the stroke ~0.04
+# mm above its commanded depth, the connector's grip pushing the pad up; 0.11 mm at
+# insert_speed 5 mm/s or half the pad's axial stiffness, 0.003 mm without contacts, 0.8-1.25
+# mm at socket.contact_modulus 1e6 (blocked at 1.3 mm, inserted at 2 mm): too dependent on the
+# station for a bound on motion.insert_depth, quoted by `no_insertion_advice` as the default's.
+DEFAULT_INSERT_MARGIN_MM = 0.035
+
+
+def no_insertion_advice(motion=None) -> str:
+    """What to change where no stroke inserted at all (a study's, simulate's or a physics
+    dataset's strokes): nothing then places the insertable region elsewhere (stale edges would
+    leave strokes that insert outside M), so the stroke's depth is named, not regions.edges_mm;
+    `motion` (the scenario's MotionConfig, or None) adds its depths' values."""
+    depths = ("" if motion is None else f" ({motion.insert_depth * 1e3:.4g} mm against "
+              f"{motion.inserted_depth * 1e3:.4g} mm)")
+    return ("no stroke inserted at all, so none got motion.inserted_depth below the housing "
+            f"top: motion.insert_depth must exceed it{depths} by what the connector's grip "
+            f"(socket.contact_*) pushes the pad back (about {DEFAULT_INSERT_MARGIN_MM:g} mm with "
+            "the default station, more at a faster motion.insert_speed, a softer pad or a "
+            "firmer grip); deepen the stroke or ease the grip, then measure regions.edges_mm "
+            "with `ffc-twin calibrate edges --write` (which needs an aligned stroke that "
+            "inserts)")
 
 
 @dc.dataclass
