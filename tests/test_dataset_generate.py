@@ -39,9 +39,15 @@ def test_generated_dataset_loads_with_the_project_loader(tmp_path, scenario):
 
 
 def test_same_seed_same_files_any_worker_count(tmp_path):
+    from twin.sensor import _noise_block
+
     a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    # Each run draws its sensor noise from the seeds, not from blocks memoised by an earlier
+    # run in this process (forked workers inherit the parent's cache).
+    _noise_block.cache_clear()
     assert main(["dataset", "generate", "--per-region", "3", "--out", str(a), "--seed", "9",
                  "--quiet"]) == 0
+    _noise_block.cache_clear()
     assert main(["dataset", "generate", "--per-region", "3", "--out", str(b), "--seed", "9",
                  "--workers", "2", "--quiet"]) == 0
     assert main(["dataset", "generate", "--per-region", "3", "--out", str(c), "--seed", "10",

@@ -58,6 +58,36 @@ def test_a_killed_worker_is_an_error_not_a_hang():
     assert 3 in exc.value.in_flight and not set(exc.value.in_flight) & set(seen)
 
 
+def test_the_killed_worker_is_named_not_the_survivor_the_executor_terminated(monkeypatch):
+    """The broken executor SIGTERMs the survivors while its manager thread reaps the dead
+    worker, whose exitcode then reads None in the caller's thread for a moment: the message
+    named a survivor's SIGTERM (1 run in 10). Here that moment is stretched: the caller sees the
+    SIGKILL only 0.1 s after it has seen a SIGTERM (0.5 s at most)."""
+    import threading
+    from multiprocessing import popen_fork
+
+    real_poll = popen_fork.Popen.poll
+    first = {}  # exit code -> when the caller's thread first saw it
+
+    def late_poll(self, *args, **kwargs):
+        code = real_poll(self, *args, **kwargs)
+        if threading.current_thread() is not threading.main_thread():
+            return code
+        now = time.monotonic()
+        if code is not None:
+            first.setdefault(code, now)
+        term = first.get(-signal.SIGTERM)
+        if code == -signal.SIGKILL and now - first[code] < 0.5 \
+                and (term is None or now - term < 0.1):
+            return None  # reaped by the manager thread, its status not yet stored
+        return code
+
+    monkeypatch.setattr(popen_fork.Popen, "poll", late_poll)
+    with pytest.raises(WorkerDied, match="a test worker process died") as exc:
+        list(imap_unordered(_die_on_three, range(20), 2, what="test worker"))
+    assert "killed by SIGKILL" in str(exc.value) and "SIGTERM" not in str(exc.value), exc.value
+
+
 def test_a_stopped_stream_kills_its_workers_at_once():
     """Leaving the loop (a KeyboardInterrupt in the caller) closes the stream: the workers busy
     with 30 s tasks are killed, not waited for."""

@@ -15,16 +15,50 @@ M = bf.matrix_from_counts(bf.STUDY_COUNTS)
 
 
 def _mc(policy, truth=None, truth_kernel=None, episodes=200_000, seed=11):
+    """Monte Carlo of the same model, s0 uniform over S: the summary of all episodes, and per
+    initial status s = -n..n that of the episodes started at s (with `se_insertions`)."""
     s0 = np.random.default_rng(seed).integers(-policy.n, policy.n + 1, episodes)
     res = run_matrix_episodes(policy, s0, np.random.default_rng(seed + 1), truth_matrix=truth,
                               truth_kernel=truth_kernel)
-    return summarize(res)
+    per = []
+    for s in range(-policy.n, policy.n + 1):
+        part = {k: v[s0 == s] for k, v in res.items()}
+        ins = part["insertions"]
+        per.append({**summarize(part), "se_insertions": ins.std() / math.sqrt(ins.size)})
+    return summarize(res), per
 
 
 def _agree(exact, mc, key_exact, key_mc, z=4.5):
     p, q = exact[key_exact], mc[key_mc]
     se = math.sqrt(max(p * (1 - p), 1e-12) / mc["episodes"])
     assert abs(p - q) <= z * se + 1e-12, (key_exact, p, q, se)
+
+
+# (exact key, Monte Carlo key): the figures compared per initial status
+_PER_STATUS = (("p_false_stop", "p_false_stop"), ("p_correct", "p_correct_stop"),
+               ("p_no_stop", "p_no_stop"), ("e_insertions_all", "e_insertions"))
+
+
+def _tolerance(exact, mc, key_exact, z=4.5):
+    if key_exact == "e_insertions_all":
+        return z * mc["se_insertions"] + 1e-12
+    p = exact[key_exact]
+    return z * math.sqrt(max(p * (1 - p), 1e-12) / mc["episodes"]) + 1e-12
+
+
+def _agree_per_status(exact_per, mc_per):
+    """Each initial status's figures agree; returns how many (status, figure) pairs differ
+    from the mirror status's exact figure by more than twice the tolerance (a Monte Carlo that
+    started its episodes mirrored, s0 -> -s0, fails on those)."""
+    mirror_apart = 0
+    for k, (e, m) in enumerate(zip(exact_per, mc_per, strict=True)):
+        assert e["s0"] == k - (len(exact_per) - 1) // 2
+        for key_exact, key_mc in _PER_STATUS:
+            tol = _tolerance(e, m, key_exact)
+            assert abs(e[key_exact] - m[key_mc]) <= tol, (e["s0"], key_exact, e[key_exact],
+                                                           m[key_mc], tol)
+            mirror_apart += abs(e[key_exact] - exact_per[-1 - k][key_exact]) > 2 * tol
+    return mirror_apart
 
 
 def test_probabilities_add_up():
@@ -48,12 +82,18 @@ def test_hand_computed_false_stop_path():
 @pytest.mark.parametrize("name", ["with_memory", "without_memory"])
 def test_monte_carlo_agrees_with_exact(name):
     policy = make_policy(name, M, gamma_target=0.999, max_iterations=8)
-    exact = analyze(policy)["mean"]
-    mc = _mc(policy)
+    res = analyze(policy)
+    exact = res["mean"]
+    mc, mc_per = _mc(policy)
     _agree(exact, mc, "p_false_stop", "p_false_stop")
     _agree(exact, mc, "p_correct", "p_correct_stop")
     _agree(exact, mc, "p_no_stop", "p_no_stop")
     assert mc["e_insertions"] == pytest.approx(exact["e_insertions_all"], abs=0.01)
+    # Per initial status too, and Table 2 is not symmetric (L3 is never confused; R1 is seen
+    # as M more often than L1): the mirror statuses' figures differ by more than the Monte
+    # Carlo's tolerance (without memory P(false stop | R1) ~ 0.019 against 0.0007 from L1;
+    # with it E[insertions] 2.146 against 2.110), so a mirrored s0 cannot pass.
+    assert _agree_per_status(res["per_status"], mc_per) >= 1
 
 
 def test_monte_carlo_agrees_with_actuation_error_and_model_mismatch():
@@ -62,11 +102,15 @@ def test_monte_carlo_agrees_with_actuation_error_and_model_mismatch():
     truth_k = bf.transition_kernel(3, 0.5, 0.15, clip=True)
     policy = make_policy("with_memory", bf.matrix_from_counts(bf.STUDY_COUNTS, 0.5),
                          gamma_target=0.99, max_iterations=5, kernel=kern)
-    exact = analyze(policy, truth_matrix=M, truth_kernel=truth_k)["mean"]
-    mc = _mc(policy, truth=M, truth_kernel=truth_k, episodes=100_000)
+    res = analyze(policy, truth_matrix=M, truth_kernel=truth_k)
+    exact = res["mean"]
+    mc, mc_per = _mc(policy, truth=M, truth_kernel=truth_k, episodes=100_000)
     assert exact["p_false_stop"] > 1e-3  # the actuation error makes false stops common
     _agree(exact, mc, "p_false_stop", "p_false_stop")
     _agree(exact, mc, "p_no_stop", "p_no_stop")
+    # Per initial status too (here the mirror statuses differ by less than this sample
+    # resolves: test_monte_carlo_agrees_with_exact is the one that tells them apart).
+    _agree_per_status(res["per_status"], mc_per)
 
 
 def test_bayes_stop_is_optimal_for_its_cost_when_the_filter_matches_the_world():
@@ -85,9 +129,21 @@ def test_bayes_stop_is_optimal_for_its_cost_when_the_filter_matches_the_world():
 def test_initial_distribution_and_errors():
     p = make_policy("with_memory", M, max_iterations=4)
     w = np.zeros(7)
-    w[3] = 1
+    w[4] = 1  # all from R1 (s0 = +1), not its mirror L1 (index 2)
     res = analyze(p, initial=w)
-    assert res["mean"]["p_false_stop"] == res["per_status"][3]["p_false_stop"]
+    per = res["per_status"]
+    assert per[4]["s0"] == 1
+    keys = ("p_correct", "p_false_stop", "p_no_stop", "e_insertions", "e_insertions_all",
+            "e_zero_mass_updates")
+    for key in keys:
+        assert res["mean"][key] == pytest.approx(per[4][key], rel=1e-12, abs=1e-15), key
+    assert any(per[4][key] != pytest.approx(per[2][key], rel=1e-6) for key in keys)
+    # a mixture weighs each status's figures by its own weight (E[insertions]: 2.106 from L1,
+    # 2.141 from R1 at K = 4; their P(false stop) agree to 3e-4 relative)
+    w = np.array([0, 0, 0.25, 0, 0.75, 0, 0])
+    mean = analyze(p, initial=w)["mean"]
+    assert mean["e_insertions_all"] == pytest.approx(
+        0.25 * per[2]["e_insertions_all"] + 0.75 * per[4]["e_insertions_all"], rel=1e-12)
     with pytest.raises(bf.FilterError, match="initial distribution"):
         analyze(p, initial=[0.5, 0.5])
     with pytest.raises(bf.FilterError, match="truth matrix"):

@@ -118,10 +118,21 @@ def test_quantisation_and_saturation():
 
 def test_zero_is_an_average_of_several_readings():
     cfg = SensorConfig(zero_samples=8, noise_std=[2.0, 2.0, 2.0])
-    zero = S.zero_baseline(np.array([10.0, 20.0, 30.0]), seed=1, k=0, config=cfg)
-    # Integer readings averaged over 8: multiples of 1/8, generally not integers.
-    np.testing.assert_allclose(zero * 8, np.round(zero * 8), atol=1e-9)
-    assert np.all(np.abs(zero - [10, 20, 30]) < 4.0)
+    analog = np.array([10.0, 20.0, 30.0])
+    zeros = np.array([S.zero_baseline(analog, seed=1, k=k, config=cfg) for k in range(4)])
+    # Integer readings averaged over 8: multiples of 1/8, and some an odd multiple (a mean of
+    # 4 readings or fewer is a multiple of 1/4).
+    np.testing.assert_allclose(zeros * 8, np.round(zeros * 8), atol=1e-9)
+    assert np.any(np.round(zeros * 8) % 2 == 1), zeros
+    assert np.all(np.abs(zeros - analog) < 4.0)
+    # ... exactly the mean of the 8 quantised readings the module docstring describes: row
+    # k mod B of the block drawn from default_rng([seed, k // B, tag = 1 (zero), rows = 8]).
+    B = S.NOISE_BLOCK
+    for k in (0, 3, B + 5):
+        unit = np.random.default_rng([1, k // B, 1, 8]).standard_normal((B, 8, 3))[k % B]
+        readings = np.round(analog + 2.0 * unit)  # lsb 1, far from saturation
+        np.testing.assert_allclose(S.zero_baseline(analog, seed=1, k=k, config=cfg),
+                                   readings.mean(axis=0), rtol=0, atol=1e-12)
 
 
 def test_default_strokes_have_the_published_zero_resolution():
@@ -130,10 +141,17 @@ def test_default_strokes_have_the_published_zero_resolution():
     from twin import dataset as D
     from twin.scenario import LoadScenario
 
-    for _, _, _, series in D.generate(LoadScenario(), 1, 0)[:3]:
+    sc = LoadScenario()
+    assert sc.sensor.zero_samples == 50 and sc.sensor.lsb == 1.0
+    odd = 0
+    for _, _, _, series in D.generate(sc, 1, 0)[:3]:
         a = np.asarray(series) * 50
         np.testing.assert_allclose(a, np.round(a), atol=1e-6)
         assert np.ptp(np.round(a) % 50, axis=0).max() == 0  # one zero per channel
+        odd += np.count_nonzero(np.round(a[0]) % 2 == 1)
+    # integer readings minus the zero: a fractional part an odd multiple of 1/50, which a
+    # zero of 25 readings or of one (even multiples) cannot give
+    assert odd >= 1
 
 
 def test_same_seed_same_series_other_seed_other_series():
@@ -141,6 +159,7 @@ def test_same_seed_same_series_other_seed_other_series():
     rng = np.random.default_rng(0)
     defs = np.cumsum(rng.normal(0, 1e-5, (60, 6)), axis=0)
     a = S.stroke_counts(defs, cfg, seed=11)
+    S._noise_block.cache_clear()  # drawn again from the seed, not the memoised blocks
     b = S.stroke_counts(defs, cfg, seed=11)
     c = S.stroke_counts(defs, cfg, seed=12)
     np.testing.assert_array_equal(a, b)

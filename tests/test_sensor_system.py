@@ -110,6 +110,7 @@ def test_same_seed_same_series_in_the_system():
     sched = [(np.array([1e-5 * i, 0, 0, 0, 0, 0]), [1, 1]) for i in range(10)]
     sched.append((np.zeros(6), [0, 1]))
     a = drive(cfg, 9, sched)
+    S._noise_block.cache_clear()  # drawn again from the seed, not the memoised blocks
     b = drive(cfg, 9, sched)
     c = drive(cfg, 10, sched)
     sa, sb, sc = (r[0].stroke_output.Eval(r[1]).counts for r in (a, b, c))

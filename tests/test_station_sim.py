@@ -285,11 +285,13 @@ def test_sensor_noise_follows_the_scenario_seed_unless_given():
     import numpy as np
 
     from twin.scenario import LoadScenario
+    from twin.sensor import _noise_block
     from twin.station import run_cycle
 
     s = LoadScenario()
     s7 = dc.replace(s, random_seed=7)
     a = run_cycle(s7, 0.9)["series"].counts  # seed None: scenario.random_seed = 7
+    _noise_block.cache_clear()  # drawn again from the seed, not the memoised blocks
     assert np.array_equal(a, run_cycle(s, 0.9, seed=7)["series"].counts)
     assert not np.array_equal(a, run_cycle(s7, 0.9, seed=0)["series"].counts)
 

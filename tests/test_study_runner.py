@@ -75,6 +75,15 @@ def test_matrix_tier_agrees_with_exact_analysis():
     span = hi - lo
     assert w[r.n] == pytest.approx((r.edges_mm[1] - r.edges_mm[0]) / span)
     np.testing.assert_allclose(np.delete(w, r.n), r.width_mm / span)
+    # ... each weight at its own status (the range above is symmetric): an offset range inside
+    # R1 is all R1, and one over M and R1 splits between those two, none on the left.
+    p_l, p_r = r.edges_mm
+    e_r1 = np.eye(2 * r.n + 1)[r.n + 1]
+    inside = (p_r + 0.25 * r.width_mm, p_r + 0.75 * r.width_mm)
+    np.testing.assert_allclose(summary.status_weights(*inside, r.edges_mm, r.width_mm, r.n), e_r1)
+    w_mr = summary.status_weights(p_l, p_r + r.width_mm, r.edges_mm, r.width_mm, r.n)
+    m_share = (p_r - p_l) / (p_r - p_l + r.width_mm)
+    np.testing.assert_allclose(w_mr, (1 - m_share) * e_r1 + m_share * np.eye(2 * r.n + 1)[r.n])
     units = seeds.plan_units(spec.seed, spec.trials, spec.unit_size, spec.offset_range_mm)
     for v in spec.variants:
         cols = [tier.run_unit(u, v) for u in units]

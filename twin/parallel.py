@@ -187,10 +187,10 @@ class _Generation:
         survivors) before its error reaches us."""
         self.known.update(self.processes)
 
-    def deaths(self) -> list[str]:
-        """How the workers that exited early ended ('pid 12 killed by SIGKILL', 'pid 13
-        exited with status 1'); those the broken executor itself then terminated (SIGTERM)
-        are left out when another cause is there."""
+    def deaths(self) -> list[tuple[bool, str]]:
+        """How the workers that have exited ended, each as (by SIGTERM, 'pid 12 killed by
+        SIGKILL' / 'pid 13 exited with status 1'): a SIGTERM is most likely the broken
+        executor's own, sent to the survivors (imap_unordered's `died` prefers the others)."""
         out = []
         for pid, proc in list({**self.known, **self.processes}.items()):
             code = proc.exitcode
@@ -204,8 +204,7 @@ class _Generation:
             else:
                 how = f"exited with status {code}"
             out.append((code == -signal.SIGTERM, f"pid {pid} {how}"))
-        others = [text for by_term, text in out if not by_term]
-        return others or [text for _, text in out]
+        return out
 
     def a_worker_died(self) -> bool:
         """True when a worker has exited before `shutdown`: the executor starts them once and
@@ -366,12 +365,21 @@ def imap_unordered(fn, tasks, workers: int, *, initializer=None, initargs=(), wi
     finished = False
 
     def died():
-        # (a broken pipe can reach the executor before the dead worker can be waited for:
-        # a moment's grace to say how it ended)
+        # A moment's grace to say how it ended: a broken pipe can reach the executor before
+        # the dead worker can be waited for, and while the broken executor SIGTERMs the
+        # survivors its manager thread reaps the dead one, whose exitcode then reads None
+        # here for a moment (our waitpid gets ECHILD before the manager stores the status):
+        # the survivors' SIGTERMs alone (1 run in 10) named the wrong death. So look again
+        # until a cause other than a SIGTERM is seen (a SIGTERM from outside is named at the
+        # end of the grace).
         deadline = time.monotonic() + 1.0
-        while not (how := [d for g in gens + retired for d in g.deaths()]) \
-                and time.monotonic() < deadline:
+        while True:
+            found = [d for g in gens + retired for d in g.deaths()]
+            how = [text for by_term, text in found if not by_term]
+            if how or time.monotonic() >= deadline:
+                break
             time.sleep(0.02)
+        how = how or [text for _, text in found]
         return WorkerDied(f"a {what} process died ({'; '.join(how) or 'killed'}: out of "
                           "memory, or stopped by someone?)", list(task_of.values()))
     try:
