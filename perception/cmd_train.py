@@ -11,7 +11,11 @@ validation split only measures; `--cv FOLDS` first cross-validates the same reci
 leave-one-recording-session-out, what a new session would see). `--unlabeled DIR` with
 `--pseudo-threshold P` makes the recipe self-training (`perception/pseudo.py`): a teacher trained
 on the training side pseudo-labels the unlabelled series it is confident about, and the saved
-model is a student trained on both (inside each fold as well, with `--cv`).
+model is a student trained on both (inside each fold as well, with `--cv`). training.json
+records the region width δ the labels mean (`label_width_mm`, which the scenario checks compare
+with regions.width_mm: `perception.train.training_label_width`): a twin dataset's offsets.csv
+bounds it, any other folder means the published δ = 0.5 mm; folders of different widths are
+warned of and recorded as null.
 """
 
 from twin.cli_common import (
@@ -48,6 +52,10 @@ LOCK_NAME = ".perception-train.lock"
 
 class MissingClassWarning(UserWarning):
     """A status -n..n with no training series: the model never learns it."""
+
+
+class LabelWidthWarning(UserWarning):
+    """The training folders' labels are regions of different widths (or of one not known)."""
 
 
 TRAIN_OPTIONS = ("epochs", "patience", "val_fraction", "batch_size", "lr", "weight_decay",
@@ -313,6 +321,8 @@ def _train_into(args, scenario, cfg, seed, out) -> int:
         raise CliError("validation split is empty (more data or a larger --val-fraction)")
     _check_validation_classes(train_set, valid_set, args.synthetic if twin_only else args.data)
 
+    label_width = _label_width(args, scenario)
+
     normalize = pc.normalize if args.normalize is None else args.normalize
     try:
         tcn_config = TcnConfig(length=pc.length, normalize=normalize,
@@ -404,7 +414,8 @@ def _train_into(args, scenario, cfg, seed, out) -> int:
                              command=command, threads=args.threads,
                              duplicates=duplicates,
                              synthetic_duplicates=synthetic_duplicates, cv_report=cv_report,
-                             pseudo=pseudo, session_report=session_report)
+                             pseudo=pseudo, session_report=session_report,
+                             label_width=label_width)
 
     def report(summary, removed, aside):  # (as the new model moves in, interrupts held)
         if removed:
@@ -442,6 +453,33 @@ def _train_into(args, scenario, cfg, seed, out) -> int:
                        "folder is left as it was)") from None
     return 0
 
+
+
+def _label_width(args, scenario):
+    """`perception.train.training_label_width` of the labelled folders (--data, --synthetic;
+    --unlabeled ones take the teacher's labels), said where it is not the published δ: the
+    model's statuses mean regions that wide (training.json's `label_width_mm`, which the
+    scenario checks compare with regions.width_mm)."""
+    import warnings
+
+    from perception.model import PUBLISHED_WIDTH_MM
+    from perception.train import training_label_width
+
+    width, widths = training_label_width(args.data + args.synthetic,
+                                         scenario.regions.width_mm)
+    if width is None:
+        unfixed = "not fixed by its offsets.csv"
+        warnings.warn("the training folders' labels are regions of different widths ("
+                      + ", ".join(f"{d}: {unfixed if w is None else f'{w:g} mm'}"
+                                  for d, w in widths.items())
+                      + "): the model's statuses would mean no one mm range (recorded in "
+                      "training.json: label_width_mm null)", LabelWidthWarning, stacklevel=2)
+    elif width != PUBLISHED_WIDTH_MM:
+        print(f"note: the labels are regions δ = {width:g} mm wide (the twin dataset's "
+              f"offsets.csv), not the published {PUBLISHED_WIDTH_MM:g} mm: recorded in "
+              "training.json (label_width_mm); scenarios of another regions.width_mm are "
+              "warned of")
+    return width, widths
 
 
 def _check_validation_classes(train_set, valid_set, folders) -> None:

@@ -228,6 +228,41 @@ def model_length(model_dir=None) -> int:
     return model_config(model_dir).length
 
 
+# The region width δ (mm) the published recordings' labels mean: the study's δ, its connector
+# clearance. A model folder whose training.json records no `label_width_mm` (the shipped models,
+# trained before `perception train` recorded it: perception/default_model on the recordings,
+# perception/twin_model on twin series of the default scenario, δ = 0.5 mm too) is read as
+# trained on such labels.
+PUBLISHED_WIDTH_MM = 0.5
+TRAINING_NAME = "training.json"
+
+
+def label_width_mm(model_dir=None) -> float:
+    """The region width δ (mm) the statuses of the model in `model_dir` mean: its
+    training.json's `label_width_mm` (`perception train` records its training folders' width),
+    NaN where that is null (folders of different widths: `label_widths_mm` lists them), and
+    PUBLISHED_WIDTH_MM where the folder has no readable training.json or it records no width.
+    A recorded value that is not a positive number of mm is a ModelError naming the file."""
+    import json
+    import math
+
+    path = resolve_model_dir(model_dir) / TRAINING_NAME
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return PUBLISHED_WIDTH_MM  # (no report to read: the labels' width is the published)
+    if not isinstance(doc, dict) or "label_width_mm" not in doc:
+        return PUBLISHED_WIDTH_MM
+    width = doc["label_width_mm"]
+    if width is None:
+        return math.nan
+    if isinstance(width, bool) or not isinstance(width, numbers.Real) \
+            or not math.isfinite(width) or width <= 0:
+        raise ModelError(f"{path}: label_width_mm = {width!r}: must be a positive number of mm "
+                         "(the region width the model's labels mean) or null")
+    return float(width)
+
+
 def regions_mismatch(model_n: int, regions_n: int, model_dir) -> str | None:
     """The message for a model whose statuses are not the scenario's regions (None: they are):
     the memory would read its -n..n on another scale."""
@@ -431,6 +466,9 @@ class Classifier:
         self.config = members[0].config
         self.model_dir = None if model_dir is None else str(model_dir)
         self.batch_size = int(batch_size)
+        # The region width δ (mm) its statuses mean (`label_width_mm`: `load_model` reads its
+        # folder's; one built in memory is taken as trained on the published δ).
+        self.label_width_mm = PUBLISHED_WIDTH_MM
 
     @property
     def members(self) -> int:
@@ -597,4 +635,6 @@ def load_model(model_dir=None) -> Classifier:
     ensemble)."""
     path = resolve_model_dir(model_dir)
     members = load_members(path)
-    return Classifier(members if len(members) > 1 else members[0], model_dir=path)
+    classifier = Classifier(members if len(members) > 1 else members[0], model_dir=path)
+    classifier.label_width_mm = label_width_mm(path)
+    return classifier

@@ -396,17 +396,124 @@ def ensemble_result(results, valid_set: Dataset, seconds: float | None = None) -
                        members=results)
 
 
+# Slack (mm) on the bounds `offsets_width_bounds` takes from offsets.csv, whose offsets are
+# written to 6 decimals.
+OFFSETS_ROUNDING_MM = 2e-6
+
+
+def offsets_width_bounds(folder) -> tuple[float, float] | None:
+    """(lo, hi): the region widths δ (mm, hi may be inf) a twin dataset's labels are consistent
+    with, from its offsets.csv (`ffc-twin dataset generate`: each series' label and the offset
+    it was drawn at, uniform within the label's region: M [P_L, P_R], +k [P_R + (k−1)δ,
+    P_R + kδ), −k mirrored). The boundary b_k = P_R + kδ lies between the largest offset of
+    label k (label 0 for b_0 = P_R) and the smallest of k + 1, so for k < j
+    (j − k)·δ ∈ [max_j − min_{k+1}, min_{j+1} − max_k]; the −k side likewise. None: no stamped
+    offsets.csv, one that cannot be read, or offsets that fit no width (edited by hand)."""
+    import csv
+
+    from perception.data import TWIN_DATASET_STAMP
+
+    labels, offsets = [], []
+    try:
+        with open(Path(folder) / "offsets.csv", encoding="utf-8", newline="") as f:
+            if not f.readline().startswith(TWIN_DATASET_STAMP):
+                return None
+            for row in csv.DictReader(f):
+                labels.append(int(row["label"]))
+                offsets.append(float(row["offset_mm"]))
+    except (OSError, UnicodeDecodeError, KeyError, TypeError, ValueError, csv.Error):
+        return None
+    labels, offsets = np.array(labels), np.array(offsets)
+    if not len(labels) or not np.isfinite(offsets).all():
+        return None
+    lo, hi = 0.0, math.inf
+    for sign in (1, -1):
+        lab, x = sign * labels, sign * offsets
+        n = int(max(lab.max(), 0))
+        # b_k within [after[k], before[k]] (±inf where a label is absent)
+        after = [x[lab == k].max() if (lab == k).any() else -math.inf for k in range(n + 1)]
+        before = [x[lab == k + 1].min() if (lab == k + 1).any() else math.inf
+                  for k in range(n + 1)]
+        for k in range(n + 1):
+            for j in range(k + 1, n + 1):
+                lo = max(lo, (after[j] - before[k]) / (j - k))
+                hi = min(hi, (before[j] - after[k]) / (j - k))
+    lo, hi = lo - OFFSETS_ROUNDING_MM, hi + OFFSETS_ROUNDING_MM
+    return (float(max(lo, 0.0)), float(hi)) if lo <= hi else None
+
+
+def stamped_label_width(folder) -> float | None:
+    """The `regions.width_mm` a twin dataset's offsets.csv names in its stamp line (`ffc-twin
+    dataset generate` writes it since 2026-12-24), None where it names none (an older dataset,
+    or no offsets.csv)."""
+    import re
+
+    from perception.data import TWIN_DATASET_STAMP
+
+    try:
+        with open(Path(folder) / "offsets.csv", encoding="utf-8") as f:
+            line = f.readline()
+    except (OSError, UnicodeDecodeError):
+        return None
+    found = re.search(r"regions\.width_mm (\S+)", line) if line.startswith(
+        TWIN_DATASET_STAMP) else None
+    try:
+        width = float(found.group(1)) if found else None
+    except ValueError:
+        return None
+    return width if width is not None and math.isfinite(width) and width > 0 else None
+
+
+def folder_label_width(folder, scenario_width_mm: float) -> float | None:
+    """The region width δ (mm) the labels of training folder `folder` mean: the width its
+    offsets.csv's stamp line names (`stamped_label_width`); for an older twin dataset its
+    offsets.csv bounds it (`offsets_width_bounds`): `scenario_width_mm` (the training
+    scenario's regions.width_mm, most likely the one it was generated with) where it fits,
+    else the published δ where that fits, else the shortest decimal within the bounds (None
+    where they have no upper end: a one-region-a-side dataset). A folder of another kind (the
+    published recordings' format says no width) means the published δ,
+    `perception.model.PUBLISHED_WIDTH_MM`."""
+    from perception.model import PUBLISHED_WIDTH_MM
+
+    stamped = stamped_label_width(folder)
+    if stamped is not None:
+        return stamped
+    bounds = offsets_width_bounds(folder)
+    if bounds is None:
+        return PUBLISHED_WIDTH_MM
+    lo, hi = bounds
+    for width in (scenario_width_mm, PUBLISHED_WIDTH_MM):
+        if lo <= width <= hi:
+            return float(width)
+    if not math.isfinite(hi):
+        return None
+    mid = 0.5 * (lo + hi)
+    return next((round(mid, d) for d in range(1, 7) if lo <= round(mid, d) <= hi), float(mid))
+
+
+def training_label_width(folders, scenario_width_mm: float) -> tuple[float | None, dict]:
+    """(width, by folder): `folder_label_width` of each training folder (str key), and their
+    common width, or None where they differ (or one is not known): the model's statuses then
+    mean no one mm range (`perception.model.label_width_mm` reads it as NaN)."""
+    widths = {str(d): folder_label_width(d, scenario_width_mm) for d in folders}
+    values = set(widths.values())
+    return (values.pop() if len(values) == 1 else None), widths
+
+
 def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Dataset,
                   train_config: TrainConfig, data, synthetic=(), command: str = "",
                   threads: int = 1, duplicates: int = 0, synthetic_duplicates: int = 0,
                   cv_report: dict | None = None,
-                  pseudo: dict | None = None, session_report: dict | None = None) -> dict:
+                  pseudo: dict | None = None, session_report: dict | None = None,
+                  label_width: tuple[float | None, dict] | None = None) -> dict:
     """Write a trained model folder (weights, config, curve, confusion, split, card).
 
     `duplicates`: identical series dropped in all, `synthetic_duplicates` of them twin series
     (copies among the twin folders or of a recording). `pseudo`: the self-training summary
     (`perception.pseudo`, as `cmd_train` builds it) when the model is a student trained on
-    pseudo-labelled series too."""
+    pseudo-labelled series too. `label_width`: `training_label_width` of the training
+    folders (None: the published δ for each), recorded as training.json's `label_width_mm`
+    (null where they differ) and `label_widths_mm`."""
     import csv
     import json
     import platform
@@ -477,6 +584,12 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     # recordings that lack them, a status of one series): its figure says nothing of them
     unvalidated = [s for i, s in enumerate(range(-n, n + 1))
                    if counts_train[i] and not counts_val[i]]
+    if label_width is None:
+        from perception.model import PUBLISHED_WIDTH_MM
+
+        label_width = (PUBLISHED_WIDTH_MM,
+                       {str(d): PUBLISHED_WIDTH_MM for d in [*data, *synthetic]})
+    width_mm, widths_mm = label_width
     summary = {
         "model_sha256": stamp,
         "command": command,
@@ -509,6 +622,11 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
         "threads": threads,
         "parameters": sum(count_parameters(m) for m in models),
         "train_config": dc.asdict(train_config),
+        # The region width δ (mm) the labels mean, for the scenarios the model perceives in
+        # (`perception.model.label_width_mm`, `twin.scenario_fit.label_width_fit`): null where
+        # the training folders' widths differ
+        "label_width_mm": width_mm,
+        "label_widths_mm": widths_mm,
         "torch": torch.__version__,
         "python": platform.python_version(),
     }
@@ -558,6 +676,14 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     synthetic_line = ("Twin-only training: the validation split is twin series too, so it "
                       "measures in-domain perception of the twin's strokes."
                       if twin_only else "Synthetic series, if any, were used for training only.")
+    if width_mm is not None:
+        width_line = (f"statuses are regions δ = {width_mm:g} mm wide (`label_width_mm`; a "
+                      "scenario of another regions.width_mm is warned of)")
+    else:
+        width_line = ("the training folders' regions are of different widths ("
+                      + ", ".join(f"`{d}`: {'unknown' if w is None else f'{w:g} mm'}"
+                                  for d, w in widths_mm.items())
+                      + "): the statuses mean no one mm range")
     member_line = ""
     if k > 1:
         member_line = (f"- Ensemble of {k} TCNs trained on the same series with seeds derived "
@@ -660,6 +786,7 @@ Trained by this project's own command (`perception/cmd_train.py`):
   identical series kept once ({duplicates} duplicate(s) dropped{syn_dup_text}); stratified split, a fraction
   {train_config.val_fraction} of each class held out for validation. No member saw the
   validation series (list with content hashes: `split.json`). {synthetic_line}
+- Labels: {width_line}
 - Augmentation (training only): gain jitter ±{train_config.gain_jitter}, offset jitter
   ±{train_config.offset_jitter} counts, noise σ {train_config.noise_std} counts, time shift
   ±{train_config.max_shift} samples; label smoothing {train_config.label_smoothing}; mixup

@@ -142,3 +142,39 @@ def test_a_controller_wired_to_the_other_station_kind_is_warned():
             kind = "hardware" if controller_hw else "simulated"
             assert f"was made for the {kind} station" in str(mismatch[0].message)
 
+
+
+def test_a_model_of_other_regions_is_named_before_its_p_z_s(tmp_path):
+    """regions.n = 2 with the shipped twin model (-3..3): the model's statuses are the error, as
+    `study` says, not its p(z|s) export's size under memory.counts_file (a field the user never
+    set). A refused export of a model that fits is named as the model's own export."""
+    import json
+    import shutil
+
+    from perception.model import ModelError
+    from perception.selection import model_dir_for
+    from reliability.filter import FilterError
+    from twin.controller import MakeController
+
+    with pytest.raises(ModelError, match=r"twin_model reports statuses -3\.\.3 \(7 regions\), "
+                                         r"the scenario's regions\.n = 2 \(5\)"):
+        MakeController(LoadScenario(data="regions: {n: 2}"))
+    model = tmp_path / "model"
+    shutil.copytree(model_dir_for(LoadScenario(), "twin"), model)
+    export = model / "perception_matrix.json"
+    doc = json.loads(export.read_text())
+    doc.pop("model_sha256", None)  # (taken as this model's: `perception.selection.model_matrix`)
+    doc["statuses"] = list(range(-2, 3))
+    export.write_text(json.dumps(doc))
+    scenario = LoadScenario(data=f"perception: {{model_dir: '{model}'}}")
+    with pytest.raises(FilterError) as caught:
+        MakeController(scenario)
+    message = str(caught.value)
+    assert message.startswith("the perception model's p(z|s) export (memory.counts_file is "
+                              f"empty, so the memory takes the model's own): {export}: ")
+    assert "memory.counts_file:" not in message
+    # The user's own field is still named as theirs.
+    named = LoadScenario(data=f"perception: {{model_dir: '{model}'}}\n"
+                              f"memory: {{counts_file: '{export}'}}")
+    with pytest.raises(FilterError, match=f"^memory.counts_file: {export}: "):
+        MakeController(named)

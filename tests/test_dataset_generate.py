@@ -31,7 +31,11 @@ def test_generated_dataset_loads_with_the_project_loader(tmp_path, scenario):
     assert np.all(np.abs(first) < 10)
     p = D.nominal_params(scenario)
     assert abs(int(np.median(ds.lengths)) - D.stroke_samples(p, scenario.sensor.sample_rate)) <= 2
-    # The true offsets lie in the labelled region.
+    # The true offsets lie in the labelled region, whose width the stamp line names (for
+    # `perception train`'s label_width_mm).
+    from perception.train import stamped_label_width
+
+    assert stamped_label_width(out) == scenario.regions.width_mm
     rows = [line.split(",") for line in (out / "offsets.csv").read_text().splitlines()[2:]]
     r = scenario.regions
     for name, label, offset in rows:

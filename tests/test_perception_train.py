@@ -664,3 +664,77 @@ def test_a_validation_split_without_statuses_the_model_trains_is_warned(tmp_path
     assert rc == 0 and "validation split holds no series" not in err, err
     assert json.loads((model / "training.json").read_text())["unvalidated_statuses"] == []
     assert "classes; no" not in (model / "MODEL_CARD.md").read_text()
+
+
+def _twin_folder(folder, x, y, width_mm, edges_mm=(-0.419, 0.419), seed=0):
+    """A twin dataset as `dataset generate` writes it: the series, and offsets.csv with each
+    label's offset drawn uniformly in its region of width `width_mm`."""
+    from twin.regions import region_interval
+
+    rng = np.random.default_rng(seed)
+    folder = D.write_folder(folder, list(x), y.tolist())
+    names = [line.split()[0] for line in (folder / "index.txt").read_text().splitlines()]
+    rows = [f"{name},{int(k)},{rng.uniform(*region_interval(int(k), edges_mm, width_mm)):.6f}"
+            for name, k in zip(names, y, strict=True)]
+    (folder / "offsets.csv").write_text(f"{D.TWIN_DATASET_STAMP}: seed 0, engine surrogate\n"
+                                        "file,label,offset_mm\n" + "\n".join(rows) + "\n")
+    return folder
+
+
+def test_the_width_the_labels_mean_is_recorded_and_read(tmp_path, capsys):
+    """A model's statuses mean regions as wide as its training labels' (the shipped ones: the
+    published δ = 0.5 mm); training.json records it, so a scenario of another
+    regions.width_mm is warned of (twin.scenario_fit.label_width_fit)."""
+    import math
+
+    from perception.model import PUBLISHED_WIDTH_MM, label_width_mm
+    from perception.train import (
+        folder_label_width,
+        offsets_width_bounds,
+        stamped_label_width,
+    )
+
+    x, y = _toy(n_per_class=6, length=70, seed=4)
+    narrow = _twin_folder(tmp_path / "narrow", x, y, 0.2)
+    lo, hi = offsets_width_bounds(narrow)
+    assert lo <= 0.2 <= hi < 0.5
+    assert folder_label_width(narrow, 0.5) == 0.2  # (the scenario's 0.5 fits no bound)
+    assert folder_label_width(_twin_folder(tmp_path / "wide", x, y, 0.5), 0.2) == 0.5
+    plain = D.write_folder(tmp_path / "plain", list(x), y.tolist())
+    assert offsets_width_bounds(plain) is None and folder_label_width(plain, 0.2) == 0.5
+    base = ["perception", "train", "--epochs", "1", "--threads", "1", "--quiet", "--select",
+            "last"]
+    model = tmp_path / "m"
+    rc, out, err = _run_cli(base + ["--synthetic", str(narrow), "--out", str(model)], capsys)
+    assert rc == 0, err
+    assert "note: the labels are regions δ = 0.2 mm wide" in out
+    doc = json.loads((model / "training.json").read_text())
+    assert doc["label_width_mm"] == 0.2 and doc["label_widths_mm"] == {str(narrow): 0.2}
+    assert "- Labels: statuses are regions δ = 0.2 mm wide" in (model / "MODEL_CARD.md").read_text()
+    assert label_width_mm(model) == load_model(model).label_width_mm == 0.2
+    # the width the stamp line names (dataset generate writes it) is taken as it stands, over
+    # the bounds and the scenario's width
+    stamped = _twin_folder(tmp_path / "stamped", x, y, 0.5)
+    text = (stamped / "offsets.csv").read_text()
+    (stamped / "offsets.csv").write_text(text.replace("engine surrogate",
+                                                      "engine surrogate, regions.width_mm 0.45", 1))
+    assert stamped_label_width(stamped) == 0.45 == folder_label_width(stamped, 0.5)
+    assert stamped_label_width(narrow) is None and stamped_label_width(plain) is None
+    # recordings with twin series of another width: said, recorded as no one width
+    rc, out, err = _run_cli(base + ["--data", str(plain), "--synthetic", str(narrow), "--out",
+                                    str(model), "--force"], capsys)
+    assert rc == 0, err
+    assert (f"ffc-twin: warning: the training folders' labels are regions of different widths "
+            f"({plain}: 0.5 mm, {narrow}: 0.2 mm)") in err
+    doc = json.loads((model / "training.json").read_text())
+    assert doc["label_width_mm"] is None
+    assert math.isnan(label_width_mm(model))
+    # a training.json without the field (older models, the shipped ones): the published δ
+    del doc["label_width_mm"]
+    (model / "training.json").write_text(json.dumps(doc))
+    assert label_width_mm(model) == PUBLISHED_WIDTH_MM == 0.5
+    assert label_width_mm(None) == 0.5  # (perception/default_model)
+    (model / "training.json").write_text(json.dumps(dict(doc, label_width_mm="wide")))
+    with pytest.raises(ModelError, match=r"training\.json: label_width_mm = 'wide': must be a "
+                                         r"positive number of mm"):
+        load_model(model)

@@ -279,6 +279,55 @@ def test_a_region_width_other_than_the_clearance_is_warned():
     assert note in scenario_fit(narrow)[1] and note not in scenario_fit(narrow, hardware=True)[1]
 
 
+# the QA's scenario: a 0.2 mm socket with regions as wide, its measured edges (no width_fit)
+C02 = "socket: {clearance: 0.0002}\nregions: {width_mm: 0.2, edges_mm: [-0.25, 0.25]}"
+LABELS_02 = ("the perception model's labels are δ = 0.5 mm regions, the scenario's "
+             "regions.width_mm = 0.2: its statuses mean other mm ranges")
+
+
+def test_a_region_width_other_than_the_models_labels_is_warned():
+    """The shipped models (labels δ = 0.5 mm: the published data's, the twin model's default
+    scenario) read a 0.2 mm scenario's strokes one or two regions too low, and nothing said so:
+    width_fit compared regions.width_mm with the clearance only."""
+    import math
+
+    from twin.scenario_fit import label_width_fit, scenario_fit, scenario_model_width, width_fit
+
+    s = LoadScenario(data=C02)
+    assert width_fit(s) == []
+    # the shipped models' training.json records no width: the published δ
+    assert scenario_model_width(s) == scenario_model_width(s, hardware=True) == 0.5
+    for hardware in (False, True):
+        notes = scenario_fit(s, 66, hardware=hardware)[1]
+        assert any(LABELS_02 in n for n in notes), notes
+    assert not any("perception model's labels" in n for n in scenario_fit(s)[1])  # (no model)
+    assert label_width_fit(s, 0.2) == [] and label_width_fit(LoadScenario(), 0.5) == []
+    assert scenario_fit(s, 66, model_width_mm=0.2) == scenario_fit(s)  # given: not read
+    (mixed,) = label_width_fit(s, math.nan)
+    assert "different widths" in mixed and "no one mm range" in mixed
+
+
+def test_the_controller_checks_the_width_of_the_model_it_perceives_with():
+    import warnings
+
+    from perception.model import load_model
+    from perception.selection import model_dir_for
+    from twin.controller import MakeController
+
+    s = LoadScenario(data=C02)
+    for hardware in (False, True):
+        with pytest.warns(ScenarioFitWarning, match=re.escape(LABELS_02)):
+            MakeController(s, hardware=hardware)
+    # the loaded classifier's own width, not the scenario's model's: a model of 0.2 mm labels
+    classifier = load_model(model_dir_for(s, "twin"))
+    assert classifier.label_width_mm == 0.5
+    classifier.label_width_mm = 0.2
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        MakeController(s, classifier=classifier)
+    assert not [w for w in seen if "perception model's labels" in str(w.message)]
+
+
 def test_a_largest_correction_beyond_the_rigs_box_is_warned():
     """δ = 2 mm with max_action_regions 3: a 6 mm move from home leaves the ±4 mm box; the
     first such correction faulted the rig after its first stroke, with nothing said before."""

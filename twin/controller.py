@@ -46,6 +46,8 @@ REQUEST, WAIT_CYCLE, WAIT_MEMORY, DONE = range(4)
 # `perception.poll_period` (at most a tenth of this: twin.scenario) and classifies within the
 # same event, and the memory updates within 5 ms, so a healthy stroke arrives far sooner.
 MEMORY_TIMEOUT_S = 1.0
+# How `reliability.memory.matrix_from_config` leads an error of the memory's counts file.
+COUNTS_FIELD_PREFIX = "memory.counts_file: "
 
 
 @dc.dataclass(frozen=True)
@@ -261,14 +263,15 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
         # the twin's own, read on the model's anchor scale.
         scenario = dc.replace(scenario, perception=dc.replace(scenario.perception, session=""))
     chosen_for = None  # the station kind the perception was chosen for (None: given)
+    counts_named = bool(scenario.memory.counts_file)  # (else perception_for sets the model's)
     if classifier is None:
         scenario, classifier = perception_for(scenario, hardware)
         chosen_for = hardware
-    if policy is None:
-        policy = make_policy(scenario, variant)
     # Perception, memory and regions must agree on n when built, not at the first z = ±n.
     # A model trained for other regions is the user's model choice (ModelError: every command
-    # that builds a controller reports it as one line).
+    # that builds a controller reports it as one line, as `study` does). Checked before the
+    # memory is built: its p(z|s) is that model's export, of the model's -n..n too, which the
+    # memory's loader refused naming memory.counts_file, a field the user never set.
     from perception.model import ModelError, regions_mismatch
 
     model_n = getattr(classifier, "n", None)
@@ -276,6 +279,17 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
         model_n, scenario.regions.n, getattr(classifier, "model_dir", None) or "(in memory)")
     if why:
         raise ModelError(why)
+    if policy is None:
+        try:
+            policy = make_policy(scenario, variant)
+        except (OSError, ValueError) as e:
+            if counts_named or not str(e).startswith(COUNTS_FIELD_PREFIX):
+                raise
+            # memory.counts_file is empty: the file refused is the perception model's own
+            # p(z|s) export (`perception.selection.with_model_matrix`), not the user's field.
+            raise type(e)("the perception model's p(z|s) export (memory.counts_file is empty, "
+                          "so the memory takes the model's own): "
+                          + str(e)[len(COUNTS_FIELD_PREFIX):]) from None
     policy_n = getattr(policy, "n", None)  # (the model agrees with the regions by now)
     if policy_n is not None and policy_n != scenario.regions.n:
         raise ValueError(f"controller: statuses disagree: regions.n = {scenario.regions.n}, "
@@ -286,9 +300,10 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
         # With the p(z|s) this memory really uses (the perceiving model's own export, where
         # chosen): a σ that caps γ below γ_target makes most episodes end without a stop.
         warn_gamma_ceiling(policy, scenario.memory.actuation_sigma_mm)
-    # (duck-typed classifier stand-ins name no T; the real rig's edges are measured on it)
+    # (duck-typed classifier stand-ins name no T; the real rig's edges are measured on it.
+    # The δ its labels mean: a loaded model's, else the scenario's model's.)
     check_fit(scenario, getattr(getattr(classifier, "config", None), "length", None),
-              hardware=hardware)
+              hardware=hardware, model_width_mm=getattr(classifier, "label_width_mm", None))
     builder = DiagramBuilder()
     perception = builder.AddNamedSystem(
         "perception", PerceptionSystem.from_scenario(scenario, classifier))

@@ -547,7 +547,10 @@ def _stage_and_swap(folder: Path, tmp: Path, results, seed, engine, overwrite, s
         # header's names (studies.bank) or the first one (`_listed_series`).
         outcome = engine == "physics"
         with open(tmp / "offsets.csv", "w") as f:
-            f.write(f"{TWIN_DATASET_STAMP}: seed {seed}, engine {engine}\n"
+            # (the region width the labels mean, read back by `perception train` into its
+            # model's label_width_mm: `perception.train.folder_label_width`)
+            f.write(f"{TWIN_DATASET_STAMP}: seed {seed}, engine {engine}, regions.width_mm "
+                    f"{scenario.regions.width_mm!r}\n"
                     f"file,label,offset_mm{',inserted' if outcome else ''}\n")
             for name, r in zip(names, results, strict=True):
                 _, label, offset, _ = r

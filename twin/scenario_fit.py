@@ -40,9 +40,13 @@ check). A home pose outside the workspace box is `ValidateScenario`'s (`hardware
 
 Region width and reach
 ----------------------
-`width_fit` (the twin) warns when `regions.width_mm` (δ) differs from `socket.clearance`: the
-shipped models learned regions δ = the clearance wide (at δ = 0.3 mm the default model read a
-0.8 mm offset +1 where the truth was +2). `reach_fit` (the rig) warns when the largest
+`width_fit` (the twin) warns when `regions.width_mm` (δ) differs from `socket.clearance`, the
+study's δ. `label_width_fit` (with the model, twin and rig) warns when it differs from the δ the
+perception model's training labels mean (`perception.model.label_width_mm`, recorded by
+`perception train`; 0.5 mm for the shipped models): the model reads its statuses on its own δ
+(at δ = 0.3 mm the default model read a 0.8 mm offset +1 where the truth was +2; a 0.2 mm
+socket with δ = 0.2 mm, no width_fit warning, read strokes one or two regions too low, unsaid).
+`reach_fit` (the rig) warns when the largest
 correction the driver accepts, `hardware.max_action_regions` × δ from `hardware.home_pose`,
 leaves the workspace box in x (δ = 2 mm faulted the run on its first large correction).
 
@@ -188,17 +192,50 @@ def edges_fit(scenario) -> list[str]:
             "FILE`"]
 
 
+def _same_width(a: float, b: float) -> bool:
+    return abs(a - b) <= 1e-6 * max(a, b)
+
+
 def width_fit(scenario) -> list[str]:
     """Warnings (none or one) on `regions.width_mm` against the twin's socket: the study's
-    region width δ is the connector clearance, and a perception model (and its p(z|s)) reads
-    the regions at the width its training strokes were labelled with."""
+    region width δ is the connector clearance (the perception model's own δ is
+    `label_width_fit`'s)."""
     width, clearance = scenario.regions.width_mm, scenario.socket.clearance * 1e3
-    if abs(width - clearance) <= 1e-6 * max(width, clearance):
+    if _same_width(width, clearance):
         return []
     return [f"regions.width_mm = {width:g} differs from socket.clearance = {clearance:g} mm (the "
             "study's δ is the connector clearance): a status then means another mm range than "
-            "the socket's, and a perception model trained on δ = clearance strokes (the "
-            "shipped ones: 0.5 mm) reads its classes on its own scale"]
+            "the socket's"]
+
+
+def label_width_fit(scenario, model_width_mm: float) -> list[str]:
+    """Warnings (none or one) on `regions.width_mm` against the region width δ the perception
+    model's training labels mean (`perception.model.label_width_mm`: 0.5 mm for the shipped
+    models, NaN for one trained on folders of different widths). A model reads a stroke's
+    status on its own δ: with regions.width_mm = 0.2 mm (and a 0.2 mm socket, its clearance)
+    the shipped models read the strokes one or two regions too low in magnitude, unsaid."""
+    width = scenario.regions.width_mm
+    if math.isnan(model_width_mm):
+        return [f"the perception model was trained on folders whose labels are regions of "
+                f"different widths (its training.json: label_widths_mm), the scenario's "
+                f"regions.width_mm = {width:g}: its statuses mean no one mm range"]
+    if _same_width(width, model_width_mm):
+        return []
+    return [f"the perception model's labels are δ = {model_width_mm:g} mm regions, the "
+            f"scenario's regions.width_mm = {width:g}: its statuses mean other mm ranges (a "
+            f"status it reads is an offset in {model_width_mm:g} mm regions; train one on this "
+            "scenario's strokes: `ffc-twin dataset generate --scenario FILE`, then "
+            "`ffc-twin perception train --synthetic DIR --scenario FILE`)"]
+
+
+def scenario_model_width(scenario, hardware: bool = False) -> float:
+    """`perception.model.label_width_mm` of the model the scenario's controllers perceive with
+    (`perception.selection.model_dir_for`: perception.model_dir, else the packaged model of
+    the twin's strokes, or the recordings' for the rig)."""
+    from perception.model import label_width_mm
+    from perception.selection import model_dir_for
+
+    return label_width_mm(model_dir_for(scenario, "real" if hardware else "twin"))
 
 
 def randomization_fit(scenario) -> list[str]:
@@ -309,14 +346,19 @@ def reach_fit(scenario) -> list[str]:
             "max_action_regions or widen the box)"]
 
 
-def scenario_fit(scenario, model_length: int | None = None, *, hardware: bool = False
-                 ) -> tuple[list[str], list[str]]:
-    """(errors, warnings) of every check here: `stroke_fit` (skipped when `model_length` is
-    None), for the rig (`hardware`) `hardware_fit` and `reach_fit` and, for the simulated
-    station (a rig's edges are measured on it, and it runs at wall clock), `edges_fit`,
-    `width_fit` and `runtime_fit`."""
+def scenario_fit(scenario, model_length: int | None = None, *, hardware: bool = False,
+                 model_width_mm: float | None = None) -> tuple[list[str], list[str]]:
+    """(errors, warnings) of every check here: the model's, `stroke_fit` and `label_width_fit`
+    (skipped when `model_length` is None; `model_width_mm` the δ its labels mean, None: that of
+    the scenario's model, `scenario_model_width`), for the rig (`hardware`) `hardware_fit` and
+    `reach_fit` and, for the simulated station (a rig's edges are measured on it, and it runs
+    at wall clock), `edges_fit`, `width_fit` and `runtime_fit`."""
     errors, notes = (stroke_fit(scenario, model_length, hardware=hardware) if model_length
                      else ([], []))
+    if model_length:
+        if model_width_mm is None:
+            model_width_mm = scenario_model_width(scenario, hardware)
+        notes = notes + label_width_fit(scenario, model_width_mm)
     if hardware:
         errors = errors + hardware_fit(scenario)
         notes = notes + reach_fit(scenario)
@@ -380,11 +422,13 @@ def _located(message: str) -> str:
     return f"{scenario_where(*source, *named_fields(message))}: {message}"
 
 
-def check_fit(scenario, model_length: int | None = None, *, hardware: bool = False) -> list[str]:
+def check_fit(scenario, model_length: int | None = None, *, hardware: bool = False,
+              model_width_mm: float | None = None) -> list[str]:
     """Raise ScenarioError with every error of `scenario_fit`; warn (ScenarioFitWarning) each
     of its warnings and return them. Inside `scenario_source` each leads with its file, line
     and scenario name (the returned warnings too)."""
-    errors, notes = scenario_fit(scenario, model_length, hardware=hardware)
+    errors, notes = scenario_fit(scenario, model_length, hardware=hardware,
+                                 model_width_mm=model_width_mm)
     if errors:
         raise ScenarioError("; ".join(_located(e) for e in errors))
     notes = [_located(note) for note in notes]
