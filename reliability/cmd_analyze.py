@@ -341,7 +341,8 @@ def _frontier(args, st, truth, initial, gammas, alphas) -> dict:
             gammas, alphas, policies, boundaries), csv_path, png_path)
         raise
     # The pair whole or as it was: each file in one piece (an interrupt or a full disk once
-    # left a cut table), and both with interrupts held (a Ctrl-C between the two left the new
+    # left a cut table), the figure on disk before the table replaces the old one
+    # (`_write_frontier`), and both with interrupts held (a Ctrl-C between the two left the new
     # table beside the old figure); the figure takes about a second.
     with interrupts_held():
         _write_frontier(rows, csv_path, png_path, args, st)
@@ -399,12 +400,18 @@ def _keep_partial_frontier(rows, jobs, csv_path, png_path) -> None:
 
 
 def _write_frontier(rows, csv_path, png_path, args, st):
+    """PREFIX.csv and PREFIX.png, both new or both as they were: the figure is drawn into its
+    temporary file and flushed to disk first, then the table replaces the old one, then the
+    figure does (a figure that did not fit on the disk once left the new table beside the old
+    figure). Left behind only by a rename that fails after the table's (as good as never)."""
+    import os
+    import stat
+
     import matplotlib
 
     from reliability import analysis
     from twin.cli_common import atomic_output
 
-    analysis.write_frontier_csv(rows, csv_path)
     # The table's truth: --truth-counts, the counts at --truth-alpha, else the filter's own
     # p(z|s) at its α (as the table; the frontier's α then sweeps only the filter).
     truth_name = (f"truth {args.truth_counts}" if args.truth_counts is not None
@@ -414,5 +421,11 @@ def _write_frontier(rows, csv_path, png_path, args, st):
     with atomic_output(png_path, "wb") as f, matplotlib.rc_context({"savefig.format": "png"}):
         analysis.plot_frontier(rows, f, title=(
             f"Algorithm 1, exact (K = {st.max_iter}, {truth_name})"))
+        # On disk before the table is replaced: a full disk found by this flush (or fsync)
+        # leaves both files as they were (atomic_output removes the figure's temporary).
+        f.flush()
+        if stat.S_ISREG(os.fstat(f.fileno()).st_mode):  # (not a FIFO, /dev/stdout)
+            os.fsync(f.fileno())
+        analysis.write_frontier_csv(rows, csv_path)
     # an earlier interrupted sweep's part, superseded by this whole one
     partial_frontier_file(csv_path).unlink(missing_ok=True)

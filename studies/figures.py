@@ -1,9 +1,10 @@
 """PNG figures of a study: the study's Fig. 7 A–F for both variants, and the headline plots.
 
 Every function takes the pure series of `studies.summary` and writes one PNG (Agg backend, no
-display). Panels follow the study's Fig. 7: A memory revisions per iteration, B perception vs
-memory accuracy, C reliability of correct / incorrect / all estimates, D stopped tests and their
-success rate, E mean absolute status error, F cumulative success rate.
+display), in one piece (`_save`). Panels follow the study's Fig. 7: A memory revisions per
+iteration, B perception vs memory accuracy, C reliability of correct / incorrect / all
+estimates, D stopped tests and their success rate, E mean absolute status error, F cumulative
+success rate.
 """
 
 from pathlib import Path
@@ -30,6 +31,17 @@ def _subplots(*grid, figsize, **kwargs):
 
     fig = Figure(figsize=figsize)
     return fig, fig.subplots(*grid, **kwargs)
+
+
+def _save(fig, path, dpi) -> Path:
+    """`fig` as a PNG at `path`, in one piece (twin.cli_common.atomic_output): a full disk left
+    a cut figure in place of the complete one (a report rewritten by --resume), and its error
+    named the study's folder, not the figure."""
+    from twin.cli_common import atomic_output
+
+    with atomic_output(path, "wb") as f:
+        fig.savefig(f, format="png", dpi=dpi)
+    return Path(path)
 
 
 def _upto(series):
@@ -186,8 +198,7 @@ def fig7_panel(letter, per_variant, path, gamma_target=None):
         ax.set_title(f"{letter}: {LABELS.get(v, v)}", fontsize=10)
     fig.suptitle(f"Fig. 7{letter} — {PANELS[letter]}", fontsize=11)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    return Path(path)
+    return _save(fig, path, 110)
 
 
 def fig7_grid(per_variant, path, gamma_target=None):
@@ -200,8 +211,7 @@ def fig7_grid(per_variant, path, gamma_target=None):
             draw_panel(axes[r][c], letter, per_variant[v], gamma_target, upto)
             axes[r][c].set_title(f"{letter}: {PANELS[letter]} — {LABELS.get(v, v)}", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    return Path(path)
+    return _save(fig, path, 90)
 
 
 def _runs(mask):
@@ -278,8 +288,7 @@ def false_stop_vs_offset(by_offset, analysis_steps, region_edges, path, title):
         ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    return Path(path)
+    return _save(fig, path, 110)
 
 
 def draw_false_stop_within_region(ax, part, within, analysis_mean=None):
@@ -323,5 +332,4 @@ def false_stop_within_region(within, path, analysis_mean=None):
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    return Path(path)
+    return _save(fig, path, 110)

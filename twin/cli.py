@@ -11,7 +11,7 @@ import importlib
 import sys
 import warnings
 
-from twin.cli_common import CliError
+from twin.cli_common import CliError, StdoutFailed
 
 # (command words, module, one-line help)
 COMMANDS = [
@@ -194,6 +194,7 @@ def main(argv=None) -> int:
     import signal
     import threading
 
+    _STDOUT_REPORTED.clear()
     try:
         os.getcwd()
     except FileNotFoundError:
@@ -263,12 +264,29 @@ def console_main() -> int:
     """The `ffc-twin` program (`python -m twin.cli` too): `main`, then Ctrl-C and SIGTERM
     ignored while the interpreter shuts down, its result and message already out (a second
     Ctrl-C landing in torch's exit hooks printed 'Exception ignored in atexit callback' and a
-    traceback).
+    traceback). Its stdout reports a failed write (`twin.cli_common.checked_stdout`: a full
+    disk under `> file` once cut the --json line with exit 0): one line, exit 2.
     `main` itself restores the handlers it found, for a caller in the same process."""
     import signal
 
+    from twin.cli_common import checked_stdout
+
+    checked_stdout()
     try:
-        return main()
+        # stdout flushed here, not by the interpreter's exit: a failure there printed
+        # 'Exception ignored in: <_io.TextIOWrapper name='<stdout>'>' and exited 120.
+        try:
+            rc = main()
+        except SystemExit:  # (argparse's: its --help and --version are on stdout too)
+            _flush_stdout()
+            raise
+        _flush_stdout()
+        return rc
+    except StdoutFailed as e:  # (one _run had not seen: argparse's --help, the last flush)
+        return _stdout_failed(e)
+    except BrokenPipeError:  # (the reader left before the last flush)
+        _stdout_to_devnull()
+        return 141
     finally:  # (also after argparse's SystemExit: --help, a usage error)
         # SIGTERM too: by default it killed the process there (-15 to a parent, not 143, and
         # the exit hooks skipped); a shutdown that hangs still yields to SIGKILL.
@@ -284,9 +302,46 @@ def _interrupted(terminated: bool) -> int:
     return 130
 
 
+def _flush_stdout() -> None:
+    if sys.stdout is not None:  # (None: started with stdout closed)
+        sys.stdout.flush()
+
+
+def _stdout_to_devnull() -> None:
+    """Standard output pointed at /dev/null: what is left in its buffer, flushed as the
+    interpreter exits, goes there rather than raising again (and printing 'Exception
+    ignored')."""
+    import os
+
+    try:
+        fd = sys.stdout.fileno()
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        if devnull != fd:  # (a closed stdout's descriptor is the one open() hands out)
+            os.dup2(devnull, fd)
+            os.close(devnull)
+    except (OSError, ValueError, AttributeError):
+        pass  # (a captured stdout in tests has no descriptor)
+
+
+_STDOUT_REPORTED = []  # _stdout_failed said it, this `main` (the last flush may fail again)
+
+
+def _stdout_failed(e: StdoutFailed) -> int:
+    if not _STDOUT_REPORTED:
+        _STDOUT_REPORTED.append(e)
+        print(f"ffc-twin: error: cannot write standard output ({e.strerror}): what the "
+              "command printed there is cut short; the output files it had finished are "
+              "whole, those it had not are left as they were (free the space or send stdout "
+              "elsewhere, then rerun)", file=sys.stderr)
+    _stdout_to_devnull()
+    return 2
+
+
 def _run(args) -> int:
     try:
         return int(args.func(args) or 0)
+    except StdoutFailed as e:  # (sys.stdout of the program: twin.cli_common.checked_stdout)
+        return _stdout_failed(e)
     except CliError as e:
         print(f"ffc-twin: error: {e}", file=sys.stderr)
         return 2
@@ -318,13 +373,7 @@ def _run(args) -> int:
             # The reader of stdout went away (`ffc-twin ... | head`): as a shell tool does,
             # stop quietly with 128 + SIGPIPE; stdout goes to /dev/null so that the exit's
             # flush does not raise again.
-            import os
-
-            try:
-                devnull = os.open(os.devnull, os.O_WRONLY)
-                os.dup2(devnull, sys.stdout.fileno())
-            except (OSError, ValueError, AttributeError):
-                pass  # (a captured stdout in tests has no descriptor)
+            _stdout_to_devnull()
             return 141
         if isinstance(e, OSError) and e.filename is not None:
             # An OSError about a path (each reader's own: a name over 255 bytes, a full disk,

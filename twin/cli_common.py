@@ -3,12 +3,16 @@
 Conventions every subcommand follows:
 - `--scenario FILE` / `--scenario-name NAME` (the packaged default scenario when omitted);
 - `--json`: one JSON object as the *last* line of stdout (human-readable text may precede it);
+  a stdout that cannot take it (a full disk under `> file`) is an error, exit 2
+  (`checked_stdout`), never a cut line with exit 0;
 - long work shows progress on stderr unless `--quiet`: a tqdm bar on a terminal, else (a batch
-  job's log) a plain line about every `LOG_EVERY_S` (60 s), none for shorter work;
+  job's log) a plain line about every `LOG_EVERY_S` (60 s), none for shorter work; best-effort
+  (a log that cannot take a line gets no more, and the work goes on);
 - a user error exits 2 with a message on stderr naming the file/field/value (`CliError`).
 """
 
 import contextlib
+import io
 import json
 import math
 import signal
@@ -18,6 +22,70 @@ import threading
 
 class CliError(Exception):
     """A user-facing error: printed as `ffc-twin: error: ...`, exit status 2."""
+
+
+class StdoutFailed(Exception):
+    """Standard output could not be written (a full disk or file-size limit under `> file`):
+    raised by `checked_stdout`'s stream in place of the OSError (its __cause__). Not an OSError:
+    a command's handler of its own files' errors (`atomic_output`, a report's) must not take
+    it for one of theirs. `twin.cli` says so in one line, exit 2."""
+
+    def __init__(self, error: OSError):
+        super().__init__(error.strerror or str(error))
+        self.errno, self.strerror = error.errno, error.strerror or str(error)
+
+
+class _CheckedStdout(io.TextIOWrapper):
+    """sys.stdout of the `ffc-twin` program (`checked_stdout`): a write or flush that fails
+    raises StdoutFailed (a BrokenPipeError stays one: the reader left, `ffc-twin ... | head`);
+    `unbuffered` (PYTHONUNBUFFERED, -u) flushes every write, as the stream it replaces did."""
+
+    def __init__(self, buffer, *, unbuffered: bool, **kwargs):
+        super().__init__(buffer, **kwargs)
+        self._unbuffered = unbuffered
+
+    def write(self, s):
+        try:
+            n = super().write(s)
+            if self._unbuffered:
+                super().flush()
+            return n
+        except BrokenPipeError:
+            raise
+        except OSError as e:
+            raise StdoutFailed(e) from e
+
+    def flush(self):
+        try:
+            super().flush()
+        except BrokenPipeError:
+            raise
+        except OSError as e:
+            raise StdoutFailed(e) from e
+
+
+def checked_stdout() -> None:
+    """sys.stdout replaced, for the `ffc-twin` program, by one whose failed writes raise
+    StdoutFailed. Under PYTHONUNBUFFERED Python's stdout writes to the raw file, and a short
+    write there (a full disk, a file-size limit: the last part of a --json line) was dropped
+    without an error (CPython issue 85393: exit 0, a cut line); a BufferedWriter writes the
+    rest or raises. Without it the error named no stream ('cannot write an output'). The stream
+    it replaces (sys.__stdout__) stays open on the same file; one that is not Python's own
+    (None: stdout closed; a test's capture) is left as it is."""
+    old = sys.stdout
+    if old is None or old is not sys.__stdout__ or not isinstance(old, io.TextIOWrapper):
+        return
+    try:
+        buffer = old.buffer
+        old.flush()
+    except (AttributeError, ValueError, OSError):
+        return
+    unbuffered = isinstance(buffer, io.RawIOBase)
+    if unbuffered:
+        buffer = io.BufferedWriter(buffer)
+    sys.stdout = _CheckedStdout(buffer, unbuffered=unbuffered, encoding=old.encoding,
+                                errors=old.errors, newline="\n",
+                                line_buffering=old.line_buffering)
 
 
 INTERRUPTS = frozenset({signal.SIGINT, signal.SIGTERM})  # how a command is stopped from outside
@@ -592,6 +660,11 @@ def strict_json(obj, indent=None) -> str:
 def emit_json(obj, stream=None):
     """Print `obj` as one JSON line (NaN/inf become null so the line is strict JSON)."""
     stream = stream or sys.stdout
+    if stream is None:  # (started with stdout closed, `>&-`: print drops it, this traceback'd)
+        import errno
+        import os
+
+        raise StdoutFailed(OSError(errno.EBADF, os.strerror(errno.EBADF)))
     stream.write(strict_json(obj) + "\n")
     stream.flush()
 
@@ -625,6 +698,7 @@ class _LogProgress:
             total = len(iterable)
         self.total, self.desc, self.n, self.postfix = total, desc or "progress", 0, ""
         self.t0 = self.last = time.monotonic()
+        self.broken = False  # a progress line could not be written: no more (update)
 
     def __iter__(self):
         for item in self.iterable:
@@ -636,9 +710,17 @@ class _LogProgress:
 
         self.n += n
         now = time.monotonic()
-        if now - self.last >= LOG_EVERY_S:
+        if now - self.last >= LOG_EVERY_S and not self.broken:
             self.last = now
-            print(self._line(now - self.t0), file=sys.stderr, flush=True)
+            try:
+                if sys.stderr is None:  # (started with stderr closed: print's None is stdout)
+                    raise OSError("no stderr")
+                print(self._line(now - self.t0), file=sys.stderr, flush=True)
+            except OSError:
+                # Progress is for the eye, best-effort: a log that cannot take a line (a full
+                # disk, a closed stderr) stopped a study with nothing said (exit 1); the work
+                # goes on, its results in their files, with no more progress lines.
+                self.broken = True
 
     def set_postfix(self, **values):
         self.postfix = ", ".join(f"{k} {v}" for k, v in values.items())
