@@ -688,7 +688,8 @@ def _report(args, store, spec, scenario, out_dir, identity, notes, run_fig, done
         info["bank_offsets"] = _bank_offsets_file(spec.bank_dir) or "none (drawn per region)"
     if spec.tier == "physics":
         # (strokes within `calibrate edges`' default --tol-mm of an edge may go either way)
-        if note := store.truth_note(scenario.regions.edges_mm, DEFAULT_TOL_MM):
+        if note := store.truth_note(scenario.regions.edges_mm, DEFAULT_TOL_MM,
+                                    scenario=scenario):
             notes.append(note)
             print(f"  {note}")
     if notes:

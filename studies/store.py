@@ -355,29 +355,31 @@ class StudyStore:
         return int(self.conn.execute(
             "SELECT COUNT(*) FROM iterations WHERE inserted = 1").fetchone()[0])
 
-    def truth_note(self, edges_mm, tol_mm: float, outcome: str = "", motion=None) -> str:
+    def truth_note(self, edges_mm, tol_mm: float, outcome: str = "", scenario=None) -> str:
         """`truth_disagreements` as the note a physics study and `simulate` print ("" when
-        none); `outcome`: the one episode's (simulate), said to be the label's; `motion`: the
-        scenario's MotionConfig, whose depths the note quotes where it blames them.
+        none); `outcome`: the one episode's (simulate), said to be the label's; `scenario`: the
+        one the strokes ran on (None: the edges are named).
 
-        Where no stroke inserted at all, the contradictions are all M strokes that did not
-        insert, and nothing places the insertable region elsewhere: stale edges would leave
-        the strokes that do insert outside M, so the note names the stroke's depth
-        (motion.insert_depth against inserted_depth: a 0.76 mm stroke was accepted and never
-        inserted, while `calibrate edges` refuses such a station, its aligned stroke blocked;
-        a firm grip, socket.contact_modulus 1e6, blocks the default stroke alike) rather than
-        regions.edges_mm; a study's that inserted anywhere names the edges."""
+        Where no stroke inserted at all and the scenario's edges fit its geometry
+        (`twin.scenario_fit.edges_fit` says nothing), the contradictions are M strokes that did
+        not insert although M lies where the socket captures: the note names the stroke's
+        depth (`twin.edges.no_insertion_advice`: a 0.76 mm stroke was accepted and never
+        inserted, while `calibrate edges` refuses such a station) rather than regions.edges_mm.
+        Edges off the geometry are named even then (a few strokes, none of them within the
+        true capture range, insert nowhere either)."""
         bad, known = self.truth_disagreements(edges_mm, tol_mm)
         if not bad:
             return ""
         whose = (f", and the outcome ({outcome.replace('_', ' ')}) is the label's, not the "
                  "physics'" if outcome else "")
         head = f"truth: {bad} of {known} strokes farther than {tol_mm} mm from the edges have "
-        if not self.inserted_strokes():
+        if scenario is not None and not self.inserted_strokes():
             from twin.edges import no_insertion_advice
+            from twin.scenario_fit import edges_fit
 
-            return (head + f"a label the physics contradicts (truth.status M but not "
-                    f"inserted){whose}: {no_insertion_advice(motion)}")
+            if not edges_fit(scenario):
+                return (head + f"a label the physics contradicts (truth.status M but not "
+                        f"inserted){whose}: {no_insertion_advice(scenario.motion)}")
         return (head + "a label the physics contradicts (truth.status M but not inserted, or "
                 f"inserted outside M){whose}: regions.edges_mm do not fit this geometry; "
                 "measure them with `ffc-twin calibrate edges --write`")

@@ -20,7 +20,7 @@ def _load(text: str):
 @pytest.mark.parametrize("text, field, most", [
     ("motion: {ascend_speed: 0.1}", "motion.ascend_speed", "0.05"),
     ("motion: {translate_speed: 1.0}", "motion.translate_speed", "0.05"),
-    ("motion: {insert_speed: 0.06}", "motion.insert_speed", "0.05"),
+    ("motion: {insert_speed: 0.06, monitor_period: 0.005}", "motion.insert_speed", "0.05"),
     # the bound is the servo's share of the tracking bound over the plant step
     ("arm: {tracking_tolerance: 5.0e-5, ik_position_tolerance: 1.0e-7}\n"
      "  motion: {ascend_speed: 0.03}", "motion.ascend_speed", "0.025"),
@@ -31,14 +31,21 @@ def test_speeds_the_servo_cannot_follow_are_refused_naming_the_field(text, field
     """0.1 m/s ascended 0.105 mm behind its path (0.1 mm allowed) with the default gains, and
     every episode faulted MOTION_TIMEOUT; the lag is one plant step's travel whatever the
     gains (0.094-0.114 mm from kp ×0.5..×2, kd ×0.5..×1.4)."""
-    with pytest.raises(ScenarioError, match=rf"`{re.escape(field)}` = .*must be at most "
-                                            rf"{re.escape(most)} m/s: the arm's explicit joint "
-                                            r"servo .*arm\.tracking_tolerance"):
-        _load(text)
+    from twin.scenario_fit import check_fit, scenario_fit
+    from twin.station import MakeStation
+
+    s = _load(text)  # (a rig's arm follows its own limits: the scenario loads)
+    says = (rf"`{re.escape(field)}` = .*must be at most {re.escape(most)} m/s: the arm's "
+            r"explicit joint servo .*arm\.tracking_tolerance")
+    with pytest.raises(ScenarioError, match=says):
+        check_fit(s)  # (simulate, study, view: before any work)
+    with pytest.raises(ScenarioError, match=says):
+        MakeStation(s)  # (every simulated station: dataset, calibrate, bench, the emulator)
+    assert not [e for e in scenario_fit(s, hardware=True)[0] if "servo" in e]
 
 
 def test_speeds_at_their_bound_and_the_packaged_scenarios_load():
-    from twin.station_config import station_problems
+    from twin.station_config import servo_problems, station_problems
 
     _load("motion: {ascend_speed: 0.05, translate_speed: 0.05, insert_speed: 0.05, "
           "monitor_period: 0.005}")
@@ -46,7 +53,8 @@ def test_speeds_at_their_bound_and_the_packaged_scenarios_load():
     scenarios = Path(__file__).resolve().parents[1] / "studies" / "scenarios"
     for f in sorted(scenarios.glob("*.yaml")):
         for name in yaml.safe_load(f.read_text()):
-            assert list(station_problems(LoadScenario(filename=f, scenario_name=name))) == []
+            s = LoadScenario(filename=f, scenario_name=name)
+            assert list(station_problems(s)) == [] == list(servo_problems(s))
     m = Scenario().motion
     assert max(m.insert_speed, m.ascend_speed, m.translate_speed) <= 0.2 * 0.05
 
@@ -91,24 +99,27 @@ def test_the_truth_note_names_the_stroke_depth_when_no_stroke_inserted():
     edges` refused them (the aligned stroke does not insert). With no insertion at all
     nothing places the insertable region elsewhere: the note names the depth."""
     edges = (-0.419, 0.419)
-    m = _load("motion: {insert_depth: 0.00076}").motion
+    s = _load("motion: {insert_depth: 0.00076}")
     store = _store_with([(1, 0.899, 0), (0, -0.101, 0)])  # simulate --offset 0.9's strokes
     try:
-        note = store.truth_note(edges, 0.01, "correct_stop", motion=m)
+        note = store.truth_note(edges, 0.01, "correct_stop", scenario=s)
         assert note.startswith("truth: 1 of 2 strokes farther than 0.01 mm from the edges")
         assert "(truth.status M but not inserted), and the outcome (correct stop)" in note
         assert "no stroke inserted at all" in note and "do not fit this geometry" not in note
         assert "motion.insert_depth must exceed it (0.76 mm against 0.75 mm)" in note
         assert "motion.inserted_depth" in note and "calibrate edges --write" in note
-        # (a study's note, without the scenario's motion: the fields, not their values)
-        bare = store.truth_note(edges, 0.01)
-        assert "motion.insert_depth must exceed it by" in bare and "mm against" not in bare
+        # without the scenario (nothing says the edges fit): the edges, as before
+        assert "do not fit this geometry" in store.truth_note(edges, 0.01)
+        # edges off the geometry (a few strokes, none inside the true capture): the edges
+        off = _load("motion: {insert_depth: 0.00076}\n  regions: {edges_mm: [-0.8, 0.2]}")
+        note = store.truth_note(edges, 0.01, scenario=off)
+        assert "do not fit this geometry" in note and "motion.insert_depth" not in note
     finally:
         store.close()
     # A stroke that inserted anywhere (here outside M: the edges are stale) keeps the edges'.
     store = _store_with([(1, 0.899, 0), (0, -0.101, 0), (-1, -0.6, 1)])
     try:
-        note = store.truth_note(edges, 0.01, motion=m)
+        note = store.truth_note(edges, 0.01, scenario=s)
         assert note.startswith("truth: 2 of 3 strokes") and "do not fit this geometry" in note
         assert "motion.insert_depth" not in note
     finally:
@@ -134,11 +145,14 @@ def test_simulate_with_a_shallow_stroke_names_motion_insert_depth(tmp_path, caps
     assert "do not fit this geometry" not in note and f"note: {note}" in err
 
 
-@pytest.mark.parametrize("inserted, says", [
-    ((False, False, False), "motion.insert_depth must exceed it (0.76 mm against 0.75 mm)"),
-    ((False, True, False), "] do not fit this geometry, and the dataset teaches")])
+@pytest.mark.parametrize("edges, inserted, says", [
+    ("", (False, False, False), "motion.insert_depth must exceed it (0.76 mm against 0.75 mm)"),
+    ("", (False, True, False), "] do not fit this geometry, and the dataset teaches"),
+    # edges off the geometry: its M series may all lie outside the true capture range
+    ("\nregions: {edges_mm: [-0.8, 0.2]}", (False, False, False),
+     "[-0.8, 0.2] do not fit this geometry, and the dataset teaches")])
 def test_a_physics_datasets_contradicted_labels_name_the_depth_when_nothing_inserted(
-        inserted, says):
+        edges, inserted, says):
     """`dataset generate --engine physics` names the stroke depth as the study's note does
     where none of its strokes inserted (it named the edges, which `calibrate edges` cannot
     measure on such a station), and the edges where any did."""
@@ -148,7 +162,7 @@ def test_a_physics_datasets_contradicted_labels_name_the_depth_when_nothing_inse
     from twin.dataset import Series
     from twin.scenario_fit import ScenarioFitWarning
 
-    s = LoadScenario(data="motion: {insert_depth: 0.00076}")
+    s = LoadScenario(data="motion: {insert_depth: 0.00076}" + edges)
     results = [Series((i, label, offset, np.zeros((66, 3))), ins) for i, (label, offset, ins)
                in enumerate(zip((0, 2, 0), (0.0, 1.1, 0.1), inserted, strict=True))]
     with pytest.warns(ScenarioFitWarning) as seen:

@@ -88,6 +88,27 @@ def test_the_killed_worker_is_named_not_the_survivor_the_executor_terminated(mon
     assert "killed by SIGKILL" in str(exc.value) and "SIGTERM" not in str(exc.value), exc.value
 
 
+def _die_after_recycling(x):
+    if x == 0:
+        time.sleep(0.3)
+    elif x == 2:
+        time.sleep(0.6)
+        os.kill(os.getpid(), signal.SIGKILL)
+    return x
+
+
+def test_retired_workers_exiting_normally_are_not_named_as_the_death():
+    """Recycled pools (tasks_per_worker, as a study's and dataset generate's): the retired
+    generation's workers exit with status 0 on the shutdown sentinel; taken for causes they
+    ended the grace before the SIGKILL was seen (3 runs in 5 named only 'exited with status
+    0')."""
+    for _ in range(3):
+        with pytest.raises(WorkerDied) as e:
+            list(imap_unordered(_die_after_recycling, list(range(6)), 2, tasks_per_worker=1,
+                                what="test worker"))
+        assert "killed by SIGKILL" in str(e.value) and "status 0" not in str(e.value)
+
+
 def test_a_stopped_stream_kills_its_workers_at_once():
     """Leaving the loop (a KeyboardInterrupt in the caller) closes the stream: the workers busy
     with 30 s tasks are killed, not waited for."""

@@ -199,7 +199,7 @@ def _warn_label_contradictions(scenario, results) -> None:
     from perception.evaluate import status_names
     from twin import dataset as D
     from twin.edges import DEFAULT_TOL_MM, no_insertion_advice
-    from twin.scenario_fit import ScenarioFitWarning
+    from twin.scenario_fit import ScenarioFitWarning, edges_fit
 
     edges = scenario.regions.edges_mm
     bad, known = D.label_contradictions(results, edges, DEFAULT_TOL_MM)
@@ -211,7 +211,9 @@ def _warn_label_contradictions(scenario, results) -> None:
                       f"{'inserted' if inserted else 'not inserted'})"
                       for i, label, offset, inserted in bad[:NAMED_SERIES])
     lo, hi = (float(e) for e in edges)
-    if any(getattr(r, "inserted", None) for r in results):
+    # (no stroke inserted at all, on edges that fit the geometry: the stroke's depth, as a
+    # study's note says, `StudyStore.truth_note`)
+    if any(getattr(r, "inserted", None) for r in results) or edges_fit(scenario):
         why = (f"regions.edges_mm = [{lo:g}, {hi:g}] do not fit this geometry, and the dataset "
                "teaches those labels; measure them with `ffc-twin calibrate edges --write`")
     else:

@@ -117,8 +117,8 @@ def _note_truth_disagreements(scenario, record) -> str:
     (`study`'s note, by the same check: `StudyStore.truth_note`): the outcome is
     classified by the label (`reliability.records.classify_outcome`: a stop where truth.status
     is M is correct), which regions.edges_mm give, not by whether the stroke inserted. Where no
-    stroke inserted at all the note names motion.insert_depth (with its and inserted_depth's
-    values), not the edges. Returns
+    stroke inserted at all, on edges that fit the geometry, the note names motion.insert_depth
+    (with its and inserted_depth's values), not the edges. Returns
     the note ("" when none), for the --json record's `notes`."""
     from pathlib import Path
 
@@ -130,7 +130,7 @@ def _note_truth_disagreements(scenario, record) -> str:
     try:
         store.write_unit(0, record.variant, [0], [record], 0.0)
         note = store.truth_note(scenario.regions.edges_mm, DEFAULT_TOL_MM, record.outcome,
-                                motion=scenario.motion)
+                                scenario=scenario)
     finally:
         store.close()
     if not note:

@@ -187,8 +187,8 @@ class _Generation:
         survivors) before its error reaches us."""
         self.known.update(self.processes)
 
-    def deaths(self) -> list[tuple[bool, str]]:
-        """How the workers that have exited ended, each as (by SIGTERM, 'pid 12 killed by
+    def deaths(self) -> list[tuple[int, str]]:
+        """How the workers that have exited ended, each as (exit code, 'pid 12 killed by
         SIGKILL' / 'pid 13 exited with status 1'): a SIGTERM is most likely the broken
         executor's own, sent to the survivors (imap_unordered's `died` prefers the others)."""
         out = []
@@ -203,7 +203,7 @@ class _Generation:
                     how = f"killed by signal {-code}"
             else:
                 how = f"exited with status {code}"
-            out.append((code == -signal.SIGTERM, f"pid {pid} {how}"))
+            out.append((code, f"pid {pid} {how}"))
         return out
 
     def a_worker_died(self) -> bool:
@@ -374,8 +374,11 @@ def imap_unordered(fn, tasks, workers: int, *, initializer=None, initargs=(), wi
         # end of the grace).
         deadline = time.monotonic() + 1.0
         while True:
-            found = [d for g in gens + retired for d in g.deaths()]
-            how = [text for by_term, text in found if not by_term]
+            # (a retired generation's workers exit with status 0 on the shutdown sentinel:
+            # not a death, and taken for a cause it ended the grace before the SIGKILL showed)
+            found = [d for g in gens for d in g.deaths()] + [
+                (code, text) for g in retired for code, text in g.deaths() if code != 0]
+            how = [text for code, text in found if code != -signal.SIGTERM]
             if how or time.monotonic() >= deadline:
                 break
             time.sleep(0.02)

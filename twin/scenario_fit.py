@@ -352,7 +352,7 @@ def scenario_fit(scenario, model_length: int | None = None, *, hardware: bool = 
     (skipped when `model_length` is None; `model_width_mm` the δ its labels mean, None: that of
     the scenario's model, `scenario_model_width`), for the rig (`hardware`) `hardware_fit` and
     `reach_fit` and, for the simulated station (a rig's edges are measured on it, and it runs
-    at wall clock), `edges_fit`, `width_fit` and `runtime_fit`."""
+    at wall clock), `servo_fit`, `edges_fit`, `width_fit` and `runtime_fit`."""
     errors, notes = (stroke_fit(scenario, model_length, hardware=hardware) if model_length
                      else ([], []))
     if model_length:
@@ -363,8 +363,19 @@ def scenario_fit(scenario, model_length: int | None = None, *, hardware: bool = 
         errors = errors + hardware_fit(scenario)
         notes = notes + reach_fit(scenario)
     else:
+        errors = errors + servo_fit(scenario)
         notes = notes + edges_fit(scenario) + width_fit(scenario) + runtime_fit(scenario)
     return errors, notes
+
+
+def servo_fit(scenario) -> list[str]:
+    """Errors (none or more) of the motion speeds the simulated arm's servo cannot follow
+    (`twin.station_config.servo_problems`; MakeStation refuses them too, this says it before
+    any work), as ValidateScenario words them. The rig's arm follows its own limits."""
+    from twin.station_config import servo_problems
+
+    return [f"scenario field `{field}` = {value!r}: {why}"
+            for field, value, why in servo_problems(scenario)]
 
 
 def scenario_where(filename, scenario_name, *fields: str) -> str:

@@ -36,7 +36,7 @@ MIN_SOCKET_WALL = 0.5e-3
 # tolerance from its target, and the tracking check (arm.tracking_tolerance) counts that miss
 # against the tool; at most half of that bound goes to the IK, the rest is the servo's lag (the
 # default gains use up to 0.046 mm of the 0.1 mm), which bounds the motion speeds: the servo
-# lags one plant step's travel (`station_problems`).
+# lags one plant step's travel (`servo_problems`).
 IK_ACCEPTED_MISS = 10.0
 IK_TRACKING_SHARE = 0.5
 # The station monitor's ticks per plant step at most (motion.monitor_period >= time_step / this).
@@ -73,7 +73,7 @@ class ArmConfig:
     # a motion it cannot follow (weak arm.kp / arm.kd). The default gains stay within 0.05 mm
     # (0.046 mm on a blocked L3 stroke at -1.92 mm, 0.01-0.03 mm elsewhere); 0.1 mm is a fifth
     # of a region. The fault is latched: the station takes no further cycle. It bounds the
-    # motion.*_speed too: the servo lags one plant step's travel (`station_problems`).
+    # motion.*_speed too: the servo lags one plant step's travel (`servo_problems`).
     tracking_tolerance: float = 1.0e-4
 
 
@@ -469,30 +469,6 @@ def station_problems(s):
                 f"must be >= plant_config.time_step / {MAX_MONITOR_TICKS_PER_STEP} = "
                 f"{floor:.4g} s (below the step only as far as the divergence guard's "
                 f"motion.max_penetration / insert_speed = {guard:.4g} s asks)")
-    # The explicit joint servo (twin.station._add_joint_control: τ from the state at the start
-    # of each plant step, velocity feedforward, no acceleration's) follows its reference one
-    # plant step behind: the tool lags a motion at speed v by ~v·time_step, whatever arm.kp /
-    # arm.kd (measured on the ascent at 0.1 m/s, 1 ms: 0.105 mm at the default gains, 0.094-
-    # 0.114 mm from kp ×0.5..×2 and kd ×0.5..×1.4; 0.051 mm at 0.5 ms), and the tracking check
-    # reads that lag at each poll. Held to the servo's share of arm.tracking_tolerance (the
-    # IK's is bounded above): 0.05 m/s by default, where the ascent misses by 0.058 mm (0.076
-    # mm at kp ×0.25, kd ×0.5); the default gains ran to 0.09 m/s and faulted every cycle as
-    # MOTION_TIMEOUT from 0.095 m/s (0.1 m/s was accepted, then blamed arm.kp / arm.kd).
-    if _finite(dt) and dt > 0:
-        most = (1 - IK_TRACKING_SHARE) * a.tracking_tolerance / dt
-        for name, v in (("motion.translate_speed", m.translate_speed),
-                        ("motion.insert_speed", m.insert_speed),
-                        ("motion.ascend_speed", m.ascend_speed)):
-            if v > most * (1 + 1e-9):
-                yield name, v, (
-                    f"must be at most {most:.4g} m/s: the arm's explicit joint servo follows "
-                    f"its reference one plant step behind, a lag of the speed × "
-                    f"plant_config.time_step = {dt:g} s whatever arm.kp / arm.kd, and the "
-                    f"path-following check holds it to {1 - IK_TRACKING_SHARE:g} × "
-                    f"arm.tracking_tolerance = {(1 - IK_TRACKING_SHARE) * a.tracking_tolerance:.4g}"
-                    " m (the rest is the IK's; the servo's own transients, set by arm.kp / "
-                    "arm.kd, add to it): at about twice this speed every cycle faults as "
-                    "MOTION_TIMEOUT")
     if m.inserted_depth >= m.insert_depth:
         yield "motion.inserted_depth", m.inserted_depth, (
             f"must be less than motion.insert_depth = {m.insert_depth:.6g} m")
@@ -590,7 +566,8 @@ def _scaled(s, factors: dict):
 def randomization_problems(s):
     """(field, value, why) of the first `sensor.randomization` range whose extreme draw gives a
     station `station_problems` refuses (`dataset generate --engine physics` builds one per
-    series: depth ×4 was refused there as `motion.insert_depth`, a field the user never set).
+    series: depth ×4 was refused there as `motion.insert_depth`, a field the user never set),
+    or a speed its servo cannot follow (`servo_problems`).
     Run on a scenario whose own station passes. Every station bound is monotonic in each
     factor, so the corners of the ranges are the extreme draws; a failing corner is blamed on
     the fewest ranges that fail together."""
@@ -602,7 +579,8 @@ def randomization_problems(s):
         return  # (ValidateSensorConfig names a malformed range)
 
     def first_problem(factors):
-        return next(iter(station_problems(_scaled(s, factors))), None)
+        x = _scaled(s, factors)
+        return next(iter(station_problems(x)), None) or next(iter(servo_problems(x)), None)
 
     names = list(ranges)
     if first_problem({}) is not None or all(
@@ -625,3 +603,36 @@ def randomization_problems(s):
                        f"at its draw ×{f0:g}{also}, `dataset generate --engine physics` "
                        f"builds its station with {field} = {shown}: {why}")
                 return
+
+
+def servo_problems(s):
+    """(field, value, why) for each motion speed the simulated arm cannot follow: the twin's
+    own servo (a real arm's controller follows its own limits, so `hil run` is not held to
+    this: MakeStation's simulated path and `twin.scenario_fit`'s station checks are).
+
+    The explicit joint servo (twin.station._add_joint_control: τ from the state at the start
+    of each plant step, velocity feedforward, no acceleration's) follows its reference one
+    plant step behind: the tool lags a motion at speed v by ~v·time_step, whatever arm.kp /
+    arm.kd (measured on the ascent at 0.1 m/s, 1 ms: 0.105 mm at the default gains, 0.094-
+    0.114 mm from kp ×0.5..×2 and kd ×0.5..×1.4; 0.051 mm at 0.5 ms), and the tracking check
+    reads that lag at each poll. Held to the servo's share of arm.tracking_tolerance (the
+    IK's is bounded by station_problems): 0.05 m/s by default, where the ascent misses by
+    0.058 mm (0.076 mm at kp ×0.25, kd ×0.5); the default gains ran to 0.09 m/s and faulted
+    every cycle as MOTION_TIMEOUT from 0.095 m/s (0.1 m/s was accepted, then blamed arm.kp /
+    arm.kd). Run on a validated scenario."""
+    a, m, dt = s.arm, s.motion, s.plant_config.time_step
+    if _finite(dt) and dt > 0:
+        most = (1 - IK_TRACKING_SHARE) * a.tracking_tolerance / dt
+        for name, v in (("motion.translate_speed", m.translate_speed),
+                        ("motion.insert_speed", m.insert_speed),
+                        ("motion.ascend_speed", m.ascend_speed)):
+            if v > most * (1 + 1e-9):
+                yield name, v, (
+                    f"must be at most {most:.4g} m/s: the arm's explicit joint servo follows "
+                    f"its reference one plant step behind, a lag of the speed × "
+                    f"plant_config.time_step = {dt:g} s whatever arm.kp / arm.kd, and the "
+                    f"path-following check holds it to {1 - IK_TRACKING_SHARE:g} × "
+                    f"arm.tracking_tolerance = {(1 - IK_TRACKING_SHARE) * a.tracking_tolerance:.4g}"
+                    " m (the rest is the IK's; the servo's own transients, set by arm.kp / "
+                    "arm.kd, add to it): at about twice this speed every cycle faults as "
+                    "MOTION_TIMEOUT")
