@@ -169,3 +169,14 @@ def test_a_physics_datasets_contradicted_labels_name_the_depth_when_nothing_inse
         _warn_label_contradictions(s, results)
     (w,) = seen
     assert says in str(w.message), str(w.message)
+
+
+def test_simulate_names_the_file_and_line_of_a_speed_the_servo_cannot_follow(tmp_path, capsys):
+    from twin.cli import main
+
+    f = tmp_path / "fast.yaml"
+    f.write_text("Default:\n  motion: {ascend_speed: 0.1}\n")
+    assert main(["simulate", "--scenario", str(f), "--offset", "0.9"]) == 2
+    err = capsys.readouterr().err
+    assert f"{f}:2 (scenario `Default`): scenario field `motion.ascend_speed` = 0.1: must be at " \
+           "most 0.05 m/s" in err, err

@@ -433,6 +433,14 @@ def _located(message: str) -> str:
     return f"{scenario_where(*source, *named_fields(message))}: {message}"
 
 
+def check_servo_fit(scenario) -> None:
+    """Raise ScenarioError with `servo_fit`'s errors (led by its file and line inside
+    `scenario_source`, as `check_fit`'s): MakeStation's simulated path."""
+    errors = servo_fit(scenario)
+    if errors:
+        raise ScenarioError("; ".join(_located(e) for e in errors))
+
+
 def check_fit(scenario, model_length: int | None = None, *, hardware: bool = False,
               model_width_mm: float | None = None) -> list[str]:
     """Raise ScenarioError with every error of `scenario_fit`; warn (ScenarioFitWarning) each

@@ -801,10 +801,9 @@ def MakeStation(scenario, hardware: bool = False, meshcat=None, offset_mm: float
             raise ValueError(f"MakeStation(hardware=True): {', '.join(given)} describe the "
                              "simulated station only")
         return MakeHardwareStation(scenario)
-    from twin.station_config import servo_problems
+    from twin.scenario_fit import check_servo_fit
 
-    for field, value, why in servo_problems(scenario):  # (the twin's arm only: not the rig's)
-        raise ScenarioError(f"scenario field `{field}` = {value!r}: {why}")
+    check_servo_fit(scenario)  # (the twin's arm only: a rig's follows its own limits)
     from pydrake.math import RigidTransform
     from pydrake.multibody.parsing import Parser
     from pydrake.multibody.plant import AddMultibodyPlant
