@@ -180,3 +180,27 @@ def test_simulate_names_the_file_and_line_of_a_speed_the_servo_cannot_follow(tmp
     err = capsys.readouterr().err
     assert f"{f}:2 (scenario `Default`): scenario field `motion.ascend_speed` = 0.1: must be at " \
            "most 0.05 m/s" in err, err
+
+
+@pytest.mark.parametrize("words, lead", [
+    (["dataset", "generate", "--engine", "physics", "--per-region", "1", "--out", "{tmp}/ds"],
+     ""),
+    (["calibrate", "edges"], ""),
+    (["bench", "station", "--", "--repeats", "1"], ""),
+    (["hil", "emulator", "--backend", "twin", "--max-seconds", "3"], "hil emulator: ")])
+def test_commands_building_stations_name_the_file_and_line_of_a_speed_too(tmp_path, capsys,
+                                                                          words, lead):
+    """Those that build stations without a controller named only the field (MakeStation's
+    refusal, outside any scenario_source)."""
+    from twin.cli import main
+
+    f = tmp_path / "fast.yaml"
+    f.write_text("Default:\n  motion:\n    ascend_speed: 0.1\n")
+    words = [w.format(tmp=tmp_path) for w in words]
+    at = words.index("--") if "--" in words else len(words)
+    words[at + (1 if "--" in words else 0):at + (1 if "--" in words else 0)] = [
+        "--scenario", str(f)]
+    assert main(words) == 2
+    err = capsys.readouterr().err
+    assert f"ffc-twin: error: {lead}{f}:3 (scenario `Default`): scenario field " \
+           "`motion.ascend_speed` = 0.1: must be at most 0.05 m/s" in err, err

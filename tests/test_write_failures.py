@@ -59,10 +59,13 @@ def test_stdout_on_a_full_device_is_one_line(argv):
     assert err.count("\n") == 1, err
 
 
-def test_a_json_line_with_stdout_closed_is_one_line():
+@pytest.mark.parametrize("json_flag", [["--json"], []])
+def test_a_json_line_with_stdout_closed_is_one_line(json_flag):
     """Started with stdout closed (`>&-`: sys.stdout is None), emit_json's None.write was a
-    traceback; closed once Python had made sys.stdout, each write fails EBADF."""
-    proc = subprocess.run([sys.executable, "-m", "twin.cli", "reliability", "analyze", "--json"],
+    traceback, and the text report was dropped by print() with exit 0; closed once Python had
+    made sys.stdout, each write fails EBADF."""
+    proc = subprocess.run([sys.executable, "-m", "twin.cli", "reliability", "analyze",
+                           *json_flag],
                           stderr=subprocess.PIPE, text=True, cwd=ROOT, timeout=120,
                           preexec_fn=lambda: os.close(1))
     assert proc.returncode == 2, proc.stderr
@@ -160,3 +163,47 @@ def test_a_progress_line_that_cannot_be_written_does_not_stop_the_work(monkeypat
     bar.update(3)
     bar.close()
     assert FullLog.writes == 1  # (one try, then no more lines)
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_an_interrupt_during_the_last_stdout_flush_loses_no_output(tmp_path, sig):
+    """The result is out when console_main flushes stdout itself: an interrupt then (a
+    flush blocked on a pipe's slow reader) is ignored, as at the interpreter's exit. It gave a
+    KeyboardInterrupt traceback (SIGINT) or killed the process, losing the output's end
+    (SIGTERM)."""
+    script = tmp_path / "late.py"
+    script.write_text(f"""
+import os, signal, sys
+import reliability.cmd_analyze as m
+import twin.cli as cli
+
+def run(args):
+    sys.stdout.write("x" * 70000 + "\\n")
+    return 0
+
+flush = cli._flush_stdout
+
+def late_flush():
+    os.kill(os.getpid(), signal.{sig})
+    flush()
+
+m.run = run
+cli._flush_stdout = late_flush
+sys.argv = ["ffc-twin", "reliability", "analyze"]
+sys.exit(cli.console_main())
+""")
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                          cwd=ROOT, timeout=120, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+    assert proc.stdout == "x" * 70000 + "\n"
+
+
+def test_a_stdout_failure_pickles():
+    """(should a worker's print raise it: a broken pool instead of the one error line)"""
+    import pickle
+
+    from twin.cli_common import StdoutFailed
+
+    e = pickle.loads(pickle.dumps(StdoutFailed(OSError(errno.ENOSPC, "No space left"))))
+    assert isinstance(e, StdoutFailed) and (e.errno, e.strerror) == (errno.ENOSPC,
+                                                                     "No space left")

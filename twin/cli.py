@@ -271,15 +271,26 @@ def console_main() -> int:
 
     from twin.cli_common import checked_stdout
 
+    def ignore_interrupts():
+        # SIGTERM too: by default it killed the process there (-15 to a parent, not 143, and
+        # the exit hooks skipped); a shutdown that hangs still yields to SIGKILL.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
     checked_stdout()
     try:
         # stdout flushed here, not by the interpreter's exit: a failure there printed
-        # 'Exception ignored in: <_io.TextIOWrapper name='<stdout>'>' and exited 120.
+        # 'Exception ignored in: <_io.TextIOWrapper name='<stdout>'>' and exited 120. The
+        # result is out by then, so the interrupts are ignored first, as at the exit (a
+        # Ctrl-C into a flush blocked on a pipe's reader gave a traceback, a SIGTERM killed
+        # the process and lost the output's end).
         try:
             rc = main()
         except SystemExit:  # (argparse's: its --help and --version are on stdout too)
+            ignore_interrupts()
             _flush_stdout()
             raise
+        ignore_interrupts()
         _flush_stdout()
         return rc
     except StdoutFailed as e:  # (one _run had not seen: argparse's --help, the last flush)
@@ -288,10 +299,7 @@ def console_main() -> int:
         _stdout_to_devnull()
         return 141
     finally:  # (also after argparse's SystemExit: --help, a usage error)
-        # SIGTERM too: by default it killed the process there (-15 to a parent, not 143, and
-        # the exit hooks skipped); a shutdown that hangs still yields to SIGKILL.
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        ignore_interrupts()
 
 
 def _interrupted(terminated: bool) -> int:
@@ -332,7 +340,8 @@ def _stdout_failed(e: StdoutFailed) -> int:
         print(f"ffc-twin: error: cannot write standard output ({e.strerror}): what the "
               "command printed there is cut short; the output files it had finished are "
               "whole, those it had not are left as they were (free the space or send stdout "
-              "elsewhere, then rerun)", file=sys.stderr)
+              "elsewhere; a rerun into the same output takes --resume or --force)",
+              file=sys.stderr)
     _stdout_to_devnull()
     return 2
 

@@ -34,6 +34,26 @@ class StdoutFailed(Exception):
         super().__init__(error.strerror or str(error))
         self.errno, self.strerror = error.errno, error.strerror or str(error)
 
+    def __reduce__(self):  # (picklable, should a worker's print raise it)
+        return (StdoutFailed, (OSError(self.errno, self.strerror),))
+
+
+class _ClosedStdout(io.TextIOBase):
+    """sys.stdout of an `ffc-twin` started with stdout closed (`>&-`, where Python sets it to
+    None and print() drops the text with exit 0): the first write raises StdoutFailed
+    (EBADF), as a --json line's did."""
+
+    def writable(self):
+        return True
+
+    def write(self, s):
+        import errno
+        import os
+
+        if not s:
+            return 0
+        raise StdoutFailed(OSError(errno.EBADF, os.strerror(errno.EBADF)))
+
 
 class _CheckedStdout(io.TextIOWrapper):
     """sys.stdout of the `ffc-twin` program (`checked_stdout`): a write or flush that fails
@@ -70,9 +90,12 @@ def checked_stdout() -> None:
     write there (a full disk, a file-size limit: the last part of a --json line) was dropped
     without an error (CPython issue 85393: exit 0, a cut line); a BufferedWriter writes the
     rest or raises. Without it the error named no stream ('cannot write an output'). The stream
-    it replaces (sys.__stdout__) stays open on the same file; one that is not Python's own
-    (None: stdout closed; a test's capture) is left as it is."""
+    it replaces (sys.__stdout__) stays open on the same file; a closed one (None) becomes
+    `_ClosedStdout`; one that is not Python's own (a test's capture) is left as it is."""
     old = sys.stdout
+    if old is None and sys.__stdout__ is None:
+        sys.stdout = _ClosedStdout()
+        return
     if old is None or old is not sys.__stdout__ or not isinstance(old, io.TextIOWrapper):
         return
     try:

@@ -112,6 +112,13 @@ def _run_edges(args) -> int:
     measured = (f"the packaged default scenario `{name}`" if source is None
                 else f"scenario `{name}` of {source}" + (" itself" if source == args.write
                                                           else ""))
+    from twin.scenario import ScenarioError
+    from twin.scenario_fit import check_servo_fit
+
+    try:  # (the file and line of the scenario measured, before any stroke)
+        check_servo_fit(scenario, source, args.scenario_name)
+    except ScenarioError as e:
+        raise CliError(str(e)) from None
     # An edge located more coarsely than a tenth of a region moves every status near it.
     coarsest = 0.1 * scenario.regions.width_mm
     if args.tol_mm > coarsest:

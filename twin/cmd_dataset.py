@@ -305,10 +305,11 @@ def _generate(args, scenario, seed, out) -> int:
         # Every randomised extreme must be a station the physics can build and run (a depth
         # scale of 4 was refused per series as `motion.insert_depth`, a field never set).
         from twin.scenario import ScenarioError
-        from twin.scenario_fit import check_randomization_fit, scenario_source
+        from twin.scenario_fit import check_randomization_fit, check_servo_fit, scenario_source
 
         try:
             with scenario_source(args.scenario, args.scenario_name):
+                check_servo_fit(scenario)
                 check_randomization_fit(scenario)
         except ScenarioError as e:
             raise CliError(str(e)) from None

@@ -145,6 +145,15 @@ def _run_emulator(args) -> int:
     scenario = load_scenario_from_args(args)
     h = scenario.hardware
     backend_name = args.backend or h.emulator_backend
+    if backend_name == "twin":  # (its arm is the twin's servo: the file and line, up front)
+        from twin.scenario import ScenarioError
+        from twin.scenario_fit import check_servo_fit
+
+        try:
+            check_servo_fit(scenario, getattr(args, "scenario", None),
+                            getattr(args, "scenario_name", None))
+        except ScenarioError as e:
+            raise CliError(f"hil emulator: {e}") from None
     data = args.data if args.data is not None else h.emulator_data_dir
     offset = args.offset if args.offset is not None else h.emulator_offset_mm
     # The option or the scenario field that set the offset, for its errors (the station's own

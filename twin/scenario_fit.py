@@ -433,12 +433,19 @@ def _located(message: str) -> str:
     return f"{scenario_where(*source, *named_fields(message))}: {message}"
 
 
-def check_servo_fit(scenario) -> None:
-    """Raise ScenarioError with `servo_fit`'s errors (led by its file and line inside
-    `scenario_source`, as `check_fit`'s): MakeStation's simulated path."""
+def check_servo_fit(scenario, *source) -> None:
+    """Raise ScenarioError with `servo_fit`'s errors, led by their file and line inside
+    `scenario_source` (as `check_fit`'s), or of `source` = (filename, scenario_name) where
+    given: MakeStation's simulated path, and before any work the commands that build
+    stations without a controller (dataset --engine physics, calibrate edges, bench station,
+    the twin emulator)."""
     errors = servo_fit(scenario)
-    if errors:
-        raise ScenarioError("; ".join(_located(e) for e in errors))
+    if not errors:
+        return
+    if source:
+        with scenario_source(*source):
+            raise ScenarioError("; ".join(_located(e) for e in errors))
+    raise ScenarioError("; ".join(_located(e) for e in errors))
 
 
 def check_fit(scenario, model_length: int | None = None, *, hardware: bool = False,

@@ -114,6 +114,10 @@ def main(argv, prog=None) -> dict:
                          data=f"ffc: {{model: {model}}}")
             parser.error(f"--step {args.step:g}: the scenario refuses it as its "
                          f"plant_config.time_step ({e})")
+    from twin.scenario_fit import check_servo_fit
+
+    for s in scenarios.values():  # (the file and line, before any cycle)
+        check_servo_fit(s, filename, args.scenario_name)
     # Both loaded before any timing: the estimate covers every cycle the bench will run.
     _warn_if_slow(list(scenarios.values()), max(1, args.repeats), args.step is not None)
 
