@@ -942,8 +942,7 @@ def _swap(out: Path, stage: Path, new: list[str]) -> tuple[list[str], Path | Non
     removed = stale_files(out)
     # Everything that leaves `out`: the new model's names are replaced, the rest of the old
     # model's (an old model's session maps or CV predictions) and its stale exports go.
-    old = list(dict.fromkeys([name for name in TRAINING_OUTPUTS
-                              if (out / name).exists() or (out / name).is_symlink()] + removed))
+    old = model_files(out)
     for name in old:  # (a folder under a model file's name is a user's: never moved or removed)
         if (out / name).is_dir() and not (out / name).is_symlink():
             raise IsADirectoryError(errno.EISDIR, "a folder where the model's file goes: move it "

@@ -525,13 +525,18 @@ def matrix_from_file(path, alpha: float = 0.0, n: int = 3) -> np.ndarray:
         raise bf.FilterError(f"{path}: {e}") from None
 
 
+# How `matrix_from_config` leads an error of the memory's counts file (twin.controller
+# rewords it where the file is the perception model's own export, not the user's field).
+COUNTS_FIELD_PREFIX = "memory.counts_file: "
+
+
 def matrix_from_config(memory_config, n: int) -> np.ndarray:
     """p(z|s) for a MemoryConfig: its counts_file, else the study's counts, smoothed by alpha."""
     if memory_config.counts_file:
         try:
             return matrix_from_file(memory_config.counts_file, memory_config.alpha, n)
         except (OSError, bf.FilterError) as e:  # (the scenario's field, not only the file)
-            raise type(e)(f"memory.counts_file: {e}") from None
+            raise type(e)(f"{COUNTS_FIELD_PREFIX}{e}") from None
     if n != 3:
         raise bf.FilterError(
             f"regions.n = {n} but the study's counts are 7x7: set memory.counts_file")

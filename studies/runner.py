@@ -377,7 +377,6 @@ def ray_session(workers: int, ray_address: str = None, note=None):
             try:
                 if address:
                     ray.init(address=address)
-                    ctx = None
                 else:
                     with _loopback_node():
                         ctx = ray.init(num_cpus=max(1, workers), include_dashboard=False,

@@ -375,11 +375,10 @@ class StudyStore:
         head = f"truth: {bad} of {known} strokes farther than {tol_mm} mm from the edges have "
         if scenario is not None and not self.inserted_strokes():
             from twin.edges import no_insertion_advice
-            from twin.scenario_fit import edges_fit
 
-            if not edges_fit(scenario):
+            if advice := no_insertion_advice(scenario):
                 return (head + f"a label the physics contradicts (truth.status M but not "
-                        f"inserted){whose}: {no_insertion_advice(scenario.motion)}")
+                        f"inserted){whose}: {advice}")
         return (head + "a label the physics contradicts (truth.status M but not inserted, or "
                 f"inserted outside M){whose}: regions.edges_mm do not fit this geometry; "
                 "measure them with `ffc-twin calibrate edges --write`")

@@ -23,6 +23,9 @@ from perception.train import TrainConfig, augment, train
 SMALL = dict(channels=[16, 16], dilations=[1, 2], kernel_size=3, dropout=0.0, length=24)
 
 
+# A one-epoch CLI training of the final weights, for tests of what the command writes.
+QUICK_TRAIN = ["--epochs", "1", "--threads", "1", "--quiet", "--select", "last"]
+
 def _toy(n_per_class=12, length=24, seed=0):
     """Separable toy series: class k ramps channel x with slope k and channel y with -k."""
     rng = np.random.default_rng(seed)
@@ -597,8 +600,7 @@ def test_a_training_side_of_one_status_is_refused(tmp_path, capsys):
     x, y = _toy(n_per_class=6, length=70, seed=4)
     one = D.write_folder(tmp_path / "one", list(x[y == -3]), y[y == -3].tolist())
     rc, out, err = _run_cli(["perception", "train", "--data", str(one), "--out",
-                             str(tmp_path / "a" / "b" / "m"), "--epochs", "1", "--threads", "1",
-                             "--quiet", "--select", "last"], capsys)
+                             str(tmp_path / "a" / "b" / "m"), *QUICK_TRAIN], capsys)
     assert rc == 2 and "training on" not in out
     assert f"ffc-twin: error: {one}: the training side holds status -3 (L3) only; a " \
         "classifier needs series of two or more of the statuses -3..3" in err
@@ -612,8 +614,7 @@ def test_a_status_with_no_training_series_is_warned_and_recorded(tmp_path, capsy
     data = D.write_folder(tmp_path / "no_m", list(x[keep]), y[keep].tolist())
     model = tmp_path / "m"
     rc, out, err = _run_cli(["perception", "train", "--data", str(data), "--out", str(model),
-                             "--epochs", "1", "--threads", "1", "--quiet", "--select", "last"],
-                            capsys)
+                             *QUICK_TRAIN], capsys)
     assert rc == 0, err
     assert f"ffc-twin: warning: {data}: no training series of status(es) +0 (M), +3 (R3): the " \
         "model is trained on 5 of the 7 statuses and never reads the others" in err
@@ -625,8 +626,7 @@ def test_a_status_with_no_training_series_is_warned_and_recorded(tmp_path, capsy
     # all statuses present: no such line, nothing missing recorded
     full = D.write_folder(tmp_path / "full", list(x), y.tolist())
     rc, out, err = _run_cli(["perception", "train", "--data", str(full), "--out", str(model),
-                             "--epochs", "1", "--threads", "1", "--quiet", "--select", "last",
-                             "--force"], capsys)
+                             *QUICK_TRAIN, "--force"], capsys)
     assert rc == 0 and "warning" not in err, err
     assert json.loads((model / "training.json").read_text())["missing_statuses"] == []
     assert "classes; no training series" not in (model / "MODEL_CARD.md").read_text()
@@ -642,8 +642,7 @@ def test_a_validation_split_without_statuses_the_model_trains_is_warned(tmp_path
                          names=[f"s{i}.txt" for i in range(len(ys))])
     model = tmp_path / "m"
     rc, out, err = _run_cli(["perception", "train", "--data", str(real), "--synthetic", str(syn),
-                             "--out", str(model), "--epochs", "1", "--threads", "1", "--quiet",
-                             "--select", "last"], capsys)
+                             "--out", str(model), *QUICK_TRAIN], capsys)
     assert rc == 0, err
     assert (f"ffc-twin: warning: {real}: the validation split holds no series of status(es) -2 "
             "(L2), -1 (L1), +0 (M), +1 (R1), +2 (R2), +3 (R3), which the model is trained on"
@@ -659,8 +658,7 @@ def test_a_validation_split_without_statuses_the_model_trains_is_warned(tmp_path
         "validated." in accuracy, accuracy
     # a validation split of every status trained: no such warning
     rc, out, err = _run_cli(["perception", "train", "--data", str(syn), "--out", str(model),
-                             "--epochs", "1", "--threads", "1", "--quiet", "--select", "last",
-                             "--force"], capsys)
+                             *QUICK_TRAIN, "--force"], capsys)
     assert rc == 0 and "validation split holds no series" not in err, err
     assert json.loads((model / "training.json").read_text())["unvalidated_statuses"] == []
     assert "classes; no" not in (model / "MODEL_CARD.md").read_text()
@@ -702,8 +700,7 @@ def test_the_width_the_labels_mean_is_recorded_and_read(tmp_path, capsys):
     assert folder_label_width(_twin_folder(tmp_path / "wide", x, y, 0.5), 0.2) == 0.5
     plain = D.write_folder(tmp_path / "plain", list(x), y.tolist())
     assert offsets_width_bounds(plain) is None and folder_label_width(plain, 0.2) == 0.5
-    base = ["perception", "train", "--epochs", "1", "--threads", "1", "--quiet", "--select",
-            "last"]
+    base = ["perception", "train", *QUICK_TRAIN]
     model = tmp_path / "m"
     rc, out, err = _run_cli(base + ["--synthetic", str(narrow), "--out", str(model)], capsys)
     assert rc == 0, err

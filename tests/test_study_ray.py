@@ -69,38 +69,16 @@ def test_cluster_runs_at_most_workers_tasks_at_once(tmp_path, monkeypatch):
     from twin.regions import offset_range
     from twin.scenario import DumpScenario, LoadScenario
 
-    class Ref:
-        def __init__(self, args):
-            self.args = args
+    FakeRay = _fake_ray()
+    FakeRay.up = True  # (as joined: nothing started, nothing shut down)
+    FakeRay.in_flight = []
+    wait = FakeRay.wait
 
-    class FakeRay:
-        in_flight = []
+    def counted_wait(pending, num_returns):
+        FakeRay.in_flight.append(len(pending))
+        return wait(pending, num_returns)
 
-        @staticmethod
-        def is_initialized():
-            return True  # (as joined: nothing started, nothing shut down)
-
-        @staticmethod
-        def remote(**kw):
-            class Remote:
-                @staticmethod
-                def remote(*args):
-                    return Ref(args)
-            return lambda fn: Remote
-
-        @staticmethod
-        def put(x):
-            return x
-
-        @classmethod
-        def wait(cls, pending, num_returns):
-            cls.in_flight.append(len(pending))
-            return pending[:num_returns], pending[num_returns:]
-
-        @staticmethod
-        def get(ref):
-            return runner.run_task(*ref.args)
-
+    FakeRay.wait = counted_wait
     monkeypatch.setitem(sys.modules, "ray", FakeRay)
     sc = LoadScenario()
     y = DumpScenario(sc, "Study")

@@ -37,6 +37,14 @@ class StdoutFailed(Exception):
     def __reduce__(self):  # (picklable, should a worker's print raise it)
         return (StdoutFailed, (OSError(self.errno, self.strerror),))
 
+    @classmethod
+    def closed(cls) -> "StdoutFailed":
+        """The error of a stdout that was closed when the program started (EBADF)."""
+        import errno
+        import os
+
+        return cls(OSError(errno.EBADF, os.strerror(errno.EBADF)))
+
 
 class _ClosedStdout(io.TextIOBase):
     """sys.stdout of an `ffc-twin` started with stdout closed (`>&-`, where Python sets it to
@@ -47,12 +55,9 @@ class _ClosedStdout(io.TextIOBase):
         return True
 
     def write(self, s):
-        import errno
-        import os
-
         if not s:
             return 0
-        raise StdoutFailed(OSError(errno.EBADF, os.strerror(errno.EBADF)))
+        raise StdoutFailed.closed()
 
 
 class _CheckedStdout(io.TextIOWrapper):
@@ -684,10 +689,7 @@ def emit_json(obj, stream=None):
     """Print `obj` as one JSON line (NaN/inf become null so the line is strict JSON)."""
     stream = stream or sys.stdout
     if stream is None:  # (started with stdout closed, `>&-`: print drops it, this traceback'd)
-        import errno
-        import os
-
-        raise StdoutFailed(OSError(errno.EBADF, os.strerror(errno.EBADF)))
+        raise StdoutFailed.closed()
     stream.write(strict_json(obj) + "\n")
     stream.flush()
 

@@ -199,7 +199,7 @@ def _warn_label_contradictions(scenario, results) -> None:
     from perception.evaluate import status_names
     from twin import dataset as D
     from twin.edges import DEFAULT_TOL_MM, no_insertion_advice
-    from twin.scenario_fit import ScenarioFitWarning, edges_fit
+    from twin.scenario_fit import ScenarioFitWarning
 
     edges = scenario.regions.edges_mm
     bad, known = D.label_contradictions(results, edges, DEFAULT_TOL_MM)
@@ -213,11 +213,13 @@ def _warn_label_contradictions(scenario, results) -> None:
     lo, hi = (float(e) for e in edges)
     # (no stroke inserted at all, on edges that fit the geometry: the stroke's depth, as a
     # study's note says, `StudyStore.truth_note`)
-    if any(getattr(r, "inserted", None) for r in results) or edges_fit(scenario):
+    advice = (None if any(getattr(r, "inserted", None) for r in results)
+              else no_insertion_advice(scenario))
+    if advice:
+        why = f"the dataset teaches those labels, and {advice}"
+    else:
         why = (f"regions.edges_mm = [{lo:g}, {hi:g}] do not fit this geometry, and the dataset "
                "teaches those labels; measure them with `ffc-twin calibrate edges --write`")
-    else:
-        why = f"the dataset teaches those labels, and {no_insertion_advice(scenario.motion)}"
     warnings.warn(f"{len(bad)} of {known} series farther than {DEFAULT_TOL_MM:g} mm from the "
                   "edges have a label the physics contradicts (M but not inserted, or inserted "
                   f"outside M; offsets.csv's `inserted` column), e.g. {shown}"

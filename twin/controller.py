@@ -46,8 +46,6 @@ REQUEST, WAIT_CYCLE, WAIT_MEMORY, DONE = range(4)
 # `perception.poll_period` (at most a tenth of this: twin.scenario) and classifies within the
 # same event, and the memory updates within 5 ms, so a healthy stroke arrives far sooner.
 MEMORY_TIMEOUT_S = 1.0
-# How `reliability.memory.matrix_from_config` leads an error of the memory's counts file.
-COUNTS_FIELD_PREFIX = "memory.counts_file: "
 
 
 @dc.dataclass(frozen=True)
@@ -283,6 +281,8 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
         try:
             policy = make_policy(scenario, variant)
         except (OSError, ValueError) as e:
+            from reliability.memory import COUNTS_FIELD_PREFIX
+
             if counts_named or not str(e).startswith(COUNTS_FIELD_PREFIX):
                 raise
             # memory.counts_file is empty: the file refused is the perception model's own

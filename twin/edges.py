@@ -37,12 +37,19 @@ MAX_VERIFY_PROBES = 1000
 DEFAULT_INSERT_MARGIN_MM = 0.035
 
 
-def no_insertion_advice(motion=None) -> str:
-    """What to change where no stroke inserted at all (a study's, simulate's or a physics
-    dataset's strokes): nothing then places the insertable region elsewhere (stale edges would
-    leave strokes that insert outside M), so the stroke's depth is named, not regions.edges_mm;
-    `motion` (the scenario's MotionConfig, or None) adds its depths' values."""
-    depths = ("" if motion is None else f" ({motion.insert_depth * 1e3:.4g} mm against "
+def no_insertion_advice(scenario) -> str | None:
+    """What to change where no stroke of `scenario` inserted at all (a study's, simulate's or a
+    physics dataset's strokes), on edges that fit its geometry (`twin.scenario_fit.edges_fit`
+    says nothing): nothing then places the insertable region elsewhere (stale edges would
+    leave strokes that insert outside M), so the stroke's depth is named, not
+    regions.edges_mm. None where the edges are off the geometry: a few strokes, none within
+    the true capture range, insert nowhere either, and the edges are to blame."""
+    from twin.scenario_fit import edges_fit
+
+    if edges_fit(scenario):
+        return None
+    motion = scenario.motion
+    depths = (f" ({motion.insert_depth * 1e3:.4g} mm against "
               f"{motion.inserted_depth * 1e3:.4g} mm)")
     return ("no stroke inserted at all, so none got motion.inserted_depth below the housing "
             f"top: motion.insert_depth must exceed it{depths} by what the connector's grip "

@@ -245,16 +245,25 @@ def randomization_fit(scenario) -> list[str]:
     Run on a validated scenario."""
     from twin.station_config import randomization_problems
 
-    return [f"scenario field `{field}` = {value!r}: {why}"
-            for field, value, why in randomization_problems(scenario)]
+    return _field_errors(randomization_problems(scenario))
+
+
+def _field_errors(problems) -> list[str]:
+    """(field, value, why) problems as ValidateScenario words them."""
+    return [f"scenario field `{field}` = {value!r}: {why}" for field, value, why in problems]
+
+
+def _raise_located(errors) -> None:
+    """Raise ScenarioError with `errors` (none: nothing), each led by its file and line inside
+    `scenario_source`."""
+    if errors:
+        raise ScenarioError("; ".join(_located(e) for e in errors))
 
 
 def check_randomization_fit(scenario) -> None:
     """Raise ScenarioError with `randomization_fit`'s error (led by its file and line inside
     `scenario_source`, as `check_fit`'s)."""
-    errors = randomization_fit(scenario)
-    if errors:
-        raise ScenarioError("; ".join(_located(e) for e in errors))
+    _raise_located(randomization_fit(scenario))
 
 
 # Wall time of one plant step of this station (shared/docs/drake-notes.md: ~120 µs for a 1 ms
@@ -374,8 +383,7 @@ def servo_fit(scenario) -> list[str]:
     any work), as ValidateScenario words them. The rig's arm follows its own limits."""
     from twin.station_config import servo_problems
 
-    return [f"scenario field `{field}` = {value!r}: {why}"
-            for field, value, why in servo_problems(scenario)]
+    return _field_errors(servo_problems(scenario))
 
 
 def scenario_where(filename, scenario_name, *fields: str) -> str:
@@ -439,13 +447,8 @@ def check_servo_fit(scenario, *source) -> None:
     given: MakeStation's simulated path, and before any work the commands that build
     stations without a controller (dataset --engine physics, calibrate edges, bench station,
     the twin emulator)."""
-    errors = servo_fit(scenario)
-    if not errors:
-        return
-    if source:
-        with scenario_source(*source):
-            raise ScenarioError("; ".join(_located(e) for e in errors))
-    raise ScenarioError("; ".join(_located(e) for e in errors))
+    with scenario_source(*source) if source else contextlib.nullcontext():
+        _raise_located(servo_fit(scenario))
 
 
 def check_fit(scenario, model_length: int | None = None, *, hardware: bool = False,
@@ -455,8 +458,7 @@ def check_fit(scenario, model_length: int | None = None, *, hardware: bool = Fal
     and scenario name (the returned warnings too)."""
     errors, notes = scenario_fit(scenario, model_length, hardware=hardware,
                                  model_width_mm=model_width_mm)
-    if errors:
-        raise ScenarioError("; ".join(_located(e) for e in errors))
+    _raise_located(errors)
     notes = [_located(note) for note in notes]
     for note in notes:
         warnings.warn(note, ScenarioFitWarning, stacklevel=2)
