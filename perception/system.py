@@ -1,6 +1,7 @@
 """`PerceptionSystem`: the TCN classifier as a Drake LeafSystem, run once per completed stroke.
 
-Input `tactile.stroke` (abstract `twin.ports.StrokeSeries`, counts (T, 3)); outputs
+Input `tactile.stroke` (abstract `twin.ports.StrokeSeries`, counts (T, 3); any other value is a
+TypeError at the first poll); outputs
 `perception.status` = [stroke_seq, z] (z in -n..n; seq 0 = no stroke classified yet) and
 `perception.probabilities` = p(class) for statuses -n..n (zeros before the first stroke).
 
@@ -179,6 +180,15 @@ class PerceptionSystem(LeafSystem):
 
     def _DoClassify(self, context, discrete_state):
         stroke = self._stroke.Eval(context)  # (unconnected: Drake's "not connected" error)
+        if not isinstance(stroke, StrokeSeries):
+            # The port is Value[object] in pydrake: a bare array or any object is accepted by
+            # Connect/FixValue and failed here as an AttributeError on `.seq`. A wiring bug,
+            # not this stroke's fault (StrokeNotPerceived would end one episode and go on).
+            kind = type(stroke)
+            kind = kind.__qualname__ if kind.__module__ == "builtins" else \
+                f"{kind.__module__}.{kind.__qualname__}"
+            raise TypeError(f"perception: input {TACTILE_STROKE} is a {kind}, expected a "
+                            "twin.ports.StrokeSeries")
         last_seq = context.get_discrete_state(self._state).get_value()[0]
         seq = float(stroke.seq)
         if not (math.isfinite(seq) and seq == round(seq)):

@@ -204,3 +204,20 @@ def test_a_controller_whose_memory_cannot_reach_gamma_target_warns():
     with warnings.catch_warnings():
         warnings.simplefilter("error", GammaCeilingWarning)
         MakeController(s, policy=MemoryModule.from_scenario(s))
+
+
+def test_a_policy_with_another_iteration_cap_is_refused():
+    # The sequencer gives up after memory.max_iterations strokes; bayes_stop planning for 3
+    # would stop by another rule than the episode it runs in.
+    from reliability import filter as bf
+    from reliability.memory import BayesStopPolicy
+    from twin.controller import MakeController
+
+    s = LoadScenario()
+    matrix = bf.matrix_from_counts(bf.STUDY_COUNTS)
+    with pytest.raises(ValueError, match=r"iteration caps disagree: memory.max_iterations = 10 "
+                                         r".*memory policy max_iterations = 3"):
+        MakeController(s, "bayes_stop", policy=BayesStopPolicy(matrix, max_iterations=3))
+    memory = MakeController(s, "bayes_stop", policy=BayesStopPolicy(
+        matrix, max_iterations=s.memory.max_iterations)).GetSubsystemByName("memory")
+    assert memory.policy.max_iterations == 10

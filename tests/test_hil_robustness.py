@@ -325,6 +325,26 @@ def test_a_hello_whose_truth_flag_is_not_a_bool_is_malformed(monkeypatch):
         driver._DoConnect(ctx, ctx.get_mutable_state())
 
 
+def test_the_emulators_twin_backend_never_streams_the_previous_stroke_again(monkeypatch):
+    """With the ascent in the stroke and settle_time 0.005 s (settings MakeStation refuses
+    now: twin.station_config.publish_problems) cycle 2 completed before the sensor published
+    its stroke, and the backend streamed stroke 1's counts again as stroke 2."""
+    import twin.scenario_fit
+    from twin.hil_emulator import EmulatorError, TwinBackend
+
+    monkeypatch.setattr(twin.scenario_fit, "check_servo_fit", lambda *a, **k: None)
+    s = LoadScenario(data="motion: {stroke_includes_ascent: true, settle_time: 0.005}")
+    backend = TwinBackend(s, 0.0, 1)
+    try:
+        assert len(backend.stroke(0.0))  # (its own: published by the time it was read)
+        with pytest.raises(EmulatorError, match=r"twin backend: cycle 2 completed by t = "
+                                                r"[0-9.]+ s but tactile\.stroke holds stroke "
+                                                r"1's series, not its own"):
+            backend.stroke(0.0)
+    finally:
+        backend.close()
+
+
 def test_the_emulators_twin_backend_names_a_station_fault():
     """A tracking fault on the emulator's simulated station was 'station error code 2'."""
     from twin.hil_emulator import EmulatorError, TwinBackend

@@ -182,6 +182,123 @@ def test_restart_after_a_fault_works(emulator):
     assert sorted(out["strokes"]) == [1, 2]
 
 
+def test_a_second_context_takes_the_links_and_the_first_is_refused(emulator):
+    """The drivers' serial port and arm link are the station's, shared by its contexts: B's
+    Initialize closed and reopened both, and A then ran its cycle over B's connection, its
+    record naming a session it no longer used. A context whose connection was replaced is
+    refused at its next use of the link; a reset + re-Initialize (SetDefaultContext) takes
+    the links back."""
+    from pydrake.systems.analysis import Simulator
+
+    from twin.hardware import HardwareError, MakeHardwareStation, close_hardware, hardware_fault
+
+    emu = emulator(offset=0.9)
+    station = MakeHardwareStation(hil_scenario(emu.info))
+    command = station.GetInputPort(ports.ARM_CYCLE_COMMAND)
+
+    def simulator():
+        sim = Simulator(station)
+        sim.set_target_realtime_rate(1.0)
+        command.FixValue(sim.get_mutable_context(), [0.0, 0.0])
+        return sim
+
+    def cycle(sim, seq, wall_limit=10.0):
+        """Command cycle `seq` and advance until it completes (or a fault latches)."""
+        ctx = sim.get_mutable_context()
+        command.FixValue(ctx, [float(seq), 0.0])
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < wall_limit:
+            sim.AdvanceTo(ctx.get_time() + 0.05)
+            status = station.GetOutputPort(ports.ARM_STATUS).Eval(ctx)
+            if status[3] != 0 or (status[0] >= seq and status[2] == 0):
+                break
+        return status
+
+    a, b = simulator(), simulator()
+    try:
+        a.Initialize()
+        a.AdvanceTo(0.3)
+        b.Initialize()  # (takes the links: the first context is idle, nothing to tell apart)
+        with pytest.raises(HardwareError, match=r"_driver: another context opened this link; "
+                                                "one live context per hardware station") as e:
+            cycle(a, 1)
+        assert e.value.code == ports.ErrorCode.SENSOR_LINK  # (the sensor polls first)
+        assert emu.events("stroke_start") == []  # A never reached the arm
+        assert cycle(b, 1)[0] == 1 and hardware_fault(station, b.get_context()) == (0, "")
+        # A reset context opens the links anew and owns them; B is then the stale one.
+        ctx = a.get_mutable_context()
+        ctx.SetTime(0.0)
+        station.SetDefaultContext(ctx)
+        a.Initialize()
+        assert cycle(a, 1)[0] == 1 and hardware_fault(station, a.get_context()) == (0, "")
+        with pytest.raises(HardwareError, match="another context opened this link"):
+            cycle(b, 2)
+        assert len(emu.events("stroke_start")) == 2
+    finally:
+        close_hardware(station)
+
+
+def test_the_arm_driver_refuses_a_context_whose_link_was_replaced(monkeypatch):
+    """The arm driver's own check (the sensor's polls first on the station): a stale context
+    neither steps nor retreats over the other context's connection; its owner does both."""
+    import twin.hardware as hw
+
+    home = list(LoadScenario().hardware.home_pose)
+    clients = []
+
+    class FakeArm:
+        def __init__(self, *args):
+            self.cmds = []
+            clients.append(self)
+
+        def request(self, cmd, **fields):
+            self.cmds.append(cmd)
+            if cmd == "hello":
+                return {"ok": True, "protocol": 1, "truth": False, "session": len(clients) - 1}
+            if cmd == "status":
+                return {"ok": True, "status": {"pose_commanded": home, "pose_measured": home,
+                                               "q": [0.0] * 6, "v": [0.0] * 6, "reached": True,
+                                               "motion_id": 1, "error": ""}}
+            return {"ok": True, "motion_id": 1}
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(hw, "ArmClient", FakeArm)
+    driver = hw.ArmCycleDriver(LoadScenario())
+    driver.set_name("arm_driver")
+    a, b = driver.CreateDefaultContext(), driver.CreateDefaultContext()
+    for ctx in (a, b):
+        driver.GetInputPort(hw.TACTILE_HEALTH).FixValue(ctx, [0.0, 0.0, 0.0])
+        driver.GetInputPort(ports.ARM_CYCLE_COMMAND).FixValue(ctx, [0.0, 0.0])
+
+    def step(ctx):
+        driver._DoStep(ctx, ctx.get_mutable_state())
+
+    driver._DoConnect(a, a.get_mutable_state())
+    step(a)
+    driver._DoConnect(b, b.get_mutable_state())  # (closes A's client: one per driver)
+    sent = list(clients[1].cmds)
+    with pytest.raises(hw.HardwareError, match=r"arm_driver: another context opened this link; "
+                                               r"one live context per hardware station \(this "
+                                               r"context's open 1, the link's 2") as e:
+        step(a)
+    assert e.value.code == ports.ErrorCode.ARM_LINK
+    assert driver.abort(a).startswith("no retreat: arm_driver: another context opened")
+    assert clients[1].cmds == sent  # neither the step nor the retreat reached B's link
+    assert driver.emulator_session(b) == 1
+    step(b)
+    assert clients[1].cmds[len(sent):] == ["status"]
+    # A reset context connects anew and owns the link; B is the stale one then.
+    driver.SetDefaultContext(a)
+    driver._DoConnect(a, a.get_mutable_state())
+    step(a)
+    with pytest.raises(hw.HardwareError, match="another context opened this link"):
+        step(b)
+    assert driver.abort(a) == "tool lifted" and clients[2].cmds[-3:] == ["stop", "move_to",
+                                                                          "status"]
+
+
 def test_safety_refuses_large_actions_and_workspace_exits(emulator):
     emu = emulator(offset=0.0)
     out = run_cycles(hil_scenario(emu.info), [2.0])  # 4 regions > n = 3

@@ -286,3 +286,15 @@ def test_prepare_takes_the_same_series_whatever_the_container(classifier):
     assert np.isfinite(out).all()
     np.testing.assert_array_equal(out, classifier.prepare(list(bad)))
     assert out[2, 10, 1] == np.float32(0.5 * (bad[2, 9, 1] + bad[2, 11, 1]))
+
+
+def test_a_stroke_input_that_is_no_stroke_series_is_a_type_error(classifier):
+    """The port is Value[object]: a bare (T, 3) array was accepted and failed in the poll as
+    an AttributeError on `.seq`, naming neither the port nor the type it wants."""
+    for value, kind in ((np.zeros((70, 3)), "numpy.ndarray"), ({"seq": 1}, "dict")):
+        perc = PerceptionSystem(classifier)
+        ctx = perc.CreateDefaultContext()
+        perc.get_input_port().FixValue(ctx, value)
+        with pytest.raises(TypeError, match=f"perception: input {TACTILE_STROKE} is a {kind}, "
+                                            "expected a twin.ports.StrokeSeries"):
+            Simulator(perc, ctx).AdvanceTo(0.02)

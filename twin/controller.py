@@ -244,7 +244,8 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
     p(z|s) stops falsely. For the simulated station `perception.session` is ignored.
     `classifier`: a perception.model.Classifier used as given (the memory's p(z|s) is then
     `memory.counts_file`, or the study's counts); `policy`: a reliability.memory policy
-    (default: `variant` with the scenario's memory settings).
+    (default: `variant` with the scenario's memory settings); its n and max_iterations, where
+    it has them, must be the scenario's regions.n and memory.max_iterations (a ValueError).
     """
     from perception.selection import perception_for
     from perception.system import PerceptionSystem
@@ -294,6 +295,14 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
     if policy_n is not None and policy_n != scenario.regions.n:
         raise ValueError(f"controller: statuses disagree: regions.n = {scenario.regions.n}, "
                          f"memory policy n = {policy_n}")
+    # The sequencer gives up after memory.max_iterations strokes; a policy planning for another
+    # cap (bayes_stop's stopping rule counts the strokes left) would decide for an episode of
+    # another length. (Policies of the user's own may carry no cap: then nothing to compare.)
+    policy_k = getattr(policy, "max_iterations", None)
+    if policy_k is not None and policy_k != scenario.memory.max_iterations:
+        raise ValueError(f"controller: iteration caps disagree: memory.max_iterations = "
+                         f"{scenario.memory.max_iterations} (the sequencer's), memory policy "
+                         f"max_iterations = {policy_k}")
     if getattr(policy, "kernel", None) is not None:
         from reliability.analysis import warn_gamma_ceiling
 

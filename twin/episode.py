@@ -460,7 +460,9 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None,
                 simulator.AdvanceTo(t_max)
             finally:
                 guard.record_only()
-        except HardwareError as e:  # raised only while connecting: nothing has moved yet
+        # Raised only while connecting (nothing has moved yet): the link-owner check
+        # (twin.hardware) cannot fire with this function's one context.
+        except HardwareError as e:
             fault, code = str(e), e.code
         except RuntimeError as e:
             fault, lift = f"hardware episode failed: {e}", True

@@ -33,6 +33,12 @@ opened in an initialization event, so building the diagram touches no I/O:
   measured pose: straight up to the home z at `motion.ascend_speed` first where the tool is below
   it (a run killed mid-stroke left it in the slot), then across to `hardware.home_pose`.
 
+The serial port and the arm link are the drivers' (one each per station), not a context's:
+one live context per hardware station. Each context holds, in its state, the token of the open
+that gave it the links (`link`); a context whose links another context's initialization has
+since replaced is refused (HardwareError naming the driver) at its next use of them, not run
+over the other context's connection. A reset + re-Initialize of a context opens them anew.
+
 The drivers time the rig by the wall clock; the controller's and the episode's limits count sim
 seconds, so the diagram is simulated paced to the wall clock
 (`simulator.set_target_realtime_rate(hardware.target_realtime_rate)`, as `run_hardware_episode`
@@ -108,6 +114,15 @@ class HardwareError(RuntimeError):
         super().__init__(message)
         self.code = code
         self.link_down = link_down
+
+
+def _link_taken(system, code: int, mine: int, current: int) -> HardwareError:
+    """The error for a context whose link (open number `mine`; 0: it opened none) is not the
+    open one (`current`): another context of the station opened it since."""
+    return HardwareError(code, f"{system.get_name()}: another context opened this link; one "
+                               "live context per hardware station (this context's open "
+                               f"{mine or 'none'}, the link's {current}: re-Initialize this "
+                               "context to take it back)")
 
 
 # --- pure pieces -----------------------------------------------------------------------------
@@ -292,6 +307,9 @@ class TactileState:
     force: float = 0.0
     stroke: StrokeSeries = dc.field(default_factory=StrokeSeries)
     pending: bytes = b""  # bytes after the last newline
+    # The driver's open count when this context opened the port (0: never): its token for the
+    # handle, which is the driver's (`SerialTactileSensor._check_link`).
+    link: int = 0
 
 
 class SerialTactileSensor(LeafSystem):
@@ -304,6 +322,9 @@ class SerialTactileSensor(LeafSystem):
         self._zero_samples = int(scenario.sensor.zero_samples)
         self._sample_rate = scenario.sensor.sample_rate  # Hz, the rate the sensor streams at
         self._serial = None  # the open port: an I/O handle, not state
+        # Opens so far, the open port's token: the context whose state holds it owns the port
+        # (I/O bookkeeping, as the handle: every context shares both).
+        self._opens = 0
         # time.monotonic() as the latest open began (I/O bookkeeping, as the handle): the
         # station's first initialization event, where Drake's pacing clock already runs
         # (`ArmCycleDriver`'s pacing check counts from it).
@@ -341,6 +362,7 @@ class SerialTactileSensor(LeafSystem):
 
         self.open_started = time.monotonic()
         self.close()
+        self._opens += 1
         dev = self._hw.sensor_device
         if not dev:
             raise HardwareError(ErrorCode.SENSOR_LINK,
@@ -367,8 +389,13 @@ class SerialTactileSensor(LeafSystem):
             raise HardwareError(ErrorCode.SENSOR_LINK,
                                 f"tactile sensor: cannot open {dev} at hardware.sensor_baud = "
                                 f"{self._hw.sensor_baud!r}: {type(e).__name__}: {e}") from e
-        self._set(state, TactileState(last_sample_wall=time.monotonic()))
+        self._set(state, TactileState(last_sample_wall=time.monotonic(), link=self._opens))
         return EventStatus.Succeeded()
+
+    def _check_link(self, s: TactileState):
+        """Raise unless the open port is this context's (the latest open was its own)."""
+        if self._serial is not None and s.link != self._opens:
+            raise _link_taken(self, ErrorCode.SENSOR_LINK, s.link, self._opens)
 
     def _fail(self, s: TactileState, code: int, why: str) -> TactileState:
         if s.error_code != ErrorCode.OK:
@@ -388,6 +415,7 @@ class SerialTactileSensor(LeafSystem):
         # latest rest sample (read after the edge, they were dropped or mis-assigned).
         data = b""
         if self._serial is not None and s.error_code == ErrorCode.OK:
+            self._check_link(s)
             try:
                 data = self._serial.read(65536)
             except (serial.SerialException, OSError) as e:
@@ -584,6 +612,9 @@ class ArmState:
     # The emulator's number for this client (hello `session`): with its seed, what identifies
     # the run's random draws; None from a real controller.
     emulator_session: int | None = None
+    # The driver's connection count when this context connected (0: never): its token for the
+    # client, which is the driver's (`ArmCycleDriver._check_link`).
+    link: int = 0
     # Sim time and time.monotonic() as the connection began (wall 0: not connected), and
     # whether the sim clock was found running ahead of the wall clock (warned once:
     # `_check_pace`).
@@ -606,6 +637,9 @@ class ArmCycleDriver(LeafSystem):
         self._hw = scenario.hardware
         self._io_started = io_started
         self._client = None  # ArmClient: an I/O handle, not state
+        # Connections so far, the open client's token: the context whose state holds it owns
+        # the link (I/O bookkeeping, as the handle: every context shares both).
+        self._connects = 0
         self._state_index = self.DeclareAbstractState(AbstractValue.Make(ArmState()))
         self._command = self.DeclareVectorInputPort(ports.ARM_CYCLE_COMMAND, 2)
         self._health = self.DeclareVectorInputPort(TACTILE_HEALTH, 3)
@@ -651,6 +685,11 @@ class ArmCycleDriver(LeafSystem):
         """Stop the arm and retreat to the approach height (the user interrupted the episode);
         'tool lifted', or why not."""
         s = self._get(context)
+        if self._client is not None and s.link and s.link != self._connects:
+            # Its own connection was replaced: the link, and the arm's motion, are another
+            # context's. (A context with none, link 0, is the one whose connect was cut short,
+            # below: its homing may be under way.)
+            return f"no retreat: {_link_taken(self, ErrorCode.ARM_LINK, s.link, self._connects)}"
         if self._client is not None and not s.last_poll:
             # Interrupted inside the connection (its homing move maybe sent, the state still
             # the default): the default pose (zeros) would make the "vertical" retreat a
@@ -660,6 +699,11 @@ class ArmCycleDriver(LeafSystem):
             except HardwareError as e:
                 return f"retreat failed: {e}"
         return self._lift(s) or "tool lifted"
+
+    def _check_link(self, s: ArmState):
+        """Raise unless the open link is this context's (the latest connection was its own)."""
+        if self._client is not None and s.link != self._connects:
+            raise _link_taken(self, ErrorCode.ARM_LINK, s.link, self._connects)
 
     # ports
     def _CalcState(self, context, output):
@@ -691,6 +735,7 @@ class ArmCycleDriver(LeafSystem):
         if self._io_started is not None and 0 < (started := self._io_started()) <= wall0:
             wall0 = started
         self.close()
+        self._connects += 1
         self._client = ArmClient(self._hw.arm_host, self._hw.arm_port, self._hw.read_timeout)
         hello = self._client.request("hello", client="ffc-twin")
         if hello.get("protocol") != PROTOCOL_VERSION:
@@ -709,7 +754,7 @@ class ArmCycleDriver(LeafSystem):
                                 f"arm link: malformed hello reply {str(hello)[:200]}: `session` "
                                 f"must be an integer >= 0 or null, got {session!r}")
         s = ArmState(reports_truth=truth, emulator_session=session,
-                     t_connected=context.get_time(), wall_connected=wall0)
+                     t_connected=context.get_time(), wall_connected=wall0, link=self._connects)
         try:
             s = self._poll(s)
             s = self._start_homing(s)
@@ -871,6 +916,9 @@ class ArmCycleDriver(LeafSystem):
         s = self._get(context)
         if s.step == FAULT:
             return EventStatus.Succeeded()
+        # Raised, not latched as this context's fault: `_on_fault` would stop and lift the arm
+        # over the other context's link, from this context's stale pose.
+        self._check_link(s)
         s = self._check_pace(context, s)
         try:
             s = self._step(context, s)

@@ -201,7 +201,9 @@ class ReplayBackend:
 
 class TwinBackend:
     """Sim-as-hardware: each stroke runs one cycle of the simulated station (physics + sensor
-    model) in a worker thread (AdvanceTo releases the GIL, so the stream keeps flowing)."""
+    model) in a worker thread (AdvanceTo releases the GIL, so the stream keeps flowing). A
+    stroke is the cycle's own series (its seq checked: EmulatorError, never the previous
+    stroke's counts again; MakeStation refuses the settings that would publish it late)."""
 
     has_truth = True
 
@@ -246,7 +248,7 @@ class TwinBackend:
         return int(round(self._station.GetOutputPort(self._ports.TRUTH_STATUS).Eval(self._ctx)[0]))
 
     def stroke(self, lateral_move_mm: float) -> np.ndarray:
-        from twin.station import cycle_duration
+        from twin.station import StationError, check_stroke_seq, cycle_duration
 
         if self._rebuild_seed is not None:  # (in the worker thread, as the stroke is)
             seed, self._rebuild_seed = self._rebuild_seed, None
@@ -266,6 +268,11 @@ class TwinBackend:
         else:
             raise EmulatorError(f"twin backend: cycle {self._seq} did not complete")
         series = self._station.GetOutputPort(self._ports.TACTILE_STROKE).Eval(self._ctx)
+        try:  # (never the previous stroke's counts, streamed again as this one's)
+            check_stroke_seq(series, self._seq, self._scenario,
+                             f"by t = {self._ctx.get_time():.3f} s")
+        except StationError as e:
+            raise EmulatorError(f"twin backend: {e}") from None
         return np.asarray(series.counts, dtype=float)
 
     def close(self):

@@ -49,7 +49,8 @@ the public ports of `twin.ports` (PUBLIC_PORTS) plus sim-only `truth.*` ports:
 `run_cycle(scenario, offset_mm, lateral_move_mm=0.0, seed=None)` runs one study cycle in a fresh
 station and returns the stroke's series and ground truth (for tests, benchmarks, calibration and
 dataset generation); seed None = the scenario's `random_seed`. `check_cycle_status` is its
-end-of-cycle check (completed, no fault; StationError), for a caller that runs a cycle itself.
+end-of-cycle check (completed, no fault, its own stroke on tactile.stroke; StationError), for a
+caller that runs a cycle itself.
 """
 
 import copy
@@ -803,7 +804,8 @@ def MakeStation(scenario, hardware: bool = False, meshcat=None, offset_mm: float
         return MakeHardwareStation(scenario)
     from twin.scenario_fit import check_servo_fit
 
-    check_servo_fit(scenario)  # (the twin's arm only: a rig's follows its own limits)
+    # (the twin's arm and sensor only: a rig's follow their own limits)
+    check_servo_fit(scenario, with_sensor=with_sensor)
     from pydrake.math import RigidTransform
     from pydrake.multibody.parsing import Parser
     from pydrake.multibody.plant import AddMultibodyPlant
@@ -927,9 +929,12 @@ def cycle_span(scenario, lateral_move_mm: float) -> float:
 def check_cycle_status(station, station_context, t_end: float, scenario, offset_mm: float,
                        lateral_move_mm: float = 0.0) -> None:
     """Raise StationError unless the station's one cycle, run to `t_end` (s), completed
-    (`arm.status` completed = 1) without a fault (error code OK): `run_cycle`'s checks, for
-    every caller that runs a cycle itself (`studies.bench.station`: a faulted arm stops where
-    it is and the cycle's figures would describe a stroke that never happened)."""
+    (`arm.status` completed = 1) without a fault (error code OK) and, on a station with its
+    sensor, its stroke is the one on `tactile.stroke` (seq 1, as twin.ports promises):
+    `run_cycle`'s checks, for every caller that runs a cycle itself (`studies.bench.station`:
+    a faulted arm stops where it is and the cycle's figures would describe a stroke that
+    never happened; an unpublished stroke left the empty series of seq 0 there, returned as
+    the cycle's)."""
     status = station.GetOutputPort(ports.ARM_STATUS).Eval(station_context)
     if int(status[0]) != 1:
         raise StationError(f"the cycle did not complete by t = {t_end:.3f} s "
@@ -939,6 +944,28 @@ def check_cycle_status(station, station_context, t_end: float, scenario, offset_
                            f"{ports.describe_error(status[3])} (offset_mm={offset_mm}, "
                            f"lateral_move_mm={lateral_move_mm}; arm.tracking_tolerance = "
                            f"{scenario.arm.tracking_tolerance:g} m)")
+    if station.HasOutputPort(ports.TACTILE_STROKE):
+        check_stroke_seq(station.GetOutputPort(ports.TACTILE_STROKE).Eval(station_context), 1,
+                         scenario, f"by t = {t_end:.3f} s")
+
+
+def check_stroke_seq(series, seq: int, scenario, when: str) -> None:
+    """Raise StationError unless `series` (tactile.stroke, read once arm.status says cycle `seq`
+    completed without a fault) is that cycle's stroke: twin.ports promises it is there, and a
+    reader that took the one there would take the previous stroke's series (or seq 0's empty
+    one) as this cycle's. `twin.station_config.publish_problems` refuses the settings that
+    break it; the message names them for any other cause."""
+    if int(series.seq) == int(seq):
+        return
+    m, rate = scenario.motion, scenario.sensor.sample_rate
+    held = f"stroke {series.seq}'s series" if series.seq else "no stroke yet (seq 0)"
+    raise StationError(
+        f"cycle {seq} completed {when} but tactile.stroke holds {held}, not its own: the "
+        f"simulated sensor had not published it (it publishes at its first sample after the "
+        f"stroke's end, every 1/sensor.sample_rate = {1.0 / rate:.4g} s, against "
+        f"motion.settle_time = {m.settle_time:g} s after the "
+        f"{'stroke, which includes the ascent' if m.stroke_includes_ascent else 'ascent'}), or "
+        f"no sample fell within the stroke")
 
 
 def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0,
