@@ -176,8 +176,7 @@ def test_bench_perception_says_its_rounds_and_times_a_session(capsys):
 
     clf = load_model()
     mapped = {s for t in clf.transitions if t is not None for s in t["transitions"]}
-    if not mapped:
-        pytest.skip("the shipped model has no session maps")
+    assert mapped, "the shipped model lost its session maps (perception/default_model)"
     figures = bench(["--repeats", "12", "--batches", "1", "--json"])
     out = capsys.readouterr().out
     assert figures["session"] in mapped

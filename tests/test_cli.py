@@ -266,9 +266,12 @@ def _documented_commands():
     import shlex
     from pathlib import Path
 
+    from conftest import source_files
+
     repo = Path(__file__).resolve().parents[1]
-    tracked = subprocess.run(["git", "ls-files", "*.md", "studies/scenarios/*.yaml"], cwd=repo,
-                             capture_output=True, text=True, check=True).stdout.split()
+    # the tracked ones (an unpacked sdist's, where there is no git: `git ls-files` stopped the
+    # suite's collection there)
+    tracked = source_files(repo, "*.md", "studies/scenarios/*.yaml", untracked=False)
     found = []
     for rel in tracked:
         text = (repo / rel).read_text()

@@ -10,18 +10,6 @@ import pytest
 from twin.cli import main
 
 
-def _has_default_model():
-    from perception.model import ModelError, resolve_model_dir
-
-    try:
-        from perception.model import load_model
-
-        load_model(resolve_model_dir(None))
-    except (ModelError, FileNotFoundError):
-        return False
-    return True
-
-
 def test_simulate_refuses_offsets_outside_the_workspace(capsys):
     assert main(["simulate", "--offset", "99"]) == 2
     assert "outside the lateral workspace" in capsys.readouterr().err
@@ -29,11 +17,14 @@ def test_simulate_refuses_offsets_outside_the_workspace(capsys):
 
 @pytest.mark.slow
 def test_simulate_notes_an_offset_beyond_the_regions(capsys):
-    main(["simulate", "--offset", "3.5", "--seed", "0", "--json"])
+    rc = main(["simulate", "--offset", "3.5", "--seed", "0", "--json"])
     out, err = capsys.readouterr()
     assert "note: --offset 3.5 mm is beyond the 7 regions [-1.92, 1.92] mm" in err
     # ... and a --json consumer, who reads no stderr, gets it with the record.
-    (note,) = json.loads(out.strip().splitlines()[-1])["notes"]
+    record = json.loads(out.strip().splitlines()[-1])
+    (note,) = record["notes"]
+    # README: a false stop is an episode outcome, not a failure: exit 0
+    assert (record["outcome"], rc) == ("false_stop", 0)
     assert note.startswith("--offset 3.5 mm is beyond the 7 regions")
 
 
@@ -43,19 +34,33 @@ def test_simulate_notes_strokes_whose_label_the_physics_contradicts(tmp_path, ca
     check, `StudyStore.truth_disagreements`). The default scenario gets no such note."""
     sc = tmp_path / "stiff.yaml"
     sc.write_text("Default:\n  socket: {contact_modulus: 1.0e+6}\n")
-    main(["simulate", "--scenario", str(sc), "--offset", "0.9", "--json"])
+    rc = main(["simulate", "--scenario", str(sc), "--offset", "0.9", "--json"])
     out, err = capsys.readouterr()
     record = json.loads(out.strip().splitlines()[-1])
     last = record["iterations"][-1]
     assert (last["true_status"], last["inserted"]) == (0, 0)  # M, but blocked
-    assert record["outcome"] == "correct_stop"  # classify_outcome: the label's
+    assert record["outcome"] == "correct_stop" and rc == 0  # classify_outcome: the label's
     assert "note: truth: 1 of 2 strokes farther than 0.01 mm from the edges have a label " \
         "the physics contradicts" in err and "the outcome (correct stop) is the label's" in err
     (note,) = record["notes"]
     assert note.startswith("truth: 1 of 2 strokes") and "calibrate edges --write" in note
-    main(["simulate", "--offset", "0.9", "--json"])
+    assert main(["simulate", "--offset", "0.9", "--json"]) == 0
     out, err = capsys.readouterr()
     assert "truth:" not in err and "notes" not in json.loads(out.strip().splitlines()[-1])
+
+
+def test_simulate_exits_1_on_a_fault(tmp_path, capsys):
+    """README: exit 1 means the command ran and its result failed, `simulate` on a fault; no
+    test looked at the code (a `return 0` passed them all). A threshold no simulated stroke
+    reaches makes the first stroke "not perceived"."""
+    sc = tmp_path / "deaf.yaml"
+    sc.write_text("Default:\n  hardware: {min_stroke_peak_counts: 1.0e+6}\n")
+    rc = main(["simulate", "--scenario", str(sc), "--offset", "0.1", "--seed", "1", "--json"])
+    out = capsys.readouterr().out
+    record = json.loads(out.strip().splitlines()[-1])
+    assert (record["outcome"], record["insertions"], rc) == ("fault", 0, 1), record
+    assert "stroke not perceived" in record["fault"] and "min_stroke_peak_counts" in record["fault"]
+    assert "outcome: FAULT after 0 insertion(s)" in out
 
 
 def test_simulate_requires_an_offset(capsys):
@@ -128,8 +133,6 @@ def test_hil_emulator_replay_folder_errors_name_file_and_line(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_hil_run_cli_against_the_replay_emulator(tmp_path, published_data):
-    if not _has_default_model():
-        pytest.skip("the shipped perception model is not trained yet (perception/default_model)")
     from twin.hil_emulator import EmulatorProcess
 
     # The emulator streams at 300 Hz, not sensor.sample_rate's 45: no rate check.
@@ -146,6 +149,8 @@ def test_hil_run_cli_against_the_replay_emulator(tmp_path, published_data):
     assert out.returncode in (0, 1), out.stderr
     assert "streams faster" not in out.stderr
     record = json.loads(out.stdout.strip().splitlines()[-1])
+    # (the replay's timing decides the outcome; exit 1 is a fault's, any stop's is 0)
+    assert out.returncode == (1 if record["outcome"] == "fault" else 0), record["outcome"]
     assert "outcome:" in out.stdout and "true e (mm)" in out.stdout
     log = [json.loads(x) for x in (tmp_path / "log.jsonl").read_text().splitlines()]
     assert log[0]["event"] == "start" and log[-1]["event"] == "end"
@@ -179,12 +184,10 @@ def test_hil_run_cli_against_the_replay_emulator(tmp_path, published_data):
 
 @pytest.mark.slow
 def test_simulate_cli_prints_the_table_and_json(capsys):
-    if not _has_default_model():
-        pytest.skip("the shipped perception model is not trained yet (perception/default_model)")
     rc = main(["simulate", "--offset", "0.1", "--seed", "1", "--json"])
     out = capsys.readouterr().out
     record = json.loads(out.strip().splitlines()[-1])
-    assert rc in (0, 1)
+    assert (record["outcome"], rc) == ("correct_stop", 0)  # (seed 1 at 0.1 mm: a correct stop)
     assert record["insertions"] == len(record["iterations"]) >= 1
     assert "outcome:" in out
     # which model perceived and which p(z|s) the memory believed (the packaged twin model's)
@@ -193,7 +196,7 @@ def test_simulate_cli_prints_the_table_and_json(capsys):
     assert f"perception: {record['perception_model']}; memory p(z|s): " \
         f"{record['counts_file']}" in out
     # the baseline has no belief: no p(z|s) is named for it
-    assert main(["simulate", "--offset", "0.1", "--seed", "1", "--json", "--no-memory"]) in (0, 1)
+    assert main(["simulate", "--offset", "0.1", "--seed", "1", "--json", "--no-memory"]) == 0
     out = capsys.readouterr().out
     assert json.loads(out.strip().splitlines()[-1])["counts_file"] is None
     assert "memory p(z|s): not used (without_memory)" in out
@@ -202,15 +205,14 @@ def test_simulate_cli_prints_the_table_and_json(capsys):
 def test_simulate_runs_every_variant_a_study_runs(capsys, tmp_path):
     """`study --variants` and `view --variant` take bayes_stop; simulate had only --no-memory:
     a bayes_stop study trial could not be run again alone. Smoothing is said where applied."""
-    if not _has_default_model():
-        pytest.skip("the shipped perception model is not trained yet (perception/default_model)")
     sc = tmp_path / "a.yaml"
     sc.write_text("Default:\n  memory: {alpha: 0.5}\n")
     rc = main(["simulate", "--offset", "0.1", "--seed", "1", "--json", "--variant",
                "bayes_stop", "--scenario", str(sc)])
     out = capsys.readouterr().out
     record = json.loads(out.strip().splitlines()[-1])
-    assert rc in (0, 1) and record["variant"] == "bayes_stop" and record["alpha"] == 0.5
+    assert (record["outcome"], rc) == ("correct_stop", 0)
+    assert record["variant"] == "bayes_stop" and record["alpha"] == 0.5
     assert ", smoothed by memory.alpha = 0.5" in out
     for argv, text in ((["--variant", "sideways"], "--variant 'sideways': must be one of"),
                        (["--variant", "bayes_stop", "--no-memory"],

@@ -18,7 +18,7 @@ from twin.scenario import LoadScenario, ScenarioError, ValidateScenario
 
 @pytest.mark.parametrize("first", [b"0.10 -80.20 40.30\r\n", b"-80.20 40.30\r\n",
                                    b"\n", b"0.30\r"])
-def test_the_tail_of_a_line_after_opening_is_dropped(first):
+def test_the_tail_of_a_line_after_opening_is_dropped(first, repo_root):
     """After the flush at opening, a streaming sensor's next bytes are the tail of a line:
     "0.10 -80.20 40.30" of "120.10 -80.20 40.30" was a rest sample (a zero 120 counts off on
     x), "-80.20 40.30" a "garbled stream" fault with hardware.max_bad_lines 0."""
@@ -26,7 +26,7 @@ def test_the_tail_of_a_line_after_opening_is_dropped(first):
 
     from twin.hardware import STROKE_CONTROL, SerialTactileSensor
 
-    s = LoadScenario(filename="studies/scenarios/hil.yaml")
+    s = LoadScenario(filename=repo_root / "studies/scenarios/hil.yaml")
     master, slave = os.openpty()
     try:
         tty.setraw(slave)

@@ -1,5 +1,6 @@
 """The distribution ships what a non-editable `pip install .` needs, and CI runs the README."""
 
+import os
 import re
 import shutil
 import subprocess
@@ -7,6 +8,7 @@ import sys
 import zipfile
 
 import pytest
+from conftest import source_files
 from readme_example import flipped_to_rig, readme_python_block, run_script
 
 
@@ -20,28 +22,14 @@ def test_ci_runs_exactly_the_readme_test_command(repo_root):
     assert "ffc-twin" in blocks[0] and "pip install torch==2.13.0" in blocks[0]
 
 
-_NOT_SOURCE = (".venv", "build", "__pycache__", ".pytest_cache", ".ruff_cache")
-
-
-def _source_files(repo_root) -> list[str]:
-    """The files a fresh clone has (tracked, plus untracked ones git does not ignore); in an
-    unpacked sdist (no git), everything but build and test-run leftovers."""
-    r = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=repo_root,
-                       capture_output=True, timeout=60)
-    if r.returncode == 0:
-        return [f for f in r.stdout.decode().split("\0") if f]
-    return [str(p.relative_to(repo_root)) for p in repo_root.rglob("*")
-            if p.is_file() and not any(part in _NOT_SOURCE or part.endswith(".egg-info")
-                                       for part in p.relative_to(repo_root).parts)]
-
-
 def _source_tree_copy(repo_root, dest):
-    """`_source_files`, copied.
+    """`source_files`, copied: the files a fresh clone has (tracked, plus untracked ones git does
+    not ignore); in an unpacked sdist (no git), everything but build and test-run leftovers.
 
     Building in the checkout itself would write `build/` and `*.egg-info/` there, and setuptools
     re-ships whatever an old `SOURCES.txt` lists, whatever `package-data` now says: the wheel test
     would pass with a model file dropped from the package data."""
-    for f in _source_files(repo_root):
+    for f in source_files(repo_root):
         src = repo_root / f
         if src.is_file():
             (dest / f).parent.mkdir(parents=True, exist_ok=True)
@@ -74,29 +62,49 @@ def test_wheel_has_models_scenarios_and_default_model(wheel):
     assert any(n.endswith("entry_points.txt") for n in names)
 
 
-def test_the_sdist_holds_what_its_tests_need(tmp_path, repo_root):
+@pytest.fixture(scope="module")
+def sdist(tmp_path_factory, repo_root):
+    """The sdist of `_source_tree_copy`, as setuptools builds it."""
+    src = _source_tree_copy(repo_root, tmp_path_factory.mktemp("src"))
+    dist = tmp_path_factory.mktemp("dist")
+    r = subprocess.run([sys.executable, "-c", "import setuptools.build_meta as b, sys; "
+                        "print(b.build_sdist(sys.argv[1]))", str(dist)],
+                       cwd=src, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return dist / r.stdout.split()[-1]
+
+
+def test_the_sdist_holds_what_its_tests_need(sdist, repo_root):
     """setuptools leaves tests/conftest.py and tests/cli_run.py out of an sdist by itself: its
     tests stopped at `fixture 'repo_root' not found`."""
     import tarfile
 
-    src = _source_tree_copy(repo_root, tmp_path / "src")
-    r = subprocess.run([sys.executable, "-c", "import setuptools.build_meta as b, sys; "
-                        "print(b.build_sdist(sys.argv[1]))", str(tmp_path / "dist")],
-                       cwd=src, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-2000:]
-    with tarfile.open(tmp_path / "dist" / r.stdout.split()[-1]) as sdist:
-        names = {n.split("/", 1)[1] for n in sdist.getnames() if "/" in n}
+    with tarfile.open(sdist) as tar:
+        names = {n.split("/", 1)[1] for n in tar.getnames() if "/" in n}
     # Against the tracked files (a developer's untracked scratch file need not ship) or, in an
     # unpacked sdist where `git ls-files` fails, the tree's: an empty list here once let an
     # sdist without tests/conftest.py pass.
-    r = subprocess.run(["git", "ls-files", "-z"], cwd=repo_root, capture_output=True,
-                       timeout=60)
-    source = ([f for f in r.stdout.decode().split("\0") if f] if r.returncode == 0
-              else _source_files(repo_root))
+    source = source_files(repo_root, untracked=False)
     assert "tests/conftest.py" in source and "tests/cli_run.py" in source
     missing = [f for f in source if f not in names and f != ".gitignore"]
     assert not missing, missing
     assert "LICENSE" in names and "PKG-INFO" in names
+
+
+def test_the_tests_collect_in_an_unpacked_sdist(sdist, tmp_path):
+    """MANIFEST.in: the sdist is a source tree the tests run from. There is no git in it, and
+    test_cli's `git ls-files` (check=True, at import) stopped the whole suite's collection."""
+    import tarfile
+
+    with tarfile.open(sdist) as tar:
+        tar.extractall(tmp_path, filter="data")
+    (top,) = tmp_path.iterdir()
+    assert not (top / ".git").exists()
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                        "--collect-only", "tests"], cwd=top, capture_output=True, text=True,
+                       env={**os.environ, "PYTHONPATH": str(top)}, timeout=300)
+    assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
+    assert "test_documented_commands_parse" in r.stdout
 
 
 def test_the_version_has_one_source(repo_root):

@@ -144,10 +144,7 @@ def test_planned_path_keeps_float32_rounding_on_the_shipped_models(which):
 
     from perception.model import default_model_dir
 
-    folder = default_model_dir().parent / which
-    if not (folder / "model.safetensors").is_file():
-        pytest.skip(f"{folder} is not shipped in this checkout")
-    clf = load_model(folder)
+    clf = load_model(default_model_dir().parent / which)  # (both are shipped: a missing one fails)
     x = torch.from_numpy(np.random.default_rng(1).normal(0, 80, (300, 66, 3)).astype(np.float32))
     with torch.inference_mode():
         ref = torch.stack([copy.deepcopy(m).double()(x.double()) for m in clf.models])

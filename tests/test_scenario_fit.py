@@ -207,11 +207,11 @@ def test_an_episode_that_would_run_for_hours_warns():
 
 # --- the rig's thresholds against the sensor's rate and the motion (hardware_fit) ----------
 
-def test_the_default_hardware_thresholds_fit():
+def test_the_default_hardware_thresholds_fit(repo_root):
     from twin.scenario_fit import hardware_fit
 
     assert hardware_fit(LoadScenario()) == []
-    assert hardware_fit(LoadScenario(filename="studies/scenarios/hil.yaml")) == []
+    assert hardware_fit(LoadScenario(filename=repo_root / "studies/scenarios/hil.yaml")) == []
 
 
 @pytest.mark.parametrize("kw, words", [
