@@ -49,14 +49,14 @@ def run(args) -> int:
     from perception.evaluate import evaluate, format_report
     from perception.export import MatrixError, perception_matrix, write_matrix
     from perception.model import weights_fingerprint
-    from twin.cli_common import CliError, emit_json, load_scenario_from_args
+    from twin.cli_common import CliError, emit_json, existing_output_file, load_scenario_from_args
 
     torch.set_num_threads(1)
     scenario = load_scenario_from_args(args)
     # Even with --force: an export over the model's own weights or training record destroyed
     # the model it describes.
     _refuse_out_onto_inputs(args, _inputs(args, scenario))
-    if Path(args.out).exists() and not args.force:
+    if existing_output_file(args.out) and not args.force:  # (a device or stdout is written)
         # before the evaluation: a p(z|s) someone wrote or exported is not replaced unasked
         raise CliError(f"--out {args.out} exists; pass --force to overwrite it")
     if args.from_cv:

@@ -282,7 +282,9 @@ def frontier_files(prefix) -> tuple:
     if prefix.suffix in (".csv", ".png"):
         prefix = prefix.with_suffix("")
     paths = tuple(prefix.with_name(prefix.name + ext) for ext in (".csv", ".png"))
-    for path in paths:
+    # (and the sweep's PREFIX.partial.csv, 8 bytes longer: a name that fits only the CSV
+    # failed after the whole sweep)
+    for path in (*paths, partial_frontier_file(paths[0])):
         try:
             out_file_type(str(path))
         except argparse.ArgumentTypeError as e:

@@ -11,8 +11,9 @@ column is copied to the output as it is, and a note names it. For each test the 
 from the uniform prior, shifts by the recorded action and updates with the recorded perception.
 The output CSV has the input columns plus `estimate,reliability,stop,zero_mass` (prefixed
 `replay_` where the input already has a column of that name, as a study's `iterations.csv`
-does); the summary counts where the recorded run and this implementation disagree (the recorded
-next action vs -ŝ, the recorded end of a test vs the stop rule, the recorded decisions) and,
+does; an existing --out is replaced only with --force); the summary counts where the
+recorded run and this implementation disagree (the recorded next action vs -ŝ, the recorded
+end of a test vs the stop rule, the recorded decisions) and,
 with `actual`, the accuracy of perception and estimate. Rows past the iteration cap K are
 replayed too (the log has them) and their tests counted (`tests_past_cap`, `stops_past_cap`).
 
@@ -45,6 +46,7 @@ from twin.cli_common import (
     add_json_argument,
     atomic_output,
     emit_json,
+    existing_output_file,
     out_file_type,
     same_file,
 )
@@ -92,8 +94,13 @@ def add_arguments(parser):
                              "below), a study's iterations.csv, or a `hil run --log` "
                              "JSON-lines file")
     parser.add_argument("--out", required=True, metavar="FILE", type=out_file_type,
-                        help="output CSV (not a file the replay reads: the log, the "
-                             "study.sqlite beside a study's log, --counts, --scenario)")
+                        help="output CSV: a new file, an existing one only with --force "
+                             "(never a file the replay reads: the log, the study.sqlite "
+                             "beside a study's log, --counts, --scenario); /dev/stdout "
+                             "writes the CSV among the summary lines, a --json line still "
+                             "last")
+    parser.add_argument("--force", action="store_true",
+                        help="overwrite --out if it exists")
     add_policy_arguments(parser)
     add_json_argument(parser)
 
@@ -739,6 +746,10 @@ def run(args) -> int:
         st = _stored_settings(args, stored, counts_name,
                               str(Path(args.log).parent / STORE_NAME))
     _refuse_out_onto_inputs(args, settings=[st] + [e for e, _ in per_episode or []])
+    # After the inputs (one of those is refused even with --force), before the replay: a
+    # study's own trials.csv was replaced unasked. A device or stdout is no existing file.
+    if existing_output_file(args.out) and not args.force:
+        raise CliError(f"--out {args.out} exists; pass --force to overwrite it")
     tests, order = _tests_of(records, args.log, st.n)
     tol = PLAIN_RELIABILITY_TOL if plain else STORED_RELIABILITY_TOL
     if plain:

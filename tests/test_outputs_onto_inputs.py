@@ -105,7 +105,7 @@ def test_replay_output_is_whole_or_as_it_was(tmp_path, monkeypatch, capsys):
             return self.w.writerow(row)
 
     monkeypatch.setattr(csv, "writer", FullDisk)
-    assert main(["reliability", "replay", "--log", str(log), "--out", str(out)]) == 2
+    assert main(["reliability", "replay", "--log", str(log), "--out", str(out), "--force"]) == 2
     assert f"{out}: No space left on device" in capsys.readouterr().err
     assert out.read_text() == "the previous replay\n"
     assert [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")] == []

@@ -343,7 +343,7 @@ def test_replay_of_a_hil_log_uses_its_stored_variant_and_settings(tmp_path, caps
     # The same log replayed with memory (--policy) disagrees where it should: readings 1, 2, 0
     # after the moves -1, -2 contradict each other, and the memory does not stop.
     assert main(["reliability", "replay", "--log", str(log), "--out", str(tmp_path / "o.csv"),
-                 "--policy", "with_memory", "--json"]) == 0
+                 "--policy", "with_memory", "--json", "--force"]) == 0
     rep = _last_json(capsys)
     assert rep["stop_mismatches"] == 1 and rep["tests_without_stop"] == 1
 

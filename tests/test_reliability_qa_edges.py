@@ -123,7 +123,7 @@ def test_replay_counts_tests_logged_past_the_cap(tmp_path, capsys, policy, past_
     assert d["rows"] == 7  # every row is still replayed
     # with the cap of the log's length nothing is flagged
     assert main(["reliability", "replay", "--log", str(log), "--out", str(out), "--max-iter",
-                 "5", "--policy", policy, "--json"]) == 0
+                 "5", "--policy", policy, "--json", "--force"]) == 0
     text = capsys.readouterr().out
     assert json.loads(text.strip().splitlines()[-1])["tests_past_cap"] == 0
     assert "logged past" not in text

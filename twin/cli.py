@@ -223,6 +223,13 @@ def main(argv=None) -> int:
         if unknown:
             args._parser.error(f"unrecognized arguments: {' '.join(unknown)}")
         del args._parser
+        encoding = _non_utf8_locale()
+        if encoding and _drake_unreadable(encoding):
+            # Every command reads its scenario through Drake, whose import under this locale
+            # printed a 40-line stack of its own (a CRITICAL log) before the error _run names.
+            print(f"ffc-twin: error: {_LOCALE_ADVICE.format(encoding=encoding)}",
+                  file=sys.stderr)
+            return 2
     except KeyboardInterrupt as e:
         return _interrupted(isinstance(e, Terminated))
     except ImportError:
@@ -374,9 +381,8 @@ def _run(args) -> int:
                 and "initialization failed" in str(e) and (encoding := _non_utf8_locale()):
             # pydrake's initialisation fails under a non-UTF-8 locale ("initialization
             # failed": a decode error inside pybind11), with nothing that says why.
-            print(f"ffc-twin: error: {e}: this locale's encoding is {encoding}, and Drake "
-                  "needs UTF-8: set PYTHONUTF8=1 (or a UTF-8 locale, e.g. LC_ALL=C.UTF-8) "
-                  "and rerun", file=sys.stderr)
+            print(f"ffc-twin: error: {e}: {_LOCALE_ADVICE.format(encoding=encoding)}",
+                  file=sys.stderr)
             return 2
         if isinstance(e, BrokenPipeError):
             # The reader of stdout went away (`ffc-twin ... | head`): as a shell tool does,
@@ -406,6 +412,33 @@ def _run(args) -> int:
             print(f"ffc-twin: error: {e}", file=sys.stderr)
             return 2
         raise
+
+
+_LOCALE_ADVICE = ("this locale's encoding is {encoding}, and Drake needs UTF-8: set "
+                  "PYTHONUTF8=1 (or a UTF-8 locale, e.g. LC_ALL=C.UTF-8) and rerun")
+
+
+def _drake_unreadable(encoding: str) -> bool:
+    """Whether pydrake's import would fail under locale encoding `encoding`: it reads its
+    `*_extra.py` files with the locale's encoding, and one that cannot decode them (ASCII: an
+    emoji in a docstring) fails its initialisation. Found without importing pydrake (its
+    package found, not run); False where it is not there (the import's own error then)."""
+    import importlib.util
+    from pathlib import Path
+
+    try:
+        spec = importlib.util.find_spec("pydrake")
+    except (ImportError, ValueError):
+        return False
+    for folder in (spec.submodule_search_locations or []) if spec else []:
+        for extra in Path(folder).rglob("*_extra.py"):
+            try:
+                extra.read_text(encoding=encoding)
+            except UnicodeDecodeError:
+                return True
+            except (OSError, LookupError):
+                continue
+    return False
 
 
 def _non_utf8_locale() -> str:

@@ -8,9 +8,14 @@ Conventions every subcommand follows:
 - long work shows progress on stderr unless `--quiet`: a tqdm bar on a terminal, else (a batch
   job's log) a plain line about every `LOG_EVERY_S` (60 s), none for shorter work; best-effort
   (a log that cannot take a line gets no more, and the work goes on);
-- a user error exits 2 with a message on stderr naming the file/field/value (`CliError`).
+- a user error exits 2 with a message on stderr naming the file/field/value (`CliError`);
+- an output file is replaced in one piece (`atomic_output`); an output path naming standard
+  output or error (/dev/stdout, /dev/fd/1, /proc/self/fd/1, a link to one, or the very file
+  `> file` sends stdout to: `output_stream_fd`) is written through that stream, in order with
+  the command's text; a --json line still comes last, after every output is written.
 """
 
+import codecs
 import contextlib
 import io
 import json
@@ -89,6 +94,22 @@ class _CheckedStdout(io.TextIOWrapper):
             raise StdoutFailed(e) from e
 
 
+def _escape_or_backslash(error):
+    if not isinstance(error, UnicodeEncodeError):
+        raise error
+    out = b""
+    for ch in error.object[error.start:error.end]:  # (a run may hold both kinds)
+        if "\udc80" <= ch <= "\udcff":  # an undecodable byte, as surrogateescape made it
+            out += bytes([ord(ch) - 0xDC00])
+        else:  # a character the encoding lacks
+            out += ch.encode("ascii", "backslashreplace")
+    return out, error.end
+
+
+_STDOUT_ERRORS = "ffc-twin-stdout"
+codecs.register_error(_STDOUT_ERRORS, _escape_or_backslash)
+
+
 def checked_stdout() -> None:
     """sys.stdout replaced, for the `ffc-twin` program, by one whose failed writes raise
     StdoutFailed. Under PYTHONUNBUFFERED Python's stdout writes to the raw file, and a short
@@ -111,8 +132,13 @@ def checked_stdout() -> None:
     unbuffered = isinstance(buffer, io.RawIOBase)
     if unbuffered:
         buffer = io.BufferedWriter(buffer)
+    # A character the stream's encoding lacks is written as stderr writes it (\u03b3), never a
+    # UnicodeEncodeError: under an ASCII locale with UTF-8 mode off (PYTHONUTF8=0) the help's
+    # γ ended `--help` in a traceback. A path's undecodable byte (a lone surrogate) is written
+    # back as that byte, as `surrogateescape` did.
+    errors = _STDOUT_ERRORS if old.errors in ("strict", "surrogateescape") else old.errors
     sys.stdout = _CheckedStdout(buffer, unbuffered=unbuffered, encoding=old.encoding,
-                                errors=old.errors, newline="\n",
+                                errors=errors, newline="\n",
                                 line_buffering=old.line_buffering)
 
 
@@ -195,34 +221,151 @@ def _umask() -> int:
     return 0o022
 
 
+# mkstemp's random part of a name (tempfile._RandomNameSequence: 8 characters)
+_MKSTEMP_RANDOM = 8
+_TEMP_SUFFIX = ".tmp"
+
+
+def temp_prefix(folder, name: str, suffix: str = _TEMP_SUFFIX) -> str:
+    """mkstemp's prefix for a temporary of file `name` in `folder` (which exists): `.{name}.`,
+    the name cut short so that the temporary's whole name (the prefix, mkstemp's 8 random
+    characters, `suffix`) fits the folder's file-system limit on one name (NAME_MAX: 255 bytes
+    on most). A `name` of 242-255 bytes, itself valid, once made a temporary name too long:
+    refused only after the work ('File name too long', exit 2)."""
+    import os
+
+    try:
+        limit = os.pathconf(folder, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        limit = None
+    if not limit or limit < 0:  # (no limit known: the common one)
+        limit = 255
+    room = max(limit - 2 - _MKSTEMP_RANDOM - len(os.fsencode(suffix)), 0)  # (2: the dots)
+    stem = name
+    while stem and len(os.fsencode(stem)) > room:  # (by characters: no UTF-8 sequence cut)
+        stem = stem[:-1]
+    return f".{stem}."
+
+
+def _fd_named(path) -> int | None:
+    """The descriptor that path `path` names as written (/dev/stdout 1, /dev/stderr 2,
+    /dev/fd/N, /proc/self/fd/N, /proc/thread-self/fd/N, /proc/PID/fd/N of this process), else
+    None."""
+    import os
+    import re
+
+    text = os.path.normpath(os.path.abspath(os.fspath(path)))
+    named = {"/dev/stdout": 1, "/dev/stderr": 2}
+    if text in named:
+        return named[text]
+    m = re.fullmatch(r"/(?:dev/fd|proc/(self|thread-self|\d+)/fd)/(\d+)", text)
+    if m and m.group(1) in (None, "self", "thread-self", str(os.getpid())):
+        return int(m.group(2))
+    return None
+
+
+def output_stream_fd(path) -> int | None:
+    """The descriptor of this process that output path `path` is written through, else None:
+    standard output or error where `path` is the same open file (/dev/stdout, /dev/fd/1, a link
+    to one, or the file `> file` sent stdout to: `os.stat` of the path as given, links
+    followed, against the descriptor's), or descriptor N of a path that names it (/dev/fd/N,
+    /proc/self/fd/N). Such a path is never replaced by a rename (`atomic_output`): through
+    the link it resolves to the file the shell opened, and a file renamed over that one took
+    the command's later stdout (its summary, its --json line) to an unlinked file."""
+    import os
+
+    named = _fd_named(path)
+    try:
+        st = os.stat(path)
+    except (OSError, ValueError):  # (missing, a dangling /proc/self/fd/N: a closed one)
+        return None
+    for fd in dict.fromkeys([named, 1, 2]):
+        if fd is None:
+            continue
+        try:
+            if os.path.samestat(st, os.fstat(fd)):
+                return fd
+        except OSError:  # (that descriptor is closed)
+            pass
+    return None
+
+
+def existing_output_file(path) -> bool:
+    """`path` is an existing regular file that writing the output would replace (what a
+    command refuses without --force): not a device, a FIFO or standard output
+    (`output_stream_fd`), which are written to as they are, and not a folder."""
+    import os
+    import stat
+
+    if output_stream_fd(path) is not None:
+        return False
+    try:
+        return stat.S_ISREG(os.stat(path).st_mode)
+    except (OSError, ValueError):
+        return False
+
+
+@contextlib.contextmanager
+def _through_descriptor(fd: int, mode: str, **open_kwargs):
+    """A file object writing through a duplicate of descriptor `fd` (`output_stream_fd`): at
+    the stream's own position, after what Python's stdout/stderr on it hold is flushed (so the
+    output comes after the text printed before it, in order)."""
+    import os
+
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            on_fd = stream is not None and stream.fileno() == fd
+        except (AttributeError, ValueError, OSError):  # (a test's capture has no descriptor)
+            on_fd = False
+        if on_fd:
+            stream.flush()  # (stdout's failure: StdoutFailed, as any print's)
+    with os.fdopen(os.dup(fd), mode, **open_kwargs) as f:
+        yield f
+        f.flush()
+
+
 @contextlib.contextmanager
 def atomic_output(path, mode: str = "w", **open_kwargs):
     """A file object writing `path` in one piece: a temporary file beside it (same folder, so
-    the rename is atomic), flushed to disk, then moved over `path` with interrupts held. A full
-    disk, an interrupt or an error in the block leaves the old file (or none) as it was, never
-    a cut one; the temporary file is removed. An OSError carries `path` as its filename (a
-    write's ENOSPC names none)."""
+    the rename is atomic; its name `temp_prefix`'s, within the file system's limit), flushed to
+    disk, then moved over `path` with interrupts held. A full disk, an interrupt or an error in
+    the block leaves the old file (or none) as it was, never a cut one; the temporary file is
+    removed. An OSError carries `path` as its filename (a write's ENOSPC names none).
+    A path that is not a regular file is written to as it is, never replaced: standard output
+    or error (`output_stream_fd`: /dev/stdout, also under `> file`) through its descriptor, in
+    order with the command's text; a device or FIFO opened by its name."""
     import os
     import stat
     import tempfile
     from pathlib import Path
 
-    path = Path(path)
-    if path.is_symlink():  # the file it names is replaced, the link stays a link
-        path = Path(os.path.realpath(path))
+    given = shown = path  # (shown: the path errors name, a link's the file it names)
     tmp = None
     try:
-        if path.exists() and not stat.S_ISREG(path.stat().st_mode):
-            # A device, FIFO or /dev/stdout the user named: written to as it is, never
-            # replaced by a regular file.
-            with open(path, mode, **open_kwargs) as f:
+        fd = output_stream_fd(given)
+        if fd is not None:
+            with _through_descriptor(fd, mode, **open_kwargs) as f:
                 yield f
             return
+        try:
+            st = os.stat(given)  # (the path as given, links followed)
+        except (FileNotFoundError, NotADirectoryError):
+            st = None
+        if st is not None and not stat.S_ISREG(st.st_mode):
+            # A device or FIFO the user named: written to as it is, never replaced by a
+            # regular file.
+            with open(given, mode, **open_kwargs) as f:
+                yield f
+            return
+        path = Path(given)
+        if path.is_symlink():  # the file it names is replaced, the link stays a link
+            path = Path(os.path.realpath(path))
+        shown = path
         path.parent.mkdir(parents=True, exist_ok=True)
         try:
             with interrupts_held():  # (a signal as mkstemp returned left the file behind)
-                fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp",
-                                           dir=path.parent)
+                fd, tmp = tempfile.mkstemp(prefix=temp_prefix(path.parent, path.name),
+                                           suffix=_TEMP_SUFFIX, dir=path.parent)
         except OSError as e:  # named for the user's path, not the hidden temporary's
             raise OSError(e.errno, f"{e.strerror or e} (it is replaced in one piece through "
                                    f"a temporary file beside it, in {path.parent})",
@@ -241,7 +384,7 @@ def atomic_output(path, mode: str = "w", **open_kwargs):
         # A write's error names no file (ENOSPC), the temporary's names a hidden one: both
         # are about `path`. (An error about another file, the folder above, stays as it is.)
         if e.filename is None or (tmp is not None and e.filename == tmp):
-            raise OSError(e.errno, e.strerror or str(e), str(path)) from e
+            raise OSError(e.errno, e.strerror or str(e), str(shown)) from e
         raise
     finally:
         if tmp is not None and os.path.exists(tmp):
@@ -542,6 +685,28 @@ def _unwritable(text: str, folder: bool) -> str:
     import tempfile
     from pathlib import Path
 
+    if not folder:
+        fd = output_stream_fd(text)
+        if fd is not None:  # written through the descriptor (`atomic_output`), if it writes
+            import fcntl
+
+            try:
+                reads_only = fcntl.fcntl(fd, fcntl.F_GETFL) & os.O_ACCMODE == os.O_RDONLY
+            except OSError:
+                reads_only = False
+            return (f"{text}: cannot write it (descriptor {fd} is open for reading only)"
+                    if reads_only else "")
+        named = _fd_named(text)
+        if named is not None and not os.path.exists(text):
+            return f"{text}: cannot write it (descriptor {named} is not open)"
+        try:
+            st = os.stat(text)  # (the path as given, links followed)
+        except (FileNotFoundError, NotADirectoryError):
+            st = None
+        # A regular file only: opening a FIFO would wake its reader with an end of file, and a
+        # terminal or a device is the user's to give.
+        if st is not None and not stat.S_ISREG(st.st_mode):
+            return ""
     path = Path(text)
     if not folder and path.is_symlink():
         # `atomic_output` replaces the file the link names, through a temporary beside it
@@ -549,10 +714,7 @@ def _unwritable(text: str, folder: bool) -> str:
         path = Path(os.path.realpath(path))
     replaced = ""
     if not folder and path.exists():
-        # A regular file only: opening a FIFO would wake its reader with an end of file, and a
-        # terminal or /dev/stdout is the user's to give. O_WRONLY without O_TRUNC: unchanged.
-        if not stat.S_ISREG(path.stat().st_mode):
-            return ""
+        # O_WRONLY without O_TRUNC: unchanged.
         try:
             os.close(os.open(path, os.O_WRONLY))
         except OSError as e:
@@ -572,9 +734,25 @@ def _unwritable(text: str, folder: bool) -> str:
     return ""
 
 
+def _tilde(text: str) -> str:
+    """Why output path `text` is refused for its leading `~` ("" = it is not): the shell
+    expands `~` only unquoted, at the start of a word; a quoted one (`'~/x'`, `"~/x"`) reached
+    the command as written and made a folder named `~` in the working directory, without a
+    word (an input path's note: `perception.data.path_note`)."""
+    if not text.startswith("~"):
+        return ""
+    import os
+
+    first = text.split(os.sep, 1)[0]
+    return (f"{text}: '~' is not expanded here (the shell expands it only unquoted, at the "
+            f"start of a word): write the path unquoted or in full, or ./{text} for a "
+            f"folder named {first!r} in the working directory {os.getcwd()}")
+
+
 def out_dir_type(text: str) -> str:
     """argparse type of an output folder: refused at once when the path (or a folder above it)
-    is a file, before any work whose results would then have nowhere to go."""
+    is a file, before any work whose results would then have nowhere to go; a leading `~` the
+    shell left unexpanded is refused (`_tilde`)."""
     import argparse
     from pathlib import Path
 
@@ -582,6 +760,8 @@ def out_dir_type(text: str) -> str:
         # Path("") is the working directory: a study would write all its files there.
         raise argparse.ArgumentTypeError("an empty path (give a folder; `.` is the working "
                                          "directory)")
+    if _tilde(text):
+        raise argparse.ArgumentTypeError(_tilde(text))
     try:
         if Path(text).exists() and not Path(text).is_dir():
             raise argparse.ArgumentTypeError(f"{text} is a file, not a folder")
@@ -603,12 +783,15 @@ def _stat_error(text: str, e: OSError) -> str:
 
 def out_file_type(text: str) -> str:
     """argparse type of an output file: refused at once when the path is a folder or lies under
-    a file."""
+    a file; a leading `~` the shell left unexpanded is refused (`_tilde`). Standard output
+    (/dev/stdout, ...) is accepted where it can be written (`atomic_output` writes through it)."""
     import argparse
     from pathlib import Path
 
     if not text.strip():
         raise argparse.ArgumentTypeError("the path is empty")
+    if _tilde(text):
+        raise argparse.ArgumentTypeError(_tilde(text))
     try:
         if Path(text).is_dir():
             raise argparse.ArgumentTypeError(f"{text} is a folder, not a file")
