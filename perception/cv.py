@@ -285,7 +285,9 @@ def write_predictions(report: dict, path, path_of: Callable[[str], str] = str) -
     rows = report["predictions"]
     nc = len(rows[0]["p"]) if rows else 0
     n = (nc - 1) // 2
-    with open(path, "w", newline="") as fh:
+    # (a file path that is no UTF-8, `lat\xe4n`: lone surrogates in Python, written as the
+    # escape `\udce4`, not refused after the whole cross-validation)
+    with open(path, "w", newline="", encoding="utf-8", errors="backslashreplace") as fh:
         w = csv.writer(fh)
         w.writerow(["file", "session", "repeat", "fold", "true", "predicted"]
                    + [f"p_{s:+d}" for s in range(-n, n + 1)])

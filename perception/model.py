@@ -295,8 +295,7 @@ def load_members(model_dir=None) -> list[Tcn]:
     """The Tcn(s) of a model folder, in eval mode: one, or every member of an ensemble."""
     import json
 
-    from safetensors import safe_open
-    from safetensors.torch import load_file
+    from safetensors.torch import load
 
     model_dir = resolve_model_dir(model_dir)
     weights = model_dir / WEIGHTS_NAME
@@ -310,10 +309,18 @@ def load_members(model_dir=None) -> list[Tcn]:
         config = TcnConfig.load(model_dir / CONFIG_NAME)
     except (ValueError, FileNotFoundError) as e:
         raise ModelError(str(e)) from None
+    # Read here and parsed from bytes, as save_tcn writes them: safetensors' own file readers
+    # refuse a path that is not UTF-8 ("Path ... is not valid UTF-8": a model folder under
+    # such a name was saved, then could not be loaded).
     try:
-        state = load_file(str(weights))
-        with safe_open(str(weights), framework="pt") as f:
-            metadata = f.metadata() or {}
+        raw = weights.read_bytes()
+    except OSError as e:
+        raise ModelError(f"{weights}: cannot read weights: {e.strerror or e}") from None
+    try:
+        state = load(raw)
+        # (the header's __metadata__: u64 little-endian header size, then the JSON header)
+        metadata = json.loads(raw[8:8 + int.from_bytes(raw[:8], "little")]).get(
+            "__metadata__") or {}
     except Exception as e:  # safetensors raises its own error types
         raise ModelError(f"{weights}: cannot read weights: {e}") from None
     saved_config = metadata.get("config")

@@ -898,7 +898,7 @@ def _stage_and_swap(out: Path, stage: Path, write, on_replaced, force: bool) -> 
 
     card = out / "MODEL_CARD.md"
     try:
-        if card.is_file() and _has_markers(card.read_text()):
+        if card.is_file() and _has_markers(card.read_text(encoding="utf-8")):
             # write_card merges the generated part into it, keeping what a person wrote
             shutil.copy2(card, stage / card.name)
         summary = write(stage)
@@ -1001,7 +1001,7 @@ def hand_written_card_lines(path) -> int:
     which a retraining keeps: it may describe the model trained before)."""
     if not Path(path).is_file():
         return 0
-    old = Path(path).read_text()
+    old = Path(path).read_text(encoding="utf-8")
     if not _has_markers(old):
         return 0
     outside = old[:old.index(CARD_BEGIN)] + old[old.index(CARD_END) + len(CARD_END):]
@@ -1025,7 +1025,10 @@ def set_aside_unmarked_card(path) -> Path | None:
     swapped: a card a person wrote) to MODEL_CARD.previous.md, so a retraining loses no notes;
     where it went, or None."""
     path = Path(path)
-    if not path.is_file() or not path.read_text().strip() or _has_markers(path.read_text()):
+    if not path.is_file():
+        return None
+    text = path.read_text(encoding="utf-8")
+    if not text.strip() or _has_markers(text):
         return None
     aside, k = path.with_name(path.stem + ".previous" + path.suffix), 1
     while aside.exists():  # an earlier one set aside stays too
@@ -1039,12 +1042,16 @@ def write_card(path: Path, card: str) -> None:
     keeping the text outside them; otherwise as a new card with the markers."""
     title, _, body = card.partition("\n")
     generated = f"{CARD_BEGIN}\n{body.strip()}\n{CARD_END}"
-    old = path.read_text() if path.is_file() else ""
+    old = path.read_text(encoding="utf-8") if path.is_file() else ""  # (as written below)
     if _has_markers(old):
         text = old[:old.index(CARD_BEGIN)] + generated + old[old.index(CARD_END) + len(CARD_END):]
     else:
         text = f"{title}\n\n{generated}\n"
-    path.write_text(text)
+    # A folder named by a path that is no UTF-8 (`lat\xe4n`: lone surrogates '\udce4' in
+    # Python) is written as the escape `\udce4`: a strict encoder refused the card after the
+    # whole training, and the model was lost with it. (The JSON files need nothing: json.dumps
+    # escapes them, and json.loads gives the path back.)
+    path.write_text(text, encoding="utf-8", errors="backslashreplace")
 
 
 def _portable(path) -> str:

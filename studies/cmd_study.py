@@ -7,8 +7,9 @@ Tiers (one per run):
 
 Every bad input is reported before any work: trials <= 0, an offset range outside the regions
 the perception can name, an output folder holding another study (or any study without
-`--resume`), a missing model / counts file / bank. (A module missing from the build, e.g.
-`twin/episode.py`, is an ImportError like any other, not a refusal.)
+`--resume`) or that is a model's or a dataset's (the bank's) folder, a missing model / counts
+file / bank. (A module missing from the build, e.g. `twin/episode.py`, is an ImportError like
+any other, not a refusal.)
 
 Running on a Ray cluster: install the `cluster` extra on every node (`pip install
 'ffc-twin[cluster]'`, same ffc-twin version and the same model/bank paths on each node), start
@@ -70,7 +71,8 @@ def add_arguments(parser):
                              "with --ray-address the most tasks run on the cluster at once "
                              "(any number)")
     parser.add_argument("--out", default=None, type=out_dir_type,
-                        help="output folder (default: scenario study.out_dir)")
+                        help="output folder, not a model's or a dataset's (default: "
+                             "scenario study.out_dir)")
     parser.add_argument("--resume", action="store_true",
                         help="continue the study in --out, redoing only unfinished trials")
     parser.add_argument("--seed", type=seed_type, default=None,
@@ -259,7 +261,7 @@ def prepare(args):
     # Model (TCN tiers) and the memory's p(z|s).
     from studies.tiers import TierError, make_policy, resolve_model_dir
 
-    model_dir, model_id = "", ""
+    model_dir, model_id, model_option, model_folder = "", "", "", ""
     if tier in ("physics", "bank"):
         chosen = args.model if args.model is not None else scenario.perception.model_dir
         if tier == "physics" and not chosen:
@@ -267,11 +269,15 @@ def prepare(args):
             from perception.selection import model_dir_for
 
             chosen = model_dir_for(scenario, "twin")
+        model_option = ("--model" if args.model is not None else
+                        "perception.model_dir" if scenario.perception.model_dir else
+                        "the shipped model")
         try:
             mdir = resolve_model_dir(chosen)
         except TierError as e:
             raise CliError(str(e)) from None
         model_dir = str(mdir.resolve()) if chosen else ""
+        model_folder = str(mdir)  # (the shipped one too: --out there mixes files as well)
         scenario.perception.model_dir = model_dir
         from perception.model import (
             CONFIG_NAME,
@@ -448,7 +454,39 @@ def prepare(args):
     out_dir = Path(args.out if args.out is not None else st.out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise CliError(f"study.out_dir / --out {out_dir} is a file, not a folder")
+    _check_out_is_no_input(out_dir, "--out" if args.out is not None else "study.out_dir",
+                           [(model_option, model_folder), (f"--sensor {args.sensor}", bank_dir)])
     return spec, scenario, out_dir, identity, accept, workers, notes
+
+
+def _check_out_is_no_input(out_dir: Path, option: str, inputs) -> None:
+    """Refuse (CliError) an output folder that is one of the study's input folders (`inputs`:
+    (what names it, folder) pairs; "" for none), or any model's or dataset's (its weights, its
+    index.txt: the matrix tier's --counts MODEL_DIR/perception_matrix.json): the report, CSV
+    files and study.sqlite were written among the model's files or the bank's series, without
+    a word. (A folder inside one is a folder of its own: allowed.)"""
+    import os
+
+    from perception.model import WEIGHTS_NAME
+
+    for what, folder in inputs:
+        if not folder or not out_dir.is_dir():
+            continue
+        try:
+            same = os.path.samefile(out_dir, folder)
+        except OSError:  # (a missing input has its own error, before this)
+            continue
+        if same:
+            raise CliError(f"{option} {out_dir} is the folder of {what} ({folder}): the study's "
+                           "files (report.html, study.sqlite, the CSV files) would be mixed "
+                           "with its input's, so it is refused; give another --out (a new "
+                           "folder, or one holding this study)")
+    for name, what in ((WEIGHTS_NAME, "a model"), ("index.txt", "a dataset")):
+        if (out_dir / name).is_file():
+            raise CliError(f"{option} {out_dir} holds {what} ({out_dir / name}): the study's "
+                           "files (report.html, study.sqlite, the CSV files) would be mixed "
+                           "with its files, so it is refused; give another --out (a new "
+                           "folder, or one holding this study)")
 
 
 def _not_a_file(path) -> str:

@@ -31,6 +31,12 @@ from studies.store import StudyStore
 from twin.cli_common import atomic_output, write_atomic
 
 PLAIN_CSV_MAX_ROWS = 200_000
+# How text the study writes (report.html, the CSV files) spells a character UTF-8 has no
+# bytes for: a path that is no UTF-8 (a folder named in Latin-1, `lat\xe4n`) reaches Python as
+# lone surrogates ('\udce4'), which a strict encoder refused after the whole study had run,
+# losing its report. Written as the escape `\udce4` instead, the path stays readable.
+# (summary.json needs nothing: json.dumps escapes them, and json.loads gives the path back.)
+TEXT_ERRORS = "backslashreplace"
 
 ASSUMPTIONS = {
     "physics": "Full Drake closed loop per trial (station, sensor model, TCN, memory): strokes "
@@ -186,7 +192,9 @@ def _write_csv(path, header, rows):
         else:
             z = contextlib.nullcontext(raw)
         with z as zf:  # (GzipFile's close writes its trailer, not closing `raw`)
-            f = io.TextIOWrapper(zf, newline="", write_through=True)
+            # (UTF-8, a path that is none escaped: TEXT_ERRORS)
+            f = io.TextIOWrapper(zf, encoding="utf-8", errors=TEXT_ERRORS, newline="",
+                                 write_through=True)
             w = csv.writer(f)
             w.writerow(header)
             w.writerows(rows)
@@ -326,7 +334,7 @@ def build(store: StudyStore, out_dir, scenario, *, tier: str, variants, offset_r
     trials_csv, its_csv = write_raw(store, out_dir)
     write_atomic(out_dir / "report.html",
                  _html(full, figs, scenario, info, trials_csv, its_csv, replay_html)
-                 .encode("utf-8"))
+                 .encode("utf-8", TEXT_ERRORS))
     return full
 
 

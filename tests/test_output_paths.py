@@ -241,3 +241,14 @@ def test_stdout_escapes_what_its_encoding_lacks_and_keeps_undecodable_bytes():
     text = "a\u03b3\udce4b"  # γ, then a path's undecodable byte 0xe4 (surrogateescape)
     assert codecs.encode(text, "ascii", _STDOUT_ERRORS) == b"a\\u03b3\xe4b"
     assert codecs.encode(text, "utf-8", _STDOUT_ERRORS) == b"a\xce\xb3\xe4b"
+
+
+def test_a_strict_stdout_prints_a_path_that_is_no_utf8_as_its_bytes(repo_root):
+    """Under a strict UTF-8 stdout (en_US.UTF-8's; C.UTF-8's is surrogateescape) printing a
+    path read from a Latin-1 folder name ('\\udce4') was a UnicodeEncodeError after the work."""
+    code = ("from twin.cli_common import checked_stdout\nchecked_stdout()\n"
+            "print('report: lat\\udce4n/report.html \\u03b3')\n")
+    env = dict(os.environ, PYTHONIOENCODING="utf-8:strict")
+    r = _python(["-c", code], repo_root, capture_output=True, env=env)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout == "report: lat\udce4n/report.html γ\n".encode("utf-8", "surrogateescape")

@@ -52,6 +52,7 @@ and the whole run's, each labelled, and each start's stop.
 
 import dataclasses as dc
 import math
+import shlex
 import sys
 from pathlib import Path
 
@@ -1142,7 +1143,11 @@ def _replace_outputs(out: Path, files: dict, force: bool = True) -> None:
                     if callable(content):
                         content(stage / name)
                     else:
-                        (stage / name).write_text(content)
+                        # (a --data path that is no UTF-8, `lat\xe4n`: lone surrogates in
+                        # Python, in scenario.yaml's first line and report.md, written as the
+                        # escape `\udce4`: a strict encoder lost the finished fit)
+                        (stage / name).write_text(content, encoding="utf-8",
+                                                  errors="backslashreplace")
                 except OSError as e:
                     raise staged_error(e, stage, out, out / name) from e
             with interrupts_held():
@@ -1335,9 +1340,12 @@ def _fit_into(args, scenario, folders, out: Path) -> int:
     # sensor/contact model: a changed one needs its own twin model before the memory's p(z|s)
     # can be trusted (otherwise stops can be false). A changed stroke (insert depth) also moves
     # where the physics station inserts, which regions.edges_mm must follow.
+    # (shell-quoted: an --out with a space, `cal 2`, printed a command that named two words)
+    fitted_file = str(out / "scenario.yaml")
+    edges = shlex.join(["ffc-twin", "calibrate", "edges", "--scenario", fitted_file,
+                        "--write", fitted_file])
     print("ffc-twin calibrate: note: regions.edges_mm and perception.model_dir are unchanged; "
-          f"measure the edges of this scenario (`ffc-twin calibrate edges --scenario "
-          f"{out / 'scenario.yaml'} --write {out / 'scenario.yaml'}`), retrain the twin model "
+          f"measure the edges of this scenario (`{edges}`), retrain the twin model "
           "on its strokes (`ffc-twin dataset generate --engine physics --scenario ...`, then "
           "`ffc-twin perception train --synthetic ...` and `perception export --from-cv`) and "
           "set perception.model_dir before studies", file=sys.stderr)
