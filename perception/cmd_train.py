@@ -277,8 +277,14 @@ def _check_out_is_no_input(out, args) -> None:
 def _check_out(out, force: bool) -> None:
     """Refuse (CliError) an --out holding a model without `force`, and one with a folder
     under a model file's name (the swap would not replace it) with it."""
+    from perception.model import interrupted_swap
     from perception.train import model_files
 
+    # A swap a kill -9 cut short: the folder holds parts of two models (maybe none of this
+    # list), and --force is the way to a whole one (the previous one's backup then goes too).
+    why = interrupted_swap(out) if out.is_dir() else None
+    if why and not force:
+        raise CliError(why)
     # The p(z|s) exports too: a folder holding only a user's perception_matrix.json once lost
     # it to a retraining without --force.
     present = model_files(out)
@@ -299,6 +305,7 @@ def _train_into(args, scenario, cfg, seed, out) -> int:
     from perception.tcn import TcnConfig
     from perception.train import (
         ModelSwapError,
+        card_to_merge,
         hand_written_card_lines,
         replace_model,
         save_training,
@@ -433,7 +440,7 @@ def _train_into(args, scenario, cfg, seed, out) -> int:
     except TrainingDiverged as e:
         raise CliError(str(e)) from None
     command = _command_line(args, seed)
-    kept = hand_written_card_lines(out / "MODEL_CARD.md")
+    kept = hand_written_card_lines(card_to_merge(out))
 
     def write(stage):
         return save_training(stage, result, train_set=train_set, valid_set=valid_set,

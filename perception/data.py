@@ -20,6 +20,9 @@ Policy (what the loaders accept, repair or reject):
   ``min_length`` samples, a missing or unreadable file, a missing ``index.txt``, a duplicate file
   name in the index and a label that is not an integer in ``-n..n`` raise :class:`DataError`
   naming the file and the line.
+- A labelled folder whose ``index.txt`` is gone or replaced by the time its last series file
+  is read (``dataset generate --force`` rewriting it: the new series under the old labels)
+  raises :class:`DataError` naming the folder.
 - A series with a sample beyond ``PLAUSIBLE_COUNTS`` (10,000 counts; the recordings saturate at
   592) loads with a :class:`RangeWarning` naming the file: it is no sensor reading.
 - Every series gets a fixed length ``T`` (default 66, the study's minimum length): a longer one
@@ -422,17 +425,44 @@ class _Loaded:
     digest: str
 
 
+def index_stamp(folder):
+    """What tells `folder/index.txt` apart from the next one written there: (st_dev, st_ino,
+    st_mtime_ns, st_size), or None where it cannot be stat'ed (missing). Taken before the index
+    is read, for `check_index_unchanged` after the last series file."""
+    try:
+        st = os.stat(Path(folder) / INDEX_NAME)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino, st.st_mtime_ns, st.st_size
+
+
+def check_index_unchanged(folder, stamp) -> None:
+    """DataError naming `folder` where its index.txt is gone or another file than the one
+    `stamp` (`index_stamp`, taken before it was read) saw. `dataset generate --force` swaps a
+    folder by removing its index.txt and series, then moving the new series in under the same
+    names and a new index.txt last: a reader that read the old index and the files after the
+    swap got the new series under the old labels, with no error (5500 of 7000 mislabelled)."""
+    if stamp is None or index_stamp(folder) != stamp:
+        raise DataError(f"{folder}: changed while it was read (a `dataset generate` rewriting "
+                        "it?): rerun when it has finished")
+
+
 def _load_entries(folder: Path, labelled: bool, n: int, max_bad_fraction: float,
                   min_length: int, min_length_why: str) -> list[_Loaded]:
     out = []
     if labelled:
+        # (stat'ed before the index is read: a swap between the two reads as a change below)
+        stamp = index_stamp(folder)
         for name, label, lineno in read_index(folder, n=n):
             try:
                 sf = read_series_file(folder / name, max_bad_fraction=max_bad_fraction,
                                       min_length=min_length, min_length_why=min_length_why)
             except DataError as e:
+                # a series the swap removed (or half wrote) is the rewrite, said as such
+                check_index_unchanged(folder, stamp)
                 raise DataError(f"{e} (listed in {folder / INDEX_NAME}:{lineno})") from None
             out.append(_Loaded(sf, label, series_hash(sf.values)))
+        check_index_unchanged(folder, stamp)
     else:
         names = sorted(p.name for p in folder.glob("*.txt") if p.name != INDEX_NAME)
         if not names:

@@ -6,6 +6,8 @@ ensemble of K TCNs (one shared config) stores every member in the same safetenso
 prefixed `member<j>.`, with metadata `members = K`; `Classifier.predict` then averages the
 members' softmax probabilities.
 `model_dir` None or "" means the model shipped in `perception/default_model/`.
+A folder holding `SWAP_MARKER` (a `perception train` swap cut short: parts of two models) is
+refused by every loader (`check_whole`), naming where the previous model's files are.
 """
 
 import numbers
@@ -44,6 +46,58 @@ NO_TRANSITIONS = "none"
 
 class ModelError(ValueError):
     """A model folder that cannot be loaded; the message names the folder/file."""
+
+
+# Written by `perception train`'s swap (perception.train._swap) into the model folder before its
+# first rename and removed after its last, naming the hidden folder the previous model's files
+# went to: a kill -9 inside the swap left the new model's first files beside none of the rest
+# (weights without split.json/training.json), which every loader took for a model, and the
+# previous one hidden in that backup for ever.
+SWAP_MARKER = ".swap-in-progress"
+
+
+def interrupted_swap_backup(model_dir) -> Path | None:
+    """The backup folder the `SWAP_MARKER` in `model_dir` names (the previous model's files;
+    it may be gone, or name none: returned as None then). Only meaningful where the marker
+    exists (`interrupted_swap`)."""
+    model_dir = Path(model_dir)
+    try:
+        lines = (model_dir / SWAP_MARKER).read_text(encoding="utf-8",
+                                                    errors="replace").splitlines()
+    except OSError:
+        return None
+    names = [line.strip() for line in lines if line.strip() and not line.startswith("#")]
+    # (a bare hidden name inside the folder, as the swap writes it; anything else is not ours)
+    if not names or "/" in names[-1] or not names[-1].startswith(".training-backup-"):
+        return None
+    return model_dir / names[-1]
+
+
+def interrupted_swap(model_dir) -> str | None:
+    """The message for a model folder a `perception train` swap was cut short in (its
+    `SWAP_MARKER` is there: the folder holds part of one model, part of another), or None."""
+    model_dir = resolve_model_dir(model_dir)
+    marker = model_dir / SWAP_MARKER
+    if not (marker.exists() or marker.is_symlink()):
+        return None
+    backup = interrupted_swap_backup(model_dir)
+    if backup is not None and backup.is_dir():
+        where = f"the previous model's files are in {backup}"
+        back = f", or move {backup}'s files back and remove {marker}"
+    else:
+        where = "no backup of a previous model is left"
+        back = ""
+    return (f"{model_dir}: an interrupted `perception train` swap ({marker} is there: the "
+            f"folder may hold parts of two models); {where}; rerun the train with --force"
+            f"{back}")
+
+
+def check_whole(model_dir) -> None:
+    """ModelError where `model_dir` holds an interrupted `perception train` swap
+    (`interrupted_swap`): what every loader checks before it reads the folder."""
+    why = interrupted_swap(model_dir)
+    if why:
+        raise ModelError(why)
 
 
 class OutputNotFinite(ValueError):
@@ -217,6 +271,7 @@ def model_config(model_dir=None) -> TcnConfig:
     """The TcnConfig of the model in `model_dir` (what it reads and reports), without loading
     the weights."""
     model_dir = resolve_model_dir(model_dir)
+    check_whole(model_dir)
     try:
         return TcnConfig.load(model_dir / CONFIG_NAME)
     except (ValueError, FileNotFoundError) as e:
@@ -301,6 +356,7 @@ def load_members(model_dir=None) -> list[Tcn]:
     weights = model_dir / WEIGHTS_NAME
     if not model_dir.is_dir():
         raise ModelError(model_folder_not_found(model_dir))
+    check_whole(model_dir)  # (before "weights not found": a swap cut short before they came)
     if not weights.is_file():
         hint = (" (the default model is not trained yet: run `ffc-twin perception train ... "
                 "--out perception/default_model`)" if model_dir == default_model_dir() else "")

@@ -870,7 +870,10 @@ def replace_model(out, write: Callable[[Path], dict],
     the `stale_files` that describe its weights: p(z|s) exports, CV predictions) move into a
     hidden backup folder beside the staging one; the new files move in; the backup is removed
     and `on_replaced(summary, removed, aside)` reports it (so a Ctrl-C in the swap cannot cut
-    off the report of a model already in place). A failure or interrupt before the swap leaves
+    off the report of a model already in place). A kill -9 inside the swap leaves its marker
+    (`perception.model.SWAP_MARKER`, naming the backup), so no loader takes the half-moved
+    folder; without `force` such a folder is refused (FileExistsError), with it replaced and
+    the backup removed. A failure or interrupt before the swap leaves
     `out` as it was, byte for byte, and the staging folder removed. So does an OSError in the
     swap (a file that cannot be moved): the files moved so far are moved back first. Every
     OSError names the file in `out` (or `out`, when the system named none); one whose undoing
@@ -894,13 +897,14 @@ def _stage_and_swap(out: Path, stage: Path, write, on_replaced, force: bool) -> 
     import errno
     import shutil
 
+    from perception.model import SWAP_MARKER, interrupted_swap
     from twin.cli_common import interrupts_held, staged_error
 
-    card = out / "MODEL_CARD.md"
+    card = card_to_merge(out)
     try:
         if card.is_file() and _has_markers(card.read_text(encoding="utf-8")):
             # write_card merges the generated part into it, keeping what a person wrote
-            shutil.copy2(card, stage / card.name)
+            shutil.copy2(card, stage / "MODEL_CARD.md")
         summary = write(stage)
     except OSError as e:
         named = staged_error(e, stage, out)
@@ -909,6 +913,10 @@ def _stage_and_swap(out: Path, stage: Path, write, on_replaced, force: bool) -> 
         raise named from e
     new = sorted(p.name for p in stage.iterdir())
     with interrupts_held():
+        if not force and interrupted_swap(out):
+            raise FileExistsError(errno.EEXIST, "an interrupted `perception train` swap was "
+                                  "left there, written meanwhile by a process that took no "
+                                  "lock: --force to replace it", str(out / SWAP_MARKER))
         earlier = [] if force else model_files(out)
         if earlier:
             raise FileExistsError(errno.EEXIST, "a model appeared there during this run, "
@@ -929,16 +937,87 @@ def _move(src: Path, dst: Path, named: Path) -> None:
         raise OSError(e.errno, e.strerror or str(e), str(named)) from e
 
 
+BACKUP_PREFIX = ".training-backup-"
+
+
+def card_to_merge(out) -> Path:
+    """The MODEL_CARD.md a retraining into `out` merges its generated part into: `out`'s, or,
+    where a swap cut short (`perception.model.SWAP_MARKER`) had moved it to its backup and not
+    yet brought the new one in, the backup's (its hand-written lines are the folder's)."""
+    from perception.model import SWAP_MARKER, interrupted_swap_backup
+
+    card = Path(out) / "MODEL_CARD.md"
+    if card.exists() or not (Path(out) / SWAP_MARKER).exists():
+        return card
+    backup = interrupted_swap_backup(out)
+    return card if backup is None or not (backup / card.name).is_file() else backup / card.name
+
+
+def _mark_swap(out: Path, backup: Path | None) -> None:
+    """Write `out`'s SWAP_MARKER, naming `backup` (or none). (Written in place: a kill while
+    writing it, before any rename, leaves a marker that names no backup, and the loaders'
+    refusal asks for the rerun with --force that a whole folder did not need; harmless.)"""
+    from perception.model import SWAP_MARKER
+
+    text = ("# `ffc-twin perception train` (pid {}) is moving a new model into this folder; left "
+            "here, the move was cut short (kill -9) and no loader takes the folder. The previous "
+            "model's files are in the folder below (none: there was none)\n{}\n").format(
+                os.getpid(), backup.name if backup is not None else "none")
+    try:
+        (out / SWAP_MARKER).write_text(text, encoding="utf-8")
+    except OSError as e:
+        try:  # (a full disk: begun, not written; the folder is whole, nothing moved yet)
+            (out / SWAP_MARKER).unlink(missing_ok=True)
+        except OSError:
+            pass
+        raise OSError(e.errno, e.strerror or str(e), str(out / SWAP_MARKER)) from e
+
+
+def _remove_dead_backups(out: Path) -> None:
+    """Remove the `BACKUP_PREFIX` folders that dead runs left in `out` (a swap killed after
+    its marker went, or an interrupted one's that this swap replaced; not a live process's).
+    (twin.cli_common.staging_folder's cleanup of dead runs' `.training-*` folders reads
+    `backup` where their pid is, and leaves them.)"""
+    import shutil
+
+    from twin.cli_common import pid_alive
+
+    for old in out.glob(f"{BACKUP_PREFIX}*"):
+        pid = old.name[len(BACKUP_PREFIX):].split("-", 1)[0]
+        # (ASCII digits: '²' is a "digit" int() refuses; one beyond any pid overflows os.kill)
+        if not (old.is_dir() and not old.is_symlink() and pid.isascii() and pid.isdigit()
+                and int(pid) > 0):
+            continue
+        try:
+            dead = not pid_alive(int(pid))
+        except OverflowError:
+            continue
+        if dead:
+            shutil.rmtree(old, ignore_errors=True)
+
+
 def _swap(out: Path, stage: Path, new: list[str]) -> tuple[list[str], Path | None]:
     """The old model in `out` replaced by the files `new` of `stage` (interrupts held by the
     caller): (the stale files removed, where an unmarked card went or None). The old files go
     to a hidden backup folder first, then the new ones move in; on an OSError every move made
     is undone (the new files back to `stage`, the old ones from the backup) and the error
-    raised again, `out` as it was; a failure of that undoing is a ModelSwapError."""
+    raised again, `out` as it was; a failure of that undoing is a ModelSwapError.
+
+    A `SWAP_MARKER` naming the backup is put into `out` before the first rename and removed
+    after the last, so a kill -9 between them leaves a folder every loader refuses
+    (`perception.model.check_whole`), naming where the previous model is. A swap into a folder
+    that already holds one (an earlier swap cut short) keeps that marker, which names the last
+    whole model's backup; once this swap's model is in place the marker goes, then the
+    backups, and those of dead runs (`_remove_dead_backups`)."""
     import errno
     import shutil
     import tempfile
 
+    from perception.model import SWAP_MARKER, interrupted_swap_backup
+
+    marker = out / SWAP_MARKER
+    interrupted = marker.exists() or marker.is_symlink()
+    earlier_backup = interrupted_swap_backup(out) if interrupted else None
     removed = stale_files(out)
     # Everything that leaves `out`: the new model's names are replaced, the rest of the old
     # model's (an old model's session maps or CV predictions) and its stale exports go.
@@ -951,12 +1030,16 @@ def _swap(out: Path, stage: Path, new: list[str]) -> tuple[list[str], Path | Non
     aside = None
     backup = None
     backed, placed = [], []  # names moved out of `out` into the backup; into `out` from stage
+    marked = False  # this swap put the marker in
     try:
-        aside = set_aside_unmarked_card(card)
-        old = [name for name in old if not (aside is not None and name == card.name)]
         if old:
             # hidden, beside the staging folder (the same file system: the moves are renames)
-            backup = Path(tempfile.mkdtemp(prefix=f".training-backup-{os.getpid()}-", dir=out))
+            backup = Path(tempfile.mkdtemp(prefix=f"{BACKUP_PREFIX}{os.getpid()}-", dir=out))
+        if not interrupted:  # (before the first rename, the card's set aside included)
+            _mark_swap(out, backup)
+            marked = True
+        aside = set_aside_unmarked_card(card)
+        old = [name for name in old if not (aside is not None and name == card.name)]
         for name in old:
             _move(out / name, backup / name, out / name)
             backed.append(name)
@@ -987,12 +1070,22 @@ def _swap(out: Path, stage: Path, new: list[str]) -> tuple[list[str], Path | Non
                 e.errno, f"{e.strerror or e}, and undoing the swap failed too ({undo.filename}: "
                 f"{undo.strerror or undo}): {out} now holds {holds or 'no model file'}"
                 + (f"; the old model's {', '.join(backed)} are in {backup} (move them back by "
-                   "hand)" if backed else ""), e.filename) from e
+                   "hand)" if backed else "")
+                + (f"; no loader takes the folder while {marker} is there (remove it once "
+                   "the folder holds one model)" if marked or interrupted else ""),
+                e.filename) from e
+        if marked:  # `out` as it was: unmarked (an earlier swap's marker stays)
+            marker.unlink(missing_ok=True)
         if backup is not None:
             shutil.rmtree(backup, ignore_errors=True)
         raise
-    if backup is not None:  # the new model is in place: the old one's files go
-        shutil.rmtree(backup, ignore_errors=True)
+    # The new model is in place, whole: the marker goes first (a kill after it leaves only a
+    # hidden backup, removed by the next swap here), then the old model's files.
+    marker.unlink(missing_ok=True)
+    for folder in (backup, earlier_backup):
+        if folder is not None:
+            shutil.rmtree(folder, ignore_errors=True)
+    _remove_dead_backups(out)
     return removed, aside
 
 

@@ -219,8 +219,12 @@ def resolve_model_dir(model_dir: str) -> Path:
         from perception.model import model_folder_not_found
 
         raise TierError(model_folder_not_found(p))
-    from perception.model import WEIGHTS_NAME
+    from perception.model import WEIGHTS_NAME, ModelError, check_whole
 
+    try:  # (a swap killed before the weights moved in: name it, not "train one")
+        check_whole(p)
+    except ModelError as e:
+        raise TierError(str(e)) from None
     if not (p / WEIGHTS_NAME).is_file():
         others = sorted(q.name for q in p.glob("*.safetensors")) + sorted(
             q.name for q in p.glob("*.pt"))

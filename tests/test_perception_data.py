@@ -228,6 +228,79 @@ def test_missing_series_file_and_index(tmp_path):
         D.load_folder(folder / "index.txt")
 
 
+def _rewrite_as_generate_swaps(folder, files, index_lines):
+    """What `dataset generate --force`'s swap (twin.dataset._swap) does to `folder`: the new
+    files staged beside it, then the old index.txt and series removed, the new series moved in
+    under the same names, the new index.txt last."""
+    import os
+
+    stage = folder / ".writing-1"
+    stage.mkdir()
+    for name, text in files.items():
+        (stage / name).write_text(text)
+    (stage / "index.txt").write_text("".join(line + "\n" for line in index_lines))
+    (folder / "index.txt").unlink()
+    for old in folder.glob("*.txt"):
+        old.unlink()
+    for name in [*files, "index.txt"]:
+        os.replace(stage / name, folder / name)
+    stage.rmdir()
+
+
+@pytest.mark.parametrize("when", ["first", "last", "index gone"])
+def test_a_folder_rewritten_while_it_is_read_is_refused(tmp_path, monkeypatch, when):
+    # The old dataset: a.txt labelled 1, b.txt 2; the new one has other series under the
+    # same names and other labels. A reader that read the old index before the swap and the
+    # series after it took the new series under the old labels, with no error.
+    names = [f"{k}.txt" for k in "abcd"]
+    old = {name: _series_text(_rows(70, i)) for i, name in enumerate(names)}
+    folder = _folder(tmp_path, old, [f"{name} {i - 1}" for i, name in enumerate(names)])
+    assert D.load_folder(folder).labels.tolist() == [-1, 0, 1, 2]  # a normal load: whole
+    new = {name: _series_text(_rows(70, 50 + i)) for i, name in enumerate(names)}
+    new_index = [f"{name} {-i}" for i, name in enumerate(names)]
+    real = D.read_series_file
+    calls = []
+
+    def read_during_swap(path, **kwargs):
+        calls.append(path)
+        if when == "first" and len(calls) == 1:
+            _rewrite_as_generate_swaps(folder, new, new_index)  # before the first series
+        if when == "last" and len(calls) == len(names):
+            _rewrite_as_generate_swaps(folder, new, new_index)  # before the last one
+        if when == "index gone" and len(calls) == 2:
+            (folder / "index.txt").unlink()  # mid-swap: the old index gone, series not yet
+        return real(path, **kwargs)
+
+    monkeypatch.setattr(D, "read_series_file", read_during_swap)
+    with pytest.raises(D.DataError, match=rf"^{folder}: changed while it was read \(a `dataset "
+                                          r"generate` rewriting it\?\): rerun when it has "
+                                          r"finished$"):
+        D.load_folders([folder])
+    # read again once the rewrite finished: the new dataset, whole
+    if when != "index gone":
+        ds = D.load_folders([folder])
+        assert ds.labels.tolist() == [0, -1, -2, -3]
+        assert ds.hashes == [D.series_hash(real(folder / name).values) for name in names]
+
+
+def test_a_series_the_rewrite_removed_is_named_as_the_rewrite(tmp_path, monkeypatch):
+    # The swap removed the old series (and index) after the reader read the index: "changed
+    # while it was read", not a bare "file not found" under the old index's line.
+    folder = _folder(tmp_path, {"a.txt": _series_text(_rows(70)),
+                                "b.txt": _series_text(_rows(70, 3))}, ["a.txt 1", "b.txt 2"])
+    real = D.read_series_file
+
+    def read_during_swap(path, **kwargs):
+        if path.name == "b.txt":
+            (folder / "index.txt").unlink()
+            (folder / "b.txt").unlink()
+        return real(path, **kwargs)
+
+    monkeypatch.setattr(D, "read_series_file", read_during_swap)
+    with pytest.raises(D.DataError, match="changed while it was read"):
+        D.load_folders([folder])
+
+
 def test_index_line_shape_and_duplicate_names(tmp_path):
     folder = _folder(tmp_path, {"a.txt": _series_text(_rows(70))}, ["a.txt 1 extra"])
     with pytest.raises(D.DataError, match=r"index\.txt:1: expected `<file> <label>`"):

@@ -218,9 +218,122 @@ def test_a_swap_whose_undoing_fails_says_what_the_folder_holds(model, capsys, mo
         "new model's MODEL_CARD.md; the old model's model.safetensors, config.json, "
         "training_curve.csv, validation_confusion.json, split.json, training.json, "
         f"MODEL_CARD.md, cv_predictions.csv, perception_matrix.json are in {backup[0]} (move "
-        "them back by hand)"]
+        f"them back by hand); no loader takes the folder while {out / '.swap-in-progress'} is "
+        "there (remove it once the folder holds one model)"]
     assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == \
         ["MODEL_CARD.md"]
+    # the half-swapped folder stays marked: no loader takes it
+    from perception.model import ModelError, load_model
+
+    with pytest.raises(ModelError, match=r"an interrupted `perception train` swap"):
+        load_model(out)
+
+
+_KILL_AT = """
+import os, signal, sys
+from pathlib import Path
+import perception.train as T
+real, out, at = T._move, Path(sys.argv[1]), sys.argv[2]
+def move(src, dst, named):  # kill -9 as the new `at` is about to move into the model folder
+    if src.name == at and dst.parent == out:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return real(src, dst, named)
+T._move = move
+from twin.cli import main
+sys.exit(main(sys.argv[3:]))
+"""
+
+
+@pytest.mark.parametrize("at", ["split.json", "MODEL_CARD.md"])
+def test_a_swap_killed_midway_is_refused_by_the_loaders_and_force_makes_it_whole(
+        model, capsys, at):
+    """A kill -9 inside the swap (after the new weights moved in: MODEL_CARD.md, config.json,
+    model.safetensors beside none of split.json/training.json) left a folder that `study` and
+    `evaluate` took for a model, and the old model hidden in its backup for ever."""
+    import re
+    import subprocess
+    import sys
+
+    from perception.model import ModelError, load_model, model_config
+    from perception.train import CARD_BEGIN
+
+    data, out = model
+    card = out / "MODEL_CARD.md"
+    # a note a person wrote into the old card: kept by the retraining, even where the kill came
+    # before the new card moved in (the old one then only in the backup)
+    card.write_text(card.read_text().replace(CARD_BEGIN, "my note on the rig\n\n" + CARD_BEGIN))
+    before = _snapshot(out)
+    killed = subprocess.run([sys.executable, "-c", _KILL_AT, str(out), at,
+                             *_train_args(data, out, "--force", "--seed", "4")],
+                            capture_output=True, text=True)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr
+    marker = out / ".swap-in-progress"
+    assert marker.is_file()
+    backup, = [p for p in out.iterdir() if p.name.startswith(".training-backup-")]
+    for name in ("model.safetensors", "config.json", "split.json", "training.json"):
+        assert (backup / name).read_bytes() == before[name], name  # the old model, whole
+    moved_in = {"split.json": ["MODEL_CARD.md", "config.json", "model.safetensors"],
+                "MODEL_CARD.md": []}[at]
+    assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == moved_in
+    why = (f"{out}: an interrupted `perception train` swap ({marker} is there: the folder may "
+           f"hold parts of two models); the previous model's files are in {backup}; rerun the "
+           f"train with --force, or move {backup}'s files back and remove {marker}")
+    for loader in (load_model, model_config):  # (evaluate/export/tiers; study's first read)
+        with pytest.raises(ModelError, match=f"^{re.escape(why)}$"):
+            loader(out)
+    rc, _, err = _run_cli(["perception", "evaluate", "--data", str(data), "--model", str(out)],
+                          capsys)
+    assert rc == 2 and why in err, err
+    rc, _, err = _run_cli(["study", "--model", str(out), "--trials", "1", "--workers", "1",
+                           "--out", str(out.parent / "st"), "--quiet"], capsys)
+    # (killed before the weights came: studies.tiers.resolve_model_dir's own "no
+    # model.safetensors" comes first)
+    assert rc == 2 and (why in err if moved_in else "has no model.safetensors" in err), err
+    # without --force: refused, the folder left as it is (the killed run's lock file aside)
+    from perception.cmd_train import LOCK_NAME
+
+    during = _snapshot(out)
+    during.pop(LOCK_NAME)
+    rc, stdout, err = _run_cli(_train_args(data, out, "--seed", "5"), capsys)
+    assert rc == 2 and "training on" not in stdout
+    assert err.strip().splitlines() == [f"ffc-twin: error: {why}"]
+    assert _snapshot(out) == during
+    # with --force: a whole model, the marker and every backup and stage gone
+    rc, stdout, err = _run_cli(_train_args(data, out, "--force", "--seed", "5"), capsys)
+    assert rc == 0, err
+    assert not marker.exists() and _no_stage_left(out)
+    assert sorted(p.name for p in out.iterdir()) == [
+        "MODEL_CARD.md", "config.json", "model.safetensors", "split.json", "training.json",
+        "training_curve.csv", "validation_confusion.json"]
+    assert json.loads((out / "training.json").read_text())["seed"] == 5
+    assert "my note on the rig" in card.read_text()
+    load_model(out)
+    rc, _, err = _run_cli(["perception", "evaluate", "--data", str(data), "--model", str(out)],
+                          capsys)
+    assert rc == 0, err
+
+
+def test_a_marker_names_no_backup_where_there_was_no_model(tmp_path, capsys):
+    """A swap into a new folder cut short: nothing to move back; --force makes it whole. And a
+    dead run's backup left without a marker (killed after the marker went) is removed by the
+    next swap there."""
+    from perception.model import ModelError, load_model
+
+    data = write_toy_ramps(tmp_path / "toy")
+    out = tmp_path / "model"
+    out.mkdir()
+    (out / ".swap-in-progress").write_text("# ...\nnone\n")
+    (out / "model.safetensors").write_bytes(b"half")
+    with pytest.raises(ModelError, match=r"swap .*; no backup of a previous model is left; "
+                                         r"rerun the train with --force$"):
+        load_model(out)
+    orphan = out / ".training-backup-4194305-abcd"  # (no such pid: a dead run's)
+    orphan.mkdir()
+    (orphan / "model.safetensors").write_bytes(b"old")
+    rc, _, err = _run_cli(_train_args(data, out, "--force"), capsys)
+    assert rc == 0, err
+    assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == []
+    load_model(out)
 
 
 def test_a_folder_under_a_model_files_name_is_refused_before_training(model, capsys):
@@ -312,3 +425,16 @@ def test_the_lock_is_no_model_and_a_killed_runs_lock_blocks_no_one(tmp_path, cap
     rc, _, err = _run_cli(["perception", "evaluate", "--data", str(data), "--model", str(out)],
                           capsys)
     assert rc == 0, err
+
+
+def test_a_study_names_a_swap_killed_before_the_weights_moved_in(tmp_path):
+    """studies.tiers.resolve_model_dir looked for model.safetensors first: 'has no
+    model.safetensors; train one', not the interrupted swap and where the old model is."""
+    from perception.model import SWAP_MARKER
+    from studies.tiers import TierError, resolve_model_dir
+
+    folder = tmp_path / "m"
+    (folder / ".training-backup-1-x").mkdir(parents=True)
+    (folder / SWAP_MARKER).write_text(".training-backup-1-x\n")
+    with pytest.raises(TierError, match=r"interrupted `perception train` swap.*training-backup"):
+        resolve_model_dir(str(folder))
