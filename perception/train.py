@@ -980,19 +980,11 @@ def _remove_dead_backups(out: Path) -> None:
     `backup` where their pid is, and leaves them.)"""
     import shutil
 
-    from twin.cli_common import pid_alive
+    from twin.cli_common import dead_pid
 
     for old in out.glob(f"{BACKUP_PREFIX}*"):
         pid = old.name[len(BACKUP_PREFIX):].split("-", 1)[0]
-        # (ASCII digits: '²' is a "digit" int() refuses; one beyond any pid overflows os.kill)
-        if not (old.is_dir() and not old.is_symlink() and pid.isascii() and pid.isdigit()
-                and int(pid) > 0):
-            continue
-        try:
-            dead = not pid_alive(int(pid))
-        except OverflowError:
-            continue
-        if dead:
+        if old.is_dir() and not old.is_symlink() and dead_pid(pid):
             shutil.rmtree(old, ignore_errors=True)
 
 

@@ -11,6 +11,8 @@ reader without write access to its folder can open — a WAL file needs its `-sh
 - `iterations(trial, variant, iteration, action, true_status, true_offset_mm, perception,
   estimate, reliability, inserted, zero_mass, stop)`.
 - `units(unit, variant, n_trials, wall_s)`: the completion marker of one unit of work.
+While a run holds the study, `.study.lock` beside the store names it (its pid and host: a
+second run's refusal names them; `_lock_study`).
 
 A unit's trial rows, iteration rows and its marker are written in ONE transaction, committed as
 soon as the unit finishes. A `kill -9` therefore leaves whole units or nothing (SQLite's
@@ -129,7 +131,7 @@ class StudyStore:
 
     def __init__(self, path: Path):
         self.path = Path(path)
-        self._lock_fd = None  # the study's lock (`open_for`), released by close()
+        self._lock = None  # the study's lock (`open_for`: a `_StudyLock`), released by close()
         # made by `open_for` over a store file that held no study (`_holds_no_study`)
         self.leftover = False
         self.conn = sqlite3.connect(str(self.path), isolation_level=None)  # explicit BEGIN
@@ -153,8 +155,8 @@ class StudyStore:
         another key; not named as a difference.
 
         Raises StoreError before any work when the folder holds another study (or any study
-        without `--resume`), or when another running study holds it: the store keeps an
-        exclusive lock on its file until `close` (`_lock_study`).
+        without `--resume`), or when another running study holds it (naming its pid): the
+        store keeps an exclusive lock on its file until `close` (`_lock_study`).
         """
         out_dir = Path(out_dir)
         path = out_dir / STORE_NAME
@@ -168,7 +170,7 @@ class StudyStore:
                                      rehash, tuple(by_content))
         except BaseException:
             if lock is not None:
-                os.close(lock)
+                lock.close()
             raise
         return store
 
@@ -236,7 +238,7 @@ class StudyStore:
             except sqlite3.Error as e:
                 store.close()
                 raise StoreError(_unreadable_store(path, e)) from None
-            store._lock_fd = lock
+            store._lock = lock
             return store
         # No store, or one that holds no study (`leftover`: a run stopped while it made it, by
         # kill -9 or a power loss, before its identity was committed): `--resume` starts the
@@ -264,7 +266,7 @@ class StudyStore:
         store, found = None, False
         try:
             store = cls(path)
-            store._lock_fd = lock
+            store._lock = lock
             # made by a run that held the lock just before this one: as found (below)
             found = bool(store.meta())
             if not found:
@@ -286,7 +288,7 @@ class StudyStore:
                 except OSError:
                     pass
             if own_lock:  # (else open_for's, closed by open_for)
-                os.close(lock)
+                lock.close()
             if not isinstance(e, (OSError, sqlite3.Error)):
                 raise
             raise StoreError(f"{out_dir}: cannot write the study there ({e}); free the space "
@@ -452,9 +454,9 @@ class StudyStore:
         except sqlite3.Error:
             pass
         self.conn.close()
-        if self._lock_fd is not None:
-            os.close(self._lock_fd)
-            self._lock_fd = None
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
 
 
 # SQLite's primary result codes of the storage, not of the store's content: a full disk or
@@ -538,12 +540,62 @@ def _holds_no_study(path: Path) -> bool:
         conn.close()
 
 
-def _lock_study(out_dir: Path, path: Path, new: bool = False) -> int:
-    """An exclusive lock on the study's store file (a descriptor; flock, separate from SQLite's
-    own locks), or StoreError when another running study holds it: two runs on one --out (a
-    requeued job beside the old one) would compute the same units and the second to commit one
-    would fail on it. `new`: the store is about to be made; a file this call creates is removed
-    again when it cannot be locked (an empty study.sqlite would read as a study)."""
+# Beside the store while a run holds the study (`_lock_study`): flocked, it holds the run's pid
+# and host (twin.cli_common.output_lock), which a second run's refusal names; removed when the
+# store closes. Hidden, and no report file (REPORT_FILES).
+LOCK_NAME = ".study.lock"
+
+
+class _StudyLock:
+    """A running study's hold on its folder (`_lock_study`): the flock on its store file (`fd`)
+    and the `LOCK_NAME` file naming it (`holder`, an ExitStack of its output_lock), released
+    together by `close`."""
+
+    def __init__(self, fd: int, holder):
+        self.fd, self.holder = fd, holder
+
+    def close(self):
+        try:
+            os.close(self.fd)
+        finally:
+            self.holder.close()
+
+
+def _lock_study(out_dir: Path, path: Path, new: bool = False) -> _StudyLock:
+    """An exclusive lock on the study's store file (flock, separate from SQLite's own locks),
+    or StoreError when another running study holds it: two runs on one --out (a requeued job
+    beside the old one) would compute the same units and the second to commit one would fail
+    on it. `new`: the store is about to be made; a file this call creates is removed again when
+    it cannot be locked (an empty study.sqlite would read as a study).
+
+    Taken after the `LOCK_NAME` file's (twin.cli_common.output_lock, which writes this run's
+    pid and host into it): the refusal names the run that holds the study ("pid 30124"; the
+    flock on study.sqlite alone named none). The store file's flock stays the study's lock, for
+    a run of an earlier version (which takes that one only) and a program that locks it. The
+    kernel drops both flocks when a run dies: a killed run's lock, and its `LOCK_NAME` file
+    left behind, block no one."""
+    import contextlib
+
+    from twin.cli_common import output_lock
+
+    def refusal(who: str) -> str:
+        return (f"{out_dir} is in use by another ffc-twin study that is still running "
+                f"({who or 'it'} holds {path.name}); wait for it to end, or choose another "
+                "--out")
+
+    holder = contextlib.ExitStack()
+    holder.enter_context(output_lock(out_dir, LOCK_NAME, "ffc-twin study", StoreError,
+                                     refusal=refusal))
+    try:
+        fd = _lock_store_file(out_dir, path, new, refusal)
+    except BaseException:
+        holder.close()
+        raise
+    return _StudyLock(fd, holder)
+
+
+def _lock_store_file(out_dir: Path, path: Path, new: bool, refusal) -> int:
+    """`_lock_study`'s flock on the store file `path`: its descriptor, or StoreError."""
     import errno
     import fcntl
 
@@ -567,9 +619,9 @@ def _lock_study(out_dir: Path, path: Path, new: bool = False) -> int:
         if created:
             path.unlink(missing_ok=True)
         if isinstance(e, BlockingIOError):
-            raise StoreError(f"{out_dir} is in use by another ffc-twin study that is still "
-                             f"running (it holds {path.name}); wait for it to end, or choose "
-                             "another --out") from None
+            # held without the LOCK_NAME file (a run of an earlier version, another program):
+            # no pid to name
+            raise StoreError(refusal("")) from None
         raise StoreError(f"{out_dir}: cannot lock {path.name} there "
                          f"({errno.errorcode.get(e.errno, e.errno)}: {e.strerror}; a network "
                          "file system without locking?): choose another --out on a local disk"

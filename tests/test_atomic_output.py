@@ -34,6 +34,67 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path, monkeypat
     assert path.read_bytes() == b"new\n" and os.stat(path).st_mode & 0o777 == 0o640
 
 
+# Writes argv[1] through atomic_output and is killed (SIGKILL) inside the block, its temporary
+# written: what a kill -9 of a command leaves.
+_KILLED_WRITER = """\
+import os, signal, sys
+from twin.cli_common import atomic_output
+with atomic_output(sys.argv[1]) as f:
+    f.write("half")
+    f.flush()
+    os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+def _killed_writer(path) -> tuple[int, str]:
+    """(pid, temporary's name) of a writer of `path` killed mid-write."""
+    import signal
+    import subprocess
+    import sys
+
+    before = set(os.listdir(path.parent))
+    writer = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(path)])
+    assert writer.wait(timeout=120) == -signal.SIGKILL
+    [left] = set(os.listdir(path.parent)) - before
+    assert left.startswith(".") and f".{writer.pid}." in left and left.endswith(".tmp")
+    return writer.pid, left
+
+
+def test_a_killed_writers_temporary_is_removed_by_the_next_write(tmp_path):
+    """A kill -9 while an output was written left its hidden temporary beside it for good (a
+    study's `.fig7_A.png.3pzu5btc.tmp` after a successful --resume, one beside the user's
+    scenario after `calibrate edges --write`). The writer's pid is in the name now, and the next
+    write of that file removes those of writers that are gone; a live writer's, another file's,
+    a name of another pattern and a folder stay."""
+    path = tmp_path / "s.yaml"
+    path.write_text("old\n")
+    dead, left = _killed_writer(path)
+    assert left.startswith(f".s.yaml.{dead}.") and len(left) == len(f".s.yaml.{dead}.") + 12
+    assert path.read_text() == "old\n"
+    kept = [f".s.yaml.{os.getppid()}.abcdefgh.tmp",  # a live writer's (pytest's parent)
+            f".s.yaml.{os.getpid()}.abcdefgh.tmp",  # this process's
+            f".t.yaml.{dead}.abcdefgh.tmp",  # another file's
+            f".s.yaml.{dead}.abc.tmp", f".s.yaml.{dead}.abcdefgh.tmp.bak",  # not a temporary
+            ".s.yaml.abcdefgh.tmp",  # an earlier version's: no pid to tell whose
+            ".s.yaml.99999999999999999999.abcdefgh.tmp"]  # no pid (os.kill overflowed)
+    for name in kept:
+        (tmp_path / name).write_text("not mine\n")
+    (tmp_path / f".s.yaml.{dead}.folder00.tmp").mkdir()
+    kept.append(f".s.yaml.{dead}.folder00.tmp")
+    write_atomic(path, "new\n")
+    assert path.read_text() == "new\n"
+    assert sorted(os.listdir(tmp_path)) == sorted(["s.yaml", *kept])
+
+
+def test_a_killed_writers_temporary_of_a_name_at_the_limit_is_removed_too(tmp_path):
+    """(The name is cut for its temporary, the same for any writer's pid.)"""
+    path = tmp_path / ("n" * 255)
+    dead, left = _killed_writer(path)
+    assert len(os.fsencode(left)) <= 255
+    write_atomic(path, "x\n")
+    assert os.listdir(tmp_path) == [path.name]
+
+
 def test_edges_write_and_the_matrix_export_keep_the_old_file_on_a_full_disk(tmp_path,
                                                                            monkeypatch):
     """`calibrate edges --write` rewrote the user's scenario file in place (a full disk cut it
@@ -147,6 +208,31 @@ def test_a_staging_folder_is_removed_after_and_a_killed_runs_before(tmp_path):
         (stage / "x").write_text("y")
         assert not stale.exists() and live.exists()
     assert not stage.exists() and live.exists()
+
+
+def test_a_staging_folder_leaves_what_only_looks_like_a_dead_runs(tmp_path):
+    """A name whose pid part is beyond any pid stopped every command that stages its output
+    (os.kill's OverflowError, a traceback); `perception train`'s backup of the old model (kept
+    after a swap cut short: the old model's only copy) is no staging folder, dead run or not."""
+    import subprocess
+    import sys
+
+    from twin.cli_common import staging_folder
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    backup = tmp_path / f".training-backup-{dead.pid}-abcdefgh"
+    backup.mkdir()
+    (backup / "model.safetensors").write_bytes(b"old weights")
+    odd = [tmp_path / f".training-{n}-abcdefgh" for n in ("99999999999999999999", "\u00b2", "0")]
+    for folder in odd:
+        folder.mkdir()
+    stale = tmp_path / f".training-{dead.pid}-abcdefgh"
+    stale.mkdir()
+    with staging_folder(tmp_path, ".training-"):
+        assert not stale.exists()
+        assert (backup / "model.safetensors").read_bytes() == b"old weights"
+        assert all(folder.is_dir() for folder in odd)
 
 
 def test_the_frontiers_table_and_figure_change_together(tmp_path, monkeypatch, capsys):

@@ -576,3 +576,13 @@ def test_a_randomised_extreme_the_physics_cannot_take_is_refused_by_its_field(tm
                            "--engine", "physics", "--scenario", str(yaml), "--quiet"])
     assert f"{yaml}:3" in err and "sensor.randomization.depth_scale_range" in err
     assert "socket.slot_depth" in err and not out.exists()
+
+
+def test_a_folder_that_only_looks_like_a_staging_folder_is_content(tmp_path):
+    """`.writing-²-x` raised ValueError and `.writing-<20 digits>-x` OverflowError from
+    twin.dataset._not_content (a --force over the folder stopped with a traceback)."""
+    from twin.dataset import _not_content
+
+    for name in (".writing-\u00b2-x", ".writing-99999999999999999999-x", ".writing-0-x"):
+        (tmp_path / name).mkdir()
+        assert not _not_content(tmp_path / name), name

@@ -119,8 +119,8 @@ def test_devices_and_stdout_are_not_existing_outputs(tmp_path):
 
 @pytest.mark.parametrize("length", [242, 250, 255])
 def test_a_name_near_the_limit_is_written(tmp_path, length):
-    """The temporary `.{name}.XXXXXXXX.tmp` is 14 bytes longer than the name: one of 242-255
-    bytes passed the check, then failed after the work (File name too long)."""
+    """The temporary `.{name}.{pid}.XXXXXXXX.tmp` is up to 22 bytes longer than the name: one of
+    242-255 bytes passed the check, then failed after the work (File name too long)."""
     path = tmp_path / ("n" * length)
     write_atomic(path, "x\n")
     assert path.read_text() == "x\n"
@@ -135,7 +135,24 @@ def test_the_temporary_name_fits_for_multibyte_names(tmp_path):
     with atomic_output(tmp_path / name) as f:
         f.write("x")
     assert (tmp_path / name).read_text() == "x"
-    assert temp_prefix(tmp_path, "short.csv") == ".short.csv."
+    assert temp_prefix(tmp_path, "short.csv") == f".short.csv.{os.getpid()}."
+
+
+@pytest.mark.parametrize("name", ["n" * 255, "é" * 127, "short.csv"])
+def test_the_temporary_name_fits_for_any_pid_and_cuts_the_name_alike(tmp_path, monkeypatch,
+                                                                     name):
+    """The writer's pid is in the temporary's name (a killed one's is found by it and removed):
+    the name still fits with the longest pid Linux gives (below 2**22: 7 digits), and it is cut
+    the same for every pid, so a later writer finds the name it looks for."""
+    limit = os.pathconf(tmp_path, "PC_NAME_MAX")
+    prefixes = []
+    for pid in (1, os.getpid(), 2**22 - 1):
+        monkeypatch.setattr(os, "getpid", lambda pid=pid: pid)
+        prefix = temp_prefix(tmp_path, name)
+        assert prefix.endswith(f".{pid}.")
+        assert len(os.fsencode(prefix)) + 8 + len(".tmp") <= limit
+        prefixes.append(prefix[:-len(f"{pid}.")])
+    assert len(set(prefixes)) == 1 and name.startswith(prefixes[0][1:-1])
 
 
 def test_a_name_over_the_limit_is_refused_before_the_work(tmp_path):

@@ -286,9 +286,9 @@ def test_a_swap_killed_midway_is_refused_by_the_loaders_and_force_makes_it_whole
     assert rc == 2 and why in err, err
     rc, _, err = _run_cli(["study", "--model", str(out), "--trials", "1", "--workers", "1",
                            "--out", str(out.parent / "st"), "--quiet"], capsys)
-    # (killed before the weights came: studies.tiers.resolve_model_dir's own "no
-    # model.safetensors" comes first)
-    assert rc == 2 and (why in err if moved_in else "has no model.safetensors" in err), err
+    # (also killed before the weights came: studies.tiers.resolve_model_dir names the swap
+    # before its own "no model.safetensors")
+    assert rc == 2 and why in err, err
     # without --force: refused, the folder left as it is (the killed run's lock file aside)
     from perception.cmd_train import LOCK_NAME
 

@@ -242,6 +242,74 @@ def test_a_new_study_locks_its_folder_before_the_store_exists(tmp_path):
         os.close(held)
 
 
+# Holds the study in argv[1] (a run, as `ffc-twin study` opens its store) until stdin ends.
+_HOLDER = """\
+import sys
+from studies.store import IDENTITY_KEYS, StudyStore
+st = StudyStore.open_for(sys.argv[1], {k: "x" for k in IDENTITY_KEYS}, "yaml", resume=True)
+print("locked", flush=True)
+sys.stdin.read()
+st.close()
+"""
+
+
+def test_the_refusal_names_the_run_that_holds_the_study_and_a_killed_ones_blocks_no_one(
+        tmp_path):
+    """The refusal said only "another ffc-twin study ... (it holds study.sqlite)", where dataset
+    generate, perception train and calibrate fit name the pid: the holder's pid is in
+    .study.lock now. A run killed with SIGKILL leaves that file, and it blocks no one."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from studies.store import LOCK_NAME
+
+    out = tmp_path / "s"
+    StudyStore.open_for(out, _identity(), "yaml", resume=False).close()
+    assert sorted(p.name for p in out.iterdir()) == ["study.sqlite"]  # (removed at close)
+    holder = subprocess.Popen([sys.executable, "-c", _HOLDER, str(out)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline() == "locked\n"
+        assert (out / LOCK_NAME).read_text() == f"{holder.pid} {os.uname().nodename}\n"
+        for resume in (True, False):
+            with pytest.raises(StoreError) as e:
+                StudyStore.open_for(out, _identity(), "yaml", resume=resume)
+            assert str(e.value) == (
+                f"{out} is in use by another ffc-twin study that is still running (pid "
+                f"{holder.pid} holds study.sqlite); wait for it to end, or choose another --out")
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.communicate()
+    assert (out / LOCK_NAME).exists()  # (a killed run's, its flock gone with it)
+    st = StudyStore.open_for(out, _identity(), "yaml", resume=True)
+    assert (out / LOCK_NAME).read_text().split()[0] == str(os.getpid())
+    st.close()
+    assert sorted(p.name for p in out.iterdir()) == ["study.sqlite"]
+
+
+def test_a_lock_files_holder_is_named_with_its_host_and_never_a_dead_one(tmp_path):
+    """(twin.cli_common.lock_holder) The pid of a run on another machine (a folder on a shared
+    file system) is named with that machine; a dead process of this machine is no holder (a
+    killed run's file read just before the new holder wrote its own); a bare pid (an earlier
+    version's file) is this machine's."""
+    import os
+    import subprocess
+    import sys
+
+    from twin.cli_common import lock_holder
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    here = os.uname().nodename
+    assert lock_holder(f"{os.getpid()} {here}\n") == f"pid {os.getpid()}"
+    assert lock_holder(f"{os.getpid()}\n") == f"pid {os.getpid()}"
+    assert lock_holder(f"{dead.pid} {here}\n") == "" and lock_holder(f"{dead.pid}\n") == ""
+    assert lock_holder(f"{dead.pid} node-b\n") == f"pid {dead.pid} on node-b"
+    assert lock_holder("") == "" and lock_holder("junk node-b\n") == ""
+
+
 def test_a_study_made_while_this_one_waited_for_the_lock_is_not_written_twice(tmp_path,
                                                                              monkeypatch):
     import studies.store as store_mod

@@ -117,7 +117,8 @@ def test_a_second_run_on_a_running_studys_folder_is_refused(tmp_path):
         os.killpg(proc.pid, signal.SIGKILL)
         raise
     assert second.returncode == 2, second.stderr
-    assert "is in use by another ffc-twin study that is still running" in second.stderr
+    assert (f"is in use by another ffc-twin study that is still running (pid {proc.pid} holds "
+            "study.sqlite)") in second.stderr  # (the pid: .study.lock, beside the store)
     assert "Traceback" not in second.stderr
     assert proc.wait(timeout=300) == 0, proc.stderr.read()
     assert _units(db) == TOTAL_UNITS

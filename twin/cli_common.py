@@ -221,17 +221,20 @@ def _umask() -> int:
     return 0o022
 
 
-# mkstemp's random part of a name (tempfile._RandomNameSequence: 8 characters)
+# mkstemp's random part of a name (tempfile._RandomNameSequence: 8 characters of these)
 _MKSTEMP_RANDOM = 8
+_MKSTEMP_CHARACTERS = "[a-z0-9_]"
 _TEMP_SUFFIX = ".tmp"
+# Digits kept for the writer's pid in a temporary's name: Linux's pids stay below its
+# PID_MAX_LIMIT, 2**22 (4194304: 7 digits). Fixed, so that a name is cut the same whatever the
+# pid of its writer, and a later run finds a killed one's (`_remove_dead_temporaries`).
+_PID_DIGITS = 7
 
 
-def temp_prefix(folder, name: str, suffix: str = _TEMP_SUFFIX) -> str:
-    """mkstemp's prefix for a temporary of file `name` in `folder` (which exists): `.{name}.`,
-    the name cut short so that the temporary's whole name (the prefix, mkstemp's 8 random
-    characters, `suffix`) fits the folder's file-system limit on one name (NAME_MAX: 255 bytes
-    on most). A `name` of 242-255 bytes, itself valid, once made a temporary name too long:
-    refused only after the work ('File name too long', exit 2)."""
+def _temp_stem(folder, name: str, suffix: str = _TEMP_SUFFIX) -> str:
+    """`name` as the temporaries of it in `folder` hold it (`temp_prefix`): cut short, by
+    characters (no UTF-8 sequence cut), so that the whole name, with a pid of `_PID_DIGITS`,
+    fits the folder's limit on one name (NAME_MAX: 255 bytes on most)."""
     import os
 
     try:
@@ -240,11 +243,54 @@ def temp_prefix(folder, name: str, suffix: str = _TEMP_SUFFIX) -> str:
         limit = None
     if not limit or limit < 0:  # (no limit known: the common one)
         limit = 255
-    room = max(limit - 2 - _MKSTEMP_RANDOM - len(os.fsencode(suffix)), 0)  # (2: the dots)
+    digits = max(_PID_DIGITS, len(str(os.getpid())))
+    # (3: the dots around the pid and the leading one)
+    room = max(limit - 3 - digits - _MKSTEMP_RANDOM - len(os.fsencode(suffix)), 0)
     stem = name
-    while stem and len(os.fsencode(stem)) > room:  # (by characters: no UTF-8 sequence cut)
+    while stem and len(os.fsencode(stem)) > room:
         stem = stem[:-1]
-    return f".{stem}."
+    return stem
+
+
+def temp_prefix(folder, name: str, suffix: str = _TEMP_SUFFIX) -> str:
+    """mkstemp's prefix for this process's temporary of file `name` in `folder` (which exists):
+    `.{name}.{pid}.`, the name cut short (`_temp_stem`) so that the temporary's whole name (the
+    prefix, mkstemp's 8 random characters, `suffix`) fits the folder's file-system limit on
+    one name (NAME_MAX: 255 bytes on most). A `name` of 242-255 bytes, itself valid, once made
+    a temporary name too long: refused only after the work ('File name too long', exit 2).
+    The pid says whose it is: one a killed writer left (kill -9) is removed by the next write
+    of `name` (`_remove_dead_temporaries`)."""
+    import os
+
+    return f".{_temp_stem(folder, name, suffix)}.{os.getpid()}."
+
+
+def _remove_dead_temporaries(folder, name: str, suffix: str = _TEMP_SUFFIX) -> None:
+    """The temporaries of file `name` in `folder` that writers left when they were killed
+    (kill -9, a power loss: `atomic_output` removes its own otherwise) removed: a regular file
+    named exactly as `temp_prefix` names one of `name`, `.{name}.{pid}.XXXXXXXX.tmp`, whose pid
+    runs no process (`dead_pid`). Hidden, they never read as outputs, but piled up beside the
+    user's files (a scenario YAML, a study's figures). One of a live writer, of this process,
+    or of any other name is left alone (but two names alike in their first 233 bytes, cut to
+    one `_temp_stem` under a 255-byte limit: a dead writer's temporary of either goes).
+    Best-effort: a folder that cannot be listed, a file that cannot be removed, left as is."""
+    import os
+    import re
+
+    pattern = re.compile(re.escape(f".{_temp_stem(folder, name, suffix)}.") + r"([0-9]+)\."
+                         + f"{_MKSTEMP_CHARACTERS}{{{_MKSTEMP_RANDOM}}}" + re.escape(suffix))
+    try:
+        with os.scandir(folder) as entries:
+            found = [(e.path, m.group(1)) for e in entries
+                     if (m := pattern.fullmatch(e.name)) and e.is_file(follow_symlinks=False)]
+    except OSError:
+        return
+    for path, pid in found:
+        if dead_pid(pid):
+            try:
+                os.unlink(path)
+            except OSError:  # (gone meanwhile: another run removed it)
+                pass
 
 
 def _fd_named(path) -> int | None:
@@ -330,7 +376,9 @@ def atomic_output(path, mode: str = "w", **open_kwargs):
     the rename is atomic; its name `temp_prefix`'s, within the file system's limit), flushed to
     disk, then moved over `path` with interrupts held. A full disk, an interrupt or an error in
     the block leaves the old file (or none) as it was, never a cut one; the temporary file is
-    removed. An OSError carries `path` as its filename (a write's ENOSPC names none).
+    removed (one a killed writer left, kill -9, by the next write of `path`:
+    `_remove_dead_temporaries`). An OSError carries `path` as its filename (a write's ENOSPC
+    names none).
     A path that is not a regular file is written to as it is, never replaced: standard output
     or error (`output_stream_fd`: /dev/stdout, also under `> file`) through its descriptor, in
     order with the command's text; a device or FIFO opened by its name."""
@@ -362,6 +410,7 @@ def atomic_output(path, mode: str = "w", **open_kwargs):
             path = Path(os.path.realpath(path))
         shown = path
         path.parent.mkdir(parents=True, exist_ok=True)
+        _remove_dead_temporaries(path.parent, path.name)
         try:
             with interrupts_held():  # (a signal as mkstemp returned left the file behind)
                 fd, tmp = tempfile.mkstemp(prefix=temp_prefix(path.parent, path.name),
@@ -404,6 +453,18 @@ def pid_alive(pid: int) -> bool:
     return True
 
 
+def dead_pid(text: str) -> bool:
+    """`text`, the pid part of a hidden name (a staging folder's, a temporary's), is the id of
+    no running process: what a killed run left, to be removed. Not decimal digits, 0, or beyond
+    any pid (a name that only looks like one: `os.kill` overflowed): not a dead run's."""
+    if not (text.isascii() and text.isdigit()) or int(text) == 0:  # ('²' is a "digit")
+        return False
+    try:
+        return not pid_alive(int(text))
+    except OverflowError:
+        return False
+
+
 _HELD = {}  # realpath of a lock file this process holds -> [lock fd, depth]
 _FORK_HOOK = False  # _close_held_in_child registered
 
@@ -422,14 +483,15 @@ def _close_held_in_child():
 
 
 @contextlib.contextmanager
-def output_lock(folder, lock_name: str, holder: str, error=CliError):
+def output_lock(folder, lock_name: str, holder: str, error=CliError, refusal=None):
     """The output folder `folder` locked for the block (made if it is missing, and removed after
     it if this call made it and it is empty): an exclusive flock on its `lock_name` file, which
-    holds this process's id. `error` (its message naming `holder`, the command that writes the
-    folder, and the other run's pid) at once where another process holds it. The kernel drops a
-    flock when its process dies, so a killed run's lock blocks no one; the file is removed as
-    the block ends. Re-entrant within a process. (`twin.dataset.output_lock`, `calibrate
-    fit`'s --out.)"""
+    holds this process's id and host (`pid host`). `error` (its message naming `holder`, the
+    command that writes the folder, and the other run's pid: `lock_holder`) at once where
+    another process holds it; `refusal(who)`, where given, is that message (`who`: "pid N",
+    "pid N on HOST" or ""). The kernel drops a flock when its process dies, so a killed run's
+    lock blocks no one; the file is removed as the block ends. Re-entrant within a process.
+    (`twin.dataset.output_lock`, `calibrate fit`'s --out, `studies.store`'s study lock.)"""
     import os
     from pathlib import Path
 
@@ -459,7 +521,7 @@ def output_lock(folder, lock_name: str, holder: str, error=CliError):
         # (held: a signal between the open and the bookkeeping left it open; one noted there is
         # raised as the block ends, inside this try)
         with interrupts_held():
-            fd = _acquire(folder, lock, holder, error)
+            fd = _acquire(folder, lock, holder, error, refusal)
             _HELD[key] = [fd, 0]
         yield
     finally:
@@ -477,8 +539,32 @@ def output_lock(folder, lock_name: str, holder: str, error=CliError):
                     break
 
 
-def _acquire(folder, lock, holder: str, error) -> int:
-    """output_lock's lock: the descriptor of `lock`, flocked, holding this process's id."""
+def _host() -> str:
+    """This machine's name, as a lock file records it (`output_lock`)."""
+    import os
+
+    return os.uname().nodename
+
+
+def lock_holder(text: str) -> str:
+    """Who holds a lock whose file reads `text` (`output_lock`'s `pid host`; an earlier
+    version's file, a bare `pid`, is this host's): "pid N", "pid N on HOST" where another
+    machine's run wrote it (a folder on a shared file system), "" where it names none (empty:
+    its holder has not written it yet) or a process of this host that is gone (a killed run's
+    file, read just before the new holder wrote its own: not the holder)."""
+    fields = text.split(maxsplit=1)
+    pid = fields[0] if fields else ""
+    if not (pid.isascii() and pid.isdigit()):
+        return ""
+    host = fields[1].strip() if len(fields) > 1 else ""
+    if host and host != _host():
+        return f"pid {pid} on {host}"
+    return "" if dead_pid(pid) else f"pid {pid}"
+
+
+def _acquire(folder, lock, holder: str, error, refusal=None) -> int:
+    """output_lock's lock: the descriptor of `lock`, flocked, holding this process's id and
+    host."""
     import fcntl
     import os
 
@@ -498,18 +584,19 @@ def _acquire(folder, lock, holder: str, error) -> int:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             try:
-                pid = os.pread(fd, 32, 0).decode(errors="replace").strip()
+                who = lock_holder(os.fsdecode(os.pread(fd, 320, 0)))
             finally:
                 os.close(fd)
-            who = f" (pid {pid})" if pid.isdigit() else ""
-            raise error(f"another {holder}{who} is writing {folder}: wait for it to end, or "
-                        "choose another --out") from None
+            if refusal is not None:
+                raise error(refusal(who)) from None
+            raise error(f"another {holder}{f' ({who})' if who else ''} is writing {folder}: "
+                        "wait for it to end, or choose another --out") from None
         except OSError:
             pass  # a file system without flock (ENOLCK): written unlocked, as before
         try:
             if os.path.samestat(os.fstat(fd), os.stat(lock)):
                 os.ftruncate(fd, 0)
-                os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+                os.pwrite(fd, os.fsencode(f"{os.getpid()} {_host()}\n"), 0)
                 return fd
         except FileNotFoundError:
             pass
@@ -542,8 +629,12 @@ def staging_folder(out, prefix: str):
     """A hidden folder `{prefix}{pid}-XXXX` inside folder `out` (the same file system, so its
     files move into `out` by rename) for the block, removed after it with interrupts held (a
     second Ctrl-C cut the removal short and left it). Those of `prefix` that killed runs left
-    (their process is gone) are removed first: hidden, they never read as results, but piled
-    up."""
+    (their process is gone: `dead_pid`) are removed first: hidden, they never read as
+    results, but piled up. Only those named so, the pid right after `prefix`: another hidden
+    folder under `prefix` is not a staging folder and stays, a `.training-backup-{pid}-XXXX`
+    of `perception train` above all (`perception.train._swap`: after a swap cut short, by kill
+    -9 or a failed undo, it holds the old model's files, their only copy; train removes it
+    itself once it holds none)."""
     import os
     import shutil
     import tempfile
@@ -553,7 +644,7 @@ def staging_folder(out, prefix: str):
     out.mkdir(parents=True, exist_ok=True)
     for old in out.glob(f"{prefix}*"):
         pid = old.name[len(prefix):].split("-", 1)[0]
-        if old.is_dir() and pid.isdigit() and not pid_alive(int(pid)):
+        if old.is_dir() and dead_pid(pid):
             shutil.rmtree(old, ignore_errors=True)
     stage = None
     try:

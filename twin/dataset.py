@@ -456,14 +456,15 @@ def _not_content(p: Path) -> bool:
     `.writing-PID-XXXX` and removes a dead run's)."""
     import os
 
-    from twin.cli_common import pid_alive
+    from twin.cli_common import dead_pid
 
     if p.name == LOCK_NAME:
         return True
     if not p.name.startswith(STAGING_PREFIX) or p.is_symlink() or not p.is_dir():
         return False
     pid = p.name[len(STAGING_PREFIX):].split("-", 1)[0]
-    return pid.isdigit() and (int(pid) == os.getpid() or not pid_alive(int(pid)))
+    # (dead_pid: '²' is a "digit" int() refused, a pid beyond any overflowed os.kill)
+    return pid == str(os.getpid()) or dead_pid(pid)
 
 
 def check_output(folder, overwrite: bool) -> None:
