@@ -26,6 +26,7 @@ from twin.cli_common import (
     in_path_type,
     int_between,
     out_dir_type,
+    refuse_out_dir_onto_inputs,
     seed_type,
     thread_count,
 )
@@ -240,38 +241,17 @@ def run(args) -> int:
             warnings.warn(f"--synthetic {d} has no offsets.csv from `ffc-twin dataset "
                           "generate`: its series are taken as twin strokes (recordings go in "
                           "--data)", UnstampedSyntheticWarning, stacklevel=2)
-    _check_out_is_no_input(out, args)
+    # --force or not: the model's files were written among the series without a word.
+    refuse_out_dir_onto_inputs(
+        out, "--out", [(f"--{o}", d) for o in ("data", "synthetic", "unlabeled")
+                       for d in getattr(args, o)],
+        [("index.txt", "a dataset")], "the model's files")
     # Locked for the whole run, and checked under the lock: two runs into one new --out both
     # exited 0, the second replacing the first's model without --force; a second one is now
     # refused at once, naming the first's pid (and the swap checks again: `replace_model`).
     with output_lock(out, LOCK_NAME, "`perception train`"):
         _check_out(out, args.force)
         return _train_into(args, scenario, cfg, seed, out)
-
-
-def _check_out_is_no_input(out, args) -> None:
-    """Refuse (CliError) an --out that is one of the --data / --synthetic / --unlabeled folders
-    or any dataset (its index.txt), --force or not: the model's files were written among the
-    series without a word (as `dataset generate` refuses a folder its series would be mixed
-    into). A folder inside one is a folder of its own: allowed."""
-    import os
-
-    if not out.is_dir():
-        return
-    for option in ("data", "synthetic", "unlabeled"):
-        for d in getattr(args, option):
-            try:
-                same = os.path.samefile(out, d)
-            except OSError:  # (a missing input folder has its own error)
-                continue
-            if same:
-                raise CliError(f"--out {out} is the --{option} folder {d}: the model's files "
-                               "would be mixed with its series, so it is refused, with --force "
-                               "too; give another --out (a new folder, or one holding a model)")
-    if (out / "index.txt").exists():
-        raise CliError(f"--out {out} holds a dataset ({out / 'index.txt'}): the model's files "
-                       "would be mixed with its series, so it is refused, with --force too; "
-                       "give another --out (a new folder, or one holding a model)")
 
 
 def _check_out(out, force: bool) -> None:

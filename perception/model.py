@@ -145,6 +145,16 @@ def stamp_mismatch(doc, model_dir, name: str) -> str:
             f"or put back the {name} its training wrote")
 
 
+def _safetensors_header(raw: bytes) -> tuple[dict, int]:
+    """(JSON header, where the data buffer starts) of a safetensors file's bytes: a u64
+    little-endian header size, the JSON header, then the buffer. ValueError (JSON's) where the
+    header is no JSON."""
+    import json
+
+    size = int.from_bytes(raw[:8], "little")
+    return json.loads(raw[8:8 + size]), 8 + size
+
+
 def safetensors_fingerprint(path) -> str:
     """`weights_fingerprint` of one safetensors file."""
     import hashlib
@@ -156,10 +166,8 @@ def safetensors_fingerprint(path) -> str:
     except OSError as e:
         raise ModelError(f"{path}: cannot read weights: {e.strerror or e}") from None
     try:
-        # safetensors layout: u64 little-endian header size, JSON header, data buffer
-        size = int.from_bytes(raw[:8], "little")
-        header = json.loads(raw[8:8 + size])
-        data = memoryview(raw)[8 + size:]
+        header, buffer = _safetensors_header(raw)
+        data = memoryview(raw)[buffer:]
         h = hashlib.sha256()
         h.update(json.dumps(header.pop("__metadata__", None) or {}, sort_keys=True).encode())
         for name in sorted(header):
@@ -258,13 +266,12 @@ def _canonical_header(path: Path) -> None:
     import json
 
     raw = path.read_bytes()
-    size = int.from_bytes(raw[:8], "little")
-    header = json.loads(raw[8:8 + size])
+    header, start = _safetensors_header(raw)
     meta = header.pop("__metadata__", None)
     ordered = ({"__metadata__": dict(sorted(meta.items()))} if meta else {}) | header
     text = json.dumps(ordered, separators=(",", ":")).encode()
     text += b" " * (-len(text) % 8)
-    path.write_bytes(len(text).to_bytes(8, "little") + text + raw[8 + size:])
+    path.write_bytes(len(text).to_bytes(8, "little") + text + raw[start:])
 
 
 def model_config(model_dir=None) -> TcnConfig:
@@ -374,9 +381,7 @@ def load_members(model_dir=None) -> list[Tcn]:
         raise ModelError(f"{weights}: cannot read weights: {e.strerror or e}") from None
     try:
         state = load(raw)
-        # (the header's __metadata__: u64 little-endian header size, then the JSON header)
-        metadata = json.loads(raw[8:8 + int.from_bytes(raw[:8], "little")]).get(
-            "__metadata__") or {}
+        metadata = _safetensors_header(raw)[0].get("__metadata__") or {}
     except Exception as e:  # safetensors raises its own error types
         raise ModelError(f"{weights}: cannot read weights: {e}") from None
     saved_config = metadata.get("config")

@@ -454,39 +454,17 @@ def prepare(args):
     out_dir = Path(args.out if args.out is not None else st.out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise CliError(f"study.out_dir / --out {out_dir} is a file, not a folder")
-    _check_out_is_no_input(out_dir, "--out" if args.out is not None else "study.out_dir",
-                           [(model_option, model_folder), (f"--sensor {args.sensor}", bank_dir)])
-    return spec, scenario, out_dir, identity, accept, workers, notes
-
-
-def _check_out_is_no_input(out_dir: Path, option: str, inputs) -> None:
-    """Refuse (CliError) an output folder that is one of the study's input folders (`inputs`:
-    (what names it, folder) pairs; "" for none), or any model's or dataset's (its weights, its
-    index.txt: the matrix tier's --counts MODEL_DIR/perception_matrix.json): the report, CSV
-    files and study.sqlite were written among the model's files or the bank's series, without
-    a word. (A folder inside one is a folder of its own: allowed.)"""
-    import os
-
+    # Nor an input's folder, or any model's or dataset's (the matrix tier's --counts
+    # MODEL_DIR/perception_matrix.json): the report, CSVs and store went among their files.
     from perception.model import WEIGHTS_NAME
+    from twin.cli_common import refuse_out_dir_onto_inputs
 
-    for what, folder in inputs:
-        if not folder or not out_dir.is_dir():
-            continue
-        try:
-            same = os.path.samefile(out_dir, folder)
-        except OSError:  # (a missing input has its own error, before this)
-            continue
-        if same:
-            raise CliError(f"{option} {out_dir} is the folder of {what} ({folder}): the study's "
-                           "files (report.html, study.sqlite, the CSV files) would be mixed "
-                           "with its input's, so it is refused; give another --out (a new "
-                           "folder, or one holding this study)")
-    for name, what in ((WEIGHTS_NAME, "a model"), ("index.txt", "a dataset")):
-        if (out_dir / name).is_file():
-            raise CliError(f"{option} {out_dir} holds {what} ({out_dir / name}): the study's "
-                           "files (report.html, study.sqlite, the CSV files) would be mixed "
-                           "with its files, so it is refused; give another --out (a new "
-                           "folder, or one holding this study)")
+    refuse_out_dir_onto_inputs(
+        out_dir, "--out" if args.out is not None else "study.out_dir",
+        [(model_option, model_folder), (f"--sensor {args.sensor}", bank_dir)],
+        [(WEIGHTS_NAME, "a model"), ("index.txt", "a dataset")],
+        "the study's files (report.html, study.sqlite, the CSV files)")
+    return spec, scenario, out_dir, identity, accept, workers, notes
 
 
 def _not_a_file(path) -> str:

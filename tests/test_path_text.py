@@ -154,15 +154,15 @@ def test_train_refuses_an_out_that_is_an_input_or_a_dataset(twin_data, tmp_path,
     for name in ("index.txt", "twin-00000.txt"):
         (copy / name).write_bytes((twin_data / name).read_bytes())
     for out, force, message in (
-            (twin_data, [], f"--out {twin_data} is the --synthetic folder {twin_data}: "),
-            (twin_data, ["--force"], "is the --synthetic folder"),
-            (twin_data / ".." / twin_data.name, [], "is the --synthetic folder"),
+            (twin_data, [], f"--out {twin_data} is the folder of --synthetic ({twin_data}): "),
+            (twin_data, ["--force"], "is the folder of --synthetic"),
+            (twin_data / ".." / twin_data.name, [], "is the folder of --synthetic"),
             (copy, ["--force"], f"--out {copy} holds a dataset ({copy / 'index.txt'})")):
         capsys.readouterr()
         assert main(["perception", "train", "--synthetic", str(twin_data), "--out", str(out),
                      *force, *QUICK_TRAIN]) == 2
         err = capsys.readouterr().err
-        assert message in err and "mixed with its series" in err, err
+        assert message in err and "would be mixed with its files" in err, err
     assert _listing(twin_data) == before
     assert _listing(copy) == ["index.txt", "twin-00000.txt"]
     # A folder inside the data is a folder of its own.

@@ -209,6 +209,29 @@ def same_file(a, b) -> bool:
         return False
 
 
+def refuse_out_dir_onto_inputs(out_dir, option: str, inputs, markers, outputs: str) -> None:
+    """CliError where output folder `out_dir` (named by `option`) is one of the command's input
+    folders (`inputs`: (what names it, folder) pairs, "" for none) or holds any of `markers`
+    ((file name, what it marks): a model's weights, a dataset's index.txt): the command's
+    files (`outputs`, as the message names them) were written among the input's without a
+    word (as `dataset generate` refuses a folder its series would be mixed into). A folder
+    inside one is a folder of its own: allowed. --force or not."""
+    from pathlib import Path
+
+    out_dir = Path(out_dir)
+    if not out_dir.is_dir():
+        return
+    advice = "give another folder (a new one, or one holding this command's own output)"
+    for what, folder in inputs:
+        if folder and Path(folder).is_dir() and same_file(out_dir, folder):
+            raise CliError(f"{option} {out_dir} is the folder of {what} ({folder}): {outputs} "
+                           f"would be mixed with its files, so it is refused; {advice}")
+    for name, what in markers:
+        if (out_dir / name).is_file():
+            raise CliError(f"{option} {out_dir} holds {what} ({out_dir / name}): {outputs} "
+                           f"would be mixed with its files, so it is refused; {advice}")
+
+
 def _umask() -> int:
     """The process's umask, read without setting it (os.umask would, racing other threads)."""
     try:
