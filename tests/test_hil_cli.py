@@ -266,6 +266,37 @@ def test_hil_run_refuses_a_log_it_cannot_write(tmp_path, capsys):
     assert f"--log / hardware.log_file {folder}: cannot write" in err, err
 
 
+@pytest.mark.parametrize("log, shell", [
+    ("/dev/stdout", "> {out}"),  # the table and --json line overwrote the log's start line
+    ("/dev/stdout", "| cat > {out}"),  # "cannot write (underlying stream is not seekable)"
+    ("/dev/fd/1", "> {out}"),
+    ("{out}", "> {out}"),  # the file `> file` sent stdout to
+])
+def test_hil_run_refuses_its_standard_output_as_the_log(tmp_path, log, shell):
+    """A hil log is JSON lines that `reliability replay` reads: among the iteration table and
+    the --json line it is not one. Refused before anything runs (exit 2), the output empty."""
+    import shlex
+
+    out = tmp_path / "out.txt"
+    log = log.format(out=out)
+    command = (f"{shlex.quote(sys.executable)} -m twin.cli hil run --sensor-device /dev/null "
+               f"--log {shlex.quote(log)} --json {shell.format(out=shlex.quote(str(out)))}")
+    r = subprocess.run(["bash", "-o", "pipefail", "-c", command], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert f"error: --log / hardware.log_file {log}: is this command's standard output: a " \
+           "hil log is JSON lines that `reliability replay` reads" in r.stderr, r.stderr
+    assert out.read_text() == ""
+
+
+def test_hil_run_refuses_standard_error_as_the_scenarios_log(tmp_path, capsys):
+    scenario = tmp_path / "s.yaml"
+    scenario.write_text("Default:\n  hardware: {log_file: /dev/stderr}\n")
+    assert main(["hil", "run", "--scenario", str(scenario), "--sensor-device", "/dev/null"]) == 2
+    err = capsys.readouterr().err
+    assert "--log / hardware.log_file /dev/stderr: is this command's standard error" in err, err
+
+
 def test_view_refuses_a_non_loopback_host_without_allow_remote(capsys):
     assert main(["view", "--station-only", "--host", "0.0.0.0", "--duration", "1"]) == 2
     err = capsys.readouterr().err

@@ -86,6 +86,46 @@ def test_replay_hil_episode_ends_in_correct_stop(tmp_path, published_data, repla
     assert log[-1]["outcome"] == "correct_stop"
 
 
+def test_a_hil_log_through_a_pipe_is_written_whole(tmp_path, published_data, replay_classifier):
+    """A pipe (`--log >(jq ...)`, a FIFO) has no position: the check of the last episode's
+    last line (tell, seek) failed the run "cannot write (underlying stream is not seekable)"
+    before it started. Its lines now arrive as a file's would, replayable."""
+    import os
+    import threading
+
+    from twin.episode import run_hardware_episode
+
+    read, write = os.pipe()
+    got = []
+    reader = threading.Thread(target=lambda: got.append(os.fdopen(read, "rb").read()))
+    reader.start()  # (the start line alone, the scenario and p(z|s) in it, fills a pipe)
+    try:
+        with EmulatorProcess(["--data", published_data / "offset_sweep", "--offset", "1.1",
+                              "--seed", "3", *FAST], tmp_path) as emu:
+            s = hil_scenario(emu.info, tmp_path, log_file=f"/dev/fd/{write}")
+            record = run_hardware_episode(s, "with_memory", classifier=replay_classifier)
+    finally:
+        os.close(write)
+        reader.join(timeout=30)
+    log = [json.loads(line) for line in got[0].decode().splitlines()]
+    assert record.outcome == "correct_stop", record.fault
+    assert [e["event"] for e in log] == ["start"] + ["iteration"] * record.insertions + ["end"]
+
+
+def test_standard_output_is_no_hil_log():
+    """The run's table and --json line would be mixed into the log's JSON lines (`hil run`
+    refuses it before anything runs: tests/test_hil_cli.py); the episode refuses it too."""
+    from twin.episode import EpisodeLogError, run_hardware_episode
+
+    s = LoadScenario()
+    s = dc.replace(s, hardware=dc.replace(s.hardware, sensor_device="/dev/null",
+                                          log_file="/dev/stdout"))
+    with pytest.raises(EpisodeLogError, match=r"hardware\.log_file /dev/stdout: is this "
+                                              r"command's standard output: a hil log is JSON"):
+        run_hardware_episode(s, "with_memory",
+                             classifier=NearestSeriesClassifier({0: [np.zeros((5, 3))]}))
+
+
 def test_hil_fault_keeps_the_log_and_a_restart_works(tmp_path, published_data,
                                                      replay_classifier):
     from twin.episode import run_hardware_episode

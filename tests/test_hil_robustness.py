@@ -325,21 +325,19 @@ def test_a_hello_whose_truth_flag_is_not_a_bool_is_malformed(monkeypatch):
         driver._DoConnect(ctx, ctx.get_mutable_state())
 
 
-def test_the_emulators_twin_backend_never_streams_the_previous_stroke_again(monkeypatch):
-    """With the ascent in the stroke and settle_time 0.005 s (settings MakeStation refuses
-    now: twin.station_config.publish_problems) cycle 2 completed before the sensor published
-    its stroke, and the backend streamed stroke 1's counts again as stroke 2."""
-    import twin.scenario_fit
+def test_the_emulators_twin_backend_names_a_stroke_its_sensor_never_published():
+    """At 0.5 Hz no sample falls within the stroke and the sensor publishes none: the backend
+    waits a sample period past the completion (twin.station.await_stroke) and says so, never
+    streaming seq 0's empty series (or the previous stroke's) as the cycle's."""
     from twin.hil_emulator import EmulatorError, TwinBackend
 
-    monkeypatch.setattr(twin.scenario_fit, "check_servo_fit", lambda *a, **k: None)
-    s = LoadScenario(data="motion: {stroke_includes_ascent: true, settle_time: 0.005}")
+    s = LoadScenario(data="motion: {stroke_includes_ascent: true, settle_time: 0.005}\n"
+                          "sensor: {sample_rate: 0.5}")
     backend = TwinBackend(s, 0.0, 1)
     try:
-        assert len(backend.stroke(0.0))  # (its own: published by the time it was read)
-        with pytest.raises(EmulatorError, match=r"twin backend: cycle 2 completed by t = "
-                                                r"[0-9.]+ s but tactile\.stroke holds stroke "
-                                                r"1's series, not its own"):
+        with pytest.raises(EmulatorError, match=r"twin backend: cycle 1 completed by t = "
+                                                r"[0-9.]+ s \(waited to t = [0-9.]+ s\) but "
+                                                r"tactile\.stroke holds no stroke yet"):
             backend.stroke(0.0)
     finally:
         backend.close()
@@ -412,3 +410,25 @@ def test_the_hardware_cycle_settles_dwells_and_flags_rest_like_the_primitive(
         assert at[step][3] == 1.0, seen
     for step in ("DESCEND", "DWELL", "ASCEND"):
         assert at[step][3] == 0.0, seen
+
+
+def test_a_replay_folder_rewritten_while_it_is_read_is_refused(tmp_path, monkeypatch):
+    """The emulator's replay bank read index.txt, then each series: a `dataset generate
+    --force` swapping the folder meanwhile gave the new series under the old labels."""
+    from perception import data as D
+    from twin.hil_emulator import EmulatorError, read_published_folder
+
+    for name in ("a.txt", "b.txt"):
+        (tmp_path / name).write_text("1 2 3\n" * 70)
+    (tmp_path / "index.txt").write_text("a.txt 0\nb.txt 1\n")
+    assert sorted(read_published_folder(tmp_path)) == [0, 1]
+    real = D.read_series_file
+
+    def swapping(path, **kwargs):  # the writer's swap lands after the index was read
+        (tmp_path / "index.txt").unlink()
+        (tmp_path / "index.txt").write_text("a.txt 1\nb.txt 0\n")
+        return real(path, **kwargs)
+
+    monkeypatch.setattr(D, "read_series_file", swapping)
+    with pytest.raises(EmulatorError, match="changed while it was read"):
+        read_published_folder(tmp_path)

@@ -45,7 +45,7 @@ def test_speeds_the_servo_cannot_follow_are_refused_naming_the_field(text, field
 
 
 def test_speeds_at_their_bound_and_the_packaged_scenarios_load():
-    from twin.station_config import station_problems, twin_problems
+    from twin.station_config import servo_problems, station_problems
 
     _load("motion: {ascend_speed: 0.05, translate_speed: 0.05, insert_speed: 0.05, "
           "monitor_period: 0.005}")
@@ -54,7 +54,7 @@ def test_speeds_at_their_bound_and_the_packaged_scenarios_load():
     for f in sorted(scenarios.glob("*.yaml")):
         for name in yaml.safe_load(f.read_text()):
             s = LoadScenario(filename=f, scenario_name=name)
-            assert list(station_problems(s)) == [] == list(twin_problems(s))
+            assert list(station_problems(s)) == [] == list(servo_problems(s))
     m = Scenario().motion
     assert max(m.insert_speed, m.ascend_speed, m.translate_speed) <= 0.2 * 0.05
 
@@ -78,54 +78,69 @@ def test_the_motion_timeout_hint_names_the_speeds_beside_the_gains():
     assert all(f in text for f in ("motion.translate_speed", "insert_speed", "ascend_speed"))
 
 
-# --- the cycle's completion against the sensor's sample period ------------------------------
-@pytest.mark.parametrize("text, field, says", [
-    # the ascent in the stroke: only settle_time lies between the stroke's end and completion
-    ("motion: {stroke_includes_ascent: true, settle_time: 0.005}", "motion.settle_time",
-     "raise sensor.sample_rate to at least 250 Hz or motion.settle_time to at least 0.02322 s"),
-    # without it the ascent (0.372 s) and settle_time, against a 1 Hz sensor's period
-    ("sensor: {sample_rate: 1.0}", "sensor.sample_rate",
-     "raise sensor.sample_rate to at least 2.374 Hz or motion.settle_time to at least 0.6288 s"),
-])
-def test_a_cycle_that_completes_before_its_stroke_is_published_is_refused(text, field, says):
-    """The twin's sensor publishes a stroke at its first sample after the stroke's end, up to a
-    sample period late: with the ascent in the stroke and settle_time 0.005 s, arm.status
-    completed cycle 1 at 1.881 s with tactile.stroke still at seq 0, and the emulator's twin
-    backend streamed stroke 1's counts again as stroke 2 (1 Hz without the ascent: the 8th of
-    8 cycles). The scenario loads (a rig's tactile driver publishes at the stroke's end)."""
+# --- a stroke published after its cycle completes ------------------------------------------
+# The twin's sensor publishes a stroke at its first sample after the stroke's end, up to one
+# sample period after arm.status completes the cycle (the ascent in the stroke and a short
+# settle_time: 1/45 s against 5-20 ms). The closed loop waits for the stroke's seq; the
+# one-cycle readers wait for it too (twin.station.await_stroke).
+def test_a_short_settle_after_a_stroke_with_its_ascent_simulates_to_a_correct_stop(tmp_path,
+                                                                                   capsys):
+    """The closed loop never read the stroke at completion (the controller waits up to
+    MEMORY_TIMEOUT_S for its seq), yet a refusal of this scenario made `simulate` exit 2."""
+    import json
+
+    from twin.cli import main
+
+    f = tmp_path / "short.yaml"
+    f.write_text("Default:\n  motion:\n    stroke_includes_ascent: true\n"
+                 "    settle_time: 0.02\n")
+    assert main(["simulate", "--scenario", str(f), "--offset", "0.1", "--seed", "1",
+                 "--json"]) == 0
+    record = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert record["outcome"] == "correct_stop", record
+
+
+def test_the_twin_backend_streams_each_cycles_own_stroke_when_it_is_published_late():
+    """The QA repro: with the ascent in the stroke and settle_time 0.005 s each cycle completes
+    before the sensor's next sample publishes its stroke, and the emulator's twin backend
+    streamed stroke 1's counts again as stroke 2 (then refused the cycle as unpublished)."""
+    from twin import ports
     from twin.hil_emulator import TwinBackend
-    from twin.scenario_fit import check_fit, scenario_fit
-    from twin.station import MakeStation
 
-    s = _load(text)
-    pattern = (rf"`{re.escape(field)}` = .*less than the [0-9.]+ s the twin's sensor may take "
-               rf"to publish the stroke \(one sample period at sensor\.sample_rate .*"
-               rf"{re.escape(says)}")
-    for build in (check_fit, MakeStation, lambda s: TwinBackend(s, 0.0, 1)):
-        with pytest.raises(ScenarioError, match=pattern):
-            build(s)
-    MakeStation(s, with_sensor=False)  # (no sensor: no stroke to publish late)
-    assert not [e for e in scenario_fit(s, hardware=True)[0] if "publish" in e]
-
-
-def test_at_the_shortest_settle_each_completed_cycle_has_its_stroke_published():
-    """One sample period and a plant step after the stroke's end (the ascent in it): accepted,
-    and every cycle's own stroke is on tactile.stroke when arm.status completes it (the twin
-    backend checks its seq); a little less is refused."""
-    from twin.hil_emulator import TwinBackend
-    from twin.station_config import publish_problems
-
-    bound = 1 / 45 + 1e-3
-    assert list(publish_problems(_load(
-        f"motion: {{stroke_includes_ascent: true, settle_time: {0.99 * bound}}}")))
-    s = _load(f"motion: {{stroke_includes_ascent: true, settle_time: {bound}}}")
+    s = _load("motion: {stroke_includes_ascent: true, settle_time: 0.005}")
     backend = TwinBackend(s, 0.0, 1)
     try:
-        strokes = [backend.stroke(move) for move in (0.0, 0.3, -0.7, 0.13)]
+        strokes = []
+        for seq in (1, 2, 3):
+            strokes.append(backend.stroke(0.0))
+            published = backend._station.GetOutputPort(ports.TACTILE_STROKE).Eval(backend._ctx)
+            assert published.seq == seq and len(strokes[-1])
+            assert (published.counts == strokes[-1]).all()
     finally:
         backend.close()
-    assert all(len(a) != len(b) or (a != b).any()
+    assert all(a.shape != b.shape or (a != b).any()
                for a, b in zip(strokes, strokes[1:], strict=False))
+
+
+@pytest.mark.parametrize("rate, samples", [(10.0, 18), (0.5, 0)])
+def test_run_cycle_returns_the_cycles_own_stroke_or_says_none_was_published(rate, samples):
+    """At 10 Hz the cycle completed before the sensor published its stroke, and run_cycle
+    returned the empty series of seq 0 as the cycle's; it waits for the stroke now. At 0.5 Hz
+    no sample falls within the stroke: nothing is ever published, a clear error."""
+    from twin.station import StationError, run_cycle
+
+    s = _load("motion: {stroke_includes_ascent: true, settle_time: 0.005}\n"
+              f"  sensor: {{sample_rate: {rate}}}")
+    if not samples:
+        with pytest.raises(StationError, match=r"cycle 1 completed by t = 1\.896 s \(waited to "
+                                               r"t = [0-9.]+ s\) but tactile\.stroke holds no "
+                                               r"stroke yet \(seq 0\), not its own: .*"
+                                               r"1/sensor\.sample_rate = 2 s.*no sample fell "
+                                               r"within the stroke"):
+            run_cycle(s, 0.0)
+        return
+    series = run_cycle(s, 0.0)["series"]
+    assert series.seq == 1 and series.counts.shape == (samples, 3)
 
 
 # --- a stroke that never inserts: the note names motion.insert_depth -------------------------
@@ -254,24 +269,3 @@ def test_commands_building_stations_name_the_file_and_line_of_a_speed_too(tmp_pa
     err = capsys.readouterr().err
     assert f"ffc-twin: error: {lead}{f}:3 (scenario `Default`): scenario field " \
            "`motion.ascend_speed` = 0.1: must be at most 0.05 m/s" in err, err
-
-
-@pytest.mark.parametrize("words, lead, text, line, field", [
-    (["hil", "emulator", "--backend", "twin", "--max-seconds", "3"], "hil emulator: ",
-     "  motion:\n    stroke_includes_ascent: true\n    settle_time: 0.005\n", 4,
-     "`motion.settle_time` = 0.005: leaves 0.005 s from the stroke's end"),
-    (["calibrate", "edges"], "", "  sensor:\n    sample_rate: 1.0\n", 3,
-     "`sensor.sample_rate` = 1.0: samples every 1 s"),
-])
-def test_commands_building_stations_name_the_file_and_line_of_a_late_stroke_too(
-        tmp_path, capsys, words, lead, text, line, field):
-    """The settle after a stroke that the twin's sensor cannot publish within: the file and
-    line, before any cycle (the emulator had streamed the previous stroke again)."""
-    from twin.cli import main
-
-    f = tmp_path / "late.yaml"
-    f.write_text("Default:\n" + text)
-    assert main([*words, "--scenario", str(f)]) == 2
-    err = capsys.readouterr().err
-    assert f"ffc-twin: error: {lead}{f}:{line} (scenario `Default`): scenario field " \
-           f"{field}" in err, err

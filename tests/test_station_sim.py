@@ -160,20 +160,16 @@ def _max_tracking_miss(scenario, offset_mm: float) -> float:
     return float(np.linalg.norm(measured - commanded, axis=0).max())
 
 
-def test_run_cycle_refuses_a_cycle_whose_stroke_is_not_published(monkeypatch):
-    """At 10 Hz with the ascent in the stroke and settle_time 0.005 s (settings MakeStation
-    refuses now: twin.station_config.publish_problems) the cycle completed before the sensor
-    published its stroke, and run_cycle returned the empty series of seq 0 as the cycle's."""
-    import twin.scenario_fit
-    from twin.station import StationError, run_cycle
+def test_the_bench_waits_for_a_stroke_published_after_its_cycle_completes():
+    """At 10 Hz with the ascent in the stroke and settle_time 0.005 s the cycle's span ends
+    before the sensor's next sample publishes its stroke: the bench's cycle waits for it
+    (untimed, twin.station.await_stroke) instead of refusing the cycle as unpublished."""
+    from studies.bench.station import _one
 
-    monkeypatch.setattr(twin.scenario_fit, "check_servo_fit", lambda *a, **k: None)
     s = LoadScenario(data="motion: {stroke_includes_ascent: true, settle_time: 0.005}\n"
                           "sensor: {sample_rate: 10.0}")
-    with pytest.raises(StationError, match=r"cycle 1 completed by t = 1\.896 s but "
-                                           r"tactile\.stroke holds no stroke yet \(seq 0\), "
-                                           r"not its own: .*sensor\.sample_rate = 0\.1 s"):
-        run_cycle(s, 0.0)
+    rtf, cpu_rtf, build, inserted = _one(s, 0.0)
+    assert rtf > 0 and inserted == 1
 
 
 def test_an_arm_that_cannot_follow_its_path_faults_motion_timeout(scenario):

@@ -124,7 +124,7 @@ def add_arguments(parser):
                      help="override hardware.arm_port")
     run.add_argument("--log", metavar="FILE", default=None, type=out_file_type,
                      help="episode log, JSON lines written as iterations happen "
-                          "(default hardware.log_file)")
+                          "(default hardware.log_file; not standard output or error)")
     add_json_argument(run)
 
 
@@ -311,18 +311,22 @@ def _same_file(a: str, b: str) -> bool:
 
 
 def _check_log(path: str, inputs=(), model_dir=None) -> None:
-    """Refuse a hil log that cannot be written, that another `hil run` is writing (its
-    lock), that is one of the run's `inputs` ((what names it, path): the ready file, the
-    sensor device, the scenario, the memory's p(z|s): the log appended to it once corrupted a
-    ready file) or lies in the perception model's folder `model_dir` (its files are the
-    model's), before the model loads and the arm moves, creating nothing: the episode makes
-    its folders and the file when it starts (a refused run once left an empty log and
-    folders)."""
+    """Refuse a hil log that cannot be written, that is this command's standard output or
+    error (`twin.episode.log_stream_problem`: its table and --json line would be mixed into
+    the JSON lines), that another `hil run` is writing (its lock), that is one of the run's
+    `inputs` ((what names it, path): the ready file, the sensor device, the scenario, the
+    memory's p(z|s): the log appended to it once corrupted a ready file) or lies in the
+    perception model's folder `model_dir` (its files are the model's), before the model loads
+    and the arm moves, creating nothing: the episode makes its folders and the file when it
+    starts (a refused run once left an empty log and folders)."""
     import argparse
 
-    from twin.episode import LogLockedError, lock_log
+    from twin.episode import LogLockedError, lock_log, log_stream_problem
 
     where = f"--log / hardware.log_file {path}"
+    why = log_stream_problem(path)
+    if why:
+        raise CliError(f"{where}: {why}")
     for what, other in inputs:
         if other and _same_file(path, other):
             raise CliError(f"{where}: the same file as {what} {other}: the episode's log "

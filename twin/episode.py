@@ -269,10 +269,31 @@ def lock_log(f) -> None:
                              "its episode to it: one episode per log at a time)") from None
 
 
+def log_stream_problem(path) -> str | None:
+    """Why `path` cannot be a hil log, where it is this process's standard output or error
+    (`twin.cli_common.output_stream_fd`: /dev/stdout, /dev/fd/1, /dev/stderr, the file that
+    `> file` sent stdout to), else None. A hil log is JSON lines that `reliability replay`
+    reads (a line of other text is an error there), appended to across runs and locked for
+    one episode; among the command's table and --json line, or its notes, it is none of these
+    (opened as a file it kept a position of its own: under `> file` the table and the --json
+    line overwrote its head, the `start` line lost; through a pipe it failed at the start)."""
+    from twin.cli_common import output_stream_fd
+
+    fd = output_stream_fd(path)
+    if fd not in (1, 2):
+        return None
+    stream, text = (("standard output", "iteration table and --json line") if fd == 1 else
+                    ("standard error", "notes and errors"))
+    return (f"is this command's {stream}: a hil log is JSON lines that `reliability replay` "
+            f"reads, and the command's {text} would be mixed into it; give a file (`tail -f` "
+            f"it to watch the iterations as they happen)")
+
+
 class _LogWriter:
     """Appends one JSON line per iteration as soon as the controller records it. Its folders
     and the file are made here, when the episode starts (a run refused before leaves none),
-    and the file is locked (flock) for the episode."""
+    and the file is locked (flock) for the episode. Standard output or error is refused
+    (`log_stream_problem`, EpisodeLogError); a pipe or FIFO is written as it comes."""
 
     def __init__(self, path):
         from pathlib import Path
@@ -282,6 +303,9 @@ class _LogWriter:
         self._f = None
         if not path:
             return
+        why = log_stream_problem(path)
+        if why:
+            raise EpisodeLogError(f"hardware.log_file {path}: {why}")
         made = [q for q in Path(path).parents if not q.exists()]  # deepest first
         try:
             Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -299,7 +323,7 @@ class _LogWriter:
                 except OSError:
                     break
             raise
-        if self._f.tell() > 0:
+        if self._f.seekable() and self._f.tell() > 0:  # (a pipe or FIFO has no last line)
             with open(path, "rb") as f:
                 f.seek(-1, 2)
                 cut = f.read(1) not in (b"\n", b"\r")

@@ -146,14 +146,17 @@ def read_published_folder(folder, n: int = 3, min_length: int = 1,
     try:
         if not folder.is_dir():
             raise D.DataError(D.folder_not_found(folder))
+        stamp = D.index_stamp(folder)  # (a `dataset generate --force` swapping it meanwhile)
         for name, label, lineno in D.read_index(folder, n=n):
             try:
                 sf = D.read_series_file(folder / name, min_length=min_length,
                                         min_length_why=min_length_why)
             except D.DataError as e:
+                D.check_index_unchanged(folder, stamp)  # (the swap removed it: say that)
                 raise D.DataError(f"{e} (listed in {folder / D.INDEX_NAME}:{lineno})") from None
             D.warn_repaired(sf)
             bank.setdefault(label, []).append(sf.values)
+        D.check_index_unchanged(folder, stamp)
     except D.DataError as e:
         raise EmulatorError(f"replay folder: {e}") from None
     if not bank:
@@ -202,8 +205,9 @@ class ReplayBackend:
 class TwinBackend:
     """Sim-as-hardware: each stroke runs one cycle of the simulated station (physics + sensor
     model) in a worker thread (AdvanceTo releases the GIL, so the stream keeps flowing). A
-    stroke is the cycle's own series (its seq checked: EmulatorError, never the previous
-    stroke's counts again; MakeStation refuses the settings that would publish it late)."""
+    stroke is the cycle's own series: the sensor publishes it up to a sample period after
+    arm.status completes the cycle, and the backend runs on until its seq is there
+    (`twin.station.await_stroke`; EmulatorError, never the previous stroke's counts again)."""
 
     has_truth = True
 
@@ -248,7 +252,7 @@ class TwinBackend:
         return int(round(self._station.GetOutputPort(self._ports.TRUTH_STATUS).Eval(self._ctx)[0]))
 
     def stroke(self, lateral_move_mm: float) -> np.ndarray:
-        from twin.station import StationError, check_stroke_seq, cycle_duration
+        from twin.station import StationError, await_stroke, cycle_duration
 
         if self._rebuild_seed is not None:  # (in the worker thread, as the stroke is)
             seed, self._rebuild_seed = self._rebuild_seed, None
@@ -267,10 +271,10 @@ class TwinBackend:
                 break
         else:
             raise EmulatorError(f"twin backend: cycle {self._seq} did not complete")
-        series = self._station.GetOutputPort(self._ports.TACTILE_STROKE).Eval(self._ctx)
-        try:  # (never the previous stroke's counts, streamed again as this one's)
-            check_stroke_seq(series, self._seq, self._scenario,
-                             f"by t = {self._ctx.get_time():.3f} s")
+        try:  # (published up to a sample period after the completion; never the previous
+            # stroke's counts, streamed again as this one's)
+            series = await_stroke(self._sim, self._station, self._ctx, self._seq,
+                                  self._scenario)
         except StationError as e:
             raise EmulatorError(f"twin backend: {e}") from None
         return np.asarray(series.counts, dtype=float)

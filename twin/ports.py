@@ -32,9 +32,11 @@ ARM_POSE_COMMANDED = "arm.pose_commanded"  # vector 6: tool pose in world, x y z
 ARM_POSE_MEASURED = "arm.pose_measured"  # vector 6: same layout, measured
 ARM_STATE_MEASURED = "arm.state_measured"  # vector 12: joint q (rad) then v (rad/s)
 # [completed_seq, phase, busy, error_code]: completed_seq is the request_seq of the last cycle
-# that finished; once it reaches a cycle that finished with error_code OK, that cycle's stroke
-# series is on tactile.stroke, with its seq (the twin holds motion.settle_time to the sensor's
-# sample period for it: twin.station_config.publish_problems); phase is a Phase value.
+# that finished; phase is a Phase value. A cycle's stroke series reaches tactile.stroke with
+# the cycle's seq: on the twin at the sensor's first sample after the stroke's end, which can
+# be up to one sample period (1/sensor.sample_rate) after arm.status reports the cycle complete.
+# Readers wait for that seq rather than read the port at completion (the controller waits up
+# to MEMORY_TIMEOUT_S; one-cycle readers: twin.station.await_stroke).
 ARM_STATUS = "arm.status"  # vector 4
 TACTILE_COUNTS = "tactile.counts"  # vector 3: x y z sensor counts, zeroed at stroke start
 TACTILE_STROKE = "tactile.stroke"  # abstract StrokeSeries: the last completed stroke's series

@@ -9,10 +9,8 @@ A cycle, from the poll at which a new request_seq is accepted (times relative to
   settle     [t5, t6)     then the cycle completes: arm.status completed_seq = request_seq.
 The stroke (`stroke.active` = 1; the sensor zeroes at its rising edge) covers descend + dwell
 (+ ascend with `motion.stroke_includes_ascent`). The sensor publishes it at its first sample
-after the falling edge, up to a sample period later: `twin.station_config.publish_problems`
-holds the time from the falling edge to t6 (settle_time, after the ascent where the stroke
-leaves it out) to a sample period and a plant step at least, so a completed cycle's stroke is
-on `tactile.stroke` (twin.ports).
+after the falling edge, up to a sample period later, which can be after t6 (twin.ports:
+readers wait for its seq).
 
 Actuation error: with `memory.actuation_sigma_mm` = σ > 0 (the arm's lateral positioning error
 the memory's kernel models, and the matrix and bank tiers simulate) every accepted cycle,

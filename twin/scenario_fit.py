@@ -61,16 +61,6 @@ insert_depth = 0.003924: must be less than socket.slot_depth"). It is not Valida
 the ranges act only there, and a scenario whose motion sits within the default ±1 % speed
 draw of a bound still simulates.
 
-The twin's own limits
----------------------
-`servo_fit` (the twin; the rig's arm and tactile driver have their own) refuses the motion
-speeds the simulated arm's servo cannot follow, and a cycle that would complete before its
-stroke is on `tactile.stroke` (`twin.station_config.publish_problems`): the simulated sensor
-publishes a stroke at its first sample after the stroke's end, so `motion.settle_time` (after
-the ascent where the stroke leaves it out) must hold one `sensor.sample_rate` period and a
-plant step. Shorter, a cycle reported complete with the previous stroke still there, and the
-twin emulator streamed that one again (the ascent in the stroke, settle_time 0.005 s).
-
 Run time
 --------
 `runtime_fit` warns when one simulated episode's sim-time bound, in plant steps, would take
@@ -387,16 +377,13 @@ def scenario_fit(scenario, model_length: int | None = None, *, hardware: bool = 
     return errors, notes
 
 
-def servo_fit(scenario, *, with_sensor: bool = True) -> list[str]:
-    """Errors (none or more) of the twin's own limits (`twin.station_config.twin_problems`;
-    MakeStation refuses them too, this says it before any work), as ValidateScenario words
-    them: the motion speeds the simulated arm's servo cannot follow and, for a station with
-    its sensor (`with_sensor`), a cycle that would complete before its stroke is published on
-    tactile.stroke (`publish_problems`: motion.settle_time, and the ascent where the stroke
-    leaves it out, against one sensor.sample_rate period). The rig follows its own limits."""
-    from twin.station_config import twin_problems
+def servo_fit(scenario) -> list[str]:
+    """Errors (none or more) of the motion speeds the simulated arm's servo cannot follow
+    (`twin.station_config.servo_problems`; MakeStation refuses them too, this says it before
+    any work), as ValidateScenario words them. The rig's arm follows its own limits."""
+    from twin.station_config import servo_problems
 
-    return _field_errors(twin_problems(scenario, with_sensor=with_sensor))
+    return _field_errors(servo_problems(scenario))
 
 
 def scenario_where(filename, scenario_name, *fields: str) -> str:
@@ -454,14 +441,14 @@ def _located(message: str) -> str:
     return f"{scenario_where(*source, *named_fields(message))}: {message}"
 
 
-def check_servo_fit(scenario, *source, with_sensor: bool = True) -> None:
+def check_servo_fit(scenario, *source) -> None:
     """Raise ScenarioError with `servo_fit`'s errors, led by their file and line inside
     `scenario_source` (as `check_fit`'s), or of `source` = (filename, scenario_name) where
-    given: MakeStation's simulated path (`with_sensor` as it builds the station), and before
-    any work the commands that build stations without a controller (dataset --engine
-    physics, calibrate edges, bench station, the twin emulator)."""
+    given: MakeStation's simulated path, and before any work the commands that build
+    stations without a controller (dataset --engine physics, calibrate edges, bench station,
+    the twin emulator)."""
     with scenario_source(*source) if source else contextlib.nullcontext():
-        _raise_located(servo_fit(scenario, with_sensor=with_sensor))
+        _raise_located(servo_fit(scenario))
 
 
 def check_fit(scenario, model_length: int | None = None, *, hardware: bool = False,

@@ -49,8 +49,9 @@ the public ports of `twin.ports` (PUBLIC_PORTS) plus sim-only `truth.*` ports:
 `run_cycle(scenario, offset_mm, lateral_move_mm=0.0, seed=None)` runs one study cycle in a fresh
 station and returns the stroke's series and ground truth (for tests, benchmarks, calibration and
 dataset generation); seed None = the scenario's `random_seed`. `check_cycle_status` is its
-end-of-cycle check (completed, no fault, its own stroke on tactile.stroke; StationError), for a
-caller that runs a cycle itself.
+end-of-cycle check (completed, no fault; StationError) and `await_stroke` its wait for the
+cycle's own stroke on tactile.stroke (the sensor publishes it up to a sample period after the
+cycle completes), for every caller that reads a cycle's stroke when arm.status completes it.
 """
 
 import copy
@@ -804,8 +805,7 @@ def MakeStation(scenario, hardware: bool = False, meshcat=None, offset_mm: float
         return MakeHardwareStation(scenario)
     from twin.scenario_fit import check_servo_fit
 
-    # (the twin's arm and sensor only: a rig's follow their own limits)
-    check_servo_fit(scenario, with_sensor=with_sensor)
+    check_servo_fit(scenario)  # (the twin's arm only: a rig's follows its own limits)
     from pydrake.math import RigidTransform
     from pydrake.multibody.parsing import Parser
     from pydrake.multibody.plant import AddMultibodyPlant
@@ -929,12 +929,10 @@ def cycle_span(scenario, lateral_move_mm: float) -> float:
 def check_cycle_status(station, station_context, t_end: float, scenario, offset_mm: float,
                        lateral_move_mm: float = 0.0) -> None:
     """Raise StationError unless the station's one cycle, run to `t_end` (s), completed
-    (`arm.status` completed = 1) without a fault (error code OK) and, on a station with its
-    sensor, its stroke is the one on `tactile.stroke` (seq 1, as twin.ports promises):
-    `run_cycle`'s checks, for every caller that runs a cycle itself (`studies.bench.station`:
-    a faulted arm stops where it is and the cycle's figures would describe a stroke that
-    never happened; an unpublished stroke left the empty series of seq 0 there, returned as
-    the cycle's)."""
+    (`arm.status` completed = 1) without a fault (error code OK): `run_cycle`'s checks, for
+    every caller that runs a cycle itself (`studies.bench.station`: a faulted arm stops where
+    it is and the cycle's figures would describe a stroke that never happened). Its stroke may
+    not be on tactile.stroke yet: `await_stroke`."""
     status = station.GetOutputPort(ports.ARM_STATUS).Eval(station_context)
     if int(status[0]) != 1:
         raise StationError(f"the cycle did not complete by t = {t_end:.3f} s "
@@ -944,28 +942,57 @@ def check_cycle_status(station, station_context, t_end: float, scenario, offset_
                            f"{ports.describe_error(status[3])} (offset_mm={offset_mm}, "
                            f"lateral_move_mm={lateral_move_mm}; arm.tracking_tolerance = "
                            f"{scenario.arm.tracking_tolerance:g} m)")
-    if station.HasOutputPort(ports.TACTILE_STROKE):
-        check_stroke_seq(station.GetOutputPort(ports.TACTILE_STROKE).Eval(station_context), 1,
-                         scenario, f"by t = {t_end:.3f} s")
+
+
+def stroke_wait_s(scenario) -> float:
+    """Sim seconds after arm.status completes a cycle by which the twin's sensor has published
+    its stroke on tactile.stroke: it publishes at its first sample after the stroke's end (the
+    stroke ends at or before the completion), so one sample period 1/sensor.sample_rate, plus
+    a plant step (a sample and the primitive's update at one instant, each on a grid of its
+    own and rounded apart, come in either order) and a poll period (the completion is seen at
+    the primitive's poll, up to one after the stroke's end)."""
+    return (1.0 / scenario.sensor.sample_rate + scenario.plant_config.time_step
+            + scenario.motion.poll_period)
+
+
+def await_stroke(simulator, station, station_context, seq: int, scenario):
+    """The StrokeSeries of cycle `seq` on the station's tactile.stroke, read once arm.status
+    says the cycle completed without a fault: advance `simulator` (a Drake Simulator whose
+    context holds `station_context`, or a function advance_to(t) of sim time t, s) a poll
+    period at a time until the series with that seq is published, `stroke_wait_s` at most
+    (the controller waits for it the same way: twin.ports). Reading the port at completion
+    took the previous stroke's series (or seq 0's empty one) as this cycle's: 45 Hz with the
+    ascent in the stroke and settle_time 0.005 s completed before the sensor's next sample.
+    StationError (`check_stroke_seq`) if it never appears, e.g. no sample fell within the
+    stroke at a very low sensor.sample_rate; a RuntimeError of the simulation propagates."""
+    advance = simulator if callable(simulator) else simulator.AdvanceTo
+    port = station.GetOutputPort(ports.TACTILE_STROKE)
+    series = port.Eval(station_context)
+    t_done = station_context.get_time()
+    t_max = t_done + stroke_wait_s(scenario)
+    step = scenario.motion.poll_period
+    while int(series.seq) != int(seq) and station_context.get_time() < t_max:
+        advance(min(t_max, station_context.get_time() + step))
+        series = port.Eval(station_context)
+    check_stroke_seq(series, seq, scenario,
+                     f"by t = {t_done:.3f} s (waited to t = {station_context.get_time():.3f} s)")
+    return series
 
 
 def check_stroke_seq(series, seq: int, scenario, when: str) -> None:
-    """Raise StationError unless `series` (tactile.stroke, read once arm.status says cycle `seq`
-    completed without a fault) is that cycle's stroke: twin.ports promises it is there, and a
-    reader that took the one there would take the previous stroke's series (or seq 0's empty
-    one) as this cycle's. `twin.station_config.publish_problems` refuses the settings that
-    break it; the message names them for any other cause."""
+    """Raise StationError unless `series` (tactile.stroke, read after `await_stroke`'s wait
+    for cycle `seq`) is that cycle's stroke: a reader that took the one there would take the
+    previous stroke's series (or seq 0's empty one) as this cycle's."""
     if int(series.seq) == int(seq):
         return
-    m, rate = scenario.motion, scenario.sensor.sample_rate
+    rate = scenario.sensor.sample_rate
     held = f"stroke {series.seq}'s series" if series.seq else "no stroke yet (seq 0)"
     raise StationError(
         f"cycle {seq} completed {when} but tactile.stroke holds {held}, not its own: the "
-        f"simulated sensor had not published it (it publishes at its first sample after the "
-        f"stroke's end, every 1/sensor.sample_rate = {1.0 / rate:.4g} s, against "
-        f"motion.settle_time = {m.settle_time:g} s after the "
-        f"{'stroke, which includes the ascent' if m.stroke_includes_ascent else 'ascent'}), or "
-        f"no sample fell within the stroke")
+        f"simulated sensor did not publish it within one sample period (1/sensor.sample_rate "
+        f"= {1.0 / rate:.4g} s) of the completion; it publishes a stroke at its first sample "
+        f"after the stroke's end, and none if no sample fell within the stroke (raise "
+        f"sensor.sample_rate)")
 
 
 def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0,
@@ -1025,6 +1052,13 @@ def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0,
         raise StationError(f"run_cycle(offset_mm={offset_mm}, lateral_move_mm="
                            f"{lateral_move_mm}): {e}") from None
     check_cycle_status(station, station_context, t_end, scenario, offset_mm, lateral_move_mm)
+    try:  # (published up to a sample period after the completion: twin.ports)
+        series = await_stroke(simulator, station, station_context, 1, scenario)
+    except StationError:
+        raise
+    except RuntimeError as e:  # (the simulation's, as the cycle's above)
+        raise StationError(f"run_cycle(offset_mm={offset_mm}, lateral_move_mm="
+                           f"{lateral_move_mm}): {e}") from None
     data = {k: v.FindLog(context) for k, v in logs.items()}
     active = data[ports.STROKE_ACTIVE].data()[0] > 0.5
     t = data[ports.STROKE_ACTIVE].sample_times()
@@ -1038,7 +1072,6 @@ def run_cycle(scenario, offset_mm: float, lateral_move_mm: float = 0.0,
 
     e0 = float(offsets[0]) if len(offsets) else math.nan
     peak = int(np.argmax(np.linalg.norm(wrench[:, 3:], axis=1))) if len(wrench) else 0
-    series = station.GetOutputPort(ports.TACTILE_STROKE).Eval(station_context)
     return {
         "series": series,
         "inserted": bool(inserted > 0.5),

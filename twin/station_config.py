@@ -7,10 +7,7 @@ along world y. A positive lateral offset means the FFC sits at +x of the slot ce
 positive status R1..Rn, as in the published labels L3..R3 = -3..3).
 
 `station_problems(scenario)` lists the impossible combinations (field, value, why);
-`twin.scenario.ValidateScenario` raises on the first one. `twin_problems(scenario)` lists
-the simulated station's own limits, which a rig does not share (its servo's speeds, a cycle
-that completes before its stroke is published); `twin.scenario_fit.check_servo_fit` raises
-them for MakeStation's simulated path and the commands that build twin stations.
+`twin.scenario.ValidateScenario` raises on the first one.
 """
 
 import dataclasses as dc
@@ -570,8 +567,7 @@ def randomization_problems(s):
     """(field, value, why) of the first `sensor.randomization` range whose extreme draw gives a
     station `station_problems` refuses (`dataset generate --engine physics` builds one per
     series: depth ×4 was refused there as `motion.insert_depth`, a field the user never set),
-    or one of the twin's own limits (`twin_problems`: a speed its servo cannot follow, a cycle
-    that completes before its stroke is published).
+    or a speed its servo cannot follow (`servo_problems`).
     Run on a scenario whose own station passes. Every station bound is monotonic in each
     factor, so the corners of the ranges are the extreme draws; a failing corner is blamed on
     the fewest ranges that fail together."""
@@ -584,7 +580,7 @@ def randomization_problems(s):
 
     def first_problem(factors):
         x = _scaled(s, factors)
-        return next(iter(station_problems(x)), None) or next(iter(twin_problems(x)), None)
+        return next(iter(station_problems(x)), None) or next(iter(servo_problems(x)), None)
 
     names = list(ranges)
     if first_problem({}) is not None or all(
@@ -640,62 +636,3 @@ def servo_problems(s):
                     " m (the rest is the IK's; the servo's own transients, set by arm.kp / "
                     "arm.kd, add to it): at about twice this speed every cycle faults as "
                     "MOTION_TIMEOUT")
-
-
-def publish_problems(s):
-    """(field, value, why) where a cycle of the twin can complete before its stroke is
-    published: `twin.ports` promises that once arm.status completed_seq reaches a cycle's
-    number (error code OK), that cycle's series is on tactile.stroke. A twin bound, as
-    `servo_problems`: the rig's tactile driver publishes at the stroke's end itself.
-
-    The simulated sensor (twin.sensor) publishes a stroke at its first sample that sees
-    stroke.active at 0, up to one sample period 1/sensor.sample_rate after the stroke ends
-    (`sensor.latency` delays what the samples read, not that edge: stroke.state reaches the
-    sensor undelayed). The primitive (twin.primitive) completes the cycle at the first poll at
-    or after motion.settle_time past the ascent's end: settle_time after the stroke's end with
-    motion.stroke_includes_ascent, the ascent and settle_time after it without. That gap must
-    hold one sample period plus one plant step (plant_config.time_step: a sample and the
-    completing poll at one instant, each on a grid of its own and rounded apart, come in
-    either order). Below it a cycle completed with the previous stroke still on tactile.stroke,
-    and the twin emulator streamed that one again (45 Hz, the ascent in the stroke, settle_time
-    0.005 s: cycle 1 complete at 1.881 s, its stroke published at the next sample; 1 Hz without
-    the ascent, 0.42 s from the stroke's end: the 8th of 8 cycles). Run on a validated
-    scenario; a station without a sensor publishes no stroke (`twin_problems`)."""
-    m, rate, dt = s.motion, s.sensor.sample_rate, s.plant_config.time_step
-    if not all(_finite(v) and v > 0 for v in (rate, dt, m.ascend_speed)):
-        return  # (ValidateScenario names these)
-    stroke = m.approach_height + m.insert_depth
-    ascent = 0.0 if m.stroke_includes_ascent else stroke / m.ascend_speed
-    gap = ascent + m.settle_time
-    need = 1.0 / rate + dt
-    if gap >= need * (1 - 1e-9):
-        return
-    publish = (f"less than the {need:.4g} s the twin's sensor may take to publish the stroke "
-               f"(one sample period at sensor.sample_rate = {rate:g} Hz, {1.0 / rate:.4g} s, "
-               f"plus one plant step, plant_config.time_step = {dt:g} s): the cycle would "
-               f"complete with the previous stroke still on tactile.stroke")
-    settle = f"motion.settle_time to at least {need - ascent:.4g} s"
-    # (the rate that fits the gap as it is, where one does)
-    fix = f"sensor.sample_rate to at least {1.0 / (gap - dt):.4g} Hz or {settle}" \
-        if gap > dt else settle
-    if m.stroke_includes_ascent:
-        yield "motion.settle_time", m.settle_time, (
-            f"leaves {gap:.4g} s from the stroke's end to the cycle's completion "
-            f"(motion.stroke_includes_ascent is true: the stroke ends with the ascent), "
-            f"{publish}; raise {fix}")
-    else:
-        yield "sensor.sample_rate", rate, (
-            f"samples every {1.0 / rate:.4g} s, and the cycle completes {gap:.4g} s after "
-            f"the stroke's end (the ascent, motion.approach_height + insert_depth at "
-            f"motion.ascend_speed, {ascent:.4g} s, then motion.settle_time = "
-            f"{m.settle_time:g} s), {publish}; raise {fix}")
-
-
-def twin_problems(s, *, with_sensor: bool = True):
-    """(field, value, why) of the twin's own limits, which a rig does not share: the speeds
-    its arm's servo cannot follow (`servo_problems`) and, for a station with its sensor, a
-    cycle that completes before its stroke is published (`publish_problems`). Run on a
-    validated scenario."""
-    yield from servo_problems(s)
-    if with_sensor:
-        yield from publish_problems(s)

@@ -10,10 +10,11 @@ scenario's plant step on one thread, excluding the diagram build, and reports th
 - `rtf_*`: simulated s / wall s;
 - `cpu_rtf_*`: simulated s / process CPU s (less sensitive to other load on the machine);
 - `build_s_*`: building the station diagram (s), which `run_cycle` also pays per stroke.
-Prints figures; asserts nothing. A cycle that diverges, does not complete or faults the arm
-is an error, as in `run_cycle` (`twin.station.check_cycle_status`): its figures would time a
-stroke that never happened. Cycles whose plant steps would take over an hour of wall time
-are warned of before any timing, as `simulate` warns of a slow episode.
+Prints figures; asserts nothing. A cycle that diverges, does not complete, faults the arm or
+never publishes its stroke is an error, as in `run_cycle` (`twin.station.check_cycle_status`,
+then, untimed, `await_stroke`): its figures would time a stroke that never happened. Cycles
+whose plant steps would take over an hour of wall time are warned of before any timing, as
+`simulate` warns of a slow episode.
 """
 
 import time
@@ -36,7 +37,7 @@ def _one(scenario, offset_mm):
     from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 
     from twin import ports
-    from twin.station import MakeStation, StationError, check_cycle_status
+    from twin.station import MakeStation, StationError, await_stroke, check_cycle_status
 
     t0 = time.perf_counter()
     station = MakeStation(scenario, offset_mm=offset_mm)
@@ -59,6 +60,12 @@ def _one(scenario, offset_mm):
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     # After the timing (an Eval is no part of the cycle), the checks run_cycle makes.
     check_cycle_status(station, ctx, t_end, scenario, offset_mm)
+    try:  # (its stroke, published up to a sample period after the completion: twin.ports)
+        await_stroke(sim, station, ctx, 1, scenario)
+    except StationError:
+        raise
+    except RuntimeError as e:
+        raise StationError(f"offset_mm={offset_mm}: {e}") from None
     inserted = station.GetOutputPort(ports.TRUTH_INSERTED).Eval(ctx)[0]
     return span / wall, span / cpu, build, int(inserted)
 
