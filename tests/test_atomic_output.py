@@ -57,7 +57,16 @@ def _killed_writer(path) -> tuple[int, str]:
     assert writer.wait(timeout=120) == -signal.SIGKILL
     [left] = set(os.listdir(path.parent)) - before
     assert left.startswith(".") and f".{writer.pid}." in left and left.endswith(".tmp")
+    _age(path.parent / left)
     return writer.pid, left
+
+
+def _age(path) -> None:
+    """`path` untouched for longer than a live writer's temporary can be (STALE_TEMPORARY_S)."""
+    from twin.cli_common import STALE_TEMPORARY_S
+
+    old = os.stat(path).st_mtime - STALE_TEMPORARY_S - 60
+    os.utime(path, (old, old))
 
 
 def test_a_killed_writers_temporary_is_removed_by_the_next_write(tmp_path):
@@ -79,8 +88,12 @@ def test_a_killed_writers_temporary_is_removed_by_the_next_write(tmp_path):
             ".s.yaml.99999999999999999999.abcdefgh.tmp"]  # no pid (os.kill overflowed)
     for name in kept:
         (tmp_path / name).write_text("not mine\n")
+        _age(tmp_path / name)
     (tmp_path / f".s.yaml.{dead}.folder00.tmp").mkdir()
     kept.append(f".s.yaml.{dead}.folder00.tmp")
+    # A pid dead here, written to just now: another host's live writer on a shared folder.
+    kept.append(f".s.yaml.{dead}.abcdef12.tmp")
+    (tmp_path / kept[-1]).write_text("host B's, being written\n")
     write_atomic(path, "new\n")
     assert path.read_text() == "new\n"
     assert sorted(os.listdir(tmp_path)) == sorted(["s.yaml", *kept])

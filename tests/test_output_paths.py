@@ -269,3 +269,14 @@ def test_a_strict_stdout_prints_a_path_that_is_no_utf8_as_its_bytes(repo_root):
     r = _python(["-c", code], repo_root, capture_output=True, env=env)
     assert r.returncode == 0, r.stderr
     assert r.stdout == "report: lat\udce4n/report.html γ\n".encode("utf-8", "surrogateescape")
+
+
+def test_dev_null_is_no_standard_stream_when_they_go_there_too(repo_root):
+    """Every open of /dev/null is one file: `hil run --log /dev/null >/dev/null` was refused as
+    logging to its own standard output (silently under 2>/dev/null)."""
+    code = ("import sys\nfrom twin.cli_common import output_stream_fd\n"
+            "sys.stderr.write(repr((output_stream_fd('/dev/null'), "
+            "output_stream_fd('/dev/stdout'))))\n")
+    r = _python(["-c", code], repo_root, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                text=True)
+    assert r.stderr == "(None, 1)"

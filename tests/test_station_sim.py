@@ -160,16 +160,31 @@ def _max_tracking_miss(scenario, offset_mm: float) -> float:
     return float(np.linalg.norm(measured - commanded, axis=0).max())
 
 
-def test_the_bench_waits_for_a_stroke_published_after_its_cycle_completes():
+def test_the_bench_waits_for_a_stroke_published_after_its_cycle_completes(monkeypatch):
     """At 10 Hz with the ascent in the stroke and settle_time 0.005 s the cycle's span ends
     before the sensor's next sample publishes its stroke: the bench's cycle waits for it
-    (untimed, twin.station.await_stroke) instead of refusing the cycle as unpublished."""
+    (untimed, twin.station.await_stroke) instead of refusing the cycle as unpublished; at
+    0.5 Hz no sample falls within the stroke, and the bench says so."""
+    import twin.station
     from studies.bench.station import _one
 
+    waited = []
+    real = twin.station.await_stroke
+
+    def spy(*args, **kwargs):
+        waited.append(real(*args, **kwargs))
+        return waited[-1]
+
+    monkeypatch.setattr(twin.station, "await_stroke", spy)
     s = LoadScenario(data="motion: {stroke_includes_ascent: true, settle_time: 0.005}\n"
                           "sensor: {sample_rate: 10.0}")
     rtf, cpu_rtf, build, inserted = _one(s, 0.0)
     assert rtf > 0 and inserted == 1
+    assert [w.seq for w in waited] == [1] and len(waited[0].counts) > 0
+    slow = LoadScenario(data="motion: {stroke_includes_ascent: true, settle_time: 0.005}\n"
+                             "sensor: {sample_rate: 0.5}")
+    with pytest.raises(twin.station.StationError, match="holds no stroke yet"):
+        _one(slow, 0.0)
 
 
 def test_an_arm_that_cannot_follow_its_path_faults_motion_timeout(scenario):

@@ -288,6 +288,9 @@ def temp_prefix(folder, name: str, suffix: str = _TEMP_SUFFIX) -> str:
     return f".{_temp_stem(folder, name, suffix)}.{os.getpid()}."
 
 
+STALE_TEMPORARY_S = 600.0  # a killed writer's temporary, untouched this long (s), is removed
+
+
 def _remove_dead_temporaries(folder, name: str, suffix: str = _TEMP_SUFFIX) -> None:
     """The temporaries of file `name` in `folder` that writers left when they were killed
     (kill -9, a power loss: `atomic_output` removes its own otherwise) removed: a regular file
@@ -296,20 +299,25 @@ def _remove_dead_temporaries(folder, name: str, suffix: str = _TEMP_SUFFIX) -> N
     user's files (a scenario YAML, a study's figures). One of a live writer, of this process,
     or of any other name is left alone (but two names alike in their first 233 bytes, cut to
     one `_temp_stem` under a 255-byte limit: a dead writer's temporary of either goes).
+    Only one untouched for `STALE_TEMPORARY_S`: the pid is this host's, and a writer on
+    another host sharing the folder (NFS, a container's volume) writes its live one now.
     Best-effort: a folder that cannot be listed, a file that cannot be removed, left as is."""
     import os
     import re
+    import time
 
     pattern = re.compile(re.escape(f".{_temp_stem(folder, name, suffix)}.") + r"([0-9]+)\."
                          + f"{_MKSTEMP_CHARACTERS}{{{_MKSTEMP_RANDOM}}}" + re.escape(suffix))
     try:
         with os.scandir(folder) as entries:
-            found = [(e.path, m.group(1)) for e in entries
+            found = [(e.path, m.group(1), e.stat(follow_symlinks=False).st_mtime)
+                     for e in entries
                      if (m := pattern.fullmatch(e.name)) and e.is_file(follow_symlinks=False)]
     except OSError:
         return
-    for path, pid in found:
-        if dead_pid(pid):
+    stale = time.time() - STALE_TEMPORARY_S
+    for path, pid, mtime in found:
+        if mtime < stale and dead_pid(pid):
             try:
                 os.unlink(path)
             except OSError:  # (gone meanwhile: another run removed it)
@@ -348,6 +356,10 @@ def output_stream_fd(path) -> int | None:
         st = os.stat(path)
     except (OSError, ValueError):  # (missing, a dangling /proc/self/fd/N: a closed one)
         return None
+    if named is None and _is_devnull(st):
+        # Every open of /dev/null is one file: `--log /dev/null >/dev/null` read as the
+        # log being standard output (hil run refused it, silently under 2>/dev/null).
+        return None
     for fd in dict.fromkeys([named, 1, 2]):
         if fd is None:
             continue
@@ -357,6 +369,17 @@ def output_stream_fd(path) -> int | None:
         except OSError:  # (that descriptor is closed)
             pass
     return None
+
+
+def _is_devnull(st) -> bool:
+    import os
+    import stat
+
+    try:
+        null = os.stat(os.devnull)
+    except OSError:
+        return False
+    return stat.S_ISCHR(st.st_mode) and st.st_rdev == null.st_rdev
 
 
 def existing_output_file(path) -> bool:
