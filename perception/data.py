@@ -447,22 +447,38 @@ def check_index_unchanged(folder, stamp) -> None:
                         "it?): rerun when it has finished")
 
 
+def read_labelled_folder(folder, *, n: int = DEFAULT_N,
+                         max_bad_fraction: float = MAX_BAD_FRACTION, min_length: int = 1,
+                         min_length_why: str = "") -> list[tuple[SeriesFile, int]]:
+    """(series file, label) of every series `folder`'s index.txt lists, in its order
+    (`read_series_file`; an error names the index line too), refused (DataError) where the
+    index changed while the series were read (`check_index_unchanged`). No repair warnings:
+    the caller's (`warn_repaired`)."""
+    folder = Path(folder)
+    out = []
+    # (stat'ed before the index is read: a swap between the two reads as a change below)
+    stamp = index_stamp(folder)
+    for name, label, lineno in read_index(folder, n=n):
+        try:
+            sf = read_series_file(folder / name, max_bad_fraction=max_bad_fraction,
+                                  min_length=min_length, min_length_why=min_length_why)
+        except DataError as e:
+            # a series the swap removed (or half wrote) is the rewrite, said as such
+            check_index_unchanged(folder, stamp)
+            raise DataError(f"{e} (listed in {folder / INDEX_NAME}:{lineno})") from None
+        out.append((sf, label))
+    check_index_unchanged(folder, stamp)
+    return out
+
+
 def _load_entries(folder: Path, labelled: bool, n: int, max_bad_fraction: float,
                   min_length: int, min_length_why: str) -> list[_Loaded]:
     out = []
     if labelled:
-        # (stat'ed before the index is read: a swap between the two reads as a change below)
-        stamp = index_stamp(folder)
-        for name, label, lineno in read_index(folder, n=n):
-            try:
-                sf = read_series_file(folder / name, max_bad_fraction=max_bad_fraction,
-                                      min_length=min_length, min_length_why=min_length_why)
-            except DataError as e:
-                # a series the swap removed (or half wrote) is the rewrite, said as such
-                check_index_unchanged(folder, stamp)
-                raise DataError(f"{e} (listed in {folder / INDEX_NAME}:{lineno})") from None
+        for sf, label in read_labelled_folder(folder, n=n, max_bad_fraction=max_bad_fraction,
+                                              min_length=min_length,
+                                              min_length_why=min_length_why):
             out.append(_Loaded(sf, label, series_hash(sf.values)))
-        check_index_unchanged(folder, stamp)
     else:
         names = sorted(p.name for p in folder.glob("*.txt") if p.name != INDEX_NAME)
         if not names:

@@ -897,8 +897,8 @@ def out_dir_type(text: str) -> str:
         # Path("") is the working directory: a study would write all its files there.
         raise argparse.ArgumentTypeError("an empty path (give a folder; `.` is the working "
                                          "directory)")
-    if _tilde(text):
-        raise argparse.ArgumentTypeError(_tilde(text))
+    if why := _tilde(text):
+        raise argparse.ArgumentTypeError(why)
     try:
         if Path(text).exists() and not Path(text).is_dir():
             raise argparse.ArgumentTypeError(f"{text} is a file, not a folder")
@@ -927,8 +927,8 @@ def out_file_type(text: str) -> str:
 
     if not text.strip():
         raise argparse.ArgumentTypeError("the path is empty")
-    if _tilde(text):
-        raise argparse.ArgumentTypeError(_tilde(text))
+    if why := _tilde(text):
+        raise argparse.ArgumentTypeError(why)
     try:
         if Path(text).is_dir():
             raise argparse.ArgumentTypeError(f"{text} is a folder, not a file")

@@ -146,17 +146,11 @@ def read_published_folder(folder, n: int = 3, min_length: int = 1,
     try:
         if not folder.is_dir():
             raise D.DataError(D.folder_not_found(folder))
-        stamp = D.index_stamp(folder)  # (a `dataset generate --force` swapping it meanwhile)
-        for name, label, lineno in D.read_index(folder, n=n):
-            try:
-                sf = D.read_series_file(folder / name, min_length=min_length,
-                                        min_length_why=min_length_why)
-            except D.DataError as e:
-                D.check_index_unchanged(folder, stamp)  # (the swap removed it: say that)
-                raise D.DataError(f"{e} (listed in {folder / D.INDEX_NAME}:{lineno})") from None
+        # (refused where a `dataset generate --force` swaps the folder meanwhile)
+        for sf, label in D.read_labelled_folder(folder, n=n, min_length=min_length,
+                                                min_length_why=min_length_why):
             D.warn_repaired(sf)
             bank.setdefault(label, []).append(sf.values)
-        D.check_index_unchanged(folder, stamp)
     except D.DataError as e:
         raise EmulatorError(f"replay folder: {e}") from None
     if not bank:
