@@ -21,7 +21,6 @@ import html
 import io
 import json
 import math
-from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +28,7 @@ import numpy as np
 from studies import figures, summary
 from studies.store import StudyStore
 from twin.cli_common import atomic_output, write_atomic
+from twin.provenance import utc_now, versions
 
 PLAIN_CSV_MAX_ROWS = 200_000
 # How text the study writes (report.html, the CSV files) spells a character UTF-8 has no
@@ -71,19 +71,7 @@ def assumption(tier: str, info: dict) -> str:
 
 def provenance() -> dict:
     """What wrote the report and when (into `info`: neither hashed nor compared on resume)."""
-    from importlib import metadata
-
-    from twin import __version__
-
-    def version(dist):
-        try:
-            return metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            return "not installed"
-
-    return {"ffc_twin_version": __version__, "drake_version": version("drake"),
-            "torch_version": version("torch"), "numpy_version": np.__version__,
-            "report_written_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")}
+    return dict(versions(), report_written_utc=utc_now())
 
 
 def _b64_png(path: Path) -> str:
