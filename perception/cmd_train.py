@@ -15,7 +15,13 @@ model is a student trained on both (inside each fold as well, with `--cv`). trai
 records the region width δ the labels mean (`label_width_mm`, which the scenario checks compare
 with regions.width_mm: `perception.train.training_label_width`): a twin dataset's offsets.csv
 bounds it, any other folder means the published δ = 0.5 mm; folders of different widths are
-warned of and recorded as null.
+warned of and recorded as null. It records the samples per series of the training side before
+the T cut (`stroke_samples` {min, max}: `twin.scenario_fit.stroke_fit` warns of a scenario whose
+strokes leave it), the sensor rate they were sampled at where the data say it (`sample_rate_hz`,
+from a twin dataset's offsets.csv stamp line; null for recordings or folders that differ), the
+scenario (`scenario`: file, name, sha256 of its text) and `twin.provenance.versions()`. Series
+longer than twice T (the model would read under half of each, and the loaders refuse them) are
+refused, naming the file.
 """
 
 from twin.cli_common import (
@@ -293,6 +299,7 @@ def _train_into(args, scenario, cfg, seed, out) -> int:
     from twin.cli_common import emit_json, progress
 
     pc = scenario.perception
+    scenario_record = _scenario_record(args)  # (before the training: the file as it was loaded)
     # Twin-only training (no --data): the twin series are split like recordings would be, so
     # the validation figure is in-domain; evaluate on recordings with `perception evaluate`.
     twin_only = not args.data
@@ -415,8 +422,9 @@ def _train_into(args, scenario, cfg, seed, out) -> int:
     from perception.train import TrainingDiverged
 
     try:
-        result, pseudo = _train(args, cfg, tcn_config, train_set, valid_set, unlabeled, real,
-                                on_member, on_epoch, epoch_iter)
+        result, pseudo, trained_lengths = _train(args, cfg, tcn_config, train_set, valid_set,
+                                                 unlabeled, real, on_member, on_epoch,
+                                                 epoch_iter)
     except TrainingDiverged as e:
         raise CliError(str(e)) from None
     command = _command_line(args, seed)
@@ -429,7 +437,8 @@ def _train_into(args, scenario, cfg, seed, out) -> int:
                              duplicates=duplicates,
                              synthetic_duplicates=synthetic_duplicates, cv_report=cv_report,
                              pseudo=pseudo, session_report=session_report,
-                             label_width=label_width)
+                             label_width=label_width, scenario=scenario_record,
+                             trained_lengths=trained_lengths)
 
     def report(summary, removed, aside):  # (as the new model moves in, interrupts held)
         if removed:
@@ -547,7 +556,8 @@ def _check_classes(train_set, folders) -> None:
 
 def _train(args, cfg, tcn_config, train_set, valid_set, unlabeled, real, on_member, on_epoch,
            epoch_iter):
-    """(result, self-training summary or None) of the final model(s)."""
+    """(result, self-training summary or None, the samples of each series the final model(s)
+    trained on before the T cut: the training side's, and the kept pseudo-labelled ones')."""
     import numpy as np
 
     from perception.train import ensemble_result, train_ensemble
@@ -572,10 +582,28 @@ def _train(args, cfg, tcn_config, train_set, valid_set, unlabeled, real, on_memb
                                                  / teacher.val_confusion.sum()),
                       teacher_seconds=round(sum(t.seconds for t in st.teachers), 1))
         result.seconds += pseudo["teacher_seconds"]
-    else:
-        result = train_ensemble(train_set, valid_set, tcn_config, cfg, members=args.ensemble,
-                                on_member=on_member, on_epoch=on_epoch, epoch_iter=epoch_iter)
-    return result, pseudo
+        return result, pseudo, np.concatenate([train_set.lengths, st.pseudo.dataset.lengths])
+    result = train_ensemble(train_set, valid_set, tcn_config, cfg, members=args.ensemble,
+                            on_member=on_member, on_epoch=on_epoch, epoch_iter=epoch_iter)
+    return result, pseudo, train_set.lengths
+
+
+def _scenario_record(args) -> dict:
+    """{file, name, sha256} of the scenario this run loaded, for training.json: --scenario as
+    given (None: the packaged default.yaml), its scenario name, and the sha256 of the file's
+    text (the one loaded a moment ago; None where it can no longer be read)."""
+    import hashlib
+
+    from twin.scenario import DEFAULT_SCENARIO_NAME, default_scenario_file
+
+    path = args.scenario or default_scenario_file()
+    try:
+        with open(path, "rb") as f:
+            sha = hashlib.sha256(f.read()).hexdigest()
+    except OSError:
+        sha = None
+    return {"file": None if args.scenario is None else str(args.scenario),
+            "name": args.scenario_name or DEFAULT_SCENARIO_NAME, "sha256": sha}
 
 
 def _command_line(args, seed) -> str:

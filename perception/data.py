@@ -17,16 +17,26 @@ Policy (what the loaders accept, repair or reject):
 - A line of only ``NaN`` tokens but fewer than 3 (``NaN NaN``: a dropped reading) is a bad
   sample like ``NaN NaN NaN``, repaired and counted as above.
 - Any other line without exactly 3 columns, a token that is not a number, a series shorter than
-  ``min_length`` samples, a missing or unreadable file, a missing ``index.txt``, a duplicate file
-  name in the index and a label that is not an integer in ``-n..n`` raise :class:`DataError`
-  naming the file and the line.
+  ``min_length`` samples (default T/2) or longer than ``max_length`` (default 2T), a missing or
+  unreadable file, a missing ``index.txt``, a duplicate file name in the index and a label that
+  is not an integer in ``-n..n`` raise :class:`DataError` naming the file and the line (a line
+  or token quoted in the message is cut short).
+- Every file the loaders read (series, ``index.txt``) must be a regular file (a FIFO would
+  block the read for ever, a device never end) of at most ``MAX_SERIES_BYTES`` (4 MiB; the
+  published series are ~1 kB) or ``MAX_INDEX_BYTES`` (64 MiB): checked before it is opened,
+  else a :class:`DataError` naming the file (an empty sparse 300 MB file once took 5.6 GB).
+- A file ``index.txt`` lists must lie inside the folder: no absolute name, no ``..``, and no
+  name that resolves (through a symlink in the folder) to a file outside it. The folder itself
+  may be a symlink.
 - A labelled folder whose ``index.txt`` is gone or replaced by the time its last series file
   is read (``dataset generate --force`` rewriting it: the new series under the old labels)
   raises :class:`DataError` naming the folder.
 - A series with a sample beyond ``PLAUSIBLE_COUNTS`` (10,000 counts; the recordings saturate at
   592) loads with a :class:`RangeWarning` naming the file: it is no sensor reading.
 - Every series gets a fixed length ``T`` (default 66, the study's minimum length): a longer one
-  is truncated to its first ``T`` samples; a shorter one is padded by repeating its last sample
+  is truncated to its first ``T`` samples (up to ``max_length``: of a series longer than 2T the
+  model would read under half, e.g. the pre-contact rest of a stroke sampled at 90 Hz, and
+  read it as whatever that resembles); a shorter one is padded by repeating its last sample
   and flagged in ``Dataset.padded``. The next ``TAIL_SAMPLES`` samples after the first ``T``
   are kept beside them (``Dataset.tail``, padded the same way) for training's time-shift
   augmentation: a recording that started later shows the stroke's own later samples.
@@ -46,6 +56,7 @@ import hashlib
 import math
 import os
 import re
+import stat
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -64,13 +75,25 @@ TAIL_SAMPLES = 16
 # First line of the `offsets.csv` that `ffc-twin dataset generate` writes beside a twin
 # dataset (not part of the published format): how a folder of twin series is told apart.
 TWIN_DATASET_STAMP = "# ffc-twin dataset"
+# Bytes a file the loaders read may hold, checked before it is read (`read_regular_file`): a
+# published series is ~1 kB (58-75 lines of ~15 bytes) and a series at the ceiling of the
+# longest T (2 * 1024 samples) ~60 kB, so 4 MiB is no recording; the published index.txt is
+# 6 kB, and 64 MiB lists some two million series. (An empty sparse 300 MB series file listed
+# in index.txt took 5.6 GB to read and ended in a 1.26 GB error line.)
+MAX_SERIES_BYTES = 4 * 2**20
+MAX_INDEX_BYTES = 64 * 2**20
 
 
 def is_twin_dataset(folder) -> bool:
     """True for a folder `ffc-twin dataset generate` wrote (its offsets.csv's first line)."""
+    path = Path(folder) / "offsets.csv"
     try:
-        with open(Path(folder) / "offsets.csv", encoding="utf-8", errors="replace") as f:
-            return f.readline().startswith(TWIN_DATASET_STAMP)
+        # (a FIFO of that name would block the open for ever; dataset generate writes a file)
+        if not stat.S_ISREG(os.stat(path).st_mode):
+            return False
+        with open(path, encoding="utf-8", errors="replace") as f:
+            # (at most the stamp's length: a first line of 300 MB is no stamp either)
+            return f.readline(len(TWIN_DATASET_STAMP)).startswith(TWIN_DATASET_STAMP)
     except OSError:
         return False
 # The published recordings peak at 592 counts (the sensor's saturation) and the twin's strokes
@@ -171,13 +194,64 @@ def undecodable_line(e: UnicodeDecodeError) -> int:
     return head.count(b"\n") + head.count(b"\r") + 1
 
 
-def _read_lines(path: Path) -> list[str]:
+def short_text(value) -> str:
+    """`reliability.filter.short_repr` of text read from a file, for a message (a line of 1.26
+    GB of NULs was once echoed whole)."""
+    from reliability.filter import short_repr  # (imported here: it loads scipy)
+
+    return short_repr(value)
+
+
+def file_kind(mode: int) -> str:
+    """What a file that is not a regular one is, from its st_mode, for a message."""
+    kinds = [(stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO"),
+             (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+             (stat.S_ISSOCK, "a socket")]
+    return next((name for test, name in kinds if test(mode)), "not a plain file")
+
+
+def _size_text(size: int) -> str:
+    return f"{size} bytes" if size < 2**20 else f"{size} bytes ({size / 2**20:.1f} MiB)"
+
+
+# (what each cap is for, in its message)
+_CAP_NOTES = {MAX_SERIES_BYTES: "a series file (MAX_SERIES_BYTES; a published one is ~1 kB)",
+              MAX_INDEX_BYTES: "an index.txt (MAX_INDEX_BYTES; the published one is 6 kB)"}
+
+
+def read_regular_file(path, max_bytes: int = MAX_SERIES_BYTES) -> bytes:
+    """The bytes of `path`, a regular file (symlinks followed) of at most `max_bytes`, both
+    checked before it is opened: a FIFO blocks a read for ever, a device or a sparse file of
+    GBs fills the memory. DataError naming the file and its size otherwise."""
+    path = Path(path)
     try:
-        raw = path.read_bytes()
+        st = os.stat(path)
     except FileNotFoundError:
         raise DataError(f"{path}: file not found") from None
     except OSError as e:
         raise DataError(f"{path}: cannot read: {e.strerror or e}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise DataError(f"{path}: not a regular file ({file_kind(st.st_mode)})")
+
+    def too_big(size):
+        what = _CAP_NOTES.get(max_bytes, "this file")
+        return DataError(f"{path}: {_size_text(size)}, over the {_size_text(max_bytes)} cap "
+                         f"for {what}: no tactile data")
+
+    if st.st_size > max_bytes:
+        raise too_big(st.st_size)
+    try:
+        with open(path, "rb") as f:
+            raw = f.read(max_bytes + 1)  # (one more: a file that grew since the stat)
+    except OSError as e:
+        raise DataError(f"{path}: cannot read: {e.strerror or e}") from None
+    if len(raw) > max_bytes:
+        raise too_big(len(raw))
+    return raw
+
+
+def _read_lines(path: Path, max_bytes: int = MAX_SERIES_BYTES) -> list[str]:
+    raw = read_regular_file(path, max_bytes)
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as e:
@@ -194,7 +268,10 @@ def _read_lines(path: Path) -> list[str]:
 # NaN policy handles). Python's float() alone also takes "1_000" and non-ASCII digits, which
 # no sensor sends: such a token is a garbled line, not a value.
 _INTEGER = re.compile(r"[+-]?[0-9]+")
-_NUMBER = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?"
+# (`[0-9]+(?:\.[0-9]*)?`, not `[0-9]+\.?[0-9]*`: the same numbers, but the latter splits a run
+# of digits in every way before it refuses a bad end, quadratic: a 30,000-digit token took 20 s,
+# a line of the 4 MiB a series file may hold days)
+_NUMBER = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?"
                      r"|[+-]?(?:nan|inf|infinity)", re.IGNORECASE)
 
 
@@ -212,7 +289,7 @@ def _parse_value(token: str, path: Path, lineno: int) -> float:
     try:
         return parse_number(token)
     except ValueError:
-        raise DataError(f"{path}:{lineno}: not a number: {token!r}") from None
+        raise DataError(f"{path}:{lineno}: not a number: {short_text(token)}") from None
 
 
 FLOAT32_MAX = float(np.finfo(np.float32).max)
@@ -278,9 +355,11 @@ def repair_bad_samples(values: np.ndarray) -> np.ndarray:
 
 
 def read_series_file(path, *, max_bad_fraction: float = MAX_BAD_FRACTION,
-                     min_length: int = 1, min_length_why: str = "") -> SeriesFile:
+                     min_length: int = 1, min_length_why: str = "",
+                     max_length: int | None = None, max_length_why: str = "") -> SeriesFile:
     """Parse one `x y z` series file, repairing isolated NaN samples (see the module policy).
-    `min_length_why`: where `min_length` comes from, for the too-short message."""
+    `min_length_why`: where `min_length` comes from, for the too-short message; `max_length`
+    (None: no ceiling) and `max_length_why` likewise for the too-long one."""
     path = Path(path)
     rows = []
     linenos = []
@@ -298,12 +377,15 @@ def read_series_file(path, *, max_bad_fraction: float = MAX_BAD_FRACTION,
                 linenos.append(lineno)
                 continue
             raise DataError(f"{path}:{lineno}: expected 3 columns `x y z`, got {len(tokens)}: "
-                            f"{line.strip()!r}")
+                            f"{short_text(line.strip())}")
         rows.append([_parse_value(tok, path, lineno) for tok in tokens])
         linenos.append(lineno)
     if len(rows) < max(1, min_length):
         why = f" ({min_length_why})" if min_length_why else ""
         raise DataError(f"{path}: {len(rows)} samples, need at least {max(1, min_length)}{why}")
+    if max_length is not None and len(rows) > max_length:
+        why = f" ({max_length_why})" if max_length_why else ""
+        raise DataError(f"{path}: {len(rows)} samples, at most {max_length} accepted{why}")
     values = beyond_float32_as_inf(np.asarray(rows, dtype=np.float64))
     bad = ~np.isfinite(values).all(axis=1)
     bad_index = np.flatnonzero(bad).tolist()
@@ -381,24 +463,33 @@ def read_index(folder, *, n: int = DEFAULT_N):
     index = folder / INDEX_NAME
     if not folder.is_dir():
         raise DataError(folder_not_found(folder))
-    if not index.is_file():
+    if not (index.exists() or index.is_symlink()):
         raise DataError(f"{index}: file not found (a labelled folder needs an index.txt)")
     entries = []
     seen = {}  # normalised name -> (line, name as listed)
-    for lineno, line in enumerate(_read_lines(index), start=1):
+    # (resolved: the folder may be a symlink, and so may a sub-folder inside it that stays
+    # inside; a name is compared with it resolved too)
+    inside = folder.resolve()
+    for lineno, line in enumerate(_read_lines(index, MAX_INDEX_BYTES), start=1):
         tokens = line.split()
         if not tokens or tokens[0].startswith("#"):
             continue
         if len(tokens) != 2:
-            raise DataError(f"{index}:{lineno}: expected `<file> <label>`, got {line.strip()!r}")
+            raise DataError(f"{index}:{lineno}: expected `<file> <label>`, got "
+                            f"{short_text(line.strip())}")
         name, label_text = tokens
         # Plain ASCII digits only, as for the samples: int() also takes `0_1` and `２`.
         if not _INTEGER.fullmatch(label_text):
-            raise DataError(f"{index}:{lineno}: label {label_text!r} is not an integer")
+            raise DataError(f"{index}:{lineno}: label {short_text(label_text)} is not an "
+                            "integer")
         label = int(label_text)
         if not -n <= label <= n:
             raise DataError(f"{index}:{lineno}: label {label} outside -{n}..{n}")
-        if os.path.isabs(name) or ".." in Path(name).parts:
+        if len(name) > 4096:  # (PATH_MAX: the messages below would echo it whole)
+            raise DataError(f"{index}:{lineno}: file name {short_text(name)} is no file name")
+        if os.path.isabs(name) or ".." in Path(name).parts or \
+                not _resolves_inside(folder / name, inside):
+            # (a symlink `sub -> /etc` in the folder made `sub/passwd` read /etc/passwd)
             raise DataError(f"{index}:{lineno}: file name {name!r} must be inside the folder")
         # `./a.txt` and `sub//a.txt` name the file `a.txt` / `sub/a.txt` do (no `..` here)
         key = os.path.normpath(name)
@@ -410,12 +501,29 @@ def read_index(folder, *, n: int = DEFAULT_N):
         if (folder / name).is_dir():
             raise DataError(f"{index}:{lineno}: {name} is a folder in {folder}, not a series "
                             "file")
-        if not (folder / name).is_file():
-            raise DataError(f"{index}:{lineno}: series file {name} not found in {folder}")
+        try:
+            mode = os.stat(folder / name).st_mode
+        except FileNotFoundError:
+            raise DataError(f"{index}:{lineno}: series file {name} not found in "
+                            f"{folder}") from None
+        except OSError as e:
+            raise DataError(f"{index}:{lineno}: series file {name} in {folder}: cannot read: "
+                            f"{e.strerror or e}") from None
+        if not stat.S_ISREG(mode):  # (a FIFO would block its read for ever)
+            raise DataError(f"{index}:{lineno}: series file {name} in {folder} is not a "
+                            f"regular file ({file_kind(mode)})")
         entries.append((name, label, lineno))
     if not entries:
         raise DataError(f"{index}: lists no series")
     return entries
+
+
+def _resolves_inside(path: Path, folder: Path) -> bool:
+    """Whether `path` (symlinks followed) lies in the resolved `folder`."""
+    try:
+        return path.resolve().is_relative_to(folder)
+    except (OSError, RuntimeError):  # (RuntimeError: a symlink loop; read as the file's error)
+        return True
 
 
 @dc.dataclass
@@ -449,11 +557,12 @@ def check_index_unchanged(folder, stamp) -> None:
 
 def read_labelled_folder(folder, *, n: int = DEFAULT_N,
                          max_bad_fraction: float = MAX_BAD_FRACTION, min_length: int = 1,
-                         min_length_why: str = "") -> list[tuple[SeriesFile, int]]:
+                         min_length_why: str = "", max_length: int | None = None,
+                         max_length_why: str = "") -> list[tuple[SeriesFile, int]]:
     """(series file, label) of every series `folder`'s index.txt lists, in its order
     (`read_series_file`; an error names the index line too), refused (DataError) where the
     index changed while the series were read (`check_index_unchanged`). No repair warnings:
-    the caller's (`warn_repaired`)."""
+    the caller's (`warn_repaired`). `max_length` None: no ceiling."""
     folder = Path(folder)
     out = []
     # (stat'ed before the index is read: a swap between the two reads as a change below)
@@ -461,7 +570,8 @@ def read_labelled_folder(folder, *, n: int = DEFAULT_N,
     for name, label, lineno in read_index(folder, n=n):
         try:
             sf = read_series_file(folder / name, max_bad_fraction=max_bad_fraction,
-                                  min_length=min_length, min_length_why=min_length_why)
+                                  min_length=min_length, min_length_why=min_length_why,
+                                  max_length=max_length, max_length_why=max_length_why)
         except DataError as e:
             # a series the swap removed (or half wrote) is the rewrite, said as such
             check_index_unchanged(folder, stamp)
@@ -472,20 +582,22 @@ def read_labelled_folder(folder, *, n: int = DEFAULT_N,
 
 
 def _load_entries(folder: Path, labelled: bool, n: int, max_bad_fraction: float,
-                  min_length: int, min_length_why: str) -> list[_Loaded]:
+                  min_length: int, min_length_why: str, max_length: int,
+                  max_length_why: str) -> list[_Loaded]:
     out = []
+    lengths = dict(min_length=min_length, min_length_why=min_length_why,
+                   max_length=max_length, max_length_why=max_length_why)
     if labelled:
         for sf, label in read_labelled_folder(folder, n=n, max_bad_fraction=max_bad_fraction,
-                                              min_length=min_length,
-                                              min_length_why=min_length_why):
+                                              **lengths):
             out.append(_Loaded(sf, label, series_hash(sf.values)))
     else:
         names = sorted(p.name for p in folder.glob("*.txt") if p.name != INDEX_NAME)
         if not names:
             raise DataError(f"{folder}: no series files (*.txt)")
         for name in names:
-            sf = read_series_file(folder / name, max_bad_fraction=max_bad_fraction,
-                                  min_length=min_length, min_length_why=min_length_why)
+            # (a FIFO among them is refused before it is opened: `read_regular_file`)
+            sf = read_series_file(folder / name, max_bad_fraction=max_bad_fraction, **lengths)
             out.append(_Loaded(sf, None, series_hash(sf.values)))
     return out
 
@@ -494,13 +606,16 @@ def load_folders(paths, length: int = DEFAULT_LENGTH, *, n: int = DEFAULT_N,
                  labelled: bool | None = True, normalize=None,
                  max_bad_fraction: float = MAX_BAD_FRACTION, min_length: int | None = None,
                  deduplicate: bool = True, warn: bool = True,
-                 min_length_why: str = "") -> Dataset:
+                 min_length_why: str = "", max_length: int | None = None,
+                 max_length_why: str = "") -> Dataset:
     """Load several folders as one Dataset, identical series kept once (first occurrence).
 
     `labelled`: True needs `index.txt`; False reads every `*.txt` without labels; None picks per
     folder (index.txt present or not; all folders must agree). `normalize`: None (raw counts) or
     `(mean, std)` per channel. `min_length`: shortest series accepted (default `length // 2`;
-    `min_length_why`: where a given one comes from, for the too-short message).
+    `min_length_why`: where a given one comes from, for the too-short message). `max_length`:
+    longest series accepted (default `2 * length`: the model would read under half of a longer
+    one; `max_length_why` as `min_length_why`).
     """
     if isinstance(paths, (str, os.PathLike)):
         paths = [paths]
@@ -513,7 +628,10 @@ def load_folders(paths, length: int = DEFAULT_LENGTH, *, n: int = DEFAULT_N,
     for p in paths:
         if not p.is_dir():
             raise DataError(folder_not_found(p))
-        kinds.append((p / INDEX_NAME).is_file() if labelled is None else bool(labelled))
+        # (any index.txt, also one that is no regular file: read_index refuses that by name)
+        index = p / INDEX_NAME
+        kinds.append(index.exists() or index.is_symlink() if labelled is None
+                     else bool(labelled))
     if len(set(kinds)) > 1:
         raise DataError(f"mixing labelled and unlabelled folders: {[str(p) for p in paths]}")
     is_labelled = kinds[0]
@@ -525,8 +643,18 @@ def load_folders(paths, length: int = DEFAULT_LENGTH, *, n: int = DEFAULT_N,
         # (a T beyond the recordings otherwise reads as short files)
         min_length = max(1, length // 2)
         why = f"the floor is half the series length T = {length}: perception.length, or the model's"
+    max_why = max_length_why
+    if max_length is None:
+        # A series of a faster sample rate (90 Hz: 133-137 samples) was read by its first T
+        # samples, the rest before contact, and gave 80 % false stops in a bank study without
+        # a word; the physics tier refuses such strokes too (twin.scenario_fit).
+        max_length = 2 * length
+        max_why = (f"the ceiling is twice the series length T = {length}, perception.length "
+                   f"or the model's: the model reads only the first {length} samples, under "
+                   "half of this series; recorded at a higher sample rate?")
     for p in paths:
-        for item in _load_entries(p, is_labelled, n, max_bad_fraction, min_length, why):
+        for item in _load_entries(p, is_labelled, n, max_bad_fraction, min_length, why,
+                                  max_length, max_why):
             first = by_hash.get(item.digest)
             if first is not None and deduplicate:
                 if first.label != item.label:

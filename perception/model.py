@@ -354,7 +354,9 @@ def load_tcn(model_dir=None) -> Tcn:
 
 
 def load_members(model_dir=None) -> list[Tcn]:
-    """The Tcn(s) of a model folder, in eval mode: one, or every member of an ensemble."""
+    """The Tcn(s) of a model folder, in eval mode: one, or every member of an ensemble. Every
+    stored tensor's name and shape is compared with those its config.json implies
+    (`expected_shapes`) before a Tcn is built: a ModelError naming the file and the tensor."""
     import json
 
     from safetensors.torch import load
@@ -417,8 +419,20 @@ def load_members(model_dir=None) -> list[Tcn]:
             if not head.startswith("member") or not j.isdigit() or int(j) >= k or not rest:
                 raise ModelError(f"{weights}: tensor {key!r} is not member0..member{k - 1}.*")
             states[int(j)][rest] = v
+    expected = expected_shapes(config)
     members = []
     for j, st in enumerate(states):
+        prefix = "" if k is None else f"member{j}."
+        # Before the Tcn is built: a config.json whose shapes the weights do not have (channels
+        # [16, 400000, 64] written beside them) allocated its GBs first, then failed.
+        mismatch = _shape_mismatch(st, expected)
+        if mismatch:
+            key, why = mismatch
+            raise ModelError(f"{weights}: tensor {prefix}{key!r} {why} "
+                             f"{model_dir / CONFIG_NAME} (channels {config.channels}, "
+                             f"kernel_size {config.kernel_size}, in_channels "
+                             f"{config.in_channels}, n_classes {config.n_classes}) implies: "
+                             "weights and config of two models?")
         bad = [key for key, v in st.items() if not torch.isfinite(v).all()]
         if bad:
             who = "" if k is None else f" (member {j})"
@@ -435,6 +449,29 @@ def load_members(model_dir=None) -> list[Tcn]:
         members.append(model)
     _attach_transitions(model_dir, members, metadata.get("session_transitions"))
     return members
+
+
+def expected_shapes(config: TcnConfig) -> dict[str, tuple[int, ...]]:
+    """{name: shape} of the state dict of `Tcn(config)`, computed without allocating it (the
+    module built on torch's "meta" device holds shapes, no data)."""
+    with torch.device("meta"):
+        model = Tcn(config)
+    return {name: tuple(t.shape) for name, t in model.state_dict().items()}
+
+
+def _shape_mismatch(state: dict, expected: dict) -> tuple[str, str] | None:
+    """(tensor name, what is wrong with it against) for the first tensor (in the module's
+    order) that `state` has in another shape than `expected` (`expected_shapes`) or lacks,
+    else the first `state` has that `expected` lacks; None where every name and shape agree."""
+    for name, shape in expected.items():
+        if name not in state:
+            return name, "is missing, but is part of the Tcn that"
+        if tuple(state[name].shape) != shape:
+            return name, f"has shape {list(state[name].shape)}, not the {list(shape)} that"
+    for name in state:
+        if name not in expected:
+            return name, "is not in the Tcn that"
+    return None
 
 
 def _attach_transitions(model_dir: Path, members, recorded: str | None) -> None:

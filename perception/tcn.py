@@ -20,6 +20,18 @@ from torch import nn
 from torch.nn.utils.parametrizations import weight_norm
 
 CONFIG_NAME = "config.json"
+# Upper bounds of the TcnConfig fields that size the network, far beyond the study's net
+# (channels 16-64, kernel 4, 3 blocks, dilations 1-4, T = 66): a config.json of channels
+# [16, 400000, 64] or kernel_size 2000000 asked for GBs (a DefaultCPUAllocator traceback)
+# before its weights were read. MAX_PARAMETERS (the study's net has ~40k) bounds their product:
+# 20 M float32 parameters are 80 MB a member.
+MAX_CHANNELS = 1024  # per block, and in_channels
+MAX_BLOCKS = 16  # len(channels)
+MAX_KERNEL_SIZE = 64
+MAX_DILATION = 1024
+MAX_LENGTH = 1024  # the bound of a scenario's perception.length (twin.scenario)
+MAX_CLASSES = 101
+MAX_PARAMETERS = 20_000_000
 
 
 @dc.dataclass
@@ -65,18 +77,30 @@ class TcnConfig:
 
         if not self.channels or any(int(c) < 1 for c in self.channels):
             bad("channels", "needs one or more positive channel counts")
+        if len(self.channels) > MAX_BLOCKS or any(int(c) > MAX_CHANNELS for c in self.channels):
+            bad("channels", f"at most {MAX_BLOCKS} blocks of at most {MAX_CHANNELS} channels "
+                            "(perception.tcn.MAX_BLOCKS, MAX_CHANNELS)")
         if len(self.dilations) != len(self.channels) or any(int(d) < 1 for d in self.dilations):
             bad("dilations", "needs one positive dilation per block (as many as channels)")
-        if self.kernel_size < 1:
-            bad("kernel_size", "must be >= 1")
+        if any(int(d) > MAX_DILATION for d in self.dilations):
+            bad("dilations", f"must be at most {MAX_DILATION} (perception.tcn.MAX_DILATION)")
+        if not 1 <= self.kernel_size <= MAX_KERNEL_SIZE:
+            bad("kernel_size", f"must lie in 1..{MAX_KERNEL_SIZE} "
+                               "(perception.tcn.MAX_KERNEL_SIZE)")
         if not 0.0 <= self.dropout < 1.0:
             bad("dropout", "must lie in [0, 1)")
         if self.n_classes < 2 or self.n_classes % 2 != 1:
             bad("n_classes", "must be an odd number >= 3 (statuses -n..n)")
-        if self.in_channels < 1:
-            bad("in_channels", "must be >= 1")
-        if self.length < 1:
-            bad("length", "must be >= 1")
+        if self.n_classes > MAX_CLASSES:
+            bad("n_classes", f"must be at most {MAX_CLASSES} (perception.tcn.MAX_CLASSES)")
+        if not 1 <= self.in_channels <= MAX_CHANNELS:
+            bad("in_channels", f"must lie in 1..{MAX_CHANNELS} (perception.tcn.MAX_CHANNELS)")
+        if not 1 <= self.length <= MAX_LENGTH:
+            bad("length", f"must lie in 1..{MAX_LENGTH} (perception.tcn.MAX_LENGTH)")
+        if self.parameter_count > MAX_PARAMETERS:
+            bad("channels", f"with kernel_size {self.kernel_size}: {self.parameter_count} "
+                            f"parameters, over the {MAX_PARAMETERS} of "
+                            "perception.tcn.MAX_PARAMETERS")
         for field in ("channel_mean", "channel_std"):
             if len(getattr(self, field)) != self.in_channels:
                 bad(field, f"needs {self.in_channels} values")
@@ -86,6 +110,19 @@ class TcnConfig:
     @property
     def n(self) -> int:
         return self.n_classes // 2
+
+    @property
+    def parameter_count(self) -> int:
+        """Parameters of `Tcn(self)` (weight norm's g and v, biases, downsamples, head),
+        counted without building it."""
+        k, total, c_in = int(self.kernel_size), 0, int(self.in_channels)
+        for c in (int(c) for c in self.channels):
+            # two weight-normed convs (v, g, bias each); a 1x1 downsample where the count changes
+            total += c * c_in * k + 2 * c + c * c * k + 2 * c
+            if c != c_in:
+                total += c * c_in + c
+            c_in = c
+        return total + c_in * int(self.n_classes) + int(self.n_classes)
 
     @property
     def receptive_field(self) -> int:

@@ -442,12 +442,13 @@ def offsets_width_bounds(folder) -> tuple[float, float] | None:
     return (float(max(lo, 0.0)), float(hi)) if lo <= hi else None
 
 
-def stamped_label_width(folder) -> float | None:
-    """The `regions.width_mm` a twin dataset's offsets.csv names in its stamp line (`ffc-twin
-    dataset generate` writes it since 2026-12-24), None where it names none (an older dataset,
-    or no offsets.csv)."""
-    import re
-
+def offsets_stamp(folder) -> dict | None:
+    """The fields of a twin dataset's offsets.csv stamp line, {name: value text}: `ffc-twin
+    dataset generate` writes `# ffc-twin dataset: seed S, engine E, regions.width_mm W,
+    sensor.sample_rate F, ffc_twin_version V, drake_version V, torch_version V, numpy_version V`
+    (`twin.dataset.stamp_line`; older ones end after the engine, or after regions.width_mm, which
+    it writes since 2026-12-24). None where the folder has no such line (no offsets.csv, another
+    first line, not UTF-8)."""
     from perception.data import TWIN_DATASET_STAMP
 
     try:
@@ -455,13 +456,79 @@ def stamped_label_width(folder) -> float | None:
             line = f.readline()
     except (OSError, UnicodeDecodeError):
         return None
-    found = re.search(r"regions\.width_mm (\S+)", line) if line.startswith(
-        TWIN_DATASET_STAMP) else None
+    if not line.startswith(TWIN_DATASET_STAMP):
+        return None
+    fields = {}
+    # (each field "name value", split at its first space: a version may read "not installed")
+    for part in line[len(TWIN_DATASET_STAMP):].lstrip(":").split(","):
+        name, _, value = part.strip().partition(" ")
+        if name and value.strip():
+            fields.setdefault(name, value.strip())
+    return fields
+
+
+def _stamped_positive(folder, field: str) -> float | None:
+    """The positive finite number `field` of `folder`'s offsets.csv stamp line, None where it
+    names none (or one that is no such number)."""
+    value = (offsets_stamp(folder) or {}).get(field)
     try:
-        width = float(found.group(1)) if found else None
+        number = float(value) if value is not None else None
     except ValueError:
         return None
-    return width if width is not None and math.isfinite(width) and width > 0 else None
+    return number if number is not None and math.isfinite(number) and number > 0 else None
+
+
+def stamped_label_width(folder) -> float | None:
+    """The `regions.width_mm` a twin dataset's offsets.csv names in its stamp line (`ffc-twin
+    dataset generate` writes it since 2026-12-24), None where it names none (an older dataset,
+    or no offsets.csv)."""
+    return _stamped_positive(folder, "regions.width_mm")
+
+
+def stamped_sample_rate(folder) -> float | None:
+    """The `sensor.sample_rate` (Hz) a twin dataset's offsets.csv names in its stamp line (the
+    rate its series were sampled at), None where it names none: an older dataset, or a folder of
+    recordings (the published format says no rate)."""
+    return _stamped_positive(folder, "sensor.sample_rate")
+
+
+def training_sample_rate(folders) -> tuple[float | None, dict]:
+    """(rate, by folder): `stamped_sample_rate` (Hz) of each training folder (str key), and
+    their common rate, or None where they differ or one does not say it (recordings)."""
+    rates = {str(d): stamped_sample_rate(d) for d in folders}
+    values = set(rates.values())
+    rate = values.pop() if len(values) == 1 else None
+    return rate, rates
+
+
+def training_stroke_samples(model_dir=None) -> tuple[int, int] | None:
+    """(fewest, most) samples of the series the model in `model_dir` was trained on, as its
+    training.json's `stroke_samples` records them (`save_training`: the files' lengths before
+    the model's T cut or padded them), or None where it records none (no readable training.json,
+    or one written before `perception train` recorded it: the shipped perception/default_model
+    and perception/twin_model; `twin.scenario_fit.stroke_fit` then takes the published
+    recordings' 58-75). A recorded value that is no such range is a ModelError naming the
+    file."""
+    import json
+    import numbers
+
+    from perception.model import TRAINING_NAME, ModelError, resolve_model_dir
+
+    path = resolve_model_dir(model_dir) / TRAINING_NAME
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(doc, dict) or doc.get("stroke_samples") is None:
+        return None
+    rng = doc["stroke_samples"]
+    ends = [rng.get("min"), rng.get("max")] if isinstance(rng, dict) else [None, None]
+    if any(isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1 for v in ends) \
+            or ends[0] > ends[1]:
+        raise ModelError(f"{path}: stroke_samples = {rng!r}: must be {{\"min\": N, \"max\": "
+                         "M}, whole numbers of samples 1 <= N <= M (the training series' "
+                         "lengths) or null")
+    return int(ends[0]), int(ends[1])
 
 
 def folder_label_width(folder, scenario_width_mm: float) -> float | None:
@@ -505,7 +572,9 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
                   threads: int = 1, duplicates: int = 0, synthetic_duplicates: int = 0,
                   cv_report: dict | None = None,
                   pseudo: dict | None = None, session_report: dict | None = None,
-                  label_width: tuple[float | None, dict] | None = None) -> dict:
+                  label_width: tuple[float | None, dict] | None = None,
+                  sample_rate: tuple[float | None, dict] | None = None,
+                  scenario: dict | None = None, trained_lengths=None) -> dict:
     """Write a trained model folder (weights, config, curve, confusion, split, card).
 
     `duplicates`: identical series dropped in all, `synthetic_duplicates` of them twin series
@@ -513,7 +582,14 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     (`perception.pseudo`, as `cmd_train` builds it) when the model is a student trained on
     pseudo-labelled series too. `label_width`: `training_label_width` of the training
     folders (None: the published δ for each), recorded as training.json's `label_width_mm`
-    (null where they differ) and `label_widths_mm`."""
+    (null where they differ) and `label_widths_mm`. `sample_rate`: `training_sample_rate` of
+    the training folders (None: computed here), recorded as `sample_rate_hz` (null where the
+    data do not say it or differ) and `sample_rates_hz`. `trained_lengths`: the samples of
+    each series the model trained on, before the T cut (default `train_set.lengths`; with
+    self-training the pseudo-labelled series' too), recorded as `stroke_samples` {min, max}
+    (`training_stroke_samples` reads it back for `twin.scenario_fit.stroke_fit`).
+    `scenario`: {file, name, sha256} of the training scenario (`perception.cmd_train`), recorded
+    as `scenario`; training.json records `twin.provenance.versions()` too."""
     import csv
     import json
     import platform
@@ -522,6 +598,7 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     from perception.model import save_tcn
     from perception.tcn import count_parameters
     from twin.cli_common import strict_json
+    from twin.provenance import utc_now, versions
 
     out = Path(out)
     models = result.models
@@ -590,6 +667,11 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
         label_width = (PUBLISHED_WIDTH_MM,
                        {str(d): PUBLISHED_WIDTH_MM for d in [*data, *synthetic]})
     width_mm, widths_mm = label_width
+    if sample_rate is None:
+        sample_rate = training_sample_rate([*data, *synthetic])
+    rate_hz, rates_hz = sample_rate
+    lengths = np.asarray(train_set.lengths if trained_lengths is None else trained_lengths)
+    stroke = {"min": int(lengths.min()), "max": int(lengths.max())} if len(lengths) else None
     summary = {
         "model_sha256": stamp,
         "command": command,
@@ -627,6 +709,19 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
         # the training folders' widths differ
         "label_width_mm": width_mm,
         "label_widths_mm": widths_mm,
+        # Samples per series of the training side, before the T cut or padding
+        # (`training_stroke_samples`; `twin.scenario_fit.stroke_fit` warns of a scenario whose
+        # strokes leave it), and the sensor rate they were sampled at where the data say it (a
+        # twin dataset's offsets.csv stamp line; recordings do not): null where unknown or the
+        # folders differ
+        "stroke_samples": stroke,
+        "sample_rate_hz": rate_hz,
+        "sample_rates_hz": rates_hz,
+        # {file, name, sha256 of the file's text}: the scenario the command loaded (file null:
+        # the packaged default.yaml, whose sha256 is given)
+        "scenario": scenario,
+        **versions(),
+        "trained_utc": utc_now(),
         "torch": torch.__version__,
         "python": platform.python_version(),
     }
@@ -684,6 +779,28 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
                       + ", ".join(f"`{d}`: {'unknown' if w is None else f'{w:g} mm'}"
                                   for d, w in widths_mm.items())
                       + "): the statuses mean no one mm range")
+    if stroke is None:
+        stroke_line = "no training series"
+    else:
+        stroke_line = (f"the training series hold {stroke['min']}" + (
+            f"-{stroke['max']}" if stroke["max"] != stroke["min"] else "") + " samples")
+    if rate_hz is not None:
+        stroke_line += f", sampled at {rate_hz:g} Hz (sensor.sample_rate, the offsets.csv stamp)"
+    elif rates_hz and all(r is not None for r in rates_hz.values()):
+        stroke_line += (", at different sensor rates ("
+                        + ", ".join(f"`{d}`: {r:g} Hz" for d, r in rates_hz.items()) + ")")
+    else:  # (the published format records no rate, nor does an older offsets.csv stamp)
+        stroke_line += ", at a sensor rate the data do not record"
+    stroke_line += ("; a scenario whose strokes leave that range is warned of "
+                    "(`stroke_samples` in training.json)")
+    prov = versions()
+    if scenario is None:
+        scenario_line = ""
+    else:
+        where = (f"`{scenario['file']}`" if scenario.get("file") else "the packaged default.yaml")
+        sha = scenario.get("sha256")
+        scenario_line = (f"\n- Scenario: `{scenario.get('name')}` of {where}"
+                         + (f" (sha256 {sha})" if sha else "") + ".")
     member_line = ""
     if k > 1:
         member_line = (f"- Ensemble of {k} TCNs trained on the same series with seeds derived "
@@ -773,8 +890,9 @@ Trained by this project's own command (`perception/cmd_train.py`):
 {command}
 ```
 
-- Seed: {train_config.seed}; torch {torch.__version__} CPU, {threads} thread(s); trained in
-  {result.seconds:.0f} s; {selection}.
+- Seed: {train_config.seed}; ffc-twin {prov["ffc_twin_version"]}, drake {prov["drake_version"]},
+  torch {torch.__version__} CPU, {threads} thread(s); trained in
+  {result.seconds:.0f} s; {selection}.{scenario_line}
 {member_line}{session_line}{pseudo_line}- Model: TCN, channels {cfg0.channels}, kernel {cfg0.kernel_size},
   dilations {cfg0.dilations}, dropout {cfg0.dropout},
   {count_parameters(model0)} parameters per member; input (N, {cfg0.length}, 3) raw
@@ -787,6 +905,7 @@ Trained by this project's own command (`perception/cmd_train.py`):
   {train_config.val_fraction} of each class held out for validation. No member saw the
   validation series (list with content hashes: `split.json`). {synthetic_line}
 - Labels: {width_line}
+- Strokes: {stroke_line}.
 - Augmentation (training only): gain jitter ±{train_config.gain_jitter}, offset jitter
   ±{train_config.offset_jitter} counts, noise σ {train_config.noise_std} counts, time shift
   ±{train_config.max_shift} samples; label smoothing {train_config.label_smoothing}; mixup

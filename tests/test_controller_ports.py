@@ -178,3 +178,23 @@ def test_a_model_of_other_regions_is_named_before_its_p_z_s(tmp_path):
                               f"memory: {{counts_file: '{export}'}}")
     with pytest.raises(FilterError, match=f"^memory.counts_file: {export}: "):
         MakeController(named)
+
+
+def test_a_classifier_given_is_held_to_its_own_training_strokes(tmp_path, repo_root):
+    """MakeController(classifier=...) checked the strokes against the scenario's model's
+    training range, not the given model's: a model trained on 90 Hz strokes (133-137 samples)
+    in the 45 Hz default scenario, whose strokes are 69-70 samples, passed without a word."""
+    import json
+    import shutil
+
+    from perception.model import load_model
+    from twin.controller import MakeController
+    from twin.scenario_fit import ScenarioFitWarning
+
+    model = tmp_path / "m90"
+    shutil.copytree(repo_root / "perception" / "twin_model", model)
+    doc = json.loads((model / "training.json").read_text())
+    (model / "training.json").write_text(json.dumps(dict(doc, stroke_samples={"min": 133,
+                                                                               "max": 137})))
+    with pytest.warns(ScenarioFitWarning, match="133-137 samples, its training data's"):
+        MakeController(LoadScenario(), classifier=load_model(model))

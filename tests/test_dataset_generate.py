@@ -42,6 +42,30 @@ def test_generated_dataset_loads_with_the_project_loader(tmp_path, scenario):
         assert status_of_offset(float(offset), r.edges_mm, r.width_mm, r.n) == int(label), name
 
 
+def test_the_stamp_line_names_the_sample_rate_and_the_versions(tmp_path):
+    """offsets.csv's stamp named the seed, engine and region width but not the sensor rate the
+    series were sampled at (`perception train` could not record it) nor the versions."""
+    from perception.train import offsets_stamp, stamped_label_width, stamped_sample_rate
+    from twin.provenance import versions
+
+    yaml = tmp_path / "s.yaml"
+    yaml.write_text("R90:\n  sensor:\n    sample_rate: 90.0\n")
+    out = tmp_path / "ds"
+    assert main(["dataset", "generate", "--per-region", "1", "--out", str(out), "--seed", "12",
+                 "--quiet", "--scenario", str(yaml), "--scenario-name", "R90"]) == 0
+    line = (out / "offsets.csv").read_text().splitlines()[0]
+    assert line.startswith("# ffc-twin dataset: seed 12, engine surrogate, regions.width_mm 0.5, "
+                           "sensor.sample_rate 90.0, ffc_twin_version "), line
+    assert offsets_stamp(out) == {"seed": "12", "engine": "surrogate", "regions.width_mm": "0.5",
+                                  "sensor.sample_rate": "90.0", **versions()}
+    assert stamped_sample_rate(out) == 90.0 and stamped_label_width(out) == 0.5
+    # the line as written before: still read (its width; no rate)
+    rows = (out / "offsets.csv").read_text().splitlines()[1:]
+    (out / "offsets.csv").write_text("# ffc-twin dataset: seed 12, engine surrogate, "
+                                     "regions.width_mm 0.5\n" + "\n".join(rows) + "\n")
+    assert stamped_label_width(out) == 0.5 and stamped_sample_rate(out) is None
+
+
 def test_same_seed_same_files_any_worker_count(tmp_path):
     from twin.sensor import _noise_block
 

@@ -124,7 +124,7 @@ def test_the_nan_limit_holds_in_the_window_the_model_reads(tmp_path):
         rows[i] = ["NaN", "NaN", "NaN"]
     folder = _folder(tmp_path, {"long.txt": _series_text(rows)}, ["long.txt 1"])
     with pytest.raises(D.DataError, match=r"long\.txt:1: 45 of the first 66 samples"):
-        D.load_folder(folder, 66)
+        D.load_folder(folder, 66, max_length=500)  # (over the default ceiling, 2T = 132)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", D.RepairWarning)
         assert D.load_folder(folder, 460).repaired_nan == 45  # 45 of 460: within 10 %
@@ -434,3 +434,145 @@ def test_a_series_under_half_of_t_says_the_floor_comes_from_t(tmp_path):
         D.load_folders(tmp_path, 200)
     with pytest.raises(D.DataError, match=r"need at least 80 \(listed in [^;]*$"):
         D.load_folders(tmp_path, 200, min_length=80)  # a floor the caller set: as it is
+
+
+def test_a_series_over_twice_t_is_refused_naming_file_length_and_t(tmp_path):
+    """A bank of 90 Hz twin series (133-137 samples) was read by its first 66 samples, the rest
+    before contact: 80/100 false stops in a bank study without a word."""
+    (tmp_path / "a.txt").write_text("1 2 3\n" * 132)  # 2T: the ceiling itself is accepted
+    (tmp_path / "index.txt").write_text("a.txt 0\n")
+    assert D.load_folders(tmp_path, 66).lengths.tolist() == [132]
+    (tmp_path / "a.txt").write_text("1 2 3\n" * 133)
+    with pytest.raises(D.DataError, match=r"a\.txt: 133 samples, at most 132 accepted \(the "
+                                          r"ceiling is twice the series length T = 66.*listed "
+                                          r"in .*index\.txt:1"):
+        D.load_folders(tmp_path, 66)
+    assert D.load_folders(tmp_path, 67).lengths.tolist() == [133]
+    with pytest.raises(D.DataError, match=r"at most 100 accepted \(listed in [^;]*$"):
+        D.load_folders(tmp_path, 66, max_length=100)  # a ceiling the caller set: as it is
+    (tmp_path / "index.txt").unlink()  # unlabelled folders too (perception train --unlabeled)
+    with pytest.raises(D.DataError, match=r"a\.txt: 133 samples, at most 132"):
+        D.load_folders(tmp_path, 66, labelled=False)
+
+
+def test_the_published_sets_load_under_the_ceiling(published_data):
+    root = published_data
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", D.RepairWarning)
+        for name in ("train_valid_set", "offset_sweep"):
+            assert D.load_folder(root / name, 66).lengths.max() <= 75
+        assert len(D.load_folder(root / "unlabeled", 66, labelled=False)) > 1000
+
+
+def test_a_huge_or_sparse_file_is_refused_before_it_is_read(tmp_path):
+    """An empty sparse 300 MB series file took 5.6 GB to read and ended in a 1.26 GB error
+    line (its NUL line echoed whole)."""
+    import os
+
+    (tmp_path / "s.txt").write_bytes(b"")
+    os.truncate(tmp_path / "s.txt", 50 * 2**20)  # (sparse: no disk)
+    (tmp_path / "index.txt").write_text("s.txt 0\n")
+    with pytest.raises(D.DataError, match=r"s\.txt: 52428800 bytes \(50\.0 MiB\), over the "
+                                          r"4194304 bytes \(4\.0 MiB\) cap for a series file "
+                                          r"\(MAX_SERIES_BYTES") as e:
+        D.load_folder(tmp_path)
+    assert len(str(e.value)) < 400
+    os.truncate(tmp_path / "s.txt", 0)
+    os.truncate(tmp_path / "index.txt", D.MAX_INDEX_BYTES + 1)
+    with pytest.raises(D.DataError, match=r"index\.txt: \d+ bytes .* cap for an index\.txt"):
+        D.load_folder(tmp_path)
+    # Under the cap, a quoted line or token is cut short (a 1 MB NUL line).
+    (tmp_path / "index.txt").write_text("s.txt 0\n")
+    (tmp_path / "s.txt").write_bytes(b"\0" * 2**20 + b"\n")
+    with pytest.raises(D.DataError, match=r"s\.txt:1: expected 3 columns `x y z`, got 1: "
+                                          r"'(\\x00){4}\\x0\.\.\. \(4194306 characters\)") as e:
+        D.load_folder(tmp_path)
+    assert len(str(e.value)) < 400
+    (tmp_path / "s.txt").write_text("1 2 " + "9" * 10**6 + "x\n")
+    with pytest.raises(D.DataError, match=r"s\.txt:1: not a number: '9{19}\.\.\. \(1000003 "
+                                          r"characters\)") as e:
+        D.load_folder(tmp_path)
+    assert len(str(e.value)) < 400
+    (tmp_path / "index.txt").write_text("s.txt " + "7" * 10**6 + "z\n")
+    with pytest.raises(D.DataError, match=r"index\.txt:1: label '7{19}\.\.\. ") as e:
+        D.load_folder(tmp_path)
+    assert len(str(e.value)) < 400
+
+
+def test_a_fifo_is_refused_not_read(tmp_path):
+    """A FIFO among the series hung the unlabelled loader for ever (its read blocks), one named
+    offsets.csv hung is_twin_dataset, and a listed one was "not found"."""
+    import signal
+
+    class Hung(Exception):  # (no OSError: the old reader took a TimeoutError for its own)
+        pass
+
+    def hung(*_):
+        raise Hung("blocked on a FIFO")
+
+    signal.signal(signal.SIGALRM, hung)
+    signal.alarm(30)  # (an open that blocks ends the test, not the run)
+    try:
+        _fifo_checks(tmp_path)
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, signal.SIG_DFL)
+
+
+def _fifo_checks(tmp_path):
+    import os
+
+    os.mkfifo(tmp_path / "p.txt")
+    with pytest.raises(D.DataError, match=r"p\.txt: not a regular file \(a FIFO\)"):
+        D.load_folders(tmp_path, labelled=False)
+    (tmp_path / "index.txt").write_text("p.txt 0\n")
+    with pytest.raises(D.DataError, match=r"index\.txt:1: series file p\.txt in .* is not a "
+                                          r"regular file \(a FIFO\)"):
+        D.load_folder(tmp_path)
+    os.mkfifo(tmp_path / "offsets.csv")
+    assert not D.is_twin_dataset(tmp_path)
+    (tmp_path / "index.txt").unlink()
+    os.mkfifo(tmp_path / "index.txt")
+    with pytest.raises(D.DataError, match=r"index\.txt: not a regular file \(a FIFO\)"):
+        D.load_folders(tmp_path, labelled=None)
+
+
+def test_an_index_name_through_a_symlink_out_of_the_folder_is_refused(tmp_path):
+    """`sub -> /etc` in the folder and `sub/passwd 0` in index.txt read /etc/passwd and echoed
+    its first line."""
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "a.txt").write_text("1 2 3\n" * 70)
+    folder = tmp_path / "set"
+    folder.mkdir()
+    (folder / "sub").symlink_to(outside)
+    (folder / "index.txt").write_text("sub/a.txt 0\n")
+    with pytest.raises(D.DataError, match=r"index\.txt:1: file name 'sub/a\.txt' must be inside "
+                                          r"the folder"):
+        D.load_folder(folder)
+    (folder / "b.txt").symlink_to(outside / "a.txt")
+    (folder / "index.txt").write_text("b.txt 0\n")
+    with pytest.raises(D.DataError, match=r"file name 'b\.txt' must be inside the folder"):
+        D.load_folder(folder)
+    # The folder itself a symlink, and a symlink that stays inside it: loaded.
+    (folder / "index.txt").unlink()
+    (folder / "b.txt").unlink()
+    (folder / "sub").unlink()
+    (folder / "real").mkdir()
+    (folder / "real" / "a.txt").write_text("1 2 3\n" * 70)
+    (folder / "sub").symlink_to("real")
+    (folder / "index.txt").write_text("sub/a.txt 0\n")
+    (tmp_path / "link").symlink_to(folder)
+    assert D.load_folder(tmp_path / "link").lengths.tolist() == [70]
+
+
+def test_a_long_bad_token_is_refused_in_linear_time():
+    """`[0-9]+\\.?[0-9]*` split a run of digits in every way before refusing its bad end: a
+    30,000-digit token took 20 s, one line of a 4 MiB series file days."""
+    import time
+
+    start = time.perf_counter()
+    with pytest.raises(ValueError, match="not a number"):
+        D.parse_number("9" * 20_000 + "x")  # 9 s before, under 1 ms now
+    assert time.perf_counter() - start < 1.0
+    assert D.parse_number("12.") == 12.0 and D.parse_number("-.5e1") == -5.0

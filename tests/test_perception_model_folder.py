@@ -295,3 +295,79 @@ def test_a_split_or_cv_copied_from_another_model_is_refused(tmp_path, capsys):
         del doc["model_sha256"]
         (a / name).write_text(json.dumps(doc))
     assert _run_cli(evaluate, capsys)[0] == 0 and _run_cli(export, capsys)[0] == 0
+
+
+def test_weights_of_another_shape_than_the_config_are_refused_before_it_is_built(tmp_path,
+                                                                                   monkeypatch):
+    """A config.json (and metadata) of channels [16, 400000, 64] beside the weights of [16, 32,
+    64] built the Tcn first: a 13-frame DefaultCPUAllocator traceback, or GBs allocated."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    import perception.model as M
+
+    folder = _model(tmp_path)
+    weights = folder / "model.safetensors"
+    with safe_open(str(weights), "pt") as f:
+        meta = f.metadata()
+    cfg = json.loads(meta["config"]) | {"channels": [8, 1000]}  # in bounds, not these weights
+    meta["config"] = json.dumps(cfg, sort_keys=True)
+    save_file(load_file(str(weights)), str(weights), metadata=meta)
+    (folder / "config.json").write_text(json.dumps(cfg))
+    built = []
+
+    class Spy(Tcn):  # (only a real-device build counts: the check's runs on "meta")
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            if self.head.weight.device.type != "meta":
+                built.append(self)
+
+    monkeypatch.setattr(M, "Tcn", Spy)
+    with pytest.raises(ModelError, match=r"model\.safetensors: tensor 'blocks\.1\.net\.0\.bias' "
+                                         r"has shape \[8\], not the \[1000\] that .*config\.json "
+                                         r"\(channels \[8, 1000\]") as e:
+        load_model(folder)
+    assert "\n" not in str(e.value) and not built
+    # A tensor the config has no place for, or one it needs that is missing: named too.
+    state = load_file(str(weights))
+    (folder / "config.json").write_text(json.dumps(cfg | {"channels": [8, 8]}))
+    meta["config"] = json.dumps(cfg | {"channels": [8, 8]}, sort_keys=True)
+    for edit, why in ((lambda st: st | {"extra": torch.zeros(1)}, r"'extra' is not in the Tcn"),
+                      (lambda st: {k: v for k, v in st.items() if k != "head.bias"},
+                       r"'head\.bias' is missing")):
+        save_file(edit(state), str(weights), metadata=meta)
+        with pytest.raises(ModelError, match=why):
+            load_members(folder)
+    assert not built
+
+
+def test_the_classifier_cache_keeps_the_newest_weights_of_a_few_folders(tmp_path, monkeypatch):
+    """Each (folder, fingerprint) loaded stayed for the process (~2 MB each, 30 folders: +330
+    MB): a folder keeps its newest weights only, and the folders used last
+    (MAX_CACHED_MODEL_FOLDERS) alone are kept; a hit is the same network, not a reload."""
+    import dataclasses as dc
+
+    from perception import selection
+
+    monkeypatch.setattr(selection, "_CLASSIFIERS", type(selection._CLASSIFIERS)())
+    cap = selection.MAX_CACHED_MODEL_FOLDERS
+
+    def classifier(folder):
+        sc = Scenario()
+        return selection.scenario_classifier(
+            dc.replace(sc, perception=dc.replace(sc.perception, model_dir=str(folder))))
+
+    first = _model(tmp_path, name="m0")
+    a = classifier(first)
+    assert classifier(first) is a and len(selection._CLASSIFIERS) == 1
+    _model(tmp_path, seed=1, name="m0")  # retrained in place: loaded again, the old one gone
+    b = classifier(first)
+    assert b is not a and len(selection._CLASSIFIERS) == 1
+    folders = [_model(tmp_path, name=f"m{i}") for i in range(1, cap + 2)]
+    for folder in folders:
+        classifier(folder)
+        classifier(first)  # used again each time: the newest, never the one dropped
+    assert len(selection._CLASSIFIERS) == cap
+    assert classifier(first) is b
+    assert str(folders[0]) not in selection._CLASSIFIERS  # the least recently used left
+    assert list(selection._CLASSIFIERS)[-1] == str(first)

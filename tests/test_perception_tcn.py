@@ -1,3 +1,5 @@
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -92,6 +94,30 @@ def test_config_json_round_trip_and_errors(tmp_path):
     (tmp_path / "broken.json").write_text('{"channels": \n [16,')
     with pytest.raises(ValueError, match=r"broken\.json:2: invalid JSON"):
         TcnConfig.load(tmp_path / "broken.json")
+
+
+def test_config_fields_that_size_the_network_have_upper_bounds(tmp_path):
+    """channels [16, 400000, 64] or kernel_size 2000000 in a config.json asked for GBs."""
+    from perception import tcn
+
+    for field, value, why in (("channels", [16, 400000, 64], r"at most 16 blocks of at most "
+                                                              r"1024 channels"),
+                              ("channels", [16] * 17, "at most 16 blocks"),
+                              ("dilations", [1, 2, 5000], "at most 1024"),
+                              ("kernel_size", 2000000, r"must lie in 1\.\.64"),
+                              ("length", 100000, r"must lie in 1\.\.1024"),
+                              ("n_classes", 1001, "at most 101"),
+                              ("in_channels", 5000, r"must lie in 1\.\.1024")):
+        (tmp_path / "c.json").write_text(json.dumps({field: value}))
+        with pytest.raises(ValueError, match=rf"c\.json: TcnConfig\.{field} = .*{why}"):
+            TcnConfig.load(tmp_path / "c.json")
+    # Each within its bound, together too many parameters (~130 M).
+    with pytest.raises(ValueError, match=r"channels = .*130112519 parameters, over the "
+                                         r"20000000 of perception\.tcn\.MAX_PARAMETERS"):
+        TcnConfig(channels=[1024] * 16, dilations=[1] * 16)
+    for cfg in (TcnConfig(), TcnConfig(channels=[8, 12], dilations=[1, 3], kernel_size=1,
+                                       n_classes=3)):
+        assert cfg.parameter_count == count_parameters(Tcn(cfg)) <= tcn.MAX_PARAMETERS
 
 
 def test_inference_copy_leaves_the_original_trainable():

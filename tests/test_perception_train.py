@@ -735,3 +735,102 @@ def test_the_width_the_labels_mean_is_recorded_and_read(tmp_path, capsys):
     with pytest.raises(ModelError, match=r"training\.json: label_width_mm = 'wide': must be a "
                                          r"positive number of mm"):
         load_model(model)
+
+
+def test_training_json_records_the_strokes_rate_scenario_and_versions(tmp_path, capsys, repo_root):
+    """training.json recorded neither the training series' length nor their sensor rate, the
+    ffc-twin and drake versions, nor the scenario beyond a path inside `command`: a model of
+    90 Hz strokes could not be told from one of the published 45 Hz ones
+    (twin.scenario_fit.stroke_fit then held it to the published 58-75 samples)."""
+    import hashlib
+
+    from perception.train import (
+        offsets_stamp,
+        stamped_sample_rate,
+        training_sample_rate,
+        training_stroke_samples,
+    )
+    from twin.provenance import versions
+
+    x, y = _toy(n_per_class=6, length=70, seed=4)
+    series = [s[:62 + i % 9] for i, s in enumerate(x)]  # 62..70 samples
+    twin = _twin_folder(tmp_path / "twin", series, y, 0.5)
+    text = (twin / "offsets.csv").read_text()
+    (twin / "offsets.csv").write_text(text.replace(
+        "engine surrogate", "engine surrogate, regions.width_mm 0.5, sensor.sample_rate 90.0, "
+        "ffc_twin_version 0.1.0, drake_version not installed", 1))
+    assert offsets_stamp(twin) == {"seed": "0", "engine": "surrogate",
+                                   "regions.width_mm": "0.5", "sensor.sample_rate": "90.0",
+                                   "ffc_twin_version": "0.1.0", "drake_version": "not installed"}
+    assert stamped_sample_rate(twin) == 90.0
+    # the older stamp lines read as before, naming no rate; recordings name none either
+    old = _twin_folder(tmp_path / "old", series, y, 0.5)
+    plain = D.write_folder(tmp_path / "plain", series, y.tolist())
+    assert offsets_stamp(old) == {"seed": "0", "engine": "surrogate"}
+    assert stamped_sample_rate(old) is None and offsets_stamp(plain) is None
+    assert training_sample_rate([twin, old]) == (None, {str(twin): 90.0, str(old): None})
+    yaml = tmp_path / "s.yaml"
+    yaml.write_text("R90:\n  sensor:\n    sample_rate: 90.0\n")
+    model = tmp_path / "m"
+    rc, out, err = _run_cli(["perception", "train", "--synthetic", str(twin), "--out",
+                             str(model), *QUICK_TRAIN, "--scenario", str(yaml),
+                             "--scenario-name", "R90"], capsys)
+    assert rc == 0, err
+    doc = json.loads((model / "training.json").read_text())
+    split = json.loads((model / "split.json").read_text())
+    names = [line.split()[0] for line in (twin / "index.txt").read_text().splitlines()]
+    on_train = {Path(item["file"]).name for item in split["train"]}
+    trained = [len(s) for name, s in zip(names, series, strict=True) if name in on_train]
+    assert len(trained) == doc["n_train"] and min(trained) < max(trained)
+    assert doc["stroke_samples"] == {"min": min(trained), "max": max(trained)}
+    assert training_stroke_samples(model) == (min(trained), max(trained))
+    assert doc["sample_rate_hz"] == 90.0 and doc["sample_rates_hz"] == {str(twin): 90.0}
+    assert doc["scenario"] == {"file": str(yaml), "name": "R90",
+                               "sha256": hashlib.sha256(yaml.read_bytes()).hexdigest()}
+    assert {key: doc[key] for key in versions()} == versions()
+    card = (model / "MODEL_CARD.md").read_text()
+    assert f"ffc-twin {versions()['ffc_twin_version']}, drake " in card
+    assert f"- Scenario: `R90` of `{yaml}` (sha256 {doc['scenario']['sha256']})." in card
+    assert (f"- Strokes: the training series hold {min(trained)}-{max(trained)} samples, "
+            "sampled at 90 Hz") in card
+    # recordings (no rate said), the packaged scenario (its file's sha256)
+    rc, out, err = _run_cli(["perception", "train", "--data", str(plain), "--out", str(model),
+                             *QUICK_TRAIN, "--force"], capsys)
+    assert rc == 0, err
+    doc = json.loads((model / "training.json").read_text())
+    from twin.scenario import default_scenario_file
+
+    assert doc["sample_rate_hz"] is None and doc["sample_rates_hz"] == {str(plain): None}
+    assert doc["scenario"] == {"file": None, "name": "Default", "sha256": hashlib.sha256(
+        default_scenario_file().read_bytes()).hexdigest()}
+    assert "at a sensor rate the data do not record" in (model / "MODEL_CARD.md").read_text()
+    # a training.json without the range (the shipped models): None; a bad one: named
+    assert training_stroke_samples(None) is None
+    assert (repo_root / "perception" / "twin_model" / "training.json").is_file()
+    assert training_stroke_samples(repo_root / "perception" / "twin_model") is None
+    (model / "training.json").write_text(json.dumps(dict(doc, stroke_samples={"min": 9,
+                                                                               "max": 3})))
+    with pytest.raises(ModelError, match=r"training\.json: stroke_samples = .*whole numbers"):
+        training_stroke_samples(model)
+
+
+def test_training_on_series_over_twice_t_is_refused_naming_the_file(tmp_path, capsys):
+    """Series longer than 2T (a 90 Hz stroke of ~136 samples at T = 66) trained a model on their
+    first T samples, under half of each, which no command would then run on such strokes (the
+    loaders refuse them): refused, the file named, nothing written."""
+    x, y = _toy(n_per_class=6, length=140, seed=4)
+    folder = D.write_folder(tmp_path / "long", list(x), y.tolist())
+    model = tmp_path / "m"
+    rc, out, err = _run_cli(["perception", "train", "--data", str(folder), "--out", str(model),
+                             *QUICK_TRAIN], capsys)
+    assert rc == 2 and "Traceback" not in err
+    assert err.startswith(f"ffc-twin: error: {folder}/") and ": 140 samples, at most 132" in err, err
+    assert "training on" not in out and not model.exists()
+    # at T = 70 (perception.length) the same series train
+    yaml = tmp_path / "s.yaml"
+    yaml.write_text("Default:\n  perception:\n    length: 70\n")
+    rc, out, err = _run_cli(["perception", "train", "--data", str(folder), "--out", str(model),
+                             *QUICK_TRAIN, "--scenario", str(yaml)], capsys)
+    assert rc == 0, err
+    assert json.loads((model / "training.json").read_text())["stroke_samples"] == {
+        "min": 140, "max": 140}

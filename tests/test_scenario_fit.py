@@ -92,6 +92,47 @@ def test_edges_measured_for_another_geometry_warn(section, kw):
     assert check_fit(s, hardware=True) == []  # (a real rig's edges are measured on the rig)
 
 
+def test_strokes_are_held_to_the_models_own_training_range(tmp_path, repo_root):
+    """stroke_fit compared every model with the published 58-75 samples: a model trained on 90
+    Hz twin strokes (133-137 samples, perception.length to fit) was warned of in the 90 Hz
+    scenario it was trained under ("it was trained on strokes of 58-75 samples", false), and
+    in the 45 Hz default scenario, whose 69-sample strokes it never saw, said nothing."""
+    import json
+    import shutil
+
+    from twin.scenario_fit import scenario_fit
+
+    fast = _with("sensor", sample_rate=90.0)
+    assert stroke_samples(fast) == (138, 139)
+    assert stroke_fit(fast, 136, trained_samples=(133, 137)) == ([], [])
+    _, notes = stroke_fit(LoadScenario(), 136, trained_samples=(133, 137))
+    assert notes == ["a stroke lasts 1.539 s (motion), 69-70 samples at sensor.sample_rate = "
+                     "45 Hz; the perception model was trained on strokes of 133-137 samples, its "
+                     "training data's (stroke_samples in its training.json), and reads the first "
+                     "T = 136: expect misreadings"]
+    # a model that records no range (the shipped ones): the published recordings', said so
+    _, notes = stroke_fit(fast, 136)
+    assert len(notes) == 1 and "trained on strokes of 58-75 samples, the published " \
+        "recordings' (its training.json records no stroke_samples of its own)" in notes[0]
+    errors, _ = stroke_fit(_with("sensor", sample_rate=1e3), 136, trained_samples=(133, 137))
+    assert "it was trained on strokes of 133-137 samples, its training data's" in errors[0]
+    # scenario_fit and check_fit take the range of the scenario's model (perception.model_dir)
+    model = tmp_path / "m90"
+    shutil.copytree(repo_root / "perception" / "twin_model", model)
+    doc = json.loads((model / "training.json").read_text())
+    (model / "training.json").write_text(json.dumps(dict(doc, stroke_samples={"min": 133,
+                                                                               "max": 137})))
+    own = dc.replace(fast, perception=dc.replace(fast.perception, model_dir=str(model)))
+    assert [n for n in scenario_fit(own, 136)[1] if "trained on strokes" in n] == []
+    assert check_fit(own, 136) == []
+    shipped = dc.replace(fast, perception=dc.replace(fast.perception, model_dir=""))
+    assert any("58-75 samples, the published recordings'" in n
+               for n in scenario_fit(shipped, 136)[1])
+    slow = dc.replace(LoadScenario(), perception=own.perception)
+    with pytest.warns(ScenarioFitWarning, match="133-137 samples, its training data's"):
+        check_fit(slow, 136)
+
+
 def test_the_rig_is_not_held_to_the_simulated_sensors_fields():
     s = _with("sensor", max_samples=40, latency=1.0)
     assert stroke_fit(s, 66)[0]

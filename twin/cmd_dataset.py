@@ -5,7 +5,9 @@ scenario) with the scenario's domain randomisation (`sensor.randomization`) and 
 in the published format (`index.txt` + one `x y z` file per series, via
 `perception.data.write_folder`) plus `offsets.csv` (the true offset of each series and, for
 `--engine physics`, whether its stroke inserted: a label the physics contradicts, from
-regions.edges_mm that do not fit the geometry, is warned of). Series j is
+regions.edges_mm that do not fit the geometry, is warned of; its first line names the seed,
+engine, regions.width_mm, sensor.sample_rate and the versions: `twin.dataset.stamp_line`,
+which `perception train` records in its training.json). Series j is
 seeded from child j of `SeedSequence(S)`, so any `--workers` gives the same files. DIR is a new
 or empty folder, or one an earlier `dataset generate` wrote (replaced with --force); one run
 writes it at a time.

@@ -251,7 +251,7 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
     from perception.system import PerceptionSystem
     from reliability.system import MemorySystem
     from twin.scenario import ValidateScenario
-    from twin.scenario_fit import check_fit
+    from twin.scenario_fit import SCENARIO_MODEL, check_fit
 
     if not isinstance(hardware, bool):  # ("no", a non-empty string, would pick the rig's model)
         raise TypeError(f"MakeController: hardware must be True or False, got {hardware!r}")
@@ -311,8 +311,16 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
         warn_gamma_ceiling(policy, scenario.memory.actuation_sigma_mm)
     # (duck-typed classifier stand-ins name no T; the real rig's edges are measured on it.
     # The δ its labels mean: a loaded model's, else the scenario's model's.)
+    # The stroke lengths it was trained on: a loaded model's own (its training.json), else
+    # those of the scenario's model.
+    trained = SCENARIO_MODEL
+    if getattr(classifier, "model_dir", None) is not None:
+        from perception.train import training_stroke_samples
+
+        trained = training_stroke_samples(classifier.model_dir)
     check_fit(scenario, getattr(getattr(classifier, "config", None), "length", None),
-              hardware=hardware, model_width_mm=getattr(classifier, "label_width_mm", None))
+              hardware=hardware, model_width_mm=getattr(classifier, "label_width_mm", None),
+              trained_samples=trained)
     builder = DiagramBuilder()
     perception = builder.AddNamedSystem(
         "perception", PerceptionSystem.from_scenario(scenario, classifier))

@@ -534,7 +534,7 @@ def write_dataset(folder, results, scenario, seed: int, engine: str, overwrite=F
 def _stage_and_swap(folder: Path, tmp: Path, results, seed, engine, overwrite, scenario):
     """write_dataset's files written into the staging folder `tmp`, then moved into `folder`
     with interrupts held (`_swap`)."""
-    from perception.data import TWIN_DATASET_STAMP, write_folder
+    from perception.data import write_folder
     from twin.cli_common import interrupts_held, staged_error
 
     names = [series_name(i) for i, *_ in results]
@@ -548,10 +548,7 @@ def _stage_and_swap(folder: Path, tmp: Path, results, seed, engine, overwrite, s
         # header's names (studies.bank) or the first one (`_listed_series`).
         outcome = engine == "physics"
         with open(tmp / "offsets.csv", "w") as f:
-            # (the region width the labels mean, read back by `perception train` into its
-            # model's label_width_mm: `perception.train.folder_label_width`)
-            f.write(f"{TWIN_DATASET_STAMP}: seed {seed}, engine {engine}, regions.width_mm "
-                    f"{scenario.regions.width_mm!r}\n"
+            f.write(stamp_line(seed, engine, scenario) + "\n"
                     f"file,label,offset_mm{',inserted' if outcome else ''}\n")
             for name, r in zip(names, results, strict=True):
                 _, label, offset, _ = r
@@ -571,6 +568,24 @@ def _stage_and_swap(folder: Path, tmp: Path, results, seed, engine, overwrite, s
         # Under the lock, but a process that takes none may have written meanwhile.
         check_output(folder, overwrite)
         _swap(folder, tmp, names)
+
+
+def stamp_line(seed: int, engine: str, scenario) -> str:
+    """offsets.csv's first line: `TWIN_DATASET_STAMP` (how a twin dataset is told apart) and
+    what made the series, as `name value` fields after a colon, comma-separated: the seed, the
+    engine, the region width the labels mean (`regions.width_mm`, read back by `perception train`
+    into its model's label_width_mm: `perception.train.folder_label_width`), the sensor rate the
+    series were sampled at (`sensor.sample_rate` Hz, recorded as the model's sample_rate_hz:
+    `perception.train.stamped_sample_rate`) and `twin.provenance.versions()`. Read by
+    `perception.train.offsets_stamp`, which takes older lines too (they end after the engine or
+    the width)."""
+    from perception.data import TWIN_DATASET_STAMP
+    from twin.provenance import versions
+
+    fields = [f"seed {seed}", f"engine {engine}", f"regions.width_mm {scenario.regions.width_mm!r}",
+              f"sensor.sample_rate {float(scenario.sensor.sample_rate)!r}",
+              *(f"{name} {value}" for name, value in versions().items())]
+    return f"{TWIN_DATASET_STAMP}: " + ", ".join(fields)
 
 
 def series_name(index: int) -> str:

@@ -6,16 +6,21 @@ Strokes
 
 The TCN reads the first T samples of a stroke (its TcnConfig.length, 66 for the shipped
 models), pads a shorter one with its last sample and refuses one under T/2. It was trained on
-strokes of 58–75 samples (45 Hz over the recorded rig's descent and dwell). A scenario that
+strokes of as many samples as its training.json's `stroke_samples` records (`perception
+train` writes it: `perception.train.training_stroke_samples`); a model that records none (the
+shipped ones) on the published recordings' 58–75 (45 Hz over the recorded rig's descent and
+dwell; the shipped twin model's strokes of the default scenario lie within it). A scenario that
 changes `sensor.sample_rate`, `sensor.latency`, `sensor.max_samples` or the stroke's motion
 (`motion.approach_height`, `insert_depth`, `insert_speed`, `settle_time`,
 `stroke_includes_ascent`) changes what the model sees: a 100 Hz sensor gives 154 samples, of
 which the model reads the first 43 %; a one-second latency fills the series with rest noise.
 Each of those once ended an episode as a confident false stop with no warning.
 
-`stroke_fit(scenario, model_length)` returns (errors, warnings), each a message naming the
-fields: an error where the model cannot read the strokes at all (they are refused, cut, or
-mostly not the stroke), a warning where they leave the range it was trained on.
+`stroke_fit(scenario, model_length, trained_samples=...)` returns (errors, warnings), each a
+message naming the fields: an error where the model cannot read the strokes at all (they are
+refused, cut, or mostly not the stroke), a warning where they leave the range it was trained on
+(a recorded range by more than TRAINED_RANGE_SLACK), saying whether that range is the model's
+own training data's or the published recordings'.
 
 Region edges
 ------------
@@ -88,6 +93,12 @@ from twin.scenario import ScenarioError
 
 # The published strokes: 58–75 samples, and their largest |reading| on any channel.
 PUBLISHED_STROKE_SAMPLES = (58, 75)
+# A model's recorded training range (`perception.train.training_stroke_samples`) is that of one
+# dataset's draws, a few samples wide, where the published range spans the recordings' own
+# spread about 69; and the surrogate engine's strokes (`dataset generate`'s default) run a few %
+# shorter than the motion's that `stroke_samples` computes (45 Hz: 67-69 against 69-70; 90 Hz:
+# 133-137 against 138-139). Strokes are warned of beyond this share past a recorded range's ends.
+TRAINED_RANGE_SLACK = 0.05
 PUBLISHED_PEAK_COUNTS = 592.0
 EDGES_TOLERANCE = 0.1  # of the half-width (the shipped edges: 4.8 %)
 
@@ -116,17 +127,29 @@ def stroke_samples(scenario) -> tuple[int, int]:
     return math.floor(samples), math.ceil(samples)
 
 
-def stroke_fit(scenario, model_length: int, *, hardware: bool = False
-               ) -> tuple[list[str], list[str]]:
+def stroke_fit(scenario, model_length: int, *, hardware: bool = False,
+               trained_samples: tuple[int, int] | None = None) -> tuple[list[str], list[str]]:
     """(errors, warnings) of the scenario's strokes for a model reading T = `model_length`
-    samples. `hardware`: the rig's sensor, which has no recorder capacity or modelled latency
-    of its own (`sensor.max_samples`, `sensor.latency` are the simulated sensor's)."""
+    samples, trained on strokes of `trained_samples` (fewest, most) samples (its training.json's,
+    `perception.train.training_stroke_samples`; None: a model that records none, taken as
+    trained on the published recordings' PUBLISHED_STROKE_SAMPLES). `hardware`: the rig's
+    sensor, which has no recorder capacity or modelled latency of its own (`sensor.max_samples`,
+    `sensor.latency` are the simulated sensor's)."""
     from twin.sensor import latency_samples
 
     s = scenario.sensor
     few, many = stroke_samples(scenario)
     lag = 0 if hardware else latency_samples(s)
-    lo, hi = PUBLISHED_STROKE_SAMPLES
+    if trained_samples is None:
+        lo, hi = PUBLISHED_STROKE_SAMPLES
+        low, high = lo, hi
+        trained = (f"strokes of {lo}-{hi} samples, the published recordings' (its training.json "
+                   "records no stroke_samples of its own)")
+    else:
+        lo, hi = (int(v) for v in trained_samples)
+        low, high = lo * (1 - TRAINED_RANGE_SLACK), hi * (1 + TRAINED_RANGE_SLACK)
+        trained = (f"strokes of {lo}-{hi} samples, its training data's (stroke_samples in its "
+                   "training.json)")
     count = f"{few}" if few == many else f"{few}-{many}"
     stroke = (f"a stroke lasts {stroke_duration(scenario):.3f} s (motion), {count} samples at "
               f"sensor.sample_rate = {s.sample_rate:g} Hz")
@@ -139,11 +162,10 @@ def stroke_fit(scenario, model_length: int, *, hardware: bool = False
                       "every stroke would be refused")
     elif few > 2 * model_length:
         errors.append(f"{stroke}: the perception model reads the first T = {model_length}, "
-                      f"under half of each stroke (it was trained on strokes of {lo}-{hi} "
-                      "samples)")
-    elif many < lo or few > hi:
-        notes.append(f"{stroke}; the perception model was trained on strokes of {lo}-{hi} "
-                     f"samples (it reads the first T = {model_length}): expect misreadings")
+                      f"under half of each stroke (it was trained on {trained})")
+    elif many < low or few > high:
+        notes.append(f"{stroke}; the perception model was trained on {trained}, and reads "
+                     f"the first T = {model_length}: expect misreadings")
     # Of the T samples the model reads, the first `lag` show the pad before the stroke.
     seen = min(many, model_length) - lag
     if lag and seen < model_length / 2:
@@ -236,6 +258,21 @@ def scenario_model_width(scenario, hardware: bool = False) -> float:
     from perception.selection import model_dir_for
 
     return label_width_mm(model_dir_for(scenario, "real" if hardware else "twin"))
+
+
+def scenario_model_strokes(scenario, hardware: bool = False) -> tuple[int, int] | None:
+    """`perception.train.training_stroke_samples` of the model the scenario's controllers
+    perceive with (`perception.selection.model_dir_for`, as `scenario_model_width`): the
+    (fewest, most) samples of its training series, None where its training.json records none
+    (the shipped models)."""
+    from perception.selection import model_dir_for
+    from perception.train import training_stroke_samples
+
+    return training_stroke_samples(model_dir_for(scenario, "real" if hardware else "twin"))
+
+
+# `scenario_fit`'s and `check_fit`'s default for `trained_samples`: the scenario's model's.
+SCENARIO_MODEL = "the scenario's model"
 
 
 def randomization_fit(scenario) -> list[str]:
@@ -356,13 +393,19 @@ def reach_fit(scenario) -> list[str]:
 
 
 def scenario_fit(scenario, model_length: int | None = None, *, hardware: bool = False,
-                 model_width_mm: float | None = None) -> tuple[list[str], list[str]]:
+                 model_width_mm: float | None = None,
+                 trained_samples=SCENARIO_MODEL) -> tuple[list[str], list[str]]:
     """(errors, warnings) of every check here: the model's, `stroke_fit` and `label_width_fit`
     (skipped when `model_length` is None; `model_width_mm` the δ its labels mean, None: that of
-    the scenario's model, `scenario_model_width`), for the rig (`hardware`) `hardware_fit` and
-    `reach_fit` and, for the simulated station (a rig's edges are measured on it, and it runs
-    at wall clock), `servo_fit`, `edges_fit`, `width_fit` and `runtime_fit`."""
-    errors, notes = (stroke_fit(scenario, model_length, hardware=hardware) if model_length
+    the scenario's model, `scenario_model_width`; `trained_samples` the (fewest, most) samples
+    of its training strokes, None where it records none, by default the scenario's model's,
+    `scenario_model_strokes`), for the rig (`hardware`) `hardware_fit` and `reach_fit` and, for
+    the simulated station (a rig's edges are measured on it, and it runs at wall clock),
+    `servo_fit`, `edges_fit`, `width_fit` and `runtime_fit`."""
+    if model_length and isinstance(trained_samples, str) and trained_samples == SCENARIO_MODEL:
+        trained_samples = scenario_model_strokes(scenario, hardware)
+    errors, notes = (stroke_fit(scenario, model_length, hardware=hardware,
+                                trained_samples=trained_samples) if model_length
                      else ([], []))
     if model_length:
         if model_width_mm is None:
@@ -452,12 +495,12 @@ def check_servo_fit(scenario, *source) -> None:
 
 
 def check_fit(scenario, model_length: int | None = None, *, hardware: bool = False,
-              model_width_mm: float | None = None) -> list[str]:
+              model_width_mm: float | None = None, trained_samples=SCENARIO_MODEL) -> list[str]:
     """Raise ScenarioError with every error of `scenario_fit`; warn (ScenarioFitWarning) each
     of its warnings and return them. Inside `scenario_source` each leads with its file, line
     and scenario name (the returned warnings too)."""
     errors, notes = scenario_fit(scenario, model_length, hardware=hardware,
-                                 model_width_mm=model_width_mm)
+                                 model_width_mm=model_width_mm, trained_samples=trained_samples)
     _raise_located(errors)
     notes = [_located(note) for note in notes]
     for note in notes:
