@@ -167,6 +167,15 @@ def test_hil_run_cli_against_the_replay_emulator(tmp_path, published_data):
     assert record["counts_file"] == str(matrix)
     assert f"perception: {default_model_dir()}; memory p(z|s): {matrix}" in out.stdout
     assert log[0]["variant"] == "with_memory" and "Hil:" in log[0]["scenario_yaml"]
+    # what made the episode: the versions, the model's weights by their fingerprint (the
+    # folder's path names no weights once retrained), in the log and the --json record
+    from perception.model import weights_fingerprint
+    from twin.provenance import versions
+
+    for made in (log[0], record):
+        assert {k: made[k] for k in versions()} == versions()
+        assert made["model_sha256"] == weights_fingerprint(default_model_dir())
+    assert record["scenario"] == {"file": str(scenario.resolve()), "scenario_name": "Default"}
     # `reliability replay` reads the log as written, with those settings and no options: the
     # controller's own actions, estimates, reliabilities and stop come out again.
     out = subprocess.run(
@@ -195,6 +204,13 @@ def test_simulate_cli_prints_the_table_and_json(capsys):
     assert record["counts_file"].endswith("twin_model/perception_matrix.json")
     assert f"perception: {record['perception_model']}; memory p(z|s): " \
         f"{record['counts_file']}" in out
+    # what made it: the versions, the model's weights, the scenario (the packaged one: no file)
+    from perception.model import weights_fingerprint
+    from twin.provenance import versions
+
+    assert {k: record[k] for k in versions()} == versions()
+    assert record["model_sha256"] == weights_fingerprint(record["perception_model"])
+    assert record["scenario"] == {"file": None, "scenario_name": "Default"}
     # the baseline has no belief: no p(z|s) is named for it
     assert main(["simulate", "--offset", "0.1", "--seed", "1", "--json", "--no-memory"]) == 0
     out = capsys.readouterr().out
@@ -213,6 +229,8 @@ def test_simulate_runs_every_variant_a_study_runs(capsys, tmp_path):
     record = json.loads(out.strip().splitlines()[-1])
     assert (record["outcome"], rc) == ("correct_stop", 0)
     assert record["variant"] == "bayes_stop" and record["alpha"] == 0.5
+    assert record["scenario"] == {"file": str(sc.resolve()), "scenario_name": "Default"}
+    assert record["ffc_twin_version"] and record["drake_version"]  # (twin.provenance)
     assert ", smoothed by memory.alpha = 0.5" in out
     for argv, text in ((["--variant", "sideways"], "--variant 'sideways': must be one of"),
                        (["--variant", "bayes_stop", "--no-memory"],

@@ -84,6 +84,50 @@ def test_replay_hil_episode_ends_in_correct_stop(tmp_path, published_data, repla
     log = read_log(tmp_path / "hil.jsonl")
     assert [e["event"] for e in log] == ["start"] + ["iteration"] * record.insertions + ["end"]
     assert log[-1]["outcome"] == "correct_stop"
+    # what made it: the versions; no weights to fingerprint for a classifier given as an object
+    from twin.provenance import versions
+
+    assert {k: log[0][k] for k in versions()} == versions()
+    assert log[0]["model"] == "a given NearestSeriesClassifier"
+    assert log[0]["model_sha256"] is None
+
+
+def test_hardware_episodes_built_once_give_the_records_of_separate_calls(
+        tmp_path, published_data, replay_classifier, monkeypatch):
+    """run_hardware_episode builds its diagram per call, and pydrake never frees one (Drake
+    #22515: ~0.6 MB a call for the process's life). HardwareEpisodes builds it once: two runs
+    on it, against an emulator served as another was for two calls (the same seed, offset
+    and sessions), give the same records and log lines (but the wall times), its links
+    opened and closed per run."""
+    from twin import hardware
+    from twin.episode import HardwareEpisodes, run_hardware_episode
+
+    def logged(path):  # (the wall clock, and the emulator's port and pty, are no result)
+        other = ("wall", "arm", "sensor", "scenario_yaml")
+        return [{k: v for k, v in e.items() if k not in other} for e in read_log(path)]
+
+    args = ["--data", published_data / "offset_sweep", "--offset", "1.1", "--seed", "4", *FAST]
+    with EmulatorProcess(args, tmp_path / "calls") as emu:
+        s = hil_scenario(emu.info, tmp_path, log_file=str(tmp_path / "calls.jsonl"))
+        calls = [run_hardware_episode(s, "with_memory", classifier=replay_classifier,
+                                      emulator_seed=4) for _ in range(2)]
+    real, builds = hardware.MakeHardwareStation, []
+    monkeypatch.setattr(hardware, "MakeHardwareStation",
+                        lambda *a, **k: builds.append(1) or real(*a, **k))
+    with EmulatorProcess(args, tmp_path / "runs") as emu:
+        s = hil_scenario(emu.info, tmp_path, log_file=str(tmp_path / "runs.jsonl"))
+        episodes = HardwareEpisodes(s, "with_memory", classifier=replay_classifier)
+        runs = []
+        for _ in range(2):
+            runs.append(episodes.run(emulator_seed=4))
+            tactile, arm = hardware.hardware_drivers(episodes.station)
+            assert not tactile.is_open() and not arm.is_open()  # (closed per run)
+    assert len(builds) == 1
+    assert [r.emulator_session for r in runs] == [0, 1]
+    assert runs[0].outcome == "correct_stop" and runs[0].insertions >= 2
+    as_json = [json.dumps(dc.asdict(r), sort_keys=True) for r in runs]
+    assert as_json == [json.dumps(dc.asdict(r), sort_keys=True) for r in calls]
+    assert logged(tmp_path / "runs.jsonl") == logged(tmp_path / "calls.jsonl")
 
 
 def test_a_hil_log_through_a_pipe_is_written_whole(tmp_path, published_data, replay_classifier):

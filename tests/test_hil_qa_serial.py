@@ -184,7 +184,7 @@ def test_a_hello_session_that_is_no_count_is_malformed(monkeypatch):
 def test_the_twin_backend_rebuilds_its_station_per_session():
     """The twin's sensor noise and actuation error are functions of its station's seed and
     sample / cycle counters, which ran on across clients: a session after the first now runs
-    on a station built at the current offset with twin_station_seed(seed, session), as a
+    on the station started at the current offset with twin_station_seed(seed, session), as a
     fresh station with that seed there would."""
     from twin.hil_emulator import TwinBackend, twin_station_seed
 
@@ -200,6 +200,38 @@ def test_the_twin_backend_rebuilds_its_station_per_session():
     ran_on = TwinBackend(s, 0.5, 2)
     ran_on.stroke(0.0)
     assert not np.array_equal(second, ran_on.stroke(0.3))  # (what the rule changes)
+
+
+def test_the_twin_backend_builds_one_station_for_all_its_sessions(monkeypatch):
+    """Each session after the first built a station again (MakeStation), and pydrake never
+    frees one (Drake #22515): `hil emulator --backend twin` grew ~2.7 MB per arm client. The
+    station is now built once and started again per session; each session's strokes (the
+    actuation error on: memory.actuation_sigma_mm) are those of a station freshly built at
+    that session's offset with its seed, the offset and seed both changing."""
+    import twin.station as station
+    from twin.hil_emulator import TwinBackend, twin_station_seed
+
+    s = LoadScenario()
+    s = dc.replace(s, memory=dc.replace(s.memory, actuation_sigma_mm=0.05))
+    real, builds = station.MakeStation, []
+    monkeypatch.setattr(station, "MakeStation",
+                        lambda *a, **k: builds.append(k) or real(*a, **k))
+    served = TwinBackend(s, -0.4, 5)
+    served.stroke(0.5)
+    sessions = ((1, -0.5), (2, 1.0))
+    starts, ends, strokes = [], [], []
+    for session, move in sessions:
+        starts.append(served.offset_mm)
+        served.begin_session(5, session)
+        strokes.append([served.stroke(move), served.stroke(-0.5)])
+        ends.append(served.offset_mm)
+        assert ends[-1] != starts[-1]  # (each session moved the FFC on)
+    assert len(builds) == 1  # the emulator's own station only
+    for (session, move), at, end, got in zip(sessions, starts, ends, strokes, strict=True):
+        fresh = TwinBackend(s, at, twin_station_seed(5, session))
+        for mine, theirs in zip(got, [fresh.stroke(move), fresh.stroke(-0.5)], strict=True):
+            np.testing.assert_array_equal(mine, theirs)
+        assert fresh.offset_mm == end
 
 
 # --- one loopback rule ------------------------------------------------------------------------

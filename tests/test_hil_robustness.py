@@ -432,3 +432,91 @@ def test_a_replay_folder_rewritten_while_it_is_read_is_refused(tmp_path, monkeyp
     monkeypatch.setattr(D, "read_series_file", swapping)
     with pytest.raises(EmulatorError, match="changed while it was read"):
         read_published_folder(tmp_path)
+
+
+# --- unbounded buffers: a client or a server that never ends its line ----------------------
+
+def test_an_emulator_client_that_sends_no_line_end_is_answered_and_dropped():
+    """A client sending bytes without a newline grew its buffer without bound, and each recv
+    concatenated and split it again whole (RSS 162 -> 392 MB, each chunk slower). Past
+    MAX_REQUEST_BYTES it is answered BAD_REQUEST and dropped; the arm it held is free and the
+    emulator serves on."""
+    import socket
+    import threading
+
+    from twin import hil_emulator as H
+
+    class Backend(_Backend):
+        def begin_session(self, seed, session):
+            return {}
+
+    emu = H.Emulator(LoadScenario(), Backend(), port=0)
+    server = threading.Thread(target=emu.serve, kwargs={"max_seconds": 20.0})
+    server.start()
+    try:
+        with socket.create_connection(("127.0.0.1", emu.port), timeout=5) as c:
+            f = c.makefile("rb")
+            c.sendall(b'{"v":1,"id":1,"cmd":"hello"}\n')
+            assert json.loads(f.readline())["session"] == 0  # (it holds the arm)
+            t0 = time.monotonic()
+            chunk = b"x" * 1024
+            with pytest.raises(OSError):  # the emulator hangs up: a reset, a broken pipe
+                for _ in range(10_000):
+                    c.sendall(chunk)
+            reply = json.loads(f.readline())
+            assert f.readline() == b""  # then end of file
+            assert not emu.clients  # (dropped before its socket was closed)
+        assert time.monotonic() - t0 < 5
+        assert reply["ok"] is False and reply["id"] is None
+        assert reply["error"]["code"] == "BAD_REQUEST"
+        assert f"over {H.MAX_REQUEST_BYTES} bytes without a line end" in \
+            reply["error"]["message"]
+        with socket.create_connection(("127.0.0.1", emu.port), timeout=5) as c:
+            f = c.makefile("rb")
+            c.sendall(b'{"v":1,"id":2,"cmd":"hello"}\n')
+            hello = json.loads(f.readline())
+        assert hello["ok"] and hello["session"] == 1  # the arm was let go with the client
+    finally:
+        emu.stop_flag = True
+        server.join(10)
+        emu.close()
+    assert not server.is_alive()
+
+
+def test_an_arm_reply_without_a_line_end_is_a_named_arm_link_fault():
+    """The rig's arm client read a reply until read_timeout, however long: a server that
+    streams bytes without a newline grew its buffer without bound (rescanned whole at every
+    recv). Past ArmClient.MAX_REPLY_BYTES it is a garbled reply naming the link, at once."""
+    import contextlib
+    import socket
+    import threading
+
+    from twin.hardware import ArmClient, HardwareError
+
+    listener = socket.create_server(("127.0.0.1", 0))
+    port = listener.getsockname()[1]
+
+    def flood():
+        conn, _ = listener.accept()
+        with conn:
+            conn.recv(4096)
+            with contextlib.suppress(OSError):
+                for _ in range(64):
+                    conn.sendall(b"y" * 8192)
+                time.sleep(5)
+
+    server = threading.Thread(target=flood, daemon=True)
+    server.start()
+    client = ArmClient("127.0.0.1", port, timeout=10.0)
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(HardwareError) as e:
+            client.request("status")
+        assert time.monotonic() - t0 < 5  # (not the 10 s read timeout)
+    finally:
+        client.close()
+        listener.close()
+    assert e.value.code == ports.ErrorCode.ARM_LINK and not e.value.link_down
+    assert (f"arm link: garbled reply to `status` (127.0.0.1:{port}): over "
+            f"{ArmClient.MAX_REPLY_BYTES} bytes without a line end") in str(e.value), e.value
+    assert len(client._buf) <= ArmClient.MAX_REPLY_BYTES  # (dropped, not kept)

@@ -198,7 +198,45 @@ class _Client:
 def test_a_sensor_another_run_holds_is_a_named_sensor_link_error():
     """A second `hil run` on the same emulator shared its sensor with the first: both faulted
     later with misleading arm errors (COMMAND_REJECTED busy, MOTION_TIMEOUT)."""
+    import subprocess
+    import sys
+
     from twin.hardware import HardwareError, SerialTactileSensor
+
+    master, slave = os.openpty()
+    dev = os.ttyname(slave)
+    s = LoadScenario()
+    s = dc.replace(s, hardware=dc.replace(s.hardware, sensor_device=dev))
+    sensor = SerialTactileSensor(s)
+    holder = subprocess.Popen(  # another process holding it as pyserial's exclusive open does
+        [sys.executable, "-c", "import fcntl, os, sys\n"
+         f"fd = os.open({dev!r}, os.O_RDWR | os.O_NOCTTY)\n"
+         "fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)\n"
+         "print('locked', flush=True); sys.stdin.read()"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline() == "locked\n"
+        ctx = sensor.CreateDefaultContext()
+        with pytest.raises(HardwareError) as e:
+            sensor._DoOpen(ctx, ctx.get_mutable_state())
+        assert e.value.code == ports.ErrorCode.SENSOR_LINK
+        assert f"{dev} is in use: another process holds it" in str(e.value)
+        assert "another `ffc-twin hil run`" in str(e.value), str(e.value)
+        holder.communicate("")  # released with the other run: the next one opens it
+        sensor._DoOpen(ctx, ctx.get_mutable_state())
+    finally:
+        if holder.poll() is None:
+            holder.kill()
+        sensor.close()
+        os.close(master), os.close(slave)
+
+
+def test_a_sensor_an_earlier_station_of_this_process_holds_is_named_so():
+    """A notebook cell re-run after a Ctrl-C whose station was never closed was told the
+    sensor is held by "another process (likely another `ffc-twin hil run`)": the holder was
+    its own process (flock is per open). The error now says so and how to free it, and
+    `close_open_hardware` frees a link whose station is out of reach."""
+    from twin.hardware import HardwareError, SerialTactileSensor, close_open_hardware
 
     master, slave = os.openpty()
     s = LoadScenario()
@@ -211,13 +249,50 @@ def test_a_sensor_another_run_holds_is_a_named_sensor_link_error():
         with pytest.raises(HardwareError) as e:
             second._DoOpen(ctx2, ctx2.get_mutable_state())
         assert e.value.code == ports.ErrorCode.SENSOR_LINK
-        assert f"{os.ttyname(slave)} is in use" in str(e.value)
-        assert "another `ffc-twin hil run`" in str(e.value), str(e.value)
-        first.close()  # released with the first run: the next one opens it
+        message = str(e.value)
+        assert f"{os.ttyname(slave)} is in use: an earlier hardware station in this process " \
+               "holds it" in message, message
+        assert "another process" not in message and "close_hardware(station)" in message
+        assert "twin.hardware.close_open_hardware()" in message
+        assert close_open_hardware() >= 1 and not first.is_open()  # the earlier one's link
         second._DoOpen(ctx2, ctx2.get_mutable_state())
+        assert second.is_open()
     finally:
         first.close(), second.close()
         os.close(master), os.close(slave)
+
+
+def test_an_arm_an_earlier_station_of_this_process_holds_is_named_so(monkeypatch):
+    """The emulator answers a second arm client IN_USE; where the first client is an earlier
+    station of this process (never closed), the error says so and how to free it."""
+    import twin.hardware as hw
+
+    class Busy:
+        def request(self, cmd, **fields):
+            raise hw.HardwareError(ports.ErrorCode.COMMAND_REJECTED,
+                                   f"arm rejected `{cmd}`: IN_USE: another client "
+                                   "(127.0.0.1:40000) holds the arm")
+
+        def close(self):
+            pass
+
+    earlier, later = hw.ArmCycleDriver(LoadScenario()), hw.ArmCycleDriver(LoadScenario())
+    monkeypatch.setattr(hw, "ArmClient", lambda *a: Busy())
+    try:
+        ctx = later.CreateDefaultContext()
+        with pytest.raises(hw.HardwareError) as e:  # (no earlier station of this process)
+            later._DoConnect(ctx, ctx.get_mutable_state())
+        assert "in this process" not in str(e.value)
+        earlier._client = Busy()  # its connection, never closed
+        hw._OPEN_DRIVERS.add(earlier)
+        with pytest.raises(hw.HardwareError) as e:
+            later._DoConnect(ctx, ctx.get_mutable_state())
+        assert e.value.code == ports.ErrorCode.COMMAND_REJECTED
+        assert str(e.value).startswith("arm rejected `hello`: IN_USE: another client")
+        assert "an earlier hardware station in this process holds it" in str(e.value)
+    finally:
+        earlier.close(), later.close()
+    assert not earlier.is_open() and earlier not in hw._OPEN_DRIVERS
 
 
 def _hold(path):

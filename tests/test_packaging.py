@@ -145,3 +145,62 @@ def test_readme_python_example_with_the_switch_flipped_drives_the_emulator(repo_
         flipped = flipped_to_rig(block, emu.info, tmp_path, "    min_sample_fraction: 0.0\n")
         lines, _ = run_script(flipped, tmp_path, "example_rig.py")
     assert lines[-1] == "stopped" and len(lines) >= 2, lines  # (0.6 mm: R1, then M)
+
+
+# Runs the README's hardware block twice in one process, as a notebook re-runs a cell: the
+# first run gets a real SIGINT (Ctrl-C) once the first stroke is under way.
+_CELL_TWICE = """
+import os, signal
+from pydrake.systems.framework import EventStatus
+
+block = compile(open("block.py").read(), "block.py", "exec")
+runs = []
+
+
+def advance(simulator, t):
+    runs.append(t)
+    if len(runs) == 1:
+        def monitor(root):
+            station = simulator.get_system().GetSubsystemByName("station")
+            active = station.GetOutputPort("stroke.active").Eval(
+                station.GetMyContextFromRoot(root))[0]
+            if active > 0.5:
+                os.kill(os.getpid(), signal.SIGINT)
+            return EventStatus.DidNothing()
+
+        simulator.set_monitor(monitor)
+    simulator.AdvanceTo(t)
+
+
+try:
+    exec(block, {"advance": advance})
+except KeyboardInterrupt:
+    print("interrupted")
+exec(block, {"advance": advance})
+"""
+
+
+def test_the_readme_hardware_example_run_again_after_ctrl_c_drives_the_rig(repo_root, tmp_path,
+                                                                          published_data):
+    """Ctrl-C during the README's hardware block left the tool in the slot and the sensor and
+    arm links open for the rest of the process: run again (a notebook cell), it failed "tactile
+    sensor: ... is in use: another process holds it" though the holder was its own process.
+    The block now lifts the tool and closes the links however it ends (try/finally)."""
+    from twin.hil_emulator import EmulatorProcess
+
+    block = readme_python_block(repo_root)
+    assert block.count("simulator.AdvanceTo(") == 1
+    with EmulatorProcess(["--data", published_data / "offset_sweep", "--offset", "0.6",
+                          "--rate", "300", "--speed", "5", "--port", "0", "--serial-link", ""],
+                         tmp_path) as emu:
+        flipped = flipped_to_rig(block, emu.info, tmp_path, "    min_sample_fraction: 0.0\n")
+        (tmp_path / "block.py").write_text(
+            flipped.replace("simulator.AdvanceTo(", "advance(simulator, "))
+        lines, _ = run_script(_CELL_TWICE, tmp_path, "cell_twice.py")
+        commands = [e["cmd"] for e in emu.events("cmd")]
+        sessions = [e["session"] for e in emu.events("session")]
+    first = lines.index("interrupted")
+    assert lines[first - 1] == "tool lifted", lines  # (mid-stroke: stopped, then lifted)
+    assert lines[-1] == "stopped", lines  # the second run: the rig's, to the end
+    assert sessions == [0, 1] and commands.count("hello") == 2
+    assert commands[commands.index("hello", 1) - 2:][:2] == ["stop", "move_to"], commands

@@ -73,9 +73,10 @@ def run(args) -> int:
                 raise CliError(f"--record: {e}") from None
         meshcat = StartMeshcat(host="127.0.0.1")  # loopback; a busy port moves on, and says so
         print(f"meshcat: {meshcat.web_url()}", file=sys.stderr)
-    from perception.model import ModelError
+    from perception.model import ModelError, weights_fingerprint
     from perception.selection import model_dir_for, model_matrix
     from twin.episode import format_iteration_table, run_episode
+    from twin.provenance import versions
     from twin.scenario_fit import scenario_source
 
     try:
@@ -104,12 +105,24 @@ def run(args) -> int:
         saved = save_replay(meshcat, args.meshcat_html)
     if args.json:  # (the notes printed on stderr travel with the record)
         emit_json(dc.asdict(record) | {"perception_model": model,
+                                       "model_sha256": weights_fingerprint(model),
                                        "counts_file": None if no_memory else counts,
                                        "alpha": None if no_memory else alpha}
+                  | {"scenario": scenario_named(args)} | versions()
                   | ({"notes": notes} if notes else {}))
     if meshcat is not None and sys.stdin.isatty():
         input("meshcat: press Enter to exit ")
     return 1 if record.outcome == "fault" or not saved else 0
+
+
+def scenario_named(args) -> dict:
+    """The scenario a command ran, for its --json record: {file (absolute; None: the packaged
+    default.yaml), scenario_name}, as `calibrate edges --json` names it."""
+    from pathlib import Path
+
+    file = getattr(args, "scenario", None)
+    return {"file": str(Path(file).resolve()) if file else None,
+            "scenario_name": getattr(args, "scenario_name", None) or "Default"}
 
 
 def _note_truth_disagreements(scenario, record) -> str:

@@ -8,6 +8,10 @@ controller is done (the sequencer's event returns `EventStatus.ReachedTerminatio
 controller to `twin.hardware.MakeHardwareStation`, paced to wall clock, writing the episode log
 (JSON lines, made when the episode starts and locked for it: one episode per log at a time) as
 iterations happen; it returns a `HardwareEpisodeRecord` (the emulator's session with its seed).
+`HardwareEpisodes(scenario, variant)` builds that diagram once and `run()`s episodes on it, each
+from a fresh context: pydrake never frees a diagram holding Python systems (Drake #22515), so
+each call of either function keeps its diagram (~0.6 MB hardware, ~2.8 MB simulated) for the
+rest of the process.
 
 Outcomes: a stop with the FFC truly in M is `correct_stop`, elsewhere `false_stop`; K =
 `memory.max_iterations` strokes without a stop is `no_stop`; an arm/sensor/simulation fault is
@@ -205,7 +209,16 @@ def sim_fault(e: Exception, t: float) -> str:
 
 def run_episode(scenario, offset_mm: float, seed: int, variant: str, *, meshcat=None,
                 classifier=None) -> EpisodeRecord:
-    """One simulated episode of Algorithm 1 from `offset_mm`; an EpisodeRecord."""
+    """One simulated episode of Algorithm 1 from `offset_mm`; an EpisodeRecord.
+
+    Memory: each call builds the episode's diagram (its station at `offset_mm`, seeded `seed`),
+    and pydrake never frees a diagram holding Python systems (Drake issue #22515): about 2.8 MB
+    per call stays for the rest of the process. For many episodes, run them in worker processes
+    that are replaced every few dozen episodes, as `ffc-twin study` does
+    (`twin.parallel.imap_unordered`, whose workers are recycled every `TASKS_PER_WORKER`
+    tasks); a diagram reused for another episode (its context reset to the defaults,
+    Initialize, AdvanceTo) grows nothing but reruns the same offset and seed, which the
+    station was built with."""
     from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 
     ep = BuildEpisodeDiagram(scenario, offset_mm, seed, variant, meshcat=meshcat,
@@ -366,21 +379,27 @@ class HardwareEpisodeRecord(EpisodeRecord):
     emulator_session: int | None = None
 
 
-def start_event(scenario, variant: str, model: str) -> dict:
+def start_event(scenario, variant: str, model: str, model_sha256: str | None = None) -> dict:
     """A hil log's `start` line: what `reliability replay` needs to rerun the memory exactly —
     the policy (variant), the whole scenario (memory settings) and the p(z|s) text in use
-    (None = the study's built-in counts), as a study keeps them in its store."""
+    (None = the study's built-in counts), as a study keeps them in its store — and what made
+    the episode: the model folder and its weights' fingerprint (`model_sha256`,
+    `perception.model.weights_fingerprint`: a folder path names no weights once retrained;
+    None for a classifier given as an object) and `twin.provenance.versions()`. (Logs written
+    before the last two lack them: their readers take them as absent.)"""
     from pathlib import Path
 
+    from twin.provenance import versions
     from twin.scenario import DumpScenario
 
     h = scenario.hardware
     counts = scenario.memory.counts_file
     return {"event": "start", "variant": variant, "arm": f"{h.arm_host}:{h.arm_port}",
             "sensor": h.sensor_device, "wall": time.time(), "model": model,
+            "model_sha256": model_sha256,
             "memory_counts_file": counts,
             "memory_counts_text": Path(counts).read_text() if counts else None,
-            "scenario_yaml": DumpScenario(scenario, HIL_SCENARIO_NAME)}
+            "scenario_yaml": DumpScenario(scenario, HIL_SCENARIO_NAME), **versions()}
 
 
 def run_hardware_episode(scenario, variant: str, *, classifier=None,
@@ -393,169 +412,199 @@ def run_hardware_episode(scenario, variant: str, *, classifier=None,
     emulator's hello gave this run's connection. The log's `start` and `end` lines say both
     (`emulator_seed`, `emulator_session`); the `start` line is written once the arm link is up
     (the session is known then; the log is opened and locked before), or at the end where it
-    never came up. (It once said the scenario's random_seed, whatever the emulator used.)"""
-    from pydrake.systems.analysis import Simulator
-    from pydrake.systems.framework import DiagramBuilder
+    never came up. (It once said the scenario's random_seed, whatever the emulator used.)
 
-    from twin.hardware import (
-        HardwareError,
-        MakeHardwareStation,
-        close_hardware,
-        hardware_drivers,
-        hardware_fault,
-    )
+    Memory: each call builds the episode's diagram, and pydrake never frees a diagram holding
+    Python systems (Drake issue #22515): about 0.6 MB per call stays for the rest of the
+    process. For many episodes in one process build a `HardwareEpisodes` once and call its
+    `run()` per episode (the same records, nothing built again)."""
+    return HardwareEpisodes(scenario, variant, classifier=classifier).run(
+        emulator_seed=emulator_seed)
 
-    _check_variant(variant)
-    model = f"a given {type(classifier).__name__}"
-    if classifier is None:
-        from perception.selection import model_dir_for, perception_for
 
-        # Resolved here, not inside MakeController, so the log can name the p(z|s) in use.
-        scenario, classifier = perception_for(scenario, True)
-        model = model_dir_for(scenario, "real")
-    h = scenario.hardware
-    builder = DiagramBuilder()
-    station = builder.AddNamedSystem("station", MakeHardwareStation(scenario))
-    controller = builder.AddNamedSystem(
-        "controller", MakeController(scenario, variant, hardware=True, classifier=classifier))
-    ConnectController(builder, station, controller)
-    diagram = builder.Build()
-    simulator = Simulator(diagram)
-    simulator.set_target_realtime_rate(h.target_realtime_rate)
-    seq = sequencer_of(controller)
-    _, arm = hardware_drivers(station)
-    start = start_event(scenario, variant, model)  # (reads memory.counts_file: its own error)
-    start["emulator_seed"] = emulator_seed
-    writer = None
-    try:  # before the links open: nothing has moved
-        writer = _LogWriter(h.log_file)
-    except OSError as e:
-        if writer is not None:
-            writer.close()
-        why = str(e) if isinstance(e, LogLockedError) else f"cannot write ({e})"
-        raise EpisodeLogError(f"hardware.log_file {h.log_file}: {why}") from None
-    done_port = controller.GetOutputPort(CONTROLLER_DONE)
+class HardwareEpisodes:
+    """The hardware episode's diagram (hardware station + controller) built once, for many
+    episodes in one process: `run()` is one `run_hardware_episode` on it, from a fresh
+    context (the diagram's defaults: the controller's memory and log empty), its links opened
+    by that run's initialization (the sensor reopened, the arm connected and homed) and closed
+    at its end. A run_hardware_episode call builds a diagram each time, and pydrake never
+    frees one (Drake issue #22515, ~0.6 MB a call); runs here build none. One run at a time;
+    the model, its p(z|s) and the scenario are read once, here."""
 
-    def session_now(root):
-        return arm.emulator_session(arm.GetMyContextFromRoot(root))
+    def __init__(self, scenario, variant: str, *, classifier=None):
+        from pydrake.systems.analysis import Simulator
+        from pydrake.systems.framework import DiagramBuilder
 
-    def write_start(root):
-        """The `start` line, once: at the first monitor call (the end of Initialize: the arm
-        connected, its hello read), else before the `end` line."""
-        if "emulator_session" not in start:
-            start["emulator_session"] = session_now(root)
-            writer.write(start)
+        from twin.hardware import MakeHardwareStation, hardware_drivers
 
-    def truth_now(root):
-        return {k: (off, st, 1 if st == 0 else 0)
-                for k, (off, st) in arm.truth(arm.GetMyContextFromRoot(root)).items()}
+        _check_variant(variant)
+        model, fingerprint = f"a given {type(classifier).__name__}", None
+        if classifier is None:
+            from perception.model import weights_fingerprint
+            from perception.selection import model_dir_for, perception_for
 
-    def monitor(root):
-        write_start(root)
-        log = seq.get_log(seq.GetMyContextFromRoot(root))
-        if len(log.rows) > writer.written:
-            truth = truth_now(root)
-            for rec in _records(dc.replace(log, rows=log.rows[writer.written:]), truth,
-                                scenario):
-                writer.write({"event": "iteration", **_nan_to_none(dc.asdict(rec))})
-                writer.written += 1  # per row: an interrupt between rows loses or repeats none
-        if done_port.Eval(controller.GetMyContextFromRoot(root))[0] > 0.5:
-            return EventStatus.ReachedTermination(controller, "controller done")
-        return EventStatus.DidNothing()
+            # Resolved here, not inside MakeController, so the log can name the p(z|s) in use.
+            scenario, classifier = perception_for(scenario, True)
+            model = model_dir_for(scenario, "real")
+            fingerprint = weights_fingerprint(model)
+        self.scenario, self.variant = scenario, variant
+        builder = DiagramBuilder()
+        self.station = builder.AddNamedSystem("station", MakeHardwareStation(scenario))
+        self.controller = builder.AddNamedSystem(
+            "controller", MakeController(scenario, variant, hardware=True,
+                                         classifier=classifier))
+        ConnectController(builder, self.station, self.controller)
+        self.diagram = builder.Build()
+        self.simulator = Simulator(self.diagram)
+        self.simulator.set_target_realtime_rate(scenario.hardware.target_realtime_rate)
+        self._default = self.diagram.CreateDefaultContext()
+        _, self._arm = hardware_drivers(self.station)
+        # (reads memory.counts_file, as the controller just did: its own error)
+        self._start = start_event(scenario, variant, model, model_sha256=fingerprint)
 
-    simulator.set_monitor(monitor)
-    root = simulator.get_mutable_context()
-    # (from 0: the hardware diagram applies no simulator_config)
-    t_max = root.get_time() + episode_time_limit(scenario, hardware=True)
-    fault = ""
-    code = ErrorCode.OK  # the fault's ports.ErrorCode, named in its text (README: exit 1)
-    interrupted = None  # the KeyboardInterrupt (Ctrl-C, or SIGTERM) that ended it
-    lift = False  # a failure mid-episode that the drivers did not see (they lift on their own)
-    # The first SIGINT/SIGTERM interrupts the run; any later one, and any during the retreat,
-    # the log's end and closing the links, is only recorded: a second Ctrl-C during the
-    # retreat once left the tool in the slot with the log unfinished.
-    with episode_signals() as guard:
-        # record_only() in an inner finally, however the run ends: a signal that lands before
-        # it is still this try's KeyboardInterrupt (the retreat follows), and none can raise
-        # once an except clause below has begun (one there would escape the retreat).
-        try:
-            try:
-                simulator.Initialize()
-                simulator.AdvanceTo(t_max)
-            finally:
-                guard.record_only()
-        # Raised only while connecting (nothing has moved yet): the link-owner check
-        # (twin.hardware) cannot fire with this function's one context.
-        except HardwareError as e:
-            fault, code = str(e), e.code
-        except RuntimeError as e:
-            fault, lift = f"hardware episode failed: {e}", True
-        except KeyboardInterrupt as e:  # (raised by the guard, which records from now on)
-            interrupted = e
-        except Exception as e:  # anything else (a log write on a full disk, a driver bug)
-            fault, lift = f"hardware episode failed: {type(e).__name__}: {e}", True
-        rows, outcome, why = [], "fault", fault
-        try:
-            if interrupted is not None:
-                # Ctrl-C mid-cycle: the arm may be descending. Retreat as a fault does, log the
-                # end, then let the interrupt through.
-                fault = (f"{_interruption(interrupted)}; "
-                         f"{arm.abort(arm.GetMyContextFromRoot(root))}")
-            elif lift:
-                fault = f"{fault}; {arm.abort(arm.GetMyContextFromRoot(root))}"
-            why = fault
-            log = seq.get_log(seq.GetMyContextFromRoot(root))
-            latched, message = hardware_fault(station, root)
-            if not fault and latched != ErrorCode.OK:
-                fault = message
-            if code == ErrorCode.OK:
-                code = latched if latched != ErrorCode.OK else log.fault_code
-            if not fault and not log.done:
-                # No driver saw a fault, yet the cycle never ended (an arm that never reports
-                # reached, a stalled controller): the tool may be in the slot.
-                fault = (f"episode not finished within {t_max:.0f} s; "
-                         f"{arm.abort(arm.GetMyContextFromRoot(root))}")
-            rows = _records(log, truth_now(root), scenario)
-            monitor(root)  # rows recorded on the last step
-            outcome, why = _outcome(log, rows, fault)
-        except OSError as e:  # the log cannot take the last rows: the episode still ends
-            why = fault or f"hil log {h.log_file}: cannot write ({e})"
-        finally:
-            close_hardware(station)
-        # A rig script branches on the cause: the code's name leads the text (the sequencer's
-        # own "arm.status error 3 (SENSOR_LINK) ..." names it already).
-        name = ERROR_NAMES.get(int(code)) if code != ErrorCode.OK else None
-        if why and name and name not in why:
-            why = f"{name}: {why}"
-        # the initial offset is known only where the hardware reports ground truth (emulator)
-        initial = rows[0].true_offset_mm if rows else math.nan
-        session = session_now(root)
-        record = HardwareEpisodeRecord(variant=variant, initial_offset_mm=initial,
-                                       seed=emulator_seed, outcome=outcome,
-                                       insertions=len(rows), iterations=rows, fault=why,
-                                       emulator_session=session)
-        said = False
-        try:
-            write_start(root)  # (where the link never came up)
-            writer.write({"event": "end", "outcome": record.outcome,
-                          "insertions": record.insertions, "fault": record.fault,
-                          "emulator_seed": emulator_seed, "emulator_session": session,
-                          "wall": time.time()})
+    def run(self, *, emulator_seed: int | None = None) -> HardwareEpisodeRecord:
+        """One episode (see `run_hardware_episode`) on a fresh context of the built diagram."""
+        from twin.hardware import HardwareError, close_hardware, hardware_fault
+
+        scenario, variant, station, controller = (self.scenario, self.variant, self.station,
+                                                  self.controller)
+        simulator, arm = self.simulator, self._arm
+        h = scenario.hardware
+        seq = sequencer_of(controller)
+        # (the links are opened by Initialize's events: a run's state starts as a fresh build's)
+        simulator.get_mutable_context().SetTimeStateAndParametersFrom(self._default)
+        start = dict(self._start, wall=time.time())
+        start["emulator_seed"] = emulator_seed
+        writer = None
+        try:  # before the links open: nothing has moved
+            writer = _LogWriter(h.log_file)
         except OSError as e:
-            said = True
-            print(f"ffc-twin: error: hil log {h.log_file}: cannot write its end ({e}); the "
-                  "episode's rows up to here are in it", file=sys.stderr)
-        finally:
-            try:  # (a full disk fails the close's flush again: the record is still returned)
+            if writer is not None:
                 writer.close()
+            why = str(e) if isinstance(e, LogLockedError) else f"cannot write ({e})"
+            raise EpisodeLogError(f"hardware.log_file {h.log_file}: {why}") from None
+        done_port = controller.GetOutputPort(CONTROLLER_DONE)
+
+        def session_now(root):
+            return arm.emulator_session(arm.GetMyContextFromRoot(root))
+
+        def write_start(root):
+            """The `start` line, once: at the first monitor call (the end of Initialize: the arm
+            connected, its hello read), else before the `end` line."""
+            if "emulator_session" not in start:
+                start["emulator_session"] = session_now(root)
+                writer.write(start)
+
+        def truth_now(root):
+            return {k: (off, st, 1 if st == 0 else 0)
+                    for k, (off, st) in arm.truth(arm.GetMyContextFromRoot(root)).items()}
+
+        def monitor(root):
+            write_start(root)
+            log = seq.get_log(seq.GetMyContextFromRoot(root))
+            if len(log.rows) > writer.written:
+                truth = truth_now(root)
+                for rec in _records(dc.replace(log, rows=log.rows[writer.written:]), truth,
+                                    scenario):
+                    writer.write({"event": "iteration", **_nan_to_none(dc.asdict(rec))})
+                    writer.written += 1  # per row: an interrupt between rows loses or repeats none
+            if done_port.Eval(controller.GetMyContextFromRoot(root))[0] > 0.5:
+                return EventStatus.ReachedTermination(controller, "controller done")
+            return EventStatus.DidNothing()
+
+        simulator.set_monitor(monitor)
+        root = simulator.get_mutable_context()
+        # (from 0: the hardware diagram applies no simulator_config)
+        t_max = root.get_time() + episode_time_limit(scenario, hardware=True)
+        fault = ""
+        code = ErrorCode.OK  # the fault's ports.ErrorCode, named in its text (README: exit 1)
+        interrupted = None  # the KeyboardInterrupt (Ctrl-C, or SIGTERM) that ended it
+        lift = False  # a failure mid-episode that the drivers did not see (they lift on their own)
+        # The first SIGINT/SIGTERM interrupts the run; any later one, and any during the retreat,
+        # the log's end and closing the links, is only recorded: a second Ctrl-C during the
+        # retreat once left the tool in the slot with the log unfinished.
+        with episode_signals() as guard:
+            # record_only() in an inner finally, however the run ends: a signal that lands before
+            # it is still this try's KeyboardInterrupt (the retreat follows), and none can raise
+            # once an except clause below has begun (one there would escape the retreat).
+            try:
+                try:
+                    simulator.Initialize()
+                    simulator.AdvanceTo(t_max)
+                finally:
+                    guard.record_only()
+            # Raised only while connecting (nothing has moved yet): the link-owner check
+            # (twin.hardware) cannot fire with this function's one context.
+            except HardwareError as e:
+                fault, code = str(e), e.code
+            except RuntimeError as e:
+                fault, lift = f"hardware episode failed: {e}", True
+            except KeyboardInterrupt as e:  # (raised by the guard, which records from now on)
+                interrupted = e
+            except Exception as e:  # anything else (a log write on a full disk, a driver bug)
+                fault, lift = f"hardware episode failed: {type(e).__name__}: {e}", True
+            rows, outcome, why = [], "fault", fault
+            try:
+                if interrupted is not None:
+                    # Ctrl-C mid-cycle: the arm may be descending. Retreat as a fault does, log the
+                    # end, then let the interrupt through.
+                    fault = (f"{_interruption(interrupted)}; "
+                             f"{arm.abort(arm.GetMyContextFromRoot(root))}")
+                elif lift:
+                    fault = f"{fault}; {arm.abort(arm.GetMyContextFromRoot(root))}"
+                why = fault
+                log = seq.get_log(seq.GetMyContextFromRoot(root))
+                latched, message = hardware_fault(station, root)
+                if not fault and latched != ErrorCode.OK:
+                    fault = message
+                if code == ErrorCode.OK:
+                    code = latched if latched != ErrorCode.OK else log.fault_code
+                if not fault and not log.done:
+                    # No driver saw a fault, yet the cycle never ended (an arm that never reports
+                    # reached, a stalled controller): the tool may be in the slot.
+                    fault = (f"episode not finished within {t_max:.0f} s; "
+                             f"{arm.abort(arm.GetMyContextFromRoot(root))}")
+                rows = _records(log, truth_now(root), scenario)
+                monitor(root)  # rows recorded on the last step
+                outcome, why = _outcome(log, rows, fault)
+            except OSError as e:  # the log cannot take the last rows: the episode still ends
+                why = fault or f"hil log {h.log_file}: cannot write ({e})"
+            finally:
+                close_hardware(station)
+            # A rig script branches on the cause: the code's name leads the text (the sequencer's
+            # own "arm.status error 3 (SENSOR_LINK) ..." names it already).
+            name = ERROR_NAMES.get(int(code)) if code != ErrorCode.OK else None
+            if why and name and name not in why:
+                why = f"{name}: {why}"
+            # the initial offset is known only where the hardware reports ground truth (emulator)
+            initial = rows[0].true_offset_mm if rows else math.nan
+            session = session_now(root)
+            record = HardwareEpisodeRecord(variant=variant, initial_offset_mm=initial,
+                                           seed=emulator_seed, outcome=outcome,
+                                           insertions=len(rows), iterations=rows, fault=why,
+                                           emulator_session=session)
+            said = False
+            try:
+                write_start(root)  # (where the link never came up)
+                writer.write({"event": "end", "outcome": record.outcome,
+                              "insertions": record.insertions, "fault": record.fault,
+                              "emulator_seed": emulator_seed, "emulator_session": session,
+                              "wall": time.time()})
             except OSError as e:
-                if not said:
-                    print(f"ffc-twin: error: hil log {h.log_file}: cannot close it ({e}); the "
-                          "episode's rows up to here are in it", file=sys.stderr)
-    late = guard.late
-    if interrupted is not None or late:
-        raise EpisodeInterrupted(record, terminated=_is_termination(interrupted, late))
-    return record
+                said = True
+                print(f"ffc-twin: error: hil log {h.log_file}: cannot write its end ({e}); the "
+                      "episode's rows up to here are in it", file=sys.stderr)
+            finally:
+                try:  # (a full disk fails the close's flush again: the record is still returned)
+                    writer.close()
+                except OSError as e:
+                    if not said:
+                        print(f"ffc-twin: error: hil log {h.log_file}: cannot close it ({e}); the "
+                              "episode's rows up to here are in it", file=sys.stderr)
+        late = guard.late
+        if interrupted is not None or late:
+            raise EpisodeInterrupted(record, terminated=_is_termination(interrupted, late))
+        return record
 
 
 def _interruption(e) -> str:

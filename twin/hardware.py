@@ -19,7 +19,9 @@ opened in an initialization event, so building the diagram touches no I/O:
   `min_stroke_peak_counts`; neither is published) and saturated samples
   are reported on the driver's `hw.tactile_health` port (and as the station's
   fault, `arm.status` error code). The device is opened exclusively (flock): one held by another
-  process (a second `hil run`) is a SENSOR_LINK error at connection.
+  process (a second `hil run`) is a SENSOR_LINK error at connection, and so is one an earlier
+  station of this process still holds (never closed: the error says so, and how to free it,
+  `close_hardware(station)` or `close_open_hardware()`).
 - `ArmCycleDriver`: a TCP client of the arm controller speaking the JSON-lines protocol below. It
   turns each `arm.cycle_command` request into the study's cycle (Fig. 6C) with the simulated
   primitive's timing (twin.primitive): translate by the lateral move, settle `motion.settle_time`,
@@ -73,9 +75,11 @@ import dataclasses as dc
 import errno
 import json
 import math
+import os
 import re
 import socket
 import time
+import weakref
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -123,6 +127,40 @@ def _link_taken(system, code: int, mine: int, current: int) -> HardwareError:
                                "live context per hardware station (this context's open "
                                f"{mine or 'none'}, the link's {current}: re-Initialize this "
                                "context to take it back)")
+
+
+# The drivers of this process that hold a link open (weak: a driver goes with its station; the
+# registry keeps none alive). A second open of a sensor this process holds fails as one another
+# process holds does (flock is per open file): a notebook cell run again after a Ctrl-C, whose
+# station was never closed, was told "another `ffc-twin hil run`" of its own process.
+_OPEN_DRIVERS = weakref.WeakSet()
+
+# How to free a link an earlier station of this process holds (in the in-use errors).
+_HOLDER_HERE = ("an earlier hardware station in this process holds it (its links never closed: "
+                "an episode interrupted before `twin.hardware.close_hardware(station)`, e.g. a "
+                "notebook cell run again after Ctrl-C): lift and close that station "
+                "(`arm.abort(...)`, then `close_hardware(station)`), or close every link this "
+                "process holds with `twin.hardware.close_open_hardware()` (a tool left in the "
+                "slot is lifted straight up by the next run's homing)")
+
+
+def _same_device(a: str, b: str) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except (OSError, TypeError, ValueError):
+        return False
+
+
+def close_open_hardware() -> int:
+    """Close every hardware link (tactile sensor, arm connection) this process holds open, of
+    whatever station; the number closed. For a link an unreachable earlier station still holds
+    (a notebook cell re-run after an interrupted episode: its `station` gone with the cell):
+    nothing is lifted (that needs the station's context: `ArmCycleDriver.abort`); a tool left
+    in the slot is lifted straight up by the next connection's homing."""
+    drivers = [d for d in list(_OPEN_DRIVERS) if d.is_open()]
+    for driver in drivers:
+        driver.close()
+    return len(drivers)
 
 
 # --- pure pieces -----------------------------------------------------------------------------
@@ -199,7 +237,13 @@ def _reply_vector(reply: dict, key: str, size: int) -> tuple:
 # --- the arm client --------------------------------------------------------------------------
 
 class ArmClient:
-    """Blocking JSON-lines client of the arm protocol; every read bounded by `timeout` s."""
+    """Blocking JSON-lines client of the arm protocol; every read bounded by `timeout` s, and
+    every reply line by MAX_REPLY_BYTES."""
+
+    # A reply line is a few hundred bytes (a status: ~600): this many without a line end is
+    # no reply of the protocol (another service on the port, a stream that ends no line). Read
+    # on until read_timeout, the buffer grew without bound and each recv rescanned all of it.
+    MAX_REPLY_BYTES = 65536
 
     def __init__(self, host: str, port: int, timeout: float):
         self.timeout = timeout
@@ -238,6 +282,12 @@ class ArmClient:
                     if not chunk:
                         raise ConnectionError("connection closed by the arm controller")
                     self._buf += chunk
+                    if b"\n" not in chunk and len(self._buf) > self.MAX_REPLY_BYTES:
+                        head, self._buf = self._buf[:40], b""  # (bounded: dropped)
+                        raise ValueError(
+                            f"over {self.MAX_REPLY_BYTES} bytes without a line end "
+                            f"(ArmClient.MAX_REPLY_BYTES; {head!r}...): not the arm protocol "
+                            "(another service on hardware.arm_port?)")
                 line, self._buf = self._buf.split(b"\n", 1)
                 reply = json.loads(line)
                 if not isinstance(reply, dict):
@@ -349,13 +399,22 @@ class SerialTactileSensor(LeafSystem):
     def _set(self, state, value: TactileState):
         state.get_mutable_abstract_state(self._state_index).set_value(value)
 
+    def is_open(self) -> bool:
+        return self._serial is not None
+
     def close(self):
+        _OPEN_DRIVERS.discard(self)
         if self._serial is not None:
             try:
                 self._serial.close()
             except Exception:  # noqa: BLE001 - closing a dead port must not mask the fault
                 pass
             self._serial = None
+
+    def _holder_here(self, dev: str) -> bool:
+        """Whether another tactile driver of this process holds `dev` open."""
+        return any(isinstance(d, SerialTactileSensor) and d is not self and d.is_open()
+                   and _same_device(dev, d._serial.port) for d in list(_OPEN_DRIVERS))
 
     def _DoOpen(self, context, state):
         import serial
@@ -375,10 +434,11 @@ class SerialTactileSensor(LeafSystem):
             self._serial.reset_input_buffer()
         except (serial.SerialException, OSError) as e:
             if getattr(e, "errno", None) in (errno.EAGAIN, errno.EWOULDBLOCK):
+                holder = (_HOLDER_HERE if self._holder_here(dev) else
+                          "another process holds it open exclusively (likely another "
+                          "`ffc-twin hil run` on this sensor; one episode at a time)")
                 raise HardwareError(ErrorCode.SENSOR_LINK,
-                                    f"tactile sensor: {dev} is in use: another process holds "
-                                    "it open exclusively (likely another `ffc-twin hil run` "
-                                    "on this sensor; one episode at a time)") from e
+                                    f"tactile sensor: {dev} is in use: {holder}") from e
             raise HardwareError(ErrorCode.SENSOR_LINK,
                                 f"tactile sensor: cannot open {dev}: {e}") from e
         except (ValueError, OverflowError) as e:
@@ -389,6 +449,7 @@ class SerialTactileSensor(LeafSystem):
             raise HardwareError(ErrorCode.SENSOR_LINK,
                                 f"tactile sensor: cannot open {dev} at hardware.sensor_baud = "
                                 f"{self._hw.sensor_baud!r}: {type(e).__name__}: {e}") from e
+        _OPEN_DRIVERS.add(self)
         self._set(state, TactileState(last_sample_wall=time.monotonic(), link=self._opens))
         return EventStatus.Succeeded()
 
@@ -676,7 +737,11 @@ class ArmCycleDriver(LeafSystem):
         """{seq: (offset_mm, status)} reported by an emulator; empty on real hardware."""
         return {seq: (off, st) for seq, off, st in self._get(context).truth}
 
+    def is_open(self) -> bool:
+        return self._client is not None
+
     def close(self):
+        _OPEN_DRIVERS.discard(self)
         if self._client is not None:
             self._client.close()
             self._client = None
@@ -737,7 +802,17 @@ class ArmCycleDriver(LeafSystem):
         self.close()
         self._connects += 1
         self._client = ArmClient(self._hw.arm_host, self._hw.arm_port, self._hw.read_timeout)
-        hello = self._client.request("hello", client="ffc-twin")
+        _OPEN_DRIVERS.add(self)
+        try:
+            hello = self._client.request("hello", client="ffc-twin")
+        except HardwareError as e:
+            # (an emulator answers a second client IN_USE: where the first is this process's)
+            where = (self._hw.arm_host, self._hw.arm_port)
+            if "IN_USE" in str(e) and any(
+                    isinstance(d, ArmCycleDriver) and d is not self and d.is_open()
+                    and (d._hw.arm_host, d._hw.arm_port) == where for d in list(_OPEN_DRIVERS)):
+                raise HardwareError(e.code, f"{e}: {_HOLDER_HERE}") from e
+            raise
         if hello.get("protocol") != PROTOCOL_VERSION:
             raise HardwareError(ErrorCode.ARM_LINK,
                                 f"arm speaks protocol {hello.get('protocol')!r}, "
@@ -1053,6 +1128,9 @@ def hardware_fault(station, root_context):
 
 
 def close_hardware(station):
-    """Close both drivers' I/O handles (safe to call twice)."""
+    """Close both drivers' I/O handles (safe to call twice). Call it however the episode ends
+    (`try: ... finally: close_hardware(station)`, after `arm.abort(...)` where it did not end):
+    links left open hold the sensor (exclusive) and the arm for the rest of the process, and a
+    second station's open then fails as "in use" (`close_open_hardware` frees them)."""
     for driver in hardware_drivers(station):
         driver.close()

@@ -15,8 +15,9 @@ stroke. A journal (JSON lines) records commands, strokes and faults for the test
 
 Sessions: each client that takes the arm (one at a time) is the next session, 0, 1, ..., told
 in its hello reply (`session`). The random draws restart per session from (--seed, session):
-the idle noise, the replay's series choice, and the twin's station (built again at the FFC's
-current offset for every session after the first, with `twin_station_seed`). What carries over
+the idle noise, the replay's series choice, and the twin's station (started again at the FFC's
+current offset for every session after the first, with `twin_station_seed`, as a station built
+there would start; built once). What carries over
 from one client to the next is the rig's physical state: the arm's pose and the hidden offset.
 """
 
@@ -50,6 +51,11 @@ RAW_BIAS = np.array([120.0, -80.0, 40.0])  # counts the real sensor shows before
 # (a suspended process, a slow pass) is worked off a few dozen samples at a time, each pass
 # a millisecond or so, so `status` replies and SIGTERM never wait for a second of samples.
 MAX_SAMPLES_PER_PASS = 32
+# Bytes a client may send without a line end: a request is one short JSON line (~150 bytes; a
+# move_to with six poses' digits ~300). A client past this is not speaking the protocol (or
+# floods): it is answered BAD_REQUEST and dropped. Unbounded, its buffer grew with every recv,
+# each concatenated and split again whole (162 -> 392 MB, each chunk slower than the last).
+MAX_REQUEST_BYTES = 4096
 
 
 def _number(v) -> bool:
@@ -210,32 +216,89 @@ class TwinBackend:
 
         self._ports = ports
         self._scenario = scenario
+        self._kin = None  # twin.station.ArmKinematics, for a restart's start pose
         self._build(offset_mm, seed)
-        self._rebuild_seed = None  # a new session's station seed, built at its first stroke
+        self._restart_seed = None  # a new session's station seed, restarted at its first stroke
 
     def _build(self, offset_mm: float, seed: int):
         """The station (physics + sensor, seeded `seed`) with the FFC at `offset_mm`, its
-        simulator initialized, its sample and cycle counters at 0."""
-        from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
-
+        simulator initialized, its sample and cycle counters at 0. Built once: pydrake never
+        frees a diagram holding Python systems (Drake issue #22515), and a station built per
+        session kept ~2.7 MB each for the emulator's life; later sessions `_restart` it."""
         from twin.station import MakeStation
 
         self._station = MakeStation(self._scenario, offset_mm=offset_mm, seed=seed)
+        self._start()
+
+    def _start(self, at=None):
+        """A new simulator on the station from its defaults (`at(context)` edits the state
+        first), initialized, the command fixed at [0, 0] and the cycle count at 0: a session
+        starts as a fresh station's first cycle would."""
+        from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
+
         self._sim = Simulator(self._station)
         ApplySimulatorConfig(self._scenario.simulator_config, self._sim)
         self._ctx = self._sim.get_mutable_context()
+        if at is not None:
+            at(self._ctx)
         self._cmd = self._station.GetInputPort(self._ports.ARM_CYCLE_COMMAND)
         self._cmd.FixValue(self._ctx, [0.0, 0.0])
         self._sim.Initialize()
         self._seq = 0
 
+    def _restart(self, offset_mm: float, seed: int):
+        """The station started again as `MakeStation(offset_mm=offset_mm, seed=seed)` starts
+        one, without building one: the start pose's IK and the pad's rest pose on the finger
+        as the default state of the plant and the joint reference, the primitive's hold at
+        the offset in the new context, and the seed of the sensor's noise and the arm's
+        actuation error (pure functions of it and the station's sample / cycle counters,
+        which restart at 0). A test checks the strokes against a fresh build's."""
+        from pydrake.math import RigidTransform
+
+        from twin.primitive import hold_plan, pack_plan
+        from twin.scenario import ScenarioError
+        from twin.station import Q_GUESS, ArmKinematics, pad_rest_deformation, tool_height
+
+        sc, station = self._scenario, self._station
+        offset_mm = float(offset_mm)
+        if not np.isfinite(offset_mm) or abs(offset_mm) > sc.arm.max_lateral_mm:
+            raise ScenarioError(f"offset_mm = {offset_mm!r}: outside the lateral workspace "
+                                f"±arm.max_lateral_mm = ±{sc.arm.max_lateral_mm} mm")
+        if self._kin is None:
+            self._kin = ArmKinematics(sc)
+        z = tool_height(sc)
+        q0 = self._kin.solve(np.array([1e-3 * offset_mm, 0.0, z]), Q_GUESS,
+                             what="start pose (offset_mm)")
+        # MakeStation's defaults, set as it sets them (the same calls, the same state)
+        plant = station.GetSubsystemByName("plant")
+        plant.SetDefaultPositions(plant.GetFrameByName("tool0").model_instance(), q0)
+        X_GP = plant.GetFrameByName("pad_mount").GetFixedPoseInBodyFrame()
+        sag = pad_rest_deformation(sc)[0]
+        plant.SetDefaultFloatingBaseBodyPose(plant.GetBodyByName("pad"), self._kin.fk_gripper(
+            q0).multiply(RigidTransform(X_GP.translation() + [0.0, 0.0, sag])))
+        station.GetSubsystemByName("reference_interpolator").configure_default_state(
+            np.asarray(q0, dtype=float))
+        primitive = station.GetSubsystemByName("primitive")
+        # (seeds held by the systems, not their state: InsertionPrimitive, MagneticTactileSensor)
+        primitive._seed = int(seed)
+        station.GetSubsystemByName("sensor")._seed = int(seed)
+        # InsertionPrimitive's initial state: no cycle, x at the offset, holding q0 at z
+        hold = np.concatenate([[0.0, 0.0, offset_mm, 0.0, 0.0],
+                               pack_plan(hold_plan(q0, offset_mm, z))])
+
+        def at(ctx):
+            primitive.GetMyMutableContextFromRoot(ctx).SetDiscreteState(primitive._state, hold)
+
+        self._start(at)
+
     def begin_session(self, seed: int, session: int) -> dict:
-        """A new arm client: after the first, the station is built again (at the FFC's
-        current offset, in the worker before the session's first stroke: it takes seconds)
-        with `twin_station_seed(seed, session)`, its noise and actuation error restarting
-        from their first sample and cycle. Its first client uses the station as built."""
+        """A new arm client: after the first, the station starts again (at the FFC's current
+        offset, in the worker before the session's first stroke) with
+        `twin_station_seed(seed, session)`, its noise and actuation error restarting from
+        their first sample and cycle, as a station built there with that seed would. Its
+        first client uses the station as built."""
         if session:
-            self._rebuild_seed = twin_station_seed(seed, session)
+            self._restart_seed = twin_station_seed(seed, session)
         return {"station_seed": twin_station_seed(seed, session)}
 
     @property
@@ -248,9 +311,9 @@ class TwinBackend:
     def stroke(self, lateral_move_mm: float) -> np.ndarray:
         from twin.station import StationError, await_stroke, cycle_duration
 
-        if self._rebuild_seed is not None:  # (in the worker thread, as the stroke is)
-            seed, self._rebuild_seed = self._rebuild_seed, None
-            self._build(self.offset_mm, seed)
+        if self._restart_seed is not None:  # (in the worker thread, as the stroke is)
+            seed, self._restart_seed = self._restart_seed, None
+            self._restart(self.offset_mm, seed)
         self._seq += 1
         self._cmd.FixValue(self._ctx, [float(self._seq), float(lateral_move_mm)])
         status_port = self._station.GetOutputPort(self._ports.ARM_STATUS)
@@ -841,7 +904,7 @@ class Emulator:
                 if not chunk:
                     self._drop_client(sock)
                     continue
-                buf = self.clients[sock] + chunk
+                buf = self.clients[sock] + chunk  # (bounded: MAX_REQUEST_BYTES + a recv)
                 *lines, buf = buf.split(b"\n")
                 self.clients[sock] = buf
                 for line in lines:
@@ -852,6 +915,20 @@ class Emulator:
                         sock.sendall((json.dumps(reply) + "\n").encode())
                     except OSError:
                         break
+                if len(buf) > MAX_REQUEST_BYTES:
+                    self._drop_flooding_client(sock, buf)
+
+    def _drop_flooding_client(self, sock, buf: bytes):
+        """Answer a client that sent more than MAX_REQUEST_BYTES without a line end
+        BAD_REQUEST (id null: no request was read) and hang up on it; journalled. Its arm, if
+        it held it, is free for the next client."""
+        message = (f"over {MAX_REQUEST_BYTES} bytes without a line end (MAX_REQUEST_BYTES): "
+                   "a request is one JSON object per line; connection closed")
+        reply = self._error_reply(buf[:200], None, "dropped_client", "BAD_REQUEST", message,
+                                  pending_bytes=len(buf))
+        with contextlib.suppress(OSError):  # (best effort: a flood need not read replies)
+            sock.send((json.dumps(reply) + "\n").encode(), socket.MSG_DONTWAIT)
+        self._drop_client(sock)
 
     def _drop_client(self, sock):
         del self.clients[sock]
