@@ -565,7 +565,8 @@ def _run(args, t0, spec, scenario, out_dir, identity, accept, workers, notes) ->
     nothing_to_resume = args.resume and not (out_dir / STORE_NAME).exists()
     try:
         store = StudyStore.open_for(out_dir, identity, spec.scenario_yaml, resume=args.resume,
-                                    rehash=accept[0], by_content=accept[1])
+                                    rehash=accept[0], by_content=accept[1],
+                                    max_insertions=scenario.memory.max_iterations)
     except StoreError as e:
         raise CliError(str(e)) from None
     try:

@@ -74,6 +74,25 @@ def provenance() -> dict:
     return dict(versions(), report_written_utc=utc_now())
 
 
+def versions_text(entries) -> str:
+    """`StudyStore.unit_versions` as the report says it: each version set that computed units,
+    with how many (a resumed study may hold units of several)."""
+    parts = []
+    for e in entries:
+        n = e.get("units", 0)
+        runs = f"{n} (unit, variant) run{'' if n == 1 else 's'}"
+        if "versions" in e:  # (a runs row this version cannot read)
+            parts.append(f"{e['versions']}: {runs}")
+        elif all(v == "unknown" for k, v in e.items() if k != "units"):
+            parts.append(f"versions unknown (computed before ffc-twin recorded them in the "
+                         f"store): {runs}")
+        else:
+            parts.append(f"ffc-twin {e.get('ffc_twin_version')} (drake {e.get('drake_version')}"
+                         f", torch {e.get('torch_version')}, numpy {e.get('numpy_version')}): "
+                         f"{runs}")
+    return "; ".join(parts) or "none"
+
+
 def _b64_png(path: Path) -> str:
     return base64.b64encode(Path(path).read_bytes()).decode("ascii")
 
@@ -220,7 +239,9 @@ def build(store: StudyStore, out_dir, scenario, *, tier: str, variants, offset_r
           wall_s: float, info: dict, replay_html: Path = None) -> dict:
     """Write every output of a finished study; returns the full summary dict."""
     out_dir = Path(out_dir)
-    info = dict(info, **provenance())
+    # The writer of the report, and every version set that computed the study's units (after
+    # `--resume` under another version, more than one).
+    info = dict(info, **provenance(), units_by_versions=store.unit_versions())
     r = scenario.regions
     K = scenario.memory.max_iterations
     lo, hi = offset_range_mm
@@ -472,14 +493,18 @@ def _html(full, figs, scenario, info, trials_csv, its_csv, replay_html):
                f"ffc-twin {html.escape(str(info.get('ffc_twin_version', '')))} (drake "
                f"{html.escape(str(info.get('drake_version', '')))}, torch "
                f"{html.escape(str(info.get('torch_version', '')))}, numpy "
-               f"{html.escape(str(info.get('numpy_version', '')))}).</p>")
+               f"{html.escape(str(info.get('numpy_version', '')))}); the study's units were "
+               f"computed by {html.escape(versions_text(info.get('units_by_versions', ())))}."
+               "</p>")
 
     def img(key, alt):
         return (f'<figure><img alt="{html.escape(alt)}" src="data:image/png;base64,'
                 f'{_b64_png(figs[key])}"/><figcaption>{html.escape(alt)}</figcaption></figure>')
 
     fig7 = "".join(img(f"fig7_{k}", f"Fig. 7{k}: {t}") for k, t in figures.PANELS.items())
-    info_rows = [[html.escape(str(k)), html.escape(str(v))] for k, v in info.items()]
+    info_rows = [[html.escape(str(k)),
+                  html.escape(versions_text(v) if k == "units_by_versions" else str(v))]
+                 for k, v in info.items()]
     replay = ""
     if replay_html is not None and Path(replay_html).is_file():
         doc = Path(replay_html).read_text(encoding="utf-8", errors="replace")

@@ -11,13 +11,22 @@ reader without write access to its folder can open — a WAL file needs its `-sh
 - `iterations(trial, variant, iteration, action, true_status, true_offset_mm, perception,
   estimate, reliability, inserted, zero_mass, stop)`.
 - `units(unit, variant, n_trials, wall_s)`: the completion marker of one unit of work.
+- `runs(run, versions, first_unit_utc)`: one row per run (invocation) that committed a unit,
+  with `twin.provenance.versions()` of its process (JSON) and the UTC time of its first unit;
+  `unit_runs(unit, variant, run)`: the run that computed each unit, written in the unit's
+  transaction. A store made before these tables has units without a run: their versions are
+  "unknown" (`unit_versions`). Versions are not part of the identity: a newer ffc-twin resumes
+  an older one's study (the report lists each version set with its units).
 While a run holds the study, `.study.lock` beside the store names it (its pid and host: a
 second run's refusal names them; `_lock_study`).
 
 A unit's trial rows, iteration rows and its marker are written in ONE transaction, committed as
 soon as the unit finishes. A `kill -9` therefore leaves whole units or nothing (SQLite's
 atomic commit), and `--resume` reruns exactly the units without a marker. Rows are only ever
-inserted; primary keys make a duplicated row an error instead of a silent double count. A store
+inserted; primary keys make a duplicated row an error instead of a silent double count. Before
+it resumes, `--resume` checks the committed rows are a study's own (`rows_problem`: each unit's
+trial count, each trial's outcome and insertions, the iteration rows): a store edited
+or damaged since is refused, naming the table, the row and the field. A store
 killed while it was made (before its meta was committed) holds no study: the next run, plain or
 `--resume`, starts the study in it (`_holds_no_study`); one with any row is never taken over.
 """
@@ -32,6 +41,10 @@ from pathlib import Path
 from reliability.records import EpisodeRecord, IterationRecord
 
 STORE_NAME = "study.sqlite"
+# The layout of the rows that make a study's results (meta, units, trials, iterations), part of
+# the identity. The tables `runs` and `unit_runs` were added beside them without changing it:
+# an older store resumes (its units' versions unknown), and an older version resumes a newer
+# store (it ignores them; the units it adds have no run).
 SCHEMA_VERSION = "1"
 
 _SCHEMA = """
@@ -50,6 +63,11 @@ CREATE TABLE IF NOT EXISTS iterations (
     perception INTEGER NOT NULL, estimate INTEGER NOT NULL, reliability REAL,
     inserted INTEGER NOT NULL, zero_mass INTEGER NOT NULL, stop INTEGER NOT NULL,
     PRIMARY KEY (trial, variant, iteration)) WITHOUT ROWID;
+CREATE TABLE IF NOT EXISTS runs (
+    run INTEGER PRIMARY KEY, versions TEXT NOT NULL, first_unit_utc TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS unit_runs (
+    unit INTEGER NOT NULL, variant TEXT NOT NULL, run INTEGER NOT NULL,
+    PRIMARY KEY (unit, variant)) WITHOUT ROWID;
 """
 
 # Keys of `meta` that define the study; a resume must match all of them.
@@ -84,8 +102,12 @@ def scenario_differences(stored_yaml: str, this_yaml: str, most: int = 6,
                          ignore=()) -> str:
     """The dotted fields two dumped scenarios set differently, `a.b: stored X, this run Y`
     joined ("" when either text does not parse, or they differ only in form), leaving out the
-    fields in `ignore`."""
+    fields in `ignore`. A text whose aliases stand for more values than a scenario
+    (`twin.scenario.check_yaml_expansion`: a stored text edited into a "billion laughs") does
+    not parse here either: walking it, comparing or printing its values would expand them."""
     import yaml
+
+    from twin.scenario import ScenarioError, check_yaml_expansion
 
     def flat(node, prefix=""):
         if isinstance(node, dict):
@@ -101,8 +123,10 @@ def scenario_differences(stored_yaml: str, this_yaml: str, most: int = 6,
         return next(iter(node.values())) if isinstance(node, dict) and len(node) == 1 else node
 
     try:
+        for text in (stored_yaml, this_yaml):
+            check_yaml_expansion(text, "")
         a, b = flat(body(stored_yaml)), flat(body(this_yaml))
-    except yaml.YAMLError:
+    except (yaml.YAMLError, ScenarioError):
         return ""
     keys = [k for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k) and k not in ignore]
     text = "; ".join(f"{k}: stored {a.get(k)!r}, this run {b.get(k)!r}" for k in keys[:most])
@@ -134,6 +158,7 @@ class StudyStore:
         self._lock = None  # the study's lock (`open_for`: a `_StudyLock`), released by close()
         # made by `open_for` over a store file that held no study (`_holds_no_study`)
         self.leftover = False
+        self._run = None  # this run's row of `runs`, made with its first unit (write_rows)
         self.conn = sqlite3.connect(str(self.path), isolation_level=None)  # explicit BEGIN
         self.conn.execute("PRAGMA journal_mode=WAL")
         # NORMAL in WAL mode: a committed unit survives a process kill (not an OS crash);
@@ -144,7 +169,7 @@ class StudyStore:
     # -- identity ---------------------------------------------------------------------------
     @classmethod
     def open_for(cls, out_dir: Path, identity: dict, scenario_yaml: str, resume: bool, *,
-                 rehash=None, by_content=()):
+                 rehash=None, by_content=(), max_insertions=None):
         """Create a new store in `out_dir`, or reopen it for `--resume` after checking identity.
 
         `rehash(scenario_yaml)`: this run's scenario hash of a stored scenario text (read by
@@ -152,11 +177,14 @@ class StudyStore:
         stored under another hash (over its whole text, or before a field was added): it is
         this study where that gives this run's hash (`_rehashed`). `by_content`:
         scenario fields (dotted) this run's hash leaves out because their content is checked by
-        another key; not named as a difference.
+        another key; not named as a difference. `max_insertions`: the study's K
+        (memory.max_iterations), the most insertions a resumed store's trial may hold
+        (`rows_problem`; None: not bounded above).
 
         Raises StoreError before any work when the folder holds another study (or any study
-        without `--resume`), or when another running study holds it (naming its pid): the
-        store keeps an exclusive lock on its file until `close` (`_lock_study`).
+        without `--resume`), when its committed rows are no study's own (`rows_problem`), or
+        when another running study holds it (naming its pid): the store keeps an exclusive
+        lock on its file until `close` (`_lock_study`).
         """
         out_dir = Path(out_dir)
         path = out_dir / STORE_NAME
@@ -167,7 +195,7 @@ class StudyStore:
         lock = _lock_study(out_dir, path) if path.exists() else None
         try:
             store = cls._open_locked(out_dir, path, identity, scenario_yaml, resume, lock,
-                                     rehash, tuple(by_content))
+                                     rehash, tuple(by_content), max_insertions)
         except BaseException:
             if lock is not None:
                 lock.close()
@@ -176,7 +204,7 @@ class StudyStore:
 
     @classmethod
     def _open_locked(cls, out_dir, path, identity, scenario_yaml, resume, lock, rehash,
-                     by_content):
+                     by_content, max_insertions):
         leftover = lock is not None and _holds_no_study(path)
         if lock is not None and not leftover:  # the store existed (locked by open_for)
             if not resume:
@@ -238,6 +266,18 @@ class StudyStore:
             except sqlite3.Error as e:
                 store.close()
                 raise StoreError(_unreadable_store(path, e)) from None
+            # ... and its rows a study's own: a store edited by hand (an outcome 'banana',
+            # insertions -7, a trial's rows deleted) resumed, and its report counted them.
+            try:
+                problem = store.rows_problem(stored, max_insertions)
+            except sqlite3.Error as e:
+                store.close()
+                raise StoreError(_unreadable_store(path, e)) from None
+            if problem:
+                store.close()
+                raise StoreError(f"{path}: not this study's rows as it wrote them (edited or "
+                                 f"damaged since): {problem}; the study cannot be resumed from "
+                                 "it: restore the store from a copy, or choose another --out")
             store._lock = lock
             return store
         # No store, or one that holds no study (`leftover`: a run stopped while it made it, by
@@ -297,7 +337,8 @@ class StudyStore:
         if found:
             store.close()
             return cls.open_for(out_dir, identity, scenario_yaml, resume,
-                                rehash=rehash, by_content=by_content)
+                                rehash=rehash, by_content=by_content,
+                                max_insertions=max_insertions)
         return store
 
     def meta(self) -> dict:
@@ -326,15 +367,170 @@ class StudyStore:
         self.write_rows(unit, variant, trial_rows, iter_rows, wall_s)
 
     def write_rows(self, unit: int, variant: str, trial_rows, iter_rows, wall_s: float):
+        """One unit's rows, its marker and the run that computed it, in one transaction (this
+        run's `runs` row is made with its first unit: a run that adds none leaves none)."""
+        run = self._run
         with self.transaction():
+            if run is None:
+                from twin.provenance import utc_now, versions
+
+                run = self.conn.execute(
+                    "INSERT INTO runs (versions, first_unit_utc) VALUES (?, ?)",
+                    (identity_json(versions()), utc_now())).lastrowid
             self.conn.executemany("INSERT INTO trials VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                                   trial_rows)
             self.conn.executemany(
                 "INSERT INTO iterations VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", iter_rows)
             self.conn.execute("INSERT INTO units VALUES (?, ?, ?, ?)",
                               (int(unit), variant, len(trial_rows), float(wall_s)))
+            # (OR REPLACE: a row left by a unit whose other rows were deleted since, by hand,
+            # to have it rerun; the marker is the unit's truth, this table only says who ran it)
+            self.conn.execute("INSERT OR REPLACE INTO unit_runs VALUES (?, ?, ?)",
+                              (int(unit), variant, run))
+        self._run = run  # (committed: a rolled-back first unit made no run)
 
     # -- reading ----------------------------------------------------------------------------
+    def unit_versions(self) -> list:
+        """Every version set that computed committed units, in the order they first ran:
+        [{ffc_twin_version, drake_version, torch_version, numpy_version, units}] (`units`:
+        (unit, variant) runs); units of a store made before versions were recorded (no
+        `unit_runs` row) have each version "unknown"."""
+        from twin.provenance import versions
+
+        unknown = dict.fromkeys(versions(), "unknown")
+        rows = self.conn.execute(
+            "SELECT r.versions, COUNT(*) FROM units u LEFT JOIN unit_runs ur "
+            "ON ur.unit = u.unit AND ur.variant = u.variant LEFT JOIN runs r ON r.run = ur.run "
+            "GROUP BY r.versions ORDER BY MIN(COALESCE(r.run, 0))").fetchall()
+        out = []
+        for text, n in rows:
+            try:
+                found = json.loads(text) if text is not None else unknown
+            except ValueError:  # (not this version's JSON: said as it is)
+                found = {"versions": text}
+            out.append(dict(found if isinstance(found, dict) else {"versions": text},
+                            units=int(n)))
+        return out
+
+    def rows_problem(self, stored: dict, max_insertions=None) -> str:
+        """Why the committed rows are not the study's own as its runs wrote them ("" when they
+        are), naming the table, the row and the field: a unit marker whose n_trials is not
+        the unit's trial count (min(unit size, trials - unit · unit size), from the identity
+        in `stored`, the store's meta) or not the trial rows it has; a trial row without a
+        marker, outside the study's trials or in another unit than its trial's; an outcome
+        none of `reliability.records.OUTCOMES`; insertions not an integer in
+        0..`max_insertions` (the study's K; None: >= 0); iteration rows other than the
+        trials' insertions in total (one row per stroke; the trial whose rows differ is named).
+        A few aggregate queries, about one scan of each table (measured on a 100,000-trial
+        matrix store, 200,000 trial and 400,000 iteration rows: ~0.25 s, beside its
+        quick_check's 0.12 s); the per-unit and per-trial counts are grouped only where the
+        totals disagree (without the identity's trials and unit size, always per unit)."""
+        from reliability.records import OUTCOMES
+
+        def as_int(key):
+            try:
+                value = int(stored.get(key))
+            except (TypeError, ValueError):
+                return None
+            return value if value >= 1 else None
+
+        trials, size = as_int("trials"), as_int("unit_size")
+        try:
+            variants = json.loads(stored.get("variants") or "")
+        except ValueError:
+            variants = None
+        if not (isinstance(variants, list) and all(isinstance(v, str) for v in variants)):
+            variants = None
+        known = trials is not None and size is not None
+        K = max_insertions
+
+        def row(trial, variant):
+            return f"row (trial {trial!r}, variant {variant!r})"
+
+        # Each trial's fields, in one scan.
+        names = {f"o{i}": o for i, o in enumerate(OUTCOMES)}
+        hit = self.conn.execute(
+            f"SELECT trial, variant, unit, outcome, insertions FROM trials WHERE outcome NOT IN "
+            f"({', '.join(':' + k for k in names)}) OR typeof(insertions) != 'integer' "
+            "OR insertions < 0 OR (:k IS NOT NULL AND insertions > :k) "
+            "OR typeof(trial) != 'integer' OR typeof(unit) != 'integer' OR (:trials IS NOT NULL "
+            "AND (trial < 0 OR trial >= :trials OR trial / :size != unit)) LIMIT 1",
+            dict(names, k=K, trials=trials if known else None, size=size)).fetchone()
+        if hit is not None:
+            trial, variant, unit, outcome, insertions = hit
+            at = f"table trials, {row(trial, variant)}"
+            if outcome not in OUTCOMES:
+                return f"{at}: outcome {outcome!r} is none of {', '.join(OUTCOMES)}"
+            if not isinstance(insertions, int) or insertions < 0 or (
+                    K is not None and insertions > K):
+                most = f"0..{K} (K = memory.max_iterations)" if K is not None else ">= 0"
+                return f"{at}: insertions {insertions!r} is not an integer {most}"
+            if not isinstance(trial, int) or (known and not 0 <= trial < trials):
+                return (f"{at}: trial {trial!r} is not one of the study's trials"
+                        + (f" 0..{trials - 1}" if known else " (an integer)"))
+            return (f"{at}: unit {unit!r} is not the trial's unit"
+                    + (f" {trial // size} (trials in units of {size})" if known else ""))
+        # Each unit marker: one of the study's units and variants, with its trial count.
+        if known or variants is not None:
+            names = {f"v{i}": v for i, v in enumerate(variants or ())}
+            n_units = -(-trials // size) if known else None
+            hit = self.conn.execute(
+                "SELECT unit, variant, n_trials FROM units WHERE (:units IS NOT NULL AND "
+                "(typeof(unit) != 'integer' OR unit < 0 OR unit >= :units OR "
+                "n_trials != MIN(:size, :trials - unit * :size)))"
+                + (f" OR variant NOT IN ({', '.join(':' + k for k in names)})"
+                   if variants is not None else "") + " LIMIT 1",
+                dict(names, units=n_units, size=size, trials=trials)).fetchone()
+            if hit is not None:
+                unit, variant, n = hit
+                at = f"table units, row (unit {unit!r}, variant {variant!r})"
+                if variants is not None and variant not in variants:
+                    return (f"{at}: variant {variant!r} is none of the study's "
+                            f"({', '.join(variants)})")
+                if not isinstance(unit, int) or not 0 <= unit < n_units:
+                    return f"{at}: unit {unit!r} is not one of the study's units 0..{n_units - 1}"
+                return (f"{at}: n_trials {n!r}, but the unit has "
+                        f"{min(size, trials - unit * size)} trials ({trials} trials in units of "
+                        f"{size})")
+        # Each trial row under a marker, and each marker over its trial rows.
+        hit = self.conn.execute(
+            "SELECT trial, variant, unit FROM trials t WHERE NOT EXISTS (SELECT 1 FROM units u "
+            "WHERE u.unit = t.unit AND u.variant = t.variant) LIMIT 1").fetchone()
+        if hit is not None:
+            return (f"table trials, {row(hit[0], hit[1])}: unit {hit[2]!r} has no completion "
+                    "marker in table units")
+        n_trials, marked, n_iterations, insertions = self.conn.execute(
+            "SELECT (SELECT COUNT(*) FROM trials), (SELECT TOTAL(n_trials) FROM units), "
+            "(SELECT COUNT(*) FROM iterations), (SELECT TOTAL(insertions) FROM trials)"
+        ).fetchone()
+        # With the trials distinct (the key) and each within its unit (checked above), equal
+        # totals mean each unit holds its n_trials; without the identity's sizes, grouped.
+        if not known or n_trials != marked:
+            hit = self.conn.execute(
+                "SELECT u.unit, u.variant, u.n_trials, COALESCE(c.n, 0) FROM units u LEFT JOIN "
+                "(SELECT unit, variant, COUNT(*) AS n FROM trials GROUP BY unit, variant) c "
+                "ON c.unit = u.unit AND c.variant = u.variant WHERE COALESCE(c.n, 0) != "
+                "u.n_trials LIMIT 1").fetchone()
+            if hit is not None:
+                return (f"table units, row (unit {hit[0]!r}, variant {hit[1]!r}): n_trials "
+                        f"{hit[2]!r}, but table trials holds {hit[3]} of its rows")
+        if n_iterations != insertions:
+            # (each trial's rows counted along the key of iterations: no sort)
+            hit = self.conn.execute(
+                "SELECT t.trial, t.variant, t.insertions, "
+                "(SELECT COUNT(*) FROM iterations i WHERE i.trial = t.trial AND "
+                "i.variant = t.variant) AS n FROM trials t WHERE n != t.insertions LIMIT 1"
+            ).fetchone()
+            if hit is not None:
+                return (f"table iterations, {row(hit[0], hit[1])}: {hit[3]} rows, but the "
+                        f"trial's insertions are {hit[2]} (one row per stroke)")
+            hit = self.conn.execute(
+                "SELECT trial, variant FROM iterations i WHERE NOT EXISTS (SELECT 1 FROM "
+                "trials t WHERE t.trial = i.trial AND t.variant = i.variant) LIMIT 1").fetchone()
+            if hit is not None:
+                return f"table iterations, {row(hit[0], hit[1])}: no such trial in table trials"
+        return ""
+
     def count(self, table: str) -> int:
         if table not in ("trials", "iterations", "units"):
             raise ValueError(table)
@@ -514,7 +710,7 @@ def _counts_named(memory_counts: str) -> str:
     return f"memory.counts_file, content sha256 {str(memory_counts)[:12]}…"
 
 
-_STUDY_TABLES = frozenset({"meta", "units", "trials", "iterations"})
+_STUDY_TABLES = frozenset({"meta", "units", "trials", "iterations", "runs", "unit_runs"})
 
 
 def _holds_no_study(path: Path) -> bool:

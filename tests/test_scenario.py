@@ -308,3 +308,61 @@ def test_a_scenario_nested_thousands_deep_is_a_scenario_error_naming_the_file(tm
         LoadScenario(filename=deep)
     with pytest.raises(ScenarioError, match=r"<scenario text>: nested too deeply"):
         LoadScenario(data="a: " + "{b: " * 3000 + "1" + "}" * 3000)
+
+
+def _laughs(levels: int, field: str = "bogus", flow: str = "{}") -> str:
+    """A "billion laughs": level v holds 10 aliases of level v-1 (10^levels values), and the
+    scenario `Default` sets `field` to the last level; `flow` "{}" nests mappings, "[]" lists."""
+    o, c = flow
+
+    def items(v):
+        return ", ".join((f"k{i}: " if o == "{" else "") + (f"*l{v - 1}" if v else "1")
+                         for i in range(10))
+
+    lines = [f"l{v}: &l{v} {o}{items(v)}{c}" for v in range(levels + 1)]
+    return "\n".join(lines) + f"\nDefault:\n  {field}: *l{levels}\n"
+
+
+@pytest.mark.parametrize("field, flow", [("bogus", "{}"), ("random_seed", "[]")])
+def test_nested_aliases_are_refused_before_any_reader_expands_them(tmp_path, field, flow):
+    """A 900-byte "billion laughs" hung every scenario load with GiB of memory (the line map
+    walked every alias again before the unknown key was refused; a list's repr in the type
+    error would too): refused within a parse of the text, naming the file and the alias' line.
+    (5 levels took 10 s unfixed and then named the key; 8 levels never ended.)"""
+    import time
+
+    f = tmp_path / "laughs.yaml"
+    f.write_text(_laughs(5, field, flow))
+    t0 = time.perf_counter()
+    with pytest.raises(ScenarioError, match=rf"^{re.escape(str(f))}:\d+: its YAML aliases expand "
+                                            r"it to more than 100,000 values \(the alias `\*l\d` "
+                                            r"here brings in [\d,]+; .*not a scenario"):
+        LoadScenario(filename=f)
+    # the same text given as text, as a HIL log's or a study store's stored scenario is
+    with pytest.raises(ScenarioError, match=r"^<scenario text>:\d+: its YAML aliases expand"):
+        LoadScenario(data=_laughs(5, field, flow), scenario_name="Default")
+    assert time.perf_counter() - t0 < 5
+
+
+def test_an_alias_inside_its_own_anchor_is_refused():
+    for text in ("Default: &a {memory: *a}\n", "Default:\n  regions: {edges_mm: &e [1, *e]}\n"):
+        with pytest.raises(ScenarioError, match=r"^<scenario text>:\d+: the alias `\*[ae]` lies "
+                                                r"inside the node `&[ae]` names"):
+            LoadScenario(data=text, scenario_name="Default")
+
+
+def test_anchors_shared_between_scenarios_keep_working(tmp_path):
+    """A block shared by two scenarios of one file (an alias, a `<<:` merge, Drake's private
+    `_name` template) loads as before the expansion bound; so does a file that shares a block
+    many times, well within it."""
+    f = tmp_path / "shared.yaml"
+    f.write_text("_base: &b\n  memory: {alpha: 0.5}\n  random_seed: 4\n"
+                 "Default:\n  <<: *b\n  regions: &r {width_mm: 0.4}\nOther: *b\n"
+                 "Third:\n  <<: *b\n  regions: *r\n")
+    for name, width in (("Default", 0.4), ("Other", 0.5), ("Third", 0.4)):
+        s = LoadScenario(filename=f, scenario_name=name)
+        assert (s.memory.alpha, s.random_seed, s.regions.width_mm) == (0.5, 4, width)
+    many = tmp_path / "many.yaml"
+    many.write_text(_laughs(3, "bogus").replace("Default:\n  bogus: *l3\n", "")
+                    + "".join(f"S{i}:\n  memory: {{alpha: 0.5}}\n" for i in range(50)))
+    assert LoadScenario(filename=many, scenario_name="S7").memory.alpha == 0.5

@@ -219,6 +219,77 @@ def test_a_corrupt_store_is_named_on_resume(tmp_path, capsys):
     assert f"{out / 'study.sqlite'}: not a readable study store (file is not a database)" in err
 
 
+@pytest.mark.parametrize("edit, message", [
+    ("UPDATE trials SET outcome = 'banana', insertions = -7 WHERE trial = 0 AND "
+     "variant = 'with_memory'",
+     "table trials, row (trial 0, variant 'with_memory'): outcome 'banana' is none of "
+     "correct_stop, false_stop"),
+    ("UPDATE trials SET insertions = -7 WHERE trial = 0 AND variant = 'with_memory'",
+     "table trials, row (trial 0, variant 'with_memory'): insertions -7 is not an integer "
+     "0..10 (K = memory.max_iterations)"),
+    ("DELETE FROM trials WHERE trial = 1 AND variant = 'with_memory'; DELETE FROM iterations "
+     "WHERE trial = 1 AND variant = 'with_memory'",
+     "table units, row (unit 0, variant 'with_memory'): n_trials 3, but table trials holds 2 "
+     "of its rows"),
+])
+def test_a_store_edited_by_hand_is_refused_on_resume(tmp_path, capsys, edit, message):
+    """A hand-edited study.sqlite resumed silently: "with_memory: 3 trials, completed 2 ...
+    mean insertions -1.000", or 2 trials of a --trials 3 study whose marker said 3."""
+    out = tmp_path / "s"
+    args = ("--perception", "matrix", "--trials", 3, "--workers", 1, "--out", out)
+    rc, _, err = _run(capsys, *args)
+    assert rc == 0, err
+    db = sqlite3.connect(out / "study.sqlite")
+    db.executescript(edit)
+    db.close()
+    rc, stdout, err = _run(capsys, *args, "--resume")
+    assert rc == 2 and "report:" not in stdout
+    assert (f"{out / 'study.sqlite'}: not this study's rows as it wrote them (edited or damaged "
+            f"since): {message}") in err
+    assert "restore the store from a copy, or choose another --out" in err
+
+
+@pytest.mark.parametrize("old_store", [False, True])
+def test_a_resumed_study_names_every_version_that_computed_its_units(tmp_path, capsys,
+                                                                     monkeypatch, old_store):
+    """The report and summary.json named only the resuming version, also for the units an
+    older one computed, and the store kept no versions. Each version set is listed with its
+    units; a store made before they were recorded resumes, its units' versions unknown."""
+    import twin
+
+    out = tmp_path / "s"
+    args = ("--perception", "matrix", "--trials", 4, "--unit-size", 2, "--workers", 1,
+            "--out", out)
+    rc, _, err = _run(capsys, *args)
+    assert rc == 0, err
+    first = twin.__version__
+    db = sqlite3.connect(out / "study.sqlite")
+    # unit 1 (trials 2, 3) as a run stopped before it left it: none of its rows
+    db.executescript("DELETE FROM units WHERE unit = 1; DELETE FROM trials WHERE unit = 1; "
+                     "DELETE FROM iterations WHERE trial >= 2; "
+                     "DELETE FROM unit_runs WHERE unit = 1;")
+    if old_store:  # (made by a version before the store recorded them)
+        db.executescript("DROP TABLE unit_runs; DROP TABLE runs;")
+    db.commit()
+    db.close()
+    monkeypatch.setattr(twin, "__version__", "9.9.9")
+    rc, stdout, err = _run(capsys, *args, "--resume")
+    assert rc == 0, err
+    assert "resuming: 2 (unit, variant) runs already committed" in stdout
+    info = json.loads((out / "summary.json").read_text())["info"]
+    assert info["ffc_twin_version"] == "9.9.9"  # (the report's writer)
+    listed = info["units_by_versions"]
+    assert [(e["ffc_twin_version"], e["units"]) for e in listed] == \
+        [("unknown" if old_store else first, 2), ("9.9.9", 2)]
+    assert set(listed[1]) == {"ffc_twin_version", "drake_version", "torch_version",
+                              "numpy_version", "units"}
+    page = (out / "report.html").read_text()
+    before = ("versions unknown (computed before ffc-twin recorded them in the store): 2 "
+              "(unit, variant) runs" if old_store else f"ffc-twin {first} (drake ")
+    assert f"the study's units were computed by {before}" in page
+    assert "; ffc-twin 9.9.9 (drake " in page and "): 2 (unit, variant) runs.</p>" in page
+
+
 def test_a_study_from_one_fixed_offset_is_reported(tmp_path, capsys):
     """lo == hi once ran every trial and then failed in the report (no offset bins), and
     --resume failed the same way: the results could never be reported."""

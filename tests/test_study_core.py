@@ -120,7 +120,7 @@ def test_a_store_that_cannot_be_opened_for_resume_says_whether_it_is_kept(
     out = tmp_path / "s"
     st = StudyStore.open_for(out, _identity(), "yaml", resume=False)
     st.write_rows(0, "with_memory", [(0, "with_memory", 0, 0.1, 5, "correct_stop", 1, "")],
-                  [], 0.01)
+                  [(0, "with_memory", 0, 0, 0, 0.1, 0, 0, 0.99, 1, 0, 1)], 0.01)
     st.close()
     error = _sqlite_error(kind, tmp_path)
     real_meta = StudyStore.meta
@@ -442,6 +442,138 @@ def test_the_fields_held_by_content_are_not_named_as_a_difference():
     assert "model_dir" in scenario_differences(a, b)
     assert scenario_differences(a, b, ignore=("perception.model_dir",)) == \
         "memory.gamma_target: stored 0.999, this run 0.99"
+
+
+def _study_store(out, trials=5, size=2, variants=("with_memory", "without_memory"),
+                 identity=None):
+    """A store of `trials` trials in units of `size` (identity as the study writes it, unless
+    given), each trial two strokes (insertions 2), every unit committed."""
+    import json
+
+    if identity is None:
+        identity = _identity(trials=str(trials), unit_size=str(size),
+                             variants=json.dumps(list(variants)))
+    st = StudyStore.open_for(out, identity, "yaml", resume=False)
+    for v in variants:
+        for u in range(-(-trials // size)):
+            ts = range(u * size, min((u + 1) * size, trials))
+            st.write_rows(u, v, [(t, v, u, 0.1, t, "correct_stop", 2, "") for t in ts],
+                          [(t, v, i, 0, 0, 0.1, 0, 0, 0.99, 1, 0, int(i == 1))
+                           for t in ts for i in range(2)], 0.01)
+    st.close()
+    return out / "study.sqlite"
+
+
+@pytest.mark.parametrize("edit, message", [
+    ("UPDATE trials SET outcome = 'banana' WHERE trial = 3 AND variant = 'with_memory'",
+     "table trials, row (trial 3, variant 'with_memory'): outcome 'banana' is none of"),
+    ("UPDATE trials SET insertions = 11 WHERE trial = 3 AND variant = 'with_memory'",
+     "table trials, row (trial 3, variant 'with_memory'): insertions 11 is not an integer "
+     "0..10"),
+    ("UPDATE trials SET insertions = 'two' WHERE trial = 3",
+     "row (trial 3, variant 'with_memory'): insertions 'two' is not an integer"),
+    ("UPDATE trials SET unit = 0 WHERE trial = 3 AND variant = 'with_memory'",
+     "table trials, row (trial 3, variant 'with_memory'): unit 0 is not the trial's unit 1 "
+     "(trials in units of 2)"),
+    ("UPDATE trials SET trial = 7 WHERE trial = 4 AND variant = 'with_memory'",
+     "row (trial 7, variant 'with_memory'): trial 7 is not one of the study's trials 0..4"),
+    ("UPDATE units SET n_trials = 1 WHERE unit = 1 AND variant = 'with_memory'",
+     "table units, row (unit 1, variant 'with_memory'): n_trials 1, but the unit has 2 trials "
+     "(5 trials in units of 2)"),
+    ("UPDATE units SET variant = 'other' WHERE unit = 1 AND variant = 'with_memory'",
+     "table units, row (unit 1, variant 'other'): variant 'other' is none of the study's "
+     "(with_memory, without_memory)"),
+    ("INSERT INTO units VALUES (3, 'with_memory', 0, 0.0)",
+     "table units, row (unit 3, variant 'with_memory'): unit 3 is not one of the study's units "
+     "0..2"),
+    ("DELETE FROM units WHERE unit = 2 AND variant = 'without_memory'",
+     "table trials, row (trial 4, variant 'without_memory'): unit 2 has no completion marker"),
+    ("DELETE FROM trials WHERE trial = 2 AND variant = 'with_memory'",
+     "table units, row (unit 1, variant 'with_memory'): n_trials 2, but table trials holds 1 of "
+     "its rows"),
+    ("DELETE FROM iterations WHERE trial = 2 AND variant = 'with_memory' AND iteration = 1",
+     "table iterations, row (trial 2, variant 'with_memory'): 1 rows, but the trial's "
+     "insertions are 2 (one row per stroke)"),
+    ("INSERT INTO iterations VALUES (9, 'with_memory', 0, 0, 0, 0.1, 0, 0, 0.99, 1, 0, 1)",
+     "table iterations, row (trial 9, variant 'with_memory'): no such trial in table trials"),
+])
+def test_a_store_whose_rows_are_not_the_studys_own_is_refused_on_resume(tmp_path, edit,
+                                                                       message):
+    """A hand-edited or damaged store resumed silently, its report counting what it held
+    (an outcome 'banana', insertions -7, a deleted trial): refused, naming table, row and
+    field; the store as written resumes."""
+    import json
+
+    identity = _identity(trials="5", unit_size="2",
+                         variants=json.dumps(["with_memory", "without_memory"]))
+    path = _study_store(tmp_path / "s")
+    StudyStore.open_for(tmp_path / "s", identity, "yaml", resume=True,
+                        max_insertions=10).close()
+    db = sqlite3.connect(path)
+    db.executescript(edit)
+    db.close()
+    with pytest.raises(StoreError, match="not this study's rows as it wrote them") as e:
+        StudyStore.open_for(tmp_path / "s", identity, "yaml", resume=True, max_insertions=10)
+    assert message in str(e.value)
+
+
+def test_a_store_is_checked_per_unit_without_the_identitys_sizes(tmp_path):
+    """Without an identity's trials and unit size (an older or odd meta) each unit's trial
+    count is still checked against its marker."""
+    path = _study_store(tmp_path / "s", identity=_identity())
+    db = sqlite3.connect(path)
+    db.execute("DELETE FROM trials WHERE trial = 0 AND variant = 'with_memory'")
+    db.execute("UPDATE trials SET unit = 0 WHERE trial = 2 AND variant = 'with_memory'")
+    db.commit()
+    db.close()
+    with pytest.raises(StoreError, match=r"table units, row \(unit 1, variant 'with_memory'\): "
+                                         r"n_trials 2, but table trials holds 1 of its rows"):
+        StudyStore.open_for(tmp_path / "s", _identity(), "yaml", resume=True)
+
+
+def test_each_run_that_adds_units_records_its_versions(tmp_path, monkeypatch):
+    """`unit_versions`: every version set with its (unit, variant) runs, in the order they
+    first ran; runs of the same versions are one set; a run whose first unit rolled back, or
+    that added none, records nothing; units of a store made before the tables: unknown."""
+    import twin
+
+    out = tmp_path / "s"
+    st = StudyStore.open_for(out, _identity(), "yaml", resume=False)
+    st.write_rows(0, "a", [(0, "a", 0, 0.1, 5, "no_stop", 0, "")], [], 0.01)
+    st.close()
+    with sqlite3.connect(out / "study.sqlite") as db:  # (as a store of an older version)
+        db.executescript("DROP TABLE unit_runs; DROP TABLE runs;")
+    db.close()
+    for version, units in (("0.1.0", (1, 2)), ("0.2.0", ()), ("0.1.0", (3,)), ("0.3.0", (4,))):
+        monkeypatch.setattr(twin, "__version__", version)
+        st = StudyStore.open_for(out, _identity(), "yaml", resume=True)
+        if version == "0.3.0":
+            with pytest.raises(sqlite3.IntegrityError):  # (its first unit rolls back)
+                st.write_rows(0, "a", [(0, "a", 0, 0.1, 5, "no_stop", 0, "")], [], 0.01)
+        for u in units:
+            st.write_rows(u, "a", [(u, "a", u, 0.1, 5, "no_stop", 0, "")], [], 0.01)
+        st.close()
+    st = StudyStore.open_for(out, _identity(), "yaml", resume=True)
+    assert [(e["ffc_twin_version"], e["units"]) for e in st.unit_versions()] == \
+        [("unknown", 1), ("0.1.0", 3), ("0.3.0", 1)]
+    assert st.unit_versions()[0]["numpy_version"] == "unknown"
+    assert st.conn.execute("SELECT COUNT(*) FROM runs").fetchone()[0] == 3
+    st.close()
+
+
+def test_a_stored_scenario_of_nested_aliases_names_no_fields_and_ends():
+    """A store's scenario text edited into a "billion laughs" (10 aliases of 10 aliases ...,
+    a kB) hung the resume's refusal: the field walk expanded every alias. It names no field
+    (the refusal gives the hashes)."""
+    import time
+
+    laughs = "l0: &l0 {a: 1, b: 2}\n" + "".join(
+        f"l{v}: &l{v} [" + ", ".join([f"*l{v - 1}"] * 10) + "]\n" for v in range(1, 7)) + \
+        "S:\n  memory: *l6\n"
+    t0 = time.perf_counter()
+    assert scenario_differences(laughs, "S:\n  memory: {alpha: 0.5}\n") == ""
+    assert scenario_differences("S:\n  memory: {alpha: 0.5}\n", laughs) == ""
+    assert time.perf_counter() - t0 < 5
 
 
 def test_the_truth_note_counts_strokes_whose_label_the_physics_contradicts():

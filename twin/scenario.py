@@ -3,7 +3,11 @@
 `LoadScenario(filename=..., scenario_name=..., data=...)` reads YAML with
 `pydrake.common.yaml.yaml_load_typed`: unknown keys and wrong types fail with Drake's message,
 which names the field. Every default is valid (`Defaults: {}` in `test_scenarios.yaml`).
-A scenario file is a map of named scenarios; `scenario_name` picks one.
+A scenario file is a map of named scenarios; `scenario_name` picks one. YAML anchors and
+aliases (`&base`, `*base`, `<<: *base`; Drake's loader drops top-level `_name` keys, a place
+for templates) may share blocks between scenarios; a text that stands for more than
+MAX_YAML_VALUES values once its aliases are expanded is refused before anything expands it
+(`check_yaml_expansion`).
 
 No `from __future__ import annotations` here: yaml_load_typed needs real type objects.
 """
@@ -256,6 +260,66 @@ def _field_lines(node, where: str, prefix: str = "") -> dict:
     return lines
 
 
+# The most YAML values (scalars and collections) a scenario text may stand for once its aliases
+# are expanded. The packaged default.yaml is ~400; a file sharing blocks between a few
+# scenarios a few thousand. Nested aliases ("billion laughs": 10 aliases of 10 aliases ...)
+# make a 900-byte text stand for 10^8 values: every reader that walks the text as a tree (the
+# line map below, the field check, a message's repr of a value, Drake's typed loader) expanded
+# them, for minutes and GiB.
+MAX_YAML_VALUES = 100_000
+
+
+def check_yaml_expansion(text: str, where: str, most: int = MAX_YAML_VALUES) -> None:
+    """ScenarioError when YAML `text` stands for more than `most` values with its aliases
+    expanded (naming `where`, the line of the alias that goes past it and what it brings in),
+    or when an alias lies inside the node its anchor names (a recursive structure: endless).
+
+    Counted over the parser's events, an alias as the size of its anchor's node, so the cost
+    is one parse of the text whatever the aliases stand for. Syntax errors are the parser's
+    yaml.YAMLError (the caller names them); an alias of no anchor is left to the composer's
+    own error. Anchors and aliases within the bound (a block shared by two scenarios,
+    `<<: *base` merges) are untouched."""
+    import yaml
+
+    sizes = {}  # anchor -> values its node stands for, aliases expanded
+    open_ = []  # (anchor, values counted when its collection started) of the open collections
+    total = 0  # values of the document so far, aliases expanded
+    for event in yaml.parse(text, Loader=yaml.SafeLoader):
+        if isinstance(event, yaml.DocumentStartEvent):
+            sizes.clear()  # (anchors are a document's own)
+            continue
+        if isinstance(event, yaml.AliasEvent):
+            if any(anchor == event.anchor for anchor, _ in open_):
+                raise ScenarioError(
+                    f"{where}:{event.start_mark.line + 1}: the alias `*{event.anchor}` lies "
+                    f"inside the node `&{event.anchor}` names (a recursive YAML structure, "
+                    "endless when read as a tree): not a scenario")
+            n = sizes.get(event.anchor, 1)
+        elif isinstance(event, (yaml.ScalarEvent, yaml.CollectionStartEvent)):
+            n = 1
+        elif isinstance(event, yaml.CollectionEndEvent):
+            anchor, start = open_.pop()
+            if anchor is not None:
+                sizes[anchor] = total - start
+            continue
+        else:
+            continue
+        total += n
+        if total > most:
+            at = f"{where}:{event.start_mark.line + 1}"
+            if isinstance(event, yaml.AliasEvent):
+                raise ScenarioError(
+                    f"{at}: its YAML aliases expand it to more than {most:,} values (the alias "
+                    f"`*{event.anchor}` here brings in {n:,}; a scenario has a few hundred): "
+                    "not a scenario")
+            raise ScenarioError(f"{at}: more than {most:,} YAML values (a scenario has a few "
+                                "hundred): not a scenario")
+        if isinstance(event, yaml.CollectionStartEvent):
+            open_.append((event.anchor, total - 1))
+        elif isinstance(event, yaml.ScalarEvent) and event.anchor is not None:
+            sizes[event.anchor] = 1
+
+
 def _precheck(*, filename=None, data=None, child_name=None) -> dict:
     """Check the YAML before Drake's loader sees it (syntax, repeated keys, unknown keys and
     types, each named with file and line); returns {field path: line} for the value checks."""
@@ -277,6 +341,8 @@ def _precheck_text(where, *, filename, data, child_name) -> dict:
                             f"{type(data).__name__} (a file: `filename=`)")
     try:
         text = Path(filename).read_text() if filename is not None else data
+        # Before any reader expands its aliases (this module's walkers, Drake's loaders).
+        check_yaml_expansion(text, where)
         root = yaml.compose(text, Loader=yaml.SafeLoader)  # Drake's `!Type` tags compose too
         # (Drake's yaml_load reads data="" as no data and then opens filename None)
         tree = yaml_load(filename=str(filename)) if filename is not None else \
