@@ -6,6 +6,7 @@ study's bank tier uses it without building a diagram).
 
 import dataclasses as dc
 import warnings
+from collections import OrderedDict
 from importlib import resources
 from pathlib import Path
 
@@ -127,25 +128,36 @@ def with_model_matrix(scenario, model_dir: str):
     return dc.replace(scenario, memory=dc.replace(scenario.memory, counts_file=str(exported)))
 
 
-# (model folder, its weights' fingerprint) -> Classifier, loaded once per process (read-only);
-# the fingerprint in the key: a folder retrained in this process (a notebook) is loaded again,
-# as its p(z|s) export is checked against the new weights.
-_CLASSIFIERS: dict = {}
+# model folder -> (its weights' fingerprint, Classifier), loaded once per process (read-only)
+# so a study worker loads the weights once, not once per episode. The fingerprint is checked
+# at each call: a folder retrained in this process (a notebook) is loaded again, as its p(z|s)
+# export is checked against the new weights, and its old network dropped. At most the
+# MAX_CACHED_MODEL_FOLDERS folders used last are kept (a study uses one or two): a network
+# is ~2 MB, and a session looking at 30 model folders once held 30 of them, and every
+# retrained version of each.
+MAX_CACHED_MODEL_FOLDERS = 4
+_CLASSIFIERS: "OrderedDict[str, tuple]" = OrderedDict()
 
 
 def scenario_classifier(scenario, domain: str = "twin"):
     """The perception model for strokes of `domain` (see `model_dir_for`), cached per process
-    so a study worker loads the weights once, not once per episode."""
+    (`MAX_CACHED_MODEL_FOLDERS`) so a study worker loads the weights once, not once per
+    episode."""
     from perception.model import ModelError, load_model, weights_fingerprint
 
     folder = model_dir_for(scenario, domain)
     try:
-        key = (folder, weights_fingerprint(folder))
+        fingerprint = weights_fingerprint(folder)
     except ModelError:
         return load_model(folder)  # (no readable weights: loading says what is wrong)
-    if key not in _CLASSIFIERS:
-        _CLASSIFIERS[key] = load_model(folder)
-    return _CLASSIFIERS[key]
+    cached = _CLASSIFIERS.pop(folder, None)
+    if cached is None or cached[0] != fingerprint:
+        cached = None  # (other weights: the old network is let go before the new one loads)
+        cached = (fingerprint, load_model(folder))
+    _CLASSIFIERS[folder] = cached  # (the newest last)
+    while len(_CLASSIFIERS) > MAX_CACHED_MODEL_FOLDERS:
+        _CLASSIFIERS.popitem(last=False)
+    return cached[1]
 
 
 def perception_for(scenario, hardware: bool):

@@ -121,25 +121,77 @@ def _int(value, path, lineno, column):
     return int(round(f))
 
 
+# A gzip log is decompressed in chunks of this many bytes, and refused once its text passes
+# both GZIP_FREE_BYTES and MAX_GZIP_RATIO times the compressed bytes read so far: a 600 kB
+# gzip of newlines (deflate packs ~1000:1) once took 105 s and 3.2 GB before "no rows". The
+# logs the project writes compress far less: a study's iterations.csv and a plain CSV log
+# 4-6:1, a `hil run` log up to ~130:1 (one-stroke episodes, each start event repeating its
+# ~8 kB scenario and p(z|s) text). A text that is a log past the cap replays unpacked
+# (gunzip it): a plain file is read as large as it is (the replay holds ~5x its size).
+GZIP_CHUNK_BYTES = 2**20
+GZIP_FREE_BYTES = 16 * 2**20
+MAX_GZIP_RATIO = 400
+
+
 def read_log_text(path) -> str:
     """The log's text, gzip-compressed or not (a large study writes `iterations.csv.gz`); a
-    missing file, a folder or a file that is not text is named."""
+    missing file, a folder, a file that is not text (a NUL byte: no log holds one; /dev/zero
+    or a sparse file's hole is refused at its first chunk, not read to the end) and a gzip
+    file that unpacks beyond `MAX_GZIP_RATIO` are named."""
     import gzip
+    import zlib
+
+    chunks, size, line = [], 0, 1
+
+    def take(chunk):
+        nonlocal size, line
+        nul = chunk.find(b"\x00")
+        if nul >= 0:
+            line += chunk.count(b"\n", 0, nul)
+            raise CliError(f"{path}: line {line}: a NUL byte: not a text log (a binary file, "
+                           "a device or a sparse file?)")
+        line += chunk.count(b"\n")
+        size += len(chunk)
+        chunks.append(chunk)
+
+    class Counted:  # the compressed bytes read so far (f.tell() fails on a pipe)
+        def __init__(self, f):
+            self.f, self.n = f, 0
+
+        def read(self, size=-1):
+            b = self.f.read(size)
+            self.n += len(b)
+            return b
 
     try:
         with open(path, "rb") as f:
-            raw = f.read()
+            if f.peek(2)[:2] == b"\x1f\x8b":  # (peek: a pipe is read once)
+                packed = Counted(f)
+                try:
+                    with gzip.GzipFile(fileobj=packed, mode="rb") as z:
+                        while chunk := z.read(GZIP_CHUNK_BYTES):
+                            take(chunk)
+                            # (GzipFile reads ahead: `packed.n` is at most a buffer more
+                            # than it has unpacked)
+                            if size > max(GZIP_FREE_BYTES, MAX_GZIP_RATIO * packed.n):
+                                raise CliError(
+                                    f"{path}: unpacks to over {size} bytes from {packed.n} "
+                                    f"compressed, beyond the {MAX_GZIP_RATIO}:1 a log "
+                                    "compresses to (MAX_GZIP_RATIO): not a log (a gzip "
+                                    "bomb?); a log: gunzip it and replay the plain file")
+                except (OSError, EOFError, zlib.error) as e:
+                    raise CliError(f"{path}: a damaged gzip file ({e})") from None
+            else:
+                while chunk := f.read(GZIP_CHUNK_BYTES):
+                    take(chunk)
     except FileNotFoundError:
         from perception.data import path_note
 
         raise FileNotFoundError(f"log file not found: {path}{path_note(path)}") from None
     except IsADirectoryError:
         raise CliError(f"--log {path} is a folder, not a log file") from None
-    if raw[:2] == b"\x1f\x8b":
-        try:
-            raw = gzip.decompress(raw)
-        except (OSError, EOFError) as e:
-            raise CliError(f"{path}: a damaged gzip file ({e})") from None
+    raw = b"".join(chunks)
+    chunks.clear()  # (the text's bytes held once, not twice, while they are decoded)
     try:
         return raw.decode("utf-8-sig")
     except UnicodeDecodeError as e:

@@ -23,8 +23,10 @@ Backends:
   tasks (`max_calls`), for the same leak. A task whose worker process (or node) dies is retried
   by Ray (the task's `max_retries`, 3 by default); once it is spent the study ends with the
   same `WorkerDied` (`RAY_WORKER_DEATHS`). A Ctrl-C or SIGTERM while Ray starts is acted on
-  once the Ray started is shut down again (`_kept_signal_handlers`). Install with `pip install
-  'ffc-twin[cluster]'`.
+  once the Ray started is shut down again (`_kept_signal_handlers`). A local Ray keeps its
+  session folder (logs, sockets) in a temporary folder of its own, removed after the study
+  but where its tasks failed or Ray did not start: then kept and named (`_ray_temp_dir`).
+  Install with `pip install 'ffc-twin[cluster]'`.
 """
 
 import contextlib
@@ -355,19 +357,75 @@ def _check_reachable(address: str):
             "RAY_ADDRESS; on one machine --backend process needs no Ray") from None
 
 
+# A local Ray keeps its logs, sockets and session files in a temporary folder: Ray's default,
+# $RAY_TMPDIR/ray (else $TMPDIR/ray, /tmp/ray), gathered a session_<time>_<pid> folder of
+# ~220 kB per study (178 of them once). A Ray this process starts gets a folder of its own,
+# ffc-ray-XXXXXXXX in Ray's root, removed after its shutdown, unless the study's Ray tasks
+# ended in an error or Ray did not start: then it is kept for its logs, and named. Ray's
+# unix sockets live in it (<folder>/session_<date>_<time>_<us>_<pid>/sockets/plasma_store,
+# ~81 characters past the root) and a socket path longer than ~107 bytes cannot be bound:
+# a root longer than RAY_TEMP_ROOT_MAX_CHARS is replaced by /tmp.
+RAY_TEMP_ROOT_MAX_CHARS = 24
+_RAY_RUN = {"failed": False}  # set by `_execute_ray` when its tasks end in an error
+
+
+def _ray_temp_dir() -> str:
+    """A new folder for the Ray this process starts (see RAY_TEMP_ROOT_MAX_CHARS)."""
+    import sys
+    import tempfile
+
+    root = os.environ.get("RAY_TMPDIR") or (os.environ.get("TMPDIR")
+                                             if sys.platform.startswith("linux") else None)
+    if not root or len(os.path.abspath(root)) > RAY_TEMP_ROOT_MAX_CHARS \
+            or not os.path.isdir(root):
+        root = "/tmp"
+    try:
+        return tempfile.mkdtemp(prefix="ffc-ray-", dir=os.path.abspath(root))
+    except OSError as e:  # (a read-only or full root: Ray could not have started there)
+        raise RayUnavailable(f"cannot start a local Ray: no folder for its logs and sockets "
+                             f"in {root} ({e.strerror or e}; RAY_TMPDIR names another)") \
+            from None
+
+
+def _holds_files(folder) -> bool:
+    try:
+        with os.scandir(folder) as entries:
+            return any(entries)
+    except OSError:
+        return False
+
+
+def _close_ray_temp_dir(folder, keep: bool, say) -> None:
+    """Remove a self-started Ray's folder after its shutdown, or keep it (`keep`: the study
+    failed) and say where its logs are."""
+    import shutil
+
+    if folder is None:
+        return
+    if keep and _holds_files(folder):
+        say(f"ray: its logs are kept in {folder} (the study's Ray tasks failed; remove the "
+            "folder when done)")
+        return
+    shutil.rmtree(folder, ignore_errors=True)
+
+
 @contextlib.contextmanager
 def ray_session(workers: int, ray_address: str = None, note=None):
     """Ray initialised for a study (joined or started, and shut down after if started here);
     where Ray already runs in this process, that one. `note(text)` is told what it does.
-    Raises RayUnavailable before anything runs where Ray cannot be imported or reached."""
+    Raises RayUnavailable before anything runs where Ray cannot be imported or reached.
+    A Ray started here has a temporary folder of its own, removed after its shutdown but
+    where its tasks failed or it did not start (`_ray_temp_dir`: its logs, then named)."""
     ray = _import_ray()
     say = note or (lambda text: None)
     address = ray_address_of(ray_address)
-    started, ctx = False, None
+    started, ctx, temp_dir = False, None, None
     if not ray.is_initialized():
         if address:
             say(f"ray: connecting to the cluster at {address}")
             _check_reachable(address)
+        else:
+            temp_dir = _ray_temp_dir()  # (a cluster's folders are the cluster's)
         failed, shut = None, False
         # Interrupts recorded while ray.init runs (Ray's own handlers kept out) and acted on
         # once Ray is shut down again: a Ctrl-C or SIGTERM there left Ray's processes running
@@ -380,12 +438,13 @@ def ray_session(workers: int, ray_address: str = None, note=None):
                 else:
                     with _loopback_node():
                         ctx = ray.init(num_cpus=max(1, workers), include_dashboard=False,
-                                       _node_ip_address=LOOPBACK)
+                                       _node_ip_address=LOOPBACK, _temp_dir=temp_dir)
             except BaseException as e:
                 shut = True
                 with contextlib.suppress(Exception):
                     ray.shutdown()
                 if not isinstance(e, Exception) and not interrupts:
+                    _close_ray_temp_dir(temp_dir, False, say)
                     raise
                 # (ConnectionError, a malformed address, an auth refusal)
                 failed = None if interrupts else e
@@ -394,11 +453,18 @@ def ray_session(workers: int, ray_address: str = None, note=None):
             if not shut:
                 with contextlib.suppress(Exception):
                     ray.shutdown()
+            _close_ray_temp_dir(temp_dir, False, say)
             _raise_interrupt(interrupts)
         if failed is not None:
             where = f"join the Ray cluster at {address}" if address else "start a local Ray"
-            raise RayUnavailable(f"cannot {where}: {type(failed).__name__}: {failed}")
+            logs = ""
+            if temp_dir is not None and _holds_files(temp_dir):
+                logs = f" (its logs: {temp_dir})"
+            else:
+                _close_ray_temp_dir(temp_dir, False, say)
+            raise RayUnavailable(f"cannot {where}: {type(failed).__name__}: {failed}{logs}")
         started = True
+        _RAY_RUN["failed"] = False
     try:
         if ctx is not None:
             node_ip = ctx.address_info.get("node_ip_address")
@@ -412,6 +478,8 @@ def ray_session(workers: int, ray_address: str = None, note=None):
     finally:
         if started:
             ray.shutdown()
+            _close_ray_temp_dir(temp_dir, _RAY_RUN["failed"],
+                                say if note else _say_on_stderr)
 
 
 # Ray's errors of a task whose worker process (or node) died rather than raised: its process
@@ -431,40 +499,54 @@ def _ray_worker_deaths(ray) -> tuple:
     return tuple(t for t in found if isinstance(t, type) and issubclass(t, BaseException))
 
 
+def _say_on_stderr(text):
+    import sys
+
+    print(f"ffc-twin: {text}", file=sys.stderr)
+
+
 def _execute_ray(sd, tasks, workers, ray_address, accept):
     with ray_session(workers, ray_address) as ray:
-        deaths = _ray_worker_deaths(ray)
-        share = worker_share(sd)  # (max_calls=0: never replaced)
-        remote = ray.remote(num_cpus=1, max_calls=share or 0)(run_task)
-        spec_ref = ray.put(sd)
-        # In flight: on a cluster --workers tasks at once; a local Ray has W CPUs and runs W
-        # at a time anyway, 2·W keep them busy (as the process pool does)
-        limit = max(1, workers) * (1 if ray_address_of(ray_address) else 2)
-        todo = iter(tasks)
-        pending, task_of = [], {}
-        while True:
-            for u, v in itertools.islice(todo, limit - len(pending)):
-                ref = remote.remote(spec_ref, u, v)
-                task_of[_ref_key(ref)] = (sd, u, v)
-                pending.append(ref)
-            if not pending:
-                break
-            ready, pending = ray.wait(pending, num_returns=1)
-            for ref in ready:
-                try:
-                    result = ray.get(ref)
-                except deaths as e:
-                    # (a traceback of Ray's internals, 35 lines, said nothing the pool's one
-                    # line does not)
-                    (first, *_) = str(e).strip().splitlines() or [""]
-                    (u, v) = task_of[_ref_key(ref)][1:]
-                    raise _worker_died(
-                        f"a Ray worker running unit {u} ({v}) died ({type(e).__name__}: "
-                        f"{first.strip().rstrip('.') or 'no message'}), after Ray's retries "
-                        "of the task", [task_of[_ref_key(r)] for r in (ref, *pending)],
-                        workers) from None
-                del task_of[_ref_key(ref)]
-                accept(result)
+        try:
+            _run_ray_tasks(ray, sd, tasks, workers, ray_address, accept)
+        except Exception:  # (an interrupt is no failure: the folder goes)
+            _RAY_RUN["failed"] = True  # (a Ray this process started keeps its logs)
+            raise
+
+
+def _run_ray_tasks(ray, sd, tasks, workers, ray_address, accept):
+    deaths = _ray_worker_deaths(ray)
+    share = worker_share(sd)  # (max_calls=0: never replaced)
+    remote = ray.remote(num_cpus=1, max_calls=share or 0)(run_task)
+    spec_ref = ray.put(sd)
+    # In flight: on a cluster --workers tasks at once; a local Ray has W CPUs and runs W
+    # at a time anyway, 2·W keep them busy (as the process pool does)
+    limit = max(1, workers) * (1 if ray_address_of(ray_address) else 2)
+    todo = iter(tasks)
+    pending, task_of = [], {}
+    while True:
+        for u, v in itertools.islice(todo, limit - len(pending)):
+            ref = remote.remote(spec_ref, u, v)
+            task_of[_ref_key(ref)] = (sd, u, v)
+            pending.append(ref)
+        if not pending:
+            break
+        ready, pending = ray.wait(pending, num_returns=1)
+        for ref in ready:
+            try:
+                result = ray.get(ref)
+            except deaths as e:
+                # (a traceback of Ray's internals, 35 lines, said nothing the pool's one
+                # line does not)
+                (first, *_) = str(e).strip().splitlines() or [""]
+                (u, v) = task_of[_ref_key(ref)][1:]
+                raise _worker_died(
+                    f"a Ray worker running unit {u} ({v}) died ({type(e).__name__}: "
+                    f"{first.strip().rstrip('.') or 'no message'}), after Ray's retries "
+                    "of the task", [task_of[_ref_key(r)] for r in (ref, *pending)],
+                    workers) from None
+            del task_of[_ref_key(ref)]
+            accept(result)
 
 
 def _ref_key(ref):

@@ -378,3 +378,61 @@ def test_a_view_stopped_before_its_first_episode_says_no_replay_was_written(tmp_
     assert f"meshcat: no replay written to {stale}: stopped before an episode was shown" in err
     assert json.loads(out.strip().splitlines()[-1])["record"] is None
     assert stale.read_text() == "OLD"
+
+
+def _listening_sockets() -> int:
+    """TCP sockets in LISTEN this process holds (its fds' inodes in /proc/net/tcp, tcp6)."""
+    inodes = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            with open(table) as f:
+                rows = f.read().splitlines()[1:]
+        except OSError:
+            continue
+        inodes |= {r.split()[9] for r in rows if r.split()[3] == "0A"}
+    held = set()
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            link = os.readlink(f"/proc/self/fd/{fd}")
+        except OSError:
+            continue
+        if link.startswith("socket:["):
+            held.add(link[len("socket:["):-1])
+    return len(held & inodes)
+
+
+def _without_uuids(path) -> list:
+    """The replay's text and its base64 messages decoded, three.js object uuids masked."""
+    import base64
+
+    uuid = rb"[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}"
+    text = Path(path).read_text(encoding="utf-8")
+    blobs = re.findall(r"base64,([A-Za-z0-9+/=]+)", text)
+    return ([re.sub(uuid, b"UUID", base64.b64decode(b)) for b in blobs]
+            + [re.sub(uuid.decode(), "UUID", re.sub(r"base64,[A-Za-z0-9+/=]+", "B64", text))])
+
+
+@pytest.mark.slow
+def test_episode_replays_without_a_meshcat_share_one_server(tmp_path):
+    """record_episode_html without `meshcat=` started a server per call that the never-freed
+    diagram kept alive (a port 7000, 7001, ..., a thread, 5 fds each; ~200 calls used up 1024
+    fds): one per process now, cleared between runs, so a replay recorded after another
+    episode is the first one's (but for the three.js uuids), and no port is added."""
+    from test_meshcat_browser import ConstantClassifier
+
+    from twin.meshcat_replay import record_episode_html
+    from twin.scenario import LoadScenario
+
+    scenario, cc = LoadScenario(), ConstantClassifier()
+    quiet = open(os.devnull, "w")
+    first = record_episode_html(scenario, 0.9, 1, "with_memory", tmp_path / "a.html",
+                                classifier=cc, stream=quiet)
+    ports = _listening_sockets()
+    other = record_episode_html(scenario, -1.7, 2, "without_memory", tmp_path / "b.html",
+                                classifier=cc, stream=quiet)
+    again = record_episode_html(scenario, 0.9, 1, "with_memory", tmp_path / "c.html",
+                                classifier=cc, stream=quiet)
+    quiet.close()
+    assert _listening_sockets() == ports
+    assert _without_uuids(again) == _without_uuids(first)
+    assert _without_uuids(other) != _without_uuids(first)

@@ -193,7 +193,8 @@ def test_replay(tmp_path, capsys):
     ('{"event": "start"}\n{"event": "iteration", "iteration": 0, "action": true, '
      '"perception": 0}\n', "action = True is not an integer"),
     (b"\x1f\x8b\x08\x00broken", "a damaged gzip file"),
-    (b"test,iteration\n\xff\xfe\x00", "line 2: not UTF-8"),
+    (b"test,iteration\n\xff\xfe", "line 2: not UTF-8"),
+    (b"test,iteration\n1,0\n\x00\x00", "line 3: a NUL byte: not a text log"),
     # A file without its header: its first row is not taken for column names ('0' twice).
     ("1,0,0,0\n1,1,0,0\n", "line 1: no header line: the first line must name the columns "
                           "test,iteration,action,perception"),
@@ -214,6 +215,64 @@ def test_replay_bad_logs(tmp_path, capsys, body, message):
                  str(tmp_path / "o.csv")]) == 2
     err = capsys.readouterr().err
     assert "bad.csv" in err and message in err
+
+
+def test_replay_refuses_a_gzip_bomb_and_a_sparse_file_before_reading_them_whole(tmp_path,
+                                                                                  capsys):
+    """A 600 kB gzip of newlines took 105 s and 3.2 GB before 'no rows after the header', and
+    /dev/zero or a sparse file's hole was read to the end (/dev/zero: out of memory): the
+    bomb is refused past MAX_GZIP_RATIO, the NULs at their first chunk."""
+    import gzip
+
+    from reliability import cmd_replay
+
+    bomb = tmp_path / "bomb.csv.gz"
+    with gzip.open(bomb, "wb") as g:  # 32 MiB of newlines in ~32 kB, 2x GZIP_FREE_BYTES
+        g.write(b"test,iteration,action,perception\n")
+        for _ in range(2 * cmd_replay.GZIP_FREE_BYTES // 2**20):
+            g.write(b"\n" * 2**20)
+    assert main(["reliability", "replay", "--log", str(bomb), "--out",
+                 str(tmp_path / "o.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "bomb.csv.gz: unpacks to over" in err and "(MAX_GZIP_RATIO)" in err
+    assert "gunzip it" in err
+    sparse = tmp_path / "sparse.csv"
+    sparse.write_text("test,iteration,action,perception\n")
+    with open(sparse, "r+b") as f:
+        f.truncate(2**30)  # a 1 GiB hole, no disk
+    assert main(["reliability", "replay", "--log", str(sparse), "--out",
+                 str(tmp_path / "o.csv")]) == 2
+    assert "sparse.csv: line 2: a NUL byte" in capsys.readouterr().err
+    assert not (tmp_path / "o.csv").exists()
+
+
+def test_replay_of_a_gzip_log_past_the_free_bytes_within_the_ratio(tmp_path, capsys,
+                                                                   monkeypatch):
+    """The cap scales with the compressed size: a log that compresses as a log does (here
+    ~5:1, checked at every 4 kB chunk past 0 free bytes) replays as its plain text does, also
+    read from a pipe (no seek, no tell)."""
+    import gzip
+    import subprocess
+
+    from reliability import cmd_replay
+
+    monkeypatch.setattr(cmd_replay, "GZIP_FREE_BYTES", 0)
+    monkeypatch.setattr(cmd_replay, "GZIP_CHUNK_BYTES", 4096)
+    lines = ["test,iteration,action,perception"] + [
+        f"{t},{i},{0 if i == 0 else (t + i) % 3 - 1},{(t * 7 + i) % 7 - 3}"
+        for t in range(2000) for i in range(3)]
+    text = "\n".join(lines) + "\n"
+    plain, packed = tmp_path / "log.csv", tmp_path / "log.csv.gz"
+    plain.write_text(text)
+    packed.write_bytes(gzip.compress(text.encode()))
+    assert cmd_replay.read_log_text(packed) == text
+    with subprocess.Popen(["cat", str(packed)], stdout=subprocess.PIPE) as cat:
+        assert cmd_replay.read_log_text(f"/dev/fd/{cat.stdout.fileno()}") == text
+    # the same cap refuses a bomb at its first chunks
+    bomb = tmp_path / "bomb.csv.gz"
+    bomb.write_bytes(gzip.compress(lines[0].encode() + b"\n" * 2**20))
+    with pytest.raises(cmd_replay.CliError, match=r"unpacks to over \d+ bytes from \d+ "):
+        cmd_replay.read_log_text(bomb)
 
 
 def test_replay_compares_a_plain_logs_recorded_decisions(tmp_path, capsys):

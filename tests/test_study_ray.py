@@ -101,11 +101,14 @@ def test_cluster_runs_at_most_workers_tasks_at_once(tmp_path, monkeypatch):
 
 # Starts a local Ray (a few seconds).
 @needs_ray
-def test_local_ray_listens_on_loopback_and_keeps_the_handlers(tmp_path, monkeypatch, capsys):
+def test_local_ray_listens_on_loopback_and_keeps_the_handlers(tmp_path, monkeypatch, capsys,
+                                                               ray_temp_dir):
     """While the study runs: every TCP listener of this process and its children (the GCS,
     the raylet, Ray's workers) is on loopback (they bound every interface), and SIGTERM is
     still `ffc-twin`'s handler (ray.init replaced it: exit 15 and a native stack dump instead
-    of 143 and the --resume message)."""
+    of 143 and the --resume message). Ray's session folder is one of the study's own in Ray's
+    root ($RAY_TMPDIR, here the suite's), gone after it (each study left a session_* behind
+    in $RAY_TMPDIR/ray)."""
     import signal
 
     import twin.cli as cli
@@ -116,9 +119,12 @@ def test_local_ray_listens_on_loopback_and_keeps_the_handlers(tmp_path, monkeypa
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
     seen = {}
     write_rows = StudyStore.write_rows
+    before = set(ray_temp_dir.iterdir())
 
     def spy(self, *args):
         if not seen:
+            seen["temp"] = set(ray_temp_dir.iterdir()) - before
+            seen["logs"] = [p for d in seen["temp"] for p in d.glob("session_*/logs")]
             seen["listeners"] = _tree_listeners(os.getpid())
             seen["sigterm_kept"] = signal.getsignal(signal.SIGTERM) == cli._ACTIVE.handle
         return write_rows(self, *args)
@@ -132,6 +138,9 @@ def test_local_ray_listens_on_loopback_and_keeps_the_handlers(tmp_path, monkeypa
     assert seen["listeners"], "no listening socket of Ray found"
     outside = [a for a in seen["listeners"] if not _loopback(a)]
     assert not outside, f"Ray listens beyond loopback: {outside}"
+    (own,) = seen["temp"]
+    assert own.name.startswith("ffc-ray-") and seen["logs"], seen
+    assert set(ray_temp_dir.iterdir()) == before
 
 
 def _tree_listeners(root: int):
@@ -286,6 +295,90 @@ def test_a_baseexception_from_ray_init_shuts_ray_down(monkeypatch):
             with runner.ray_session(1):
                 pass
         assert ray.calls == ["init", "shutdown"]
+
+
+@pytest.mark.parametrize("outcome", ["finished", "worker died", "interrupted", "no start"])
+def test_a_local_rays_folder_is_the_studys_own_and_kept_only_where_it_failed(
+        tmp_path, monkeypatch, capsys, ray_temp_dir, outcome):
+    """ray.init wrote its session (logs, sockets) into $RAY_TMPDIR/ray (else /tmp/ray), one
+    session_* left per study, finished or not. A Ray the study starts gets an ffc-ray-*
+    folder in that root, removed after its shutdown; a study whose Ray tasks failed, or a
+    Ray that did not start, keeps it for its logs and names it."""
+    import signal
+    import time
+
+    import studies.runner as runner
+
+    folders = []
+
+    def init():
+        folder = Path(folders[-1])
+        (folder / "session_1").mkdir()
+        (folder / "session_1" / "raylet.out").write_text("a log line\n")
+        if outcome == "interrupted":
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
+        elif outcome == "no start":
+            raise RuntimeError("raylet failed")
+
+    def get(ref):
+        if outcome == "worker died" and ref.args[1] == 1:
+            raise ray.exceptions.WorkerCrashedError("The worker died unexpectedly.")
+        return runner.run_task(*ref.args)
+
+    ray = _fake_ray(init, get)
+    ray.exceptions.WorkerCrashedError = type("WorkerCrashedError", (Exception,), {})
+    fake_init = ray.init
+
+    def recorded_init(**kw):
+        folders.append(kw["_temp_dir"])
+        return fake_init(**kw)
+
+    ray.init = recorded_init
+    monkeypatch.setitem(sys.modules, "ray", ray)
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    before = set(ray_temp_dir.iterdir())
+    rc = main(MATRIX + ["--workers", "1", "--unit-size", "1000", "--out", str(tmp_path / "o")])
+    cap = capsys.readouterr()
+    (folder,) = folders
+    assert Path(folder).parent == ray_temp_dir and Path(folder).name.startswith("ffc-ray-")
+    assert ray.calls == ["init", "shutdown"]
+    if outcome == "finished":
+        assert rc == 0, cap.err
+        assert set(ray_temp_dir.iterdir()) == before and folder not in cap.out + cap.err
+    elif outcome == "interrupted":
+        assert rc == 130
+        assert set(ray_temp_dir.iterdir()) == before and folder not in cap.out + cap.err
+    else:
+        assert (Path(folder) / "session_1" / "raylet.out").is_file()
+        if outcome == "worker died":
+            assert rc == 1 and "a Ray worker running unit 1" in cap.err
+            assert f"ray: its logs are kept in {folder} (the study's Ray tasks failed" \
+                in cap.out
+        else:
+            assert rc == 2 and f"cannot start a local Ray: RuntimeError: raylet failed (its " \
+                f"logs: {folder})" in cap.err
+
+
+def test_a_local_rays_folder_root_stays_short_for_its_sockets(monkeypatch, tmp_path):
+    """Ray's unix sockets lie ~81 characters below the folder, and a socket path over ~107
+    bytes cannot be bound: a long $RAY_TMPDIR (or $TMPDIR) root is replaced by /tmp."""
+    import shutil
+
+    import studies.runner as runner
+
+    long_root = tmp_path / ("x" * 40)
+    long_root.mkdir()
+    for name, value in (("RAY_TMPDIR", str(long_root)), ("TMPDIR", str(long_root))):
+        monkeypatch.delenv("RAY_TMPDIR", raising=False)
+        monkeypatch.setenv(name, value)
+        folder = runner._ray_temp_dir()
+        try:
+            assert os.path.dirname(folder) == "/tmp"
+            socket = f"{folder}/session_2026-12-25_02-06-17_841787_4194304/sockets/plasma_store"
+            assert len(socket) <= 107, socket
+        finally:
+            shutil.rmtree(folder)
 
 
 @pytest.mark.parametrize("death", ["WorkerCrashedError", "LocalRayletDiedError"])

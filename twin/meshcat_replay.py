@@ -15,7 +15,9 @@ viewer's JavaScript is inlined), then about 0.1 MB per simulated second of an ep
 0.2 MB per stroke: 2.80 MB for a 2-stroke episode of 4.1 s, 2.99 MB for a 3-stroke one.
 """
 
+import os
 import sys
+import threading
 from pathlib import Path
 
 
@@ -107,21 +109,57 @@ def write_static_html(meshcat, out_html) -> Path:
     return out
 
 
+# The Meshcat that `record_episode_html` records into where the caller gives none: (pid, it),
+# one per process, its runs one at a time. pydrake never frees a diagram holding Python systems
+# (Drake #22515) and the diagram keeps its Meshcat's server alive: a new server per call left
+# a listening port (7000, 7001, ...), a thread, 5 fds and ~8 MB behind each, and ~200 calls
+# used up 1024 fds. (Keyed by pid: a forked child has the object but not its server thread.)
+_PROCESS_MESHCAT = None
+_PROCESS_MESHCAT_LOCK = threading.Lock()
+
+
+def _process_meshcat(stream):
+    """This process's replay Meshcat, its scene and recording cleared for a new run."""
+    global _PROCESS_MESHCAT
+    if _PROCESS_MESHCAT is not None and _PROCESS_MESHCAT[0] == os.getpid():
+        meshcat = _PROCESS_MESHCAT[1]
+        # Clear what the last run left (also one cut short: a fault, Ctrl-C): its recording
+        # (the next publish replaces the animation the server holds), the station's /drake
+        # geometry and this project's overlays; the properties and camera every run sets
+        # again. The page is then the one a new server gives, but for the three.js object
+        # uuids (Drake numbers them per server from a fixed seed, never reset).
+        from twin.meshcat_viz import ROOT
+
+        meshcat.StopRecording()
+        meshcat.DeleteRecording()
+        meshcat.Delete()
+        meshcat.Delete(ROOT)
+        return meshcat
+    from twin.meshcat_viz import StartMeshcat
+
+    meshcat = StartMeshcat(stream=stream or sys.stderr)
+    _PROCESS_MESHCAT = (os.getpid(), meshcat)
+    return meshcat
+
+
 def record_episode_html(scenario, offset_mm: float, seed: int, variant: str, out_html,
                         meshcat=None, classifier=None, stream=None) -> Path:
     """Run one physics episode and write its self-contained replay to `out_html`; its path.
 
     `variant` is a controller variant of `twin.episode` ("with_memory", "without_memory", ...).
-    Without `meshcat`, one is started on loopback (first free port from 7000) for the run.
+    Without `meshcat`, the process's own is used: started on loopback (first free port from
+    7000) at the first such call and reused by the later ones (one at a time), cleared before
+    each run; its replays are a new server's but for the three.js object uuids.
     `classifier` replaces the scenario's perception model (see `twin.episode.run_episode`).
     A faulted episode still writes its replay (up to the fault), so it can be inspected.
     """
     from twin.episode import run_episode
 
     out = check_html_path(out_html)
-    if meshcat is None:
-        from twin.meshcat_viz import StartMeshcat
-
-        meshcat = StartMeshcat(stream=stream or sys.stderr)
-    run_episode(scenario, offset_mm, seed, variant, meshcat=meshcat, classifier=classifier)
-    return write_static_html(meshcat, out)
+    if meshcat is not None:
+        run_episode(scenario, offset_mm, seed, variant, meshcat=meshcat, classifier=classifier)
+        return write_static_html(meshcat, out)
+    with _PROCESS_MESHCAT_LOCK:
+        meshcat = _process_meshcat(stream)
+        run_episode(scenario, offset_mm, seed, variant, meshcat=meshcat, classifier=classifier)
+        return write_static_html(meshcat, out)
