@@ -82,6 +82,14 @@ TWIN_DATASET_STAMP = "# ffc-twin dataset"
 # in index.txt took 5.6 GB to read and ended in a 1.26 GB error line.)
 MAX_SERIES_BYTES = 4 * 2**20
 MAX_INDEX_BYTES = 64 * 2**20
+# Bytes an offsets file (meta.csv, a twin dataset's offsets.csv) may hold, checked before it is
+# read (`perception.data.read_regular_file`): a line per series of ~35 bytes
+# (`twin-2099999.txt,-10,-12.345678,1`), and the largest dataset `dataset generate` writes,
+# 21 regions x 100,000 series (regions.n <= 10, twin.cmd_dataset.MAX_PER_REGION), is ~74 MB.
+# A sparse 2 GB offsets.csv took 15 GB to read and ended in a csv traceback; a FIFO of that
+# name was taken for no offsets file at all (the study drew per region, in silence).
+# The readers of offsets.csv (studies.bank, perception.train, twin.dataset) take this cap.
+MAX_OFFSETS_BYTES = 128 * 2**20
 
 
 def is_twin_dataset(folder) -> bool:
@@ -216,7 +224,8 @@ def _size_text(size: int) -> str:
 
 # (what each cap is for, in its message)
 _CAP_NOTES = {MAX_SERIES_BYTES: "a series file (MAX_SERIES_BYTES; a published one is ~1 kB)",
-              MAX_INDEX_BYTES: "an index.txt (MAX_INDEX_BYTES; the published one is 6 kB)"}
+              MAX_INDEX_BYTES: "an index.txt (MAX_INDEX_BYTES; the published one is 6 kB)",
+              MAX_OFFSETS_BYTES: "an offsets file (MAX_OFFSETS_BYTES; ~35 bytes a series)"}
 
 
 def read_regular_file(path, max_bytes: int = MAX_SERIES_BYTES) -> bytes:

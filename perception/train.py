@@ -401,6 +401,19 @@ def ensemble_result(results, valid_set: Dataset, seconds: float | None = None) -
 OFFSETS_ROUNDING_MM = 2e-6
 
 
+def _offsets_bytes(folder) -> bytes | None:
+    """The bytes of `folder`'s offsets.csv, None where there is none; DataError naming it where
+    it is no regular file or over `perception.data.MAX_OFFSETS_BYTES`
+    (`perception.data.read_regular_file`: a FIFO of that name hung `perception train`, a sparse
+    2 GB one was read whole)."""
+    from perception.data import MAX_OFFSETS_BYTES, read_regular_file
+
+    path = Path(folder) / "offsets.csv"
+    if not os.path.exists(path):
+        return None
+    return read_regular_file(path, MAX_OFFSETS_BYTES)
+
+
 def offsets_width_bounds(folder) -> tuple[float, float] | None:
     """(lo, hi): the region widths δ (mm, hi may be inf) a twin dataset's labels are consistent
     with, from its offsets.csv (`ffc-twin dataset generate`: each series' label and the offset
@@ -408,20 +421,26 @@ def offsets_width_bounds(folder) -> tuple[float, float] | None:
     P_R + kδ), −k mirrored). The boundary b_k = P_R + kδ lies between the largest offset of
     label k (label 0 for b_0 = P_R) and the smallest of k + 1, so for k < j
     (j − k)·δ ∈ [max_j − min_{k+1}, min_{j+1} − max_k]; the −k side likewise. None: no stamped
-    offsets.csv, one that cannot be read, or offsets that fit no width (edited by hand)."""
+    offsets.csv, one that cannot be parsed, or offsets that fit no width (edited by hand).
+    DataError naming the file for one that is no regular file or over the cap
+    (`_offsets_bytes`)."""
     import csv
+    import io
 
     from perception.data import TWIN_DATASET_STAMP
 
+    raw = _offsets_bytes(folder)  # (outside the try: a DataError is a ValueError)
+    if raw is None:
+        return None
     labels, offsets = [], []
     try:
-        with open(Path(folder) / "offsets.csv", encoding="utf-8", newline="") as f:
-            if not f.readline().startswith(TWIN_DATASET_STAMP):
-                return None
-            for row in csv.DictReader(f):
-                labels.append(int(row["label"]))
-                offsets.append(float(row["offset_mm"]))
-    except (OSError, UnicodeDecodeError, KeyError, TypeError, ValueError, csv.Error):
+        f = io.StringIO(raw.decode("utf-8"), newline="")  # (newline="": as csv wants it)
+        if not f.readline().startswith(TWIN_DATASET_STAMP):
+            return None
+        for row in csv.DictReader(f):
+            labels.append(int(row["label"]))
+            offsets.append(float(row["offset_mm"]))
+    except (UnicodeDecodeError, KeyError, TypeError, ValueError, csv.Error):
         return None
     labels, offsets = np.array(labels), np.array(offsets)
     if not len(labels) or not np.isfinite(offsets).all():
@@ -448,13 +467,17 @@ def offsets_stamp(folder) -> dict | None:
     sensor.sample_rate F, ffc_twin_version V, drake_version V, torch_version V, numpy_version V`
     (`twin.dataset.stamp_line`; older ones end after the engine, or after regions.width_mm, which
     it writes since 2026-12-24). None where the folder has no such line (no offsets.csv, another
-    first line, not UTF-8)."""
+    first line, not UTF-8); DataError naming the file for one that is no regular file or over
+    the cap (`_offsets_bytes`)."""
     from perception.data import TWIN_DATASET_STAMP
 
+    raw = _offsets_bytes(folder)
+    if raw is None:
+        return None
     try:
-        with open(Path(folder) / "offsets.csv", encoding="utf-8") as f:
-            line = f.readline()
-    except (OSError, UnicodeDecodeError):
+        # (the first line, ended by \n, \r\n or \r as a text-mode readline ends it)
+        line = raw.partition(b"\n")[0].partition(b"\r")[0].decode("utf-8")
+    except UnicodeDecodeError:
         return None
     if not line.startswith(TWIN_DATASET_STAMP):
         return None

@@ -8,7 +8,8 @@ Which series a stroke gets:
 - if the folder has a `meta.csv` (or the dataset generator's `offsets.csv`) with columns
   `file,offset_mm`, one of the `k` series of the stroke's true region whose recorded offsets are
   nearest to the stroke's continuous offset, uniformly (`study.bank_neighbors`, default 5;
-  k = 1 is strictly the nearest);
+  k = 1 is strictly the nearest); a file of either name must be a regular file of at most
+  `perception.data.MAX_OFFSETS_BYTES` (anything else there, a FIFO, a folder, is refused, not skipped);
 - otherwise one series of the true region, uniformly.
 
 What this assumes (say it in every report): strokes are **independent given the offset** (with
@@ -44,20 +45,34 @@ class BankError(ValueError):
 
 
 def offsets_file(folder) -> Path | None:
-    """The offsets file a bank reads (meta.csv first, else offsets.csv), None for neither."""
-    return next((Path(folder) / n for n in META_NAMES if (Path(folder) / n).is_file()), None)
+    """The offsets file a bank reads (meta.csv first, else offsets.csv), None for neither.
+    Whatever is there of that name counts (a FIFO, a folder: `_read_meta` refuses it; skipped,
+    the bank drew per region without a word)."""
+    return next((Path(folder) / n for n in META_NAMES if os.path.lexists(Path(folder) / n)),
+                None)
 
 
 def _read_meta(folder: Path):
-    """{file name: offset_mm} from meta.csv / offsets.csv, or None when neither exists."""
+    """{file name: offset_mm} from meta.csv / offsets.csv, or None when neither exists.
+    BankError naming the file for one that is no regular file or over perception.data.MAX_OFFSETS_BYTES."""
     path = offsets_file(folder)
     if path is None:
         return None
     import io
 
-    from perception.data import parse_number, undecodable_line
+    from perception.data import (
+        MAX_OFFSETS_BYTES,
+        DataError,
+        parse_number,
+        read_regular_file,
+        short_text,
+        undecodable_line,
+    )
 
-    raw = path.read_bytes()
+    try:
+        raw = read_regular_file(path, MAX_OFFSETS_BYTES)
+    except DataError as e:
+        raise BankError(str(e)) from None
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as e:
@@ -69,13 +84,20 @@ def _read_meta(folder: Path):
             if ln.strip() and not ln.lstrip().startswith("#")]
     if not keep:
         raise BankError(f"{path}: empty (needs a header file,offset_mm and one row per series)")
-    header = [c.strip() for c in next(csv.reader([keep[0][1]]))]
+
+    def cells_of(lineno, line):
+        try:
+            return [c.strip() for c in next(csv.reader([line]))]
+        except csv.Error as e:  # (a field over csv's 128 kB limit: a traceback)
+            raise BankError(f"{path}:{lineno}: not a CSV row ({e})") from None
+
+    header = cells_of(*keep[0])
     if "file" not in header or "offset_mm" not in header:
         raise BankError(f"{path}:{keep[0][0]}: needs columns file,offset_mm, has {header}")
     i_file, i_off = header.index("file"), header.index("offset_mm")
     out = {}
     for lineno, line in keep[1:]:
-        cells = [c.strip() for c in next(csv.reader([line]))]
+        cells = cells_of(lineno, line)
         if len(cells) != len(header):
             raise BankError(f"{path}:{lineno}: {len(cells)} columns, header has {len(header)}")
         name, text = os.path.normpath(cells[i_file]), cells[i_off]  # (`./a.txt` is `a.txt`)
@@ -83,9 +105,10 @@ def _read_meta(folder: Path):
             # the series loader's number syntax: float() also takes "1_0" and full-width digits
             off = parse_number(text)
         except ValueError:
-            raise BankError(f"{path}:{lineno}: offset_mm {text!r} is not a number") from None
+            raise BankError(f"{path}:{lineno}: offset_mm {short_text(text)} is not a "
+                            "number") from None
         if not np.isfinite(off):
-            raise BankError(f"{path}:{lineno}: offset_mm {text!r} is not finite")
+            raise BankError(f"{path}:{lineno}: offset_mm {short_text(text)} is not finite")
         if name in out:
             raise BankError(f"{path}:{lineno}: file {name!r} listed twice")
         out[name] = off
@@ -101,7 +124,11 @@ def bank_fingerprint(folder) -> str:
         p = folder / name
         h.update(name.encode())
         if p.is_file():
-            h.update(p.read_bytes())
+            # (in pieces, the same hash: an offsets.csv beside the meta.csv the bank reads is
+            # hashed too, unread and so uncapped, and a sparse 2 GB one was read whole)
+            with open(p, "rb") as f:
+                while chunk := f.read(2**20):
+                    h.update(chunk)
     index = folder / "index.txt"
     if index.is_file():
         for line in index.read_text(encoding="utf-8-sig", errors="replace").splitlines():

@@ -610,3 +610,58 @@ def test_a_folder_that_only_looks_like_a_staging_folder_is_content(tmp_path):
     for name in (".writing-\u00b2-x", ".writing-99999999999999999999-x", ".writing-0-x"):
         (tmp_path / name).mkdir()
         assert not _not_content(tmp_path / name), name
+
+
+def test_a_listing_that_is_no_regular_file_or_too_big_is_refused_not_read(tmp_path, capsys,
+                                                                           monkeypatch):
+    """`dataset generate --force` over a folder whose index.txt is a FIFO hung for ever
+    (written_by_us opens it), one whose offsets.csv is a FIFO was "a dataset this command did
+    not write", and a sparse 2 GB offsets.csv was read whole (4.3 GB): each is refused, naming
+    the file, before anything is written (`twin.dataset._read_listing`)."""
+    import contextlib
+    import os
+    import signal
+
+    import perception.data
+
+    class Hung(Exception):  # (no OSError: a reader could take a TimeoutError for its own)
+        pass
+
+    @contextlib.contextmanager
+    def fail_if_blocked(seconds=30):  # (an open that blocks ends the test, not the run)
+        def hung(*_):
+            raise Hung("blocked on a FIFO")
+
+        old = signal.signal(signal.SIGALRM, hung)
+        signal.alarm(seconds)
+        try:
+            yield
+        finally:
+            signal.alarm(0)
+            signal.signal(signal.SIGALRM, old)
+
+    out = tmp_path / "ds"
+    assert _gen(out, 1) == 0
+    before = _files(out)
+    with fail_if_blocked():
+        for name in ("index.txt", "offsets.csv"):
+            text = (out / name).read_bytes()
+            (out / name).unlink()
+            os.mkfifo(out / name)
+            with pytest.raises(D.DatasetFolderError, match=rf"{name}: not a regular file \(a "
+                                                           r"FIFO\); move it away"):
+                D.check_output(out, True)
+            assert _gen(out, 1, "--force") == 2
+            assert f"{out / name}: not a regular file (a FIFO)" in capsys.readouterr().err
+            (out / name).unlink()
+            (out / name).write_bytes(text)
+    assert _files(out) == before
+    # over the cap (perception.data.MAX_OFFSETS_BYTES), its stamp line intact: refused unread
+    size = (out / "offsets.csv").stat().st_size
+    monkeypatch.setattr(perception.data, "MAX_OFFSETS_BYTES", size - 1)
+    with pytest.raises(D.DatasetFolderError, match=rf"offsets\.csv: {size} bytes, over the "
+                                                   rf"{size - 1} bytes cap"):
+        D.check_output(out, True)
+    monkeypatch.setattr(perception.data, "MAX_OFFSETS_BYTES", size)
+    assert D.written_by_us(out) and D.check_output(out, True) is None
+    assert _files(out) == before

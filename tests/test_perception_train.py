@@ -834,3 +834,68 @@ def test_training_on_series_over_twice_t_is_refused_naming_the_file(tmp_path, ca
     assert rc == 0, err
     assert json.loads((model / "training.json").read_text())["stroke_samples"] == {
         "min": 140, "max": 140}
+
+
+class _Hung(Exception):  # (no OSError: a reader could take a TimeoutError for its own)
+    pass
+
+
+def _fail_if_blocked(seconds=30):
+    """A context in which a read blocked on a FIFO ends the test (SIGALRM), not the run."""
+    import contextlib
+    import signal
+
+    @contextlib.contextmanager
+    def guard():
+        def hung(*_):
+            raise _Hung("blocked on a FIFO")
+
+        old = signal.signal(signal.SIGALRM, hung)
+        signal.alarm(seconds)
+        try:
+            yield
+        finally:
+            signal.alarm(0)
+            signal.signal(signal.SIGALRM, old)
+
+    return guard()
+
+
+def test_an_offsets_csv_that_is_no_regular_file_or_too_big_is_refused_not_read(
+        tmp_path, capsys, monkeypatch):
+    """A FIFO named offsets.csv in a --data/--synthetic folder hung `perception train` for ever
+    (the stamp line's open blocks), and a sparse 2 GB one was read whole: refused, naming it,
+    before any training (`perception.train._offsets_bytes`)."""
+    import os
+    import re
+
+    import perception.data
+    from perception.train import folder_label_width, offsets_stamp, offsets_width_bounds
+
+    x, y = _toy(n_per_class=6, length=70, seed=4)
+    plain = D.write_folder(tmp_path / "plain", list(x), y.tolist())
+    os.mkfifo(plain / "offsets.csv")
+    fifo = r"offsets\.csv: not a regular file \(a FIFO\)"
+    with _fail_if_blocked():
+        for read in (offsets_stamp, offsets_width_bounds, lambda d: folder_label_width(d, 0.5)):
+            with pytest.raises(D.DataError, match=fifo):
+                read(plain)
+        rc, out, err = _run_cli(["perception", "train", "--data", str(plain), "--out",
+                                 str(tmp_path / "m"), *QUICK_TRAIN], capsys)
+    assert rc == 2 and re.search(fifo, err), err
+    assert not (tmp_path / "m" / "model.safetensors").exists()
+    # one over the cap (perception.data.MAX_OFFSETS_BYTES), its stamp line intact: refused unread
+    twin = _twin_folder(tmp_path / "twin", x, y, 0.5)
+    size = (twin / "offsets.csv").stat().st_size
+    monkeypatch.setattr(perception.data, "MAX_OFFSETS_BYTES", size - 1)
+    for read in (offsets_stamp, offsets_width_bounds):
+        with pytest.raises(D.DataError, match=rf"offsets\.csv: {size} bytes, over the "
+                                              rf"{size - 1} bytes cap"):
+            read(twin)
+    monkeypatch.setattr(perception.data, "MAX_OFFSETS_BYTES", size)
+    assert offsets_stamp(twin) == {"seed": "0", "engine": "surrogate"}
+    # none at all, or a dangling link of that name: recordings, as before
+    assert offsets_stamp(tmp_path / "none") is None
+    os.remove(plain / "offsets.csv")
+    os.symlink(tmp_path / "gone.csv", plain / "offsets.csv")
+    assert offsets_stamp(plain) is None and offsets_width_bounds(plain) is None

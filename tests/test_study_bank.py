@@ -527,3 +527,68 @@ def test_a_bank_study_names_the_model_folder_it_perceived_with(tmp_path, capsys)
     shipped = str(Path(perception.default_model.__file__).parent.resolve())
     assert json.loads((out / "summary.json").read_text())["info"]["model"] == shipped
     assert f"<td>model</td><td>{shipped}</td>" in (out / "report.html").read_text()
+
+
+def test_an_offsets_file_that_is_no_regular_file_or_too_big_is_refused_not_read(
+        tmp_path, monkeypatch):
+    """A FIFO named offsets.csv (or meta.csv) in a bank folder was skipped as no offsets file:
+    the study drew per region in silence; a sparse 2 GB one took 15 GB to read and ended in a
+    csv traceback. Both are refused, naming the file, before any work."""
+    import contextlib
+    import os
+    import signal
+
+    import perception.data as PD
+    import studies.bank as B
+
+    class Hung(Exception):  # (no OSError: a reader could take a TimeoutError for its own)
+        pass
+
+    @contextlib.contextmanager
+    def fail_if_blocked(seconds=30):  # (an open that blocks ends the test, not the run)
+        def hung(*_):
+            raise Hung("blocked on a FIFO")
+
+        old = signal.signal(signal.SIGALRM, hung)
+        signal.alarm(seconds)
+        try:
+            yield
+        finally:
+            signal.alarm(0)
+            signal.signal(signal.SIGALRM, old)
+
+    folder = _make_bank(tmp_path / "b")
+    meta = (folder / "meta.csv").read_text()
+    (folder / "meta.csv").unlink()
+    os.mkfifo(folder / "offsets.csv")
+    with fail_if_blocked():
+        with pytest.raises(BankError, match=r"offsets\.csv: not a regular file \(a FIFO\)"):
+            Bank(folder, length=66, n=N)
+        (folder / "meta.csv").mkdir()  # (meta.csv first: a folder of that name is no file)
+        with pytest.raises(BankError, match=r"meta\.csv: not a regular file \(a folder\)"):
+            Bank(folder, length=66, n=N)
+        (folder / "meta.csv").rmdir()
+        (folder / "meta.csv").write_text(meta)
+        # (the FIFO beside the meta.csv read: hashed by name, never opened)
+        fingerprint = B.bank_fingerprint(folder)
+        assert Bank(folder, length=66, n=N).has_offsets
+    (folder / "offsets.csv").unlink()
+    assert B.bank_fingerprint(folder) == fingerprint
+    # over the cap (MAX_OFFSETS_BYTES): refused unread
+    size = len(meta.encode())
+    monkeypatch.setattr(PD, "MAX_OFFSETS_BYTES", size - 1)
+    with pytest.raises(BankError, match=rf"meta\.csv: {size} bytes, over the {size - 1} bytes "
+                                        "cap"):
+        Bank(folder, length=66, n=N)
+    monkeypatch.setattr(PD, "MAX_OFFSETS_BYTES", size)
+    assert Bank(folder, length=66, n=N).has_offsets
+    # a field over csv's own limit (128 kB) was a csv.Error traceback; a long token is cut short
+    monkeypatch.undo()
+    (folder / "meta.csv").write_text("file,offset_mm\n" + "a" * 200_000 + ",1\n")
+    with pytest.raises(BankError, match=r"meta\.csv:2: not a CSV row \(field larger than"):
+        Bank(folder, length=66, n=N)
+    (folder / "meta.csv").write_text("file,offset_mm\na.txt," + "9" * 5000 + "x\n")
+    with pytest.raises(BankError, match=r"meta\.csv:2: offset_mm '9{19}\.\.\. \(5003 "
+                                        r"characters\) is not a number") as e:
+        Bank(folder, length=66, n=N)
+    assert len(str(e.value)) < 200

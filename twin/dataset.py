@@ -403,18 +403,37 @@ class DatasetFolderError(Exception):
     says what to do."""
 
 
+def _read_listing(path: Path) -> str | None:
+    """The text of a dataset folder's index.txt or offsets.csv (`path`), None where there is
+    none, or a folder (`check_destinations` names it). DatasetFolderError naming it where it is
+    no regular file (a FIFO hung `dataset generate --force`) or over the cap
+    (`perception.data.MAX_INDEX_BYTES`, `perception.data.MAX_OFFSETS_BYTES`: a sparse 2 GB
+    offsets.csv took 4.3 GB), or cannot be read."""
+    from perception.data import MAX_INDEX_BYTES, MAX_OFFSETS_BYTES, DataError, read_regular_file
+
+    try:
+        if not path.exists() or path.is_dir():
+            return None
+    except OSError as e:
+        raise DatasetFolderError(f"{path}: cannot read it ({e.strerror or e})") from None
+    cap = MAX_OFFSETS_BYTES if path.name == "offsets.csv" else MAX_INDEX_BYTES
+    try:
+        raw = read_regular_file(path, cap)
+    except DataError as e:
+        raise DatasetFolderError(f"{e}; move it away, or choose another --out (nothing was "
+                                 "written)") from None
+    # errors="replace": a binary or corrupted file is simply not ours (no traceback)
+    return raw.decode("utf-8", errors="replace")
+
+
 def _listed_series(folder: Path) -> list[str]:
     """The series names (SERIES_NAME only) a dataset in `folder` lists: its index.txt's and its
     offsets.csv's (a swap cut short by kill -9 leaves series that only offsets.csv lists)."""
     names = []
     for file, sep in (("index.txt", None), ("offsets.csv", ",")):
-        try:
-            text = (folder / file).read_text(errors="replace")
-        except (FileNotFoundError, NotADirectoryError, IsADirectoryError):
+        text = _read_listing(folder / file)
+        if text is None:
             continue
-        except OSError as e:
-            raise DatasetFolderError(f"{folder / file}: cannot read it ({e.strerror or e})") \
-                from None
         for line in text.splitlines():
             tokens = line.split(sep)
             name = tokens[0].strip() if tokens else ""
@@ -431,18 +450,12 @@ def written_by_us(folder) -> bool:
     from perception.data import TWIN_DATASET_STAMP
 
     folder = Path(folder)
-    offsets = folder / "offsets.csv"
-    try:
-        # errors="replace": a binary or corrupted file is simply not ours (no traceback)
-        if not offsets.is_file() or \
-                not offsets.read_text(errors="replace").startswith(TWIN_DATASET_STAMP):
-            return False
-        if not (folder / "index.txt").exists():
-            return True
-        index = (folder / "index.txt").read_text(errors="replace")
-    except OSError as e:
-        raise DatasetFolderError(f"{folder}: cannot read the dataset there "
-                                 f"({e.strerror or e})") from None
+    offsets = _read_listing(folder / "offsets.csv")
+    if offsets is None or not offsets.startswith(TWIN_DATASET_STAMP):
+        return False
+    index = _read_listing(folder / "index.txt")
+    if index is None:
+        return True
     for line in index.splitlines():
         name = line.split()[0] if line.split() else ""
         if name and not SERIES_NAME.fullmatch(name):
