@@ -19,7 +19,8 @@ warned of and recorded as null. It records the samples per series of the trainin
 the T cut (`stroke_samples` {min, max}: `twin.scenario_fit.stroke_fit` warns of a scenario whose
 strokes leave it), the sensor rate they were sampled at where the data say it (`sample_rate_hz`,
 from a twin dataset's offsets.csv stamp line; null for recordings or folders that differ), the
-scenario (`scenario`: file, name, sha256 of its text) and `twin.provenance.versions()`. Series
+scenario (`scenario`: its absolute file, name and bytes' sha256,
+`twin.provenance.scenario_record`) and `twin.provenance.versions()`. Series
 longer than twice T (the model would read under half of each, and the loaders refuse them) are
 refused, naming the file.
 """
@@ -296,10 +297,13 @@ def _train_into(args, scenario, cfg, seed, out) -> int:
         replace_model,
         save_training,
     )
+    from twin import provenance
     from twin.cli_common import emit_json, progress
 
     pc = scenario.perception
-    scenario_record = _scenario_record(args)  # (before the training: the file as it was loaded)
+    # {file, name, sha256} of the scenario loaded: read before the training, the file as it was
+    # loaded (`twin.provenance.scenario_record`, as simulate and hil run --json record it)
+    scenario_record = provenance.scenario_record(args.scenario, args.scenario_name)
     # Twin-only training (no --data): the twin series are split like recordings would be, so
     # the validation figure is in-domain; evaluate on recordings with `perception evaluate`.
     twin_only = not args.data
@@ -586,24 +590,6 @@ def _train(args, cfg, tcn_config, train_set, valid_set, unlabeled, real, on_memb
     result = train_ensemble(train_set, valid_set, tcn_config, cfg, members=args.ensemble,
                             on_member=on_member, on_epoch=on_epoch, epoch_iter=epoch_iter)
     return result, pseudo, train_set.lengths
-
-
-def _scenario_record(args) -> dict:
-    """{file, name, sha256} of the scenario this run loaded, for training.json: --scenario as
-    given (None: the packaged default.yaml), its scenario name, and the sha256 of the file's
-    text (the one loaded a moment ago; None where it can no longer be read)."""
-    import hashlib
-
-    from twin.scenario import DEFAULT_SCENARIO_NAME, default_scenario_file
-
-    path = args.scenario or default_scenario_file()
-    try:
-        with open(path, "rb") as f:
-            sha = hashlib.sha256(f.read()).hexdigest()
-    except OSError:
-        sha = None
-    return {"file": None if args.scenario is None else str(args.scenario),
-            "name": args.scenario_name or DEFAULT_SCENARIO_NAME, "sha256": sha}
 
 
 def _command_line(args, seed) -> str:

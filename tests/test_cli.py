@@ -688,3 +688,25 @@ def test_training_defaults_to_one_torch_thread():
     # The shipped models' thread count: the same command gives the same weights on any machine.
     args = build_parser().parse_args(["perception", "train", "--data", "d", "--out", "m"])
     assert args.threads == 1
+
+
+def test_one_scenario_record_for_every_output(tmp_path, monkeypatch):
+    """training.json, `simulate --json` and `hil run --json` record the scenario they loaded
+    by one helper (twin.provenance.scenario_record): {file, name, sha256}, the file absolute
+    however given, the packaged default.yaml's sha256 where no file was given, None for a file
+    that can no longer be read (training's was relative and named, simulate's absolute with
+    `scenario_name` and no sha256)."""
+    import hashlib
+
+    from twin.provenance import scenario_record
+    from twin.scenario import default_scenario_file
+
+    (tmp_path / "hil.yaml").write_text("Hil: {}\n")
+    monkeypatch.chdir(tmp_path)
+    assert scenario_record("hil.yaml", "Hil") == {
+        "file": str((tmp_path / "hil.yaml").resolve()), "name": "Hil",
+        "sha256": hashlib.sha256(b"Hil: {}\n").hexdigest()}
+    packaged = hashlib.sha256(default_scenario_file().read_bytes()).hexdigest()
+    assert scenario_record(None, None) == {"file": None, "name": "Default", "sha256": packaged}
+    assert scenario_record("gone.yaml", None) == {"file": str(tmp_path.resolve() / "gone.yaml"),
+                                                  "name": "Default", "sha256": None}

@@ -162,6 +162,52 @@ def test_strokes_far_from_the_published_ones_are_warned(tmp_path, capsys):
                  str(tmp_path / "e")]) == 2
 
 
+def test_strokes_are_held_to_the_scenario_models_own_training_range(tmp_path, capsys, repo_root):
+    """A model that records its training strokes (`stroke_samples` in its training.json) holds
+    them to that range, within TRAINED_RANGE_SLACK, as `simulate` does (`stroke_fit`): a 90 Hz
+    scenario with its own 133-137-sample model was warned against the published 58-75 and the
+    shipped models' T; a model that records none (or a bad one) is held to the published
+    range, and the warning says which."""
+    import json
+    import shutil
+
+    model = tmp_path / "m90"
+    shutil.copytree(repo_root / "perception" / "twin_model", model)
+    doc = json.loads((model / "training.json").read_text())
+
+    def record(stroke_samples):
+        (model / "training.json").write_text(json.dumps(dict(doc, stroke_samples=stroke_samples)))
+
+    f = tmp_path / "r90.yaml"
+    f.write_text(f"R90:\n  sensor: {{sample_rate: 90.0}}\n"
+                 f"  perception: {{model_dir: {json.dumps(str(model))}, length: 136}}\n")
+
+    def generate():
+        assert main(["dataset", "generate", "--per-region", "1", "--out", str(tmp_path / "d"),
+                     "--scenario", str(f), "--scenario-name", "R90", "--quiet", "--force"]) == 0
+        return capsys.readouterr().err
+
+    record({"min": 133, "max": 137})  # (the surrogate's 90 Hz strokes: 134-137)
+    assert "warning" not in generate()
+    record({"min": 60, "max": 70})
+    err = generate()
+    assert re.search(r"warning: the dataset's series have 13\d-13\d samples \(at "
+                     r"sensor\.sample_rate = 90 Hz and the stroke of sensor\.surrogate\); the "
+                     r"scenario's perception model .*m90 was trained on strokes of 60-70 samples "
+                     r"\(stroke_samples in its training\.json; warned beyond 5 % past them\), "
+                     r"and reads the first T = 66\n", err), err
+    assert "published" not in err and "shipped" not in err
+    record(None)  # (none recorded: the published range, said to be so)
+    err = generate()
+    assert f"the published strokes have 58-75 (perception.model_dir {model} records no " \
+           "stroke_samples of its own), and the shipped models read the first 66" in err, err
+    record({"min": 9, "max": 3})  # (a bad record: said, the dataset kept)
+    err = generate()
+    assert "the published strokes have 58-75 (the scenario's model's own range cannot be " \
+           "read: " in err and "stroke_samples = {'min': 9, 'max': 3}" in err, err
+    assert (tmp_path / "d" / "index.txt").is_file()
+
+
 def test_series_that_saw_no_contact_are_warned_of(tmp_path, capsys):
     """Series whose counts never reach hardware.min_stroke_peak_counts (the no-contact rule of
     `simulate` and the rig) were written as labelled data in silence: all-zero series for a

@@ -1,5 +1,6 @@
 """`ffc-twin simulate` and `ffc-twin hil run|emulator` from the command line."""
 
+import hashlib
 import json
 import subprocess
 import sys
@@ -175,7 +176,8 @@ def test_hil_run_cli_against_the_replay_emulator(tmp_path, published_data):
     for made in (log[0], record):
         assert {k: made[k] for k in versions()} == versions()
         assert made["model_sha256"] == weights_fingerprint(default_model_dir())
-    assert record["scenario"] == {"file": str(scenario.resolve()), "scenario_name": "Default"}
+    assert record["scenario"] == {"file": str(scenario.resolve()), "name": "Default",
+                                  "sha256": hashlib.sha256(scenario.read_bytes()).hexdigest()}
     # `reliability replay` reads the log as written, with those settings and no options: the
     # controller's own actions, estimates, reliabilities and stop come out again.
     out = subprocess.run(
@@ -210,7 +212,10 @@ def test_simulate_cli_prints_the_table_and_json(capsys):
 
     assert {k: record[k] for k in versions()} == versions()
     assert record["model_sha256"] == weights_fingerprint(record["perception_model"])
-    assert record["scenario"] == {"file": None, "scenario_name": "Default"}
+    from twin.scenario import default_scenario_file
+
+    assert record["scenario"] == {"file": None, "name": "Default", "sha256": hashlib.sha256(
+        default_scenario_file().read_bytes()).hexdigest()}
     # the baseline has no belief: no p(z|s) is named for it
     assert main(["simulate", "--offset", "0.1", "--seed", "1", "--json", "--no-memory"]) == 0
     out = capsys.readouterr().out
@@ -229,7 +234,8 @@ def test_simulate_runs_every_variant_a_study_runs(capsys, tmp_path):
     record = json.loads(out.strip().splitlines()[-1])
     assert (record["outcome"], rc) == ("correct_stop", 0)
     assert record["variant"] == "bayes_stop" and record["alpha"] == 0.5
-    assert record["scenario"] == {"file": str(sc.resolve()), "scenario_name": "Default"}
+    assert record["scenario"] == {"file": str(sc.resolve()), "name": "Default",
+                                  "sha256": hashlib.sha256(sc.read_bytes()).hexdigest()}
     assert record["ffc_twin_version"] and record["drake_version"]  # (twin.provenance)
     assert ", smoothed by memory.alpha = 0.5" in out
     for argv, text in ((["--variant", "sideways"], "--variant 'sideways': must be one of"),
@@ -355,6 +361,32 @@ def test_an_interrupted_hil_run_still_ends_with_its_json_record(tmp_path, capsys
     assert last["perception_model"] and last["counts_file"]
 
 
+def test_hil_run_json_records_the_scenario_as_training_and_simulate_do(tmp_path, monkeypatch,
+                                                                        capsys):
+    """One scenario record for training.json, simulate --json and hil run --json
+    (twin.provenance.scenario_record): {file (absolute), name, sha256 of the file's bytes}.
+    hil run's had {file, scenario_name} and no sha256, and training.json's the path as given;
+    the file is read before the run, so one edited meanwhile is not taken for the one loaded."""
+    from twin import episode
+
+    scenario = tmp_path / "s.yaml"
+    scenario.write_text("Rig:\n  hardware: {min_sample_fraction: 0.0}\n")
+    loaded = hashlib.sha256(scenario.read_bytes()).hexdigest()
+
+    def fake_episode(scenario_, variant, **_):
+        scenario.write_text("Rig:\n  hardware: {min_sample_fraction: 0.5}\n")  # edited mid-run
+        return episode.EpisodeRecord(variant=variant, initial_offset_mm=float("nan"), seed=0,
+                                     outcome="fault", insertions=0, fault="no arm here")
+
+    monkeypatch.setattr(episode, "run_hardware_episode", fake_episode)
+    monkeypatch.chdir(tmp_path)
+    assert main(["hil", "run", "--sensor-device", "/dev/null", "--scenario", "s.yaml",
+                 "--scenario-name", "Rig", "--json"]) == 1
+    record = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert record["scenario"] == {"file": str(scenario.resolve()), "name": "Rig",
+                                  "sha256": loaded}
+
+
 def test_hil_run_refuses_port_0_and_names_the_field_the_file_sets(tmp_path, capsys):
     # arm_port 0 ("any free port", the emulator's) passed and failed 7 s later, after the model
     # loaded, as "cannot connect to 127.0.0.1:0".
@@ -369,3 +401,20 @@ def test_hil_run_refuses_port_0_and_names_the_field_the_file_sets(tmp_path, caps
     assert main(["hil", "run", "--scenario", str(scenario)]) == 2
     err = capsys.readouterr().err
     assert f"{scenario}:3 (scenario `Default`): " in err and "hardware.update_period" in err, err
+
+
+def test_hil_run_json_names_the_weights_the_episode_started_with(monkeypatch, capsys):
+    """hil run --json read the model folder's fingerprint again after the episode, while the
+    log's start line holds the one the episode loaded: a folder retrained during a run would
+    give the two records different weights. The record's own (HardwareEpisodeRecord) is taken."""
+    from twin import episode
+
+    def fake_episode(scenario_, variant, **_):
+        return episode.HardwareEpisodeRecord(
+            variant=variant, initial_offset_mm=float("nan"), seed=0, outcome="fault",
+            insertions=0, fault="no arm here", model_sha256="0" * 64)
+
+    monkeypatch.setattr(episode, "run_hardware_episode", fake_episode)
+    assert main(["hil", "run", "--sensor-device", "/dev/null", "--json"]) == 1
+    record = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert record["model_sha256"] == "0" * 64

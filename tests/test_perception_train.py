@@ -737,7 +737,8 @@ def test_the_width_the_labels_mean_is_recorded_and_read(tmp_path, capsys):
         load_model(model)
 
 
-def test_training_json_records_the_strokes_rate_scenario_and_versions(tmp_path, capsys, repo_root):
+def test_training_json_records_the_strokes_rate_scenario_and_versions(tmp_path, capsys, repo_root,
+                                                                     monkeypatch):
     """training.json recorded neither the training series' length nor their sensor rate, the
     ffc-twin and drake versions, nor the scenario beyond a path inside `command`: a model of
     90 Hz strokes could not be told from one of the published 45 Hz ones
@@ -772,8 +773,11 @@ def test_training_json_records_the_strokes_rate_scenario_and_versions(tmp_path, 
     yaml = tmp_path / "s.yaml"
     yaml.write_text("R90:\n  sensor:\n    sample_rate: 90.0\n")
     model = tmp_path / "m"
+    # given relative, recorded absolute: {file, name, sha256}, as simulate and hil run --json
+    # record theirs (twin.provenance.scenario_record; training.json kept the path as given)
+    monkeypatch.chdir(tmp_path)
     rc, out, err = _run_cli(["perception", "train", "--synthetic", str(twin), "--out",
-                             str(model), *QUICK_TRAIN, "--scenario", str(yaml),
+                             str(model), *QUICK_TRAIN, "--scenario", "s.yaml",
                              "--scenario-name", "R90"], capsys)
     assert rc == 0, err
     doc = json.loads((model / "training.json").read_text())
@@ -785,12 +789,13 @@ def test_training_json_records_the_strokes_rate_scenario_and_versions(tmp_path, 
     assert doc["stroke_samples"] == {"min": min(trained), "max": max(trained)}
     assert training_stroke_samples(model) == (min(trained), max(trained))
     assert doc["sample_rate_hz"] == 90.0 and doc["sample_rates_hz"] == {str(twin): 90.0}
-    assert doc["scenario"] == {"file": str(yaml), "name": "R90",
+    assert doc["scenario"] == {"file": str(yaml.resolve()), "name": "R90",
                                "sha256": hashlib.sha256(yaml.read_bytes()).hexdigest()}
     assert {key: doc[key] for key in versions()} == versions()
     card = (model / "MODEL_CARD.md").read_text()
     assert f"ffc-twin {versions()['ffc_twin_version']}, drake " in card
-    assert f"- Scenario: `R90` of `{yaml}` (sha256 {doc['scenario']['sha256']})." in card
+    assert f"- Scenario: `R90` of `{yaml.resolve()}` (sha256 {doc['scenario']['sha256']})." \
+        in card
     assert (f"- Strokes: the training series hold {min(trained)}-{max(trained)} samples, "
             "sampled at 90 Hz") in card
     # recordings (no rate said), the packaged scenario (its file's sha256)

@@ -115,27 +115,55 @@ def _models_read(scenario) -> str:
 
 
 def _warn_stroke_fit(scenario, engine: str, lengths) -> None:
-    """Series far from the published strokes, as warnings (a dataset may be meant for a model
-    of another length, but a 1000 Hz sensor's ~1500 samples, or strokes clipped by
-    sensor.saturation, should not pass unremarked as `simulate` warns of them). The lengths
-    are the generated ones: the surrogate engine's stroke comes from sensor.surrogate, the
-    physics engine's from motion, and both run at sensor.sample_rate."""
+    """Series far from the strokes the scenario's perception model was trained on, as warnings
+    (a dataset may be meant for a model of another length, but a 1000 Hz sensor's ~1500
+    samples, or strokes clipped by sensor.saturation, should not pass unremarked as `simulate`
+    warns of them). The range is the one `simulate` holds the scenario's strokes to
+    (`twin.scenario_fit.stroke_fit`): the model's own training series' where its training.json
+    records them (`stroke_samples`, `scenario_model_strokes`; warned beyond TRAINED_RANGE_SLACK
+    past its ends), else the published recordings' 58-75 (the shipped models record none); the
+    warning says which. The lengths are the generated ones: the surrogate engine's stroke comes
+    from sensor.surrogate, the physics engine's from motion, and both run at
+    sensor.sample_rate."""
     import warnings
 
+    from perception.model import ModelError, model_length
+    from perception.selection import model_dir_for
     from twin.scenario_fit import (
         PUBLISHED_PEAK_COUNTS,
         PUBLISHED_STROKE_SAMPLES,
+        TRAINED_RANGE_SLACK,
         ScenarioFitWarning,
+        scenario_model_strokes,
     )
 
-    lo, hi = PUBLISHED_STROKE_SAMPLES
     few, many = int(min(lengths)), int(max(lengths))
     fields = "sensor.surrogate" if engine == "surrogate" else "motion"
-    if few < lo or many > hi:
-        warnings.warn(f"the dataset's series have {few}-{many} samples (at sensor.sample_rate "
-                      f"= {scenario.sensor.sample_rate:g} Hz and the stroke of {fields}); the "
-                      f"published strokes have {lo}-{hi}, and {_models_read(scenario)}",
-                      ScenarioFitWarning, stacklevel=2)
+    series = (f"the dataset's series have {few}-{many} samples (at sensor.sample_rate = "
+              f"{scenario.sensor.sample_rate:g} Hz and the stroke of {fields})")
+    model = model_dir_for(scenario, "twin")  # (the model `simulate` perceives these strokes with)
+    own = (f" (perception.model_dir {model} records no stroke_samples of its own)"
+           if scenario.perception.model_dir else "")
+    try:
+        trained = scenario_model_strokes(scenario)
+    except ModelError as e:  # (the dataset is written: its model's bad record is said, not raised)
+        trained, own = None, f" (the scenario's model's own range cannot be read: {e})"
+    if trained is None:
+        lo, hi = PUBLISHED_STROKE_SAMPLES
+        if few < lo or many > hi:
+            warnings.warn(f"{series}; the published strokes have {lo}-{hi}{own}, and "
+                          f"{_models_read(scenario)}", ScenarioFitWarning, stacklevel=2)
+    else:
+        lo, hi = trained
+        if few < lo * (1 - TRAINED_RANGE_SLACK) or many > hi * (1 + TRAINED_RANGE_SLACK):
+            try:
+                reads = f", and reads the first T = {model_length(model)}"
+            except ModelError:  # (a broken folder: the range alone)
+                reads = ""
+            warnings.warn(f"{series}; the scenario's perception model {model} was trained on "
+                          f"strokes of {lo}-{hi} samples (stroke_samples in its training.json; "
+                          f"warned beyond {100 * TRAINED_RANGE_SLACK:g} % past them){reads}",
+                          ScenarioFitWarning, stacklevel=2)
     if scenario.sensor.saturation < PUBLISHED_PEAK_COUNTS:
         warnings.warn(f"sensor.saturation = {scenario.sensor.saturation:g} counts is below the "
                       f"largest published reading ({PUBLISHED_PEAK_COUNTS:g}): the dataset's "

@@ -426,14 +426,20 @@ def _run_episode(args) -> int:
     variant = "without_memory" if args.no_memory else "with_memory"
     from perception.model import ModelError, weights_fingerprint
     from perception.selection import model_dir_for, model_matrix
-    from twin.cmd_simulate import STUDY_COUNTS_WORDS, scenario_named
-    from twin.provenance import versions
+    from twin.cmd_simulate import STUDY_COUNTS_WORDS
+    from twin.provenance import scenario_record, versions
 
-    def made() -> dict:
+    # {file, name, sha256} of the scenario loaded, read before the run (as simulate's)
+    scenario_made = scenario_record(getattr(args, "scenario", None),
+                                    getattr(args, "scenario_name", None))
+
+    def made(rec) -> dict:
         """What made the record, as `simulate --json` and the log's start line say it (the
-        model's fingerprint read once it has loaded)."""
-        return ({"perception_model": model, "model_sha256": weights_fingerprint(model),
-                 "counts_file": counts, "scenario": scenario_named(args)} | versions())
+        fingerprint the episode's start line holds: the folder may be retrained since; read
+        here only for a record that holds none)."""
+        sha = getattr(rec, "model_sha256", None) or weights_fingerprint(model)
+        return ({"perception_model": model, "model_sha256": sha, "counts_file": counts,
+                 "scenario": scenario_made} | versions())
 
     try:
         # What perceives and what the memory believes, as `simulate` says them
@@ -453,13 +459,13 @@ def _run_episode(args) -> int:
     except EpisodeInterrupted as e:
         print(format_iteration_table(e.record), flush=True)
         if args.json:  # the record (outcome fault) is still the last stdout line
-            emit_json(dc.asdict(e.record) | _emulator_fields(e.record, emulator_seed) | made())
+            emit_json(dc.asdict(e.record) | _emulator_fields(e.record, emulator_seed) | made(e.record))
         raise
     print(format_iteration_table(record))
     print(f"perception: {model}; memory p(z|s): "
           + ("not used (--no-memory)" if args.no_memory else counts or STUDY_COUNTS_WORDS))
     if args.json:
-        emit_json(dc.asdict(record) | _emulator_fields(record, emulator_seed) | made())
+        emit_json(dc.asdict(record) | _emulator_fields(record, emulator_seed) | made(record))
     if record.outcome == "fault":
         print(f"ffc-twin hil run: fault: {record.fault}", file=sys.stderr)
         return 1

@@ -76,9 +76,12 @@ def run(args) -> int:
     from perception.model import ModelError, weights_fingerprint
     from perception.selection import model_dir_for, model_matrix
     from twin.episode import format_iteration_table, run_episode
-    from twin.provenance import versions
+    from twin.provenance import scenario_record, versions
     from twin.scenario_fit import scenario_source
 
+    # {file, name, sha256} of the scenario loaded, read before the episode (training.json
+    # records a model's the same way)
+    scenario_made = scenario_record(args.scenario, args.scenario_name)
     try:
         # What perceives and what the memory believes, as the controller picks them
         # (`perception.selection.perception_for`): said, so a user's model is seen to be used.
@@ -108,21 +111,11 @@ def run(args) -> int:
                                        "model_sha256": weights_fingerprint(model),
                                        "counts_file": None if no_memory else counts,
                                        "alpha": None if no_memory else alpha}
-                  | {"scenario": scenario_named(args)} | versions()
+                  | {"scenario": scenario_made} | versions()
                   | ({"notes": notes} if notes else {}))
     if meshcat is not None and sys.stdin.isatty():
         input("meshcat: press Enter to exit ")
     return 1 if record.outcome == "fault" or not saved else 0
-
-
-def scenario_named(args) -> dict:
-    """The scenario a command ran, for its --json record: {file (absolute; None: the packaged
-    default.yaml), scenario_name}, as `calibrate edges --json` names it."""
-    from pathlib import Path
-
-    file = getattr(args, "scenario", None)
-    return {"file": str(Path(file).resolve()) if file else None,
-            "scenario_name": getattr(args, "scenario_name", None) or "Default"}
 
 
 def _note_truth_disagreements(scenario, record) -> str:

@@ -374,9 +374,11 @@ HIL_SCENARIO_NAME = "Hil"  # top-level name of the scenario stored in a hil log'
 class HardwareEpisodeRecord(EpisodeRecord):
     """The EpisodeRecord of a hardware episode, with the emulator's `session` for this run
     (its hello; None on a real rig or where the link never came up): `seed` alone does not tell
-    the draws of an emulator that served other runs before (twin.hil_emulator)."""
+    the draws of an emulator that served other runs before (twin.hil_emulator), and the
+    `model_sha256` its log's start line names (None for a classifier given as an object)."""
 
     emulator_session: int | None = None
+    model_sha256: str | None = None
 
 
 def start_event(scenario, variant: str, model: str, model_sha256: str | None = None) -> dict:
@@ -582,7 +584,8 @@ class HardwareEpisodes:
             record = HardwareEpisodeRecord(variant=variant, initial_offset_mm=initial,
                                            seed=emulator_seed, outcome=outcome,
                                            insertions=len(rows), iterations=rows, fault=why,
-                                           emulator_session=session)
+                                           emulator_session=session,
+                                           model_sha256=start["model_sha256"])
             said = False
             try:
                 write_start(root)  # (where the link never came up)
