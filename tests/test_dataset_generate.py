@@ -664,27 +664,11 @@ def test_a_listing_that_is_no_regular_file_or_too_big_is_refused_not_read(tmp_pa
     (written_by_us opens it), one whose offsets.csv is a FIFO was "a dataset this command did
     not write", and a sparse 2 GB offsets.csv was read whole (4.3 GB): each is refused, naming
     the file, before anything is written (`twin.dataset._read_listing`)."""
-    import contextlib
     import os
-    import signal
+
+    from hang_guard import fail_if_blocked
 
     import perception.data
-
-    class Hung(Exception):  # (no OSError: a reader could take a TimeoutError for its own)
-        pass
-
-    @contextlib.contextmanager
-    def fail_if_blocked(seconds=30):  # (an open that blocks ends the test, not the run)
-        def hung(*_):
-            raise Hung("blocked on a FIFO")
-
-        old = signal.signal(signal.SIGALRM, hung)
-        signal.alarm(seconds)
-        try:
-            yield
-        finally:
-            signal.alarm(0)
-            signal.signal(signal.SIGALRM, old)
 
     out = tmp_path / "ds"
     assert _gen(out, 1) == 0

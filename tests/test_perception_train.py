@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 from cli_run import run_cli as _run_cli
+from hang_guard import fail_if_blocked
 
 from perception import data as D
 from perception.evaluate import (
@@ -841,29 +842,6 @@ def test_training_on_series_over_twice_t_is_refused_naming_the_file(tmp_path, ca
         "min": 140, "max": 140}
 
 
-class _Hung(Exception):  # (no OSError: a reader could take a TimeoutError for its own)
-    pass
-
-
-def _fail_if_blocked(seconds=30):
-    """A context in which a read blocked on a FIFO ends the test (SIGALRM), not the run."""
-    import contextlib
-    import signal
-
-    @contextlib.contextmanager
-    def guard():
-        def hung(*_):
-            raise _Hung("blocked on a FIFO")
-
-        old = signal.signal(signal.SIGALRM, hung)
-        signal.alarm(seconds)
-        try:
-            yield
-        finally:
-            signal.alarm(0)
-            signal.signal(signal.SIGALRM, old)
-
-    return guard()
 
 
 def test_an_offsets_csv_that_is_no_regular_file_or_too_big_is_refused_not_read(
@@ -881,7 +859,7 @@ def test_an_offsets_csv_that_is_no_regular_file_or_too_big_is_refused_not_read(
     plain = D.write_folder(tmp_path / "plain", list(x), y.tolist())
     os.mkfifo(plain / "offsets.csv")
     fifo = r"offsets\.csv: not a regular file \(a FIFO\)"
-    with _fail_if_blocked():
+    with fail_if_blocked():
         for read in (offsets_stamp, offsets_width_bounds, lambda d: folder_label_width(d, 0.5)):
             with pytest.raises(D.DataError, match=fifo):
                 read(plain)

@@ -534,28 +534,12 @@ def test_an_offsets_file_that_is_no_regular_file_or_too_big_is_refused_not_read(
     """A FIFO named offsets.csv (or meta.csv) in a bank folder was skipped as no offsets file:
     the study drew per region in silence; a sparse 2 GB one took 15 GB to read and ended in a
     csv traceback. Both are refused, naming the file, before any work."""
-    import contextlib
     import os
-    import signal
+
+    from hang_guard import fail_if_blocked
 
     import perception.data as PD
     import studies.bank as B
-
-    class Hung(Exception):  # (no OSError: a reader could take a TimeoutError for its own)
-        pass
-
-    @contextlib.contextmanager
-    def fail_if_blocked(seconds=30):  # (an open that blocks ends the test, not the run)
-        def hung(*_):
-            raise Hung("blocked on a FIFO")
-
-        old = signal.signal(signal.SIGALRM, hung)
-        signal.alarm(seconds)
-        try:
-            yield
-        finally:
-            signal.alarm(0)
-            signal.signal(signal.SIGALRM, old)
 
     folder = _make_bank(tmp_path / "b")
     meta = (folder / "meta.csv").read_text()
