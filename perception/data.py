@@ -25,9 +25,11 @@ Policy (what the loaders accept, repair or reject):
   block the read for ever, a device never end) of at most ``MAX_SERIES_BYTES`` (4 MiB; the
   published series are ~1 kB) or ``MAX_INDEX_BYTES`` (64 MiB): checked before it is opened,
   else a :class:`DataError` naming the file (an empty sparse 300 MB file once took 5.6 GB).
-- A file ``index.txt`` lists must lie inside the folder: no absolute name, no ``..``, and no
-  name that resolves (through a symlink in the folder) to a file outside it. The folder itself
-  may be a symlink.
+- A name ``index.txt`` lists is a name inside the folder: no absolute name, no ``..``. A
+  symlink the folder holds is followed wherever it leads (a folder of symlinks into the
+  published recordings selects a subset without copying it), for labelled and unlabelled
+  folders alike: the user put it there and the loader reads with the user's own permissions
+  (a line or token quoted in an error is cut short). The folder itself may be a symlink.
 - A labelled folder whose ``index.txt`` is gone or replaced by the time its last series file
   is read (``dataset generate --force`` rewriting it: the new series under the old labels)
   raises :class:`DataError` naming the folder.
@@ -476,9 +478,6 @@ def read_index(folder, *, n: int = DEFAULT_N):
         raise DataError(f"{index}: file not found (a labelled folder needs an index.txt)")
     entries = []
     seen = {}  # normalised name -> (line, name as listed)
-    # (resolved: the folder may be a symlink, and so may a sub-folder inside it that stays
-    # inside; a name is compared with it resolved too)
-    inside = folder.resolve()
     for lineno, line in enumerate(_read_lines(index, MAX_INDEX_BYTES), start=1):
         tokens = line.split()
         if not tokens or tokens[0].startswith("#"):
@@ -496,9 +495,8 @@ def read_index(folder, *, n: int = DEFAULT_N):
             raise DataError(f"{index}:{lineno}: label {label} outside -{n}..{n}")
         if len(name) > 4096:  # (PATH_MAX: the messages below would echo it whole)
             raise DataError(f"{index}:{lineno}: file name {short_text(name)} is no file name")
-        if os.path.isabs(name) or ".." in Path(name).parts or \
-                not _resolves_inside(folder / name, inside):
-            # (a symlink `sub -> /etc` in the folder made `sub/passwd` read /etc/passwd)
+        if os.path.isabs(name) or ".." in Path(name).parts:
+            # (a name, not a path: the folder's own symlinks are followed, see the docstring)
             raise DataError(f"{index}:{lineno}: file name {name!r} must be inside the folder")
         # `./a.txt` and `sub//a.txt` name the file `a.txt` / `sub/a.txt` do (no `..` here)
         key = os.path.normpath(name)
@@ -525,14 +523,6 @@ def read_index(folder, *, n: int = DEFAULT_N):
     if not entries:
         raise DataError(f"{index}: lists no series")
     return entries
-
-
-def _resolves_inside(path: Path, folder: Path) -> bool:
-    """Whether `path` (symlinks followed) lies in the resolved `folder`."""
-    try:
-        return path.resolve().is_relative_to(folder)
-    except (OSError, RuntimeError):  # (RuntimeError: a symlink loop; read as the file's error)
-        return True
 
 
 @dc.dataclass

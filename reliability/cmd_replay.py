@@ -27,7 +27,8 @@ the log (its p(z|s) from the store, even if the file has changed since); a hil l
 with the scenario and p(z|s) text its `start` event stores. `--scenario` replaces the stored
 scenarios, the options override single settings, and each variant (episode) is replayed with
 its own policy unless `--policy` names one. A hil log's last line cut off mid-write is left
-out with a note.
+out with a note, also where it runs into NUL bytes to the end of the file (a power loss: the
+file system fills the block never written with zeros; `MAX_NUL_TAIL_BYTES`).
 """
 
 import csv
@@ -131,28 +132,64 @@ def _int(value, path, lineno, column):
 GZIP_CHUNK_BYTES = 2**20
 GZIP_FREE_BYTES = 16 * 2**20
 MAX_GZIP_RATIO = 400
+# A log whose last, unterminated line runs into NUL bytes to the end of the file is a write cut
+# off by a power loss (the file system had grown the file, and fills the block the data never
+# reached with zeros: one block, 4 kB, or a few): its text is read up to the first NUL, and
+# `_jsonl_records` leaves the incomplete line out with a note; a NUL run a line end follows
+# (such a log appended to by a later `hil run`, which ends the cut line first) is dropped. A
+# NUL followed by any other byte (a binary file, a sparse file's hole mid-file) is refused, and so is a NUL run longer
+# than this without the file's end: /dev/zero never ends, a sparse file's hole is refused at
+# it, not read through.
+MAX_NUL_TAIL_BYTES = 2**20
 
 
 def read_log_text(path) -> str:
     """The log's text, gzip-compressed or not (a large study writes `iterations.csv.gz`); a
-    missing file, a folder, a file that is not text (a NUL byte: no log holds one; /dev/zero
-    or a sparse file's hole is refused at its first chunk, not read to the end) and a gzip
-    file that unpacks beyond `MAX_GZIP_RATIO` are named."""
+    missing file, a folder, a file that is not text (a NUL byte before another byte: no log
+    holds one; a NUL run past `MAX_NUL_TAIL_BYTES`, as /dev/zero or a sparse file's hole, is
+    refused there, not read to the end) and a gzip file that unpacks beyond `MAX_GZIP_RATIO`
+    are named. NUL bytes from the last line to the end of the file (a power loss's
+    zero-filled block) end the text, with a note; a run of them a line end follows (such a log
+    appended to later) is dropped, with a note."""
     import gzip
     import zlib
 
     chunks, size, line = [], 0, 1
+    nul = None  # [line, bytes]: the NUL run read last: the file's end or a line end follows it
+    dropped = []  # [line, bytes] of NUL runs a line end followed (a log appended to after one)
 
     def take(chunk):
-        nonlocal size, line
-        nul = chunk.find(b"\x00")
-        if nul >= 0:
-            line += chunk.count(b"\n", 0, nul)
-            raise CliError(f"{path}: line {line}: a NUL byte: not a text log (a binary file, "
-                           "a device or a sparse file?)")
-        line += chunk.count(b"\n")
-        size += len(chunk)
-        chunks.append(chunk)
+        nonlocal size, line, nul
+        while chunk:
+            if nul is None:
+                at = chunk.find(b"\x00")
+                if at < 0:
+                    line += chunk.count(b"\n")
+                    size += len(chunk)
+                    chunks.append(chunk)
+                    return
+                line += chunk.count(b"\n", 0, at)
+                nul = [line, 0]
+                size += at
+                chunks.append(chunk[:at])  # the text: up to the first NUL
+                chunk = chunk[at:]
+            # (a cut-off tail's NULs may run on over chunks)
+            rest = chunk.lstrip(b"\x00")
+            nul[1] += len(chunk) - len(rest)
+            if nul[1] > MAX_NUL_TAIL_BYTES:
+                raise CliError(f"{path}: line {nul[0]}: over {MAX_NUL_TAIL_BYTES} NUL bytes "
+                               "(MAX_NUL_TAIL_BYTES) without the file's end: not a text log "
+                               "(/dev/zero, a device or a sparse file's hole?)")
+            if not rest:
+                return
+            if rest[:1] not in (b"\n", b"\r"):
+                raise CliError(f"{path}: line {nul[0]}: a NUL byte: not a text log (a binary "
+                               "file, a device or a sparse file?)")
+            # A power loss's zero-filled block, then a later `hil run`'s lines (it ends a
+            # cut-off line before it appends): the NULs are dropped, the line they cut is left
+            # out as incomplete by the readers, and the appended episodes are read.
+            dropped.append(nul)
+            nul, chunk = None, rest
 
     class Counted:  # the compressed bytes read so far (f.tell() fails on a pipe)
         def __init__(self, f):
@@ -190,6 +227,18 @@ def read_log_text(path) -> str:
         raise FileNotFoundError(f"log file not found: {path}{path_note(path)}") from None
     except IsADirectoryError:
         raise CliError(f"--log {path} is a folder, not a log file") from None
+    if dropped:
+        from perception.data import _line_list
+
+        where = (f"line {dropped[0][0]} runs into {dropped[0][1]} NUL bytes" if len(dropped) == 1
+                 else f"lines {_line_list([at for at, _ in dropped])} run into "
+                      f"{sum(n for _, n in dropped)} NUL bytes in all")
+        print(f"ffc-twin: note: {path}: {where}, then a line end (a write cut off by a power "
+              "loss, then appended to): the NULs are dropped", file=sys.stderr)
+    if nul is not None:
+        print(f"ffc-twin: note: {path}: line {nul[0]} runs into {nul[1]} NUL bytes to the end "
+              "of the file (a write cut off by a power loss: the file system fills the block "
+              "it never wrote with zeros); reading the text before them", file=sys.stderr)
     raw = b"".join(chunks)
     chunks.clear()  # (the text's bytes held once, not twice, while they are decoded)
     try:

@@ -537,33 +537,49 @@ def _fifo_checks(tmp_path):
         D.load_folders(tmp_path, labelled=None)
 
 
-def test_an_index_name_through_a_symlink_out_of_the_folder_is_refused(tmp_path):
-    """`sub -> /etc` in the folder and `sub/passwd 0` in index.txt read /etc/passwd and echoed
-    its first line."""
+def test_a_labelled_folder_of_symlinks_out_of_it_loads(tmp_path):
+    """A folder of symlinks to series elsewhere (a subset of data one may not copy) plus its own
+    index.txt was refused, "file name '240624-107.txt' must be inside the folder", while the
+    same links unlabelled loaded: the folder's symlinks are the user's, followed wherever they
+    lead (a file, or a sub-folder), labelled or not. `..` and absolute names stay refused."""
     outside = tmp_path / "outside"
-    outside.mkdir()
+    (outside / "deep").mkdir(parents=True)
     (outside / "a.txt").write_text("1 2 3\n" * 70)
-    folder = tmp_path / "set"
+    (outside / "deep" / "b.txt").write_text("4 5 6\n" * 60)
+    folder = tmp_path / "sub"
     folder.mkdir()
-    (folder / "sub").symlink_to(outside)
-    (folder / "index.txt").write_text("sub/a.txt 0\n")
-    with pytest.raises(D.DataError, match=r"index\.txt:1: file name 'sub/a\.txt' must be inside "
-                                          r"the folder"):
-        D.load_folder(folder)
-    (folder / "b.txt").symlink_to(outside / "a.txt")
-    (folder / "index.txt").write_text("b.txt 0\n")
-    with pytest.raises(D.DataError, match=r"file name 'b\.txt' must be inside the folder"):
-        D.load_folder(folder)
-    # The folder itself a symlink, and a symlink that stays inside it: loaded.
+    (folder / "a.txt").symlink_to(outside / "a.txt")
+    (folder / "d").symlink_to(outside / "deep")
+    (folder / "index.txt").write_text("a.txt 1\nd/b.txt -2\n")
+    data = D.load_folder(folder)
+    assert data.lengths.tolist() == [70, 60] and data.labels.tolist() == [1, -2]
+    assert [label for _, label in D.read_labelled_folder(folder)] == [1, -2]  # emulator, bank
+    (tmp_path / "link").symlink_to(folder)  # the folder itself a symlink
+    assert D.load_folder(tmp_path / "link").lengths.tolist() == [70, 60]
     (folder / "index.txt").unlink()
-    (folder / "b.txt").unlink()
-    (folder / "sub").unlink()
-    (folder / "real").mkdir()
-    (folder / "real" / "a.txt").write_text("1 2 3\n" * 70)
-    (folder / "sub").symlink_to("real")
-    (folder / "index.txt").write_text("sub/a.txt 0\n")
-    (tmp_path / "link").symlink_to(folder)
-    assert D.load_folder(tmp_path / "link").lengths.tolist() == [70]
+    assert D.load_folders(folder, labelled=False).lengths.tolist() == [70]  # (*.txt only)
+    for name in ("../outside/a.txt", "d/../a.txt", str(outside / "a.txt")):
+        (folder / "index.txt").write_text(f"{name} 0\n")
+        with pytest.raises(D.DataError, match=r"index\.txt:1: file name .* must be inside the "
+                                              r"folder"):
+            D.load_folder(folder)
+
+
+def test_a_symlinked_subset_of_the_published_set_loads(tmp_path, published_data):
+    """The reviewer's case: links into train_valid_set and a copy of (part of) its index."""
+    source = published_data / "train_valid_set"
+    lines = [line for line in (source / "index.txt").read_text().splitlines()
+             if line.strip()][:5]
+    sub = tmp_path / "sub"
+    sub.mkdir()
+    for line in lines:
+        (sub / line.split()[0]).symlink_to(source / line.split()[0])
+    (sub / "index.txt").write_text("\n".join(lines) + "\n")
+    data = D.load_folder(sub)
+    assert data.labels.tolist() == [int(line.split()[1]) for line in lines]
+    whole = D.load_folder(source)
+    assert data.hashes == [whole.hashes[whole.files.index(str(source / line.split()[0]))]
+                           for line in lines]  # the linked files' own series
 
 
 def test_a_long_bad_token_is_refused_in_linear_time():

@@ -194,7 +194,8 @@ def test_replay(tmp_path, capsys):
      '"perception": 0}\n', "action = True is not an integer"),
     (b"\x1f\x8b\x08\x00broken", "a damaged gzip file"),
     (b"test,iteration\n\xff\xfe", "line 2: not UTF-8"),
-    (b"test,iteration\n1,0\n\x00\x00", "line 3: a NUL byte: not a text log"),
+    # a NUL before other bytes (a tail of NULs to the end of the file is a power loss's)
+    (b"test,iteration\n1,0\n\x00\x00,1\n", "line 3: a NUL byte: not a text log"),
     # A file without its header: its first row is not taken for column names ('0' twice).
     ("1,0,0,0\n1,1,0,0\n", "line 1: no header line: the first line must name the columns "
                           "test,iteration,action,perception"),
@@ -221,7 +222,7 @@ def test_replay_refuses_a_gzip_bomb_and_a_sparse_file_before_reading_them_whole(
                                                                                   capsys):
     """A 600 kB gzip of newlines took 105 s and 3.2 GB before 'no rows after the header', and
     /dev/zero or a sparse file's hole was read to the end (/dev/zero: out of memory): the
-    bomb is refused past MAX_GZIP_RATIO, the NULs at their first chunk."""
+    bomb is refused past MAX_GZIP_RATIO, the NULs past MAX_NUL_TAIL_BYTES (1 MiB)."""
     import gzip
 
     from reliability import cmd_replay
@@ -242,7 +243,8 @@ def test_replay_refuses_a_gzip_bomb_and_a_sparse_file_before_reading_them_whole(
         f.truncate(2**30)  # a 1 GiB hole, no disk
     assert main(["reliability", "replay", "--log", str(sparse), "--out",
                  str(tmp_path / "o.csv")]) == 2
-    assert "sparse.csv: line 2: a NUL byte" in capsys.readouterr().err
+    assert "sparse.csv: line 2: over 1048576 NUL bytes (MAX_NUL_TAIL_BYTES)" in \
+        capsys.readouterr().err
     assert not (tmp_path / "o.csv").exists()
 
 
@@ -437,6 +439,63 @@ def test_replay_of_a_hil_log_cut_off_mid_line_keeps_the_complete_rows(tmp_path, 
     cap = capsys.readouterr()
     assert "line 3 is incomplete" in cap.err
     assert json.loads(cap.out.strip().splitlines()[-1])["rows"] == 1
+
+
+def test_replay_of_a_hil_log_cut_off_by_a_power_loss_reads_up_to_its_nul_tail(tmp_path, capsys,
+                                                                             monkeypatch):
+    """A power loss leaves the cut-off last line followed by NULs to the end of the file (the
+    file system fills the block never written with zeros): replayed up to the first NUL, the
+    incomplete line left out with a note, as 0489b72 did (today's NUL refusal refused it), also
+    where the run spans chunks. A NUL before any other byte is still refused, and a NUL run
+    past MAX_NUL_TAIL_BYTES without an end (/dev/zero) at once, not read forever."""
+    import time
+
+    from reliability import cmd_replay
+
+    monkeypatch.setattr(cmd_replay, "GZIP_CHUNK_BYTES", 4096)
+    out = str(tmp_path / "o.csv")
+    tail = "\0" * (3 * 4096 + 100)  # from the middle of the first chunk over three more
+    log = _hil_log(tmp_path, "without_memory", [(0, 1, 1, None, False)],
+                   cut='{"event": "iteration", "iter' + tail)
+    assert main(["reliability", "replay", "--log", str(log), "--out", out, "--json"]) == 0
+    cap = capsys.readouterr()
+    assert f"line 3 runs into {len(tail)} NUL bytes to the end of the file" in cap.err
+    assert "line 3 is incomplete (the log was cut off mid-write)" in cap.err
+    assert json.loads(cap.out.strip().splitlines()[-1])["rows"] == 1
+    # the cut at a line's start: every line before it is whole
+    log = _hil_log(tmp_path, "without_memory", [(0, 1, 1, None, False)], cut=tail)
+    assert main(["reliability", "replay", "--log", str(log), "--out", out, "--force",
+                 "--json"]) == 0
+    cap = capsys.readouterr()
+    assert "line 3 runs into" in cap.err and "incomplete" not in cap.err
+    assert json.loads(cap.out.strip().splitlines()[-1])["rows"] == 1
+    # NULs, then other bytes, in a later chunk: mid-file, refused (a binary file)
+    log = _hil_log(tmp_path, "without_memory", [(0, 1, 1, None, False)], cut=tail + "x")
+    with pytest.raises(cmd_replay.CliError, match="line 3: a NUL byte: not a text log"):
+        cmd_replay.read_log_text(log)
+    # a power-loss log appended to by a later run (`hil run` ends the cut line first): the
+    # NULs are dropped, the cut line left out, both episodes' whole rows replayed (it was
+    # refused, where 0489b72 replayed it)
+    second = _hil_log(tmp_path, "without_memory", [(0, 1, 1, None, False)]).read_text()
+    log = _hil_log(tmp_path, "without_memory", [(0, 1, 1, None, False)],
+                   cut='{"event": "iter' + tail + "\n" + second)
+    assert main(["reliability", "replay", "--log", str(log), "--out", out, "--force",
+                 "--json"]) == 0
+    cap = capsys.readouterr()
+    assert f"line 3 runs into {len(tail)} NUL bytes, then a line end" in cap.err, cap.err
+    rep = json.loads(cap.out.strip().splitlines()[-1])
+    assert rep["rows"] == 2 and rep["tests"] == 2, rep
+    # many such runs in one chunk: read in a loop, not one call per run
+    text = cmd_replay.read_log_text(_hil_log(tmp_path, "without_memory", [], cut="\0\n" * 3000))
+    assert "\0" not in text and text.endswith("\n" * 3000)
+    err = capsys.readouterr().err  # one note, not 3000
+    assert err.count("note:") == 1 and "lines 2, 3, 4" in err and "3000 NUL bytes in all" in err
+    monkeypatch.undo()  # /dev/zero in the real chunks: refused past 1 MiB, in well under a second
+    t0 = time.monotonic()
+    with pytest.raises(cmd_replay.CliError, match=r"/dev/zero: line 1: over 1048576 NUL bytes "
+                                                  r"\(MAX_NUL_TAIL_BYTES\) without the file's end"):
+        cmd_replay.read_log_text("/dev/zero")
+    assert time.monotonic() - t0 < 10
 
 
 def test_bench_reliability_returns_figures(capsys):

@@ -334,12 +334,13 @@ def test_nested_aliases_are_refused_before_any_reader_expands_them(tmp_path, fie
     f = tmp_path / "laughs.yaml"
     f.write_text(_laughs(5, field, flow))
     t0 = time.perf_counter()
-    with pytest.raises(ScenarioError, match=rf"^{re.escape(str(f))}:\d+: its YAML aliases expand "
-                                            r"it to more than 100,000 values \(the alias `\*l\d` "
-                                            r"here brings in [\d,]+; .*not a scenario"):
+    with pytest.raises(ScenarioError, match=rf"^{re.escape(str(f))}:\d+: its YAML aliases add "
+                                            r"more than 100,000 values to those it writes out "
+                                            r"\(the alias `\*l\d` here brings in [\d,]+; "
+                                            r".*not a scenario"):
         LoadScenario(filename=f)
     # the same text given as text, as a HIL log's or a study store's stored scenario is
-    with pytest.raises(ScenarioError, match=r"^<scenario text>:\d+: its YAML aliases expand"):
+    with pytest.raises(ScenarioError, match=r"^<scenario text>:\d+: its YAML aliases add"):
         LoadScenario(data=_laughs(5, field, flow), scenario_name="Default")
     assert time.perf_counter() - t0 < 5
 
@@ -366,3 +367,27 @@ def test_anchors_shared_between_scenarios_keep_working(tmp_path):
     many.write_text(_laughs(3, "bogus").replace("Default:\n  bogus: *l3\n", "")
                     + "".join(f"S{i}:\n  memory: {{alpha: 0.5}}\n" for i in range(50)))
     assert LoadScenario(filename=many, scenario_name="S7").memory.alpha == 0.5
+
+
+def test_a_large_file_of_many_scenarios_without_aliases_loads(monkeypatch):
+    """The expansion bound counted the whole text, aliases or not: 200 dumped scenarios (1.1 MB,
+    ~105,000 values, no alias) were "more than 100,000 YAML values: not a scenario". Only what
+    aliases add is bounded: the text itself is read as large as it is."""
+    from twin import scenario as S
+
+    one = DumpScenario(LoadScenario(), "S0")
+    assert one.startswith("S0:\n")
+    many = "".join(one.replace("S0:", f"S{i}:", 1) for i in range(200))
+    S.check_yaml_expansion(many, "many")  # (a parse, ~3 s: a whole load of it ~25 s)
+    # the same at a bound of 1,000 (20 scenarios, ~10,000 values written out), loaded whole
+    monkeypatch.setattr(S, "MAX_YAML_VALUES", 1000)
+    some = "".join(one.replace("S0:", f"S{i}:", 1) for i in range(20)).replace(
+        "random_seed: 0", "random_seed: 7", 4)  # (S0..S3)
+    assert LoadScenario(data=some, scenario_name="S3").random_seed == 7
+    # while aliases adding past it are refused (two levels of 10 aliases add 100 + 1,100),
+    # and those within it (one level: 100) load beside the scenarios
+    with pytest.raises(ScenarioError, match=r"^<scenario text>:3: its YAML aliases add more "
+                                            r"than 1,000 values"):
+        LoadScenario(data=_laughs(2, "random_seed", "[]"), scenario_name="Default")
+    assert LoadScenario(data=_laughs(1, "bogus").replace("Default:\n  bogus: *l1\n", "")
+                        + some, scenario_name="S1").random_seed == 7

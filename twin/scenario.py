@@ -5,9 +5,9 @@
 which names the field. Every default is valid (`Defaults: {}` in `test_scenarios.yaml`).
 A scenario file is a map of named scenarios; `scenario_name` picks one. YAML anchors and
 aliases (`&base`, `*base`, `<<: *base`; Drake's loader drops top-level `_name` keys, a place
-for templates) may share blocks between scenarios; a text that stands for more than
-MAX_YAML_VALUES values once its aliases are expanded is refused before anything expands it
-(`check_yaml_expansion`).
+for templates) may share blocks between scenarios; a text whose aliases, once expanded, add
+more than MAX_YAML_VALUES values to the ones it writes out is refused before anything expands
+it (`check_yaml_expansion`); a file of many scenarios written out, however large, is not.
 
 No `from __future__ import annotations` here: yaml_load_typed needs real type objects.
 """
@@ -260,19 +260,24 @@ def _field_lines(node, where: str, prefix: str = "") -> dict:
     return lines
 
 
-# The most YAML values (scalars and collections) a scenario text may stand for once its aliases
-# are expanded. The packaged default.yaml is ~400; a file sharing blocks between a few
-# scenarios a few thousand. Nested aliases ("billion laughs": 10 aliases of 10 aliases ...)
-# make a 900-byte text stand for 10^8 values: every reader that walks the text as a tree (the
-# line map below, the field check, a message's repr of a value, Drake's typed loader) expanded
-# them, for minutes and GiB.
+# The most YAML values (scalars and collections) a scenario text's aliases may add to those it
+# writes out, once expanded (an alias of a node of k values adds k - 1). Written out, the
+# packaged default.yaml holds 41 values, hil.yaml 25, test_scenarios.yaml 478 and one whole
+# DumpScenario 524; a file sharing a whole dumped scenario as a base among 100 others adds
+# ~52,000. Nested aliases ("billion laughs": 10 aliases of 10 aliases ...) make a 900-byte text
+# stand for 10^8 values: every reader that walks the text as a tree (the line map below, the
+# field check, a message's repr of a value, Drake's typed loader) expanded them, for minutes
+# and GiB. What the text writes out is not bounded here: a reader's work on it grows with
+# the text (200 dumped scenarios, 1.1 MB, are 105,000 values: refused when the bound counted
+# them too).
 MAX_YAML_VALUES = 100_000
 
 
-def check_yaml_expansion(text: str, where: str, most: int = MAX_YAML_VALUES) -> None:
-    """ScenarioError when YAML `text` stands for more than `most` values with its aliases
-    expanded (naming `where`, the line of the alias that goes past it and what it brings in),
-    or when an alias lies inside the node its anchor names (a recursive structure: endless).
+def check_yaml_expansion(text: str, where: str, most: int | None = None) -> None:
+    """ScenarioError when YAML `text`'s aliases, expanded, add more than `most` values (None:
+    `MAX_YAML_VALUES`) to those it writes out (naming `where`, the line of the alias that goes past it and what it brings
+    in), or when an alias lies inside the node its anchor names (a recursive structure:
+    endless).
 
     Counted over the parser's events, an alias as the size of its anchor's node, so the cost
     is one parse of the text whatever the aliases stand for. Syntax errors are the parser's
@@ -281,9 +286,11 @@ def check_yaml_expansion(text: str, where: str, most: int = MAX_YAML_VALUES) -> 
     `<<: *base` merges) are untouched."""
     import yaml
 
+    most = MAX_YAML_VALUES if most is None else most
     sizes = {}  # anchor -> values its node stands for, aliases expanded
     open_ = []  # (anchor, values counted when its collection started) of the open collections
     total = 0  # values of the document so far, aliases expanded
+    added = 0  # of those, what aliases added to the text's own (over all documents)
     for event in yaml.parse(text, Loader=yaml.SafeLoader):
         if isinstance(event, yaml.DocumentStartEvent):
             sizes.clear()  # (anchors are a document's own)
@@ -295,6 +302,12 @@ def check_yaml_expansion(text: str, where: str, most: int = MAX_YAML_VALUES) -> 
                     f"inside the node `&{event.anchor}` names (a recursive YAML structure, "
                     "endless when read as a tree): not a scenario")
             n = sizes.get(event.anchor, 1)
+            added += n - 1
+            if added > most:
+                raise ScenarioError(
+                    f"{where}:{event.start_mark.line + 1}: its YAML aliases add more than "
+                    f"{most:,} values to those it writes out (the alias `*{event.anchor}` here "
+                    f"brings in {n:,}; a scenario has about 500): not a scenario")
         elif isinstance(event, (yaml.ScalarEvent, yaml.CollectionStartEvent)):
             n = 1
         elif isinstance(event, yaml.CollectionEndEvent):
@@ -305,15 +318,6 @@ def check_yaml_expansion(text: str, where: str, most: int = MAX_YAML_VALUES) -> 
         else:
             continue
         total += n
-        if total > most:
-            at = f"{where}:{event.start_mark.line + 1}"
-            if isinstance(event, yaml.AliasEvent):
-                raise ScenarioError(
-                    f"{at}: its YAML aliases expand it to more than {most:,} values (the alias "
-                    f"`*{event.anchor}` here brings in {n:,}; a scenario has a few hundred): "
-                    "not a scenario")
-            raise ScenarioError(f"{at}: more than {most:,} YAML values (a scenario has a few "
-                                "hundred): not a scenario")
         if isinstance(event, yaml.CollectionStartEvent):
             open_.append((event.anchor, total - 1))
         elif isinstance(event, yaml.ScalarEvent) and event.anchor is not None:
