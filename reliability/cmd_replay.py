@@ -141,6 +141,9 @@ MAX_GZIP_RATIO = 400
 # than this without the file's end: /dev/zero never ends, a sparse file's hole is refused at
 # it, not read through.
 MAX_NUL_TAIL_BYTES = 2**20
+# Runs of NULs one log may hold: a power loss leaves one, each later append after another; more
+# is no log (NUL runs between line ends once passed the gzip guard by the million).
+MAX_NUL_RUNS = 8
 
 
 def read_log_text(path) -> str:
@@ -149,29 +152,62 @@ def read_log_text(path) -> str:
     holds one; a NUL run past `MAX_NUL_TAIL_BYTES`, as /dev/zero or a sparse file's hole, is
     refused there, not read to the end) and a gzip file that unpacks beyond `MAX_GZIP_RATIO`
     are named. NUL bytes from the last line to the end of the file (a power loss's
-    zero-filled block) end the text, with a note; a run of them a line end follows (such a log
-    appended to later) is dropped, with a note."""
+    zero-filled block) end the text, and a run of them a line end follows (such a log appended
+    to later) is dropped, with a note: the text of the line they cut off goes with them (a
+    JSON line cut mid-object would be left out anyway, a CSV row cut after a comma would
+    parse). At most `MAX_NUL_RUNS` such runs."""
     import gzip
     import zlib
 
     chunks, size, line = [], 0, 1
-    nul = None  # [line, bytes]: the NUL run read last: the file's end or a line end follows it
-    dropped = []  # [line, bytes] of NUL runs a line end followed (a log appended to after one)
+    cr_end = False  # the text read so far ends in \r (a \n next is the same line end)
+    nul = None  # [line, bytes, cut]: the NUL run being read (cut: the bytes of its line before it)
+    runs = []  # every NUL run, in order; each but a last one to the file's end met a line end
+
+    def count_ends(b: bytes) -> int:
+        """The line ends in `b` after the text before it: \r\n, \r or \n, as the readers
+        split lines (a CR-only log numbered by \n alone named line 1 for line 3)."""
+        nonlocal cr_end
+        n = b.count(b"\n") + b.count(b"\r") - b.count(b"\r\n")
+        if cr_end and b[:1] == b"\n":
+            n -= 1
+        if b:
+            cr_end = b[-1:] == b"\r"
+        return n
+
+    def cut_line() -> int:
+        """Drop the text after the last line end (the line a NUL run proves cut off mid-write:
+        a CSV row cut after a comma still parses); its bytes."""
+        cut = 0
+        while chunks:
+            c = chunks[-1]
+            i = max(c.rfind(b"\n"), c.rfind(b"\r"))
+            if i >= 0:
+                chunks[-1] = c[:i + 1]
+                return cut + len(c) - i - 1
+            cut += len(c)
+            chunks.pop()
+        return cut
 
     def take(chunk):
-        nonlocal size, line, nul
+        nonlocal size, line, nul, cr_end
+        size += len(chunk)  # every byte unpacked, NULs too (MAX_GZIP_RATIO)
         while chunk:
             if nul is None:
                 at = chunk.find(b"\x00")
                 if at < 0:
-                    line += chunk.count(b"\n")
-                    size += len(chunk)
+                    line += count_ends(chunk)
                     chunks.append(chunk)
                     return
-                line += chunk.count(b"\n", 0, at)
-                nul = [line, 0]
-                size += at
-                chunks.append(chunk[:at])  # the text: up to the first NUL
+                line += count_ends(chunk[:at])
+                chunks.append(chunk[:at])
+                if len(runs) == MAX_NUL_RUNS:
+                    raise CliError(f"{path}: line {line}: more than {MAX_NUL_RUNS} runs of NUL "
+                                   "bytes (MAX_NUL_RUNS; a power loss leaves one): not a text "
+                                   "log")
+                nul = [line, 0, cut_line()]
+                runs.append(nul)
+                cr_end = False  # (a line end after the NULs is one of its own)
                 chunk = chunk[at:]
             # (a cut-off tail's NULs may run on over chunks)
             rest = chunk.lstrip(b"\x00")
@@ -186,9 +222,8 @@ def read_log_text(path) -> str:
                 raise CliError(f"{path}: line {nul[0]}: a NUL byte: not a text log (a binary "
                                "file, a device or a sparse file?)")
             # A power loss's zero-filled block, then a later `hil run`'s lines (it ends a
-            # cut-off line before it appends): the NULs are dropped, the line they cut is left
-            # out as incomplete by the readers, and the appended episodes are read.
-            dropped.append(nul)
+            # cut-off line before it appends): the NULs and the cut line's text are dropped
+            # (the line stays, blank: the numbers after it hold), the appended lines read.
             nul, chunk = None, rest
 
     class Counted:  # the compressed bytes read so far (f.tell() fails on a pipe)
@@ -227,18 +262,25 @@ def read_log_text(path) -> str:
         raise FileNotFoundError(f"log file not found: {path}{path_note(path)}") from None
     except IsADirectoryError:
         raise CliError(f"--log {path} is a folder, not a log file") from None
-    if dropped:
+    mid = runs[:-1] if nul is not None else runs
+    if mid:
         from perception.data import _line_list
 
-        where = (f"line {dropped[0][0]} runs into {dropped[0][1]} NUL bytes" if len(dropped) == 1
-                 else f"lines {_line_list([at for at, _ in dropped])} run into "
-                      f"{sum(n for _, n in dropped)} NUL bytes in all")
-        print(f"ffc-twin: note: {path}: {where}, then a line end (a write cut off by a power "
-              "loss, then appended to): the NULs are dropped", file=sys.stderr)
+        cut = [r[0] for r in mid if r[2]]
+        print(f"ffc-twin: note: {path}: line{'s' if len(mid) > 1 else ''} "
+              f"{_line_list([r[0] for r in mid])} run{'' if len(mid) > 1 else 's'} into "
+              f"{sum(r[1] for r in mid)} NUL bytes, then a line end (a write cut off by a power "
+              "loss, then appended to): the NULs are dropped"
+              + (f", and the text they cut off (line {_line_list(cut)}) is left out" if cut
+                 else ""), file=sys.stderr)
     if nul is not None:
-        print(f"ffc-twin: note: {path}: line {nul[0]} runs into {nul[1]} NUL bytes to the end "
-              "of the file (a write cut off by a power loss: the file system fills the block "
-              "it never wrote with zeros); reading the text before them", file=sys.stderr)
+        at, count, cut = nul
+        print(f"ffc-twin: note: {path}: line {at} runs into {count} NUL bytes to the end of the "
+              "file (a write cut off by a power loss: the file system fills the block it never "
+              "wrote with zeros); " + (f"line {at} is incomplete (the log was cut off "
+                                       "mid-write): left out, replaying the complete lines "
+                                       "before it" if cut else "reading the lines before them"),
+              file=sys.stderr)
     raw = b"".join(chunks)
     chunks.clear()  # (the text's bytes held once, not twice, while they are decoded)
     try:

@@ -199,8 +199,10 @@ def test_strokes_are_held_to_the_scenario_models_own_training_range(tmp_path, ca
     assert "published" not in err and "shipped" not in err
     record(None)  # (none recorded: the published range, said to be so)
     err = generate()
+    # (its own T, not the shipped models': a model of T = 136 was said to read 66)
     assert f"the published strokes have 58-75 (perception.model_dir {model} records no " \
-           "stroke_samples of its own), and the shipped models read the first 66" in err, err
+           "stroke_samples of its own), and the scenario's perception model reads the first " \
+           "T = 66" in err and "shipped" not in err, err
     record({"min": 9, "max": 3})  # (a bad record: said, the dataset kept)
     err = generate()
     assert "the published strokes have 58-75 (the scenario's model's own range cannot be " \

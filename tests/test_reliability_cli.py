@@ -485,17 +485,55 @@ def test_replay_of_a_hil_log_cut_off_by_a_power_loss_reads_up_to_its_nul_tail(tm
     assert f"line 3 runs into {len(tail)} NUL bytes, then a line end" in cap.err, cap.err
     rep = json.loads(cap.out.strip().splitlines()[-1])
     assert rep["rows"] == 2 and rep["tests"] == 2, rep
-    # many such runs in one chunk: read in a loop, not one call per run
-    text = cmd_replay.read_log_text(_hil_log(tmp_path, "without_memory", [], cut="\0\n" * 3000))
-    assert "\0" not in text and text.endswith("\n" * 3000)
-    err = capsys.readouterr().err  # one note, not 3000
-    assert err.count("note:") == 1 and "lines 2, 3, 4" in err and "3000 NUL bytes in all" in err
+    # up to MAX_NUL_RUNS such runs, one note; more is no log: NUL runs between line ends
+    # passed the gzip guard (a 4 kB gzip of b"\0\0\0\n" * 2**20 took 49 s and 270 MB)
+    text = cmd_replay.read_log_text(_hil_log(tmp_path, "without_memory", [], cut="\0\n" * 8))
+    assert "\0" not in text and text.endswith("\n" * 8)
+    err = capsys.readouterr().err
+    assert err.count("note:") == 1 and "lines 2, 3, 4, 5, 6, 7, 8, 9 run into 8 NUL bytes" in err
+    with pytest.raises(cmd_replay.CliError, match=r"line 10: more than 8 runs of NUL bytes"):
+        cmd_replay.read_log_text(_hil_log(tmp_path, "without_memory", [], cut="\0\n" * 9))
+    import gzip
+
+    bomb = tmp_path / "b.gz"
+    bomb.write_bytes(gzip.compress(b"\0\0\0\n" * 2**20, 9))
+    t0 = time.monotonic()
+    with pytest.raises(cmd_replay.CliError, match="more than 8 runs of NUL bytes"):
+        cmd_replay.read_log_text(bomb)
+    assert time.monotonic() - t0 < 10
+    # NULs count toward the gzip ratio: a gzip of 100 NUL blocks past 16 MiB at over 400:1
+    bomb.write_bytes(gzip.compress((b"\0" * 2**20 + b"\n") * 7 + b"x" * 2**24, 9))
+    with pytest.raises(cmd_replay.CliError, match="beyond the 400:1"):
+        cmd_replay.read_log_text(bomb)
+    capsys.readouterr()
     monkeypatch.undo()  # /dev/zero in the real chunks: refused past 1 MiB, in well under a second
     t0 = time.monotonic()
     with pytest.raises(cmd_replay.CliError, match=r"/dev/zero: line 1: over 1048576 NUL bytes "
                                                   r"\(MAX_NUL_TAIL_BYTES\) without the file's end"):
         cmd_replay.read_log_text("/dev/zero")
     assert time.monotonic() - t0 < 10
+
+
+def test_replay_leaves_out_the_csv_row_a_nul_run_cut_and_numbers_cr_lines(tmp_path, capsys):
+    """A CSV row cut after a comma by a power loss (NULs to the end) was replayed as a whole
+    row, its `actual` empty; a CR-only log's NUL was named on line 1 (lines counted by \n)."""
+    from reliability import cmd_replay
+
+    log = tmp_path / "cut.csv"
+    log.write_bytes(b"test,iteration,action,perception,actual\na,0,0,1,-1\na,1,-1,0,\0\0\0\0")
+    out = tmp_path / "o.csv"
+    assert main(["reliability", "replay", "--log", str(log), "--out", str(out), "--json"]) == 0
+    cap = capsys.readouterr()
+    assert "line 3 is incomplete (the log was cut off mid-write): left out" in cap.err, cap.err
+    assert json.loads(cap.out.strip().splitlines()[-1])["rows"] == 1
+    log.write_bytes(b"test,iteration,action,perception\ra,0,0,1\ra,1,-1,\0\0x\r")
+    with pytest.raises(cmd_replay.CliError, match="line 3: a NUL byte"):
+        cmd_replay.read_log_text(log)
+    log.write_bytes(b"a\r\nb\rc\r\n\0\0\r\nd\r\0")  # \r\n across the counts, CR-only
+    assert cmd_replay.read_log_text(log) == "a\r\nb\rc\r\n\r\nd\r"
+    err = capsys.readouterr().err
+    assert "line 4 runs into 2 NUL bytes, then a line end" in err, err
+    assert "line 6 runs into 1 NUL bytes to the end of the file" in err, err
 
 
 def test_bench_reliability_returns_figures(capsys):

@@ -148,21 +148,29 @@ def _warn_stroke_fit(scenario, engine: str, lengths) -> None:
         trained = scenario_model_strokes(scenario)
     except ModelError as e:  # (the dataset is written: its model's bad record is said, not raised)
         trained, own = None, f" (the scenario's model's own range cannot be read: {e})"
+    def reads() -> str:
+        """What the scenario's model reads: its own T (a broken folder: nothing said)."""
+        try:
+            return f"reads the first T = {model_length(model)}"
+        except ModelError:
+            return ""
+
     if trained is None:
         lo, hi = PUBLISHED_STROKE_SAMPLES
         if few < lo or many > hi:
-            warnings.warn(f"{series}; the published strokes have {lo}-{hi}{own}, and "
-                          f"{_models_read(scenario)}", ScenarioFitWarning, stacklevel=2)
+            # (a model of the scenario's own reads at its own T; the shipped ones at theirs)
+            what = (f"the scenario's perception model {reads()}" if scenario.perception.model_dir
+                    and reads() else _models_read(scenario))
+            warnings.warn(f"{series}; the published strokes have {lo}-{hi}{own}, and {what}",
+                          ScenarioFitWarning, stacklevel=2)
     else:
         lo, hi = trained
         if few < lo * (1 - TRAINED_RANGE_SLACK) or many > hi * (1 + TRAINED_RANGE_SLACK):
-            try:
-                reads = f", and reads the first T = {model_length(model)}"
-            except ModelError:  # (a broken folder: the range alone)
-                reads = ""
+            said = reads()
             warnings.warn(f"{series}; the scenario's perception model {model} was trained on "
                           f"strokes of {lo}-{hi} samples (stroke_samples in its training.json; "
-                          f"warned beyond {100 * TRAINED_RANGE_SLACK:g} % past them){reads}",
+                          f"warned beyond {100 * TRAINED_RANGE_SLACK:g} % past them)"
+                          + (f", and {said}" if said else ""),
                           ScenarioFitWarning, stacklevel=2)
     if scenario.sensor.saturation < PUBLISHED_PEAK_COUNTS:
         warnings.warn(f"sensor.saturation = {scenario.sensor.saturation:g} counts is below the "
