@@ -84,8 +84,8 @@ def versions_text(entries) -> str:
         if "versions" in e:  # (a runs row this version cannot read)
             parts.append(f"{e['versions']}: {runs}")
         elif all(v == "unknown" for k, v in e.items() if k != "units"):
-            parts.append(f"versions unknown (computed before ffc-twin recorded them in the "
-                         f"store): {runs}")
+            parts.append(f"versions not recorded (an ffc-twin that records none, before or "
+                         f"after the recorded runs): {runs}")
         else:
             parts.append(f"ffc-twin {e.get('ffc_twin_version')} (drake {e.get('drake_version')}"
                          f", torch {e.get('torch_version')}, numpy {e.get('numpy_version')}): "

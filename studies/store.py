@@ -393,15 +393,16 @@ class StudyStore:
     def unit_versions(self) -> list:
         """Every version set that computed committed units, in the order they first ran:
         [{ffc_twin_version, drake_version, torch_version, numpy_version, units}] (`units`:
-        (unit, variant) runs); units of a store made before versions were recorded (no
-        `unit_runs` row) have each version "unknown"."""
+        (unit, variant) runs); units no run recorded (no `unit_runs` row: computed by an
+        ffc-twin that records none, before or after the recorded runs) have each version
+        "unknown", listed last (when they ran is not known)."""
         from twin.provenance import versions
 
         unknown = dict.fromkeys(versions(), "unknown")
         rows = self.conn.execute(
             "SELECT r.versions, COUNT(*) FROM units u LEFT JOIN unit_runs ur "
             "ON ur.unit = u.unit AND ur.variant = u.variant LEFT JOIN runs r ON r.run = ur.run "
-            "GROUP BY r.versions ORDER BY MIN(COALESCE(r.run, 0))").fetchall()
+            "GROUP BY r.versions ORDER BY r.versions IS NULL, MIN(r.run)").fetchall()
         out = []
         for text, n in rows:
             try:

@@ -697,3 +697,25 @@ def test_a_listing_that_is_no_regular_file_or_too_big_is_refused_not_read(tmp_pa
     monkeypatch.setattr(perception.data, "MAX_OFFSETS_BYTES", size)
     assert D.written_by_us(out) and D.check_output(out, True) is None
     assert _files(out) == before
+
+
+def test_a_bank_regenerated_under_other_versions_is_the_same_bank(tmp_path):
+    """The stamp line names the versions that wrote a dataset, and the bank's fingerprint (its
+    identity for `study --resume`) hashed the line whole: the same series regenerated under
+    another numpy were another bank, and the study refused to resume. What the stamp says of
+    the series (seed, engine, width, rate) still counts; a stamp that names no versions (every
+    one before they did) hashes as it always has."""
+    from studies.bank import _without_versions, bank_fingerprint
+
+    out = tmp_path / "ds"
+    assert _gen(out, 1) == 0
+    offsets = out / "offsets.csv"
+    before = bank_fingerprint(out)
+    text = offsets.read_text()
+    assert ", numpy_version " in text.splitlines()[0]
+    offsets.write_text(re.sub(r"numpy_version [^,\n]*", "numpy_version 9.9.9", text, count=1))
+    assert bank_fingerprint(out) == before
+    offsets.write_text(text.replace("seed ", "seed 1", 1))
+    assert bank_fingerprint(out) != before
+    old = b"# ffc-twin dataset: seed 12, engine surrogate, regions.width_mm 0.5\nfile,label\n"
+    assert _without_versions(old) == old

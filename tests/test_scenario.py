@@ -335,8 +335,8 @@ def test_nested_aliases_are_refused_before_any_reader_expands_them(tmp_path, fie
     f.write_text(_laughs(5, field, flow))
     t0 = time.perf_counter()
     with pytest.raises(ScenarioError, match=rf"^{re.escape(str(f))}:\d+: its YAML aliases add "
-                                            r"more than 100,000 values to those it writes out "
-                                            r"\(the alias `\*l\d` here brings in [\d,]+; "
+                                            r"more than 100,000 values to the \d+ it writes "
+                                            r"out \(the alias `\*l\d` here brings in [\d,]+; "
                                             r".*not a scenario"):
         LoadScenario(filename=f)
     # the same text given as text, as a HIL log's or a study store's stored scenario is
@@ -381,6 +381,7 @@ def test_a_large_file_of_many_scenarios_without_aliases_loads(monkeypatch):
     S.check_yaml_expansion(many, "many")  # (a parse, ~3 s: a whole load of it ~25 s)
     # the same at a bound of 1,000 (20 scenarios, ~10,000 values written out), loaded whole
     monkeypatch.setattr(S, "MAX_YAML_VALUES", 1000)
+    monkeypatch.setattr(S, "YAML_ALIAS_RATIO", 10)
     some = "".join(one.replace("S0:", f"S{i}:", 1) for i in range(20)).replace(
         "random_seed: 0", "random_seed: 7", 4)  # (S0..S3)
     assert LoadScenario(data=some, scenario_name="S3").random_seed == 7
@@ -391,3 +392,19 @@ def test_a_large_file_of_many_scenarios_without_aliases_loads(monkeypatch):
         LoadScenario(data=_laughs(2, "random_seed", "[]"), scenario_name="Default")
     assert LoadScenario(data=_laughs(1, "bogus").replace("Default:\n  bogus: *l1\n", "")
                         + some, scenario_name="S1").random_seed == 7
+
+
+def test_a_sweep_of_many_merges_of_one_base_loads():
+    """200 scenarios each `<<: *base` over one whole dumped base add ~104,000 values, past the
+    fixed 100,000 the bound once was ("not a scenario", though 0489b72 ran it in a second):
+    their expansion grows with the text (YAML_ALIAS_RATIO), nested aliases' does not."""
+    from pydrake.common.yaml import yaml_dump_typed
+
+    body = yaml_dump_typed(LoadScenario())
+    lines = ["Base: &base"] + ["  " + line for line in body.splitlines()]
+    for i in range(200):
+        lines += [f"Sweep{i:03d}:", "  <<: *base", f"  random_seed: {i}"]
+    text = "\n".join(lines) + "\n"
+    assert LoadScenario(data=text, scenario_name="Sweep150").random_seed == 150
+    with pytest.raises(ScenarioError, match="its YAML aliases add more than 100,000 values"):
+        LoadScenario(data=_laughs(6, "random_seed", "[]"), scenario_name="Default")

@@ -279,15 +279,20 @@ def test_a_resumed_study_names_every_version_that_computed_its_units(tmp_path, c
     info = json.loads((out / "summary.json").read_text())["info"]
     assert info["ffc_twin_version"] == "9.9.9"  # (the report's writer)
     listed = info["units_by_versions"]
+    # (units no run recorded last, and not said to be the earlier: an older ffc-twin may
+    # also have resumed the store after a newer one)
     assert [(e["ffc_twin_version"], e["units"]) for e in listed] == \
-        [("unknown" if old_store else first, 2), ("9.9.9", 2)]
-    assert set(listed[1]) == {"ffc_twin_version", "drake_version", "torch_version",
+        ([("9.9.9", 2), ("unknown", 2)] if old_store else [(first, 2), ("9.9.9", 2)])
+    assert set(listed[0]) == {"ffc_twin_version", "drake_version", "torch_version",
                               "numpy_version", "units"}
     page = (out / "report.html").read_text()
-    before = ("versions unknown (computed before ffc-twin recorded them in the store): 2 "
-              "(unit, variant) runs" if old_store else f"ffc-twin {first} (drake ")
-    assert f"the study's units were computed by {before}" in page
-    assert "; ffc-twin 9.9.9 (drake " in page and "): 2 (unit, variant) runs.</p>" in page
+    if old_store:
+        assert "the study's units were computed by ffc-twin 9.9.9 (drake " in page
+        assert "; versions not recorded (an ffc-twin that records none, before or after the " \
+               "recorded runs): 2 (unit, variant) runs.</p>" in page
+    else:
+        assert f"the study's units were computed by ffc-twin {first} (drake " in page
+        assert "; ffc-twin 9.9.9 (drake " in page and "): 2 (unit, variant) runs.</p>" in page
 
 
 def test_a_study_from_one_fixed_offset_is_reported(tmp_path, capsys):

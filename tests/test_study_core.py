@@ -555,8 +555,8 @@ def test_each_run_that_adds_units_records_its_versions(tmp_path, monkeypatch):
         st.close()
     st = StudyStore.open_for(out, _identity(), "yaml", resume=True)
     assert [(e["ffc_twin_version"], e["units"]) for e in st.unit_versions()] == \
-        [("unknown", 1), ("0.1.0", 3), ("0.3.0", 1)]
-    assert st.unit_versions()[0]["numpy_version"] == "unknown"
+        [("0.1.0", 3), ("0.3.0", 1), ("unknown", 1)]
+    assert st.unit_versions()[-1]["numpy_version"] == "unknown"
     assert st.conn.execute("SELECT COUNT(*) FROM runs").fetchone()[0] == 3
     st.close()
 

@@ -271,11 +271,16 @@ def _field_lines(node, where: str, prefix: str = "") -> dict:
 # the text (200 dumped scenarios, 1.1 MB, are 105,000 values: refused when the bound counted
 # them too).
 MAX_YAML_VALUES = 100_000
+# Past MAX_YAML_VALUES, aliases may still add up to this many times the values the text writes
+# out (each alias one): a sweep file of n scenarios each `<<: *base` over one whole dumped base
+# adds ~130 per value written, at any n (200 such were refused at a fixed 100,000, though their
+# expansion grows with the text), while nested aliases add 10^8 to ~100 written.
+YAML_ALIAS_RATIO = 200
 
 
 def check_yaml_expansion(text: str, where: str, most: int | None = None) -> None:
     """ScenarioError when YAML `text`'s aliases, expanded, add more than `most` values (None:
-    `MAX_YAML_VALUES`) to those it writes out (naming `where`, the line of the alias that goes past it and what it brings
+    `MAX_YAML_VALUES`), and more than `YAML_ALIAS_RATIO` times those it writes out, to them (naming `where`, the line of the alias that goes past it and what it brings
     in), or when an alias lies inside the node its anchor names (a recursive structure:
     endless).
 
@@ -287,6 +292,7 @@ def check_yaml_expansion(text: str, where: str, most: int | None = None) -> None
     import yaml
 
     most = MAX_YAML_VALUES if most is None else most
+    written = 0  # values the text writes out, an alias as one
     sizes = {}  # anchor -> values its node stands for, aliases expanded
     open_ = []  # (anchor, values counted when its collection started) of the open collections
     total = 0  # values of the document so far, aliases expanded
@@ -303,13 +309,18 @@ def check_yaml_expansion(text: str, where: str, most: int | None = None) -> None
                     "endless when read as a tree): not a scenario")
             n = sizes.get(event.anchor, 1)
             added += n - 1
-            if added > most:
+            written += 1
+            if added > max(most, YAML_ALIAS_RATIO * written):
                 raise ScenarioError(
                     f"{where}:{event.start_mark.line + 1}: its YAML aliases add more than "
-                    f"{most:,} values to those it writes out (the alias `*{event.anchor}` here "
-                    f"brings in {n:,}; a scenario has about 500): not a scenario")
+                    f"{max(most, YAML_ALIAS_RATIO * written):,} values to the {written:,} it "
+                    f"writes out (the alias `*{event.anchor}` here brings in {n:,}; a scenario "
+                    "has about 500; the bound: MAX_YAML_VALUES, or YAML_ALIAS_RATIO times the "
+                    "values written): not a scenario a reader should expand (nested aliases?); "
+                    "a file of your own: write the scenarios out (DumpScenario) or split it")
         elif isinstance(event, (yaml.ScalarEvent, yaml.CollectionStartEvent)):
             n = 1
+            written += 1
         elif isinstance(event, yaml.CollectionEndEvent):
             anchor, start = open_.pop()
             if anchor is not None:
