@@ -193,6 +193,8 @@ class Bank:
         self.neighbors = int(neighbors)
         self.series = np.ascontiguousarray(data.series, dtype=np.float32)
         self.labels = np.asarray(data.labels, dtype=np.int64)
+        # (samples of each series before the T cut: held to the model's training strokes)
+        self.lengths = np.asarray(data.lengths, dtype=np.int64)
         # As index.txt names them (a sub-folder kept: `sub/a.txt` and `sub2/a.txt` are two
         # series), the names meta.csv / offsets.csv give the offsets by.
         self.files = [os.path.normpath(os.path.relpath(f, folder)) for f in data.files]

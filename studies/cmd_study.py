@@ -3,7 +3,9 @@
 Tiers (one per run):
 - physics (default): the full Drake closed loop per trial (`twin.episode.run_episode`);
 - `--perception matrix`: perceptions drawn from p(z|s) (no sensor, no TCN);
-- `--sensor bank:DIR`: tactile series drawn from a bank folder, perceived by the TCN.
+- `--sensor bank:DIR`: tactile series drawn from a bank folder, perceived by the TCN (a bank
+  whose series leave the lengths the model was trained on is a warning and a report note:
+  `bank_length_note`).
 
 Every bad input is reported before any work: trials <= 0, an offset range outside the regions
 the perception can name, an output folder holding another study (or any study without
@@ -378,6 +380,14 @@ def prepare(args):
         notes.append(f"bank: {len(bank)} series, "
                      + (f"offsets from {bank.meta_path.name}" if bank.has_offsets
                         else "per region (no meta.csv or offsets.csv)"))
+        try:
+            why = bank_length_note(given, bank.lengths, mdir, length)
+        except ModelError as e:
+            raise CliError(f"perception model: {e}") from None
+        if why:
+            # Said on stderr now (a warning, as the loader's are) and kept as a report note.
+            warnings.warn(why, BankLengthWarning, stacklevel=2)
+            notes.append(f"warning: {why}")
         from perception.cmd_common import training_overlap
 
         seen = training_overlap(mdir, bank.hashes)
@@ -465,6 +475,48 @@ def prepare(args):
         [(WEIGHTS_NAME, "a model"), ("index.txt", "a dataset")],
         "the study's files (report.html, study.sqlite, the CSV files)")
     return spec, scenario, out_dir, identity, accept, workers, notes
+
+
+class BankLengthWarning(UserWarning):
+    """A bank's series leave the lengths the perceiving model was trained on."""
+
+
+def bank_length_note(folder, lengths, model_dir, model_length: int) -> str | None:
+    """A warning (None where there is none) on a bank whose series' `lengths` (samples each)
+    leave the range the model in `model_dir`, reading T = `model_length`, was trained on, by
+    `twin.scenario_fit.stroke_fit`'s rule: its training.json's `stroke_samples`
+    (`perception.train.training_stroke_samples`) with TRAINED_RANGE_SLACK beyond its ends, else
+    the published recordings' PUBLISHED_STROKE_SAMPLES as they are. The loader refuses only
+    series over 2T: a bank of 80 Hz strokes (119-122 samples) once gave 8 of 10 false stops with
+    no word. A ModelError where the model's training.json records no such range."""
+    import numpy as np
+
+    from perception.train import training_stroke_samples
+    from twin.scenario_fit import PUBLISHED_STROKE_SAMPLES, TRAINED_RANGE_SLACK
+
+    lengths = np.asarray(lengths)
+    if lengths.size == 0:
+        return None
+    trained_samples = training_stroke_samples(model_dir)
+    if trained_samples is None:
+        lo, hi = PUBLISHED_STROKE_SAMPLES
+        low, high = lo, hi
+        trained = (f"strokes of {lo}-{hi} samples, the published recordings' (its "
+                   "training.json records no stroke_samples of its own)")
+    else:
+        lo, hi = trained_samples
+        low, high = lo * (1 - TRAINED_RANGE_SLACK), hi * (1 + TRAINED_RANGE_SLACK)
+        trained = (f"strokes of {lo}-{hi} samples, its training data's (stroke_samples in its "
+                   f"training.json; {TRAINED_RANGE_SLACK:.0%} slack: {low:g}-{high:g})")
+    outside = int(np.count_nonzero((lengths < low) | (lengths > high)))
+    if not outside:
+        return None
+    few, many = int(lengths.min()), int(lengths.max())
+    count = f"{few}" if few == many else f"{few}-{many}"
+    return (f"bank {folder}: {outside} of its {lengths.size} series lie outside the lengths the "
+            f"perception model {model_dir} was trained on (the bank's series have {count} "
+            f"samples; the model, {trained}), and it reads the first T = {model_length}: "
+            "expect misreadings")
 
 
 def _not_a_file(path) -> str:

@@ -13,7 +13,7 @@ from twin.regions import region_interval
 EDGES, WIDTH, N = [-0.25, 0.25], 0.5, 3
 
 
-def _make_bank(folder, per_region=12, meta=True, skip_status=None, seed=0):
+def _make_bank(folder, per_region=12, meta=True, skip_status=None, seed=0, samples=66):
     rng = np.random.default_rng(seed)
     series, labels, names, offsets = [], [], [], []
     for s in range(-N, N + 1):
@@ -23,7 +23,7 @@ def _make_bank(folder, per_region=12, meta=True, skip_status=None, seed=0):
         for j, off in enumerate(np.linspace(lo, hi, per_region, endpoint=False) + 0.01):
             # The series encodes its label in its mean (a fake classifier reads it back) and
             # its offset in channel z.
-            x = np.full((66, 3), 10.0 * s) + rng.normal(0, 0.1, (66, 3))
+            x = np.full((samples, 3), 10.0 * s) + rng.normal(0, 0.1, (samples, 3))
             x[:, 2] = off
             series.append(x)
             labels.append(s)
@@ -300,6 +300,50 @@ def test_bank_is_read_at_the_models_length_not_perception_length(tmp_path, rando
         rows.append(con.execute("SELECT * FROM iterations ORDER BY variant, trial, iteration"
                                 ).fetchall())
     assert rows[0] == rows[1] and rows[0]
+
+
+def test_a_bank_of_strokes_the_model_was_not_trained_on_is_a_warning(tmp_path, random_model,
+                                                                     capsys):
+    """A bank of 80 Hz strokes (119-122 samples, under the loader's 2T = 132) was perceived by a
+    model trained on the published 58-75 in silence (8 of 10 false stops): the study warns on
+    stderr and keeps it as a report note, by stroke_fit's rule (a recorded training range with
+    its slack, else the published one)."""
+    import json
+    import shutil
+
+    from twin.cli import main
+
+    long_bank = _make_bank(tmp_path / "long", per_region=2, samples=120)
+    scenario = tmp_path / "edges.yaml"
+    scenario.write_text("Default:\n  regions:\n    edges_mm: [-0.25, 0.25]\n")
+    recorded = tmp_path / "recorded"  # a model trained on strokes of 118-122 samples
+    shutil.copytree(random_model, recorded)
+    (recorded / "training.json").write_text(json.dumps({"stroke_samples": {"min": 118,
+                                                                            "max": 122}}))
+    for bank, model, warned in ((long_bank, random_model, True),
+                                (_make_bank(tmp_path / "short", per_region=2), random_model,
+                                 False),
+                                (long_bank, recorded, False),
+                                (_make_bank(tmp_path / "s", per_region=2, samples=110),
+                                 recorded, True)):  # 110 < 118 * 0.95
+        out = tmp_path / f"out_{bank.name}_{Path(model).name}"
+        rc = main(["study", "--quiet", "--scenario", str(scenario), "--sensor", f"bank:{bank}",
+                   "--model", str(model), "--trials", "10", "--workers", "1", "--variants",
+                   "with_memory", "--out", str(out)])
+        captured = capsys.readouterr()
+        assert rc == 0, captured.err
+        report = (out / "report.html").read_text()
+        assert ("expect misreadings" in captured.err) == warned, captured.err
+        assert ("expect misreadings" in report) == warned
+        if warned:
+            count = "120" if bank == long_bank else "110"
+            trained = ("strokes of 58-75 samples, the published recordings'" if model ==
+                       random_model else "strokes of 118-122 samples, its training data's")
+            note = (f"bank {bank}: 14 of its 14 series lie outside the lengths the perception "
+                    f"model {Path(model).resolve()} was trained on (the bank's series have "
+                    f"{count} samples; the model, {trained}")
+            assert f"ffc-twin: warning: {note}" in captured.err
+            assert note.replace("'", "&#x27;") in report
 
 
 def test_bank_fingerprint_covers_the_series_files(tmp_path):
