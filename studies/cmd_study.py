@@ -492,22 +492,15 @@ def bank_length_note(folder, lengths, model_dir, model_length: int) -> str | Non
     import numpy as np
 
     from perception.train import training_stroke_samples
-    from twin.scenario_fit import PUBLISHED_STROKE_SAMPLES, TRAINED_RANGE_SLACK
+    from twin.scenario_fit import TRAINED_RANGE_SLACK, trained_range
 
     lengths = np.asarray(lengths)
     if lengths.size == 0:
         return None
-    trained_samples = training_stroke_samples(model_dir)
-    if trained_samples is None:
-        lo, hi = PUBLISHED_STROKE_SAMPLES
-        low, high = lo, hi
-        trained = (f"strokes of {lo}-{hi} samples, the published recordings' (its "
-                   "training.json records no stroke_samples of its own)")
-    else:
-        lo, hi = trained_samples
-        low, high = lo * (1 - TRAINED_RANGE_SLACK), hi * (1 + TRAINED_RANGE_SLACK)
-        trained = (f"strokes of {lo}-{hi} samples, its training data's (stroke_samples in its "
-                   f"training.json; {TRAINED_RANGE_SLACK:.0%} slack: {low:g}-{high:g})")
+    recorded = training_stroke_samples(model_dir)
+    low, high, trained = trained_range(recorded)
+    if recorded is not None:
+        trained += f", with {TRAINED_RANGE_SLACK:.0%} slack {low:g}-{high:g}"
     outside = int(np.count_nonzero((lengths < low) | (lengths > high)))
     if not outside:
         return None

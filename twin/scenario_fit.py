@@ -127,6 +127,21 @@ def stroke_samples(scenario) -> tuple[int, int]:
     return math.floor(samples), math.ceil(samples)
 
 
+def trained_range(trained_samples) -> tuple[float, float, str]:
+    """(low, high, said): the stroke lengths (samples) a model trained on `trained_samples`
+    (fewest, most; its training.json's, `perception.train.training_stroke_samples`) reads
+    without a warning, TRAINED_RANGE_SLACK beyond both ends, and how to say them; None: a
+    model that records none, taken as trained on PUBLISHED_STROKE_SAMPLES, as they are."""
+    if trained_samples is None:
+        lo, hi = PUBLISHED_STROKE_SAMPLES
+        return lo, hi, (f"strokes of {lo}-{hi} samples, the published recordings' (its "
+                        "training.json records no stroke_samples of its own)")
+    lo, hi = (int(v) for v in trained_samples)
+    return (lo * (1 - TRAINED_RANGE_SLACK), hi * (1 + TRAINED_RANGE_SLACK),
+            f"strokes of {lo}-{hi} samples, its training data's (stroke_samples in its "
+            "training.json)")
+
+
 def stroke_fit(scenario, model_length: int, *, hardware: bool = False,
                trained_samples: tuple[int, int] | None = None) -> tuple[list[str], list[str]]:
     """(errors, warnings) of the scenario's strokes for a model reading T = `model_length`
@@ -140,16 +155,7 @@ def stroke_fit(scenario, model_length: int, *, hardware: bool = False,
     s = scenario.sensor
     few, many = stroke_samples(scenario)
     lag = 0 if hardware else latency_samples(s)
-    if trained_samples is None:
-        lo, hi = PUBLISHED_STROKE_SAMPLES
-        low, high = lo, hi
-        trained = (f"strokes of {lo}-{hi} samples, the published recordings' (its training.json "
-                   "records no stroke_samples of its own)")
-    else:
-        lo, hi = (int(v) for v in trained_samples)
-        low, high = lo * (1 - TRAINED_RANGE_SLACK), hi * (1 + TRAINED_RANGE_SLACK)
-        trained = (f"strokes of {lo}-{hi} samples, its training data's (stroke_samples in its "
-                   "training.json)")
+    low, high, trained = trained_range(trained_samples)
     count = f"{few}" if few == many else f"{few}-{many}"
     stroke = (f"a stroke lasts {stroke_duration(scenario):.3f} s (motion), {count} samples at "
               f"sensor.sample_rate = {s.sample_rate:g} Hz")
