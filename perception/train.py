@@ -693,6 +693,7 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     if sample_rate is None:
         sample_rate = training_sample_rate([*data, *synthetic])
     rate_hz, rates_hz = sample_rate
+    prov = versions()  # (one record: training.json's and the card's)
     lengths = np.asarray(train_set.lengths if trained_lengths is None else trained_lengths)
     stroke = {"min": int(lengths.min()), "max": int(lengths.max())} if len(lengths) else None
     summary = {
@@ -743,7 +744,7 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
         # {file, name, sha256 of the file's text}: the scenario the command loaded (file null:
         # the packaged default.yaml, whose sha256 is given)
         "scenario": scenario,
-        **versions(),
+        **prov,
         "trained_utc": utc_now(),
         "torch": torch.__version__,
         "python": platform.python_version(),
@@ -816,7 +817,6 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
         stroke_line += ", at a sensor rate the data do not record"
     stroke_line += ("; a scenario whose strokes leave that range is warned of "
                     "(`stroke_samples` in training.json)")
-    prov = versions()
     if scenario is None:
         scenario_line = ""
     else:

@@ -488,7 +488,7 @@ def bank_length_note(folder, lengths, model_dir, model_length: int) -> str | Non
     (`perception.train.training_stroke_samples`) with TRAINED_RANGE_SLACK beyond its ends, else
     the published recordings' PUBLISHED_STROKE_SAMPLES as they are. The loader refuses only
     series over 2T: a bank of 80 Hz strokes (119-122 samples) once gave 8 of 10 false stops with
-    no word. A ModelError where the model's training.json records no such range."""
+    no word. A ModelError where the model's training.json records a malformed range."""
     import numpy as np
 
     from perception.train import training_stroke_samples
