@@ -129,6 +129,13 @@ def _link_taken(system, code: int, mine: int, current: int) -> HardwareError:
                                "context to take it back)")
 
 
+def _require_own_link(driver, code: int, mine: int, current: int):
+    """Raise unless `driver`'s open link is this context's (`mine`, its latest open, is the
+    driver's `current` one); a driver with no open link passes."""
+    if driver.is_open() and mine != current:
+        raise _link_taken(driver, code, mine, current)
+
+
 # The drivers of this process that hold a link open (weak: a driver goes with its station; the
 # registry keeps none alive). A second open of a sensor this process holds fails as one another
 # process holds does (flock is per open file): a notebook cell run again after a Ctrl-C, whose
@@ -142,6 +149,13 @@ _HOLDER_HERE = ("an earlier hardware station in this process holds it (its links
                 "(`arm.abort(...)`, then `close_hardware(station)`), or close every link this "
                 "process holds with `twin.hardware.close_open_hardware()` (a tool left in the "
                 "slot is lifted straight up by the next run's homing)")
+
+
+def _held_here(driver, holds) -> bool:
+    """Whether another open driver of this process, of `driver`'s kind, holds the link
+    `holds(other)` says (the same device, the same arm address)."""
+    return any(isinstance(d, type(driver)) and d is not driver and d.is_open() and holds(d)
+               for d in list(_OPEN_DRIVERS))
 
 
 def _same_device(a: str, b: str) -> bool:
@@ -411,11 +425,6 @@ class SerialTactileSensor(LeafSystem):
                 pass
             self._serial = None
 
-    def _holder_here(self, dev: str) -> bool:
-        """Whether another tactile driver of this process holds `dev` open."""
-        return any(isinstance(d, SerialTactileSensor) and d is not self and d.is_open()
-                   and _same_device(dev, d._serial.port) for d in list(_OPEN_DRIVERS))
-
     def _DoOpen(self, context, state):
         import serial
 
@@ -434,7 +443,8 @@ class SerialTactileSensor(LeafSystem):
             self._serial.reset_input_buffer()
         except (serial.SerialException, OSError) as e:
             if getattr(e, "errno", None) in (errno.EAGAIN, errno.EWOULDBLOCK):
-                holder = (_HOLDER_HERE if self._holder_here(dev) else
+                here = _held_here(self, lambda d: _same_device(dev, d._serial.port))
+                holder = (_HOLDER_HERE if here else
                           "another process holds it open exclusively (likely another "
                           "`ffc-twin hil run` on this sensor; one episode at a time)")
                 raise HardwareError(ErrorCode.SENSOR_LINK,
@@ -455,8 +465,7 @@ class SerialTactileSensor(LeafSystem):
 
     def _check_link(self, s: TactileState):
         """Raise unless the open port is this context's (the latest open was its own)."""
-        if self._serial is not None and s.link != self._opens:
-            raise _link_taken(self, ErrorCode.SENSOR_LINK, s.link, self._opens)
+        _require_own_link(self, ErrorCode.SENSOR_LINK, s.link, self._opens)
 
     def _fail(self, s: TactileState, code: int, why: str) -> TactileState:
         if s.error_code != ErrorCode.OK:
@@ -767,8 +776,7 @@ class ArmCycleDriver(LeafSystem):
 
     def _check_link(self, s: ArmState):
         """Raise unless the open link is this context's (the latest connection was its own)."""
-        if self._client is not None and s.link != self._connects:
-            raise _link_taken(self, ErrorCode.ARM_LINK, s.link, self._connects)
+        _require_own_link(self, ErrorCode.ARM_LINK, s.link, self._connects)
 
     # ports
     def _CalcState(self, context, output):
@@ -808,9 +816,8 @@ class ArmCycleDriver(LeafSystem):
         except HardwareError as e:
             # (an emulator answers a second client IN_USE: where the first is this process's)
             where = (self._hw.arm_host, self._hw.arm_port)
-            if "IN_USE" in str(e) and any(
-                    isinstance(d, ArmCycleDriver) and d is not self and d.is_open()
-                    and (d._hw.arm_host, d._hw.arm_port) == where for d in list(_OPEN_DRIVERS)):
+            if "IN_USE" in str(e) and _held_here(
+                    self, lambda d: (d._hw.arm_host, d._hw.arm_port) == where):
                 raise HardwareError(e.code, f"{e}: {_HOLDER_HERE}") from e
             raise
         if hello.get("protocol") != PROTOCOL_VERSION:
