@@ -153,7 +153,9 @@ def _rehashed(stored: dict, rehash):
 class StudyStore:
     """The single writer of a study's SQLite file (the parent process)."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, schema: bool = True):
+        """`schema` False: the tables are not made (a store opened for `--resume` until its
+        checks pass: a refused resume leaves a store of an older version as it was)."""
         self.path = Path(path)
         self._lock = None  # the study's lock (`open_for`: a `_StudyLock`), released by close()
         # made by `open_for` over a store file that held no study (`_holds_no_study`)
@@ -164,7 +166,8 @@ class StudyStore:
         # NORMAL in WAL mode: a committed unit survives a process kill (not an OS crash);
         # the unit is rerun after a power loss, which resume handles the same way.
         self.conn.execute("PRAGMA synchronous=NORMAL")
-        self.conn.executescript(_SCHEMA)
+        if schema:
+            self.conn.executescript(_SCHEMA)
 
     # -- identity ---------------------------------------------------------------------------
     @classmethod
@@ -213,7 +216,7 @@ class StudyStore:
                     f"it, or choose another --out")
             store = None
             try:
-                store = cls(path)
+                store = cls(path, schema=False)
                 stored = store.meta()
             except sqlite3.Error as e:
                 if store is not None:
@@ -278,6 +281,11 @@ class StudyStore:
                 raise StoreError(f"{path}: not this study's rows as it wrote them (edited or "
                                  f"damaged since): {problem}; the study cannot be resumed from "
                                  "it: restore the store from a copy, or choose another --out")
+            try:  # (the tables a store of an older version lacks: `runs`, `unit_runs`)
+                store.conn.executescript(_SCHEMA)
+            except sqlite3.Error as e:
+                store.close()
+                raise StoreError(_unreadable_store(path, e)) from None
             store._lock = lock
             return store
         # No store, or one that holds no study (`leftover`: a run stopped while it made it, by

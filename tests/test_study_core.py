@@ -561,6 +561,32 @@ def test_each_run_that_adds_units_records_its_versions(tmp_path, monkeypatch):
     st.close()
 
 
+def test_a_refused_resume_leaves_a_store_of_an_older_version_as_it_was(tmp_path):
+    """A resume refused (another study's identity) added the tables an older store lacks
+    (`runs`, `unit_runs`) to a store it did not take; one that passes its checks adds them."""
+    out = tmp_path / "s"
+    st = StudyStore.open_for(out, _identity(), "yaml", resume=False)
+    st.write_rows(0, "a", [(0, "a", 0, 0.1, 5, "no_stop", 0, "")], [], 0.01)
+    st.close()
+    with sqlite3.connect(out / "study.sqlite") as db:  # (as a store of an older version)
+        db.executescript("DROP TABLE unit_runs; DROP TABLE runs;")
+    db.close()
+
+    def tables():
+        with sqlite3.connect(out / "study.sqlite") as db:
+            names = {r[0] for r in db.execute("SELECT name FROM sqlite_master "
+                                              "WHERE type = 'table'")}
+        db.close()
+        return names
+
+    before = tables()
+    with pytest.raises(StoreError, match="refusing to resume"):
+        StudyStore.open_for(out, _identity(seed="8"), "yaml", resume=True)
+    assert tables() == before
+    StudyStore.open_for(out, _identity(), "yaml", resume=True).close()
+    assert tables() == before | {"runs", "unit_runs"}
+
+
 def test_a_stored_scenario_of_nested_aliases_names_no_fields_and_ends():
     """A store's scenario text edited into a "billion laughs" (10 aliases of 10 aliases ...,
     a kB) hung the resume's refusal: the field walk expanded every alias. It names no field
