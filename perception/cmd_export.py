@@ -3,7 +3,10 @@ from a model's predictions on a labelled folder (the study built its Table 2 thi
 `--from-cv` from the pooled out-of-fold confusion of the cross-validation its training command
 ran (every labelled series perceived by ensembles that never trained on it: the largest unseen
 evaluation the data allows); `--from-cv sessions` from its leave-one-session-out CV (every series
-perceived by ensembles that never saw its recording session: p(z|s) for a new session)."""
+perceived by ensembles that never saw its recording session: p(z|s) for a new session);
+`--from-cv blocks` from its blocked CV (`--cv-blocks`: strokes away from the trained ones). A CV
+that left out the model's --synthetic training series (training.json's `synthetic_excluded`) is
+of the recipe without them, and the matrix's `source` says so."""
 
 from pathlib import Path
 
@@ -19,12 +22,15 @@ def add_arguments(parser):
     from perception.cmd_common import add_model_data_arguments
 
     add_model_data_arguments(parser, data_required=False)
-    parser.add_argument("--from-cv", nargs="?", const="folds", choices=("folds", "sessions"),
-                        default=None, metavar="folds|sessions",
+    parser.add_argument("--from-cv", nargs="?", const="folds",
+                        choices=("folds", "sessions", "blocks"), default=None,
+                        metavar="folds|sessions|blocks",
                         help="use the model's cross-validation confusion instead of evaluating "
                              "on --data: `folds` (the default) the stratified CV (training.json "
                              "`cv`, ensemble, out-of-fold), `sessions` the leave-one-session-out "
-                             "CV (`cv_sessions`: what a new recording session would see)")
+                             "CV (`cv_sessions`: what a new recording session would see), "
+                             "`blocks` the blocked CV (`cv_blocks`: strokes away from the "
+                             "trained ones)")
     parser.add_argument("--out", metavar="FILE", required=True, type=out_file_type,
                         help="p(z|s) JSON file to write (an existing one only with --force; "
                              "never a file the export reads: the model folder's own files, "
@@ -107,7 +113,8 @@ def _run_from_cv(args, scenario) -> int:
                                   else scenario.perception.model_dir)
     info = model_dir / "training.json"
     sessions = args.from_cv == "sessions"
-    field, flag = ("cv_sessions", "--cv-sessions") if sessions else ("cv", "--cv FOLDS")
+    field, flag = {"folds": ("cv", "--cv FOLDS"), "sessions": ("cv_sessions", "--cv-sessions"),
+                   "blocks": ("cv_blocks", "--cv FOLDS --cv-blocks")}[args.from_cv]
     missing = CliError(f"{info}: no cross-validation confusion in `{field}` (train with "
                        f"{flag})")
     try:
@@ -146,12 +153,23 @@ def _run_from_cv(args, scenario) -> int:
     mean_text = ("" if isinstance(fold_mean, bool) or not isinstance(fold_mean, (int, float)) else
                  f"; mean over the {'sessions' if sessions else 'folds'} {float(fold_mean):.4f}")
     kind = "ensemble" if cv.get("members", 1) > 1 else "single"
+    # The CV ran on the --data series only: a model that also trained on --synthetic series is
+    # of a recipe the CV models lacked them in.
+    excluded = cv.get("synthetic_excluded", 0)
+    recipe = "the training recipe"
+    if isinstance(excluded, int) and not isinstance(excluded, bool) and excluded > 0:
+        recipe = (f"the training recipe without its {excluded} synthetic series (the model "
+                  "itself also trained on them)")
     if sessions:
         source = (f"leave-one-session-out cross-validation ({cv.get('folds')} sessions), "
-                  f"out-of-session {kind} predictions of the training recipe{mean_text}")
+                  f"out-of-session {kind} predictions of {recipe}{mean_text}")
+    elif args.from_cv == "blocks":
+        source = (f"{cv.get('folds')}-fold blocked cross-validation (runs of one session and "
+                  f"label cut into consecutive parts), out-of-fold {kind} predictions of "
+                  f"{recipe}{mean_text}")
     else:
         source = (f"{cv.get('folds')}-fold cross-validation, out-of-fold "
-                  f"{kind} predictions of the training recipe{mean_text}")
+                  f"{kind} predictions of {recipe}{mean_text}")
     if repeats != 1:
         source += f"; the first of its {repeats} repeats (each series once)"
     try:

@@ -8,7 +8,10 @@ MODEL_CARD.md. `--ensemble K` trains K TCNs on the same training side (their pro
 averaged); `--select last` trains a fixed `--epochs` and keeps the final weights, so the
 validation split only measures; `--cv FOLDS` first cross-validates the same recipe on all
 `--data` series and stores the report in training.json and the card (`--cv-sessions`: also
-leave-one-recording-session-out, what a new session would see). `--unlabeled DIR` with
+leave-one-recording-session-out, what a new session would see; `--cv-blocks`: also K blocked
+folds, `perception.data.blocked_kfold`, strokes away from the trained ones). Each CV holds out
+the validation series too (training.json's `contains_validation_series`), and leaves out the
+`--synthetic` series beside `--data` (`synthetic_excluded`). `--unlabeled DIR` with
 `--pseudo-threshold P` makes the recipe self-training (`perception/pseudo.py`): a teacher trained
 on the training side pseudo-labels the unlabelled series it is confident about, and the saved
 model is a student trained on both (inside each fold as well, with `--cv`). training.json
@@ -137,6 +140,14 @@ def add_arguments(parser):
                         help="also run leave-one-session-out cross-validation of the same recipe "
                              "(each recording session, the YYMMDD prefix of the file names, held "
                              "out once; needs --select last): what a new session would see")
+    parser.add_argument("--cv-blocks", action="store_true",
+                        help="also run a blocked cross-validation of the same recipe with the --cv "
+                             "FOLDS (needs --cv): each run of consecutive recordings of one "
+                             "session and one label (file-number order) is cut into FOLDS "
+                             "consecutive parts, so a held-out stroke's neighbours, 0.05 mm apart, "
+                             "are mostly held out with it (perception.data.blocked_kfold; one "
+                             "split, --cv-repeats repeats the stratified one only): strokes away "
+                             "from the trained ones")
     parser.add_argument("--normalize", action=argparse.BooleanOptionalAction, default=None,
                         help="per-channel input normalisation (default: the scenario's "
                              "perception.normalize, off)")
@@ -204,6 +215,8 @@ def run(args) -> int:
         cfg.validate(length=pc.length)
     except ValueError as e:
         raise CliError(str(e)) from None
+    if args.cv_blocks and not args.cv:
+        raise CliError("--cv-blocks needs --cv FOLDS (the blocked split uses as many folds)")
     if args.cv_sessions and cfg.select != "last":
         raise CliError("--cv-sessions needs --select last (a fixed epoch count): held-out "
                        "sessions are only scored, never used to pick an epoch")
@@ -384,12 +397,20 @@ def _train_into(args, scenario, cfg, seed, out) -> int:
             D.session_folds(real.files)
         except (ValueError, D.DataError) as e:
             raise CliError(f"--cv-sessions: {e}") from None
+    if args.cv_blocks:
+        # (as --cv-sessions: a fold the blocked split leaves empty is refused before training)
+        try:
+            D.blocked_kfold(real.files, real.labels, args.cv)
+        except ValueError as e:
+            raise CliError(f"--cv-blocks: {e}") from None
     cv_report = None
     if args.cv:
         from perception.cv import cross_validate, format_cv
 
         if args.synthetic and not twin_only:
-            print("note: cross-validation uses the --data series only (no --synthetic)")
+            print(f"note: cross-validation uses the --data series only (not the {synthetic_n} "
+                  "--synthetic series the model trains on: recorded in training.json, "
+                  "synthetic_excluded)")
         print(f"cross-validating: {args.cv} folds x {args.cv_repeats} repeat(s), "
               f"{args.ensemble} member(s) per fold")
         try:
@@ -417,6 +438,23 @@ def _train_into(args, scenario, cfg, seed, out) -> int:
             raise CliError(f"--cv-sessions: {e}") from None
         print(format_cv(session_report))
 
+    blocks_report = None
+    if args.cv_blocks:
+        from perception.cv import cross_validate, format_cv
+
+        print(f"cross-validating: {args.cv} blocked folds (runs of one session and label cut "
+              f"into consecutive parts), {args.ensemble} member(s) per fold")
+        try:
+            blocks_report = cross_validate(real, tcn_config, cfg, folds=args.cv,
+                                           members=args.ensemble,
+                                           log=None if args.quiet else print,
+                                           unlabeled=unlabeled,
+                                           pseudo_threshold=args.pseudo_threshold,
+                                           by_blocks=True)
+        except ValueError as e:
+            raise CliError(f"--cv-blocks: {e}") from None
+        print(format_cv(blocks_report))
+
     def on_member(j, res):
         if args.ensemble > 1:
             acc_j = float(np.trace(res.val_confusion) / res.val_confusion.sum())
@@ -441,6 +479,7 @@ def _train_into(args, scenario, cfg, seed, out) -> int:
                              duplicates=duplicates,
                              synthetic_duplicates=synthetic_duplicates, cv_report=cv_report,
                              pseudo=pseudo, session_report=session_report,
+                             blocks_report=blocks_report,
                              label_width=label_width, scenario=scenario_record,
                              trained_lengths=trained_lengths)
 
@@ -622,6 +661,8 @@ def _command_line(args, seed) -> str:
             words += ["--cv-repeats", str(args.cv_repeats)]
     if args.cv_sessions:
         words.append("--cv-sessions")
+    if args.cv_blocks:
+        words.append("--cv-blocks")
     words += ["--threads", str(args.threads)]
     if args.scenario:
         words += ["--scenario", str(args.scenario)]

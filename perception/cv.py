@@ -6,8 +6,12 @@ each fold it trains `members` TCNs on the other folds (member seeds derived from
 seed, the fold and the repeat) and scores them on the fold they never saw. It reports the
 accuracy of every single member and of the ensemble (mean of the members' softmax
 probabilities), as mean and standard deviation over folds x repeats, plus pooled confusion
-matrices. Used to choose training settings without touching a final hold-out
-(`ffc-twin perception train --cv K`).
+matrices. Used to choose training settings (`ffc-twin perception train --cv K`); it holds out
+every labelled series, the training command's validation series included, so where settings are
+chosen by comparing CV figures that split took part in the choice (training.json's
+`contains_validation_series`). `by_session`: leave-one-session-out folds instead;
+`by_blocks`: blocked folds (`perception.data.blocked_kfold`), which hold out strokes away from
+the trained ones.
 
 Held-out folds are only scored, never used to pick an epoch: the recipe must use
 `select="last"` (a fixed number of epochs), otherwise the fold accuracies would be optimistic.
@@ -21,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from perception.data import Dataset, session_folds, stratified_kfold
+from perception.data import Dataset, blocked_kfold, session_folds, stratified_kfold
 from perception.evaluate import confusion_matrix
 from perception.tcn import TcnConfig
 
@@ -83,7 +87,8 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
                    members: int = 1, repeats: int = 1,
                    log: Callable[[str], None] | None = None,
                    unlabeled: Dataset | None = None,
-                   pseudo_threshold: float | None = None, by_session: bool = False) -> dict:
+                   pseudo_threshold: float | None = None, by_session: bool = False,
+                   by_blocks: bool = False) -> dict:
     """Stratified k-fold CV of the recipe (see the module doc). Returns a JSON-able report.
 
     With `unlabeled` (and `pseudo_threshold`) the recipe is self-training
@@ -95,18 +100,30 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
     session_folds`; `folds` is ignored, `repeats` must stay 1): each recording session is held
     out once and scored by a recipe trained on the other sessions only. Random folds put
     recordings of every session on both sides; this split says what a *new* session would see.
+
+    `by_blocks`: `folds` blocked folds (`perception.data.blocked_kfold`; `repeats` must stay 1,
+    the split is fixed): each run of consecutive recordings of one session and one label is cut
+    into consecutive parts, so a held-out stroke's file-number neighbours (0.05 mm apart in the
+    published sweep) are mostly held out with it, where stratified folds put them in training.
     """
     if cfg.select != "last":
         raise ValueError('cross-validation needs a fixed epoch count (TrainConfig.select = '
                          f'"last"), got select={cfg.select!r}')
     if dataset.labels is None:
         raise ValueError("cross-validation needs labelled series")
+    if by_session and by_blocks:
+        raise ValueError("by_session and by_blocks are two splits: ask for one")
     if by_session:
         if repeats != 1:  # (a repeat would score the very same split again)
             raise ValueError(f"repeats = {repeats}: leave-one-session-out has one split only "
                              "(repeats must be 1)")
         session_splits = session_folds(dataset.files)
         folds = len(session_splits)
+    if by_blocks:
+        if repeats != 1:
+            raise ValueError(f"repeats = {repeats}: the blocked split is fixed, one split only "
+                             "(repeats must be 1)")
+        block_splits = blocked_kfold(dataset.files, dataset.labels, folds)  # (refused here)
     if folds < 2:
         raise ValueError(f"folds must be >= 2, got {folds}")
     if repeats < 1:
@@ -138,6 +155,8 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
     for r in range(repeats):
         if by_session:
             splits = [(tr, va) for _, tr, va in session_splits]
+        elif by_blocks:
+            splits = block_splits
         else:
             splits = stratified_kfold(dataset.labels, folds,
                                       seed=member_seed(cfg.seed, 10**6, 0, r))
@@ -193,7 +212,7 @@ def cross_validate(dataset: Dataset, tcn_config: TcnConfig, cfg, *, folds: int =
                     + f" %, ensemble {100 * ens_acc:.2f} % ({time.perf_counter() - t0:.0f} s)")
     single_a, ens_a = np.array(single), np.array(ensemble)
     report = {
-        "split": "session" if by_session else "stratified",
+        "split": "session" if by_session else "blocks" if by_blocks else "stratified",
         "folds": folds, "members": members, "repeats": repeats, "n": len(dataset),
         "train_config": dc.asdict(cfg),
         "tcn_config": {k: v for k, v in tcn_config.to_dict().items()
@@ -299,8 +318,13 @@ def write_predictions(report: dict, path, path_of: Callable[[str], str] = str) -
 def format_cv(report: dict) -> str:
     k = report["members"]
     by_session = report.get("split") == "session"
-    head = (f"leave-one-session-out CV ({report['folds']} sessions)" if by_session else
-            f"{report['folds']}-fold stratified CV x {report['repeats']} repeat(s)")
+    if by_session:
+        head = f"leave-one-session-out CV ({report['folds']} sessions)"
+    elif report.get("split") == "blocks":
+        head = (f"{report['folds']}-fold blocked CV (runs of one session and label cut into "
+                "consecutive parts)")
+    else:
+        head = f"{report['folds']}-fold stratified CV x {report['repeats']} repeat(s)"
     lines = [f"{head} on {report['n']} series, {k} member(s) per fold "
              f"({report['seconds']:.0f} s):",
              f"  single TCN: {100 * report['single_mean']:.2f} % +- "

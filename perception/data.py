@@ -863,6 +863,52 @@ def session_folds(files) -> list[tuple[str, np.ndarray, np.ndarray]]:
             for name in names]
 
 
+def blocked_kfold(files, labels, folds: int):
+    """`folds` (train_idx, valid_idx) pairs, as `stratified_kfold` gives, that hold out strokes
+    away from the trained ones: the published sessions were recorded in runs of one region,
+    stepping the offset 0.05 mm per file, so stratified folds put nearly every held-out stroke's
+    file-number neighbour in training.
+
+    The fold rule (fixed, so blocked figures stay comparable between runs): the series are
+    sorted by (session, number), `session_of` and `recording_number` of the file name, a name
+    that does not parse numbered by its order in `files`; that order is cut into runs of
+    consecutive series of one session and one label, indexed r = 0, 1, ... in it; series j
+    (0-based) of run r, of length L, goes to fold (j * folds // L + r) % folds. So each run is
+    cut into up to `folds` consecutive parts, and the shift r spreads short runs over the folds.
+    Deterministic (no seed). Raises ValueError where a fold would hold no series."""
+    labels = np.asarray(labels)
+    if folds < 2:
+        raise ValueError(f"folds must be >= 2, got {folds}")
+    if len(files) != len(labels):
+        raise ValueError(f"{len(files)} files but {len(labels)} labels")
+    if len(labels) < folds:
+        raise ValueError(f"{len(labels)} series cannot fill {folds} folds")
+    sessions = [session_of(f) for f in files]
+    numbers = [recording_number(f) for f in files]
+    # (index last: equal (session, number) keep their order in `files`)
+    order = sorted(range(len(files)), key=lambda i: (sessions[i], i if numbers[i] is None
+                                                     else numbers[i], i))
+    fold_of = np.empty(len(files), dtype=np.int64)
+    start = run = 0
+    while start < len(order):
+        first = order[start]
+        end = start + 1
+        while end < len(order) and sessions[order[end]] == sessions[first] \
+                and labels[order[end]] == labels[first]:
+            end += 1
+        length = end - start
+        for j in range(length):
+            fold_of[order[start + j]] = (j * folds // length + run) % folds
+        start, run = end, run + 1
+    empty = [f for f in range(folds) if not (fold_of == f).any()]
+    if empty:
+        raise ValueError(f"blocked {folds}-fold split: fold(s) {', '.join(map(str, empty))} "
+                         f"would hold no series ({len(labels)} series in {run} run(s) of one "
+                         "session and one label, each cut into consecutive parts): use fewer "
+                         "folds")
+    return [(np.flatnonzero(fold_of != f), np.flatnonzero(fold_of == f)) for f in range(folds)]
+
+
 def concat(a: Dataset, b: Dataset) -> Dataset:
     """`a` followed by `b` (both labelled, same length)."""
     if a.length != b.length:

@@ -60,7 +60,8 @@ class TrainConfig:
     session_transitions: bool = False
     # "best": keep the epoch with the best validation macro-F1 (early stopping, optimistic for
     # the validation figure); "last": train all epochs and keep the final weights, so the
-    # validation split only measures (an honest estimate; epochs chosen by cross-validation).
+    # validation split only measures (it chooses no epoch; the CV, which holds out the
+    # validation series too, is the figure to compare settings by).
     select: str = "best"
 
     def validate(self, length: int | None = None):
@@ -595,6 +596,7 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
                   threads: int = 1, duplicates: int = 0, synthetic_duplicates: int = 0,
                   cv_report: dict | None = None,
                   pseudo: dict | None = None, session_report: dict | None = None,
+                  blocks_report: dict | None = None,
                   label_width: tuple[float | None, dict] | None = None,
                   sample_rate: tuple[float | None, dict] | None = None,
                   scenario: dict | None = None, trained_lengths=None) -> dict:
@@ -612,7 +614,14 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     self-training the pseudo-labelled series' too), recorded as `stroke_samples` {min, max}
     (`training_stroke_samples` reads it back for `twin.scenario_fit.stroke_fit`).
     `scenario`: {file, name, sha256} of the training scenario (`perception.cmd_train`), recorded
-    as `scenario`; training.json records `twin.provenance.versions()` too."""
+    as `scenario`; training.json records `twin.provenance.versions()` too.
+
+    `cv_report`, `session_report`, `blocks_report`: `perception.cv.cross_validate` reports
+    (stratified, leave-one-session-out, blocked), recorded as `cv`, `cv_sessions`, `cv_blocks`
+    with their out-of-fold predictions in CSV files beside, each with
+    `contains_validation_series` (the validation series it held out: all of them, it runs on
+    every labelled series) and `synthetic_excluded` (training series it never had: the
+    --synthetic ones beside recordings), read from its predictions."""
     import csv
     import json
     import platform
@@ -753,13 +762,22 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
 
     # The per-series out-of-fold predictions go to CSV files beside training.json.
     prediction_files = []
-    for field, report, csv_name in (("cv", cv_report, "cv_predictions.csv"),
-                                    ("cv_sessions", session_report,
-                                     "cv_sessions_predictions.csv")):
+    for field, _, csv_name in CV_FIELDS:
+        report = {"cv": cv_report, "cv_sessions": session_report,
+                  "cv_blocks": blocks_report}[field]
         if report is None:
             continue
         summary[field] = {key: v for key, v in report.items()
                           if key not in ("train_config", "predictions")}
+        if "predictions" in report:
+            # What the CV held out (all its labelled series): the validation series among them
+            # (the split is no untouched hold-out where the recipe was chosen by CV figures),
+            # and the training series it never had (the saved model trained on them, no CV
+            # model did: the --synthetic ones beside recordings).
+            held = {row["file"] for row in report["predictions"]}
+            summary[field]["contains_validation_series"] = sum(f in held
+                                                               for f in valid_set.files)
+            summary[field]["synthetic_excluded"] = sum(f not in held for f in train_set.files)
         if "predictions" in report:
             write_predictions(report, out / csv_name, path_of=_portable)
             summary[field]["predictions_file"] = csv_name
@@ -867,20 +885,53 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
         return (f"\nSeries misread out of fold (all rows with probabilities: `{csv_name}`):\n\n"
                 + "\n".join(lines) + "\n")
 
+    def excluded(field):
+        return summary[field].get("synthetic_excluded") or 0
+
+    def recipe(field):
+        return (f"the recipe without its {excluded(field)} synthetic series" if excluded(field)
+                else "the same recipe")
+
+    def excluded_text(field):
+        if not excluded(field):
+            return ""
+        return (f"The saved model also trained on {excluded(field)} synthetic series that no "
+                "cross-validation model saw (the CV uses the --data series only): the figures "
+                "are of the recipe without them.\n\n")
+
     cv_text = ""
     if cv_report is not None:
-        cv_text = ("\n## Cross-validation estimate (the same recipe, all labelled series)\n\n"
-                   "```\n" + format_cv(cv_report) + "\n```\n"
+        cv_text = ("\n## Cross-validation estimate ("
+                   + (f"{recipe('cv')}, all labelled recordings" if excluded("cv")
+                      else "the same recipe, all labelled series")
+                   + ")\n\n" + excluded_text("cv")
+                   + "```\n" + format_cv(cv_report) + "\n```\n"
                    + misread_text(cv_report, "cv_predictions.csv"))
     if session_report is not None:
-        cv_text += ("\n## A new recording session (leave-one-session-out, the same recipe)\n\n"
-                    "```\n" + format_cv(session_report) + "\n```\n")
+        cv_text += (f"\n## A new recording session (leave-one-session-out, "
+                    f"{recipe('cv_sessions')})\n\n" + excluded_text("cv_sessions")
+                    + "```\n" + format_cv(session_report) + "\n```\n")
+    if blocks_report is not None:
+        cv_text += (f"\n## Strokes away from the trained ones (blocked CV, "
+                    f"{recipe('cv_blocks')})\n\n" + excluded_text("cv_blocks")
+                    + "```\n" + format_cv(blocks_report) + "\n```\n")
+    ran = [field for field, _, _ in CV_FIELDS if field in summary]
     if train_config.select == "last":
-        caveat = ("Nothing was selected on this validation split (fixed epoch count, settings "
-                  "chosen by cross-validation), so the figure above is an unbiased estimate; "
-                  f"each validation series is {100 / conf.sum():.1f} % of it, so expect a few "
-                  "points of spread between splits (the cross-validation figure is the steadier "
-                  "one).")
+        spread = (f"each validation series is {100 / conf.sum():.1f} % of the figure above, so "
+                  "expect a few points of spread between splits")
+        if not ran:
+            caveat = ("The validation split chose no epoch (a fixed epoch count, the final "
+                      f"weights kept), but it is one split: {spread}.")
+        else:
+            inside = max(summary[field].get("contains_validation_series") or 0
+                         for field in ran)
+            caveat = ("The validation split chose no epoch (a fixed epoch count, the final "
+                      "weights kept). The cross-validation below chose nothing either, but it "
+                      "held out every series the validation split is drawn from, these "
+                      f"{inside} validation series included (`contains_validation_series` in training.json): where this "
+                      "recipe was chosen by comparing CV figures, the validation split took "
+                      "part in that choice and is no untouched hold-out. The cross-validation "
+                      f"figure is the estimate to quote; {spread}.")
     else:
         caveat = ("The epoch was picked by this validation split's macro-F1 (early stopping), so "
                   "the figure above is somewhat optimistic for unseen recordings.")
@@ -960,16 +1011,22 @@ Files: `model.safetensors` (weights{', all members' if k > 1 else ''}), `config.
     return summary
 
 
+# training.json's field of each cross-validation report and the CSV of its out-of-fold
+# predictions (stratified --cv, --cv-sessions, --cv-blocks).
+CV_FIELDS = (("cv", "stratified", "cv_predictions.csv"),
+             ("cv_sessions", "session", "cv_sessions_predictions.csv"),
+             ("cv_blocks", "blocks", "cv_blocks_predictions.csv"))
 # What `save_training` writes into a model folder (some only with CV or session maps): an
 # existing one is not overwritten without --force.
 TRAINING_OUTPUTS = ("model.safetensors", "config.json", "training_curve.csv",
                     "validation_confusion.json", "split.json", "training.json", "MODEL_CARD.md",
                     "session_transitions.json", "cv_predictions.csv",
-                    "cv_sessions_predictions.csv")
+                    "cv_sessions_predictions.csv", "cv_blocks_predictions.csv")
 # Files in a model folder that describe the weights trained before: a retraining over the folder
 # removes them rather than leave them beside new weights (the memory module would read the old
 # model's p(z|s) as the new one's).
 STALE_AFTER_RETRAINING = ("cv_predictions.csv", "cv_sessions_predictions.csv",
+                          "cv_blocks_predictions.csv",
                           "perception_matrix.json", "perception_matrix_new_session.json")
 # Any other p(z|s) export a user wrote beside the model (`perception export --out
 # MODEL/perception_matrix_<name>.json`) counted the old weights' errors too.

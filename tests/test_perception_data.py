@@ -592,3 +592,36 @@ def test_a_long_bad_token_is_refused_in_linear_time():
         D.parse_number("9" * 20_000 + "x")  # 9 s before, under 1 ms now
     assert time.perf_counter() - start < 1.0
     assert D.parse_number("12.") == 12.0 and D.parse_number("-.5e1") == -5.0
+
+
+def test_blocked_kfold_cuts_each_run_of_one_session_and_label_by_the_fixed_rule():
+    """`perception train --cv-blocks`: series sorted by (session, file number), cut into runs of
+    one session and one label (r = 0, 1, ...); series j of run r of length L goes to fold
+    (j * K // L + r) % K. Names that do not parse: session = folder, number = dataset order."""
+    files = ["a/240601-3.txt", "a/240601-1.txt", "a/240601-2.txt", "a/240601-4.txt",
+             "a/240601-5.txt", "b/240602-10.txt", "b/240602-2.txt", "c/x.txt", "c/y.txt",
+             "c/z.txt"]
+    labels = [1, 1, 1, -1, -1, 1, 1, 0, 0, 2]
+    # Sorted: 240601 (-1, -2, -3: run 0, label 1; -4, -5: run 1, label -1), 240602 (-2 before
+    # -10: run 2), c (x, y: run 3, label 0; z: run 4, label 2).
+    # K = 2: run 0 (L 3) -> 0, 0, 1; run 1 -> 1, 0; run 2 -> 0, 1; run 3 -> 1, 0; run 4 -> 0.
+    folds = D.blocked_kfold(files, labels, 2)
+    assert [va.tolist() for _, va in folds] == [[1, 2, 4, 6, 8, 9], [0, 3, 5, 7]]
+    # K = 3: run 0 -> 0, 1, 2; run 1 -> 1, 2; run 2 -> 2, 0; run 3 -> 0, 1; run 4 -> 1.
+    folds = D.blocked_kfold(files, labels, 3)
+    assert [va.tolist() for _, va in folds] == [[1, 5, 7], [2, 3, 8, 9], [0, 4, 6]]
+    for tr, va in folds:  # the same (train_idx, valid_idx) form as stratified_kfold
+        assert sorted(tr.tolist() + va.tolist()) == list(range(len(files)))
+        assert tr.dtype == va.dtype == np.int64
+
+
+def test_blocked_kfold_refuses_an_empty_fold():
+    # Runs of 2, 1, 1 series over 4 folds: folds 0, 2 (run 0), 1 (run 1), 2 (run 2); 3 empty.
+    files = ["a/240601-1.txt", "a/240601-2.txt", "a/240601-3.txt", "a/240601-4.txt"]
+    with pytest.raises(ValueError, match=r"blocked 4-fold split: fold\(s\) 3 would hold no "
+                                         r"series \(4 series in 3 run\(s\)"):
+        D.blocked_kfold(files, [1, 1, 2, 3], 4)
+    with pytest.raises(ValueError, match="3 series cannot fill 4 folds"):
+        D.blocked_kfold(files[:3], [1, 1, 2], 4)
+    with pytest.raises(ValueError, match="folds must be >= 2"):
+        D.blocked_kfold(files, [1, 1, 2, 3], 1)

@@ -439,6 +439,47 @@ def test_cli_train_cv_sessions_stores_the_report(tmp_path, capsys):
     assert all(r["fold"] == r["session"] for r in rows)  # each held out in its own session
 
 
+
+def test_cli_train_cv_blocks_stores_the_report(tmp_path, capsys):
+    """--cv-blocks: a second CV of the recipe on `perception.data.blocked_kfold`'s folds (each
+    run of one session and label cut into consecutive parts), as training.json's `cv_blocks`."""
+    x, y = _toy(n_per_class=4, length=70, seed=3)
+    # Two sessions, each label's strokes numbered in one run (the published sweeps' blocks).
+    names = [f"24060{1 + i % 2}-{i}.txt" for i in range(len(y))]
+    folder = D.write_folder(tmp_path / "toy", list(x), y.tolist(), names=names)
+    model = tmp_path / "model"
+    argv = ["perception", "train", "--data", str(folder), "--out", str(model), "--seed", "3",
+            "--epochs", "1", "--select", "last", "--cv-blocks", "--threads", "1", "--quiet",
+            "--json"]
+    rc, out, err = _run_cli(argv, capsys)
+    assert rc == 2 and "--cv-blocks needs --cv FOLDS" in err and not model.exists()
+    rc, out, err = _run_cli(argv + ["--cv", "2"], capsys)
+    assert rc == 0, err
+    assert "2-fold blocked CV" in out
+    summary = json.loads(out.strip().splitlines()[-1])
+    blocks = summary["cv_blocks"]
+    assert blocks["split"] == "blocks" and blocks["folds"] == 2 and blocks["n"] == len(y)
+    assert blocks["contains_validation_series"] == summary["n_validation"]
+    assert blocks["synthetic_excluded"] == 0
+    assert "--cv-blocks" in summary["command"] and summary["cv"]["split"] == "stratified"
+    card = (model / "MODEL_CARD.md").read_text()
+    assert "## Strokes away from the trained ones (blocked CV, the same recipe)" in card
+    assert "2-fold blocked CV (runs of one session and label" in card
+    assert blocks["predictions_file"] == "cv_blocks_predictions.csv"
+    with open(model / "cv_blocks_predictions.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    # Each series held out in the fold the fixed rule gives it.
+    ds = D.load_folder(folder, 70)
+    fold_of = {}
+    for f, (_, va) in enumerate(D.blocked_kfold(ds.files, ds.labels, 2)):
+        fold_of.update({Path(ds.files[i]).name: f for i in va})
+    assert {Path(r["file"]).name: int(r["fold"]) for r in rows} == fold_of
+    rc, out, err = _run_cli(["perception", "export", "--from-cv", "blocks", "--model",
+                             str(model), "--out", str(tmp_path / "pm.json")], capsys)
+    assert rc == 0, err
+    doc = json.loads((tmp_path / "pm.json").read_text())
+    assert doc["counts"] == blocks["single_confusion"] and "blocked" in doc["source"]
+
 def test_bench_perception_counts_parameters_as_the_card_does(capsys):
     from perception.model import default_model_dir
     from studies.bench.perception import main as bench

@@ -119,3 +119,37 @@ def test_from_cv_sessions_uses_the_leave_one_session_out_confusion(tmp_path, cap
     assert main(["perception", "export", "--from-cv", "--model", str(m), "--out",
                  str(out), "--force"]) == 0
     assert json.loads(out.read_text())["counts"] == folds_conf  # plain --from-cv: the folds
+
+
+@pytest.mark.parametrize("which,field", [("folds", "cv"), ("sessions", "cv_sessions"),
+                                         ("blocks", "cv_blocks")])
+def test_from_cv_says_when_the_cv_left_the_synthetic_series_out(tmp_path, which, field):
+    """A model trained on --data and --synthetic: its CV ran on the --data series only, and
+    the source said "out-of-fold ... of the training recipe" for a recipe the CV models lacked
+    the synthetic series of."""
+    conf = [[9 if i == j else 1 for j in range(7)] for i in range(7)]
+    m = _model_with_cv(tmp_path, conf)
+    info = json.loads((m / "training.json").read_text())
+    info[field] = dict(info["cv"], synthetic_excluded=40)
+    (m / "training.json").write_text(json.dumps(info))
+    out = tmp_path / "pm.json"
+    argv = ["perception", "export", "--from-cv", which, "--model", str(m), "--out", str(out)]
+    assert main(argv) == 0
+    source = json.loads(out.read_text())["source"]
+    assert "of the training recipe without its 40 synthetic series (the model itself also " \
+           "trained on them)" in source
+    if which == "blocks":
+        assert "5-fold blocked cross-validation" in source
+    info[field]["synthetic_excluded"] = 0  # (none left out: the plain wording)
+    (m / "training.json").write_text(json.dumps(info))
+    assert main(argv + ["--force"]) == 0
+    source = json.loads(out.read_text())["source"]
+    assert "synthetic" not in source and "predictions of the training recipe" in source
+
+
+def test_from_cv_blocks_needs_a_blocked_cv(tmp_path, capsys):
+    m = _model_with_cv(tmp_path, [[1] * 7] * 7)
+    assert main(["perception", "export", "--from-cv", "blocks", "--model", str(m), "--out",
+                 str(tmp_path / "b.json")]) == 2
+    assert "no cross-validation confusion in `cv_blocks` (train with --cv FOLDS --cv-blocks)" \
+        in capsys.readouterr().err

@@ -882,3 +882,58 @@ def test_an_offsets_csv_that_is_no_regular_file_or_too_big_is_refused_not_read(
     os.remove(plain / "offsets.csv")
     os.symlink(tmp_path / "gone.csv", plain / "offsets.csv")
     assert offsets_stamp(plain) is None and offsets_width_bounds(plain) is None
+
+
+def test_the_validation_caveat_says_what_holds_with_and_without_cv(tmp_path, capsys):
+    """With --select last the card said "settings chosen by cross-validation ... an unbiased
+    estimate ... (the cross-validation figure is the steadier one)" with no CV run at all, and,
+    with --cv, that the validation split was never involved, though the CV (on every labelled
+    series) held out each validation series too."""
+    x, y = _toy(n_per_class=4, length=70, seed=3)
+    folder = D.write_folder(tmp_path / "toy", list(x), y.tolist())
+    rc, out, err = _run_cli(["perception", "train", "--data", str(folder), "--out",
+                             str(tmp_path / "plain"), *QUICK_TRAIN], capsys)
+    assert rc == 0, err
+    card = (tmp_path / "plain" / "MODEL_CARD.md").read_text()
+    assert "cross-validation" not in card.lower() and "unbiased" not in card
+    assert "The validation split chose no epoch" in card and "one split" in card
+    rc, out, err = _run_cli(["perception", "train", "--data", str(folder), "--out",
+                             str(tmp_path / "cv"), "--cv", "2", *QUICK_TRAIN], capsys)
+    assert rc == 0, err
+    summary = json.loads((tmp_path / "cv" / "training.json").read_text())
+    n_val = summary["n_validation"]
+    assert summary["cv"]["contains_validation_series"] == n_val > 0
+    assert summary["cv"]["synthetic_excluded"] == 0
+    card = (tmp_path / "cv" / "MODEL_CARD.md").read_text()
+    assert "unbiased" not in card and "settings chosen by cross-validation" not in card
+    assert f"these {n_val} validation series included" in card
+    assert "is no untouched hold-out" in card and "the estimate to quote" in card
+    assert "## Cross-validation estimate (the same recipe, all labelled series)" in card
+
+
+def test_a_cv_beside_synthetic_series_says_it_left_them_out(tmp_path, capsys):
+    """--cv beside --synthetic runs on the --data series only: the card's heading said "the
+    same recipe", training.json said nothing of it and `export --from-cv` wrote "of the training
+    recipe" for a model that trained on twin series no CV model saw."""
+    x, y = _toy(n_per_class=4, length=70, seed=4)
+    real = D.write_folder(tmp_path / "real", list(x), y.tolist())
+    xs, ys = _toy(n_per_class=1, length=70, seed=5)
+    syn = D.write_folder(tmp_path / "syn", list(xs), ys.tolist(),
+                         names=[f"s{i}.txt" for i in range(len(ys))])
+    model = tmp_path / "m"
+    rc, out, err = _run_cli(["perception", "train", "--data", str(real), "--synthetic", str(syn),
+                             "--out", str(model), "--cv", "2", *QUICK_TRAIN], capsys)
+    assert rc == 0, err
+    assert f"not the {len(ys)} --synthetic series the model trains on" in out
+    cv = json.loads((model / "training.json").read_text())["cv"]
+    assert cv["synthetic_excluded"] == len(ys) and cv["n"] == len(y)
+    card = (model / "MODEL_CARD.md").read_text()
+    assert (f"## Cross-validation estimate (the recipe without its {len(ys)} synthetic series, "
+            "all labelled recordings)") in card
+    assert f"also trained on {len(ys)} synthetic series that no cross-validation model" in card
+    pm = tmp_path / "pm.json"
+    rc, out, err = _run_cli(["perception", "export", "--from-cv", "--model", str(model),
+                             "--out", str(pm)], capsys)
+    assert rc == 0, err
+    assert f"the training recipe without its {len(ys)} synthetic series" in \
+        load_matrix(pm)["source"]

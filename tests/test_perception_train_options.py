@@ -148,6 +148,35 @@ def test_cross_validate_by_session_refuses_repeats(toy_split):
                        repeats=2, by_session=True)
 
 
+
+def test_cross_validate_by_blocks_refuses_repeats_and_a_second_split(toy_split):
+    from perception.cv import cross_validate
+
+    with pytest.raises(ValueError, match="repeats = 2: the blocked split is fixed"):
+        cross_validate(toy_split[0], TcnConfig(**SMALL), TrainConfig(select="last"),
+                       folds=2, repeats=2, by_blocks=True)
+    with pytest.raises(ValueError, match="by_session and by_blocks are two splits"):
+        cross_validate(toy_split[0], TcnConfig(**SMALL), TrainConfig(select="last"),
+                       by_session=True, by_blocks=True)
+
+
+def test_cli_cv_blocks_with_a_fold_it_leaves_empty_is_refused_before_training(tmp_path,
+                                                                               capsys):
+    # Runs of 2, 1 and 1 series over 4 folds leave fold 3 empty (tests/test_perception_data.py)
+    x, _ = _toy(n_per_class=1, length=70, seed=3)
+    folder = D.write_folder(tmp_path / "toy", list(x[:4]), [1, 1, 2, 3],
+                            names=[f"240601-{i}.txt" for i in range(1, 5)])
+    rc, out, err = _run_cli(["perception", "train", "--data", str(folder), "--out",
+                             str(tmp_path / "m"), "--epochs", "1", "--select", "last", "--cv",
+                             "4", "--cv-blocks", "--threads", "1", "--quiet"], capsys)
+    assert rc == 2 and not (tmp_path / "m").exists(), (out, err)
+    assert "--cv-blocks: blocked 4-fold split: fold(s) 3 would hold no series" in err
+    assert "cross-validating" not in out  # refused before the stratified CV ran
+
+def test_help_names_cv_blocks_beside_cv_sessions():
+    text = _help("--cv-blocks")
+    assert "needs --cv" in text and "blocked_kfold" in text
+
 def test_patience_with_select_last_is_refused(tmp_path, capsys):
     err = _refused(capsys, tmp_path, "--epochs", "2", "--select", "last", "--patience", "5")
     assert "--patience 5 does nothing with --select last" in err
