@@ -334,25 +334,33 @@ def prepare(args):
         raise CliError(f"memory.counts_file {scenario.memory.counts_file}: "
                        f"{_not_a_file(scenario.memory.counts_file)}")
     if tier != "matrix" and scenario.memory.counts_file:
-        from perception.selection import counts_mismatch_note
+        from perception.selection import CountsModelMismatchWarning, counts_mismatch_note
 
         # A named p(z|s) is used as named, but one exported from other weights is said
         # (the memory then believes another network's errors: analysis and measurement part).
         note = counts_mismatch_note(scenario.memory.counts_file, str(mdir.resolve()))
         if note:
-            notes.append(f"warning: {note}")
+            _warn(notes, note, CountsModelMismatchWarning)
+    if scenario.memory.counts_file:
+        from perception.selection import CountsTrainingOverlapWarning, training_overlap_note
+
+        # Every tier: the matrix tier draws its perceptions from this p(z|s) too, so there the
+        # simulated perception itself is the optimistic one.
+        note = training_overlap_note(scenario.memory.counts_file)
+        if note:
+            _warn(notes, note, CountsTrainingOverlapWarning)
     try:
         policies = [make_policy(scenario, v) for v in variants]
     except (TierError, ValueError) as e:
         raise CliError(f"memory policy: {e}") from None
-    # Said once, as a kept note (the workers' controllers are silenced: studies.runner), with
-    # the p(z|s) every tier's memory takes: scenario.memory.counts_file by now.
-    from reliability.analysis import gamma_ceiling_note
+    # Warned once, and kept as a note (the workers' controllers are silenced: studies.runner),
+    # with the p(z|s) every tier's memory takes: scenario.memory.counts_file by now.
+    from reliability.analysis import GammaCeilingWarning, gamma_ceiling_note
 
     for policy in policies:
         _, why = gamma_ceiling_note(policy, scenario.memory.actuation_sigma_mm)
         if why:
-            notes.append(f"warning: {why}")
+            _warn(notes, why, GammaCeilingWarning)
 
     bank_dir, bank_id = "", ""
     if tier == "bank":
@@ -386,8 +394,7 @@ def prepare(args):
             raise CliError(f"perception model: {e}") from None
         if why:
             # Said on stderr now (a warning, as the loader's are) and kept as a report note.
-            warnings.warn(why, BankLengthWarning, stacklevel=2)
-            notes.append(f"warning: {why}")
+            _warn(notes, why, BankLengthWarning)
         from perception.cmd_common import training_overlap
 
         seen = training_overlap(mdir, bank.hashes)
@@ -401,13 +408,14 @@ def prepare(args):
 
         # Checked here, before any work, and kept as the report's notes (each worker's
         # controller would otherwise warn once per process).
-        from twin.scenario_fit import scenario_fit
+        from twin.scenario_fit import ScenarioFitWarning, scenario_fit
 
         errors, fit_notes = scenario_fit(scenario, model_cfg.length)
         if errors:
             raise CliError("; ".join(f"scenario {set_at(*named_fields(e))}: {e}"
                                      for e in errors))
-        notes.extend(f"scenario: {n}" for n in fit_notes)
+        for n in fit_notes:  # (led by the file and line, as simulate's: `check_fit`)
+            _warn(notes, f"{set_at(*named_fields(n))}: {n}", ScenarioFitWarning)
     if args.backend == "ray":
         from studies.runner import RayUnavailable, _import_ray
 
@@ -479,6 +487,18 @@ def prepare(args):
 
 class BankLengthWarning(UserWarning):
     """A bank's series leave the lengths the perceiving model was trained on."""
+
+
+WARNING = "warning: "  # a note that is a warning: said on stderr, not among stdout's notes
+
+
+def _warn(notes: list, text: str, category: type[Warning]) -> None:
+    """Warning `text` said now on stderr as the command's other warnings are (`category`, the
+    class `simulate` and `analyze` warn it with: `ffc-twin: warning: ...` through twin.cli),
+    and kept in `notes` (the report's, summary.json's and the --json line's) as `warning:
+    text`. A study once printed these among its notes on stdout, after its header line."""
+    warnings.warn(text, category, stacklevel=3)
+    notes.append(f"{WARNING}{text}")
 
 
 def bank_length_note(folder, lengths, model_dir, model_length: int) -> str | None:
@@ -627,7 +647,8 @@ def _run(args, t0, spec, scenario, out_dir, identity, accept, workers, notes) ->
               f"[{spec.offset_range_mm[0]:.3f}, {spec.offset_range_mm[1]:.3f}] mm, {workers} "
               f"worker(s){started}, backend {args.backend}, out {out_dir}")
         for note in notes:
-            print(f"  {note}")
+            if not note.startswith(WARNING):  # (said on stderr when found: `_warn`)
+                print(f"  {note}")
         if done_before:
             print(f"  resuming: {_runs(done_before)} already committed")
         elif store.leftover:
@@ -720,8 +741,9 @@ def _run(args, t0, spec, scenario, out_dir, identity, accept, workers, notes) ->
 
         # The same wall time as summary.json and the report: this invocation up to the report
         # (its figures are drawn after it is measured).
+        # (with the notes, warnings included, that the report and summary.json keep)
         emit_json(json_summary({v: full["per_variant"][v] for v in spec.variants},
-                               full["wall_s"]))
+                               full["wall_s"]) | ({"notes": notes} if notes else {}))
     return 0
 
 

@@ -33,6 +33,10 @@ SYMMETRIC = [[-0.416, -0.42], [0.416, 0.42]]
 def test_write_without_scenario_measures_the_files_own_scenario(tmp_path, monkeypatch, capsys):
     """`--write FILE` without --scenario measured the packaged default and wrote its edges into
     FILE, with no word (FILE's clearance 0.6 mm: ±0.5156 measured, ±0.4305 written)."""
+    import hashlib
+
+    from twin.scenario import default_scenario_file
+
     seen = []
     _fake_find_edges(monkeypatch, SYMMETRIC, seen)
     f = tmp_path / "w.yaml"
@@ -42,7 +46,12 @@ def test_write_without_scenario_measures_the_files_own_scenario(tmp_path, monkey
     lines = capsys.readouterr().out.strip().splitlines()
     assert any(line.startswith("wrote regions.edges_mm = [-0.4180, 0.4180]") and
                line.endswith(f"measured on scenario `Default` of {f} itself") for line in lines)
-    assert json.loads(lines[-1])["scenario"] == {"file": str(f), "scenario_name": "Default"}
+    # the scenario measured, as simulate's and hil run's --json name theirs
+    # (twin.provenance.scenario_record): its sha256 that of the file before --write changed it
+    before = b"Default:\n  socket:\n    clearance: 0.0006\n    chamfer: 0.0002\n"
+    assert json.loads(lines[-1])["scenario"] == {
+        "file": str(f.resolve()), "name": "Default",
+        "sha256": hashlib.sha256(before).hexdigest()}
     # its --scenario-name picks the scenario in FILE, measured and written
     f.write_text("Default: {}\nWide:\n  socket:\n    clearance: 0.0007\n")
     assert main(["calibrate", "edges", "--quiet", "--write", str(f),
@@ -54,14 +63,22 @@ def test_write_without_scenario_measures_the_files_own_scenario(tmp_path, monkey
     other = tmp_path / "other.yaml"
     other.write_text("Default:\n  socket:\n    clearance: 0.00055\n")
     assert main(["calibrate", "edges", "--quiet", "--scenario", str(other), "--write",
-                 str(f)]) == 0
+                 str(f), "--json"]) == 0
     assert seen[-1].socket.clearance == 0.00055
-    assert f"measured on scenario `Default` of {other} (--scenario)" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert f"measured on scenario `Default` of {other} (--scenario)" in out
+    assert json.loads(out.strip().splitlines()[-1])["scenario"] == {
+        "file": str(other.resolve()), "name": "Default",
+        "sha256": hashlib.sha256(other.read_bytes()).hexdigest()}
     # a new file: the packaged default, said so
     fresh = tmp_path / "fresh.yaml"
-    assert main(["calibrate", "edges", "--quiet", "--write", str(fresh)]) == 0
+    assert main(["calibrate", "edges", "--quiet", "--write", str(fresh), "--json"]) == 0
     assert seen[-1].socket.clearance == LoadScenario().socket.clearance
-    assert "measured on the packaged default scenario `Default`" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "measured on the packaged default scenario `Default`" in out
+    assert json.loads(out.strip().splitlines()[-1])["scenario"] == {
+        "file": None, "name": "Default",
+        "sha256": hashlib.sha256(default_scenario_file().read_bytes()).hexdigest()}
 
 
 def test_write_measures_a_scenario_whose_only_fault_is_its_edges(tmp_path, monkeypatch):
@@ -148,11 +165,30 @@ def test_a_verify_step_longer_than_the_scan_past_the_edges_found_is_not_called_m
     monkeypatch.setattr(twin.station, "run_cycle",
                         lambda s, e, **k: {"inserted": abs(e) <= 0.32})
     assert main(["calibrate", "edges", "--quiet", "--verify-step-mm", "0.6", "--json"]) == 0
-    out = capsys.readouterr().out
+    out, err = capsys.readouterr()
     assert ": monotonic" not in out and "verified at" not in out, out
-    assert "warning: nothing verified: --verify-step-mm 0.6 is longer than the scan to 0.25 mm " \
-        "past the edges found (±0.57" in out, out
+    # a warning on stderr, as the other commands' are (it was a `warning:` line on stdout)
+    assert "ffc-twin: warning: nothing verified: --verify-step-mm 0.6 is longer than the scan " \
+        "to 0.25 mm past the edges found (±0.57" in err, err
+    assert "warning" not in out
     assert json.loads(out.strip().splitlines()[-1])["verify_probes"] == 0
+
+
+def test_a_non_monotonic_outcome_is_a_warning_on_stderr(monkeypatch, capsys):
+    """`warning: blocked inside M at ...` was a line on stdout, among the edges (the other
+    commands' warnings are `ffc-twin: warning:` lines on stderr)."""
+    import twin.edges
+    from twin.edges import EdgeResult
+
+    monkeypatch.setattr(twin.edges, "find_edges", lambda scenario, **k: EdgeResult(
+        edges_mm=[-0.416, 0.2], brackets_mm=[[-0.416, -0.42], [0.2, 0.205]], probes=19,
+        geometric_range_mm=0.8, non_monotonic=[0.3, 0.35], verify_probes=8))
+    assert main(["calibrate", "edges", "--quiet", "--verify-step-mm", "0.05", "--json"]) == 0
+    out, err = capsys.readouterr()
+    assert "ffc-twin: warning: blocked inside M at [0.3, 0.35] mm (non-monotonic outcome)" \
+        in err, err
+    assert "warning:" not in out and "see the warning on stderr" in out
+    assert json.loads(out.strip().splitlines()[-1])["non_monotonic"] == [0.3, 0.35]
 
 
 def test_the_edges_help_says_what_is_measured_and_how_far_the_scan_goes(capsys):

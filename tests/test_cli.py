@@ -710,3 +710,49 @@ def test_one_scenario_record_for_every_output(tmp_path, monkeypatch):
     assert scenario_record(None, None) == {"file": None, "name": "Default", "sha256": packaged}
     assert scenario_record("gone.yaml", None) == {"file": str(tmp_path.resolve() / "gone.yaml"),
                                                   "name": "Default", "sha256": None}
+
+
+def test_the_meshcat_prompt_goes_to_stderr_and_waits_only_where_it_is_seen(monkeypatch,
+                                                                           capsys):
+    """`simulate --meshcat --json` from a terminal wrote 'meshcat: press Enter to exit' on
+    stdout (input()), after the JSON line that must come last; with stderr sent away (`2>
+    /dev/null`) it waited for an Enter nobody was asked for. The prompt is on stderr, and
+    the command waits only where stdin and stderr are terminals."""
+    import io
+
+    import twin.episode
+    import twin.meshcat_viz
+
+    pytest.importorskip("pydrake")
+
+    class FakeMeshcat:
+        def web_url(self):
+            return "http://127.0.0.1:7000"
+
+    real, episodes = twin.episode.run_episode, []
+
+    def episode(scenario, offset, seed, variant, meshcat=None):  # (the viewer left out)
+        if not episodes:
+            episodes.append(real(scenario, offset, seed, variant))
+        return episodes[0]
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+        def readline(self, *a):
+            reads.append(1)
+            return "\n"
+
+    monkeypatch.setattr(twin.meshcat_viz, "StartMeshcat", lambda host: FakeMeshcat())
+    monkeypatch.setattr(twin.episode, "run_episode", episode)
+    monkeypatch.setattr(sys, "stdin", Terminal())
+    for stderr_tty in (True, False):
+        reads = []
+        monkeypatch.setattr(sys.stderr, "isatty", lambda tty=stderr_tty: tty)
+        assert main(["simulate", "--offset", "0.9", "--meshcat", "--json"]) == 0
+        cap = capsys.readouterr()
+        record = json.loads(cap.out.strip().splitlines()[-1])  # the last stdout line
+        assert record["outcome"] == "correct_stop" and "press Enter" not in cap.out
+        assert ("meshcat: press Enter to exit " in cap.err) == stderr_tty, cap.err
+        assert reads == ([1] if stderr_tty else [])

@@ -91,13 +91,15 @@ def test_the_serve_loop_bounds_its_samples_per_pass_and_sees_its_stop_flag(monke
     (b'{"v":1,"id":1,"cmd":"inject","fault":"nan","stroke":true}', "inject needs stroke"),
     (b'{"v":1,"id":1,"cmd":"inject","fault":["nan"]}', "unknown fault ['nan']"),
     (b'{"v":1,"id":1,"cmd":"move_to","pose":[0,0,0.002,3.14,0,0],"speed":NaN}',
-     "finite speed > 0"),
+     "NaN is not JSON"),
     (b'{"v":1,"id":1,"cmd":"move_to","pose":[0,0,"z",3.14,0,0],"speed":0.01}',
      "pose [6 finite numbers]"),
     (b'{"v":1,"id":1,"cmd":"move_to","pose":[0,0,NaN,3.14,0,0],"speed":0.01}',
-     "pose [6 finite numbers]"),
+     "NaN is not JSON"),
     (b'{"v":1,"id":1,"cmd":"move_joints","q":[0,0,0,0,0,0],"speed":Infinity}',
-     "finite speed > 0"),
+     "Infinity is not JSON"),
+    (b'{"v":1,"id":1,"cmd":"move_joints","q":[0,0,0,0,0,0],"speed":1e999}',
+     "1e999 is beyond a double's range"),
     (b'{"v":1,"id":1,"cmd":{"a":1}}', "`cmd` must be a command name"),
     (b"[" * 100_000 + b"]" * 100_000, "RecursionError"),
 ])
@@ -113,6 +115,115 @@ def test_a_request_with_fields_of_the_wrong_kind_is_a_bad_request(tmp_path, line
         assert emu._reply(b'{"v":1,"id":9,"cmd":"status"}')["ok"]  # still serving
     finally:
         emu.close()
+
+
+def test_non_finite_fields_that_reach_a_command_are_still_refused(tmp_path):
+    """The commands' own checks, behind the strict parse (`parse_request`): a NaN speed or
+    pose passed `speed <= 0` and gave a motion that never reached."""
+    from twin.hil_emulator import Emulator
+
+    emu = Emulator(LoadScenario(), _Backend(), port=0)
+    nan = float("nan")
+    try:
+        for req, words in [
+                ({"cmd": "move_to", "pose": [0, 0, 0.002, 3.14, 0, 0], "speed": nan},
+                 "finite speed > 0"),
+                ({"cmd": "move_to", "pose": [0, 0, nan, 3.14, 0, 0], "speed": 0.01},
+                 "pose [6 finite numbers]"),
+                ({"cmd": "move_joints", "q": [0] * 6, "speed": float("inf")},
+                 "finite speed > 0")]:
+            reply = emu.handle({"v": 1, "id": 1, **req}, time.monotonic())
+            assert reply["error"]["code"] == "BAD_REQUEST" and words in \
+                reply["error"]["message"], reply
+            assert emu.motion is None
+    finally:
+        emu.close()
+
+
+def _strict(text):
+    """JSON text read as any strict reader does: NaN/Infinity are errors."""
+    def refuse(name):
+        raise ValueError(f"{name} in {text!r}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_non_finite_numbers_from_an_arm_client_are_a_bad_request_and_stay_out_of_json(
+        tmp_path):
+    """`{"id": NaN, ...}` came back as `{"v": 1, "id": NaN, ...}` and NaN/Infinity fields went
+    into the journal as bare NaN/Infinity: neither is JSON, and a strict reader of the reply
+    or the journal (any language's but Python's) refused the line. Now such a request is
+    BAD_REQUEST with id null, and the journal and replies are strict JSON."""
+    import socket
+    import threading
+
+    from twin import hil_emulator as H
+
+    class Backend(_Backend):
+        def begin_session(self, seed, session):
+            return {}
+
+    journal = tmp_path / "j.jsonl"
+    emu = H.Emulator(LoadScenario(), Backend(), port=0, journal=str(journal))
+    server = threading.Thread(target=emu.serve, kwargs={"max_seconds": 20.0})
+    server.start()
+    try:
+        with socket.create_connection(("127.0.0.1", emu.port), timeout=5) as c:
+            f = c.makefile("rb")
+            replies = []
+            for line in (b'{"v":1,"id":NaN,"cmd":"hello"}', b'{"v":1,"id":2,"cmd":"move_to",'
+                         b'"x":NaN}', b'{"v":1,"id":3,"cmd":"hello","x":-Infinity}',
+                         b'{"v":1,"id":4,"cmd":"hello","x":1e400}',
+                         b'{"v":1,"id":5,"cmd":"hello"}'):
+                c.sendall(line + b"\n")
+                replies.append(_strict(f.readline().decode()))
+    finally:
+        emu.stop_flag = True
+        server.join(10)
+        emu.close()
+    assert not server.is_alive()
+    for reply, words in zip(replies[:4], ("NaN is not JSON", "NaN is not JSON",
+                                          "-Infinity is not JSON",
+                                          "1e400 is beyond a double's range"), strict=True):
+        assert reply["ok"] is False and reply["id"] is None, reply  # (no request was read)
+        assert reply["error"]["code"] == "BAD_REQUEST" and words in \
+            reply["error"]["message"], reply
+    assert replies[4]["ok"] and replies[4]["id"] == 5  # still serving
+    rows = [_strict(line) for line in journal.read_text().splitlines()]
+    assert [r["event"] for r in rows if r["event"] in ("bad_request", "cmd")] == \
+        ["bad_request"] * 4 + ["cmd"]
+    assert not any(r.get("x") for r in rows)  # (no field of a refused request journalled)
+
+
+def test_a_second_client_is_answered_in_use_whatever_its_line_holds(tmp_path):
+    """The IN_USE reply reads the request for its id: a NaN id is none, and a line nested
+    beyond the parser's depth (RecursionError, not a ValueError) ended the emulator."""
+    from twin.hil_emulator import Emulator, reply_line
+
+    emu = Emulator(LoadScenario(), _Backend(), port=0)
+    try:
+        for line, rid in ((b'{"v":1,"id":NaN,"cmd":"hello"}', None),
+                          (b"[" * 100_000 + b"]" * 100_000, None),
+                          (b'{"v":1,"id":7,"cmd":"hello"}', 7)):
+            reply = emu._in_use(line)
+            assert reply["error"]["code"] == "IN_USE" and reply["id"] == rid, reply
+            assert _strict(reply_line(reply).decode())["id"] == rid
+    finally:
+        emu.close()
+
+
+def test_the_journal_writes_a_non_finite_number_of_its_own_as_null(tmp_path):
+    from twin.hil_emulator import Emulator
+
+    journal = tmp_path / "j.jsonl"
+    emu = Emulator(LoadScenario(), _Backend(), port=0, journal=str(journal))
+    try:
+        emu.log("stroke_start", offset_mm=float("nan"), move_mm=float("inf"))
+    finally:
+        emu.close()
+    row = [_strict(line) for line in journal.read_text().splitlines()][-1]
+    assert row["event"] == "stroke_start"
+    assert row["offset_mm"] is None and row["move_mm"] is None
 
 
 def test_a_request_field_named_like_the_journals_own_is_journalled_as_given(tmp_path):

@@ -194,8 +194,10 @@ def test_a_bank_study_says_once_when_actuation_noise_caps_gamma(tmp_path, random
                "--workers", "2", "--variants", "with_memory", "--out", str(out)])
     captured = capsys.readouterr()
     assert rc == 0, captured.err
-    assert captured.out.count("settle the memory at γ") == 1
-    assert "settle the memory" not in captured.err
+    # a warning on stderr, once (as `simulate` says it), not among stdout's notes
+    assert captured.err.count("ffc-twin: warning: actuation σ = 0.1 mm") == 1
+    assert captured.err.count("settle the memory at γ") == 1
+    assert "settle the memory" not in captured.out
     assert "settle the memory" in (out / "report.html").read_text()
 
 
@@ -334,6 +336,7 @@ def test_a_bank_of_strokes_the_model_was_not_trained_on_is_a_warning(tmp_path, r
         assert rc == 0, captured.err
         report = (out / "report.html").read_text()
         assert ("expect misreadings" in captured.err) == warned, captured.err
+        assert "expect misreadings" not in captured.out  # (once also among stdout's notes)
         assert ("expect misreadings" in report) == warned
         if warned:
             count = "120" if bank == long_bank else "110"
@@ -390,7 +393,8 @@ def test_a_named_counts_file_of_other_weights_is_a_warning_and_the_model_id_is_i
             "--out", str(out)]
     assert main(argv) == 0
     captured = capsys.readouterr()
-    assert f"warning: memory.counts_file {other} was exported from other weights" in captured.out
+    said = f"memory.counts_file {other} was exported from other weights"
+    assert f"ffc-twin: warning: {said}" in captured.err and said not in captured.out
     assert "exported from other weights" in (out / "report.html").read_text()
     with pytest.warns(CountsModelMismatchWarning, match="another network's errors"):
         with_model_matrix(LoadScenario(data=f"memory: {{counts_file: {other}}}"), str(model))
@@ -476,7 +480,9 @@ def test_a_moved_model_and_counts_file_resume_the_same_study(tmp_path, random_mo
     assert main(argv("b", other) + ["--resume"]) == 2
     err = capsys.readouterr().err
     assert "scenario differs (memory.gamma_target: stored 0.999, this run 0.99;" in err, err
-    assert "model_dir" not in err and "counts_file" not in err
+    # (the refusal itself: the p(z|s)'s warning before it names memory.counts_file)
+    refusal = next(line for line in err.splitlines() if line.startswith("ffc-twin: error:"))
+    assert "model_dir" not in refusal and "counts_file" not in refusal
     # Another p(z|s) content is another study, whatever its path.
     (tmp_path / "b" / "pm.json").write_text(counts.read_text().replace("\n", "\n\n", 1))
     assert main(argv("b") + ["--resume"]) == 2

@@ -24,7 +24,11 @@ def test_matrix_study_outputs_and_json(tmp_path, capsys):
                            "--out", out, "--json")
     assert rc == 0, err
     last = json.loads(stdout.strip().splitlines()[-1])
-    assert set(last) == {"with_memory", "without_memory", "wall_s"}
+    assert set(last) == {"with_memory", "without_memory", "wall_s", "notes"}
+    # the notes the report and summary.json keep (info.notes), a list
+    assert last["notes"] == ["memory p(z|s) and the perceptions drawn: the study's published "
+                             "Table 2 counts (--counts FILE for another)"]
+    assert json.loads((out / "summary.json").read_text())["info"]["notes"] == last["notes"][0]
     for v in ("with_memory", "without_memory"):
         s = last[v]
         assert set(s) == JSON_KEYS
@@ -541,8 +545,11 @@ def test_the_report_analyses_the_world_a_noisy_matrix_study_simulates(tmp_path, 
     # The memory keeps searching under noise (about two in three after 4 strokes), the
     # analysis says so, and it is not the noise-free figure.
     assert 0.6 < head["with_memory"]["analysis_no_stop"] < 0.7
-    # And the study said why before it ran: σ caps γ below γ_target (a kept note).
-    assert "settle the memory at γ = 0.998405, below γ_target = 0.999" in said
+    # And the study said why before it ran: σ caps γ below γ_target (a warning on stderr, as
+    # `simulate` and `reliability analyze` say it, not among stdout's notes; a kept note).
+    assert "ffc-twin: warning: actuation σ = 0.15 mm moves" in err
+    assert "settle the memory at γ = 0.998405, below γ_target = 0.999" in err
+    assert "settle the memory" not in said
     assert "settle the memory" in (out / "report.html").read_text()
 
 
@@ -758,15 +765,15 @@ def test_a_scenario_the_stroke_checks_refuse_is_named_with_its_file(tmp_path, ca
 
 def test_a_physics_study_says_once_when_actuation_noise_caps_gamma(tmp_path, capfd):
     # Each worker's controller warned again, on stderr and never in the report (capfd: the
-    # workers' stderr is their own file descriptor 2).
+    # workers' stderr is their own file descriptor 2); the study warns once, on stderr.
     scen = tmp_path / "noisy.yaml"
     scen.write_text("Default:\n  memory:\n    actuation_sigma_mm: 0.1\n    max_iterations: 2\n")
     out = tmp_path / "s"
     rc, said, err = _run(capfd, "--trials", 2, "--workers", 2, "--variants", "with_memory",
                          "--counts", "study", "--scenario", scen, "--out", out)
     assert rc == 0, err
-    assert said.count("settle the memory at γ = 0.998991") == 1
-    assert "settle the memory" not in err
+    assert err.count("settle the memory at γ = 0.998991") == 1  # (the study's own warning)
+    assert "settle the memory" not in said
     assert "settle the memory" in (out / "report.html").read_text()
 
 
@@ -818,3 +825,49 @@ def test_a_resume_of_a_store_with_no_pz_s_record_says_none_was_recorded(tmp_path
     assert rc == 2 and "the memory's p(z|s) differs (stored: none recorded (a study made " \
         "before ffc-twin stored its p(z|s))" in err, err
     assert "sha256 None" not in err
+
+
+def test_a_physics_studys_scenario_fit_warnings_are_warnings_with_their_file_and_line(
+        tmp_path):
+    """`simulate` warns `ffc-twin: warning: FILE:LINE (scenario `Name`): regions.width_mm =
+    0.4 differs ...` on stderr; a physics study printed the same as `  scenario: ...` among
+    its notes on stdout, without where. Checked before any work (`prepare`), no episode run."""
+    import warnings
+
+    from studies.cmd_study import prepare
+    from twin.cli import build_parser
+    from twin.scenario_fit import ScenarioFitWarning
+
+    scen = tmp_path / "width.yaml"
+    scen.write_text("Default:\n  regions:\n    width_mm: 0.4\n")
+    args = build_parser().parse_args(["study", "--scenario", str(scen), "--trials", "1",
+                                      "--offset-range", "-0.5", "0.5", "--out",
+                                      str(tmp_path / "s")])
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        notes = prepare(args)[-1]
+    where = f"{scen}:3 (scenario `Default`): regions.width_mm = 0.4 differs from"
+    said = [str(w.message) for w in seen if issubclass(w.category, ScenarioFitWarning)]
+    assert any(m.startswith(where) for m in said), said
+    assert any(n.startswith(f"warning: {where}") for n in notes), notes  # (the report's)
+
+
+def test_a_counts_file_counted_on_training_series_is_a_warning_and_a_note(tmp_path, capsys,
+                                                                         repo_root):
+    """A p(z|s) exported from series its model trained on (`in_training_split` > 0) is
+    optimistic: the study says so on stderr and in its notes, in the matrix tier too (its
+    perceptions are drawn from it); the model's own out-of-fold export says nothing."""
+    doc = json.loads((repo_root / "perception/default_model/perception_matrix.json").read_text())
+    own = tmp_path / "own.json"
+    own.write_text(json.dumps(dict(doc, in_training_split=0)))
+    seen = tmp_path / "seen.json"
+    seen.write_text(json.dumps(dict(doc, in_training_split=111)))
+    for counts, warned in ((own, False), (seen, True)):
+        out = tmp_path / counts.stem
+        rc, stdout, err = _run(capsys, "--perception", "matrix", "--trials", 20, "--workers", 1,
+                               "--counts", counts, "--out", out, "--json")
+        assert rc == 0, err
+        notes = json.loads(stdout.strip().splitlines()[-1])["notes"]
+        said = "counted 111 of its 472 series the exporting model trained on"
+        assert (said in err) is warned
+        assert any(said in n for n in notes) is warned

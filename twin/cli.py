@@ -92,6 +92,8 @@ def _show_warning(message, category, filename, lineno, file=None, line=None):
     """The project's own warnings (a repaired NaN sample, ...) as one `ffc-twin: warning:` line,
     without the source location a library user would want; others keep Python's format."""
     stream = file if file is not None else sys.stderr
+    if stream is None:  # (no stderr at all: Python's own showwarning drops it too)
+        return
     if category.__module__.split(".")[0] in _OWN_PACKAGES:
         stream.write(f"ffc-twin: warning: {message}\n")
     else:
@@ -284,6 +286,7 @@ def console_main() -> int:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
+    _stderr_to_devnull()
     checked_stdout()
     try:
         # stdout flushed here, not by the interpreter's exit: a failure there printed
@@ -307,6 +310,35 @@ def console_main() -> int:
         return 141
     finally:  # (also after argparse's SystemExit: --help, a usage error)
         ignore_interrupts()
+
+
+def _stderr_to_devnull() -> None:
+    """A program started with stderr closed (`2>&-`, where Python sets sys.stderr to None) gets
+    one on /dev/null: print(..., file=None) writes to stdout, so every message (a warning, a
+    fault line, a note) went there, after the --json line that must come last, and a library
+    that writes to sys.stderr (tqdm: its isatty) ended the command in a traceback (exit 1).
+    Descriptor 2, where closed, is /dev/null too (a worker, a library writing to it directly,
+    or a file opened later that took its number and got their text)."""
+    import os
+
+    if sys.stderr is not None:
+        return
+    try:
+        os.fstat(2)
+        closed = False
+    except OSError:
+        closed = True
+    try:
+        if closed:
+            fd = os.open(os.devnull, os.O_WRONLY)
+            if fd != 2:
+                os.dup2(fd, 2)
+                os.close(fd)
+            sys.stderr = open(2, "w", errors="backslashreplace", closefd=False)
+        else:  # (2 taken since by a file of this process: left to it)
+            sys.stderr = open(os.devnull, "w", errors="backslashreplace")
+    except OSError:
+        pass  # (no /dev/null: each guard on a None stderr still holds)
 
 
 def _interrupted(terminated: bool) -> int:

@@ -999,10 +999,11 @@ def _jsonable(obj):
     return obj
 
 
-def strict_json(obj, indent=None) -> str:
+def strict_json(obj, indent=None, default=None) -> str:
     """`obj` as strict JSON text: NaN/inf become null (bare NaN is not JSON; other readers
-    refuse it), numpy values plain numbers."""
-    return json.dumps(_jsonable(obj), allow_nan=False, indent=indent)
+    refuse it), numpy values plain numbers; `default` as json.dumps's (what to write for an
+    object JSON has no type for)."""
+    return json.dumps(_jsonable(obj), allow_nan=False, indent=indent, default=default)
 
 
 def emit_json(obj, stream=None):
@@ -1019,7 +1020,9 @@ def progress(iterable=None, *, total=None, desc=None, quiet=False):
     is not (a batch job's log: a bar's carriage returns would be one endless line, and no
     output at all left an hours-long study silent to its end); nothing when quiet. Each has
     tqdm's `update`, `set_postfix` and `close` and passes `iterable` through."""
-    if not quiet and not sys.stderr.isatty():
+    # (a stderr of None, started with it closed outside the `ffc-twin` program, which points it
+    # at /dev/null: no terminal, the log's lines, which skip it; isatty on None was a traceback)
+    if not quiet and (sys.stderr is None or not sys.stderr.isatty()):
         return _LogProgress(iterable, total, desc)
     from tqdm import tqdm
 

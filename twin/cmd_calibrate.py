@@ -109,6 +109,11 @@ def _run_edges(args) -> int:
     source = args.write if scenario is not None else args.scenario  # None: the packaged one
     if scenario is None:
         scenario = load_scenario_from_args(args)
+    from twin.provenance import scenario_record
+
+    # {file, name, sha256} of the scenario measured, as simulate's and hil run's --json give
+    # it; read now, before the strokes (--write rewrites the file it may be)
+    measured_record = scenario_record(source, args.scenario_name)
     measured = (f"the packaged default scenario `{name}`" if source is None
                 else f"scenario `{name}` of {source}" + (" itself" if source == args.write
                                                           else ""))
@@ -148,15 +153,17 @@ def _run_edges(args) -> int:
           f"[{ri:+.4f}, {rb:+.4f}] mm, each at most {args.tol_mm:g} mm wide)")
     if args.verify_step_mm > 0 and result.verify_probes == 0:
         # (edges found inside the geometric ones: the scan is shorter than the check allowed)
-        print(f"warning: nothing verified: --verify-step-mm {args.verify_step_mm:g} is longer "
-              f"than the scan to {VERIFY_BEYOND_MM:g} mm past the edges found (±"
-              f"{verify_reach_mm(edges):.3f} mm); a smaller step verifies them")
+        print(f"ffc-twin: warning: nothing verified: --verify-step-mm "
+              f"{args.verify_step_mm:g} is longer than the scan to {VERIFY_BEYOND_MM:g} mm past "
+              f"the edges found (±{verify_reach_mm(edges):.3f} mm); a smaller step verifies them",
+              file=sys.stderr)
     elif args.verify_step_mm > 0:
         print(f"verified at {result.verify_probes} offsets (every {args.verify_step_mm:g} mm to "
               f"{VERIFY_BEYOND_MM:g} mm past each edge): "
-              + ("monotonic" if not result.non_monotonic else "see the warning below"))
+              + ("monotonic" if not result.non_monotonic else "see the warning on stderr"))
     if result.non_monotonic:
-        print(f"warning: blocked inside M at {result.non_monotonic} mm (non-monotonic outcome)")
+        print(f"ffc-twin: warning: blocked inside M at {result.non_monotonic} mm (non-monotonic "
+              "outcome)", file=sys.stderr)
     share, half = edges_off_geometry(scenario, edges)
     if share > EDGES_TOLERANCE:
         # (the controllers' and studies' warning, twin.scenario_fit.edges_fit, then says so too)
@@ -188,7 +195,7 @@ def _run_edges(args) -> int:
                    "verify_probes": result.verify_probes,
                    "non_monotonic": result.non_monotonic,
                    # the scenario measured (file null: the packaged default.yaml)
-                   "scenario": {"file": source, "scenario_name": name}})
+                   "scenario": measured_record})
     return 0
 
 

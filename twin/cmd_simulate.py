@@ -32,7 +32,8 @@ def add_arguments(parser):
                         help="the study's baseline (= --variant without_memory): act on the raw "
                              "perception (u = -z), stop at the first z = 0")
     parser.add_argument("--meshcat", action="store_true",
-                        help="show the episode in meshcat on 127.0.0.1 (recorded; replayable)")
+                        help="show the episode in meshcat on 127.0.0.1 (recorded; replayable); "
+                             "at a terminal (stdin and stderr) the viewer stays up until Enter")
     parser.add_argument("--record", "--meshcat-html", dest="meshcat_html", metavar="FILE.html",
                         default=None, type=out_file_type,
                         help="save the episode as a self-contained HTML replay (implies --meshcat)")
@@ -113,9 +114,26 @@ def run(args) -> int:
                                        "alpha": None if no_memory else alpha}
                   | {"scenario": scenario_made} | versions()
                   | ({"notes": notes} if notes else {}))
-    if meshcat is not None and sys.stdin.isatty():
-        input("meshcat: press Enter to exit ")
+    if meshcat is not None and _at_a_terminal():
+        # The viewer lives as long as this process: held until Enter. The prompt goes to
+        # stderr (input() wrote it on stdout, after the --json line that must come last).
+        print("meshcat: press Enter to exit ", end="", file=sys.stderr, flush=True)
+        sys.stdin.readline()
     return 1 if record.outcome == "fault" or not saved else 0
+
+
+def _at_a_terminal() -> bool:
+    """Whether someone at a terminal sees the meshcat prompt and can answer it: stdin and
+    stderr both terminals. Where stderr is not one (`2>/dev/null`, a log) the prompt is
+    unseen and the command waited with no word; it ends at once instead (the replay saved,
+    the viewer gone with the process)."""
+    def tty(stream) -> bool:
+        try:
+            return stream is not None and stream.isatty()
+        except (ValueError, OSError):  # (a closed stream)
+            return False
+
+    return tty(sys.stdin) and tty(sys.stderr)
 
 
 def _note_truth_disagreements(scenario, record) -> str:

@@ -24,6 +24,7 @@ from one client to the next is the rig's physical state: the arm's pose and the 
 import contextlib
 import dataclasses as dc
 import json
+import math
 import os
 import select
 import signal
@@ -35,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from twin.cli_common import pid_alive
+from twin.cli_common import pid_alive, strict_json
 from twin.hardware_config import (
     FAULTS,
     MAX_EMULATOR_SAMPLE_RATE,
@@ -71,6 +72,31 @@ def _vector(v, size: int) -> bool:
 def _json_default(v):
     """numpy numbers as JSON numbers in the journal; anything else as its text."""
     return float(v) if isinstance(v, (np.integer, np.floating)) else str(v)
+
+
+def _refuse_constant(name: str):
+    raise ValueError(f"{name} is not JSON (a request's numbers are finite)")
+
+
+def _finite_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"{text[:40]} is beyond a double's range (a request's numbers are "
+                         "finite)")
+    return value
+
+
+def parse_request(line: bytes):
+    """Request line `line` as JSON, strictly: NaN, Infinity and -Infinity (which Python's json
+    reads, and which no other JSON reader takes) and a number beyond a double's range (read
+    as inf) are a ValueError. Read leniently, an `id` of NaN came back in the reply and went
+    into the journal as bare NaN, neither of them JSON."""
+    return json.loads(line, parse_constant=_refuse_constant, parse_float=_finite_float)
+
+
+def reply_line(reply: dict) -> bytes:
+    """A reply as the strict JSON line sent (a non-finite number, were one there, as null)."""
+    return (strict_json(reply) + "\n").encode()
 
 
 class EmulatorError(RuntimeError):
@@ -536,8 +562,10 @@ class Emulator:
         """`log`'s work; its OSError as the system raised it."""
         if self._journal is not None:
             fields = {(f"req_{k}" if k in ("t", "event") else k): v for k, v in fields.items()}
-            self._journal.write(json.dumps({**fields, "t": time.monotonic(), "event": event},
-                                           default=_json_default) + "\n")
+            # strict JSON, as every reader of JSON lines takes it (a NaN of the emulator's
+            # own as null; a request's were refused by `parse_request`)
+            self._journal.write(strict_json({**fields, "t": time.monotonic(), "event": event},
+                                            default=_json_default) + "\n")
             self._journal.flush()
 
     def info(self) -> dict:
@@ -912,7 +940,7 @@ class Emulator:
                         continue
                     reply = self._reply(line) if self._holds_arm(sock) else self._in_use(line)
                     try:
-                        sock.sendall((json.dumps(reply) + "\n").encode())
+                        sock.sendall(reply_line(reply))
                     except OSError:
                         break
                 if len(buf) > MAX_REQUEST_BYTES:
@@ -927,7 +955,7 @@ class Emulator:
         reply = self._error_reply(buf[:200], None, "dropped_client", "BAD_REQUEST", message,
                                   pending_bytes=len(buf))
         with contextlib.suppress(OSError):  # (best effort: a flood need not read replies)
-            sock.send((json.dumps(reply) + "\n").encode(), socket.MSG_DONTWAIT)
+            sock.send(reply_line(reply), socket.MSG_DONTWAIT)
         self._drop_client(sock)
 
     def _drop_client(self, sock):
@@ -974,8 +1002,8 @@ class Emulator:
         """The reply to a client while another holds the arm (every command, hello too: such
         a client fails at connection, before it moves anything)."""
         try:
-            req = json.loads(line)
-        except ValueError:
+            req = parse_request(line)
+        except (ValueError, RecursionError):  # (RecursionError: nesting beyond the parser's)
             req = None
         try:
             host, port = self._arm_owner.getpeername()[:2]
@@ -992,7 +1020,7 @@ class Emulator:
         JSON-able, else null. A journal that cannot take the line does not stop the reply."""
         rid = req.get("id") if isinstance(req, dict) else None
         try:
-            json.dumps(rid)
+            json.dumps(rid, allow_nan=False)
         except (TypeError, ValueError):
             rid = None
         with contextlib.suppress(OSError, ValueError):
@@ -1006,7 +1034,7 @@ class Emulator:
         TypeError from a field of the wrong type once ended it with a traceback."""
         req = None
         try:
-            req = json.loads(line)
+            req = parse_request(line)
             if not isinstance(req, dict):
                 raise ValueError(f"a request is a JSON object, got {type(req).__name__}")
             return self.handle(req, time.monotonic())

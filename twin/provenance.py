@@ -2,10 +2,10 @@
 on, written into every output a user may look at later (a study's report and summary, a model's
 training.json, a dataset's offsets.csv header, a HIL log's start event, `simulate --json`), so a
 figure can be traced to the code that made it. Never hashed or compared on resume. Beside
-them training.json, `simulate --json` and `hil run --json` record the scenario they loaded by
-`scenario_record` ({file, name, sha256}); a study's summary keeps its own (`info.scenario`,
-`scenario_sha256` of the scenario text), `calibrate` its {file, scenario_name}, and a HIL
-log's start line the whole scenario text."""
+them training.json, `simulate --json`, `hil run --json` and `calibrate edges --json` record the
+scenario they loaded by `scenario_record` ({file, name, sha256}); a study's summary keeps its
+own (`info.scenario`, `scenario_sha256` of the scenario text), `calibrate fit`'s report.json its
+{scenario, scenario_name}, and a HIL log's start line the whole scenario text."""
 
 from __future__ import annotations
 
