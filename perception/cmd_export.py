@@ -6,7 +6,14 @@ evaluation the data allows); `--from-cv sessions` from its leave-one-session-out
 perceived by ensembles that never saw its recording session: p(z|s) for a new session);
 `--from-cv blocks` from its blocked CV (`--cv-blocks`: strokes away from the trained ones). A CV
 that left out the model's --synthetic training series (training.json's `synthetic_excluded`) is
-of the recipe without them, and the matrix's `source` says so."""
+of the recipe without them, and the matrix's `source` says so.
+
+The matrix records `in_training_split`: how many of the series it counts the model trained on
+(its split.json, as `perception evaluate --json` counts them; 0 for `--split validation`, and
+0 for `--from-cv`, whose every count is an out-of-fold prediction by models that never trained
+on that series). A p(z|s) with `in_training_split` > 0 is optimistic (fewer confusions than
+unseen strokes give): where a command's memory takes it, a
+`perception.selection.CountsTrainingOverlapWarning` says so."""
 
 from pathlib import Path
 
@@ -51,7 +58,7 @@ def add_arguments(parser):
 def run(args) -> int:
     import torch
 
-    from perception.cmd_common import load_model_and_data
+    from perception.cmd_common import load_model_and_data, training_overlap
     from perception.evaluate import evaluate, format_report
     from perception.export import MatrixError, perception_matrix, write_matrix
     from perception.model import weights_fingerprint
@@ -75,18 +82,25 @@ def run(args) -> int:
     print(format_report(result, title=f"model {model_dir} on {', '.join(args.data)} "
                                       f"(split: {args.split})"))
     model_name = _model_name(model_dir)
+    # Recorded in the matrix (not only the note on stderr): a memory that later takes this
+    # p(z|s) can tell it counted series the model trained on (perception.selection warns).
+    seen = training_overlap(model_dir, ds.hashes)
     try:
         doc = perception_matrix(result["confusion"], model=model_name,
                                 smoothing=args.smoothing, accuracy=result["accuracy"],
                                 data=[str(d) for d in args.data], split=args.split,
+                                in_training_split=seen,
                                 model_sha256=weights_fingerprint(model_dir))
     except MatrixError as e:
         raise CliError(str(e)) from None
     path = write_matrix(doc, args.out)
-    print(f"wrote p(z|s) from {doc['n_series']} series to {path}")
+    print(f"wrote p(z|s) from {doc['n_series']} series to {path}"
+          + (f" ({seen} of them in the model's training split: `in_training_split`)"
+             if seen else ""))
     if args.json:
         emit_json({"out": str(path), "n_series": doc["n_series"],
-                   "accuracy": result["accuracy"], "probabilities": doc["probabilities"]})
+                   "accuracy": result["accuracy"], "in_training_split": seen,
+                   "probabilities": doc["probabilities"]})
     return 0
 
 
@@ -182,16 +196,17 @@ def _run_from_cv(args, scenario) -> int:
     if why:
         raise CliError(why)
     try:
+        # (every count an out-of-fold prediction: by models that never trained on its series)
         doc = perception_matrix(confusion, model=_model_name(model_dir),
                                 smoothing=args.smoothing, accuracy=accuracy, source=source,
-                                model_sha256=fingerprint)
+                                in_training_split=0, model_sha256=fingerprint)
     except MatrixError as e:
         raise CliError(f"{info}: {e}") from None
     path = write_matrix(doc, args.out)
     print(f"wrote p(z|s) from {doc['n_series']} out-of-fold predictions to {path}")
     if args.json:
         emit_json({"out": str(path), "n_series": doc["n_series"], "accuracy": doc["accuracy"],
-                   "probabilities": doc["probabilities"]})
+                   "in_training_split": 0, "probabilities": doc["probabilities"]})
     return 0
 
 

@@ -111,20 +111,56 @@ def counts_mismatch_note(counts_file, model_dir) -> str:
             "export --model DIR ...`, or name its own)")
 
 
+class CountsTrainingOverlapWarning(UserWarning):
+    """The p(z|s) the memory takes counted series its model trained on (`in_training_split` of
+    a `perception export`): optimistic, fewer confusions than strokes it never saw give."""
+
+
+def training_overlap_note(counts_file) -> str:
+    """A note for a p(z|s) export whose counts include series the exporting model trained on
+    (its `in_training_split` > 0: `perception export --data` of a folder holding training
+    series, `--split all` or `train`), '' otherwise (`--split validation`, `--from-cv`: 0; an
+    export from before the field was written, the study's Table 2, a CSV: nothing recorded)."""
+    import json
+
+    try:
+        doc = json.loads(Path(counts_file).read_text())
+        seen = doc.get("in_training_split")
+        total = doc.get("n_series")
+    except (OSError, ValueError, AttributeError):
+        return ""  # an unreadable file: the memory's loader names what is wrong with it
+    if isinstance(seen, bool) or not isinstance(seen, int) or seen <= 0:
+        return ""  # (a value that is no count: the memory's loader refuses it)
+    of = (f" of its {total}" if isinstance(total, int) and not isinstance(total, bool)
+          else "")
+    return (f"{counts_file}: the p(z|s) counted {seen}{of} series the exporting model "
+            "trained on (`in_training_split`), so it is optimistic: fewer confusions than "
+            "strokes the model never saw give, and the memory trusts its perceptions more than "
+            "they deserve (export with `ffc-twin perception export --split validation` or "
+            "`--from-cv`)")
+
+
 def with_model_matrix(scenario, model_dir: str):
     """The scenario with memory.counts_file set to the model's exported p(z|s) when the
     scenario names none, so the memory believes what this perception actually does. A model
     without an export of its own (`model_matrix`) leaves the study's counts in place, with a
-    `MatrixFallbackWarning`."""
+    `MatrixFallbackWarning`. A p(z|s) that counted series the model trained on (named or the
+    model's own) is used, with a `CountsTrainingOverlapWarning` (`training_overlap_note`)."""
     if scenario.memory.counts_file:
         note = counts_mismatch_note(scenario.memory.counts_file, model_dir)
         if note:
             warnings.warn(note, CountsModelMismatchWarning, stacklevel=2)
+        note = training_overlap_note(scenario.memory.counts_file)
+        if note:
+            warnings.warn(note, CountsTrainingOverlapWarning, stacklevel=2)
         return scenario
     exported, why = model_matrix(model_dir)
     if exported is None:
         warnings.warn(why, MatrixFallbackWarning, stacklevel=2)
         return scenario
+    note = training_overlap_note(exported)
+    if note:
+        warnings.warn(note, CountsTrainingOverlapWarning, stacklevel=2)
     return dc.replace(scenario, memory=dc.replace(scenario.memory, counts_file=str(exported)))
 
 

@@ -152,7 +152,10 @@ def run_matrix_episodes(policy, s0_array, rng, truth_matrix=None, truth_kernel=N
 
 
 def summarize(result: dict) -> dict:
-    """Rates of a run_matrix_episodes result (with binomial standard errors)."""
+    """Rates of a run_matrix_episodes result (with binomial standard errors); the insertions
+    under `analysis.analyze`'s names: `e_insertions_all` over all episodes (a no stop counting
+    K), `e_insertions_given_stop` over the stopped ones (no bare `e_insertions` here: in
+    `analyze` that name is the given-stop mean)."""
     o = result["outcome"]
     B = o.size
     stopped = o != 2
@@ -163,6 +166,6 @@ def summarize(result: dict) -> dict:
         out[f"se_{name}"] = math.sqrt(max(p * (1 - p), 0.0) / B) if B else math.nan
     out["e_insertions_given_stop"] = (float(result["insertions"][stopped].mean())
                                       if stopped.any() else math.nan)
-    out["e_insertions"] = float(result["insertions"].mean()) if B else math.nan
+    out["e_insertions_all"] = float(result["insertions"].mean()) if B else math.nan
     out["zero_mass_rate"] = float(np.mean(result["zero_mass_events"] > 0)) if B else math.nan
     return out

@@ -13,7 +13,9 @@ true status) is what keeps K = 10 tractable (σ = 0.15 mm: 16 s at prune 1e-10, 
 per-status tree did not finish in minutes).
 
 Per initial status s0: P(correct stop), P(false stop), P(no stop within K), E[insertions | stop]
-(and E[insertions] over all episodes, a no stop counting K), and `e_zero_mass_updates`, the
+(`e_insertions`, and the same value as `e_insertions_given_stop`, the name the frontier rows and
+the matrix tier's `summarize` give it), E[insertions] over all episodes, a no stop counting K
+(`e_insertions_all`, in the frontier rows too), and `e_zero_mass_updates`, the
 expected number of updates per episode whose perception was impossible under the belief (zero
 mass: the memory restarts from p(z|·), `filter.update`), a count, not a probability; `mean`
 averages them over an initial
@@ -123,12 +125,14 @@ def analyze(policy, truth_matrix=None, truth_kernel=None, initial=None,
         e_stop = ins_stop[k] / stop_p[k] if stop_p[k] > 0 else math.nan
         per.append({"s0": k - n, "p_correct": p_correct[k], "p_false_stop": p_false[k],
                     "p_no_stop": p_nostop[k], "e_insertions": e_stop,
+                    "e_insertions_given_stop": e_stop,
                     "e_insertions_all": ins_stop[k] + K * p_nostop[k], "pruned_mass": pruned[k],
                     "e_zero_mass_updates": zero_mass[k]})
     mean_stop = float(w0 @ stop_p)
+    e_stop = float(w0 @ ins_stop) / mean_stop if mean_stop > 0 else math.nan
     mean = {"p_correct": float(w0 @ p_correct), "p_false_stop": float(w0 @ p_false),
             "p_no_stop": float(w0 @ p_nostop),
-            "e_insertions": float(w0 @ ins_stop) / mean_stop if mean_stop > 0 else math.nan,
+            "e_insertions": e_stop, "e_insertions_given_stop": e_stop,  # (one quantity)
             "e_insertions_all": float(w0 @ (ins_stop + K * p_nostop)),
             "pruned_mass": float(w0 @ pruned),
             "e_zero_mass_updates": float(w0 @ zero_mass),
@@ -200,6 +204,12 @@ def frontier(counts, gammas=DEFAULT_GAMMAS, alphas=DEFAULT_ALPHAS, max_iteration
              truth_matrix=None, initial=None, prune: float = 1e-15, on_row=None) -> list:
     """Exact P(false stop), P(no stop), E[insertions] over a γ × α grid for each policy.
 
+    Each row's `e_insertions_all` is E[insertions] over all episodes (a no stop counting K) and
+    `e_insertions_given_stop` E[insertions | stop], the names `analyze` gives them (there is no
+    `e_insertions` column: it once held the all-episodes mean here while `analyze`'s
+    `e_insertions` is the given-stop one, so a reader of the old column fails rather than
+    reading the other quantity).
+
     The truth is fixed (`truth_matrix` where given, else the counts smoothed with
     `truth_alpha`); α changes only the filter's matrix. `initial`, `prune`: as in `analyze`.
     The no-memory baseline has no γ: it is one row per α (with its γ column nan). `boundary`
@@ -229,8 +239,8 @@ def frontier(counts, gammas=DEFAULT_GAMMAS, alphas=DEFAULT_ALPHAS, max_iteration
         m = res["mean"]
         rows.append({"policy": name, "boundary": b, "alpha": alpha, "gamma": gamma,
                      "p_false_stop": m["p_false_stop"], "p_no_stop": m["p_no_stop"],
-                     "p_correct": m["p_correct"], "e_insertions": m["e_insertions_all"],
-                     "e_insertions_given_stop": m["e_insertions"],
+                     "p_correct": m["p_correct"], "e_insertions_all": m["e_insertions_all"],
+                     "e_insertions_given_stop": m["e_insertions_given_stop"],
                      "pruned_mass": m["pruned_mass"]})
         if on_row is not None:
             on_row(rows)
@@ -256,7 +266,7 @@ def frontier_jobs(gammas=DEFAULT_GAMMAS, alphas=DEFAULT_ALPHAS,
 
 
 FRONTIER_COLUMNS = ("policy", "boundary", "alpha", "gamma", "p_false_stop", "p_no_stop", "p_correct",
-                    "e_insertions", "e_insertions_given_stop", "pruned_mass")
+                    "e_insertions_all", "e_insertions_given_stop", "pruned_mass")
 
 
 def write_frontier_csv(rows, path):
@@ -294,11 +304,11 @@ def plot_frontier(rows, path, title="Algorithm 1: exact P(false stop) vs E[inser
                 if not sel:
                     continue
                 m, ls = styles.get(name, ("^", ":"))
-                ax.semilogy([r["e_insertions"] for r in sel],
+                ax.semilogy([r["e_insertions_all"] for r in sel],
                             [max(r["p_false_stop"], floor) for r in sel], marker=m, ls=ls,
                             color=colours[a], ms=4, label=f"{name}, α={a:g}")
         if base:
-            ax.semilogy([base[0]["e_insertions"]], [max(base[0]["p_false_stop"], floor)], "kx",
+            ax.semilogy([base[0]["e_insertions_all"]], [max(base[0]["p_false_stop"], floor)], "kx",
                         ms=8, label="without_memory")
         ax.set_xlabel("E[insertions] per episode (a no stop counts K)")
         ax.set_title(f"{title}\nboundary: {b}" if b else title, fontsize=10)

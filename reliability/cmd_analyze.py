@@ -352,7 +352,7 @@ def _frontier(args, st, truth, initial, gammas, alphas) -> dict:
     for r in rows:
         print(f"  {r['policy']:<14} {r['boundary']:<4} α={r['alpha']:<4g} γ={r['gamma']:<12.10g} "
               f"P(false)={r['p_false_stop']:.3e} P(no stop)={r['p_no_stop']:.3e} "
-              f"E[ins]={r['e_insertions']:.4f}")
+              f"E[ins, all]={r['e_insertions_all']:.4f}")
     return {"csv": str(csv_path), "png": str(png_path), "rows": rows}
 
 

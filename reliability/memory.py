@@ -327,9 +327,11 @@ def policy_from_scenario(name: str, scenario, **kwargs):
 # `perception export`'s document (and its --json line), `perception evaluate --json`'s line and
 # `perception train`'s validation_confusion.json (whose "confusion" is the same counts). Any
 # other key is refused: a misspelt "alpha" or "smoothing" would otherwise be ignored in silence.
+# (`in_training_split`: how many of the counted series the model trained on, which the memory
+# does not read; `perception.selection` warns of an optimistic p(z|s) where it is > 0.)
 _EXPORT_KEYS = {"statuses", "counts", "probabilities", "n_series", "model", "smoothing",
                 "accuracy", "source", "data", "split", "out", "best_epoch", "member_accuracy",
-                "model_sha256"}
+                "model_sha256", "in_training_split"}
 _EVALUATE_KEYS = {"n", "accuracy", "confusion", "repaired_nan", "statuses", "per_class_accuracy",
                   "per_class_precision", "per_class_f1", "macro_f1", "padded", "duplicates_dropped", "identical_files",
                   "identical_label_conflicts", "by_session", "misclassified", "model", "split",
@@ -398,6 +400,13 @@ def load_counts_file(path, n: int = 3):
             raise bf.FilterError(f"{p}: unknown key(s) {unknown} (a counts file holds "
                                  "`perception export`'s keys: counts, probabilities, statuses, "
                                  "smoothing, ...; memory settings go in the scenario)")
+        seen = data.get("in_training_split")
+        if seen is not None and (isinstance(seen, bool) or not isinstance(seen, int)
+                                 or seen < 0):
+            # (a value that is no count would hide the warning of an optimistic p(z|s))
+            raise bf.FilterError(f"{p}: 'in_training_split' = {bf.short_repr(seen)} must be a "
+                                 "whole number >= 0 (how many of the counted series the model "
+                                 "trained on)")
         statuses = data.get("statuses")
         if statuses is not None and (not isinstance(statuses, list)
                                      or statuses != list(range(-n, n + 1))):

@@ -34,6 +34,8 @@ def test_from_cv_writes_row_normalised_counts(tmp_path):
     from perception.model import weights_fingerprint
 
     assert doc["model_sha256"] == weights_fingerprint(m)
+    # Out-of-fold predictions: none by a model that trained on its series (recorded as 0).
+    assert doc["in_training_split"] == 0
 
 
 def test_from_cv_refuses_data_and_models_without_cv(tmp_path, capsys):

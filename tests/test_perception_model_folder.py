@@ -212,6 +212,58 @@ def test_retraining_over_a_model_folder(tmp_path, capsys):
     assert "<!-- written by `ffc-twin perception train`" in (out / "MODEL_CARD.md").read_text()
 
 
+def test_an_export_of_training_series_says_so_and_warns_where_it_is_taken(tmp_path, capsys):
+    """`perception export --data` of series the model trained on records how many
+    (`in_training_split`, as `evaluate --json`); a memory taking that p(z|s) for the model,
+    named or as the model's own export, is warned that it is optimistic. A `--split
+    validation` export records 0 and is taken in silence."""
+    from perception.selection import CountsTrainingOverlapWarning
+    from reliability.memory import load_counts_file
+
+    folder = _model(tmp_path, length=70)  # (the toy ramps' length)
+    data = write_toy_ramps(tmp_path / "toy")
+    ds = D.load_folders([str(data)], 70, n=3)
+    side = [{"file": f, "label": int(lbl), "sha1": h}
+            for f, lbl, h in zip(ds.files, ds.labels, ds.hashes, strict=True)]
+    valid = [item for i, item in enumerate(side) if i % 6 == 0]  # one series per status
+    train = [item for i, item in enumerate(side) if i % 6 != 0]
+    (folder / "split.json").write_text(json.dumps({
+        "model_sha256": weights_fingerprint(folder), "train": train, "validation": valid}))
+    docs = {}
+    for split in ("all", "validation"):
+        out = tmp_path / f"pm_{split}.json"
+        rc, stdout, err = _run_cli(["perception", "export", "--data", str(data), "--model",
+                                    str(folder), "--split", split, "--smoothing", "1",
+                                    "--out", str(out), "--json"], capsys)
+        assert rc == 0, err
+        docs[split] = json.loads(out.read_text())
+        assert json.loads(stdout.strip().splitlines()[-1])["in_training_split"] == \
+            docs[split]["in_training_split"]
+        assert load_counts_file(out)[0] == "counts"  # the memory reads past the key
+    assert docs["all"]["split"] == "all" and docs["all"]["n_series"] == 42
+    assert docs["all"]["in_training_split"] == len(train) == 35
+    assert docs["validation"]["in_training_split"] == 0
+    named = Scenario()
+    named.memory.counts_file = str(tmp_path / "pm_all.json")
+    with pytest.warns(CountsTrainingOverlapWarning,
+                      match=r"pm_all.json: the p\(z\|s\) counted 35 of its 42 series the "
+                            r"exporting model trained on .*optimistic"):
+        assert with_model_matrix(named, str(folder)).memory.counts_file == str(
+            tmp_path / "pm_all.json")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        named.memory.counts_file = str(tmp_path / "pm_validation.json")
+        with_model_matrix(named, str(folder))
+        (folder / "perception_matrix.json").write_bytes(
+            (tmp_path / "pm_validation.json").read_bytes())
+        with_model_matrix(Scenario(), str(folder))
+    # The model's own export, taken when the scenario names none: warned of too.
+    (folder / "perception_matrix.json").write_bytes((tmp_path / "pm_all.json").read_bytes())
+    with pytest.warns(CountsTrainingOverlapWarning, match="counted 35 of its 42 series"):
+        s = with_model_matrix(Scenario(), str(folder))
+    assert s.memory.counts_file == str(folder / "perception_matrix.json")
+
+
 def _rewrite_header(path, edit):
     """Rewrite a safetensors file's JSON header through `edit(header) -> header` (data kept)."""
     raw = path.read_bytes()

@@ -36,7 +36,7 @@ def _agree(exact, mc, key_exact, key_mc, z=4.5):
 
 # (exact key, Monte Carlo key): the figures compared per initial status
 _PER_STATUS = (("p_false_stop", "p_false_stop"), ("p_correct", "p_correct_stop"),
-               ("p_no_stop", "p_no_stop"), ("e_insertions_all", "e_insertions"))
+               ("p_no_stop", "p_no_stop"), ("e_insertions_all", "e_insertions_all"))
 
 
 def _tolerance(exact, mc, key_exact, z=4.5):
@@ -88,7 +88,9 @@ def test_monte_carlo_agrees_with_exact(name):
     _agree(exact, mc, "p_false_stop", "p_false_stop")
     _agree(exact, mc, "p_correct", "p_correct_stop")
     _agree(exact, mc, "p_no_stop", "p_no_stop")
-    assert mc["e_insertions"] == pytest.approx(exact["e_insertions_all"], abs=0.01)
+    assert mc["e_insertions_all"] == pytest.approx(exact["e_insertions_all"], abs=0.01)
+    assert mc["e_insertions_given_stop"] == pytest.approx(exact["e_insertions_given_stop"],
+                                                          abs=0.01)
     # Per initial status too, and Table 2 is not symmetric (L3 is never confused; R1 is seen
     # as M more often than L1): the mirror statuses' figures differ by more than the Monte
     # Carlo's tolerance (without memory P(false stop | R1) ~ 0.019 against 0.0007 from L1;
@@ -157,7 +159,7 @@ def test_frontier_writes_csv_and_png(tmp_path):
     assert len(rows) == 2 * 2 * 2 + 1
     hi = [r for r in rows if r["policy"] == "with_memory" and r["boundary"] == "drop"]
     assert hi[1]["p_false_stop"] < hi[0]["p_false_stop"]  # higher γ, fewer false stops
-    assert hi[1]["e_insertions"] > hi[0]["e_insertions"]
+    assert hi[1]["e_insertions_all"] > hi[0]["e_insertions_all"]
     write_frontier_csv(rows, tmp_path / "f.csv")
     plot_frontier(rows, tmp_path / "f.png")
     with open(tmp_path / "f.csv") as f:

@@ -70,6 +70,34 @@ def test_analyze_frontier(tmp_path, capsys):
     assert not (tmp_path / "run.csv").exists()
 
 
+def test_one_name_per_insertions_figure_in_the_table_and_the_frontier(tmp_path, capsys):
+    """The same policy/γ/K/α in `mean` and in its frontier row: each name shared by the two
+    holds the same figure there, in the CSV too (`e_insertions` was E[ins | stop] in `mean`
+    and the all-episodes mean in the frontier: 2.1085 against 2.8521)."""
+    prefix = tmp_path / "f"
+    assert main(["reliability", "analyze", "--gamma", "0.9999999", "--max-iter", "3",
+                 "--alpha", "0", "--frontier", str(prefix), "--frontier-gammas", "0.9999999",
+                 "--frontier-alphas", "0", "--json", "--quiet"]) == 0
+    d = _last_json(capsys)
+    m = d["mean"]
+    row = next(r for r in d["frontier"]["rows"] if r["policy"] == "with_memory")
+    assert m["p_no_stop"] > 0.1  # (the two means differ: a name mix-up would show)
+    assert m["e_insertions_all"] != pytest.approx(m["e_insertions_given_stop"], rel=1e-3)
+    assert m["e_insertions"] == m["e_insertions_given_stop"]  # one quantity, two names
+    for r in d["per_status"]:
+        assert r["e_insertions"] == r["e_insertions_given_stop"] or (
+            np.isnan(r["e_insertions"]) and np.isnan(r["e_insertions_given_stop"]))
+    shared = set(m) & set(row)
+    assert {"e_insertions_all", "e_insertions_given_stop"} <= shared
+    for key in shared:
+        assert row[key] == pytest.approx(m[key], rel=1e-12), key
+    with open(f"{prefix}.csv") as f:
+        got = next(r for r in csv.DictReader(f) if r["policy"] == "with_memory")
+    assert "e_insertions" not in got  # the old column's readers fail, not misread
+    for key in ("e_insertions_all", "e_insertions_given_stop"):
+        assert float(got[key]) == pytest.approx(m[key], rel=1e-9), key
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--gamma", "1.5"], "--gamma 1.5"),
     (["--gamma", "0"], "--gamma 0"),
@@ -576,7 +604,7 @@ def test_analyze_truth_counts_differ_from_the_filters(tmp_path, capsys):
     fr = _last_json(capsys)
     row = next(r for r in fr["frontier"]["rows"] if r["policy"] == "with_memory")
     assert row["p_false_stop"] == pytest.approx(got["mean"]["p_false_stop"], rel=1e-9)
-    assert row["e_insertions"] == pytest.approx(got["mean"]["e_insertions_all"], rel=1e-9)
+    assert row["e_insertions_all"] == pytest.approx(got["mean"]["e_insertions_all"], rel=1e-9)
     assert main(["reliability", "analyze", "--truth-counts", str(tmp_path / "no.csv")]) == 2
     assert "--truth-counts" in capsys.readouterr().err
 

@@ -118,6 +118,21 @@ memory:
     assert np.array_equal(d.matrix, M) and d.kernel is None and d.boundary == "drop"
 
 
+def test_a_counts_files_in_training_split_is_a_count(tmp_path):
+    """`perception export` records how many counted series the model trained on; the memory
+    reads past it, but a value that is no count (which would hide the warning of an optimistic
+    p(z|s), perception.selection) is refused, naming the field."""
+    f = tmp_path / "pm.json"
+    for seen in (0, 111):
+        f.write_text(json.dumps({"counts": bf.STUDY_COUNTS.tolist(), "in_training_split": seen}))
+        assert load_counts_file(f)[0] == "counts"
+    for bad in (-1, 1.5, True, "111", [1]):
+        f.write_text(json.dumps({"counts": bf.STUDY_COUNTS.tolist(), "in_training_split": bad}))
+        with pytest.raises(bf.FilterError, match="pm.json: 'in_training_split' = .* must be a "
+                                                 "whole number >= 0"):
+            load_counts_file(f)
+
+
 def test_counts_files(tmp_path):
     csv = tmp_path / "c.csv"
     csv.write_text("L3,L2,L1,M,R1,R2,R3\n" + "\n".join(",".join(map(str, r))
