@@ -2,6 +2,9 @@
 
 Real folders (`--data`, several allowed) are deduplicated by content and split by class into
 train/validation (`--val-fraction`, seeded); `--synthetic` folders only join the training side.
+The split and the stratified `--cv` folds are drawn in load order (the `--data` folders' order,
+then each index.txt's lines): the same series in another order give another split, so the order
+is part of the recipe (training.json's `command` records it).
 The output folder gets the weights (safetensors), config.json, training_curve.csv,
 validation_confusion.json, split.json (the files on each side, with content hashes) and
 MODEL_CARD.md. `--ensemble K` trains K TCNs on the same training side (their probabilities are
@@ -21,9 +24,11 @@ bounds it, any other folder means the published δ = 0.5 mm; folders of differen
 warned of and recorded as null. It records the samples per series of the training side before
 the T cut (`stroke_samples` {min, max}: `twin.scenario_fit.stroke_fit` warns of a scenario whose
 strokes leave it), the sensor rate they were sampled at where the data say it (`sample_rate_hz`,
-from a twin dataset's offsets.csv stamp line; null for recordings or folders that differ), the
-scenario (`scenario`: its absolute file, name and bytes' sha256,
-`twin.provenance.scenario_record`) and `twin.provenance.versions()`. Series
+from a twin dataset's offsets.csv stamp line; null for recordings or folders that differ), each
+twin dataset's whole stamp line (`dataset_stamps`: the seed and engine it was generated with,
+the width, rate and versions; recordings have none), the scenario (`scenario`: its absolute
+file, name and bytes' sha256, `twin.provenance.scenario_record`) and
+`twin.provenance.versions()`. Series
 longer than twice T (the model would read under half of each, and the loaders refuse them) are
 refused, naming the file.
 """
@@ -79,12 +84,18 @@ def add_arguments(parser):
 
     parser.add_argument("--data", metavar="DIR", action="append", default=[],
                         type=in_path_type,
-                        help="labelled folder of real series (index.txt); repeat for more")
+                        help="labelled folder of real series (index.txt); repeat for more. "
+                             "The order of the --data folders and of their index.txt lines is "
+                             "part of the recipe: the validation split and the stratified --cv "
+                             "folds are drawn (seeded) over the series in load order, so "
+                             "another order of the same series gives another split and other "
+                             "weights (training.json's command records the order)")
     parser.add_argument("--synthetic", metavar="DIR", action="append", default=[],
                         type=in_path_type,
                         help="labelled folder of twin series, used for training only; repeatable."
                              " With no --data (twin-only training) the validation split is "
-                             "drawn from these")
+                             "drawn from these, in their load order as for --data; their "
+                             "order is the training side's either way")
     parser.add_argument("--unlabeled", metavar="DIR", action="append", default=[],
                         type=in_path_type,
                         help="folder of unlabelled real series (*.txt) for self-training: a "

@@ -784,7 +784,12 @@ def write_folder(path, series_list, labels, names=None, *, n: int = DEFAULT_N,
 
 def stratified_split(labels: np.ndarray, fraction: float, seed: int):
     """(train_idx, valid_idx): about `fraction` of each class held out, at least one per class
-    with two or more members; seeded via numpy SeedSequence."""
+    with two or more members; seeded via numpy SeedSequence.
+
+    Each class is shuffled in the order of `labels` (a Dataset's load order: its folders', then
+    each index.txt's lines), so the same series in another order are split otherwise: the
+    order is part of a training recipe (`perception train` records it in its command). Kept so
+    that the shipped models' split.json stays reproducible by their recorded commands."""
     if not 0.0 < fraction < 1.0:
         raise ValueError(f"validation fraction must lie in (0, 1), got {fraction}")
     rng = np.random.default_rng(np.random.SeedSequence(seed))
@@ -806,7 +811,8 @@ def stratified_split(labels: np.ndarray, fraction: float, seed: int):
 def stratified_kfold(labels: np.ndarray, folds: int, seed: int):
     """`folds` (train_idx, valid_idx) pairs: each class is shuffled (seeded) and dealt round-robin
     over the folds, so every series is validated exactly once and fold class counts differ by
-    at most one."""
+    at most one. As `stratified_split`, the folds follow the order of `labels` (the load
+    order): the same series in another order fall into other folds."""
     labels = np.asarray(labels)
     if folds < 2:
         raise ValueError(f"folds must be >= 2, got {folds}")

@@ -609,7 +609,10 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     folders (None: the published δ for each), recorded as training.json's `label_width_mm`
     (null where they differ) and `label_widths_mm`. `sample_rate`: `training_sample_rate` of
     the training folders (None: computed here), recorded as `sample_rate_hz` (null where the
-    data do not say it or differ) and `sample_rates_hz`. `trained_lengths`: the samples of
+    data do not say it or differ) and `sample_rates_hz`; each training folder's offsets.csv
+    stamp line (`offsets_stamp`: the seed, engine, width, rate and versions a twin dataset was
+    generated with) as `dataset_stamps` {folder: fields}, folders without one (recordings)
+    left out. `trained_lengths`: the samples of
     each series the model trained on, before the T cut (default `train_set.lengths`; with
     self-training the pseudo-labelled series' too), recorded as `stroke_samples` {min, max}
     (`training_stroke_samples` reads it back for `twin.scenario_fit.stroke_fit`).
@@ -702,6 +705,10 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
     if sample_rate is None:
         sample_rate = training_sample_rate([*data, *synthetic])
     rate_hz, rates_hz = sample_rate
+    # What made each twin dataset trained on (its `dataset generate` seed and engine among
+    # them), as its offsets.csv stamp line says it; recordings have none (left out)
+    stamps = {str(d): stamp_fields for d in [*data, *synthetic]
+              if (stamp_fields := offsets_stamp(d)) is not None}
     prov = versions()  # (one record: training.json's and the card's)
     lengths = np.asarray(train_set.lengths if trained_lengths is None else trained_lengths)
     stroke = {"min": int(lengths.min()), "max": int(lengths.max())} if len(lengths) else None
@@ -750,6 +757,9 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
         "stroke_samples": stroke,
         "sample_rate_hz": rate_hz,
         "sample_rates_hz": rates_hz,
+        # {folder as in data/synthetic: its offsets.csv stamp fields, as text}, twin datasets
+        # only (`offsets_stamp`: seed, engine, regions.width_mm, sensor.sample_rate, versions)
+        "dataset_stamps": stamps,
         # {file, name, sha256 of the file's text}: the scenario the command loaded (file null:
         # the packaged default.yaml, whose sha256 is given)
         "scenario": scenario,

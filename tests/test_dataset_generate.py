@@ -66,6 +66,40 @@ def test_the_stamp_line_names_the_sample_rate_and_the_versions(tmp_path):
     assert stamped_label_width(out) == 0.5 and stamped_sample_rate(out) is None
 
 
+def test_a_model_trained_on_a_dataset_records_its_seed_and_engine(tmp_path):
+    """The help said the stamp line is what `perception train` records in training.json, which
+    kept its width and sample rate only: a twin-trained model did not say the seed or engine
+    of its strokes. training.json's `dataset_stamps` holds each twin folder's whole stamp;
+    recordings (no stamp) are left out."""
+    import json
+
+    from perception.data import write_folder
+    from perception.train import offsets_stamp
+
+    ds = tmp_path / "ds"
+    assert main(["dataset", "generate", "--engine", "surrogate", "--per-region", "2", "--out",
+                 str(ds), "--seed", "11", "--quiet"]) == 0
+    model = tmp_path / "m"
+    assert main(["perception", "train", "--synthetic", str(ds), "--out", str(model),
+                 "--epochs", "1", "--select", "last", "--threads", "1", "--quiet"]) == 0
+    doc = json.loads((model / "training.json").read_text())
+    assert doc["dataset_stamps"] == {str(ds): offsets_stamp(ds)}
+    assert doc["dataset_stamps"][str(ds)]["seed"] == "11"
+    assert doc["dataset_stamps"][str(ds)]["engine"] == "surrogate"
+    # beside recordings (other strokes, written without offsets.csv): no stamp, no entry
+    other = tmp_path / "other"
+    assert main(["dataset", "generate", "--per-region", "2", "--out", str(other), "--seed",
+                 "12", "--quiet"]) == 0
+    loaded = load_folder(other, 66)
+    rec = write_folder(tmp_path / "rec", list(loaded.series), loaded.labels.tolist(),
+                       [f"rec-{i:04d}.txt" for i in range(len(loaded))])
+    assert main(["perception", "train", "--data", str(rec), "--synthetic", str(ds), "--out",
+                 str(model), "--epochs", "1", "--select", "last", "--threads", "1", "--quiet",
+                 "--force"]) == 0
+    doc = json.loads((model / "training.json").read_text())
+    assert list(doc["dataset_stamps"]) == [str(ds)]
+
+
 def test_same_seed_same_files_any_worker_count(tmp_path):
     from twin.sensor import _noise_block
 

@@ -214,6 +214,18 @@ def test_help_states_the_defaults_of_lr_and_batch_size():
         assert stated and float(stated.group(1)) == value, (option, _help(option))
 
 
+def test_data_help_says_the_folders_order_is_part_of_the_recipe():
+    """The split and the stratified CV folds are drawn over the series in load order (the shipped
+    model's split.json stays reproducible by its command, so the algorithm stays): two --data
+    folders swapped shared 16 of 94 validation series. --help says so."""
+    text = " ".join(_help("--data").split())
+    assert "order of the --data folders and of their index.txt lines is part of the recipe" \
+        in text
+    assert "validation split and the stratified --cv folds" in text and "load order" in text
+    assert "training.json's command records the order" in text
+    assert "load order" in _help("--synthetic")
+
+
 def test_threads_help_promises_only_what_holds():
     """It said another thread count gives weights within ~1e-3: after 40 epochs on the
     published data 1 and 2 threads differed by up to 0.0147."""

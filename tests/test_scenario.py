@@ -275,6 +275,54 @@ def test_value_errors_name_the_line_they_were_set_on(tmp_path):
         LoadScenario(data="ffc: {thickness: 1.0e-3}")
 
 
+@pytest.mark.parametrize("written, reads, kind", [
+    ("010", 8, "octal"), ("0x10", 16, "hexadecimal"), ("0b11", 3, "binary"),
+    ("1:30", 90, "base-60"), ("-0x1_0", -16, "hexadecimal"), ("+010", 8, "octal")])
+def test_an_integer_yaml_reads_in_another_base_is_refused_with_its_line(tmp_path, written,
+                                                                        reads, kind):
+    """YAML 1.1 read `random_seed: 010` as 8 (0x10 as 16, 0b11 as 3, 1:30 as 90), where
+    `--seed 010` is 10 and the others are refused: one text meant two seeds."""
+    f = tmp_path / "seed.yaml"
+    f.write_text(f"Default:\n  regions: {{n: 3}}\n  random_seed: {written}\n")
+    with pytest.raises(ScenarioError) as e:
+        LoadScenario(filename=f)
+    message = str(e.value)
+    assert message.startswith(f"{f}:3: scenario field `random_seed` = {written} is YAML 1.1's "
+                              f"{kind}"), message
+    assert f"reads it as {reads}," in message and "write the decimal number" in message
+    # in a text over the file, in another int field, in a float list, through a merge
+    for data, where in ((f"random_seed: {written}", "<scenario text>:1: scenario field "
+                         "`random_seed`"),
+                        (f"ffc:\n  pins: {written}", "<scenario text>:2: scenario field "
+                         "`ffc.pins`"),
+                        (f"sensor: {{gain: [1, 2, {written}]}}", "<scenario text>:1: scenario "
+                         "field `sensor.gain[2]`")):
+        with pytest.raises(ScenarioError, match="^" + re.escape(where)):
+            LoadScenario(data=data)
+    with pytest.raises(ScenarioError, match=r"^<scenario text>:2: scenario field `random_seed`"):
+        LoadScenario(data=f"_b: &b\n  random_seed: {written}\nDefault:\n  <<: *b\n",
+                     scenario_name="Default")
+
+
+def test_decimal_integers_and_quoted_text_stay_accepted():
+    assert LoadScenario(data="random_seed: 10").random_seed == 10
+    assert LoadScenario(data="random_seed: 1_000").random_seed == 1000
+    # a leading zero that reads as the same number either way (`--seed 07` is 7 too)
+    assert LoadScenario(data="random_seed: 07").random_seed == 7
+    # a merged 010 that the scenario's own key replaces is never read
+    assert LoadScenario(data="_b: &b\n  random_seed: 010\nDefault:\n  <<: *b\n"
+                             "  random_seed: 4\n", scenario_name="Default").random_seed == 4
+    # a text field takes digits in quotes; unquoted, YAML reads them as a number (010101 as the
+    # octal 4161, which the type check named): said, with the quotes to write
+    s = LoadScenario(data='perception: {session: "010101"}')
+    assert s.perception.session == "010101"
+    with pytest.raises(ScenarioError, match=r"^<scenario text>:2: scenario field "
+                                            r"`perception.session` must be str: YAML reads the "
+                                            r"unquoted 010101 as a number \(4161\); write it "
+                                            r'in quotes, "010101"'):
+        LoadScenario(data="perception:\n  session: 010101\n")
+
+
 def test_a_scenario_file_that_is_not_utf8_is_named(tmp_path):
     f = tmp_path / "latin1.yaml"
     f.write_bytes("Default:\n  # café\n  memory: {alpha: 0.5}\n".encode("latin-1"))
@@ -408,3 +456,14 @@ def test_a_sweep_of_many_merges_of_one_base_loads():
     assert LoadScenario(data=text, scenario_name="Sweep150").random_seed == 150
     with pytest.raises(ScenarioError, match="its YAML aliases add more than 100,000 values"):
         LoadScenario(data=_laughs(6, "random_seed", "[]"), scenario_name="Default")
+
+
+def test_an_explicit_tag_on_text_it_cannot_make_is_refused_with_its_line(tmp_path):
+    """`random_seed: !!int "abc"` ended in a bare ValueError traceback from the YAML loader
+    (naming no file): refused, naming the file and the line of the value."""
+    path = tmp_path / "s.yaml"
+    path.write_text('base: &b {alpha: 0.5}\nDefault:\n  memory:\n    <<: *b\n'
+                    '  random_seed: !!int "abc"\n')
+    with pytest.raises(ScenarioError, match=rf"{re.escape(str(path))}:5: not a value YAML can "
+                                            r"make \(invalid literal for int"):
+        LoadScenario(filename=str(path))

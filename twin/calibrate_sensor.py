@@ -36,7 +36,10 @@ lag) of the mean traces, the peak-amplitude ratio twin/real of the mean traces, 
 distance between the real and twin series sets (each series flattened, axes scaled by the real
 per-axis std; 0 = same distribution); plots `traces.png` (real vs twin mean ± std per region and
 axis) and `trajectories.png` (the study's Fig. 3B: 3-D x, y, z mean trajectories, real beside
-twin); `report.json`, `report.md`; the fitted scenario `scenario.yaml` (name `Default`).
+twin); `report.json`, `report.md`; the fitted scenario `scenario.yaml` (name `Default`). The fit
+runs BLAS on one thread (report.json's `options.blas_threads`; its SVD steps otherwise changed
+with the thread count), so one command on one data set writes the same scenario.yaml on any
+machine.
 
 A fit that does not converge writes no scenario: it prints its stop, cost, evaluation counts and
 final residuals per region and axis, writes fit_failed.json (its end point's values included)
@@ -51,6 +54,7 @@ and the whole run's, each labelled, and each start's stop.
 """
 
 import dataclasses as dc
+import functools
 import math
 import shlex
 import sys
@@ -568,6 +572,28 @@ def _unit_cube_jacobian(residuals, step):
 # its end point at 2.8e-4.
 STALL_SHARE = 0.01
 
+# The fits run with BLAS (OpenBLAS, and any OpenMP pool) held to this many threads: each trust-
+# region step of `least_squares` takes a dense SVD of the Jacobian, whose last digits depend on
+# how many threads share its products; over the iterations they grew into every fitted value
+# (measured on offset_sweep, OPENBLAS_NUM_THREADS 1 against 2: the 7th digit and on), so a fit
+# was not reproduced on a machine with another core count (OpenBLAS's default). Recorded in
+# report.json's `options.blas_threads`. (The Jacobians are small, ~2000 × 17: on one thread the
+# fit ran no slower than on two, 6.7 s either way for the measurement above.)
+BLAS_THREADS = 1
+
+
+def _one_blas_thread(fit_function):
+    """`fit_function` run under `threadpoolctl.threadpool_limits(BLAS_THREADS)` (see there)."""
+
+    @functools.wraps(fit_function)
+    def pinned(*args, **kwargs):
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(limits=BLAS_THREADS):
+            return fit_function(*args, **kwargs)
+
+    return pinned
+
 
 def _stop_record(r, start_cost: float, step: float) -> dict:
     """How one `least_squares` run stopped: its counts, cost, first-order optimality, and
@@ -592,6 +618,7 @@ def converged_fit(info: dict) -> bool:
                 and info["final_cost"] < info["start_cost"])
 
 
+@_one_blas_thread
 def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=1e-8,
         log=print, fix_sensor=False):
     """Least-squares fit; returns (fitted scenario or None, info dict).
@@ -600,7 +627,8 @@ def fit(scenario, real: RealSet, *, per_region=15, max_nfev=4000, starts=3, tol=
     drift; e.g. from `--engine physics`) and its approach height (the stroke the physics
     station ran) and fit only the contact surrogate, so that the surrogate reads through the
     same sensor, on the same stroke, as the physics station. The insertion depth follows from
-    the recordings' median length either way (`set_params`; motion.insert_depth too)."""
+    the recordings' median length either way (`set_params`; motion.insert_depth too). Run on
+    BLAS_THREADS BLAS threads, so the result does not depend on the machine's core count."""
     import numpy as np
     from scipy.optimize import least_squares
 
@@ -853,10 +881,11 @@ def _physics_traces(scenario, defs, labels, T):
     return np.stack(means), np.stack(stds)
 
 
+@_one_blas_thread
 def fit_physics(scenario, real: RealSet, *, per_region=5, max_nfev=4000, tol=1e-8, log=print):
     """Fit the sensor parameters to the real mean traces through the physics station's pad
     deformation (simulated once per grid offset; the sensor is a pure function of it).
-    Returns (fitted scenario or None, info) like `fit`."""
+    Returns (fitted scenario or None, info) like `fit` (on BLAS_THREADS BLAS threads, as it)."""
     import numpy as np
     from scipy.optimize import least_squares
 
@@ -1269,7 +1298,8 @@ def _fit_into(args, scenario, folders, out: Path) -> int:
     run = {"data": [str(f) for f in folders], "engine": args.engine, "start": start,
            "options": {"offsets_per_region": args.offsets_per_region,
                        "max_nfev": args.max_nfev, "tol": args.tol, "starts": args.starts,
-                       "seed": args.seed, "fix_sensor": args.fix_sensor}}
+                       "seed": args.seed, "fix_sensor": args.fix_sensor,
+                       "blas_threads": BLAS_THREADS}}
     if fitted is None:
         rows = "; ".join(f"{lab}: " + ", ".join(f"{a} {v:.3f}" for a, v in r.items())
                          for lab, r in info["residual_rms"].items())

@@ -7,7 +7,8 @@ in the published format (`index.txt` + one `x y z` file per series, via
 `--engine physics`, whether its stroke inserted: a label the physics contradicts, from
 regions.edges_mm that do not fit the geometry, is warned of; its first line names the seed,
 engine, regions.width_mm, sensor.sample_rate and the versions: `twin.dataset.stamp_line`,
-which `perception train` records in its training.json). Series j is
+which `perception train` records whole in its training.json, `dataset_stamps`, for each
+--synthetic folder that has it). Series j is
 seeded from child j of `SeedSequence(S)`, so any `--workers` gives the same files. DIR is a new
 or empty folder, or one an earlier `dataset generate` wrote (replaced with --force); one run
 writes it at a time.

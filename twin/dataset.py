@@ -591,7 +591,8 @@ def stamp_line(seed: int, engine: str, scenario) -> str:
     series were sampled at (`sensor.sample_rate` Hz, recorded as the model's sample_rate_hz:
     `perception.train.stamped_sample_rate`) and `twin.provenance.versions()`. Read by
     `perception.train.offsets_stamp`, which takes older lines too (they end after the engine or
-    the width)."""
+    the width); `perception train` records the whole line's fields in its training.json
+    (`dataset_stamps`)."""
     from perception.data import TWIN_DATASET_STAMP
     from twin.provenance import versions
 

@@ -8,6 +8,9 @@ aliases (`&base`, `*base`, `<<: *base`; Drake's loader drops top-level `_name` k
 for templates) may share blocks between scenarios; a text whose aliases, once expanded, add
 more than MAX_YAML_VALUES values to the ones it writes out is refused before anything expands
 it (`check_yaml_expansion`); a file of many scenarios written out, however large, is not.
+An integer YAML 1.1 reads in another base than the command-line options do (`010` octal 8,
+`0x10`, `0b11`, `1:30` base 60) is refused in a number field, and an unquoted number in a text
+field, naming the file and line (`_check_number_forms`).
 
 No `from __future__ import annotations` here: yaml_load_typed needs real type objects.
 """
@@ -335,6 +338,106 @@ def check_yaml_expansion(text: str, where: str, most: int | None = None) -> None
             sizes[event.anchor] = 1
 
 
+# YAML 1.1 (PyYAML, which Drake's loaders use) reads a plain integer in other bases too: a
+# leading 0 is octal (`010` = 8), `0x10` hexadecimal (16), `0b11` binary (3), `1:30` base 60
+# (90), with a sign and underscores as it allows; YAML 1.2 and the command-line options
+# (Python's int(): `--seed 010` is 10, the others refused) read them otherwise. Where one reads
+# as another number than int() makes of its text, a number field refuses it
+# (`_check_number_forms`): one text meant two seeds. (`00`, `07`: the same number either way.)
+_YAML_INT_TAG = "tag:yaml.org,2002:int"
+_YAML_FLOAT_TAG = "tag:yaml.org,2002:float"
+_YAML_INT_KINDS = ((r"[-+]?0b[0-1_]+", "binary"), (r"[-+]?0x[0-9a-fA-F_]+", "hexadecimal"),
+                   (r"[-+]?0[0-7_]+", "octal (a leading 0)"),
+                   (r"[-+]?[1-9][0-9_]*(?::[0-5]?[0-9])+", "base-60 (h:mm:ss)"))
+
+
+def _merged_entries(node) -> list:
+    """(key, value node) of a composed YAML mapping as the loader reads it: its own keys, then
+    those its `<<` merges bring in that it does not write (shallow: a key written here replaces
+    the merged one whole; of several merged mappings the first to give a key wins)."""
+    import yaml
+
+    entries, merged = [], []
+    for key_node, value_node in node.value:
+        if key_node.tag == "tag:yaml.org,2002:merge":
+            merged.extend(value_node.value if isinstance(value_node, yaml.SequenceNode)
+                          else [value_node])
+        elif isinstance(key_node, yaml.ScalarNode):
+            entries.append((key_node.value, value_node))
+    given = {key for key, _ in entries}
+    for source in merged:
+        if isinstance(source, yaml.MappingNode):
+            for key, value_node in _merged_entries(source):
+                if key not in given:
+                    given.add(key)
+                    entries.append((key, value_node))
+    return entries
+
+
+def _check_number_forms(node, schema, path: str, where: str) -> None:
+    """ScenarioError naming the file, line and field of a scalar that YAML 1.1 reads as an
+    integer in another base than 10 (`_YAML_INT_KINDS`) where it sets a number field (int, or
+    float, which takes it as the same number), and of an unquoted number where it sets a text
+    field (`perception.session: 010101` read as the octal 4161: quoted, it is the text).
+
+    Walks the composed YAML `node` (its scalars as written, with their lines) along the
+    scenario's field types, through `<<` merges as the loader applies them (`_merged_entries`).
+    What does not fit the schema (unknown keys, wrong shapes) is left to `_check_node`."""
+    import re
+
+    import yaml
+
+    fields = _fields_of(schema)
+    if fields is not None:
+        if not isinstance(node, yaml.MappingNode):
+            return
+        known = dict(fields)
+        for key, value_node in _merged_entries(node):
+            if key in known:
+                _check_number_forms(value_node, known[key], f"{path}.{key}" if path else key,
+                                    where)
+        return
+    if typing.get_origin(schema) is list:
+        (item,) = typing.get_args(schema) or (None,)
+        if item is not None and isinstance(node, yaml.SequenceNode):
+            for i, value in enumerate(node.value):
+                _check_number_forms(value, item, f"{path}[{i}]", where)
+        return
+    if not isinstance(node, yaml.ScalarNode):
+        return
+    text, at = node.value, f"{where}:{node.start_mark.line + 1}"
+    if node.tag not in (_YAML_INT_TAG, _YAML_FLOAT_TAG) or schema not in (int, float, str):
+        return
+    try:
+        value = yaml.safe_load(text)
+    except (yaml.YAMLError, ValueError):
+        value = None
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        value = None  # (an explicit `!!int` on a text no base reads: the loader's own error)
+    if schema is str:
+        if node.style is None:  # (unquoted: quoted with an explicit `!!int`, it was meant)
+            raise ScenarioError(
+                f"{at}: scenario field `{path}` must be str: YAML reads the unquoted {text} as "
+                f"a number{'' if value is None else f' ({value})'}; write it in quotes, "
+                f"\"{text}\", for the text")
+        return
+    if node.tag != _YAML_INT_TAG:
+        return
+    try:
+        decimal = int(text)  # (as the command-line options read it: `_int_at_least`)
+    except ValueError:
+        decimal = None
+    if decimal is None or decimal != value:
+        kind = next((k for form, k in _YAML_INT_KINDS if re.fullmatch(form, text)),
+                    "non-decimal")
+        raise ScenarioError(
+            f"{at}: scenario field `{path}` = {text} is YAML 1.1's {kind} notation: "
+            + ("" if value is None else f"the scenario loader reads it as {value}, ")
+            + f"where YAML 1.2 and the command-line options (`--seed {text}`) "
+            + ("refuse it" if decimal is None else f"read it as {decimal}")
+            + ": write the decimal number meant; a text value goes in quotes")
+
+
 def _precheck(*, filename=None, data=None, child_name=None) -> dict:
     """Check the YAML before Drake's loader sees it (syntax, repeated keys, unknown keys and
     types, each named with file and line); returns {field path: line} for the value checks."""
@@ -346,6 +449,29 @@ def _precheck(*, filename=None, data=None, child_name=None) -> dict:
         # exhaust Python's stack (no scenario is nested more than a few levels).
         raise ScenarioError(f"{where}: nested too deeply (YAML more than "
                             f"~{sys.getrecursionlimit()} levels deep): not a scenario") from None
+
+
+def _unconstructable_at(root) -> str:
+    """":LINE" of the first scalar of the composed YAML `root` that PyYAML cannot construct
+    (an explicit `!!int`/`!!float` tag on other text), "" when none is found."""
+    import yaml
+
+    loader = yaml.SafeLoader("")
+    stack = [root]
+    while stack:
+        node = stack.pop()
+        if isinstance(node, yaml.ScalarNode):
+            try:
+                loader.construct_object(node, deep=True)
+            except ValueError:
+                return f":{node.start_mark.line + 1}"
+            except yaml.YAMLError:  # (a tag PyYAML has no constructor for: Drake's, `<<`)
+                continue
+        elif isinstance(node, yaml.SequenceNode):
+            stack.extend(reversed(node.value))
+        elif isinstance(node, yaml.MappingNode):
+            stack.extend(x for pair in reversed(node.value) for x in reversed(pair))
+    return ""
 
 
 def _precheck_text(where, *, filename, data, child_name) -> dict:
@@ -372,7 +498,18 @@ def _precheck_text(where, *, filename, data, child_name) -> dict:
         what = " ".join(str(x) for x in (getattr(e, "context", None),
                                         getattr(e, "problem", None)) if x) or str(e)
         raise ScenarioError(f"{where}{at}: not valid YAML: {what}") from None
+    except ScenarioError:  # (a ValueError: check_yaml_expansion's refusal, as it is)
+        raise
+    except ValueError as e:
+        # An explicit tag on a text it cannot make (`!!int "abc"`): composed, not constructed.
+        raise ScenarioError(f"{where}{_unconstructable_at(root)}: not a value YAML can make "
+                            f"({e})") from None
     lines = _field_lines(root, where)
+    scenario_node = root
+    if child_name is not None and isinstance(root, yaml.MappingNode):
+        scenario_node = next((v for k, v in root.value if isinstance(k, yaml.ScalarNode)
+                              and k.tag != "tag:yaml.org,2002:merge" and k.value == child_name),
+                             None)
     if child_name is not None:
         if tree is None or (isinstance(text, str) and not text.strip()):
             raise ScenarioError(f"{where}: holds nothing (empty, or comments only): a scenario "
@@ -384,6 +521,8 @@ def _precheck_text(where, *, filename, data, child_name) -> dict:
         tree = tree[child_name]
         lines = {k[len(child_name) + 1:]: v for k, v in lines.items()
                  if k.startswith(child_name + ".")}
+    # (before the type check: it would name `010101` for a text field as the number 4161)
+    _check_number_forms(scenario_node, Scenario, "", where)
     _check_node(tree, Scenario, "", where, lines)
     return lines
 
