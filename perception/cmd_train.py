@@ -158,7 +158,10 @@ def add_arguments(parser):
                              "consecutive parts, so a held-out stroke's neighbours, 0.05 mm apart, "
                              "are mostly held out with it (perception.data.blocked_kfold; one "
                              "split, --cv-repeats repeats the stratified one only): strokes away "
-                             "from the trained ones")
+                             "from the trained ones, where file numbers follow the offset, as in "
+                             "the published sweeps (a twin dataset's `twin-N` series, offsets "
+                             "drawn at random, keep their index order: no farther than stratified "
+                             "folds)")
     parser.add_argument("--normalize", action=argparse.BooleanOptionalAction, default=None,
                         help="per-channel input normalisation (default: the scenario's "
                              "perception.normalize, off)")

@@ -873,7 +873,9 @@ def blocked_kfold(files, labels, folds: int):
     """`folds` (train_idx, valid_idx) pairs, as `stratified_kfold` gives, that hold out strokes
     away from the trained ones: the published sessions were recorded in runs of one region,
     stepping the offset 0.05 mm per file, so stratified folds put nearly every held-out stroke's
-    file-number neighbour in training.
+    file-number neighbour in training. (Only where file numbers follow the offset: a twin
+    dataset's `twin-N` series, offsets drawn at random, have no `YYMMDD-N` number and keep their
+    index order, so there the blocked folds hold out strokes no farther than stratified ones.)
 
     The fold rule (fixed, so blocked figures stay comparable between runs): the series are
     sorted by (session, number), `session_of` and `recording_number` of the file name, a name
