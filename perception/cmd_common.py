@@ -69,6 +69,8 @@ def load_model_and_data(args, scenario, deduplicate: bool = True):
         print(f"note: {seen} of the {len(ds)} series were in this model's training split "
               f"({model_dir / 'split.json'}); `--split validation` keeps only series it never "
               "trained on", file=sys.stderr)
+    elif seen is None:  # (no readable split.json of these weights: nothing says 0)
+        print(unknown_overlap_note(model_dir), file=sys.stderr)
     new = unknown_sessions(clf, ds, model_dir)
     if new:
         anchors = sorted({t["anchor"] for t in clf.transitions if t is not None})
@@ -132,20 +134,48 @@ def unknown_sessions(clf, ds, model_dir=None) -> dict | None:
     return dict(sorted(collections.Counter(s for s in sessions if s not in known).items()))
 
 
-def training_overlap(model_dir, hashes) -> int:
-    """How many of the series with content `hashes` (`Dataset.hashes`) the model in
-    `model_dir` trained on (its split.json); 0 when it has no readable split.json (not UTF-8
-    text or not JSON included: only a note depends on it, `--split` names the fault)."""
+def training_hashes(model_dir) -> tuple[set | None, str]:
+    """(content hashes of the series the model in `model_dir` trained on, "") from its
+    split.json, or (None, why not): none there, unreadable (not UTF-8 text or not JSON
+    included), or written for other weights (its `model_sha256` stamp)."""
     import json
     from pathlib import Path
 
     from perception.model import ModelError, stamp_mismatch
 
+    split_file = Path(model_dir) / "split.json"
     try:
-        split = json.loads((Path(model_dir) / "split.json").read_text())
-        if stamp_mismatch(split, model_dir, "split.json"):
-            return 0  # (another model's split: `--split` names it)
-        trained = {item["sha1"] for item in split["train"]}
-    except (OSError, KeyError, TypeError, ValueError, ModelError):  # ValueError: JSON, UTF-8
-        return 0
+        split = json.loads(split_file.read_text())
+        why = stamp_mismatch(split, model_dir, "split.json")
+        if why:
+            return None, why  # (another model's split: `--split` refuses it too)
+        return {item["sha1"] for item in split["train"]}, ""
+    except FileNotFoundError:
+        return None, f"{split_file}: not found"
+    except (OSError, KeyError, TypeError, ValueError, ModelError) as e:  # ValueError: JSON,
+        # UTF-8
+        return None, f"{split_file}: unreadable ({getattr(e, 'strerror', None) or e})"
+
+
+def training_overlap(model_dir, hashes) -> int | None:
+    """How many of the series with content `hashes` (`Dataset.hashes`) the model in
+    `model_dir` trained on (its split.json); None when that cannot be told: no readable
+    split.json, or one of other weights (`training_hashes`; `--split` names the fault). Not 0:
+    an export recording 0 is taken for a p(z|s) of unseen series, and a folder holding the
+    model's training series read so was never warned of (`perception.selection`)."""
+    trained, _ = training_hashes(model_dir)
+    if trained is None:
+        return None
     return sum(h in trained for h in hashes)
+
+
+def unknown_overlap_note(model_dir) -> str:
+    """The stderr note of an evaluation or export over `--split all` whose overlap with the
+    model's training split is unknown (`training_overlap` None), '' where it is known."""
+    trained, why = training_hashes(model_dir)
+    if trained is not None:
+        return ""
+    return (f"note: how many of these series the model trained on is unknown ({why}): a figure "
+            "or p(z|s) over them may count training series (`in_training_split` null); a model "
+            "folder with its own split.json tells, and `--split validation` keeps only series it "
+            "never trained on")

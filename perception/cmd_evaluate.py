@@ -2,8 +2,9 @@
 
 The last stdout line (with --json) is `{"n", "accuracy", "confusion" (rows = true status -n..n,
 columns = predicted), "repaired_nan", ..., "in_training_split" (how many of the series the model
-trained on, by content hash: a figure over them is not a held-out one), "sessions_not_trained_on"
-({session: series} the model never trained on: read on the anchor's scale by a session-mapped
+trained on, by content hash: a figure over them is not a held-out one; null where it cannot be
+told, no readable split.json of the model's weights: a note on stderr says so),
+"sessions_not_trained_on" ({session: series} the model never trained on: read on the anchor's scale by a session-mapped
 model; absent from its split.json's training side for a model with one scale, null when it has
 no split.json)}`. "by_session" gives each recording session's n,
 accuracy, the labels it was read in ("own" map, the "anchor"'s scale, or a model's "single

@@ -5,15 +5,18 @@ ran (every labelled series perceived by ensembles that never trained on it: the 
 evaluation the data allows); `--from-cv sessions` from its leave-one-session-out CV (every series
 perceived by ensembles that never saw its recording session: p(z|s) for a new session);
 `--from-cv blocks` from its blocked CV (`--cv-blocks`: strokes away from the trained ones). A CV
-that left out the model's --synthetic training series (training.json's `synthetic_excluded`) is
-of the recipe without them, and the matrix's `source` says so.
+that left out the model's --synthetic training series (training.json's `synthetic_excluded`;
+for one written before that field, n_train + n_validation - the CV's n, or "count not recorded")
+is of the recipe without them, and the matrix's `source` says so.
 
 The matrix records `in_training_split`: how many of the series it counts the model trained on
 (its split.json, as `perception evaluate --json` counts them; 0 for `--split validation`, and
 0 for `--from-cv`, whose every count is an out-of-fold prediction by models that never trained
-on that series). A p(z|s) with `in_training_split` > 0 is optimistic (fewer confusions than
-unseen strokes give): where a command's memory takes it, a
-`perception.selection.CountsTrainingOverlapWarning` says so."""
+on that series; null where it cannot be told: `--split all` of a model folder without a
+readable split.json of its weights, said by a note on stderr). A p(z|s) with
+`in_training_split` > 0 is optimistic (fewer confusions than unseen strokes give): where a
+command's memory takes it, a `perception.selection.CountsTrainingOverlapWarning` says so (and,
+more softly, where it is null: `training_overlap_note`)."""
 
 from pathlib import Path
 
@@ -94,9 +97,13 @@ def run(args) -> int:
     except MatrixError as e:
         raise CliError(str(e)) from None
     path = write_matrix(doc, args.out)
+    # (None: no split.json of these weights to tell, recorded as null, never as 0: the note on
+    # stderr came with the data, `load_model_and_data`)
     print(f"wrote p(z|s) from {doc['n_series']} series to {path}"
           + (f" ({seen} of them in the model's training split: `in_training_split`)"
-             if seen else ""))
+             if seen else
+             " (how many of them the model trained on is unknown: `in_training_split` null)"
+             if seen is None else ""))
     if args.json:
         emit_json({"out": str(path), "n_series": doc["n_series"],
                    "accuracy": result["accuracy"], "in_training_split": seen,
@@ -169,9 +176,14 @@ def _run_from_cv(args, scenario) -> int:
     kind = "ensemble" if cv.get("members", 1) > 1 else "single"
     # The CV ran on the --data series only: a model that also trained on --synthetic series is
     # of a recipe the CV models lacked them in.
-    excluded = cv.get("synthetic_excluded", 0)
+    excluded = cv.get("synthetic_excluded")
+    if excluded is None:  # (a training.json from before the field was recorded)
+        excluded = _synthetic_left_out(whole, cv)
     recipe = "the training recipe"
-    if isinstance(excluded, int) and not isinstance(excluded, bool) and excluded > 0:
+    if excluded is None:
+        recipe = ("the training recipe without its --synthetic series (count not recorded; "
+                  "the model itself also trained on them)")
+    elif isinstance(excluded, int) and not isinstance(excluded, bool) and excluded > 0:
         recipe = (f"the training recipe without its {excluded} synthetic series (the model "
                   "itself also trained on them)")
     if sessions:
@@ -208,6 +220,24 @@ def _run_from_cv(args, scenario) -> int:
         emit_json({"out": str(path), "n_series": doc["n_series"], "accuracy": doc["accuracy"],
                    "in_training_split": 0, "probabilities": doc["probabilities"]})
     return 0
+
+
+def _synthetic_left_out(whole, cv):
+    """The --synthetic series a CV left out (its `synthetic_excluded`) for a training.json
+    written before that was recorded: 0 for a model without --synthetic series, or a twin-only
+    one (no --data: its CV ran on the synthetic series themselves); else the training series
+    the CV never held, n_train + n_validation - the CV's n (it ran on the --data series only),
+    where those are recorded and leave a positive count; None where they do not (left out,
+    count unknown). A 0 here once said "of the training recipe" for a CV without them."""
+    synthetic, data = whole.get("synthetic"), whole.get("data")
+    if not (isinstance(synthetic, list) and synthetic and isinstance(data, list) and data):
+        return 0
+    counts = (whole.get("n_train"), whole.get("n_validation"), cv.get("n"))
+    if all(isinstance(c, int) and not isinstance(c, bool) for c in counts):
+        left = counts[0] + counts[1] - counts[2]
+        if left > 0:
+            return left
+    return None
 
 
 def _inputs(args, scenario) -> list:

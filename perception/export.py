@@ -4,7 +4,8 @@ File format (JSON): {"statuses": [-3..3], "counts": [[7x7 ints]], "probabilities
 "n_series": N, "model": "...", "model_sha256": the fingerprint of the weights it describes
 (`perception.model.weights_fingerprint`), "in_training_split": how many of the N series the
 model trained on (`perception export`; > 0: an optimistic p(z|s),
-`perception.selection.training_overlap_note`), ...}; rows =
+`perception.selection.training_overlap_note`; null: not known, the model folder holding no
+split.json of its weights), ...}; rows =
 true status s, columns = perceived status z, each
 probability row sums to 1 (counts / row total, optionally with additive smoothing).
 """

@@ -116,37 +116,72 @@ class CountsTrainingOverlapWarning(UserWarning):
     a `perception export`): optimistic, fewer confusions than strokes it never saw give."""
 
 
-def training_overlap_note(counts_file) -> str:
+def training_overlap_note(counts_file, *, drawn: bool = False) -> str:
     """A note for a p(z|s) export whose counts include series the exporting model trained on
     (its `in_training_split` > 0: `perception export --data` of a folder holding training
     series, `--split all` or `train`), '' otherwise (`--split validation`, `--from-cv`: 0; an
-    export from before the field was written, the study's Table 2, a CSV: nothing recorded)."""
+    export from before the field was written, the study's Table 2, a CSV: nothing recorded).
+    An export that could not tell (`in_training_split` null: `--split all` of a model folder
+    without a readable split.json of its weights) gets a softer note, that it may be
+    optimistic: a count of 0 once stood for "unknown", and a p(z|s) counted on 378 training
+    series of 472 was taken in silence.
+
+    `drawn`: the p(z|s) is the one perceptions are drawn from (the matrix tier, `reliability
+    analyze --truth-counts`), not only the memory's belief: then the figures it gives are the
+    optimistic ones, and the note says so."""
     import json
 
     try:
         doc = json.loads(Path(counts_file).read_text())
+        unknown = "in_training_split" in doc and doc["in_training_split"] is None
         seen = doc.get("in_training_split")
         total = doc.get("n_series")
-    except (OSError, ValueError, AttributeError):
+    except (OSError, ValueError, AttributeError, TypeError):  # TypeError: a JSON list
         return ""  # an unreadable file: the memory's loader names what is wrong with it
-    if isinstance(seen, bool) or not isinstance(seen, int) or seen <= 0:
-        return ""  # (a value that is no count: the memory's loader refuses it)
     of = (f" of its {total}" if isinstance(total, int) and not isinstance(total, bool)
           else "")
+    effect = ("the figures computed with the perceptions drawn from it are optimistic too"
+              if drawn else "the memory trusts its perceptions more than they deserve")
+    how = "export with `ffc-twin perception export --split validation` or `--from-cv`"
+    if unknown:
+        return (f"{counts_file}: whether the p(z|s) counted series the exporting model trained "
+                "on is unknown (`in_training_split` null: the model folder it was exported "
+                "from had no readable split.json of its weights); if it did, it is optimistic "
+                f"and {effect} ({how}, from a model folder with its split.json)")
+    if isinstance(seen, bool) or not isinstance(seen, int) or seen <= 0:
+        return ""  # (a value that is no count: the memory's loader refuses it)
     return (f"{counts_file}: the p(z|s) counted {seen}{of} series the exporting model "
             "trained on (`in_training_split`), so it is optimistic: fewer confusions than "
-            "strokes the model never saw give, and the memory trusts its perceptions more than "
-            "they deserve (export with `ffc-twin perception export --split validation` or "
-            "`--from-cv`)")
+            f"strokes the model never saw give, and {effect} ({how})")
 
 
-def with_model_matrix(scenario, model_dir: str):
+def reads_counts(variant) -> bool:
+    """Whether the controller variant `variant` (a name of `reliability.memory.POLICIES`, or a
+    policy) believes a p(z|s): every policy but the no-memory baseline (`NoMemoryPolicy`:
+    u = -z, a stop at the first z = 0, no belief). An unknown name: True (its own error comes
+    where the policy is made). Where it is False no memory reads the counts file, and what
+    `with_model_matrix` warns of it would concern nothing the run does."""
+    from reliability.memory import POLICIES, NoMemoryPolicy
+
+    if isinstance(variant, str):
+        cls = POLICIES.get(variant)
+        return cls is None or not issubclass(cls, NoMemoryPolicy)
+    return not isinstance(variant, NoMemoryPolicy)
+
+
+def with_model_matrix(scenario, model_dir: str, *, memory: bool = True):
     """The scenario with memory.counts_file set to the model's exported p(z|s) when the
     scenario names none, so the memory believes what this perception actually does. A model
     without an export of its own (`model_matrix`) leaves the study's counts in place, with a
     `MatrixFallbackWarning`. A p(z|s) that counted series the model trained on (named or the
-    model's own) is used, with a `CountsTrainingOverlapWarning` (`training_overlap_note`)."""
+    model's own) is used, with a `CountsTrainingOverlapWarning` (`training_overlap_note`).
+
+    `memory`: whether a memory reads the p(z|s) (`reads_counts` of the variant). False (the
+    no-memory baseline, `simulate --no-memory`, `hil run --no-memory`): the same scenario,
+    and none of these warnings, which would speak of a belief the run does not have."""
     if scenario.memory.counts_file:
+        if not memory:
+            return scenario
         note = counts_mismatch_note(scenario.memory.counts_file, model_dir)
         if note:
             warnings.warn(note, CountsModelMismatchWarning, stacklevel=2)
@@ -156,9 +191,10 @@ def with_model_matrix(scenario, model_dir: str):
         return scenario
     exported, why = model_matrix(model_dir)
     if exported is None:
-        warnings.warn(why, MatrixFallbackWarning, stacklevel=2)
+        if memory:
+            warnings.warn(why, MatrixFallbackWarning, stacklevel=2)
         return scenario
-    note = training_overlap_note(exported)
+    note = training_overlap_note(exported) if memory else ""
     if note:
         warnings.warn(note, CountsTrainingOverlapWarning, stacklevel=2)
     return dc.replace(scenario, memory=dc.replace(scenario.memory, counts_file=str(exported)))
@@ -196,11 +232,13 @@ def scenario_classifier(scenario, domain: str = "twin"):
     return cached[1]
 
 
-def perception_for(scenario, hardware: bool):
+def perception_for(scenario, hardware: bool, *, memory: bool = True):
     """(scenario, classifier) for a controller perceiving the simulated station's strokes
     (`hardware` False: the model trained on the twin's strokes) or real ones (True: the model
     trained on the recordings), with memory.counts_file set to that model's exported p(z|s)
-    when the scenario names none."""
+    when the scenario names none. `memory`: whether the controller's policy reads it
+    (`reads_counts`; False: nothing warned of it, `with_model_matrix`)."""
     domain = "real" if hardware else "twin"
     classifier = scenario_classifier(scenario, domain)  # (a missing model: its own error first)
-    return with_model_matrix(scenario, model_dir_for(scenario, domain)), classifier
+    return with_model_matrix(scenario, model_dir_for(scenario, domain), memory=memory), \
+        classifier

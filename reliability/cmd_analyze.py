@@ -4,10 +4,15 @@ Enumerates perception sequences (reliability.analysis) and prints, per initial s
 stop), P(false stop), P(no stop within K) and E[insertions | stop], then their mean over the
 initial distribution (uniform over S unless --initial). `--frontier [PREFIX]` sweeps γ and α
 for the study's policy and the Bayes-optimal stop and writes PREFIX.csv and PREFIX.png (an
-interrupted sweep: the points it finished, to PREFIX.partial.csv).
+interrupted sweep: the points it finished, to PREFIX.partial.csv). A --counts or --truth-counts
+p(z|s) counted on series its model trained on (`in_training_split` > 0 in a `perception
+export`; null: unknown) is taken with a `perception.selection.CountsTrainingOverlapWarning`
+(`ffc-twin: warning:` on stderr), as `study --perception matrix` warns of it: its figures are
+optimistic.
 """
 
 import math
+import warnings
 
 from twin.cli_common import (
     CliError,
@@ -159,6 +164,17 @@ class Settings:
             self.truth_kernel = bf.transition_kernel(self.n, self.width_mm, self.sigma,
                                                      self.edges_mm, clip=True)
 
+    def training_overlap_note(self, drawn: bool = False) -> str:
+        """`perception.selection.training_overlap_note` of the counts file this memory reads
+        ('' for the study's counts, and for a temporary copy of a p(z|s) text stored with a
+        run, `counts_name`: the run was warned of its file as it ran). `drawn`: the
+        perceptions are drawn from it too (analyze without --truth-counts)."""
+        if not self.counts_file or self.counts_name is not None:
+            return ""
+        from perception.selection import training_overlap_note
+
+        return training_overlap_note(self.counts_file, drawn=drawn)
+
     def policy(self, name=None, **overrides):
         from reliability.memory import make_policy
 
@@ -191,6 +207,14 @@ def run(args) -> int:
     files = frontier_files(args.frontier) if args.frontier is not None else ()
     st = Settings(args)
     truth = st.matrix
+    # A p(z|s) counted on series its model trained on (`in_training_split` > 0 in a `perception
+    # export`) is optimistic, as `study --perception matrix` warns of it: said for the filter's
+    # (without --truth-counts the perceptions are drawn from it too) and the truth's.
+    from perception.selection import CountsTrainingOverlapWarning, training_overlap_note
+
+    note = st.training_overlap_note(drawn=args.truth_counts is None)
+    if note:
+        warnings.warn(note, CountsTrainingOverlapWarning, stacklevel=2)
     if args.truth_counts is not None:
         from reliability import memory as mem
 
@@ -198,6 +222,9 @@ def run(args) -> int:
             truth = mem.matrix_from_file(args.truth_counts, args.truth_alpha or 0.0, st.n)
         except (OSError, bf.FilterError) as e:
             raise CliError(f"--truth-counts: {e}") from None
+        note = training_overlap_note(args.truth_counts, drawn=True)
+        if note:
+            warnings.warn(f"--truth-counts {note}", CountsTrainingOverlapWarning, stacklevel=2)
     elif args.truth_alpha is not None:
         if st.counts is None:
             raise CliError("--truth-alpha needs counts; the counts file gives only probabilities")

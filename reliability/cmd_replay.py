@@ -867,6 +867,28 @@ def _refuse_out_onto_inputs(args, header=None, settings=()) -> None:
     refuse_output_onto_inputs("--out", args.out, inputs)
 
 
+def _warn_training_overlap(args, settings) -> None:
+    """A `CountsTrainingOverlapWarning` for each counts file the replay's memory reads that
+    counted series its model trained on (`perception.selection.training_overlap_note`), as
+    `reliability analyze` and a study warn of it: once per file, none for a p(z|s) text stored
+    with the run (`Settings.training_overlap_note`) or where `--policy without_memory` reads
+    none."""
+    import warnings
+
+    from perception.selection import CountsTrainingOverlapWarning, reads_counts
+
+    if args.policy is not None and not reads_counts(args.policy):
+        return
+    said = set()
+    for e in settings:
+        if e.counts_file in said:
+            continue
+        said.add(e.counts_file)
+        note = e.training_overlap_note()
+        if note:
+            warnings.warn(note, CountsTrainingOverlapWarning, stacklevel=2)
+
+
 def run(args) -> int:
     _refuse_out_onto_inputs(args)
     text = read_log_text(args.log)
@@ -889,6 +911,7 @@ def run(args) -> int:
         st = _stored_settings(args, stored, counts_name,
                               str(Path(args.log).parent / STORE_NAME))
     _refuse_out_onto_inputs(args, settings=[st] + [e for e, _ in per_episode or []])
+    _warn_training_overlap(args, [st] + [e for e, _ in per_episode or []])
     # After the inputs (one of those is refused even with --force), before the replay: a
     # study's own trials.csv was replaced unasked. A device or stdout is no existing file.
     if existing_output_file(args.out) and not args.force:

@@ -333,7 +333,12 @@ def prepare(args):
     if scenario.memory.counts_file and not Path(scenario.memory.counts_file).is_file():
         raise CliError(f"memory.counts_file {scenario.memory.counts_file}: "
                        f"{_not_a_file(scenario.memory.counts_file)}")
-    if tier != "matrix" and scenario.memory.counts_file:
+    from perception.selection import reads_counts
+
+    # Whether any variant's memory believes the p(z|s) (`--variants without_memory` alone: none
+    # does, u = -z, and what is said of the file below would concern nothing the study runs).
+    memory_reads = any(reads_counts(v) for v in variants)
+    if tier != "matrix" and scenario.memory.counts_file and memory_reads:
         from perception.selection import CountsModelMismatchWarning, counts_mismatch_note
 
         # A named p(z|s) is used as named, but one exported from other weights is said
@@ -341,12 +346,12 @@ def prepare(args):
         note = counts_mismatch_note(scenario.memory.counts_file, str(mdir.resolve()))
         if note:
             _warn(notes, note, CountsModelMismatchWarning)
-    if scenario.memory.counts_file:
+    if scenario.memory.counts_file and (tier == "matrix" or memory_reads):
         from perception.selection import CountsTrainingOverlapWarning, training_overlap_note
 
-        # Every tier: the matrix tier draws its perceptions from this p(z|s) too, so there the
-        # simulated perception itself is the optimistic one.
-        note = training_overlap_note(scenario.memory.counts_file)
+        # The matrix tier draws its perceptions from this p(z|s) too, so there the simulated
+        # perception itself is the optimistic one, with memory or without.
+        note = training_overlap_note(scenario.memory.counts_file, drawn=tier == "matrix")
         if note:
             _warn(notes, note, CountsTrainingOverlapWarning)
     try:

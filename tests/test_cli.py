@@ -2,6 +2,7 @@ import json
 import os
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -756,3 +757,41 @@ def test_the_meshcat_prompt_goes_to_stderr_and_waits_only_where_it_is_seen(monke
         assert record["outcome"] == "correct_stop" and "press Enter" not in cap.out
         assert ("meshcat: press Enter to exit " in cap.err) == stderr_tty, cap.err
         assert reads == ([1] if stderr_tty else [])
+
+
+def test_simulate_and_hil_run_warn_of_the_pz_s_only_where_a_memory_reads_it(tmp_path,
+                                                                           capsys, repo_root):
+    """A counts file counted on the model's training series (`in_training_split` > 0) is
+    warned of where the memory takes it; `simulate --no-memory` (its --json: counts_file
+    null, "memory p(z|s): not used") and `hil run --no-memory` read none, and warned of it
+    all the same."""
+    files = {}
+    for model in ("twin_model", "default_model"):  # (simulate's strokes, the rig's)
+        doc = json.loads((repo_root / f"perception/{model}/perception_matrix.json").read_text())
+        files[model] = tmp_path / f"{model}.json"
+        files[model].write_text(json.dumps(dict(doc, in_training_split=doc["n_series"] - 1)))
+    scenarios = {}
+    for model, f in files.items():
+        scenarios[model] = tmp_path / f"{model}.yaml"
+        scenarios[model].write_text(f"Default:\n  memory: {{counts_file: '{f}'}}\n")
+    said = "the p(z|s) counted"
+    warnings.simplefilter("always")  # (a warning said once is not said again in one process)
+    for no_memory in (["--no-memory"], []):
+        rc = main(["simulate", "--offset", "0.1", "--seed", "1", "--json", "--scenario",
+                   str(scenarios["twin_model"]), *no_memory])
+        out, err = capsys.readouterr()
+        assert rc == 0, err
+        record = json.loads(out.strip().splitlines()[-1])
+        if no_memory:
+            assert record["counts_file"] is None and "memory p(z|s): not used" in out
+            assert said not in err, err
+        else:
+            assert record["counts_file"] == str(files["twin_model"])
+            assert f"ffc-twin: warning: {files['twin_model']}: {said} " in err, err
+        # (the rig's run: its perception and p(z|s) picked before the sensor, which fails)
+        rc = main(["hil", "run", "--sensor-device", "/dev/null", "--scenario",
+                   str(scenarios["default_model"]), *no_memory])
+        err = capsys.readouterr().err
+        assert rc == 1 and "SENSOR_LINK" in err, err
+        assert (f"ffc-twin: warning: {files['default_model']}: {said} " in err) is not \
+            bool(no_memory), err

@@ -198,3 +198,58 @@ def test_a_classifier_given_is_held_to_its_own_training_strokes(tmp_path, repo_r
                                                                                "max": 137})))
     with pytest.warns(ScenarioFitWarning, match="133-137 samples, its training data's"):
         MakeController(LoadScenario(), classifier=load_model(model))
+
+
+def _overlapping_export(tmp_path, domain="twin"):
+    """The shipped model's own p(z|s), as if exported over series it trained on."""
+    import json
+    from pathlib import Path
+
+    from perception.selection import model_dir_for
+
+    doc = json.loads((Path(model_dir_for(LoadScenario(), domain))
+                      / "perception_matrix.json").read_text())
+    f = tmp_path / "seen.json"
+    f.write_text(json.dumps(dict(doc, in_training_split=doc["n_series"] - 1)))
+    return f
+
+
+def test_the_p_z_s_warnings_come_only_where_a_memory_reads_it(tmp_path):
+    """A counts file counted on training series (`in_training_split` > 0), or another model's,
+    is warned of where a memory reads it; the no-memory baseline (u = -z) reads none, and
+    `MakeController(scenario, "without_memory")` (simulate --no-memory, a study's baseline
+    trials) warned of it all the same. The warning names the file; the baseline's controller
+    is built in silence, given as a variant or as a policy."""
+    import warnings
+
+    from perception.selection import (
+        CountsModelMismatchWarning,
+        CountsTrainingOverlapWarning,
+        model_dir_for,
+        reads_counts,
+    )
+    from reliability.memory import NoMemoryPolicy, policy_from_scenario
+    from twin.controller import MakeController
+
+    seen = _overlapping_export(tmp_path)
+    named = LoadScenario(data=f"memory: {{counts_file: '{seen}'}}")
+    for variant in ("with_memory", "bayes_stop"):
+        assert reads_counts(variant)
+        with pytest.warns(CountsTrainingOverlapWarning, match=f"{seen.name}: the p\\(z\\|s\\) "
+                                                             "counted 559 of its 560 series"):
+            MakeController(named, variant)
+    assert not reads_counts("without_memory") and reads_counts("no_such_policy")
+    other = tmp_path / "other"
+    other.mkdir()
+    real = _overlapping_export(other, "real")  # another network's, counted on its training
+    baseline = policy_from_scenario("without_memory", named)
+    assert isinstance(baseline, NoMemoryPolicy) and not reads_counts(baseline)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        MakeController(named, "without_memory")
+        MakeController(named, policy=baseline)
+        MakeController(LoadScenario(data=f"memory: {{counts_file: '{real}'}}"),
+                       "without_memory")
+    with pytest.warns(CountsModelMismatchWarning), pytest.warns(CountsTrainingOverlapWarning):
+        MakeController(LoadScenario(data=f"memory: {{counts_file: '{real}'}}"))
+    assert model_dir_for(named, "twin")  # (the packaged twin model perceived throughout)

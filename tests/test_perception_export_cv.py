@@ -149,6 +149,42 @@ def test_from_cv_says_when_the_cv_left_the_synthetic_series_out(tmp_path, which,
     assert "synthetic" not in source and "predictions of the training recipe" in source
 
 
+def test_from_cv_of_a_model_trained_before_synthetic_excluded_was_recorded(tmp_path):
+    """A training.json written before `synthetic_excluded`, of a model trained on --data and
+    --synthetic: its CV still left the synthetic series out, and the source said "of the
+    training recipe". The count is derived from n_train + n_validation - the CV's n, or said
+    unrecorded; a twin-only model (no --data: the CV ran on its synthetic series) keeps the
+    plain wording."""
+    conf = [[9 if i == j else 1 for j in range(7)] for i in range(7)]
+    m = _model_with_cv(tmp_path, conf)
+    base = json.loads((m / "training.json").read_text())
+    out = tmp_path / "pm.json"
+    argv = ["perception", "export", "--from-cv", "--model", str(m), "--out", str(out), "--force"]
+
+    def source_of(**fields):
+        info = dict(base, **fields)
+        info["cv"] = dict(base["cv"], **info.pop("cv", {}))
+        (m / "training.json").write_text(json.dumps(info))
+        assert main(argv) == 0
+        return json.loads(out.read_text())["source"]
+
+    both = {"data": ["recordings"], "synthetic": ["twin_strokes"]}
+    assert "of the training recipe without its 40 synthetic series (the model itself also " \
+           "trained on them)" in source_of(**both, n_train=100, n_validation=15, cv={"n": 75})
+    for unknown in ({}, {"n_train": 60, "n_validation": 15, "cv": {"n": 75}},
+                    {"n_train": "100", "n_validation": 15, "cv": {"n": 75}}):
+        assert "of the training recipe without its --synthetic series (count not recorded; " \
+               "the model itself also trained on them)" in source_of(**both, **unknown), unknown
+    for plain in ({"data": [], "synthetic": ["twin_strokes"]},  # twin-only
+                  {"data": ["recordings"], "synthetic": []}, {}):
+        source = source_of(**plain, n_train=100, n_validation=15, cv={"n": 75})
+        assert "synthetic" not in source and "predictions of the training recipe" in source
+    # A recorded count is taken as it is (0: none left out).
+    source = source_of(**both, n_train=100, n_validation=15, cv={"n": 75,
+                                                                 "synthetic_excluded": 0})
+    assert "synthetic" not in source
+
+
 def test_from_cv_blocks_needs_a_blocked_cv(tmp_path, capsys):
     m = _model_with_cv(tmp_path, [[1] * 7] * 7)
     assert main(["perception", "export", "--from-cv", "blocks", "--model", str(m), "--out",

@@ -264,6 +264,58 @@ def test_an_export_of_training_series_says_so_and_warns_where_it_is_taken(tmp_pa
     assert s.memory.counts_file == str(folder / "perception_matrix.json")
 
 
+def test_an_export_that_cannot_tell_its_training_overlap_records_null(tmp_path, capsys):
+    """`perception export --data --split all` of a model folder without its split.json, or
+    with one of other weights, cannot tell how many of the series the model trained on: it
+    recorded 0 (a p(z|s) of unseen series), and one counted on 378 training series of 472
+    was taken in silence. Now null, with a note on stderr (export and evaluate alike, in both
+    --json lines); the memory reads past a null, and taking it is warned of, more softly."""
+    from perception.selection import CountsTrainingOverlapWarning
+    from reliability.memory import load_counts_file
+
+    folder = _model(tmp_path, length=70)
+    data = write_toy_ramps(tmp_path / "toy")
+    ds = D.load_folders([str(data)], 70, n=3)
+    side = [{"file": f, "label": int(lbl), "sha1": h}
+            for f, lbl, h in zip(ds.files, ds.labels, ds.hashes, strict=True)]
+    other = weights_fingerprint(_model(tmp_path, seed=1, name="other", length=70))
+    for case in ("no split.json", "other weights"):
+        if case == "other weights":
+            (folder / "split.json").write_text(json.dumps({
+                "model_sha256": other, "train": side[6:], "validation": side[:6]}))
+        out = tmp_path / f"pm_{case[:2]}.json"
+        rc, stdout, err = _run_cli(["perception", "export", "--data", str(data), "--model",
+                                    str(folder), "--split", "all", "--smoothing", "1",
+                                    "--out", str(out), "--json"], capsys)
+        assert rc == 0, err
+        doc = json.loads(out.read_text())
+        assert "in_training_split" in doc and doc["in_training_split"] is None, case
+        assert json.loads(stdout.strip().splitlines()[-1])["in_training_split"] is None
+        assert "how many of these series the model trained on is unknown" in err, case
+        assert "split.json: not found" in err if case == "no split.json" else \
+            "written for other weights" in err
+        assert "`in_training_split` null" in stdout
+        assert load_counts_file(out)[0] == "counts"  # (null: a value the memory reads past)
+        named = Scenario()
+        named.memory.counts_file = str(out)
+        with pytest.warns(CountsTrainingOverlapWarning,
+                          match=r"whether the p\(z\|s\) counted series the exporting model "
+                                r"trained on is unknown \(`in_training_split` null"):
+            with_model_matrix(named, str(folder))
+        rc, stdout, err = _run_cli(["perception", "evaluate", "--data", str(data), "--model",
+                                    str(folder), "--json"], capsys)
+        assert rc == 0, err
+        assert json.loads(stdout.strip().splitlines()[-1])["in_training_split"] is None
+        assert "how many of these series the model trained on is unknown" in err, case
+    # With its own split.json the count is known (0 for series it never trained on: no note).
+    (folder / "split.json").write_text(json.dumps({
+        "model_sha256": weights_fingerprint(folder), "train": [], "validation": side}))
+    rc, stdout, err = _run_cli(["perception", "evaluate", "--data", str(data), "--model",
+                                str(folder), "--json"], capsys)
+    assert json.loads(stdout.strip().splitlines()[-1])["in_training_split"] == 0
+    assert "unknown" not in err
+
+
 def _rewrite_header(path, edit):
     """Rewrite a safetensors file's JSON header through `edit(header) -> header` (data kept)."""
     raw = path.read_bytes()

@@ -721,3 +721,48 @@ def test_a_corrupt_pz_s_stored_in_a_hil_log_is_named_where_it_is_stored(tmp_path
     assert f"ffc-twin: error: {log} (episode 1): memory_counts_text (the p(z|s) stored for " \
         f"{tmp_path / 'counts.json'}): 'counts': must be a square matrix" in err, err
     assert "ffc-twin-counts-" not in err
+
+
+def test_a_p_z_s_counted_on_training_series_is_warned_of_where_it_is_taken(tmp_path, capsys):
+    """`analyze --counts F` / `--truth-counts F` (and `replay --counts F`) took a p(z|s) that
+    counted series its model trained on (`in_training_split` > 0) in silence, while a matrix
+    study of the same file warns: said on stderr, as that study's warning; a count of 0 (or
+    none recorded: an old export, the study's counts) is taken in silence."""
+    from reliability import filter as bf
+
+    def export(name, seen):
+        f = tmp_path / name
+        f.write_text(json.dumps({"counts": bf.STUDY_COUNTS.tolist(), "n_series": 1010,
+                                 "in_training_split": seen}))
+        return str(f)
+
+    seen, clean, unknown = export("seen.json", 800), export("clean.json", 0), \
+        export("unknown.json", None)
+    analyze = ["reliability", "analyze", "--max-iter", "3", "--quiet", "--json"]
+    assert main([*analyze, "--counts", seen]) == 0
+    err = capsys.readouterr().err
+    assert f"ffc-twin: warning: {seen}: the p(z|s) counted 800 of its 1010 series the " \
+           "exporting model trained on" in err
+    assert "the figures computed with the perceptions drawn from it are optimistic" in err
+    assert main([*analyze, "--counts", clean, "--truth-counts", seen]) == 0
+    err = capsys.readouterr().err
+    assert f"ffc-twin: warning: --truth-counts {seen}: the p(z|s) counted 800" in err
+    assert clean not in err
+    # The filter's own, with another truth: only the memory's belief is optimistic.
+    assert main([*analyze, "--counts", seen, "--truth-counts", clean]) == 0
+    err = capsys.readouterr().err
+    assert err.count("ffc-twin: warning:") == 1 and \
+        "the memory trusts its perceptions more than they deserve" in err
+    assert main([*analyze, "--counts", unknown]) == 0
+    assert "`in_training_split` null" in capsys.readouterr().err
+    assert main([*analyze, "--counts", clean]) == 0
+    assert main([*analyze]) == 0
+    assert "warning" not in capsys.readouterr().err
+    log, out = tmp_path / "log.csv", tmp_path / "out.csv"
+    log.write_text(LOG)
+    replay = ["reliability", "replay", "--log", str(log), "--out", str(out), "--force"]
+    assert main([*replay, "--counts", seen]) == 0
+    assert f"ffc-twin: warning: {seen}: the p(z|s) counted 800" in capsys.readouterr().err
+    for quiet in (["--counts", clean], ["--counts", seen, "--policy", "without_memory"]):
+        assert main([*replay, *quiet]) == 0
+        assert "warning" not in capsys.readouterr().err, quiet

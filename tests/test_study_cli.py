@@ -871,3 +871,46 @@ def test_a_counts_file_counted_on_training_series_is_a_warning_and_a_note(tmp_pa
         said = "counted 111 of its 472 series the exporting model trained on"
         assert (said in err) is warned
         assert any(said in n for n in notes) is warned
+
+
+def test_the_pz_s_warnings_of_a_tcn_study_come_only_where_a_memory_variant_reads_it(
+        tmp_path, repo_root):
+    """A physics (or bank) study of `--variants without_memory` alone runs no memory: the
+    counts file it names is read by nothing, and the study warned of it (counted on training
+    series, or another model's) all the same. The matrix tier draws its perceptions from the
+    file, so there it is warned of without a memory too. Checked in `prepare`, no episode run."""
+    import warnings
+
+    from perception.selection import CountsModelMismatchWarning, CountsTrainingOverlapWarning
+    from studies.cmd_study import prepare
+    from twin.cli import build_parser
+
+    def seen_export(model):
+        doc = json.loads((repo_root / f"perception/{model}/perception_matrix.json").read_text())
+        f = tmp_path / f"{model}.json"
+        f.write_text(json.dumps(dict(doc, in_training_split=doc["n_series"] - 1)))
+        return f
+
+    twin, real = seen_export("twin_model"), seen_export("default_model")
+
+    def said(counts, *argv):
+        args = build_parser().parse_args(["study", "--trials", "1", "--counts", str(counts),
+                                          "--out", str(tmp_path / "s"), *argv])
+        with warnings.catch_warnings(record=True) as seen:
+            warnings.simplefilter("always")
+            notes = prepare(args)[-1]
+        return ({w.category for w in seen if issubclass(w.category, (
+            CountsModelMismatchWarning, CountsTrainingOverlapWarning))},
+                [n for n in notes if "exporting model trained on" in n])
+
+    both = {CountsModelMismatchWarning, CountsTrainingOverlapWarning}
+    for variants, memory in (("without_memory", False), ("with_memory,without_memory", True),
+                             ("bayes_stop", True)):
+        categories, notes = said(twin, "--variants", variants)
+        assert categories == ({CountsTrainingOverlapWarning} if memory else set()), variants
+        assert bool(notes) is memory, variants
+        # (the real model's export, for the twin model's strokes: another network's too)
+        assert said(real, "--variants", variants)[0] == (both if memory else set()), variants
+    categories, notes = said(twin, "--variants", "without_memory", "--perception", "matrix")
+    assert categories == {CountsTrainingOverlapWarning}
+    assert "the figures computed with the perceptions drawn from it are optimistic" in notes[0]

@@ -239,7 +239,8 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
     `MakeStation(scenario, hardware=...)`. It picks the default perception: for the simulated
     station the model trained on the twin's own strokes, for hardware the model trained on the real recordings (`perception.model_dir`
     overrides both), and the memory's p(z|s) is that model's export unless
-    `memory.counts_file` names one (`perception.selection.perception_for`). A perception model
+    `memory.counts_file` names one (`perception.selection.perception_for`; what it warns of
+    that p(z|s) only where the policy reads it: not for `without_memory`). A perception model
     reading strokes of the other kind misreads them, and a memory trusting another model's
     p(z|s) stops falsely. For the simulated station `perception.session` is ignored.
     `classifier`: a perception.model.Classifier used as given (the memory's p(z|s) is then
@@ -247,7 +248,7 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
     (default: `variant` with the scenario's memory settings); its n and max_iterations, where
     it has them, must be the scenario's regions.n and memory.max_iterations (a ValueError).
     """
-    from perception.selection import perception_for
+    from perception.selection import perception_for, reads_counts
     from perception.system import PerceptionSystem
     from reliability.system import MemorySystem
     from twin.scenario import ValidateScenario
@@ -264,7 +265,10 @@ def MakeController(scenario, variant: str = "with_memory", *, hardware: bool = F
     chosen_for = None  # the station kind the perception was chosen for (None: given)
     counts_named = bool(scenario.memory.counts_file)  # (else perception_for sets the model's)
     if classifier is None:
-        scenario, classifier = perception_for(scenario, hardware)
+        # (what is said of the p(z|s), a model's own or named, only where a memory reads it:
+        # not for the no-memory baseline)
+        scenario, classifier = perception_for(
+            scenario, hardware, memory=reads_counts(variant if policy is None else policy))
         chosen_for = hardware
     # Perception, memory and regions must agree on n when built, not at the first z = ±n.
     # A model trained for other regions is the user's model choice (ModelError: every command

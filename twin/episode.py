@@ -443,10 +443,12 @@ class HardwareEpisodes:
         model, fingerprint = f"a given {type(classifier).__name__}", None
         if classifier is None:
             from perception.model import weights_fingerprint
-            from perception.selection import model_dir_for, perception_for
+            from perception.selection import model_dir_for, perception_for, reads_counts
 
-            # Resolved here, not inside MakeController, so the log can name the p(z|s) in use.
-            scenario, classifier = perception_for(scenario, True)
+            # Resolved here, not inside MakeController, so the log can name the p(z|s) in use
+            # (its warnings only where the variant's memory reads it).
+            scenario, classifier = perception_for(scenario, True,
+                                                  memory=reads_counts(variant))
             model = model_dir_for(scenario, "real")
             fingerprint = weights_fingerprint(model)
         self.scenario, self.variant = scenario, variant
