@@ -419,55 +419,28 @@ def _train_into(args, scenario, cfg, seed, out) -> int:
             raise CliError(f"--cv-blocks: {e}") from None
     cv_report = None
     if args.cv:
-        from perception.cv import cross_validate, format_cv
-
         if args.synthetic and not twin_only:
             print(f"note: cross-validation uses the --data series only (not the {synthetic_n} "
                   "--synthetic series the model trains on: recorded in training.json, "
                   "synthetic_excluded)")
         print(f"cross-validating: {args.cv} folds x {args.cv_repeats} repeat(s), "
               f"{args.ensemble} member(s) per fold")
-        try:
-            cv_report = cross_validate(real, tcn_config, cfg, folds=args.cv,
-                                       members=args.ensemble, repeats=args.cv_repeats,
-                                       log=None if args.quiet else print, unlabeled=unlabeled,
-                                       pseudo_threshold=args.pseudo_threshold)
-        except ValueError as e:
-            raise CliError(f"--cv {args.cv}: {e}") from None
-        print(format_cv(cv_report))
+        cv_report = _cross_validate(args, real, tcn_config, cfg, unlabeled, f"--cv {args.cv}",
+                                    folds=args.cv, repeats=args.cv_repeats)
 
     session_report = None
     if args.cv_sessions:
-        from perception.cv import cross_validate, format_cv
-
         print(f"cross-validating: leave one recording session out, {args.ensemble} member(s) "
               "per fold")
-        try:
-            session_report = cross_validate(real, tcn_config, cfg, members=args.ensemble,
-                                            log=None if args.quiet else print,
-                                            unlabeled=unlabeled,
-                                            pseudo_threshold=args.pseudo_threshold,
-                                            by_session=True)
-        except ValueError as e:
-            raise CliError(f"--cv-sessions: {e}") from None
-        print(format_cv(session_report))
+        session_report = _cross_validate(args, real, tcn_config, cfg, unlabeled,
+                                         "--cv-sessions", by_session=True)
 
     blocks_report = None
     if args.cv_blocks:
-        from perception.cv import cross_validate, format_cv
-
         print(f"cross-validating: {args.cv} blocked folds (runs of one session and label cut "
               f"into consecutive parts), {args.ensemble} member(s) per fold")
-        try:
-            blocks_report = cross_validate(real, tcn_config, cfg, folds=args.cv,
-                                           members=args.ensemble,
-                                           log=None if args.quiet else print,
-                                           unlabeled=unlabeled,
-                                           pseudo_threshold=args.pseudo_threshold,
-                                           by_blocks=True)
-        except ValueError as e:
-            raise CliError(f"--cv-blocks: {e}") from None
-        print(format_cv(blocks_report))
+        blocks_report = _cross_validate(args, real, tcn_config, cfg, unlabeled, "--cv-blocks",
+                                        folds=args.cv, by_blocks=True)
 
     def on_member(j, res):
         if args.ensemble > 1:
@@ -643,6 +616,22 @@ def _train(args, cfg, tcn_config, train_set, valid_set, unlabeled, real, on_memb
     result = train_ensemble(train_set, valid_set, tcn_config, cfg, members=args.ensemble,
                             on_member=on_member, on_epoch=on_epoch, epoch_iter=epoch_iter)
     return result, pseudo, train_set.lengths
+
+
+def _cross_validate(args, real, tcn_config, cfg, unlabeled, option: str, **split) -> dict:
+    """`perception.cv.cross_validate` of the recipe on the --data series, `split` its folds
+    (stratified `folds`/`repeats`, `by_session`, `by_blocks`), printed; a refusal of the split
+    is the CliError of `option`."""
+    from perception.cv import cross_validate, format_cv
+
+    try:
+        report = cross_validate(real, tcn_config, cfg, members=args.ensemble,
+                                log=None if args.quiet else print, unlabeled=unlabeled,
+                                pseudo_threshold=args.pseudo_threshold, **split)
+    except ValueError as e:
+        raise CliError(f"{option}: {e}") from None
+    print(format_cv(report))
+    return report
 
 
 def _command_line(args, seed) -> str:

@@ -531,19 +531,25 @@ def test_a_store_is_checked_per_unit_without_the_identitys_sizes(tmp_path):
         StudyStore.open_for(tmp_path / "s", _identity(), "yaml", resume=True)
 
 
+def _store_of_an_older_version(out):
+    """`out`, a study folder whose store holds one unit and lacks the tables added since
+    (`runs`, `unit_runs`), as an older ffc-twin made it."""
+    st = StudyStore.open_for(out, _identity(), "yaml", resume=False)
+    st.write_rows(0, "a", [(0, "a", 0, 0.1, 5, "no_stop", 0, "")], [], 0.01)
+    st.close()
+    with sqlite3.connect(out / "study.sqlite") as db:
+        db.executescript("DROP TABLE unit_runs; DROP TABLE runs;")
+    db.close()
+    return out
+
+
 def test_each_run_that_adds_units_records_its_versions(tmp_path, monkeypatch):
     """`unit_versions`: every version set with its (unit, variant) runs, in the order they
     first ran; runs of the same versions are one set; a run whose first unit rolled back, or
     that added none, records nothing; units of a store made before the tables: unknown."""
     import twin
 
-    out = tmp_path / "s"
-    st = StudyStore.open_for(out, _identity(), "yaml", resume=False)
-    st.write_rows(0, "a", [(0, "a", 0, 0.1, 5, "no_stop", 0, "")], [], 0.01)
-    st.close()
-    with sqlite3.connect(out / "study.sqlite") as db:  # (as a store of an older version)
-        db.executescript("DROP TABLE unit_runs; DROP TABLE runs;")
-    db.close()
+    out = _store_of_an_older_version(tmp_path / "s")
     for version, units in (("0.1.0", (1, 2)), ("0.2.0", ()), ("0.1.0", (3,)), ("0.3.0", (4,))):
         monkeypatch.setattr(twin, "__version__", version)
         st = StudyStore.open_for(out, _identity(), "yaml", resume=True)
@@ -564,13 +570,7 @@ def test_each_run_that_adds_units_records_its_versions(tmp_path, monkeypatch):
 def test_a_refused_resume_leaves_a_store_of_an_older_version_as_it_was(tmp_path):
     """A resume refused (another study's identity) added the tables an older store lacks
     (`runs`, `unit_runs`) to a store it did not take; one that passes its checks adds them."""
-    out = tmp_path / "s"
-    st = StudyStore.open_for(out, _identity(), "yaml", resume=False)
-    st.write_rows(0, "a", [(0, "a", 0, 0.1, 5, "no_stop", 0, "")], [], 0.01)
-    st.close()
-    with sqlite3.connect(out / "study.sqlite") as db:  # (as a store of an older version)
-        db.executescript("DROP TABLE unit_runs; DROP TABLE runs;")
-    db.close()
+    out = _store_of_an_older_version(tmp_path / "s")
 
     def tables():
         with sqlite3.connect(out / "study.sqlite") as db:
