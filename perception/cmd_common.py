@@ -152,8 +152,7 @@ def training_hashes(model_dir) -> tuple[set | None, str]:
         return {item["sha1"] for item in split["train"]}, ""
     except FileNotFoundError:
         return None, f"{split_file}: not found"
-    except (OSError, KeyError, TypeError, ValueError, ModelError) as e:  # ValueError: JSON,
-        # UTF-8
+    except (OSError, KeyError, TypeError, ValueError, ModelError) as e:  # (ValueError: JSON)
         return None, f"{split_file}: unreadable ({getattr(e, 'strerror', None) or e})"
 
 
