@@ -70,7 +70,7 @@ def load_model_and_data(args, scenario, deduplicate: bool = True):
               f"({model_dir / 'split.json'}); `--split validation` keeps only series it never "
               "trained on", file=sys.stderr)
     elif seen is None:  # (no readable split.json of these weights: nothing says 0)
-        print(unknown_overlap_note(model_dir), file=sys.stderr)
+        print(unknown_overlap_note(training_hashes(model_dir)[1]), file=sys.stderr)
     new = unknown_sessions(clf, ds, model_dir)
     if new:
         anchors = sorted({t["anchor"] for t in clf.transitions if t is not None})
@@ -98,20 +98,12 @@ def training_side(model_dir) -> tuple[set, set] | None:
     """(recording sessions, content hashes) of the model's training side, from its split.json;
     None when it has no readable one. A session named by its folder comes from a path written
     relative to the training's working directory: match the series by hash as well."""
-    import json
-    from pathlib import Path
-
     from perception.data import session_of
-    from perception.model import ModelError, stamp_mismatch
 
-    try:
-        split = json.loads((Path(model_dir) / "split.json").read_text())
-        if stamp_mismatch(split, model_dir, "split.json"):
-            return None  # (another model's split: `--split` names it)
-        return ({session_of(item["file"]) for item in split["train"]},
-                {item["sha1"] for item in split["train"]})
-    except (OSError, KeyError, TypeError, ValueError, ModelError):  # ValueError: JSON, UTF-8
-        return None
+    side, _ = _read_training_side(
+        model_dir, lambda items: ({session_of(item["file"]) for item in items},
+                                  {item["sha1"] for item in items}))
+    return side
 
 
 def unknown_sessions(clf, ds, model_dir=None) -> dict | None:
@@ -134,10 +126,10 @@ def unknown_sessions(clf, ds, model_dir=None) -> dict | None:
     return dict(sorted(collections.Counter(s for s in sessions if s not in known).items()))
 
 
-def training_hashes(model_dir) -> tuple[set | None, str]:
-    """(content hashes of the series the model in `model_dir` trained on, "") from its
-    split.json, or (None, why not): none there, unreadable (not UTF-8 text or not JSON
-    included), or written for other weights (its `model_sha256` stamp)."""
+def _read_training_side(model_dir, take):
+    """(`take`(the items of the training side of the split.json in `model_dir`), "") or
+    (None, why not): none there, unreadable (not UTF-8 text or not JSON included, an item
+    `take` finds malformed), or written for other weights (its `model_sha256` stamp)."""
     import json
     from pathlib import Path
 
@@ -149,11 +141,17 @@ def training_hashes(model_dir) -> tuple[set | None, str]:
         why = stamp_mismatch(split, model_dir, "split.json")
         if why:
             return None, why  # (another model's split: `--split` refuses it too)
-        return {item["sha1"] for item in split["train"]}, ""
+        return take(split["train"]), ""
     except FileNotFoundError:
         return None, f"{split_file}: not found"
     except (OSError, KeyError, TypeError, ValueError, ModelError) as e:  # (ValueError: JSON)
         return None, f"{split_file}: unreadable ({getattr(e, 'strerror', None) or e})"
+
+
+def training_hashes(model_dir) -> tuple[set | None, str]:
+    """(content hashes of the series the model in `model_dir` trained on, "") from its
+    split.json, or (None, why not) (`_read_training_side`)."""
+    return _read_training_side(model_dir, lambda items: {item["sha1"] for item in items})
 
 
 def training_overlap(model_dir, hashes) -> int | None:
@@ -168,12 +166,9 @@ def training_overlap(model_dir, hashes) -> int | None:
     return sum(h in trained for h in hashes)
 
 
-def unknown_overlap_note(model_dir) -> str:
+def unknown_overlap_note(why: str) -> str:
     """The stderr note of an evaluation or export over `--split all` whose overlap with the
-    model's training split is unknown (`training_overlap` None), '' where it is known."""
-    trained, why = training_hashes(model_dir)
-    if trained is not None:
-        return ""
+    model's training split is unknown (`training_overlap` None; `why`: `training_hashes`')."""
     return (f"note: how many of these series the model trained on is unknown ({why}): a figure "
             "or p(z|s) over them may count training series (`in_training_split` null); a model "
             "folder with its own split.json tells, and `--split validation` keeps only series it "
