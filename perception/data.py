@@ -55,6 +55,7 @@ Policy (what the loaders accept, repair or reject):
 
 import dataclasses as dc
 import hashlib
+import itertools
 import math
 import os
 import re
@@ -897,21 +898,17 @@ def blocked_kfold(files, labels, folds: int):
     order = sorted(range(len(files)), key=lambda i: (sessions[i], i if numbers[i] is None
                                                      else numbers[i], i))
     fold_of = np.empty(len(files), dtype=np.int64)
-    start = run = 0
-    while start < len(order):
-        first = order[start]
-        end = start + 1
-        while end < len(order) and sessions[order[end]] == sessions[first] \
-                and labels[order[end]] == labels[first]:
-            end += 1
-        length = end - start
-        for j in range(length):
-            fold_of[order[start + j]] = (j * folds // length + run) % folds
-        start, run = end, run + 1
+    runs = 0
+    for r, (_, group) in enumerate(itertools.groupby(order,
+                                                     key=lambda i: (sessions[i], labels[i]))):
+        run = list(group)
+        for j, i in enumerate(run):
+            fold_of[i] = (j * folds // len(run) + r) % folds
+        runs = r + 1
     empty = [f for f in range(folds) if not (fold_of == f).any()]
     if empty:
         raise ValueError(f"blocked {folds}-fold split: fold(s) {', '.join(map(str, empty))} "
-                         f"would hold no series ({len(labels)} series in {run} run(s) of one "
+                         f"would hold no series ({len(labels)} series in {runs} run(s) of one "
                          "session and one label, each cut into consecutive parts): use fewer "
                          "folds")
     return [(np.flatnonzero(fold_of != f), np.flatnonzero(fold_of == f)) for f in range(folds)]

@@ -772,9 +772,9 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
 
     # The per-series out-of-fold predictions go to CSV files beside training.json.
     prediction_files = []
-    for field, _, csv_name in CV_FIELDS:
-        report = {"cv": cv_report, "cv_sessions": session_report,
-                  "cv_blocks": blocks_report}[field]
+    reports = {"cv": cv_report, "cv_sessions": session_report, "cv_blocks": blocks_report}
+    for field, csv_name in CV_FIELDS:
+        report = reports[field]
         if report is None:
             continue
         summary[field] = {key: v for key, v in report.items()
@@ -788,7 +788,6 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
             summary[field]["contains_validation_series"] = sum(f in held
                                                                for f in valid_set.files)
             summary[field]["synthetic_excluded"] = sum(f not in held for f in train_set.files)
-        if "predictions" in report:
             write_predictions(report, out / csv_name, path_of=_portable)
             summary[field]["predictions_file"] = csv_name
             prediction_files.append(csv_name)
@@ -925,7 +924,7 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
         cv_text += (f"\n## Strokes away from the trained ones (blocked CV, "
                     f"{recipe('cv_blocks')})\n\n" + excluded_text("cv_blocks")
                     + "```\n" + format_cv(blocks_report) + "\n```\n")
-    ran = [field for field, _, _ in CV_FIELDS if field in summary]
+    ran = [field for field, _ in CV_FIELDS if field in summary]
     if train_config.select == "last":
         spread = (f"each validation series is {100 / conf.sum():.1f} % of the figure above, so "
                   "expect a few points of spread between splits")
@@ -938,8 +937,8 @@ def save_training(out, result: TrainResult, *, train_set: Dataset, valid_set: Da
             caveat = ("The validation split chose no epoch (a fixed epoch count, the final "
                       "weights kept). The cross-validation below chose nothing either, but it "
                       "held out every series the validation split is drawn from, these "
-                      f"{inside} validation series included (`contains_validation_series` in training.json): where this "
-                      "recipe was chosen by comparing CV figures, the validation split took "
+                      f"{inside} validation series included (`contains_validation_series` in "
+                      "training.json): where this recipe was chosen by comparing CV figures, the validation split took "
                       "part in that choice and is no untouched hold-out. The cross-validation "
                       f"figure is the estimate to quote; {spread}.")
     else:
@@ -1023,9 +1022,8 @@ Files: `model.safetensors` (weights{', all members' if k > 1 else ''}), `config.
 
 # training.json's field of each cross-validation report and the CSV of its out-of-fold
 # predictions (stratified --cv, --cv-sessions, --cv-blocks).
-CV_FIELDS = (("cv", "stratified", "cv_predictions.csv"),
-             ("cv_sessions", "session", "cv_sessions_predictions.csv"),
-             ("cv_blocks", "blocks", "cv_blocks_predictions.csv"))
+CV_FIELDS = (("cv", "cv_predictions.csv"), ("cv_sessions", "cv_sessions_predictions.csv"),
+             ("cv_blocks", "cv_blocks_predictions.csv"))
 # What `save_training` writes into a model folder (some only with CV or session maps): an
 # existing one is not overwritten without --force.
 TRAINING_OUTPUTS = ("model.safetensors", "config.json", "training_curve.csv",
