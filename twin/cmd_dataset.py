@@ -136,6 +136,7 @@ def _warn_stroke_fit(scenario, engine: str, lengths) -> None:
         TRAINED_RANGE_SLACK,
         ScenarioFitWarning,
         scenario_model_strokes,
+        trained_range,
     )
 
     few, many = int(min(lengths)), int(max(lengths))
@@ -149,25 +150,21 @@ def _warn_stroke_fit(scenario, engine: str, lengths) -> None:
         trained = scenario_model_strokes(scenario)
     except ModelError as e:  # (the dataset is written: its model's bad record is said, not raised)
         trained, own = None, f" (the scenario's model's own range cannot be read: {e})"
-    def reads() -> str:
-        """What the scenario's model reads: its own T (a broken folder: nothing said)."""
-        try:
-            return f"reads the first T = {model_length(model)}"
+    low, high, _ = trained_range(trained)  # (the range `simulate`'s stroke_fit holds them to)
+    if few < low or many > high:
+        try:  # (what the scenario's model reads: its own T; a broken folder: nothing said)
+            said = f"reads the first T = {model_length(model)}"
         except ModelError:
-            return ""
-
-    if trained is None:
-        lo, hi = PUBLISHED_STROKE_SAMPLES
-        if few < lo or many > hi:
+            said = ""
+        if trained is None:
+            lo, hi = PUBLISHED_STROKE_SAMPLES
             # (a model of the scenario's own reads at its own T; the shipped ones at theirs)
-            what = (f"the scenario's perception model {reads()}" if scenario.perception.model_dir
-                    and reads() else _models_read(scenario))
+            what = (f"the scenario's perception model {said}" if scenario.perception.model_dir
+                    and said else _models_read(scenario))
             warnings.warn(f"{series}; the published strokes have {lo}-{hi}{own}, and {what}",
                           ScenarioFitWarning, stacklevel=2)
-    else:
-        lo, hi = trained
-        if few < lo * (1 - TRAINED_RANGE_SLACK) or many > hi * (1 + TRAINED_RANGE_SLACK):
-            said = reads()
+        else:
+            lo, hi = trained
             warnings.warn(f"{series}; the scenario's perception model {model} was trained on "
                           f"strokes of {lo}-{hi} samples (stroke_samples in its training.json; "
                           f"warned beyond {100 * TRAINED_RANGE_SLACK:g} % past them)"
