@@ -910,8 +910,9 @@ def run(args) -> int:
 
         st = _stored_settings(args, stored, counts_name,
                               str(Path(args.log).parent / STORE_NAME))
-    _refuse_out_onto_inputs(args, settings=[st] + [e for e, _ in per_episode or []])
-    _warn_training_overlap(args, [st] + [e for e, _ in per_episode or []])
+    every = [st] + [e for e, _ in per_episode or []]  # (the study's and each episode's)
+    _refuse_out_onto_inputs(args, settings=every)
+    _warn_training_overlap(args, every)
     # After the inputs (one of those is refused even with --force), before the replay: a
     # study's own trials.csv was replaced unasked. A device or stdout is no existing file.
     if existing_output_file(args.out) and not args.force:
