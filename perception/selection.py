@@ -155,6 +155,41 @@ def training_overlap_note(counts_file, *, drawn: bool = False) -> str:
             f"strokes the model never saw give, and {effect} ({how})")
 
 
+class ReplayTrainingOverlapWarning(UserWarning):
+    """The emulator replays recordings the perception model trained on (`hil run
+    --emulator-info` of a replay emulator): the episode's perceptions are optimistic, and its
+    outcome tests the plumbing, not how well the model reads strokes it never saw."""
+
+
+def replay_overlap_note(folder, model_dir, n: int) -> str:
+    """A note for a replay of `folder` (published format) perceived by the model in
+    `model_dir`, where some of its series are ones the model trained on (by content hash,
+    against its split.json), or where that cannot be told; '' where none are, or where the
+    folder cannot be read now (the emulator read it when it started; its own errors said
+    why). The default emulator folder, offset_sweep, is mostly the shipped model's training
+    series, and a run against it used to say nothing of it."""
+    from perception import data as D
+    from perception.cmd_common import training_hashes
+
+    try:
+        hashes = {D.series_hash(sf.values) for sf, _ in D.read_labelled_folder(folder, n=n)}
+    except (D.DataError, OSError):
+        return ""
+    trained, why = training_hashes(model_dir)
+    test = ("replay a folder of recordings the model never trained on to measure perception; "
+            "as it is, the run tests the plumbing")
+    if trained is None:
+        return (f"the emulator replays {folder}; whether the perception model {model_dir} "
+                f"trained on its series is unknown ({why}): if it did, the episode's "
+                f"perceptions are optimistic ({test})")
+    seen = len(hashes & trained)
+    if not seen:
+        return ""
+    return (f"the emulator replays {folder}: {seen} of its {len(hashes)} series are ones the "
+            f"perception model {model_dir} trained on, so the episode's perceptions are "
+            f"optimistic ({test})")
+
+
 def reads_counts(variant) -> bool:
     """Whether the controller variant `variant` (a name of `reliability.memory.POLICIES`, or a
     policy) believes a p(z|s): every policy but the no-memory baseline (`NoMemoryPolicy`:

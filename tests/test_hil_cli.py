@@ -149,6 +149,9 @@ def test_hil_run_cli_against_the_replay_emulator(tmp_path, published_data):
             capture_output=True, text=True, timeout=120)
     assert out.returncode in (0, 1), out.stderr
     assert "streams faster" not in out.stderr
+    # offset_sweep is mostly the default model's training series: the run says so
+    assert "ffc-twin: warning: --emulator-info" in out.stderr
+    assert "of its 360 series are ones the perception model" in out.stderr
     record = json.loads(out.stdout.strip().splitlines()[-1])
     # (the replay's timing decides the outcome; exit 1 is a fault's, any stop's is 0)
     assert out.returncode == (1 if record["outcome"] == "fault" else 0), record["outcome"]

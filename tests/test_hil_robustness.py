@@ -631,3 +631,79 @@ def test_an_arm_reply_without_a_line_end_is_a_named_arm_link_fault():
     assert (f"arm link: garbled reply to `status` (127.0.0.1:{port}): over "
             f"{ArmClient.MAX_REPLY_BYTES} bytes without a line end") in str(e.value), e.value
     assert len(client._buf) <= ArmClient.MAX_REPLY_BYTES  # (dropped, not kept)
+
+
+# --- what a replay emulator streams -----------------------------------------------------------
+
+def _replay_folder(folder, lengths):
+    """A published-format folder of one series per status -3..3, of the given lengths."""
+    folder.mkdir()
+    lines = []
+    for status, length in zip(range(-3, 4), lengths, strict=True):
+        rows = "".join(f"{status} {i % 7} {2 * i}\n" for i in range(length))
+        (folder / f"s{status + 3}.txt").write_text(rows)
+        lines.append(f"s{status + 3}.txt {status}\n")
+    (folder / "index.txt").write_text("".join(lines))
+    return folder
+
+
+def test_the_replay_bank_refuses_a_recording_over_twice_the_series_length(tmp_path):
+    """A 140-sample recording (a faster sample rate) streamed at the sensor's rate passes the
+    host's rate checks, and its model read the first T = 66 samples: refused up front, named."""
+    from twin.hil_emulator import EmulatorError, ReplayBackend, replay_choice_rng
+
+    scenario = LoadScenario()
+    assert scenario.perception.length == 66
+    ok = _replay_folder(tmp_path / "ok", [70, 66, 132, 60, 68, 69, 70])
+    backend = ReplayBackend(scenario, ok, 0.0, replay_choice_rng(0))
+    assert backend.folder == str(ok.resolve())
+    long = _replay_folder(tmp_path / "long", [70, 66, 133, 60, 68, 69, 70])
+    with pytest.raises(EmulatorError, match=r"s2.txt.*twice perception.length = 66"):
+        ReplayBackend(scenario, long, 0.0, replay_choice_rng(0))
+
+
+def test_the_ready_file_names_the_replay_folder(tmp_path):
+    from twin import hil_emulator as emu
+
+    scenario = LoadScenario()
+    folder = _replay_folder(tmp_path / "rec", [70] * 7)
+    backend = emu.ReplayBackend(scenario, folder, 0.0, emu.replay_choice_rng(0))
+    emulator = emu.Emulator(scenario, backend, port=0, serial_link="", seed=0)
+    try:
+        assert emulator.info()["replay_data"] == str(folder.resolve())
+    finally:
+        emulator.close()
+
+
+def test_a_replay_of_training_series_is_named_and_a_replay_of_others_is_not(tmp_path,
+                                                                             published_data):
+    """`hil run` against a replay emulator: the default folder, offset_sweep, is mostly the
+    shipped model's training series, and a run against it said nothing of it."""
+    import shutil
+
+    from perception.model import default_model_dir
+    from perception.selection import replay_overlap_note
+
+    model = default_model_dir()
+    trained = json.loads((model / "split.json").read_text())["train"]
+    validation = json.loads((model / "split.json").read_text())["validation"]
+    folder = tmp_path / "rec"
+    folder.mkdir()
+    for name, item in (("t.txt", trained[0]), ("v.txt", validation[0])):
+        shutil.copyfile(published_data / item["file"].split("published/", 1)[1],
+                        folder / name)
+    (folder / "index.txt").write_text(f"t.txt {trained[0]['label']}\n"
+                                      f"v.txt {validation[0]['label']}\n")
+    note = replay_overlap_note(folder, model, 3)
+    assert f"the emulator replays {folder}: 1 of its 2 series are ones the perception model" \
+        in note and "optimistic" in note
+    (folder / "index.txt").write_text(f"v.txt {validation[0]['label']}\n")
+    assert replay_overlap_note(folder, model, 3) == ""
+    # a model folder that cannot tell (no split.json of its weights): said to be unknown
+    copy = tmp_path / "model"
+    shutil.copytree(model, copy)
+    (copy / "split.json").unlink()
+    note = replay_overlap_note(folder, copy, 3)
+    assert "is unknown" in note and "split.json: not found" in note
+    full = replay_overlap_note(published_data / "offset_sweep", model, 3)
+    assert "of its 360 series are ones the perception model" in full

@@ -5,6 +5,7 @@ import json
 import os
 import re
 import sys
+import warnings
 from pathlib import Path
 
 from twin.cli_common import (
@@ -367,14 +368,16 @@ def _run_episode(args) -> int:
     # on a real rig, and where --sensor-device names another sensor than the ready file's
     # (the session, from the emulator's hello, is then still recorded: it is the arm's).
     emulator_seed = None
+    replay_folder = None  # (the folder the emulator's sensor replays, where it says so)
     if args.emulator_info:
         info = _read_ready_file(Path(args.emulator_info))
         h = dc.replace(h, sensor_device=info["serial"], arm_port=info["arm_port"],
                        arm_host=info["host"])
         emulator_seed = info.get("seed")
+        replay_folder = info.get("replay_data")
     if args.sensor_device is not None:
         h = dc.replace(h, sensor_device=args.sensor_device)
-        emulator_seed = None
+        emulator_seed = replay_folder = None
     if args.arm_port is not None:
         h = dc.replace(h, arm_port=args.arm_port)
     if args.log is not None:
@@ -425,7 +428,12 @@ def _run_episode(args) -> int:
                        "`ffc-twin hil emulator`")
     variant = "without_memory" if args.no_memory else "with_memory"
     from perception.model import ModelError, weights_fingerprint
-    from perception.selection import model_dir_for, model_matrix
+    from perception.selection import (
+        ReplayTrainingOverlapWarning,
+        model_dir_for,
+        model_matrix,
+        replay_overlap_note,
+    )
     from twin.cmd_simulate import STUDY_COUNTS_WORDS
     from twin.provenance import scenario_record, versions
 
@@ -445,6 +453,11 @@ def _run_episode(args) -> int:
         # What perceives and what the memory believes, as `simulate` says them
         # (`perception.selection.perception_for`, the real recordings' domain).
         model = model_dir_for(scenario, "real")
+        if isinstance(replay_folder, str) and replay_folder:
+            note = replay_overlap_note(replay_folder, model, scenario.regions.n)
+            if note:
+                warnings.warn(f"--emulator-info {args.emulator_info}: {note}",
+                              ReplayTrainingOverlapWarning, stacklevel=1)
         counts = None if args.no_memory else \
             scenario.memory.counts_file or str(model_matrix(model)[0] or "")
         from twin.scenario_fit import scenario_source

@@ -164,12 +164,14 @@ def check_bind_address(host: str, allow_remote: bool) -> None:
 
 
 def read_published_folder(folder, n: int = 3, min_length: int = 1,
-                          min_length_why: str = "") -> dict:
+                          min_length_why: str = "", max_length: int | None = None,
+                          max_length_why: str = "") -> dict:
     """{label: [series (L, 3)]} of a published-format folder, read by the project's loader and
     its policy (`perception.data`: CRLF, blank lines, isolated NaN samples repaired by
     interpolation with a RepairWarning naming the file and lines, errors naming file and line).
     A series shorter than `min_length` is refused (`min_length_why`: where it comes from): it
-    would stream a stroke the host faults. (A glitched recording was once left out in silence:
+    would stream a stroke the host faults; one longer than `max_length` (None: no ceiling) too,
+    named here rather than as the host's fault of the stroke that drew it. (A glitched recording was once left out in silence:
     a label whose every file had one was then "no series for status".)"""
     from perception import data as D
 
@@ -180,7 +182,9 @@ def read_published_folder(folder, n: int = 3, min_length: int = 1,
             raise D.DataError(D.folder_not_found(folder))
         # (refused where a `dataset generate --force` swaps the folder meanwhile)
         for sf, label in D.read_labelled_folder(folder, n=n, min_length=min_length,
-                                                min_length_why=min_length_why):
+                                                min_length_why=min_length_why,
+                                                max_length=max_length,
+                                                max_length_why=max_length_why):
             D.warn_repaired(sf)
             bank.setdefault(label, []).append(sf.values)
     except D.DataError as e:
@@ -198,9 +202,18 @@ class ReplayBackend:
     def __init__(self, scenario, folder, offset_mm: float, rng):
         self._r = scenario.regions
         h = scenario.hardware
+        # The ceiling is the loaders' (`perception.data.load_dataset`): a recording longer
+        # than 2T streams a stroke whose duration fits its sample count, so the host's rate
+        # checks pass it and its model reads the first T samples, under half of it.
+        t = scenario.perception.length
         self._bank = read_published_folder(
             folder, self._r.n, min_length=h.min_stroke_samples,
-            min_length_why="hardware.min_stroke_samples: the host faults a shorter stroke")
+            min_length_why="hardware.min_stroke_samples: the host faults a shorter stroke",
+            max_length=2 * t,
+            max_length_why=f"the ceiling is twice perception.length = {t}: the host's model "
+                           f"reads only the first {t} samples, under half of this series; "
+                           "recorded at a higher sample rate?")
+        self.folder = str(Path(folder).resolve())
         missing = [s for s in range(-self._r.n, self._r.n + 1) if s not in self._bank]
         if missing:
             raise EmulatorError(f"replay folder {folder}: no series for status {missing}")
@@ -574,12 +587,14 @@ class Emulator:
         process's terminal. `seed` is the emulator's (--seed): its idle noise, the replay's
         series choice and the twin backend's sensor noise; `hil run --emulator-info` records
         it as the episode's `emulator_seed`; each arm client's hello reply tells its
-        `session` (0, 1, ...), which the run records as `emulator_session`."""
+        `session` (0, 1, ...), which the run records as `emulator_session`. `replay_data`: the
+        replay backend's folder (absolute; None for the twin), which `hil run` checks against
+        its model's training split (a replay of training series is no accuracy test)."""
         return {"pid": os.getpid(), "host": self.host, "arm_port": self.port,
                 "serial": None if self.sensor_dead else self.serial_path,
                 "serial_link": self.serial_link,
                 "protocol": PROTOCOL_VERSION, "backend": type(self.backend).__name__,
-                "seed": self.seed}
+                "seed": self.seed, "replay_data": getattr(self.backend, "folder", None)}
 
     def _drop_sensor(self, why: str):
         """The sensor is gone (an injected sensor_drop, or its pty failing): close the pty,
