@@ -120,7 +120,11 @@ def run_batched(policy, variant: str, trials, offsets_mm, seeds, perceive, rng, 
         if idx.size == 0:
             break
         uk = u[idx]
-        if k > 0:
+        # Every stroke lands ε ~ N(0, σ²) mm off its target, the first (a zero move) too: the
+        # physics arm's (twin.primitive), the memory's kernel and the exact analysis apply
+        # T(.|s, u = 0) at iteration 0 as well. (Once skipped here: the bank tier's first
+        # stroke then hit the commanded offset, another world than the one it was checked on.)
+        if k > 0 or actuation_sigma_mm > 0:
             move = uk * width_mm
             if actuation_sigma_mm > 0:
                 move = move + rng.normal(0.0, actuation_sigma_mm, size=idx.size)

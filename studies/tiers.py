@@ -114,7 +114,8 @@ class MatrixTier(_BatchedTier):
     clipped actuation kernel when `memory.actuation_sigma_mm` > 0), s0 = the status of the
     continuous initial offset. Exactly the model of `reliability.analysis`, so a large matrix
     study must agree with the exact analysis (a test). `true_offset_mm` is recorded only at
-    iteration 0 (the world has statuses, not offsets, after that).
+    iteration 0 (the world has statuses, not offsets, after that), and not even there with
+    actuation noise (the first stroke lands off the initial offset).
     """
 
     name = "matrix"
@@ -135,11 +136,16 @@ class MatrixTier(_BatchedTier):
         res = run_matrix_episodes(policy, s0.astype(np.int64), rng,
                                   truth_matrix=self.policy("with_memory").matrix,
                                   truth_kernel=self.truth_kernel, record_iterations=True)
-        return columns_from_matrix(variant, unit, res)
+        return columns_from_matrix(variant, unit, res,
+                                   first_offset_known=self.truth_kernel is None)
 
 
-def columns_from_matrix(variant, unit, res) -> Columns:
-    """Columns of a `run_matrix_episodes(..., record_iterations=True)` result."""
+def columns_from_matrix(variant, unit, res, first_offset_known: bool = True) -> Columns:
+    """Columns of a `run_matrix_episodes(..., record_iterations=True)` result.
+    `first_offset_known` False (actuation noise: the first stroke, a zero move, lands off the
+    initial offset through the kernel): `true_offset_mm` NaN at iteration 0 as well; the
+    initial offset there once contradicted the row's own `true_status` (12 % of the rows at
+    σ = 0.1 mm)."""
     from reliability.algorithm1 import OUTCOME_CODES
 
     B, K = res["action"].shape
@@ -152,7 +158,8 @@ def columns_from_matrix(variant, unit, res) -> Columns:
     iterations = {
         "trial": trials[b_idx], "iteration": k_idx.astype(np.int64),
         "action": res["action"][b_idx, k_idx], "true_status": true_status,
-        "true_offset_mm": np.where(k_idx == 0, unit.offsets_mm[b_idx], np.nan),
+        "true_offset_mm": np.where((k_idx == 0) & first_offset_known,
+                                   unit.offsets_mm[b_idx], np.nan),
         "perception": res["perception"][b_idx, k_idx],
         "estimate": res["estimate"][b_idx, k_idx],
         "reliability": res["reliability"][b_idx, k_idx],

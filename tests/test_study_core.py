@@ -628,3 +628,50 @@ def test_the_truth_note_counts_strokes_whose_label_the_physics_contradicts():
             store.truth_note((-0.25, 0.25), 0.02, "correct_stop")
     finally:
         store.close()
+
+
+def test_with_actuation_noise_every_tier_lands_the_first_stroke_off_and_says_it_truly():
+    """σ > 0: the physics arm lands every stroke ε off its target, the first (a zero move) too,
+    and the memory's kernel and the exact analysis apply T(.|s, u = 0) at iteration 0. The bank
+    tier once skipped ε there (its first stroke at the commanded offset), and the matrix tier
+    recorded the initial offset beside a status its kernel had already moved (12 % of rows)."""
+    import dataclasses as dc
+
+    from studies.seeds import plan_units
+    from studies.tiers import MatrixTier
+    from twin.regions import status_of_offset
+    from twin.scenario import DumpScenario, LoadScenario
+
+    M = matrix_from_counts(STUDY_COUNTS)
+    nom = NoMemoryPolicy(M, max_iterations=3, n=3)
+    edges, w = [-0.25, 0.25], 0.5
+    offs = np.linspace(-1.6, 1.6, 40)
+    kw = dict(edges_mm=edges, width_mm=w, n=3, max_iterations=3)
+    cols = run_batched(nom, "without_memory", np.arange(40), offs, np.arange(40),
+                       lambda s, e, rng: s, np.random.default_rng(0), actuation_sigma_mm=0.1,
+                       **kw)
+    first = cols.iterations["iteration"] == 0
+    e = cols.iterations["true_offset_mm"][first]
+    assert np.all(e != offs)  # ε at the first stroke too
+    assert np.std(e - offs) == pytest.approx(0.1, rel=0.35)
+    assert np.array_equal(status_of_offset(e, edges, w, 3, clip=True),
+                          cols.iterations["true_status"][first])
+    # σ = 0: no draw, the first stroke at the commanded offset, as before
+    exact = run_batched(nom, "without_memory", np.arange(40), offs, np.arange(40),
+                        lambda s, e, rng: s, np.random.default_rng(0), **kw)
+    assert np.array_equal(exact.iterations["true_offset_mm"][
+        exact.iterations["iteration"] == 0], offs)
+
+    units = plan_units(7, 300, 300, (-1.75, 1.75))
+    for sigma, known in ((0.1, False), (0.0, True)):
+        s = LoadScenario()
+        s = dc.replace(s, memory=dc.replace(s.memory, actuation_sigma_mm=sigma,
+                                            max_iterations=3))
+        tier = MatrixTier({"scenario_yaml": DumpScenario(s, "Default"),
+                           "scenario_name": "Default"})
+        c = tier.run_unit(units[0], "without_memory")
+        at0 = c.iterations["true_offset_mm"][c.iterations["iteration"] == 0]
+        if known:
+            assert np.array_equal(at0, units[0].offsets_mm)
+        else:
+            assert np.all(np.isnan(at0))  # (the status moved through the kernel: unknown)
