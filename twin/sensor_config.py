@@ -30,8 +30,10 @@ class SensorRandomization:
     friction_scale_range: list[float] = dc.field(default_factory=lambda: [0.8, 1.2])
     pad_stiffness_scale_range: list[float] = dc.field(default_factory=lambda: [0.9, 1.1])
     ffc_stiffness_scale_range: list[float] = dc.field(default_factory=lambda: [0.8, 1.2])
-    # Small misalignment of the FFC in the gripper: yaw about the insertion axis and pitch
-    # about the width axis (deg).
+    # Small misalignment of the FFC in the gripper (deg; surrogate engine only): "yaw" is the
+    # in-plane roll about the FFC's thickness axis (the pad normal, world y), added to
+    # `surrogate.tilt` so one corner sits lower by w/2·tilt, not a turn about the insertion
+    # axis; pitch is about the width axis.
     yaw_deg_range: list[float] = dc.field(default_factory=lambda: [-0.3, 0.3])
     pitch_deg_range: list[float] = dc.field(default_factory=lambda: [-0.5, 0.5])
     # Insertion speed and depth (the stroke length in samples follows them).
