@@ -442,8 +442,13 @@ def fix_length(values: np.ndarray, length: int):
 
 
 def series_hash(values: np.ndarray) -> str:
-    """Content hash of a parsed series (independent of line endings and number formatting)."""
-    a = np.ascontiguousarray(np.asarray(values, dtype=np.float64))
+    """Content hash of a parsed series (independent of line endings and number formatting,
+    and of the sign of a zero)."""
+    # `+ 0.0` turns -0.0 into 0.0 (IEEE: -0 + +0 = +0 in round-to-nearest) and leaves every
+    # other value as it is: `-0 1 2` and `0 1 2` are one series (equal as numbers, the same
+    # network input), so a conflicting label between them is refused as a duplicate's. (No
+    # published file holds a -0: the shipped split.json hashes are unchanged.)
+    a = np.ascontiguousarray(np.asarray(values, dtype=np.float64) + 0.0)
     return hashlib.sha1(a.tobytes() + str(a.shape).encode()).hexdigest()
 
 

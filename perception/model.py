@@ -537,17 +537,18 @@ class Classifier:
 
     `model`: a Tcn or a list of Tcns sharing one TcnConfig (an ensemble: the probabilities are
     the mean of the members' softmax probabilities, computed in one stacked pass).
-    `predict(series_batch)` takes a (T, 3) or (N, T, 3) array, or a list of (L_i, 3) arrays of any
-    length; NaN samples are repaired (a `RepairWarning`) and lengths fixed with the loader's
-    policy (`perception.data`): a series under half the model's T samples, or with more than
-    10 % NaN/inf samples in all or in its first T, is a ValueError naming its index, counts
-    beyond any sensor reading a `RangeWarning`. It returns (z, probs): z (N,) int64 statuses in -n..n and probs (N, 7)
+    `predict(series_batch)` takes a (T, 3) or (N, T, 3) array, or a list of (L_i, 3) arrays of
+    lengths from T/2 to 2T; NaN samples are repaired (a `RepairWarning`) and lengths fixed with
+    the loader's policy (`perception.data`): a series under half the model's T samples or over
+    twice them, or with more than 10 % NaN/inf samples in all or in its first T, is a
+    ValueError naming its index, counts beyond any sensor reading anywhere in it a
+    `RangeWarning`. It returns (z, probs): z (N,) int64 statuses in -n..n and probs (N, 7)
     float32 class probabilities (columns = statuses -n..n). Runs under torch.inference_mode
-    (no_grad without autograd bookkeeping) on the
-    current `torch.get_num_threads()` threads (it never changes that setting). Safe to call
-    from several threads at once: each thread keeps its own fast-path workspace (for the
-    shipped 5-TCN ensemble in chunks of 64: 8.0 MB, up to ~16 MB with a remainder's set, held
-    while the Classifier lives; a deep copy starts without).
+    (no_grad without autograd bookkeeping) on the current `torch.get_num_threads()` threads
+    (it never changes that setting). Safe to call from several threads at once: each thread
+    keeps its own fast-path workspace (for the shipped 5-TCN ensemble in chunks of 64: 8.0 MB,
+    up to ~16 MB with a remainder's set, held while the Classifier lives; a deep copy starts
+    without).
     """
 
     # Series per fast-path call: chunks of 32-128 keep the per-layer activations in cache (on
@@ -603,15 +604,18 @@ class Classifier:
             items = [_as_float64(s) for s in series_batch]
             same = bool(items) and all(s.shape == items[0].shape for s in items)
             arr = np.stack(items) if same and items[0].ndim == 2 else None
-        # The common case (long enough, every value a float32 number) needs no repair: one cut
-        # and cast for the batch (a list of 1024 raw 70-sample series: 8.7 -> 1.6 ms here).
-        if arr is not None and arr.shape[2] == c and arr.shape[1] >= length:
+        # The common case (between T and the ceiling, every value a float32 number) needs no
+        # repair: one cut and cast for the batch (a list of 1024 raw 70-sample series: 8.7 ->
+        # 1.6 ms here). A longer batch takes the slow path, which refuses it by index.
+        if arr is not None and arr.shape[2] == c and length <= arr.shape[1] <= 2 * length:
             # Over the whole series (a NaN anywhere propagates: the slow path counts them), as
-            # the loader's limit holds for all of it too.
+            # the loader's limit holds for all of it too; so is the range check, as the
+            # loader's and `classify_stroke`'s (a sample beyond the window the model reads is
+            # the same stream's fault).
             magnitude = np.abs(arr)
             if float(magnitude.max(initial=0.0)) <= FLOAT32_MAX:
                 window = arr[:, :length]
-                peaks = magnitude[:, :length].max(axis=(1, 2), initial=0.0)
+                peaks = magnitude.max(axis=(1, 2), initial=0.0)
                 if warn and (peak := float(peaks.max(initial=0.0))) > PLAUSIBLE_COUNTS:
                     which = np.flatnonzero(peaks > PLAUSIBLE_COUNTS)
                     _warn_implausible(peak, f"series {', '.join(map(str, which[:10]))}"
@@ -621,16 +625,23 @@ class Classifier:
             items = list(arr)
         out = np.empty((len(items), length, c), dtype=np.float32)
         # (the loader's floor: a shorter series would be mostly padding, read with confidence
-        # as whatever its last sample resembles)
-        shortest = max(1, length // 2)
+        # as whatever its last sample resembles; and its ceiling: the model would read under
+        # half of a longer one, at a faster sample rate the samples before contact)
+        shortest, longest = max(1, length // 2), 2 * length
         for i, s in enumerate(items):
             if s.ndim != 2 or s.shape[1] != c or s.shape[0] < shortest:
                 raise ValueError(f"series {i}: shape {s.shape}, expected (L, {c}) with L >= "
                                  f"{shortest} (half the model's {length} samples)")
             repaired = repaired_in_memory(s, f"series {i}", warn=warn, window=length)
+            # (after the NaN limits: a series failing both is named for its bad samples)
+            if s.shape[0] > longest:
+                raise ValueError(f"series {i}: {s.shape[0]} samples, at most {longest} accepted "
+                                 f"(twice the model's {length} samples: it reads only the first "
+                                 f"{length}, under half of this series; recorded at a higher "
+                                 "sample rate?)")
             if warn:
-                _warn_implausible(float(np.abs(repaired[:length]).max(initial=0.0)),
-                                  f"series {i}")
+                # (over the whole series, as the fast path's)
+                _warn_implausible(float(np.abs(repaired).max(initial=0.0)), f"series {i}")
             out[i], _ = fix_length(repaired, length)
         return out
 

@@ -63,7 +63,8 @@ def classify_stroke(classifier, stroke: StrokeSeries, *,
                     max_bad_fraction: float = MAX_BAD_FRACTION, session: str = "",
                     min_peak_counts: float = 0.0):
     """(z, probs) of one stroke with the loader's policy: NaN samples repaired (and counted in a
-    `RepairWarning`); too many, fewer than half the model's T samples, a malformed series, one
+    `RepairWarning`); too many, fewer than half the model's T samples or more than twice them
+    (the model would read under half: a faster sample rate), a malformed series, one
     with a sample beyond `perception.data.PLAUSIBLE_COUNTS` (no sensor reading: a unit mix-up
     or a garbled stream), or (with `min_peak_counts` > 0) one whose zeroed counts never reach
     that magnitude (no contact: rest noise reads as M) raise StrokeNotPerceived naming the
@@ -85,6 +86,15 @@ def classify_stroke(classifier, stroke: StrokeSeries, *,
     if counts.ndim != 2 or counts.shape[1] != 3 or counts.shape[0] < shortest:
         raise StrokeNotPerceived(f"stroke {stroke.seq}: counts shape {counts.shape}, expected "
                                  f"(T, 3) with T >= {shortest}{why}")
+    # And its ceiling (twice T): a stroke at twice the sample rate streams for its duration,
+    # so the host's rate checks pass it, and was read by its first T samples, the ones before
+    # contact: a false stop in a HIL episode, without a word.
+    if config is not None and counts.shape[0] > 2 * config.length:
+        raise StrokeNotPerceived(
+            f"stroke {stroke.seq}: {counts.shape[0]} samples, at most {2 * config.length} "
+            f"accepted (the ceiling is twice the model's series length T = {config.length}: "
+            f"it reads only the first {config.length} samples, under half of this stroke; "
+            "sampled at a higher rate than the model's recordings?)")
     # The loader's 10 % limit holds for the whole series and for the samples the model reads
     # (its first T): a long stroke must not hide a mostly made-up window under good samples.
     try:

@@ -658,8 +658,50 @@ def test_the_replay_bank_refuses_a_recording_over_twice_the_series_length(tmp_pa
     backend = ReplayBackend(scenario, ok, 0.0, replay_choice_rng(0))
     assert backend.folder == str(ok.resolve())
     long = _replay_folder(tmp_path / "long", [70, 66, 133, 60, 68, 69, 70])
-    with pytest.raises(EmulatorError, match=r"s2.txt.*twice perception.length = 66"):
+    with pytest.raises(EmulatorError, match=r"s2.txt: 133 samples, at most 132 accepted \(the "
+                                            r"ceiling is twice the series length T = 66 of the "
+                                            r"host's model .*default_model: the host's model "
+                                            r"reads only the first 66"):
         ReplayBackend(scenario, long, 0.0, replay_choice_rng(0))
+
+
+def test_the_replay_ceiling_is_the_host_models_length_not_perception_length(tmp_path):
+    """The ceiling came from perception.length, the training setting; the host perceives with
+    its model at the model's own T (the shipped one's 66). With perception.length: 30 the
+    emulator refused every ordinary 68-sample recording (a ceiling of 60); with 100 it passed a
+    recording at twice the rate (138 samples) that the host's model read by its first 66, all
+    before contact: a false stop, exit 0. Where the model folder cannot be read, the ceiling is
+    perception.length's, and the message says so."""
+    from twin.hil_emulator import EmulatorError, ReplayBackend, host_model_length
+
+    ordinary = _replay_folder(tmp_path / "ordinary", [68, 66, 132, 60, 68, 69, 75])
+    fast = _replay_folder(tmp_path / "fast", [68, 66, 138, 60, 68, 69, 75])
+    for length in (30, 100):
+        scenario = LoadScenario(data=f"Default:\n  perception: {{length: {length}}}\n",
+                                scenario_name="Default")
+        assert host_model_length(scenario)[0] == 66
+        ReplayBackend(scenario, ordinary, 0.0, None)
+        with pytest.raises(EmulatorError, match=r"s2.txt: 138 samples, at most 132 .*T = 66 of "
+                                                r"the host's model"):
+            ReplayBackend(scenario, fast, 0.0, None)
+    # perception.model_dir's own T (its config.json, not its weights, read)
+    model = tmp_path / "model"
+    model.mkdir()
+    (model / "config.json").write_text(json.dumps({"length": 40}))
+    scenario = LoadScenario()
+    own = dc.replace(scenario, perception=dc.replace(scenario.perception, model_dir=str(model)))
+    assert host_model_length(own) == (40, f"the host's model {model}")
+    with pytest.raises(EmulatorError, match=r"s2.txt: 132 samples, at most 80 accepted .*T = 40"):
+        ReplayBackend(own, ordinary, 0.0, None)
+    # a folder without a config: perception.length (66 here), named as the ceiling's source
+    (model / "config.json").unlink()
+    t, source = host_model_length(own)
+    assert t == scenario.perception.length == 66
+    assert source.startswith(f"perception.length (model {model} could not be read: ")
+    with pytest.raises(EmulatorError, match=r"s2.txt: 138 samples, at most 132 accepted \(the "
+                                            r"ceiling is twice the series length T = 66 of "
+                                            r"perception.length \(model .* could not be read"):
+        ReplayBackend(own, fast, 0.0, None)
 
 
 def test_the_ready_file_names_the_replay_folder(tmp_path):

@@ -79,3 +79,44 @@ def test_a_float64_default_dtype_loads_and_reads_the_same(clf, series):
     finally:
         torch.set_default_dtype(previous)
     np.testing.assert_allclose(p, clf.predict(series)[1], atol=1e-6)
+
+
+def test_a_series_over_twice_the_models_length_is_refused_by_index(clf):
+    """predict checked the loader's floor (half of T) but not its ceiling (twice T): a stroke
+    recorded at twice the rate was read by its first 66 samples, the ones before contact. Now
+    a ValueError naming the series, as the floor's, from an array, a tensor or a list; 2T
+    samples are still read."""
+    rng = np.random.default_rng(7)
+    T = clf.config.length
+    over = rng.normal(0, 60, (2, 2 * T + 1, 3))
+    why = rf"{2 * T + 1} samples, at most {2 * T} accepted \(twice the model's {T} samples"
+    for batch in (over, torch.tensor(over), list(over)):
+        with pytest.raises(ValueError, match=rf"series 0: {why}"):
+            clf.predict(batch)
+    with pytest.raises(ValueError, match=rf"series 1: {why}"):
+        clf.prepare([rng.normal(0, 60, (T, 3)), over[0]])
+    z, _ = clf.predict(over[:, :2 * T])
+    assert z.shape == (2,)
+    assert clf.predict([over[0, :2 * T], over[1, :T]])[0].shape == (2,)
+
+
+def test_the_range_warning_reads_the_whole_series(clf):
+    """The loader and classify_stroke check the whole series for counts beyond any reading;
+    prepare looked at the first T samples only, so 2e4 counts at sample 68 of a 70-sample
+    series said nothing, on the fast path (one length) and the slow one (mixed lengths)."""
+    import warnings
+
+    from perception.data import RangeWarning
+
+    rng = np.random.default_rng(8)
+    T = clf.config.length
+    series = rng.normal(0, 60, (2, T + 4, 3))
+    series[1, T + 2, 1] = 2e4  # past the window the model reads
+    for batch in (series, list(series), [series[0, :T], series[1]]):
+        with pytest.warns(RangeWarning, match=r"series 1: samples up to 2e\+04 counts, far "
+                                              "beyond any sensor reading"):
+            clf.prepare(batch)
+    with warnings.catch_warnings():  # (the loader's series: it warned already)
+        warnings.simplefilter("error")
+        clf.prepare(series, warn=False)
+        clf.prepare(list(series[:1]))

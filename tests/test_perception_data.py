@@ -331,6 +331,21 @@ def test_duplicates_across_folders_kept_once(tmp_path):
         D.load_folders([f1, f3])
 
 
+def test_a_signed_zero_is_the_same_series(tmp_path):
+    """series_hash hashed float64 bytes: `-0 1 2` and `0 1 2` (equal numbers, one network
+    input) hashed apart, so a copy labelled otherwise loaded in silence and one labelled alike
+    was kept twice."""
+    rows = _series_text(_rows(70, 3.0)[1:])
+    files = {"p.txt": "-0 1 2\n" + rows, "q.txt": "0 1 2\n" + rows, "r.txt": "0.0 1 2\n" + rows}
+    assert D.series_hash(np.array([[-0.0, 1, 2]])) == D.series_hash(np.array([[0.0, 1, 2]]))
+    conflicting = _folder(tmp_path, files, ["p.txt 1", "q.txt 2"], name="conflicting")
+    with pytest.raises(D.DataError, match=r"q\.txt: labelled 2, but its values are identical "
+                                          r"to .*p\.txt, labelled 1$"):
+        D.load_folder(conflicting)
+    alike = D.load_folder(_folder(tmp_path, files, ["p.txt 1", "r.txt 1"], name="alike"))
+    assert len(alike) == 1 and alike.duplicates[0][0].endswith("r.txt")
+
+
 def test_write_folder_round_trip(tmp_path):
     rng = np.random.default_rng(1)
     series = [rng.normal(0, 30, size=(n, 3)) for n in (66, 70, 72)]

@@ -148,17 +148,36 @@ def test_too_many_nan_in_a_stroke_is_an_error(classifier):
 
 
 def test_the_nan_limit_holds_for_the_samples_the_model_reads(classifier):
-    """As the loader: 10 NaN among the first 66 of a 207-sample stroke are too many for the
-    window the model reads, though few for the whole stroke (accepted live, refused from a
-    file, before)."""
-    counts = np.random.default_rng(2).normal(size=(207, 3))
+    """As the loader: 10 NaN among the first 66 of a 132-sample stroke (the longest one read)
+    are too many for the window the model reads, though few for the whole stroke (accepted
+    live, refused from a file, before)."""
+    counts = np.random.default_rng(2).normal(size=(132, 3))
     counts[10:20] = np.nan
     with pytest.raises(ValueError, match=r"stroke 4: 10 of the first 66 samples \(the ones the "
                                          r"model reads\) are NaN/inf"):
         classify_stroke(classifier, StrokeSeries(seq=4, counts=counts))
     counts[10:16] = 0.0  # 4 of the first 66: repaired
-    with pytest.warns(RepairWarning, match=r"stroke 4: repaired 4 NaN/inf sample\(s\) of 207"):
+    with pytest.warns(RepairWarning, match=r"stroke 4: repaired 4 NaN/inf sample\(s\) of 132"):
         classify_stroke(classifier, StrokeSeries(seq=4, counts=counts))
+
+
+def test_a_stroke_longer_than_the_loaders_ceiling_is_not_perceived(classifier):
+    """A recording at twice the sensor rate (138 samples, streamed at the rate so the host's
+    rate checks passed it) was read by its first 66 samples, all before contact: a false stop
+    in HIL, exit 0, no word. The loader refuses a file over twice T; so does a live stroke,
+    through the system as through the function; 132 samples are still read."""
+    stroke = np.full((138, 3), 50.0)
+    with pytest.raises(StrokeNotPerceived, match=r"stroke 9: 138 samples, at most 132 accepted "
+                                                 r"\(the ceiling is twice the model's series "
+                                                 r"length T = 66: it reads only the first 66"):
+        classify_stroke(classifier, StrokeSeries(seq=9, counts=stroke))
+    system = PerceptionSystem(classifier)
+    context = system.CreateDefaultContext()
+    system.get_stroke_input_port().FixValue(context, StrokeSeries(seq=9, counts=stroke[:133]))
+    with pytest.raises(StrokeNotPerceived, match=r"stroke 9: 133 samples, at most 132"):
+        system.EvalUniquePeriodicDiscreteUpdate(context)
+    z, probs = classify_stroke(classifier, StrokeSeries(seq=9, counts=stroke[:132]))
+    assert -3 <= z <= 3 and np.isfinite(probs).all()
 
 
 def test_a_stroke_shorter_than_the_loaders_floor_is_an_error(classifier):

@@ -194,6 +194,26 @@ def read_published_folder(folder, n: int = 3, min_length: int = 1,
     return bank
 
 
+def host_model_length(scenario) -> tuple[int, str]:
+    """(T, where it comes from) of the model the host perceives real strokes with
+    (`perception.selection.model_dir_for(scenario, "real")`: perception.model_dir, else the
+    packaged recordings' model), read from its saved config without its weights. Not
+    perception.length: that is the training setting, and the host's model reads at its own T
+    (the shipped model's 66 under a scenario's perception.length: 30 or 100). Where the folder
+    cannot be read, perception.length (the host cannot load that model either)."""
+    from perception.model import model_length
+    from perception.selection import model_dir_for
+
+    model_dir = None
+    try:
+        model_dir = model_dir_for(scenario, "real")
+        return model_length(model_dir), f"the host's model {model_dir}"
+    except (OSError, ValueError) as e:  # (ModelError is a ValueError)
+        t = scenario.perception.length
+        where = f"model {model_dir}" if model_dir else "the host's model"
+        return t, f"perception.length ({where} could not be read: {e})"
+
+
 class ReplayBackend:
     """Each stroke streams a recorded series of the true region of the hidden offset."""
 
@@ -205,14 +225,14 @@ class ReplayBackend:
         # The ceiling is the loaders' (`perception.data.load_dataset`): a recording longer
         # than 2T streams a stroke whose duration fits its sample count, so the host's rate
         # checks pass it and its model reads the first T samples, under half of it.
-        t = scenario.perception.length
+        t, source = host_model_length(scenario)
         self._bank = read_published_folder(
             folder, self._r.n, min_length=h.min_stroke_samples,
             min_length_why="hardware.min_stroke_samples: the host faults a shorter stroke",
             max_length=2 * t,
-            max_length_why=f"the ceiling is twice perception.length = {t}: the host's model "
-                           f"reads only the first {t} samples, under half of this series; "
-                           "recorded at a higher sample rate?")
+            max_length_why=f"the ceiling is twice the series length T = {t} of {source}: the "
+                           f"host's model reads only the first {t} samples, under half of "
+                           "this series; recorded at a higher sample rate?")
         self.folder = str(Path(folder).resolve())
         missing = [s for s in range(-self._r.n, self._r.n + 1) if s not in self._bank]
         if missing:
