@@ -71,6 +71,7 @@ def load_model_and_data(args, scenario, deduplicate: bool = True):
               "trained on", file=sys.stderr)
     elif seen is None:  # (no readable split.json of these weights: nothing says 0)
         print(unknown_overlap_note(training_hashes(model_dir)[1]), file=sys.stderr)
+    warn_no_contact(ds, scenario.hardware.min_stroke_peak_counts)
     new = unknown_sessions(clf, ds, model_dir)
     if new:
         anchors = sorted({t["anchor"] for t in clf.transitions if t is not None})
@@ -92,6 +93,28 @@ def load_model_and_data(args, scenario, deduplicate: bool = True):
               "name, else the folder's name: recordings of a known session keep its maps only "
               "under their published names", file=sys.stderr)
     return clf, ds, model_dir
+
+
+def warn_no_contact(ds, min_peak_counts: float) -> None:
+    """Warn (a `perception.evaluate.NoContactWarning`, on stderr) of the series of `ds` that saw
+    no contact (`perception.evaluate.no_contact_series`): the rig's driver and `simulate`
+    refuse such a stroke (a fault, never perceived), and a bank study drops it, but a labelled
+    folder is the user's, scored as given: its figures then count rest noise read under the
+    folder's labels (as M, mostly), which no deployed stroke is. 0 = off."""
+    import warnings
+
+    from perception.evaluate import NoContactWarning, no_contact_series, no_contact_text
+
+    dead = no_contact_series(ds, min_peak_counts)
+    if not dead:
+        return
+    warnings.warn(f"{len(dead)} of the {len(ds)} series saw no contact: "
+                  + no_contact_text([ds.files[i] for i, _ in dead], [p for _, p in dead],
+                                    min_peak_counts)
+                  + ". They are scored all the same, under their labels: a wrong or unplugged "
+                  "sensor, or a pad off the FFC, when they were recorded? (`--scenario` sets "
+                  "hardware.min_stroke_peak_counts; 0 turns this check off)",
+                  NoContactWarning, stacklevel=2)
 
 
 def training_side(model_dir) -> tuple[set, set] | None:

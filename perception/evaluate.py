@@ -9,6 +9,41 @@ from pathlib import Path
 import numpy as np
 
 
+class NoContactWarning(UserWarning):
+    """Series of a labelled folder that saw no contact (`no_contact_series`): scored as given,
+    though the rig and `simulate` would refuse such a stroke."""
+
+
+def no_contact_series(ds, min_peak_counts: float) -> list[tuple[int, float]]:
+    """(index, peak |counts|) of each series of Dataset `ds` (raw counts, as the loaders give
+    them unless asked to normalise) that saw no contact by the rule the rig's driver and
+    `simulate`'s perception refuse a stroke by (`perception.system.no_contact`:
+    hardware.min_stroke_peak_counts; 0 = off): rest noise, read by the TCN as M, under whatever
+    label. The published series are zeroed counts, as the driver's strokes are. The peak is over
+    the samples the loader keeps, the first T and `Dataset.tail` (the length policy's padding
+    repeats a sample, so it adds no peak): at the default T = 66, every published recording
+    whole (58-75 samples); the model reads the first T."""
+    from perception.system import no_contact, stroke_peak
+
+    if not min_peak_counts > 0 or not len(ds):
+        return []
+    kept = np.concatenate([ds.series, ds.tail], axis=1)
+    return [(i, stroke_peak(x)) for i, x in enumerate(kept)
+            if no_contact(i, x, min_peak_counts)]
+
+
+def no_contact_text(files, peaks, min_peak_counts: float, shown: int = 5) -> str:
+    """'their largest |counts| stays below ...: a.txt (peak 8.4), ...', what the warnings and
+    errors on a folder's series that saw no contact (`no_contact_series`) say after their
+    count; the first `shown` files named."""
+    names = ", ".join(f"{f} (peak {p:.1f})"
+                      for f, p in list(zip(files, peaks, strict=True))[:shown])
+    return ("their largest |counts| stays below "
+            f"hardware.min_stroke_peak_counts = {min_peak_counts:g}, the rule by which the rig "
+            f"and `simulate` refuse a stroke (every published stroke peaks at 55 or more): "
+            f"{names}{', ...' if len(files) > shown else ''}")
+
+
 def status_names(n: int):
     return [f"L{-s}" if s < 0 else ("M" if s == 0 else f"R{s}") for s in range(-n, n + 1)]
 

@@ -56,7 +56,7 @@ def no_contact(seq: int, counts, min_peak_counts: float) -> str:
         return ""
     return (f"stroke {seq} saw no contact: its largest |counts| is {peak:.1f}, below "
             f"hardware.min_stroke_peak_counts = {min_peak_counts:g} (every published stroke "
-            "peaks at 56 or more)")
+            "peaks at 55 or more)")
 
 
 def classify_stroke(classifier, stroke: StrokeSeries, *,

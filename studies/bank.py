@@ -19,6 +19,17 @@ meta.csv the surrogate therefore makes exactly the memory module's independence 
 it, the series near a region boundary are the ones a boundary offset gets, stroke after stroke,
 which is how correlated perception errors enter.
 
+Series that saw no contact (`perception.evaluate.no_contact_series`: zeroed counts that never
+reach the scenario's `hardware.min_stroke_peak_counts`, 30 by default; 0 = off) are left out
+of the draws, with a note naming how many and which (`no_contact_note`): the rig's driver and
+the physics tier's perception refuse such a stroke (a fault, never perceived), and perceived,
+rest noise reads as M, so a bank of them stopped falsely where the rig faults. Left out, not
+refused: a bank `ffc-twin dataset generate` makes with the default surrogate holds a few such
+M series (about 0.6 %, 3 of 500 at --seed 0) that a default-made bank must not be refused for.
+A status left with no series at all (a region recorded with a dead sensor) is refused, naming
+its files, their peaks and the threshold; one most of whose series saw no contact is said as a
+warning (`dataset generate`'s rule for the same series).
+
 Perception: the TCN is deterministic, so with `cache=True` (the default) the whole bank is
 classified once, in fixed batches, before the first stroke — the same z in every worker whatever
 the draw order; `cache=False` runs the TCN on every stroke's series, batched across the live
@@ -43,6 +54,10 @@ META_NAMES = (META_NAME, "offsets.csv")
 
 class BankError(ValueError):
     """A bank folder that cannot serve the study (names file, line and value)."""
+
+
+class BankNoContactWarning(UserWarning):
+    """Most of a status's bank series saw no contact (left out of the draws: `Bank`)."""
 
 
 def offsets_file(folder) -> Path | None:
@@ -178,8 +193,14 @@ class Bank:
     """Series of a bank folder grouped by region, with optional per-series offsets."""
 
     def __init__(self, folder, *, length: int, n: int, neighbors: int = 5, edges_mm=None,
-                 width_mm=None, max_label_mismatch: float = 0.01):
+                 width_mm=None, max_label_mismatch: float = 0.01,
+                 min_peak_counts: float | None = None):
+        """`min_peak_counts`: the scenario's hardware.min_stroke_peak_counts (None = its
+        packaged default, 30; 0 = keep every series): series below it saw no contact and are
+        left out of the draws (`no_contact`, `no_contact_note`); a status left with none is a
+        BankError (see the module docstring)."""
         from perception.data import load_folder
+        from perception.evaluate import no_contact_series
 
         folder = Path(folder)
         check_bank_folder(folder, n)
@@ -188,6 +209,21 @@ class Bank:
         data = load_folder(folder, length=length, n=n)
         if data.labels is None:
             raise BankError(f"bank folder {folder} is unlabelled; a bank needs labels")
+        if min_peak_counts is None:
+            from twin.hardware_config import HardwareConfig
+
+            min_peak_counts = HardwareConfig().min_stroke_peak_counts
+        self.min_peak_counts = float(min_peak_counts)
+        # (file as index.txt names it, label, peak |counts|) of each series left out
+        self.no_contact = []
+        dead = no_contact_series(data, self.min_peak_counts)
+        if dead:
+            names = [os.path.normpath(os.path.relpath(data.files[i], folder)) for i, _ in dead]
+            self.no_contact = [(f, int(data.labels[i]), peak)
+                               for f, (i, peak) in zip(names, dead, strict=True)]
+            self._refuse_statuses_without_contact(folder, data.labels, n)
+            gone = {i for i, _ in dead}
+            data = data.subset([i for i in range(len(data)) if i not in gone])
         self.folder = folder
         self.n = n
         self.neighbors = int(neighbors)
@@ -227,6 +263,51 @@ class Bank:
                 idx = idx[np.argsort(self.offsets[idx], kind="stable")]
             self.by_status[s] = idx
         self._z = np.full(len(self.labels), -99, dtype=np.int64)  # cached perceptions
+
+    def _refuse_statuses_without_contact(self, folder, labels, n):
+        """BankError for a status every series of which saw no contact (`self.no_contact`):
+        left out, it would have none to draw, and the study would be refused as having no
+        series of it, without the reason."""
+        from perception.evaluate import no_contact_text, status_names
+
+        names = dict(zip(range(-n, n + 1), status_names(n), strict=True))
+        for s in range(-n, n + 1):
+            total = int(np.count_nonzero(labels == s))
+            dead = [(f, p) for f, label, p in self.no_contact if label == s]
+            if total and len(dead) == total:
+                raise BankError(
+                    f"bank {folder}: every series of status {s} ({names[s]}), "
+                    f"{total} of {total}, saw no contact: "
+                    + no_contact_text([f for f, _ in dead], [p for _, p in dead],
+                                      self.min_peak_counts)
+                    + ". Rest noise, perceived, reads as M (false stops where the rig faults): "
+                    "record that region again with the sensor plugged in and the pad on the "
+                    "FFC, or, if the counts are right for this sensor, lower the scenario's "
+                    "hardware.min_stroke_peak_counts (0 turns the check off)")
+
+    def no_contact_note(self) -> tuple[str, bool] | None:
+        """(note, is_warning) on the series left out for no contact (`self.no_contact`), None
+        for none: a warning where most of a status's series are (what is left of it is a
+        thin sample; `dataset generate` warns of such a region too), else a note."""
+        if not self.no_contact:
+            return None
+        from perception.evaluate import no_contact_text, status_names
+
+        n = self.n
+        names = dict(zip(range(-n, n + 1), status_names(n), strict=True))
+        dead = {s: sum(1 for _, label, _ in self.no_contact if label == s)
+                for s in range(-n, n + 1)}
+        total = {s: dead[s] + self.by_status[s].size for s in dead}
+        most = [s for s in dead if dead[s] > total[s] / 2]
+        shown = [s for s in dead if dead[s]]
+        count = len(self.no_contact)
+        text = (f"bank: {count} of its {count + len(self)} series ("
+                + ", ".join(f"{names[s]} {dead[s]} of {total[s]}" for s in shown)
+                + ") saw no contact, left out of the draws: "
+                + no_contact_text([f for f, _, _ in self.no_contact],
+                                  [p for _, _, p in self.no_contact], self.min_peak_counts)
+                + "; perceived, rest noise reads as M")
+        return text, bool(most)
 
     def _check_labels(self, edges_mm, width_mm, max_fraction):
         """The bank's labels must be the scenario's regions of its offsets (same P_L, P_R, δ)."""

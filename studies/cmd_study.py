@@ -380,8 +380,11 @@ def prepare(args):
             length = model_cfg.length
             # (opened as given, so that its errors name the path so: resolved, a leading `~`
             # would be a folder of the working directory, with no note that it is one)
+            # (series that saw no contact, by the rig's rule, are left out as the workers'
+            # banks leave them out, from the same scenario: `studies.bank`)
             bank = Bank(given, length=length, n=r.n, neighbors=neighbors,
-                        edges_mm=r.edges_mm, width_mm=r.width_mm)
+                        edges_mm=r.edges_mm, width_mm=r.width_mm,
+                        min_peak_counts=scenario.hardware.min_stroke_peak_counts)
         except (BankError, ValueError, OSError) as e:
             raise CliError(f"--sensor {args.sensor}: {e}") from None
         if scenario.perception.length != length:
@@ -393,6 +396,14 @@ def prepare(args):
         notes.append(f"bank: {len(bank)} series, "
                      + (f"offsets from {bank.meta_path.name}" if bank.has_offsets
                         else "per region (no meta.csv or offsets.csv)"))
+        if (dropped := bank.no_contact_note()) is not None:
+            from studies.bank import BankNoContactWarning
+
+            text, warn = dropped
+            if warn:
+                _warn(notes, text, BankNoContactWarning)
+            else:
+                notes.append(text)
         try:
             why = bank_length_note(given, bank.lengths, mdir, length)
         except ModelError as e:

@@ -192,7 +192,8 @@ class BankTier(_BatchedTier):
         # perception.length, the training setting.
         self.bank = Bank(spec["bank_dir"], length=self.classifier.config.length, n=s.regions.n,
                          neighbors=int(spec["bank_neighbors"]), edges_mm=s.regions.edges_mm,
-                         width_mm=s.regions.width_mm)
+                         width_mm=s.regions.width_mm,
+                         min_peak_counts=s.hardware.min_stroke_peak_counts)
         self.perceive = BankPerceiver(self.bank, self.classifier,
                                       cache=bool(spec.get("bank_cache", True)))
 

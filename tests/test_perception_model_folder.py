@@ -475,3 +475,33 @@ def test_the_classifier_cache_keeps_the_newest_weights_of_a_few_folders(tmp_path
     assert classifier(first) is b
     assert str(folders[0]) not in selection._CLASSIFIERS  # the least recently used left
     assert list(selection._CLASSIFIERS)[-1] == str(first)
+
+
+def test_series_that_saw_no_contact_are_warned_of_in_evaluate_and_export(tmp_path, capsys):
+    """A labelled series that never reaches hardware.min_stroke_peak_counts saw no contact:
+    the rig and `simulate` refuse such a stroke and a bank study leaves it out, but `perception
+    evaluate` (and `export`, reading the same way) scored it without a word. Now a warning
+    naming the files and their peaks; the figures are still computed (the folder is the
+    user's), and the scenario's 0 turns the check off."""
+    folder = _model(tmp_path, length=70)
+    data = write_toy_ramps(tmp_path / "toy")  # the 6 M ramps are flat noise (peak ~3 counts)
+    names = sorted(p.name for p in data.iterdir() if p.name != "index.txt")
+    flat = [n for n in names if np.abs(np.loadtxt(data / n)).max() < 10]
+    assert len(flat) == 6
+    for cmd in (["evaluate", "--json"], ["export", "--out", str(tmp_path / "pm.json")]):
+        with warnings.catch_warnings():
+            warnings.simplefilter("always")  # (each command its own process, as from a shell)
+            rc, stdout, err = _run_cli(["perception", *cmd, "--data", str(data), "--model",
+                                        str(folder)], capsys)
+        assert rc == 0, err
+        assert "ffc-twin: warning: 6 of the 42 series saw no contact: their largest |counts| " \
+            "stays below hardware.min_stroke_peak_counts = 30" in err, cmd
+        assert f"{data / flat[0]} (peak " in err and ", ..." in err
+        assert "They are scored all the same" in err
+    assert json.loads((tmp_path / "pm.json").read_text())["n_series"] == 42
+    off = tmp_path / "off.yaml"
+    off.write_text("Default:\n  hardware: {min_stroke_peak_counts: 0}\n")
+    rc, stdout, err = _run_cli(["perception", "evaluate", "--data", str(data), "--model",
+                                str(folder), "--scenario", str(off), "--json"], capsys)
+    assert rc == 0 and "no contact" not in err, err
+    assert json.loads(stdout.strip().splitlines()[-1])["n"] == 42

@@ -22,8 +22,10 @@ def _make_bank(folder, per_region=12, meta=True, skip_status=None, seed=0, sampl
         lo, hi = region_interval(s, EDGES, WIDTH)
         for j, off in enumerate(np.linspace(lo, hi, per_region, endpoint=False) + 0.01):
             # The series encodes its label in its mean (a fake classifier reads it back) and
-            # its offset in channel z.
+            # its offset in channel z; channel y is its contact, 100 counts (a series that
+            # never reaches hardware.min_stroke_peak_counts saw none: the bank leaves it out).
             x = np.full((samples, 3), 10.0 * s) + rng.normal(0, 0.1, (samples, 3))
+            x[:, 1] = 100.0
             x[:, 2] = off
             series.append(x)
             labels.append(s)
@@ -626,3 +628,114 @@ def test_an_offsets_file_that_is_no_regular_file_or_too_big_is_refused_not_read(
                                         r"characters\) is not a number") as e:
         Bank(folder, length=66, n=N)
     assert len(str(e.value)) < 200
+
+
+def _no_contact(folder, names):
+    """Rewrite the series `names` of a bank folder as rest noise (a dead sensor: peak under
+    hardware.min_stroke_peak_counts = 30), each its own (the loader refuses identical series
+    under two labels)."""
+    import zlib
+
+    for name in names:
+        rng = np.random.default_rng(zlib.crc32(name.encode()))
+        np.savetxt(folder / name, rng.normal(0, 2, (66, 3)), fmt="%.3f")
+
+
+def test_bank_series_that_saw_no_contact_are_left_out_and_a_dead_region_refused(tmp_path):
+    """A bank series that never reaches hardware.min_stroke_peak_counts saw no contact: the
+    rig's driver and `simulate` refuse such a stroke, but the bank perceived it (rest noise,
+    read as M: a bank whose R2 was rest noise gave 14 of 20 false stops with no word). A stray
+    one (a default-made twin bank holds a few M ones) is left out with a note naming it, most
+    of a status is a warning, and a status with none left is refused."""
+    folder = _make_bank(tmp_path / "b")
+    _no_contact(folder, ["s3_000.txt", "s3_005.txt"])  # two of the 12 M series (status 0)
+    bank = Bank(folder, length=66, n=N, neighbors=1)
+    assert len(bank) == 82 and bank.by_status[0].size == 10
+    assert [(f, s) for f, s, _ in bank.no_contact] == [("s3_000.txt", 0), ("s3_005.txt", 0)]
+    assert all(0 < peak < 30 for _, _, peak in bank.no_contact)
+    assert not {"s3_000.txt", "s3_005.txt"} & set(bank.files)
+    # (nor drawn at their own offsets: the nearest series left of M is another one)
+    dead_offsets = np.array([-0.25 + 0.01, -0.25 + 5 * 0.5 / 12 + 0.01])
+    idx = bank.draw(np.zeros(2, np.int64), dead_offsets, np.random.default_rng(0))
+    assert all(bank.labels[idx] == 0) and len(set(idx.tolist())) == 2
+    text, warn = bank.no_contact_note()
+    assert not warn
+    assert text.startswith("bank: 2 of its 84 series (M 2 of 12) saw no contact, left out of "
+                           "the draws: their largest |counts| stays below "
+                           "hardware.min_stroke_peak_counts = 30")
+    assert "s3_000.txt (peak " in text and "s3_005.txt (peak " in text
+    # the scenario's threshold decides (0 = off: every series kept, nothing said)
+    every = Bank(folder, length=66, n=N, min_peak_counts=0)
+    assert len(every) == 84 and every.no_contact == [] and every.no_contact_note() is None
+    # most of a status's series: said as a warning
+    _no_contact(folder, [f"s4_{j:03d}.txt" for j in range(7)])  # 7 of the 12 R1
+    text, warn = Bank(folder, length=66, n=N).no_contact_note()
+    assert warn and "bank: 9 of its 84 series (M 2 of 12, R1 7 of 12) saw no contact" in text
+    # every series of a status: nothing to draw for it, refused, saying why and what to do
+    _no_contact(folder, [f"s5_{j:03d}.txt" for j in range(12)])  # all 12 R2
+    with pytest.raises(BankError) as e:
+        Bank(folder, length=66, n=N)
+    message = str(e.value)
+    assert f"bank {folder}: every series of status 2 (R2), 12 of 12, saw no contact: their " \
+        "largest |counts| stays below hardware.min_stroke_peak_counts = 30" in message
+    assert "s5_000.txt (peak " in message and ", ..." in message
+    assert "record that region again" in message and "0 turns the check off" in message
+    assert len(Bank(folder, length=66, n=N, min_peak_counts=0)) == 84
+
+
+def test_a_bank_study_leaves_out_series_without_contact_by_the_scenarios_rule(
+        tmp_path, random_model, capsys):
+    """`study --sensor bank:DIR` refuses a bank with a region of dead-sensor series before any
+    work (it perceived them: false stops where the rig faults), leaves out a stray one with a
+    note, and takes the threshold from the scenario (hardware.min_stroke_peak_counts), in the
+    command's check and in the workers' banks alike."""
+    from studies.tiers import make_tier
+    from twin.cli import main
+    from twin.scenario import DumpScenario, LoadScenario
+
+    bank = _make_bank(tmp_path / "bank")
+    _no_contact(bank, ["s3_000.txt"])  # a stray M series
+    _no_contact(bank, [f"s5_{j:03d}.txt" for j in range(12)])  # every R2 series
+    scenario = tmp_path / "edges.yaml"  # the regions the bank was made with
+    scenario.write_text("Default:\n  regions:\n    edges_mm: [-0.25, 0.25]\n")
+    out = tmp_path / "s"
+    argv = ["study", "--quiet", "--scenario", str(scenario), "--sensor", f"bank:{bank}",
+            "--model", str(random_model), "--trials", "20", "--unit-size", "10", "--workers",
+            "2", "--variants", "with_memory", "--out", str(out)]
+    rc = main(argv)
+    captured = capsys.readouterr()
+    assert rc == 2 and not out.exists()
+    assert f"--sensor bank:{bank}: bank {bank}: every series of status 2 (R2), 12 of 12, saw " \
+        "no contact" in captured.err and "hardware.min_stroke_peak_counts = 30" in captured.err
+    _make_bank(tmp_path / "good")  # R2 recorded again (the stray M series stays)
+    for j in range(12):
+        name = f"s5_{j:03d}.txt"
+        (bank / name).write_bytes((tmp_path / "good" / name).read_bytes())
+    rc = main(argv)
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    assert "bank: 83 series, offsets from meta.csv" in captured.out
+    assert "bank: 1 of its 84 series (M 1 of 12) saw no contact, left out of the draws" \
+        in captured.out and "s3_000.txt (peak " in captured.out
+    assert "saw no contact" in (out / "report.html").read_text()
+    # The workers' banks by the same scenario field.
+    s = LoadScenario()
+    s.regions.edges_mm = list(EDGES)
+    spec = dict(tier="bank", scenario_name="S", model_dir=str(random_model),
+                bank_dir=str(bank), bank_neighbors=5)
+    assert len(make_tier(spec | {"scenario_yaml": DumpScenario(s, "S")}).bank) == 83
+    s.hardware.min_stroke_peak_counts = 0.0
+    assert len(make_tier(spec | {"scenario_yaml": DumpScenario(s, "S")}).bank) == 84
+    (tmp_path / "off.yaml").write_text("Default:\n  regions:\n    edges_mm: [-0.25, 0.25]\n"
+                                       "  hardware: {min_stroke_peak_counts: 0}\n")
+    rc = main([*argv[:3], str(tmp_path / "off.yaml"), *argv[4:-1], str(tmp_path / "off")])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    assert "bank: 84 series" in captured.out and "saw no contact" not in captured.out
+    # Most of a region's series: a warning on stderr too (the region is a thin sample).
+    _no_contact(bank, [f"s4_{j:03d}.txt" for j in range(7)])  # 7 of the 12 R1
+    rc = main([*argv[:-1], str(tmp_path / "most")])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    assert "ffc-twin: warning: bank: 8 of its 84 series (M 1 of 12, R1 7 of 12) saw no " \
+        "contact, left out of the draws" in captured.err

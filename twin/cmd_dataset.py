@@ -270,7 +270,7 @@ def _warn_no_contact(scenario, results) -> None:
     most of one label's (the dataset cannot teach that region), counted and a few named; they
     are written all the same (a dataset cut before contact by `sensor.max_samples` may be meant).
     A stray one is not said: about 0.6 % of the default surrogate's M strokes peak below the 30
-    counts (3 of 500 at --seed 0), though every published stroke peaks at 56 or more."""
+    counts (3 of 500 at --seed 0), though every published stroke peaks at 55 or more."""
     import warnings
 
     from perception.evaluate import status_names
