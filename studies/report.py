@@ -2,7 +2,9 @@
 
 - `report.html`: self-contained (figures base64-embedded, no external file, opens from disk).
   Headline: measured false-stop rate and mean insertions against the exact analysis of the
-  p(z|s) the memory module uses (the matrix the TCN was exported with), and the false-stop rate
+  p(z|s) the memory module uses (the matrix the TCN was exported with), in the tier's world
+  (`studies.tiers.analysis_truth_kernel`: the TCN tiers' continuous offsets cross the regions'
+  real widths, σ = 0 included; summary.json's `analysis_world`), and the false-stop rate
   against the initial offset within the regions — what correlated perception errors cost. The
   comparison is over the trials without a fault (the analysis has none); where there are faults
   the headline says how many and names the most common.
@@ -157,18 +159,24 @@ def empirical_confusion(its: dict, n: int, fallback) -> tuple[np.ndarray, np.nda
 
 def analyses(scenario, variants, weights, its_by_variant, tier):
     """Exact analysis per variant: of the memory's p(z|s), and (surrogate/physics tiers) of the
-    per-stroke confusion the study measured, treated as independent strokes."""
+    per-stroke confusion the study measured, treated as independent strokes; both in the
+    tier's world (`studies.tiers.analysis_truth_kernel`)."""
     from reliability.analysis import analyze, default_prune
-    from studies.tiers import actuation_truth_kernel, make_policy
+    from studies.tiers import actuation_truth_kernel, analysis_truth_kernel, make_policy
 
     out = {}
     n = scenario.regions.n
-    # The world every tier simulates: with actuation noise the truth moves by the clipped
-    # kernel (an analysis without it described another world: every "in CI?" row said no).
-    # The physics arm lands each cycle ε ~ N(0, σ²) off (twin.primitive); its offsets are
-    # continuous, so the status-level kernel is the model there, not an identity.
-    truth_kernel = actuation_truth_kernel(scenario)
-    prune = default_prune(truth_kernel)
+    # The world the tier simulates. With actuation noise the truth moves by the clipped
+    # kernel (an analysis without it described another world: every "in CI?" row said no);
+    # the physics arm lands each cycle ε ~ N(0, σ²) off (twin.primitive). The TCN tiers move
+    # a continuous offset, so theirs is the real-widths kernel at σ = 0 too (Eq. 1 there
+    # moved the truth by exactly u, out of a 0.838 mm wide M that a move of ±δ often leaves
+    # the FFC in: the "independent" column lay a third above a bank's independent draws).
+    truth_kernel = analysis_truth_kernel(scenario, tier)
+    # The tree is as wide as the actuation noise makes it: at σ = 0 the real-widths kernel
+    # splits mass only where a moved region straddles an edge (a few nodes more than Eq. 1,
+    # the same time), so the fine prune stays there.
+    prune = default_prune(actuation_truth_kernel(scenario))
     for v in variants:
         policy = make_policy(scenario, v)
         entry = {"model": analyze(policy, truth_kernel=truth_kernel, initial=weights,
@@ -238,6 +246,8 @@ _AS_IS = ("measured_confusion", "matrix", "model_rows_for")
 def build(store: StudyStore, out_dir, scenario, *, tier: str, variants, offset_range_mm,
           wall_s: float, info: dict, replay_html: Path = None) -> dict:
     """Write every output of a finished study; returns the full summary dict."""
+    from studies.tiers import analysis_world
+
     out_dir = Path(out_dir)
     # The writer of the report, and every version set that computed the study's units (after
     # `--resume` under another version, more than one).
@@ -328,6 +338,8 @@ def build(store: StudyStore, out_dir, scenario, *, tier: str, variants, offset_r
             "analysis": {v: {k: (x if k in _AS_IS else
                                  {"mean": x["mean"], "per_status": x["per_status"]})
                              for k, x in e.items()} for v, e in exact.items()},
+            # How the analysis moved the true status (the tier's world: studies.tiers)
+            "analysis_world": analysis_world(scenario, tier),
             "initial_status_weights": weights.tolist(), "offset_range_mm": list(offset_range_mm),
             "wall_s": wall_s, "info": info}
     write_atomic(out_dir / "summary.json", json.dumps(summary_jsonable(full), indent=1,
@@ -369,6 +381,59 @@ def in_ci_text(h: dict, key: str) -> str:
     if inside is None:
         return f"n/a ({h['faults']} fault{'' if h['faults'] == 1 else 's'}, no trial without one)"
     return "yes" if inside else "no"
+
+
+def world_text(world: dict, n: int) -> str:
+    """How the analysis moved the true status (summary.json's `analysis_world`), as the
+    headline says it."""
+    sigma = world["actuation_sigma_mm"]
+    if world["status_moves"] == "shift":
+        return (f"the true status moves by exactly the action, s ← clip(s + u, −{n}, {n}) "
+                "(the study's Eq. 1: this tier's world)")
+    noise = (f" plus ε ~ N(0, σ²), σ = memory.actuation_sigma_mm = {sigma:g} mm" if sigma > 0
+             else " (no actuation noise: memory.actuation_sigma_mm = 0)")
+    return ("the true status is the region of a continuous offset, uniform within its region "
+            "(its real width: M = [P_L, P_R], the others δ), that an action u moves by "
+            f"u·δ{noise} and whose landing is labelled clipped to ±{n} (the clipped "
+            "real-widths kernel, reliability.filter.transition_kernel)")
+
+
+def _independent_text(tier: str) -> str:
+    """What the headline's last column is (the TCN tiers have one)."""
+    if tier == "matrix":
+        return ""
+    return (" The column \"analysis, measured p(z|s) as independent\" re-runs the analysis, in "
+            "the same world, with the confusion measured over this study's strokes: the "
+            "tier's own perception, its strokes taken as independent given the region.")
+
+
+def outside_ci_text(tier: str, n: int) -> str:
+    """Why an analysis can lie outside the measured interval, for `tier`: the headline's
+    list (the models' differences besides correlation included)."""
+    if tier == "matrix":
+        return ("<p>This tier simulates the analysis' own model, so an analysis outside the "
+                "measured Clopper–Pearson interval is Monte Carlo noise (a 95 % interval misses "
+                "one row in 20) or a defect.</p>")
+    reasons = (
+        "the tier's perception differs from the memory's p(z|s) (the TCN's errors on these "
+        "strokes are not those its p(z|s) counts): the first column only; the column "
+        "\"measured p(z|s) as independent\" takes the measured confusion;",
+        "perception errors correlated between the strokes of an episode, not independent given "
+        "the region (strokes near one offset: the bank with an offsets file, the physics twin's "
+        "shared state) — the cost this headline is named for;",
+        "the offset within a region is not uniform after moves, as the analysis takes it: a "
+        "move of u·δ from a given offset lands at one place, so where in its region an episode "
+        "started decides which region its later strokes meet; initial offsets that cover a "
+        "region only in part (one fixed offset, a range that cuts a region) are not uniform "
+        "within it either;",
+        f"the analysis clips the true status at ±{n}, forgetting how far past it an action "
+        f"pushed the FFC, while this tier's offset remembers it: pushed two regions past "
+        f"R{n} (to \"R{n + 2}\", labelled R{n}), u = −{n} brings the analysis' status back "
+        "to M and the tier's offset to two regions short of it;",
+        "Monte Carlo noise: a 95 % interval misses one row in 20.")
+    return ("<p>Where an analysis lies outside the measured Clopper–Pearson interval, the "
+            "reasons can be:</p><ul>" + "".join(f"<li>{html.escape(r)}</li>" for r in reasons)
+            + "</ul>")
 
 
 def _html(full, figs, scenario, info, trials_csv, its_csv, replay_html):
@@ -531,13 +596,11 @@ every variant; wall time of this invocation {full['wall_s']:.1f} s up to this re
 {fault_note}
 <p>The memory module assumes every stroke's perception is independent given the region. The exact
 analysis computes the false-stop rate, the rate of episodes with no stop within K insertions and
-the expected insertions under that assumption for the p(z|s) the memory uses; the measured
+the expected insertions under that assumption for the p(z|s) the memory uses, in a world where
+{html.escape(world_text(full["analysis_world"], n))}; the measured
 figures come from this study (rates and means over the trials without a fault, the column
-"trials compared"). Where the analysis lies
-outside the measured Clopper–Pearson interval, the tier's perception errors are not independent
-given the region (or the tier's perception differs from the exported p(z|s): the column
-"measured p(z|s) as independent" re-runs the analysis with the confusion measured over this
-study's strokes, which isolates the correlation).</p>
+"trials compared").{_independent_text(tier)}</p>
+{outside_ci_text(tier, n)}
 {headline}
 {fallback_note}
 {img('false_stop_vs_offset', 'False-stop rate against the initial offset, with the exact analysis per region')}

@@ -105,8 +105,11 @@ JSON_KEYS = ("trials", "completed", "success_rate_completed", "ci95", "false_sto
 
 
 def json_summary(per_variant: dict, wall_s: float) -> dict:
-    """The `--json` line: the issue's keys per variant plus `faults` (so that the outcomes add
-    up to the trials), and wall_s."""
+    """The `--json` line's figures: the issue's keys per variant plus `faults` (so that the
+    outcomes add up to the trials), and wall_s. `ffc-twin study --json` adds a top-level
+    `notes` where the study has any: a list of strings, warnings led by "warning: ", the notes
+    the report shows and summary.json's `info.notes` joins with "; " (`studies.cmd_study`);
+    absent without notes."""
     out = {v: {k: s[k] for k in JSON_KEYS} for v, s in per_variant.items()}
     out["wall_s"] = float(wall_s)
     return out

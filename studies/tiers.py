@@ -25,16 +25,52 @@ class TierError(ValueError):
 
 
 def actuation_truth_kernel(scenario):
-    """How the true status moves under an action with actuation noise (`memory.
-    actuation_sigma_mm` > 0; the clipped kernel: the matrix tier's world, and the status-level
-    model of the physics arm's), None without noise."""
+    """How the matrix tier's true status moves under an action: with actuation noise
+    (`memory.actuation_sigma_mm` > 0) by the clipped kernel, None without (Eq. 1, the plain
+    shift clip(s + u)). The TCN tiers' world is another at σ = 0: `analysis_truth_kernel`."""
     s = scenario
     if s.memory.actuation_sigma_mm <= 0:
         return None
+    return real_widths_kernel(scenario)
+
+
+def real_widths_kernel(scenario):
+    """T[u + 2n, s, s'] of a continuous offset uniform within each region (its real width: M
+    = [P_L, P_R], the others δ) moved by u·δ + ε, ε ~ N(0, σ²) (σ = memory.actuation_sigma_mm,
+    0 included), the landing labelled clipped to ±n (`reliability.filter.transition_kernel`,
+    clip=True)."""
     from reliability.filter import transition_kernel
 
+    s = scenario
     return transition_kernel(s.regions.n, s.regions.width_mm, s.memory.actuation_sigma_mm,
                              s.regions.edges_mm, clip=True)
+
+
+def analysis_truth_kernel(scenario, tier: str):
+    """How the true status moves in `tier`'s world, as the study's exact analysis models it
+    (`studies.report.analyses`; None: Eq. 1's shift).
+
+    The matrix tier moves statuses: its own world, `actuation_truth_kernel`. The TCN tiers
+    (bank, physics) move a continuous offset by u·δ (+ ε) and label where it lands; M is wider
+    than δ (0.838 mm against 0.5 mm by default), so from M a wrong ŝ = ±1 often leaves the FFC
+    in M, which Eq. 1 (s + u = ±1) does not. Their analysis takes the real-widths kernel at the
+    scenario's σ, σ = 0 included (with Eq. 1 at σ = 0 the analysis of a bank drawn per region,
+    independent strokes, lay a quarter to a third above the false-stop rates the study
+    measured, a gap the report put down to a correlation there was none of). What it still
+    leaves out (the offset not uniform within a region after moves, offsets past ±n) the
+    report lists (`studies.report.outside_ci_text`)."""
+    if tier == "matrix":
+        return actuation_truth_kernel(scenario)
+    return real_widths_kernel(scenario)
+
+
+def analysis_world(scenario, tier: str) -> dict:
+    """`analysis_truth_kernel`'s model in words, for summary.json (`analysis_world`) and the
+    report: `status_moves` "shift" (Eq. 1: s <- clip(s + u, -n, n)) or "real_widths_kernel"
+    (`real_widths_kernel`), at `actuation_sigma_mm`."""
+    shift = tier == "matrix" and scenario.memory.actuation_sigma_mm <= 0
+    return {"status_moves": "shift" if shift else "real_widths_kernel",
+            "actuation_sigma_mm": float(scenario.memory.actuation_sigma_mm)}
 
 
 def make_policy(scenario, variant: str):
