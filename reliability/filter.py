@@ -355,9 +355,12 @@ def transition_kernel(n: int, width_mm: float, sigma_mm: float, edges_mm=None,
     The offset is uniform within region s (M = [P_L, P_R], the others δ wide: twin.regions),
     the action moves it by u·δ + ε with ε ~ N(0, σ²) (the arm's lateral positioning error, mm).
     The probability of landing beyond ±n is dropped (rows sum to < 1, like Eq. 1) unless
-    `clip`, which adds it to ±n (the physical truth: offsets past n·δ are labelled ±n).
+    `clip`, which adds it to ±n (offsets past n·δ are labelled ±n; the status then forgets how
+    far past, where a continuous offset remembers: reliability/README.md).
     σ = 0 with M as wide as δ gives exactly Eq. 1; with a wider M (the default 0.838 mm) the
-    σ → 0 limit is not Eq. 1, so callers use the plain shift at σ = 0 (reliability/README.md).
+    σ → 0 limit is not Eq. 1: the memory and the matrix tier use the plain shift at σ = 0, the
+    study's analysis of its TCN tiers (continuous offsets) this kernel at σ = 0
+    (`studies.tiers.analysis_truth_kernel`).
     """
     if not (isinstance(n, (int, np.integer)) and n >= 1):
         raise FilterError(f"n = {n!r} must be an integer >= 1")
