@@ -70,19 +70,33 @@ def model_matrix(model_dir: str):
     return exported, ""
 
 
+def _counts_document(counts_file):
+    """The JSON value of `counts_file` as the memory reads it
+    (`reliability.memory.read_counts_document`: a regular file, checked before it is opened,
+    UTF-8 with or without a BOM), None where it cannot be read or is no JSON (a CSV): the
+    memory's loader then names what is wrong with it. (Read here on their own, with read_text
+    and json.loads, a BOM made a file the memory uses unreadable to the notes, whose warnings
+    were then dropped, and a FIFO blocked `simulate` for ever.)"""
+    from reliability.filter import FilterError
+    from reliability.memory import read_counts_document
+
+    try:
+        return read_counts_document(counts_file)
+    except (OSError, FilterError):
+        return None
+
+
 def exported_from_other_weights(counts_file, model_dir) -> str:
     """'' when the p(z|s) export `counts_file` describes the weights in `model_dir` (or says
     nothing of its weights: the study's Table 2, a hand-written file), else why not (its
     `model_sha256` against the folder's fingerprint; an export stamped with the weights file's
     byte hash, as before the fingerprint was taken over the content, still belongs)."""
-    import json
-
     from perception.model import WEIGHTS_NAME, ModelError, weights_fingerprint
 
-    try:
-        recorded = json.loads(Path(counts_file).read_text()).get("model_sha256")
-    except (OSError, ValueError, AttributeError):
+    doc = _counts_document(counts_file)
+    if not isinstance(doc, dict):
         return ""  # an unreadable file: the memory's loader names what is wrong with it
+    recorded = doc.get("model_sha256")
     if recorded is None:
         return ""
     try:
@@ -129,15 +143,12 @@ def training_overlap_note(counts_file, *, drawn: bool = False) -> str:
     `drawn`: the p(z|s) is the one perceptions are drawn from (the matrix tier, `reliability
     analyze --truth-counts`), not only the memory's belief: then the figures it gives are the
     optimistic ones, and the note says so."""
-    import json
-
-    try:
-        doc = json.loads(Path(counts_file).read_text())
-        unknown = "in_training_split" in doc and doc["in_training_split"] is None
-        seen = doc.get("in_training_split")
-        total = doc.get("n_series")
-    except (OSError, ValueError, AttributeError, TypeError):  # TypeError: a JSON list
+    doc = _counts_document(counts_file)
+    if not isinstance(doc, dict):  # (a JSON list, a number: no export either)
         return ""  # an unreadable file: the memory's loader names what is wrong with it
+    unknown = "in_training_split" in doc and doc["in_training_split"] is None
+    seen = doc.get("in_training_split")
+    total = doc.get("n_series")
     of = (f" of its {total}" if isinstance(total, int) and not isinstance(total, bool)
           else "")
     effect = ("the figures computed with the perceptions drawn from it are optimistic too"

@@ -435,7 +435,9 @@ def offsets_width_bounds(folder) -> tuple[float, float] | None:
         return None
     labels, offsets = [], []
     try:
-        f = io.StringIO(raw.decode("utf-8"), newline="")  # (newline="": as csv wants it)
+        # (utf-8-sig: a BOM an editor wrote before the stamp hid it, and the twin dataset
+        # passed as recordings; newline="": as csv wants it)
+        f = io.StringIO(raw.decode("utf-8-sig"), newline="")
         if not f.readline().startswith(TWIN_DATASET_STAMP):
             return None
         for row in csv.DictReader(f):
@@ -467,8 +469,8 @@ def offsets_stamp(folder) -> dict | None:
     dataset generate` writes `# ffc-twin dataset: seed S, engine E, regions.width_mm W,
     sensor.sample_rate F, ffc_twin_version V, drake_version V, torch_version V, numpy_version V`
     (`twin.dataset.stamp_line`; older ones end after the engine, or after regions.width_mm, which
-    it writes since 2026-12-24). None where the folder has no such line (no offsets.csv, another
-    first line, not UTF-8); DataError naming the file for one that is no regular file or over
+    it writes since 2026-12-24; a UTF-8 BOM before it is read past). None where the folder has
+    no such line (no offsets.csv, another first line, not UTF-8); DataError naming the file for one that is no regular file or over
     the cap (`_offsets_bytes`)."""
     from perception.data import TWIN_DATASET_STAMP
 
@@ -476,8 +478,10 @@ def offsets_stamp(folder) -> dict | None:
     if raw is None:
         return None
     try:
-        # (the first line, ended by \n, \r\n or \r as a text-mode readline ends it)
-        line = raw.partition(b"\n")[0].partition(b"\r")[0].decode("utf-8")
+        # (the first line, ended by \n, \r\n or \r as a text-mode readline ends it;
+        # utf-8-sig: a BOM an editor wrote before the stamp hid it, and the twin dataset passed
+        # as recordings)
+        line = raw.partition(b"\n")[0].partition(b"\r")[0].decode("utf-8-sig")
     except UnicodeDecodeError:
         return None
     if not line.startswith(TWIN_DATASET_STAMP):
@@ -528,22 +532,49 @@ def training_sample_rate(folders) -> tuple[float | None, dict]:
 def training_stroke_samples(model_dir=None) -> tuple[int, int] | None:
     """(fewest, most) samples of the series the model in `model_dir` was trained on, as its
     training.json's `stroke_samples` records them (`save_training`: the files' lengths before
-    the model's T cut or padded them), or None where it records none (no readable training.json,
-    or one written before `perception train` recorded it: the shipped perception/default_model
-    and perception/twin_model; `twin.scenario_fit.stroke_fit` then takes the published
-    recordings' 58-75). A recorded value that is no such range is a ModelError naming the
-    file."""
+    the model's T cut or padded them), or None where it records none (no training.json, or one
+    written before `perception train` recorded it: the shipped perception/default_model and
+    perception/twin_model; `twin.scenario_fit.stroke_fit` then takes the published
+    recordings' 58-75). The file is read as UTF-8 with or without a BOM. A training.json that
+    is there but cannot be read (no regular file, checked before it is opened: a FIFO would
+    block for ever; not UTF-8; no JSON object), and a recorded value that is no such range,
+    are a ModelError naming the file: taken as recording none, the model's strokes were
+    checked against the published range in silence, and a warning of strokes outside its own
+    was lost."""
     import json
     import numbers
+    import os
+    import stat
 
+    from perception.data import file_kind
     from perception.model import TRAINING_NAME, ModelError, resolve_model_dir
 
     path = resolve_model_dir(model_dir) / TRAINING_NAME
+    advice = ("mend it, or put back the one `perception train` wrote; it says which stroke "
+              "lengths the model was trained on")
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+        st = os.stat(path)
+    except FileNotFoundError:  # (a dangling symlink too)
         return None
-    if not isinstance(doc, dict) or doc.get("stroke_samples") is None:
+    except OSError as e:  # a symlink loop, a folder on the way unreadable
+        raise ModelError(f"{path}: cannot read it: {e.strerror or e} ({advice})") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise ModelError(f"{path}: not a regular file ({file_kind(st.st_mode)}): {advice}")
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8-sig"))
+    except OSError as e:
+        raise ModelError(f"{path}: cannot read it: {e.strerror or e} ({advice})") from None
+    except UnicodeDecodeError as e:  # (a ValueError: before JSON's)
+        raise ModelError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start}): {advice}") \
+            from None
+    except json.JSONDecodeError as e:
+        raise ModelError(f"{path}:{e.lineno}: not valid JSON ({e.msg}): {advice}") from None
+    except ValueError as e:  # an integer beyond Python's digit limit (4300)
+        raise ModelError(f"{path}: not valid JSON ({e}): {advice}") from None
+    if not isinstance(doc, dict):
+        raise ModelError(f"{path}: a JSON {type(doc).__name__}, not the object `perception "
+                         f"train` writes: {advice}")
+    if doc.get("stroke_samples") is None:
         return None
     rng = doc["stroke_samples"]
     ends = [rng.get("min"), rng.get("max")] if isinstance(rng, dict) else [None, None]

@@ -351,44 +351,99 @@ def _no_duplicate_keys(pairs):
     return seen
 
 
+def read_counts_text(path) -> str:
+    """The text of the counts file `path`, as `load_counts_file` (and `perception.selection`'s
+    notes on it) read it: UTF-8, with or without a BOM (an editor's "UTF-8 with BOM"), of a
+    regular file (symlinks followed), which os.stat checks before it is opened (a FIFO blocked
+    the open for ever). Errors name the file: FileNotFoundError (nothing there),
+    IsADirectoryError (a folder), FilterError (another kind of file, a path the system cannot
+    follow, a symlink loop say, or text that is no UTF-8)."""
+    import codecs
+    import os
+    import stat
+
+    from perception.data import file_kind, path_note
+
+    p = Path(path)
+    try:
+        st = os.stat(p)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"counts file not found: {p}{path_note(p)}") from None
+    except OSError as e:  # a symlink loop, a name over 255 bytes, a folder on the way unreadable
+        # (as the CLI words an OSError of a path: the path, then what the system says)
+        raise bf.FilterError(f"{p}: {e.strerror or e}") from None
+    except ValueError:  # (os.stat's "embedded null byte")
+        raise bf.FilterError(f"counts file {str(p)!r}: holds a NUL character, which no path "
+                             "can") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise IsADirectoryError(f"counts file {p} is a folder (give a perception export JSON or "
+                                "a CSV of counts)")
+    if not stat.S_ISREG(st.st_mode):
+        raise bf.FilterError(f"counts file {p}: not a regular file ({file_kind(st.st_mode)}): "
+                             "give a perception export JSON or a CSV of counts")
+    raw = p.read_bytes()
+    start = len(codecs.BOM_UTF8) if raw.startswith(codecs.BOM_UTF8) else 0
+    try:
+        return raw[start:].decode("utf-8")
+    except UnicodeDecodeError as e:  # (at the file's byte, the BOM counted)
+        raise bf.FilterError(f"{p}: not UTF-8 text ({e.reason} at byte {start + e.start}): not "
+                             "a counts file") from None
+
+
+def _counts_json(text: str, p: Path):
+    """The JSON value of counts file `p`'s `text`; FilterError naming the file and line where
+    it is no JSON, or holds a key twice."""
+    try:
+        return json.loads(text, object_pairs_hook=_no_duplicate_keys)
+    except json.JSONDecodeError as e:
+        raise bf.FilterError(f"{p}: line {e.lineno}: not valid JSON ({e.msg})") from None
+    except _DuplicateKey as e:
+        raise bf.FilterError(f"{p}: key {e} given twice (JSON keeps only the last: which "
+                             "matrix was meant?)") from None
+    except ValueError:
+        # json reads an integer through int(), which refuses more than
+        # sys.get_int_max_str_digits() (4300) digits: far beyond any count (MAX_COUNT).
+        import sys
+
+        raise bf.FilterError(f"{p}: a number of more than {sys.get_int_max_str_digits()} "
+                             "digits: not a counts file") from None
+
+
+def read_counts_document(path):
+    """The JSON value of the counts file `path` (a dict for an export; any JSON value), read
+    as `load_counts_file` reads it (`read_counts_text`; a key given twice refused): the one
+    reader of the document for the memory and for `perception.selection`'s notes on it (which
+    once parsed it on their own, without the BOM: a file the memory used was unreadable to
+    them, and their warnings were dropped). Errors as `read_counts_text`'s, and FilterError for
+    text that is no JSON (a CSV of counts)."""
+    return _counts_json(read_counts_text(path), Path(path))
+
+
+def _split_lines(text: str) -> list[str]:
+    r"""`text`'s lines, ended by \r\n, \r or \n (as `perception.data`'s readers end them):
+    str.splitlines also breaks at a form feed, \x1c-\x1e, \x85 or U+2028, which a comment may
+    hold, and numbered every line after it one too far."""
+    lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
+    if lines and lines[-1] == "":
+        lines.pop()
+    return lines
+
+
 def load_counts_file(path, n: int = 3):
-    """(matrix_source, kind) from a `perception export` JSON or a plain (2n+1)² CSV of counts.
+    r"""(matrix_source, kind) from a `perception export` JSON or a plain (2n+1)² CSV of counts.
 
     Returns ("counts", array) or ("probabilities", array); errors name the file and the line.
     Counts must be whole numbers >= 0. An export's own `smoothing` (the pseudo-counts it added
     to every cell of its probabilities) is applied to its counts, so the memory reads the
     matrix the file states (memory.alpha then adds its own on top); a file whose counts and
-    probabilities disagree is refused.
+    probabilities disagree is refused. The file is read by `read_counts_text` (a regular file,
+    UTF-8 with or without a BOM); a CSV's lines end at \r\n, \r or \n.
     """
     p = Path(path)
-    if p.is_dir():
-        raise IsADirectoryError(f"counts file {p} is a folder (give a perception export JSON or "
-                                "a CSV of counts)")
-    if not p.is_file():
-        from perception.data import path_note
-
-        raise FileNotFoundError(f"counts file not found: {p}{path_note(p)}")
-    try:
-        text = p.read_text(encoding="utf-8-sig")
-    except UnicodeDecodeError as e:
-        raise bf.FilterError(f"{p}: not UTF-8 text ({e.reason} at byte {e.start}): not a counts "
-                             "file") from None
+    text = read_counts_text(p)
     size = 2 * n + 1
     if p.suffix.lower() == ".json" or text.lstrip().startswith("{"):
-        try:
-            data = json.loads(text, object_pairs_hook=_no_duplicate_keys)
-        except json.JSONDecodeError as e:
-            raise bf.FilterError(f"{p}: line {e.lineno}: not valid JSON ({e.msg})") from None
-        except _DuplicateKey as e:
-            raise bf.FilterError(f"{p}: key {e} given twice (JSON keeps only the last: which "
-                                 "matrix was meant?)") from None
-        except ValueError:
-            # json reads an integer through int(), which refuses more than
-            # sys.get_int_max_str_digits() (4300) digits: far beyond any count (MAX_COUNT).
-            import sys
-
-            raise bf.FilterError(f"{p}: a number of more than {sys.get_int_max_str_digits()} "
-                                 "digits: not a counts file") from None
+        data = _counts_json(text, p)
         if not isinstance(data, dict):
             raise bf.FilterError(f"{p}: expected a JSON object with 'counts' or 'probabilities'")
         if data.get("counts") is not None and data.get("confusion") is not None and \
@@ -443,7 +498,7 @@ def load_counts_file(path, n: int = 3):
     from perception.data import parse_number
 
     rows = []
-    for lineno, line in enumerate(text.splitlines(), start=1):
+    for lineno, line in enumerate(_split_lines(text), start=1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
         cells = [c.strip() for c in line.replace(";", ",").split(",")]

@@ -134,6 +134,40 @@ def test_a_write_file_made_invalid_during_the_strokes_is_one_error_line(tmp_path
     assert "Traceback" not in cap.err
 
 
+def test_a_write_file_that_is_no_regular_file_is_refused_unopened_before_any_stroke(
+        tmp_path, monkeypatch, capsys):
+    """`calibrate edges --write FIFO` blocked for ever in the YAML reader's open: refused by its
+    kind before it is opened, and before any stroke (`twin.edges.edges_target`, which names a
+    symlink loop as the system says it). (First in a process of its own, with a timeout:
+    ffc-twin's main takes SIGALRM for itself, so tests/hang_guard.py cannot end an in-process
+    run that blocks, and Drake's YAML reader opens the file in C++.)"""
+    import os
+    import subprocess
+    import sys
+
+    from twin.edges import edges_target, target_scenario
+
+    fifo = tmp_path / "w.yaml"
+    os.mkfifo(fifo)
+    r = subprocess.run([sys.executable, "-m", "twin.cli", "calibrate", "edges", "--quiet",
+                        "--write", str(fifo)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert (f"ffc-twin: error: --write: {fifo}: not a regular file (a FIFO): not a scenario "
+            "YAML file") in r.stderr
+    seen = []
+    _fake_find_edges(monkeypatch, SYMMETRIC, seen)
+    assert main(["calibrate", "edges", "--quiet", "--write", str(fifo)]) == 2
+    assert "not a regular file (a FIFO)" in capsys.readouterr().err and seen == []
+    for read in (edges_target, target_scenario):
+        with pytest.raises(ValueError, match=r"w\.yaml: not a regular file \(a FIFO\)"):
+            read(fifo, None)
+    loop = tmp_path / "loop.yaml"
+    loop.symlink_to(loop)
+    with pytest.raises(ValueError, match=r"loop\.yaml: cannot read it: Too many levels of "
+                                         "symbolic links"):
+        edges_target(loop, None)
+
+
 def test_a_verify_step_longer_than_the_scan_is_refused_before_any_stroke(monkeypatch, capsys):
     """--verify-step-mm 5 "verified" with no probe at all (19 strokes, non_monotonic [])."""
     import twin.station

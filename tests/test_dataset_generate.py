@@ -733,6 +733,19 @@ def test_a_listing_that_is_no_regular_file_or_too_big_is_refused_not_read(tmp_pa
     assert _files(out) == before
 
 
+def test_a_dataset_whose_offsets_csv_has_a_bom_is_still_ours_to_replace(tmp_path, capsys):
+    """written_by_us matched offsets.csv's stamp without reading past a UTF-8 BOM (an editor
+    saving it "with BOM"): the dataset was "not written by this command", and --force refused
+    to replace it. Read past now, as the loaders read it (index.txt's too)."""
+    out = tmp_path / "ds"
+    assert _gen(out, 1) == 0
+    for name in ("offsets.csv", "index.txt"):
+        (out / name).write_bytes(b"\xef\xbb\xbf" + (out / name).read_bytes())
+    assert D.written_by_us(out) and D.check_output(out, True) is None
+    assert _gen(out, 1, "--seed", "3", "--force") == 0, capsys.readouterr().err
+    assert not (out / "offsets.csv").read_bytes().startswith(b"\xef\xbb\xbf")
+
+
 def test_a_bank_regenerated_under_other_versions_is_the_same_bank(tmp_path):
     """The stamp line names the versions that wrote a dataset, and the bank's fingerprint (its
     identity for `study --resume`) hashed the line whole: the same series regenerated under

@@ -268,6 +268,31 @@ def test_hil_run_refuses_a_malformed_ready_file(tmp_path, capsys, content, messa
     assert message in capsys.readouterr().err
 
 
+def test_hil_run_refuses_a_ready_file_that_is_no_regular_file_unopened(tmp_path, capsys):
+    """`hil run --emulator-info FIFO` blocked for ever in the ready file's open: refused by
+    its kind before it is opened (the emulator writes a regular file); a folder, a symlink loop
+    and a missing file are named too. (The FIFO in a process of its own, with a timeout:
+    ffc-twin's main takes SIGALRM for itself, so tests/hang_guard.py cannot end an in-process
+    run that blocks.)"""
+    import os
+
+    fifo = tmp_path / "ready.json"
+    os.mkfifo(fifo)
+    r = subprocess.run([sys.executable, "-m", "twin.cli", "hil", "run", "--emulator-info",
+                        str(fifo)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert (f"ffc-twin: error: --emulator-info {fifo}: not a regular file (a FIFO): not a "
+            "ready file of `hil emulator`") in r.stderr
+    loop = tmp_path / "loop.json"
+    loop.symlink_to(loop)
+    for path, message in ((tmp_path, "not a regular file (a folder)"),
+                          (loop, "cannot read it: Too many levels of symbolic links"),
+                          (tmp_path / "gone.json", "not found (the emulator writes it once it "
+                                                   "serves")):
+        assert main(["hil", "run", "--emulator-info", str(path)]) == 2
+        assert f"ffc-twin: error: --emulator-info {path}: {message}" in capsys.readouterr().err
+
+
 def test_hil_run_refuses_a_stale_ready_file(tmp_path, capsys):
     """A ready file left by an emulator that is gone names a pty another process may hold now:
     opening it switched that terminal to raw mode."""

@@ -505,3 +505,42 @@ def test_series_that_saw_no_contact_are_warned_of_in_evaluate_and_export(tmp_pat
                                 str(folder), "--scenario", str(off), "--json"], capsys)
     assert rc == 0 and "no contact" not in err, err
     assert json.loads(stdout.strip().splitlines()[-1])["n"] == 42
+
+
+def test_the_counts_files_notes_read_a_file_with_a_bom_or_a_fifo_as_the_memory_does(tmp_path):
+    """perception.selection's notes on memory.counts_file read it with read_text + json.loads:
+    a file with a UTF-8 BOM, which the memory uses (utf-8-sig), was "unreadable" to them, and
+    the export of other weights and the optimistic p(z|s) (`in_training_split` 300) were used
+    without a word; a FIFO there blocked `simulate` for ever before the memory's loader could
+    refuse it. They now read it as the memory does (`reliability.memory.read_counts_document`)."""
+    from hang_guard import fail_if_blocked
+
+    from perception.selection import (
+        CountsModelMismatchWarning,
+        CountsTrainingOverlapWarning,
+        exported_from_other_weights,
+        training_overlap_note,
+    )
+
+    a, b = _model(tmp_path, name="a"), _model(tmp_path, seed=1, name="b")
+    doc = perception_matrix(np.diag([3] * 7), model="a", model_sha256=weights_fingerprint(a),
+                            in_training_split=300, n_series=472)
+    plain = write_matrix(doc, tmp_path / "plain.json")
+    bom = tmp_path / "bom.json"
+    bom.write_bytes(b"\xef\xbb\xbf" + plain.read_bytes())
+    for path in (plain, bom):
+        assert "was exported from other weights" in exported_from_other_weights(path, b), path
+        assert exported_from_other_weights(path, a) == ""
+        assert "the p(z|s) counted 300 of its 472 series" in training_overlap_note(path), path
+        scenario = Scenario()
+        scenario.memory.counts_file = str(path)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            with_model_matrix(scenario, str(b))
+        assert {w.category for w in caught} == {CountsModelMismatchWarning,
+                                                CountsTrainingOverlapWarning}, path
+    # a FIFO: nothing to say (and no open that blocks); the memory's loader names it
+    fifo = tmp_path / "fifo.json"
+    os.mkfifo(fifo)
+    with fail_if_blocked():
+        assert exported_from_other_weights(fifo, b) == "" and training_overlap_note(fifo) == ""

@@ -884,6 +884,57 @@ def test_an_offsets_csv_that_is_no_regular_file_or_too_big_is_refused_not_read(
     assert offsets_stamp(plain) is None and offsets_width_bounds(plain) is None
 
 
+def test_the_stroke_lengths_of_a_training_json_with_a_bom_are_read_and_a_bad_one_named(
+        tmp_path):
+    """training_stroke_samples read training.json as plain UTF-8 and took one with a BOM (an
+    editor's "UTF-8 with BOM") for one recording nothing: the model's strokes were checked
+    against the published 58-75 in silence. It reads past a BOM now; a training.json that is
+    there but cannot be read (a FIFO, refused before it is opened; not UTF-8; no JSON; no
+    object) is a ModelError naming it, as a malformed range was; none at all is None."""
+    import os
+
+    from perception.train import training_stroke_samples
+
+    model = tmp_path / "m"
+    model.mkdir()
+    info = model / "training.json"
+    assert training_stroke_samples(model) is None  # none there
+    text = json.dumps({"n_train": 9, "stroke_samples": {"min": 120, "max": 124}})
+    info.write_text(text)
+    assert training_stroke_samples(model) == (120, 124)
+    info.write_bytes(b"\xef\xbb\xbf" + text.encode())
+    assert training_stroke_samples(model) == (120, 124)
+    for raw, message in ((b'{"stroke_samples": ', r"training\.json:1: not valid JSON"),
+                         (b"\xff{}", r"training\.json: not UTF-8 text"),
+                         (b"[1, 2]", r"training\.json: a JSON list, not the object")):
+        info.write_bytes(raw)
+        with pytest.raises(ModelError, match=message + ".*put back the one `perception "
+                                                       "train` wrote"):
+            training_stroke_samples(model)
+    info.unlink()
+    os.mkfifo(info)
+    with fail_if_blocked(), pytest.raises(ModelError, match=r"training\.json: not a regular "
+                                                            r"file \(a FIFO\)"):
+        training_stroke_samples(model)
+
+
+def test_a_twin_datasets_offsets_csv_with_a_bom_is_still_a_twin_dataset(tmp_path):
+    """offsets_stamp and offsets_width_bounds matched the stamp line without reading past a
+    UTF-8 BOM (an editor saving offsets.csv "with BOM"): the twin dataset passed as recordings
+    (no stamp, the published δ) where the stamp said otherwise."""
+    from perception.train import folder_label_width, offsets_stamp, offsets_width_bounds
+
+    x, y = _toy(n_per_class=6, length=70, seed=4)
+    twin = _twin_folder(tmp_path / "twin", x, y, 0.25)
+    stamp, bounds = offsets_stamp(twin), offsets_width_bounds(twin)
+    assert stamp == {"seed": "0", "engine": "surrogate"} and bounds is not None
+    assert folder_label_width(twin, 0.25) == 0.25
+    offsets = twin / "offsets.csv"
+    offsets.write_bytes(b"\xef\xbb\xbf" + offsets.read_bytes())
+    assert offsets_stamp(twin) == stamp and offsets_width_bounds(twin) == bounds
+    assert folder_label_width(twin, 0.25) == 0.25  # (not the published 0.5 of recordings)
+
+
 def test_the_validation_caveat_says_what_holds_with_and_without_cv(tmp_path, capsys):
     """With --select last the card said "settings chosen by cross-validation ... an unbiased
     estimate ... (the cross-validation figure is the steadier one)" with no CV run at all, and,

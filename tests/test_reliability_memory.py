@@ -326,3 +326,76 @@ def test_bayes_stop_costs_do_not_depend_on_what_the_process_decided_before():
         assert costs(decided_before=True) == costs(decided_before=False)
     finally:
         _SHARED_MEMOS.clear()
+
+
+def test_a_counts_file_that_is_no_regular_file_is_named_by_its_kind_not_opened(tmp_path):
+    """A FIFO given as --counts (or memory.counts_file) was "counts file not found" (and the
+    notes of perception.selection, which read it first, blocked on it for ever); a symlink
+    loop too. Now its kind, or what the system says of the path, checked before any open
+    (`read_counts_text`); a folder and a missing file keep their messages."""
+    import os
+
+    from hang_guard import fail_if_blocked
+
+    from reliability.memory import read_counts_document
+
+    fifo = tmp_path / "fifo.json"
+    os.mkfifo(fifo)
+    loop = tmp_path / "loop.json"
+    loop.symlink_to(loop)
+    with fail_if_blocked():
+        for read in (load_counts_file, matrix_from_file, read_counts_document):
+            with pytest.raises(bf.FilterError, match=r"counts file .*fifo\.json: not a regular "
+                                                     r"file \(a FIFO\)"):
+                read(fifo)
+    with pytest.raises(bf.FilterError, match=r"loop\.json: Too many levels of symbolic "
+                                             "links"):
+        load_counts_file(loop)
+    with pytest.raises(IsADirectoryError, match="is a folder"):
+        load_counts_file(tmp_path)
+    with pytest.raises(FileNotFoundError, match="counts file not found"):
+        load_counts_file(tmp_path / "gone.json")
+
+
+def test_a_counts_file_with_a_bom_reads_as_without_and_its_document_likewise(tmp_path):
+    """The memory reads a counts file with a UTF-8 BOM (an editor's "UTF-8 with BOM");
+    `read_counts_document`, which perception.selection's notes read, gives the same document
+    (their own reader failed on the BOM and dropped their warnings). A byte that is no UTF-8
+    is named at its place in the file, the BOM counted."""
+    from reliability.memory import read_counts_document
+
+    doc = {"counts": bf.STUDY_COUNTS.tolist(), "in_training_split": 300, "n_series": 472}
+    plain, bom = tmp_path / "plain.json", tmp_path / "bom.json"
+    plain.write_text(json.dumps(doc))
+    bom.write_bytes(b"\xef\xbb\xbf" + plain.read_bytes())
+    assert read_counts_document(bom) == read_counts_document(plain) == doc
+    assert np.array_equal(load_counts_file(bom)[1], load_counts_file(plain)[1])
+    bad = tmp_path / "bad.csv"
+    bad.write_bytes(b"\xef\xbb\xbf72,\xff\n")
+    with pytest.raises(bf.FilterError, match=r"bad\.csv: not UTF-8 text \(invalid start byte "
+                                             r"at byte 6\)"):
+        load_counts_file(bad)
+    with pytest.raises(bf.FilterError, match="dup.json: key 'counts' given twice"):
+        (tmp_path / "dup.json").write_text('{"counts": [], "counts": []}')
+        read_counts_document(tmp_path / "dup.json")
+
+
+@pytest.mark.parametrize("breaker", ["\x0c", "\x1c", "\x1d", "\x1e", "\x85", "\u2028",
+                                     "\u2029", "\x0b"])
+def test_a_counts_csv_breaks_lines_only_at_newlines(tmp_path, breaker):
+    """A counts CSV was split with str.splitlines, which also breaks at a form feed, \\x1c-\\x1e,
+    \\x85 or U+2028: a comment holding one gave "line 2: not a row ...: 'b'", and every line
+    number after it was one too far. Lines end at \\r\\n, \\r or \\n, as the series files'."""
+    rows = "\n".join(",".join(map(str, r)) for r in bf.STUDY_COUNTS)
+    f = tmp_path / "c.csv"
+    f.write_text(f"# a{breaker}b\n{rows}\n", encoding="utf-8")
+    assert np.array_equal(load_counts_file(f)[1], bf.STUDY_COUNTS)
+    # a bad row after it is named at its own line (the 8th: the comment, 6 rows, then it)
+    bad = rows.splitlines()
+    bad[6] = "1,2,3"
+    f.write_text(f"# a{breaker}b\n" + "\n".join(bad) + "\n", encoding="utf-8")
+    with pytest.raises(bf.FilterError, match=r"c\.csv: line 8: 3 values, expected 7"):
+        load_counts_file(f)
+    # \r\n and a lone \r still end lines
+    f.write_text("# a\r\n" + rows.replace("\n", "\r") + "\r", encoding="utf-8", newline="")
+    assert np.array_equal(load_counts_file(f)[1], bf.STUDY_COUNTS)

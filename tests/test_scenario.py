@@ -2,7 +2,14 @@ import re
 
 import pytest
 
-from twin.scenario import DumpScenario, LoadScenario, Scenario, ScenarioError, default_scenario_file
+from twin.scenario import (
+    PATH_FIELDS,
+    DumpScenario,
+    LoadScenario,
+    Scenario,
+    ScenarioError,
+    default_scenario_file,
+)
 
 
 def test_default_scenario_file_loads_and_matches_study(repo_root):
@@ -152,6 +159,60 @@ def test_scenario_text_that_is_empty_or_no_text_is_said_so(kwargs, words):
 def test_a_scenario_path_that_is_a_folder_is_said_so(tmp_path):
     with pytest.raises(ScenarioError, match=r"scenario file .* is a folder \(give a YAML"):
         LoadScenario(filename=tmp_path)
+
+
+def test_a_scenario_path_that_is_a_fifo_or_a_symlink_loop_is_said_so(tmp_path):
+    """A FIFO or a symlink loop given as --scenario was "scenario file not found": its kind, or
+    what the system says of the path, checked before anything opens it (a FIFO's open blocks
+    for ever). A dangling symlink is still not found. (The command runs in a process of its
+    own, with a timeout: ffc-twin's main takes SIGALRM for itself, so tests/hang_guard.py
+    cannot end an in-process run that blocks.)"""
+    import os
+    import subprocess
+    import sys
+
+    fifo = tmp_path / "fifo.yaml"
+    os.mkfifo(fifo)
+    r = subprocess.run([sys.executable, "-m", "twin.cli", "simulate", "--scenario", str(fifo),
+                        "--offset", "0"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert f"scenario file {fifo}: not a regular file (a FIFO): give a YAML file" in r.stderr
+    with pytest.raises(ScenarioError, match=r"scenario file .*fifo\.yaml: not a regular "
+                                            r"file \(a FIFO\): give a YAML file"):
+        LoadScenario(filename=fifo)
+    loop = tmp_path / "loop.yaml"
+    loop.symlink_to(tmp_path / "loop2.yaml")
+    (tmp_path / "loop2.yaml").symlink_to(loop)
+    with pytest.raises(ScenarioError, match=r"loop\.yaml: Too many levels of symbolic "
+                                            "links"):
+        LoadScenario(filename=loop)
+    (tmp_path / "dangling.yaml").symlink_to(tmp_path / "gone.yaml")
+    with pytest.raises(FileNotFoundError, match="scenario file not found"):
+        LoadScenario(filename=tmp_path / "dangling.yaml")
+
+
+@pytest.mark.parametrize("field", PATH_FIELDS)
+def test_a_nul_character_in_a_path_field_is_refused_naming_the_field(tmp_path, field):
+    """A NUL in a path field (YAML's "\\0"; `perception.model_dir: "/tmp/a\\0b"`) ended
+    `simulate` in a traceback (ValueError: embedded null byte) where the path was first used:
+    refused by ValidateScenario, naming the field and the line."""
+    section, name = field.split(".")
+    f = tmp_path / "s.yaml"
+    f.write_text(f'Default:\n  {section}:\n    {name}: "/tmp/a\\0b"\n')
+    with pytest.raises(ScenarioError, match=rf"s\.yaml:3 .*`{re.escape(field)}` = "
+                                            r"'/tmp/a\\x00b': holds a NUL character"):
+        LoadScenario(filename=f)
+
+
+def test_every_text_field_that_names_a_path_is_checked_for_a_nul():
+    """PATH_FIELDS lists every text field whose name says it holds a path (…_dir, …_file,
+    …_device, …_url): a path field added later is checked too, or this fails."""
+    from twin.scenario import _fields_of
+
+    named = {f"{section}.{name}" for section, schema in _fields_of(Scenario)
+             for name, kind in _fields_of(schema) or ()
+             if kind is str and name.endswith(("_dir", "_file", "_device", "_url", "_path"))}
+    assert len(named) == 7 and named <= set(PATH_FIELDS)
 
 
 def test_unknown_scenario_name(tmp_path):

@@ -268,7 +268,23 @@ def _read_ready_file(path: Path) -> dict:
     """The serial device, arm port and host of a `hil emulator` ready file, checked: the right
     types, and its emulator still running (a stale file's pty may belong to another process
     now: opening it would take over that terminal)."""
+    import stat
+
+    from perception.data import file_kind
+
     where = f"--emulator-info {path}"
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise CliError(f"{where}: not found (the emulator writes it once it serves: start "
+                       "`ffc-twin hil emulator --ready-file ...` first)") from None
+    except OSError as e:  # a symlink loop, a folder on the way unreadable
+        raise CliError(f"{where}: cannot read it: {e.strerror or e}") from None
+    if not stat.S_ISREG(st.st_mode):
+        # (checked before the open: a FIFO blocked `hil run` for ever; the emulator writes a
+        # regular file)
+        raise CliError(f"{where}: not a regular file ({file_kind(st.st_mode)}): not a ready "
+                       "file of `hil emulator`")
     try:
         info = json.loads(path.read_text())
     except (OSError, ValueError) as e:

@@ -422,8 +422,10 @@ def _read_listing(path: Path) -> str | None:
     except DataError as e:
         raise DatasetFolderError(f"{e}; move it away, or choose another --out (nothing was "
                                  "written)") from None
-    # errors="replace": a binary or corrupted file is simply not ours (no traceback)
-    return raw.decode("utf-8", errors="replace")
+    # errors="replace": a binary or corrupted file is simply not ours (no traceback);
+    # utf-8-sig: a BOM an editor wrote is no text (before offsets.csv's stamp it hid it, and
+    # --force refused to replace our own dataset; the loaders read past it too)
+    return raw.decode("utf-8-sig", errors="replace")
 
 
 def _listed_series(folder: Path) -> list[str]:

@@ -242,17 +242,28 @@ def target_scenario(path, scenario_name: str):
 def _edges_target(path, scenario_name: str) -> tuple:
     """(tree, what, scenario) for `edges_target` and `target_scenario`; scenario None unless
     what is "updated"."""
+    import os
+    import stat
     from pathlib import Path
 
     import yaml
     from pydrake.common.yaml import yaml_load
 
+    from perception.data import file_kind
     from twin.scenario import DEFAULT_SCENARIO_NAME
 
     name = scenario_name or DEFAULT_SCENARIO_NAME
     p = Path(path)
-    if not p.exists():
+    try:
+        st = os.stat(p)
+    except FileNotFoundError:  # (a dangling symlink too: the write creates its target)
         return {}, "new file", None
+    except OSError as e:  # a symlink loop, a folder on the way unreadable
+        raise ValueError(f"{p}: cannot read it: {e.strerror or e}") from None
+    if not stat.S_ISREG(st.st_mode):
+        # (before yaml_load opens it: a FIFO blocked `calibrate edges --write` for ever)
+        raise ValueError(f"{p}: not a regular file ({file_kind(st.st_mode)}): not a scenario "
+                         "YAML file")
     try:
         tree = yaml_load(filename=str(p)) or {}
     except (yaml.YAMLError, RuntimeError, UnicodeDecodeError) as e:

@@ -128,6 +128,12 @@ MAX_START_TIME = 1.0e6
 # perception.poll_period (s) against the sequencer's wait for a stroke's perception
 # (twin.controller.MEMORY_TIMEOUT_S = 1 s): each stroke waits up to one poll for it.
 POLL_PERIOD_TIMEOUT_FRACTION = 0.1
+# The text fields that name a file, folder, device or model file's URL. A NUL character in one
+# (YAML's "\0" escape) names nothing the system can open: `ValidateScenario` refuses it,
+# naming the field, where `simulate` ended in a traceback ("embedded null byte") at the
+# path's first use.
+PATH_FIELDS = ("arm.model_url", "perception.model_dir", "memory.counts_file", "study.out_dir",
+               "hardware.sensor_device", "hardware.emulator_data_dir", "hardware.log_file")
 
 
 class ScenarioError(ValueError):
@@ -558,6 +564,34 @@ def _load_typed(where: str, **kwargs) -> Scenario:
         raise ScenarioError(f"{where}: Drake's loader refuses the scenario: {e}") from None
 
 
+def _check_scenario_file(path: Path) -> None:
+    """Refuse a scenario file that is not a regular one (symlinks followed), by os.stat before
+    anything opens it: FileNotFoundError where nothing is there; ScenarioError naming the file
+    and its kind (a folder, a FIFO, whose open blocked for ever, a device) or what the system
+    says of the path (a symlink loop: "Too many levels of symbolic links"), where both were
+    once "scenario file not found"."""
+    import os
+    import stat
+
+    from perception.data import file_kind, path_note
+
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:  # (a dangling symlink too)
+        raise FileNotFoundError(f"scenario file not found: {path}{path_note(path)}") from None
+    except OSError as e:  # a symlink loop, a name over 255 bytes, a folder on the way unreadable
+        # (as the CLI words an OSError of a path: the path, then what the system says)
+        raise ScenarioError(f"{path}: {e.strerror or e}") from None
+    except ValueError:  # (os.stat's "embedded null byte")
+        raise ScenarioError(f"scenario file {str(path)!r}: holds a NUL character, which no "
+                            "path can") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise ScenarioError(f"scenario file {path} is a folder (give a YAML file)")
+    if not stat.S_ISREG(st.st_mode):
+        raise ScenarioError(f"scenario file {path}: not a regular file "
+                            f"({file_kind(st.st_mode)}): give a YAML file")
+
+
 def LoadScenario(*, filename=None, scenario_name=None, data=None, validate=True) -> Scenario:
     """Load a Scenario from a YAML file and/or text, on top of the dataclass defaults.
 
@@ -582,12 +616,7 @@ def LoadScenario(*, filename=None, scenario_name=None, data=None, validate=True)
     if filename is not None:
         name = scenario_name or DEFAULT_SCENARIO_NAME
         path = Path(filename)
-        if path.is_dir():
-            raise ScenarioError(f"scenario file {path} is a folder (give a YAML file)")
-        if not path.is_file():
-            from perception.data import path_note
-
-            raise FileNotFoundError(f"scenario file not found: {path}{path_note(path)}")
+        _check_scenario_file(path)
         file_lines = _precheck(filename=path, child_name=name)
         result = _load_typed(str(path), filename=str(path), child_name=name, defaults=result)
     if data is not None:
@@ -751,6 +780,11 @@ def _check_types(value, schema, path: str):
 def ValidateScenario(s: Scenario) -> None:
     """Reject impossible values before any work, naming the field and value."""
     _check_types(s, Scenario, "")
+    for field in PATH_FIELDS:
+        section, name = field.split(".")
+        value = getattr(getattr(s, section), name)
+        _check("\0" not in value, field, value, "holds a NUL character (\\0), which no path "
+               "can hold (the system ends a name there)")
     # The upper bound is the stores' SQLite INTEGER (int64); `twin.cli_common.SEED_MAX` for --seed.
     _check(isinstance(s.random_seed, int) and 0 <= s.random_seed <= 2**63 - 1, "random_seed",
            s.random_seed, "must be an integer 0..9223372036854775807 (numpy's SeedSequence; "
