@@ -62,3 +62,25 @@ def test_simulate_with_a_counts_file_that_is_a_fifo_is_an_error_not_a_hang(tmp_p
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     assert (f"ffc-twin: error: memory.counts_file: counts file {fifo}: not a regular file "
             "(a FIFO)") in r.stderr
+
+
+def test_the_hang_guard_ends_a_blocked_open_whatever_holds_sigalrm(tmp_path):
+    """`twin.cli.main` installs its own SIGALRM handler: the guard's alarm once never fired
+    inside an in-process CLI run, and a regressed FIFO reader hung the suite."""
+    import signal
+    import time
+
+    from hang_guard import Hung, fail_if_blocked
+
+    fifo = tmp_path / "blocked.json"
+    os.mkfifo(fifo)
+    start = time.monotonic()
+    old = signal.getsignal(signal.SIGALRM)
+    try:
+        with pytest.raises(Hung), fail_if_blocked(1):
+            signal.signal(signal.SIGALRM, lambda *_: None)  # (as the CLI's interrupt retry)
+            with open(fifo) as f:  # (blocks until a writer opens it: none will)
+                f.read()
+    finally:
+        signal.signal(signal.SIGALRM, old)
+    assert time.monotonic() - start < 10
