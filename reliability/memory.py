@@ -392,9 +392,14 @@ def read_counts_text(path) -> str:
 
 def _counts_json(text: str, p: Path):
     """The JSON value of counts file `p`'s `text`; FilterError naming the file and line where
-    it is no JSON, or holds a key twice."""
+    it is no JSON, or holds a key twice. Lines end at \r\n, \r or \n, as the CSV's
+    (`_split_lines`): json numbers its lines by \n alone, and a CR-only file's every error was
+    on "line 1" (a raw CR is JSON whitespace, or invalid inside a string either way)."""
     try:
-        return json.loads(text, object_pairs_hook=_no_duplicate_keys)
+        return json.loads(text.replace("\r\n", "\n").replace("\r", "\n"),
+                          object_pairs_hook=_no_duplicate_keys)
+    except RecursionError:  # (json's parser recurses per level: 200,000 '[' was a traceback)
+        raise bf.FilterError(f"{p}: nested too deeply to be a counts file") from None
     except json.JSONDecodeError as e:
         raise bf.FilterError(f"{p}: line {e.lineno}: not valid JSON ({e.msg})") from None
     except _DuplicateKey as e:

@@ -312,8 +312,8 @@ def prepare(args):
         if args.counts == "study":
             scenario.memory.counts_file = ""
         else:
-            if not Path(args.counts).is_file():
-                raise CliError(f"--counts {args.counts}: {_not_a_file(args.counts)}")
+            if why := _not_a_file(args.counts):
+                raise CliError(f"--counts {args.counts}: {why}")
             _check_counts(args.counts, scenario)
             scenario.memory.counts_file = str(Path(args.counts).resolve())
     elif tier != "matrix" and not scenario.memory.counts_file:
@@ -330,9 +330,8 @@ def prepare(args):
                      + (f"memory.counts_file {scenario.memory.counts_file}"
                         if scenario.memory.counts_file else
                         "the study's published Table 2 counts (--counts FILE for another)"))
-    if scenario.memory.counts_file and not Path(scenario.memory.counts_file).is_file():
-        raise CliError(f"memory.counts_file {scenario.memory.counts_file}: "
-                       f"{_not_a_file(scenario.memory.counts_file)}")
+    if scenario.memory.counts_file and (why := _not_a_file(scenario.memory.counts_file)):
+        raise CliError(f"memory.counts_file {scenario.memory.counts_file}: {why}")
     from perception.selection import reads_counts
 
     # Whether any variant's memory believes the p(z|s) (`--variants without_memory` alone: none
@@ -549,12 +548,26 @@ def bank_length_note(folder, lengths, model_dir, model_length: int) -> str | Non
 
 
 def _not_a_file(path) -> str:
-    """Why input file `path` (not a file) cannot be read: a folder, or not there."""
-    from perception.data import path_note
+    """Why the counts file `path` cannot be read ("" where it is a regular file, symlinks
+    followed), by os.stat, never an open: a folder, not there, another kind of file (a FIFO,
+    which `reliability analyze` and `simulate` named so, and this check called "not found"), or
+    what the system says of the path (a symlink loop)."""
+    import os
+    import stat
 
-    if Path(path).is_dir():
+    from perception.data import file_kind, path_note
+
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        return f"file not found{path_note(path)}"
+    except OSError as e:
+        return f"cannot read it: {e.strerror or e}"
+    if stat.S_ISREG(mode):
+        return ""
+    if stat.S_ISDIR(mode):
         return "a folder, not a file (give the p(z|s) counts file)"
-    return f"file not found{path_note(path)}"
+    return f"not a regular file ({file_kind(mode)}): give the p(z|s) counts file"
 
 
 def _check_counts(path: str, scenario) -> None:

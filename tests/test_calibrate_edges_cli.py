@@ -139,8 +139,8 @@ def test_a_write_file_that_is_no_regular_file_is_refused_unopened_before_any_str
     """`calibrate edges --write FIFO` blocked for ever in the YAML reader's open: refused by its
     kind before it is opened, and before any stroke (`twin.edges.edges_target`, which names a
     symlink loop as the system says it). (First in a process of its own, with a timeout:
-    ffc-twin's main takes SIGALRM for itself, so tests/hang_guard.py cannot end an in-process
-    run that blocks, and Drake's YAML reader opens the file in C++.)"""
+    Drake's YAML reader opens the file in C++, where no Python signal handler ends a blocked
+    open.)"""
     import os
     import subprocess
     import sys

@@ -271,9 +271,8 @@ def test_hil_run_refuses_a_malformed_ready_file(tmp_path, capsys, content, messa
 def test_hil_run_refuses_a_ready_file_that_is_no_regular_file_unopened(tmp_path, capsys):
     """`hil run --emulator-info FIFO` blocked for ever in the ready file's open: refused by
     its kind before it is opened (the emulator writes a regular file); a folder, a symlink loop
-    and a missing file are named too. (The FIFO in a process of its own, with a timeout:
-    ffc-twin's main takes SIGALRM for itself, so tests/hang_guard.py cannot end an in-process
-    run that blocks.)"""
+    and a missing file are named too. (The FIFO in a process of its own, with a timeout: a
+    regression fails there however the command treats its signals.)"""
     import os
 
     fifo = tmp_path / "ready.json"

@@ -399,3 +399,22 @@ def test_a_counts_csv_breaks_lines_only_at_newlines(tmp_path, breaker):
     # \r\n and a lone \r still end lines
     f.write_text("# a\r\n" + rows.replace("\n", "\r") + "\r", encoding="utf-8", newline="")
     assert np.array_equal(load_counts_file(f)[1], bf.STUDY_COUNTS)
+
+
+def test_a_cr_only_counts_json_names_the_right_line_and_a_deep_one_is_refused(tmp_path):
+    """json numbers lines by \\n alone: a CR-only file's every error was "line 1"; 200,000
+    nested '[' was a RecursionError traceback."""
+    from reliability.memory import load_counts_file
+
+    p = tmp_path / "cr.json"
+    p.write_bytes(b'{\r "counts": [\r  [1,0,0,0,0,0,0],\r  [1,0,0,0,0,0,0]\r'
+                  b'  [1,0,0,0,0,0,0]\r ]\r}\r')
+    with pytest.raises(bf.FilterError, match=r"cr.json: line 5: not valid JSON"):
+        load_counts_file(p)
+    p.write_bytes(p.read_bytes().replace(b"\r", b"\r\n"))  # (CRLF: the same line)
+    with pytest.raises(bf.FilterError, match=r"cr.json: line 5: not valid JSON"):
+        load_counts_file(p)
+    deep = tmp_path / "deep.json"
+    deep.write_text("[" * 200_000 + "]" * 200_000)
+    with pytest.raises(bf.FilterError, match="nested too deeply"):
+        load_counts_file(deep)

@@ -165,8 +165,8 @@ def test_a_scenario_path_that_is_a_fifo_or_a_symlink_loop_is_said_so(tmp_path):
     """A FIFO or a symlink loop given as --scenario was "scenario file not found": its kind, or
     what the system says of the path, checked before anything opens it (a FIFO's open blocks
     for ever). A dangling symlink is still not found. (The command runs in a process of its
-    own, with a timeout: ffc-twin's main takes SIGALRM for itself, so tests/hang_guard.py
-    cannot end an in-process run that blocks.)"""
+    own, with a timeout: a regression fails there however the command treats its
+    signals.)"""
     import os
     import subprocess
     import sys

@@ -50,8 +50,8 @@ def test_a_model_config_that_is_a_fifo_is_refused_unopened(tmp_path):
 def test_simulate_with_a_counts_file_that_is_a_fifo_is_an_error_not_a_hang(tmp_path):
     """`simulate` with memory.counts_file a FIFO blocked for ever in perception.selection's
     notes on the file (read before the memory's loader, which checked is_file): one error line
-    naming the file and its kind now. (In a process of its own, with a timeout: ffc-twin's
-    main takes SIGALRM for itself, so tests/hang_guard.py cannot end an in-process run.)"""
+    naming the file and its kind now. (In a process of its own, with a timeout: a regression
+    fails there however the command treats its signals.)"""
     fifo = tmp_path / "counts.json"
     os.mkfifo(fifo)
     scenario = tmp_path / "s.yaml"

@@ -914,3 +914,27 @@ def test_the_pz_s_warnings_of_a_tcn_study_come_only_where_a_memory_variant_reads
     categories, notes = said(twin, "--variants", "without_memory", "--perception", "matrix")
     assert categories == {CountsTrainingOverlapWarning}
     assert "the figures computed with the perceptions drawn from it are optimistic" in notes[0]
+
+
+def test_a_counts_file_that_is_a_fifo_or_a_loop_is_named_by_its_kind(tmp_path, capsys):
+    """The study checked --counts and memory.counts_file with is_file(): a FIFO or a symlink
+    loop was "file not found", where `reliability analyze` and `simulate` name its kind."""
+    import os
+
+    fifo = tmp_path / "f.json"
+    os.mkfifo(fifo)
+    (tmp_path / "a").symlink_to(tmp_path / "b")
+    (tmp_path / "b").symlink_to(tmp_path / "a")
+    for path, words in ((fifo, "not a regular file (a FIFO)"),
+                        (tmp_path / "a", "Too many levels of symbolic links")):
+        rc = main(["study", "--perception", "matrix", "--trials", "2", "--quiet",
+                   "--out", str(tmp_path / "s"), "--counts", str(path)])
+        err = capsys.readouterr().err
+        assert rc == 2 and words in err and "not found" not in err, err
+        scen = tmp_path / "sc.yaml"
+        scen.write_text(f"Default:\n  memory:\n    counts_file: {path}\n")
+        rc = main(["study", "--perception", "matrix", "--trials", "2", "--quiet",
+                   "--out", str(tmp_path / "s"), "--scenario", str(scen)])
+        err = capsys.readouterr().err
+        assert rc == 2 and words in err and "not found" not in err, err
+    assert not (tmp_path / "s").exists()
