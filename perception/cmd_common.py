@@ -29,7 +29,13 @@ def load_model_and_data(args, scenario, deduplicate: bool = True):
     import json
 
     from perception import data as D
-    from perception.model import ModelError, load_model, resolve_model_dir, stamp_mismatch
+    from perception.model import (
+        ModelError,
+        folder_file_bytes,
+        load_model,
+        resolve_model_dir,
+        stamp_mismatch,
+    )
 
     model_arg = args.model if args.model is not None else scenario.perception.model_dir
     model_dir = resolve_model_dir(model_arg)
@@ -44,14 +50,16 @@ def load_model_and_data(args, scenario, deduplicate: bool = True):
     if args.split != "all":
         split_file = model_dir / "split.json"
         try:
-            split = json.loads(split_file.read_text())
+            # (a regular file, checked before it is opened: a FIFO blocked for ever)
+            raw = folder_file_bytes(split_file)
+            if raw is None:
+                raise CliError(f"{split_file}: not found (--split needs a model trained by "
+                               "`ffc-twin perception train`)")
+            split = json.loads(raw.decode("utf-8-sig"))
             wanted = {item["sha1"] for item in split[args.split]}
             why = stamp_mismatch(split, model_dir, "split.json")
-        except ModelError as e:  # (the weights' fingerprint, for the split's stamp)
+        except ModelError as e:  # (no regular file; the weights' fingerprint, for the stamp)
             raise CliError(str(e)) from None
-        except FileNotFoundError:
-            raise CliError(f"{split_file}: not found (--split needs a model trained by "
-                           "`ffc-twin perception train`)") from None
         except UnicodeDecodeError as e:  # a ValueError: before the malformed-JSON case
             raise CliError(f"{split_file}: not UTF-8 text ({e.reason} at byte {e.start})") \
                 from None
@@ -79,8 +87,10 @@ def load_model_and_data(args, scenario, deduplicate: bool = True):
                "not in this model's training split (split.json), read on its one scale")
         card = model_dir / "MODEL_CARD.md"
         try:
-            measured = "leave-one-session-out" in card.read_text(errors="replace")
-        except OSError:
+            # (a FIFO there is refused unopened, and says nothing here; the card is notes)
+            text = (folder_file_bytes(card) or b"").decode("utf-8", errors="replace")
+            measured = "leave-one-session-out" in text
+        except ModelError:
             measured = False
         print("note: recording session(s) "
               + ", ".join(f"{name or '(no name)'} ({count} series)"
@@ -151,22 +161,28 @@ def unknown_sessions(clf, ds, model_dir=None) -> dict | None:
 
 def _read_training_side(model_dir, take):
     """(`take`(the items of the training side of the split.json in `model_dir`), "") or
-    (None, why not): none there, unreadable (not UTF-8 text or not JSON included, an item
-    `take` finds malformed), or written for other weights (its `model_sha256` stamp)."""
+    (None, why not): none there, unreadable (no regular file, checked before it is opened: a
+    FIFO blocked `perception evaluate` for ever; not UTF-8 text, with or without a BOM, or not
+    JSON included; an item `take` finds malformed), or written for other weights (its
+    `model_sha256` stamp)."""
     import json
     from pathlib import Path
 
-    from perception.model import ModelError, stamp_mismatch
+    from perception.model import ModelError, folder_file_bytes, stamp_mismatch
 
     split_file = Path(model_dir) / "split.json"
     try:
-        split = json.loads(split_file.read_text())
+        raw = folder_file_bytes(split_file)
+    except ModelError as e:  # (it names the file and what it is)
+        return None, str(e)
+    if raw is None:
+        return None, f"{split_file}: not found"
+    try:
+        split = json.loads(raw.decode("utf-8-sig"))
         why = stamp_mismatch(split, model_dir, "split.json")
         if why:
             return None, why  # (another model's split: `--split` refuses it too)
         return take(split["train"]), ""
-    except FileNotFoundError:
-        return None, f"{split_file}: not found"
     except (OSError, KeyError, TypeError, ValueError, ModelError) as e:  # (ValueError: JSON)
         return None, f"{split_file}: unreadable ({getattr(e, 'strerror', None) or e})"
 

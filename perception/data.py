@@ -25,7 +25,10 @@ Policy (what the loaders accept, repair or reject):
   block the read for ever, a device never end) of at most ``MAX_SERIES_BYTES`` (4 MiB; the
   published series are ~1 kB) or ``MAX_INDEX_BYTES`` (64 MiB): checked before it is opened,
   else a :class:`DataError` naming the file (an empty sparse 300 MB file once took 5.6 GB).
-- A name ``index.txt`` lists is a name inside the folder: no absolute name, no ``..``. A
+- A name ``index.txt`` lists is a name inside the folder: no absolute name, no ``..``, no NUL
+  byte; one the system refuses (over 255 bytes) is a :class:`DataError` naming the index line,
+  and a name holding a character that prints as nothing (a U+FEFF past the file's start, of a
+  second index joined on) is shown escaped in the messages, not read past. A
   symlink the folder holds is followed wherever it leads (a folder of symlinks into the
   published recordings selects a subset without copying it), for labelled and unlabelled
   folders alike: the user put it there and the loader reads with the user's own permissions
@@ -96,16 +99,19 @@ MAX_OFFSETS_BYTES = 128 * 2**20
 
 
 def is_twin_dataset(folder) -> bool:
-    """True for a folder `ffc-twin dataset generate` wrote (its offsets.csv's first line)."""
+    """True for a folder `ffc-twin dataset generate` wrote (its offsets.csv's first line; a
+    UTF-8 BOM before it, as an editor writes one, is read past)."""
     path = Path(folder) / "offsets.csv"
     try:
         # (a FIFO of that name would block the open for ever; dataset generate writes a file)
         if not stat.S_ISREG(os.stat(path).st_mode):
             return False
-        with open(path, encoding="utf-8", errors="replace") as f:
+        # (utf-8-sig: a BOM hid the stamp, and a twin dataset passed for recordings where the
+        # loaders refuse one, `calibrate fit --data`, `perception train --data`)
+        with open(path, encoding="utf-8-sig", errors="replace") as f:
             # (at most the stamp's length: a first line of 300 MB is no stamp either)
             return f.readline(len(TWIN_DATASET_STAMP)).startswith(TWIN_DATASET_STAMP)
-    except OSError:
+    except (OSError, ValueError):  # (ValueError: a NUL in the path names no file)
         return False
 # The published recordings peak at 592 counts (the sensor's saturation) and the twin's strokes
 # stay below it: a sample beyond this is a unit mix-up or a garbled stream, not a reading (the
@@ -474,8 +480,19 @@ def folder_not_found(folder) -> str:
     return f"{folder}: data folder not found{path_note(folder)}"
 
 
+def _name_text(name: str) -> str:
+    """An index.txt file name for a message: as it is, or its repr where it holds a character
+    that prints as nothing or as something else (a U+FEFF, the BOM of a second index file
+    joined onto the first, read as `series file 240624-4.txt not found` of a file that is
+    there; a zero-width space; a control character)."""
+    return name if name.isprintable() else repr(name)
+
+
 def read_index(folder, *, n: int = DEFAULT_N):
-    """[(file name, label, line number)] from `folder/index.txt`, validated."""
+    """[(file name, label, line number)] from `folder/index.txt`, validated. A name is taken
+    as written: a U+FEFF (BOM) is read past only at the start of the file (the module policy),
+    one elsewhere (two index files joined) is part of its line's name, which the messages show
+    escaped (`_name_text`)."""
     folder = Path(folder)
     index = folder / INDEX_NAME
     if not folder.is_dir():
@@ -501,6 +518,10 @@ def read_index(folder, *, n: int = DEFAULT_N):
             raise DataError(f"{index}:{lineno}: label {label} outside -{n}..{n}")
         if len(name) > 4096:  # (PATH_MAX: the messages below would echo it whole)
             raise DataError(f"{index}:{lineno}: file name {short_text(name)} is no file name")
+        if "\0" in name:  # (os.stat's own ValueError, "embedded null byte", named nothing)
+            raise DataError(f"{index}:{lineno}: file name {short_text(name)} holds a NUL byte: "
+                            "no file is named so")
+        shown = _name_text(name)
         if os.path.isabs(name) or ".." in Path(name).parts:
             # (a name, not a path: the folder's own symlinks are followed, see the docstring)
             raise DataError(f"{index}:{lineno}: file name {name!r} must be inside the folder")
@@ -508,22 +529,22 @@ def read_index(folder, *, n: int = DEFAULT_N):
         key = os.path.normpath(name)
         if key in seen:
             first, as_listed = seen[key]
-            also = "" if as_listed == name else f" (as {as_listed})"
-            raise DataError(f"{index}:{lineno}: {name} already listed on line {first}{also}")
+            also = "" if as_listed == name else f" (as {_name_text(as_listed)})"
+            raise DataError(f"{index}:{lineno}: {shown} already listed on line {first}{also}")
         seen[key] = (lineno, name)
-        if (folder / name).is_dir():
-            raise DataError(f"{index}:{lineno}: {name} is a folder in {folder}, not a series "
-                            "file")
         try:
             mode = os.stat(folder / name).st_mode
         except FileNotFoundError:
-            raise DataError(f"{index}:{lineno}: series file {name} not found in "
+            raise DataError(f"{index}:{lineno}: series file {shown} not found in "
                             f"{folder}") from None
-        except OSError as e:
-            raise DataError(f"{index}:{lineno}: series file {name} in {folder}: cannot read: "
+        except OSError as e:  # (a name over 255 bytes, a symlink loop, ...: said, as a line)
+            raise DataError(f"{index}:{lineno}: series file {shown} in {folder}: cannot read: "
                             f"{e.strerror or e}") from None
+        if stat.S_ISDIR(mode):
+            raise DataError(f"{index}:{lineno}: {shown} is a folder in {folder}, not a series "
+                            "file")
         if not stat.S_ISREG(mode):  # (a FIFO would block its read for ever)
-            raise DataError(f"{index}:{lineno}: series file {name} in {folder} is not a "
+            raise DataError(f"{index}:{lineno}: series file {shown} in {folder} is not a "
                             f"regular file ({file_kind(mode)})")
         entries.append((name, label, lineno))
     if not entries:

@@ -11,6 +11,8 @@ refused by every loader (`check_whole`), naming where the previous model's files
 """
 
 import numbers
+import os
+import stat
 import threading
 import warnings
 from importlib import resources
@@ -23,6 +25,7 @@ from perception.data import (
     FLOAT32_MAX,
     PLAUSIBLE_COUNTS,
     RangeWarning,
+    file_kind,
     fix_length,
     repaired_in_memory,
 )
@@ -48,6 +51,41 @@ class ModelError(ValueError):
     """A model folder that cannot be loaded; the message names the folder/file."""
 
 
+def refuse_nul(path) -> None:
+    """ModelError where `path` holds a NUL byte (no file can be named so: os.stat's own
+    ValueError, "embedded null byte", named nothing), with the path as repr."""
+    text = os.fspath(path)
+    if ("\0" if isinstance(text, str) else b"\0") in text:
+        raise ModelError(f"{text!r}: a path with a NUL byte names no file")
+
+
+def folder_file_bytes(path, advice: str = "", what: str = "it") -> bytes | None:
+    """The bytes of a file of a model folder (training.json, session_transitions.json,
+    split.json, ...), or None where there is none (a dangling symlink too: the readers'
+    "absent"). One that is there but no regular file, checked before it is opened (a FIFO
+    blocked every command loading the model for ever), or cannot be read is a ModelError
+    naming it and what it is (`advice`, where given, after it; `what`: the file, as "cannot
+    read <what>" says it)."""
+    path = Path(path)
+    refuse_nul(path)
+    tail = f": {advice}" if advice else ""
+    try:
+        st = os.stat(path)
+    except (FileNotFoundError, NotADirectoryError):  # (NotADirectory: a model "folder" that is
+        return None  # a file, which its loader names as such)
+    except OSError as e:  # a symlink loop, a name over 255 bytes, a folder on the way unreadable
+        raise ModelError(f"{path}: cannot read {what}: {e.strerror or e}{tail}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise ModelError(f"{path}: cannot read {what}: not a regular file "
+                         f"({file_kind(st.st_mode)}){tail}")
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:  # (removed since the stat)
+        return None
+    except OSError as e:
+        raise ModelError(f"{path}: cannot read {what}: {e.strerror or e}{tail}") from None
+
+
 # Written by `perception train`'s swap (perception.train._swap) into the model folder before its
 # first rename and removed after its last, naming the hidden folder the previous model's files
 # went to: a kill -9 inside the swap left the new model's first files beside none of the rest
@@ -61,10 +99,14 @@ def interrupted_swap_backup(model_dir) -> Path | None:
     it may be gone, or name none: returned as None then). Only meaningful where the marker
     exists (`interrupted_swap`)."""
     model_dir = Path(model_dir)
+    marker = model_dir / SWAP_MARKER
     try:
-        lines = (model_dir / SWAP_MARKER).read_text(encoding="utf-8",
-                                                    errors="replace").splitlines()
-    except OSError:
+        # (a regular file, checked before it is opened: a FIFO of that name blocked every
+        # loader's `check_whole` for ever; the swap writes a file, so it names no backup)
+        if not stat.S_ISREG(os.stat(marker).st_mode):
+            return None
+        lines = marker.read_text(encoding="utf-8", errors="replace").splitlines()
+    except (OSError, ValueError):  # (ValueError: a NUL in the path)
         return None
     names = [line.strip() for line in lines if line.strip() and not line.startswith("#")]
     # (a bare hidden name inside the folder, as the swap writes it; anything else is not ours)
@@ -116,7 +158,12 @@ def default_model_dir() -> Path:
 
 
 def resolve_model_dir(model_dir=None) -> Path:
-    return default_model_dir() if model_dir in (None, "") else Path(model_dir)
+    """The folder `model_dir` names (None/"": the shipped default model); ModelError for a
+    path with a NUL byte (`refuse_nul`: every file in it would raise "embedded null byte")."""
+    if model_dir in (None, ""):
+        return default_model_dir()
+    refuse_nul(model_dir)
+    return Path(model_dir)
 
 
 def weights_fingerprint(model_dir=None) -> str:
@@ -161,10 +208,9 @@ def safetensors_fingerprint(path) -> str:
     import json
 
     path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as e:
-        raise ModelError(f"{path}: cannot read weights: {e.strerror or e}") from None
+    raw = folder_file_bytes(path, what="weights")
+    if raw is None:
+        raise ModelError(f"{path}: cannot read weights: No such file or directory")
     try:
         header, buffer = _safetensors_header(raw)
         data = memoryview(raw)[buffer:]
@@ -303,17 +349,35 @@ def label_width_mm(model_dir=None) -> float:
     """The region width δ (mm) the statuses of the model in `model_dir` mean: its
     training.json's `label_width_mm` (`perception train` records its training folders' width),
     NaN where that is null (folders of different widths: `label_widths_mm` lists them), and
-    PUBLISHED_WIDTH_MM where the folder has no readable training.json or it records no width.
-    A recorded value that is not a positive number of mm is a ModelError naming the file."""
+    PUBLISHED_WIDTH_MM where the folder has no training.json or it records no width (written
+    before `perception train` recorded it). The file is read as UTF-8 with or without a BOM.
+    A training.json that is there but cannot be read (no regular file, checked before it is
+    opened: a FIFO would block for ever; not UTF-8; no JSON object), and a recorded value that
+    is not a positive number of mm, are a ModelError naming the file: taken as recording no
+    width, a model of 0.3 mm labels read as the published 0.5 mm, and the scenario's warning of
+    a width mismatch was lost."""
     import json
     import math
 
     path = resolve_model_dir(model_dir) / TRAINING_NAME
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    advice = ("mend it, or put back the one `perception train` wrote; it says the region width "
+              "the model's labels mean")
+    raw = folder_file_bytes(path, advice)
+    if raw is None:
         return PUBLISHED_WIDTH_MM  # (no report to read: the labels' width is the published)
-    if not isinstance(doc, dict) or "label_width_mm" not in doc:
+    try:
+        doc = json.loads(raw.decode("utf-8-sig"))
+    except UnicodeDecodeError as e:  # (a ValueError: before JSON's)
+        raise ModelError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start}): {advice}") \
+            from None
+    except json.JSONDecodeError as e:
+        raise ModelError(f"{path}:{e.lineno}: not valid JSON ({e.msg}): {advice}") from None
+    except ValueError as e:  # an integer beyond Python's digit limit (4300)
+        raise ModelError(f"{path}: not valid JSON ({e}): {advice}") from None
+    if not isinstance(doc, dict):
+        raise ModelError(f"{path}: a JSON {type(doc).__name__}, not the object `perception "
+                         f"train` writes: {advice}")
+    if "label_width_mm" not in doc:
         return PUBLISHED_WIDTH_MM
     width = doc["label_width_mm"]
     if width is None:
@@ -490,16 +554,19 @@ def _attach_transitions(model_dir: Path, members, recorded: str | None) -> None:
                              f"{model_dir / WEIGHTS_NAME} record none): remove "
                              f"{TRANSITIONS_NAME} (copied from another model?) or retrain")
         return
-    if not path.exists():
+    # (a regular file, checked before it is opened: a FIFO of that name blocked every loader)
+    raw = folder_file_bytes(path, "restore the maps the model was saved with, or retrain")
+    if raw is None:
         if recorded is not None:
             raise ModelError(f"{path}: missing, but the weights in {model_dir / WEIGHTS_NAME} "
                              "were trained with these session maps (without them every series "
                              "would read on the anchor's scale): restore it or retrain")
         return
     try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as e:
-        raise ModelError(f"{path}: cannot read: {getattr(e, 'strerror', None) or e}") from None
+        # (as read_text read it, which save_tcn's write_text wrote: UTF-8, newlines universal)
+        text = raw.decode("utf-8").replace("\r\n", "\n").replace("\r", "\n")
+    except UnicodeDecodeError as e:
+        raise ModelError(f"{path}: cannot read: {e}") from None
     if recorded is not None and _text_sha256(text) != recorded:
         raise ModelError(f"{path}: not the session maps the weights in {model_dir / WEIGHTS_NAME} "
                          "were saved with (edited or copied from another model): restore it "
