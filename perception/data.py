@@ -274,8 +274,13 @@ def _read_lines(path: Path, max_bytes: int = MAX_SERIES_BYTES) -> list[str]:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as e:
         raise DataError(f"{path}:{undecodable_line(e)}: not UTF-8 text") from None
-    # Lines end at \r\n, \r or \n (and a last one may have none); str.splitlines would also
-    # break at a form feed or U+2028, and every line number after it would be off by one.
+    return split_lines(text)
+
+
+def split_lines(text: str) -> list[str]:
+    r"""`text`'s lines, ended at \r\n, \r or \n (and a last one may have none): the one rule of
+    every line-numbered reader (series, index, counts CSV). str.splitlines would also break at
+    a form feed, \x1c-\x1e, \x85 or U+2028, and every line number after it would be off."""
     lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
     if lines and lines[-1] == "":
         lines.pop()

@@ -425,13 +425,11 @@ def read_counts_document(path):
 
 
 def _split_lines(text: str) -> list[str]:
-    r"""`text`'s lines, ended by \r\n, \r or \n (as `perception.data`'s readers end them):
-    str.splitlines also breaks at a form feed, \x1c-\x1e, \x85 or U+2028, which a comment may
-    hold, and numbered every line after it one too far."""
-    lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
-    if lines and lines[-1] == "":
-        lines.pop()
-    return lines
+    r"""`perception.data.split_lines`: lines end at \r\n, \r or \n, as the series' and the
+    index's (str.splitlines also broke at a form feed a comment held)."""
+    from perception.data import split_lines
+
+    return split_lines(text)
 
 
 def load_counts_file(path, n: int = 3):
