@@ -345,26 +345,19 @@ PUBLISHED_WIDTH_MM = 0.5
 TRAINING_NAME = "training.json"
 
 
-def label_width_mm(model_dir=None) -> float:
-    """The region width δ (mm) the statuses of the model in `model_dir` mean: its
-    training.json's `label_width_mm` (`perception train` records its training folders' width),
-    NaN where that is null (folders of different widths: `label_widths_mm` lists them), and
-    PUBLISHED_WIDTH_MM where the folder has no training.json or it records no width (written
-    before `perception train` recorded it). The file is read as UTF-8 with or without a BOM.
-    A training.json that is there but cannot be read (no regular file, checked before it is
-    opened: a FIFO would block for ever; not UTF-8; no JSON object), and a recorded value that
-    is not a positive number of mm, are a ModelError naming the file: taken as recording no
-    width, a model of 0.3 mm labels read as the published 0.5 mm, and the scenario's warning of
-    a width mismatch was lost."""
+def training_report(model_dir, says: str) -> tuple[Path, dict | None]:
+    """(path, the JSON object) of `model_dir`'s training.json, None for the object where there
+    is none. One that is there but unusable (no regular file, checked before it is opened: a
+    FIFO would block for ever; not UTF-8, a BOM allowed; no JSON object) is a ModelError
+    naming it, with `says` (what the report says that its reader wants) in the advice: taken
+    for "records nothing", it once dropped a warning in silence."""
     import json
-    import math
 
     path = resolve_model_dir(model_dir) / TRAINING_NAME
-    advice = ("mend it, or put back the one `perception train` wrote; it says the region width "
-              "the model's labels mean")
+    advice = f"mend it, or put back the one `perception train` wrote; it says {says}"
     raw = folder_file_bytes(path, advice)
     if raw is None:
-        return PUBLISHED_WIDTH_MM  # (no report to read: the labels' width is the published)
+        return path, None
     try:
         doc = json.loads(raw.decode("utf-8-sig"))
     except UnicodeDecodeError as e:  # (a ValueError: before JSON's)
@@ -377,6 +370,25 @@ def label_width_mm(model_dir=None) -> float:
     if not isinstance(doc, dict):
         raise ModelError(f"{path}: a JSON {type(doc).__name__}, not the object `perception "
                          f"train` writes: {advice}")
+    return path, doc
+
+
+def label_width_mm(model_dir=None) -> float:
+    """The region width δ (mm) the statuses of the model in `model_dir` mean: its
+    training.json's `label_width_mm` (`perception train` records its training folders' width),
+    NaN where that is null (folders of different widths: `label_widths_mm` lists them), and
+    PUBLISHED_WIDTH_MM where the folder has no training.json or it records no width (written
+    before `perception train` recorded it). The file is read as UTF-8 with or without a BOM.
+    A training.json that is there but cannot be read (no regular file, checked before it is
+    opened: a FIFO would block for ever; not UTF-8; no JSON object), and a recorded value that
+    is not a positive number of mm, are a ModelError naming the file: taken as recording no
+    width, a model of 0.3 mm labels read as the published 0.5 mm, and the scenario's warning of
+    a width mismatch was lost."""
+    import math
+
+    path, doc = training_report(model_dir, "the region width the model's labels mean")
+    if doc is None:
+        return PUBLISHED_WIDTH_MM  # (no report to read: the labels' width is the published)
     if "label_width_mm" not in doc:
         return PUBLISHED_WIDTH_MM
     width = doc["label_width_mm"]

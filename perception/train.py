@@ -541,40 +541,12 @@ def training_stroke_samples(model_dir=None) -> tuple[int, int] | None:
     are a ModelError naming the file: taken as recording none, the model's strokes were
     checked against the published range in silence, and a warning of strokes outside its own
     was lost."""
-    import json
     import numbers
-    import os
-    import stat
 
-    from perception.data import file_kind
-    from perception.model import TRAINING_NAME, ModelError, resolve_model_dir
+    from perception.model import ModelError, training_report
 
-    path = resolve_model_dir(model_dir) / TRAINING_NAME
-    advice = ("mend it, or put back the one `perception train` wrote; it says which stroke "
-              "lengths the model was trained on")
-    try:
-        st = os.stat(path)
-    except FileNotFoundError:  # (a dangling symlink too)
-        return None
-    except OSError as e:  # a symlink loop, a folder on the way unreadable
-        raise ModelError(f"{path}: cannot read it: {e.strerror or e} ({advice})") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise ModelError(f"{path}: not a regular file ({file_kind(st.st_mode)}): {advice}")
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8-sig"))
-    except OSError as e:
-        raise ModelError(f"{path}: cannot read it: {e.strerror or e} ({advice})") from None
-    except UnicodeDecodeError as e:  # (a ValueError: before JSON's)
-        raise ModelError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start}): {advice}") \
-            from None
-    except json.JSONDecodeError as e:
-        raise ModelError(f"{path}:{e.lineno}: not valid JSON ({e.msg}): {advice}") from None
-    except ValueError as e:  # an integer beyond Python's digit limit (4300)
-        raise ModelError(f"{path}: not valid JSON ({e}): {advice}") from None
-    if not isinstance(doc, dict):
-        raise ModelError(f"{path}: a JSON {type(doc).__name__}, not the object `perception "
-                         f"train` writes: {advice}")
-    if doc.get("stroke_samples") is None:
+    path, doc = training_report(model_dir, "which stroke lengths the model was trained on")
+    if doc is None or doc.get("stroke_samples") is None:
         return None
     rng = doc["stroke_samples"]
     ends = [rng.get("min"), rng.get("max")] if isinstance(rng, dict) else [None, None]

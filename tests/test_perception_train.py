@@ -913,8 +913,8 @@ def test_the_stroke_lengths_of_a_training_json_with_a_bom_are_read_and_a_bad_one
             training_stroke_samples(model)
     info.unlink()
     os.mkfifo(info)
-    with fail_if_blocked(), pytest.raises(ModelError, match=r"training\.json: not a regular "
-                                                            r"file \(a FIFO\)"):
+    with fail_if_blocked(), pytest.raises(ModelError, match=r"training\.json: cannot read it: not "
+                                                            r"a regular file \(a FIFO\)"):
         training_stroke_samples(model)
 
 
