@@ -470,8 +470,8 @@ def offsets_stamp(folder) -> dict | None:
     sensor.sample_rate F, ffc_twin_version V, drake_version V, torch_version V, numpy_version V`
     (`twin.dataset.stamp_line`; older ones end after the engine, or after regions.width_mm, which
     it writes since 2026-12-24; a UTF-8 BOM before it is read past). None where the folder has
-    no such line (no offsets.csv, another first line, not UTF-8); DataError naming the file for one that is no regular file or over
-    the cap (`_offsets_bytes`)."""
+    no such line (no offsets.csv, another first line, not UTF-8); DataError naming the file
+    for one that is no regular file or over the cap (`_offsets_bytes`)."""
     from perception.data import TWIN_DATASET_STAMP
 
     raw = _offsets_bytes(folder)

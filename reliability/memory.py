@@ -393,7 +393,7 @@ def read_counts_text(path) -> str:
 def _counts_json(text: str, p: Path):
     """The JSON value of counts file `p`'s `text`; FilterError naming the file and line where
     it is no JSON, or holds a key twice. Lines end at \r\n, \r or \n, as the CSV's
-    (`_split_lines`): json numbers its lines by \n alone, and a CR-only file's every error was
+    (`perception.data.split_lines`): json numbers its lines by \n alone, and a CR-only file's every error was
     on "line 1" (a raw CR is JSON whitespace, or invalid inside a string either way)."""
     try:
         return json.loads(text.replace("\r\n", "\n").replace("\r", "\n"),
@@ -422,14 +422,6 @@ def read_counts_document(path):
     them, and their warnings were dropped). Errors as `read_counts_text`'s, and FilterError for
     text that is no JSON (a CSV of counts)."""
     return _counts_json(read_counts_text(path), Path(path))
-
-
-def _split_lines(text: str) -> list[str]:
-    r"""`perception.data.split_lines`: lines end at \r\n, \r or \n, as the series' and the
-    index's (str.splitlines also broke at a form feed a comment held)."""
-    from perception.data import split_lines
-
-    return split_lines(text)
 
 
 def load_counts_file(path, n: int = 3):
@@ -498,10 +490,12 @@ def load_counts_file(path, n: int = 3):
             return "probabilities", _matrix_of(probs, f"{p}: 'probabilities'", size)
         raise bf.FilterError(f"{p}: has neither 'counts' (or 'confusion') nor 'probabilities'")
     # The series loader's number syntax: float() alone also takes "7_2" and full-width digits.
-    from perception.data import parse_number
+    from perception.data import parse_number, split_lines
 
     rows = []
-    for lineno, line in enumerate(_split_lines(text), start=1):
+    # (lines end at \r\n, \r or \n, the series' and index's rule: str.splitlines also broke
+    # at a form feed a comment held)
+    for lineno, line in enumerate(split_lines(text), start=1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
         cells = [c.strip() for c in line.replace(";", ",").split(",")]

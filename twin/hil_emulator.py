@@ -171,8 +171,9 @@ def read_published_folder(folder, n: int = 3, min_length: int = 1,
     interpolation with a RepairWarning naming the file and lines, errors naming file and line).
     A series shorter than `min_length` is refused (`min_length_why`: where it comes from): it
     would stream a stroke the host faults; one longer than `max_length` (None: no ceiling) too,
-    named here rather than as the host's fault of the stroke that drew it. (A glitched recording was once left out in silence:
-    a label whose every file had one was then "no series for status".)"""
+    named here rather than as the host's fault of the stroke that drew it. (A glitched
+    recording was once left out in silence: a label whose every file had one was then "no
+    series for status".)"""
     from perception import data as D
 
     folder = Path(folder)
