@@ -104,14 +104,14 @@ def is_twin_dataset(folder) -> bool:
     path = Path(folder) / "offsets.csv"
     try:
         # (a FIFO of that name would block the open for ever; dataset generate writes a file)
-        if not stat.S_ISREG(os.stat(path).st_mode):
+        if regular_file_stat(path) is None:
             return False
         # (utf-8-sig: a BOM hid the stamp, and a twin dataset passed for recordings where the
         # loaders refuse one, `calibrate fit --data`, `perception train --data`)
         with open(path, encoding="utf-8-sig", errors="replace") as f:
             # (at most the stamp's length: a first line of 300 MB is no stamp either)
             return f.readline(len(TWIN_DATASET_STAMP)).startswith(TWIN_DATASET_STAMP)
-    except (OSError, ValueError):  # (ValueError: a NUL in the path names no file)
+    except (OSError, ValueError):  # (ValueError: FileProblem, or a NUL in the path)
         return False
 # The published recordings peak at 592 counts (the sensor's saturation) and the twin's strokes
 # stay below it: a sample beyond this is a unit mix-up or a garbled stream, not a reading (the
@@ -227,6 +227,37 @@ def file_kind(mode: int) -> str:
     return next((name for test, name in kinds if test(mode)), "not a plain file")
 
 
+class FileProblem(ValueError):
+    """Why `regular_file_stat` refuses a path, for its caller's own message: `text`, what the
+    system says of a path it cannot follow ("Too many levels of symbolic links", `mode` None)
+    or "not a regular file (a FIFO)" (`mode`, the st_mode of the file that is there)."""
+
+    def __init__(self, text: str, mode: int | None = None):
+        super().__init__(text)
+        self.text, self.mode = text, mode
+
+    @property
+    def is_folder(self) -> bool:
+        return self.mode is not None and stat.S_ISDIR(self.mode)
+
+
+def regular_file_stat(path, missing=(FileNotFoundError,)) -> os.stat_result | None:
+    """os.stat of `path`, a regular file (symlinks followed), before anything opens it (a FIFO
+    blocks the open for ever): None where nothing is there (a dangling symlink too; `missing`:
+    the OSErrors that mean so), FileProblem for another kind of file or a path the system
+    cannot follow (a symlink loop, a name over 255 bytes, a folder on the way unreadable). A
+    NUL in the path: os.stat's own ValueError ("embedded null byte"), for the caller to word."""
+    try:
+        st = os.stat(path)
+    except missing:
+        return None
+    except OSError as e:
+        raise FileProblem(e.strerror or str(e)) from None
+    if not stat.S_ISREG(st.st_mode):
+        raise FileProblem(f"not a regular file ({file_kind(st.st_mode)})", mode=st.st_mode)
+    return st
+
+
 def _size_text(size: int) -> str:
     return f"{size} bytes" if size < 2**20 else f"{size} bytes ({size / 2**20:.1f} MiB)"
 
@@ -243,13 +274,11 @@ def read_regular_file(path, max_bytes: int = MAX_SERIES_BYTES) -> bytes:
     GBs fills the memory. DataError naming the file and its size otherwise."""
     path = Path(path)
     try:
-        st = os.stat(path)
-    except FileNotFoundError:
-        raise DataError(f"{path}: file not found") from None
-    except OSError as e:
-        raise DataError(f"{path}: cannot read: {e.strerror or e}") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise DataError(f"{path}: not a regular file ({file_kind(st.st_mode)})")
+        st = regular_file_stat(path)
+    except FileProblem as e:  # ("cannot read:", as the read's own error below says it)
+        raise DataError(f"{path}: {'cannot read: ' if e.mode is None else ''}{e.text}") from None
+    if st is None:
+        raise DataError(f"{path}: file not found")
 
     def too_big(size):
         what = _CAP_NOTES.get(max_bytes, "this file")
@@ -537,20 +566,17 @@ def read_index(folder, *, n: int = DEFAULT_N):
             also = "" if as_listed == name else f" (as {_name_text(as_listed)})"
             raise DataError(f"{index}:{lineno}: {shown} already listed on line {first}{also}")
         seen[key] = (lineno, name)
-        try:
-            mode = os.stat(folder / name).st_mode
-        except FileNotFoundError:
-            raise DataError(f"{index}:{lineno}: series file {shown} not found in "
-                            f"{folder}") from None
-        except OSError as e:  # (a name over 255 bytes, a symlink loop, ...: said, as a line)
-            raise DataError(f"{index}:{lineno}: series file {shown} in {folder}: cannot read: "
-                            f"{e.strerror or e}") from None
-        if stat.S_ISDIR(mode):
-            raise DataError(f"{index}:{lineno}: {shown} is a folder in {folder}, not a series "
-                            "file")
-        if not stat.S_ISREG(mode):  # (a FIFO would block its read for ever)
-            raise DataError(f"{index}:{lineno}: series file {shown} in {folder} is not a "
-                            f"regular file ({file_kind(mode)})")
+        try:  # (a FIFO would block its read for ever)
+            there = regular_file_stat(folder / name) is not None
+        except FileProblem as e:
+            if e.is_folder:
+                raise DataError(f"{index}:{lineno}: {shown} is a folder in {folder}, not a "
+                                "series file") from None
+            # (a name over 255 bytes, a symlink loop, ...: said, as a line)
+            raise DataError(f"{index}:{lineno}: series file {shown} in {folder}"
+                            f"{': cannot read:' if e.mode is None else ' is'} {e.text}") from None
+        if not there:
+            raise DataError(f"{index}:{lineno}: series file {shown} not found in {folder}")
         entries.append((name, label, lineno))
     if not entries:
         raise DataError(f"{index}: lists no series")

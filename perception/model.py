@@ -12,7 +12,6 @@ refused by every loader (`check_whole`), naming where the previous model's files
 
 import numbers
 import os
-import stat
 import threading
 import warnings
 from importlib import resources
@@ -24,9 +23,10 @@ import torch
 from perception.data import (
     FLOAT32_MAX,
     PLAUSIBLE_COUNTS,
+    FileProblem,
     RangeWarning,
-    file_kind,
     fix_length,
+    regular_file_stat,
     repaired_in_memory,
 )
 from perception.tcn import (
@@ -69,15 +69,11 @@ def folder_file_bytes(path, advice: str = "", what: str = "it") -> bytes | None:
     path = Path(path)
     refuse_nul(path)
     tail = f": {advice}" if advice else ""
-    try:
-        st = os.stat(path)
-    except (FileNotFoundError, NotADirectoryError):  # (NotADirectory: a model "folder" that is
-        return None  # a file, which its loader names as such)
-    except OSError as e:  # a symlink loop, a name over 255 bytes, a folder on the way unreadable
-        raise ModelError(f"{path}: cannot read {what}: {e.strerror or e}{tail}") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise ModelError(f"{path}: cannot read {what}: not a regular file "
-                         f"({file_kind(st.st_mode)}){tail}")
+    try:  # (NotADirectory: a model "folder" that is a file, which its loader names as such)
+        if regular_file_stat(path, missing=(FileNotFoundError, NotADirectoryError)) is None:
+            return None
+    except FileProblem as e:
+        raise ModelError(f"{path}: cannot read {what}: {e.text}{tail}") from None
     try:
         return path.read_bytes()
     except FileNotFoundError:  # (removed since the stat)
@@ -103,10 +99,10 @@ def interrupted_swap_backup(model_dir) -> Path | None:
     try:
         # (a regular file, checked before it is opened: a FIFO of that name blocked every
         # loader's `check_whole` for ever; the swap writes a file, so it names no backup)
-        if not stat.S_ISREG(os.stat(marker).st_mode):
+        if regular_file_stat(marker) is None:
             return None
         lines = marker.read_text(encoding="utf-8", errors="replace").splitlines()
-    except (OSError, ValueError):  # (ValueError: a NUL in the path)
+    except (OSError, ValueError):  # (ValueError: FileProblem, or a NUL in the path)
         return None
     names = [line.strip() for line in lines if line.strip() and not line.startswith("#")]
     # (a bare hidden name inside the folder, as the swap writes it; anything else is not ours)

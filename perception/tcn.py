@@ -152,21 +152,16 @@ class TcnConfig:
         where there is none, ValueError naming the file for one that is no regular file
         (checked before it is opened: a FIFO blocked the read for ever), cannot be read, or
         holds no valid config."""
-        import os
-        import stat
+        from perception.data import FileProblem, regular_file_stat
 
         path = Path(path)
         try:
-            st = os.stat(path)
-        except FileNotFoundError:
-            raise FileNotFoundError(f"{path}: model config not found") from None
-        except OSError as e:  # a symlink loop, a folder on the way unreadable
-            raise ValueError(f"{path}: cannot read the model config: {e.strerror or e}") from None
-        if not stat.S_ISREG(st.st_mode):
-            from perception.data import file_kind
-
-            raise ValueError(f"{path}: not a regular file ({file_kind(st.st_mode)}): no model "
-                             "config")
+            there = regular_file_stat(path) is not None
+        except FileProblem as e:  # (mode None: a symlink loop, a folder on the way unreadable)
+            raise ValueError(f"{path}: cannot read the model config: {e.text}" if e.mode is None
+                             else f"{path}: {e.text}: no model config") from None
+        if not there:
+            raise FileNotFoundError(f"{path}: model config not found")
         try:
             data = json.loads(path.read_text())
         except FileNotFoundError:

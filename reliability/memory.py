@@ -359,28 +359,24 @@ def read_counts_text(path) -> str:
     IsADirectoryError (a folder), FilterError (another kind of file, a path the system cannot
     follow, a symlink loop say, or text that is no UTF-8)."""
     import codecs
-    import os
-    import stat
 
-    from perception.data import file_kind, path_note
+    from perception.data import FileProblem, path_note, regular_file_stat
 
     p = Path(path)
+    give = "give a perception export JSON or a CSV of counts"
     try:
-        st = os.stat(p)
-    except FileNotFoundError:
-        raise FileNotFoundError(f"counts file not found: {p}{path_note(p)}") from None
-    except OSError as e:  # a symlink loop, a name over 255 bytes, a folder on the way unreadable
-        # (as the CLI words an OSError of a path: the path, then what the system says)
-        raise bf.FilterError(f"{p}: {e.strerror or e}") from None
+        there = regular_file_stat(p) is not None
+    except FileProblem as e:
+        if e.is_folder:
+            raise IsADirectoryError(f"counts file {p} is a folder ({give})") from None
+        # (mode None, a symlink loop say: worded as the CLI words an OSError of a path)
+        raise bf.FilterError(f"{p}: {e.text}" if e.mode is None
+                             else f"counts file {p}: {e.text}: {give}") from None
     except ValueError:  # (os.stat's "embedded null byte")
         raise bf.FilterError(f"counts file {str(p)!r}: holds a NUL character, which no path "
                              "can") from None
-    if stat.S_ISDIR(st.st_mode):
-        raise IsADirectoryError(f"counts file {p} is a folder (give a perception export JSON or "
-                                "a CSV of counts)")
-    if not stat.S_ISREG(st.st_mode):
-        raise bf.FilterError(f"counts file {p}: not a regular file ({file_kind(st.st_mode)}): "
-                             "give a perception export JSON or a CSV of counts")
+    if not there:
+        raise FileNotFoundError(f"counts file not found: {p}{path_note(p)}")
     raw = p.read_bytes()
     start = len(codecs.BOM_UTF8) if raw.startswith(codecs.BOM_UTF8) else 0
     try:

@@ -552,22 +552,18 @@ def _not_a_file(path) -> str:
     followed), by os.stat, never an open: a folder, not there, another kind of file (a FIFO,
     which `reliability analyze` and `simulate` named so, and this check called "not found"), or
     what the system says of the path (a symlink loop)."""
-    import os
-    import stat
-
-    from perception.data import file_kind, path_note
+    from perception.data import FileProblem, path_note, regular_file_stat
 
     try:
-        mode = os.stat(path).st_mode
-    except FileNotFoundError:
-        return f"file not found{path_note(path)}"
-    except OSError as e:
-        return f"cannot read it: {e.strerror or e}"
-    if stat.S_ISREG(mode):
-        return ""
-    if stat.S_ISDIR(mode):
-        return "a folder, not a file (give the p(z|s) counts file)"
-    return f"not a regular file ({file_kind(mode)}): give the p(z|s) counts file"
+        if regular_file_stat(path) is not None:
+            return ""
+    except FileProblem as e:
+        if e.mode is None:
+            return f"cannot read it: {e.text}"
+        if e.is_folder:
+            return "a folder, not a file (give the p(z|s) counts file)"
+        return f"{e.text}: give the p(z|s) counts file"
+    return f"file not found{path_note(path)}"
 
 
 def _check_counts(path: str, scenario) -> None:

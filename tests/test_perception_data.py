@@ -552,6 +552,38 @@ def _fifo_checks(tmp_path):
         D.load_folders(tmp_path, labelled=None)
 
 
+def test_regular_file_stat_refuses_what_is_no_regular_file_unopened(tmp_path):
+    """The one stat-before-open check (series, index, model folder, config, scenario, ready
+    and counts files): the stat of a regular file; None where nothing is there; FileProblem
+    naming the kind (never opened: a FIFO's open blocks) or what the system says."""
+    import os
+
+    (tmp_path / "f.txt").write_text("1 2 3\n")
+    assert D.regular_file_stat(tmp_path / "f.txt").st_size == 6
+    assert D.regular_file_stat(tmp_path / "missing.txt") is None
+    (tmp_path / "dangling").symlink_to(tmp_path / "gone")
+    assert D.regular_file_stat(tmp_path / "dangling") is None
+    os.mkfifo(tmp_path / "p")
+    for name, kind, folder in (("p", "a FIFO", False), ("", "a folder", True)):
+        with pytest.raises(D.FileProblem) as e:
+            D.regular_file_stat(tmp_path / name)
+        assert e.value.text == str(e.value) == f"not a regular file ({kind})"
+        assert e.value.mode is not None and e.value.is_folder is folder
+    (tmp_path / "loop").symlink_to(tmp_path / "loop")
+    with pytest.raises(D.FileProblem) as e:
+        D.regular_file_stat(tmp_path / "loop")
+    assert e.value.text == "Too many levels of symbolic links" and e.value.mode is None
+    assert not e.value.is_folder
+    under_file = tmp_path / "f.txt" / "x"  # (NotADirectoryError: "missing" where asked)
+    with pytest.raises(D.FileProblem, match="Not a directory"):
+        D.regular_file_stat(under_file)
+    assert D.regular_file_stat(under_file, missing=(FileNotFoundError,
+                                                    NotADirectoryError)) is None
+    with pytest.raises(ValueError, match="embedded null byte") as e:  # (for the caller to word)
+        D.regular_file_stat(tmp_path / "a\0b")
+    assert not isinstance(e.value, D.FileProblem)
+
+
 def test_a_labelled_folder_of_symlinks_out_of_it_loads(tmp_path):
     """A folder of symlinks to series elsewhere (a subset of data one may not copy) plus its own
     index.txt was refused, "file name '240624-107.txt' must be inside the folder", while the

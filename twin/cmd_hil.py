@@ -268,23 +268,18 @@ def _read_ready_file(path: Path) -> dict:
     """The serial device, arm port and host of a `hil emulator` ready file, checked: the right
     types, and its emulator still running (a stale file's pty may belong to another process
     now: opening it would take over that terminal)."""
-    import stat
-
-    from perception.data import file_kind
+    from perception.data import FileProblem, regular_file_stat
 
     where = f"--emulator-info {path}"
+    # (checked before the open: a FIFO blocked `hil run` for ever; the emulator writes a file)
     try:
-        st = os.stat(path)
-    except FileNotFoundError:
+        there = regular_file_stat(path) is not None
+    except FileProblem as e:  # (mode None: a symlink loop, a folder on the way unreadable)
+        raise CliError(f"{where}: cannot read it: {e.text}" if e.mode is None
+                       else f"{where}: {e.text}: not a ready file of `hil emulator`") from None
+    if not there:
         raise CliError(f"{where}: not found (the emulator writes it once it serves: start "
-                       "`ffc-twin hil emulator --ready-file ...` first)") from None
-    except OSError as e:  # a symlink loop, a folder on the way unreadable
-        raise CliError(f"{where}: cannot read it: {e.strerror or e}") from None
-    if not stat.S_ISREG(st.st_mode):
-        # (checked before the open: a FIFO blocked `hil run` for ever; the emulator writes a
-        # regular file)
-        raise CliError(f"{where}: not a regular file ({file_kind(st.st_mode)}): not a ready "
-                       "file of `hil emulator`")
+                       "`ffc-twin hil emulator --ready-file ...` first)")
     try:
         info = json.loads(path.read_text())
     except (OSError, ValueError) as e:

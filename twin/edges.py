@@ -242,28 +242,23 @@ def target_scenario(path, scenario_name: str):
 def _edges_target(path, scenario_name: str) -> tuple:
     """(tree, what, scenario) for `edges_target` and `target_scenario`; scenario None unless
     what is "updated"."""
-    import os
-    import stat
     from pathlib import Path
 
     import yaml
     from pydrake.common.yaml import yaml_load
 
-    from perception.data import file_kind
+    from perception.data import FileProblem, regular_file_stat
     from twin.scenario import DEFAULT_SCENARIO_NAME
 
     name = scenario_name or DEFAULT_SCENARIO_NAME
     p = Path(path)
-    try:
-        st = os.stat(p)
-    except FileNotFoundError:  # (a dangling symlink too: the write creates its target)
+    try:  # (before yaml_load opens it: a FIFO blocked `calibrate edges --write` for ever)
+        st = regular_file_stat(p)
+    except FileProblem as e:  # (mode None: a symlink loop, a folder on the way unreadable)
+        raise ValueError(f"{p}: cannot read it: {e.text}" if e.mode is None
+                         else f"{p}: {e.text}: not a scenario YAML file") from None
+    if st is None:  # (a dangling symlink too: the write creates its target)
         return {}, "new file", None
-    except OSError as e:  # a symlink loop, a folder on the way unreadable
-        raise ValueError(f"{p}: cannot read it: {e.strerror or e}") from None
-    if not stat.S_ISREG(st.st_mode):
-        # (before yaml_load opens it: a FIFO blocked `calibrate edges --write` for ever)
-        raise ValueError(f"{p}: not a regular file ({file_kind(st.st_mode)}): not a scenario "
-                         "YAML file")
     try:
         tree = yaml_load(filename=str(p)) or {}
     except (yaml.YAMLError, RuntimeError, UnicodeDecodeError) as e:

@@ -570,26 +570,21 @@ def _check_scenario_file(path: Path) -> None:
     and its kind (a folder, a FIFO, whose open blocked for ever, a device) or what the system
     says of the path (a symlink loop: "Too many levels of symbolic links"), where both were
     once "scenario file not found"."""
-    import os
-    import stat
-
-    from perception.data import file_kind, path_note
+    from perception.data import FileProblem, path_note, regular_file_stat
 
     try:
-        st = os.stat(path)
-    except FileNotFoundError:  # (a dangling symlink too)
-        raise FileNotFoundError(f"scenario file not found: {path}{path_note(path)}") from None
-    except OSError as e:  # a symlink loop, a name over 255 bytes, a folder on the way unreadable
-        # (as the CLI words an OSError of a path: the path, then what the system says)
-        raise ScenarioError(f"{path}: {e.strerror or e}") from None
+        there = regular_file_stat(path) is not None
+    except FileProblem as e:
+        if e.is_folder:
+            raise ScenarioError(f"scenario file {path} is a folder (give a YAML file)") from None
+        # (mode None, a symlink loop say: worded as the CLI words an OSError of a path)
+        raise ScenarioError(f"{path}: {e.text}" if e.mode is None
+                            else f"scenario file {path}: {e.text}: give a YAML file") from None
     except ValueError:  # (os.stat's "embedded null byte")
         raise ScenarioError(f"scenario file {str(path)!r}: holds a NUL character, which no "
                             "path can") from None
-    if stat.S_ISDIR(st.st_mode):
-        raise ScenarioError(f"scenario file {path} is a folder (give a YAML file)")
-    if not stat.S_ISREG(st.st_mode):
-        raise ScenarioError(f"scenario file {path}: not a regular file "
-                            f"({file_kind(st.st_mode)}): give a YAML file")
+    if not there:  # (a dangling symlink too)
+        raise FileNotFoundError(f"scenario file not found: {path}{path_note(path)}")
 
 
 def LoadScenario(*, filename=None, scenario_name=None, data=None, validate=True) -> Scenario:
