@@ -5,7 +5,9 @@ import dataclasses as dc
 
 @dc.dataclass
 class PerceptionConfig:
-    # Model folder (weights + TcnConfig); "" = the model shipped in the package.
+    # Model folder (weights + TcnConfig); "" = the shipped model for the strokes perceived
+    # (perception.selection.model_dir_for): perception/twin_model for a simulated station,
+    # perception/default_model for recordings and hardware.
     model_dir: str = ""
     # Series length T that `ffc-twin perception train` cuts/pads the series to (the study's
     # minimum length); the trained model saves it in its TcnConfig, and every inference path

@@ -36,8 +36,8 @@ Policy (what the loaders accept, repair or reject):
 - A labelled folder whose ``index.txt`` is gone or replaced by the time its last series file
   is read (``dataset generate --force`` rewriting it: the new series under the old labels)
   raises :class:`DataError` naming the folder.
-- A series with a sample beyond ``PLAUSIBLE_COUNTS`` (10,000 counts; the recordings saturate at
-  592) loads with a :class:`RangeWarning` naming the file: it is no sensor reading.
+- A series with a sample beyond ``PLAUSIBLE_COUNTS`` (10,000 counts; the recordings peak at
+  607) loads with a :class:`RangeWarning` naming the file: it is no sensor reading.
 - Every series gets a fixed length ``T`` (default 66, the study's minimum length): a longer one
   is truncated to its first ``T`` samples (up to ``max_length``: of a series longer than 2T the
   model would read under half, e.g. the pre-contact rest of a stroke sampled at 90 Hz, and
@@ -113,8 +113,8 @@ def is_twin_dataset(folder) -> bool:
             return f.readline(len(TWIN_DATASET_STAMP)).startswith(TWIN_DATASET_STAMP)
     except (OSError, ValueError):  # (ValueError: FileProblem, or a NUL in the path)
         return False
-# The published recordings peak at 592 counts (the sensor's saturation) and the twin's strokes
-# stay below it: a sample beyond this is a unit mix-up or a garbled stream, not a reading (the
+# The published recordings peak at 607 counts (unlabeled/240306-37) and the twin's strokes stay
+# under 800: a sample beyond this is a unit mix-up or a garbled stream, not a reading (the
 # network extrapolates and its answer means nothing), so loading such a file warns.
 PLAUSIBLE_COUNTS = 1e4
 
@@ -745,7 +745,7 @@ def load_folders(paths, length: int = DEFAULT_LENGTH, *, n: int = DEFAULT_N,
         peak = float(np.abs(item.sf.values).max(initial=0.0))
         if warn and peak > PLAUSIBLE_COUNTS:
             warnings.warn(f"{item.sf.path}: samples up to {peak:.3g} counts, far beyond any "
-                          f"sensor reading (the recordings saturate at 592; over "
+                          f"sensor reading (the recordings peak at 607; over "
                           f"{PLAUSIBLE_COUNTS:g} is not one): a unit mix-up or a garbled "
                           "stream? Its class means nothing", RangeWarning, stacklevel=2)
         if item.sf.repaired:

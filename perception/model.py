@@ -603,7 +603,7 @@ def predict_loaded(classifier, series, sessions):
 def _warn_implausible(peak: float, what: str):
     if peak > PLAUSIBLE_COUNTS:
         warnings.warn(f"{what}: samples up to {peak:.3g} counts, far beyond any sensor reading "
-                      f"(the recordings saturate at 592; over {PLAUSIBLE_COUNTS:g} is not one): "
+                      f"(the recordings peak at 607; over {PLAUSIBLE_COUNTS:g} is not one): "
                       "a unit mix-up? Its class means nothing", RangeWarning, stacklevel=4)
 
 

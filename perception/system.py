@@ -107,7 +107,7 @@ def classify_stroke(classifier, stroke: StrokeSeries, *,
     # index ("series 0"), not the stroke, and let its meaningless z through.
     if (peak := float(np.abs(counts).max(initial=0.0))) > PLAUSIBLE_COUNTS:
         raise StrokeNotPerceived(f"stroke {stroke.seq}: samples up to {peak:.3g} counts, far "
-                                 "beyond any sensor reading (the recordings saturate at 592; "
+                                 "beyond any sensor reading (the recordings peak at 607; "
                                  f"over {PLAUSIBLE_COUNTS:g} is not one): a unit mix-up or a "
                                  "garbled stream? Its class would mean nothing: look at "
                                  "sensor.gain and the stream's units")

@@ -53,7 +53,8 @@ def add_policy_arguments(parser):
     parser.add_argument("--policy", choices=POLICY_CHOICES, default=None,
                         help="with_memory (the study), without_memory (its baseline) or "
                              "bayes_stop (Bayes-optimal stop rule); default with_memory (replay "
-                             "of a study's log: each variant's own policy)")
+                             "of a study's or a `hil run` log: each variant's or "
+                             "episode's own policy)")
     parser.add_argument("--sigma", type=float, default=None, metavar="MM",
                         help="lateral actuation error σ in mm (default: scenario "
                              "memory.actuation_sigma_mm); 0 = exact shifts (Eq. 1)")

@@ -98,8 +98,9 @@ def add_arguments(parser):
                              "counts)")
     parser.add_argument("--offset-range", nargs=2, type=float, default=None,
                         metavar=("LO", "HI"),
-                        help="initial offsets uniform in [LO, HI] mm (default: "
-                             "[P_L - margin, P_R + margin])")
+                        help="initial offsets uniform in [LO, HI] mm (default: scenario "
+                             "study.offset_range_mm, else [P_L - m, P_R + m] with "
+                             "m = study.offset_margin_mm)")
     parser.add_argument("--variants", default="with_memory,without_memory",
                         help="comma-separated policies of reliability.memory.POLICIES, each run "
                              "on the same offsets and seeds (default: with_memory,without_memory)")

@@ -211,7 +211,7 @@ def test_a_network_output_that_is_not_finite_is_refused(classifier):
 
 
 def test_a_stroke_beyond_any_sensor_reading_is_not_perceived(classifier):
-    """2e4 counts (the recordings saturate at 592, the twin's strokes stay under 800) was
+    """2e4 counts (the recordings peak at 607, the twin's strokes stay under 800) was
     perceived and published (z = 0, M: a stop), with a RangeWarning naming "series 0", the
     batch index, not the stroke. Refused now, naming the stroke; under PLAUSIBLE_COUNTS the
     same stroke is read, without a warning."""

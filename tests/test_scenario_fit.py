@@ -75,6 +75,24 @@ def test_strokes_outside_the_training_range_warn(kw, text):
         check_fit(s, 66)
 
 
+def test_the_saturation_floor_is_the_largest_published_reading(repo_root):
+    """A saturation between the labelled folders' peak (591.6) and the largest published
+    reading (606.54, unlabeled/240306-37) clips strokes the real sensor read: warned."""
+    from twin.scenario_fit import PUBLISHED_PEAK_COUNTS
+
+    _, notes = stroke_fit(_with("sensor", saturation=600.0), 66)
+    assert any("sensor.saturation = 600" in n for n in notes)
+    assert stroke_fit(_with("sensor", saturation=607.0), 66)[1] == []
+    published = repo_root.parent / "shared" / "data" / "published"
+    if not published.is_dir():
+        pytest.skip(f"{published} absent: the published recordings are not on this machine")
+    peak = 0.0
+    for f in sorted(published.glob("*/*.txt")):
+        if f.name != "index.txt":
+            peak = max(peak, float(np.nanmax(np.abs(np.genfromtxt(f)))))
+    assert peak == pytest.approx(PUBLISHED_PEAK_COUNTS, abs=0.005)
+
+
 @pytest.mark.parametrize("section, kw", [
     ("socket", {"clearance": 0.2e-3}), ("socket", {"clearance": 0.4e-3}),
     ("regions", {"edges_mm": [-0.1, 0.738]}),  # as wide as the shipped edges, but shifted

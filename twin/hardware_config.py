@@ -121,8 +121,8 @@ class HardwareConfig:
     min_sample_fraction: float = 0.8
     # A stroke whose zeroed counts never reach this magnitude (|[x y z]|, counts) saw no contact:
     # a wrong or unplugged sensor device, or a pad off the FFC. Perceived, such rest noise reads
-    # as M and the memory stops falsely. Every published stroke peaks at 56 counts or more
-    # (M strokes at 80 or more), the stream's rest noise at about 12; 0 = no check. The
+    # as M and the memory stops falsely. Every published stroke peaks at 55.9 counts or more
+    # (M strokes at 79.8 or more), the stream's rest noise at about 12; 0 = no check. The
     # simulated station's perception applies it too (a sensor whose lsb or saturation swallows
     # the stroke is the same fault there).
     min_stroke_peak_counts: float = 30.0

@@ -99,7 +99,9 @@ PUBLISHED_STROKE_SAMPLES = (58, 75)
 # shorter than the motion's that `stroke_samples` computes (45 Hz: 67-69 against 69-70; 90 Hz:
 # 133-137 against 138-139). Strokes are warned of beyond this share past a recorded range's ends.
 TRAINED_RANGE_SLACK = 0.05
-PUBLISHED_PEAK_COUNTS = 592.0
+# The largest published reading, |count| 606.54 (unlabeled/240306-37; the labelled folders peak
+# at 591.6): a saturation below it clips strokes the real sensor did not.
+PUBLISHED_PEAK_COUNTS = 606.54
 EDGES_TOLERANCE = 0.1  # of the half-width (the shipped edges: 4.8 %)
 
 

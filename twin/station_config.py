@@ -184,7 +184,9 @@ class SocketConfig:
     # corner lands when the offset is `lip_distance` beyond the geometric insertable-region edge
     # (|x| = slot/2 + chamfer + lip_distance) out to the housing side, `lip_height` tall; a
     # blocked stroke far from the slot stands on it and meets the obstacle earlier. 0 = no lip.
-    # Defaults: the calibrated surrogate's step (sensor.surrogate.step_distance, step_height).
+    # Defaults: the surrogate's step (sensor.surrogate.step_distance, step_height) as calibrated
+    # before the physics recalibration of f79f024 refitted it (0.873 mm, 0.278 mm now); the
+    # physics study's figures are measured with these.
     lip_height: float = 0.646e-3
     lip_distance: float = 1.341e-3
     # The connector's contacts: spring beams in the slot that grip the FFC once its tip is
