@@ -115,16 +115,21 @@ def test_monte_carlo_agrees_with_actuation_error_and_model_mismatch():
     _agree_per_status(res["per_status"], mc_per)
 
 
-def test_bayes_stop_is_optimal_for_its_cost_when_the_filter_matches_the_world():
+@pytest.mark.parametrize("false_stop_cost", [None, 5.0])
+def test_bayes_stop_is_optimal_for_its_cost_when_the_filter_matches_the_world(false_stop_cost):
     # The DP minimises E[insertions] + λ P(false stop) + μ P(no stop) when its model is the
-    # truth: a clipping boundary (the world clips) and the truth's own matrix.
+    # truth: a clipping boundary (the world clips) and the truth's own matrix. λ = 1/(1 - γ)
+    # by default; a λ of its own (5: a false stop costs 5 insertions) is the cost then
+    # minimised, whatever γ_target the threshold rule it is compared with has.
     for alpha, gamma in ((0.5, 0.999), (1.0, 0.99), (1.0, 0.999)):
         Ma = bf.matrix_from_counts(bf.STUDY_COUNTS, alpha)
+        lam = 1 / (1 - gamma) if false_stop_cost is None else false_stop_cost
         cost = {}
         for name in ("with_memory", "bayes_stop"):
+            kw = {} if name == "with_memory" else {"false_stop_cost": false_stop_cost}
             m = analyze(make_policy(name, Ma, gamma_target=gamma, max_iterations=6,
-                                    boundary="clip"))["mean"]
-            cost[name] = m["e_insertions_all"] + m["p_false_stop"] / (1 - gamma) + m["p_no_stop"]
+                                    boundary="clip", **kw))["mean"]
+            cost[name] = m["e_insertions_all"] + lam * m["p_false_stop"] + m["p_no_stop"]
         assert cost["bayes_stop"] <= cost["with_memory"] + 1e-9, (alpha, gamma, cost)
 
 
@@ -199,3 +204,95 @@ def test_a_truth_kernel_that_loses_mass_is_refused():
         with pytest.raises(bf.FilterError, match="truth kernel rows must be finite, "
                                                  "non-negative and hold mass"):
             run()
+
+
+def test_expected_zero_mass_updates_agree_with_the_monte_carlo():
+    # The study's α = 0 filter against a world that can do what Table 2 never showed (truth
+    # α = 0.5): some perceptions are impossible under the belief (zero mass, a restart), and
+    # the exact expected count of those updates per episode is the Monte Carlo's mean count.
+    truth = bf.matrix_from_counts(bf.STUDY_COUNTS, 0.5)
+    policy = make_policy("with_memory", M, max_iterations=6)
+    res = analyze(policy, truth_matrix=truth)
+    s0 = np.random.default_rng(3).integers(-3, 4, 200_000)
+    mc = run_matrix_episodes(policy, s0, np.random.default_rng(4), truth_matrix=truth)
+    events = mc["zero_mass_events"]
+    exact = res["mean"]["e_zero_mass_updates"]
+    assert exact > 0.01
+    assert abs(exact - events.mean()) <= 4.5 * events.std() / math.sqrt(events.size), \
+        (exact, events.mean())
+    for r in res["per_status"]:
+        part = events[s0 == r["s0"]]
+        assert r["e_zero_mass_updates"] > 0
+        assert abs(r["e_zero_mass_updates"] - part.mean()) <= (
+            4.5 * part.std() / math.sqrt(part.size)), (r["s0"], r["e_zero_mass_updates"],
+                                                        part.mean())
+    # A filter whose matrix has no zeros finds no perception impossible: none, exactly.
+    smooth = make_policy("with_memory", bf.matrix_from_counts(bf.STUDY_COUNTS, 0.5),
+                         max_iterations=6)
+    for world in (None, M):
+        res = analyze(smooth, truth_matrix=world)
+        assert res["mean"]["e_zero_mass_updates"] == 0
+        assert all(r["e_zero_mass_updates"] == 0 for r in res["per_status"])
+
+
+def _enumerate(policy, truth):
+    """Per initial status (p_correct, p_false_stop, p_no_stop, e_insertions_all) by brute force:
+    every perception sequence z_1..z_K on its own, no two histories merged, with its
+    probability Π p(z_i | s_i) and the policy's own decisions along it."""
+    n, K = policy.n, policy.max_iterations
+    out = []
+    for s0 in range(-n, n + 1):
+        acc = np.zeros(4)
+
+        def walk(belief, s, u, i, prob, acc=acc):
+            s = min(max(s + u, -n), n)  # the truth moves with the executed action
+            # the 2n+1 perceptions of this stroke side by side (a batch: one row per z)
+            zs = np.arange(-n, n + 1)
+            b, s_hat, gamma, _ = policy.step(np.tile(belief, (zs.size, 1)),
+                                             np.full(zs.size, u), zs)
+            stop = policy.should_stop(s_hat, gamma, belief=b, iteration=i)
+            after = policy.next_action(s_hat, belief=b)
+            for z in zs:
+                q = prob * truth[s + n, z + n]
+                if q == 0:
+                    continue
+                if stop[z + n]:
+                    acc[0 if s == 0 else 1] += q
+                    acc[3] += (i + 1) * q
+                elif i == K - 1:
+                    acc[2] += q
+                    acc[3] += K * q
+                else:
+                    walk(b[z + n], s, int(after[z + n]), i + 1, q)
+
+        walk(policy.initial_belief(), s0, 0, 0, 1.0)
+        out.append(acc)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("sharpness, K", [(1, 4), (3, 3), (3, 4), (10, 4)])
+def test_merged_beliefs_give_the_unmerged_enumerations_figures(sharpness, K):
+    # analyze merges nodes whose beliefs agree to 1e-13. At γ_target = 1 - 1e-6 a stop turns on
+    # the sixth decimal of γ, so merging beliefs any coarser (to 1e-4 say) joins histories the
+    # policy tells apart and moves the figures: they must be the brute force's to the rounding.
+    # A perception surer than the study's (its diagonal counts times `sharpness`) makes beliefs
+    # near certain within K = 3 strokes, distinct only past the fourth decimal (with the study's
+    # own counts that takes K = 8, too many sequences to enumerate here).
+    counts = np.asarray(bf.STUDY_COUNTS, dtype=float)
+    counts[np.diag_indices(7)] *= sharpness
+    policy = make_policy("with_memory", bf.matrix_from_counts(counts, 0.5),
+                         gamma_target=1 - 1e-6, max_iterations=K)
+    res = analyze(policy)
+    brute = _enumerate(policy, policy.matrix)
+    assert brute[:, :3].sum(axis=1) == pytest.approx(np.ones(7), abs=1e-12)
+    for r, (p_correct, p_false, p_none, e_all) in zip(res["per_status"], brute, strict=True):
+        assert r["pruned_mass"] == 0
+        assert r["p_correct"] == pytest.approx(p_correct, rel=1e-12), r["s0"]
+        # (analyze has P(false stop) as P(stop) - P(correct stop): to ~1e-16 absolute)
+        assert r["p_false_stop"] == pytest.approx(p_false, rel=1e-12, abs=1e-15), r["s0"]
+        assert r["p_no_stop"] == pytest.approx(p_none, rel=1e-12), r["s0"]
+        assert r["e_insertions_all"] == pytest.approx(e_all, rel=1e-12), r["s0"]
+    mean = brute.mean(axis=0)
+    assert res["mean"]["p_no_stop"] == pytest.approx(mean[2], rel=1e-12)
+    assert res["mean"]["p_false_stop"] == pytest.approx(mean[1], rel=1e-12, abs=1e-15)
+    assert mean[1] > 1e-9 and mean[2] > 1e-3  # both figures are there to be got wrong

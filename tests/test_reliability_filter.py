@@ -198,3 +198,20 @@ def test_matrix_episodes_take_a_generator_or_a_seed():
     for rng in (None, -1, 1.5):
         with pytest.raises(bf.FilterError, match="integer seed"):
             run_matrix_episodes(pol, [0], rng)
+
+
+def test_predict_batch_with_a_kernel_equals_one_belief_at_a_time():
+    # σ > 0: T[u] is not symmetric (nor a permutation), so a batch that contracted the wrong
+    # axis of T (Σ_s P(s) T(s|s', u) instead of T(s'|s, u)) would differ from the scalar path.
+    T = bf.transition_kernel(3, 0.5, 0.15)
+    rng = np.random.default_rng(12)
+    P = rng.dirichlet(np.ones(7), size=200)
+    u = rng.integers(-6, 7, 200)
+    out = bf.predict(P, u, T)
+    assert out.shape == (200, 7)
+    for i in range(200):
+        assert np.allclose(out[i], bf.predict(P[i], int(u[i]), T), rtol=1e-12, atol=1e-15), i
+    # ... and the scalar path is P̃(s') = Σ_s P(s) T[u + 2n][s, s'] (filter.predict's docstring)
+    i = 7
+    hand = [sum(P[i, s] * T[u[i] + 6, s, t] for s in range(7)) for t in range(7)]
+    assert np.allclose(out[i], hand, rtol=1e-12, atol=1e-15)

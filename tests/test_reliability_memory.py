@@ -418,3 +418,105 @@ def test_a_cr_only_counts_json_names_the_right_line_and_a_deep_one_is_refused(tm
     deep.write_text("[" * 200_000 + "]" * 200_000)
     with pytest.raises(bf.FilterError, match="nested too deeply"):
         load_counts_file(deep)
+
+
+def _look_ahead(p, belief, remaining):
+    """BayesStopPolicy's continue cost by its documented meaning, written out as a recursion:
+    one stroke (cost 1) after the greedy action u = -ŝ, then, for each perception z with its
+    predictive probability p(z | b), the cheaper of stopping, λ·(1 - P'(M)), and what is left:
+    giving up (μ) at the cap, else the continue cost of the updated belief with a stroke less."""
+    n = p.n
+    s_hat, _ = bf.estimate(belief)
+    pred = bf.predict(belief, -s_hat, p.kernel, p.boundary)
+    pred = pred / pred.sum()
+    cost = 1.0
+    for z in range(-n, n + 1):
+        pz = float(pred @ p.matrix[:, z + n])
+        if pz == 0:
+            continue
+        post, _ = bf.update(pred, z, p.matrix)
+        stop = p.false_stop_cost * (1.0 - post[n])
+        later = p.no_stop_cost if remaining == 1 else _look_ahead(p, post, remaining - 1)
+        cost += pz * min(stop, later)
+    return cost
+
+
+def test_bayes_stop_continue_cost_is_the_hand_computed_look_ahead():
+    # A belief whose argmax (+2) is not M: the look-ahead must move by -ŝ = -2 (a move by +2
+    # pushes the +2 mass to the edge and the rest past it), and after a perception of -2 the
+    # child's largest entry is not P(M): the stop cost is λ·(1 - P(M)), not λ·(1 - max).
+    Ms = bf.matrix_from_counts(bf.STUDY_COUNTS, 0.5)
+    b = np.array([0, 0, 0, 0.3, 0, 0.7, 0])
+    rng = np.random.default_rng(4)
+    beliefs = [b, rng.dirichlet(np.ones(7)), rng.dirichlet(np.full(7, 0.3))]
+    for options in ({}, {"boundary": "clip", "no_stop_cost": 0.5},
+                    {"kernel": bf.transition_kernel(3, 0.5, 0.1)}):
+        p = BayesStopPolicy(Ms, max_iterations=3, false_stop_cost=2.0, **options)
+        for belief in beliefs:
+            for remaining in (1, 2):
+                got = p._continue_cost(belief, remaining)
+                assert got == pytest.approx(_look_ahead(p, belief, remaining), abs=1e-12), \
+                    (options, belief, remaining)
+    # the snippet's figure: pred = (0.3 at -2, 0.7 at M); z = -2 is likely from -2 (stop there
+    # costs λ·(1 - P(M)) ≈ 2 > μ = 1: give up), z = 0 from M (stop, cheap)
+    p = BayesStopPolicy(Ms, max_iterations=2, false_stop_cost=2.0)
+    pred = np.array([0, 0.3, 0, 0.7, 0, 0, 0])
+    hand = 1.0 + sum((pred @ Ms[:, z + 3])
+                     * min(2.0 * (1 - bf.update(pred, z, Ms)[0][3]), 1.0) for z in range(-3, 4))
+    assert p._continue_cost(b, 1) == pytest.approx(hand, abs=1e-12)
+
+
+def test_from_scenario_smooths_the_studys_counts_with_memory_alpha():
+    # Without a counts_file the study's counts are read, smoothed by `memory.alpha` all the same.
+    from twin.scenario import LoadScenario
+
+    p = MemoryModule.from_scenario(LoadScenario(data="memory: {alpha: 0.5}"))
+    assert np.allclose(p.matrix, bf.matrix_from_counts(bf.STUDY_COUNTS, 0.5), rtol=1e-14, atol=0)
+    assert np.all(p.matrix > 0)  # (α = 0 keeps Table 2's zeros)
+
+
+def test_single_episode_truth_moves_with_the_recorded_action_and_inserted_is_the_truth():
+    # A record's action u_i is executed before its stroke (records.IterationRecord), so the
+    # true status of stroke i is clip(s_{i-1} + u_i, -n, n), s_{-1} = s0 (u_0 = 0); `inserted`
+    # is whether the FFC really is in M at that stroke, not whether the memory thinks so.
+    # (A filter unsure of an α = 0.5 world, so estimates often differ from the truth.)
+    truth = bf.matrix_from_counts(bf.STUDY_COUNTS, 0.5)
+    p = MemoryModule(bf.matrix_from_counts(bf.STUDY_COUNTS, 0.5), max_iterations=6)
+    rng = np.random.default_rng(21)
+    s0s = np.random.default_rng(22).integers(-3, 4, 700)
+    outcomes = []
+    moved = told_apart = 0
+    for s0 in s0s:
+        ep = run_matrix_episode(p, int(s0), rng, truth_matrix=truth)
+        prev = int(s0)
+        for it in ep.iterations:
+            assert it.true_status == min(max(prev + it.action, -3), 3), (s0, ep.iterations)
+            assert it.inserted == int(it.true_status == 0)
+            moved += it.action != 0
+            told_apart += (it.estimate == 0) != (it.true_status == 0)
+            prev = it.true_status
+        assert ep.outcome == ("no_stop" if not ep.iterations[-1].stop else
+                              "correct_stop" if prev == 0 else "false_stop")
+        outcomes.append(ep.outcome)
+    assert moved > 100 and told_apart > 5  # (the checks above had something to check)
+    # ... and the outcomes are those of the vectorised tier, to the sampling error
+    batch = summarize(run_matrix_episodes(p, np.random.default_rng(23).integers(-3, 4, 50_000),
+                                          np.random.default_rng(24), truth_matrix=truth))
+    for name in ("correct_stop", "false_stop", "no_stop"):
+        share = outcomes.count(name) / len(outcomes)
+        q = batch[f"p_{name}"]
+        assert abs(share - q) <= 4.5 * math.sqrt(max(q * (1 - q), 1e-4) / len(outcomes)), name
+
+
+def test_summarize_by_hand():
+    # Outcome codes (algorithm1.OUTCOME_CODES): 0 correct stop, 1 false stop, 2 no stop.
+    # E[insertions | stop] over the two stopped episodes only, (1 + 3)/2; the zero-mass rate
+    # is the share of episodes with at least one zero-mass update (1 of 4), not a mean count.
+    s = summarize({"outcome": np.array([0, 0, 2, 2]), "insertions": np.array([1, 3, 10, 10]),
+                   "zero_mass_events": np.array([0, 3, 0, 0])})
+    assert s["episodes"] == 4
+    assert s["e_insertions_given_stop"] == 2.0
+    assert s["e_insertions_all"] == 6.0
+    assert s["zero_mass_rate"] == 0.25
+    assert (s["p_correct_stop"], s["p_false_stop"], s["p_no_stop"]) == (0.5, 0.0, 0.5)
+    assert s["se_correct_stop"] == pytest.approx(math.sqrt(0.25 / 4))

@@ -60,6 +60,18 @@ def test_bayes_stop_stops_at_the_cap_on_a_belief_exactly_at_gamma_target():
     assert not p.should_stop(0, b[3], belief=b, iteration=9)
 
 
+def test_bayes_stop_stops_on_a_tie_with_strokes_left():
+    # Before the cap too a tie stops (reliability/README.md): certain of R3 at iteration 0 of
+    # K = 2, a stop costs λ·(1 - P(M)) = 1 and another stroke 1 + E[min(stop, μ = 0)] = 1.
+    p = BayesStopPolicy(M, max_iterations=2, false_stop_cost=1.0, no_stop_cost=0.0)
+    b = np.eye(7)[6]
+    assert p.stop_cost(b[3]) == 1.0 and p._continue_cost(b, 1) == 1.0
+    assert p.stop_decision(b, 0) is True
+    assert p.should_stop(3, 1.0, belief=b, iteration=0) is True
+    assert p.should_stop(np.array([3]), np.array([1.0]), belief=b[None, :],
+                         iteration=0).tolist() == [True]
+
+
 @pytest.mark.parametrize("gamma", [0.999, 0.95, 0.9995])
 def test_bayes_stop_never_stops_later_than_the_threshold_at_gamma_target(gamma):
     p = BayesStopPolicy(M, gamma_target=gamma, max_iterations=3)

@@ -168,3 +168,7 @@ def test_ports_and_initial_outputs():
     assert system.next_action_port.Eval(ctx)[0] == 0  # u_0 = 0
     assert np.allclose(system.belief_port.Eval(ctx), 1 / 7)
     assert system.iteration_port.Eval(ctx)[0] == 0
+    # before any stroke: γ of the uniform prior, 1/(2n+1) (the module docstring), ŝ = 0
+    assert system.reliability_port.Eval(ctx)[0] == pytest.approx(1 / 7, rel=1e-15)
+    assert system.estimate_port.Eval(ctx)[0] == 0
+    assert system.stop_port.Eval(ctx)[0] == 0 and system.zero_mass_port.Eval(ctx)[0] == 0
