@@ -33,6 +33,9 @@ Policy (what the loaders accept, repair or reject):
   published recordings selects a subset without copying it), for labelled and unlabelled
   folders alike: the user put it there and the loader reads with the user's own permissions
   (a line or token quoted in an error is cut short). The folder itself may be a symlink.
+- A labelled folder's series come in its ``index.txt`` order; an unlabelled folder's (every
+  ``*.txt`` but ``index.txt``) in file-name order (sorted code points: ``s10`` before ``s2``),
+  whatever order the file system lists them in.
 - A labelled folder whose ``index.txt`` is gone or replaced by the time its last series file
   is read (``dataset generate --force`` rewriting it: the new series under the old labels)
   raises :class:`DataError` naming the folder.

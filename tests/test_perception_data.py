@@ -672,3 +672,115 @@ def test_blocked_kfold_refuses_an_empty_fold():
         D.blocked_kfold(files[:3], [1, 1, 2], 4)
     with pytest.raises(ValueError, match="folds must be >= 2"):
         D.blocked_kfold(files, [1, 1, 2, 3], 1)
+
+
+def test_a_long_series_is_read_from_its_start_and_its_tail_follows(tmp_path):
+    """The policy truncates a longer series to its *first* T samples and keeps the next
+    TAIL_SAMPLES as its tail: a 100-sample file at T = 66 is read as rows 0..65, tail 66..81
+    (never the last T + TAIL_SAMPLES samples)."""
+    rows = np.arange(100 * 3, dtype=float).reshape(100, 3)
+    D.write_folder(tmp_path / "w", [rows], [0])
+    ds = D.load_folder(tmp_path / "w", 66)
+    assert ds.lengths.tolist() == [100] and ds.padded.tolist() == [False]
+    np.testing.assert_array_equal(ds.series[0], rows[:66])
+    np.testing.assert_array_equal(ds.tail[0], rows[66:66 + D.TAIL_SAMPLES])
+
+
+def test_length_edges_exactly_t_is_not_padded_and_half_t_loads(tmp_path):
+    """Padding is for a series *shorter* than T: one of exactly T samples is not flagged,
+    one of T - 1 is; the floor min_length = T/2 (33 at T = 66) is itself accepted."""
+    D.write_folder(tmp_path / "w", [np.ones((66, 3)), np.full((65, 3), 2.0),
+                                    np.full((70, 3), 3.0)], [0, 1, 2])
+    ds = D.load_folder(tmp_path / "w", 66)
+    assert ds.lengths.tolist() == [66, 65, 70]
+    assert ds.padded.tolist() == [False, True, False]
+    D.write_folder(tmp_path / "h", [np.ones((33, 3))], [0])
+    half = D.load_folder(tmp_path / "h", 66)
+    assert half.lengths.tolist() == [33] and half.padded.tolist() == [True]
+
+
+def test_a_nan_after_the_window_does_not_count_in_the_windows_limit(tmp_path):
+    """The window's 10 % limit counts the bad samples among the first T (indices 0..T-1):
+    6 NaN lines in the first 66 (9.1 %) plus one at index 66 (the first sample after the
+    window) load, 7 repaired; a seventh inside the window (7 of 66 > 10 %) is refused."""
+    rows = np.arange(80 * 3, dtype=float).reshape(80, 3)
+
+    def write(bad, name):
+        folder = tmp_path / name
+        folder.mkdir()
+        lines = ["NaN NaN NaN" if i in bad else " ".join(f"{v:g}" for v in r)
+                 for i, r in enumerate(rows)]
+        (folder / "a.txt").write_text("\n".join(lines) + "\n")
+        (folder / "index.txt").write_text("a.txt 0\n")
+        return folder
+
+    inside = [10, 20, 30, 40, 50, 60]
+    ds = D.load_folder(write(inside + [66], "ok"), 66, warn=False)
+    assert ds.repaired_nan == 7
+    with pytest.raises(D.DataError, match=r"a\.txt:6: 7 of the first 66 samples"):
+        D.load_folder(write([5] + inside, "bad"), 66, warn=False)
+
+
+def test_a_range_warning_beyond_plausible_counts_only(tmp_path):
+    """PLAUSIBLE_COUNTS is 10,000: a series reaching 2e4 counts warns (RangeWarning naming
+    the file), one peaking at 9e3 does not."""
+    D.write_folder(tmp_path / "hi", [np.full((66, 3), 2e4)], [0])
+    D.write_folder(tmp_path / "ok", [np.full((66, 3), 9e3)], [0])
+    with pytest.warns(D.RangeWarning, match=r"00000\.txt: samples up to 2e\+04 counts"):
+        D.load_folder(tmp_path / "hi", 66)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", D.RangeWarning)
+        D.load_folder(tmp_path / "ok", 66)
+
+
+def test_stratified_split_keeps_one_of_each_class_for_training():
+    """At a validation fraction of 0.9 a class of two would round to both held out; one
+    stays in training (and one is held out, as for every class of two or more)."""
+    labels = np.array([0, 0, 1, 1, 1, 1, 1, 1, 1, 1])
+    for seed in range(3):
+        tr, va = D.stratified_split(labels, 0.9, seed=seed)
+        assert sorted(set(labels[tr].tolist())) == [0, 1]
+        assert (labels[tr] == 0).sum() == 1 and (labels[va] == 0).sum() == 1
+        assert sorted(tr.tolist() + va.tolist()) == list(range(10))
+
+
+@pytest.mark.parametrize("label, shown", [(1.5, "1.5"), (-4, "-4"), (4, "4")])
+def test_write_folder_refuses_a_label_outside_the_integers_minus_n_to_n(tmp_path, label,
+                                                                          shown):
+    """Labels are ints in -n..n (n = 3): 1.5 is no integer (an integral float such as 2.0
+    is taken as 2), -4 and 4 lie outside."""
+    with pytest.raises(ValueError, match=rf"label {shown} is not an integer in -3\.\.3"):
+        D.write_folder(tmp_path / "w", [np.ones((66, 3))], [label])
+    assert not (tmp_path / "w" / "index.txt").exists()
+    D.write_folder(tmp_path / "ok", [np.ones((66, 3))], [2.0])
+    assert D.load_folder(tmp_path / "ok").labels.tolist() == [2]
+
+
+def test_an_unlabelled_folder_is_read_in_file_name_order(tmp_path):
+    """An unlabelled folder has no index to order it: its series come in file-name order
+    (the same order whatever order the file system lists them in)."""
+    folder = tmp_path / "u"
+    folder.mkdir()
+    for i, name in enumerate(["s2.txt", "s0.txt", "s1.txt"]):
+        (folder / name).write_text(f"{i} {i} {i}\n" * 66)
+    ds = D.load_folder(folder, 66, labelled=False)
+    assert [f.rsplit("/", 1)[-1] for f in ds.files] == ["s0.txt", "s1.txt", "s2.txt"]
+    assert ds.series[:, 0, 0].tolist() == [1.0, 2.0, 0.0]
+
+
+def test_class_counts_has_an_entry_for_every_status_even_absent_ones():
+    """class_counts: series per status -n..n, 2n + 1 entries, a status with none (here +2
+    and +3, the top ones) counted 0."""
+    ds = D.Dataset(series=np.zeros((3, 66, 3), np.float32), labels=np.array([-3, 0, 1]),
+                   files=["a", "b", "c"], lengths=np.full(3, 66), padded=np.zeros(3, bool))
+    assert ds.class_counts().tolist() == [1, 0, 0, 1, 1, 0, 0]
+
+
+def test_old_mac_cr_line_endings_are_lines(tmp_path):
+    """The policy accepts CR-only line endings as well as LF and CRLF, in a series file and
+    in index.txt alike."""
+    rows = _rows(70)
+    folder = _folder(tmp_path, {"a.txt": _series_text(rows, "\r")}, ["a.txt 2", "# c"], "\r")
+    ds = D.load_folder(folder)
+    assert ds.labels.tolist() == [2] and ds.lengths.tolist() == [70]
+    np.testing.assert_allclose(ds.series[0], np.array(rows)[:66], rtol=1e-6)

@@ -256,6 +256,15 @@ def test_confusion_and_scores():
         confusion_matrix([3], [0], 3)
 
 
+def test_macro_f1_leaves_out_a_class_predicted_but_never_true():
+    """Macro-F1 is the mean over the classes present in the truth: class 2, predicted once
+    and never true, has F1 0 but is left out, (2/3 + 1) / 2, not (2/3 + 1 + 0) / 3."""
+    conf = confusion_matrix([0, 0, 1], [0, 2, 1], 3)
+    assert conf.tolist() == [[1, 0, 1], [0, 1, 0], [0, 0, 0]]
+    assert macro_f1(conf) == pytest.approx((2 / 3 + 1) / 2)  # 0.8333
+    assert np.isnan(macro_f1(np.zeros((3, 3), dtype=int)))  # no class present at all
+
+
 @pytest.mark.parametrize("failure", ["full disk", "interrupt"])
 def test_a_heatmap_that_cannot_be_written_leaves_the_earlier_one(tmp_path, monkeypatch,
                                                                   failure):
@@ -317,6 +326,44 @@ def test_perception_matrix_rows_normalised(tmp_path):
     write_matrix(bad, tmp_path / "bad.json")
     with pytest.raises(MatrixError, match="row for status -3 sums to 7"):
         load_matrix(tmp_path / "bad.json")
+
+
+def test_perception_matrix_refuses_what_is_no_odd_square_of_counts():
+    """The confusion must be a square odd-sized matrix (statuses -n..n) of non-negative
+    integer counts: a 6x6, a count of -1 and one of 2.5 are refused; a count a rounding away
+    from an integer (4.999999999) is that integer."""
+    for bad, why in ((np.eye(6, dtype=int) * 3 + 1, "square odd-sized matrix"),
+                     (np.eye(7, dtype=int) * 5 - np.eye(7, k=1, dtype=int),
+                      "non-negative integers"),
+                     (np.eye(7) * 5 + np.eye(7, k=1) * 2.5, "non-negative integers")):
+        with pytest.raises(MatrixError, match=why):
+            perception_matrix(bad)
+    doc = perception_matrix(np.eye(7) * (5 - 1e-9))
+    assert doc["counts"] == (np.eye(7, dtype=int) * 5).tolist() and doc["n_series"] == 35
+
+
+def test_load_matrix_refuses_a_document_that_is_no_p_of_z_given_s(tmp_path):
+    """load_matrix checks statuses -n..n in order, finite non-negative probabilities whose
+    rows sum to 1 (within 1e-6: a row of 0.995 is refused) and counts of the same k x k."""
+    good = perception_matrix(np.diag([5, 4, 3, 2, 3, 4, 5]))
+    write_matrix(good, tmp_path / "good.json")
+    assert load_matrix(tmp_path / "good.json")["statuses"] == list(range(-3, 4))
+    probs = np.array(good["probabilities"])
+    negative = probs.copy()
+    negative[0, :2] = [1.5, -0.5]  # (still sums to 1)
+    short = probs.copy()
+    short[2, 2] = 0.995
+    cases = {"order": (dict(good, statuses=[3, 2, 1, 0, -1, -2, -3]), r"`statuses` must be "
+                       r"\[-n\.\.n\]"),
+             "negative": (dict(good, probabilities=negative.tolist()), "finite and >= 0"),
+             "counts": (dict(good, counts=np.eye(5, dtype=int).tolist()),
+                        r"`counts` must be 7x7, got shape \(5, 5\)"),
+             "sum": (dict(good, probabilities=short.tolist()),
+                     "row for status -1 sums to 0.995, not 1")}
+    for name, (doc, why) in cases.items():
+        write_matrix(doc, tmp_path / f"{name}.json")
+        with pytest.raises(MatrixError, match=why):
+            load_matrix(tmp_path / f"{name}.json")
 
 
 def test_cli_train_evaluate_export(tmp_path, capsys):
@@ -499,6 +546,32 @@ def test_evaluate_reports_accuracy_per_recording_session():
         "240602": {"n": 4, "accuracy": 0.25, "map": "single scale", "named_by": ["file name"]}}
     assert ("per recording session (series, labels read in): 240601 100.0 % (3, single scale), "
             "240602 25.0 % (4, single scale)") in format_report(res)
+
+
+def test_evaluate_lists_the_misclassified_series_and_counts_padded_and_repaired():
+    """`misclassified`: each series read wrong (file, true, predicted status, p = the largest
+    probability, the predicted status's); `padded`: the series padded to T; `repaired_nan`:
+    the NaN samples repaired over the set (not the series that had any)."""
+
+    class Fixed:  # predicts status +1 for every series, p(+1) = 0.6
+        n = 3
+
+        def predict(self, series, sessions=None):
+            probs = np.tile([0.05, 0.05, 0.1, 0.1, 0.6, 0.05, 0.05], (len(series), 1))
+            return np.ones(len(series), dtype=np.int64), probs
+
+    x, _ = _toy(n_per_class=1)
+    ds = _dataset(x[:4], np.array([1, 1, 0, -1]))
+    ds.files = [f"d/240601-{i}.txt" for i in range(4)]
+    ds.padded = np.array([False, True, False, True])
+    ds.repaired = np.array([3, 0, 0, 0])
+    ds.repaired_nan = 3  # three samples, all in one series
+    res = evaluate(Fixed(), ds)
+    assert res["accuracy"] == 0.5
+    assert res["misclassified"] == [
+        {"file": "d/240601-2.txt", "true": 0, "predicted": 1, "p": pytest.approx(0.6)},
+        {"file": "d/240601-3.txt", "true": -1, "predicted": 1, "p": pytest.approx(0.6)}]
+    assert res["padded"] == 2 and res["repaired_nan"] == 3
 
 
 def test_a_twin_dataset_in_the_data_slot_is_refused_and_unstamped_synthetic_is_warned(

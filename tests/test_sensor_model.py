@@ -91,6 +91,40 @@ def test_yaw_at_offset_chip_is_local_shear():
     np.testing.assert_allclose(b_yaw, b_shear, atol=1e-15)
 
 
+def test_roll_and_pitch_at_offset_chip_are_local_compression():
+    """The chip at (p_x, p_y) sees u + θ × p (module docstring; roll θ_x, pitch θ_y, z =
+    compression positive): u_z,loc = u_z + θ_x·p_y − θ_y·p_x. So a roll θ at a chip at
+    (0, p_y) compresses it by +θ·p_y, a pitch θ at (p_x, 0) by −θ·p_x (it opens the gap for
+    θ, p_x > 0), and neither moves it in plane."""
+    theta, p = 0.02, 2e-3
+    cfg = quiet(chip_position=[0.0, p])
+    np.testing.assert_allclose(S.local_displacement(deformation(roll=theta), cfg),
+                               [0.0, 0.0, theta * p], atol=1e-18)
+    np.testing.assert_allclose(S.local_displacement(deformation(roll=-theta), cfg),
+                               [0.0, 0.0, -theta * p], atol=1e-18)
+    np.testing.assert_allclose(S.normalized_field(deformation(roll=theta), cfg),
+                               S.normalized_field(deformation(uz=theta * p), cfg), atol=1e-15)
+    cfg = quiet(chip_position=[p, 0.0])
+    np.testing.assert_allclose(S.local_displacement(deformation(pitch=theta), cfg),
+                               [0.0, 0.0, -theta * p], atol=1e-18)
+    np.testing.assert_allclose(S.normalized_field(deformation(pitch=theta), cfg),
+                               S.normalized_field(deformation(uz=-theta * p), cfg), atol=1e-15)
+    # both at a chip off both axes: the two terms add, u_z = θ_x·p_y − θ_y·p_x
+    cfg = quiet(chip_position=[3e-3, 2e-3])
+    assert S.local_displacement(deformation(uz=1e-5, roll=0.01, pitch=0.02), cfg)[2] == \
+        pytest.approx(1e-5 + 0.01 * 2e-3 - 0.02 * 3e-3, abs=1e-18)
+
+
+def test_yaw_at_a_chip_off_x_is_lateral_shear():
+    """The in-plane part of u + θ × p: a yaw θ_z at a chip at (p_x, 0) moves it by
+    u_y,loc = +θ_z·p_x (and at (0, p_y) by u_x,loc = −θ_z·p_y, the test above)."""
+    cfg = quiet(chip_position=[2e-3, 0.0])
+    np.testing.assert_allclose(S.local_displacement(deformation(yaw=0.05), cfg),
+                               [0.0, 0.05 * 2e-3, 0.0], atol=1e-18)
+    np.testing.assert_allclose(S.normalized_field(deformation(yaw=0.05), cfg),
+                               S.normalized_field(deformation(uy=0.05 * 2e-3), cfg), atol=1e-15)
+
+
 def test_gap_cannot_close():
     cfg = quiet()
     b_full = S.normalized_field(deformation(uz=5 * cfg.gap), cfg)

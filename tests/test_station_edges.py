@@ -164,6 +164,26 @@ def test_region_labels_at_the_boundaries():
         assert status_of_offset(e, edges, d, 3) == s, e
 
 
+def test_region_boundaries_written_as_decimals_and_degenerate_edges():
+    """An offset on a boundary written as a decimal belongs to the inner region whatever the
+    float rounding: P_R + δ = 0.35 + 0.1 -> 0.45 is R1 ((0, δ] beyond P_R), though
+    (0.45 - 0.35) / 0.1 is 1.0000000000000002; likewise on the left. P_L = P_R (an M of one
+    point, allowed: P_L <= P_R) still gives M there and R1/L1 either side; a NaN offset
+    has no status (ValueError)."""
+    from twin.regions import status_of_offset
+
+    assert status_of_offset(0.45, [-0.35, 0.35], 0.1, 3) == 1
+    assert status_of_offset(-0.45, [-0.35, 0.35], 0.1, 3) == -1
+    assert status_of_offset(0.55, [-0.3, 0.3], 0.25, 3) == 1
+    assert status_of_offset(0.4500001, [-0.35, 0.35], 0.1, 3) == 2
+    assert [status_of_offset(e, [0.2, 0.2], 0.5, 3) for e in (0.2, 0.3, 0.1)] == [0, 1, -1]
+    with pytest.raises(ValueError, match="P_L <= P_R"):
+        status_of_offset(0.0, [0.3, 0.2], 0.5, 3)
+    for bad in (float("nan"), [0.0, float("nan")], float("inf")):
+        with pytest.raises(ValueError, match="offset must be finite"):
+            status_of_offset(bad, [-0.4, 0.42], 0.5, 3)
+
+
 @pytest.mark.slow
 def test_bisection_in_the_twin_matches_the_geometric_capture_range(capsys):
     """P_R - P_L by bisection agrees with clearance + chamfer lead-ins within 0.05 mm."""
