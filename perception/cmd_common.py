@@ -1,5 +1,7 @@
-"""Pieces shared by the perception subcommands: model and data options, split selection."""
+"""Pieces shared by the perception subcommands: model and data options, split selection, the
+torch thread count."""
 
+import contextlib
 import sys
 
 from twin.cli_common import CliError
@@ -19,6 +21,23 @@ def add_model_data_arguments(parser, data_required: bool = True):
     parser.add_argument("--split", choices=SPLITS, default="all",
                         help="keep only the series the model held out for validation (or "
                              "trained on), matched by content via the model's split.json")
+
+
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """torch's intra-op thread count `n` inside the block, the caller's back after it (returned
+    or raised): a command run in process (`twin.cli.main([...])` from a notebook, the tests)
+    left torch on its --threads, one refused before any work included, and every later
+    computation of that process on that count. `perception evaluate/export/train`, `bench
+    perception` and `bench study` run in one."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def load_model_and_data(args, scenario, deduplicate: bool = True):

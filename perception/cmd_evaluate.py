@@ -60,10 +60,15 @@ def add_arguments(parser):
 
 
 def run(args) -> int:
+    from perception.cmd_common import torch_threads
+
+    with torch_threads(args.threads):  # (the caller's count back after it)
+        return _evaluate(args)
+
+
+def _evaluate(args) -> int:
     import sys
     import time
-
-    import torch
 
     from perception.cmd_common import (
         load_model_and_data,
@@ -73,7 +78,6 @@ def run(args) -> int:
     from perception.evaluate import evaluate, format_report, write_heatmap
     from twin.cli_common import emit_json, load_scenario_from_args
 
-    torch.set_num_threads(args.threads)
     scenario = load_scenario_from_args(args)
     # --split picks the model's own split by content hash (split.json): content-level, like the
     # training that made it, so a series two folders share counts once there.

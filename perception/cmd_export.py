@@ -59,15 +59,19 @@ def add_arguments(parser):
 
 
 def run(args) -> int:
-    import torch
+    from perception.cmd_common import torch_threads
 
+    with torch_threads(1):  # (the caller's count back after it)
+        return _export(args)
+
+
+def _export(args) -> int:
     from perception.cmd_common import load_model_and_data, training_overlap
     from perception.evaluate import evaluate, format_report
     from perception.export import MatrixError, perception_matrix, write_matrix
     from perception.model import weights_fingerprint
     from twin.cli_common import CliError, emit_json, existing_output_file, load_scenario_from_args
 
-    torch.set_num_threads(1)
     scenario = load_scenario_from_args(args)
     # Even with --force: an export over the model's own weights or training record destroyed
     # the model it describes.

@@ -197,11 +197,16 @@ def add_arguments(parser):
 
 
 def run(args) -> int:
+    from perception.cmd_common import torch_threads
+
+    with torch_threads(args.threads):  # (the caller's count back after it)
+        return _run(args)
+
+
+def _run(args) -> int:
     import dataclasses as dc
     import warnings
     from pathlib import Path
-
-    import torch
 
     from perception import data as D
     from perception.train import TrainConfig
@@ -218,7 +223,6 @@ def run(args) -> int:
         raise CliError(f"--cv-repeats {args.cv_repeats} needs --cv FOLDS (it repeats the "
                        "stratified cross-validation with other fold splits; --cv-sessions has "
                        "one split)")
-    torch.set_num_threads(args.threads)
 
     cfg = TrainConfig(seed=seed)
     for name in TRAIN_OPTIONS:
@@ -274,7 +278,7 @@ def run(args) -> int:
         if Path(d).is_dir() and not D.is_twin_dataset(d):  # (a missing one: its own error)
             warnings.warn(f"--synthetic {d} has no offsets.csv from `ffc-twin dataset "
                           "generate`: its series are taken as twin strokes (recordings go in "
-                          "--data)", UnstampedSyntheticWarning, stacklevel=2)
+                          "--data)", UnstampedSyntheticWarning, stacklevel=3)  # (run's caller)
     # --force or not: the model's files were written among the series without a word.
     refuse_out_dir_onto_inputs(
         out, "--out", [(f"--{o}", d) for o in ("data", "synthetic", "unlabeled")

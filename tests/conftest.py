@@ -73,7 +73,15 @@ def source_files(root: Path, *patterns: str, untracked: bool = True) -> list[str
 
 @pytest.fixture(scope="module")
 def meshcat():
-    """A Meshcat server on loopback, one per test module (its scene is that module's)."""
+    """A Meshcat server on loopback, one per test module (its scene is that module's).
+
+    pytest drops its value at the module's end, and Meshcat's destructor stops the server
+    once nothing else holds it. Where a test handed it to a Python LeafSystem (the twin's
+    BeliefVisualizer, TactileTracePlot, OperatorControls; a station built with it), pydrake
+    keeps that system, its builder and diagram, and so the server, alive until the process
+    exits (the immortal Python leaf systems of RobotLocomotion/drake#22515, still so with drake
+    1.51.1): such a module's server listens on 127.0.0.1:7000+ for the rest of the session
+    (loopback only; the next server takes the next free port)."""
     from pydrake.geometry import Meshcat, MeshcatParams
 
     return Meshcat(MeshcatParams(host="127.0.0.1"))

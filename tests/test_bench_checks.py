@@ -188,6 +188,34 @@ def test_bench_perception_says_its_rounds_and_times_a_session(capsys):
     assert "best of 5 rounds of 1 call," in out and "median" in out
 
 
+def test_bench_perception_and_study_leave_the_callers_torch_threads(monkeypatch, tmp_path):
+    """Run in process, both left torch on their own thread count (--threads; the study's 1),
+    a run refused or failing included: every later computation of the process ran on it."""
+    import torch
+
+    import studies.bench.study as study
+    from perception.model import ModelError
+    from studies.bench.perception import main as bench
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # (the study sets it for its workers, if unset)
+    before = torch.get_num_threads()
+    torch.set_num_threads(3)  # (a count neither sets)
+    try:
+        with pytest.raises(ModelError, match="model folder not found"):
+            bench(["--model", str(tmp_path / "none")])
+        assert torch.get_num_threads() == 3
+
+        def failing(spec):
+            raise RuntimeError("the matrix tier failed")
+
+        monkeypatch.setattr(study, "_tier_eps", failing)
+        with pytest.raises(RuntimeError, match="the matrix tier failed"):
+            study.main(["--no-bank", "--physics-trials", "0", "--parallel-tier", "matrix"])
+        assert torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_bench_studys_default_bank_is_found_as_the_tests_find_the_data(monkeypatch, tmp_path):
     """The default bank was taken beside the module's checkout: installed (site-packages) it
     was never found and the bank tier was skipped, other figures than the same command gave

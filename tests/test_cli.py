@@ -685,6 +685,45 @@ def test_a_missing_scenario_log_or_counts_file_with_a_tilde_says_so(argv, tmp_pa
     assert rc == 2 and "'~' is not expanded" in err, err
 
 
+@pytest.fixture
+def caller_threads():
+    """torch on 3 threads, a count no command sets (theirs: --threads, default 1), for the
+    test; the process's own count back after it."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(3)
+    yield 3
+    torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("words", [["perception", "evaluate"], ["perception", "export"],
+                                   ["perception", "train"]])
+def test_a_refused_perception_command_leaves_the_callers_torch_threads(words, tmp_path, capsys,
+                                                                        caller_threads):
+    """Run in process (a notebook's `main([...])`, the tests), a command refused for its --data
+    left torch on its own thread count: every later computation of the process ran on it."""
+    import torch
+
+    out = ["--out", str(tmp_path / ("m" if words[1] == "train" else "p.json"))]
+    rc = main([*words, "--data", str(tmp_path / "none"), *(out if words[1] != "evaluate" else [])])
+    assert rc == 2 and "data folder not found" in capsys.readouterr().err
+    assert torch.get_num_threads() == caller_threads
+
+
+def test_an_evaluation_leaves_the_callers_torch_threads(tmp_path, capsys, caller_threads):
+    import torch
+
+    from perception import data as D
+
+    rng = np.random.default_rng(0)
+    folder = D.write_folder(tmp_path / "rec", [rng.normal(size=(70, 3)) for _ in range(3)],
+                            [0, 1, -1])
+    assert main(["perception", "evaluate", "--data", str(folder), "--threads", "2"]) == 0
+    assert "3 series" in capsys.readouterr().out
+    assert torch.get_num_threads() == caller_threads
+
+
 def test_training_defaults_to_one_torch_thread():
     # The shipped models' thread count: the same command gives the same weights on any machine.
     args = build_parser().parse_args(["perception", "train", "--data", "d", "--out", "m"])

@@ -19,6 +19,18 @@ from twin.scenario import LoadScenario
 FAST = ["--rate", "300", "--speed", "5", "--port", "0"]
 
 
+@pytest.fixture(autouse=True)
+def _no_link_left_open():
+    """Each test closes the hardware links it opened: one left open is an "earlier station of
+    this process" to every later test's sensor or arm (they failed or passed by test order).
+    Closes what is left and fails the test that left it."""
+    from twin.hardware import close_open_hardware
+
+    close_open_hardware()  # (links an earlier test file left open are not this test's)
+    yield
+    assert close_open_hardware() == 0, "this test left hardware links open"
+
+
 # --- homing from the slot: a vertical retreat first -----------------------------------------
 
 class _RecordingArm:
@@ -53,7 +65,7 @@ class _RecordingArm:
 
 def _home_from(monkeypatch, pose, steps=5):
     """Connect an ArmCycleDriver to a _RecordingArm whose tool stands at `pose`, then step it
-    until it is idle; the arm."""
+    until it is idle, and close it; the arm."""
     import twin.hardware as hw
 
     s = LoadScenario()
@@ -63,10 +75,15 @@ def _home_from(monkeypatch, pose, steps=5):
     ctx = driver.CreateDefaultContext()
     driver.GetInputPort(hw.TACTILE_HEALTH).FixValue(ctx, [0.0, 0.0, 0.0])
     driver.GetInputPort(ports.ARM_CYCLE_COMMAND).FixValue(ctx, [0.0, 0.0])
-    driver._DoConnect(ctx, ctx.get_mutable_state())
-    for _ in range(steps):
-        driver._DoStep(ctx, ctx.get_mutable_state())
-    st = driver._get(ctx)
+    try:
+        driver._DoConnect(ctx, ctx.get_mutable_state())
+        for _ in range(steps):
+            driver._DoStep(ctx, ctx.get_mutable_state())
+        st = driver._get(ctx)
+    finally:
+        # (left open, it stayed in twin.hardware's open links: a later test's arm was told an
+        # earlier station of this process holds it)
+        driver.close()
     assert st.error_code == ports.ErrorCode.OK, st.error
     assert st.step == hw.IDLE
     return s, arm

@@ -78,13 +78,19 @@ def _rounds(calls: int) -> str:
 
 def main(argv=None, prog=None) -> dict:
     args = _parser(prog).parse_args(argv)
+    from perception.cmd_common import torch_threads
+
+    with torch_threads(args.threads):  # (the caller's count back after it)
+        return _measure(args)
+
+
+def _measure(args) -> dict:
     import numpy as np
     import torch
 
     from perception.model import Classifier, ModelError, load_model
     from perception.tcn import Tcn, TcnConfig, count_parameters
 
-    torch.set_num_threads(args.threads)
     try:
         clf = load_model(args.model)
         source = str(clf.model_dir)

@@ -250,9 +250,13 @@ def main(argv=None, prog=None) -> dict:
     if bank_ok:
         _check_bank(parser, args, named)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    import torch
+    from perception.cmd_common import torch_threads
 
-    torch.set_num_threads(1)
+    with torch_threads(1):  # (the caller's count back after it)
+        return _measure(args, bank_ok)
+
+
+def _measure(args, bank_ok: bool) -> dict:
     fig = {}
 
     spec = _spec("matrix", args.trials, 20_000)
