@@ -221,3 +221,19 @@ def test_a_policy_with_another_iteration_cap_is_refused():
     memory = MakeController(s, "bayes_stop", policy=BayesStopPolicy(
         matrix, max_iterations=s.memory.max_iterations)).GetSubsystemByName("memory")
     assert memory.policy.max_iterations == 10
+
+
+def test_the_memory_timeout_runs_from_the_cycles_completion():
+    """A cycle that takes longer than the memory timeout (2 s against 1 s) is no fault: the wait
+    for perception/memory starts when the cycle completes, and only past that plus the timeout
+    is it a SENSOR_LINK fault."""
+    log = step(ControllerLog(), t=0.0)  # cycle 1 requested at t = 0
+    assert log.step == WAIT_CYCLE
+    log = step(log, t=2.0, status=(1, 0, 0, 0))  # ... completed at t = 2
+    assert log.step == WAIT_MEMORY
+    waiting = step(log, t=2.01, status=(1, 0, 0, 0))  # perception not there yet
+    assert waiting is log and not waiting.done and waiting.fault_code == ErrorCode.OK
+    assert step(log, t=2.9, status=(1, 0, 0, 0)) is log
+    late = step(log, t=3.05, status=(1, 0, 0, 0))
+    assert late.done and late.fault_code == ErrorCode.SENSOR_LINK
+    assert "no perception/memory update" in late.fault

@@ -197,3 +197,14 @@ def test_every_policy_has_its_own_colour_shared_by_its_measured_and_analysis_lin
     levels = [to_rgba(ln.get_color()) for ln in ax.lines if ln.get_linestyle() == "--"]
     assert curves == levels and len(set(curves)) == 3
     fig.clf()
+
+
+def test_an_offset_on_an_interior_bin_edge_belongs_to_the_upper_bin():
+    """Bins are [a, b) but the last, which holds hi: an offset exactly on an inner edge counts in
+    the bin that starts there, one at lo in the first and one at hi in the last."""
+    tr = {"initial_offset_mm": np.array([0.5, 0.9, 0.0, 1.0, 0.25]),
+          "outcome": np.array(["false_stop", "correct_stop", "false_stop", "false_stop",
+                               "correct_stop"], dtype=object)}
+    b = summary.false_stop_by_offset(tr, 0.0, 1.0, 0.5)
+    np.testing.assert_allclose(b["edges"], [0.0, 0.5, 1.0])
+    assert b["n"].tolist() == [2, 3] and b["k"].tolist() == [1, 2]

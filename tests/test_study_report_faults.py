@@ -195,3 +195,48 @@ def test_the_console_line_shows_a_rate_just_below_1(capsys):
     line = capsys.readouterr().out
     assert "success rate (completed) 0.99999 CI95 [0.999964, 0.9999988], false stops 2" in line
     assert "1.0000" not in line
+
+
+def _ten_trials():
+    """4 correct stops (1, 2, 2, 3 strokes), 2 false stops (1, 1), 3 no-stops (5 each: K = 5)
+    and 1 fault before any stroke."""
+    outcome = np.array(["correct_stop"] * 4 + ["false_stop"] * 2 + ["no_stop"] * 3 + ["fault"],
+                       dtype=object)
+    return {"outcome": outcome, "insertions": np.array([1, 2, 2, 3, 1, 1, 5, 5, 5, 0]),
+            "fault": np.array([""] * 9 + ["arm.status error 3 at t=1.5"], dtype=object)}
+
+
+def test_the_summary_denominators_by_hand():
+    """studies/summary.py's definitions: completed = correct + false stops (not the no-stops,
+    not the fault); the success rate and its Clopper-Pearson interval over the completed; the
+    mean strokes of a stop over the completed; the false-stop rate over all N; the measured
+    rates the analysis is compared with over the trials without a fault."""
+    s = summary.variant_summary(_ten_trials())
+    assert (s["trials"], s["completed"], s["correct_stops"], s["false_stops"], s["no_stop"],
+            s["faults"]) == (10, 6, 4, 2, 3, 1)
+    assert s["success_rate_completed"] == pytest.approx(4 / 6)
+    assert s["ci95"] == pytest.approx(summary.clopper_pearson(4, 6))
+    assert s["ci95"] != pytest.approx(summary.clopper_pearson(4, 10))
+    assert s["mean_insertions_stopped"] == pytest.approx((1 + 2 + 2 + 3 + 1 + 1) / 6)
+    assert s["mean_insertions"] == pytest.approx(25 / 10)
+    assert s["mean_insertions_without_fault"] == pytest.approx(25 / 9)
+    assert s["false_stop_rate"] == pytest.approx(2 / 10)
+    assert s["false_stop_ci95"] == pytest.approx(summary.clopper_pearson(2, 10))
+    assert s["trials_without_fault"] == 9
+    m = summary.headline_measured(s)
+    assert m["trials_compared"] == 9
+    assert m["measured_false_stop_rate"] == pytest.approx(2 / 9)
+    assert m["measured_ci95"] == pytest.approx(summary.clopper_pearson(2, 9))
+    assert m["measured_no_stop_rate"] == pytest.approx(3 / 9)
+
+
+def test_the_most_common_fault_is_the_most_frequent_kind():
+    """fault_kinds: most common first; texts alike up to their numbers are one kind, named by
+    the first of them. A rare fault seen first does not lead."""
+    texts = ["rare fault", "arm error 3 at t=1.0", "arm error 3 at t=2.5", "arm error 4 at t=7"]
+    assert summary.fault_kinds(texts) == [(3, "arm error 3 at t=1.0"), (1, "rare fault")]
+    tr = {"outcome": np.array(["fault"] * 4 + ["correct_stop"] * 6, dtype=object),
+          "insertions": np.array([0, 1, 1, 2] + [1] * 6),
+          "fault": np.array(texts + [""] * 6, dtype=object)}
+    s = summary.variant_summary(tr)
+    assert (s["most_common_fault"], s["most_common_fault_count"]) == ("arm error 3 at t=1.0", 3)

@@ -223,3 +223,71 @@ def test_fig7_marks_every_proportion_and_mean_of_few_samples_hollow():
     assert hollow("F", many) == []
     # 6 correct stops of 1,000 trials (994 faulted before their first stroke): not few
     assert hollow("F", dict(series, cumulative_success_rate=[0.0, 0.006])) == []
+
+
+def test_matrix_tier_ground_truth_columns_follow_the_actions_at_sigma_0():
+    """The matrix tier's world (MatrixTier docstring): s0 = the status of the initial offset,
+    then s <- clip(s + u, -n, n) with u the action of the next row (the move made before that
+    stroke); `inserted` is the truth (s == 0), not the memory's estimate. Without memory the
+    estimate is the raw perception, wrong somewhere: the truth columns must not copy it."""
+    from twin.regions import status_of_offset
+
+    spec, sc = _spec(trials=400, unit_size=400)
+    assert sc.memory.actuation_sigma_mm == 0  # the world of the statement above
+    n = sc.regions.n
+    (unit,) = seeds.plan_units(spec.seed, spec.trials, spec.unit_size, spec.offset_range_mm,
+                               only=[0])
+    tier = make_tier(spec.as_dict())
+    for v in spec.variants:
+        it = tier.run_unit(unit, v).iterations
+        s = np.asarray(it["true_status"])
+        trial, k, u = (np.asarray(it[c]) for c in ("trial", "iteration", "action"))
+        first = k == 0
+        pos = trial[first] - unit.start
+        s0 = status_of_offset(unit.offsets_mm[pos], sc.regions.edges_mm, sc.regions.width_mm,
+                              n, clip=True)
+        np.testing.assert_array_equal(s[first], s0)
+        # consecutive rows of one trial: i -> i + 1 moved by row i + 1's action
+        nxt = (trial[1:] == trial[:-1]) & (k[1:] == k[:-1] + 1)
+        assert nxt.sum() > 100
+        np.testing.assert_array_equal(s[1:][nxt], np.clip(s[:-1][nxt] + u[1:][nxt], -n, n))
+        np.testing.assert_array_equal(np.asarray(it["inserted"]), (s == 0).astype(int))
+    est = np.asarray(it["estimate"])  # without_memory, the last variant
+    assert v == "without_memory"
+    assert np.any(s != est) and np.any(np.asarray(it["inserted"]) != (est == 0))
+
+
+def test_per_iteration_series_by_hand():
+    """The Fig. 7 series of two trials by hand (studies/summary.py's definitions): the MAE is the
+    mean |true status| (a negative status counts by its size), the cumulative success rate adds
+    each iteration's correct stops to the earlier ones, the reliability of correct estimates is
+    over those only, the count of incorrect estimates only over rows with a finite reliability,
+    and the mean |revision| only over the revised rows."""
+    trials = {"trial": np.array([0, 1])}
+    # trial 0: L2 -> M, stops (correct) at iteration 1; trial 1: M, stops (correct) at 0.
+    its = {"trial": np.array([0, 1, 0]), "iteration": np.array([0, 0, 1]),
+           "true_status": np.array([-2, 0, 0]), "perception": np.array([-1, 0, 0]),
+           "estimate": np.array([-2, 1, 0]), "reliability": np.array([0.9, 0.6, 0.999]),
+           "stop": np.array([False, True, True])}
+    p = summary.per_iteration(trials, its, 3)
+    nan = pytest.approx(float("nan"), nan_ok=True)
+    assert p["mae"] == [pytest.approx(1.0), pytest.approx(0.0), pytest.approx(0.0)]
+    assert p["cumulative_success_rate"] == [0.5, 1.0, 1.0]
+    assert p["reliability_correct"][:2] == [pytest.approx(0.9), pytest.approx(0.999)]
+    assert p["reliability_incorrect"][0] == pytest.approx(0.6)
+    assert p["incorrect_estimates"] == [1, 0, 0]
+    # revisions at iteration 0: trial 0 (-1 -> -2, size 1) and trial 1 (0 -> 1, size 1)
+    assert p["revisions"][0] == 2 and p["mean_abs_revision"][0] == pytest.approx(1.0)
+    assert p["mean_abs_revision"][1] == nan  # nothing revised
+    # a NaN reliability (no memory) is no incorrect estimate; a revision of 2 among rows
+    # that were not revised averages over the revised one only
+    its2 = {"trial": np.array([0, 1]), "iteration": np.array([0, 0]),
+            "true_status": np.array([1, 0]), "perception": np.array([3, 0]),
+            "estimate": np.array([1, 0]), "reliability": np.array([np.nan, 0.5]),
+            "stop": np.array([False, False])}
+    q = summary.per_iteration(trials, its2, 1)
+    assert q["incorrect_estimates"] == [0] and q["mean_abs_revision"] == [pytest.approx(2.0)]
+    its3 = dict(its2, estimate=np.array([2, 0]))  # trial 0 wrong, its reliability NaN
+    assert summary.per_iteration(trials, its3, 1)["incorrect_estimates"] == [0]
+    its4 = dict(its3, reliability=np.array([0.7, 0.5]))  # ... now finite: one incorrect
+    assert summary.per_iteration(trials, its4, 1)["incorrect_estimates"] == [1]
