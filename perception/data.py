@@ -281,7 +281,7 @@ def read_regular_file(path, max_bytes: int = MAX_SERIES_BYTES) -> bytes:
     except FileProblem as e:  # ("cannot read:", as the read's own error below says it)
         raise DataError(f"{path}: {'cannot read: ' if e.mode is None else ''}{e.text}") from None
     if st is None:
-        raise DataError(f"{path}: file not found")
+        raise DataError(f"{path}: file not found") from None
 
     def too_big(size):
         what = _CAP_NOTES.get(max_bytes, "this file")
@@ -579,7 +579,7 @@ def read_index(folder, *, n: int = DEFAULT_N):
             raise DataError(f"{index}:{lineno}: series file {shown} in {folder}"
                             f"{': cannot read:' if e.mode is None else ' is'} {e.text}") from None
         if not there:
-            raise DataError(f"{index}:{lineno}: series file {shown} not found in {folder}")
+            raise DataError(f"{index}:{lineno}: series file {shown} not found in {folder}") from None
         entries.append((name, label, lineno))
     if not entries:
         raise DataError(f"{index}: lists no series")

@@ -161,7 +161,7 @@ class TcnConfig:
             raise ValueError(f"{path}: cannot read the model config: {e.text}" if e.mode is None
                              else f"{path}: {e.text}: no model config") from None
         if not there:
-            raise FileNotFoundError(f"{path}: model config not found")
+            raise FileNotFoundError(f"{path}: model config not found") from None
         try:
             data = json.loads(path.read_text())
         except FileNotFoundError:

@@ -376,7 +376,7 @@ def read_counts_text(path) -> str:
         raise bf.FilterError(f"counts file {str(p)!r}: holds a NUL character, which no path "
                              "can") from None
     if not there:
-        raise FileNotFoundError(f"counts file not found: {p}{path_note(p)}")
+        raise FileNotFoundError(f"counts file not found: {p}{path_note(p)}") from None
     raw = p.read_bytes()
     start = len(codecs.BOM_UTF8) if raw.startswith(codecs.BOM_UTF8) else 0
     try:

@@ -784,3 +784,28 @@ def test_old_mac_cr_line_endings_are_lines(tmp_path):
     ds = D.load_folder(folder)
     assert ds.labels.tolist() == [2] and ds.lengths.tolist() == [70]
     np.testing.assert_allclose(ds.series[0], np.array(rows)[:66], rtol=1e-6)
+
+
+def test_a_missing_file_error_hides_what_was_being_handled(tmp_path):
+    """A missing file's error raised while another exception is handled (a caller's fallback)
+    shows no "During handling of the above exception" chain, as when it was raised in the
+    stat's own handler."""
+    from perception.tcn import TcnConfig
+    from reliability.memory import read_counts_text
+
+    calls = [lambda: D.read_regular_file(tmp_path / "gone.txt"),
+             lambda: TcnConfig.load(tmp_path / "config.json"),
+             lambda: read_counts_text(tmp_path / "counts.json")]
+    (tmp_path / "lab").mkdir()
+    (tmp_path / "lab" / "index.txt").write_text("gone.txt 0\n")
+    calls.append(lambda: D.read_index(tmp_path / "lab"))
+    for call in calls:
+        try:
+            try:
+                raise KeyError("the caller's own")
+            except KeyError:
+                call()
+        except (OSError, ValueError) as e:
+            assert "not found" in str(e) and e.__suppress_context__, e
+        else:
+            raise AssertionError("no error")

@@ -210,7 +210,8 @@ def test_classifier_accepts_single_series_and_ragged_lists(toy_result):
     longer = np.concatenate([ds.series[1], np.zeros((5, 3), np.float32)])
     with_nan = ds.series[2].copy()
     with_nan[5] = np.nan
-    z, p = clf.predict([ds.series[0], longer, with_nan])
+    with pytest.warns(UserWarning, match=r"series 2: repaired 1 NaN/inf sample"):
+        z, p = clf.predict([ds.series[0], longer, with_nan])
     assert np.array_equal(z, z_all)
     np.testing.assert_allclose(p[:2], p_all[:2], rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match=r"\(N, T, 3\), got \(2, 24, 4\)"):

@@ -279,7 +279,7 @@ def _read_ready_file(path: Path) -> dict:
                        else f"{where}: {e.text}: not a ready file of `hil emulator`") from None
     if not there:
         raise CliError(f"{where}: not found (the emulator writes it once it serves: start "
-                       "`ffc-twin hil emulator --ready-file ...` first)")
+                       "`ffc-twin hil emulator --ready-file ...` first)") from None
     try:
         info = json.loads(path.read_text())
     except (OSError, ValueError) as e:

@@ -584,7 +584,7 @@ def _check_scenario_file(path: Path) -> None:
         raise ScenarioError(f"scenario file {str(path)!r}: holds a NUL character, which no "
                             "path can") from None
     if not there:  # (a dangling symlink too)
-        raise FileNotFoundError(f"scenario file not found: {path}{path_note(path)}")
+        raise FileNotFoundError(f"scenario file not found: {path}{path_note(path)}") from None
 
 
 def LoadScenario(*, filename=None, scenario_name=None, data=None, validate=True) -> Scenario:
