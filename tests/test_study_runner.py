@@ -291,3 +291,37 @@ def test_per_iteration_series_by_hand():
     assert summary.per_iteration(trials, its3, 1)["incorrect_estimates"] == [0]
     its4 = dict(its3, reliability=np.array([0.7, 0.5]))  # ... now finite: one incorrect
     assert summary.per_iteration(trials, its4, 1)["incorrect_estimates"] == [1]
+
+
+def test_resume_refuses_an_offset_range_changed_by_a_micrometre(tmp_path):
+    """The resume identity holds the offset range to 1e-12 mm: a study whose draws start from
+    other offsets is another study, however small the change (`--offset-range` given with one
+    more decimal)."""
+    import dataclasses as dc
+
+    from studies.store import StoreError
+
+    spec, _ = _spec(trials=100, unit_size=100)
+    sha = scenario_hash(spec.scenario_yaml)
+    StudyStore.open_for(tmp_path / "s", spec.identity(sha), spec.scenario_yaml,
+                        resume=False).close()
+    lo, hi = spec.offset_range_mm
+    moved = dc.replace(spec, offset_range_mm=(lo + 1e-3, hi))
+    with pytest.raises(StoreError, match="offset_range_mm"):
+        StudyStore.open_for(tmp_path / "s", moved.identity(sha), spec.scenario_yaml, resume=True)
+    StudyStore.open_for(tmp_path / "s", spec.identity(sha), spec.scenario_yaml,
+                        resume=True).close()
+
+
+def test_execute_reports_each_unit_with_its_trial_count(tmp_path):
+    """`on_unit(done, total, trials)` after each finished (unit, variant): the progress the
+    study command shows; the last unit holds the remainder of the trials."""
+    spec, _ = _spec(trials=250, unit_size=100)
+    st = StudyStore.open_for(tmp_path / "s", spec.identity(scenario_hash(spec.scenario_yaml)),
+                             spec.scenario_yaml, resume=False)
+    calls = []
+    ran = execute(spec, st, workers=1, on_unit=lambda *a: calls.append(a))
+    tasks = 3 * len(spec.variants)
+    assert ran["tasks_run"] == tasks and ran["busy_s"] > 0
+    assert [c[:2] for c in calls] == [(i + 1, tasks) for i in range(tasks)]
+    assert sorted(c[2] for c in calls) == sorted([100, 100, 50] * len(spec.variants))
