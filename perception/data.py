@@ -243,6 +243,13 @@ class FileProblem(ValueError):
     def is_folder(self) -> bool:
         return self.mode is not None and stat.S_ISDIR(self.mode)
 
+    def message(self, subject, advice: str = "", reading: str = "cannot read it") -> str:
+        """'<subject>: <reading>: <text>' for a path the system cannot follow, '<subject>:
+        <text>: <advice>' for a file of another kind: the wording the callers share."""
+        if self.mode is None:
+            return f"{subject}: {reading}: {self.text}"
+        return f"{subject}: {self.text}" + (f": {advice}" if advice else "")
+
 
 def regular_file_stat(path, missing=(FileNotFoundError,)) -> os.stat_result | None:
     """os.stat of `path`, a regular file (symlinks followed), before anything opens it (a FIFO
@@ -279,7 +286,7 @@ def read_regular_file(path, max_bytes: int = MAX_SERIES_BYTES) -> bytes:
     try:
         st = regular_file_stat(path)
     except FileProblem as e:  # ("cannot read:", as the read's own error below says it)
-        raise DataError(f"{path}: {'cannot read: ' if e.mode is None else ''}{e.text}") from None
+        raise DataError(e.message(path, reading="cannot read")) from None
     if st is None:
         raise DataError(f"{path}: file not found") from None
 

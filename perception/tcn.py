@@ -158,8 +158,8 @@ class TcnConfig:
         try:
             there = regular_file_stat(path) is not None
         except FileProblem as e:  # (mode None: a symlink loop, a folder on the way unreadable)
-            raise ValueError(f"{path}: cannot read the model config: {e.text}" if e.mode is None
-                             else f"{path}: {e.text}: no model config") from None
+            raise ValueError(e.message(path, "no model config",
+                                       reading="cannot read the model config")) from None
         if not there:
             raise FileNotFoundError(f"{path}: model config not found") from None
         try:

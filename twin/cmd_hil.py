@@ -275,8 +275,7 @@ def _read_ready_file(path: Path) -> dict:
     try:
         there = regular_file_stat(path) is not None
     except FileProblem as e:  # (mode None: a symlink loop, a folder on the way unreadable)
-        raise CliError(f"{where}: cannot read it: {e.text}" if e.mode is None
-                       else f"{where}: {e.text}: not a ready file of `hil emulator`") from None
+        raise CliError(e.message(where, "not a ready file of `hil emulator`")) from None
     if not there:
         raise CliError(f"{where}: not found (the emulator writes it once it serves: start "
                        "`ffc-twin hil emulator --ready-file ...` first)") from None

@@ -255,8 +255,7 @@ def _edges_target(path, scenario_name: str) -> tuple:
     try:  # (before yaml_load opens it: a FIFO blocked `calibrate edges --write` for ever)
         st = regular_file_stat(p)
     except FileProblem as e:  # (mode None: a symlink loop, a folder on the way unreadable)
-        raise ValueError(f"{p}: cannot read it: {e.text}" if e.mode is None
-                         else f"{p}: {e.text}: not a scenario YAML file") from None
+        raise ValueError(e.message(p, "not a scenario YAML file")) from None
     if st is None:  # (a dangling symlink too: the write creates its target)
         return {}, "new file", None
     try:
