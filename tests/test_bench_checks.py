@@ -1,6 +1,7 @@
 """The benchmarks time what they say they time, with the options and scenario they were given
 (behaviour only: no timing is asserted)."""
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -214,6 +215,31 @@ def test_bench_perception_and_study_leave_the_callers_torch_threads(monkeypatch,
         assert torch.get_num_threads() == 3
     finally:
         torch.set_num_threads(before)
+
+
+def test_bench_study_leaves_the_callers_omp_num_threads(monkeypatch):
+    """The study set OMP_NUM_THREADS=1 for its workers and left it in the caller's environment
+    for good (every later subprocess of a notebook ran on one OpenMP thread); a value the caller
+    set is used and kept."""
+    import studies.bench.study as study
+
+    seen = []
+
+    def failing(spec):
+        seen.append(os.environ.get("OMP_NUM_THREADS"))
+        raise RuntimeError("the matrix tier failed")
+
+    monkeypatch.setattr(study, "_tier_eps", failing)
+    argv = ["--no-bank", "--physics-trials", "0", "--parallel-tier", "matrix"]
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    with pytest.raises(RuntimeError, match="the matrix tier failed"):
+        study.main(argv)
+    assert "OMP_NUM_THREADS" not in os.environ
+    monkeypatch.setenv("OMP_NUM_THREADS", "2")
+    with pytest.raises(RuntimeError, match="the matrix tier failed"):
+        study.main(argv)
+    assert os.environ["OMP_NUM_THREADS"] == "2"
+    assert seen == ["1", "2"]  # (the timings ran on one thread, or on the caller's)
 
 
 def test_bench_studys_default_bank_is_found_as_the_tests_find_the_data(monkeypatch, tmp_path):

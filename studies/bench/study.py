@@ -17,6 +17,7 @@ cannot serve is refused at once, not after the matrix timings.
 `python -m studies.bench.study [--trials N] [--bank DIR] [--model DIR] [--physics-trials N]`.
 """
 
+import contextlib
 import os
 import tempfile
 import time
@@ -249,11 +250,24 @@ def main(argv=None, prog=None) -> dict:
     _check_model(parser, args, bank_ok)
     if bank_ok:
         _check_bank(parser, args, named)
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     from perception.cmd_common import torch_threads
 
-    with torch_threads(1):  # (the caller's count back after it)
+    with _omp_threads_unless_set(), torch_threads(1):  # (the caller's settings back after it)
         return _measure(args, bank_ok)
+
+
+@contextlib.contextmanager
+def _omp_threads_unless_set():
+    """OMP_NUM_THREADS=1 for the processes the timings start (one core per worker), unless
+    the caller set it; removed again after, so an in-process run (a notebook, the tests) does
+    not leave it for the caller's later subprocesses."""
+    was_set = "OMP_NUM_THREADS" in os.environ
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    try:
+        yield
+    finally:
+        if not was_set:
+            os.environ.pop("OMP_NUM_THREADS", None)
 
 
 def _measure(args, bank_ok: bool) -> dict:
