@@ -191,3 +191,27 @@ def test_from_cv_blocks_needs_a_blocked_cv(tmp_path, capsys):
                  str(tmp_path / "b.json")]) == 2
     assert "no cross-validation confusion in `cv_blocks` (train with --cv FOLDS --cv-blocks)" \
         in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("model, from_cv, shipped", [
+    ("perception/default_model", [], "perception_matrix.json"),
+    ("perception/default_model", ["sessions"], "perception_matrix_new_session.json"),
+    ("perception/twin_model", [], "perception_matrix.json"),
+])
+def test_shipped_exports_are_what_their_model_cards_command_writes(tmp_path, model, from_cv,
+                                                                   shipped):
+    """The p(z|s) files shipped beside the models are `perception export --from-cv` of those
+    models' own training runs, field for field: they predated `in_training_split` (0: every
+    count out-of-fold), and a retrained model with stale exports went unnoticed."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "pm.json"
+    assert main(["perception", "export", "--from-cv", *from_cv, "--model", str(root / model),
+                 "--out", str(out)]) == 0
+    fresh = json.loads(out.read_text())
+    doc = json.loads((root / model / shipped).read_text())
+    # (the model's name is written as the command was given it: relative from the repository)
+    assert {k: v for k, v in doc.items() if k != "model"} == \
+        {k: v for k, v in fresh.items() if k != "model"}
+    assert doc["in_training_split"] == 0
