@@ -44,6 +44,24 @@ def no_contact_text(files, peaks, min_peak_counts: float, shown: int = 5) -> str
             f"{names}{', ...' if len(files) > shown else ''}")
 
 
+def no_contact_tally(dead_labels, labels, n: int):
+    """(tally, most) of the series that saw no contact (`no_contact_series`) per status -n..n:
+    tally[s] = (those of status s, every series of status s) with `labels` every series'
+    label and `dead_labels` those of the series that saw none; `most`: the statuses more than
+    half of whose series saw none (a dataset cannot teach such a region, a bank draws a thin
+    sample of it). `tally_text` words a tally."""
+    labels = [int(x) for x in labels]
+    dead_labels = [int(x) for x in dead_labels]
+    tally = {s: (dead_labels.count(s), labels.count(s)) for s in range(-n, n + 1)}
+    return tally, [s for s, (dead, total) in tally.items() if dead > total / 2]
+
+
+def tally_text(tally, statuses, n: int) -> str:
+    """'M 2 of 12, R1 7 of 12': `no_contact_tally`'s counts of `statuses`, by region name."""
+    names = dict(zip(range(-n, n + 1), status_names(n), strict=True))
+    return ", ".join(f"{names[s]} {tally[s][0]} of {tally[s][1]}" for s in statuses)
+
+
 def status_names(n: int):
     return [f"L{-s}" if s < 0 else ("M" if s == 0 else f"R{s}") for s in range(-n, n + 1)]
 

@@ -268,13 +268,13 @@ class Bank:
         """BankError for a status every series of which saw no contact (`self.no_contact`):
         left out, it would have none to draw, and the study would be refused as having no
         series of it, without the reason."""
-        from perception.evaluate import no_contact_text, status_names
+        from perception.evaluate import no_contact_tally, no_contact_text, status_names
 
         names = dict(zip(range(-n, n + 1), status_names(n), strict=True))
-        for s in range(-n, n + 1):
-            total = int(np.count_nonzero(labels == s))
+        tally, _ = no_contact_tally([label for _, label, _ in self.no_contact], labels, n)
+        for s, (count, total) in tally.items():
             dead = [(f, p) for f, label, p in self.no_contact if label == s]
-            if total and len(dead) == total:
+            if total and count == total:
                 raise BankError(
                     f"bank {folder}: every series of status {s} ({names[s]}), "
                     f"{total} of {total}, saw no contact: "
@@ -291,18 +291,14 @@ class Bank:
         thin sample; `dataset generate` warns of such a region too), else a note."""
         if not self.no_contact:
             return None
-        from perception.evaluate import no_contact_text, status_names
+        from perception.evaluate import no_contact_tally, no_contact_text, tally_text
 
-        n = self.n
-        names = dict(zip(range(-n, n + 1), status_names(n), strict=True))
-        dead = {s: sum(1 for _, label, _ in self.no_contact if label == s)
-                for s in range(-n, n + 1)}
-        total = {s: dead[s] + self.by_status[s].size for s in dead}
-        most = [s for s in dead if dead[s] > total[s] / 2]
-        shown = [s for s in dead if dead[s]]
+        dead = [label for _, label, _ in self.no_contact]
+        # (every series' label: those drawn from and those left out)
+        tally, most = no_contact_tally(dead, [*self.labels, *dead], self.n)
         count = len(self.no_contact)
         text = (f"bank: {count} of its {count + len(self)} series ("
-                + ", ".join(f"{names[s]} {dead[s]} of {total[s]}" for s in shown)
+                + tally_text(tally, [s for s in tally if tally[s][0]], self.n)
                 + ") saw no contact, left out of the draws: "
                 + no_contact_text([f for f, _, _ in self.no_contact],
                                   [p for _, _, p in self.no_contact], self.min_peak_counts)

@@ -739,3 +739,17 @@ def test_a_bank_study_leaves_out_series_without_contact_by_the_scenarios_rule(
     assert rc == 0, captured.err
     assert "ffc-twin: warning: bank: 8 of its 84 series (M 1 of 12, R1 7 of 12) saw no " \
         "contact, left out of the draws" in captured.err
+
+
+def test_no_contact_tally_counts_each_status_and_names_those_mostly_without_contact():
+    """The per-status tally `dataset generate`'s warning and the bank's note both word: a
+    status whose series are more than half without contact is `most`; exactly half is not; a
+    status with no series is neither."""
+    from perception.evaluate import no_contact_tally, tally_text
+
+    labels = [-1, -1, 0, 0, 0, 0, 1, 1, 1]
+    dead = [-1, -1, 0, 0, 1]
+    tally, most = no_contact_tally(dead, labels, 1)
+    assert tally == {-1: (2, 2), 0: (2, 4), 1: (1, 3)} and most == [-1]
+    assert tally_text(tally, [0, 1], 1) == "M 2 of 4, R1 1 of 3"
+    assert no_contact_tally([], [], 2) == ({s: (0, 0) for s in range(-2, 3)}, [])

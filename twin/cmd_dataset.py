@@ -273,24 +273,21 @@ def _warn_no_contact(scenario, results) -> None:
     counts (3 of 500 at --seed 0), though every published stroke peaks at 55 or more."""
     import warnings
 
-    from perception.evaluate import status_names
+    from perception.evaluate import no_contact_tally, status_names, tally_text
     from twin import dataset as D
     from twin.scenario_fit import ScenarioFitWarning
 
     floor = scenario.hardware.min_stroke_peak_counts
     dead = D.no_contact_series(results, floor)
     n = scenario.regions.n
-    names = dict(zip(range(-n, n + 1), status_names(n), strict=True))
-    total = {lab: sum(1 for r in results if r[1] == lab) for lab in names}
-    bad = {lab: sum(1 for _, label, _ in dead if label == lab) for lab in names}
-    most = [lab for lab in names if bad[lab] > total[lab] / 2]
+    tally, most = no_contact_tally([label for _, label, _ in dead], [r[1] for r in results], n)
     if not most:
         return
+    names = dict(zip(range(-n, n + 1), status_names(n), strict=True))
     shown = ", ".join(f"{D.series_name(i)} ({names[label]}, peak {peak:.1f})"
                       for i, label, peak in dead[:NAMED_SERIES])
     which = (f"every one of the {len(results)} series" if len(dead) == len(results) else
-             f"{len(dead)} of {len(results)} series ("
-             + ", ".join(f"{names[lab]} {bad[lab]} of {total[lab]}" for lab in most) + ")")
+             f"{len(dead)} of {len(results)} series (" + tally_text(tally, most, n) + ")")
     warnings.warn(f"{which} saw no contact: their largest |counts| stays below "
                   f"hardware.min_stroke_peak_counts = {floor:g}, the rule by which `simulate` "
                   f"and the rig refuse a stroke; e.g. {shown}"
