@@ -896,6 +896,25 @@ def test_an_arm_link_fault_lifts_over_a_connection_that_still_stands(reply, link
         arm.close()
 
 
+@pytest.mark.parametrize("reply", [b'{"v": 1, "id": 1}\n', b'{"v": 1, "id": 1, "ok": "false"}\n',
+                                   b'{"v": 1, "id": 1, "ok": 1}\n'])
+def test_a_reply_without_a_boolean_ok_is_garbled_never_done(reply):
+    """A reply of the right id with no `ok` (or a string or number for it) is no reply of the
+    protocol: a garbled reply on a link that still stands, not an acceptance."""
+    from twin.hardware import ArmClient, HardwareError
+
+    arm = _ScriptedArm([reply, {"pong": 1}])
+    try:
+        client = ArmClient("127.0.0.1", arm.port, 2.0)
+        with pytest.raises(HardwareError, match="garbled reply to `status`.*no boolean `ok`") as e:
+            client.request("status")
+        assert e.value.code == ports.ErrorCode.ARM_LINK and not e.value.link_down
+        assert client.request("ping")["pong"] == 1  # the connection still stands
+        client.close()
+    finally:
+        arm.close()
+
+
 def test_a_non_finite_pose_is_a_malformed_status_and_the_last_pose_stands():
     """A NaN in pose_measured once made the motion deadline NaN (never passed: the episode
     ran to its time limit) and the retreat's target NaN (refused)."""

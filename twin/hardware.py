@@ -51,7 +51,8 @@ Arm protocol, version 1 (PROTOCOL_VERSION)
 TCP, UTF-8, one JSON object per line (`\\n`-terminated). The client sends requests
 `{"v": 1, "id": <int>, "cmd": <name>, ...}`; the server answers each with exactly one line carrying
 the same id: `{"v": 1, "id": <int>, "ok": true, ...}` or
-`{"v": 1, "id": <int>, "ok": false, "error": {"code": <CODE>, "message": <text>}}`.
+`{"v": 1, "id": <int>, "ok": false, "error": {"code": <CODE>, "message": <text>}}`; `ok` is a JSON
+boolean (a reply without one is a garbled reply, an ARM_LINK fault).
 Codes: BAD_REQUEST, UNSUPPORTED_VERSION, UNKNOWN_COMMAND, REJECTED (limits, safety, busy),
 IN_USE (another client commands the arm: one controller at a time; to every request, hello too).
 
@@ -307,6 +308,10 @@ class ArmClient:
                 if not isinstance(reply, dict):
                     raise ValueError(f"reply is not a JSON object: {line[:80]!r}")
                 if reply.get("id") == rid:
+                    # Only a JSON true is an acceptance: a missing or non-boolean `ok`
+                    # ("false", 1) is no reply of the protocol, never taken as done.
+                    if not isinstance(reply.get("ok"), bool):
+                        raise ValueError(f"reply has no boolean `ok`: {line[:80]!r}")
                     break
         except TimeoutError as e:  # (the late reply, if it comes, is skipped by its id)
             raise HardwareError(ErrorCode.ARM_LINK,
@@ -319,7 +324,7 @@ class ArmClient:
             raise HardwareError(ErrorCode.ARM_LINK,
                                 f"arm link lost during `{cmd}` ({self.where}): {e}",
                                 link_down=True) from e
-        if not reply.get("ok", False):
+        if not reply["ok"]:
             err = reply.get("error") or {}
             raise HardwareError(ErrorCode.COMMAND_REJECTED,
                                 f"arm rejected `{cmd}`: {err.get('code', '?')}: "
