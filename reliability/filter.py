@@ -107,14 +107,18 @@ def validate_matrix(M) -> np.ndarray:
     m = np.asarray(M, dtype=float)
     if m.ndim != 2 or m.shape[0] != m.shape[1]:
         raise FilterError(f"perception matrix must be square, got shape {m.shape}")
-    n_of(m.shape[0])
-    if not np.all(np.isfinite(m)) or np.any(m < 0) or np.any(m > 1 + 1e-12):
-        raise FilterError("perception matrix entries must be probabilities in [0, 1]")
+    n = n_of(m.shape[0])
+    off = np.argwhere(~np.isfinite(m) | (m < 0) | (m > 1 + 1e-12))  # (NaN compares False)
+    if off.size:
+        i, j = (int(k) for k in off[0])
+        raise FilterError(f"perception matrix entries must be probabilities in [0, 1]: row "
+                          f"{i + 1} (true status {i - n:+d}), column {j + 1} (perceived "
+                          f"{j - n:+d}) is {m[i, j]:g}")
     sums = m.sum(axis=1)
     bad = np.flatnonzero(np.abs(sums - 1) > 1e-6)
     if bad.size:
         raise FilterError(f"perception matrix row {bad[0] + 1} (true status "
-                          f"{bad[0] - n_of(m.shape[0]):+d}) sums to {sums[bad[0]]:.6g}, not 1")
+                          f"{bad[0] - n:+d}) sums to {sums[bad[0]]:.6g}, not 1")
     return m
 
 

@@ -155,6 +155,29 @@ def test_initial_distribution_and_errors():
         analyze(p, initial=[0.5, 0.5])
     with pytest.raises(bf.FilterError, match="truth matrix"):
         analyze(p, truth_matrix=np.eye(5))
+    # weights that do not sum to 1 would scale every figure (P(correct) 6.99 from all ones)
+    for bad in ([1.0] * 7, [0.5, 0.5, 0, 0, 0, 0, 0.1]):
+        with pytest.raises(bf.FilterError, match="initial distribution"):
+            analyze(p, initial=bad)
+
+
+def _bad_truth_matrices():
+    nan = M.copy()
+    nan[0, 1] = np.nan
+    return [(M * 2, "probabilities in"), (np.full((7, 7), 0.5 / 7), "sums to 0.5"),
+            (nan, "probabilities in")]
+
+
+@pytest.mark.parametrize("bad, words", _bad_truth_matrices())
+def test_a_truth_matrix_that_is_no_probability_matrix_is_refused(bad, words):
+    """A truth matrix with rows summing to 2 gave a mean P(correct) of 4.5, one with rows of
+    0.5 a P(correct) of 0.015, and a NaN lost mass, each without an error, had it not been
+    checked as the filter's own matrix is; the Monte Carlo draws from the same matrix."""
+    p = make_policy("with_memory", M, max_iterations=4)
+    with pytest.raises(bf.FilterError, match=words):
+        analyze(p, truth_matrix=bad)
+    with pytest.raises(bf.FilterError, match=words):
+        run_matrix_episodes(p, np.zeros(4, dtype=int), 0, truth_matrix=bad)
 
 
 def test_frontier_writes_csv_and_png(tmp_path):

@@ -187,6 +187,27 @@ def test_update_refuses_an_infinite_belief_and_a_bad_matrix():
         bf.estimate(0.5)
 
 
+def test_validate_matrix_names_a_non_finite_entry_and_holds_rows_to_1e_6():
+    """NaN passes every range comparison (NaN < 0 and |NaN - 1| > tol are False): only the
+    finiteness check stops it, and JSON's NaN literal reads into an export's probabilities."""
+    m = M.copy()
+    m[0, 1] = np.nan
+    with pytest.raises(bf.FilterError, match=r"row 1 \(true status -3\), column 2 "
+                                             r"\(perceived -2\) is nan"):
+        bf.validate_matrix(m)
+    m = M.copy()
+    m[4, 6] = np.inf
+    with pytest.raises(bf.FilterError, match=r"row 5 \(true status \+1\), column 7"):
+        bf.validate_matrix(m)
+    m = M.copy()
+    m[0, 0] -= 0.005  # a rounded export, 0.5 % short
+    with pytest.raises(bf.FilterError, match=r"row 1 \(true status -3\) sums to 0.995"):
+        bf.validate_matrix(m)
+    m = M.copy()
+    m[0, 0] -= 1e-9  # float rounding of a row-normalised matrix is not an error
+    assert np.array_equal(bf.validate_matrix(m), m)
+
+
 def test_matrix_episodes_take_a_generator_or_a_seed():
     from reliability.algorithm1 import run_matrix_episodes
     from reliability.memory import make_policy

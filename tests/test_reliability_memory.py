@@ -84,6 +84,11 @@ def test_policy_errors():
         MemoryModule(M, gamma_target=1.5)
     with pytest.raises(bf.FilterError, match="gamma_target = 0"):
         MemoryModule(M, gamma_target=0)
+    # 1 is outside too: float rounding lets a belief reach exactly 1.0 (a stop after ~9 equal
+    # perceptions, not "never"), and bayes_stop's cost divides by 1 - gamma_target
+    for cls in POLICIES.values():
+        with pytest.raises(bf.FilterError, match="gamma_target = 1.0 must lie in"):
+            cls(M, gamma_target=1.0)
     with pytest.raises(bf.FilterError, match="n = 2"):
         MemoryModule(M, n=2)
     with pytest.raises(bf.FilterError, match="unknown policy 'x'"):
