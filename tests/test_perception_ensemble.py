@@ -297,7 +297,40 @@ def test_cross_validate_reports_members_and_ensemble():
     assert "ensemble_confusion_by_repeat" not in rep  # one repeat: the pooled counts are it
     with pytest.raises(ValueError, match="select"):
         cross_validate(ds, TcnConfig(**SMALL), TrainConfig(select="best"), folds=3)
-    assert member_seed(1, 0) != member_seed(1, 1) != member_seed(1, 0, fold=1)
+    # every part of a member's identity changes its seed (a chained != never compared the
+    # first with the third: a seed blind to the fold passed)
+    seeds = [member_seed(1, 0), member_seed(1, 1), member_seed(1, 0, fold=1),
+             member_seed(1, 0, repeat=1), member_seed(2, 0)]
+    assert len(set(seeds)) == len(seeds)
+
+
+def test_each_repeat_draws_new_folds_and_the_report_pools_its_figures():
+    """--cv-repeats is worth its time only when each repeat splits the data anew; the spread
+    and the per-folder accuracy pool every member of every fold of every repeat."""
+    torch.set_num_threads(1)
+    x, y = _toy(n_per_class=4)
+    cfg = TrainConfig(epochs=2, lr=1e-2, batch_size=16, seed=1, select="last")
+    rep = cross_validate(_dataset(x, y), TcnConfig(**SMALL), cfg, folds=2, repeats=2, members=2)
+    fold = {(r["repeat"], r["file"]): r["fold"] for r in rep["predictions"]}
+    files = sorted({r["file"] for r in rep["predictions"]})
+    assert [fold[0, f] for f in files] != [fold[1, f] for f in files]
+    accs = [a for r in rep["rows"] for a in r["member_accuracy"]]
+    assert len(accs) == 2 * 2 * 2
+    assert rep["single_std"] == pytest.approx(np.std(accs))
+    assert rep["ensemble_std"] == pytest.approx(
+        np.std([r["ensemble_accuracy"] for r in rep["rows"]]))
+    (folder,) = rep["by_folder"].values()
+    pooled = sum(a * r["n_valid"] for r in rep["rows"] for a in r["member_accuracy"])
+    assert folder["single_accuracy"] == pytest.approx(pooled / (2 * 2 * len(y)))
+
+
+def test_train_members_refuses_no_members():
+    x, y = _toy(n_per_class=2)
+    ds = _dataset(x, y)
+    from perception.cv import train_members
+
+    with pytest.raises(ValueError, match="members must be >= 1"):
+        train_members(ds, ds, TcnConfig(**SMALL), TrainConfig(epochs=1, select="last"), 0)
 
 
 def test_repeated_cross_validation_keeps_each_repeats_confusion():

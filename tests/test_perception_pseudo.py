@@ -85,6 +85,23 @@ def test_self_training_refuses_labelled_pool(toy):
         self_train(train_set, valid_set, TcnConfig(**SMALL), _cfg(epochs=1), 1, train_set, 0.9)
 
 
+def test_the_student_is_seeded_apart_from_its_teacher(toy, monkeypatch):
+    """Documented independence: the student members take their own seeds (STUDENT_SEED_OFFSET),
+    not the teacher's, so they do not restart from the teacher's initial weights."""
+    import perception.train as T
+
+    train_set, valid_set, unlabeled, _ = toy
+    seeds, real = [], T.train
+
+    def recording(*a, **kw):
+        seeds.append(a[3].seed)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(T, "train", recording)
+    self_train(train_set, valid_set, TcnConfig(**SMALL), _cfg(epochs=1), 2, unlabeled, 0.6)
+    assert len(seeds) == 4 and len(set(seeds)) == 4  # 2 teachers, 2 students
+
+
 def test_cross_validation_runs_self_training_inside_each_fold(toy):
     train_set, valid_set, unlabeled, _ = toy
     x = np.concatenate([train_set.series, valid_set.series])

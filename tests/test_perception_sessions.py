@@ -148,3 +148,19 @@ def test_cli_session_transitions_flag(tmp_path, capsys):
     card = (model / "MODEL_CARD.md").read_text()
     assert "Session transitions" in card and "`240601`" in card
     assert "`session_transitions.json` (the session label maps)" in card  # the Files: line
+
+
+def test_cross_validation_scores_each_series_in_its_own_sessions_labels():
+    """--cv with --session-transitions: the held-out fold is scored through the layer, each
+    series in its own session's labels (scored on the anchor's scale, 240602's series, one
+    status over, came out wrong)."""
+    from perception.cv import cross_validate
+
+    torch.set_num_threads(1)
+    ds, _, in_b = _shifted_sessions()
+    cfg = TrainConfig(epochs=60, lr=3e-2, batch_size=16, seed=3, select="last",
+                      session_transitions=True)
+    rep = cross_validate(ds, TcnConfig(**SMALL), cfg, folds=2)
+    shifted = [r for r in rep["predictions"] if "240602" in r["file"]]
+    assert len(shifted) == int(in_b.sum())
+    assert np.mean([r["predicted"] == r["true"] for r in shifted]) > 0.8

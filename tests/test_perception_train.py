@@ -74,6 +74,45 @@ def test_tiny_training_learns_a_separable_problem(toy_result):
     assert 1 <= result.best_epoch <= len(result.history)
 
 
+def test_early_stopping_keeps_the_best_epochs_weights_and_stops_patience_epochs_after():
+    """What `select = best` promises: the returned (and saved) weights are those of the epoch
+    with the best validation macro-F1, ties to the lower validation loss (on the toy macro-F1
+    reaches 1 and stays, so the tie-break picks the epoch), and training stops `patience`
+    epochs after it; the card's best epoch and validation confusion are that epoch's."""
+    torch.set_num_threads(1)
+    x, y = _toy(n_per_class=6)
+    ds = _dataset(x, y)
+    tr, va = D.stratified_split(y, 0.3, seed=0)
+    valid = ds.subset(va)
+    cfg = TrainConfig(epochs=80, patience=4, lr=3e-2, batch_size=16, seed=1)
+    res = train(ds.subset(tr), valid, TcnConfig(**SMALL), cfg)
+    h = res.history
+    assert len(h) < cfg.epochs  # (the fixture's point: early stopping did stop it)
+    keys = [(r.val_macro_f1, -r.val_loss) for r in h]
+    assert res.best_epoch == keys.index(max(keys)) + 1
+    assert len(h) == res.best_epoch + cfg.patience
+    assert h[res.best_epoch - 1].val_loss != h[-1].val_loss  # (else the next check is empty)
+    _, probs = Classifier(res.model).predict(valid.series)
+    loss = -np.mean(np.log(probs[np.arange(len(valid)), valid.labels + 3]))
+    assert loss == pytest.approx(h[res.best_epoch - 1].val_loss, rel=1e-4)
+    assert np.array_equal(evaluate(Classifier(res.model), valid)["confusion"], res.val_confusion)
+
+
+def test_ema_decay_scores_and_keeps_the_averaged_weights():
+    torch.set_num_threads(1)
+    x, y = _toy(n_per_class=4)
+    ds = _dataset(x, y)
+    tr, va = D.stratified_split(y, 0.3, seed=0)
+    kw = dict(epochs=3, lr=1e-2, batch_size=16, seed=1, select="last")
+    plain = train(ds.subset(tr), ds.subset(va), TcnConfig(**SMALL), TrainConfig(**kw))
+    ema = train(ds.subset(tr), ds.subset(va), TcnConfig(**SMALL),
+                TrainConfig(ema_decay=0.9, **kw))
+    averaged = ema.model.state_dict()
+    assert any(not torch.equal(v, averaged[k]) for k, v in plain.model.state_dict().items())
+    assert [r.train_loss for r in plain.history] == [r.train_loss for r in ema.history]
+    assert plain.history[-1].val_loss != ema.history[-1].val_loss  # scored: the average
+
+
 def test_training_is_deterministic_with_the_seed():
     torch.set_num_threads(1)
     x, y = _toy(n_per_class=6)
