@@ -130,6 +130,22 @@ def test_the_nan_limit_holds_in_the_window_the_model_reads(tmp_path):
         assert D.load_folder(folder, 460).repaired_nan == 45  # 45 of 460: within 10 %
 
 
+def test_the_window_limit_counts_only_the_samples_the_model_reads(tmp_path):
+    """6 NaN in the first 66 samples (6.6 allowed) and one more at sample 67, the first the
+    model does not read: the window holds 6, the series loads."""
+    rows = _rows(100)
+    for i in (*range(10, 16), 66):
+        rows[i] = ["NaN", "NaN", "NaN"]
+    folder = _folder(tmp_path, {"edge.txt": _series_text(rows)}, ["edge.txt 1"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", D.RepairWarning)
+        assert D.load_folder(folder, 66).repaired_nan == 7
+    rows[20] = ["NaN", "NaN", "NaN"]  # a 7th inside the window is one too many
+    folder = _folder(tmp_path, {"edge.txt": _series_text(rows)}, ["edge.txt 1"], name="seven")
+    with pytest.raises(D.DataError, match=r"edge\.txt:11: 7 of the first 66 samples"):
+        D.load_folder(folder, 66)
+
+
 def test_numbers_beyond_float32_count_as_inf(tmp_path):
     rows = _rows(70)
     rows[20] = ["1e300", "0", "0"]  # finite in float64, inf once cast to the model's float32
