@@ -226,6 +226,7 @@ def test_unknown_scenario_name(tmp_path):
     ("memory: {gamma_target: 1.0}", "memory.gamma_target"),
     ("socket: {clearance: 0.0}", "socket.clearance"),
     ("regions: {edges_mm: [0.3, -0.3]}", "regions.edges_mm"),
+    ("regions: {n: 11}", "regions.n` = 11: must be an integer 1..10"),
     ("study: {trials: 0}", "study.trials"),
     ("hardware: {arm_host: 10.0.0.5}", "hardware.arm_host"),
     ("random_seed: -1", "random_seed"),
@@ -255,6 +256,31 @@ def test_unknown_scenario_name(tmp_path):
 def test_impossible_values_name_field(text, field):
     with pytest.raises(ScenarioError, match=field.replace(".", r"\.")):
         LoadScenario(data=text)
+
+
+def test_the_bounds_themselves_are_valid():
+    """What the messages promise at their edges: n = 10, a point-like M (P_L = P_R: the filter
+    and the region map handle it) and a study margin of 0 (offsets drawn inside M only)."""
+    from twin.regions import offset_range
+
+    assert LoadScenario(data="regions: {n: 10}").regions.n == 10
+    s = LoadScenario(data="regions: {edges_mm: [0.2, 0.2]}\nstudy: {offset_margin_mm: 0.0}")
+    assert s.regions.edges_mm == [0.2, 0.2] and s.study.offset_margin_mm == 0.0
+    assert offset_range(s.regions.edges_mm, s.study.offset_margin_mm) == (0.2, 0.2)
+
+
+def test_a_bool_in_an_integer_field_is_refused_from_python_too():
+    """YAML's `true` is refused by Drake's loader; a scenario edited in Python (dc.replace) is
+    checked by ValidateScenario, where True would pass isinstance(.., int) and count as 1."""
+    import dataclasses as dc
+
+    from twin.scenario import ValidateScenario
+
+    s = LoadScenario()
+    with pytest.raises(ScenarioError, match=r"regions\.n"):
+        ValidateScenario(dc.replace(s, regions=dc.replace(s.regions, n=True)))
+    with pytest.raises(ScenarioError, match=r"random_seed"):
+        LoadScenario(data="random_seed: true")
 
 
 @pytest.mark.parametrize("text, message", [
