@@ -317,3 +317,28 @@ def test_a_stroke_input_that_is_no_stroke_series_is_a_type_error(classifier):
         with pytest.raises(TypeError, match=f"perception: input {TACTILE_STROKE} is a {kind}, "
                                             "expected a twin.ports.StrokeSeries"):
             Simulator(perc, ctx).AdvanceTo(0.02)
+
+
+@pytest.mark.parametrize("from_scenario", [False, True])
+def test_a_stroke_that_saw_no_contact_is_not_perceived(classifier, from_scenario):
+    """In the simulated twin the system's own check is the only guard against classifying a
+    stroke of rest noise (probably as M: a false stop); the scenario's
+    hardware.min_stroke_peak_counts reaches it. With the check off (0) the stroke is classified."""
+    from twin.scenario import LoadScenario
+
+    scenario = LoadScenario()
+    assert scenario.hardware.min_stroke_peak_counts > 5
+    system = PerceptionSystem.from_scenario(scenario, classifier) if from_scenario \
+        else PerceptionSystem(classifier, min_peak_counts=30.0)
+    noise = np.random.default_rng(0).normal(0, 1.0, size=(classifier.config.length, 3))
+    ctx = system.CreateDefaultContext()
+    system.get_stroke_input_port().FixValue(
+        ctx, AbstractValue.Make(StrokeSeries(seq=1, counts=noise)))
+    with pytest.raises(StrokeNotPerceived, match="stroke 1 saw no contact"):
+        system.EvalUniquePeriodicDiscreteUpdate(ctx)
+    off = PerceptionSystem(classifier, min_peak_counts=0.0)
+    ctx = off.CreateDefaultContext()
+    off.get_stroke_input_port().FixValue(
+        ctx, AbstractValue.Make(StrokeSeries(seq=1, counts=noise)))
+    ctx.SetDiscreteState(off.EvalUniquePeriodicDiscreteUpdate(ctx))
+    assert off.get_status_output_port().Eval(ctx)[0] == 1  # (the stroke number, then z)

@@ -207,7 +207,9 @@ def test_replay(tmp_path, capsys):
     ("test,test,iteration,action,perception\na,b,0,0,0\n",
      "line 1: column(s) ['test'] appear more than once"),
     ("test,iteration,action,perception\na,0,0,4\n", "line 2: perception = 4"),
+    ("test,iteration,action,perception\na,0,0,-4\n", "line 2: perception = -4"),
     ("test,iteration,action,perception\na,0,7,0\n", "line 2: action = 7"),
+    ("test,iteration,action,perception\na,0,-7,0\n", "line 2: action = -7"),
     ("test,iteration,action,perception\na,1,0,0\n", "iteration = 1, expected 0"),
     ("test,iteration,action,perception\na,0,0,x\n", "perception = 'x' is not a number"),
     ("test,iteration,action,perception\na,0,0,0\nb,0,0,0\na,1,0,0\n", "not together"),
@@ -218,6 +220,7 @@ def test_replay(tmp_path, capsys):
     ('{"event": "start"}\n{"event": "iteration", "iteration": 1, "action": 0, '
      '"perception": 0}\n', "iteration = 1, expected 0"),
     ("test,iteration,action,perception,actual\na,0,0,1,9\n", "actual = 9 is outside"),
+    ("test,iteration,action,perception,actual\na,0,0,1,-9\n", "actual = -9 is outside"),
     ('{"event": "start"}\n{"event": "iteration", "iteration": 0, "action": true, '
      '"perception": 0}\n', "action = True is not an integer"),
     (b"\x1f\x8b\x08\x00broken", "a damaged gzip file"),

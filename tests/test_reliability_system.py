@@ -135,6 +135,24 @@ def test_system_equals_pure_functions_up_to_the_cap(name):
     _assert_system_matches(name, M_NOISY, K_NOISY, list(NEAR_CAP.values()))
 
 
+def test_replay_gives_bayes_stop_each_rows_own_iteration():
+    """`reliability replay` of a bayes_stop log decides each row's stop at that row's
+    iteration, as the system does (NEAR_CAP A stops at iteration 4, not with iteration + 1)."""
+    from reliability.cmd_replay import replay
+
+    policy = make_policy("bayes_stop", M_NOISY, max_iterations=K_NOISY)
+    for key, strokes in NEAR_CAP.items():
+        rows = [{"iteration": i, "action": u, "perception": z}
+                for i, (u, z) in enumerate(strokes)]
+        replay({key: rows}, [key], policy)
+        b, expected = policy.initial_belief(), []
+        for i, (u, z) in enumerate(strokes):
+            b, s, g, _ = policy.step(b, u, z)
+            expected.append(bool(policy.should_stop(s, g, belief=b, iteration=i)))
+        assert [r["stop"] for r in rows] == expected, key
+    assert expected[5] is False  # B: no stop at the cap
+
+
 def test_study_worked_check_through_the_system():
     outs = _drive(make_policy("with_memory", M), [(0, 2), (-2, 0)])
     assert (outs[0]["estimate"], round(outs[0]["reliability"], 6)) == (2, 0.964262)
