@@ -313,6 +313,76 @@ def test_resume_refuses_an_offset_range_changed_by_a_micrometre(tmp_path):
                         resume=True).close()
 
 
+@pytest.mark.parametrize("field, value", [("seed", 6), ("unit_size", 50), ("trials", 200)])
+def test_resume_refuses_another_seed_unit_size_or_trial_count(tmp_path, field, value):
+    """Resumed under another --seed the units done would mix two seeds' draws in one study;
+    under another --unit-size units done under the old size would be read as new ones (trials
+    never run, or an IntegrityError at the end)."""
+    import dataclasses as dc
+
+    from studies.store import StoreError
+
+    spec, _ = _spec(trials=300, unit_size=100)
+    sha = scenario_hash(spec.scenario_yaml)
+    StudyStore.open_for(tmp_path / "s", spec.identity(sha), spec.scenario_yaml,
+                        resume=False).close()
+    other = dc.replace(spec, **{field: value})
+    with pytest.raises(StoreError, match=field):
+        StudyStore.open_for(tmp_path / "s", other.identity(sha), spec.scenario_yaml, resume=True)
+
+
+def test_the_stored_rows_are_the_tiers_columns_in_their_own_columns(tmp_path):
+    """What the store holds is what the tier computed for the planned units: offsets and seeds
+    as planned, every iteration column in its own column (not only through the CLI's files)."""
+    spec, _ = _spec(trials=150, unit_size=100)
+    st = _run(tmp_path, "s", spec, 1)
+    tier = make_tier(spec.as_dict())
+    units = seeds.plan_units(spec.seed, spec.trials, spec.unit_size, spec.offset_range_mm)
+    for v in spec.variants:
+        cols = [tier.run_unit(u, v) for u in units]
+        trials, its = st.trial_table(v), st.iteration_table(v)
+        np.testing.assert_array_equal(trials["initial_offset_mm"],
+                                      np.concatenate([u.offsets_mm for u in units]))
+        np.testing.assert_array_equal(trials["seed"], np.concatenate([u.seeds for u in units]))
+        for c in ("perception", "estimate", "true_status", "action", "stop"):
+            want = np.concatenate([col.iterations[c] for col in cols]).astype(float)
+            np.testing.assert_array_equal(its[c].astype(float), want, err_msg=f"{v} {c}")
+    st.close()
+
+
+def test_a_worker_reused_for_another_study_runs_that_studys_tier():
+    """A worker process keeps its tiers between tasks (the bench runs several studies in one
+    process): a task of another scenario must not get the first one's tier."""
+    import dataclasses as dc
+
+    from studies.runner import run_task
+
+    a, sc = _spec(trials=100, unit_size=100)
+    sc.memory.gamma_target = 0.9
+    b = dc.replace(a, scenario_yaml=DumpScenario(sc, "Study"))
+    first = run_task(a.as_dict(), 0, "with_memory")
+    got = run_task(b.as_dict(), 0, "with_memory")
+    unit = seeds.plan_units(b.seed, b.trials, b.unit_size, b.offset_range_mm, only=[0])[0]
+    assert got[2] == make_tier(b.as_dict()).run_unit(unit, "with_memory").trial_rows(0)
+    assert got[2] != first[2]  # (γ = 0.9 stops earlier: the check has teeth)
+
+
+def test_the_headline_intervals_are_each_over_their_own_count():
+    s = {"trials_without_fault": 10, "faults": 2, "false_stops": 1, "no_stop": 3,
+         "mean_insertions_without_fault": 2.0, "mean_insertions_stopped": 1.5,
+         "most_common_fault": None, "most_common_fault_count": 0}
+    h = summary.headline_measured(s)
+    assert h["measured_no_stop_rate"] == pytest.approx(0.3)
+    assert h["measured_no_stop_ci95"] == pytest.approx(summary.clopper_pearson(3, 10))
+    assert h["measured_ci95"] == pytest.approx(summary.clopper_pearson(1, 10))
+
+
+@pytest.mark.parametrize("rng", [(0.0, np.inf), (-np.inf, 0.0), (0.0, np.nan), (0.2, 0.1)])
+def test_the_plan_refuses_an_offset_range_that_is_not_finite_or_is_reversed(rng):
+    with pytest.raises(ValueError, match="finite with lo <= hi"):
+        seeds.plan_units(0, 3, 1, rng)
+
+
 def test_execute_reports_each_unit_with_its_trial_count(tmp_path):
     """`on_unit(done, total, trials)` after each finished (unit, variant): the progress the
     study command shows; the last unit holds the remainder of the trials."""
