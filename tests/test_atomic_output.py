@@ -393,3 +393,18 @@ def test_progress_in_a_log_is_a_plain_line_now_and_then(monkeypatch, capsys):
     monkeypatch.setattr(cc, "LOG_EVERY_S", 3600.0)  # a short run: no line at all
     list(cc.progress(range(3), desc="x"))
     assert capsys.readouterr().err == ""
+
+
+def test_a_link_to_an_existing_file_is_an_existing_output(tmp_path):
+    """--out naming a symbolic link to a file replaces that file (the write follows the link),
+    so it needs --force as the file itself does; a dangling link replaces nothing."""
+    from twin.cli_common import existing_output_file
+
+    target = tmp_path / "matrix.json"
+    target.write_text("{}\n")
+    link = tmp_path / "link.json"
+    os.symlink(target, link)
+    assert existing_output_file(target) and existing_output_file(link)
+    dangling = tmp_path / "dangling.json"
+    os.symlink(tmp_path / "nowhere.json", dangling)
+    assert not existing_output_file(dangling)

@@ -38,8 +38,36 @@ def test_generated_dataset_loads_with_the_project_loader(tmp_path, scenario):
     assert stamped_label_width(out) == scenario.regions.width_mm
     rows = [line.split(",") for line in (out / "offsets.csv").read_text().splitlines()[2:]]
     r = scenario.regions
+    # ... and index.txt, what training reads, gives each file that same label
+    index = dict(line.split() for line in (out / "index.txt").read_text().splitlines())
+    assert len(rows) == len(index) == 28
     for name, label, offset in rows:
         assert status_of_offset(float(offset), r.edges_mm, r.width_mm, r.n) == int(label), name
+        assert int(index[name]) == int(label), name
+
+
+def test_series_files_hold_each_series_counts_in_x_y_z_order(tmp_path, scenario):
+    results = D.generate(scenario, 1, 7)
+    out = D.write_dataset(tmp_path / "ds", results, scenario, 7, "surrogate")
+    for index, _, _, counts in results:
+        got = np.loadtxt(out / D.series_name(index), ndmin=2)
+        assert got.shape == counts.shape
+        np.testing.assert_allclose(got, counts, rtol=1e-5, atol=1e-3)
+
+
+def test_force_does_not_replace_a_twin_dataset_that_lists_a_users_own_series(tmp_path, capsys):
+    """A twin dataset whose index.txt also lists a file not named twin-NNNNN.txt (a recording
+    added to it) is no longer only ours: --force is refused and the file kept."""
+    out = tmp_path / "ds"
+    gen = ["dataset", "generate", "--per-region", "1", "--out", str(out), "--quiet"]
+    assert main(gen) == 0
+    (out / "rec-1.txt").write_text("0 0 0\n" * 70)
+    with open(out / "index.txt", "a") as f:
+        f.write("rec-1.txt 0\n")
+    before = (out / "index.txt").read_text()
+    assert main([*gen, "--force"]) == 2
+    assert "did not write" in capsys.readouterr().err
+    assert (out / "rec-1.txt").exists() and (out / "index.txt").read_text() == before
 
 
 def test_the_stamp_line_names_the_sample_rate_and_the_versions(tmp_path):

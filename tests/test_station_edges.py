@@ -34,6 +34,10 @@ def test_find_edges_reports_non_monotonic_outcomes():
     r = find_edges(s, tol_mm=0.005, verify_step_mm=0.05, inserts=monotonic)
     assert r.edges_mm[0] == pytest.approx(-0.4, abs=0.005)
     assert r.edges_mm[1] == pytest.approx(0.45, abs=0.005)
+    # the edges are each bracket's inserted end, inside M, never its blocked one
+    assert r.edges_mm == [inside for inside, _ in r.brackets_mm]
+    assert all(monotonic(e) for e in r.edges_mm)
+    assert not any(monotonic(out) for _, out in r.brackets_mm)
     assert r.non_monotonic == [] and r.geometric_range_mm == pytest.approx(0.8)
 
     def island(e):  # blocked on (0.2, 0.25]: the bisection stops below it
