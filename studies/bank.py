@@ -273,8 +273,8 @@ class Bank:
         names = dict(zip(range(-n, n + 1), status_names(n), strict=True))
         tally, _ = no_contact_tally([label for _, label, _ in self.no_contact], labels, n)
         for s, (count, total) in tally.items():
-            dead = [(f, p) for f, label, p in self.no_contact if label == s]
             if total and count == total:
+                dead = [(f, p) for f, label, p in self.no_contact if label == s]
                 raise BankError(
                     f"bank {folder}: every series of status {s} ({names[s]}), "
                     f"{total} of {total}, saw no contact: "
